@@ -1,0 +1,118 @@
+//! The command line: every subcommand, its flags and their help text. Parsing only; the work
+//! happens in `cmd/`.
+
+use std::path::PathBuf;
+
+use clap::{Args, Parser, Subcommand};
+
+#[derive(Debug, Parser)]
+#[command(
+    name = "mcr",
+    version,
+    about = "Run MCR manipulation policies (frozen ResNet encoder + BatchNorm-MLP head) on a UR5e",
+    long_about = "mcr puts the policies of \"Robots Pre-train Robots\" (MCR) on a real UR5e with a RealSense \
+camera: convert the released encoder weights, encode images, and benchmark the policy core.\n\n\
+Logs go to stderr; set RUST_LOG (e.g. RUST_LOG=mcr=debug) for more detail."
+)]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Convert encoder weights as released (mcr_resnet50.pth, an R3M checkpoint, or
+    /// safetensors) into the checked safetensors file mcr loads.
+    ///
+    /// The checkpoint is parsed, never unpickled: no code inside it runs. Every expected tensor
+    /// and shape is checked, and the input's sha256 is recorded in the output.
+    Convert(ConvertArgs),
+    /// Write the encoder features of PNG/JPEG images to a .npy file (N × feature_dim), with
+    /// exactly the preprocessing the policy uses: for comparing against PyTorch.
+    Encode(EncodeArgs),
+    /// Measure speed.
+    #[command(subcommand)]
+    Bench(BenchCommand),
+}
+
+#[derive(Debug, Args)]
+pub struct ConvertArgs {
+    /// Checkpoint to read: torch.save zip (.pth/.pt) or .safetensors.
+    pub input: PathBuf,
+    /// Encoder file to write (.safetensors), e.g. policies/encoders/mcr_resnet50.safetensors.
+    pub output: PathBuf,
+}
+
+/// Where and how libtorch runs.
+#[derive(Debug, Clone, Args)]
+pub struct ComputeArgs {
+    /// auto (CUDA when present), cpu, cuda or cuda:N.
+    #[arg(long, default_value = "auto")]
+    pub device: String,
+    /// libtorch intra-op threads (0: leave libtorch's default, one per core).
+    #[arg(long, default_value_t = 0)]
+    pub threads: usize,
+}
+
+#[derive(Debug, Args)]
+pub struct EncodeArgs {
+    /// Encoder file written by `mcr convert`.
+    #[arg(long)]
+    pub encoder: PathBuf,
+    /// Images (PNG or JPEG, any size).
+    #[arg(required = true)]
+    pub images: Vec<PathBuf>,
+    /// Output .npy file: float32, one row per image, in the order given.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Images per encoder call.
+    #[arg(long, default_value_t = 16)]
+    pub batch: usize,
+    #[command(flatten)]
+    pub compute: ComputeArgs,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum BenchCommand {
+    /// Latency of one policy step at batch 1: preprocess (640x480 rgb8 → 224²) + encoder +
+    /// head, median / p90 / p99, for each thread count.
+    ///
+    /// Without --encoder it runs generated random weights (the timing is the same as MCR's).
+    /// scripts/bench-policy.sh runs this beside a PyTorch-eager reference and prints the ratio.
+    Policy(BenchPolicyArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct BenchPolicyArgs {
+    /// Encoder file; default: generated weights of --backbone.
+    #[arg(long)]
+    pub encoder: Option<PathBuf>,
+    /// Backbone of the generated encoder.
+    #[arg(long, default_value = "resnet50")]
+    pub backbone: mcr::weights::Backbone,
+    /// Thread counts to measure, comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "1,2")]
+    pub threads: Vec<usize>,
+    /// Timed runs per thread count.
+    #[arg(long, default_value_t = 100, value_parser = clap::value_parser!(u32).range(1..))]
+    pub runs: u32,
+    /// Untimed runs first, per thread count.
+    #[arg(long, default_value_t = 10)]
+    pub warmup: u32,
+    /// auto (CUDA when present), cpu, cuda or cuda:N.
+    #[arg(long, default_value = "auto")]
+    pub device: String,
+    /// Also write the figures as JSON here.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+}
+
+#[cfg(test)]
+mod tests {
+    use clap::CommandFactory;
+
+    #[test]
+    fn cli_definition_is_consistent() {
+        super::Cli::command().debug_assert();
+    }
+}

@@ -1,0 +1,24 @@
+//! One function per subcommand: the glue between parsed flags and the library. The only place
+//! (with `main.rs`) that uses `anyhow` and knows about the command line.
+
+mod bench;
+mod convert;
+mod encode;
+
+use crate::cli::{BenchCommand, Command, ComputeArgs};
+
+pub fn run(command: Command) -> anyhow::Result<()> {
+    match command {
+        Command::Convert(args) => convert::run(&args),
+        Command::Encode(args) => encode::run(&args),
+        Command::Bench(BenchCommand::Policy(args)) => bench::policy(&args),
+    }
+}
+
+/// Resolve `--device` and apply `--threads`.
+fn compute_device(args: &ComputeArgs) -> anyhow::Result<tch::Device> {
+    if args.threads > 0 {
+        mcr::policy::set_threads(args.threads);
+    }
+    Ok(mcr::policy::parse_device(&args.device)?)
+}

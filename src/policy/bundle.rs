@@ -1,0 +1,167 @@
+//! The policy bundle on disk: `policies/<name>/policy.toml` (what the head was trained with and
+//! for) beside `head.safetensors`. The encoder file is referenced by path and pinned by sha256.
+//!
+//! Loading checks everything it can before the robot moves: field ranges, vector lengths, the
+//! encoder's hash and backbone, the head's tensor names, shapes and dtype.
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use super::head::HeadDims;
+use super::PolicyError;
+use crate::spaces::{ACTION_DIM, PROPRIO_DIM};
+use crate::weights::Backbone;
+
+/// Bumped when a field changes meaning; older bundles are refused rather than misread.
+pub const FORMAT_VERSION: u32 = 1;
+pub const MANIFEST_FILE: &str = "policy.toml";
+pub const HEAD_FILE: &str = "head.safetensors";
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Manifest {
+    pub format_version: u32,
+    /// The mcr version that wrote the bundle.
+    pub mcr_version: String,
+    /// The rate the demos were recorded at, and so the rate the actions are per-step deltas for.
+    pub control_rate_hz: f64,
+    /// Multiplies the translation and rotation of every action at run time; ≤ 1, so a policy
+    /// never runs faster than its demos.
+    pub action_scale: f64,
+    pub encoder: EncoderRef,
+    pub head: HeadRef,
+    pub normalization: Normalization,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EncoderRef {
+    /// Relative to the bundle's folder.
+    pub file: PathBuf,
+    pub sha256: String,
+    pub backbone: Backbone,
+    pub feature_dim: usize,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct HeadRef {
+    /// Relative to the bundle's folder.
+    pub file: PathBuf,
+    pub hidden_dim: usize,
+    pub proprio_dim: usize,
+    pub action_dim: usize,
+}
+
+/// Per-dimension statistics: the head sees `(x - mean) / std`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Normalization {
+    pub proprio_mean: Vec<f32>,
+    pub proprio_std: Vec<f32>,
+    pub action_mean: Vec<f32>,
+    pub action_std: Vec<f32>,
+}
+
+impl Normalization {
+    /// Statistics that leave values unchanged (for untrained heads and benchmarks).
+    pub fn identity() -> Self {
+        Normalization {
+            proprio_mean: vec![0.0; PROPRIO_DIM],
+            proprio_std: vec![1.0; PROPRIO_DIM],
+            action_mean: vec![0.0; ACTION_DIM],
+            action_std: vec![1.0; ACTION_DIM],
+        }
+    }
+}
+
+/// The paper's head width.
+pub const HIDDEN_DIM: usize = 1024;
+
+impl Manifest {
+    /// A manifest for this mcr version with the paper's head, for `encoder` and `normalization`.
+    pub fn new(encoder: EncoderRef, normalization: Normalization, control_rate_hz: f64) -> Manifest {
+        Manifest {
+            format_version: FORMAT_VERSION,
+            mcr_version: env!("CARGO_PKG_VERSION").to_owned(),
+            control_rate_hz,
+            action_scale: 1.0,
+            head: HeadRef { file: HEAD_FILE.into(), hidden_dim: HIDDEN_DIM, proprio_dim: PROPRIO_DIM, action_dim: ACTION_DIM },
+            encoder,
+            normalization,
+        }
+    }
+
+    pub fn head_dims(&self) -> HeadDims {
+        HeadDims {
+            feature_dim: self.encoder.feature_dim,
+            proprio_dim: self.head.proprio_dim,
+            hidden_dim: self.head.hidden_dim,
+            action_dim: self.head.action_dim,
+        }
+    }
+
+    /// Read and check `dir/policy.toml`.
+    pub fn read(dir: &Path) -> Result<Manifest, PolicyError> {
+        let path = dir.join(MANIFEST_FILE);
+        let text = std::fs::read_to_string(&path).map_err(|e| PolicyError::Bundle {
+            path: path.clone(),
+            why: format!("{e}; a bundle is a folder with {MANIFEST_FILE} and {HEAD_FILE} (written by `mcr train`)"),
+        })?;
+        let manifest: Manifest = toml::from_str(&text).map_err(|e| PolicyError::Bundle { path: path.clone(), why: e.to_string() })?;
+        manifest.validate().map_err(|(field, why)| PolicyError::Field { path, field, why })?;
+        Ok(manifest)
+    }
+
+    pub fn write(&self, dir: &Path) -> Result<(), PolicyError> {
+        let path = dir.join(MANIFEST_FILE);
+        let io = |e: std::io::Error| PolicyError::Bundle { path: path.clone(), why: e.to_string() };
+        std::fs::create_dir_all(dir).map_err(io)?;
+        let text = toml::to_string_pretty(self).map_err(|e| PolicyError::Bundle { path: path.clone(), why: e.to_string() })?;
+        std::fs::write(&path, text).map_err(io)
+    }
+
+    /// Range checks; the error names the field.
+    fn validate(&self) -> Result<(), (&'static str, String)> {
+        if self.format_version != FORMAT_VERSION {
+            return Err(("format_version", format!("is {}, this mcr reads {FORMAT_VERSION}", self.format_version)));
+        }
+        if !(self.control_rate_hz.is_finite() && self.control_rate_hz > 0.0 && self.control_rate_hz <= 100.0) {
+            return Err(("control_rate_hz", format!("is {}, expected 0 < rate ≤ 100", self.control_rate_hz)));
+        }
+        if !(self.action_scale.is_finite() && self.action_scale > 0.0 && self.action_scale <= 1.0) {
+            return Err(("action_scale", format!("is {}, expected 0 < scale ≤ 1", self.action_scale)));
+        }
+        if self.encoder.feature_dim != self.encoder.backbone.feature_dim() {
+            return Err((
+                "encoder.feature_dim",
+                format!("is {}, but {} gives {}", self.encoder.feature_dim, self.encoder.backbone, self.encoder.backbone.feature_dim()),
+            ));
+        }
+        if self.head.proprio_dim != PROPRIO_DIM {
+            return Err(("head.proprio_dim", format!("is {}, this mcr's proprioception has {PROPRIO_DIM}", self.head.proprio_dim)));
+        }
+        if self.head.action_dim != ACTION_DIM {
+            return Err(("head.action_dim", format!("is {}, this mcr's actions have {ACTION_DIM}", self.head.action_dim)));
+        }
+        if self.head.hidden_dim == 0 {
+            return Err(("head.hidden_dim", "is 0".into()));
+        }
+        let n = &self.normalization;
+        for (field, v, len, is_std) in [
+            ("normalization.proprio_mean", &n.proprio_mean, PROPRIO_DIM, false),
+            ("normalization.proprio_std", &n.proprio_std, PROPRIO_DIM, true),
+            ("normalization.action_mean", &n.action_mean, ACTION_DIM, false),
+            ("normalization.action_std", &n.action_std, ACTION_DIM, true),
+        ] {
+            if v.len() != len {
+                return Err((field, format!("has {} values, expected {len}", v.len())));
+            }
+            if let Some(x) = v.iter().find(|x| !x.is_finite() || (is_std && **x <= 0.0)) {
+                return Err((field, format!("holds {x}; expected finite values{}", if is_std { " > 0" } else { "" })));
+            }
+        }
+        Ok(())
+    }
+}

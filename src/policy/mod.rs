@@ -1,0 +1,184 @@
+//! The policy core: one camera frame plus proprioception → one 7-d action, through the frozen
+//! encoder and the BatchNorm-MLP head, as the control loop calls it ([`Policy::act`]).
+//!
+//! libtorch enters mcr here (and in training). Nothing here knows about DDS, the safety
+//! filter or the clock: it computes an action and says when it cannot.
+
+pub mod bundle;
+pub mod encoder;
+pub mod head;
+pub mod preprocess;
+mod tensors;
+
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use tch::{Device, Kind, Tensor};
+
+pub use bundle::Manifest;
+pub use encoder::{Encoder, EncoderSource};
+pub use head::{Head, HeadDims};
+pub use preprocess::{FrameError, Preprocessor};
+
+use crate::spaces::{Action, Observation, ACTION_DIM};
+use crate::weights::WeightsError;
+
+#[derive(Debug, thiserror::Error)]
+pub enum PolicyError {
+    #[error(transparent)]
+    Weights(#[from] WeightsError),
+    #[error(transparent)]
+    Frame(#[from] FrameError),
+    #[error("{path}: {why}")]
+    Bundle { path: PathBuf, why: String },
+    #[error("{path}: field {field} {why}")]
+    Field { path: PathBuf, field: &'static str, why: String },
+    #[error("{path} does not match its bundle: {why}")]
+    Mismatch { path: PathBuf, why: String },
+    #[error("encoder {path} has sha256 {found}, but the policy was trained with {expected}; use the encoder file it was trained on, or retrain")]
+    EncoderHash { path: PathBuf, expected: String, found: String },
+    #[error("{0}")]
+    Input(String),
+    #[error("{what} holds NaN or infinite values")]
+    NonFinite { what: &'static str },
+    #[error("device {0:?}: expected auto, cpu, cuda or cuda:N")]
+    DeviceName(String),
+    #[error("CUDA was asked for but libtorch sees no GPU; use --device cpu")]
+    NoCuda,
+    #[error("libtorch: {0}")]
+    Torch(String),
+}
+
+impl PolicyError {
+    fn torch(e: tch::TchError) -> Self {
+        PolicyError::Torch(e.to_string())
+    }
+}
+
+/// Where the encoder and head run.
+pub fn parse_device(name: &str) -> Result<Device, PolicyError> {
+    let cuda = || if tch::Cuda::is_available() { Ok(()) } else { Err(PolicyError::NoCuda) };
+    match name {
+        "auto" => Ok(if tch::Cuda::is_available() { Device::Cuda(0) } else { Device::Cpu }),
+        "cpu" => Ok(Device::Cpu),
+        "cuda" => cuda().map(|_| Device::Cuda(0)),
+        _ => match name.strip_prefix("cuda:").and_then(|n| n.parse::<usize>().ok()) {
+            Some(i) => cuda().map(|_| Device::Cuda(i)),
+            None => Err(PolicyError::DeviceName(name.to_owned())),
+        },
+    }
+}
+
+/// Set libtorch's intra-op thread count (process-wide).
+pub fn set_threads(n: usize) {
+    tch::set_num_threads(n.max(1) as i32);
+}
+
+/// How long each stage of one [`Policy::act`] took.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct StageTimes {
+    pub preprocess: Duration,
+    pub encoder: Duration,
+    pub head: Duration,
+}
+
+impl StageTimes {
+    pub fn total(&self) -> Duration {
+        self.preprocess + self.encoder + self.head
+    }
+}
+
+/// Encoder + head + the normalisation that ties them to real units.
+pub struct Policy {
+    manifest: Manifest,
+    encoder: Encoder,
+    head: Head,
+    preprocessor: Preprocessor,
+}
+
+impl std::fmt::Debug for Policy {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Policy").field("encoder", &self.encoder).field("head", &self.head).finish()
+    }
+}
+
+impl Policy {
+    /// Join parts that were made for each other; dimensions must agree.
+    pub fn new(manifest: Manifest, encoder: Encoder, head: Head) -> Result<Policy, PolicyError> {
+        let where_ = PathBuf::from("<in memory>");
+        if encoder.backbone() != manifest.encoder.backbone {
+            return Err(PolicyError::Mismatch { path: where_, why: format!("encoder is {}, manifest says {}", encoder.backbone(), manifest.encoder.backbone) });
+        }
+        if head.dims() != manifest.head_dims() {
+            return Err(PolicyError::Mismatch { path: where_, why: format!("head is {:?}, manifest says {:?}", head.dims(), manifest.head_dims()) });
+        }
+        Ok(Policy { manifest, encoder, head, preprocessor: Preprocessor::default() })
+    }
+
+    /// Load `dir/policy.toml`, the encoder it names (hash-checked) and its head.
+    pub fn load(dir: &Path, device: Device) -> Result<Policy, PolicyError> {
+        let manifest = Manifest::read(dir)?;
+        let encoder_path = dir.join(&manifest.encoder.file);
+        let found = crate::weights::file_sha256(&encoder_path)?;
+        if found != manifest.encoder.sha256 {
+            return Err(PolicyError::EncoderHash { path: encoder_path, expected: manifest.encoder.sha256.clone(), found });
+        }
+        let encoder = Encoder::load(&encoder_path, device)?;
+        if encoder.backbone() != manifest.encoder.backbone {
+            return Err(PolicyError::Mismatch {
+                path: encoder_path,
+                why: format!("the file is a {}, policy.toml says {}", encoder.backbone(), manifest.encoder.backbone),
+            });
+        }
+        let head = Head::load(&dir.join(&manifest.head.file), manifest.head_dims(), device)?;
+        Policy::new(manifest, encoder, head)
+    }
+
+    /// Write `dir/policy.toml` and the head; the encoder stays where the manifest points.
+    pub fn save(&self, dir: &Path) -> Result<(), PolicyError> {
+        self.manifest.write(dir)?;
+        self.head.save(&dir.join(&self.manifest.head.file))
+    }
+
+    pub fn manifest(&self) -> &Manifest {
+        &self.manifest
+    }
+
+    pub fn encoder(&self) -> &Encoder {
+        &self.encoder
+    }
+
+    /// The action for one observation: the Gaussian's mean, in real units, scaled.
+    pub fn act(&mut self, obs: &Observation) -> Result<Action, PolicyError> {
+        self.act_timed(obs).map(|(a, _)| a)
+    }
+
+    /// [`Policy::act`], with the time each stage took.
+    pub fn act_timed(&mut self, obs: &Observation) -> Result<(Action, StageTimes), PolicyError> {
+        let proprio = obs.proprio.to_vector();
+        if proprio.iter().any(|x| !x.is_finite()) {
+            return Err(PolicyError::NonFinite { what: "proprioception" });
+        }
+        let t0 = Instant::now();
+        let pixels = self.preprocessor.run(&obs.image)?;
+        let t1 = Instant::now();
+        let image = Tensor::from_slice(&pixels).view([1, 3, 224, 224]);
+        let features = self.encoder.encode(&image)?;
+        let _ = features.f_to_device(Device::Cpu).map_err(PolicyError::torch)?; // synchronise for honest timing
+        let t2 = Instant::now();
+        let n = &self.manifest.normalization;
+        let normalised: Vec<f32> = proprio.iter().zip(&n.proprio_mean).zip(&n.proprio_std).map(|((x, m), s)| (x - m) / s).collect();
+        let proprio_t = Tensor::from_slice(&normalised).view([1, -1]).to_device(features.device());
+        let input = Tensor::cat(&[features, proprio_t], 1);
+        let mean = tch::no_grad(|| self.head.forward_t(&input, false))?;
+        let mean = Vec::<f32>::try_from(mean.to_device(Device::Cpu).to_kind(Kind::Float).view([-1])).map_err(PolicyError::torch)?;
+        let t3 = Instant::now();
+        let mut raw = [0f32; ACTION_DIM];
+        for (i, slot) in raw.iter_mut().enumerate() {
+            let scale = if i < 6 { self.manifest.action_scale as f32 } else { 1.0 };
+            *slot = (mean[i] * n.action_std[i] + n.action_mean[i]) * scale;
+        }
+        let action = Action::from_vector(&raw).ok_or(PolicyError::NonFinite { what: "policy output" })?;
+        Ok((action, StageTimes { preprocess: t1 - t0, encoder: t2 - t1, head: t3 - t2 }))
+    }
+}

@@ -1,0 +1,198 @@
+//! Camera frame → encoder input, exactly as MCR was trained (R3M lineage): resize the shorter
+//! side to 256 (bilinear, antialiased like PIL), centre-crop 224, scale to [0, 1], ImageNet
+//! normalise, channels first.
+//!
+//! Checks the frame before touching it: an unknown encoding or a buffer that does not match
+//! `height × step` is an error naming both. Pure CPU code; no libtorch.
+
+use fast_image_resize::images::Image;
+use fast_image_resize::{FilterType, PixelType, ResizeAlg, ResizeOptions, Resizer};
+
+use crate::spaces::ImageFrame;
+
+/// Side of the square the encoder sees.
+pub const CROP: u32 = 224;
+/// The shorter side after the first resize.
+pub const RESIZE_SHORT: u32 = 256;
+const MEAN: [f32; 3] = [0.485, 0.456, 0.406];
+const STD: [f32; 3] = [0.229, 0.224, 0.225];
+
+/// A frame mcr refused to use.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum FrameError {
+    #[error("image encoding {0:?} is not supported; expected rgb8, bgr8, rgba8 or bgra8 (set the camera's color format to RGB8)")]
+    Encoding(String),
+    #[error("{encoding} image of {width}x{height} with step {step}: expected {expected} bytes (height × step) with step ≥ {min_step}, got {got}")]
+    Size { encoding: String, width: u32, height: u32, step: u32, min_step: u32, expected: usize, got: usize },
+}
+
+/// Channel order of an accepted encoding.
+#[derive(Debug, Clone, Copy)]
+struct Layout {
+    channels: usize,
+    /// Index of red, green, blue within a pixel.
+    rgb: [usize; 3],
+}
+
+fn layout(encoding: &str) -> Option<Layout> {
+    Some(match encoding {
+        "rgb8" => Layout { channels: 3, rgb: [0, 1, 2] },
+        "bgr8" => Layout { channels: 3, rgb: [2, 1, 0] },
+        "rgba8" => Layout { channels: 4, rgb: [0, 1, 2] },
+        "bgra8" => Layout { channels: 4, rgb: [2, 1, 0] },
+        _ => return None,
+    })
+}
+
+/// Check a frame and return it as packed rgb8 rows.
+pub fn to_packed_rgb(frame: &ImageFrame) -> Result<Vec<u8>, FrameError> {
+    let l = layout(&frame.encoding).ok_or_else(|| FrameError::Encoding(frame.encoding.clone()))?;
+    let (w, h) = (frame.width as usize, frame.height as usize);
+    let min_step = frame.width * l.channels as u32;
+    let expected = h * frame.step as usize;
+    if frame.step < min_step || frame.data.len() != expected || w == 0 || h == 0 {
+        return Err(FrameError::Size {
+            encoding: frame.encoding.clone(),
+            width: frame.width,
+            height: frame.height,
+            step: frame.step,
+            min_step,
+            expected,
+            got: frame.data.len(),
+        });
+    }
+    if l.rgb == [0, 1, 2] && l.channels == 3 && frame.step == min_step {
+        return Ok(frame.data.clone());
+    }
+    let mut out = Vec::with_capacity(w * h * 3);
+    for row in frame.data.chunks_exact(frame.step as usize) {
+        for px in row[..w * l.channels].chunks_exact(l.channels) {
+            out.extend(l.rgb.map(|i| px[i]));
+        }
+    }
+    Ok(out)
+}
+
+/// torchvision's `Resize(256)` output size: the shorter side becomes 256, the longer one
+/// `int(256 * long / short)` (truncated, as torchvision does).
+fn resized_size(width: u32, height: u32) -> (u32, u32) {
+    let (short, long) = (width.min(height), width.max(height));
+    let new_long = (u64::from(RESIZE_SHORT) * u64::from(long) / u64::from(short)) as u32;
+    if width <= height {
+        (RESIZE_SHORT, new_long)
+    } else {
+        (new_long, RESIZE_SHORT)
+    }
+}
+
+/// torchvision's `CenterCrop` offset: `int(round((size - crop) / 2))`, with Python's
+/// round-half-to-even, which matters on odd differences (341 - 224 = 117 → 58, not 59).
+fn crop_offset(size: u32) -> usize {
+    (f64::from(size - CROP) / 2.0).round_ties_even() as usize
+}
+
+/// Keeps the resizer and its buffers between frames, so the control loop does not allocate.
+pub struct Preprocessor {
+    resizer: Resizer,
+}
+
+impl Default for Preprocessor {
+    fn default() -> Self {
+        Preprocessor { resizer: Resizer::new() }
+    }
+}
+
+impl Preprocessor {
+    /// A frame → `3 × 224 × 224` normalised values, channels first.
+    pub fn run(&mut self, frame: &ImageFrame) -> Result<Vec<f32>, FrameError> {
+        let rgb = to_packed_rgb(frame)?;
+        self.run_packed(frame.width, frame.height, rgb)
+    }
+
+    /// Same as [`Preprocessor::run`] for a packed rgb8 buffer (decoded image files).
+    pub fn run_packed(&mut self, width: u32, height: u32, rgb: Vec<u8>) -> Result<Vec<f32>, FrameError> {
+        let size_error = |got| FrameError::Size {
+            encoding: "rgb8".into(),
+            width,
+            height,
+            step: width * 3,
+            min_step: width * 3,
+            expected: (width * height * 3) as usize,
+            got,
+        };
+        let got = rgb.len();
+        if width == 0 || height == 0 || got != (width * height * 3) as usize {
+            return Err(size_error(got));
+        }
+        let (rw, rh) = resized_size(width, height);
+        let src = Image::from_vec_u8(width, height, rgb, PixelType::U8x3).map_err(|_| size_error(got))?;
+        let mut dst = Image::new(rw, rh, PixelType::U8x3);
+        let options = ResizeOptions::new().resize_alg(ResizeAlg::Convolution(FilterType::Bilinear));
+        self.resizer.resize(&src, &mut dst, &options).map_err(|_| size_error(got))?;
+
+        let (left, top) = (crop_offset(rw), crop_offset(rh));
+        let buf = dst.buffer();
+        let plane = (CROP * CROP) as usize;
+        let mut out = vec![0f32; 3 * plane];
+        for y in 0..CROP as usize {
+            let row = &buf[((top + y) * rw as usize + left) * 3..][..CROP as usize * 3];
+            for (x, px) in row.chunks_exact(3).enumerate() {
+                for c in 0..3 {
+                    out[c * plane + y * CROP as usize + x] = (f32::from(px[c]) / 255.0 - MEAN[c]) / STD[c];
+                }
+            }
+        }
+        Ok(out)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn sizes_follow_torchvision() {
+        assert_eq!(resized_size(640, 480), (341, 256));
+        assert_eq!(resized_size(480, 640), (256, 341));
+        assert_eq!(resized_size(256, 256), (256, 256));
+        assert_eq!(crop_offset(341), 58);
+        assert_eq!(crop_offset(256), 16);
+        assert_eq!(crop_offset(227), 2); // 1.5 rounds to even
+    }
+
+    #[test]
+    fn channel_orders_agree() {
+        let rgb = ImageFrame::rgb8(2, 1, vec![10, 20, 30, 40, 50, 60]);
+        let bgra = ImageFrame { width: 2, height: 1, encoding: "bgra8".into(), step: 12, data: vec![30, 20, 10, 255, 60, 50, 40, 255, 0, 0, 0, 0][..8].to_vec() };
+        // step 12 with 8 bytes of data is a size error, not a silent read.
+        assert!(matches!(to_packed_rgb(&bgra), Err(FrameError::Size { .. })));
+        let bgra = ImageFrame { step: 8, ..bgra };
+        assert_eq!(to_packed_rgb(&bgra), to_packed_rgb(&rgb));
+        let padded = ImageFrame { width: 2, height: 1, encoding: "bgr8".into(), step: 8, data: vec![30, 20, 10, 60, 50, 40, 0, 0] };
+        assert_eq!(to_packed_rgb(&padded).expect("valid"), rgb.data);
+    }
+
+    #[test]
+    fn bad_frames_name_what_is_wrong() {
+        let mono = ImageFrame { width: 4, height: 4, encoding: "mono8".into(), step: 4, data: vec![0; 16] };
+        let e = to_packed_rgb(&mono).expect_err("mono8 is refused");
+        assert!(e.to_string().contains("mono8"));
+        let short = ImageFrame::rgb8(640, 480, vec![0; 640 * 479 * 3]);
+        let e = Preprocessor::default().run(&short).expect_err("short buffer is refused");
+        assert!(e.to_string().contains("921600"), "{e}");
+        // Small frames are upscaled, as torchvision's Resize does.
+        let tiny = ImageFrame::rgb8(100, 80, vec![0; 100 * 80 * 3]);
+        assert_eq!(Preprocessor::default().run(&tiny).map(|v| v.len()), Ok(3 * 224 * 224));
+    }
+
+    #[test]
+    fn a_flat_frame_normalises_to_imagenet_values() {
+        let grey = ImageFrame::rgb8(640, 480, vec![128; 640 * 480 * 3]);
+        let out = Preprocessor::default().run(&grey).expect("valid");
+        assert_eq!(out.len(), 3 * 224 * 224);
+        for c in 0..3 {
+            let want = (128.0 / 255.0 - MEAN[c]) / STD[c];
+            assert!((out[c * 224 * 224 + 1000] - want).abs() < 1e-5);
+        }
+    }
+}

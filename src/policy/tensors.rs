@@ -1,0 +1,55 @@
+//! Moving named f32 tensors between mcr's [`TensorMap`] and libtorch var stores, with the
+//! name and shape checks that turn a wrong file into a clear error instead of a libtorch abort.
+
+use std::path::Path;
+
+use tch::{nn::VarStore, Kind, Tensor};
+
+use super::PolicyError;
+use crate::weights::{Tensor32, TensorMap};
+
+/// Copy every variable of `vs` from `tensors`; a missing, extra or mis-shaped entry is an error
+/// naming the file and the tensor.
+pub fn load_into(vs: &VarStore, tensors: &TensorMap, path: &Path) -> Result<(), PolicyError> {
+    let vars = vs.variables();
+    let mismatch = |why: String| PolicyError::Mismatch { path: path.to_owned(), why };
+    let mut missing: Vec<&String> = vars.keys().filter(|k| !tensors.contains_key(*k)).collect();
+    missing.sort();
+    if !missing.is_empty() {
+        return Err(mismatch(format!("missing tensors: {missing:?}")));
+    }
+    let unexpected: Vec<&String> = tensors.keys().filter(|k| !vars.contains_key(*k)).collect();
+    if !unexpected.is_empty() {
+        return Err(mismatch(format!("unexpected tensors: {unexpected:?}")));
+    }
+    tch::no_grad(|| {
+        for (name, var) in &vars {
+            let src = &tensors[name];
+            let want: Vec<usize> = var.size().iter().map(|&d| d as usize).collect();
+            if src.shape != want {
+                return Err(mismatch(format!("tensor {name} has shape {:?}, expected {want:?}", src.shape)));
+            }
+            let mut var = var.shallow_clone();
+            let value = to_tensor(src)?.to_device(var.device());
+            var.f_copy_(&value).map_err(PolicyError::torch)?;
+        }
+        Ok(())
+    })
+}
+
+/// Every variable of `vs`, copied out to host memory.
+pub fn save_from(vs: &VarStore) -> Result<TensorMap, PolicyError> {
+    vs.variables().into_iter().map(|(name, t)| Ok((name, from_tensor(&t)?))).collect()
+}
+
+pub fn to_tensor(t: &Tensor32) -> Result<Tensor, PolicyError> {
+    let shape: Vec<i64> = t.shape.iter().map(|&d| d as i64).collect();
+    Tensor::f_from_slice(&t.data).and_then(|x| x.f_reshape(&shape)).map_err(PolicyError::torch)
+}
+
+pub fn from_tensor(t: &Tensor) -> Result<Tensor32, PolicyError> {
+    let shape = t.size().iter().map(|&d| d as usize).collect();
+    let flat = t.f_to_kind(Kind::Float).and_then(|x| x.f_to_device(tch::Device::Cpu)).and_then(|x| x.f_flatten(0, -1)).map_err(PolicyError::torch)?;
+    let data = Vec::<f32>::try_from(&flat).map_err(PolicyError::torch)?;
+    Ok(Tensor32 { shape, data })
+}

@@ -1,0 +1,156 @@
+//! Reads the zip archives `torch.save` writes (PyTorch ≥ 1.6): `<name>/data.pkl` plus one raw
+//! storage record per tensor under `<name>/data/`.
+//!
+//! The pickle goes through [`super::pickle`], which never calls anything; this file only fetches
+//! storage bytes and copies strided views out of them.
+
+use std::collections::HashMap;
+use std::io::{Cursor, Read};
+use std::path::Path;
+
+use super::pickle::{self, StorageDtype, TensorRef, Value};
+use super::WeightsError;
+
+/// A tensor as stored: its dtype, shape, and contiguous little-endian bytes.
+#[derive(Debug, Clone)]
+pub struct RawTensor {
+    pub dtype: StorageDtype,
+    pub shape: Vec<usize>,
+    pub bytes: Vec<u8>,
+}
+
+impl RawTensor {
+    /// The values as f32, for the float dtypes; `None` for integer and bool tensors.
+    pub fn to_f32(&self) -> Option<Vec<f32>> {
+        let b = &self.bytes;
+        Some(match self.dtype {
+            StorageDtype::F32 => b.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect(),
+            StorageDtype::F64 => b
+                .chunks_exact(8)
+                .map(|c| f64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]]) as f32)
+                .collect(),
+            StorageDtype::BF16 => b.chunks_exact(2).map(|c| f32::from_bits(u32::from(u16::from_le_bytes([c[0], c[1]])) << 16)).collect(),
+            StorageDtype::F16 => b.chunks_exact(2).map(|c| f16_to_f32(u16::from_le_bytes([c[0], c[1]]))).collect(),
+            _ => return None,
+        })
+    }
+}
+
+fn f16_to_f32(h: u16) -> f32 {
+    let sign = u32::from(h >> 15) << 31;
+    let exp = u32::from((h >> 10) & 0x1f);
+    let mant = u32::from(h & 0x3ff);
+    let bits = match (exp, mant) {
+        (0, 0) => sign,
+        (0, m) => {
+            // Subnormal: normalise the mantissa.
+            let shift = m.leading_zeros() - 21;
+            sign | ((113 - shift) << 23) | ((m << (shift + 1)) & 0x3ff) << 13
+        }
+        (0x1f, m) => sign | 0x7f80_0000 | (m << 13),
+        (e, m) => sign | ((e + 112) << 23) | (m << 13),
+    };
+    f32::from_bits(bits)
+}
+
+/// The archive's pickled object, and a way to fetch the tensors it references.
+pub struct TorchArchive<'a> {
+    path: &'a Path,
+    zip: zip::ZipArchive<Cursor<&'a [u8]>>,
+    prefix: String,
+    storages: HashMap<String, Vec<u8>>,
+    pub root: Value,
+}
+
+impl<'a> TorchArchive<'a> {
+    pub fn open(path: &'a Path, bytes: &'a [u8]) -> Result<Self, WeightsError> {
+        let corrupt = |why: String| WeightsError::Corrupt { path: path.to_owned(), why };
+        let zip = zip::ZipArchive::new(Cursor::new(bytes))
+            .map_err(|e| corrupt(format!("not a readable zip archive ({e}); a truncated download looks like this")))?;
+        let pkl = zip
+            .file_names()
+            .filter_map(Result::ok)
+            .find(|n| n.ends_with("data.pkl") && n.matches('/').count() <= 1)
+            .map(|n| n.into_owned())
+            .ok_or_else(|| WeightsError::Unsupported {
+                path: path.to_owned(),
+                why: "zip archive has no data.pkl, so it was not written by torch.save".into(),
+            })?;
+        let prefix = pkl.trim_end_matches("data.pkl").to_owned();
+        let mut archive = TorchArchive { path, zip, prefix, storages: HashMap::new(), root: Value::None };
+        if let Some(order) = archive.record("byteorder").ok() {
+            if order != b"little" {
+                return Err(WeightsError::Unsupported {
+                    path: path.to_owned(),
+                    why: format!("storages are {} endian; only little endian is supported", String::from_utf8_lossy(&order)),
+                });
+            }
+        }
+        let data = archive.record("data.pkl")?;
+        archive.root = pickle::parse(&data).map_err(|e| corrupt(format!("data.pkl: {e}")))?;
+        Ok(archive)
+    }
+
+    fn record(&mut self, name: &str) -> Result<Vec<u8>, WeightsError> {
+        let full = format!("{}{name}", self.prefix);
+        let corrupt = |why: String| WeightsError::Corrupt { path: self.path.to_owned(), why };
+        let mut file = self.zip.by_name(&full).map_err(|e| corrupt(format!("record {full}: {e}")))?;
+        let mut out = Vec::with_capacity(file.size() as usize);
+        // The zip reader checks each record's CRC at its end, which is how flipped bits show up.
+        file.read_to_end(&mut out).map_err(|e| corrupt(format!("record {full}: {e}")))?;
+        Ok(out)
+    }
+
+    /// Copy the tensor a [`TensorRef`] describes out of its storage, as contiguous bytes.
+    pub fn tensor(&mut self, name: &str, t: &TensorRef) -> Result<RawTensor, WeightsError> {
+        if !self.storages.contains_key(&t.storage_key) {
+            let bytes = self.record(&format!("data/{}", t.storage_key))?;
+            self.storages.insert(t.storage_key.clone(), bytes);
+        }
+        let storage = &self.storages[&t.storage_key];
+        let esize = t.dtype.size();
+        let numel: usize = t.shape.iter().product();
+        // The furthest element any index can reach must lie inside the storage.
+        let last = t.offset + t.shape.iter().zip(&t.stride).map(|(&n, &s)| n.saturating_sub(1) * s).sum::<usize>();
+        if numel > 0 && (last + 1) * esize > storage.len() {
+            return Err(WeightsError::Corrupt {
+                path: self.path.to_owned(),
+                why: format!("tensor {name} reaches past the end of its storage record data/{}", t.storage_key),
+            });
+        }
+        let contiguous = t.shape.iter().zip(&t.stride).rev().try_fold(1usize, |expect, (&n, &s)| (n <= 1 || s == expect).then_some(expect * n)).is_some();
+        if numel == 0 || contiguous {
+            let bytes = if numel == 0 { Vec::new() } else { storage[t.offset * esize..(t.offset + numel) * esize].to_vec() };
+            return Ok(RawTensor { dtype: t.dtype, shape: t.shape.clone(), bytes });
+        }
+        let mut bytes = Vec::with_capacity(numel * esize);
+        let mut index = vec![0usize; t.shape.len()];
+        for _ in 0..numel {
+            let at = t.offset + index.iter().zip(&t.stride).map(|(i, s)| i * s).sum::<usize>();
+            bytes.extend_from_slice(&storage[at * esize..(at + 1) * esize]);
+            for d in (0..index.len()).rev() {
+                index[d] += 1;
+                if index[d] < t.shape[d] {
+                    break;
+                }
+                index[d] = 0;
+            }
+        }
+        Ok(RawTensor { dtype: t.dtype, shape: t.shape.clone(), bytes })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn half_precision_decodes() {
+        assert_eq!(f16_to_f32(0x3c00), 1.0);
+        assert_eq!(f16_to_f32(0xc000), -2.0);
+        assert_eq!(f16_to_f32(0x3555), 0.333_251_95);
+        assert_eq!(f16_to_f32(0x0001), 5.960_464_5e-8); // smallest subnormal
+        assert!(f16_to_f32(0x7e00).is_nan());
+        assert_eq!(f16_to_f32(0x7c00), f32::INFINITY);
+    }
+}

@@ -1,0 +1,151 @@
+//! Policy bundles: a saved policy acts exactly as the one in memory, and every way a bundle
+//! can disagree with itself is an error that names the file and what differs.
+
+use std::path::{Path, PathBuf};
+
+use mcr::policy::bundle::{EncoderRef, Normalization, HEAD_FILE, MANIFEST_FILE};
+use mcr::policy::{Encoder, Head, Manifest, Policy, PolicyError};
+use mcr::spaces::{ImageFrame, Observation, Proprio};
+use mcr::weights::{self, Backbone};
+use nalgebra::{Rotation3, Vector3};
+use tch::Device;
+
+struct Saved {
+    _dir: tempfile::TempDir,
+    bundle: PathBuf,
+    encoder: PathBuf,
+}
+
+fn observation() -> Observation {
+    let data = (0..320 * 240 * 3).map(|i| ((i * 7) % 251) as u8).collect();
+    Observation {
+        image: ImageFrame::rgb8(320, 240, data),
+        proprio: Proprio {
+            joint_positions_rad: [0.1, -1.5, 1.4, -1.6, -1.57, 0.2],
+            ee_position_m: Vector3::new(0.45, 0.1, 0.3),
+            base_from_ee: Rotation3::from_euler_angles(3.1, 0.1, -0.2),
+            gripper: 0.3,
+        },
+    }
+}
+
+fn normalization() -> Normalization {
+    Normalization {
+        proprio_mean: (0..16).map(|i| i as f32 * 0.01).collect(),
+        proprio_std: (0..16).map(|i| 0.5 + i as f32 * 0.1).collect(),
+        action_mean: vec![0.001, -0.002, 0.0, 0.0, 0.01, 0.0, 0.5],
+        action_std: vec![0.01, 0.01, 0.02, 0.05, 0.05, 0.05, 0.5],
+    }
+}
+
+/// A ResNet-18 policy (small and quick) saved as policies/<p>/ with its encoder beside it.
+fn save_policy() -> (Saved, Policy) {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let encoder_path = dir.path().join("encoders/r18.safetensors");
+    std::fs::create_dir_all(encoder_path.parent().expect("has parent")).expect("mkdir");
+    Encoder::generated(Backbone::Resnet18, 5, Device::Cpu).save(&encoder_path).expect("save encoder");
+    let encoder = Encoder::load(&encoder_path, Device::Cpu).expect("load encoder");
+    let sha256 = weights::file_sha256(&encoder_path).expect("hash");
+    let enc_ref = EncoderRef { file: "../encoders/r18.safetensors".into(), sha256, backbone: Backbone::Resnet18, feature_dim: 512 };
+    let manifest = Manifest::new(enc_ref, normalization(), 10.0);
+    let head = Head::new(manifest.head_dims(), Device::Cpu);
+    let policy = Policy::new(manifest, encoder, head).expect("consistent parts");
+    let bundle = dir.path().join("policy");
+    policy.save(&bundle).expect("save bundle");
+    (Saved { _dir: dir, bundle, encoder: encoder_path }, policy)
+}
+
+fn edit_manifest(bundle: &Path, from: &str, to: &str) {
+    let path = bundle.join(MANIFEST_FILE);
+    let text = std::fs::read_to_string(&path).expect("manifest");
+    assert!(text.contains(from), "manifest has no {from:?}:\n{text}");
+    std::fs::write(&path, text.replacen(from, to, 1)).expect("write manifest");
+}
+
+#[test]
+fn a_loaded_bundle_acts_exactly_like_the_saved_policy() {
+    let (saved, mut original) = save_policy();
+    let mut loaded = Policy::load(&saved.bundle, Device::Cpu).expect("bundle loads");
+    let obs = observation();
+    let a = original.act(&obs).expect("acts");
+    let b = loaded.act(&obs).expect("acts");
+    assert_eq!(a, b);
+    assert!(a.to_vector().iter().any(|&x| x != 0.0));
+}
+
+#[test]
+fn bundle_mismatches_name_the_field_or_file() {
+    let (saved, _) = save_policy();
+    let load_err = |bundle: &Path| Policy::load(bundle, Device::Cpu).expect_err("must not load").to_string();
+
+    edit_manifest(&saved.bundle, "action_dim = 7", "action_dim = 6");
+    let err = load_err(&saved.bundle);
+    assert!(err.contains("head.action_dim") && err.contains(MANIFEST_FILE), "{err}");
+    edit_manifest(&saved.bundle, "action_dim = 6", "action_dim = 7\nactoin_scale = 1.0");
+    let err = load_err(&saved.bundle);
+    assert!(err.contains("actoin_scale"), "unknown fields must be named: {err}");
+    edit_manifest(&saved.bundle, "\nactoin_scale = 1.0", "");
+    edit_manifest(&saved.bundle, "action_scale = 1.0", "action_scale = 3.0");
+    assert!(load_err(&saved.bundle).contains("action_scale"));
+    edit_manifest(&saved.bundle, "action_scale = 3.0", "action_scale = 1.0");
+    Policy::load(&saved.bundle, Device::Cpu).expect("restored bundle loads again");
+
+    // A different encoder file under the same name: the hash catches it.
+    Encoder::generated(Backbone::Resnet18, 6, Device::Cpu).save(&saved.encoder).expect("overwrite");
+    let err = load_err(&saved.bundle);
+    assert!(matches!(Policy::load(&saved.bundle, Device::Cpu), Err(PolicyError::EncoderHash { .. })), "{err}");
+    assert!(err.contains("r18.safetensors"), "{err}");
+}
+
+#[test]
+fn head_file_problems_name_the_file() {
+    let (saved, _) = save_policy();
+    let head = saved.bundle.join(HEAD_FILE);
+    let load_err = || Policy::load(&saved.bundle, Device::Cpu).expect_err("must not load").to_string();
+
+    // Wrong dtype: the same tensors as f64.
+    let good = std::fs::read(&head).expect("head");
+    let st = safetensors::SafeTensors::deserialize(&good).expect("valid");
+    let doubled: Vec<(String, Vec<u8>, Vec<usize>)> = st
+        .tensors()
+        .into_iter()
+        .map(|(n, v)| {
+            let bytes = v.data().chunks_exact(4).flat_map(|c| f64::from(f32::from_le_bytes([c[0], c[1], c[2], c[3]])).to_le_bytes()).collect();
+            (n, bytes, v.shape().to_vec())
+        })
+        .collect();
+    let views: Vec<(&str, safetensors::tensor::TensorView)> = doubled
+        .iter()
+        .map(|(n, b, s)| (n.as_str(), safetensors::tensor::TensorView::new(safetensors::Dtype::F64, s.clone(), b).expect("view")))
+        .collect();
+    safetensors::serialize_to_file(views, None, &head).expect("write f64 head");
+    let err = load_err();
+    assert!(err.contains("F64") && err.contains("expected F32") && err.contains(HEAD_FILE), "{err}");
+
+    // Wrong width: a head trained with another hidden size.
+    let dims = mcr::policy::HeadDims { feature_dim: 512, proprio_dim: 16, hidden_dim: 256, action_dim: 7 };
+    Head::new(dims, Device::Cpu).save(&head).expect("save narrow head");
+    let err = load_err();
+    assert!(err.contains("fc1.weight") && err.contains("[256, 528]"), "{err}");
+
+    std::fs::remove_file(&head).expect("rm");
+    let err = load_err();
+    assert!(err.contains(HEAD_FILE) && err.contains("cannot read"), "{err}");
+}
+
+#[test]
+fn bad_observations_are_errors_not_actions() {
+    let (_saved, mut policy) = save_policy();
+    let mut obs = observation();
+    obs.proprio.joint_positions_rad[2] = f64::NAN;
+    assert!(matches!(policy.act(&obs), Err(PolicyError::NonFinite { what: "proprioception" })));
+
+    let mut obs = observation();
+    obs.image.encoding = "yuv422".into();
+    let err = policy.act(&obs).expect_err("unsupported encoding");
+    assert!(err.to_string().contains("yuv422"), "{err}");
+
+    let mut obs = observation();
+    obs.image.data.truncate(1000);
+    assert!(matches!(policy.act(&obs), Err(PolicyError::Frame(_))));
+}

@@ -1,0 +1,95 @@
+//! Shared helpers: the repo's Python venv, the `mcr` binary, and fixtures PyTorch writes once
+//! per test run.
+
+use std::ffi::OsStr;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+use std::sync::OnceLock;
+
+pub fn repo() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+fn python() -> PathBuf {
+    let p = repo().join(".venv/bin/python");
+    assert!(p.exists(), "no Python venv at {}; run scripts/setup.sh", p.display());
+    p
+}
+
+/// Run `tests/python/<script>` with the venv's Python; panics with its stderr if it fails.
+pub fn run_python<S: AsRef<OsStr>>(script: &str, args: &[S]) -> String {
+    let out = Command::new(python())
+        .arg(repo().join("tests/python").join(script))
+        .args(args)
+        .env("PYTHONUNBUFFERED", "1")
+        .output()
+        .expect("python starts");
+    assert!(out.status.success(), "{script} failed:\n{}", String::from_utf8_lossy(&out.stderr));
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+/// Run the `mcr` binary.
+pub fn mcr<S: AsRef<OsStr>>(args: &[S]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_mcr")).args(args).env("RUST_LOG", "mcr=warn").output().expect("mcr starts")
+}
+
+/// `mcr` that must succeed; returns stdout.
+pub fn mcr_ok<S: AsRef<OsStr>>(args: &[S]) -> String {
+    let out = mcr(args);
+    assert!(out.status.success(), "mcr failed:\n{}", String::from_utf8_lossy(&out.stderr));
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+/// `mcr` that must fail; returns stderr.
+pub fn mcr_err<S: AsRef<OsStr>>(args: &[S]) -> String {
+    let out = mcr(args);
+    assert!(!out.status.success(), "mcr succeeded but should not have:\n{}", String::from_utf8_lossy(&out.stdout));
+    String::from_utf8_lossy(&out.stderr).into_owned()
+}
+
+fn fixture_dir(name: &str, script: &str, cell: &'static OnceLock<PathBuf>) -> &'static Path {
+    cell.get_or_init(|| {
+        let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join(name);
+        let _ = std::fs::remove_dir_all(&dir);
+        run_python(script, &[&dir]);
+        dir
+    })
+}
+
+/// Written by tests/python/encoder_fixture.py (see its docstring for the files).
+pub fn encoder_fixtures() -> &'static Path {
+    static CELL: OnceLock<PathBuf> = OnceLock::new();
+    fixture_dir("encoder-fixtures", "encoder_fixture.py", &CELL)
+}
+
+/// Written by tests/python/head_reference.py.
+pub fn head_fixtures() -> &'static Path {
+    static CELL: OnceLock<PathBuf> = OnceLock::new();
+    fixture_dir("head-fixtures", "head_reference.py", &CELL)
+}
+
+/// The ResNet-50 fixture converted once by `mcr convert`.
+pub fn converted_resnet50() -> &'static Path {
+    static CELL: OnceLock<PathBuf> = OnceLock::new();
+    CELL.get_or_init(|| {
+        let out = encoder_fixtures().join("converted50.safetensors");
+        let input = encoder_fixtures().join("state_dict.pth");
+        mcr_ok(&[OsStr::new("convert"), input.as_os_str(), out.as_os_str()]);
+        out
+    })
+}
+
+/// Row-wise comparison of two .npy feature files by tests/python/compare_features.py.
+pub struct FeatureDiff {
+    pub cosine_min: f64,
+    pub max_abs_diff: f64,
+    pub max_abs_ref: f64,
+}
+
+pub fn compare_features(reference: &Path, ours: &Path) -> FeatureDiff {
+    let out = run_python("compare_features.py", &[reference, ours]);
+    let v: serde_json::Value = serde_json::from_str(out.trim()).expect("compare_features prints JSON");
+    assert!(v.get("error").is_none(), "feature files differ in layout: {v}");
+    let f = |k: &str| v[k].as_f64().expect("number");
+    FeatureDiff { cosine_min: f("cosine_min"), max_abs_diff: f("max_abs_diff"), max_abs_ref: f("max_abs_ref") }
+}

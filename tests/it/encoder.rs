@@ -1,0 +1,55 @@
+//! The encoder against PyTorch: same weights, same picture, each side's own preprocessing.
+
+use std::ffi::OsStr;
+use std::path::Path;
+
+use super::common::{compare_features, converted_resnet50, encoder_fixtures, mcr_ok};
+
+fn encode(encoder: &Path, image: &Path, out: &Path) {
+    mcr_ok(&[
+        OsStr::new("encode"),
+        OsStr::new("--device"),
+        OsStr::new("cpu"),
+        OsStr::new("--encoder"),
+        encoder.as_os_str(),
+        image.as_os_str(),
+        OsStr::new("--out"),
+        out.as_os_str(),
+    ]);
+}
+
+#[test]
+fn resnet50_features_match_pytorch_through_each_sides_preprocessing() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let ours = dir.path().join("ours.npy");
+    encode(converted_resnet50(), &encoder_fixtures().join("image.png"), &ours);
+    let d = compare_features(&encoder_fixtures().join("features50.npy"), &ours);
+    println!("resnet50 640x480: cosine {:.7}, max abs diff {:.4} (largest feature {:.1})", d.cosine_min, d.max_abs_diff, d.max_abs_ref);
+    assert!(d.cosine_min >= 0.9999, "cosine {}", d.cosine_min);
+}
+
+#[test]
+fn resnet50_is_exact_when_no_resampling_happens() {
+    // A frame already at Resize(256)'s output size isolates the network (and crop and
+    // normalisation) from the two resamplers' rounding.
+    let dir = tempfile::tempdir().expect("tempdir");
+    let ours = dir.path().join("ours.npy");
+    encode(converted_resnet50(), &encoder_fixtures().join("image_341x256.png"), &ours);
+    let d = compare_features(&encoder_fixtures().join("features50_341x256.npy"), &ours);
+    println!("resnet50 341x256: max abs diff {:.2e} (largest feature {:.1})", d.max_abs_diff, d.max_abs_ref);
+    assert!(d.max_abs_diff <= 1e-4 * d.max_abs_ref, "max abs diff {}", d.max_abs_diff);
+}
+
+#[test]
+fn resnet18_and_half_precision_weights_match_pytorch() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    for (checkpoint, reference, dim) in [("resnet18.safetensors", "features18.npy", 512), ("half.pth", "features50_half.npy", 2048)] {
+        let enc = dir.path().join(format!("{checkpoint}.safetensors"));
+        mcr_ok(&[OsStr::new("convert"), encoder_fixtures().join(checkpoint).as_os_str(), enc.as_os_str()]);
+        let ours = dir.path().join(format!("{checkpoint}.npy"));
+        encode(&enc, &encoder_fixtures().join("image.png"), &ours);
+        let d = compare_features(&encoder_fixtures().join(reference), &ours);
+        println!("{checkpoint} ({dim}-d): cosine {:.7}, max abs diff {:.4}", d.cosine_min, d.max_abs_diff);
+        assert!(d.cosine_min >= 0.9999, "{checkpoint}: cosine {}", d.cosine_min);
+    }
+}

@@ -1,0 +1,10 @@
+//! Integration tests: the real `mcr` binary and library against real libtorch, with PyTorch and
+//! torchvision (in the setup script's venv) as the independent reference.
+//!
+//! One test binary with a module per area keeps link time down.
+
+mod bundle;
+mod common;
+mod convert;
+mod encoder;
+mod head;
