@@ -52,6 +52,9 @@ pub struct ComputeArgs {
     /// libtorch intra-op threads (0: leave libtorch's default, one per core).
     #[arg(long, default_value_t = 0)]
     pub threads: usize,
+    /// Encoder number format: fp32 (matches PyTorch) or bf16 (faster on CPUs with AVX-512 BF16).
+    #[arg(long, default_value = "fp32")]
+    pub precision: mcr::policy::Precision,
 }
 
 #[derive(Debug, Args)]
@@ -99,6 +102,9 @@ pub struct BenchPolicyArgs {
     /// Untimed runs first, per thread count.
     #[arg(long, default_value_t = 10)]
     pub warmup: u32,
+    /// Encoder number formats to measure, comma-separated (fp32, bf16).
+    #[arg(long, value_delimiter = ',', default_value = "fp32,bf16")]
+    pub precision: Vec<mcr::policy::Precision>,
     /// auto (CUDA when present), cpu, cuda or cuda:N.
     #[arg(long, default_value = "auto")]
     pub device: String,

@@ -136,7 +136,7 @@ mod tests {
         // First column of a +90° yaw is (0, 1, 0), the second (-1, 0, 0).
         let rot: Vec<f32> = v[9..15].iter().map(|x| x.round()).collect();
         assert_eq!(rot, vec![0.0, 1.0, 0.0, -1.0, 0.0, 0.0]);
-        assert_eq!(v[15], 0.25);
+        assert!((v[15] - 0.25).abs() < 1e-7);
     }
 
     #[test]

@@ -7,7 +7,7 @@ use nalgebra::{Rotation3, Vector3};
 use serde::Serialize;
 
 use mcr::policy::bundle::{EncoderRef, Normalization};
-use mcr::policy::{self, Encoder, Head, Manifest, Policy, StageTimes};
+use mcr::policy::{self, Compute, Encoder, Head, Manifest, Policy, Precision, StageTimes};
 use mcr::spaces::{ImageFrame, Observation, Proprio};
 use mcr::stats::Percentiles;
 
@@ -21,11 +21,12 @@ struct PolicyBench {
     frame: &'static str,
     runs: u32,
     warmup: u32,
-    results: Vec<ThreadResult>,
+    results: Vec<RunResult>,
 }
 
 #[derive(Serialize)]
-struct ThreadResult {
+struct RunResult {
+    precision: Precision,
     threads: usize,
     preprocess: Percentiles,
     encoder: Percentiles,
@@ -46,19 +47,8 @@ fn test_frame() -> ImageFrame {
     ImageFrame::rgb8(w, h, data)
 }
 
-pub fn policy(args: &BenchPolicyArgs) -> anyhow::Result<()> {
-    let device = policy::parse_device(&args.device)?;
-    let encoder = match &args.encoder {
-        Some(path) => Encoder::load(path, device)?,
-        None => Encoder::generated(args.backbone, 0, device),
-    };
-    let backbone = encoder.backbone();
-    let source = encoder.source().to_string();
-    let encoder_ref = EncoderRef { file: "<bench>".into(), sha256: String::new(), backbone, feature_dim: backbone.feature_dim() };
-    let manifest = Manifest::new(encoder_ref, Normalization::identity(), 10.0);
-    let head = Head::new(manifest.head_dims(), device);
-    let mut policy = Policy::new(manifest, encoder, head)?;
-    let obs = Observation {
+fn test_observation() -> Observation {
+    Observation {
         image: test_frame(),
         proprio: Proprio {
             joint_positions_rad: [0.0, -1.57, 1.57, -1.57, -1.57, 0.0],
@@ -66,44 +56,63 @@ pub fn policy(args: &BenchPolicyArgs) -> anyhow::Result<()> {
             base_from_ee: Rotation3::identity(),
             gripper: 0.0,
         },
-    };
+    }
+}
 
-    println!("mcr bench policy: {backbone}, {source}");
-    println!("device {device:?}, 640x480 rgb8 frame, batch 1, {} timed runs after {} warm-up", args.runs, args.warmup);
-    println!("{:>7}  {:<10} {:>9} {:>9} {:>9} {:>9}", "threads", "stage", "median", "p90", "p99", "max");
+fn build_policy(args: &BenchPolicyArgs, compute: Compute) -> anyhow::Result<Policy> {
+    let encoder = match &args.encoder {
+        Some(path) => Encoder::load(path, compute)?,
+        None => Encoder::generated(args.backbone, 0, compute),
+    };
+    let backbone = encoder.backbone();
+    let encoder_ref = EncoderRef { file: "<bench>".into(), sha256: String::new(), backbone, feature_dim: backbone.feature_dim() };
+    let manifest = Manifest::new(encoder_ref, Normalization::identity(), 10.0);
+    let head = Head::new(manifest.head_dims(), compute.device);
+    Ok(Policy::new(manifest, encoder, head)?)
+}
+
+pub fn policy(args: &BenchPolicyArgs) -> anyhow::Result<()> {
+    let device = policy::parse_device(&args.device)?;
+    let obs = test_observation();
     let mut results = Vec::new();
-    for &threads in &args.threads {
-        policy::set_threads(threads);
-        for _ in 0..args.warmup {
-            policy.act_timed(&obs)?;
+    let mut source = String::new();
+    let mut backbone = String::new();
+    for &precision in &args.precision {
+        let mut policy = build_policy(args, Compute { device, precision })?;
+        if results.is_empty() {
+            source = policy.encoder().source().to_string();
+            backbone = policy.encoder().backbone().to_string();
+            println!("mcr bench policy: {backbone}, {source}");
+            println!("device {device:?}, 640x480 rgb8 frame, batch 1, {} timed runs after {} warm-up", args.runs, args.warmup);
+            println!("{:>9} {:>7}  {:<10} {:>9} {:>9} {:>9} {:>9}", "precision", "threads", "stage", "median", "p90", "p99", "max");
         }
-        let mut times: Vec<StageTimes> = Vec::with_capacity(args.runs as usize);
-        for _ in 0..args.runs {
-            times.push(policy.act_timed(&obs)?.1);
+        for &threads in &args.threads {
+            policy::set_threads(threads);
+            for _ in 0..args.warmup {
+                policy.act_timed(&obs)?;
+            }
+            let mut times: Vec<StageTimes> = Vec::with_capacity(args.runs as usize);
+            for _ in 0..args.runs {
+                times.push(policy.act_timed(&obs)?.1);
+            }
+            let pick = |f: fn(&StageTimes) -> Duration| Percentiles::of(&times.iter().map(f).collect::<Vec<_>>()).expect("runs ≥ 1");
+            let r = RunResult {
+                precision,
+                threads,
+                preprocess: pick(|t| t.preprocess),
+                encoder: pick(|t| t.encoder),
+                head: pick(|t| t.head),
+                total: pick(StageTimes::total),
+            };
+            for (stage, p) in [("preprocess", &r.preprocess), ("encoder", &r.encoder), ("head", &r.head), ("total", &r.total)] {
+                let name = format!("{precision:?}").to_lowercase();
+                println!("{name:>9} {threads:>7}  {stage:<10} {:>7.2}ms {:>7.2}ms {:>7.2}ms {:>7.2}ms", p.median_ms, p.p90_ms, p.p99_ms, p.max_ms);
+            }
+            results.push(r);
         }
-        let pick = |f: fn(&StageTimes) -> Duration| Percentiles::of(&times.iter().map(f).collect::<Vec<_>>()).expect("runs ≥ 1");
-        let r = ThreadResult {
-            threads,
-            preprocess: pick(|t| t.preprocess),
-            encoder: pick(|t| t.encoder),
-            head: pick(|t| t.head),
-            total: pick(StageTimes::total),
-        };
-        for (stage, p) in [("preprocess", &r.preprocess), ("encoder", &r.encoder), ("head", &r.head), ("total", &r.total)] {
-            println!("{threads:>7}  {stage:<10} {:>7.2}ms {:>7.2}ms {:>7.2}ms {:>7.2}ms", p.median_ms, p.p90_ms, p.p99_ms, p.max_ms);
-        }
-        results.push(r);
     }
     if let Some(path) = &args.json {
-        let report = PolicyBench {
-            device: format!("{device:?}"),
-            backbone: backbone.to_string(),
-            encoder: source,
-            frame: "640x480 rgb8",
-            runs: args.runs,
-            warmup: args.warmup,
-            results,
-        };
+        let report = PolicyBench { device: format!("{device:?}"), backbone, encoder: source, frame: "640x480 rgb8", runs: args.runs, warmup: args.warmup, results };
         std::fs::write(path, serde_json::to_string_pretty(&report)?).with_context(|| format!("writing {}", path.display()))?;
     }
     Ok(())

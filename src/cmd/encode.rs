@@ -9,9 +9,9 @@ use mcr::policy::{Encoder, Preprocessor};
 use crate::cli::EncodeArgs;
 
 pub fn run(args: &EncodeArgs) -> anyhow::Result<()> {
-    let device = super::compute_device(&args.compute)?;
-    let encoder = Encoder::load(&args.encoder, device)?;
-    tracing::info!("encoder {} ({}) on {device:?}", encoder.source(), encoder.backbone());
+    let compute = super::compute(&args.compute)?;
+    let encoder = Encoder::load(&args.encoder, compute)?;
+    tracing::info!("encoder {} ({}, {:?}) on {:?}", encoder.source(), encoder.backbone(), compute.precision, compute.device);
     let mut pre = Preprocessor::default();
     let bar = ProgressBar::new(args.images.len() as u64)
         .with_style(ProgressStyle::with_template("{bar:30} {pos}/{len} images {elapsed}").expect("static template"));

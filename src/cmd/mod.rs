@@ -15,10 +15,10 @@ pub fn run(command: Command) -> anyhow::Result<()> {
     }
 }
 
-/// Resolve `--device` and apply `--threads`.
-fn compute_device(args: &ComputeArgs) -> anyhow::Result<tch::Device> {
+/// Resolve `--device` and `--precision`, and apply `--threads`.
+fn compute(args: &ComputeArgs) -> anyhow::Result<mcr::policy::Compute> {
     if args.threads > 0 {
         mcr::policy::set_threads(args.threads);
     }
-    Ok(mcr::policy::parse_device(&args.device)?)
+    Ok(mcr::policy::Compute { device: mcr::policy::parse_device(&args.device)?, precision: args.precision })
 }

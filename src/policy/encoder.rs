@@ -9,7 +9,7 @@ use std::path::Path;
 use tch::nn::{ModuleT, VarStore};
 use tch::{Device, Kind, Tensor};
 
-use super::{tensors, PolicyError};
+use super::{tensors, Compute, PolicyError, Precision};
 use crate::weights::{self, Backbone};
 
 /// Where the encoder's weights came from, for logs and reports.
@@ -34,11 +34,12 @@ pub struct Encoder {
     net: Box<dyn ModuleT + Send>,
     backbone: Backbone,
     source: EncoderSource,
+    precision: Precision,
 }
 
 impl std::fmt::Debug for Encoder {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Encoder").field("backbone", &self.backbone).field("source", &self.source).finish()
+        f.debug_struct("Encoder").field("backbone", &self.backbone).field("source", &self.source).field("precision", &self.precision).finish()
     }
 }
 
@@ -51,25 +52,48 @@ fn build(vs: &VarStore, backbone: Backbone) -> Box<dyn ModuleT + Send> {
     }
 }
 
+/// NCHW logical layout with NHWC strides. tch has no memory-format API, but libtorch picks its
+/// convolution kernels from the strides, and oneDNN's channels-last kernels are the fast ones.
+fn channels_last(t: &Tensor) -> Tensor {
+    t.permute([0, 2, 3, 1]).contiguous().permute([0, 3, 1, 2])
+}
+
+/// Put the weights in the layout and precision they will run in.
+fn prepare(vs: &mut VarStore, precision: Precision) {
+    vs.freeze();
+    if precision == Precision::Bf16 {
+        vs.bfloat16();
+    }
+    tch::no_grad(|| {
+        for (_, mut var) in vs.variables() {
+            if var.dim() == 4 {
+                let v = channels_last(&var);
+                var.set_data(&v);
+            }
+        }
+    });
+}
+
 impl Encoder {
     /// Load an encoder file (see `mcr convert`).
-    pub fn load(path: &Path, device: Device) -> Result<Encoder, PolicyError> {
+    pub fn load(path: &Path, compute: Compute) -> Result<Encoder, PolicyError> {
         let w = weights::read_encoder_file(path)?;
-        let mut vs = VarStore::new(device);
+        let mut vs = VarStore::new(compute.device);
         let net = build(&vs, w.backbone);
         tensors::load_into(&vs, &w.tensors, path)?;
-        vs.freeze();
-        Ok(Encoder { vs, net, backbone: w.backbone, source: EncoderSource::File { path: path.to_owned(), sha256: w.file_sha256 } })
+        prepare(&mut vs, compute.precision);
+        let source = EncoderSource::File { path: path.to_owned(), sha256: w.file_sha256 };
+        Ok(Encoder { vs, net, backbone: w.backbone, source, precision: compute.precision })
     }
 
     /// An encoder with seeded random weights, for benchmarks and tests that need no features
     /// worth having.
-    pub fn generated(backbone: Backbone, seed: i64, device: Device) -> Encoder {
+    pub fn generated(backbone: Backbone, seed: i64, compute: Compute) -> Encoder {
         tch::manual_seed(seed);
-        let mut vs = VarStore::new(device);
+        let mut vs = VarStore::new(compute.device);
         let net = build(&vs, backbone);
-        vs.freeze();
-        Encoder { vs, net, backbone, source: EncoderSource::Generated { seed } }
+        prepare(&mut vs, compute.precision);
+        Encoder { vs, net, backbone, source: EncoderSource::Generated { seed }, precision: compute.precision }
     }
 
     /// Write the weights as an encoder file that [`Encoder::load`] reads back.
@@ -91,14 +115,18 @@ impl Encoder {
         self.vs.device()
     }
 
-    /// Features of a batch of preprocessed images `[N, 3, 224, 224]` → `[N, feature_dim]` on the
-    /// encoder's device.
+    pub fn precision(&self) -> Precision {
+        self.precision
+    }
+
+    /// Features of a batch of preprocessed images `[N, 3, 224, 224]` → `[N, feature_dim]` f32 on
+    /// the encoder's device.
     pub fn encode(&self, images: &Tensor) -> Result<Tensor, PolicyError> {
         let size = images.size();
         if size.len() != 4 || size[1..] != [3, 224, 224] {
             return Err(PolicyError::Input(format!("encoder input has shape {size:?}, expected [N, 3, 224, 224]")));
         }
-        let x = images.f_to_kind(Kind::Float).and_then(|x| x.f_to_device(self.vs.device())).map_err(PolicyError::torch)?;
-        Ok(tch::no_grad(|| self.net.forward_t(&x, false)))
+        let x = images.f_to_device(self.vs.device()).and_then(|x| x.f_to_kind(self.precision.kind())).map_err(PolicyError::torch)?;
+        Ok(tch::no_grad(|| self.net.forward_t(&channels_last(&x), false)).to_kind(Kind::Float))
     }
 }

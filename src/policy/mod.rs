@@ -69,6 +69,52 @@ pub fn parse_device(name: &str) -> Result<Device, PolicyError> {
     }
 }
 
+/// Number format the encoder runs in.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Precision {
+    /// Matches PyTorch's fp32 features to cosine ≥ 0.9999.
+    #[default]
+    Fp32,
+    /// bfloat16 weights and activations: about 2.5× faster on CPUs with AVX-512 BF16, features
+    /// a little further from fp32 (see the README's figures).
+    Bf16,
+}
+
+impl Precision {
+    fn kind(self) -> Kind {
+        match self {
+            Precision::Fp32 => Kind::Float,
+            Precision::Bf16 => Kind::BFloat16,
+        }
+    }
+}
+
+impl std::str::FromStr for Precision {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "fp32" => Ok(Precision::Fp32),
+            "bf16" => Ok(Precision::Bf16),
+            _ => Err(format!("unknown precision {s:?}; expected fp32 or bf16")),
+        }
+    }
+}
+
+/// Where and in what number format the encoder runs.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Compute {
+    pub device: Device,
+    pub precision: Precision,
+}
+
+impl Compute {
+    /// fp32 on the CPU: the reference configuration.
+    pub fn cpu() -> Self {
+        Compute { device: Device::Cpu, precision: Precision::Fp32 }
+    }
+}
+
 /// Set libtorch's intra-op thread count (process-wide).
 pub fn set_threads(n: usize) {
     tch::set_num_threads(n.max(1) as i32);
@@ -116,21 +162,21 @@ impl Policy {
     }
 
     /// Load `dir/policy.toml`, the encoder it names (hash-checked) and its head.
-    pub fn load(dir: &Path, device: Device) -> Result<Policy, PolicyError> {
+    pub fn load(dir: &Path, compute: Compute) -> Result<Policy, PolicyError> {
         let manifest = Manifest::read(dir)?;
         let encoder_path = dir.join(&manifest.encoder.file);
         let found = crate::weights::file_sha256(&encoder_path)?;
         if found != manifest.encoder.sha256 {
             return Err(PolicyError::EncoderHash { path: encoder_path, expected: manifest.encoder.sha256.clone(), found });
         }
-        let encoder = Encoder::load(&encoder_path, device)?;
+        let encoder = Encoder::load(&encoder_path, compute)?;
         if encoder.backbone() != manifest.encoder.backbone {
             return Err(PolicyError::Mismatch {
                 path: encoder_path,
                 why: format!("the file is a {}, policy.toml says {}", encoder.backbone(), manifest.encoder.backbone),
             });
         }
-        let head = Head::load(&dir.join(&manifest.head.file), manifest.head_dims(), device)?;
+        let head = Head::load(&dir.join(&manifest.head.file), manifest.head_dims(), compute.device)?;
         Policy::new(manifest, encoder, head)
     }
 

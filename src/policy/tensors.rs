@@ -11,7 +11,8 @@ use crate::weights::{Tensor32, TensorMap};
 /// Copy every variable of `vs` from `tensors`; a missing, extra or mis-shaped entry is an error
 /// naming the file and the tensor.
 pub fn load_into(vs: &VarStore, tensors: &TensorMap, path: &Path) -> Result<(), PolicyError> {
-    let vars = vs.variables();
+    // Sorted, so the first mismatch reported is the same on every run.
+    let vars: std::collections::BTreeMap<String, Tensor> = vs.variables().into_iter().collect();
     let mismatch = |why: String| PolicyError::Mismatch { path: path.to_owned(), why };
     let mut missing: Vec<&String> = vars.keys().filter(|k| !tensors.contains_key(*k)).collect();
     missing.sort();

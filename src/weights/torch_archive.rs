@@ -78,7 +78,7 @@ impl<'a> TorchArchive<'a> {
             })?;
         let prefix = pkl.trim_end_matches("data.pkl").to_owned();
         let mut archive = TorchArchive { path, zip, prefix, storages: HashMap::new(), root: Value::None };
-        if let Some(order) = archive.record("byteorder").ok() {
+        if let Ok(order) = archive.record("byteorder") {
             if order != b"little" {
                 return Err(WeightsError::Unsupported {
                     path: path.to_owned(),
@@ -146,11 +146,13 @@ mod tests {
 
     #[test]
     fn half_precision_decodes() {
-        assert_eq!(f16_to_f32(0x3c00), 1.0);
-        assert_eq!(f16_to_f32(0xc000), -2.0);
-        assert_eq!(f16_to_f32(0x3555), 0.333_251_95);
-        assert_eq!(f16_to_f32(0x0001), 5.960_464_5e-8); // smallest subnormal
+        let bits = |h| f16_to_f32(h).to_bits();
+        assert_eq!(bits(0x3c00), 1.0f32.to_bits());
+        assert_eq!(bits(0xc000), (-2.0f32).to_bits());
+        assert_eq!(bits(0x3555), 0.333_251_95f32.to_bits());
+        assert_eq!(bits(0x0001), 5.960_464_5e-8f32.to_bits()); // smallest subnormal
+        assert_eq!(bits(0x0200), 3.051_757_8e-5f32.to_bits()); // a larger subnormal
         assert!(f16_to_f32(0x7e00).is_nan());
-        assert_eq!(f16_to_f32(0x7c00), f32::INFINITY);
+        assert_eq!(bits(0x7c00), f32::INFINITY.to_bits());
     }
 }

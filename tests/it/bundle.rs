@@ -4,7 +4,7 @@
 use std::path::{Path, PathBuf};
 
 use mcr::policy::bundle::{EncoderRef, Normalization, HEAD_FILE, MANIFEST_FILE};
-use mcr::policy::{Encoder, Head, Manifest, Policy, PolicyError};
+use mcr::policy::{Compute, Encoder, Head, Manifest, Policy, PolicyError};
 use mcr::spaces::{ImageFrame, Observation, Proprio};
 use mcr::weights::{self, Backbone};
 use nalgebra::{Rotation3, Vector3};
@@ -43,8 +43,8 @@ fn save_policy() -> (Saved, Policy) {
     let dir = tempfile::tempdir().expect("tempdir");
     let encoder_path = dir.path().join("encoders/r18.safetensors");
     std::fs::create_dir_all(encoder_path.parent().expect("has parent")).expect("mkdir");
-    Encoder::generated(Backbone::Resnet18, 5, Device::Cpu).save(&encoder_path).expect("save encoder");
-    let encoder = Encoder::load(&encoder_path, Device::Cpu).expect("load encoder");
+    Encoder::generated(Backbone::Resnet18, 5, Compute::cpu()).save(&encoder_path).expect("save encoder");
+    let encoder = Encoder::load(&encoder_path, Compute::cpu()).expect("load encoder");
     let sha256 = weights::file_sha256(&encoder_path).expect("hash");
     let enc_ref = EncoderRef { file: "../encoders/r18.safetensors".into(), sha256, backbone: Backbone::Resnet18, feature_dim: 512 };
     let manifest = Manifest::new(enc_ref, normalization(), 10.0);
@@ -65,7 +65,7 @@ fn edit_manifest(bundle: &Path, from: &str, to: &str) {
 #[test]
 fn a_loaded_bundle_acts_exactly_like_the_saved_policy() {
     let (saved, mut original) = save_policy();
-    let mut loaded = Policy::load(&saved.bundle, Device::Cpu).expect("bundle loads");
+    let mut loaded = Policy::load(&saved.bundle, Compute::cpu()).expect("bundle loads");
     let obs = observation();
     let a = original.act(&obs).expect("acts");
     let b = loaded.act(&obs).expect("acts");
@@ -76,7 +76,7 @@ fn a_loaded_bundle_acts_exactly_like_the_saved_policy() {
 #[test]
 fn bundle_mismatches_name_the_field_or_file() {
     let (saved, _) = save_policy();
-    let load_err = |bundle: &Path| Policy::load(bundle, Device::Cpu).expect_err("must not load").to_string();
+    let load_err = |bundle: &Path| Policy::load(bundle, Compute::cpu()).expect_err("must not load").to_string();
 
     edit_manifest(&saved.bundle, "action_dim = 7", "action_dim = 6");
     let err = load_err(&saved.bundle);
@@ -88,12 +88,12 @@ fn bundle_mismatches_name_the_field_or_file() {
     edit_manifest(&saved.bundle, "action_scale = 1.0", "action_scale = 3.0");
     assert!(load_err(&saved.bundle).contains("action_scale"));
     edit_manifest(&saved.bundle, "action_scale = 3.0", "action_scale = 1.0");
-    Policy::load(&saved.bundle, Device::Cpu).expect("restored bundle loads again");
+    Policy::load(&saved.bundle, Compute::cpu()).expect("restored bundle loads again");
 
     // A different encoder file under the same name: the hash catches it.
-    Encoder::generated(Backbone::Resnet18, 6, Device::Cpu).save(&saved.encoder).expect("overwrite");
+    Encoder::generated(Backbone::Resnet18, 6, Compute::cpu()).save(&saved.encoder).expect("overwrite");
     let err = load_err(&saved.bundle);
-    assert!(matches!(Policy::load(&saved.bundle, Device::Cpu), Err(PolicyError::EncoderHash { .. })), "{err}");
+    assert!(matches!(Policy::load(&saved.bundle, Compute::cpu()), Err(PolicyError::EncoderHash { .. })), "{err}");
     assert!(err.contains("r18.safetensors"), "{err}");
 }
 
@@ -101,7 +101,7 @@ fn bundle_mismatches_name_the_field_or_file() {
 fn head_file_problems_name_the_file() {
     let (saved, _) = save_policy();
     let head = saved.bundle.join(HEAD_FILE);
-    let load_err = || Policy::load(&saved.bundle, Device::Cpu).expect_err("must not load").to_string();
+    let load_err = || Policy::load(&saved.bundle, Compute::cpu()).expect_err("must not load").to_string();
 
     // Wrong dtype: the same tensors as f64.
     let good = std::fs::read(&head).expect("head");
@@ -126,7 +126,7 @@ fn head_file_problems_name_the_file() {
     let dims = mcr::policy::HeadDims { feature_dim: 512, proprio_dim: 16, hidden_dim: 256, action_dim: 7 };
     Head::new(dims, Device::Cpu).save(&head).expect("save narrow head");
     let err = load_err();
-    assert!(err.contains("fc1.weight") && err.contains("[256, 528]"), "{err}");
+    assert!(err.contains("tensor fc1.bias has shape [256], expected [1024]"), "{err}");
 
     std::fs::remove_file(&head).expect("rm");
     let err = load_err();

@@ -6,10 +6,16 @@ use std::path::Path;
 use super::common::{compare_features, converted_resnet50, encoder_fixtures, mcr_ok};
 
 fn encode(encoder: &Path, image: &Path, out: &Path) {
+    encode_with(encoder, image, out, "fp32")
+}
+
+fn encode_with(encoder: &Path, image: &Path, out: &Path, precision: &str) {
     mcr_ok(&[
         OsStr::new("encode"),
         OsStr::new("--device"),
         OsStr::new("cpu"),
+        OsStr::new("--precision"),
+        OsStr::new(precision),
         OsStr::new("--encoder"),
         encoder.as_os_str(),
         image.as_os_str(),
@@ -52,4 +58,14 @@ fn resnet18_and_half_precision_weights_match_pytorch() {
         println!("{checkpoint} ({dim}-d): cosine {:.7}, max abs diff {:.4}", d.cosine_min, d.max_abs_diff);
         assert!(d.cosine_min >= 0.9999, "{checkpoint}: cosine {}", d.cosine_min);
     }
+}
+
+#[test]
+fn bf16_features_stay_close_to_pytorch_fp32() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let ours = dir.path().join("bf16.npy");
+    encode_with(converted_resnet50(), &encoder_fixtures().join("image.png"), &ours, "bf16");
+    let d = compare_features(&encoder_fixtures().join("features50.npy"), &ours);
+    println!("resnet50 bf16 vs PyTorch fp32: cosine {:.7}, max abs diff {:.4}", d.cosine_min, d.max_abs_diff);
+    assert!(d.cosine_min >= 0.999, "cosine {}", d.cosine_min);
 }
