@@ -30,9 +30,23 @@ pub enum Command {
     /// Write the encoder features of PNG/JPEG images to a .npy file (N × feature_dim), with
     /// exactly the preprocessing the policy uses: for comparing against PyTorch.
     Encode(EncodeArgs),
+    /// Run a policy on the robot: the ROS 2 node that reads the RealSense and the UR driver,
+    /// runs encoder + head at the control rate, and publishes commands through the safety
+    /// filter. Stops the arm (zero command) when a stream goes stale, and on SIGINT/SIGTERM.
+    Run(RunArgs),
     /// Measure speed.
     #[command(subcommand)]
     Bench(BenchCommand),
+}
+
+#[derive(Debug, Args)]
+pub struct RunArgs {
+    /// Launch config (topics, rate, device, output interface, calibration files).
+    #[arg(long, default_value = "launch_configs/robot.toml")]
+    pub config: PathBuf,
+    /// Policy bundle folder (policy.toml + head.safetensors).
+    #[arg(long)]
+    pub policy: PathBuf,
 }
 
 #[derive(Debug, Args)]

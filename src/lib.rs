@@ -5,10 +5,20 @@
 
 /// The shared vocabulary: camera frames, proprioception and the 7-d action layout.
 pub mod spaces;
+/// Launch configs and calibration files: typed, checked, errors naming file and field.
+pub mod config;
+/// ROS 2 message structs in IDL field order, and their CDR bytes.
+pub mod msg;
+/// The one thread that owns the ROS 2 node; latest-value slots in, a command queue out.
+pub mod ros;
+/// UR5e kinematics, joint-state reading and the safety filter.
+pub mod robot;
 /// Encoder weight files: ResNet layouts, checkpoint conversion, safetensors I/O (no libtorch).
 pub mod weights;
 /// Frame + proprioception → action: preprocessing, frozen encoder, BatchNorm-MLP head, bundles.
 pub mod policy;
+/// The control step: observation → policy → safety filter → command, with the watchdog.
+pub mod control;
 /// Small file formats other tools read (NumPy `.npy`).
 pub mod npy;
 /// Latency statistics for benchmarks and the control loop's reports.

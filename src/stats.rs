@@ -25,6 +25,38 @@ impl Percentiles {
     }
 }
 
+/// Logs a warning per key at most once per interval, saying how many were held back.
+pub struct LogLimiter {
+    interval: Duration,
+    seen: std::collections::HashMap<&'static str, (std::time::Instant, u64)>,
+}
+
+impl LogLimiter {
+    pub fn new(interval: Duration) -> Self {
+        LogLimiter { interval, seen: Default::default() }
+    }
+
+    /// Warn about `key` now, unless it was warned about within the interval (then count it).
+    pub fn warn(&mut self, key: &'static str, now: std::time::Instant, message: &str) {
+        match self.seen.get_mut(key) {
+            Some((last, held)) if now.duration_since(*last) < self.interval => *held += 1,
+            Some((last, held)) => {
+                if *held > 0 {
+                    tracing::warn!("{message} (and {held} more like it since the last report)");
+                } else {
+                    tracing::warn!("{message}");
+                }
+                *last = now;
+                *held = 0;
+            }
+            None => {
+                tracing::warn!("{message}");
+                self.seen.insert(key, (now, 0));
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

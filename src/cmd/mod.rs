@@ -4,6 +4,7 @@
 mod bench;
 mod convert;
 mod encode;
+mod run;
 
 use crate::cli::{BenchCommand, Command, ComputeArgs};
 
@@ -11,6 +12,7 @@ pub fn run(command: Command) -> anyhow::Result<()> {
     match command {
         Command::Convert(args) => convert::run(&args),
         Command::Encode(args) => encode::run(&args),
+        Command::Run(args) => run::run(&args),
         Command::Bench(BenchCommand::Policy(args)) => bench::policy(&args),
     }
 }

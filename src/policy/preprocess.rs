@@ -44,13 +44,16 @@ fn layout(encoding: &str) -> Option<Layout> {
     })
 }
 
-/// Check a frame and return it as packed rgb8 rows.
-pub fn to_packed_rgb(frame: &ImageFrame) -> Result<Vec<u8>, FrameError> {
+/// Check that a frame's encoding is one mcr reads and its buffer matches its size.
+pub fn check_frame(frame: &ImageFrame) -> Result<(), FrameError> {
+    check(frame).map(|_| ())
+}
+
+fn check(frame: &ImageFrame) -> Result<Layout, FrameError> {
     let l = layout(&frame.encoding).ok_or_else(|| FrameError::Encoding(frame.encoding.clone()))?;
-    let (w, h) = (frame.width as usize, frame.height as usize);
-    let min_step = frame.width * l.channels as u32;
-    let expected = h * frame.step as usize;
-    if frame.step < min_step || frame.data.len() != expected || w == 0 || h == 0 {
+    let min_step = frame.width.saturating_mul(l.channels as u32);
+    let expected = frame.height as usize * frame.step as usize;
+    if frame.step < min_step || frame.data.len() != expected || frame.width == 0 || frame.height == 0 {
         return Err(FrameError::Size {
             encoding: frame.encoding.clone(),
             width: frame.width,
@@ -61,6 +64,14 @@ pub fn to_packed_rgb(frame: &ImageFrame) -> Result<Vec<u8>, FrameError> {
             got: frame.data.len(),
         });
     }
+    Ok(l)
+}
+
+/// Check a frame and return it as packed rgb8 rows.
+pub fn to_packed_rgb(frame: &ImageFrame) -> Result<Vec<u8>, FrameError> {
+    let l = check(frame)?;
+    let (w, h) = (frame.width as usize, frame.height as usize);
+    let min_step = frame.width * l.channels as u32;
     if l.rgb == [0, 1, 2] && l.channels == 3 && frame.step == min_step {
         return Ok(frame.data.clone());
     }

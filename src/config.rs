@@ -1,0 +1,327 @@
+//! Launch configs (`launch_configs/*.toml`) and the calibration files they point to
+//! (`calib/*.toml`): typed, unknown fields refused, ranges checked, every error naming the file
+//! and the field.
+
+use std::path::{Path, PathBuf};
+
+use serde::de::DeserializeOwned;
+use serde::{Deserialize, Serialize};
+
+use crate::policy::Precision;
+use crate::robot::safety::{Limits, Workspace};
+
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("cannot read {path}: {source}")]
+    Io { path: PathBuf, source: std::io::Error },
+    #[error("{path}: {why}")]
+    Parse { path: PathBuf, why: String },
+    #[error("{path}: {field} {why}")]
+    Field { path: PathBuf, field: String, why: String },
+}
+
+/// Delivery a subscription asks for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum QosChoice {
+    /// Matches reliable and best-effort publishers alike; keeps only the newest sample.
+    BestEffort,
+    Reliable,
+}
+
+/// How end-effector commands reach the arm.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum OutputInterface {
+    /// `geometry_msgs/TwistStamped` for MoveIt Servo.
+    Twist,
+    /// `std_msgs/Float64MultiArray` joint velocities from mcr's own differential IK.
+    JointVelocity,
+    /// `geometry_msgs/PoseStamped`: where the flange should be one period from now.
+    Pose,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RosSection {
+    /// DDS domain; when absent, `ROS_DOMAIN_ID` from the environment, else 0.
+    pub domain_id: Option<u16>,
+    pub node_name: String,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CameraSection {
+    pub image_topic: String,
+    pub qos: QosChoice,
+    /// Older images stop the arm.
+    pub max_age_ms: u64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct JointsSection {
+    pub topic: String,
+    pub qos: QosChoice,
+    /// Older joint states stop the arm.
+    pub max_age_ms: u64,
+    /// Joint names the driver publishes besides the arm's and the gripper's.
+    #[serde(default)]
+    pub ignored_names: Vec<String>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GripperSection {
+    /// The knuckle joint in `/joint_states` (Robotiq 2F-85: robotiq_85_left_knuckle_joint).
+    pub joint_name: String,
+    pub closed_position_rad: f64,
+    /// Float64MultiArray position commands (a ros2_control forward position controller).
+    pub command_topic: String,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ControlSection {
+    pub rate_hz: f64,
+    pub device: String,
+    pub precision: Precision,
+    /// libtorch threads; 0 leaves libtorch's default.
+    pub threads: usize,
+    /// How often the timing summary is logged.
+    pub summary_period_s: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct OutputSection {
+    pub interface: OutputInterface,
+    pub topic: String,
+    pub frame_id: String,
+}
+
+/// Calibration files, relative to the launch config's folder.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CalibrationFiles {
+    pub limits: PathBuf,
+    pub workspace: PathBuf,
+    pub camera: PathBuf,
+    pub home: PathBuf,
+}
+
+/// `launch_configs/robot.toml`: everything `mcr run` needs besides the policy.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RobotConfig {
+    pub ros: RosSection,
+    pub camera: CameraSection,
+    pub joints: JointsSection,
+    pub gripper: GripperSection,
+    pub control: ControlSection,
+    pub output: OutputSection,
+    pub calibration: CalibrationFiles,
+}
+
+/// calib/camera.toml: the RealSense's intrinsics and where it sits.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CameraCalibration {
+    pub frame_id: String,
+    pub width: u32,
+    pub height: u32,
+    pub fx: f64,
+    pub fy: f64,
+    pub cx: f64,
+    pub cy: f64,
+    /// Camera optical frame in the robot base frame.
+    pub base_from_camera_translation_m: [f64; 3],
+    /// Quaternion x, y, z, w.
+    pub base_from_camera_rotation_xyzw: [f64; 4],
+}
+
+/// calib/home.toml: the pose episodes start from.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Home {
+    pub joint_positions_rad: [f64; 6],
+}
+
+/// A launch config with its calibration files read and checked.
+#[derive(Debug, Clone)]
+pub struct RobotSetup {
+    pub path: PathBuf,
+    pub config: RobotConfig,
+    pub limits: Limits,
+    pub workspace: Workspace,
+    pub camera: CameraCalibration,
+    pub home: Home,
+}
+
+/// Read a TOML file into `T`; the error names the file (toml's message names the field and line).
+pub fn read_toml<T: DeserializeOwned>(path: &Path) -> Result<T, ConfigError> {
+    let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io { path: path.to_owned(), source })?;
+    toml::from_str(&text).map_err(|e| ConfigError::Parse { path: path.to_owned(), why: e.to_string() })
+}
+
+/// Range checks: `Err((field, why))`.
+type Check = Result<(), (String, String)>;
+
+fn positive(field: &str, v: f64) -> Check {
+    if v.is_finite() && v > 0.0 {
+        Ok(())
+    } else {
+        Err((field.into(), format!("is {v}, expected a positive number")))
+    }
+}
+
+fn topic(field: &str, t: &str) -> Check {
+    if t.starts_with('/') && t.len() > 1 && !t.ends_with('/') && !t.contains("//") {
+        Ok(())
+    } else {
+        Err((field.into(), format!("is {t:?}, expected an absolute ROS topic name like /joint_states")))
+    }
+}
+
+impl RobotConfig {
+    fn validate(&self) -> Check {
+        positive("control.rate_hz", self.control.rate_hz)?;
+        if self.control.rate_hz > 100.0 {
+            return Err(("control.rate_hz".into(), format!("is {}, expected at most 100", self.control.rate_hz)));
+        }
+        positive("control.summary_period_s", self.control.summary_period_s)?;
+        positive("gripper.closed_position_rad", self.gripper.closed_position_rad)?;
+        topic("camera.image_topic", &self.camera.image_topic)?;
+        topic("joints.topic", &self.joints.topic)?;
+        topic("gripper.command_topic", &self.gripper.command_topic)?;
+        topic("output.topic", &self.output.topic)?;
+        for (field, ms) in [("camera.max_age_ms", self.camera.max_age_ms), ("joints.max_age_ms", self.joints.max_age_ms)] {
+            if ms == 0 || ms > 5000 {
+                return Err((field.into(), format!("is {ms}, expected 1 to 5000")));
+            }
+        }
+        crate::policy::parse_device(&self.control.device).map(|_| ()).map_err(|e| ("control.device".into(), e.to_string()))
+    }
+}
+
+fn validate_limits(l: &Limits) -> Check {
+    for i in 0..6 {
+        if !(l.joint_min_rad[i] < l.joint_max_rad[i]) {
+            return Err((format!("joint_min_rad[{i}]"), format!("{} is not below joint_max_rad[{i}] {}", l.joint_min_rad[i], l.joint_max_rad[i])));
+        }
+        positive(&format!("joint_speed_max_rad_s[{i}]"), l.joint_speed_max_rad_s[i])?;
+    }
+    positive("max_linear_m_s", l.max_linear_m_s)?;
+    positive("max_angular_rad_s", l.max_angular_rad_s)?;
+    positive("ik_damping", l.ik_damping)?;
+    if l.max_linear_m_s > 1.0 {
+        return Err(("max_linear_m_s".into(), format!("is {}, above the 1 m/s mcr allows for learned policies", l.max_linear_m_s)));
+    }
+    Ok(())
+}
+
+fn validate_workspace(w: &Workspace) -> Check {
+    for i in 0..3 {
+        if !(w.min_m[i] < w.max_m[i]) {
+            return Err((format!("min_m[{i}]"), format!("{} is not below max_m[{i}] {}", w.min_m[i], w.max_m[i])));
+        }
+    }
+    Ok(())
+}
+
+fn validate_camera(c: &CameraCalibration) -> Check {
+    for (f, v) in [("fx", c.fx), ("fy", c.fy), ("cx", c.cx), ("cy", c.cy)] {
+        positive(f, v)?;
+    }
+    let q = c.base_from_camera_rotation_xyzw;
+    let norm = q.iter().map(|x| x * x).sum::<f64>().sqrt();
+    if (norm - 1.0).abs() > 1e-3 {
+        return Err(("base_from_camera_rotation_xyzw".into(), format!("has norm {norm}, expected a unit quaternion")));
+    }
+    Ok(())
+}
+
+fn load_checked<T: DeserializeOwned>(path: &Path, check: fn(&T) -> Check) -> Result<T, ConfigError> {
+    let v = read_toml(path)?;
+    check(&v).map_err(|(field, why)| ConfigError::Field { path: path.to_owned(), field, why })?;
+    Ok(v)
+}
+
+impl RobotSetup {
+    /// Read a launch config and the calibration files it names.
+    pub fn load(path: &Path) -> Result<RobotSetup, ConfigError> {
+        let config: RobotConfig = load_checked(path, RobotConfig::validate)?;
+        let dir = path.parent().unwrap_or(Path::new("."));
+        let c = &config.calibration;
+        let limits = load_checked(&dir.join(&c.limits), validate_limits)?;
+        let workspace = load_checked(&dir.join(&c.workspace), validate_workspace)?;
+        let camera = load_checked(&dir.join(&c.camera), validate_camera)?;
+        let home: Home = load_checked(&dir.join(&c.home), |_| Ok(()))?;
+        Ok(RobotSetup { path: path.to_owned(), config, limits, workspace, camera, home })
+    }
+
+    /// The DDS domain: the config's, else `ROS_DOMAIN_ID`, else 0.
+    pub fn domain_id(&self) -> Result<u16, ConfigError> {
+        if let Some(id) = self.config.ros.domain_id {
+            return Ok(id);
+        }
+        match std::env::var("ROS_DOMAIN_ID") {
+            Ok(s) => s.trim().parse().map_err(|_| ConfigError::Field {
+                path: self.path.clone(),
+                field: "ros.domain_id".into(),
+                why: format!("is unset and ROS_DOMAIN_ID={s:?} is not a number"),
+            }),
+            Err(_) => Ok(0),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn repo() -> PathBuf {
+        PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+    }
+
+    #[test]
+    fn every_shipped_launch_config_loads() {
+        let mut n = 0;
+        for entry in std::fs::read_dir(repo().join("launch_configs")).expect("launch_configs/") {
+            let path = entry.expect("entry").path();
+            if path.extension().is_some_and(|e| e == "toml") {
+                let text = std::fs::read_to_string(&path).expect("readable");
+                if text.contains("[calibration]") {
+                    RobotSetup::load(&path).unwrap_or_else(|e| panic!("{e}"));
+                    n += 1;
+                }
+            }
+        }
+        assert!(n >= 1);
+    }
+
+    fn write_variant(dir: &Path, from: &str, to: &str) -> PathBuf {
+        let text = std::fs::read_to_string(repo().join("launch_configs/robot.toml")).expect("robot.toml");
+        assert!(text.contains(from), "robot.toml has no {from:?}");
+        let path = dir.join("robot.toml");
+        let calib = repo().join("calib");
+        let text = text.replace(from, to).replace("../calib/", &format!("{}/", calib.display()));
+        std::fs::write(&path, text).expect("write");
+        path
+    }
+
+    #[test]
+    fn wrong_fields_are_named() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let e = RobotSetup::load(&write_variant(dir.path(), "rate_hz = 10.0", "rate_hz = -3.0")).expect_err("negative rate");
+        assert!(e.to_string().contains("control.rate_hz"), "{e}");
+        let e = RobotSetup::load(&write_variant(dir.path(), "max_age_ms = 200", "max_age_msec = 200")).expect_err("unknown field");
+        assert!(e.to_string().contains("max_age_msec") && e.to_string().contains("robot.toml"), "{e}");
+        let e = RobotSetup::load(&write_variant(dir.path(), "interface = \"twist\"", "interface = \"cartesian\"")).expect_err("bad enum");
+        assert!(e.to_string().contains("cartesian"), "{e}");
+        let e = RobotSetup::load(&write_variant(dir.path(), "topic = \"/joint_states\"", "topic = \"joint_states\"")).expect_err("relative topic");
+        assert!(e.to_string().contains("joints.topic"), "{e}");
+        let e = RobotSetup::load(&write_variant(dir.path(), "d435i.toml", "missing.toml")).expect_err("missing calib");
+        assert!(e.to_string().contains("missing.toml"), "{e}");
+    }
+}

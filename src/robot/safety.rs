@@ -1,0 +1,255 @@
+//! The safety filter: every command passes here between the policy (or the keyboard) and the
+//! robot. It turns a 7-d action into bounded velocities, or refuses to move.
+//!
+//! Order of checks: non-finite input → stop; speed limits (scale, keep direction); workspace box
+//! (clamp the next position onto the boundary); joint speed limits (scale); joint position
+//! limits (scale so no joint passes its limit). Pure function of its inputs; the watchdog for
+//! stale streams lives in the control loop, which owns the clock.
+
+use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3, Vector6};
+use serde::{Deserialize, Serialize};
+
+use super::kinematics;
+use crate::spaces::Action;
+
+/// Joint and Cartesian limits (calib/ur5e_limits.toml).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Limits {
+    pub joint_min_rad: [f64; 6],
+    pub joint_max_rad: [f64; 6],
+    pub joint_speed_max_rad_s: [f64; 6],
+    pub max_linear_m_s: f64,
+    pub max_angular_rad_s: f64,
+    /// Damped-least-squares λ for the differential IK.
+    pub ik_damping: f64,
+}
+
+/// The box the tool flange must stay in, base frame (calib/workspace.toml).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Workspace {
+    pub min_m: [f64; 3],
+    pub max_m: [f64; 3],
+}
+
+/// Why the filter would not move the robot.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum StopReason {
+    NonFiniteAction,
+    NonFiniteJoints,
+}
+
+impl std::fmt::Display for StopReason {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            StopReason::NonFiniteAction => "the action holds NaN or infinity",
+            StopReason::NonFiniteJoints => "the joint positions hold NaN or infinity",
+        })
+    }
+}
+
+/// Which limits shaped a command, for logs and statistics.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Clamps {
+    pub speed: bool,
+    pub workspace: bool,
+    pub joint_speed: bool,
+    pub joint_limit: bool,
+}
+
+/// A command the robot may execute for one control period.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SafeCommand {
+    /// Tool flange velocity in the base frame.
+    pub linear_m_s: Vector3<f64>,
+    pub angular_rad_s: Vector3<f64>,
+    /// The same motion as joint velocities (damped least squares).
+    pub joint_velocities_rad_s: [f64; 6],
+    /// Where the flange should be at the end of the period.
+    pub target_in_base: Isometry3<f64>,
+    /// 0 open … 1 closed; `None` leaves the gripper as it is.
+    pub gripper: Option<f64>,
+    pub clamps: Clamps,
+}
+
+impl SafeCommand {
+    /// No motion; the gripper is left alone.
+    pub fn zero(pose_in_base: Isometry3<f64>) -> SafeCommand {
+        SafeCommand {
+            linear_m_s: Vector3::zeros(),
+            angular_rad_s: Vector3::zeros(),
+            joint_velocities_rad_s: [0.0; 6],
+            target_in_base: pose_in_base,
+            gripper: None,
+            clamps: Clamps::default(),
+        }
+    }
+
+    pub fn is_zero(&self) -> bool {
+        self.linear_m_s == Vector3::zeros() && self.angular_rad_s == Vector3::zeros() && self.joint_velocities_rad_s == [0.0; 6]
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct SafetyFilter {
+    limits: Limits,
+    workspace: Workspace,
+}
+
+impl SafetyFilter {
+    pub fn new(limits: Limits, workspace: Workspace) -> Self {
+        SafetyFilter { limits, workspace }
+    }
+
+    pub fn workspace(&self) -> &Workspace {
+        &self.workspace
+    }
+
+    /// Bound `action` (a pose delta over `period_s`) for a robot at joint positions `q`.
+    pub fn filter(&self, action: &Action, q: &[f64; 6], period_s: f64) -> Result<SafeCommand, StopReason> {
+        if action.to_vector().iter().any(|x| !x.is_finite()) || !action.gripper.is_finite() {
+            return Err(StopReason::NonFiniteAction);
+        }
+        if q.iter().any(|x| !x.is_finite()) {
+            return Err(StopReason::NonFiniteJoints);
+        }
+        let l = &self.limits;
+        let mut clamps = Clamps::default();
+        let mut v = action.delta_position_m / period_s;
+        let mut w = action.delta_rotation_rad / period_s;
+        if v.norm() > l.max_linear_m_s {
+            v *= l.max_linear_m_s / v.norm();
+            clamps.speed = true;
+        }
+        if w.norm() > l.max_angular_rad_s {
+            w *= l.max_angular_rad_s / w.norm();
+            clamps.speed = true;
+        }
+
+        let pose = kinematics::forward(q);
+        let p = pose.translation.vector;
+        let next = p + v * period_s;
+        let (lo, hi) = (Vector3::from(self.workspace.min_m), Vector3::from(self.workspace.max_m));
+        let inside = next.zip_zip_map(&lo, &hi, |x, a, b| x.clamp(a, b));
+        if inside != next {
+            v = (inside - p) / period_s;
+            clamps.workspace = true;
+        }
+
+        let twist = Vector6::new(v.x, v.y, v.z, w.x, w.y, w.z);
+        let mut qd = kinematics::dls_joint_velocities(q, &twist, l.ik_damping);
+        let mut scale = 1.0f64;
+        let speed_ratio = (0..6).map(|i| qd[i].abs() / l.joint_speed_max_rad_s[i]).fold(0.0, f64::max);
+        if speed_ratio > 1.0 {
+            scale /= speed_ratio;
+            clamps.joint_speed = true;
+        }
+        for i in 0..6 {
+            let step = qd[i] * scale * period_s;
+            if step == 0.0 {
+                continue;
+            }
+            let limit = if step > 0.0 { l.joint_max_rad[i] } else { l.joint_min_rad[i] };
+            // Distance left towards the limit this joint is moving to; ≤ 0 once past it.
+            let room = (limit - q[i]) * step.signum();
+            if room <= 0.0 {
+                scale = 0.0;
+                clamps.joint_limit = true;
+            } else if step.abs() > room {
+                scale *= room / step.abs();
+                clamps.joint_limit = true;
+            }
+        }
+        qd *= scale;
+        v *= scale;
+        w *= scale;
+        let target_in_base = Isometry3::from_parts(
+            Translation3::from(p + v * period_s),
+            UnitQuaternion::from_scaled_axis(w * period_s) * pose.rotation,
+        );
+        Ok(SafeCommand {
+            linear_m_s: v,
+            angular_rad_s: w,
+            joint_velocities_rad_s: qd.into(),
+            target_in_base,
+            gripper: Some(action.gripper.clamp(0.0, 1.0)),
+            clamps,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    pub(crate) fn test_limits() -> Limits {
+        Limits {
+            joint_min_rad: [-6.28; 6],
+            joint_max_rad: [6.28; 6],
+            joint_speed_max_rad_s: [1.0; 6],
+            max_linear_m_s: 0.25,
+            max_angular_rad_s: 1.0,
+            ik_damping: 0.02,
+        }
+    }
+
+    const Q: [f64; 6] = [0.0, -1.57, 1.57, -1.57, -1.57, 0.0];
+
+    fn filter() -> SafetyFilter {
+        SafetyFilter::new(test_limits(), Workspace { min_m: [-1.0, -1.0, 0.05], max_m: [1.0, 1.0, 1.0] })
+    }
+
+    fn action(dx: f64, dy: f64, dz: f64) -> Action {
+        Action { delta_position_m: Vector3::new(dx, dy, dz), delta_rotation_rad: Vector3::zeros(), gripper: 0.5 }
+    }
+
+    #[test]
+    fn small_actions_pass_unchanged() {
+        let c = filter().filter(&action(0.005, 0.0, -0.005), &Q, 0.1).expect("finite");
+        assert!((c.linear_m_s - Vector3::new(0.05, 0.0, -0.05)).norm() < 1e-12);
+        assert_eq!(c.clamps, Clamps::default());
+        // The joint velocities realise the twist.
+        let j = kinematics::jacobian(&Q);
+        let twist = j * Vector6::from(c.joint_velocities_rad_s);
+        assert!((twist.fixed_rows::<3>(0) - c.linear_m_s).norm() < 1e-3);
+    }
+
+    #[test]
+    fn speed_is_scaled_keeping_direction() {
+        let c = filter().filter(&action(0.3, 0.4, 0.0), &Q, 0.1).expect("finite");
+        assert!((c.linear_m_s.norm() - 0.25).abs() < 1e-9);
+        assert!((c.linear_m_s.normalize() - Vector3::new(0.6, 0.8, 0.0)).norm() < 1e-9);
+        assert!(c.clamps.speed);
+    }
+
+    #[test]
+    fn workspace_clamps_at_the_boundary() {
+        let z = kinematics::forward(&Q).translation.z;
+        let f = SafetyFilter::new(test_limits(), Workspace { min_m: [-1.0, -1.0, z - 0.01], max_m: [1.0, 1.0, 1.0] });
+        let c = f.filter(&action(0.0, 0.0, -0.02), &Q, 0.1).expect("finite");
+        assert!(c.clamps.workspace);
+        assert!((c.target_in_base.translation.z - (z - 0.01)).abs() < 1e-9, "stops on the boundary");
+    }
+
+    #[test]
+    fn non_finite_input_stops() {
+        assert_eq!(filter().filter(&action(f64::NAN, 0.0, 0.0), &Q, 0.1), Err(StopReason::NonFiniteAction));
+        let mut q = Q;
+        q[3] = f64::INFINITY;
+        assert_eq!(filter().filter(&action(0.0, 0.0, 0.0), &q, 0.1), Err(StopReason::NonFiniteJoints));
+    }
+
+    #[test]
+    fn no_joint_passes_its_limit() {
+        let mut limits = test_limits();
+        // Joint 1 (shoulder pan) may not go beyond 0.001 rad.
+        limits.joint_max_rad[0] = 0.001;
+        limits.joint_min_rad[0] = -0.001;
+        let f = SafetyFilter::new(limits, Workspace { min_m: [-2.0; 3], max_m: [2.0; 3] });
+        // Moving sideways needs shoulder pan.
+        let c = f.filter(&action(0.0, 0.02, 0.0), &Q, 0.1).expect("finite");
+        assert!(c.clamps.joint_limit);
+        assert!((Q[0] + c.joint_velocities_rad_s[0] * 0.1).abs() <= 0.001 + 1e-12);
+    }
+}

@@ -1,0 +1,375 @@
+//! The one thread that owns the ros2-client node of `mcr run`: it takes camera images and joint
+//! states off DDS into latest-value slots, and publishes the commands the control loop hands it.
+//!
+//! ros2-client enters mcr here and nowhere else. The control loop never waits on DDS: it reads
+//! the slots and drops commands into a bounded queue (`try_send`), so a slow or blocked publish
+//! cannot stall it. Malformed messages are counted and logged (rate-limited), never passed on.
+
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use crossbeam_channel::{Receiver, Sender, TrySendError};
+use ros2_client::dds::rustdds::mio1::{Events, Interest, Poll, Token};
+use ros2_client::{Context, ContextOptions, MessageTypeName, Name, Node, NodeName, NodeOptions, QosProfile, Publisher, Subscription};
+use ros2_client::qos::{Durability, History, WhenFull};
+
+use crate::config::QosChoice;
+use crate::msg::{self, RosMessage};
+use crate::policy::preprocess;
+use crate::spaces::ImageFrame;
+use crate::stats::LogLimiter;
+
+#[derive(Debug, thiserror::Error)]
+pub enum RosError {
+    #[error("ROS 2 setup failed: {0}")]
+    Setup(String),
+    #[error("topic name {topic:?}: {why}")]
+    TopicName { topic: String, why: String },
+    #[error("the ROS thread stopped unexpectedly")]
+    ThreadDied,
+}
+
+/// A message as it arrived: when, and its place in the sequence of accepted ones.
+#[derive(Debug)]
+pub struct Received<T> {
+    pub msg: T,
+    pub at: Instant,
+    pub seq: u64,
+}
+
+/// The newest accepted message of one stream, shared between the ROS thread and the loop.
+pub struct Latest<T>(Arc<Mutex<Option<Arc<Received<T>>>>>);
+
+impl<T> Clone for Latest<T> {
+    fn clone(&self) -> Self {
+        Latest(Arc::clone(&self.0))
+    }
+}
+
+impl<T> Default for Latest<T> {
+    fn default() -> Self {
+        Latest(Arc::new(Mutex::new(None)))
+    }
+}
+
+impl<T> Latest<T> {
+    fn put(&self, msg: T, at: Instant) {
+        let mut slot = self.0.lock().unwrap_or_else(|p| p.into_inner());
+        let seq = slot.as_ref().map_or(0, |r| r.seq + 1);
+        *slot = Some(Arc::new(Received { msg, at, seq }));
+    }
+
+    /// The newest message, if any arrived.
+    pub fn get(&self) -> Option<Arc<Received<T>>> {
+        self.0.lock().unwrap_or_else(|p| p.into_inner()).clone()
+    }
+}
+
+/// A camera frame with its header stamp.
+#[derive(Debug, Clone)]
+pub struct StampedFrame {
+    pub stamp_ns: i64,
+    pub frame_id: String,
+    pub frame: ImageFrame,
+}
+
+/// What the loop asks the ROS thread to publish.
+#[derive(Debug, Clone)]
+pub enum Outbound {
+    Twist(msg::TwistStamped),
+    JointVelocities(msg::Float64MultiArray),
+    Pose(msg::PoseStamped),
+    Gripper(msg::Float64MultiArray),
+}
+
+/// The topics of the policy node.
+#[derive(Debug, Clone)]
+pub struct PolicyNodeSpec {
+    pub domain_id: u16,
+    pub node_name: String,
+    pub image_topic: String,
+    pub image_qos: QosChoice,
+    pub joints_topic: String,
+    pub joints_qos: QosChoice,
+    pub output: crate::config::OutputInterface,
+    pub output_topic: String,
+    pub gripper_topic: String,
+}
+
+/// Counts of what did not go through, for the loop's summaries.
+#[derive(Debug, Default)]
+pub struct Counters {
+    pub images_rejected: AtomicU64,
+    pub joints_rejected: AtomicU64,
+    pub undecodable: AtomicU64,
+    pub publish_failed: AtomicU64,
+    pub commands_dropped: AtomicU64,
+}
+
+/// The loop's handle on the ROS thread.
+pub struct RosLink {
+    pub images: Latest<StampedFrame>,
+    pub joints: Latest<msg::JointState>,
+    pub counters: Arc<Counters>,
+    outbound: Sender<Outbound>,
+    stop: Arc<AtomicBool>,
+    thread: Option<JoinHandle<()>>,
+}
+
+impl RosLink {
+    /// Start the node thread; returns once its subscriptions and publishers exist.
+    pub fn start(spec: PolicyNodeSpec) -> Result<RosLink, RosError> {
+        let images = Latest::default();
+        let joints = Latest::default();
+        let counters = Arc::new(Counters::default());
+        let stop = Arc::new(AtomicBool::new(false));
+        let (outbound, outbound_rx) = crossbeam_channel::bounded(64);
+        let (ready_tx, ready_rx) = crossbeam_channel::bounded(1);
+        let io = NodeIo { images: images.clone(), joints: joints.clone(), counters: Arc::clone(&counters), stop: Arc::clone(&stop), outbound: outbound_rx };
+        let thread = std::thread::Builder::new()
+            .name("mcr-ros".into())
+            .spawn(move || match NodeThread::create(&spec) {
+                Ok(mut node) => {
+                    let _ = ready_tx.send(Ok(()));
+                    node.run(io);
+                }
+                Err(e) => {
+                    let _ = ready_tx.send(Err(e));
+                }
+            })
+            .map_err(|e| RosError::Setup(e.to_string()))?;
+        ready_rx.recv().map_err(|_| RosError::ThreadDied)??;
+        Ok(RosLink { images, joints, counters, outbound, stop, thread: Some(thread) })
+    }
+
+    /// Queue a message for publishing; never blocks. A full queue drops it and counts that.
+    pub fn send(&self, m: Outbound) {
+        if let Err(TrySendError::Full(_) | TrySendError::Disconnected(_)) = self.outbound.try_send(m) {
+            self.counters.commands_dropped.fetch_add(1, Ordering::Relaxed);
+        }
+    }
+
+    /// Publish what is queued, then stop the thread.
+    pub fn shutdown(mut self) {
+        self.stop_and_join();
+    }
+
+    fn stop_and_join(&mut self) {
+        self.stop.store(true, Ordering::SeqCst);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+impl Drop for RosLink {
+    fn drop(&mut self) {
+        self.stop_and_join();
+    }
+}
+
+struct NodeIo {
+    images: Latest<StampedFrame>,
+    joints: Latest<msg::JointState>,
+    counters: Arc<Counters>,
+    stop: Arc<AtomicBool>,
+    outbound: Receiver<Outbound>,
+}
+
+enum CommandPublisher {
+    Twist(Publisher<msg::TwistStamped>),
+    Joints(Publisher<msg::Float64MultiArray>),
+    Pose(Publisher<msg::PoseStamped>),
+}
+
+struct NodeThread {
+    // Dropping the node and context shuts DDS down; they must outlive the entities.
+    _context: Context,
+    _node: Node,
+    images: Subscription<msg::Image>,
+    joints: Subscription<msg::JointState>,
+    command: CommandPublisher,
+    gripper: Publisher<msg::Float64MultiArray>,
+}
+
+const IMAGES: Token = Token(1);
+const JOINTS: Token = Token(2);
+
+pub fn subscription_qos(choice: QosChoice) -> QosProfile {
+    let base = QosProfile::subscription_default().durability(Durability::Volatile).history(History::KeepLast { depth: 1 });
+    match choice {
+        QosChoice::BestEffort => base.reliability_best_effort(),
+        QosChoice::Reliable => base.reliability_reliable(WhenFull::Fail),
+    }
+}
+
+/// Reliable, keep-last: never blocks the writer (`WhenFull::Fail` returns instead of waiting).
+pub fn publisher_qos() -> QosProfile {
+    QosProfile::publisher_default().reliability_reliable(WhenFull::Fail).durability(Durability::Volatile).history(History::KeepLast { depth: 10 })
+}
+
+fn topic_name(topic: &str) -> Result<Name, RosError> {
+    Name::parse(topic).map_err(|e| RosError::TopicName { topic: topic.into(), why: format!("{e:?}") })
+}
+
+pub fn new_node(domain_id: u16, node_name: &str) -> Result<(Context, Node), RosError> {
+    let setup = |e: String| RosError::Setup(e);
+    let context = Context::with_options(ContextOptions::new().domain_id(domain_id)).map_err(|e| setup(format!("{e:?}")))?;
+    let name = NodeName::new("/", node_name).map_err(|e| setup(format!("node name {node_name:?}: {e:?}")))?;
+    let node = context.new_node(name, NodeOptions::new().enable_rosout(false)).map_err(|e| setup(format!("{e:?}")))?;
+    Ok((context, node))
+}
+
+pub fn subscribe<T: RosMessage + serde::de::DeserializeOwned + 'static>(node: &mut Node, topic: &str, qos: QosProfile) -> Result<Subscription<T>, RosError> {
+    let t = node
+        .create_topic(&topic_name(topic)?, MessageTypeName::new(T::PACKAGE, T::NAME), &qos)
+        .map_err(|e| RosError::Setup(format!("topic {topic}: {e:?}")))?;
+    node.create_subscription::<T>(&t, Some(qos)).map_err(|e| RosError::Setup(format!("subscribing to {topic}: {e:?}")))
+}
+
+pub fn advertise<T: RosMessage + serde::Serialize>(node: &mut Node, topic: &str, qos: QosProfile) -> Result<Publisher<T>, RosError> {
+    let t = node
+        .create_topic(&topic_name(topic)?, MessageTypeName::new(T::PACKAGE, T::NAME), &qos)
+        .map_err(|e| RosError::Setup(format!("topic {topic}: {e:?}")))?;
+    node.create_publisher::<T>(&t, Some(qos)).map_err(|e| RosError::Setup(format!("publishing on {topic}: {e:?}")))
+}
+
+impl NodeThread {
+    fn create(spec: &PolicyNodeSpec) -> Result<NodeThread, RosError> {
+        use crate::config::OutputInterface as O;
+        let (context, mut node) = new_node(spec.domain_id, &spec.node_name)?;
+        let images = subscribe(&mut node, &spec.image_topic, subscription_qos(spec.image_qos))?;
+        let joints = subscribe(&mut node, &spec.joints_topic, subscription_qos(spec.joints_qos))?;
+        let command = match spec.output {
+            O::Twist => CommandPublisher::Twist(advertise(&mut node, &spec.output_topic, publisher_qos())?),
+            O::JointVelocity => CommandPublisher::Joints(advertise(&mut node, &spec.output_topic, publisher_qos())?),
+            O::Pose => CommandPublisher::Pose(advertise(&mut node, &spec.output_topic, publisher_qos())?),
+        };
+        let gripper = advertise(&mut node, &spec.gripper_topic, publisher_qos())?;
+        tracing::info!(
+            "ROS 2 node /{} on domain {}: images {} ({:?}), joints {} ({:?}), commands → {} ({:?}), gripper → {}",
+            spec.node_name,
+            spec.domain_id,
+            spec.image_topic,
+            spec.image_qos,
+            spec.joints_topic,
+            spec.joints_qos,
+            spec.output_topic,
+            spec.output,
+            spec.gripper_topic
+        );
+        Ok(NodeThread { _context: context, _node: node, images, joints, command, gripper })
+    }
+
+    fn run(&mut self, io: NodeIo) {
+        let poll = Poll::new();
+        let mut poll = match poll {
+            Ok(p) => p,
+            Err(e) => {
+                tracing::error!("ROS thread cannot poll: {e}");
+                return;
+            }
+        };
+        let registered = poll.registry().register(&mut self.images, IMAGES, Interest::READABLE).and_then(|_| poll.registry().register(&mut self.joints, JOINTS, Interest::READABLE));
+        if let Err(e) = registered {
+            tracing::error!("ROS thread cannot watch its subscriptions: {e}");
+            return;
+        }
+        let mut events = Events::with_capacity(8);
+        let mut log = LogLimiter::new(Duration::from_secs(2));
+        let mut last_image_stamp = i64::MIN;
+        let mut last_joint_stamp = i64::MIN;
+        loop {
+            // A short timeout: outbound commands are checked at least every millisecond.
+            if let Err(e) = poll.poll(&mut events, Some(Duration::from_millis(1))) {
+                tracing::error!("ROS poll failed: {e}");
+            }
+            self.drain_images(&io, &mut log, &mut last_image_stamp);
+            self.drain_joints(&io, &mut log, &mut last_joint_stamp);
+            for m in io.outbound.try_iter() {
+                self.publish(m, &io.counters, &mut log);
+            }
+            if io.stop.load(Ordering::SeqCst) {
+                for m in io.outbound.try_iter() {
+                    self.publish(m, &io.counters, &mut log);
+                }
+                // Give reliable writers a moment to get the last command out.
+                std::thread::sleep(Duration::from_millis(100));
+                return;
+            }
+        }
+    }
+
+    fn drain_images(&self, io: &NodeIo, log: &mut LogLimiter, last_stamp: &mut i64) {
+        loop {
+            match self.images.take() {
+                Ok(Some((m, _))) => {
+                    let now = Instant::now();
+                    let stamp = m.header.stamp.as_nanos();
+                    let frame = ImageFrame { width: m.width, height: m.height, encoding: m.encoding, step: m.step, data: m.data };
+                    let problem = if let Err(e) = preprocess::check_frame(&frame) {
+                        Some(e.to_string())
+                    } else if stamp < *last_stamp {
+                        Some(format!("stamp {stamp} ns is older than the previous image's {last_stamp} ns"))
+                    } else {
+                        None
+                    };
+                    match problem {
+                        Some(why) => {
+                            io.counters.images_rejected.fetch_add(1, Ordering::Relaxed);
+                            log.warn("image", now, &format!("rejected an image: {why}"));
+                        }
+                        None => {
+                            *last_stamp = stamp;
+                            io.images.put(StampedFrame { stamp_ns: stamp, frame_id: m.header.frame_id, frame }, now);
+                        }
+                    }
+                }
+                Ok(None) => return,
+                Err(e) => {
+                    io.counters.undecodable.fetch_add(1, Ordering::Relaxed);
+                    log.warn("image-decode", Instant::now(), &format!("undecodable image message: {e:?}"));
+                }
+            }
+        }
+    }
+
+    fn drain_joints(&self, io: &NodeIo, log: &mut LogLimiter, last_stamp: &mut i64) {
+        loop {
+            match self.joints.take() {
+                Ok(Some((m, _))) => {
+                    let now = Instant::now();
+                    let stamp = m.header.stamp.as_nanos();
+                    if stamp < *last_stamp {
+                        io.counters.joints_rejected.fetch_add(1, Ordering::Relaxed);
+                        log.warn("joints", now, &format!("rejected a joint state: stamp {stamp} ns is older than the previous one's {last_stamp} ns"));
+                        continue;
+                    }
+                    *last_stamp = stamp;
+                    io.joints.put(m, now);
+                }
+                Ok(None) => return,
+                Err(e) => {
+                    io.counters.undecodable.fetch_add(1, Ordering::Relaxed);
+                    log.warn("joints-decode", Instant::now(), &format!("undecodable joint state: {e:?}"));
+                }
+            }
+        }
+    }
+
+    fn publish(&self, m: Outbound, counters: &Counters, log: &mut LogLimiter) {
+        let result = match (m, &self.command) {
+            (Outbound::Twist(t), CommandPublisher::Twist(p)) => p.publish(t).map_err(|e| format!("{e:?}")),
+            (Outbound::JointVelocities(j), CommandPublisher::Joints(p)) => p.publish(j).map_err(|e| format!("{e:?}")),
+            (Outbound::Pose(t), CommandPublisher::Pose(p)) => p.publish(t).map_err(|e| format!("{e:?}")),
+            (Outbound::Gripper(g), _) => self.gripper.publish(g).map_err(|e| format!("{e:?}")),
+            _ => Err("command does not match the configured output interface".into()),
+        };
+        if let Err(e) = result {
+            counters.publish_failed.fetch_add(1, Ordering::Relaxed);
+            log.warn("publish", Instant::now(), &format!("publish failed: {e}"));
+        }
+    }
+}
