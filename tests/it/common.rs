@@ -10,7 +10,7 @@ pub fn repo() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
 }
 
-fn python() -> PathBuf {
+pub fn venv_python() -> PathBuf {
     let p = repo().join(".venv/bin/python");
     assert!(p.exists(), "no Python venv at {}; run scripts/setup.sh", p.display());
     p
@@ -18,7 +18,7 @@ fn python() -> PathBuf {
 
 /// Run `tests/python/<script>` with the venv's Python; panics with its stderr if it fails.
 pub fn run_python<S: AsRef<OsStr>>(script: &str, args: &[S]) -> String {
-    let out = Command::new(python())
+    let out = Command::new(venv_python())
         .arg(repo().join("tests/python").join(script))
         .args(args)
         .env("PYTHONUNBUFFERED", "1")
@@ -92,4 +92,40 @@ pub fn compare_features(reference: &Path, ours: &Path) -> FeatureDiff {
     assert!(v.get("error").is_none(), "feature files differ in layout: {v}");
     let f = |k: &str| v[k].as_f64().expect("number");
     FeatureDiff { cosine_min: f("cosine_min"), max_abs_diff: f("max_abs_diff"), max_abs_ref: f("max_abs_ref") }
+}
+
+/// Run `tests/python/<script>` with `input` on its stdin; panics with its stderr if it fails.
+pub fn run_python_stdin(script: &str, input: &str) -> String {
+    use std::io::Write;
+    let mut child = Command::new(venv_python())
+        .arg(repo().join("tests/python").join(script))
+        .stdin(std::process::Stdio::piped())
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("python starts");
+    child.stdin.take().expect("piped").write_all(input.as_bytes()).expect("stdin");
+    let out = child.wait_with_output().expect("python runs");
+    assert!(out.status.success(), "{script} failed:\n{}", String::from_utf8_lossy(&out.stderr));
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+/// DDS tests run in a private network namespace, so their traffic stays on a loopback nobody
+/// else shares. Called first in such a test: outside the namespace it re-runs this one test
+/// inside one (`unshare -n`, loopback with multicast) and returns false; inside, true.
+pub fn in_private_netns(test_path: &str) -> bool {
+    if std::env::var_os("MCR_IN_NETNS").is_some() {
+        return true;
+    }
+    let exe = std::env::current_exe().expect("test binary path");
+    let script = "ip link set lo up && ip link set lo multicast on && ip route add 224.0.0.0/4 dev lo && exec \"$0\" \"$@\"";
+    let status = Command::new("unshare")
+        .args(["-n", "--", "sh", "-c", script])
+        .arg(exe)
+        .args(["--exact", test_path, "--nocapture", "--test-threads=1"])
+        .env("MCR_IN_NETNS", "1")
+        .status()
+        .expect("unshare runs (util-linux; needs root or user namespaces)");
+    assert!(status.success(), "{test_path} failed inside its network namespace (output above)");
+    false
 }

@@ -8,3 +8,4 @@ mod common;
 mod convert;
 mod encoder;
 mod head;
+mod ros;

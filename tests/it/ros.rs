@@ -1,0 +1,249 @@
+//! The ROS 2 side against real ROS 2: message bytes against rclpy's serializer, and `mcr run`
+//! talking real DDS to an rclpy peer (Fast DDS) inside a private network namespace.
+
+use std::io::{BufRead, BufReader};
+use std::path::Path;
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+use mcr::config::RobotSetup;
+use mcr::msg::{self, CameraInfo, CompressedImage, Float64MultiArray, Header, Image, JointState, PoseStamped, Time, TwistStamped};
+use mcr::policy::bundle::{EncoderRef, Normalization};
+use mcr::policy::{Compute, Encoder, Head, Manifest, Policy};
+use mcr::robot::kinematics;
+use mcr::robot::safety::SafetyFilter;
+use mcr::spaces::{ImageFrame, Observation, Proprio};
+use mcr::weights::{self, Backbone};
+use serde::Serialize;
+use serde_json::{json, Value};
+
+use super::common::{in_private_netns, repo, run_python_stdin, venv_python};
+
+fn header() -> Header {
+    Header { stamp: Time { sec: 1_765_000_000, nanosec: 123_456_789 }, frame_id: "camera_color_optical_frame".into() }
+}
+
+/// One of each message, with values in every field.
+fn samples() -> Vec<(&'static str, Value, Vec<u8>)> {
+    fn entry<T: Serialize>(name: &'static str, m: &T) -> (&'static str, Value, Vec<u8>) {
+        (name, serde_json::to_value(m).expect("json"), msg::to_cdr(m).expect("cdr"))
+    }
+    vec![
+        entry("Image", &Image { header: header(), height: 2, width: 3, encoding: "rgb8".into(), is_bigendian: 0, step: 9, data: (0..18).collect() }),
+        entry("CompressedImage", &CompressedImage { header: header(), format: "jpeg".into(), data: vec![0xff, 0xd8, 0xff, 0xe0, 7] }),
+        entry(
+            "CameraInfo",
+            &CameraInfo {
+                header: header(),
+                height: 480,
+                width: 640,
+                distortion_model: "plumb_bob".into(),
+                d: vec![0.1, -0.2, 0.001, 0.002, 0.0],
+                k: [615.0, 0.0, 320.0, 0.0, 615.5, 240.0, 0.0, 0.0, 1.0],
+                r: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+                p: [615.0, 0.0, 320.0, 0.0, 0.0, 615.5, 240.0, 0.0, 0.0, 0.0, 1.0, 0.0],
+                binning_x: 1,
+                binning_y: 2,
+                roi: msg::RegionOfInterest { x_offset: 1, y_offset: 2, height: 3, width: 4, do_rectify: true },
+            },
+        ),
+        entry(
+            "JointState",
+            &JointState {
+                header: header(),
+                name: vec!["elbow_joint".into(), "shoulder_pan_joint".into()],
+                position: vec![1.5, -0.25],
+                velocity: vec![0.1, 0.2],
+                effort: vec![],
+            },
+        ),
+        entry(
+            "PoseStamped",
+            &PoseStamped {
+                header: header(),
+                pose: msg::Pose { position: msg::Point { x: 0.4, y: -0.1, z: 0.3 }, orientation: msg::Quaternion { x: 0.0, y: 1.0, z: 0.0, w: 0.0 } },
+            },
+        ),
+        entry(
+            "TwistStamped",
+            &TwistStamped {
+                header: header(),
+                twist: msg::Twist { linear: msg::Vector3 { x: 0.05, y: -0.01, z: 0.0 }, angular: msg::Vector3 { x: 0.0, y: 0.0, z: 0.3 } },
+            },
+        ),
+        entry("Float64MultiArray", &Float64MultiArray::vector("joints", vec![0.1, -0.2, 0.3, 0.0, 0.0, 1.0])),
+    ]
+}
+
+#[test]
+fn message_bytes_match_rclpy() {
+    let samples = samples();
+    let request = json!({
+        "encode": samples.iter().map(|(t, v, _)| json!([t, v])).collect::<Vec<_>>(),
+        "decode": samples.iter().map(|(t, _, b)| json!([t, b.iter().map(|x| format!("{x:02x}")).collect::<String>()])).collect::<Vec<_>>(),
+    });
+    let out: Value = serde_json::from_str(&run_python_stdin("ros_cdr.py", &request.to_string())).expect("json from ros_cdr.py");
+    for (i, (name, fields, ours)) in samples.iter().enumerate() {
+        let hex = out["encoded"][i].as_str().expect("hex");
+        let theirs: Vec<u8> = (0..hex.len()).step_by(2).map(|k| u8::from_str_radix(&hex[k..k + 2], 16).expect("hex")).collect();
+        // rclpy leaves alignment padding (and a few trailing bytes) uninitialised: every byte
+        // where the two differ must be padding, which mcr writes as zero.
+        assert!(theirs.len() >= ours.len() && theirs.len() < ours.len() + 8, "{name}: {} vs {} bytes", theirs.len(), ours.len());
+        for (k, (a, b)) in ours.iter().zip(&theirs).enumerate() {
+            assert!(a == b || *a == 0, "{name}: byte {k} is {a:#04x} in mcr's encoding, {b:#04x} in rclpy's");
+        }
+        // Each side's bytes decode on the other to the same values.
+        assert_eq!(&out["decoded"][i], fields, "{name}: rclpy decodes mcr's bytes to other values");
+        let back = match *name {
+            "Image" => serde_json::to_value(msg::from_cdr::<Image>(&theirs).expect("decodes")),
+            "CompressedImage" => serde_json::to_value(msg::from_cdr::<CompressedImage>(&theirs).expect("decodes")),
+            "CameraInfo" => serde_json::to_value(msg::from_cdr::<CameraInfo>(&theirs).expect("decodes")),
+            "JointState" => serde_json::to_value(msg::from_cdr::<JointState>(&theirs).expect("decodes")),
+            "PoseStamped" => serde_json::to_value(msg::from_cdr::<PoseStamped>(&theirs).expect("decodes")),
+            "TwistStamped" => serde_json::to_value(msg::from_cdr::<TwistStamped>(&theirs).expect("decodes")),
+            _ => serde_json::to_value(msg::from_cdr::<Float64MultiArray>(&theirs).expect("decodes")),
+        }
+        .expect("json");
+        assert_eq!(&back, fields, "{name}: mcr decodes rclpy's bytes to other values");
+    }
+}
+
+/// The frame ros_peer.py publishes, pixel for pixel.
+fn peer_frame() -> ImageFrame {
+    let mut data = Vec::with_capacity(640 * 480 * 3);
+    for y in 0..480u32 {
+        for x in 0..640u32 {
+            data.extend([(x * 255 / 640) as u8, (y * 255 / 480) as u8, (((x / 32 + y / 32) % 2) * 200) as u8]);
+        }
+    }
+    ImageFrame::rgb8(640, 480, data)
+}
+
+const Q: [f64; 6] = [0.1, -1.4, 1.5, -1.6, -1.57, 0.2];
+const KNUCKLE: f64 = 0.2;
+
+/// A ResNet-18 policy with a random head, and a launch config whose workspace box is tight
+/// around the start pose, so the policy's motion gets clamped.
+fn setup(dir: &Path, domain: u16) -> (std::path::PathBuf, std::path::PathBuf) {
+    let encoder_path = dir.join("r18.safetensors");
+    Encoder::generated(Backbone::Resnet18, 11, Compute::cpu()).save(&encoder_path).expect("save encoder");
+    let sha256 = weights::file_sha256(&encoder_path).expect("hash");
+    let enc_ref = EncoderRef { file: "../r18.safetensors".into(), sha256, backbone: Backbone::Resnet18, feature_dim: 512 };
+    let mut norm = Normalization::identity();
+    norm.action_std = vec![0.02, 0.02, 0.02, 0.05, 0.05, 0.05, 0.5];
+    let manifest = Manifest::new(enc_ref, norm, 10.0);
+    tch::manual_seed(12);
+    let head = Head::new(manifest.head_dims(), tch::Device::Cpu);
+    let encoder = Encoder::load(&encoder_path, Compute::cpu()).expect("encoder");
+    let bundle = dir.join("policy");
+    Policy::new(manifest, encoder, head).expect("policy").save(&bundle).expect("save");
+
+    let p = kinematics::forward(&Q).translation.vector;
+    let calib = dir.join("calib");
+    std::fs::create_dir_all(&calib).expect("mkdir");
+    for f in ["ur5e_limits.toml", "d435i.toml", "home.toml"] {
+        std::fs::copy(repo().join("calib").join(f), calib.join(f)).expect("copy calib");
+    }
+    let (lo, hi) = (p - nalgebra::Vector3::new(0.001, 0.001, 0.001), p + nalgebra::Vector3::new(0.001, 0.001, 0.001));
+    std::fs::write(calib.join("workspace.toml"), format!("min_m = [{}, {}, {}]\nmax_m = [{}, {}, {}]\n", lo.x, lo.y, lo.z, hi.x, hi.y, hi.z)).expect("workspace");
+    let text = std::fs::read_to_string(repo().join("launch_configs/robot.toml")).expect("robot.toml");
+    let text = text.replace("# domain_id = 0 ", &format!("domain_id = {domain} #")).replace("../calib/", "calib/").replace("threads = 2", "threads = 1");
+    let config = dir.join("robot.toml");
+    std::fs::write(&config, text).expect("config");
+    (config, bundle)
+}
+
+#[test]
+fn policy_node_against_an_rclpy_peer() {
+    if !in_private_netns("ros::policy_node_against_an_rclpy_peer") {
+        return;
+    }
+    let dir = tempfile::tempdir().expect("tempdir");
+    let (config, bundle) = setup(dir.path(), 41);
+
+    // What the node must send: the same policy and filter on the same inputs.
+    let setup = RobotSetup::load(&config).expect("config loads");
+    let mut policy = Policy::load(&bundle, Compute::cpu()).expect("bundle");
+    let pose = kinematics::forward(&Q);
+    let obs = Observation {
+        image: peer_frame(),
+        proprio: Proprio { joint_positions_rad: Q, ee_position_m: pose.translation.vector, base_from_ee: pose.rotation.to_rotation_matrix(), gripper: KNUCKLE / 0.7929 },
+    };
+    let action = policy.act(&obs).expect("acts");
+    let expected = SafetyFilter::new(setup.limits.clone(), setup.workspace.clone()).filter(&action, &Q, 0.1).expect("finite");
+    assert!(expected.clamps.workspace, "the test's workspace box must clamp this policy's motion");
+    assert!(expected.linear_m_s.norm() > 1e-4 || expected.angular_rad_s.norm() > 1e-3, "expected a non-zero command");
+
+    let log = dir.path().join("mcr.log");
+    let mut node = Command::new(env!("CARGO_BIN_EXE_mcr"))
+        .args(["run", "--config"])
+        .arg(&config)
+        .arg("--policy")
+        .arg(&bundle)
+        .env("RUST_LOG", "mcr=info")
+        .stderr(std::fs::File::create(&log).expect("log file"))
+        .spawn()
+        .expect("mcr run starts");
+    let out = dir.path().join("peer.json");
+    let joints: Vec<String> = Q.iter().map(|q| q.to_string()).collect();
+    let mut peer = Command::new(venv_python())
+        .arg(repo().join("tests/python/ros_peer.py"))
+        .args(["--duration", "14", "--out"])
+        .arg(&out)
+        .arg("--joints")
+        .args(&joints)
+        .args(["--knuckle", &KNUCKLE.to_string(), "--no-images", "5", "6.5", "--nan-joints", "8", "9", "--bad-encoding", "10.5", "11.5"])
+        .env("ROS_DOMAIN_ID", "41")
+        .env("PYTHONUNBUFFERED", "1")
+        .stdout(Stdio::piped())
+        .spawn()
+        .expect("peer starts");
+    let mut line = String::new();
+    BufReader::new(peer.stdout.take().expect("piped")).read_line(&mut line).expect("peer says started");
+    let t0 = Instant::now();
+    std::thread::sleep(Duration::from_secs(13));
+    let sigterm_at = t0.elapsed().as_secs_f64();
+    // SAFETY-free: a plain kill(2) on our own child.
+    Command::new("kill").args(["-TERM", &node.id().to_string()]).status().expect("kill");
+    let node_status = node.wait().expect("mcr exits");
+    assert!(peer.wait().expect("peer exits").success(), "peer failed");
+    let stderr = std::fs::read_to_string(&log).unwrap_or_default();
+    assert!(node_status.success(), "mcr run failed:\n{stderr}");
+
+    let got: Value = serde_json::from_str(&std::fs::read_to_string(&out).expect("peer output")).expect("json");
+    let cmds = got["commands"].as_array().expect("commands");
+    let at = |c: &Value| c["t"].as_f64().expect("t");
+    let lin = |c: &Value| nalgebra::Vector3::new(c["linear"][0].as_f64().unwrap_or(f64::NAN), c["linear"][1].as_f64().unwrap_or(f64::NAN), c["linear"][2].as_f64().unwrap_or(f64::NAN));
+    let moving = |c: &Value| lin(c).norm() > 0.0;
+    let window = |a: f64, b: f64| cmds.iter().filter(move |c| at(c) >= a && at(c) < b);
+
+    // Normal operation (2 s to 5 s): commands at 10 Hz, equal to policy + safety filter.
+    let normal: Vec<&Value> = window(2.0, 5.0).collect();
+    println!("commands received: {} in total, {} between 2 s and 5 s", cmds.len(), normal.len());
+    assert!((24..=36).contains(&normal.len()), "expected ~30 commands in 3 s at 10 Hz, got {}:\n{stderr}", normal.len());
+    for c in &normal {
+        assert_eq!(c["frame_id"], "base_link");
+        assert!((lin(c) - expected.linear_m_s).norm() < 1e-6, "command {:?} differs from the expected {:?}", lin(c), expected.linear_m_s);
+        let ang = nalgebra::Vector3::new(c["angular"][0].as_f64().unwrap_or(f64::NAN), c["angular"][1].as_f64().unwrap_or(f64::NAN), c["angular"][2].as_f64().unwrap_or(f64::NAN));
+        assert!((ang - expected.angular_rad_s).norm() < 1e-6);
+    }
+    let stamps: Vec<i64> = normal.iter().map(|c| c["stamp_ns"].as_i64().unwrap_or(0)).collect();
+    assert!(stamps.windows(2).all(|w| w[1] > w[0]), "header stamps must increase");
+    let gripper = got["gripper"].as_array().expect("gripper");
+    let want_gripper = expected.gripper.expect("set") * 0.7929;
+    assert!(gripper.iter().any(|g| (g["data"][0].as_f64().unwrap_or(f64::NAN) - want_gripper).abs() < 1e-6), "gripper command {want_gripper} not seen");
+
+    // Images stop at 5 s (max age 200 ms, period 100 ms): zero from 5.3 s until they resume.
+    assert!(window(5.35, 6.5).all(|c| !moving(c)), "moved without images");
+    assert!(window(7.0, 8.0).any(moving), "did not resume after images returned");
+    // NaN joints 8–9 s: zero.
+    assert!(window(8.1, 9.0).all(|c| !moving(c)), "moved on NaN joints");
+    assert!(window(9.5, 10.5).any(moving), "did not resume after joints recovered");
+    // mono16 frames 10.5–11.5 s are rejected; the last good image goes stale: zero.
+    assert!(window(10.85, 11.5).all(|c| !moving(c)), "moved on rejected images");
+    assert!(stderr.contains("mono16"), "the wrong encoding was not logged:\n{stderr}");
+    assert!(stderr.contains("holding still"), "holds were not logged:\n{stderr}");
+    // SIGTERM at ~13 s: the last command is a zero.
+    let last = cmds.last().expect("commands");
+    assert!(!moving(last) && at(last) > sigterm_at - 0.2, "last command {last} is not the final zero (SIGTERM at {sigterm_at:.2} s)");
+}
