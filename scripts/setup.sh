@@ -13,7 +13,8 @@ say() { echo "[setup] $*" >&2; }
 
 # --- Debian packages ------------------------------------------------------------------------
 # build-essential: torch-sys compiles its C++ shim against libtorch.
-APT_PACKAGES=(build-essential pkg-config ca-certificates)
+# iproute2 + util-linux: the DDS tests run in a private network namespace (ip, unshare).
+APT_PACKAGES=(build-essential pkg-config ca-certificates iproute2 util-linux)
 missing=()
 for p in "${APT_PACKAGES[@]}"; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "ok installed" || missing+=("$p")
