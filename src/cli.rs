@@ -97,6 +97,32 @@ pub enum BenchCommand {
     /// Without --encoder it runs generated random weights (the timing is the same as MCR's).
     /// scripts/bench-policy.sh runs this beside a PyTorch-eager reference and prints the ratio.
     Policy(BenchPolicyArgs),
+    /// Image-arrival-to-command latency of the whole node through real DDS: an in-process peer
+    /// publishes 640x480 images at 30 Hz and joint states at 500 Hz, `mcr run`'s loop runs the
+    /// real encoder, and the peer times each command's arrival. Also prints the loop's own
+    /// overhead excluding the encoder.
+    ///
+    /// DDS discovery uses multicast: run it through scripts/bench-loop.sh, which gives it a
+    /// private network namespace.
+    Loop(BenchLoopArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct BenchLoopArgs {
+    /// Launch config whose loop is measured (its output interface is forced to twist).
+    #[arg(long, default_value = "launch_configs/robot.toml")]
+    pub config: PathBuf,
+    /// Frames to time, after --warmup.
+    #[arg(long, default_value_t = 300)]
+    pub frames: u64,
+    #[arg(long, default_value_t = 20)]
+    pub warmup: u64,
+    /// Encoder file; default: generated ResNet-50 weights.
+    #[arg(long)]
+    pub encoder: Option<PathBuf>,
+    /// DDS domain for the node and its peer.
+    #[arg(long, default_value_t = 77)]
+    pub domain_id: u16,
 }
 
 #[derive(Debug, Args)]

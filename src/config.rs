@@ -206,7 +206,7 @@ impl RobotConfig {
 
 fn validate_limits(l: &Limits) -> Check {
     for i in 0..6 {
-        if !(l.joint_min_rad[i] < l.joint_max_rad[i]) {
+        if l.joint_min_rad[i].partial_cmp(&l.joint_max_rad[i]) != Some(std::cmp::Ordering::Less) {
             return Err((format!("joint_min_rad[{i}]"), format!("{} is not below joint_max_rad[{i}] {}", l.joint_min_rad[i], l.joint_max_rad[i])));
         }
         positive(&format!("joint_speed_max_rad_s[{i}]"), l.joint_speed_max_rad_s[i])?;
@@ -222,7 +222,7 @@ fn validate_limits(l: &Limits) -> Check {
 
 fn validate_workspace(w: &Workspace) -> Check {
     for i in 0..3 {
-        if !(w.min_m[i] < w.max_m[i]) {
+        if w.min_m[i].partial_cmp(&w.max_m[i]) != Some(std::cmp::Ordering::Less) {
             return Err((format!("min_m[{i}]"), format!("{} is not below max_m[{i}] {}", w.min_m[i], w.max_m[i])));
         }
     }

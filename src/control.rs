@@ -179,6 +179,101 @@ pub fn to_outbound(cmd: &SafeCommand, interface: OutputInterface, frame_id: &str
     out
 }
 
+/// How commands leave the loop.
+#[derive(Debug, Clone)]
+pub struct OutputSettings {
+    pub interface: OutputInterface,
+    pub frame_id: String,
+    pub gripper_closed_rad: f64,
+    pub summary_period: Duration,
+}
+
+/// What one iteration of [`run_loop`] did, for callers that measure it.
+#[derive(Debug, Clone)]
+pub struct StepRecord {
+    pub started: Instant,
+    /// The stamp put on the step's command.
+    pub stamp_ns: i64,
+    /// When the image the step used arrived.
+    pub image_at: Option<Instant>,
+    pub inference: Option<Duration>,
+    pub held: bool,
+}
+
+/// Wall-clock nanoseconds, for message stamps.
+pub fn wall_ns() -> i64 {
+    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos() as i64).unwrap_or(0)
+}
+
+/// Run the control step at its period on the ROS link until `stop` is set (or `max_steps`
+/// steps), then send a zero command. Logs holds when they start and end, and a timing summary
+/// every `summary_period` and at the end.
+pub fn run_loop<A: Actor>(
+    control: &mut ControlStep<A>,
+    link: &crate::ros::RosLink,
+    out: &OutputSettings,
+    stop: &std::sync::atomic::AtomicBool,
+    max_steps: Option<u64>,
+    mut on_step: impl FnMut(&StepRecord),
+) -> LoopStats {
+    use std::sync::atomic::Ordering;
+    let period = control.config.period;
+    let mut stats = LoopStats::default();
+    let mut total = LoopStats::default();
+    let mut log = crate::stats::LogLimiter::new(Duration::from_secs(2));
+    let mut last_summary = Instant::now();
+    let mut holding = false;
+    let mut last_tick: Option<Instant> = None;
+    let mut next = Instant::now();
+    let mut steps = 0u64;
+    while !stop.load(Ordering::SeqCst) && max_steps.is_none_or(|m| steps < m) {
+        let now = Instant::now();
+        let image = link.images.get();
+        let result = control.step(now, image.as_deref(), link.joints.get().as_deref());
+        let stamp_ns = wall_ns();
+        for m in to_outbound(&result.command, out.interface, &out.frame_id, stamp_ns, out.gripper_closed_rad) {
+            link.send(m);
+        }
+        on_step(&StepRecord { started: now, stamp_ns, image_at: image.map(|i| i.at), inference: result.inference, held: result.hold.is_some() });
+        match (&result.hold, holding) {
+            (Some(h), false) => {
+                tracing::warn!("holding still: {h}; check {} and {}", control.config.image_topic, control.config.joints_topic);
+                holding = true;
+            }
+            (Some(h), true) => log.warn(h.key(), now, &format!("still holding: {h}")),
+            (None, true) => {
+                tracing::info!("streams fresh again; resuming motion");
+                holding = false;
+            }
+            (None, false) => {}
+        }
+        let dt = last_tick.map(|t| now - t);
+        stats.record(&result, dt, period);
+        total.record(&result, dt, period);
+        last_tick = Some(now);
+        steps += 1;
+        if now.duration_since(last_summary) >= out.summary_period {
+            tracing::info!("{}", stats.summary_and_reset());
+            last_summary = now;
+        }
+        next += period;
+        let after = Instant::now();
+        if next > after {
+            std::thread::sleep(next - after);
+        } else {
+            stats.overruns += 1;
+            total.overruns += 1;
+            next = after;
+        }
+    }
+    tracing::info!("stopping: sending a zero command");
+    let zero = SafeCommand::zero(control.last_pose);
+    for m in to_outbound(&zero, out.interface, &out.frame_id, wall_ns(), out.gripper_closed_rad) {
+        link.send(m);
+    }
+    total
+}
+
 /// Per-step timing, summarised every few seconds and at exit.
 #[derive(Debug, Default)]
 pub struct LoopStats {
@@ -202,7 +297,7 @@ impl LoopStats {
         }
         if let Some(p) = period {
             self.period.push(p);
-            self.jitter.push(if p > nominal { p - nominal } else { nominal - p });
+            self.jitter.push(p.abs_diff(nominal));
         }
         if let Some(h) = &out.hold {
             *self.holds.entry(h.key()).or_default() += 1;
@@ -233,7 +328,7 @@ impl LoopStats {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::robot::safety::{Limits, Workspace};
+    use crate::robot::safety::Workspace;
     use crate::spaces::{ImageFrame, JOINT_NAMES};
     use nalgebra::Vector3;
 
@@ -245,14 +340,7 @@ mod tests {
     }
 
     fn step_fn() -> ControlStep<Constant> {
-        let limits = Limits {
-            joint_min_rad: [-6.28; 6],
-            joint_max_rad: [6.28; 6],
-            joint_speed_max_rad_s: [1.0; 6],
-            max_linear_m_s: 0.25,
-            max_angular_rad_s: 1.0,
-            ik_damping: 0.02,
-        };
+        let limits = crate::robot::safety::test_limits();
         let action = Action { delta_position_m: Vector3::new(0.01, 0.0, 0.0), delta_rotation_rad: Vector3::zeros(), gripper: 1.0 };
         ControlStep::new(
             Constant(action),
@@ -326,6 +414,20 @@ mod tests {
                 assert!((g.data[0] - 0.8).abs() < 1e-12);
             }
             other => panic!("unexpected messages {other:?}"),
+        }
+        match &to_outbound(&out.command, OutputInterface::JointVelocity, "base_link", 0, 0.8)[0] {
+            Outbound::JointVelocities(m) => {
+                assert_eq!(m.data, out.command.joint_velocities_rad_s.to_vec());
+                assert_eq!(m.layout.dim[0].size, 6);
+            }
+            other => panic!("unexpected {other:?}"),
+        }
+        match &to_outbound(&out.command, OutputInterface::Pose, "base_link", 0, 0.8)[0] {
+            Outbound::Pose(p) => {
+                let t = out.command.target_in_base.translation;
+                assert!((p.pose.position.x - t.x).abs() < 1e-12 && (p.pose.position.z - t.z).abs() < 1e-12);
+            }
+            other => panic!("unexpected {other:?}"),
         }
         let zero = SafeCommand::zero(Isometry3::identity());
         assert_eq!(to_outbound(&zero, OutputInterface::JointVelocity, "base_link", 0, 0.8).len(), 1, "a hold leaves the gripper alone");

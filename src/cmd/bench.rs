@@ -1,5 +1,7 @@
 //! `mcr bench …`: figures printed as a table (and JSON for scripts), never asserted.
 
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::Context;
@@ -11,7 +13,7 @@ use mcr::policy::{self, Compute, Encoder, Head, Manifest, Policy, Precision, Sta
 use mcr::spaces::{ImageFrame, Observation, Proprio};
 use mcr::stats::Percentiles;
 
-use crate::cli::BenchPolicyArgs;
+use crate::cli::{BenchLoopArgs, BenchPolicyArgs};
 
 #[derive(Serialize)]
 struct PolicyBench {
@@ -59,14 +61,14 @@ fn test_observation() -> Observation {
     }
 }
 
-fn build_policy(args: &BenchPolicyArgs, compute: Compute) -> anyhow::Result<Policy> {
-    let encoder = match &args.encoder {
+fn build_policy(encoder_file: Option<&std::path::Path>, backbone: mcr::weights::Backbone, compute: Compute, rate_hz: f64) -> anyhow::Result<Policy> {
+    let encoder = match encoder_file {
         Some(path) => Encoder::load(path, compute)?,
-        None => Encoder::generated(args.backbone, 0, compute),
+        None => Encoder::generated(backbone, 0, compute),
     };
     let backbone = encoder.backbone();
     let encoder_ref = EncoderRef { file: "<bench>".into(), sha256: String::new(), backbone, feature_dim: backbone.feature_dim() };
-    let manifest = Manifest::new(encoder_ref, Normalization::identity(), 10.0);
+    let manifest = Manifest::new(encoder_ref, Normalization::identity(), rate_hz);
     let head = Head::new(manifest.head_dims(), compute.device);
     Ok(Policy::new(manifest, encoder, head)?)
 }
@@ -78,7 +80,7 @@ pub fn policy(args: &BenchPolicyArgs) -> anyhow::Result<()> {
     let mut source = String::new();
     let mut backbone = String::new();
     for &precision in &args.precision {
-        let mut policy = build_policy(args, Compute { device, precision })?;
+        let mut policy = build_policy(args.encoder.as_deref(), args.backbone, Compute { device, precision }, 10.0)?;
         if results.is_empty() {
             source = policy.encoder().source().to_string();
             backbone = policy.encoder().backbone().to_string();
@@ -115,5 +117,97 @@ pub fn policy(args: &BenchPolicyArgs) -> anyhow::Result<()> {
         let report = PolicyBench { device: format!("{device:?}"), backbone, encoder: source, frame: "640x480 rgb8", runs: args.runs, warmup: args.warmup, results };
         std::fs::write(path, serde_json::to_string_pretty(&report)?).with_context(|| format!("writing {}", path.display()))?;
     }
+    Ok(())
+}
+
+/// The camera and the UR driver, played by a second node in this process, and a listener that
+/// times each command's arrival.
+fn loop_peer(
+    domain_id: u16,
+    setup: &mcr::config::RobotSetup,
+    stop: Arc<AtomicBool>,
+) -> anyhow::Result<std::thread::JoinHandle<Vec<(i64, std::time::Instant)>>> {
+    use mcr::msg;
+    use mcr::ros;
+    let c = &setup.config;
+    let (ctx, mut node) = ros::new_node(domain_id, "mcr_bench_peer")?;
+    let images = ros::advertise::<msg::Image>(&mut node, &c.camera.image_topic, ros::publisher_qos())?;
+    let joints = ros::advertise::<msg::JointState>(&mut node, &c.joints.topic, ros::publisher_qos())?;
+    let commands = ros::subscribe::<msg::TwistStamped>(&mut node, &c.output.topic, ros::subscription_qos(mcr::config::QosChoice::Reliable))?;
+    let frame = test_frame();
+    let image = msg::Image { header: msg::Header::default(), height: 480, width: 640, encoding: "rgb8".into(), is_bigendian: 0, step: 640 * 3, data: frame.data };
+    let names: Vec<String> = mcr::spaces::JOINT_NAMES.iter().map(|s| s.to_string()).collect();
+    let q = setup.home.joint_positions_rad.to_vec();
+    Ok(std::thread::Builder::new().name("bench-peer".into()).spawn(move || {
+        let _keep = (ctx, node);
+        let start = std::time::Instant::now();
+        let (mut next_image, mut next_joints) = (start, start);
+        let mut arrivals = Vec::new();
+        while !stop.load(Ordering::SeqCst) {
+            let now = std::time::Instant::now();
+            let stamp = msg::Time::from_nanos(mcr::control::wall_ns());
+            if now >= next_image {
+                let mut m = image.clone();
+                m.header.stamp = stamp;
+                let _ = images.publish(m);
+                next_image += Duration::from_secs_f64(1.0 / 30.0);
+            }
+            if now >= next_joints {
+                let m = msg::JointState { header: msg::Header { stamp, frame_id: String::new() }, name: names.clone(), position: q.clone(), ..Default::default() };
+                let _ = joints.publish(m);
+                next_joints += Duration::from_millis(2);
+            }
+            while let Ok(Some((cmd, _))) = commands.take() {
+                arrivals.push((cmd.header.stamp.as_nanos(), std::time::Instant::now()));
+            }
+            std::thread::sleep(Duration::from_micros(200));
+        }
+        arrivals
+    })?)
+}
+
+pub fn control_loop(args: &BenchLoopArgs) -> anyhow::Result<()> {
+    let mut setup = mcr::config::RobotSetup::load(&args.config)?;
+    setup.config.output.interface = mcr::config::OutputInterface::Twist;
+    let c = setup.config.clone();
+    if c.control.threads > 0 {
+        policy::set_threads(c.control.threads);
+    }
+    let compute = Compute { device: policy::parse_device(&c.control.device)?, precision: c.control.precision };
+    let policy = build_policy(args.encoder.as_deref(), mcr::weights::Backbone::Resnet50, compute, c.control.rate_hz)?;
+    let source = policy.encoder().source().to_string();
+    let peer_stop = Arc::new(AtomicBool::new(false));
+    let peer = loop_peer(args.domain_id, &setup, Arc::clone(&peer_stop))?;
+    let (link, mut control, out) = super::run::build(&setup, policy, args.domain_id)?;
+    println!("mcr bench loop: resnet50, {source}, {:?} {:?}, {} Hz, {} frames after {} warm-up", compute.device, compute.precision, c.control.rate_hz, args.frames, args.warmup);
+    let mut steps: Vec<mcr::control::StepRecord> = Vec::new();
+    let never = AtomicBool::new(false);
+    let mut stats = mcr::control::run_loop(&mut control, &link, &out, &never, Some(args.warmup + args.frames), |r| steps.push(r.clone()));
+    std::thread::sleep(Duration::from_millis(300));
+    peer_stop.store(true, Ordering::SeqCst);
+    let arrivals: std::collections::HashMap<i64, std::time::Instant> = peer.join().map_err(|_| anyhow::anyhow!("bench peer panicked"))?.into_iter().collect();
+    link.shutdown();
+
+    let (mut latency, mut overhead, mut missing, mut held) = (Vec::new(), Vec::new(), 0usize, 0usize);
+    for r in steps.iter().skip(args.warmup as usize) {
+        if r.held {
+            held += 1;
+            continue;
+        }
+        match (arrivals.get(&r.stamp_ns), r.image_at, r.inference) {
+            (Some(&got), Some(image_at), Some(inference)) => {
+                latency.push(got.saturating_duration_since(image_at));
+                overhead.push(got.saturating_duration_since(r.started).saturating_sub(inference));
+            }
+            _ => missing += 1,
+        }
+    }
+    let show = |name: &str, v: &[Duration]| match Percentiles::of(v) {
+        Some(p) => println!("{name:<44} p50 {:>7.2} ms   p99 {:>7.2} ms   max {:>7.2} ms   (n = {})", p.median_ms, p.p99_ms, p.max_ms, p.count),
+        None => println!("{name:<44} no samples"),
+    };
+    show("image arrival → command at the peer", &latency);
+    show("loop overhead (step + DDS, encoder excluded)", &overhead);
+    println!("held steps: {held}; commands the peer never saw: {missing}; {}", stats.summary_and_reset());
     Ok(())
 }

@@ -4,7 +4,7 @@
 mod bench;
 mod convert;
 mod encode;
-mod run;
+pub mod run;
 
 use crate::cli::{BenchCommand, Command, ComputeArgs};
 
@@ -14,6 +14,7 @@ pub fn run(command: Command) -> anyhow::Result<()> {
         Command::Encode(args) => encode::run(&args),
         Command::Run(args) => run::run(&args),
         Command::Bench(BenchCommand::Policy(args)) => bench::policy(&args),
+        Command::Bench(BenchCommand::Loop(args)) => bench::control_loop(&args),
     }
 }
 

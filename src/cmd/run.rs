@@ -1,25 +1,52 @@
 //! `mcr run`: the policy node on the robot. Loads the launch config and the policy, starts the
-//! ROS thread, and runs the control step at the configured rate until SIGINT or SIGTERM, then
+//! ROS thread, and runs the control loop at the configured rate until SIGINT or SIGTERM, then
 //! sends a zero command and exits.
 
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
-use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+use std::time::Duration;
 
 use anyhow::{bail, Context};
 
 use mcr::config::RobotSetup;
-use mcr::control::{to_outbound, ControlStep, LoopStats, StepConfig};
+use mcr::control::{run_loop, ControlStep, OutputSettings, StepConfig};
 use mcr::policy::{self, Compute, Policy};
 use mcr::robot::joints::JointMap;
-use mcr::robot::safety::{SafeCommand, SafetyFilter};
+use mcr::robot::safety::SafetyFilter;
 use mcr::ros::{PolicyNodeSpec, RosLink};
-use mcr::stats::LogLimiter;
 
 use crate::cli::RunArgs;
 
-fn wall_ns() -> i64 {
-    SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_nanos() as i64).unwrap_or(0)
+/// The ROS link, control step and output settings a launch config describes, around `actor`.
+pub fn build<A: mcr::control::Actor>(setup: &RobotSetup, actor: A, domain_id: u16) -> anyhow::Result<(RosLink, ControlStep<A>, OutputSettings)> {
+    let c = &setup.config;
+    let link = RosLink::start(PolicyNodeSpec {
+        domain_id,
+        node_name: c.ros.node_name.clone(),
+        image_topic: c.camera.image_topic.clone(),
+        image_qos: c.camera.qos,
+        joints_topic: c.joints.topic.clone(),
+        joints_qos: c.joints.qos,
+        output: c.output.interface,
+        output_topic: c.output.topic.clone(),
+        gripper_topic: c.gripper.command_topic.clone(),
+    })?;
+    let joint_map = JointMap { gripper_joint: c.gripper.joint_name.clone(), gripper_closed_rad: c.gripper.closed_position_rad, ignored: c.joints.ignored_names.clone() };
+    let step_config = StepConfig {
+        period: Duration::from_secs_f64(1.0 / c.control.rate_hz),
+        max_image_age: Duration::from_millis(c.camera.max_age_ms),
+        max_joint_age: Duration::from_millis(c.joints.max_age_ms),
+        image_topic: c.camera.image_topic.clone(),
+        joints_topic: c.joints.topic.clone(),
+    };
+    let control = ControlStep::new(actor, SafetyFilter::new(setup.limits.clone(), setup.workspace.clone()), joint_map, step_config);
+    let out = OutputSettings {
+        interface: c.output.interface,
+        frame_id: c.output.frame_id.clone(),
+        gripper_closed_rad: c.gripper.closed_position_rad,
+        summary_period: Duration::from_secs_f64(c.control.summary_period_s),
+    };
+    Ok((link, control, out))
 }
 
 pub fn run(args: &RunArgs) -> anyhow::Result<()> {
@@ -44,77 +71,10 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
     for signal in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
         signal_hook::flag::register(signal, Arc::clone(&stop)).context("installing signal handlers")?;
     }
-    let link = RosLink::start(PolicyNodeSpec {
-        domain_id: setup.domain_id()?,
-        node_name: c.ros.node_name.clone(),
-        image_topic: c.camera.image_topic.clone(),
-        image_qos: c.camera.qos,
-        joints_topic: c.joints.topic.clone(),
-        joints_qos: c.joints.qos,
-        output: c.output.interface,
-        output_topic: c.output.topic.clone(),
-        gripper_topic: c.gripper.command_topic.clone(),
-    })?;
-
-    let period = Duration::from_secs_f64(1.0 / c.control.rate_hz);
-    let joint_map = JointMap { gripper_joint: c.gripper.joint_name.clone(), gripper_closed_rad: c.gripper.closed_position_rad, ignored: c.joints.ignored_names.clone() };
-    let step_config = StepConfig {
-        period,
-        max_image_age: Duration::from_millis(c.camera.max_age_ms),
-        max_joint_age: Duration::from_millis(c.joints.max_age_ms),
-        image_topic: c.camera.image_topic.clone(),
-        joints_topic: c.joints.topic.clone(),
-    };
-    let mut control = ControlStep::new(policy, SafetyFilter::new(setup.limits.clone(), setup.workspace.clone()), joint_map, step_config);
-    let mut stats = LoopStats::default();
-    let mut log = LogLimiter::new(Duration::from_secs(2));
-    let summary_every = Duration::from_secs_f64(c.control.summary_period_s);
-    let mut last_summary = Instant::now();
-    let mut holding: Option<&'static str> = None;
-    let mut last_tick: Option<Instant> = None;
-    let mut next = Instant::now();
+    let (link, mut control, out) = build(&setup, policy, setup.domain_id()?)?;
     tracing::info!("control loop at {} Hz; {:?} commands on {}", c.control.rate_hz, c.output.interface, c.output.topic);
-
-    while !stop.load(Ordering::SeqCst) {
-        let now = Instant::now();
-        let out = control.step(now, link.images.get().as_deref(), link.joints.get().as_deref());
-        for m in to_outbound(&out.command, c.output.interface, &c.output.frame_id, wall_ns(), c.gripper.closed_position_rad) {
-            link.send(m);
-        }
-        match (&out.hold, holding) {
-            (Some(h), None) => {
-                tracing::warn!("holding still: {h}; check {} and {}", c.camera.image_topic, c.joints.topic);
-                holding = Some(h.key());
-            }
-            (Some(h), Some(_)) => log.warn(h.key(), now, &format!("still holding: {h}")),
-            (None, Some(_)) => {
-                tracing::info!("streams fresh again; resuming motion");
-                holding = None;
-            }
-            (None, None) => {}
-        }
-        stats.record(&out, last_tick.map(|t| now - t), period);
-        last_tick = Some(now);
-        if now.duration_since(last_summary) >= summary_every {
-            tracing::info!("{}", stats.summary_and_reset());
-            last_summary = now;
-        }
-        next += period;
-        let after = Instant::now();
-        if next > after {
-            std::thread::sleep(next - after);
-        } else {
-            stats.overruns += 1;
-            next = after;
-        }
-    }
-
-    tracing::info!("stopping: sending a zero command");
-    let zero = SafeCommand::zero(nalgebra::Isometry3::identity());
-    for m in to_outbound(&zero, c.output.interface, &c.output.frame_id, wall_ns(), c.gripper.closed_position_rad) {
-        link.send(m);
-    }
+    let mut stats = run_loop(&mut control, &link, &out, &stop, None, |_| {});
     link.shutdown();
-    tracing::info!("{}", stats.summary_and_reset());
+    tracing::info!("whole run: {}", stats.summary_and_reset());
     Ok(())
 }

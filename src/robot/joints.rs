@@ -83,6 +83,7 @@ mod tests {
     }
 
     #[test]
+    #[allow(clippy::float_cmp)] // positions are copied, not computed: exact equality is the point
     fn shuffled_order_is_read_by_name() {
         let m = msg(
             &["elbow_joint", "robotiq_85_left_knuckle_joint", "shoulder_lift_joint", "shoulder_pan_joint", "wrist_1_joint", "wrist_2_joint", "wrist_3_joint"],

@@ -38,9 +38,9 @@ pub fn jacobian(q: &[f64; 6]) -> Matrix6<f64> {
     let f = frames(q);
     let p_end = f[6].translation.vector;
     let mut j = Matrix6::zeros();
-    for i in 0..6 {
-        let z: Vector3<f64> = f[i].rotation * Vector3::z();
-        let p = f[i].translation.vector;
+    for (i, frame) in f.iter().take(6).enumerate() {
+        let z: Vector3<f64> = frame.rotation * Vector3::z();
+        let p = frame.translation.vector;
         let lin = z.cross(&(p_end - p));
         j.fixed_view_mut::<3, 1>(0, i).copy_from(&lin);
         j.fixed_view_mut::<3, 1>(3, i).copy_from(&z);

@@ -86,8 +86,9 @@ impl SafeCommand {
         }
     }
 
+    /// Whether the command moves nothing (every velocity exactly zero, as a hold sends).
     pub fn is_zero(&self) -> bool {
-        self.linear_m_s == Vector3::zeros() && self.angular_rad_s == Vector3::zeros() && self.joint_velocities_rad_s == [0.0; 6]
+        self.linear_m_s.iter().chain(&self.angular_rad_s).chain(&self.joint_velocities_rad_s).all(|v| *v == 0.0)
     }
 }
 
@@ -179,20 +180,22 @@ impl SafetyFilter {
     }
 }
 
+/// Limits for unit tests: the UR5e's ±2π joints, 1 rad/s joints, 0.25 m/s, 1 rad/s.
+#[cfg(test)]
+pub(crate) fn test_limits() -> Limits {
+    Limits {
+        joint_min_rad: [-std::f64::consts::TAU; 6],
+        joint_max_rad: [std::f64::consts::TAU; 6],
+        joint_speed_max_rad_s: [1.0; 6],
+        max_linear_m_s: 0.25,
+        max_angular_rad_s: 1.0,
+        ik_damping: 0.02,
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    pub(crate) fn test_limits() -> Limits {
-        Limits {
-            joint_min_rad: [-6.28; 6],
-            joint_max_rad: [6.28; 6],
-            joint_speed_max_rad_s: [1.0; 6],
-            max_linear_m_s: 0.25,
-            max_angular_rad_s: 1.0,
-            ik_damping: 0.02,
-        }
-    }
 
     const Q: [f64; 6] = [0.0, -1.57, 1.57, -1.57, -1.57, 0.0];
 

@@ -67,6 +67,24 @@ impl<T> Latest<T> {
     }
 }
 
+/// Refuses header stamps older than the last accepted one (a restarted driver or a clock jump).
+#[derive(Debug, Default)]
+struct StampOrder {
+    last_ns: Option<i64>,
+}
+
+impl StampOrder {
+    fn accept(&mut self, stamp_ns: i64) -> Result<(), String> {
+        match self.last_ns {
+            Some(last) if stamp_ns < last => Err(format!("stamp {stamp_ns} ns is older than the previous message's {last} ns")),
+            _ => {
+                self.last_ns = Some(stamp_ns);
+                Ok(())
+            }
+        }
+    }
+}
+
 /// A camera frame with its header stamp.
 #[derive(Debug, Clone)]
 pub struct StampedFrame {
@@ -279,15 +297,15 @@ impl NodeThread {
         }
         let mut events = Events::with_capacity(8);
         let mut log = LogLimiter::new(Duration::from_secs(2));
-        let mut last_image_stamp = i64::MIN;
-        let mut last_joint_stamp = i64::MIN;
+        let mut image_order = StampOrder::default();
+        let mut joint_order = StampOrder::default();
         loop {
             // A short timeout: outbound commands are checked at least every millisecond.
             if let Err(e) = poll.poll(&mut events, Some(Duration::from_millis(1))) {
                 tracing::error!("ROS poll failed: {e}");
             }
-            self.drain_images(&io, &mut log, &mut last_image_stamp);
-            self.drain_joints(&io, &mut log, &mut last_joint_stamp);
+            self.drain_images(&io, &mut log, &mut image_order);
+            self.drain_joints(&io, &mut log, &mut joint_order);
             for m in io.outbound.try_iter() {
                 self.publish(m, &io.counters, &mut log);
             }
@@ -302,29 +320,19 @@ impl NodeThread {
         }
     }
 
-    fn drain_images(&self, io: &NodeIo, log: &mut LogLimiter, last_stamp: &mut i64) {
+    fn drain_images(&self, io: &NodeIo, log: &mut LogLimiter, order: &mut StampOrder) {
         loop {
             match self.images.take() {
                 Ok(Some((m, _))) => {
                     let now = Instant::now();
                     let stamp = m.header.stamp.as_nanos();
                     let frame = ImageFrame { width: m.width, height: m.height, encoding: m.encoding, step: m.step, data: m.data };
-                    let problem = if let Err(e) = preprocess::check_frame(&frame) {
-                        Some(e.to_string())
-                    } else if stamp < *last_stamp {
-                        Some(format!("stamp {stamp} ns is older than the previous image's {last_stamp} ns"))
-                    } else {
-                        None
-                    };
-                    match problem {
-                        Some(why) => {
+                    match preprocess::check_frame(&frame).map_err(|e| e.to_string()).and_then(|_| order.accept(stamp)) {
+                        Err(why) => {
                             io.counters.images_rejected.fetch_add(1, Ordering::Relaxed);
                             log.warn("image", now, &format!("rejected an image: {why}"));
                         }
-                        None => {
-                            *last_stamp = stamp;
-                            io.images.put(StampedFrame { stamp_ns: stamp, frame_id: m.header.frame_id, frame }, now);
-                        }
+                        Ok(()) => io.images.put(StampedFrame { stamp_ns: stamp, frame_id: m.header.frame_id, frame }, now),
                     }
                 }
                 Ok(None) => return,
@@ -336,19 +344,18 @@ impl NodeThread {
         }
     }
 
-    fn drain_joints(&self, io: &NodeIo, log: &mut LogLimiter, last_stamp: &mut i64) {
+    fn drain_joints(&self, io: &NodeIo, log: &mut LogLimiter, order: &mut StampOrder) {
         loop {
             match self.joints.take() {
                 Ok(Some((m, _))) => {
                     let now = Instant::now();
-                    let stamp = m.header.stamp.as_nanos();
-                    if stamp < *last_stamp {
-                        io.counters.joints_rejected.fetch_add(1, Ordering::Relaxed);
-                        log.warn("joints", now, &format!("rejected a joint state: stamp {stamp} ns is older than the previous one's {last_stamp} ns"));
-                        continue;
+                    match order.accept(m.header.stamp.as_nanos()) {
+                        Err(why) => {
+                            io.counters.joints_rejected.fetch_add(1, Ordering::Relaxed);
+                            log.warn("joints", now, &format!("rejected a joint state: {why}"));
+                        }
+                        Ok(()) => io.joints.put(m, now),
                     }
-                    *last_stamp = stamp;
-                    io.joints.put(m, now);
                 }
                 Ok(None) => return,
                 Err(e) => {
@@ -371,5 +378,31 @@ impl NodeThread {
             counters.publish_failed.fetch_add(1, Ordering::Relaxed);
             log.warn("publish", Instant::now(), &format!("publish failed: {e}"));
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn stamps_that_go_backwards_are_refused() {
+        let mut order = StampOrder::default();
+        assert!(order.accept(100).is_ok());
+        assert!(order.accept(100).is_ok(), "a repeated stamp is not going backwards");
+        let e = order.accept(99).expect_err("older stamp");
+        assert!(e.contains("99") && e.contains("100"), "{e}");
+        assert!(order.accept(200).is_ok());
+    }
+
+    #[test]
+    fn latest_keeps_the_newest_and_counts() {
+        let slot = Latest::default();
+        assert!(slot.get().is_none());
+        let t = Instant::now();
+        slot.put(1u8, t);
+        slot.put(2u8, t);
+        let r = slot.get().expect("value");
+        assert_eq!((r.msg, r.seq), (2, 1));
     }
 }

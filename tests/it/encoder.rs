@@ -47,9 +47,11 @@ fn resnet50_is_exact_when_no_resampling_happens() {
 }
 
 #[test]
-fn resnet18_and_half_precision_weights_match_pytorch() {
+fn resnet18_34_and_half_precision_weights_match_pytorch() {
     let dir = tempfile::tempdir().expect("tempdir");
-    for (checkpoint, reference, dim) in [("resnet18.safetensors", "features18.npy", 512), ("half.pth", "features50_half.npy", 2048)] {
+    for (checkpoint, reference, dim) in
+        [("resnet18.safetensors", "features18.npy", 512), ("resnet34.safetensors", "features34.npy", 512), ("half.pth", "features50_half.npy", 2048)]
+    {
         let enc = dir.path().join(format!("{checkpoint}.safetensors"));
         mcr_ok(&[OsStr::new("convert"), encoder_fixtures().join(checkpoint).as_os_str(), enc.as_os_str()]);
         let ours = dir.path().join(format!("{checkpoint}.npy"));

@@ -4,12 +4,12 @@ Writes into OUT_DIR:
   state_dict.pth      torch.save(model.state_dict()) of a seeded ResNet-50, as MCR releases it
                       (an OrderedDict with num_batches_tracked; conv1.weight is a non-contiguous view)
   r3m.pt              the same weights as an R3M checkpoint ({'r3m': {'module.convnet.*': ...}, ...})
-  resnet18.safetensors  a seeded ResNet-18 state_dict in safetensors
+  resnet18.safetensors, resnet34.safetensors   seeded ResNet-18/34 state_dicts in safetensors
   half.pth            the ResNet-50 state_dict in float16
   missing.pth, wrong_shape.pth, evil.pth, legacy.pth   broken inputs
   image.png           a 640x480 test picture
   image_341x256.png   the same picture already at the size Resize(256) gives, so no resampling runs
-  features50.npy, features18.npy, features50_half.npy, features50_341x256.npy   PyTorch's features for image.png, through
+  features50.npy, features18.npy, features34.npy, features50_half.npy, features50_341x256.npy   PyTorch's features for image.png, through
                       torchvision's own preprocessing (Resize 256, CenterCrop 224, ImageNet normalise)
 """
 import collections
@@ -116,9 +116,10 @@ def main(out):
     torch.save({"conv1.weight": Evil(os.path.join(out, "PWNED"))}, os.path.join(out, "evil.pth"))
     torch.save(sd, os.path.join(out, "legacy.pth"), _use_new_zipfile_serialization=False)
 
-    m18 = make_model("resnet18", 1)
-    save_file({k: v.contiguous() for k, v in m18.state_dict().items()}, os.path.join(out, "resnet18.safetensors"))
-    np.save(os.path.join(out, "features18.npy"), features(m18, image))
+    for arch, seed in [("resnet18", 1), ("resnet34", 2)]:
+        m = make_model(arch, seed)
+        save_file({k: v.contiguous() for k, v in m.state_dict().items()}, os.path.join(out, f"{arch}.safetensors"))
+        np.save(os.path.join(out, f"features{arch[6:]}.npy"), features(m, image))
 
 
 if __name__ == "__main__":
