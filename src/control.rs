@@ -253,7 +253,7 @@ pub fn run_loop<A: Actor>(
         last_tick = Some(now);
         steps += 1;
         if now.duration_since(last_summary) >= out.summary_period {
-            tracing::info!("{}", stats.summary_and_reset());
+            tracing::info!("{}; {}", stats.summary_and_reset(), link.counters.summary());
             last_summary = now;
         }
         next += period;

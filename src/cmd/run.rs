@@ -74,7 +74,8 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
     let (link, mut control, out) = build(&setup, policy, setup.domain_id()?)?;
     tracing::info!("control loop at {} Hz; {:?} commands on {}", c.control.rate_hz, c.output.interface, c.output.topic);
     let mut stats = run_loop(&mut control, &link, &out, &stop, None, |_| {});
+    let counters = link.counters.summary();
     link.shutdown();
-    tracing::info!("whole run: {}", stats.summary_and_reset());
+    tracing::info!("whole run: {}; {counters}", stats.summary_and_reset());
     Ok(())
 }

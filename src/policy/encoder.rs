@@ -99,7 +99,7 @@ impl Encoder {
     /// Write the weights as an encoder file that [`Encoder::load`] reads back.
     pub fn save(&self, path: &Path) -> Result<(), PolicyError> {
         let map = tensors::save_from(&self.vs)?;
-        let meta = [("mcr.backbone".to_owned(), self.backbone.to_string()), ("mcr.source".to_owned(), self.source.to_string())];
+        let meta = [(weights::META_BACKBONE.to_owned(), self.backbone.to_string()), ("mcr.source".to_owned(), self.source.to_string())];
         Ok(weights::write_safetensors(path, &map, meta.into_iter().collect())?)
     }
 

@@ -10,7 +10,7 @@ use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
-use crossbeam_channel::{Receiver, Sender, TrySendError};
+use crossbeam_channel::{Receiver, Sender};
 use ros2_client::dds::rustdds::mio1::{Events, Interest, Poll, Token};
 use ros2_client::{Context, ContextOptions, MessageTypeName, Name, Node, NodeName, NodeOptions, QosProfile, Publisher, Subscription};
 use ros2_client::qos::{Durability, History, WhenFull};
@@ -126,6 +126,21 @@ pub struct Counters {
     pub commands_dropped: AtomicU64,
 }
 
+impl Counters {
+    /// One line for the loop's summaries.
+    pub fn summary(&self) -> String {
+        let n = |c: &AtomicU64| c.load(Ordering::Relaxed);
+        format!(
+            "rejected images {}, rejected joint states {}, undecodable {}, failed publishes {}, dropped commands {}",
+            n(&self.images_rejected),
+            n(&self.joints_rejected),
+            n(&self.undecodable),
+            n(&self.publish_failed),
+            n(&self.commands_dropped)
+        )
+    }
+}
+
 /// The loop's handle on the ROS thread.
 pub struct RosLink {
     pub images: Latest<StampedFrame>,
@@ -164,7 +179,7 @@ impl RosLink {
 
     /// Queue a message for publishing; never blocks. A full queue drops it and counts that.
     pub fn send(&self, m: Outbound) {
-        if let Err(TrySendError::Full(_) | TrySendError::Disconnected(_)) = self.outbound.try_send(m) {
+        if self.outbound.try_send(m).is_err() {
             self.counters.commands_dropped.fetch_add(1, Ordering::Relaxed);
         }
     }

@@ -107,7 +107,7 @@ pub enum WeightsError {
 }
 
 /// Metadata key under which converted files carry the backbone name.
-const META_BACKBONE: &str = "mcr.backbone";
+pub(crate) const META_BACKBONE: &str = "mcr.backbone";
 
 /// Read an encoder file written by `mcr convert` (or any safetensors file with exactly the
 /// torchvision tensors in f32) and check it against its backbone.
