@@ -1,4 +1,5 @@
-//! Build script: makes every mcr binary (and test binary) find libtorch without LD_LIBRARY_PATH.
+//! Build script: makes every mcr binary (and test binary) find libtorch and libmujoco without
+//! LD_LIBRARY_PATH.
 //!
 //! torch-sys exports the libtorch library folder as `DEP_TCH_LIBTORCH_LIB` (it `links = "tch"`).
 //! We add it as an rpath, and force-link `libtorch_cuda` when the wheel ships it: nothing in
@@ -7,6 +8,11 @@
 use std::path::Path;
 
 fn main() {
+    // mujoco-rs links libmujoco from this folder (set in .cargo/config.toml) but adds no rpath.
+    println!("cargo:rerun-if-env-changed=MUJOCO_DYNAMIC_LINK_DIR");
+    if let Ok(dir) = std::env::var("MUJOCO_DYNAMIC_LINK_DIR") {
+        println!("cargo:rustc-link-arg=-Wl,-rpath,{dir}");
+    }
     println!("cargo:rerun-if-env-changed=DEP_TCH_LIBTORCH_LIB");
     let Ok(lib_dir) = std::env::var("DEP_TCH_LIBTORCH_LIB") else {
         println!("cargo:warning=torch-sys did not report a libtorch folder; binaries will need LD_LIBRARY_PATH");

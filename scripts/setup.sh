@@ -14,7 +14,8 @@ say() { echo "[setup] $*" >&2; }
 # --- Debian packages ------------------------------------------------------------------------
 # build-essential: torch-sys compiles its C++ shim against libtorch.
 # iproute2 + util-linux: the DDS tests run in a private network namespace (ip, unshare).
-APT_PACKAGES=(build-essential pkg-config ca-certificates iproute2 util-linux)
+# libegl1 libegl-mesa0 libgl1-mesa-dri: the MuJoCo stand-in renders offscreen with EGL on Mesa.
+APT_PACKAGES=(build-essential pkg-config ca-certificates iproute2 util-linux libegl1 libegl-mesa0 libgl1-mesa-dri)
 missing=()
 for p in "${APT_PACKAGES[@]}"; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "ok installed" || missing+=("$p")
@@ -45,7 +46,11 @@ if [ "$(cat "$VENV/.mcr-key" 2>/dev/null)" != "$key" ]; then
 else
   say "Python environment up to date ($VENV)"
 fi
-# .cargo/config.toml points LIBTORCH at .venv; build.rs puts that path into every binary's rpath.
+# mujoco-rs links -lmujoco; the wheel ships only the versioned file.
+MJ_DIR="$VENV/lib/python3.11/site-packages/mujoco"
+ln -sfn libmujoco.so.3.17.0 "$MJ_DIR/libmujoco.so"
+# .cargo/config.toml points LIBTORCH and MUJOCO_DYNAMIC_LINK_DIR into .venv; build.rs puts those
+# paths into every binary's rpath.
 ln -sfn "$VENV" "$ROOT/.venv"
 
 # --- The release binary ---------------------------------------------------------------------

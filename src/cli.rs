@@ -105,6 +105,22 @@ pub enum BenchCommand {
     /// DDS discovery uses multicast: run it through scripts/bench-loop.sh, which gives it a
     /// private network namespace.
     Loop(BenchLoopArgs),
+    /// The MuJoCo stand-in's speed: physics steps/s, render fps at 224² and 640x480, and the
+    /// real-time factor of a closed loop (10 Hz control, 30 Hz camera, scripted lift expert).
+    Sim(BenchSimArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct BenchSimArgs {
+    /// Camera calibration the stand-in's RealSense is placed by.
+    #[arg(long, default_value = "calib/d435i.toml")]
+    pub camera: PathBuf,
+    /// Start pose.
+    #[arg(long, default_value = "calib/home.toml")]
+    pub home: PathBuf,
+    /// Simulated seconds per measurement.
+    #[arg(long, default_value_t = 10.0)]
+    pub seconds: f64,
 }
 
 #[derive(Debug, Args)]

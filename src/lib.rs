@@ -19,6 +19,8 @@ pub mod weights;
 pub mod policy;
 /// The control step: observation → policy → safety filter → command, with the watchdog.
 pub mod control;
+/// The MuJoCo stand-in of the cell: scene, physics, camera, tasks and scripted experts.
+pub mod sim;
 /// Small file formats other tools read (NumPy `.npy`).
 pub mod npy;
 /// Latency statistics for benchmarks and the control loop's reports.

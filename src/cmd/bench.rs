@@ -13,7 +13,7 @@ use mcr::policy::{self, Compute, Encoder, Head, Manifest, Policy, Precision, Sta
 use mcr::spaces::{ImageFrame, Observation, Proprio};
 use mcr::stats::Percentiles;
 
-use crate::cli::{BenchLoopArgs, BenchPolicyArgs};
+use crate::cli::{BenchLoopArgs, BenchPolicyArgs, BenchSimArgs};
 
 #[derive(Serialize)]
 struct PolicyBench {
@@ -209,5 +209,48 @@ pub fn control_loop(args: &BenchLoopArgs) -> anyhow::Result<()> {
     show("image arrival → command at the peer", &latency);
     show("loop overhead (step + DDS, encoder excluded)", &overhead);
     println!("held steps: {held}; commands the peer never saw: {missing}; {}", stats.summary_and_reset());
+    Ok(())
+}
+
+pub fn sim(args: &BenchSimArgs) -> anyhow::Result<()> {
+    use mcr::config::{read_toml, CameraCalibration, Home};
+    use mcr::sim::{Cell, TaskKind};
+    let camera: CameraCalibration = read_toml(&args.camera)?;
+    let home: Home = read_toml(&args.home)?;
+    let period = 0.1;
+    let periods = (args.seconds / period).round().max(1.0) as usize;
+    let mut cell = Cell::new(TaskKind::Lift, &camera, &home)?;
+    println!("mcr bench sim: lift scene, {} simulated s per figure", args.seconds);
+
+    let t = std::time::Instant::now();
+    for _ in 0..periods {
+        cell.step(&mcr::spaces::Action::hold(0.0), period);
+    }
+    let physics_steps = periods as f64 * (period / cell.timestep()).round();
+    println!("physics: {:.0} steps/s ({:.1}x real time, {} µs per 2 ms step, IK included)", physics_steps / t.elapsed().as_secs_f64(), args.seconds / t.elapsed().as_secs_f64(), (t.elapsed().as_secs_f64() / physics_steps * 1e6).round());
+
+    for (w, h) in [(224u32, 224u32), (camera.width, camera.height)] {
+        let scale = f64::from(h) / f64::from(camera.height);
+        let cam = CameraCalibration { width: w, height: h, fx: camera.fx * scale, fy: camera.fy * scale, cx: f64::from(w) / 2.0, cy: f64::from(h) / 2.0, ..camera.clone() };
+        let mut c = Cell::new(TaskKind::Lift, &cam, &home)?;
+        c.render()?;
+        let n = 60;
+        let t = std::time::Instant::now();
+        for _ in 0..n {
+            c.render()?;
+        }
+        println!("render {w}x{h}: {:.1} fps", f64::from(n) / t.elapsed().as_secs_f64());
+    }
+
+    cell.reset(0);
+    let t = std::time::Instant::now();
+    for _ in 0..periods {
+        for _ in 0..3 {
+            cell.render()?;
+        }
+        let a = cell.expert_action(period);
+        cell.step(&a, period);
+    }
+    println!("closed loop (10 Hz control, 30 Hz 640x480 camera, expert): {:.2}x real time", args.seconds / t.elapsed().as_secs_f64());
     Ok(())
 }

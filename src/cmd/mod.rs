@@ -15,6 +15,7 @@ pub fn run(command: Command) -> anyhow::Result<()> {
         Command::Run(args) => run::run(&args),
         Command::Bench(BenchCommand::Policy(args)) => bench::policy(&args),
         Command::Bench(BenchCommand::Loop(args)) => bench::control_loop(&args),
+        Command::Bench(BenchCommand::Sim(args)) => bench::sim(&args),
     }
 }
 

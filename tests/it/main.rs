@@ -9,3 +9,4 @@ mod convert;
 mod encoder;
 mod head;
 mod ros;
+mod sim;

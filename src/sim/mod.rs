@@ -1,0 +1,309 @@
+//! The MuJoCo stand-in of the robot cell: the UR5e (from the DH table), a parallel gripper, the
+//! table, the RealSense (where `calib/` puts it) and a task's objects, driven by the same 7-d
+//! end-effector actions as the real arm.
+//!
+//! mujoco-rs enters mcr here and nowhere else. Actions become joint targets through the same
+//! damped-least-squares IK the real path uses, interpolated over the physics steps of one
+//! control period; the position actuators then track them.
+
+pub mod scene;
+pub mod task;
+
+use std::sync::Arc;
+
+use mujoco_rs::prelude::*;
+use mujoco_rs::renderer::MjRenderer;
+use nalgebra::{Isometry3, Matrix3, Translation3, UnitQuaternion, Vector3, Vector6};
+
+use crate::config::{CameraCalibration, Home};
+use crate::robot::kinematics;
+use crate::spaces::{Action, ImageFrame, Proprio, JOINT_NAMES};
+pub use task::{Task, TaskKind};
+
+#[derive(Debug, thiserror::Error)]
+pub enum SimError {
+    #[error("the stand-in scene does not compile: {0}")]
+    Model(String),
+    #[error("the scene has no {kind} named {name:?}")]
+    Missing { kind: &'static str, name: String },
+    #[error("offscreen rendering failed: {0}; the stand-in renders with EGL (Debian: libegl1 libegl-mesa0 libgl1-mesa-dri)")]
+    Render(String),
+}
+
+/// The simulation state, owning a handle on its model.
+type Data = MjData<Arc<MjModel>>;
+
+/// Where the robot's parts live in MuJoCo's arrays.
+struct Ids {
+    arm_qpos: [usize; 6],
+    arm_dof: [usize; 6],
+    arm_ctrl: [usize; 6],
+    finger_qpos: [usize; 2],
+    finger_ctrl: [usize; 2],
+    tool0: usize,
+    tcp: usize,
+    camera: usize,
+}
+
+/// The IK damping the stand-in uses between control steps.
+const IK_DAMPING: f64 = 0.02;
+/// How far the joint targets may lead the measured joints before planning restarts from them.
+const MAX_TARGET_LAG_RAD: f64 = 0.05;
+
+pub struct Cell {
+    model: Arc<MjModel>,
+    data: Data,
+    renderer: Option<MjRenderer>,
+    ids: Ids,
+    task: Task,
+    home: [f64; 6],
+    camera: CameraCalibration,
+    /// The arm's joint targets, held between steps.
+    target: [f64; 6],
+    /// Where the commands so far put the flange; IK closes the loop on it every step, so
+    /// linearisation errors do not add up.
+    ee_target: Isometry3<f64>,
+    gripper_command: f64,
+}
+
+fn id(model: &MjModel, kind: MjtObjBase, label: &'static str, name: &str) -> Result<usize, SimError> {
+    model.name_to_id(kind, name).ok_or_else(|| SimError::Missing { kind: label, name: name.to_owned() })
+}
+
+impl Cell {
+    /// Build the cell for `task`, with the camera from `camera` and the start pose from `home`.
+    pub fn new(kind: TaskKind, camera: &CameraCalibration, home: &Home) -> Result<Cell, SimError> {
+        let task = Task::new(kind);
+        let xml = scene::cell_mjcf(camera, &task.mjcf());
+        let model = Arc::new(MjModel::from_xml_string(&xml).map_err(|e| SimError::Model(format!("{e:?}")))?);
+        let mut ids = Ids {
+            arm_qpos: [0; 6],
+            arm_dof: [0; 6],
+            arm_ctrl: [0; 6],
+            finger_qpos: [0; 2],
+            finger_ctrl: [0; 2],
+            tool0: id(&model, MjtObjBase::mjOBJ_SITE, "site", "tool0")?,
+            tcp: id(&model, MjtObjBase::mjOBJ_SITE, "site", "tcp")?,
+            camera: id(&model, MjtObjBase::mjOBJ_CAMERA, "camera", "realsense")?,
+        };
+        for (i, name) in JOINT_NAMES.iter().enumerate() {
+            let j = id(&model, MjtObjBase::mjOBJ_JOINT, "joint", name)?;
+            ids.arm_qpos[i] = model.jnt_qposadr()[j] as usize;
+            ids.arm_dof[i] = model.jnt_dofadr()[j] as usize;
+            ids.arm_ctrl[i] = id(&model, MjtObjBase::mjOBJ_ACTUATOR, "actuator", name)?;
+        }
+        for (i, side) in ["left", "right"].iter().enumerate() {
+            let j = id(&model, MjtObjBase::mjOBJ_JOINT, "joint", &format!("{side}_finger_joint"))?;
+            ids.finger_qpos[i] = model.jnt_qposadr()[j] as usize;
+            ids.finger_ctrl[i] = id(&model, MjtObjBase::mjOBJ_ACTUATOR, "actuator", &format!("{side}_finger"))?;
+        }
+        let data = MjData::new(Arc::clone(&model));
+        let mut cell = Cell {
+            model,
+            data,
+            renderer: None,
+            ids,
+            task,
+            home: home.joint_positions_rad,
+            camera: camera.clone(),
+            target: home.joint_positions_rad,
+            ee_target: kinematics::forward(&home.joint_positions_rad),
+            gripper_command: 0.0,
+        };
+        cell.task.bind(&cell.model)?;
+        cell.reset(0);
+        Ok(cell)
+    }
+
+    pub fn task(&self) -> &Task {
+        &self.task
+    }
+
+    /// Start an episode: arm at home, gripper open, objects placed from `seed`.
+    pub fn reset(&mut self, seed: u64) {
+        self.data.reset();
+        let home = self.home;
+        {
+            let qpos = self.data.qpos_mut();
+            for i in 0..6 {
+                qpos[self.ids.arm_qpos[i]] = home[i];
+            }
+            for &a in &self.ids.finger_qpos {
+                qpos[a] = scene::FINGER_TRAVEL_M;
+            }
+        }
+        self.task.place(&mut self.data, seed);
+        self.target = home;
+        self.ee_target = kinematics::forward(&home);
+        self.gripper_command = 0.0;
+        self.apply_controls(&home);
+        self.data.forward();
+    }
+
+    fn apply_controls(&mut self, target: &[f64; 6]) {
+        let finger = scene::FINGER_TRAVEL_M * (1.0 - self.gripper_command) - 0.01 * self.gripper_command;
+        let ids = &self.ids;
+        let ctrl = self.data.ctrl_mut();
+        for i in 0..6 {
+            ctrl[ids.arm_ctrl[i]] = target[i];
+        }
+        for &c in &ids.finger_ctrl {
+            ctrl[c] = finger;
+        }
+    }
+
+    /// Put the arm at `q` at rest (targets too), as a reset or a replay does.
+    pub fn set_joint_positions(&mut self, q: &[f64; 6]) {
+        let ids = &self.ids;
+        let qpos = self.data.qpos_mut();
+        for i in 0..6 {
+            qpos[ids.arm_qpos[i]] = q[i];
+        }
+        let qvel = self.data.qvel_mut();
+        for &d in &ids.arm_dof {
+            qvel[d] = 0.0;
+        }
+        self.target = *q;
+        self.ee_target = kinematics::forward(q);
+        self.apply_controls(q);
+        self.data.forward();
+    }
+
+    /// Physics step, seconds.
+    pub fn timestep(&self) -> f64 {
+        self.model.opt().timestep
+    }
+
+    /// Simulated time, seconds.
+    pub fn time(&self) -> f64 {
+        self.data.time()
+    }
+
+    pub fn joint_positions(&self) -> [f64; 6] {
+        let q = self.data.qpos();
+        std::array::from_fn(|i| q[self.ids.arm_qpos[i]])
+    }
+
+    /// Gripper opening: 0 open … 1 closed, from the finger positions.
+    pub fn gripper(&self) -> f64 {
+        let q = self.data.qpos();
+        let mean = self.ids.finger_qpos.iter().map(|&a| q[a]).sum::<f64>() / 2.0;
+        (1.0 - mean / scene::FINGER_TRAVEL_M).clamp(0.0, 1.0)
+    }
+
+    fn site_pose(&self, site: usize) -> Isometry3<f64> {
+        let p = self.data.site_xpos()[site];
+        let m = self.data.site_xmat()[site];
+        let r = Matrix3::new(m[0], m[1], m[2], m[3], m[4], m[5], m[6], m[7], m[8]);
+        Isometry3::from_parts(Translation3::new(p[0], p[1], p[2]), UnitQuaternion::from_matrix(&r))
+    }
+
+    /// `tool0` in the base frame, as MuJoCo computes it.
+    pub fn tool0_pose(&self) -> Isometry3<f64> {
+        self.site_pose(self.ids.tool0)
+    }
+
+    /// The point between the finger pads.
+    pub fn tcp_position(&self) -> Vector3<f64> {
+        self.site_pose(self.ids.tcp).translation.vector
+    }
+
+    pub fn proprio(&self) -> Proprio {
+        let pose = self.tool0_pose();
+        Proprio {
+            joint_positions_rad: self.joint_positions(),
+            ee_position_m: pose.translation.vector,
+            base_from_ee: pose.rotation.to_rotation_matrix(),
+            gripper: self.gripper(),
+        }
+    }
+
+    /// Execute one action over `period_s`: the flange twist it asks for becomes joint targets
+    /// (damped least squares), fed to the actuators along a straight line in joint space.
+    pub fn step(&mut self, action: &Action, period_s: f64) {
+        // Plan from the commanded configuration, as a position-controlled arm does, so actuator
+        // lag does not eat into the commanded motion; fall back to the measured one when the arm
+        // is held back (by contact) far enough that the targets would run away from it.
+        let measured = self.joint_positions();
+        let lag = (0..6).map(|i| (self.target[i] - measured[i]).abs()).fold(0.0, f64::max);
+        let q = if lag < MAX_TARGET_LAG_RAD {
+            self.target
+        } else {
+            self.ee_target = kinematics::forward(&measured);
+            measured
+        };
+        self.ee_target = Isometry3::from_parts(
+            Translation3::from(self.ee_target.translation.vector + action.delta_position_m),
+            UnitQuaternion::from_scaled_axis(action.delta_rotation_rad) * self.ee_target.rotation,
+        );
+        let planned = kinematics::forward(&q);
+        let p_err = self.ee_target.translation.vector - planned.translation.vector;
+        let r_err = (self.ee_target.rotation * planned.rotation.inverse()).scaled_axis();
+        let twist = Vector6::new(p_err.x, p_err.y, p_err.z, r_err.x, r_err.y, r_err.z) / period_s;
+        let qd = kinematics::dls_joint_velocities(&q, &twist, IK_DAMPING);
+        let start = self.target;
+        let goal: [f64; 6] = std::array::from_fn(|i| q[i] + qd[i] * period_s);
+        self.gripper_command = action.gripper.clamp(0.0, 1.0);
+        let dt = self.model.opt().timestep;
+        let n = (period_s / dt).round().max(1.0) as usize;
+        for k in 1..=n {
+            let s = k as f64 / n as f64;
+            let t: [f64; 6] = std::array::from_fn(|i| start[i] + (goal[i] - start[i]) * s);
+            self.apply_controls(&t);
+            self.data.step();
+        }
+        self.target = goal;
+        self.task.observe(&self.data, period_s, self.gripper());
+    }
+
+    /// Where the task's main object is (the bag, for lift).
+    pub fn task_object_position(&self) -> Vector3<f64> {
+        self.task.object_position(&self.data)
+    }
+
+    /// Pixel coordinates of a base-frame point through the calibrated pinhole camera, or
+    /// `None` when it is behind the camera or outside the frame. MuJoCo renders with the
+    /// principal point at the image centre, so this matches the picture when cx, cy do.
+    pub fn project(&self, p_in_base: &Vector3<f64>) -> Option<(f64, f64)> {
+        let c = &self.camera;
+        let [x, y, z, w] = c.base_from_camera_rotation_xyzw;
+        let base_from_camera = UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(w, x, y, z));
+        let p = base_from_camera.inverse() * (p_in_base - Vector3::from(c.base_from_camera_translation_m));
+        if p.z <= 0.0 {
+            return None;
+        }
+        let (u, v) = (c.fx * p.x / p.z + c.cx, c.fy * p.y / p.z + c.cy);
+        (u >= 0.0 && v >= 0.0 && u < f64::from(c.width) && v < f64::from(c.height)).then_some((u, v))
+    }
+
+    /// Whether the task is done, by its own check.
+    pub fn success(&self) -> bool {
+        self.task.success()
+    }
+
+    /// The RealSense's view as an rgb8 frame of the calibrated size.
+    pub fn render(&mut self) -> Result<ImageFrame, SimError> {
+        if self.renderer.is_none() {
+            let r = MjRenderer::builder()
+                .width(self.camera.width)
+                .height(self.camera.height)
+                .camera(MjvCamera::new_fixed(self.ids.camera))
+                .build(&self.model)
+                .map_err(|e| SimError::Render(format!("{e:?}")))?;
+            self.renderer = Some(r);
+        }
+        let renderer = self.renderer.as_mut().expect("created above");
+        renderer.sync_data(&mut self.data).map_err(|e| SimError::Render(format!("{e:?}")))?;
+        renderer.render().map_err(|e| SimError::Render(format!("{e:?}")))?;
+        let rgb = renderer.rgb_flat().ok_or_else(|| SimError::Render("no RGB buffer".into()))?;
+        Ok(ImageFrame::rgb8(self.camera.width, self.camera.height, rgb.to_vec()))
+    }
+}
+
+impl Cell {
+    /// The task's scripted expert, acting for one period on the cell's current state.
+    pub fn expert_action(&mut self, period_s: f64) -> Action {
+        let view = task::ExpertView { tcp: self.tcp_position(), tool_rotation: self.tool0_pose().rotation };
+        self.task.expert(&self.data, &view, period_s)
+    }
+}

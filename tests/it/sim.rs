@@ -1,0 +1,121 @@
+//! The MuJoCo stand-in: real physics and real rendering (EGL on the CPU).
+
+use mcr::config::{read_toml, CameraCalibration, Home};
+use mcr::robot::kinematics;
+use mcr::sim::{Cell, TaskKind};
+use mcr::spaces::{Action, ImageFrame};
+use nalgebra::Vector3;
+
+use super::common::repo;
+
+const PERIOD_S: f64 = 0.1;
+
+fn cell(kind: TaskKind) -> Cell {
+    let camera: CameraCalibration = read_toml(&repo().join("calib/d435i.toml")).expect("camera calibration");
+    let home: Home = read_toml(&repo().join("calib/home.toml")).expect("home");
+    Cell::new(kind, &camera, &home).expect("the scene builds")
+}
+
+/// Run the scripted expert until success or `max_steps`; returns the step it succeeded at.
+fn run_expert(c: &mut Cell, seed: u64, max_steps: usize) -> Option<usize> {
+    c.reset(seed);
+    (0..max_steps).find(|_| {
+        let a = c.expert_action(PERIOD_S);
+        c.step(&a, PERIOD_S);
+        c.success()
+    })
+}
+
+#[test]
+fn mujoco_arm_matches_the_dh_kinematics() {
+    let mut c = cell(TaskKind::Lift);
+    let mut state = 12345u64;
+    for _ in 0..50 {
+        let q: [f64; 6] = std::array::from_fn(|_| {
+            state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            ((state >> 11) as f64 / (1u64 << 53) as f64 - 0.5) * 2.0 * std::f64::consts::PI
+        });
+        c.set_joint_positions(&q);
+        let sim = c.tool0_pose();
+        let dh = kinematics::forward(&q);
+        assert!((sim.translation.vector - dh.translation.vector).norm() < 1e-9, "position at {q:?}");
+        assert!(sim.rotation.angle_to(&dh.rotation) < 1e-9, "orientation at {q:?}");
+    }
+}
+
+#[test]
+fn lift_expert_succeeds_on_at_least_90_percent_of_seeds() {
+    let mut c = cell(TaskKind::Lift);
+    let results: Vec<Option<usize>> = (0..20).map(|seed| run_expert(&mut c, seed, 200)).collect();
+    let ok = results.iter().filter(|r| r.is_some()).count();
+    println!("lift expert: {ok}/20 seeds, steps to success {:?}", results);
+    assert!(ok >= 18, "lift expert succeeded on {ok}/20 seeds");
+}
+
+#[test]
+fn end_effector_tracks_commanded_displacements() {
+    // 2 cm per 0.1 s steps (0.2 m/s) in each axis direction, from the home pose.
+    let mut c = cell(TaskKind::Lift);
+    let mut worst: f64 = 0.0;
+    for axis in 0..3 {
+        for sign in [1.0, -1.0] {
+            c.reset(0);
+            let mut delta = Vector3::zeros();
+            delta[axis] = 0.02 * sign;
+            let action = Action { delta_position_m: delta, delta_rotation_rad: Vector3::zeros(), gripper: 0.0 };
+            let start = c.tool0_pose().translation.vector;
+            for _ in 0..5 {
+                c.step(&action, PERIOD_S);
+            }
+            // Let the actuators settle for three periods with no motion.
+            for _ in 0..3 {
+                c.step(&Action::hold(0.0), PERIOD_S);
+            }
+            let moved = c.tool0_pose().translation.vector - start;
+            worst = worst.max((moved - delta * 5.0).norm());
+        }
+    }
+    println!("worst tracking error after 10 cm of commanded motion: {:.2} mm", worst * 1e3);
+    assert!(worst < 0.001, "end effector missed its commanded displacement by {:.1} mm", worst * 1e3);
+}
+
+/// Mean absolute difference between two frames inside a pixel box.
+fn region_diff(a: &ImageFrame, b: &ImageFrame, x0: usize, y0: usize, x1: usize, y1: usize) -> f64 {
+    let w = a.width as usize;
+    let mut sum = 0.0;
+    for y in y0..y1 {
+        for x in x0..x1 {
+            for ch in 0..3 {
+                let i = (y * w + x) * 3 + ch;
+                sum += (f64::from(a.data[i]) - f64::from(b.data[i])).abs();
+            }
+        }
+    }
+    sum / ((x1 - x0) * (y1 - y0) * 3) as f64
+}
+
+#[test]
+fn rendered_frames_show_the_scene_and_its_changes() {
+    let mut c = cell(TaskKind::Lift);
+    c.reset(0);
+    let before = c.render().expect("renders");
+    assert_eq!((before.width, before.height, before.data.len()), (640, 480, 640 * 480 * 3));
+    // The bag is where the camera model projects it: that region is not table-coloured.
+    let (u, v) = c.project(&c.task_object_position()).expect("bag in view");
+    let (u, v) = (u as usize, v as usize);
+    let pixel = |f: &ImageFrame, x: usize, y: usize| -> [u8; 3] {
+        let i = (y * 640 + x) * 3;
+        [f.data[i], f.data[i + 1], f.data[i + 2]]
+    };
+    let table = pixel(&before, 40, 450);
+    let bag = pixel(&before, u, v);
+    let dist: i32 = table.iter().zip(bag).map(|(a, b)| (i32::from(*a) - i32::from(b)).abs()).sum();
+    assert!(dist > 60, "bag pixel {bag:?} at ({u}, {v}) looks like the table {table:?}");
+    // Lift the bag: its old region changes, a far corner does not.
+    run_expert(&mut c, 0, 200).expect("lift succeeds on seed 0");
+    let after = c.render().expect("renders");
+    let near = region_diff(&before, &after, u.saturating_sub(15), v.saturating_sub(15), (u + 15).min(639), (v + 15).min(479));
+    let far = region_diff(&before, &after, 560, 400, 630, 470);
+    println!("mean change around the bag {near:.1}, in a far corner {far:.1}");
+    assert!(near > 20.0 && far < 2.0, "near {near}, far {far}");
+}
