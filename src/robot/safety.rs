@@ -136,6 +136,10 @@ impl SafetyFilter {
         if inside != next {
             v = (inside - p) / period_s;
             clamps.workspace = true;
+            // From outside the box, the way back in must respect the speed limit too.
+            if v.norm() > l.max_linear_m_s {
+                v *= l.max_linear_m_s / v.norm();
+            }
         }
 
         let twist = Vector6::new(v.x, v.y, v.z, w.x, w.y, w.z);
@@ -233,6 +237,16 @@ mod tests {
         let c = f.filter(&action(0.0, 0.0, -0.02), &Q, 0.1).expect("finite");
         assert!(c.clamps.workspace);
         assert!((c.target_in_base.translation.z - (z - 0.01)).abs() < 1e-9, "stops on the boundary");
+    }
+
+    #[test]
+    fn returning_into_the_box_respects_the_speed_limit() {
+        // The flange starts 20 cm above the box's top: the clamp pulls it down, at most 0.25 m/s.
+        let z = kinematics::forward(&Q).translation.z;
+        let f = SafetyFilter::new(test_limits(), Workspace { min_m: [-1.0, -1.0, 0.0], max_m: [1.0, 1.0, z - 0.2] });
+        let c = f.filter(&action(0.0, 0.0, 0.0), &Q, 0.1).expect("finite");
+        assert!(c.clamps.workspace);
+        assert!((c.linear_m_s.norm() - 0.25).abs() < 1e-9 && c.linear_m_s.z < 0.0, "{}", c.linear_m_s);
     }
 
     #[test]
