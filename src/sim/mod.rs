@@ -253,7 +253,7 @@ impl Cell {
             self.data.step();
         }
         self.target = goal;
-        self.task.observe(&self.data, period_s, self.gripper());
+        self.task.observe(&self.data, period_s);
     }
 
     /// Where the task's main object is (the bag, for lift).

@@ -126,7 +126,7 @@ impl Task {
     }
 
     /// Update the success check after a control period.
-    pub(super) fn observe(&mut self, data: &Data, period_s: f64, _gripper: f64) {
+    pub(super) fn observe(&mut self, data: &Data, period_s: f64) {
         let (bag, _) = self.bag_pose(data);
         let bottom = bag.z - BAG_HALF_M[2];
         if bottom - self.plate_top(data) >= LIFT_HEIGHT_M {
