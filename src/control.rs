@@ -103,10 +103,6 @@ impl<A: Actor> ControlStep<A> {
         ControlStep { actor, filter, joint_map, config, last_pose: Isometry3::identity() }
     }
 
-    pub fn config(&self) -> &StepConfig {
-        &self.config
-    }
-
     fn hold(&self, hold: Hold) -> StepOutput {
         StepOutput { command: SafeCommand::zero(self.last_pose), hold: Some(hold), image_age: None, inference: None }
     }

@@ -7,7 +7,7 @@
 use std::path::Path;
 
 use tch::nn::{ModuleT, VarStore};
-use tch::{Device, Kind, Tensor};
+use tch::{Kind, Tensor};
 
 use super::{tensors, Compute, PolicyError, Precision};
 use crate::weights::{self, Backbone};
@@ -109,14 +109,6 @@ impl Encoder {
 
     pub fn source(&self) -> &EncoderSource {
         &self.source
-    }
-
-    pub fn device(&self) -> Device {
-        self.vs.device()
-    }
-
-    pub fn precision(&self) -> Precision {
-        self.precision
     }
 
     /// Features of a batch of preprocessed images `[N, 3, 224, 224]` → `[N, feature_dim]` f32 on

@@ -103,11 +103,6 @@ impl Head {
             + 0.5 * log_two_pi * self.dims.action_dim as f64;
         Ok(per_sample.mean(Kind::Float))
     }
-
-    /// The Gaussian's standard deviation, in normalised action units.
-    pub fn std(&self) -> Tensor {
-        self.log_std.exp()
-    }
 }
 
 impl std::fmt::Debug for Head {

@@ -103,10 +103,6 @@ impl SafetyFilter {
         SafetyFilter { limits, workspace }
     }
 
-    pub fn workspace(&self) -> &Workspace {
-        &self.workspace
-    }
-
     /// Bound `action` (a pose delta over `period_s`) for a robot at joint positions `q`.
     pub fn filter(&self, action: &Action, q: &[f64; 6], period_s: f64) -> Result<SafeCommand, StopReason> {
         if action.to_vector().iter().any(|x| !x.is_finite()) || !action.gripper.is_finite() {
