@@ -34,6 +34,15 @@ pub enum Command {
     /// runs encoder + head at the control rate, and publishes commands through the safety
     /// filter. Stops the arm (zero command) when a stream goes stale, and on SIGINT/SIGTERM.
     Run(RunArgs),
+    /// The MuJoCo stand-in of the cell as a ROS 2 node: it publishes rendered RealSense images,
+    /// CameraInfo and UR joint states on the real cell's topics and moves under the same
+    /// commands (Servo twists, joint velocities, gripper), so `mcr run` and `mcr teleop` drive
+    /// it as they drive the robot.
+    ///
+    /// Real time by default; `mode = "lock_step"` in the config's [clock] advances simulated time
+    /// one control period per command, for deterministic runs on a loaded machine. Stops on
+    /// SIGINT/SIGTERM or after --duration-s of simulated time.
+    Sim(SimArgs),
     /// Measure speed.
     #[command(subcommand)]
     Bench(BenchCommand),
@@ -47,6 +56,22 @@ pub struct RunArgs {
     /// Policy bundle folder (policy.toml + head.safetensors).
     #[arg(long)]
     pub policy: PathBuf,
+}
+
+#[derive(Debug, Args)]
+pub struct SimArgs {
+    /// Sim launch config (topics, rates, clock, calibration files).
+    #[arg(long, default_value = "launch_configs/sim.toml")]
+    pub config: PathBuf,
+    /// lift, sweep or rearrange.
+    #[arg(long, default_value = "lift")]
+    pub task: mcr::sim::TaskKind,
+    /// Start conditions (object placement) are drawn from this seed.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Stop after this much simulated time.
+    #[arg(long)]
+    pub duration_s: Option<f64>,
 }
 
 #[derive(Debug, Args)]
@@ -106,7 +131,7 @@ pub enum BenchCommand {
     /// private network namespace.
     Loop(BenchLoopArgs),
     /// The MuJoCo stand-in's speed: physics steps/s, render fps at 224² and 640x480, and the
-    /// real-time factor of a closed loop (10 Hz control, 30 Hz camera, scripted lift expert).
+    /// real-time factor of a closed loop (10 Hz control, 30 Hz camera, scripted expert) per task.
     Sim(BenchSimArgs),
 }
 

@@ -123,6 +123,82 @@ pub struct RobotConfig {
     pub calibration: CalibrationFiles,
 }
 
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SimCameraSection {
+    /// sensor_msgs/Image, rgb8, as realsense2_camera publishes it.
+    pub image_topic: String,
+    pub info_topic: String,
+    pub rate_hz: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SimJointsSection {
+    pub topic: String,
+    /// The UR driver publishes at 500 Hz.
+    pub rate_hz: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SimCommandsSection {
+    /// geometry_msgs/TwistStamped in base_link, as MoveIt Servo takes it.
+    pub twist_topic: String,
+    /// std_msgs/Float64MultiArray of six joint velocities (the forward velocity controller).
+    pub joint_velocity_topic: String,
+    /// A motion command older than this stops the arm, as Servo's incoming-command timeout does.
+    pub timeout_ms: u64,
+}
+
+/// How simulated time advances.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ClockMode {
+    /// Simulated time follows the wall clock, as the real cell does.
+    RealTime,
+    /// Each motion command advances simulated time by one period, so a slow consumer sees the
+    /// same episode as a fast one; while it waits, the sensors repeat their last reading.
+    LockStep,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ClockSection {
+    pub mode: ClockMode,
+    /// Simulated time one command buys in lock-step mode: the consumer's control period.
+    pub lock_step_period_s: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SimCalibrationFiles {
+    pub camera: PathBuf,
+    pub home: PathBuf,
+}
+
+/// `launch_configs/sim.toml`: the MuJoCo stand-in as a ROS 2 node with the real cell's topics.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SimConfig {
+    pub ros: RosSection,
+    pub camera: SimCameraSection,
+    pub joints: SimJointsSection,
+    pub gripper: GripperSection,
+    pub commands: SimCommandsSection,
+    pub clock: ClockSection,
+    pub calibration: SimCalibrationFiles,
+}
+
+/// A sim launch config with its calibration files read and checked.
+#[derive(Debug, Clone)]
+pub struct SimSetup {
+    pub path: PathBuf,
+    pub config: SimConfig,
+    pub camera: CameraCalibration,
+    pub home: Home,
+}
+
 /// calib/camera.toml: the RealSense's intrinsics and where it sits.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -204,6 +280,32 @@ impl RobotConfig {
     }
 }
 
+impl SimConfig {
+    fn validate(&self) -> Check {
+        positive("camera.rate_hz", self.camera.rate_hz)?;
+        positive("joints.rate_hz", self.joints.rate_hz)?;
+        positive("clock.lock_step_period_s", self.clock.lock_step_period_s)?;
+        positive("gripper.closed_position_rad", self.gripper.closed_position_rad)?;
+        for (field, t) in [
+            ("camera.image_topic", &self.camera.image_topic),
+            ("camera.info_topic", &self.camera.info_topic),
+            ("joints.topic", &self.joints.topic),
+            ("gripper.command_topic", &self.gripper.command_topic),
+            ("commands.twist_topic", &self.commands.twist_topic),
+            ("commands.joint_velocity_topic", &self.commands.joint_velocity_topic),
+        ] {
+            topic(field, t)?;
+        }
+        if self.camera.rate_hz > 90.0 || self.joints.rate_hz > 1000.0 {
+            return Err(("camera.rate_hz / joints.rate_hz".into(), "expected at most 90 and 1000 Hz".into()));
+        }
+        if self.commands.timeout_ms == 0 || self.commands.timeout_ms > 5000 {
+            return Err(("commands.timeout_ms".into(), format!("is {}, expected 1 to 5000", self.commands.timeout_ms)));
+        }
+        Ok(())
+    }
+}
+
 fn validate_limits(l: &Limits) -> Check {
     for i in 0..6 {
         if l.joint_min_rad[i].partial_cmp(&l.joint_max_rad[i]) != Some(std::cmp::Ordering::Less) {
@@ -262,12 +364,34 @@ impl RobotSetup {
 
     /// The DDS domain: the config's, else `ROS_DOMAIN_ID`, else 0.
     pub fn domain_id(&self) -> Result<u16, ConfigError> {
-        if let Some(id) = self.config.ros.domain_id {
+        self.config.ros.domain_id(&self.path)
+    }
+}
+
+impl SimSetup {
+    /// Read a sim launch config and the calibration files it names.
+    pub fn load(path: &Path) -> Result<SimSetup, ConfigError> {
+        let config: SimConfig = load_checked(path, SimConfig::validate)?;
+        let dir = path.parent().unwrap_or(Path::new("."));
+        let camera = load_checked(&dir.join(&config.calibration.camera), validate_camera)?;
+        let home: Home = load_checked(&dir.join(&config.calibration.home), |_| Ok(()))?;
+        Ok(SimSetup { path: path.to_owned(), config, camera, home })
+    }
+
+    /// The DDS domain: the config's, else `ROS_DOMAIN_ID`, else 0.
+    pub fn domain_id(&self) -> Result<u16, ConfigError> {
+        self.config.ros.domain_id(&self.path)
+    }
+}
+
+impl RosSection {
+    fn domain_id(&self, config: &Path) -> Result<u16, ConfigError> {
+        if let Some(id) = self.domain_id {
             return Ok(id);
         }
         match std::env::var("ROS_DOMAIN_ID") {
             Ok(s) => s.trim().parse().map_err(|_| ConfigError::Field {
-                path: self.path.clone(),
+                path: config.to_owned(),
                 field: "ros.domain_id".into(),
                 why: format!("is unset and ROS_DOMAIN_ID={s:?} is not a number"),
             }),
@@ -291,13 +415,16 @@ mod tests {
             let path = entry.expect("entry").path();
             if path.extension().is_some_and(|e| e == "toml") {
                 let text = std::fs::read_to_string(&path).expect("readable");
-                if text.contains("[calibration]") {
+                if text.contains("[clock]") {
+                    SimSetup::load(&path).unwrap_or_else(|e| panic!("{e}"));
+                    n += 1;
+                } else if text.contains("[calibration]") {
                     RobotSetup::load(&path).unwrap_or_else(|e| panic!("{e}"));
                     n += 1;
                 }
             }
         }
-        assert!(n >= 1);
+        assert!(n >= 2);
     }
 
     fn write_variant(dir: &Path, from: &str, to: &str) -> PathBuf {
@@ -323,5 +450,23 @@ mod tests {
         assert!(e.to_string().contains("joints.topic"), "{e}");
         let e = RobotSetup::load(&write_variant(dir.path(), "d435i.toml", "missing.toml")).expect_err("missing calib");
         assert!(e.to_string().contains("missing.toml"), "{e}");
+    }
+
+    #[test]
+    fn wrong_sim_fields_are_named() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let text = std::fs::read_to_string(repo().join("launch_configs/sim.toml")).expect("sim.toml").replace("../calib/", &format!("{}/", repo().join("calib").display()));
+        let load = |from: &str, to: &str| {
+            assert!(text.contains(from), "sim.toml has no {from:?}");
+            let path = dir.path().join("sim.toml");
+            std::fs::write(&path, text.replace(from, to)).expect("write");
+            SimSetup::load(&path)
+        };
+        let e = load("mode = \"real_time\"", "mode = \"fast\"").expect_err("bad clock");
+        assert!(e.to_string().contains("fast"), "{e}");
+        let e = load("timeout_ms = 250", "timeout_ms = 0").expect_err("zero timeout");
+        assert!(e.to_string().contains("commands.timeout_ms"), "{e}");
+        let e = load("rate_hz = 500.0", "rate_hz = -1.0").expect_err("negative rate");
+        assert!(e.to_string().contains("joints.rate_hz"), "{e}");
     }
 }

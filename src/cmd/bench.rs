@@ -242,15 +242,18 @@ pub fn sim(args: &BenchSimArgs) -> anyhow::Result<()> {
         println!("render {w}x{h}: {:.1} fps", f64::from(n) / t.elapsed().as_secs_f64());
     }
 
-    cell.reset(0);
-    let t = std::time::Instant::now();
-    for _ in 0..periods {
-        for _ in 0..3 {
-            cell.render()?;
+    for kind in TaskKind::ALL {
+        let mut cell = Cell::new(kind, &camera, &home)?;
+        cell.reset(0);
+        let t = std::time::Instant::now();
+        for _ in 0..periods {
+            for _ in 0..3 {
+                cell.render()?;
+            }
+            let a = cell.expert_action(period);
+            cell.step(&a, period);
         }
-        let a = cell.expert_action(period);
-        cell.step(&a, period);
+        println!("closed loop, {kind:<9} (10 Hz control, 30 Hz 640x480 camera, expert): {:.2}x real time", args.seconds / t.elapsed().as_secs_f64());
     }
-    println!("closed loop (10 Hz control, 30 Hz 640x480 camera, expert): {:.2}x real time", args.seconds / t.elapsed().as_secs_f64());
     Ok(())
 }

@@ -5,6 +5,7 @@ mod bench;
 mod convert;
 mod encode;
 pub mod run;
+mod sim;
 
 use crate::cli::{BenchCommand, Command, ComputeArgs};
 
@@ -13,6 +14,7 @@ pub fn run(command: Command) -> anyhow::Result<()> {
         Command::Convert(args) => convert::run(&args),
         Command::Encode(args) => encode::run(&args),
         Command::Run(args) => run::run(&args),
+        Command::Sim(args) => sim::run(&args),
         Command::Bench(BenchCommand::Policy(args)) => bench::policy(&args),
         Command::Bench(BenchCommand::Loop(args)) => bench::control_loop(&args),
         Command::Bench(BenchCommand::Sim(args)) => bench::sim(&args),

@@ -5,6 +5,8 @@
 //! the slots and drops commands into a bounded queue (`try_send`), so a slow or blocked publish
 //! cannot stall it. Malformed messages are counted and logged (rate-limited), never passed on.
 
+pub mod cell;
+
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;

@@ -6,6 +6,7 @@
 //! damped-least-squares IK the real path uses, interpolated over the physics steps of one
 //! control period; the position actuators then track them.
 
+pub mod node;
 pub mod scene;
 pub mod task;
 
@@ -45,6 +46,19 @@ struct Ids {
     camera: usize,
 }
 
+/// How the arm is driven between physics steps: the two command interfaces of the real cell.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Drive {
+    /// Flange velocity in the base frame (MoveIt Servo's TwistStamped): m/s and rad/s.
+    Twist { linear: Vector3<f64>, angular: Vector3<f64> },
+    /// Joint velocities, rad/s (the forward velocity controller).
+    JointVelocities([f64; 6]),
+}
+
+impl Drive {
+    pub const STILL: Drive = Drive::JointVelocities([0.0; 6]);
+}
+
 /// The IK damping the stand-in uses between control steps.
 const IK_DAMPING: f64 = 0.02;
 /// How far the joint targets may lead the measured joints before planning restarts from them.
@@ -60,8 +74,7 @@ pub struct Cell {
     camera: CameraCalibration,
     /// The arm's joint targets, held between steps.
     target: [f64; 6],
-    /// Where the commands so far put the flange; IK closes the loop on it every step, so
-    /// linearisation errors do not add up.
+    /// Where the commands so far put the flange.
     ee_target: Isometry3<f64>,
     gripper_command: f64,
 }
@@ -218,9 +231,21 @@ impl Cell {
         }
     }
 
-    /// Execute one action over `period_s`: the flange twist it asks for becomes joint targets
-    /// (damped least squares), fed to the actuators along a straight line in joint space.
+    /// Execute one action over `period_s`: the flange displacement it asks for, spread evenly
+    /// over the period's physics steps, as a velocity-controlled arm would execute it.
     pub fn step(&mut self, action: &Action, period_s: f64) {
+        let dt = self.timestep();
+        let n = (period_s / dt).round().max(1.0) as usize;
+        let per = period_s / n as f64;
+        let drive = Drive::Twist { linear: action.delta_position_m / period_s, angular: action.delta_rotation_rad / period_s };
+        for _ in 0..n {
+            self.physics_step(&drive, action.gripper, per);
+        }
+    }
+
+    /// One physics step of `dt` (the model's timestep, or a fraction of a period close to it)
+    /// under `drive`, with the gripper commanded to `gripper` (0 open … 1 closed).
+    pub fn physics_step(&mut self, drive: &Drive, gripper: f64, dt: f64) {
         // Plan from the commanded configuration, as a position-controlled arm does, so actuator
         // lag does not eat into the commanded motion; fall back to the measured one when the arm
         // is held back (by contact) far enough that the targets would run away from it.
@@ -232,31 +257,42 @@ impl Cell {
             self.ee_target = kinematics::forward(&measured);
             measured
         };
-        self.ee_target = Isometry3::from_parts(
-            Translation3::from(self.ee_target.translation.vector + action.delta_position_m),
-            UnitQuaternion::from_scaled_axis(action.delta_rotation_rad) * self.ee_target.rotation,
-        );
-        let planned = kinematics::forward(&q);
-        let p_err = self.ee_target.translation.vector - planned.translation.vector;
-        let r_err = (self.ee_target.rotation * planned.rotation.inverse()).scaled_axis();
-        let twist = Vector6::new(p_err.x, p_err.y, p_err.z, r_err.x, r_err.y, r_err.z) / period_s;
-        let qd = kinematics::dls_joint_velocities(&q, &twist, IK_DAMPING);
-        let start = self.target;
-        let goal: [f64; 6] = std::array::from_fn(|i| q[i] + qd[i] * period_s);
-        self.gripper_command = action.gripper.clamp(0.0, 1.0);
-        let dt = self.model.opt().timestep;
-        let n = (period_s / dt).round().max(1.0) as usize;
-        for k in 1..=n {
-            let s = k as f64 / n as f64;
-            let t: [f64; 6] = std::array::from_fn(|i| start[i] + (goal[i] - start[i]) * s);
-            self.apply_controls(&t);
-            self.data.step();
-        }
+        let goal: [f64; 6] = match drive {
+            Drive::Twist { linear, angular } => {
+                self.ee_target = Isometry3::from_parts(
+                    Translation3::from(self.ee_target.translation.vector + linear * dt),
+                    UnitQuaternion::from_scaled_axis(angular * dt) * self.ee_target.rotation,
+                );
+                // Resolved rate toward the flange target, closing the loop on it every step so
+                // linearisation errors do not add up.
+                let planned = kinematics::forward(&q);
+                let p_err = self.ee_target.translation.vector - planned.translation.vector;
+                let r_err = (self.ee_target.rotation * planned.rotation.inverse()).scaled_axis();
+                let twist = Vector6::new(p_err.x, p_err.y, p_err.z, r_err.x, r_err.y, r_err.z) / dt;
+                let qd = kinematics::dls_joint_velocities(&q, &twist, IK_DAMPING);
+                std::array::from_fn(|i| q[i] + qd[i] * dt)
+            }
+            Drive::JointVelocities(qd) => {
+                let goal = std::array::from_fn(|i| q[i] + qd[i] * dt);
+                self.ee_target = kinematics::forward(&goal);
+                goal
+            }
+        };
+        self.gripper_command = gripper.clamp(0.0, 1.0);
         self.target = goal;
-        self.task.observe(&self.data, period_s);
+        self.apply_controls(&goal);
+        self.data.step();
+        let opening = self.gripper();
+        self.task.observe(&self.data, opening, dt);
     }
 
-    /// Where the task's main object is (the bag, for lift).
+    /// Joint velocities, rad/s, as MuJoCo integrates them.
+    pub fn joint_velocities(&self) -> [f64; 6] {
+        let v = self.data.qvel();
+        std::array::from_fn(|i| v[self.ids.arm_dof[i]])
+    }
+
+    /// Where the task's object is: the bag, the trash, the pot.
     pub fn task_object_position(&self) -> Vector3<f64> {
         self.task.object_position(&self.data)
     }
@@ -303,7 +339,7 @@ impl Cell {
 impl Cell {
     /// The task's scripted expert, acting for one period on the cell's current state.
     pub fn expert_action(&mut self, period_s: f64) -> Action {
-        let view = task::ExpertView { tcp: self.tcp_position(), tool_rotation: self.tool0_pose().rotation };
-        self.task.expert(&self.data, &view, period_s)
+        let view = task::ExpertView { tcp: self.tcp_position(), tool_rotation: self.tool0_pose().rotation, period_s };
+        self.task.expert(&self.data, &view)
     }
 }

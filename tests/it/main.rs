@@ -10,3 +10,4 @@ mod encoder;
 mod head;
 mod ros;
 mod sim;
+mod sim_ros;

@@ -43,13 +43,28 @@ fn mujoco_arm_matches_the_dh_kinematics() {
     }
 }
 
+/// Runs a task's expert on 20 seeds; it must succeed on at least 18 within `max_steps`.
+fn expert_success_rate(kind: TaskKind, max_steps: usize) {
+    let mut c = cell(kind);
+    let results: Vec<Option<usize>> = (0..20).map(|seed| run_expert(&mut c, seed, max_steps)).collect();
+    let ok = results.iter().filter(|r| r.is_some()).count();
+    println!("{kind} expert: {ok}/20 seeds, steps to success {results:?}");
+    assert!(ok >= 18, "{kind} expert succeeded on {ok}/20 seeds");
+}
+
 #[test]
 fn lift_expert_succeeds_on_at_least_90_percent_of_seeds() {
-    let mut c = cell(TaskKind::Lift);
-    let results: Vec<Option<usize>> = (0..20).map(|seed| run_expert(&mut c, seed, 200)).collect();
-    let ok = results.iter().filter(|r| r.is_some()).count();
-    println!("lift expert: {ok}/20 seeds, steps to success {:?}", results);
-    assert!(ok >= 18, "lift expert succeeded on {ok}/20 seeds");
+    expert_success_rate(TaskKind::Lift, 200);
+}
+
+#[test]
+fn sweep_expert_succeeds_on_at_least_90_percent_of_seeds() {
+    expert_success_rate(TaskKind::Sweep, 300);
+}
+
+#[test]
+fn rearrange_expert_succeeds_on_at_least_90_percent_of_seeds() {
+    expert_success_rate(TaskKind::Rearrange, 300);
 }
 
 #[test]
@@ -95,27 +110,29 @@ fn region_diff(a: &ImageFrame, b: &ImageFrame, x0: usize, y0: usize, x1: usize, 
 }
 
 #[test]
-fn rendered_frames_show_the_scene_and_its_changes() {
-    let mut c = cell(TaskKind::Lift);
-    c.reset(0);
-    let before = c.render().expect("renders");
-    assert_eq!((before.width, before.height, before.data.len()), (640, 480, 640 * 480 * 3));
-    // The bag is where the camera model projects it: that region is not table-coloured.
-    let (u, v) = c.project(&c.task_object_position()).expect("bag in view");
-    let (u, v) = (u as usize, v as usize);
-    let pixel = |f: &ImageFrame, x: usize, y: usize| -> [u8; 3] {
-        let i = (y * 640 + x) * 3;
-        [f.data[i], f.data[i + 1], f.data[i + 2]]
-    };
-    let table = pixel(&before, 40, 450);
-    let bag = pixel(&before, u, v);
-    let dist: i32 = table.iter().zip(bag).map(|(a, b)| (i32::from(*a) - i32::from(b)).abs()).sum();
-    assert!(dist > 60, "bag pixel {bag:?} at ({u}, {v}) looks like the table {table:?}");
-    // Lift the bag: its old region changes, a far corner does not.
-    run_expert(&mut c, 0, 200).expect("lift succeeds on seed 0");
-    let after = c.render().expect("renders");
-    let near = region_diff(&before, &after, u.saturating_sub(15), v.saturating_sub(15), (u + 15).min(639), (v + 15).min(479));
-    let far = region_diff(&before, &after, 560, 400, 630, 470);
-    println!("mean change around the bag {near:.1}, in a far corner {far:.1}");
-    assert!(near > 20.0 && far < 2.0, "near {near}, far {far}");
+fn rendered_frames_show_each_task_object_and_its_motion() {
+    for kind in TaskKind::ALL {
+        let mut c = cell(kind);
+        c.reset(0);
+        let before = c.render().expect("renders");
+        assert_eq!((before.width, before.height, before.data.len()), (640, 480, 640 * 480 * 3));
+        // The object is where the camera model projects it: that pixel is not table-coloured.
+        let (u, v) = c.project(&c.task_object_position()).expect("object in view");
+        let (u, v) = (u as usize, v as usize);
+        let pixel = |f: &ImageFrame, x: usize, y: usize| -> [u8; 3] {
+            let i = (y * 640 + x) * 3;
+            [f.data[i], f.data[i + 1], f.data[i + 2]]
+        };
+        let table = pixel(&before, 40, 450);
+        let object = pixel(&before, u, v);
+        let dist: i32 = table.iter().zip(object).map(|(a, b)| (i32::from(*a) - i32::from(b)).abs()).sum();
+        assert!(dist > 60, "{kind}: object pixel {object:?} at ({u}, {v}) looks like the table {table:?}");
+        // Do the task: the object's old region changes, a far corner does not.
+        run_expert(&mut c, 0, 300).unwrap_or_else(|| panic!("{kind} expert succeeds on seed 0"));
+        let after = c.render().expect("renders");
+        let near = region_diff(&before, &after, u.saturating_sub(8), v.saturating_sub(8), (u + 8).min(639), (v + 8).min(479));
+        let far = region_diff(&before, &after, 560, 400, 630, 470);
+        println!("{kind}: mean change around the object {near:.1}, in a far corner {far:.1}");
+        assert!(near > 20.0 && far < 2.0, "{kind}: near {near}, far {far}");
+    }
 }

@@ -1,0 +1,21 @@
+//! `mcr sim`: the stand-in cell as a ROS 2 node, until SIGINT/SIGTERM or --duration-s.
+
+use std::sync::atomic::AtomicBool;
+use std::sync::Arc;
+
+use anyhow::Context;
+
+use mcr::config::SimSetup;
+
+use crate::cli::SimArgs;
+
+pub fn run(args: &SimArgs) -> anyhow::Result<()> {
+    let setup = SimSetup::load(&args.config)?;
+    let stop = Arc::new(AtomicBool::new(false));
+    for signal in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+        signal_hook::flag::register(signal, Arc::clone(&stop)).context("installing signal handlers")?;
+    }
+    let stats = mcr::sim::node::run(&setup, args.task, args.seed, setup.domain_id()?, &stop, args.duration_s)?;
+    tracing::info!("stopped: {}", stats.summary());
+    Ok(())
+}

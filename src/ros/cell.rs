@@ -1,0 +1,209 @@
+//! The ROS face of the stand-in (`mcr sim`): it publishes what realsense2_camera and the UR
+//! driver publish and takes the commands MoveIt Servo, the forward velocity controller and the
+//! gripper controller take, checking them as a driver would.
+//!
+//! Unlike the policy node's thread this is called from the simulation loop itself: publishing
+//! never blocks (`WhenFull::Fail`), and commands are taken without waiting.
+
+use std::time::Instant;
+
+use ros2_client::{Context, Node, Publisher, Subscription};
+
+use super::{advertise, new_node, publisher_qos, subscribe, subscription_qos, RosError};
+use crate::config::QosChoice;
+use crate::msg;
+use crate::stats::LogLimiter;
+
+/// The topics of the stand-in node.
+#[derive(Debug, Clone)]
+pub struct CellNodeSpec {
+    pub domain_id: u16,
+    pub node_name: String,
+    pub image_topic: String,
+    pub info_topic: String,
+    pub joints_topic: String,
+    pub twist_topic: String,
+    pub joint_velocity_topic: String,
+    pub gripper_topic: String,
+}
+
+/// A motion command as it arrived.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Motion {
+    /// Flange linear (m/s) and angular (rad/s) velocity in the base frame.
+    Twist { linear: [f64; 3], angular: [f64; 3] },
+    JointVelocities([f64; 6]),
+}
+
+/// What arrived since the last call.
+#[derive(Debug, Default)]
+pub struct Inbox {
+    /// Motion commands in arrival order (lock-step advances one period for each).
+    pub motions: Vec<(Motion, Instant)>,
+    /// The newest gripper knuckle position, radians.
+    pub gripper_rad: Option<f64>,
+}
+
+pub struct CellNode {
+    // Dropping the node and context shuts DDS down; they must outlive the entities.
+    _context: Context,
+    _node: Node,
+    image: Publisher<msg::Image>,
+    info: Publisher<msg::CameraInfo>,
+    joints: Publisher<msg::JointState>,
+    twist: Subscription<msg::TwistStamped>,
+    joint_velocities: Subscription<msg::Float64MultiArray>,
+    gripper: Subscription<msg::Float64MultiArray>,
+    log: LogLimiter,
+    /// Commands refused (malformed, non-finite, wrong frame or length) and failed publishes.
+    pub rejected: u64,
+    pub publish_failed: u64,
+}
+
+/// Commands are reliable, keep-last 10: a command is not lost to a burst of sensor traffic.
+fn command_qos() -> ros2_client::QosProfile {
+    subscription_qos(QosChoice::Reliable).history(ros2_client::qos::History::KeepLast { depth: 10 })
+}
+
+impl CellNode {
+    pub fn create(spec: &CellNodeSpec) -> Result<CellNode, RosError> {
+        let (context, mut node) = new_node(spec.domain_id, &spec.node_name)?;
+        let n = CellNode {
+            image: advertise(&mut node, &spec.image_topic, publisher_qos())?,
+            info: advertise(&mut node, &spec.info_topic, publisher_qos())?,
+            joints: advertise(&mut node, &spec.joints_topic, publisher_qos())?,
+            twist: subscribe(&mut node, &spec.twist_topic, command_qos())?,
+            joint_velocities: subscribe(&mut node, &spec.joint_velocity_topic, command_qos())?,
+            gripper: subscribe(&mut node, &spec.gripper_topic, command_qos())?,
+            _context: context,
+            _node: node,
+            log: LogLimiter::new(std::time::Duration::from_secs(2)),
+            rejected: 0,
+            publish_failed: 0,
+        };
+        tracing::info!(
+            "ROS 2 node /{} on domain {}: images → {} (+ {}), joints → {}; commands ← {} (twist), {} (joint velocities), {} (gripper)",
+            spec.node_name,
+            spec.domain_id,
+            spec.image_topic,
+            spec.info_topic,
+            spec.joints_topic,
+            spec.twist_topic,
+            spec.joint_velocity_topic,
+            spec.gripper_topic
+        );
+        Ok(n)
+    }
+
+    pub fn publish_image(&mut self, image: msg::Image, info: msg::CameraInfo) {
+        let r = self.image.publish(image).map_err(|e| format!("{e:?}")).and_then(|_| self.info.publish(info).map_err(|e| format!("{e:?}")));
+        self.note_publish(r);
+    }
+
+    pub fn publish_joints(&mut self, joints: msg::JointState) {
+        let r = self.joints.publish(joints).map_err(|e| format!("{e:?}"));
+        self.note_publish(r);
+    }
+
+    fn note_publish(&mut self, r: Result<(), String>) {
+        if let Err(e) = r {
+            self.publish_failed += 1;
+            self.log.warn("publish", Instant::now(), &format!("publish failed: {e}"));
+        }
+    }
+
+    fn refuse(&mut self, key: &'static str, why: String) {
+        self.rejected += 1;
+        self.log.warn(key, Instant::now(), &format!("refused a command, holding still instead: {why}"));
+    }
+
+    /// Everything that arrived since the last call. Bad commands are refused (counted and
+    /// logged) and count as a stop: a driver that cannot read its command does not move.
+    pub fn take(&mut self) -> Inbox {
+        let mut inbox = Inbox::default();
+        loop {
+            match self.twist.take() {
+                Ok(Some((m, _))) => {
+                    let motion = match check_twist(&m) {
+                        Ok(t) => t,
+                        Err(why) => {
+                            self.refuse("twist", why);
+                            Motion::JointVelocities([0.0; 6])
+                        }
+                    };
+                    inbox.motions.push((motion, Instant::now()));
+                }
+                Ok(None) => break,
+                Err(e) => self.refuse("twist-decode", format!("undecodable TwistStamped: {e:?}")),
+            }
+        }
+        loop {
+            match self.joint_velocities.take() {
+                Ok(Some((m, _))) => {
+                    let motion = match finite_array::<6>(&m.data, "joint velocity command") {
+                        Ok(v) => Motion::JointVelocities(v),
+                        Err(why) => {
+                            self.refuse("joint-velocities", why);
+                            Motion::JointVelocities([0.0; 6])
+                        }
+                    };
+                    inbox.motions.push((motion, Instant::now()));
+                }
+                Ok(None) => break,
+                Err(e) => self.refuse("joint-velocities-decode", format!("undecodable Float64MultiArray: {e:?}")),
+            }
+        }
+        loop {
+            match self.gripper.take() {
+                Ok(Some((m, _))) => match finite_array::<1>(&m.data, "gripper command") {
+                    Ok([g]) => inbox.gripper_rad = Some(g),
+                    Err(why) => self.refuse("gripper", why),
+                },
+                Ok(None) => break,
+                Err(e) => self.refuse("gripper-decode", format!("undecodable Float64MultiArray: {e:?}")),
+            }
+        }
+        inbox
+    }
+}
+
+fn check_twist(m: &msg::TwistStamped) -> Result<Motion, String> {
+    let frame = m.header.frame_id.as_str();
+    if !(frame.is_empty() || frame == "base_link" || frame == "base") {
+        return Err(format!("twist in frame {frame:?}; the stand-in takes base_link twists only"));
+    }
+    let (l, a) = (&m.twist.linear, &m.twist.angular);
+    let linear = [l.x, l.y, l.z];
+    let angular = [a.x, a.y, a.z];
+    if linear.iter().chain(&angular).any(|v| !v.is_finite()) {
+        return Err(format!("non-finite twist {linear:?} {angular:?}"));
+    }
+    Ok(Motion::Twist { linear, angular })
+}
+
+fn finite_array<const N: usize>(data: &[f64], what: &str) -> Result<[f64; N], String> {
+    let v: [f64; N] = data.try_into().map_err(|_| format!("{what} has {} values, expected {N}", data.len()))?;
+    if v.iter().any(|x| !x.is_finite()) {
+        return Err(format!("non-finite {what} {v:?}"));
+    }
+    Ok(v)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn bad_commands_are_named() {
+        let mut t = msg::TwistStamped::default();
+        t.header.frame_id = "tool0".into();
+        assert!(check_twist(&t).expect_err("frame").contains("tool0"));
+        t.header.frame_id = "base_link".into();
+        t.twist.linear.y = f64::NAN;
+        assert!(check_twist(&t).expect_err("nan").contains("non-finite"));
+        t.twist.linear.y = 0.1;
+        assert_eq!(check_twist(&t), Ok(Motion::Twist { linear: [0.0, 0.1, 0.0], angular: [0.0; 3] }));
+        assert!(finite_array::<6>(&[0.0; 5], "joint velocity command").expect_err("short").contains("5 values, expected 6"));
+        assert!(finite_array::<1>(&[f64::INFINITY], "gripper command").expect_err("inf").contains("non-finite"));
+    }
+}

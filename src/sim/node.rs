@@ -1,0 +1,297 @@
+//! `mcr sim` as a ROS 2 node: the stand-in cell behind the real cell's topics, on a real-time or
+//! a lock-step clock.
+//!
+//! Sensors are published on simulated-time ticks (joint states every physics step at 500 Hz,
+//! images at 30 Hz) with header stamps on the simulated clock, which starts at the wall time
+//! the node started. Motion commands are held until a newer one arrives or they time out.
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use nalgebra::Vector3;
+
+use super::{Cell, Drive, SimError, TaskKind};
+use crate::config::{ClockMode, SimSetup};
+use crate::msg;
+use crate::ros::cell::{CellNode, CellNodeSpec, Inbox, Motion};
+use crate::ros::RosError;
+use crate::spaces::JOINT_NAMES;
+
+#[derive(Debug, thiserror::Error)]
+pub enum SimNodeError {
+    #[error(transparent)]
+    Sim(#[from] SimError),
+    #[error(transparent)]
+    Ros(#[from] RosError),
+}
+
+/// What a run of the node did, for its last log line.
+#[derive(Debug, Default, Clone)]
+pub struct SimNodeStats {
+    pub sim_s: f64,
+    pub wall_s: f64,
+    pub images: u64,
+    pub joint_states: u64,
+    pub motions: u64,
+    pub refused: u64,
+    pub publish_failed: u64,
+    /// Times the real-time clock fell more than a quarter second behind and skipped ahead.
+    pub fell_behind: u64,
+    pub success_at_s: Option<f64>,
+}
+
+impl SimNodeStats {
+    pub fn summary(&self) -> String {
+        format!(
+            "simulated {:.1} s in {:.1} s; published {} images, {} joint states ({} publishes failed); {} motion commands ({} refused); fell behind {} times; task {}",
+            self.sim_s,
+            self.wall_s,
+            self.images,
+            self.joint_states,
+            self.publish_failed,
+            self.motions,
+            self.refused,
+            self.fell_behind,
+            self.success_at_s.map_or("not done".into(), |t| format!("succeeded at {t:.1} s"))
+        )
+    }
+}
+
+/// Sensor streams on the simulated clock.
+struct Ticks {
+    joints_period_s: f64,
+    image_period_s: f64,
+    next_joints_s: f64,
+    next_image_s: f64,
+}
+
+struct SimNode<'a> {
+    setup: &'a SimSetup,
+    cell: Cell,
+    ros: CellNode,
+    ticks: Ticks,
+    start_ns: i64,
+    drive: Drive,
+    drive_at: Option<Instant>,
+    gripper: f64,
+    last_joints: Option<msg::JointState>,
+    last_image: Option<(msg::Image, msg::CameraInfo)>,
+    /// When the last joint state and image went out, for repeating them in lock-step.
+    joints_sent: Instant,
+    image_sent: Instant,
+    stats: SimNodeStats,
+}
+
+/// Run the stand-in node for `task` from `seed` until `stop` is set or `duration_s` of
+/// simulated time have passed.
+pub fn run(setup: &SimSetup, task: TaskKind, seed: u64, domain_id: u16, stop: &AtomicBool, duration_s: Option<f64>) -> Result<SimNodeStats, SimNodeError> {
+    let c = &setup.config;
+    let mut cell = Cell::new(task, &setup.camera, &setup.home)?;
+    cell.reset(seed);
+    let ros = CellNode::create(&CellNodeSpec {
+        domain_id,
+        node_name: c.ros.node_name.clone(),
+        image_topic: c.camera.image_topic.clone(),
+        info_topic: c.camera.info_topic.clone(),
+        joints_topic: c.joints.topic.clone(),
+        twist_topic: c.commands.twist_topic.clone(),
+        joint_velocity_topic: c.commands.joint_velocity_topic.clone(),
+        gripper_topic: c.gripper.command_topic.clone(),
+    })?;
+    let ticks = Ticks { joints_period_s: 1.0 / c.joints.rate_hz, image_period_s: 1.0 / c.camera.rate_hz, next_joints_s: 0.0, next_image_s: 0.0 };
+    let mut node = SimNode {
+        setup,
+        cell,
+        ros,
+        ticks,
+        start_ns: crate::control::wall_ns(),
+        drive: Drive::STILL,
+        drive_at: None,
+        gripper: 0.0,
+        last_joints: None,
+        last_image: None,
+        joints_sent: Instant::now(),
+        image_sent: Instant::now(),
+        stats: SimNodeStats::default(),
+    };
+    tracing::info!("stand-in: task {task}, seed {seed}, {:?} clock, physics step {} ms", c.clock.mode, node.cell.timestep() * 1e3);
+    node.publish_due()?;
+    let started = Instant::now();
+    let done = |n: &SimNode| stop.load(Ordering::SeqCst) || duration_s.is_some_and(|d| n.cell.time() >= d - 1e-9);
+    let mut last_summary = Instant::now();
+    while !done(&node) {
+        match c.clock.mode {
+            ClockMode::RealTime => node.real_time_tick(started)?,
+            ClockMode::LockStep => node.lock_step_tick()?,
+        }
+        if last_summary.elapsed() >= Duration::from_secs(5) {
+            node.fill_stats(started);
+            tracing::info!("{}", node.stats.summary());
+            last_summary = Instant::now();
+        }
+        std::thread::sleep(Duration::from_micros(500));
+    }
+    node.fill_stats(started);
+    Ok(node.stats)
+}
+
+impl SimNode<'_> {
+    fn fill_stats(&mut self, started: Instant) {
+        self.stats.sim_s = self.cell.time();
+        self.stats.wall_s = started.elapsed().as_secs_f64();
+        self.stats.refused = self.ros.rejected;
+        self.stats.publish_failed = self.ros.publish_failed;
+    }
+
+    fn stamp(&self) -> msg::Time {
+        msg::Time::from_nanos(self.start_ns + (self.cell.time() * 1e9).round() as i64)
+    }
+
+    /// Take in the gripper command; return the motion commands, in order.
+    fn receive(&mut self, inbox: Inbox) -> Vec<(Motion, Instant)> {
+        if let Some(g) = inbox.gripper_rad {
+            self.gripper = (g / self.setup.config.gripper.closed_position_rad).clamp(0.0, 1.0);
+        }
+        self.stats.motions += inbox.motions.len() as u64;
+        inbox.motions
+    }
+
+    fn step(&mut self, drive: Drive) -> Result<(), SimNodeError> {
+        let dt = self.cell.timestep();
+        self.cell.physics_step(&drive, self.gripper, dt);
+        if self.stats.success_at_s.is_none() && self.cell.success() {
+            self.stats.success_at_s = Some(self.cell.time());
+            tracing::info!("task {} succeeded at {:.2} s simulated", self.cell.task().kind(), self.cell.time());
+        }
+        self.publish_due()
+    }
+
+    /// Publish the sensor readings whose ticks simulated time has reached.
+    fn publish_due(&mut self) -> Result<(), SimNodeError> {
+        let t = self.cell.time() + 1e-9;
+        if t >= self.ticks.next_joints_s {
+            let m = self.joint_state();
+            self.ros.publish_joints(m.clone());
+            self.last_joints = Some(m);
+            self.joints_sent = Instant::now();
+            self.stats.joint_states += 1;
+            while self.ticks.next_joints_s <= t {
+                self.ticks.next_joints_s += self.ticks.joints_period_s;
+            }
+        }
+        if t >= self.ticks.next_image_s {
+            let (image, info) = self.image()?;
+            self.ros.publish_image(image.clone(), info.clone());
+            self.last_image = Some((image, info));
+            self.image_sent = Instant::now();
+            self.stats.images += 1;
+            while self.ticks.next_image_s <= t {
+                self.ticks.next_image_s += self.ticks.image_period_s;
+            }
+        }
+        Ok(())
+    }
+
+    /// Real time: catch simulated time up with the wall clock, under the newest command.
+    fn real_time_tick(&mut self, started: Instant) -> Result<(), SimNodeError> {
+        let inbox = self.ros.take();
+        if let Some((m, at)) = self.receive(inbox).pop() {
+            self.drive = to_drive(&m);
+            self.drive_at = Some(at);
+        }
+        let dt = self.cell.timestep();
+        let behind = started.elapsed().as_secs_f64() - self.cell.time();
+        let mut steps = (behind / dt).floor() as i64;
+        if behind > 0.25 {
+            // Rendering or a loaded machine held us up: skip ahead rather than race to catch up.
+            self.stats.fell_behind += 1;
+            steps = 1;
+            if self.stats.fell_behind == 1 || self.stats.fell_behind.is_multiple_of(100) {
+                tracing::warn!("the stand-in is {behind:.2} s behind real time ({} times so far); lock_step mode keeps a slow machine deterministic", self.stats.fell_behind);
+            }
+        }
+        let timeout = Duration::from_millis(self.setup.config.commands.timeout_ms);
+        for _ in 0..steps.max(0) {
+            let fresh = self.drive_at.is_some_and(|at| at.elapsed() <= timeout);
+            self.step(if fresh { self.drive } else { Drive::STILL })?;
+        }
+        Ok(())
+    }
+
+    /// Lock-step: one period of simulated time per motion command; between commands the
+    /// sensors repeat their last reading at their wall-clock rates, so consumers see fresh
+    /// streams of a paused world.
+    fn lock_step_tick(&mut self) -> Result<(), SimNodeError> {
+        let inbox = self.ros.take();
+        let mut motions = self.receive(inbox);
+        if motions.is_empty() {
+            self.repeat_sensors();
+            return Ok(());
+        }
+        // The gripper command of the same control step follows on its own topic.
+        std::thread::sleep(Duration::from_millis(3));
+        let inbox = self.ros.take();
+        motions.extend(self.receive(inbox));
+        let dt = self.cell.timestep();
+        let n = (self.setup.config.clock.lock_step_period_s / dt).round().max(1.0) as usize;
+        for (m, _) in motions {
+            let drive = to_drive(&m);
+            for _ in 0..n {
+                self.step(drive)?;
+            }
+        }
+        Ok(())
+    }
+
+    fn repeat_sensors(&mut self) {
+        if self.joints_sent.elapsed().as_secs_f64() >= self.ticks.joints_period_s {
+            if let Some(m) = self.last_joints.clone() {
+                self.ros.publish_joints(m);
+                self.joints_sent = Instant::now();
+            }
+        }
+        if self.image_sent.elapsed().as_secs_f64() >= self.ticks.image_period_s {
+            if let Some((image, info)) = self.last_image.clone() {
+                self.ros.publish_image(image, info);
+                self.image_sent = Instant::now();
+            }
+        }
+    }
+
+    fn joint_state(&self) -> msg::JointState {
+        let g = &self.setup.config.gripper;
+        let mut name: Vec<String> = JOINT_NAMES.iter().map(|n| (*n).to_owned()).collect();
+        name.push(g.joint_name.clone());
+        let mut position = self.cell.joint_positions().to_vec();
+        position.push(self.cell.gripper() * g.closed_position_rad);
+        let mut velocity = self.cell.joint_velocities().to_vec();
+        velocity.push(0.0);
+        msg::JointState { header: msg::Header { stamp: self.stamp(), frame_id: String::new() }, name, position, velocity, effort: Vec::new() }
+    }
+
+    fn image(&mut self) -> Result<(msg::Image, msg::CameraInfo), SimError> {
+        let frame = self.cell.render()?;
+        let cam = &self.setup.camera;
+        let header = msg::Header { stamp: self.stamp(), frame_id: cam.frame_id.clone() };
+        let image = msg::Image { header: header.clone(), height: frame.height, width: frame.width, encoding: frame.encoding, is_bigendian: 0, step: frame.step, data: frame.data };
+        let info = msg::CameraInfo {
+            header,
+            height: cam.height,
+            width: cam.width,
+            distortion_model: "plumb_bob".into(),
+            d: vec![0.0; 5],
+            k: [cam.fx, 0.0, cam.cx, 0.0, cam.fy, cam.cy, 0.0, 0.0, 1.0],
+            r: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+            p: [cam.fx, 0.0, cam.cx, 0.0, 0.0, cam.fy, cam.cy, 0.0, 0.0, 0.0, 1.0, 0.0],
+            ..Default::default()
+        };
+        Ok((image, info))
+    }
+}
+
+fn to_drive(m: &Motion) -> Drive {
+    match *m {
+        Motion::Twist { linear, angular } => Drive::Twist { linear: Vector3::from(linear), angular: Vector3::from(angular) },
+        Motion::JointVelocities(v) => Drive::JointVelocities(v),
+    }
+}

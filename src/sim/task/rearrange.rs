@@ -1,0 +1,154 @@
+//! `rearrange`: a pot with a bail handle on the table and a stove with a marked spot; success when
+//! the pot rests upright on the spot (within 2.5 cm) for 0.5 s with the gripper open.
+
+use mujoco_rs::prelude::*;
+use nalgebra::Vector3;
+
+use super::{ExpertView, FreeBody, Reach, Scenario, SplitMix, GRIP_WAIT_S};
+use crate::sim::{Data, SimError};
+use crate::spaces::Action;
+
+const POT_RADIUS_M: f64 = 0.06;
+const POT_HALF_HEIGHT_M: f64 = 0.035;
+/// The handle's bar, across the top of the pot: half length, half width, half thickness.
+const BAR_HALF_M: [f64; 3] = [0.05, 0.015, 0.008];
+/// Height of the bar's centre above the pot's centre.
+const BAR_HEIGHT_M: f64 = 0.093;
+const STOVE_HALF_M: [f64; 3] = [0.12, 0.12, 0.01];
+const SPOT_RADIUS_M: f64 = 0.07;
+/// How far off the spot's centre the pot may stand.
+pub const SPOT_TOLERANCE_M: f64 = 0.025;
+/// Gripper opening (0 open … 1 closed) below which the pot counts as let go.
+const RELEASED: f64 = 0.3;
+
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+enum Phase {
+    #[default]
+    Reach,
+    Lift,
+    Carry,
+    Lower,
+    Release(u32),
+    Retreat,
+}
+
+#[derive(Default)]
+pub struct Rearrange {
+    pot: FreeBody,
+    stove: FreeBody,
+    phase: Phase,
+    reach: Reach,
+    retreat_to: Vector3<f64>,
+}
+
+impl Rearrange {
+    fn stove_top(&self, data: &Data) -> f64 {
+        self.stove.position(data).z + STOVE_HALF_M[2]
+    }
+}
+
+impl Scenario for Rearrange {
+    fn mjcf(&self) -> String {
+        let (r, h) = (POT_RADIUS_M, POT_HALF_HEIGHT_M);
+        let [bx, by, bz] = BAR_HALF_M;
+        let post_half = (BAR_HEIGHT_M - h) / 2.0;
+        let post_z = h + post_half;
+        let [sx, sy, sz] = STOVE_HALF_M;
+        format!(
+            r#"<body name="pot" pos="0.47 0 {h}"><freejoint name="pot_free"/>
+  <geom name="pot" type="cylinder" size="{r} {h}" mass="0.2" rgba="0.55 0.57 0.6 1"/>
+  <geom name="pot_post_a" type="box" pos="{bx} 0 {post_z}" size="0.005 0.008 {post_half}" mass="0.01" rgba="0.2 0.2 0.2 1"/>
+  <geom name="pot_post_b" type="box" pos="-{bx} 0 {post_z}" size="0.005 0.008 {post_half}" mass="0.01" rgba="0.2 0.2 0.2 1"/>
+  <geom name="pot_handle" type="box" pos="0 0 {BAR_HEIGHT_M}" size="{bx} {by} {bz}" mass="0.03" friction="1.5 0.01 0.001" rgba="0.2 0.2 0.2 1"/></body>
+<body name="stove" pos="0.47 0.3 {sz}"><freejoint name="stove_free"/>
+  <geom name="stove" type="box" size="{sx} {sy} {sz}" mass="3" rgba="0.95 0.95 0.95 1"/>
+  <geom name="stove_spot" class="visual" type="cylinder" pos="0 0 {sz}" size="{SPOT_RADIUS_M} 0.0006" rgba="0.85 0.15 0.1 1"/></body>
+"#
+        )
+    }
+
+    fn bind(&mut self, model: &MjModel) -> Result<(), SimError> {
+        self.pot = FreeBody::bind(model, "pot")?;
+        self.stove = FreeBody::bind(model, "stove")?;
+        Ok(())
+    }
+
+    /// The pot in front of the robot, its handle turned by up to ±0.6 rad; the stove to its left.
+    fn place(&mut self, data: &mut Data, rng: &mut SplitMix) {
+        let pot = Vector3::new(rng.around(0.47, 0.05), rng.around(0.0, 0.04), POT_HALF_HEIGHT_M + 0.001);
+        let pot_yaw = rng.around(0.0, 0.6);
+        let stove = Vector3::new(rng.around(0.47, 0.04), rng.around(0.3, 0.03), STOVE_HALF_M[2] + 0.0005);
+        let stove_yaw = rng.around(0.0, 0.2);
+        self.pot.set(data, pot, pot_yaw);
+        self.stove.set(data, stove, stove_yaw);
+        self.phase = Phase::Reach;
+        self.reach = Reach::default();
+    }
+
+    fn satisfied(&self, data: &Data, gripper: f64) -> bool {
+        let pot = self.pot.position(data);
+        let spot = self.stove.position(data);
+        let off = Vector3::new(pot.x - spot.x, pot.y - spot.y, 0.0).norm();
+        let resting = (pot.z - POT_HALF_HEIGHT_M - self.stove_top(data)).abs() < 0.005 && self.pot.speed(data) < 0.02;
+        let upright = (self.pot.rotation(data) * Vector3::z()).z > 0.98;
+        off < SPOT_TOLERANCE_M && resting && upright && gripper < RELEASED
+    }
+
+    fn hold_s(&self) -> f64 {
+        0.5
+    }
+
+    fn expert(&mut self, data: &Data, view: &ExpertView) -> Action {
+        let pot = self.pot.position(data);
+        let bar = pot + self.pot.rotation(data) * Vector3::new(0.0, 0.0, BAR_HEIGHT_M);
+        let spot = self.stove.position(data);
+        // The pot's bottom at `clearance` above the stove, wherever the hand holds it.
+        let at_height = |clearance: f64| Vector3::new(0.0, 0.0, self.stove_top(data) + clearance - (pot.z - POT_HALF_HEIGHT_M));
+        let act = |delta: Vector3<f64>, rot: Vector3<f64>, gripper: f64| Action { delta_position_m: delta, delta_rotation_rad: rot, gripper };
+        match self.phase {
+            // Fingers across the bar (its local y).
+            Phase::Reach => match self.reach.act(view, bar, self.pot.yaw(data) + std::f64::consts::FRAC_PI_2) {
+                Some(a) => a,
+                None => {
+                    self.phase = Phase::Lift;
+                    act(Vector3::zeros(), Vector3::zeros(), 1.0)
+                }
+            },
+            Phase::Lift => {
+                let up = at_height(0.04);
+                if up.z < 0.005 {
+                    self.phase = Phase::Carry;
+                }
+                act(view.toward(view.tcp + up.map(|z| z.max(0.0))), Vector3::zeros(), 1.0)
+            }
+            Phase::Carry => {
+                let off = Vector3::new(spot.x - pot.x, spot.y - pot.y, 0.0) + at_height(0.04);
+                if off.norm() < 0.004 {
+                    self.phase = Phase::Lower;
+                }
+                act(view.toward(view.tcp + off), Vector3::zeros(), 1.0)
+            }
+            Phase::Lower => {
+                let off = Vector3::new(spot.x - pot.x, spot.y - pot.y, 0.0) + at_height(0.002);
+                if off.norm() < 0.003 {
+                    self.phase = Phase::Release(0);
+                }
+                act(view.toward(view.tcp + off), Vector3::zeros(), 1.0)
+            }
+            Phase::Release(n) => {
+                if n + 1 >= view.periods(GRIP_WAIT_S) {
+                    self.phase = Phase::Retreat;
+                    self.retreat_to = view.tcp + Vector3::new(0.0, 0.0, 0.12);
+                } else {
+                    self.phase = Phase::Release(n + 1);
+                }
+                act(Vector3::zeros(), Vector3::zeros(), 0.0)
+            }
+            Phase::Retreat => act(view.toward(self.retreat_to), Vector3::zeros(), 0.0),
+        }
+    }
+
+    fn object_position(&self, data: &Data) -> Vector3<f64> {
+        self.pot.position(data)
+    }
+}
