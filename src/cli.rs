@@ -43,6 +43,21 @@ pub enum Command {
     /// one control period per command, for deterministic runs on a loaded machine. Stops on
     /// SIGINT/SIGTERM or after --duration-s of simulated time.
     Sim(SimArgs),
+    /// Collect demonstrations in the stand-in, in-process, with the task's scripted expert as
+    /// the operator: one MCAP episode per file, recorded as the real cell's are (camera,
+    /// CameraInfo, joint states at 500 Hz, flange pose, gripper, the commanded actions).
+    ///
+    /// Seeds start at --first-seed (1000 by default) so that `mcr eval`'s trials, from seed 0,
+    /// never repeat a demo's start.
+    Collect(CollectArgs),
+    /// Summarise recorded episodes (a file, or every .mcap in a folder): duration, steps, message
+    /// counts and rates per topic, the longest gap, success. With --recover, rebuild a readable
+    /// file from a truncated one (after a crash or kill -9).
+    Inspect(InspectArgs),
+    /// Re-run an episode's recorded actions open-loop in the stand-in, from its recorded start
+    /// conditions, and report whether the outcome matches: success, final object position,
+    /// flange path error. Checks that a demo is faithful before training on it.
+    Replay(ReplayArgs),
     /// Measure speed.
     #[command(subcommand)]
     Bench(BenchCommand),
@@ -72,6 +87,63 @@ pub struct SimArgs {
     /// Stop after this much simulated time.
     #[arg(long)]
     pub duration_s: Option<f64>,
+}
+
+/// How camera frames are stored.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum ImageStorage {
+    /// sensor_msgs/Image as rendered: about 1.6 GB per minute.
+    Raw,
+    /// sensor_msgs/CompressedImage, JPEG quality 90: about 30x smaller.
+    Jpeg,
+}
+
+#[derive(Debug, Args)]
+pub struct CollectArgs {
+    /// Sim launch config (topic names recorded, gripper joint, calibration files).
+    #[arg(long, default_value = "launch_configs/sim.toml")]
+    pub config: PathBuf,
+    /// lift, sweep or rearrange.
+    #[arg(long, default_value = "lift")]
+    pub task: mcr::sim::TaskKind,
+    /// Episodes to record (the paper used 30 for lift, 40 for sweep and rearrange).
+    #[arg(long, default_value_t = 30)]
+    pub episodes: u32,
+    /// Folder for the episode files (created if missing).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Seed of the first episode; episode i uses first_seed + i.
+    #[arg(long, default_value_t = 1000)]
+    pub first_seed: u64,
+    #[arg(long, value_enum, default_value = "jpeg")]
+    pub image: ImageStorage,
+    /// Keep failed episodes too (marked success = false); by default they are deleted.
+    #[arg(long)]
+    pub keep_failures: bool,
+}
+
+#[derive(Debug, Args)]
+pub struct InspectArgs {
+    /// An episode file, or a folder of them.
+    pub path: PathBuf,
+    /// Rebuild a readable copy of a truncated file here instead of summarising.
+    #[arg(long, value_name = "OUT")]
+    pub recover: Option<PathBuf>,
+    /// Print JSON instead of a table.
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Debug, Args)]
+pub struct ReplayArgs {
+    /// The episode to replay (recorded in the stand-in: it needs the seed).
+    pub episode: PathBuf,
+    /// Sim launch config (calibration files).
+    #[arg(long, default_value = "launch_configs/sim.toml")]
+    pub config: PathBuf,
+    /// Largest flange path error (m) and final object error (m) that still count as a match.
+    #[arg(long, default_value_t = 0.01)]
+    pub tolerance_m: f64,
 }
 
 #[derive(Debug, Args)]

@@ -173,6 +173,8 @@ pub struct ClockSection {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct SimCalibrationFiles {
+    pub limits: PathBuf,
+    pub workspace: PathBuf,
     pub camera: PathBuf,
     pub home: PathBuf,
 }
@@ -195,6 +197,9 @@ pub struct SimConfig {
 pub struct SimSetup {
     pub path: PathBuf,
     pub config: SimConfig,
+    /// In-process episodes (collection, rollouts) command through the same safety filter.
+    pub limits: Limits,
+    pub workspace: Workspace,
     pub camera: CameraCalibration,
     pub home: Home,
 }
@@ -373,14 +378,24 @@ impl SimSetup {
     pub fn load(path: &Path) -> Result<SimSetup, ConfigError> {
         let config: SimConfig = load_checked(path, SimConfig::validate)?;
         let dir = path.parent().unwrap_or(Path::new("."));
-        let camera = load_checked(&dir.join(&config.calibration.camera), validate_camera)?;
-        let home: Home = load_checked(&dir.join(&config.calibration.home), |_| Ok(()))?;
-        Ok(SimSetup { path: path.to_owned(), config, camera, home })
+        let c = &config.calibration;
+        let limits = load_checked(&dir.join(&c.limits), validate_limits)?;
+        let workspace = load_checked(&dir.join(&c.workspace), validate_workspace)?;
+        let camera = load_checked(&dir.join(&c.camera), validate_camera)?;
+        let home: Home = load_checked(&dir.join(&c.home), |_| Ok(()))?;
+        Ok(SimSetup { path: path.to_owned(), config, limits, workspace, camera, home })
     }
 
     /// The DDS domain: the config's, else `ROS_DOMAIN_ID`, else 0.
     pub fn domain_id(&self) -> Result<u16, ConfigError> {
         self.config.ros.domain_id(&self.path)
+    }
+
+    /// The calibration files, as paths, for hashing into episode metadata.
+    pub fn calibration_files(&self) -> Vec<PathBuf> {
+        let dir = self.path.parent().unwrap_or(Path::new("."));
+        let c = &self.config.calibration;
+        [&c.limits, &c.workspace, &c.camera, &c.home].iter().map(|p| dir.join(p)).collect()
     }
 }
 

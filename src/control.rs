@@ -15,7 +15,7 @@ use crate::robot::joints::JointMap;
 use crate::robot::kinematics;
 use crate::robot::safety::{SafeCommand, SafetyFilter};
 use crate::ros::{Outbound, Received, StampedFrame};
-use crate::spaces::{Action, Observation, Proprio};
+use crate::spaces::{Action, Observation};
 use crate::stats::Percentiles;
 
 /// Whatever turns an observation into an action: the learned policy, or a scripted stand-in.
@@ -125,15 +125,7 @@ impl<A: Actor> ControlStep<A> {
         if image_age > self.config.max_image_age {
             return self.hold(Hold::StaleImage { age_ms: image_age.as_millis() });
         }
-        let obs = Observation {
-            image: image.msg.frame.clone(),
-            proprio: Proprio {
-                joint_positions_rad: reading.positions_rad,
-                ee_position_m: pose.translation.vector,
-                base_from_ee: pose.rotation.to_rotation_matrix(),
-                gripper: reading.gripper.unwrap_or(0.0),
-            },
-        };
+        let obs = Observation { image: image.msg.frame.clone(), proprio: kinematics::proprio(&reading.positions_rad, reading.gripper.unwrap_or(0.0)) };
         let started = Instant::now();
         let action = match self.actor.act(&obs) {
             Ok(a) => a,

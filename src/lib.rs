@@ -10,6 +10,7 @@ pub mod config;
 /// ROS 2 message structs in IDL field order, and their CDR bytes.
 pub mod msg;
 /// The one thread that owns the ROS 2 node; latest-value slots in, a command queue out.
+pub mod record;
 pub mod ros;
 /// UR5e kinematics, joint-state reading and the safety filter.
 pub mod robot;

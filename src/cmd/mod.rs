@@ -3,6 +3,7 @@
 
 mod bench;
 mod convert;
+mod demos;
 mod encode;
 pub mod run;
 mod sim;
@@ -15,6 +16,9 @@ pub fn run(command: Command) -> anyhow::Result<()> {
         Command::Encode(args) => encode::run(&args),
         Command::Run(args) => run::run(&args),
         Command::Sim(args) => sim::run(&args),
+        Command::Collect(args) => demos::collect(&args),
+        Command::Inspect(args) => demos::inspect(&args),
+        Command::Replay(args) => demos::replay(&args),
         Command::Bench(BenchCommand::Policy(args)) => bench::policy(&args),
         Command::Bench(BenchCommand::Loop(args)) => bench::control_loop(&args),
         Command::Bench(BenchCommand::Sim(args)) => bench::sim(&args),

@@ -28,6 +28,12 @@ fn frames(q: &[f64; 6]) -> [Isometry3<f64>; 7] {
     out
 }
 
+/// What the policy is told about the arm: the joints, the flange pose they give, the gripper.
+pub fn proprio(q: &[f64; 6], gripper: f64) -> crate::spaces::Proprio {
+    let pose = forward(q);
+    crate::spaces::Proprio { joint_positions_rad: *q, ee_position_m: pose.translation.vector, base_from_ee: pose.rotation.to_rotation_matrix(), gripper }
+}
+
 /// Pose of `tool0` in `base`.
 pub fn forward(q: &[f64; 6]) -> Isometry3<f64> {
     frames(q)[6]

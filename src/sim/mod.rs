@@ -6,6 +6,7 @@
 //! damped-least-squares IK the real path uses, interpolated over the physics steps of one
 //! control period; the position actuators then track them.
 
+pub mod episode;
 pub mod node;
 pub mod scene;
 pub mod task;
@@ -234,12 +235,18 @@ impl Cell {
     /// Execute one action over `period_s`: the flange displacement it asks for, spread evenly
     /// over the period's physics steps, as a velocity-controlled arm would execute it.
     pub fn step(&mut self, action: &Action, period_s: f64) {
+        self.step_observed(action, period_s, |_| {});
+    }
+
+    /// [`Cell::step`], calling `after_each` after every physics step (to record at 500 Hz).
+    pub fn step_observed(&mut self, action: &Action, period_s: f64, mut after_each: impl FnMut(&mut Cell)) {
         let dt = self.timestep();
         let n = (period_s / dt).round().max(1.0) as usize;
         let per = period_s / n as f64;
         let drive = Drive::Twist { linear: action.delta_position_m / period_s, angular: action.delta_rotation_rad / period_s };
         for _ in 0..n {
             self.physics_step(&drive, action.gripper, per);
+            after_each(self);
         }
     }
 

@@ -274,18 +274,23 @@ impl SimNode<'_> {
         let cam = &self.setup.camera;
         let header = msg::Header { stamp: self.stamp(), frame_id: cam.frame_id.clone() };
         let image = msg::Image { header: header.clone(), height: frame.height, width: frame.width, encoding: frame.encoding, is_bigendian: 0, step: frame.step, data: frame.data };
-        let info = msg::CameraInfo {
-            header,
-            height: cam.height,
-            width: cam.width,
-            distortion_model: "plumb_bob".into(),
-            d: vec![0.0; 5],
-            k: [cam.fx, 0.0, cam.cx, 0.0, cam.fy, cam.cy, 0.0, 0.0, 1.0],
-            r: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
-            p: [cam.fx, 0.0, cam.cx, 0.0, 0.0, cam.fy, cam.cy, 0.0, 0.0, 0.0, 1.0, 0.0],
-            ..Default::default()
-        };
+        let info = camera_info(cam, header);
         Ok((image, info))
+    }
+}
+
+/// CameraInfo for the stand-in's pinhole camera: the calibration, without distortion.
+pub fn camera_info(cam: &crate::config::CameraCalibration, header: msg::Header) -> msg::CameraInfo {
+    msg::CameraInfo {
+        header,
+        height: cam.height,
+        width: cam.width,
+        distortion_model: "plumb_bob".into(),
+        d: vec![0.0; 5],
+        k: [cam.fx, 0.0, cam.cx, 0.0, cam.fy, cam.cy, 0.0, 0.0, 1.0],
+        r: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+        p: [cam.fx, 0.0, cam.cx, 0.0, 0.0, cam.fy, cam.cy, 0.0, 0.0, 0.0, 1.0, 0.0],
+        ..Default::default()
     }
 }
 

@@ -8,6 +8,7 @@ mod common;
 mod convert;
 mod encoder;
 mod head;
+mod record;
 mod ros;
 mod sim;
 mod sim_ros;

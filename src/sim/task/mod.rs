@@ -25,6 +25,14 @@ pub enum TaskKind {
 impl TaskKind {
     pub const ALL: [TaskKind; 3] = [TaskKind::Lift, TaskKind::Sweep, TaskKind::Rearrange];
 
+    /// How long an episode may take before it counts as failed: three times the expert's time.
+    pub fn time_limit_s(self) -> f64 {
+        match self {
+            TaskKind::Lift => 15.0,
+            TaskKind::Sweep | TaskKind::Rearrange => 22.0,
+        }
+    }
+
     pub fn name(self) -> &'static str {
         match self {
             TaskKind::Lift => "lift",

@@ -1,0 +1,263 @@
+//! Reading episodes back: checked opening (not MCAP, damaged, missing topics are named errors),
+//! per-topic summaries for `mcr inspect`, recovery of a truncated file, and the time-aligned
+//! (image, proprioception, action) steps training reads.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use nalgebra::Vector3;
+
+use super::schema::Schema;
+use super::{EpisodeMeta, RecordError, ACTION_TOPIC, EE_POSE_TOPIC, META_NAME};
+use crate::msg;
+use crate::robot::joints::JointMap;
+use crate::robot::kinematics;
+use crate::spaces::{Action, ImageFrame, Proprio};
+
+const MAGIC: &[u8] = b"\x89MCAP0\r\n";
+
+struct Message {
+    topic: usize,
+    log_ns: u64,
+    data: Vec<u8>,
+}
+
+struct Topic {
+    name: String,
+    schema: String,
+}
+
+/// One recorded episode, in memory.
+pub struct Episode {
+    pub path: PathBuf,
+    pub meta: EpisodeMeta,
+    topics: Vec<Topic>,
+    messages: Vec<Message>,
+}
+
+/// One control step of a demonstration: what the operator saw, and what was commanded.
+#[derive(Debug, Clone)]
+pub struct Step {
+    pub log_ns: u64,
+    pub image: ImageFrame,
+    pub proprio: Proprio,
+    pub action: Action,
+}
+
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct TopicSummary {
+    pub topic: String,
+    pub schema: String,
+    pub count: usize,
+    pub rate_hz: f64,
+    /// Longest time between two messages, seconds.
+    pub max_gap_s: f64,
+}
+
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct EpisodeSummary {
+    pub path: PathBuf,
+    pub task: String,
+    pub success: Option<bool>,
+    pub duration_s: f64,
+    pub steps: usize,
+    pub topics: Vec<TopicSummary>,
+}
+
+fn read_file(path: &Path) -> Result<Vec<u8>, RecordError> {
+    let bytes = std::fs::read(path).map_err(|source| RecordError::Read { path: path.to_owned(), source })?;
+    if !bytes.starts_with(MAGIC) {
+        return Err(RecordError::NotMcap { path: path.to_owned(), why: "it does not start with the MCAP magic bytes".into() });
+    }
+    Ok(bytes)
+}
+
+/// The last `mcr_episode` metadata record in `bytes`.
+fn metadata(path: &Path, bytes: &[u8], lenient: bool) -> Result<EpisodeMeta, RecordError> {
+    let reader = if lenient { mcap::read::LinearReader::new_with_options(bytes, mcap::read::Options::IgnoreEndMagic.into()) } else { mcap::read::LinearReader::new(bytes) };
+    let reader = reader.map_err(|e| RecordError::Damaged { path: path.to_owned(), why: e.to_string() })?;
+    let mut last = None;
+    for record in reader {
+        match record {
+            Ok(mcap::records::Record::Metadata(m)) if m.name == META_NAME => last = Some(m.metadata),
+            Ok(_) => {}
+            Err(_) if lenient => break,
+            Err(e) => return Err(RecordError::Damaged { path: path.to_owned(), why: e.to_string() }),
+        }
+    }
+    let map = last.ok_or_else(|| RecordError::Content { path: path.to_owned(), why: format!("no {META_NAME} metadata; was it recorded by mcr?") })?;
+    EpisodeMeta::from_map(&map).map_err(|why| RecordError::Content { path: path.to_owned(), why })
+}
+
+impl Episode {
+    pub fn open(path: &Path) -> Result<Episode, RecordError> {
+        let bytes = read_file(path)?;
+        let meta = metadata(path, &bytes, false)?;
+        let stream = mcap::MessageStream::new(&bytes).map_err(|e| RecordError::Damaged { path: path.to_owned(), why: e.to_string() })?;
+        let mut topics: Vec<Topic> = Vec::new();
+        let mut messages = Vec::new();
+        for m in stream {
+            let m = m.map_err(|e| RecordError::Damaged { path: path.to_owned(), why: e.to_string() })?;
+            let topic = match topics.iter().position(|t| t.name == m.channel.topic) {
+                Some(i) => i,
+                None => {
+                    topics.push(Topic { name: m.channel.topic.clone(), schema: m.channel.schema.as_ref().map(|s| s.name.clone()).unwrap_or_default() });
+                    topics.len() - 1
+                }
+            };
+            messages.push(Message { topic, log_ns: m.log_time, data: m.data.into_owned() });
+        }
+        messages.sort_by_key(|m| m.log_ns);
+        Ok(Episode { path: path.to_owned(), meta, topics, messages })
+    }
+
+    fn content(&self, why: String) -> RecordError {
+        RecordError::Content { path: self.path.clone(), why }
+    }
+
+    fn topic_index(&self, name: &str) -> Result<usize, RecordError> {
+        self.topics.iter().position(|t| t.name == name).ok_or_else(|| self.content(format!("no messages on {name}")))
+    }
+
+    /// Messages on `topic` decoded as `T`, with their log times.
+    fn decoded<T: Schema + serde::de::DeserializeOwned>(&self, topic: &str) -> Result<Vec<(u64, T)>, RecordError> {
+        let i = self.topic_index(topic)?;
+        if self.topics[i].schema != T::type_name() {
+            return Err(self.content(format!("{topic} holds {}, expected {}", self.topics[i].schema, T::type_name())));
+        }
+        self.messages.iter().filter(|m| m.topic == i).map(|m| msg::from_cdr(&m.data).map(|v| (m.log_ns, v)).map_err(|e| self.content(format!("undecodable {} on {topic}: {e}", T::type_name())))).collect()
+    }
+
+    /// The commanded actions, in order.
+    pub fn actions(&self) -> Result<Vec<(u64, Action)>, RecordError> {
+        if !self.topics.iter().any(|t| t.name == ACTION_TOPIC) {
+            return Ok(Vec::new());
+        }
+        let arrays = self.decoded::<msg::Float64MultiArray>(ACTION_TOPIC)?;
+        arrays
+            .into_iter()
+            .map(|(t, a)| {
+                let v: [f64; 7] = a.data.as_slice().try_into().map_err(|_| self.content(format!("an action on {ACTION_TOPIC} has {} values, expected 7", a.data.len())))?;
+                Ok((t, Action { delta_position_m: Vector3::new(v[0], v[1], v[2]), delta_rotation_rad: Vector3::new(v[3], v[4], v[5]), gripper: v[6] }))
+            })
+            .collect()
+    }
+
+    /// The flange path as recorded.
+    pub fn ee_path(&self) -> Result<Vec<(u64, Vector3<f64>)>, RecordError> {
+        Ok(self.decoded::<msg::PoseStamped>(EE_POSE_TOPIC)?.into_iter().map(|(t, p)| (t, Vector3::new(p.pose.position.x, p.pose.position.y, p.pose.position.z))).collect())
+    }
+
+    fn images(&self) -> Result<Vec<(u64, ImageFrame)>, RecordError> {
+        let raw = &self.meta.image_topic;
+        let jpeg = format!("{raw}/compressed");
+        if self.topics.iter().any(|t| t.name == *raw) {
+            return Ok(self.decoded::<msg::Image>(raw)?.into_iter().map(|(t, m)| (t, ImageFrame { width: m.width, height: m.height, encoding: m.encoding, step: m.step, data: m.data })).collect());
+        }
+        if !self.topics.iter().any(|t| t.name == jpeg) {
+            return Err(self.content(format!("no camera images (neither {raw} nor {jpeg})")));
+        }
+        self.decoded::<msg::CompressedImage>(&jpeg)?
+            .into_iter()
+            .map(|(t, m)| {
+                let img = image::load_from_memory_with_format(&m.data, image::ImageFormat::Jpeg).map_err(|e| self.content(format!("undecodable JPEG on {jpeg}: {e}")))?.to_rgb8();
+                Ok((t, ImageFrame::rgb8(img.width(), img.height(), img.into_raw())))
+            })
+            .collect()
+    }
+
+    /// Time-aligned steps at the control rate: each commanded action with the newest image and
+    /// joint state logged at or before it. Actions before the first image or joint state are
+    /// skipped (nothing was seen yet).
+    pub fn steps(&self) -> Result<Vec<Step>, RecordError> {
+        let actions = self.actions()?;
+        if actions.is_empty() {
+            return Err(self.content("the episode has zero steps (no actions)".into()));
+        }
+        let images = self.images()?;
+        let joints = self.decoded::<msg::JointState>(&self.meta.joints_topic)?;
+        let map = JointMap { gripper_joint: self.meta.gripper_joint.clone(), gripper_closed_rad: self.meta.gripper_closed_rad, ignored: Vec::new() };
+        let size = images.first().map(|(_, f)| (f.width, f.height));
+        let mut steps = Vec::with_capacity(actions.len());
+        let (mut ii, mut jj) = (0usize, 0usize);
+        for (t, action) in actions {
+            while ii < images.len() && images[ii].0 <= t {
+                ii += 1;
+            }
+            while jj < joints.len() && joints[jj].0 <= t {
+                jj += 1;
+            }
+            let (Some(image), Some(joint)) = (ii.checked_sub(1).map(|i| &images[i].1), jj.checked_sub(1).map(|j| &joints[j].1)) else { continue };
+            if Some((image.width, image.height)) != size {
+                return Err(self.content(format!("an image is {}x{}, the episode's first is {:?}", image.width, image.height, size)));
+            }
+            let reading = map.read(joint).map_err(|e| self.content(format!("joint state at {t} ns: {e}")))?;
+            steps.push(Step { log_ns: t, image: image.clone(), proprio: kinematics::proprio(&reading.positions_rad, reading.gripper.unwrap_or(0.0)), action });
+        }
+        if steps.is_empty() {
+            return Err(self.content("no action comes after an image and a joint state".into()));
+        }
+        Ok(steps)
+    }
+
+    pub fn summary(&self) -> EpisodeSummary {
+        let mut by_topic: BTreeMap<usize, Vec<u64>> = BTreeMap::new();
+        for m in &self.messages {
+            by_topic.entry(m.topic).or_default().push(m.log_ns);
+        }
+        let topics = by_topic
+            .into_iter()
+            .map(|(i, times)| {
+                let span = (times[times.len() - 1] - times[0]) as f64 * 1e-9;
+                let max_gap_s = times.windows(2).map(|w| (w[1] - w[0]) as f64 * 1e-9).fold(0.0, f64::max);
+                let rate_hz = if span > 0.0 { (times.len() - 1) as f64 / span } else { 0.0 };
+                TopicSummary { topic: self.topics[i].name.clone(), schema: self.topics[i].schema.clone(), count: times.len(), rate_hz, max_gap_s }
+            })
+            .collect();
+        let duration_s = match (self.messages.first(), self.messages.last()) {
+            (Some(a), Some(b)) => (b.log_ns - a.log_ns) as f64 * 1e-9,
+            _ => 0.0,
+        };
+        let steps = self.topics.iter().position(|t| t.name == ACTION_TOPIC).map_or(0, |i| self.messages.iter().filter(|m| m.topic == i).count());
+        EpisodeSummary { path: self.path.clone(), task: self.meta.task.clone(), success: self.meta.success, duration_s, steps, topics }
+    }
+}
+
+/// Summaries of `path` (a file) or of every `.mcap` file in it (a folder), sorted by name.
+pub fn inspect(path: &Path) -> Result<Vec<EpisodeSummary>, RecordError> {
+    if !path.is_dir() {
+        return Ok(vec![Episode::open(path)?.summary()]);
+    }
+    let entries = std::fs::read_dir(path).map_err(|source| RecordError::Read { path: path.to_owned(), source })?;
+    let mut files: Vec<PathBuf> = entries.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.extension().is_some_and(|x| x == "mcap")).collect();
+    files.sort();
+    if files.is_empty() {
+        return Err(RecordError::Content { path: path.to_owned(), why: "no .mcap files in this folder".into() });
+    }
+    files.iter().map(|f| Episode::open(f).map(|e| e.summary())).collect()
+}
+
+/// Rebuild a readable file at `out` from a truncated or unfinished `path`: every message of every
+/// complete chunk, the schemas and channels, and the metadata written at the start. Returns the
+/// number of messages kept.
+pub fn recover(path: &Path, out: &Path) -> Result<u64, RecordError> {
+    let bytes = read_file(path)?;
+    let mut meta = metadata(path, &bytes, true)?;
+    meta.success = None;
+    let stream = mcap::MessageStream::new_with_options(&bytes, mcap::read::Options::IgnoreEndMagic.into()).map_err(|e| RecordError::Damaged { path: path.to_owned(), why: e.to_string() })?;
+    let file = std::fs::File::create(out).map_err(|source| RecordError::Create { path: out.to_owned(), source })?;
+    let fail = |e: mcap::McapError| RecordError::Write { path: out.to_owned(), messages: 0, why: e.to_string() };
+    let mut w = mcap::WriteOptions::new().profile("ros2").compression(None).create(std::io::BufWriter::new(file)).map_err(fail)?;
+    let mut kept = 0u64;
+    for m in stream {
+        // The first error is where the cut is: everything before it is whole.
+        let Ok(m) = m else { break };
+        w.write(&m).map_err(fail)?;
+        kept += 1;
+    }
+    let mut map = meta.to_map();
+    map.insert("recovered_from".into(), serde_json::Value::String(path.display().to_string()).to_string());
+    w.write_metadata(&mcap::records::Metadata { name: META_NAME.into(), metadata: map }).map_err(fail)?;
+    w.finish().map_err(fail)?;
+    Ok(kept)
+}
