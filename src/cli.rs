@@ -58,6 +58,15 @@ pub enum Command {
     /// conditions, and report whether the outcome matches: success, final object position,
     /// flange path error. Checks that a demo is faithful before training on it.
     Replay(ReplayArgs),
+    /// Train the behaviour-cloning head on demos: encoder features computed once (batched, cached
+    /// under <demos>/.mcr-cache by episode and encoder hash), BatchNorm-MLP head by Gaussian NLL
+    /// (Adam, lr 1e-4, batch 256), best checkpoint on held-out episodes. Writes the policy bundle,
+    /// train_report.json and loss.png to --out.
+    Train(TrainArgs),
+    /// Roll a policy out in the stand-in from start conditions the demos did not use (seeds from
+    /// --seed, 0 by default; demos start at 1000) and print the paper's table: task, successes /
+    /// trials. Per-trial results go to <out>/trials.jsonl.
+    Eval(EvalArgs),
     /// Measure speed.
     #[command(subcommand)]
     Bench(BenchCommand),
@@ -147,6 +156,65 @@ pub struct ReplayArgs {
 }
 
 #[derive(Debug, Args)]
+pub struct TrainArgs {
+    /// Folder of episode files (.mcap).
+    #[arg(long)]
+    pub demos: PathBuf,
+    /// Encoder file written by `mcr convert` (the MCR weights: policies/encoders/mcr_resnet50.safetensors).
+    #[arg(long, required_unless_present = "random_encoder", conflicts_with = "random_encoder")]
+    pub encoder: Option<PathBuf>,
+    /// Without MCR weights: a randomly initialised (seed 0), frozen encoder of this backbone,
+    /// written beside the bundle. A baseline, not the paper's setup.
+    #[arg(long, value_name = "BACKBONE")]
+    pub random_encoder: Option<mcr::weights::Backbone>,
+    /// Bundle folder to write.
+    #[arg(long)]
+    pub out: PathBuf,
+    #[arg(long, default_value_t = 300)]
+    pub epochs: usize,
+    #[arg(long, default_value_t = 256)]
+    pub batch: usize,
+    #[arg(long, default_value_t = 1e-4)]
+    pub lr: f64,
+    /// Share of episodes held out for validation.
+    #[arg(long, default_value_t = 0.1)]
+    pub val_fraction: f64,
+    #[arg(long, default_value_t = 0)]
+    pub seed: i64,
+    /// Continue an interrupted run from <out>/checkpoint (same demos) up to --epochs.
+    #[arg(long)]
+    pub resume: bool,
+    #[command(flatten)]
+    pub compute: ComputeArgs,
+}
+
+#[derive(Debug, Args)]
+pub struct EvalArgs {
+    /// lift, sweep or rearrange.
+    #[arg(long)]
+    pub task: mcr::sim::TaskKind,
+    /// Policy bundle folder.
+    #[arg(long)]
+    pub policy: PathBuf,
+    #[arg(long, default_value_t = 10)]
+    pub trials: u32,
+    /// Trial i starts from seed + i.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Sim launch config (calibration files, camera rate).
+    #[arg(long, default_value = "launch_configs/sim.toml")]
+    pub config: PathBuf,
+    /// Folder for trials.jsonl (and rollout recordings with --record); default <policy>/eval.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Record every rollout as an MCAP episode (JPEG images).
+    #[arg(long)]
+    pub record: bool,
+    #[command(flatten)]
+    pub compute: ComputeArgs,
+}
+
+#[derive(Debug, Args)]
 pub struct ConvertArgs {
     /// Checkpoint to read: torch.save zip (.pth/.pt) or .safetensors.
     pub input: PathBuf,
@@ -205,6 +273,31 @@ pub enum BenchCommand {
     /// The MuJoCo stand-in's speed: physics steps/s, render fps at 224² and 640x480, and the
     /// real-time factor of a closed loop (10 Hz control, 30 Hz camera, scripted expert) per task.
     Sim(BenchSimArgs),
+    /// Training speed: feature caching (640x480 frames → preprocess → encoder, batch 16) in
+    /// frames/s, and head training (Adam steps at batch 256 on the paper's head) in steps/s.
+    /// scripts/bench-train.sh runs this beside a PyTorch reference of the same head.
+    Train(BenchTrainArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct BenchTrainArgs {
+    /// Backbone whose features are cached and whose feature size the head takes.
+    #[arg(long, default_value = "resnet50")]
+    pub backbone: mcr::weights::Backbone,
+    /// Frames to encode.
+    #[arg(long, default_value_t = 64)]
+    pub frames: usize,
+    /// Timed head training steps.
+    #[arg(long, default_value_t = 200)]
+    pub steps: usize,
+    #[arg(long, default_value_t = 256)]
+    pub batch: usize,
+    /// libtorch threads.
+    #[arg(long, default_value_t = 2)]
+    pub threads: usize,
+    /// Also write the figures as JSON here.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
 }
 
 #[derive(Debug, Args)]

@@ -26,3 +26,5 @@ pub mod sim;
 pub mod npy;
 /// Latency statistics for benchmarks and the control loop's reports.
 pub mod stats;
+
+pub mod train;

@@ -13,7 +13,7 @@ use mcr::policy::{self, Compute, Encoder, Head, Manifest, Policy, Precision, Sta
 use mcr::spaces::{ImageFrame, Observation, Proprio};
 use mcr::stats::Percentiles;
 
-use crate::cli::{BenchLoopArgs, BenchPolicyArgs, BenchSimArgs};
+use crate::cli::{BenchLoopArgs, BenchPolicyArgs, BenchSimArgs, BenchTrainArgs};
 
 #[derive(Serialize)]
 struct PolicyBench {
@@ -254,6 +254,41 @@ pub fn sim(args: &BenchSimArgs) -> anyhow::Result<()> {
             cell.step(&a, period);
         }
         println!("closed loop, {kind:<9} (10 Hz control, 30 Hz 640x480 camera, expert): {:.2}x real time", args.seconds / t.elapsed().as_secs_f64());
+    }
+    Ok(())
+}
+
+pub fn train(args: &BenchTrainArgs) -> anyhow::Result<()> {
+    policy::set_threads(args.threads);
+    let encoder = Encoder::generated(args.backbone, 0, Compute::cpu());
+    let frame = test_frame();
+    let mut pre = mcr::policy::Preprocessor::default();
+    let batch = 16;
+    let encode = |pre: &mut mcr::policy::Preprocessor, n: usize| -> anyhow::Result<()> {
+        let mut pixels = Vec::with_capacity(n * 3 * 224 * 224);
+        for _ in 0..n {
+            pixels.extend(pre.run(&frame)?);
+        }
+        let x = tch::Tensor::from_slice(&pixels).view([n as i64, 3, 224, 224]);
+        let _ = encoder.encode(&x)?.to_device(tch::Device::Cpu);
+        Ok(())
+    };
+    encode(&mut pre, batch)?;
+    let t = std::time::Instant::now();
+    let mut done = 0;
+    while done < args.frames {
+        let n = batch.min(args.frames - done);
+        encode(&mut pre, n)?;
+        done += n;
+    }
+    let fps = args.frames as f64 / t.elapsed().as_secs_f64();
+    let steps_per_s = mcr::train::time_training_steps(args.backbone.feature_dim(), args.batch, args.steps)?;
+    println!("mcr bench train: {}, {} threads, CPU", args.backbone, args.threads);
+    println!("feature caching: {fps:.1} frames/s (640x480 → 224², batch {batch}, {} frames)", args.frames);
+    println!("head training: {steps_per_s:.1} steps/s (Adam, batch {}, {} steps)", args.batch, args.steps);
+    if let Some(path) = &args.json {
+        let v = serde_json::json!({"backbone": args.backbone.to_string(), "threads": args.threads, "frames_per_s": fps, "steps_per_s": steps_per_s, "batch": args.batch});
+        std::fs::write(path, serde_json::to_string_pretty(&v)?).with_context(|| format!("writing {}", path.display()))?;
     }
     Ok(())
 }

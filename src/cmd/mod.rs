@@ -3,8 +3,9 @@
 
 mod bench;
 mod convert;
-mod demos;
+pub mod demos;
 mod encode;
+mod learn;
 pub mod run;
 mod sim;
 
@@ -19,9 +20,12 @@ pub fn run(command: Command) -> anyhow::Result<()> {
         Command::Collect(args) => demos::collect(&args),
         Command::Inspect(args) => demos::inspect(&args),
         Command::Replay(args) => demos::replay(&args),
+        Command::Train(args) => learn::train(&args),
+        Command::Eval(args) => learn::eval(&args),
         Command::Bench(BenchCommand::Policy(args)) => bench::policy(&args),
         Command::Bench(BenchCommand::Loop(args)) => bench::control_loop(&args),
         Command::Bench(BenchCommand::Sim(args)) => bench::sim(&args),
+        Command::Bench(BenchCommand::Train(args)) => bench::train(&args),
     }
 }
 

@@ -29,6 +29,10 @@ pub struct Manifest {
     /// Multiplies the translation and rotation of every action at run time; ≤ 1, so a policy
     /// never runs faster than its demos.
     pub action_scale: f64,
+    /// The demos only ever opened or closed the gripper (keyboard, scripted): the policy's
+    /// gripper output is then snapped to 0 or 1, since a half-closed command grasps nothing.
+    #[serde(default)]
+    pub binary_gripper: bool,
     pub encoder: EncoderRef,
     pub head: HeadRef,
     pub normalization: Normalization,
@@ -87,6 +91,7 @@ impl Manifest {
             mcr_version: env!("CARGO_PKG_VERSION").to_owned(),
             control_rate_hz,
             action_scale: 1.0,
+            binary_gripper: false,
             head: HeadRef { file: HEAD_FILE.into(), hidden_dim: HIDDEN_DIM, proprio_dim: PROPRIO_DIM, action_dim: ACTION_DIM },
             encoder,
             normalization,

@@ -8,7 +8,7 @@ pub mod bundle;
 pub mod encoder;
 pub mod head;
 pub mod preprocess;
-mod tensors;
+pub(crate) mod tensors;
 
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
@@ -50,7 +50,7 @@ pub enum PolicyError {
 }
 
 impl PolicyError {
-    fn torch(e: tch::TchError) -> Self {
+    pub(crate) fn torch(e: tch::TchError) -> Self {
         PolicyError::Torch(e.to_string())
     }
 }
@@ -223,6 +223,9 @@ impl Policy {
         for (i, slot) in raw.iter_mut().enumerate() {
             let scale = if i < 6 { self.manifest.action_scale as f32 } else { 1.0 };
             *slot = (mean[i] * n.action_std[i] + n.action_mean[i]) * scale;
+        }
+        if self.manifest.binary_gripper && raw[ACTION_DIM - 1].is_finite() {
+            raw[ACTION_DIM - 1] = if raw[ACTION_DIM - 1] >= 0.5 { 1.0 } else { 0.0 };
         }
         let action = Action::from_vector(&raw).ok_or(PolicyError::NonFinite { what: "policy output" })?;
         Ok((action, StageTimes { preprocess: t1 - t0, encoder: t2 - t1, head: t3 - t2 }))

@@ -129,3 +129,23 @@ pub fn in_private_netns(test_path: &str) -> bool {
     assert!(status.success(), "{test_path} failed inside its network namespace (output above)");
     false
 }
+
+/// Episode metadata for hand-made test recordings (a keyboard episode at `rate_hz`).
+pub fn test_episode_meta(rate_hz: f64) -> mcr::record::EpisodeMeta {
+    mcr::record::EpisodeMeta {
+        task: "lift".into(),
+        operator: mcr::record::Operator::Keyboard,
+        success: None,
+        seed: Some(1),
+        control_rate_hz: rate_hz,
+        image_topic: "/camera/camera/color/image_raw".into(),
+        camera_info_topic: "/camera/camera/color/camera_info".into(),
+        joints_topic: "/joint_states".into(),
+        gripper_joint: "robotiq_85_left_knuckle_joint".into(),
+        gripper_closed_rad: 0.7929,
+        mcr_version: "test".into(),
+        calibration_sha256: String::new(),
+        started_unix_ns: 0,
+        final_object_position_m: None,
+    }
+}

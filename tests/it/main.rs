@@ -12,3 +12,4 @@ mod record;
 mod ros;
 mod sim;
 mod sim_ros;
+mod train;

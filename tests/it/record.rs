@@ -6,10 +6,10 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::Duration;
 
-use mcr::record::{Episode, EpisodeMeta, Operator, RecordOptions, Recorder, Sample};
+use mcr::record::{Episode, RecordOptions, Recorder, Sample};
 use serde_json::Value;
 
-use super::common::{mcr_err, mcr_ok, run_python};
+use super::common::{mcr_err, mcr_ok, run_python, test_episode_meta};
 
 fn collect(dir: &Path, task: &str, episodes: &str, image: &str) {
     let out = dir.to_str().expect("utf-8 path");
@@ -143,24 +143,6 @@ fn kill_9_mid_recording_loses_at_most_the_open_chunk_and_recover_rebuilds_the_fi
     assert!((size_cut as f64) < size_fixed as f64 + per_second * 0.6 + 2e6, "the cut file has {size_cut} bytes, the recovered {size_fixed}");
 }
 
-fn meta() -> EpisodeMeta {
-    EpisodeMeta {
-        task: "lift".into(),
-        operator: Operator::Keyboard,
-        success: None,
-        seed: Some(1),
-        control_rate_hz: 10.0,
-        image_topic: "/camera/camera/color/image_raw".into(),
-        camera_info_topic: "/camera/camera/color/camera_info".into(),
-        joints_topic: "/joint_states".into(),
-        gripper_joint: "robotiq_85_left_knuckle_joint".into(),
-        gripper_closed_rad: 0.7929,
-        mcr_version: "test".into(),
-        calibration_sha256: String::new(),
-        started_unix_ns: 0,
-        final_object_position_m: None,
-    }
-}
 
 #[test]
 fn bad_files_give_named_errors() {
@@ -171,15 +153,15 @@ fn bad_files_give_named_errors() {
     assert!(mcr_err(&["inspect", text.to_str().expect("utf-8")]).contains("not an MCAP file"));
     // An episode with zero steps.
     let empty = dir.path().join("empty.mcap");
-    Recorder::start(&empty, &meta(), RecordOptions::default()).expect("start").finish(&meta()).expect("finish");
+    Recorder::start(&empty, &test_episode_meta(10.0), RecordOptions::default()).expect("start").finish(&test_episode_meta(10.0)).expect("finish");
     let e = Episode::open(&empty).expect("opens").steps().expect_err("no steps");
     assert!(e.to_string().contains("zero steps"), "{e}");
     assert!(mcr_err(&["replay", empty.to_str().expect("utf-8")]).contains("zero steps"));
     // Actions but no camera.
     let blind = dir.path().join("blind.mcap");
-    let r = Recorder::start(&blind, &meta(), RecordOptions::default()).expect("start");
+    let r = Recorder::start(&blind, &test_episode_meta(10.0), RecordOptions::default()).expect("start");
     r.record(1, Sample::Action([0.0; 7]));
-    r.finish(&meta()).expect("finish");
+    r.finish(&test_episode_meta(10.0)).expect("finish");
     let e = Episode::open(&blind).expect("opens").steps().expect_err("no images");
     assert!(e.to_string().contains("no camera images") && e.to_string().contains("blind.mcap"), "{e}");
 }

@@ -1,0 +1,163 @@
+//! `mcr train` and `mcr eval`: demos → policy bundle → success rate in the stand-in.
+
+use std::io::Write;
+use std::path::PathBuf;
+
+use anyhow::Context;
+use indicatif::{ProgressBar, ProgressStyle};
+
+use mcr::config::SimSetup;
+use mcr::policy::{Encoder, Policy};
+use mcr::record::{EpisodeMeta, Operator, RecordOptions, Recorder};
+use mcr::robot::safety::SafetyFilter;
+use mcr::sim::episode::{run_episode, EpisodeActor, EpisodeSpec, RecordSetup};
+use mcr::sim::Cell;
+use mcr::spaces::{Action, Observation};
+use mcr::train::{self, TrainConfig};
+
+use crate::cli::{EvalArgs, TrainArgs};
+
+fn bar(template: &str) -> ProgressBar {
+    ProgressBar::new(0).with_style(ProgressStyle::with_template(template).expect("static template"))
+}
+
+pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
+    let compute = super::compute(&args.compute)?;
+    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    let encoder_file = match (&args.encoder, args.random_encoder) {
+        (Some(path), _) => path.clone(),
+        (None, Some(backbone)) => {
+            let path = args.out.join(format!("encoder_random_{backbone}_seed0.safetensors"));
+            if !path.exists() {
+                Encoder::generated(backbone, 0, mcr::policy::Compute::cpu()).save(&path)?;
+            }
+            tracing::warn!("FALLBACK ENCODER: a randomly initialised, frozen {backbone} (no pretrained weights); convert the MCR weights for the paper's setup");
+            path
+        }
+        (None, None) => anyhow::bail!("give --encoder <file> or --random-encoder <backbone>"),
+    };
+    let encoder = Encoder::load(&encoder_file, compute)?;
+    let sha = mcr::weights::file_sha256(&encoder_file)?;
+    println!("encoder: {} ({})", encoder_file.display(), encoder.backbone());
+    let loading = bar("features {bar:30} {pos}/{len} episodes {elapsed}");
+    let demos = train::load_demos(&args.demos, &encoder, &sha, &loading)?;
+    loading.finish_and_clear();
+    let samples: i64 = demos.episodes.iter().map(|e| e.actions.size()[0]).sum();
+    let fps = if demos.encode_seconds > 0.0 { demos.encoded_frames as f64 / demos.encode_seconds } else { 0.0 };
+    println!(
+        "demos: {} episodes, {samples} steps at {} Hz; features: {} episodes from cache, {} frames encoded ({fps:.1} frames/s){}",
+        demos.episodes.len(),
+        demos.control_rate_hz,
+        demos.cached,
+        demos.encoded_frames,
+        if demos.skipped_failures > 0 { format!("; {} failed episodes left out", demos.skipped_failures) } else { String::new() }
+    );
+    let config = TrainConfig { epochs: args.epochs, batch_size: args.batch, learning_rate: args.lr, val_fraction: args.val_fraction, seed: args.seed };
+    let progress = bar("training {bar:30} epoch {pos}/{len} {msg} {elapsed}");
+    let report = train::train(&demos, &encoder, &encoder_file, &config, &args.out, args.resume, &progress)?;
+    progress.finish_and_clear();
+    let best = report.best_epoch;
+    println!(
+        "trained {} steps in {:.1} s ({:.1} steps/s); best epoch {} of {}: train NLL {:.3}, val NLL {:.3} ({} train / {} val episodes)",
+        report.steps,
+        report.seconds,
+        report.steps as f64 / report.seconds.max(1e-9),
+        best + 1,
+        report.train_nll.len(),
+        report.train_nll[best],
+        report.val_nll[best],
+        report.train_episodes.len(),
+        report.val_episodes.len()
+    );
+    if let Some(r2) = &report.val_action_r2 {
+        let shown: Vec<String> = r2.iter().map(|v| format!("{v:.2}")).collect();
+        println!("held-out actions explained (R², dx dy dz drx dry drz gripper): {}", shown.join(" "));
+    }
+    println!("policy bundle, train_report.json and loss.png in {}", args.out.display());
+    Ok(())
+}
+
+struct PolicyActor(Policy);
+
+impl EpisodeActor for PolicyActor {
+    fn act(&mut self, _cell: &mut Cell, obs: &Observation) -> Result<Action, String> {
+        self.0.act(obs).map_err(|e| e.to_string())
+    }
+}
+
+#[derive(serde::Serialize)]
+struct TrialLog {
+    trial: u32,
+    seed: u64,
+    success: bool,
+    steps: usize,
+    seconds: f64,
+    refused_steps: usize,
+    policy_errors: usize,
+    final_object_position_m: [f64; 3],
+    recording: Option<PathBuf>,
+}
+
+pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
+    let setup = SimSetup::load(&args.config)?;
+    let compute = super::compute(&args.compute)?;
+    let policy = Policy::load(&args.policy, compute).with_context(|| format!("loading policy {}", args.policy.display()))?;
+    let rate = policy.manifest().control_rate_hz;
+    println!("policy {} (encoder {}), {} trials of {} from seed {}", args.policy.display(), policy.encoder().source(), args.trials, args.task, args.seed);
+    let out = args.out.clone().unwrap_or_else(|| args.policy.join("eval"));
+    std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+    let log_path = out.join("trials.jsonl");
+    let mut log = std::fs::File::create(&log_path).with_context(|| format!("creating {}", log_path.display()))?;
+    let mut cell = Cell::new(args.task, &setup.camera, &setup.home)?;
+    let filter = SafetyFilter::new(setup.limits.clone(), setup.workspace.clone());
+    let mut actor = PolicyActor(policy);
+    let progress = bar("rollouts {bar:30} {pos}/{len} {msg} {elapsed}");
+    progress.set_length(u64::from(args.trials));
+    let mut successes = 0;
+    for trial in 0..args.trials {
+        let seed = args.seed + u64::from(trial);
+        let spec = EpisodeSpec { seed, period_s: 1.0 / rate, max_steps: (args.task.time_limit_s() * rate) as usize, steps_after_success: 0, camera_rate_hz: setup.config.camera.rate_hz };
+        let started = std::time::Instant::now();
+        let (outcome, recording) = if args.record {
+            let path = out.join(format!("{}_trial{trial:02}_seed{seed}.mcap", args.task));
+            let start_ns = mcr::control::wall_ns();
+            let mut meta: EpisodeMeta = super::demos::episode_meta(&setup, args.task, seed, Operator::Policy, start_ns)?;
+            meta.control_rate_hz = rate;
+            let recorder = Recorder::start(&path, &meta, RecordOptions::default())?;
+            let rec = RecordSetup { recorder: recorder.handle(), camera: &setup.camera, gripper_joint: &meta.gripper_joint, gripper_closed_rad: meta.gripper_closed_rad, start_ns };
+            let outcome = run_episode(&mut cell, &spec, &mut actor, &filter, Some(&rec))?;
+            drop(rec);
+            meta.success = Some(outcome.success);
+            let p = outcome.final_object_position;
+            meta.final_object_position_m = Some([p.x, p.y, p.z]);
+            recorder.finish(&meta)?;
+            (outcome, Some(path))
+        } else {
+            (run_episode(&mut cell, &spec, &mut actor, &filter, None)?, None)
+        };
+        successes += usize::from(outcome.success);
+        let p = outcome.final_object_position;
+        let entry = TrialLog {
+            trial,
+            seed,
+            success: outcome.success,
+            steps: outcome.steps,
+            seconds: started.elapsed().as_secs_f64(),
+            refused_steps: outcome.refused,
+            policy_errors: outcome.actor_errors,
+            final_object_position_m: [p.x, p.y, p.z],
+            recording,
+        };
+        writeln!(log, "{}", serde_json::to_string(&entry)?).with_context(|| format!("writing {}", log_path.display()))?;
+        progress.set_message(format!("{successes} successes"));
+        progress.inc(1);
+    }
+    progress.finish_and_clear();
+    println!();
+    println!("| task | successes / trials |");
+    println!("| --- | --- |");
+    println!("| {} | {successes} / {} |", args.task, args.trials);
+    println!();
+    println!("per-trial results: {}", log_path.display());
+    Ok(())
+}

@@ -1,0 +1,136 @@
+//! Demos for training: every episode of a folder, checked (readable, same control rate, same
+//! image size, not empty), turned into encoder features once and cached on disk under
+//! `<demos>/.mcr-cache/<encoder hash>/<episode hash>.safetensors`, so a re-run skips them.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use sha2::{Digest, Sha256};
+use tch::{Device, Kind, Tensor};
+
+use super::TrainError;
+use crate::policy::tensors::{from_tensor, to_tensor};
+use crate::policy::{Encoder, PolicyError, Preprocessor};
+use crate::record::Episode;
+use crate::weights::{self, Tensor32, TensorMap};
+
+/// One episode's training tensors: `[N, feature_dim]`, `[N, 16]`, `[N, 7]`.
+pub struct EpisodeData {
+    pub name: String,
+    pub features: Tensor,
+    pub proprio: Tensor,
+    pub actions: Tensor,
+}
+
+pub struct DemoSet {
+    pub dir: PathBuf,
+    pub episodes: Vec<EpisodeData>,
+    pub control_rate_hz: f64,
+    /// sha256 over the episode files' hashes, in name order.
+    pub sha256: String,
+    /// Episodes whose features came from the cache.
+    pub cached: usize,
+    /// Frames encoded now, and how long that took.
+    pub encoded_frames: usize,
+    pub encode_seconds: f64,
+    /// Episodes left out because their metadata marks them failed.
+    pub skipped_failures: usize,
+}
+
+const ENCODE_BATCH: usize = 16;
+
+fn hex(bytes: &[u8]) -> String {
+    bytes.iter().map(|b| format!("{b:02x}")).collect()
+}
+
+/// Read and encode (or take from the cache) every episode in `dir`.
+pub fn load_demos(dir: &Path, encoder: &Encoder, encoder_sha256: &str, progress: &indicatif::ProgressBar) -> Result<DemoSet, TrainError> {
+    let demos_err = |path: &Path, why: String| TrainError::Demos { path: path.to_owned(), why };
+    let entries = std::fs::read_dir(dir).map_err(|source| TrainError::Io { path: dir.to_owned(), source })?;
+    let mut files: Vec<PathBuf> = entries.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.extension().is_some_and(|x| x == "mcap")).collect();
+    files.sort();
+    if files.is_empty() {
+        return Err(demos_err(dir, "no .mcap episodes in this folder; record some with mcr collect or mcr teleop".into()));
+    }
+    let cache = dir.join(".mcr-cache").join(&encoder_sha256[..16.min(encoder_sha256.len())]);
+    std::fs::create_dir_all(&cache).map_err(|source| TrainError::Io { path: cache.clone(), source })?;
+    let mut set = DemoSet { dir: dir.to_owned(), episodes: Vec::new(), control_rate_hz: 0.0, sha256: String::new(), cached: 0, encoded_frames: 0, encode_seconds: 0.0, skipped_failures: 0 };
+    let mut all = Sha256::new();
+    let mut image_size: Option<(PathBuf, [u32; 2])> = None;
+    let mut pre = Preprocessor::default();
+    progress.set_length(files.len() as u64);
+    for path in &files {
+        let bytes = std::fs::read(path).map_err(|source| TrainError::Io { path: path.clone(), source })?;
+        let file_sha = hex(&Sha256::digest(&bytes));
+        drop(bytes);
+        let episode = Episode::open(path)?;
+        let meta = &episode.meta;
+        if meta.success == Some(false) {
+            set.skipped_failures += 1;
+            tracing::warn!("{}: marked failed; not training on it", path.display());
+            progress.inc(1);
+            continue;
+        }
+        all.update(file_sha.as_bytes());
+        if set.control_rate_hz == 0.0 {
+            set.control_rate_hz = meta.control_rate_hz;
+        } else if (meta.control_rate_hz - set.control_rate_hz).abs() > 1e-9 {
+            return Err(demos_err(path, format!("recorded at {} Hz, the demos before it at {} Hz; actions are per-step deltas, so one policy needs one rate", meta.control_rate_hz, set.control_rate_hz)));
+        }
+        let cache_file = cache.join(format!("{}.safetensors", &file_sha[..16]));
+        let tensors = match weights::read_f32_safetensors(&cache_file) {
+            Ok(t) if ["features", "proprio", "actions", "image_size"].iter().all(|k| t.contains_key(*k)) => {
+                set.cached += 1;
+                t
+            }
+            _ => {
+                let t0 = Instant::now();
+                let t = encode_episode(&episode, encoder, &mut pre)?;
+                set.encoded_frames += t["actions"].shape[0];
+                set.encode_seconds += t0.elapsed().as_secs_f64();
+                weights::write_safetensors(&cache_file, &t, Default::default()).map_err(PolicyError::from)?;
+                t
+            }
+        };
+        let size = [tensors["image_size"].data[0] as u32, tensors["image_size"].data[1] as u32];
+        match &image_size {
+            None => image_size = Some((path.clone(), size)),
+            Some((first, s)) if *s != size => {
+                return Err(demos_err(path, format!("images are {}x{}, but {} has {}x{}; record all demos with one camera setting", size[0], size[1], first.display(), s[0], s[1])));
+            }
+            Some(_) => {}
+        }
+        let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        set.episodes.push(EpisodeData { name, features: to_tensor(&tensors["features"])?, proprio: to_tensor(&tensors["proprio"])?, actions: to_tensor(&tensors["actions"])? });
+        progress.inc(1);
+    }
+    if set.episodes.is_empty() {
+        return Err(demos_err(dir, "every episode is marked failed; nothing to learn from".into()));
+    }
+    set.sha256 = hex(&all.finalize());
+    Ok(set)
+}
+
+fn encode_episode(episode: &Episode, encoder: &Encoder, pre: &mut Preprocessor) -> Result<TensorMap, TrainError> {
+    let steps = episode.steps()?;
+    let mut features = Vec::with_capacity(steps.len());
+    for chunk in steps.chunks(ENCODE_BATCH) {
+        let mut pixels = Vec::with_capacity(chunk.len() * 3 * 224 * 224);
+        for s in chunk {
+            pixels.extend(pre.run(&s.image).map_err(|e| TrainError::Demos { path: episode.path.clone(), why: format!("image at {} ns: {e}", s.log_ns) })?);
+        }
+        let x = Tensor::from_slice(&pixels).view([chunk.len() as i64, 3, 224, 224]);
+        features.push(encoder.encode(&x)?.to_device(Device::Cpu).to_kind(Kind::Float));
+    }
+    let proprio: Vec<f32> = steps.iter().flat_map(|s| s.proprio.to_vector()).collect();
+    let actions: Vec<f32> = steps.iter().flat_map(|s| s.action.to_vector()).collect();
+    let n = steps.len();
+    let first = &steps[0].image;
+    Ok(BTreeMap::from([
+        ("features".to_owned(), from_tensor(&Tensor::cat(&features, 0))?),
+        ("proprio".to_owned(), Tensor32 { shape: vec![n, crate::spaces::PROPRIO_DIM], data: proprio }),
+        ("actions".to_owned(), Tensor32 { shape: vec![n, crate::spaces::ACTION_DIM], data: actions }),
+        ("image_size".to_owned(), Tensor32 { shape: vec![2], data: vec![first.width as f32, first.height as f32] }),
+    ]))
+}

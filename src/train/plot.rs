@@ -1,0 +1,58 @@
+//! The training report's picture: train (blue) and validation (orange) NLL per epoch, drawn
+//! straight into a PNG (no plotting stack needed), with faint horizontal grid lines at integer
+//! NLL values.
+
+use std::path::Path;
+
+use image::{Rgb, RgbImage};
+
+const W: u32 = 800;
+const H: u32 = 400;
+const MARGIN: u32 = 30;
+
+pub fn loss_curves(path: &Path, train: &[f64], val: &[f64]) -> Result<(), String> {
+    let mut img = RgbImage::from_pixel(W, H, Rgb([255, 255, 255]));
+    let finite = train.iter().chain(val).copied().filter(|v| v.is_finite());
+    let (lo, hi) = finite.fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), v| (lo.min(v), hi.max(v)));
+    if !(lo.is_finite() && hi.is_finite()) || train.is_empty() {
+        return Err("no finite losses to plot".into());
+    }
+    let span = (hi - lo).max(1e-6);
+    let n = train.len().max(val.len()).max(2);
+    let x = |i: usize| MARGIN as f64 + i as f64 / (n - 1) as f64 * f64::from(W - 2 * MARGIN);
+    let y = |v: f64| f64::from(H - MARGIN) - (v - lo) / span * f64::from(H - 2 * MARGIN);
+    for level in (lo.ceil() as i64)..=(hi.floor() as i64) {
+        let yy = y(level as f64).round() as u32;
+        for xx in MARGIN..W - MARGIN {
+            img.put_pixel(xx, yy.min(H - 1), Rgb([225, 225, 225]));
+        }
+    }
+    for xx in MARGIN..W - MARGIN {
+        img.put_pixel(xx, H - MARGIN, Rgb([0, 0, 0]));
+    }
+    for yy in MARGIN..=H - MARGIN {
+        img.put_pixel(MARGIN, yy, Rgb([0, 0, 0]));
+    }
+    for (series, colour) in [(train, Rgb([31, 119, 180])), (val, Rgb([255, 127, 14]))] {
+        for (i, w) in series.windows(2).enumerate() {
+            if w[0].is_finite() && w[1].is_finite() {
+                line(&mut img, (x(i), y(w[0])), (x(i + 1), y(w[1])), colour);
+            }
+        }
+    }
+    img.save(path).map_err(|e| e.to_string())
+}
+
+fn line(img: &mut RgbImage, a: (f64, f64), b: (f64, f64), c: Rgb<u8>) {
+    let steps = ((b.0 - a.0).abs().max((b.1 - a.1).abs()).ceil() as usize).max(1);
+    for k in 0..=steps {
+        let t = k as f64 / steps as f64;
+        let (px, py) = (a.0 + (b.0 - a.0) * t, a.1 + (b.1 - a.1) * t);
+        for (dx, dy) in [(0, 0), (0, 1), (1, 0)] {
+            let (xx, yy) = (px.round() as i64 + dx, py.round() as i64 + dy);
+            if xx >= 0 && yy >= 0 && (xx as u32) < img.width() && (yy as u32) < img.height() {
+                img.put_pixel(xx as u32, yy as u32, c);
+            }
+        }
+    }
+}
