@@ -15,7 +15,8 @@ say() { echo "[setup] $*" >&2; }
 # build-essential: torch-sys compiles its C++ shim against libtorch.
 # iproute2 + util-linux: the DDS tests run in a private network namespace (ip, unshare).
 # libegl1 libegl-mesa0 libgl1-mesa-dri: the MuJoCo stand-in renders offscreen with EGL on Mesa.
-APT_PACKAGES=(build-essential pkg-config ca-certificates iproute2 util-linux libegl1 libegl-mesa0 libgl1-mesa-dri)
+# tmux: the teleop test drives `mcr teleop` in a real terminal.
+APT_PACKAGES=(build-essential pkg-config ca-certificates iproute2 util-linux libegl1 libegl-mesa0 libgl1-mesa-dri tmux)
 missing=()
 for p in "${APT_PACKAGES[@]}"; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "ok installed" || missing+=("$p")

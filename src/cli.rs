@@ -43,6 +43,11 @@ pub enum Command {
     /// one control period per command, for deterministic runs on a loaded machine. Stops on
     /// SIGINT/SIGTERM or after --duration-s of simulated time.
     Sim(SimArgs),
+    /// Record keyboard demonstrations on the real cell or the stand-in (same topics): drive the
+    /// arm in end-effector space from the terminal (works over SSH and in tmux; no window system),
+    /// through the same safety filter and command interface as `mcr run`, one MCAP episode per
+    /// demo. The screen shows the key map and live status; `e` is an emergency stop.
+    Teleop(TeleopArgs),
     /// Collect demonstrations in the stand-in, in-process, with the task's scripted expert as
     /// the operator: one MCAP episode per file, recorded as the real cell's are (camera,
     /// CameraInfo, joint states at 500 Hz, flange pose, gripper, the commanded actions).
@@ -105,6 +110,28 @@ pub enum ImageStorage {
     Raw,
     /// sensor_msgs/CompressedImage, JPEG quality 90: about 30x smaller.
     Jpeg,
+}
+
+#[derive(Debug, Args)]
+pub struct TeleopArgs {
+    /// Launch config with a [teleop] section.
+    #[arg(long, default_value = "launch_configs/teleop.toml")]
+    pub config: PathBuf,
+    /// The task being demonstrated (recorded in each episode's metadata).
+    #[arg(long)]
+    pub task: mcr::sim::TaskKind,
+    /// Folder for the episode files (created if missing).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Episodes to record before quitting (the paper: 30 for lift, 40 for sweep and rearrange).
+    #[arg(long, default_value_t = 30)]
+    pub episodes: u32,
+    /// The stand-in's seed, when demonstrating there (recorded so `mcr replay` can check demos).
+    #[arg(long)]
+    pub sim_seed: Option<u64>,
+    /// Operator name for the metadata.
+    #[arg(long, default_value = "keyboard")]
+    pub operator_name: String,
 }
 
 #[derive(Debug, Args)]
@@ -277,6 +304,20 @@ pub enum BenchCommand {
     /// frames/s, and head training (Adam steps at batch 256 on the paper's head) in steps/s.
     /// scripts/bench-train.sh runs this beside a PyTorch reference of the same head.
     Train(BenchTrainArgs),
+    /// The recorder under the real cell's load: 640x480 rgb8 frames at 30 Hz and joint states at
+    /// 500 Hz, fed at real-time pace for --seconds, raw and JPEG. Prints the recording thread's
+    /// share of one core, drops (must be 0), and bytes per minute.
+    Record(BenchRecordArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct BenchRecordArgs {
+    /// Seconds to record per image format.
+    #[arg(long, default_value_t = 60.0)]
+    pub seconds: f64,
+    /// Folder for the two files (deleted afterwards); default: the system temp folder.
+    #[arg(long)]
+    pub dir: Option<PathBuf>,
 }
 
 #[derive(Debug, Args)]

@@ -121,6 +121,25 @@ pub struct RobotConfig {
     pub control: ControlSection,
     pub output: OutputSection,
     pub calibration: CalibrationFiles,
+    /// Only `mcr teleop` reads it (launch_configs/teleop.toml).
+    #[serde(default)]
+    pub teleop: Option<TeleopSection>,
+}
+
+/// How `mcr teleop` drives and records.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TeleopSection {
+    /// Flange speed while a motion key is held, at speed level 1 (the `=` / `-` keys scale it).
+    pub linear_m_s: f64,
+    pub angular_rad_s: f64,
+    /// A key counts as held this long after its last repeat (terminals send no releases).
+    pub key_hold_ms: u64,
+    /// Subscribed for the recording.
+    pub camera_info_topic: String,
+    /// "jpeg" or "raw".
+    pub image_format: String,
+    pub jpeg_quality: u8,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -281,6 +300,20 @@ impl RobotConfig {
                 return Err((field.into(), format!("is {ms}, expected 1 to 5000")));
             }
         }
+        if let Some(t) = &self.teleop {
+            positive("teleop.linear_m_s", t.linear_m_s)?;
+            positive("teleop.angular_rad_s", t.angular_rad_s)?;
+            topic("teleop.camera_info_topic", &t.camera_info_topic)?;
+            if !(1..=2000).contains(&t.key_hold_ms) {
+                return Err(("teleop.key_hold_ms".into(), format!("is {}, expected 1 to 2000", t.key_hold_ms)));
+            }
+            if !matches!(t.image_format.as_str(), "jpeg" | "raw") {
+                return Err(("teleop.image_format".into(), format!("is {:?}, expected \"jpeg\" or \"raw\"", t.image_format)));
+            }
+            if !(1..=100).contains(&t.jpeg_quality) {
+                return Err(("teleop.jpeg_quality".into(), format!("is {}, expected 1 to 100", t.jpeg_quality)));
+            }
+        }
         crate::policy::parse_device(&self.control.device).map(|_| ()).map_err(|e| ("control.device".into(), e.to_string()))
     }
 }
@@ -371,6 +404,17 @@ impl RobotSetup {
     pub fn domain_id(&self) -> Result<u16, ConfigError> {
         self.config.ros.domain_id(&self.path)
     }
+
+    /// The calibration files, as paths, for hashing into episode metadata.
+    pub fn calibration_files(&self) -> Vec<PathBuf> {
+        let c = &self.config.calibration;
+        files_beside(&self.path, &[&c.limits, &c.workspace, &c.camera, &c.home])
+    }
+}
+
+fn files_beside(config: &Path, files: &[&PathBuf]) -> Vec<PathBuf> {
+    let dir = config.parent().unwrap_or(Path::new("."));
+    files.iter().map(|p| dir.join(p)).collect()
 }
 
 impl SimSetup {
@@ -393,9 +437,8 @@ impl SimSetup {
 
     /// The calibration files, as paths, for hashing into episode metadata.
     pub fn calibration_files(&self) -> Vec<PathBuf> {
-        let dir = self.path.parent().unwrap_or(Path::new("."));
         let c = &self.config.calibration;
-        [&c.limits, &c.workspace, &c.camera, &c.home].iter().map(|p| dir.join(p)).collect()
+        files_beside(&self.path, &[&c.limits, &c.workspace, &c.camera, &c.home])
     }
 }
 

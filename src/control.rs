@@ -103,6 +103,16 @@ impl<A: Actor> ControlStep<A> {
         ControlStep { actor, filter, joint_map, config, last_pose: Isometry3::identity() }
     }
 
+    /// The actor, to hand it what it acts on next (teleop's keys).
+    pub fn actor_mut(&mut self) -> &mut A {
+        &mut self.actor
+    }
+
+    /// The flange pose from the last joint state read.
+    pub fn last_pose(&self) -> Isometry3<f64> {
+        self.last_pose
+    }
+
     fn hold(&self, hold: Hold) -> StepOutput {
         StepOutput { command: SafeCommand::zero(self.last_pose), hold: Some(hold), image_age: None, inference: None }
     }

@@ -27,4 +27,5 @@ pub mod npy;
 /// Latency statistics for benchmarks and the control loop's reports.
 pub mod stats;
 
+pub mod teleop;
 pub mod train;

@@ -13,7 +13,7 @@ use mcr::policy::{self, Compute, Encoder, Head, Manifest, Policy, Precision, Sta
 use mcr::spaces::{ImageFrame, Observation, Proprio};
 use mcr::stats::Percentiles;
 
-use crate::cli::{BenchLoopArgs, BenchPolicyArgs, BenchSimArgs, BenchTrainArgs};
+use crate::cli::{BenchLoopArgs, BenchPolicyArgs, BenchRecordArgs, BenchSimArgs, BenchTrainArgs};
 
 #[derive(Serialize)]
 struct PolicyBench {
@@ -178,7 +178,7 @@ pub fn control_loop(args: &BenchLoopArgs) -> anyhow::Result<()> {
     let source = policy.encoder().source().to_string();
     let peer_stop = Arc::new(AtomicBool::new(false));
     let peer = loop_peer(args.domain_id, &setup, Arc::clone(&peer_stop))?;
-    let (link, mut control, out) = super::run::build(&setup, policy, args.domain_id)?;
+    let (link, mut control, out) = super::run::build(&setup, policy, args.domain_id, None)?;
     println!("mcr bench loop: resnet50, {source}, {:?} {:?}, {} Hz, {} frames after {} warm-up", compute.device, compute.precision, c.control.rate_hz, args.frames, args.warmup);
     let mut steps: Vec<mcr::control::StepRecord> = Vec::new();
     let never = AtomicBool::new(false);
@@ -289,6 +289,68 @@ pub fn train(args: &BenchTrainArgs) -> anyhow::Result<()> {
     if let Some(path) = &args.json {
         let v = serde_json::json!({"backbone": args.backbone.to_string(), "threads": args.threads, "frames_per_s": fps, "steps_per_s": steps_per_s, "batch": args.batch});
         std::fs::write(path, serde_json::to_string_pretty(&v)?).with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(())
+}
+
+pub fn record(args: &BenchRecordArgs) -> anyhow::Result<()> {
+    use mcr::msg;
+    use mcr::record::{EpisodeMeta, ImageFormat, Operator, RecordOptions, Recorder, Sample};
+    let dir = args.dir.clone().unwrap_or_else(std::env::temp_dir);
+    let frame = test_frame();
+    let names: Vec<String> = mcr::spaces::JOINT_NAMES.iter().map(|s| s.to_string()).chain(["robotiq_85_left_knuckle_joint".to_owned()]).collect();
+    println!("mcr bench record: {} s of 640x480 rgb8 at 30 Hz + joint states at 500 Hz, fed in real time", args.seconds);
+    for format in [ImageFormat::Raw, ImageFormat::Jpeg { quality: 90 }] {
+        let path = dir.join(format!("mcr-bench-record-{}.mcap", std::process::id()));
+        let meta = EpisodeMeta {
+            task: "bench".into(),
+            operator: Operator::Keyboard,
+            success: None,
+            seed: None,
+            control_rate_hz: 10.0,
+            image_topic: "/camera/camera/color/image_raw".into(),
+            camera_info_topic: "/camera/camera/color/camera_info".into(),
+            joints_topic: "/joint_states".into(),
+            gripper_joint: "robotiq_85_left_knuckle_joint".into(),
+            gripper_closed_rad: 0.7929,
+            mcr_version: env!("CARGO_PKG_VERSION").into(),
+            calibration_sha256: String::new(),
+            started_unix_ns: mcr::control::wall_ns(),
+            final_object_position_m: None,
+        };
+        let recorder = Recorder::start(&path, &meta, RecordOptions { image_format: format, ..RecordOptions::default() })?;
+        let start = std::time::Instant::now();
+        let mut joint_ticks = 0u64;
+        let mut frames = 0u64;
+        while start.elapsed().as_secs_f64() < args.seconds {
+            let t = start.elapsed().as_secs_f64();
+            let now = mcr::control::wall_ns();
+            let header = msg::Header { stamp: msg::Time::from_nanos(now), frame_id: String::new() };
+            while (joint_ticks as f64) / 500.0 <= t {
+                let q = joint_ticks as f64 * 1e-4;
+                recorder.record(now, Sample::Joints(msg::JointState { header: header.clone(), name: names.clone(), position: vec![q; 7], velocity: vec![0.0; 7], effort: vec![] }));
+                joint_ticks += 1;
+            }
+            while (frames as f64) / 30.0 <= t {
+                let image = msg::Image { header: header.clone(), height: 480, width: 640, encoding: "rgb8".into(), is_bigendian: 0, step: 1920, data: frame.data.clone() };
+                recorder.record(now, Sample::Image(image));
+                frames += 1;
+            }
+            std::thread::sleep(Duration::from_millis(1));
+        }
+        let wall = start.elapsed();
+        let summary = recorder.finish(&meta)?;
+        let _ = std::fs::remove_file(&path);
+        let name = match format {
+            ImageFormat::Raw => "raw",
+            ImageFormat::Jpeg { .. } => "jpeg q90",
+        };
+        println!(
+            "{name:<9} {frames} frames, {joint_ticks} joint states: recorder thread {:.1} % of one core, {} dropped, {:.1} MB per minute",
+            summary.busy.as_secs_f64() / wall.as_secs_f64() * 100.0,
+            summary.dropped,
+            summary.bytes as f64 / 1e6 / (wall.as_secs_f64() / 60.0)
+        );
     }
     Ok(())
 }

@@ -8,6 +8,7 @@ mod encode;
 mod learn;
 pub mod run;
 mod sim;
+mod teleop;
 
 use crate::cli::{BenchCommand, Command, ComputeArgs};
 
@@ -17,6 +18,7 @@ pub fn run(command: Command) -> anyhow::Result<()> {
         Command::Encode(args) => encode::run(&args),
         Command::Run(args) => run::run(&args),
         Command::Sim(args) => sim::run(&args),
+        Command::Teleop(args) => teleop::run(&args),
         Command::Collect(args) => demos::collect(&args),
         Command::Inspect(args) => demos::inspect(&args),
         Command::Replay(args) => demos::replay(&args),
@@ -26,6 +28,7 @@ pub fn run(command: Command) -> anyhow::Result<()> {
         Command::Bench(BenchCommand::Loop(args)) => bench::control_loop(&args),
         Command::Bench(BenchCommand::Sim(args)) => bench::sim(&args),
         Command::Bench(BenchCommand::Train(args)) => bench::train(&args),
+        Command::Bench(BenchCommand::Record(args)) => bench::record(&args),
     }
 }
 

@@ -18,7 +18,8 @@ use mcr::ros::{PolicyNodeSpec, RosLink};
 use crate::cli::RunArgs;
 
 /// The ROS link, control step and output settings a launch config describes, around `actor`.
-pub fn build<A: mcr::control::Actor>(setup: &RobotSetup, actor: A, domain_id: u16) -> anyhow::Result<(RosLink, ControlStep<A>, OutputSettings)> {
+/// `camera_info_topic` is subscribed for recording only (teleop).
+pub fn build<A: mcr::control::Actor>(setup: &RobotSetup, actor: A, domain_id: u16, camera_info_topic: Option<String>) -> anyhow::Result<(RosLink, ControlStep<A>, OutputSettings)> {
     let c = &setup.config;
     let link = RosLink::start(PolicyNodeSpec {
         domain_id,
@@ -30,6 +31,7 @@ pub fn build<A: mcr::control::Actor>(setup: &RobotSetup, actor: A, domain_id: u1
         output: c.output.interface,
         output_topic: c.output.topic.clone(),
         gripper_topic: c.gripper.command_topic.clone(),
+        camera_info_topic,
     })?;
     let joint_map = JointMap { gripper_joint: c.gripper.joint_name.clone(), gripper_closed_rad: c.gripper.closed_position_rad, ignored: c.joints.ignored_names.clone() };
     let step_config = StepConfig {
@@ -71,7 +73,7 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
     for signal in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
         signal_hook::flag::register(signal, Arc::clone(&stop)).context("installing signal handlers")?;
     }
-    let (link, mut control, out) = build(&setup, policy, setup.domain_id()?)?;
+    let (link, mut control, out) = build(&setup, policy, setup.domain_id()?, None)?;
     tracing::info!("control loop at {} Hz; {:?} commands on {}", c.control.rate_hz, c.output.interface, c.output.topic);
     let mut stats = run_loop(&mut control, &link, &out, &stop, None, |_| {});
     let counters = link.counters.summary();

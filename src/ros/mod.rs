@@ -116,7 +116,13 @@ pub struct PolicyNodeSpec {
     pub output: crate::config::OutputInterface,
     pub output_topic: String,
     pub gripper_topic: String,
+    /// Subscribed only for recording (teleop).
+    pub camera_info_topic: Option<String>,
 }
+
+/// Where the ROS thread sends a copy of every accepted camera frame, CameraInfo and joint state
+/// while an episode is being recorded (None between episodes).
+pub type RecordTap = Arc<Mutex<Option<crate::record::RecorderHandle>>>;
 
 /// Counts of what did not go through, for the loop's summaries.
 #[derive(Debug, Default)]
@@ -148,6 +154,7 @@ pub struct RosLink {
     pub images: Latest<StampedFrame>,
     pub joints: Latest<msg::JointState>,
     pub counters: Arc<Counters>,
+    pub record_tap: RecordTap,
     outbound: Sender<Outbound>,
     stop: Arc<AtomicBool>,
     thread: Option<JoinHandle<()>>,
@@ -162,7 +169,8 @@ impl RosLink {
         let stop = Arc::new(AtomicBool::new(false));
         let (outbound, outbound_rx) = crossbeam_channel::bounded(64);
         let (ready_tx, ready_rx) = crossbeam_channel::bounded(1);
-        let io = NodeIo { images: images.clone(), joints: joints.clone(), counters: Arc::clone(&counters), stop: Arc::clone(&stop), outbound: outbound_rx };
+        let record_tap = RecordTap::default();
+        let io = NodeIo { images: images.clone(), joints: joints.clone(), counters: Arc::clone(&counters), stop: Arc::clone(&stop), outbound: outbound_rx, tap: Arc::clone(&record_tap) };
         let thread = std::thread::Builder::new()
             .name("mcr-ros".into())
             .spawn(move || match NodeThread::create(&spec) {
@@ -176,7 +184,7 @@ impl RosLink {
             })
             .map_err(|e| RosError::Setup(e.to_string()))?;
         ready_rx.recv().map_err(|_| RosError::ThreadDied)??;
-        Ok(RosLink { images, joints, counters, outbound, stop, thread: Some(thread) })
+        Ok(RosLink { images, joints, counters, record_tap, outbound, stop, thread: Some(thread) })
     }
 
     /// Queue a message for publishing; never blocks. A full queue drops it and counts that.
@@ -211,6 +219,19 @@ struct NodeIo {
     counters: Arc<Counters>,
     stop: Arc<AtomicBool>,
     outbound: Receiver<Outbound>,
+    tap: RecordTap,
+}
+
+impl NodeIo {
+    fn recording(&self) -> bool {
+        self.tap.lock().unwrap_or_else(|p| p.into_inner()).is_some()
+    }
+
+    fn record(&self, sample: impl FnOnce() -> crate::record::Sample) {
+        if let Some(h) = self.tap.lock().unwrap_or_else(|p| p.into_inner()).as_ref() {
+            h.record(crate::control::wall_ns(), sample());
+        }
+    }
 }
 
 enum CommandPublisher {
@@ -227,6 +248,7 @@ struct NodeThread {
     joints: Subscription<msg::JointState>,
     command: CommandPublisher,
     gripper: Publisher<msg::Float64MultiArray>,
+    camera_info: Option<Subscription<msg::CameraInfo>>,
 }
 
 const IMAGES: Token = Token(1);
@@ -283,6 +305,7 @@ impl NodeThread {
             O::Pose => CommandPublisher::Pose(advertise(&mut node, &spec.output_topic, publisher_qos())?),
         };
         let gripper = advertise(&mut node, &spec.gripper_topic, publisher_qos())?;
+        let camera_info = spec.camera_info_topic.as_deref().map(|t| subscribe(&mut node, t, subscription_qos(QosChoice::BestEffort))).transpose()?;
         tracing::info!(
             "ROS 2 node /{} on domain {}: images {} ({:?}), joints {} ({:?}), commands → {} ({:?}), gripper → {}",
             spec.node_name,
@@ -295,7 +318,7 @@ impl NodeThread {
             spec.output,
             spec.gripper_topic
         );
-        Ok(NodeThread { _context: context, _node: node, images, joints, command, gripper })
+        Ok(NodeThread { _context: context, _node: node, images, joints, command, gripper, camera_info })
     }
 
     fn run(&mut self, io: NodeIo) {
@@ -323,6 +346,11 @@ impl NodeThread {
             }
             self.drain_images(&io, &mut log, &mut image_order);
             self.drain_joints(&io, &mut log, &mut joint_order);
+            if let Some(sub) = &self.camera_info {
+                while let Ok(Some((m, _))) = sub.take() {
+                    io.record(|| crate::record::Sample::CameraInfo(Box::new(m)));
+                }
+            }
             for m in io.outbound.try_iter() {
                 self.publish(m, &io.counters, &mut log);
             }
@@ -343,13 +371,20 @@ impl NodeThread {
                 Ok(Some((m, _))) => {
                     let now = Instant::now();
                     let stamp = m.header.stamp.as_nanos();
+                    // Copied only while an episode is being recorded.
+                    let recorded = io.recording().then(|| m.clone());
                     let frame = ImageFrame { width: m.width, height: m.height, encoding: m.encoding, step: m.step, data: m.data };
                     match preprocess::check_frame(&frame).map_err(|e| e.to_string()).and_then(|_| order.accept(stamp)) {
                         Err(why) => {
                             io.counters.images_rejected.fetch_add(1, Ordering::Relaxed);
                             log.warn("image", now, &format!("rejected an image: {why}"));
                         }
-                        Ok(()) => io.images.put(StampedFrame { stamp_ns: stamp, frame_id: m.header.frame_id, frame }, now),
+                        Ok(()) => {
+                            if let Some(r) = recorded {
+                                io.record(|| crate::record::Sample::Image(r));
+                            }
+                            io.images.put(StampedFrame { stamp_ns: stamp, frame_id: m.header.frame_id, frame }, now);
+                        }
                     }
                 }
                 Ok(None) => return,
@@ -371,7 +406,10 @@ impl NodeThread {
                             io.counters.joints_rejected.fetch_add(1, Ordering::Relaxed);
                             log.warn("joints", now, &format!("rejected a joint state: {why}"));
                         }
-                        Ok(()) => io.joints.put(m, now),
+                        Ok(()) => {
+                            io.record(|| crate::record::Sample::Joints(m.clone()));
+                            io.joints.put(m, now);
+                        }
                     }
                 }
                 Ok(None) => return,

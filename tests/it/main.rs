@@ -12,4 +12,5 @@ mod record;
 mod ros;
 mod sim;
 mod sim_ros;
+mod teleop;
 mod train;

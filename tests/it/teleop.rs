@@ -1,0 +1,110 @@
+//! `mcr teleop` in a real terminal: tmux runs it against the stand-in (`mcr sim`, lock-step, real
+//! DDS in a private network namespace), `send-keys` drives one episode, and the saved file must
+//! hold the motion and actions the keys asked for, and replay in the stand-in.
+
+use std::path::Path;
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+use mcr::record::{Episode, Operator};
+
+use super::common::{in_private_netns, mcr_ok, repo};
+
+fn config(dir: &Path, name: &str, domain: u16, edit: impl Fn(String) -> String) -> std::path::PathBuf {
+    let text = std::fs::read_to_string(repo().join("launch_configs").join(name)).expect("config");
+    let text = text.replace("# domain_id = 0 ", &format!("domain_id = {domain} #")).replace("../calib/", &format!("{}/", repo().join("calib").display()));
+    let path = dir.join(name);
+    std::fs::write(&path, edit(text)).expect("write config");
+    path
+}
+
+fn tmux(socket: &str, args: &[&str]) -> String {
+    let out = Command::new("tmux").args(["-L", socket]).args(args).env("TERM", "xterm-256color").output().expect("tmux runs");
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+#[test]
+fn keyboard_episode_in_tmux_records_the_commanded_motion() {
+    if !in_private_netns("teleop::keyboard_episode_in_tmux_records_the_commanded_motion") {
+        return;
+    }
+    let dir = tempfile::tempdir().expect("tempdir");
+    let sim_config = config(dir.path(), "sim.toml", 44, |t| t.replace("mode = \"real_time\"", "mode = \"lock_step\""));
+    let teleop_config = config(dir.path(), "teleop.toml", 44, |t| t.replace("threads = 2", "threads = 1"));
+    let sim_log = std::fs::File::create(dir.path().join("sim.log")).expect("log");
+    let mut sim = Command::new(env!("CARGO_BIN_EXE_mcr"))
+        .args(["sim", "--task", "lift", "--seed", "3", "--config"])
+        .arg(&sim_config)
+        .env("RUST_LOG", "mcr=info")
+        .stderr(sim_log)
+        .spawn()
+        .expect("mcr sim starts");
+
+    let out = dir.path().join("demos");
+    let socket = format!("mcr-test-{}", std::process::id());
+    let teleop = format!(
+        "RUST_LOG=mcr=info {} teleop --config {} --task lift --episodes 1 --sim-seed 3 --out {} 2> {}",
+        env!("CARGO_BIN_EXE_mcr"),
+        teleop_config.display(),
+        out.display(),
+        dir.path().join("teleop.log").display()
+    );
+    tmux(&socket, &["new-session", "-d", "-s", "teleop", "-x", "130", "-y", "30", &teleop]);
+    // Wait until the screen says the streams are fresh (discovery done).
+    let started = Instant::now();
+    let mut screen = String::new();
+    while !screen.contains("streams: fresh") {
+        assert!(started.elapsed() < Duration::from_secs(30), "teleop never saw fresh streams; screen:\n{screen}");
+        std::thread::sleep(Duration::from_millis(200));
+        screen = tmux(&socket, &["capture-pane", "-p", "-t", "teleop"]);
+    }
+    assert!(screen.contains("[w] +x") && screen.contains("EMERGENCY STOP") && screen.contains("episode 1 of 1"), "key map and status missing:\n{screen}");
+    tmux(&socket, &["send-keys", "-t", "teleop", "Space"]);
+    std::thread::sleep(Duration::from_millis(300));
+    screen = tmux(&socket, &["capture-pane", "-p", "-t", "teleop"]);
+    assert!(screen.contains("RECORDING"), "space did not start recording:\n{screen}");
+    // Hold `r` (+z) for 1.5 s, as a terminal's key repeat delivers it.
+    let hold = Instant::now();
+    while hold.elapsed() < Duration::from_millis(1500) {
+        tmux(&socket, &["send-keys", "-t", "teleop", "r"]);
+        std::thread::sleep(Duration::from_millis(40));
+    }
+    std::thread::sleep(Duration::from_millis(600));
+    tmux(&socket, &["send-keys", "-t", "teleop", "c"]);
+    std::thread::sleep(Duration::from_millis(800));
+    // Nothing was lifted: the operator marks it a failure, as the stand-in's check will.
+    tmux(&socket, &["send-keys", "-t", "teleop", "n"]);
+    let waiting = Instant::now();
+    while tmux(&socket, &["list-sessions"]).contains("teleop") {
+        assert!(waiting.elapsed() < Duration::from_secs(20), "teleop did not exit after its one episode");
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    Command::new("kill").args(["-TERM", &sim.id().to_string()]).status().expect("kill");
+    sim.wait().expect("sim exits");
+    let log = std::fs::read_to_string(dir.path().join("teleop.log")).unwrap_or_default();
+
+    let file = out.join("lift_000.mcap");
+    let episode = Episode::open(&file).unwrap_or_else(|e| panic!("{e}\nteleop log:\n{log}"));
+    assert_eq!((episode.meta.operator, episode.meta.success, episode.meta.seed), (Operator::Keyboard, Some(false), Some(3)));
+    let summary = episode.summary();
+    println!("{:#?}", summary.topics.iter().map(|t| (t.topic.clone(), t.count, t.rate_hz)).collect::<Vec<_>>());
+    for topic in ["/camera/camera/color/image_raw/compressed", "/camera/camera/color/camera_info", "/joint_states", "/mcr/ee_pose", "/mcr/gripper_state", "/mcr/action"] {
+        assert!(summary.topics.iter().any(|t| t.topic == topic && t.count > 3), "{topic} missing or nearly empty: {:?}", summary.topics);
+    }
+    let actions = episode.actions().expect("actions");
+    let up: Vec<_> = actions.iter().filter(|(_, a)| a.delta_position_m.z > 0.009).collect();
+    println!("{} actions, {} moving up at 0.1 m/s", actions.len(), up.len());
+    assert!((10..=20).contains(&up.len()), "1.5 s of +z at 10 Hz should give about 15 upward steps, got {}", up.len());
+    assert!(actions.iter().all(|(_, a)| a.delta_position_m.x.abs() < 1e-9 && a.delta_position_m.y.abs() < 1e-9), "only z was pressed");
+    assert!(actions.last().is_some_and(|(_, a)| (a.gripper - 1.0).abs() < 1e-9), "the gripper was closed before stopping");
+    // The flange went up by what was commanded (lock-step: each command is one period).
+    let path = episode.ee_path().expect("poses");
+    let rise = path.last().expect("pose").1.z - path.first().expect("pose").1.z;
+    let commanded: f64 = actions.iter().map(|(_, a)| a.delta_position_m.z).sum();
+    println!("flange rose {:.1} mm for {:.1} mm commanded", rise * 1e3, commanded * 1e3);
+    assert!((rise - commanded).abs() < 0.01, "rose {rise} m for {commanded} m commanded");
+    // And the demo replays in the stand-in from its seed.
+    let replay = mcr_ok(&["replay", file.to_str().expect("utf-8"), "--tolerance-m", "0.02"]);
+    println!("{replay}");
+    assert!(replay.contains("matches the recording"), "{replay}");
+}
