@@ -129,9 +129,16 @@ pub struct TeleopArgs {
     /// The stand-in's seed, when demonstrating there (recorded so `mcr replay` can check demos).
     #[arg(long)]
     pub sim_seed: Option<u64>,
-    /// Operator name for the metadata.
-    #[arg(long, default_value = "keyboard")]
-    pub operator_name: String,
+    /// Who operates: the keyboard, or the stand-in's scripted expert (it publishes its action on
+    /// /mcr_sim/expert_action; `mcr sim` then records one episode per run, from its --seed).
+    #[arg(long, value_enum, default_value = "keyboard")]
+    pub operator: TeleopOperator,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum TeleopOperator {
+    Keyboard,
+    Scripted,
 }
 
 #[derive(Debug, Args)]

@@ -69,6 +69,13 @@ pub struct Float64MultiArray {
 }
 ros_message!(Float64MultiArray, "std_msgs", "Float64MultiArray");
 
+/// std_msgs/Bool
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct Bool {
+    pub data: bool,
+}
+ros_message!(Bool, "std_msgs", "Bool");
+
 impl Float64MultiArray {
     /// A 1-d array with its layout filled in, as ros2_control's forward controllers expect.
     pub fn vector(label: &str, data: Vec<f64>) -> Self {

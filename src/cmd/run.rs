@@ -18,8 +18,9 @@ use mcr::ros::{PolicyNodeSpec, RosLink};
 use crate::cli::RunArgs;
 
 /// The ROS link, control step and output settings a launch config describes, around `actor`.
-/// `camera_info_topic` is subscribed for recording only (teleop).
-pub fn build<A: mcr::control::Actor>(setup: &RobotSetup, actor: A, domain_id: u16, camera_info_topic: Option<String>) -> anyhow::Result<(RosLink, ControlStep<A>, OutputSettings)> {
+/// `camera_info_topic` is subscribed for recording only, and the stand-in's expert topics when
+/// `stand_in_expert` (both for teleop).
+pub fn build<A: mcr::control::Actor>(setup: &RobotSetup, actor: A, domain_id: u16, camera_info_topic: Option<String>, stand_in_expert: bool) -> anyhow::Result<(RosLink, ControlStep<A>, OutputSettings)> {
     let c = &setup.config;
     let link = RosLink::start(PolicyNodeSpec {
         domain_id,
@@ -32,6 +33,7 @@ pub fn build<A: mcr::control::Actor>(setup: &RobotSetup, actor: A, domain_id: u1
         output_topic: c.output.topic.clone(),
         gripper_topic: c.gripper.command_topic.clone(),
         camera_info_topic,
+        stand_in_expert,
     })?;
     let joint_map = JointMap { gripper_joint: c.gripper.joint_name.clone(), gripper_closed_rad: c.gripper.closed_position_rad, ignored: c.joints.ignored_names.clone() };
     let step_config = StepConfig {
@@ -73,7 +75,7 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
     for signal in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
         signal_hook::flag::register(signal, Arc::clone(&stop)).context("installing signal handlers")?;
     }
-    let (link, mut control, out) = build(&setup, policy, setup.domain_id()?, None)?;
+    let (link, mut control, out) = build(&setup, policy, setup.domain_id()?, None, false)?;
     tracing::info!("control loop at {} Hz; {:?} commands on {}", c.control.rate_hz, c.output.interface, c.output.topic);
     let mut stats = run_loop(&mut control, &link, &out, &stop, None, |_| {});
     let counters = link.counters.summary();

@@ -19,7 +19,7 @@ use mcr::robot::safety::SafeCommand;
 use mcr::spaces::{Action, Observation};
 use mcr::teleop::{key_for, EpisodeEvent, Key, Mode, Teleop, KEYS};
 
-use crate::cli::TeleopArgs;
+use crate::cli::{TeleopArgs, TeleopOperator};
 
 /// The keys' action for this tick, handed to the control step as its actor.
 #[derive(Default)]
@@ -63,10 +63,21 @@ pub fn run(args: &TeleopArgs) -> anyhow::Result<()> {
     let image_format = if t.image_format == "raw" { ImageFormat::Raw } else { ImageFormat::Jpeg { quality: t.jpeg_quality } };
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
     let calibration_sha256 = record::calibration_sha256(&setup.calibration_files()).context("hashing the calibration files")?;
-    let (link, mut control, out) = super::run::build(&setup, Keys::default(), setup.domain_id()?, Some(t.camera_info_topic.clone()))?;
+    let scripted = args.operator == TeleopOperator::Scripted;
+    if scripted && args.episodes != 1 {
+        bail!("--operator scripted records one episode per `mcr sim` run (the stand-in has no reset topic yet); pass --episodes 1");
+    }
+    let (link, mut control, out) = super::run::build(&setup, Keys::default(), setup.domain_id()?, Some(t.camera_info_topic.clone()), scripted)?;
     let period = Duration::from_secs_f64(1.0 / c.control.rate_hz);
     let mut teleop = Teleop::new(t.linear_m_s, t.angular_rad_s, Duration::from_millis(t.key_hold_ms));
-    let _raw = RawTerminal::enter()?;
+    // The scripted operator needs no keyboard; it still shows the screen on a terminal.
+    use std::io::IsTerminal;
+    let interactive = std::io::stdin().is_terminal();
+    if !interactive && !scripted {
+        bail!("mcr teleop needs an interactive terminal (a TTY, `ssh -t`, or tmux)");
+    }
+    let _raw = if interactive { Some(RawTerminal::enter()?) } else { None };
+    let mut last_expert_seq = None;
     let mut screen = std::io::stdout();
     let (mut saved, mut episode): (u32, Option<Episode>) = (0, None);
     let mut next = Instant::now();
@@ -74,19 +85,32 @@ pub fn run(args: &TeleopArgs) -> anyhow::Result<()> {
     let mut ticks: Vec<Instant> = Vec::new();
     'control: loop {
         let now = Instant::now();
-        while event::poll(Duration::ZERO).unwrap_or(false) {
+        let mut keys = Vec::new();
+        while interactive && event::poll(Duration::ZERO).unwrap_or(false) {
             let Ok(Event::Key(k)) = event::read() else { continue };
             if k.kind == KeyEventKind::Release {
                 continue;
             }
-            let key = match k.code {
+            keys.extend(match k.code {
                 KeyCode::Char('c') if k.modifiers.contains(KeyModifiers::CONTROL) => Some(Key::Quit),
                 KeyCode::Esc => Some(Key::EmergencyStop),
                 KeyCode::Enter => Some(Key::StopSuccess),
                 KeyCode::Char(ch) => key_for(ch),
                 _ => None,
-            };
-            let Some(event) = key.and_then(|key| teleop.press(key, now)) else { continue };
+            });
+        }
+        if scripted {
+            // The expert starts once it speaks, and the stand-in's own check ends the episode.
+            let expert_ready = link.expert.get().is_some();
+            match &episode {
+                None if expert_ready && teleop.mode == Mode::Idle && saved == 0 => keys.push(Key::Start),
+                Some(e) if link.sim_success.get().is_some_and(|s| s.msg.data) => keys.push(Key::StopSuccess),
+                Some(e) if now.duration_since(e.started).as_secs_f64() > args.task.time_limit_s() => keys.push(Key::StopFailure),
+                _ => {}
+            }
+        }
+        for key in keys {
+            let Some(event) = teleop.press(key, now) else { continue };
             match event {
                 EpisodeEvent::EmergencyStop => {
                     for m in to_outbound(&SafeCommand::zero(control.last_pose()), out.interface, &out.frame_id, wall_ns(), out.gripper_closed_rad) {
@@ -100,7 +124,7 @@ pub fn run(args: &TeleopArgs) -> anyhow::Result<()> {
                         let path = args.out.join(format!("{}_{index:03}.mcap", args.task));
                         let meta = EpisodeMeta {
                             task: args.task.name().into(),
-                            operator: Operator::Keyboard,
+                            operator: if scripted { Operator::Scripted } else { Operator::Keyboard },
                             success: None,
                             seed: args.sim_seed,
                             control_rate_hz: c.control.rate_hz,
@@ -146,7 +170,19 @@ pub fn run(args: &TeleopArgs) -> anyhow::Result<()> {
             }
         }
 
-        let action = teleop.action(now, period.as_secs_f64());
+        let mut action = teleop.action(now, period.as_secs_f64());
+        if scripted && teleop.mode == Mode::Recording {
+            // Each expert action is used once; without a new one, hold still.
+            let fresh = link.expert.get().filter(|e| Some(e.seq) != last_expert_seq);
+            action = match fresh.as_deref().and_then(|e| Action::from_vector(&e.msg.data.iter().map(|&v| v as f32).collect::<Vec<_>>()).map(|a| (e.seq, a))) {
+                Some((seq, a)) => {
+                    last_expert_seq = Some(seq);
+                    teleop.gripper = a.gripper;
+                    a
+                }
+                None => Action::hold(teleop.gripper),
+            };
+        }
         control.actor_mut().0 = Some(action);
         let image = link.images.get();
         let joints = link.joints.get();
@@ -176,7 +212,9 @@ pub fn run(args: &TeleopArgs) -> anyhow::Result<()> {
         ticks.retain(|t| now.duration_since(*t) < Duration::from_secs(2));
         let rate = ticks.len() as f64 / 2.0;
         let hold = result.hold.as_ref().map(ToString::to_string);
-        draw(&mut screen, args, &teleop, saved, episode.as_ref().map(|e| now.duration_since(e.started)), rate, hold.as_deref(), &status)?;
+        if interactive {
+            draw(&mut screen, args, &teleop, saved, episode.as_ref().map(|e| now.duration_since(e.started)), rate, hold.as_deref(), &status)?;
+        }
 
         next += period;
         let after = Instant::now();

@@ -14,6 +14,12 @@ use crate::config::QosChoice;
 use crate::msg;
 use crate::stats::LogLimiter;
 
+/// The stand-in's own topics, beside the real cell's: its scripted expert's action for the
+/// current state (7 values, the action layout) once per control period, and its success check.
+/// `mcr teleop --operator scripted` drives the cell with them.
+pub const EXPERT_ACTION_TOPIC: &str = "/mcr_sim/expert_action";
+pub const TASK_SUCCESS_TOPIC: &str = "/mcr_sim/task_success";
+
 /// The topics of the stand-in node.
 #[derive(Debug, Clone)]
 pub struct CellNodeSpec {
@@ -51,6 +57,8 @@ pub struct CellNode {
     image: Publisher<msg::Image>,
     info: Publisher<msg::CameraInfo>,
     joints: Publisher<msg::JointState>,
+    expert: Publisher<msg::Float64MultiArray>,
+    success: Publisher<msg::Bool>,
     twist: Subscription<msg::TwistStamped>,
     joint_velocities: Subscription<msg::Float64MultiArray>,
     gripper: Subscription<msg::Float64MultiArray>,
@@ -72,6 +80,8 @@ impl CellNode {
             image: advertise(&mut node, &spec.image_topic, publisher_qos())?,
             info: advertise(&mut node, &spec.info_topic, publisher_qos())?,
             joints: advertise(&mut node, &spec.joints_topic, publisher_qos())?,
+            expert: advertise(&mut node, EXPERT_ACTION_TOPIC, publisher_qos())?,
+            success: advertise(&mut node, TASK_SUCCESS_TOPIC, publisher_qos())?,
             twist: subscribe(&mut node, &spec.twist_topic, command_qos())?,
             joint_velocities: subscribe(&mut node, &spec.joint_velocity_topic, command_qos())?,
             gripper: subscribe(&mut node, &spec.gripper_topic, command_qos())?,
@@ -102,6 +112,16 @@ impl CellNode {
 
     pub fn publish_joints(&mut self, joints: msg::JointState) {
         let r = self.joints.publish(joints).map_err(|e| format!("{e:?}"));
+        self.note_publish(r);
+    }
+
+    /// The expert's next action (in [`crate::record::ACTION_LABEL`] order) and the success check.
+    pub fn publish_expert(&mut self, action: [f64; 7], success: bool) {
+        let r = self
+            .expert
+            .publish(msg::Float64MultiArray::vector(crate::record::ACTION_LABEL, action.to_vec()))
+            .map_err(|e| format!("{e:?}"))
+            .and_then(|_| self.success.publish(msg::Bool { data: success }).map_err(|e| format!("{e:?}")));
         self.note_publish(r);
     }
 

@@ -118,6 +118,8 @@ pub struct PolicyNodeSpec {
     pub gripper_topic: String,
     /// Subscribed only for recording (teleop).
     pub camera_info_topic: Option<String>,
+    /// Also listen to the stand-in's expert and success check (teleop's scripted operator).
+    pub stand_in_expert: bool,
 }
 
 /// Where the ROS thread sends a copy of every accepted camera frame, CameraInfo and joint state
@@ -155,6 +157,9 @@ pub struct RosLink {
     pub joints: Latest<msg::JointState>,
     pub counters: Arc<Counters>,
     pub record_tap: RecordTap,
+    /// The stand-in's expert action and success check, when `stand_in_expert` asked for them.
+    pub expert: Latest<msg::Float64MultiArray>,
+    pub sim_success: Latest<msg::Bool>,
     outbound: Sender<Outbound>,
     stop: Arc<AtomicBool>,
     thread: Option<JoinHandle<()>>,
@@ -170,7 +175,17 @@ impl RosLink {
         let (outbound, outbound_rx) = crossbeam_channel::bounded(64);
         let (ready_tx, ready_rx) = crossbeam_channel::bounded(1);
         let record_tap = RecordTap::default();
-        let io = NodeIo { images: images.clone(), joints: joints.clone(), counters: Arc::clone(&counters), stop: Arc::clone(&stop), outbound: outbound_rx, tap: Arc::clone(&record_tap) };
+        let (expert, sim_success) = (Latest::default(), Latest::default());
+        let io = NodeIo {
+            images: images.clone(),
+            joints: joints.clone(),
+            counters: Arc::clone(&counters),
+            stop: Arc::clone(&stop),
+            outbound: outbound_rx,
+            tap: Arc::clone(&record_tap),
+            expert: expert.clone(),
+            sim_success: sim_success.clone(),
+        };
         let thread = std::thread::Builder::new()
             .name("mcr-ros".into())
             .spawn(move || match NodeThread::create(&spec) {
@@ -184,7 +199,7 @@ impl RosLink {
             })
             .map_err(|e| RosError::Setup(e.to_string()))?;
         ready_rx.recv().map_err(|_| RosError::ThreadDied)??;
-        Ok(RosLink { images, joints, counters, record_tap, outbound, stop, thread: Some(thread) })
+        Ok(RosLink { images, joints, counters, record_tap, expert, sim_success, outbound, stop, thread: Some(thread) })
     }
 
     /// Queue a message for publishing; never blocks. A full queue drops it and counts that.
@@ -220,6 +235,8 @@ struct NodeIo {
     stop: Arc<AtomicBool>,
     outbound: Receiver<Outbound>,
     tap: RecordTap,
+    expert: Latest<msg::Float64MultiArray>,
+    sim_success: Latest<msg::Bool>,
 }
 
 impl NodeIo {
@@ -249,6 +266,7 @@ struct NodeThread {
     command: CommandPublisher,
     gripper: Publisher<msg::Float64MultiArray>,
     camera_info: Option<Subscription<msg::CameraInfo>>,
+    stand_in: Option<(Subscription<msg::Float64MultiArray>, Subscription<msg::Bool>)>,
 }
 
 const IMAGES: Token = Token(1);
@@ -318,7 +336,13 @@ impl NodeThread {
             spec.output,
             spec.gripper_topic
         );
-        Ok(NodeThread { _context: context, _node: node, images, joints, command, gripper, camera_info })
+        let stand_in = if spec.stand_in_expert {
+            let reliable = || subscription_qos(QosChoice::Reliable);
+            Some((subscribe(&mut node, cell::EXPERT_ACTION_TOPIC, reliable())?, subscribe(&mut node, cell::TASK_SUCCESS_TOPIC, reliable())?))
+        } else {
+            None
+        };
+        Ok(NodeThread { _context: context, _node: node, images, joints, command, gripper, camera_info, stand_in })
     }
 
     fn run(&mut self, io: NodeIo) {
@@ -346,6 +370,14 @@ impl NodeThread {
             }
             self.drain_images(&io, &mut log, &mut image_order);
             self.drain_joints(&io, &mut log, &mut joint_order);
+            if let Some((expert, success)) = &self.stand_in {
+                while let Ok(Some((m, _))) = expert.take() {
+                    io.expert.put(m, Instant::now());
+                }
+                while let Ok(Some((m, _))) = success.take() {
+                    io.sim_success.put(m, Instant::now());
+                }
+            }
             if let Some(sub) = &self.camera_info {
                 while let Ok(Some((m, _))) = sub.take() {
                     io.record(|| crate::record::Sample::CameraInfo(Box::new(m)));

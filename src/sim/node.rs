@@ -61,8 +61,10 @@ impl SimNodeStats {
 struct Ticks {
     joints_period_s: f64,
     image_period_s: f64,
+    expert_period_s: f64,
     next_joints_s: f64,
     next_image_s: f64,
+    next_expert_s: f64,
 }
 
 struct SimNode<'a> {
@@ -98,7 +100,14 @@ pub fn run(setup: &SimSetup, task: TaskKind, seed: u64, domain_id: u16, stop: &A
         joint_velocity_topic: c.commands.joint_velocity_topic.clone(),
         gripper_topic: c.gripper.command_topic.clone(),
     })?;
-    let ticks = Ticks { joints_period_s: 1.0 / c.joints.rate_hz, image_period_s: 1.0 / c.camera.rate_hz, next_joints_s: 0.0, next_image_s: 0.0 };
+    let ticks = Ticks {
+        joints_period_s: 1.0 / c.joints.rate_hz,
+        image_period_s: 1.0 / c.camera.rate_hz,
+        expert_period_s: c.clock.lock_step_period_s,
+        next_joints_s: 0.0,
+        next_image_s: 0.0,
+        next_expert_s: 0.0,
+    };
     let mut node = SimNode {
         setup,
         cell,
@@ -166,9 +175,17 @@ impl SimNode<'_> {
         self.publish_due()
     }
 
-    /// Publish the sensor readings whose ticks simulated time has reached.
+    /// Publish the sensor readings (and the expert's action) whose ticks simulated time has reached.
     fn publish_due(&mut self) -> Result<(), SimNodeError> {
         let t = self.cell.time() + 1e-9;
+        if t >= self.ticks.next_expert_s {
+            let a = self.cell.expert_action(self.ticks.expert_period_s);
+            let (p, r) = (a.delta_position_m, a.delta_rotation_rad);
+            self.ros.publish_expert([p.x, p.y, p.z, r.x, r.y, r.z, a.gripper], self.cell.success());
+            while self.ticks.next_expert_s <= t {
+                self.ticks.next_expert_s += self.ticks.expert_period_s;
+            }
+        }
         if t >= self.ticks.next_joints_s {
             let m = self.joint_state();
             self.ros.publish_joints(m.clone());

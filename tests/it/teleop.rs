@@ -108,3 +108,50 @@ fn keyboard_episode_in_tmux_records_the_commanded_motion() {
     println!("{replay}");
     assert!(replay.contains("matches the recording"), "{replay}");
 }
+
+#[test]
+fn scripted_expert_demo_recorded_through_dds_replays_to_success() {
+    if !in_private_netns("teleop::scripted_expert_demo_recorded_through_dds_replays_to_success") {
+        return;
+    }
+    let dir = tempfile::tempdir().expect("tempdir");
+    let sim_config = config(dir.path(), "sim.toml", 45, |t| t.replace("mode = \"real_time\"", "mode = \"lock_step\""));
+    let teleop_config = config(dir.path(), "teleop.toml", 45, |t| t.replace("threads = 2", "threads = 1"));
+    let mut sim = Command::new(env!("CARGO_BIN_EXE_mcr"))
+        .args(["sim", "--task", "lift", "--seed", "5", "--config"])
+        .arg(&sim_config)
+        .env("RUST_LOG", "mcr=warn")
+        .spawn()
+        .expect("mcr sim starts");
+    let out = dir.path().join("demos");
+    // No terminal: the scripted operator runs headless.
+    let mut teleop = Command::new(env!("CARGO_BIN_EXE_mcr"))
+        .args(["teleop", "--operator", "scripted", "--task", "lift", "--episodes", "1", "--sim-seed", "5", "--config"])
+        .arg(&teleop_config)
+        .arg("--out")
+        .arg(&out)
+        .env("RUST_LOG", "mcr=warn")
+        .stdin(std::process::Stdio::null())
+        .spawn()
+        .expect("mcr teleop starts");
+    let started = Instant::now();
+    let status = loop {
+        if let Some(s) = teleop.try_wait().expect("wait") {
+            break s;
+        }
+        if started.elapsed() > Duration::from_secs(90) {
+            let _ = teleop.kill();
+            panic!("the scripted episode did not finish in 90 s");
+        }
+        std::thread::sleep(Duration::from_millis(200));
+    };
+    Command::new("kill").args(["-TERM", &sim.id().to_string()]).status().expect("kill");
+    sim.wait().expect("sim exits");
+    assert!(status.success(), "mcr teleop failed");
+    let file = out.join("lift_000.mcap");
+    let episode = Episode::open(&file).unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!((episode.meta.operator, episode.meta.success), (Operator::Scripted, Some(true)));
+    let replay = mcr_ok(&["replay", file.to_str().expect("utf-8"), "--tolerance-m", "0.02"]);
+    println!("{replay}");
+    assert!(replay.contains("replayed true") && replay.contains("matches the recording"), "{replay}");
+}
