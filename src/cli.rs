@@ -241,9 +241,17 @@ pub struct EvalArgs {
     /// Folder for trials.jsonl (and rollout recordings with --record); default <policy>/eval.
     #[arg(long)]
     pub out: Option<PathBuf>,
-    /// Record every rollout as an MCAP episode (JPEG images).
+    /// Record every rollout as an MCAP episode (JPEG images; stand-in only).
     #[arg(long)]
     pub record: bool,
+    /// Trials on the robot (or on `mcr sim`, which speaks its topics) instead of in-process: the
+    /// operator resets the scene, starts each trial with space, and marks it with y (success) or
+    /// n (failure); e or Esc is the emergency stop. Needs a terminal.
+    #[arg(long)]
+    pub robot: bool,
+    /// Launch config for --robot (topics, rate, output interface, calibration).
+    #[arg(long, default_value = "launch_configs/robot.toml")]
+    pub robot_config: PathBuf,
     #[command(flatten)]
     pub compute: ComputeArgs,
 }

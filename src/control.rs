@@ -222,7 +222,7 @@ pub fn run_loop<A: Actor>(
     let mut last_summary = Instant::now();
     let mut holding = false;
     let mut last_tick: Option<Instant> = None;
-    let mut next = Instant::now();
+    let mut pacer = Pacer::new(period);
     let mut steps = 0u64;
     while !stop.load(Ordering::SeqCst) && max_steps.is_none_or(|m| steps < m) {
         let now = Instant::now();
@@ -254,22 +254,47 @@ pub fn run_loop<A: Actor>(
             tracing::info!("{}; {}", stats.summary_and_reset(), link.counters.summary());
             last_summary = now;
         }
-        next += period;
-        let after = Instant::now();
-        if next > after {
-            std::thread::sleep(next - after);
-        } else {
+        if pacer.wait() {
             stats.overruns += 1;
             total.overruns += 1;
-            next = after;
         }
     }
     tracing::info!("stopping: sending a zero command");
-    let zero = SafeCommand::zero(control.last_pose);
-    for m in to_outbound(&zero, out.interface, &out.frame_id, wall_ns(), out.gripper_closed_rad) {
+    send_zero(link, control.last_pose, out);
+    total
+}
+
+/// Queue a zero command (the gripper left alone) at once: stops, emergency stops, exits.
+pub fn send_zero(link: &crate::ros::RosLink, pose: Isometry3<f64>, out: &OutputSettings) {
+    for m in to_outbound(&SafeCommand::zero(pose), out.interface, &out.frame_id, wall_ns(), out.gripper_closed_rad) {
         link.send(m);
     }
-    total
+}
+
+/// Fixed-rate pacing: sleeps to the next tick; a tick already past is an overrun, and the
+/// schedule restarts from now rather than racing to catch up.
+pub struct Pacer {
+    next: Instant,
+    period: Duration,
+}
+
+impl Pacer {
+    pub fn new(period: Duration) -> Pacer {
+        Pacer { next: Instant::now(), period }
+    }
+
+    /// Wait for the next tick; true when this one overran.
+    pub fn wait(&mut self) -> bool {
+        self.next += self.period;
+        let now = Instant::now();
+        if self.next > now {
+            std::thread::sleep(self.next - now);
+            false
+        } else {
+            self.next = now;
+            true
+        }
+    }
 }
 
 /// Per-step timing, summarised every few seconds and at exit.

@@ -98,7 +98,101 @@ struct TrialLog {
     recording: Option<PathBuf>,
 }
 
+/// The policy while a trial runs; between trials the arm holds.
+struct Gated {
+    policy: Policy,
+    running: bool,
+}
+
+impl mcr::control::Actor for Gated {
+    fn act(&mut self, obs: &Observation) -> Result<Action, String> {
+        if self.running {
+            self.policy.act(obs).map_err(|e| e.to_string())
+        } else {
+            Ok(Action::hold(obs.proprio.gripper))
+        }
+    }
+}
+
+fn print_table(task: mcr::sim::TaskKind, successes: usize, trials: u32, log: &std::path::Path) {
+    println!();
+    println!("| task | successes / trials |");
+    println!("| --- | --- |");
+    println!("| {task} | {successes} / {trials} |");
+    println!();
+    println!("per-trial results: {}", log.display());
+}
+
+/// Operator-run trials over ROS: the same node as `mcr run`, gated by the operator's keys.
+fn robot_eval(args: &EvalArgs) -> anyhow::Result<()> {
+    use mcr::control::{to_outbound, wall_ns};
+    use mcr::teleop::{EpisodeEvent, Key, Mode, Teleop};
+    let setup = mcr::config::RobotSetup::load(&args.robot_config)?;
+    let c = &setup.config;
+    let compute = super::compute(&args.compute)?;
+    let policy = Policy::load(&args.policy, compute).with_context(|| format!("loading policy {}", args.policy.display()))?;
+    if (policy.manifest().control_rate_hz - c.control.rate_hz).abs() > 1e-9 {
+        anyhow::bail!("{} runs at {} Hz but the policy was trained at {} Hz", args.robot_config.display(), c.control.rate_hz, policy.manifest().control_rate_hz);
+    }
+    let out_dir = args.out.clone().unwrap_or_else(|| args.policy.join("eval"));
+    std::fs::create_dir_all(&out_dir).with_context(|| format!("creating {}", out_dir.display()))?;
+    let log_path = out_dir.join("trials.jsonl");
+    let mut log = std::fs::File::create(&log_path).with_context(|| format!("creating {}", log_path.display()))?;
+    let (link, mut control, out) = super::run::build(&setup, Gated { policy, running: false }, setup.domain_id()?, None, false)?;
+    let period = std::time::Duration::from_secs_f64(1.0 / c.control.rate_hz);
+    let mut keys = Teleop::new(0.0, 0.0, period);
+    let raw = super::teleop::RawTerminal::enter()?;
+    let (mut done, mut successes, mut started) = (0u32, 0usize, None);
+    let mut status = "reset the scene, then press space to start trial 1".to_owned();
+    let mut pacer = mcr::control::Pacer::new(period);
+    'trials: while done < args.trials {
+        let now = std::time::Instant::now();
+        for key in super::teleop::pressed_keys() {
+            // Motion, gripper and speed keys mean nothing here: the policy drives.
+            if matches!(key, Key::Move { .. } | Key::GripperClose | Key::GripperOpen | Key::Faster | Key::Slower | Key::Discard) {
+                continue;
+            }
+            match keys.press(key, now) {
+                Some(EpisodeEvent::Started) => {
+                    started.get_or_insert(now);
+                    status = format!("trial {} running: y success, n failure, e emergency stop", done + 1);
+                }
+                Some(EpisodeEvent::Finished { success }) => {
+                    let seconds = started.take().map_or(0.0, |s| now.duration_since(s).as_secs_f64());
+                    successes += usize::from(success);
+                    writeln!(log, "{}", serde_json::json!({"trial": done, "success": success, "seconds": seconds}))?;
+                    done += 1;
+                    status = format!("trial {done} marked {}; reset the scene, then space", if success { "success" } else { "failure" });
+                }
+                Some(EpisodeEvent::EmergencyStop) => {
+                    mcr::control::send_zero(&link, control.last_pose(), &out);
+                    status = "EMERGENCY STOP: zero command sent; space resumes the trial".into();
+                }
+                Some(EpisodeEvent::Quit) => break 'trials,
+                Some(EpisodeEvent::Discarded) | None => {}
+            }
+        }
+        control.actor_mut().running = keys.mode == Mode::Recording;
+        let result = control.step(now, link.images.get().as_deref(), link.joints.get().as_deref());
+        for m in to_outbound(&result.command, out.interface, &out.frame_id, wall_ns(), out.gripper_closed_rad) {
+            link.send(m);
+        }
+        let hold = result.hold.as_ref().map(ToString::to_string).unwrap_or_else(|| "fresh".into());
+        print!("\x1b[2J\x1b[H{} on the robot: trial {} of {}, {successes} successes so far\r\nstreams: {hold}\r\n{status}\r\n[space] start  [y] success  [n] failure  [e/Esc] EMERGENCY STOP  [q] quit\r\n", args.task, (done + 1).min(args.trials), args.trials);
+        std::io::stdout().flush()?;
+        pacer.wait();
+    }
+    mcr::control::send_zero(&link, control.last_pose(), &out);
+    link.shutdown();
+    drop(raw);
+    print_table(args.task, successes, done, &log_path);
+    Ok(())
+}
+
 pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
+    if args.robot {
+        return robot_eval(args);
+    }
     let setup = SimSetup::load(&args.config)?;
     let compute = super::compute(&args.compute)?;
     let policy = Policy::load(&args.policy, compute).with_context(|| format!("loading policy {}", args.policy.display()))?;
@@ -153,11 +247,6 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
         progress.inc(1);
     }
     progress.finish_and_clear();
-    println!();
-    println!("| task | successes / trials |");
-    println!("| --- | --- |");
-    println!("| {} | {successes} / {} |", args.task, args.trials);
-    println!();
-    println!("per-trial results: {}", log_path.display());
+    print_table(args.task, successes, args.trials, &log_path);
     Ok(())
 }

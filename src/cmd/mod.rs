@@ -8,7 +8,7 @@ mod encode;
 mod learn;
 pub mod run;
 mod sim;
-mod teleop;
+pub mod teleop;
 
 use crate::cli::{BenchCommand, Command, ComputeArgs};
 

@@ -15,7 +15,6 @@ use mcr::config::RobotSetup;
 use mcr::control::{to_outbound, wall_ns, Actor};
 use mcr::msg;
 use mcr::record::{self, EpisodeMeta, ImageFormat, Operator, RecordOptions, Recorder, Sample};
-use mcr::robot::safety::SafeCommand;
 use mcr::spaces::{Action, Observation};
 use mcr::teleop::{key_for, EpisodeEvent, Key, Mode, Teleop, KEYS};
 
@@ -32,10 +31,10 @@ impl Actor for Keys {
 }
 
 /// Raw mode for the session; restored on drop, whatever happens.
-struct RawTerminal;
+pub struct RawTerminal;
 
 impl RawTerminal {
-    fn enter() -> anyhow::Result<RawTerminal> {
+    pub fn enter() -> anyhow::Result<RawTerminal> {
         terminal::enable_raw_mode().context("mcr teleop needs an interactive terminal (a TTY, `ssh -t`, or tmux)")?;
         Ok(RawTerminal)
     }
@@ -80,25 +79,12 @@ pub fn run(args: &TeleopArgs) -> anyhow::Result<()> {
     let mut last_expert_seq = None;
     let mut screen = std::io::stdout();
     let (mut saved, mut episode): (u32, Option<Episode>) = (0, None);
-    let mut next = Instant::now();
+    let mut pacer = mcr::control::Pacer::new(period);
     let mut status = String::from("press space to start an episode");
     let mut ticks: Vec<Instant> = Vec::new();
     'control: loop {
         let now = Instant::now();
-        let mut keys = Vec::new();
-        while interactive && event::poll(Duration::ZERO).unwrap_or(false) {
-            let Ok(Event::Key(k)) = event::read() else { continue };
-            if k.kind == KeyEventKind::Release {
-                continue;
-            }
-            keys.extend(match k.code {
-                KeyCode::Char('c') if k.modifiers.contains(KeyModifiers::CONTROL) => Some(Key::Quit),
-                KeyCode::Esc => Some(Key::EmergencyStop),
-                KeyCode::Enter => Some(Key::StopSuccess),
-                KeyCode::Char(ch) => key_for(ch),
-                _ => None,
-            });
-        }
+        let mut keys = if interactive { pressed_keys() } else { Vec::new() };
         if scripted {
             // The expert starts once it speaks, and the stand-in's own check ends the episode.
             let expert_ready = link.expert.get().is_some();
@@ -113,9 +99,7 @@ pub fn run(args: &TeleopArgs) -> anyhow::Result<()> {
             let Some(event) = teleop.press(key, now) else { continue };
             match event {
                 EpisodeEvent::EmergencyStop => {
-                    for m in to_outbound(&SafeCommand::zero(control.last_pose()), out.interface, &out.frame_id, wall_ns(), out.gripper_closed_rad) {
-                        link.send(m);
-                    }
+                    mcr::control::send_zero(&link, control.last_pose(), &out);
                     status = "EMERGENCY STOP: zero command sent; space resumes".into();
                 }
                 EpisodeEvent::Started => {
@@ -216,17 +200,9 @@ pub fn run(args: &TeleopArgs) -> anyhow::Result<()> {
             draw(&mut screen, args, &teleop, saved, episode.as_ref().map(|e| now.duration_since(e.started)), rate, hold.as_deref(), &status)?;
         }
 
-        next += period;
-        let after = Instant::now();
-        if next > after {
-            std::thread::sleep(next - after);
-        } else {
-            next = after;
-        }
+        pacer.wait();
     }
-    for m in to_outbound(&SafeCommand::zero(control.last_pose()), out.interface, &out.frame_id, wall_ns(), out.gripper_closed_rad) {
-        link.send(m);
-    }
+    mcr::control::send_zero(&link, control.last_pose(), &out);
     if let Some(e) = episode.take() {
         *link.record_tap.lock().unwrap_or_else(|p| p.into_inner()) = None;
         // Quit mid-episode: kept, without a verdict.
@@ -236,6 +212,26 @@ pub fn run(args: &TeleopArgs) -> anyhow::Result<()> {
     drop(_raw);
     println!("{saved} episodes saved in {}", args.out.display());
     Ok(())
+}
+
+/// The keys pressed since the last call (raw mode), mapped; Esc is the emergency stop, Enter
+/// stops with success, Ctrl-C quits.
+pub fn pressed_keys() -> Vec<Key> {
+    let mut keys = Vec::new();
+    while event::poll(Duration::ZERO).unwrap_or(false) {
+        let Ok(Event::Key(k)) = event::read() else { continue };
+        if k.kind == KeyEventKind::Release {
+            continue;
+        }
+        keys.extend(match k.code {
+            KeyCode::Char('c') if k.modifiers.contains(KeyModifiers::CONTROL) => Some(Key::Quit),
+            KeyCode::Esc => Some(Key::EmergencyStop),
+            KeyCode::Enter => Some(Key::StopSuccess),
+            KeyCode::Char(ch) => key_for(ch),
+            _ => None,
+        });
+    }
+    keys
 }
 
 /// The first free episode number in `dir` for `task`.

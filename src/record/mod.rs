@@ -94,6 +94,14 @@ impl EpisodeMeta {
     }
 }
 
+/// An MCAP error with its cause (mcap's own text hides the io::Error, e.g. "No space left").
+fn mcap_why(e: &mcap::McapError) -> String {
+    match std::error::Error::source(e) {
+        Some(cause) => format!("{e}: {cause}"),
+        None => e.to_string(),
+    }
+}
+
 /// sha256 over the named calibration files' bytes, in order.
 pub fn calibration_sha256(files: &[PathBuf]) -> std::io::Result<String> {
     use sha2::{Digest, Sha256};

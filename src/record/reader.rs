@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 use nalgebra::Vector3;
 
 use super::schema::Schema;
-use super::{EpisodeMeta, RecordError, ACTION_TOPIC, EE_POSE_TOPIC, META_NAME};
+use super::{mcap_why, EpisodeMeta, RecordError, ACTION_TOPIC, EE_POSE_TOPIC, META_NAME};
 use crate::msg;
 use crate::robot::joints::JointMap;
 use crate::robot::kinematics;
@@ -246,7 +246,7 @@ pub fn recover(path: &Path, out: &Path) -> Result<u64, RecordError> {
     meta.success = None;
     let stream = mcap::MessageStream::new_with_options(&bytes, mcap::read::Options::IgnoreEndMagic.into()).map_err(|e| RecordError::Damaged { path: path.to_owned(), why: e.to_string() })?;
     let file = std::fs::File::create(out).map_err(|source| RecordError::Create { path: out.to_owned(), source })?;
-    let fail = |e: mcap::McapError| RecordError::Write { path: out.to_owned(), messages: 0, why: e.to_string() };
+    let fail = |e: mcap::McapError| RecordError::Write { path: out.to_owned(), messages: 0, why: mcap_why(&e) };
     let mut w = mcap::WriteOptions::new().profile("ros2").compression(None).create(std::io::BufWriter::new(file)).map_err(fail)?;
     let mut kept = 0u64;
     for m in stream {

@@ -18,7 +18,7 @@ use crossbeam_channel::{Receiver, RecvTimeoutError, Sender, TrySendError};
 use serde::{Deserialize, Serialize};
 
 use super::schema::Schema;
-use super::{EpisodeMeta, RecordError, ACTION_LABEL, ACTION_TOPIC, EE_POSE_TOPIC, GRIPPER_TOPIC, META_NAME};
+use super::{mcap_why, EpisodeMeta, RecordError, ACTION_LABEL, ACTION_TOPIC, EE_POSE_TOPIC, GRIPPER_TOPIC, META_NAME};
 use crate::msg;
 
 /// How camera frames go into the file.
@@ -172,7 +172,7 @@ fn channel<T: Schema>(w: &mut mcap::Writer<BufWriter<File>>, topic: &str) -> mca
 
 impl Output {
     fn open(path: &Path, file: BufWriter<File>, meta: &EpisodeMeta, image_format: ImageFormat) -> Result<Output, RecordError> {
-        let fail = |e: mcap::McapError| RecordError::Write { path: path.to_owned(), messages: 0, why: e.to_string() };
+        let fail = |e: mcap::McapError| RecordError::Write { path: path.to_owned(), messages: 0, why: mcap_why(&e) };
         let mut writer = mcap::WriteOptions::new().profile("ros2").library(format!("mcr {}", env!("CARGO_PKG_VERSION"))).compression(None).create(file).map_err(fail)?;
         let image = match image_format {
             ImageFormat::Raw => channel::<msg::Image>(&mut writer, &meta.image_topic),
@@ -204,7 +204,7 @@ impl Output {
             let job = match rx.recv_timeout(flush_period) {
                 Ok(job) => job,
                 Err(RecvTimeoutError::Timeout) => {
-                    self.writer.flush().map_err(|e| self.fail(e))?;
+                    self.writer.flush().map_err(|e| self.fail(mcap_why(&e)))?;
                     last_flush = Instant::now();
                     continue;
                 }
@@ -214,8 +214,8 @@ impl Output {
             match job {
                 Job::Sample { log_ns, sample } => self.write(log_ns, sample)?,
                 Job::Finish(meta) => {
-                    self.writer.write_metadata(&mcap::records::Metadata { name: META_NAME.into(), metadata: meta.to_map() }).map_err(|e| self.fail(e))?;
-                    self.writer.finish().map_err(|e| self.fail(e))?;
+                    self.writer.write_metadata(&mcap::records::Metadata { name: META_NAME.into(), metadata: meta.to_map() }).map_err(|e| self.fail(mcap_why(&e)))?;
+                    self.writer.finish().map_err(|e| self.fail(mcap_why(&e)))?;
                     busy += t.elapsed();
                     let bytes = std::fs::metadata(&self.path).map(|m| m.len()).unwrap_or(0);
                     return Ok(RecordSummary { path: self.path.clone(), messages: self.messages, bytes, dropped: 0, busy });
@@ -224,7 +224,7 @@ impl Output {
             // Flush on either clock: wall time bounds a crash's loss for a live recording, log
             // time for one running faster than real time (the stand-in in-process).
             if last_flush.elapsed() >= flush_period || self.last_log_ns.saturating_sub(flushed_log_ns) >= flush_period.as_nanos() as u64 {
-                self.writer.flush().map_err(|e| self.fail(e))?;
+                self.writer.flush().map_err(|e| self.fail(mcap_why(&e)))?;
                 last_flush = Instant::now();
                 flushed_log_ns = self.last_log_ns;
             }
@@ -252,7 +252,7 @@ impl Output {
         let bytes = bytes.map_err(|e| self.fail(e))?;
         self.sequence = self.sequence.wrapping_add(1);
         let header = mcap::records::MessageHeader { channel_id: channel, sequence: self.sequence, log_time: log_ns, publish_time: publish_ns };
-        self.writer.write_to_known_channel(&header, &bytes).map_err(|e| self.fail(e))?;
+        self.writer.write_to_known_channel(&header, &bytes).map_err(|e| self.fail(mcap_why(&e)))?;
         self.messages += 1;
         if self.messages == 1 {
             self.last_log_ns = log_ns;

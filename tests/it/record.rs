@@ -164,4 +164,10 @@ fn bad_files_give_named_errors() {
     r.finish(&test_episode_meta(10.0)).expect("finish");
     let e = Episode::open(&blind).expect("opens").steps().expect_err("no images");
     assert!(e.to_string().contains("no camera images") && e.to_string().contains("blind.mcap"), "{e}");
+    // A full disk (/dev/full refuses every write) is a clear error, not a panic.
+    let full = std::path::Path::new("/dev/full");
+    if full.exists() {
+        let e = Recorder::start(full, &test_episode_meta(10.0), RecordOptions::default()).err().expect("a full disk is an error");
+        assert!(e.to_string().contains("/dev/full") && e.to_string().to_lowercase().contains("no space"), "{e}");
+    }
 }

@@ -155,3 +155,65 @@ fn scripted_expert_demo_recorded_through_dds_replays_to_success() {
     println!("{replay}");
     assert!(replay.contains("replayed true") && replay.contains("matches the recording"), "{replay}");
 }
+
+#[test]
+fn operator_run_trials_on_the_ros_side_are_started_and_marked_by_key() {
+    if !in_private_netns("teleop::operator_run_trials_on_the_ros_side_are_started_and_marked_by_key") {
+        return;
+    }
+    let dir = tempfile::tempdir().expect("tempdir");
+    // A small real bundle: three scripted demos, a generated encoder, a couple of epochs.
+    let demos = dir.path().join("demos");
+    let policy = dir.path().join("policy");
+    mcr_ok(&["collect", "--task", "lift", "--episodes", "3", "--out", demos.to_str().expect("utf-8")]);
+    mcr_ok(&["train", "--demos", demos.to_str().expect("utf-8"), "--random-encoder", "resnet18", "--epochs", "2", "--out", policy.to_str().expect("utf-8")]);
+    let sim_config = config(dir.path(), "sim.toml", 46, |t| t.replace("mode = \"real_time\"", "mode = \"lock_step\""));
+    let robot_config = config(dir.path(), "robot.toml", 46, |t| t.replace("threads = 2", "threads = 1"));
+    let mut sim = Command::new(env!("CARGO_BIN_EXE_mcr"))
+        .args(["sim", "--task", "lift", "--seed", "2", "--config"])
+        .arg(&sim_config)
+        .env("RUST_LOG", "mcr=warn")
+        .spawn()
+        .expect("mcr sim starts");
+    let out = dir.path().join("eval");
+    let socket = format!("mcr-eval-{}", std::process::id());
+    let eval = format!(
+        "RUST_LOG=mcr=warn {} eval --robot --robot-config {} --policy {} --task lift --trials 2 --out {} --threads 1 2> {}",
+        env!("CARGO_BIN_EXE_mcr"),
+        robot_config.display(),
+        policy.display(),
+        out.display(),
+        dir.path().join("eval.log").display()
+    );
+    tmux(&socket, &["new-session", "-d", "-s", "eval", "-x", "130", "-y", "30", &eval]);
+    let started = Instant::now();
+    let mut screen = String::new();
+    while !screen.contains("streams: fresh") {
+        assert!(started.elapsed() < Duration::from_secs(60), "eval never saw fresh streams; screen:\n{screen}");
+        std::thread::sleep(Duration::from_millis(200));
+        screen = tmux(&socket, &["capture-pane", "-p", "-t", "eval"]);
+    }
+    let key = |k: &str, wait_ms: u64| {
+        tmux(&socket, &["send-keys", "-t", "eval", k]);
+        std::thread::sleep(Duration::from_millis(wait_ms));
+    };
+    key("Space", 800);
+    assert!(tmux(&socket, &["capture-pane", "-p", "-t", "eval"]).contains("trial 1 running"));
+    key("y", 500);
+    key("Space", 500);
+    key("e", 400);
+    assert!(tmux(&socket, &["capture-pane", "-p", "-t", "eval"]).contains("EMERGENCY STOP"));
+    key("Space", 400);
+    key("n", 0);
+    let waiting = Instant::now();
+    while tmux(&socket, &["list-sessions"]).contains("eval") {
+        assert!(waiting.elapsed() < Duration::from_secs(20), "eval did not exit after its trials");
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    Command::new("kill").args(["-TERM", &sim.id().to_string()]).status().expect("kill");
+    sim.wait().expect("sim exits");
+    let log = std::fs::read_to_string(out.join("trials.jsonl")).unwrap_or_else(|e| panic!("no trials.jsonl ({e}); eval log:\n{}", std::fs::read_to_string(dir.path().join("eval.log")).unwrap_or_default()));
+    let trials: Vec<serde_json::Value> = log.lines().map(|l| serde_json::from_str(l).expect("json line")).collect();
+    assert_eq!(trials.len(), 2, "{log}");
+    assert_eq!((trials[0]["success"].as_bool(), trials[1]["success"].as_bool()), (Some(true), Some(false)));
+}
