@@ -145,44 +145,49 @@ fn robot_eval(args: &EvalArgs) -> anyhow::Result<()> {
     let (mut done, mut successes, mut started) = (0u32, 0usize, None);
     let mut status = "reset the scene, then press space to start trial 1".to_owned();
     let mut pacer = mcr::control::Pacer::new(period);
-    'trials: while done < args.trials {
-        let now = std::time::Instant::now();
-        for key in super::teleop::pressed_keys() {
-            // Motion, gripper and speed keys mean nothing here: the policy drives.
-            if matches!(key, Key::Move { .. } | Key::GripperClose | Key::GripperOpen | Key::Faster | Key::Slower | Key::Discard) {
-                continue;
+    // Any error inside still ends with the zero command below.
+    let outcome = (|| -> anyhow::Result<()> {
+        'trials: while done < args.trials {
+            let now = std::time::Instant::now();
+            for key in super::teleop::pressed_keys() {
+                // Motion, gripper and speed keys mean nothing here: the policy drives.
+                if matches!(key, Key::Move { .. } | Key::GripperClose | Key::GripperOpen | Key::Faster | Key::Slower | Key::Discard) {
+                    continue;
+                }
+                match keys.press(key, now) {
+                    Some(EpisodeEvent::Started) => {
+                        started.get_or_insert(now);
+                        status = format!("trial {} running: y success, n failure, e emergency stop", done + 1);
+                    }
+                    Some(EpisodeEvent::Finished { success }) => {
+                        let seconds = started.take().map_or(0.0, |s| now.duration_since(s).as_secs_f64());
+                        successes += usize::from(success);
+                        writeln!(log, "{}", serde_json::json!({"trial": done, "success": success, "seconds": seconds}))?;
+                        done += 1;
+                        status = format!("trial {done} marked {}; reset the scene, then space", if success { "success" } else { "failure" });
+                    }
+                    Some(EpisodeEvent::EmergencyStop) => {
+                        mcr::control::send_zero(&link, control.last_pose(), &out);
+                        status = "EMERGENCY STOP: zero command sent; space resumes the trial".into();
+                    }
+                    Some(EpisodeEvent::Quit) => break 'trials,
+                    Some(EpisodeEvent::Discarded) | None => {}
+                }
             }
-            match keys.press(key, now) {
-                Some(EpisodeEvent::Started) => {
-                    started.get_or_insert(now);
-                    status = format!("trial {} running: y success, n failure, e emergency stop", done + 1);
-                }
-                Some(EpisodeEvent::Finished { success }) => {
-                    let seconds = started.take().map_or(0.0, |s| now.duration_since(s).as_secs_f64());
-                    successes += usize::from(success);
-                    writeln!(log, "{}", serde_json::json!({"trial": done, "success": success, "seconds": seconds}))?;
-                    done += 1;
-                    status = format!("trial {done} marked {}; reset the scene, then space", if success { "success" } else { "failure" });
-                }
-                Some(EpisodeEvent::EmergencyStop) => {
-                    mcr::control::send_zero(&link, control.last_pose(), &out);
-                    status = "EMERGENCY STOP: zero command sent; space resumes the trial".into();
-                }
-                Some(EpisodeEvent::Quit) => break 'trials,
-                Some(EpisodeEvent::Discarded) | None => {}
+            control.actor_mut().running = keys.mode == Mode::Recording;
+            let result = control.step(now, link.images.get().as_deref(), link.joints.get().as_deref());
+            for m in to_outbound(&result.command, out.interface, &out.frame_id, wall_ns(), out.gripper_closed_rad) {
+                link.send(m);
             }
+            let hold = result.hold.as_ref().map(ToString::to_string).unwrap_or_else(|| "fresh".into());
+            print!("\x1b[2J\x1b[H{} on the robot: trial {} of {}, {successes} successes so far\r\nstreams: {hold}\r\n{status}\r\n[space] start  [y] success  [n] failure  [e/Esc] EMERGENCY STOP  [q] quit\r\n", args.task, (done + 1).min(args.trials), args.trials);
+            std::io::stdout().flush()?;
+            pacer.wait();
         }
-        control.actor_mut().running = keys.mode == Mode::Recording;
-        let result = control.step(now, link.images.get().as_deref(), link.joints.get().as_deref());
-        for m in to_outbound(&result.command, out.interface, &out.frame_id, wall_ns(), out.gripper_closed_rad) {
-            link.send(m);
-        }
-        let hold = result.hold.as_ref().map(ToString::to_string).unwrap_or_else(|| "fresh".into());
-        print!("\x1b[2J\x1b[H{} on the robot: trial {} of {}, {successes} successes so far\r\nstreams: {hold}\r\n{status}\r\n[space] start  [y] success  [n] failure  [e/Esc] EMERGENCY STOP  [q] quit\r\n", args.task, (done + 1).min(args.trials), args.trials);
-        std::io::stdout().flush()?;
-        pacer.wait();
-    }
+        Ok(())
+    })();
     mcr::control::send_zero(&link, control.last_pose(), &out);
+    outcome?;
     link.shutdown();
     drop(raw);
     print_table(args.task, successes, done, &log_path);

@@ -82,132 +82,137 @@ pub fn run(args: &TeleopArgs) -> anyhow::Result<()> {
     let mut pacer = mcr::control::Pacer::new(period);
     let mut status = String::from("press space to start an episode");
     let mut ticks: Vec<Instant> = Vec::new();
-    'control: loop {
-        let now = Instant::now();
-        let mut keys = if interactive { pressed_keys() } else { Vec::new() };
-        if scripted {
-            // The expert starts once it speaks, and the stand-in's own check ends the episode.
-            let expert_ready = link.expert.get().is_some();
-            match &episode {
-                None if expert_ready && teleop.mode == Mode::Idle && saved == 0 => keys.push(Key::Start),
-                Some(e) if link.sim_success.get().is_some_and(|s| s.msg.data) => keys.push(Key::StopSuccess),
-                Some(e) if now.duration_since(e.started).as_secs_f64() > args.task.time_limit_s() => keys.push(Key::StopFailure),
-                _ => {}
+    // Any error inside still ends with the zero command below: on a robot, doubt means stop.
+    let outcome = (|| -> anyhow::Result<()> {
+        'control: loop {
+            let now = Instant::now();
+            let mut keys = if interactive { pressed_keys() } else { Vec::new() };
+            if scripted {
+                // The expert starts once it speaks, and the stand-in's own check ends the episode.
+                let expert_ready = link.expert.get().is_some();
+                match &episode {
+                    None if expert_ready && teleop.mode == Mode::Idle && saved == 0 => keys.push(Key::Start),
+                    Some(e) if link.sim_success.get().is_some_and(|s| s.msg.data) => keys.push(Key::StopSuccess),
+                    Some(e) if now.duration_since(e.started).as_secs_f64() > args.task.time_limit_s() => keys.push(Key::StopFailure),
+                    _ => {}
+                }
             }
-        }
-        for key in keys {
-            let Some(event) = teleop.press(key, now) else { continue };
-            match event {
-                EpisodeEvent::EmergencyStop => {
-                    mcr::control::send_zero(&link, control.last_pose(), &out);
-                    status = "EMERGENCY STOP: zero command sent; space resumes".into();
-                }
-                EpisodeEvent::Started => {
-                    if episode.is_none() {
-                        let index = next_index(&args.out, args.task.name());
-                        let path = args.out.join(format!("{}_{index:03}.mcap", args.task));
-                        let meta = EpisodeMeta {
-                            task: args.task.name().into(),
-                            operator: if scripted { Operator::Scripted } else { Operator::Keyboard },
-                            success: None,
-                            seed: args.sim_seed,
-                            control_rate_hz: c.control.rate_hz,
-                            image_topic: c.camera.image_topic.clone(),
-                            camera_info_topic: t.camera_info_topic.clone(),
-                            joints_topic: c.joints.topic.clone(),
-                            gripper_joint: c.gripper.joint_name.clone(),
-                            gripper_closed_rad: c.gripper.closed_position_rad,
-                            mcr_version: env!("CARGO_PKG_VERSION").into(),
-                            calibration_sha256: calibration_sha256.clone(),
-                            started_unix_ns: wall_ns(),
-                            final_object_position_m: None,
-                        };
-                        let recorder = Recorder::start(&path, &meta, RecordOptions { image_format, ..RecordOptions::default() })?;
-                        *link.record_tap.lock().unwrap_or_else(|p| p.into_inner()) = Some(recorder.handle());
-                        status = format!("recording {}", path.display());
-                        episode = Some(Episode { recorder, meta, path, started: now });
-                    } else {
-                        status = "resumed after the emergency stop; still recording".into();
+            for key in keys {
+                let Some(event) = teleop.press(key, now) else { continue };
+                match event {
+                    EpisodeEvent::EmergencyStop => {
+                        mcr::control::send_zero(&link, control.last_pose(), &out);
+                        status = "EMERGENCY STOP: zero command sent; space resumes".into();
                     }
-                }
-                EpisodeEvent::Finished { success } => {
-                    if let Some(mut e) = episode.take() {
-                        *link.record_tap.lock().unwrap_or_else(|p| p.into_inner()) = None;
-                        e.meta.success = Some(success);
-                        let summary = e.recorder.finish(&e.meta)?;
-                        saved += 1;
-                        status = format!("saved {} ({} messages, {} dropped), marked {}", e.path.display(), summary.messages, summary.dropped, if success { "success" } else { "failure" });
-                        if saved >= args.episodes {
-                            break 'control;
+                    EpisodeEvent::Started => {
+                        if episode.is_none() {
+                            let index = next_index(&args.out, args.task.name());
+                            let path = args.out.join(format!("{}_{index:03}.mcap", args.task));
+                            let meta = EpisodeMeta {
+                                task: args.task.name().into(),
+                                operator: if scripted { Operator::Scripted } else { Operator::Keyboard },
+                                success: None,
+                                seed: args.sim_seed,
+                                control_rate_hz: c.control.rate_hz,
+                                image_topic: c.camera.image_topic.clone(),
+                                camera_info_topic: t.camera_info_topic.clone(),
+                                joints_topic: c.joints.topic.clone(),
+                                gripper_joint: c.gripper.joint_name.clone(),
+                                gripper_closed_rad: c.gripper.closed_position_rad,
+                                mcr_version: env!("CARGO_PKG_VERSION").into(),
+                                calibration_sha256: calibration_sha256.clone(),
+                                started_unix_ns: wall_ns(),
+                                final_object_position_m: None,
+                            };
+                            let recorder = Recorder::start(&path, &meta, RecordOptions { image_format, ..RecordOptions::default() })?;
+                            *link.record_tap.lock().unwrap_or_else(|p| p.into_inner()) = Some(recorder.handle());
+                            status = format!("recording {}", path.display());
+                            episode = Some(Episode { recorder, meta, path, started: now });
+                        } else {
+                            status = "resumed after the emergency stop; still recording".into();
                         }
                     }
+                    EpisodeEvent::Finished { success } => {
+                        if let Some(mut e) = episode.take() {
+                            *link.record_tap.lock().unwrap_or_else(|p| p.into_inner()) = None;
+                            e.meta.success = Some(success);
+                            let summary = e.recorder.finish(&e.meta)?;
+                            saved += 1;
+                            status = format!("saved {} ({} messages, {} dropped), marked {}", e.path.display(), summary.messages, summary.dropped, if success { "success" } else { "failure" });
+                            if saved >= args.episodes {
+                                break 'control;
+                            }
+                        }
+                    }
+                    EpisodeEvent::Discarded => {
+                        if let Some(e) = episode.take() {
+                            *link.record_tap.lock().unwrap_or_else(|p| p.into_inner()) = None;
+                            let _ = e.recorder.finish(&e.meta);
+                            std::fs::remove_file(&e.path).with_context(|| format!("removing {}", e.path.display()))?;
+                            status = format!("discarded {}; space records it again", e.path.display());
+                        }
+                    }
+                    EpisodeEvent::Quit => break 'control,
                 }
-                EpisodeEvent::Discarded => {
-                    if let Some(e) = episode.take() {
-                        *link.record_tap.lock().unwrap_or_else(|p| p.into_inner()) = None;
-                        let _ = e.recorder.finish(&e.meta);
-                        std::fs::remove_file(&e.path).with_context(|| format!("removing {}", e.path.display()))?;
-                        status = format!("discarded {}; space records it again", e.path.display());
+            }
+
+            let mut action = teleop.action(now, period.as_secs_f64());
+            if scripted && teleop.mode == Mode::Recording {
+                // Each expert action is used once; without a new one, hold still.
+                let fresh = link.expert.get().filter(|e| Some(e.seq) != last_expert_seq);
+                action = match fresh.as_deref().and_then(|e| Action::from_vector(&e.msg.data.iter().map(|&v| v as f32).collect::<Vec<_>>()).map(|a| (e.seq, a))) {
+                    Some((seq, a)) => {
+                        last_expert_seq = Some(seq);
+                        teleop.gripper = a.gripper;
+                        a
+                    }
+                    None => Action::hold(teleop.gripper),
+                };
+            }
+            control.actor_mut().0 = Some(action);
+            let image = link.images.get();
+            let joints = link.joints.get();
+            let result = control.step(now, image.as_deref(), joints.as_deref());
+            let stamp_ns = wall_ns();
+            for m in to_outbound(&result.command, out.interface, &out.frame_id, stamp_ns, out.gripper_closed_rad) {
+                link.send(m);
+            }
+            if let Some(e) = &episode {
+                let cmd = &result.command;
+                let p = period.as_secs_f64();
+                let g = cmd.gripper.unwrap_or(teleop.gripper);
+                let h = &e.recorder;
+                h.record(stamp_ns, Sample::Action([cmd.linear_m_s.x * p, cmd.linear_m_s.y * p, cmd.linear_m_s.z * p, cmd.angular_rad_s.x * p, cmd.angular_rad_s.y * p, cmd.angular_rad_s.z * p, g]));
+                let pose = control.last_pose();
+                let (tr, q) = (pose.translation.vector, pose.rotation);
+                let header = msg::Header { stamp: msg::Time::from_nanos(stamp_ns), frame_id: out.frame_id.clone() };
+                h.record(stamp_ns, Sample::EePose(msg::PoseStamped { header, pose: msg::Pose { position: msg::Point { x: tr.x, y: tr.y, z: tr.z }, orientation: msg::Quaternion { x: q.i, y: q.j, z: q.k, w: q.w } } }));
+                if let Some(j) = &joints {
+                    if let Some(i) = j.msg.name.iter().position(|n| *n == c.gripper.joint_name) {
+                        let knuckle = j.msg.position.get(i).copied().unwrap_or(f64::NAN);
+                        h.record(stamp_ns, Sample::Gripper(msg::JointState { header: j.msg.header.clone(), name: vec![c.gripper.joint_name.clone()], position: vec![knuckle], velocity: vec![], effort: vec![] }));
                     }
                 }
-                EpisodeEvent::Quit => break 'control,
             }
-        }
-
-        let mut action = teleop.action(now, period.as_secs_f64());
-        if scripted && teleop.mode == Mode::Recording {
-            // Each expert action is used once; without a new one, hold still.
-            let fresh = link.expert.get().filter(|e| Some(e.seq) != last_expert_seq);
-            action = match fresh.as_deref().and_then(|e| Action::from_vector(&e.msg.data.iter().map(|&v| v as f32).collect::<Vec<_>>()).map(|a| (e.seq, a))) {
-                Some((seq, a)) => {
-                    last_expert_seq = Some(seq);
-                    teleop.gripper = a.gripper;
-                    a
-                }
-                None => Action::hold(teleop.gripper),
-            };
-        }
-        control.actor_mut().0 = Some(action);
-        let image = link.images.get();
-        let joints = link.joints.get();
-        let result = control.step(now, image.as_deref(), joints.as_deref());
-        let stamp_ns = wall_ns();
-        for m in to_outbound(&result.command, out.interface, &out.frame_id, stamp_ns, out.gripper_closed_rad) {
-            link.send(m);
-        }
-        if let Some(e) = &episode {
-            let cmd = &result.command;
-            let p = period.as_secs_f64();
-            let g = cmd.gripper.unwrap_or(teleop.gripper);
-            let h = &e.recorder;
-            h.record(stamp_ns, Sample::Action([cmd.linear_m_s.x * p, cmd.linear_m_s.y * p, cmd.linear_m_s.z * p, cmd.angular_rad_s.x * p, cmd.angular_rad_s.y * p, cmd.angular_rad_s.z * p, g]));
-            let pose = control.last_pose();
-            let (tr, q) = (pose.translation.vector, pose.rotation);
-            let header = msg::Header { stamp: msg::Time::from_nanos(stamp_ns), frame_id: out.frame_id.clone() };
-            h.record(stamp_ns, Sample::EePose(msg::PoseStamped { header, pose: msg::Pose { position: msg::Point { x: tr.x, y: tr.y, z: tr.z }, orientation: msg::Quaternion { x: q.i, y: q.j, z: q.k, w: q.w } } }));
-            if let Some(j) = &joints {
-                if let Some(i) = j.msg.name.iter().position(|n| *n == c.gripper.joint_name) {
-                    let knuckle = j.msg.position.get(i).copied().unwrap_or(f64::NAN);
-                    h.record(stamp_ns, Sample::Gripper(msg::JointState { header: j.msg.header.clone(), name: vec![c.gripper.joint_name.clone()], position: vec![knuckle], velocity: vec![], effort: vec![] }));
-                }
+            ticks.push(now);
+            ticks.retain(|t| now.duration_since(*t) < Duration::from_secs(2));
+            let rate = ticks.len() as f64 / 2.0;
+            let hold = result.hold.as_ref().map(ToString::to_string);
+            if interactive {
+                draw(&mut screen, args, &teleop, saved, episode.as_ref().map(|e| now.duration_since(e.started)), rate, hold.as_deref(), &status)?;
             }
-        }
-        ticks.push(now);
-        ticks.retain(|t| now.duration_since(*t) < Duration::from_secs(2));
-        let rate = ticks.len() as f64 / 2.0;
-        let hold = result.hold.as_ref().map(ToString::to_string);
-        if interactive {
-            draw(&mut screen, args, &teleop, saved, episode.as_ref().map(|e| now.duration_since(e.started)), rate, hold.as_deref(), &status)?;
-        }
 
-        pacer.wait();
-    }
+            pacer.wait();
+        }
+        Ok(())
+    })();
     mcr::control::send_zero(&link, control.last_pose(), &out);
     if let Some(e) = episode.take() {
         *link.record_tap.lock().unwrap_or_else(|p| p.into_inner()) = None;
-        // Quit mid-episode: kept, without a verdict.
+        // Quit (or failed) mid-episode: kept, without a verdict.
         e.recorder.finish(&e.meta)?;
     }
+    outcome?;
     link.shutdown();
     drop(_raw);
     println!("{saved} episodes saved in {}", args.out.display());
