@@ -189,15 +189,6 @@ pub struct ClockSection {
     pub lock_step_period_s: f64,
 }
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct SimCalibrationFiles {
-    pub limits: PathBuf,
-    pub workspace: PathBuf,
-    pub camera: PathBuf,
-    pub home: PathBuf,
-}
-
 /// `launch_configs/sim.toml`: the MuJoCo stand-in as a ROS 2 node with the real cell's topics.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -208,7 +199,7 @@ pub struct SimConfig {
     pub gripper: GripperSection,
     pub commands: SimCommandsSection,
     pub clock: ClockSection,
-    pub calibration: SimCalibrationFiles,
+    pub calibration: CalibrationFiles,
 }
 
 /// A sim launch config with its calibration files read and checked.
@@ -391,12 +382,7 @@ impl RobotSetup {
     /// Read a launch config and the calibration files it names.
     pub fn load(path: &Path) -> Result<RobotSetup, ConfigError> {
         let config: RobotConfig = load_checked(path, RobotConfig::validate)?;
-        let dir = path.parent().unwrap_or(Path::new("."));
-        let c = &config.calibration;
-        let limits = load_checked(&dir.join(&c.limits), validate_limits)?;
-        let workspace = load_checked(&dir.join(&c.workspace), validate_workspace)?;
-        let camera = load_checked(&dir.join(&c.camera), validate_camera)?;
-        let home: Home = load_checked(&dir.join(&c.home), |_| Ok(()))?;
+        let (limits, workspace, camera, home) = config.calibration.load(path)?;
         Ok(RobotSetup { path: path.to_owned(), config, limits, workspace, camera, home })
     }
 
@@ -407,26 +393,29 @@ impl RobotSetup {
 
     /// The calibration files, as paths, for hashing into episode metadata.
     pub fn calibration_files(&self) -> Vec<PathBuf> {
-        let c = &self.config.calibration;
-        files_beside(&self.path, &[&c.limits, &c.workspace, &c.camera, &c.home])
+        self.config.calibration.paths(&self.path).to_vec()
     }
 }
 
-fn files_beside(config: &Path, files: &[&PathBuf]) -> Vec<PathBuf> {
-    let dir = config.parent().unwrap_or(Path::new("."));
-    files.iter().map(|p| dir.join(p)).collect()
+impl CalibrationFiles {
+    /// Limits, workspace, camera and home, resolved beside the launch config at `config`.
+    fn paths(&self, config: &Path) -> [PathBuf; 4] {
+        let dir = config.parent().unwrap_or(Path::new("."));
+        [&self.limits, &self.workspace, &self.camera, &self.home].map(|p| dir.join(p))
+    }
+
+    /// Read and check the four files.
+    fn load(&self, config: &Path) -> Result<(Limits, Workspace, CameraCalibration, Home), ConfigError> {
+        let [limits, workspace, camera, home] = self.paths(config);
+        Ok((load_checked(&limits, validate_limits)?, load_checked(&workspace, validate_workspace)?, load_checked(&camera, validate_camera)?, load_checked(&home, |_| Ok(()))?))
+    }
 }
 
 impl SimSetup {
     /// Read a sim launch config and the calibration files it names.
     pub fn load(path: &Path) -> Result<SimSetup, ConfigError> {
         let config: SimConfig = load_checked(path, SimConfig::validate)?;
-        let dir = path.parent().unwrap_or(Path::new("."));
-        let c = &config.calibration;
-        let limits = load_checked(&dir.join(&c.limits), validate_limits)?;
-        let workspace = load_checked(&dir.join(&c.workspace), validate_workspace)?;
-        let camera = load_checked(&dir.join(&c.camera), validate_camera)?;
-        let home: Home = load_checked(&dir.join(&c.home), |_| Ok(()))?;
+        let (limits, workspace, camera, home) = config.calibration.load(path)?;
         Ok(SimSetup { path: path.to_owned(), config, limits, workspace, camera, home })
     }
 
@@ -437,8 +426,7 @@ impl SimSetup {
 
     /// The calibration files, as paths, for hashing into episode metadata.
     pub fn calibration_files(&self) -> Vec<PathBuf> {
-        let c = &self.config.calibration;
-        files_beside(&self.path, &[&c.limits, &c.workspace, &c.camera, &c.home])
+        self.config.calibration.paths(&self.path).to_vec()
     }
 }
 

@@ -7,7 +7,7 @@
 
 use std::time::{Duration, Instant};
 
-use nalgebra::{Isometry3, UnitQuaternion};
+use nalgebra::Isometry3;
 
 use crate::config::OutputInterface;
 use crate::msg;
@@ -159,17 +159,7 @@ pub fn to_outbound(cmd: &SafeCommand, interface: OutputInterface, frame_id: &str
             twist: msg::Twist { linear: v(&cmd.linear_m_s), angular: v(&cmd.angular_rad_s) },
         }),
         OutputInterface::JointVelocity => Outbound::JointVelocities(msg::Float64MultiArray::vector("joints", cmd.joint_velocities_rad_s.to_vec())),
-        OutputInterface::Pose => {
-            let t = &cmd.target_in_base;
-            let q: &UnitQuaternion<f64> = &t.rotation;
-            Outbound::Pose(msg::PoseStamped {
-                header,
-                pose: msg::Pose {
-                    position: msg::Point { x: t.translation.x, y: t.translation.y, z: t.translation.z },
-                    orientation: msg::Quaternion { x: q.i, y: q.j, z: q.k, w: q.w },
-                },
-            })
-        }
+        OutputInterface::Pose => Outbound::Pose(msg::PoseStamped { header, pose: msg::Pose::from(&cmd.target_in_base) }),
     }];
     if let Some(g) = cmd.gripper {
         out.push(Outbound::Gripper(msg::Float64MultiArray::vector("gripper", vec![g * gripper_closed_rad])));

@@ -174,6 +174,13 @@ pub struct Quaternion {
     pub w: f64,
 }
 
+impl From<&nalgebra::Isometry3<f64>> for Pose {
+    fn from(t: &nalgebra::Isometry3<f64>) -> Pose {
+        let (p, q) = (&t.translation, &t.rotation);
+        Pose { position: Point { x: p.x, y: p.y, z: p.z }, orientation: Quaternion { x: q.i, y: q.j, z: q.k, w: q.w } }
+    }
+}
+
 impl Default for Quaternion {
     fn default() -> Self {
         Quaternion { x: 0.0, y: 0.0, z: 0.0, w: 1.0 }

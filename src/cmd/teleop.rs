@@ -183,10 +183,8 @@ pub fn run(args: &TeleopArgs) -> anyhow::Result<()> {
                 let g = cmd.gripper.unwrap_or(teleop.gripper);
                 let h = &e.recorder;
                 h.record(stamp_ns, Sample::Action([cmd.linear_m_s.x * p, cmd.linear_m_s.y * p, cmd.linear_m_s.z * p, cmd.angular_rad_s.x * p, cmd.angular_rad_s.y * p, cmd.angular_rad_s.z * p, g]));
-                let pose = control.last_pose();
-                let (tr, q) = (pose.translation.vector, pose.rotation);
                 let header = msg::Header { stamp: msg::Time::from_nanos(stamp_ns), frame_id: out.frame_id.clone() };
-                h.record(stamp_ns, Sample::EePose(msg::PoseStamped { header, pose: msg::Pose { position: msg::Point { x: tr.x, y: tr.y, z: tr.z }, orientation: msg::Quaternion { x: q.i, y: q.j, z: q.k, w: q.w } } }));
+                h.record(stamp_ns, Sample::EePose(msg::PoseStamped { header, pose: msg::Pose::from(&control.last_pose()) }));
                 if let Some(j) = &joints {
                     if let Some(i) = j.msg.name.iter().position(|n| *n == c.gripper.joint_name) {
                         let knuckle = j.msg.position.get(i).copied().unwrap_or(f64::NAN);

@@ -5,7 +5,7 @@
 
 use nalgebra::Vector3;
 
-use super::{Cell, SimError};
+use super::{node, Cell, SimError};
 use crate::config::CameraCalibration;
 use crate::msg;
 use crate::record::{RecorderHandle, Sample};
@@ -162,24 +162,16 @@ fn header(cell: &Cell, r: &RecordSetup, frame_id: &str) -> msg::Header {
 /// Joint states as the UR driver publishes them (plus the knuckle), the flange pose, the gripper.
 fn record_joints(cell: &Cell, r: &RecordSetup) {
     let t = stamp_ns(cell, r);
-    let knuckle = cell.gripper() * r.gripper_closed_rad;
-    let mut name: Vec<String> = JOINT_NAMES.iter().map(|n| (*n).to_owned()).collect();
-    name.push(r.gripper_joint.to_owned());
-    let mut position = cell.joint_positions().to_vec();
-    position.push(knuckle);
-    let mut velocity = cell.joint_velocities().to_vec();
-    velocity.push(0.0);
-    r.recorder.record(t, Sample::Joints(msg::JointState { header: header(cell, r, ""), name, position, velocity, effort: Vec::new() }));
-    let pose = cell.tool0_pose();
-    let (p, q) = (pose.translation.vector, pose.rotation);
-    let pose = msg::Pose { position: msg::Point { x: p.x, y: p.y, z: p.z }, orientation: msg::Quaternion { x: q.i, y: q.j, z: q.k, w: q.w } };
-    r.recorder.record(t, Sample::EePose(msg::PoseStamped { header: header(cell, r, "base_link"), pose }));
+    let joints = node::joint_state(cell, header(cell, r, ""), r.gripper_joint, r.gripper_closed_rad);
+    let knuckle = joints.position[JOINT_NAMES.len()];
+    r.recorder.record(t, Sample::Joints(joints));
+    r.recorder.record(t, Sample::EePose(msg::PoseStamped { header: header(cell, r, "base_link"), pose: msg::Pose::from(&cell.tool0_pose()) }));
     r.recorder.record(t, Sample::Gripper(msg::JointState { header: header(cell, r, ""), name: vec![r.gripper_joint.to_owned()], position: vec![knuckle], velocity: Vec::new(), effort: Vec::new() }));
 }
 
 fn record_image(cell: &Cell, r: &RecordSetup, frame: &ImageFrame) {
     let t = stamp_ns(cell, r);
     let h = header(cell, r, &r.camera.frame_id);
-    r.recorder.record(t, Sample::Image(msg::Image { header: h.clone(), height: frame.height, width: frame.width, encoding: frame.encoding.clone(), is_bigendian: 0, step: frame.step, data: frame.data.clone() }));
-    r.recorder.record(t, Sample::CameraInfo(Box::new(crate::sim::node::camera_info(r.camera, h))));
+    r.recorder.record(t, Sample::Image(node::image(frame.clone(), h.clone())));
+    r.recorder.record(t, Sample::CameraInfo(Box::new(node::camera_info(r.camera, h))));
 }

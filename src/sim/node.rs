@@ -277,23 +277,31 @@ impl SimNode<'_> {
 
     fn joint_state(&self) -> msg::JointState {
         let g = &self.setup.config.gripper;
-        let mut name: Vec<String> = JOINT_NAMES.iter().map(|n| (*n).to_owned()).collect();
-        name.push(g.joint_name.clone());
-        let mut position = self.cell.joint_positions().to_vec();
-        position.push(self.cell.gripper() * g.closed_position_rad);
-        let mut velocity = self.cell.joint_velocities().to_vec();
-        velocity.push(0.0);
-        msg::JointState { header: msg::Header { stamp: self.stamp(), frame_id: String::new() }, name, position, velocity, effort: Vec::new() }
+        joint_state(&self.cell, msg::Header { stamp: self.stamp(), frame_id: String::new() }, &g.joint_name, g.closed_position_rad)
     }
 
     fn image(&mut self) -> Result<(msg::Image, msg::CameraInfo), SimError> {
         let frame = self.cell.render()?;
         let cam = &self.setup.camera;
         let header = msg::Header { stamp: self.stamp(), frame_id: cam.frame_id.clone() };
-        let image = msg::Image { header: header.clone(), height: frame.height, width: frame.width, encoding: frame.encoding, is_bigendian: 0, step: frame.step, data: frame.data };
-        let info = camera_info(cam, header);
-        Ok((image, info))
+        Ok((image(frame, header.clone()), camera_info(cam, header)))
     }
+}
+
+/// The cell's joints as the UR driver publishes them, plus the gripper's knuckle.
+pub fn joint_state(cell: &Cell, header: msg::Header, gripper_joint: &str, gripper_closed_rad: f64) -> msg::JointState {
+    let mut name: Vec<String> = JOINT_NAMES.iter().map(|n| (*n).to_owned()).collect();
+    name.push(gripper_joint.to_owned());
+    let mut position = cell.joint_positions().to_vec();
+    position.push(cell.gripper() * gripper_closed_rad);
+    let mut velocity = cell.joint_velocities().to_vec();
+    velocity.push(0.0);
+    msg::JointState { header, name, position, velocity, effort: Vec::new() }
+}
+
+/// A rendered frame as realsense2_camera publishes it.
+pub fn image(frame: crate::spaces::ImageFrame, header: msg::Header) -> msg::Image {
+    msg::Image { header, height: frame.height, width: frame.width, encoding: frame.encoding, is_bigendian: 0, step: frame.step, data: frame.data }
 }
 
 /// CameraInfo for the stand-in's pinhole camera: the calibration, without distortion.
