@@ -98,6 +98,11 @@ pub struct SimArgs {
     /// Start conditions (object placement) are drawn from this seed.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Shrink the task's start ranges (object positions, turns) to this share of their width
+    /// around their centres, like an operator resetting the scene near a mark: 1 is the full
+    /// ranges, 0.25 a quarter.
+    #[arg(long, default_value_t = 1.0, value_parser = parse_spread)]
+    pub spread: f64,
     /// Stop after this much simulated time.
     #[arg(long)]
     pub duration_s: Option<f64>,
@@ -129,6 +134,9 @@ pub struct TeleopArgs {
     /// The stand-in's seed, when demonstrating there (recorded so `mcr replay` can check demos).
     #[arg(long)]
     pub sim_seed: Option<u64>,
+    /// The stand-in's --spread, recorded with --sim-seed.
+    #[arg(long, default_value_t = 1.0, value_parser = parse_spread)]
+    pub sim_spread: f64,
     /// Who operates: the keyboard, or the stand-in's scripted expert (it publishes its action on
     /// /mcr_sim/expert_action; `mcr sim` then records one episode per run, from its --seed).
     #[arg(long, value_enum, default_value = "keyboard")]
@@ -158,6 +166,11 @@ pub struct CollectArgs {
     /// Seed of the first episode; episode i uses first_seed + i.
     #[arg(long, default_value_t = 1000)]
     pub first_seed: u64,
+    /// Shrink the task's start ranges (object positions, turns) to this share of their width
+    /// around their centres, like an operator resetting the scene near a mark: 1 is the full
+    /// ranges, 0.25 a quarter.
+    #[arg(long, default_value_t = 1.0, value_parser = parse_spread)]
+    pub spread: f64,
     #[arg(long, value_enum, default_value = "jpeg")]
     pub image: ImageStorage,
     /// Keep failed episodes too (marked success = false); by default they are deleted.
@@ -235,6 +248,11 @@ pub struct EvalArgs {
     /// Trial i starts from seed + i.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Shrink the task's start ranges (object positions, turns) to this share of their width
+    /// around their centres (use the demos' --spread), like an operator resetting the scene near a mark: 1 is the full
+    /// ranges, 0.25 a quarter.
+    #[arg(long, default_value_t = 1.0, value_parser = parse_spread)]
+    pub spread: f64,
     /// Sim launch config (calibration files, camera rate).
     #[arg(long, default_value = "launch_configs/sim.toml")]
     pub config: PathBuf,
@@ -413,6 +431,11 @@ pub struct BenchPolicyArgs {
     /// Also write the figures as JSON here.
     #[arg(long)]
     pub json: Option<PathBuf>,
+}
+
+fn parse_spread(s: &str) -> Result<f64, String> {
+    let v: f64 = s.parse().map_err(|e| format!("{s:?} is not a number: {e}"))?;
+    mcr::sim::Start::with_spread(0, v).map(|start| start.spread())
 }
 
 #[cfg(test)]

@@ -244,7 +244,7 @@ pub fn sim(args: &BenchSimArgs) -> anyhow::Result<()> {
 
     for kind in TaskKind::ALL {
         let mut cell = Cell::new(kind, &camera, &home)?;
-        cell.reset(0);
+        cell.reset(mcr::sim::Start::seed(0));
         let t = std::time::Instant::now();
         for _ in 0..periods {
             for _ in 0..3 {
@@ -307,6 +307,7 @@ pub fn record(args: &BenchRecordArgs) -> anyhow::Result<()> {
             operator: Operator::Keyboard,
             success: None,
             seed: None,
+            start_spread: 1.0,
             control_rate_hz: 10.0,
             image_topic: "/camera/camera/color/image_raw".into(),
             camera_info_topic: "/camera/camera/color/camera_info".into(),

@@ -1,7 +1,7 @@
 //! `mcr collect`, `mcr inspect` and `mcr replay`: demonstrations in the stand-in, on disk, and
 //! checked against the stand-in again.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use anyhow::{bail, Context};
 use indicatif::{ProgressBar, ProgressStyle};
@@ -10,7 +10,7 @@ use mcr::config::SimSetup;
 use mcr::record::{self, EpisodeMeta, ImageFormat, Operator, RecordOptions, Recorder};
 use mcr::robot::safety::SafetyFilter;
 use mcr::sim::episode::{run_episode, EpisodeSpec, Expert, Playback, RecordSetup};
-use mcr::sim::{Cell, TaskKind};
+use mcr::sim::{Cell, Start, TaskKind};
 
 use crate::cli::{CollectArgs, ImageStorage, InspectArgs, ReplayArgs};
 
@@ -18,13 +18,14 @@ use crate::cli::{CollectArgs, ImageStorage, InspectArgs, ReplayArgs};
 pub const CONTROL_RATE_HZ: f64 = 10.0;
 
 /// The metadata of an episode of `task` in the stand-in described by `setup`.
-pub fn episode_meta(setup: &SimSetup, task: TaskKind, seed: u64, operator: Operator, start_ns: i64) -> anyhow::Result<EpisodeMeta> {
+pub fn episode_meta(setup: &SimSetup, task: TaskKind, start: Start, operator: Operator, start_ns: i64) -> anyhow::Result<EpisodeMeta> {
     let c = &setup.config;
     Ok(EpisodeMeta {
         task: task.name().into(),
         operator,
         success: None,
-        seed: Some(seed),
+        seed: Some(start.seed),
+        start_spread: start.spread(),
         control_rate_hz: CONTROL_RATE_HZ,
         image_topic: c.camera.image_topic.clone(),
         camera_info_topic: c.camera.info_topic.clone(),
@@ -41,13 +42,15 @@ pub fn episode_meta(setup: &SimSetup, task: TaskKind, seed: u64, operator: Opera
 pub fn collect(args: &CollectArgs) -> anyhow::Result<()> {
     let setup = SimSetup::load(&args.config)?;
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
-    let paths = collect_demos(&setup, args.task, args.episodes, &args.out, args.first_seed, args.image, args.keep_failures)?;
+    let paths = collect_demos(&setup, args)?;
     println!("{} {} demos in {}", paths.len(), args.task, args.out.display());
     Ok(())
 }
 
 /// Record `episodes` scripted demos of `task` into `out`; returns the files kept.
-pub fn collect_demos(setup: &SimSetup, task: TaskKind, episodes: u32, out: &Path, first_seed: u64, image: ImageStorage, keep_failures: bool) -> anyhow::Result<Vec<PathBuf>> {
+fn collect_demos(setup: &SimSetup, args: &CollectArgs) -> anyhow::Result<Vec<PathBuf>> {
+    let CollectArgs { task, episodes, first_seed, image, keep_failures, spread, .. } = *args;
+    let out = &args.out;
     let mut cell = Cell::new(task, &setup.camera, &setup.home)?;
     let filter = SafetyFilter::new(setup.limits.clone(), setup.workspace.clone());
     let options = RecordOptions { image_format: match image { ImageStorage::Raw => ImageFormat::Raw, ImageStorage::Jpeg => ImageFormat::Jpeg { quality: 90 } }, ..RecordOptions::default() };
@@ -58,10 +61,11 @@ pub fn collect_demos(setup: &SimSetup, task: TaskKind, episodes: u32, out: &Path
         let seed = first_seed + u64::from(i);
         let path = out.join(format!("{task}_{seed:05}.mcap"));
         let start_ns = mcr::control::wall_ns();
-        let mut meta = episode_meta(setup, task, seed, Operator::Scripted, start_ns)?;
+        let start = Start::with_spread(seed, spread).map_err(anyhow::Error::msg)?;
+        let mut meta = episode_meta(setup, task, start, Operator::Scripted, start_ns)?;
         let recorder = Recorder::start(&path, &meta, options.clone())?;
         let rec = RecordSetup { recorder: recorder.handle(), camera: &setup.camera, gripper_joint: &meta.gripper_joint, gripper_closed_rad: meta.gripper_closed_rad, start_ns };
-        let spec = EpisodeSpec { seed, period_s: 1.0 / CONTROL_RATE_HZ, max_steps: (task.time_limit_s() * CONTROL_RATE_HZ) as usize, steps_after_success: 5, camera_rate_hz: setup.config.camera.rate_hz };
+        let spec = EpisodeSpec { start, period_s: 1.0 / CONTROL_RATE_HZ, max_steps: (task.time_limit_s() * CONTROL_RATE_HZ) as usize, steps_after_success: 5, camera_rate_hz: setup.config.camera.rate_hz };
         let outcome = run_episode(&mut cell, &spec, &mut Expert { period_s: spec.period_s }, &filter, Some(&rec))?;
         drop(rec);
         meta.success = Some(outcome.success);
@@ -123,6 +127,7 @@ pub fn replay(args: &ReplayArgs) -> anyhow::Result<()> {
     let meta = &episode.meta;
     let task: TaskKind = meta.task.parse().map_err(|e: String| anyhow::anyhow!("{}: {e}", args.episode.display()))?;
     let Some(seed) = meta.seed else { bail!("{} has no seed: only stand-in episodes can be replayed", args.episode.display()) };
+    let start = Start::with_spread(seed, meta.start_spread).map_err(|e| anyhow::anyhow!("{}: metadata: {e}", args.episode.display()))?;
     let actions: Vec<_> = episode.actions()?.into_iter().map(|(_, a)| a).collect();
     if actions.is_empty() {
         bail!("{} has zero steps (no actions on {})", args.episode.display(), record::ACTION_TOPIC);
@@ -133,7 +138,7 @@ pub fn replay(args: &ReplayArgs) -> anyhow::Result<()> {
     // unless the calibration changed since, and keeps the replay as safe as the recording.
     let filter = SafetyFilter::new(setup.limits.clone(), setup.workspace.clone());
     let period_s = 1.0 / meta.control_rate_hz;
-    let spec = EpisodeSpec { seed, period_s, max_steps: actions.len(), steps_after_success: usize::MAX, camera_rate_hz: setup.config.camera.rate_hz };
+    let spec = EpisodeSpec { start, period_s, max_steps: actions.len(), steps_after_success: usize::MAX, camera_rate_hz: setup.config.camera.rate_hz };
     let outcome = run_episode(&mut cell, &spec, &mut Playback { actions: actions.into_iter() }, &filter, None)?;
     // Compare the flange at each step with the recorded pose logged at that step's time.
     let action_times: Vec<u64> = episode.actions()?.into_iter().map(|(t, _)| t).collect();

@@ -11,7 +11,7 @@ use mcr::policy::{Encoder, Policy};
 use mcr::record::{EpisodeMeta, Operator, RecordOptions, Recorder};
 use mcr::robot::safety::SafetyFilter;
 use mcr::sim::episode::{run_episode, EpisodeActor, EpisodeSpec, RecordSetup};
-use mcr::sim::Cell;
+use mcr::sim::{Cell, Start};
 use mcr::spaces::{Action, Observation};
 use mcr::train::{self, TrainConfig};
 
@@ -89,6 +89,7 @@ impl EpisodeActor for PolicyActor {
 struct TrialLog {
     trial: u32,
     seed: u64,
+    start_spread: f64,
     success: bool,
     steps: usize,
     seconds: f64,
@@ -202,7 +203,7 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
     let compute = super::compute(&args.compute)?;
     let policy = Policy::load(&args.policy, compute).with_context(|| format!("loading policy {}", args.policy.display()))?;
     let rate = policy.manifest().control_rate_hz;
-    println!("policy {} (encoder {}), {} trials of {} from seed {}", args.policy.display(), policy.encoder().source(), args.trials, args.task, args.seed);
+    println!("policy {} (encoder {}), {} trials of {} from seed {}, start spread {}", args.policy.display(), policy.encoder().source(), args.trials, args.task, args.seed, args.spread);
     let out = args.out.clone().unwrap_or_else(|| args.policy.join("eval"));
     std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
     let log_path = out.join("trials.jsonl");
@@ -215,12 +216,13 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
     let mut successes = 0;
     for trial in 0..args.trials {
         let seed = args.seed + u64::from(trial);
-        let spec = EpisodeSpec { seed, period_s: 1.0 / rate, max_steps: (args.task.time_limit_s() * rate) as usize, steps_after_success: 0, camera_rate_hz: setup.config.camera.rate_hz };
+        let start = Start::with_spread(seed, args.spread).map_err(anyhow::Error::msg)?;
+        let spec = EpisodeSpec { start, period_s: 1.0 / rate, max_steps: (args.task.time_limit_s() * rate) as usize, steps_after_success: 0, camera_rate_hz: setup.config.camera.rate_hz };
         let started = std::time::Instant::now();
         let (outcome, recording) = if args.record {
             let path = out.join(format!("{}_trial{trial:02}_seed{seed}.mcap", args.task));
             let start_ns = mcr::control::wall_ns();
-            let mut meta: EpisodeMeta = super::demos::episode_meta(&setup, args.task, seed, Operator::Policy, start_ns)?;
+            let mut meta: EpisodeMeta = super::demos::episode_meta(&setup, args.task, start, Operator::Policy, start_ns)?;
             meta.control_rate_hz = rate;
             let recorder = Recorder::start(&path, &meta, RecordOptions::default())?;
             let rec = RecordSetup { recorder: recorder.handle(), camera: &setup.camera, gripper_joint: &meta.gripper_joint, gripper_closed_rad: meta.gripper_closed_rad, start_ns };
@@ -239,6 +241,7 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
         let entry = TrialLog {
             trial,
             seed,
+            start_spread: args.spread,
             success: outcome.success,
             steps: outcome.steps,
             seconds: started.elapsed().as_secs_f64(),

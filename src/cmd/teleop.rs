@@ -113,6 +113,7 @@ pub fn run(args: &TeleopArgs) -> anyhow::Result<()> {
                                 operator: if scripted { Operator::Scripted } else { Operator::Keyboard },
                                 success: None,
                                 seed: args.sim_seed,
+                                start_spread: args.sim_spread,
                                 control_rate_hz: c.control.rate_hz,
                                 image_topic: c.camera.image_topic.clone(),
                                 camera_info_topic: t.camera_info_topic.clone(),

@@ -64,6 +64,10 @@ pub struct EpisodeMeta {
     pub success: Option<bool>,
     /// The stand-in's start conditions come from this seed; None on the real cell.
     pub seed: Option<u64>,
+    /// How much of the task's start ranges the seed's draws spanned (1: all; `sim::Start`).
+    /// Episodes recorded before it existed used the full ranges.
+    #[serde(default = "full_spread")]
+    pub start_spread: f64,
     pub control_rate_hz: f64,
     pub image_topic: String,
     pub camera_info_topic: String,
@@ -76,6 +80,10 @@ pub struct EpisodeMeta {
     pub started_unix_ns: i64,
     /// Where the task object ended up (the stand-in knows; on the robot, None).
     pub final_object_position_m: Option<[f64; 3]>,
+}
+
+fn full_spread() -> f64 {
+    1.0
 }
 
 impl EpisodeMeta {
@@ -123,6 +131,7 @@ mod tests {
             operator: Operator::Scripted,
             success: Some(true),
             seed: Some(7),
+            start_spread: 0.25,
             control_rate_hz: 10.0,
             image_topic: "/i".into(),
             camera_info_topic: "/c".into(),
@@ -136,7 +145,11 @@ mod tests {
         };
         let map = m.to_map();
         assert_eq!(map["success"], "true");
-        assert_eq!(EpisodeMeta::from_map(&map), Ok(m));
+        assert_eq!(EpisodeMeta::from_map(&map), Ok(m.clone()));
+        // Episodes recorded before the start spread existed used the full ranges.
+        let mut older = map.clone();
+        older.remove("start_spread");
+        assert_eq!(EpisodeMeta::from_map(&older).map(|o| o.start_spread), Ok(1.0));
         let mut bad = map.clone();
         bad.insert("seed".into(), "x".into());
         assert!(EpisodeMeta::from_map(&bad).expect_err("bad").contains("seed"));

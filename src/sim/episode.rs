@@ -66,7 +66,7 @@ pub struct EpisodeOutcome {
 }
 
 pub struct EpisodeSpec {
-    pub seed: u64,
+    pub start: super::Start,
     pub period_s: f64,
     pub max_steps: usize,
     /// Keep going this many steps after success (0: stop at once).
@@ -76,7 +76,7 @@ pub struct EpisodeSpec {
 
 /// Run one episode of `cell`'s task with `actor`.
 pub fn run_episode(cell: &mut Cell, spec: &EpisodeSpec, actor: &mut dyn EpisodeActor, filter: &SafetyFilter, record: Option<&RecordSetup>) -> Result<EpisodeOutcome, SimError> {
-    cell.reset(spec.seed);
+    cell.reset(spec.start);
     let mut out = EpisodeOutcome { success: false, steps: 0, refused: 0, actor_errors: 0, final_object_position: Vector3::zeros(), ee_path: Vec::new(), duration_s: 0.0 };
     let camera_period = 1.0 / spec.camera_rate_hz;
     let mut next_frame_s = 0.0;

@@ -20,7 +20,7 @@ use nalgebra::{Isometry3, Matrix3, Translation3, UnitQuaternion, Vector3, Vector
 use crate::config::{CameraCalibration, Home};
 use crate::robot::kinematics;
 use crate::spaces::{Action, ImageFrame, Proprio, JOINT_NAMES};
-pub use task::{Task, TaskKind};
+pub use task::{Start, Task, TaskKind};
 
 #[derive(Debug, thiserror::Error)]
 pub enum SimError {
@@ -125,7 +125,7 @@ impl Cell {
             gripper_command: 0.0,
         };
         cell.task.bind(&cell.model)?;
-        cell.reset(0);
+        cell.reset(Start::seed(0));
         Ok(cell)
     }
 
@@ -133,8 +133,8 @@ impl Cell {
         &self.task
     }
 
-    /// Start an episode: arm at home, gripper open, objects placed from `seed`.
-    pub fn reset(&mut self, seed: u64) {
+    /// Start an episode: arm at home, gripper open, objects placed as `start` draws them.
+    pub fn reset(&mut self, start: Start) {
         self.data.reset();
         let home = self.home;
         {
@@ -146,7 +146,7 @@ impl Cell {
                 qpos[a] = scene::FINGER_TRAVEL_M;
             }
         }
-        self.task.place(&mut self.data, seed);
+        self.task.place(&mut self.data, start);
         self.target = home;
         self.ee_target = kinematics::forward(&home);
         self.gripper_command = 0.0;

@@ -10,7 +10,7 @@ use std::time::{Duration, Instant};
 
 use nalgebra::Vector3;
 
-use super::{Cell, Drive, SimError, TaskKind};
+use super::{Cell, Drive, SimError, Start, TaskKind};
 use crate::config::{ClockMode, SimSetup};
 use crate::msg;
 use crate::ros::cell::{CellNode, CellNodeSpec, Inbox, Motion};
@@ -84,12 +84,12 @@ struct SimNode<'a> {
     stats: SimNodeStats,
 }
 
-/// Run the stand-in node for `task` from `seed` until `stop` is set or `duration_s` of
+/// Run the stand-in node for `task` from `start` until `stop` is set or `duration_s` of
 /// simulated time have passed.
-pub fn run(setup: &SimSetup, task: TaskKind, seed: u64, domain_id: u16, stop: &AtomicBool, duration_s: Option<f64>) -> Result<SimNodeStats, SimNodeError> {
+pub fn run(setup: &SimSetup, task: TaskKind, start: Start, domain_id: u16, stop: &AtomicBool, duration_s: Option<f64>) -> Result<SimNodeStats, SimNodeError> {
     let c = &setup.config;
     let mut cell = Cell::new(task, &setup.camera, &setup.home)?;
-    cell.reset(seed);
+    cell.reset(start);
     let ros = CellNode::create(&CellNodeSpec {
         domain_id,
         node_name: c.ros.node_name.clone(),
@@ -123,7 +123,7 @@ pub fn run(setup: &SimSetup, task: TaskKind, seed: u64, domain_id: u16, stop: &A
         image_sent: Instant::now(),
         stats: SimNodeStats::default(),
     };
-    tracing::info!("stand-in: task {task}, seed {seed}, {:?} clock, physics step {} ms", c.clock.mode, node.cell.timestep() * 1e3);
+    tracing::info!("stand-in: task {task}, seed {}, start spread {}, {:?} clock, physics step {} ms", start.seed, start.spread(), c.clock.mode, node.cell.timestep() * 1e3);
     node.publish_due()?;
     let started = Instant::now();
     let done = |n: &SimNode| stop.load(Ordering::SeqCst) || duration_s.is_some_and(|d| n.cell.time() >= d - 1e-9);

@@ -137,6 +137,7 @@ pub fn test_episode_meta(rate_hz: f64) -> mcr::record::EpisodeMeta {
         operator: mcr::record::Operator::Keyboard,
         success: None,
         seed: Some(1),
+        start_spread: 1.0,
         control_rate_hz: rate_hz,
         image_topic: "/camera/camera/color/image_raw".into(),
         camera_info_topic: "/camera/camera/color/camera_info".into(),

@@ -2,11 +2,11 @@
 
 use mcr::config::{read_toml, CameraCalibration, Home};
 use mcr::robot::kinematics;
-use mcr::sim::{Cell, TaskKind};
+use mcr::sim::{Cell, Start, TaskKind};
 use mcr::spaces::{Action, ImageFrame};
 use nalgebra::Vector3;
 
-use super::common::repo;
+use super::common::{mcr_ok, repo};
 
 const PERIOD_S: f64 = 0.1;
 
@@ -18,7 +18,7 @@ fn cell(kind: TaskKind) -> Cell {
 
 /// Run the scripted expert until success or `max_steps`; returns the step it succeeded at.
 fn run_expert(c: &mut Cell, seed: u64, max_steps: usize) -> Option<usize> {
-    c.reset(seed);
+    c.reset(Start::seed(seed));
     (0..max_steps).find(|_| {
         let a = c.expert_action(PERIOD_S);
         c.step(&a, PERIOD_S);
@@ -74,7 +74,7 @@ fn end_effector_tracks_commanded_displacements() {
     let mut worst: f64 = 0.0;
     for axis in 0..3 {
         for sign in [1.0, -1.0] {
-            c.reset(0);
+            c.reset(Start::seed(0));
             let mut delta = Vector3::zeros();
             delta[axis] = 0.02 * sign;
             let action = Action { delta_position_m: delta, delta_rotation_rad: Vector3::zeros(), gripper: 0.0 };
@@ -113,7 +113,7 @@ fn region_diff(a: &ImageFrame, b: &ImageFrame, x0: usize, y0: usize, x1: usize, 
 fn rendered_frames_show_each_task_object_and_its_motion() {
     for kind in TaskKind::ALL {
         let mut c = cell(kind);
-        c.reset(0);
+        c.reset(Start::seed(0));
         let before = c.render().expect("renders");
         assert_eq!((before.width, before.height, before.data.len()), (640, 480, 640 * 480 * 3));
         // The object is where the camera model projects it: that pixel is not table-coloured.
@@ -135,4 +135,32 @@ fn rendered_frames_show_each_task_object_and_its_motion() {
         println!("{kind}: mean change around the object {near:.1}, in a far corner {far:.1}");
         assert!(near > 20.0 && far < 2.0, "{kind}: near {near}, far {far}");
     }
+}
+
+#[test]
+fn start_spread_shrinks_every_placement_towards_the_centre_and_replays() {
+    // The bag's offset from the centre of its range scales with the spread, seed by seed.
+    let mut c = cell(TaskKind::Lift);
+    let centre = Vector3::new(0.48, 0.15, 0.0);
+    let mut offsets = Vec::new();
+    for seed in 0..8 {
+        let at = |c: &mut Cell, spread| {
+            c.reset(Start::with_spread(seed, spread).expect("valid spread"));
+            (c.task_object_position() - centre).xy()
+        };
+        let (full, quarter) = (at(&mut c, 1.0), at(&mut c, 0.25));
+        assert!((quarter - full * 0.25).norm() < 1e-3, "seed {seed}: full {full:?}, quarter {quarter:?}");
+        offsets.push(full.norm());
+    }
+    assert!(offsets.iter().any(|&d| d > 0.05), "the full ranges should move the bag by centimetres: {offsets:?}");
+    for bad in [0.0, -0.5, 1.5, f64::NAN] {
+        assert!(Start::with_spread(0, bad).expect_err("out of range").contains("spread"));
+    }
+    // A demo at a narrow spread records it, and replays from it exactly.
+    let dir = tempfile::tempdir().expect("tempdir");
+    mcr_ok(&["collect", "--task", "lift", "--episodes", "1", "--spread", "0.25", "--out", dir.path().to_str().expect("utf-8")]);
+    let file = dir.path().join("lift_01000.mcap");
+    assert_eq!(mcr::record::Episode::open(&file).expect("opens").meta.start_spread, 0.25);
+    let out = mcr_ok(&["replay", file.to_str().expect("utf-8")]);
+    assert!(out.contains("matches the recording") && out.contains("final object position error: 0.00 mm"), "{out}");
 }

@@ -1,6 +1,6 @@
-//! Training on stand-in demos: held-out actions are learned (and a broken pipeline, with
-//! shuffled labels or a head frozen at its initialisation, does not learn them); features are
-//! cached and reused; training resumes; bad demo sets are refused, naming the file.
+//! Training on stand-in demos: the trained policy succeeds on held-out lift trials (and a broken
+//! pipeline, with shuffled labels or a head frozen at its initialisation, does not); features
+//! are cached and reused; training resumes; bad demo sets are refused, naming the file.
 
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
@@ -12,14 +12,20 @@ use mcr::weights::Backbone;
 
 use super::common::{mcr_ok, test_episode_meta};
 
-/// Twelve scripted lift demos and a generated ResNet-18, made once per test run.
+/// The demos' and trials' start spread: the scene reset near a mark. A random-init encoder (the
+/// only one obtainable here) does not carry enough about where the bag is to generalise over
+/// the full ranges from 30 demos (0 / 10 measured), so the test narrows the scene instead of
+/// the pipeline.
+const SPREAD: &str = "0.25";
+
+/// Thirty scripted lift demos and a generated ResNet-18, made once per test run.
 fn fixtures() -> &'static (PathBuf, PathBuf) {
     static CELL: OnceLock<(PathBuf, PathBuf)> = OnceLock::new();
     CELL.get_or_init(|| {
         let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("train-fixtures");
         let _ = std::fs::remove_dir_all(&dir);
         let demos = dir.join("demos");
-        mcr_ok(&["collect", "--task", "lift", "--episodes", "12", "--out", demos.to_str().expect("utf-8")]);
+        mcr_ok(&["collect", "--task", "lift", "--episodes", "30", "--spread", SPREAD, "--out", demos.to_str().expect("utf-8")]);
         let encoder = dir.join("r18.safetensors");
         Encoder::generated(Backbone::Resnet18, 0, Compute::cpu()).save(&encoder).expect("save encoder");
         (demos, encoder)
@@ -34,25 +40,38 @@ fn demos() -> (DemoSet, Encoder, PathBuf) {
     (set, encoder, encoder_file.clone())
 }
 
-fn config(epochs: usize) -> TrainConfig {
-    // A higher rate than the paper's 1e-4 so that a dozen demos train in seconds.
-    TrainConfig { epochs, val_fraction: 0.25, learning_rate: 1e-3, ..TrainConfig::default() }
+/// The paper's recipe but for the learning rate: 1e-3 rather than 1e-4, so that 1,500 steps
+/// (seconds here) train the head rather than leave it underfit.
+fn config() -> TrainConfig {
+    TrainConfig { epochs: 300, learning_rate: 1e-3, ..TrainConfig::default() }
 }
 
 fn mean(v: &[f64]) -> f64 {
     v.iter().sum::<f64>() / v.len() as f64
 }
 
+/// `mcr eval` of the bundle in `policy` on `trials` lift trials from seed 0 (the demos used
+/// 1000..): the successes.
+fn successes(policy: &Path, trials: u32) -> usize {
+    let out = policy.join("eval");
+    let stdout = mcr_ok(&["eval", "--task", "lift", "--policy", policy.to_str().expect("utf-8"), "--trials", &trials.to_string(), "--seed", "0", "--spread", SPREAD, "--out", out.to_str().expect("utf-8")]);
+    let log = std::fs::read_to_string(out.join("trials.jsonl")).expect("trials.jsonl");
+    let rows: Vec<serde_json::Value> = log.lines().map(|l| serde_json::from_str(l).expect("a JSON trial")).collect();
+    assert_eq!(rows.len(), trials as usize, "one log line per trial");
+    let ok = rows.iter().filter(|r| r["success"] == true).count();
+    assert!(stdout.contains(&format!("| lift | {ok} / {trials} |")), "the table disagrees with the log:\n{stdout}");
+    ok
+}
+
 #[test]
-fn held_out_actions_are_learned_and_broken_pipelines_do_not_learn_them() {
+fn trained_head_succeeds_on_held_out_lift_trials_and_broken_pipelines_do_not() {
     let (set, encoder, encoder_file) = demos();
     let out = tempfile::tempdir().expect("tempdir");
     let bar = indicatif::ProgressBar::hidden();
     // Translation and gripper: the dimensions the lift expert actually varies.
     let moving = |r2: &[f64]| mean(&[r2[0], r2[1], r2[2], r2[6]]);
 
-    let good = train(&set, &encoder, &encoder_file, &config(150), &out.path().join("good"), false, &bar).expect("trains");
-    let r2_good = good.val_action_r2.clone().expect("validation episodes");
+    let good = train(&set, &encoder, &encoder_file, &config(), &out.path().join("good"), false, &bar).expect("trains");
     assert!(out.path().join("good/policy.toml").exists() && out.path().join("good/loss.png").exists() && out.path().join("good/train_report.json").exists());
     assert!(good.train_nll.last() < good.train_nll.first(), "training NLL did not fall: {:?}", good.train_nll);
 
@@ -62,18 +81,21 @@ fn held_out_actions_are_learned_and_broken_pipelines_do_not_learn_them() {
         let n = e.actions.size()[0];
         e.actions = e.actions.index_select(0, &tch::Tensor::randperm(n, (tch::Kind::Int64, tch::Device::Cpu)));
     }
-    let r2_shuffled = train(&shuffled, &encoder, &encoder_file, &config(150), &out.path().join("shuffled"), false, &bar).expect("trains").val_action_r2.expect("val");
+    let bad_labels = train(&shuffled, &encoder, &encoder_file, &config(), &out.path().join("shuffled"), false, &bar).expect("trains");
     // A head that never moves from its initialisation (learning rate 0).
-    let frozen_config = TrainConfig { learning_rate: 0.0, ..config(150) };
-    let r2_frozen = train(&set, &encoder, &encoder_file, &frozen_config, &out.path().join("frozen"), false, &bar).expect("trains").val_action_r2.expect("val");
+    let frozen = train(&set, &encoder, &encoder_file, &TrainConfig { learning_rate: 0.0, ..config() }, &out.path().join("frozen"), false, &bar).expect("trains");
 
-    println!("held-out R² (dx, dy, dz, gripper mean): trained {:.3}, shuffled labels {:.3}, frozen head {:.3}", moving(&r2_good), moving(&r2_shuffled), moving(&r2_frozen));
-    println!("trained per dimension: {r2_good:.3?}");
-    // Measured on this machine: trained ≈ 0.3, shuffled ≈ 0.0, frozen ≈ −0.1 (a random-init
-    // ResNet-18 encoder, nine training episodes: the features, not the pipeline, cap it).
-    assert!(moving(&r2_good) > 0.2, "the trained head explains too little of the held-out actions: {r2_good:?}");
-    assert!(moving(&r2_shuffled) < 0.1, "shuffled labels should not be learnable: {r2_shuffled:?}");
-    assert!(moving(&r2_frozen) < 0.05, "an untrained head should explain nothing: {r2_frozen:?}");
+    let r2 = |report: &mcr::train::TrainReport| moving(report.val_action_r2.as_deref().expect("validation episodes"));
+    println!("held-out R² (dx, dy, dz, gripper mean): trained {:.3}, shuffled labels {:.3}, frozen head {:.3}", r2(&good), r2(&bad_labels), r2(&frozen));
+    let trained = successes(&out.path().join("good"), 10);
+    let shuffled_ok = successes(&out.path().join("shuffled"), 5);
+    let frozen_ok = successes(&out.path().join("frozen"), 5);
+    println!("held-out lift trials: trained {trained} / 10, shuffled labels {shuffled_ok} / 5, frozen head {frozen_ok} / 5");
+    // Measured on this machine: 6 / 10 trained (held-out R² 0.66), 0 / 5 for both broken
+    // pipelines (R² −0.11 and −0.45). `mcr eval` of the same recipe over seeds 0..29: 19 / 30.
+    assert!(trained >= 4, "the trained policy lifted the bag in only {trained} of 10 held-out trials");
+    assert_eq!((shuffled_ok, frozen_ok), (0, 0), "a broken pipeline should not succeed");
+    assert!(r2(&good) > 0.5 && r2(&bad_labels) < 0.1 && r2(&frozen) < 0.05, "held-out R² out of line");
 }
 
 #[test]

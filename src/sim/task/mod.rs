@@ -107,8 +107,8 @@ impl Task {
         self.scenario.bind(model)
     }
 
-    pub(super) fn place(&mut self, data: &mut Data, seed: u64) {
-        self.scenario.place(data, &mut SplitMix(seed));
+    pub(super) fn place(&mut self, data: &mut Data, start: Start) {
+        self.scenario.place(data, &mut SplitMix { state: start.seed, spread: start.spread() });
         self.held_s = 0.0;
         self.done = false;
     }
@@ -133,21 +133,54 @@ impl Task {
     }
 }
 
+/// Where an episode starts: the seed its object placement is drawn from, and how much of each
+/// task's start ranges those draws span.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Start {
+    pub seed: u64,
+    spread: f64,
+}
+
+impl Start {
+    /// The task's full start ranges.
+    pub fn seed(seed: u64) -> Start {
+        Start { seed, spread: 1.0 }
+    }
+
+    /// Ranges shrunk to `spread` of their width around their centres, as when an operator
+    /// resets the scene near a mark (1: the full ranges).
+    pub fn with_spread(seed: u64, spread: f64) -> Result<Start, String> {
+        if spread.is_finite() && spread > 0.0 && spread <= 1.0 {
+            Ok(Start { seed, spread })
+        } else {
+            Err(format!("start spread is {spread}, expected 0 < spread ≤ 1 (1: the task's full start ranges)"))
+        }
+    }
+
+    pub fn spread(&self) -> f64 {
+        self.spread
+    }
+}
+
 /// A small, seedable generator so start conditions are the same on every machine.
-struct SplitMix(u64);
+struct SplitMix {
+    state: u64,
+    /// Every range is scaled by this.
+    spread: f64,
+}
 
 impl SplitMix {
     fn unit(&mut self) -> f64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
+        self.state = self.state.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.state;
         z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
         z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
         ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
     }
 
-    /// Uniform in `centre ± half`.
+    /// Uniform in `centre ± half × spread`.
     fn around(&mut self, centre: f64, half: f64) -> f64 {
-        centre + half * (2.0 * self.unit() - 1.0)
+        centre + half * self.spread * (2.0 * self.unit() - 1.0)
     }
 }
 
@@ -197,6 +230,11 @@ impl FreeBody {
 
 /// Hand speeds of the scripted experts: unhurried, well inside the safety filter's limits.
 const EXPERT_SPEED_M_S: f64 = 0.15;
+/// On the way down to a grasp the expert slows, as an operator does before contact: each period
+/// covers at most this fraction of the distance left. Then a policy that stops one period late
+/// overshoots by millimetres, not by a full-speed step (1.5 cm at 10 Hz). Waypoints in free space
+/// are passed at full speed: a pause there would look, to a policy, like the pause before closing.
+const EXPERT_APPROACH_FRACTION: f64 = 0.5;
 const EXPERT_TURN_RAD_S: f64 = 1.0;
 /// How long the experts wait for the fingers to close or open.
 const GRIP_WAIT_S: f64 = 0.6;
@@ -204,8 +242,17 @@ const GRIP_WAIT_S: f64 = 0.6;
 impl ExpertView {
     /// The tool displacement for this period that heads straight for `target` at the expert's speed.
     fn toward(&self, target: Vector3<f64>) -> Vector3<f64> {
+        self.capped(target, EXPERT_SPEED_M_S * self.period_s)
+    }
+
+    /// [`ExpertView::toward`], slowing down as `target` nears.
+    fn approach(&self, target: Vector3<f64>) -> Vector3<f64> {
+        let left = (target - self.tcp).norm();
+        self.capped(target, (left * EXPERT_APPROACH_FRACTION).min(EXPERT_SPEED_M_S * self.period_s))
+    }
+
+    fn capped(&self, target: Vector3<f64>, max_step: f64) -> Vector3<f64> {
         let d = target - self.tcp;
-        let max_step = EXPERT_SPEED_M_S * self.period_s;
         if d.norm() > max_step { d * (max_step / d.norm()) } else { d }
     }
 
@@ -260,7 +307,7 @@ impl Reach {
                 if (grasp - view.tcp).norm() < 0.005 {
                     *self = Reach::Close(0);
                 }
-                act(view.toward(grasp), rot, 0.0)
+                act(view.approach(grasp), rot, 0.0)
             }
             Reach::Close(n) => {
                 *self = if n + 1 >= view.periods(GRIP_WAIT_S) { Reach::Holding } else { Reach::Close(n + 1) };
