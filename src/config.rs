@@ -357,6 +357,9 @@ fn validate_workspace(w: &Workspace) -> Check {
             return Err((format!("min_m[{i}]"), format!("{} is not below max_m[{i}] {}", w.min_m[i], w.max_m[i])));
         }
     }
+    if !(w.tool_length_m.is_finite() && (0.0..1.0).contains(&w.tool_length_m)) {
+        return Err(("tool_length_m".into(), format!("is {}, expected the flange-to-fingertip length in metres, 0 ≤ length < 1", w.tool_length_m)));
+    }
     Ok(())
 }
 

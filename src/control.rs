@@ -357,7 +357,7 @@ mod tests {
         let action = Action { delta_position_m: Vector3::new(0.01, 0.0, 0.0), delta_rotation_rad: Vector3::zeros(), gripper: 1.0 };
         ControlStep::new(
             Constant(action),
-            SafetyFilter::new(limits, Workspace { min_m: [-2.0; 3], max_m: [2.0; 3] }),
+            SafetyFilter::new(limits, Workspace { min_m: [-2.0; 3], max_m: [2.0; 3], tool_length_m: 0.0 }),
             JointMap { gripper_joint: "g".into(), gripper_closed_rad: 0.8, ignored: vec![] },
             StepConfig {
                 period: Duration::from_millis(100),

@@ -25,12 +25,15 @@ pub struct Limits {
     pub ik_damping: f64,
 }
 
-/// The box the tool flange must stay in, base frame (calib/workspace.toml).
+/// The box the tool flange and the tool's tip must stay in, base frame (calib/workspace.toml).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Workspace {
     pub min_m: [f64; 3],
     pub max_m: [f64; 3],
+    /// From the flange to the fingertips along the flange's z axis: with the tool pointing down,
+    /// a box that only held the flange would let the fingers into the table.
+    pub tool_length_m: f64,
 }
 
 /// Why the filter would not move the robot.
@@ -126,16 +129,23 @@ impl SafetyFilter {
 
         let pose = kinematics::forward(q);
         let p = pose.translation.vector;
-        let next = p + v * period_s;
         let (lo, hi) = (Vector3::from(self.workspace.min_m), Vector3::from(self.workspace.max_m));
-        let inside = next.zip_zip_map(&lo, &hi, |x, a, b| x.clamp(a, b));
-        if inside != next {
-            v = (inside - p) / period_s;
+        let into_box = |x: Vector3<f64>| x.zip_zip_map(&lo, &hi, |x, a, b| x.clamp(a, b));
+        let next = p + v * period_s;
+        if into_box(next) != next {
+            v = (into_box(next) - p) / period_s;
             clamps.workspace = true;
-            // From outside the box, the way back in must respect the speed limit too.
-            if v.norm() > l.max_linear_m_s {
-                v *= l.max_linear_m_s / v.norm();
-            }
+        }
+        // The tip moves with the flange and swings with the rotation.
+        let reach = pose.rotation * Vector3::new(0.0, 0.0, self.workspace.tool_length_m);
+        let tip_next = p + reach + (v + w.cross(&reach)) * period_s;
+        if into_box(tip_next) != tip_next {
+            v += (into_box(tip_next) - tip_next) / period_s;
+            clamps.workspace = true;
+        }
+        // From outside the box, the way back in must respect the speed limit too.
+        if clamps.workspace && v.norm() > l.max_linear_m_s {
+            v *= l.max_linear_m_s / v.norm();
         }
 
         let twist = Vector6::new(v.x, v.y, v.z, w.x, w.y, w.z);
@@ -200,7 +210,7 @@ mod tests {
     const Q: [f64; 6] = [0.0, -1.57, 1.57, -1.57, -1.57, 0.0];
 
     fn filter() -> SafetyFilter {
-        SafetyFilter::new(test_limits(), Workspace { min_m: [-1.0, -1.0, 0.05], max_m: [1.0, 1.0, 1.0] })
+        SafetyFilter::new(test_limits(), Workspace { min_m: [-1.0, -1.0, 0.05], max_m: [1.0, 1.0, 1.0], tool_length_m: 0.0 })
     }
 
     fn action(dx: f64, dy: f64, dz: f64) -> Action {
@@ -229,17 +239,33 @@ mod tests {
     #[test]
     fn workspace_clamps_at_the_boundary() {
         let z = kinematics::forward(&Q).translation.z;
-        let f = SafetyFilter::new(test_limits(), Workspace { min_m: [-1.0, -1.0, z - 0.01], max_m: [1.0, 1.0, 1.0] });
+        let f = SafetyFilter::new(test_limits(), Workspace { min_m: [-1.0, -1.0, z - 0.01], max_m: [1.0, 1.0, 1.0], tool_length_m: 0.0 });
         let c = f.filter(&action(0.0, 0.0, -0.02), &Q, 0.1).expect("finite");
         assert!(c.clamps.workspace);
         assert!((c.target_in_base.translation.z - (z - 0.01)).abs() < 1e-9, "stops on the boundary");
     }
 
     #[test]
+    fn the_fingertips_stop_at_the_floor_before_the_flange_does() {
+        // At Q the tool points straight down: the tip is 16 cm below the flange.
+        let pose = kinematics::forward(&Q);
+        let tip_z = (pose * nalgebra::Point3::new(0.0, 0.0, 0.16)).z;
+        assert!(tip_z < pose.translation.z - 0.15, "the tool should point down at Q");
+        let f = SafetyFilter::new(test_limits(), Workspace { min_m: [-1.0, -1.0, tip_z - 0.01], max_m: [1.0, 1.0, 1.0], tool_length_m: 0.16 });
+        let c = f.filter(&action(0.0, 0.0, -0.02), &Q, 0.1).expect("finite");
+        assert!(c.clamps.workspace);
+        let tip_next = (c.target_in_base * nalgebra::Point3::new(0.0, 0.0, 0.16)).z;
+        assert!((tip_next - (tip_z - 0.01)).abs() < 1e-9, "the tip stops on the floor: {tip_next} vs {}", tip_z - 0.01);
+        // Sideways motion along the floor is still allowed.
+        let c = f.filter(&action(0.01, 0.0, -0.02), &Q, 0.1).expect("finite");
+        assert!((c.linear_m_s.x - 0.1).abs() < 1e-9, "{}", c.linear_m_s);
+    }
+
+    #[test]
     fn returning_into_the_box_respects_the_speed_limit() {
         // The flange starts 20 cm above the box's top: the clamp pulls it down, at most 0.25 m/s.
         let z = kinematics::forward(&Q).translation.z;
-        let f = SafetyFilter::new(test_limits(), Workspace { min_m: [-1.0, -1.0, 0.0], max_m: [1.0, 1.0, z - 0.2] });
+        let f = SafetyFilter::new(test_limits(), Workspace { min_m: [-1.0, -1.0, 0.0], max_m: [1.0, 1.0, z - 0.2], tool_length_m: 0.0 });
         let c = f.filter(&action(0.0, 0.0, 0.0), &Q, 0.1).expect("finite");
         assert!(c.clamps.workspace);
         assert!((c.linear_m_s.norm() - 0.25).abs() < 1e-9 && c.linear_m_s.z < 0.0, "{}", c.linear_m_s);
@@ -259,7 +285,7 @@ mod tests {
         // Joint 1 (shoulder pan) may not go beyond 0.001 rad.
         limits.joint_max_rad[0] = 0.001;
         limits.joint_min_rad[0] = -0.001;
-        let f = SafetyFilter::new(limits, Workspace { min_m: [-2.0; 3], max_m: [2.0; 3] });
+        let f = SafetyFilter::new(limits, Workspace { min_m: [-2.0; 3], max_m: [2.0; 3], tool_length_m: 0.0 });
         // Moving sideways needs shoulder pan.
         let c = f.filter(&action(0.0, 0.02, 0.0), &Q, 0.1).expect("finite");
         assert!(c.clamps.joint_limit);

@@ -145,7 +145,7 @@ fn setup(dir: &Path, domain: u16) -> (std::path::PathBuf, std::path::PathBuf) {
         std::fs::copy(repo().join("calib").join(f), calib.join(f)).expect("copy calib");
     }
     let (lo, hi) = (p - nalgebra::Vector3::new(0.001, 0.001, 0.001), p + nalgebra::Vector3::new(0.001, 0.001, 0.001));
-    std::fs::write(calib.join("workspace.toml"), format!("min_m = [{}, {}, {}]\nmax_m = [{}, {}, {}]\n", lo.x, lo.y, lo.z, hi.x, hi.y, hi.z)).expect("workspace");
+    std::fs::write(calib.join("workspace.toml"), format!("min_m = [{}, {}, {}]\nmax_m = [{}, {}, {}]\ntool_length_m = 0.0\n", lo.x, lo.y, lo.z, hi.x, hi.y, hi.z)).expect("workspace");
     let text = std::fs::read_to_string(repo().join("launch_configs/robot.toml")).expect("robot.toml");
     let text = text.replace("# domain_id = 0 ", &format!("domain_id = {domain} #")).replace("../calib/", "calib/").replace("threads = 2", "threads = 1");
     let config = dir.join("robot.toml");

@@ -160,7 +160,41 @@ fn start_spread_shrinks_every_placement_towards_the_centre_and_replays() {
     let dir = tempfile::tempdir().expect("tempdir");
     mcr_ok(&["collect", "--task", "lift", "--episodes", "1", "--spread", "0.25", "--out", dir.path().to_str().expect("utf-8")]);
     let file = dir.path().join("lift_01000.mcap");
-    assert_eq!(mcr::record::Episode::open(&file).expect("opens").meta.start_spread, 0.25);
+    assert!((mcr::record::Episode::open(&file).expect("opens").meta.start_spread - 0.25).abs() < 1e-12, "the metadata should record spread 0.25");
     let out = mcr_ok(&["replay", file.to_str().expect("utf-8")]);
     assert!(out.contains("matches the recording") && out.contains("final object position error: 0.00 mm"), "{out}");
+}
+
+#[test]
+fn the_safety_filter_keeps_the_fingertips_above_the_table() {
+    // The repo's calibration: the tool length covers the stand-in's fingers.
+    let setup = mcr::config::SimSetup::load(&repo().join("launch_configs/sim.toml")).expect("sim config");
+    let tool = setup.workspace.tool_length_m;
+    assert!(tool >= mcr::sim::scene::TCP_OFFSET_M, "calib/workspace.toml's tool is shorter than the stand-in's");
+    // Drive straight down, hard, for 4 s from home. The lowest the fingertips were commanded to
+    // and got to (the table top is z = 0; the pads touch it with the tips at about 5 mm).
+    let tip = nalgebra::Point3::new(0.0, 0.0, tool);
+    let lowest_tip = |workspace: mcr::robot::safety::Workspace| {
+        let filter = mcr::robot::safety::SafetyFilter::new(setup.limits.clone(), workspace);
+        let mut c = cell(TaskKind::Lift);
+        c.reset(Start::seed(0));
+        let down = Action { delta_position_m: Vector3::new(0.0, 0.0, -0.025), delta_rotation_rad: Vector3::zeros(), gripper: 0.0 };
+        let (mut commanded, mut reached) = (f64::INFINITY, f64::INFINITY);
+        for _ in 0..40 {
+            let cmd = filter.filter(&down, &c.joint_positions(), PERIOD_S).expect("finite");
+            commanded = commanded.min((cmd.target_in_base * tip).z);
+            c.step(&Action { delta_position_m: cmd.linear_m_s * PERIOD_S, delta_rotation_rad: cmd.angular_rad_s * PERIOD_S, gripper: 0.0 }, PERIOD_S);
+            reached = reached.min((c.tool0_pose() * tip).z);
+        }
+        (commanded, reached)
+    };
+    let floor = setup.workspace.min_m[2];
+    let (commanded, reached) = lowest_tip(setup.workspace.clone());
+    let (flange_commanded, flange_reached) = lowest_tip(mcr::robot::safety::Workspace { tool_length_m: 0.0, ..setup.workspace.clone() });
+    println!("lowest fingertip, commanded / reached: tool bounded {:.1} / {:.1} mm (floor {:.1} mm); only the flange bounded {:.1} / {:.1} mm", commanded * 1e3, reached * 1e3, floor * 1e3, flange_commanded * 1e3, flange_reached * 1e3);
+    assert!(commanded >= floor - 1e-6, "the filter commanded the fingertips to {commanded} m, below the floor {floor} m");
+    // The arm lags its command by up to a centimetre at speed, so the tips dip below the floor by
+    // that much, but never reach the table.
+    assert!(reached > 0.0075, "the fingertips came down to {reached} m");
+    assert!(flange_commanded < 0.0, "bounding only the flange should have sent the fingers into the table: {flange_commanded} m");
 }
