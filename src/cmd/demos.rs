@@ -47,7 +47,7 @@ pub fn collect(args: &CollectArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Record `episodes` scripted demos of `task` into `out`; returns the files kept.
+/// Record the scripted demos `args` asks for into `args.out`; returns the files kept.
 fn collect_demos(setup: &SimSetup, args: &CollectArgs) -> anyhow::Result<Vec<PathBuf>> {
     let CollectArgs { task, episodes, first_seed, image, keep_failures, spread, .. } = *args;
     let out = &args.out;
