@@ -92,7 +92,8 @@ fn trained_head_succeeds_on_held_out_lift_trials_and_broken_pipelines_do_not() {
     let frozen_ok = successes(&out.path().join("frozen"), 5);
     println!("held-out lift trials: trained {trained} / 10, shuffled labels {shuffled_ok} / 5, frozen head {frozen_ok} / 5");
     // Measured on this machine: 6 / 10 trained (held-out R² 0.66), 0 / 5 for both broken
-    // pipelines (R² −0.11 and −0.45). `mcr eval` of the same recipe over seeds 0..29: 19 / 30.
+    // pipelines (R² −0.1 to −0.2, shuffles differ run to run; and −0.45). `mcr eval` of the same
+    // recipe over seeds 0..29: 19 / 30.
     assert!(trained >= 4, "the trained policy lifted the bag in only {trained} of 10 held-out trials");
     assert_eq!((shuffled_ok, frozen_ok), (0, 0), "a broken pipeline should not succeed");
     assert!(r2(&good) > 0.5 && r2(&bad_labels) < 0.1 && r2(&frozen) < 0.05, "held-out R² out of line");
