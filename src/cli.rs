@@ -249,8 +249,8 @@ pub struct EvalArgs {
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Shrink the task's start ranges (object positions, turns) to this share of their width
-    /// around their centres (use the demos' --spread), like an operator resetting the scene near a mark: 1 is the full
-    /// ranges, 0.25 a quarter.
+    /// around their centres, like an operator resetting the scene near a mark: 1 is the full
+    /// ranges, 0.25 a quarter. Give the demos' --spread.
     #[arg(long, default_value_t = 1.0, value_parser = parse_spread)]
     pub spread: f64,
     /// Sim launch config (calibration files, camera rate).
