@@ -98,11 +98,8 @@ pub struct SimArgs {
     /// Start conditions (object placement) are drawn from this seed.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Shrink the task's start ranges (object positions, turns) to this share of their width
-    /// around their centres, like an operator resetting the scene near a mark: 1 is the full
-    /// ranges, 0.25 a quarter.
-    #[arg(long, default_value_t = 1.0, value_parser = parse_spread)]
-    pub spread: f64,
+    #[command(flatten)]
+    pub start: StartSpread,
     /// Stop after this much simulated time.
     #[arg(long)]
     pub duration_s: Option<f64>,
@@ -166,11 +163,8 @@ pub struct CollectArgs {
     /// Seed of the first episode; episode i uses first_seed + i.
     #[arg(long, default_value_t = 1000)]
     pub first_seed: u64,
-    /// Shrink the task's start ranges (object positions, turns) to this share of their width
-    /// around their centres, like an operator resetting the scene near a mark: 1 is the full
-    /// ranges, 0.25 a quarter.
-    #[arg(long, default_value_t = 1.0, value_parser = parse_spread)]
-    pub spread: f64,
+    #[command(flatten)]
+    pub start: StartSpread,
     #[arg(long, value_enum, default_value = "jpeg")]
     pub image: ImageStorage,
     /// Keep failed episodes too (marked success = false); by default they are deleted.
@@ -248,11 +242,8 @@ pub struct EvalArgs {
     /// Trial i starts from seed + i.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Shrink the task's start ranges (object positions, turns) to this share of their width
-    /// around their centres, like an operator resetting the scene near a mark: 1 is the full
-    /// ranges, 0.25 a quarter. Give the demos' --spread.
-    #[arg(long, default_value_t = 1.0, value_parser = parse_spread)]
-    pub spread: f64,
+    #[command(flatten)]
+    pub start: StartSpread,
     /// Sim launch config (calibration files, camera rate).
     #[arg(long, default_value = "launch_configs/sim.toml")]
     pub config: PathBuf,
@@ -431,6 +422,16 @@ pub struct BenchPolicyArgs {
     /// Also write the figures as JSON here.
     #[arg(long)]
     pub json: Option<PathBuf>,
+}
+
+/// `--spread`, shared by the commands that place the stand-in's objects.
+#[derive(Debug, Clone, Copy, Args)]
+pub struct StartSpread {
+    /// Shrink the task's start ranges (object positions, turns) to this share of their width
+    /// around their centres, like an operator resetting the scene near a mark: 1 is the full
+    /// ranges, 0.25 a quarter. Evaluate with the demos' spread.
+    #[arg(long, default_value_t = 1.0, value_parser = parse_spread)]
+    pub spread: f64,
 }
 
 fn parse_spread(s: &str) -> Result<f64, String> {

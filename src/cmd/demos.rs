@@ -49,7 +49,8 @@ pub fn collect(args: &CollectArgs) -> anyhow::Result<()> {
 
 /// Record the scripted demos `args` asks for into `args.out`; returns the files kept.
 fn collect_demos(setup: &SimSetup, args: &CollectArgs) -> anyhow::Result<Vec<PathBuf>> {
-    let CollectArgs { task, episodes, first_seed, image, keep_failures, spread, .. } = *args;
+    let CollectArgs { task, episodes, first_seed, image, keep_failures, .. } = *args;
+    let spread = args.start.spread;
     let out = &args.out;
     let mut cell = Cell::new(task, &setup.camera, &setup.home)?;
     let filter = SafetyFilter::new(setup.limits.clone(), setup.workspace.clone());

@@ -203,7 +203,7 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
     let compute = super::compute(&args.compute)?;
     let policy = Policy::load(&args.policy, compute).with_context(|| format!("loading policy {}", args.policy.display()))?;
     let rate = policy.manifest().control_rate_hz;
-    println!("policy {} (encoder {}), {} trials of {} from seed {}, start spread {}", args.policy.display(), policy.encoder().source(), args.trials, args.task, args.seed, args.spread);
+    println!("policy {} (encoder {}), {} trials of {} from seed {}, start spread {}", args.policy.display(), policy.encoder().source(), args.trials, args.task, args.seed, args.start.spread);
     let out = args.out.clone().unwrap_or_else(|| args.policy.join("eval"));
     std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
     let log_path = out.join("trials.jsonl");
@@ -216,7 +216,7 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
     let mut successes = 0;
     for trial in 0..args.trials {
         let seed = args.seed + u64::from(trial);
-        let start = Start::with_spread(seed, args.spread).map_err(anyhow::Error::msg)?;
+        let start = Start::with_spread(seed, args.start.spread).map_err(anyhow::Error::msg)?;
         let spec = EpisodeSpec { start, period_s: 1.0 / rate, max_steps: (args.task.time_limit_s() * rate) as usize, steps_after_success: 0, camera_rate_hz: setup.config.camera.rate_hz };
         let started = std::time::Instant::now();
         let (outcome, recording) = if args.record {
@@ -241,7 +241,7 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
         let entry = TrialLog {
             trial,
             seed,
-            start_spread: args.spread,
+            start_spread: args.start.spread,
             success: outcome.success,
             steps: outcome.steps,
             seconds: started.elapsed().as_secs_f64(),
