@@ -23,25 +23,83 @@ fn tmux(socket: &str, args: &[&str]) -> String {
     String::from_utf8_lossy(&out.stdout).into_owned()
 }
 
+/// `mcr sim` on the lock-step clock in DDS domain `domain`, logging to `dir/sim.log`.
+struct StandIn(std::process::Child);
+
+impl StandIn {
+    fn start(dir: &Path, domain: u16, seed: u32) -> StandIn {
+        let sim_config = config(dir, "sim.toml", domain, |t| t.replace("mode = \"real_time\"", "mode = \"lock_step\""));
+        let log = std::fs::File::create(dir.join("sim.log")).expect("log");
+        let child = Command::new(env!("CARGO_BIN_EXE_mcr"))
+            .args(["sim", "--task", "lift", "--seed", &seed.to_string(), "--config"])
+            .arg(&sim_config)
+            .env("RUST_LOG", "mcr=info")
+            .stderr(log)
+            .spawn()
+            .expect("mcr sim starts");
+        StandIn(child)
+    }
+
+    fn stop(mut self) {
+        Command::new("kill").args(["-TERM", &self.0.id().to_string()]).status().expect("kill");
+        self.0.wait().expect("sim exits");
+    }
+}
+
+/// A detached tmux session running `command` in a 130x30 terminal.
+struct Terminal {
+    socket: String,
+    session: &'static str,
+}
+
+impl Terminal {
+    fn start(session: &'static str, command: &str) -> Terminal {
+        let t = Terminal { socket: format!("mcr-{session}-{}", std::process::id()), session };
+        tmux(&t.socket, &["new-session", "-d", "-s", session, "-x", "130", "-y", "30", command]);
+        t
+    }
+
+    fn screen(&self) -> String {
+        tmux(&self.socket, &["capture-pane", "-p", "-t", self.session])
+    }
+
+    /// Type `key`, then give the program `wait_ms` to react.
+    fn key(&self, key: &str, wait_ms: u64) {
+        tmux(&self.socket, &["send-keys", "-t", self.session, key]);
+        std::thread::sleep(Duration::from_millis(wait_ms));
+    }
+
+    /// The screen once it shows `text`.
+    fn wait_for(&self, text: &str, timeout: Duration) -> String {
+        let started = Instant::now();
+        let mut screen = String::new();
+        while !screen.contains(text) {
+            assert!(started.elapsed() < timeout, "{} never showed {text:?}; screen:\n{screen}", self.session);
+            std::thread::sleep(Duration::from_millis(200));
+            screen = self.screen();
+        }
+        screen
+    }
+
+    fn wait_exit(&self, timeout: Duration) {
+        let started = Instant::now();
+        while tmux(&self.socket, &["list-sessions"]).contains(self.session) {
+            assert!(started.elapsed() < timeout, "{} did not exit", self.session);
+            std::thread::sleep(Duration::from_millis(200));
+        }
+    }
+}
+
 #[test]
 fn keyboard_episode_in_tmux_records_the_commanded_motion() {
     if !in_private_netns("teleop::keyboard_episode_in_tmux_records_the_commanded_motion") {
         return;
     }
     let dir = tempfile::tempdir().expect("tempdir");
-    let sim_config = config(dir.path(), "sim.toml", 44, |t| t.replace("mode = \"real_time\"", "mode = \"lock_step\""));
     let teleop_config = config(dir.path(), "teleop.toml", 44, |t| t.replace("threads = 2", "threads = 1"));
-    let sim_log = std::fs::File::create(dir.path().join("sim.log")).expect("log");
-    let mut sim = Command::new(env!("CARGO_BIN_EXE_mcr"))
-        .args(["sim", "--task", "lift", "--seed", "3", "--config"])
-        .arg(&sim_config)
-        .env("RUST_LOG", "mcr=info")
-        .stderr(sim_log)
-        .spawn()
-        .expect("mcr sim starts");
+    let sim = StandIn::start(dir.path(), 44, 3);
 
     let out = dir.path().join("demos");
-    let socket = format!("mcr-test-{}", std::process::id());
     let teleop = format!(
         "RUST_LOG=mcr=info {} teleop --config {} --task lift --episodes 1 --sim-seed 3 --out {} 2> {}",
         env!("CARGO_BIN_EXE_mcr"),
@@ -49,38 +107,24 @@ fn keyboard_episode_in_tmux_records_the_commanded_motion() {
         out.display(),
         dir.path().join("teleop.log").display()
     );
-    tmux(&socket, &["new-session", "-d", "-s", "teleop", "-x", "130", "-y", "30", &teleop]);
+    let term = Terminal::start("teleop", &teleop);
     // Wait until the screen says the streams are fresh (discovery done).
-    let started = Instant::now();
-    let mut screen = String::new();
-    while !screen.contains("streams: fresh") {
-        assert!(started.elapsed() < Duration::from_secs(30), "teleop never saw fresh streams; screen:\n{screen}");
-        std::thread::sleep(Duration::from_millis(200));
-        screen = tmux(&socket, &["capture-pane", "-p", "-t", "teleop"]);
-    }
+    let screen = term.wait_for("streams: fresh", Duration::from_secs(30));
     assert!(screen.contains("[w] +x") && screen.contains("EMERGENCY STOP") && screen.contains("episode 1 of 1"), "key map and status missing:\n{screen}");
-    tmux(&socket, &["send-keys", "-t", "teleop", "Space"]);
-    std::thread::sleep(Duration::from_millis(300));
-    screen = tmux(&socket, &["capture-pane", "-p", "-t", "teleop"]);
+    term.key("Space", 300);
+    let screen = term.screen();
     assert!(screen.contains("RECORDING"), "space did not start recording:\n{screen}");
     // Hold `r` (+z) for 1.5 s, as a terminal's key repeat delivers it.
     let hold = Instant::now();
     while hold.elapsed() < Duration::from_millis(1500) {
-        tmux(&socket, &["send-keys", "-t", "teleop", "r"]);
-        std::thread::sleep(Duration::from_millis(40));
+        term.key("r", 40);
     }
     std::thread::sleep(Duration::from_millis(600));
-    tmux(&socket, &["send-keys", "-t", "teleop", "c"]);
-    std::thread::sleep(Duration::from_millis(800));
+    term.key("c", 800);
     // Nothing was lifted: the operator marks it a failure, as the stand-in's check will.
-    tmux(&socket, &["send-keys", "-t", "teleop", "n"]);
-    let waiting = Instant::now();
-    while tmux(&socket, &["list-sessions"]).contains("teleop") {
-        assert!(waiting.elapsed() < Duration::from_secs(20), "teleop did not exit after its one episode");
-        std::thread::sleep(Duration::from_millis(200));
-    }
-    Command::new("kill").args(["-TERM", &sim.id().to_string()]).status().expect("kill");
-    sim.wait().expect("sim exits");
+    term.key("n", 0);
+    term.wait_exit(Duration::from_secs(20));
+    sim.stop();
     let log = std::fs::read_to_string(dir.path().join("teleop.log")).unwrap_or_default();
 
     let file = out.join("lift_000.mcap");
@@ -115,14 +159,8 @@ fn scripted_expert_demo_recorded_through_dds_replays_to_success() {
         return;
     }
     let dir = tempfile::tempdir().expect("tempdir");
-    let sim_config = config(dir.path(), "sim.toml", 45, |t| t.replace("mode = \"real_time\"", "mode = \"lock_step\""));
     let teleop_config = config(dir.path(), "teleop.toml", 45, |t| t.replace("threads = 2", "threads = 1"));
-    let mut sim = Command::new(env!("CARGO_BIN_EXE_mcr"))
-        .args(["sim", "--task", "lift", "--seed", "5", "--config"])
-        .arg(&sim_config)
-        .env("RUST_LOG", "mcr=warn")
-        .spawn()
-        .expect("mcr sim starts");
+    let sim = StandIn::start(dir.path(), 45, 5);
     let out = dir.path().join("demos");
     // No terminal: the scripted operator runs headless.
     let mut teleop = Command::new(env!("CARGO_BIN_EXE_mcr"))
@@ -145,8 +183,7 @@ fn scripted_expert_demo_recorded_through_dds_replays_to_success() {
         }
         std::thread::sleep(Duration::from_millis(200));
     };
-    Command::new("kill").args(["-TERM", &sim.id().to_string()]).status().expect("kill");
-    sim.wait().expect("sim exits");
+    sim.stop();
     assert!(status.success(), "mcr teleop failed");
     let file = out.join("lift_000.mcap");
     let episode = Episode::open(&file).unwrap_or_else(|e| panic!("{e}"));
@@ -167,16 +204,9 @@ fn operator_run_trials_on_the_ros_side_are_started_and_marked_by_key() {
     let policy = dir.path().join("policy");
     mcr_ok(&["collect", "--task", "lift", "--episodes", "3", "--out", demos.to_str().expect("utf-8")]);
     mcr_ok(&["train", "--demos", demos.to_str().expect("utf-8"), "--random-encoder", "resnet18", "--epochs", "2", "--out", policy.to_str().expect("utf-8")]);
-    let sim_config = config(dir.path(), "sim.toml", 46, |t| t.replace("mode = \"real_time\"", "mode = \"lock_step\""));
     let robot_config = config(dir.path(), "robot.toml", 46, |t| t.replace("threads = 2", "threads = 1"));
-    let mut sim = Command::new(env!("CARGO_BIN_EXE_mcr"))
-        .args(["sim", "--task", "lift", "--seed", "2", "--config"])
-        .arg(&sim_config)
-        .env("RUST_LOG", "mcr=warn")
-        .spawn()
-        .expect("mcr sim starts");
+    let sim = StandIn::start(dir.path(), 46, 2);
     let out = dir.path().join("eval");
-    let socket = format!("mcr-eval-{}", std::process::id());
     let eval = format!(
         "RUST_LOG=mcr=warn {} eval --robot --robot-config {} --policy {} --task lift --trials 2 --out {} --threads 1 2> {}",
         env!("CARGO_BIN_EXE_mcr"),
@@ -185,33 +215,18 @@ fn operator_run_trials_on_the_ros_side_are_started_and_marked_by_key() {
         out.display(),
         dir.path().join("eval.log").display()
     );
-    tmux(&socket, &["new-session", "-d", "-s", "eval", "-x", "130", "-y", "30", &eval]);
-    let started = Instant::now();
-    let mut screen = String::new();
-    while !screen.contains("streams: fresh") {
-        assert!(started.elapsed() < Duration::from_secs(60), "eval never saw fresh streams; screen:\n{screen}");
-        std::thread::sleep(Duration::from_millis(200));
-        screen = tmux(&socket, &["capture-pane", "-p", "-t", "eval"]);
-    }
-    let key = |k: &str, wait_ms: u64| {
-        tmux(&socket, &["send-keys", "-t", "eval", k]);
-        std::thread::sleep(Duration::from_millis(wait_ms));
-    };
-    key("Space", 800);
-    assert!(tmux(&socket, &["capture-pane", "-p", "-t", "eval"]).contains("trial 1 running"));
-    key("y", 500);
-    key("Space", 500);
-    key("e", 400);
-    assert!(tmux(&socket, &["capture-pane", "-p", "-t", "eval"]).contains("EMERGENCY STOP"));
-    key("Space", 400);
-    key("n", 0);
-    let waiting = Instant::now();
-    while tmux(&socket, &["list-sessions"]).contains("eval") {
-        assert!(waiting.elapsed() < Duration::from_secs(20), "eval did not exit after its trials");
-        std::thread::sleep(Duration::from_millis(200));
-    }
-    Command::new("kill").args(["-TERM", &sim.id().to_string()]).status().expect("kill");
-    sim.wait().expect("sim exits");
+    let term = Terminal::start("eval", &eval);
+    term.wait_for("streams: fresh", Duration::from_secs(60));
+    term.key("Space", 800);
+    assert!(term.screen().contains("trial 1 running"));
+    term.key("y", 500);
+    term.key("Space", 500);
+    term.key("e", 400);
+    assert!(term.screen().contains("EMERGENCY STOP"));
+    term.key("Space", 400);
+    term.key("n", 0);
+    term.wait_exit(Duration::from_secs(20));
+    sim.stop();
     let log = std::fs::read_to_string(out.join("trials.jsonl")).unwrap_or_else(|e| panic!("no trials.jsonl ({e}); eval log:\n{}", std::fs::read_to_string(dir.path().join("eval.log")).unwrap_or_default()));
     let trials: Vec<serde_json::Value> = log.lines().map(|l| serde_json::from_str(l).expect("json line")).collect();
     assert_eq!(trials.len(), 2, "{log}");
