@@ -49,8 +49,7 @@ pub fn collect(args: &CollectArgs) -> anyhow::Result<()> {
 
 /// Record the scripted demos `args` asks for into `args.out`; returns the files kept.
 fn collect_demos(setup: &SimSetup, args: &CollectArgs) -> anyhow::Result<Vec<PathBuf>> {
-    let CollectArgs { task, episodes, first_seed, image, keep_failures, .. } = *args;
-    let spread = args.start.spread;
+    let CollectArgs { task, episodes, first_seed, image, keep_failures, start: spread, .. } = *args;
     let out = &args.out;
     let mut cell = Cell::new(task, &setup.camera, &setup.home)?;
     let filter = SafetyFilter::new(setup.limits.clone(), setup.workspace.clone());
@@ -62,7 +61,7 @@ fn collect_demos(setup: &SimSetup, args: &CollectArgs) -> anyhow::Result<Vec<Pat
         let seed = first_seed + u64::from(i);
         let path = out.join(format!("{task}_{seed:05}.mcap"));
         let start_ns = mcr::control::wall_ns();
-        let start = Start::with_spread(seed, spread).map_err(anyhow::Error::msg)?;
+        let start = spread.at(seed)?;
         let mut meta = episode_meta(setup, task, start, Operator::Scripted, start_ns)?;
         let recorder = Recorder::start(&path, &meta, options.clone())?;
         let rec = RecordSetup { recorder: recorder.handle(), camera: &setup.camera, gripper_joint: &meta.gripper_joint, gripper_closed_rad: meta.gripper_closed_rad, start_ns };

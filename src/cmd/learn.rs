@@ -11,7 +11,7 @@ use mcr::policy::{Encoder, Policy};
 use mcr::record::{EpisodeMeta, Operator, RecordOptions, Recorder};
 use mcr::robot::safety::SafetyFilter;
 use mcr::sim::episode::{run_episode, EpisodeActor, EpisodeSpec, RecordSetup};
-use mcr::sim::{Cell, Start};
+use mcr::sim::Cell;
 use mcr::spaces::{Action, Observation};
 use mcr::train::{self, TrainConfig};
 
@@ -216,7 +216,7 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
     let mut successes = 0;
     for trial in 0..args.trials {
         let seed = args.seed + u64::from(trial);
-        let start = Start::with_spread(seed, args.start.spread).map_err(anyhow::Error::msg)?;
+        let start = args.start.at(seed)?;
         let spec = EpisodeSpec { start, period_s: 1.0 / rate, max_steps: (args.task.time_limit_s() * rate) as usize, steps_after_success: 0, camera_rate_hz: setup.config.camera.rate_hz };
         let started = std::time::Instant::now();
         let (outcome, recording) = if args.record {

@@ -15,7 +15,7 @@ pub fn run(args: &SimArgs) -> anyhow::Result<()> {
     for signal in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
         signal_hook::flag::register(signal, Arc::clone(&stop)).context("installing signal handlers")?;
     }
-    let stats = mcr::sim::node::run(&setup, args.task, mcr::sim::Start::with_spread(args.seed, args.start.spread).map_err(anyhow::Error::msg)?, setup.domain_id()?, &stop, args.duration_s)?;
+    let stats = mcr::sim::node::run(&setup, args.task, args.start.at(args.seed)?, setup.domain_id()?, &stop, args.duration_s)?;
     tracing::info!("stopped: {}", stats.summary());
     Ok(())
 }
