@@ -68,6 +68,20 @@ pub enum Command {
     /// (Adam, lr 1e-4, batch 256), best checkpoint on held-out episodes. Writes the policy bundle,
     /// train_report.json and loss.png to --out.
     Train(TrainArgs),
+    /// Record robot data for pre-training in the stand-in (the part DROID plays in the paper):
+    /// all three scenes over their full start ranges, each episode with its own object colours,
+    /// distractors, lighting and a nudged camera, driven by the clean expert, by the expert with
+    /// injected noise and pushes it recovers from, or by free play. Same MCAP episodes as demos,
+    /// frames at the control rate, and a dataset.json listing each episode's seed and operator.
+    ///
+    /// Seeds start at --first-seed (20000); seeds below 10000 belong to evaluation and demos.
+    Dataset(DatasetArgs),
+    /// Pre-train an encoder with MCR's objectives on robot episodes (mcr dataset's, or your own
+    /// recordings): time contrast, dynamics alignment and action prediction, as the authors'
+    /// released trainer computes them. Writes an encoder file that mcr train, mcr run and
+    /// mcr encode load like converted MCR weights, with a checkpoint, curves.json and
+    /// curves.png in <out>.pretrain/ every --checkpoint-every steps (--resume continues).
+    Pretrain(PretrainArgs),
     /// Roll a policy out in the stand-in from start conditions the demos did not use (seeds from
     /// --seed, 0 by default; demos start at 1000) and print the paper's table: task, successes /
     /// trials. Per-trial results go to <out>/trials.jsonl.
@@ -227,6 +241,69 @@ pub struct TrainArgs {
     pub resume: bool,
     #[command(flatten)]
     pub compute: ComputeArgs,
+}
+
+#[derive(Debug, Args)]
+pub struct DatasetArgs {
+    /// Sim launch config (topic names recorded, gripper joint, calibration files).
+    #[arg(long, default_value = "launch_configs/sim.toml")]
+    pub config: PathBuf,
+    /// Episodes to record: lift, sweep and rearrange in turn; of each ten per scene, three clean
+    /// expert, four noisy expert and three play.
+    #[arg(long, default_value_t = 240)]
+    pub episodes: u32,
+    /// Folder for the episode files (created if missing).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Seed of the first episode; episode i uses first_seed + i for its scene, start and noise.
+    #[arg(long, default_value_t = 20000)]
+    pub first_seed: u64,
+    /// Length of a play episode, in control steps (10 Hz).
+    #[arg(long, default_value_t = 80)]
+    pub play_steps: usize,
+    #[arg(long, value_enum, default_value = "jpeg")]
+    pub image: ImageStorage,
+}
+
+#[derive(Debug, Args)]
+pub struct PretrainArgs {
+    /// Folders of episode files (.mcap); every episode in them is used.
+    #[arg(long, required = true, num_args = 1..)]
+    pub data: Vec<PathBuf>,
+    #[arg(long, default_value = "resnet18")]
+    pub backbone: mcr::weights::Backbone,
+    /// Encoder file to write (safetensors); its checkpoint and curves go to <out>.pretrain/.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Optimiser steps.
+    #[arg(long, default_value_t = 3000)]
+    pub steps: usize,
+    /// Samples per step, each five frames of its own episode.
+    #[arg(long, default_value_t = 32)]
+    pub batch: usize,
+    #[arg(long, default_value_t = 1e-4)]
+    pub lr: f64,
+    /// The loss terms: a comma-separated subset of dyn, act, tcl (tcl alone is R3M-like).
+    #[arg(long, default_value = "dyn,act,tcl")]
+    pub objectives: mcr::pretrain::ObjectiveSet,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Checkpoint, curves and the encoder file every this many steps.
+    #[arg(long, default_value_t = 100)]
+    pub checkpoint_every: usize,
+    /// Continue from <out>.pretrain/ (same data and settings) up to --steps.
+    #[arg(long)]
+    pub resume: bool,
+    /// auto (CUDA when present), cpu, cuda or cuda:N.
+    #[arg(long, default_value = "auto")]
+    pub device: String,
+    /// libtorch intra-op threads (0: one per core).
+    #[arg(long, default_value_t = 0)]
+    pub threads: usize,
+    /// Compute precision: auto (bf16 on CUDA and on CPUs with AVX-512 BF16 or AMX, fp32
+    /// elsewhere), bf16 or fp32. Weights, BatchNorm statistics and Adam stay fp32.
+    #[arg(long, default_value = "auto")]
+    pub precision: String,
 }
 
 #[derive(Debug, Args)]

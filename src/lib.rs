@@ -5,6 +5,8 @@
 
 /// The shared vocabulary: camera frames, proprioception and the 7-d action layout.
 pub mod spaces;
+/// The seeded generator behind every reproducible draw.
+pub mod rng;
 /// Launch configs and calibration files: typed, checked, errors naming file and field.
 pub mod config;
 /// ROS 2 message structs in IDL field order, and their CDR bytes.
@@ -29,3 +31,6 @@ pub mod stats;
 
 pub mod teleop;
 pub mod train;
+/// MCR pre-training of the encoder on robot data: time contrast, dynamics alignment and action
+/// prediction.
+pub mod pretrain;

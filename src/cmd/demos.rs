@@ -1,7 +1,7 @@
 //! `mcr collect`, `mcr inspect` and `mcr replay`: demonstrations in the stand-in, on disk, and
 //! checked against the stand-in again.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context};
 use indicatif::{ProgressBar, ProgressStyle};
@@ -9,10 +9,12 @@ use indicatif::{ProgressBar, ProgressStyle};
 use mcr::config::SimSetup;
 use mcr::record::{self, EpisodeMeta, ImageFormat, Operator, RecordOptions, Recorder};
 use mcr::robot::safety::SafetyFilter;
-use mcr::sim::episode::{run_episode, EpisodeSpec, Expert, Playback, RecordSetup};
+use mcr::sim::episode::{run_episode, EpisodeActor, EpisodeOutcome, EpisodeSpec, Expert, Playback, RecordSetup};
+use mcr::sim::play::{NoisyExpert, Play};
+use mcr::sim::variation::Variation;
 use mcr::sim::{Cell, Start, TaskKind};
 
-use crate::cli::{CollectArgs, ImageStorage, InspectArgs, ReplayArgs};
+use crate::cli::{CollectArgs, DatasetArgs, ImageStorage, InspectArgs, ReplayArgs};
 
 /// Demos are recorded at the paper's control rate.
 pub const CONTROL_RATE_HZ: f64 = 10.0;
@@ -53,28 +55,15 @@ fn collect_demos(setup: &SimSetup, args: &CollectArgs) -> anyhow::Result<Vec<Pat
     let out = &args.out;
     let mut cell = Cell::new(task, &setup.camera, &setup.home)?;
     let filter = SafetyFilter::new(setup.limits.clone(), setup.workspace.clone());
-    let options = RecordOptions { image_format: match image { ImageStorage::Raw => ImageFormat::Raw, ImageStorage::Jpeg => ImageFormat::Jpeg { quality: 90 } }, ..RecordOptions::default() };
+    let options = record_options(image);
     let bar = ProgressBar::new(u64::from(episodes)).with_style(ProgressStyle::with_template("collecting {msg} demos {bar:30} {pos}/{len} {elapsed}").expect("static template"));
     bar.set_message(task.name());
     let (mut kept, mut failed) = (Vec::new(), 0);
     for i in 0..episodes {
         let seed = first_seed + u64::from(i);
         let path = out.join(format!("{task}_{seed:05}.mcap"));
-        let start_ns = mcr::control::wall_ns();
-        let start = spread.at(seed)?;
-        let mut meta = episode_meta(setup, task, start, Operator::Scripted, start_ns)?;
-        let recorder = Recorder::start(&path, &meta, options.clone())?;
-        let rec = RecordSetup { recorder: recorder.handle(), camera: &setup.camera, gripper_joint: &meta.gripper_joint, gripper_closed_rad: meta.gripper_closed_rad, start_ns };
-        let spec = EpisodeSpec { start, period_s: 1.0 / CONTROL_RATE_HZ, max_steps: (task.time_limit_s() * CONTROL_RATE_HZ) as usize, steps_after_success: 5, camera_rate_hz: setup.config.camera.rate_hz };
-        let outcome = run_episode(&mut cell, &spec, &mut Expert { period_s: spec.period_s }, &filter, Some(&rec))?;
-        drop(rec);
-        meta.success = Some(outcome.success);
-        let p = outcome.final_object_position;
-        meta.final_object_position_m = Some([p.x, p.y, p.z]);
-        let summary = recorder.finish(&meta)?;
-        if summary.dropped > 0 {
-            bail!("{}: the recorder dropped {} messages; the demo is incomplete", path.display(), summary.dropped);
-        }
+        let spec = EpisodeSpec { start: spread.at(seed)?, period_s: 1.0 / CONTROL_RATE_HZ, max_steps: (task.time_limit_s() * CONTROL_RATE_HZ) as usize, steps_after_success: 5, camera_rate_hz: setup.config.camera.rate_hz };
+        let outcome = record_episode(setup, &mut cell, &spec, &mut Expert { period_s: spec.period_s }, &filter, scripted(setup, task, spec.start, &path, &options)?)?;
         if outcome.success || keep_failures {
             kept.push(path);
         } else {
@@ -89,6 +78,116 @@ fn collect_demos(setup: &SimSetup, args: &CollectArgs) -> anyhow::Result<Vec<Pat
         tracing::info!("{failed} of {episodes} expert episodes failed and were not kept");
     }
     Ok(kept)
+}
+
+fn record_options(image: ImageStorage) -> RecordOptions {
+    RecordOptions { image_format: match image { ImageStorage::Raw => ImageFormat::Raw, ImageStorage::Jpeg => ImageFormat::Jpeg { quality: 90 } }, ..RecordOptions::default() }
+}
+
+/// Where and how an in-process episode is recorded.
+pub struct Recording<'a> {
+    pub path: &'a Path,
+    pub options: &'a RecordOptions,
+    /// Written at the start; completed with the verdict and the object's final position.
+    pub meta: EpisodeMeta,
+}
+
+/// Run one in-process episode of `cell`'s task with `actor` and record it as `recording` says.
+pub fn record_episode(setup: &SimSetup, cell: &mut Cell, spec: &EpisodeSpec, actor: &mut dyn EpisodeActor, filter: &SafetyFilter, recording: Recording) -> anyhow::Result<EpisodeOutcome> {
+    let Recording { path, options, mut meta } = recording;
+    let recorder = Recorder::start(path, &meta, options.clone())?;
+    let rec = RecordSetup { recorder: recorder.handle(), camera: &setup.camera, gripper_joint: &meta.gripper_joint, gripper_closed_rad: meta.gripper_closed_rad, start_ns: meta.started_unix_ns };
+    let outcome = run_episode(cell, spec, actor, filter, Some(&rec))?;
+    drop(rec);
+    meta.success = Some(outcome.success);
+    let p = outcome.final_object_position;
+    meta.final_object_position_m = Some([p.x, p.y, p.z]);
+    let summary = recorder.finish(&meta)?;
+    if summary.dropped > 0 {
+        bail!("{}: the recorder dropped {} messages; the episode is incomplete", path.display(), summary.dropped);
+    }
+    Ok(outcome)
+}
+
+/// A scripted episode's recording into `path`.
+fn scripted<'a>(setup: &SimSetup, task: TaskKind, start: Start, path: &'a Path, options: &'a RecordOptions) -> anyhow::Result<Recording<'a>> {
+    Ok(Recording { path, options, meta: episode_meta(setup, task, start, Operator::Scripted, mcr::control::wall_ns())? })
+}
+
+/// Seeds below this belong to evaluation (0…) and demos (1000…).
+const FIRST_DATASET_SEED: u64 = 10_000;
+
+/// How a pre-training episode is driven.
+#[derive(Debug, Clone, Copy, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+enum Collection {
+    /// The clean scripted expert.
+    Expert,
+    /// The expert with noise and pushes it recovers from.
+    Noisy,
+    /// Free play over the table and the task's objects.
+    Play,
+}
+
+/// Episode `i`'s task and operator: the three scenes in turn; of each ten, three clean, four
+/// noisy and three play.
+fn dataset_plan(i: u32) -> (TaskKind, Collection) {
+    let task = TaskKind::ALL[i as usize % 3];
+    let collection = match (i / 3) % 10 {
+        0..=2 => Collection::Expert,
+        3..=6 => Collection::Noisy,
+        _ => Collection::Play,
+    };
+    (task, collection)
+}
+
+#[derive(serde::Serialize)]
+struct DatasetEntry {
+    file: String,
+    task: TaskKind,
+    collection: Collection,
+    seed: u64,
+    steps: usize,
+    success: bool,
+}
+
+/// `mcr dataset`: robot data for pre-training, recorded as demos are.
+pub fn dataset(args: &DatasetArgs) -> anyhow::Result<()> {
+    if args.first_seed < FIRST_DATASET_SEED {
+        bail!("--first-seed {} overlaps the seeds of evaluation (0…) and demos (1000…); start at {FIRST_DATASET_SEED} or above", args.first_seed);
+    }
+    let setup = SimSetup::load(&args.config)?;
+    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    let filter = SafetyFilter::new(setup.limits.clone(), setup.workspace.clone());
+    let options = record_options(args.image);
+    let period_s = 1.0 / CONTROL_RATE_HZ;
+    let bar = ProgressBar::new(u64::from(args.episodes)).with_style(ProgressStyle::with_template("recording pre-training data {bar:30} {pos}/{len} episodes, {elapsed} (ETA {eta}) {msg}").expect("static template"));
+    let mut entries = Vec::new();
+    let started = std::time::Instant::now();
+    for i in 0..args.episodes {
+        let seed = args.first_seed + u64::from(i);
+        let (task, collection) = dataset_plan(i);
+        let mut cell = Cell::varied(task, &setup.camera, &setup.home, &Variation::draw(seed))?;
+        let name = format!("{}_{task}_{seed:05}.mcap", serde_json::to_value(collection)?.as_str().unwrap_or("episode"));
+        let path = args.out.join(&name);
+        let (max_steps, mut actor): (usize, Box<dyn EpisodeActor>) = match collection {
+            Collection::Expert => ((task.time_limit_s() * CONTROL_RATE_HZ) as usize, Box::new(Expert { period_s })),
+            Collection::Noisy => ((task.time_limit_s() * CONTROL_RATE_HZ) as usize, Box::new(NoisyExpert::new(seed, period_s))),
+            Collection::Play => (args.play_steps, Box::new(Play::new(seed, period_s))),
+        };
+        // Frames at the control rate: the steps are what pre-training samples.
+        let spec = EpisodeSpec { start: Start::seed(seed), period_s, max_steps, steps_after_success: 10, camera_rate_hz: CONTROL_RATE_HZ };
+        let outcome = record_episode(&setup, &mut cell, &spec, actor.as_mut(), &filter, scripted(&setup, task, spec.start, &path, &options)?)?;
+        entries.push(DatasetEntry { file: name, task, collection, seed, steps: outcome.steps, success: outcome.success });
+        let manifest = serde_json::json!({ "first_seed": args.first_seed, "control_rate_hz": CONTROL_RATE_HZ, "episodes": entries });
+        std::fs::write(args.out.join("dataset.json"), serde_json::to_string_pretty(&manifest)?).with_context(|| format!("writing {}", args.out.join("dataset.json").display()))?;
+        bar.set_message(format!("{} steps", entries.iter().map(|e| e.steps).sum::<usize>()));
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    let steps: usize = entries.iter().map(|e| e.steps).sum();
+    println!("{} episodes, {steps} steps, in {} ({:.0} s); seeds {}..{}", entries.len(), args.out.display(), started.elapsed().as_secs_f64(), args.first_seed, args.first_seed + u64::from(args.episodes));
+    Ok(())
 }
 
 pub fn inspect(args: &InspectArgs) -> anyhow::Result<()> {

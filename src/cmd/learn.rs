@@ -8,9 +8,9 @@ use indicatif::{ProgressBar, ProgressStyle};
 
 use mcr::config::SimSetup;
 use mcr::policy::{Encoder, Policy};
-use mcr::record::{EpisodeMeta, Operator, RecordOptions, Recorder};
+use mcr::record::{EpisodeMeta, Operator, RecordOptions};
 use mcr::robot::safety::SafetyFilter;
-use mcr::sim::episode::{run_episode, EpisodeActor, EpisodeSpec, RecordSetup};
+use mcr::sim::episode::{run_episode, EpisodeActor, EpisodeSpec};
 use mcr::sim::Cell;
 use mcr::spaces::{Action, Observation};
 use mcr::train::{self, TrainConfig};
@@ -221,17 +221,10 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
         let started = std::time::Instant::now();
         let (outcome, recording) = if args.record {
             let path = out.join(format!("{}_trial{trial:02}_seed{seed}.mcap", args.task));
-            let start_ns = mcr::control::wall_ns();
-            let mut meta: EpisodeMeta = super::demos::episode_meta(&setup, args.task, start, Operator::Policy, start_ns)?;
+            let mut meta: EpisodeMeta = super::demos::episode_meta(&setup, args.task, start, Operator::Policy, mcr::control::wall_ns())?;
             meta.control_rate_hz = rate;
-            let recorder = Recorder::start(&path, &meta, RecordOptions::default())?;
-            let rec = RecordSetup { recorder: recorder.handle(), camera: &setup.camera, gripper_joint: &meta.gripper_joint, gripper_closed_rad: meta.gripper_closed_rad, start_ns };
-            let outcome = run_episode(&mut cell, &spec, &mut actor, &filter, Some(&rec))?;
-            drop(rec);
-            meta.success = Some(outcome.success);
-            let p = outcome.final_object_position;
-            meta.final_object_position_m = Some([p.x, p.y, p.z]);
-            recorder.finish(&meta)?;
+            let recording = super::demos::Recording { path: &path, options: &RecordOptions::default(), meta };
+            let outcome = super::demos::record_episode(&setup, &mut cell, &spec, &mut actor, &filter, recording)?;
             (outcome, Some(path))
         } else {
             (run_episode(&mut cell, &spec, &mut actor, &filter, None)?, None)

@@ -6,6 +6,7 @@ mod convert;
 pub mod demos;
 mod encode;
 mod learn;
+mod pretrain;
 pub mod run;
 mod sim;
 pub mod teleop;
@@ -23,6 +24,8 @@ pub fn run(command: Command) -> anyhow::Result<()> {
         Command::Inspect(args) => demos::inspect(&args),
         Command::Replay(args) => demos::replay(&args),
         Command::Train(args) => learn::train(&args),
+        Command::Dataset(args) => demos::dataset(&args),
+        Command::Pretrain(args) => pretrain::run(&args),
         Command::Eval(args) => learn::eval(&args),
         Command::Bench(BenchCommand::Policy(args)) => bench::policy(&args),
         Command::Bench(BenchCommand::Loop(args)) => bench::control_loop(&args),

@@ -18,7 +18,7 @@ use tch::{Device, Kind, Tensor};
 pub use bundle::Manifest;
 pub use encoder::{Encoder, EncoderSource};
 pub use head::{Head, HeadDims};
-pub use preprocess::{FrameError, Preprocessor};
+pub use preprocess::{CropBox, FrameError, PackedRgb, Preprocessor};
 
 use crate::spaces::{Action, Observation, ACTION_DIM};
 use crate::weights::WeightsError;

@@ -122,6 +122,19 @@ impl Preprocessor {
 
     /// Same as [`Preprocessor::run`] for a packed rgb8 buffer (decoded image files).
     pub fn run_packed(&mut self, width: u32, height: u32, rgb: Vec<u8>) -> Result<Vec<f32>, FrameError> {
+        let resized = self.resize_short_side(width, height, rgb)?;
+        let (left, top) = (crop_offset(resized.width), crop_offset(resized.height));
+        let mut out = vec![0f32; 3 * (CROP * CROP) as usize];
+        for y in 0..CROP as usize {
+            let row = &resized.rgb[((top + y) * resized.width as usize + left) * 3..][..CROP as usize * 3];
+            normalise_row(row, y, &mut out);
+        }
+        Ok(out)
+    }
+
+    /// The first half of the runtime's preprocessing: the shorter side resized to 256 (what
+    /// pre-training stores, so its random crops come from the frame the runtime crops from).
+    pub fn resize_short_side(&mut self, width: u32, height: u32, rgb: Vec<u8>) -> Result<PackedRgb, FrameError> {
         let size_error = |got| FrameError::Size {
             encoding: "rgb8".into(),
             width,
@@ -140,20 +153,63 @@ impl Preprocessor {
         let mut dst = Image::new(rw, rh, PixelType::U8x3);
         let options = ResizeOptions::new().resize_alg(ResizeAlg::Convolution(FilterType::Bilinear));
         self.resizer.resize(&src, &mut dst, &options).map_err(|_| size_error(got))?;
+        Ok(PackedRgb { width: rw, height: rh, rgb: dst.into_vec() })
+    }
 
-        let (left, top) = (crop_offset(rw), crop_offset(rh));
-        let buf = dst.buffer();
-        let plane = (CROP * CROP) as usize;
-        let mut out = vec![0f32; 3 * plane];
-        for y in 0..CROP as usize {
-            let row = &buf[((top + y) * rw as usize + left) * 3..][..CROP as usize * 3];
-            for (x, px) in row.chunks_exact(3).enumerate() {
-                for c in 0..3 {
-                    out[c * plane + y * CROP as usize + x] = (f32::from(px[c]) / 255.0 - MEAN[c]) / STD[c];
-                }
-            }
+    /// The box `crop` of `frame`, resized to 224² (bilinear, antialiased) and normalised as
+    /// [`Preprocessor::run`] does: torchvision's `RandomResizedCrop` for a box drawn elsewhere.
+    pub fn crop_resize(&mut self, frame: &PackedRgb, crop: CropBox) -> Result<Vec<f32>, FrameError> {
+        let bad = || FrameError::Size {
+            encoding: "rgb8".into(),
+            width: frame.width,
+            height: frame.height,
+            step: frame.width * 3,
+            min_step: frame.width * 3,
+            expected: (frame.width * frame.height * 3) as usize,
+            got: frame.rgb.len(),
+        };
+        let fits = crop.width > 0 && crop.height > 0 && crop.left + crop.width <= frame.width && crop.top + crop.height <= frame.height;
+        if !fits || frame.rgb.len() != (frame.width * frame.height * 3) as usize {
+            return Err(bad());
+        }
+        let src = fast_image_resize::images::ImageRef::new(frame.width, frame.height, &frame.rgb, PixelType::U8x3).map_err(|_| bad())?;
+        let mut dst = Image::new(CROP, CROP, PixelType::U8x3);
+        let options = ResizeOptions::new()
+            .resize_alg(ResizeAlg::Convolution(FilterType::Bilinear))
+            .crop(f64::from(crop.left), f64::from(crop.top), f64::from(crop.width), f64::from(crop.height));
+        self.resizer.resize(&src, &mut dst, &options).map_err(|_| bad())?;
+        let mut out = vec![0f32; 3 * (CROP * CROP) as usize];
+        for (y, row) in dst.buffer().chunks_exact(CROP as usize * 3).enumerate() {
+            normalise_row(row, y, &mut out);
         }
         Ok(out)
+    }
+}
+
+/// A packed rgb8 image.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PackedRgb {
+    pub width: u32,
+    pub height: u32,
+    pub rgb: Vec<u8>,
+}
+
+/// A pixel rectangle of an image.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct CropBox {
+    pub left: u32,
+    pub top: u32,
+    pub width: u32,
+    pub height: u32,
+}
+
+/// Row `y` of a 224-wide rgb8 crop into the channels-first, ImageNet-normalised output.
+fn normalise_row(row: &[u8], y: usize, out: &mut [f32]) {
+    let plane = (CROP * CROP) as usize;
+    for (x, px) in row.chunks_exact(3).enumerate() {
+        for c in 0..3 {
+            out[c * plane + y * CROP as usize + x] = (f32::from(px[c]) / 255.0 - MEAN[c]) / STD[c];
+        }
     }
 }
 
@@ -194,6 +250,19 @@ mod tests {
         // Small frames are upscaled, as torchvision's Resize does.
         let tiny = ImageFrame::rgb8(100, 80, vec![0; 100 * 80 * 3]);
         assert_eq!(Preprocessor::default().run(&tiny).map(|v| v.len()), Ok(3 * 224 * 224));
+    }
+
+    #[test]
+    fn the_centre_crop_box_is_the_runtime_crop() {
+        let rgb: Vec<u8> = (0..640 * 480 * 3).map(|i| (i * 7 % 251) as u8).collect();
+        let mut pre = Preprocessor::default();
+        let runtime = pre.run_packed(640, 480, rgb.clone()).expect("valid");
+        let resized = pre.resize_short_side(640, 480, rgb).expect("valid");
+        assert_eq!((resized.width, resized.height), (341, 256));
+        let centre = CropBox { left: 58, top: 16, width: 224, height: 224 };
+        assert_eq!(pre.crop_resize(&resized, centre).expect("inside"), runtime);
+        let outside = CropBox { left: 200, top: 0, width: 224, height: 224 };
+        assert!(pre.crop_resize(&resized, outside).is_err(), "a box past the right edge is refused");
     }
 
     #[test]

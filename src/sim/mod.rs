@@ -8,8 +8,10 @@
 
 pub mod episode;
 pub mod node;
+pub mod play;
 pub mod scene;
 pub mod task;
+pub mod variation;
 
 use std::sync::Arc;
 
@@ -88,8 +90,21 @@ impl Cell {
     /// Build the cell for `task`, with the camera from `camera` and the start pose from `home`.
     pub fn new(kind: TaskKind, camera: &CameraCalibration, home: &Home) -> Result<Cell, SimError> {
         let task = Task::new(kind);
-        let xml = scene::cell_mjcf(camera, &task.mjcf());
-        let model = Arc::new(MjModel::from_xml_string(&xml).map_err(|e| SimError::Model(format!("{e:?}")))?);
+        let xml = scene::cell_mjcf(camera, &task.mjcf(), &scene::Look::default());
+        Cell::build(task, &xml, camera, home)
+    }
+
+    /// [`Cell::new`] with the look of `variation` (colours, distractors, lights, a nudged
+    /// camera); physics and the task are unchanged.
+    pub fn varied(kind: TaskKind, camera: &CameraCalibration, home: &Home, variation: &variation::Variation) -> Result<Cell, SimError> {
+        let task = Task::new(kind);
+        let camera = variation.camera(camera);
+        let xml = scene::cell_mjcf(&camera, &variation.objects(&task.mjcf()), variation.look());
+        Cell::build(task, &xml, &camera, home)
+    }
+
+    fn build(task: Task, xml: &str, camera: &CameraCalibration, home: &Home) -> Result<Cell, SimError> {
+        let model = Arc::new(MjModel::from_xml_string(xml).map_err(|e| SimError::Model(format!("{e:?}")))?);
         let mut ids = Ids {
             arm_qpos: [0; 6],
             arm_dof: [0; 6],

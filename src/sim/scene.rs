@@ -72,8 +72,25 @@ fn camera(out: &mut String, cam: &CameraCalibration) {
     let _ = writeln!(out, r#"<camera name="realsense" pos="{px} {py} {pz}" quat="{}" fovy="{fovy_deg:.4}"/>"#, quat_attr(&mujoco));
 }
 
-/// The whole cell with `objects` (MJCF bodies) on the table.
-pub fn cell_mjcf(cam: &CameraCalibration, objects: &str) -> String {
+/// The lights and the table's colour: what pre-training data varies (`sim::variation`) and
+/// demos keep at the defaults.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Look {
+    pub headlight_ambient: f64,
+    pub headlight_diffuse: f64,
+    pub light_position_m: [f64; 3],
+    pub light_diffuse: f64,
+    pub table_rgb: [f64; 3],
+}
+
+impl Default for Look {
+    fn default() -> Self {
+        Look { headlight_ambient: 0.45, headlight_diffuse: 0.5, light_position_m: [0.5, 0.0, 2.0], light_diffuse: 0.5, table_rgb: [0.62, 0.5, 0.38] }
+    }
+}
+
+/// The whole cell with `objects` (MJCF bodies) on the table, lit and coloured as `look` says.
+pub fn cell_mjcf(cam: &CameraCalibration, objects: &str, look: &Look) -> String {
     let mut out = String::new();
     let _ = write!(
         out,
@@ -83,7 +100,7 @@ pub fn cell_mjcf(cam: &CameraCalibration, objects: &str) -> String {
 <visual>
   <global offwidth="{w}" offheight="{h}"/>
   <quality shadowsize="0" offsamples="0"/>
-  <headlight ambient="0.45 0.45 0.45" diffuse="0.5 0.5 0.5" specular="0 0 0"/>
+  <headlight ambient="{ha} {ha} {ha}" diffuse="{hd} {hd} {hd}" specular="0 0 0"/>
 </visual>
 <default>
   <joint damping="1" armature="0.1"/>
@@ -91,12 +108,21 @@ pub fn cell_mjcf(cam: &CameraCalibration, objects: &str) -> String {
   <default class="visual"><geom contype="0" conaffinity="0" group="1"/></default>
 </default>
 <worldbody>
-<light pos="0.5 0 2.0" dir="0 0 -1" diffuse="0.5 0.5 0.5" castshadow="false"/>
-<geom name="table" type="box" pos="0.45 0 -0.02" size="0.55 0.7 0.02" rgba="0.62 0.5 0.38 1"/>
+<light pos="{lx} {ly} {lz}" dir="0 0 -1" diffuse="{ld} {ld} {ld}" castshadow="false"/>
+<geom name="table" type="box" pos="0.45 0 -0.02" size="0.55 0.7 0.02" rgba="{tr} {tg} {tb} 1"/>
 <geom name="floor" type="plane" pos="0 0 -0.75" size="3 3 0.1" rgba="0.35 0.35 0.38 1" contype="0" conaffinity="0"/>
 "#,
         w = cam.width,
-        h = cam.height
+        h = cam.height,
+        ha = look.headlight_ambient,
+        hd = look.headlight_diffuse,
+        lx = look.light_position_m[0],
+        ly = look.light_position_m[1],
+        lz = look.light_position_m[2],
+        ld = look.light_diffuse,
+        tr = look.table_rgb[0],
+        tg = look.table_rgb[1],
+        tb = look.table_rgb[2],
     );
     camera(&mut out, cam);
     arm(&mut out);

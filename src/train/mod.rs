@@ -13,6 +13,7 @@ use serde::{Deserialize, Serialize};
 use tch::{nn, nn::OptimizerConfig, Device, Kind, Tensor};
 
 pub use data::{load_demos, DemoSet, EpisodeData};
+pub(crate) use plot::curves as plot_curves;
 
 use crate::policy::bundle::{EncoderRef, Normalization};
 use crate::policy::{Encoder, Head, Manifest, Policy, PolicyError};

@@ -1,6 +1,7 @@
-//! The training report's picture: train (blue) and validation (orange) NLL per epoch, drawn
-//! straight into a PNG (no plotting stack needed), with faint horizontal grid lines at integer
-//! NLL values.
+//! Loss curves as a PNG drawn straight into pixels (no plotting stack needed), with faint
+//! horizontal grid lines at integer values: the training report's train (blue) and validation
+//! (orange) NLL per epoch, and pre-training's three terms per step (blue tcl, orange dyn, green
+//! act).
 
 use std::path::Path;
 
@@ -10,15 +11,22 @@ const W: u32 = 800;
 const H: u32 = 400;
 const MARGIN: u32 = 30;
 
+const PALETTE: [Rgb<u8>; 4] = [Rgb([31, 119, 180]), Rgb([255, 127, 14]), Rgb([44, 160, 44]), Rgb([214, 39, 40])];
+
 pub fn loss_curves(path: &Path, train: &[f64], val: &[f64]) -> Result<(), String> {
+    curves(path, &[train, val])
+}
+
+/// Each series in the next palette colour, over a shared x axis (its index).
+pub fn curves(path: &Path, series: &[&[f64]]) -> Result<(), String> {
     let mut img = RgbImage::from_pixel(W, H, Rgb([255, 255, 255]));
-    let finite = train.iter().chain(val).copied().filter(|v| v.is_finite());
+    let finite = series.iter().flat_map(|s| s.iter()).copied().filter(|v| v.is_finite());
     let (lo, hi) = finite.fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), v| (lo.min(v), hi.max(v)));
-    if !(lo.is_finite() && hi.is_finite()) || train.is_empty() {
+    if !(lo.is_finite() && hi.is_finite()) || series.first().is_none_or(|s| s.is_empty()) {
         return Err("no finite losses to plot".into());
     }
     let span = (hi - lo).max(1e-6);
-    let n = train.len().max(val.len()).max(2);
+    let n = series.iter().map(|s| s.len()).max().unwrap_or(0).max(2);
     let x = |i: usize| MARGIN as f64 + i as f64 / (n - 1) as f64 * f64::from(W - 2 * MARGIN);
     let y = |v: f64| f64::from(H - MARGIN) - (v - lo) / span * f64::from(H - 2 * MARGIN);
     for level in (lo.ceil() as i64)..=(hi.floor() as i64) {
@@ -33,8 +41,9 @@ pub fn loss_curves(path: &Path, train: &[f64], val: &[f64]) -> Result<(), String
     for yy in MARGIN..=H - MARGIN {
         img.put_pixel(MARGIN, yy, Rgb([0, 0, 0]));
     }
-    for (series, colour) in [(train, Rgb([31, 119, 180])), (val, Rgb([255, 127, 14]))] {
-        for (i, w) in series.windows(2).enumerate() {
+    for (values, colour) in series.iter().zip(PALETTE.iter().cycle()) {
+        let colour = *colour;
+        for (i, w) in values.windows(2).enumerate() {
             if w[0].is_finite() && w[1].is_finite() {
                 line(&mut img, (x(i), y(w[0])), (x(i + 1), y(w[1])), colour);
             }

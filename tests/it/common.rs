@@ -130,6 +130,25 @@ pub fn in_private_netns(test_path: &str) -> bool {
     false
 }
 
+/// A minimal real episode: one frame of `w`×`h`, one joint state (unless `joints` is false),
+/// then `actions` zero actions.
+pub fn tiny_episode(path: &Path, rate: f64, w: u32, h: u32, actions: usize, joints: bool) {
+    use mcr::record::{RecordOptions, Recorder, Sample};
+    let m = test_episode_meta(rate);
+    let r = Recorder::start(path, &m, RecordOptions { image_format: mcr::record::ImageFormat::Raw, ..RecordOptions::default() }).expect("start");
+    let header = mcr::msg::Header::default();
+    r.record(1, Sample::Image(mcr::msg::Image { header: header.clone(), height: h, width: w, encoding: "rgb8".into(), is_bigendian: 0, step: w * 3, data: vec![128; (w * h * 3) as usize] }));
+    if joints {
+        let mut names: Vec<String> = mcr::spaces::JOINT_NAMES.iter().map(|s| (*s).to_owned()).collect();
+        names.push(m.gripper_joint.clone());
+        r.record(1, Sample::Joints(mcr::msg::JointState { header, name: names, position: vec![0.0, -1.5, 1.5, -1.5, -1.5, 0.0, 0.0], velocity: vec![], effort: vec![] }));
+    }
+    for k in 0..actions {
+        r.record(2 + k as i64, Sample::Action([0.0; 7]));
+    }
+    r.finish(&m).expect("finish");
+}
+
 /// Episode metadata for hand-made test recordings (a keyboard episode at `rate_hz`).
 pub fn test_episode_meta(rate_hz: f64) -> mcr::record::EpisodeMeta {
     mcr::record::EpisodeMeta {

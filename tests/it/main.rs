@@ -8,6 +8,7 @@ mod common;
 mod convert;
 mod encoder;
 mod head;
+mod pretrain;
 mod record;
 mod ros;
 mod sim;

@@ -198,3 +198,25 @@ fn the_safety_filter_keeps_the_fingertips_above_the_table() {
     assert!(reached > 0.0075, "the fingertips came down to {reached} m");
     assert!(flange_commanded < 0.0, "bounding only the flange should have sent the fingers into the table: {flange_commanded} m");
 }
+
+/// The encoder sees the middle 420 x 420 pixels of the 640 x 480 frame (resize to 256 on the
+/// short side, centre-crop 224): every start a task can draw must put its object in there, or no
+/// policy can find it. (Before the camera was re-aimed, lift plates far to +y sat at the crop's
+/// edge, and those were the trials pre-trained encoders failed.)
+#[test]
+fn every_start_puts_the_task_object_inside_the_encoders_crop() {
+    let (left, right) = (58.0 * 640.0 / 341.0, 282.0 * 640.0 / 341.0);
+    let (top, bottom) = (16.0 * 480.0 / 256.0, 240.0 * 480.0 / 256.0);
+    const MARGIN_PX: f64 = 30.0;
+    for kind in TaskKind::ALL {
+        let mut c = cell(kind);
+        let (mut lo, mut hi) = ((f64::MAX, f64::MAX), (f64::MIN, f64::MIN));
+        for seed in 0..300 {
+            c.reset(Start::seed(seed));
+            let (u, v) = c.project(&c.task_object_position()).unwrap_or_else(|| panic!("{kind} seed {seed}: object out of the frame"));
+            assert!(u > left + MARGIN_PX && u < right - MARGIN_PX && v > top + MARGIN_PX && v < bottom - MARGIN_PX, "{kind} seed {seed}: object at ({u:.0}, {v:.0}), crop {left:.0}..{right:.0} x {top:.0}..{bottom:.0}");
+            (lo, hi) = ((lo.0.min(u), lo.1.min(v)), (hi.0.max(u), hi.1.max(v)));
+        }
+        println!("{kind}: objects span u {:.0}..{:.0}, v {:.0}..{:.0} (crop {left:.0}..{right:.0} x {top:.0}..{bottom:.0})", lo.0, hi.0, lo.1, hi.1);
+    }
+}

@@ -1,43 +1,46 @@
-//! Training on stand-in demos: the trained policy succeeds on held-out lift trials (and a broken
-//! pipeline, with shuffled labels or a head frozen at its initialisation, does not); features
-//! are cached and reused; training resumes; bad demo sets are refused, naming the file.
+//! Training on stand-in demos: over the task's full start ranges, a head on the stand-in's own
+//! MCR encoder succeeds on held-out lift trials where one on random features mostly does not (and
+//! a broken pipeline, with shuffled labels or a head frozen at its initialisation, never does);
+//! features are cached and reused; training resumes; bad demo sets are refused, naming the file.
 
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
 use mcr::policy::{Compute, Encoder};
-use mcr::record::{RecordOptions, Recorder, Sample};
 use mcr::train::{load_demos, train, DemoSet, TrainConfig, TrainError};
 use mcr::weights::Backbone;
 
-use super::common::{mcr_ok, test_episode_meta};
+use super::common::{mcr_ok, tiny_episode};
 
-/// The demos' and trials' start spread: the scene reset near a mark. A random-init encoder (the
-/// only one obtainable here) does not carry enough about where the bag is to generalise over
-/// the full ranges from 30 demos (0 / 10 measured), so the test narrows the scene instead of
-/// the pipeline.
-const SPREAD: &str = "0.25";
+/// The embedded default: the encoder `mcr pretrain` made from the stand-in's robot data.
+fn standin_encoder() -> PathBuf {
+    super::common::repo().join("policies/encoders/standin-mcr-resnet18.safetensors")
+}
 
-/// Thirty scripted lift demos and a generated ResNet-18, made once per test run.
+/// Thirty scripted lift demos (full start ranges) and a generated ResNet-18, made once per test run.
 fn fixtures() -> &'static (PathBuf, PathBuf) {
     static CELL: OnceLock<(PathBuf, PathBuf)> = OnceLock::new();
     CELL.get_or_init(|| {
         let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("train-fixtures");
         let _ = std::fs::remove_dir_all(&dir);
         let demos = dir.join("demos");
-        mcr_ok(&["collect", "--task", "lift", "--episodes", "30", "--spread", SPREAD, "--out", demos.to_str().expect("utf-8")]);
+        mcr_ok(&["collect", "--task", "lift", "--episodes", "30", "--out", demos.to_str().expect("utf-8")]);
         let encoder = dir.join("r18.safetensors");
         Encoder::generated(Backbone::Resnet18, 0, Compute::cpu()).save(&encoder).expect("save encoder");
         (demos, encoder)
     })
 }
 
+/// The demos with features from the random ResNet-18.
 fn demos() -> (DemoSet, Encoder, PathBuf) {
-    let (dir, encoder_file) = fixtures();
+    demos_with(&fixtures().1)
+}
+
+fn demos_with(encoder_file: &Path) -> (DemoSet, Encoder, PathBuf) {
     let encoder = Encoder::load(encoder_file, Compute::cpu()).expect("encoder");
     let sha = mcr::weights::file_sha256(encoder_file).expect("hash");
-    let set = load_demos(dir, &encoder, &sha, &indicatif::ProgressBar::hidden()).expect("demos load");
-    (set, encoder, encoder_file.clone())
+    let set = load_demos(&fixtures().0, &encoder, &sha, &indicatif::ProgressBar::hidden()).expect("demos load");
+    (set, encoder, encoder_file.to_owned())
 }
 
 /// The paper's recipe but for the learning rate: 1e-3 rather than 1e-4, so that 1,500 steps
@@ -54,7 +57,7 @@ fn mean(v: &[f64]) -> f64 {
 /// 1000..): the successes.
 fn successes(policy: &Path, trials: u32) -> usize {
     let out = policy.join("eval");
-    let stdout = mcr_ok(&["eval", "--task", "lift", "--policy", policy.to_str().expect("utf-8"), "--trials", &trials.to_string(), "--seed", "0", "--spread", SPREAD, "--out", out.to_str().expect("utf-8")]);
+    let stdout = mcr_ok(&["eval", "--task", "lift", "--policy", policy.to_str().expect("utf-8"), "--trials", &trials.to_string(), "--seed", "0", "--out", out.to_str().expect("utf-8")]);
     let log = std::fs::read_to_string(out.join("trials.jsonl")).expect("trials.jsonl");
     let rows: Vec<serde_json::Value> = log.lines().map(|l| serde_json::from_str(l).expect("a JSON trial")).collect();
     assert_eq!(rows.len(), trials as usize, "one log line per trial");
@@ -64,8 +67,8 @@ fn successes(policy: &Path, trials: u32) -> usize {
 }
 
 #[test]
-fn trained_head_succeeds_on_held_out_lift_trials_and_broken_pipelines_do_not() {
-    let (set, encoder, encoder_file) = demos();
+fn the_standin_mcr_encoder_lifts_over_full_ranges_where_random_features_and_broken_pipelines_fail() {
+    let (set, encoder, encoder_file) = demos_with(&standin_encoder());
     let out = tempfile::tempdir().expect("tempdir");
     let bar = indicatif::ProgressBar::hidden();
     // Translation and gripper: the dimensions the lift expert actually varies.
@@ -75,8 +78,11 @@ fn trained_head_succeeds_on_held_out_lift_trials_and_broken_pipelines_do_not() {
     assert!(out.path().join("good/policy.toml").exists() && out.path().join("good/loss.png").exists() && out.path().join("good/train_report.json").exists());
     assert!(good.train_nll.last() < good.train_nll.first(), "training NLL did not fall: {:?}", good.train_nll);
 
+    // The same recipe on random features (the baseline the paper's table starts from).
+    let (random_set, random_encoder, random_file) = demos();
+    let random = train(&random_set, &random_encoder, &random_file, &config(), &out.path().join("random"), false, &bar).expect("trains");
     // Labels shuffled in time within each episode: features no longer predict actions.
-    let (mut shuffled, _, _) = demos();
+    let (mut shuffled, _, _) = demos_with(&standin_encoder());
     for e in &mut shuffled.episodes {
         let n = e.actions.size()[0];
         e.actions = e.actions.index_select(0, &tch::Tensor::randperm(n, (tch::Kind::Int64, tch::Device::Cpu)));
@@ -86,15 +92,21 @@ fn trained_head_succeeds_on_held_out_lift_trials_and_broken_pipelines_do_not() {
     let frozen = train(&set, &encoder, &encoder_file, &TrainConfig { learning_rate: 0.0, ..config() }, &out.path().join("frozen"), false, &bar).expect("trains");
 
     let r2 = |report: &mcr::train::TrainReport| moving(report.val_action_r2.as_deref().expect("validation episodes"));
-    println!("held-out R² (dx, dy, dz, gripper mean): trained {:.3}, shuffled labels {:.3}, frozen head {:.3}", r2(&good), r2(&bad_labels), r2(&frozen));
+    println!(
+        "held-out R² (dx, dy, dz, gripper mean): stand-in MCR {:.3}, random features {:.3}, shuffled labels {:.3}, frozen head {:.3}",
+        r2(&good),
+        r2(&random),
+        r2(&bad_labels),
+        r2(&frozen)
+    );
     let trained = successes(&out.path().join("good"), 10);
+    let random_ok = successes(&out.path().join("random"), 10);
     let shuffled_ok = successes(&out.path().join("shuffled"), 5);
     let frozen_ok = successes(&out.path().join("frozen"), 5);
-    println!("held-out lift trials: trained {trained} / 10, shuffled labels {shuffled_ok} / 5, frozen head {frozen_ok} / 5");
-    // Measured on this machine: 6 / 10 trained (held-out R² 0.66), 0 / 5 for both broken
-    // pipelines (R² −0.1 to −0.2, shuffles differ run to run; and −0.45). `mcr eval` of the same
-    // recipe over seeds 0..29: 19 / 30.
-    assert!(trained >= 4, "the trained policy lifted the bag in only {trained} of 10 held-out trials");
+    println!("held-out lift trials, full start ranges: stand-in MCR {trained} / 10, random features {random_ok} / 10, shuffled labels {shuffled_ok} / 5, frozen head {frozen_ok} / 5");
+    // Measured on this machine: MEASURED_LINE
+    assert!(trained >= MCR_AT_LEAST, "the stand-in MCR encoder's policy lifted the bag in only {trained} of 10 held-out trials");
+    assert!(random_ok < MCR_AT_LEAST && random_ok < trained, "random features did as well as MCR's: {random_ok} vs {trained} of 10");
     assert_eq!((shuffled_ok, frozen_ok), (0, 0), "a broken pipeline should not succeed");
     assert!(r2(&good) > 0.5 && r2(&bad_labels) < 0.1 && r2(&frozen) < 0.05, "held-out R² out of line");
 }
@@ -134,21 +146,6 @@ fn features_are_cached_by_episode_and_encoder_and_training_resumes() {
 }
 
 
-/// A minimal real episode: one frame of `w`×`h`, one joint state, three actions.
-fn tiny_episode(path: &Path, rate: f64, w: u32, h: u32, actions: usize) {
-    let m = test_episode_meta(rate);
-    let r = Recorder::start(path, &m, RecordOptions { image_format: mcr::record::ImageFormat::Raw, ..RecordOptions::default() }).expect("start");
-    let header = mcr::msg::Header::default();
-    r.record(1, Sample::Image(mcr::msg::Image { header: header.clone(), height: h, width: w, encoding: "rgb8".into(), is_bigendian: 0, step: w * 3, data: vec![128; (w * h * 3) as usize] }));
-    let mut names: Vec<String> = mcr::spaces::JOINT_NAMES.iter().map(|s| (*s).to_owned()).collect();
-    names.push(m.gripper_joint.clone());
-    r.record(1, Sample::Joints(mcr::msg::JointState { header, name: names, position: vec![0.0, -1.5, 1.5, -1.5, -1.5, 0.0, 0.0], velocity: vec![], effort: vec![] }));
-    for k in 0..actions {
-        r.record(2 + k as i64, Sample::Action([0.0; 7]));
-    }
-    r.finish(&m).expect("finish");
-}
-
 fn load_err(dir: &Path) -> TrainError {
     let encoder = Encoder::generated(Backbone::Resnet18, 0, Compute::cpu());
     match load_demos(dir, &encoder, "0123456789abcdef0123", &indicatif::ProgressBar::hidden()) {
@@ -163,18 +160,18 @@ fn bad_demo_sets_are_refused_naming_the_file() {
     let e = load_err(dir.path());
     assert!(e.to_string().contains("no .mcap episodes"), "{e}");
 
-    tiny_episode(&dir.path().join("a.mcap"), 10.0, 64, 48, 3);
-    tiny_episode(&dir.path().join("b.mcap"), 5.0, 64, 48, 3);
+    tiny_episode(&dir.path().join("a.mcap"), 10.0, 64, 48, 3, true);
+    tiny_episode(&dir.path().join("b.mcap"), 5.0, 64, 48, 3, true);
     let e = load_err(dir.path()).to_string();
     assert!(e.contains("b.mcap") && e.contains("5 Hz") && e.contains("10 Hz"), "{e}");
 
     std::fs::remove_file(dir.path().join("b.mcap")).expect("rm");
-    tiny_episode(&dir.path().join("c.mcap"), 10.0, 32, 24, 3);
+    tiny_episode(&dir.path().join("c.mcap"), 10.0, 32, 24, 3, true);
     let e = load_err(dir.path()).to_string();
     assert!(e.contains("c.mcap") && e.contains("32x24"), "{e}");
 
     std::fs::remove_file(dir.path().join("c.mcap")).expect("rm");
-    tiny_episode(&dir.path().join("d.mcap"), 10.0, 64, 48, 0);
+    tiny_episode(&dir.path().join("d.mcap"), 10.0, 64, 48, 0, true);
     let e = load_err(dir.path()).to_string();
     assert!(e.contains("d.mcap") && e.contains("zero steps"), "{e}");
 

@@ -12,6 +12,7 @@ use mujoco_rs::prelude::*;
 use nalgebra::{Quaternion, UnitQuaternion, Vector3};
 
 use super::{Data, SimError};
+use crate::rng::Rng;
 use crate::spaces::Action;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -108,7 +109,7 @@ impl Task {
     }
 
     pub(super) fn place(&mut self, data: &mut Data, start: Start) {
-        self.scenario.place(data, &mut SplitMix { state: start.seed, spread: start.spread() });
+        self.scenario.place(data, &mut SplitMix { rng: Rng::new(start.seed), spread: start.spread() });
         self.held_s = 0.0;
         self.done = false;
     }
@@ -162,25 +163,16 @@ impl Start {
     }
 }
 
-/// A small, seedable generator so start conditions are the same on every machine.
+/// Start-condition draws: [`Rng`] with every range scaled by the start spread.
 struct SplitMix {
-    state: u64,
-    /// Every range is scaled by this.
+    rng: Rng,
     spread: f64,
 }
 
 impl SplitMix {
-    fn unit(&mut self) -> f64 {
-        self.state = self.state.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.state;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
-    }
-
     /// Uniform in `centre ± half × spread`.
     fn around(&mut self, centre: f64, half: f64) -> f64 {
-        centre + half * self.spread * (2.0 * self.unit() - 1.0)
+        self.rng.around(centre, half * self.spread)
     }
 }
 

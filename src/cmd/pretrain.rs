@@ -1,0 +1,73 @@
+//! `mcr pretrain`: flags → config, the data loaded with a progress bar, the run with one, and a
+//! summary of what was written.
+
+use anyhow::{bail, Context};
+use indicatif::{ProgressBar, ProgressStyle};
+
+use mcr::pretrain::{self, PretrainConfig};
+
+use crate::cli::PretrainArgs;
+
+pub fn run(args: &PretrainArgs) -> anyhow::Result<()> {
+    if args.threads > 0 {
+        mcr::policy::set_threads(args.threads);
+    }
+    let device = mcr::policy::parse_device(&args.device)?;
+    let bf16 = match args.precision.as_str() {
+        "auto" => device.is_cuda() || pretrain::cpu_has_bf16(),
+        "bf16" => true,
+        "fp32" => false,
+        other => bail!("--precision {other:?}: expected auto, bf16 or fp32"),
+    };
+    if args.steps == 0 || args.checkpoint_every == 0 {
+        bail!("--steps and --checkpoint-every must be at least 1");
+    }
+    if !(args.lr.is_finite() && args.lr > 0.0) {
+        bail!("--lr {} must be a positive number", args.lr);
+    }
+    let config = PretrainConfig {
+        backbone: args.backbone,
+        objectives: args.objectives,
+        steps: args.steps,
+        batch: args.batch,
+        learning_rate: args.lr,
+        seed: args.seed,
+        checkpoint_every: args.checkpoint_every,
+        bf16,
+        ..PretrainConfig::default()
+    };
+    let bar = ProgressBar::new(0).with_style(ProgressStyle::with_template("reading episodes {bar:30} {pos}/{len} {elapsed}").expect("static template"));
+    let threads = std::thread::available_parallelism().map_or(2, |n| n.get());
+    let data = pretrain::load(&args.data, threads, &bar).context("loading the pre-training data")?;
+    bar.finish_and_clear();
+    tracing::info!(
+        "{} episodes, {} steps at {} Hz (data sha256 {}…); {} {} on {device:?} in {}, objectives {}, batch {} × 5 frames, lr {}",
+        data.episodes.len(),
+        data.steps(),
+        data.control_rate_hz,
+        &data.sha256[..12],
+        if args.resume { "resuming" } else { "pre-training" },
+        config.backbone,
+        if bf16 { "bf16" } else { "fp32" },
+        config.objectives,
+        config.batch,
+        config.learning_rate
+    );
+    if let Some(dir) = args.out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    let bar = ProgressBar::new(config.steps as u64).with_style(ProgressStyle::with_template("pre-training {bar:30} {pos}/{len} steps {elapsed} (ETA {eta})  {msg}").expect("static template"));
+    let report = pretrain::pretrain(&data, &args.data, &config, device, &args.out, args.resume, &bar)?;
+    bar.finish_and_clear();
+    let [tcl, dynamics, action] = report.recent(50);
+    println!(
+        "{}: {} pre-trained for {} steps ({:.0} s), objectives {}; last 50 steps: tcl {tcl:.4}, dyn {dynamics:.4}, act {action:.4}",
+        args.out.display(),
+        config.backbone,
+        report.steps_done,
+        report.seconds,
+        config.objectives
+    );
+    println!("curves: {}", pretrain::work_dir(&args.out).join(pretrain::PLOT_FILE).display());
+    Ok(())
+}

@@ -1,0 +1,113 @@
+//! The encoder while it is being pre-trained: the same torchvision-layout ResNet the runtime
+//! loads (tch builds the variables, so names, shapes and initialisation are tch's), run by a
+//! forward pass of its own so it can compute in bfloat16 while the weights, BatchNorm
+//! statistics and optimiser stay fp32 (what PyTorch's CPU autocast does; tch's `autocast`
+//! only reaches CUDA).
+
+use std::collections::BTreeMap;
+
+use tch::nn::VarStore;
+use tch::{Device, Kind, Tensor};
+
+use crate::weights::Backbone;
+
+pub struct TrainableEncoder {
+    vs: VarStore,
+    vars: BTreeMap<String, Tensor>,
+    backbone: Backbone,
+    /// What convolutions run in.
+    compute: Kind,
+}
+
+const BN_MOMENTUM: f64 = 0.1;
+const BN_EPS: f64 = 1e-5;
+
+/// NCHW logical layout with NHWC strides, the layout oneDNN's fast kernels use.
+fn channels_last(t: &Tensor) -> Tensor {
+    t.permute([0, 2, 3, 1]).contiguous().permute([0, 3, 1, 2])
+}
+
+impl TrainableEncoder {
+    /// Randomly initialised (tch's initialisation, seeded by the caller's `tch::manual_seed`).
+    pub fn new(backbone: Backbone, device: Device, compute: Kind) -> TrainableEncoder {
+        let vs = VarStore::new(device);
+        let root = vs.root();
+        // Built for its variables; the forward pass below is this file's own.
+        match backbone {
+            Backbone::Resnet18 => drop(tch::vision::resnet::resnet18_no_final_layer(&root)),
+            Backbone::Resnet34 => drop(tch::vision::resnet::resnet34_no_final_layer(&root)),
+            Backbone::Resnet50 => drop(tch::vision::resnet::resnet50_no_final_layer(&root)),
+        }
+        let vars = vs.variables().into_iter().collect();
+        TrainableEncoder { vs, vars, backbone, compute }
+    }
+
+    pub fn var_store(&self) -> &VarStore {
+        &self.vs
+    }
+
+    pub fn var_store_mut(&mut self) -> &mut VarStore {
+        &mut self.vs
+    }
+
+    pub fn backbone(&self) -> Backbone {
+        self.backbone
+    }
+
+    fn var(&self, name: &str) -> &Tensor {
+        // The names below are the backbone's own; a miss is a bug in this file, not bad input.
+        self.vars.get(name).unwrap_or_else(|| panic!("{} has no variable {name}", self.backbone))
+    }
+
+    fn conv(&self, x: &Tensor, name: &str, stride: i64, padding: i64) -> Tensor {
+        let w = self.var(&format!("{name}.weight"));
+        let w = if self.compute == Kind::Float { w.shallow_clone() } else { channels_last(&w.to_kind(self.compute)) };
+        x.conv2d(&w, None::<Tensor>, [stride, stride], [padding, padding], [1, 1], 1)
+    }
+
+    fn bn(&self, x: &Tensor, name: &str, train: bool) -> Tensor {
+        let v = |s: &str| self.var(&format!("{name}.{s}"));
+        x.batch_norm(Some(v("weight")), Some(v("bias")), Some(v("running_mean")), Some(v("running_var")), train, BN_MOMENTUM, BN_EPS, false)
+    }
+
+    fn shortcut(&self, x: &Tensor, prefix: &str, stride: i64, train: bool) -> Tensor {
+        if self.vars.contains_key(&format!("{prefix}.downsample.0.weight")) {
+            self.bn(&self.conv(x, &format!("{prefix}.downsample.0"), stride, 0), &format!("{prefix}.downsample.1"), train)
+        } else {
+            x.shallow_clone()
+        }
+    }
+
+    fn block(&self, x: &Tensor, prefix: &str, stride: i64, train: bool) -> Tensor {
+        let c = |i: usize| format!("{prefix}.conv{i}");
+        let b = |i: usize| format!("{prefix}.bn{i}");
+        let y = if self.backbone == Backbone::Resnet50 {
+            let y = self.bn(&self.conv(x, &c(1), 1, 0), &b(1), train).relu();
+            let y = self.bn(&self.conv(&y, &c(2), stride, 1), &b(2), train).relu();
+            self.bn(&self.conv(&y, &c(3), 1, 0), &b(3), train)
+        } else {
+            let y = self.bn(&self.conv(x, &c(1), stride, 1), &b(1), train).relu();
+            self.bn(&self.conv(&y, &c(2), 1, 1), &b(2), train)
+        };
+        (y + self.shortcut(x, prefix, stride, train)).relu()
+    }
+
+    /// Features `[N, feature_dim]` (fp32) of preprocessed images `[N, 3, 224, 224]`; `train`
+    /// uses batch statistics and updates the running ones, as PyTorch's train mode does.
+    pub fn forward(&self, images: &Tensor, train: bool) -> Tensor {
+        let blocks: [i64; 4] = match self.backbone {
+            Backbone::Resnet18 => [2, 2, 2, 2],
+            Backbone::Resnet34 | Backbone::Resnet50 => [3, 4, 6, 3],
+        };
+        let x = channels_last(&images.to_kind(self.compute));
+        let x = self.bn(&self.conv(&x, "conv1", 2, 3), "bn1", train).relu();
+        let mut x = x.max_pool2d([3, 3], [2, 2], [1, 1], [1, 1], false);
+        for (layer, &count) in blocks.iter().enumerate() {
+            for i in 0..count {
+                let stride = if i == 0 && layer > 0 { 2 } else { 1 };
+                x = self.block(&x, &format!("layer{}.{i}", layer + 1), stride, train);
+            }
+        }
+        x.adaptive_avg_pool2d([1, 1]).flatten(1, -1).to_kind(Kind::Float)
+    }
+}
