@@ -42,7 +42,7 @@ for spec in "$@"; do
   esac
   for task in $TASKS; do
     run="$OUT/$name/$task"
-    if [ -z "${MCR_FRESH:-}" ] && [ "$(wc -l < "$run/eval/trials.jsonl" 2>/dev/null || echo 0)" -eq 10 ]; then
+    if [ -z "${MCR_FRESH:-}" ] && [ -f "$run/eval/trials.jsonl" ] && [ "$(wc -l < "$run/eval/trials.jsonl")" -eq 10 ]; then
       echo "[table] $name: $task already measured ($run)" >&2
       continue
     fi

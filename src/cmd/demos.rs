@@ -80,8 +80,9 @@ fn collect_demos(setup: &SimSetup, args: &CollectArgs) -> anyhow::Result<Vec<Pat
     Ok(kept)
 }
 
-fn record_options(image: ImageStorage) -> RecordOptions {
-    RecordOptions { image_format: match image { ImageStorage::Raw => ImageFormat::Raw, ImageStorage::Jpeg => ImageFormat::Jpeg { quality: 90 } }, ..RecordOptions::default() }
+/// In-process episodes run on the simulated clock, so the recorder is waited for, not outrun.
+pub fn record_options(image: ImageStorage) -> RecordOptions {
+    RecordOptions { image_format: match image { ImageStorage::Raw => ImageFormat::Raw, ImageStorage::Jpeg => ImageFormat::Jpeg { quality: 90 } }, wait_when_full: true, ..RecordOptions::default() }
 }
 
 /// Where and how an in-process episode is recorded.

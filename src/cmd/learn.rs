@@ -8,14 +8,14 @@ use indicatif::{ProgressBar, ProgressStyle};
 
 use mcr::config::SimSetup;
 use mcr::policy::{Encoder, Policy};
-use mcr::record::{EpisodeMeta, Operator, RecordOptions};
+use mcr::record::{EpisodeMeta, Operator};
 use mcr::robot::safety::SafetyFilter;
 use mcr::sim::episode::{run_episode, EpisodeActor, EpisodeSpec};
 use mcr::sim::Cell;
 use mcr::spaces::{Action, Observation};
 use mcr::train::{self, TrainConfig};
 
-use crate::cli::{EvalArgs, TrainArgs};
+use crate::cli::{EvalArgs, ImageStorage, TrainArgs};
 
 fn bar(template: &str) -> ProgressBar {
     ProgressBar::new(0).with_style(ProgressStyle::with_template(template).expect("static template"))
@@ -31,7 +31,7 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
             if !path.exists() {
                 Encoder::generated(backbone, 0, mcr::policy::Compute::cpu()).save(&path)?;
             }
-            tracing::warn!("FALLBACK ENCODER: a randomly initialised, frozen {backbone} (no pretrained weights); convert the MCR weights for the paper's setup");
+            tracing::warn!("RANDOM ENCODER: a randomly initialised, frozen {backbone}, a baseline only; for pre-trained features use policies/encoders/standin-mcr-resnet18.safetensors or the converted MCR weights");
             path
         }
         (None, None) => anyhow::bail!("give --encoder <file> or --random-encoder <backbone>"),
@@ -223,7 +223,7 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
             let path = out.join(format!("{}_trial{trial:02}_seed{seed}.mcap", args.task));
             let mut meta: EpisodeMeta = super::demos::episode_meta(&setup, args.task, start, Operator::Policy, mcr::control::wall_ns())?;
             meta.control_rate_hz = rate;
-            let recording = super::demos::Recording { path: &path, options: &RecordOptions::default(), meta };
+            let recording = super::demos::Recording { path: &path, options: &super::demos::record_options(ImageStorage::Jpeg), meta };
             let outcome = super::demos::record_episode(&setup, &mut cell, &spec, &mut actor, &filter, recording)?;
             (outcome, Some(path))
         } else {

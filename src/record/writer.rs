@@ -38,11 +38,14 @@ pub struct RecordOptions {
     pub flush_period: Duration,
     /// Messages the queue holds before it drops (and says so).
     pub queue: usize,
+    /// Wait for room in the queue instead of dropping: for producers on a simulated clock
+    /// (in-process episodes), which can wait and must not lose data. Never on the robot path.
+    pub wait_when_full: bool,
 }
 
 impl Default for RecordOptions {
     fn default() -> Self {
-        RecordOptions { image_format: ImageFormat::Jpeg { quality: 90 }, flush_period: Duration::from_millis(500), queue: 4096 }
+        RecordOptions { image_format: ImageFormat::Jpeg { quality: 90 }, flush_period: Duration::from_millis(500), queue: 4096, wait_when_full: false }
     }
 }
 
@@ -79,12 +82,21 @@ pub struct RecordSummary {
 pub struct RecorderHandle {
     tx: Sender<Job>,
     dropped: Arc<AtomicU64>,
+    wait: bool,
 }
 
 impl RecorderHandle {
-    /// Queue `sample` logged at `log_ns` (wall or simulated clock, nanoseconds); never blocks.
+    /// Queue `sample` logged at `log_ns` (wall or simulated clock, nanoseconds); never blocks,
+    /// unless the options asked to wait when the queue is full.
     pub fn record(&self, log_ns: i64, sample: Sample) {
-        match self.tx.try_send(Job::Sample { log_ns: log_ns.max(0) as u64, sample }) {
+        let job = Job::Sample { log_ns: log_ns.max(0) as u64, sample };
+        if self.wait {
+            if self.tx.send(job).is_err() {
+                self.dropped.fetch_add(1, Ordering::Relaxed);
+            }
+            return;
+        }
+        match self.tx.try_send(job) {
             Ok(()) => {}
             Err(TrySendError::Full(_)) => {
                 let n = self.dropped.fetch_add(1, Ordering::Relaxed) + 1;
@@ -110,6 +122,7 @@ impl Recorder {
         let file = File::create(path).map_err(|source| RecordError::Create { path: path.to_owned(), source })?;
         let mut out = Output::open(path, BufWriter::with_capacity(1 << 20, file), meta, options.image_format)?;
         let (tx, rx) = crossbeam_channel::bounded(options.queue);
+        let wait = options.wait_when_full;
         let dropped = Arc::new(AtomicU64::new(0));
         let thread_dropped = Arc::clone(&dropped);
         let thread = std::thread::Builder::new()
@@ -120,7 +133,7 @@ impl Recorder {
                 Ok(summary)
             })
             .map_err(|source| RecordError::Create { path: path.to_owned(), source })?;
-        Ok(Recorder { handle: RecorderHandle { tx, dropped }, thread: Some(thread) })
+        Ok(Recorder { handle: RecorderHandle { tx, dropped, wait }, thread: Some(thread) })
     }
 
     pub fn handle(&self) -> RecorderHandle {

@@ -28,6 +28,18 @@ pub fn run_python<S: AsRef<OsStr>>(script: &str, args: &[S]) -> String {
     String::from_utf8_lossy(&out.stdout).into_owned()
 }
 
+/// A weights-file tensor as a libtorch one.
+pub fn tensor(t: &mcr::weights::Tensor32) -> tch::Tensor {
+    let shape: Vec<i64> = t.shape.iter().map(|&d| d as i64).collect();
+    tch::Tensor::from_slice(&t.data).reshape(&shape)
+}
+
+/// Largest |a - b| relative to the largest |b|.
+pub fn rel_diff(a: &tch::Tensor, b: &tch::Tensor) -> f64 {
+    let scale = b.abs().max().double_value(&[]).max(1e-12);
+    (a - b).abs().max().double_value(&[]) / scale
+}
+
 /// Run the `mcr` binary.
 pub fn mcr<S: AsRef<OsStr>>(args: &[S]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_mcr")).args(args).env("RUST_LOG", "mcr=warn").output().expect("mcr starts")

@@ -2,21 +2,10 @@
 //! gradient, BatchNorm's running statistics, and the eval-mode mean.
 
 use mcr::policy::{Head, HeadDims};
-use mcr::weights::{read_f32_safetensors, Tensor32};
+use mcr::weights::read_f32_safetensors;
 use tch::{Device, Tensor};
 
-use super::common::head_fixtures;
-
-fn tensor(t: &Tensor32) -> Tensor {
-    let shape: Vec<i64> = t.shape.iter().map(|&d| d as i64).collect();
-    Tensor::from_slice(&t.data).reshape(&shape)
-}
-
-/// Largest |a - b| relative to the largest |b|.
-fn rel_diff(a: &Tensor, b: &Tensor) -> f64 {
-    let scale = b.abs().max().double_value(&[]).max(1e-12);
-    (a - b).abs().max().double_value(&[]) / scale
-}
+use super::common::{head_fixtures, rel_diff, tensor};
 
 #[test]
 fn nll_gradients_and_batchnorm_statistics_match_pytorch() {

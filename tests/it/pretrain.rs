@@ -8,18 +8,7 @@ use mcr::pretrain::{Heads, TrainableEncoder};
 use mcr::weights::{read_f32_safetensors, Backbone, Tensor32};
 use tch::{Device, Kind, Tensor};
 
-use super::common::{mcr_err, mcr_ok, run_python, tiny_episode};
-
-fn tensor(t: &Tensor32) -> Tensor {
-    let shape: Vec<i64> = t.shape.iter().map(|&d| d as i64).collect();
-    Tensor::from_slice(&t.data).reshape(&shape)
-}
-
-/// Largest |a - b| relative to the largest |b|.
-fn rel_diff(a: &Tensor, b: &Tensor) -> f64 {
-    let scale = b.abs().max().double_value(&[]).max(1e-12);
-    (a - b).abs().max().double_value(&[]) / scale
-}
+use super::common::{mcr_err, mcr_ok, rel_diff, run_python, tensor, tiny_episode};
 
 #[test]
 fn objectives_match_pytorch_in_value_and_gradient() {
@@ -109,16 +98,17 @@ fn series(report: &serde_json::Value, name: &str) -> Vec<f64> {
 fn dataset_then_pretrain_lowers_every_loss_resumes_and_refuses_bad_data() {
     let tmp = tempfile::tempdir().expect("tmp");
     let data = tmp.path().join("data");
-    let out = mcr_ok(&["dataset", "--episodes", "18", "--play-steps", "30", "--first-seed", "50000", "--out", data.to_str().expect("utf8")]);
-    assert!(out.contains("18 episodes"), "{out}");
+    // 24 episodes: the plan's first eight rounds of the three scenes reach every operator.
+    let out = mcr_ok(&["dataset", "--episodes", "24", "--play-steps", "30", "--first-seed", "50000", "--out", data.to_str().expect("utf8")]);
+    assert!(out.contains("24 episodes"), "{out}");
     let manifest: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(data.join("dataset.json")).expect("dataset.json")).expect("json");
     let episodes = manifest["episodes"].as_array().expect("episodes");
-    assert_eq!(episodes.len(), 18);
+    assert_eq!(episodes.len(), 24);
     for kind in ["expert", "noisy", "play"] {
         assert!(episodes.iter().any(|e| e["collection"] == kind), "no {kind} episode in {manifest}");
     }
     for task in ["lift", "sweep", "rearrange"] {
-        assert_eq!(episodes.iter().filter(|e| e["task"] == task).count(), 6, "{task}");
+        assert_eq!(episodes.iter().filter(|e| e["task"] == task).count(), 8, "{task}");
     }
     let err = mcr_err(&["dataset", "--episodes", "1", "--first-seed", "1000", "--out", data.to_str().expect("utf8")]);
     assert!(err.contains("overlaps"), "{err}");
@@ -161,9 +151,10 @@ fn dataset_then_pretrain_lowers_every_loss_resumes_and_refuses_bad_data() {
     assert_eq!(meta["mcr.data_sha256"], report["data_sha256"].as_str().expect("hash"));
 
     // Resume refuses changed settings.
-    let mut changed = args("50");
-    changed.extend(["--resume".into(), "--lr".into(), "1e-3".into()]);
-    assert!(mcr_err(&changed).contains("only --steps may change"));
+    let mut changed: Vec<String> = args("50").into_iter().map(|a| if a == "3e-4" { "1e-3".into() } else { a }).collect();
+    changed.push("--resume".into());
+    let err = mcr_err(&changed);
+    assert!(err.contains("only --steps may change"), "{err}");
 }
 
 fn load_err(dirs: &[&Path]) -> String {

@@ -12,6 +12,9 @@ use mcr::weights::Backbone;
 
 use super::common::{mcr_ok, tiny_episode};
 
+/// Held-out lift successes of 10 the stand-in MCR encoder must reach (see the measured line below).
+const MCR_AT_LEAST: usize = 5;
+
 /// The embedded default: the encoder `mcr pretrain` made from the stand-in's robot data.
 fn standin_encoder() -> PathBuf {
     super::common::repo().join("policies/encoders/standin-mcr-resnet18.safetensors")
@@ -104,7 +107,10 @@ fn the_standin_mcr_encoder_lifts_over_full_ranges_where_random_features_and_brok
     let shuffled_ok = successes(&out.path().join("shuffled"), 5);
     let frozen_ok = successes(&out.path().join("frozen"), 5);
     println!("held-out lift trials, full start ranges: stand-in MCR {trained} / 10, random features {random_ok} / 10, shuffled labels {shuffled_ok} / 5, frozen head {frozen_ok} / 5");
-    // Measured on this machine: MEASURED_LINE
+    // Measured on this machine: stand-in MCR 8 / 10 (held-out R² mean 0.91), random features 2 / 10
+    // (0.64), shuffled labels 0 / 5 (0.03), frozen head 0 / 5 (−0.84). scripts/paper-table.sh, the
+    // same demos and trials on one libtorch thread, gave MCR 7 / 10: thread count alone moves a
+    // trial, hence the margin.
     assert!(trained >= MCR_AT_LEAST, "the stand-in MCR encoder's policy lifted the bag in only {trained} of 10 held-out trials");
     assert!(random_ok < MCR_AT_LEAST && random_ok < trained, "random features did as well as MCR's: {random_ok} vs {trained} of 10");
     assert_eq!((shuffled_ok, frozen_ok), (0, 0), "a broken pipeline should not succeed");
