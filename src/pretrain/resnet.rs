@@ -46,10 +46,6 @@ impl TrainableEncoder {
         &self.vs
     }
 
-    pub fn var_store_mut(&mut self) -> &mut VarStore {
-        &mut self.vs
-    }
-
     pub fn backbone(&self) -> Backbone {
         self.backbone
     }

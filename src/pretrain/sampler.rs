@@ -7,9 +7,7 @@ use crate::policy::CropBox;
 use crate::rng::Rng;
 
 /// Frames of a sample, in the authors' order: a start frame from the first 20 % of the
-/// episode, an end frame from the last 20 %, and s0 < s1 ≤ s2 between them.
-pub const START: usize = 0;
-pub const END: usize = 1;
+/// episode (index 0), an end frame from the last 20 % (1), and s0 < s1 ≤ s2 between them.
 pub const S0: usize = 2;
 pub const S1: usize = 3;
 pub const S2: usize = 4;
