@@ -130,6 +130,17 @@ enum Collection {
     Play,
 }
 
+impl Collection {
+    /// As in file names and dataset.json.
+    fn name(self) -> &'static str {
+        match self {
+            Collection::Expert => "expert",
+            Collection::Noisy => "noisy",
+            Collection::Play => "play",
+        }
+    }
+}
+
 /// Episode `i`'s task and operator: the three scenes in turn; of each ten, three clean, four
 /// noisy and three play.
 fn dataset_plan(i: u32) -> (TaskKind, Collection) {
@@ -169,7 +180,7 @@ pub fn dataset(args: &DatasetArgs) -> anyhow::Result<()> {
         let seed = args.first_seed + u64::from(i);
         let (task, collection) = dataset_plan(i);
         let mut cell = Cell::varied(task, &setup.camera, &setup.home, &Variation::draw(seed))?;
-        let name = format!("{}_{task}_{seed:05}.mcap", serde_json::to_value(collection)?.as_str().unwrap_or("episode"));
+        let name = format!("{}_{task}_{seed:05}.mcap", collection.name());
         let path = args.out.join(&name);
         let (max_steps, mut actor): (usize, Box<dyn EpisodeActor>) = match collection {
             Collection::Expert => ((task.time_limit_s() * CONTROL_RATE_HZ) as usize, Box::new(Expert { period_s })),
