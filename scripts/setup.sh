@@ -37,10 +37,15 @@ fi
 VENV="$CACHE/venv-py311"
 key=$(cat "$ROOT/scripts/requirements.txt" "$ROOT/scripts/requirements-nodeps.txt" | sha256sum | cut -c1-16)
 if [ "$(cat "$VENV/.mcr-key" 2>/dev/null)" != "$key" ]; then
-  say "creating the Python environment in $VENV (torch is a ~3 GB download, a few minutes)"
-  mkdir -p "$CACHE"
-  "$PYTHON" -m venv "$VENV"
-  "$VENV/bin/python" -m pip install -q --upgrade pip
+  if [ ! -x "$VENV/bin/python" ]; then
+    say "creating the Python environment in $VENV (torch is a ~3 GB download, a few minutes)"
+    mkdir -p "$CACHE"
+    "$PYTHON" -m venv "$VENV"
+    "$VENV/bin/python" -m pip install -q --upgrade pip
+  else
+    # Pinned versions: pip keeps what already matches, so a changed requirement costs only itself.
+    say "updating the Python environment in $VENV to the changed requirements"
+  fi
   "$VENV/bin/python" -m pip install --progress-bar on -r "$ROOT/scripts/requirements.txt"
   "$VENV/bin/python" -m pip install -q --no-deps -r "$ROOT/scripts/requirements-nodeps.txt"
   echo "$key" > "$VENV/.mcr-key"

@@ -35,9 +35,15 @@ pub enum QosChoice {
 pub enum OutputInterface {
     /// `geometry_msgs/TwistStamped` for MoveIt Servo.
     Twist,
-    /// `std_msgs/Float64MultiArray` joint velocities from mcr's own differential IK.
+    /// `trajectory_msgs/JointTrajectory` from mcr's own differential IK, for the UR driver's
+    /// `scaled_joint_trajectory_controller`: each command ends at rest `trajectory_horizon_periods`
+    /// periods after it was sent, so a silent mcr means a stop on the robot's side.
+    JointTrajectory,
+    /// `std_msgs/Float64MultiArray` joint velocities for a raw forward velocity controller, which
+    /// keeps the last command forever (ros2_controllers#95): only with `output.external_timeout_ms`.
     JointVelocity,
-    /// `geometry_msgs/PoseStamped`: where the flange should be one period from now.
+    /// `geometry_msgs/PoseStamped`: where the flange should be one period from now; a silent mcr
+    /// leaves the arm at that target.
     Pose,
 }
 
@@ -54,8 +60,16 @@ pub struct RosSection {
 pub struct CameraSection {
     pub image_topic: String,
     pub qos: QosChoice,
-    /// Older images stop the arm.
+    /// Older images stop the arm, judged by arrival and by header stamp.
     pub max_age_ms: u64,
+    /// How far the camera PC's clock may be from this one's: stamps further ahead of the wall
+    /// clock are refused, and the stamp age may exceed `max_age_ms` by this much.
+    pub clock_tolerance_ms: u64,
+    /// Frames outside these bounds are refused in the ROS thread, before anything is allocated.
+    pub max_width: u32,
+    pub max_height: u32,
+    /// Longer side / shorter side.
+    pub max_aspect: f64,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -98,6 +112,13 @@ pub struct OutputSection {
     pub interface: OutputInterface,
     pub topic: String,
     pub frame_id: String,
+    /// joint_trajectory: each command's last point, at rest, this many control periods after it
+    /// is sent (the robot-side deadman's horizon).
+    pub trajectory_horizon_periods: f64,
+    /// joint_velocity only, and required there: the timeout of whatever outside mcr stops the arm
+    /// when commands stop (the forward velocity controller has none).
+    #[serde(default)]
+    pub external_timeout_ms: Option<u64>,
 }
 
 /// Calibration files, relative to the launch config's folder.
@@ -164,10 +185,14 @@ pub struct SimJointsSection {
 pub struct SimCommandsSection {
     /// geometry_msgs/TwistStamped in base_link, as MoveIt Servo takes it.
     pub twist_topic: String,
-    /// std_msgs/Float64MultiArray of six joint velocities (the forward velocity controller).
+    /// std_msgs/Float64MultiArray of six joint velocities (the forward velocity controller): like
+    /// the real one, it keeps the last command until the next, without a timeout.
     pub joint_velocity_topic: String,
-    /// A motion command older than this stops the arm, as Servo's incoming-command timeout does.
-    pub timeout_ms: u64,
+    /// trajectory_msgs/JointTrajectory (scaled_joint_trajectory_controller): followed until its
+    /// last point, then the arm holds there.
+    pub trajectory_topic: String,
+    /// MoveIt Servo's `incoming_command_timeout`: a twist older than this stops the arm.
+    pub servo_timeout_ms: u64,
 }
 
 /// How simulated time advances.
@@ -286,6 +311,31 @@ impl RobotConfig {
         topic("joints.topic", &self.joints.topic)?;
         topic("gripper.command_topic", &self.gripper.command_topic)?;
         topic("output.topic", &self.output.topic)?;
+        let o = &self.output;
+        if !(o.trajectory_horizon_periods.is_finite() && (1.5..=5.0).contains(&o.trajectory_horizon_periods)) {
+            return Err(("output.trajectory_horizon_periods".into(), format!("is {}, expected 1.5 to 5 (one period of motion, then a ramp to rest)", o.trajectory_horizon_periods)));
+        }
+        match (o.interface, o.external_timeout_ms) {
+            (OutputInterface::JointVelocity, None) => {
+                return Err((
+                    "output.external_timeout_ms".into(),
+                    "is missing: a forward velocity controller keeps its last command if mcr dies; use interface = \"joint_trajectory\", or name the timeout of the watchdog that protects this controller".into(),
+                ))
+            }
+            (OutputInterface::JointVelocity, Some(ms)) if ms == 0 || ms > 1000 => return Err(("output.external_timeout_ms".into(), format!("is {ms}, expected 1 to 1000"))),
+            (OutputInterface::JointVelocity, Some(_)) | (_, None) => {}
+            (_, Some(_)) => return Err(("output.external_timeout_ms".into(), "is only for interface = \"joint_velocity\"".into())),
+        }
+        let c = &self.camera;
+        if c.clock_tolerance_ms > 600_000 {
+            return Err(("camera.clock_tolerance_ms".into(), format!("is {}, expected at most 600000", c.clock_tolerance_ms)));
+        }
+        if !(16..=16384).contains(&c.max_width) || !(16..=16384).contains(&c.max_height) {
+            return Err(("camera.max_width / camera.max_height".into(), format!("are {} and {}, expected 16 to 16384", c.max_width, c.max_height)));
+        }
+        if !(c.max_aspect.is_finite() && (1.0..=16.0).contains(&c.max_aspect)) {
+            return Err(("camera.max_aspect".into(), format!("is {}, expected 1 to 16", c.max_aspect)));
+        }
         for (field, ms) in [("camera.max_age_ms", self.camera.max_age_ms), ("joints.max_age_ms", self.joints.max_age_ms)] {
             if ms == 0 || ms > 5000 {
                 return Err((field.into(), format!("is {ms}, expected 1 to 5000")));
@@ -322,14 +372,15 @@ impl SimConfig {
             ("gripper.command_topic", &self.gripper.command_topic),
             ("commands.twist_topic", &self.commands.twist_topic),
             ("commands.joint_velocity_topic", &self.commands.joint_velocity_topic),
+            ("commands.trajectory_topic", &self.commands.trajectory_topic),
         ] {
             topic(field, t)?;
         }
         if self.camera.rate_hz > 90.0 || self.joints.rate_hz > 1000.0 {
             return Err(("camera.rate_hz / joints.rate_hz".into(), "expected at most 90 and 1000 Hz".into()));
         }
-        if self.commands.timeout_ms == 0 || self.commands.timeout_ms > 5000 {
-            return Err(("commands.timeout_ms".into(), format!("is {}, expected 1 to 5000", self.commands.timeout_ms)));
+        if self.commands.servo_timeout_ms == 0 || self.commands.servo_timeout_ms > 5000 {
+            return Err(("commands.servo_timeout_ms".into(), format!("is {}, expected 1 to 5000", self.commands.servo_timeout_ms)));
         }
         Ok(())
     }
@@ -497,6 +548,13 @@ mod tests {
         assert!(e.to_string().contains("cartesian"), "{e}");
         let e = RobotSetup::load(&write_variant(dir.path(), "topic = \"/joint_states\"", "topic = \"joint_states\"")).expect_err("relative topic");
         assert!(e.to_string().contains("joints.topic"), "{e}");
+        let e = RobotSetup::load(&write_variant(dir.path(), "interface = \"twist\"", "interface = \"joint_velocity\"")).expect_err("raw velocity, unprotected");
+        assert!(e.to_string().contains("output.external_timeout_ms") && e.to_string().contains("joint_trajectory"), "{e}");
+        RobotSetup::load(&write_variant(dir.path(), "interface = \"twist\"", "interface = \"joint_velocity\"\nexternal_timeout_ms = 100")).expect("raw velocity with its outside timeout named");
+        let e = RobotSetup::load(&write_variant(dir.path(), "trajectory_horizon_periods = 2.0", "trajectory_horizon_periods = 60.0")).expect_err("long horizon");
+        assert!(e.to_string().contains("trajectory_horizon_periods"), "{e}");
+        let e = RobotSetup::load(&write_variant(dir.path(), "max_aspect = 4.0", "max_aspect = 0.5")).expect_err("aspect below 1");
+        assert!(e.to_string().contains("camera.max_aspect"), "{e}");
         let e = RobotSetup::load(&write_variant(dir.path(), "d435i.toml", "missing.toml")).expect_err("missing calib");
         assert!(e.to_string().contains("missing.toml"), "{e}");
     }
@@ -513,8 +571,8 @@ mod tests {
         };
         let e = load("mode = \"real_time\"", "mode = \"fast\"").expect_err("bad clock");
         assert!(e.to_string().contains("fast"), "{e}");
-        let e = load("timeout_ms = 250", "timeout_ms = 0").expect_err("zero timeout");
-        assert!(e.to_string().contains("commands.timeout_ms"), "{e}");
+        let e = load("servo_timeout_ms = 250", "servo_timeout_ms = 0").expect_err("zero timeout");
+        assert!(e.to_string().contains("commands.servo_timeout_ms"), "{e}");
         let e = load("rate_hz = 500.0", "rate_hz = -1.0").expect_err("negative rate");
         assert!(e.to_string().contains("joints.rate_hz"), "{e}");
     }

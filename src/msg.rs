@@ -217,6 +217,45 @@ pub struct TwistStamped {
 }
 ros_message!(TwistStamped, "geometry_msgs", "TwistStamped");
 
+/// builtin_interfaces/Duration
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Duration {
+    pub sec: i32,
+    pub nanosec: u32,
+}
+
+impl Duration {
+    /// Rounded to the nanosecond; negative or non-finite seconds give zero.
+    pub fn from_secs_f64(s: f64) -> Duration {
+        let ns = if s.is_finite() && s > 0.0 { (s * 1e9).round() as i64 } else { 0 };
+        Duration { sec: (ns / 1_000_000_000) as i32, nanosec: (ns % 1_000_000_000) as u32 }
+    }
+
+    pub fn as_secs_f64(&self) -> f64 {
+        f64::from(self.sec) + f64::from(self.nanosec) * 1e-9
+    }
+}
+
+/// trajectory_msgs/JointTrajectoryPoint
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct JointTrajectoryPoint {
+    pub positions: Vec<f64>,
+    pub velocities: Vec<f64>,
+    pub accelerations: Vec<f64>,
+    pub effort: Vec<f64>,
+    pub time_from_start: Duration,
+}
+
+/// trajectory_msgs/JointTrajectory: what the UR driver's `scaled_joint_trajectory_controller`
+/// takes on its topic. A zero header stamp means "start on receipt".
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct JointTrajectory {
+    pub header: Header,
+    pub joint_names: Vec<String>,
+    pub points: Vec<JointTrajectoryPoint>,
+}
+ros_message!(JointTrajectory, "trajectory_msgs", "JointTrajectory");
+
 /// CDR encapsulation header for little-endian plain CDR, as rclpy writes it.
 const CDR_LE: [u8; 4] = [0x00, 0x01, 0x00, 0x00];
 

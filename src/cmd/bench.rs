@@ -136,8 +136,10 @@ fn loop_peer(
     let commands = ros::subscribe::<msg::TwistStamped>(&mut node, &c.output.topic, ros::subscription_qos(mcr::config::QosChoice::Reliable))?;
     let frame = test_frame();
     let image = msg::Image { header: msg::Header::default(), height: 480, width: 640, encoding: "rgb8".into(), is_bigendian: 0, step: 640 * 3, data: frame.data };
-    let names: Vec<String> = mcr::spaces::JOINT_NAMES.iter().map(|s| s.to_string()).collect();
-    let q = setup.home.joint_positions_rad.to_vec();
+    let mut names: Vec<String> = mcr::spaces::JOINT_NAMES.iter().map(|s| s.to_string()).collect();
+    names.push(c.gripper.joint_name.clone());
+    let mut q = setup.home.joint_positions_rad.to_vec();
+    q.push(0.0);
     Ok(std::thread::Builder::new().name("bench-peer".into()).spawn(move || {
         let _keep = (ctx, node);
         let start = std::time::Instant::now();
@@ -145,7 +147,7 @@ fn loop_peer(
         let mut arrivals = Vec::new();
         while !stop.load(Ordering::SeqCst) {
             let now = std::time::Instant::now();
-            let stamp = msg::Time::from_nanos(mcr::control::wall_ns());
+            let stamp = msg::Time::from_nanos(mcr::wire::wall_ns());
             if now >= next_image {
                 let mut m = image.clone();
                 m.header.stamp = stamp;
@@ -166,6 +168,29 @@ fn loop_peer(
     })?)
 }
 
+/// What each step of the benchmarked loop did.
+#[derive(Clone)]
+struct StepRecord {
+    started: std::time::Instant,
+    stamp_ns: i64,
+    image_at: Option<std::time::Instant>,
+    inference: Option<Duration>,
+    held: bool,
+}
+
+#[derive(Default)]
+struct StepLog(Vec<StepRecord>);
+
+impl<A: mcr::control::Actor> mcr::control::runtime::Hooks<A> for StepLog {
+    type Error = std::convert::Infallible;
+
+    fn after_step(&mut self, t: &mcr::control::runtime::Tick<'_>) -> Result<(), Self::Error> {
+        let o = t.output;
+        self.0.push(StepRecord { started: t.now, stamp_ns: t.stamp_ns, image_at: t.image_at, inference: o.inference, held: o.hold.is_some() });
+        Ok(())
+    }
+}
+
 pub fn control_loop(args: &BenchLoopArgs) -> anyhow::Result<()> {
     let mut setup = mcr::config::RobotSetup::load(&args.config)?;
     setup.config.output.interface = mcr::config::OutputInterface::Twist;
@@ -180,16 +205,16 @@ pub fn control_loop(args: &BenchLoopArgs) -> anyhow::Result<()> {
     let peer = loop_peer(args.domain_id, &setup, Arc::clone(&peer_stop))?;
     let (link, mut control, out) = super::run::build(&setup, policy, args.domain_id, None, false)?;
     println!("mcr bench loop: resnet50, {source}, {:?} {:?}, {} Hz, {} frames after {} warm-up", compute.device, compute.precision, c.control.rate_hz, args.frames, args.warmup);
-    let mut steps: Vec<mcr::control::StepRecord> = Vec::new();
-    let never = AtomicBool::new(false);
-    let mut stats = mcr::control::run_loop(&mut control, &link, &out, &never, Some(args.warmup + args.frames), |r| steps.push(r.clone()));
+    let mut steps = StepLog::default();
+    let finished = mcr::control::runtime::run(&mut control, &link, &out, &mut steps, Some(args.warmup + args.frames));
     std::thread::sleep(Duration::from_millis(300));
     peer_stop.store(true, Ordering::SeqCst);
     let arrivals: std::collections::HashMap<i64, std::time::Instant> = peer.join().map_err(|_| anyhow::anyhow!("bench peer panicked"))?.into_iter().collect();
     link.shutdown();
+    let mut stats = finished.map_err(|e| anyhow::anyhow!("{e}"))?.stats;
 
     let (mut latency, mut overhead, mut missing, mut held) = (Vec::new(), Vec::new(), 0usize, 0usize);
-    for r in steps.iter().skip(args.warmup as usize) {
+    for r in steps.0.iter().skip(args.warmup as usize) {
         if r.held {
             held += 1;
             continue;
@@ -316,7 +341,7 @@ pub fn record(args: &BenchRecordArgs) -> anyhow::Result<()> {
             gripper_closed_rad: 0.7929,
             mcr_version: env!("CARGO_PKG_VERSION").into(),
             calibration_sha256: String::new(),
-            started_unix_ns: mcr::control::wall_ns(),
+            started_unix_ns: mcr::wire::wall_ns(),
             final_object_position_m: None,
         };
         let recorder = Recorder::start(&path, &meta, RecordOptions { image_format: format, ..RecordOptions::default() })?;
@@ -325,7 +350,7 @@ pub fn record(args: &BenchRecordArgs) -> anyhow::Result<()> {
         let mut frames = 0u64;
         while start.elapsed().as_secs_f64() < args.seconds {
             let t = start.elapsed().as_secs_f64();
-            let now = mcr::control::wall_ns();
+            let now = mcr::wire::wall_ns();
             let header = msg::Header { stamp: msg::Time::from_nanos(now), frame_id: String::new() };
             while (joint_ticks as f64) / 500.0 <= t {
                 let q = joint_ticks as f64 * 1e-4;

@@ -112,7 +112,7 @@ pub fn record_episode(setup: &SimSetup, cell: &mut Cell, spec: &EpisodeSpec, act
 
 /// A scripted episode's recording into `path`.
 fn scripted<'a>(setup: &SimSetup, task: TaskKind, start: Start, path: &'a Path, options: &'a RecordOptions) -> anyhow::Result<Recording<'a>> {
-    Ok(Recording { path, options, meta: episode_meta(setup, task, start, Operator::Scripted, mcr::control::wall_ns())? })
+    Ok(Recording { path, options, meta: episode_meta(setup, task, start, Operator::Scripted, mcr::wire::wall_ns())? })
 }
 
 /// Seeds below this belong to evaluation (0…) and demos (1000…).

@@ -80,8 +80,8 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
 struct PolicyActor(Policy);
 
 impl EpisodeActor for PolicyActor {
-    fn act(&mut self, _cell: &mut Cell, obs: &Observation) -> Result<Action, String> {
-        self.0.act(obs).map_err(|e| e.to_string())
+    fn act(&mut self, _cell: &mut Cell, obs: &Observation) -> Result<Action, mcr::control::ActorError> {
+        Ok(self.0.act(obs)?)
     }
 }
 
@@ -106,9 +106,9 @@ struct Gated {
 }
 
 impl mcr::control::Actor for Gated {
-    fn act(&mut self, obs: &Observation) -> Result<Action, String> {
+    fn act(&mut self, obs: &Observation) -> Result<Action, mcr::control::ActorError> {
         if self.running {
-            self.policy.act(obs).map_err(|e| e.to_string())
+            Ok(self.policy.act(obs)?)
         } else {
             Ok(Action::hold(obs.proprio.gripper))
         }
@@ -124,10 +124,81 @@ fn print_table(task: mcr::sim::TaskKind, successes: usize, trials: u32, log: &st
     println!("per-trial results: {}", log.display());
 }
 
-/// Operator-run trials over ROS: the same node as `mcr run`, gated by the operator's keys.
+/// The operator's keys around the policy on the robot: space starts a trial, y/n end it with a
+/// verdict, e/Esc is the (latched) emergency stop, q quits.
+struct Trials<'a> {
+    args: &'a EvalArgs,
+    keys: mcr::teleop::Teleop,
+    log: std::fs::File,
+    log_path: PathBuf,
+    done: u32,
+    successes: usize,
+    started: Option<std::time::Instant>,
+    status: String,
+}
+
+impl mcr::control::runtime::Hooks<Gated> for Trials<'_> {
+    type Error = anyhow::Error;
+
+    fn before_step(&mut self, now: std::time::Instant, actor: &mut Gated, _link: &mcr::ros::RosLink) -> anyhow::Result<mcr::control::runtime::Directive> {
+        use mcr::control::runtime::Directive;
+        use mcr::teleop::{EpisodeEvent, Key, Mode};
+        let mut directive = Directive::Continue;
+        for key in super::teleop::pressed_keys() {
+            // Motion, gripper and speed keys mean nothing here: the policy drives.
+            if matches!(key, Key::Move { .. } | Key::GripperClose | Key::GripperOpen | Key::Faster | Key::Slower | Key::Discard) {
+                continue;
+            }
+            let was_stopped = self.keys.mode == Mode::Stopped;
+            match self.keys.press(key, now) {
+                Some(EpisodeEvent::Started) => {
+                    if was_stopped {
+                        directive = Directive::Resume;
+                    }
+                    self.started.get_or_insert(now);
+                    self.status = format!("trial {} running: y success, n failure, e emergency stop", self.done + 1);
+                }
+                Some(EpisodeEvent::Finished { success }) => {
+                    let seconds = self.started.take().map_or(0.0, |s| now.duration_since(s).as_secs_f64());
+                    self.successes += usize::from(success);
+                    writeln!(self.log, "{}", serde_json::json!({"trial": self.done, "success": success, "seconds": seconds})).with_context(|| format!("writing {}", self.log_path.display()))?;
+                    self.done += 1;
+                    self.status = format!("trial {} marked {}; reset the scene, then space", self.done, if success { "success" } else { "failure" });
+                    if self.done >= self.args.trials {
+                        return Ok(Directive::Quit);
+                    }
+                }
+                Some(EpisodeEvent::EmergencyStop) => {
+                    self.status = "EMERGENCY STOP: every command is zero; space resumes the trial".into();
+                    directive = Directive::EmergencyStop;
+                    break;
+                }
+                Some(EpisodeEvent::Quit) => return Ok(Directive::Quit),
+                Some(EpisodeEvent::Discarded) | None => {}
+            }
+        }
+        actor.running = self.keys.mode == Mode::Recording;
+        Ok(directive)
+    }
+
+    fn after_step(&mut self, tick: &mcr::control::runtime::Tick<'_>) -> anyhow::Result<()> {
+        let hold = tick.output.hold.as_ref().map(ToString::to_string).unwrap_or_else(|| "fresh".into());
+        let a = self.args;
+        print!(
+            "\x1b[2J\x1b[H{} on the robot: trial {} of {}, {} successes so far\r\nstreams: {hold}\r\n{}\r\n[space] start  [y] success  [n] failure  [e/Esc] EMERGENCY STOP  [q] quit\r\n",
+            a.task,
+            (self.done + 1).min(a.trials),
+            a.trials,
+            self.successes,
+            self.status
+        );
+        std::io::stdout().flush()?;
+        Ok(())
+    }
+}
+
+/// Operator-run trials over ROS: the same node and runtime as `mcr run`, gated by the operator's keys.
 fn robot_eval(args: &EvalArgs) -> anyhow::Result<()> {
-    use mcr::control::{to_outbound, wall_ns};
-    use mcr::teleop::{EpisodeEvent, Key, Mode, Teleop};
     let setup = mcr::config::RobotSetup::load(&args.robot_config)?;
     let c = &setup.config;
     let compute = super::compute(&args.compute)?;
@@ -138,60 +209,28 @@ fn robot_eval(args: &EvalArgs) -> anyhow::Result<()> {
     let out_dir = args.out.clone().unwrap_or_else(|| args.policy.join("eval"));
     std::fs::create_dir_all(&out_dir).with_context(|| format!("creating {}", out_dir.display()))?;
     let log_path = out_dir.join("trials.jsonl");
-    let mut log = std::fs::File::create(&log_path).with_context(|| format!("creating {}", log_path.display()))?;
+    let log = std::fs::File::create(&log_path).with_context(|| format!("creating {}", log_path.display()))?;
     let (link, mut control, out) = super::run::build(&setup, Gated { policy, running: false }, setup.domain_id()?, None, false)?;
     let period = std::time::Duration::from_secs_f64(1.0 / c.control.rate_hz);
-    let mut keys = Teleop::new(0.0, 0.0, period);
     let raw = super::teleop::RawTerminal::enter()?;
-    let (mut done, mut successes, mut started) = (0u32, 0usize, None);
-    let mut status = "reset the scene, then press space to start trial 1".to_owned();
-    let mut pacer = mcr::control::Pacer::new(period);
-    // Any error inside still ends with the zero command below.
-    let outcome = (|| -> anyhow::Result<()> {
-        'trials: while done < args.trials {
-            let now = std::time::Instant::now();
-            for key in super::teleop::pressed_keys() {
-                // Motion, gripper and speed keys mean nothing here: the policy drives.
-                if matches!(key, Key::Move { .. } | Key::GripperClose | Key::GripperOpen | Key::Faster | Key::Slower | Key::Discard) {
-                    continue;
-                }
-                match keys.press(key, now) {
-                    Some(EpisodeEvent::Started) => {
-                        started.get_or_insert(now);
-                        status = format!("trial {} running: y success, n failure, e emergency stop", done + 1);
-                    }
-                    Some(EpisodeEvent::Finished { success }) => {
-                        let seconds = started.take().map_or(0.0, |s| now.duration_since(s).as_secs_f64());
-                        successes += usize::from(success);
-                        writeln!(log, "{}", serde_json::json!({"trial": done, "success": success, "seconds": seconds}))?;
-                        done += 1;
-                        status = format!("trial {done} marked {}; reset the scene, then space", if success { "success" } else { "failure" });
-                    }
-                    Some(EpisodeEvent::EmergencyStop) => {
-                        mcr::control::send_zero(&link, control.last_pose(), &out);
-                        status = "EMERGENCY STOP: zero command sent; space resumes the trial".into();
-                    }
-                    Some(EpisodeEvent::Quit) => break 'trials,
-                    Some(EpisodeEvent::Discarded) | None => {}
-                }
-            }
-            control.actor_mut().running = keys.mode == Mode::Recording;
-            let result = control.step(now, link.images.get().as_deref(), link.joints.get().as_deref());
-            for m in to_outbound(&result.command, out.interface, &out.frame_id, wall_ns(), out.gripper_closed_rad) {
-                link.send(m);
-            }
-            let hold = result.hold.as_ref().map(ToString::to_string).unwrap_or_else(|| "fresh".into());
-            print!("\x1b[2J\x1b[H{} on the robot: trial {} of {}, {successes} successes so far\r\nstreams: {hold}\r\n{status}\r\n[space] start  [y] success  [n] failure  [e/Esc] EMERGENCY STOP  [q] quit\r\n", args.task, (done + 1).min(args.trials), args.trials);
-            std::io::stdout().flush()?;
-            pacer.wait();
-        }
-        Ok(())
-    })();
-    mcr::control::send_zero(&link, control.last_pose(), &out);
-    outcome?;
+    let mut trials = Trials {
+        args,
+        keys: mcr::teleop::Teleop::new(0.0, 0.0, period),
+        log,
+        log_path: log_path.clone(),
+        done: 0,
+        successes: 0,
+        started: None,
+        status: "reset the scene, then press space to start trial 1".to_owned(),
+    };
+    let finished = mcr::control::runtime::run(&mut control, &link, &out, &mut trials, None);
     link.shutdown();
     drop(raw);
-    print_table(args.task, successes, done, &log_path);
+    if trials.started.is_some() {
+        println!("trial {} was running when the loop ended ({}); it is not counted", trials.done + 1, finished.as_ref().map_or_else(|e| e.to_string(), |f| format!("{:?}", f.ending)));
+    }
+    finished.map_err(super::teleop::runtime_error)?;
+    print_table(args.task, trials.successes, trials.done, &log_path);
     Ok(())
 }
 
@@ -221,7 +260,7 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
         let started = std::time::Instant::now();
         let (outcome, recording) = if args.record {
             let path = out.join(format!("{}_trial{trial:02}_seed{seed}.mcap", args.task));
-            let mut meta: EpisodeMeta = super::demos::episode_meta(&setup, args.task, start, Operator::Policy, mcr::control::wall_ns())?;
+            let mut meta: EpisodeMeta = super::demos::episode_meta(&setup, args.task, start, Operator::Policy, mcr::wire::wall_ns())?;
             meta.control_rate_hz = rate;
             let recording = super::demos::Recording { path: &path, options: &super::demos::record_options(ImageStorage::Jpeg), meta };
             let outcome = super::demos::record_episode(&setup, &mut cell, &spec, &mut actor, &filter, recording)?;

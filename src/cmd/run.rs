@@ -1,27 +1,46 @@
 //! `mcr run`: the policy node on the robot. Loads the launch config and the policy, starts the
-//! ROS thread, and runs the control loop at the configured rate until SIGINT or SIGTERM, then
-//! sends a zero command and exits.
+//! ROS thread, and runs the control runtime at the configured rate until SIGINT, SIGTERM or
+//! SIGHUP, then sends a zero command and exits.
 
-use std::sync::atomic::AtomicBool;
-use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::{bail, Context};
 
-use mcr::config::RobotSetup;
-use mcr::control::{run_loop, ControlStep, OutputSettings, StepConfig};
+use mcr::config::{OutputInterface, RobotSetup};
+use mcr::control::runtime::{self, Plain};
+use mcr::control::{ControlStep, OutputSettings, StepConfig};
+use mcr::fault::Fault;
 use mcr::policy::{self, Compute, Policy};
 use mcr::robot::joints::JointMap;
 use mcr::robot::safety::SafetyFilter;
-use mcr::ros::{PolicyNodeSpec, RosLink};
+use mcr::ros::{ImageLimits, PolicyNodeSpec, RosLink};
 
 use crate::cli::RunArgs;
 
 /// The ROS link, control step and output settings a launch config describes, around `actor`.
 /// `camera_info_topic` is subscribed for recording only, and the stand-in's expert topics when
-/// `stand_in_expert` (both for teleop).
+/// `stand_in_expert` (both for teleop). `MCR_FAULT` arms an injected fault (tests only).
 pub fn build<A: mcr::control::Actor>(setup: &RobotSetup, actor: A, domain_id: u16, camera_info_topic: Option<String>, stand_in_expert: bool) -> anyhow::Result<(RosLink, ControlStep<A>, OutputSettings)> {
     let c = &setup.config;
+    let fault = Fault::from_env().map_err(anyhow::Error::msg)?;
+    if let Some(f) = fault {
+        tracing::warn!("FAULT INJECTION ARMED ({}): {f:?}; this node is under test, never on a robot", mcr::fault::ENV);
+    }
+    let period = Duration::from_secs_f64(1.0 / c.control.rate_hz);
+    let out = OutputSettings {
+        interface: c.output.interface,
+        frame_id: c.output.frame_id.clone(),
+        gripper_closed_rad: c.gripper.closed_position_rad,
+        summary_period: Duration::from_secs_f64(c.control.summary_period_s),
+        period,
+        trajectory_horizon_periods: c.output.trajectory_horizon_periods,
+    };
+    match (out.interface, out.deadman_horizon(), c.output.external_timeout_ms) {
+        (_, Some(h), _) => tracing::info!("deadman: every command ends at rest {} ms after it is sent, on the robot's side", h.as_millis()),
+        (OutputInterface::JointVelocity, None, Some(ms)) => tracing::warn!("raw joint velocities never time out on the robot's side; relying on the external {ms} ms timeout the config names"),
+        (OutputInterface::Twist, ..) => tracing::info!("deadman: MoveIt Servo's incoming_command_timeout stops the arm if commands stop (README: bring-up)"),
+        _ => tracing::info!("pose targets: a silent mcr leaves the arm at its last target, one period of motion away"),
+    }
     let link = RosLink::start(PolicyNodeSpec {
         domain_id,
         node_name: c.ros.node_name.clone(),
@@ -29,27 +48,29 @@ pub fn build<A: mcr::control::Actor>(setup: &RobotSetup, actor: A, domain_id: u1
         image_qos: c.camera.qos,
         joints_topic: c.joints.topic.clone(),
         joints_qos: c.joints.qos,
+        image_limits: ImageLimits {
+            max_width: c.camera.max_width,
+            max_height: c.camera.max_height,
+            max_aspect: c.camera.max_aspect,
+            clock_tolerance: Duration::from_millis(c.camera.clock_tolerance_ms),
+        },
         output: c.output.interface,
         output_topic: c.output.topic.clone(),
         gripper_topic: c.gripper.command_topic.clone(),
         camera_info_topic,
         stand_in_expert,
+        fault,
     })?;
     let joint_map = JointMap { gripper_joint: c.gripper.joint_name.clone(), gripper_closed_rad: c.gripper.closed_position_rad, ignored: c.joints.ignored_names.clone() };
     let step_config = StepConfig {
-        period: Duration::from_secs_f64(1.0 / c.control.rate_hz),
+        period,
         max_image_age: Duration::from_millis(c.camera.max_age_ms),
         max_joint_age: Duration::from_millis(c.joints.max_age_ms),
+        clock_tolerance: Duration::from_millis(c.camera.clock_tolerance_ms),
         image_topic: c.camera.image_topic.clone(),
         joints_topic: c.joints.topic.clone(),
     };
-    let control = ControlStep::new(actor, SafetyFilter::new(setup.limits.clone(), setup.workspace.clone()), joint_map, step_config);
-    let out = OutputSettings {
-        interface: c.output.interface,
-        frame_id: c.output.frame_id.clone(),
-        gripper_closed_rad: c.gripper.closed_position_rad,
-        summary_period: Duration::from_secs_f64(c.control.summary_period_s),
-    };
+    let control = ControlStep::new(actor, SafetyFilter::new(setup.limits.clone(), setup.workspace.clone()), joint_map, step_config).with_fault(fault);
     Ok((link, control, out))
 }
 
@@ -71,15 +92,12 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
     }
     tracing::info!("policy {} with encoder {} on {:?} ({:?})", args.policy.display(), policy.encoder().source(), compute.device, compute.precision);
 
-    let stop = Arc::new(AtomicBool::new(false));
-    for signal in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
-        signal_hook::flag::register(signal, Arc::clone(&stop)).context("installing signal handlers")?;
-    }
     let (link, mut control, out) = build(&setup, policy, setup.domain_id()?, None, false)?;
     tracing::info!("control loop at {} Hz; {:?} commands on {}", c.control.rate_hz, c.output.interface, c.output.topic);
-    let mut stats = run_loop(&mut control, &link, &out, &stop, None, |_| {});
+    let finished = runtime::run(&mut control, &link, &out, &mut Plain, None);
     let counters = link.counters.summary();
     link.shutdown();
-    tracing::info!("whole run: {}; {counters}", stats.summary_and_reset());
+    let mut finished = finished?;
+    tracing::info!("whole run ({:?}): {}; {counters}", finished.ending, finished.stats.summary_and_reset());
     Ok(())
 }

@@ -11,12 +11,16 @@ use anyhow::{bail, Context};
 use crossterm::event::{self, Event, KeyCode, KeyEventKind, KeyModifiers};
 use crossterm::{cursor, terminal, QueueableCommand};
 
-use mcr::config::RobotSetup;
-use mcr::control::{to_outbound, wall_ns, Actor};
+use mcr::config::{RobotSetup, TeleopSection};
+use mcr::control::runtime::{self, Directive, Hooks, RuntimeError, Tick};
+use mcr::control::{Actor, ActorError};
 use mcr::msg;
 use mcr::record::{self, EpisodeMeta, ImageFormat, Operator, RecordOptions, Recorder, Sample};
+use mcr::robot::kinematics;
+use mcr::ros::RosLink;
 use mcr::spaces::{Action, Observation};
 use mcr::teleop::{key_for, EpisodeEvent, Key, Mode, Teleop, KEYS};
+use mcr::wire::wall_ns;
 
 use crate::cli::{TeleopArgs, TeleopOperator};
 
@@ -25,8 +29,8 @@ use crate::cli::{TeleopArgs, TeleopOperator};
 struct Keys(Option<Action>);
 
 impl Actor for Keys {
-    fn act(&mut self, _obs: &Observation) -> Result<Action, String> {
-        self.0.take().ok_or_else(|| "no key state".to_owned())
+    fn act(&mut self, _obs: &Observation) -> Result<Action, ActorError> {
+        self.0.take().ok_or(ActorError::NoInput("no key state for this tick"))
     }
 }
 
@@ -35,7 +39,7 @@ pub struct RawTerminal;
 
 impl RawTerminal {
     pub fn enter() -> anyhow::Result<RawTerminal> {
-        terminal::enable_raw_mode().context("mcr teleop needs an interactive terminal (a TTY, `ssh -t`, or tmux)")?;
+        terminal::enable_raw_mode().context("this command needs an interactive terminal (a TTY, `ssh -t`, or tmux)")?;
         Ok(RawTerminal)
     }
 }
@@ -47,11 +51,196 @@ impl Drop for RawTerminal {
     }
 }
 
+/// A runtime error as the binary reports it: a hook's own error keeps its context chain.
+pub fn runtime_error(e: RuntimeError<anyhow::Error>) -> anyhow::Error {
+    match e {
+        RuntimeError::Hook(e) => e,
+        other => anyhow::anyhow!("{other}"),
+    }
+}
+
 struct Episode {
     recorder: Recorder,
     meta: EpisodeMeta,
     path: PathBuf,
     started: Instant,
+}
+
+/// The operator's side of the loop: keys (or the stand-in's expert) in, recording and screen out.
+struct Session<'a> {
+    args: &'a TeleopArgs,
+    setup: &'a RobotSetup,
+    t: TeleopSection,
+    image_format: ImageFormat,
+    calibration_sha256: String,
+    period: Duration,
+    teleop: Teleop,
+    interactive: bool,
+    scripted: bool,
+    last_expert_seq: Option<u64>,
+    saved: u32,
+    episode: Option<Episode>,
+    tap: mcr::ros::RecordTap,
+    status: String,
+    ticks: Vec<Instant>,
+}
+
+impl Session<'_> {
+    fn set_tap(&self, to: Option<mcr::record::RecorderHandle>) {
+        *self.tap.lock().unwrap_or_else(|p| p.into_inner()) = to;
+    }
+
+    fn start_episode(&mut self, now: Instant) -> anyhow::Result<()> {
+        let (args, c) = (self.args, &self.setup.config);
+        let index = next_index(&args.out, args.task.name());
+        let path = args.out.join(format!("{}_{index:03}.mcap", args.task));
+        let meta = EpisodeMeta {
+            task: args.task.name().into(),
+            operator: if self.scripted { Operator::Scripted } else { Operator::Keyboard },
+            success: None,
+            seed: args.sim_seed,
+            start_spread: args.sim_spread,
+            control_rate_hz: c.control.rate_hz,
+            image_topic: c.camera.image_topic.clone(),
+            camera_info_topic: self.t.camera_info_topic.clone(),
+            joints_topic: c.joints.topic.clone(),
+            gripper_joint: c.gripper.joint_name.clone(),
+            gripper_closed_rad: c.gripper.closed_position_rad,
+            mcr_version: env!("CARGO_PKG_VERSION").into(),
+            calibration_sha256: self.calibration_sha256.clone(),
+            started_unix_ns: wall_ns(),
+            final_object_position_m: None,
+        };
+        let recorder = Recorder::start(&path, &meta, RecordOptions { image_format: self.image_format, ..RecordOptions::default() })?;
+        self.set_tap(Some(recorder.handle()));
+        self.status = format!("recording {}", path.display());
+        self.episode = Some(Episode { recorder, meta, path, started: now });
+        Ok(())
+    }
+
+    /// Close the open episode, if any, with `success` (None: no verdict) and say so.
+    fn finish_episode(&mut self, success: Option<bool>) -> anyhow::Result<()> {
+        let Some(mut e) = self.episode.take() else { return Ok(()) };
+        self.set_tap(None);
+        e.meta.success = success;
+        let summary = e.recorder.finish(&e.meta)?;
+        let verdict = success.map_or("without a verdict", |s| if s { "success" } else { "failure" });
+        self.status = format!("saved {} ({} messages, {} dropped), marked {verdict}", e.path.display(), summary.messages, summary.dropped);
+        Ok(())
+    }
+
+    /// The keys of this tick, and what they ask of the loop.
+    fn keys(&mut self, now: Instant, link: &RosLink) -> anyhow::Result<Directive> {
+        let mut keys = if self.interactive { pressed_keys() } else { Vec::new() };
+        if self.scripted {
+            // The expert starts once it speaks, and the stand-in's own check ends the episode.
+            let expert_ready = link.expert.get().is_some();
+            match &self.episode {
+                None if expert_ready && self.teleop.mode == Mode::Idle && self.saved == 0 => keys.push(Key::Start),
+                Some(_) if link.sim_success.get().is_some_and(|s| s.msg.data) => keys.push(Key::StopSuccess),
+                Some(e) if now.duration_since(e.started).as_secs_f64() > self.args.task.time_limit_s() => keys.push(Key::StopFailure),
+                _ => {}
+            }
+        }
+        let mut directive = Directive::Continue;
+        for key in keys {
+            let was_stopped = self.teleop.mode == Mode::Stopped;
+            let Some(event) = self.teleop.press(key, now) else { continue };
+            match event {
+                EpisodeEvent::EmergencyStop => {
+                    self.status = "EMERGENCY STOP: every command is zero; space resumes".into();
+                    directive = Directive::EmergencyStop;
+                }
+                EpisodeEvent::Started => {
+                    if was_stopped {
+                        self.status = "resumed after the emergency stop".into();
+                        directive = Directive::Resume;
+                    }
+                    if self.episode.is_none() {
+                        self.start_episode(now)?;
+                    }
+                }
+                EpisodeEvent::Finished { success } => {
+                    if self.episode.is_some() {
+                        self.finish_episode(Some(success))?;
+                        self.saved += 1;
+                        if self.saved >= self.args.episodes {
+                            return Ok(Directive::Quit);
+                        }
+                    }
+                }
+                EpisodeEvent::Discarded => {
+                    if let Some(e) = self.episode.take() {
+                        self.set_tap(None);
+                        let _ = e.recorder.finish(&e.meta);
+                        std::fs::remove_file(&e.path).with_context(|| format!("removing {}", e.path.display()))?;
+                        self.status = format!("discarded {}; space records it again", e.path.display());
+                    }
+                }
+                EpisodeEvent::Quit => return Ok(Directive::Quit),
+            }
+            if directive == Directive::EmergencyStop {
+                // Nothing after the stop in the same tick counts.
+                break;
+            }
+        }
+        Ok(directive)
+    }
+}
+
+impl Hooks<Keys> for Session<'_> {
+    type Error = anyhow::Error;
+
+    fn before_step(&mut self, now: Instant, actor: &mut Keys, link: &RosLink) -> anyhow::Result<Directive> {
+        let directive = self.keys(now, link)?;
+        let mut action = self.teleop.action(now, self.period.as_secs_f64());
+        if self.scripted && self.teleop.mode == Mode::Recording {
+            // Each expert action is used once; without a new one, hold still.
+            let fresh = link.expert.get().filter(|e| Some(e.seq) != self.last_expert_seq);
+            action = match fresh.as_deref().and_then(|e| Action::from_vector(&e.msg.data.iter().map(|&v| v as f32).collect::<Vec<_>>()).map(|a| (e.seq, a))) {
+                Some((seq, a)) => {
+                    self.last_expert_seq = Some(seq);
+                    self.teleop.gripper = a.gripper;
+                    a
+                }
+                None => Action::hold(self.teleop.gripper),
+            };
+        }
+        actor.0 = Some(action);
+        Ok(directive)
+    }
+
+    fn after_step(&mut self, tick: &Tick<'_>) -> anyhow::Result<()> {
+        let c = &self.setup.config;
+        if let Some(e) = &self.episode {
+            let cmd = &tick.output.command;
+            let p = self.period.as_secs_f64();
+            let g = cmd.gripper.unwrap_or(self.teleop.gripper);
+            let h = &e.recorder;
+            let stamp_ns = tick.stamp_ns;
+            h.record(stamp_ns, Sample::Action([cmd.linear_m_s.x * p, cmd.linear_m_s.y * p, cmd.linear_m_s.z * p, cmd.angular_rad_s.x * p, cmd.angular_rad_s.y * p, cmd.angular_rad_s.z * p, g]));
+            if let Some(q) = &tick.output.joints {
+                let header = msg::Header { stamp: msg::Time::from_nanos(stamp_ns), frame_id: c.output.frame_id.clone() };
+                h.record(stamp_ns, Sample::EePose(msg::PoseStamped { header, pose: msg::Pose::from(&kinematics::forward(q)) }));
+            }
+            if let Some(j) = tick.joints {
+                if let Some(i) = j.msg.name.iter().position(|n| *n == c.gripper.joint_name) {
+                    let knuckle = j.msg.position.get(i).copied().unwrap_or(f64::NAN);
+                    h.record(stamp_ns, Sample::Gripper(msg::JointState { header: j.msg.header.clone(), name: vec![c.gripper.joint_name.clone()], position: vec![knuckle], velocity: vec![], effort: vec![] }));
+                }
+            }
+        }
+        let now = tick.now;
+        self.ticks.push(now);
+        self.ticks.retain(|t| now.duration_since(*t) < Duration::from_secs(2));
+        if self.interactive {
+            let rate = self.ticks.len() as f64 / 2.0;
+            let hold = tick.output.hold.as_ref().map(ToString::to_string);
+            let elapsed = self.episode.as_ref().map(|e| now.duration_since(e.started));
+            draw(&mut std::io::stdout(), self.args, &self.teleop, self.saved, elapsed, rate, hold.as_deref(), &self.status)?;
+        }
+        Ok(())
+    }
 }
 
 pub fn run(args: &TeleopArgs) -> anyhow::Result<()> {
@@ -66,155 +255,45 @@ pub fn run(args: &TeleopArgs) -> anyhow::Result<()> {
     if scripted && args.episodes != 1 {
         bail!("--operator scripted records one episode per `mcr sim` run (the stand-in has no reset topic yet); pass --episodes 1");
     }
-    let (link, mut control, out) = super::run::build(&setup, Keys::default(), setup.domain_id()?, Some(t.camera_info_topic.clone()), scripted)?;
-    let period = Duration::from_secs_f64(1.0 / c.control.rate_hz);
-    let mut teleop = Teleop::new(t.linear_m_s, t.angular_rad_s, Duration::from_millis(t.key_hold_ms));
     // The scripted operator needs no keyboard; it still shows the screen on a terminal.
     use std::io::IsTerminal;
     let interactive = std::io::stdin().is_terminal();
     if !interactive && !scripted {
         bail!("mcr teleop needs an interactive terminal (a TTY, `ssh -t`, or tmux)");
     }
-    let _raw = if interactive { Some(RawTerminal::enter()?) } else { None };
-    let mut last_expert_seq = None;
-    let mut screen = std::io::stdout();
-    let (mut saved, mut episode): (u32, Option<Episode>) = (0, None);
-    let mut pacer = mcr::control::Pacer::new(period);
-    let mut status = String::from("press space to start an episode");
-    let mut ticks: Vec<Instant> = Vec::new();
-    // Any error inside still ends with the zero command below: on a robot, doubt means stop.
-    let outcome = (|| -> anyhow::Result<()> {
-        'control: loop {
-            let now = Instant::now();
-            let mut keys = if interactive { pressed_keys() } else { Vec::new() };
-            if scripted {
-                // The expert starts once it speaks, and the stand-in's own check ends the episode.
-                let expert_ready = link.expert.get().is_some();
-                match &episode {
-                    None if expert_ready && teleop.mode == Mode::Idle && saved == 0 => keys.push(Key::Start),
-                    Some(e) if link.sim_success.get().is_some_and(|s| s.msg.data) => keys.push(Key::StopSuccess),
-                    Some(e) if now.duration_since(e.started).as_secs_f64() > args.task.time_limit_s() => keys.push(Key::StopFailure),
-                    _ => {}
-                }
-            }
-            for key in keys {
-                let Some(event) = teleop.press(key, now) else { continue };
-                match event {
-                    EpisodeEvent::EmergencyStop => {
-                        mcr::control::send_zero(&link, control.last_pose(), &out);
-                        status = "EMERGENCY STOP: zero command sent; space resumes".into();
-                    }
-                    EpisodeEvent::Started => {
-                        if episode.is_none() {
-                            let index = next_index(&args.out, args.task.name());
-                            let path = args.out.join(format!("{}_{index:03}.mcap", args.task));
-                            let meta = EpisodeMeta {
-                                task: args.task.name().into(),
-                                operator: if scripted { Operator::Scripted } else { Operator::Keyboard },
-                                success: None,
-                                seed: args.sim_seed,
-                                start_spread: args.sim_spread,
-                                control_rate_hz: c.control.rate_hz,
-                                image_topic: c.camera.image_topic.clone(),
-                                camera_info_topic: t.camera_info_topic.clone(),
-                                joints_topic: c.joints.topic.clone(),
-                                gripper_joint: c.gripper.joint_name.clone(),
-                                gripper_closed_rad: c.gripper.closed_position_rad,
-                                mcr_version: env!("CARGO_PKG_VERSION").into(),
-                                calibration_sha256: calibration_sha256.clone(),
-                                started_unix_ns: wall_ns(),
-                                final_object_position_m: None,
-                            };
-                            let recorder = Recorder::start(&path, &meta, RecordOptions { image_format, ..RecordOptions::default() })?;
-                            *link.record_tap.lock().unwrap_or_else(|p| p.into_inner()) = Some(recorder.handle());
-                            status = format!("recording {}", path.display());
-                            episode = Some(Episode { recorder, meta, path, started: now });
-                        } else {
-                            status = "resumed after the emergency stop; still recording".into();
-                        }
-                    }
-                    EpisodeEvent::Finished { success } => {
-                        if let Some(mut e) = episode.take() {
-                            *link.record_tap.lock().unwrap_or_else(|p| p.into_inner()) = None;
-                            e.meta.success = Some(success);
-                            let summary = e.recorder.finish(&e.meta)?;
-                            saved += 1;
-                            status = format!("saved {} ({} messages, {} dropped), marked {}", e.path.display(), summary.messages, summary.dropped, if success { "success" } else { "failure" });
-                            if saved >= args.episodes {
-                                break 'control;
-                            }
-                        }
-                    }
-                    EpisodeEvent::Discarded => {
-                        if let Some(e) = episode.take() {
-                            *link.record_tap.lock().unwrap_or_else(|p| p.into_inner()) = None;
-                            let _ = e.recorder.finish(&e.meta);
-                            std::fs::remove_file(&e.path).with_context(|| format!("removing {}", e.path.display()))?;
-                            status = format!("discarded {}; space records it again", e.path.display());
-                        }
-                    }
-                    EpisodeEvent::Quit => break 'control,
-                }
-            }
-
-            let mut action = teleop.action(now, period.as_secs_f64());
-            if scripted && teleop.mode == Mode::Recording {
-                // Each expert action is used once; without a new one, hold still.
-                let fresh = link.expert.get().filter(|e| Some(e.seq) != last_expert_seq);
-                action = match fresh.as_deref().and_then(|e| Action::from_vector(&e.msg.data.iter().map(|&v| v as f32).collect::<Vec<_>>()).map(|a| (e.seq, a))) {
-                    Some((seq, a)) => {
-                        last_expert_seq = Some(seq);
-                        teleop.gripper = a.gripper;
-                        a
-                    }
-                    None => Action::hold(teleop.gripper),
-                };
-            }
-            control.actor_mut().0 = Some(action);
-            let image = link.images.get();
-            let joints = link.joints.get();
-            let result = control.step(now, image.as_deref(), joints.as_deref());
-            let stamp_ns = wall_ns();
-            for m in to_outbound(&result.command, out.interface, &out.frame_id, stamp_ns, out.gripper_closed_rad) {
-                link.send(m);
-            }
-            if let Some(e) = &episode {
-                let cmd = &result.command;
-                let p = period.as_secs_f64();
-                let g = cmd.gripper.unwrap_or(teleop.gripper);
-                let h = &e.recorder;
-                h.record(stamp_ns, Sample::Action([cmd.linear_m_s.x * p, cmd.linear_m_s.y * p, cmd.linear_m_s.z * p, cmd.angular_rad_s.x * p, cmd.angular_rad_s.y * p, cmd.angular_rad_s.z * p, g]));
-                let header = msg::Header { stamp: msg::Time::from_nanos(stamp_ns), frame_id: out.frame_id.clone() };
-                h.record(stamp_ns, Sample::EePose(msg::PoseStamped { header, pose: msg::Pose::from(&control.last_pose()) }));
-                if let Some(j) = &joints {
-                    if let Some(i) = j.msg.name.iter().position(|n| *n == c.gripper.joint_name) {
-                        let knuckle = j.msg.position.get(i).copied().unwrap_or(f64::NAN);
-                        h.record(stamp_ns, Sample::Gripper(msg::JointState { header: j.msg.header.clone(), name: vec![c.gripper.joint_name.clone()], position: vec![knuckle], velocity: vec![], effort: vec![] }));
-                    }
-                }
-            }
-            ticks.push(now);
-            ticks.retain(|t| now.duration_since(*t) < Duration::from_secs(2));
-            let rate = ticks.len() as f64 / 2.0;
-            let hold = result.hold.as_ref().map(ToString::to_string);
-            if interactive {
-                draw(&mut screen, args, &teleop, saved, episode.as_ref().map(|e| now.duration_since(e.started)), rate, hold.as_deref(), &status)?;
-            }
-
-            pacer.wait();
-        }
-        Ok(())
-    })();
-    mcr::control::send_zero(&link, control.last_pose(), &out);
-    if let Some(e) = episode.take() {
-        *link.record_tap.lock().unwrap_or_else(|p| p.into_inner()) = None;
-        // Quit (or failed) mid-episode: kept, without a verdict.
-        e.recorder.finish(&e.meta)?;
-    }
-    outcome?;
+    let (link, mut control, out) = super::run::build(&setup, Keys::default(), setup.domain_id()?, Some(t.camera_info_topic.clone()), scripted)?;
+    let period = Duration::from_secs_f64(1.0 / c.control.rate_hz);
+    let raw = if interactive { Some(RawTerminal::enter()?) } else { None };
+    let mut session = Session {
+        args,
+        setup: &setup,
+        teleop: Teleop::new(t.linear_m_s, t.angular_rad_s, Duration::from_millis(t.key_hold_ms)),
+        t,
+        image_format,
+        calibration_sha256,
+        period,
+        interactive,
+        scripted,
+        last_expert_seq: None,
+        saved: 0,
+        episode: None,
+        tap: std::sync::Arc::clone(&link.record_tap),
+        status: String::from("press space to start an episode"),
+        ticks: Vec::new(),
+    };
+    // The runtime sends the zero command however it ends; then the open episode is closed.
+    let finished = runtime::run(&mut control, &link, &out, &mut session, None);
+    let interrupted = session.episode.is_some();
+    // Quit, a signal or a failure mid-episode: kept, without a verdict, and said so.
+    let closed = session.finish_episode(None);
     link.shutdown();
-    drop(_raw);
-    println!("{saved} episodes saved in {}", args.out.display());
+    drop(raw);
+    if interrupted {
+        println!("{}", session.status);
+    }
+    let finished = finished.map_err(runtime_error)?;
+    closed?;
+    println!("{} episodes saved in {} ({:?})", session.saved, args.out.display(), finished.ending);
     Ok(())
 }
 

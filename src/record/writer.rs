@@ -114,13 +114,26 @@ impl RecorderHandle {
 pub struct Recorder {
     handle: RecorderHandle,
     thread: Option<JoinHandle<Result<RecordSummary, RecordError>>>,
+    /// Written as `<path>.part` and renamed onto `path` once finished, so an existing file of
+    /// that name (a re-run of `mcr collect`) is never truncated before its replacement is whole.
+    path: PathBuf,
+    part: PathBuf,
+}
+
+/// Where an episode is written while it is being recorded.
+pub fn part_path(path: &Path) -> PathBuf {
+    let mut name = path.file_name().unwrap_or_default().to_owned();
+    name.push(".part");
+    path.with_file_name(name)
 }
 
 impl Recorder {
-    /// Create `path` and start the recording thread; `meta` is written at once (success unknown).
+    /// Create `path`'s `.part` file and start the recording thread; `meta` is written at once
+    /// (success unknown).
     pub fn start(path: &Path, meta: &EpisodeMeta, options: RecordOptions) -> Result<Recorder, RecordError> {
-        let file = File::create(path).map_err(|source| RecordError::Create { path: path.to_owned(), source })?;
-        let mut out = Output::open(path, BufWriter::with_capacity(1 << 20, file), meta, options.image_format)?;
+        let part = part_path(path);
+        let file = File::create(&part).map_err(|source| RecordError::Create { path: part.clone(), source })?;
+        let mut out = Output::open(&part, BufWriter::with_capacity(1 << 20, file), meta, options.image_format)?;
         let (tx, rx) = crossbeam_channel::bounded(options.queue);
         let wait = options.wait_when_full;
         let dropped = Arc::new(AtomicU64::new(0));
@@ -132,8 +145,8 @@ impl Recorder {
                 summary.dropped = thread_dropped.load(Ordering::Relaxed);
                 Ok(summary)
             })
-            .map_err(|source| RecordError::Create { path: path.to_owned(), source })?;
-        Ok(Recorder { handle: RecorderHandle { tx, dropped, wait }, thread: Some(thread) })
+            .map_err(|source| RecordError::Create { path: part.clone(), source })?;
+        Ok(Recorder { handle: RecorderHandle { tx, dropped, wait }, thread: Some(thread), path: path.to_owned(), part })
     }
 
     pub fn handle(&self) -> RecorderHandle {
@@ -144,14 +157,17 @@ impl Recorder {
         self.handle.record(log_ns, sample);
     }
 
-    /// Write everything queued, the final metadata, and the file's summary.
+    /// Write everything queued, the final metadata, and the file's summary, then move the file
+    /// to its name. On an error the `.part` file stays, for `mcr inspect --recover`.
     pub fn finish(mut self, meta: &EpisodeMeta) -> Result<RecordSummary, RecordError> {
         // Blocking here is fine: the episode is over.
         let _ = self.handle.tx.send(Job::Finish(Box::new(meta.clone())));
-        match self.thread.take().map(JoinHandle::join) {
-            Some(Ok(r)) => r,
-            _ => Err(RecordError::Write { path: PathBuf::new(), messages: 0, why: "the recording thread panicked".into() }),
-        }
+        let summary = match self.thread.take().map(JoinHandle::join) {
+            Some(Ok(r)) => r?,
+            _ => return Err(RecordError::Write { path: self.part.clone(), messages: 0, why: "the recording thread panicked".into() }),
+        };
+        std::fs::rename(&self.part, &self.path).map_err(|e| RecordError::Write { path: self.part.clone(), messages: summary.messages, why: format!("renaming it to {}: {e}", self.path.display()) })?;
+        Ok(summary)
     }
 }
 

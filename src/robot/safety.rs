@@ -291,4 +291,83 @@ mod tests {
         assert!(c.clamps.joint_limit);
         assert!((Q[0] + c.joint_velocities_rad_s[0] * 0.1).abs() <= 0.001 + 1e-12);
     }
+
+    /// Property test over seeded random inputs (a fuzz driver on stable Rust): NaN, infinities,
+    /// huge and tiny actions, joints near and past their limits, flanges inside and outside the
+    /// box. `MCR_PROPERTY_CASES` sets the count (5,000 by default; the README has the long run).
+    #[test]
+    fn filter_properties_hold_for_any_input() {
+        let cases: u64 = std::env::var("MCR_PROPERTY_CASES").ok().and_then(|v| v.parse().ok()).unwrap_or(5_000);
+        let mut limits = test_limits();
+        limits.joint_min_rad = [-3.0, -3.1, -2.8, -3.1, -3.1, -3.1];
+        limits.joint_max_rad = [3.0, 0.1, 2.8, 0.5, 0.0, 3.1];
+        let ws = Workspace { min_m: [-0.8, -0.8, 0.05], max_m: [0.8, 0.8, 0.9], tool_length_m: 0.16 };
+        let f = SafetyFilter::new(limits.clone(), ws.clone());
+        let mut rng = crate::rng::Rng::new(0x5afe);
+        let wild = |rng: &mut crate::rng::Rng| match rng.below(0, 40) {
+            0 => f64::NAN,
+            1 => f64::INFINITY,
+            2 => f64::NEG_INFINITY,
+            3 => rng.around(0.0, 1e6),
+            4 => 0.0,
+            5..=9 => rng.around(0.0, 1.0),
+            _ => rng.around(0.0, 0.03),
+        };
+        let (lo, hi) = (Vector3::from(ws.min_m), Vector3::from(ws.max_m));
+        let outside = |x: &Vector3<f64>| (x - x.zip_zip_map(&lo, &hi, |x, a, b| x.clamp(a, b))).norm();
+        let tip = |pose: &Isometry3<f64>| (pose * nalgebra::Point3::new(0.0, 0.0, ws.tool_length_m)).coords;
+        let (mut ok, mut refused, mut inside_runs) = (0u64, 0u64, 0u64);
+        for case in 0..cases {
+            let spread = if rng.below(0, 2) == 0 { 0.3 } else { 1.5 };
+            let mut q: [f64; 6] = std::array::from_fn(|i| rng.around(Q[i], spread));
+            if rng.below(0, 20) == 0 {
+                q[rng.below(0, 6)] = wild(&mut rng);
+            }
+            let a = Action { delta_position_m: Vector3::new(wild(&mut rng), wild(&mut rng), wild(&mut rng)), delta_rotation_rad: Vector3::new(wild(&mut rng), wild(&mut rng), wild(&mut rng)), gripper: wild(&mut rng) };
+            let period = 0.1;
+            let c = match f.filter(&a, &q, period) {
+                Ok(c) => c,
+                Err(StopReason::NonFiniteAction) => {
+                    assert!(a.to_vector().iter().any(|x| !x.is_finite()) || !a.gripper.is_finite(), "case {case}: refused a finite action");
+                    refused += 1;
+                    continue;
+                }
+                Err(StopReason::NonFiniteJoints) => {
+                    assert!(q.iter().any(|x| !x.is_finite()), "case {case}: refused finite joints");
+                    refused += 1;
+                    continue;
+                }
+            };
+            ok += 1;
+            let ctx = || format!("case {case}: q {q:?}, action {a:?} → {c:?}");
+            assert!(c.linear_m_s.iter().chain(&c.angular_rad_s).chain(&c.joint_velocities_rad_s).all(|v| v.is_finite()), "{}", ctx());
+            assert!(c.gripper.is_some_and(|g| (0.0..=1.0).contains(&g)), "{}", ctx());
+            assert!(c.linear_m_s.norm() <= limits.max_linear_m_s * (1.0 + 1e-9), "linear speed: {}", ctx());
+            assert!(c.angular_rad_s.norm() <= limits.max_angular_rad_s * (1.0 + 1e-9), "angular speed: {}", ctx());
+            for i in 0..6 {
+                let (qd, next) = (c.joint_velocities_rad_s[i], q[i] + c.joint_velocities_rad_s[i] * period);
+                assert!(qd.abs() <= limits.joint_speed_max_rad_s[i] * (1.0 + 1e-9), "joint {i} speed: {}", ctx());
+                let within = (limits.joint_min_rad[i]..=limits.joint_max_rad[i]).contains(&q[i]);
+                if within {
+                    assert!(next >= limits.joint_min_rad[i] - 1e-9 && next <= limits.joint_max_rad[i] + 1e-9, "joint {i} passes its limit: {}", ctx());
+                } else {
+                    // Past a limit already: never further out.
+                    let beyond = |x: f64| (limits.joint_min_rad[i] - x).max(x - limits.joint_max_rad[i]);
+                    assert!(beyond(next) <= beyond(q[i]) + 1e-9, "joint {i} moves further past its limit: {}", ctx());
+                }
+            }
+            let pose = kinematics::forward(&q);
+            let (p, p_next) = (pose.translation.vector, c.target_in_base.translation.vector);
+            if outside(&p) < 1e-12 && outside(&tip(&pose)) < 1e-12 {
+                inside_runs += 1;
+                assert!(outside(&p_next) < 1e-9, "the flange leaves the box: {}", ctx());
+                // The filter's tip prediction is first order in the rotation: within 1 mm.
+                assert!(outside(&tip(&c.target_in_base)) < 1e-3, "the fingertips leave the box by {} m: {}", outside(&tip(&c.target_in_base)), ctx());
+            } else {
+                assert!(outside(&p_next) <= outside(&p) + 1e-9, "outside the box, the flange moves further out: {}", ctx());
+            }
+        }
+        println!("{cases} cases: {ok} commands checked ({inside_runs} from inside the box), {refused} refused as non-finite");
+        assert!(ok > cases / 4 && refused > 0 && inside_runs > cases / 20, "the generator misses the interesting cases: {ok} checked, {inside_runs} inside, {refused} refused");
+    }
 }

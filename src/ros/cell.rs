@@ -1,6 +1,7 @@
 //! The ROS face of the stand-in (`mcr sim`): it publishes what realsense2_camera and the UR
-//! driver publish and takes the commands MoveIt Servo, the forward velocity controller and the
-//! gripper controller take, checking them as a driver would.
+//! driver publish and takes the commands MoveIt Servo, the forward velocity controller, the
+//! scaled joint trajectory controller and the gripper controller take, checking them as a driver
+//! would.
 //!
 //! Unlike the policy node's thread this is called from the simulation loop itself: publishing
 //! never blocks (`WhenFull::Fail`), and commands are taken without waiting.
@@ -30,7 +31,16 @@ pub struct CellNodeSpec {
     pub joints_topic: String,
     pub twist_topic: String,
     pub joint_velocity_topic: String,
+    pub trajectory_topic: String,
     pub gripper_topic: String,
+}
+
+/// One point of a joint trajectory as the stand-in follows it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TrajectoryPoint {
+    pub time_from_start_s: f64,
+    /// In [`JOINT_NAMES`] order.
+    pub velocities: [f64; 6],
 }
 
 /// A motion command as it arrived.
@@ -39,6 +49,8 @@ pub enum Motion {
     /// Flange linear (m/s) and angular (rad/s) velocity in the base frame.
     Twist { linear: [f64; 3], angular: [f64; 3] },
     JointVelocities([f64; 6]),
+    /// Followed from receipt until its last point's time, then the arm holds there.
+    Trajectory(Vec<TrajectoryPoint>),
 }
 
 /// What arrived since the last call.
@@ -61,6 +73,7 @@ pub struct CellNode {
     success: Publisher<msg::Bool>,
     twist: Subscription<msg::TwistStamped>,
     joint_velocities: Subscription<msg::Float64MultiArray>,
+    trajectory: Subscription<msg::JointTrajectory>,
     gripper: Subscription<msg::Float64MultiArray>,
     log: LogLimiter,
     /// Commands refused (malformed, non-finite, wrong frame or length) and failed publishes.
@@ -84,6 +97,7 @@ impl CellNode {
             success: advertise(&mut node, TASK_SUCCESS_TOPIC, publisher_qos())?,
             twist: subscribe(&mut node, &spec.twist_topic, command_qos())?,
             joint_velocities: subscribe(&mut node, &spec.joint_velocity_topic, command_qos())?,
+            trajectory: subscribe(&mut node, &spec.trajectory_topic, command_qos())?,
             gripper: subscribe(&mut node, &spec.gripper_topic, command_qos())?,
             _context: context,
             _node: node,
@@ -92,7 +106,7 @@ impl CellNode {
             publish_failed: 0,
         };
         tracing::info!(
-            "ROS 2 node /{} on domain {}: images → {} (+ {}), joints → {}; commands ← {} (twist), {} (joint velocities), {} (gripper)",
+            "ROS 2 node /{} on domain {}: images → {} (+ {}), joints → {}; commands ← {} (twist), {} (joint velocities), {} (trajectories), {} (gripper)",
             spec.node_name,
             spec.domain_id,
             spec.image_topic,
@@ -100,6 +114,7 @@ impl CellNode {
             spec.joints_topic,
             spec.twist_topic,
             spec.joint_velocity_topic,
+            spec.trajectory_topic,
             spec.gripper_topic
         );
         Ok(n)
@@ -174,6 +189,22 @@ impl CellNode {
             }
         }
         loop {
+            match self.trajectory.take() {
+                Ok(Some((m, _))) => {
+                    let motion = match check_trajectory(&m) {
+                        Ok(points) => Motion::Trajectory(points),
+                        Err(why) => {
+                            self.refuse("trajectory", why);
+                            Motion::JointVelocities([0.0; 6])
+                        }
+                    };
+                    inbox.motions.push((motion, Instant::now()));
+                }
+                Ok(None) => break,
+                Err(e) => self.refuse("trajectory-decode", format!("undecodable JointTrajectory: {e:?}")),
+            }
+        }
+        loop {
             match self.gripper.take() {
                 Ok(Some((m, _))) => match finite_array::<1>(&m.data, "gripper command") {
                     Ok([g]) => inbox.gripper_rad = Some(g),
@@ -201,6 +232,44 @@ fn check_twist(m: &msg::TwistStamped) -> Result<Motion, String> {
     Ok(Motion::Twist { linear, angular })
 }
 
+/// The trajectory's points in the UR joint order, checked as the controller checks a goal: the
+/// six arm joints named once each, velocities finite, times strictly increasing. Positions, when
+/// present, must be finite too; the stand-in follows the velocities.
+fn check_trajectory(m: &msg::JointTrajectory) -> Result<Vec<TrajectoryPoint>, String> {
+    use crate::spaces::JOINT_NAMES;
+    let order: Vec<usize> = JOINT_NAMES
+        .iter()
+        .map(|j| match m.joint_names.iter().filter(|n| n == j).count() {
+            1 => m.joint_names.iter().position(|n| n == j).ok_or_else(|| format!("trajectory lacks joint {j}")),
+            0 => Err(format!("trajectory lacks joint {j}")),
+            _ => Err(format!("trajectory names joint {j} twice")),
+        })
+        .collect::<Result<_, _>>()?;
+    if m.joint_names.len() != 6 {
+        return Err(format!("trajectory names {} joints, expected the six UR joints", m.joint_names.len()));
+    }
+    if m.points.is_empty() {
+        return Err("trajectory has no points".into());
+    }
+    let mut last_t = 0.0;
+    m.points
+        .iter()
+        .enumerate()
+        .map(|(k, p)| {
+            let t = p.time_from_start.as_secs_f64();
+            if !(t > last_t || (k == 0 && t >= 0.0)) {
+                return Err(format!("trajectory point {k} at {t} s does not come after the one before"));
+            }
+            last_t = t;
+            let raw = finite_array::<6>(&p.velocities, &format!("trajectory point {k} velocities"))?;
+            if !p.positions.is_empty() {
+                finite_array::<6>(&p.positions, &format!("trajectory point {k} positions"))?;
+            }
+            Ok(TrajectoryPoint { time_from_start_s: t, velocities: std::array::from_fn(|i| raw[order[i]]) })
+        })
+        .collect()
+}
+
 fn finite_array<const N: usize>(data: &[f64], what: &str) -> Result<[f64; N], String> {
     let v: [f64; N] = data.try_into().map_err(|_| format!("{what} has {} values, expected {N}", data.len()))?;
     if v.iter().any(|x| !x.is_finite()) {
@@ -225,5 +294,28 @@ mod tests {
         assert_eq!(check_twist(&t), Ok(Motion::Twist { linear: [0.0, 0.1, 0.0], angular: [0.0; 3] }));
         assert!(finite_array::<6>(&[0.0; 5], "joint velocity command").expect_err("short").contains("5 values, expected 6"));
         assert!(finite_array::<1>(&[f64::INFINITY], "gripper command").expect_err("inf").contains("non-finite"));
+    }
+
+    #[test]
+    fn trajectories_are_reordered_and_checked() {
+        let mut t = crate::control::trajectory(&[0.0; 6], &[0.1, 0.2, 0.3, 0.4, 0.5, 0.6], 0.1, 2.0);
+        // The driver takes any joint order; the stand-in puts them back in the UR order.
+        t.joint_names.swap(0, 5);
+        for p in &mut t.points {
+            p.velocities.swap(0, 5);
+        }
+        let points = check_trajectory(&t).expect("valid");
+        assert_eq!(points[0].velocities, [0.1, 0.2, 0.3, 0.4, 0.5, 0.6]);
+        assert_eq!(points[1].velocities, [0.0; 6]);
+        let mut bad = t.clone();
+        bad.joint_names[1] = bad.joint_names[0].clone();
+        let e = check_trajectory(&bad).expect_err("duplicate");
+        assert!(e.contains("twice") || e.contains("lacks joint shoulder_lift_joint"), "{e}");
+        let mut bad = t.clone();
+        bad.points[1].time_from_start = bad.points[0].time_from_start;
+        assert!(check_trajectory(&bad).expect_err("times").contains("does not come after"));
+        let mut bad = t;
+        bad.points[0].velocities[2] = f64::NAN;
+        assert!(check_trajectory(&bad).expect_err("nan").contains("non-finite"));
     }
 }

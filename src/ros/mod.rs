@@ -4,6 +4,10 @@
 //! ros2-client enters mcr here and nowhere else. The control loop never waits on DDS: it reads
 //! the slots and drops commands into a bounded queue (`try_send`), so a slow or blocked publish
 //! cannot stall it. Malformed messages are counted and logged (rate-limited), never passed on.
+//!
+//! The loop also keeps a *final command* here (`set_final`): the zero that goes out last, after
+//! everything queued, whenever the thread stops, including when the loop unwinds from a panic
+//! and drops the link. The queue can drop commands when full; the final slot cannot.
 
 pub mod cell;
 
@@ -18,10 +22,12 @@ use ros2_client::{Context, ContextOptions, MessageTypeName, Name, Node, NodeName
 use ros2_client::qos::{Durability, History, WhenFull};
 
 use crate::config::QosChoice;
+use crate::fault::Fault;
 use crate::msg::{self, RosMessage};
 use crate::policy::preprocess;
 use crate::spaces::ImageFrame;
 use crate::stats::LogLimiter;
+use crate::wire::{wall_ns, Outbound, Received, StampedFrame};
 
 #[derive(Debug, thiserror::Error)]
 pub enum RosError {
@@ -31,14 +37,6 @@ pub enum RosError {
     TopicName { topic: String, why: String },
     #[error("the ROS thread stopped unexpectedly")]
     ThreadDied,
-}
-
-/// A message as it arrived: when, and its place in the sequence of accepted ones.
-#[derive(Debug)]
-pub struct Received<T> {
-    pub msg: T,
-    pub at: Instant,
-    pub seq: u64,
 }
 
 /// The newest accepted message of one stream, shared between the ROS thread and the loop.
@@ -69,16 +67,50 @@ impl<T> Latest<T> {
     }
 }
 
-/// Refuses header stamps older than the last accepted one (a restarted driver or a clock jump).
-#[derive(Debug, Default)]
-struct StampOrder {
-    last_ns: Option<i64>,
+/// Why a stamp was refused.
+#[derive(Debug, Clone, PartialEq, Eq)]
+enum StampRefusal {
+    /// The same stamp as the last accepted message: a frozen camera republishing, not news.
+    Repeated,
+    Older { stamp_ns: i64, last_ns: i64 },
+    Future { ahead_ms: i64, tolerance_ms: i64 },
 }
 
-impl StampOrder {
-    fn accept(&mut self, stamp_ns: i64) -> Result<(), String> {
+impl std::fmt::Display for StampRefusal {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            StampRefusal::Repeated => write!(f, "its stamp repeats the previous one's (a frozen driver?); it is not a fresh message"),
+            StampRefusal::Older { stamp_ns, last_ns } => write!(f, "stamp {stamp_ns} ns is older than the previous message's {last_ns} ns"),
+            StampRefusal::Future { ahead_ms, tolerance_ms } => {
+                write!(f, "its stamp is {ahead_ms} ms ahead of this PC's clock (tolerance {tolerance_ms} ms): check the clock sync between the PCs")
+            }
+        }
+    }
+}
+
+/// Header stamps must move forward and not run ahead of the wall clock. A refused stamp is never
+/// remembered, so one bad stamp from the future cannot block the stream: it recovers as soon as
+/// stamps are sane again (a driver restart).
+#[derive(Debug)]
+struct StampGuard {
+    last_ns: Option<i64>,
+    tolerance_ns: i64,
+    /// Joint states may repeat a stamp (the driver's clock tick); images may not.
+    repeats_allowed: bool,
+}
+
+impl StampGuard {
+    fn new(tolerance: Duration, repeats_allowed: bool) -> StampGuard {
+        StampGuard { last_ns: None, tolerance_ns: tolerance.as_nanos() as i64, repeats_allowed }
+    }
+
+    fn accept(&mut self, stamp_ns: i64, wall_now_ns: i64) -> Result<(), StampRefusal> {
+        if stamp_ns > wall_now_ns.saturating_add(self.tolerance_ns) {
+            return Err(StampRefusal::Future { ahead_ms: (stamp_ns - wall_now_ns) / 1_000_000, tolerance_ms: self.tolerance_ns / 1_000_000 });
+        }
         match self.last_ns {
-            Some(last) if stamp_ns < last => Err(format!("stamp {stamp_ns} ns is older than the previous message's {last} ns")),
+            Some(last) if stamp_ns == last && !self.repeats_allowed => Err(StampRefusal::Repeated),
+            Some(last) if stamp_ns < last => Err(StampRefusal::Older { stamp_ns, last_ns: last }),
             _ => {
                 self.last_ns = Some(stamp_ns);
                 Ok(())
@@ -87,21 +119,32 @@ impl StampOrder {
     }
 }
 
-/// A camera frame with its header stamp.
-#[derive(Debug, Clone)]
-pub struct StampedFrame {
-    pub stamp_ns: i64,
-    pub frame_id: String,
-    pub frame: ImageFrame,
+/// The frames the node takes: anything else is refused before a byte is allocated for it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ImageLimits {
+    pub max_width: u32,
+    pub max_height: u32,
+    /// Longer side over shorter side.
+    pub max_aspect: f64,
+    /// Clock offset allowed between the camera's PC and this one.
+    pub clock_tolerance: Duration,
 }
 
-/// What the loop asks the ROS thread to publish.
-#[derive(Debug, Clone)]
-pub enum Outbound {
-    Twist(msg::TwistStamped),
-    JointVelocities(msg::Float64MultiArray),
-    Pose(msg::PoseStamped),
-    Gripper(msg::Float64MultiArray),
+impl ImageLimits {
+    /// The frame's size against the bounds, from the header fields alone.
+    pub fn check(&self, width: u32, height: u32) -> Result<(), String> {
+        if width == 0 || height == 0 {
+            return Err(format!("{width}x{height} frame is empty"));
+        }
+        if width > self.max_width || height > self.max_height {
+            return Err(format!("{width}x{height} frame is larger than camera.max_width x max_height {}x{}", self.max_width, self.max_height));
+        }
+        let aspect = f64::from(width.max(height)) / f64::from(width.min(height));
+        if aspect > self.max_aspect {
+            return Err(format!("{width}x{height} frame has aspect {aspect:.1}, above camera.max_aspect {}", self.max_aspect));
+        }
+        Ok(())
+    }
 }
 
 /// The topics of the policy node.
@@ -113,6 +156,7 @@ pub struct PolicyNodeSpec {
     pub image_qos: QosChoice,
     pub joints_topic: String,
     pub joints_qos: QosChoice,
+    pub image_limits: ImageLimits,
     pub output: crate::config::OutputInterface,
     pub output_topic: String,
     pub gripper_topic: String,
@@ -120,6 +164,8 @@ pub struct PolicyNodeSpec {
     pub camera_info_topic: Option<String>,
     /// Also listen to the stand-in's expert and success check (teleop's scripted operator).
     pub stand_in_expert: bool,
+    /// A fault to inject (tests of the fail-safe paths only).
+    pub fault: Option<Fault>,
 }
 
 /// Where the ROS thread sends a copy of every accepted camera frame, CameraInfo and joint state
@@ -130,6 +176,8 @@ pub type RecordTap = Arc<Mutex<Option<crate::record::RecorderHandle>>>;
 #[derive(Debug, Default)]
 pub struct Counters {
     pub images_rejected: AtomicU64,
+    /// Images whose stamp repeated the previous one's.
+    pub images_repeated: AtomicU64,
     pub joints_rejected: AtomicU64,
     pub undecodable: AtomicU64,
     pub publish_failed: AtomicU64,
@@ -141,8 +189,9 @@ impl Counters {
     pub fn summary(&self) -> String {
         let n = |c: &AtomicU64| c.load(Ordering::Relaxed);
         format!(
-            "rejected images {}, rejected joint states {}, undecodable {}, failed publishes {}, dropped commands {}",
+            "rejected images {} (+{} repeated stamps), rejected joint states {}, undecodable {}, failed publishes {}, dropped commands {}",
             n(&self.images_rejected),
+            n(&self.images_repeated),
             n(&self.joints_rejected),
             n(&self.undecodable),
             n(&self.publish_failed),
@@ -161,9 +210,13 @@ pub struct RosLink {
     pub expert: Latest<msg::Float64MultiArray>,
     pub sim_success: Latest<msg::Bool>,
     outbound: Sender<Outbound>,
+    final_command: FinalCommand,
     stop: Arc<AtomicBool>,
     thread: Option<JoinHandle<()>>,
 }
+
+/// What the ROS thread publishes last, after the queue, whenever it stops.
+type FinalCommand = Arc<Mutex<Vec<Outbound>>>;
 
 impl RosLink {
     /// Start the node thread; returns once its subscriptions and publishers exist.
@@ -176,7 +229,11 @@ impl RosLink {
         let (ready_tx, ready_rx) = crossbeam_channel::bounded(1);
         let record_tap = RecordTap::default();
         let (expert, sim_success) = (Latest::default(), Latest::default());
+        let final_command = FinalCommand::default();
         let io = NodeIo {
+            final_command: Arc::clone(&final_command),
+            image_limits: spec.image_limits,
+            fault: spec.fault,
             images: images.clone(),
             joints: joints.clone(),
             counters: Arc::clone(&counters),
@@ -199,7 +256,17 @@ impl RosLink {
             })
             .map_err(|e| RosError::Setup(e.to_string()))?;
         ready_rx.recv().map_err(|_| RosError::ThreadDied)??;
-        Ok(RosLink { images, joints, counters, record_tap, expert, sim_success, outbound, stop, thread: Some(thread) })
+        Ok(RosLink { images, joints, counters, record_tap, expert, sim_success, outbound, final_command, stop, thread: Some(thread) })
+    }
+
+    /// The command the thread publishes last when it stops, replacing the one set before.
+    pub fn set_final(&self, messages: Vec<Outbound>) {
+        *self.final_command.lock().unwrap_or_else(|p| p.into_inner()) = messages;
+    }
+
+    /// Whether the ROS thread still runs; once it is gone nothing reaches the robot.
+    pub fn alive(&self) -> bool {
+        self.thread.as_ref().is_some_and(|t| !t.is_finished())
     }
 
     /// Queue a message for publishing; never blocks. A full queue drops it and counts that.
@@ -209,7 +276,7 @@ impl RosLink {
         }
     }
 
-    /// Publish what is queued, then stop the thread.
+    /// Publish what is queued and then the final command, then stop the thread.
     pub fn shutdown(mut self) {
         self.stop_and_join();
     }
@@ -229,6 +296,9 @@ impl Drop for RosLink {
 }
 
 struct NodeIo {
+    final_command: FinalCommand,
+    image_limits: ImageLimits,
+    fault: Option<Fault>,
     images: Latest<StampedFrame>,
     joints: Latest<msg::JointState>,
     counters: Arc<Counters>,
@@ -246,7 +316,7 @@ impl NodeIo {
 
     fn record(&self, sample: impl FnOnce() -> crate::record::Sample) {
         if let Some(h) = self.tap.lock().unwrap_or_else(|p| p.into_inner()).as_ref() {
-            h.record(crate::control::wall_ns(), sample());
+            h.record(wall_ns(), sample());
         }
     }
 }
@@ -254,6 +324,7 @@ impl NodeIo {
 enum CommandPublisher {
     Twist(Publisher<msg::TwistStamped>),
     Joints(Publisher<msg::Float64MultiArray>),
+    Trajectory(Publisher<msg::JointTrajectory>),
     Pose(Publisher<msg::PoseStamped>),
 }
 
@@ -320,6 +391,7 @@ impl NodeThread {
         let command = match spec.output {
             O::Twist => CommandPublisher::Twist(advertise(&mut node, &spec.output_topic, publisher_qos())?),
             O::JointVelocity => CommandPublisher::Joints(advertise(&mut node, &spec.output_topic, publisher_qos())?),
+            O::JointTrajectory => CommandPublisher::Trajectory(advertise(&mut node, &spec.output_topic, publisher_qos())?),
             O::Pose => CommandPublisher::Pose(advertise(&mut node, &spec.output_topic, publisher_qos())?),
         };
         let gripper = advertise(&mut node, &spec.gripper_topic, publisher_qos())?;
@@ -361,9 +433,14 @@ impl NodeThread {
         }
         let mut events = Events::with_capacity(8);
         let mut log = LogLimiter::new(Duration::from_secs(2));
-        let mut image_order = StampOrder::default();
-        let mut joint_order = StampOrder::default();
+        let mut image_order = StampGuard::new(io.image_limits.clock_tolerance, false);
+        let mut joint_order = StampGuard::new(io.image_limits.clock_tolerance, true);
+        let started = Instant::now();
         loop {
+            if let Some(Fault::RosThreadPanic { after }) = io.fault {
+                // An injected fault for the fail-safe tests: the thread dies as a bug would kill it.
+                assert!(started.elapsed() < after, "injected fault: the ROS thread panics ({}={:?})", crate::fault::ENV, io.fault);
+            }
             // A short timeout: outbound commands are checked at least every millisecond.
             if let Err(e) = poll.poll(&mut events, Some(Duration::from_millis(1))) {
                 tracing::error!("ROS poll failed: {e}");
@@ -390,6 +467,10 @@ impl NodeThread {
                 for m in io.outbound.try_iter() {
                     self.publish(m, &io.counters, &mut log);
                 }
+                let last = std::mem::take(&mut *io.final_command.lock().unwrap_or_else(|p| p.into_inner()));
+                for m in last {
+                    self.publish(m, &io.counters, &mut log);
+                }
                 // Give reliable writers a moment to get the last command out.
                 std::thread::sleep(Duration::from_millis(100));
                 return;
@@ -397,25 +478,41 @@ impl NodeThread {
         }
     }
 
-    fn drain_images(&self, io: &NodeIo, log: &mut LogLimiter, order: &mut StampOrder) {
+    fn drain_images(&self, io: &NodeIo, log: &mut LogLimiter, order: &mut StampGuard) {
         loop {
             match self.images.take() {
                 Ok(Some((m, _))) => {
                     let now = Instant::now();
                     let stamp = m.header.stamp.as_nanos();
-                    // Copied only while an episode is being recorded.
-                    let recorded = io.recording().then(|| m.clone());
-                    let frame = ImageFrame { width: m.width, height: m.height, encoding: m.encoding, step: m.step, data: m.data };
-                    match preprocess::check_frame(&frame).map_err(|e| e.to_string()).and_then(|_| order.accept(stamp)) {
+                    // Size first: nothing downstream allocates for a frame outside the bounds.
+                    if let Err(why) = io.image_limits.check(m.width, m.height) {
+                        io.counters.images_rejected.fetch_add(1, Ordering::Relaxed);
+                        log.warn("image-size", now, &format!("rejected an image: {why}"));
+                        continue;
+                    }
+                    let msg::Image { header, height, width, encoding, is_bigendian, step, data } = m;
+                    let frame = ImageFrame { width, height, encoding, step, data };
+                    let checked = preprocess::check_frame(&frame).map_err(|e| e.to_string()).and_then(|_| {
+                        order.accept(stamp, wall_ns()).map_err(|r| {
+                            if r == StampRefusal::Repeated {
+                                io.counters.images_repeated.fetch_add(1, Ordering::Relaxed);
+                            }
+                            r.to_string()
+                        })
+                    });
+                    match checked {
                         Err(why) => {
                             io.counters.images_rejected.fetch_add(1, Ordering::Relaxed);
                             log.warn("image", now, &format!("rejected an image: {why}"));
                         }
                         Ok(()) => {
-                            if let Some(r) = recorded {
-                                io.record(|| crate::record::Sample::Image(r));
+                            // Copied only while an episode is being recorded.
+                            if io.recording() {
+                                let f = &frame;
+                                let copy = msg::Image { header: header.clone(), height: f.height, width: f.width, encoding: f.encoding.clone(), is_bigendian, step: f.step, data: f.data.clone() };
+                                io.record(|| crate::record::Sample::Image(copy));
                             }
-                            io.images.put(StampedFrame { stamp_ns: stamp, frame_id: m.header.frame_id, frame }, now);
+                            io.images.put(StampedFrame { stamp_ns: stamp, frame_id: header.frame_id, frame }, now);
                         }
                     }
                 }
@@ -428,12 +525,12 @@ impl NodeThread {
         }
     }
 
-    fn drain_joints(&self, io: &NodeIo, log: &mut LogLimiter, order: &mut StampOrder) {
+    fn drain_joints(&self, io: &NodeIo, log: &mut LogLimiter, order: &mut StampGuard) {
         loop {
             match self.joints.take() {
                 Ok(Some((m, _))) => {
                     let now = Instant::now();
-                    match order.accept(m.header.stamp.as_nanos()) {
+                    match order.accept(m.header.stamp.as_nanos(), wall_ns()) {
                         Err(why) => {
                             io.counters.joints_rejected.fetch_add(1, Ordering::Relaxed);
                             log.warn("joints", now, &format!("rejected a joint state: {why}"));
@@ -457,6 +554,7 @@ impl NodeThread {
         let result = match (m, &self.command) {
             (Outbound::Twist(t), CommandPublisher::Twist(p)) => p.publish(t).map_err(|e| format!("{e:?}")),
             (Outbound::JointVelocities(j), CommandPublisher::Joints(p)) => p.publish(j).map_err(|e| format!("{e:?}")),
+            (Outbound::Trajectory(t), CommandPublisher::Trajectory(p)) => p.publish(t).map_err(|e| format!("{e:?}")),
             (Outbound::Pose(t), CommandPublisher::Pose(p)) => p.publish(t).map_err(|e| format!("{e:?}")),
             (Outbound::Gripper(g), _) => self.gripper.publish(g).map_err(|e| format!("{e:?}")),
             _ => Err("command does not match the configured output interface".into()),
@@ -472,14 +570,55 @@ impl NodeThread {
 mod tests {
     use super::*;
 
+    const NOW: i64 = 1_765_000_000_000_000_000;
+    const MS: i64 = 1_000_000;
+
     #[test]
     fn stamps_that_go_backwards_are_refused() {
-        let mut order = StampOrder::default();
-        assert!(order.accept(100).is_ok());
-        assert!(order.accept(100).is_ok(), "a repeated stamp is not going backwards");
-        let e = order.accept(99).expect_err("older stamp");
-        assert!(e.contains("99") && e.contains("100"), "{e}");
-        assert!(order.accept(200).is_ok());
+        let mut joints = StampGuard::new(Duration::from_millis(100), true);
+        assert!(joints.accept(NOW, NOW).is_ok());
+        assert!(joints.accept(NOW, NOW).is_ok(), "a joint state may repeat its driver's stamp");
+        let e = joints.accept(NOW - 1, NOW).expect_err("older stamp").to_string();
+        assert!(e.contains(&(NOW - 1).to_string()) && e.contains(&NOW.to_string()), "{e}");
+        assert!(joints.accept(NOW + MS, NOW).is_ok());
+    }
+
+    #[test]
+    fn a_frozen_camera_repeating_its_stamp_is_not_fresh() {
+        let mut images = StampGuard::new(Duration::from_millis(100), false);
+        assert!(images.accept(NOW, NOW).is_ok());
+        for k in 1..5 {
+            let e = images.accept(NOW, NOW + k * 33 * MS).expect_err("repeated stamp");
+            assert_eq!(e, StampRefusal::Repeated);
+            assert!(e.to_string().contains("repeats"), "{e}");
+        }
+        assert!(images.accept(NOW + 33 * MS, NOW + 200 * MS).is_ok(), "a new stamp is news again");
+    }
+
+    #[test]
+    fn one_future_stamp_is_refused_and_the_stream_recovers() {
+        let mut images = StampGuard::new(Duration::from_millis(100), false);
+        assert!(images.accept(NOW, NOW).is_ok());
+        // A stamp an hour ahead (a camera PC with a wrong clock, a corrupted header).
+        let e = images.accept(NOW + 3_600_000 * MS, NOW + 33 * MS).expect_err("future");
+        assert!(matches!(e, StampRefusal::Future { .. }) && e.to_string().contains("ahead"), "{e}");
+        // Sane stamps after it pass: the bad one was never taken as the newest.
+        assert!(images.accept(NOW + 66 * MS, NOW + 66 * MS).is_ok());
+        // Within the tolerance is fine; beyond it is not.
+        assert!(images.accept(NOW + 150 * MS, NOW + 66 * MS).is_ok());
+        assert!(images.accept(NOW + 400 * MS, NOW + 200 * MS).is_err());
+    }
+
+    #[test]
+    fn frames_outside_the_bounds_are_refused_by_their_header() {
+        let limits = ImageLimits { max_width: 1920, max_height: 1080, max_aspect: 4.0, clock_tolerance: Duration::ZERO };
+        assert!(limits.check(640, 480).is_ok());
+        let e = limits.check(1, 1_000_000).expect_err("1 x 1,000,000");
+        assert!(e.contains("1x1000000") && e.contains("max_height"), "{e}");
+        let e = limits.check(1000, 10).expect_err("thin");
+        assert!(e.contains("aspect 100.0"), "{e}");
+        assert!(limits.check(0, 480).expect_err("empty").contains("empty"));
+        assert!(limits.check(4000, 3000).is_err());
     }
 
     #[test]

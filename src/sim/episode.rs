@@ -16,7 +16,7 @@ use crate::spaces::{Action, ImageFrame, Observation, JOINT_NAMES};
 pub trait EpisodeActor {
     /// The next action, from what the camera and joints show now (and, for the scripted expert,
     /// the scene itself).
-    fn act(&mut self, cell: &mut Cell, obs: &Observation) -> Result<Action, String>;
+    fn act(&mut self, cell: &mut Cell, obs: &Observation) -> Result<Action, crate::control::ActorError>;
 }
 
 /// The task's scripted expert.
@@ -25,7 +25,7 @@ pub struct Expert {
 }
 
 impl EpisodeActor for Expert {
-    fn act(&mut self, cell: &mut Cell, _obs: &Observation) -> Result<Action, String> {
+    fn act(&mut self, cell: &mut Cell, _obs: &Observation) -> Result<Action, crate::control::ActorError> {
         Ok(cell.expert_action(self.period_s))
     }
 }
@@ -36,8 +36,8 @@ pub struct Playback {
 }
 
 impl EpisodeActor for Playback {
-    fn act(&mut self, _cell: &mut Cell, _obs: &Observation) -> Result<Action, String> {
-        self.actions.next().ok_or_else(|| "no recorded actions left".to_owned())
+    fn act(&mut self, _cell: &mut Cell, _obs: &Observation) -> Result<Action, crate::control::ActorError> {
+        self.actions.next().ok_or(crate::control::ActorError::NoInput("no recorded actions left"))
     }
 }
 

@@ -3,7 +3,9 @@
 //!
 //! Sensors are published on simulated-time ticks (joint states every physics step at 500 Hz,
 //! images at 30 Hz) with header stamps on the simulated clock, which starts at the wall time
-//! the node started. Motion commands are held until a newer one arrives or they time out.
+//! the node started. Each command interface keeps what its real controller keeps: a twist until
+//! Servo's incoming-command timeout, a raw joint velocity forever (the forward velocity controller
+//! has no timeout), a joint trajectory until its last point's time.
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
@@ -13,7 +15,7 @@ use nalgebra::Vector3;
 use super::{Cell, Drive, SimError, Start, TaskKind};
 use crate::config::{ClockMode, SimSetup};
 use crate::msg;
-use crate::ros::cell::{CellNode, CellNodeSpec, Inbox, Motion};
+use crate::ros::cell::{CellNode, CellNodeSpec, Inbox, Motion, TrajectoryPoint};
 use crate::ros::RosError;
 use crate::spaces::JOINT_NAMES;
 
@@ -73,8 +75,7 @@ struct SimNode<'a> {
     ros: CellNode,
     ticks: Ticks,
     start_ns: i64,
-    drive: Drive,
-    drive_at: Option<Instant>,
+    active: Active,
     gripper: f64,
     last_joints: Option<msg::JointState>,
     last_image: Option<(msg::Image, msg::CameraInfo)>,
@@ -98,6 +99,7 @@ pub fn run(setup: &SimSetup, task: TaskKind, start: Start, domain_id: u16, stop:
         joints_topic: c.joints.topic.clone(),
         twist_topic: c.commands.twist_topic.clone(),
         joint_velocity_topic: c.commands.joint_velocity_topic.clone(),
+        trajectory_topic: c.commands.trajectory_topic.clone(),
         gripper_topic: c.gripper.command_topic.clone(),
     })?;
     let ticks = Ticks {
@@ -113,9 +115,8 @@ pub fn run(setup: &SimSetup, task: TaskKind, start: Start, domain_id: u16, stop:
         cell,
         ros,
         ticks,
-        start_ns: crate::control::wall_ns(),
-        drive: Drive::STILL,
-        drive_at: None,
+        start_ns: crate::wire::wall_ns(),
+        active: Active::Still,
         gripper: 0.0,
         last_joints: None,
         last_image: None,
@@ -209,12 +210,16 @@ impl SimNode<'_> {
         Ok(())
     }
 
+    fn take_command(&mut self, m: Motion) {
+        let servo_timeout_s = self.setup.config.commands.servo_timeout_ms as f64 * 1e-3;
+        self.active = Active::from_motion(m, self.cell.time(), servo_timeout_s);
+    }
+
     /// Real time: catch simulated time up with the wall clock, under the newest command.
     fn real_time_tick(&mut self, started: Instant) -> Result<(), SimNodeError> {
         let inbox = self.ros.take();
-        if let Some((m, at)) = self.receive(inbox).pop() {
-            self.drive = to_drive(&m);
-            self.drive_at = Some(at);
+        if let Some((m, _)) = self.receive(inbox).pop() {
+            self.take_command(m);
         }
         let dt = self.cell.timestep();
         let behind = started.elapsed().as_secs_f64() - self.cell.time();
@@ -227,10 +232,9 @@ impl SimNode<'_> {
                 tracing::warn!("the stand-in is {behind:.2} s behind real time ({} times so far); lock_step mode keeps a slow machine deterministic", self.stats.fell_behind);
             }
         }
-        let timeout = Duration::from_millis(self.setup.config.commands.timeout_ms);
         for _ in 0..steps.max(0) {
-            let fresh = self.drive_at.is_some_and(|at| at.elapsed() <= timeout);
-            self.step(if fresh { self.drive } else { Drive::STILL })?;
+            let drive = self.active.drive_at(self.cell.time());
+            self.step(drive)?;
         }
         Ok(())
     }
@@ -252,8 +256,9 @@ impl SimNode<'_> {
         let dt = self.cell.timestep();
         let n = (self.setup.config.clock.lock_step_period_s / dt).round().max(1.0) as usize;
         for (m, _) in motions {
-            let drive = to_drive(&m);
+            self.take_command(m);
             for _ in 0..n {
+                let drive = self.active.drive_at(self.cell.time());
                 self.step(drive)?;
             }
         }
@@ -319,9 +324,71 @@ pub fn camera_info(cam: &crate::config::CameraCalibration, header: msg::Header) 
     }
 }
 
-fn to_drive(m: &Motion) -> Drive {
-    match *m {
-        Motion::Twist { linear, angular } => Drive::Twist { linear: Vector3::from(linear), angular: Vector3::from(angular) },
-        Motion::JointVelocities(v) => Drive::JointVelocities(v),
+/// The command in force, on the simulated clock.
+#[derive(Debug, Clone, PartialEq)]
+enum Active {
+    Still,
+    /// Servo stops the arm when no twist came for its timeout.
+    Twist { drive: Drive, until_s: f64 },
+    /// The forward velocity controller keeps its last command, however old.
+    Velocity(Drive),
+    Trajectory { from_s: f64, points: Vec<TrajectoryPoint> },
+}
+
+impl Active {
+    fn from_motion(m: Motion, now_s: f64, servo_timeout_s: f64) -> Active {
+        match m {
+            Motion::Twist { linear, angular } => Active::Twist { drive: Drive::Twist { linear: Vector3::from(linear), angular: Vector3::from(angular) }, until_s: now_s + servo_timeout_s },
+            Motion::JointVelocities(v) => Active::Velocity(Drive::JointVelocities(v)),
+            Motion::Trajectory(points) => Active::Trajectory { from_s: now_s, points },
+        }
+    }
+
+    /// The drive at simulated time `t_s`. A trajectory's velocities are interpolated linearly
+    /// between its points (the first point's before it); past the last point the arm is still.
+    fn drive_at(&self, t_s: f64) -> Drive {
+        match self {
+            Active::Still => Drive::STILL,
+            Active::Twist { drive, until_s } => {
+                if t_s < *until_s {
+                    *drive
+                } else {
+                    Drive::STILL
+                }
+            }
+            Active::Velocity(drive) => *drive,
+            Active::Trajectory { from_s, points } => {
+                let tau = t_s - from_s;
+                let Some(k) = points.iter().position(|p| p.time_from_start_s > tau) else { return Drive::STILL };
+                let next = &points[k];
+                if k == 0 {
+                    return Drive::JointVelocities(next.velocities);
+                }
+                let prev = &points[k - 1];
+                let w = (tau - prev.time_from_start_s) / (next.time_from_start_s - prev.time_from_start_s);
+                Drive::JointVelocities(std::array::from_fn(|i| prev.velocities[i] + w * (next.velocities[i] - prev.velocities[i])))
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn each_interface_keeps_what_its_controller_keeps() {
+        let twist = Active::from_motion(Motion::Twist { linear: [0.1, 0.0, 0.0], angular: [0.0; 3] }, 1.0, 0.25);
+        assert_ne!(twist.drive_at(1.2), Drive::STILL);
+        assert_eq!(twist.drive_at(1.3), Drive::STILL, "Servo's timeout");
+        let raw = Active::from_motion(Motion::JointVelocities([0.0, 0.0, 0.0, 0.0, 0.0, 0.3]), 1.0, 0.25);
+        assert_eq!(raw.drive_at(1000.0), Drive::JointVelocities([0.0, 0.0, 0.0, 0.0, 0.0, 0.3]), "a raw velocity never times out");
+        let t = crate::control::trajectory(&[0.0; 6], &[0.2; 6], 0.1, 2.0);
+        let points = t.points.iter().map(|p| TrajectoryPoint { time_from_start_s: p.time_from_start.as_secs_f64(), velocities: std::array::from_fn(|i| p.velocities[i]) }).collect();
+        let traj = Active::from_motion(Motion::Trajectory(points), 1.0, 0.25);
+        assert_eq!(traj.drive_at(1.05), Drive::JointVelocities([0.2; 6]));
+        let Drive::JointVelocities(v) = traj.drive_at(1.15) else { panic!("joint drive") };
+        assert!((v[0] - 0.1).abs() < 1e-9, "half-way down the ramp: {v:?}");
+        assert_eq!(traj.drive_at(1.2001), Drive::STILL, "at rest past the last point");
     }
 }

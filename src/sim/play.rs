@@ -41,7 +41,7 @@ fn random_direction(rng: &mut Rng) -> Vector3<f64> {
 }
 
 impl EpisodeActor for NoisyExpert {
-    fn act(&mut self, cell: &mut Cell, _obs: &Observation) -> Result<Action, String> {
+    fn act(&mut self, cell: &mut Cell, _obs: &Observation) -> Result<Action, crate::control::ActorError> {
         // The expert runs every period, so its phase follows the scene even during a push.
         let mut a = cell.expert_action(self.period_s);
         if self.push.is_none() && self.rng.unit() < PUSH_CHANCE {
@@ -110,7 +110,7 @@ impl Play {
 }
 
 impl EpisodeActor for Play {
-    fn act(&mut self, cell: &mut Cell, _obs: &Observation) -> Result<Action, String> {
+    fn act(&mut self, cell: &mut Cell, _obs: &Observation) -> Result<Action, crate::control::ActorError> {
         let tool = cell.tool0_pose().rotation;
         let heading = tool * Vector3::x();
         let yaw = heading.y.atan2(heading.x);
@@ -122,7 +122,7 @@ impl EpisodeActor for Play {
             }
             self.waypoint = Some(self.next_waypoint(cell, home_yaw));
         }
-        let w = self.waypoint.as_mut().ok_or("no waypoint")?;
+        let w = self.waypoint.as_mut().ok_or(crate::control::ActorError::NoInput("no waypoint"))?;
         w.periods_left = w.periods_left.saturating_sub(1);
         let d = w.tcp - cell.tcp_position();
         let max = w.speed_m_s * self.period_s;

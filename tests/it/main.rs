@@ -3,10 +3,15 @@
 //!
 //! One test binary with a module per area keeps link time down.
 
+// Test code: a failed expect is the test failing, with its message.
+#![allow(clippy::expect_used, clippy::unwrap_used)]
+
+mod architecture;
 mod bundle;
 mod common;
 mod convert;
 mod encoder;
+mod failsafe;
 mod head;
 mod pretrain;
 mod record;

@@ -116,6 +116,7 @@ fn kill_9_mid_recording_loses_at_most_the_open_chunk_and_recover_rebuilds_the_fi
     let mut files: Vec<PathBuf> = std::fs::read_dir(dir.path()).expect("dir").map(|e| e.expect("entry").path()).collect();
     files.sort();
     let cut = files.last().expect("a file").clone();
+    assert!(cut.to_string_lossy().ends_with(".mcap.part"), "an unfinished episode keeps its .part name: {}", cut.display());
     // Finished episodes are whole; the one being written is not readable as it is…
     for f in &files[..files.len() - 1] {
         Episode::open(f).unwrap_or_else(|e| panic!("{e}"));
@@ -164,10 +165,8 @@ fn bad_files_give_named_errors() {
     r.finish(&test_episode_meta(10.0)).expect("finish");
     let e = Episode::open(&blind).expect("opens").steps().expect_err("no images");
     assert!(e.to_string().contains("no camera images") && e.to_string().contains("blind.mcap"), "{e}");
-    // A full disk (/dev/full refuses every write) is a clear error, not a panic.
-    let full = std::path::Path::new("/dev/full");
-    if full.exists() {
-        let e = Recorder::start(full, &test_episode_meta(10.0), RecordOptions::default()).err().expect("a full disk is an error");
-        assert!(e.to_string().contains("/dev/full") && e.to_string().to_lowercase().contains("no space"), "{e}");
-    }
+    // A folder that is not there is a clear error naming the file, not a panic.
+    let nowhere = dir.path().join("missing/episode.mcap");
+    let e = Recorder::start(&nowhere, &test_episode_meta(10.0), RecordOptions::default()).err().expect("an error");
+    assert!(e.to_string().contains("missing/episode.mcap.part"), "{e}");
 }

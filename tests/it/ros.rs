@@ -188,11 +188,11 @@ fn policy_node_against_an_rclpy_peer() {
     let joints: Vec<String> = Q.iter().map(|q| q.to_string()).collect();
     let mut peer = Command::new(venv_python())
         .arg(repo().join("tests/python/ros_peer.py"))
-        .args(["--duration", "14", "--out"])
+        .args(["--duration", "18", "--out"])
         .arg(&out)
         .arg("--joints")
         .args(&joints)
-        .args(["--knuckle", &KNUCKLE.to_string(), "--no-images", "5", "6.5", "--nan-joints", "8", "9", "--bad-encoding", "10.5", "11.5"])
+        .args(["--knuckle", &KNUCKLE.to_string(), "--no-images", "5", "6.5", "--nan-joints", "8", "9", "--bad-encoding", "10.5", "11.5", "--frozen-stamps", "13", "14.5", "--future-stamp", "15.5"])
         .env("ROS_DOMAIN_ID", "41")
         .env("PYTHONUNBUFFERED", "1")
         .stdout(Stdio::piped())
@@ -201,7 +201,7 @@ fn policy_node_against_an_rclpy_peer() {
     let mut line = String::new();
     BufReader::new(peer.stdout.take().expect("piped")).read_line(&mut line).expect("peer says started");
     let t0 = Instant::now();
-    std::thread::sleep(Duration::from_secs(13));
+    std::thread::sleep(Duration::from_secs(17));
     let sigterm_at = t0.elapsed().as_secs_f64();
     // SAFETY-free: a plain kill(2) on our own child.
     Command::new("kill").args(["-TERM", &node.id().to_string()]).status().expect("kill");
@@ -245,7 +245,14 @@ fn policy_node_against_an_rclpy_peer() {
     assert!(window(11.0, 11.5).all(|c| !moving(c)), "moved on rejected images");
     assert!(stderr.contains("mono16"), "the wrong encoding was not logged:\n{stderr}");
     assert!(stderr.contains("holding still"), "holds were not logged:\n{stderr}");
-    // SIGTERM at ~13 s: the last command is a zero.
+    // 13–14.5 s: a frozen driver republishes one stamp; arrivals keep coming but are not news.
+    assert!(window(13.4, 14.5).all(|c| !moving(c)), "moved on a frozen camera's repeated stamps");
+    assert!(window(14.9, 15.4).any(moving), "did not resume after the stamps moved again");
+    assert!(stderr.contains("repeats the previous one"), "repeated stamps were not logged:\n{stderr}");
+    // 15.5 s: one frame an hour in the future is refused, and does not block the ones after it.
+    assert!(stderr.contains("ahead of this PC's clock"), "the future stamp was not logged:\n{stderr}");
+    assert!(window(15.8, 16.8).any(moving), "one future stamp blocked the stream");
+    // SIGTERM at ~17 s: the last command is a zero.
     let last = cmds.last().expect("commands");
     assert!(!moving(last) && at(last) > sigterm_at - 0.2, "last command {last} is not the final zero (SIGTERM at {sigterm_at:.2} s)");
 }

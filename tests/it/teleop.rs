@@ -10,25 +10,35 @@ use mcr::record::{Episode, Operator};
 
 use super::common::{in_private_netns, mcr_ok, repo};
 
-fn config(dir: &Path, name: &str, domain: u16, edit: impl Fn(String) -> String) -> std::path::PathBuf {
+/// A shipped launch config on `domain`, calibration paths made absolute. The lock-step stand-in's
+/// clock falls behind the wall clock (it waits for commands), so the stamp-age tolerance is wide.
+pub fn config(dir: &Path, name: &str, domain: u16, edit: impl Fn(String) -> String) -> std::path::PathBuf {
     let text = std::fs::read_to_string(repo().join("launch_configs").join(name)).expect("config");
-    let text = text.replace("# domain_id = 0 ", &format!("domain_id = {domain} #")).replace("../calib/", &format!("{}/", repo().join("calib").display()));
+    let text = text
+        .replace("# domain_id = 0 ", &format!("domain_id = {domain} #"))
+        .replace("../calib/", &format!("{}/", repo().join("calib").display()))
+        .replace("clock_tolerance_ms = 100 ", "clock_tolerance_ms = 600000 ");
     let path = dir.join(name);
     std::fs::write(&path, edit(text)).expect("write config");
     path
 }
 
-fn tmux(socket: &str, args: &[&str]) -> String {
+pub fn tmux(socket: &str, args: &[&str]) -> String {
     let out = Command::new("tmux").args(["-L", socket]).args(args).env("TERM", "xterm-256color").output().expect("tmux runs");
     String::from_utf8_lossy(&out.stdout).into_owned()
 }
 
 /// `mcr sim` on the lock-step clock in DDS domain `domain`, logging to `dir/sim.log`.
-struct StandIn(std::process::Child);
+pub struct StandIn(pub std::process::Child);
 
 impl StandIn {
     fn start(dir: &Path, domain: u16, seed: u32) -> StandIn {
-        let sim_config = config(dir, "sim.toml", domain, |t| t.replace("mode = \"real_time\"", "mode = \"lock_step\""));
+        StandIn::start_with(dir, domain, seed, "lock_step")
+    }
+
+    /// On the `mode` clock (`real_time` or `lock_step`).
+    pub fn start_with(dir: &Path, domain: u16, seed: u32, mode: &str) -> StandIn {
+        let sim_config = config(dir, "sim.toml", domain, |t| t.replace("mode = \"real_time\"", &format!("mode = \"{mode}\"")));
         let log = std::fs::File::create(dir.join("sim.log")).expect("log");
         let child = Command::new(env!("CARGO_BIN_EXE_mcr"))
             .args(["sim", "--task", "lift", "--seed", &seed.to_string(), "--config"])
@@ -40,37 +50,42 @@ impl StandIn {
         StandIn(child)
     }
 
-    fn stop(mut self) {
+    pub fn stop(mut self) {
         Command::new("kill").args(["-TERM", &self.0.id().to_string()]).status().expect("kill");
         self.0.wait().expect("sim exits");
     }
 }
 
 /// A detached tmux session running `command` in a 130x30 terminal.
-struct Terminal {
+pub struct Terminal {
     socket: String,
     session: &'static str,
 }
 
 impl Terminal {
-    fn start(session: &'static str, command: &str) -> Terminal {
+    pub fn start(session: &'static str, command: &str) -> Terminal {
         let t = Terminal { socket: format!("mcr-{session}-{}", std::process::id()), session };
         tmux(&t.socket, &["new-session", "-d", "-s", session, "-x", "130", "-y", "30", command]);
         t
     }
 
-    fn screen(&self) -> String {
+    /// Close the terminal as a dropped ssh session does: SIGHUP to what runs in it.
+    pub fn hang_up(&self) {
+        tmux(&self.socket, &["kill-session", "-t", self.session]);
+    }
+
+    pub fn screen(&self) -> String {
         tmux(&self.socket, &["capture-pane", "-p", "-t", self.session])
     }
 
     /// Type `key`, then give the program `wait_ms` to react.
-    fn key(&self, key: &str, wait_ms: u64) {
+    pub fn key(&self, key: &str, wait_ms: u64) {
         tmux(&self.socket, &["send-keys", "-t", self.session, key]);
         std::thread::sleep(Duration::from_millis(wait_ms));
     }
 
     /// The screen once it shows `text`.
-    fn wait_for(&self, text: &str, timeout: Duration) -> String {
+    pub fn wait_for(&self, text: &str, timeout: Duration) -> String {
         let started = Instant::now();
         let mut screen = String::new();
         while !screen.contains(text) {
@@ -81,7 +96,7 @@ impl Terminal {
         screen
     }
 
-    fn wait_exit(&self, timeout: Duration) {
+    pub fn wait_exit(&self, timeout: Duration) {
         let started = Instant::now();
         while tmux(&self.socket, &["list-sessions"]).contains(self.session) {
             assert!(started.elapsed() < timeout, "{} did not exit", self.session);

@@ -6,7 +6,9 @@ It publishes a fixed 640x480 rgb8 frame at 30 Hz on the camera topic and a fixed
 writes every received command (with its receive time, seconds since start) as JSON to --out.
 
 Faults (seconds since start): --no-images FROM TO stops the camera; --nan-joints FROM TO puts
-NaN into one joint; --bad-encoding FROM TO sends mono16 frames. Prints "started" when its clock
+NaN into one joint; --bad-encoding FROM TO sends mono16 frames; --frozen-stamps FROM TO keeps
+republishing the frame with the stamp it had at FROM (a frozen driver); --future-stamp AT sends
+one frame stamped an hour ahead. Prints "started" when its clock
 starts, so the test can time signals against the same timeline.
 """
 import argparse
@@ -44,6 +46,8 @@ def main():
     ap.add_argument("--no-images", type=float, nargs=2, default=[-1, -1])
     ap.add_argument("--nan-joints", type=float, nargs=2, default=[-1, -1])
     ap.add_argument("--bad-encoding", type=float, nargs=2, default=[-1, -1])
+    ap.add_argument("--frozen-stamps", type=float, nargs=2, default=[-1, -1])
+    ap.add_argument("--future-stamp", type=float, default=-1)
     args = ap.parse_args()
 
     img = frame()
@@ -73,6 +77,8 @@ def main():
     good.header.frame_id = "camera_color_optical_frame"
     bad = Image(height=480, width=640, encoding="mono16", step=640 * 2, data=bytes(640 * 480 * 2))
     within = lambda t, w: w[0] <= t < w[1]
+    frozen = {}
+    future_sent = [False]
 
     def publish_image():
         t = time.monotonic() - t0
@@ -80,6 +86,11 @@ def main():
             return
         m = bad if within(t, args.bad_encoding) else good
         m.header.stamp = node.get_clock().now().to_msg()
+        if within(t, args.frozen_stamps):
+            m.header.stamp = frozen.setdefault("stamp", m.header.stamp)
+        if args.future_stamp >= 0 and t >= args.future_stamp and not future_sent[0]:
+            future_sent[0] = True
+            m.header.stamp.sec += 3600
         image_pub.publish(m)
 
     def publish_joints():

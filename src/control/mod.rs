@@ -1,0 +1,533 @@
+//! The control step: newest image + newest joint state → observation → actor → safety filter →
+//! command, with the watchdog that stops the arm when a stream goes stale, and the messages a
+//! command becomes on each output interface. The loop around it is `runtime`.
+//!
+//! Time is passed in (`step(now, …)`), so the real cell, the stand-in and replay drive the same
+//! code and tests are deterministic. This file knows nothing of DDS: `ros` fills the inputs and
+//! sends the outputs.
+
+pub mod runtime;
+
+use std::time::{Duration, Instant};
+
+use nalgebra::Isometry3;
+
+use crate::config::OutputInterface;
+use crate::fault::Fault;
+use crate::msg;
+use crate::robot::joints::{JointError, JointMap};
+use crate::robot::kinematics;
+use crate::robot::safety::{SafeCommand, SafetyFilter, StopReason};
+use crate::spaces::{Action, Observation, JOINT_NAMES};
+use crate::wire::{Outbound, Received, StampedFrame};
+
+/// Why an actor produced no action.
+#[derive(Debug, thiserror::Error)]
+pub enum ActorError {
+    #[error(transparent)]
+    Policy(#[from] crate::policy::PolicyError),
+    /// The actor's own input (keys, a script, recorded actions) had nothing for this step.
+    #[error("{0}")]
+    NoInput(&'static str),
+}
+
+/// Whatever turns an observation into an action: the learned policy, the keyboard, a script.
+pub trait Actor {
+    fn act(&mut self, obs: &Observation) -> Result<Action, ActorError>;
+}
+
+impl Actor for crate::policy::Policy {
+    fn act(&mut self, obs: &Observation) -> Result<Action, ActorError> {
+        Ok(crate::policy::Policy::act(self, obs)?)
+    }
+}
+
+/// Why a step commanded zero motion.
+#[derive(Debug)]
+pub enum Hold {
+    NoImage,
+    NoJoints,
+    StaleImage { age_ms: u128 },
+    /// By its header stamp against this PC's clock (beyond the clock tolerance).
+    StaleImageStamp { age_ms: i64 },
+    /// The image was fresh when the actor started, but not when it finished.
+    StaleAfterInference { age_ms: u128 },
+    StaleJoints { age_ms: u128 },
+    BadJoints(JointError),
+    /// The joint state lacks the gripper's knuckle: the gripper's state is unknown.
+    NoGripper { joint: String },
+    Actor(ActorError),
+    Unsafe(StopReason),
+    /// Latched by the operator; only they release it.
+    EmergencyStop,
+}
+
+impl Hold {
+    /// One key per kind, for rate-limited logs and counts.
+    pub fn key(&self) -> &'static str {
+        match self {
+            Hold::NoImage => "no-image",
+            Hold::NoJoints => "no-joints",
+            Hold::StaleImage { .. } => "stale-image",
+            Hold::StaleImageStamp { .. } => "stale-image-stamp",
+            Hold::StaleAfterInference { .. } => "stale-after-inference",
+            Hold::StaleJoints { .. } => "stale-joints",
+            Hold::BadJoints(_) => "bad-joints",
+            Hold::NoGripper { .. } => "no-gripper",
+            Hold::Actor(_) => "actor",
+            Hold::Unsafe(_) => "unsafe",
+            Hold::EmergencyStop => "emergency-stop",
+        }
+    }
+}
+
+impl std::fmt::Display for Hold {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Hold::NoImage => write!(f, "no image has arrived yet"),
+            Hold::NoJoints => write!(f, "no joint state has arrived yet"),
+            Hold::StaleImage { age_ms } => write!(f, "the newest image is {age_ms} ms old"),
+            Hold::StaleImageStamp { age_ms } => write!(f, "the newest image's stamp is {age_ms} ms old by this PC's clock (a camera clock behind, or a frozen driver)"),
+            Hold::StaleAfterInference { age_ms } => write!(f, "the image was {age_ms} ms old once the actor had answered; its action is not sent"),
+            Hold::StaleJoints { age_ms } => write!(f, "the newest joint state is {age_ms} ms old"),
+            Hold::BadJoints(e) => write!(f, "joint state rejected: {e}"),
+            Hold::NoGripper { joint } => write!(f, "the joint state has no {joint:?}: the gripper's state is unknown (the gripper keeps its last command)"),
+            Hold::Actor(e) => write!(f, "the actor failed: {e}"),
+            Hold::Unsafe(e) => write!(f, "the safety filter refused: {e}"),
+            Hold::EmergencyStop => write!(f, "EMERGENCY STOP (latched until the operator resumes)"),
+        }
+    }
+}
+
+/// The limits and topics the step needs.
+#[derive(Debug, Clone)]
+pub struct StepConfig {
+    pub period: Duration,
+    pub max_image_age: Duration,
+    pub max_joint_age: Duration,
+    /// Clock offset allowed between the camera's PC and this one, on top of `max_image_age`.
+    pub clock_tolerance: Duration,
+    pub image_topic: String,
+    pub joints_topic: String,
+}
+
+/// The two clocks a step reads, passed in: monotonic for ages by arrival, wall for stamps.
+#[derive(Debug, Clone, Copy)]
+pub struct Now {
+    pub mono: Instant,
+    pub wall_ns: i64,
+}
+
+impl Now {
+    pub fn read() -> Now {
+        Now { mono: Instant::now(), wall_ns: crate::wire::wall_ns() }
+    }
+}
+
+/// What one step produced.
+#[derive(Debug)]
+pub struct StepOutput {
+    pub command: SafeCommand,
+    /// `None` when the command is the actor's (filtered); otherwise why the arm holds still.
+    pub hold: Option<Hold>,
+    /// The arm's joints from the newest valid joint state: where a hold holds.
+    pub joints: Option<[f64; 6]>,
+    pub image_age: Option<Duration>,
+    pub inference: Option<Duration>,
+}
+
+pub struct ControlStep<A: Actor> {
+    actor: A,
+    filter: SafetyFilter,
+    joint_map: JointMap,
+    config: StepConfig,
+    last_joints: Option<[f64; 6]>,
+    fault: Option<Fault>,
+    steps: u64,
+}
+
+impl<A: Actor> ControlStep<A> {
+    pub fn new(actor: A, filter: SafetyFilter, joint_map: JointMap, config: StepConfig) -> Self {
+        ControlStep { actor, filter, joint_map, config, last_joints: None, fault: None, steps: 0 }
+    }
+
+    /// Arm an injected fault in the actor (the fail-safe tests).
+    pub fn with_fault(mut self, fault: Option<Fault>) -> Self {
+        self.fault = fault;
+        self
+    }
+
+    /// The actor, to hand it what it acts on next (teleop's keys).
+    pub fn actor_mut(&mut self) -> &mut A {
+        &mut self.actor
+    }
+
+    pub fn config(&self) -> &StepConfig {
+        &self.config
+    }
+
+    /// The flange pose from the newest valid joint state; `None` before the first.
+    pub fn last_pose(&self) -> Option<Isometry3<f64>> {
+        self.last_joints.as_ref().map(kinematics::forward)
+    }
+
+    /// Zero motion, the gripper left alone, for `hold`.
+    pub fn hold(&self, hold: Hold) -> StepOutput {
+        let pose = self.last_pose().unwrap_or_else(Isometry3::identity);
+        StepOutput { command: SafeCommand::zero(pose), hold: Some(hold), joints: self.last_joints, image_age: None, inference: None }
+    }
+
+    /// One control step at `now`.
+    pub fn step(&mut self, now: Now, image: Option<&Received<StampedFrame>>, joints: Option<&Received<msg::JointState>>) -> StepOutput {
+        self.steps += 1;
+        let Some(joints) = joints else { return self.hold(Hold::NoJoints) };
+        let reading = match self.joint_map.read(&joints.msg) {
+            Ok(r) => r,
+            Err(e) => return self.hold(Hold::BadJoints(e)),
+        };
+        self.last_joints = Some(reading.positions_rad);
+        let joint_age = now.mono.saturating_duration_since(joints.at);
+        if joint_age > self.config.max_joint_age {
+            return self.hold(Hold::StaleJoints { age_ms: joint_age.as_millis() });
+        }
+        let Some(gripper) = reading.gripper else { return self.hold(Hold::NoGripper { joint: self.joint_map.gripper_joint.clone() }) };
+        let Some(image) = image else { return self.hold(Hold::NoImage) };
+        let image_age = now.mono.saturating_duration_since(image.at);
+        if image_age > self.config.max_image_age {
+            return self.hold(Hold::StaleImage { age_ms: image_age.as_millis() });
+        }
+        let stamp_age_ns = now.wall_ns.saturating_sub(image.msg.stamp_ns);
+        if stamp_age_ns > (self.config.max_image_age + self.config.clock_tolerance).as_nanos() as i64 {
+            return self.hold(Hold::StaleImageStamp { age_ms: stamp_age_ns / 1_000_000 });
+        }
+        let obs = Observation { image: image.msg.frame.clone(), proprio: kinematics::proprio(&reading.positions_rad, gripper) };
+        let started = Instant::now();
+        self.inject_fault();
+        let action = match self.actor.act(&obs) {
+            Ok(a) => a,
+            Err(e) => return self.hold(Hold::Actor(e)),
+        };
+        let inference = started.elapsed();
+        // The action answers the image it saw: too old by now, it is not sent.
+        if image_age + inference > self.config.max_image_age {
+            return StepOutput { inference: Some(inference), ..self.hold(Hold::StaleAfterInference { age_ms: (image_age + inference).as_millis() }) };
+        }
+        match self.filter.filter(&action, &reading.positions_rad, self.config.period.as_secs_f64()) {
+            Ok(command) => StepOutput { command, hold: None, joints: self.last_joints, image_age: Some(image_age), inference: Some(inference) },
+            Err(stop) => StepOutput { inference: Some(inference), ..self.hold(Hold::Unsafe(stop)) },
+        }
+    }
+
+    fn inject_fault(&self) {
+        match self.fault {
+            Some(Fault::ActorPanic { step }) if step == self.steps => panic!("injected fault: the actor panics at step {step}"),
+            Some(Fault::ActorStall { step, stall }) if step == self.steps => {
+                tracing::warn!("injected fault: the actor stalls for {} ms at step {step}", stall.as_millis());
+                std::thread::sleep(stall);
+            }
+            _ => {}
+        }
+    }
+}
+
+/// How commands leave the loop.
+#[derive(Debug, Clone)]
+pub struct OutputSettings {
+    pub interface: OutputInterface,
+    pub frame_id: String,
+    pub gripper_closed_rad: f64,
+    pub summary_period: Duration,
+    /// The control period, and the trajectory's horizon in periods (joint_trajectory).
+    pub period: Duration,
+    pub trajectory_horizon_periods: f64,
+}
+
+impl OutputSettings {
+    /// How long after the last command the robot's side stops the arm on its own, when mcr
+    /// goes silent; `None` where nothing on the robot's side does (raw velocity, pose targets).
+    pub fn deadman_horizon(&self) -> Option<Duration> {
+        match self.interface {
+            OutputInterface::JointTrajectory => Some(self.period.mul_f64(self.trajectory_horizon_periods)),
+            OutputInterface::Twist | OutputInterface::JointVelocity | OutputInterface::Pose => None,
+        }
+    }
+}
+
+/// The messages that carry a step's command, stamped `stamp_ns`. A hold is "stay where you
+/// are": where that needs a pose or joints (pose, joint_trajectory) and none is known yet,
+/// nothing is published on the command topic.
+pub fn to_outbound(step: &StepOutput, out: &OutputSettings, stamp_ns: i64) -> Vec<Outbound> {
+    let moving = step.hold.is_none();
+    let mut msgs = motion(&step.command, moving, step.joints.as_ref(), out, stamp_ns).into_iter().collect::<Vec<_>>();
+    if let Some(g) = step.command.gripper.filter(|_| moving) {
+        msgs.push(Outbound::Gripper(msg::Float64MultiArray::vector("gripper", vec![g * out.gripper_closed_rad])));
+    }
+    msgs
+}
+
+/// The zero command for an arm last seen at `joints`: what goes out when the loop ends.
+pub fn stop_outbound(joints: Option<&[f64; 6]>, out: &OutputSettings, stamp_ns: i64) -> Vec<Outbound> {
+    let pose = joints.map(kinematics::forward).unwrap_or_else(Isometry3::identity);
+    motion(&SafeCommand::zero(pose), false, joints, out, stamp_ns).into_iter().collect()
+}
+
+fn motion(cmd: &SafeCommand, moving: bool, joints: Option<&[f64; 6]>, out: &OutputSettings, stamp_ns: i64) -> Option<Outbound> {
+    let header = msg::Header { stamp: msg::Time::from_nanos(stamp_ns), frame_id: out.frame_id.clone() };
+    let v = |x: &nalgebra::Vector3<f64>| msg::Vector3 { x: x.x, y: x.y, z: x.z };
+    let (linear, angular) = if moving { (v(&cmd.linear_m_s), v(&cmd.angular_rad_s)) } else { Default::default() };
+    match out.interface {
+        OutputInterface::Twist => Some(Outbound::Twist(msg::TwistStamped { header, twist: msg::Twist { linear, angular } })),
+        OutputInterface::JointVelocity => {
+            let qd = if moving { cmd.joint_velocities_rad_s } else { [0.0; 6] };
+            Some(Outbound::JointVelocities(msg::Float64MultiArray::vector("joints", qd.to_vec())))
+        }
+        OutputInterface::JointTrajectory => {
+            let q = joints?;
+            let qd = if moving { cmd.joint_velocities_rad_s } else { [0.0; 6] };
+            Some(Outbound::Trajectory(trajectory(q, &qd, out.period.as_secs_f64(), out.trajectory_horizon_periods)))
+        }
+        OutputInterface::Pose => {
+            let target = if moving { cmd.target_in_base } else { kinematics::forward(joints?) };
+            Some(Outbound::Pose(msg::PoseStamped { header, pose: msg::Pose::from(&target) }))
+        }
+    }
+}
+
+/// Joint velocities `qd` from `q` as a trajectory that moves at `qd` for one period, then ramps
+/// to rest by `horizon_periods` periods: the next command replaces it before the ramp, and if
+/// none comes the controller itself brings the arm to rest. A hold (`qd` zero) is one point at
+/// rest where the arm is. The header stamp is zero: the controller starts it on receipt, so
+/// clock offsets between the PCs cannot shift it.
+pub fn trajectory(q: &[f64; 6], qd: &[f64; 6], period_s: f64, horizon_periods: f64) -> msg::JointTrajectory {
+    let point = |t: f64, positions: [f64; 6], velocities: [f64; 6]| msg::JointTrajectoryPoint {
+        positions: positions.to_vec(),
+        velocities: velocities.to_vec(),
+        time_from_start: msg::Duration::from_secs_f64(t),
+        ..Default::default()
+    };
+    let at = |t: f64| std::array::from_fn(|i| q[i] + qd[i] * t);
+    let points = if qd.iter().all(|v| *v == 0.0) {
+        vec![point(period_s, *q, [0.0; 6])]
+    } else {
+        // Linear ramp to rest: the distance is half the ramp's time at the start speed.
+        let ramp_s = (horizon_periods - 1.0) * period_s;
+        vec![point(period_s, at(period_s), *qd), point(horizon_periods * period_s, at(period_s + ramp_s / 2.0), [0.0; 6])]
+    };
+    msg::JointTrajectory { header: msg::Header::default(), joint_names: JOINT_NAMES.iter().map(|n| (*n).to_owned()).collect(), points }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::robot::safety::Workspace;
+    use crate::spaces::ImageFrame;
+    use nalgebra::Vector3;
+
+    struct Constant(Action, Duration);
+    impl Actor for Constant {
+        fn act(&mut self, _: &Observation) -> Result<Action, ActorError> {
+            std::thread::sleep(self.1);
+            Ok(self.0)
+        }
+    }
+
+    fn step_fn() -> ControlStep<Constant> {
+        let limits = crate::robot::safety::test_limits();
+        let action = Action { delta_position_m: Vector3::new(0.01, 0.0, 0.0), delta_rotation_rad: Vector3::zeros(), gripper: 1.0 };
+        ControlStep::new(
+            Constant(action, Duration::ZERO),
+            SafetyFilter::new(limits, Workspace { min_m: [-2.0; 3], max_m: [2.0; 3], tool_length_m: 0.0 }),
+            JointMap { gripper_joint: "g".into(), gripper_closed_rad: 0.8, ignored: vec![] },
+            StepConfig {
+                period: Duration::from_millis(100),
+                max_image_age: Duration::from_millis(200),
+                max_joint_age: Duration::from_millis(50),
+                clock_tolerance: Duration::from_millis(100),
+                image_topic: "/img".into(),
+                joints_topic: "/joint_states".into(),
+            },
+        )
+    }
+
+    const WALL: i64 = 1_765_000_000_000_000_000;
+
+    fn now(t: Instant) -> Now {
+        Now { mono: t, wall_ns: WALL }
+    }
+
+    fn joints(at: Instant, q2: f64) -> Received<msg::JointState> {
+        let mut name: Vec<String> = JOINT_NAMES.iter().map(|s| s.to_string()).collect();
+        name.push("g".into());
+        let m = msg::JointState { name, position: vec![0.0, -1.57, q2, -1.57, -1.57, 0.0, 0.4], ..Default::default() };
+        Received { msg: m, at, seq: 0 }
+    }
+
+    fn image(at: Instant, stamp_ns: i64) -> Received<StampedFrame> {
+        Received { msg: StampedFrame { stamp_ns, frame_id: "cam".into(), frame: ImageFrame::rgb8(4, 4, vec![0; 48]) }, at, seq: 0 }
+    }
+
+    fn settings(interface: OutputInterface) -> OutputSettings {
+        OutputSettings {
+            interface,
+            frame_id: "base_link".into(),
+            gripper_closed_rad: 0.8,
+            summary_period: Duration::from_secs(5),
+            period: Duration::from_millis(100),
+            trajectory_horizon_periods: 2.0,
+        }
+    }
+
+    #[test]
+    fn fresh_streams_give_the_filtered_action() {
+        let t0 = Instant::now();
+        let out = step_fn().step(now(t0 + Duration::from_millis(10)), Some(&image(t0, WALL)), Some(&joints(t0, 1.57)));
+        assert!(out.hold.is_none(), "{:?}", out.hold);
+        assert!((out.command.linear_m_s - Vector3::new(0.1, 0.0, 0.0)).norm() < 1e-9);
+    }
+
+    #[test]
+    fn stale_or_missing_streams_hold_still() {
+        let t0 = Instant::now();
+        let mut s = step_fn();
+        let late = t0 + Duration::from_millis(300);
+        let out = s.step(now(late), Some(&image(t0, WALL)), Some(&joints(late, 1.57)));
+        assert!(matches!(out.hold, Some(Hold::StaleImage { age_ms: 300 })), "{:?}", out.hold);
+        assert!(out.command.is_zero() && out.command.gripper.is_none());
+        let out = s.step(now(late), Some(&image(late, WALL)), Some(&joints(t0, 1.57)));
+        assert!(matches!(out.hold, Some(Hold::StaleJoints { age_ms: 300 })), "{:?}", out.hold);
+        assert!(matches!(s.step(now(t0), None, Some(&joints(t0, 1.57))).hold, Some(Hold::NoImage)));
+        assert!(matches!(s.step(now(t0), Some(&image(t0, WALL)), None).hold, Some(Hold::NoJoints)));
+        // Fresh again: motion resumes.
+        assert!(s.step(now(late), Some(&image(late, WALL)), Some(&joints(late, 1.57))).hold.is_none());
+    }
+
+    #[test]
+    fn an_image_arriving_now_with_an_old_stamp_is_stale() {
+        // Arrival says fresh; the stamp says 400 ms old, beyond 200 ms + 100 ms of clock tolerance.
+        let t0 = Instant::now();
+        let out = step_fn().step(now(t0), Some(&image(t0, WALL - 400_000_000)), Some(&joints(t0, 1.57)));
+        assert!(matches!(out.hold, Some(Hold::StaleImageStamp { age_ms: 400 })), "{:?}", out.hold);
+        // Within the tolerance it moves.
+        assert!(step_fn().step(now(t0), Some(&image(t0, WALL - 250_000_000)), Some(&joints(t0, 1.57))).hold.is_none());
+    }
+
+    #[test]
+    fn an_action_that_took_too_long_is_not_sent() {
+        let t0 = Instant::now();
+        let mut s = step_fn();
+        s.actor_mut().1 = Duration::from_millis(150);
+        let out = s.step(now(t0 + Duration::from_millis(100)), Some(&image(t0, WALL)), Some(&joints(t0 + Duration::from_millis(100), 1.57)));
+        assert!(matches!(out.hold, Some(Hold::StaleAfterInference { .. })), "{:?}", out.hold);
+        assert!(out.command.is_zero());
+    }
+
+    #[test]
+    fn nan_joints_hold_still() {
+        let t0 = Instant::now();
+        let out = step_fn().step(now(t0), Some(&image(t0, WALL)), Some(&joints(t0, f64::NAN)));
+        assert!(matches!(out.hold, Some(Hold::BadJoints(JointError::NonFinite { .. }))), "{:?}", out.hold);
+        assert!(out.command.is_zero());
+    }
+
+    #[test]
+    fn a_joint_state_without_the_knuckle_holds_arm_and_gripper() {
+        let t0 = Instant::now();
+        let mut j = joints(t0, 1.57);
+        j.msg.name.pop();
+        j.msg.position.pop();
+        let out = step_fn().step(now(t0), Some(&image(t0, WALL)), Some(&j));
+        assert!(matches!(&out.hold, Some(Hold::NoGripper { joint }) if joint == "g"), "{:?}", out.hold);
+        // Nothing on the gripper topic: it keeps its last command rather than opening.
+        let msgs = to_outbound(&out, &settings(OutputInterface::Twist), 0);
+        assert!(matches!(&msgs[..], [Outbound::Twist(t)] if t.twist.linear.x == 0.0), "{msgs:?}");
+    }
+
+    #[test]
+    fn a_hold_before_any_joint_state_publishes_no_pose_or_trajectory() {
+        let s = step_fn();
+        let out = s.hold(Hold::NoJoints);
+        assert!(to_outbound(&out, &settings(OutputInterface::Pose), 0).is_empty(), "a hold with no pose known must not send one (not the base origin)");
+        assert!(to_outbound(&out, &settings(OutputInterface::JointTrajectory), 0).is_empty());
+        assert!(stop_outbound(None, &settings(OutputInterface::Pose), 0).is_empty());
+        assert_eq!(to_outbound(&out, &settings(OutputInterface::Twist), 0).len(), 1, "a zero twist needs no pose");
+    }
+
+    #[test]
+    fn a_pose_hold_stays_where_the_arm_is() {
+        let t0 = Instant::now();
+        let mut s = step_fn();
+        s.step(now(t0), None, Some(&joints(t0, 1.57)));
+        let out = s.hold(Hold::EmergencyStop);
+        let q = [0.0, -1.57, 1.57, -1.57, -1.57, 0.0];
+        let here = kinematics::forward(&q).translation.vector;
+        match &to_outbound(&out, &settings(OutputInterface::Pose), 0)[..] {
+            [Outbound::Pose(p)] => assert!((nalgebra::Vector3::new(p.pose.position.x, p.pose.position.y, p.pose.position.z) - here).norm() < 1e-12),
+            other => panic!("unexpected {other:?}"),
+        }
+        match &to_outbound(&out, &settings(OutputInterface::JointTrajectory), 0)[..] {
+            [Outbound::Trajectory(t)] => {
+                assert_eq!(t.points.len(), 1);
+                assert_eq!(t.points[0].positions, q.to_vec());
+                assert!(t.points[0].velocities.iter().all(|v| *v == 0.0));
+            }
+            other => panic!("unexpected {other:?}"),
+        }
+    }
+
+    #[test]
+    fn a_trajectory_command_ends_at_rest_within_its_horizon() {
+        let q = [0.1, -1.4, 1.5, -1.6, -1.57, 0.2];
+        let qd = [0.2, -0.1, 0.0, 0.0, 0.0, 0.5];
+        let t = trajectory(&q, &qd, 0.1, 2.0);
+        assert_eq!(t.joint_names, JOINT_NAMES.iter().map(|s| s.to_string()).collect::<Vec<_>>());
+        assert_eq!(t.header.stamp, msg::Time::default(), "starts on receipt");
+        let [first, last] = &t.points[..] else { panic!("two points, got {}", t.points.len()) };
+        assert!((first.time_from_start.as_secs_f64() - 0.1).abs() < 1e-9 && (last.time_from_start.as_secs_f64() - 0.2).abs() < 1e-9);
+        assert_eq!(first.velocities, qd.to_vec());
+        assert!(last.velocities.iter().all(|v| *v == 0.0), "the last point is at rest");
+        for i in 0..6 {
+            assert!((first.positions[i] - (q[i] + qd[i] * 0.1)).abs() < 1e-12);
+            // The ramp from qd to 0 over 0.1 s covers qd * 0.05.
+            assert!((last.positions[i] - (q[i] + qd[i] * 0.15)).abs() < 1e-12);
+        }
+        let out = settings(OutputInterface::JointTrajectory);
+        assert_eq!(out.deadman_horizon(), Some(Duration::from_millis(200)));
+        assert_eq!(settings(OutputInterface::JointVelocity).deadman_horizon(), None);
+    }
+
+    #[test]
+    fn outbound_messages_follow_the_interface() {
+        let t0 = Instant::now();
+        let out = step_fn().step(now(t0), Some(&image(t0, WALL)), Some(&joints(t0, 1.57)));
+        let msgs = to_outbound(&out, &settings(OutputInterface::Twist), 1_500_000_000);
+        match &msgs[..] {
+            [Outbound::Twist(t), Outbound::Gripper(g)] => {
+                assert_eq!(t.header.frame_id, "base_link");
+                assert_eq!(t.header.stamp, msg::Time { sec: 1, nanosec: 500_000_000 });
+                assert!((t.twist.linear.x - 0.1).abs() < 1e-9);
+                assert!((g.data[0] - 0.8).abs() < 1e-12);
+            }
+            other => panic!("unexpected messages {other:?}"),
+        }
+        match &to_outbound(&out, &settings(OutputInterface::JointVelocity), 0)[0] {
+            Outbound::JointVelocities(m) => {
+                assert_eq!(m.data, out.command.joint_velocities_rad_s.to_vec());
+                assert_eq!(m.layout.dim[0].size, 6);
+            }
+            other => panic!("unexpected {other:?}"),
+        }
+        match &to_outbound(&out, &settings(OutputInterface::JointTrajectory), 0)[0] {
+            Outbound::Trajectory(t) => assert_eq!(t.points[0].velocities, out.command.joint_velocities_rad_s.to_vec()),
+            other => panic!("unexpected {other:?}"),
+        }
+        match &to_outbound(&out, &settings(OutputInterface::Pose), 0)[0] {
+            Outbound::Pose(p) => {
+                let t = out.command.target_in_base.translation;
+                assert!((p.pose.position.x - t.x).abs() < 1e-12 && (p.pose.position.z - t.z).abs() < 1e-12);
+            }
+            other => panic!("unexpected {other:?}"),
+        }
+        let hold = step_fn().hold(Hold::NoImage);
+        assert_eq!(to_outbound(&hold, &settings(OutputInterface::JointVelocity), 0).len(), 1, "a hold leaves the gripper alone");
+    }
+}

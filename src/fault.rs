@@ -1,0 +1,57 @@
+//! Fault injection for the fail-safe tests: `MCR_FAULT` makes a running node fail in one
+//! chosen way, so a test can watch what the arm does when the actor panics or stalls, or the ROS
+//! thread dies. Read once at start; a node with a fault armed says so loudly in its log.
+//!
+//! `MCR_FAULT=actor-panic:STEP`, `actor-stall:STEP:MS` or `ros-thread-panic:MS` (after start).
+
+use std::time::Duration;
+
+/// One way to fail.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Fault {
+    /// The actor panics at this control step.
+    ActorPanic { step: u64 },
+    /// The actor blocks this long at this control step.
+    ActorStall { step: u64, stall: Duration },
+    /// The ROS thread panics this long after it started.
+    RosThreadPanic { after: Duration },
+}
+
+pub const ENV: &str = "MCR_FAULT";
+
+impl Fault {
+    /// The fault `MCR_FAULT` arms, if any; a value that does not parse is an error, never ignored.
+    pub fn from_env() -> Result<Option<Fault>, String> {
+        match std::env::var(ENV) {
+            Ok(v) if !v.is_empty() => Fault::parse(&v).map(Some),
+            _ => Ok(None),
+        }
+    }
+
+    pub fn parse(text: &str) -> Result<Fault, String> {
+        let bad = || format!("{ENV}={text:?}: expected actor-panic:STEP, actor-stall:STEP:MS or ros-thread-panic:MS");
+        let parts: Vec<&str> = text.split(':').collect();
+        let num = |s: &str| s.parse::<u64>().map_err(|_| bad());
+        match parts.as_slice() {
+            ["actor-panic", step] => Ok(Fault::ActorPanic { step: num(step)? }),
+            ["actor-stall", step, ms] => Ok(Fault::ActorStall { step: num(step)?, stall: Duration::from_millis(num(ms)?) }),
+            ["ros-thread-panic", ms] => Ok(Fault::RosThreadPanic { after: Duration::from_millis(num(ms)?) }),
+            _ => Err(bad()),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn fault_specs_parse_or_are_refused() {
+        assert_eq!(Fault::parse("actor-panic:20"), Ok(Fault::ActorPanic { step: 20 }));
+        assert_eq!(Fault::parse("actor-stall:5:2000"), Ok(Fault::ActorStall { step: 5, stall: Duration::from_secs(2) }));
+        assert_eq!(Fault::parse("ros-thread-panic:1500"), Ok(Fault::RosThreadPanic { after: Duration::from_millis(1500) }));
+        for bad in ["actor-panic", "actor-panic:x", "explode:1", "actor-stall:1"] {
+            assert!(Fault::parse(bad).expect_err(bad).contains("expected actor-panic"));
+        }
+    }
+}

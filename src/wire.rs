@@ -1,0 +1,40 @@
+//! What crosses between the ROS thread and the control loop, in both directions: messages as
+//! they arrived (`Received`), camera frames with their stamps, the commands the loop hands out
+//! (`Outbound`), and the wall clock both stamp with. Below `ros` and `control`, so neither has
+//! to import the other for its vocabulary.
+
+use std::time::Instant;
+
+use crate::msg;
+use crate::spaces::ImageFrame;
+
+/// A message as it arrived: when, and its place in the sequence of accepted ones.
+#[derive(Debug)]
+pub struct Received<T> {
+    pub msg: T,
+    pub at: Instant,
+    pub seq: u64,
+}
+
+/// A camera frame with its header stamp.
+#[derive(Debug, Clone)]
+pub struct StampedFrame {
+    pub stamp_ns: i64,
+    pub frame_id: String,
+    pub frame: ImageFrame,
+}
+
+/// What the loop asks the ROS thread to publish.
+#[derive(Debug, Clone)]
+pub enum Outbound {
+    Twist(msg::TwistStamped),
+    JointVelocities(msg::Float64MultiArray),
+    Trajectory(msg::JointTrajectory),
+    Pose(msg::PoseStamped),
+    Gripper(msg::Float64MultiArray),
+}
+
+/// Wall-clock nanoseconds since the Unix epoch, for message stamps (0 if the clock is before it).
+pub fn wall_ns() -> i64 {
+    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos() as i64).unwrap_or(0)
+}

@@ -1,0 +1,80 @@
+//! The module order of ARCHITECTURE.md, held true: each module of `src/lib.rs` may use only the
+//! modules above it (`crate::…` paths in its files), and the table lists them in that order.
+
+use std::path::Path;
+
+use super::common::repo;
+
+/// `pub mod name;` lines of src/lib.rs, in order.
+fn lib_order() -> Vec<String> {
+    let text = std::fs::read_to_string(repo().join("src/lib.rs")).expect("src/lib.rs");
+    text.lines().filter_map(|l| l.trim().strip_prefix("pub mod ")?.strip_suffix(';').map(str::to_owned)).collect()
+}
+
+fn rust_files(path: &Path, out: &mut Vec<std::path::PathBuf>) {
+    if path.is_dir() {
+        for e in std::fs::read_dir(path).expect("dir") {
+            rust_files(&e.expect("entry").path(), out);
+        }
+    } else if path.extension().is_some_and(|e| e == "rs") {
+        out.push(path.to_owned());
+    }
+}
+
+/// The modules a file names through `crate::`.
+fn crate_uses(text: &str) -> Vec<String> {
+    let mut found = Vec::new();
+    for (i, _) in text.match_indices("crate::") {
+        // `mcr::crate::` cannot occur; skip `$crate::` in macros.
+        if text[..i].ends_with('$') {
+            continue;
+        }
+        let rest = &text[i + "crate::".len()..];
+        let name: String = rest.chars().take_while(|c| c.is_ascii_alphanumeric() || *c == '_').collect();
+        if rest.starts_with('{') {
+            // crate::{a, b::c}
+            let group: String = rest[1..].chars().take_while(|c| *c != '}').collect();
+            found.extend(group.split(',').map(|p| p.trim().split("::").next().unwrap_or("").to_owned()).filter(|s| !s.is_empty()));
+        } else if !name.is_empty() {
+            found.push(name);
+        }
+    }
+    found
+}
+
+#[test]
+fn each_module_uses_only_the_modules_above_it() {
+    let order = lib_order();
+    assert!(order.len() > 10, "src/lib.rs lists {order:?}");
+    let mut violations = Vec::new();
+    for (rank, module) in order.iter().enumerate() {
+        let (file, dir) = (repo().join("src").join(format!("{module}.rs")), repo().join("src").join(module));
+        let mut files = Vec::new();
+        rust_files(if dir.is_dir() { &dir } else { &file }, &mut files);
+        assert!(!files.is_empty(), "no source for module {module}");
+        for f in files {
+            let text = std::fs::read_to_string(&f).expect("source");
+            for used in crate_uses(&text) {
+                match order.iter().position(|m| *m == used) {
+                    Some(r) if r <= rank => {}
+                    Some(_) => violations.push(format!("{} uses crate::{used}, which comes after {module}", f.strip_prefix(repo()).unwrap_or(&f).display())),
+                    None => violations.push(format!("{} uses crate::{used}, which src/lib.rs does not list", f.strip_prefix(repo()).unwrap_or(&f).display())),
+                }
+            }
+        }
+    }
+    assert!(violations.is_empty(), "module order broken:\n{}", violations.join("\n"));
+}
+
+#[test]
+fn the_architecture_table_lists_the_modules_in_lib_order() {
+    let text = std::fs::read_to_string(repo().join("ARCHITECTURE.md")).expect("ARCHITECTURE.md");
+    let table: Vec<String> = text.lines().filter_map(|l| l.strip_prefix("| `")?.split('`').next().map(str::to_owned)).collect();
+    assert_eq!(table, lib_order(), "ARCHITECTURE.md's module table and src/lib.rs disagree");
+}
+
+#[test]
+fn the_use_scanner_sees_what_it_must() {
+    let uses = crate_uses("use crate::ros::RosLink;\nuse crate::{msg, wire::Outbound};\nlet x = crate::stats::f(); $crate::y");
+    assert_eq!(uses, ["ros", "msg", "wire", "stats"]);
+}

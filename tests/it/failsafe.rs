@@ -1,0 +1,314 @@
+//! Fault injection against the stand-in over real DDS: what the arm does when `mcr` is
+//! `kill -9`ed mid-motion, when the actor panics or stalls, when the ROS thread dies, and when
+//! a signal ends teleop. The scripted operator (`mcr teleop --operator scripted`) drives the
+//! stand-in on its real-time clock, which honours what each real controller does when commands
+//! stop; a second DDS node in this process watches the joint states and the commands.
+
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use mcr::msg;
+use mcr::robot::kinematics;
+use mcr::ros::{new_node, subscribe, subscription_qos};
+use mcr::wire::wall_ns;
+use nalgebra::Vector3;
+
+use super::common::in_private_netns;
+use super::teleop::{config, StandIn};
+
+const TWIST: &str = "/servo_node/delta_twist_cmds";
+const TRAJECTORY: &str = "/scaled_joint_trajectory_controller/joint_trajectory";
+const RAW_VELOCITY: &str = "/forward_velocity_controller/commands";
+
+/// What the watcher saw, each with its arrival on the wall clock.
+#[derive(Default)]
+struct Seen {
+    flange: Vec<(i64, Vector3<f64>)>,
+    /// Twist commands: (arrival, |linear| + |angular|).
+    twists: Vec<(i64, f64)>,
+    commands: usize,
+}
+
+impl Seen {
+    /// The flange positions that arrived in [from, to) (wall ns).
+    fn flange_between(&self, from: i64, to: i64) -> Vec<Vector3<f64>> {
+        self.flange.iter().filter(|(t, _)| (from..to).contains(t)).map(|(_, p)| *p).collect()
+    }
+
+    /// How far the flange travelled within [from, to).
+    fn travel(&self, from: i64, to: i64) -> f64 {
+        let p = self.flange_between(from, to);
+        match (p.first(), p.last()) {
+            (Some(a), Some(b)) => (b - a).norm(),
+            _ => f64::NAN,
+        }
+    }
+}
+
+/// A DDS node in this process recording joint states and the command topic.
+struct Watch {
+    stop: Arc<AtomicBool>,
+    thread: std::thread::JoinHandle<Seen>,
+}
+
+impl Watch {
+    fn start(domain: u16, command_topic: &'static str) -> Watch {
+        let stop = Arc::new(AtomicBool::new(false));
+        let flag = Arc::clone(&stop);
+        let thread = std::thread::spawn(move || {
+            let (_ctx, mut node) = new_node(domain, "mcr_failsafe_watch").expect("node");
+            let joints = subscribe::<msg::JointState>(&mut node, "/joint_states", subscription_qos(mcr::config::QosChoice::BestEffort)).expect("joints");
+            let reliable = || subscription_qos(mcr::config::QosChoice::Reliable).history(ros2_client::qos::History::KeepLast { depth: 100 });
+            let twists = subscribe::<msg::TwistStamped>(&mut node, TWIST, reliable()).expect("twists");
+            let other = (command_topic != TWIST).then(|| match command_topic {
+                TRAJECTORY => Err(subscribe::<msg::JointTrajectory>(&mut node, command_topic, reliable()).expect("trajectories")),
+                _ => Ok(subscribe::<msg::Float64MultiArray>(&mut node, command_topic, reliable()).expect("velocities")),
+            });
+            let mut seen = Seen::default();
+            while !flag.load(Ordering::SeqCst) {
+                while let Ok(Some((m, _))) = joints.take() {
+                    if m.position.len() >= 6 {
+                        let q: [f64; 6] = std::array::from_fn(|i| m.position[i]);
+                        seen.flange.push((wall_ns(), kinematics::forward(&q).translation.vector));
+                    }
+                }
+                while let Ok(Some((m, _))) = twists.take() {
+                    let (l, a) = (m.twist.linear, m.twist.angular);
+                    seen.twists.push((wall_ns(), (l.x.abs() + l.y.abs() + l.z.abs()) + (a.x.abs() + a.y.abs() + a.z.abs())));
+                    seen.commands += 1;
+                }
+                match &other {
+                    Some(Err(t)) => {
+                        while let Ok(Some(_)) = t.take() {
+                            seen.commands += 1;
+                        }
+                    }
+                    Some(Ok(v)) => {
+                        while let Ok(Some(_)) = v.take() {
+                            seen.commands += 1;
+                        }
+                    }
+                    None => {}
+                }
+                std::thread::sleep(Duration::from_millis(1));
+            }
+            seen
+        });
+        Watch { stop, thread }
+    }
+
+    fn finish(self) -> Seen {
+        self.stop.store(true, Ordering::SeqCst);
+        self.thread.join().expect("watcher")
+    }
+}
+
+/// `mcr teleop --operator scripted` on `config`, headless, logging to `dir/teleop.log`.
+fn scripted_teleop(dir: &Path, config: &Path, fault: Option<&str>) -> Child {
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_mcr"));
+    cmd.args(["teleop", "--operator", "scripted", "--task", "lift", "--episodes", "1", "--sim-seed", "1", "--config"])
+        .arg(config)
+        .arg("--out")
+        .arg(dir.join("demos"))
+        .env("RUST_LOG", "mcr=info")
+        .stdin(Stdio::null())
+        .stderr(std::fs::File::create(dir.join("teleop.log")).expect("log"));
+    if let Some(f) = fault {
+        cmd.env("MCR_FAULT", f);
+    }
+    cmd.spawn().expect("mcr teleop starts")
+}
+
+/// The teleop config on `interface` (with `extra` lines in [output]), real-time stand-in stamps.
+fn teleop_config(dir: &Path, domain: u16, interface: &str, topic: &str, extra: &str) -> std::path::PathBuf {
+    let (interface, topic, extra) = (interface.to_owned(), topic.to_owned(), extra.to_owned());
+    config(dir, "teleop.toml", domain, move |t| {
+        t.replace("threads = 2", "threads = 1")
+            .replace("interface = \"twist\"", &format!("interface = \"{interface}\"\n{extra}"))
+            .replace("topic = \"/servo_node/delta_twist_cmds\"", &format!("topic = \"{topic}\""))
+    })
+}
+
+fn wait_exit(child: &mut Child, timeout: Duration) -> std::process::ExitStatus {
+    let started = Instant::now();
+    loop {
+        if let Some(s) = child.try_wait().expect("wait") {
+            return s;
+        }
+        if started.elapsed() > timeout {
+            let _ = child.kill();
+            panic!("the process did not exit within {timeout:?}");
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+/// Kill `mcr` with SIGKILL once the arm moves; return the flange's travel after the deadman
+/// horizon (plus transport slack) and before it.
+fn kill_nine_mid_motion(domain: u16, interface: &str, topic: &'static str, extra: &str) -> (f64, f64, String) {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let sim = StandIn::start_with(dir.path(), domain, 1, "real_time");
+    let watch = Watch::start(domain, topic);
+    let config = teleop_config(dir.path(), domain, interface, topic, extra);
+    let mut teleop = scripted_teleop(dir.path(), &config, None);
+    // The expert is under way a few seconds after start (discovery, then the approach).
+    std::thread::sleep(Duration::from_secs(5));
+    if teleop.try_wait().expect("wait").is_some() {
+        panic!("teleop ended early:\n{}", std::fs::read_to_string(dir.path().join("teleop.log")).unwrap_or_default());
+    }
+    let killed_at = wall_ns();
+    Command::new("kill").args(["-KILL", &teleop.id().to_string()]).status().expect("kill");
+    let _ = teleop.wait();
+    std::thread::sleep(Duration::from_millis(1500));
+    let seen = watch.finish();
+    sim.stop();
+    let log = std::fs::read_to_string(dir.path().join("teleop.log")).unwrap_or_default();
+    assert!(seen.commands > 20, "only {} commands seen:\n{log}", seen.commands);
+    let recent = seen.travel(killed_at - 600_000_000, killed_at);
+    let after = seen.travel(killed_at + 450_000_000, killed_at + 1_450_000_000);
+    println!("{interface}: flange moved {:.1} mm in the 0.6 s before kill -9, {:.2} mm from 0.45 s to 1.45 s after", recent * 1e3, after * 1e3);
+    (recent, after, log)
+}
+
+#[test]
+fn kill_nine_mid_motion_leaves_a_trajectory_arm_at_rest_and_shows_the_raw_velocity_hazard() {
+    if !in_private_netns("failsafe::kill_nine_mid_motion_leaves_a_trajectory_arm_at_rest_and_shows_the_raw_velocity_hazard") {
+        return;
+    }
+    // joint_trajectory: every command ends at rest 2 periods (200 ms) after it was sent.
+    let (before, after, log) = kill_nine_mid_motion(61, "joint_trajectory", TRAJECTORY, "");
+    assert!(before > 0.005, "the arm was not moving when killed ({:.1} mm in 0.6 s):\n{log}", before * 1e3);
+    assert!(after < 0.001, "the arm kept moving {:.2} mm after mcr was killed under joint_trajectory:\n{log}", after * 1e3);
+    assert!(log.contains("ends at rest 200 ms after"), "the deadman horizon was not logged:\n{log}");
+
+    // A raw velocity controller keeps the last command forever: the hazard the config refuses
+    // unless an outside timeout is named (here it is named, and nothing enforces it).
+    let (before, after, log) = kill_nine_mid_motion(62, "joint_velocity", RAW_VELOCITY, "external_timeout_ms = 100");
+    assert!(before > 0.005, "the arm was not moving when killed:\n{log}");
+    assert!(after > 0.005, "a raw velocity command should keep the arm moving after kill -9 (the hazard); it moved {:.2} mm", after * 1e3);
+}
+
+#[test]
+fn a_raw_velocity_config_without_an_outside_timeout_is_refused() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let config = teleop_config(dir.path(), 60, "joint_velocity", RAW_VELOCITY, "");
+    let out = Command::new(env!("CARGO_BIN_EXE_mcr"))
+        .args(["teleop", "--operator", "scripted", "--task", "lift", "--episodes", "1", "--config"])
+        .arg(&config)
+        .arg("--out")
+        .arg(dir.path().join("demos"))
+        .stdin(Stdio::null())
+        .output()
+        .expect("runs");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "started a raw velocity controller with no deadman");
+    assert!(stderr.contains("output.external_timeout_ms") && stderr.contains("joint_trajectory"), "{stderr}");
+}
+
+/// Run scripted teleop under `fault` on Servo twists; returns (exit status, watcher, log, episode dir).
+fn run_with_fault(domain: u16, fault: &str, timeout: Duration) -> (std::process::ExitStatus, Seen, String, tempfile::TempDir) {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let sim = StandIn::start_with(dir.path(), domain, 1, "real_time");
+    let watch = Watch::start(domain, TWIST);
+    let config = teleop_config(dir.path(), domain, "twist", TWIST, "");
+    let mut teleop = scripted_teleop(dir.path(), &config, Some(fault));
+    let status = wait_exit(&mut teleop, timeout);
+    std::thread::sleep(Duration::from_millis(800));
+    let seen = watch.finish();
+    sim.stop();
+    let log = std::fs::read_to_string(dir.path().join("teleop.log")).unwrap_or_default();
+    (status, seen, log, dir)
+}
+
+#[test]
+fn a_panicking_actor_ends_in_a_sent_zero_a_closed_episode_and_a_failure_exit() {
+    if !in_private_netns("failsafe::a_panicking_actor_ends_in_a_sent_zero_a_closed_episode_and_a_failure_exit") {
+        return;
+    }
+    let (status, seen, log, dir) = run_with_fault(63, "actor-panic:60", Duration::from_secs(60));
+    assert!(!status.success(), "a panic must exit non-zero:\n{log}");
+    assert!(log.contains("panicked") && log.contains("injected fault"), "{log}");
+    assert!(seen.twists.iter().any(|(_, m)| *m > 0.0), "the expert never moved the arm:\n{log}");
+    let last = seen.twists.last().expect("twists");
+    assert_eq!(last.1, 0.0, "the last command after the panic must be a zero twist:\n{log}");
+    // The episode was closed properly, without a verdict.
+    let episode = mcr::record::Episode::open(&dir.path().join("demos/lift_000.mcap")).unwrap_or_else(|e| panic!("{e}\n{log}"));
+    assert_eq!(episode.meta.success, None);
+}
+
+#[test]
+fn a_two_second_stall_stops_the_arm_and_its_late_action_is_not_sent() {
+    if !in_private_netns("failsafe::a_two_second_stall_stops_the_arm_and_its_late_action_is_not_sent") {
+        return;
+    }
+    let dir = tempfile::tempdir().expect("tempdir");
+    let domain = 64;
+    let sim = StandIn::start_with(dir.path(), domain, 1, "real_time");
+    let watch = Watch::start(domain, TWIST);
+    let config = teleop_config(dir.path(), domain, "twist", TWIST, "");
+    let mut teleop = scripted_teleop(dir.path(), &config, Some("actor-stall:40:2000"));
+    std::thread::sleep(Duration::from_secs(9));
+    Command::new("kill").args(["-TERM", &teleop.id().to_string()]).status().expect("kill");
+    let status = wait_exit(&mut teleop, Duration::from_secs(20));
+    std::thread::sleep(Duration::from_millis(500));
+    let seen = watch.finish();
+    sim.stop();
+    let log = std::fs::read_to_string(dir.path().join("teleop.log")).unwrap_or_default();
+    assert!(status.success(), "{log}");
+    // The stall is the longest gap between commands.
+    let (gap_from, gap_to) = seen.twists.windows(2).map(|w| (w[0].0, w[1].0)).max_by_key(|(a, b)| b - a).expect("twists");
+    let gap_s = (gap_to - gap_from) as f64 * 1e-9;
+    println!("longest silence {gap_s:.2} s");
+    assert!(gap_s > 1.8, "no stall seen (longest gap {gap_s:.2} s)");
+    // Servo's 250 ms timeout: at rest from then on, during the rest of the silence.
+    let during = seen.travel(gap_from + 450_000_000, gap_to);
+    assert!(during < 0.001, "the arm moved {:.2} mm during the stall", during * 1e3);
+    assert!(log.contains("once the actor had answered"), "the stale action was not refused:\n{log}");
+}
+
+#[test]
+fn a_dead_ros_thread_is_noticed_said_and_exited() {
+    if !in_private_netns("failsafe::a_dead_ros_thread_is_noticed_said_and_exited") {
+        return;
+    }
+    let started = Instant::now();
+    let (status, seen, log, _dir) = run_with_fault(65, "ros-thread-panic:6000", Duration::from_secs(40));
+    assert!(!status.success(), "{log}");
+    assert!(log.contains("ROS thread has stopped") && log.contains("ROS thread stopped"), "{log}");
+    assert!(!log.contains("stale image"), "the loop blamed the camera:\n{log}");
+    assert!(started.elapsed() < Duration::from_secs(30));
+    // With the thread gone nothing more is sent; Servo's timeout has the arm at rest.
+    let last = seen.twists.last().expect("twists").0;
+    let after = seen.travel(last + 450_000_000, last + 800_000_000);
+    assert!(after.is_nan() || after < 0.001, "moved {:.2} mm after the last command", after * 1e3);
+}
+
+#[test]
+fn sigterm_and_sighup_end_teleop_with_a_zero_and_a_closed_episode() {
+    if !in_private_netns("failsafe::sigterm_and_sighup_end_teleop_with_a_zero_and_a_closed_episode") {
+        return;
+    }
+    for (domain, signal) in [(66, "-TERM"), (67, "-HUP")] {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let sim = StandIn::start_with(dir.path(), domain, 1, "real_time");
+        let watch = Watch::start(domain, TWIST);
+        let config = teleop_config(dir.path(), domain, "twist", TWIST, "");
+        let mut teleop = scripted_teleop(dir.path(), &config, None);
+        std::thread::sleep(Duration::from_secs(7));
+        Command::new("kill").args([signal, &teleop.id().to_string()]).status().expect("kill");
+        let status = wait_exit(&mut teleop, Duration::from_secs(20));
+        std::thread::sleep(Duration::from_millis(500));
+        let seen = watch.finish();
+        sim.stop();
+        let log = std::fs::read_to_string(dir.path().join("teleop.log")).unwrap_or_default();
+        assert!(status.success(), "{signal}: {log}");
+        assert!(seen.twists.iter().any(|(_, m)| *m > 0.0), "{signal}: the arm never moved:\n{log}");
+        assert_eq!(seen.twists.last().map(|t| t.1), Some(0.0), "{signal}: the last command is not a zero:\n{log}");
+        let episode = mcr::record::Episode::open(&dir.path().join("demos/lift_000.mcap")).unwrap_or_else(|e| panic!("{signal}: {e}\n{log}"));
+        assert_eq!(episode.meta.success, None, "{signal}: an interrupted episode has no verdict");
+        assert!(episode.actions().expect("actions").len() > 20, "{signal}: the episode lost its steps");
+    }
+}
