@@ -313,7 +313,10 @@ impl RobotConfig {
         topic("output.topic", &self.output.topic)?;
         let o = &self.output;
         if !(o.trajectory_horizon_periods.is_finite() && (1.5..=5.0).contains(&o.trajectory_horizon_periods)) {
-            return Err(("output.trajectory_horizon_periods".into(), format!("is {}, expected 1.5 to 5 (one period of motion, then a ramp to rest)", o.trajectory_horizon_periods)));
+            return Err((
+                "output.trajectory_horizon_periods".into(),
+                format!("is {}, expected 1.5 to 5 (one period of motion, then a ramp to rest)", o.trajectory_horizon_periods),
+            ));
         }
         match (o.interface, o.external_timeout_ms) {
             (OutputInterface::JointVelocity, None) => {
@@ -461,7 +464,12 @@ impl CalibrationFiles {
     /// Read and check the four files.
     fn load(&self, config: &Path) -> Result<(Limits, Workspace, CameraCalibration, Home), ConfigError> {
         let [limits, workspace, camera, home] = self.paths(config);
-        Ok((load_checked(&limits, validate_limits)?, load_checked(&workspace, validate_workspace)?, load_checked(&camera, validate_camera)?, load_checked(&home, |_| Ok(()))?))
+        Ok((
+            load_checked(&limits, validate_limits)?,
+            load_checked(&workspace, validate_workspace)?,
+            load_checked(&camera, validate_camera)?,
+            load_checked(&home, |_| Ok(()))?,
+        ))
     }
 }
 
@@ -550,8 +558,10 @@ mod tests {
         assert!(e.to_string().contains("joints.topic"), "{e}");
         let e = RobotSetup::load(&write_variant(dir.path(), "interface = \"twist\"", "interface = \"joint_velocity\"")).expect_err("raw velocity, unprotected");
         assert!(e.to_string().contains("output.external_timeout_ms") && e.to_string().contains("joint_trajectory"), "{e}");
-        RobotSetup::load(&write_variant(dir.path(), "interface = \"twist\"", "interface = \"joint_velocity\"\nexternal_timeout_ms = 100")).expect("raw velocity with its outside timeout named");
-        let e = RobotSetup::load(&write_variant(dir.path(), "trajectory_horizon_periods = 2.0", "trajectory_horizon_periods = 60.0")).expect_err("long horizon");
+        RobotSetup::load(&write_variant(dir.path(), "interface = \"twist\"", "interface = \"joint_velocity\"\nexternal_timeout_ms = 100"))
+            .expect("raw velocity with its outside timeout named");
+        let e =
+            RobotSetup::load(&write_variant(dir.path(), "trajectory_horizon_periods = 2.0", "trajectory_horizon_periods = 60.0")).expect_err("long horizon");
         assert!(e.to_string().contains("trajectory_horizon_periods"), "{e}");
         let e = RobotSetup::load(&write_variant(dir.path(), "max_aspect = 4.0", "max_aspect = 0.5")).expect_err("aspect below 1");
         assert!(e.to_string().contains("camera.max_aspect"), "{e}");
@@ -562,7 +572,9 @@ mod tests {
     #[test]
     fn wrong_sim_fields_are_named() {
         let dir = tempfile::tempdir().expect("tempdir");
-        let text = std::fs::read_to_string(repo().join("launch_configs/sim.toml")).expect("sim.toml").replace("../calib/", &format!("{}/", repo().join("calib").display()));
+        let text = std::fs::read_to_string(repo().join("launch_configs/sim.toml"))
+            .expect("sim.toml")
+            .replace("../calib/", &format!("{}/", repo().join("calib").display()));
         let load = |from: &str, to: &str| {
             assert!(text.contains(from), "sim.toml has no {from:?}");
             let path = dir.path().join("sim.toml");

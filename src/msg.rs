@@ -80,10 +80,7 @@ impl Float64MultiArray {
     /// A 1-d array with its layout filled in, as ros2_control's forward controllers expect.
     pub fn vector(label: &str, data: Vec<f64>) -> Self {
         let n = data.len() as u32;
-        Float64MultiArray {
-            layout: MultiArrayLayout { dim: vec![MultiArrayDimension { label: label.into(), size: n, stride: n }], data_offset: 0 },
-            data,
-        }
+        Float64MultiArray { layout: MultiArrayLayout { dim: vec![MultiArrayDimension { label: label.into(), size: n, stride: n }], data_offset: 0 }, data }
     }
 }
 

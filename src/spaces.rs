@@ -7,8 +7,7 @@
 use nalgebra::{Rotation3, Vector3};
 
 /// UR5e joints, in the order mcr uses everywhere (the wire order is not guaranteed).
-pub const JOINT_NAMES: [&str; 6] =
-    ["shoulder_pan_joint", "shoulder_lift_joint", "elbow_joint", "wrist_1_joint", "wrist_2_joint", "wrist_3_joint"];
+pub const JOINT_NAMES: [&str; 6] = ["shoulder_pan_joint", "shoulder_lift_joint", "elbow_joint", "wrist_1_joint", "wrist_2_joint", "wrist_3_joint"];
 
 /// Length of [`Proprio::to_vector`]: joints (6) + end-effector position (3) + rotation (6) + gripper (1).
 pub const PROPRIO_DIM: usize = 16;
@@ -111,11 +110,7 @@ impl Action {
             return None;
         }
         let f = |i: usize| f64::from(v[i]);
-        Some(Action {
-            delta_position_m: Vector3::new(f(0), f(1), f(2)),
-            delta_rotation_rad: Vector3::new(f(3), f(4), f(5)),
-            gripper: f(6),
-        })
+        Some(Action { delta_position_m: Vector3::new(f(0), f(1), f(2)), delta_rotation_rad: Vector3::new(f(3), f(4), f(5)), gripper: f(6) })
     }
 }
 

@@ -114,7 +114,8 @@ pub fn policy(args: &BenchPolicyArgs) -> anyhow::Result<()> {
         }
     }
     if let Some(path) = &args.json {
-        let report = PolicyBench { device: format!("{device:?}"), backbone, encoder: source, frame: "640x480 rgb8", runs: args.runs, warmup: args.warmup, results };
+        let report =
+            PolicyBench { device: format!("{device:?}"), backbone, encoder: source, frame: "640x480 rgb8", runs: args.runs, warmup: args.warmup, results };
         std::fs::write(path, serde_json::to_string_pretty(&report)?).with_context(|| format!("writing {}", path.display()))?;
     }
     Ok(())
@@ -135,7 +136,8 @@ fn loop_peer(
     let joints = ros::advertise::<msg::JointState>(&mut node, &c.joints.topic, ros::publisher_qos())?;
     let commands = ros::subscribe::<msg::TwistStamped>(&mut node, &c.output.topic, ros::subscription_qos(mcr::config::QosChoice::Reliable))?;
     let frame = test_frame();
-    let image = msg::Image { header: msg::Header::default(), height: 480, width: 640, encoding: "rgb8".into(), is_bigendian: 0, step: 640 * 3, data: frame.data };
+    let image =
+        msg::Image { header: msg::Header::default(), height: 480, width: 640, encoding: "rgb8".into(), is_bigendian: 0, step: 640 * 3, data: frame.data };
     let mut names: Vec<String> = mcr::spaces::JOINT_NAMES.iter().map(|s| s.to_string()).collect();
     names.push(c.gripper.joint_name.clone());
     let mut q = setup.home.joint_positions_rad.to_vec();
@@ -155,7 +157,8 @@ fn loop_peer(
                 next_image += Duration::from_secs_f64(1.0 / 30.0);
             }
             if now >= next_joints {
-                let m = msg::JointState { header: msg::Header { stamp, frame_id: String::new() }, name: names.clone(), position: q.clone(), ..Default::default() };
+                let m =
+                    msg::JointState { header: msg::Header { stamp, frame_id: String::new() }, name: names.clone(), position: q.clone(), ..Default::default() };
                 let _ = joints.publish(m);
                 next_joints += Duration::from_millis(2);
             }
@@ -204,7 +207,10 @@ pub fn control_loop(args: &BenchLoopArgs) -> anyhow::Result<()> {
     let peer_stop = Arc::new(AtomicBool::new(false));
     let peer = loop_peer(args.domain_id, &setup, Arc::clone(&peer_stop))?;
     let (link, mut control, out) = super::run::build(&setup, policy, args.domain_id, None, false)?;
-    println!("mcr bench loop: resnet50, {source}, {:?} {:?}, {} Hz, {} frames after {} warm-up", compute.device, compute.precision, c.control.rate_hz, args.frames, args.warmup);
+    println!(
+        "mcr bench loop: resnet50, {source}, {:?} {:?}, {} Hz, {} frames after {} warm-up",
+        compute.device, compute.precision, c.control.rate_hz, args.frames, args.warmup
+    );
     let mut steps = StepLog::default();
     let finished = mcr::control::runtime::run(&mut control, &link, &out, &mut steps, Some(args.warmup + args.frames));
     std::thread::sleep(Duration::from_millis(300));
@@ -252,11 +258,24 @@ pub fn sim(args: &BenchSimArgs) -> anyhow::Result<()> {
         cell.step(&mcr::spaces::Action::hold(0.0), period);
     }
     let physics_steps = periods as f64 * (period / cell.timestep()).round();
-    println!("physics: {:.0} steps/s ({:.1}x real time, {} µs per 2 ms step, IK included)", physics_steps / t.elapsed().as_secs_f64(), args.seconds / t.elapsed().as_secs_f64(), (t.elapsed().as_secs_f64() / physics_steps * 1e6).round());
+    println!(
+        "physics: {:.0} steps/s ({:.1}x real time, {} µs per 2 ms step, IK included)",
+        physics_steps / t.elapsed().as_secs_f64(),
+        args.seconds / t.elapsed().as_secs_f64(),
+        (t.elapsed().as_secs_f64() / physics_steps * 1e6).round()
+    );
 
     for (w, h) in [(224u32, 224u32), (camera.width, camera.height)] {
         let scale = f64::from(h) / f64::from(camera.height);
-        let cam = CameraCalibration { width: w, height: h, fx: camera.fx * scale, fy: camera.fy * scale, cx: f64::from(w) / 2.0, cy: f64::from(h) / 2.0, ..camera.clone() };
+        let cam = CameraCalibration {
+            width: w,
+            height: h,
+            fx: camera.fx * scale,
+            fy: camera.fy * scale,
+            cx: f64::from(w) / 2.0,
+            cy: f64::from(h) / 2.0,
+            ..camera.clone()
+        };
         let mut c = Cell::new(TaskKind::Lift, &cam, &home)?;
         c.render()?;
         let n = 60;
@@ -354,11 +373,28 @@ pub fn record(args: &BenchRecordArgs) -> anyhow::Result<()> {
             let header = msg::Header { stamp: msg::Time::from_nanos(now), frame_id: String::new() };
             while (joint_ticks as f64) / 500.0 <= t {
                 let q = joint_ticks as f64 * 1e-4;
-                recorder.record(now, Sample::Joints(msg::JointState { header: header.clone(), name: names.clone(), position: vec![q; 7], velocity: vec![0.0; 7], effort: vec![] }));
+                recorder.record(
+                    now,
+                    Sample::Joints(msg::JointState {
+                        header: header.clone(),
+                        name: names.clone(),
+                        position: vec![q; 7],
+                        velocity: vec![0.0; 7],
+                        effort: vec![],
+                    }),
+                );
                 joint_ticks += 1;
             }
             while (frames as f64) / 30.0 <= t {
-                let image = msg::Image { header: header.clone(), height: 480, width: 640, encoding: "rgb8".into(), is_bigendian: 0, step: 1920, data: frame.data.clone() };
+                let image = msg::Image {
+                    header: header.clone(),
+                    height: 480,
+                    width: 640,
+                    encoding: "rgb8".into(),
+                    is_bigendian: 0,
+                    step: 1920,
+                    data: frame.data.clone(),
+                };
                 recorder.record(now, Sample::Image(image));
                 frames += 1;
             }

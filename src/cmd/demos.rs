@@ -56,14 +56,22 @@ fn collect_demos(setup: &SimSetup, args: &CollectArgs) -> anyhow::Result<Vec<Pat
     let mut cell = Cell::new(task, &setup.camera, &setup.home)?;
     let filter = SafetyFilter::new(setup.limits.clone(), setup.workspace.clone());
     let options = record_options(image);
-    let bar = ProgressBar::new(u64::from(episodes)).with_style(ProgressStyle::with_template("collecting {msg} demos {bar:30} {pos}/{len} {elapsed}").expect("static template"));
+    let bar = ProgressBar::new(u64::from(episodes))
+        .with_style(ProgressStyle::with_template("collecting {msg} demos {bar:30} {pos}/{len} {elapsed}").expect("static template"));
     bar.set_message(task.name());
     let (mut kept, mut failed) = (Vec::new(), 0);
     for i in 0..episodes {
         let seed = first_seed + u64::from(i);
         let path = out.join(format!("{task}_{seed:05}.mcap"));
-        let spec = EpisodeSpec { start: spread.at(seed)?, period_s: 1.0 / CONTROL_RATE_HZ, max_steps: (task.time_limit_s() * CONTROL_RATE_HZ) as usize, steps_after_success: 5, camera_rate_hz: setup.config.camera.rate_hz };
-        let outcome = record_episode(setup, &mut cell, &spec, &mut Expert { period_s: spec.period_s }, &filter, scripted(setup, task, spec.start, &path, &options)?)?;
+        let spec = EpisodeSpec {
+            start: spread.at(seed)?,
+            period_s: 1.0 / CONTROL_RATE_HZ,
+            max_steps: (task.time_limit_s() * CONTROL_RATE_HZ) as usize,
+            steps_after_success: 5,
+            camera_rate_hz: setup.config.camera.rate_hz,
+        };
+        let outcome =
+            record_episode(setup, &mut cell, &spec, &mut Expert { period_s: spec.period_s }, &filter, scripted(setup, task, spec.start, &path, &options)?)?;
         if outcome.success || keep_failures {
             kept.push(path);
         } else {
@@ -82,7 +90,14 @@ fn collect_demos(setup: &SimSetup, args: &CollectArgs) -> anyhow::Result<Vec<Pat
 
 /// In-process episodes run on the simulated clock, so the recorder is waited for, not outrun.
 pub fn record_options(image: ImageStorage) -> RecordOptions {
-    RecordOptions { image_format: match image { ImageStorage::Raw => ImageFormat::Raw, ImageStorage::Jpeg => ImageFormat::Jpeg { quality: 90 } }, wait_when_full: true, ..RecordOptions::default() }
+    RecordOptions {
+        image_format: match image {
+            ImageStorage::Raw => ImageFormat::Raw,
+            ImageStorage::Jpeg => ImageFormat::Jpeg { quality: 90 },
+        },
+        wait_when_full: true,
+        ..RecordOptions::default()
+    }
 }
 
 /// Where and how an in-process episode is recorded.
@@ -94,10 +109,23 @@ pub struct Recording<'a> {
 }
 
 /// Run one in-process episode of `cell`'s task with `actor` and record it as `recording` says.
-pub fn record_episode(setup: &SimSetup, cell: &mut Cell, spec: &EpisodeSpec, actor: &mut dyn EpisodeActor, filter: &SafetyFilter, recording: Recording) -> anyhow::Result<EpisodeOutcome> {
+pub fn record_episode(
+    setup: &SimSetup,
+    cell: &mut Cell,
+    spec: &EpisodeSpec,
+    actor: &mut dyn EpisodeActor,
+    filter: &SafetyFilter,
+    recording: Recording,
+) -> anyhow::Result<EpisodeOutcome> {
     let Recording { path, options, mut meta } = recording;
     let recorder = Recorder::start(path, &meta, options.clone())?;
-    let rec = RecordSetup { recorder: recorder.handle(), camera: &setup.camera, gripper_joint: &meta.gripper_joint, gripper_closed_rad: meta.gripper_closed_rad, start_ns: meta.started_unix_ns };
+    let rec = RecordSetup {
+        recorder: recorder.handle(),
+        camera: &setup.camera,
+        gripper_joint: &meta.gripper_joint,
+        gripper_closed_rad: meta.gripper_closed_rad,
+        start_ns: meta.started_unix_ns,
+    };
     let outcome = run_episode(cell, spec, actor, filter, Some(&rec))?;
     drop(rec);
     meta.success = Some(outcome.success);
@@ -173,7 +201,9 @@ pub fn dataset(args: &DatasetArgs) -> anyhow::Result<()> {
     let filter = SafetyFilter::new(setup.limits.clone(), setup.workspace.clone());
     let options = record_options(args.image);
     let period_s = 1.0 / CONTROL_RATE_HZ;
-    let bar = ProgressBar::new(u64::from(args.episodes)).with_style(ProgressStyle::with_template("recording pre-training data {bar:30} {pos}/{len} episodes, {elapsed} (ETA {eta}) {msg}").expect("static template"));
+    let bar = ProgressBar::new(u64::from(args.episodes)).with_style(
+        ProgressStyle::with_template("recording pre-training data {bar:30} {pos}/{len} episodes, {elapsed} (ETA {eta}) {msg}").expect("static template"),
+    );
     let mut entries = Vec::new();
     let started = std::time::Instant::now();
     for i in 0..args.episodes {
@@ -192,13 +222,21 @@ pub fn dataset(args: &DatasetArgs) -> anyhow::Result<()> {
         let outcome = record_episode(&setup, &mut cell, &spec, actor.as_mut(), &filter, scripted(&setup, task, spec.start, &path, &options)?)?;
         entries.push(DatasetEntry { file: name, task, collection, seed, steps: outcome.steps, success: outcome.success });
         let manifest = serde_json::json!({ "first_seed": args.first_seed, "control_rate_hz": CONTROL_RATE_HZ, "episodes": entries });
-        std::fs::write(args.out.join("dataset.json"), serde_json::to_string_pretty(&manifest)?).with_context(|| format!("writing {}", args.out.join("dataset.json").display()))?;
+        std::fs::write(args.out.join("dataset.json"), serde_json::to_string_pretty(&manifest)?)
+            .with_context(|| format!("writing {}", args.out.join("dataset.json").display()))?;
         bar.set_message(format!("{} steps", entries.iter().map(|e| e.steps).sum::<usize>()));
         bar.inc(1);
     }
     bar.finish_and_clear();
     let steps: usize = entries.iter().map(|e| e.steps).sum();
-    println!("{} episodes, {steps} steps, in {} ({:.0} s); seeds {}..{}", entries.len(), args.out.display(), started.elapsed().as_secs_f64(), args.first_seed, args.first_seed + u64::from(args.episodes));
+    println!(
+        "{} episodes, {steps} steps, in {} ({:.0} s); seeds {}..{}",
+        entries.len(),
+        args.out.display(),
+        started.elapsed().as_secs_f64(),
+        args.first_seed,
+        args.first_seed + u64::from(args.episodes)
+    );
     Ok(())
 }
 

@@ -161,7 +161,8 @@ impl mcr::control::runtime::Hooks<Gated> for Trials<'_> {
                 Some(EpisodeEvent::Finished { success }) => {
                     let seconds = self.started.take().map_or(0.0, |s| now.duration_since(s).as_secs_f64());
                     self.successes += usize::from(success);
-                    writeln!(self.log, "{}", serde_json::json!({"trial": self.done, "success": success, "seconds": seconds})).with_context(|| format!("writing {}", self.log_path.display()))?;
+                    writeln!(self.log, "{}", serde_json::json!({"trial": self.done, "success": success, "seconds": seconds}))
+                        .with_context(|| format!("writing {}", self.log_path.display()))?;
                     self.done += 1;
                     self.status = format!("trial {} marked {}; reset the scene, then space", self.done, if success { "success" } else { "failure" });
                     if self.done >= self.args.trials {
@@ -204,7 +205,12 @@ fn robot_eval(args: &EvalArgs) -> anyhow::Result<()> {
     let compute = super::compute(&args.compute)?;
     let policy = Policy::load(&args.policy, compute).with_context(|| format!("loading policy {}", args.policy.display()))?;
     if (policy.manifest().control_rate_hz - c.control.rate_hz).abs() > 1e-9 {
-        anyhow::bail!("{} runs at {} Hz but the policy was trained at {} Hz", args.robot_config.display(), c.control.rate_hz, policy.manifest().control_rate_hz);
+        anyhow::bail!(
+            "{} runs at {} Hz but the policy was trained at {} Hz",
+            args.robot_config.display(),
+            c.control.rate_hz,
+            policy.manifest().control_rate_hz
+        );
     }
     let out_dir = args.out.clone().unwrap_or_else(|| args.policy.join("eval"));
     std::fs::create_dir_all(&out_dir).with_context(|| format!("creating {}", out_dir.display()))?;
@@ -227,7 +233,11 @@ fn robot_eval(args: &EvalArgs) -> anyhow::Result<()> {
     link.shutdown();
     drop(raw);
     if trials.started.is_some() {
-        println!("trial {} was running when the loop ended ({}); it is not counted", trials.done + 1, finished.as_ref().map_or_else(|e| e.to_string(), |f| format!("{:?}", f.ending)));
+        println!(
+            "trial {} was running when the loop ended ({}); it is not counted",
+            trials.done + 1,
+            finished.as_ref().map_or_else(|e| e.to_string(), |f| format!("{:?}", f.ending))
+        );
     }
     finished.map_err(super::teleop::runtime_error)?;
     print_table(args.task, trials.successes, trials.done, &log_path);
@@ -242,7 +252,15 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
     let compute = super::compute(&args.compute)?;
     let policy = Policy::load(&args.policy, compute).with_context(|| format!("loading policy {}", args.policy.display()))?;
     let rate = policy.manifest().control_rate_hz;
-    println!("policy {} (encoder {}), {} trials of {} from seed {}, start spread {}", args.policy.display(), policy.encoder().source(), args.trials, args.task, args.seed, args.start.spread);
+    println!(
+        "policy {} (encoder {}), {} trials of {} from seed {}, start spread {}",
+        args.policy.display(),
+        policy.encoder().source(),
+        args.trials,
+        args.task,
+        args.seed,
+        args.start.spread
+    );
     let out = args.out.clone().unwrap_or_else(|| args.policy.join("eval"));
     std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
     let log_path = out.join("trials.jsonl");
@@ -256,7 +274,13 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
     for trial in 0..args.trials {
         let seed = args.seed + u64::from(trial);
         let start = args.start.at(seed)?;
-        let spec = EpisodeSpec { start, period_s: 1.0 / rate, max_steps: (args.task.time_limit_s() * rate) as usize, steps_after_success: 0, camera_rate_hz: setup.config.camera.rate_hz };
+        let spec = EpisodeSpec {
+            start,
+            period_s: 1.0 / rate,
+            max_steps: (args.task.time_limit_s() * rate) as usize,
+            steps_after_success: 0,
+            camera_rate_hz: setup.config.camera.rate_hz,
+        };
         let started = std::time::Instant::now();
         let (outcome, recording) = if args.record {
             let path = out.join(format!("{}_trial{trial:02}_seed{seed}.mcap", args.task));

@@ -56,7 +56,8 @@ pub fn run(args: &PretrainArgs) -> anyhow::Result<()> {
     if let Some(dir) = args.out.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
-    let bar = ProgressBar::new(config.steps as u64).with_style(ProgressStyle::with_template("pre-training {bar:30} {pos}/{len} steps {elapsed} (ETA {eta})  {msg}").expect("static template"));
+    let bar = ProgressBar::new(config.steps as u64)
+        .with_style(ProgressStyle::with_template("pre-training {bar:30} {pos}/{len} steps {elapsed} (ETA {eta})  {msg}").expect("static template"));
     let report = pretrain::pretrain(&data, &args.data, &config, device, &args.out, args.resume, &bar)?;
     bar.finish_and_clear();
     let [tcl, dynamics, action] = report.recent(50);

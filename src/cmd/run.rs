@@ -20,7 +20,13 @@ use crate::cli::RunArgs;
 /// The ROS link, control step and output settings a launch config describes, around `actor`.
 /// `camera_info_topic` is subscribed for recording only, and the stand-in's expert topics when
 /// `stand_in_expert` (both for teleop). `MCR_FAULT` arms an injected fault (tests only).
-pub fn build<A: mcr::control::Actor>(setup: &RobotSetup, actor: A, domain_id: u16, camera_info_topic: Option<String>, stand_in_expert: bool) -> anyhow::Result<(RosLink, ControlStep<A>, OutputSettings)> {
+pub fn build<A: mcr::control::Actor>(
+    setup: &RobotSetup,
+    actor: A,
+    domain_id: u16,
+    camera_info_topic: Option<String>,
+    stand_in_expert: bool,
+) -> anyhow::Result<(RosLink, ControlStep<A>, OutputSettings)> {
     let c = &setup.config;
     let fault = Fault::from_env().map_err(anyhow::Error::msg)?;
     if let Some(f) = fault {
@@ -37,7 +43,9 @@ pub fn build<A: mcr::control::Actor>(setup: &RobotSetup, actor: A, domain_id: u1
     };
     match (out.interface, out.deadman_horizon(), c.output.external_timeout_ms) {
         (_, Some(h), _) => tracing::info!("deadman: every command ends at rest {} ms after it is sent, on the robot's side", h.as_millis()),
-        (OutputInterface::JointVelocity, None, Some(ms)) => tracing::warn!("raw joint velocities never time out on the robot's side; relying on the external {ms} ms timeout the config names"),
+        (OutputInterface::JointVelocity, None, Some(ms)) => {
+            tracing::warn!("raw joint velocities never time out on the robot's side; relying on the external {ms} ms timeout the config names")
+        }
         (OutputInterface::Twist, ..) => tracing::info!("deadman: MoveIt Servo's incoming_command_timeout stops the arm if commands stop (README: bring-up)"),
         _ => tracing::info!("pose targets: a silent mcr leaves the arm at its last target, one period of motion away"),
     }
@@ -61,7 +69,8 @@ pub fn build<A: mcr::control::Actor>(setup: &RobotSetup, actor: A, domain_id: u1
         stand_in_expert,
         fault,
     })?;
-    let joint_map = JointMap { gripper_joint: c.gripper.joint_name.clone(), gripper_closed_rad: c.gripper.closed_position_rad, ignored: c.joints.ignored_names.clone() };
+    let joint_map =
+        JointMap { gripper_joint: c.gripper.joint_name.clone(), gripper_closed_rad: c.gripper.closed_position_rad, ignored: c.joints.ignored_names.clone() };
     let step_config = StepConfig {
         period,
         max_image_age: Duration::from_millis(c.camera.max_age_ms),

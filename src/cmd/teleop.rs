@@ -218,7 +218,18 @@ impl Hooks<Keys> for Session<'_> {
             let g = cmd.gripper.unwrap_or(self.teleop.gripper);
             let h = &e.recorder;
             let stamp_ns = tick.stamp_ns;
-            h.record(stamp_ns, Sample::Action([cmd.linear_m_s.x * p, cmd.linear_m_s.y * p, cmd.linear_m_s.z * p, cmd.angular_rad_s.x * p, cmd.angular_rad_s.y * p, cmd.angular_rad_s.z * p, g]));
+            h.record(
+                stamp_ns,
+                Sample::Action([
+                    cmd.linear_m_s.x * p,
+                    cmd.linear_m_s.y * p,
+                    cmd.linear_m_s.z * p,
+                    cmd.angular_rad_s.x * p,
+                    cmd.angular_rad_s.y * p,
+                    cmd.angular_rad_s.z * p,
+                    g,
+                ]),
+            );
             if let Some(q) = &tick.output.joints {
                 let header = msg::Header { stamp: msg::Time::from_nanos(stamp_ns), frame_id: c.output.frame_id.clone() };
                 h.record(stamp_ns, Sample::EePose(msg::PoseStamped { header, pose: msg::Pose::from(&kinematics::forward(q)) }));
@@ -226,7 +237,16 @@ impl Hooks<Keys> for Session<'_> {
             if let Some(j) = tick.joints {
                 if let Some(i) = j.msg.name.iter().position(|n| *n == c.gripper.joint_name) {
                     let knuckle = j.msg.position.get(i).copied().unwrap_or(f64::NAN);
-                    h.record(stamp_ns, Sample::Gripper(msg::JointState { header: j.msg.header.clone(), name: vec![c.gripper.joint_name.clone()], position: vec![knuckle], velocity: vec![], effort: vec![] }));
+                    h.record(
+                        stamp_ns,
+                        Sample::Gripper(msg::JointState {
+                            header: j.msg.header.clone(),
+                            name: vec![c.gripper.joint_name.clone()],
+                            position: vec![knuckle],
+                            velocity: vec![],
+                            effort: vec![],
+                        }),
+                    );
                 }
             }
         }
@@ -323,7 +343,16 @@ fn next_index(dir: &std::path::Path, task: &str) -> u32 {
 }
 
 #[allow(clippy::too_many_arguments)]
-fn draw(screen: &mut std::io::Stdout, args: &TeleopArgs, t: &Teleop, saved: u32, elapsed: Option<Duration>, rate: f64, hold: Option<&str>, status: &str) -> anyhow::Result<()> {
+fn draw(
+    screen: &mut std::io::Stdout,
+    args: &TeleopArgs,
+    t: &Teleop,
+    saved: u32,
+    elapsed: Option<Duration>,
+    rate: f64,
+    hold: Option<&str>,
+    status: &str,
+) -> anyhow::Result<()> {
     screen.queue(cursor::MoveTo(0, 0))?.queue(terminal::Clear(terminal::ClearType::All))?;
     let mode = match (t.mode, elapsed) {
         (Mode::Stopped, _) => "EMERGENCY STOP".to_owned(),

@@ -47,15 +47,25 @@ impl Actor for crate::policy::Policy {
 pub enum Hold {
     NoImage,
     NoJoints,
-    StaleImage { age_ms: u128 },
+    StaleImage {
+        age_ms: u128,
+    },
     /// By its header stamp against this PC's clock (beyond the clock tolerance).
-    StaleImageStamp { age_ms: i64 },
+    StaleImageStamp {
+        age_ms: i64,
+    },
     /// The image was fresh when the actor started, but not when it finished.
-    StaleAfterInference { age_ms: u128 },
-    StaleJoints { age_ms: u128 },
+    StaleAfterInference {
+        age_ms: u128,
+    },
+    StaleJoints {
+        age_ms: u128,
+    },
     BadJoints(JointError),
     /// The joint state lacks the gripper's knuckle: the gripper's state is unknown.
-    NoGripper { joint: String },
+    NoGripper {
+        joint: String,
+    },
     Actor(ActorError),
     Unsafe(StopReason),
     /// Latched by the operator; only they release it.
@@ -87,7 +97,9 @@ impl std::fmt::Display for Hold {
             Hold::NoImage => write!(f, "no image has arrived yet"),
             Hold::NoJoints => write!(f, "no joint state has arrived yet"),
             Hold::StaleImage { age_ms } => write!(f, "the newest image is {age_ms} ms old"),
-            Hold::StaleImageStamp { age_ms } => write!(f, "the newest image's stamp is {age_ms} ms old by this PC's clock (a camera clock behind, or a frozen driver)"),
+            Hold::StaleImageStamp { age_ms } => {
+                write!(f, "the newest image's stamp is {age_ms} ms old by this PC's clock (a camera clock behind, or a frozen driver)")
+            }
             Hold::StaleAfterInference { age_ms } => write!(f, "the image was {age_ms} ms old once the actor had answered; its action is not sent"),
             Hold::StaleJoints { age_ms } => write!(f, "the newest joint state is {age_ms} ms old"),
             Hold::BadJoints(e) => write!(f, "joint state rejected: {e}"),

@@ -86,7 +86,9 @@ impl<E: std::fmt::Display> std::fmt::Display for RuntimeError<E> {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         match self {
             RuntimeError::Panicked(why) => write!(f, "the control loop panicked ({why}); the zero command was sent"),
-            RuntimeError::RosThreadDied => write!(f, "the ROS thread stopped; nothing more reaches the robot (the robot side's deadman stops it); see the log above for why"),
+            RuntimeError::RosThreadDied => {
+                write!(f, "the ROS thread stopped; nothing more reaches the robot (the robot side's deadman stops it); see the log above for why")
+            }
             RuntimeError::Hook(e) => e.fmt(f),
             RuntimeError::Signals(e) => write!(f, "installing the signal handlers: {e}"),
         }
@@ -107,7 +109,13 @@ const SIGNALS: [i32; 3] = [signal_hook::consts::SIGINT, signal_hook::consts::SIG
 
 /// Run `control` at its period on `link` until a signal, the hooks' `Quit`, `max_steps`, or a
 /// failure; always ends with the zero command.
-pub fn run<A: Actor, H: Hooks<A>>(control: &mut ControlStep<A>, link: &RosLink, out: &OutputSettings, hooks: &mut H, max_steps: Option<u64>) -> Result<Finished, RuntimeError<H::Error>> {
+pub fn run<A: Actor, H: Hooks<A>>(
+    control: &mut ControlStep<A>,
+    link: &RosLink,
+    out: &OutputSettings,
+    hooks: &mut H,
+    max_steps: Option<u64>,
+) -> Result<Finished, RuntimeError<H::Error>> {
     let signal = Arc::new(AtomicUsize::new(0));
     for s in SIGNALS {
         signal_hook::flag::register_usize(s, Arc::clone(&signal), s as usize).map_err(RuntimeError::Signals)?;
@@ -176,7 +184,13 @@ impl LoopState {
         }
     }
 
-    fn tick<A: Actor, H: Hooks<A>>(&mut self, control: &mut ControlStep<A>, link: &RosLink, out: &OutputSettings, hooks: &mut H) -> Result<Directive, H::Error> {
+    fn tick<A: Actor, H: Hooks<A>>(
+        &mut self,
+        control: &mut ControlStep<A>,
+        link: &RosLink,
+        out: &OutputSettings,
+        hooks: &mut H,
+    ) -> Result<Directive, H::Error> {
         let now = Now::read();
         let directive = hooks.before_step(now.mono, control.actor_mut(), link)?;
         match directive {

@@ -15,9 +15,14 @@ use crate::weights::{self, Backbone};
 /// Where the encoder's weights came from, for logs and reports.
 #[derive(Debug, Clone, PartialEq)]
 pub enum EncoderSource {
-    File { path: std::path::PathBuf, sha256: String },
+    File {
+        path: std::path::PathBuf,
+        sha256: String,
+    },
     /// Randomly initialised: good for timing and plumbing, useless for manipulation.
-    Generated { seed: i64 },
+    Generated {
+        seed: i64,
+    },
 }
 
 impl std::fmt::Display for EncoderSource {

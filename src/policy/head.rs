@@ -98,9 +98,8 @@ impl Head {
         let actions = actions.f_to_device(mean.device()).map_err(PolicyError::torch)?;
         let z = (actions - &mean) * self.log_std.exp().reciprocal();
         let log_two_pi = (2.0 * std::f64::consts::PI).ln();
-        let per_sample = z.square().sum_dim_intlist(-1, false, Kind::Float) * 0.5
-            + self.log_std.sum(Kind::Float)
-            + 0.5 * log_two_pi * self.dims.action_dim as f64;
+        let per_sample =
+            z.square().sum_dim_intlist(-1, false, Kind::Float) * 0.5 + self.log_std.sum(Kind::Float) + 0.5 * log_two_pi * self.dims.action_dim as f64;
         Ok(per_sample.mean(Kind::Float))
     }
 }
@@ -110,4 +109,3 @@ impl std::fmt::Debug for Head {
         f.debug_struct("Head").field("dims", &self.dims).finish()
     }
 }
-

@@ -174,9 +174,12 @@ impl Preprocessor {
         }
         let src = fast_image_resize::images::ImageRef::new(frame.width, frame.height, &frame.rgb, PixelType::U8x3).map_err(|_| bad())?;
         let mut dst = Image::new(CROP, CROP, PixelType::U8x3);
-        let options = ResizeOptions::new()
-            .resize_alg(ResizeAlg::Convolution(FilterType::Bilinear))
-            .crop(f64::from(crop.left), f64::from(crop.top), f64::from(crop.width), f64::from(crop.height));
+        let options = ResizeOptions::new().resize_alg(ResizeAlg::Convolution(FilterType::Bilinear)).crop(
+            f64::from(crop.left),
+            f64::from(crop.top),
+            f64::from(crop.width),
+            f64::from(crop.height),
+        );
         self.resizer.resize(&src, &mut dst, &options).map_err(|_| bad())?;
         let mut out = vec![0f32; 3 * (CROP * CROP) as usize];
         for (y, row) in dst.buffer().chunks_exact(CROP as usize * 3).enumerate() {
@@ -230,7 +233,8 @@ mod tests {
     #[test]
     fn channel_orders_agree() {
         let rgb = ImageFrame::rgb8(2, 1, vec![10, 20, 30, 40, 50, 60]);
-        let bgra = ImageFrame { width: 2, height: 1, encoding: "bgra8".into(), step: 12, data: vec![30, 20, 10, 255, 60, 50, 40, 255, 0, 0, 0, 0][..8].to_vec() };
+        let bgra =
+            ImageFrame { width: 2, height: 1, encoding: "bgra8".into(), step: 12, data: vec![30, 20, 10, 255, 60, 50, 40, 255, 0, 0, 0, 0][..8].to_vec() };
         // step 12 with 8 bytes of data is a size error, not a silent read.
         assert!(matches!(to_packed_rgb(&bgra), Err(FrameError::Size { .. })));
         let bgra = ImageFrame { step: 8, ..bgra };

@@ -27,7 +27,9 @@ const STORE_QUALITY: u8 = 95;
 impl StoredFrame {
     fn store(frame: &PackedRgb) -> Result<StoredFrame, String> {
         let mut jpeg = Vec::with_capacity(frame.rgb.len() / 8);
-        jpeg_encoder::Encoder::new(&mut jpeg, STORE_QUALITY).encode(&frame.rgb, frame.width as u16, frame.height as u16, jpeg_encoder::ColorType::Rgb).map_err(|e| e.to_string())?;
+        jpeg_encoder::Encoder::new(&mut jpeg, STORE_QUALITY)
+            .encode(&frame.rgb, frame.width as u16, frame.height as u16, jpeg_encoder::ColorType::Rgb)
+            .map_err(|e| e.to_string())?;
         Ok(StoredFrame { width: frame.width, height: frame.height, jpeg })
     }
 
@@ -72,7 +74,10 @@ fn episode_files(dirs: &[PathBuf]) -> Result<Vec<PathBuf>, PretrainError> {
         let entries = std::fs::read_dir(dir).map_err(|source| PretrainError::Io { path: dir.clone(), source })?;
         let mut here: Vec<PathBuf> = entries.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.extension().is_some_and(|x| x == "mcap")).collect();
         if here.is_empty() {
-            return Err(PretrainError::Data { path: dir.clone(), why: "no .mcap episodes in this folder; record some with mcr dataset, mcr collect or mcr teleop".into() });
+            return Err(PretrainError::Data {
+                path: dir.clone(),
+                why: "no .mcap episodes in this folder; record some with mcr dataset, mcr collect or mcr teleop".into(),
+            });
         }
         here.sort();
         files.extend(here);
@@ -88,7 +93,12 @@ fn read_episode(path: &Path, pre: &mut Preprocessor) -> Result<(PretrainEpisode,
     if steps.len() < MIN_EPISODE_STEPS {
         return Err(bad(format!("{} steps; a pre-training sample needs {MIN_EPISODE_STEPS} frames of one episode", steps.len())));
     }
-    let mut out = PretrainEpisode { name: path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(), frames: Vec::new(), states: Vec::new(), actions: Vec::new() };
+    let mut out = PretrainEpisode {
+        name: path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(),
+        frames: Vec::new(),
+        states: Vec::new(),
+        actions: Vec::new(),
+    };
     for s in &steps {
         let rgb = crate::policy::preprocess::to_packed_rgb(&s.image).map_err(|e| bad(format!("image at {} ns: {e}", s.log_ns)))?;
         let resized = pre.resize_short_side(s.image.width, s.image.height, rgb).map_err(|e| bad(format!("image at {} ns: {e}", s.log_ns)))?;
@@ -145,7 +155,10 @@ pub fn load(dirs: &[PathBuf], threads: usize, progress: &indicatif::ProgressBar)
                 })
             })
             .collect();
-        handles.into_iter().map(|h| h.join().unwrap_or_else(|_| Err(PretrainError::Data { path: PathBuf::from("<reader thread>"), why: "a reader thread panicked".into() }))).collect()
+        handles
+            .into_iter()
+            .map(|h| h.join().unwrap_or_else(|_| Err(PretrainError::Data { path: PathBuf::from("<reader thread>"), why: "a reader thread panicked".into() })))
+            .collect()
     });
     let mut read = Vec::with_capacity(files.len());
     for r in results {
@@ -159,7 +172,10 @@ pub fn load(dirs: &[PathBuf], threads: usize, progress: &indicatif::ProgressBar)
             Some((first, r)) if (r - hz).abs() > 1e-9 => {
                 return Err(PretrainError::Data {
                     path: files[i].clone(),
-                    why: format!("recorded at {hz} Hz, but {} at {r} Hz; actions are per-step deltas, so one run needs one control rate", files[first].display()),
+                    why: format!(
+                        "recorded at {hz} Hz, but {} at {r} Hz; actions are per-step deltas, so one run needs one control rate",
+                        files[first].display()
+                    ),
                 })
             }
             Some(_) => {}
@@ -169,5 +185,13 @@ pub fn load(dirs: &[PathBuf], threads: usize, progress: &indicatif::ProgressBar)
     let episodes: Vec<PretrainEpisode> = read.into_iter().map(|(e, _, _)| e).collect();
     let (state_mean, state_std) = stats(episodes.iter().flat_map(|e| e.states.iter().copied()), STATE_STD_FLOOR);
     let (action_mean, action_std) = stats(episodes.iter().flat_map(|e| e.actions.iter().copied()), ACTION_STD_FLOOR);
-    Ok(PretrainData { episodes, control_rate_hz: rate.map_or(0.0, |(_, r)| r), sha256: weights::sha256_hex(hashes.as_bytes()), state_mean, state_std, action_mean, action_std })
+    Ok(PretrainData {
+        episodes,
+        control_rate_hz: rate.map_or(0.0, |(_, r)| r),
+        sha256: weights::sha256_hex(hashes.as_bytes()),
+        state_mean,
+        state_std,
+        action_mean,
+        action_std,
+    })
 }

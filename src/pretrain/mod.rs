@@ -69,7 +69,17 @@ pub struct PretrainConfig {
 
 impl Default for PretrainConfig {
     fn default() -> Self {
-        PretrainConfig { backbone: Backbone::Resnet18, objectives: ObjectiveSet::MCR, steps: 3000, batch: 32, learning_rate: 1e-4, crop_scale: (0.5, 1.0), seed: 0, checkpoint_every: 100, bf16: false }
+        PretrainConfig {
+            backbone: Backbone::Resnet18,
+            objectives: ObjectiveSet::MCR,
+            steps: 3000,
+            batch: 32,
+            learning_rate: 1e-4,
+            crop_scale: (0.5, 1.0),
+            seed: 0,
+            checkpoint_every: 100,
+            bf16: false,
+        }
     }
 }
 
@@ -304,7 +314,10 @@ impl Run {
 fn safetensors_meta(path: &Path, key: &str) -> Result<String, PretrainError> {
     let bytes = std::fs::read(path).map_err(|source| PretrainError::Io { path: path.to_owned(), source })?;
     let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).map_err(|e| PretrainError::Resume { path: path.to_owned(), why: e.to_string() })?;
-    meta.metadata().as_ref().and_then(|m| m.get(key).cloned()).ok_or_else(|| PretrainError::Resume { path: path.to_owned(), why: format!("no {key} in its metadata") })
+    meta.metadata()
+        .as_ref()
+        .and_then(|m| m.get(key).cloned())
+        .ok_or_else(|| PretrainError::Resume { path: path.to_owned(), why: format!("no {key} in its metadata") })
 }
 
 /// Write through a temporary file and rename, so a crash never leaves half a file under `path`.
@@ -316,12 +329,27 @@ fn write_atomically(path: &Path, write: impl FnOnce(&Path) -> Result<(), Pretrai
 
 /// Pre-train on `data` (read from `data_dirs`) and write the encoder to `out`; with `resume`,
 /// continue from `out`'s checkpoint up to `config.steps`.
-pub fn pretrain(data: &PretrainData, data_dirs: &[PathBuf], config: &PretrainConfig, device: Device, out: &Path, resume: bool, progress: &indicatif::ProgressBar) -> Result<PretrainReport, PretrainError> {
+pub fn pretrain(
+    data: &PretrainData,
+    data_dirs: &[PathBuf],
+    config: &PretrainConfig,
+    device: Device,
+    out: &Path,
+    resume: bool,
+    progress: &indicatif::ProgressBar,
+) -> Result<PretrainReport, PretrainError> {
     if config.batch < 2 {
-        return Err(PretrainError::Config(format!("batch {} is too small: time contrast takes its negatives from the other samples of a batch (at least 2)", config.batch)));
+        return Err(PretrainError::Config(format!(
+            "batch {} is too small: time contrast takes its negatives from the other samples of a batch (at least 2)",
+            config.batch
+        )));
     }
     if data.episodes.len() < config.batch {
-        return Err(PretrainError::Config(format!("{} episodes for batch {}: each sample of a batch comes from its own episode; record more episodes or lower --batch", data.episodes.len(), config.batch)));
+        return Err(PretrainError::Config(format!(
+            "{} episodes for batch {}: each sample of a batch comes from its own episode; record more episodes or lower --batch",
+            data.episodes.len(),
+            config.batch
+        )));
     }
     let dir = work_dir(out);
     std::fs::create_dir_all(&dir).map_err(|source| PretrainError::Io { path: dir.clone(), source })?;
@@ -367,14 +395,23 @@ pub fn pretrain(data: &PretrainData, data_dirs: &[PathBuf], config: &PretrainCon
         let batch = build_batch(data, config, step, &mut pre)?;
         let b = config.batch as i64;
         let z = run.encoder.forward(&batch.images.to_device(device), true).view([b, sampler::FRAMES as i64, -1]);
-        let losses = run.heads.losses(&z, &batch.windows.to_device(device), &batch.actions.to_device(device), &batch.shuffles_s0.to_device(device), &batch.shuffles_s2.to_device(device));
+        let losses = run.heads.losses(
+            &z,
+            &batch.windows.to_device(device),
+            &batch.actions.to_device(device),
+            &batch.shuffles_s0.to_device(device),
+            &batch.shuffles_s2.to_device(device),
+        );
         let total = losses.total(config.objectives);
         run.adam.zero_grad();
         total.backward();
         run.adam.apply();
         let values = [&losses.tcl, &losses.dynamics, &losses.action].map(|t| t.double_value(&[]));
         if values.iter().any(|v| !v.is_finite()) {
-            return Err(PretrainError::Config(format!("step {step}: a loss is not finite (tcl {}, dyn {}, act {}); lower --lr", values[0], values[1], values[2])));
+            return Err(PretrainError::Config(format!(
+                "step {step}: a loss is not finite (tcl {}, dyn {}, act {}); lower --lr",
+                values[0], values[1], values[2]
+            )));
         }
         report.tcl.push(values[0]);
         report.dynamics.push(values[1]);
@@ -387,7 +424,11 @@ pub fn pretrain(data: &PretrainData, data_dirs: &[PathBuf], config: &PretrainCon
         // Without a terminal (a log file, CI) the bar is hidden: say where the run is instead.
         if progress.is_hidden() && report.steps_done % LOG_EVERY == 0 {
             let per_step = started.elapsed().as_secs_f64() / (report.steps_done - first_step) as f64;
-            tracing::info!("step {}/{}: tcl {tcl:.3}, dyn {dynamics:.3}, act {action:.3} (last 25 steps); {per_step:.2} s a step", report.steps_done, config.steps);
+            tracing::info!(
+                "step {}/{}: tcl {tcl:.3}, dyn {dynamics:.3}, act {action:.3} (last 25 steps); {per_step:.2} s a step",
+                report.steps_done,
+                config.steps
+            );
         }
         if report.steps_done % config.checkpoint_every == 0 || report.steps_done == config.steps {
             checkpoint(&run, &report, &dir, out)?;
@@ -404,7 +445,9 @@ fn checkpoint(run: &Run, report: &PretrainReport, dir: &Path, out: &Path) -> Res
     run.write_encoder(out, report)?;
     let text = serde_json::to_string_pretty(report).map_err(|e| PretrainError::Config(e.to_string()))?;
     write_atomically(&dir.join(REPORT_FILE), |tmp| std::fs::write(tmp, text).map_err(|source| PretrainError::Io { path: tmp.to_owned(), source }))?;
-    let smooth = |v: &[f64]| -> Vec<f64> { (0..v.len()).map(|i| v[i.saturating_sub(24)..=i].iter().sum::<f64>() / (i - i.saturating_sub(24) + 1) as f64).collect() };
+    let smooth =
+        |v: &[f64]| -> Vec<f64> { (0..v.len()).map(|i| v[i.saturating_sub(24)..=i].iter().sum::<f64>() / (i - i.saturating_sub(24) + 1) as f64).collect() };
     let series = [smooth(&report.tcl), smooth(&report.dynamics), smooth(&report.action)];
-    crate::train::plot_curves(&dir.join(PLOT_FILE), &series.iter().map(Vec::as_slice).collect::<Vec<_>>()).map_err(|why| PretrainError::Data { path: dir.join(PLOT_FILE), why })
+    crate::train::plot_curves(&dir.join(PLOT_FILE), &series.iter().map(Vec::as_slice).collect::<Vec<_>>())
+        .map_err(|why| PretrainError::Data { path: dir.join(PLOT_FILE), why })
 }

@@ -88,7 +88,12 @@ impl Heads {
     /// the same `nn.Sequential`s (`dynamics.0.weight`, …, `action.7.bias`).
     pub fn new(root: &nn::Path, feature_dim: i64) -> Heads {
         let d = root / "dynamics";
-        let dynamics = nn::seq().add(nn::linear(&d / "0", WINDOW_DIM as i64, DYNAMICS_HIDDEN, Default::default())).add_fn(|x| x.relu()).add(nn::linear(&d / "2", DYNAMICS_HIDDEN, feature_dim, Default::default()));
+        let dynamics = nn::seq().add(nn::linear(&d / "0", WINDOW_DIM as i64, DYNAMICS_HIDDEN, Default::default())).add_fn(|x| x.relu()).add(nn::linear(
+            &d / "2",
+            DYNAMICS_HIDDEN,
+            feature_dim,
+            Default::default(),
+        ));
         let a = root / "action";
         let action = nn::seq()
             .add(nn::linear(&a / "0", feature_dim, ACTION_BOTTLENECK, Default::default()))

@@ -74,7 +74,11 @@ fn read_file(path: &Path) -> Result<Vec<u8>, RecordError> {
 
 /// The last `mcr_episode` metadata record in `bytes`.
 fn metadata(path: &Path, bytes: &[u8], lenient: bool) -> Result<EpisodeMeta, RecordError> {
-    let reader = if lenient { mcap::read::LinearReader::new_with_options(bytes, mcap::read::Options::IgnoreEndMagic.into()) } else { mcap::read::LinearReader::new(bytes) };
+    let reader = if lenient {
+        mcap::read::LinearReader::new_with_options(bytes, mcap::read::Options::IgnoreEndMagic.into())
+    } else {
+        mcap::read::LinearReader::new(bytes)
+    };
     let reader = reader.map_err(|e| RecordError::Damaged { path: path.to_owned(), why: e.to_string() })?;
     let mut last = None;
     for record in reader {
@@ -125,7 +129,11 @@ impl Episode {
         if self.topics[i].schema != T::type_name() {
             return Err(self.content(format!("{topic} holds {}, expected {}", self.topics[i].schema, T::type_name())));
         }
-        self.messages.iter().filter(|m| m.topic == i).map(|m| msg::from_cdr(&m.data).map(|v| (m.log_ns, v)).map_err(|e| self.content(format!("undecodable {} on {topic}: {e}", T::type_name())))).collect()
+        self.messages
+            .iter()
+            .filter(|m| m.topic == i)
+            .map(|m| msg::from_cdr(&m.data).map(|v| (m.log_ns, v)).map_err(|e| self.content(format!("undecodable {} on {topic}: {e}", T::type_name()))))
+            .collect()
     }
 
     /// The commanded actions, in order.
@@ -137,7 +145,8 @@ impl Episode {
         arrays
             .into_iter()
             .map(|(t, a)| {
-                let v: [f64; 7] = a.data.as_slice().try_into().map_err(|_| self.content(format!("an action on {ACTION_TOPIC} has {} values, expected 7", a.data.len())))?;
+                let v: [f64; 7] =
+                    a.data.as_slice().try_into().map_err(|_| self.content(format!("an action on {ACTION_TOPIC} has {} values, expected 7", a.data.len())))?;
                 Ok((t, Action { delta_position_m: Vector3::new(v[0], v[1], v[2]), delta_rotation_rad: Vector3::new(v[3], v[4], v[5]), gripper: v[6] }))
             })
             .collect()
@@ -145,14 +154,22 @@ impl Episode {
 
     /// The flange path as recorded.
     pub fn ee_path(&self) -> Result<Vec<(u64, Vector3<f64>)>, RecordError> {
-        Ok(self.decoded::<msg::PoseStamped>(EE_POSE_TOPIC)?.into_iter().map(|(t, p)| (t, Vector3::new(p.pose.position.x, p.pose.position.y, p.pose.position.z))).collect())
+        Ok(self
+            .decoded::<msg::PoseStamped>(EE_POSE_TOPIC)?
+            .into_iter()
+            .map(|(t, p)| (t, Vector3::new(p.pose.position.x, p.pose.position.y, p.pose.position.z)))
+            .collect())
     }
 
     fn images(&self) -> Result<Vec<(u64, ImageFrame)>, RecordError> {
         let raw = &self.meta.image_topic;
         let jpeg = format!("{raw}/compressed");
         if self.topics.iter().any(|t| t.name == *raw) {
-            return Ok(self.decoded::<msg::Image>(raw)?.into_iter().map(|(t, m)| (t, ImageFrame { width: m.width, height: m.height, encoding: m.encoding, step: m.step, data: m.data })).collect());
+            return Ok(self
+                .decoded::<msg::Image>(raw)?
+                .into_iter()
+                .map(|(t, m)| (t, ImageFrame { width: m.width, height: m.height, encoding: m.encoding, step: m.step, data: m.data }))
+                .collect());
         }
         if !self.topics.iter().any(|t| t.name == jpeg) {
             return Err(self.content(format!("no camera images (neither {raw} nor {jpeg})")));
@@ -160,7 +177,9 @@ impl Episode {
         self.decoded::<msg::CompressedImage>(&jpeg)?
             .into_iter()
             .map(|(t, m)| {
-                let img = image::load_from_memory_with_format(&m.data, image::ImageFormat::Jpeg).map_err(|e| self.content(format!("undecodable JPEG on {jpeg}: {e}")))?.to_rgb8();
+                let img = image::load_from_memory_with_format(&m.data, image::ImageFormat::Jpeg)
+                    .map_err(|e| self.content(format!("undecodable JPEG on {jpeg}: {e}")))?
+                    .to_rgb8();
                 Ok((t, ImageFrame::rgb8(img.width(), img.height(), img.into_raw())))
             })
             .collect()
@@ -244,7 +263,8 @@ pub fn recover(path: &Path, out: &Path) -> Result<u64, RecordError> {
     let bytes = read_file(path)?;
     let mut meta = metadata(path, &bytes, true)?;
     meta.success = None;
-    let stream = mcap::MessageStream::new_with_options(&bytes, mcap::read::Options::IgnoreEndMagic.into()).map_err(|e| RecordError::Damaged { path: path.to_owned(), why: e.to_string() })?;
+    let stream = mcap::MessageStream::new_with_options(&bytes, mcap::read::Options::IgnoreEndMagic.into())
+        .map_err(|e| RecordError::Damaged { path: path.to_owned(), why: e.to_string() })?;
     let file = std::fs::File::create(out).map_err(|source| RecordError::Create { path: out.to_owned(), source })?;
     let fail = |e: mcap::McapError| RecordError::Write { path: out.to_owned(), messages: 0, why: mcap_why(&e) };
     let mut w = mcap::WriteOptions::new().profile("ros2").compression(None).create(std::io::BufWriter::new(file)).map_err(fail)?;

@@ -49,7 +49,8 @@ impl Schema for msg::CompressedImage {
 
 impl Schema for msg::CameraInfo {
     const FIELDS: &'static str = "std_msgs/Header header\nuint32 height\nuint32 width\nstring distortion_model\nfloat64[] d\nfloat64[9] k\nfloat64[9] r\nfloat64[12] p\nuint32 binning_x\nuint32 binning_y\nRegionOfInterest roi";
-    const USES: &'static [(&'static str, &'static str)] = &[("std_msgs/Header", HEADER), ("builtin_interfaces/Time", TIME), ("sensor_msgs/RegionOfInterest", ROI)];
+    const USES: &'static [(&'static str, &'static str)] =
+        &[("std_msgs/Header", HEADER), ("builtin_interfaces/Time", TIME), ("sensor_msgs/RegionOfInterest", ROI)];
 }
 
 impl Schema for msg::JointState {

@@ -166,7 +166,11 @@ impl Recorder {
             Some(Ok(r)) => r?,
             _ => return Err(RecordError::Write { path: self.part.clone(), messages: 0, why: "the recording thread panicked".into() }),
         };
-        std::fs::rename(&self.part, &self.path).map_err(|e| RecordError::Write { path: self.part.clone(), messages: summary.messages, why: format!("renaming it to {}: {e}", self.path.display()) })?;
+        std::fs::rename(&self.part, &self.path).map_err(|e| RecordError::Write {
+            path: self.part.clone(),
+            messages: summary.messages,
+            why: format!("renaming it to {}: {e}", self.path.display()),
+        })?;
         Ok(summary)
     }
 }
@@ -202,7 +206,8 @@ fn channel<T: Schema>(w: &mut mcap::Writer<BufWriter<File>>, topic: &str) -> mca
 impl Output {
     fn open(path: &Path, file: BufWriter<File>, meta: &EpisodeMeta, image_format: ImageFormat) -> Result<Output, RecordError> {
         let fail = |e: mcap::McapError| RecordError::Write { path: path.to_owned(), messages: 0, why: mcap_why(&e) };
-        let mut writer = mcap::WriteOptions::new().profile("ros2").library(format!("mcr {}", env!("CARGO_PKG_VERSION"))).compression(None).create(file).map_err(fail)?;
+        let mut writer =
+            mcap::WriteOptions::new().profile("ros2").library(format!("mcr {}", env!("CARGO_PKG_VERSION"))).compression(None).create(file).map_err(fail)?;
         let image = match image_format {
             ImageFormat::Raw => channel::<msg::Image>(&mut writer, &meta.image_topic),
             ImageFormat::Jpeg { .. } => channel::<msg::CompressedImage>(&mut writer, &format!("{}/compressed", meta.image_topic)),
@@ -243,7 +248,9 @@ impl Output {
             match job {
                 Job::Sample { log_ns, sample } => self.write(log_ns, sample)?,
                 Job::Finish(meta) => {
-                    self.writer.write_metadata(&mcap::records::Metadata { name: META_NAME.into(), metadata: meta.to_map() }).map_err(|e| self.fail(mcap_why(&e)))?;
+                    self.writer
+                        .write_metadata(&mcap::records::Metadata { name: META_NAME.into(), metadata: meta.to_map() })
+                        .map_err(|e| self.fail(mcap_why(&e)))?;
                     self.writer.finish().map_err(|e| self.fail(mcap_why(&e)))?;
                     busy += t.elapsed();
                     let bytes = std::fs::metadata(&self.path).map(|m| m.len()).unwrap_or(0);
@@ -299,9 +306,9 @@ fn encode_jpeg(m: &msg::Image, quality: u8) -> Result<msg::CompressedImage, Stri
     };
     let (w, h) = (m.width as usize, m.height as usize);
     // Drop any row padding.
-    let packed: Vec<u8> = if m.step as usize == w * 3 { m.data.clone() } else { m.data.chunks(m.step as usize).take(h).flat_map(|r| r[..w * 3].to_vec()).collect() };
+    let packed: Vec<u8> =
+        if m.step as usize == w * 3 { m.data.clone() } else { m.data.chunks(m.step as usize).take(h).flat_map(|r| r[..w * 3].to_vec()).collect() };
     let mut out = Vec::with_capacity(w * h / 4);
     jpeg_encoder::Encoder::new(&mut out, quality).encode(&packed, m.width as u16, m.height as u16, color).map_err(|e| e.to_string())?;
     Ok(msg::CompressedImage { header: m.header.clone(), format: format!("{}; jpeg compressed bgr8", m.encoding), data: out })
 }
-

@@ -175,10 +175,7 @@ impl SafetyFilter {
         qd *= scale;
         v *= scale;
         w *= scale;
-        let target_in_base = Isometry3::from_parts(
-            Translation3::from(p + v * period_s),
-            UnitQuaternion::from_scaled_axis(w * period_s) * pose.rotation,
-        );
+        let target_in_base = Isometry3::from_parts(Translation3::from(p + v * period_s), UnitQuaternion::from_scaled_axis(w * period_s) * pose.rotation);
         Ok(SafeCommand {
             linear_m_s: v,
             angular_rad_s: w,
@@ -323,7 +320,11 @@ mod tests {
             if rng.below(0, 20) == 0 {
                 q[rng.below(0, 6)] = wild(&mut rng);
             }
-            let a = Action { delta_position_m: Vector3::new(wild(&mut rng), wild(&mut rng), wild(&mut rng)), delta_rotation_rad: Vector3::new(wild(&mut rng), wild(&mut rng), wild(&mut rng)), gripper: wild(&mut rng) };
+            let a = Action {
+                delta_position_m: Vector3::new(wild(&mut rng), wild(&mut rng), wild(&mut rng)),
+                delta_rotation_rad: Vector3::new(wild(&mut rng), wild(&mut rng), wild(&mut rng)),
+                gripper: wild(&mut rng),
+            };
             let period = 0.1;
             let c = match f.filter(&a, &q, period) {
                 Ok(c) => c,
@@ -368,6 +369,9 @@ mod tests {
             }
         }
         println!("{cases} cases: {ok} commands checked ({inside_runs} from inside the box), {refused} refused as non-finite");
-        assert!(ok > cases / 4 && refused > 0 && inside_runs > cases / 20, "the generator misses the interesting cases: {ok} checked, {inside_runs} inside, {refused} refused");
+        assert!(
+            ok > cases / 4 && refused > 0 && inside_runs > cases / 20,
+            "the generator misses the interesting cases: {ok} checked, {inside_runs} inside, {refused} refused"
+        );
     }
 }

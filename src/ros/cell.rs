@@ -47,7 +47,10 @@ pub struct TrajectoryPoint {
 #[derive(Debug, Clone, PartialEq)]
 pub enum Motion {
     /// Flange linear (m/s) and angular (rad/s) velocity in the base frame.
-    Twist { linear: [f64; 3], angular: [f64; 3] },
+    Twist {
+        linear: [f64; 3],
+        angular: [f64; 3],
+    },
     JointVelocities([f64; 6]),
     /// Followed from receipt until its last point's time, then the arm holds there.
     Trajectory(Vec<TrajectoryPoint>),

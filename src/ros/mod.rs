@@ -18,8 +18,8 @@ use std::time::{Duration, Instant};
 
 use crossbeam_channel::{Receiver, Sender};
 use ros2_client::dds::rustdds::mio1::{Events, Interest, Poll, Token};
-use ros2_client::{Context, ContextOptions, MessageTypeName, Name, Node, NodeName, NodeOptions, QosProfile, Publisher, Subscription};
 use ros2_client::qos::{Durability, History, WhenFull};
+use ros2_client::{Context, ContextOptions, MessageTypeName, Name, Node, NodeName, NodeOptions, Publisher, QosProfile, Subscription};
 
 use crate::config::QosChoice;
 use crate::fault::Fault;
@@ -72,8 +72,14 @@ impl<T> Latest<T> {
 enum StampRefusal {
     /// The same stamp as the last accepted message: a frozen camera republishing, not news.
     Repeated,
-    Older { stamp_ns: i64, last_ns: i64 },
-    Future { ahead_ms: i64, tolerance_ms: i64 },
+    Older {
+        stamp_ns: i64,
+        last_ns: i64,
+    },
+    Future {
+        ahead_ms: i64,
+        tolerance_ms: i64,
+    },
 }
 
 impl std::fmt::Display for StampRefusal {
@@ -426,7 +432,10 @@ impl NodeThread {
                 return;
             }
         };
-        let registered = poll.registry().register(&mut self.images, IMAGES, Interest::READABLE).and_then(|_| poll.registry().register(&mut self.joints, JOINTS, Interest::READABLE));
+        let registered = poll
+            .registry()
+            .register(&mut self.images, IMAGES, Interest::READABLE)
+            .and_then(|_| poll.registry().register(&mut self.joints, JOINTS, Interest::READABLE));
         if let Err(e) = registered {
             tracing::error!("ROS thread cannot watch its subscriptions: {e}");
             return;
@@ -509,7 +518,15 @@ impl NodeThread {
                             // Copied only while an episode is being recorded.
                             if io.recording() {
                                 let f = &frame;
-                                let copy = msg::Image { header: header.clone(), height: f.height, width: f.width, encoding: f.encoding.clone(), is_bigendian, step: f.step, data: f.data.clone() };
+                                let copy = msg::Image {
+                                    header: header.clone(),
+                                    height: f.height,
+                                    width: f.width,
+                                    encoding: f.encoding.clone(),
+                                    is_bigendian,
+                                    step: f.step,
+                                    data: f.data.clone(),
+                                };
                                 io.record(|| crate::record::Sample::Image(copy));
                             }
                             io.images.put(StampedFrame { stamp_ns: stamp, frame_id: header.frame_id, frame }, now);

@@ -75,9 +75,16 @@ pub struct EpisodeSpec {
 }
 
 /// Run one episode of `cell`'s task with `actor`.
-pub fn run_episode(cell: &mut Cell, spec: &EpisodeSpec, actor: &mut dyn EpisodeActor, filter: &SafetyFilter, record: Option<&RecordSetup>) -> Result<EpisodeOutcome, SimError> {
+pub fn run_episode(
+    cell: &mut Cell,
+    spec: &EpisodeSpec,
+    actor: &mut dyn EpisodeActor,
+    filter: &SafetyFilter,
+    record: Option<&RecordSetup>,
+) -> Result<EpisodeOutcome, SimError> {
     cell.reset(spec.start);
-    let mut out = EpisodeOutcome { success: false, steps: 0, refused: 0, actor_errors: 0, final_object_position: Vector3::zeros(), ee_path: Vec::new(), duration_s: 0.0 };
+    let mut out =
+        EpisodeOutcome { success: false, steps: 0, refused: 0, actor_errors: 0, final_object_position: Vector3::zeros(), ee_path: Vec::new(), duration_s: 0.0 };
     let camera_period = 1.0 / spec.camera_rate_hz;
     let mut next_frame_s = 0.0;
     let mut image = cell.render()?;
@@ -103,7 +110,11 @@ pub fn run_episode(cell: &mut Cell, spec: &EpisodeSpec, actor: &mut dyn EpisodeA
             }
         };
         let commanded = match filter.filter(&action, &q, spec.period_s) {
-            Ok(c) => Action { delta_position_m: c.linear_m_s * spec.period_s, delta_rotation_rad: c.angular_rad_s * spec.period_s, gripper: c.gripper.unwrap_or(action.gripper) },
+            Ok(c) => Action {
+                delta_position_m: c.linear_m_s * spec.period_s,
+                delta_rotation_rad: c.angular_rad_s * spec.period_s,
+                gripper: c.gripper.unwrap_or(action.gripper),
+            },
             Err(stop) => {
                 out.refused += 1;
                 tracing::warn!("safety filter refused step {}: {stop}; holding still", out.steps);
@@ -112,7 +123,15 @@ pub fn run_episode(cell: &mut Cell, spec: &EpisodeSpec, actor: &mut dyn EpisodeA
         };
         if let Some(r) = record {
             let a = &commanded;
-            let values = [a.delta_position_m.x, a.delta_position_m.y, a.delta_position_m.z, a.delta_rotation_rad.x, a.delta_rotation_rad.y, a.delta_rotation_rad.z, a.gripper];
+            let values = [
+                a.delta_position_m.x,
+                a.delta_position_m.y,
+                a.delta_position_m.z,
+                a.delta_rotation_rad.x,
+                a.delta_rotation_rad.y,
+                a.delta_rotation_rad.z,
+                a.gripper,
+            ];
             r.recorder.record(stamp_ns(cell, r), Sample::Action(values));
         }
         cell.step_observed(&commanded, spec.period_s, |c| {
@@ -166,7 +185,16 @@ fn record_joints(cell: &Cell, r: &RecordSetup) {
     let knuckle = joints.position[JOINT_NAMES.len()];
     r.recorder.record(t, Sample::Joints(joints));
     r.recorder.record(t, Sample::EePose(msg::PoseStamped { header: header(cell, r, "base_link"), pose: msg::Pose::from(&cell.tool0_pose()) }));
-    r.recorder.record(t, Sample::Gripper(msg::JointState { header: header(cell, r, ""), name: vec![r.gripper_joint.to_owned()], position: vec![knuckle], velocity: Vec::new(), effort: Vec::new() }));
+    r.recorder.record(
+        t,
+        Sample::Gripper(msg::JointState {
+            header: header(cell, r, ""),
+            name: vec![r.gripper_joint.to_owned()],
+            position: vec![knuckle],
+            velocity: Vec::new(),
+            effort: Vec::new(),
+        }),
+    );
 }
 
 fn record_image(cell: &Cell, r: &RecordSetup, frame: &ImageFrame) {

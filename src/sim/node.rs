@@ -124,7 +124,13 @@ pub fn run(setup: &SimSetup, task: TaskKind, start: Start, domain_id: u16, stop:
         image_sent: Instant::now(),
         stats: SimNodeStats::default(),
     };
-    tracing::info!("stand-in: task {task}, seed {}, start spread {}, {:?} clock, physics step {} ms", start.seed, start.spread(), c.clock.mode, node.cell.timestep() * 1e3);
+    tracing::info!(
+        "stand-in: task {task}, seed {}, start spread {}, {:?} clock, physics step {} ms",
+        start.seed,
+        start.spread(),
+        c.clock.mode,
+        node.cell.timestep() * 1e3
+    );
     node.publish_due()?;
     let started = Instant::now();
     let done = |n: &SimNode| stop.load(Ordering::SeqCst) || duration_s.is_some_and(|d| n.cell.time() >= d - 1e-9);
@@ -229,7 +235,10 @@ impl SimNode<'_> {
             self.stats.fell_behind += 1;
             steps = 1;
             if self.stats.fell_behind == 1 || self.stats.fell_behind.is_multiple_of(100) {
-                tracing::warn!("the stand-in is {behind:.2} s behind real time ({} times so far); lock_step mode keeps a slow machine deterministic", self.stats.fell_behind);
+                tracing::warn!(
+                    "the stand-in is {behind:.2} s behind real time ({} times so far); lock_step mode keeps a slow machine deterministic",
+                    self.stats.fell_behind
+                );
             }
         }
         for _ in 0..steps.max(0) {
@@ -329,16 +338,24 @@ pub fn camera_info(cam: &crate::config::CameraCalibration, header: msg::Header) 
 enum Active {
     Still,
     /// Servo stops the arm when no twist came for its timeout.
-    Twist { drive: Drive, until_s: f64 },
+    Twist {
+        drive: Drive,
+        until_s: f64,
+    },
     /// The forward velocity controller keeps its last command, however old.
     Velocity(Drive),
-    Trajectory { from_s: f64, points: Vec<TrajectoryPoint> },
+    Trajectory {
+        from_s: f64,
+        points: Vec<TrajectoryPoint>,
+    },
 }
 
 impl Active {
     fn from_motion(m: Motion, now_s: f64, servo_timeout_s: f64) -> Active {
         match m {
-            Motion::Twist { linear, angular } => Active::Twist { drive: Drive::Twist { linear: Vector3::from(linear), angular: Vector3::from(angular) }, until_s: now_s + servo_timeout_s },
+            Motion::Twist { linear, angular } => {
+                Active::Twist { drive: Drive::Twist { linear: Vector3::from(linear), angular: Vector3::from(angular) }, until_s: now_s + servo_timeout_s }
+            }
             Motion::JointVelocities(v) => Active::Velocity(Drive::JointVelocities(v)),
             Motion::Trajectory(points) => Active::Trajectory { from_s: now_s, points },
         }
@@ -384,7 +401,11 @@ mod tests {
         let raw = Active::from_motion(Motion::JointVelocities([0.0, 0.0, 0.0, 0.0, 0.0, 0.3]), 1.0, 0.25);
         assert_eq!(raw.drive_at(1000.0), Drive::JointVelocities([0.0, 0.0, 0.0, 0.0, 0.0, 0.3]), "a raw velocity never times out");
         let t = crate::control::trajectory(&[0.0; 6], &[0.2; 6], 0.1, 2.0);
-        let points = t.points.iter().map(|p| TrajectoryPoint { time_from_start_s: p.time_from_start.as_secs_f64(), velocities: std::array::from_fn(|i| p.velocities[i]) }).collect();
+        let points = t
+            .points
+            .iter()
+            .map(|p| TrajectoryPoint { time_from_start_s: p.time_from_start.as_secs_f64(), velocities: std::array::from_fn(|i| p.velocities[i]) })
+            .collect();
         let traj = Active::from_motion(Motion::Trajectory(points), 1.0, 0.25);
         assert_eq!(traj.drive_at(1.05), Drive::JointVelocities([0.2; 6]));
         let Drive::JointVelocities(v) = traj.drive_at(1.15) else { panic!("joint drive") };

@@ -8,8 +8,8 @@
 use nalgebra::{UnitQuaternion, Vector3};
 
 use super::episode::EpisodeActor;
-use crate::rng::Rng;
 use super::Cell;
+use crate::rng::Rng;
 use crate::spaces::{Action, Observation};
 
 /// The scripted expert with noise on every action and, now and then, a push of a few periods

@@ -53,7 +53,11 @@ fn arm(out: &mut String) {
         let _ = writeln!(out, r#"  <body name="{side}_finger" pos="0 {} 0.08" gravcomp="1">"#, sign * 0.012);
         let _ = writeln!(out, r#"    <joint name="{side}_finger_joint" type="slide" axis="0 {sign} 0" range="0 {FINGER_TRAVEL_M}" damping="5"/>"#);
         let _ = writeln!(out, r#"    <inertial pos="0 0 0.04" mass="0.05" diaginertia="1e-5 1e-5 1e-5"/>"#);
-        let _ = writeln!(out, r#"    <geom name="{side}_pad" type="box" pos="0 {} 0.06" size="0.012 0.006 0.025" friction="1.5 0.01 0.001" rgba="0.1 0.1 0.1 1"/>"#, sign * 0.006);
+        let _ = writeln!(
+            out,
+            r#"    <geom name="{side}_pad" type="box" pos="0 {} 0.06" size="0.012 0.006 0.025" friction="1.5 0.01 0.001" rgba="0.1 0.1 0.1 1"/>"#,
+            sign * 0.006
+        );
         let _ = writeln!(out, "  </body>");
     }
     let _ = writeln!(out, r#"  <site name="tcp" pos="0 0 {TCP_OFFSET_M}"/>"#);
@@ -132,7 +136,8 @@ pub fn cell_mjcf(cam: &CameraCalibration, objects: &str, look: &Look) -> String 
         let _ = writeln!(out, r#"<position name="{name}" joint="{name}" kp="{}" kv="{}" forcerange="-{torque} {torque}"/>"#, torque * 20.0, torque * 0.4);
     }
     for side in ["left", "right"] {
-        let _ = writeln!(out, r#"<position name="{side}_finger" joint="{side}_finger_joint" kp="400" forcerange="-20 20" ctrlrange="-0.01 {FINGER_TRAVEL_M}"/>"#);
+        let _ =
+            writeln!(out, r#"<position name="{side}_finger" joint="{side}_finger_joint" kp="400" forcerange="-20 20" ctrlrange="-0.01 {FINGER_TRAVEL_M}"/>"#);
     }
     out.push_str("</actuator>\n</mujoco>\n");
     out

@@ -11,8 +11,8 @@ use std::fmt::Write;
 use nalgebra::{UnitQuaternion, Vector3};
 
 use super::scene::Look;
-use crate::rng::Rng;
 use crate::config::CameraCalibration;
+use crate::rng::Rng;
 
 /// How far the camera may sit from its calibrated pose.
 const CAMERA_SHIFT_M: f64 = 0.015;
@@ -67,7 +67,12 @@ impl Variation {
         for _ in 0..count {
             // Rejection sampling, bounded: the band around the task region is most of the table.
             let position = (0..32)
-                .map(|_| [rng.around((TABLE_X_M.0 + TABLE_X_M.1) / 2.0, (TABLE_X_M.1 - TABLE_X_M.0) / 2.0), rng.around((TABLE_Y_M.0 + TABLE_Y_M.1) / 2.0, (TABLE_Y_M.1 - TABLE_Y_M.0) / 2.0)])
+                .map(|_| {
+                    [
+                        rng.around((TABLE_X_M.0 + TABLE_X_M.1) / 2.0, (TABLE_X_M.1 - TABLE_X_M.0) / 2.0),
+                        rng.around((TABLE_Y_M.0 + TABLE_Y_M.1) / 2.0, (TABLE_Y_M.1 - TABLE_Y_M.0) / 2.0),
+                    ]
+                })
                 .find(|[x, y]| !(TASK_REGION_X_M.0..=TASK_REGION_X_M.1).contains(x) || !(TASK_REGION_Y_M.0..=TASK_REGION_Y_M.1).contains(y));
             let shape = ["box", "sphere", "cylinder", "capsule"][(rng.unit() * 4.0) as usize % 4];
             let size_m = rng.around(0.025, 0.012);
@@ -184,7 +189,10 @@ mod tests {
             assert!(!out.contains(r#"rgba="0.75 0.6 0.3 1""#), "seed {seed} kept the colour");
             for d in &v.distractors {
                 let [x, y] = d.position;
-                assert!(!((TASK_REGION_X_M.0..=TASK_REGION_X_M.1).contains(&x) && (TASK_REGION_Y_M.0..=TASK_REGION_Y_M.1).contains(&y)), "seed {seed}: distractor at {x}, {y}");
+                assert!(
+                    !((TASK_REGION_X_M.0..=TASK_REGION_X_M.1).contains(&x) && (TASK_REGION_Y_M.0..=TASK_REGION_Y_M.1).contains(&y)),
+                    "seed {seed}: distractor at {x}, {y}"
+                );
             }
             distractors += v.distractors.len();
             assert_eq!(out.matches("class=\"visual\"").count(), v.distractors.len(), "distractors are visual only");

@@ -13,7 +13,10 @@ use crate::spaces::Action;
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Key {
     /// Translate along base axis 0..3 or rotate about axis 3..6, in direction ±1.
-    Move { axis: usize, sign: i8 },
+    Move {
+        axis: usize,
+        sign: i8,
+    },
     GripperClose,
     GripperOpen,
     Faster,

@@ -55,7 +55,16 @@ pub fn load_demos(dir: &Path, encoder: &Encoder, encoder_sha256: &str, progress:
     }
     let cache = dir.join(".mcr-cache").join(&encoder_sha256[..16.min(encoder_sha256.len())]);
     std::fs::create_dir_all(&cache).map_err(|source| TrainError::Io { path: cache.clone(), source })?;
-    let mut set = DemoSet { dir: dir.to_owned(), episodes: Vec::new(), control_rate_hz: 0.0, sha256: String::new(), cached: 0, encoded_frames: 0, encode_seconds: 0.0, skipped_failures: 0 };
+    let mut set = DemoSet {
+        dir: dir.to_owned(),
+        episodes: Vec::new(),
+        control_rate_hz: 0.0,
+        sha256: String::new(),
+        cached: 0,
+        encoded_frames: 0,
+        encode_seconds: 0.0,
+        skipped_failures: 0,
+    };
     let mut all = Sha256::new();
     let mut image_size: Option<(PathBuf, [u32; 2])> = None;
     let mut pre = Preprocessor::default();
@@ -76,7 +85,13 @@ pub fn load_demos(dir: &Path, encoder: &Encoder, encoder_sha256: &str, progress:
         if set.control_rate_hz == 0.0 {
             set.control_rate_hz = meta.control_rate_hz;
         } else if (meta.control_rate_hz - set.control_rate_hz).abs() > 1e-9 {
-            return Err(demos_err(path, format!("recorded at {} Hz, the demos before it at {} Hz; actions are per-step deltas, so one policy needs one rate", meta.control_rate_hz, set.control_rate_hz)));
+            return Err(demos_err(
+                path,
+                format!(
+                    "recorded at {} Hz, the demos before it at {} Hz; actions are per-step deltas, so one policy needs one rate",
+                    meta.control_rate_hz, set.control_rate_hz
+                ),
+            ));
         }
         let cache_file = cache.join(format!("{}.safetensors", &file_sha[..16]));
         let tensors = match weights::read_f32_safetensors(&cache_file) {
@@ -97,12 +112,20 @@ pub fn load_demos(dir: &Path, encoder: &Encoder, encoder_sha256: &str, progress:
         match &image_size {
             None => image_size = Some((path.clone(), size)),
             Some((first, s)) if *s != size => {
-                return Err(demos_err(path, format!("images are {}x{}, but {} has {}x{}; record all demos with one camera setting", size[0], size[1], first.display(), s[0], s[1])));
+                return Err(demos_err(
+                    path,
+                    format!("images are {}x{}, but {} has {}x{}; record all demos with one camera setting", size[0], size[1], first.display(), s[0], s[1]),
+                ));
             }
             Some(_) => {}
         }
         let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-        set.episodes.push(EpisodeData { name, features: to_tensor(&tensors["features"])?, proprio: to_tensor(&tensors["proprio"])?, actions: to_tensor(&tensors["actions"])? });
+        set.episodes.push(EpisodeData {
+            name,
+            features: to_tensor(&tensors["features"])?,
+            proprio: to_tensor(&tensors["proprio"])?,
+            actions: to_tensor(&tensors["actions"])?,
+        });
         progress.inc(1);
     }
     if set.episodes.is_empty() {

@@ -116,7 +116,15 @@ fn stats(x: &Tensor, floor: f64) -> Result<(Vec<f32>, Vec<f32>), PolicyError> {
 
 /// Train a head on `demos` (features from `encoder`, whose file is `encoder_file`) and write the
 /// bundle to `out`. With `resume`, continue from `out/checkpoint`.
-pub fn train(demos: &DemoSet, encoder: &Encoder, encoder_file: &Path, config: &TrainConfig, out: &Path, resume: bool, progress: &indicatif::ProgressBar) -> Result<TrainReport, TrainError> {
+pub fn train(
+    demos: &DemoSet,
+    encoder: &Encoder,
+    encoder_file: &Path,
+    config: &TrainConfig,
+    out: &Path,
+    resume: bool,
+    progress: &indicatif::ProgressBar,
+) -> Result<TrainReport, TrainError> {
     let io = |path: &Path| {
         let path = path.to_owned();
         move |source| TrainError::Io { path, source }
@@ -249,7 +257,12 @@ fn action_r2(head: &Head, split: &Split) -> Result<Vec<f64>, PolicyError> {
 /// Head training speed on random inputs: `steps` Adam steps of batch `batch` after 10 untimed
 /// ones; returns steps per second. The same work `train` does per step.
 pub fn time_training_steps(feature_dim: usize, batch: usize, steps: usize) -> Result<f64, PolicyError> {
-    let dims = crate::policy::HeadDims { feature_dim, proprio_dim: crate::spaces::PROPRIO_DIM, hidden_dim: crate::policy::bundle::HIDDEN_DIM, action_dim: crate::spaces::ACTION_DIM };
+    let dims = crate::policy::HeadDims {
+        feature_dim,
+        proprio_dim: crate::spaces::PROPRIO_DIM,
+        hidden_dim: crate::policy::bundle::HIDDEN_DIM,
+        action_dim: crate::spaces::ACTION_DIM,
+    };
     tch::manual_seed(0);
     let head = Head::new(dims, Device::Cpu);
     let mut opt = nn::Adam::default().build(head.var_store(), 1e-4).map_err(PolicyError::torch)?;

@@ -55,10 +55,7 @@ pub fn convert_checkpoint(input: &Path, output: &Path) -> Result<ConvertReport, 
     } else if looks_like_safetensors(&bytes) {
         (safetensors_entries(input, &bytes)?, SourceFormat::Safetensors)
     } else {
-        return Err(WeightsError::Unsupported {
-            path: input.to_owned(),
-            why: "neither a torch.save zip archive nor a safetensors file".into(),
-        });
+        return Err(WeightsError::Unsupported { path: input.to_owned(), why: "neither a torch.save zip archive nor a safetensors file".into() });
     };
 
     let (entries, outside_encoder, r3m) = select_encoder_entries(raw);
@@ -111,10 +108,7 @@ fn select_encoder_entries(raw: Vec<(String, RawTensor)>) -> (Vec<(String, RawTen
     let r3m = raw.iter().any(|(n, _)| R3M_PREFIXES.iter().any(|p| n.starts_with(p)));
     if r3m {
         let total = raw.len();
-        let kept: Vec<_> = raw
-            .into_iter()
-            .filter_map(|(n, t)| R3M_PREFIXES.iter().find_map(|p| n.strip_prefix(p)).map(|s| (s.to_owned(), t)))
-            .collect();
+        let kept: Vec<_> = raw.into_iter().filter_map(|(n, t)| R3M_PREFIXES.iter().find_map(|p| n.strip_prefix(p)).map(|s| (s.to_owned(), t))).collect();
         let outside = total - kept.len();
         return (kept, outside, true);
     }
@@ -183,14 +177,11 @@ fn storage_dtype(d: safetensors::Dtype) -> Option<StorageDtype> {
 }
 
 fn safetensors_entries(path: &Path, bytes: &[u8]) -> Result<Vec<(String, RawTensor)>, WeightsError> {
-    let st = safetensors::SafeTensors::deserialize(bytes)
-        .map_err(|e| WeightsError::Corrupt { path: path.to_owned(), why: format!("safetensors: {e}") })?;
+    let st = safetensors::SafeTensors::deserialize(bytes).map_err(|e| WeightsError::Corrupt { path: path.to_owned(), why: format!("safetensors: {e}") })?;
     let mut out = Vec::new();
     for (name, view) in st.tensors() {
-        let dtype = storage_dtype(view.dtype()).ok_or_else(|| WeightsError::Unsupported {
-            path: path.to_owned(),
-            why: format!("tensor {name} has dtype {:?}", view.dtype()),
-        })?;
+        let dtype = storage_dtype(view.dtype())
+            .ok_or_else(|| WeightsError::Unsupported { path: path.to_owned(), why: format!("tensor {name} has dtype {:?}", view.dtype()) })?;
         out.push((name, RawTensor { dtype, shape: view.shape().to_vec(), bytes: view.data().to_vec() }));
     }
     out.sort_by(|a, b| a.0.cmp(&b.0));

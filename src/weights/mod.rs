@@ -55,9 +55,7 @@ impl LayoutReport {
         for (name, shape) in &expected {
             match found.get(name.as_str()) {
                 None => report.missing.push(name.clone()),
-                Some(s) if *s != shape.as_slice() => {
-                    report.misshaped.push((name.clone(), shape.clone(), s.to_vec()))
-                }
+                Some(s) if *s != shape.as_slice() => report.misshaped.push((name.clone(), shape.clone(), s.to_vec())),
                 Some(_) => {}
             }
         }
@@ -75,12 +73,10 @@ impl fmt::Display for LayoutReport {
         fn list(what: &str, items: &[String]) -> Option<String> {
             let shown: Vec<&str> = items.iter().take(8).map(String::as_str).collect();
             let more = items.len() - shown.len();
-            (!items.is_empty()).then(|| {
-                format!("{} {what}: {}{}", items.len(), shown.join(", "), if more > 0 { format!(", … ({more} more)") } else { String::new() })
-            })
+            (!items.is_empty())
+                .then(|| format!("{} {what}: {}{}", items.len(), shown.join(", "), if more > 0 { format!(", … ({more} more)") } else { String::new() }))
         }
-        let misshaped: Vec<String> =
-            self.misshaped.iter().map(|(n, e, g)| format!("{n} (expected {e:?}, found {g:?})")).collect();
+        let misshaped: Vec<String> = self.misshaped.iter().map(|(n, e, g)| format!("{n} (expected {e:?}, found {g:?})")).collect();
         let parts: Vec<String> =
             [list("missing", &self.missing), list("unexpected", &self.unexpected), list("mis-shaped", &misshaped)].into_iter().flatten().collect();
         f.write_str(&parts.join("; "))
@@ -98,7 +94,9 @@ pub enum WeightsError {
     Corrupt { path: PathBuf, why: String },
     #[error("{path}: {why}")]
     Unsupported { path: PathBuf, why: String },
-    #[error("{path} is not a ResNet-18/34/50 state_dict (keys start with: {sample}); expected torchvision names such as conv1.weight and layer1.0.conv1.weight")]
+    #[error(
+        "{path} is not a ResNet-18/34/50 state_dict (keys start with: {sample}); expected torchvision names such as conv1.weight and layer1.0.conv1.weight"
+    )]
     UnknownLayout { path: PathBuf, sample: String },
     #[error("{path} does not hold a complete {backbone}: {report}")]
     Mismatch { path: PathBuf, backbone: Backbone, report: LayoutReport },
@@ -126,19 +124,14 @@ pub fn read_encoder_file(path: &Path) -> Result<EncoderWeights, WeightsError> {
 
 /// Write f32 tensors and string metadata as a safetensors file.
 pub fn write_safetensors(path: &Path, tensors: &TensorMap, metadata: HashMap<String, String>) -> Result<(), WeightsError> {
-    let bytes: Vec<(String, Vec<u8>, Vec<usize>)> = tensors
-        .iter()
-        .map(|(k, t)| (k.clone(), t.data.iter().flat_map(|x| x.to_le_bytes()).collect(), t.shape.clone()))
-        .collect();
+    let bytes: Vec<(String, Vec<u8>, Vec<usize>)> =
+        tensors.iter().map(|(k, t)| (k.clone(), t.data.iter().flat_map(|x| x.to_le_bytes()).collect(), t.shape.clone())).collect();
     let views = bytes
         .iter()
-        .map(|(k, b, s)| {
-            safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), b).map(|v| (k.as_str(), v))
-        })
+        .map(|(k, b, s)| safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), b).map(|v| (k.as_str(), v)))
         .collect::<Result<Vec<_>, _>>()
         .map_err(|e| WeightsError::Write { path: path.to_owned(), why: e.to_string() })?;
-    safetensors::serialize_to_file(views, Some(metadata), path)
-        .map_err(|e| WeightsError::Write { path: path.to_owned(), why: e.to_string() })
+    safetensors::serialize_to_file(views, Some(metadata), path).map_err(|e| WeightsError::Write { path: path.to_owned(), why: e.to_string() })
 }
 
 /// Read a safetensors file of f32 tensors (a head, say); any other dtype is an error naming it.

@@ -81,7 +81,10 @@ pub enum Value {
     /// The never-computed result of calling an unknown global.
     Opaque(String),
     /// A storage named by a persistent id.
-    Storage { key: String, dtype: StorageDtype },
+    Storage {
+        key: String,
+        dtype: StorageDtype,
+    },
     Tensor(TensorRef),
 }
 
@@ -89,10 +92,7 @@ impl Value {
     /// Look up a string key in a dict.
     pub fn get(&self, key: &str) -> Option<&Value> {
         match self {
-            Value::Dict(items) => items
-                .iter()
-                .find(|(k, _)| matches!(k, Value::Str(s) if s == key))
-                .map(|(_, v)| v),
+            Value::Dict(items) => items.iter().find(|(k, _)| matches!(k, Value::Str(s) if s == key)).map(|(_, v)| v),
             _ => None,
         }
     }
@@ -468,8 +468,7 @@ impl<'a> Machine<'a> {
         match items.as_slice() {
             [Value::Str(tag), Value::Global(class), Value::Str(key), _location, _numel] if tag == "storage" => {
                 let short = class.rsplit('.').next().unwrap_or(class);
-                let dtype = StorageDtype::from_class(short)
-                    .ok_or_else(|| self.err(format!("storage type {class} is not supported")))?;
+                let dtype = StorageDtype::from_class(short).ok_or_else(|| self.err(format!("storage type {class} is not supported")))?;
                 Ok(Value::Storage { key: key.clone(), dtype })
             }
             _ => Err(self.err("persistent id is not a torch storage reference")),
@@ -484,12 +483,10 @@ impl<'a> Machine<'a> {
         match name.as_str() {
             "collections.OrderedDict" if args.is_empty() => Ok(Value::Dict(Vec::new())),
             "torch._utils._rebuild_tensor_v2" | "torch._utils._rebuild_tensor" => self.rebuild_tensor(&args),
-            "torch._utils._rebuild_parameter" | "torch._utils._rebuild_parameter_with_state" => {
-                match args.into_iter().next() {
-                    Some(t @ Value::Tensor(_)) => Ok(t),
-                    _ => Err(self.err("_rebuild_parameter without a tensor")),
-                }
-            }
+            "torch._utils._rebuild_parameter" | "torch._utils._rebuild_parameter_with_state" => match args.into_iter().next() {
+                Some(t @ Value::Tensor(_)) => Ok(t),
+                _ => Err(self.err("_rebuild_parameter without a tensor")),
+            },
             _ => Ok(Value::Opaque(name)),
         }
     }

@@ -25,10 +25,7 @@ impl RawTensor {
         let b = &self.bytes;
         Some(match self.dtype {
             StorageDtype::F32 => b.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect(),
-            StorageDtype::F64 => b
-                .chunks_exact(8)
-                .map(|c| f64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]]) as f32)
-                .collect(),
+            StorageDtype::F64 => b.chunks_exact(8).map(|c| f64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]]) as f32).collect(),
             StorageDtype::BF16 => b.chunks_exact(2).map(|c| f32::from_bits(u32::from(u16::from_le_bytes([c[0], c[1]])) << 16)).collect(),
             StorageDtype::F16 => b.chunks_exact(2).map(|c| f16_to_f32(u16::from_le_bytes([c[0], c[1]]))).collect(),
             _ => return None,
@@ -65,17 +62,11 @@ pub struct TorchArchive<'a> {
 impl<'a> TorchArchive<'a> {
     pub fn open(path: &'a Path, bytes: &'a [u8]) -> Result<Self, WeightsError> {
         let corrupt = |why: String| WeightsError::Corrupt { path: path.to_owned(), why };
-        let zip = zip::ZipArchive::new(Cursor::new(bytes))
-            .map_err(|e| corrupt(format!("not a readable zip archive ({e}); a truncated download looks like this")))?;
-        let pkl = zip
-            .file_names()
-            .filter_map(Result::ok)
-            .find(|n| n.ends_with("data.pkl") && n.matches('/').count() <= 1)
-            .map(|n| n.into_owned())
-            .ok_or_else(|| WeightsError::Unsupported {
-                path: path.to_owned(),
-                why: "zip archive has no data.pkl, so it was not written by torch.save".into(),
-            })?;
+        let zip =
+            zip::ZipArchive::new(Cursor::new(bytes)).map_err(|e| corrupt(format!("not a readable zip archive ({e}); a truncated download looks like this")))?;
+        let pkl = zip.file_names().filter_map(Result::ok).find(|n| n.ends_with("data.pkl") && n.matches('/').count() <= 1).map(|n| n.into_owned()).ok_or_else(
+            || WeightsError::Unsupported { path: path.to_owned(), why: "zip archive has no data.pkl, so it was not written by torch.save".into() },
+        )?;
         let prefix = pkl.trim_end_matches("data.pkl").to_owned();
         let mut archive = TorchArchive { path, zip, prefix, storages: HashMap::new(), root: Value::None };
         if let Ok(order) = archive.record("byteorder") {

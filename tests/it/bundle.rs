@@ -114,10 +114,8 @@ fn head_file_problems_name_the_file() {
             (n, bytes, v.shape().to_vec())
         })
         .collect();
-    let views: Vec<(&str, safetensors::tensor::TensorView)> = doubled
-        .iter()
-        .map(|(n, b, s)| (n.as_str(), safetensors::tensor::TensorView::new(safetensors::Dtype::F64, s.clone(), b).expect("view")))
-        .collect();
+    let views: Vec<(&str, safetensors::tensor::TensorView)> =
+        doubled.iter().map(|(n, b, s)| (n.as_str(), safetensors::tensor::TensorView::new(safetensors::Dtype::F64, s.clone(), b).expect("view"))).collect();
     safetensors::serialize_to_file(views, None, &head).expect("write f64 head");
     let err = load_err();
     assert!(err.contains("F64") && err.contains("expected F32") && err.contains(HEAD_FILE), "{err}");

@@ -18,12 +18,8 @@ pub fn venv_python() -> PathBuf {
 
 /// Run `tests/python/<script>` with the venv's Python; panics with its stderr if it fails.
 pub fn run_python<S: AsRef<OsStr>>(script: &str, args: &[S]) -> String {
-    let out = Command::new(venv_python())
-        .arg(repo().join("tests/python").join(script))
-        .args(args)
-        .env("PYTHONUNBUFFERED", "1")
-        .output()
-        .expect("python starts");
+    let out =
+        Command::new(venv_python()).arg(repo().join("tests/python").join(script)).args(args).env("PYTHONUNBUFFERED", "1").output().expect("python starts");
     assert!(out.status.success(), "{script} failed:\n{}", String::from_utf8_lossy(&out.stderr));
     String::from_utf8_lossy(&out.stdout).into_owned()
 }
@@ -149,11 +145,31 @@ pub fn tiny_episode(path: &Path, rate: f64, w: u32, h: u32, actions: usize, join
     let m = test_episode_meta(rate);
     let r = Recorder::start(path, &m, RecordOptions { image_format: mcr::record::ImageFormat::Raw, ..RecordOptions::default() }).expect("start");
     let header = mcr::msg::Header::default();
-    r.record(1, Sample::Image(mcr::msg::Image { header: header.clone(), height: h, width: w, encoding: "rgb8".into(), is_bigendian: 0, step: w * 3, data: vec![128; (w * h * 3) as usize] }));
+    r.record(
+        1,
+        Sample::Image(mcr::msg::Image {
+            header: header.clone(),
+            height: h,
+            width: w,
+            encoding: "rgb8".into(),
+            is_bigendian: 0,
+            step: w * 3,
+            data: vec![128; (w * h * 3) as usize],
+        }),
+    );
     if joints {
         let mut names: Vec<String> = mcr::spaces::JOINT_NAMES.iter().map(|s| (*s).to_owned()).collect();
         names.push(m.gripper_joint.clone());
-        r.record(1, Sample::Joints(mcr::msg::JointState { header, name: names, position: vec![0.0, -1.5, 1.5, -1.5, -1.5, 0.0, 0.0], velocity: vec![], effort: vec![] }));
+        r.record(
+            1,
+            Sample::Joints(mcr::msg::JointState {
+                header,
+                name: names,
+                position: vec![0.0, -1.5, 1.5, -1.5, -1.5, 0.0, 0.0],
+                velocity: vec![],
+                effort: vec![],
+            }),
+        );
     }
     for k in 0..actions {
         r.record(2 + k as i64, Sample::Action([0.0; 7]));

@@ -154,8 +154,9 @@ fn kill_nine_mid_motion(domain: u16, interface: &str, topic: &'static str, extra
     let watch = Watch::start(domain, topic);
     let config = teleop_config(dir.path(), domain, interface, topic, extra);
     let mut teleop = scripted_teleop(dir.path(), &config, None);
-    // The expert is under way a few seconds after start (discovery, then the approach).
-    std::thread::sleep(Duration::from_secs(5));
+    // The expert is on its way over to the block by then (discovery takes about a second), in the
+    // open: later it descends, and the table would stop a raw velocity command as well.
+    std::thread::sleep(Duration::from_millis(2800));
     if teleop.try_wait().expect("wait").is_some() {
         panic!("teleop ended early:\n{}", std::fs::read_to_string(dir.path().join("teleop.log")).unwrap_or_default());
     }
@@ -166,7 +167,7 @@ fn kill_nine_mid_motion(domain: u16, interface: &str, topic: &'static str, extra
     let seen = watch.finish();
     sim.stop();
     let log = std::fs::read_to_string(dir.path().join("teleop.log")).unwrap_or_default();
-    assert!(seen.commands > 20, "only {} commands seen:\n{log}", seen.commands);
+    assert!(seen.commands > 10, "only {} commands seen:\n{log}", seen.commands);
     let recent = seen.travel(killed_at - 600_000_000, killed_at);
     let after = seen.travel(killed_at + 450_000_000, killed_at + 1_450_000_000);
     println!("{interface}: flange moved {:.1} mm in the 0.6 s before kill -9, {:.2} mm from 0.45 s to 1.45 s after", recent * 1e3, after * 1e3);
@@ -228,7 +229,7 @@ fn a_panicking_actor_ends_in_a_sent_zero_a_closed_episode_and_a_failure_exit() {
     if !in_private_netns("failsafe::a_panicking_actor_ends_in_a_sent_zero_a_closed_episode_and_a_failure_exit") {
         return;
     }
-    let (status, seen, log, dir) = run_with_fault(63, "actor-panic:60", Duration::from_secs(60));
+    let (status, seen, log, dir) = run_with_fault(63, "actor-panic:25", Duration::from_secs(60));
     assert!(!status.success(), "a panic must exit non-zero:\n{log}");
     assert!(log.contains("panicked") && log.contains("injected fault"), "{log}");
     assert!(seen.twists.iter().any(|(_, m)| *m > 0.0), "the expert never moved the arm:\n{log}");

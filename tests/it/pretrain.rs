@@ -122,7 +122,25 @@ fn dataset_then_pretrain_lowers_every_loss_resumes_and_refuses_bad_data() {
 
     let enc = tmp.path().join("enc.safetensors");
     let args = |steps: &str| -> Vec<String> {
-        ["pretrain", "--data", data.to_str().expect("utf8"), "--out", enc.to_str().expect("utf8"), "--batch", "8", "--lr", "3e-4", "--checkpoint-every", "10", "--threads", "2", "--steps", steps].map(str::to_owned).to_vec()
+        [
+            "pretrain",
+            "--data",
+            data.to_str().expect("utf8"),
+            "--out",
+            enc.to_str().expect("utf8"),
+            "--batch",
+            "8",
+            "--lr",
+            "3e-4",
+            "--checkpoint-every",
+            "10",
+            "--threads",
+            "2",
+            "--steps",
+            steps,
+        ]
+        .map(str::to_owned)
+        .to_vec()
     };
     mcr_ok(&args("20"));
     let first = curves(&enc);
@@ -203,7 +221,8 @@ fn bag_probe_r2(encoder: &mcr::policy::Encoder, demos: &Path) -> f64 {
     let camera: mcr::config::CameraCalibration = mcr::config::read_toml(&super::common::repo().join("calib/d435i.toml")).expect("camera");
     let home: mcr::config::Home = mcr::config::read_toml(&super::common::repo().join("calib/home.toml")).expect("home");
     let mut cell = mcr::sim::Cell::new(mcr::sim::TaskKind::Lift, &camera, &home).expect("cell");
-    let mut files: Vec<_> = std::fs::read_dir(demos).expect("demos").filter_map(|e| e.ok()).map(|e| e.path()).filter(|p| p.extension().is_some_and(|x| x == "mcap")).collect();
+    let mut files: Vec<_> =
+        std::fs::read_dir(demos).expect("demos").filter_map(|e| e.ok()).map(|e| e.path()).filter(|p| p.extension().is_some_and(|x| x == "mcap")).collect();
     files.sort();
     let mut pre = mcr::policy::Preprocessor::default();
     let (mut features, mut targets) = (Vec::new(), Vec::new());
@@ -241,7 +260,9 @@ fn pretrained_features_locate_the_bag_better_than_random_ones() {
     let tmp = tempfile::tempdir().expect("tmp");
     let demos = tmp.path().join("demos");
     mcr_ok(&["collect", "--task", "lift", "--episodes", "30", "--first-seed", "60000", "--keep-failures", "--out", demos.to_str().expect("utf8")]);
-    let file = std::env::var_os("MCR_PROBE_ENCODER").map(std::path::PathBuf::from).unwrap_or_else(|| super::common::repo().join("policies/encoders/standin-mcr-resnet18.safetensors"));
+    let file = std::env::var_os("MCR_PROBE_ENCODER")
+        .map(std::path::PathBuf::from)
+        .unwrap_or_else(|| super::common::repo().join("policies/encoders/standin-mcr-resnet18.safetensors"));
     let pretrained = mcr::policy::Encoder::load(&file, mcr::policy::Compute::cpu()).expect("the pre-trained encoder");
     let random = mcr::policy::Encoder::generated(Backbone::Resnet18, 0, mcr::policy::Compute::cpu());
     let (p, r) = (bag_probe_r2(&pretrained, &demos), bag_probe_r2(&random, &demos));

@@ -39,14 +39,22 @@ fn scripted_demo_decodes_independently_field_by_field_and_replays() {
 
     assert_eq!(theirs["profile"], "ros2");
     let meta = &theirs["metadata"]["mcr_episode"];
-    assert_eq!((meta["task"].as_str(), meta["success"].as_str(), meta["seed"].as_str(), meta["operator"].as_str()), (Some("\"lift\""), Some("true"), Some("1000"), Some("\"scripted\"")));
+    assert_eq!(
+        (meta["task"].as_str(), meta["success"].as_str(), meta["seed"].as_str(), meta["operator"].as_str()),
+        (Some("\"lift\""), Some("true"), Some("1000"), Some("\"scripted\""))
+    );
     let summary = ours.summary();
     assert_eq!(summary.topics.len(), 6, "{:?}", summary.topics);
     for t in &summary.topics {
         let py = &theirs["topics"][&t.topic];
         assert_eq!(py["count"].as_u64(), Some(t.count as u64), "{} count", t.topic);
         assert_eq!(py["schema"].as_str(), Some(t.schema.as_str()));
-        assert_eq!((py["schema_encoding"].as_str(), py["message_encoding"].as_str(), py["qos"].as_bool()), (Some("ros2msg"), Some("cdr"), Some(true)), "{}", t.topic);
+        assert_eq!(
+            (py["schema_encoding"].as_str(), py["message_encoding"].as_str(), py["qos"].as_bool()),
+            (Some("ros2msg"), Some("cdr"), Some(true)),
+            "{}",
+            t.topic
+        );
     }
     // Joint states: UR names, 500 Hz, the same values either way.
     let js = &theirs["topics"]["/joint_states"];
@@ -60,7 +68,18 @@ fn scripted_demo_decodes_independently_field_by_field_and_replays() {
     assert_eq!(py_actions.len(), actions.len());
     for ((_, a), p) in actions.iter().zip(py_actions) {
         let v: Vec<f64> = p["data"].as_array().expect("data").iter().map(|x| x.as_f64().expect("f64")).collect();
-        assert_eq!(v, vec![a.delta_position_m.x, a.delta_position_m.y, a.delta_position_m.z, a.delta_rotation_rad.x, a.delta_rotation_rad.y, a.delta_rotation_rad.z, a.gripper]);
+        assert_eq!(
+            v,
+            vec![
+                a.delta_position_m.x,
+                a.delta_position_m.y,
+                a.delta_position_m.z,
+                a.delta_rotation_rad.x,
+                a.delta_rotation_rad.y,
+                a.delta_rotation_rad.z,
+                a.gripper
+            ]
+        );
         assert_eq!(p["label"], "dx,dy,dz,drx,dry,drz,gripper");
     }
     assert!(actions.iter().any(|(_, a)| a.gripper > 0.5), "the demo closes the gripper");
@@ -143,7 +162,6 @@ fn kill_9_mid_recording_loses_at_most_the_open_chunk_and_recover_rebuilds_the_fi
     let per_second = 30.0 * 640.0 * 480.0 * 3.0;
     assert!((size_cut as f64) < size_fixed as f64 + per_second * 0.6 + 2e6, "the cut file has {size_cut} bytes, the recovered {size_fixed}");
 }
-
 
 #[test]
 fn bad_files_give_named_errors() {

@@ -191,7 +191,14 @@ fn the_safety_filter_keeps_the_fingertips_above_the_table() {
     let floor = setup.workspace.min_m[2];
     let (commanded, reached) = lowest_tip(setup.workspace.clone());
     let (flange_commanded, flange_reached) = lowest_tip(mcr::robot::safety::Workspace { tool_length_m: 0.0, ..setup.workspace.clone() });
-    println!("lowest fingertip, commanded / reached: tool bounded {:.1} / {:.1} mm (floor {:.1} mm); only the flange bounded {:.1} / {:.1} mm", commanded * 1e3, reached * 1e3, floor * 1e3, flange_commanded * 1e3, flange_reached * 1e3);
+    println!(
+        "lowest fingertip, commanded / reached: tool bounded {:.1} / {:.1} mm (floor {:.1} mm); only the flange bounded {:.1} / {:.1} mm",
+        commanded * 1e3,
+        reached * 1e3,
+        floor * 1e3,
+        flange_commanded * 1e3,
+        flange_reached * 1e3
+    );
     assert!(commanded >= floor - 1e-6, "the filter commanded the fingertips to {commanded} m, below the floor {floor} m");
     // The arm lags its command by up to a centimetre at speed, so the tips dip below the floor by
     // that much, but never reach the table.
@@ -214,7 +221,10 @@ fn every_start_puts_the_task_object_inside_the_encoders_crop() {
         for seed in 0..300 {
             c.reset(Start::seed(seed));
             let (u, v) = c.project(&c.task_object_position()).unwrap_or_else(|| panic!("{kind} seed {seed}: object out of the frame"));
-            assert!(u > left + MARGIN_PX && u < right - MARGIN_PX && v > top + MARGIN_PX && v < bottom - MARGIN_PX, "{kind} seed {seed}: object at ({u:.0}, {v:.0}), crop {left:.0}..{right:.0} x {top:.0}..{bottom:.0}");
+            assert!(
+                u > left + MARGIN_PX && u < right - MARGIN_PX && v > top + MARGIN_PX && v < bottom - MARGIN_PX,
+                "{kind} seed {seed}: object at ({u:.0}, {v:.0}), crop {left:.0}..{right:.0} x {top:.0}..{bottom:.0}"
+            );
             (lo, hi) = ((lo.0.min(u), lo.1.min(v)), (hi.0.max(u), hi.1.max(v)));
         }
         println!("{kind}: objects span u {:.0}..{:.0}, v {:.0}..{:.0} (crop {left:.0}..{right:.0} x {top:.0}..{bottom:.0})", lo.0, hi.0, lo.1, hi.1);

@@ -69,11 +69,6 @@ impl Terminal {
         t
     }
 
-    /// Close the terminal as a dropped ssh session does: SIGHUP to what runs in it.
-    pub fn hang_up(&self) {
-        tmux(&self.socket, &["kill-session", "-t", self.session]);
-    }
-
     pub fn screen(&self) -> String {
         tmux(&self.socket, &["capture-pane", "-p", "-t", self.session])
     }
@@ -147,7 +142,9 @@ fn keyboard_episode_in_tmux_records_the_commanded_motion() {
     assert_eq!((episode.meta.operator, episode.meta.success, episode.meta.seed), (Operator::Keyboard, Some(false), Some(3)));
     let summary = episode.summary();
     println!("{:#?}", summary.topics.iter().map(|t| (t.topic.clone(), t.count, t.rate_hz)).collect::<Vec<_>>());
-    for topic in ["/camera/camera/color/image_raw/compressed", "/camera/camera/color/camera_info", "/joint_states", "/mcr/ee_pose", "/mcr/gripper_state", "/mcr/action"] {
+    for topic in
+        ["/camera/camera/color/image_raw/compressed", "/camera/camera/color/camera_info", "/joint_states", "/mcr/ee_pose", "/mcr/gripper_state", "/mcr/action"]
+    {
         assert!(summary.topics.iter().any(|t| t.topic == topic && t.count > 3), "{topic} missing or nearly empty: {:?}", summary.topics);
     }
     let actions = episode.actions().expect("actions");
@@ -163,9 +160,10 @@ fn keyboard_episode_in_tmux_records_the_commanded_motion() {
     println!("flange rose {:.1} mm for {:.1} mm commanded", rise * 1e3, commanded * 1e3);
     assert!((rise - commanded).abs() < 0.01, "rose {rise} m for {commanded} m commanded");
     // And the demo replays in the stand-in from its seed.
-    let replay = mcr_ok(&["replay", file.to_str().expect("utf-8"), "--tolerance-m", "0.02"]);
+    let out = super::common::mcr(&["replay", file.to_str().expect("utf-8"), "--tolerance-m", "0.02"]);
+    let replay = String::from_utf8_lossy(&out.stdout);
     println!("{replay}");
-    assert!(replay.contains("matches the recording"), "{replay}");
+    assert!(out.status.success() && replay.contains("matches the recording"), "{replay}\n{}\nteleop log:\n{log}", String::from_utf8_lossy(&out.stderr));
 }
 
 #[test]
@@ -242,7 +240,8 @@ fn operator_run_trials_on_the_ros_side_are_started_and_marked_by_key() {
     term.key("n", 0);
     term.wait_exit(Duration::from_secs(20));
     sim.stop();
-    let log = std::fs::read_to_string(out.join("trials.jsonl")).unwrap_or_else(|e| panic!("no trials.jsonl ({e}); eval log:\n{}", std::fs::read_to_string(dir.path().join("eval.log")).unwrap_or_default()));
+    let log = std::fs::read_to_string(out.join("trials.jsonl"))
+        .unwrap_or_else(|e| panic!("no trials.jsonl ({e}); eval log:\n{}", std::fs::read_to_string(dir.path().join("eval.log")).unwrap_or_default()));
     let trials: Vec<serde_json::Value> = log.lines().map(|l| serde_json::from_str(l).expect("json line")).collect();
     assert_eq!(trials.len(), 2, "{log}");
     assert_eq!((trials[0]["success"].as_bool(), trials[1]["success"].as_bool()), (Some(true), Some(false)));

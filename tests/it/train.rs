@@ -60,7 +60,19 @@ fn mean(v: &[f64]) -> f64 {
 /// 1000..): the successes.
 fn successes(policy: &Path, trials: u32) -> usize {
     let out = policy.join("eval");
-    let stdout = mcr_ok(&["eval", "--task", "lift", "--policy", policy.to_str().expect("utf-8"), "--trials", &trials.to_string(), "--seed", "0", "--out", out.to_str().expect("utf-8")]);
+    let stdout = mcr_ok(&[
+        "eval",
+        "--task",
+        "lift",
+        "--policy",
+        policy.to_str().expect("utf-8"),
+        "--trials",
+        &trials.to_string(),
+        "--seed",
+        "0",
+        "--out",
+        out.to_str().expect("utf-8"),
+    ]);
     let log = std::fs::read_to_string(out.join("trials.jsonl")).expect("trials.jsonl");
     let rows: Vec<serde_json::Value> = log.lines().map(|l| serde_json::from_str(l).expect("a JSON trial")).collect();
     assert_eq!(rows.len(), trials as usize, "one log line per trial");
@@ -92,7 +104,8 @@ fn the_standin_mcr_encoder_lifts_over_full_ranges_where_random_features_and_brok
     }
     let bad_labels = train(&shuffled, &encoder, &encoder_file, &config(), &out.path().join("shuffled"), false, &bar).expect("trains");
     // A head that never moves from its initialisation (learning rate 0).
-    let frozen = train(&set, &encoder, &encoder_file, &TrainConfig { learning_rate: 0.0, ..config() }, &out.path().join("frozen"), false, &bar).expect("trains");
+    let frozen =
+        train(&set, &encoder, &encoder_file, &TrainConfig { learning_rate: 0.0, ..config() }, &out.path().join("frozen"), false, &bar).expect("trains");
 
     let r2 = |report: &mcr::train::TrainReport| moving(report.val_action_r2.as_deref().expect("validation episodes"));
     println!(
@@ -150,7 +163,6 @@ fn features_are_cached_by_episode_and_encoder_and_training_resumes() {
     let e = train(&changed, &encoder, &encoder_file, &cfg(30), out.path(), true, &bar).expect_err("changed demos");
     assert!(e.to_string().contains("demos changed"), "{e}");
 }
-
 
 fn load_err(dir: &Path) -> TrainError {
     let encoder = Encoder::generated(Backbone::Resnet18, 0, Compute::cpu());

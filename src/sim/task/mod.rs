@@ -245,7 +245,11 @@ impl ExpertView {
 
     fn capped(&self, target: Vector3<f64>, max_step: f64) -> Vector3<f64> {
         let d = target - self.tcp;
-        if d.norm() > max_step { d * (max_step / d.norm()) } else { d }
+        if d.norm() > max_step {
+            d * (max_step / d.norm())
+        } else {
+            d
+        }
     }
 
     /// Tool pointing down with the fingers closing along the table-plane heading `closing`; of
@@ -255,14 +259,22 @@ impl ExpertView {
         let heading = closing + std::f64::consts::FRAC_PI_2;
         let down = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), heading) * UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI);
         let flipped = down * UnitQuaternion::from_axis_angle(&Vector3::z_axis(), std::f64::consts::PI);
-        if flipped.angle_to(&self.tool_rotation) < down.angle_to(&self.tool_rotation) { flipped } else { down }
+        if flipped.angle_to(&self.tool_rotation) < down.angle_to(&self.tool_rotation) {
+            flipped
+        } else {
+            down
+        }
     }
 
     /// The rotation for this period toward `goal`, at the expert's turn rate.
     fn turn_to(&self, goal: &UnitQuaternion<f64>) -> Vector3<f64> {
         let rot = (goal * self.tool_rotation.inverse()).scaled_axis();
         let max_rot = EXPERT_TURN_RAD_S * self.period_s;
-        if rot.norm() > max_rot { rot * (max_rot / rot.norm()) } else { rot }
+        if rot.norm() > max_rot {
+            rot * (max_rot / rot.norm())
+        } else {
+            rot
+        }
     }
 
     /// Control periods in `seconds`.
@@ -314,5 +326,9 @@ impl Reach {
 fn wrap(a: f64) -> f64 {
     let t = std::f64::consts::TAU;
     let r = a.rem_euclid(t);
-    if r > std::f64::consts::PI { r - t } else { r }
+    if r > std::f64::consts::PI {
+        r - t
+    } else {
+        r
+    }
 }

@@ -123,7 +123,13 @@ impl Scenario for Sweep {
         // symmetric, so a half-turn either way is as good.
         let yaw_error = {
             let e = wrap(u.y.atan2(u.x) + std::f64::consts::FRAC_PI_2 - self.broom.yaw(data));
-            if e > std::f64::consts::FRAC_PI_2 { e - std::f64::consts::PI } else if e < -std::f64::consts::FRAC_PI_2 { e + std::f64::consts::PI } else { e }
+            if e > std::f64::consts::FRAC_PI_2 {
+                e - std::f64::consts::PI
+            } else if e < -std::f64::consts::FRAC_PI_2 {
+                e + std::f64::consts::PI
+            } else {
+                e
+            }
         };
         let turn_head = view.turn_to(&(UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw_error) * view.tool_rotation));
         let grasp = broom + broom_rot * Vector3::new(0.0, 0.0, GRASP_HEIGHT_M);
