@@ -48,6 +48,13 @@ impl Seen {
     }
 }
 
+/// The command topic besides Servo's that the watcher counts.
+enum Other {
+    None,
+    Trajectory(ros2_client::Subscription<msg::JointTrajectory>),
+    Velocity(ros2_client::Subscription<msg::Float64MultiArray>),
+}
+
 /// A DDS node in this process recording joint states and the command topic.
 struct Watch {
     stop: Arc<AtomicBool>,
@@ -63,10 +70,11 @@ impl Watch {
             let joints = subscribe::<msg::JointState>(&mut node, "/joint_states", subscription_qos(mcr::config::QosChoice::BestEffort)).expect("joints");
             let reliable = || subscription_qos(mcr::config::QosChoice::Reliable).history(ros2_client::qos::History::KeepLast { depth: 100 });
             let twists = subscribe::<msg::TwistStamped>(&mut node, TWIST, reliable()).expect("twists");
-            let other = (command_topic != TWIST).then(|| match command_topic {
-                TRAJECTORY => Err(subscribe::<msg::JointTrajectory>(&mut node, command_topic, reliable()).expect("trajectories")),
-                _ => Ok(subscribe::<msg::Float64MultiArray>(&mut node, command_topic, reliable()).expect("velocities")),
-            });
+            let other = match command_topic {
+                TWIST => Other::None,
+                TRAJECTORY => Other::Trajectory(subscribe(&mut node, command_topic, reliable()).expect("trajectories")),
+                _ => Other::Velocity(subscribe(&mut node, command_topic, reliable()).expect("velocities")),
+            };
             let mut seen = Seen::default();
             while !flag.load(Ordering::SeqCst) {
                 while let Ok(Some((m, _))) = joints.take() {
@@ -81,17 +89,17 @@ impl Watch {
                     seen.commands += 1;
                 }
                 match &other {
-                    Some(Err(t)) => {
+                    Other::Trajectory(t) => {
                         while let Ok(Some(_)) = t.take() {
                             seen.commands += 1;
                         }
                     }
-                    Some(Ok(v)) => {
+                    Other::Velocity(v) => {
                         while let Ok(Some(_)) = v.take() {
                             seen.commands += 1;
                         }
                     }
-                    None => {}
+                    Other::None => {}
                 }
                 std::thread::sleep(Duration::from_millis(1));
             }
@@ -209,13 +217,24 @@ fn a_raw_velocity_config_without_an_outside_timeout_is_refused() {
     assert!(stderr.contains("output.external_timeout_ms") && stderr.contains("joint_trajectory"), "{stderr}");
 }
 
-/// Run scripted teleop under `fault` on Servo twists; returns (exit status, watcher, log, episode dir).
-fn run_with_fault(domain: u16, fault: &str, timeout: Duration) -> (std::process::ExitStatus, Seen, String, tempfile::TempDir) {
+/// Run scripted teleop on Servo twists against the real-time stand-in, with `fault` armed, and
+/// send `signal` after the given time if it is still running; returns (exit status, watcher,
+/// log, the run's folder).
+fn run_scripted(
+    domain: u16,
+    fault: Option<&str>,
+    signal: Option<(&str, Duration)>,
+    timeout: Duration,
+) -> (std::process::ExitStatus, Seen, String, tempfile::TempDir) {
     let dir = tempfile::tempdir().expect("tempdir");
     let sim = StandIn::start_with(dir.path(), domain, 1, "real_time");
     let watch = Watch::start(domain, TWIST);
     let config = teleop_config(dir.path(), domain, "twist", TWIST, "");
-    let mut teleop = scripted_teleop(dir.path(), &config, Some(fault));
+    let mut teleop = scripted_teleop(dir.path(), &config, fault);
+    if let Some((signal, after)) = signal {
+        std::thread::sleep(after);
+        Command::new("kill").args([signal, &teleop.id().to_string()]).status().expect("kill");
+    }
     let status = wait_exit(&mut teleop, timeout);
     std::thread::sleep(Duration::from_millis(800));
     let seen = watch.finish();
@@ -229,7 +248,7 @@ fn a_panicking_actor_ends_in_a_sent_zero_a_closed_episode_and_a_failure_exit() {
     if !in_private_netns("failsafe::a_panicking_actor_ends_in_a_sent_zero_a_closed_episode_and_a_failure_exit") {
         return;
     }
-    let (status, seen, log, dir) = run_with_fault(63, "actor-panic:25", Duration::from_secs(60));
+    let (status, seen, log, dir) = run_scripted(63, Some("actor-panic:25"), None, Duration::from_secs(60));
     assert!(!status.success(), "a panic must exit non-zero:\n{log}");
     assert!(log.contains("panicked") && log.contains("injected fault"), "{log}");
     assert!(seen.twists.iter().any(|(_, m)| *m > 0.0), "the expert never moved the arm:\n{log}");
@@ -245,19 +264,7 @@ fn a_two_second_stall_stops_the_arm_and_its_late_action_is_not_sent() {
     if !in_private_netns("failsafe::a_two_second_stall_stops_the_arm_and_its_late_action_is_not_sent") {
         return;
     }
-    let dir = tempfile::tempdir().expect("tempdir");
-    let domain = 64;
-    let sim = StandIn::start_with(dir.path(), domain, 1, "real_time");
-    let watch = Watch::start(domain, TWIST);
-    let config = teleop_config(dir.path(), domain, "twist", TWIST, "");
-    let mut teleop = scripted_teleop(dir.path(), &config, Some("actor-stall:40:2000"));
-    std::thread::sleep(Duration::from_secs(9));
-    Command::new("kill").args(["-TERM", &teleop.id().to_string()]).status().expect("kill");
-    let status = wait_exit(&mut teleop, Duration::from_secs(20));
-    std::thread::sleep(Duration::from_millis(500));
-    let seen = watch.finish();
-    sim.stop();
-    let log = std::fs::read_to_string(dir.path().join("teleop.log")).unwrap_or_default();
+    let (status, seen, log, _dir) = run_scripted(64, Some("actor-stall:40:2000"), Some(("-TERM", Duration::from_secs(9))), Duration::from_secs(20));
     assert!(status.success(), "{log}");
     // The stall is the longest gap between commands.
     let (gap_from, gap_to) = seen.twists.windows(2).map(|w| (w[0].0, w[1].0)).max_by_key(|(a, b)| b - a).expect("twists");
@@ -276,7 +283,8 @@ fn a_dead_ros_thread_is_noticed_said_and_exited() {
         return;
     }
     let started = Instant::now();
-    let (status, seen, log, _dir) = run_with_fault(65, "ros-thread-panic:6000", Duration::from_secs(40));
+    // Mid-episode: the scripted lift is done about 4.5 s after discovery.
+    let (status, seen, log, _dir) = run_scripted(65, Some("ros-thread-panic:3500"), None, Duration::from_secs(40));
     assert!(!status.success(), "{log}");
     assert!(log.contains("ROS thread has stopped") && log.contains("ROS thread stopped"), "{log}");
     assert!(!log.contains("stale image"), "the loop blamed the camera:\n{log}");
@@ -293,18 +301,8 @@ fn sigterm_and_sighup_end_teleop_with_a_zero_and_a_closed_episode() {
         return;
     }
     for (domain, signal) in [(66, "-TERM"), (67, "-HUP")] {
-        let dir = tempfile::tempdir().expect("tempdir");
-        let sim = StandIn::start_with(dir.path(), domain, 1, "real_time");
-        let watch = Watch::start(domain, TWIST);
-        let config = teleop_config(dir.path(), domain, "twist", TWIST, "");
-        let mut teleop = scripted_teleop(dir.path(), &config, None);
-        std::thread::sleep(Duration::from_secs(7));
-        Command::new("kill").args([signal, &teleop.id().to_string()]).status().expect("kill");
-        let status = wait_exit(&mut teleop, Duration::from_secs(20));
-        std::thread::sleep(Duration::from_millis(500));
-        let seen = watch.finish();
-        sim.stop();
-        let log = std::fs::read_to_string(dir.path().join("teleop.log")).unwrap_or_default();
+        // Mid-episode: the scripted lift is done about 4.5 s after discovery.
+        let (status, seen, log, dir) = run_scripted(domain, None, Some((signal, Duration::from_secs(4))), Duration::from_secs(20));
         assert!(status.success(), "{signal}: {log}");
         assert!(seen.twists.iter().any(|(_, m)| *m > 0.0), "{signal}: the arm never moved:\n{log}");
         assert_eq!(seen.twists.last().map(|t| t.1), Some(0.0), "{signal}: the last command is not a zero:\n{log}");
