@@ -182,7 +182,7 @@ pub type RecordTap = Arc<Mutex<Option<crate::record::RecorderHandle>>>;
 #[derive(Debug, Default)]
 pub struct Counters {
     pub images_rejected: AtomicU64,
-    /// Images whose stamp repeated the previous one's.
+    /// Of the rejected images, those whose stamp repeated the previous one's.
     pub images_repeated: AtomicU64,
     pub joints_rejected: AtomicU64,
     pub undecodable: AtomicU64,
@@ -195,7 +195,7 @@ impl Counters {
     pub fn summary(&self) -> String {
         let n = |c: &AtomicU64| c.load(Ordering::Relaxed);
         format!(
-            "rejected images {} (+{} repeated stamps), rejected joint states {}, undecodable {}, failed publishes {}, dropped commands {}",
+            "rejected images {} ({} of them repeated stamps), rejected joint states {}, undecodable {}, failed publishes {}, dropped commands {}",
             n(&self.images_rejected),
             n(&self.images_repeated),
             n(&self.joints_rejected),
