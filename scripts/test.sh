@@ -9,4 +9,15 @@ cd "$ROOT"
 echo "[test] cargo fmt --check" >&2
 cargo fmt --check
 # clippy -D warnings joins here once its findings are fixed (issue 12: the expect_used lint is new).
-cargo test --release --locked -- "$@"
+if [ $# -gt 0 ]; then
+    # A filter or test-harness flags from the caller: one run, as given.
+    exec cargo test --release --locked -- "$@"
+fi
+# The DDS tests check timing against real-time stand-ins and peers; beside the CPU-heavy tests
+# (pre-training, encoders against PyTorch) a two-core machine starves them. So: everything
+# else first, two at a time, then they alone, one at a time. The two filters split the suite
+# (a name containing ros::, failsafe:: or teleop:: runs in the second; unit tests included).
+echo "[test] 1/2: all but the real-time DDS tests" >&2
+cargo test --release --locked -- --skip ros:: --skip failsafe:: --skip teleop::
+echo "[test] 2/2: the real-time DDS tests, one at a time" >&2
+cargo test --release --locked -- --test-threads=1 ros:: failsafe:: teleop::

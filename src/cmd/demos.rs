@@ -281,7 +281,7 @@ pub fn replay(args: &ReplayArgs) -> anyhow::Result<()> {
     if actions.is_empty() {
         bail!("{} has zero steps (no actions on {})", args.episode.display(), record::ACTION_TOPIC);
     }
-    let recorded_path = episode.ee_path()?;
+    let recorded_path = episode.flange_by_stamp()?;
     let mut cell = Cell::new(task, &setup.camera, &setup.home)?;
     // The recorded actions already passed this filter; passing them again changes nothing
     // unless the calibration changed since, and keeps the replay as safe as the recording.
@@ -289,18 +289,19 @@ pub fn replay(args: &ReplayArgs) -> anyhow::Result<()> {
     let period_s = 1.0 / meta.control_rate_hz;
     let spec = EpisodeSpec { start, period_s, max_steps: actions.len(), steps_after_success: usize::MAX, camera_rate_hz: setup.config.camera.rate_hz };
     let outcome = run_episode(&mut cell, &spec, &mut Playback { actions: actions.into_iter() }, &filter, None)?;
-    // Compare the flange at each step with the recorded pose logged at that step's time.
-    let action_times: Vec<u64> = episode.actions()?.into_iter().map(|(t, _)| t).collect();
-    let mut path_error: f64 = 0.0;
-    for (t, replayed) in action_times.iter().zip(&outcome.ee_path) {
-        if let Some((_, recorded)) = recorded_path.iter().rev().find(|(rt, _)| rt <= t) {
-            path_error = path_error.max((recorded - replayed).norm());
-        }
-    }
+    let Some(path) = align_path(&outcome.ee_path, &recorded_path, (period_s * 1e9).round() as i64) else {
+        bail!("{}: too few joint states to compare the flange path with ({} recorded)", args.episode.display(), recorded_path.len());
+    };
+    let path_error = path.error_m;
     let object_error = meta.final_object_position_m.map(|p| (nalgebra::Vector3::from(p) - outcome.final_object_position).norm());
     println!("replayed {} steps of {} (seed {seed})", outcome.steps, args.episode.display());
     println!("  success: recorded {:?}, replayed {}", meta.success, outcome.success);
-    println!("  flange path error: max {:.2} mm", path_error * 1e3);
+    println!(
+        "  flange path error: max {:.2} mm over {} steps (recorded joint states by stamp; the first action took effect {:.2} s into the recording)",
+        path_error * 1e3,
+        path.compared,
+        path.first_action_s
+    );
     if let Some(e) = object_error {
         println!("  final object position error: {:.2} mm", e * 1e3);
     }
@@ -310,4 +311,69 @@ pub fn replay(args: &ReplayArgs) -> anyhow::Result<()> {
     }
     println!("  matches the recording");
     Ok(())
+}
+
+/// How the replayed flange path lines up with the recorded one.
+#[derive(Debug, PartialEq)]
+struct PathAlignment {
+    error_m: f64,
+    compared: usize,
+    first_action_s: f64,
+}
+
+/// Compare the replayed flange (before each step) with the recorded joint states on their own
+/// clock. The recorder cannot know when, on the cell's clock, the first action took effect: a
+/// loaded machine or the network delays it, and a lock-step stand-in can run behind the loop.
+/// So every recorded stamp in the recording's first 10 s is tried as that moment; the best one
+/// counts, and it must hold for the whole path at once (with at least 3/4 of the steps inside
+/// the recording). Positions between stamps are interpolated.
+fn align_path(replayed: &[nalgebra::Vector3<f64>], recorded: &[(i64, nalgebra::Vector3<f64>)], period_ns: i64) -> Option<PathAlignment> {
+    let first = recorded.first()?.0;
+    let at = |t: i64| -> Option<nalgebra::Vector3<f64>> {
+        let i = recorded.partition_point(|(s, _)| *s < t);
+        let (t1, p1) = recorded.get(i)?;
+        if *t1 == t {
+            return Some(*p1);
+        }
+        let (t0, p0) = recorded.get(i.checked_sub(1)?)?;
+        // Interpolating across a gap of more than a control period would invent the motion.
+        (t1 - t0 <= period_ns).then(|| p0 + (p1 - p0) * ((t - t0) as f64 / (t1 - t0) as f64))
+    };
+    let need = (replayed.len() * 3).div_ceil(4).max(1);
+    recorded
+        .iter()
+        .take_while(|(s, _)| *s - first <= 10_000_000_000)
+        .filter_map(|&(a0, _)| {
+            let errors: Vec<f64> = replayed.iter().enumerate().filter_map(|(k, p)| at(a0 + k as i64 * period_ns).map(|r| (r - p).norm())).collect();
+            (errors.len() >= need).then(|| PathAlignment {
+                error_m: errors.iter().fold(0.0, |a, &e| a.max(e)),
+                compared: errors.len(),
+                first_action_s: (a0 - first) as f64 * 1e-9,
+            })
+        })
+        .min_by(|a, b| a.error_m.total_cmp(&b.error_m))
+}
+
+#[cfg(test)]
+mod tests {
+    use nalgebra::Vector3;
+
+    use super::align_path;
+
+    /// A flange moving 1 cm per 100 ms step along x, sampled by a 100 Hz joint stream.
+    fn recorded(lag_steps: i64, len_steps: i64) -> Vec<(i64, Vector3<f64>)> {
+        (0..len_steps * 10).map(|i| (1_000 + i * 10_000_000, Vector3::new(((i - lag_steps * 10).max(0) as f64) * 0.001, 0.0, 0.0))).collect()
+    }
+
+    #[test]
+    fn a_late_start_is_found_and_a_different_path_is_not_hidden() {
+        let replayed: Vec<Vector3<f64>> = (0..30).map(|k| Vector3::new(k as f64 * 0.01, 0.0, 0.0)).collect();
+        let a = align_path(&replayed, &recorded(7, 40), 100_000_000).expect("aligns");
+        assert!(a.error_m < 1e-9 && (a.first_action_s - 0.7).abs() < 1e-6 && a.compared == 30, "{a:?}");
+        // Twice the speed cannot be lined up by any start.
+        let fast: Vec<Vector3<f64>> = (0..30).map(|k| Vector3::new(k as f64 * 0.02, 0.0, 0.0)).collect();
+        assert!(align_path(&fast, &recorded(7, 40), 100_000_000).expect("aligns").error_m > 0.05);
+        // A recording far shorter than the replay is not a match by omission.
+        assert!(align_path(&replayed, &recorded(0, 10), 100_000_000).is_none());
+    }
 }

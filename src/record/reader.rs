@@ -161,6 +161,24 @@ impl Episode {
             .collect())
     }
 
+    /// The flange path the recorded joint states give, by their header stamps (the robot's or
+    /// the stand-in's clock, not the recorder's), one entry per distinct stamp, in stamp order.
+    /// A repeated stamp is a sensor repeating its last reading, not news.
+    pub fn flange_by_stamp(&self) -> Result<Vec<(i64, Vector3<f64>)>, RecordError> {
+        let map = JointMap { gripper_joint: self.meta.gripper_joint.clone(), gripper_closed_rad: self.meta.gripper_closed_rad, ignored: Vec::new() };
+        let mut path = self
+            .decoded::<msg::JointState>(&self.meta.joints_topic)?
+            .into_iter()
+            .map(|(t, m)| {
+                let r = map.read(&m).map_err(|e| self.content(format!("joint state logged at {t} ns: {e}")))?;
+                Ok((r.stamp_ns, kinematics::forward(&r.positions_rad).translation.vector))
+            })
+            .collect::<Result<Vec<_>, RecordError>>()?;
+        path.sort_by_key(|(stamp, _)| *stamp);
+        path.dedup_by_key(|(stamp, _)| *stamp);
+        Ok(path)
+    }
+
     fn images(&self) -> Result<Vec<(u64, ImageFrame)>, RecordError> {
         let raw = &self.meta.image_topic;
         let jpeg = format!("{raw}/compressed");

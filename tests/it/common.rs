@@ -44,7 +44,7 @@ pub fn mcr<S: AsRef<OsStr>>(args: &[S]) -> Output {
 /// `mcr` that must succeed; returns stdout.
 pub fn mcr_ok<S: AsRef<OsStr>>(args: &[S]) -> String {
     let out = mcr(args);
-    assert!(out.status.success(), "mcr failed:\n{}", String::from_utf8_lossy(&out.stderr));
+    assert!(out.status.success(), "mcr failed:\n{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
     String::from_utf8_lossy(&out.stdout).into_owned()
 }
 
@@ -121,10 +121,17 @@ pub fn run_python_stdin(script: &str, input: &str) -> String {
 /// DDS tests run in a private network namespace, so their traffic stays on a loopback nobody
 /// else shares. Called first in such a test: outside the namespace it re-runs this one test
 /// inside one (`unshare -n`, loopback with multicast) and returns false; inside, true.
+///
+/// They run one at a time: each drives a real-time stand-in or peer whose timing the test
+/// checks, and two of them on a two-core machine starve each other (scripts/test.sh also runs
+/// them after the CPU-heavy tests, on their own).
 pub fn in_private_netns(test_path: &str) -> bool {
+    static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
     if std::env::var_os("MCR_IN_NETNS").is_some() {
         return true;
     }
+    // A test that failed while holding it poisons it; the next one still runs.
+    let _turn = ONE_AT_A_TIME.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
     let exe = std::env::current_exe().expect("test binary path");
     let script = "ip link set lo up && ip link set lo multicast on && ip route add 224.0.0.0/4 dev lo && exec \"$0\" \"$@\"";
     let status = Command::new("unshare")

@@ -7,7 +7,7 @@
 use std::path::Path;
 use std::process::{Child, Command, Stdio};
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use mcr::msg;
@@ -58,13 +58,16 @@ enum Other {
 /// A DDS node in this process recording joint states and the command topic.
 struct Watch {
     stop: Arc<AtomicBool>,
-    thread: std::thread::JoinHandle<Seen>,
+    seen: Arc<Mutex<Seen>>,
+    thread: std::thread::JoinHandle<()>,
 }
 
 impl Watch {
     fn start(domain: u16, command_topic: &'static str) -> Watch {
         let stop = Arc::new(AtomicBool::new(false));
         let flag = Arc::clone(&stop);
+        let seen = Arc::new(Mutex::new(Seen::default()));
+        let shared = Arc::clone(&seen);
         let thread = std::thread::spawn(move || {
             let (_ctx, mut node) = new_node(domain, "mcr_failsafe_watch").expect("node");
             let joints = subscribe::<msg::JointState>(&mut node, "/joint_states", subscription_qos(mcr::config::QosChoice::BestEffort)).expect("joints");
@@ -75,8 +78,8 @@ impl Watch {
                 TRAJECTORY => Other::Trajectory(subscribe(&mut node, command_topic, reliable()).expect("trajectories")),
                 _ => Other::Velocity(subscribe(&mut node, command_topic, reliable()).expect("velocities")),
             };
-            let mut seen = Seen::default();
             while !flag.load(Ordering::SeqCst) {
+                let mut seen = shared.lock().expect("watch lock");
                 while let Ok(Some((m, _))) = joints.take() {
                     if m.position.len() >= 6 {
                         let q: [f64; 6] = std::array::from_fn(|i| m.position[i]);
@@ -101,16 +104,24 @@ impl Watch {
                     }
                     Other::None => {}
                 }
+                drop(seen);
                 std::thread::sleep(Duration::from_millis(1));
             }
-            seen
         });
-        Watch { stop, thread }
+        Watch { stop, seen, thread }
+    }
+
+    /// Commands seen so far, and how far the flange moved in the last `window`.
+    fn progress(&self, window: Duration) -> (usize, f64) {
+        let seen = self.seen.lock().expect("watch lock");
+        let now = wall_ns();
+        (seen.commands, seen.travel(now - window.as_nanos() as i64, now))
     }
 
     fn finish(self) -> Seen {
         self.stop.store(true, Ordering::SeqCst);
-        self.thread.join().expect("watcher")
+        self.thread.join().expect("watcher");
+        std::mem::take(&mut *self.seen.lock().expect("watch lock"))
     }
 }
 
@@ -162,12 +173,30 @@ fn kill_nine_mid_motion(domain: u16, interface: &str, topic: &'static str, extra
     let watch = Watch::start(domain, topic);
     let config = teleop_config(dir.path(), domain, interface, topic, extra);
     let mut teleop = scripted_teleop(dir.path(), &config, None);
-    // The expert is on its way over to the block by then (discovery takes about a second), in the
-    // open: later it descends, and the table would stop a raw velocity command as well.
-    std::thread::sleep(Duration::from_millis(2800));
-    if teleop.try_wait().expect("wait").is_some() {
-        panic!("teleop ended early:\n{}", std::fs::read_to_string(dir.path().join("teleop.log")).unwrap_or_default());
+    // Kill once the expert is on its way over to the block, in the open: later it descends, and
+    // the table would stop a raw velocity command as well. Discovery and start-up take a second
+    // or several, depending on the machine's load.
+    let started = Instant::now();
+    loop {
+        let (commands, travel) = watch.progress(Duration::from_millis(300));
+        if teleop.try_wait().expect("wait").is_some() {
+            panic!(
+                "teleop ended before the watcher saw it move the arm ({commands} commands, {:.1} mm in the last 0.3 s):\n{}",
+                travel * 1e3,
+                std::fs::read_to_string(dir.path().join("teleop.log")).unwrap_or_default()
+            );
+        }
+        if commands > 10 && travel > 0.005 {
+            break;
+        }
+        assert!(
+            started.elapsed() < Duration::from_secs(60),
+            "the arm never moved:\n{}",
+            std::fs::read_to_string(dir.path().join("teleop.log")).unwrap_or_default()
+        );
+        std::thread::sleep(Duration::from_millis(20));
     }
+    std::thread::sleep(Duration::from_millis(300));
     let killed_at = wall_ns();
     Command::new("kill").args(["-KILL", &teleop.id().to_string()]).status().expect("kill");
     let _ = teleop.wait();

@@ -193,6 +193,14 @@ fn policy_node_against_an_rclpy_peer() {
         .stderr(std::fs::File::create(&log).expect("log file"))
         .spawn()
         .expect("mcr run starts");
+    // The peer's timeline starts when it does; loading libtorch and the policy can take seconds on
+    // a loaded machine, so the peer starts once the loop runs.
+    let ready = Instant::now();
+    while !std::fs::read_to_string(&log).unwrap_or_default().contains("control loop at") {
+        assert!(ready.elapsed() < Duration::from_secs(120), "mcr run never started its loop:\n{}", std::fs::read_to_string(&log).unwrap_or_default());
+        assert!(node.try_wait().expect("wait").is_none(), "mcr run exited early:\n{}", std::fs::read_to_string(&log).unwrap_or_default());
+        std::thread::sleep(Duration::from_millis(100));
+    }
     let out = dir.path().join("peer.json");
     let joints: Vec<String> = Q.iter().map(|q| q.to_string()).collect();
     let mut peer = Command::new(venv_python())
@@ -253,18 +261,29 @@ fn policy_node_against_an_rclpy_peer() {
     let normal: Vec<&Value> = window(2.0, 5.0).collect();
     println!("commands received: {} in total, {} between 2 s and 5 s", cmds.len(), normal.len());
     // A loaded machine (the suite runs two tests at once, some beside a rendering stand-in) can
-    // take longer than the period for ResNet-18 on one thread; the loop then overruns, not stops.
-    assert!((15..=36).contains(&normal.len()), "expected ~30 commands in 3 s at 10 Hz, got {}:\n{stderr}", normal.len());
-    for c in &normal {
-        assert_eq!(c["frame_id"], "base_link");
-        assert!((lin(c) - expected.linear_m_s).norm() < 1e-6, "command {:?} differs from the expected {:?}", lin(c), expected.linear_m_s);
-        let ang = nalgebra::Vector3::new(
+    // take longer than the period for ResNet-18 on one thread: the loop then overruns, and an
+    // action whose image went stale meanwhile is held back (a zero, and the log says why).
+    // Either way every command is exactly the policy's filtered one or exactly zero.
+    assert!((10..=36).contains(&normal.len()), "expected ~30 commands in 3 s at 10 Hz, got {}:\n{stderr}", normal.len());
+    let angular = |c: &Value| {
+        nalgebra::Vector3::new(
             c["angular"][0].as_f64().unwrap_or(f64::NAN),
             c["angular"][1].as_f64().unwrap_or(f64::NAN),
             c["angular"][2].as_f64().unwrap_or(f64::NAN),
-        );
-        assert!((ang - expected.angular_rad_s).norm() < 1e-6);
+        )
+    };
+    let mut acted = 0;
+    for c in &normal {
+        assert_eq!(c["frame_id"], "base_link");
+        if moving(c) {
+            acted += 1;
+            assert!((lin(c) - expected.linear_m_s).norm() < 1e-6, "command {:?} differs from the expected {:?}", lin(c), expected.linear_m_s);
+            assert!((angular(c) - expected.angular_rad_s).norm() < 1e-6, "command {:?} differs from the expected {:?}", angular(c), expected.angular_rad_s);
+        } else {
+            assert_eq!(angular(c).norm(), 0.0, "a hold must be a zero twist: {c}");
+        }
     }
+    assert!(acted >= 5, "only {acted} of {} commands in 2–5 s carried the policy's action:\n{stderr}", normal.len());
     let stamps: Vec<i64> = normal.iter().map(|c| c["stamp_ns"].as_i64().unwrap_or(0)).collect();
     assert!(stamps.windows(2).all(|w| w[1] > w[0]), "header stamps must increase");
     let gripper = got["gripper"].as_array().expect("gripper");

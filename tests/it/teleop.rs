@@ -10,17 +10,26 @@ use mcr::record::{Episode, Operator};
 
 use super::common::{in_private_netns, mcr_ok, repo};
 
-/// A shipped launch config on `domain`, calibration paths made absolute. The lock-step stand-in's
-/// clock falls behind the wall clock (it waits for commands), so the stamp-age tolerance is wide.
+/// A shipped launch config on `domain`, calibration paths made absolute.
 pub fn config(dir: &Path, name: &str, domain: u16, edit: impl Fn(String) -> String) -> std::path::PathBuf {
     let text = std::fs::read_to_string(repo().join("launch_configs").join(name)).expect("config");
-    let text = text
-        .replace("# domain_id = 0 ", &format!("domain_id = {domain} #"))
-        .replace("../calib/", &format!("{}/", repo().join("calib").display()))
-        .replace("clock_tolerance_ms = 100 ", "clock_tolerance_ms = 600000 ");
+    let text = text.replace("# domain_id = 0 ", &format!("domain_id = {domain} #")).replace("../calib/", &format!("{}/", repo().join("calib").display()));
     let path = dir.join(name);
     std::fs::write(&path, edit(text)).expect("write config");
     path
+}
+
+/// A consumer's config for the lock-step stand-in, on one thread. Its world stands still between
+/// commands and its clock falls behind the wall clock (it waits for them), so a reading does not
+/// go stale while it waits: the age limits and the stamp tolerance are wide. (Staleness on a
+/// real-time clock is what tests/it/ros.rs and failsafe.rs check.)
+fn lock_step_config(dir: &Path, name: &str, domain: u16) -> std::path::PathBuf {
+    config(dir, name, domain, |t| {
+        t.replace("threads = 2", "threads = 1")
+            .replace("clock_tolerance_ms = 100 ", "clock_tolerance_ms = 600000 ")
+            .replace("max_age_ms = 200 ", "max_age_ms = 5000 ")
+            .replace("max_age_ms = 50 ", "max_age_ms = 5000 ")
+    })
 }
 
 pub fn tmux(socket: &str, args: &[&str]) -> String {
@@ -106,7 +115,7 @@ fn keyboard_episode_in_tmux_records_the_commanded_motion() {
         return;
     }
     let dir = tempfile::tempdir().expect("tempdir");
-    let teleop_config = config(dir.path(), "teleop.toml", 44, |t| t.replace("threads = 2", "threads = 1"));
+    let teleop_config = lock_step_config(dir.path(), "teleop.toml", 44);
     let sim = StandIn::start(dir.path(), 44, 3);
 
     let out = dir.path().join("demos");
@@ -160,7 +169,7 @@ fn keyboard_episode_in_tmux_records_the_commanded_motion() {
     println!("flange rose {:.1} mm for {:.1} mm commanded", rise * 1e3, commanded * 1e3);
     assert!((rise - commanded).abs() < 0.01, "rose {rise} m for {commanded} m commanded");
     // And the demo replays in the stand-in from its seed.
-    let out = super::common::mcr(&["replay", file.to_str().expect("utf-8"), "--tolerance-m", "0.02"]);
+    let out = super::common::mcr(&["replay", file.to_str().expect("utf-8"), "--tolerance-m", "0.01"]);
     let replay = String::from_utf8_lossy(&out.stdout);
     println!("{replay}");
     assert!(out.status.success() && replay.contains("matches the recording"), "{replay}\n{}\nteleop log:\n{log}", String::from_utf8_lossy(&out.stderr));
@@ -172,7 +181,7 @@ fn scripted_expert_demo_recorded_through_dds_replays_to_success() {
         return;
     }
     let dir = tempfile::tempdir().expect("tempdir");
-    let teleop_config = config(dir.path(), "teleop.toml", 45, |t| t.replace("threads = 2", "threads = 1"));
+    let teleop_config = lock_step_config(dir.path(), "teleop.toml", 45);
     let sim = StandIn::start(dir.path(), 45, 5);
     let out = dir.path().join("demos");
     // No terminal: the scripted operator runs headless.
@@ -201,7 +210,7 @@ fn scripted_expert_demo_recorded_through_dds_replays_to_success() {
     let file = out.join("lift_000.mcap");
     let episode = Episode::open(&file).unwrap_or_else(|e| panic!("{e}"));
     assert_eq!((episode.meta.operator, episode.meta.success), (Operator::Scripted, Some(true)));
-    let replay = mcr_ok(&["replay", file.to_str().expect("utf-8"), "--tolerance-m", "0.02"]);
+    let replay = mcr_ok(&["replay", file.to_str().expect("utf-8"), "--tolerance-m", "0.01"]);
     println!("{replay}");
     assert!(replay.contains("replayed true") && replay.contains("matches the recording"), "{replay}");
 }
@@ -217,7 +226,7 @@ fn operator_run_trials_on_the_ros_side_are_started_and_marked_by_key() {
     let policy = dir.path().join("policy");
     mcr_ok(&["collect", "--task", "lift", "--episodes", "3", "--out", demos.to_str().expect("utf-8")]);
     mcr_ok(&["train", "--demos", demos.to_str().expect("utf-8"), "--random-encoder", "resnet18", "--epochs", "2", "--out", policy.to_str().expect("utf-8")]);
-    let robot_config = config(dir.path(), "robot.toml", 46, |t| t.replace("threads = 2", "threads = 1"));
+    let robot_config = lock_step_config(dir.path(), "robot.toml", 46);
     let sim = StandIn::start(dir.path(), 46, 2);
     let out = dir.path().join("eval");
     let eval = format!(
