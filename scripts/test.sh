@@ -8,7 +8,8 @@ ROOT=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 cd "$ROOT"
 echo "[test] cargo fmt --check" >&2
 cargo fmt --check
-# clippy -D warnings joins here once its findings are fixed (issue 12: the expect_used lint is new).
+echo "[test] cargo clippy --all-targets -- -D warnings" >&2
+cargo clippy --all-targets --locked -- -D warnings
 if [ $# -gt 0 ]; then
     # A filter or test-harness flags from the caller: one run, as given.
     exec cargo test --release --locked -- "$@"

@@ -97,14 +97,14 @@ pub fn policy(args: &BenchPolicyArgs) -> anyhow::Result<()> {
             for _ in 0..args.runs {
                 times.push(policy.act_timed(&obs)?.1);
             }
-            let pick = |f: fn(&StageTimes) -> Duration| Percentiles::of(&times.iter().map(f).collect::<Vec<_>>()).expect("runs ≥ 1");
+            let pick = |f: fn(&StageTimes) -> Duration| Percentiles::of(&times.iter().map(f).collect::<Vec<_>>()).context("--runs must be at least 1");
             let r = RunResult {
                 precision,
                 threads,
-                preprocess: pick(|t| t.preprocess),
-                encoder: pick(|t| t.encoder),
-                head: pick(|t| t.head),
-                total: pick(StageTimes::total),
+                preprocess: pick(|t| t.preprocess)?,
+                encoder: pick(|t| t.encoder)?,
+                head: pick(|t| t.head)?,
+                total: pick(StageTimes::total)?,
             };
             for (stage, p) in [("preprocess", &r.preprocess), ("encoder", &r.encoder), ("head", &r.head), ("total", &r.total)] {
                 let name = format!("{precision:?}").to_lowercase();
@@ -362,6 +362,7 @@ pub fn record(args: &BenchRecordArgs) -> anyhow::Result<()> {
             calibration_sha256: String::new(),
             started_unix_ns: mcr::wire::wall_ns(),
             final_object_position_m: None,
+            recording_errors: Vec::new(),
         };
         let recorder = Recorder::start(&path, &meta, RecordOptions { image_format: format, ..RecordOptions::default() })?;
         let start = std::time::Instant::now();

@@ -4,7 +4,6 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context};
-use indicatif::{ProgressBar, ProgressStyle};
 
 use mcr::config::SimSetup;
 use mcr::record::{self, EpisodeMeta, ImageFormat, Operator, RecordOptions, Recorder};
@@ -38,6 +37,7 @@ pub fn episode_meta(setup: &SimSetup, task: TaskKind, start: Start, operator: Op
         calibration_sha256: record::calibration_sha256(&setup.calibration_files()).context("hashing the calibration files")?,
         started_unix_ns: start_ns,
         final_object_position_m: None,
+        recording_errors: Vec::new(),
     })
 }
 
@@ -56,8 +56,7 @@ fn collect_demos(setup: &SimSetup, args: &CollectArgs) -> anyhow::Result<Vec<Pat
     let mut cell = Cell::new(task, &setup.camera, &setup.home)?;
     let filter = SafetyFilter::new(setup.limits.clone(), setup.workspace.clone());
     let options = record_options(image);
-    let bar = ProgressBar::new(u64::from(episodes))
-        .with_style(ProgressStyle::with_template("collecting {msg} demos {bar:30} {pos}/{len} {elapsed}").expect("static template"));
+    let bar = super::progress_bar(u64::from(episodes), "collecting {msg} demos {bar:30} {pos}/{len} {elapsed}");
     bar.set_message(task.name());
     let (mut kept, mut failed) = (Vec::new(), 0);
     for i in 0..episodes {
@@ -201,9 +200,7 @@ pub fn dataset(args: &DatasetArgs) -> anyhow::Result<()> {
     let filter = SafetyFilter::new(setup.limits.clone(), setup.workspace.clone());
     let options = record_options(args.image);
     let period_s = 1.0 / CONTROL_RATE_HZ;
-    let bar = ProgressBar::new(u64::from(args.episodes)).with_style(
-        ProgressStyle::with_template("recording pre-training data {bar:30} {pos}/{len} episodes, {elapsed} (ETA {eta}) {msg}").expect("static template"),
-    );
+    let bar = super::progress_bar(u64::from(args.episodes), "recording pre-training data {bar:30} {pos}/{len} episodes, {elapsed} (ETA {eta}) {msg}");
     let mut entries = Vec::new();
     let started = std::time::Instant::now();
     for i in 0..args.episodes {

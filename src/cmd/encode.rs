@@ -1,7 +1,6 @@
 //! `mcr encode`.
 
 use anyhow::Context;
-use indicatif::{ProgressBar, ProgressStyle};
 use tch::Tensor;
 
 use mcr::policy::{Encoder, Preprocessor};
@@ -13,8 +12,7 @@ pub fn run(args: &EncodeArgs) -> anyhow::Result<()> {
     let encoder = Encoder::load(&args.encoder, compute)?;
     tracing::info!("encoder {} ({}, {:?}) on {:?}", encoder.source(), encoder.backbone(), compute.precision, compute.device);
     let mut pre = Preprocessor::default();
-    let bar =
-        ProgressBar::new(args.images.len() as u64).with_style(ProgressStyle::with_template("{bar:30} {pos}/{len} images {elapsed}").expect("static template"));
+    let bar = super::progress_bar(args.images.len() as u64, "{bar:30} {pos}/{len} images {elapsed}");
     let dim = encoder.backbone().feature_dim();
     let mut features = Vec::with_capacity(args.images.len() * dim);
     for chunk in args.images.chunks(args.batch.max(1)) {

@@ -4,7 +4,7 @@ use std::io::Write;
 use std::path::PathBuf;
 
 use anyhow::Context;
-use indicatif::{ProgressBar, ProgressStyle};
+use indicatif::ProgressBar;
 
 use mcr::config::SimSetup;
 use mcr::policy::{Encoder, Policy};
@@ -18,7 +18,7 @@ use mcr::train::{self, TrainConfig};
 use crate::cli::{EvalArgs, ImageStorage, TrainArgs};
 
 fn bar(template: &str) -> ProgressBar {
-    ProgressBar::new(0).with_style(ProgressStyle::with_template(template).expect("static template"))
+    super::progress_bar(0, template)
 }
 
 pub fn train(args: &TrainArgs) -> anyhow::Result<()> {

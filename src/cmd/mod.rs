@@ -36,6 +36,13 @@ pub fn run(command: Command) -> anyhow::Result<()> {
 }
 
 /// Resolve `--device` and `--precision`, and apply `--threads`.
+/// A progress bar of `len` steps drawn by `template` (indicatif's syntax).
+fn progress_bar(len: u64, template: &str) -> indicatif::ProgressBar {
+    // The templates are literals; a typo in one costs the bar its layout, not the command.
+    let style = indicatif::ProgressStyle::with_template(template).unwrap_or_else(|_| indicatif::ProgressStyle::default_bar());
+    indicatif::ProgressBar::new(len).with_style(style)
+}
+
 fn compute(args: &ComputeArgs) -> anyhow::Result<mcr::policy::Compute> {
     if args.threads > 0 {
         mcr::policy::set_threads(args.threads);

@@ -2,7 +2,6 @@
 //! summary of what was written.
 
 use anyhow::{bail, Context};
-use indicatif::{ProgressBar, ProgressStyle};
 
 use mcr::pretrain::{self, PretrainConfig};
 
@@ -36,7 +35,7 @@ pub fn run(args: &PretrainArgs) -> anyhow::Result<()> {
         bf16,
         ..PretrainConfig::default()
     };
-    let bar = ProgressBar::new(0).with_style(ProgressStyle::with_template("reading episodes {bar:30} {pos}/{len} {elapsed}").expect("static template"));
+    let bar = super::progress_bar(0, "reading episodes {bar:30} {pos}/{len} {elapsed}");
     let threads = std::thread::available_parallelism().map_or(2, |n| n.get());
     let data = pretrain::load(&args.data, threads, &bar).context("loading the pre-training data")?;
     bar.finish_and_clear();
@@ -56,8 +55,7 @@ pub fn run(args: &PretrainArgs) -> anyhow::Result<()> {
     if let Some(dir) = args.out.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
-    let bar = ProgressBar::new(config.steps as u64)
-        .with_style(ProgressStyle::with_template("pre-training {bar:30} {pos}/{len} steps {elapsed} (ETA {eta})  {msg}").expect("static template"));
+    let bar = super::progress_bar(config.steps as u64, "pre-training {bar:30} {pos}/{len} steps {elapsed} (ETA {eta})  {msg}");
     let report = pretrain::pretrain(&data, &args.data, &config, device, &args.out, args.resume, &bar)?;
     bar.finish_and_clear();
     let [tcl, dynamics, action] = report.recent(50);

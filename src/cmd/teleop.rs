@@ -110,6 +110,7 @@ impl Session<'_> {
             calibration_sha256: self.calibration_sha256.clone(),
             started_unix_ns: wall_ns(),
             final_object_position_m: None,
+            recording_errors: Vec::new(),
         };
         let recorder = Recorder::start(&path, &meta, RecordOptions { image_format: self.image_format, ..RecordOptions::default() })?;
         self.set_tap(Some(recorder.handle()));
@@ -126,7 +127,23 @@ impl Session<'_> {
         let summary = e.recorder.finish(&e.meta)?;
         let verdict = success.map_or("without a verdict", |s| if s { "success" } else { "failure" });
         self.status = format!("saved {} ({} messages, {} dropped), marked {verdict}", e.path.display(), summary.messages, summary.dropped);
+        if !summary.errors.is_empty() {
+            self.status += &format!("; NOT WHOLE, training will refuse it: {}", summary.errors.join("; "));
+            tracing::error!("{}", self.status);
+        }
         Ok(())
+    }
+
+    /// A recording that can no longer be written ends the session: the operator would otherwise
+    /// go on demonstrating into nothing.
+    fn check_recorder(&mut self) -> anyhow::Result<()> {
+        let Some(why) = self.episode.as_ref().and_then(|e| e.recorder.failure()) else { return Ok(()) };
+        let Some(e) = self.episode.take() else { return Ok(()) };
+        self.set_tap(None);
+        let part = mcr::record::part_path(&e.path);
+        let _ = e.recorder.finish(&e.meta);
+        self.status = format!("RECORDING FAILED, episode not saved: {why}");
+        bail!("recording {} failed mid-episode; what was written is in {} (`mcr inspect --recover` rebuilds it): {why}", e.path.display(), part.display())
     }
 
     /// The keys of this tick, and what they ask of the loop.
@@ -211,6 +228,7 @@ impl Hooks<Keys> for Session<'_> {
     }
 
     fn after_step(&mut self, tick: &Tick<'_>) -> anyhow::Result<()> {
+        self.check_recorder()?;
         let c = &self.setup.config;
         if let Some(e) = &self.episode {
             let cmd = &tick.output.command;

@@ -89,6 +89,7 @@ fn read_episode(path: &Path, pre: &mut Preprocessor) -> Result<(PretrainEpisode,
     let bad = |why: String| PretrainError::Data { path: path.to_owned(), why };
     let sha = weights::file_sha256(path).map_err(|e| bad(e.to_string()))?;
     let episode = Episode::open(path)?;
+    episode.require_whole()?;
     let steps = episode.steps()?;
     if steps.len() < MIN_EPISODE_STEPS {
         return Err(bad(format!("{} steps; a pre-training sample needs {MIN_EPISODE_STEPS} frames of one episode", steps.len())));
@@ -138,7 +139,9 @@ pub fn load(dirs: &[PathBuf], threads: usize, progress: &indicatif::ProgressBar)
     progress.set_length(files.len() as u64);
     let threads = threads.clamp(1, files.len());
     let per = files.len().div_ceil(threads);
-    let results: Vec<Result<Vec<(PretrainEpisode, f64, String)>, PretrainError>> = std::thread::scope(|scope| {
+    // Each episode with its control rate (Hz) and its calibration hash.
+    type Loaded = Vec<(PretrainEpisode, f64, String)>;
+    let results: Vec<Result<Loaded, PretrainError>> = std::thread::scope(|scope| {
         let handles: Vec<_> = files
             .chunks(per)
             .map(|chunk| {

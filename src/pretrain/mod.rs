@@ -422,7 +422,7 @@ pub fn pretrain(
         progress.set_message(format!("tcl {tcl:.3}  dyn {dynamics:.3}  act {action:.3}"));
         progress.inc(1);
         // Without a terminal (a log file, CI) the bar is hidden: say where the run is instead.
-        if progress.is_hidden() && report.steps_done % LOG_EVERY == 0 {
+        if progress.is_hidden() && report.steps_done.is_multiple_of(LOG_EVERY) {
             let per_step = started.elapsed().as_secs_f64() / (report.steps_done - first_step) as f64;
             tracing::info!(
                 "step {}/{}: tcl {tcl:.3}, dyn {dynamics:.3}, act {action:.3} (last 25 steps); {per_step:.2} s a step",
@@ -430,7 +430,7 @@ pub fn pretrain(
                 config.steps
             );
         }
-        if report.steps_done % config.checkpoint_every == 0 || report.steps_done == config.steps {
+        if report.steps_done.is_multiple_of(config.checkpoint_every) || report.steps_done == config.steps {
             checkpoint(&run, &report, &dir, out)?;
         }
     }

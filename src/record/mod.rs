@@ -19,7 +19,7 @@ use std::path::PathBuf;
 use serde::{Deserialize, Serialize};
 
 pub use reader::{inspect, recover, Episode, EpisodeSummary, Step, TopicSummary};
-pub use writer::{ImageFormat, RecordOptions, RecordSummary, Recorder, RecorderHandle, Sample};
+pub use writer::{part_path, ImageFormat, RecordOptions, RecordSummary, Recorder, RecorderHandle, Sample};
 
 pub const EE_POSE_TOPIC: &str = "/mcr/ee_pose";
 pub const GRIPPER_TOPIC: &str = "/mcr/gripper_state";
@@ -80,6 +80,11 @@ pub struct EpisodeMeta {
     pub started_unix_ns: i64,
     /// Where the task object ended up (the stand-in knows; on the robot, None).
     pub final_object_position_m: Option<[f64; 3]>,
+    /// What the recorder could not write (a frame it could not encode, messages dropped because
+    /// it fell behind), filled in by the recorder when it finishes. An episode with any is not
+    /// whole: training refuses it.
+    #[serde(default)]
+    pub recording_errors: Vec<String>,
 }
 
 fn full_spread() -> f64 {
@@ -142,6 +147,7 @@ mod tests {
             calibration_sha256: "ab".into(),
             started_unix_ns: 5,
             final_object_position_m: Some([0.1, 0.2, 0.3]),
+            recording_errors: vec!["1 frame not encoded: cannot JPEG-encode a mono16 image".into()],
         };
         let map = m.to_map();
         assert_eq!(map["success"], "true");
@@ -149,7 +155,8 @@ mod tests {
         // Episodes recorded before the start spread existed used the full ranges.
         let mut older = map.clone();
         older.remove("start_spread");
-        assert_eq!(EpisodeMeta::from_map(&older).map(|o| o.start_spread), Ok(1.0));
+        older.remove("recording_errors");
+        assert_eq!(EpisodeMeta::from_map(&older).map(|o| (o.start_spread, o.recording_errors.len())), Ok((1.0, 0)));
         let mut bad = map.clone();
         bad.insert("seed".into(), "x".into());
         assert!(EpisodeMeta::from_map(&bad).expect_err("bad").contains("seed"));

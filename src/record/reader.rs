@@ -136,6 +136,18 @@ impl Episode {
             .collect()
     }
 
+    /// An error naming what the recorder could not write, if anything: such an episode has
+    /// holes (missing frames, dropped messages) that training must not paper over.
+    pub fn require_whole(&self) -> Result<(), RecordError> {
+        if self.meta.recording_errors.is_empty() {
+            return Ok(());
+        }
+        Err(self.content(format!(
+            "recorded with errors ({}); re-record it, or move it out of the folder to train without it",
+            self.meta.recording_errors.join("; ")
+        )))
+    }
+
     /// The commanded actions, in order.
     pub fn actions(&self) -> Result<Vec<(u64, Action)>, RecordError> {
         if !self.topics.iter().any(|t| t.name == ACTION_TOPIC) {
@@ -179,7 +191,7 @@ impl Episode {
         Ok(path)
     }
 
-    fn images(&self) -> Result<Vec<(u64, ImageFrame)>, RecordError> {
+    pub(crate) fn images(&self) -> Result<Vec<(u64, ImageFrame)>, RecordError> {
         let raw = &self.meta.image_topic;
         let jpeg = format!("{raw}/compressed");
         if self.topics.iter().any(|t| t.name == *raw) {

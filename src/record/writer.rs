@@ -1,6 +1,11 @@
-//! The episode recorder: a thread that owns the MCAP writer, fed through a bounded queue so
-//! recording never stalls the control loop or the ROS thread. A full queue is a loud error and
-//! a counted drop, never a silent one. JPEG encoding happens here, off the control thread.
+//! The episode recorder: a thread that owns the MCAP writer, fed through a queue bounded in
+//! messages and in bytes, so recording never stalls the control loop or the ROS thread and raw
+//! frames cannot pile up in memory. A full queue is a loud error and a counted drop, never a
+//! silent one. JPEG encoding happens here, off the control thread.
+//!
+//! Recording must not lie: what could not be written (a frame that cannot be encoded, drops)
+//! goes into the episode's metadata as `recording_errors`, and a write that fails (a full disk)
+//! is visible to the caller at once through [`Recorder::failure`], not only at the end.
 //!
 //! Crash safety: the open chunk is closed every `flush_period` (0.5 s), so a `kill -9` loses at
 //! most that much; `mcr inspect --recover` rebuilds an index for what was written.
@@ -9,8 +14,8 @@ use std::collections::BTreeMap;
 use std::fs::File;
 use std::io::BufWriter;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex, PoisonError};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
@@ -38,6 +43,9 @@ pub struct RecordOptions {
     pub flush_period: Duration,
     /// Messages the queue holds before it drops (and says so).
     pub queue: usize,
+    /// Bytes of samples the queue holds before it drops (and says so): raw frames are about
+    /// 0.9 MB each at 640x480.
+    pub queue_bytes: usize,
     /// Wait for room in the queue instead of dropping: for producers on a simulated clock
     /// (in-process episodes), which can wait and must not lose data. Never on the robot path.
     pub wait_when_full: bool,
@@ -45,7 +53,13 @@ pub struct RecordOptions {
 
 impl Default for RecordOptions {
     fn default() -> Self {
-        RecordOptions { image_format: ImageFormat::Jpeg { quality: 90 }, flush_period: Duration::from_millis(500), queue: 4096, wait_when_full: false }
+        RecordOptions {
+            image_format: ImageFormat::Jpeg { quality: 90 },
+            flush_period: Duration::from_millis(500),
+            queue: 4096,
+            queue_bytes: 128 << 20,
+            wait_when_full: false,
+        }
     }
 }
 
@@ -61,9 +75,30 @@ pub enum Sample {
     Action([f64; 7]),
 }
 
+impl Sample {
+    /// Roughly what it holds in memory while queued.
+    fn bytes(&self) -> usize {
+        match self {
+            Sample::Image(m) => m.data.len() + 64,
+            Sample::CameraInfo(_) => 400,
+            Sample::Joints(m) | Sample::Gripper(m) => 64 + 32 * m.name.len(),
+            Sample::EePose(_) | Sample::Action(_) => 96,
+        }
+    }
+}
+
 enum Job {
-    Sample { log_ns: u64, sample: Sample },
+    Sample { log_ns: u64, sample: Sample, bytes: usize },
     Finish(Box<EpisodeMeta>),
+}
+
+/// What the producers and the recording thread share.
+#[derive(Default)]
+struct Shared {
+    dropped: AtomicU64,
+    queued_bytes: AtomicUsize,
+    /// The write error that ended the recording, as soon as it happened.
+    failure: Mutex<Option<String>>,
 }
 
 /// What a finished recording holds.
@@ -75,39 +110,47 @@ pub struct RecordSummary {
     pub dropped: u64,
     /// Time the recording thread spent working (encoding, writing), for its share of a core.
     pub busy: Duration,
+    /// What could not be recorded (also in the episode's metadata).
+    pub errors: Vec<String>,
 }
 
 /// A cheap, clonable way in for other threads (the ROS thread records what it receives).
 #[derive(Clone)]
 pub struct RecorderHandle {
     tx: Sender<Job>,
-    dropped: Arc<AtomicU64>,
+    shared: Arc<Shared>,
     wait: bool,
+    queue_bytes: usize,
 }
 
 impl RecorderHandle {
     /// Queue `sample` logged at `log_ns` (wall or simulated clock, nanoseconds); never blocks,
     /// unless the options asked to wait when the queue is full.
     pub fn record(&self, log_ns: i64, sample: Sample) {
-        let job = Job::Sample { log_ns: log_ns.max(0) as u64, sample };
+        let bytes = sample.bytes();
+        let job = Job::Sample { log_ns: log_ns.max(0) as u64, sample, bytes };
+        let shared = &self.shared;
         if self.wait {
+            shared.queued_bytes.fetch_add(bytes, Ordering::Relaxed);
             if self.tx.send(job).is_err() {
-                self.dropped.fetch_add(1, Ordering::Relaxed);
+                shared.dropped.fetch_add(1, Ordering::Relaxed);
             }
             return;
         }
-        match self.tx.try_send(job) {
-            Ok(()) => {}
-            Err(TrySendError::Full(_)) => {
-                let n = self.dropped.fetch_add(1, Ordering::Relaxed) + 1;
-                if n == 1 || n.is_multiple_of(100) {
-                    tracing::error!("the recorder cannot keep up: {n} messages dropped so far (disk too slow? try JPEG images)");
-                }
-            }
-            Err(TrySendError::Disconnected(_)) => {
-                self.dropped.fetch_add(1, Ordering::Relaxed);
+        let full = shared.queued_bytes.fetch_add(bytes, Ordering::Relaxed) + bytes > self.queue_bytes;
+        let sent = if full { Err(TrySendError::Full(job)) } else { self.tx.try_send(job) };
+        if let Err(e) = sent {
+            shared.queued_bytes.fetch_sub(bytes, Ordering::Relaxed);
+            let n = shared.dropped.fetch_add(1, Ordering::Relaxed) + 1;
+            if matches!(e, TrySendError::Full(_)) && (n == 1 || n.is_multiple_of(100)) {
+                tracing::error!("the recorder cannot keep up: {n} messages dropped so far (disk too slow? try JPEG images)");
             }
         }
+    }
+
+    /// The write error that stopped the recording, if one has (a full disk, a vanished folder).
+    pub fn failure(&self) -> Option<String> {
+        self.shared.failure.lock().unwrap_or_else(PoisonError::into_inner).clone()
     }
 }
 
@@ -135,18 +178,20 @@ impl Recorder {
         let file = File::create(&part).map_err(|source| RecordError::Create { path: part.clone(), source })?;
         let mut out = Output::open(&part, BufWriter::with_capacity(1 << 20, file), meta, options.image_format)?;
         let (tx, rx) = crossbeam_channel::bounded(options.queue);
-        let wait = options.wait_when_full;
-        let dropped = Arc::new(AtomicU64::new(0));
-        let thread_dropped = Arc::clone(&dropped);
+        let shared = Arc::new(Shared::default());
+        let handle = RecorderHandle { tx, shared: Arc::clone(&shared), wait: options.wait_when_full, queue_bytes: options.queue_bytes };
         let thread = std::thread::Builder::new()
             .name("mcr-record".into())
             .spawn(move || {
-                let mut summary = out.run(&rx, options.flush_period)?;
-                summary.dropped = thread_dropped.load(Ordering::Relaxed);
-                Ok(summary)
+                let result = out.run(&rx, options.flush_period, &shared);
+                if let Err(e) = &result {
+                    *shared.failure.lock().unwrap_or_else(PoisonError::into_inner) = Some(e.to_string());
+                    tracing::error!("recording stopped: {e}");
+                }
+                result
             })
             .map_err(|source| RecordError::Create { path: part.clone(), source })?;
-        Ok(Recorder { handle: RecorderHandle { tx, dropped, wait }, thread: Some(thread), path: path.to_owned(), part })
+        Ok(Recorder { handle, thread: Some(thread), path: path.to_owned(), part })
     }
 
     pub fn handle(&self) -> RecorderHandle {
@@ -155,6 +200,11 @@ impl Recorder {
 
     pub fn record(&self, log_ns: i64, sample: Sample) {
         self.handle.record(log_ns, sample);
+    }
+
+    /// The write error that stopped the recording, as soon as it happened.
+    pub fn failure(&self) -> Option<String> {
+        self.handle.failure()
     }
 
     /// Write everything queued, the final metadata, and the file's summary, then move the file
@@ -230,8 +280,10 @@ impl Output {
         RecordError::Write { path: self.path.clone(), messages: self.messages, why: why.to_string() }
     }
 
-    fn run(&mut self, rx: &Receiver<Job>, flush_period: Duration) -> Result<RecordSummary, RecordError> {
+    fn run(&mut self, rx: &Receiver<Job>, flush_period: Duration, shared: &Shared) -> Result<RecordSummary, RecordError> {
         let mut busy = Duration::ZERO;
+        // Samples that could not be written, by reason: the episode goes on without them.
+        let mut skipped: BTreeMap<String, u64> = BTreeMap::new();
         let mut last_flush = Instant::now();
         let mut flushed_log_ns = 0u64;
         loop {
@@ -246,15 +298,29 @@ impl Output {
             };
             let t = Instant::now();
             match job {
-                Job::Sample { log_ns, sample } => self.write(log_ns, sample)?,
-                Job::Finish(meta) => {
+                Job::Sample { log_ns, sample, bytes } => {
+                    shared.queued_bytes.fetch_sub(bytes, Ordering::Relaxed);
+                    if let Some(why) = self.write(log_ns, sample)? {
+                        let n = skipped.entry(why).or_default();
+                        *n += 1;
+                        if *n == 1 {
+                            tracing::error!("the recorder skipped a message: {}", skipped.keys().last().map_or("", String::as_str));
+                        }
+                    }
+                }
+                Job::Finish(mut meta) => {
+                    let dropped = shared.dropped.load(Ordering::Relaxed);
+                    meta.recording_errors = skipped.iter().map(|(why, n)| format!("{n} not recorded: {why}")).collect();
+                    if dropped > 0 {
+                        meta.recording_errors.push(format!("{dropped} messages dropped: the recorder could not keep up"));
+                    }
                     self.writer
                         .write_metadata(&mcap::records::Metadata { name: META_NAME.into(), metadata: meta.to_map() })
                         .map_err(|e| self.fail(mcap_why(&e)))?;
                     self.writer.finish().map_err(|e| self.fail(mcap_why(&e)))?;
                     busy += t.elapsed();
                     let bytes = std::fs::metadata(&self.path).map(|m| m.len()).unwrap_or(0);
-                    return Ok(RecordSummary { path: self.path.clone(), messages: self.messages, bytes, dropped: 0, busy });
+                    return Ok(RecordSummary { path: self.path.clone(), messages: self.messages, bytes, dropped, busy, errors: meta.recording_errors });
                 }
             }
             // Flush on either clock: wall time bounds a crash's loss for a live recording, log
@@ -268,16 +334,18 @@ impl Output {
         }
     }
 
-    fn write(&mut self, log_ns: u64, sample: Sample) -> Result<(), RecordError> {
+    /// Write one sample. `Ok(Some(why))`: this sample could not be encoded and is skipped
+    /// (the caller counts it); `Err`: the file cannot be written any more.
+    fn write(&mut self, log_ns: u64, sample: Sample) -> Result<Option<String>, RecordError> {
         let c = &self.channels;
         let stamp = |h: &msg::Header| h.stamp.as_nanos().max(0) as u64;
         let (channel, publish_ns, bytes) = match sample {
             Sample::Image(m) => match self.image_format {
                 ImageFormat::Raw => (c.image, stamp(&m.header), msg::to_cdr(&m)),
-                ImageFormat::Jpeg { quality } => {
-                    let jpeg = encode_jpeg(&m, quality).map_err(|e| self.fail(e))?;
-                    (c.image, stamp(&m.header), msg::to_cdr(&jpeg))
-                }
+                ImageFormat::Jpeg { quality } => match encode_jpeg(&m, quality) {
+                    Ok(jpeg) => (c.image, stamp(&m.header), msg::to_cdr(&jpeg)),
+                    Err(why) => return Ok(Some(format!("frame: {why}"))),
+                },
             },
             Sample::CameraInfo(m) => (c.info, stamp(&m.header), msg::to_cdr(m.as_ref())),
             Sample::Joints(m) => (c.joints, stamp(&m.header), msg::to_cdr(&m)),
@@ -285,7 +353,10 @@ impl Output {
             Sample::Gripper(m) => (c.gripper, stamp(&m.header), msg::to_cdr(&m)),
             Sample::Action(a) => (c.action, log_ns, msg::to_cdr(&msg::Float64MultiArray::vector(ACTION_LABEL, a.to_vec()))),
         };
-        let bytes = bytes.map_err(|e| self.fail(e))?;
+        let bytes = match bytes {
+            Ok(b) => b,
+            Err(e) => return Ok(Some(format!("CDR encoding: {e}"))),
+        };
         self.sequence = self.sequence.wrapping_add(1);
         let header = mcap::records::MessageHeader { channel_id: channel, sequence: self.sequence, log_time: log_ns, publish_time: publish_ns };
         self.writer.write_to_known_channel(&header, &bytes).map_err(|e| self.fail(mcap_why(&e)))?;
@@ -294,21 +365,110 @@ impl Output {
             self.last_log_ns = log_ns;
         }
         self.last_log_ns = self.last_log_ns.max(log_ns);
-        Ok(())
+        Ok(None)
     }
 }
 
+/// `m` as JPEG; the alpha of rgba8/bgra8 is dropped. A frame whose size fields disagree with
+/// its data is an error, not a panic.
 fn encode_jpeg(m: &msg::Image, quality: u8) -> Result<msg::CompressedImage, String> {
-    let color = match m.encoding.as_str() {
-        "rgb8" => jpeg_encoder::ColorType::Rgb,
-        "bgr8" => jpeg_encoder::ColorType::Bgr,
+    let (color, channels) = match m.encoding.as_str() {
+        "rgb8" | "rgba8" => (jpeg_encoder::ColorType::Rgb, if m.encoding == "rgb8" { 3 } else { 4 }),
+        "bgr8" | "bgra8" => (jpeg_encoder::ColorType::Bgr, if m.encoding == "bgr8" { 3 } else { 4 }),
         other => return Err(format!("cannot JPEG-encode a {other} image; record raw images instead")),
     };
-    let (w, h) = (m.width as usize, m.height as usize);
-    // Drop any row padding.
-    let packed: Vec<u8> =
-        if m.step as usize == w * 3 { m.data.clone() } else { m.data.chunks(m.step as usize).take(h).flat_map(|r| r[..w * 3].to_vec()).collect() };
+    let (w, h, step) = (m.width as usize, m.height as usize, m.step as usize);
+    let (Ok(w16), Ok(h16)) = (u16::try_from(m.width), u16::try_from(m.height)) else {
+        return Err(format!("a {w}x{h} image is too large for JPEG"));
+    };
+    if w == 0 || h == 0 || step < w * channels || m.data.len() < step * (h - 1) + w * channels {
+        return Err(format!("a {w}x{h} {} image with step {step} and {} bytes of data is malformed", m.encoding, m.data.len()));
+    }
+    let mut packed = Vec::with_capacity(w * h * 3);
+    for row in m.data.chunks(step).take(h) {
+        if channels == 3 {
+            packed.extend_from_slice(&row[..w * 3]);
+        } else {
+            packed.extend(row[..w * 4].chunks_exact(4).flat_map(|p| [p[0], p[1], p[2]]));
+        }
+    }
     let mut out = Vec::with_capacity(w * h / 4);
-    jpeg_encoder::Encoder::new(&mut out, quality).encode(&packed, m.width as u16, m.height as u16, color).map_err(|e| e.to_string())?;
-    Ok(msg::CompressedImage { header: m.header.clone(), format: format!("{}; jpeg compressed bgr8", m.encoding), data: out })
+    jpeg_encoder::Encoder::new(&mut out, quality).encode(&packed, w16, h16, color).map_err(|e| e.to_string())?;
+    let layout = if matches!(color, jpeg_encoder::ColorType::Rgb) { "rgb8" } else { "bgr8" };
+    Ok(msg::CompressedImage { header: m.header.clone(), format: format!("{layout}; jpeg compressed bgr8"), data: out })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::record::{Episode, Operator};
+
+    fn meta() -> EpisodeMeta {
+        EpisodeMeta {
+            task: "lift".into(),
+            operator: Operator::Keyboard,
+            success: None,
+            seed: None,
+            start_spread: 1.0,
+            control_rate_hz: 10.0,
+            image_topic: "/image".into(),
+            camera_info_topic: "/info".into(),
+            joints_topic: "/joint_states".into(),
+            gripper_joint: "knuckle".into(),
+            gripper_closed_rad: 0.8,
+            mcr_version: "test".into(),
+            calibration_sha256: String::new(),
+            started_unix_ns: 0,
+            final_object_position_m: None,
+            recording_errors: Vec::new(),
+        }
+    }
+
+    fn image(encoding: &str, width: u32, height: u32, channels: u32, data: Vec<u8>) -> Sample {
+        let header = msg::Header { stamp: msg::Time::from_nanos(1), frame_id: "camera".into() };
+        Sample::Image(msg::Image { header, height, width, encoding: encoding.into(), is_bigendian: 0, step: width * channels, data })
+    }
+
+    #[test]
+    fn frames_it_cannot_encode_are_named_in_the_metadata_and_alpha_is_dropped() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let path = dir.path().join("e.mcap");
+        let r = Recorder::start(&path, &meta(), RecordOptions::default()).expect("start");
+        // Orange with alpha, in both channel orders: both must come back orange.
+        r.record(1, image("rgba8", 32, 16, 4, [250u8, 120, 10, 7].repeat(32 * 16)));
+        r.record(2, image("bgra8", 32, 16, 4, [10u8, 120, 250, 7].repeat(32 * 16)));
+        r.record(3, image("mono16", 32, 16, 2, vec![0; 32 * 16 * 2]));
+        r.record(4, image("rgb8", 32, 16, 3, vec![0; 100]));
+        r.record(5, Sample::Action([0.0; 7]));
+        let summary = r.finish(&meta()).expect("finish");
+        assert_eq!(summary.errors.len(), 2, "{:?}", summary.errors);
+        assert!(summary.errors.iter().any(|e| e.contains("mono16")) && summary.errors.iter().any(|e| e.contains("malformed")), "{:?}", summary.errors);
+        let episode = Episode::open(&path).expect("opens");
+        assert_eq!(episode.meta.recording_errors, summary.errors);
+        let e = episode.require_whole().expect_err("not whole");
+        assert!(e.to_string().contains("mono16") && e.to_string().contains("re-record"), "{e}");
+        let frames = episode.images().expect("images");
+        assert_eq!(frames.len(), 2);
+        for (_, f) in frames {
+            let px = &f.data[..3];
+            assert!(px[0].abs_diff(250) < 12 && px[1].abs_diff(120) < 12 && px[2].abs_diff(10) < 12, "{px:?}");
+        }
+    }
+
+    #[test]
+    fn the_queue_is_bounded_in_bytes_and_its_drops_are_in_the_metadata() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let path = dir.path().join("e.mcap");
+        // Room for small messages only: every frame is dropped, nothing else.
+        let r =
+            Recorder::start(&path, &meta(), RecordOptions { queue_bytes: 4096, image_format: ImageFormat::Raw, ..RecordOptions::default() }).expect("start");
+        for t in 0..5 {
+            r.record(t, image("rgb8", 64, 48, 3, vec![9; 64 * 48 * 3]));
+            r.record(t, Sample::Action([0.0; 7]));
+        }
+        let summary = r.finish(&meta()).expect("finish");
+        assert_eq!((summary.dropped, summary.messages), (5, 5));
+        assert_eq!(summary.errors, ["5 messages dropped: the recorder could not keep up"]);
+        assert!(Episode::open(&path).expect("opens").require_whole().is_err());
+    }
 }

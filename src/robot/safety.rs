@@ -293,6 +293,7 @@ mod tests {
     /// huge and tiny actions, joints near and past their limits, flanges inside and outside the
     /// box. `MCR_PROPERTY_CASES` sets the count (5,000 by default; the README has the long run).
     #[test]
+    #[allow(clippy::needless_range_loop)] // joint i indexes five arrays at once
     fn filter_properties_hold_for_any_input() {
         let cases: u64 = std::env::var("MCR_PROPERTY_CASES").ok().and_then(|v| v.parse().ok()).unwrap_or(5_000);
         let mut limits = test_limits();

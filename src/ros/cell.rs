@@ -300,6 +300,7 @@ mod tests {
     }
 
     #[test]
+    #[allow(clippy::float_cmp)] // the values are moved between joints, never computed
     fn trajectories_are_reordered_and_checked() {
         let mut t = crate::control::trajectory(&[0.0; 6], &[0.1, 0.2, 0.3, 0.4, 0.5, 0.6], 0.1, 2.0);
         // The driver takes any joint order; the stand-in puts them back in the UR order.

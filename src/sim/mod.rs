@@ -350,7 +350,7 @@ impl Cell {
                 .map_err(|e| SimError::Render(format!("{e:?}")))?;
             self.renderer = Some(r);
         }
-        let renderer = self.renderer.as_mut().expect("created above");
+        let Some(renderer) = self.renderer.as_mut() else { return Err(SimError::Render("the renderer was not created".into())) };
         renderer.sync_data(&mut self.data).map_err(|e| SimError::Render(format!("{e:?}")))?;
         renderer.render().map_err(|e| SimError::Render(format!("{e:?}")))?;
         let rgb = renderer.rgb_flat().ok_or_else(|| SimError::Render("no RGB buffer".into()))?;

@@ -74,6 +74,7 @@ pub fn load_demos(dir: &Path, encoder: &Encoder, encoder_sha256: &str, progress:
         let file_sha = hex(&Sha256::digest(&bytes));
         drop(bytes);
         let episode = Episode::open(path)?;
+        episode.require_whole()?;
         let meta = &episode.meta;
         if meta.success == Some(false) {
             set.skipped_failures += 1;

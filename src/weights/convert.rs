@@ -202,7 +202,9 @@ pub(super) fn read_safetensors(path: &Path, bytes: &[u8]) -> Result<TensorMap, W
                 why: format!("tensor {name} is {:?}, expected F32 (convert the file with `mcr convert`)", raw.dtype),
             });
         }
-        let data = raw.to_f32().expect("F32 always decodes");
+        let Some(data) = raw.to_f32() else {
+            return Err(WeightsError::Unsupported { path: path.to_owned(), why: format!("tensor {name}: its F32 data does not decode") });
+        };
         out.insert(name, Tensor32 { shape: raw.shape, data });
     }
     Ok(out)

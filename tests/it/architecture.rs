@@ -31,9 +31,9 @@ fn crate_uses(text: &str) -> Vec<String> {
         }
         let rest = &text[i + "crate::".len()..];
         let name: String = rest.chars().take_while(|c| c.is_ascii_alphanumeric() || *c == '_').collect();
-        if rest.starts_with('{') {
+        if let Some(group) = rest.strip_prefix('{') {
             // crate::{a, b::c}
-            let group: String = rest[1..].chars().take_while(|c| *c != '}').collect();
+            let group: String = group.chars().take_while(|c| *c != '}').collect();
             found.extend(group.split(',').map(|p| p.trim().split("::").next().unwrap_or("").to_owned()).filter(|s| !s.is_empty()));
         } else if !name.is_empty() {
             found.push(name);

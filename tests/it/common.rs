@@ -118,6 +118,32 @@ pub fn run_python_stdin(script: &str, input: &str) -> String {
     String::from_utf8_lossy(&out.stdout).into_owned()
 }
 
+/// Re-run the test `test_path` in a fresh namespace (`unshare <flag>`) after `setup` (shell),
+/// with `marker` set in its environment; panics if it fails there.
+fn rerun_in_namespace(test_path: &str, flag: &str, setup: &str, marker: &str) {
+    let exe = std::env::current_exe().expect("test binary path");
+    let status = Command::new("unshare")
+        .args([flag, "--", "sh", "-c", &format!("{setup} && exec \"$0\" \"$@\"")])
+        .arg(exe)
+        .args(["--exact", test_path, "--nocapture", "--test-threads=1"])
+        .env(marker, "1")
+        .status()
+        .expect("unshare runs (util-linux; needs root or user namespaces)");
+    assert!(status.success(), "{test_path} failed inside its namespace (output above)");
+}
+
+/// Where a test may fill a disk: called first in such a test, outside it re-runs this one test in
+/// a private mount namespace with a `size` tmpfs (e.g. "4m") mounted there, and returns None;
+/// inside, the tmpfs's path.
+pub fn on_small_disk(test_path: &str, size: &str) -> Option<PathBuf> {
+    const MOUNT: &str = "/tmp/mcr-small-disk";
+    if std::env::var_os("MCR_ON_SMALL_DISK").is_some() {
+        return Some(PathBuf::from(MOUNT));
+    }
+    rerun_in_namespace(test_path, "-m", &format!("mkdir -p {MOUNT} && mount -t tmpfs -o size={size} mcr-small-disk {MOUNT}"), "MCR_ON_SMALL_DISK");
+    None
+}
+
 /// DDS tests run in a private network namespace, so their traffic stays on a loopback nobody
 /// else shares. Called first in such a test: outside the namespace it re-runs this one test
 /// inside one (`unshare -n`, loopback with multicast) and returns false; inside, true.
@@ -132,16 +158,7 @@ pub fn in_private_netns(test_path: &str) -> bool {
     }
     // A test that failed while holding it poisons it; the next one still runs.
     let _turn = ONE_AT_A_TIME.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
-    let exe = std::env::current_exe().expect("test binary path");
-    let script = "ip link set lo up && ip link set lo multicast on && ip route add 224.0.0.0/4 dev lo && exec \"$0\" \"$@\"";
-    let status = Command::new("unshare")
-        .args(["-n", "--", "sh", "-c", script])
-        .arg(exe)
-        .args(["--exact", test_path, "--nocapture", "--test-threads=1"])
-        .env("MCR_IN_NETNS", "1")
-        .status()
-        .expect("unshare runs (util-linux; needs root or user namespaces)");
-    assert!(status.success(), "{test_path} failed inside its network namespace (output above)");
+    rerun_in_namespace(test_path, "-n", "ip link set lo up && ip link set lo multicast on && ip route add 224.0.0.0/4 dev lo", "MCR_IN_NETNS");
     false
 }
 
@@ -202,5 +219,6 @@ pub fn test_episode_meta(rate_hz: f64) -> mcr::record::EpisodeMeta {
         calibration_sha256: String::new(),
         started_unix_ns: 0,
         final_object_position_m: None,
+        recording_errors: Vec::new(),
     }
 }

@@ -3,8 +3,9 @@
 //!
 //! One test binary with a module per area keeps link time down.
 
-// Test code: a failed expect is the test failing, with its message.
-#![allow(clippy::expect_used, clippy::unwrap_used)]
+// Test code: a failed expect is the test failing, with its message; and a float compared
+// exactly is a zero or a value passed through, which must arrive unchanged.
+#![allow(clippy::expect_used, clippy::unwrap_used, clippy::float_cmp)]
 
 mod architecture;
 mod bundle;

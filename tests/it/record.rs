@@ -9,7 +9,7 @@ use std::time::Duration;
 use mcr::record::{Episode, RecordOptions, Recorder, Sample};
 use serde_json::Value;
 
-use super::common::{mcr_err, mcr_ok, run_python, test_episode_meta};
+use super::common::{mcr_err, mcr_ok, on_small_disk, run_python, test_episode_meta};
 
 fn collect(dir: &Path, task: &str, episodes: &str, image: &str) {
     let out = dir.to_str().expect("utf-8 path");
@@ -161,6 +161,51 @@ fn kill_9_mid_recording_loses_at_most_the_open_chunk_and_recover_rebuilds_the_fi
     let size_fixed = std::fs::metadata(&fixed).expect("size").len();
     let per_second = 30.0 * 640.0 * 480.0 * 3.0;
     assert!((size_cut as f64) < size_fixed as f64 + per_second * 0.6 + 2e6, "the cut file has {size_cut} bytes, the recovered {size_fixed}");
+}
+
+#[test]
+fn a_disk_that_fills_mid_episode_is_reported_at_once_and_what_was_written_is_kept() {
+    let Some(disk) = on_small_disk("record::a_disk_that_fills_mid_episode_is_reported_at_once_and_what_was_written_is_kept", "6m") else { return };
+    let path = disk.join("lift_000.mcap");
+    let options = RecordOptions { image_format: mcr::record::ImageFormat::Raw, ..RecordOptions::default() };
+    let recorder = Recorder::start(&path, &test_episode_meta(10.0), options).expect("start");
+    // Raw 640x480 frames (0.9 MB) at 30 Hz: the 6 MB disk is full within a quarter of a second.
+    let frame = mcr::msg::Image {
+        header: mcr::msg::Header { stamp: mcr::msg::Time::from_nanos(1), frame_id: "camera".into() },
+        height: 480,
+        width: 640,
+        encoding: "rgb8".into(),
+        is_bigendian: 0,
+        step: 640 * 3,
+        data: vec![77; 640 * 480 * 3],
+    };
+    let started = std::time::Instant::now();
+    let mut sent = 0u32;
+    let why = loop {
+        if let Some(why) = recorder.failure() {
+            break why;
+        }
+        assert!(started.elapsed() < Duration::from_secs(20), "{sent} frames (~{} MB) on a 6 MB disk and no failure reported", sent * 9 / 10);
+        recorder.record(i64::from(sent) * 33_000_000, Sample::Image(frame.clone()));
+        recorder.record(i64::from(sent) * 33_000_000, Sample::Action([0.0; 7]));
+        sent += 1;
+        std::thread::sleep(Duration::from_millis(33));
+    };
+    println!("the recorder reported after {sent} frames, {:.2} s: {why}", started.elapsed().as_secs_f64());
+    assert!(sent >= 3, "the failure came at the first write, not mid-episode ({sent} frames)");
+    assert!(why.contains("No space left"), "{why}");
+    // Finishing says so too, and leaves the .part file (no episode of that name pretends to exist).
+    let e = recorder.finish(&test_episode_meta(10.0)).expect_err("a full disk cannot finish");
+    assert!(e.to_string().contains("No space left") && e.to_string().contains("--recover"), "{e}");
+    assert!(!path.exists());
+    let part = mcr::record::part_path(&path);
+    let out = tempfile::tempdir().expect("tempdir");
+    let fixed = out.path().join("recovered.mcap");
+    let said = mcr_ok(&["inspect", part.to_str().expect("utf-8"), "--recover", fixed.to_str().expect("utf-8")]);
+    let episode = Episode::open(&fixed).unwrap_or_else(|e| panic!("{e}\n{said}"));
+    let frames = episode.summary().topics.iter().find(|t| t.topic.ends_with("image_raw")).map_or(0, |t| t.count);
+    println!("recovered {frames} frames");
+    assert!(frames >= 2, "{said}");
 }
 
 #[test]
