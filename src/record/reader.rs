@@ -207,9 +207,15 @@ impl Episode {
         self.decoded::<msg::CompressedImage>(&jpeg)?
             .into_iter()
             .map(|(t, m)| {
-                let img = image::load_from_memory_with_format(&m.data, image::ImageFormat::Jpeg)
-                    .map_err(|e| self.content(format!("undecodable JPEG on {jpeg}: {e}")))?
-                    .to_rgb8();
+                // A damaged header can claim any size: the decoder may not allocate past a
+                // large camera frame.
+                let mut limits = image::Limits::default();
+                limits.max_image_width = Some(8192);
+                limits.max_image_height = Some(8192);
+                limits.max_alloc = Some(256 << 20);
+                let mut reader = image::ImageReader::with_format(std::io::Cursor::new(&m.data), image::ImageFormat::Jpeg);
+                reader.limits(limits);
+                let img = reader.decode().map_err(|e| self.content(format!("undecodable JPEG on {jpeg}: {e}")))?.to_rgb8();
                 Ok((t, ImageFrame::rgb8(img.width(), img.height(), img.into_raw())))
             })
             .collect()
@@ -310,4 +316,74 @@ pub fn recover(path: &Path, out: &Path) -> Result<u64, RecordError> {
     w.write_metadata(&mcap::records::Metadata { name: META_NAME.into(), metadata: map }).map_err(fail)?;
     w.finish().map_err(fail)?;
     Ok(kept)
+}
+
+#[cfg(test)]
+mod tests {
+    use std::time::Duration;
+
+    use super::*;
+    use crate::record::{EpisodeMeta, Operator, RecordOptions, Recorder, Sample};
+    use crate::rng::fuzz;
+
+    /// A short recorded episode: JPEG frames, joint states, poses and actions.
+    fn seed_episode(dir: &Path) -> Vec<u8> {
+        let meta = EpisodeMeta {
+            task: "lift".into(),
+            operator: Operator::Scripted,
+            success: Some(true),
+            seed: Some(3),
+            start_spread: 1.0,
+            control_rate_hz: 10.0,
+            image_topic: "/image".into(),
+            camera_info_topic: "/info".into(),
+            joints_topic: "/joint_states".into(),
+            gripper_joint: "knuckle".into(),
+            gripper_closed_rad: 0.8,
+            mcr_version: "test".into(),
+            calibration_sha256: String::new(),
+            started_unix_ns: 0,
+            final_object_position_m: None,
+            recording_errors: Vec::new(),
+        };
+        let path = dir.join("seed.mcap");
+        let r = Recorder::start(&path, &meta, RecordOptions { flush_period: Duration::from_secs(60), ..RecordOptions::default() }).expect("start");
+        let mut names: Vec<String> = crate::spaces::JOINT_NAMES.iter().map(|n| (*n).to_owned()).collect();
+        names.push("knuckle".into());
+        for k in 0..6i64 {
+            let header = msg::Header { stamp: msg::Time::from_nanos(k * 100_000_000), frame_id: "camera".into() };
+            let data = (0..32 * 24 * 3).map(|i| ((i + k as usize * 7) % 256) as u8).collect();
+            r.record(
+                k * 100_000_000,
+                Sample::Image(msg::Image { header: header.clone(), height: 24, width: 32, encoding: "rgb8".into(), is_bigendian: 0, step: 96, data }),
+            );
+            let q = vec![0.1 * k as f64, -1.4, 1.5, -1.6, -1.57, 0.2, 0.3];
+            r.record(
+                k * 100_000_000 + 1,
+                Sample::Joints(msg::JointState { header, name: names.clone(), position: q, velocity: vec![0.0; 7], effort: Vec::new() }),
+            );
+            r.record(k * 100_000_000 + 2, Sample::Action([0.01, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]));
+        }
+        r.finish(&meta).expect("finish");
+        std::fs::read(&path).expect("read")
+    }
+
+    #[test]
+    fn mutated_episode_files_are_named_errors_never_panics() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let seed = seed_episode(dir.path());
+        let (file, recovered) = (dir.path().join("case.mcap"), dir.path().join("recovered.mcap"));
+        let target = |bytes: &[u8]| {
+            std::fs::write(&file, bytes).expect("write");
+            let _ = recover(&file, &recovered);
+            let Ok(episode) = Episode::open(&file) else { return false };
+            let _ = episode.summary();
+            let _ = (episode.actions(), episode.ee_path(), episode.flange_by_stamp(), episode.require_whole());
+            episode.steps().is_ok()
+        };
+        assert!(target(&seed), "the seed reads back");
+        assert_eq!(Episode::open(&file).expect("opens").steps().expect("steps").len(), 6);
+        let (_, accepted, slowest) = fuzz::run("mcap", &[seed], fuzz::cases(2000), target);
+        assert!(accepted > 0 && slowest < Duration::from_secs(2), "{accepted} accepted, slowest {slowest:?}");
+    }
 }

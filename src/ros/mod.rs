@@ -151,6 +151,17 @@ impl ImageLimits {
         }
         Ok(())
     }
+
+    /// A received image as a frame the control loop may take: within the bounds (checked from
+    /// the header, so nothing downstream allocates for a frame outside them), and with an
+    /// encoding, step and data that agree.
+    pub fn admit(&self, m: msg::Image) -> Result<ImageFrame, String> {
+        self.check(m.width, m.height)?;
+        let msg::Image { height, width, encoding, step, data, .. } = m;
+        let frame = ImageFrame { width, height, encoding, step, data };
+        preprocess::check_frame(&frame).map_err(|e| e.to_string())?;
+        Ok(frame)
+    }
 }
 
 /// The topics of the policy node.
@@ -493,21 +504,21 @@ impl NodeThread {
                 Ok(Some((m, _))) => {
                     let now = Instant::now();
                     let stamp = m.header.stamp.as_nanos();
-                    // Size first: nothing downstream allocates for a frame outside the bounds.
-                    if let Err(why) = io.image_limits.check(m.width, m.height) {
-                        io.counters.images_rejected.fetch_add(1, Ordering::Relaxed);
-                        log.warn("image-size", now, &format!("rejected an image: {why}"));
-                        continue;
-                    }
-                    let msg::Image { header, height, width, encoding, is_bigendian, step, data } = m;
-                    let frame = ImageFrame { width, height, encoding, step, data };
-                    let checked = preprocess::check_frame(&frame).map_err(|e| e.to_string()).and_then(|_| {
-                        order.accept(stamp, wall_ns()).map_err(|r| {
-                            if r == StampRefusal::Repeated {
-                                io.counters.images_repeated.fetch_add(1, Ordering::Relaxed);
-                            }
-                            r.to_string()
-                        })
+                    let header = m.header.clone();
+                    let is_bigendian = m.is_bigendian;
+                    let frame = match io.image_limits.admit(m) {
+                        Ok(frame) => frame,
+                        Err(why) => {
+                            io.counters.images_rejected.fetch_add(1, Ordering::Relaxed);
+                            log.warn("image-frame", now, &format!("rejected an image: {why}"));
+                            continue;
+                        }
+                    };
+                    let checked = order.accept(stamp, wall_ns()).map_err(|r| {
+                        if r == StampRefusal::Repeated {
+                            io.counters.images_repeated.fetch_add(1, Ordering::Relaxed);
+                        }
+                        r.to_string()
                     });
                     match checked {
                         Err(why) => {
@@ -586,9 +597,52 @@ impl NodeThread {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::rng::fuzz;
+    use crate::robot::joints::JointMap;
 
     const NOW: i64 = 1_765_000_000_000_000_000;
     const MS: i64 = 1_000_000;
+
+    /// What the ROS thread does with an image's bytes, then what the control step does with the
+    /// frame; the same for a joint state. True if the message got through.
+    fn take_message(bytes: &[u8], limits: &ImageLimits, pre: &mut preprocess::Preprocessor) -> bool {
+        if let Ok(m) = msg::from_cdr::<msg::Image>(bytes) {
+            let Ok(frame) = limits.admit(m) else { return false };
+            let input = pre.run(&frame).expect("an admitted frame preprocesses");
+            assert_eq!(input.len(), 3 * 224 * 224);
+            return true;
+        }
+        let map = JointMap { gripper_joint: "knuckle".into(), gripper_closed_rad: 0.8, ignored: Vec::new() };
+        msg::from_cdr::<msg::JointState>(bytes).is_ok_and(|m| map.read(&m).is_ok())
+    }
+
+    #[test]
+    fn mutated_cdr_images_and_joint_states_are_refused_or_fit_the_bounds() {
+        // Tight bounds, so mutated sizes meet them often; nothing allocates beyond them.
+        let limits = ImageLimits { max_width: 128, max_height: 96, max_aspect: 4.0, clock_tolerance: Duration::ZERO };
+        let header = msg::Header { stamp: msg::Time::from_nanos(NOW), frame_id: "camera".into() };
+        let image = |encoding: &str, width: u32, height: u32, step: u32| msg::Image {
+            header: header.clone(),
+            height,
+            width,
+            encoding: encoding.into(),
+            is_bigendian: 0,
+            step,
+            data: (0..step * height).map(|i| (i % 251) as u8).collect(),
+        };
+        let mut names: Vec<String> = crate::spaces::JOINT_NAMES.iter().map(|n| (*n).to_owned()).collect();
+        names.push("knuckle".into());
+        let joints = msg::JointState { header: header.clone(), name: names, position: vec![0.1; 7], velocity: vec![0.0; 7], effort: Vec::new() };
+        let seeds = vec![
+            msg::to_cdr(&image("rgb8", 64, 48, 64 * 3)).expect("cdr"),
+            msg::to_cdr(&image("bgra8", 40, 30, 40 * 4 + 8)).expect("cdr"),
+            msg::to_cdr(&joints).expect("cdr"),
+        ];
+        let mut pre = preprocess::Preprocessor::default();
+        assert!(seeds.iter().all(|s| take_message(s, &limits, &mut pre)), "every seed gets through");
+        let (_, accepted, slowest) = fuzz::run("cdr", &seeds, fuzz::cases(3000), |b| take_message(b, &limits, &mut pre));
+        assert!(accepted > 0 && slowest < Duration::from_secs(2), "{accepted} accepted, slowest {slowest:?}");
+    }
 
     #[test]
     fn stamps_that_go_backwards_are_refused() {

@@ -209,3 +209,79 @@ pub(super) fn read_safetensors(path: &Path, bytes: &[u8]) -> Result<TensorMap, W
     }
     Ok(out)
 }
+
+#[cfg(test)]
+mod tests {
+    use std::io::Read;
+    use std::time::Duration;
+
+    use super::super::pickle::{self, TensorRef};
+    use super::*;
+    use crate::rng::fuzz;
+
+    /// tests/python/fuzz_corpus.py wrote it with torch.save.
+    const TINY: &[u8] = include_bytes!("../../tests/fuzz_corpus/tiny_state_dict.pth");
+
+    fn entries(bytes: &[u8]) -> Result<Vec<(String, RawTensor)>, WeightsError> {
+        let path = Path::new("fuzz.pth");
+        if bytes.starts_with(b"PK\x03\x04") {
+            torch_entries(path, bytes)
+        } else {
+            safetensors_entries(path, bytes)
+        }
+    }
+
+    fn data_pkl() -> Vec<u8> {
+        let mut zip = zip::ZipArchive::new(std::io::Cursor::new(TINY)).expect("zip");
+        let name = zip.file_names().filter_map(Result::ok).find(|n| n.ends_with("data.pkl")).expect("data.pkl").into_owned();
+        let mut out = Vec::new();
+        zip.by_name(&name).expect("entry").read_to_end(&mut out).expect("read");
+        out
+    }
+
+    #[test]
+    fn mutated_checkpoints_are_errors_never_panics_and_stay_small_and_quick() {
+        // The seeds parse, so the mutations start from files that reach every layer.
+        let torch = entries(TINY).expect("the torch seed parses");
+        assert_eq!(torch.len(), 4);
+        let transposed = torch.iter().find(|(n, _)| n == "fc.weight").expect("fc.weight");
+        assert_eq!((transposed.1.shape.as_slice(), transposed.1.to_f32().map(|v| v.len())), ([2, 3].as_slice(), Some(6)));
+        let dir = tempfile::tempdir().expect("tempdir");
+        let st = dir.path().join("seed.safetensors");
+        let t = TensorMap::from([("conv1.weight".to_owned(), Tensor32 { shape: vec![2, 3], data: vec![1.0; 6] })]);
+        write_safetensors(&st, &t, HashMap::new()).expect("write");
+        let st = std::fs::read(&st).expect("read");
+        assert_eq!(entries(&st).expect("the safetensors seed parses").len(), 1);
+
+        let cases = fuzz::cases(3000);
+        let (_, _, slowest) = fuzz::run("checkpoint", &[TINY.to_vec(), st], cases, |b| entries(b).is_ok());
+        assert!(slowest < Duration::from_secs(2), "a mutated checkpoint took {slowest:?}");
+        // Zip CRCs stop most mutations of the archive; the pickle inside is mutated directly too.
+        let (_, accepted, slowest) = fuzz::run("pickle", &[data_pkl()], cases, |b| pickle::parse(b).is_ok());
+        assert!(slowest < Duration::from_secs(2) && accepted > 0, "{accepted} accepted, slowest {slowest:?}");
+    }
+
+    #[test]
+    fn copy_bombs_and_oversized_views_are_refused_before_allocating() {
+        // A list holding itself twice, 64 levels deep: 2^64 values from 500 bytes.
+        let mut bomb = b"\x80\x02]q\x00".to_vec();
+        for _ in 0..64 {
+            bomb.extend_from_slice(b"](h\x00h\x00eq\x000");
+        }
+        bomb.extend_from_slice(b"h\x00.");
+        let e = pickle::parse(&bomb).expect_err("a bomb");
+        assert!(e.to_string().contains("bomb"), "{e}");
+
+        let path = Path::new("tiny.pth");
+        let mut archive = TorchArchive::open(path, TINY).expect("opens");
+        let Some(Value::Tensor(real)) = archive.root.get("conv1.weight").cloned() else { panic!("conv1.weight is a tensor") };
+        // Stride 0 over a terabyte of elements, from a 96-byte storage.
+        let broadcast = TensorRef { shape: vec![1 << 20, 1 << 20], stride: vec![0, 0], ..real.clone() };
+        let e = archive.tensor("conv1.weight", &broadcast).expect_err("too big");
+        assert!(e.to_string().contains("holds more than its storage"), "{e}");
+        let overflow = TensorRef { shape: vec![usize::MAX, 2], stride: vec![2, 1], ..real.clone() };
+        assert!(archive.tensor("conv1.weight", &overflow).expect_err("overflow").to_string().contains("overflows"));
+        let far = TensorRef { offset: usize::MAX - 3, ..real };
+        assert!(archive.tensor("conv1.weight", &far).expect_err("past the end").to_string().contains("past the end"));
+    }
+}

@@ -89,6 +89,19 @@ pub enum Value {
 }
 
 impl Value {
+    /// How much a copy of this value costs: one per node, plus its text and bytes in words.
+    fn weight(&self) -> usize {
+        match self {
+            Value::Str(s) | Value::Global(s) | Value::Opaque(s) => 1 + s.len() / 8,
+            Value::Bytes(b) => 1 + b.len() / 8,
+            Value::Tuple(v) | Value::List(v) => 1 + v.iter().map(Value::weight).sum::<usize>(),
+            Value::Dict(items) => 1 + items.iter().map(|(k, v)| k.weight() + v.weight()).sum::<usize>(),
+            Value::Storage { key, .. } => 1 + key.len() / 8,
+            Value::Tensor(t) => 1 + t.storage_key.len() / 8 + t.shape.len() / 4,
+            _ => 1,
+        }
+    }
+
     /// Look up a string key in a dict.
     pub fn get(&self, key: &str) -> Option<&Value> {
         match self {
@@ -145,11 +158,17 @@ struct Machine<'a> {
     op_at: usize,
     stack: Vec<Slot>,
     memo: std::collections::HashMap<u32, Value>,
+    /// What the memo and DUP may still copy, in [`Value::weight`] units: copies of copies grow
+    /// exponentially (a few hundred bytes can ask for terabytes), so they are bounded by the
+    /// pickle's own size.
+    copy_budget: usize,
 }
 
-/// Read a whole pickle (protocols 2 to 5) into a [`Value`].
+/// Read a whole pickle (protocols 2 to 5) into a [`Value`]. Memory stays within a small
+/// multiple of `data`'s size, whatever the bytes say.
 pub fn parse(data: &[u8]) -> Result<Value, PickleError> {
-    Machine { data, pos: 0, op_at: 0, stack: Vec::new(), memo: Default::default() }.run()
+    let copy_budget = 4 * data.len() + 4096;
+    Machine { data, pos: 0, op_at: 0, stack: Vec::new(), memo: Default::default(), copy_budget }.run()
 }
 
 impl<'a> Machine<'a> {
@@ -232,16 +251,28 @@ impl<'a> Machine<'a> {
         Ok(items)
     }
 
-    fn memo_get(&self, key: u32) -> Result<Value, PickleError> {
-        self.memo.get(&key).cloned().ok_or_else(|| self.err(format!("memo key {key} not defined")))
+    /// Pay for copying a value of weight `w` before making the copy.
+    fn charge(&mut self, w: usize) -> Result<(), PickleError> {
+        self.copy_budget = self.copy_budget.checked_sub(w).ok_or_else(|| self.err("the pickle copies values beyond 4x its own size (a memo or DUP bomb?)"))?;
+        Ok(())
+    }
+
+    fn memo_get(&mut self, key: u32) -> Result<Value, PickleError> {
+        let w = self.memo.get(&key).map(Value::weight).ok_or_else(|| self.err(format!("memo key {key} not defined")))?;
+        self.charge(w)?;
+        Ok(self.memo[&key].clone())
     }
 
     fn memo_put(&mut self, key: u32) -> Result<(), PickleError> {
-        let v = match self.stack.last() {
-            Some(Slot::Val(v)) => v.clone(),
+        let w = match self.stack.last() {
+            Some(Slot::Val(v)) => v.weight(),
             _ => return Err(self.err("nothing to memoize")),
         };
-        self.memo.insert(key, v);
+        self.charge(w)?;
+        if let Some(Slot::Val(v)) = self.stack.last() {
+            let v = v.clone();
+            self.memo.insert(key, v);
+        }
         Ok(())
     }
 
@@ -417,6 +448,8 @@ impl<'a> Machine<'a> {
                     self.pop_mark()?;
                 }
                 b'2' => {
+                    let w = self.top()?.weight();
+                    self.charge(w)?;
                     let v = self.top()?.clone();
                     self.push(v)
                 }

@@ -100,14 +100,22 @@ impl<'a> TorchArchive<'a> {
         }
         let storage = &self.storages[&t.storage_key];
         let esize = t.dtype.size();
-        let numel: usize = t.shape.iter().product();
+        let corrupt = |why: String| WeightsError::Corrupt { path: self.path.to_owned(), why: format!("tensor {name}: {why}") };
+        let numel = t.shape.iter().try_fold(1usize, |n, &d| n.checked_mul(d)).ok_or_else(|| corrupt(format!("its shape {:?} overflows", t.shape)))?;
+        // A view may repeat elements (stride 0) but, in a checkpoint, not hold more than its
+        // storage: the copy below is then bounded by the file's size.
+        if numel.checked_mul(esize).is_none_or(|b| b > storage.len()) {
+            return Err(corrupt(format!(
+                "its shape {:?} holds more than its storage record data/{} ({} bytes); save the tensor .contiguous()",
+                t.shape,
+                t.storage_key,
+                storage.len()
+            )));
+        }
         // The furthest element any index can reach must lie inside the storage.
-        let last = t.offset + t.shape.iter().zip(&t.stride).map(|(&n, &s)| n.saturating_sub(1) * s).sum::<usize>();
-        if numel > 0 && (last + 1) * esize > storage.len() {
-            return Err(WeightsError::Corrupt {
-                path: self.path.to_owned(),
-                why: format!("tensor {name} reaches past the end of its storage record data/{}", t.storage_key),
-            });
+        let last = t.shape.iter().zip(&t.stride).try_fold(t.offset, |at, (&n, &s)| n.saturating_sub(1).checked_mul(s).and_then(|step| at.checked_add(step)));
+        if numel > 0 && last.and_then(|l| l.checked_add(1)).and_then(|l| l.checked_mul(esize)).is_none_or(|end| end > storage.len()) {
+            return Err(corrupt(format!("it reaches past the end of its storage record data/{}", t.storage_key)));
         }
         let contiguous = t.shape.iter().zip(&t.stride).rev().try_fold(1usize, |expect, (&n, &s)| (n <= 1 || s == expect).then_some(expect * n)).is_some();
         if numel == 0 || contiguous {
