@@ -17,18 +17,21 @@ use mcr::wire::wall_ns;
 use nalgebra::Vector3;
 
 use super::common::in_private_netns;
-use super::teleop::{config, StandIn};
+use super::teleop::{config, StandIn, Terminal};
 
 const TWIST: &str = "/servo_node/delta_twist_cmds";
 const TRAJECTORY: &str = "/scaled_joint_trajectory_controller/joint_trajectory";
 const RAW_VELOCITY: &str = "/forward_velocity_controller/commands";
+const GRIPPER: &str = "/gripper_position_controller/commands";
 
 /// What the watcher saw, each with its arrival on the wall clock.
 #[derive(Default)]
-struct Seen {
+pub struct Seen {
     flange: Vec<(i64, Vector3<f64>)>,
     /// Twist commands: (arrival, |linear| + |angular|).
-    twists: Vec<(i64, f64)>,
+    pub twists: Vec<(i64, f64)>,
+    /// Gripper commands' arrivals.
+    gripper: Vec<i64>,
     commands: usize,
 }
 
@@ -56,14 +59,14 @@ enum Other {
 }
 
 /// A DDS node in this process recording joint states and the command topic.
-struct Watch {
+pub struct Watch {
     stop: Arc<AtomicBool>,
     seen: Arc<Mutex<Seen>>,
     thread: std::thread::JoinHandle<()>,
 }
 
 impl Watch {
-    fn start(domain: u16, command_topic: &'static str) -> Watch {
+    pub fn start(domain: u16, command_topic: &'static str) -> Watch {
         let stop = Arc::new(AtomicBool::new(false));
         let flag = Arc::clone(&stop);
         let seen = Arc::new(Mutex::new(Seen::default()));
@@ -73,6 +76,7 @@ impl Watch {
             let joints = subscribe::<msg::JointState>(&mut node, "/joint_states", subscription_qos(mcr::config::QosChoice::BestEffort)).expect("joints");
             let reliable = || subscription_qos(mcr::config::QosChoice::Reliable).history(ros2_client::qos::History::KeepLast { depth: 100 });
             let twists = subscribe::<msg::TwistStamped>(&mut node, TWIST, reliable()).expect("twists");
+            let gripper = subscribe::<msg::Float64MultiArray>(&mut node, GRIPPER, reliable()).expect("gripper");
             let other = match command_topic {
                 TWIST => Other::None,
                 TRAJECTORY => Other::Trajectory(subscribe(&mut node, command_topic, reliable()).expect("trajectories")),
@@ -90,6 +94,9 @@ impl Watch {
                     let (l, a) = (m.twist.linear, m.twist.angular);
                     seen.twists.push((wall_ns(), (l.x.abs() + l.y.abs() + l.z.abs()) + (a.x.abs() + a.y.abs() + a.z.abs())));
                     seen.commands += 1;
+                }
+                while let Ok(Some(_)) = gripper.take() {
+                    seen.gripper.push(wall_ns());
                 }
                 match &other {
                     Other::Trajectory(t) => {
@@ -118,7 +125,7 @@ impl Watch {
         (seen.commands, seen.travel(now - window.as_nanos() as i64, now))
     }
 
-    fn finish(self) -> Seen {
+    pub fn finish(self) -> Seen {
         self.stop.store(true, Ordering::SeqCst);
         self.thread.join().expect("watcher");
         std::mem::take(&mut *self.seen.lock().expect("watch lock"))
@@ -339,4 +346,55 @@ fn sigterm_and_sighup_end_teleop_with_a_zero_and_a_closed_episode() {
         assert_eq!(episode.meta.success, None, "{signal}: an interrupted episode has no verdict");
         assert!(episode.actions().expect("actions").len() > 20, "{signal}: the episode lost its steps");
     }
+}
+
+#[test]
+fn an_emergency_stop_with_the_flange_outside_the_box_sends_zeros_and_nothing_to_the_gripper() {
+    if !in_private_netns("failsafe::an_emergency_stop_with_the_flange_outside_the_box_sends_zeros_and_nothing_to_the_gripper") {
+        return;
+    }
+    let dir = tempfile::tempdir().expect("tempdir");
+    // A box whose top is 19 cm below the home flange: holding still is then a move back into it,
+    // which is what a latched stop must not send.
+    let workspace = dir.path().join("workspace.toml");
+    std::fs::write(&workspace, "min_m = [-0.80, -0.80, 0.02]\nmax_m = [0.80, 0.80, 0.30]\ntool_length_m = 0.165\n").expect("workspace");
+    let sim = StandIn::start_with(dir.path(), 68, 1, "real_time");
+    let watch = Watch::start(68, TWIST);
+    let ws = workspace.display().to_string();
+    let config = config(dir.path(), "teleop.toml", 68, move |t| {
+        let calib = super::common::repo().join("calib/workspace.toml").display().to_string();
+        t.replace("threads = 2", "threads = 1").replace(&calib, &ws)
+    });
+    let log = dir.path().join("teleop.log");
+    let command = format!(
+        "RUST_LOG=mcr=info {} teleop --config {} --task lift --episodes 1 --out {} 2> {}",
+        env!("CARGO_BIN_EXE_mcr"),
+        config.display(),
+        dir.path().join("demos").display(),
+        log.display()
+    );
+    let term = Terminal::start("estop", &command);
+    term.wait_for("streams: fresh", Duration::from_secs(30));
+    std::thread::sleep(Duration::from_millis(1000));
+    let pressed = wall_ns();
+    term.key("e", 1500);
+    let screen = term.screen();
+    let stopped_at = wall_ns();
+    term.key("C-c", 0);
+    term.wait_exit(Duration::from_secs(20));
+    let seen = watch.finish();
+    sim.stop();
+    let log = std::fs::read_to_string(&log).unwrap_or_default();
+    assert!(screen.contains("EMERGENCY STOP"), "{screen}");
+    // Before the stop the hold pulls the flange towards the box (the motion the stop must end)…
+    assert!(seen.twists.iter().any(|(t, m)| *t < pressed && *m > 1e-6), "no move into the box before the stop:\n{log}");
+    // …after it, once the key has reached the loop, every command is exactly zero and the
+    // gripper hears nothing.
+    let settle = pressed + 300_000_000;
+    let after: Vec<f64> = seen.twists.iter().filter(|(t, _)| (settle..stopped_at).contains(t)).map(|(_, m)| *m).collect();
+    assert!(after.len() >= 8, "only {} commands during the stop:\n{log}", after.len());
+    assert!(after.iter().all(|m| *m == 0.0), "a latched stop sent motion: {after:?}\n{log}");
+    assert!(seen.gripper.iter().any(|t| *t < pressed), "the gripper heard nothing before the stop either: the check proves nothing");
+    let late: Vec<_> = seen.gripper.iter().filter(|t| (settle..stopped_at).contains(*t)).collect();
+    assert!(late.is_empty(), "{} gripper commands during the stop", late.len());
 }

@@ -100,6 +100,11 @@ impl Terminal {
         screen
     }
 
+    /// Close the terminal, as an ssh drop does: its programs get SIGHUP.
+    pub fn hang_up(&self) {
+        tmux(&self.socket, &["kill-session", "-t", self.session]);
+    }
+
     pub fn wait_exit(&self, timeout: Duration) {
         let started = Instant::now();
         while tmux(&self.socket, &["list-sessions"]).contains(self.session) {
@@ -216,8 +221,8 @@ fn scripted_expert_demo_recorded_through_dds_replays_to_success() {
 }
 
 #[test]
-fn operator_run_trials_on_the_ros_side_are_started_and_marked_by_key() {
-    if !in_private_netns("teleop::operator_run_trials_on_the_ros_side_are_started_and_marked_by_key") {
+fn operator_run_trials_are_started_and_marked_by_key_and_a_hang_up_ends_them_with_a_zero() {
+    if !in_private_netns("teleop::operator_run_trials_are_started_and_marked_by_key_and_a_hang_up_ends_them_with_a_zero") {
         return;
     }
     let dir = tempfile::tempdir().expect("tempdir");
@@ -254,4 +259,40 @@ fn operator_run_trials_on_the_ros_side_are_started_and_marked_by_key() {
     let trials: Vec<serde_json::Value> = log.lines().map(|l| serde_json::from_str(l).expect("json line")).collect();
     assert_eq!(trials.len(), 2, "{log}");
     assert_eq!((trials[0]["success"].as_bool(), trials[1]["success"].as_bool()), (Some(true), Some(false)));
+
+    // An ssh drop mid-trial: closing the terminal hangs up on eval (SIGHUP). The last command the
+    // arm gets is a zero, and the trial is not counted.
+    let sim = StandIn::start(dir.path(), 46, 2);
+    let watch = super::failsafe::Watch::start(46, "/servo_node/delta_twist_cmds");
+    let (said, log) = (dir.path().join("hup.out"), dir.path().join("hup.log"));
+    let eval = format!(
+        "RUST_LOG=mcr=info {} eval --robot --robot-config {} --policy {} --task lift --trials 1 --out {} --threads 1 > {} 2> {}",
+        env!("CARGO_BIN_EXE_mcr"),
+        robot_config.display(),
+        policy.display(),
+        dir.path().join("eval-hup").display(),
+        said.display(),
+        log.display()
+    );
+    let term = Terminal::start("eval-hup", &eval);
+    let started = Instant::now();
+    while !std::fs::read_to_string(&log).unwrap_or_default().contains("streams fresh again") {
+        assert!(started.elapsed() < Duration::from_secs(60), "eval never saw fresh streams:\n{}", std::fs::read_to_string(&log).unwrap_or_default());
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    term.key("Space", 2000);
+    term.hang_up();
+    // Until eval has said why it ended (it prints that last).
+    let hung_up = Instant::now();
+    while !std::fs::read_to_string(&said).unwrap_or_default().contains("not counted") {
+        assert!(hung_up.elapsed() < Duration::from_secs(20), "eval did not end on SIGHUP:\n{}", std::fs::read_to_string(&log).unwrap_or_default());
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    std::thread::sleep(Duration::from_millis(500));
+    let seen = watch.finish();
+    sim.stop();
+    let (said, log) = (std::fs::read_to_string(&said).unwrap_or_default(), std::fs::read_to_string(&log).unwrap_or_default());
+    assert!(said.contains("trial 1 was running") && said.contains("Signal(1)"), "{said}\n{log}");
+    assert!(seen.twists.iter().any(|(_, m)| *m > 0.0), "the policy never moved the arm:\n{log}");
+    assert_eq!(seen.twists.last().map(|t| t.1), Some(0.0), "the last command after SIGHUP is not a zero:\n{log}");
 }
