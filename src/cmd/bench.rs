@@ -206,7 +206,7 @@ pub fn control_loop(args: &BenchLoopArgs) -> anyhow::Result<()> {
     let source = policy.encoder().source().to_string();
     let peer_stop = Arc::new(AtomicBool::new(false));
     let peer = loop_peer(args.domain_id, &setup, Arc::clone(&peer_stop))?;
-    let (link, mut control, out) = super::run::build(&setup, policy, args.domain_id, None, false)?;
+    let (link, mut control, out) = super::run::build(&setup, policy, args.domain_id, None)?;
     println!(
         "mcr bench loop: resnet50, {source}, {:?} {:?}, {} Hz, {} frames after {} warm-up",
         compute.device, compute.precision, c.control.rate_hz, args.frames, args.warmup

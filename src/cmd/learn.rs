@@ -216,7 +216,7 @@ fn robot_eval(args: &EvalArgs) -> anyhow::Result<()> {
     std::fs::create_dir_all(&out_dir).with_context(|| format!("creating {}", out_dir.display()))?;
     let log_path = out_dir.join("trials.jsonl");
     let log = std::fs::File::create(&log_path).with_context(|| format!("creating {}", log_path.display()))?;
-    let (link, mut control, out) = super::run::build(&setup, Gated { policy, running: false }, setup.domain_id()?, None, false)?;
+    let (link, mut control, out) = super::run::build(&setup, Gated { policy, running: false }, setup.domain_id()?, None)?;
     let period = std::time::Duration::from_secs_f64(1.0 / c.control.rate_hz);
     let raw = super::teleop::RawTerminal::enter()?;
     let mut trials = Trials {

@@ -18,14 +18,13 @@ use mcr::ros::{ImageLimits, PolicyNodeSpec, RosLink};
 use crate::cli::RunArgs;
 
 /// The ROS link, control step and output settings a launch config describes, around `actor`.
-/// `camera_info_topic` is subscribed for recording only, and the stand-in's expert topics when
-/// `stand_in_expert` (both for teleop). `MCR_FAULT` arms an injected fault (tests only).
+/// `camera_info_topic` is subscribed for recording only (teleop). `MCR_FAULT` arms an injected
+/// fault (tests only).
 pub fn build<A: mcr::control::Actor>(
     setup: &RobotSetup,
     actor: A,
     domain_id: u16,
     camera_info_topic: Option<String>,
-    stand_in_expert: bool,
 ) -> anyhow::Result<(RosLink, ControlStep<A>, OutputSettings)> {
     let c = &setup.config;
     let fault = Fault::from_env().map_err(anyhow::Error::msg)?;
@@ -66,7 +65,6 @@ pub fn build<A: mcr::control::Actor>(
         output_topic: c.output.topic.clone(),
         gripper_topic: c.gripper.command_topic.clone(),
         camera_info_topic,
-        stand_in_expert,
         fault,
     })?;
     let joint_map =
@@ -101,7 +99,7 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
     }
     tracing::info!("policy {} with encoder {} on {:?} ({:?})", args.policy.display(), policy.encoder().source(), compute.device, compute.precision);
 
-    let (link, mut control, out) = build(&setup, policy, setup.domain_id()?, None, false)?;
+    let (link, mut control, out) = build(&setup, policy, setup.domain_id()?, None)?;
     tracing::info!("control loop at {} Hz; {:?} commands on {}", c.control.rate_hz, c.output.interface, c.output.topic);
     let finished = runtime::run(&mut control, &link, &out, &mut Plain, None);
     let counters = link.counters.summary();

@@ -17,6 +17,7 @@ use mcr::control::{Actor, ActorError};
 use mcr::msg;
 use mcr::record::{self, EpisodeMeta, ImageFormat, Operator, RecordOptions, Recorder, Sample};
 use mcr::robot::kinematics;
+use mcr::ros::cell::ExpertFeed;
 use mcr::ros::RosLink;
 use mcr::spaces::{Action, Observation};
 use mcr::teleop::{key_for, EpisodeEvent, Key, Mode, Teleop, KEYS};
@@ -76,7 +77,8 @@ struct Session<'a> {
     period: Duration,
     teleop: Teleop,
     interactive: bool,
-    scripted: bool,
+    /// The scripted operator's input (the stand-in's expert), or None for the keyboard.
+    expert: Option<ExpertFeed>,
     last_expert_seq: Option<u64>,
     saved: u32,
     episode: Option<Episode>,
@@ -96,7 +98,7 @@ impl Session<'_> {
         let path = args.out.join(format!("{}_{index:03}.mcap", args.task));
         let meta = EpisodeMeta {
             task: args.task.name().into(),
-            operator: if self.scripted { Operator::Scripted } else { Operator::Keyboard },
+            operator: if self.expert.is_some() { Operator::Scripted } else { Operator::Keyboard },
             success: None,
             seed: args.sim_seed,
             start_spread: args.sim_spread,
@@ -147,14 +149,14 @@ impl Session<'_> {
     }
 
     /// The keys of this tick, and what they ask of the loop.
-    fn keys(&mut self, now: Instant, link: &RosLink) -> anyhow::Result<Directive> {
+    fn keys(&mut self, now: Instant) -> anyhow::Result<Directive> {
         let mut keys = if self.interactive { pressed_keys() } else { Vec::new() };
-        if self.scripted {
+        if let Some(feed) = &mut self.expert {
             // The expert starts once it speaks, and the stand-in's own check ends the episode.
-            let expert_ready = link.expert.get().is_some();
+            feed.poll();
             match &self.episode {
-                None if expert_ready && self.teleop.mode == Mode::Idle && self.saved == 0 => keys.push(Key::Start),
-                Some(_) if link.sim_success.get().is_some_and(|s| s.msg.data) => keys.push(Key::StopSuccess),
+                None if feed.latest().is_some() && self.teleop.mode == Mode::Idle && self.saved == 0 => keys.push(Key::Start),
+                Some(_) if feed.succeeded() => keys.push(Key::StopSuccess),
                 Some(e) if now.duration_since(e.started).as_secs_f64() > self.args.task.time_limit_s() => keys.push(Key::StopFailure),
                 _ => {}
             }
@@ -208,13 +210,13 @@ impl Session<'_> {
 impl Hooks<Keys> for Session<'_> {
     type Error = anyhow::Error;
 
-    fn before_step(&mut self, now: Instant, actor: &mut Keys, link: &RosLink) -> anyhow::Result<Directive> {
-        let directive = self.keys(now, link)?;
+    fn before_step(&mut self, now: Instant, actor: &mut Keys, _link: &RosLink) -> anyhow::Result<Directive> {
+        let directive = self.keys(now)?;
         let mut action = self.teleop.action(now, self.period.as_secs_f64());
-        if self.scripted && self.teleop.mode == Mode::Recording {
+        if let (Some(feed), Mode::Recording) = (&self.expert, self.teleop.mode) {
             // Each expert action is used once; without a new one, hold still.
-            let fresh = link.expert.get().filter(|e| Some(e.seq) != self.last_expert_seq);
-            action = match fresh.as_deref().and_then(|e| Action::from_vector(&e.msg.data.iter().map(|&v| v as f32).collect::<Vec<_>>()).map(|a| (e.seq, a))) {
+            let fresh = feed.latest().filter(|(seq, _)| Some(*seq) != self.last_expert_seq);
+            action = match fresh.and_then(|(seq, m)| Action::from_vector(&m.data.iter().map(|&v| v as f32).collect::<Vec<_>>()).map(|a| (*seq, a))) {
                 Some((seq, a)) => {
                     self.last_expert_seq = Some(seq);
                     self.teleop.gripper = a.gripper;
@@ -299,7 +301,8 @@ pub fn run(args: &TeleopArgs) -> anyhow::Result<()> {
     if !interactive && !scripted {
         bail!("mcr teleop needs an interactive terminal (a TTY, `ssh -t`, or tmux)");
     }
-    let (link, mut control, out) = super::run::build(&setup, Keys::default(), setup.domain_id()?, Some(t.camera_info_topic.clone()), scripted)?;
+    let (link, mut control, out) = super::run::build(&setup, Keys::default(), setup.domain_id()?, Some(t.camera_info_topic.clone()))?;
+    let expert = if scripted { Some(ExpertFeed::open(setup.domain_id()?, &format!("{}_expert_feed", c.ros.node_name))?) } else { None };
     let period = Duration::from_secs_f64(1.0 / c.control.rate_hz);
     let raw = if interactive { Some(RawTerminal::enter()?) } else { None };
     let mut session = Session {
@@ -311,7 +314,7 @@ pub fn run(args: &TeleopArgs) -> anyhow::Result<()> {
         calibration_sha256,
         period,
         interactive,
-        scripted,
+        expert,
         last_expert_seq: None,
         saved: 0,
         episode: None,

@@ -5,6 +5,9 @@
 //!
 //! Unlike the policy node's thread this is called from the simulation loop itself: publishing
 //! never blocks (`WhenFull::Fail`), and commands are taken without waiting.
+//!
+//! [`ExpertFeed`] is the other end of the stand-in's own expert and success topics: the scripted
+//! operator's input, on a node of its own, so the robot's link never carries them.
 
 use std::time::Instant;
 
@@ -20,6 +23,50 @@ use crate::stats::LogLimiter;
 /// `mcr teleop --operator scripted` drives the cell with them.
 pub const EXPERT_ACTION_TOPIC: &str = "/mcr_sim/expert_action";
 pub const TASK_SUCCESS_TOPIC: &str = "/mcr_sim/task_success";
+
+/// The scripted operator's input: the stand-in's expert action and success check, taken without
+/// waiting on a DDS node of its own.
+pub struct ExpertFeed {
+    _context: Context,
+    _node: Node,
+    expert: Subscription<msg::Float64MultiArray>,
+    success: Subscription<msg::Bool>,
+    /// The newest expert action, numbered in arrival order.
+    latest: Option<(u64, msg::Float64MultiArray)>,
+    arrived: u64,
+    succeeded: bool,
+}
+
+impl ExpertFeed {
+    pub fn open(domain_id: u16, node_name: &str) -> Result<ExpertFeed, RosError> {
+        let (context, mut node) = new_node(domain_id, node_name)?;
+        let reliable = || subscription_qos(QosChoice::Reliable);
+        let expert = subscribe(&mut node, EXPERT_ACTION_TOPIC, reliable())?;
+        let success = subscribe(&mut node, TASK_SUCCESS_TOPIC, reliable())?;
+        Ok(ExpertFeed { _context: context, _node: node, expert, success, latest: None, arrived: 0, succeeded: false })
+    }
+
+    /// Take what has arrived since the last call.
+    pub fn poll(&mut self) {
+        while let Ok(Some((m, _))) = self.expert.take() {
+            self.arrived += 1;
+            self.latest = Some((self.arrived, m));
+        }
+        while let Ok(Some((m, _))) = self.success.take() {
+            self.succeeded = m.data;
+        }
+    }
+
+    /// The newest expert action and its number (1 for the first to arrive).
+    pub fn latest(&self) -> Option<&(u64, msg::Float64MultiArray)> {
+        self.latest.as_ref()
+    }
+
+    /// Whether the stand-in's own check last said the task is done.
+    pub fn succeeded(&self) -> bool {
+        self.succeeded
+    }
+}
 
 /// The topics of the stand-in node.
 #[derive(Debug, Clone)]

@@ -179,8 +179,6 @@ pub struct PolicyNodeSpec {
     pub gripper_topic: String,
     /// Subscribed only for recording (teleop).
     pub camera_info_topic: Option<String>,
-    /// Also listen to the stand-in's expert and success check (teleop's scripted operator).
-    pub stand_in_expert: bool,
     /// A fault to inject (tests of the fail-safe paths only).
     pub fault: Option<Fault>,
 }
@@ -223,9 +221,6 @@ pub struct RosLink {
     pub joints: Latest<msg::JointState>,
     pub counters: Arc<Counters>,
     pub record_tap: RecordTap,
-    /// The stand-in's expert action and success check, when `stand_in_expert` asked for them.
-    pub expert: Latest<msg::Float64MultiArray>,
-    pub sim_success: Latest<msg::Bool>,
     outbound: Sender<Outbound>,
     final_command: FinalCommand,
     stop: Arc<AtomicBool>,
@@ -245,7 +240,6 @@ impl RosLink {
         let (outbound, outbound_rx) = crossbeam_channel::bounded(64);
         let (ready_tx, ready_rx) = crossbeam_channel::bounded(1);
         let record_tap = RecordTap::default();
-        let (expert, sim_success) = (Latest::default(), Latest::default());
         let final_command = FinalCommand::default();
         let io = NodeIo {
             final_command: Arc::clone(&final_command),
@@ -257,8 +251,6 @@ impl RosLink {
             stop: Arc::clone(&stop),
             outbound: outbound_rx,
             tap: Arc::clone(&record_tap),
-            expert: expert.clone(),
-            sim_success: sim_success.clone(),
         };
         let thread = std::thread::Builder::new()
             .name("mcr-ros".into())
@@ -273,7 +265,7 @@ impl RosLink {
             })
             .map_err(|e| RosError::Setup(e.to_string()))?;
         ready_rx.recv().map_err(|_| RosError::ThreadDied)??;
-        Ok(RosLink { images, joints, counters, record_tap, expert, sim_success, outbound, final_command, stop, thread: Some(thread) })
+        Ok(RosLink { images, joints, counters, record_tap, outbound, final_command, stop, thread: Some(thread) })
     }
 
     /// The command the thread publishes last when it stops, replacing the one set before.
@@ -322,8 +314,6 @@ struct NodeIo {
     stop: Arc<AtomicBool>,
     outbound: Receiver<Outbound>,
     tap: RecordTap,
-    expert: Latest<msg::Float64MultiArray>,
-    sim_success: Latest<msg::Bool>,
 }
 
 impl NodeIo {
@@ -354,7 +344,6 @@ struct NodeThread {
     command: CommandPublisher,
     gripper: Publisher<msg::Float64MultiArray>,
     camera_info: Option<Subscription<msg::CameraInfo>>,
-    stand_in: Option<(Subscription<msg::Float64MultiArray>, Subscription<msg::Bool>)>,
 }
 
 const IMAGES: Token = Token(1);
@@ -425,13 +414,7 @@ impl NodeThread {
             spec.output,
             spec.gripper_topic
         );
-        let stand_in = if spec.stand_in_expert {
-            let reliable = || subscription_qos(QosChoice::Reliable);
-            Some((subscribe(&mut node, cell::EXPERT_ACTION_TOPIC, reliable())?, subscribe(&mut node, cell::TASK_SUCCESS_TOPIC, reliable())?))
-        } else {
-            None
-        };
-        Ok(NodeThread { _context: context, _node: node, images, joints, command, gripper, camera_info, stand_in })
+        Ok(NodeThread { _context: context, _node: node, images, joints, command, gripper, camera_info })
     }
 
     fn run(&mut self, io: NodeIo) {
@@ -467,14 +450,6 @@ impl NodeThread {
             }
             self.drain_images(&io, &mut log, &mut image_order);
             self.drain_joints(&io, &mut log, &mut joint_order);
-            if let Some((expert, success)) = &self.stand_in {
-                while let Ok(Some((m, _))) = expert.take() {
-                    io.expert.put(m, Instant::now());
-                }
-                while let Ok(Some((m, _))) = success.take() {
-                    io.sim_success.put(m, Instant::now());
-                }
-            }
             if let Some(sub) = &self.camera_info {
                 while let Ok(Some((m, _))) = sub.take() {
                     io.record(|| crate::record::Sample::CameraInfo(Box::new(m)));
