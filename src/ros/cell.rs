@@ -349,7 +349,18 @@ mod tests {
     #[test]
     #[allow(clippy::float_cmp)] // the values are moved between joints, never computed
     fn trajectories_are_reordered_and_checked() {
-        let mut t = crate::control::trajectory(&[0.0; 6], &[0.1, 0.2, 0.3, 0.4, 0.5, 0.6], 0.1, 2.0);
+        // What the control step sends: one period at speed, then a ramp to rest.
+        let point = |t: f64, velocities: [f64; 6]| msg::JointTrajectoryPoint {
+            positions: vec![0.0; 6],
+            velocities: velocities.to_vec(),
+            time_from_start: msg::Duration::from_secs_f64(t),
+            ..Default::default()
+        };
+        let mut t = msg::JointTrajectory {
+            header: msg::Header::default(),
+            joint_names: crate::spaces::JOINT_NAMES.iter().map(|n| (*n).to_owned()).collect(),
+            points: vec![point(0.1, [0.1, 0.2, 0.3, 0.4, 0.5, 0.6]), point(0.2, [0.0; 6])],
+        };
         // The driver takes any joint order; the stand-in puts them back in the UR order.
         t.joint_names.swap(0, 5);
         for p in &mut t.points {
