@@ -131,8 +131,8 @@ pub fn record_episode(
     let p = outcome.final_object_position;
     meta.final_object_position_m = Some([p.x, p.y, p.z]);
     let summary = recorder.finish(&meta)?;
-    if summary.dropped > 0 {
-        bail!("{}: the recorder dropped {} messages; the episode is incomplete", path.display(), summary.dropped);
+    if !summary.errors.is_empty() {
+        bail!("{}: the episode is incomplete ({}); training would refuse it", path.display(), summary.errors.join("; "));
     }
     Ok(outcome)
 }
