@@ -65,6 +65,17 @@ impl StandIn {
     }
 }
 
+impl Drop for StandIn {
+    /// A test that failed before `stop` must not leave a rendering stand-in running: it would
+    /// load the machine under every test after it.
+    fn drop(&mut self) {
+        if let Ok(None) = self.0.try_wait() {
+            let _ = self.0.kill();
+            let _ = self.0.wait();
+        }
+    }
+}
+
 /// A detached tmux session running `command` in a 130x30 terminal.
 pub struct Terminal {
     socket: String,
