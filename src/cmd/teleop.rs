@@ -144,8 +144,11 @@ impl Session<'_> {
         self.set_tap(None);
         let part = mcr::record::part_path(&e.path);
         let _ = e.recorder.finish(&e.meta);
-        self.status = format!("RECORDING FAILED, episode not saved: {why}");
-        bail!("recording {} failed mid-episode; what was written is in {} (`mcr inspect --recover` rebuilds it): {why}", e.path.display(), part.display())
+        bail!(
+            "RECORDING FAILED: {} could not be written mid-episode; what was written is in {} (`mcr inspect --recover` rebuilds it): {why}",
+            e.path.display(),
+            part.display()
+        )
     }
 
     /// The keys of this tick, and what they ask of the loop.
