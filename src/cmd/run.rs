@@ -77,7 +77,9 @@ pub fn build<A: mcr::control::Actor>(
         image_topic: c.camera.image_topic.clone(),
         joints_topic: c.joints.topic.clone(),
     };
-    let control = ControlStep::new(actor, SafetyFilter::new(setup.limits.clone(), setup.workspace.clone()), joint_map, step_config).with_fault(fault);
+    let control =
+        ControlStep::new(actor, SafetyFilter::new(setup.limits.clone(), setup.workspace.clone()).coasting(out.coast_periods()), joint_map, step_config)
+            .with_fault(fault);
     Ok((link, control, out))
 }
 

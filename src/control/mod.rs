@@ -263,6 +263,16 @@ impl OutputSettings {
             OutputInterface::Twist | OutputInterface::JointVelocity | OutputInterface::Pose => None,
         }
     }
+
+    /// How many periods of travel one command is worth on the robot's side: a joint
+    /// trajectory keeps the speed for a period and then ramps to rest ([`trajectory`]), so it
+    /// travels (horizon + 1) / 2 periods; the others one. The safety filter checks that reach.
+    pub fn coast_periods(&self) -> f64 {
+        match self.interface {
+            OutputInterface::JointTrajectory => (self.trajectory_horizon_periods + 1.0) / 2.0,
+            OutputInterface::Twist | OutputInterface::JointVelocity | OutputInterface::Pose => 1.0,
+        }
+    }
 }
 
 /// The messages that carry a step's command, stamped `stamp_ns`. A hold is "stay where you
@@ -387,6 +397,21 @@ mod tests {
             period: Duration::from_millis(100),
             trajectory_horizon_periods: 2.0,
         }
+    }
+
+    #[test]
+    fn a_trajectory_comes_to_rest_where_the_filter_looked() {
+        let qd = [0.1, -0.2, 0.3, 0.0, 0.5, -0.6];
+        for horizon in [1.5, 2.0, 5.0] {
+            let out = OutputSettings { trajectory_horizon_periods: horizon, ..settings(OutputInterface::JointTrajectory) };
+            let t = trajectory(&[0.0; 6], &qd, 0.1, horizon);
+            let last = t.points.last().expect("points");
+            let reach = 0.1 * out.coast_periods();
+            for (p, v) in last.positions.iter().zip(qd) {
+                assert!((p - v * reach).abs() < 1e-12, "horizon {horizon}: ends at {p}, the filter checked {}", v * reach);
+            }
+        }
+        assert!((settings(OutputInterface::Twist).coast_periods() - 1.0).abs() < 1e-12);
     }
 
     #[test]

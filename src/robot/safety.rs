@@ -99,11 +99,21 @@ impl SafeCommand {
 pub struct SafetyFilter {
     limits: Limits,
     workspace: Workspace,
+    /// How many periods a command keeps moving the arm once sent (see [`Self::coasting`]).
+    coast_periods: f64,
 }
 
 impl SafetyFilter {
     pub fn new(limits: Limits, workspace: Workspace) -> Self {
-        SafetyFilter { limits, workspace }
+        SafetyFilter { limits, workspace, coast_periods: 1.0 }
+    }
+
+    /// A command that keeps moving the arm for `periods` control periods after it is sent (a
+    /// joint trajectory's ramp to rest reaches (horizon + 1) / 2 periods of travel): the box and
+    /// the joint limits are checked at that reach, not after one period. At least 1.
+    pub fn coasting(mut self, periods: f64) -> Self {
+        self.coast_periods = if periods.is_finite() { periods.max(1.0) } else { 1.0 };
+        self
     }
 
     /// Bound `action` (a pose delta over `period_s`) for a robot at joint positions `q`.
@@ -131,16 +141,18 @@ impl SafetyFilter {
         let p = pose.translation.vector;
         let (lo, hi) = (Vector3::from(self.workspace.min_m), Vector3::from(self.workspace.max_m));
         let into_box = |x: Vector3<f64>| x.zip_zip_map(&lo, &hi, |x, a, b| x.clamp(a, b));
-        let next = p + v * period_s;
+        // Where the command can take the arm before it comes to rest.
+        let reach_s = period_s * self.coast_periods;
+        let next = p + v * reach_s;
         if into_box(next) != next {
-            v = (into_box(next) - p) / period_s;
+            v = (into_box(next) - p) / reach_s;
             clamps.workspace = true;
         }
         // The tip moves with the flange and swings with the rotation.
         let reach = pose.rotation * Vector3::new(0.0, 0.0, self.workspace.tool_length_m);
-        let tip_next = p + reach + (v + w.cross(&reach)) * period_s;
+        let tip_next = p + reach + (v + w.cross(&reach)) * reach_s;
         if into_box(tip_next) != tip_next {
-            v += (into_box(tip_next) - tip_next) / period_s;
+            v += (into_box(tip_next) - tip_next) / reach_s;
             clamps.workspace = true;
         }
         // From outside the box, the way back in must respect the speed limit too.
@@ -157,7 +169,7 @@ impl SafetyFilter {
             clamps.joint_speed = true;
         }
         for i in 0..6 {
-            let step = qd[i] * scale * period_s;
+            let step = qd[i] * scale * reach_s;
             if step == 0.0 {
                 continue;
             }
@@ -243,6 +255,19 @@ mod tests {
     }
 
     #[test]
+    fn a_command_that_coasts_is_stopped_where_its_coasting_ends() {
+        let z = kinematics::forward(&Q).translation.z;
+        let ws = Workspace { min_m: [-1.0, -1.0, z - 0.01], max_m: [1.0, 1.0, 1.0], tool_length_m: 0.0 };
+        // 1 cm of room below; 2 cm asked for in one period. One period of motion may use all of
+        // the room; a command that travels 1.5 periods (a trajectory's ramp) two thirds of it.
+        let once = SafetyFilter::new(test_limits(), ws.clone()).filter(&action(0.0, 0.0, -0.02), &Q, 0.1).expect("finite");
+        let coasting = SafetyFilter::new(test_limits(), ws).coasting(1.5).filter(&action(0.0, 0.0, -0.02), &Q, 0.1).expect("finite");
+        assert!((once.linear_m_s.z + 0.1).abs() < 1e-9, "{:?}", once.linear_m_s);
+        assert!((coasting.linear_m_s.z * 0.15 + 0.01).abs() < 1e-9, "{:?}", coasting.linear_m_s);
+        assert!(coasting.clamps.workspace);
+    }
+
+    #[test]
     fn the_fingertips_stop_at_the_floor_before_the_flange_does() {
         // At Q the tool points straight down: the tip is 16 cm below the flange.
         let pose = kinematics::forward(&Q);
@@ -300,7 +325,7 @@ mod tests {
         limits.joint_min_rad = [-3.0, -3.1, -2.8, -3.1, -3.1, -3.1];
         limits.joint_max_rad = [3.0, 0.1, 2.8, 0.5, 0.0, 3.1];
         let ws = Workspace { min_m: [-0.8, -0.8, 0.05], max_m: [0.8, 0.8, 0.9], tool_length_m: 0.16 };
-        let f = SafetyFilter::new(limits.clone(), ws.clone());
+        let filters = [1.0, 1.5, 2.5].map(|c| (c, SafetyFilter::new(limits.clone(), ws.clone()).coasting(c)));
         let mut rng = crate::rng::Rng::new(0x5afe);
         let wild = |rng: &mut crate::rng::Rng| match rng.below(0, 40) {
             0 => f64::NAN,
@@ -327,6 +352,9 @@ mod tests {
                 gripper: wild(&mut rng),
             };
             let period = 0.1;
+            // One period of motion (twist, velocity), or a trajectory's reach to rest.
+            let (coast, f) = &filters[rng.below(0, 3)];
+            let reach_s = period * coast;
             let c = match f.filter(&a, &q, period) {
                 Ok(c) => c,
                 Err(StopReason::NonFiniteAction) => {
@@ -347,7 +375,7 @@ mod tests {
             assert!(c.linear_m_s.norm() <= limits.max_linear_m_s * (1.0 + 1e-9), "linear speed: {}", ctx());
             assert!(c.angular_rad_s.norm() <= limits.max_angular_rad_s * (1.0 + 1e-9), "angular speed: {}", ctx());
             for i in 0..6 {
-                let (qd, next) = (c.joint_velocities_rad_s[i], q[i] + c.joint_velocities_rad_s[i] * period);
+                let (qd, next) = (c.joint_velocities_rad_s[i], q[i] + c.joint_velocities_rad_s[i] * reach_s);
                 assert!(qd.abs() <= limits.joint_speed_max_rad_s[i] * (1.0 + 1e-9), "joint {i} speed: {}", ctx());
                 let within = (limits.joint_min_rad[i]..=limits.joint_max_rad[i]).contains(&q[i]);
                 if within {
@@ -359,12 +387,19 @@ mod tests {
                 }
             }
             let pose = kinematics::forward(&q);
-            let (p, p_next) = (pose.translation.vector, c.target_in_base.translation.vector);
+            // Where the command takes the flange before it comes to rest.
+            let reached = Isometry3::from_parts(
+                Translation3::from(pose.translation.vector + c.linear_m_s * reach_s),
+                UnitQuaternion::from_scaled_axis(c.angular_rad_s * reach_s) * pose.rotation,
+            );
+            let (p, p_next) = (pose.translation.vector, reached.translation.vector);
             if outside(&p) < 1e-12 && outside(&tip(&pose)) < 1e-12 {
                 inside_runs += 1;
                 assert!(outside(&p_next) < 1e-9, "the flange leaves the box: {}", ctx());
-                // The filter's tip prediction is first order in the rotation: within 1 mm.
-                assert!(outside(&tip(&c.target_in_base)) < 1e-3, "the fingertips leave the box by {} m: {}", outside(&tip(&c.target_in_base)), ctx());
+                // The filter's tip prediction is first order in the rotation: off by at most
+                // L (1 - cos θ) ≤ L θ² / 2 (0.8 mm over one period at the angular limit).
+                let second_order = ws.tool_length_m * (limits.max_angular_rad_s * reach_s).powi(2) / 2.0;
+                assert!(outside(&tip(&reached)) < second_order + 1e-6, "the fingertips leave the box by {} m: {}", outside(&tip(&reached)), ctx());
             } else {
                 assert!(outside(&p_next) <= outside(&p) + 1e-9, "outside the box, the flange moves further out: {}", ctx());
             }
