@@ -203,7 +203,8 @@ fn kill_nine_mid_motion(domain: u16, interface: &str, topic: &'static str, extra
         );
         std::thread::sleep(Duration::from_millis(20));
     }
-    std::thread::sleep(Duration::from_millis(300));
+    // At once: the expert is accelerating away from home then, and its last command is a moving
+    // one (later it slows over the block, and a raw velocity's hazard would be a crawl).
     let killed_at = wall_ns();
     Command::new("kill").args(["-KILL", &teleop.id().to_string()]).status().expect("kill");
     let _ = teleop.wait();
