@@ -1,6 +1,7 @@
 //! The seeded generator behind every reproducible draw in mcr: the stand-in's start
 //! conditions and scene variations, and pre-training's sampling and crops. SplitMix64: tiny,
-//! fast, and the same sequence on every machine.
+//! fast, and the same sequence on every machine. For tests, also the fuzz drivers' seeded
+//! mutations of a corpus (`rng::fuzz`, compiled for tests only).
 
 #[derive(Debug, Clone)]
 pub struct Rng {
