@@ -98,10 +98,15 @@ impl Action {
         Action { delta_position_m: Vector3::zeros(), delta_rotation_rad: Vector3::zeros(), gripper }
     }
 
-    pub fn to_vector(&self) -> [f32; ACTION_DIM] {
+    /// The 7-d layout in full precision (what episodes record).
+    pub fn to_array(&self) -> [f64; ACTION_DIM] {
         let p = &self.delta_position_m;
         let r = &self.delta_rotation_rad;
-        [p.x, p.y, p.z, r.x, r.y, r.z, self.gripper].map(|x| x as f32)
+        [p.x, p.y, p.z, r.x, r.y, r.z, self.gripper]
+    }
+
+    pub fn to_vector(&self) -> [f32; ACTION_DIM] {
+        self.to_array().map(|x| x as f32)
     }
 
     /// Read the 7-d layout; `None` when the length is wrong or a value is not finite.

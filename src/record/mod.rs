@@ -115,6 +115,30 @@ fn mcap_why(e: &mcap::McapError) -> String {
     }
 }
 
+/// Metadata for the record module's unit tests: a keyboard lift episode at 10 Hz with short
+/// topic names and a "knuckle" gripper joint at 0.8 rad closed.
+#[cfg(test)]
+pub(crate) fn test_meta() -> EpisodeMeta {
+    EpisodeMeta {
+        task: "lift".into(),
+        operator: Operator::Keyboard,
+        success: None,
+        seed: None,
+        start_spread: 1.0,
+        control_rate_hz: 10.0,
+        image_topic: "/image".into(),
+        camera_info_topic: "/info".into(),
+        joints_topic: "/joint_states".into(),
+        gripper_joint: "knuckle".into(),
+        gripper_closed_rad: 0.8,
+        mcr_version: "test".into(),
+        calibration_sha256: String::new(),
+        started_unix_ns: 0,
+        final_object_position_m: None,
+        recording_errors: Vec::new(),
+    }
+}
+
 /// sha256 over the named calibration files' bytes, in order.
 pub fn calibration_sha256(files: &[PathBuf]) -> std::io::Result<String> {
     use sha2::{Digest, Sha256};

@@ -323,29 +323,12 @@ mod tests {
     use std::time::Duration;
 
     use super::*;
-    use crate::record::{EpisodeMeta, Operator, RecordOptions, Recorder, Sample};
+    use crate::record::{test_meta, EpisodeMeta, Operator, RecordOptions, Recorder, Sample};
     use crate::rng::fuzz;
 
     /// A short recorded episode: JPEG frames, joint states, poses and actions.
     fn seed_episode(dir: &Path) -> Vec<u8> {
-        let meta = EpisodeMeta {
-            task: "lift".into(),
-            operator: Operator::Scripted,
-            success: Some(true),
-            seed: Some(3),
-            start_spread: 1.0,
-            control_rate_hz: 10.0,
-            image_topic: "/image".into(),
-            camera_info_topic: "/info".into(),
-            joints_topic: "/joint_states".into(),
-            gripper_joint: "knuckle".into(),
-            gripper_closed_rad: 0.8,
-            mcr_version: "test".into(),
-            calibration_sha256: String::new(),
-            started_unix_ns: 0,
-            final_object_position_m: None,
-            recording_errors: Vec::new(),
-        };
+        let meta = EpisodeMeta { operator: Operator::Scripted, success: Some(true), seed: Some(3), ..test_meta() };
         let path = dir.join("seed.mcap");
         let r = Recorder::start(&path, &meta, RecordOptions { flush_period: Duration::from_secs(60), ..RecordOptions::default() }).expect("start");
         let mut names: Vec<String> = crate::spaces::JOINT_NAMES.iter().map(|n| (*n).to_owned()).collect();

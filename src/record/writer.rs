@@ -401,28 +401,7 @@ fn encode_jpeg(m: &msg::Image, quality: u8) -> Result<msg::CompressedImage, Stri
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::record::{Episode, Operator};
-
-    fn meta() -> EpisodeMeta {
-        EpisodeMeta {
-            task: "lift".into(),
-            operator: Operator::Keyboard,
-            success: None,
-            seed: None,
-            start_spread: 1.0,
-            control_rate_hz: 10.0,
-            image_topic: "/image".into(),
-            camera_info_topic: "/info".into(),
-            joints_topic: "/joint_states".into(),
-            gripper_joint: "knuckle".into(),
-            gripper_closed_rad: 0.8,
-            mcr_version: "test".into(),
-            calibration_sha256: String::new(),
-            started_unix_ns: 0,
-            final_object_position_m: None,
-            recording_errors: Vec::new(),
-        }
-    }
+    use crate::record::{test_meta as meta, Episode};
 
     fn image(encoding: &str, width: u32, height: u32, channels: u32, data: Vec<u8>) -> Sample {
         let header = msg::Header { stamp: msg::Time::from_nanos(1), frame_id: "camera".into() };

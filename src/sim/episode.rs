@@ -122,17 +122,7 @@ pub fn run_episode(
             }
         };
         if let Some(r) = record {
-            let a = &commanded;
-            let values = [
-                a.delta_position_m.x,
-                a.delta_position_m.y,
-                a.delta_position_m.z,
-                a.delta_rotation_rad.x,
-                a.delta_rotation_rad.y,
-                a.delta_rotation_rad.z,
-                a.gripper,
-            ];
-            r.recorder.record(stamp_ns(cell, r), Sample::Action(values));
+            r.recorder.record(stamp_ns(cell, r), Sample::Action(commanded.to_array()));
         }
         cell.step_observed(&commanded, spec.period_s, |c| {
             if let Some(r) = record {

@@ -68,18 +68,7 @@ fn scripted_demo_decodes_independently_field_by_field_and_replays() {
     assert_eq!(py_actions.len(), actions.len());
     for ((_, a), p) in actions.iter().zip(py_actions) {
         let v: Vec<f64> = p["data"].as_array().expect("data").iter().map(|x| x.as_f64().expect("f64")).collect();
-        assert_eq!(
-            v,
-            vec![
-                a.delta_position_m.x,
-                a.delta_position_m.y,
-                a.delta_position_m.z,
-                a.delta_rotation_rad.x,
-                a.delta_rotation_rad.y,
-                a.delta_rotation_rad.z,
-                a.gripper
-            ]
-        );
+        assert_eq!(v, a.to_array());
         assert_eq!(p["label"], "dx,dy,dz,drx,dry,drz,gripper");
     }
     assert!(actions.iter().any(|(_, a)| a.gripper > 0.5), "the demo closes the gripper");
