@@ -184,7 +184,7 @@ struct StepRecord {
 #[derive(Default)]
 struct StepLog(Vec<StepRecord>);
 
-impl<A: mcr::control::Actor> mcr::control::runtime::Hooks<A> for StepLog {
+impl<A: mcr::control::Actor, L: mcr::control::runtime::Link> mcr::control::runtime::Hooks<A, L> for StepLog {
     type Error = std::convert::Infallible;
 
     fn after_step(&mut self, t: &mcr::control::runtime::Tick<'_>) -> Result<(), Self::Error> {

@@ -8,7 +8,7 @@ use anyhow::{bail, Context};
 use mcr::config::SimSetup;
 use mcr::record::{self, EpisodeMeta, ImageFormat, Operator, RecordOptions, Recorder};
 use mcr::robot::safety::SafetyFilter;
-use mcr::sim::episode::{run_episode, EpisodeActor, EpisodeOutcome, EpisodeSpec, Expert, Playback, RecordSetup};
+use mcr::sim::episode::{run_episode, Driver, EpisodeOutcome, EpisodeSpec, Expert, Playback, RecordSetup};
 use mcr::sim::play::{NoisyExpert, Play};
 use mcr::sim::variation::Variation;
 use mcr::sim::{Cell, Start, TaskKind};
@@ -68,9 +68,10 @@ fn collect_demos(setup: &SimSetup, args: &CollectArgs) -> anyhow::Result<Vec<Pat
             max_steps: (task.time_limit_s() * CONTROL_RATE_HZ) as usize,
             steps_after_success: 5,
             camera_rate_hz: setup.config.camera.rate_hz,
+            gripper: setup.config.gripper.clone(),
         };
-        let outcome =
-            record_episode(setup, &mut cell, &spec, &mut Expert { period_s: spec.period_s }, &filter, scripted(setup, task, spec.start, &path, &options)?)?;
+        let mut expert = Expert { period_s: spec.period_s };
+        let outcome = record_episode(setup, &mut cell, &spec, Driver::Scripted(&mut expert), &filter, scripted(setup, task, spec.start, &path, &options)?)?;
         if outcome.success || keep_failures {
             kept.push(path);
         } else {
@@ -107,25 +108,19 @@ pub struct Recording<'a> {
     pub meta: EpisodeMeta,
 }
 
-/// Run one in-process episode of `cell`'s task with `actor` and record it as `recording` says.
+/// Run one in-process episode of `cell`'s task with `driver` and record it as `recording` says.
 pub fn record_episode(
     setup: &SimSetup,
     cell: &mut Cell,
     spec: &EpisodeSpec,
-    actor: &mut dyn EpisodeActor,
+    driver: Driver<'_>,
     filter: &SafetyFilter,
     recording: Recording,
 ) -> anyhow::Result<EpisodeOutcome> {
     let Recording { path, options, mut meta } = recording;
     let recorder = Recorder::start(path, &meta, options.clone())?;
-    let rec = RecordSetup {
-        recorder: recorder.handle(),
-        camera: &setup.camera,
-        gripper_joint: &meta.gripper_joint,
-        gripper_closed_rad: meta.gripper_closed_rad,
-        start_ns: meta.started_unix_ns,
-    };
-    let outcome = run_episode(cell, spec, actor, filter, Some(&rec))?;
+    let rec = RecordSetup { recorder: recorder.handle(), camera: &setup.camera, start_ns: meta.started_unix_ns };
+    let outcome = run_episode(cell, spec, driver, filter, Some(&rec))?;
     drop(rec);
     meta.success = Some(outcome.success);
     let p = outcome.final_object_position;
@@ -209,14 +204,22 @@ pub fn dataset(args: &DatasetArgs) -> anyhow::Result<()> {
         let mut cell = Cell::varied(task, &setup.camera, &setup.home, &Variation::draw(seed))?;
         let name = format!("{}_{task}_{seed:05}.mcap", collection.name());
         let path = args.out.join(&name);
-        let (max_steps, mut actor): (usize, Box<dyn EpisodeActor>) = match collection {
+        let (max_steps, mut script): (usize, Box<dyn mcr::sim::episode::Script>) = match collection {
             Collection::Expert => ((task.time_limit_s() * CONTROL_RATE_HZ) as usize, Box::new(Expert { period_s })),
             Collection::Noisy => ((task.time_limit_s() * CONTROL_RATE_HZ) as usize, Box::new(NoisyExpert::new(seed, period_s))),
             Collection::Play => (args.play_steps, Box::new(Play::new(seed, period_s))),
         };
         // Frames at the control rate: the steps are what pre-training samples.
-        let spec = EpisodeSpec { start: Start::seed(seed), period_s, max_steps, steps_after_success: 10, camera_rate_hz: CONTROL_RATE_HZ };
-        let outcome = record_episode(&setup, &mut cell, &spec, actor.as_mut(), &filter, scripted(&setup, task, spec.start, &path, &options)?)?;
+        let spec = EpisodeSpec {
+            start: Start::seed(seed),
+            period_s,
+            max_steps,
+            steps_after_success: 10,
+            camera_rate_hz: CONTROL_RATE_HZ,
+            gripper: setup.config.gripper.clone(),
+        };
+        let outcome =
+            record_episode(&setup, &mut cell, &spec, Driver::Scripted(script.as_mut()), &filter, scripted(&setup, task, spec.start, &path, &options)?)?;
         entries.push(DatasetEntry { file: name, task, collection, seed, steps: outcome.steps, success: outcome.success });
         let manifest = serde_json::json!({ "first_seed": args.first_seed, "control_rate_hz": CONTROL_RATE_HZ, "episodes": entries });
         std::fs::write(args.out.join("dataset.json"), serde_json::to_string_pretty(&manifest)?)
@@ -284,8 +287,15 @@ pub fn replay(args: &ReplayArgs) -> anyhow::Result<()> {
     // unless the calibration changed since, and keeps the replay as safe as the recording.
     let filter = SafetyFilter::new(setup.limits.clone(), setup.workspace.clone());
     let period_s = 1.0 / meta.control_rate_hz;
-    let spec = EpisodeSpec { start, period_s, max_steps: actions.len(), steps_after_success: usize::MAX, camera_rate_hz: setup.config.camera.rate_hz };
-    let outcome = run_episode(&mut cell, &spec, &mut Playback { actions: actions.into_iter() }, &filter, None)?;
+    let spec = EpisodeSpec {
+        start,
+        period_s,
+        max_steps: actions.len(),
+        steps_after_success: usize::MAX,
+        camera_rate_hz: setup.config.camera.rate_hz,
+        gripper: setup.config.gripper.clone(),
+    };
+    let outcome = run_episode(&mut cell, &spec, Driver::Scripted(&mut Playback { actions: actions.into_iter() }), &filter, None)?;
     let Some(path) = align_path(&outcome.ee_path, &recorded_path, (period_s * 1e9).round() as i64) else {
         bail!("{}: too few joint states to compare the flange path with ({} recorded)", args.episode.display(), recorded_path.len());
     };

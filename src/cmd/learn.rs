@@ -10,7 +10,7 @@ use mcr::config::SimSetup;
 use mcr::policy::{Encoder, Policy};
 use mcr::record::{EpisodeMeta, Operator};
 use mcr::robot::safety::SafetyFilter;
-use mcr::sim::episode::{run_episode, EpisodeActor, EpisodeSpec};
+use mcr::sim::episode::{run_episode, Driver, EpisodeSpec};
 use mcr::sim::Cell;
 use mcr::spaces::{Action, Observation};
 use mcr::train::{self, TrainConfig};
@@ -77,14 +77,6 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-struct PolicyActor(Policy);
-
-impl EpisodeActor for PolicyActor {
-    fn act(&mut self, _cell: &mut Cell, obs: &Observation) -> Result<Action, mcr::control::ActorError> {
-        Ok(self.0.act(obs)?)
-    }
-}
-
 #[derive(serde::Serialize)]
 struct TrialLog {
     trial: u32,
@@ -137,10 +129,10 @@ struct Trials<'a> {
     status: String,
 }
 
-impl mcr::control::runtime::Hooks<Gated> for Trials<'_> {
+impl<L: mcr::control::runtime::Link> mcr::control::runtime::Hooks<Gated, L> for Trials<'_> {
     type Error = anyhow::Error;
 
-    fn before_step(&mut self, now: std::time::Instant, actor: &mut Gated, _link: &mcr::ros::RosLink) -> anyhow::Result<mcr::control::runtime::Directive> {
+    fn before_step(&mut self, now: std::time::Instant, actor: &mut Gated, _link: &mut L) -> anyhow::Result<mcr::control::runtime::Directive> {
         use mcr::control::runtime::Directive;
         use mcr::teleop::{EpisodeEvent, Key, Mode};
         let mut directive = Directive::Continue;
@@ -267,7 +259,7 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
     let mut log = std::fs::File::create(&log_path).with_context(|| format!("creating {}", log_path.display()))?;
     let mut cell = Cell::new(args.task, &setup.camera, &setup.home)?;
     let filter = SafetyFilter::new(setup.limits.clone(), setup.workspace.clone());
-    let mut actor = PolicyActor(policy);
+    let mut policy = policy;
     let progress = bar("rollouts {bar:30} {pos}/{len} {msg} {elapsed}");
     progress.set_length(u64::from(args.trials));
     let mut successes = 0;
@@ -280,6 +272,7 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
             max_steps: (args.task.time_limit_s() * rate) as usize,
             steps_after_success: 0,
             camera_rate_hz: setup.config.camera.rate_hz,
+            gripper: setup.config.gripper.clone(),
         };
         let started = std::time::Instant::now();
         let (outcome, recording) = if args.record {
@@ -287,10 +280,10 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
             let mut meta: EpisodeMeta = super::demos::episode_meta(&setup, args.task, start, Operator::Policy, mcr::wire::wall_ns())?;
             meta.control_rate_hz = rate;
             let recording = super::demos::Recording { path: &path, options: &super::demos::record_options(ImageStorage::Jpeg), meta };
-            let outcome = super::demos::record_episode(&setup, &mut cell, &spec, &mut actor, &filter, recording)?;
+            let outcome = super::demos::record_episode(&setup, &mut cell, &spec, Driver::Observing(&mut policy), &filter, recording)?;
             (outcome, Some(path))
         } else {
-            (run_episode(&mut cell, &spec, &mut actor, &filter, None)?, None)
+            (run_episode(&mut cell, &spec, Driver::Observing(&mut policy), &filter, None)?, None)
         };
         successes += usize::from(outcome.success);
         let p = outcome.final_object_position;

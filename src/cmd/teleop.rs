@@ -12,13 +12,12 @@ use crossterm::event::{self, Event, KeyCode, KeyEventKind, KeyModifiers};
 use crossterm::{cursor, terminal, QueueableCommand};
 
 use mcr::config::{RobotSetup, TeleopSection};
-use mcr::control::runtime::{self, Directive, Hooks, RuntimeError, Tick};
+use mcr::control::runtime::{self, Directive, Hooks, Link, RuntimeError, Tick};
 use mcr::control::{Actor, ActorError};
 use mcr::msg;
 use mcr::record::{self, EpisodeMeta, ImageFormat, Operator, RecordOptions, Recorder, Sample};
 use mcr::robot::kinematics;
 use mcr::ros::cell::ExpertFeed;
-use mcr::ros::RosLink;
 use mcr::spaces::{Action, Observation};
 use mcr::teleop::{key_for, EpisodeEvent, Key, Mode, Teleop, KEYS};
 use mcr::wire::wall_ns;
@@ -210,10 +209,10 @@ impl Session<'_> {
     }
 }
 
-impl Hooks<Keys> for Session<'_> {
+impl<L: Link> Hooks<Keys, L> for Session<'_> {
     type Error = anyhow::Error;
 
-    fn before_step(&mut self, now: Instant, actor: &mut Keys, _link: &RosLink) -> anyhow::Result<Directive> {
+    fn before_step(&mut self, now: Instant, actor: &mut Keys, _link: &mut L) -> anyhow::Result<Directive> {
         let directive = self.keys(now)?;
         let mut action = self.teleop.action(now, self.period.as_secs_f64());
         if let (Some(feed), Mode::Recording) = (&self.expert, self.teleop.mode) {

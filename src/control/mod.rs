@@ -91,6 +91,23 @@ impl Hold {
     }
 }
 
+impl Hold {
+    /// Whether the camera or joint streams are why (rather than the actor, the filter or the
+    /// operator), so that is where to look.
+    pub fn blames_streams(&self) -> bool {
+        matches!(
+            self,
+            Hold::NoImage
+                | Hold::NoJoints
+                | Hold::StaleImage { .. }
+                | Hold::StaleImageStamp { .. }
+                | Hold::StaleJoints { .. }
+                | Hold::BadJoints(_)
+                | Hold::NoGripper { .. }
+        )
+    }
+}
+
 impl std::fmt::Display for Hold {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         match self {

@@ -1,14 +1,16 @@
-//! The one control loop of every ROS-side command (`mcr run`, `mcr teleop`, `mcr eval --robot`,
-//! `mcr bench`): it owns pacing, signals, the latched emergency stop, holds and their logs, the
-//! statistics, the ROS thread's health and the final zero. What differs between the commands
-//! comes in through [`Hooks`]: what the actor gets this tick (the policy, the keyboard, a script)
-//! and what happens after a step (recording, drawing).
+//! The one control loop: `mcr run`, `mcr teleop`, `mcr eval --robot` and `mcr bench` run it on
+//! the ROS link and the wall clock ([`run`]), in-process episodes on the MuJoCo cell and its
+//! simulated clock (`sim::episode`, through [`run_on`] and a [`Link`] of its own). It owns
+//! pacing (the link's), signals, the latched emergency stop, holds and their logs, the
+//! statistics, the link's health and the final zero. What differs between the commands comes in
+//! through [`Hooks`]: what the actor gets this tick (the policy, the keyboard, a script, recorded
+//! actions) and what happens after a step (recording, drawing, judging an episode).
 //!
 //! However the loop ends (a signal, the operator, a hook's error, a panic in the step or a hook,
-//! the ROS thread's death), the zero command is queued and set as the link's final command,
-//! which the ROS thread publishes after everything else, and a panic or a dead ROS thread is an
-//! error for the caller to exit non-zero with. Where mcr itself dies, the robot side's own
-//! deadman (the trajectory's horizon, Servo's timeout) is what stops the arm: see the README.
+//! the link's failure), the zero command is sent and set as the link's final command, which the
+//! ROS thread publishes after everything else, and a panic or a broken link is an error for the
+//! caller to exit non-zero with. Where mcr itself dies, the robot side's own deadman (the
+//! trajectory's horizon, Servo's timeout) is what stops the arm: see the README.
 
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -19,7 +21,67 @@ use super::{stop_outbound, to_outbound, Actor, ControlStep, Hold, Now, OutputSet
 use crate::msg;
 use crate::ros::RosLink;
 use crate::stats::{LogLimiter, Percentiles};
-use crate::wire::Received;
+use crate::wire::{Outbound, Received, StampedFrame};
+
+/// The loop's two edges and its clock: where the newest image and joint state come from, where
+/// commands go, and how the time between ticks passes.
+pub trait Link {
+    /// The clocks at this moment.
+    fn now(&self) -> Now;
+    fn image(&self) -> Option<Arc<Received<StampedFrame>>>;
+    fn joints(&self) -> Option<Arc<Received<msg::JointState>>>;
+    /// Hand a command on; never blocks.
+    fn send(&mut self, m: Outbound);
+    /// What goes out last, after everything sent, however the loop ends.
+    fn set_final(&mut self, messages: Vec<Outbound>);
+    /// Why nothing more reaches the arm, once that is so.
+    fn broken(&self) -> Option<String>;
+    /// Until the next tick; true when this one overran.
+    fn wait(&mut self) -> bool;
+    /// The link's counters, for the periodic summary.
+    fn summary(&self) -> String;
+}
+
+/// The robot's link: the ROS thread, the wall clock, sleeping to each tick.
+pub struct RealTime<'a> {
+    link: &'a RosLink,
+    pacer: Pacer,
+}
+
+impl Link for RealTime<'_> {
+    fn now(&self) -> Now {
+        Now::read()
+    }
+
+    fn image(&self) -> Option<Arc<Received<StampedFrame>>> {
+        self.link.images.get()
+    }
+
+    fn joints(&self) -> Option<Arc<Received<msg::JointState>>> {
+        self.link.joints.get()
+    }
+
+    fn send(&mut self, m: Outbound) {
+        self.link.send(m);
+    }
+
+    fn set_final(&mut self, messages: Vec<Outbound>) {
+        self.link.set_final(messages);
+    }
+
+    fn broken(&self) -> Option<String> {
+        (!self.link.alive())
+            .then(|| "the ROS thread stopped: nothing more reaches the robot (the robot side's deadman stops it); see the log above for why".to_owned())
+    }
+
+    fn wait(&mut self) -> bool {
+        self.pacer.wait()
+    }
+
+    fn summary(&self) -> String {
+        self.link.counters.summary()
+    }
+}
 
 /// What the operator (or script) wants of this tick.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -44,12 +106,13 @@ pub struct Tick<'a> {
 }
 
 /// What a command adds to the loop.
-pub trait Hooks<A: Actor> {
+pub trait Hooks<A: Actor, L: Link> {
     /// Anything that says what went wrong (the binary's hooks use `anyhow::Error`).
     type Error: std::fmt::Debug + std::fmt::Display + Send + Sync + 'static;
 
-    /// Before the step: read the operator's input and hand the actor what it acts on.
-    fn before_step(&mut self, _now: Instant, _actor: &mut A, _link: &RosLink) -> Result<Directive, Self::Error> {
+    /// Before the step: read the operator's input (or the scene, for a script) and hand the
+    /// actor what it acts on.
+    fn before_step(&mut self, _now: Instant, _actor: &mut A, _link: &mut L) -> Result<Directive, Self::Error> {
         Ok(Directive::Continue)
     }
 
@@ -62,7 +125,7 @@ pub trait Hooks<A: Actor> {
 /// Nothing added: `mcr run`.
 pub struct Plain;
 
-impl<A: Actor> Hooks<A> for Plain {
+impl<A: Actor, L: Link> Hooks<A, L> for Plain {
     type Error = std::convert::Infallible;
 }
 
@@ -77,7 +140,8 @@ pub enum Ending {
 #[derive(Debug)]
 pub enum RuntimeError<E> {
     Panicked(String),
-    RosThreadDied,
+    /// The link's own account of why nothing more reaches the arm.
+    LinkDown(String),
     Hook(E),
     Signals(std::io::Error),
 }
@@ -86,9 +150,7 @@ impl<E: std::fmt::Display> std::fmt::Display for RuntimeError<E> {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         match self {
             RuntimeError::Panicked(why) => write!(f, "the control loop panicked ({why}); the zero command was sent"),
-            RuntimeError::RosThreadDied => {
-                write!(f, "the ROS thread stopped; nothing more reaches the robot (the robot side's deadman stops it); see the log above for why")
-            }
+            RuntimeError::LinkDown(why) => f.write_str(why),
             RuntimeError::Hook(e) => e.fmt(f),
             RuntimeError::Signals(e) => write!(f, "installing the signal handlers: {e}"),
         }
@@ -104,52 +166,95 @@ pub struct Finished {
     pub stats: LoopStats,
 }
 
-/// The signals that end a loop: Ctrl-C, a service stop, an ssh session that drops.
-const SIGNALS: [i32; 3] = [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM, signal_hook::consts::SIGHUP];
-
-/// Run `control` at its period on `link` until a signal, the hooks' `Quit`, `max_steps`, or a
-/// failure; always ends with the zero command.
-pub fn run<A: Actor, H: Hooks<A>>(
+/// Run `control` at its period on the robot's `link` until a signal, the hooks' `Quit`,
+/// `max_steps`, or a failure; always ends with the zero command.
+pub fn run<'l, A: Actor, H: Hooks<A, RealTime<'l>>>(
     control: &mut ControlStep<A>,
-    link: &RosLink,
+    link: &'l RosLink,
     out: &OutputSettings,
     hooks: &mut H,
     max_steps: Option<u64>,
 ) -> Result<Finished, RuntimeError<H::Error>> {
-    let signal = Arc::new(AtomicUsize::new(0));
-    for s in SIGNALS {
-        signal_hook::flag::register_usize(s, Arc::clone(&signal), s as usize).map_err(RuntimeError::Signals)?;
-    }
-    let mut state = LoopState::new(control.config().period);
+    let period = control.config().period;
+    run_on(control, &mut RealTime { link, pacer: Pacer::new(period) }, out, hooks, max_steps)
+}
+
+/// [`run`] on any [`Link`]: the loop itself.
+pub fn run_on<A: Actor, L: Link, H: Hooks<A, L>>(
+    control: &mut ControlStep<A>,
+    link: &mut L,
+    out: &OutputSettings,
+    hooks: &mut H,
+    max_steps: Option<u64>,
+) -> Result<Finished, RuntimeError<H::Error>> {
+    let signals = Signals::install().map_err(RuntimeError::Signals)?;
+    let mut state = LoopState::new(link.now().mono);
     let result = (|| loop {
-        let raised = signal.load(Ordering::SeqCst);
-        if raised != 0 {
+        if let Some(raised) = signals.raised() {
             tracing::info!("signal {raised}: stopping");
-            return Ok(Ending::Signal(raised as i32));
+            return Ok(Ending::Signal(raised));
         }
         if max_steps.is_some_and(|m| state.total.steps >= m) {
             return Ok(Ending::StepLimit);
         }
-        if !link.alive() {
-            tracing::error!("the ROS thread has stopped: holding; nothing more reaches the robot");
-            return Err(RuntimeError::RosThreadDied);
+        if let Some(why) = link.broken() {
+            tracing::error!("{why}; holding");
+            return Err(RuntimeError::LinkDown(why));
         }
         let tick = catch_unwind(AssertUnwindSafe(|| state.tick(control, link, out, hooks))).map_err(|p| RuntimeError::Panicked(panic_message(&p)))?;
         if tick.map_err(RuntimeError::Hook)? == Directive::Quit {
             return Ok(Ending::Quit);
         }
-        if state.pacer.wait() {
+        if link.wait() {
             state.stats.overruns += 1;
             state.total.overruns += 1;
         }
     })();
-    tracing::info!("stopping: sending a zero command");
-    let stop = stop_outbound(state.joints.as_ref(), out, crate::wire::wall_ns());
+    // An episode's verdict or its step limit is routine; anything else is worth a line.
+    match &result {
+        Ok(Ending::Quit | Ending::StepLimit) => tracing::debug!("stopping: sending a zero command"),
+        _ => tracing::info!("stopping: sending a zero command"),
+    }
+    let stop = stop_outbound(state.joints.as_ref(), out, link.now().wall_ns);
     for m in stop.iter().cloned() {
         link.send(m);
     }
     link.set_final(stop);
     result.map(|ending| Finished { ending, stats: state.total })
+}
+
+/// The signals that end a loop: Ctrl-C, a service stop, an ssh session that drops.
+const SIGNALS: [i32; 3] = [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM, signal_hook::consts::SIGHUP];
+
+/// The loop's signal handlers, for as long as it runs: outside a loop (between in-process
+/// episodes, while training) a signal does what it always does.
+struct Signals {
+    raised: Arc<AtomicUsize>,
+    ids: Vec<signal_hook::SigId>,
+}
+
+impl Signals {
+    fn install() -> std::io::Result<Signals> {
+        let raised = Arc::new(AtomicUsize::new(0));
+        let mut ids = Vec::new();
+        for s in SIGNALS {
+            ids.push(signal_hook::flag::register_usize(s, Arc::clone(&raised), s as usize)?);
+        }
+        Ok(Signals { raised, ids })
+    }
+
+    fn raised(&self) -> Option<i32> {
+        let s = self.raised.load(Ordering::SeqCst);
+        (s != 0).then_some(s as i32)
+    }
+}
+
+impl Drop for Signals {
+    fn drop(&mut self) {
+        for id in self.ids.drain(..) {
+            signal_hook::low_level::unregister(id);
+        }
+    }
 }
 
 fn panic_message(p: &Box<dyn std::any::Any + Send>) -> String {
@@ -164,34 +269,32 @@ struct LoopState {
     holding: bool,
     estopped: bool,
     last_tick: Option<Instant>,
-    pacer: Pacer,
     /// The newest joints a step read: where the final zero holds the arm.
     joints: Option<[f64; 6]>,
 }
 
 impl LoopState {
-    fn new(period: Duration) -> LoopState {
+    fn new(start: Instant) -> LoopState {
         LoopState {
             stats: LoopStats::default(),
             total: LoopStats::default(),
             log: LogLimiter::new(Duration::from_secs(2)),
-            last_summary: Instant::now(),
+            last_summary: start,
             holding: false,
             estopped: false,
             last_tick: None,
-            pacer: Pacer::new(period),
             joints: None,
         }
     }
 
-    fn tick<A: Actor, H: Hooks<A>>(
+    fn tick<A: Actor, L: Link, H: Hooks<A, L>>(
         &mut self,
         control: &mut ControlStep<A>,
-        link: &RosLink,
+        link: &mut L,
         out: &OutputSettings,
         hooks: &mut H,
     ) -> Result<Directive, H::Error> {
-        let now = Now::read();
+        let now = link.now();
         let directive = hooks.before_step(now.mono, control.actor_mut(), link)?;
         match directive {
             Directive::EmergencyStop if !self.estopped => {
@@ -205,13 +308,13 @@ impl LoopState {
             Directive::Quit => return Ok(Directive::Quit),
             _ => {}
         }
-        let image = link.images.get();
-        let joints = link.joints.get();
+        let image = link.image();
+        let joints = link.joints();
         // Latched: the step does not run at all, so nothing it would filter (a hold that is a
         // move back into the box, a gripper command) goes out.
         let output = if self.estopped { control.hold(Hold::EmergencyStop) } else { control.step(now, image.as_deref(), joints.as_deref()) };
         self.joints = output.joints;
-        let stamp_ns = crate::wire::wall_ns();
+        let stamp_ns = link.now().wall_ns;
         for m in to_outbound(&output, out, stamp_ns) {
             link.send(m);
         }
@@ -221,11 +324,12 @@ impl LoopState {
         Ok(directive)
     }
 
-    fn note<A: Actor>(&mut self, output: &StepOutput, now: Instant, control: &ControlStep<A>, link: &RosLink, out: &OutputSettings) {
+    fn note<A: Actor, L: Link>(&mut self, output: &StepOutput, now: Instant, control: &ControlStep<A>, link: &L, out: &OutputSettings) {
         let c = control.config();
         match (&output.hold, self.holding) {
             (Some(h), false) => {
-                tracing::warn!("holding still: {h}; check {} and {}", c.image_topic, c.joints_topic);
+                let check = if h.blames_streams() { format!("; check {} and {}", c.image_topic, c.joints_topic) } else { String::new() };
+                tracing::warn!("holding still: {h}{check}");
                 self.holding = true;
             }
             (Some(h), true) => self.log.warn(h.key(), now, &format!("still holding: {h}")),
@@ -240,7 +344,7 @@ impl LoopState {
         self.total.record(output, dt, c.period);
         self.last_tick = Some(now);
         if now.duration_since(self.last_summary) >= out.summary_period {
-            tracing::info!("{}; {}", self.stats.summary_and_reset(), link.counters.summary());
+            tracing::info!("{}; {}", self.stats.summary_and_reset(), link.summary());
             self.last_summary = now;
         }
     }
@@ -248,18 +352,18 @@ impl LoopState {
 
 /// Fixed-rate pacing: sleeps to the next tick; a tick already past is an overrun, and the
 /// schedule restarts from now rather than racing to catch up.
-pub struct Pacer {
+struct Pacer {
     next: Instant,
     period: Duration,
 }
 
 impl Pacer {
-    pub fn new(period: Duration) -> Pacer {
+    fn new(period: Duration) -> Pacer {
         Pacer { next: Instant::now(), period }
     }
 
     /// Wait for the next tick; true when this one overran.
-    pub fn wait(&mut self) -> bool {
+    fn wait(&mut self) -> bool {
         self.next += self.period;
         let now = Instant::now();
         if self.next > now {

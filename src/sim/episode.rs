@@ -1,22 +1,38 @@
-//! One episode in-process: reset from a seed, then at each control step observe (render the
-//! camera, read the joints), ask an actor for an action, pass it through the safety filter and
-//! execute what the filter allows, optionally recording everything as the real cell would be
-//! recorded. Scripted demos, policy rollouts and replays all run through here.
+//! One episode in-process, on the same control runtime as the robot (`control::runtime`): reset
+//! from a seed, then the runtime's loop observes (the rendered camera and the joint state, as
+//! messages), asks the actor, passes its action through the safety filter and hands the command
+//! to [`CellLink`], which executes it on the cell for one period of simulated time, recording
+//! everything as the real cell would be recorded. Scripted demos, policy rollouts and replays all
+//! run through here; only the edges (the cell instead of DDS, simulated instead of wall time)
+//! differ from `mcr run`.
+
+use std::sync::Arc;
+use std::time::{Duration, Instant};
 
 use nalgebra::Vector3;
 
 use super::{node, Cell, SimError};
-use crate::config::CameraCalibration;
+use crate::config::{CameraCalibration, GripperSection, OutputInterface};
+use crate::control::runtime::{self, Directive, Ending, Hooks, Link, RuntimeError, Tick};
+use crate::control::{Actor, ActorError, ControlStep, Hold, Now, OutputSettings, StepConfig};
 use crate::msg;
 use crate::record::{RecorderHandle, Sample};
+use crate::robot::joints::JointMap;
 use crate::robot::safety::SafetyFilter;
 use crate::spaces::{Action, ImageFrame, Observation, JOINT_NAMES};
+use crate::wire::{Outbound, Received, StampedFrame};
 
-/// Who decides the actions.
-pub trait EpisodeActor {
-    /// The next action, from what the camera and joints show now (and, for the scripted expert,
-    /// the scene itself).
-    fn act(&mut self, cell: &mut Cell, obs: &Observation) -> Result<Action, crate::control::ActorError>;
+/// An operator that reads the scene itself rather than the camera: the scripted experts, play,
+/// recorded actions.
+pub trait Script {
+    fn next_action(&mut self, cell: &mut Cell) -> Result<Action, ActorError>;
+}
+
+/// Who decides an episode's actions.
+pub enum Driver<'a> {
+    /// Acts on what the loop observes, as on the robot: the policy.
+    Observing(&'a mut dyn Actor),
+    Scripted(&'a mut dyn Script),
 }
 
 /// The task's scripted expert.
@@ -24,8 +40,8 @@ pub struct Expert {
     pub period_s: f64,
 }
 
-impl EpisodeActor for Expert {
-    fn act(&mut self, cell: &mut Cell, _obs: &Observation) -> Result<Action, crate::control::ActorError> {
+impl Script for Expert {
+    fn next_action(&mut self, cell: &mut Cell) -> Result<Action, ActorError> {
         Ok(cell.expert_action(self.period_s))
     }
 }
@@ -35,9 +51,9 @@ pub struct Playback {
     pub actions: std::vec::IntoIter<Action>,
 }
 
-impl EpisodeActor for Playback {
-    fn act(&mut self, _cell: &mut Cell, _obs: &Observation) -> Result<Action, crate::control::ActorError> {
-        self.actions.next().ok_or(crate::control::ActorError::NoInput("no recorded actions left"))
+impl Script for Playback {
+    fn next_action(&mut self, _cell: &mut Cell) -> Result<Action, ActorError> {
+        self.actions.next().ok_or(ActorError::NoInput("no recorded actions left"))
     }
 }
 
@@ -45,8 +61,6 @@ impl EpisodeActor for Playback {
 pub struct RecordSetup<'a> {
     pub recorder: RecorderHandle,
     pub camera: &'a CameraCalibration,
-    pub gripper_joint: &'a str,
-    pub gripper_closed_rad: f64,
     /// The simulated clock's zero, as Unix nanoseconds.
     pub start_ns: i64,
 }
@@ -72,124 +86,330 @@ pub struct EpisodeSpec {
     /// Keep going this many steps after success (0: stop at once).
     pub steps_after_success: usize,
     pub camera_rate_hz: f64,
+    /// The gripper's joint in the joint states and its position when closed.
+    pub gripper: GripperSection,
 }
 
-/// Run one episode of `cell`'s task with `actor`.
+#[derive(Debug, thiserror::Error)]
+pub enum EpisodeError {
+    #[error(transparent)]
+    Sim(#[from] SimError),
+    #[error("interrupted by signal {0}")]
+    Interrupted(i32),
+    #[error("{0}")]
+    Runtime(String),
+}
+
+/// Run one episode of `cell`'s task with `driver`, through `filter`.
 pub fn run_episode(
     cell: &mut Cell,
     spec: &EpisodeSpec,
-    actor: &mut dyn EpisodeActor,
+    driver: Driver<'_>,
     filter: &SafetyFilter,
     record: Option<&RecordSetup>,
-) -> Result<EpisodeOutcome, SimError> {
-    cell.reset(spec.start);
-    let mut out =
-        EpisodeOutcome { success: false, steps: 0, refused: 0, actor_errors: 0, final_object_position: Vector3::zeros(), ee_path: Vec::new(), duration_s: 0.0 };
-    let camera_period = 1.0 / spec.camera_rate_hz;
-    let mut next_frame_s = 0.0;
-    let mut image = cell.render()?;
-    if let Some(r) = record {
-        record_joints(cell, r);
-        record_image(cell, r, &image);
-        next_frame_s += camera_period;
+) -> Result<EpisodeOutcome, EpisodeError> {
+    let period = Duration::from_secs_f64(spec.period_s);
+    // Lock-step: the cell waits for the actor, so a reading's age by arrival is what the
+    // camera's rate makes it, never what inference took; the bounds only catch a broken link.
+    let lock_step = Duration::from_secs(3600);
+    let config = StepConfig {
+        period,
+        max_image_age: lock_step,
+        max_joint_age: lock_step,
+        clock_tolerance: Duration::ZERO,
+        image_topic: "the in-process camera".into(),
+        joints_topic: "the in-process joint states".into(),
+    };
+    let joint_map = JointMap { gripper_joint: spec.gripper.joint_name.clone(), gripper_closed_rad: spec.gripper.closed_position_rad, ignored: Vec::new() };
+    let acting = match driver {
+        Driver::Observing(actor) => Acting::Observing(actor),
+        Driver::Scripted(script) => Acting::Scripted { script, next: None },
+    };
+    let mut control = ControlStep::new(acting, filter.clone(), joint_map, config);
+    // The cell takes the gripper as its 0–1 command, so the message carries that.
+    let out = OutputSettings {
+        interface: OutputInterface::Twist,
+        frame_id: "base_link".into(),
+        gripper_closed_rad: 1.0,
+        summary_period: Duration::MAX,
+        period,
+        trajectory_horizon_periods: 2.0,
+    };
+    let mut link = CellLink::start(cell, spec, record)?;
+    let mut judge = Judge { spec, outcome: EpisodeOutcome::empty(), after_success: 0 };
+    let finished = runtime::run_on(&mut control, &mut link, &out, &mut judge, Some(spec.max_steps as u64));
+    if let Some(e) = link.failure.take() {
+        return Err(e.into());
     }
-    let mut after_success = 0;
-    let mut render_error = None;
-    // The frame recorded at the end of a period is the next step's observation too.
-    let mut last_frame: Option<(f64, ImageFrame)> = None;
-    while out.steps < spec.max_steps {
-        let q = cell.joint_positions();
-        let obs = Observation { image: image.clone(), proprio: cell.proprio() };
-        out.ee_path.push(obs.proprio.ee_position_m);
-        let action = match actor.act(cell, &obs) {
-            Ok(a) => a,
-            Err(why) => {
-                out.actor_errors += 1;
-                tracing::warn!("actor failed at step {}: {why}; holding still", out.steps);
-                Action::hold(cell.gripper())
+    match finished {
+        Ok(f) => {
+            if let Ending::Signal(s) = f.ending {
+                return Err(EpisodeError::Interrupted(s));
             }
-        };
-        let commanded = match filter.filter(&action, &q, spec.period_s) {
-            Ok(c) => Action {
-                delta_position_m: c.linear_m_s * spec.period_s,
-                delta_rotation_rad: c.angular_rad_s * spec.period_s,
-                gripper: c.gripper.unwrap_or(action.gripper),
-            },
-            Err(stop) => {
-                out.refused += 1;
-                tracing::warn!("safety filter refused step {}: {stop}; holding still", out.steps);
-                Action::hold(cell.gripper())
-            }
-        };
-        if let Some(r) = record {
-            r.recorder.record(stamp_ns(cell, r), Sample::Action(commanded.to_array()));
         }
-        cell.step_observed(&commanded, spec.period_s, |c| {
-            if let Some(r) = record {
-                record_joints(c, r);
-                if c.time() + 1e-9 >= next_frame_s {
-                    match c.render() {
-                        Ok(frame) => {
-                            record_image(c, r, &frame);
-                            last_frame = Some((c.time(), frame));
-                        }
-                        Err(e) => render_error = Some(e),
+        Err(RuntimeError::Hook(never)) => match never {},
+        Err(e) => return Err(EpisodeError::Runtime(e.to_string())),
+    }
+    let mut outcome = judge.outcome;
+    outcome.success |= link.cell.success();
+    outcome.final_object_position = link.cell.task_object_position();
+    outcome.duration_s = link.cell.time();
+    Ok(outcome)
+}
+
+impl EpisodeOutcome {
+    fn empty() -> EpisodeOutcome {
+        EpisodeOutcome { success: false, steps: 0, refused: 0, actor_errors: 0, final_object_position: Vector3::zeros(), ee_path: Vec::new(), duration_s: 0.0 }
+    }
+}
+
+/// The runtime's actor in an episode: the policy acts inside the step, on the step's
+/// observation; a script's action is drawn from the scene before the step and handed over.
+enum Acting<'a> {
+    Observing(&'a mut dyn Actor),
+    Scripted { script: &'a mut dyn Script, next: Option<Result<Action, ActorError>> },
+}
+
+impl Actor for Acting<'_> {
+    fn act(&mut self, obs: &Observation) -> Result<Action, ActorError> {
+        match self {
+            Acting::Observing(actor) => actor.act(obs),
+            Acting::Scripted { next, .. } => next.take().unwrap_or(Err(ActorError::NoInput("the script had no action for this step"))),
+        }
+    }
+}
+
+/// The episode's hooks: the flange path, the script's turn, the counts, and the verdict that
+/// ends the loop.
+struct Judge<'s> {
+    spec: &'s EpisodeSpec,
+    outcome: EpisodeOutcome,
+    after_success: usize,
+}
+
+impl<'a> Hooks<Acting<'a>, CellLink<'_>> for Judge<'_> {
+    type Error = std::convert::Infallible;
+
+    fn before_step(&mut self, _now: Instant, actor: &mut Acting<'a>, link: &mut CellLink<'_>) -> Result<Directive, Self::Error> {
+        let cell = &mut *link.cell;
+        if self.outcome.steps > 0 && cell.success() {
+            self.outcome.success = true;
+            if self.after_success >= self.spec.steps_after_success {
+                return Ok(Directive::Quit);
+            }
+            self.after_success += 1;
+        }
+        self.outcome.ee_path.push(cell.tool0_pose().translation.vector);
+        if let Acting::Scripted { script, next } = actor {
+            *next = Some(script.next_action(cell));
+        }
+        Ok(Directive::Continue)
+    }
+
+    fn after_step(&mut self, tick: &Tick<'_>) -> Result<(), Self::Error> {
+        self.outcome.steps += 1;
+        match tick.output.hold {
+            Some(Hold::Unsafe(_)) => self.outcome.refused += 1,
+            Some(Hold::Actor(_)) => self.outcome.actor_errors += 1,
+            _ => {}
+        }
+        Ok(())
+    }
+}
+
+/// The runtime's link to the in-process cell: observations as the stand-in node would publish
+/// them, stamped on the simulated clock, and each tick's twist executed over one period of
+/// physics, with the recorder fed every physics step.
+pub struct CellLink<'c> {
+    cell: &'c mut Cell,
+    record: Option<&'c RecordSetup<'c>>,
+    stamps: Stamps,
+    period_s: f64,
+    camera_period_s: f64,
+    next_frame_s: f64,
+    /// The episode's zero on the monotonic clock.
+    mono_zero: Instant,
+    image: Option<Arc<Received<StampedFrame>>>,
+    joints: Option<Arc<Received<msg::JointState>>>,
+    seq: u64,
+    /// This tick's command, and the gripper's last one (a hold leaves it alone).
+    twist: Option<msg::Twist>,
+    gripper: f64,
+    failure: Option<SimError>,
+}
+
+/// How the cell's state becomes stamped messages.
+struct Stamps {
+    /// The simulated clock's zero, as Unix nanoseconds.
+    wall_zero_ns: i64,
+    gripper_joint: String,
+    gripper_closed_rad: f64,
+}
+
+impl Stamps {
+    fn stamp_ns(&self, cell: &Cell) -> i64 {
+        self.wall_zero_ns + (cell.time() * 1e9).round() as i64
+    }
+
+    fn header(&self, cell: &Cell, frame_id: &str) -> msg::Header {
+        msg::Header { stamp: msg::Time::from_nanos(self.stamp_ns(cell)), frame_id: frame_id.to_owned() }
+    }
+
+    fn joint_state(&self, cell: &Cell) -> msg::JointState {
+        node::joint_state(cell, self.header(cell, ""), &self.gripper_joint, self.gripper_closed_rad)
+    }
+
+    /// Joint states as the UR driver publishes them (plus the knuckle), the flange pose, the gripper.
+    fn record_joints(&self, cell: &Cell, r: &RecordSetup) {
+        let t = self.stamp_ns(cell);
+        let joints = self.joint_state(cell);
+        let knuckle = joints.position[JOINT_NAMES.len()];
+        r.recorder.record(t, Sample::Joints(joints));
+        r.recorder.record(t, Sample::EePose(msg::PoseStamped { header: self.header(cell, "base_link"), pose: msg::Pose::from(&cell.tool0_pose()) }));
+        r.recorder.record(
+            t,
+            Sample::Gripper(msg::JointState {
+                header: self.header(cell, ""),
+                name: vec![self.gripper_joint.clone()],
+                position: vec![knuckle],
+                velocity: Vec::new(),
+                effort: Vec::new(),
+            }),
+        );
+    }
+
+    fn record_image(&self, cell: &Cell, r: &RecordSetup, frame: &ImageFrame) {
+        let t = self.stamp_ns(cell);
+        let h = self.header(cell, &r.camera.frame_id);
+        r.recorder.record(t, Sample::Image(node::image(frame.clone(), h.clone())));
+        r.recorder.record(t, Sample::CameraInfo(Box::new(node::camera_info(r.camera, h))));
+    }
+}
+
+impl<'c> CellLink<'c> {
+    fn start(cell: &'c mut Cell, spec: &EpisodeSpec, record: Option<&'c RecordSetup<'c>>) -> Result<CellLink<'c>, SimError> {
+        cell.reset(spec.start);
+        let gripper = cell.gripper();
+        let stamps = Stamps {
+            wall_zero_ns: record.map_or_else(crate::wire::wall_ns, |r| r.start_ns),
+            gripper_joint: spec.gripper.joint_name.clone(),
+            gripper_closed_rad: spec.gripper.closed_position_rad,
+        };
+        let mut link = CellLink {
+            cell,
+            record,
+            stamps,
+            period_s: spec.period_s,
+            camera_period_s: 1.0 / spec.camera_rate_hz,
+            next_frame_s: 0.0,
+            mono_zero: Instant::now(),
+            image: None,
+            joints: None,
+            seq: 0,
+            twist: None,
+            gripper,
+            failure: None,
+        };
+        let frame = link.cell.render()?;
+        if let Some(r) = link.record {
+            link.stamps.record_joints(link.cell, r);
+            link.stamps.record_image(link.cell, r, &frame);
+            link.next_frame_s += link.camera_period_s;
+        }
+        link.observe(frame);
+        Ok(link)
+    }
+
+    /// What the loop reads next: `frame` and the joints, as of now.
+    fn observe(&mut self, frame: ImageFrame) {
+        let at = self.now().mono;
+        self.seq += 1;
+        let stamp_ns = self.stamps.stamp_ns(self.cell);
+        let frame_id = self.record.map_or_else(String::new, |r| r.camera.frame_id.clone());
+        self.image = Some(Arc::new(Received { msg: StampedFrame { stamp_ns, frame_id, frame }, at, seq: self.seq }));
+        self.joints = Some(Arc::new(Received { msg: self.stamps.joint_state(self.cell), at, seq: self.seq }));
+    }
+
+    /// One period of physics under this tick's command; frames at the camera's rate.
+    fn execute(&mut self) -> Result<(), SimError> {
+        let (linear, angular) = self.twist.take().map_or((Vector3::zeros(), Vector3::zeros()), |t| {
+            (Vector3::new(t.linear.x, t.linear.y, t.linear.z), Vector3::new(t.angular.x, t.angular.y, t.angular.z))
+        });
+        let action = Action { delta_position_m: linear * self.period_s, delta_rotation_rad: angular * self.period_s, gripper: self.gripper };
+        let (stamps, record) = (&self.stamps, self.record);
+        if let Some(r) = record {
+            r.recorder.record(stamps.stamp_ns(self.cell), Sample::Action(action.to_array()));
+        }
+        let (camera_period_s, next_frame_s) = (self.camera_period_s, &mut self.next_frame_s);
+        let mut render_error = None;
+        // The frame recorded at the end of a period is the next step's observation too.
+        let mut last_frame: Option<(f64, ImageFrame)> = None;
+        self.cell.step_observed(&action, self.period_s, |c| {
+            let Some(r) = record else { return };
+            stamps.record_joints(c, r);
+            if c.time() + 1e-9 >= *next_frame_s {
+                match c.render() {
+                    Ok(frame) => {
+                        stamps.record_image(c, r, &frame);
+                        last_frame = Some((c.time(), frame));
                     }
-                    next_frame_s += camera_period;
+                    Err(e) => render_error = Some(e),
                 }
+                *next_frame_s += camera_period_s;
             }
         });
-        if let Some(e) = render_error.take() {
+        if let Some(e) = render_error {
             return Err(e);
         }
-        out.steps += 1;
-        image = match last_frame.take() {
-            Some((t, frame)) if (t - cell.time()).abs() < 1e-9 => frame,
-            _ => cell.render()?,
+        let frame = match last_frame {
+            Some((t, frame)) if (t - self.cell.time()).abs() < 1e-9 => frame,
+            _ => self.cell.render()?,
         };
-        if cell.success() {
-            out.success = true;
-            if after_success >= spec.steps_after_success {
-                break;
+        self.observe(frame);
+        Ok(())
+    }
+}
+
+impl Link for CellLink<'_> {
+    fn now(&self) -> Now {
+        Now { mono: self.mono_zero + Duration::from_secs_f64(self.cell.time()), wall_ns: self.stamps.stamp_ns(self.cell) }
+    }
+
+    fn image(&self) -> Option<Arc<Received<StampedFrame>>> {
+        self.image.clone()
+    }
+
+    fn joints(&self) -> Option<Arc<Received<msg::JointState>>> {
+        self.joints.clone()
+    }
+
+    fn send(&mut self, m: Outbound) {
+        match m {
+            Outbound::Twist(t) => self.twist = Some(t.twist),
+            Outbound::Gripper(g) => {
+                if let Some(&v) = g.data.first() {
+                    self.gripper = v;
+                }
             }
-            after_success += 1;
+            other => tracing::error!("the in-process cell takes twists and gripper commands, not {other:?}; ignored"),
         }
     }
-    out.final_object_position = cell.task_object_position();
-    out.duration_s = cell.time();
-    Ok(out)
-}
 
-fn stamp_ns(cell: &Cell, r: &RecordSetup) -> i64 {
-    r.start_ns + (cell.time() * 1e9).round() as i64
-}
+    /// Nothing outlives an episode: the cell stops with it.
+    fn set_final(&mut self, _messages: Vec<Outbound>) {}
 
-fn header(cell: &Cell, r: &RecordSetup, frame_id: &str) -> msg::Header {
-    msg::Header { stamp: msg::Time::from_nanos(stamp_ns(cell, r)), frame_id: frame_id.to_owned() }
-}
+    fn broken(&self) -> Option<String> {
+        self.failure.as_ref().map(|e| format!("the in-process cell failed: {e}"))
+    }
 
-/// Joint states as the UR driver publishes them (plus the knuckle), the flange pose, the gripper.
-fn record_joints(cell: &Cell, r: &RecordSetup) {
-    let t = stamp_ns(cell, r);
-    let joints = node::joint_state(cell, header(cell, r, ""), r.gripper_joint, r.gripper_closed_rad);
-    let knuckle = joints.position[JOINT_NAMES.len()];
-    r.recorder.record(t, Sample::Joints(joints));
-    r.recorder.record(t, Sample::EePose(msg::PoseStamped { header: header(cell, r, "base_link"), pose: msg::Pose::from(&cell.tool0_pose()) }));
-    r.recorder.record(
-        t,
-        Sample::Gripper(msg::JointState {
-            header: header(cell, r, ""),
-            name: vec![r.gripper_joint.to_owned()],
-            position: vec![knuckle],
-            velocity: Vec::new(),
-            effort: Vec::new(),
-        }),
-    );
-}
+    fn wait(&mut self) -> bool {
+        if let Err(e) = self.execute() {
+            self.failure = Some(e);
+        }
+        false
+    }
 
-fn record_image(cell: &Cell, r: &RecordSetup, frame: &ImageFrame) {
-    let t = stamp_ns(cell, r);
-    let h = header(cell, r, &r.camera.frame_id);
-    r.recorder.record(t, Sample::Image(node::image(frame.clone(), h.clone())));
-    r.recorder.record(t, Sample::CameraInfo(Box::new(node::camera_info(r.camera, h))));
+    fn summary(&self) -> String {
+        format!("cell time {:.2} s", self.cell.time())
+    }
 }

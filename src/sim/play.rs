@@ -7,10 +7,10 @@
 
 use nalgebra::{UnitQuaternion, Vector3};
 
-use super::episode::EpisodeActor;
+use super::episode::Script;
 use super::Cell;
 use crate::rng::Rng;
-use crate::spaces::{Action, Observation};
+use crate::spaces::Action;
 
 /// The scripted expert with noise on every action and, now and then, a push of a few periods
 /// in a random direction; the expert then corrects from wherever the arm ended up, which is the
@@ -40,8 +40,8 @@ fn random_direction(rng: &mut Rng) -> Vector3<f64> {
     v / v.norm().max(1e-9)
 }
 
-impl EpisodeActor for NoisyExpert {
-    fn act(&mut self, cell: &mut Cell, _obs: &Observation) -> Result<Action, crate::control::ActorError> {
+impl Script for NoisyExpert {
+    fn next_action(&mut self, cell: &mut Cell) -> Result<Action, crate::control::ActorError> {
         // The expert runs every period, so its phase follows the scene even during a push.
         let mut a = cell.expert_action(self.period_s);
         if self.push.is_none() && self.rng.unit() < PUSH_CHANCE {
@@ -109,8 +109,8 @@ impl Play {
     }
 }
 
-impl EpisodeActor for Play {
-    fn act(&mut self, cell: &mut Cell, _obs: &Observation) -> Result<Action, crate::control::ActorError> {
+impl Script for Play {
+    fn next_action(&mut self, cell: &mut Cell) -> Result<Action, crate::control::ActorError> {
         let tool = cell.tool0_pose().rotation;
         let heading = tool * Vector3::x();
         let yaw = heading.y.atan2(heading.x);

@@ -230,3 +230,63 @@ fn every_start_puts_the_task_object_inside_the_encoders_crop() {
         println!("{kind}: objects span u {:.0}..{:.0}, v {:.0}..{:.0} (crop {left:.0}..{right:.0} x {top:.0}..{bottom:.0})", lo.0, hi.0, lo.1, hi.1);
     }
 }
+
+/// An actor for the in-process loop that plays a fixed list of answers and keeps what it saw.
+struct Scripted {
+    answers: Vec<Result<Action, &'static str>>,
+    seen: Vec<mcr::spaces::Proprio>,
+}
+
+impl mcr::control::Actor for Scripted {
+    fn act(&mut self, obs: &mcr::spaces::Observation) -> Result<Action, mcr::control::ActorError> {
+        self.seen.push(obs.proprio.clone());
+        match self.answers.get(self.seen.len() - 1).copied() {
+            Some(Ok(a)) => Ok(a),
+            Some(Err("panic")) => panic!("the actor panics mid-episode"),
+            Some(Err(why)) => Err(mcr::control::ActorError::NoInput(why)),
+            None => Err(mcr::control::ActorError::NoInput("no more answers")),
+        }
+    }
+}
+
+/// In-process episodes run on the robot's runtime: the actor sees the observation the control
+/// step builds from joint-state messages, a non-finite action is refused by the filter and held,
+/// a failed actor is held, and a panic in the actor ends the episode as an error (with the final
+/// zero) instead of unwinding through the caller.
+#[test]
+fn in_process_episodes_run_on_the_control_runtime_with_its_holds_and_its_panic_guard() {
+    use mcr::sim::episode::{run_episode, Driver, EpisodeError, EpisodeSpec};
+    let setup = mcr::config::SimSetup::load(&repo().join("launch_configs/sim.toml")).expect("sim config");
+    let filter = mcr::robot::safety::SafetyFilter::new(setup.limits.clone(), setup.workspace.clone());
+    let spec = |max_steps| EpisodeSpec {
+        start: Start::seed(3),
+        period_s: PERIOD_S,
+        max_steps,
+        steps_after_success: 0,
+        camera_rate_hz: 10.0,
+        gripper: setup.config.gripper.clone(),
+    };
+    let right = Action { delta_position_m: Vector3::new(0.0, 0.01, 0.0), delta_rotation_rad: Vector3::zeros(), gripper: 0.0 };
+    let nan = Action { delta_position_m: Vector3::new(f64::NAN, 0.0, 0.0), ..right };
+    let mut actor = Scripted { answers: vec![Ok(right), Ok(right), Ok(nan), Err("nothing this step"), Ok(right), Ok(right)], seen: Vec::new() };
+    let mut c = cell(TaskKind::Lift);
+    let outcome = run_episode(&mut c, &spec(6), Driver::Observing(&mut actor), &filter, None).expect("episode");
+    assert_eq!((outcome.steps, outcome.refused, outcome.actor_errors, outcome.ee_path.len()), (6, 1, 1, 6), "{outcome:?}");
+    // The observations are the joint-state path's: kinematics of the joints the message carried
+    // (MuJoCo's own flange pose is from before its last physics step, up to 0.3 mm behind).
+    for (p, flange) in actor.seen.iter().zip(&outcome.ee_path) {
+        let fk = kinematics::forward(&p.joint_positions_rad).translation.vector;
+        assert!((fk - p.ee_position_m).norm() < 1e-12 && (fk - flange).norm() < 1e-3, "observed {:?}, flange at {flange:?}", p.ee_position_m);
+    }
+    let moved = |i: usize| (outcome.ee_path[i + 1] - outcome.ee_path[i]).y;
+    assert!(moved(0) > 0.005, "a 1 cm step moved {:.2} mm", moved(0) * 1e3);
+    // The refused and the failed step held the arm: it only settles (the arm lags its 10 mm
+    // steps by about 2 mm), then stands.
+    println!("moved per step: {:?} mm", (0..5).map(|i| (moved(i) * 1e4).round() / 10.0).collect::<Vec<_>>());
+    assert!(moved(2).abs() < 0.003 && moved(3).abs() < 0.0005, "held steps moved {:.2} and {:.2} mm", moved(2) * 1e3, moved(3) * 1e3);
+
+    let mut panicking = Scripted { answers: vec![Ok(right), Err("panic"), Ok(right)], seen: Vec::new() };
+    let err = run_episode(&mut c, &spec(6), Driver::Observing(&mut panicking), &filter, None).expect_err("a panicking actor");
+    assert!(matches!(&err, EpisodeError::Runtime(m) if m.contains("panicked") && m.contains("the actor panics mid-episode")), "{err}");
+    assert_eq!(panicking.seen.len(), 2, "the loop ended at the panic");
+}
