@@ -323,7 +323,8 @@ fn a_dead_ros_thread_is_noticed_said_and_exited() {
     // Mid-episode: the scripted lift is done about 4.5 s after discovery.
     let (status, seen, log, _dir) = run_scripted(65, Some("ros-thread-panic:3500"), None, Duration::from_secs(40));
     assert!(!status.success(), "{log}");
-    assert!(log.contains("ROS thread has stopped") && log.contains("ROS thread stopped"), "{log}");
+    // Said twice: in the log when the loop notices, and as the error it exits with.
+    assert!(log.matches("the ROS thread stopped: nothing more reaches the robot").count() >= 2, "{log}");
     assert!(!log.contains("stale image"), "the loop blamed the camera:\n{log}");
     assert!(started.elapsed() < Duration::from_secs(30));
     // With the thread gone nothing more is sent; Servo's timeout has the arm at rest.
