@@ -86,9 +86,42 @@ pub enum Command {
     /// --seed, 0 by default; demos start at 1000) and print the paper's table: task, successes /
     /// trials. Per-trial results go to <out>/trials.jsonl.
     Eval(EvalArgs),
+    /// Manipulation centricity of an encoder, the paper's diagnostic: Grad-CAM of its last block
+    /// (for the feature norm) over the crop it sees, its hottest 20% of pixels against the mask
+    /// of the gripper and the objects the task moves, by the Jaccard index. Needs episodes with
+    /// masks (`mcr collect --segmentation`). Prints the mean and spread; writes overlay PNGs
+    /// (heat in red, mask outline in green) with --out.
+    Centricity(CentricityArgs),
     /// Measure speed.
     #[command(subcommand)]
     Bench(BenchCommand),
+}
+
+#[derive(Debug, Args)]
+pub struct CentricityArgs {
+    /// Encoder file (mcr convert, mcr pretrain); without it (or --policy), a random encoder of
+    /// --backbone.
+    #[arg(long, conflicts_with = "policy")]
+    pub encoder: Option<PathBuf>,
+    /// A policy bundle: its encoder (hash-checked) is scored, for the same feature-norm target;
+    /// the head does not enter the score.
+    #[arg(long)]
+    pub policy: Option<PathBuf>,
+    /// The random encoder's backbone (without --encoder).
+    #[arg(long, default_value = "resnet18")]
+    pub backbone: mcr::weights::Backbone,
+    /// The random encoder's seed (without --encoder).
+    #[arg(long, default_value_t = 0)]
+    pub seed: i64,
+    /// Episodes recorded with --segmentation: a file or a folder of them.
+    #[arg(long)]
+    pub demos: PathBuf,
+    /// Frames scored per episode, evenly spaced over it.
+    #[arg(long, default_value_t = 5)]
+    pub frames_per_episode: usize,
+    /// Folder for overlay PNGs (one per scored frame) and centricity.json.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
 }
 
 #[derive(Debug, Args)]
@@ -184,6 +217,10 @@ pub struct CollectArgs {
     /// Keep failed episodes too (marked success = false); by default they are deleted.
     #[arg(long)]
     pub keep_failures: bool,
+    /// Also record, with every frame, a mask of the gripper and the objects the task moves
+    /// (on /mcr/segmentation, for `mcr centricity`).
+    #[arg(long)]
+    pub segmentation: bool,
 }
 
 #[derive(Debug, Args)]

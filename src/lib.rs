@@ -41,3 +41,4 @@ pub mod train;
 /// MCR pre-training of the encoder on robot data: time contrast, dynamics alignment and action
 /// prediction.
 pub mod pretrain;
+pub mod centricity;

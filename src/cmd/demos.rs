@@ -51,7 +51,7 @@ pub fn collect(args: &CollectArgs) -> anyhow::Result<()> {
 
 /// Record the scripted demos `args` asks for into `args.out`; returns the files kept.
 fn collect_demos(setup: &SimSetup, args: &CollectArgs) -> anyhow::Result<Vec<PathBuf>> {
-    let CollectArgs { task, episodes, first_seed, image, keep_failures, start: spread, .. } = *args;
+    let CollectArgs { task, episodes, first_seed, image, keep_failures, start: spread, segmentation, .. } = *args;
     let out = &args.out;
     let mut cell = Cell::new(task, &setup.camera, &setup.home)?;
     let filter = SafetyFilter::new(setup.limits.clone(), setup.workspace.clone());
@@ -71,7 +71,8 @@ fn collect_demos(setup: &SimSetup, args: &CollectArgs) -> anyhow::Result<Vec<Pat
             gripper: setup.config.gripper.clone(),
         };
         let mut expert = Expert { period_s: spec.period_s };
-        let outcome = record_episode(setup, &mut cell, &spec, Driver::Scripted(&mut expert), &filter, scripted(setup, task, spec.start, &path, &options)?)?;
+        let recording = Recording { segmentation, ..scripted(setup, task, spec.start, &path, &options)? };
+        let outcome = record_episode(setup, &mut cell, &spec, Driver::Scripted(&mut expert), &filter, recording)?;
         if outcome.success || keep_failures {
             kept.push(path);
         } else {
@@ -106,6 +107,8 @@ pub struct Recording<'a> {
     pub options: &'a RecordOptions,
     /// Written at the start; completed with the verdict and the object's final position.
     pub meta: EpisodeMeta,
+    /// With a segmentation mask per frame.
+    pub segmentation: bool,
 }
 
 /// Run one in-process episode of `cell`'s task with `driver` and record it as `recording` says.
@@ -117,9 +120,9 @@ pub fn record_episode(
     filter: &SafetyFilter,
     recording: Recording,
 ) -> anyhow::Result<EpisodeOutcome> {
-    let Recording { path, options, mut meta } = recording;
+    let Recording { path, options, mut meta, segmentation } = recording;
     let recorder = Recorder::start(path, &meta, options.clone())?;
-    let rec = RecordSetup { recorder: recorder.handle(), camera: &setup.camera, start_ns: meta.started_unix_ns };
+    let rec = RecordSetup { recorder: recorder.handle(), camera: &setup.camera, segmentation, start_ns: meta.started_unix_ns };
     let outcome = run_episode(cell, spec, driver, filter, Some(&rec))?;
     drop(rec);
     meta.success = Some(outcome.success);
@@ -134,7 +137,7 @@ pub fn record_episode(
 
 /// A scripted episode's recording into `path`.
 fn scripted<'a>(setup: &SimSetup, task: TaskKind, start: Start, path: &'a Path, options: &'a RecordOptions) -> anyhow::Result<Recording<'a>> {
-    Ok(Recording { path, options, meta: episode_meta(setup, task, start, Operator::Scripted, mcr::wire::wall_ns())? })
+    Ok(Recording { path, options, meta: episode_meta(setup, task, start, Operator::Scripted, mcr::wire::wall_ns())?, segmentation: false })
 }
 
 /// Seeds below this belong to evaluation (0…) and demos (1000…).

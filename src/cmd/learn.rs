@@ -279,7 +279,7 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
             let path = out.join(format!("{}_trial{trial:02}_seed{seed}.mcap", args.task));
             let mut meta: EpisodeMeta = super::demos::episode_meta(&setup, args.task, start, Operator::Policy, mcr::wire::wall_ns())?;
             meta.control_rate_hz = rate;
-            let recording = super::demos::Recording { path: &path, options: &super::demos::record_options(ImageStorage::Jpeg), meta };
+            let recording = super::demos::Recording { path: &path, options: &super::demos::record_options(ImageStorage::Jpeg), meta, segmentation: false };
             let outcome = super::demos::record_episode(&setup, &mut cell, &spec, Driver::Observing(&mut policy), &filter, recording)?;
             (outcome, Some(path))
         } else {

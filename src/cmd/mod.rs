@@ -2,6 +2,7 @@
 //! (with `main.rs`) that uses `anyhow` and knows about the command line.
 
 mod bench;
+mod centricity;
 mod convert;
 pub mod demos;
 mod encode;
@@ -27,6 +28,7 @@ pub fn run(command: Command) -> anyhow::Result<()> {
         Command::Dataset(args) => demos::dataset(&args),
         Command::Pretrain(args) => pretrain::run(&args),
         Command::Eval(args) => learn::eval(&args),
+        Command::Centricity(args) => centricity::run(&args),
         Command::Bench(BenchCommand::Policy(args)) => bench::policy(&args),
         Command::Bench(BenchCommand::Loop(args)) => bench::control_loop(&args),
         Command::Bench(BenchCommand::Sim(args)) => bench::sim(&args),

@@ -102,6 +102,15 @@ fn crop_offset(size: u32) -> usize {
     (f64::from(size - CROP) / 2.0).round_ties_even() as usize
 }
 
+/// The pixel of a `width` × `height` frame that pixel (`x`, `y`) of the encoder's 224² crop comes
+/// from (nearest): how masks and overlays line up with what the encoder sees.
+pub fn crop_source_pixel(width: u32, height: u32, x: u32, y: u32) -> (u32, u32) {
+    let (rw, rh) = resized_size(width, height);
+    let (left, top) = (crop_offset(rw) as f64, crop_offset(rh) as f64);
+    let back = |c: u32, off: f64, resized: u32, full: u32| (((f64::from(c) + off + 0.5) * f64::from(full) / f64::from(resized)) as u32).min(full - 1);
+    (back(x, left, rw, width), back(y, top, rh, height))
+}
+
 /// Keeps the resizer and its buffers between frames, so the control loop does not allocate.
 pub struct Preprocessor {
     resizer: Resizer,

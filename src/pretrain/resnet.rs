@@ -88,9 +88,22 @@ impl TrainableEncoder {
         (y + self.shortcut(x, prefix, stride, train)).relu()
     }
 
+    /// Load an encoder file (what `mcr pretrain` and `mcr convert` write), in fp32.
+    pub fn load(path: &std::path::Path) -> Result<TrainableEncoder, crate::policy::PolicyError> {
+        let w = crate::weights::read_encoder_file(path)?;
+        let enc = TrainableEncoder::new(w.backbone, Device::Cpu, Kind::Float);
+        crate::policy::tensors::load_into(&enc.vs, &w.tensors, path)?;
+        Ok(enc)
+    }
+
     /// Features `[N, feature_dim]` (fp32) of preprocessed images `[N, 3, 224, 224]`; `train`
     /// uses batch statistics and updates the running ones, as PyTorch's train mode does.
     pub fn forward(&self, images: &Tensor, train: bool) -> Tensor {
+        self.feature_maps(images, train).adaptive_avg_pool2d([1, 1]).flatten(1, -1).to_kind(Kind::Float)
+    }
+
+    /// The last block's output `[N, C, 7, 7]`, before pooling: what Grad-CAM weighs.
+    pub fn feature_maps(&self, images: &Tensor, train: bool) -> Tensor {
         let blocks: [i64; 4] = match self.backbone {
             Backbone::Resnet18 => [2, 2, 2, 2],
             Backbone::Resnet34 | Backbone::Resnet50 => [3, 4, 6, 3],
@@ -104,6 +117,6 @@ impl TrainableEncoder {
                 x = self.block(&x, &format!("layer{}.{i}", layer + 1), stride, train);
             }
         }
-        x.adaptive_avg_pool2d([1, 1]).flatten(1, -1).to_kind(Kind::Float)
+        x
     }
 }

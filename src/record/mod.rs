@@ -18,12 +18,15 @@ use std::path::PathBuf;
 
 use serde::{Deserialize, Serialize};
 
-pub use reader::{inspect, recover, Episode, EpisodeSummary, Step, TopicSummary};
+pub use reader::{episode_files, inspect, recover, Episode, EpisodeSummary, Step, TopicSummary};
 pub use writer::{part_path, ImageFormat, RecordOptions, RecordSummary, Recorder, RecorderHandle, Sample};
 
 pub const EE_POSE_TOPIC: &str = "/mcr/ee_pose";
 pub const GRIPPER_TOPIC: &str = "/mcr/gripper_state";
 pub const ACTION_TOPIC: &str = "/mcr/action";
+/// Optional (`mcr collect --segmentation`): which pixels of each frame show the gripper or the
+/// objects the task moves, mono8 (255 = them) as PNG CompressedImage, stamped like the frame.
+pub const MASK_TOPIC: &str = "/mcr/segmentation/compressed";
 /// Name of the MCAP metadata record holding [`EpisodeMeta`]; written at the start and again,
 /// complete, at the end (the reader takes the last).
 pub const META_NAME: &str = "mcr_episode";

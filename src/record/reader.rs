@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 use nalgebra::Vector3;
 
 use super::schema::Schema;
-use super::{mcap_why, EpisodeMeta, RecordError, ACTION_TOPIC, EE_POSE_TOPIC, META_NAME};
+use super::{mcap_why, EpisodeMeta, RecordError, ACTION_TOPIC, EE_POSE_TOPIC, MASK_TOPIC, META_NAME};
 use crate::msg;
 use crate::robot::joints::JointMap;
 use crate::robot::kinematics;
@@ -207,18 +207,32 @@ impl Episode {
         self.decoded::<msg::CompressedImage>(&jpeg)?
             .into_iter()
             .map(|(t, m)| {
-                // A damaged header can claim any size: the decoder may not allocate past a
-                // large camera frame.
-                let mut limits = image::Limits::default();
-                limits.max_image_width = Some(8192);
-                limits.max_image_height = Some(8192);
-                limits.max_alloc = Some(256 << 20);
-                let mut reader = image::ImageReader::with_format(std::io::Cursor::new(&m.data), image::ImageFormat::Jpeg);
-                reader.limits(limits);
-                let img = reader.decode().map_err(|e| self.content(format!("undecodable JPEG on {jpeg}: {e}")))?.to_rgb8();
+                let img = decode_limited(&m.data, image::ImageFormat::Jpeg).map_err(|e| self.content(format!("undecodable JPEG on {jpeg}: {e}")))?.to_rgb8();
                 Ok((t, ImageFrame::rgb8(img.width(), img.height(), img.into_raw())))
             })
             .collect()
+    }
+
+    /// Each camera frame that has a segmentation mask (on [`MASK_TOPIC`], logged with it), with
+    /// the mask as mono8; none when the episode was recorded without masks.
+    pub fn masked_frames(&self) -> Result<Vec<(ImageFrame, ImageFrame)>, RecordError> {
+        if !self.topics.iter().any(|t| t.name == MASK_TOPIC) {
+            return Ok(Vec::new());
+        }
+        let masks: BTreeMap<u64, msg::CompressedImage> = self.decoded::<msg::CompressedImage>(MASK_TOPIC)?.into_iter().collect();
+        let mut pairs = Vec::new();
+        for (t, frame) in self.images()? {
+            let Some(m) = masks.get(&t) else { continue };
+            let mask = decode_limited(&m.data, image::ImageFormat::Png)
+                .map_err(|e| self.content(format!("undecodable PNG mask on {MASK_TOPIC} at {t} ns: {e}")))?
+                .to_luma8();
+            if (mask.width(), mask.height()) != (frame.width, frame.height) {
+                return Err(self.content(format!("the mask at {t} ns is {}x{}, its frame {}x{}", mask.width(), mask.height(), frame.width, frame.height)));
+            }
+            let (width, height) = mask.dimensions();
+            pairs.push((frame, ImageFrame { width, height, encoding: "mono8".into(), step: width, data: mask.into_raw() }));
+        }
+        Ok(pairs)
     }
 
     /// Time-aligned steps at the control rate: each commanded action with the newest image and
@@ -278,10 +292,27 @@ impl Episode {
     }
 }
 
+/// Decode a compressed frame. A damaged header can claim any size: the decoder may not
+/// allocate past a large camera frame.
+fn decode_limited(data: &[u8], format: image::ImageFormat) -> image::ImageResult<image::DynamicImage> {
+    let mut limits = image::Limits::default();
+    limits.max_image_width = Some(8192);
+    limits.max_image_height = Some(8192);
+    limits.max_alloc = Some(256 << 20);
+    let mut reader = image::ImageReader::with_format(std::io::Cursor::new(data), format);
+    reader.limits(limits);
+    reader.decode()
+}
+
 /// Summaries of `path` (a file) or of every `.mcap` file in it (a folder), sorted by name.
 pub fn inspect(path: &Path) -> Result<Vec<EpisodeSummary>, RecordError> {
+    episode_files(path)?.iter().map(|f| Episode::open(f).map(|e| e.summary())).collect()
+}
+
+/// `path` itself (a file), or every `.mcap` file in it (a folder), sorted by name.
+pub fn episode_files(path: &Path) -> Result<Vec<PathBuf>, RecordError> {
     if !path.is_dir() {
-        return Ok(vec![Episode::open(path)?.summary()]);
+        return Ok(vec![path.to_owned()]);
     }
     let entries = std::fs::read_dir(path).map_err(|source| RecordError::Read { path: path.to_owned(), source })?;
     let mut files: Vec<PathBuf> = entries.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.extension().is_some_and(|x| x == "mcap")).collect();
@@ -289,7 +320,7 @@ pub fn inspect(path: &Path) -> Result<Vec<EpisodeSummary>, RecordError> {
     if files.is_empty() {
         return Err(RecordError::Content { path: path.to_owned(), why: "no .mcap files in this folder".into() });
     }
-    files.iter().map(|f| Episode::open(f).map(|e| e.summary())).collect()
+    Ok(files)
 }
 
 /// Rebuild a readable file at `out` from a truncated or unfinished `path`: every message of every

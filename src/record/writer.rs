@@ -23,7 +23,7 @@ use crossbeam_channel::{Receiver, RecvTimeoutError, Sender, TrySendError};
 use serde::{Deserialize, Serialize};
 
 use super::schema::Schema;
-use super::{mcap_why, EpisodeMeta, RecordError, ACTION_LABEL, ACTION_TOPIC, EE_POSE_TOPIC, GRIPPER_TOPIC, META_NAME};
+use super::{mcap_why, EpisodeMeta, RecordError, ACTION_LABEL, ACTION_TOPIC, EE_POSE_TOPIC, GRIPPER_TOPIC, MASK_TOPIC, META_NAME};
 use crate::msg;
 
 /// How camera frames go into the file.
@@ -73,13 +73,16 @@ pub enum Sample {
     Gripper(msg::JointState),
     /// The commanded action, in [`ACTION_LABEL`] order.
     Action([f64; 7]),
+    /// A segmentation mask of the frame logged at the same time (mono8; PNG-compressed on
+    /// [`MASK_TOPIC`]).
+    Mask(msg::Image),
 }
 
 impl Sample {
     /// Roughly what it holds in memory while queued.
     fn bytes(&self) -> usize {
         match self {
-            Sample::Image(m) => m.data.len() + 64,
+            Sample::Image(m) | Sample::Mask(m) => m.data.len() + 64,
             Sample::CameraInfo(_) => 400,
             Sample::Joints(m) | Sample::Gripper(m) => 64 + 32 * m.name.len(),
             Sample::EePose(_) | Sample::Action(_) => 96,
@@ -232,6 +235,8 @@ struct Channels {
     ee_pose: u16,
     gripper: u16,
     action: u16,
+    /// Opened with the first mask: most episodes have none.
+    mask: Option<u16>,
 }
 
 struct Output {
@@ -270,6 +275,7 @@ impl Output {
             ee_pose: channel::<msg::PoseStamped>(&mut writer, EE_POSE_TOPIC).map_err(fail)?,
             gripper: channel::<msg::JointState>(&mut writer, GRIPPER_TOPIC).map_err(fail)?,
             action: channel::<msg::Float64MultiArray>(&mut writer, ACTION_TOPIC).map_err(fail)?,
+            mask: None,
         };
         writer.write_metadata(&mcap::records::Metadata { name: META_NAME.into(), metadata: meta.to_map() }).map_err(fail)?;
         writer.flush().map_err(fail)?;
@@ -337,6 +343,15 @@ impl Output {
     /// Write one sample. `Ok(Some(why))`: this sample could not be encoded and is skipped
     /// (the caller counts it); `Err`: the file cannot be written any more.
     fn write(&mut self, log_ns: u64, sample: Sample) -> Result<Option<String>, RecordError> {
+        let mask = match (&sample, self.channels.mask) {
+            (Sample::Mask(_), None) => {
+                let id = channel::<msg::CompressedImage>(&mut self.writer, MASK_TOPIC).map_err(|e| self.fail(mcap_why(&e)))?;
+                self.channels.mask = Some(id);
+                id
+            }
+            // Only a mask reads it.
+            (_, id) => id.unwrap_or_default(),
+        };
         let c = &self.channels;
         let stamp = |h: &msg::Header| h.stamp.as_nanos().max(0) as u64;
         let (channel, publish_ns, bytes) = match sample {
@@ -352,6 +367,10 @@ impl Output {
             Sample::EePose(m) => (c.ee_pose, stamp(&m.header), msg::to_cdr(&m)),
             Sample::Gripper(m) => (c.gripper, stamp(&m.header), msg::to_cdr(&m)),
             Sample::Action(a) => (c.action, log_ns, msg::to_cdr(&msg::Float64MultiArray::vector(ACTION_LABEL, a.to_vec()))),
+            Sample::Mask(m) => match encode_png_mask(&m) {
+                Ok(png) => (mask, stamp(&m.header), msg::to_cdr(&png)),
+                Err(why) => return Ok(Some(format!("mask: {why}"))),
+            },
         };
         let bytes = match bytes {
             Ok(b) => b,
@@ -371,6 +390,19 @@ impl Output {
 
 /// `m` as JPEG; the alpha of rgba8/bgra8 is dropped. A frame whose size fields disagree with
 /// its data is an error, not a panic.
+/// A mono8 mask as image_transport's PNG form (a binary mask is a few kilobytes so).
+fn encode_png_mask(m: &msg::Image) -> Result<msg::CompressedImage, String> {
+    use image::ImageEncoder;
+    let (w, h, step) = (m.width as usize, m.height as usize, m.step as usize);
+    if m.encoding != "mono8" || w == 0 || h == 0 || step < w || m.data.len() < step * (h - 1) + w {
+        return Err(format!("a {w}x{h} {} mask with step {step} and {} bytes is not a mono8 image", m.encoding, m.data.len()));
+    }
+    let packed: Vec<u8> = m.data.chunks(step).take(h).flat_map(|row| row[..w].iter().copied()).collect();
+    let mut out = Vec::new();
+    image::codecs::png::PngEncoder::new(&mut out).write_image(&packed, m.width, m.height, image::ExtendedColorType::L8).map_err(|e| e.to_string())?;
+    Ok(msg::CompressedImage { header: m.header.clone(), format: "mono8; png compressed".into(), data: out })
+}
+
 fn encode_jpeg(m: &msg::Image, quality: u8) -> Result<msg::CompressedImage, String> {
     let (color, channels) = match m.encoding.as_str() {
         "rgb8" | "rgba8" => (jpeg_encoder::ColorType::Rgb, if m.encoding == "rgb8" { 3 } else { 4 }),

@@ -61,6 +61,8 @@ impl Script for Playback {
 pub struct RecordSetup<'a> {
     pub recorder: RecorderHandle,
     pub camera: &'a CameraCalibration,
+    /// Record a segmentation mask with every frame ([`Cell::render_mask`]).
+    pub segmentation: bool,
     /// The simulated clock's zero, as Unix nanoseconds.
     pub start_ns: i64,
 }
@@ -278,11 +280,15 @@ impl Stamps {
         );
     }
 
-    fn record_image(&self, cell: &Cell, r: &RecordSetup, frame: &ImageFrame) {
+    fn record_image(&self, cell: &mut Cell, r: &RecordSetup, frame: &ImageFrame) -> Result<(), SimError> {
         let t = self.stamp_ns(cell);
         let h = self.header(cell, &r.camera.frame_id);
         r.recorder.record(t, Sample::Image(node::image(frame.clone(), h.clone())));
-        r.recorder.record(t, Sample::CameraInfo(Box::new(node::camera_info(r.camera, h))));
+        r.recorder.record(t, Sample::CameraInfo(Box::new(node::camera_info(r.camera, h.clone()))));
+        if r.segmentation {
+            r.recorder.record(t, Sample::Mask(node::image(cell.render_mask()?, h)));
+        }
+        Ok(())
     }
 }
 
@@ -313,7 +319,7 @@ impl<'c> CellLink<'c> {
         let frame = link.cell.render()?;
         if let Some(r) = link.record {
             link.stamps.record_joints(link.cell, r);
-            link.stamps.record_image(link.cell, r, &frame);
+            link.stamps.record_image(link.cell, r, &frame)?;
             link.next_frame_s += link.camera_period_s;
         }
         link.observe(frame);
@@ -348,11 +354,8 @@ impl<'c> CellLink<'c> {
             let Some(r) = record else { return };
             stamps.record_joints(c, r);
             if c.time() + 1e-9 >= *next_frame_s {
-                match c.render() {
-                    Ok(frame) => {
-                        stamps.record_image(c, r, &frame);
-                        last_frame = Some((c.time(), frame));
-                    }
+                match c.render().and_then(|frame| stamps.record_image(c, r, &frame).map(|()| frame)) {
+                    Ok(frame) => last_frame = Some((c.time(), frame)),
                     Err(e) => render_error = Some(e),
                 }
                 *next_frame_s += camera_period_s;

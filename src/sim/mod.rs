@@ -71,6 +71,8 @@ pub struct Cell {
     model: Arc<MjModel>,
     data: Data,
     renderer: Option<MjRenderer>,
+    /// Depth only, for [`Cell::render_mask`].
+    mask_renderer: Option<MjRenderer>,
     ids: Ids,
     task: Task,
     home: [f64; 6],
@@ -131,6 +133,7 @@ impl Cell {
             model,
             data,
             renderer: None,
+            mask_renderer: None,
             ids,
             task,
             home: home.joint_positions_rad,
@@ -355,6 +358,39 @@ impl Cell {
         renderer.render().map_err(|e| SimError::Render(format!("{e:?}")))?;
         let rgb = renderer.rgb_flat().ok_or_else(|| SimError::Render("no RGB buffer".into()))?;
         Ok(ImageFrame::rgb8(self.camera.width, self.camera.height, rgb.to_vec()))
+    }
+
+    /// Which pixels of the camera's view show the gripper or the objects the task moves (the
+    /// geoms of [`scene::MASK_GROUP`]): a mono8 frame, 255 there and 0 elsewhere. Depth is
+    /// rendered twice, with every geom and with only those, and a pixel is masked where one of
+    /// them is the nearest surface, so what the arm or another object hides is not masked.
+    pub fn render_mask(&mut self) -> Result<ImageFrame, SimError> {
+        if self.mask_renderer.is_none() {
+            let r = MjRenderer::builder()
+                .width(self.camera.width)
+                .height(self.camera.height)
+                .camera(MjvCamera::new_fixed(self.ids.camera))
+                .rgb(false)
+                .depth(true)
+                .build(&self.model)
+                .map_err(|e| SimError::Render(format!("{e:?}")))?;
+            self.mask_renderer = Some(r);
+        }
+        let Some(renderer) = self.mask_renderer.as_mut() else { return Err(SimError::Render("the mask renderer was not created".into())) };
+        let mut depth = |groups: [u8; 6]| -> Result<Vec<f32>, SimError> {
+            renderer.opts_mut().geomgroup = groups;
+            renderer.sync_data(&mut self.data).map_err(|e| SimError::Render(format!("{e:?}")))?;
+            renderer.render().map_err(|e| SimError::Render(format!("{e:?}")))?;
+            Ok(renderer.depth_flat().ok_or_else(|| SimError::Render("no depth buffer".into()))?.to_vec())
+        };
+        let all = depth([1, 1, 1, 0, 0, 0])?;
+        let mut only = [0u8; 6];
+        only[scene::MASK_GROUP] = 1;
+        let masked = depth(only)?;
+        // Nothing drawn reads as the far plane; depth is exact to well under a millimetre here.
+        let far = masked.iter().copied().fold(0.0f32, f32::max);
+        let data = all.iter().zip(&masked).map(|(&a, &m)| if m < far * 0.999 && m <= a + 1e-3 + a * 1e-3 { 255 } else { 0 }).collect();
+        Ok(ImageFrame { width: self.camera.width, height: self.camera.height, encoding: "mono8".into(), step: self.camera.width, data })
     }
 }
 

@@ -18,6 +18,11 @@ pub const FINGER_TRAVEL_M: f64 = 0.04;
 /// From `tool0` to the middle of the finger pads, along the tool's z axis.
 pub const TCP_OFFSET_M: f64 = 0.16;
 
+/// The geom group of what manipulation-centricity masks: the gripper's palm and pads and the
+/// objects the task moves (`group="2"` in the MJCF; MuJoCo draws groups 0–2 by default, so the
+/// camera's picture is the same).
+pub const MASK_GROUP: usize = 2;
+
 /// Link masses of the UR5e (Universal Robots' published values, as in MuJoCo Menagerie).
 const LINK_MASS_KG: [f64; 6] = [3.761, 8.058, 2.846, 1.37, 1.3, 0.365];
 /// Per-joint actuator strength: shoulder and elbow joints are the UR5e's 150 N·m size, the wrist 28 N·m.
@@ -48,14 +53,14 @@ fn arm(out: &mut String) {
     let _ = writeln!(out, r#"<site name="tool0" pos="0 0 {}"/>"#, UR5E_D[5]);
     let _ = writeln!(out, r#"<body name="gripper" pos="0 0 {}" gravcomp="1">"#, UR5E_D[5]);
     let _ = writeln!(out, r#"  <inertial pos="0 0 0.05" mass="0.9" diaginertia="0.002 0.002 0.002"/>"#);
-    let _ = writeln!(out, r#"  <geom name="palm" type="box" pos="0 0 0.06" size="0.03 0.06 0.02" rgba="0.15 0.15 0.15 1"/>"#);
+    let _ = writeln!(out, r#"  <geom name="palm" type="box" pos="0 0 0.06" size="0.03 0.06 0.02" group="2" rgba="0.15 0.15 0.15 1"/>"#);
     for (side, sign) in [("left", 1.0), ("right", -1.0)] {
         let _ = writeln!(out, r#"  <body name="{side}_finger" pos="0 {} 0.08" gravcomp="1">"#, sign * 0.012);
         let _ = writeln!(out, r#"    <joint name="{side}_finger_joint" type="slide" axis="0 {sign} 0" range="0 {FINGER_TRAVEL_M}" damping="5"/>"#);
         let _ = writeln!(out, r#"    <inertial pos="0 0 0.04" mass="0.05" diaginertia="1e-5 1e-5 1e-5"/>"#);
         let _ = writeln!(
             out,
-            r#"    <geom name="{side}_pad" type="box" pos="0 {} 0.06" size="0.012 0.006 0.025" friction="1.5 0.01 0.001" rgba="0.1 0.1 0.1 1"/>"#,
+            r#"    <geom name="{side}_pad" type="box" pos="0 {} 0.06" size="0.012 0.006 0.025" friction="1.5 0.01 0.001" group="2" rgba="0.1 0.1 0.1 1"/>"#,
             sign * 0.006
         );
         let _ = writeln!(out, "  </body>");

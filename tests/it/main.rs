@@ -9,6 +9,7 @@
 
 mod architecture;
 mod bundle;
+mod centricity;
 mod common;
 mod convert;
 mod encoder;

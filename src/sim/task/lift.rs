@@ -30,7 +30,7 @@ impl Scenario for Lift {
             r#"<body name="plate" pos="0.45 0.13 0.005"><freejoint name="plate_free"/>
   <geom name="plate" type="cylinder" size="0.09 {PLATE_HALF_HEIGHT_M}" mass="0.8" rgba="0.92 0.92 0.9 1"/></body>
 <body name="bag" pos="0.45 0.13 0.04"><freejoint name="bag_free"/>
-  <geom name="bag" type="box" size="{bx} {by} {bz}" mass="0.15" rgba="0.75 0.6 0.3 1" friction="1.5 0.01 0.001" solref="0.02 1" solimp="0.8 0.95 0.005"/></body>
+  <geom name="bag" group="2" type="box" size="{bx} {by} {bz}" mass="0.15" rgba="0.75 0.6 0.3 1" friction="1.5 0.01 0.001" solref="0.02 1" solimp="0.8 0.95 0.005"/></body>
 "#
         )
     }

@@ -56,10 +56,10 @@ impl Scenario for Rearrange {
         let [sx, sy, sz] = STOVE_HALF_M;
         format!(
             r#"<body name="pot" pos="0.47 0 {h}"><freejoint name="pot_free"/>
-  <geom name="pot" type="cylinder" size="{r} {h}" mass="0.2" rgba="0.55 0.57 0.6 1"/>
-  <geom name="pot_post_a" type="box" pos="{bx} 0 {post_z}" size="0.005 0.008 {post_half}" mass="0.01" rgba="0.2 0.2 0.2 1"/>
-  <geom name="pot_post_b" type="box" pos="-{bx} 0 {post_z}" size="0.005 0.008 {post_half}" mass="0.01" rgba="0.2 0.2 0.2 1"/>
-  <geom name="pot_handle" type="box" pos="0 0 {BAR_HEIGHT_M}" size="{bx} {by} {bz}" mass="0.03" friction="1.5 0.01 0.001" rgba="0.2 0.2 0.2 1"/></body>
+  <geom name="pot" group="2" type="cylinder" size="{r} {h}" mass="0.2" rgba="0.55 0.57 0.6 1"/>
+  <geom name="pot_post_a" group="2" type="box" pos="{bx} 0 {post_z}" size="0.005 0.008 {post_half}" mass="0.01" rgba="0.2 0.2 0.2 1"/>
+  <geom name="pot_post_b" group="2" type="box" pos="-{bx} 0 {post_z}" size="0.005 0.008 {post_half}" mass="0.01" rgba="0.2 0.2 0.2 1"/>
+  <geom name="pot_handle" group="2" type="box" pos="0 0 {BAR_HEIGHT_M}" size="{bx} {by} {bz}" mass="0.03" friction="1.5 0.01 0.001" rgba="0.2 0.2 0.2 1"/></body>
 <body name="stove" pos="0.47 0.3 {sz}"><freejoint name="stove_free"/>
   <geom name="stove" type="box" size="{sx} {sy} {sz}" mass="3" rgba="0.95 0.95 0.95 1"/>
   <geom name="stove_spot" class="visual" type="cylinder" pos="0 0 {sz}" size="{SPOT_RADIUS_M} 0.0006" rgba="0.85 0.15 0.1 1"/></body>

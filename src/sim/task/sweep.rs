@@ -67,10 +67,10 @@ impl Scenario for Sweep {
         let t = TRASH_HALF_M;
         format!(
             r#"<body name="broom" pos="0.47 -0.08 {hz}"><freejoint name="broom_free"/>
-  <geom name="broom_head" type="box" size="{hx} {hy} {hz}" mass="0.12" friction="0.4 0.005 0.0001" rgba="0.2 0.55 0.25 1"/>
-  <geom name="broom_handle" type="box" pos="0 0 {handle_z}" size="{gx} {gy} {gz}" mass="0.06" friction="1.5 0.01 0.001" rgba="0.85 0.75 0.2 1"/></body>
+  <geom name="broom_head" group="2" type="box" size="{hx} {hy} {hz}" mass="0.12" friction="0.4 0.005 0.0001" rgba="0.2 0.55 0.25 1"/>
+  <geom name="broom_handle" group="2" type="box" pos="0 0 {handle_z}" size="{gx} {gy} {gz}" mass="0.06" friction="1.5 0.01 0.001" rgba="0.85 0.75 0.2 1"/></body>
 <body name="trash" pos="0.47 0.15 {t}"><freejoint name="trash_free"/>
-  <geom name="trash" type="box" size="{t} {t} {t}" mass="0.02" friction="0.5 0.005 0.0001" rgba="0.95 0.95 0.95 1"/></body>
+  <geom name="trash" group="2" type="box" size="{t} {t} {t}" mass="0.02" friction="0.5 0.005 0.0001" rgba="0.95 0.95 0.95 1"/></body>
 <body name="pan" pos="0.47 0.38 {f}"><freejoint name="pan_free"/>
   <geom name="pan_floor" class="visual" type="box" size="{px} {py} {f}" rgba="0.8 0.2 0.2 1"/>
   <geom name="pan_back" type="box" pos="{px} 0 {wz}" size="0.003 {py} {wz}" mass="0.4" rgba="0.8 0.2 0.2 1"/>

@@ -1,0 +1,172 @@
+//! Manipulation centricity, the paper's diagnostic of an encoder: where its Grad-CAM falls on
+//! the 224² crop it sees, binarised, against a mask of the gripper and the objects the task moves,
+//! scored by the Jaccard index (intersection over union). The paper finds it tracks downstream
+//! success across its simulation domains.
+//!
+//! The choices, stated once:
+//! - Grad-CAM of the last convolutional block (`layer4`, 7 × 7), for the L2 norm of the pooled
+//!   feature vector: with no task head, "what makes the representation strong". Channel weights
+//!   are the spatial mean of the gradient, the map is the ReLU of the weighted sum, upsampled
+//!   bilinearly (align_corners = false) to 224² and scaled to a maximum of 1.
+//! - Binarised by its top [`TOP_SHARE`] of pixels; the mask is brought into the crop with the
+//!   runtime's own resize-and-crop geometry (nearest pixel).
+
+use tch::{Device, Kind, Tensor};
+
+use crate::policy::preprocess::{crop_source_pixel, CROP};
+use crate::policy::{PolicyError, Preprocessor};
+use crate::pretrain::resnet::TrainableEncoder;
+use crate::spaces::ImageFrame;
+
+/// The share of the crop's pixels the binarised Grad-CAM keeps (its hottest).
+pub const TOP_SHARE: f64 = 0.2;
+
+const PIXELS: usize = (CROP * CROP) as usize;
+
+/// Grad-CAM of one encoder.
+pub struct GradCam {
+    encoder: TrainableEncoder,
+    preprocess: Preprocessor,
+}
+
+impl GradCam {
+    pub fn new(encoder: TrainableEncoder) -> GradCam {
+        GradCam { encoder, preprocess: Preprocessor::default() }
+    }
+
+    /// The heat map over the crop, `224 × 224` row-major in [0, 1] (all zero where nothing in
+    /// the last block raises the feature norm).
+    pub fn heatmap(&mut self, frame: &ImageFrame) -> Result<Vec<f32>, PolicyError> {
+        let input = self.preprocess.run(frame)?;
+        let image = Tensor::from_slice(&input).reshape([1, 3, i64::from(CROP), i64::from(CROP)]);
+        self.heatmap_of(&image)
+    }
+
+    /// [`GradCam::heatmap`] of a preprocessed `[1, 3, 224, 224]` image.
+    pub fn heatmap_of(&self, image: &Tensor) -> Result<Vec<f32>, PolicyError> {
+        let maps = tch::no_grad(|| self.encoder.feature_maps(image, false)).to_kind(Kind::Float).detach().set_requires_grad(true);
+        let features = maps.adaptive_avg_pool2d([1, 1]).flatten(1, -1);
+        let score = features.square().sum(Kind::Float).sqrt();
+        score.f_backward().map_err(PolicyError::torch)?;
+        let weights = maps.grad().mean_dim([2i64, 3].as_slice(), true, Kind::Float);
+        let cam = tch::no_grad(|| {
+            let cam = (weights * &maps).sum_dim_intlist([1i64].as_slice(), true, Kind::Float).relu();
+            let cam = cam.upsample_bilinear2d([i64::from(CROP), i64::from(CROP)], false, None, None);
+            let peak = cam.max().double_value(&[]);
+            if peak > 0.0 {
+                cam / peak
+            } else {
+                cam
+            }
+        });
+        let flat = cam.flatten(0, -1).to_device(Device::Cpu);
+        let values = Vec::<f32>::try_from(&flat).map_err(PolicyError::torch)?;
+        if values.iter().any(|v| !v.is_finite()) {
+            return Err(PolicyError::NonFinite { what: "the Grad-CAM map" });
+        }
+        Ok(values)
+    }
+}
+
+/// The hottest [`TOP_SHARE`] of `heatmap`'s pixels (ties at the threshold included). An all-zero
+/// map marks nothing.
+pub fn binarise(heatmap: &[f32]) -> Vec<bool> {
+    let mut sorted: Vec<f32> = heatmap.to_vec();
+    sorted.sort_by(|a, b| b.total_cmp(a));
+    let keep = ((heatmap.len() as f64 * TOP_SHARE).round() as usize).clamp(1, heatmap.len().max(1));
+    let threshold = sorted.get(keep - 1).copied().unwrap_or(f32::INFINITY);
+    heatmap.iter().map(|&v| v > 0.0 && v >= threshold).collect()
+}
+
+/// A mono8 mask of the full frame (non-zero = masked), as the encoder's crop sees it.
+pub fn crop_mask(mask: &ImageFrame) -> Result<Vec<bool>, PolicyError> {
+    if mask.encoding != "mono8" || mask.width == 0 || mask.height == 0 || mask.data.len() < (mask.step * (mask.height - 1) + mask.width) as usize {
+        return Err(PolicyError::Input(format!(
+            "a mask must be mono8 with its rows filled; got {} {}x{} (step {}, {} bytes)",
+            mask.encoding,
+            mask.width,
+            mask.height,
+            mask.step,
+            mask.data.len()
+        )));
+    }
+    let mut out = Vec::with_capacity(PIXELS);
+    for y in 0..CROP {
+        for x in 0..CROP {
+            let (sx, sy) = crop_source_pixel(mask.width, mask.height, x, y);
+            out.push(mask.data[(sy * mask.step + sx) as usize] != 0);
+        }
+    }
+    Ok(out)
+}
+
+/// Intersection over union; `None` when both are empty.
+pub fn jaccard(a: &[bool], b: &[bool]) -> Option<f64> {
+    let (mut both, mut either) = (0usize, 0usize);
+    for (&x, &y) in a.iter().zip(b) {
+        both += usize::from(x && y);
+        either += usize::from(x || y);
+    }
+    (either > 0).then(|| both as f64 / either as f64)
+}
+
+/// The crop the encoder sees with the heat map over it (red, by heat) and the mask's outline
+/// (green): a 224² rgb8 picture for a person to check the score by.
+pub fn overlay(frame: &ImageFrame, heatmap: &[f32], mask: &[bool]) -> Result<Vec<u8>, PolicyError> {
+    let rgb = crate::policy::preprocess::to_packed_rgb(frame)?;
+    let edge = |x: u32, y: u32| {
+        let at = |x: u32, y: u32| mask[(y * CROP + x) as usize];
+        at(x, y) && [(x.wrapping_sub(1), y), (x + 1, y), (x, y.wrapping_sub(1)), (x, y + 1)].iter().any(|&(u, v)| u >= CROP || v >= CROP || !at(u, v))
+    };
+    let mut out = Vec::with_capacity(PIXELS * 3);
+    for y in 0..CROP {
+        for x in 0..CROP {
+            let (sx, sy) = crop_source_pixel(frame.width, frame.height, x, y);
+            let i = ((sy * frame.width + sx) * 3) as usize;
+            if edge(x, y) {
+                out.extend_from_slice(&[40, 255, 40]);
+                continue;
+            }
+            let h = heatmap[(y * CROP + x) as usize].clamp(0.0, 1.0) * 0.6;
+            let blend = |c: u8, to: f32| (f32::from(c) * (1.0 - h) + to * h) as u8;
+            out.extend_from_slice(&[blend(rgb[i], 255.0), blend(rgb[i + 1], 0.0), blend(rgb[i + 2], 0.0)]);
+        }
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn binarise_keeps_the_top_share_and_jaccard_counts_overlap() {
+        let heat: Vec<f32> = (0..100).map(|i| i as f32 / 99.0).collect();
+        let top = binarise(&heat);
+        assert_eq!(top.iter().filter(|b| **b).count(), 20);
+        assert!(top[99] && top[80] && !top[79]);
+        assert!(binarise(&[0.0; 10]).iter().all(|b| !b), "a flat zero map marks nothing");
+        let a = [true, true, false, false];
+        let b = [false, true, true, false];
+        assert_eq!(jaccard(&a, &b), Some(1.0 / 3.0));
+        assert_eq!(jaccard(&[false; 4], &[false; 4]), None);
+    }
+
+    #[test]
+    fn the_mask_is_cropped_as_the_encoder_crops_the_frame() {
+        // 640 x 480 → 341 x 256, crop offset (58, 16): the crop spans x ≈ 109..530, y ≈ 30..450.
+        let mut data = vec![0u8; 640 * 480];
+        for y in 0..480 {
+            for x in 0..320 {
+                data[y * 640 + x] = 255;
+            }
+        }
+        let mask = ImageFrame { width: 640, height: 480, encoding: "mono8".into(), step: 640, data };
+        let crop = crop_mask(&mask).expect("mono8");
+        // Frame column 320 is crop column (320 * 341 / 640) - 58 ≈ 112.5.
+        let row: Vec<bool> = crop[100 * 224..101 * 224].to_vec();
+        assert!(row[..112].iter().all(|b| *b) && row[113..].iter().all(|b| !b), "{:?}", row.iter().position(|b| !b));
+        let bad = ImageFrame { encoding: "rgb8".into(), ..mask };
+        assert!(crop_mask(&bad).is_err());
+    }
+}

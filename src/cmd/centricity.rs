@@ -1,0 +1,99 @@
+//! `mcr centricity`: an encoder's manipulation centricity over episodes recorded with masks.
+
+use anyhow::{bail, Context};
+
+use mcr::centricity::{binarise, crop_mask, jaccard, overlay, GradCam, TOP_SHARE};
+use mcr::policy::preprocess::CROP;
+use mcr::pretrain::TrainableEncoder;
+use mcr::record::Episode;
+
+use crate::cli::CentricityArgs;
+
+#[derive(serde::Serialize)]
+struct Scored {
+    episode: String,
+    task: String,
+    frame: usize,
+    jaccard: f64,
+}
+
+pub fn run(args: &CentricityArgs) -> anyhow::Result<()> {
+    let file = match (&args.encoder, &args.policy) {
+        (Some(path), _) => Some(path.clone()),
+        (None, Some(bundle)) => {
+            let manifest = mcr::policy::Manifest::read(bundle)?;
+            let path = bundle.join(&manifest.encoder.file);
+            if mcr::weights::file_sha256(&path)? != manifest.encoder.sha256 {
+                bail!("{} is not the encoder {} was trained with (its sha256 differs)", path.display(), bundle.display());
+            }
+            Some(path)
+        }
+        (None, None) => None,
+    };
+    let (encoder, name) = match file {
+        Some(path) => (TrainableEncoder::load(&path)?, path.display().to_string()),
+        None => {
+            tch::manual_seed(args.seed);
+            (TrainableEncoder::new(args.backbone, tch::Device::Cpu, tch::Kind::Float), format!("random {} (seed {})", args.backbone, args.seed))
+        }
+    };
+    let mut cam = GradCam::new(encoder);
+    if let Some(out) = &args.out {
+        std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    }
+    let files = mcr::record::episode_files(&args.demos)?;
+    let bar = super::progress_bar(files.len() as u64, "Grad-CAM {bar:30} {pos}/{len} episodes {elapsed}");
+    let mut scored = Vec::new();
+    for file in &files {
+        let episode = Episode::open(file)?;
+        let pairs = episode.masked_frames()?;
+        if pairs.is_empty() {
+            bail!("{} has no segmentation masks: record it with `mcr collect --segmentation`", file.display());
+        }
+        let stem = file.file_stem().map_or_else(String::new, |s| s.to_string_lossy().into_owned());
+        let n = args.frames_per_episode.clamp(1, pairs.len());
+        for k in 0..n {
+            let i = if n == 1 { 0 } else { k * (pairs.len() - 1) / (n - 1) };
+            let (frame, mask) = &pairs[i];
+            let heat = cam.heatmap(frame)?;
+            let mask = crop_mask(mask)?;
+            // A frame whose crop shows none of the gripper or objects says nothing either way.
+            let Some(j) = jaccard(&binarise(&heat), &mask).filter(|_| mask.iter().any(|m| *m)) else { continue };
+            if let Some(out) = &args.out {
+                let png = out.join(format!("{stem}_frame{i:03}.png"));
+                image::save_buffer(&png, &overlay(frame, &heat, &mask)?, CROP, CROP, image::ExtendedColorType::Rgb8)
+                    .with_context(|| format!("writing {}", png.display()))?;
+            }
+            scored.push(Scored { episode: stem.clone(), task: episode.meta.task.clone(), frame: i, jaccard: j });
+        }
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    if scored.is_empty() {
+        bail!("no frame of {} shows the gripper or the task's objects inside the encoder's crop", args.demos.display());
+    }
+    let mut tasks: Vec<&str> = scored.iter().map(|s| s.task.as_str()).collect();
+    tasks.sort_unstable();
+    tasks.dedup();
+    println!("encoder {name}: manipulation centricity (Jaccard of the top {:.0}% of Grad-CAM with the gripper and task objects)", TOP_SHARE * 100.0);
+    for task in tasks {
+        let v: Vec<f64> = scored.iter().filter(|s| s.task == task).map(|s| s.jaccard).collect();
+        let (mean, sd) = mean_sd(&v);
+        println!("  {task}: {mean:.3} ± {sd:.3} over {} frames", v.len());
+    }
+    if let Some(out) = &args.out {
+        let all: Vec<f64> = scored.iter().map(|s| s.jaccard).collect();
+        let (mean, sd) = mean_sd(&all);
+        let report = serde_json::json!({ "encoder": name, "top_share": TOP_SHARE, "mean": mean, "sd": sd, "frames": scored });
+        let path = out.join("centricity.json");
+        std::fs::write(&path, serde_json::to_string_pretty(&report)?).with_context(|| format!("writing {}", path.display()))?;
+        println!("overlays and centricity.json in {}", out.display());
+    }
+    Ok(())
+}
+
+fn mean_sd(v: &[f64]) -> (f64, f64) {
+    let n = v.len().max(1) as f64;
+    let mean = v.iter().sum::<f64>() / n;
+    (mean, (v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / n).sqrt())
+}

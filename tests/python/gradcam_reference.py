@@ -1,0 +1,46 @@
+"""Grad-CAM reference for mcr's centricity, computed the way pytorch-grad-cam computes it:
+forward and backward hooks on torchvision's ResNet `layer4`, channel weights = the spatial mean
+of the gradient, map = ReLU of the weighted sum, bilinear upsampling to the input size
+(align_corners=False), scaled to a maximum of 1. The target is the L2 norm of the pooled
+features (the fc is an Identity), mcr's stated scalar for a bare encoder.
+
+Usage: gradcam_reference.py ENCODER.safetensors BACKBONE INPUT.npy OUT.npy
+  INPUT.npy is a preprocessed [1, 3, 224, 224] float32 batch; OUT.npy gets the [224, 224] map.
+"""
+import sys
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+import torchvision
+from safetensors.torch import load_file
+
+torch.set_num_threads(2)
+
+
+def main(encoder, backbone, input_path, out_path):
+    model = getattr(torchvision.models, backbone)(weights=None)
+    model.fc = torch.nn.Identity()
+    state = load_file(encoder)
+    model.load_state_dict(state, strict=False)
+    missing = set(model.state_dict()) - set(state) - {k for k in model.state_dict() if k.endswith("num_batches_tracked")}
+    assert not missing, f"the encoder file lacks {sorted(missing)[:5]}"
+    model.eval()
+    saved = {}
+    model.layer4.register_forward_hook(lambda m, i, o: saved.update(act=o))
+    model.layer4.register_full_backward_hook(lambda m, gi, go: saved.update(grad=go[0]))
+    x = torch.from_numpy(np.load(input_path)).float()
+    features = model(x)
+    features.norm().backward()
+    act, grad = saved["act"].detach(), saved["grad"].detach()
+    weights = grad.mean(dim=(2, 3), keepdim=True)
+    cam = F.relu((weights * act).sum(dim=1, keepdim=True))
+    cam = F.interpolate(cam, size=x.shape[-2:], mode="bilinear", align_corners=False)
+    peak = cam.max()
+    if peak > 0:
+        cam = cam / peak
+    np.save(out_path, cam[0, 0].numpy().astype(np.float32))
+
+
+if __name__ == "__main__":
+    main(*sys.argv[1:5])
