@@ -13,8 +13,8 @@
 //! trajectory's horizon, Servo's timeout) is what stops the arm: see the README.
 
 use std::panic::{catch_unwind, AssertUnwindSafe};
-use std::sync::atomic::{AtomicUsize, Ordering};
-use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex, OnceLock, PoisonError};
 use std::time::{Duration, Instant};
 
 use super::{stop_outbound, to_outbound, Actor, ControlStep, Hold, Now, OutputSettings, StepOutput};
@@ -168,6 +168,9 @@ pub struct Finished {
 
 /// Run `control` at its period on the robot's `link` until a signal, the hooks' `Quit`,
 /// `max_steps`, or a failure; always ends with the zero command.
+///
+/// From this loop on, a signal no longer ends the process: a second Ctrl-C while the caller
+/// closes its episode file after the loop is noted, not fatal, and a later loop ends at once.
 pub fn run<'l, A: Actor, H: Hooks<A, RealTime<'l>>>(
     control: &mut ControlStep<A>,
     link: &'l RosLink,
@@ -175,11 +178,14 @@ pub fn run<'l, A: Actor, H: Hooks<A, RealTime<'l>>>(
     hooks: &mut H,
     max_steps: Option<u64>,
 ) -> Result<Finished, RuntimeError<H::Error>> {
+    let signals = Signals::get().map_err(RuntimeError::Signals)?;
+    signals.stay_inside();
     let period = control.config().period;
-    run_on(control, &mut RealTime { link, pacer: Pacer::new(period) }, out, hooks, max_steps)
+    run_with(control, &mut RealTime { link, pacer: Pacer::new(period) }, out, hooks, max_steps, &signals.raised)
 }
 
-/// [`run`] on any [`Link`]: the loop itself.
+/// [`run`] on any [`Link`]. A signal ends the loop only while it runs: outside it (between
+/// in-process episodes, while training) a signal does what it always does.
 pub fn run_on<A: Actor, L: Link, H: Hooks<A, L>>(
     control: &mut ControlStep<A>,
     link: &mut L,
@@ -187,12 +193,26 @@ pub fn run_on<A: Actor, L: Link, H: Hooks<A, L>>(
     hooks: &mut H,
     max_steps: Option<u64>,
 ) -> Result<Finished, RuntimeError<H::Error>> {
-    let signals = Signals::install().map_err(RuntimeError::Signals)?;
+    let signals = Signals::get().map_err(RuntimeError::Signals)?;
+    let _inside = signals.enter();
+    run_with(control, link, out, hooks, max_steps, &signals.raised)
+}
+
+/// The loop itself; `raised` holds the number of a signal that ends it (0: none).
+fn run_with<A: Actor, L: Link, H: Hooks<A, L>>(
+    control: &mut ControlStep<A>,
+    link: &mut L,
+    out: &OutputSettings,
+    hooks: &mut H,
+    max_steps: Option<u64>,
+    raised: &AtomicUsize,
+) -> Result<Finished, RuntimeError<H::Error>> {
     let mut state = LoopState::new(link.now().mono);
     let result = (|| loop {
-        if let Some(raised) = signals.raised() {
-            tracing::info!("signal {raised}: stopping");
-            return Ok(Ending::Signal(raised));
+        let signal = raised.load(Ordering::SeqCst);
+        if signal != 0 {
+            tracing::info!("signal {signal}: stopping");
+            return Ok(Ending::Signal(signal as i32));
         }
         if max_steps.is_some_and(|m| state.total.steps >= m) {
             return Ok(Ending::StepLimit);
@@ -226,34 +246,52 @@ pub fn run_on<A: Actor, L: Link, H: Hooks<A, L>>(
 /// The signals that end a loop: Ctrl-C, a service stop, an ssh session that drops.
 const SIGNALS: [i32; 3] = [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM, signal_hook::consts::SIGHUP];
 
-/// The loop's signal handlers, for as long as it runs: outside a loop (between in-process
-/// episodes, while training) a signal does what it always does.
+/// The process's handlers for [`SIGNALS`], installed with the first loop and never removed
+/// (signal-hook cannot give a signal its default action back). Inside a loop a signal sets
+/// `raised` to its number; outside every loop the handler runs the default action instead.
 struct Signals {
     raised: Arc<AtomicUsize>,
-    ids: Vec<signal_hook::SigId>,
+    outside: Arc<AtomicBool>,
+    loops: Mutex<usize>,
 }
 
 impl Signals {
-    fn install() -> std::io::Result<Signals> {
-        let raised = Arc::new(AtomicUsize::new(0));
-        let mut ids = Vec::new();
-        for s in SIGNALS {
-            ids.push(signal_hook::flag::register_usize(s, Arc::clone(&raised), s as usize)?);
+    fn get() -> std::io::Result<&'static Signals> {
+        static PROCESS: OnceLock<Signals> = OnceLock::new();
+        static INSTALLING: Mutex<()> = Mutex::new(());
+        let _one = INSTALLING.lock().unwrap_or_else(PoisonError::into_inner);
+        if let Some(s) = PROCESS.get() {
+            return Ok(s);
         }
-        Ok(Signals { raised, ids })
+        let s = Signals { raised: Arc::new(AtomicUsize::new(0)), outside: Arc::new(AtomicBool::new(true)), loops: Mutex::new(0) };
+        for signal in SIGNALS {
+            signal_hook::flag::register_conditional_default(signal, Arc::clone(&s.outside))?;
+            signal_hook::flag::register_usize(signal, Arc::clone(&s.raised), signal as usize)?;
+        }
+        Ok(PROCESS.get_or_init(|| s))
     }
 
-    fn raised(&self) -> Option<i32> {
-        let s = self.raised.load(Ordering::SeqCst);
-        (s != 0).then_some(s as i32)
+    /// Signals end loops, not the process, until the guard is dropped (with every other loop's).
+    fn enter(&self) -> InsideLoop<'_> {
+        self.stay_inside();
+        InsideLoop(self)
+    }
+
+    /// Signals end loops, not the process, from now on.
+    fn stay_inside(&self) {
+        let mut loops = self.loops.lock().unwrap_or_else(PoisonError::into_inner);
+        *loops += 1;
+        self.outside.store(false, Ordering::SeqCst);
     }
 }
 
-impl Drop for Signals {
+struct InsideLoop<'a>(&'a Signals);
+
+impl Drop for InsideLoop<'_> {
     fn drop(&mut self) {
-        for id in self.ids.drain(..) {
-            signal_hook::low_level::unregister(id);
-        }
+        let mut loops = self.0.loops.lock().unwrap_or_else(PoisonError::into_inner);
+        *loops -= 1;
+        self.0.outside.store(*loops == 0, Ordering::SeqCst);
     }
 }
 

@@ -344,18 +344,9 @@ impl Cell {
 
     /// The RealSense's view as an rgb8 frame of the calibrated size.
     pub fn render(&mut self) -> Result<ImageFrame, SimError> {
-        if self.renderer.is_none() {
-            let r = MjRenderer::builder()
-                .width(self.camera.width)
-                .height(self.camera.height)
-                .camera(MjvCamera::new_fixed(self.ids.camera))
-                .build(&self.model)
-                .map_err(|e| SimError::Render(format!("{e:?}")))?;
-            self.renderer = Some(r);
-        }
-        let Some(renderer) = self.renderer.as_mut() else { return Err(SimError::Render("the renderer was not created".into())) };
-        renderer.sync_data(&mut self.data).map_err(|e| SimError::Render(format!("{e:?}")))?;
-        renderer.render().map_err(|e| SimError::Render(format!("{e:?}")))?;
+        let renderer = camera_renderer(&mut self.renderer, &self.model, &self.camera, self.ids.camera, false)?;
+        renderer.sync_data(&mut self.data).map_err(render_error)?;
+        renderer.render().map_err(render_error)?;
         let rgb = renderer.rgb_flat().ok_or_else(|| SimError::Render("no RGB buffer".into()))?;
         Ok(ImageFrame::rgb8(self.camera.width, self.camera.height, rgb.to_vec()))
     }
@@ -365,22 +356,11 @@ impl Cell {
     /// rendered twice, with every geom and with only those, and a pixel is masked where one of
     /// them is the nearest surface, so what the arm or another object hides is not masked.
     pub fn render_mask(&mut self) -> Result<ImageFrame, SimError> {
-        if self.mask_renderer.is_none() {
-            let r = MjRenderer::builder()
-                .width(self.camera.width)
-                .height(self.camera.height)
-                .camera(MjvCamera::new_fixed(self.ids.camera))
-                .rgb(false)
-                .depth(true)
-                .build(&self.model)
-                .map_err(|e| SimError::Render(format!("{e:?}")))?;
-            self.mask_renderer = Some(r);
-        }
-        let Some(renderer) = self.mask_renderer.as_mut() else { return Err(SimError::Render("the mask renderer was not created".into())) };
+        let renderer = camera_renderer(&mut self.mask_renderer, &self.model, &self.camera, self.ids.camera, true)?;
         let mut depth = |groups: [u8; 6]| -> Result<Vec<f32>, SimError> {
             renderer.opts_mut().geomgroup = groups;
-            renderer.sync_data(&mut self.data).map_err(|e| SimError::Render(format!("{e:?}")))?;
-            renderer.render().map_err(|e| SimError::Render(format!("{e:?}")))?;
+            renderer.sync_data(&mut self.data).map_err(render_error)?;
+            renderer.render().map_err(render_error)?;
             Ok(renderer.depth_flat().ok_or_else(|| SimError::Render("no depth buffer".into()))?.to_vec())
         };
         let all = depth([1, 1, 1, 0, 0, 0])?;
@@ -392,6 +372,32 @@ impl Cell {
         let data = all.iter().zip(&masked).map(|(&a, &m)| if m < far * 0.999 && m <= a + 1e-3 + a * 1e-3 { 255 } else { 0 }).collect();
         Ok(ImageFrame { width: self.camera.width, height: self.camera.height, encoding: "mono8".into(), step: self.camera.width, data })
     }
+}
+
+/// The fixed camera's renderer in `slot`, built on first use: RGB, or depth alone.
+fn camera_renderer<'r>(
+    slot: &'r mut Option<MjRenderer>,
+    model: &Arc<MjModel>,
+    camera: &CameraCalibration,
+    id: usize,
+    depth: bool,
+) -> Result<&'r mut MjRenderer, SimError> {
+    if slot.is_none() {
+        let r = MjRenderer::builder()
+            .width(camera.width)
+            .height(camera.height)
+            .camera(MjvCamera::new_fixed(id))
+            .rgb(!depth)
+            .depth(depth)
+            .build(model)
+            .map_err(render_error)?;
+        *slot = Some(r);
+    }
+    slot.as_mut().ok_or_else(|| SimError::Render("the renderer was not created".into()))
+}
+
+fn render_error(e: impl std::fmt::Debug) -> SimError {
+    SimError::Render(format!("{e:?}"))
 }
 
 impl Cell {

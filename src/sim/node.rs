@@ -2,8 +2,10 @@
 //! a lock-step clock.
 //!
 //! Sensors are published on simulated-time ticks (joint states every physics step at 500 Hz,
-//! images at 30 Hz) with header stamps on the simulated clock, which starts at the wall time
-//! the node started. Each command interface keeps what its real controller keeps: a twist until
+//! images at 30 Hz) with header stamps on the simulated clock, anchored to the wall clock when
+//! the node starts. On the real-time clock a hold-up of more than a quarter second (the first
+//! render, a loaded machine) moves the anchor forward: the world pauses, and stamps stay the wall
+//! time at which their state was simulated, as a consumer's stamp-age guard assumes. Each command interface keeps what its real controller keeps: a twist until
 //! Servo's incoming-command timeout, a raw joint velocity forever (the forward velocity controller
 //! has no timeout), a joint trajectory until its last point's time.
 
@@ -37,7 +39,7 @@ pub struct SimNodeStats {
     pub motions: u64,
     pub refused: u64,
     pub publish_failed: u64,
-    /// Times the real-time clock fell more than a quarter second behind and skipped ahead.
+    /// Times the real-time clock fell more than a quarter second behind and paused the world.
     pub fell_behind: u64,
     pub success_at_s: Option<f64>,
 }
@@ -74,7 +76,8 @@ struct SimNode<'a> {
     cell: Cell,
     ros: CellNode,
     ticks: Ticks,
-    start_ns: i64,
+    /// The wall time of simulated time zero, as an instant and in nanoseconds since the epoch.
+    anchor: (Instant, i64),
     active: Active,
     gripper: f64,
     last_joints: Option<msg::JointState>,
@@ -115,7 +118,7 @@ pub fn run(setup: &SimSetup, task: TaskKind, start: Start, domain_id: u16, stop:
         cell,
         ros,
         ticks,
-        start_ns: crate::wire::wall_ns(),
+        anchor: (Instant::now(), crate::wire::wall_ns()),
         active: Active::Still,
         gripper: 0.0,
         last_joints: None,
@@ -137,7 +140,7 @@ pub fn run(setup: &SimSetup, task: TaskKind, start: Start, domain_id: u16, stop:
     let mut last_summary = Instant::now();
     while !done(&node) {
         match c.clock.mode {
-            ClockMode::RealTime => node.real_time_tick(started)?,
+            ClockMode::RealTime => node.real_time_tick()?,
             ClockMode::LockStep => node.lock_step_tick()?,
         }
         if last_summary.elapsed() >= Duration::from_secs(5) {
@@ -160,7 +163,7 @@ impl SimNode<'_> {
     }
 
     fn stamp(&self) -> msg::Time {
-        msg::Time::from_nanos(self.start_ns + (self.cell.time() * 1e9).round() as i64)
+        msg::Time::from_nanos(self.anchor.1 + (self.cell.time() * 1e9).round() as i64)
     }
 
     /// Take in the gripper command; return the motion commands, in order.
@@ -222,16 +225,21 @@ impl SimNode<'_> {
     }
 
     /// Real time: catch simulated time up with the wall clock, under the newest command.
-    fn real_time_tick(&mut self, started: Instant) -> Result<(), SimNodeError> {
+    fn real_time_tick(&mut self) -> Result<(), SimNodeError> {
         let inbox = self.ros.take();
         if let Some((m, _)) = self.receive(inbox).pop() {
             self.take_command(m);
         }
         let dt = self.cell.timestep();
-        let behind = started.elapsed().as_secs_f64() - self.cell.time();
+        let behind = self.anchor.0.elapsed().as_secs_f64() - self.cell.time();
         let mut steps = (behind / dt).floor() as i64;
         if behind > 0.25 {
-            // Rendering or a loaded machine held us up: skip ahead rather than race to catch up.
+            // Rendering or a loaded machine held us up: pause the world rather than race to catch
+            // up, and keep the stamps on the wall clock (left behind, every later reading would
+            // look stale by the deficit).
+            let pause = Duration::from_secs_f64(behind - dt);
+            self.anchor.0 += pause;
+            self.anchor.1 += pause.as_nanos() as i64;
             self.stats.fell_behind += 1;
             steps = 1;
             if self.stats.fell_behind == 1 || self.stats.fell_behind.is_multiple_of(100) {

@@ -255,8 +255,9 @@ fn a_raw_velocity_config_without_an_outside_timeout_is_refused() {
 }
 
 /// Run scripted teleop on Servo twists against the real-time stand-in, with `fault` armed, and
-/// send `signal` after the given time if it is still running; returns (exit status, watcher,
-/// log, the run's folder).
+/// send `signal` after the given time if it is still running, then again every 20 ms until it
+/// exits (an operator pressing Ctrl-C again while it stops: none of them may kill it before its
+/// episode is closed); returns (exit status, watcher, log, the run's folder).
 fn run_scripted(
     domain: u16,
     fault: Option<&str>,
@@ -270,7 +271,11 @@ fn run_scripted(
     let mut teleop = scripted_teleop(dir.path(), &config, fault);
     if let Some((signal, after)) = signal {
         std::thread::sleep(after);
-        Command::new("kill").args([signal, &teleop.id().to_string()]).status().expect("kill");
+        let (pid, deadline) = (teleop.id().to_string(), Instant::now() + timeout);
+        while teleop.try_wait().expect("wait").is_none() && Instant::now() < deadline {
+            Command::new("kill").args([signal, &pid]).stderr(Stdio::null()).status().expect("kill");
+            std::thread::sleep(Duration::from_millis(20));
+        }
     }
     let status = wait_exit(&mut teleop, timeout);
     std::thread::sleep(Duration::from_millis(800));
@@ -307,7 +312,7 @@ fn a_two_second_stall_stops_the_arm_and_its_late_action_is_not_sent() {
     let (gap_from, gap_to) = seen.twists.windows(2).map(|w| (w[0].0, w[1].0)).max_by_key(|(a, b)| b - a).expect("twists");
     let gap_s = (gap_to - gap_from) as f64 * 1e-9;
     println!("longest silence {gap_s:.2} s");
-    assert!(gap_s > 1.8, "no stall seen (longest gap {gap_s:.2} s)");
+    assert!(gap_s > 1.8, "no stall seen (longest gap {gap_s:.2} s):\n{log}");
     // Servo's 250 ms timeout: at rest from then on, during the rest of the silence.
     let during = seen.travel(gap_from + 450_000_000, gap_to);
     assert!(during < 0.001, "the arm moved {:.2} mm during the stall", during * 1e3);

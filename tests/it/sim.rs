@@ -243,6 +243,10 @@ impl mcr::control::Actor for Scripted {
         match self.answers.get(self.seen.len() - 1).copied() {
             Some(Ok(a)) => Ok(a),
             Some(Err("panic")) => panic!("the actor panics mid-episode"),
+            Some(Err("sigterm")) => {
+                signal_hook::low_level::raise(signal_hook::consts::SIGTERM).expect("raise");
+                Err(mcr::control::ActorError::NoInput("raised SIGTERM"))
+            }
             Some(Err(why)) => Err(mcr::control::ActorError::NoInput(why)),
             None => Err(mcr::control::ActorError::NoInput("no more answers")),
         }
@@ -255,17 +259,8 @@ impl mcr::control::Actor for Scripted {
 /// zero) instead of unwinding through the caller.
 #[test]
 fn in_process_episodes_run_on_the_control_runtime_with_its_holds_and_its_panic_guard() {
-    use mcr::sim::episode::{run_episode, Driver, EpisodeError, EpisodeSpec};
-    let setup = mcr::config::SimSetup::load(&repo().join("launch_configs/sim.toml")).expect("sim config");
-    let filter = mcr::robot::safety::SafetyFilter::new(setup.limits.clone(), setup.workspace.clone());
-    let spec = |max_steps| EpisodeSpec {
-        start: Start::seed(3),
-        period_s: PERIOD_S,
-        max_steps,
-        steps_after_success: 0,
-        camera_rate_hz: 10.0,
-        gripper: setup.config.gripper.clone(),
-    };
+    use mcr::sim::episode::{run_episode, Driver, EpisodeError};
+    let (spec, filter) = short_episodes();
     let right = Action { delta_position_m: Vector3::new(0.0, 0.01, 0.0), delta_rotation_rad: Vector3::zeros(), gripper: 0.0 };
     let nan = Action { delta_position_m: Vector3::new(f64::NAN, 0.0, 0.0), ..right };
     let mut actor = Scripted { answers: vec![Ok(right), Ok(right), Ok(nan), Err("nothing this step"), Ok(right), Ok(right)], seen: Vec::new() };
@@ -289,4 +284,53 @@ fn in_process_episodes_run_on_the_control_runtime_with_its_holds_and_its_panic_g
     let err = run_episode(&mut c, &spec(6), Driver::Observing(&mut panicking), &filter, None).expect_err("a panicking actor");
     assert!(matches!(&err, EpisodeError::Runtime(m) if m.contains("panicked") && m.contains("the actor panics mid-episode")), "{err}");
     assert_eq!(panicking.seen.len(), 2, "the loop ended at the panic");
+}
+
+/// An in-process episode's spec of `max_steps` on the shipped sim config, and its safety filter.
+fn short_episodes() -> (impl Fn(usize) -> mcr::sim::episode::EpisodeSpec, mcr::robot::safety::SafetyFilter) {
+    let setup = mcr::config::SimSetup::load(&repo().join("launch_configs/sim.toml")).expect("sim config");
+    let filter = mcr::robot::safety::SafetyFilter::new(setup.limits.clone(), setup.workspace.clone());
+    let spec = move |max_steps| mcr::sim::episode::EpisodeSpec {
+        start: Start::seed(3),
+        period_s: PERIOD_S,
+        max_steps,
+        steps_after_success: 0,
+        camera_rate_hz: 10.0,
+        gripper: setup.config.gripper.clone(),
+    };
+    (spec, filter)
+}
+
+/// SIGTERM during an in-process episode ends the episode, not the process; after it, SIGTERM
+/// ends the process as it always does (between episodes, while training). Run in a child of
+/// this test binary, which the signal kills.
+#[test]
+fn a_signal_ends_an_in_process_episode_and_after_it_the_process() {
+    use std::os::unix::process::ExitStatusExt;
+    const NAME: &str = "sim::a_signal_ends_an_in_process_episode_and_after_it_the_process";
+    if std::env::var_os("MCR_SIGNAL_CHILD").is_none() {
+        let exe = std::env::current_exe().expect("test binary path");
+        let out = std::process::Command::new(exe)
+            .args(["--exact", NAME, "--nocapture", "--test-threads=1"])
+            .env("MCR_SIGNAL_CHILD", "1")
+            .output()
+            .expect("the test binary runs");
+        let said = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+        assert!(said.contains("episode interrupted by signal 15"), "the episode did not end on the signal:\n{said}");
+        assert!(!said.contains("still alive"), "SIGTERM after the episode was ignored:\n{said}");
+        assert_eq!(out.status.signal(), Some(signal_hook::consts::SIGTERM), "{:?}:\n{said}", out.status);
+        return;
+    }
+    use mcr::sim::episode::{run_episode, Driver, EpisodeError};
+    let (spec, filter) = short_episodes();
+    let still = Action { delta_position_m: Vector3::zeros(), delta_rotation_rad: Vector3::zeros(), gripper: 0.0 };
+    let mut actor = Scripted { answers: vec![Ok(still), Err("sigterm"), Ok(still), Ok(still)], seen: Vec::new() };
+    let mut c = cell(TaskKind::Lift);
+    match run_episode(&mut c, &spec(4), Driver::Observing(&mut actor), &filter, None) {
+        Err(EpisodeError::Interrupted(s)) => println!("episode interrupted by signal {s} after {} steps", actor.seen.len()),
+        other => panic!("expected an interrupted episode, got {other:?}"),
+    }
+    signal_hook::low_level::raise(signal_hook::consts::SIGTERM).expect("raise");
+    std::thread::sleep(std::time::Duration::from_secs(2));
+    println!("still alive 2 s after SIGTERM");
 }
