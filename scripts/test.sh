@@ -9,7 +9,9 @@ cd "$ROOT"
 echo "[test] cargo fmt --check" >&2
 cargo fmt --check
 echo "[test] cargo clippy --all-targets -- -D warnings" >&2
-cargo clippy --all-targets --locked -- -D warnings
+# In the release profile, so build scripts (libtorch's C++ shim, aws-lc) and proc macros are
+# built once for clippy, the binary and the tests.
+cargo clippy --release --all-targets --locked -- -D warnings
 if [ $# -gt 0 ]; then
     # A filter or test-harness flags from the caller: one run, as given.
     exec cargo test --release --locked -- "$@"

@@ -92,6 +92,11 @@ pub enum Command {
     /// masks (`mcr collect --segmentation`). Prints the mean and spread; writes overlay PNGs
     /// (heat in red, mask outline in green) with --out.
     Centricity(CentricityArgs),
+    /// Show recorded episodes in rerun (a file, or every .mcap in a folder), one recording per
+    /// episode in the live view's layout: the camera frames in the camera's pinhole and the crop
+    /// the encoder sees, the arm from its joint states, the recorded actions per dimension, and
+    /// the start and verdict as events. The camera and workspace come from --config.
+    View(ViewArgs),
     /// Measure speed.
     #[command(subcommand)]
     Bench(BenchCommand),
@@ -132,6 +137,8 @@ pub struct RunArgs {
     /// Policy bundle folder (policy.toml + head.safetensors).
     #[arg(long)]
     pub policy: PathBuf,
+    #[command(flatten)]
+    pub view: ViewArg,
 }
 
 #[derive(Debug, Args)]
@@ -162,6 +169,30 @@ pub enum ImageStorage {
 }
 
 #[derive(Debug, Args)]
+pub struct ViewArgs {
+    /// An episode file, or a folder of them.
+    pub path: PathBuf,
+    /// spawn (start a viewer), connect[=URL], save=FILE.rrd (FILE-<episode>.rrd for each of
+    /// several), or serve.
+    #[arg(long, value_name = "spawn|connect[=URL]|save=FILE.rrd|serve", default_value = "spawn")]
+    pub rerun: mcr::view::Target,
+    /// Launch config whose calibration files draw the camera and the workspace.
+    #[arg(long, default_value = "launch_configs/robot.toml")]
+    pub config: PathBuf,
+}
+
+/// A live view of the loop in rerun.
+#[derive(Debug, Clone, Args)]
+pub struct ViewArg {
+    /// Show the loop in rerun: spawn (start a viewer; the `rerun` program on PATH, from the
+    /// rerun-sdk Python package), connect or connect=rerun+http://HOST:9876/proxy (a running
+    /// viewer), save=FILE.rrd, or serve (gRPC on port 9876 for viewers to connect to). Logging
+    /// never holds the loop up: steps the viewer cannot take are dropped and counted.
+    #[arg(long, value_name = "spawn|connect[=URL]|save=FILE.rrd|serve")]
+    pub rerun: Option<mcr::view::Target>,
+}
+
+#[derive(Debug, Args)]
 pub struct TeleopArgs {
     /// Launch config with a [teleop] section.
     #[arg(long, default_value = "launch_configs/teleop.toml")]
@@ -185,6 +216,8 @@ pub struct TeleopArgs {
     /// /mcr_sim/expert_action; `mcr sim` then records one episode per run, from its --seed).
     #[arg(long, value_enum, default_value = "keyboard")]
     pub operator: TeleopOperator,
+    #[command(flatten)]
+    pub view: ViewArg,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -377,6 +410,8 @@ pub struct EvalArgs {
     pub robot_config: PathBuf,
     #[command(flatten)]
     pub compute: ComputeArgs,
+    #[command(flatten)]
+    pub view: ViewArg,
 }
 
 #[derive(Debug, Args)]
@@ -508,6 +543,8 @@ pub struct BenchLoopArgs {
     /// DDS domain for the node and its peer.
     #[arg(long, default_value_t = 77)]
     pub domain_id: u16,
+    #[command(flatten)]
+    pub view: ViewArg,
 }
 
 #[derive(Debug, Args)]

@@ -32,6 +32,8 @@ pub mod record;
 pub mod ros;
 /// The control step (observation → actor → safety filter → command) and the one runtime loop.
 pub mod control;
+/// What the robot sees, for a person: rerun views of a running loop and of recorded episodes.
+pub mod view;
 /// The MuJoCo stand-in of the cell: scene, physics, camera, tasks and scripted experts.
 pub mod sim;
 /// Keyboard teleoperation as logic: key map, held keys, speed, gripper, episode states.
@@ -41,4 +43,5 @@ pub mod train;
 /// MCR pre-training of the encoder on robot data: time contrast, dynamics alignment and action
 /// prediction.
 pub mod pretrain;
+/// Manipulation centricity: Grad-CAM of an encoder against masks of the gripper and the objects.
 pub mod centricity;

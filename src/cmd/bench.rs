@@ -189,7 +189,7 @@ impl<A: mcr::control::Actor, L: mcr::control::runtime::Link> mcr::control::runti
 
     fn after_step(&mut self, t: &mcr::control::runtime::Tick<'_>) -> Result<(), Self::Error> {
         let o = t.output;
-        self.0.push(StepRecord { started: t.now, stamp_ns: t.stamp_ns, image_at: t.image_at, inference: o.inference, held: o.hold.is_some() });
+        self.0.push(StepRecord { started: t.now, stamp_ns: t.stamp_ns, image_at: t.image.map(|i| i.at), inference: o.inference, held: o.hold.is_some() });
         Ok(())
     }
 }
@@ -211,16 +211,56 @@ pub fn control_loop(args: &BenchLoopArgs) -> anyhow::Result<()> {
         "mcr bench loop: resnet50, {source}, {:?} {:?}, {} Hz, {} frames after {} warm-up",
         compute.device, compute.precision, c.control.rate_hz, args.frames, args.warmup
     );
-    let mut steps = StepLog::default();
-    let finished = mcr::control::runtime::run(&mut control, &link, &out, &mut steps, Some(args.warmup + args.frames));
+    let n = Some(args.warmup + args.frames);
+    let mut off = StepLog::default();
+    let finished = mcr::control::runtime::run(&mut control, &link, &out, &mut off, n);
+    let mut stats = finished.map_err(|e| anyhow::anyhow!("{e}"))?.stats;
+    let view = super::open_view(&args.view, "mcr bench loop", &setup)?;
+    let mut on = None;
+    if let Some(view) = &view {
+        let mut steps = StepLog::default();
+        let mut timed = Timed { inner: mcr::view::Viewed::new(&mut steps, view), spent: Vec::new() };
+        let finished = mcr::control::runtime::run(&mut control, &link, &out, &mut timed, n);
+        let mut viewed_stats = finished.map_err(|e| anyhow::anyhow!("{e}"))?.stats;
+        let spent = timed.spent;
+        on = Some((steps, spent, viewed_stats.summary_and_reset()));
+    }
     std::thread::sleep(Duration::from_millis(300));
     peer_stop.store(true, Ordering::SeqCst);
     let arrivals: std::collections::HashMap<i64, std::time::Instant> = peer.join().map_err(|_| anyhow::anyhow!("bench peer panicked"))?.into_iter().collect();
     link.shutdown();
-    let mut stats = finished.map_err(|e| anyhow::anyhow!("{e}"))?.stats;
+    let dropped = view.as_ref().map_or(0, mcr::view::View::dropped);
+    super::close_view(view);
 
+    let label = if on.is_some() { "rerun view off: " } else { "" };
+    let off_overhead = report(label, &off, args.warmup, &arrivals);
+    println!("{label}{}", stats.summary_and_reset());
+    if let Some((steps, spent, summary)) = on {
+        let on_overhead = report("rerun view on:  ", &steps, args.warmup, &arrivals);
+        show("rerun view on:  its hooks on the control thread", &spent[(args.warmup as usize).min(spent.len())..]);
+        if let (Some(a), Some(b)) = (Percentiles::of(&off_overhead), Percentiles::of(&on_overhead)) {
+            println!(
+                "rerun view adds {:+.2} ms at p50, {:+.2} ms at p99 of the loop overhead; {dropped} steps dropped by its queue",
+                b.median_ms - a.median_ms,
+                b.p99_ms - a.p99_ms
+            );
+        }
+        println!("rerun view on:  {summary}");
+    }
+    Ok(())
+}
+
+fn show(name: &str, v: &[Duration]) {
+    match Percentiles::of(v) {
+        Some(p) => println!("{name:<60} p50 {:>7.2} ms   p99 {:>7.2} ms   max {:>7.2} ms   (n = {})", p.median_ms, p.p99_ms, p.max_ms, p.count),
+        None => println!("{name:<60} no samples"),
+    }
+}
+
+/// Print one run's latency and overhead after `warmup` steps; returns the overheads.
+fn report(label: &str, steps: &StepLog, warmup: u64, arrivals: &std::collections::HashMap<i64, std::time::Instant>) -> Vec<Duration> {
     let (mut latency, mut overhead, mut missing, mut held) = (Vec::new(), Vec::new(), 0usize, 0usize);
-    for r in steps.0.iter().skip(args.warmup as usize) {
+    for r in steps.0.iter().skip(warmup as usize) {
         if r.held {
             held += 1;
             continue;
@@ -233,14 +273,36 @@ pub fn control_loop(args: &BenchLoopArgs) -> anyhow::Result<()> {
             _ => missing += 1,
         }
     }
-    let show = |name: &str, v: &[Duration]| match Percentiles::of(v) {
-        Some(p) => println!("{name:<44} p50 {:>7.2} ms   p99 {:>7.2} ms   max {:>7.2} ms   (n = {})", p.median_ms, p.p99_ms, p.max_ms, p.count),
-        None => println!("{name:<44} no samples"),
-    };
-    show("image arrival → command at the peer", &latency);
-    show("loop overhead (step + DDS, encoder excluded)", &overhead);
-    println!("held steps: {held}; commands the peer never saw: {missing}; {}", stats.summary_and_reset());
-    Ok(())
+    show(&format!("{label}image arrival → command at the peer"), &latency);
+    show(&format!("{label}loop overhead (step + DDS, encoder excluded)"), &overhead);
+    println!("{label}held steps: {held}; commands the peer never saw: {missing}");
+    overhead
+}
+
+/// Another command's hooks, with the control thread's time in them measured per step.
+struct Timed<H> {
+    inner: H,
+    spent: Vec<Duration>,
+}
+
+impl<A: mcr::control::Actor, L: mcr::control::runtime::Link, H: mcr::control::runtime::Hooks<A, L>> mcr::control::runtime::Hooks<A, L> for Timed<H> {
+    type Error = H::Error;
+
+    fn before_step(&mut self, now: std::time::Instant, actor: &mut A, link: &mut L) -> Result<mcr::control::runtime::Directive, H::Error> {
+        let t = std::time::Instant::now();
+        let d = self.inner.before_step(now, actor, link);
+        self.spent.push(t.elapsed());
+        d
+    }
+
+    fn after_step(&mut self, tick: &mcr::control::runtime::Tick<'_>) -> Result<(), H::Error> {
+        let t = std::time::Instant::now();
+        let r = self.inner.after_step(tick);
+        if let Some(last) = self.spent.last_mut() {
+            *last += t.elapsed();
+        }
+        r
+    }
 }
 
 pub fn sim(args: &BenchSimArgs) -> anyhow::Result<()> {

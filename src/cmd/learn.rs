@@ -221,8 +221,10 @@ fn robot_eval(args: &EvalArgs) -> anyhow::Result<()> {
         started: None,
         status: "reset the scene, then press space to start trial 1".to_owned(),
     };
-    let finished = mcr::control::runtime::run(&mut control, &link, &out, &mut trials, None);
+    let view = super::open_view(&args.view, &format!("mcr eval --robot {}", args.task), &setup)?;
+    let finished = mcr::view::run_viewed(&mut control, &link, &out, &mut trials, None, view.as_ref());
     link.shutdown();
+    super::close_view(view);
     drop(raw);
     if trials.started.is_some() {
         println!(
@@ -239,6 +241,9 @@ fn robot_eval(args: &EvalArgs) -> anyhow::Result<()> {
 pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
     if args.robot {
         return robot_eval(args);
+    }
+    if args.view.rerun.is_some() {
+        anyhow::bail!("--rerun shows the loop of `mcr eval --robot` (run it against `mcr sim` to watch the stand-in); in-process trials have no live view yet");
     }
     let setup = SimSetup::load(&args.config)?;
     let compute = super::compute(&args.compute)?;

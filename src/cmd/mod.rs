@@ -11,8 +11,9 @@ mod pretrain;
 pub mod run;
 mod sim;
 pub mod teleop;
+mod view;
 
-use crate::cli::{BenchCommand, Command, ComputeArgs};
+use crate::cli::{BenchCommand, Command, ComputeArgs, ViewArg};
 
 pub fn run(command: Command) -> anyhow::Result<()> {
     match command {
@@ -29,6 +30,7 @@ pub fn run(command: Command) -> anyhow::Result<()> {
         Command::Pretrain(args) => pretrain::run(&args),
         Command::Eval(args) => learn::eval(&args),
         Command::Centricity(args) => centricity::run(&args),
+        Command::View(args) => view::run(&args),
         Command::Bench(BenchCommand::Policy(args)) => bench::policy(&args),
         Command::Bench(BenchCommand::Loop(args)) => bench::control_loop(&args),
         Command::Bench(BenchCommand::Sim(args)) => bench::sim(&args),
@@ -37,7 +39,6 @@ pub fn run(command: Command) -> anyhow::Result<()> {
     }
 }
 
-/// Resolve `--device` and `--precision`, and apply `--threads`.
 /// A progress bar of `len` steps drawn by `template` (indicatif's syntax).
 fn progress_bar(len: u64, template: &str) -> indicatif::ProgressBar {
     // The templates are literals; a typo in one costs the bar its layout, not the command.
@@ -45,9 +46,31 @@ fn progress_bar(len: u64, template: &str) -> indicatif::ProgressBar {
     indicatif::ProgressBar::new(len).with_style(style)
 }
 
+/// Resolve `--device` and `--precision`, and apply `--threads`.
 fn compute(args: &ComputeArgs) -> anyhow::Result<mcr::policy::Compute> {
     if args.threads > 0 {
         mcr::policy::set_threads(args.threads);
     }
     Ok(mcr::policy::Compute { device: mcr::policy::parse_device(&args.device)?, precision: args.precision })
+}
+
+/// The live view `--rerun` asks for, drawing `setup`'s workspace and camera; None without it.
+fn open_view(arg: &ViewArg, name: &str, setup: &mcr::config::RobotSetup) -> anyhow::Result<Option<mcr::view::View>> {
+    let Some(target) = &arg.rerun else { return Ok(None) };
+    let scene = mcr::view::Scene { workspace: setup.workspace.clone(), camera: setup.camera.clone() };
+    let view = mcr::view::View::open(target, name, &scene)?;
+    tracing::info!("rerun view: {target:?}");
+    Ok(Some(view))
+}
+
+/// Flush the view and say what it dropped; its failure is reported, not the command's.
+fn close_view(view: Option<mcr::view::View>) {
+    let Some(view) = view else { return };
+    let dropped = view.dropped();
+    if let Err(e) = view.close() {
+        tracing::warn!("{e}");
+    }
+    if dropped > 0 {
+        tracing::warn!("the rerun view dropped {dropped} steps or events: it fell behind, and the loop did not wait for it");
+    }
 }

@@ -7,7 +7,7 @@ use std::time::Duration;
 use anyhow::{bail, Context};
 
 use mcr::config::{OutputInterface, RobotSetup};
-use mcr::control::runtime::{self, Plain};
+use mcr::control::runtime::Plain;
 use mcr::control::{ControlStep, OutputSettings, StepConfig};
 use mcr::fault::Fault;
 use mcr::policy::{self, Compute, Policy};
@@ -103,9 +103,11 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
 
     let (link, mut control, out) = build(&setup, policy, setup.domain_id()?, None)?;
     tracing::info!("control loop at {} Hz; {:?} commands on {}", c.control.rate_hz, c.output.interface, c.output.topic);
-    let finished = runtime::run(&mut control, &link, &out, &mut Plain, None);
+    let view = super::open_view(&args.view, "mcr run", &setup)?;
+    let finished = mcr::view::run_viewed(&mut control, &link, &out, &mut Plain, None, view.as_ref());
     let counters = link.counters.summary();
     link.shutdown();
+    super::close_view(view);
     let mut finished = finished?;
     tracing::info!("whole run ({:?}): {}; {counters}", finished.ending, finished.stats.summary_and_reset());
     Ok(())

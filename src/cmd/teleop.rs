@@ -12,7 +12,7 @@ use crossterm::event::{self, Event, KeyCode, KeyEventKind, KeyModifiers};
 use crossterm::{cursor, terminal, QueueableCommand};
 
 use mcr::config::{RobotSetup, TeleopSection};
-use mcr::control::runtime::{self, Directive, Hooks, Link, RuntimeError, Tick};
+use mcr::control::runtime::{Directive, Hooks, Link, RuntimeError, Tick};
 use mcr::control::{Actor, ActorError};
 use mcr::msg;
 use mcr::record::{self, EpisodeMeta, ImageFormat, Operator, RecordOptions, Recorder, Sample};
@@ -84,9 +84,16 @@ struct Session<'a> {
     tap: mcr::ros::RecordTap,
     status: String,
     ticks: Vec<Instant>,
+    view: Option<mcr::view::View>,
 }
 
 impl Session<'_> {
+    fn tell_view(&self, text: &str) {
+        if let Some(v) = &self.view {
+            v.event(wall_ns(), mcr::view::Level::Info, text);
+        }
+    }
+
     fn set_tap(&self, to: Option<mcr::record::RecorderHandle>) {
         *self.tap.lock().unwrap_or_else(|p| p.into_inner()) = to;
     }
@@ -116,6 +123,7 @@ impl Session<'_> {
         let recorder = Recorder::start(&path, &meta, RecordOptions { image_format: self.image_format, ..RecordOptions::default() })?;
         self.set_tap(Some(recorder.handle()));
         self.status = format!("recording {}", path.display());
+        self.tell_view(&format!("episode start: {} ({:?} operator), {}", meta.task, meta.operator, path.display()));
         self.episode = Some(Episode { recorder, meta, path, started: now });
         Ok(())
     }
@@ -128,6 +136,7 @@ impl Session<'_> {
         let summary = e.recorder.finish(&e.meta)?;
         let verdict = success.map_or("without a verdict", |s| if s { "success" } else { "failure" });
         self.status = format!("saved {} ({} messages, {} dropped), marked {verdict}", e.path.display(), summary.messages, summary.dropped);
+        self.tell_view(&format!("episode end: {verdict}, {}", e.path.display()));
         if !summary.errors.is_empty() {
             self.status += &format!("; NOT WHOLE, training will refuse it: {}", summary.errors.join("; "));
             tracing::error!("{}", self.status);
@@ -306,6 +315,7 @@ pub fn run(args: &TeleopArgs) -> anyhow::Result<()> {
     let (link, mut control, out) = super::run::build(&setup, Keys::default(), setup.domain_id()?, Some(t.camera_info_topic.clone()))?;
     let expert = if scripted { Some(ExpertFeed::open(setup.domain_id()?, &format!("{}_expert_feed", c.ros.node_name))?) } else { None };
     let period = Duration::from_secs_f64(1.0 / c.control.rate_hz);
+    let view = super::open_view(&args.view, &format!("mcr teleop {}", args.task), &setup)?;
     let raw = if interactive { Some(RawTerminal::enter()?) } else { None };
     let mut session = Session {
         args,
@@ -323,13 +333,15 @@ pub fn run(args: &TeleopArgs) -> anyhow::Result<()> {
         tap: std::sync::Arc::clone(&link.record_tap),
         status: String::from("press space to start an episode"),
         ticks: Vec::new(),
+        view: view.clone(),
     };
     // The runtime sends the zero command however it ends; then the open episode is closed.
-    let finished = runtime::run(&mut control, &link, &out, &mut session, None);
+    let finished = mcr::view::run_viewed(&mut control, &link, &out, &mut session, None, view.as_ref());
     let interrupted = session.episode.is_some();
     // Quit, a signal or a failure mid-episode: kept, without a verdict, and said so.
     let closed = session.finish_episode(None);
     link.shutdown();
+    super::close_view(view);
     drop(raw);
     if interrupted {
         println!("{}", session.status);

@@ -163,6 +163,8 @@ pub struct StepOutput {
     pub joints: Option<[f64; 6]>,
     pub image_age: Option<Duration>,
     pub inference: Option<Duration>,
+    /// What the actor answered, before the filter (None when it was not asked or failed).
+    pub action: Option<Action>,
 }
 
 pub struct ControlStep<A: Actor> {
@@ -203,7 +205,7 @@ impl<A: Actor> ControlStep<A> {
     /// Zero motion, the gripper left alone, for `hold`.
     pub fn hold(&self, hold: Hold) -> StepOutput {
         let pose = self.last_pose().unwrap_or_else(Isometry3::identity);
-        StepOutput { command: SafeCommand::zero(pose), hold: Some(hold), joints: self.last_joints, image_age: None, inference: None }
+        StepOutput { command: SafeCommand::zero(pose), hold: Some(hold), joints: self.last_joints, image_age: None, inference: None, action: None }
     }
 
     /// One control step at `now`.
@@ -239,11 +241,17 @@ impl<A: Actor> ControlStep<A> {
         let inference = started.elapsed();
         // The action answers the image it saw: too old by now, it is not sent.
         if image_age + inference > self.config.max_image_age {
-            return StepOutput { inference: Some(inference), ..self.hold(Hold::StaleAfterInference { age_ms: (image_age + inference).as_millis() }) };
+            return StepOutput {
+                inference: Some(inference),
+                action: Some(action),
+                ..self.hold(Hold::StaleAfterInference { age_ms: (image_age + inference).as_millis() })
+            };
         }
         match self.filter.filter(&action, &reading.positions_rad, self.config.period.as_secs_f64()) {
-            Ok(command) => StepOutput { command, hold: None, joints: self.last_joints, image_age: Some(image_age), inference: Some(inference) },
-            Err(stop) => StepOutput { inference: Some(inference), ..self.hold(Hold::Unsafe(stop)) },
+            Ok(command) => {
+                StepOutput { command, hold: None, joints: self.last_joints, image_age: Some(image_age), inference: Some(inference), action: Some(action) }
+            }
+            Err(stop) => StepOutput { inference: Some(inference), action: Some(action), ..self.hold(Hold::Unsafe(stop)) },
         }
     }
 

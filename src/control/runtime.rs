@@ -100,8 +100,8 @@ pub struct Tick<'a> {
     /// The stamp put on the tick's command.
     pub stamp_ns: i64,
     pub output: &'a StepOutput,
-    /// When the image the step used arrived.
-    pub image_at: Option<Instant>,
+    /// The image the step used (when it arrived: `.at`).
+    pub image: Option<&'a Arc<Received<StampedFrame>>>,
     pub joints: Option<&'a Received<msg::JointState>>,
 }
 
@@ -357,7 +357,7 @@ impl LoopState {
             link.send(m);
         }
         link.set_final(stop_outbound(output.joints.as_ref(), out, stamp_ns));
-        hooks.after_step(&Tick { now: now.mono, stamp_ns, output: &output, image_at: image.as_ref().map(|i| i.at), joints: joints.as_deref() })?;
+        hooks.after_step(&Tick { now: now.mono, stamp_ns, output: &output, image: image.as_ref(), joints: joints.as_deref() })?;
         self.note(&output, now.mono, control, link, out);
         Ok(directive)
     }

@@ -132,13 +132,18 @@ impl Preprocessor {
     /// Same as [`Preprocessor::run`] for a packed rgb8 buffer (decoded image files).
     pub fn run_packed(&mut self, width: u32, height: u32, rgb: Vec<u8>) -> Result<Vec<f32>, FrameError> {
         let resized = self.resize_short_side(width, height, rgb)?;
-        let (left, top) = (crop_offset(resized.width), crop_offset(resized.height));
         let mut out = vec![0f32; 3 * (CROP * CROP) as usize];
-        for y in 0..CROP as usize {
-            let row = &resized.rgb[((top + y) * resized.width as usize + left) * 3..][..CROP as usize * 3];
+        for (y, row) in centre_crop_rows(&resized).enumerate() {
             normalise_row(row, y, &mut out);
         }
         Ok(out)
+    }
+
+    /// The 224² rgb8 crop [`Preprocessor::run_packed`] normalises: what the encoder sees, for
+    /// people to look at.
+    pub fn crop_rgb(&mut self, width: u32, height: u32, rgb: Vec<u8>) -> Result<PackedRgb, FrameError> {
+        let resized = self.resize_short_side(width, height, rgb)?;
+        Ok(PackedRgb { width: CROP, height: CROP, rgb: centre_crop_rows(&resized).flatten().copied().collect() })
     }
 
     /// The first half of the runtime's preprocessing: the shorter side resized to 256 (what
@@ -213,6 +218,12 @@ pub struct CropBox {
     pub top: u32,
     pub width: u32,
     pub height: u32,
+}
+
+/// The rows of the centre 224² of an image resized by [`Preprocessor::resize_short_side`].
+fn centre_crop_rows(resized: &PackedRgb) -> impl Iterator<Item = &[u8]> {
+    let (left, top) = (crop_offset(resized.width), crop_offset(resized.height));
+    (0..CROP as usize).map(move |y| &resized.rgb[((top + y) * resized.width as usize + left) * 3..][..CROP as usize * 3])
 }
 
 /// Row `y` of a 224-wide rgb8 crop into the channels-first, ImageNet-normalised output.

@@ -20,7 +20,7 @@ fn dh(theta: f64, d: f64, a: f64, alpha: f64) -> Isometry3<f64> {
 }
 
 /// Frames of joints 1..6 and the flange: `base_from_frame[i]` for i in 0..=6 (0 is the base).
-fn frames(q: &[f64; 6]) -> [Isometry3<f64>; 7] {
+pub fn joint_frames(q: &[f64; 6]) -> [Isometry3<f64>; 7] {
     let mut out = [Isometry3::identity(); 7];
     for i in 0..6 {
         out[i + 1] = out[i] * dh(q[i], UR5E_D[i], UR5E_A[i], UR5E_ALPHA[i]);
@@ -36,12 +36,12 @@ pub fn proprio(q: &[f64; 6], gripper: f64) -> crate::spaces::Proprio {
 
 /// Pose of `tool0` in `base`.
 pub fn forward(q: &[f64; 6]) -> Isometry3<f64> {
-    frames(q)[6]
+    joint_frames(q)[6]
 }
 
 /// Geometric Jacobian of `tool0` in the base frame: rows are (linear; angular) velocity.
 pub fn jacobian(q: &[f64; 6]) -> Matrix6<f64> {
-    let f = frames(q);
+    let f = joint_frames(q);
     let p_end = f[6].translation.vector;
     let mut j = Matrix6::zeros();
     for (i, frame) in f.iter().take(6).enumerate() {
@@ -86,7 +86,7 @@ mod tests {
     fn known_pose_shoulder_lift_up() {
         // Shoulder lift -90° points the upper arm straight up: the elbow sits d1 + |a2| above
         // the base, the wrist d1 + |a2| + |a3| above it.
-        let f = frames(&[0.0, -std::f64::consts::FRAC_PI_2, 0.0, 0.0, 0.0, 0.0]);
+        let f = joint_frames(&[0.0, -std::f64::consts::FRAC_PI_2, 0.0, 0.0, 0.0, 0.0]);
         assert!((f[2].translation.vector - Vector3::new(0.0, 0.0, 0.1625 + 0.425)).norm() < 1e-12);
         assert!((f[3].translation.vector - Vector3::new(0.0, 0.0, 0.1625 + 0.425 + 0.3922)).norm() < 1e-12);
     }

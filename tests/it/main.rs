@@ -22,3 +22,4 @@ mod sim;
 mod sim_ros;
 mod teleop;
 mod train;
+mod view;

@@ -17,7 +17,7 @@ use mcr::weights::{self, Backbone};
 use serde::Serialize;
 use serde_json::{json, Value};
 
-use super::common::{in_private_netns, repo, run_python_stdin, venv_python};
+use super::common::{in_private_netns, repo, run_python, run_python_stdin, venv_python};
 
 fn header() -> Header {
     Header { stamp: Time { sec: 1_765_000_000, nanosec: 123_456_789 }, frame_id: "camera_color_optical_frame".into() }
@@ -184,11 +184,14 @@ fn policy_node_against_an_rclpy_peer() {
     assert!(expected.linear_m_s.norm() > 1e-4 || expected.angular_rad_s.norm() > 1e-3, "expected a non-zero command");
 
     let log = dir.path().join("mcr.log");
+    let rrd = dir.path().join("run.rrd");
     let mut node = Command::new(env!("CARGO_BIN_EXE_mcr"))
         .args(["run", "--config"])
         .arg(&config)
         .arg("--policy")
         .arg(&bundle)
+        .arg("--rerun")
+        .arg(format!("save={}", rrd.display()))
         .env("RUST_LOG", "mcr=info")
         .stderr(std::fs::File::create(&log).expect("log file"))
         .spawn()
@@ -312,4 +315,35 @@ fn policy_node_against_an_rclpy_peer() {
     // SIGTERM at ~17 s: the last command is a zero.
     let last = cmds.last().expect("commands");
     assert!(!moving(last) && at(last) > sigterm_at - 0.2, "last command {last} is not the final zero (SIGTERM at {sigterm_at:.2} s)");
+
+    // The live view, read back by rerun's own reader: each moving command the peer received is
+    // in it at its stamp, with the same values; the holds are events with their causes.
+    let view: Value = serde_json::from_str(&run_python("rrd_dump.py", &[&rrd])).expect("rrd_dump.py prints JSON");
+    let e = &view["/command/linear"];
+    let logged: std::collections::HashMap<i64, nalgebra::Vector3<f64>> = e["stamps"]
+        .as_array()
+        .expect("no /command/linear in the view")
+        .iter()
+        .zip(e["scalars"].as_array().expect("scalars"))
+        .filter_map(|(t, v)| {
+            let v: Vec<f64> = v.as_array()?.iter().filter_map(Value::as_f64).collect();
+            Some((t.as_i64()?, nalgebra::Vector3::new(*v.first()?, *v.get(1)?, *v.get(2)?)))
+        })
+        .collect();
+    let mut matched = 0;
+    for c in cmds.iter().filter(|c| moving(c)) {
+        let stamp = c["stamp_ns"].as_i64().expect("stamp");
+        let Some(v) = logged.get(&stamp) else { continue };
+        assert_eq!(*v, lin(c), "the view's command at stamp {stamp} differs from the one published");
+        matched += 1;
+    }
+    println!("{matched} of the published moving commands are in the view at their stamps");
+    let dropped = stderr.contains("the rerun view dropped");
+    assert!(matched >= acted / 2 || dropped, "only {matched} published commands are in the view:\n{stderr}");
+    let texts: Vec<&str> = view["/events"]["texts"].as_array().expect("events").iter().filter_map(Value::as_str).collect();
+    for cause in ["hold (stale-image)", "hold (bad-joints)"] {
+        assert!(texts.iter().any(|t| t.starts_with(cause)) || dropped, "no {cause:?} event in the view: {texts:?}");
+    }
+    assert!(view["/world/camera/image"]["components"].to_string().contains("EncodedImage:blob"), "no camera frames in the view");
+    assert!(view["/encoder/crop"]["rows"].as_u64().unwrap_or(0) > 10, "too few crops in the view");
 }

@@ -1,0 +1,65 @@
+//! The rerun views, read back by rerun's own Python SDK (`tests/python/rrd_dump.py`): an episode
+//! that `mcr view` draws into an .rrd holds the layout's entities, a frame, a crop and the arm
+//! at every step, the recorded actions as the Python MCAP reader decodes them from the episode,
+//! and its start and verdict as events.
+
+use super::common::{mcr_err, mcr_ok, repo, run_python};
+
+#[test]
+fn mcr_view_draws_an_episode_that_rerun_reads_back_with_its_recorded_actions() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let demos = dir.path().join("demos");
+    mcr_ok(&["collect", "--task", "lift", "--episodes", "1", "--keep-failures", "--out", demos.to_str().expect("utf-8")]);
+    let file = mcr::record::episode_files(&demos).expect("list").into_iter().find(|p| p.extension().is_some_and(|e| e == "mcap")).expect("an episode");
+    let rrd = dir.path().join("lift.rrd");
+    let config = repo().join("launch_configs/robot.toml");
+    let save = format!("save={}", rrd.display());
+    let said = mcr_ok(&["view", file.to_str().expect("utf-8"), "--rerun", &save, "--config", config.to_str().expect("utf-8")]);
+    let steps: usize = said.rsplit(": ").next().and_then(|s| s.split_whitespace().next()).and_then(|n| n.parse().ok()).unwrap_or_else(|| panic!("{said}"));
+    assert!(steps > 20, "{said}");
+
+    let dump: serde_json::Value = serde_json::from_str(&run_python("rrd_dump.py", &[&rrd])).expect("rrd_dump.py prints JSON");
+    let entity =
+        |path: &str| dump.get(path).unwrap_or_else(|| panic!("no {path} in the recording: {:?}", dump.as_object().map(|o| o.keys().collect::<Vec<_>>())));
+    let rows = |path: &str| entity(path)["rows"].as_u64().unwrap_or(0) as usize;
+    let has = |path: &str, component: &str| entity(path)["components"].as_array().is_some_and(|c| c.iter().any(|v| v == component));
+    // The scene, drawn once: the workspace, the camera's pose and pinhole.
+    assert!(has("/world/workspace", "Boxes3D:half_sizes") && has("/world/camera", "Transform3D:translation"), "{dump}");
+    assert!(has("/world/camera/image", "Pinhole:image_from_camera"), "no pinhole: {}", entity("/world/camera/image"));
+    // One JPEG frame (in the pinhole), one 224² crop, one arm pose and one action per step.
+    assert!(has("/world/camera/image", "EncodedImage:blob") && has("/encoder/crop", "Image:buffer"), "{dump}");
+    assert_eq!(rows("/encoder/crop"), steps);
+    assert_eq!(rows("/world/arm"), steps);
+    assert_eq!(rows("/action"), steps);
+    let step_times: Vec<u64> = entity("/action")["steps"].as_array().expect("steps").iter().filter_map(serde_json::Value::as_u64).collect();
+    assert_eq!(step_times, (0..steps as u64).collect::<Vec<_>>(), "the step timeline");
+
+    // The actions are the episode's own, as the Python MCAP reader decodes them: the last
+    // `steps` of them (mcr view, like training, starts at the first action with a frame).
+    let mcap: serde_json::Value = serde_json::from_str(&run_python("mcap_dump.py", &[&file])).expect("mcap_dump.py prints JSON");
+    let recorded: Vec<Vec<f64>> = mcap["topics"]["/mcr/action"]["samples"]
+        .as_array()
+        .expect("actions in the episode")
+        .iter()
+        .map(|s| s["data"].as_array().expect("data").iter().filter_map(serde_json::Value::as_f64).collect())
+        .collect();
+    assert!(recorded.len() >= steps);
+    let tail = &recorded[recorded.len() - steps..];
+    let drawn: Vec<Vec<f64>> = entity("/action")["scalars"]
+        .as_array()
+        .expect("scalars")
+        .iter()
+        .map(|row| row.as_array().expect("a row").iter().filter_map(serde_json::Value::as_f64).collect())
+        .collect();
+    assert_eq!(drawn, tail, "the drawn actions differ from the episode's");
+
+    // The start and the verdict as events.
+    let episode = mcr::record::Episode::open(&file).expect("episode");
+    let texts: Vec<&str> = entity("/events")["texts"].as_array().expect("texts").iter().filter_map(serde_json::Value::as_str).collect();
+    let verdict = if episode.meta.success == Some(true) { "episode end: succeeded" } else { "episode end: failed" };
+    assert!(texts.first().is_some_and(|t| t.starts_with("episode start: lift")) && texts.last() == Some(&verdict), "{texts:?}");
+
+    // A view target that is not one says what is.
+    let err = mcr_err(&["view", file.to_str().expect("utf-8"), "--rerun", "save=out.txt"]);
+    assert!(err.contains("must end in .rrd"), "{err}");
+}
