@@ -135,8 +135,10 @@ pub struct View {
     dropped: Arc<AtomicU64>,
     /// The newest step handed in: where events go on the step timeline.
     step: Arc<AtomicU64>,
-    thread: Arc<std::sync::Mutex<Option<std::thread::JoinHandle<Result<(), ViewError>>>>>,
+    thread: Arc<std::sync::Mutex<Option<LoggingThread>>>,
 }
+
+type LoggingThread = std::thread::JoinHandle<Result<(), ViewError>>;
 
 /// Steps that may wait for the logging thread: about a second at the control rate.
 const QUEUE: usize = 16;
