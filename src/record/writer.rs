@@ -388,8 +388,6 @@ impl Output {
     }
 }
 
-/// `m` as JPEG; the alpha of rgba8/bgra8 is dropped. A frame whose size fields disagree with
-/// its data is an error, not a panic.
 /// A mono8 mask as image_transport's PNG form (a binary mask is a few kilobytes so).
 fn encode_png_mask(m: &msg::Image) -> Result<msg::CompressedImage, String> {
     use image::ImageEncoder;
@@ -403,6 +401,8 @@ fn encode_png_mask(m: &msg::Image) -> Result<msg::CompressedImage, String> {
     Ok(msg::CompressedImage { header: m.header.clone(), format: "mono8; png compressed".into(), data: out })
 }
 
+/// `m` as JPEG; the alpha of rgba8/bgra8 is dropped. A frame whose size fields disagree with
+/// its data is an error, not a panic.
 fn encode_jpeg(m: &msg::Image, quality: u8) -> Result<msg::CompressedImage, String> {
     let (color, channels) = match m.encoding.as_str() {
         "rgb8" | "rgba8" => (jpeg_encoder::ColorType::Rgb, if m.encoding == "rgb8" { 3 } else { 4 }),
