@@ -4,14 +4,23 @@
 # set up).
 set -euo pipefail
 ROOT=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
+# Clippy with -D warnings on every target, run the way `cargo clippy` runs it: clippy-driver as
+# the compiler of this crate's own targets (RUSTC_WORKSPACE_WRAPPER, lints from CLIPPY_ARGS).
+# Set here, it lints inside the one release build that setup, the binary and the tests share, so
+# the ≈600 dependencies are compiled once instead of once more in check mode for a separate
+# `cargo clippy` pass (in check mode they are compiled again, not reused).
+CLIPPY_DRIVER=$(command -v clippy-driver) || {
+    echo "[test] clippy-driver not found: rustup component add clippy" >&2
+    exit 1
+}
+export RUSTC_WORKSPACE_WRAPPER="$CLIPPY_DRIVER"
+export CLIPPY_ARGS="-D__CLIPPY_HACKERY__warnings__CLIPPY_HACKERY__"
 "$ROOT/scripts/setup.sh"
 cd "$ROOT"
 echo "[test] cargo fmt --check" >&2
 cargo fmt --check
-echo "[test] cargo clippy --all-targets -- -D warnings" >&2
-# In the release profile, so build scripts (libtorch's C++ shim, aws-lc) and proc macros are
-# built once for clippy, the binary and the tests.
-cargo clippy --release --all-targets --locked -- -D warnings
+echo "[test] clippy -D warnings on all targets, in the release build of the tests" >&2
+cargo test --release --locked --no-run
 if [ $# -gt 0 ]; then
     # A filter or test-harness flags from the caller: one run, as given.
     exec cargo test --release --locked -- "$@"

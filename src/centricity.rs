@@ -68,6 +68,13 @@ impl GradCam {
     }
 }
 
+/// Grad-CAM drawn over the crop in a live view (`--gradcam`), on the view's own thread.
+impl crate::view::Attention for GradCam {
+    fn heatmap(&mut self, frame: &ImageFrame) -> Result<Vec<f32>, String> {
+        GradCam::heatmap(self, frame).map_err(|e| e.to_string())
+    }
+}
+
 /// The hottest [`TOP_SHARE`] of `heatmap`'s pixels (ties at the threshold included). An all-zero
 /// map marks nothing.
 pub fn binarise(heatmap: &[f32]) -> Vec<bool> {

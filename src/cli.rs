@@ -127,6 +127,13 @@ pub struct CentricityArgs {
     /// Folder for overlay PNGs (one per scored frame) and centricity.json.
     #[arg(long)]
     pub out: Option<PathBuf>,
+    /// Show the scored frames in rerun, one after another on the step timeline: the crop with
+    /// the Grad-CAM (red) and the mask (green) over it, and the Jaccard index as a series.
+    #[arg(long, value_name = "spawn|connect[=URL]|save=FILE.rrd|serve")]
+    pub rerun: Option<mcr::view::Target>,
+    /// Launch config whose calibration files draw the camera and the workspace in that view.
+    #[arg(long, default_value = "launch_configs/sim.toml")]
+    pub config: PathBuf,
 }
 
 #[derive(Debug, Args)]
@@ -157,6 +164,9 @@ pub struct SimArgs {
     /// Stop after this much simulated time.
     #[arg(long)]
     pub duration_s: Option<f64>,
+    /// Draw the cell at the camera's rate: its frame, the arm, the task object.
+    #[command(flatten)]
+    pub view: ViewArg,
 }
 
 /// How camera frames are stored.
@@ -254,6 +264,9 @@ pub struct CollectArgs {
     /// (on /mcr/segmentation, for `mcr centricity`).
     #[arg(long)]
     pub segmentation: bool,
+    /// One recording per demo (FILE-<episode>.rrd each when saving several).
+    #[command(flatten)]
+    pub view: ViewArg,
 }
 
 #[derive(Debug, Args)]
@@ -410,8 +423,16 @@ pub struct EvalArgs {
     pub robot_config: PathBuf,
     #[command(flatten)]
     pub compute: ComputeArgs,
+    /// One recording per trial in-process (FILE-<trial>.rrd each when saving several), the
+    /// whole session with --robot.
     #[command(flatten)]
     pub view: ViewArg,
+    /// With --rerun: the encoder's Grad-CAM (feature-norm target, as `mcr centricity`) over the
+    /// crop of every new frame. A backward pass per frame on the view's thread: the view drops
+    /// frames it cannot keep up with; on the robot it also takes CPU from the loop, so it is off
+    /// by default.
+    #[arg(long, requires = "rerun")]
+    pub gradcam: bool,
 }
 
 #[derive(Debug, Args)]

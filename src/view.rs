@@ -1,5 +1,6 @@
 //! What the robot sees, for a person: rerun views of a running control loop (`--rerun` on
-//! `mcr run`, `mcr teleop`, `mcr eval --robot`) and of recorded episodes (`mcr view`), in one
+//! `mcr run`, `mcr teleop`, `mcr eval`, `mcr collect`), of the stand-in cell (`mcr sim`), of
+//! recorded episodes (`mcr view`) and of an encoder's attention (`mcr centricity`), in one
 //! layout.
 //!
 //! The layout, by entity (rerun's default views group them by their first part):
@@ -7,7 +8,9 @@
 //!   the safety filter's workspace box, the camera's pose and pinhole from the calibration with
 //!   the frame in it (`world/camera/image`, JPEG), and the commanded flange velocity as an arrow
 //!   (metres per second drawn as metres);
-//! - `encoder/crop`: the 224² crop the encoder sees;
+//! - `encoder/crop`: the 224² crop the encoder sees, with its Grad-CAM over it where asked for
+//!   (`encoder/crop/gradcam`, red by heat) and the gripper-and-objects mask (`encoder/crop/mask`);
+//! - `world/object`: the task object, where the stand-in knows it;
 //! - time series, one plot per group with a named line per dimension: `proprio/joints`,
 //!   `proprio/flange`, `proprio/gripper`, `action` (the actor's raw action), `command/linear`,
 //!   `command/angular`, `command/gripper` (after the safety filter), `timing` (image age,
@@ -16,7 +19,8 @@
 //!
 //! Timelines: `step` (the loop's step index) and `stamp` (the command's or the recorded
 //! message's time). Logging never blocks the control thread: steps go through a bounded queue to
-//! a thread of its own, which encodes and logs them; a full queue drops the step and counts it.
+//! a thread of its own, which encodes and logs them (and runs the Grad-CAM backward pass, when
+//! asked for); a full queue drops the step and counts it.
 
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -61,11 +65,41 @@ impl std::str::FromStr for Target {
     }
 }
 
+impl Target {
+    /// Where episode `name` of a run goes: a save target gets one file per episode when there
+    /// are `several`, FILE-<episode>.rrd; the others stream each episode as a recording of its own.
+    pub fn for_episode(&self, name: &str, several: bool) -> Target {
+        match self {
+            Target::Save(path) if several => {
+                let stem = path.file_stem().map_or_else(String::new, |s| s.to_string_lossy().into_owned());
+                Target::Save(path.with_file_name(format!("{stem}-{name}.rrd")))
+            }
+            _ => self.clone(),
+        }
+    }
+}
+
+/// What the encoder attends to in a frame: a heat map over its 224² crop, row-major in [0, 1]
+/// (`centricity::GradCam`). It runs on the view's thread, never on the control thread; a slow
+/// one makes the view drop steps, not the loop wait.
+pub trait Attention: Send {
+    fn heatmap(&mut self, frame: &ImageFrame) -> Result<Vec<f32>, String>;
+}
+
+/// One attention shared by the views of a run (one recording per episode, one model loaded).
+pub type SharedAttention = Arc<std::sync::Mutex<dyn Attention>>;
+
 /// What does not change over a run: drawn once.
 #[derive(Debug, Clone)]
 pub struct Scene {
     pub workspace: Workspace,
     pub camera: CameraCalibration,
+}
+
+impl Scene {
+    pub fn new(workspace: &Workspace, camera: &CameraCalibration) -> Scene {
+        Scene { workspace: workspace.clone(), camera: camera.clone() }
+    }
 }
 
 /// One control step as the view shows it.
@@ -79,6 +113,8 @@ pub struct StepView {
     pub gripper: Option<f64>,
     /// What the actor answered, before the safety filter.
     pub action: Option<Action>,
+    /// The task object's position in the base frame (the stand-in knows it; the robot does not).
+    pub object: Option<[f64; 3]>,
     /// The filtered command: flange linear and angular velocity, gripper (None: left alone).
     pub command: Option<(Vector3<f64>, Vector3<f64>, Option<f64>)>,
     pub clamps: Clamps,
@@ -136,6 +172,9 @@ pub struct View {
     /// The newest step handed in: where events go on the step timeline.
     step: Arc<AtomicU64>,
     thread: Arc<std::sync::Mutex<Option<LoggingThread>>>,
+    /// Wait for room instead of dropping: for loops on a simulated clock, which lose nothing by
+    /// waiting.
+    waits: bool,
 }
 
 type LoggingThread = std::thread::JoinHandle<Result<(), ViewError>>;
@@ -144,18 +183,33 @@ type LoggingThread = std::thread::JoinHandle<Result<(), ViewError>>;
 const QUEUE: usize = 16;
 
 impl View {
-    /// Open a view named `name` on `target`, with the static scene drawn.
-    pub fn open(target: &Target, name: &str, scene: &Scene) -> Result<View, ViewError> {
+    /// Open a view named `name` on `target`, with the static scene drawn, and with `attention`
+    /// drawn over the crop of each new frame.
+    pub fn open(target: &Target, name: &str, scene: &Scene, attention: Option<SharedAttention>) -> Result<View, ViewError> {
         let (tx, rx) = crossbeam_channel::bounded(QUEUE);
-        let logger = Logger::open(target, name, scene)?;
+        let mut logger = Logger::open(target, name, scene)?;
+        logger.attend(attention);
         let thread = std::thread::Builder::new()
             .name("mcr-view".into())
             .spawn(move || logger.run(&rx))
             .map_err(|e| ViewError::Open { target: target.clone(), why: e.to_string() })?;
-        Ok(View { tx, dropped: Arc::new(AtomicU64::new(0)), step: Arc::new(AtomicU64::new(0)), thread: Arc::new(std::sync::Mutex::new(Some(thread))) })
+        Ok(View {
+            tx,
+            dropped: Arc::new(AtomicU64::new(0)),
+            step: Arc::new(AtomicU64::new(0)),
+            thread: Arc::new(std::sync::Mutex::new(Some(thread))),
+            waits: false,
+        })
     }
 
-    /// Hand a step to the view; never blocks (a full queue drops it, counted).
+    /// This view for a loop on a simulated clock (in-process episodes): a full queue makes the
+    /// loop wait, so every step is drawn. Never for a loop that drives an arm.
+    pub fn waiting(self) -> View {
+        View { waits: true, ..self }
+    }
+
+    /// Hand a step to the view; never blocks unless [`View::waiting`] (a full queue drops it,
+    /// counted).
     pub fn step(&self, step: StepView) {
         self.step.store(step.step, Ordering::Relaxed);
         self.offer(Entry::Step(Box::new(step)));
@@ -167,7 +221,8 @@ impl View {
     }
 
     fn offer(&self, entry: Entry) {
-        if self.tx.try_send(entry).is_err() {
+        let sent = if self.waits { self.tx.send(entry).is_ok() } else { self.tx.try_send(entry).is_ok() };
+        if !sent {
             self.dropped.fetch_add(1, Ordering::Relaxed);
         }
     }
@@ -199,11 +254,12 @@ pub struct Viewed<'a, H> {
     steps: u64,
     last_tick: Option<std::time::Instant>,
     holding: Option<&'static str>,
+    object: Option<[f64; 3]>,
 }
 
 impl<'a, H> Viewed<'a, H> {
     pub fn new(inner: &'a mut H, view: &'a View) -> Viewed<'a, H> {
-        Viewed { inner, view, steps: 0, last_tick: None, holding: None }
+        Viewed { inner, view, steps: 0, last_tick: None, holding: None, object: None }
     }
 }
 
@@ -236,6 +292,7 @@ impl<A: Actor, L: Link, H: Hooks<A, L>> Hooks<A, L> for Viewed<'_, H> {
         if let Some((level, text)) = said {
             self.view.event(link.now().wall_ns, level, text);
         }
+        self.object = link.object_position();
         Ok(directive)
     }
 
@@ -259,6 +316,7 @@ impl<A: Actor, L: Link, H: Hooks<A, L>> Hooks<A, L> for Viewed<'_, H> {
             // The step's output carries the joints, not the knuckle: the live view draws the
             // commanded gripper, the recorded one the measured.
             gripper: None,
+            object: self.object,
             action: o.action,
             command: moving.then_some((o.command.linear_m_s, o.command.angular_rad_s, o.command.gripper)),
             clamps: o.command.clamps,
@@ -297,6 +355,7 @@ mod sink {
         scene: Scene,
         last_frame_seq: Option<u64>,
         crop: crate::policy::preprocess::Preprocessor,
+        attention: Option<SharedAttention>,
     }
 
     fn failed(e: impl std::fmt::Display) -> ViewError {
@@ -314,9 +373,13 @@ mod sink {
                 Target::Serve => builder.serve_grpc().map_err(|e| e.to_string()),
             };
             let rec = opened.map_err(|why| ViewError::Open { target: target.clone(), why })?;
-            let logger = Logger { rec, scene: scene.clone(), last_frame_seq: None, crop: Default::default() };
+            let logger = Logger { rec, scene: scene.clone(), last_frame_seq: None, crop: Default::default(), attention: None };
             logger.draw_scene()?;
             Ok(logger)
+        }
+
+        pub fn attend(&mut self, attention: Option<SharedAttention>) {
+            self.attention = attention;
         }
 
         pub fn run(mut self, rx: &crossbeam_channel::Receiver<Entry>) -> Result<(), ViewError> {
@@ -338,6 +401,8 @@ mod sink {
         fn draw_scene(&self) -> Result<(), ViewError> {
             let rec = &self.rec;
             rec.log_static("world", &rerun::ViewCoordinates::RIGHT_HAND_Z_UP()).map_err(failed)?;
+            rec.log_static("encoder/crop/mask", &rerun::AnnotationContext::new([(1, "gripper and task objects", rerun::Rgba32::from_rgb(40, 255, 40))]))
+                .map_err(failed)?;
             for (path, names) in SERIES {
                 rec.log_static(path, &rerun::SeriesLines::new().with_names(names.iter().copied())).map_err(failed)?;
             }
@@ -412,6 +477,11 @@ mod sink {
             if let Some(g) = s.gripper {
                 self.series("proprio/gripper", &[g])?;
             }
+            if let Some(p) = s.object {
+                self.rec
+                    .log("world/object", &rerun::Points3D::new([p.map(|v| v as f32)]).with_radii([0.02f32]).with_labels(["task object"]))
+                    .map_err(failed)?;
+            }
             if let Some(a) = &s.action {
                 let (p, r) = (a.delta_position_m, a.delta_rotation_rad);
                 self.series("action", &[p.x, p.y, p.z, r.x, r.y, r.z, a.gripper])?;
@@ -445,7 +515,41 @@ mod sink {
             jpeg_encoder::Encoder::new(&mut jpeg, 85).encode(&rgb, frame.width as u16, frame.height as u16, jpeg_encoder::ColorType::Rgb).map_err(failed)?;
             self.rec.log("world/camera/image", &rerun::EncodedImage::from_file_contents(jpeg).with_media_type(rerun::MediaType::JPEG)).map_err(failed)?;
             let crop = self.crop.crop_rgb(frame.width, frame.height, rgb).map_err(failed)?;
-            self.rec.log("encoder/crop", &rerun::Image::from_rgb24(crop.rgb, [crop.width, crop.height])).map_err(failed)
+            self.rec.log("encoder/crop", &rerun::Image::from_rgb24(crop.rgb, [crop.width, crop.height])).map_err(failed)?;
+            let Some(attention) = &self.attention else { return Ok(()) };
+            let heat = attention.lock().unwrap_or_else(std::sync::PoisonError::into_inner).heatmap(frame);
+            match heat {
+                Ok(heat) => self.heatmap(&heat),
+                // The picture lacks its overlay; the loop and the rest of the view go on.
+                Err(why) => self
+                    .rec
+                    .log("events", &rerun::TextLog::new(format!("no Grad-CAM for this frame: {why}")).with_level(rerun::TextLogLevel::WARN))
+                    .map_err(failed),
+            }
+        }
+
+        /// A heat map over the crop, red with its heat as opacity.
+        pub fn heatmap(&self, heat: &[f32]) -> Result<(), ViewError> {
+            let side = crate::policy::preprocess::CROP;
+            if heat.len() != (side * side) as usize {
+                return Err(ViewError::Log(format!("a heat map must be {side}² values, not {}", heat.len())));
+            }
+            let rgba: Vec<u8> = heat.iter().flat_map(|h| [255, 0, 0, (h.clamp(0.0, 1.0) * 0.6 * 255.0) as u8]).collect();
+            self.rec.log("encoder/crop/gradcam", &rerun::Image::from_rgba32(rgba, [side, side]).with_draw_order(1.0)).map_err(failed)
+        }
+
+        /// A mask over the crop, as class 1 of the annotation context.
+        pub fn mask(&self, mask: &[bool]) -> Result<(), ViewError> {
+            let side = crate::policy::preprocess::CROP;
+            let classes: Vec<u8> = mask.iter().map(|&m| u8::from(m)).collect();
+            let format = rerun::datatypes::ImageFormat::segmentation([side, side], rerun::datatypes::ChannelDatatype::U8);
+            let image = rerun::SegmentationImage::new(classes, format).with_opacity(0.35).with_draw_order(2.0);
+            self.rec.log("encoder/crop/mask", &image).map_err(failed)
+        }
+
+        pub fn series_at(&self, path: &str, step: u64, stamp_ns: i64, values: &[f64]) -> Result<(), ViewError> {
+            self.at(step, stamp_ns);
+            self.series(path, values)
         }
 
         /// The arm's frames base → joints → flange → fingertips, and the commanded velocity.
@@ -488,6 +592,22 @@ mod sink {
             match *self {}
         }
 
+        pub fn attend(&mut self, _: Option<SharedAttention>) {
+            match *self {}
+        }
+
+        pub fn heatmap(&self, _: &[f32]) -> Result<(), ViewError> {
+            match *self {}
+        }
+
+        pub fn mask(&self, _: &[bool]) -> Result<(), ViewError> {
+            match *self {}
+        }
+
+        pub fn series_at(&self, _: &str, _: u64, _: i64, _: &[f64]) -> Result<(), ViewError> {
+            match *self {}
+        }
+
         pub fn finish(self) -> Result<(), ViewError> {
             match self {}
         }
@@ -503,14 +623,7 @@ pub fn recorded(episodes: &[crate::record::Episode], target: &Target, scene: &Sc
     let mut drawn = Vec::new();
     for (i, e) in episodes.iter().enumerate() {
         let name = e.path.file_stem().map_or_else(|| format!("episode {i}"), |s| s.to_string_lossy().into_owned());
-        // A save target gets one file per episode when there are several: FILE-<episode>.rrd.
-        let target = match target {
-            Target::Save(path) if episodes.len() > 1 => {
-                let stem = path.file_stem().map_or_else(String::new, |s| s.to_string_lossy().into_owned());
-                Target::Save(path.with_file_name(format!("{stem}-{name}.rrd")))
-            }
-            _ => target.clone(),
-        };
+        let target = target.for_episode(&name, episodes.len() > 1);
         let steps = e.steps().map_err(|err| ViewError::Log(err.to_string()))?;
         let mut logger = Logger::open(&target, &name, scene)?;
         let meta = &e.meta;
@@ -538,4 +651,44 @@ pub fn recorded(episodes: &[crate::record::Episode], target: &Target, scene: &Sc
         drawn.push(steps.len());
     }
     Ok(drawn)
+}
+
+/// One frame scored for manipulation centricity: its crop, where the encoder attends, the mask
+/// of the gripper and the task's objects, and their Jaccard index.
+pub struct ScoredFrame<'a> {
+    pub episode: &'a str,
+    pub frame: &'a ImageFrame,
+    pub heatmap: &'a [f32],
+    pub mask: &'a [bool],
+    pub jaccard: f64,
+}
+
+/// A centricity run as one recording (`mcr centricity --rerun`): on the `step` timeline, one
+/// scored frame after another with the heat map and the mask over its crop, the Jaccard index as
+/// a series, and which episode and frame each is as an event.
+pub struct CentricityView {
+    logger: Logger,
+    next: u64,
+}
+
+impl CentricityView {
+    pub fn open(target: &Target, name: &str, scene: &Scene) -> Result<CentricityView, ViewError> {
+        let logger = Logger::open(target, name, scene)?;
+        Ok(CentricityView { logger, next: 0 })
+    }
+
+    pub fn frame(&mut self, scored: &ScoredFrame<'_>) -> Result<(), ViewError> {
+        let step = self.next;
+        self.next += 1;
+        let stamp_ns = crate::wire::wall_ns();
+        self.logger.step(&StepView { step, stamp_ns, frame: Some(Frame::Recorded(scored.frame.clone())), ..StepView::default() })?;
+        self.logger.heatmap(scored.heatmap)?;
+        self.logger.mask(scored.mask)?;
+        self.logger.series_at("centricity/jaccard", step, stamp_ns, &[scored.jaccard])?;
+        self.logger.event(step, stamp_ns, Level::Info, &format!("{}: Jaccard {:.3}", scored.episode, scored.jaccard))
+    }
+
+    pub fn finish(self) -> Result<(), ViewError> {
+        self.logger.finish()
+    }
 }

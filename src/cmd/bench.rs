@@ -215,7 +215,7 @@ pub fn control_loop(args: &BenchLoopArgs) -> anyhow::Result<()> {
     let mut off = StepLog::default();
     let finished = mcr::control::runtime::run(&mut control, &link, &out, &mut off, n);
     let mut stats = finished.map_err(|e| anyhow::anyhow!("{e}"))?.stats;
-    let view = super::open_view(&args.view, "mcr bench loop", &setup)?;
+    let view = super::open_view(&args.view, "mcr bench loop", &mcr::view::Scene::new(&setup.workspace, &setup.camera), None)?;
     let mut on = None;
     if let Some(view) = &view {
         let mut steps = StepLog::default();

@@ -1,5 +1,7 @@
 //! `mcr centricity`: an encoder's manipulation centricity over episodes recorded with masks.
 
+use std::path::{Path, PathBuf};
+
 use anyhow::{bail, Context};
 
 use mcr::centricity::{binarise, crop_mask, jaccard, overlay, GradCam, TOP_SHARE};
@@ -17,17 +19,27 @@ struct Scored {
     jaccard: f64,
 }
 
+/// The encoder file of a policy bundle, checked against the hash it was trained with.
+fn bundle_encoder(bundle: &Path) -> anyhow::Result<PathBuf> {
+    let manifest = mcr::policy::Manifest::read(bundle)?;
+    let path = bundle.join(&manifest.encoder.file);
+    if mcr::weights::file_sha256(&path)? != manifest.encoder.sha256 {
+        bail!("{} is not the encoder {} was trained with (its sha256 differs)", path.display(), bundle.display());
+    }
+    Ok(path)
+}
+
+/// Grad-CAM of a policy bundle's encoder, for a live view (`--gradcam`).
+pub fn bundle_attention(bundle: &Path) -> anyhow::Result<mcr::view::SharedAttention> {
+    let path = bundle_encoder(bundle)?;
+    let encoder = TrainableEncoder::load(&path).with_context(|| format!("loading {} for Grad-CAM", path.display()))?;
+    Ok(std::sync::Arc::new(std::sync::Mutex::new(GradCam::new(encoder))))
+}
+
 pub fn run(args: &CentricityArgs) -> anyhow::Result<()> {
     let file = match (&args.encoder, &args.policy) {
         (Some(path), _) => Some(path.clone()),
-        (None, Some(bundle)) => {
-            let manifest = mcr::policy::Manifest::read(bundle)?;
-            let path = bundle.join(&manifest.encoder.file);
-            if mcr::weights::file_sha256(&path)? != manifest.encoder.sha256 {
-                bail!("{} is not the encoder {} was trained with (its sha256 differs)", path.display(), bundle.display());
-            }
-            Some(path)
-        }
+        (None, Some(bundle)) => Some(bundle_encoder(bundle)?),
         (None, None) => None,
     };
     let (encoder, name) = match file {
@@ -41,6 +53,13 @@ pub fn run(args: &CentricityArgs) -> anyhow::Result<()> {
     if let Some(out) = &args.out {
         std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     }
+    let mut view = match &args.rerun {
+        Some(target) => {
+            let setup = mcr::config::SimSetup::load(&args.config)?;
+            Some(mcr::view::CentricityView::open(target, &format!("mcr centricity {name}"), &mcr::view::Scene::new(&setup.workspace, &setup.camera))?)
+        }
+        None => None,
+    };
     let files = mcr::record::episode_files(&args.demos)?;
     let bar = super::progress_bar(files.len() as u64, "Grad-CAM {bar:30} {pos}/{len} episodes {elapsed}");
     let mut scored = Vec::new();
@@ -64,11 +83,17 @@ pub fn run(args: &CentricityArgs) -> anyhow::Result<()> {
                 image::save_buffer(&png, &overlay(frame, &heat, &mask)?, CROP, CROP, image::ExtendedColorType::Rgb8)
                     .with_context(|| format!("writing {}", png.display()))?;
             }
+            if let Some(view) = &mut view {
+                view.frame(&mcr::view::ScoredFrame { episode: &format!("{stem} frame {i}"), frame, heatmap: &heat, mask: &mask, jaccard: j })?;
+            }
             scored.push(Scored { episode: stem.clone(), task: episode.meta.task.clone(), frame: i, jaccard: j });
         }
         bar.inc(1);
     }
     bar.finish_and_clear();
+    if let Some(view) = view {
+        view.finish()?;
+    }
     if scored.is_empty() {
         bail!("no frame of {} shows the gripper or the task's objects inside the encoder's crop", args.demos.display());
     }

@@ -56,6 +56,7 @@ fn collect_demos(setup: &SimSetup, args: &CollectArgs) -> anyhow::Result<Vec<Pat
     let mut cell = Cell::new(task, &setup.camera, &setup.home)?;
     let filter = SafetyFilter::new(setup.limits.clone(), setup.workspace.clone());
     let options = record_options(image);
+    let views = super::EpisodeViews::new(&args.view, setup, episodes, None);
     let bar = super::progress_bar(u64::from(episodes), "collecting {msg} demos {bar:30} {pos}/{len} {elapsed}");
     bar.set_message(task.name());
     let (mut kept, mut failed) = (Vec::new(), 0);
@@ -69,10 +70,13 @@ fn collect_demos(setup: &SimSetup, args: &CollectArgs) -> anyhow::Result<Vec<Pat
             steps_after_success: 5,
             camera_rate_hz: setup.config.camera.rate_hz,
             gripper: setup.config.gripper.clone(),
+            view: views.open(&format!("{task}_{seed:05}"))?,
         };
         let mut expert = Expert { period_s: spec.period_s };
         let recording = Recording { segmentation, ..scripted(setup, task, spec.start, &path, &options)? };
-        let outcome = record_episode(setup, &mut cell, &spec, Driver::Scripted(&mut expert), &filter, recording)?;
+        let recorded = record_episode(setup, &mut cell, &spec, Driver::Scripted(&mut expert), &filter, recording);
+        super::end_episode_view(spec.view, recorded.as_ref().map(|o| o.success));
+        let outcome = recorded?;
         if outcome.success || keep_failures {
             kept.push(path);
         } else {
@@ -220,6 +224,7 @@ pub fn dataset(args: &DatasetArgs) -> anyhow::Result<()> {
             steps_after_success: 10,
             camera_rate_hz: CONTROL_RATE_HZ,
             gripper: setup.config.gripper.clone(),
+            view: None,
         };
         let outcome =
             record_episode(&setup, &mut cell, &spec, Driver::Scripted(script.as_mut()), &filter, scripted(&setup, task, spec.start, &path, &options)?)?;
@@ -297,6 +302,7 @@ pub fn replay(args: &ReplayArgs) -> anyhow::Result<()> {
         steps_after_success: usize::MAX,
         camera_rate_hz: setup.config.camera.rate_hz,
         gripper: setup.config.gripper.clone(),
+        view: None,
     };
     let outcome = run_episode(&mut cell, &spec, Driver::Scripted(&mut Playback { actions: actions.into_iter() }), &filter, None)?;
     let Some(path) = align_path(&outcome.ee_path, &recorded_path, (period_s * 1e9).round() as i64) else {

@@ -221,7 +221,8 @@ fn robot_eval(args: &EvalArgs) -> anyhow::Result<()> {
         started: None,
         status: "reset the scene, then press space to start trial 1".to_owned(),
     };
-    let view = super::open_view(&args.view, &format!("mcr eval --robot {}", args.task), &setup)?;
+    let attention = gradcam(args)?;
+    let view = super::open_view(&args.view, &format!("mcr eval --robot {}", args.task), &mcr::view::Scene::new(&setup.workspace, &setup.camera), attention)?;
     let finished = mcr::view::run_viewed(&mut control, &link, &out, &mut trials, None, view.as_ref());
     link.shutdown();
     super::close_view(view);
@@ -238,12 +239,20 @@ fn robot_eval(args: &EvalArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// The Grad-CAM `--gradcam` asks for: of the policy's own encoder.
+fn gradcam(args: &EvalArgs) -> anyhow::Result<Option<mcr::view::SharedAttention>> {
+    if !args.gradcam {
+        return Ok(None);
+    }
+    if args.robot {
+        tracing::warn!("--gradcam on the robot: a backward pass per frame shares the CPU with the control loop");
+    }
+    Ok(Some(super::centricity::bundle_attention(&args.policy)?))
+}
+
 pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
     if args.robot {
         return robot_eval(args);
-    }
-    if args.view.rerun.is_some() {
-        anyhow::bail!("--rerun shows the loop of `mcr eval --robot` (run it against `mcr sim` to watch the stand-in); in-process trials have no live view yet");
     }
     let setup = SimSetup::load(&args.config)?;
     let compute = super::compute(&args.compute)?;
@@ -265,12 +274,14 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
     let mut cell = Cell::new(args.task, &setup.camera, &setup.home)?;
     let filter = SafetyFilter::new(setup.limits.clone(), setup.workspace.clone());
     let mut policy = policy;
+    let views = super::EpisodeViews::new(&args.view, &setup, args.trials, gradcam(args)?);
     let progress = bar("rollouts {bar:30} {pos}/{len} {msg} {elapsed}");
     progress.set_length(u64::from(args.trials));
     let mut successes = 0;
     for trial in 0..args.trials {
         let seed = args.seed + u64::from(trial);
         let start = args.start.at(seed)?;
+        let name = format!("{}_trial{trial:02}_seed{seed}", args.task);
         let spec = EpisodeSpec {
             start,
             period_s: 1.0 / rate,
@@ -278,18 +289,23 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
             steps_after_success: 0,
             camera_rate_hz: setup.config.camera.rate_hz,
             gripper: setup.config.gripper.clone(),
+            view: views.open(&name)?,
         };
         let started = std::time::Instant::now();
-        let (outcome, recording) = if args.record {
-            let path = out.join(format!("{}_trial{trial:02}_seed{seed}.mcap", args.task));
+        let mut rollout = || -> anyhow::Result<_> {
+            if !args.record {
+                return Ok((run_episode(&mut cell, &spec, Driver::Observing(&mut policy), &filter, None)?, None));
+            }
+            let path = out.join(format!("{name}.mcap"));
             let mut meta: EpisodeMeta = super::demos::episode_meta(&setup, args.task, start, Operator::Policy, mcr::wire::wall_ns())?;
             meta.control_rate_hz = rate;
             let recording = super::demos::Recording { path: &path, options: &super::demos::record_options(ImageStorage::Jpeg), meta, segmentation: false };
             let outcome = super::demos::record_episode(&setup, &mut cell, &spec, Driver::Observing(&mut policy), &filter, recording)?;
-            (outcome, Some(path))
-        } else {
-            (run_episode(&mut cell, &spec, Driver::Observing(&mut policy), &filter, None)?, None)
+            Ok((outcome, Some(path)))
         };
+        let rolled = rollout();
+        super::end_episode_view(spec.view, rolled.as_ref().map(|(o, _)| o.success));
+        let (outcome, recording) = rolled?;
         successes += usize::from(outcome.success);
         let p = outcome.final_object_position;
         let entry = TrialLog {

@@ -54,13 +54,51 @@ fn compute(args: &ComputeArgs) -> anyhow::Result<mcr::policy::Compute> {
     Ok(mcr::policy::Compute { device: mcr::policy::parse_device(&args.device)?, precision: args.precision })
 }
 
-/// The live view `--rerun` asks for, drawing `setup`'s workspace and camera; None without it.
-fn open_view(arg: &ViewArg, name: &str, setup: &mcr::config::RobotSetup) -> anyhow::Result<Option<mcr::view::View>> {
+/// The live view `--rerun` asks for, drawing `scene` (and `attention` over the crop); None
+/// without it.
+fn open_view(arg: &ViewArg, name: &str, scene: &mcr::view::Scene, attention: Option<mcr::view::SharedAttention>) -> anyhow::Result<Option<mcr::view::View>> {
     let Some(target) = &arg.rerun else { return Ok(None) };
-    let scene = mcr::view::Scene { workspace: setup.workspace.clone(), camera: setup.camera.clone() };
-    let view = mcr::view::View::open(target, name, &scene)?;
+    let view = mcr::view::View::open(target, name, scene, attention)?;
     tracing::info!("rerun view: {target:?}");
     Ok(Some(view))
+}
+
+/// Views of a run of in-process episodes (`--rerun` on `mcr collect` and `mcr eval`): one
+/// recording per episode, named and saved as `mcr view` names and saves them. The episodes run
+/// on a simulated clock, so they wait for the view rather than have it drop steps.
+struct EpisodeViews {
+    target: Option<mcr::view::Target>,
+    scene: mcr::view::Scene,
+    several: bool,
+    attention: Option<mcr::view::SharedAttention>,
+}
+
+impl EpisodeViews {
+    fn new(arg: &ViewArg, setup: &mcr::config::SimSetup, episodes: u32, attention: Option<mcr::view::SharedAttention>) -> EpisodeViews {
+        if let Some(target) = &arg.rerun {
+            tracing::info!("rerun view: {target:?}, one recording per episode");
+        }
+        EpisodeViews { target: arg.rerun.clone(), scene: mcr::view::Scene::new(&setup.workspace, &setup.camera), several: episodes > 1, attention }
+    }
+
+    /// The view of episode `name`, None without `--rerun`.
+    fn open(&self, name: &str) -> anyhow::Result<Option<mcr::view::View>> {
+        let Some(target) = &self.target else { return Ok(None) };
+        Ok(Some(mcr::view::View::open(&target.for_episode(name, self.several), name, &self.scene, self.attention.clone())?.waiting()))
+    }
+}
+
+/// Close an episode's view with its verdict, or with why it has none (a failed or interrupted
+/// episode is flushed too: the view shows how it went).
+fn end_episode_view<E: std::fmt::Display>(view: Option<mcr::view::View>, verdict: Result<bool, E>) {
+    let Some(v) = &view else { return };
+    let (level, text) = match verdict {
+        Ok(true) => (mcr::view::Level::Info, "episode end: succeeded".to_owned()),
+        Ok(false) => (mcr::view::Level::Info, "episode end: failed".to_owned()),
+        Err(e) => (mcr::view::Level::Error, format!("episode stopped: {e:#}")),
+    };
+    v.event(mcr::wire::wall_ns(), level, text);
+    close_view(view);
 }
 
 /// Flush the view and say what it dropped; its failure is reported, not the command's.

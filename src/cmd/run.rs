@@ -103,7 +103,7 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
 
     let (link, mut control, out) = build(&setup, policy, setup.domain_id()?, None)?;
     tracing::info!("control loop at {} Hz; {:?} commands on {}", c.control.rate_hz, c.output.interface, c.output.topic);
-    let view = super::open_view(&args.view, "mcr run", &setup)?;
+    let view = super::open_view(&args.view, "mcr run", &mcr::view::Scene::new(&setup.workspace, &setup.camera), None)?;
     let finished = mcr::view::run_viewed(&mut control, &link, &out, &mut Plain, None, view.as_ref());
     let counters = link.counters.summary();
     link.shutdown();

@@ -15,7 +15,10 @@ pub fn run(args: &SimArgs) -> anyhow::Result<()> {
     for signal in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
         signal_hook::flag::register(signal, Arc::clone(&stop)).context("installing signal handlers")?;
     }
-    let stats = mcr::sim::node::run(&setup, args.task, args.start.at(args.seed)?, setup.domain_id()?, &stop, args.duration_s)?;
-    tracing::info!("stopped: {}", stats.summary());
+    let scene = mcr::view::Scene::new(&setup.workspace, &setup.camera);
+    let view = super::open_view(&args.view, &format!("mcr sim {}", args.task), &scene, None)?;
+    let ran = mcr::sim::node::run(&setup, args.task, args.start.at(args.seed)?, setup.domain_id()?, &stop, args.duration_s, view.as_ref());
+    super::close_view(view);
+    tracing::info!("stopped: {}", ran?.summary());
     Ok(())
 }

@@ -315,7 +315,7 @@ pub fn run(args: &TeleopArgs) -> anyhow::Result<()> {
     let (link, mut control, out) = super::run::build(&setup, Keys::default(), setup.domain_id()?, Some(t.camera_info_topic.clone()))?;
     let expert = if scripted { Some(ExpertFeed::open(setup.domain_id()?, &format!("{}_expert_feed", c.ros.node_name))?) } else { None };
     let period = Duration::from_secs_f64(1.0 / c.control.rate_hz);
-    let view = super::open_view(&args.view, &format!("mcr teleop {}", args.task), &setup)?;
+    let view = super::open_view(&args.view, &format!("mcr teleop {}", args.task), &mcr::view::Scene::new(&setup.workspace, &setup.camera), None)?;
     let raw = if interactive { Some(RawTerminal::enter()?) } else { None };
     let mut session = Session {
         args,

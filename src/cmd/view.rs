@@ -10,7 +10,7 @@ pub fn run(args: &ViewArgs) -> anyhow::Result<()> {
     let episodes =
         episode_files(&args.path)?.iter().map(|p| Episode::open(p).with_context(|| format!("opening {}", p.display()))).collect::<anyhow::Result<Vec<_>>>()?;
     anyhow::ensure!(!episodes.is_empty(), "no .mcap episodes in {}", args.path.display());
-    let scene = mcr::view::Scene { workspace: setup.workspace.clone(), camera: setup.camera.clone() };
+    let scene = mcr::view::Scene::new(&setup.workspace, &setup.camera);
     let drawn = mcr::view::recorded(&episodes, &args.rerun, &scene)?;
     for (e, steps) in episodes.iter().zip(drawn) {
         println!("{}: {steps} steps", e.path.display());

@@ -40,6 +40,11 @@ pub trait Link {
     fn wait(&mut self) -> bool;
     /// The link's counters, for the periodic summary.
     fn summary(&self) -> String;
+    /// The task object's position in the base frame, where the link knows it (the in-process
+    /// stand-in; a robot does not), for views.
+    fn object_position(&self) -> Option<[f64; 3]> {
+        None
+    }
 }
 
 /// The robot's link: the ROS thread, the wall clock, sleeping to each tick.

@@ -20,6 +20,7 @@ use crate::record::{RecorderHandle, Sample};
 use crate::robot::joints::JointMap;
 use crate::robot::safety::SafetyFilter;
 use crate::spaces::{Action, ImageFrame, Observation, JOINT_NAMES};
+use crate::view::{View, Viewed};
 use crate::wire::{Outbound, Received, StampedFrame};
 
 /// An operator that reads the scene itself rather than the camera: the scripted experts, play,
@@ -90,6 +91,8 @@ pub struct EpisodeSpec {
     pub camera_rate_hz: f64,
     /// The gripper's joint in the joint states and its position when closed.
     pub gripper: GripperSection,
+    /// Draw every step here (`--rerun`).
+    pub view: Option<View>,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -139,7 +142,11 @@ pub fn run_episode(
     };
     let mut link = CellLink::start(cell, spec, record)?;
     let mut judge = Judge { spec, outcome: EpisodeOutcome::empty(), after_success: 0 };
-    let finished = runtime::run_on(&mut control, &mut link, &out, &mut judge, Some(spec.max_steps as u64));
+    let max_steps = Some(spec.max_steps as u64);
+    let finished = match &spec.view {
+        Some(view) => runtime::run_on(&mut control, &mut link, &out, &mut Viewed::new(&mut judge, view), max_steps),
+        None => runtime::run_on(&mut control, &mut link, &out, &mut judge, max_steps),
+    };
     if let Some(e) = link.failure.take() {
         return Err(e.into());
     }
@@ -414,5 +421,10 @@ impl Link for CellLink<'_> {
 
     fn summary(&self) -> String {
         format!("cell time {:.2} s", self.cell.time())
+    }
+
+    fn object_position(&self) -> Option<[f64; 3]> {
+        let p = self.cell.task_object_position();
+        Some([p.x, p.y, p.z])
     }
 }

@@ -5,9 +5,11 @@
 //! images at 30 Hz) with header stamps on the simulated clock, anchored to the wall clock when
 //! the node starts. On the real-time clock a hold-up of more than a quarter second (the first
 //! render, a loaded machine) moves the anchor forward: the world pauses, and stamps stay the wall
-//! time at which their state was simulated, as a consumer's stamp-age guard assumes. Each command interface keeps what its real controller keeps: a twist until
-//! Servo's incoming-command timeout, a raw joint velocity forever (the forward velocity controller
-//! has no timeout), a joint trajectory until its last point's time.
+//! time at which their state was simulated, as a consumer's stamp-age guard assumes. Each command
+//! interface keeps what its real controller keeps: a twist until Servo's incoming-command
+//! timeout, a raw joint velocity forever (the forward velocity controller has no timeout), a
+//! joint trajectory until its last point's time. With a view (`mcr sim --rerun`) every frame
+//! published is drawn with the arm and the task object, which only the stand-in knows.
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
@@ -20,6 +22,7 @@ use crate::msg;
 use crate::ros::cell::{CellNode, CellNodeSpec, Inbox, Motion, TrajectoryPoint};
 use crate::ros::RosError;
 use crate::spaces::JOINT_NAMES;
+use crate::view::{Frame, Level, StepView, View};
 
 #[derive(Debug, thiserror::Error)]
 pub enum SimNodeError {
@@ -86,11 +89,21 @@ struct SimNode<'a> {
     joints_sent: Instant,
     image_sent: Instant,
     stats: SimNodeStats,
+    /// Where each frame is drawn with the arm and the task object (`--rerun`).
+    view: Option<&'a View>,
 }
 
 /// Run the stand-in node for `task` from `start` until `stop` is set or `duration_s` of
 /// simulated time have passed.
-pub fn run(setup: &SimSetup, task: TaskKind, start: Start, domain_id: u16, stop: &AtomicBool, duration_s: Option<f64>) -> Result<SimNodeStats, SimNodeError> {
+pub fn run(
+    setup: &SimSetup,
+    task: TaskKind,
+    start: Start,
+    domain_id: u16,
+    stop: &AtomicBool,
+    duration_s: Option<f64>,
+    view: Option<&View>,
+) -> Result<SimNodeStats, SimNodeError> {
     let c = &setup.config;
     let mut cell = Cell::new(task, &setup.camera, &setup.home)?;
     cell.reset(start);
@@ -126,6 +139,7 @@ pub fn run(setup: &SimSetup, task: TaskKind, start: Start, domain_id: u16, stop:
         joints_sent: Instant::now(),
         image_sent: Instant::now(),
         stats: SimNodeStats::default(),
+        view,
     };
     tracing::info!(
         "stand-in: task {task}, seed {}, start spread {}, {:?} clock, physics step {} ms",
@@ -162,8 +176,12 @@ impl SimNode<'_> {
         self.stats.publish_failed = self.ros.publish_failed;
     }
 
+    fn stamp_ns(&self) -> i64 {
+        self.anchor.1 + (self.cell.time() * 1e9).round() as i64
+    }
+
     fn stamp(&self) -> msg::Time {
-        msg::Time::from_nanos(self.anchor.1 + (self.cell.time() * 1e9).round() as i64)
+        msg::Time::from_nanos(self.stamp_ns())
     }
 
     /// Take in the gripper command; return the motion commands, in order.
@@ -180,7 +198,11 @@ impl SimNode<'_> {
         self.cell.physics_step(&drive, self.gripper, dt);
         if self.stats.success_at_s.is_none() && self.cell.success() {
             self.stats.success_at_s = Some(self.cell.time());
-            tracing::info!("task {} succeeded at {:.2} s simulated", self.cell.task().kind(), self.cell.time());
+            let said = format!("task {} succeeded at {:.2} s simulated", self.cell.task().kind(), self.cell.time());
+            tracing::info!("{said}");
+            if let Some(view) = self.view {
+                view.event(self.stamp_ns(), Level::Info, said);
+            }
         }
         self.publish_due()
     }
@@ -207,7 +229,11 @@ impl SimNode<'_> {
             }
         }
         if t >= self.ticks.next_image_s {
-            let (image, info) = self.image()?;
+            let frame = self.cell.render()?;
+            if let Some(view) = self.view {
+                self.draw(view, &frame);
+            }
+            let (image, info) = self.image(frame);
             self.ros.publish_image(image.clone(), info.clone());
             self.last_image = Some((image, info));
             self.image_sent = Instant::now();
@@ -302,11 +328,25 @@ impl SimNode<'_> {
         joint_state(&self.cell, msg::Header { stamp: self.stamp(), frame_id: String::new() }, &g.joint_name, g.closed_position_rad)
     }
 
-    fn image(&mut self) -> Result<(msg::Image, msg::CameraInfo), SimError> {
-        let frame = self.cell.render()?;
+    fn image(&self, frame: crate::spaces::ImageFrame) -> (msg::Image, msg::CameraInfo) {
         let cam = &self.setup.camera;
         let header = msg::Header { stamp: self.stamp(), frame_id: cam.frame_id.clone() };
-        Ok((image(frame, header.clone()), camera_info(cam, header)))
+        (image(frame, header.clone()), camera_info(cam, header))
+    }
+
+    /// The cell as of `frame`: the frame, the arm, the gripper, the task object; one step of
+    /// the view per frame published.
+    fn draw(&self, view: &View, frame: &crate::spaces::ImageFrame) {
+        let p = self.cell.task_object_position();
+        view.step(StepView {
+            step: self.stats.images,
+            stamp_ns: self.stamp_ns(),
+            frame: Some(Frame::Recorded(frame.clone())),
+            joints: Some(self.cell.joint_positions()),
+            gripper: Some(self.cell.gripper()),
+            object: Some([p.x, p.y, p.z]),
+            ..StepView::default()
+        });
     }
 }
 

@@ -166,13 +166,28 @@ fn collect_with_segmentation_then_centricity_reports_and_draws() {
     assert_eq!((first["format"].as_str(), &first["shape"]), (Some("mono8; png compressed"), &serde_json::json!([480, 640, 3])));
     assert!(first["mean"].as_f64().is_some_and(|m| m > 0.5 && m < 64.0), "{first}");
     let out = dir.path().join("overlays");
-    let report = mcr_ok(&["centricity", "--encoder", MCR_ENCODER, "--demos", d, "--frames-per-episode", "3", "--out", out.to_str().expect("utf-8")]);
+    let rrd = dir.path().join("centricity.rrd");
+    let save = format!("save={}", rrd.display());
+    let report =
+        mcr_ok(&["centricity", "--encoder", MCR_ENCODER, "--demos", d, "--frames-per-episode", "3", "--out", out.to_str().expect("utf-8"), "--rerun", &save]);
     println!("{report}");
     assert!(report.contains("sweep: 0.") && report.contains("over 3 frames"), "{report}");
     let json: Value = serde_json::from_str(&std::fs::read_to_string(out.join("centricity.json")).expect("report")).expect("json");
     assert_eq!(json["frames"].as_array().map(Vec::len), Some(3));
     let pngs = std::fs::read_dir(&out).expect("out").filter(|e| e.as_ref().is_ok_and(|e| e.path().extension().is_some_and(|x| x == "png"))).count();
     assert_eq!(pngs, 3);
+    // The view: per scored frame the Grad-CAM and the mask over the crop, and the Jaccard index
+    // that the Python reader computes again from the drawn overlay (its heat, quantised to the
+    // alpha channel) and the drawn mask.
+    let view: Value = serde_json::from_str(&run_python("rrd_dump.py", &[rrd.to_str().expect("utf-8"), "--jaccard", "0.2"])).expect("rrd_dump prints JSON");
+    let reported: Vec<f64> = json["frames"].as_array().expect("frames").iter().filter_map(|f| f["jaccard"].as_f64()).collect();
+    let drawn: Vec<f64> = view["/centricity/jaccard"]["scalars"].as_array().expect("series").iter().filter_map(|r| r[0].as_f64()).collect();
+    assert_eq!(drawn, reported, "the drawn Jaccard series");
+    let again: Vec<f64> = view["jaccard"].as_array().expect("recomputed").iter().filter_map(Value::as_f64).collect();
+    assert_eq!(again.len(), reported.len(), "{view}");
+    for (a, r) in again.iter().zip(&reported) {
+        assert!((a - r).abs() < 0.05, "Jaccard from the drawn overlay {a}, reported {r}");
+    }
     // A file without masks is refused with the way to make one.
     let plain = dir.path().join("plain");
     mcr_ok(&["collect", "--task", "lift", "--episodes", "1", "--keep-failures", "--out", plain.to_str().expect("utf-8")]);

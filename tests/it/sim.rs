@@ -297,6 +297,7 @@ fn short_episodes() -> (impl Fn(usize) -> mcr::sim::episode::EpisodeSpec, mcr::r
         steps_after_success: 0,
         camera_rate_hz: 10.0,
         gripper: setup.config.gripper.clone(),
+        view: None,
     };
     (spec, filter)
 }

@@ -23,21 +23,23 @@ fn sim_config(dir: &Path, domain: u16, mode: &str) -> std::path::PathBuf {
     path
 }
 
-fn start_sim(config: &Path, log: &Path) -> Child {
+fn start_sim(config: &Path, log: &Path, extra: &[&str]) -> Child {
     Command::new(env!("CARGO_BIN_EXE_mcr"))
         .args(["sim", "--task", "lift", "--seed", "1", "--config"])
         .arg(config)
+        .args(extra)
         .env("RUST_LOG", "mcr=info")
         .stderr(std::fs::File::create(log).expect("log file"))
         .spawn()
         .expect("mcr sim starts")
 }
 
-/// Run the peer's `script`, stop the stand-in, and return what the peer saw and the sim's log.
-fn drive(dir: &Path, domain: u16, mode: &str, script: &str) -> (Value, String) {
+/// Run the peer's `script` against `mcr sim` (with `extra` flags), stop the stand-in, and return
+/// what the peer saw and the sim's log.
+fn drive(dir: &Path, domain: u16, mode: &str, script: &str, extra: &[&str]) -> (Value, String) {
     let config = sim_config(dir, domain, mode);
     let log = dir.join("sim.log");
-    let mut sim = start_sim(&config, &log);
+    let mut sim = start_sim(&config, &log, extra);
     let out = dir.join("peer.json");
     let peer = Command::new(venv_python())
         .arg(repo().join("tests/python/sim_peer.py"))
@@ -77,7 +79,7 @@ fn stand_in_in_lock_step_moves_under_servo_and_joint_velocity_commands() {
         return;
     }
     let dir = tempfile::tempdir().expect("tempdir");
-    let (got, log) = drive(dir.path(), 42, "lock_step", "lockstep");
+    let (got, log) = drive(dir.path(), 42, "lock_step", "lockstep", &[]);
     let (start, twisted, turned, after_nan) = (&got["start"], &got["after_twists"], &got["after_joint_velocities"], &got["after_nan"]);
 
     // Lock-step: each command buys exactly 0.1 s of simulated time, NaN ones included.
@@ -135,7 +137,9 @@ fn stand_in_in_real_time_follows_the_wall_clock_and_times_out_commands() {
         return;
     }
     let dir = tempfile::tempdir().expect("tempdir");
-    let (got, _log) = drive(dir.path(), 43, "real_time", "realtime");
+    let rrd = dir.path().join("sim.rrd");
+    let save = format!("save={}", rrd.display());
+    let (got, log) = drive(dir.path(), 43, "real_time", "realtime", &["--rerun", &save]);
     // Stamps run on the simulated clock: joints every 2 ms physics step, images at 30 Hz of it.
     let stamps: Vec<i64> = got["joint_stamps"].as_array().expect("stamps").iter().map(|s| s.as_i64().expect("ns")).collect();
     assert!(stamps.len() > 500, "only {} joint states", stamps.len());
@@ -152,4 +156,24 @@ fn stand_in_in_real_time_follows_the_wall_clock_and_times_out_commands() {
     let moved = (kinematics::forward(&joints(&got["after"])).translation.vector - kinematics::forward(&joints(&got["start"])).translation.vector).norm();
     println!("flange moved {:.1} mm after one command", moved * 1e3);
     assert!((0.015..0.035).contains(&moved), "moved {:.1} mm; expected about 25 (0.1 m/s for the 250 ms timeout)", moved * 1e3);
+
+    // `--rerun`: every frame published is drawn (less what the view's queue dropped, which the
+    // log counts), each with the arm and the task object; the last pose drawn is where the
+    // peer saw the arm come to rest.
+    let count =
+        |after: &str| log.rsplit(after).next().filter(|_| log.contains(after)).and_then(|t| t.split_whitespace().next()).and_then(|n| n.parse::<usize>().ok());
+    let published = count("published ").unwrap_or_else(|| panic!("no image count in the log:\n{log}"));
+    let dropped = count("the rerun view dropped ").unwrap_or(0);
+    let dump: Value = serde_json::from_str(&super::common::run_python("rrd_dump.py", &[&rrd])).expect("rrd_dump.py prints JSON");
+    let rows = |path: &str| dump[path]["rows"].as_u64().unwrap_or(0) as usize;
+    let frames = rows("/world/camera/image");
+    println!("mcr sim --rerun: {frames} frames drawn of {published} published, {dropped} dropped");
+    assert!(frames >= published / 2 && frames + dropped >= published && frames <= published, "{frames} drawn, {published} published, {dropped} dropped");
+    assert_eq!((rows("/world/arm"), rows("/world/object"), rows("/encoder/crop")), (frames, frames, frames));
+    let drawn = dump["/proprio/joints"]["scalars"].as_array().and_then(|r| r.last()).expect("drawn joints");
+    let rest = joints(&got["after"]);
+    for (i, q) in rest.iter().enumerate() {
+        let d = drawn[i].as_f64().expect("joint");
+        assert!((d - q).abs() < 2e-3, "joint {i}: drawn {d}, the peer saw {q} at rest");
+    }
 }

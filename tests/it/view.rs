@@ -1,9 +1,25 @@
 //! The rerun views, read back by rerun's own Python SDK (`tests/python/rrd_dump.py`): an episode
 //! that `mcr view` draws into an .rrd holds the layout's entities, a frame, a crop and the arm
 //! at every step, the recorded actions as the Python MCAP reader decodes them from the episode,
-//! and its start and verdict as events.
+//! and its start and verdict as events; in-process demos and rollouts drawn live, one recording
+//! per episode, with every step, the task object, Grad-CAM over the crop and the verdict.
+
+use std::path::Path;
 
 use super::common::{mcr_err, mcr_ok, repo, run_python};
+
+/// An .rrd as rerun's Python SDK reads it (`rrd_dump.py`).
+fn read_rrd(rrd: &Path) -> serde_json::Value {
+    serde_json::from_str(&run_python("rrd_dump.py", &[rrd])).expect("rrd_dump.py prints JSON")
+}
+
+fn rows(dump: &serde_json::Value, path: &str) -> usize {
+    dump[path]["rows"].as_u64().unwrap_or(0) as usize
+}
+
+fn texts(dump: &serde_json::Value) -> Vec<String> {
+    dump["/events"]["texts"].as_array().map_or_else(Vec::new, |t| t.iter().filter_map(|v| v.as_str().map(str::to_owned)).collect())
+}
 
 #[test]
 fn mcr_view_draws_an_episode_that_rerun_reads_back_with_its_recorded_actions() {
@@ -62,4 +78,61 @@ fn mcr_view_draws_an_episode_that_rerun_reads_back_with_its_recorded_actions() {
     // A view target that is not one says what is.
     let err = mcr_err(&["view", file.to_str().expect("utf-8"), "--rerun", "save=out.txt"]);
     assert!(err.contains("must end in .rrd"), "{err}");
+}
+
+#[test]
+fn collect_and_eval_draw_every_step_of_each_episode_with_the_object_grad_cam_and_the_verdict() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let demos = dir.path().join("demos");
+    let save = format!("save={}", dir.path().join("collect.rrd").display());
+    mcr_ok(&["collect", "--task", "lift", "--episodes", "2", "--keep-failures", "--out", demos.to_str().expect("utf-8"), "--rerun", &save]);
+    // Several episodes: one recording each, named after the episode, as `mcr view` names them.
+    for seed in [1000, 1001] {
+        let episode = mcr::record::Episode::open(&demos.join(format!("lift_{seed:05}.mcap"))).expect("episode");
+        let dump = read_rrd(&dir.path().join(format!("collect-lift_{seed:05}.rrd")));
+        // The in-process loop waits for its view: one step drawn per action recorded.
+        let actions = episode.actions().expect("actions").len();
+        assert_eq!(rows(&dump, "/action"), actions, "seed {seed}");
+        assert_eq!(rows(&dump, "/world/object"), actions, "the task object at every step");
+        assert!(rows(&dump, "/world/camera/image") > actions / 2, "frames drawn: {}", rows(&dump, "/world/camera/image"));
+        let verdict = if episode.meta.success == Some(true) { "episode end: succeeded" } else { "episode end: failed" };
+        assert_eq!(texts(&dump).last().map(String::as_str), Some(verdict), "seed {seed}");
+    }
+
+    // A rollout of a (random) policy with Grad-CAM: every new frame's crop has its heat map.
+    let bundle = random_policy(dir.path());
+    let out = dir.path().join("eval");
+    let save = format!("save={}", dir.path().join("eval.rrd").display());
+    let b = bundle.to_str().expect("utf-8");
+    mcr_ok(&["eval", "--task", "lift", "--policy", b, "--trials", "1", "--out", out.to_str().expect("utf-8"), "--rerun", &save, "--gradcam"]);
+    let trial: serde_json::Value =
+        serde_json::from_str(std::fs::read_to_string(out.join("trials.jsonl")).expect("trials.jsonl").lines().next().expect("a trial")).expect("json");
+    let dump = read_rrd(&dir.path().join("eval.rrd"));
+    let steps = trial["steps"].as_u64().expect("steps") as usize;
+    assert_eq!(rows(&dump, "/action"), steps, "{trial}");
+    let crops = rows(&dump, "/encoder/crop");
+    assert!(crops > 0 && rows(&dump, "/encoder/crop/gradcam") == crops, "{crops} crops, {} heat maps", rows(&dump, "/encoder/crop/gradcam"));
+    assert!(dump["/encoder/crop/gradcam"]["components"].as_array().is_some_and(|c| c.iter().any(|v| v == "Image:buffer")), "{}", dump["/encoder/crop/gradcam"]);
+    let verdict = if trial["success"] == true { "episode end: succeeded" } else { "episode end: failed" };
+    assert_eq!(texts(&dump).last().map(String::as_str), Some(verdict));
+
+    // --gradcam needs a view to draw in.
+    let err = mcr_err(&["eval", "--task", "lift", "--policy", b, "--trials", "1", "--gradcam"]);
+    assert!(err.contains("--rerun"), "{err}");
+}
+
+/// A ResNet-18 policy with a random head, saved in `dir`/policy with its encoder beside it.
+fn random_policy(dir: &Path) -> std::path::PathBuf {
+    use mcr::policy::bundle::{EncoderRef, Normalization};
+    use mcr::policy::{Compute, Encoder, Head, Manifest, Policy};
+    let encoder_path = dir.join("r18.safetensors");
+    Encoder::generated(mcr::weights::Backbone::Resnet18, 5, Compute::cpu()).save(&encoder_path).expect("save encoder");
+    let encoder = Encoder::load(&encoder_path, Compute::cpu()).expect("load encoder");
+    let sha256 = mcr::weights::file_sha256(&encoder_path).expect("hash");
+    let enc_ref = EncoderRef { file: "../r18.safetensors".into(), sha256, backbone: mcr::weights::Backbone::Resnet18, feature_dim: 512 };
+    let manifest = Manifest::new(enc_ref, Normalization::identity(), 10.0);
+    let head = Head::new(manifest.head_dims(), tch::Device::Cpu);
+    let bundle = dir.join("policy");
+    Policy::new(manifest, encoder, head).expect("consistent parts").save(&bundle).expect("save bundle");
+    bundle
 }
