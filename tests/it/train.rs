@@ -139,13 +139,22 @@ fn features_are_cached_by_episode_and_encoder_and_training_resumes() {
     for (a, b) in first.episodes.iter().zip(&second.episodes) {
         assert!(a.features.equal(&b.features), "{}: cached features differ", a.name);
     }
-    // Another encoder does not reuse them.
+    // Another encoder does not reuse them: on two of the demos (each encoder encodes every frame
+    // it is not given from the cache, so two are as telling as thirty and cost a fifteenth).
     let other_file = tempfile::tempdir().expect("tempdir");
+    let two = other_file.path().join("two");
+    std::fs::create_dir(&two).expect("mkdir");
+    for e in first.episodes.iter().take(2) {
+        std::fs::copy(fixtures().0.join(&e.name), two.join(&e.name)).expect("copy a demo");
+    }
+    let encoder_sha = mcr::weights::file_sha256(&encoder_file).expect("hash");
+    let by_first = load_demos(&two, &encoder, &encoder_sha, &indicatif::ProgressBar::hidden()).expect("loads");
+    assert_eq!((by_first.episodes.len(), by_first.cached), (2, 0));
     let other_path = other_file.path().join("r18b.safetensors");
     Encoder::generated(Backbone::Resnet18, 1, Compute::cpu()).save(&other_path).expect("save");
     let other = Encoder::load(&other_path, Compute::cpu()).expect("load");
     let sha = mcr::weights::file_sha256(&other_path).expect("hash");
-    let third = load_demos(&fixtures().0, &other, &sha, &indicatif::ProgressBar::hidden()).expect("loads");
+    let third = load_demos(&two, &other, &sha, &indicatif::ProgressBar::hidden()).expect("loads");
     assert_eq!(third.cached, 0, "features of another encoder must not come from this one's cache");
 
     // Resume: 4 epochs, then on to 8 from the checkpoint.
