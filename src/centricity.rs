@@ -4,49 +4,76 @@
 //! success across its simulation domains.
 //!
 //! The choices, stated once:
-//! - Grad-CAM of the last convolutional block (`layer4`, 7 × 7), for the L2 norm of the pooled
-//!   feature vector: with no task head, "what makes the representation strong". Channel weights
-//!   are the spatial mean of the gradient, the map is the ReLU of the weighted sum, upsampled
-//!   bilinearly (align_corners = false) to 224² and scaled to a maximum of 1.
+//! - Grad-CAM of the last convolutional block (`layer4`, 7 × 7), for a stated scalar
+//!   ([`CamTarget`]): for a bare encoder the L2 norm of the pooled feature vector ("what makes
+//!   the representation strong"); for a policy the L2 norm of its BC head's normalised action
+//!   mean, given the frame and the robot's proprioception at it ("what makes the policy move").
+//!   Channel weights are the spatial mean of the gradient, the map is the ReLU of the weighted
+//!   sum, upsampled bilinearly (align_corners = false) to 224² and scaled to a maximum of 1.
 //! - Binarised by its top [`TOP_SHARE`] of pixels; the mask is brought into the crop with the
 //!   runtime's own resize-and-crop geometry (nearest pixel).
 
 use tch::{Device, Kind, Tensor};
 
+use crate::policy::bundle::Normalization;
 use crate::policy::preprocess::{crop_source_pixel, CROP};
-use crate::policy::{PolicyError, Preprocessor};
+use crate::policy::{Head, PolicyError, Preprocessor};
 use crate::pretrain::resnet::TrainableEncoder;
-use crate::spaces::ImageFrame;
+use crate::spaces::{ImageFrame, Proprio};
 
 /// The share of the crop's pixels the binarised Grad-CAM keeps (its hottest).
 pub const TOP_SHARE: f64 = 0.2;
 
 const PIXELS: usize = (CROP * CROP) as usize;
 
-/// Grad-CAM of one encoder.
+/// The scalar whose gradient weights the last block's channels.
+pub enum CamTarget {
+    /// The L2 norm of the pooled features: for a bare encoder.
+    FeatureNorm,
+    /// The L2 norm of a policy's normalised action mean: its BC head (BatchNorm in eval mode)
+    /// on the pooled features and the normalised proprioception, as the runtime feeds it.
+    PolicyAction { head: Box<Head>, normalization: Normalization },
+}
+
+/// Grad-CAM of one encoder, for one target.
 pub struct GradCam {
     encoder: TrainableEncoder,
     preprocess: Preprocessor,
+    target: CamTarget,
 }
 
 impl GradCam {
+    /// For the feature norm.
     pub fn new(encoder: TrainableEncoder) -> GradCam {
-        GradCam { encoder, preprocess: Preprocessor::default() }
+        GradCam::for_target(encoder, CamTarget::FeatureNorm)
+    }
+
+    pub fn for_target(encoder: TrainableEncoder, target: CamTarget) -> GradCam {
+        GradCam { encoder, preprocess: Preprocessor::default(), target }
     }
 
     /// The heat map over the crop, `224 × 224` row-major in [0, 1] (all zero where nothing in
-    /// the last block raises the feature norm).
-    pub fn heatmap(&mut self, frame: &ImageFrame) -> Result<Vec<f32>, PolicyError> {
+    /// the last block raises the target). The policy target needs the proprioception at the
+    /// frame.
+    pub fn heatmap(&mut self, frame: &ImageFrame, proprio: Option<&Proprio>) -> Result<Vec<f32>, PolicyError> {
         let input = self.preprocess.run(frame)?;
         let image = Tensor::from_slice(&input).reshape([1, 3, i64::from(CROP), i64::from(CROP)]);
-        self.heatmap_of(&image)
+        self.heatmap_of(&image, proprio)
     }
 
     /// [`GradCam::heatmap`] of a preprocessed `[1, 3, 224, 224]` image.
-    pub fn heatmap_of(&self, image: &Tensor) -> Result<Vec<f32>, PolicyError> {
+    pub fn heatmap_of(&self, image: &Tensor, proprio: Option<&Proprio>) -> Result<Vec<f32>, PolicyError> {
         let maps = tch::no_grad(|| self.encoder.feature_maps(image, false)).to_kind(Kind::Float).detach().set_requires_grad(true);
         let features = maps.adaptive_avg_pool2d([1, 1]).flatten(1, -1);
-        let score = features.square().sum(Kind::Float).sqrt();
+        let score = match &self.target {
+            CamTarget::FeatureNorm => features.square().sum(Kind::Float).sqrt(),
+            CamTarget::PolicyAction { head, normalization: n } => {
+                let proprio = proprio.ok_or_else(|| PolicyError::Input("Grad-CAM of a policy's action needs the proprioception at the frame".into()))?;
+                let normalised: Vec<f32> = proprio.to_vector().iter().zip(&n.proprio_mean).zip(&n.proprio_std).map(|((x, m), s)| (x - m) / s).collect();
+                let input = Tensor::cat(&[features, Tensor::from_slice(&normalised).view([1, -1])], 1);
+                head.forward_t(&input, false)?.square().sum(Kind::Float).sqrt()
+            }
+        };
         score.f_backward().map_err(PolicyError::torch)?;
         let weights = maps.grad().mean_dim([2i64, 3].as_slice(), true, Kind::Float);
         let cam = tch::no_grad(|| {
@@ -68,10 +95,11 @@ impl GradCam {
     }
 }
 
-/// Grad-CAM drawn over the crop in a live view (`--gradcam`), on the view's own thread.
+/// Grad-CAM drawn over the crop in a live view (`--gradcam`), on the view's own thread: of the
+/// feature norm, which needs the frame alone.
 impl crate::view::Attention for GradCam {
     fn heatmap(&mut self, frame: &ImageFrame) -> Result<Vec<f32>, String> {
-        GradCam::heatmap(self, frame).map_err(|e| e.to_string())
+        GradCam::heatmap(self, frame, None).map_err(|e| e.to_string())
     }
 }
 

@@ -108,8 +108,9 @@ pub struct CentricityArgs {
     /// --backbone.
     #[arg(long, conflicts_with = "policy")]
     pub encoder: Option<PathBuf>,
-    /// A policy bundle: its encoder (hash-checked) is scored, for the same feature-norm target;
-    /// the head does not enter the score.
+    /// A policy bundle: Grad-CAM of its action (the norm of its head's normalised output on its
+    /// encoder's features, hash-checked, and the proprioception at each frame). For the
+    /// bundle's encoder on the feature norm, pass that file as --encoder.
     #[arg(long)]
     pub policy: Option<PathBuf>,
     /// The random encoder's backbone (without --encoder).

@@ -80,8 +80,8 @@ impl Target {
 }
 
 /// What the encoder attends to in a frame: a heat map over its 224² crop, row-major in [0, 1]
-/// (`centricity::GradCam`). It runs on the view's thread, never on the control thread; a slow
-/// one makes the view drop steps, not the loop wait.
+/// (`centricity::GradCam`). It runs on the view's thread, never on the control thread: a slow
+/// one makes a live view drop steps (and a [`View::waiting`] one hold its simulated loop up).
 pub trait Attention: Send {
     fn heatmap(&mut self, frame: &ImageFrame) -> Result<Vec<f32>, String>;
 }

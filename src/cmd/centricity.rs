@@ -4,7 +4,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context};
 
-use mcr::centricity::{binarise, crop_mask, jaccard, overlay, GradCam, TOP_SHARE};
+use mcr::centricity::{binarise, crop_mask, jaccard, overlay, CamTarget, GradCam, TOP_SHARE};
 use mcr::policy::preprocess::CROP;
 use mcr::pretrain::TrainableEncoder;
 use mcr::record::Episode;
@@ -36,11 +36,19 @@ pub fn bundle_attention(bundle: &Path) -> anyhow::Result<mcr::view::SharedAttent
     Ok(std::sync::Arc::new(std::sync::Mutex::new(GradCam::new(encoder))))
 }
 
+/// A policy bundle's head and statistics: Grad-CAM of its action.
+fn bundle_target(bundle: &Path) -> anyhow::Result<CamTarget> {
+    let manifest = mcr::policy::Manifest::read(bundle)?;
+    let path = bundle.join(&manifest.head.file);
+    let head = mcr::policy::Head::load(&path, manifest.head_dims(), tch::Device::Cpu).with_context(|| format!("loading {}", path.display()))?;
+    Ok(CamTarget::PolicyAction { head: Box::new(head), normalization: manifest.normalization })
+}
+
 pub fn run(args: &CentricityArgs) -> anyhow::Result<()> {
-    let file = match (&args.encoder, &args.policy) {
-        (Some(path), _) => Some(path.clone()),
-        (None, Some(bundle)) => Some(bundle_encoder(bundle)?),
-        (None, None) => None,
+    let (file, cam_target) = match (&args.encoder, &args.policy) {
+        (Some(path), _) => (Some(path.clone()), CamTarget::FeatureNorm),
+        (None, Some(bundle)) => (Some(bundle_encoder(bundle)?), bundle_target(bundle)?),
+        (None, None) => (None, CamTarget::FeatureNorm),
     };
     let (encoder, name) = match file {
         Some(path) => (TrainableEncoder::load(&path)?, path.display().to_string()),
@@ -49,14 +57,22 @@ pub fn run(args: &CentricityArgs) -> anyhow::Result<()> {
             (TrainableEncoder::new(args.backbone, tch::Device::Cpu, tch::Kind::Float), format!("random {} (seed {})", args.backbone, args.seed))
         }
     };
-    let mut cam = GradCam::new(encoder);
+    let target_name = match cam_target {
+        CamTarget::FeatureNorm => "the feature norm",
+        CamTarget::PolicyAction { .. } => "the policy's action",
+    };
+    let label = match &args.policy {
+        Some(bundle) => format!("policy {} (encoder {name})", bundle.display()),
+        None => format!("encoder {name}"),
+    };
+    let mut cam = GradCam::for_target(encoder, cam_target);
     if let Some(out) = &args.out {
         std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     }
     let mut view = match &args.rerun {
         Some(target) => {
             let setup = mcr::config::SimSetup::load(&args.config)?;
-            Some(mcr::view::CentricityView::open(target, &format!("mcr centricity {name}"), &mcr::view::Scene::new(&setup.workspace, &setup.camera))?)
+            Some(mcr::view::CentricityView::open(target, &format!("mcr centricity {label}"), &mcr::view::Scene::new(&setup.workspace, &setup.camera))?)
         }
         None => None,
     };
@@ -73,9 +89,10 @@ pub fn run(args: &CentricityArgs) -> anyhow::Result<()> {
         let n = args.frames_per_episode.clamp(1, pairs.len());
         for k in 0..n {
             let i = if n == 1 { 0 } else { k * (pairs.len() - 1) / (n - 1) };
-            let (frame, mask) = &pairs[i];
-            let heat = cam.heatmap(frame)?;
-            let mask = crop_mask(mask)?;
+            let masked = &pairs[i];
+            let frame = &masked.frame;
+            let heat = cam.heatmap(frame, masked.proprio.as_ref()).with_context(|| format!("{} frame {i}", file.display()))?;
+            let mask = crop_mask(&masked.mask)?;
             // A frame whose crop shows none of the gripper or objects says nothing either way.
             let Some(j) = jaccard(&binarise(&heat), &mask).filter(|_| mask.iter().any(|m| *m)) else { continue };
             if let Some(out) = &args.out {
@@ -100,7 +117,7 @@ pub fn run(args: &CentricityArgs) -> anyhow::Result<()> {
     let mut tasks: Vec<&str> = scored.iter().map(|s| s.task.as_str()).collect();
     tasks.sort_unstable();
     tasks.dedup();
-    println!("encoder {name}: manipulation centricity (Jaccard of the top {:.0}% of Grad-CAM with the gripper and task objects)", TOP_SHARE * 100.0);
+    println!("{label}: manipulation centricity (Jaccard of the top {:.0}% of Grad-CAM for {target_name} with the gripper and task objects)", TOP_SHARE * 100.0);
     for task in tasks {
         let v: Vec<f64> = scored.iter().filter(|s| s.task == task).map(|s| s.jaccard).collect();
         let (mean, sd) = mean_sd(&v);
@@ -109,7 +126,7 @@ pub fn run(args: &CentricityArgs) -> anyhow::Result<()> {
     if let Some(out) = &args.out {
         let all: Vec<f64> = scored.iter().map(|s| s.jaccard).collect();
         let (mean, sd) = mean_sd(&all);
-        let report = serde_json::json!({ "encoder": name, "top_share": TOP_SHARE, "mean": mean, "sd": sd, "frames": scored });
+        let report = serde_json::json!({ "encoder": name, "target": target_name, "top_share": TOP_SHARE, "mean": mean, "sd": sd, "frames": scored });
         let path = out.join("centricity.json");
         std::fs::write(&path, serde_json::to_string_pretty(&report)?).with_context(|| format!("writing {}", path.display()))?;
         println!("overlays and centricity.json in {}", out.display());

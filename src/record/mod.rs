@@ -18,7 +18,7 @@ use std::path::PathBuf;
 
 use serde::{Deserialize, Serialize};
 
-pub use reader::{episode_files, inspect, recover, Episode, EpisodeSummary, Step, TopicSummary};
+pub use reader::{episode_files, inspect, recover, Episode, EpisodeSummary, MaskedFrame, Step, TopicSummary};
 pub use writer::{part_path, ImageFormat, RecordOptions, RecordSummary, Recorder, RecorderHandle, Sample};
 
 pub const EE_POSE_TOPIC: &str = "/mcr/ee_pose";

@@ -35,6 +35,15 @@ pub struct Episode {
     messages: Vec<Message>,
 }
 
+/// A camera frame with its segmentation mask (mono8), and the proprioception of the newest
+/// joint state logged at or before it (None when none was).
+#[derive(Debug, Clone)]
+pub struct MaskedFrame {
+    pub frame: ImageFrame,
+    pub mask: ImageFrame,
+    pub proprio: Option<Proprio>,
+}
+
 /// One control step of a demonstration: what the operator saw, and what was commanded.
 #[derive(Debug, Clone)]
 pub struct Step {
@@ -214,15 +223,29 @@ impl Episode {
     }
 
     /// Each camera frame that has a segmentation mask (on [`MASK_TOPIC`], logged with it), with
-    /// the mask as mono8; none when the episode was recorded without masks.
-    pub fn masked_frames(&self) -> Result<Vec<(ImageFrame, ImageFrame)>, RecordError> {
+    /// the mask as mono8 and the proprioception at it; none when the episode was recorded
+    /// without masks.
+    pub fn masked_frames(&self) -> Result<Vec<MaskedFrame>, RecordError> {
         if !self.topics.iter().any(|t| t.name == MASK_TOPIC) {
             return Ok(Vec::new());
         }
         let masks: BTreeMap<u64, msg::CompressedImage> = self.decoded::<msg::CompressedImage>(MASK_TOPIC)?.into_iter().collect();
+        let joints = self.decoded::<msg::JointState>(&self.meta.joints_topic)?;
+        let map = JointMap { gripper_joint: self.meta.gripper_joint.clone(), gripper_closed_rad: self.meta.gripper_closed_rad, ignored: Vec::new() };
         let mut pairs = Vec::new();
+        let mut jj = 0usize;
         for (t, frame) in self.images()? {
+            while jj < joints.len() && joints[jj].0 <= t {
+                jj += 1;
+            }
             let Some(m) = masks.get(&t) else { continue };
+            let proprio = match jj.checked_sub(1).map(|j| &joints[j].1) {
+                Some(joint) => {
+                    let reading = map.read(joint).map_err(|e| self.content(format!("joint state before the frame at {t} ns: {e}")))?;
+                    Some(kinematics::proprio(&reading.positions_rad, reading.gripper.unwrap_or(0.0)))
+                }
+                None => None,
+            };
             let mask = decode_limited(&m.data, image::ImageFormat::Png)
                 .map_err(|e| self.content(format!("undecodable PNG mask on {MASK_TOPIC} at {t} ns: {e}")))?
                 .to_luma8();
@@ -230,7 +253,7 @@ impl Episode {
                 return Err(self.content(format!("the mask at {t} ns is {}x{}, its frame {}x{}", mask.width(), mask.height(), frame.width, frame.height)));
             }
             let (width, height) = mask.dimensions();
-            pairs.push((frame, ImageFrame { width, height, encoding: "mono8".into(), step: width, data: mask.into_raw() }));
+            pairs.push(MaskedFrame { frame, mask: ImageFrame { width, height, encoding: "mono8".into(), step: width, data: mask.into_raw() }, proprio });
         }
         Ok(pairs)
     }

@@ -60,12 +60,61 @@ fn grad_cam_matches_pytorch_on_the_mcr_encoder() {
     let encoder = repo().join(MCR_ENCODER);
     run_python("gradcam_reference.py", &[encoder.as_os_str(), "resnet18".as_ref(), input_npy.as_os_str(), theirs_npy.as_os_str()]);
     let theirs = read_npy_f32(&theirs_npy);
-    let ours = GradCam::new(TrainableEncoder::load(&encoder).expect("loads")).heatmap_of(&x).expect("grad-cam");
+    let ours = GradCam::new(TrainableEncoder::load(&encoder).expect("loads")).heatmap_of(&x, None).expect("grad-cam");
     assert_eq!(ours.len(), theirs.len());
     let worst = ours.iter().zip(&theirs).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
     println!("Grad-CAM vs PyTorch: max |difference| {worst:.2e} (maps scaled to a maximum of 1)");
     assert!(worst < 1e-4, "Grad-CAM differs from PyTorch's by {worst}");
     assert!(theirs.iter().any(|v| *v > 0.5), "a degenerate reference map");
+}
+
+/// The policy target: Grad-CAM of a BC head's action (BatchNorm in eval mode, on the pooled
+/// features and the normalised proprioception) equals PyTorch's, and is not the feature norm's.
+#[test]
+fn grad_cam_of_a_policy_action_matches_pytorch() {
+    use mcr::centricity::CamTarget;
+    use mcr::policy::{bundle::Normalization, Head, HeadDims};
+    let dir = tempfile::tempdir().expect("tempdir");
+    let mut c = cell(TaskKind::Lift, 2);
+    let frame = c.render().expect("renders");
+    let proprio = c.proprio();
+    let x = input(&frame);
+    tch::manual_seed(11);
+    let head = Head::new(HeadDims { feature_dim: 512, proprio_dim: 16, hidden_dim: 64, action_dim: 7 }, Device::Cpu);
+    // Away from the initial BatchNorm (unit scale, zero mean, unit variance) so that eval mode matters.
+    tch::no_grad(|| {
+        for (name, var) in head.var_store().variables() {
+            let noise = Tensor::rand_like(&var);
+            let value = if name.ends_with("running_var") { noise * 1.5 + 0.5 } else { (noise - 0.5) * 0.4 + &var };
+            var.shallow_clone().copy_(&value);
+        }
+    });
+    let head_file = dir.path().join("head.safetensors");
+    head.save(&head_file).expect("saves");
+    let normalization = Normalization {
+        proprio_mean: (0..16).map(|i| i as f32 * 0.03).collect(),
+        proprio_std: (0..16).map(|i| 0.4 + i as f32 * 0.05).collect(),
+        ..Normalization::identity()
+    };
+    let normalised: Vec<f32> =
+        proprio.to_vector().iter().zip(&normalization.proprio_mean).zip(&normalization.proprio_std).map(|((p, m), s)| (p - m) / s).collect();
+    let (input_npy, proprio_npy, theirs_npy) = (dir.path().join("input.npy"), dir.path().join("proprio.npy"), dir.path().join("cam.npy"));
+    mcr::npy::write_f32(&input_npy, &[1, 3, 224, 224], &Vec::<f32>::try_from(&x.flatten(0, -1)).expect("f32")).expect("writes");
+    mcr::npy::write_f32(&proprio_npy, &[1, 16], &normalised).expect("writes");
+    let encoder = repo().join(MCR_ENCODER);
+    let (enc, inp, th, hf, pn) = (encoder.as_os_str(), input_npy.as_os_str(), theirs_npy.as_os_str(), head_file.as_os_str(), proprio_npy.as_os_str());
+    run_python("gradcam_reference.py", &[enc, "resnet18".as_ref(), inp, th, "--head".as_ref(), hf, pn]);
+    let theirs = read_npy_f32(&theirs_npy);
+    let cam = GradCam::for_target(TrainableEncoder::load(&encoder).expect("loads"), CamTarget::PolicyAction { head: Box::new(head), normalization });
+    let ours = cam.heatmap_of(&x, Some(&proprio)).expect("grad-cam");
+    let worst = ours.iter().zip(&theirs).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+    let feature_norm = GradCam::new(TrainableEncoder::load(&encoder).expect("loads")).heatmap_of(&x, None).expect("grad-cam");
+    let apart = ours.iter().zip(&feature_norm).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+    println!("Grad-CAM of the policy's action vs PyTorch: max |difference| {worst:.2e}; vs the feature-norm map {apart:.2}");
+    assert!(worst < 1e-4, "the policy target's Grad-CAM differs from PyTorch's by {worst}");
+    assert!(apart > 0.05, "the policy target gave the feature norm's map (max difference {apart})");
+    let err = cam.heatmap_of(&x, None).expect_err("needs the proprioception");
+    assert!(err.to_string().contains("proprioception"), "{err}");
 }
 
 /// A float32 `.npy` as numpy writes it (little-endian, C order).
@@ -131,7 +180,7 @@ fn centricity_ranks_an_encoder_that_looks_at_the_objects_above_one_that_looks_aw
     let k = [-0.5f32, 1.0, -0.5];
     let w: [f32; 3] = std::array::from_fn(|c| k[c] * std[c]);
     let b: f32 = (0..3).map(|c| k[c] * mean[c]).sum::<f32>() - 0.1;
-    let score = |enc: TrainableEncoder, mask: &[bool]| jaccard(&binarise(&GradCam::new(enc).heatmap_of(&x).expect("grad-cam")), mask).unwrap_or(0.0);
+    let score = |enc: TrainableEncoder, mask: &[bool]| jaccard(&binarise(&GradCam::new(enc).heatmap_of(&x, None).expect("grad-cam")), mask).unwrap_or(0.0);
     let looking = score(colour_detector(w, b), &mask);
     let away = score(colour_detector(w.map(|v| -v), -b), &mask);
     // The same map against the mask moved half the crop over (wrapping), off the objects.
@@ -188,6 +237,10 @@ fn collect_with_segmentation_then_centricity_reports_and_draws() {
     for (a, r) in again.iter().zip(&reported) {
         assert!((a - r).abs() < 0.05, "Jaccard from the drawn overlay {a}, reported {r}");
     }
+    // A policy bundle is scored for its action, with the proprioception at each frame.
+    let bundle = super::common::random_policy(dir.path());
+    let report = mcr_ok(&["centricity", "--policy", bundle.to_str().expect("utf-8"), "--demos", d, "--frames-per-episode", "2"]);
+    assert!(report.contains("for the policy's action") && report.contains("over 2 frames"), "{report}");
     // A file without masks is refused with the way to make one.
     let plain = dir.path().join("plain");
     mcr_ok(&["collect", "--task", "lift", "--episodes", "1", "--keep-failures", "--out", plain.to_str().expect("utf-8")]);

@@ -222,3 +222,19 @@ pub fn test_episode_meta(rate_hz: f64) -> mcr::record::EpisodeMeta {
         recording_errors: Vec::new(),
     }
 }
+
+/// A ResNet-18 policy with a random head, saved in `dir`/policy with its encoder beside it.
+pub fn random_policy(dir: &Path) -> std::path::PathBuf {
+    use mcr::policy::bundle::{EncoderRef, Normalization};
+    use mcr::policy::{Compute, Encoder, Head, Manifest, Policy};
+    let encoder_path = dir.join("r18.safetensors");
+    Encoder::generated(mcr::weights::Backbone::Resnet18, 5, Compute::cpu()).save(&encoder_path).expect("save encoder");
+    let encoder = Encoder::load(&encoder_path, Compute::cpu()).expect("load encoder");
+    let sha256 = mcr::weights::file_sha256(&encoder_path).expect("hash");
+    let enc_ref = EncoderRef { file: "../r18.safetensors".into(), sha256, backbone: mcr::weights::Backbone::Resnet18, feature_dim: 512 };
+    let manifest = Manifest::new(enc_ref, Normalization::identity(), 10.0);
+    let head = Head::new(manifest.head_dims(), tch::Device::Cpu);
+    let bundle = dir.join("policy");
+    Policy::new(manifest, encoder, head).expect("consistent parts").save(&bundle).expect("save bundle");
+    bundle
+}

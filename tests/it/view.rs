@@ -6,7 +6,7 @@
 
 use std::path::Path;
 
-use super::common::{mcr_err, mcr_ok, repo, run_python};
+use super::common::{mcr_err, mcr_ok, random_policy, repo, run_python};
 
 /// An .rrd as rerun's Python SDK reads it (`rrd_dump.py`).
 fn read_rrd(rrd: &Path) -> serde_json::Value {
@@ -119,20 +119,4 @@ fn collect_and_eval_draw_every_step_of_each_episode_with_the_object_grad_cam_and
     // --gradcam needs a view to draw in.
     let err = mcr_err(&["eval", "--task", "lift", "--policy", b, "--trials", "1", "--gradcam"]);
     assert!(err.contains("--rerun"), "{err}");
-}
-
-/// A ResNet-18 policy with a random head, saved in `dir`/policy with its encoder beside it.
-fn random_policy(dir: &Path) -> std::path::PathBuf {
-    use mcr::policy::bundle::{EncoderRef, Normalization};
-    use mcr::policy::{Compute, Encoder, Head, Manifest, Policy};
-    let encoder_path = dir.join("r18.safetensors");
-    Encoder::generated(mcr::weights::Backbone::Resnet18, 5, Compute::cpu()).save(&encoder_path).expect("save encoder");
-    let encoder = Encoder::load(&encoder_path, Compute::cpu()).expect("load encoder");
-    let sha256 = mcr::weights::file_sha256(&encoder_path).expect("hash");
-    let enc_ref = EncoderRef { file: "../r18.safetensors".into(), sha256, backbone: mcr::weights::Backbone::Resnet18, feature_dim: 512 };
-    let manifest = Manifest::new(enc_ref, Normalization::identity(), 10.0);
-    let head = Head::new(manifest.head_dims(), tch::Device::Cpu);
-    let bundle = dir.join("policy");
-    Policy::new(manifest, encoder, head).expect("consistent parts").save(&bundle).expect("save bundle");
-    bundle
 }

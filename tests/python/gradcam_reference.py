@@ -2,10 +2,13 @@
 forward and backward hooks on torchvision's ResNet `layer4`, channel weights = the spatial mean
 of the gradient, map = ReLU of the weighted sum, bilinear upsampling to the input size
 (align_corners=False), scaled to a maximum of 1. The target is the L2 norm of the pooled
-features (the fc is an Identity), mcr's stated scalar for a bare encoder.
+features (the fc is an Identity), mcr's stated scalar for a bare encoder; with --head, the L2
+norm of a BC head's output (BatchNorm1d in eval mode → Linear → ReLU → Linear → ReLU → Linear,
+mcr's names) on [features ‖ PROPRIO], mcr's scalar for a policy.
 
-Usage: gradcam_reference.py ENCODER.safetensors BACKBONE INPUT.npy OUT.npy
-  INPUT.npy is a preprocessed [1, 3, 224, 224] float32 batch; OUT.npy gets the [224, 224] map.
+Usage: gradcam_reference.py ENCODER.safetensors BACKBONE INPUT.npy OUT.npy [--head HEAD.safetensors PROPRIO.npy]
+  INPUT.npy is a preprocessed [1, 3, 224, 224] float32 batch; PROPRIO.npy the normalised
+  [1, 16] proprioception; OUT.npy gets the [224, 224] map.
 """
 import sys
 
@@ -18,7 +21,24 @@ from safetensors.torch import load_file
 torch.set_num_threads(2)
 
 
-def main(encoder, backbone, input_path, out_path):
+class Head(torch.nn.Module):
+    """The head's layers, sized from its file."""
+
+    def __init__(self, state):
+        super().__init__()
+        inputs, hidden, actions = state["fc1.weight"].shape[1], state["fc1.weight"].shape[0], state["fc3.weight"].shape[0]
+        self.bn = torch.nn.BatchNorm1d(inputs)
+        self.fc1 = torch.nn.Linear(inputs, hidden)
+        self.fc2 = torch.nn.Linear(hidden, hidden)
+        self.fc3 = torch.nn.Linear(hidden, actions)
+        self.log_std = torch.nn.Parameter(torch.zeros(actions))
+        self.load_state_dict(state, strict=False)
+
+    def forward(self, x):
+        return self.fc3(torch.relu(self.fc2(torch.relu(self.fc1(self.bn(x))))))
+
+
+def main(encoder, backbone, input_path, out_path, head_path=None, proprio_path=None):
     model = getattr(torchvision.models, backbone)(weights=None)
     model.fc = torch.nn.Identity()
     state = load_file(encoder)
@@ -31,7 +51,13 @@ def main(encoder, backbone, input_path, out_path):
     model.layer4.register_full_backward_hook(lambda m, gi, go: saved.update(grad=go[0]))
     x = torch.from_numpy(np.load(input_path)).float()
     features = model(x)
-    features.norm().backward()
+    if head_path is None:
+        score = features.norm()
+    else:
+        head = Head(load_file(head_path)).eval()
+        proprio = torch.from_numpy(np.load(proprio_path)).float()
+        score = head(torch.cat([features, proprio], dim=1)).norm()
+    score.backward()
     act, grad = saved["act"].detach(), saved["grad"].detach()
     weights = grad.mean(dim=(2, 3), keepdim=True)
     cam = F.relu((weights * act).sum(dim=1, keepdim=True))
@@ -43,4 +69,5 @@ def main(encoder, backbone, input_path, out_path):
 
 
 if __name__ == "__main__":
-    main(*sys.argv[1:5])
+    head = sys.argv[sys.argv.index("--head") + 1 : sys.argv.index("--head") + 3] if "--head" in sys.argv else []
+    main(*sys.argv[1:5], *head)
