@@ -230,7 +230,10 @@ impl Episode {
             return Ok(Vec::new());
         }
         let masks: BTreeMap<u64, msg::CompressedImage> = self.decoded::<msg::CompressedImage>(MASK_TOPIC)?.into_iter().collect();
-        let joints = self.decoded::<msg::JointState>(&self.meta.joints_topic)?;
+        // Feature-norm centricity needs no joints, so an episode without them still scores;
+        // a policy target then reports which frame lacks its proprioception.
+        let has_joints = self.topics.iter().any(|t| t.name == self.meta.joints_topic);
+        let joints = if has_joints { self.decoded::<msg::JointState>(&self.meta.joints_topic)? } else { Vec::new() };
         let map = JointMap { gripper_joint: self.meta.gripper_joint.clone(), gripper_closed_rad: self.meta.gripper_closed_rad, ignored: Vec::new() };
         let mut pairs = Vec::new();
         let mut jj = 0usize;
