@@ -217,14 +217,10 @@ pub struct TeleopArgs {
     /// Episodes to record before quitting (the paper: 30 for lift, 40 for sweep and rearrange).
     #[arg(long, default_value_t = 30)]
     pub episodes: u32,
-    /// The stand-in's seed, when demonstrating there (recorded so `mcr replay` can check demos).
-    #[arg(long)]
-    pub sim_seed: Option<u64>,
-    /// The stand-in's --spread, recorded with --sim-seed.
-    #[arg(long, default_value_t = 1.0, value_parser = parse_spread)]
-    pub sim_spread: f64,
     /// Who operates: the keyboard, or the stand-in's scripted expert (it publishes its action on
-    /// /mcr_sim/expert_action; `mcr sim` then records one episode per run, from its --seed).
+    /// /mcr_sim/expert). Against the stand-in (`mcr sim`), each episode records the scene's seed
+    /// from /mcr_sim/scene, so `mcr replay` can check it, and the stand-in is reset between
+    /// episodes (/mcr_sim/reset: the next seed, the arm at home).
     #[arg(long, value_enum, default_value = "keyboard")]
     pub operator: TeleopOperator,
     #[command(flatten)]

@@ -76,6 +76,20 @@ pub struct Bool {
 }
 ros_message!(Bool, "std_msgs", "Bool");
 
+/// std_msgs/UInt64
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct UInt64 {
+    pub data: u64,
+}
+ros_message!(UInt64, "std_msgs", "UInt64");
+
+/// std_msgs/String
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct StringMsg {
+    pub data: String,
+}
+ros_message!(StringMsg, "std_msgs", "String");
+
 impl Float64MultiArray {
     /// A 1-d array with its layout filled in, as ros2_control's forward controllers expect.
     pub fn vector(label: &str, data: Vec<f64>) -> Self {

@@ -76,9 +76,18 @@ struct Session<'a> {
     period: Duration,
     teleop: Teleop,
     interactive: bool,
-    /// The scripted operator's input (the stand-in's expert), or None for the keyboard.
-    expert: Option<ExpertFeed>,
+    /// The stand-in's own topics: its scene (absent on a real cell), its reset, and its expert,
+    /// which is the scripted operator's input.
+    stand_in: ExpertFeed,
+    scripted: bool,
     last_expert_seq: Option<u64>,
+    /// When the robot's streams were first fresh: a stand-in's scene is heard within a second
+    /// or two of that, so after [`LISTEN_FOR_STAND_IN`] the cell is taken to be a real one.
+    fresh_since: Option<Instant>,
+    /// The scene the last episode was recorded in (an episode is never recorded twice in one).
+    recorded_scene: Option<u64>,
+    /// A reset asked of the stand-in: the scene number that answers it, and when it was asked.
+    pending_reset: Option<(u64, Instant)>,
     saved: u32,
     episode: Option<Episode>,
     tap: mcr::ros::RecordTap,
@@ -87,7 +96,37 @@ struct Session<'a> {
     view: Option<mcr::view::View>,
 }
 
+/// How long after the streams are fresh a stand-in's scene must have been heard.
+const LISTEN_FOR_STAND_IN: Duration = Duration::from_secs(3);
+/// How long the stand-in has to answer a reset.
+const RESET_TIMEOUT: Duration = Duration::from_secs(10);
+
 impl Session<'_> {
+    /// Whether it is known what the cell is: a stand-in (its scene heard) or a real cell.
+    fn cell_known(&self, now: Instant) -> bool {
+        self.stand_in.scene().is_some() || self.fresh_since.is_some_and(|t| now.duration_since(t) >= LISTEN_FOR_STAND_IN)
+    }
+
+    /// What the operator is told about the cell.
+    fn cell_line(&self, now: Instant) -> String {
+        match (self.stand_in.scene(), self.pending_reset) {
+            (_, Some(_)) => "cell: the stand-in, resetting (next scene, the arm to home)…".into(),
+            (Some(s), None) => format!("cell: the stand-in, scene {} (seed {}, spread {}); it resets between episodes", s.number, s.seed, s.spread),
+            (None, None) if self.cell_known(now) => "cell: no stand-in heard (a real cell: reset the scene by hand between episodes)".into(),
+            (None, None) => "cell: listening for a stand-in…".into(),
+        }
+    }
+
+    /// After an episode, the stand-in's next scene: the next seed after a finished episode, the
+    /// same one again after a discarded one (its scene was disturbed). A real cell: nothing.
+    fn reset_stand_in(&mut self, now: Instant, next_seed: bool) -> anyhow::Result<()> {
+        let Some(scene) = self.stand_in.scene().cloned() else { return Ok(()) };
+        let seed = if next_seed { scene.seed.wrapping_add(1) } else { scene.seed };
+        self.stand_in.request_reset(seed).context("asking the stand-in to reset")?;
+        self.pending_reset = Some((scene.number + 1, now));
+        Ok(())
+    }
+
     fn tell_view(&self, text: &str) {
         if let Some(v) = &self.view {
             v.event(wall_ns(), mcr::view::Level::Info, text);
@@ -104,10 +143,10 @@ impl Session<'_> {
         let path = args.out.join(format!("{}_{index:03}.mcap", args.task));
         let meta = EpisodeMeta {
             task: args.task.name().into(),
-            operator: if self.expert.is_some() { Operator::Scripted } else { Operator::Keyboard },
+            operator: if self.scripted { Operator::Scripted } else { Operator::Keyboard },
             success: None,
-            seed: args.sim_seed,
-            start_spread: args.sim_spread,
+            seed: self.stand_in.scene().map(|s| s.seed),
+            start_spread: self.stand_in.scene().map_or(1.0, |s| s.spread),
             control_rate_hz: c.control.rate_hz,
             image_topic: c.camera.image_topic.clone(),
             camera_info_topic: self.t.camera_info_topic.clone(),
@@ -121,6 +160,7 @@ impl Session<'_> {
             recording_errors: Vec::new(),
         };
         let recorder = Recorder::start(&path, &meta, RecordOptions { image_format: self.image_format, ..RecordOptions::default() })?;
+        self.recorded_scene = self.stand_in.scene().map(|s| s.number);
         self.set_tap(Some(recorder.handle()));
         self.status = format!("recording {}", path.display());
         self.tell_view(&format!("episode start: {} ({:?} operator), {}", meta.task, meta.operator, path.display()));
@@ -162,15 +202,43 @@ impl Session<'_> {
     /// The keys of this tick, and what they ask of the loop.
     fn keys(&mut self, now: Instant) -> anyhow::Result<Directive> {
         let mut keys = if self.interactive { pressed_keys() } else { Vec::new() };
-        if let Some(feed) = &mut self.expert {
-            // The expert starts once it speaks, and the stand-in's own check ends the episode.
-            feed.poll();
+        self.stand_in.poll();
+        if let Some((answer, asked)) = self.pending_reset {
+            match self.stand_in.scene() {
+                Some(s) if s.number >= answer => {
+                    self.pending_reset = None;
+                    self.status = format!("the stand-in is reset (scene {}, seed {}); space starts the next episode", s.number, s.seed);
+                    self.tell_view(&format!("stand-in reset: scene {}, seed {}", s.number, s.seed));
+                }
+                _ if now.duration_since(asked) > RESET_TIMEOUT => {
+                    bail!(
+                        "the stand-in did not answer the reset on {} within {} s: is `mcr sim` still running?",
+                        mcr::ros::cell::RESET_TOPIC,
+                        RESET_TIMEOUT.as_secs()
+                    )
+                }
+                _ => {}
+            }
+        }
+        let in_a_fresh_scene = self.pending_reset.is_none() && self.stand_in.scene().is_some_and(|s| Some(s.number) != self.recorded_scene);
+        if self.scripted && self.stand_in.scene().is_none() && self.cell_known(now) {
+            bail!("--operator scripted needs the stand-in (`mcr sim`), and none announced its scene on {}", mcr::ros::cell::SCENE_TOPIC);
+        }
+        if self.scripted {
+            // The expert starts once it speaks in a scene not yet recorded, and the stand-in's own
+            // check ends the episode.
             match &self.episode {
-                None if feed.latest().is_some() && self.teleop.mode == Mode::Idle && self.saved == 0 => keys.push(Key::Start),
-                Some(_) if feed.succeeded() => keys.push(Key::StopSuccess),
+                None if in_a_fresh_scene && self.stand_in.latest().is_some() && self.teleop.mode == Mode::Idle => keys.push(Key::Start),
+                Some(_) if self.stand_in.succeeded() => keys.push(Key::StopSuccess),
                 Some(e) if now.duration_since(e.started).as_secs_f64() > self.args.task.time_limit_s() => keys.push(Key::StopFailure),
                 _ => {}
             }
+        }
+        // A new episode waits for the cell: a stand-in's scene heard (and reset, after the first).
+        let can_start = self.cell_known(now) && self.pending_reset.is_none();
+        if !can_start && self.teleop.mode == Mode::Idle && keys.contains(&Key::Start) {
+            keys.retain(|k| *k != Key::Start);
+            self.status = format!("not yet: {}", self.cell_line(now).trim_start_matches("cell: "));
         }
         let mut directive = Directive::Continue;
         for key in keys {
@@ -197,6 +265,7 @@ impl Session<'_> {
                         if self.saved >= self.args.episodes {
                             return Ok(Directive::Quit);
                         }
+                        self.reset_stand_in(now, true)?;
                     }
                 }
                 EpisodeEvent::Discarded => {
@@ -205,6 +274,7 @@ impl Session<'_> {
                         let _ = e.recorder.finish(&e.meta);
                         std::fs::remove_file(&e.path).with_context(|| format!("removing {}", e.path.display()))?;
                         self.status = format!("discarded {}; space records it again", e.path.display());
+                        self.reset_stand_in(now, false)?;
                     }
                 }
                 EpisodeEvent::Quit => return Ok(Directive::Quit),
@@ -224,10 +294,10 @@ impl<L: Link> Hooks<Keys, L> for Session<'_> {
     fn before_step(&mut self, now: Instant, actor: &mut Keys, _link: &mut L) -> anyhow::Result<Directive> {
         let directive = self.keys(now)?;
         let mut action = self.teleop.action(now, self.period.as_secs_f64());
-        if let (Some(feed), Mode::Recording) = (&self.expert, self.teleop.mode) {
+        if let (true, Mode::Recording) = (self.scripted, self.teleop.mode) {
             // Each expert action is used once; without a new one, hold still.
-            let fresh = feed.latest().filter(|(seq, _)| Some(*seq) != self.last_expert_seq);
-            action = match fresh.and_then(|(seq, m)| Action::from_vector(&m.data.iter().map(|&v| v as f32).collect::<Vec<_>>()).map(|a| (*seq, a))) {
+            let fresh = self.stand_in.latest().filter(|(seq, _)| Some(*seq) != self.last_expert_seq);
+            action = match fresh.and_then(|(seq, step)| Action::from_vector(&step.action.map(|v| v as f32)).map(|a| (seq, a))) {
                 Some((seq, a)) => {
                     self.last_expert_seq = Some(seq);
                     self.teleop.gripper = a.gripper;
@@ -282,13 +352,17 @@ impl<L: Link> Hooks<Keys, L> for Session<'_> {
             }
         }
         let now = tick.now;
+        if tick.output.hold.is_none() && self.fresh_since.is_none() {
+            self.fresh_since = Some(now);
+        }
         self.ticks.push(now);
         self.ticks.retain(|t| now.duration_since(*t) < Duration::from_secs(2));
         if self.interactive {
             let rate = self.ticks.len() as f64 / 2.0;
             let hold = tick.output.hold.as_ref().map(ToString::to_string);
             let elapsed = self.episode.as_ref().map(|e| now.duration_since(e.started));
-            draw(&mut std::io::stdout(), self.args, &self.teleop, self.saved, elapsed, rate, hold.as_deref(), &self.status)?;
+            let lines = [self.cell_line(now), self.status.clone()];
+            draw(&mut std::io::stdout(), self.args, &self.teleop, self.saved, elapsed, rate, hold.as_deref(), &lines)?;
         }
         Ok(())
     }
@@ -303,9 +377,6 @@ pub fn run(args: &TeleopArgs) -> anyhow::Result<()> {
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
     let calibration_sha256 = record::calibration_sha256(&setup.calibration_files()).context("hashing the calibration files")?;
     let scripted = args.operator == TeleopOperator::Scripted;
-    if scripted && args.episodes != 1 {
-        bail!("--operator scripted records one episode per `mcr sim` run (the stand-in has no reset topic yet); pass --episodes 1");
-    }
     // The scripted operator needs no keyboard; it still shows the screen on a terminal.
     use std::io::IsTerminal;
     let interactive = std::io::stdin().is_terminal();
@@ -313,7 +384,7 @@ pub fn run(args: &TeleopArgs) -> anyhow::Result<()> {
         bail!("mcr teleop needs an interactive terminal (a TTY, `ssh -t`, or tmux)");
     }
     let (link, mut control, out) = super::run::build(&setup, Keys::default(), setup.domain_id()?, Some(t.camera_info_topic.clone()))?;
-    let expert = if scripted { Some(ExpertFeed::open(setup.domain_id()?, &format!("{}_expert_feed", c.ros.node_name))?) } else { None };
+    let stand_in = ExpertFeed::open(setup.domain_id()?, &format!("{}_stand_in_feed", c.ros.node_name))?;
     let period = Duration::from_secs_f64(1.0 / c.control.rate_hz);
     let view = super::open_view(&args.view, &format!("mcr teleop {}", args.task), &mcr::view::Scene::new(&setup.workspace, &setup.camera), None)?;
     let raw = if interactive { Some(RawTerminal::enter()?) } else { None };
@@ -326,8 +397,12 @@ pub fn run(args: &TeleopArgs) -> anyhow::Result<()> {
         calibration_sha256,
         period,
         interactive,
-        expert,
+        stand_in,
+        scripted,
         last_expert_seq: None,
+        fresh_since: None,
+        recorded_scene: None,
+        pending_reset: None,
         saved: 0,
         episode: None,
         tap: std::sync::Arc::clone(&link.record_tap),
@@ -386,7 +461,7 @@ fn draw(
     elapsed: Option<Duration>,
     rate: f64,
     hold: Option<&str>,
-    status: &str,
+    status: &[String],
 ) -> anyhow::Result<()> {
     screen.queue(cursor::MoveTo(0, 0))?.queue(terminal::Clear(terminal::ClearType::All))?;
     let mode = match (t.mode, elapsed) {
@@ -398,9 +473,9 @@ fn draw(
         format!("mcr teleop — {}: episode {} of {} — {mode}", args.task, saved + 1, args.episodes),
         format!("command rate {rate:.1} Hz, speed x{:.2}, gripper {}", t.speed, if t.gripper > 0.5 { "closed" } else { "open" }),
         format!("streams: {}", hold.map_or("fresh".to_owned(), |h| format!("HOLDING — {h}"))),
-        status.to_owned(),
-        String::new(),
     ];
+    lines.extend(status.iter().cloned());
+    lines.push(String::new());
     for chunk in KEYS.chunks(4) {
         lines.push(chunk.iter().map(|(k, what, _)| format!("[{}] {what:<22}", if *k == ' ' { "space".to_owned() } else { k.to_string() })).collect::<String>());
     }

@@ -6,8 +6,9 @@
 //! Unlike the policy node's thread this is called from the simulation loop itself: publishing
 //! never blocks (`WhenFull::Fail`), and commands are taken without waiting.
 //!
-//! [`ExpertFeed`] is the other end of the stand-in's own expert and success topics: the scripted
-//! operator's input, on a node of its own, so the robot's link never carries them.
+//! [`ExpertFeed`] is the other end of the stand-in's own topics (its expert, its scene and its
+//! reset): the scripted operator's input and the teleop's way to the next episode, on a node of
+//! its own, so the robot's link never carries them.
 
 use std::time::Instant;
 
@@ -18,53 +19,133 @@ use crate::config::QosChoice;
 use crate::msg;
 use crate::stats::LogLimiter;
 
-/// The stand-in's own topics, beside the real cell's: its scripted expert's action for the
-/// current state (7 values, the action layout) once per control period, and its success check.
-/// `mcr teleop --operator scripted` drives the cell with them.
-pub const EXPERT_ACTION_TOPIC: &str = "/mcr_sim/expert_action";
-pub const TASK_SUCCESS_TOPIC: &str = "/mcr_sim/task_success";
+/// The stand-in's own topics, beside the real cell's. Its scripted expert's step once per control
+/// period: `[scene, success, dx, dy, dz, drx, dry, drz, gripper]` (the scene number, the success
+/// check, the expert's action for the current state), one message so that a step can never be
+/// paired with another scene's success. `mcr teleop --operator scripted` drives the cell with it.
+pub const EXPERT_TOPIC: &str = "/mcr_sim/expert";
+const EXPERT_LABEL: &str = "scene,success,dx,dy,dz,drx,dry,drz,gripper";
+/// The scene the stand-in shows, as JSON ([`Scene`]): on every reset and once a second, so a
+/// late subscriber learns it within a second.
+pub const SCENE_TOPIC: &str = "/mcr_sim/scene";
+/// A reset request (std_msgs/UInt64: the seed of the next scene): the task's objects placed from
+/// that seed at the stand-in's spread, the arm at home, the clock running on.
+pub const RESET_TOPIC: &str = "/mcr_sim/reset";
 
-/// The scripted operator's input: the stand-in's expert action and success check, taken without
+/// The scene a stand-in shows: the `number`-th since it started (0 for its `--seed`), which is
+/// what an episode recorded in it must carry to replay.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Scene {
+    pub number: u64,
+    pub task: String,
+    pub seed: u64,
+    pub spread: f64,
+}
+
+/// One step of the stand-in's expert, as published.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ExpertStep {
+    pub scene: u64,
+    pub success: bool,
+    /// In [`crate::record::ACTION_LABEL`] order.
+    pub action: [f64; 7],
+}
+
+impl ExpertStep {
+    fn to_msg(&self) -> msg::Float64MultiArray {
+        let mut data = vec![self.scene as f64, if self.success { 1.0 } else { 0.0 }];
+        data.extend(self.action);
+        msg::Float64MultiArray::vector(EXPERT_LABEL, data)
+    }
+
+    fn from_msg(m: &msg::Float64MultiArray) -> Result<ExpertStep, String> {
+        let [scene, success, action @ ..] = m.data.as_slice() else { return Err(format!("{} values, expected 9 ({EXPERT_LABEL})", m.data.len())) };
+        let action: [f64; 7] = action.try_into().map_err(|_| format!("{} values, expected 9 ({EXPERT_LABEL})", m.data.len()))?;
+        let whole_scene = scene.is_finite() && *scene >= 0.0 && scene.fract() == 0.0;
+        if !(whole_scene && action.iter().all(|v| v.is_finite())) {
+            return Err(format!("non-finite or fractional values {:?}", m.data));
+        }
+        Ok(ExpertStep { scene: *scene as u64, success: *success > 0.5, action })
+    }
+}
+
+/// The scripted operator's and the teleop's end of the stand-in's own topics, taken without
 /// waiting on a DDS node of its own.
 pub struct ExpertFeed {
     _context: Context,
     _node: Node,
     expert: Subscription<msg::Float64MultiArray>,
-    success: Subscription<msg::Bool>,
-    /// The newest expert action, numbered in arrival order.
-    latest: Option<(u64, msg::Float64MultiArray)>,
+    scene: Subscription<msg::StringMsg>,
+    reset: Publisher<msg::UInt64>,
+    /// The newest expert step of the newest scene, numbered in arrival order.
+    latest: Option<(u64, ExpertStep)>,
     arrived: u64,
-    succeeded: bool,
+    newest_scene: Option<Scene>,
+    log: LogLimiter,
 }
 
 impl ExpertFeed {
     pub fn open(domain_id: u16, node_name: &str) -> Result<ExpertFeed, RosError> {
         let (context, mut node) = new_node(domain_id, node_name)?;
         let reliable = || subscription_qos(QosChoice::Reliable);
-        let expert = subscribe(&mut node, EXPERT_ACTION_TOPIC, reliable())?;
-        let success = subscribe(&mut node, TASK_SUCCESS_TOPIC, reliable())?;
-        Ok(ExpertFeed { _context: context, _node: node, expert, success, latest: None, arrived: 0, succeeded: false })
+        let expert = subscribe(&mut node, EXPERT_TOPIC, reliable())?;
+        let scene = subscribe(&mut node, SCENE_TOPIC, reliable())?;
+        let reset = advertise(&mut node, RESET_TOPIC, publisher_qos())?;
+        Ok(ExpertFeed {
+            _context: context,
+            _node: node,
+            expert,
+            scene,
+            reset,
+            latest: None,
+            arrived: 0,
+            newest_scene: None,
+            log: LogLimiter::new(std::time::Duration::from_secs(2)),
+        })
     }
 
-    /// Take what has arrived since the last call.
+    /// Take what has arrived since the last call. Steps of an older scene than the newest one
+    /// announced are dropped: they describe a world that has been reset.
     pub fn poll(&mut self) {
+        while let Ok(Some((m, _))) = self.scene.take() {
+            match serde_json::from_str::<Scene>(&m.data) {
+                Ok(s) if self.newest_scene.as_ref().is_none_or(|n| s.number >= n.number) => self.newest_scene = Some(s),
+                Ok(_) => {}
+                Err(e) => self.log.warn("scene", Instant::now(), &format!("ignoring an unreadable {SCENE_TOPIC} message {:?}: {e}", m.data)),
+            }
+        }
         while let Ok(Some((m, _))) = self.expert.take() {
-            self.arrived += 1;
-            self.latest = Some((self.arrived, m));
-        }
-        while let Ok(Some((m, _))) = self.success.take() {
-            self.succeeded = m.data;
+            match ExpertStep::from_msg(&m) {
+                Ok(step) => {
+                    self.arrived += 1;
+                    if self.latest.as_ref().is_none_or(|(_, l)| step.scene >= l.scene) {
+                        self.latest = Some((self.arrived, step));
+                    }
+                }
+                Err(e) => self.log.warn("expert", Instant::now(), &format!("ignoring a malformed {EXPERT_TOPIC} message: {e}")),
+            }
         }
     }
 
-    /// The newest expert action and its number (1 for the first to arrive).
-    pub fn latest(&self) -> Option<&(u64, msg::Float64MultiArray)> {
-        self.latest.as_ref()
+    /// The scene the stand-in last announced (None: no stand-in heard, e.g. the real cell).
+    pub fn scene(&self) -> Option<&Scene> {
+        self.newest_scene.as_ref()
     }
 
-    /// Whether the stand-in's own check last said the task is done.
+    /// The newest expert step of the announced scene and its number (1 for the first to arrive).
+    pub fn latest(&self) -> Option<(u64, &ExpertStep)> {
+        let scene = self.newest_scene.as_ref()?.number;
+        self.latest.as_ref().filter(|(_, s)| s.scene == scene).map(|(n, s)| (*n, s))
+    }
+
+    /// Whether the stand-in's own check last said the announced scene's task is done.
     pub fn succeeded(&self) -> bool {
-        self.succeeded
+        self.latest().is_some_and(|(_, s)| s.success)
+    }
+
+    /// Ask the stand-in for the scene of `seed`; [`ExpertFeed::scene`] says when it is there.
+    pub fn request_reset(&mut self, seed: u64) -> Result<(), RosError> {
+        self.reset.publish(msg::UInt64 { data: seed }).map_err(|e| RosError::Setup(format!("publishing on {RESET_TOPIC}: {e:?}")))
     }
 }
 
@@ -110,6 +191,8 @@ pub struct Inbox {
     pub motions: Vec<(Motion, Instant)>,
     /// The newest gripper knuckle position, radians.
     pub gripper_rad: Option<f64>,
+    /// The seed of the newest reset request ([`RESET_TOPIC`]).
+    pub reset_seed: Option<u64>,
 }
 
 pub struct CellNode {
@@ -120,7 +203,8 @@ pub struct CellNode {
     info: Publisher<msg::CameraInfo>,
     joints: Publisher<msg::JointState>,
     expert: Publisher<msg::Float64MultiArray>,
-    success: Publisher<msg::Bool>,
+    scene: Publisher<msg::StringMsg>,
+    reset: Subscription<msg::UInt64>,
     twist: Subscription<msg::TwistStamped>,
     joint_velocities: Subscription<msg::Float64MultiArray>,
     trajectory: Subscription<msg::JointTrajectory>,
@@ -143,8 +227,9 @@ impl CellNode {
             image: advertise(&mut node, &spec.image_topic, publisher_qos())?,
             info: advertise(&mut node, &spec.info_topic, publisher_qos())?,
             joints: advertise(&mut node, &spec.joints_topic, publisher_qos())?,
-            expert: advertise(&mut node, EXPERT_ACTION_TOPIC, publisher_qos())?,
-            success: advertise(&mut node, TASK_SUCCESS_TOPIC, publisher_qos())?,
+            expert: advertise(&mut node, EXPERT_TOPIC, publisher_qos())?,
+            scene: advertise(&mut node, SCENE_TOPIC, publisher_qos())?,
+            reset: subscribe(&mut node, RESET_TOPIC, command_qos())?,
             twist: subscribe(&mut node, &spec.twist_topic, command_qos())?,
             joint_velocities: subscribe(&mut node, &spec.joint_velocity_topic, command_qos())?,
             trajectory: subscribe(&mut node, &spec.trajectory_topic, command_qos())?,
@@ -180,13 +265,15 @@ impl CellNode {
         self.note_publish(r);
     }
 
-    /// The expert's next action (in [`crate::record::ACTION_LABEL`] order) and the success check.
-    pub fn publish_expert(&mut self, action: [f64; 7], success: bool) {
-        let r = self
-            .expert
-            .publish(msg::Float64MultiArray::vector(crate::record::ACTION_LABEL, action.to_vec()))
-            .map_err(|e| format!("{e:?}"))
-            .and_then(|_| self.success.publish(msg::Bool { data: success }).map_err(|e| format!("{e:?}")));
+    /// The expert's next step: its action for the current state and the success check.
+    pub fn publish_expert(&mut self, step: &ExpertStep) {
+        let r = self.expert.publish(step.to_msg()).map_err(|e| format!("{e:?}"));
+        self.note_publish(r);
+    }
+
+    pub fn publish_scene(&mut self, scene: &Scene) {
+        let text = serde_json::to_string(scene).unwrap_or_default();
+        let r = self.scene.publish(msg::StringMsg { data: text }).map_err(|e| format!("{e:?}"));
         self.note_publish(r);
     }
 
@@ -264,6 +351,13 @@ impl CellNode {
                 Err(e) => self.refuse("gripper-decode", format!("undecodable Float64MultiArray: {e:?}")),
             }
         }
+        loop {
+            match self.reset.take() {
+                Ok(Some((m, _))) => inbox.reset_seed = Some(m.data),
+                Ok(None) => break,
+                Err(e) => self.refuse("reset-decode", format!("undecodable UInt64 on {RESET_TOPIC}: {e:?}")),
+            }
+        }
         inbox
     }
 }
@@ -331,6 +425,21 @@ fn finite_array<const N: usize>(data: &[f64], what: &str) -> Result<[f64; N], St
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn expert_steps_round_trip_and_malformed_ones_are_named() {
+        let step = ExpertStep { scene: 3, success: true, action: [0.01, -0.02, 0.0, 0.0, 0.0, 0.1, 1.0] };
+        assert_eq!(ExpertStep::from_msg(&step.to_msg()), Ok(step.clone()));
+        let mut short = step.to_msg();
+        short.data.pop();
+        assert!(ExpertStep::from_msg(&short).is_err_and(|e| e.contains("8 values, expected 9")));
+        let mut nan = step.to_msg();
+        nan.data[4] = f64::NAN;
+        assert!(ExpertStep::from_msg(&nan).is_err());
+        let mut fractional_scene = step.to_msg();
+        fractional_scene.data[0] = 1.5;
+        assert!(ExpertStep::from_msg(&fractional_scene).is_err());
+    }
 
     #[test]
     fn bad_commands_are_named() {

@@ -10,6 +10,11 @@
 //! timeout, a raw joint velocity forever (the forward velocity controller has no timeout), a
 //! joint trajectory until its last point's time. With a view (`mcr sim --rerun`) every frame
 //! published is drawn with the arm and the task object, which only the stand-in knows.
+//!
+//! A reset request on the stand-in's own topic places the task's objects from the seed it names
+//! and puts the arm back at home, as an operator resetting the real cell does; the clock runs
+//! on (stamps never go back), and the new scene is announced with its number, so one run of the
+//! node serves any number of episodes.
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
@@ -19,7 +24,7 @@ use nalgebra::Vector3;
 use super::{Cell, Drive, SimError, Start, TaskKind};
 use crate::config::{ClockMode, SimSetup};
 use crate::msg;
-use crate::ros::cell::{CellNode, CellNodeSpec, Inbox, Motion, TrajectoryPoint};
+use crate::ros::cell::{CellNode, CellNodeSpec, ExpertStep, Inbox, Motion, Scene, TrajectoryPoint};
 use crate::ros::RosError;
 use crate::spaces::JOINT_NAMES;
 use crate::view::{Frame, Level, StepView, View};
@@ -44,13 +49,16 @@ pub struct SimNodeStats {
     pub publish_failed: u64,
     /// Times the real-time clock fell more than a quarter second behind and paused the world.
     pub fell_behind: u64,
+    /// Resets asked for over ROS.
+    pub resets: u64,
+    /// In the current scene.
     pub success_at_s: Option<f64>,
 }
 
 impl SimNodeStats {
     pub fn summary(&self) -> String {
         format!(
-            "simulated {:.1} s in {:.1} s; published {} images, {} joint states ({} publishes failed); {} motion commands ({} refused); fell behind {} times; task {}",
+            "simulated {:.1} s in {:.1} s; published {} images, {} joint states ({} publishes failed); {} motion commands ({} refused); fell behind {} times; {} resets; task {}",
             self.sim_s,
             self.wall_s,
             self.images,
@@ -59,6 +67,7 @@ impl SimNodeStats {
             self.motions,
             self.refused,
             self.fell_behind,
+            self.resets,
             self.success_at_s.map_or("not done".into(), |t| format!("succeeded at {t:.1} s"))
         )
     }
@@ -89,6 +98,8 @@ struct SimNode<'a> {
     joints_sent: Instant,
     image_sent: Instant,
     stats: SimNodeStats,
+    scene: Scene,
+    scene_sent: Instant,
     /// Where each frame is drawn with the arm and the task object (`--rerun`).
     view: Option<&'a View>,
 }
@@ -139,6 +150,8 @@ pub fn run(
         joints_sent: Instant::now(),
         image_sent: Instant::now(),
         stats: SimNodeStats::default(),
+        scene: Scene { number: 0, task: task.name().into(), seed: start.seed, spread: start.spread() },
+        scene_sent: Instant::now(),
         view,
     };
     tracing::info!(
@@ -148,6 +161,7 @@ pub fn run(
         c.clock.mode,
         node.cell.timestep() * 1e3
     );
+    node.ros.publish_scene(&node.scene);
     node.publish_due()?;
     let started = Instant::now();
     let done = |n: &SimNode| stop.load(Ordering::SeqCst) || duration_s.is_some_and(|d| n.cell.time() >= d - 1e-9);
@@ -156,6 +170,10 @@ pub fn run(
         match c.clock.mode {
             ClockMode::RealTime => node.real_time_tick()?,
             ClockMode::LockStep => node.lock_step_tick()?,
+        }
+        if node.scene_sent.elapsed() >= Duration::from_secs(1) {
+            node.ros.publish_scene(&node.scene);
+            node.scene_sent = Instant::now();
         }
         if last_summary.elapsed() >= Duration::from_secs(5) {
             node.fill_stats(started);
@@ -184,13 +202,49 @@ impl SimNode<'_> {
         msg::Time::from_nanos(self.stamp_ns())
     }
 
-    /// Take in the gripper command; return the motion commands, in order.
-    fn receive(&mut self, inbox: Inbox) -> Vec<(Motion, Instant)> {
+    /// Take in a reset and the gripper command; return the motion commands, in order.
+    fn receive(&mut self, inbox: Inbox) -> Result<Vec<(Motion, Instant)>, SimNodeError> {
+        if let Some(seed) = inbox.reset_seed {
+            self.reset(seed)?;
+        }
         if let Some(g) = inbox.gripper_rad {
             self.gripper = (g / self.setup.config.gripper.closed_position_rad).clamp(0.0, 1.0);
         }
         self.stats.motions += inbox.motions.len() as u64;
-        inbox.motions
+        Ok(inbox.motions)
+    }
+
+    /// The scene of `seed` at this run's spread, the arm at home, and the first readings of it.
+    fn reset(&mut self, seed: u64) -> Result<(), SimNodeError> {
+        let start = match Start::with_spread(seed, self.scene.spread) {
+            Ok(s) => s,
+            Err(why) => {
+                tracing::warn!("refused a reset to seed {seed}: {why}");
+                return Ok(());
+            }
+        };
+        // Simulated time restarts at zero; the anchor moves on by what has passed so that stamps
+        // keep increasing and the real-time clock stays caught up.
+        let passed = Duration::from_secs_f64(self.cell.time());
+        self.anchor.0 += passed;
+        self.anchor.1 += passed.as_nanos() as i64;
+        self.cell.reset(start);
+        self.active = Active::Still;
+        self.gripper = 0.0;
+        self.stats.success_at_s = None;
+        self.stats.resets += 1;
+        self.ticks.next_joints_s = 0.0;
+        self.ticks.next_image_s = 0.0;
+        self.ticks.next_expert_s = 0.0;
+        self.scene = Scene { number: self.scene.number + 1, seed, ..self.scene.clone() };
+        let said = format!("reset: scene {} of task {}, seed {seed}, the arm at home", self.scene.number, self.scene.task);
+        tracing::info!("{said}");
+        if let Some(view) = self.view {
+            view.event(self.stamp_ns(), Level::Info, said);
+        }
+        self.ros.publish_scene(&self.scene);
+        self.scene_sent = Instant::now();
+        self.publish_due()
     }
 
     fn step(&mut self, drive: Drive) -> Result<(), SimNodeError> {
@@ -213,7 +267,8 @@ impl SimNode<'_> {
         if t >= self.ticks.next_expert_s {
             let a = self.cell.expert_action(self.ticks.expert_period_s);
             let (p, r) = (a.delta_position_m, a.delta_rotation_rad);
-            self.ros.publish_expert([p.x, p.y, p.z, r.x, r.y, r.z, a.gripper], self.cell.success());
+            let step = ExpertStep { scene: self.scene.number, success: self.cell.success(), action: [p.x, p.y, p.z, r.x, r.y, r.z, a.gripper] };
+            self.ros.publish_expert(&step);
             while self.ticks.next_expert_s <= t {
                 self.ticks.next_expert_s += self.ticks.expert_period_s;
             }
@@ -253,7 +308,7 @@ impl SimNode<'_> {
     /// Real time: catch simulated time up with the wall clock, under the newest command.
     fn real_time_tick(&mut self) -> Result<(), SimNodeError> {
         let inbox = self.ros.take();
-        if let Some((m, _)) = self.receive(inbox).pop() {
+        if let Some((m, _)) = self.receive(inbox)?.pop() {
             self.take_command(m);
         }
         let dt = self.cell.timestep();
@@ -287,7 +342,7 @@ impl SimNode<'_> {
     /// streams of a paused world.
     fn lock_step_tick(&mut self) -> Result<(), SimNodeError> {
         let inbox = self.ros.take();
-        let mut motions = self.receive(inbox);
+        let mut motions = self.receive(inbox)?;
         if motions.is_empty() {
             self.repeat_sensors();
             return Ok(());
@@ -295,7 +350,7 @@ impl SimNode<'_> {
         // The gripper command of the same control step follows on its own topic.
         std::thread::sleep(Duration::from_millis(3));
         let inbox = self.ros.take();
-        motions.extend(self.receive(inbox));
+        motions.extend(self.receive(inbox)?);
         let dt = self.cell.timestep();
         let n = (self.setup.config.clock.lock_step_period_s / dt).round().max(1.0) as usize;
         for (m, _) in motions {

@@ -135,7 +135,7 @@ impl Watch {
 /// `mcr teleop --operator scripted` on `config`, headless, logging to `dir/teleop.log`.
 fn scripted_teleop(dir: &Path, config: &Path, fault: Option<&str>) -> Child {
     let mut cmd = Command::new(env!("CARGO_BIN_EXE_mcr"));
-    cmd.args(["teleop", "--operator", "scripted", "--task", "lift", "--episodes", "1", "--sim-seed", "1", "--config"])
+    cmd.args(["teleop", "--operator", "scripted", "--task", "lift", "--episodes", "1", "--config"])
         .arg(config)
         .arg("--out")
         .arg(dir.join("demos"))

@@ -72,6 +72,9 @@ fn samples() -> Vec<(&'static str, Value, Vec<u8>)> {
             },
         ),
         entry("Float64MultiArray", &Float64MultiArray::vector("joints", vec![0.1, -0.2, 0.3, 0.0, 0.0, 1.0])),
+        // The stand-in's reset request and scene announcement.
+        entry("UInt64", &msg::UInt64 { data: u64::MAX - 7 }),
+        entry("String", &msg::StringMsg { data: r#"{"number":2,"task":"lift","seed":7,"spread":1.0}"#.into() }),
     ]
 }
 
@@ -101,6 +104,8 @@ fn message_bytes_match_rclpy() {
             "JointState" => serde_json::to_value(msg::from_cdr::<JointState>(&theirs).expect("decodes")),
             "PoseStamped" => serde_json::to_value(msg::from_cdr::<PoseStamped>(&theirs).expect("decodes")),
             "TwistStamped" => serde_json::to_value(msg::from_cdr::<TwistStamped>(&theirs).expect("decodes")),
+            "UInt64" => serde_json::to_value(msg::from_cdr::<msg::UInt64>(&theirs).expect("decodes")),
+            "String" => serde_json::to_value(msg::from_cdr::<msg::StringMsg>(&theirs).expect("decodes")),
             _ => serde_json::to_value(msg::from_cdr::<Float64MultiArray>(&theirs).expect("decodes")),
         }
         .expect("json");

@@ -125,9 +125,14 @@ impl Terminal {
     }
 }
 
+/// How close to `calib/home.toml` the arm must be at the start of an episode after a reset:
+/// the stand-in puts it exactly there, and the idle holds before the operator presses space may
+/// let it sag under gravity by a few thousandths of a radian.
+const AT_HOME_RAD: f64 = 0.01;
+
 #[test]
-fn keyboard_episode_in_tmux_records_the_commanded_motion() {
-    if !in_private_netns("teleop::keyboard_episode_in_tmux_records_the_commanded_motion") {
+fn keyboard_episodes_in_tmux_record_the_commanded_motion_and_start_at_home_after_a_reset() {
+    if !in_private_netns("teleop::keyboard_episodes_in_tmux_record_the_commanded_motion_and_start_at_home_after_a_reset") {
         return;
     }
     let dir = tempfile::tempdir().expect("tempdir");
@@ -135,17 +140,20 @@ fn keyboard_episode_in_tmux_records_the_commanded_motion() {
     let sim = StandIn::start(dir.path(), 44, 3);
 
     let out = dir.path().join("demos");
+    let out_dir = out.clone();
     let teleop = format!(
-        "RUST_LOG=mcr=info {} teleop --config {} --task lift --episodes 1 --sim-seed 3 --out {} 2> {}",
+        "RUST_LOG=mcr=info {} teleop --config {} --task lift --episodes 2 --out {} 2> {}",
         env!("CARGO_BIN_EXE_mcr"),
         teleop_config.display(),
         out.display(),
         dir.path().join("teleop.log").display()
     );
     let term = Terminal::start("teleop", &teleop);
-    // Wait until the screen says the streams are fresh (discovery done).
-    let screen = term.wait_for("streams: fresh", Duration::from_secs(30));
-    assert!(screen.contains("[w] +x") && screen.contains("EMERGENCY STOP") && screen.contains("episode 1 of 1"), "key map and status missing:\n{screen}");
+    // Wait until the screen says the streams are fresh (discovery done) and the stand-in's scene
+    // has been heard.
+    term.wait_for("streams: fresh", Duration::from_secs(30));
+    let screen = term.wait_for("scene 0 (seed 3", Duration::from_secs(10));
+    assert!(screen.contains("[w] +x") && screen.contains("EMERGENCY STOP") && screen.contains("episode 1 of 2"), "key map and status missing:\n{screen}");
     term.key("Space", 300);
     let screen = term.screen();
     assert!(screen.contains("RECORDING"), "space did not start recording:\n{screen}");
@@ -157,6 +165,12 @@ fn keyboard_episode_in_tmux_records_the_commanded_motion() {
     std::thread::sleep(Duration::from_millis(600));
     term.key("c", 800);
     // Nothing was lifted: the operator marks it a failure, as the stand-in's check will.
+    term.key("n", 0);
+    // The stand-in resets to the next seed with the arm at home; a second, short episode.
+    let screen = term.wait_for("space starts the next episode", Duration::from_secs(20));
+    assert!(screen.contains("episode 2 of 2") && screen.contains("scene 1 (seed 4"), "{screen}");
+    term.key("Space", 500);
+    assert!(term.screen().contains("RECORDING"), "space did not start the second episode:\n{}", term.screen());
     term.key("n", 0);
     term.wait_exit(Duration::from_secs(20));
     sim.stop();
@@ -189,11 +203,25 @@ fn keyboard_episode_in_tmux_records_the_commanded_motion() {
     let replay = String::from_utf8_lossy(&out.stdout);
     println!("{replay}");
     assert!(out.status.success() && replay.contains("matches the recording"), "{replay}\n{}\nteleop log:\n{log}", String::from_utf8_lossy(&out.stderr));
+
+    // The second episode: the next seed, and it starts at home where the first ended above it.
+    let home: mcr::config::Home = mcr::config::read_toml(&super::common::repo().join("calib/home.toml")).expect("home");
+    let off_home = |e: &Episode, first: bool| {
+        let steps = e.steps().expect("steps");
+        let step = if first { steps.first() } else { steps.last() }.expect("a step");
+        step.proprio.joint_positions_rad.iter().zip(&home.joint_positions_rad).map(|(q, h)| (q - h).abs()).fold(0.0, f64::max)
+    };
+    let second = Episode::open(&out_dir.join("lift_001.mcap")).unwrap_or_else(|e| panic!("{e}\nteleop log:\n{log}"));
+    assert_eq!((second.meta.seed, second.meta.success), (Some(4), Some(false)));
+    let (ended, restarted) = (off_home(&episode, false), off_home(&second, true));
+    println!("largest joint offset from home: {ended:.3} rad at the end of episode 1, {restarted:.4} rad at the start of episode 2");
+    assert!(ended > 0.05, "the first episode never left home ({ended} rad), so the reset proves nothing");
+    assert!(restarted < AT_HOME_RAD, "episode 2 started {restarted} rad from home");
 }
 
 #[test]
-fn scripted_expert_demo_recorded_through_dds_replays_to_success() {
-    if !in_private_netns("teleop::scripted_expert_demo_recorded_through_dds_replays_to_success") {
+fn scripted_expert_demos_from_one_stand_in_run_have_their_own_seeds_and_replay_to_success() {
+    if !in_private_netns("teleop::scripted_expert_demos_from_one_stand_in_run_have_their_own_seeds_and_replay_to_success") {
         return;
     }
     let dir = tempfile::tempdir().expect("tempdir");
@@ -202,7 +230,7 @@ fn scripted_expert_demo_recorded_through_dds_replays_to_success() {
     let out = dir.path().join("demos");
     // No terminal: the scripted operator runs headless.
     let mut teleop = Command::new(env!("CARGO_BIN_EXE_mcr"))
-        .args(["teleop", "--operator", "scripted", "--task", "lift", "--episodes", "1", "--sim-seed", "5", "--config"])
+        .args(["teleop", "--operator", "scripted", "--task", "lift", "--episodes", "3", "--config"])
         .arg(&teleop_config)
         .arg("--out")
         .arg(&out)
@@ -215,20 +243,26 @@ fn scripted_expert_demo_recorded_through_dds_replays_to_success() {
         if let Some(s) = teleop.try_wait().expect("wait") {
             break s;
         }
-        if started.elapsed() > Duration::from_secs(90) {
+        if started.elapsed() > Duration::from_secs(180) {
             let _ = teleop.kill();
-            panic!("the scripted episode did not finish in 90 s");
+            panic!("three scripted episodes did not finish in 180 s");
         }
         std::thread::sleep(Duration::from_millis(200));
     };
     sim.stop();
     assert!(status.success(), "mcr teleop failed");
-    let file = out.join("lift_000.mcap");
-    let episode = Episode::open(&file).unwrap_or_else(|e| panic!("{e}"));
-    assert_eq!((episode.meta.operator, episode.meta.success), (Operator::Scripted, Some(true)));
-    let replay = mcr_ok(&["replay", file.to_str().expect("utf-8"), "--tolerance-m", "0.01"]);
-    println!("{replay}");
-    assert!(replay.contains("replayed true") && replay.contains("matches the recording"), "{replay}");
+    let sim_log = std::fs::read_to_string(dir.path().join("sim.log")).unwrap_or_default();
+    assert!(sim_log.contains("reset: scene 2 of task lift, seed 7"), "the stand-in did not reset twice:\n{sim_log}");
+    for (i, seed) in [5, 6, 7].into_iter().enumerate() {
+        let file = out.join(format!("lift_{i:03}.mcap"));
+        let episode = Episode::open(&file).unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!((episode.meta.operator, episode.meta.seed), (Operator::Scripted, Some(seed)), "{}", file.display());
+        // Each replays, open loop from its own seed, to the outcome it recorded.
+        let replay = mcr_ok(&["replay", file.to_str().expect("utf-8"), "--tolerance-m", "0.01"]);
+        println!("{}: {replay}", file.display());
+        let recorded = episode.meta.success.expect("a verdict");
+        assert!(replay.contains(&format!("replayed {recorded}")) && replay.contains("matches the recording"), "{}: {replay}", file.display());
+    }
 }
 
 #[test]

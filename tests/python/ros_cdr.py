@@ -7,10 +7,10 @@ import sys
 from rclpy.serialization import deserialize_message, serialize_message
 from geometry_msgs.msg import PoseStamped, TwistStamped
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image, JointState
-from std_msgs.msg import Float64MultiArray, MultiArrayDimension
+from std_msgs.msg import Float64MultiArray, MultiArrayDimension, String, UInt64
 
 ELEMENTS = {"dim": MultiArrayDimension}
-TYPES = {t.__name__: t for t in [Image, CompressedImage, CameraInfo, JointState, PoseStamped, TwistStamped, Float64MultiArray]}
+TYPES = {t.__name__: t for t in [Image, CompressedImage, CameraInfo, JointState, PoseStamped, TwistStamped, Float64MultiArray, UInt64, String]}
 
 
 def build(cls, fields):
