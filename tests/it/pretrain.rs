@@ -134,8 +134,6 @@ fn dataset_then_pretrain_lowers_every_loss_resumes_and_refuses_bad_data() {
             "3e-4",
             "--checkpoint-every",
             "10",
-            "--threads",
-            "2",
             "--steps",
             steps,
         ]

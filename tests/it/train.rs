@@ -103,9 +103,10 @@ fn the_standin_mcr_encoder_lifts_over_full_ranges_where_random_features_and_brok
         e.actions = e.actions.index_select(0, &tch::Tensor::randperm(n, (tch::Kind::Int64, tch::Device::Cpu)));
     }
     let bad_labels = train(&shuffled, &encoder, &encoder_file, &config(), &out.path().join("shuffled"), false, &bar).expect("trains");
-    // A head that never moves from its initialisation (learning rate 0).
-    let frozen =
-        train(&set, &encoder, &encoder_file, &TrainConfig { learning_rate: 0.0, ..config() }, &out.path().join("frozen"), false, &bar).expect("trains");
+    // A head that never moves from its initialisation (learning rate 0): ten epochs, as its
+    // weights stay where they are for any number, and their fifty-odd steps settle its BatchNorm statistics.
+    let frozen_config = TrainConfig { learning_rate: 0.0, epochs: 10, ..config() };
+    let frozen = train(&set, &encoder, &encoder_file, &frozen_config, &out.path().join("frozen"), false, &bar).expect("trains");
 
     let r2 = |report: &mcr::train::TrainReport| moving(report.val_action_r2.as_deref().expect("validation episodes"));
     println!(
@@ -115,10 +116,14 @@ fn the_standin_mcr_encoder_lifts_over_full_ranges_where_random_features_and_brok
         r2(&bad_labels),
         r2(&frozen)
     );
-    let trained = successes(&out.path().join("good"), 10);
-    let random_ok = successes(&out.path().join("random"), 10);
-    let shuffled_ok = successes(&out.path().join("shuffled"), 5);
-    let frozen_ok = successes(&out.path().join("frozen"), 5);
+    // Two evaluations at a time: the suite gives each test's libtorch half the cores, and this
+    // test is often the last one running.
+    let eval_pair = |first: (&str, u32), then: (&str, u32)| (successes(&out.path().join(first.0), first.1), successes(&out.path().join(then.0), then.1));
+    let ((trained, shuffled_ok), (random_ok, frozen_ok)) = std::thread::scope(|s| {
+        let a = s.spawn(|| eval_pair(("good", 10), ("shuffled", 5)));
+        let b = s.spawn(|| eval_pair(("random", 10), ("frozen", 5)));
+        (a.join().expect("evaluations"), b.join().expect("evaluations"))
+    });
     println!("held-out lift trials, full start ranges: stand-in MCR {trained} / 10, random features {random_ok} / 10, shuffled labels {shuffled_ok} / 5, frozen head {frozen_ok} / 5");
     // Measured on this machine: stand-in MCR 8 / 10 (held-out R² mean 0.91), random features 2 / 10
     // (0.64), shuffled labels 0 / 5 (0.03), frozen head 0 / 5 (−0.84). scripts/paper-table.sh, the
