@@ -60,7 +60,7 @@ ln -sfn libmujoco.so.3.17.0 "$MJ_DIR/libmujoco.so"
 ln -sfn "$VENV" "$ROOT/.venv"
 
 # --- The release binary ---------------------------------------------------------------------
-say "building mcr (release; a clean build takes 10-15 minutes on 2 cores)"
+say "building mcr (release; a clean build takes about 20 minutes on 2 cores)"
 cd "$ROOT"
 cargo build --release --locked
 say "ready: $ROOT/target/release/mcr"

@@ -17,7 +17,7 @@ use mcr::control::{Actor, ActorError};
 use mcr::msg;
 use mcr::record::{self, EpisodeMeta, ImageFormat, Operator, RecordOptions, Recorder, Sample};
 use mcr::robot::kinematics;
-use mcr::ros::cell::ExpertFeed;
+use mcr::ros::cell::StandInFeed;
 use mcr::spaces::{Action, Observation};
 use mcr::teleop::{key_for, EpisodeEvent, Key, Mode, Teleop, KEYS};
 use mcr::wire::wall_ns;
@@ -78,7 +78,7 @@ struct Session<'a> {
     interactive: bool,
     /// The stand-in's own topics: its scene (absent on a real cell), its reset, and its expert,
     /// which is the scripted operator's input.
-    stand_in: ExpertFeed,
+    stand_in: StandInFeed,
     scripted: bool,
     last_expert_seq: Option<u64>,
     /// When the robot's streams were first fresh: a stand-in's scene is heard within a second
@@ -384,7 +384,7 @@ pub fn run(args: &TeleopArgs) -> anyhow::Result<()> {
         bail!("mcr teleop needs an interactive terminal (a TTY, `ssh -t`, or tmux)");
     }
     let (link, mut control, out) = super::run::build(&setup, Keys::default(), setup.domain_id()?, Some(t.camera_info_topic.clone()))?;
-    let stand_in = ExpertFeed::open(setup.domain_id()?, &format!("{}_stand_in_feed", c.ros.node_name))?;
+    let stand_in = StandInFeed::open(setup.domain_id()?, &format!("{}_stand_in_feed", c.ros.node_name))?;
     let period = Duration::from_secs_f64(1.0 / c.control.rate_hz);
     let view = super::open_view(&args.view, &format!("mcr teleop {}", args.task), &mcr::view::Scene::new(&setup.workspace, &setup.camera), None)?;
     let raw = if interactive { Some(RawTerminal::enter()?) } else { None };

@@ -6,7 +6,7 @@
 //! Unlike the policy node's thread this is called from the simulation loop itself: publishing
 //! never blocks (`WhenFull::Fail`), and commands are taken without waiting.
 //!
-//! [`ExpertFeed`] is the other end of the stand-in's own topics (its expert, its scene and its
+//! [`StandInFeed`] is the other end of the stand-in's own topics (its expert, its scene and its
 //! reset): the scripted operator's input and the teleop's way to the next episode, on a node of
 //! its own, so the robot's link never carries them.
 
@@ -71,7 +71,7 @@ impl ExpertStep {
 
 /// The scripted operator's and the teleop's end of the stand-in's own topics, taken without
 /// waiting on a DDS node of its own.
-pub struct ExpertFeed {
+pub struct StandInFeed {
     _context: Context,
     _node: Node,
     expert: Subscription<msg::Float64MultiArray>,
@@ -84,14 +84,14 @@ pub struct ExpertFeed {
     log: LogLimiter,
 }
 
-impl ExpertFeed {
-    pub fn open(domain_id: u16, node_name: &str) -> Result<ExpertFeed, RosError> {
+impl StandInFeed {
+    pub fn open(domain_id: u16, node_name: &str) -> Result<StandInFeed, RosError> {
         let (context, mut node) = new_node(domain_id, node_name)?;
         let reliable = || subscription_qos(QosChoice::Reliable);
         let expert = subscribe(&mut node, EXPERT_TOPIC, reliable())?;
         let scene = subscribe(&mut node, SCENE_TOPIC, reliable())?;
         let reset = advertise(&mut node, RESET_TOPIC, publisher_qos())?;
-        Ok(ExpertFeed {
+        Ok(StandInFeed {
             _context: context,
             _node: node,
             expert,
@@ -143,7 +143,7 @@ impl ExpertFeed {
         self.latest().is_some_and(|(_, s)| s.success)
     }
 
-    /// Ask the stand-in for the scene of `seed`; [`ExpertFeed::scene`] says when it is there.
+    /// Ask the stand-in for the scene of `seed`; [`StandInFeed::scene`] says when it is there.
     pub fn request_reset(&mut self, seed: u64) -> Result<(), RosError> {
         self.reset.publish(msg::UInt64 { data: seed }).map_err(|e| RosError::Setup(format!("publishing on {RESET_TOPIC}: {e:?}")))
     }
