@@ -162,7 +162,7 @@ pub struct SimArgs {
     pub seed: u64,
     #[command(flatten)]
     pub start: StartSpread,
-    /// Stop after this much simulated time.
+    /// Stop after this much simulated time (over every scene, resets included).
     #[arg(long)]
     pub duration_s: Option<f64>,
     /// Draw the cell at the camera's rate: its frame, the arm, the task object.

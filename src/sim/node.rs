@@ -100,6 +100,8 @@ struct SimNode<'a> {
     stats: SimNodeStats,
     scene: Scene,
     scene_sent: Instant,
+    /// Simulated time of the scenes before this one (each reset restarts the cell's clock).
+    earlier_scenes_s: f64,
     /// Where each frame is drawn with the arm and the task object (`--rerun`).
     view: Option<&'a View>,
 }
@@ -152,6 +154,7 @@ pub fn run(
         stats: SimNodeStats::default(),
         scene: Scene { number: 0, task: task.name().into(), seed: start.seed, spread: start.spread() },
         scene_sent: Instant::now(),
+        earlier_scenes_s: 0.0,
         view,
     };
     tracing::info!(
@@ -164,7 +167,7 @@ pub fn run(
     node.ros.publish_scene(&node.scene);
     node.publish_due()?;
     let started = Instant::now();
-    let done = |n: &SimNode| stop.load(Ordering::SeqCst) || duration_s.is_some_and(|d| n.cell.time() >= d - 1e-9);
+    let done = |n: &SimNode| stop.load(Ordering::SeqCst) || duration_s.is_some_and(|d| n.simulated_s() >= d - 1e-9);
     let mut last_summary = Instant::now();
     while !done(&node) {
         match c.clock.mode {
@@ -187,8 +190,13 @@ pub fn run(
 }
 
 impl SimNode<'_> {
+    /// Simulated time since the node started, over every scene.
+    fn simulated_s(&self) -> f64 {
+        self.earlier_scenes_s + self.cell.time()
+    }
+
     fn fill_stats(&mut self, started: Instant) {
-        self.stats.sim_s = self.cell.time();
+        self.stats.sim_s = self.simulated_s();
         self.stats.wall_s = started.elapsed().as_secs_f64();
         self.stats.refused = self.ros.rejected;
         self.stats.publish_failed = self.ros.publish_failed;
@@ -226,6 +234,7 @@ impl SimNode<'_> {
         // Simulated time restarts at zero; the anchor moves on by what has passed so that stamps
         // keep increasing and the real-time clock stays caught up.
         let passed = Duration::from_secs_f64(self.cell.time());
+        self.earlier_scenes_s += self.cell.time();
         self.anchor.0 += passed;
         self.anchor.1 += passed.as_nanos() as i64;
         self.cell.reset(start);

@@ -144,6 +144,25 @@ pub fn on_small_disk(test_path: &str, size: &str) -> Option<PathBuf> {
     None
 }
 
+/// A test whose outcome hangs on libtorch's global random generator (training seeds it, then
+/// draws from it) runs in a process of its own: beside it in the harness, another test seeding
+/// or drawing from the same generator changes its draws, and with them its result. Called first
+/// in such a test: outside it re-runs this one test in a child of the test binary and returns
+/// false; inside, true.
+pub fn in_own_process(test_path: &str) -> bool {
+    if std::env::var_os(OWN_PROCESS).is_some() {
+        return true;
+    }
+    let exe = std::env::current_exe().expect("test binary path");
+    let status =
+        Command::new(exe).args(["--exact", test_path, "--nocapture", "--test-threads=1"]).env(OWN_PROCESS, "1").status().expect("the test binary runs again");
+    assert!(status.success(), "{test_path} failed in its own process (output above)");
+    false
+}
+
+/// Set in the child that [`in_own_process`] starts.
+pub const OWN_PROCESS: &str = "MCR_OWN_PROCESS";
+
 /// DDS tests run in a private network namespace, so their traffic stays on a loopback nobody
 /// else shares. Called first in such a test: outside the namespace it re-runs this one test
 /// inside one (`unshare -n`, loopback with multicast) and returns false; inside, true.

@@ -24,7 +24,9 @@ fn standin_encoder() -> PathBuf {
 fn fixtures() -> &'static (PathBuf, PathBuf) {
     static CELL: OnceLock<(PathBuf, PathBuf)> = OnceLock::new();
     CELL.get_or_init(|| {
-        let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("train-fixtures");
+        // A test in its own process makes its own, beside the harness's (which it must not delete).
+        let name = if std::env::var_os(super::common::OWN_PROCESS).is_some() { "train-fixtures-own-process" } else { "train-fixtures" };
+        let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join(name);
         let _ = std::fs::remove_dir_all(&dir);
         let demos = dir.join("demos");
         mcr_ok(&["collect", "--task", "lift", "--episodes", "30", "--out", demos.to_str().expect("utf-8")]);
@@ -83,6 +85,10 @@ fn successes(policy: &Path, trials: u32) -> usize {
 
 #[test]
 fn the_standin_mcr_encoder_lifts_over_full_ranges_where_random_features_and_broken_pipelines_fail() {
+    // Its trials hang on the heads' random initialisation and batches: the same draws every run.
+    if !super::common::in_own_process("train::the_standin_mcr_encoder_lifts_over_full_ranges_where_random_features_and_broken_pipelines_fail") {
+        return;
+    }
     let (set, encoder, encoder_file) = demos_with(&standin_encoder());
     let out = tempfile::tempdir().expect("tempdir");
     let bar = indicatif::ProgressBar::hidden();
