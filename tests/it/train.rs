@@ -131,10 +131,10 @@ fn the_standin_mcr_encoder_lifts_over_full_ranges_where_random_features_and_brok
         (a.join().expect("evaluations"), b.join().expect("evaluations"))
     });
     println!("held-out lift trials, full start ranges: stand-in MCR {trained} / 10, random features {random_ok} / 10, shuffled labels {shuffled_ok} / 5, frozen head {frozen_ok} / 5");
-    // Measured on this machine: stand-in MCR 8 / 10 (held-out R² mean 0.91), random features 2 / 10
-    // (0.64), shuffled labels 0 / 5 (0.03), frozen head 0 / 5 (−0.84). scripts/paper-table.sh, the
-    // same demos and trials on one libtorch thread, gave MCR 7 / 10: thread count alone moves a
-    // trial, hence the margin.
+    // Measured on this machine, in its own process with one libtorch thread (as the suite runs
+    // it): stand-in MCR 9 / 10 (held-out R² mean 0.93), random features 1 / 10 (0.64), shuffled
+    // labels 0 / 5 (0.03), frozen head 0 / 5 (−0.84). Other thread counts give other draws
+    // (7 / 10 and 8 / 10 seen), hence the margin.
     assert!(trained >= MCR_AT_LEAST, "the stand-in MCR encoder's policy lifted the bag in only {trained} of 10 held-out trials");
     assert!(random_ok < MCR_AT_LEAST && random_ok < trained, "random features did as well as MCR's: {random_ok} vs {trained} of 10");
     assert_eq!((shuffled_ok, frozen_ok), (0, 0), "a broken pipeline should not succeed");
