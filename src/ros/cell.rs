@@ -59,13 +59,13 @@ impl ExpertStep {
     }
 
     fn from_msg(m: &msg::Float64MultiArray) -> Result<ExpertStep, String> {
-        let [scene, success, action @ ..] = m.data.as_slice() else { return Err(format!("{} values, expected 9 ({EXPERT_LABEL})", m.data.len())) };
-        let action: [f64; 7] = action.try_into().map_err(|_| format!("{} values, expected 9 ({EXPERT_LABEL})", m.data.len()))?;
-        let whole_scene = scene.is_finite() && *scene >= 0.0 && scene.fract() == 0.0;
+        let values: [f64; 9] = m.data.as_slice().try_into().map_err(|_| format!("{} values, expected 9 ({EXPERT_LABEL})", m.data.len()))?;
+        let [scene, success, action @ ..] = values;
+        let whole_scene = scene.is_finite() && scene >= 0.0 && scene.fract() == 0.0;
         if !(whole_scene && action.iter().all(|v| v.is_finite())) {
             return Err(format!("non-finite or fractional values {:?}", m.data));
         }
-        Ok(ExpertStep { scene: *scene as u64, success: *success > 0.5, action })
+        Ok(ExpertStep { scene: scene as u64, success: success > 0.5, action })
     }
 }
 

@@ -164,7 +164,7 @@ pub fn run(
         c.clock.mode,
         node.cell.timestep() * 1e3
     );
-    node.ros.publish_scene(&node.scene);
+    node.announce_scene();
     node.publish_due()?;
     let started = Instant::now();
     let done = |n: &SimNode| stop.load(Ordering::SeqCst) || duration_s.is_some_and(|d| n.simulated_s() >= d - 1e-9);
@@ -175,8 +175,7 @@ pub fn run(
             ClockMode::LockStep => node.lock_step_tick()?,
         }
         if node.scene_sent.elapsed() >= Duration::from_secs(1) {
-            node.ros.publish_scene(&node.scene);
-            node.scene_sent = Instant::now();
+            node.announce_scene();
         }
         if last_summary.elapsed() >= Duration::from_secs(5) {
             node.fill_stats(started);
@@ -190,6 +189,11 @@ pub fn run(
 }
 
 impl SimNode<'_> {
+    fn announce_scene(&mut self) {
+        self.ros.publish_scene(&self.scene);
+        self.scene_sent = Instant::now();
+    }
+
     /// Simulated time since the node started, over every scene.
     fn simulated_s(&self) -> f64 {
         self.earlier_scenes_s + self.cell.time()
@@ -251,8 +255,7 @@ impl SimNode<'_> {
         if let Some(view) = self.view {
             view.event(self.stamp_ns(), Level::Info, said);
         }
-        self.ros.publish_scene(&self.scene);
-        self.scene_sent = Instant::now();
+        self.announce_scene();
         self.publish_due()
     }
 

@@ -121,15 +121,20 @@ pub fn run_python_stdin(script: &str, input: &str) -> String {
 /// Re-run the test `test_path` in a fresh namespace (`unshare <flag>`) after `setup` (shell),
 /// with `marker` set in its environment; panics if it fails there.
 fn rerun_in_namespace(test_path: &str, flag: &str, setup: &str, marker: &str) {
-    let exe = std::env::current_exe().expect("test binary path");
-    let status = Command::new("unshare")
-        .args([flag, "--", "sh", "-c", &format!("{setup} && exec \"$0\" \"$@\"")])
-        .arg(exe)
+    let mut unshare = Command::new("unshare");
+    unshare.args([flag, "--", "sh", "-c", &format!("{setup} && exec \"$0\" \"$@\"")]).arg(std::env::current_exe().expect("test binary path"));
+    rerun_through(unshare, test_path, marker);
+}
+
+/// Run `launcher` (the test binary, or a program that execs it as its next argument) on just
+/// `test_path`, with `marker` set; panics if it fails there.
+fn rerun_through(mut launcher: Command, test_path: &str, marker: &str) {
+    let status = launcher
         .args(["--exact", test_path, "--nocapture", "--test-threads=1"])
         .env(marker, "1")
         .status()
-        .expect("unshare runs (util-linux; needs root or user namespaces)");
-    assert!(status.success(), "{test_path} failed inside its namespace (output above)");
+        .expect("the test binary runs again (a namespace needs util-linux's unshare and root or user namespaces)");
+    assert!(status.success(), "{test_path} failed when run again on its own (output above)");
 }
 
 /// Where a test may fill a disk: called first in such a test, outside it re-runs this one test in
@@ -153,10 +158,7 @@ pub fn in_own_process(test_path: &str) -> bool {
     if std::env::var_os(OWN_PROCESS).is_some() {
         return true;
     }
-    let exe = std::env::current_exe().expect("test binary path");
-    let status =
-        Command::new(exe).args(["--exact", test_path, "--nocapture", "--test-threads=1"]).env(OWN_PROCESS, "1").status().expect("the test binary runs again");
-    assert!(status.success(), "{test_path} failed in its own process (output above)");
+    rerun_through(Command::new(std::env::current_exe().expect("test binary path")), test_path, OWN_PROCESS);
     false
 }
 
