@@ -179,6 +179,18 @@ pub struct View {
 
 type LoggingThread = std::thread::JoinHandle<Result<(), ViewError>>;
 
+/// The calling thread (and the threads it starts) at the lowest priority, nice 19: on two cores
+/// the view's JPEG and crop work otherwise preempts the control thread for milliseconds (`mcr
+/// bench loop`, ResNet-18: p99 of the view's hooks 4.3 ms at nice 0, 0.25-0.45 ms at 19). A view that falls behind
+/// drops steps, counted; a control step that waits does not happen. Raising one's own niceness
+/// needs no privilege, so a failure is only logged.
+fn yield_to_control() {
+    let tid = rustix::thread::gettid();
+    if let Err(e) = rustix::process::setpriority_process(Some(tid), 19) {
+        tracing::debug!("the view's thread keeps its priority: setpriority failed: {e}");
+    }
+}
+
 /// Steps that may wait for the logging thread: about a second at the control rate.
 const QUEUE: usize = 16;
 
@@ -187,12 +199,30 @@ impl View {
     /// drawn over the crop of each new frame.
     pub fn open(target: &Target, name: &str, scene: &Scene, attention: Option<SharedAttention>) -> Result<View, ViewError> {
         let (tx, rx) = crossbeam_channel::bounded(QUEUE);
-        let mut logger = Logger::open(target, name, scene)?;
-        logger.attend(attention);
+        let (opened_tx, opened) = crossbeam_channel::bounded(1);
+        let (target_, name, scene) = (target.clone(), name.to_string(), scene.clone());
         let thread = std::thread::Builder::new()
             .name("mcr-view".into())
-            .spawn(move || logger.run(&rx))
+            .spawn(move || {
+                // Before the recording opens, so that rerun's own threads (batching, encoding,
+                // the file or the network), which it starts from here, inherit the priority.
+                yield_to_control();
+                let mut logger = match Logger::open(&target_, &name, &scene) {
+                    Ok(logger) => {
+                        let _ = opened_tx.send(Ok(()));
+                        logger
+                    }
+                    Err(e) => {
+                        let _ = opened_tx.send(Err(e));
+                        return Ok(());
+                    }
+                };
+                logger.attend(attention);
+                logger.run(&rx)
+            })
             .map_err(|e| ViewError::Open { target: target.clone(), why: e.to_string() })?;
+        let gone = || ViewError::Open { target: target.clone(), why: "the view's thread ended before opening it".into() };
+        opened.recv().map_err(|_| gone())??;
         Ok(View {
             tx,
             dropped: Arc::new(AtomicU64::new(0)),
@@ -690,5 +720,45 @@ impl CentricityView {
 
     pub fn finish(self) -> Result<(), ViewError> {
         self.logger.finish()
+    }
+}
+
+#[cfg(test)]
+#[cfg(feature = "rerun")]
+mod tests {
+    use super::*;
+
+    /// The niceness of each of this process's threads named `name`.
+    fn nice_of(name: &str) -> Vec<i64> {
+        let mut nice = Vec::new();
+        for task in std::fs::read_dir("/proc/self/task").expect("/proc/self/task") {
+            let dir = task.expect("task").path();
+            let (Ok(comm), Ok(stat)) = (std::fs::read_to_string(dir.join("comm")), std::fs::read_to_string(dir.join("stat"))) else { continue };
+            if comm.trim_end() == name {
+                // After the parenthesised name: state is field 3, nice field 19.
+                let fields: Vec<&str> = stat[stat.rfind(')').expect("comm in stat") + 2..].split(' ').collect();
+                nice.push(fields[16].parse().expect("nice"));
+            }
+        }
+        nice
+    }
+
+    #[test]
+    fn the_view_logs_at_the_lowest_priority_and_leaves_its_caller_alone() {
+        let repo = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
+        let workspace: Workspace = crate::config::read_toml(&repo.join("calib/workspace.toml")).expect("workspace");
+        let camera: CameraCalibration = crate::config::read_toml(&repo.join("calib/d435i.toml")).expect("camera");
+        let file = std::env::temp_dir().join(format!("mcr-view-nice-{}.rrd", std::process::id()));
+        let caller = rustix::process::getpriority_process(Some(rustix::thread::gettid())).expect("getpriority");
+        let view = View::open(&Target::Save(file.clone()), "nice", &Scene::new(&workspace, &camera), None).expect("open");
+        let nice = nice_of("mcr-view");
+        view.close().expect("close");
+        let _ = std::fs::remove_file(&file);
+        assert!(!nice.is_empty() && nice.iter().all(|&n| n == 19), "the view's threads run at nice {nice:?}, not 19");
+        assert_eq!(
+            rustix::process::getpriority_process(Some(rustix::thread::gettid())).expect("getpriority"),
+            caller,
+            "opening a view changed its caller's priority"
+        );
     }
 }
