@@ -181,9 +181,9 @@ type LoggingThread = std::thread::JoinHandle<Result<(), ViewError>>;
 
 /// The calling thread (and the threads it starts) at the lowest priority, nice 19: on two cores
 /// the view's JPEG and crop work otherwise preempts the control thread for milliseconds (`mcr
-/// bench loop`, ResNet-18: p99 of the view's hooks 4.3 ms at nice 0, 0.25-0.45 ms at 19). A view that falls behind
-/// drops steps, counted; a control step that waits does not happen. Raising one's own niceness
-/// needs no privilege, so a failure is only logged.
+/// bench loop`, ResNet-18: p99 of the view's hooks 4.3 ms at nice 0, 0.25-0.45 ms at 19). A view
+/// that falls behind drops steps, counted; a control step that waits does not happen. Raising
+/// one's own niceness needs no privilege, so a failure is only logged.
 fn yield_to_control() {
     let tid = rustix::thread::gettid();
     if let Err(e) = rustix::process::setpriority_process(Some(tid), 19) {
