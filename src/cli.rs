@@ -165,6 +165,11 @@ pub struct SimArgs {
     /// Stop after this much simulated time (over every scene, resets included).
     #[arg(long)]
     pub duration_s: Option<f64>,
+    /// Speak only the robot's topics, none of the stand-in's own (its scene, reset and expert):
+    /// `mcr teleop` and `mcr eval --robot` then take it for a real cell, bring the arm home
+    /// themselves between episodes, and leave the scene as the episode left it.
+    #[arg(long)]
+    pub as_real_cell: bool,
     /// Draw the cell at the camera's rate: its frame, the arm, the task object.
     #[command(flatten)]
     pub view: ViewArg,

@@ -8,6 +8,7 @@ use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 
 use crate::policy::Precision;
+use crate::robot::homing::HomeMotion;
 use crate::robot::safety::{Limits, Workspace};
 
 #[derive(Debug, thiserror::Error)]
@@ -261,6 +262,27 @@ pub struct CameraCalibration {
 #[serde(deny_unknown_fields)]
 pub struct Home {
     pub joint_positions_rad: [f64; 6],
+    /// How fast a return home between episodes on a real cell moves each joint, at most.
+    #[serde(default = "Home::default_speed")]
+    pub speed_rad_s: f64,
+    /// How near every joint must be for the arm to count as home.
+    #[serde(default = "Home::default_tolerance")]
+    pub tolerance_rad: f64,
+}
+
+impl Home {
+    fn default_speed() -> f64 {
+        0.2
+    }
+
+    fn default_tolerance() -> f64 {
+        0.005
+    }
+
+    /// The return home this file describes.
+    pub fn motion(&self) -> HomeMotion {
+        HomeMotion { target_rad: self.joint_positions_rad, speed_rad_s: self.speed_rad_s, tolerance_rad: self.tolerance_rad }
+    }
 }
 
 /// A launch config with its calibration files read and checked.
@@ -417,6 +439,32 @@ fn validate_workspace(w: &Workspace) -> Check {
     Ok(())
 }
 
+fn validate_home(h: &Home) -> Check {
+    for (i, q) in h.joint_positions_rad.iter().enumerate() {
+        if !q.is_finite() {
+            return Err((format!("joint_positions_rad[{i}]"), format!("is {q}, expected radians")));
+        }
+    }
+    // A return home is slow by design: the operator must be able to reach the stop in time.
+    if !(h.speed_rad_s > 0.0 && h.speed_rad_s <= 0.5) {
+        return Err(("speed_rad_s".into(), format!("is {}, expected 0 < speed ≤ 0.5 rad/s", h.speed_rad_s)));
+    }
+    if !(h.tolerance_rad > 0.0 && h.tolerance_rad <= 0.05) {
+        return Err(("tolerance_rad".into(), format!("is {}, expected 0 < tolerance ≤ 0.05 rad", h.tolerance_rad)));
+    }
+    Ok(())
+}
+
+/// A home outside the joint limits would be driven into them.
+fn within_limits(h: &Home, l: &Limits) -> Check {
+    for (i, q) in h.joint_positions_rad.iter().enumerate() {
+        if *q < l.joint_min_rad[i] || *q > l.joint_max_rad[i] {
+            return Err((format!("joint_positions_rad[{i}]"), format!("{q} is outside the joint limits [{}, {}]", l.joint_min_rad[i], l.joint_max_rad[i])));
+        }
+    }
+    Ok(())
+}
+
 fn validate_camera(c: &CameraCalibration) -> Check {
     for (f, v) in [("fx", c.fx), ("fy", c.fy), ("cx", c.cx), ("cy", c.cy)] {
         positive(f, v)?;
@@ -464,12 +512,14 @@ impl CalibrationFiles {
     /// Read and check the four files.
     fn load(&self, config: &Path) -> Result<(Limits, Workspace, CameraCalibration, Home), ConfigError> {
         let [limits, workspace, camera, home] = self.paths(config);
-        Ok((
-            load_checked(&limits, validate_limits)?,
-            load_checked(&workspace, validate_workspace)?,
-            load_checked(&camera, validate_camera)?,
-            load_checked(&home, |_| Ok(()))?,
-        ))
+        let (limits_path, home_path) = (limits.clone(), home.clone());
+        let (limits, home) = (load_checked(&limits, validate_limits)?, load_checked(&home, validate_home)?);
+        within_limits(&home, &limits).map_err(|(field, why)| ConfigError::Field {
+            path: home_path,
+            field,
+            why: format!("{why} (limits: {})", limits_path.display()),
+        })?;
+        Ok((limits, load_checked(&workspace, validate_workspace)?, load_checked(&camera, validate_camera)?, home))
     }
 }
 
@@ -567,6 +617,29 @@ mod tests {
         assert!(e.to_string().contains("camera.max_aspect"), "{e}");
         let e = RobotSetup::load(&write_variant(dir.path(), "d435i.toml", "missing.toml")).expect_err("missing calib");
         assert!(e.to_string().contains("missing.toml"), "{e}");
+    }
+
+    #[test]
+    fn a_home_too_fast_too_loose_or_outside_the_joint_limits_is_refused() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let home = std::fs::read_to_string(repo().join("calib/home.toml")).expect("home.toml");
+        let config = write_variant(dir.path(), "../calib/home.toml", &dir.path().join("home.toml").display().to_string());
+        let load = |from: &str, to: &str| {
+            assert!(home.contains(from), "home.toml has no {from:?}");
+            std::fs::write(dir.path().join("home.toml"), home.replace(from, to)).expect("write");
+            RobotSetup::load(&config)
+        };
+        let shipped = load("", "").expect("the shipped home");
+        assert_eq!((shipped.home.speed_rad_s, shipped.home.tolerance_rad), (0.2, 0.005));
+        let e = load("speed_rad_s = 0.2", "speed_rad_s = 2.0").expect_err("fast");
+        assert!(e.to_string().contains("speed_rad_s") && e.to_string().contains("home.toml"), "{e}");
+        let e = load("tolerance_rad = 0.005", "tolerance_rad = 0.5").expect_err("loose");
+        assert!(e.to_string().contains("tolerance_rad"), "{e}");
+        let e = load("[3.1416, -1.5708, 1.5708,", "[3.1416, -1.5708, 3.5,").expect_err("elbow past its limit");
+        assert!(e.to_string().contains("joint_positions_rad[2]") && e.to_string().contains("ur5e_limits.toml"), "{e}");
+        // A home.toml from before these fields still loads, with the defaults.
+        let old = load("speed_rad_s = 0.2\ntolerance_rad = 0.005\n", "").expect("an older home.toml");
+        assert_eq!((old.home.speed_rad_s, old.home.tolerance_rad), (0.2, 0.005));
     }
 
     #[test]

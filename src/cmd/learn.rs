@@ -7,6 +7,7 @@ use anyhow::Context;
 use indicatif::ProgressBar;
 
 use mcr::config::SimSetup;
+use mcr::control::Homeward;
 use mcr::policy::{Encoder, Policy};
 use mcr::record::{EpisodeMeta, Operator};
 use mcr::robot::safety::SafetyFilter;
@@ -127,26 +128,45 @@ struct Trials<'a> {
     successes: usize,
     started: Option<std::time::Instant>,
     status: String,
+    /// The arm on its way home before the next trial, and whether it got there since the last.
+    homing: Option<mcr::robot::homing::Homing>,
+    homed: bool,
+    home: mcr::robot::homing::HomeMotion,
 }
 
-impl<L: mcr::control::runtime::Link> mcr::control::runtime::Hooks<Gated, L> for Trials<'_> {
+impl<L: mcr::control::runtime::Link> mcr::control::runtime::Hooks<Homeward<Gated>, L> for Trials<'_> {
     type Error = anyhow::Error;
 
-    fn before_step(&mut self, now: std::time::Instant, actor: &mut Gated, _link: &mut L) -> anyhow::Result<mcr::control::runtime::Directive> {
+    fn before_step(&mut self, now: std::time::Instant, actor: &mut Homeward<Gated>, _link: &mut L) -> anyhow::Result<mcr::control::runtime::Directive> {
         use mcr::control::runtime::Directive;
         use mcr::teleop::{EpisodeEvent, Key, Mode};
         let mut directive = Directive::Continue;
+        if !self.homed && self.homing.is_none() && self.keys.mode == Mode::Idle {
+            self.homing = Some(mcr::robot::homing::Homing::start(&self.home, now));
+            self.status = format!("returning to home (calib/home.toml) at {} rad/s, the gripper open; e stops it", self.home.speed_rad_s);
+        }
         for key in super::teleop::pressed_keys() {
             // Motion, gripper and speed keys mean nothing here: the policy drives.
             if matches!(key, Key::Move { .. } | Key::GripperClose | Key::GripperOpen | Key::Faster | Key::Slower | Key::Discard) {
                 continue;
             }
+            if key == Key::Start && self.homing.is_some() && self.keys.mode == Mode::Idle {
+                self.status = "not yet: the arm is returning home".into();
+                continue;
+            }
             let was_stopped = self.keys.mode == Mode::Stopped;
             match self.keys.press(key, now) {
+                Some(EpisodeEvent::Started) if self.homing.is_some() => {
+                    // Space released the stop; the way home goes on, no trial yet.
+                    directive = Directive::Resume;
+                    self.keys.mode = Mode::Idle;
+                    self.status = "resumed: returning to home".into();
+                }
                 Some(EpisodeEvent::Started) => {
                     if was_stopped {
                         directive = Directive::Resume;
                     }
+                    self.homed = false;
                     self.started.get_or_insert(now);
                     self.status = format!("trial {} running: y success, n failure, e emergency stop", self.done + 1);
                 }
@@ -156,7 +176,7 @@ impl<L: mcr::control::runtime::Link> mcr::control::runtime::Hooks<Gated, L> for 
                     writeln!(self.log, "{}", serde_json::json!({"trial": self.done, "success": success, "seconds": seconds}))
                         .with_context(|| format!("writing {}", self.log_path.display()))?;
                     self.done += 1;
-                    self.status = format!("trial {} marked {}; reset the scene, then space", self.done, if success { "success" } else { "failure" });
+                    self.status = format!("trial {} marked {}", self.done, if success { "success" } else { "failure" });
                     if self.done >= self.args.trials {
                         return Ok(Directive::Quit);
                     }
@@ -170,11 +190,21 @@ impl<L: mcr::control::runtime::Link> mcr::control::runtime::Hooks<Gated, L> for 
                 Some(EpisodeEvent::Discarded) | None => {}
             }
         }
-        actor.running = self.keys.mode == Mode::Recording;
+        actor.inner.running = self.keys.mode == Mode::Recording;
+        actor.homing = self.homing.is_some();
         Ok(directive)
     }
 
     fn after_step(&mut self, tick: &mcr::control::runtime::Tick<'_>) -> anyhow::Result<()> {
+        if let Some(h) = &mut self.homing {
+            let progress = h.watch(tick.now, tick.output.joints.as_ref(), tick.output.hold.is_none())?;
+            self.status = progress.to_string();
+            if let mcr::robot::homing::Progress::Arrived { .. } = progress {
+                self.status += &format!("; reset the scene, then space starts trial {}", self.done + 1);
+                self.homing = None;
+                self.homed = true;
+            }
+        }
         let hold = tick.output.hold.as_ref().map(ToString::to_string).unwrap_or_else(|| "fresh".into());
         let a = self.args;
         print!(
@@ -208,8 +238,9 @@ fn robot_eval(args: &EvalArgs) -> anyhow::Result<()> {
     std::fs::create_dir_all(&out_dir).with_context(|| format!("creating {}", out_dir.display()))?;
     let log_path = out_dir.join("trials.jsonl");
     let log = std::fs::File::create(&log_path).with_context(|| format!("creating {}", log_path.display()))?;
-    let (link, mut control, out) = super::run::build(&setup, Gated { policy, running: false }, setup.domain_id()?, None)?;
     let period = std::time::Duration::from_secs_f64(1.0 / c.control.rate_hz);
+    let actor = Homeward::new(Gated { policy, running: false }, setup.home.motion(), period);
+    let (link, mut control, out) = super::run::build(&setup, actor, setup.domain_id()?, None)?;
     let raw = super::teleop::RawTerminal::enter()?;
     let mut trials = Trials {
         args,
@@ -219,7 +250,10 @@ fn robot_eval(args: &EvalArgs) -> anyhow::Result<()> {
         done: 0,
         successes: 0,
         started: None,
-        status: "reset the scene, then press space to start trial 1".to_owned(),
+        status: "waiting for the robot's streams".to_owned(),
+        homing: None,
+        homed: false,
+        home: setup.home.motion(),
     };
     let attention = gradcam(args)?;
     let view = super::open_view(&args.view, &format!("mcr eval --robot {}", args.task), &mcr::view::Scene::new(&setup.workspace, &setup.camera), attention)?;

@@ -17,7 +17,8 @@ pub fn run(args: &SimArgs) -> anyhow::Result<()> {
     }
     let scene = mcr::view::Scene::new(&setup.workspace, &setup.camera);
     let view = super::open_view(&args.view, &format!("mcr sim {}", args.task), &scene, None)?;
-    let ran = mcr::sim::node::run(&setup, args.task, args.start.at(args.seed)?, setup.domain_id()?, &stop, args.duration_s, view.as_ref());
+    let options = mcr::sim::node::Options { duration_s: args.duration_s, as_real_cell: args.as_real_cell };
+    let ran = mcr::sim::node::run(&setup, args.task, args.start.at(args.seed)?, setup.domain_id()?, &stop, &options, view.as_ref());
     super::close_view(view);
     tracing::info!("stopped: {}", ran?.summary());
     Ok(())

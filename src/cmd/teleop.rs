@@ -13,9 +13,10 @@ use crossterm::{cursor, terminal, QueueableCommand};
 
 use mcr::config::{RobotSetup, TeleopSection};
 use mcr::control::runtime::{Directive, Hooks, Link, RuntimeError, Tick};
-use mcr::control::{Actor, ActorError};
+use mcr::control::{Actor, ActorError, Homeward};
 use mcr::msg;
 use mcr::record::{self, EpisodeMeta, ImageFormat, Operator, RecordOptions, Recorder, Sample};
+use mcr::robot::homing::{Homing, Progress};
 use mcr::robot::kinematics;
 use mcr::ros::cell::StandInFeed;
 use mcr::spaces::{Action, Observation};
@@ -88,6 +89,10 @@ struct Session<'a> {
     recorded_scene: Option<u64>,
     /// A reset asked of the stand-in: the scene number that answers it, and when it was asked.
     pending_reset: Option<(u64, Instant)>,
+    /// On a real cell: the arm on its way home before the next episode, and whether it got
+    /// there since the last one.
+    homing: Option<Homing>,
+    homed: bool,
     saved: u32,
     episode: Option<Episode>,
     tap: mcr::ros::RecordTap,
@@ -112,7 +117,9 @@ impl Session<'_> {
         match (self.stand_in.scene(), self.pending_reset) {
             (_, Some(_)) => "cell: the stand-in, resetting (next scene, the arm to home)…".into(),
             (Some(s), None) => format!("cell: the stand-in, scene {} (seed {}, spread {}); it resets between episodes", s.number, s.seed, s.spread),
-            (None, None) if self.cell_known(now) => "cell: no stand-in heard (a real cell: reset the scene by hand between episodes)".into(),
+            (None, None) if self.cell_known(now) => {
+                "cell: no stand-in heard (a real cell): the arm returns home between episodes; reset the scene by hand".into()
+            }
             (None, None) => "cell: listening for a stand-in…".into(),
         }
     }
@@ -138,6 +145,7 @@ impl Session<'_> {
     }
 
     fn start_episode(&mut self, now: Instant) -> anyhow::Result<()> {
+        self.homed = false;
         let (args, c) = (self.args, &self.setup.config);
         let index = next_index(&args.out, args.task.name());
         let path = args.out.join(format!("{}_{index:03}.mcap", args.task));
@@ -220,6 +228,16 @@ impl Session<'_> {
                 _ => {}
             }
         }
+        // On a real cell the arm goes home before each episode (the stand-in's reset does that
+        // there); the operator can hold it with the emergency stop like any motion.
+        let real_cell = self.stand_in.scene().is_none() && self.cell_known(now);
+        if real_cell && self.episode.is_none() && !self.homed && self.homing.is_none() && self.teleop.mode == Mode::Idle {
+            let motion = self.setup.home.motion();
+            self.homing = Some(Homing::start(&motion, now));
+            self.teleop.gripper = 0.0;
+            self.status = format!("returning to home (calib/home.toml) at {} rad/s, the gripper open; e stops it", motion.speed_rad_s);
+            self.tell_view("returning to home");
+        }
         let in_a_fresh_scene = self.pending_reset.is_none() && self.stand_in.scene().is_some_and(|s| Some(s.number) != self.recorded_scene);
         if self.scripted && self.stand_in.scene().is_none() && self.cell_known(now) {
             bail!("--operator scripted needs the stand-in (`mcr sim`), and none announced its scene on {}", mcr::ros::cell::SCENE_TOPIC);
@@ -235,10 +253,13 @@ impl Session<'_> {
             }
         }
         // A new episode waits for the cell: a stand-in's scene heard (and reset, after the first).
-        let can_start = self.cell_known(now) && self.pending_reset.is_none();
+        let can_start = self.cell_known(now) && self.pending_reset.is_none() && self.homing.is_none();
         if !can_start && self.teleop.mode == Mode::Idle && keys.contains(&Key::Start) {
             keys.retain(|k| *k != Key::Start);
-            self.status = format!("not yet: {}", self.cell_line(now).trim_start_matches("cell: "));
+            self.status = match self.homing {
+                Some(_) => "not yet: the arm is returning home".to_owned(),
+                None => format!("not yet: {}", self.cell_line(now).trim_start_matches("cell: ")),
+            };
         }
         let mut directive = Directive::Continue;
         for key in keys {
@@ -254,7 +275,11 @@ impl Session<'_> {
                         self.status = "resumed after the emergency stop".into();
                         directive = Directive::Resume;
                     }
-                    if self.episode.is_none() {
+                    if self.homing.is_some() {
+                        // Space released the stop; the way home goes on, no episode yet.
+                        self.teleop.mode = Mode::Idle;
+                        self.status = "resumed: returning to home".into();
+                    } else if self.episode.is_none() {
                         self.start_episode(now)?;
                     }
                 }
@@ -288,10 +313,10 @@ impl Session<'_> {
     }
 }
 
-impl<L: Link> Hooks<Keys, L> for Session<'_> {
+impl<L: Link> Hooks<Homeward<Keys>, L> for Session<'_> {
     type Error = anyhow::Error;
 
-    fn before_step(&mut self, now: Instant, actor: &mut Keys, _link: &mut L) -> anyhow::Result<Directive> {
+    fn before_step(&mut self, now: Instant, actor: &mut Homeward<Keys>, _link: &mut L) -> anyhow::Result<Directive> {
         let directive = self.keys(now)?;
         let mut action = self.teleop.action(now, self.period.as_secs_f64());
         if let (true, Mode::Recording) = (self.scripted, self.teleop.mode) {
@@ -306,12 +331,24 @@ impl<L: Link> Hooks<Keys, L> for Session<'_> {
                 None => Action::hold(self.teleop.gripper),
             };
         }
-        actor.0 = Some(action);
+        actor.inner.0 = Some(action);
+        actor.homing = self.homing.is_some();
         Ok(directive)
     }
 
     fn after_step(&mut self, tick: &Tick<'_>) -> anyhow::Result<()> {
         self.check_recorder()?;
+        if let Some(h) = &mut self.homing {
+            let progress = h.watch(tick.now, tick.output.joints.as_ref(), tick.output.hold.is_none())?;
+            self.status = progress.to_string();
+            if let Progress::Arrived { .. } = progress {
+                self.status += "; space starts the next episode";
+                self.homing = None;
+                self.homed = true;
+                tracing::info!("{}", self.status);
+                self.tell_view(&self.status);
+            }
+        }
         let c = &self.setup.config;
         if let Some(e) = &self.episode {
             let cmd = &tick.output.command;
@@ -383,9 +420,10 @@ pub fn run(args: &TeleopArgs) -> anyhow::Result<()> {
     if !interactive && !scripted {
         bail!("mcr teleop needs an interactive terminal (a TTY, `ssh -t`, or tmux)");
     }
-    let (link, mut control, out) = super::run::build(&setup, Keys::default(), setup.domain_id()?, Some(t.camera_info_topic.clone()))?;
-    let stand_in = StandInFeed::open(setup.domain_id()?, &format!("{}_stand_in_feed", c.ros.node_name))?;
     let period = Duration::from_secs_f64(1.0 / c.control.rate_hz);
+    let actor = Homeward::new(Keys::default(), setup.home.motion(), period);
+    let (link, mut control, out) = super::run::build(&setup, actor, setup.domain_id()?, Some(t.camera_info_topic.clone()))?;
+    let stand_in = StandInFeed::open(setup.domain_id()?, &format!("{}_stand_in_feed", c.ros.node_name))?;
     let view = super::open_view(&args.view, &format!("mcr teleop {}", args.task), &mcr::view::Scene::new(&setup.workspace, &setup.camera), None)?;
     let raw = if interactive { Some(RawTerminal::enter()?) } else { None };
     let mut session = Session {
@@ -403,6 +441,8 @@ pub fn run(args: &TeleopArgs) -> anyhow::Result<()> {
         fresh_since: None,
         recorded_scene: None,
         pending_reset: None,
+        homing: None,
+        homed: false,
         saved: 0,
         episode: None,
         tap: std::sync::Arc::clone(&link.record_tap),

@@ -15,6 +15,7 @@ use nalgebra::Isometry3;
 use crate::config::OutputInterface;
 use crate::fault::Fault;
 use crate::msg;
+use crate::robot::homing::HomeMotion;
 use crate::robot::joints::{JointError, JointMap};
 use crate::robot::kinematics;
 use crate::robot::safety::{SafeCommand, SafetyFilter, StopReason};
@@ -39,6 +40,35 @@ pub trait Actor {
 impl Actor for crate::policy::Policy {
     fn act(&mut self, obs: &Observation) -> Result<Action, ActorError> {
         Ok(crate::policy::Policy::act(self, obs)?)
+    }
+}
+
+/// An actor that, while a return home is on (`homing`), drives the arm home instead of asking
+/// `inner`: between episodes on a real cell, through the same filter as every command.
+pub struct Homeward<A> {
+    pub inner: A,
+    motion: HomeMotion,
+    period_s: f64,
+    pub homing: bool,
+}
+
+impl<A> Homeward<A> {
+    pub fn new(inner: A, motion: HomeMotion, period: Duration) -> Homeward<A> {
+        Homeward { inner, motion, period_s: period.as_secs_f64(), homing: false }
+    }
+
+    pub fn motion(&self) -> &HomeMotion {
+        &self.motion
+    }
+}
+
+impl<A: Actor> Actor for Homeward<A> {
+    fn act(&mut self, obs: &Observation) -> Result<Action, ActorError> {
+        if self.homing {
+            Ok(self.motion.action(&obs.proprio.joint_positions_rad, self.period_s))
+        } else {
+            self.inner.act(obs)
+        }
     }
 }
 

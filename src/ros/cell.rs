@@ -161,6 +161,9 @@ pub struct CellNodeSpec {
     pub joint_velocity_topic: String,
     pub trajectory_topic: String,
     pub gripper_topic: String,
+    /// The stand-in's own topics (expert, scene, reset); without them it speaks only the robot's,
+    /// and looks like a real cell.
+    pub stand_in_topics: bool,
 }
 
 /// One point of a joint trajectory as the stand-in follows it.
@@ -202,9 +205,7 @@ pub struct CellNode {
     image: Publisher<msg::Image>,
     info: Publisher<msg::CameraInfo>,
     joints: Publisher<msg::JointState>,
-    expert: Publisher<msg::Float64MultiArray>,
-    scene: Publisher<msg::StringMsg>,
-    reset: Subscription<msg::UInt64>,
+    own: Option<OwnTopics>,
     twist: Subscription<msg::TwistStamped>,
     joint_velocities: Subscription<msg::Float64MultiArray>,
     trajectory: Subscription<msg::JointTrajectory>,
@@ -215,6 +216,13 @@ pub struct CellNode {
     pub publish_failed: u64,
 }
 
+/// The stand-in's topics outside the robot's set.
+struct OwnTopics {
+    expert: Publisher<msg::Float64MultiArray>,
+    scene: Publisher<msg::StringMsg>,
+    reset: Subscription<msg::UInt64>,
+}
+
 /// Commands are reliable, keep-last 10: a command is not lost to a burst of sensor traffic.
 fn command_qos() -> ros2_client::QosProfile {
     subscription_qos(QosChoice::Reliable).history(ros2_client::qos::History::KeepLast { depth: 10 })
@@ -223,13 +231,19 @@ fn command_qos() -> ros2_client::QosProfile {
 impl CellNode {
     pub fn create(spec: &CellNodeSpec) -> Result<CellNode, RosError> {
         let (context, mut node) = new_node(spec.domain_id, &spec.node_name)?;
+        let own = match spec.stand_in_topics {
+            true => Some(OwnTopics {
+                expert: advertise(&mut node, EXPERT_TOPIC, publisher_qos())?,
+                scene: advertise(&mut node, SCENE_TOPIC, publisher_qos())?,
+                reset: subscribe(&mut node, RESET_TOPIC, command_qos())?,
+            }),
+            false => None,
+        };
         let n = CellNode {
             image: advertise(&mut node, &spec.image_topic, publisher_qos())?,
             info: advertise(&mut node, &spec.info_topic, publisher_qos())?,
             joints: advertise(&mut node, &spec.joints_topic, publisher_qos())?,
-            expert: advertise(&mut node, EXPERT_TOPIC, publisher_qos())?,
-            scene: advertise(&mut node, SCENE_TOPIC, publisher_qos())?,
-            reset: subscribe(&mut node, RESET_TOPIC, command_qos())?,
+            own,
             twist: subscribe(&mut node, &spec.twist_topic, command_qos())?,
             joint_velocities: subscribe(&mut node, &spec.joint_velocity_topic, command_qos())?,
             trajectory: subscribe(&mut node, &spec.trajectory_topic, command_qos())?,
@@ -241,7 +255,7 @@ impl CellNode {
             publish_failed: 0,
         };
         tracing::info!(
-            "ROS 2 node /{} on domain {}: images → {} (+ {}), joints → {}; commands ← {} (twist), {} (joint velocities), {} (trajectories), {} (gripper)",
+            "ROS 2 node /{} on domain {}: images → {} (+ {}), joints → {}; commands ← {} (twist), {} (joint velocities), {} (trajectories), {} (gripper); {}",
             spec.node_name,
             spec.domain_id,
             spec.image_topic,
@@ -250,7 +264,12 @@ impl CellNode {
             spec.twist_topic,
             spec.joint_velocity_topic,
             spec.trajectory_topic,
-            spec.gripper_topic
+            spec.gripper_topic,
+            if spec.stand_in_topics {
+                format!("its own: {EXPERT_TOPIC}, {SCENE_TOPIC}, {RESET_TOPIC}")
+            } else {
+                "none of its own (--as-real-cell: no scene, reset or expert)".to_owned()
+            }
         );
         Ok(n)
     }
@@ -266,14 +285,17 @@ impl CellNode {
     }
 
     /// The expert's next step: its action for the current state and the success check.
+    /// (Nothing without the stand-in's own topics, as from here on.)
     pub fn publish_expert(&mut self, step: &ExpertStep) {
-        let r = self.expert.publish(step.to_msg()).map_err(|e| format!("{e:?}"));
+        let Some(own) = &self.own else { return };
+        let r = own.expert.publish(step.to_msg()).map_err(|e| format!("{e:?}"));
         self.note_publish(r);
     }
 
     pub fn publish_scene(&mut self, scene: &Scene) {
+        let Some(own) = &self.own else { return };
         let text = serde_json::to_string(scene).unwrap_or_default();
-        let r = self.scene.publish(msg::StringMsg { data: text }).map_err(|e| format!("{e:?}"));
+        let r = own.scene.publish(msg::StringMsg { data: text }).map_err(|e| format!("{e:?}"));
         self.note_publish(r);
     }
 
@@ -351,8 +373,8 @@ impl CellNode {
                 Err(e) => self.refuse("gripper-decode", format!("undecodable Float64MultiArray: {e:?}")),
             }
         }
-        loop {
-            match self.reset.take() {
+        while let Some(own) = &self.own {
+            match own.reset.take() {
                 Ok(Some((m, _))) => inbox.reset_seed = Some(m.data),
                 Ok(None) => break,
                 Err(e) => self.refuse("reset-decode", format!("undecodable UInt64 on {RESET_TOPIC}: {e:?}")),

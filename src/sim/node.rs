@@ -106,17 +106,27 @@ struct SimNode<'a> {
     view: Option<&'a View>,
 }
 
-/// Run the stand-in node for `task` from `start` until `stop` is set or `duration_s` of
-/// simulated time have passed.
+/// How a run of the node differs from the default.
+#[derive(Debug, Clone, Default)]
+pub struct Options {
+    /// Stop after this much simulated time.
+    pub duration_s: Option<f64>,
+    /// Only the robot's topics, none of the stand-in's own (scene, reset, expert).
+    pub as_real_cell: bool,
+}
+
+/// Run the stand-in node for `task` from `start` until `stop` is set or the options' duration
+/// of simulated time has passed.
 pub fn run(
     setup: &SimSetup,
     task: TaskKind,
     start: Start,
     domain_id: u16,
     stop: &AtomicBool,
-    duration_s: Option<f64>,
+    options: &Options,
     view: Option<&View>,
 ) -> Result<SimNodeStats, SimNodeError> {
+    let duration_s = options.duration_s;
     let c = &setup.config;
     let mut cell = Cell::new(task, &setup.camera, &setup.home)?;
     cell.reset(start);
@@ -130,6 +140,7 @@ pub fn run(
         joint_velocity_topic: c.commands.joint_velocity_topic.clone(),
         trajectory_topic: c.commands.trajectory_topic.clone(),
         gripper_topic: c.gripper.command_topic.clone(),
+        stand_in_topics: !options.as_real_cell,
     })?;
     let ticks = Ticks {
         joints_period_s: 1.0 / c.joints.rate_hz,

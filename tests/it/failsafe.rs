@@ -33,9 +33,40 @@ pub struct Seen {
     /// Gripper commands' arrivals.
     gripper: Vec<i64>,
     commands: usize,
+    /// Joint states: (arrival, header stamp, the arm's joints).
+    joints: Vec<(i64, i64, [f64; 6])>,
 }
 
 impl Seen {
+    /// Over the joint states that arrived in [from, to): the fastest any joint moved over 0.1 s
+    /// of their stamps (one control period: the physics' own jitter averages out), in rad/s, and
+    /// the stamp time from the first such motion to the last.
+    pub fn joint_motion_between(&self, from: i64, to: i64) -> (f64, f64) {
+        const WINDOW_NS: i64 = 100_000_000;
+        let states: Vec<_> = self.joints.iter().filter(|(t, _, _)| (from..to).contains(t)).map(|(_, s, q)| (*s, *q)).collect();
+        let (mut fastest, mut first_move, mut last_move) = (0.0f64, None, None);
+        let mut j = 0;
+        for (i, (s0, q0)) in states.iter().enumerate() {
+            j = j.max(i);
+            while j < states.len() && states[j].0 < s0 + WINDOW_NS {
+                j += 1;
+            }
+            let Some((s1, q1)) = states.get(j) else { break };
+            let dt = (s1 - s0) as f64 * 1e-9;
+            let speed = (0..6).map(|k| (q1[k] - q0[k]).abs() / dt).fold(0.0, f64::max);
+            fastest = fastest.max(speed);
+            if speed > 0.01 {
+                first_move.get_or_insert(*s0);
+                last_move = Some(*s1);
+            }
+        }
+        let seconds = match (first_move, last_move) {
+            (Some(a), Some(b)) => (b - a) as f64 * 1e-9,
+            _ => 0.0,
+        };
+        (fastest, seconds)
+    }
+
     /// The flange positions that arrived in [from, to) (wall ns).
     fn flange_between(&self, from: i64, to: i64) -> Vec<Vector3<f64>> {
         self.flange.iter().filter(|(t, _)| (from..to).contains(t)).map(|(_, p)| *p).collect()
@@ -88,6 +119,7 @@ impl Watch {
                     if m.position.len() >= 6 {
                         let q: [f64; 6] = std::array::from_fn(|i| m.position[i]);
                         seen.flange.push((wall_ns(), kinematics::forward(&q).translation.vector));
+                        seen.joints.push((wall_ns(), m.header.stamp.as_nanos(), q));
                     }
                 }
                 while let Ok(Some((m, _))) = twists.take() {

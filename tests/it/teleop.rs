@@ -47,11 +47,21 @@ impl StandIn {
 
     /// On the `mode` clock (`real_time` or `lock_step`).
     pub fn start_with(dir: &Path, domain: u16, seed: u32, mode: &str) -> StandIn {
+        StandIn::spawn(dir, domain, seed, mode, &[])
+    }
+
+    /// Lock-step, speaking only the robot's topics (`--as-real-cell`): no scene, reset or expert.
+    fn start_as_real_cell(dir: &Path, domain: u16, seed: u32) -> StandIn {
+        StandIn::spawn(dir, domain, seed, "lock_step", &["--as-real-cell"])
+    }
+
+    fn spawn(dir: &Path, domain: u16, seed: u32, mode: &str, extra: &[&str]) -> StandIn {
         let sim_config = config(dir, "sim.toml", domain, |t| t.replace("mode = \"real_time\"", &format!("mode = \"{mode}\"")));
         let log = std::fs::File::create(dir.join("sim.log")).expect("log");
         let child = Command::new(env!("CARGO_BIN_EXE_mcr"))
             .args(["sim", "--task", "lift", "--seed", &seed.to_string(), "--config"])
             .arg(&sim_config)
+            .args(extra)
             .env("RUST_LOG", "mcr=info")
             .stderr(log)
             .spawn()
@@ -220,6 +230,80 @@ fn keyboard_episodes_in_tmux_record_the_commanded_motion_and_start_at_home_after
 }
 
 #[test]
+fn on_a_real_cell_the_arm_returns_home_slowly_between_keyboard_episodes() {
+    if !in_private_netns("teleop::on_a_real_cell_the_arm_returns_home_slowly_between_keyboard_episodes") {
+        return;
+    }
+    let dir = tempfile::tempdir().expect("tempdir");
+    let teleop_config = lock_step_config(dir.path(), "teleop.toml", 47);
+    let sim = StandIn::start_as_real_cell(dir.path(), 47, 3);
+    let watch = super::failsafe::Watch::start(47, "/servo_node/delta_twist_cmds");
+    let out = dir.path().join("demos");
+    let teleop = format!(
+        "RUST_LOG=mcr=info {} teleop --config {} --task lift --episodes 2 --out {} 2> {}",
+        env!("CARGO_BIN_EXE_mcr"),
+        teleop_config.display(),
+        out.display(),
+        dir.path().join("teleop.log").display()
+    );
+    let term = Terminal::start("teleop-real-cell", &teleop);
+    // No stand-in heard: a real cell. The arm starts at home, so the first return ends at once.
+    let screen = term.wait_for("space starts the next episode", Duration::from_secs(40));
+    assert!(screen.contains("no stand-in heard") && screen.contains("at home after"), "{screen}");
+    term.key("Space", 300);
+    assert!(term.screen().contains("RECORDING"), "space did not start recording:\n{}", term.screen());
+    let hold = Instant::now();
+    while hold.elapsed() < Duration::from_millis(1500) {
+        term.key("r", 40);
+    }
+    term.key("c", 800);
+    let left = mcr::wire::wall_ns();
+    term.key("n", 0);
+    // On the way home space is refused; then the arm arrives and space starts episode 2.
+    let screen = term.wait_for("returning to home", Duration::from_secs(5));
+    assert!(screen.contains("episode 2 of 2"), "{screen}");
+    term.key("Space", 300);
+    let refused = term.screen();
+    let screen = term.wait_for("space starts the next episode", Duration::from_secs(40));
+    let arrived = mcr::wire::wall_ns();
+    term.key("Space", 500);
+    assert!(term.screen().contains("RECORDING"), "space did not start the second episode:\n{}", term.screen());
+    term.key("n", 0);
+    term.wait_exit(Duration::from_secs(20));
+    let seen = watch.finish();
+    sim.stop();
+    let log = std::fs::read_to_string(dir.path().join("teleop.log")).unwrap_or_default();
+    assert!(refused.contains("not yet: the arm is returning home") || refused.contains("rad away"), "space on the way home:\n{refused}");
+    assert!(!refused.contains("RECORDING"), "space started an episode on the way home:\n{refused}");
+    println!("{screen}");
+
+    let home: mcr::config::Home = mcr::config::read_toml(&repo().join("calib/home.toml")).expect("home");
+    let off_home = |q: &[f64; 6]| q.iter().zip(&home.joint_positions_rad).map(|(q, h)| (q - h).abs()).fold(0.0, f64::max);
+    let first = Episode::open(&out.join("lift_000.mcap")).unwrap_or_else(|e| panic!("{e}\nteleop log:\n{log}"));
+    let second = Episode::open(&out.join("lift_001.mcap")).unwrap_or_else(|e| panic!("{e}\nteleop log:\n{log}"));
+    assert_eq!((first.meta.seed, second.meta.seed), (None, None), "a real cell has no seeds");
+    let (first, second) = (first.steps().expect("steps"), second.steps().expect("steps"));
+    let (end, start) = (first.last().expect("a step"), second.first().expect("a step"));
+    let (ended, restarted) = (off_home(&end.proprio.joint_positions_rad), off_home(&start.proprio.joint_positions_rad));
+    println!("largest joint offset from home: {ended:.3} rad at the end of episode 1, {restarted:.4} rad at the start of episode 2");
+    assert!(ended > 0.05, "the first episode never left home ({ended} rad)");
+    assert!(restarted < AT_HOME_RAD, "episode 2 started {restarted} rad from home");
+    assert!(
+        end.proprio.gripper > 0.5 && start.proprio.gripper < 0.1,
+        "the gripper, closed at the end ({}), is open at the start ({})",
+        end.proprio.gripper,
+        start.proprio.gripper
+    );
+    // The stand-in's own joint states on the way home: no joint faster than home.toml's speed,
+    // and the trip no shorter than the farthest joint's distance at that speed.
+    let (fastest, seconds) = seen.joint_motion_between(left, arrived);
+    println!("on the way home: fastest joint {fastest:.3} rad/s (limit {}), {seconds:.2} s of stand-in time", home.speed_rad_s);
+    assert!(fastest <= home.speed_rad_s * 1.05, "a joint moved at {fastest} rad/s on the way home, limit {}", home.speed_rad_s);
+    assert!(fastest > home.speed_rad_s * 0.5, "the way home never came near its speed ({fastest} rad/s)");
+    assert!(seconds >= ended / home.speed_rad_s * 0.95, "{ended} rad in {seconds} s is faster than {} rad/s", home.speed_rad_s);
+}
+
+#[test]
 fn scripted_expert_demos_from_one_stand_in_run_have_their_own_seeds_and_replay_to_success() {
     if !in_private_netns("teleop::scripted_expert_demos_from_one_stand_in_run_have_their_own_seeds_and_replay_to_success") {
         return;
@@ -289,9 +373,15 @@ fn operator_run_trials_are_started_and_marked_by_key_and_a_hang_up_ends_them_wit
     );
     let term = Terminal::start("eval", &eval);
     term.wait_for("streams: fresh", Duration::from_secs(60));
-    term.key("Space", 800);
+    // The stand-in starts at home: the return home before trial 1 ends at once.
+    term.wait_for("space starts trial 1", Duration::from_secs(10));
+    term.key("Space", 1500);
     assert!(term.screen().contains("trial 1 running"));
-    term.key("y", 500);
+    term.key("y", 0);
+    // The policy moved the arm; it goes home before trial 2, and space waits for that.
+    let screen = term.wait_for("returning to home", Duration::from_secs(5));
+    assert!(screen.contains("trial 1 marked success") || screen.contains("rad away"), "{screen}");
+    term.wait_for("space starts trial 2", Duration::from_secs(30));
     term.key("Space", 500);
     term.key("e", 400);
     assert!(term.screen().contains("EMERGENCY STOP"));
@@ -323,6 +413,10 @@ fn operator_run_trials_are_started_and_marked_by_key_and_a_hang_up_ends_them_wit
     let started = Instant::now();
     while !std::fs::read_to_string(&log).unwrap_or_default().contains("streams fresh again") {
         assert!(started.elapsed() < Duration::from_secs(60), "eval never saw fresh streams:\n{}", std::fs::read_to_string(&log).unwrap_or_default());
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    while !std::fs::read_to_string(&said).unwrap_or_default().contains("space starts trial 1") {
+        assert!(started.elapsed() < Duration::from_secs(60), "eval never got the arm home:\n{}", std::fs::read_to_string(&log).unwrap_or_default());
         std::thread::sleep(Duration::from_millis(100));
     }
     term.key("Space", 2000);
