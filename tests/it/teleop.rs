@@ -259,9 +259,16 @@ fn on_a_real_cell_the_arm_returns_home_slowly_between_keyboard_episodes() {
     term.key("c", 800);
     let left = mcr::wire::wall_ns();
     term.key("n", 0);
-    // On the way home space is refused; then the arm arrives and space starts episode 2.
+    // On the way home the emergency stop holds the arm, space resumes the way home (it does not
+    // start an episode), and space again is refused until the arm is home.
     let screen = term.wait_for("returning to home", Duration::from_secs(5));
     assert!(screen.contains("episode 2 of 2"), "{screen}");
+    term.key("e", 300);
+    let stopped = mcr::wire::wall_ns();
+    std::thread::sleep(Duration::from_millis(1000));
+    let (resumed, stop_screen) = (mcr::wire::wall_ns(), term.screen());
+    term.key("Space", 300);
+    let resume_screen = term.screen();
     term.key("Space", 300);
     let refused = term.screen();
     let screen = term.wait_for("space starts the next episode", Duration::from_secs(40));
@@ -273,8 +280,13 @@ fn on_a_real_cell_the_arm_returns_home_slowly_between_keyboard_episodes() {
     let seen = watch.finish();
     sim.stop();
     let log = std::fs::read_to_string(dir.path().join("teleop.log")).unwrap_or_default();
+    assert!(stop_screen.contains("EMERGENCY STOP"), "e on the way home:\n{stop_screen}");
+    assert!(!resume_screen.contains("RECORDING") && resume_screen.contains("returning to home"), "space after the stop:\n{resume_screen}");
     assert!(refused.contains("not yet: the arm is returning home") || refused.contains("rad away"), "space on the way home:\n{refused}");
     assert!(!refused.contains("RECORDING"), "space started an episode on the way home:\n{refused}");
+    let (held, _) = seen.joint_motion_between(stopped, resumed);
+    println!("while stopped on the way home: fastest joint {held:.4} rad/s");
+    assert!(held < 0.01, "the arm moved at {held} rad/s during the emergency stop");
     println!("{screen}");
 
     let home: mcr::config::Home = mcr::config::read_toml(&repo().join("calib/home.toml")).expect("home");
