@@ -129,7 +129,8 @@ pub struct StepView {
 #[derive(Debug, Clone)]
 pub enum Frame {
     Live(Arc<Received<StampedFrame>>),
-    Recorded(ImageFrame),
+    /// With the JPEG it was decoded from, where it was recorded as one: shown as it is.
+    Recorded(ImageFrame, Option<Vec<u8>>),
 }
 
 /// How loud an event is.
@@ -494,9 +495,9 @@ mod sink {
             match &s.frame {
                 Some(Frame::Live(r)) if self.last_frame_seq != Some(r.seq) => {
                     self.last_frame_seq = Some(r.seq);
-                    self.frame(&r.msg.frame)?;
+                    self.frame(&r.msg.frame, None)?;
                 }
-                Some(Frame::Recorded(frame)) => self.frame(frame)?,
+                Some(Frame::Recorded(frame, jpeg)) => self.frame(frame, jpeg.as_deref())?,
                 _ => {}
             }
             if let Some(q) = &s.joints {
@@ -539,10 +540,18 @@ mod sink {
         }
 
         /// The frame as JPEG in the camera's pinhole, and the crop the encoder sees.
-        fn frame(&mut self, frame: &ImageFrame) -> Result<(), ViewError> {
+        fn frame(&mut self, frame: &ImageFrame, recorded_jpeg: Option<&[u8]>) -> Result<(), ViewError> {
             let rgb = crate::policy::preprocess::to_packed_rgb(frame).map_err(failed)?;
-            let mut jpeg = Vec::new();
-            jpeg_encoder::Encoder::new(&mut jpeg, 85).encode(&rgb, frame.width as u16, frame.height as u16, jpeg_encoder::ColorType::Rgb).map_err(failed)?;
+            let jpeg = match recorded_jpeg {
+                Some(bytes) => bytes.to_vec(),
+                None => {
+                    let mut jpeg = Vec::new();
+                    jpeg_encoder::Encoder::new(&mut jpeg, 85)
+                        .encode(&rgb, frame.width as u16, frame.height as u16, jpeg_encoder::ColorType::Rgb)
+                        .map_err(failed)?;
+                    jpeg
+                }
+            };
             self.rec.log("world/camera/image", &rerun::EncodedImage::from_file_contents(jpeg).with_media_type(rerun::MediaType::JPEG)).map_err(failed)?;
             let crop = self.crop.crop_rgb(frame.width, frame.height, rgb).map_err(failed)?;
             self.rec.log("encoder/crop", &rerun::Image::from_rgb24(crop.rgb, [crop.width, crop.height])).map_err(failed)?;
@@ -646,15 +655,16 @@ mod sink {
 
 use sink::Logger;
 
-/// Draw recorded episodes into one recording each, on `target` (`mcr view`): the frames, the
-/// proprioception and the recorded actions, with the start (task, operator, seed) and the
-/// verdict as events. Returns the steps drawn per episode.
+/// Draw recorded episodes into one recording each, on `target` (`mcr view`): the frames (JPEGs
+/// as recorded, not encoded again), the proprioception and the recorded actions, with the start
+/// (task, operator, seed) and the verdict as events. Returns the steps drawn per episode.
 pub fn recorded(episodes: &[crate::record::Episode], target: &Target, scene: &Scene) -> Result<Vec<usize>, ViewError> {
     let mut drawn = Vec::new();
     for (i, e) in episodes.iter().enumerate() {
         let name = e.path.file_stem().map_or_else(|| format!("episode {i}"), |s| s.to_string_lossy().into_owned());
         let target = target.for_episode(&name, episodes.len() > 1);
         let steps = e.steps().map_err(|err| ViewError::Log(err.to_string()))?;
+        let jpegs = e.jpeg_frames().map_err(|err| ViewError::Log(err.to_string()))?;
         let mut logger = Logger::open(&target, &name, scene)?;
         let meta = &e.meta;
         let seed = meta.seed.map_or_else(|| "none".to_owned(), |s| s.to_string());
@@ -664,7 +674,7 @@ pub fn recorded(episodes: &[crate::record::Episode], target: &Target, scene: &Sc
             logger.step(&StepView {
                 step: n as u64,
                 stamp_ns: s.log_ns as i64,
-                frame: Some(Frame::Recorded(s.image.clone())),
+                frame: Some(Frame::Recorded(s.image.clone(), jpegs.get(&s.image_log_ns).cloned())),
                 joints: Some(s.proprio.joint_positions_rad),
                 gripper: Some(s.proprio.gripper),
                 action: Some(s.action),
@@ -711,7 +721,7 @@ impl CentricityView {
         let step = self.next;
         self.next += 1;
         let stamp_ns = crate::wire::wall_ns();
-        self.logger.step(&StepView { step, stamp_ns, frame: Some(Frame::Recorded(scored.frame.clone())), ..StepView::default() })?;
+        self.logger.step(&StepView { step, stamp_ns, frame: Some(Frame::Recorded(scored.frame.clone(), None)), ..StepView::default() })?;
         self.logger.heatmap(scored.heatmap)?;
         self.logger.mask(scored.mask)?;
         self.logger.series_at("centricity/jaccard", step, stamp_ns, &[scored.jaccard])?;

@@ -49,6 +49,8 @@ pub struct MaskedFrame {
 pub struct Step {
     pub log_ns: u64,
     pub image: ImageFrame,
+    /// When the step's image was logged: its key in [`Episode::jpeg_frames`].
+    pub image_log_ns: u64,
     pub proprio: Proprio,
     pub action: Action,
 }
@@ -222,6 +224,16 @@ impl Episode {
             .collect()
     }
 
+    /// The camera's JPEG frames as recorded, by log time; none when the episode holds raw
+    /// images. For showing them without decoding and encoding again (`mcr view`).
+    pub fn jpeg_frames(&self) -> Result<BTreeMap<u64, Vec<u8>>, RecordError> {
+        let jpeg = format!("{}/compressed", self.meta.image_topic);
+        if self.topics.iter().any(|t| t.name == self.meta.image_topic) || !self.topics.iter().any(|t| t.name == jpeg) {
+            return Ok(BTreeMap::new());
+        }
+        Ok(self.decoded::<msg::CompressedImage>(&jpeg)?.into_iter().map(|(t, m)| (t, m.data)).collect())
+    }
+
     /// Each camera frame that has a segmentation mask (on [`MASK_TOPIC`], logged with it), with
     /// the mask as mono8 and the proprioception at it; none when the episode was recorded
     /// without masks.
@@ -282,12 +294,18 @@ impl Episode {
             while jj < joints.len() && joints[jj].0 <= t {
                 jj += 1;
             }
-            let (Some(image), Some(joint)) = (ii.checked_sub(1).map(|i| &images[i].1), jj.checked_sub(1).map(|j| &joints[j].1)) else { continue };
+            let (Some((image_log_ns, image)), Some(joint)) = (ii.checked_sub(1).map(|i| &images[i]), jj.checked_sub(1).map(|j| &joints[j].1)) else { continue };
             if Some((image.width, image.height)) != size {
                 return Err(self.content(format!("an image is {}x{}, the episode's first is {:?}", image.width, image.height, size)));
             }
             let reading = map.read(joint).map_err(|e| self.content(format!("joint state at {t} ns: {e}")))?;
-            steps.push(Step { log_ns: t, image: image.clone(), proprio: kinematics::proprio(&reading.positions_rad, reading.gripper.unwrap_or(0.0)), action });
+            steps.push(Step {
+                log_ns: t,
+                image: image.clone(),
+                image_log_ns: *image_log_ns,
+                proprio: kinematics::proprio(&reading.positions_rad, reading.gripper.unwrap_or(0.0)),
+                action,
+            });
         }
         if steps.is_empty() {
             return Err(self.content("no action comes after an image and a joint state".into()));

@@ -419,7 +419,7 @@ impl SimNode<'_> {
         view.step(StepView {
             step: self.stats.images,
             stamp_ns: self.stamp_ns(),
-            frame: Some(Frame::Recorded(frame.clone())),
+            frame: Some(Frame::Recorded(frame.clone(), None)),
             joints: Some(self.cell.joint_positions()),
             gripper: Some(self.cell.gripper()),
             object: Some([p.x, p.y, p.z]),

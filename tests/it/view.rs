@@ -1,7 +1,7 @@
 //! The rerun views, read back by rerun's own Python SDK (`tests/python/rrd_dump.py`): an episode
 //! that `mcr view` draws into an .rrd holds the layout's entities, a frame, a crop and the arm
-//! at every step, the recorded actions as the Python MCAP reader decodes them from the episode,
-//! and its start and verdict as events; in-process demos and rollouts drawn live, one recording
+//! at every step, the recorded actions and JPEGs (byte for byte) as the Python MCAP reader decodes
+//! them from the episode, and its start and verdict as events; in-process demos and rollouts drawn live, one recording
 //! per episode, with every step, the task object, Grad-CAM over the crop and the verdict.
 
 use std::path::Path;
@@ -52,7 +52,8 @@ fn mcr_view_draws_an_episode_that_rerun_reads_back_with_its_recorded_actions() {
 
     // The actions are the episode's own, as the Python MCAP reader decodes them: the last
     // `steps` of them (mcr view, like training, starts at the first action with a frame).
-    let mcap: serde_json::Value = serde_json::from_str(&run_python("mcap_dump.py", &[&file])).expect("mcap_dump.py prints JSON");
+    let args = [file.as_os_str(), std::ffi::OsStr::new("--jpeg-sha256")];
+    let mcap: serde_json::Value = serde_json::from_str(&run_python("mcap_dump.py", &args)).expect("mcap_dump.py prints JSON");
     let recorded: Vec<Vec<f64>> = mcap["topics"]["/mcr/action"]["samples"]
         .as_array()
         .expect("actions in the episode")
@@ -68,6 +69,17 @@ fn mcr_view_draws_an_episode_that_rerun_reads_back_with_its_recorded_actions() {
         .map(|row| row.as_array().expect("a row").iter().filter_map(serde_json::Value::as_f64).collect())
         .collect();
     assert_eq!(drawn, tail, "the drawn actions differ from the episode's");
+
+    // The frames are the episode's JPEGs as recorded, byte for byte, not encoded again.
+    let recorded: std::collections::HashSet<&str> = mcap["topics"]["/camera/camera/color/image_raw/compressed"]["sha256"]
+        .as_array()
+        .expect("the camera's JPEGs")
+        .iter()
+        .filter_map(|v| v.as_str())
+        .collect();
+    let shown: Vec<&str> = entity("/world/camera/image")["blob_sha256"].as_array().expect("blob hashes").iter().filter_map(|v| v.as_str()).collect();
+    assert_eq!(shown.len(), steps, "one JPEG per step");
+    assert!(shown.iter().all(|h| recorded.contains(h)), "a drawn frame is not one of the episode's JPEGs (re-encoded?)");
 
     // The start and the verdict as events.
     let episode = mcr::record::Episode::open(&file).expect("episode");

@@ -5,7 +5,9 @@ compare with its own reader.
 
   python mcap_dump.py FILE            an indexed (finished) file
   python mcap_dump.py FILE --stream   read front to back without the index (recovery check)
+  python mcap_dump.py FILE --jpeg-sha256   also the sha256 of every CompressedImage's bytes, per topic
 """
+import hashlib
 import io
 import json
 import sys
@@ -36,6 +38,8 @@ def main():
                                                          "log_times": []})
             t["count"] += 1
             t["log_times"].append(message.log_time)
+            if "--jpeg-sha256" in sys.argv and schema.name == "sensor_msgs/msg/CompressedImage":
+                t.setdefault("sha256", []).append(hashlib.sha256(bytes(ros.data)).hexdigest())
             if t["count"] > 3 and channel.topic != "/mcr/action":
                 continue
             sample = t.setdefault("samples", [])

@@ -1,7 +1,7 @@
 """Independent reader for mcr's rerun views: reads an .rrd with rerun's own Python SDK (the same
 version as the crate) and prints JSON per entity: whether it has static data, its rows on the
 timelines, its components, and, in step order, its `step` and `stamp` times (ns), its scalars (a
-list per row) and its text-log lines, for the Rust tests to compare with what mcr published on
+list per row), its text-log lines and the sha256 of each EncodedImage blob, for the Rust tests to compare with what mcr published on
 DDS and with the episode's own file.
 
 With --jaccard SHARE it also scores, at each step that has both, the drawn Grad-CAM overlay
@@ -11,6 +11,7 @@ here again from the definition (under `"jaccard"`, in step order).
 
   python rrd_dump.py FILE.rrd [--jaccard 0.2]
 """
+import hashlib
 import json
 import math
 import sys
@@ -61,6 +62,8 @@ def main():
             e["static"] = True
             continue
         e["rows"] += chunk.num_rows
+        if "EncodedImage:blob" in names:
+            e.setdefault("blob_sha256", []).extend(hashlib.sha256(b).hexdigest() for b in buffers(chunk, batch, "EncodedImage:blob").values())
         if share is not None and chunk.entity_path == "/encoder/crop/gradcam":
             heat.update(buffers(chunk, batch, "Image:buffer"))
         if share is not None and chunk.entity_path == "/encoder/crop/mask":
@@ -81,6 +84,7 @@ def main():
             "stamps": [r[3] for r in rows],
             "scalars": [finite(r[1]) for r in rows if r[1]],
             "texts": [t for r in rows if r[2] for t in r[2]],
+            "blob_sha256": e.get("blob_sha256", []),
         }
     if share is not None:
         scores = []
