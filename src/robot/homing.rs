@@ -33,9 +33,14 @@ pub struct HomeMotion {
 }
 
 impl HomeMotion {
-    /// The joint farthest from home at `q`, and how far.
+    /// The joint farthest from home at `q`, and how far; a joint that is not a number is
+    /// infinitely far, so it is never taken for home.
     pub fn farthest(&self, q: &[f64; 6]) -> (usize, f64) {
-        (0..6).map(|i| (i, (self.target_rad[i] - q[i]).abs())).fold((0, 0.0), |a, b| if b.1 > a.1 { b } else { a })
+        let distance = |i: usize| match (self.target_rad[i] - q[i]).abs() {
+            d if d.is_nan() => f64::INFINITY,
+            d => d,
+        };
+        (0..6).map(|i| (i, distance(i))).fold((0, 0.0), |a, b| if b.1 > a.1 { b } else { a })
     }
 
     pub fn arrived(&self, q: &[f64; 6]) -> bool {
@@ -191,5 +196,10 @@ mod tests {
         assert!(e.to_string().contains("shoulder_pan_joint is 0.300 rad"), "{e}");
         let mut h = Homing::start(&m, t0);
         assert_eq!(h.watch(t0 + Duration::from_secs(2), Some(&m.target_rad), true), Ok(Progress::Arrived { after: Duration::from_secs(2) }));
+        // A joint that is not a number is not home, and its step is one the filter refuses.
+        let mut nan = m.target_rad;
+        nan[4] = f64::NAN;
+        assert!(!m.arrived(&nan) && m.farthest(&nan) == (4, f64::INFINITY));
+        assert!(m.action(&nan, 0.1).to_vector().iter().any(|x| !x.is_finite()));
     }
 }
