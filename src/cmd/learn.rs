@@ -131,7 +131,6 @@ struct Trials<'a> {
     /// The arm on its way home before the next trial, and whether it got there since the last.
     homing: Option<mcr::robot::homing::Homing>,
     homed: bool,
-    home: mcr::robot::homing::HomeMotion,
 }
 
 impl<L: mcr::control::runtime::Link> mcr::control::runtime::Hooks<Homeward<Gated>, L> for Trials<'_> {
@@ -142,8 +141,8 @@ impl<L: mcr::control::runtime::Link> mcr::control::runtime::Hooks<Homeward<Gated
         use mcr::teleop::{EpisodeEvent, Key, Mode};
         let mut directive = Directive::Continue;
         if !self.homed && self.homing.is_none() && self.keys.mode == Mode::Idle {
-            self.homing = Some(mcr::robot::homing::Homing::start(&self.home, now));
-            self.status = format!("returning to home (calib/home.toml) at {} rad/s, the gripper open; e stops it", self.home.speed_rad_s);
+            self.homing = Some(mcr::robot::homing::Homing::start(actor.motion(), now));
+            self.status = format!("returning to home (calib/home.toml) at {} rad/s, the gripper open; e stops it", actor.motion().speed_rad_s);
         }
         for key in super::teleop::pressed_keys() {
             // Motion, gripper and speed keys mean nothing here: the policy drives.
@@ -253,7 +252,6 @@ fn robot_eval(args: &EvalArgs) -> anyhow::Result<()> {
         status: "waiting for the robot's streams".to_owned(),
         homing: None,
         homed: false,
-        home: setup.home.motion(),
     };
     let attention = gradcam(args)?;
     let view = super::open_view(&args.view, &format!("mcr eval --robot {}", args.task), &mcr::view::Scene::new(&setup.workspace, &setup.camera), attention)?;

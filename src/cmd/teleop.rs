@@ -16,7 +16,7 @@ use mcr::control::runtime::{Directive, Hooks, Link, RuntimeError, Tick};
 use mcr::control::{Actor, ActorError, Homeward};
 use mcr::msg;
 use mcr::record::{self, EpisodeMeta, ImageFormat, Operator, RecordOptions, Recorder, Sample};
-use mcr::robot::homing::{Homing, Progress};
+use mcr::robot::homing::{HomeMotion, Homing, Progress};
 use mcr::robot::kinematics;
 use mcr::ros::cell::StandInFeed;
 use mcr::spaces::{Action, Observation};
@@ -207,8 +207,9 @@ impl Session<'_> {
         )
     }
 
-    /// The keys of this tick, and what they ask of the loop.
-    fn keys(&mut self, now: Instant) -> anyhow::Result<Directive> {
+    /// The keys of this tick, and what they ask of the loop; `home` is where the actor drives a
+    /// return home.
+    fn keys(&mut self, now: Instant, home: &HomeMotion) -> anyhow::Result<Directive> {
         let mut keys = if self.interactive { pressed_keys() } else { Vec::new() };
         self.stand_in.poll();
         if let Some((answer, asked)) = self.pending_reset {
@@ -232,10 +233,9 @@ impl Session<'_> {
         // there); the operator can hold it with the emergency stop like any motion.
         let real_cell = self.stand_in.scene().is_none() && self.cell_known(now);
         if real_cell && self.episode.is_none() && !self.homed && self.homing.is_none() && self.teleop.mode == Mode::Idle {
-            let motion = self.setup.home.motion();
-            self.homing = Some(Homing::start(&motion, now));
+            self.homing = Some(Homing::start(home, now));
             self.teleop.gripper = 0.0;
-            self.status = format!("returning to home (calib/home.toml) at {} rad/s, the gripper open; e stops it", motion.speed_rad_s);
+            self.status = format!("returning to home (calib/home.toml) at {} rad/s, the gripper open; e stops it", home.speed_rad_s);
             self.tell_view("returning to home");
         }
         let in_a_fresh_scene = self.pending_reset.is_none() && self.stand_in.scene().is_some_and(|s| Some(s.number) != self.recorded_scene);
@@ -317,7 +317,7 @@ impl<L: Link> Hooks<Homeward<Keys>, L> for Session<'_> {
     type Error = anyhow::Error;
 
     fn before_step(&mut self, now: Instant, actor: &mut Homeward<Keys>, _link: &mut L) -> anyhow::Result<Directive> {
-        let directive = self.keys(now)?;
+        let directive = self.keys(now, actor.motion())?;
         let mut action = self.teleop.action(now, self.period.as_secs_f64());
         if let (true, Mode::Recording) = (self.scripted, self.teleop.mode) {
             // Each expert action is used once; without a new one, hold still.

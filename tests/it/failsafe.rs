@@ -17,7 +17,7 @@ use mcr::wire::wall_ns;
 use nalgebra::Vector3;
 
 use super::common::in_private_netns;
-use super::teleop::{config, StandIn, Terminal};
+use super::teleop::{config, keyboard_teleop, StandIn, Terminal};
 
 const TWIST: &str = "/servo_node/delta_twist_cmds";
 const TRAJECTORY: &str = "/scaled_joint_trajectory_controller/joint_trajectory";
@@ -405,14 +405,7 @@ fn an_emergency_stop_with_the_flange_outside_the_box_sends_zeros_and_nothing_to_
         t.replace("threads = 2", "threads = 1").replace(&calib, &ws)
     });
     let log = dir.path().join("teleop.log");
-    let command = format!(
-        "RUST_LOG=mcr=info {} teleop --config {} --task lift --episodes 1 --out {} 2> {}",
-        env!("CARGO_BIN_EXE_mcr"),
-        config.display(),
-        dir.path().join("demos").display(),
-        log.display()
-    );
-    let term = Terminal::start("estop", &command);
+    let term = Terminal::start("estop", &keyboard_teleop(dir.path(), &config, 1));
     term.wait_for("streams: fresh", Duration::from_secs(30));
     std::thread::sleep(Duration::from_millis(1000));
     let pressed = wall_ns();

@@ -109,6 +109,14 @@ impl Terminal {
         std::thread::sleep(Duration::from_millis(wait_ms));
     }
 
+    /// Hold `key` for `duration`, as a terminal's key repeat delivers it.
+    pub fn hold(&self, key: &str, duration: Duration) {
+        let held = Instant::now();
+        while held.elapsed() < duration {
+            self.key(key, 40);
+        }
+    }
+
     /// The screen once it shows `text`.
     pub fn wait_for(&self, text: &str, timeout: Duration) -> String {
         let started = Instant::now();
@@ -135,6 +143,24 @@ impl Terminal {
     }
 }
 
+/// `mcr teleop` on the keyboard for `episodes` lift episodes into `dir/demos`, logging to
+/// `dir/teleop.log`: the command line a test's terminal runs.
+pub fn keyboard_teleop(dir: &Path, config: &Path, episodes: u32) -> String {
+    format!(
+        "RUST_LOG=mcr=info {} teleop --config {} --task lift --episodes {episodes} --out {} 2> {}",
+        env!("CARGO_BIN_EXE_mcr"),
+        config.display(),
+        dir.join("demos").display(),
+        dir.join("teleop.log").display()
+    )
+}
+
+/// The largest joint offset of `q` from `calib/home.toml`'s pose, radians.
+fn off_home(q: &[f64; 6]) -> f64 {
+    let home: mcr::config::Home = mcr::config::read_toml(&repo().join("calib/home.toml")).expect("home");
+    q.iter().zip(&home.joint_positions_rad).map(|(q, h)| (q - h).abs()).fold(0.0, f64::max)
+}
+
 /// How close to `calib/home.toml` the arm must be at the start of an episode after a reset:
 /// the stand-in puts it exactly there, and the idle holds before the operator presses space may
 /// let it sag under gravity by a few thousandths of a radian.
@@ -151,14 +177,7 @@ fn keyboard_episodes_in_tmux_record_the_commanded_motion_and_start_at_home_after
 
     let out = dir.path().join("demos");
     let out_dir = out.clone();
-    let teleop = format!(
-        "RUST_LOG=mcr=info {} teleop --config {} --task lift --episodes 2 --out {} 2> {}",
-        env!("CARGO_BIN_EXE_mcr"),
-        teleop_config.display(),
-        out.display(),
-        dir.path().join("teleop.log").display()
-    );
-    let term = Terminal::start("teleop", &teleop);
+    let term = Terminal::start("teleop", &keyboard_teleop(dir.path(), &teleop_config, 2));
     // Wait until the screen says the streams are fresh (discovery done) and the stand-in's scene
     // has been heard.
     term.wait_for("streams: fresh", Duration::from_secs(30));
@@ -167,11 +186,8 @@ fn keyboard_episodes_in_tmux_record_the_commanded_motion_and_start_at_home_after
     term.key("Space", 300);
     let screen = term.screen();
     assert!(screen.contains("RECORDING"), "space did not start recording:\n{screen}");
-    // Hold `r` (+z) for 1.5 s, as a terminal's key repeat delivers it.
-    let hold = Instant::now();
-    while hold.elapsed() < Duration::from_millis(1500) {
-        term.key("r", 40);
-    }
+    // Hold `r` (+z) for 1.5 s.
+    term.hold("r", Duration::from_millis(1500));
     std::thread::sleep(Duration::from_millis(600));
     term.key("c", 800);
     // Nothing was lifted: the operator marks it a failure, as the stand-in's check will.
@@ -215,15 +231,14 @@ fn keyboard_episodes_in_tmux_record_the_commanded_motion_and_start_at_home_after
     assert!(out.status.success() && replay.contains("matches the recording"), "{replay}\n{}\nteleop log:\n{log}", String::from_utf8_lossy(&out.stderr));
 
     // The second episode: the next seed, and it starts at home where the first ended above it.
-    let home: mcr::config::Home = mcr::config::read_toml(&super::common::repo().join("calib/home.toml")).expect("home");
-    let off_home = |e: &Episode, first: bool| {
+    let episode_off_home = |e: &Episode, first: bool| {
         let steps = e.steps().expect("steps");
         let step = if first { steps.first() } else { steps.last() }.expect("a step");
-        step.proprio.joint_positions_rad.iter().zip(&home.joint_positions_rad).map(|(q, h)| (q - h).abs()).fold(0.0, f64::max)
+        off_home(&step.proprio.joint_positions_rad)
     };
     let second = Episode::open(&out_dir.join("lift_001.mcap")).unwrap_or_else(|e| panic!("{e}\nteleop log:\n{log}"));
     assert_eq!((second.meta.seed, second.meta.success), (Some(4), Some(false)));
-    let (ended, restarted) = (off_home(&episode, false), off_home(&second, true));
+    let (ended, restarted) = (episode_off_home(&episode, false), episode_off_home(&second, true));
     println!("largest joint offset from home: {ended:.3} rad at the end of episode 1, {restarted:.4} rad at the start of episode 2");
     assert!(ended > 0.05, "the first episode never left home ({ended} rad), so the reset proves nothing");
     assert!(restarted < AT_HOME_RAD, "episode 2 started {restarted} rad from home");
@@ -239,23 +254,13 @@ fn on_a_real_cell_the_arm_returns_home_slowly_between_keyboard_episodes() {
     let sim = StandIn::start_as_real_cell(dir.path(), 47, 3);
     let watch = super::failsafe::Watch::start(47, "/servo_node/delta_twist_cmds");
     let out = dir.path().join("demos");
-    let teleop = format!(
-        "RUST_LOG=mcr=info {} teleop --config {} --task lift --episodes 2 --out {} 2> {}",
-        env!("CARGO_BIN_EXE_mcr"),
-        teleop_config.display(),
-        out.display(),
-        dir.path().join("teleop.log").display()
-    );
-    let term = Terminal::start("teleop-real-cell", &teleop);
+    let term = Terminal::start("teleop-real-cell", &keyboard_teleop(dir.path(), &teleop_config, 2));
     // No stand-in heard: a real cell. The arm starts at home, so the first return ends at once.
     let screen = term.wait_for("space starts the next episode", Duration::from_secs(40));
     assert!(screen.contains("no stand-in heard") && screen.contains("at home after"), "{screen}");
     term.key("Space", 300);
     assert!(term.screen().contains("RECORDING"), "space did not start recording:\n{}", term.screen());
-    let hold = Instant::now();
-    while hold.elapsed() < Duration::from_millis(1500) {
-        term.key("r", 40);
-    }
+    term.hold("r", Duration::from_millis(1500));
     term.key("c", 800);
     let left = mcr::wire::wall_ns();
     term.key("n", 0);
@@ -290,7 +295,6 @@ fn on_a_real_cell_the_arm_returns_home_slowly_between_keyboard_episodes() {
     println!("{screen}");
 
     let home: mcr::config::Home = mcr::config::read_toml(&repo().join("calib/home.toml")).expect("home");
-    let off_home = |q: &[f64; 6]| q.iter().zip(&home.joint_positions_rad).map(|(q, h)| (q - h).abs()).fold(0.0, f64::max);
     let first = Episode::open(&out.join("lift_000.mcap")).unwrap_or_else(|e| panic!("{e}\nteleop log:\n{log}"));
     let second = Episode::open(&out.join("lift_001.mcap")).unwrap_or_else(|e| panic!("{e}\nteleop log:\n{log}"));
     assert_eq!((first.meta.seed, second.meta.seed), (None, None), "a real cell has no seeds");
