@@ -59,6 +59,15 @@ pub enum Command {
     /// counts and rates per topic, the longest gap, success. With --recover, rebuild a readable
     /// file from a truncated one (after a crash or kill -9).
     Inspect(InspectArgs),
+    /// Write recorded episodes as a dataset other trainers read: a LeRobot dataset (format
+    /// v3.0, what the `lerobot` package 0.4 loads), for ACT, diffusion policy and the tools that
+    /// read LeRobot datasets.
+    ///
+    /// One row per control step, paired as `mcr train` pairs them (each action with the newest
+    /// frame and joint state before it), timestamps on the control-rate grid, the recorded JPEGs
+    /// unchanged as an image feature, 16-d observation.state and 7-d action with per-dimension
+    /// names, next.done, next.success when every episode has a verdict, and exact stats.
+    Export(ExportArgs),
     /// Re-run an episode's recorded actions open-loop in the stand-in, from its recorded start
     /// conditions, and report whether the outcome matches: success, final object position,
     /// flange path error. Checks that a demo is faithful before training on it.
@@ -281,6 +290,30 @@ pub struct InspectArgs {
     /// Print JSON instead of a table.
     #[arg(long)]
     pub json: bool,
+}
+
+/// Dataset formats `mcr export` writes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum ExportFormat {
+    /// LeRobot's v3.0 layout: meta/info.json, meta/stats.json, parquet data and metadata.
+    Lerobot,
+}
+
+#[derive(Debug, Args)]
+pub struct ExportArgs {
+    /// An episode file, or a folder of them (every .mcap in it, by name).
+    pub episodes: PathBuf,
+    /// Folder for the dataset: must not exist yet, or be empty. Written as <OUT>.part and
+    /// renamed when complete.
+    pub out: PathBuf,
+    #[arg(long, value_enum, default_value = "lerobot")]
+    pub format: ExportFormat,
+    /// The camera's name in the dataset: its frames become observation.images.<CAMERA>.
+    #[arg(long, default_value = "front")]
+    pub camera: String,
+    /// robot_type in meta/info.json.
+    #[arg(long, default_value = "ur5e")]
+    pub robot_type: String,
 }
 
 #[derive(Debug, Args)]

@@ -12,6 +12,28 @@ pub const JOINT_NAMES: [&str; 6] = ["shoulder_pan_joint", "shoulder_lift_joint",
 /// Length of [`Proprio::to_vector`]: joints (6) + end-effector position (3) + rotation (6) + gripper (1).
 pub const PROPRIO_DIM: usize = 16;
 
+/// What each value of [`Proprio::to_vector`] is, in order (dataset exports name their columns
+/// with these): the joints (rad), the flange position in the base frame (m), the first two
+/// columns of the flange's rotation matrix, the gripper (0 open … 1 closed).
+pub const PROPRIO_NAMES: [&str; PROPRIO_DIM] = [
+    "shoulder_pan_joint",
+    "shoulder_lift_joint",
+    "elbow_joint",
+    "wrist_1_joint",
+    "wrist_2_joint",
+    "wrist_3_joint",
+    "ee_x",
+    "ee_y",
+    "ee_z",
+    "ee_rot_r00",
+    "ee_rot_r10",
+    "ee_rot_r20",
+    "ee_rot_r01",
+    "ee_rot_r11",
+    "ee_rot_r21",
+    "gripper",
+];
+
 /// Length of [`Action::to_vector`].
 pub const ACTION_DIM: usize = 7;
 
@@ -137,6 +159,11 @@ mod tests {
         let rot: Vec<f32> = v[9..15].iter().map(|x| x.round()).collect();
         assert_eq!(rot, vec![0.0, 1.0, 0.0, -1.0, 0.0, 0.0]);
         assert!((v[15] - 0.25).abs() < 1e-7);
+        // The names say where each value sits.
+        let at = |name: &str| v[PROPRIO_NAMES.iter().position(|n| *n == name).expect("named")].round();
+        assert_eq!(&PROPRIO_NAMES[..6], &JOINT_NAMES);
+        assert_eq!((at("ee_y"), at("ee_rot_r10"), at("ee_rot_r01"), at("ee_rot_r00")), (2.0, 1.0, -1.0, 0.0));
+        assert_eq!(PROPRIO_NAMES[15], "gripper");
     }
 
     #[test]

@@ -13,7 +13,7 @@ use mcr::sim::play::{NoisyExpert, Play};
 use mcr::sim::variation::Variation;
 use mcr::sim::{Cell, Start, TaskKind};
 
-use crate::cli::{CollectArgs, DatasetArgs, ImageStorage, InspectArgs, ReplayArgs};
+use crate::cli::{CollectArgs, DatasetArgs, ExportArgs, ExportFormat, ImageStorage, InspectArgs, ReplayArgs};
 
 /// Demos are recorded at the paper's control rate.
 pub const CONTROL_RATE_HZ: f64 = 10.0;
@@ -274,6 +274,34 @@ pub fn inspect(args: &InspectArgs) -> anyhow::Result<()> {
         let ok = summaries.iter().filter(|s| s.success == Some(true)).count();
         let total: f64 = summaries.iter().map(|s| s.duration_s).sum();
         println!("{} episodes, {ok} successful, {:.1} s in all", summaries.len(), total);
+    }
+    Ok(())
+}
+
+pub fn export(args: &ExportArgs) -> anyhow::Result<()> {
+    let ExportFormat::Lerobot = args.format;
+    let files = record::episode_files(&args.episodes)?;
+    let bar = super::progress_bar(files.len() as u64, "exporting {bar:30} {pos}/{len} episodes {msg}");
+    let options = record::LerobotOptions { camera: args.camera.clone(), robot_type: args.robot_type.clone() };
+    let summary = record::export_lerobot(&files, &args.out, &options, |done| {
+        bar.set_message(done.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default());
+        bar.inc(1);
+    })?;
+    bar.finish_and_clear();
+    println!(
+        "{}: LeRobot dataset {} ({} episodes, {} frames at {} fps, tasks {}, {} data file{}{})",
+        summary.out.display(),
+        record::LEROBOT_CODEBASE_VERSION,
+        summary.episodes,
+        summary.frames,
+        summary.fps,
+        summary.tasks.join(", "),
+        summary.data_files,
+        if summary.data_files == 1 { "" } else { "s" },
+        if summary.success_column { ", next.success" } else { "; no next.success: some episodes have no verdict" },
+    );
+    if summary.late_steps > 0 {
+        println!("{} control steps came late (more than 1.5 periods after the one before); each keeps its row, 1/fps apart", summary.late_steps);
     }
     Ok(())
 }

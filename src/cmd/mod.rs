@@ -24,6 +24,7 @@ pub fn run(command: Command) -> anyhow::Result<()> {
         Command::Teleop(args) => teleop::run(&args),
         Command::Collect(args) => demos::collect(&args),
         Command::Inspect(args) => demos::inspect(&args),
+        Command::Export(args) => demos::export(&args),
         Command::Replay(args) => demos::replay(&args),
         Command::Train(args) => learn::train(&args),
         Command::Dataset(args) => demos::dataset(&args),

@@ -9,6 +9,7 @@
 //! (the knuckle alone) and [`ACTION_TOPIC`]: the 7-d actions actually commanded, after the
 //! safety filter, stamped at the control rate. Those are the training labels.
 
+mod lerobot;
 mod reader;
 mod schema;
 mod writer;
@@ -18,6 +19,7 @@ use std::path::PathBuf;
 
 use serde::{Deserialize, Serialize};
 
+pub use lerobot::{export_lerobot, LerobotOptions, LerobotSummary, CODEBASE_VERSION as LEROBOT_CODEBASE_VERSION};
 pub use reader::{episode_files, inspect, recover, Episode, EpisodeSummary, MaskedFrame, Step, TopicSummary};
 pub use writer::{part_path, ImageFormat, RecordOptions, RecordSummary, Recorder, RecorderHandle, Sample};
 

@@ -104,6 +104,12 @@ fn metadata(path: &Path, bytes: &[u8], lenient: bool) -> Result<EpisodeMeta, Rec
     EpisodeMeta::from_map(&map).map_err(|why| RecordError::Content { path: path.to_owned(), why })
 }
 
+/// An episode's metadata alone (the file is checked as [`Episode::open`] checks it, its messages
+/// are not kept).
+pub(crate) fn read_meta(path: &Path) -> Result<EpisodeMeta, RecordError> {
+    metadata(path, &read_file(path)?, false)
+}
+
 impl Episode {
     pub fn open(path: &Path) -> Result<Episode, RecordError> {
         let bytes = read_file(path)?;

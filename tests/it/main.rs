@@ -13,6 +13,7 @@ mod centricity;
 mod common;
 mod convert;
 mod encoder;
+mod export;
 mod failsafe;
 mod head;
 mod pretrain;
