@@ -599,8 +599,20 @@ pub struct BenchLoopArgs {
     /// DDS domain for the node and its peer.
     #[arg(long, default_value_t = 77)]
     pub domain_id: u16,
+    /// What starts a step, instead of the config's control.trigger.
+    #[arg(long, value_enum)]
+    pub trigger: Option<TriggerArg>,
     #[command(flatten)]
     pub view: ViewArg,
+}
+
+/// What starts a control step (`[control] trigger` in a launch config).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum TriggerArg {
+    /// A new camera frame, within 10 % of one period after the last step.
+    Frame,
+    /// A fixed tick every period.
+    Tick,
 }
 
 #[derive(Debug, Args)]

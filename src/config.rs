@@ -105,6 +105,24 @@ pub struct ControlSection {
     pub threads: usize,
     /// How often the timing summary is logged.
     pub summary_period_s: f64,
+    /// What starts a step on the cell: a new camera frame (the default) or a fixed tick.
+    #[serde(default)]
+    pub trigger: Trigger,
+}
+
+/// What starts a control step on the cell (in-process episodes step on simulated time).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Trigger {
+    /// A camera frame's arrival, so a step sees the newest frame as soon as it lands: within
+    /// 10 % of one period after the last step began (so frames at a multiple of the rate lock
+    /// the steps onto them, and the loop never runs more than 10 % faster than the rate), or
+    /// one period and 10 % after it when no frame arrives then (the watchdog still runs).
+    #[default]
+    Frame,
+    /// Every period on a fixed schedule, whenever the frames come: a regular grid of recorded
+    /// actions (what keyboard demos want).
+    Tick,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

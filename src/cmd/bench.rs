@@ -13,7 +13,7 @@ use mcr::policy::{self, Compute, Encoder, Head, Manifest, Policy, Precision, Sta
 use mcr::spaces::{ImageFrame, Observation, Proprio};
 use mcr::stats::Percentiles;
 
-use crate::cli::{BenchLoopArgs, BenchPolicyArgs, BenchRecordArgs, BenchSimArgs, BenchTrainArgs};
+use crate::cli::{BenchLoopArgs, BenchPolicyArgs, BenchRecordArgs, BenchSimArgs, BenchTrainArgs, TriggerArg};
 
 #[derive(Serialize)]
 struct PolicyBench {
@@ -123,11 +123,10 @@ pub fn policy(args: &BenchPolicyArgs) -> anyhow::Result<()> {
 
 /// The camera and the UR driver, played by a second node in this process, and a listener that
 /// times each command's arrival.
-fn loop_peer(
-    domain_id: u16,
-    setup: &mcr::config::RobotSetup,
-    stop: Arc<AtomicBool>,
-) -> anyhow::Result<std::thread::JoinHandle<Vec<(i64, std::time::Instant)>>> {
+/// The peer's log: commands by stamp with their arrival, frames by stamp with their publish.
+type PeerRecord = (Vec<(i64, std::time::Instant)>, Vec<(i64, std::time::Instant)>);
+
+fn loop_peer(domain_id: u16, setup: &mcr::config::RobotSetup, stop: Arc<AtomicBool>) -> anyhow::Result<std::thread::JoinHandle<PeerRecord>> {
     use mcr::msg;
     use mcr::ros;
     let c = &setup.config;
@@ -146,14 +145,16 @@ fn loop_peer(
         let _keep = (ctx, node);
         let start = std::time::Instant::now();
         let (mut next_image, mut next_joints) = (start, start);
-        let mut arrivals = Vec::new();
+        let (mut arrivals, mut published) = (Vec::new(), Vec::new());
         while !stop.load(Ordering::SeqCst) {
             let now = std::time::Instant::now();
             let stamp = msg::Time::from_nanos(mcr::wire::wall_ns());
             if now >= next_image {
                 let mut m = image.clone();
                 m.header.stamp = stamp;
-                let _ = images.publish(m);
+                if images.publish(m).is_ok() {
+                    published.push((stamp.as_nanos(), now));
+                }
                 next_image += Duration::from_secs_f64(1.0 / 30.0);
             }
             if now >= next_joints {
@@ -167,7 +168,7 @@ fn loop_peer(
             }
             std::thread::sleep(Duration::from_micros(200));
         }
-        arrivals
+        (arrivals, published)
     })?)
 }
 
@@ -177,6 +178,8 @@ struct StepRecord {
     started: std::time::Instant,
     stamp_ns: i64,
     image_at: Option<std::time::Instant>,
+    /// The header stamp of the frame the step used (the peer's publish time).
+    image_stamp_ns: Option<i64>,
     inference: Option<Duration>,
     held: bool,
 }
@@ -189,7 +192,14 @@ impl<A: mcr::control::Actor, L: mcr::control::runtime::Link> mcr::control::runti
 
     fn after_step(&mut self, t: &mcr::control::runtime::Tick<'_>) -> Result<(), Self::Error> {
         let o = t.output;
-        self.0.push(StepRecord { started: t.now, stamp_ns: t.stamp_ns, image_at: t.image.map(|i| i.at), inference: o.inference, held: o.hold.is_some() });
+        self.0.push(StepRecord {
+            started: t.now,
+            stamp_ns: t.stamp_ns,
+            image_at: t.image.map(|i| i.at),
+            image_stamp_ns: t.image.map(|i| i.msg.stamp_ns),
+            inference: o.inference,
+            held: o.hold.is_some(),
+        });
         Ok(())
     }
 }
@@ -197,6 +207,11 @@ impl<A: mcr::control::Actor, L: mcr::control::runtime::Link> mcr::control::runti
 pub fn control_loop(args: &BenchLoopArgs) -> anyhow::Result<()> {
     let mut setup = mcr::config::RobotSetup::load(&args.config)?;
     setup.config.output.interface = mcr::config::OutputInterface::Twist;
+    match args.trigger {
+        Some(TriggerArg::Frame) => setup.config.control.trigger = mcr::config::Trigger::Frame,
+        Some(TriggerArg::Tick) => setup.config.control.trigger = mcr::config::Trigger::Tick,
+        None => {}
+    }
     let c = setup.config.clone();
     if c.control.threads > 0 {
         policy::set_threads(c.control.threads);
@@ -208,8 +223,8 @@ pub fn control_loop(args: &BenchLoopArgs) -> anyhow::Result<()> {
     let peer = loop_peer(args.domain_id, &setup, Arc::clone(&peer_stop))?;
     let (link, mut control, out) = super::run::build(&setup, policy, args.domain_id, None)?;
     println!(
-        "mcr bench loop: resnet50, {source}, {:?} {:?}, {} Hz, {} frames after {} warm-up",
-        compute.device, compute.precision, c.control.rate_hz, args.frames, args.warmup
+        "mcr bench loop: resnet50, {source}, {:?} {:?}, {} Hz, steps on {:?}, {} frames after {} warm-up",
+        compute.device, compute.precision, c.control.rate_hz, c.control.trigger, args.frames, args.warmup
     );
     let n = Some(args.warmup + args.frames);
     let mut off = StepLog::default();
@@ -227,16 +242,17 @@ pub fn control_loop(args: &BenchLoopArgs) -> anyhow::Result<()> {
     }
     std::thread::sleep(Duration::from_millis(300));
     peer_stop.store(true, Ordering::SeqCst);
-    let arrivals: std::collections::HashMap<i64, std::time::Instant> = peer.join().map_err(|_| anyhow::anyhow!("bench peer panicked"))?.into_iter().collect();
+    let (arrivals, published) = peer.join().map_err(|_| anyhow::anyhow!("bench peer panicked"))?;
+    let peer = PeerLog { arrivals: arrivals.into_iter().collect(), published };
     link.shutdown();
     let dropped = view.as_ref().map_or(0, mcr::view::View::dropped);
     super::close_view(view);
 
     let label = if on.is_some() { "rerun view off: " } else { "" };
-    let off_overhead = report(label, &off, args.warmup, &arrivals);
+    let off_overhead = report(label, &off, args.warmup, &peer);
     println!("{label}{}", stats.summary_and_reset());
     if let Some((steps, spent, summary)) = on {
-        let on_overhead = report("rerun view on:  ", &steps, args.warmup, &arrivals);
+        let on_overhead = report("rerun view on:  ", &steps, args.warmup, &peer);
         show("rerun view on:  its hooks on the control thread", &spent[(args.warmup as usize).min(spent.len())..]);
         if let (Some(a), Some(b)) = (Percentiles::of(&off_overhead), Percentiles::of(&on_overhead)) {
             println!(
@@ -257,15 +273,39 @@ fn show(name: &str, v: &[Duration]) {
     }
 }
 
+/// What the benchmark's peer saw: when each command arrived (by its stamp), and when it
+/// published each frame (stamp, instant).
+struct PeerLog {
+    arrivals: std::collections::HashMap<i64, std::time::Instant>,
+    published: Vec<(i64, std::time::Instant)>,
+}
+
+/// For every frame the peer published while the timed steps ran: from its publish to the arrival
+/// of the first command computed from it or a newer frame. That is the reaction to a scene that
+/// changed in that frame (the policy's output follows its input), measured over every frame
+/// instead of one change a second.
+fn reactions(steps: &[StepRecord], peer: &PeerLog) -> Vec<Duration> {
+    let (Some(first), Some(last)) = (steps.first(), steps.last()) else { return Vec::new() };
+    let mut out = Vec::new();
+    for &(stamp, at) in peer.published.iter().filter(|(_, at)| *at >= first.started && *at < last.started) {
+        let answer = steps.iter().filter(|r| !r.held && r.image_stamp_ns.is_some_and(|s| s >= stamp)).find_map(|r| peer.arrivals.get(&r.stamp_ns));
+        if let Some(got) = answer {
+            out.push(got.saturating_duration_since(at));
+        }
+    }
+    out
+}
+
 /// Print one run's latency and overhead after `warmup` steps; returns the overheads.
-fn report(label: &str, steps: &StepLog, warmup: u64, arrivals: &std::collections::HashMap<i64, std::time::Instant>) -> Vec<Duration> {
+fn report(label: &str, steps: &StepLog, warmup: u64, peer: &PeerLog) -> Vec<Duration> {
     let (mut latency, mut overhead, mut missing, mut held) = (Vec::new(), Vec::new(), 0usize, 0usize);
-    for r in steps.0.iter().skip(warmup as usize) {
+    let timed = &steps.0[(warmup as usize).min(steps.0.len())..];
+    for r in timed {
         if r.held {
             held += 1;
             continue;
         }
-        match (arrivals.get(&r.stamp_ns), r.image_at, r.inference) {
+        match (peer.arrivals.get(&r.stamp_ns), r.image_at, r.inference) {
             (Some(&got), Some(image_at), Some(inference)) => {
                 latency.push(got.saturating_duration_since(image_at));
                 overhead.push(got.saturating_duration_since(r.started).saturating_sub(inference));
@@ -274,6 +314,10 @@ fn report(label: &str, steps: &StepLog, warmup: u64, arrivals: &std::collections
         }
     }
     show(&format!("{label}image arrival → command at the peer"), &latency);
+    show(&format!("{label}reaction: frame publish → first command from it"), &reactions(timed, peer));
+    if let (Some(a), Some(b)) = (timed.first(), timed.last()) {
+        println!("{label}rate held: {:.2} Hz", (timed.len() - 1) as f64 / (b.started - a.started).as_secs_f64().max(1e-9));
+    }
     show(&format!("{label}loop overhead (step + DDS, encoder excluded)"), &overhead);
     println!("{label}held steps: {held}; commands the peer never saw: {missing}");
     overhead

@@ -71,6 +71,7 @@ pub fn build<A: mcr::control::Actor>(
         JointMap { gripper_joint: c.gripper.joint_name.clone(), gripper_closed_rad: c.gripper.closed_position_rad, ignored: c.joints.ignored_names.clone() };
     let step_config = StepConfig {
         period,
+        trigger: c.control.trigger,
         max_image_age: Duration::from_millis(c.camera.max_age_ms),
         max_joint_age: Duration::from_millis(c.joints.max_age_ms),
         clock_tolerance: Duration::from_millis(c.camera.clock_tolerance_ms),

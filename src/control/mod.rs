@@ -162,6 +162,8 @@ impl std::fmt::Display for Hold {
 #[derive(Debug, Clone)]
 pub struct StepConfig {
     pub period: Duration,
+    /// What starts a step on the wall-clock link (in-process episodes step on simulated time).
+    pub trigger: crate::config::Trigger,
     pub max_image_age: Duration,
     pub max_joint_age: Duration,
     /// Clock offset allowed between the camera's PC and this one, on top of `max_image_age`.
@@ -417,6 +419,7 @@ mod tests {
             JointMap { gripper_joint: "g".into(), gripper_closed_rad: 0.8, ignored: vec![] },
             StepConfig {
                 period: Duration::from_millis(100),
+                trigger: crate::config::Trigger::Tick,
                 max_image_age: Duration::from_millis(200),
                 max_joint_age: Duration::from_millis(50),
                 clock_tolerance: Duration::from_millis(100),

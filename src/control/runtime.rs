@@ -19,7 +19,8 @@ use std::time::{Duration, Instant};
 
 use super::{stop_outbound, to_outbound, Actor, ControlStep, Hold, Now, OutputSettings, StepOutput};
 use crate::msg;
-use crate::ros::RosLink;
+use crate::config::Trigger;
+use crate::ros::{Latest, RosLink};
 use crate::stats::{LogLimiter, Percentiles};
 use crate::wire::{Outbound, Received, StampedFrame};
 
@@ -80,7 +81,7 @@ impl Link for RealTime<'_> {
     }
 
     fn wait(&mut self) -> bool {
-        self.pacer.wait()
+        self.pacer.wait(&self.link.images)
     }
 
     fn summary(&self) -> String {
@@ -185,8 +186,9 @@ pub fn run<'l, A: Actor, H: Hooks<A, RealTime<'l>>>(
 ) -> Result<Finished, RuntimeError<H::Error>> {
     let signals = Signals::get().map_err(RuntimeError::Signals)?;
     signals.stay_inside();
-    let period = control.config().period;
-    run_with(control, &mut RealTime { link, pacer: Pacer::new(period) }, out, hooks, max_steps, &signals.raised)
+    let config = control.config();
+    let pacer = Pacer::new(config.period, config.trigger);
+    run_with(control, &mut RealTime { link, pacer }, out, hooks, max_steps, &signals.raised)
 }
 
 /// [`run`] on any [`Link`]. A signal ends the loop only while it runs: outside it (between
@@ -395,26 +397,70 @@ impl LoopState {
 
 /// Fixed-rate pacing: sleeps to the next tick; a tick already past is an overrun, and the
 /// schedule restarts from now rather than racing to catch up.
+/// When the next step on the wall clock starts (see [`Trigger`]).
 struct Pacer {
-    next: Instant,
     period: Duration,
+    trigger: Trigger,
+    /// `Tick`: the schedule's next tick. `Frame`: when the last step started.
+    next: Instant,
+}
+
+/// What a frame-triggered loop does next, after its step.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum FrameWait {
+    /// Too early for the next step: sleep until the window opens, then look again.
+    Sleep(Instant),
+    /// Within the window and no frame since it opened: wait for one until the window closes.
+    Frame { opened: Instant, closes: Instant },
+    /// A frame arrived since the window opened, or the window closed: step now.
+    Step,
+}
+
+/// The frame-triggered rule, with the clock passed in: the window for the next step opens 10 %
+/// of a period before one period after the last step `started`, and closes 10 % after it.
+fn frame_wait(started: Instant, period: Duration, newest_frame_at: Option<Instant>, now: Instant) -> FrameWait {
+    let slack = period / 10;
+    let (opens, closes) = (started + period - slack, started + period + slack);
+    if now < opens {
+        FrameWait::Sleep(opens)
+    } else if now >= closes || newest_frame_at.is_some_and(|at| at >= opens) {
+        FrameWait::Step
+    } else {
+        FrameWait::Frame { opened: opens, closes }
+    }
 }
 
 impl Pacer {
-    fn new(period: Duration) -> Pacer {
-        Pacer { next: Instant::now(), period }
+    fn new(period: Duration, trigger: Trigger) -> Pacer {
+        Pacer { period, trigger, next: Instant::now() }
     }
 
-    /// Wait for the next tick; true when this one overran.
-    fn wait(&mut self) -> bool {
-        self.next += self.period;
-        let now = Instant::now();
-        if self.next > now {
-            std::thread::sleep(self.next - now);
-            false
-        } else {
-            self.next = now;
-            true
+    /// Wait for the next step; true when this one overran (ran past its window).
+    fn wait(&mut self, frames: &Latest<StampedFrame>) -> bool {
+        match self.trigger {
+            Trigger::Tick => {
+                self.next += self.period;
+                let now = Instant::now();
+                if self.next > now {
+                    std::thread::sleep(self.next - now);
+                    false
+                } else {
+                    self.next = now;
+                    true
+                }
+            }
+            Trigger::Frame => {
+                let overran = Instant::now() > self.next + self.period + self.period / 10;
+                loop {
+                    match frame_wait(self.next, self.period, frames.get().map(|f| f.at), Instant::now()) {
+                        FrameWait::Sleep(until) => std::thread::sleep(until.saturating_duration_since(Instant::now())),
+                        FrameWait::Frame { opened, closes } => frames.wait_arrival(opened, closes),
+                        FrameWait::Step => break,
+                    }
+                }
+                self.next = Instant::now();
+                overran
+            }
         }
     }
 }
@@ -467,5 +513,76 @@ impl LoopStats {
         );
         *self = LoopStats::default();
         line
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const P: Duration = Duration::from_millis(100);
+
+    fn ms(t0: Instant, ms: u64) -> Instant {
+        t0 + Duration::from_millis(ms)
+    }
+
+    #[test]
+    fn a_frame_in_the_window_starts_the_step_and_older_frames_do_not() {
+        let t0 = Instant::now();
+        assert_eq!(frame_wait(t0, P, Some(ms(t0, 50)), ms(t0, 60)), FrameWait::Sleep(ms(t0, 90)), "never before 0.9 periods");
+        assert_eq!(frame_wait(t0, P, Some(ms(t0, 95)), ms(t0, 96)), FrameWait::Step);
+        // A frame from before the window is not news for this step: wait for the next one.
+        assert_eq!(frame_wait(t0, P, Some(ms(t0, 70)), ms(t0, 92)), FrameWait::Frame { opened: ms(t0, 90), closes: ms(t0, 110) });
+        assert_eq!(frame_wait(t0, P, None, ms(t0, 92)), FrameWait::Frame { opened: ms(t0, 90), closes: ms(t0, 110) });
+        // No frame by 1.1 periods: step anyway, so the watchdog holds a camera that went quiet.
+        assert_eq!(frame_wait(t0, P, Some(ms(t0, 70)), ms(t0, 110)), FrameWait::Step);
+    }
+
+    /// Steps of `compute_ms` each against a camera at `frame_ms` with ±1 ms of jitter, on a
+    /// simulated clock: the start times, and the age of the newest frame at each start.
+    fn simulate(frame_ms: u64, compute_ms: u64, steps: usize) -> (Vec<Instant>, Vec<Duration>) {
+        let t0 = Instant::now();
+        let frames: Vec<Instant> = (0..2000u64).map(|k| ms(t0, k * frame_ms + (k * 7) % 3)).collect();
+        let newest = |now: Instant| frames.iter().copied().take_while(|&a| a <= now).last();
+        let (mut started, mut starts, mut ages) = (ms(t0, 1), Vec::new(), Vec::new());
+        for _ in 0..steps {
+            let mut now = started + Duration::from_millis(compute_ms);
+            loop {
+                match frame_wait(started, P, newest(now), now) {
+                    FrameWait::Sleep(until) => now = until,
+                    FrameWait::Frame { closes, .. } => now = frames.iter().copied().find(|&a| a > now).filter(|&a| a < closes).unwrap_or(closes),
+                    FrameWait::Step => break,
+                }
+            }
+            started = now;
+            starts.push(now);
+            ages.push(now - newest(now).unwrap_or(now));
+        }
+        (starts, ages)
+    }
+
+    #[test]
+    fn steps_lock_onto_a_camera_at_a_multiple_of_the_rate_and_keep_the_rate() {
+        let (starts, ages) = simulate(33, 40, 100);
+        let mean = (starts[99] - starts[0]) / 99;
+        assert!((mean.as_secs_f64() - 0.099).abs() < 0.002, "mean period {mean:?}, the camera's three frames");
+        assert!(ages[1..].iter().all(|a| *a == Duration::ZERO), "each step starts as its frame lands: {ages:?}");
+        // A compute past one period: a frame that landed meanwhile starts the next step at once,
+        // and the window's end bounds the wait when none did.
+        let (starts, _) = simulate(33, 105, 30);
+        let gaps: Vec<Duration> = starts.windows(2).map(|w| w[1] - w[0]).collect();
+        assert!(gaps.iter().all(|g| (105..=110).contains(&g.as_millis())), "{gaps:?}");
+        assert!(gaps.iter().filter(|g| g.as_millis() == 105).count() > gaps.len() / 2, "mostly no wait at all: {gaps:?}");
+    }
+
+    #[test]
+    fn a_camera_off_the_rates_multiples_keeps_the_loop_within_ten_percent_of_the_rate() {
+        for frame_ms in [25, 40, 45, 70, 150] {
+            let (starts, _) = simulate(frame_ms, 30, 50);
+            for w in starts.windows(2) {
+                let gap = w[1] - w[0];
+                assert!(gap >= Duration::from_millis(90) && gap <= Duration::from_millis(110), "camera every {frame_ms} ms: a {gap:?} step");
+            }
+        }
     }
 }

@@ -1,15 +1,19 @@
 //! The frozen visual encoder: a torchvision-layout ResNet (18, 34 or 50) without its
-//! classifier, in eval mode, run without gradients.
+//! classifier, in eval mode, run without gradients. Frozen, its BatchNorm is a fixed affine map
+//! per channel, folded into the convolution before it at load: one kernel per layer instead of
+//! two, in the run precision and channels-last.
 //!
 //! The backbone comes from the weights file itself; its contents were checked by
 //! `weights::read_encoder_file` before any of it reaches libtorch.
 
 use std::path::Path;
 
-use tch::nn::{ModuleT, VarStore};
+use std::collections::BTreeMap;
+
+use tch::nn::VarStore;
 use tch::{Kind, Tensor};
 
-use super::{tensors, Compute, PolicyError, Precision};
+use super::{resnet, tensors, Compute, PolicyError, Precision};
 use crate::weights::{self, Backbone};
 
 /// Where the encoder's weights came from, for logs and reports.
@@ -35,8 +39,10 @@ impl std::fmt::Display for EncoderSource {
 }
 
 pub struct Encoder {
+    /// The weights as the file holds them (what [`Encoder::save`] writes).
     vs: VarStore,
-    net: Box<dyn ModuleT + Send>,
+    /// Each convolution's folded weight and bias, by the convolution's name.
+    folded: BTreeMap<String, (Tensor, Tensor)>,
     backbone: Backbone,
     source: EncoderSource,
     precision: Precision,
@@ -48,12 +54,14 @@ impl std::fmt::Debug for Encoder {
     }
 }
 
-fn build(vs: &VarStore, backbone: Backbone) -> Box<dyn ModuleT + Send> {
+/// tch builds the variables (names, shapes, initialisation); the forward pass is
+/// [`resnet::trunk`] over the folded weights.
+fn build(vs: &VarStore, backbone: Backbone) {
     let root = vs.root();
     match backbone {
-        Backbone::Resnet18 => Box::new(tch::vision::resnet::resnet18_no_final_layer(&root)),
-        Backbone::Resnet34 => Box::new(tch::vision::resnet::resnet34_no_final_layer(&root)),
-        Backbone::Resnet50 => Box::new(tch::vision::resnet::resnet50_no_final_layer(&root)),
+        Backbone::Resnet18 => drop(tch::vision::resnet::resnet18_no_final_layer(&root)),
+        Backbone::Resnet34 => drop(tch::vision::resnet::resnet34_no_final_layer(&root)),
+        Backbone::Resnet50 => drop(tch::vision::resnet::resnet50_no_final_layer(&root)),
     }
 }
 
@@ -63,20 +71,29 @@ fn channels_last(t: &Tensor) -> Tensor {
     t.permute([0, 2, 3, 1]).contiguous().permute([0, 3, 1, 2])
 }
 
-/// Put the weights in the layout and precision they will run in.
-fn prepare(vs: &mut VarStore, precision: Precision) {
+/// torchvision's BatchNorm epsilon.
+const BN_EPS: f64 = 1e-5;
+
+/// Every convolution with the eval-mode BatchNorm after it folded in: `w·s` and `β − μ·s` with
+/// `s = γ / √(σ² + ε)` per output channel, computed in fp32, then put in the run precision
+/// and layout.
+fn fold(vs: &mut VarStore, backbone: Backbone, precision: Precision) -> BTreeMap<String, (Tensor, Tensor)> {
     vs.freeze();
-    if precision == Precision::Bf16 {
-        vs.bfloat16();
-    }
+    let vars: BTreeMap<String, Tensor> = vs.variables().into_iter().collect();
+    // The names come from the backbone's own table; a miss is a bug here, not bad input.
+    let var = |name: String| vars.get(&name).unwrap_or_else(|| panic!("{backbone} has no variable {name}")).to_kind(Kind::Float);
     tch::no_grad(|| {
-        for (_, mut var) in vs.variables() {
-            if var.dim() == 4 {
-                let v = channels_last(&var);
-                var.set_data(&v);
-            }
-        }
-    });
+        resnet::conv_bn_pairs(backbone)
+            .into_iter()
+            .map(|(conv, bn)| {
+                let scale = var(format!("{bn}.weight")) / (var(format!("{bn}.running_var")) + BN_EPS).sqrt();
+                let weight = var(format!("{conv}.weight")) * scale.view([-1, 1, 1, 1]);
+                let bias = var(format!("{bn}.bias")) - var(format!("{bn}.running_mean")) * &scale;
+                let kind = precision.kind();
+                (conv, (channels_last(&weight.to_kind(kind)), bias.to_kind(kind)))
+            })
+            .collect()
+    })
 }
 
 impl Encoder {
@@ -84,11 +101,11 @@ impl Encoder {
     pub fn load(path: &Path, compute: Compute) -> Result<Encoder, PolicyError> {
         let w = weights::read_encoder_file(path)?;
         let mut vs = VarStore::new(compute.device);
-        let net = build(&vs, w.backbone);
+        build(&vs, w.backbone);
         tensors::load_into(&vs, &w.tensors, path)?;
-        prepare(&mut vs, compute.precision);
+        let folded = fold(&mut vs, w.backbone, compute.precision);
         let source = EncoderSource::File { path: path.to_owned(), sha256: w.file_sha256 };
-        Ok(Encoder { vs, net, backbone: w.backbone, source, precision: compute.precision })
+        Ok(Encoder { vs, folded, backbone: w.backbone, source, precision: compute.precision })
     }
 
     /// An encoder with seeded random weights, for benchmarks and tests that need no features
@@ -96,9 +113,9 @@ impl Encoder {
     pub fn generated(backbone: Backbone, seed: i64, compute: Compute) -> Encoder {
         tch::manual_seed(seed);
         let mut vs = VarStore::new(compute.device);
-        let net = build(&vs, backbone);
-        prepare(&mut vs, compute.precision);
-        Encoder { vs, net, backbone, source: EncoderSource::Generated { seed }, precision: compute.precision }
+        build(&vs, backbone);
+        let folded = fold(&mut vs, backbone, compute.precision);
+        Encoder { vs, folded, backbone, source: EncoderSource::Generated { seed }, precision: compute.precision }
     }
 
     /// Write the weights as an encoder file that [`Encoder::load`] reads back.
@@ -124,6 +141,12 @@ impl Encoder {
             return Err(PolicyError::Input(format!("encoder input has shape {size:?}, expected [N, 3, 224, 224]")));
         }
         let x = images.f_to_device(self.vs.device()).and_then(|x| x.f_to_kind(self.precision.kind())).map_err(PolicyError::torch)?;
-        Ok(tch::no_grad(|| self.net.forward_t(&channels_last(&x), false)).to_kind(Kind::Float))
+        let conv = |x: &Tensor, c: resnet::ConvBn<'_>| {
+            // Every pair was folded from the backbone's own table; a miss is a bug in resnet.rs.
+            let (w, b) = self.folded.get(c.conv).unwrap_or_else(|| panic!("{} has no folded {}", self.backbone, c.conv));
+            x.conv2d(w, Some(b), [c.stride, c.stride], [c.padding, c.padding], [1, 1], 1)
+        };
+        let maps = tch::no_grad(|| resnet::trunk(self.backbone, &channels_last(&x), &conv));
+        Ok(maps.adaptive_avg_pool2d([1, 1]).flatten(1, -1).to_kind(Kind::Float))
     }
 }

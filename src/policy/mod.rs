@@ -8,6 +8,7 @@ pub mod bundle;
 pub mod encoder;
 pub mod head;
 pub mod preprocess;
+pub(crate) mod resnet;
 pub(crate) mod tensors;
 
 use std::path::{Path, PathBuf};

@@ -1,6 +1,6 @@
 //! The encoder while it is being pre-trained: the same torchvision-layout ResNet the runtime
-//! loads (tch builds the variables, so names, shapes and initialisation are tch's), run by a
-//! forward pass of its own so it can compute in bfloat16 while the weights, BatchNorm
+//! loads (tch builds the variables, so names, shapes and initialisation are tch's), run through
+//! the shared trunk (`policy::resnet`) with live BatchNorm so it can compute in bfloat16 while the weights, BatchNorm
 //! statistics and optimiser stay fp32 (what PyTorch's CPU autocast does; tch's `autocast`
 //! only reaches CUDA).
 
@@ -9,6 +9,7 @@ use std::collections::BTreeMap;
 use tch::nn::VarStore;
 use tch::{Device, Kind, Tensor};
 
+use crate::policy::resnet::{trunk, ConvBn};
 use crate::weights::Backbone;
 
 pub struct TrainableEncoder {
@@ -66,28 +67,6 @@ impl TrainableEncoder {
         x.batch_norm(Some(v("weight")), Some(v("bias")), Some(v("running_mean")), Some(v("running_var")), train, BN_MOMENTUM, BN_EPS, false)
     }
 
-    fn shortcut(&self, x: &Tensor, prefix: &str, stride: i64, train: bool) -> Tensor {
-        if self.vars.contains_key(&format!("{prefix}.downsample.0.weight")) {
-            self.bn(&self.conv(x, &format!("{prefix}.downsample.0"), stride, 0), &format!("{prefix}.downsample.1"), train)
-        } else {
-            x.shallow_clone()
-        }
-    }
-
-    fn block(&self, x: &Tensor, prefix: &str, stride: i64, train: bool) -> Tensor {
-        let c = |i: usize| format!("{prefix}.conv{i}");
-        let b = |i: usize| format!("{prefix}.bn{i}");
-        let y = if self.backbone == Backbone::Resnet50 {
-            let y = self.bn(&self.conv(x, &c(1), 1, 0), &b(1), train).relu();
-            let y = self.bn(&self.conv(&y, &c(2), stride, 1), &b(2), train).relu();
-            self.bn(&self.conv(&y, &c(3), 1, 0), &b(3), train)
-        } else {
-            let y = self.bn(&self.conv(x, &c(1), stride, 1), &b(1), train).relu();
-            self.bn(&self.conv(&y, &c(2), 1, 1), &b(2), train)
-        };
-        (y + self.shortcut(x, prefix, stride, train)).relu()
-    }
-
     /// Load an encoder file (what `mcr pretrain` and `mcr convert` write), in fp32.
     pub fn load(path: &std::path::Path) -> Result<TrainableEncoder, crate::policy::PolicyError> {
         let w = crate::weights::read_encoder_file(path)?;
@@ -104,19 +83,7 @@ impl TrainableEncoder {
 
     /// The last block's output `[N, C, 7, 7]`, before pooling: what Grad-CAM weighs.
     pub fn feature_maps(&self, images: &Tensor, train: bool) -> Tensor {
-        let blocks: [i64; 4] = match self.backbone {
-            Backbone::Resnet18 => [2, 2, 2, 2],
-            Backbone::Resnet34 | Backbone::Resnet50 => [3, 4, 6, 3],
-        };
         let x = channels_last(&images.to_kind(self.compute));
-        let x = self.bn(&self.conv(&x, "conv1", 2, 3), "bn1", train).relu();
-        let mut x = x.max_pool2d([3, 3], [2, 2], [1, 1], [1, 1], false);
-        for (layer, &count) in blocks.iter().enumerate() {
-            for i in 0..count {
-                let stride = if i == 0 && layer > 0 { 2 } else { 1 };
-                x = self.block(&x, &format!("layer{}.{i}", layer + 1), stride, train);
-            }
-        }
-        x
+        trunk(self.backbone, &x, &|x, c: ConvBn<'_>| self.bn(&self.conv(x, c.conv, c.stride, c.padding), c.bn, train))
     }
 }

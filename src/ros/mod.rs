@@ -12,7 +12,7 @@
 pub mod cell;
 
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::sync::{Arc, Mutex};
+use std::sync::{Arc, Condvar, Mutex};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
@@ -39,8 +39,14 @@ pub enum RosError {
     ThreadDied,
 }
 
-/// The newest accepted message of one stream, shared between the ROS thread and the loop.
-pub struct Latest<T>(Arc<Mutex<Option<Arc<Received<T>>>>>);
+/// The newest accepted message of one stream, shared between the ROS thread and the loop; the
+/// loop can also sleep until one arrives (a frame-triggered step).
+pub struct Latest<T>(Arc<Slot<T>>);
+
+struct Slot<T> {
+    newest: Mutex<Option<Arc<Received<T>>>>,
+    arrived: Condvar,
+}
 
 impl<T> Clone for Latest<T> {
     fn clone(&self) -> Self {
@@ -50,20 +56,34 @@ impl<T> Clone for Latest<T> {
 
 impl<T> Default for Latest<T> {
     fn default() -> Self {
-        Latest(Arc::new(Mutex::new(None)))
+        Latest(Arc::new(Slot { newest: Mutex::new(None), arrived: Condvar::new() }))
     }
 }
 
 impl<T> Latest<T> {
     fn put(&self, msg: T, at: Instant) {
-        let mut slot = self.0.lock().unwrap_or_else(|p| p.into_inner());
+        let mut slot = self.0.newest.lock().unwrap_or_else(|p| p.into_inner());
         let seq = slot.as_ref().map_or(0, |r| r.seq + 1);
         *slot = Some(Arc::new(Received { msg, at, seq }));
+        self.0.arrived.notify_all();
     }
 
     /// The newest message, if any arrived.
     pub fn get(&self) -> Option<Arc<Received<T>>> {
-        self.0.lock().unwrap_or_else(|p| p.into_inner()).clone()
+        self.0.newest.lock().unwrap_or_else(|p| p.into_inner()).clone()
+    }
+
+    /// Block until the newest message arrived at or after `after`, or until `until`; returns
+    /// at once when it already has (or `until` has passed).
+    pub fn wait_arrival(&self, after: Instant, until: Instant) {
+        let mut slot = self.0.newest.lock().unwrap_or_else(|p| p.into_inner());
+        loop {
+            let now = Instant::now();
+            if now >= until || slot.as_ref().is_some_and(|r| r.at >= after) {
+                return;
+            }
+            slot = self.0.arrived.wait_timeout(slot, until - now).unwrap_or_else(|p| p.into_inner()).0;
+        }
     }
 }
 

@@ -119,6 +119,7 @@ pub fn run_episode(
     let lock_step = Duration::from_secs(3600);
     let config = StepConfig {
         period,
+        trigger: crate::config::Trigger::Tick,
         max_image_age: lock_step,
         max_joint_age: lock_step,
         clock_tolerance: Duration::ZERO,
