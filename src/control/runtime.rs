@@ -18,8 +18,8 @@ use std::sync::{Arc, Mutex, OnceLock, PoisonError};
 use std::time::{Duration, Instant};
 
 use super::{stop_outbound, to_outbound, Actor, ControlStep, Hold, Now, OutputSettings, StepOutput};
-use crate::msg;
 use crate::config::Trigger;
+use crate::msg;
 use crate::ros::{Latest, RosLink};
 use crate::stats::{LogLimiter, Percentiles};
 use crate::wire::{Outbound, Received, StampedFrame};

@@ -13,7 +13,8 @@ use std::collections::BTreeMap;
 use tch::nn::VarStore;
 use tch::{Kind, Tensor};
 
-use super::{resnet, tensors, Compute, PolicyError, Precision};
+use super::resnet::{self, channels_last};
+use super::{tensors, Compute, PolicyError, Precision};
 use crate::weights::{self, Backbone};
 
 /// Where the encoder's weights came from, for logs and reports.
@@ -63,12 +64,6 @@ fn build(vs: &VarStore, backbone: Backbone) {
         Backbone::Resnet34 => drop(tch::vision::resnet::resnet34_no_final_layer(&root)),
         Backbone::Resnet50 => drop(tch::vision::resnet::resnet50_no_final_layer(&root)),
     }
-}
-
-/// NCHW logical layout with NHWC strides. tch has no memory-format API, but libtorch picks its
-/// convolution kernels from the strides, and oneDNN's channels-last kernels are the fast ones.
-fn channels_last(t: &Tensor) -> Tensor {
-    t.permute([0, 2, 3, 1]).contiguous().permute([0, 3, 1, 2])
 }
 
 /// torchvision's BatchNorm epsilon.

@@ -7,6 +7,12 @@ use tch::Tensor;
 
 use crate::weights::Backbone;
 
+/// NCHW logical layout with NHWC strides. tch has no memory-format API, but libtorch picks its
+/// convolution kernels from the strides, and oneDNN's channels-last kernels are the fast ones.
+pub(crate) fn channels_last(t: &Tensor) -> Tensor {
+    t.permute([0, 2, 3, 1]).contiguous().permute([0, 3, 1, 2])
+}
+
 /// One convolution followed by its BatchNorm, by the weights' names for both.
 pub(crate) struct ConvBn<'a> {
     pub conv: &'a str,

@@ -1,15 +1,15 @@
 //! The encoder while it is being pre-trained: the same torchvision-layout ResNet the runtime
 //! loads (tch builds the variables, so names, shapes and initialisation are tch's), run through
-//! the shared trunk (`policy::resnet`) with live BatchNorm so it can compute in bfloat16 while the weights, BatchNorm
-//! statistics and optimiser stay fp32 (what PyTorch's CPU autocast does; tch's `autocast`
-//! only reaches CUDA).
+//! the shared trunk (`policy::resnet`) with live BatchNorm, so it can compute in bfloat16 while
+//! the weights, BatchNorm statistics and optimiser stay fp32 (what PyTorch's CPU autocast does;
+//! tch's `autocast` only reaches CUDA).
 
 use std::collections::BTreeMap;
 
 use tch::nn::VarStore;
 use tch::{Device, Kind, Tensor};
 
-use crate::policy::resnet::{trunk, ConvBn};
+use crate::policy::resnet::{channels_last, trunk, ConvBn};
 use crate::weights::Backbone;
 
 pub struct TrainableEncoder {
@@ -22,11 +22,6 @@ pub struct TrainableEncoder {
 
 const BN_MOMENTUM: f64 = 0.1;
 const BN_EPS: f64 = 1e-5;
-
-/// NCHW logical layout with NHWC strides, the layout oneDNN's fast kernels use.
-fn channels_last(t: &Tensor) -> Tensor {
-    t.permute([0, 2, 3, 1]).contiguous().permute([0, 3, 1, 2])
-}
 
 impl TrainableEncoder {
     /// Randomly initialised (tch's initialisation, seeded by the caller's `tch::manual_seed`).
