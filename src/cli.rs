@@ -487,7 +487,9 @@ pub struct ComputeArgs {
     /// libtorch intra-op threads (0: leave libtorch's default, one per core).
     #[arg(long, default_value_t = 0)]
     pub threads: usize,
-    /// Encoder number format: fp32 (matches PyTorch) or bf16 (faster on CPUs with AVX-512 BF16).
+    /// Encoder number format: fp32 (matches PyTorch), bf16 (faster on CPUs with AVX-512 BF16
+    /// or AMX, emulated and slower elsewhere), or auto (bf16 where native and its features
+    /// agree with fp32's at load, else fp32).
     #[arg(long, default_value = "fp32")]
     pub precision: mcr::policy::Precision,
 }
@@ -632,7 +634,7 @@ pub struct BenchPolicyArgs {
     /// Untimed runs first, per thread count.
     #[arg(long, default_value_t = 10)]
     pub warmup: u32,
-    /// Encoder number formats to measure, comma-separated (fp32, bf16).
+    /// Encoder number formats to measure, comma-separated (fp32, bf16, auto).
     #[arg(long, value_delimiter = ',', default_value = "fp32,bf16")]
     pub precision: Vec<mcr::policy::Precision>,
     /// auto (CUDA when present), cpu, cuda or cuda:N.

@@ -79,8 +79,10 @@ pub fn policy(args: &BenchPolicyArgs) -> anyhow::Result<()> {
     let mut results = Vec::new();
     let mut source = String::new();
     let mut backbone = String::new();
-    for &precision in &args.precision {
-        let mut policy = build_policy(args.encoder.as_deref(), args.backbone, Compute { device, precision }, 10.0)?;
+    for &asked in &args.precision {
+        let mut policy = build_policy(args.encoder.as_deref(), args.backbone, Compute { device, precision: asked }, 10.0)?;
+        // What `auto` resolved to is what ran.
+        let precision = policy.encoder().precision();
         if results.is_empty() {
             source = policy.encoder().source().to_string();
             backbone = policy.encoder().backbone().to_string();
@@ -107,7 +109,7 @@ pub fn policy(args: &BenchPolicyArgs) -> anyhow::Result<()> {
                 total: pick(StageTimes::total)?,
             };
             for (stage, p) in [("preprocess", &r.preprocess), ("encoder", &r.encoder), ("head", &r.head), ("total", &r.total)] {
-                let name = format!("{precision:?}").to_lowercase();
+                let name = if asked == precision { format!("{precision:?}") } else { format!("{asked:?}:{precision:?}") }.to_lowercase();
                 println!("{name:>9} {threads:>7}  {stage:<10} {:>7.2}ms {:>7.2}ms {:>7.2}ms {:>7.2}ms", p.median_ms, p.p90_ms, p.p99_ms, p.max_ms);
             }
             results.push(r);
@@ -219,12 +221,13 @@ pub fn control_loop(args: &BenchLoopArgs) -> anyhow::Result<()> {
     let compute = Compute { device: policy::parse_device(&c.control.device)?, precision: c.control.precision };
     let policy = build_policy(args.encoder.as_deref(), mcr::weights::Backbone::Resnet50, compute, c.control.rate_hz)?;
     let source = policy.encoder().source().to_string();
+    let precision = policy.encoder().precision();
     let peer_stop = Arc::new(AtomicBool::new(false));
     let peer = loop_peer(args.domain_id, &setup, Arc::clone(&peer_stop))?;
     let (link, mut control, out) = super::run::build(&setup, policy, args.domain_id, None)?;
     println!(
         "mcr bench loop: resnet50, {source}, {:?} {:?}, {} Hz, steps on {:?}, {} frames after {} warm-up",
-        compute.device, compute.precision, c.control.rate_hz, c.control.trigger, args.frames, args.warmup
+        compute.device, precision, c.control.rate_hz, c.control.trigger, args.frames, args.warmup
     );
     let n = Some(args.warmup + args.frames);
     let mut off = StepLog::default();

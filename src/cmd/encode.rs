@@ -10,7 +10,7 @@ use crate::cli::EncodeArgs;
 pub fn run(args: &EncodeArgs) -> anyhow::Result<()> {
     let compute = super::compute(&args.compute)?;
     let encoder = Encoder::load(&args.encoder, compute)?;
-    tracing::info!("encoder {} ({}, {:?}) on {:?}", encoder.source(), encoder.backbone(), compute.precision, compute.device);
+    tracing::info!("encoder {} ({}, {:?}) on {:?}", encoder.source(), encoder.backbone(), encoder.precision(), compute.device);
     let mut pre = Preprocessor::default();
     let bar = super::progress_bar(args.images.len() as u64, "{bar:30} {pos}/{len} images {elapsed}");
     let dim = encoder.backbone().feature_dim();

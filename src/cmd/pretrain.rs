@@ -13,7 +13,7 @@ pub fn run(args: &PretrainArgs) -> anyhow::Result<()> {
     }
     let device = mcr::policy::parse_device(&args.device)?;
     let bf16 = match args.precision.as_str() {
-        "auto" => device.is_cuda() || pretrain::cpu_has_bf16(),
+        "auto" => mcr::policy::native_bf16(device),
         "bf16" => true,
         "fp32" => false,
         other => bail!("--precision {other:?}: expected auto, bf16 or fp32"),

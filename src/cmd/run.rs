@@ -100,7 +100,7 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
             c.control.rate_hz
         );
     }
-    tracing::info!("policy {} with encoder {} on {:?} ({:?})", args.policy.display(), policy.encoder().source(), compute.device, compute.precision);
+    tracing::info!("policy {} with encoder {} on {:?} ({:?})", args.policy.display(), policy.encoder().source(), compute.device, policy.encoder().precision());
 
     let (link, mut control, out) = build(&setup, policy, setup.domain_id()?, None)?;
     tracing::info!("control loop at {} Hz; {:?} commands on {}", c.control.rate_hz, c.output.interface, c.output.topic);

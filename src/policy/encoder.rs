@@ -14,7 +14,7 @@ use tch::nn::VarStore;
 use tch::{Kind, Tensor};
 
 use super::resnet::{self, channels_last};
-use super::{tensors, Compute, PolicyError, Precision};
+use super::{native_bf16, tensors, Compute, PolicyError, Precision, BF16_MIN_COSINE};
 use crate::weights::{self, Backbone};
 
 /// Where the encoder's weights came from, for logs and reports.
@@ -66,6 +66,23 @@ fn build(vs: &VarStore, backbone: Backbone) {
     }
 }
 
+/// Four preprocessed "scenes" `[4, 3, 224, 224]`, the same on every machine: smooth colour
+/// gradients at a few scales with hard-edged blocks on them, in the ImageNet-normalised range.
+/// Enough structure to reach every layer, unlike constant or noise images.
+pub fn reference_batch() -> Tensor {
+    let ramp = Tensor::linspace(0.0, 1.0, 224, (Kind::Float, tch::Device::Cpu));
+    let (y, x) = (ramp.view([224, 1]).expand([224, 224], false), ramp.view([1, 224]).expand([224, 224], false));
+    let scenes: Vec<Tensor> = (1..=4)
+        .map(|k| {
+            let k = f64::from(k);
+            let blocks = ((&x * (3.0 * k)).floor() + (&y * (2.0 * k)).floor()).remainder(2.0);
+            let channels = [(&x * (6.0 * k)).sin(), (&y * (4.0 * k) + &x * 2.0).cos(), &blocks * 1.5 - 0.75];
+            Tensor::stack(&channels, 0) * 1.8
+        })
+        .collect();
+    Tensor::stack(&scenes, 0)
+}
+
 /// torchvision's BatchNorm epsilon.
 const BN_EPS: f64 = 1e-5;
 
@@ -95,22 +112,71 @@ impl Encoder {
     /// Load an encoder file (see `mcr convert`).
     pub fn load(path: &Path, compute: Compute) -> Result<Encoder, PolicyError> {
         let w = weights::read_encoder_file(path)?;
-        let mut vs = VarStore::new(compute.device);
+        let vs = VarStore::new(compute.device);
         build(&vs, w.backbone);
         tensors::load_into(&vs, &w.tensors, path)?;
-        let folded = fold(&mut vs, w.backbone, compute.precision);
         let source = EncoderSource::File { path: path.to_owned(), sha256: w.file_sha256 };
-        Ok(Encoder { vs, folded, backbone: w.backbone, source, precision: compute.precision })
+        Encoder::resolved(vs, w.backbone, source, compute)
     }
 
     /// An encoder with seeded random weights, for benchmarks and tests that need no features
     /// worth having.
     pub fn generated(backbone: Backbone, seed: i64, compute: Compute) -> Encoder {
         tch::manual_seed(seed);
-        let mut vs = VarStore::new(compute.device);
+        let vs = VarStore::new(compute.device);
         build(&vs, backbone);
-        let folded = fold(&mut vs, backbone, compute.precision);
-        Encoder { vs, folded, backbone, source: EncoderSource::Generated { seed }, precision: compute.precision }
+        // Generated weights are finite, so folding them cannot fail the parity check's maths.
+        Encoder::resolved(vs, backbone, EncoderSource::Generated { seed }, compute).unwrap_or_else(|e| panic!("generated {backbone}: {e}"))
+    }
+
+    /// The encoder in `compute`'s precision, `auto` resolved: bf16 where it is native and its
+    /// features agree with fp32's on [`reference_batch`], fp32 otherwise.
+    fn resolved(mut vs: VarStore, backbone: Backbone, source: EncoderSource, compute: Compute) -> Result<Encoder, PolicyError> {
+        // For the parity check only: the folded weights in one precision (its own VarStore is
+        // empty; only `encode` runs on it).
+        let at = |precision: Precision, vs: &mut VarStore| Encoder {
+            folded: fold(vs, backbone, precision),
+            vs: VarStore::new(compute.device),
+            backbone,
+            source: source.clone(),
+            precision,
+        };
+        let precision = match compute.precision {
+            Precision::Auto if !native_bf16(compute.device) => {
+                tracing::info!("encoder in fp32: {:?} has no native bf16 (AVX-512 BF16 or AMX), where bf16 is slower than fp32", compute.device);
+                Precision::Fp32
+            }
+            Precision::Auto => {
+                let cosine = at(Precision::Bf16, &mut vs).agreement_with(&at(Precision::Fp32, &mut vs))?;
+                if cosine >= BF16_MIN_COSINE {
+                    tracing::info!(
+                        "encoder in bf16: native on {:?}, and its features agree with fp32's to cosine {cosine:.5} on the reference batch",
+                        compute.device
+                    );
+                    Precision::Bf16
+                } else {
+                    tracing::warn!("encoder in fp32: its bf16 features agree with fp32's only to cosine {cosine:.5} on the reference batch (at least {BF16_MIN_COSINE} needed)");
+                    Precision::Fp32
+                }
+            }
+            p => p,
+        };
+        let folded = fold(&mut vs, backbone, precision);
+        Ok(Encoder { vs, folded, backbone, source, precision })
+    }
+
+    /// The number format it runs in (`auto` resolved).
+    pub fn precision(&self) -> Precision {
+        self.precision
+    }
+
+    /// The smallest cosine similarity between this encoder's features and `reference`'s over
+    /// [`reference_batch`]: how far a precision moves the features.
+    pub fn agreement_with(&self, reference: &Encoder) -> Result<f64, PolicyError> {
+        let batch = reference_batch();
+        let (a, b) = (self.encode(&batch)?, reference.encode(&batch)?);
+        let cosine = Tensor::cosine_similarity(&a, &b, 1, 1e-12).to_device(tch::Device::Cpu);
+        cosine.f_min().and_then(|m| m.f_double_value(&[])).map_err(PolicyError::torch)
     }
 
     /// Write the weights as an encoder file that [`Encoder::load`] reads back.

@@ -74,18 +74,28 @@ pub fn parse_device(name: &str) -> Result<Device, PolicyError> {
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Precision {
-    /// Matches PyTorch's fp32 features to cosine ≥ 0.9999.
+    /// bf16 where this machine computes it natively (CUDA, or a CPU with AVX-512 BF16 or AMX)
+    /// and the bf16 encoder's features agree with fp32's on a reference batch (cosine ≥
+    /// [`BF16_MIN_COSINE`]); fp32 otherwise, with a log line saying why. Resolved when the
+    /// encoder loads ([`Encoder::precision`] says which).
     #[default]
+    Auto,
+    /// Matches PyTorch's fp32 features to cosine ≥ 0.9999.
     Fp32,
     /// bfloat16 weights and activations: about 2.5× faster on CPUs with AVX-512 BF16, features
-    /// a little further from fp32 (see the README's figures).
+    /// a little further from fp32 (see the README's figures); emulated, and several times
+    /// slower than fp32, on CPUs without it.
     Bf16,
 }
 
+/// The agreement with fp32 that `auto` asks of bf16 features before it runs them.
+pub const BF16_MIN_COSINE: f64 = 0.999;
+
 impl Precision {
+    /// The tensor kind; `Auto` is resolved before anything runs, and counts as fp32.
     fn kind(self) -> Kind {
         match self {
-            Precision::Fp32 => Kind::Float,
+            Precision::Auto | Precision::Fp32 => Kind::Float,
             Precision::Bf16 => Kind::BFloat16,
         }
     }
@@ -95,11 +105,18 @@ impl std::str::FromStr for Precision {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, Self::Err> {
         match s {
+            "auto" => Ok(Precision::Auto),
             "fp32" => Ok(Precision::Fp32),
             "bf16" => Ok(Precision::Bf16),
-            _ => Err(format!("unknown precision {s:?}; expected fp32 or bf16")),
+            _ => Err(format!("unknown precision {s:?}; expected auto, fp32 or bf16")),
         }
     }
+}
+
+/// Whether `device` computes bfloat16 natively: CUDA, or a CPU with AVX-512 BF16 or AMX.
+/// Elsewhere bf16 is emulated and slower than fp32.
+pub fn native_bf16(device: Device) -> bool {
+    device.is_cuda() || std::fs::read_to_string("/proc/cpuinfo").is_ok_and(|s| s.contains("avx512_bf16") || s.contains("amx_bf16"))
 }
 
 /// Where and in what number format the encoder runs.

@@ -222,12 +222,6 @@ fn build_batch(data: &PretrainData, config: &PretrainConfig, step: usize, pre: &
     })
 }
 
-/// Whether this CPU computes bfloat16 natively (AVX-512 BF16 or AMX); elsewhere bf16 would be
-/// emulated and slower than fp32.
-pub fn cpu_has_bf16() -> bool {
-    std::fs::read_to_string("/proc/cpuinfo").is_ok_and(|s| s.contains("avx512_bf16") || s.contains("amx_bf16"))
-}
-
 /// A run in progress: the encoder, the heads and their optimiser.
 struct Run {
     encoder: TrainableEncoder,

@@ -71,3 +71,25 @@ fn bf16_features_stay_close_to_pytorch_fp32() {
     println!("resnet50 bf16 vs PyTorch fp32: cosine {:.7}, max abs diff {:.4}", d.cosine_min, d.max_abs_diff);
     assert!(d.cosine_min >= 0.999, "cosine {}", d.cosine_min);
 }
+
+#[test]
+fn auto_precision_runs_bf16_only_where_native_and_its_parity_check_can_refuse() {
+    use mcr::policy::{native_bf16, Compute, Encoder, Precision, BF16_MIN_COSINE};
+    use mcr::weights::Backbone;
+    let cpu = tch::Device::Cpu;
+    let auto = Encoder::load(converted_resnet50(), Compute { device: cpu, precision: Precision::Auto }).expect("loads");
+    let native = native_bf16(cpu);
+    println!("this CPU computes bf16 natively: {native}; auto chose {:?}", auto.precision());
+    assert_eq!(auto.precision(), if native { Precision::Bf16 } else { Precision::Fp32 });
+    // The check itself, as auto runs it: bf16 against fp32 of the same weights passes, and
+    // measures a real difference; another encoder's features fail it.
+    let at = |seed: i64, precision: Precision| Encoder::generated(Backbone::Resnet18, seed, Compute { device: cpu, precision });
+    let fp32 = at(5, Precision::Fp32);
+    // Emulated on CPUs without native bf16: slow, but only four images.
+    let bf16 = at(5, Precision::Bf16);
+    let same = bf16.agreement_with(&fp32).expect("agreement");
+    let other = at(6, Precision::Fp32).agreement_with(&fp32).expect("agreement");
+    println!("resnet18 bf16 vs fp32 on the reference batch: cosine {same:.6}; another encoder: {other:.4}");
+    assert!((BF16_MIN_COSINE..1.0 - 1e-7).contains(&same), "bf16 against fp32: {same}");
+    assert!(other < BF16_MIN_COSINE, "another encoder's features pass the check: {other}");
+}

@@ -156,7 +156,12 @@ fn setup(dir: &Path, domain: u16) -> (std::path::PathBuf, std::path::PathBuf) {
     )
     .expect("workspace");
     let text = std::fs::read_to_string(repo().join("launch_configs/robot.toml")).expect("robot.toml");
-    let text = text.replace("# domain_id = 0 ", &format!("domain_id = {domain} #")).replace("../calib/", "calib/").replace("threads = 2", "threads = 1");
+    let text = text
+        .replace("# domain_id = 0 ", &format!("domain_id = {domain} #"))
+        .replace("../calib/", "calib/")
+        .replace("threads = 2", "threads = 1")
+        // The expected command is computed in fp32; a CPU with native bf16 would otherwise pick it.
+        .replace("precision = \"auto\"", "precision = \"fp32\"");
     let config = dir.join("robot.toml");
     std::fs::write(&config, text).expect("config");
     (config, bundle)
