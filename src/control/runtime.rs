@@ -395,9 +395,8 @@ impl LoopState {
     }
 }
 
-/// Fixed-rate pacing: sleeps to the next tick; a tick already past is an overrun, and the
-/// schedule restarts from now rather than racing to catch up.
-/// When the next step on the wall clock starts (see [`Trigger`]).
+/// When the next step on the wall clock starts (see [`Trigger`]). On a tick, a tick already
+/// past is an overrun, and the schedule restarts from now rather than racing to catch up.
 struct Pacer {
     period: Duration,
     trigger: Trigger,
