@@ -328,7 +328,7 @@ impl Rows {
         let last = |i: usize| i + 1 == n;
         let image_fields = Fields::from(vec![Field::new("bytes", DataType::Binary, true), Field::new("path", DataType::Utf8, true)]);
         let images = StructArray::try_new(
-            image_fields.clone(),
+            image_fields,
             vec![
                 Arc::new(BinaryArray::from_vec(self.images.iter().map(|(b, _)| b.as_slice()).collect())) as ArrayRef,
                 Arc::new(StringArray::from_iter_values(self.images.iter().enumerate().map(|(i, (_, ext))| format!("episode-{episode:06}/frame-{i:06}.{ext}")))),
@@ -336,30 +336,23 @@ impl Rows {
             None,
         )?;
         let index = |f: &dyn Fn(usize) -> usize| Arc::new(Int64Array::from_iter_values((0..n).map(|i| f(i) as i64))) as ArrayRef;
-        let mut columns: Vec<(&str, ArrayRef, DataType)> = vec![
-            ("observation.state", fixed_list(&self.states)?, fixed_list_type(PROPRIO_DIM)),
-            ("action", fixed_list(&self.actions)?, fixed_list_type(ACTION_DIM)),
-            ("image", Arc::new(images), DataType::Struct(image_fields)),
-        ];
-        if plan.success_column {
-            columns.push(("next.success", Arc::new(BooleanArray::from_iter((0..n).map(|i| Some(last(i) && success == Some(true))))), DataType::Boolean));
-        }
-        columns.push(("next.done", Arc::new(BooleanArray::from_iter((0..n).map(|i| Some(last(i))))), DataType::Boolean));
-        columns.push(("timestamp", Arc::new(Float32Array::from_iter_values((0..n).map(|i| (i as f64 / f64::from(plan.fps)) as f32))), DataType::Float32));
-        columns.push(("frame_index", index(&|i| i), DataType::Int64));
-        columns.push(("episode_index", index(&|_| episode), DataType::Int64));
-        columns.push(("index", index(&|i| from + i), DataType::Int64));
-        columns.push(("task_index", index(&|_| task), DataType::Int64));
         let key = image_key(camera);
-        let fields: Vec<Field> = columns.iter().map(|(name, _, t)| Field::new(if *name == "image" { key.as_str() } else { name }, t.clone(), true)).collect();
+        let mut columns: Vec<(&str, ArrayRef)> =
+            vec![("observation.state", fixed_list(&self.states)?), ("action", fixed_list(&self.actions)?), (key.as_str(), Arc::new(images))];
+        if plan.success_column {
+            columns.push(("next.success", Arc::new(BooleanArray::from_iter((0..n).map(|i| Some(last(i) && success == Some(true)))))));
+        }
+        columns.push(("next.done", Arc::new(BooleanArray::from_iter((0..n).map(|i| Some(last(i)))))));
+        columns.push(("timestamp", Arc::new(Float32Array::from_iter_values((0..n).map(|i| (i as f64 / f64::from(plan.fps)) as f32)))));
+        columns.push(("frame_index", index(&|i| i)));
+        columns.push(("episode_index", index(&|_| episode)));
+        columns.push(("index", index(&|i| from + i)));
+        columns.push(("task_index", index(&|_| task)));
+        let fields: Vec<Field> = columns.iter().map(|(name, a)| Field::new(*name, a.data_type().clone(), true)).collect();
         let huggingface = json!({"info": {"features": hf_features(&fields)}});
         let schema = Schema::new_with_metadata(fields, HashMap::from([("huggingface".to_string(), huggingface.to_string())]));
-        RecordBatch::try_new(Arc::new(schema), columns.into_iter().map(|(_, a, _)| a).collect())
+        RecordBatch::try_new(Arc::new(schema), columns.into_iter().map(|(_, a)| a).collect())
     }
-}
-
-fn fixed_list_type(len: usize) -> DataType {
-    DataType::FixedSizeList(Arc::new(Field::new("element", DataType::Float32, true)), len as i32)
 }
 
 fn fixed_list<const N: usize>(rows: &[[f32; N]]) -> Result<ArrayRef, arrow_schema::ArrowError> {
