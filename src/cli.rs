@@ -539,6 +539,31 @@ pub enum BenchCommand {
     /// 500 Hz, fed at real-time pace for --seconds, raw and JPEG. Prints the recording thread's
     /// share of one core, drops (must be 0), and bytes per minute.
     Record(BenchRecordArgs),
+    /// Write the benchmarks' policy as a bundle `mcr run` loads: the encoder (generated weights
+    /// of --backbone, or --encoder), a seeded random BatchNorm-MLP head, and action statistics of
+    /// keyboard demos (a few cm/s), so its commands stay inside the safety filter's limits and
+    /// follow the scene. For timing a node from outside (scripts/bench-reaction.sh); it has
+    /// learned nothing, so never run it on a robot.
+    Bundle(BenchBundleArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct BenchBundleArgs {
+    /// Folder to write (policy.toml, head.safetensors and, for generated weights,
+    /// encoder.safetensors); must not exist yet.
+    pub out: PathBuf,
+    /// Encoder file to reference; default: generated weights of --backbone, written beside.
+    #[arg(long)]
+    pub encoder: Option<PathBuf>,
+    /// Backbone of the generated encoder.
+    #[arg(long, default_value = "resnet50")]
+    pub backbone: mcr::weights::Backbone,
+    /// The rate the bundle's actions are per-step deltas for (the node's control.rate_hz).
+    #[arg(long, default_value_t = 10.0)]
+    pub rate_hz: f64,
+    /// Seed of the generated encoder and the head.
+    #[arg(long, default_value_t = 0)]
+    pub seed: i64,
 }
 
 #[derive(Debug, Args)]

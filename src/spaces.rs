@@ -98,7 +98,8 @@ impl Proprio {
 /// What the camera and the robot report at one control step.
 #[derive(Debug, Clone)]
 pub struct Observation {
-    pub image: ImageFrame,
+    /// Shared with the ROS thread's newest-frame slot: a step reads the frame where it landed.
+    pub image: std::sync::Arc<ImageFrame>,
     pub proprio: Proprio,
 }
 

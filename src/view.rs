@@ -553,7 +553,7 @@ mod sink {
                 }
             };
             self.rec.log("world/camera/image", &rerun::EncodedImage::from_file_contents(jpeg).with_media_type(rerun::MediaType::JPEG)).map_err(failed)?;
-            let crop = self.crop.crop_rgb(frame.width, frame.height, rgb).map_err(failed)?;
+            let crop = self.crop.crop_rgb(frame.width, frame.height, &rgb).map_err(failed)?;
             self.rec.log("encoder/crop", &rerun::Image::from_rgb24(crop.rgb, [crop.width, crop.height])).map_err(failed)?;
             let Some(attention) = &self.attention else { return Ok(()) };
             let heat = attention.lock().unwrap_or_else(std::sync::PoisonError::into_inner).heatmap(frame);

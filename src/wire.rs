@@ -21,7 +21,7 @@ pub struct Received<T> {
 pub struct StampedFrame {
     pub stamp_ns: i64,
     pub frame_id: String,
-    pub frame: ImageFrame,
+    pub frame: std::sync::Arc<ImageFrame>,
 }
 
 /// What the loop asks the ROS thread to publish.

@@ -13,7 +13,7 @@ use mcr::policy::{self, Compute, Encoder, Head, Manifest, Policy, Precision, Sta
 use mcr::spaces::{ImageFrame, Observation, Proprio};
 use mcr::stats::Percentiles;
 
-use crate::cli::{BenchLoopArgs, BenchPolicyArgs, BenchRecordArgs, BenchSimArgs, BenchTrainArgs, TriggerArg};
+use crate::cli::{BenchBundleArgs, BenchLoopArgs, BenchPolicyArgs, BenchRecordArgs, BenchSimArgs, BenchTrainArgs, TriggerArg};
 
 #[derive(Serialize)]
 struct PolicyBench {
@@ -51,7 +51,7 @@ fn test_frame() -> ImageFrame {
 
 fn test_observation() -> Observation {
     Observation {
-        image: test_frame(),
+        image: Arc::new(test_frame()),
         proprio: Proprio {
             joint_positions_rad: [0.0, -1.57, 1.57, -1.57, -1.57, 0.0],
             ee_position_m: Vector3::new(0.49, 0.13, 0.49),
@@ -71,6 +71,38 @@ fn build_policy(encoder_file: Option<&std::path::Path>, backbone: mcr::weights::
     let manifest = Manifest::new(encoder_ref, Normalization::identity(), rate_hz);
     let head = Head::new(manifest.head_dims(), compute.device);
     Ok(Policy::new(manifest, encoder, head)?)
+}
+
+/// Per-step action spread of keyboard demos at 10 Hz (3 mm, 0.01 rad, the gripper's full range):
+/// a random head's outputs of a few units become a few cm/s, inside every limit of the filter.
+const DEMO_ACTION_STD: [f32; 7] = [0.003, 0.003, 0.003, 0.01, 0.01, 0.01, 0.5];
+
+pub fn bundle(args: &BenchBundleArgs) -> anyhow::Result<()> {
+    if args.out.exists() {
+        anyhow::bail!("{} already exists; name a new folder", args.out.display());
+    }
+    let encoder_path = match &args.encoder {
+        Some(path) => std::fs::canonicalize(path).with_context(|| format!("encoder {}", path.display()))?,
+        None => {
+            std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+            let path = args.out.join("encoder.safetensors");
+            Encoder::generated(args.backbone, args.seed, Compute::cpu()).save(&path)?;
+            path
+        }
+    };
+    let encoder = Encoder::load(&encoder_path, Compute { device: tch::Device::Cpu, precision: Precision::Fp32 })?;
+    let backbone = encoder.backbone();
+    let file = if args.encoder.is_some() { encoder_path.clone() } else { "encoder.safetensors".into() };
+    let encoder_ref = EncoderRef { file, sha256: mcr::weights::file_sha256(&encoder_path)?, backbone, feature_dim: backbone.feature_dim() };
+    let mut normalization = Normalization::identity();
+    normalization.action_std = DEMO_ACTION_STD.to_vec();
+    normalization.action_mean[6] = 0.5;
+    let manifest = Manifest::new(encoder_ref, normalization, args.rate_hz);
+    tch::manual_seed(args.seed);
+    let head = Head::new(manifest.head_dims(), tch::Device::Cpu);
+    Policy::new(manifest, encoder, head)?.save(&args.out)?;
+    println!("{}: a {backbone} benchmark policy at {} Hz (random head; never on a robot)", args.out.display(), args.rate_hz);
+    Ok(())
 }
 
 pub fn policy(args: &BenchPolicyArgs) -> anyhow::Result<()> {

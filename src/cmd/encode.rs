@@ -20,7 +20,7 @@ pub fn run(args: &EncodeArgs) -> anyhow::Result<()> {
         for path in chunk {
             let img = image::open(path).with_context(|| format!("reading image {}", path.display()))?.to_rgb8();
             let (w, h) = img.dimensions();
-            batch.extend(pre.run_packed(w, h, img.into_raw()).with_context(|| format!("preprocessing {}", path.display()))?);
+            batch.extend(pre.run_packed(w, h, img.as_raw()).with_context(|| format!("preprocessing {}", path.display()))?);
         }
         let x = Tensor::from_slice(&batch).view([chunk.len() as i64, 3, 224, 224]);
         let f = encoder.encode(&x)?.to_device(tch::Device::Cpu).view([-1]);

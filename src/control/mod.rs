@@ -8,6 +8,7 @@
 
 pub mod runtime;
 
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use nalgebra::Isometry3;
@@ -263,7 +264,7 @@ impl<A: Actor> ControlStep<A> {
         if stamp_age_ns > (self.config.max_image_age + self.config.clock_tolerance).as_nanos() as i64 {
             return self.hold(Hold::StaleImageStamp { age_ms: stamp_age_ns / 1_000_000 });
         }
-        let obs = Observation { image: image.msg.frame.clone(), proprio: kinematics::proprio(&reading.positions_rad, gripper) };
+        let obs = Observation { image: Arc::clone(&image.msg.frame), proprio: kinematics::proprio(&reading.positions_rad, gripper) };
         let started = Instant::now();
         self.inject_fault();
         let action = match self.actor.act(&obs) {
@@ -443,7 +444,7 @@ mod tests {
     }
 
     fn image(at: Instant, stamp_ns: i64) -> Received<StampedFrame> {
-        Received { msg: StampedFrame { stamp_ns, frame_id: "cam".into(), frame: ImageFrame::rgb8(4, 4, vec![0; 48]) }, at, seq: 0 }
+        Received { msg: StampedFrame { stamp_ns, frame_id: "cam".into(), frame: Arc::new(ImageFrame::rgb8(4, 4, vec![0; 48])) }, at, seq: 0 }
     }
 
     fn settings(interface: OutputInterface) -> OutputSettings {

@@ -5,7 +5,9 @@
 //! Checks the frame before touching it: an unknown encoding or a buffer that does not match
 //! `height × step` is an error naming both. Pure CPU code; no libtorch.
 
-use fast_image_resize::images::Image;
+use std::borrow::Cow;
+
+use fast_image_resize::images::{Image, ImageRef};
 use fast_image_resize::{FilterType, PixelType, ResizeAlg, ResizeOptions, Resizer};
 
 use crate::spaces::ImageFrame;
@@ -68,12 +70,12 @@ fn check(frame: &ImageFrame) -> Result<Layout, FrameError> {
 }
 
 /// Check a frame and return it as packed rgb8 rows.
-pub fn to_packed_rgb(frame: &ImageFrame) -> Result<Vec<u8>, FrameError> {
+pub fn to_packed_rgb(frame: &ImageFrame) -> Result<Cow<'_, [u8]>, FrameError> {
     let l = check(frame)?;
     let (w, h) = (frame.width as usize, frame.height as usize);
     let min_step = frame.width * l.channels as u32;
     if l.rgb == [0, 1, 2] && l.channels == 3 && frame.step == min_step {
-        return Ok(frame.data.clone());
+        return Ok(Cow::Borrowed(&frame.data));
     }
     let mut out = Vec::with_capacity(w * h * 3);
     for row in frame.data.chunks_exact(frame.step as usize) {
@@ -81,7 +83,7 @@ pub fn to_packed_rgb(frame: &ImageFrame) -> Result<Vec<u8>, FrameError> {
             out.extend(l.rgb.map(|i| px[i]));
         }
     }
-    Ok(out)
+    Ok(Cow::Owned(out))
 }
 
 /// torchvision's `Resize(256)` output size: the shorter side becomes 256, the longer one
@@ -126,11 +128,11 @@ impl Preprocessor {
     /// A frame → `3 × 224 × 224` normalised values, channels first.
     pub fn run(&mut self, frame: &ImageFrame) -> Result<Vec<f32>, FrameError> {
         let rgb = to_packed_rgb(frame)?;
-        self.run_packed(frame.width, frame.height, rgb)
+        self.run_packed(frame.width, frame.height, &rgb)
     }
 
     /// Same as [`Preprocessor::run`] for a packed rgb8 buffer (decoded image files).
-    pub fn run_packed(&mut self, width: u32, height: u32, rgb: Vec<u8>) -> Result<Vec<f32>, FrameError> {
+    pub fn run_packed(&mut self, width: u32, height: u32, rgb: &[u8]) -> Result<Vec<f32>, FrameError> {
         let resized = self.resize_short_side(width, height, rgb)?;
         let mut out = vec![0f32; 3 * (CROP * CROP) as usize];
         for (y, row) in centre_crop_rows(&resized).enumerate() {
@@ -141,14 +143,14 @@ impl Preprocessor {
 
     /// The 224² rgb8 crop [`Preprocessor::run_packed`] normalises: what the encoder sees, for
     /// people to look at.
-    pub fn crop_rgb(&mut self, width: u32, height: u32, rgb: Vec<u8>) -> Result<PackedRgb, FrameError> {
+    pub fn crop_rgb(&mut self, width: u32, height: u32, rgb: &[u8]) -> Result<PackedRgb, FrameError> {
         let resized = self.resize_short_side(width, height, rgb)?;
         Ok(PackedRgb { width: CROP, height: CROP, rgb: centre_crop_rows(&resized).flatten().copied().collect() })
     }
 
     /// The first half of the runtime's preprocessing: the shorter side resized to 256 (what
     /// pre-training stores, so its random crops come from the frame the runtime crops from).
-    pub fn resize_short_side(&mut self, width: u32, height: u32, rgb: Vec<u8>) -> Result<PackedRgb, FrameError> {
+    pub fn resize_short_side(&mut self, width: u32, height: u32, rgb: &[u8]) -> Result<PackedRgb, FrameError> {
         let size_error = |got| FrameError::Size {
             encoding: "rgb8".into(),
             width,
@@ -163,7 +165,7 @@ impl Preprocessor {
             return Err(size_error(got));
         }
         let (rw, rh) = resized_size(width, height);
-        let src = Image::from_vec_u8(width, height, rgb, PixelType::U8x3).map_err(|_| size_error(got))?;
+        let src = ImageRef::new(width, height, rgb, PixelType::U8x3).map_err(|_| size_error(got))?;
         let mut dst = Image::new(rw, rh, PixelType::U8x3);
         let options = ResizeOptions::new().resize_alg(ResizeAlg::Convolution(FilterType::Bilinear));
         self.resizer.resize(&src, &mut dst, &options).map_err(|_| size_error(got))?;
@@ -186,7 +188,7 @@ impl Preprocessor {
         if !fits || frame.rgb.len() != (frame.width * frame.height * 3) as usize {
             return Err(bad());
         }
-        let src = fast_image_resize::images::ImageRef::new(frame.width, frame.height, &frame.rgb, PixelType::U8x3).map_err(|_| bad())?;
+        let src = ImageRef::new(frame.width, frame.height, &frame.rgb, PixelType::U8x3).map_err(|_| bad())?;
         let mut dst = Image::new(CROP, CROP, PixelType::U8x3);
         let options = ResizeOptions::new().resize_alg(ResizeAlg::Convolution(FilterType::Bilinear)).crop(
             f64::from(crop.left),
@@ -260,7 +262,7 @@ mod tests {
         let bgra = ImageFrame { step: 8, ..bgra };
         assert_eq!(to_packed_rgb(&bgra), to_packed_rgb(&rgb));
         let padded = ImageFrame { width: 2, height: 1, encoding: "bgr8".into(), step: 8, data: vec![30, 20, 10, 60, 50, 40, 0, 0] };
-        assert_eq!(to_packed_rgb(&padded).expect("valid"), rgb.data);
+        assert_eq!(*to_packed_rgb(&padded).expect("valid"), rgb.data);
     }
 
     #[test]
@@ -280,8 +282,8 @@ mod tests {
     fn the_centre_crop_box_is_the_runtime_crop() {
         let rgb: Vec<u8> = (0..640 * 480 * 3).map(|i| (i * 7 % 251) as u8).collect();
         let mut pre = Preprocessor::default();
-        let runtime = pre.run_packed(640, 480, rgb.clone()).expect("valid");
-        let resized = pre.resize_short_side(640, 480, rgb).expect("valid");
+        let runtime = pre.run_packed(640, 480, &rgb).expect("valid");
+        let resized = pre.resize_short_side(640, 480, &rgb).expect("valid");
         assert_eq!((resized.width, resized.height), (341, 256));
         let centre = CropBox { left: 58, top: 16, width: 224, height: 224 };
         assert_eq!(pre.crop_resize(&resized, centre).expect("inside"), runtime);

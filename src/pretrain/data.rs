@@ -102,7 +102,7 @@ fn read_episode(path: &Path, pre: &mut Preprocessor) -> Result<(PretrainEpisode,
     };
     for s in &steps {
         let rgb = crate::policy::preprocess::to_packed_rgb(&s.image).map_err(|e| bad(format!("image at {} ns: {e}", s.log_ns)))?;
-        let resized = pre.resize_short_side(s.image.width, s.image.height, rgb).map_err(|e| bad(format!("image at {} ns: {e}", s.log_ns)))?;
+        let resized = pre.resize_short_side(s.image.width, s.image.height, &rgb).map_err(|e| bad(format!("image at {} ns: {e}", s.log_ns)))?;
         out.frames.push(StoredFrame::store(&resized).map_err(|e| bad(format!("image at {} ns: {e}", s.log_ns)))?);
         let state = s.proprio.to_vector();
         let action = s.action.to_vector();

@@ -535,7 +535,7 @@ impl NodeThread {
                                 };
                                 io.record(|| crate::record::Sample::Image(copy));
                             }
-                            io.images.put(StampedFrame { stamp_ns: stamp, frame_id: header.frame_id, frame }, now);
+                            io.images.put(StampedFrame { stamp_ns: stamp, frame_id: header.frame_id, frame: Arc::new(frame) }, now);
                         }
                     }
                 }

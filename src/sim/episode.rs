@@ -340,7 +340,7 @@ impl<'c> CellLink<'c> {
         self.seq += 1;
         let stamp_ns = self.stamps.stamp_ns(self.cell);
         let frame_id = self.record.map_or_else(String::new, |r| r.camera.frame_id.clone());
-        self.image = Some(Arc::new(Received { msg: StampedFrame { stamp_ns, frame_id, frame }, at, seq: self.seq }));
+        self.image = Some(Arc::new(Received { msg: StampedFrame { stamp_ns, frame_id, frame: Arc::new(frame) }, at, seq: self.seq }));
         self.joints = Some(Arc::new(Received { msg: self.stamps.joint_state(self.cell), at, seq: self.seq }));
     }
 

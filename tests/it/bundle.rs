@@ -19,7 +19,7 @@ struct Saved {
 fn observation() -> Observation {
     let data = (0..320 * 240 * 3).map(|i| ((i * 7) % 251) as u8).collect();
     Observation {
-        image: ImageFrame::rgb8(320, 240, data),
+        image: std::sync::Arc::new(ImageFrame::rgb8(320, 240, data)),
         proprio: Proprio {
             joint_positions_rad: [0.1, -1.5, 1.4, -1.6, -1.57, 0.2],
             ee_position_m: Vector3::new(0.45, 0.1, 0.3),
@@ -139,11 +139,67 @@ fn bad_observations_are_errors_not_actions() {
     assert!(matches!(policy.act(&obs), Err(PolicyError::NonFinite { what: "proprioception" })));
 
     let mut obs = observation();
-    obs.image.encoding = "yuv422".into();
+    std::sync::Arc::make_mut(&mut obs.image).encoding = "yuv422".into();
     let err = policy.act(&obs).expect_err("unsupported encoding");
     assert!(err.to_string().contains("yuv422"), "{err}");
 
     let mut obs = observation();
-    obs.image.data.truncate(1000);
+    std::sync::Arc::make_mut(&mut obs.image).data.truncate(1000);
     assert!(matches!(policy.act(&obs), Err(PolicyError::Frame(_))));
+}
+
+/// The two scenes of scripts/bench_reaction.py: gradients and blocks, and their negative rolled.
+fn bench_scene(negative: bool) -> ImageFrame {
+    let (w, h) = (640usize, 480usize);
+    let mut data = Vec::with_capacity(w * h * 3);
+    for y in 0..h {
+        for x in 0..w {
+            // The negative is rolled by (120, 160) pixels.
+            let (sx, sy) = if negative { ((x + w - 160) % w, (y + h - 120) % h) } else { (x, y) };
+            let px = [(sx * 255 / w) as u8, (sy * 255 / h) as u8, if (sx / 32 + sy / 32) % 2 == 1 { 200 } else { 0 }];
+            data.extend(px.map(|v| if negative { 255 - v } else { v }));
+        }
+    }
+    ImageFrame::rgb8(w as u32, h as u32, data)
+}
+
+#[test]
+fn the_benchmark_bundle_runs_and_its_commands_follow_the_scene_inside_every_limit() {
+    use mcr::config::{read_toml, Home};
+    use mcr::robot::kinematics;
+    use mcr::robot::safety::{Clamps, Limits, SafetyFilter, Workspace};
+
+    let dir = tempfile::tempdir().expect("tempdir");
+    let generated = dir.path().join("generated");
+    let path = |p: &Path| p.to_str().expect("a UTF-8 temp path").to_owned();
+    let out = crate::common::mcr_ok(&["bench", "bundle", &path(&generated), "--backbone", "resnet18"]);
+    assert!(out.contains("never on a robot"), "{out}");
+    let again = crate::common::mcr_err(&["bench", "bundle", &path(&generated)]);
+    assert!(again.contains("already exists"), "{again}");
+    // The same encoder by path, and the same seed for the head: the same policy.
+    let by_path = dir.path().join("by-path");
+    crate::common::mcr_ok(&["bench", "bundle", &path(&by_path), "--encoder", &path(&generated.join("encoder.safetensors"))]);
+
+    let repo = crate::common::repo();
+    let limits: Limits = read_toml(&repo.join("calib/ur5e_limits.toml")).expect("limits");
+    let workspace: Workspace = read_toml(&repo.join("calib/workspace.toml")).expect("workspace");
+    let home: Home = read_toml(&repo.join("calib/home.toml")).expect("home");
+    let filter = SafetyFilter::new(limits.clone(), workspace);
+    let q = home.joint_positions_rad;
+    let mut policies = [&generated, &by_path].map(|b| Policy::load(b, Compute::cpu()).expect("the bundle loads as mcr run loads it"));
+    assert_eq!(policies[0].manifest().control_rate_hz, 10.0);
+    let mut commands = Vec::new();
+    for negative in [false, true] {
+        let obs = Observation { image: std::sync::Arc::new(bench_scene(negative)), proprio: kinematics::proprio(&q, 0.0) };
+        let [a, b] = &mut policies;
+        let action = a.act(&obs).expect("acts");
+        assert_eq!(action, b.act(&obs).expect("acts"), "an encoder by path must make the same policy");
+        let command = filter.filter(&action, &q, 0.1).expect("finite");
+        assert_eq!(command.clamps, Clamps::default(), "the benchmark policy's command must pass the filter unchanged: {command:?}");
+        let speed = command.linear_m_s.norm();
+        assert!((1e-3..limits.max_linear_m_s).contains(&speed), "{speed} m/s is not a keyboard demo's speed");
+        commands.push(command.linear_m_s);
+    }
+    let apart = (commands[0] - commands[1]).norm();
+    assert!(apart > 0.1 * commands[0].norm(), "the two scenes' commands are only {apart} m/s apart: a reaction would not show");
 }

@@ -180,7 +180,7 @@ fn policy_node_against_an_rclpy_peer() {
     let mut policy = Policy::load(&bundle, Compute::cpu()).expect("bundle");
     let pose = kinematics::forward(&Q);
     let obs = Observation {
-        image: peer_frame(),
+        image: std::sync::Arc::new(peer_frame()),
         proprio: Proprio {
             joint_positions_rad: Q,
             ee_position_m: pose.translation.vector,
