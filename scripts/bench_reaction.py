@@ -203,9 +203,12 @@ def reference(args):
     node.create_subscription(JointState, JOINTS_TOPIC, lambda m: latest.__setitem__("joints", m), qos_profile_sensor_data)
     pub = node.create_publisher(TwistStamped, CMD_TOPIC, 10)
 
+    compute_ms = []
+
     def step():
         if "image" not in latest or "joints" not in latest:
             return
+        started = time.perf_counter()
         img, js = latest["image"], latest["joints"]
         frame = np.frombuffer(img.data, np.uint8).reshape(img.height, img.width, 3)
         by_name = dict(zip(js.name, js.position))
@@ -228,6 +231,7 @@ def reference(args):
         m.twist.linear.x, m.twist.linear.y, m.twist.linear.z = (float(c) for c in v)
         m.twist.angular.x, m.twist.angular.y, m.twist.angular.z = (float(c) for c in w)
         pub.publish(m)
+        compute_ms.append((time.perf_counter() - started) * 1e3)
 
     node.create_timer(1 / rate, step)
     print("control loop at", rate, "Hz", file=sys.stderr, flush=True)
@@ -236,6 +240,9 @@ def reference(args):
         rclpy.spin(node)
     except (KeyboardInterrupt, SystemExit):
         pass
+    if compute_ms:
+        # The same words as mcr's summary, for the driver to read from either log.
+        print(f"whole run: {len(compute_ms)} steps: inference p50 {rank(compute_ms, 50):.1f} / p99 {rank(compute_ms, 99):.1f} ms", file=sys.stderr)
 
 
 # ------------------------------------------------------------------------------------ analysis
@@ -344,6 +351,8 @@ def main(args):
                 except subprocess.TimeoutExpired:
                     node.kill()
         results[name] = analyse(json.loads(out.read_text()), args.switch_s)
+        summary = re.findall(r"whole run.*?inference p50 ([0-9.]+) / p99 ([0-9.]+) ms", log_path.read_text())
+        results[name]["inference_p50_ms"], results[name]["inference_p99_ms"] = map(float, summary[-1]) if summary else (math.nan, math.nan)
         if "error" in results[name]:
             # Said with the node's own last words (mcr's summary names its holds and their causes).
             lines = [re.sub(r"\x1b\[[0-9;]*m", "", line) for line in log_path.read_text().splitlines() if line.strip()]
@@ -356,7 +365,7 @@ def main(args):
 def report(results, args):
     print(f"reaction to a scene change (frame publish → first command at the new level), {args.switches} switches, "
           f"{args.camera_hz:g} Hz camera, {args.joint_hz:g} Hz joints, {args.rate_hz:g} Hz policy, {args.threads} libtorch threads")
-    print(f"{'node':<22} {'rate held':>9} {'period p99':>10} {'reaction p50':>12} {'p90':>8} {'max':>8} {'reacted':>8} {'held':>5}  levels apart / spread")
+    print(f"{'node':<22} {'rate held':>9} {'period p99':>10} {'reaction p50':>12} {'p90':>8} {'max':>8} {'reacted':>8} {'held':>5} {'compute p50/p99':>16}  levels apart / spread")
     for name, r in results.items():
         if "error" in r:
             print(f"{name:<22} no figures: {r['error']}")
@@ -364,7 +373,8 @@ def report(results, args):
                 print(f"{'':<22}   {line[:400]}")
             continue
         print(f"{name:<22} {r['rate_hz']:>7.2f}Hz {r['period_p99_ms']:>8.0f}ms {r['reaction_p50_ms']:>10.0f}ms {r['reaction_p90_ms']:>6.0f}ms "
-              f"{r['reaction_max_ms']:>6.0f}ms {r['reacted']:>4}/{r['switches']:<3} {r['held']:>5}  {r['separation']:.1e} / {r['spread']:.1e}")
+              f"{r['reaction_max_ms']:>6.0f}ms {r['reacted']:>4}/{r['switches']:<3} {r['held']:>5} {r['inference_p50_ms']:>7.0f}/{r['inference_p99_ms']:<4.0f}ms  "
+              f"{r['separation']:.1e} / {r['spread']:.1e}")
     ok = {name: r for name, r in results.items() if "error" not in r}
     ref = ok.get("python fp32")
     if ref:

@@ -86,7 +86,7 @@ pub fn bundle(args: &BenchBundleArgs) -> anyhow::Result<()> {
         None => {
             std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
             let path = args.out.join("encoder.safetensors");
-            Encoder::generated(args.backbone, args.seed, Compute::cpu()).save(&path)?;
+            mcr::policy::encoder::write_generated(args.backbone, args.seed, &path)?;
             path
         }
     };

@@ -30,7 +30,7 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
         (None, Some(backbone)) => {
             let path = args.out.join(format!("encoder_random_{backbone}_seed0.safetensors"));
             if !path.exists() {
-                Encoder::generated(backbone, 0, mcr::policy::Compute::cpu()).save(&path)?;
+                mcr::policy::encoder::write_generated(backbone, 0, &path)?;
             }
             tracing::warn!("RANDOM ENCODER: a randomly initialised, frozen {backbone}, a baseline only; for pre-trained features use policies/encoders/standin-mcr-resnet18.safetensors or the converted MCR weights");
             path

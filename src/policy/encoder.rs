@@ -39,20 +39,25 @@ impl std::fmt::Display for EncoderSource {
     }
 }
 
+/// The encoder as it runs: only the folded network (the file's own weights are not kept).
 pub struct Encoder {
-    /// The weights as the file holds them (what [`Encoder::save`] writes).
-    vs: VarStore,
-    /// Each convolution's folded weight and bias, by the convolution's name.
-    folded: BTreeMap<String, (Tensor, Tensor)>,
-    backbone: Backbone,
+    net: Folded,
     source: EncoderSource,
-    precision: Precision,
 }
 
 impl std::fmt::Debug for Encoder {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Encoder").field("backbone", &self.backbone).field("source", &self.source).field("precision", &self.precision).finish()
+        f.debug_struct("Encoder").field("backbone", &self.net.backbone).field("source", &self.source).field("precision", &self.net.precision).finish()
     }
+}
+
+/// The frozen network in one precision on one device: each convolution's folded weight and bias,
+/// by the convolution's name.
+struct Folded {
+    convs: BTreeMap<String, (Tensor, Tensor)>,
+    backbone: Backbone,
+    precision: Precision,
+    device: tch::Device,
 }
 
 /// tch builds the variables (names, shapes, initialisation); the forward pass is
@@ -86,26 +91,71 @@ pub fn reference_batch() -> Tensor {
 /// torchvision's BatchNorm epsilon.
 const BN_EPS: f64 = 1e-5;
 
-/// Every convolution with the eval-mode BatchNorm after it folded in: `w·s` and `β − μ·s` with
-/// `s = γ / √(σ² + ε)` per output channel, computed in fp32, then put in the run precision
-/// and layout.
-fn fold(vs: &mut VarStore, backbone: Backbone, precision: Precision) -> BTreeMap<String, (Tensor, Tensor)> {
-    vs.freeze();
-    let vars: BTreeMap<String, Tensor> = vs.variables().into_iter().collect();
-    // The names come from the backbone's own table; a miss is a bug here, not bad input.
-    let var = |name: String| vars.get(&name).unwrap_or_else(|| panic!("{backbone} has no variable {name}")).to_kind(Kind::Float);
-    tch::no_grad(|| {
-        resnet::conv_bn_pairs(backbone)
-            .into_iter()
-            .map(|(conv, bn)| {
-                let scale = var(format!("{bn}.weight")) / (var(format!("{bn}.running_var")) + BN_EPS).sqrt();
-                let weight = var(format!("{conv}.weight")) * scale.view([-1, 1, 1, 1]);
-                let bias = var(format!("{bn}.bias")) - var(format!("{bn}.running_mean")) * &scale;
-                let kind = precision.kind();
-                (conv, (channels_last(&weight.to_kind(kind)), bias.to_kind(kind)))
-            })
-            .collect()
-    })
+impl Folded {
+    /// Every convolution with the eval-mode BatchNorm after it folded in: `w·s` and `β − μ·s`
+    /// with `s = γ / √(σ² + ε)` per output channel, computed in fp32, then put in the run
+    /// precision and layout.
+    fn new(vs: &mut VarStore, backbone: Backbone, precision: Precision) -> Folded {
+        vs.freeze();
+        let vars: BTreeMap<String, Tensor> = vs.variables().into_iter().collect();
+        // The names come from the backbone's own table; a miss is a bug here, not bad input.
+        let var = |name: String| vars.get(&name).unwrap_or_else(|| panic!("{backbone} has no variable {name}")).to_kind(Kind::Float);
+        let convs = tch::no_grad(|| {
+            resnet::conv_bn_pairs(backbone)
+                .into_iter()
+                .map(|(conv, bn)| {
+                    let scale = var(format!("{bn}.weight")) / (var(format!("{bn}.running_var")) + BN_EPS).sqrt();
+                    let weight = var(format!("{conv}.weight")) * scale.view([-1, 1, 1, 1]);
+                    let bias = var(format!("{bn}.bias")) - var(format!("{bn}.running_mean")) * &scale;
+                    let kind = precision.kind();
+                    (conv, (channels_last(&weight.to_kind(kind)), bias.to_kind(kind)))
+                })
+                .collect()
+        });
+        Folded { convs, backbone, precision, device: vs.device() }
+    }
+
+    /// Features of a batch of preprocessed images `[N, 3, 224, 224]` → `[N, feature_dim]` f32.
+    fn forward(&self, images: &Tensor) -> Result<Tensor, PolicyError> {
+        let size = images.size();
+        if size.len() != 4 || size[1..] != [3, 224, 224] {
+            return Err(PolicyError::Input(format!("encoder input has shape {size:?}, expected [N, 3, 224, 224]")));
+        }
+        let x = images.f_to_device(self.device).and_then(|x| x.f_to_kind(self.precision.kind())).map_err(PolicyError::torch)?;
+        let conv = |x: &Tensor, c: resnet::ConvBn<'_>| {
+            // Every pair was folded from the backbone's own table; a miss is a bug in resnet.rs.
+            let (w, b) = self.convs.get(c.conv).unwrap_or_else(|| panic!("{} has no folded {}", self.backbone, c.conv));
+            x.conv2d(w, Some(b), [c.stride, c.stride], [c.padding, c.padding], [1, 1], 1)
+        };
+        let maps = tch::no_grad(|| resnet::trunk(self.backbone, &channels_last(&x), &conv));
+        Ok(maps.adaptive_avg_pool2d([1, 1]).flatten(1, -1).to_kind(Kind::Float))
+    }
+
+    /// The smallest cosine similarity between these features and `reference`'s over
+    /// [`reference_batch`].
+    fn agreement_with(&self, reference: &Folded) -> Result<f64, PolicyError> {
+        let batch = reference_batch();
+        let (a, b) = (self.forward(&batch)?, reference.forward(&batch)?);
+        let cosine = Tensor::cosine_similarity(&a, &b, 1, 1e-12).to_device(tch::Device::Cpu);
+        cosine.f_min().and_then(|m| m.f_double_value(&[])).map_err(PolicyError::torch)
+    }
+}
+
+/// Seeded random weights of `backbone`, in the variables' own layout.
+fn generated_weights(backbone: Backbone, seed: i64, device: tch::Device) -> VarStore {
+    tch::manual_seed(seed);
+    let vs = VarStore::new(device);
+    build(&vs, backbone);
+    vs
+}
+
+/// Write seeded random weights of `backbone` as an encoder file that [`Encoder::load`] reads:
+/// the same network [`Encoder::generated`] builds from `seed`.
+pub fn write_generated(backbone: Backbone, seed: i64, path: &Path) -> Result<(), PolicyError> {
+    let vs = generated_weights(backbone, seed, tch::Device::Cpu);
+    let source = EncoderSource::Generated { seed };
+    let meta = [(weights::META_BACKBONE.to_owned(), backbone.to_string()), ("mcr.source".to_owned(), source.to_string())];
+    Ok(weights::write_safetensors(path, &tensors::save_from(&vs)?, meta.into_iter().collect())?)
 }
 
 impl Encoder {
@@ -122,72 +172,51 @@ impl Encoder {
     /// An encoder with seeded random weights, for benchmarks and tests that need no features
     /// worth having.
     pub fn generated(backbone: Backbone, seed: i64, compute: Compute) -> Encoder {
-        tch::manual_seed(seed);
-        let vs = VarStore::new(compute.device);
-        build(&vs, backbone);
+        let vs = generated_weights(backbone, seed, compute.device);
         // Generated weights are finite, so folding them cannot fail the parity check's maths.
         Encoder::resolved(vs, backbone, EncoderSource::Generated { seed }, compute).unwrap_or_else(|e| panic!("generated {backbone}: {e}"))
     }
 
     /// The encoder in `compute`'s precision, `auto` resolved: bf16 where it is native and its
-    /// features agree with fp32's on [`reference_batch`], fp32 otherwise.
+    /// features agree with fp32's on [`reference_batch`], fp32 otherwise. The file's weights
+    /// (`vs`) are dropped once folded.
     fn resolved(mut vs: VarStore, backbone: Backbone, source: EncoderSource, compute: Compute) -> Result<Encoder, PolicyError> {
-        // For the parity check only: the folded weights in one precision (its own VarStore is
-        // empty; only `encode` runs on it).
-        let at = |precision: Precision, vs: &mut VarStore| Encoder {
-            folded: fold(vs, backbone, precision),
-            vs: VarStore::new(compute.device),
-            backbone,
-            source: source.clone(),
-            precision,
-        };
         let precision = match compute.precision {
             Precision::Auto if !native_bf16(compute.device) => {
                 tracing::info!("encoder in fp32: {:?} has no native bf16 (AVX-512 BF16 or AMX), where bf16 is slower than fp32", compute.device);
                 Precision::Fp32
             }
             Precision::Auto => {
-                let cosine = at(Precision::Bf16, &mut vs).agreement_with(&at(Precision::Fp32, &mut vs))?;
+                let bf16 = Folded::new(&mut vs, backbone, Precision::Bf16);
+                let cosine = bf16.agreement_with(&Folded::new(&mut vs, backbone, Precision::Fp32))?;
                 if cosine >= BF16_MIN_COSINE {
                     tracing::info!(
                         "encoder in bf16: native on {:?}, and its features agree with fp32's to cosine {cosine:.5} on the reference batch",
                         compute.device
                     );
-                    Precision::Bf16
-                } else {
-                    tracing::warn!("encoder in fp32: its bf16 features agree with fp32's only to cosine {cosine:.5} on the reference batch (at least {BF16_MIN_COSINE} needed)");
-                    Precision::Fp32
+                    return Ok(Encoder { net: bf16, source });
                 }
+                tracing::warn!("encoder in fp32: its bf16 features agree with fp32's only to cosine {cosine:.5} on the reference batch (at least {BF16_MIN_COSINE} needed)");
+                Precision::Fp32
             }
             p => p,
         };
-        let folded = fold(&mut vs, backbone, precision);
-        Ok(Encoder { vs, folded, backbone, source, precision })
+        Ok(Encoder { net: Folded::new(&mut vs, backbone, precision), source })
     }
 
     /// The number format it runs in (`auto` resolved).
     pub fn precision(&self) -> Precision {
-        self.precision
+        self.net.precision
     }
 
     /// The smallest cosine similarity between this encoder's features and `reference`'s over
     /// [`reference_batch`]: how far a precision moves the features.
     pub fn agreement_with(&self, reference: &Encoder) -> Result<f64, PolicyError> {
-        let batch = reference_batch();
-        let (a, b) = (self.encode(&batch)?, reference.encode(&batch)?);
-        let cosine = Tensor::cosine_similarity(&a, &b, 1, 1e-12).to_device(tch::Device::Cpu);
-        cosine.f_min().and_then(|m| m.f_double_value(&[])).map_err(PolicyError::torch)
-    }
-
-    /// Write the weights as an encoder file that [`Encoder::load`] reads back.
-    pub fn save(&self, path: &Path) -> Result<(), PolicyError> {
-        let map = tensors::save_from(&self.vs)?;
-        let meta = [(weights::META_BACKBONE.to_owned(), self.backbone.to_string()), ("mcr.source".to_owned(), self.source.to_string())];
-        Ok(weights::write_safetensors(path, &map, meta.into_iter().collect())?)
+        self.net.agreement_with(&reference.net)
     }
 
     pub fn backbone(&self) -> Backbone {
-        self.backbone
+        self.net.backbone
     }
 
     pub fn source(&self) -> &EncoderSource {
@@ -197,17 +226,6 @@ impl Encoder {
     /// Features of a batch of preprocessed images `[N, 3, 224, 224]` → `[N, feature_dim]` f32 on
     /// the encoder's device.
     pub fn encode(&self, images: &Tensor) -> Result<Tensor, PolicyError> {
-        let size = images.size();
-        if size.len() != 4 || size[1..] != [3, 224, 224] {
-            return Err(PolicyError::Input(format!("encoder input has shape {size:?}, expected [N, 3, 224, 224]")));
-        }
-        let x = images.f_to_device(self.vs.device()).and_then(|x| x.f_to_kind(self.precision.kind())).map_err(PolicyError::torch)?;
-        let conv = |x: &Tensor, c: resnet::ConvBn<'_>| {
-            // Every pair was folded from the backbone's own table; a miss is a bug in resnet.rs.
-            let (w, b) = self.folded.get(c.conv).unwrap_or_else(|| panic!("{} has no folded {}", self.backbone, c.conv));
-            x.conv2d(w, Some(b), [c.stride, c.stride], [c.padding, c.padding], [1, 1], 1)
-        };
-        let maps = tch::no_grad(|| resnet::trunk(self.backbone, &channels_last(&x), &conv));
-        Ok(maps.adaptive_avg_pool2d([1, 1]).flatten(1, -1).to_kind(Kind::Float))
+        self.net.forward(images)
     }
 }

@@ -43,7 +43,7 @@ fn save_policy() -> (Saved, Policy) {
     let dir = tempfile::tempdir().expect("tempdir");
     let encoder_path = dir.path().join("encoders/r18.safetensors");
     std::fs::create_dir_all(encoder_path.parent().expect("has parent")).expect("mkdir");
-    Encoder::generated(Backbone::Resnet18, 5, Compute::cpu()).save(&encoder_path).expect("save encoder");
+    mcr::policy::encoder::write_generated(Backbone::Resnet18, 5, &encoder_path).expect("save encoder");
     let encoder = Encoder::load(&encoder_path, Compute::cpu()).expect("load encoder");
     let sha256 = weights::file_sha256(&encoder_path).expect("hash");
     let enc_ref = EncoderRef { file: "../encoders/r18.safetensors".into(), sha256, backbone: Backbone::Resnet18, feature_dim: 512 };
@@ -91,7 +91,7 @@ fn bundle_mismatches_name_the_field_or_file() {
     Policy::load(&saved.bundle, Compute::cpu()).expect("restored bundle loads again");
 
     // A different encoder file under the same name: the hash catches it.
-    Encoder::generated(Backbone::Resnet18, 6, Compute::cpu()).save(&saved.encoder).expect("overwrite");
+    mcr::policy::encoder::write_generated(Backbone::Resnet18, 6, &saved.encoder).expect("overwrite");
     let err = load_err(&saved.bundle);
     assert!(matches!(Policy::load(&saved.bundle, Compute::cpu()), Err(PolicyError::EncoderHash { .. })), "{err}");
     assert!(err.contains("r18.safetensors"), "{err}");

@@ -249,7 +249,7 @@ pub fn random_policy(dir: &Path) -> std::path::PathBuf {
     use mcr::policy::bundle::{EncoderRef, Normalization};
     use mcr::policy::{Compute, Encoder, Head, Manifest, Policy};
     let encoder_path = dir.join("r18.safetensors");
-    Encoder::generated(mcr::weights::Backbone::Resnet18, 5, Compute::cpu()).save(&encoder_path).expect("save encoder");
+    mcr::policy::encoder::write_generated(mcr::weights::Backbone::Resnet18, 5, &encoder_path).expect("save encoder");
     let encoder = Encoder::load(&encoder_path, Compute::cpu()).expect("load encoder");
     let sha256 = mcr::weights::file_sha256(&encoder_path).expect("hash");
     let enc_ref = EncoderRef { file: "../r18.safetensors".into(), sha256, backbone: mcr::weights::Backbone::Resnet18, feature_dim: 512 };

@@ -131,7 +131,7 @@ const KNUCKLE: f64 = 0.2;
 /// around the start pose, so the policy's motion gets clamped.
 fn setup(dir: &Path, domain: u16) -> (std::path::PathBuf, std::path::PathBuf) {
     let encoder_path = dir.join("r18.safetensors");
-    Encoder::generated(Backbone::Resnet18, 11, Compute::cpu()).save(&encoder_path).expect("save encoder");
+    mcr::policy::encoder::write_generated(Backbone::Resnet18, 11, &encoder_path).expect("save encoder");
     let sha256 = weights::file_sha256(&encoder_path).expect("hash");
     let enc_ref = EncoderRef { file: "../r18.safetensors".into(), sha256, backbone: Backbone::Resnet18, feature_dim: 512 };
     let mut norm = Normalization::identity();

@@ -31,7 +31,7 @@ fn fixtures() -> &'static (PathBuf, PathBuf) {
         let demos = dir.join("demos");
         mcr_ok(&["collect", "--task", "lift", "--episodes", "30", "--out", demos.to_str().expect("utf-8")]);
         let encoder = dir.join("r18.safetensors");
-        Encoder::generated(Backbone::Resnet18, 0, Compute::cpu()).save(&encoder).expect("save encoder");
+        mcr::policy::encoder::write_generated(Backbone::Resnet18, 0, &encoder).expect("save encoder");
         (demos, encoder)
     })
 }
@@ -162,7 +162,7 @@ fn features_are_cached_by_episode_and_encoder_and_training_resumes() {
     let by_first = load_demos(&two, &encoder, &encoder_sha, &indicatif::ProgressBar::hidden()).expect("loads");
     assert_eq!((by_first.episodes.len(), by_first.cached), (2, 0));
     let other_path = other_file.path().join("r18b.safetensors");
-    Encoder::generated(Backbone::Resnet18, 1, Compute::cpu()).save(&other_path).expect("save");
+    mcr::policy::encoder::write_generated(Backbone::Resnet18, 1, &other_path).expect("save");
     let other = Encoder::load(&other_path, Compute::cpu()).expect("load");
     let sha = mcr::weights::file_sha256(&other_path).expect("hash");
     let third = load_demos(&two, &other, &sha, &indicatif::ProgressBar::hidden()).expect("loads");
