@@ -95,13 +95,16 @@ def peer(args):
         first = state["first_command"]
         if state["switch_at"] is None and first is not None and t - first >= args.settle_s:
             state["switch_at"] = t
-        if state["switch_at"] is not None and t >= state["switch_at"]:
+        if state["switch_at"] is not None and t >= state["switch_at"] and not state["done"]:
             if len(log["switches"]) == args.switches:
+                # The last segment ends here; the camera keeps running until the peer stops, so
+                # the node never sees a stale stream inside the timed window.
                 state["done"] = True
-                return
-            state["scene"] ^= 1
-            log["switches"].append(t)
-            state["switch_at"] += args.switch_s
+                log["end"] = t
+            else:
+                state["scene"] ^= 1
+                log["switches"].append(t)
+                state["switch_at"] += args.switch_s
         m = frames[state["scene"]]
         m.header.stamp = node.get_clock().now().to_msg()
         image_pub.publish(m)
@@ -121,11 +124,6 @@ def peer(args):
         rclpy.spin_once(node, timeout_sec=0.01)
         if state["first_command"] is None and time.monotonic() - t0 > args.ready_timeout_s:
             sys.exit(f"peer: no command arrived in {args.ready_timeout_s} s")
-    # The last segment's commands are still on their way.
-    end = time.monotonic() + args.switch_s / 2
-    while time.monotonic() < end:
-        rclpy.spin_once(node, timeout_sec=0.01)
-    log["end"] = time.monotonic() - t0
     with open(args.out, "w") as f:
         json.dump(log, f)
     node.destroy_node()
@@ -203,13 +201,15 @@ def reference(args):
     node.create_subscription(JointState, JOINTS_TOPIC, lambda m: latest.__setitem__("joints", m), qos_profile_sensor_data)
     pub = node.create_publisher(TwistStamped, CMD_TOPIC, 10)
 
-    compute_ms = []
+    compute_ms, frame_age_ms = [], []
 
     def step():
         if "image" not in latest or "joints" not in latest:
             return
         started = time.perf_counter()
         img, js = latest["image"], latest["joints"]
+        # How old the frame this step answers is, by its stamp (the peer's publish time).
+        frame_age_ms.append((node.get_clock().now().nanoseconds - (img.header.stamp.sec * 10**9 + img.header.stamp.nanosec)) / 1e6)
         frame = np.frombuffer(img.data, np.uint8).reshape(img.height, img.width, 3)
         by_name = dict(zip(js.name, js.position))
         q = [by_name[j] for j in JOINTS]
@@ -242,7 +242,8 @@ def reference(args):
         pass
     if compute_ms:
         # The same words as mcr's summary, for the driver to read from either log.
-        print(f"whole run: {len(compute_ms)} steps: inference p50 {rank(compute_ms, 50):.1f} / p99 {rank(compute_ms, 99):.1f} ms", file=sys.stderr)
+        print(f"whole run: {len(compute_ms)} steps: inference p50 {rank(compute_ms, 50):.1f} / p99 {rank(compute_ms, 99):.1f} ms; "
+              f"frame age at the step (by stamp) p50 {rank(frame_age_ms, 50):.1f} / p99 {rank(frame_age_ms, 99):.1f} ms", file=sys.stderr)
 
 
 # ------------------------------------------------------------------------------------ analysis
@@ -351,12 +352,14 @@ def main(args):
                 except subprocess.TimeoutExpired:
                     node.kill()
         results[name] = analyse(json.loads(out.read_text()), args.switch_s)
-        summary = re.findall(r"whole run.*?inference p50 ([0-9.]+) / p99 ([0-9.]+) ms", log_path.read_text())
-        results[name]["inference_p50_ms"], results[name]["inference_p99_ms"] = map(float, summary[-1]) if summary else (math.nan, math.nan)
-        if "error" in results[name]:
-            # Said with the node's own last words (mcr's summary names its holds and their causes).
-            lines = [re.sub(r"\x1b\[[0-9;]*m", "", line) for line in log_path.read_text().splitlines() if line.strip()]
-            results[name]["log_tail"] = lines[-2:]
+        lines = [re.sub(r"\x1b\[[0-9;]*m", "", line) for line in log_path.read_text().splitlines() if line.strip()]
+        # Both kinds of node end with a "whole run" summary (mcr's names its holds and their causes).
+        summary = [line[line.index("whole run"):] for line in lines if "whole run" in line]
+        results[name]["summary"] = summary[-1] if summary else "(no summary in its log)"
+        figures = re.findall(r"inference p50 ([0-9.]+) / p99 ([0-9.]+) ms", results[name]["summary"])
+        results[name]["inference_p50_ms"], results[name]["inference_p99_ms"] = map(float, figures[0]) if figures else (math.nan, math.nan)
+        if "error" in results[name] and not summary:
+            results[name]["log_tail"] = lines[-3:]
     report(results, args)
     if args.json:
         pathlib.Path(args.json).write_text(json.dumps(results, indent=2))
@@ -369,12 +372,15 @@ def report(results, args):
     for name, r in results.items():
         if "error" in r:
             print(f"{name:<22} no figures: {r['error']}")
-            for line in r["log_tail"]:
+            for line in r.get("log_tail", []):
                 print(f"{'':<22}   {line[:400]}")
             continue
         print(f"{name:<22} {r['rate_hz']:>7.2f}Hz {r['period_p99_ms']:>8.0f}ms {r['reaction_p50_ms']:>10.0f}ms {r['reaction_p90_ms']:>6.0f}ms "
               f"{r['reaction_max_ms']:>6.0f}ms {r['reacted']:>4}/{r['switches']:<3} {r['held']:>5} {r['inference_p50_ms']:>7.0f}/{r['inference_p99_ms']:<4.0f}ms  "
               f"{r['separation']:.1e} / {r['spread']:.1e}")
+    print("each node's own summary:")
+    for name, r in results.items():
+        print(f"  {name:<22} {r['summary'][:600]}")
     ok = {name: r for name, r in results.items() if "error" not in r}
     ref = ok.get("python fp32")
     if ref:

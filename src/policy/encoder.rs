@@ -150,7 +150,8 @@ fn generated_weights(backbone: Backbone, seed: i64, device: tch::Device) -> VarS
 }
 
 /// Write seeded random weights of `backbone` as an encoder file that [`Encoder::load`] reads:
-/// the same network [`Encoder::generated`] builds from `seed`.
+/// the same weights [`Encoder::generated`] draws from `seed` on the CPU (a GPU's generator
+/// draws others).
 pub fn write_generated(backbone: Backbone, seed: i64, path: &Path) -> Result<(), PolicyError> {
     let vs = generated_weights(backbone, seed, tch::Device::Cpu);
     let source = EncoderSource::Generated { seed };
