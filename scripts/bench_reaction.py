@@ -5,8 +5,10 @@ rclpy peer, for `mcr run` and for the Python node a user would write instead, in
 Roles (the first argument):
   peer       plays the RealSense (640x480 rgb8 at --camera-hz) and the UR driver (a still
              JointState at --joint-hz) and listens to the commands. Once commands have flowed
-             for --settle-s it switches the camera between two scenes every --switch-s, --switches
-             times, and writes every frame it published and every command it received to --out.
+             for --settle-s it switches the camera between two scenes --switches times, every
+             --switch-s ± 25 % (seeded: the same schedule for every node, every phase of its
+             cycle sampled), and writes every frame it published and every command it received
+             to --out.
   reference  the Python node: rclpy + PyTorch eager, the bundle's weights with the same
              preprocessing (PIL Resize 256, CenterCrop 224, ImageNet normalisation), proprio
              (UR5e DH forward kinematics) and head, a 10 Hz-style timer on the newest frame, and
@@ -77,6 +79,7 @@ def peer(args):
     image_pub = node.create_publisher(Image, IMAGE_TOPIC, reliable)
     joint_pub = node.create_publisher(JointState, JOINTS_TOPIC, reliable)
     frames = [Image(height=480, width=640, encoding="rgb8", step=640 * 3, data=s.tobytes()) for s in scenes()]
+    rng = np.random.default_rng(args.seed)
     t0 = time.monotonic()
     log = {"frames": [], "commands": [], "switches": []}
     state = {"first_command": None, "switch_at": None, "scene": 0, "done": False}
@@ -104,7 +107,10 @@ def peer(args):
             else:
                 state["scene"] ^= 1
                 log["switches"].append(t)
-                state["switch_at"] += args.switch_s
+                # A fixed interval would be a whole number of control periods, so every switch
+                # would land at the same point of the node's cycle: one phase measured 30 times.
+                # Intervals drawn from ±25 % sample every phase.
+                state["switch_at"] += args.switch_s * rng.uniform(0.75, 1.25)
         m = frames[state["scene"]]
         m.header.stamp = node.get_clock().now().to_msg()
         image_pub.publish(m)
@@ -267,26 +273,27 @@ def analyse(log, switch_s):
     # Scene 0 is on before the first switch; switch k turns scene (k + 1) % 2 on.
     settled = {0: [], 1: []}
     for k, (start, stop) in enumerate(zip(bounds, bounds[1:])):
-        settled[(k + 1) % 2].append(c[moving & (t >= start + switch_s / 2) & (t < stop)])
+        settled[(k + 1) % 2].append(c[moving & (t >= (start + stop) / 2) & (t < stop)])
     settled = {s: np.concatenate(v) for s, v in settled.items()}
     if any(len(v) == 0 for v in settled.values()):
         return {"error": f"{int((~moving).sum())} of {len(c)} commands were holds (zero), and a scene got no moving command in the second half of its segments"}
     level = {s: np.median(v, axis=0) for s, v in settled.items()}
     separation = float(np.linalg.norm(level[0] - level[1]))
-    # The largest distance of a settled command from its level, against the separation: a
-    # scene's commands must sit at one level for "moved to the new level" to mean anything.
-    spread = max(float(np.linalg.norm(v - level[s], axis=1).max()) for s, v in settled.items())
+    # How far settled commands sit from their level (90th percentile, so one late straggler does
+    # not void a run), against the separation: a scene's commands must sit at one level for
+    # "moved to the new level" to mean anything.
+    spread = max(float(np.percentile(np.linalg.norm(v - level[s], axis=1), 90)) for s, v in settled.items())
     if spread > separation / 2:
         return {"error": f"its commands do not settle on one level per scene (spread {spread:.1e} against {separation:.1e} between the scenes): "
-                         f"the node answers slower than the scene switches every {switch_s} s"}
+                         f"the node answers slower than the scene switches (every {switch_s} s ± 25 %)"}
     reactions = []
     for k, start in enumerate(switches):
         new, old = level[(k + 1) % 2], level[k % 2]
         after = np.nonzero(moving & (t >= start) & (np.linalg.norm(c - new, axis=1) < np.linalg.norm(c - old, axis=1)))[0]
         if len(after) and t[after[0]] < bounds[k + 1]:
             reactions.append((t[after[0]] - start) * 1e3)
-    if not reactions:
-        return {"error": "no command reached the new scene's level within any segment"}
+    if len(reactions) < len(switches) / 2:
+        return {"error": f"its commands reached the new scene's level within only {len(reactions)} of {len(switches)} segments"}
     timed = (t >= switches[0]) & (t < log["end"])
     within = t[timed]
     periods = np.diff(within) * 1e3
@@ -335,14 +342,14 @@ def main(args):
     chosen = [k for k in nodes if any(k.startswith(n) or k.replace(" ", "-").startswith(n) for n in args.nodes)] if args.nodes else list(nodes)
     results = {}
     for name in chosen:
-        print(f"[bench-reaction] {name}: {args.switches} scene switches every {args.switch_s} s", file=sys.stderr, flush=True)
+        print(f"[bench-reaction] {name}: {args.switches} scene switches every {args.switch_s} s ± 25 %", file=sys.stderr, flush=True)
         log_path = workdir / (name.replace(" ", "-") + ".log")
         with open(log_path, "w") as log_file:
             env = dict(os.environ, RUST_LOG="mcr=info", PYTHONUNBUFFERED="1")
             node = subprocess.Popen([str(a) for a in nodes[name]], stderr=log_file, stdout=log_file, env=env)
             out = workdir / (name.replace(" ", "-") + ".json")
             try:
-                subprocess.run([sys.executable, __file__, "peer", "--out", out, "--switches", str(args.switches), "--switch-s", str(args.switch_s),
+                subprocess.run([sys.executable, __file__, "peer", "--out", out, "--switches", str(args.switches), "--switch-s", str(args.switch_s), "--seed", str(args.seed),
                                 "--joint-hz", str(args.joint_hz), "--camera-hz", str(args.camera_hz), "--joints", *map(str, home)],
                                check=True, stdout=subprocess.DEVNULL, env=env)
             finally:
@@ -366,7 +373,7 @@ def main(args):
 
 
 def report(results, args):
-    print(f"reaction to a scene change (frame publish → first command at the new level), {args.switches} switches, "
+    print(f"reaction to a scene change (frame publish → first command at the new level), {args.switches} switches {args.switch_s:g} s ± 25 % apart, "
           f"{args.camera_hz:g} Hz camera, {args.joint_hz:g} Hz joints, {args.rate_hz:g} Hz policy, {args.threads} libtorch threads")
     print(f"{'node':<22} {'rate held':>9} {'period p99':>10} {'reaction p50':>12} {'p90':>8} {'max':>8} {'reacted':>8} {'held':>5} {'compute p50/p99':>16}  levels apart / spread")
     for name, r in results.items():
@@ -403,6 +410,7 @@ def cli():
     p.add_argument("--knuckle", type=float, default=0.0)
     p.add_argument("--switches", type=int, default=30)
     p.add_argument("--switch-s", type=float, default=1.0)
+    p.add_argument("--seed", type=int, default=0)
     p.add_argument("--settle-s", type=float, default=3.0)
     p.add_argument("--camera-hz", type=float, default=30.0)
     p.add_argument("--joint-hz", type=float, default=500.0)
@@ -421,7 +429,8 @@ def cli():
     m.add_argument("--rate-hz", type=float, default=10.0, help="the bundle's and the loops' control rate")
     m.add_argument("--threads", type=int, default=2, help="libtorch threads of every node")
     m.add_argument("--switches", type=int, default=30, help="scene switches timed per node")
-    m.add_argument("--switch-s", type=float, default=1.0, help="seconds between switches")
+    m.add_argument("--switch-s", type=float, default=1.0, help="mean seconds between switches (each drawn within ±25 %%, seeded)")
+    m.add_argument("--seed", type=int, default=0, help="of the switch schedule")
     m.add_argument("--camera-hz", type=float, default=30.0)
     m.add_argument("--joint-hz", type=float, default=500.0, help="the UR driver publishes at 500 Hz")
     m.add_argument("--nodes", nargs="*", help="run only these (prefixes: mcr, python, 'mcr run fp32', ...)")
