@@ -81,6 +81,15 @@ pub fn bundle(args: &BenchBundleArgs) -> anyhow::Result<()> {
     if args.out.exists() {
         anyhow::bail!("{} already exists; name a new folder", args.out.display());
     }
+    let written = write_bundle(args);
+    if written.is_err() {
+        // The folder did not exist before: leave nothing half-written behind.
+        let _ = std::fs::remove_dir_all(&args.out);
+    }
+    written
+}
+
+fn write_bundle(args: &BenchBundleArgs) -> anyhow::Result<()> {
     let encoder_path = match &args.encoder {
         Some(path) => std::fs::canonicalize(path).with_context(|| format!("encoder {}", path.display()))?,
         None => {

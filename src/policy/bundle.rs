@@ -119,8 +119,11 @@ impl Manifest {
         Ok(manifest)
     }
 
+    /// Write `dir/policy.toml`; a manifest [`Manifest::read`] would refuse is refused here, before
+    /// anything is written.
     pub fn write(&self, dir: &Path) -> Result<(), PolicyError> {
         let path = dir.join(MANIFEST_FILE);
+        self.validate().map_err(|(field, why)| PolicyError::Field { path: path.clone(), field, why })?;
         let io = |e: std::io::Error| PolicyError::Bundle { path: path.clone(), why: e.to_string() };
         std::fs::create_dir_all(dir).map_err(io)?;
         let text = toml::to_string_pretty(self).map_err(|e| PolicyError::Bundle { path: path.clone(), why: e.to_string() })?;

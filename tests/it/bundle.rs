@@ -176,6 +176,10 @@ fn the_benchmark_bundle_runs_and_its_commands_follow_the_scene_inside_every_limi
     assert!(out.contains("never on a robot"), "{out}");
     let again = crate::common::mcr_err(&["bench", "bundle", &path(&generated)]);
     assert!(again.contains("already exists"), "{again}");
+    let stalled = dir.path().join("zero-rate");
+    let zero = crate::common::mcr_err(&["bench", "bundle", &path(&stalled), "--backbone", "resnet18", "--rate-hz", "0"]);
+    assert!(zero.contains("control_rate_hz"), "a bundle mcr run would refuse must not be written: {zero}");
+    assert!(!stalled.exists(), "a refused bundle leaves no folder behind");
     // The same encoder by path, and the same seed for the head: the same policy.
     let by_path = dir.path().join("by-path");
     crate::common::mcr_ok(&["bench", "bundle", &path(&by_path), "--encoder", &path(&generated.join("encoder.safetensors"))]);
