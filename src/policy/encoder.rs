@@ -182,27 +182,29 @@ impl Encoder {
     /// features agree with fp32's on [`reference_batch`], fp32 otherwise. The file's weights
     /// (`vs`) are dropped once folded.
     fn resolved(mut vs: VarStore, backbone: Backbone, source: EncoderSource, compute: Compute) -> Result<Encoder, PolicyError> {
-        let precision = match compute.precision {
+        let net = match compute.precision {
             Precision::Auto if !native_bf16(compute.device) => {
                 tracing::info!("encoder in fp32: {:?} has no native bf16 (AVX-512 BF16 or AMX), where bf16 is slower than fp32", compute.device);
-                Precision::Fp32
+                Folded::new(&mut vs, backbone, Precision::Fp32)
             }
             Precision::Auto => {
-                let bf16 = Folded::new(&mut vs, backbone, Precision::Bf16);
-                let cosine = bf16.agreement_with(&Folded::new(&mut vs, backbone, Precision::Fp32))?;
+                // Both networks are needed for the check; the one that passes is the one that runs.
+                let (bf16, fp32) = (Folded::new(&mut vs, backbone, Precision::Bf16), Folded::new(&mut vs, backbone, Precision::Fp32));
+                let cosine = bf16.agreement_with(&fp32)?;
                 if cosine >= BF16_MIN_COSINE {
                     tracing::info!(
                         "encoder in bf16: native on {:?}, and its features agree with fp32's to cosine {cosine:.5} on the reference batch",
                         compute.device
                     );
-                    return Ok(Encoder { net: bf16, source });
+                    bf16
+                } else {
+                    tracing::warn!("encoder in fp32: its bf16 features agree with fp32's only to cosine {cosine:.5} on the reference batch (at least {BF16_MIN_COSINE} needed)");
+                    fp32
                 }
-                tracing::warn!("encoder in fp32: its bf16 features agree with fp32's only to cosine {cosine:.5} on the reference batch (at least {BF16_MIN_COSINE} needed)");
-                Precision::Fp32
             }
-            p => p,
+            p => Folded::new(&mut vs, backbone, p),
         };
-        Ok(Encoder { net: Folded::new(&mut vs, backbone, precision), source })
+        Ok(Encoder { net, source })
     }
 
     /// The number format it runs in (`auto` resolved).
