@@ -35,24 +35,15 @@ import tomllib
 import numpy as np
 
 # 900 KB frames need a larger socket buffer than Linux's default for Fast DDS (README).
-FASTDDS_PROFILE = """<?xml version="1.0" encoding="UTF-8"?>
-<profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
-  <participant profile_name="big_buffers" is_default_profile="true">
-    <rtps><listenSocketBufferSize>4194304</listenSocketBufferSize></rtps>
-  </participant>
-</profiles>
-"""
+FASTDDS_PROFILE = pathlib.Path(__file__).resolve().parent.parent / "launch_configs" / "fastdds-big-buffers.xml"
 JOINTS = ["shoulder_pan_joint", "shoulder_lift_joint", "elbow_joint", "wrist_1_joint", "wrist_2_joint", "wrist_3_joint"]
 GRIPPER_JOINT = "robotiq_85_left_knuckle_joint"
 IMAGE_TOPIC, JOINTS_TOPIC, CMD_TOPIC = "/camera/camera/color/image_raw", "/joint_states", "/servo_node/delta_twist_cmds"
 
 
-def use_big_buffers(folder):
-    path = os.path.join(folder, "fastdds.xml")
-    with open(path, "w") as f:
-        f.write(FASTDDS_PROFILE)
-    os.environ["FASTRTPS_DEFAULT_PROFILES_FILE"] = path
-    os.environ["FASTDDS_DEFAULT_PROFILES_FILE"] = path
+def use_big_buffers():
+    os.environ["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(FASTDDS_PROFILE)
+    os.environ["FASTDDS_DEFAULT_PROFILES_FILE"] = str(FASTDDS_PROFILE)
 
 
 def scenes():
@@ -72,7 +63,7 @@ def peer(args):
     from geometry_msgs.msg import TwistStamped
     from sensor_msgs.msg import Image, JointState
 
-    use_big_buffers(os.path.dirname(os.path.abspath(args.out)))
+    use_big_buffers()
     rclpy.init()
     node = rclpy.create_node("mcr_reaction_peer")
     reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
@@ -199,7 +190,7 @@ def reference(args):
     limits = tomllib.loads(pathlib.Path(args.limits).read_text())
     pre = T.Compose([T.Resize(256), T.CenterCrop(224), T.ToTensor(), T.Normalize(mean=[0.485, 0.456, 0.406], std=[0.229, 0.224, 0.225])])
 
-    use_big_buffers(args.workdir)
+    use_big_buffers()
     rclpy.init()
     node = rclpy.create_node("python_reference_policy")
     latest = {}
@@ -335,7 +326,7 @@ def main(args):
     nodes = {
         "mcr run fp32": [args.mcr, "run", "--config", mcr_config(repo, workdir, "fp32", args.rate_hz, args.threads), "--policy", args.policy],
         "mcr run bf16": [args.mcr, "run", "--config", mcr_config(repo, workdir, "bf16", args.rate_hz, args.threads), "--policy", args.policy],
-        "python fp32": [sys.executable, __file__, "reference", "--policy", args.policy, "--limits", limits, "--workdir", workdir,
+        "python fp32": [sys.executable, __file__, "reference", "--policy", args.policy, "--limits", limits,
                         "--threads", str(args.threads), "--gripper-closed-rad", str(closed)],
     }
     nodes["python bf16 autocast"] = nodes["python fp32"] + ["--bf16"]
@@ -418,7 +409,6 @@ def cli():
     r = sub.add_parser("reference", help="the Python policy node (rclpy + PyTorch eager)")
     r.add_argument("--policy", required=True)
     r.add_argument("--limits", required=True)
-    r.add_argument("--workdir", required=True)
     r.add_argument("--threads", type=int, default=2)
     r.add_argument("--gripper-closed-rad", type=float, default=0.7929)
     r.add_argument("--bf16", action="store_true")

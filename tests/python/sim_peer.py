@@ -29,15 +29,9 @@ def stamp_ns(h):
     return h.stamp.sec * 1_000_000_000 + h.stamp.nanosec
 
 
-# 640x480 rgb8 frames are 900 KB: with the kernel's default 208 KB socket buffer Fast DDS drops
-# fragments of nearly every one, so ask for 4 MB, as the README tells a real cell's users to.
-PROFILE = """<?xml version="1.0" encoding="UTF-8"?>
-<profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
-  <participant profile_name="big_buffers" is_default_profile="true">
-    <rtps><listenSocketBufferSize>4194304</listenSocketBufferSize></rtps>
-  </participant>
-</profiles>
-"""
+# 640x480 rgb8 frames are 900 KB: Fast DDS needs a 4 MB socket buffer for them, the profile the
+# README gives a real cell's users.
+PROFILE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "launch_configs", "fastdds-big-buffers.xml")
 
 
 def main():
@@ -46,11 +40,8 @@ def main():
     ap.add_argument("--out", required=True)
     args = ap.parse_args()
 
-    profile = args.out + ".fastdds.xml"
-    with open(profile, "w") as f:
-        f.write(PROFILE)
-    os.environ["FASTRTPS_DEFAULT_PROFILES_FILE"] = profile
-    os.environ["FASTDDS_DEFAULT_PROFILES_FILE"] = profile
+    os.environ["FASTRTPS_DEFAULT_PROFILES_FILE"] = PROFILE
+    os.environ["FASTDDS_DEFAULT_PROFILES_FILE"] = PROFILE
     rclpy.init()
     node = rclpy.create_node("mcr_sim_peer")
     deep = QoSProfile(depth=2000, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
