@@ -1,9 +1,10 @@
 #!/usr/bin/env bash
 # Sets up everything mcr needs on a Debian machine and builds the release binary.
 #
-# Idempotent: what it downloads is cached outside the checkout (in $MCR_CACHE, default
-# ~/.cache/mcr, keyed by the pinned versions) and linked in through git-ignored paths, so a second
-# run, or a fresh clone on the same machine, takes seconds plus the cargo build.
+# Idempotent: what it downloads and builds is cached outside the checkout (in $MCR_CACHE, default
+# ~/.cache/mcr, keyed by the pinned versions and the toolchain) and linked in through git-ignored
+# paths (.venv, target, .cargo/config.toml), so a second run, or a fresh clone on the same
+# machine, takes seconds plus the build of mcr itself.
 set -euo pipefail
 
 ROOT=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
@@ -53,14 +54,47 @@ else
   say "Python environment up to date ($VENV)"
 fi
 # mujoco-rs links -lmujoco; the wheel ships only the versioned file.
-MJ_DIR="$VENV/lib/python3.11/site-packages/mujoco"
-ln -sfn libmujoco.so.3.17.0 "$MJ_DIR/libmujoco.so"
-# .cargo/config.toml points LIBTORCH and MUJOCO_DYNAMIC_LINK_DIR into .venv; build.rs puts those
-# paths into every binary's rpath.
+SITE="$VENV/lib/python3.11/site-packages"
+ln -sfn libmujoco.so.3.17.0 "$SITE/mujoco/libmujoco.so"
 ln -sfn "$VENV" "$ROOT/.venv"
 
+# --- One build shared by every checkout on this machine ---------------------------------------
+# A fresh clone (CI's, a second worktree) reuses the build the last one made instead of spending
+# 20-40 minutes on the ≈600 dependencies again: `target` links to a folder in the cache keyed by
+# the toolchain and the Python environment (the libtorch and libmujoco the build links). The
+# lockfile is left out of the key on purpose: cargo rebuilds exactly what a changed lockfile
+# changes. The native-library paths cargo passes to the build scripts are the cache's absolute
+# ones, the same in every clone (a per-clone path would re-run torch-sys's C++ build and every
+# crate above it); build.rs puts them into the binaries' rpath, so a binary does not name the
+# checkout it was built in.
+toolchain=$(rustc -vV | sha256sum | cut -c1-16)
+TARGET="$CACHE/target-$toolchain-$key"
+mkdir -p "$TARGET"
+if [ -e "$ROOT/target" ] && [ ! -L "$ROOT/target" ]; then
+  say "leaving the checkout's own target/ folder as it is (remove it to share the cached build)"
+else
+  ln -sfn "$TARGET" "$ROOT/target"
+fi
+touch "$TARGET"
+# Builds for other toolchains or environments: keep the newest other one, remove the rest (each
+# is several GB).
+for old in $(ls -1dt "$CACHE"/target-* | grep -vxF "$TARGET" | tail -n +2 || true); do
+  say "removing the stale build $old"
+  rm -rf "$old"
+done
+mkdir -p "$ROOT/.cargo"
+cat > "$ROOT/.cargo/config.toml" <<TOML
+# Written by scripts/setup.sh (git-ignored): where the build finds the native libraries, the
+# cache's Python environment (the same path for every checkout, so they share one build).
+# torch-sys reads LIBTORCH at build time, mujoco-rs MUJOCO_DYNAMIC_LINK_DIR; build.rs adds both
+# to the binaries' rpath, so nothing needs LD_LIBRARY_PATH at run time.
+[env]
+LIBTORCH = "$SITE/torch"
+MUJOCO_DYNAMIC_LINK_DIR = "$SITE/mujoco"
+TOML
+
 # --- The release binary ---------------------------------------------------------------------
-say "building mcr (release; a clean build takes about 20 minutes on 2 cores)"
+say "building mcr (release; a clean build takes about 20 minutes on 2 cores, a clone of a built checkout on this machine about 2)"
 cd "$ROOT"
 cargo build --release --locked
 say "ready: $ROOT/target/release/mcr"

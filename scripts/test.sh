@@ -15,12 +15,27 @@ CLIPPY_DRIVER=$(command -v clippy-driver) || {
 }
 export RUSTC_WORKSPACE_WRAPPER="$CLIPPY_DRIVER"
 export CLIPPY_ARGS="-D__CLIPPY_HACKERY__warnings__CLIPPY_HACKERY__"
+# Per-phase wall times, printed at the end (and on failure) so CI's budget can be read off a log.
+PHASES=()
+phase_start=$SECONDS
+phase() {
+    PHASES+=("$(printf '%-58s %5d s' "$1" $((SECONDS - phase_start)))")
+    phase_start=$SECONDS
+}
+report() {
+    echo "[test] phase times:" >&2
+    for p in "${PHASES[@]}"; do echo "[test]   $p" >&2; done
+    echo "[test]   total $SECONDS s" >&2
+}
+trap report EXIT
 "$ROOT/scripts/setup.sh"
+phase "setup (packages, venv, release build of mcr)"
 cd "$ROOT"
 echo "[test] cargo fmt --check" >&2
 cargo fmt --check
 echo "[test] clippy -D warnings on all targets, in the release build of the tests" >&2
 cargo test --release --locked --no-run
+phase "fmt, clippy and the release build of the tests"
 if [ $# -gt 0 ]; then
     # A filter or test-harness flags from the caller: one run, as given.
     exec cargo test --release --locked -- "$@"
@@ -35,5 +50,7 @@ fi
 echo "[test] 1/2: all but the real-time DDS tests" >&2
 OMP_NUM_THREADS=${OMP_NUM_THREADS:-$(( $(nproc) / 2 > 1 ? $(nproc) / 2 : 1 ))} \
     cargo test --release --locked -- --test-threads=2 --skip ros:: --skip failsafe:: --skip teleop::
+phase "1/2: all but the real-time DDS tests"
 echo "[test] 2/2: the real-time DDS tests, one at a time" >&2
 cargo test --release --locked -- --test-threads=1 ros:: failsafe:: teleop::
+phase "2/2: the real-time DDS tests"
