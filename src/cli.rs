@@ -612,7 +612,8 @@ pub struct BenchSimArgs {
 
 #[derive(Debug, Args)]
 pub struct BenchLoopArgs {
-    /// Launch config whose loop is measured (its output interface is forced to twist).
+    /// Launch config whose loop is measured (its output interface is forced to twist, and every
+    /// topic to a private /mcr_bench_loop/… name: the policy is random).
     #[arg(long, default_value = "launch_configs/robot.toml")]
     pub config: PathBuf,
     /// Frames to time, after --warmup.

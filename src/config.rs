@@ -138,6 +138,24 @@ pub struct OutputSection {
     /// when commands stop (the forward velocity controller has none).
     #[serde(default)]
     pub external_timeout_ms: Option<u64>,
+    /// twist only, and required there: MoveIt Servo's `incoming_command_timeout` on this cell,
+    /// how long Servo carries the last twist on its own. The safety filter checks every twist
+    /// over that long, so it must be what Servo really has.
+    #[serde(default)]
+    pub servo_timeout_ms: Option<u64>,
+}
+
+impl OutputSection {
+    /// How long the robot's side carries a twist or a joint velocity on its own once commands
+    /// stop (the config's validation makes sure the interface's field is there).
+    pub fn carried_for(&self, period: std::time::Duration) -> std::time::Duration {
+        let ms = match self.interface {
+            OutputInterface::Twist => self.servo_timeout_ms,
+            OutputInterface::JointVelocity => self.external_timeout_ms,
+            OutputInterface::JointTrajectory | OutputInterface::Pose => None,
+        };
+        ms.map_or(period, std::time::Duration::from_millis)
+    }
 }
 
 /// Calibration files, relative to the launch config's folder.
@@ -323,6 +341,22 @@ pub fn read_toml<T: DeserializeOwned>(path: &Path) -> Result<T, ConfigError> {
 /// Range checks: `Err((field, why))`.
 type Check = Result<(), (String, String)>;
 
+/// The largest message the patched RustDDS reassembles (vendor/rustdds, `MAX_SAMPLE_BYTES`).
+const MAX_DDS_SAMPLE_BYTES: u64 = 64 << 20;
+
+/// The longest any robot-side deadman may carry a command: past this, a dead mcr is a robot
+/// moving on its own for too long, whatever the filter allows per second.
+const MAX_HORIZON_S: f64 = 1.0;
+
+/// `v` finite and in `range`, or the field named with the range.
+fn within(field: &str, v: f64, range: std::ops::RangeInclusive<f64>, unit: &str) -> Check {
+    if v.is_finite() && range.contains(&v) {
+        Ok(())
+    } else {
+        Err((field.into(), format!("is {v}, expected {} to {} {unit}", range.start(), range.end())))
+    }
+}
+
 fn positive(field: &str, v: f64) -> Check {
     if v.is_finite() && v > 0.0 {
         Ok(())
@@ -341,12 +375,10 @@ fn topic(field: &str, t: &str) -> Check {
 
 impl RobotConfig {
     fn validate(&self) -> Check {
-        positive("control.rate_hz", self.control.rate_hz)?;
-        if self.control.rate_hz > 100.0 {
-            return Err(("control.rate_hz".into(), format!("is {}, expected at most 100", self.control.rate_hz)));
-        }
+        // Below 5 Hz every deadman horizon in periods is seconds of unsupervised motion.
+        within("control.rate_hz", self.control.rate_hz, 5.0..=100.0, "Hz")?;
         positive("control.summary_period_s", self.control.summary_period_s)?;
-        positive("gripper.closed_position_rad", self.gripper.closed_position_rad)?;
+        within("gripper.closed_position_rad", self.gripper.closed_position_rad, 0.01..=std::f64::consts::PI, "rad")?;
         topic("camera.image_topic", &self.camera.image_topic)?;
         topic("joints.topic", &self.joints.topic)?;
         topic("gripper.command_topic", &self.gripper.command_topic)?;
@@ -358,6 +390,20 @@ impl RobotConfig {
                 format!("is {}, expected 1.5 to 5 (one period of motion, then a ramp to rest)", o.trajectory_horizon_periods),
             ));
         }
+        // At 5 Hz or more, 5 periods are at most MAX_HORIZON_S: a trajectory's deadman is capped
+        // in seconds by the two ranges together.
+        match (o.interface, o.servo_timeout_ms) {
+            (OutputInterface::Twist, None) => {
+                return Err((
+                    "output.servo_timeout_ms".into(),
+                    "is missing: state MoveIt Servo's incoming_command_timeout on this cell (the README's bring-up sets 200 ms); the safety filter checks every twist over that long".into(),
+                ))
+            }
+            (OutputInterface::Twist, Some(ms)) if ms == 0 || ms as f64 > MAX_HORIZON_S * 1e3 => {
+                return Err(("output.servo_timeout_ms".into(), format!("is {ms}, expected 1 to {}", MAX_HORIZON_S * 1e3)))
+            }
+            _ => {}
+        }
         match (o.interface, o.external_timeout_ms) {
             (OutputInterface::JointVelocity, None) => {
                 return Err((
@@ -365,7 +411,9 @@ impl RobotConfig {
                     "is missing: a forward velocity controller keeps its last command if mcr dies; use interface = \"joint_trajectory\", or name the timeout of the watchdog that protects this controller".into(),
                 ))
             }
-            (OutputInterface::JointVelocity, Some(ms)) if ms == 0 || ms > 1000 => return Err(("output.external_timeout_ms".into(), format!("is {ms}, expected 1 to 1000"))),
+            (OutputInterface::JointVelocity, Some(ms)) if ms == 0 || ms as f64 > MAX_HORIZON_S * 1e3 => {
+                return Err(("output.external_timeout_ms".into(), format!("is {ms}, expected 1 to {}", MAX_HORIZON_S * 1e3)))
+            }
             (OutputInterface::JointVelocity, Some(_)) | (_, None) => {}
             (_, Some(_)) => return Err(("output.external_timeout_ms".into(), "is only for interface = \"joint_velocity\"".into())),
         }
@@ -375,6 +423,18 @@ impl RobotConfig {
         }
         if !(16..=16384).contains(&c.max_width) || !(16..=16384).contains(&c.max_height) {
             return Err(("camera.max_width / camera.max_height".into(), format!("are {} and {}, expected 16 to 16384", c.max_width, c.max_height)));
+        }
+        // The biggest frame (4 bytes a pixel) must fit in the largest sample DDS reassembles
+        // (vendor/README.md): a bigger one would be dropped below mcr, never refused by it.
+        let frame_bytes = u64::from(c.max_width) * u64::from(c.max_height) * 4;
+        if frame_bytes > MAX_DDS_SAMPLE_BYTES {
+            return Err((
+                "camera.max_width / camera.max_height".into(),
+                format!(
+                    "are {} and {}: a 4-byte frame of that size is {frame_bytes} bytes, above the {MAX_DDS_SAMPLE_BYTES} DDS reassembles for one message",
+                    c.max_width, c.max_height
+                ),
+            ));
         }
         if !(c.max_aspect.is_finite() && (1.0..=16.0).contains(&c.max_aspect)) {
             return Err(("camera.max_aspect".into(), format!("is {}, expected 1 to 16", c.max_aspect)));
@@ -429,25 +489,36 @@ impl SimConfig {
     }
 }
 
+/// The UR5e's own joint range (±2π, a little slack for the rounded figures people write).
+const UR5E_JOINT_RANGE_RAD: f64 = std::f64::consts::TAU + 1e-3;
+/// The UR5e's fastest joint speed (its data sheet: 180°/s).
+const UR5E_JOINT_SPEED_RAD_S: f64 = std::f64::consts::PI;
+
 fn validate_limits(l: &Limits) -> Check {
+    let range = -UR5E_JOINT_RANGE_RAD..=UR5E_JOINT_RANGE_RAD;
     for i in 0..6 {
-        if l.joint_min_rad[i].partial_cmp(&l.joint_max_rad[i]) != Some(std::cmp::Ordering::Less) {
+        within(&format!("joint_min_rad[{i}]"), l.joint_min_rad[i], range.clone(), "rad (the UR5e's ±2π)")?;
+        within(&format!("joint_max_rad[{i}]"), l.joint_max_rad[i], range.clone(), "rad (the UR5e's ±2π)")?;
+        if l.joint_min_rad[i] >= l.joint_max_rad[i] {
             return Err((format!("joint_min_rad[{i}]"), format!("{} is not below joint_max_rad[{i}] {}", l.joint_min_rad[i], l.joint_max_rad[i])));
         }
-        positive(&format!("joint_speed_max_rad_s[{i}]"), l.joint_speed_max_rad_s[i])?;
+        within(&format!("joint_speed_max_rad_s[{i}]"), l.joint_speed_max_rad_s[i], 0.001..=UR5E_JOINT_SPEED_RAD_S, "rad/s (the UR5e's maximum)")?;
     }
-    positive("max_linear_m_s", l.max_linear_m_s)?;
-    positive("max_angular_rad_s", l.max_angular_rad_s)?;
-    positive("ik_damping", l.ik_damping)?;
-    if l.max_linear_m_s > 1.0 {
-        return Err(("max_linear_m_s".into(), format!("is {}, above the 1 m/s mcr allows for learned policies", l.max_linear_m_s)));
-    }
+    within("max_linear_m_s", l.max_linear_m_s, 0.001..=1.0, "m/s (1 m/s is the most mcr allows for learned policies)")?;
+    within("max_angular_rad_s", l.max_angular_rad_s, 0.001..=UR5E_JOINT_SPEED_RAD_S, "rad/s")?;
+    // Much damping and the IK no longer goes where it is asked; none and it explodes at singularities.
+    within("ik_damping", l.ik_damping, 0.001..=0.2, "")?;
+    within("singularity_margin_rad", l.singularity_margin_rad, 0.01..=0.5, "rad")?;
+    within("shoulder_singularity_margin_m", l.shoulder_singularity_margin_m, 0.005..=0.3, "m")?;
     Ok(())
 }
 
 fn validate_workspace(w: &Workspace) -> Check {
     for i in 0..3 {
-        if w.min_m[i].partial_cmp(&w.max_m[i]) != Some(std::cmp::Ordering::Less) {
+        // The UR5e reaches 0.85 m: a face much further out is no face at all.
+        within(&format!("min_m[{i}]"), w.min_m[i], -2.0..=2.0, "m")?;
+        within(&format!("max_m[{i}]"), w.max_m[i], -2.0..=2.0, "m")?;
+        if w.min_m[i] >= w.max_m[i] {
             return Err((format!("min_m[{i}]"), format!("{} is not below max_m[{i}] {}", w.min_m[i], w.max_m[i])));
         }
     }
@@ -635,6 +706,58 @@ mod tests {
         assert!(e.to_string().contains("camera.max_aspect"), "{e}");
         let e = RobotSetup::load(&write_variant(dir.path(), "d435i.toml", "missing.toml")).expect_err("missing calib");
         assert!(e.to_string().contains("missing.toml"), "{e}");
+    }
+
+    #[test]
+    fn unsafe_values_are_refused_naming_the_file_the_field_and_the_range() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        // The launch config: rates, horizons, the gripper, Servo's timeout.
+        for (from, to, field) in [
+            ("rate_hz = 10.0", "rate_hz = 0.01", "control.rate_hz"),
+            ("closed_position_rad = 0.7929", "closed_position_rad = 1e9", "gripper.closed_position_rad"),
+            ("servo_timeout_ms = 250", "# no Servo timeout", "output.servo_timeout_ms"),
+            ("servo_timeout_ms = 250", "servo_timeout_ms = 5000", "output.servo_timeout_ms"),
+        ] {
+            let e = RobotSetup::load(&write_variant(dir.path(), from, to)).expect_err(field);
+            assert!(e.to_string().contains(field) && e.to_string().contains("robot.toml"), "{field}: {e}");
+        }
+        // A trajectory's horizon: 5 periods at 5 Hz (1 s, the cap) is the longest there is.
+        let path = write_variant(dir.path(), "interface = \"twist\"", "interface = \"joint_trajectory\"");
+        let text = std::fs::read_to_string(&path).expect("read");
+        std::fs::write(&path, text.replace("rate_hz = 10.0", "rate_hz = 5.0").replace("trajectory_horizon_periods = 2.0", "trajectory_horizon_periods = 5.0"))
+            .expect("write");
+        RobotSetup::load(&path).expect("5 periods at 5 Hz is 1 s: allowed");
+        // The calibration files: limits and box that are not finite, not physical, or unsafe.
+        let limits = std::fs::read_to_string(repo().join("calib/ur5e_limits.toml")).expect("limits");
+        let workspace = std::fs::read_to_string(repo().join("calib/workspace.toml")).expect("workspace");
+        let config = write_variant(dir.path(), "../calib/ur5e_limits.toml", &dir.path().join("limits.toml").display().to_string());
+        let text = std::fs::read_to_string(&config)
+            .expect("config")
+            .replace(&repo().join("calib/workspace.toml").display().to_string(), &dir.path().join("workspace.toml").display().to_string());
+        std::fs::write(&config, text).expect("config");
+        std::fs::write(dir.path().join("workspace.toml"), &workspace).expect("workspace");
+        std::fs::write(dir.path().join("limits.toml"), &limits).expect("limits");
+        RobotSetup::load(&config).expect("the shipped calibration");
+        for (from, to, field) in [
+            ("joint_max_rad = [6.2832,", "joint_max_rad = [inf,", "joint_max_rad[0]"),
+            ("joint_min_rad = [-6.2832,", "joint_min_rad = [-30.0,", "joint_min_rad[0]"),
+            ("joint_speed_max_rad_s = [1.0,", "joint_speed_max_rad_s = [40.0,", "joint_speed_max_rad_s[0]"),
+            ("max_angular_rad_s = 1.0", "max_angular_rad_s = 100.0", "max_angular_rad_s"),
+            ("ik_damping = 0.02", "ik_damping = 1e6", "ik_damping"),
+            ("singularity_margin_rad = 0.1", "singularity_margin_rad = 0.0", "singularity_margin_rad"),
+        ] {
+            assert!(limits.contains(from), "ur5e_limits.toml has no {from:?}");
+            std::fs::write(dir.path().join("limits.toml"), limits.replace(from, to)).expect("write");
+            let e = RobotSetup::load(&config).expect_err(field);
+            assert!(e.to_string().contains(field) && e.to_string().contains("limits.toml") && e.to_string().contains("expected"), "{field}: {e}");
+        }
+        std::fs::write(dir.path().join("limits.toml"), &limits).expect("limits");
+        for (from, to, field) in [("min_m = [-0.80,", "min_m = [-inf,", "min_m[0]"), ("max_m = [0.80, 0.80, 0.80]", "max_m = [0.80, 0.80, 1e9]", "max_m[2]")] {
+            assert!(workspace.contains(from), "workspace.toml has no {from:?}");
+            std::fs::write(dir.path().join("workspace.toml"), workspace.replace(from, to)).expect("write");
+            let e = RobotSetup::load(&config).expect_err(field);
+            assert!(e.to_string().contains(field) && e.to_string().contains("workspace.toml"), "{field}: {e}");
+        }
     }
 
     #[test]

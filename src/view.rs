@@ -524,8 +524,13 @@ mod sink {
                     self.series("command/gripper", &[*g])?;
                 }
             }
-            let clamps =
-                [(s.clamps.speed, "speed"), (s.clamps.workspace, "workspace"), (s.clamps.joint_speed, "joint speed"), (s.clamps.joint_limit, "joint limit")];
+            let clamps = [
+                (s.clamps.speed, "speed"),
+                (s.clamps.workspace, "workspace"),
+                (s.clamps.joint_speed, "joint speed"),
+                (s.clamps.joint_limit, "joint limit"),
+                (s.clamps.singularity, "singularity"),
+            ];
             let clamped: Vec<&str> = clamps.iter().filter(|(on, _)| *on).map(|(_, name)| *name).collect();
             if !clamped.is_empty() {
                 self.event(s.step, s.stamp_ns, Level::Info, &format!("the safety filter clamped: {}", clamped.join(", ")))?;

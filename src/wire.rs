@@ -38,3 +38,13 @@ pub enum Outbound {
 pub fn wall_ns() -> i64 {
     std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos() as i64).unwrap_or(0)
 }
+
+/// Log times for recordings: the wall clock as it read the first time this was called, moved on
+/// by the monotonic clock since. Recorded samples are paired by log time (frames with actions),
+/// so an NTP step of the wall clock mid-episode must not move some of them; message stamps keep
+/// the wall clock ([`wall_ns`]).
+pub fn log_ns() -> i64 {
+    static ANCHOR: std::sync::OnceLock<(std::time::Instant, i64)> = std::sync::OnceLock::new();
+    let (mono, wall) = *ANCHOR.get_or_init(|| (std::time::Instant::now(), wall_ns()));
+    wall.saturating_add(mono.elapsed().as_nanos() as i64)
+}

@@ -250,6 +250,12 @@ impl<A: mcr::control::Actor, L: mcr::control::runtime::Link> mcr::control::runti
 pub fn control_loop(args: &BenchLoopArgs) -> anyhow::Result<()> {
     let mut setup = mcr::config::RobotSetup::load(&args.config)?;
     setup.config.output.interface = mcr::config::OutputInterface::Twist;
+    // A random policy: never on the robot's topics, even on a domain a real cell shares.
+    let c = &mut setup.config;
+    c.camera.image_topic = "/mcr_bench_loop/image_raw".into();
+    c.joints.topic = "/mcr_bench_loop/joint_states".into();
+    c.output.topic = "/mcr_bench_loop/twist".into();
+    c.gripper.command_topic = "/mcr_bench_loop/gripper".into();
     match args.trigger {
         Some(TriggerArg::Frame) => setup.config.control.trigger = mcr::config::Trigger::Frame,
         Some(TriggerArg::Tick) => setup.config.control.trigger = mcr::config::Trigger::Tick,

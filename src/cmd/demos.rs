@@ -7,7 +7,7 @@ use anyhow::{bail, Context};
 
 use mcr::config::SimSetup;
 use mcr::record::{self, EpisodeMeta, ImageFormat, Operator, RecordOptions, Recorder};
-use mcr::robot::safety::SafetyFilter;
+use mcr::robot::safety::{Horizon, SafetyFilter};
 use mcr::sim::episode::{run_episode, Driver, EpisodeOutcome, EpisodeSpec, Expert, Playback, RecordSetup};
 use mcr::sim::play::{NoisyExpert, Play};
 use mcr::sim::variation::Variation;
@@ -54,7 +54,7 @@ fn collect_demos(setup: &SimSetup, args: &CollectArgs) -> anyhow::Result<Vec<Pat
     let CollectArgs { task, episodes, first_seed, image, keep_failures, start: spread, segmentation, .. } = *args;
     let out = &args.out;
     let mut cell = Cell::new(task, &setup.camera, &setup.home)?;
-    let filter = SafetyFilter::new(setup.limits.clone(), setup.workspace.clone());
+    let filter = SafetyFilter::new(setup.limits.clone(), setup.workspace.clone(), Horizon::ONE_PERIOD);
     let options = record_options(image);
     let views = super::EpisodeViews::new(&args.view, setup, episodes, None);
     let bar = super::progress_bar(u64::from(episodes), "collecting {msg} demos {bar:30} {pos}/{len} {elapsed}");
@@ -199,7 +199,7 @@ pub fn dataset(args: &DatasetArgs) -> anyhow::Result<()> {
     }
     let setup = SimSetup::load(&args.config)?;
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
-    let filter = SafetyFilter::new(setup.limits.clone(), setup.workspace.clone());
+    let filter = SafetyFilter::new(setup.limits.clone(), setup.workspace.clone(), Horizon::ONE_PERIOD);
     let options = record_options(args.image);
     let period_s = 1.0 / CONTROL_RATE_HZ;
     let bar = super::progress_bar(u64::from(args.episodes), "recording pre-training data {bar:30} {pos}/{len} episodes, {elapsed} (ETA {eta}) {msg}");
@@ -321,7 +321,7 @@ pub fn replay(args: &ReplayArgs) -> anyhow::Result<()> {
     let mut cell = Cell::new(task, &setup.camera, &setup.home)?;
     // The recorded actions already passed this filter; passing them again changes nothing
     // unless the calibration changed since, and keeps the replay as safe as the recording.
-    let filter = SafetyFilter::new(setup.limits.clone(), setup.workspace.clone());
+    let filter = SafetyFilter::new(setup.limits.clone(), setup.workspace.clone(), Horizon::ONE_PERIOD);
     let period_s = 1.0 / meta.control_rate_hz;
     let spec = EpisodeSpec {
         start,

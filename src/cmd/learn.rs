@@ -10,7 +10,7 @@ use mcr::config::SimSetup;
 use mcr::control::Homeward;
 use mcr::policy::{Encoder, Policy};
 use mcr::record::{EpisodeMeta, Operator};
-use mcr::robot::safety::SafetyFilter;
+use mcr::robot::safety::{Horizon, SafetyFilter};
 use mcr::sim::episode::{run_episode, Driver, EpisodeSpec};
 use mcr::sim::Cell;
 use mcr::spaces::{Action, Observation};
@@ -304,7 +304,7 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
     let log_path = out.join("trials.jsonl");
     let mut log = std::fs::File::create(&log_path).with_context(|| format!("creating {}", log_path.display()))?;
     let mut cell = Cell::new(args.task, &setup.camera, &setup.home)?;
-    let filter = SafetyFilter::new(setup.limits.clone(), setup.workspace.clone());
+    let filter = SafetyFilter::new(setup.limits.clone(), setup.workspace.clone(), Horizon::ONE_PERIOD);
     let mut policy = policy;
     let views = super::EpisodeViews::new(&args.view, &setup, args.trials, gradcam(args)?);
     let progress = bar("rollouts {bar:30} {pos}/{len} {msg} {elapsed}");

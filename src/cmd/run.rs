@@ -32,22 +32,17 @@ pub fn build<A: mcr::control::Actor>(
         tracing::warn!("FAULT INJECTION ARMED ({}): {f:?}; this node is under test, never on a robot", mcr::fault::ENV);
     }
     let period = Duration::from_secs_f64(1.0 / c.control.rate_hz);
-    let out = OutputSettings {
-        interface: c.output.interface,
-        frame_id: c.output.frame_id.clone(),
-        gripper_closed_rad: c.gripper.closed_position_rad,
-        summary_period: Duration::from_secs_f64(c.control.summary_period_s),
-        period,
-        trajectory_horizon_periods: c.output.trajectory_horizon_periods,
-    };
-    match (out.interface, out.deadman_horizon(), c.output.external_timeout_ms) {
-        (_, Some(h), _) => tracing::info!("deadman: every command ends at rest {} ms after it is sent, on the robot's side", h.as_millis()),
-        (OutputInterface::JointVelocity, None, Some(ms)) => {
-            tracing::warn!("raw joint velocities never time out on the robot's side; relying on the external {ms} ms timeout the config names")
+    let out = OutputSettings::for_config(c);
+    let h = out.deadman_horizon().as_millis();
+    match out.interface {
+        OutputInterface::JointTrajectory => tracing::info!("deadman: every command ends at rest {h} ms after it is sent, on the robot's side"),
+        OutputInterface::JointVelocity => {
+            tracing::warn!("raw joint velocities never time out on the robot's side; relying on the external {h} ms timeout the config names")
         }
-        (OutputInterface::Twist, ..) => tracing::info!("deadman: MoveIt Servo's incoming_command_timeout stops the arm if commands stop (README: bring-up)"),
-        _ => tracing::info!("pose targets: a silent mcr leaves the arm at its last target, one period of motion away"),
+        OutputInterface::Twist => tracing::info!("deadman: MoveIt Servo's incoming_command_timeout ({h} ms by the config) stops the arm if commands stop"),
+        OutputInterface::Pose => tracing::info!("pose targets: a silent mcr leaves the arm at its last target, one period of motion away"),
     }
+    tracing::info!("safety filter: every command is checked over the {h} ms the robot carries it on its own");
     let link = RosLink::start(PolicyNodeSpec {
         domain_id,
         node_name: c.ros.node_name.clone(),
@@ -78,9 +73,8 @@ pub fn build<A: mcr::control::Actor>(
         image_topic: c.camera.image_topic.clone(),
         joints_topic: c.joints.topic.clone(),
     };
-    let control =
-        ControlStep::new(actor, SafetyFilter::new(setup.limits.clone(), setup.workspace.clone()).coasting(out.coast_periods()), joint_map, step_config)
-            .with_fault(fault);
+    let control = ControlStep::new(actor, SafetyFilter::new(setup.limits.clone(), setup.workspace.clone(), out.safety_horizon()), joint_map, step_config)
+        .with_fault(fault);
     Ok((link, control, out))
 }
 

@@ -147,7 +147,7 @@ impl Session<'_> {
     fn start_episode(&mut self, now: Instant) -> anyhow::Result<()> {
         self.homed = false;
         let (args, c) = (self.args, &self.setup.config);
-        let index = next_index(&args.out, args.task.name());
+        let index = next_index(&args.out, args.task.name())?;
         let path = args.out.join(format!("{}_{index:03}.mcap", args.task));
         let meta = EpisodeMeta {
             task: args.task.name().into(),
@@ -356,8 +356,11 @@ impl<L: Link> Hooks<Homeward<Keys>, L> for Session<'_> {
             let g = cmd.gripper.unwrap_or(self.teleop.gripper);
             let h = &e.recorder;
             let stamp_ns = tick.stamp_ns;
+            // Logged on the monotonic recording clock the ROS thread logs frames on; the
+            // messages keep the wall-clock stamp.
+            let log_ns = mcr::wire::log_ns();
             h.record(
-                stamp_ns,
+                log_ns,
                 Sample::Action([
                     cmd.linear_m_s.x * p,
                     cmd.linear_m_s.y * p,
@@ -370,13 +373,13 @@ impl<L: Link> Hooks<Homeward<Keys>, L> for Session<'_> {
             );
             if let Some(q) = &tick.output.joints {
                 let header = msg::Header { stamp: msg::Time::from_nanos(stamp_ns), frame_id: c.output.frame_id.clone() };
-                h.record(stamp_ns, Sample::EePose(msg::PoseStamped { header, pose: msg::Pose::from(&kinematics::forward(q)) }));
+                h.record(log_ns, Sample::EePose(msg::PoseStamped { header, pose: msg::Pose::from(&kinematics::forward(q)) }));
             }
             if let Some(j) = tick.joints {
                 if let Some(i) = j.msg.name.iter().position(|n| *n == c.gripper.joint_name) {
                     let knuckle = j.msg.position.get(i).copied().unwrap_or(f64::NAN);
                     h.record(
-                        stamp_ns,
+                        log_ns,
                         Sample::Gripper(msg::JointState {
                             header: j.msg.header.clone(),
                             name: vec![c.gripper.joint_name.clone()],
@@ -487,9 +490,21 @@ pub fn pressed_keys() -> Vec<Key> {
     keys
 }
 
-/// The first free episode number in `dir` for `task`.
-fn next_index(dir: &std::path::Path, task: &str) -> u32 {
-    (0..).find(|i| !dir.join(format!("{task}_{i:03}.mcap")).exists()).unwrap_or(0)
+/// The first episode number in `dir` for `task` that no file uses: not a finished
+/// `task_NNN.mcap`, nor the `.part` of a session that died (kill -9, power loss, a failed write),
+/// nor its recovery or anything else named `task_NNN.…`, so nothing already on disk is reused.
+fn next_index(dir: &std::path::Path, task: &str) -> anyhow::Result<u32> {
+    let taken: Vec<String> = match std::fs::read_dir(dir) {
+        Ok(entries) => entries.filter_map(|e| e.ok()).map(|e| e.file_name().to_string_lossy().into_owned()).collect(),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Vec::new(),
+        Err(e) => return Err(e).with_context(|| format!("listing {}", dir.display())),
+    };
+    (0..=u32::MAX)
+        .find(|i| {
+            let stem = format!("{task}_{i:03}.");
+            !taken.iter().any(|name| name.starts_with(&stem))
+        })
+        .with_context(|| format!("no free episode number for {task} in {}", dir.display()))
 }
 
 #[allow(clippy::too_many_arguments)]

@@ -19,7 +19,7 @@ use crate::msg;
 use crate::robot::homing::HomeMotion;
 use crate::robot::joints::{JointError, JointMap};
 use crate::robot::kinematics;
-use crate::robot::safety::{SafeCommand, SafetyFilter, StopReason};
+use crate::robot::safety::{Horizon, Realised, SafeCommand, SafetyFilter, StopReason};
 use crate::spaces::{Action, Observation, JOINT_NAMES};
 use crate::wire::{Outbound, Received, StampedFrame};
 
@@ -92,6 +92,10 @@ pub enum Hold {
     StaleJoints {
         age_ms: u128,
     },
+    /// A new joint-state message whose stamp is not newer than the last accepted one (a relay
+    /// republishing a cached state, a `ros2 topic pub` of a fixed message), or whose stamp is too
+    /// old or ahead of this PC's clock.
+    JointStamp(JointStampFault),
     BadJoints(JointError),
     /// The joint state lacks the gripper's knuckle: the gripper's state is unknown.
     NoGripper {
@@ -113,6 +117,7 @@ impl Hold {
             Hold::StaleImageStamp { .. } => "stale-image-stamp",
             Hold::StaleAfterInference { .. } => "stale-after-inference",
             Hold::StaleJoints { .. } => "stale-joints",
+            Hold::JointStamp(_) => "joint-stamp",
             Hold::BadJoints(_) => "bad-joints",
             Hold::NoGripper { .. } => "no-gripper",
             Hold::Actor(_) => "actor",
@@ -133,6 +138,7 @@ impl Hold {
                 | Hold::StaleImage { .. }
                 | Hold::StaleImageStamp { .. }
                 | Hold::StaleJoints { .. }
+                | Hold::JointStamp(_)
                 | Hold::BadJoints(_)
                 | Hold::NoGripper { .. }
         )
@@ -150,11 +156,38 @@ impl std::fmt::Display for Hold {
             }
             Hold::StaleAfterInference { age_ms } => write!(f, "the image was {age_ms} ms old once the actor had answered; its action is not sent"),
             Hold::StaleJoints { age_ms } => write!(f, "the newest joint state is {age_ms} ms old"),
+            Hold::JointStamp(fault) => write!(f, "joint state refused by its stamp: {fault}"),
             Hold::BadJoints(e) => write!(f, "joint state rejected: {e}"),
             Hold::NoGripper { joint } => write!(f, "the joint state has no {joint:?}: the gripper's state is unknown (the gripper keeps its last command)"),
             Hold::Actor(e) => write!(f, "the actor failed: {e}"),
             Hold::Unsafe(e) => write!(f, "the safety filter refused: {e}"),
             Hold::EmergencyStop => write!(f, "EMERGENCY STOP (latched until the operator resumes)"),
+        }
+    }
+}
+
+/// What is wrong with a joint state's header stamp.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum JointStampFault {
+    /// A new message with the stamp of the last accepted one: a repeat, not a new reading.
+    Repeated { stamp_ns: i64 },
+    /// A new message stamped before the last accepted one.
+    Older { by_ms: i64 },
+    /// Older than `joints.max_age_ms` plus the clock tolerance by this PC's clock.
+    Stale { age_ms: i64 },
+    /// Ahead of this PC's clock by more than the clock tolerance.
+    Future { ahead_ms: i64 },
+}
+
+impl std::fmt::Display for JointStampFault {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            JointStampFault::Repeated { stamp_ns } => {
+                write!(f, "a new message repeats the stamp {stamp_ns} ns of the last one (a relay or a fixed publisher, not the driver's live state)")
+            }
+            JointStampFault::Older { by_ms } => write!(f, "stamped {by_ms} ms before the last accepted one (stamps must increase)"),
+            JointStampFault::Stale { age_ms } => write!(f, "the stamp is {age_ms} ms old by this PC's clock (a frozen driver, or a clock behind)"),
+            JointStampFault::Future { ahead_ms } => write!(f, "the stamp is {ahead_ms} ms ahead of this PC's clock (the clocks disagree)"),
         }
     }
 }
@@ -167,7 +200,8 @@ pub struct StepConfig {
     pub trigger: crate::config::Trigger,
     pub max_image_age: Duration,
     pub max_joint_age: Duration,
-    /// Clock offset allowed between the camera's PC and this one, on top of `max_image_age`.
+    /// Clock offset allowed between the camera's or the driver's PC and this one, on top of
+    /// `max_image_age` and `max_joint_age`.
     pub clock_tolerance: Duration,
     pub image_topic: String,
     pub joints_topic: String,
@@ -192,7 +226,9 @@ pub struct StepOutput {
     pub command: SafeCommand,
     /// `None` when the command is the actor's (filtered); otherwise why the arm holds still.
     pub hold: Option<Hold>,
-    /// The arm's joints from the newest valid joint state: where a hold holds.
+    /// The arm's joints from the newest joint state that is valid and fresh (by arrival and by
+    /// stamp) now: where a hold holds. `None` when there is no such reading: a hold then sends
+    /// no position at all.
     pub joints: Option<[f64; 6]>,
     pub image_age: Option<Duration>,
     pub inference: Option<Duration>,
@@ -205,14 +241,15 @@ pub struct ControlStep<A: Actor> {
     filter: SafetyFilter,
     joint_map: JointMap,
     config: StepConfig,
-    last_joints: Option<[f64; 6]>,
+    /// The last joint-state message accepted: its sequence number and stamp.
+    accepted_joints: Option<(u64, i64)>,
     fault: Option<Fault>,
     steps: u64,
 }
 
 impl<A: Actor> ControlStep<A> {
     pub fn new(actor: A, filter: SafetyFilter, joint_map: JointMap, config: StepConfig) -> Self {
-        ControlStep { actor, filter, joint_map, config, last_joints: None, fault: None, steps: 0 }
+        ControlStep { actor, filter, joint_map, config, accepted_joints: None, fault: None, steps: 0 }
     }
 
     /// Arm an injected fault in the actor (the fail-safe tests).
@@ -230,61 +267,97 @@ impl<A: Actor> ControlStep<A> {
         &self.config
     }
 
-    /// The flange pose from the newest valid joint state; `None` before the first.
-    pub fn last_pose(&self) -> Option<Isometry3<f64>> {
-        self.last_joints.as_ref().map(kinematics::forward)
-    }
-
-    /// Zero motion, the gripper left alone, for `hold`.
-    pub fn hold(&self, hold: Hold) -> StepOutput {
-        let pose = self.last_pose().unwrap_or_else(Isometry3::identity);
-        StepOutput { command: SafeCommand::zero(pose), hold: Some(hold), joints: self.last_joints, image_age: None, inference: None, action: None }
-    }
-
-    /// One control step at `now`.
-    pub fn step(&mut self, now: Now, image: Option<&Received<StampedFrame>>, joints: Option<&Received<msg::JointState>>) -> StepOutput {
-        self.steps += 1;
-        let Some(joints) = joints else { return self.hold(Hold::NoJoints) };
-        let reading = match self.joint_map.read(&joints.msg) {
-            Ok(r) => r,
-            Err(e) => return self.hold(Hold::BadJoints(e)),
-        };
-        self.last_joints = Some(reading.positions_rad);
+    /// The newest joint reading, if it is valid and fresh at `now`: by arrival, and by its stamp
+    /// (newer than the last accepted message's, not too old or ahead by this PC's clock). A
+    /// fresh one is accepted: the next message must be stamped after it.
+    fn fresh_joints(&mut self, now: Now, joints: Option<&Received<msg::JointState>>) -> Result<crate::robot::joints::JointReading, Hold> {
+        let joints = joints.ok_or(Hold::NoJoints)?;
+        let reading = self.joint_map.read(&joints.msg).map_err(Hold::BadJoints)?;
         let joint_age = now.mono.saturating_duration_since(joints.at);
         if joint_age > self.config.max_joint_age {
-            return self.hold(Hold::StaleJoints { age_ms: joint_age.as_millis() });
+            return Err(Hold::StaleJoints { age_ms: joint_age.as_millis() });
         }
-        let Some(gripper) = reading.gripper else { return self.hold(Hold::NoGripper { joint: self.joint_map.gripper_joint.clone() }) };
-        let Some(image) = image else { return self.hold(Hold::NoImage) };
+        let stamp_ns = joints.msg.header.stamp.as_nanos();
+        match self.accepted_joints {
+            // The same message as last time, seen again: its age by arrival decides.
+            Some((seq, _)) if seq == joints.seq => {}
+            Some((_, last)) if stamp_ns == last => return Err(Hold::JointStamp(JointStampFault::Repeated { stamp_ns })),
+            Some((_, last)) if stamp_ns < last => return Err(Hold::JointStamp(JointStampFault::Older { by_ms: (last - stamp_ns) / 1_000_000 })),
+            _ => {}
+        }
+        let tolerance = self.config.clock_tolerance.as_nanos() as i64;
+        let age_ns = now.wall_ns.saturating_sub(stamp_ns);
+        if age_ns > self.config.max_joint_age.as_nanos() as i64 + tolerance {
+            return Err(Hold::JointStamp(JointStampFault::Stale { age_ms: age_ns / 1_000_000 }));
+        }
+        if -age_ns > tolerance {
+            return Err(Hold::JointStamp(JointStampFault::Future { ahead_ms: -age_ns / 1_000_000 }));
+        }
+        self.accepted_joints = Some((joints.seq, stamp_ns));
+        Ok(reading)
+    }
+
+    /// Zero motion, the gripper left alone, for `hold`, where the arm is by `joints` (a fresh
+    /// reading, or none).
+    fn hold_at(&self, hold: Hold, joints: Option<[f64; 6]>) -> StepOutput {
+        let pose = joints.as_ref().map(kinematics::forward).unwrap_or_else(Isometry3::identity);
+        StepOutput { command: SafeCommand::zero(pose), hold: Some(hold), joints, image_age: None, inference: None, action: None }
+    }
+
+    /// The arm's joints by the newest reading, if it is fresh at `now`.
+    pub fn live_joints(&mut self, now: Now, joints: Option<&Received<msg::JointState>>) -> Option<[f64; 6]> {
+        self.fresh_joints(now, joints).ok().map(|r| r.positions_rad)
+    }
+
+    /// A hold at `now` without running the step (the emergency stop, a refused tick): where it
+    /// holds comes from the newest fresh joint reading, never from one remembered from before.
+    pub fn hold(&mut self, now: Now, joints: Option<&Received<msg::JointState>>, hold: Hold) -> StepOutput {
+        let here = self.live_joints(now, joints);
+        self.hold_at(hold, here)
+    }
+
+    /// One control step at `now`; `clock` reads the same clock later (after inference).
+    pub fn step(
+        &mut self,
+        now: Now,
+        clock: &dyn Fn() -> Now,
+        image: Option<&Received<StampedFrame>>,
+        joints: Option<&Received<msg::JointState>>,
+    ) -> StepOutput {
+        self.steps += 1;
+        let reading = match self.fresh_joints(now, joints) {
+            Ok(r) => r,
+            Err(hold) => return self.hold_at(hold, None),
+        };
+        let here = Some(reading.positions_rad);
+        let Some(gripper) = reading.gripper else { return self.hold_at(Hold::NoGripper { joint: self.joint_map.gripper_joint.clone() }, here) };
+        let Some(image) = image else { return self.hold_at(Hold::NoImage, here) };
         let image_age = now.mono.saturating_duration_since(image.at);
         if image_age > self.config.max_image_age {
-            return self.hold(Hold::StaleImage { age_ms: image_age.as_millis() });
+            return self.hold_at(Hold::StaleImage { age_ms: image_age.as_millis() }, here);
         }
         let stamp_age_ns = now.wall_ns.saturating_sub(image.msg.stamp_ns);
         if stamp_age_ns > (self.config.max_image_age + self.config.clock_tolerance).as_nanos() as i64 {
-            return self.hold(Hold::StaleImageStamp { age_ms: stamp_age_ns / 1_000_000 });
+            return self.hold_at(Hold::StaleImageStamp { age_ms: stamp_age_ns / 1_000_000 }, here);
         }
         let obs = Observation { image: Arc::clone(&image.msg.frame), proprio: kinematics::proprio(&reading.positions_rad, gripper) };
-        let started = Instant::now();
         self.inject_fault();
         let action = match self.actor.act(&obs) {
             Ok(a) => a,
-            Err(e) => return self.hold(Hold::Actor(e)),
+            Err(e) => return self.hold_at(Hold::Actor(e), here),
         };
-        let inference = started.elapsed();
+        let inference = clock().mono.saturating_duration_since(now.mono);
         // The action answers the image it saw: too old by now, it is not sent.
         if image_age + inference > self.config.max_image_age {
             return StepOutput {
                 inference: Some(inference),
                 action: Some(action),
-                ..self.hold(Hold::StaleAfterInference { age_ms: (image_age + inference).as_millis() })
+                ..self.hold_at(Hold::StaleAfterInference { age_ms: (image_age + inference).as_millis() }, here)
             };
         }
         match self.filter.filter(&action, &reading.positions_rad, self.config.period.as_secs_f64()) {
-            Ok(command) => {
-                StepOutput { command, hold: None, joints: self.last_joints, image_age: Some(image_age), inference: Some(inference), action: Some(action) }
-            }
-            Err(stop) => StepOutput { inference: Some(inference), action: Some(action), ..self.hold(Hold::Unsafe(stop)) },
+            Ok(command) => StepOutput { command, hold: None, joints: here, image_age: Some(image_age), inference: Some(inference), action: Some(action) },
+            Err(stop) => StepOutput { inference: Some(inference), action: Some(action), ..self.hold_at(Hold::Unsafe(stop), here) },
         }
     }
 
@@ -310,25 +383,49 @@ pub struct OutputSettings {
     /// The control period, and the trajectory's horizon in periods (joint_trajectory).
     pub period: Duration,
     pub trajectory_horizon_periods: f64,
+    /// How long the robot's side carries a twist (MoveIt Servo's `incoming_command_timeout`)
+    /// or a joint velocity (the external watchdog's timeout) once commands stop; the other
+    /// interfaces' horizons follow from the period.
+    pub carried_for: Duration,
 }
 
 impl OutputSettings {
-    /// How long after the last command the robot's side stops the arm on its own, when mcr
-    /// goes silent; `None` where nothing on the robot's side does (raw velocity, pose targets).
-    pub fn deadman_horizon(&self) -> Option<Duration> {
-        match self.interface {
-            OutputInterface::JointTrajectory => Some(self.period.mul_f64(self.trajectory_horizon_periods)),
-            OutputInterface::Twist | OutputInterface::JointVelocity | OutputInterface::Pose => None,
+    /// The output a launch config describes.
+    pub fn for_config(c: &crate::config::RobotConfig) -> OutputSettings {
+        let period = Duration::from_secs_f64(1.0 / c.control.rate_hz);
+        OutputSettings {
+            interface: c.output.interface,
+            frame_id: c.output.frame_id.clone(),
+            gripper_closed_rad: c.gripper.closed_position_rad,
+            summary_period: Duration::from_secs_f64(c.control.summary_period_s),
+            period,
+            trajectory_horizon_periods: c.output.trajectory_horizon_periods,
+            carried_for: c.output.carried_for(period),
         }
     }
 
-    /// How many periods of travel one command is worth on the robot's side: a joint
-    /// trajectory keeps the speed for a period and then ramps to rest ([`trajectory`]), so it
-    /// travels (horizon + 1) / 2 periods; the others one. The safety filter checks that reach.
-    pub fn coast_periods(&self) -> f64 {
+    /// The deadman horizon H: how long after the last command the robot's side moves the arm
+    /// on its own, when mcr goes silent.
+    pub fn deadman_horizon(&self) -> Duration {
         match self.interface {
-            OutputInterface::JointTrajectory => (self.trajectory_horizon_periods + 1.0) / 2.0,
-            OutputInterface::Twist | OutputInterface::JointVelocity | OutputInterface::Pose => 1.0,
+            OutputInterface::JointTrajectory => self.period.mul_f64(self.trajectory_horizon_periods),
+            OutputInterface::Twist | OutputInterface::JointVelocity => self.carried_for,
+            OutputInterface::Pose => self.period,
+        }
+    }
+
+    /// What the safety filter checks every command over: the motion the robot's side makes of
+    /// it in the deadman horizon. A joint trajectory keeps the speed for a period and then ramps
+    /// to rest ([`trajectory`]), so it travels (horizon + 1) / 2 periods at the commanded speed;
+    /// a twist or a joint velocity runs at full speed for the whole horizon; a pose target is
+    /// reached in one period.
+    pub fn safety_horizon(&self) -> Horizon {
+        let period = self.period.as_secs_f64();
+        match self.interface {
+            OutputInterface::JointTrajectory => Horizon { realised: Realised::JointLine, reach_s: period * (self.trajectory_horizon_periods + 1.0) / 2.0 },
+            OutputInterface::JointVelocity => Horizon { realised: Realised::JointLine, reach_s: self.carried_for.as_secs_f64() },
+            OutputInterface::Twist => Horizon { realised: Realised::Twist, reach_s: self.carried_for.as_secs_f64() },
+            OutputInterface::Pose => Horizon::ONE_PERIOD,
         }
     }
 }
@@ -403,10 +500,9 @@ mod tests {
     use crate::spaces::ImageFrame;
     use nalgebra::Vector3;
 
-    struct Constant(Action, Duration);
+    struct Constant(Action);
     impl Actor for Constant {
         fn act(&mut self, _: &Observation) -> Result<Action, ActorError> {
-            std::thread::sleep(self.1);
             Ok(self.0)
         }
     }
@@ -415,8 +511,8 @@ mod tests {
         let limits = crate::robot::safety::test_limits();
         let action = Action { delta_position_m: Vector3::new(0.01, 0.0, 0.0), delta_rotation_rad: Vector3::zeros(), gripper: 1.0 };
         ControlStep::new(
-            Constant(action, Duration::ZERO),
-            SafetyFilter::new(limits, Workspace { min_m: [-2.0; 3], max_m: [2.0; 3], tool_length_m: 0.0 }),
+            Constant(action),
+            SafetyFilter::new(limits, Workspace { min_m: [-2.0; 3], max_m: [2.0; 3], tool_length_m: 0.0 }, Horizon::ONE_PERIOD),
             JointMap { gripper_joint: "g".into(), gripper_closed_rad: 0.8, ignored: vec![] },
             StepConfig {
                 period: Duration::from_millis(100),
@@ -436,11 +532,27 @@ mod tests {
         Now { mono: t, wall_ns: WALL }
     }
 
-    fn joints(at: Instant, q2: f64) -> Received<msg::JointState> {
+    /// A joint state that arrived at `at`, stamped `stamp_ns`, as message number `seq`.
+    fn joints_stamped(at: Instant, q2: f64, stamp_ns: i64, seq: u64) -> Received<msg::JointState> {
         let mut name: Vec<String> = JOINT_NAMES.iter().map(|s| s.to_string()).collect();
         name.push("g".into());
-        let m = msg::JointState { name, position: vec![0.0, -1.57, q2, -1.57, -1.57, 0.0, 0.4], ..Default::default() };
-        Received { msg: m, at, seq: 0 }
+        let header = msg::Header { stamp: msg::Time::from_nanos(stamp_ns), frame_id: String::new() };
+        let m = msg::JointState { header, name, position: vec![0.0, -1.57, q2, -1.57, -1.57, 0.0, 0.4], ..Default::default() };
+        Received { msg: m, at, seq }
+    }
+
+    /// A joint state stamped as it arrives, `at` on the monotonic clock against [`WALL`] at `t0`
+    /// of the test: each call a new message.
+    fn joints(at: Instant, q2: f64) -> Received<msg::JointState> {
+        static SEQ: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(1);
+        let seq = SEQ.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        // Stamps increase by a nanosecond a message, as a live driver's do.
+        joints_stamped(at, q2, WALL + seq as i64, seq)
+    }
+
+    /// The step's clock: time stands still during inference unless a test says otherwise.
+    fn step(s: &mut ControlStep<Constant>, at: Now, image: Option<&Received<StampedFrame>>, joints: Option<&Received<msg::JointState>>) -> StepOutput {
+        s.step(at, &|| at, image, joints)
     }
 
     fn image(at: Instant, stamp_ns: i64) -> Received<StampedFrame> {
@@ -455,6 +567,7 @@ mod tests {
             summary_period: Duration::from_secs(5),
             period: Duration::from_millis(100),
             trajectory_horizon_periods: 2.0,
+            carried_for: Duration::from_millis(200),
         }
     }
 
@@ -465,18 +578,21 @@ mod tests {
             let out = OutputSettings { trajectory_horizon_periods: horizon, ..settings(OutputInterface::JointTrajectory) };
             let t = trajectory(&[0.0; 6], &qd, 0.1, horizon);
             let last = t.points.last().expect("points");
-            let reach = 0.1 * out.coast_periods();
+            let reach = out.safety_horizon().reach_s;
             for (p, v) in last.positions.iter().zip(qd) {
                 assert!((p - v * reach).abs() < 1e-12, "horizon {horizon}: ends at {p}, the filter checked {}", v * reach);
             }
         }
-        assert!((settings(OutputInterface::Twist).coast_periods() - 1.0).abs() < 1e-12);
+        // A twist runs at full speed until Servo's timeout; a pose target is one period away.
+        assert_eq!(settings(OutputInterface::Twist).safety_horizon(), Horizon { realised: Realised::Twist, reach_s: 0.2 });
+        assert_eq!(settings(OutputInterface::JointVelocity).safety_horizon(), Horizon { realised: Realised::JointLine, reach_s: 0.2 });
+        assert_eq!(settings(OutputInterface::Pose).safety_horizon(), Horizon::ONE_PERIOD);
     }
 
     #[test]
     fn fresh_streams_give_the_filtered_action() {
         let t0 = Instant::now();
-        let out = step_fn().step(now(t0 + Duration::from_millis(10)), Some(&image(t0, WALL)), Some(&joints(t0, 1.57)));
+        let out = step(&mut step_fn(), now(t0 + Duration::from_millis(10)), Some(&image(t0, WALL)), Some(&joints(t0, 1.57)));
         assert!(out.hold.is_none(), "{:?}", out.hold);
         assert!((out.command.linear_m_s - Vector3::new(0.1, 0.0, 0.0)).norm() < 1e-9);
     }
@@ -486,41 +602,67 @@ mod tests {
         let t0 = Instant::now();
         let mut s = step_fn();
         let late = t0 + Duration::from_millis(300);
-        let out = s.step(now(late), Some(&image(t0, WALL)), Some(&joints(late, 1.57)));
+        let out = step(&mut s, now(late), Some(&image(t0, WALL)), Some(&joints(late, 1.57)));
         assert!(matches!(out.hold, Some(Hold::StaleImage { age_ms: 300 })), "{:?}", out.hold);
         assert!(out.command.is_zero() && out.command.gripper.is_none());
-        let out = s.step(now(late), Some(&image(late, WALL)), Some(&joints(t0, 1.57)));
+        let out = step(&mut s, now(late), Some(&image(late, WALL)), Some(&joints(t0, 1.57)));
         assert!(matches!(out.hold, Some(Hold::StaleJoints { age_ms: 300 })), "{:?}", out.hold);
-        assert!(matches!(s.step(now(t0), None, Some(&joints(t0, 1.57))).hold, Some(Hold::NoImage)));
-        assert!(matches!(s.step(now(t0), Some(&image(t0, WALL)), None).hold, Some(Hold::NoJoints)));
+        assert!(matches!(step(&mut s, now(t0), None, Some(&joints(t0, 1.57))).hold, Some(Hold::NoImage)));
+        assert!(matches!(step(&mut s, now(t0), Some(&image(t0, WALL)), None).hold, Some(Hold::NoJoints)));
         // Fresh again: motion resumes.
-        assert!(s.step(now(late), Some(&image(late, WALL)), Some(&joints(late, 1.57))).hold.is_none());
+        assert!(step(&mut s, now(late), Some(&image(late, WALL)), Some(&joints(late, 1.57))).hold.is_none());
     }
 
     #[test]
     fn an_image_arriving_now_with_an_old_stamp_is_stale() {
         // Arrival says fresh; the stamp says 400 ms old, beyond 200 ms + 100 ms of clock tolerance.
         let t0 = Instant::now();
-        let out = step_fn().step(now(t0), Some(&image(t0, WALL - 400_000_000)), Some(&joints(t0, 1.57)));
+        let out = step(&mut step_fn(), now(t0), Some(&image(t0, WALL - 400_000_000)), Some(&joints(t0, 1.57)));
         assert!(matches!(out.hold, Some(Hold::StaleImageStamp { age_ms: 400 })), "{:?}", out.hold);
         // Within the tolerance it moves.
-        assert!(step_fn().step(now(t0), Some(&image(t0, WALL - 250_000_000)), Some(&joints(t0, 1.57))).hold.is_none());
+        assert!(step(&mut step_fn(), now(t0), Some(&image(t0, WALL - 250_000_000)), Some(&joints(t0, 1.57))).hold.is_none());
     }
 
     #[test]
     fn an_action_that_took_too_long_is_not_sent() {
+        // The step's own clock says inference took 150 ms: 100 + 150 ms is past the 200 ms bound.
         let t0 = Instant::now();
         let mut s = step_fn();
-        s.actor_mut().1 = Duration::from_millis(150);
-        let out = s.step(now(t0 + Duration::from_millis(100)), Some(&image(t0, WALL)), Some(&joints(t0 + Duration::from_millis(100), 1.57)));
-        assert!(matches!(out.hold, Some(Hold::StaleAfterInference { .. })), "{:?}", out.hold);
+        let at = now(t0 + Duration::from_millis(100));
+        let after = now(t0 + Duration::from_millis(250));
+        let out = s.step(at, &|| after, Some(&image(t0, WALL)), Some(&joints(t0 + Duration::from_millis(100), 1.57)));
+        assert!(matches!(out.hold, Some(Hold::StaleAfterInference { age_ms: 250 })), "{:?}", out.hold);
+        assert_eq!(out.inference, Some(Duration::from_millis(150)), "inference is timed on the step's clock");
         assert!(out.command.is_zero());
+    }
+
+    #[test]
+    fn joint_states_are_judged_by_their_stamps_too() {
+        let t0 = Instant::now();
+        let img = image(t0, WALL);
+        let mut s = step_fn();
+        assert!(step(&mut s, now(t0), Some(&img), Some(&joints_stamped(t0, 1.57, WALL, 1))).hold.is_none());
+        // The same message seen again is fine (its arrival age decides)...
+        assert!(step(&mut s, now(t0), Some(&img), Some(&joints_stamped(t0, 1.57, WALL, 1))).hold.is_none());
+        // ...a new message with the same stamp is a repeat: a relay, or `ros2 topic pub`.
+        let out = step(&mut s, now(t0), Some(&img), Some(&joints_stamped(t0, 1.57, WALL, 2)));
+        assert!(matches!(out.hold, Some(Hold::JointStamp(JointStampFault::Repeated { stamp_ns: WALL }))), "{:?}", out.hold);
+        assert!(out.joints.is_none(), "a refused reading is nowhere to hold at");
+        let out = step(&mut s, now(t0), Some(&img), Some(&joints_stamped(t0, 1.57, WALL - 5_000_000, 3)));
+        assert!(matches!(out.hold, Some(Hold::JointStamp(JointStampFault::Older { by_ms: 5 }))), "{:?}", out.hold);
+        // Old or ahead by this PC's clock, beyond 50 ms + 100 ms of tolerance.
+        let out = step(&mut step_fn(), now(t0), Some(&img), Some(&joints_stamped(t0, 1.57, WALL - 200_000_000, 4)));
+        assert!(matches!(out.hold, Some(Hold::JointStamp(JointStampFault::Stale { age_ms: 200 }))), "{:?}", out.hold);
+        let out = step(&mut step_fn(), now(t0), Some(&img), Some(&joints_stamped(t0, 1.57, WALL + 150_000_000, 5)));
+        assert!(matches!(out.hold, Some(Hold::JointStamp(JointStampFault::Future { ahead_ms: 150 }))), "{:?}", out.hold);
+        // A newer stamp again: motion resumes.
+        assert!(step(&mut s, now(t0), Some(&img), Some(&joints_stamped(t0, 1.57, WALL + 1_000_000, 6))).hold.is_none());
     }
 
     #[test]
     fn nan_joints_hold_still() {
         let t0 = Instant::now();
-        let out = step_fn().step(now(t0), Some(&image(t0, WALL)), Some(&joints(t0, f64::NAN)));
+        let out = step(&mut step_fn(), now(t0), Some(&image(t0, WALL)), Some(&joints(t0, f64::NAN)));
         assert!(matches!(out.hold, Some(Hold::BadJoints(JointError::NonFinite { .. }))), "{:?}", out.hold);
         assert!(out.command.is_zero());
     }
@@ -531,7 +673,7 @@ mod tests {
         let mut j = joints(t0, 1.57);
         j.msg.name.pop();
         j.msg.position.pop();
-        let out = step_fn().step(now(t0), Some(&image(t0, WALL)), Some(&j));
+        let out = step(&mut step_fn(), now(t0), Some(&image(t0, WALL)), Some(&j));
         assert!(matches!(&out.hold, Some(Hold::NoGripper { joint }) if joint == "g"), "{:?}", out.hold);
         // Nothing on the gripper topic: it keeps its last command rather than opening.
         let msgs = to_outbound(&out, &settings(OutputInterface::Twist), 0);
@@ -540,8 +682,8 @@ mod tests {
 
     #[test]
     fn a_hold_before_any_joint_state_publishes_no_pose_or_trajectory() {
-        let s = step_fn();
-        let out = s.hold(Hold::NoJoints);
+        let mut s = step_fn();
+        let out = s.hold(now(Instant::now()), None, Hold::NoJoints);
         assert!(to_outbound(&out, &settings(OutputInterface::Pose), 0).is_empty(), "a hold with no pose known must not send one (not the base origin)");
         assert!(to_outbound(&out, &settings(OutputInterface::JointTrajectory), 0).is_empty());
         assert!(stop_outbound(None, &settings(OutputInterface::Pose), 0).is_empty());
@@ -549,11 +691,20 @@ mod tests {
     }
 
     #[test]
-    fn a_pose_hold_stays_where_the_arm_is() {
+    fn a_hold_holds_where_the_arm_is_now_not_where_it_was() {
         let t0 = Instant::now();
         let mut s = step_fn();
-        s.step(now(t0), None, Some(&joints(t0, 1.57)));
-        let out = s.hold(Hold::EmergencyStop);
+        step(&mut s, now(t0), None, Some(&joints(t0, 1.0)));
+        // Latched, the arm was moved (freedrive, a protective stop): the hold is built from the
+        // newest fresh reading, with the elbow at 1.57, not 1.0.
+        let later = t0 + Duration::from_secs(30);
+        let out = s.hold(now(later), Some(&joints(later, 1.57)), Hold::EmergencyStop);
+        // Without a fresh reading, there is nowhere to hold at: no pose, no trajectory.
+        let stale = s.hold(now(later), Some(&joints(t0, 1.57)), Hold::EmergencyStop);
+        assert!(stale.joints.is_none());
+        assert!(to_outbound(&stale, &settings(OutputInterface::Pose), 0).is_empty());
+        assert!(to_outbound(&stale, &settings(OutputInterface::JointTrajectory), 0).is_empty());
+        assert!(stop_outbound(stale.joints.as_ref(), &settings(OutputInterface::JointTrajectory), 0).is_empty());
         let q = [0.0, -1.57, 1.57, -1.57, -1.57, 0.0];
         let here = kinematics::forward(&q).translation.vector;
         match &to_outbound(&out, &settings(OutputInterface::Pose), 0)[..] {
@@ -587,14 +738,15 @@ mod tests {
             assert!((last.positions[i] - (q[i] + qd[i] * 0.15)).abs() < 1e-12);
         }
         let out = settings(OutputInterface::JointTrajectory);
-        assert_eq!(out.deadman_horizon(), Some(Duration::from_millis(200)));
-        assert_eq!(settings(OutputInterface::JointVelocity).deadman_horizon(), None);
+        assert_eq!(out.deadman_horizon(), Duration::from_millis(200));
+        assert_eq!(settings(OutputInterface::JointVelocity).deadman_horizon(), Duration::from_millis(200), "the external watchdog's");
+        assert_eq!(settings(OutputInterface::Pose).deadman_horizon(), Duration::from_millis(100));
     }
 
     #[test]
     fn outbound_messages_follow_the_interface() {
         let t0 = Instant::now();
-        let out = step_fn().step(now(t0), Some(&image(t0, WALL)), Some(&joints(t0, 1.57)));
+        let out = step(&mut step_fn(), now(t0), Some(&image(t0, WALL)), Some(&joints(t0, 1.57)));
         let msgs = to_outbound(&out, &settings(OutputInterface::Twist), 1_500_000_000);
         match &msgs[..] {
             [Outbound::Twist(t), Outbound::Gripper(g)] => {
@@ -623,7 +775,7 @@ mod tests {
             }
             other => panic!("unexpected {other:?}"),
         }
-        let hold = step_fn().hold(Hold::NoImage);
+        let hold = step_fn().hold(now(t0), None, Hold::NoImage);
         assert_eq!(to_outbound(&hold, &settings(OutputInterface::JointVelocity), 0).len(), 1, "a hold leaves the gripper alone");
     }
 }

@@ -242,7 +242,10 @@ fn run_with<A: Actor, L: Link, H: Hooks<A, L>>(
         Ok(Ending::Quit | Ending::StepLimit) => tracing::debug!("stopping: sending a zero command"),
         _ => tracing::info!("stopping: sending a zero command"),
     }
-    let stop = stop_outbound(state.joints.as_ref(), out, link.now().wall_ns);
+    // Where the arm is now, by a fresh reading, not where it was when the last step ran.
+    let now = link.now();
+    let here = control.live_joints(now, link.joints().as_deref());
+    let stop = stop_outbound(here.as_ref(), out, now.wall_ns);
     for m in stop.iter().cloned() {
         link.send(m);
     }
@@ -314,8 +317,6 @@ struct LoopState {
     holding: bool,
     estopped: bool,
     last_tick: Option<Instant>,
-    /// The newest joints a step read: where the final zero holds the arm.
-    joints: Option<[f64; 6]>,
 }
 
 impl LoopState {
@@ -328,7 +329,6 @@ impl LoopState {
             holding: false,
             estopped: false,
             last_tick: None,
-            joints: None,
         }
     }
 
@@ -339,8 +339,7 @@ impl LoopState {
         out: &OutputSettings,
         hooks: &mut H,
     ) -> Result<Directive, H::Error> {
-        let now = link.now();
-        let directive = hooks.before_step(now.mono, control.actor_mut(), link)?;
+        let directive = hooks.before_step(link.now().mono, control.actor_mut(), link)?;
         match directive {
             Directive::EmergencyStop if !self.estopped => {
                 tracing::warn!("EMERGENCY STOP: zero commands until the operator resumes");
@@ -353,12 +352,20 @@ impl LoopState {
             Directive::Quit => return Ok(Directive::Quit),
             _ => {}
         }
+        // The clock is read after the hook, which may block (teleop closing an episode file):
+        // every age below is judged at the moment the step really runs.
+        let now = link.now();
         let image = link.image();
         let joints = link.joints();
         // Latched: the step does not run at all, so nothing it would filter (a hold that is a
-        // move back into the box, a gripper command) goes out.
-        let output = if self.estopped { control.hold(Hold::EmergencyStop) } else { control.step(now, image.as_deref(), joints.as_deref()) };
-        self.joints = output.joints;
+        // move back into the box, a gripper command) goes out; where the hold holds comes from
+        // the newest fresh joint reading.
+        let output = if self.estopped {
+            control.hold(now, joints.as_deref(), Hold::EmergencyStop)
+        } else {
+            let clock = || link.now();
+            control.step(now, &clock, image.as_deref(), joints.as_deref())
+        };
         let stamp_ns = link.now().wall_ns;
         for m in to_outbound(&output, out, stamp_ns) {
             link.send(m);

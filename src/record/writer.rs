@@ -178,7 +178,24 @@ impl Recorder {
     /// (success unknown).
     pub fn start(path: &Path, meta: &EpisodeMeta, options: RecordOptions) -> Result<Recorder, RecordError> {
         let part = part_path(path);
-        let file = File::create(&part).map_err(|source| RecordError::Create { path: part.clone(), source })?;
+        // Never over an existing `.part`: it is what a crashed session left for recovery.
+        let file = File::options().write(true).create_new(true).open(&part).map_err(|source| {
+            if source.kind() == std::io::ErrorKind::AlreadyExists {
+                RecordError::Create {
+                    path: part.clone(),
+                    source: std::io::Error::new(
+                        source.kind(),
+                        format!(
+                            "it exists, left by a recording that did not finish: recover it with `mcr inspect --recover {}`, or move it away",
+                            part.display()
+                        ),
+                    ),
+                }
+            } else {
+                RecordError::Create { path: part.clone(), source }
+            }
+        })?;
+        sync_dir(&part).map_err(|source| RecordError::Create { path: part.clone(), source })?;
         let mut out = Output::open(&part, BufWriter::with_capacity(1 << 20, file), meta, options.image_format)?;
         let (tx, rx) = crossbeam_channel::bounded(options.queue);
         let shared = Arc::new(Shared::default());
@@ -186,7 +203,7 @@ impl Recorder {
         let thread = std::thread::Builder::new()
             .name("mcr-record".into())
             .spawn(move || {
-                let result = out.run(&rx, options.flush_period, &shared);
+                let result = out.run(&rx, options.flush_period, &shared).and_then(|summary| out.sync().map(|()| summary));
                 if let Err(e) = &result {
                     *shared.failure.lock().unwrap_or_else(PoisonError::into_inner) = Some(e.to_string());
                     tracing::error!("recording stopped: {e}");
@@ -219,13 +236,21 @@ impl Recorder {
             Some(Ok(r)) => r?,
             _ => return Err(RecordError::Write { path: self.part.clone(), messages: 0, why: "the recording thread panicked".into() }),
         };
-        std::fs::rename(&self.part, &self.path).map_err(|e| RecordError::Write {
+        // The file's bytes are on disk (the thread synced them); the rename and then the folder
+        // entry follow, so a power cut leaves either the whole `.part` or the whole file.
+        std::fs::rename(&self.part, &self.path).and_then(|()| sync_dir(&self.path)).map_err(|e| RecordError::Write {
             path: self.part.clone(),
             messages: summary.messages,
             why: format!("renaming it to {}: {e}", self.path.display()),
         })?;
         Ok(summary)
     }
+}
+
+/// Make `path`'s entry in its folder durable (a new file, a rename).
+fn sync_dir(path: &Path) -> std::io::Result<()> {
+    let dir = path.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    File::open(dir)?.sync_all()
 }
 
 struct Channels {
@@ -280,6 +305,14 @@ impl Output {
         writer.write_metadata(&mcap::records::Metadata { name: META_NAME.into(), metadata: meta.to_map() }).map_err(fail)?;
         writer.flush().map_err(fail)?;
         Ok(Output { path: path.to_owned(), writer, channels, image_format, sequence: 0, messages: 0, last_log_ns: 0 })
+    }
+
+    /// Everything written, down to the disk (after `run` finished the file).
+    fn sync(self) -> Result<(), RecordError> {
+        let (path, messages) = (self.path.clone(), self.messages);
+        let fail = |why: String| RecordError::Write { path: path.clone(), messages, why };
+        let file = self.writer.into_inner().into_inner().map_err(|e| fail(format!("flushing: {}", e.error())))?;
+        file.sync_all().map_err(|e| fail(format!("syncing to disk: {e}")))
     }
 
     fn fail(&self, why: impl std::fmt::Display) -> RecordError {

@@ -133,7 +133,7 @@ impl Homing {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::robot::safety::{test_limits, SafetyFilter, Workspace};
+    use crate::robot::safety::{test_limits, Horizon, SafetyFilter, Workspace};
 
     fn motion() -> HomeMotion {
         use std::f64::consts::{FRAC_PI_2, PI};
@@ -160,7 +160,7 @@ mod tests {
 
     #[test]
     fn through_the_safety_filter_the_arm_goes_home_in_a_straight_joint_line_at_the_speed_limit() {
-        let filter = SafetyFilter::new(test_limits(), Workspace { min_m: [-2.0; 3], max_m: [2.0; 3], tool_length_m: 0.0 });
+        let filter = SafetyFilter::new(test_limits(), Workspace { min_m: [-2.0; 3], max_m: [2.0; 3], tool_length_m: 0.0 }, Horizon::ONE_PERIOD);
         let home = motion().target_rad;
         let start = [home[0] - 0.4, home[1] + 0.2, home[2] - 0.3, home[3] + 0.1, home[4], home[5] + 0.25];
         let mut q = start;

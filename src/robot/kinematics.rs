@@ -54,6 +54,13 @@ pub fn jacobian(q: &[f64; 6]) -> Matrix6<f64> {
     j
 }
 
+/// The shoulder singularity's factor of det J (metres): the wrist's signed distance from the
+/// shoulder pan axis in the arm's plane. det J = sin q3 · sin q5 · a2 · a3 · this, so the elbow
+/// (q3), the wrist (q5) and this are the UR5e's three singularities.
+pub fn shoulder_singularity_distance(q: &[f64; 6]) -> f64 {
+    UR5E_A[1] * q[1].cos() + UR5E_A[2] * (q[1] + q[2]).cos() + UR5E_D[4] * (q[1] + q[2] + q[3]).sin()
+}
+
 /// Joint velocities that best produce the end-effector `twist` (linear; angular, base frame),
 /// by damped least squares: `Jᵀ (J Jᵀ + λ² I)⁻¹ v`. The damping keeps the answer bounded near
 /// singularities, at the price of tracking error there.
@@ -105,6 +112,17 @@ mod tests {
             let ang = (t1.rotation * t0.rotation.inverse()).scaled_axis() / h;
             assert!((lin - j.fixed_view::<3, 1>(0, i)).norm() < 1e-5, "linear column {i}");
             assert!((ang - j.fixed_view::<3, 1>(3, i)).norm() < 1e-5, "angular column {i}");
+        }
+    }
+
+    #[test]
+    fn the_jacobian_vanishes_exactly_at_the_elbow_wrist_and_shoulder_singularities() {
+        let mut rng = crate::rng::Rng::new(7);
+        for _ in 0..50 {
+            let q: [f64; 6] = std::array::from_fn(|_| rng.around(0.0, 3.0));
+            let factored = q[2].sin() * q[4].sin() * UR5E_A[1] * UR5E_A[2] * shoulder_singularity_distance(&q);
+            let det = jacobian(&q).determinant();
+            assert!((det - factored).abs() < 1e-12, "{q:?}: det {det} vs {factored}");
         }
     }
 

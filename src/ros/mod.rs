@@ -90,7 +90,8 @@ impl<T> Latest<T> {
 /// Why a stamp was refused.
 #[derive(Debug, Clone, PartialEq, Eq)]
 enum StampRefusal {
-    /// The same stamp as the last accepted message: a frozen camera republishing, not news.
+    /// The same stamp as the last accepted message: a frozen camera, a relay republishing a
+    /// cached joint state, a `ros2 topic pub` of a fixed message: not news.
     Repeated,
     Older {
         stamp_ns: i64,
@@ -116,18 +117,17 @@ impl std::fmt::Display for StampRefusal {
 
 /// Header stamps must move forward and not run ahead of the wall clock. A refused stamp is never
 /// remembered, so one bad stamp from the future cannot block the stream: it recovers as soon as
-/// stamps are sane again (a driver restart).
+/// stamps are sane again (a driver restart). A repeated stamp is refused too: the slot keeps the
+/// last real reading, which then goes stale by its arrival.
 #[derive(Debug)]
 struct StampGuard {
     last_ns: Option<i64>,
     tolerance_ns: i64,
-    /// Joint states may repeat a stamp (the driver's clock tick); images may not.
-    repeats_allowed: bool,
 }
 
 impl StampGuard {
-    fn new(tolerance: Duration, repeats_allowed: bool) -> StampGuard {
-        StampGuard { last_ns: None, tolerance_ns: tolerance.as_nanos() as i64, repeats_allowed }
+    fn new(tolerance: Duration) -> StampGuard {
+        StampGuard { last_ns: None, tolerance_ns: tolerance.as_nanos() as i64 }
     }
 
     fn accept(&mut self, stamp_ns: i64, wall_now_ns: i64) -> Result<(), StampRefusal> {
@@ -135,7 +135,7 @@ impl StampGuard {
             return Err(StampRefusal::Future { ahead_ms: (stamp_ns - wall_now_ns) / 1_000_000, tolerance_ms: self.tolerance_ns / 1_000_000 });
         }
         match self.last_ns {
-            Some(last) if stamp_ns == last && !self.repeats_allowed => Err(StampRefusal::Repeated),
+            Some(last) if stamp_ns == last => Err(StampRefusal::Repeated),
             Some(last) if stamp_ns < last => Err(StampRefusal::Older { stamp_ns, last_ns: last }),
             _ => {
                 self.last_ns = Some(stamp_ns);
@@ -343,7 +343,7 @@ impl NodeIo {
 
     fn record(&self, sample: impl FnOnce() -> crate::record::Sample) {
         if let Some(h) = self.tap.lock().unwrap_or_else(|p| p.into_inner()).as_ref() {
-            h.record(wall_ns(), sample());
+            h.record(crate::wire::log_ns(), sample());
         }
     }
 }
@@ -456,8 +456,8 @@ impl NodeThread {
         }
         let mut events = Events::with_capacity(8);
         let mut log = LogLimiter::new(Duration::from_secs(2));
-        let mut image_order = StampGuard::new(io.image_limits.clock_tolerance, false);
-        let mut joint_order = StampGuard::new(io.image_limits.clock_tolerance, true);
+        let mut image_order = StampGuard::new(io.image_limits.clock_tolerance);
+        let mut joint_order = StampGuard::new(io.image_limits.clock_tolerance);
         let started = Instant::now();
         loop {
             if let Some(Fault::RosThreadPanic { after }) = io.fault {
@@ -641,9 +641,9 @@ mod tests {
 
     #[test]
     fn stamps_that_go_backwards_are_refused() {
-        let mut joints = StampGuard::new(Duration::from_millis(100), true);
+        let mut joints = StampGuard::new(Duration::from_millis(100));
         assert!(joints.accept(NOW, NOW).is_ok());
-        assert!(joints.accept(NOW, NOW).is_ok(), "a joint state may repeat its driver's stamp");
+        assert_eq!(joints.accept(NOW, NOW + MS), Err(StampRefusal::Repeated), "a relay republishing one joint state");
         let e = joints.accept(NOW - 1, NOW).expect_err("older stamp").to_string();
         assert!(e.contains(&(NOW - 1).to_string()) && e.contains(&NOW.to_string()), "{e}");
         assert!(joints.accept(NOW + MS, NOW).is_ok());
@@ -651,7 +651,7 @@ mod tests {
 
     #[test]
     fn a_frozen_camera_repeating_its_stamp_is_not_fresh() {
-        let mut images = StampGuard::new(Duration::from_millis(100), false);
+        let mut images = StampGuard::new(Duration::from_millis(100));
         assert!(images.accept(NOW, NOW).is_ok());
         for k in 1..5 {
             let e = images.accept(NOW, NOW + k * 33 * MS).expect_err("repeated stamp");
@@ -663,7 +663,7 @@ mod tests {
 
     #[test]
     fn one_future_stamp_is_refused_and_the_stream_recovers() {
-        let mut images = StampGuard::new(Duration::from_millis(100), false);
+        let mut images = StampGuard::new(Duration::from_millis(100));
         assert!(images.accept(NOW, NOW).is_ok());
         // A stamp an hour ahead (a camera PC with a wrong clock, a corrupted header).
         let e = images.accept(NOW + 3_600_000 * MS, NOW + 33 * MS).expect_err("future");

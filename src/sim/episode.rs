@@ -114,9 +114,10 @@ pub fn run_episode(
     record: Option<&RecordSetup>,
 ) -> Result<EpisodeOutcome, EpisodeError> {
     let period = Duration::from_secs_f64(spec.period_s);
-    // Lock-step: the cell waits for the actor, so a reading's age by arrival is what the
-    // camera's rate makes it, never what inference took; the bounds only catch a broken link.
-    let lock_step = Duration::from_secs(3600);
+    // Lock-step: the cell waits for the actor and its clock stands still meanwhile, so a
+    // reading's age is what the camera's rate makes it (a frame is at most a period old when a
+    // step reads it), never what inference took; the bounds catch a broken link.
+    let lock_step = period * 2;
     let config = StepConfig {
         period,
         trigger: crate::config::Trigger::Tick,
@@ -140,6 +141,7 @@ pub fn run_episode(
         summary_period: Duration::MAX,
         period,
         trajectory_horizon_periods: 2.0,
+        carried_for: period,
     };
     let mut link = CellLink::start(cell, spec, record)?;
     let mut judge = Judge { spec, outcome: EpisodeOutcome::empty(), after_success: 0 };

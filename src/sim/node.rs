@@ -361,8 +361,9 @@ impl SimNode<'_> {
     }
 
     /// Lock-step: one period of simulated time per motion command; between commands the
-    /// sensors repeat their last reading at their wall-clock rates, so consumers see fresh
-    /// streams of a paused world.
+    /// sensors repeat their last reading at their wall-clock rates, as a paused world would show
+    /// (with the same stamps: mcr refuses the repeats, so its configs for this mode allow old
+    /// readings).
     fn lock_step_tick(&mut self) -> Result<(), SimNodeError> {
         let inbox = self.ros.take();
         let mut motions = self.receive(inbox)?;

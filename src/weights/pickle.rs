@@ -162,13 +162,40 @@ struct Machine<'a> {
     /// exponentially (a few hundred bytes can ask for terabytes), so they are bounded by the
     /// pickle's own size.
     copy_budget: usize,
+    /// Where a value nested deeper than [`MAX_NESTING`] was built, if one was.
+    too_deep: Option<usize>,
+}
+
+/// How deeply values may nest. A checkpoint nests a few levels; a pickle of 10⁵ nested tuples
+/// parses in a blink but would overflow the stack when dropped (or compared, or printed), since
+/// those walk the nest recursively.
+const MAX_NESTING: usize = 64;
+
+/// Whether `v` holds values nested more than `max` levels below it (walked without recursion,
+/// and no further than that).
+fn nested_deeper_than(v: &Value, max: usize) -> bool {
+    let mut todo = vec![(v, 0usize)];
+    while let Some((v, depth)) = todo.pop() {
+        let children: Box<dyn Iterator<Item = &Value>> = match v {
+            Value::Tuple(items) | Value::List(items) => Box::new(items.iter()),
+            Value::Dict(items) => Box::new(items.iter().flat_map(|(k, v)| [k, v])),
+            _ => continue,
+        };
+        for c in children {
+            if depth + 1 > max {
+                return true;
+            }
+            todo.push((c, depth + 1));
+        }
+    }
+    false
 }
 
 /// Read a whole pickle (protocols 2 to 5) into a [`Value`]. Memory stays within a small
 /// multiple of `data`'s size, whatever the bytes say.
 pub fn parse(data: &[u8]) -> Result<Value, PickleError> {
     let copy_budget = 4 * data.len() + 4096;
-    Machine { data, pos: 0, op_at: 0, stack: Vec::new(), memo: Default::default(), copy_budget }.run()
+    Machine { data, pos: 0, op_at: 0, stack: Vec::new(), memo: Default::default(), copy_budget, too_deep: None }.run()
 }
 
 impl<'a> Machine<'a> {
@@ -217,8 +244,22 @@ impl<'a> Machine<'a> {
         String::from_utf8(b.to_vec()).map(Value::Str).map_err(|_| self.err("string is not UTF-8"))
     }
 
+    /// Every value the machine builds comes here (or into the top container, see
+    /// [`Self::nest_into_top`]), so no value on the stack nests deeper than [`MAX_NESTING`].
     fn push(&mut self, v: Value) {
+        if nested_deeper_than(&v, MAX_NESTING) {
+            self.too_deep.get_or_insert(self.op_at);
+            return;
+        }
         self.stack.push(Slot::Val(v));
+    }
+
+    /// Items about to go into the top container: one level deeper than they are.
+    fn nest_into_top(&mut self, items: &[Value]) -> Result<(), PickleError> {
+        if items.iter().any(|v| nested_deeper_than(v, MAX_NESTING - 1)) {
+            return Err(self.err(format!("values nest more than {MAX_NESTING} levels deep (a checkpoint nests a few)")));
+        }
+        Ok(())
     }
 
     fn pop(&mut self) -> Result<Value, PickleError> {
@@ -277,6 +318,7 @@ impl<'a> Machine<'a> {
     }
 
     fn set_items(&mut self, items: Vec<Value>) -> Result<(), PickleError> {
+        self.nest_into_top(&items)?;
         if !items.len().is_multiple_of(2) {
             return Err(self.err("odd number of items for SETITEMS"));
         }
@@ -296,6 +338,7 @@ impl<'a> Machine<'a> {
     }
 
     fn append(&mut self, items: Vec<Value>) -> Result<(), PickleError> {
+        self.nest_into_top(&items)?;
         let err = self.err("APPEND on something that is not a list");
         match self.top()? {
             Value::List(l) => {
@@ -309,6 +352,9 @@ impl<'a> Machine<'a> {
 
     fn run(mut self) -> Result<Value, PickleError> {
         loop {
+            if let Some(at) = self.too_deep {
+                return Err(PickleError { at, what: format!("values nest more than {MAX_NESTING} levels deep (a checkpoint nests a few)") });
+            }
             self.op_at = self.pos;
             let op = self.u8()?;
             match op {
@@ -557,6 +603,31 @@ fn global_name(v: &Value) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn nests_too_deep_to_drop_are_refused_at_once() {
+        // 200,000 nested one-tuples: parsing them is quick, dropping them recursed until the
+        // stack overflowed (SIGABRT in `mcr convert`).
+        let mut tuples = b"\x80\x02N".to_vec();
+        tuples.extend(std::iter::repeat_n(0x85u8, 200_000));
+        tuples.push(b'.');
+        // 100,000 lists, each appended into the one below it.
+        let mut lists = b"\x80\x02".to_vec();
+        lists.extend(std::iter::repeat_n(b']', 100_000));
+        lists.extend(std::iter::repeat_n(b'a', 99_999));
+        lists.push(b'.');
+        for (name, bytes) in [("tuples", tuples), ("lists", lists)] {
+            let started = std::time::Instant::now();
+            let e = parse(&bytes).expect_err(name);
+            assert!(e.to_string().contains("nest more than 64 levels"), "{name}: {e}");
+            assert!(started.elapsed() < std::time::Duration::from_secs(5), "{name}: {:?}", started.elapsed());
+        }
+        // A checkpoint's own depth passes.
+        let mut shallow = b"\x80\x02N".to_vec();
+        shallow.extend(std::iter::repeat_n(0x85u8, 60));
+        shallow.push(b'.');
+        assert!(parse(&shallow).is_ok());
+    }
 
     // Bytes from CPython 3.11: pickle.dumps(collections.OrderedDict(a=1, b=(2.5, 'x')), protocol=2)
     const ORDERED_DICT: &[u8] = b"\x80\x02ccollections\nOrderedDict\nq\x00)Rq\x01(X\x01\x00\x00\x00aq\x02K\x01X\x01\x00\x00\x00bq\x03G@\x04\x00\x00\x00\x00\x00\x00X\x01\x00\x00\x00xq\x04\x86q\x05u}q\x06b.";

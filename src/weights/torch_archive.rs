@@ -56,8 +56,16 @@ pub struct TorchArchive<'a> {
     zip: zip::ZipArchive<Cursor<&'a [u8]>>,
     prefix: String,
     storages: HashMap<String, Vec<u8>>,
+    /// What the records may still inflate to, in bytes: a zip entry can declare and inflate to
+    /// gigabytes from a few kilobytes, so the whole archive is held to a multiple of its size.
+    inflate_budget: u64,
     pub root: Value,
 }
+
+/// torch.save stores its records uncompressed; a compressed checkpoint inflates a few times at
+/// most. Beyond this multiple of the archive's size (or 64 MiB for a small one) it is a zip bomb.
+const INFLATE_FACTOR: u64 = 8;
+const INFLATE_FLOOR: u64 = 64 << 20;
 
 impl<'a> TorchArchive<'a> {
     pub fn open(path: &'a Path, bytes: &'a [u8]) -> Result<Self, WeightsError> {
@@ -68,7 +76,8 @@ impl<'a> TorchArchive<'a> {
             || WeightsError::Unsupported { path: path.to_owned(), why: "zip archive has no data.pkl, so it was not written by torch.save".into() },
         )?;
         let prefix = pkl.trim_end_matches("data.pkl").to_owned();
-        let mut archive = TorchArchive { path, zip, prefix, storages: HashMap::new(), root: Value::None };
+        let inflate_budget = (bytes.len() as u64).saturating_mul(INFLATE_FACTOR).max(INFLATE_FLOOR);
+        let mut archive = TorchArchive { path, zip, prefix, storages: HashMap::new(), inflate_budget, root: Value::None };
         if let Ok(order) = archive.record("byteorder") {
             if order != b"little" {
                 return Err(WeightsError::Unsupported {
@@ -85,10 +94,24 @@ impl<'a> TorchArchive<'a> {
     fn record(&mut self, name: &str) -> Result<Vec<u8>, WeightsError> {
         let full = format!("{}{name}", self.prefix);
         let corrupt = |why: String| WeightsError::Corrupt { path: self.path.to_owned(), why };
-        let mut file = self.zip.by_name(&full).map_err(|e| corrupt(format!("record {full}: {e}")))?;
+        let budget = self.inflate_budget;
+        let file = self.zip.by_name(&full).map_err(|e| corrupt(format!("record {full}: {e}")))?;
+        let bomb = |size: u64| {
+            corrupt(format!("record {full} inflates to {size} bytes or more, beyond {budget} bytes left of {INFLATE_FACTOR}x the archive's size (a zip bomb?)"))
+        };
+        // Before inflating: what the entry declares. While inflating: what it really gives,
+        // since the declared size is the entry's own word.
+        if file.size() > budget {
+            return Err(bomb(file.size()));
+        }
         let mut out = Vec::with_capacity(file.size() as usize);
+        let mut limited = file.take(budget + 1);
         // The zip reader checks each record's CRC at its end, which is how flipped bits show up.
-        file.read_to_end(&mut out).map_err(|e| corrupt(format!("record {full}: {e}")))?;
+        limited.read_to_end(&mut out).map_err(|e| corrupt(format!("record {full}: {e}")))?;
+        if out.len() as u64 > budget {
+            return Err(bomb(out.len() as u64));
+        }
+        self.inflate_budget -= out.len() as u64;
         Ok(out)
     }
 
@@ -142,6 +165,36 @@ impl<'a> TorchArchive<'a> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A stored zip holding `archive/data.pkl` = `pkl`, its size in both headers then set to
+    /// `declared`.
+    fn zip_declaring(pkl: &[u8], declared: u32) -> Vec<u8> {
+        use std::io::Write;
+        let mut w = zip::ZipWriter::new(Cursor::new(Vec::new()));
+        let options = zip::write::SimpleFileOptions::default().compression_method(zip::CompressionMethod::Stored);
+        w.start_file("archive/data.pkl", options).expect("entry");
+        w.write_all(pkl).expect("write");
+        let mut bytes = w.finish().expect("finish").into_inner();
+        // The uncompressed size: offset 22 of the local header, 24 of the central one.
+        for (signature, offset) in [(b"PK\x03\x04", 22), (b"PK\x01\x02", 24)] {
+            let at = bytes.windows(4).position(|w| w == signature).expect("header");
+            bytes[at + offset..at + offset + 4].copy_from_slice(&declared.to_le_bytes());
+        }
+        bytes
+    }
+
+    #[test]
+    fn a_record_declaring_gigabytes_is_refused_before_anything_is_allocated() {
+        let pkl = b"\x80\x02N.";
+        let path = Path::new("bomb.pth");
+        let honest = zip_declaring(pkl, pkl.len() as u32);
+        assert!(TorchArchive::open(path, &honest).is_ok(), "the honest archive must open, or the bomb proves nothing");
+        let bomb = zip_declaring(pkl, 2_000_000_000);
+        let started = std::time::Instant::now();
+        let e = TorchArchive::open(path, &bomb).err().expect("refused");
+        assert!(e.to_string().contains("zip bomb") && e.to_string().contains("data.pkl"), "{e}");
+        assert!(started.elapsed() < std::time::Duration::from_secs(1));
+    }
 
     #[test]
     fn half_precision_decodes() {

@@ -188,7 +188,7 @@ fn the_benchmark_bundle_runs_and_its_commands_follow_the_scene_inside_every_limi
     let limits: Limits = read_toml(&repo.join("calib/ur5e_limits.toml")).expect("limits");
     let workspace: Workspace = read_toml(&repo.join("calib/workspace.toml")).expect("workspace");
     let home: Home = read_toml(&repo.join("calib/home.toml")).expect("home");
-    let filter = SafetyFilter::new(limits.clone(), workspace);
+    let filter = SafetyFilter::new(limits.clone(), workspace, mcr::robot::safety::Horizon::ONE_PERIOD);
     let q = home.joint_positions_rad;
     let mut policies = [&generated, &by_path].map(|b| Policy::load(b, Compute::cpu()).expect("the bundle loads as mcr run loads it"));
     assert_eq!(policies[0].manifest().control_rate_hz, 10.0);

@@ -430,3 +430,92 @@ fn an_emergency_stop_with_the_flange_outside_the_box_sends_zeros_and_nothing_to_
     let late: Vec<_> = seen.gripper.iter().filter(|t| (settle..stopped_at).contains(*t)).collect();
     assert!(late.is_empty(), "{} gripper commands during the stop", late.len());
 }
+
+#[test]
+fn a_latched_stop_holds_where_the_arm_is_after_it_was_moved_not_where_it_was() {
+    if !in_private_netns("failsafe::a_latched_stop_holds_where_the_arm_is_after_it_was_moved_not_where_it_was") {
+        return;
+    }
+    // Under joint_trajectory, every hold is a trajectory to a position: it must be where the arm
+    // is now. The stand-in's reset is the test's hand on the arm: while mcr is latched, the arm
+    // jumps home (as freedrive or a protective stop and recovery would move it), and neither the
+    // holds nor the final command at exit may drive it back.
+    let dir = tempfile::tempdir().expect("tempdir");
+    let sim = StandIn::start_with(dir.path(), 69, 1, "real_time");
+    let watch = Watch::start(69, TRAJECTORY);
+    let config = teleop_config(dir.path(), 69, "joint_trajectory", TRAJECTORY, "");
+    let log = dir.path().join("teleop.log");
+    let term = Terminal::start("estop-moved", &keyboard_teleop(dir.path(), &config, 1));
+    term.wait_for("streams: fresh", Duration::from_secs(30));
+    // Up, away from home: +z for 1.5 s at 0.1 m/s.
+    term.hold("r", Duration::from_millis(1500));
+    std::thread::sleep(Duration::from_millis(500));
+    term.key("e", 800);
+    assert!(term.screen().contains("EMERGENCY STOP"), "{}", term.screen());
+    let mut hand = mcr::ros::cell::StandInFeed::open(69, "mcr_failsafe_hand").expect("feed");
+    std::thread::sleep(Duration::from_millis(1000));
+    let moved_at = wall_ns();
+    hand.request_reset(7).expect("reset");
+    // Latched for 2 s after the move, then quit: the final command goes out too.
+    std::thread::sleep(Duration::from_millis(2000));
+    term.key("C-c", 0);
+    term.wait_exit(Duration::from_secs(20));
+    std::thread::sleep(Duration::from_millis(1000));
+    let seen = watch.finish();
+    sim.stop();
+    let log = std::fs::read_to_string(&log).unwrap_or_default();
+    let before = seen.flange_between(moved_at - 300_000_000, moved_at);
+    let after = seen.flange_between(moved_at + 300_000_000, i64::MAX);
+    let (Some(old), Some(moved)) = (before.last(), after.first()) else { panic!("no joint states around the move:\n{log}") };
+    let jump = (moved - old).norm();
+    assert!(jump > 0.05, "the arm moved only {:.1} mm: the check proves nothing\n{log}", jump * 1e3);
+    let back = after.iter().map(|p| jump - (p - old).norm()).fold(0.0f64, f64::max);
+    println!("moved {:.1} mm while latched; afterwards at most {:.2} mm back towards the old pose", jump * 1e3, back * 1e3);
+    assert!(back < 0.002, "the arm went {:.1} mm back towards where it was before the move:\n{log}", back * 1e3);
+    assert!(seen.commands > 10, "only {} commands seen:\n{log}", seen.commands);
+}
+
+#[test]
+fn teleop_beside_an_unrecovered_part_file_keeps_it_and_a_kill_nine_loses_at_most_the_last_second() {
+    if !in_private_netns("failsafe::teleop_beside_an_unrecovered_part_file_keeps_it_and_a_kill_nine_loses_at_most_the_last_second") {
+        return;
+    }
+    let dir = tempfile::tempdir().expect("tempdir");
+    // What a session killed mid-episode left, which its error told the operator to recover.
+    let demos = dir.path().join("demos");
+    std::fs::create_dir_all(&demos).expect("mkdir");
+    let left = demos.join("lift_000.mcap.part");
+    let left_bytes: Vec<u8> = (0..100_000u32).map(|i| (i * 7 % 251) as u8).collect();
+    std::fs::write(&left, &left_bytes).expect("write");
+    let sim = StandIn::start_with(dir.path(), 70, 1, "real_time");
+    let config = teleop_config(dir.path(), 70, "twist", TWIST, "");
+    let mut teleop = scripted_teleop(dir.path(), &config, None);
+    let part = demos.join("lift_001.mcap.part");
+    let started = Instant::now();
+    while !part.exists() {
+        assert!(teleop.try_wait().expect("wait").is_none(), "teleop ended:\n{}", std::fs::read_to_string(dir.path().join("teleop.log")).unwrap_or_default());
+        assert!(
+            started.elapsed() < Duration::from_secs(60),
+            "no episode started:\n{}",
+            std::fs::read_to_string(dir.path().join("teleop.log")).unwrap_or_default()
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let recording_from = wall_ns();
+    std::thread::sleep(Duration::from_millis(4000));
+    let killed_at = wall_ns();
+    Command::new("kill").args(["-KILL", &teleop.id().to_string()]).status().expect("kill");
+    let _ = teleop.wait();
+    sim.stop();
+    let log = std::fs::read_to_string(dir.path().join("teleop.log")).unwrap_or_default();
+    assert_eq!(std::fs::read(&left).expect("the old .part is still there"), left_bytes, "the old .part was changed:\n{log}");
+    let fixed = dir.path().join("recovered.mcap");
+    let said = super::common::mcr_ok(&["inspect", part.to_str().expect("utf-8"), "--recover", fixed.to_str().expect("utf-8")]);
+    let episode = mcr::record::Episode::open(&fixed).unwrap_or_else(|e| panic!("{e}\n{said}"));
+    let actions = episode.actions().expect("actions");
+    let last = actions.last().map_or(0, |(t, _)| *t as i64);
+    let kept_s = (last - recording_from) as f64 * 1e-9;
+    let recorded_s = (killed_at - recording_from) as f64 * 1e-9;
+    println!("{} actions recovered, the last {kept_s:.2} s after the episode began; killed {recorded_s:.2} s in", actions.len());
+    assert!(kept_s >= recorded_s - 1.0, "recovered {kept_s:.2} s of the {recorded_s:.2} s recorded:\n{said}\n{log}");
+}

@@ -19,6 +19,7 @@ mod head;
 mod pretrain;
 mod record;
 mod ros;
+mod safety;
 mod sim;
 mod sim_ros;
 mod teleop;

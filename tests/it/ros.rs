@@ -189,7 +189,8 @@ fn policy_node_against_an_rclpy_peer() {
         },
     };
     let action = policy.act(&obs).expect("acts");
-    let expected = SafetyFilter::new(setup.limits.clone(), setup.workspace.clone()).filter(&action, &Q, 0.1).expect("finite");
+    let horizon = mcr::control::OutputSettings::for_config(&setup.config).safety_horizon();
+    let expected = SafetyFilter::new(setup.limits.clone(), setup.workspace.clone(), horizon).filter(&action, &Q, 0.1).expect("finite");
     assert!(expected.clamps.workspace, "the test's workspace box must clamp this policy's motion");
     assert!(expected.linear_m_s.norm() > 1e-4 || expected.angular_rad_s.norm() > 1e-3, "expected a non-zero command");
 
@@ -218,7 +219,7 @@ fn policy_node_against_an_rclpy_peer() {
     let joints: Vec<String> = Q.iter().map(|q| q.to_string()).collect();
     let mut peer = Command::new(venv_python())
         .arg(repo().join("tests/python/ros_peer.py"))
-        .args(["--duration", "18", "--out"])
+        .args(["--duration", "21", "--out"])
         .arg(&out)
         .arg("--joints")
         .args(&joints)
@@ -239,6 +240,9 @@ fn policy_node_against_an_rclpy_peer() {
             "14.5",
             "--future-stamp",
             "15.5",
+            "--frozen-joints",
+            "17",
+            "18.5",
         ])
         .env("ROS_DOMAIN_ID", "41")
         .env("PYTHONUNBUFFERED", "1")
@@ -248,7 +252,7 @@ fn policy_node_against_an_rclpy_peer() {
     let mut line = String::new();
     BufReader::new(peer.stdout.take().expect("piped")).read_line(&mut line).expect("peer says started");
     let t0 = Instant::now();
-    std::thread::sleep(Duration::from_secs(17));
+    std::thread::sleep(Duration::from_millis(19_500));
     let sigterm_at = t0.elapsed().as_secs_f64();
     // SAFETY-free: a plain kill(2) on our own child.
     Command::new("kill").args(["-TERM", &node.id().to_string()]).status().expect("kill");
@@ -322,7 +326,12 @@ fn policy_node_against_an_rclpy_peer() {
     // 15.5 s: one frame an hour in the future is refused, and does not block the ones after it.
     assert!(stderr.contains("ahead of this PC's clock"), "the future stamp was not logged:\n{stderr}");
     assert!(window(15.8, 16.8).any(moving), "one future stamp blocked the stream");
-    // SIGTERM at ~17 s: the last command is a zero.
+    // 17–18.5 s: one joint state republished at 100 Hz (same stamp, same positions): held within
+    // joints.max_age_ms (50 ms) + one period (100 ms), though every arrival is fresh.
+    assert!(window(17.15, 18.5).all(|c| !moving(c)), "moved on a repeated joint state");
+    assert!(window(18.9, 19.4).any(moving), "did not resume after the joint stamps moved again");
+    assert!(stderr.contains("rejected a joint state: its stamp repeats"), "repeated joint stamps were not logged:\n{stderr}");
+    // SIGTERM at ~19.5 s: the last command is a zero.
     let last = cmds.last().expect("commands");
     assert!(!moving(last) && at(last) > sigterm_at - 0.2, "last command {last} is not the final zero (SIGTERM at {sigterm_at:.2} s)");
 
@@ -356,4 +365,59 @@ fn policy_node_against_an_rclpy_peer() {
     }
     assert!(view["/world/camera/image"]["components"].to_string().contains("EncodedImage:blob"), "no camera frames in the view");
     assert!(view["/encoder/crop"]["rows"].as_u64().unwrap_or(0) > 10, "too few crops in the view");
+}
+
+/// The node's peak resident memory (VmHWM), in bytes.
+fn peak_resident(pid: u32) -> u64 {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).expect("status");
+    let kb: u64 = status.lines().find_map(|l| l.strip_prefix("VmHWM:")).and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok()).expect("VmHWM");
+    kb * 1024
+}
+
+#[test]
+fn samples_too_big_for_dds_are_dropped_before_they_are_allocated() {
+    if !in_private_netns("ros::samples_too_big_for_dds_are_dropped_before_they_are_allocated") {
+        return;
+    }
+    // A peer publishing 75 MB frames: RustDDS as published would allocate (and zero) each from
+    // its first fragment's declared size, before mcr's own frame bounds see it.
+    let dir = tempfile::tempdir().expect("tempdir");
+    let (config, bundle) = setup(dir.path(), 49);
+    let log = dir.path().join("mcr.log");
+    let mut node = Command::new(env!("CARGO_BIN_EXE_mcr"))
+        .args(["run", "--config"])
+        .arg(&config)
+        .arg("--policy")
+        .arg(&bundle)
+        // The refusal is RustDDS's own log line: proof the fragments reached it.
+        .env("RUST_LOG", "mcr=info,rustdds::rtps::fragment_assembler=error")
+        .stderr(std::fs::File::create(&log).expect("log file"))
+        .spawn()
+        .expect("mcr run starts");
+    let ready = Instant::now();
+    while !std::fs::read_to_string(&log).unwrap_or_default().contains("control loop at") {
+        assert!(ready.elapsed() < Duration::from_secs(120), "mcr run never started its loop:\n{}", std::fs::read_to_string(&log).unwrap_or_default());
+        assert!(node.try_wait().expect("wait").is_none(), "mcr run exited early:\n{}", std::fs::read_to_string(&log).unwrap_or_default());
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    std::thread::sleep(Duration::from_secs(1));
+    let before = peak_resident(node.id());
+    let peer = Command::new(venv_python())
+        .arg(repo().join("tests/python/big_sample_peer.py"))
+        .args(["--count", "3", "--period", "1.0"])
+        .env("ROS_DOMAIN_ID", "49")
+        .output()
+        .expect("peer runs");
+    assert!(peer.status.success() && String::from_utf8_lossy(&peer.stdout).contains("sent 3"), "peer failed: {}", String::from_utf8_lossy(&peer.stderr));
+    std::thread::sleep(Duration::from_secs(1));
+    let after = peak_resident(node.id());
+    assert!(node.try_wait().expect("wait").is_none(), "mcr run died under the big samples:\n{}", std::fs::read_to_string(&log).unwrap_or_default());
+    Command::new("kill").args(["-TERM", &node.id().to_string()]).status().expect("kill");
+    let status = node.wait().expect("mcr exits");
+    let stderr = std::fs::read_to_string(&log).unwrap_or_default();
+    assert!(status.success(), "mcr run failed:\n{stderr}");
+    assert!(stderr.contains("is above the 67108864 bytes allowed for one sample"), "no fragment of the big frames reached RustDDS: the check proves nothing");
+    let grew = after.saturating_sub(before);
+    println!("peak resident {:.0} MB before three 75 MB frames, {:.0} MB after (+{:.1} MB)", before as f64 / 1e6, after as f64 / 1e6, grew as f64 / 1e6);
+    assert!(grew < 40_000_000, "the node's peak memory grew by {:.0} MB: a 75 MB sample was allocated", grew as f64 / 1e6);
 }

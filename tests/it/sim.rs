@@ -175,7 +175,7 @@ fn the_safety_filter_keeps_the_fingertips_above_the_table() {
     // and got to (the table top is z = 0; the pads touch it with the tips at about 5 mm).
     let tip = nalgebra::Point3::new(0.0, 0.0, tool);
     let lowest_tip = |workspace: mcr::robot::safety::Workspace| {
-        let filter = mcr::robot::safety::SafetyFilter::new(setup.limits.clone(), workspace);
+        let filter = mcr::robot::safety::SafetyFilter::new(setup.limits.clone(), workspace, mcr::robot::safety::Horizon::ONE_PERIOD);
         let mut c = cell(TaskKind::Lift);
         c.reset(Start::seed(0));
         let down = Action { delta_position_m: Vector3::new(0.0, 0.0, -0.025), delta_rotation_rad: Vector3::zeros(), gripper: 0.0 };
@@ -289,7 +289,7 @@ fn in_process_episodes_run_on_the_control_runtime_with_its_holds_and_its_panic_g
 /// An in-process episode's spec of `max_steps` on the shipped sim config, and its safety filter.
 fn short_episodes() -> (impl Fn(usize) -> mcr::sim::episode::EpisodeSpec, mcr::robot::safety::SafetyFilter) {
     let setup = mcr::config::SimSetup::load(&repo().join("launch_configs/sim.toml")).expect("sim config");
-    let filter = mcr::robot::safety::SafetyFilter::new(setup.limits.clone(), setup.workspace.clone());
+    let filter = mcr::robot::safety::SafetyFilter::new(setup.limits.clone(), setup.workspace.clone(), mcr::robot::safety::Horizon::ONE_PERIOD);
     let spec = move |max_steps| mcr::sim::episode::EpisodeSpec {
         start: Start::seed(3),
         period_s: PERIOD_S,

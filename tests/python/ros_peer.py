@@ -8,7 +8,9 @@ writes every received command (with its receive time, seconds since start) as JS
 Faults (seconds since start): --no-images FROM TO stops the camera; --nan-joints FROM TO puts
 NaN into one joint; --bad-encoding FROM TO sends mono16 frames; --frozen-stamps FROM TO keeps
 republishing the frame with the stamp it had at FROM (a frozen driver); --future-stamp AT sends
-one frame stamped an hour ahead. Prints "started" when its clock
+one frame stamped an hour ahead; --frozen-joints FROM TO republishes the joint state it had at
+FROM (same stamp, same positions) at 100 Hz, as a relay of a cached state would. Prints
+"started" when its clock
 starts, so the test can time signals against the same timeline.
 """
 import argparse
@@ -48,6 +50,7 @@ def main():
     ap.add_argument("--bad-encoding", type=float, nargs=2, default=[-1, -1])
     ap.add_argument("--frozen-stamps", type=float, nargs=2, default=[-1, -1])
     ap.add_argument("--future-stamp", type=float, default=-1)
+    ap.add_argument("--frozen-joints", type=float, nargs=2, default=[-1, -1])
     args = ap.parse_args()
 
     img = frame()
@@ -93,8 +96,16 @@ def main():
             m.header.stamp.sec += 3600
         image_pub.publish(m)
 
+    joint_calls = [0]
+
     def publish_joints():
         t = time.monotonic() - t0
+        joint_calls[0] += 1
+        if within(t, args.frozen_joints):
+            # A relay republishing one cached state at 100 Hz: same stamp, same positions.
+            if joint_calls[0] % 5 == 0:
+                joint_pub.publish(frozen["joints"])
+            return
         q = list(args.joints)
         if within(t, args.nan_joints):
             q[2] = math.nan
@@ -102,6 +113,7 @@ def main():
         m.header.stamp = node.get_clock().now().to_msg()
         m.name = [JOINTS[i] for i in SHUFFLE] + ["robotiq_85_left_knuckle_joint"]
         m.position = [q[i] for i in SHUFFLE] + [args.knuckle]
+        frozen["joints"] = m
         joint_pub.publish(m)
 
     node.create_timer(1 / 30, publish_image)
