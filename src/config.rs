@@ -83,6 +83,21 @@ pub struct JointsSection {
     /// Joint names the driver publishes besides the arm's and the gripper's.
     #[serde(default)]
     pub ignored_names: Vec<String>,
+    /// Where the gripper's knuckle joint comes from when its driver publishes it on a topic of its
+    /// own (the Robotiq driver under a controller manager of its own); absent: in `topic`'s
+    /// messages, beside the arm's joints.
+    #[serde(default)]
+    pub gripper_topic: Option<String>,
+    /// That stream's own age limit, by arrival and by stamp (a gripper's state often comes
+    /// slower than the arm's).
+    #[serde(default = "JointsSection::default_gripper_max_age_ms")]
+    pub gripper_max_age_ms: u64,
+}
+
+impl JointsSection {
+    fn default_gripper_max_age_ms() -> u64 {
+        100
+    }
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -381,6 +396,15 @@ impl RobotConfig {
         within("gripper.closed_position_rad", self.gripper.closed_position_rad, 0.01..=std::f64::consts::PI, "rad")?;
         topic("camera.image_topic", &self.camera.image_topic)?;
         topic("joints.topic", &self.joints.topic)?;
+        if let Some(t) = &self.joints.gripper_topic {
+            topic("joints.gripper_topic", t)?;
+            if *t == self.joints.topic {
+                return Err((
+                    "joints.gripper_topic".into(),
+                    format!("is {t:?}, the arm's own topic: leave it out when the knuckle is in the arm's joint states"),
+                ));
+            }
+        }
         topic("gripper.command_topic", &self.gripper.command_topic)?;
         topic("output.topic", &self.output.topic)?;
         let o = &self.output;
@@ -439,7 +463,11 @@ impl RobotConfig {
         if !(c.max_aspect.is_finite() && (1.0..=16.0).contains(&c.max_aspect)) {
             return Err(("camera.max_aspect".into(), format!("is {}, expected 1 to 16", c.max_aspect)));
         }
-        for (field, ms) in [("camera.max_age_ms", self.camera.max_age_ms), ("joints.max_age_ms", self.joints.max_age_ms)] {
+        for (field, ms) in [
+            ("camera.max_age_ms", self.camera.max_age_ms),
+            ("joints.max_age_ms", self.joints.max_age_ms),
+            ("joints.gripper_max_age_ms", self.joints.gripper_max_age_ms),
+        ] {
             if ms == 0 || ms > 5000 {
                 return Err((field.into(), format!("is {ms}, expected 1 to 5000")));
             }
@@ -717,6 +745,8 @@ mod tests {
             ("closed_position_rad = 0.7929", "closed_position_rad = 1e9", "gripper.closed_position_rad"),
             ("servo_timeout_ms = 250", "# no Servo timeout", "output.servo_timeout_ms"),
             ("servo_timeout_ms = 250", "servo_timeout_ms = 5000", "output.servo_timeout_ms"),
+            ("ignored_names = []", "ignored_names = []\ngripper_topic = \"/joint_states\"", "joints.gripper_topic"),
+            ("ignored_names = []", "ignored_names = []\ngripper_topic = \"/g\"\ngripper_max_age_ms = 0", "joints.gripper_max_age_ms"),
         ] {
             let e = RobotSetup::load(&write_variant(dir.path(), from, to)).expect_err(field);
             assert!(e.to_string().contains(field) && e.to_string().contains("robot.toml"), "{field}: {e}");

@@ -50,6 +50,7 @@ pub fn build<A: mcr::control::Actor>(
         image_qos: c.camera.qos,
         joints_topic: c.joints.topic.clone(),
         joints_qos: c.joints.qos,
+        gripper_state_topic: c.joints.gripper_topic.clone(),
         image_limits: ImageLimits {
             max_width: c.camera.max_width,
             max_height: c.camera.max_height,
@@ -69,6 +70,7 @@ pub fn build<A: mcr::control::Actor>(
         trigger: c.control.trigger,
         max_image_age: Duration::from_millis(c.camera.max_age_ms),
         max_joint_age: Duration::from_millis(c.joints.max_age_ms),
+        max_gripper_age: Duration::from_millis(c.joints.gripper_max_age_ms),
         clock_tolerance: Duration::from_millis(c.camera.clock_tolerance_ms),
         image_topic: c.camera.image_topic.clone(),
         joints_topic: c.joints.topic.clone(),

@@ -375,20 +375,22 @@ impl<L: Link> Hooks<Homeward<Keys>, L> for Session<'_> {
                 let header = msg::Header { stamp: msg::Time::from_nanos(stamp_ns), frame_id: c.output.frame_id.clone() };
                 h.record(log_ns, Sample::EePose(msg::PoseStamped { header, pose: msg::Pose::from(&kinematics::forward(q)) }));
             }
-            if let Some(j) = tick.joints {
-                if let Some(i) = j.msg.name.iter().position(|n| *n == c.gripper.joint_name) {
-                    let knuckle = j.msg.position.get(i).copied().unwrap_or(f64::NAN);
-                    h.record(
-                        log_ns,
-                        Sample::Gripper(msg::JointState {
-                            header: j.msg.header.clone(),
-                            name: vec![c.gripper.joint_name.clone()],
-                            position: vec![knuckle],
-                            velocity: vec![],
-                            effort: vec![],
-                        }),
-                    );
-                }
+            // The knuckle from the arm's joint state, or from the gripper's own.
+            let with_knuckle = [tick.joints, tick.gripper].into_iter().flatten().find_map(|j| {
+                let i = j.msg.name.iter().position(|n| *n == c.gripper.joint_name)?;
+                Some((j, j.msg.position.get(i).copied().unwrap_or(f64::NAN)))
+            });
+            if let Some((j, knuckle)) = with_knuckle {
+                h.record(
+                    log_ns,
+                    Sample::Gripper(msg::JointState {
+                        header: j.msg.header.clone(),
+                        name: vec![c.gripper.joint_name.clone()],
+                        position: vec![knuckle],
+                        velocity: vec![],
+                        effort: vec![],
+                    }),
+                );
             }
         }
         let now = tick.now;

@@ -97,10 +97,13 @@ pub enum Hold {
     /// old or ahead of this PC's clock.
     JointStamp(JointStampFault),
     BadJoints(JointError),
-    /// The joint state lacks the gripper's knuckle: the gripper's state is unknown.
+    /// The joint state lacks the gripper's knuckle (and no gripper state came on a topic of
+    /// its own): the gripper's state is unknown.
     NoGripper {
         joint: String,
     },
+    /// The gripper's own joint-state stream (`joints.gripper_topic`) is stale or refused.
+    Gripper(GripperHold),
     Actor(ActorError),
     Unsafe(StopReason),
     /// Latched by the operator; only they release it.
@@ -120,6 +123,7 @@ impl Hold {
             Hold::JointStamp(_) => "joint-stamp",
             Hold::BadJoints(_) => "bad-joints",
             Hold::NoGripper { .. } => "no-gripper",
+            Hold::Gripper(_) => "gripper-state",
             Hold::Actor(_) => "actor",
             Hold::Unsafe(_) => "unsafe",
             Hold::EmergencyStop => "emergency-stop",
@@ -141,6 +145,7 @@ impl Hold {
                 | Hold::JointStamp(_)
                 | Hold::BadJoints(_)
                 | Hold::NoGripper { .. }
+                | Hold::Gripper(_)
         )
     }
 }
@@ -159,10 +164,72 @@ impl std::fmt::Display for Hold {
             Hold::JointStamp(fault) => write!(f, "joint state refused by its stamp: {fault}"),
             Hold::BadJoints(e) => write!(f, "joint state rejected: {e}"),
             Hold::NoGripper { joint } => write!(f, "the joint state has no {joint:?}: the gripper's state is unknown (the gripper keeps its last command)"),
+            Hold::Gripper(h) => write!(f, "the gripper's own joint state: {h} (the gripper keeps its last command)"),
             Hold::Actor(e) => write!(f, "the actor failed: {e}"),
             Hold::Unsafe(e) => write!(f, "the safety filter refused: {e}"),
             Hold::EmergencyStop => write!(f, "EMERGENCY STOP (latched until the operator resumes)"),
         }
+    }
+}
+
+/// Why the gripper's own joint-state stream holds the arm.
+#[derive(Debug)]
+pub enum GripperHold {
+    Stale { age_ms: u128 },
+    Stamp(JointStampFault),
+    Bad(JointError),
+}
+
+impl std::fmt::Display for GripperHold {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            GripperHold::Stale { age_ms } => write!(f, "the newest is {age_ms} ms old"),
+            GripperHold::Stamp(fault) => write!(f, "refused by its stamp: {fault}"),
+            GripperHold::Bad(e) => write!(f, "rejected: {e}"),
+        }
+    }
+}
+
+/// Why a stream's newest message is not fresh.
+enum Staleness {
+    /// By arrival, in ms.
+    Arrival(u128),
+    Stamp(JointStampFault),
+}
+
+/// One stream's freshness, by arrival and by header stamp: the last message accepted (its
+/// sequence number and stamp), which the next new one must be stamped after.
+#[derive(Debug, Default)]
+struct Freshness {
+    accepted: Option<(u64, i64)>,
+}
+
+impl Freshness {
+    /// Whether `m` is fresh at `now` within `max_age` (and the clock `tolerance` for its stamp);
+    /// a fresh one is accepted.
+    fn check(&mut self, now: Now, m: &Received<msg::JointState>, max_age: Duration, tolerance: Duration) -> Result<(), Staleness> {
+        let age = now.mono.saturating_duration_since(m.at);
+        if age > max_age {
+            return Err(Staleness::Arrival(age.as_millis()));
+        }
+        let stamp_ns = m.msg.header.stamp.as_nanos();
+        match self.accepted {
+            // The same message as last time, seen again: its age by arrival decides.
+            Some((seq, _)) if seq == m.seq => {}
+            Some((_, last)) if stamp_ns == last => return Err(Staleness::Stamp(JointStampFault::Repeated { stamp_ns })),
+            Some((_, last)) if stamp_ns < last => return Err(Staleness::Stamp(JointStampFault::Older { by_ms: (last - stamp_ns) / 1_000_000 })),
+            _ => {}
+        }
+        let tolerance = tolerance.as_nanos() as i64;
+        let age_ns = now.wall_ns.saturating_sub(stamp_ns);
+        if age_ns > max_age.as_nanos() as i64 + tolerance {
+            return Err(Staleness::Stamp(JointStampFault::Stale { age_ms: age_ns / 1_000_000 }));
+        }
+        if -age_ns > tolerance {
+            return Err(Staleness::Stamp(JointStampFault::Future { ahead_ms: -age_ns / 1_000_000 }));
+        }
+        self.accepted = Some((m.seq, stamp_ns));
+        Ok(())
     }
 }
 
@@ -192,6 +259,15 @@ impl std::fmt::Display for JointStampFault {
     }
 }
 
+/// The newest message of each stream a step reads.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Streams<'a> {
+    pub image: Option<&'a Received<StampedFrame>>,
+    pub joints: Option<&'a Received<msg::JointState>>,
+    /// The gripper's own joint state (`joints.gripper_topic`), where it has one.
+    pub gripper: Option<&'a Received<msg::JointState>>,
+}
+
 /// The limits and topics the step needs.
 #[derive(Debug, Clone)]
 pub struct StepConfig {
@@ -200,6 +276,8 @@ pub struct StepConfig {
     pub trigger: crate::config::Trigger,
     pub max_image_age: Duration,
     pub max_joint_age: Duration,
+    /// The gripper's own joint-state stream, where it has one (`joints.gripper_topic`).
+    pub max_gripper_age: Duration,
     /// Clock offset allowed between the camera's or the driver's PC and this one, on top of
     /// `max_image_age` and `max_joint_age`.
     pub clock_tolerance: Duration,
@@ -241,15 +319,15 @@ pub struct ControlStep<A: Actor> {
     filter: SafetyFilter,
     joint_map: JointMap,
     config: StepConfig,
-    /// The last joint-state message accepted: its sequence number and stamp.
-    accepted_joints: Option<(u64, i64)>,
+    joints_fresh: Freshness,
+    gripper_fresh: Freshness,
     fault: Option<Fault>,
     steps: u64,
 }
 
 impl<A: Actor> ControlStep<A> {
     pub fn new(actor: A, filter: SafetyFilter, joint_map: JointMap, config: StepConfig) -> Self {
-        ControlStep { actor, filter, joint_map, config, accepted_joints: None, fault: None, steps: 0 }
+        ControlStep { actor, filter, joint_map, config, joints_fresh: Freshness::default(), gripper_fresh: Freshness::default(), fault: None, steps: 0 }
     }
 
     /// Arm an injected fault in the actor (the fail-safe tests).
@@ -273,28 +351,28 @@ impl<A: Actor> ControlStep<A> {
     fn fresh_joints(&mut self, now: Now, joints: Option<&Received<msg::JointState>>) -> Result<crate::robot::joints::JointReading, Hold> {
         let joints = joints.ok_or(Hold::NoJoints)?;
         let reading = self.joint_map.read(&joints.msg).map_err(Hold::BadJoints)?;
-        let joint_age = now.mono.saturating_duration_since(joints.at);
-        if joint_age > self.config.max_joint_age {
-            return Err(Hold::StaleJoints { age_ms: joint_age.as_millis() });
-        }
-        let stamp_ns = joints.msg.header.stamp.as_nanos();
-        match self.accepted_joints {
-            // The same message as last time, seen again: its age by arrival decides.
-            Some((seq, _)) if seq == joints.seq => {}
-            Some((_, last)) if stamp_ns == last => return Err(Hold::JointStamp(JointStampFault::Repeated { stamp_ns })),
-            Some((_, last)) if stamp_ns < last => return Err(Hold::JointStamp(JointStampFault::Older { by_ms: (last - stamp_ns) / 1_000_000 })),
-            _ => {}
-        }
-        let tolerance = self.config.clock_tolerance.as_nanos() as i64;
-        let age_ns = now.wall_ns.saturating_sub(stamp_ns);
-        if age_ns > self.config.max_joint_age.as_nanos() as i64 + tolerance {
-            return Err(Hold::JointStamp(JointStampFault::Stale { age_ms: age_ns / 1_000_000 }));
-        }
-        if -age_ns > tolerance {
-            return Err(Hold::JointStamp(JointStampFault::Future { ahead_ms: -age_ns / 1_000_000 }));
-        }
-        self.accepted_joints = Some((joints.seq, stamp_ns));
+        self.joints_fresh.check(now, joints, self.config.max_joint_age, self.config.clock_tolerance).map_err(|s| match s {
+            Staleness::Arrival(age_ms) => Hold::StaleJoints { age_ms },
+            Staleness::Stamp(fault) => Hold::JointStamp(fault),
+        })?;
         Ok(reading)
+    }
+
+    /// The gripper's opening: from the arm's joint state when it carries the knuckle, else from
+    /// the gripper's own stream, fresh by its own bounds.
+    fn gripper_opening(&mut self, now: Now, in_arm_state: Option<f64>, own: Option<&Received<msg::JointState>>) -> Result<f64, Hold> {
+        if let Some(g) = in_arm_state {
+            return Ok(g);
+        }
+        let own = own.ok_or_else(|| Hold::NoGripper { joint: self.joint_map.gripper_joint.clone() })?;
+        let opening = self.joint_map.read_gripper(&own.msg).map_err(|e| Hold::Gripper(GripperHold::Bad(e)))?;
+        self.gripper_fresh.check(now, own, self.config.max_gripper_age, self.config.clock_tolerance).map_err(|s| {
+            Hold::Gripper(match s {
+                Staleness::Arrival(age_ms) => GripperHold::Stale { age_ms },
+                Staleness::Stamp(fault) => GripperHold::Stamp(fault),
+            })
+        })?;
+        Ok(opening)
     }
 
     /// Zero motion, the gripper left alone, for `hold`, where the arm is by `joints` (a fresh
@@ -316,21 +394,21 @@ impl<A: Actor> ControlStep<A> {
         self.hold_at(hold, here)
     }
 
-    /// One control step at `now`; `clock` reads the same clock later (after inference).
-    pub fn step(
-        &mut self,
-        now: Now,
-        clock: &dyn Fn() -> Now,
-        image: Option<&Received<StampedFrame>>,
-        joints: Option<&Received<msg::JointState>>,
-    ) -> StepOutput {
+    /// One control step at `now` on the newest of each stream (`gripper`: the gripper's own
+    /// joint state, where it has a topic of its own); `clock` reads the same clock later (after
+    /// inference).
+    pub fn step(&mut self, now: Now, clock: &dyn Fn() -> Now, streams: Streams<'_>) -> StepOutput {
+        let Streams { image, joints, gripper } = streams;
         self.steps += 1;
         let reading = match self.fresh_joints(now, joints) {
             Ok(r) => r,
             Err(hold) => return self.hold_at(hold, None),
         };
         let here = Some(reading.positions_rad);
-        let Some(gripper) = reading.gripper else { return self.hold_at(Hold::NoGripper { joint: self.joint_map.gripper_joint.clone() }, here) };
+        let gripper = match self.gripper_opening(now, reading.gripper, gripper) {
+            Ok(g) => g,
+            Err(hold) => return self.hold_at(hold, here),
+        };
         let Some(image) = image else { return self.hold_at(Hold::NoImage, here) };
         let image_age = now.mono.saturating_duration_since(image.at);
         if image_age > self.config.max_image_age {
@@ -519,6 +597,7 @@ mod tests {
                 trigger: crate::config::Trigger::Tick,
                 max_image_age: Duration::from_millis(200),
                 max_joint_age: Duration::from_millis(50),
+                max_gripper_age: Duration::from_millis(100),
                 clock_tolerance: Duration::from_millis(100),
                 image_topic: "/img".into(),
                 joints_topic: "/joint_states".into(),
@@ -552,7 +631,7 @@ mod tests {
 
     /// The step's clock: time stands still during inference unless a test says otherwise.
     fn step(s: &mut ControlStep<Constant>, at: Now, image: Option<&Received<StampedFrame>>, joints: Option<&Received<msg::JointState>>) -> StepOutput {
-        s.step(at, &|| at, image, joints)
+        s.step(at, &|| at, Streams { image, joints, gripper: None })
     }
 
     fn image(at: Instant, stamp_ns: i64) -> Received<StampedFrame> {
@@ -630,10 +709,50 @@ mod tests {
         let mut s = step_fn();
         let at = now(t0 + Duration::from_millis(100));
         let after = now(t0 + Duration::from_millis(250));
-        let out = s.step(at, &|| after, Some(&image(t0, WALL)), Some(&joints(t0 + Duration::from_millis(100), 1.57)));
+        let (img, j) = (image(t0, WALL), joints(t0 + Duration::from_millis(100), 1.57));
+        let out = s.step(at, &|| after, Streams { image: Some(&img), joints: Some(&j), gripper: None });
         assert!(matches!(out.hold, Some(Hold::StaleAfterInference { age_ms: 250 })), "{:?}", out.hold);
         assert_eq!(out.inference, Some(Duration::from_millis(150)), "inference is timed on the step's clock");
         assert!(out.command.is_zero());
+    }
+
+    #[test]
+    fn the_gripper_can_come_on_a_topic_of_its_own_judged_by_its_own_age() {
+        let t0 = Instant::now();
+        let arm_only = |at: Instant| {
+            let mut j = joints(at, 1.57);
+            j.msg.name.pop();
+            j.msg.position.pop();
+            j
+        };
+        // The Robotiq driver's own joint state: the knuckle among its mimic joints.
+        let own = |at: Instant, stamp_ns: i64, seq: u64, knuckle: f64| Received {
+            msg: msg::JointState {
+                header: msg::Header { stamp: msg::Time::from_nanos(stamp_ns), frame_id: String::new() },
+                name: vec!["g_mimic".into(), "g".into()],
+                position: vec![0.1, knuckle],
+                ..Default::default()
+            },
+            at,
+            seq,
+        };
+        let go = |s: &mut ControlStep<Constant>, at: Instant, joints: &Received<msg::JointState>, gripper: Option<&Received<msg::JointState>>| {
+            s.step(now(at), &|| now(at), Streams { image: Some(&image(at, WALL)), joints: Some(joints), gripper })
+        };
+        let mut s = step_fn();
+        let g = own(t0, WALL, 1, 0.4);
+        let out = go(&mut s, t0, &arm_only(t0), Some(&g));
+        assert!(out.hold.is_none(), "{:?}", out.hold);
+        assert!(go(&mut s, t0, &joints(t0, 1.57), None).hold.is_none(), "the knuckle in the arm's own state needs no other");
+        // Older than its own 100 ms bound: the arm holds, where its own fresh reading says.
+        let late = t0 + Duration::from_millis(150);
+        let out = go(&mut s, late, &arm_only(late), Some(&g));
+        assert!(matches!(out.hold, Some(Hold::Gripper(GripperHold::Stale { age_ms: 150 }))), "{:?}", out.hold);
+        assert!(out.joints.is_some());
+        // None at all, or a knuckle that is not a number.
+        assert!(matches!(go(&mut s, t0, &arm_only(t0), None).hold, Some(Hold::NoGripper { .. })));
+        let out = go(&mut s, t0, &arm_only(t0), Some(&own(t0, WALL + 5, 2, f64::NAN)));
+        assert!(matches!(out.hold, Some(Hold::Gripper(GripperHold::Bad(JointError::NonFinite { .. })))), "{:?}", out.hold);
     }
 
     #[test]

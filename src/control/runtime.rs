@@ -31,6 +31,10 @@ pub trait Link {
     fn now(&self) -> Now;
     fn image(&self) -> Option<Arc<Received<StampedFrame>>>;
     fn joints(&self) -> Option<Arc<Received<msg::JointState>>>;
+    /// The gripper's own joint state, where the cell publishes it apart from the arm's.
+    fn gripper(&self) -> Option<Arc<Received<msg::JointState>>> {
+        None
+    }
     /// Hand a command on; never blocks.
     fn send(&mut self, m: Outbound);
     /// What goes out last, after everything sent, however the loop ends.
@@ -65,6 +69,10 @@ impl Link for RealTime<'_> {
 
     fn joints(&self) -> Option<Arc<Received<msg::JointState>>> {
         self.link.joints.get()
+    }
+
+    fn gripper(&self) -> Option<Arc<Received<msg::JointState>>> {
+        self.link.gripper_states.get()
     }
 
     fn send(&mut self, m: Outbound) {
@@ -109,6 +117,8 @@ pub struct Tick<'a> {
     /// The image the step used (when it arrived: `.at`).
     pub image: Option<&'a Arc<Received<StampedFrame>>>,
     pub joints: Option<&'a Received<msg::JointState>>,
+    /// The gripper's own joint state, where it has a topic of its own.
+    pub gripper: Option<&'a Received<msg::JointState>>,
 }
 
 /// What a command adds to the loop.
@@ -357,6 +367,7 @@ impl LoopState {
         let now = link.now();
         let image = link.image();
         let joints = link.joints();
+        let gripper = link.gripper();
         // Latched: the step does not run at all, so nothing it would filter (a hold that is a
         // move back into the box, a gripper command) goes out; where the hold holds comes from
         // the newest fresh joint reading.
@@ -364,14 +375,14 @@ impl LoopState {
             control.hold(now, joints.as_deref(), Hold::EmergencyStop)
         } else {
             let clock = || link.now();
-            control.step(now, &clock, image.as_deref(), joints.as_deref())
+            control.step(now, &clock, super::Streams { image: image.as_deref(), joints: joints.as_deref(), gripper: gripper.as_deref() })
         };
         let stamp_ns = link.now().wall_ns;
         for m in to_outbound(&output, out, stamp_ns) {
             link.send(m);
         }
         link.set_final(stop_outbound(output.joints.as_ref(), out, stamp_ns));
-        hooks.after_step(&Tick { now: now.mono, stamp_ns, output: &output, image: image.as_ref(), joints: joints.as_deref() })?;
+        hooks.after_step(&Tick { now: now.mono, stamp_ns, output: &output, image: image.as_ref(), joints: joints.as_deref(), gripper: gripper.as_deref() })?;
         self.note(&output, now.mono, control, link, out);
         Ok(directive)
     }

@@ -36,9 +36,28 @@ pub enum JointError {
     Unknown(String),
     #[error("joint {name:?} position is {value}")]
     NonFinite { name: String, value: f64 },
+    #[error("the gripper's joint state has no {0:?}")]
+    NoKnuckle(String),
 }
 
 impl JointMap {
+    /// The gripper's opening (0 open … 1 closed) from a joint state of the gripper's own: its
+    /// knuckle by name, the other joints its driver publishes (the mimic joints) left alone.
+    pub fn read_gripper(&self, msg: &JointState) -> Result<f64, JointError> {
+        if msg.name.len() != msg.position.len() {
+            return Err(JointError::Lengths { names: msg.name.len(), positions: msg.position.len() });
+        }
+        let mut knuckles = msg.name.iter().zip(&msg.position).filter(|(n, _)| **n == self.gripper_joint);
+        let (_, &value) = knuckles.next().ok_or_else(|| JointError::NoKnuckle(self.gripper_joint.clone()))?;
+        if knuckles.next().is_some() {
+            return Err(JointError::Duplicate(self.gripper_joint.clone()));
+        }
+        if !value.is_finite() {
+            return Err(JointError::NonFinite { name: self.gripper_joint.clone(), value });
+        }
+        Ok((value / self.gripper_closed_rad).clamp(0.0, 1.0))
+    }
+
     pub fn read(&self, msg: &JointState) -> Result<JointReading, JointError> {
         if msg.name.len() != msg.position.len() {
             return Err(JointError::Lengths { names: msg.name.len(), positions: msg.position.len() });

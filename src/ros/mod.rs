@@ -193,6 +193,9 @@ pub struct PolicyNodeSpec {
     pub image_qos: QosChoice,
     pub joints_topic: String,
     pub joints_qos: QosChoice,
+    /// The gripper's own joint-state topic, where its driver publishes the knuckle apart from
+    /// the arm's joints (same QoS as the joints).
+    pub gripper_state_topic: Option<String>,
     pub image_limits: ImageLimits,
     pub output: crate::config::OutputInterface,
     pub output_topic: String,
@@ -239,6 +242,8 @@ impl Counters {
 pub struct RosLink {
     pub images: Latest<StampedFrame>,
     pub joints: Latest<msg::JointState>,
+    /// Empty unless the spec names a gripper state topic.
+    pub gripper_states: Latest<msg::JointState>,
     pub counters: Arc<Counters>,
     pub record_tap: RecordTap,
     outbound: Sender<Outbound>,
@@ -255,6 +260,7 @@ impl RosLink {
     pub fn start(spec: PolicyNodeSpec) -> Result<RosLink, RosError> {
         let images = Latest::default();
         let joints = Latest::default();
+        let gripper_states = Latest::default();
         let counters = Arc::new(Counters::default());
         let stop = Arc::new(AtomicBool::new(false));
         let (outbound, outbound_rx) = crossbeam_channel::bounded(64);
@@ -267,6 +273,7 @@ impl RosLink {
             fault: spec.fault,
             images: images.clone(),
             joints: joints.clone(),
+            gripper_states: gripper_states.clone(),
             counters: Arc::clone(&counters),
             stop: Arc::clone(&stop),
             outbound: outbound_rx,
@@ -285,7 +292,7 @@ impl RosLink {
             })
             .map_err(|e| RosError::Setup(e.to_string()))?;
         ready_rx.recv().map_err(|_| RosError::ThreadDied)??;
-        Ok(RosLink { images, joints, counters, record_tap, outbound, final_command, stop, thread: Some(thread) })
+        Ok(RosLink { images, joints, gripper_states, counters, record_tap, outbound, final_command, stop, thread: Some(thread) })
     }
 
     /// The command the thread publishes last when it stops, replacing the one set before.
@@ -330,6 +337,7 @@ struct NodeIo {
     fault: Option<Fault>,
     images: Latest<StampedFrame>,
     joints: Latest<msg::JointState>,
+    gripper_states: Latest<msg::JointState>,
     counters: Arc<Counters>,
     stop: Arc<AtomicBool>,
     outbound: Receiver<Outbound>,
@@ -361,6 +369,7 @@ struct NodeThread {
     _node: Node,
     images: Subscription<msg::Image>,
     joints: Subscription<msg::JointState>,
+    gripper_state: Option<Subscription<msg::JointState>>,
     command: CommandPublisher,
     gripper: Publisher<msg::Float64MultiArray>,
     camera_info: Option<Subscription<msg::CameraInfo>>,
@@ -368,6 +377,43 @@ struct NodeThread {
 
 const IMAGES: Token = Token(1);
 const JOINTS: Token = Token(2);
+
+/// Take every waiting message of a joint-state stream into its slot: stamps must move forward
+/// (see [`StampGuard`]); `record`: a copy goes to the episode being recorded.
+fn drain_joint_states(
+    sub: &Subscription<msg::JointState>,
+    slot: &Latest<msg::JointState>,
+    what: &'static str,
+    record: bool,
+    io: &NodeIo,
+    log: &mut LogLimiter,
+    order: &mut StampGuard,
+) {
+    loop {
+        match sub.take() {
+            Ok(Some((m, _))) => {
+                let now = Instant::now();
+                match order.accept(m.header.stamp.as_nanos(), wall_ns()) {
+                    Err(why) => {
+                        io.counters.joints_rejected.fetch_add(1, Ordering::Relaxed);
+                        log.warn(what, now, &format!("rejected a {what}: {why}"));
+                    }
+                    Ok(()) => {
+                        if record {
+                            io.record(|| crate::record::Sample::Joints(m.clone()));
+                        }
+                        slot.put(m, now);
+                    }
+                }
+            }
+            Ok(None) => return,
+            Err(e) => {
+                io.counters.undecodable.fetch_add(1, Ordering::Relaxed);
+                log.warn("joints-decode", Instant::now(), &format!("undecodable {what}: {e:?}"));
+            }
+        }
+    }
+}
 
 pub fn subscription_qos(choice: QosChoice) -> QosProfile {
     let base = QosProfile::subscription_default().durability(Durability::Volatile).history(History::KeepLast { depth: 1 });
@@ -414,6 +460,7 @@ impl NodeThread {
         let (context, mut node) = new_node(spec.domain_id, &spec.node_name)?;
         let images = subscribe(&mut node, &spec.image_topic, subscription_qos(spec.image_qos))?;
         let joints = subscribe(&mut node, &spec.joints_topic, subscription_qos(spec.joints_qos))?;
+        let gripper_state = spec.gripper_state_topic.as_deref().map(|t| subscribe(&mut node, t, subscription_qos(spec.joints_qos))).transpose()?;
         let command = match spec.output {
             O::Twist => CommandPublisher::Twist(advertise(&mut node, &spec.output_topic, publisher_qos())?),
             O::JointVelocity => CommandPublisher::Joints(advertise(&mut node, &spec.output_topic, publisher_qos())?),
@@ -434,7 +481,10 @@ impl NodeThread {
             spec.output,
             spec.gripper_topic
         );
-        Ok(NodeThread { _context: context, _node: node, images, joints, command, gripper, camera_info })
+        if let Some(t) = &spec.gripper_state_topic {
+            tracing::info!("the gripper's joint state comes on {t}, apart from the arm's");
+        }
+        Ok(NodeThread { _context: context, _node: node, images, joints, gripper_state, command, gripper, camera_info })
     }
 
     fn run(&mut self, io: NodeIo) {
@@ -458,6 +508,7 @@ impl NodeThread {
         let mut log = LogLimiter::new(Duration::from_secs(2));
         let mut image_order = StampGuard::new(io.image_limits.clock_tolerance);
         let mut joint_order = StampGuard::new(io.image_limits.clock_tolerance);
+        let mut gripper_order = StampGuard::new(io.image_limits.clock_tolerance);
         let started = Instant::now();
         loop {
             if let Some(Fault::RosThreadPanic { after }) = io.fault {
@@ -469,7 +520,11 @@ impl NodeThread {
                 tracing::error!("ROS poll failed: {e}");
             }
             self.drain_images(&io, &mut log, &mut image_order);
-            self.drain_joints(&io, &mut log, &mut joint_order);
+            drain_joint_states(&self.joints, &io.joints, "joint state", true, &io, &mut log, &mut joint_order);
+            if let Some(sub) = &self.gripper_state {
+                // The loop records the gripper's state with each step (teleop), not here.
+                drain_joint_states(sub, &io.gripper_states, "gripper joint state", false, &io, &mut log, &mut gripper_order);
+            }
             if let Some(sub) = &self.camera_info {
                 while let Ok(Some((m, _))) = sub.take() {
                     io.record(|| crate::record::Sample::CameraInfo(Box::new(m)));
@@ -543,31 +598,6 @@ impl NodeThread {
                 Err(e) => {
                     io.counters.undecodable.fetch_add(1, Ordering::Relaxed);
                     log.warn("image-decode", Instant::now(), &format!("undecodable image message: {e:?}"));
-                }
-            }
-        }
-    }
-
-    fn drain_joints(&self, io: &NodeIo, log: &mut LogLimiter, order: &mut StampGuard) {
-        loop {
-            match self.joints.take() {
-                Ok(Some((m, _))) => {
-                    let now = Instant::now();
-                    match order.accept(m.header.stamp.as_nanos(), wall_ns()) {
-                        Err(why) => {
-                            io.counters.joints_rejected.fetch_add(1, Ordering::Relaxed);
-                            log.warn("joints", now, &format!("rejected a joint state: {why}"));
-                        }
-                        Ok(()) => {
-                            io.record(|| crate::record::Sample::Joints(m.clone()));
-                            io.joints.put(m, now);
-                        }
-                    }
-                }
-                Ok(None) => return,
-                Err(e) => {
-                    io.counters.undecodable.fetch_add(1, Ordering::Relaxed);
-                    log.warn("joints-decode", Instant::now(), &format!("undecodable joint state: {e:?}"));
                 }
             }
         }

@@ -123,6 +123,7 @@ pub fn run_episode(
         trigger: crate::config::Trigger::Tick,
         max_image_age: lock_step,
         max_joint_age: lock_step,
+        max_gripper_age: lock_step,
         clock_tolerance: Duration::ZERO,
         image_topic: "the in-process camera".into(),
         joints_topic: "the in-process joint states".into(),

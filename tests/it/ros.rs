@@ -167,6 +167,29 @@ fn setup(dir: &Path, domain: u16) -> (std::path::PathBuf, std::path::PathBuf) {
     (config, bundle)
 }
 
+/// `mcr run` on `config` and `bundle` (with `extra` arguments), logging to `log` at `rust_log`,
+/// once its control loop runs: loading libtorch and the policy can take seconds on a loaded
+/// machine.
+fn start_node(config: &Path, bundle: &Path, log: &Path, rust_log: &str, extra: &[String]) -> std::process::Child {
+    let mut node = Command::new(env!("CARGO_BIN_EXE_mcr"))
+        .args(["run", "--config"])
+        .arg(config)
+        .arg("--policy")
+        .arg(bundle)
+        .args(extra)
+        .env("RUST_LOG", rust_log)
+        .stderr(std::fs::File::create(log).expect("log file"))
+        .spawn()
+        .expect("mcr run starts");
+    let ready = Instant::now();
+    while !std::fs::read_to_string(log).unwrap_or_default().contains("control loop at") {
+        assert!(ready.elapsed() < Duration::from_secs(120), "mcr run never started its loop:\n{}", std::fs::read_to_string(log).unwrap_or_default());
+        assert!(node.try_wait().expect("wait").is_none(), "mcr run exited early:\n{}", std::fs::read_to_string(log).unwrap_or_default());
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    node
+}
+
 #[test]
 fn policy_node_against_an_rclpy_peer() {
     if !in_private_netns("ros::policy_node_against_an_rclpy_peer") {
@@ -196,25 +219,8 @@ fn policy_node_against_an_rclpy_peer() {
 
     let log = dir.path().join("mcr.log");
     let rrd = dir.path().join("run.rrd");
-    let mut node = Command::new(env!("CARGO_BIN_EXE_mcr"))
-        .args(["run", "--config"])
-        .arg(&config)
-        .arg("--policy")
-        .arg(&bundle)
-        .arg("--rerun")
-        .arg(format!("save={}", rrd.display()))
-        .env("RUST_LOG", "mcr=info")
-        .stderr(std::fs::File::create(&log).expect("log file"))
-        .spawn()
-        .expect("mcr run starts");
-    // The peer's timeline starts when it does; loading libtorch and the policy can take seconds on
-    // a loaded machine, so the peer starts once the loop runs.
-    let ready = Instant::now();
-    while !std::fs::read_to_string(&log).unwrap_or_default().contains("control loop at") {
-        assert!(ready.elapsed() < Duration::from_secs(120), "mcr run never started its loop:\n{}", std::fs::read_to_string(&log).unwrap_or_default());
-        assert!(node.try_wait().expect("wait").is_none(), "mcr run exited early:\n{}", std::fs::read_to_string(&log).unwrap_or_default());
-        std::thread::sleep(Duration::from_millis(100));
-    }
+    // The peer's timeline starts when it does, once the loop runs.
+    let mut node = start_node(&config, &bundle, &log, "mcr=info", &["--rerun".to_owned(), format!("save={}", rrd.display())]);
     let out = dir.path().join("peer.json");
     let joints: Vec<String> = Q.iter().map(|q| q.to_string()).collect();
     let mut peer = Command::new(venv_python())
@@ -384,22 +390,8 @@ fn samples_too_big_for_dds_are_dropped_before_they_are_allocated() {
     let dir = tempfile::tempdir().expect("tempdir");
     let (config, bundle) = setup(dir.path(), 49);
     let log = dir.path().join("mcr.log");
-    let mut node = Command::new(env!("CARGO_BIN_EXE_mcr"))
-        .args(["run", "--config"])
-        .arg(&config)
-        .arg("--policy")
-        .arg(&bundle)
-        // The refusal is RustDDS's own log line: proof the fragments reached it.
-        .env("RUST_LOG", "mcr=info,rustdds::rtps::fragment_assembler=error")
-        .stderr(std::fs::File::create(&log).expect("log file"))
-        .spawn()
-        .expect("mcr run starts");
-    let ready = Instant::now();
-    while !std::fs::read_to_string(&log).unwrap_or_default().contains("control loop at") {
-        assert!(ready.elapsed() < Duration::from_secs(120), "mcr run never started its loop:\n{}", std::fs::read_to_string(&log).unwrap_or_default());
-        assert!(node.try_wait().expect("wait").is_none(), "mcr run exited early:\n{}", std::fs::read_to_string(&log).unwrap_or_default());
-        std::thread::sleep(Duration::from_millis(100));
-    }
+    // The refusal is RustDDS's own log line: proof the fragments reached it.
+    let mut node = start_node(&config, &bundle, &log, "mcr=info,rustdds::rtps::fragment_assembler=error", &[]);
     std::thread::sleep(Duration::from_secs(1));
     let before = peak_resident(node.id());
     let peer = Command::new(venv_python())
@@ -416,8 +408,51 @@ fn samples_too_big_for_dds_are_dropped_before_they_are_allocated() {
     let status = node.wait().expect("mcr exits");
     let stderr = std::fs::read_to_string(&log).unwrap_or_default();
     assert!(status.success(), "mcr run failed:\n{stderr}");
-    assert!(stderr.contains("is above the 67108864 bytes allowed for one sample"), "no fragment of the big frames reached RustDDS: the check proves nothing");
     let grew = after.saturating_sub(before);
     println!("peak resident {:.0} MB before three 75 MB frames, {:.0} MB after (+{:.1} MB)", before as f64 / 1e6, after as f64 / 1e6, grew as f64 / 1e6);
-    assert!(grew < 40_000_000, "the node's peak memory grew by {:.0} MB: a 75 MB sample was allocated", grew as f64 / 1e6);
+    assert!(stderr.contains("is above the 67108864 bytes allowed for one sample"), "no fragment of the big frames reached RustDDS: the check proves nothing");
+    // Unbounded, the three frames took it up by 225 MB; bounded, 0 to 27 MB (a loaded machine).
+    assert!(grew < 60_000_000, "the node's peak memory grew by {:.0} MB: a 75 MB sample was allocated", grew as f64 / 1e6);
+}
+
+#[test]
+fn a_gripper_state_on_a_topic_of_its_own_is_read_and_watched() {
+    if !in_private_netns("ros::a_gripper_state_on_a_topic_of_its_own_is_read_and_watched") {
+        return;
+    }
+    // The Robotiq driver under its own controller manager: the knuckle on a topic of its own at
+    // 50 Hz, not in the arm's /joint_states; its stream is watched with its own age limit.
+    let dir = tempfile::tempdir().expect("tempdir");
+    let (config, bundle) = setup(dir.path(), 48);
+    let text = std::fs::read_to_string(&config).expect("config").replace("ignored_names = []", "ignored_names = []\ngripper_topic = \"/gripper/joint_states\"");
+    std::fs::write(&config, text).expect("config");
+    let log = dir.path().join("mcr.log");
+    let mut node = start_node(&config, &bundle, &log, "mcr=info", &[]);
+    let out = dir.path().join("peer.json");
+    let joints: Vec<String> = Q.iter().map(|q| q.to_string()).collect();
+    let status = Command::new(venv_python())
+        .arg(repo().join("tests/python/ros_peer.py"))
+        .args(["--duration", "8", "--out"])
+        .arg(&out)
+        .arg("--joints")
+        .args(&joints)
+        .args(["--knuckle", &KNUCKLE.to_string(), "--gripper-state-topic", "/gripper/joint_states", "--no-gripper", "4", "5.5"])
+        .env("ROS_DOMAIN_ID", "48")
+        .stdout(Stdio::null())
+        .status()
+        .expect("peer runs");
+    Command::new("kill").args(["-TERM", &node.id().to_string()]).status().expect("kill");
+    let node_status = node.wait().expect("mcr exits");
+    let stderr = std::fs::read_to_string(&log).unwrap_or_default();
+    assert!(status.success() && node_status.success(), "peer {status}, mcr {node_status}:\n{stderr}");
+    let got: Value = serde_json::from_str(&std::fs::read_to_string(&out).expect("peer output")).expect("json");
+    let cmds = got["commands"].as_array().expect("commands");
+    let at = |c: &Value| c["t"].as_f64().expect("t");
+    let moving = |c: &Value| c["linear"].as_array().is_some_and(|l| l.iter().any(|v| v.as_f64().is_some_and(|x| x != 0.0)));
+    let window = |a: f64, b: f64| cmds.iter().filter(move |c| at(c) >= a && at(c) < b);
+    assert!(window(2.0, 4.0).filter(|c| moving(c)).count() >= 10, "the arm did not move on the gripper's own state:\n{stderr}");
+    // The gripper's stream stops at 4 s: held within its 100 ms bound and a period.
+    assert!(window(4.25, 5.5).all(|c| !moving(c)), "moved without the gripper's state:\n{stderr}");
+    assert!(stderr.contains("the gripper's own joint state: the newest is"), "the gripper hold was not logged:\n{stderr}");
+    assert!(window(6.0, 7.5).any(moving), "did not resume when the gripper's state came back:\n{stderr}");
 }

@@ -11,7 +11,7 @@
 //! condition number reaches its hard stop); a pose target is reached along a straight line and a
 //! slerp in one period.
 
-use std::f64::consts::{FRAC_PI_2, PI, TAU};
+use std::f64::consts::{FRAC_PI_2, PI};
 use std::time::Duration;
 
 use mcr::config::OutputInterface;
@@ -29,17 +29,11 @@ const JOINT_TOLERANCE_RAD: f64 = 0.005;
 /// MoveIt Servo's default `hard_stop_singularity_threshold`: beyond it, Servo does not move.
 const SERVO_HARD_STOP_CONDITION: f64 = 30.0;
 
+/// The shipped limits (speeds, damping, singularity margins), with joint limits tighter than
+/// the UR5e's ±2π so that random configurations meet them.
 fn limits() -> Limits {
-    Limits {
-        joint_min_rad: [-3.0, -3.1, -2.8, -3.1, -3.1, -3.1],
-        joint_max_rad: [3.0, 0.1, 2.8, 0.5, 3.1, 3.1],
-        joint_speed_max_rad_s: [1.0; 6],
-        max_linear_m_s: 0.25,
-        max_angular_rad_s: 1.0,
-        ik_damping: 0.02,
-        singularity_margin_rad: 0.1,
-        shoulder_singularity_margin_m: 0.05,
-    }
+    let shipped: Limits = mcr::config::read_toml(&super::common::repo().join("calib/ur5e_limits.toml")).expect("calib/ur5e_limits.toml");
+    Limits { joint_min_rad: [-3.0, -3.1, -2.8, -3.1, -3.1, -3.1], joint_max_rad: [3.0, 0.1, 2.8, 0.5, 3.1, 3.1], ..shipped }
 }
 
 const TOOL_M: f64 = 0.165;
@@ -264,7 +258,11 @@ fn no_command_the_filter_passes_takes_the_arm_out_of_the_box_or_past_a_limit_wit
         checked += 1;
         assert!(c.linear_m_s.norm() <= l.max_linear_m_s * (1.0 + 1e-9), "case {case}: linear speed {}", c.linear_m_s.norm());
         assert!(c.angular_rad_s.norm() <= l.max_angular_rad_s * (1.0 + 1e-9), "case {case}: angular speed {}", c.angular_rad_s.norm());
-        assert!(c.joint_velocities_rad_s.iter().all(|v| v.abs() <= 1.0 + 1e-9), "case {case}: joint speed {:?}", c.joint_velocities_rad_s);
+        assert!(
+            (0..6).all(|i| c.joint_velocities_rad_s[i].abs() <= l.joint_speed_max_rad_s[i] * (1.0 + 1e-9)),
+            "case {case}: joint speed {:?}",
+            c.joint_velocities_rad_s
+        );
         if let Some(why) = violations(&out, &ws, &l, &q, &c) {
             failures.push(format!("case {case}, {:?} (H {:.0} ms), q {q:?}, action {a:?}: {why}", out.interface, out.deadman_horizon().as_secs_f64() * 1e3));
         }
@@ -294,7 +292,7 @@ fn no_command_the_filter_passes_takes_the_arm_out_of_the_box_or_past_a_limit_wit
 fn closed_loop(name: &str, q0: [f64; 6], ws: &Workspace, a: &Action, seconds: f64, must_move: bool) -> Vec<String> {
     // The shipped joint limits (±2π, the elbow ±π): the cases sit where the random ones' tighter
     // limits would stop them.
-    let l = Limits { joint_min_rad: [-TAU, -TAU, -PI, -TAU, -TAU, -TAU], joint_max_rad: [TAU, TAU, PI, TAU, TAU, TAU], ..limits() };
+    let l: Limits = mcr::config::read_toml(&super::common::repo().join("calib/ur5e_limits.toml")).expect("calib/ur5e_limits.toml");
     let mut failures = Vec::new();
     for out in [
         settings(OutputInterface::JointTrajectory, 2.0, PERIOD_S),

@@ -9,7 +9,9 @@ Faults (seconds since start): --no-images FROM TO stops the camera; --nan-joints
 NaN into one joint; --bad-encoding FROM TO sends mono16 frames; --frozen-stamps FROM TO keeps
 republishing the frame with the stamp it had at FROM (a frozen driver); --future-stamp AT sends
 one frame stamped an hour ahead; --frozen-joints FROM TO republishes the joint state it had at
-FROM (same stamp, same positions) at 100 Hz, as a relay of a cached state would. Prints
+FROM (same stamp, same positions) at 100 Hz, as a relay of a cached state would;
+--gripper-state-topic T publishes the knuckle on T at 50 Hz, as the Robotiq driver under its own
+controller manager does, and not in the arm's joint states; --no-gripper FROM TO stops it. Prints
 "started" when its clock
 starts, so the test can time signals against the same timeline.
 """
@@ -51,6 +53,8 @@ def main():
     ap.add_argument("--frozen-stamps", type=float, nargs=2, default=[-1, -1])
     ap.add_argument("--future-stamp", type=float, default=-1)
     ap.add_argument("--frozen-joints", type=float, nargs=2, default=[-1, -1])
+    ap.add_argument("--gripper-state-topic", default=None)
+    ap.add_argument("--no-gripper", type=float, nargs=2, default=[-1, -1])
     args = ap.parse_args()
 
     img = frame()
@@ -111,13 +115,29 @@ def main():
             q[2] = math.nan
         m = JointState()
         m.header.stamp = node.get_clock().now().to_msg()
-        m.name = [JOINTS[i] for i in SHUFFLE] + ["robotiq_85_left_knuckle_joint"]
-        m.position = [q[i] for i in SHUFFLE] + [args.knuckle]
+        m.name = [JOINTS[i] for i in SHUFFLE]
+        m.position = [q[i] for i in SHUFFLE]
+        if not args.gripper_state_topic:
+            m.name.append("robotiq_85_left_knuckle_joint")
+            m.position.append(args.knuckle)
         frozen["joints"] = m
         joint_pub.publish(m)
 
+    def publish_gripper():
+        if within(time.monotonic() - t0, args.no_gripper):
+            return
+        m = JointState()
+        m.header.stamp = node.get_clock().now().to_msg()
+        # The Robotiq driver's own state: the knuckle beside a mimic joint.
+        m.name = ["robotiq_85_right_knuckle_joint", "robotiq_85_left_knuckle_joint"]
+        m.position = [-args.knuckle, args.knuckle]
+        gripper_state_pub.publish(m)
+
     node.create_timer(1 / 30, publish_image)
     node.create_timer(1 / 500, publish_joints)
+    if args.gripper_state_topic:
+        gripper_state_pub = node.create_publisher(JointState, args.gripper_state_topic, reliable)
+        node.create_timer(1 / 50, publish_gripper)
     while time.monotonic() - t0 < args.duration:
         rclpy.spin_once(node, timeout_sec=0.01)
     with open(args.out, "w") as f:
