@@ -243,6 +243,10 @@ pub struct SimCommandsSection {
     /// trajectory_msgs/JointTrajectory (scaled_joint_trajectory_controller): followed until its
     /// last point, then the arm holds there.
     pub trajectory_topic: String,
+    /// geometry_msgs/PoseStamped targets in base_link (a Cartesian controller's target frame):
+    /// each reached in `pose_reach_ms` along a straight line and a slerp, then held.
+    pub pose_topic: String,
+    pub pose_reach_ms: u64,
     /// MoveIt Servo's `incoming_command_timeout`: a twist older than this stops the arm.
     pub servo_timeout_ms: u64,
 }
@@ -504,11 +508,15 @@ impl SimConfig {
             ("commands.twist_topic", &self.commands.twist_topic),
             ("commands.joint_velocity_topic", &self.commands.joint_velocity_topic),
             ("commands.trajectory_topic", &self.commands.trajectory_topic),
+            ("commands.pose_topic", &self.commands.pose_topic),
         ] {
             topic(field, t)?;
         }
         if self.camera.rate_hz > 90.0 || self.joints.rate_hz > 1000.0 {
             return Err(("camera.rate_hz / joints.rate_hz".into(), "expected at most 90 and 1000 Hz".into()));
+        }
+        if !(1..=5000).contains(&self.commands.pose_reach_ms) {
+            return Err(("commands.pose_reach_ms".into(), format!("is {}, expected 1 to 5000", self.commands.pose_reach_ms)));
         }
         if self.commands.servo_timeout_ms == 0 || self.commands.servo_timeout_ms > 5000 {
             return Err(("commands.servo_timeout_ms".into(), format!("is {}, expected 1 to 5000", self.commands.servo_timeout_ms)));

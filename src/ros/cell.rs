@@ -160,6 +160,7 @@ pub struct CellNodeSpec {
     pub twist_topic: String,
     pub joint_velocity_topic: String,
     pub trajectory_topic: String,
+    pub pose_topic: String,
     pub gripper_topic: String,
     /// The stand-in's own topics (expert, scene, reset); without them it speaks only the robot's,
     /// and looks like a real cell.
@@ -171,6 +172,7 @@ pub struct CellNodeSpec {
 pub struct TrajectoryPoint {
     pub time_from_start_s: f64,
     /// In [`JOINT_NAMES`] order.
+    pub positions: [f64; 6],
     pub velocities: [f64; 6],
 }
 
@@ -185,6 +187,8 @@ pub enum Motion {
     JointVelocities([f64; 6]),
     /// Followed from receipt until its last point's time, then the arm holds there.
     Trajectory(Vec<TrajectoryPoint>),
+    /// A flange target in the base frame, reached and then held.
+    Pose(nalgebra::Isometry3<f64>),
 }
 
 /// What arrived since the last call.
@@ -209,6 +213,7 @@ pub struct CellNode {
     twist: Subscription<msg::TwistStamped>,
     joint_velocities: Subscription<msg::Float64MultiArray>,
     trajectory: Subscription<msg::JointTrajectory>,
+    pose: Subscription<msg::PoseStamped>,
     gripper: Subscription<msg::Float64MultiArray>,
     log: LogLimiter,
     /// Commands refused (malformed, non-finite, wrong frame or length) and failed publishes.
@@ -247,6 +252,7 @@ impl CellNode {
             twist: subscribe(&mut node, &spec.twist_topic, command_qos())?,
             joint_velocities: subscribe(&mut node, &spec.joint_velocity_topic, command_qos())?,
             trajectory: subscribe(&mut node, &spec.trajectory_topic, command_qos())?,
+            pose: subscribe(&mut node, &spec.pose_topic, command_qos())?,
             gripper: subscribe(&mut node, &spec.gripper_topic, command_qos())?,
             _context: context,
             _node: node,
@@ -255,7 +261,7 @@ impl CellNode {
             publish_failed: 0,
         };
         tracing::info!(
-            "ROS 2 node /{} on domain {}: images → {} (+ {}), joints → {}; commands ← {} (twist), {} (joint velocities), {} (trajectories), {} (gripper); {}",
+            "ROS 2 node /{} on domain {}: images → {} (+ {}), joints → {}; commands ← {} (twist), {} (joint velocities), {} (trajectories), {} (poses), {} (gripper); {}",
             spec.node_name,
             spec.domain_id,
             spec.image_topic,
@@ -264,6 +270,7 @@ impl CellNode {
             spec.twist_topic,
             spec.joint_velocity_topic,
             spec.trajectory_topic,
+            spec.pose_topic,
             spec.gripper_topic,
             if spec.stand_in_topics {
                 format!("its own: {EXPERT_TOPIC}, {SCENE_TOPIC}, {RESET_TOPIC}")
@@ -364,6 +371,22 @@ impl CellNode {
             }
         }
         loop {
+            match self.pose.take() {
+                Ok(Some((m, _))) => {
+                    let motion = match check_pose(&m) {
+                        Ok(target) => Motion::Pose(target),
+                        Err(why) => {
+                            self.refuse("pose", why);
+                            Motion::JointVelocities([0.0; 6])
+                        }
+                    };
+                    inbox.motions.push((motion, Instant::now()));
+                }
+                Ok(None) => break,
+                Err(e) => self.refuse("pose-decode", format!("undecodable PoseStamped: {e:?}")),
+            }
+        }
+        loop {
             match self.gripper.take() {
                 Ok(Some((m, _))) => match finite_array::<1>(&m.data, "gripper command") {
                     Ok([g]) => inbox.gripper_rad = Some(g),
@@ -398,9 +421,27 @@ fn check_twist(m: &msg::TwistStamped) -> Result<Motion, String> {
     Ok(Motion::Twist { linear, angular })
 }
 
-/// The trajectory's points in the UR joint order, checked as the controller checks a goal: the
-/// six arm joints named once each, velocities finite, times strictly increasing. Positions, when
-/// present, must be finite too; the stand-in follows the velocities.
+fn check_pose(m: &msg::PoseStamped) -> Result<nalgebra::Isometry3<f64>, String> {
+    let frame = m.header.frame_id.as_str();
+    if !(frame.is_empty() || frame == "base_link" || frame == "base") {
+        return Err(format!("pose in frame {frame:?}; the stand-in takes base_link targets only"));
+    }
+    let (p, q) = (&m.pose.position, &m.pose.orientation);
+    let values = [p.x, p.y, p.z, q.x, q.y, q.z, q.w];
+    if values.iter().any(|v| !v.is_finite()) {
+        return Err(format!("non-finite pose {values:?}"));
+    }
+    let norm = (q.x * q.x + q.y * q.y + q.z * q.z + q.w * q.w).sqrt();
+    if (norm - 1.0).abs() > 1e-3 {
+        return Err(format!("the orientation's quaternion has norm {norm}, expected 1"));
+    }
+    let rotation = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(q.w, q.x, q.y, q.z));
+    Ok(nalgebra::Isometry3::from_parts(nalgebra::Translation3::new(p.x, p.y, p.z), rotation))
+}
+
+/// The trajectory's points in the UR joint order, checked as the controller checks a goal for
+/// position-commanded joints (the UR driver's): the six arm joints named once each, positions and
+/// velocities finite, times strictly increasing.
 fn check_trajectory(m: &msg::JointTrajectory) -> Result<Vec<TrajectoryPoint>, String> {
     use crate::spaces::JOINT_NAMES;
     let order: Vec<usize> = JOINT_NAMES
@@ -427,11 +468,13 @@ fn check_trajectory(m: &msg::JointTrajectory) -> Result<Vec<TrajectoryPoint>, St
                 return Err(format!("trajectory point {k} at {t} s does not come after the one before"));
             }
             last_t = t;
-            let raw = finite_array::<6>(&p.velocities, &format!("trajectory point {k} velocities"))?;
-            if !p.positions.is_empty() {
-                finite_array::<6>(&p.positions, &format!("trajectory point {k} positions"))?;
-            }
-            Ok(TrajectoryPoint { time_from_start_s: t, velocities: std::array::from_fn(|i| raw[order[i]]) })
+            let velocities = finite_array::<6>(&p.velocities, &format!("trajectory point {k} velocities"))?;
+            let positions = finite_array::<6>(&p.positions, &format!("trajectory point {k} positions"))?;
+            Ok(TrajectoryPoint {
+                time_from_start_s: t,
+                positions: std::array::from_fn(|i| positions[order[i]]),
+                velocities: std::array::from_fn(|i| velocities[order[i]]),
+            })
         })
         .collect()
 }
@@ -482,7 +525,7 @@ mod tests {
     fn trajectories_are_reordered_and_checked() {
         // What the control step sends: one period at speed, then a ramp to rest.
         let point = |t: f64, velocities: [f64; 6]| msg::JointTrajectoryPoint {
-            positions: vec![0.0; 6],
+            positions: velocities.map(|v| v * 10.0).to_vec(),
             velocities: velocities.to_vec(),
             time_from_start: msg::Duration::from_secs_f64(t),
             ..Default::default()
@@ -496,9 +539,11 @@ mod tests {
         t.joint_names.swap(0, 5);
         for p in &mut t.points {
             p.velocities.swap(0, 5);
+            p.positions.swap(0, 5);
         }
         let points = check_trajectory(&t).expect("valid");
         assert_eq!(points[0].velocities, [0.1, 0.2, 0.3, 0.4, 0.5, 0.6]);
+        assert_eq!(points[0].positions, [1.0, 2.0, 3.0, 4.0, 5.0, 6.0]);
         assert_eq!(points[1].velocities, [0.0; 6]);
         let mut bad = t.clone();
         bad.joint_names[1] = bad.joint_names[0].clone();
@@ -507,8 +552,12 @@ mod tests {
         let mut bad = t.clone();
         bad.points[1].time_from_start = bad.points[0].time_from_start;
         assert!(check_trajectory(&bad).expect_err("times").contains("does not come after"));
-        let mut bad = t;
+        let mut bad = t.clone();
         bad.points[0].velocities[2] = f64::NAN;
         assert!(check_trajectory(&bad).expect_err("nan").contains("non-finite"));
+        // Position-commanded joints need positions: a trajectory of velocities alone is refused.
+        let mut bad = t;
+        bad.points[1].positions.clear();
+        assert!(check_trajectory(&bad).expect_err("no positions").contains("positions has 0 values"));
     }
 }

@@ -56,6 +56,9 @@ pub enum Drive {
     Twist { linear: Vector3<f64>, angular: Vector3<f64> },
     /// Joint velocities, rad/s (the forward velocity controller).
     JointVelocities([f64; 6]),
+    /// Joint positions to be at after this step (a joint trajectory controller's position
+    /// command interface).
+    JointPositions([f64; 6]),
 }
 
 impl Drive {
@@ -301,6 +304,10 @@ impl Cell {
                 let goal = std::array::from_fn(|i| q[i] + qd[i] * dt);
                 self.ee_target = kinematics::forward(&goal);
                 goal
+            }
+            Drive::JointPositions(goal) => {
+                self.ee_target = kinematics::forward(goal);
+                *goal
             }
         };
         self.gripper_command = gripper.clamp(0.0, 1.0);

@@ -24,6 +24,7 @@ use nalgebra::Vector3;
 use super::{Cell, Drive, SimError, Start, TaskKind};
 use crate::config::{ClockMode, SimSetup};
 use crate::msg;
+use crate::robot::kinematics;
 use crate::ros::cell::{CellNode, CellNodeSpec, ExpertStep, Inbox, Motion, Scene, TrajectoryPoint};
 use crate::ros::RosError;
 use crate::spaces::JOINT_NAMES;
@@ -139,6 +140,7 @@ pub fn run(
         twist_topic: c.commands.twist_topic.clone(),
         joint_velocity_topic: c.commands.joint_velocity_topic.clone(),
         trajectory_topic: c.commands.trajectory_topic.clone(),
+        pose_topic: c.commands.pose_topic.clone(),
         gripper_topic: c.gripper.command_topic.clone(),
         stand_in_topics: !options.as_real_cell,
     })?;
@@ -324,8 +326,9 @@ impl SimNode<'_> {
     }
 
     fn take_command(&mut self, m: Motion) {
-        let servo_timeout_s = self.setup.config.commands.servo_timeout_ms as f64 * 1e-3;
-        self.active = Active::from_motion(m, self.cell.time(), servo_timeout_s);
+        let commands = &self.setup.config.commands;
+        let timing = CommandTiming { servo_timeout_s: commands.servo_timeout_ms as f64 * 1e-3, pose_reach_s: commands.pose_reach_ms as f64 * 1e-3 };
+        self.active = Active::from_motion(m, self.cell.time(), &timing, &self.cell.joint_positions());
     }
 
     /// Real time: catch simulated time up with the wall clock, under the newest command.
@@ -471,25 +474,45 @@ enum Active {
     },
     /// The forward velocity controller keeps its last command, however old.
     Velocity(Drive),
+    /// Followed by position from where the arm was on receipt, as the UR driver's
+    /// position-commanded joint trajectory controller follows one.
     Trajectory {
         from_s: f64,
+        start: [f64; 6],
         points: Vec<TrajectoryPoint>,
     },
 }
 
+/// How long the robot's side carries what: Servo's timeout, a pose target's reach.
+struct CommandTiming {
+    servo_timeout_s: f64,
+    pose_reach_s: f64,
+}
+
 impl Active {
-    fn from_motion(m: Motion, now_s: f64, servo_timeout_s: f64) -> Active {
+    /// `m` arriving at `now_s` with the arm at `joints`.
+    fn from_motion(m: Motion, now_s: f64, timing: &CommandTiming, joints: &[f64; 6]) -> Active {
         match m {
-            Motion::Twist { linear, angular } => {
-                Active::Twist { drive: Drive::Twist { linear: Vector3::from(linear), angular: Vector3::from(angular) }, until_s: now_s + servo_timeout_s }
-            }
+            Motion::Twist { linear, angular } => Active::Twist {
+                drive: Drive::Twist { linear: Vector3::from(linear), angular: Vector3::from(angular) },
+                until_s: now_s + timing.servo_timeout_s,
+            },
             Motion::JointVelocities(v) => Active::Velocity(Drive::JointVelocities(v)),
-            Motion::Trajectory(points) => Active::Trajectory { from_s: now_s, points },
+            Motion::Trajectory(points) => Active::Trajectory { from_s: now_s, start: *joints, points },
+            // The twist that reaches the target from where the flange is in the reach time, then
+            // nothing: the arm stays at the target.
+            Motion::Pose(target) => {
+                let flange = kinematics::forward(joints);
+                let linear = (target.translation.vector - flange.translation.vector) / timing.pose_reach_s;
+                let angular = (target.rotation * flange.rotation.inverse()).scaled_axis() / timing.pose_reach_s;
+                Active::Twist { drive: Drive::Twist { linear, angular }, until_s: now_s + timing.pose_reach_s }
+            }
         }
     }
 
-    /// The drive at simulated time `t_s`. A trajectory's velocities are interpolated linearly
-    /// between its points (the first point's before it); past the last point the arm is still.
+    /// The drive at simulated time `t_s`. A trajectory is a cubic in each joint between its
+    /// points (positions and velocities, from where the arm was at the first point's velocity);
+    /// past the last point the arm is still.
     fn drive_at(&self, t_s: f64) -> Drive {
         match self {
             Active::Still => Drive::STILL,
@@ -501,16 +524,19 @@ impl Active {
                 }
             }
             Active::Velocity(drive) => *drive,
-            Active::Trajectory { from_s, points } => {
+            Active::Trajectory { from_s, start, points } => {
                 let tau = t_s - from_s;
                 let Some(k) = points.iter().position(|p| p.time_from_start_s > tau) else { return Drive::STILL };
                 let next = &points[k];
-                if k == 0 {
-                    return Drive::JointVelocities(next.velocities);
-                }
-                let prev = &points[k - 1];
-                let w = (tau - prev.time_from_start_s) / (next.time_from_start_s - prev.time_from_start_s);
-                Drive::JointVelocities(std::array::from_fn(|i| prev.velocities[i] + w * (next.velocities[i] - prev.velocities[i])))
+                let (t0, p0, v0) = match k {
+                    0 => (0.0, *start, next.velocities),
+                    _ => (points[k - 1].time_from_start_s, points[k - 1].positions, points[k - 1].velocities),
+                };
+                let dt = next.time_from_start_s - t0;
+                let s = ((tau - t0) / dt).clamp(0.0, 1.0);
+                let (h00, h10, h01, h11) =
+                    (2.0 * s.powi(3) - 3.0 * s * s + 1.0, s.powi(3) - 2.0 * s * s + s, -2.0 * s.powi(3) + 3.0 * s * s, s.powi(3) - s * s);
+                Drive::JointPositions(std::array::from_fn(|i| h00 * p0[i] + h10 * dt * v0[i] + h01 * next.positions[i] + h11 * dt * next.velocities[i]))
             }
         }
     }
@@ -520,23 +546,46 @@ impl Active {
 mod tests {
     use super::*;
 
+    const TIMING: CommandTiming = CommandTiming { servo_timeout_s: 0.25, pose_reach_s: 0.1 };
+
     #[test]
     fn each_interface_keeps_what_its_controller_keeps() {
-        let twist = Active::from_motion(Motion::Twist { linear: [0.1, 0.0, 0.0], angular: [0.0; 3] }, 1.0, 0.25);
+        let here = [0.1, -1.4, 1.5, -1.6, -1.57, 0.2];
+        let twist = Active::from_motion(Motion::Twist { linear: [0.1, 0.0, 0.0], angular: [0.0; 3] }, 1.0, &TIMING, &here);
         assert_ne!(twist.drive_at(1.2), Drive::STILL);
         assert_eq!(twist.drive_at(1.3), Drive::STILL, "Servo's timeout");
-        let raw = Active::from_motion(Motion::JointVelocities([0.0, 0.0, 0.0, 0.0, 0.0, 0.3]), 1.0, 0.25);
+        let raw = Active::from_motion(Motion::JointVelocities([0.0, 0.0, 0.0, 0.0, 0.0, 0.3]), 1.0, &TIMING, &here);
         assert_eq!(raw.drive_at(1000.0), Drive::JointVelocities([0.0, 0.0, 0.0, 0.0, 0.0, 0.3]), "a raw velocity never times out");
-        let t = crate::control::trajectory(&[0.0; 6], &[0.2; 6], 0.1, 2.0);
-        let points = t
-            .points
-            .iter()
-            .map(|p| TrajectoryPoint { time_from_start_s: p.time_from_start.as_secs_f64(), velocities: std::array::from_fn(|i| p.velocities[i]) })
-            .collect();
-        let traj = Active::from_motion(Motion::Trajectory(points), 1.0, 0.25);
-        assert_eq!(traj.drive_at(1.05), Drive::JointVelocities([0.2; 6]));
-        let Drive::JointVelocities(v) = traj.drive_at(1.15) else { panic!("joint drive") };
-        assert!((v[0] - 0.1).abs() < 1e-9, "half-way down the ramp: {v:?}");
+        // A trajectory is followed by position: along the line at 0.2 rad/s for a period, then
+        // the ramp to rest where its last point is.
+        let points = |t: &msg::JointTrajectory| {
+            t.points
+                .iter()
+                .map(|p| TrajectoryPoint {
+                    time_from_start_s: p.time_from_start.as_secs_f64(),
+                    positions: std::array::from_fn(|i| p.positions[i]),
+                    velocities: std::array::from_fn(|i| p.velocities[i]),
+                })
+                .collect()
+        };
+        let traj = Active::from_motion(Motion::Trajectory(points(&crate::control::trajectory(&here, &[0.2; 6], 0.1, 2.0))), 1.0, &TIMING, &here);
+        let Drive::JointPositions(q) = traj.drive_at(1.05) else { panic!("positions") };
+        assert!((q[0] - (here[0] + 0.01)).abs() < 1e-9, "half a period at 0.2 rad/s: {q:?}");
+        let Drive::JointPositions(q) = traj.drive_at(1.1999) else { panic!("positions") };
+        assert!((q[0] - (here[0] + 0.03)).abs() < 1e-4, "at rest where the ramp ends: {q:?}");
         assert_eq!(traj.drive_at(1.2001), Drive::STILL, "at rest past the last point");
+        // A hold at a position away from the arm drives it there, as the real controller would:
+        // why a hold must be built from where the arm is.
+        let away = [here[0] + 0.2, here[1], here[2], here[3], here[4], here[5]];
+        let hold = Active::from_motion(Motion::Trajectory(points(&crate::control::trajectory(&away, &[0.0; 6], 0.1, 2.0))), 1.0, &TIMING, &here);
+        let Drive::JointPositions(q) = hold.drive_at(1.0999) else { panic!("positions") };
+        assert!((q[0] - away[0]).abs() < 1e-3, "{q:?}");
+        // A pose target 1 cm along x: reached in 0.1 s, then held.
+        let flange = kinematics::forward(&here);
+        let target = nalgebra::Isometry3::from_parts(nalgebra::Translation3::from(flange.translation.vector + Vector3::new(0.01, 0.0, 0.0)), flange.rotation);
+        let pose = Active::from_motion(Motion::Pose(target), 1.0, &TIMING, &here);
+        let Drive::Twist { linear, angular } = pose.drive_at(1.05) else { panic!("a twist towards the target") };
+        assert!((linear - Vector3::new(0.1, 0.0, 0.0)).norm() < 1e-9 && angular.norm() < 1e-9, "{linear} {angular}");
+        assert_eq!(pose.drive_at(1.1001), Drive::STILL, "held at the target");
     }
 }

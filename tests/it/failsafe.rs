@@ -22,6 +22,7 @@ use super::teleop::{config, keyboard_teleop, StandIn, Terminal};
 const TWIST: &str = "/servo_node/delta_twist_cmds";
 const TRAJECTORY: &str = "/scaled_joint_trajectory_controller/joint_trajectory";
 const RAW_VELOCITY: &str = "/forward_velocity_controller/commands";
+const POSE: &str = "/cartesian_motion_controller/target_frame";
 const GRIPPER: &str = "/gripper_position_controller/commands";
 
 /// What the watcher saw, each with its arrival on the wall clock.
@@ -86,6 +87,7 @@ impl Seen {
 enum Other {
     None,
     Trajectory(ros2_client::Subscription<msg::JointTrajectory>),
+    Pose(ros2_client::Subscription<msg::PoseStamped>),
     Velocity(ros2_client::Subscription<msg::Float64MultiArray>),
 }
 
@@ -111,6 +113,7 @@ impl Watch {
             let other = match command_topic {
                 TWIST => Other::None,
                 TRAJECTORY => Other::Trajectory(subscribe(&mut node, command_topic, reliable()).expect("trajectories")),
+                POSE => Other::Pose(subscribe(&mut node, command_topic, reliable()).expect("poses")),
                 _ => Other::Velocity(subscribe(&mut node, command_topic, reliable()).expect("velocities")),
             };
             while !flag.load(Ordering::SeqCst) {
@@ -138,6 +141,11 @@ impl Watch {
                     }
                     Other::Velocity(v) => {
                         while let Ok(Some(_)) = v.take() {
+                            seen.commands += 1;
+                        }
+                    }
+                    Other::Pose(p) => {
+                        while let Ok(Some(_)) = p.take() {
                             seen.commands += 1;
                         }
                     }
@@ -431,28 +439,24 @@ fn an_emergency_stop_with_the_flange_outside_the_box_sends_zeros_and_nothing_to_
     assert!(late.is_empty(), "{} gripper commands during the stop", late.len());
 }
 
-#[test]
-fn a_latched_stop_holds_where_the_arm_is_after_it_was_moved_not_where_it_was() {
-    if !in_private_netns("failsafe::a_latched_stop_holds_where_the_arm_is_after_it_was_moved_not_where_it_was") {
-        return;
-    }
-    // Under joint_trajectory, every hold is a trajectory to a position: it must be where the arm
-    // is now. The stand-in's reset is the test's hand on the arm: while mcr is latched, the arm
-    // jumps home (as freedrive or a protective stop and recovery would move it), and neither the
-    // holds nor the final command at exit may drive it back.
+/// Under `interface`, every hold is a position to hold: it must be where the arm is now. The
+/// stand-in's reset is the test's hand on the arm: while mcr is latched, the arm jumps home (as
+/// freedrive or a protective stop and recovery would move it), and neither the holds nor the
+/// final command at exit may drive it back.
+fn latched_then_moved(domain: u16, interface: &str, topic: &'static str) {
     let dir = tempfile::tempdir().expect("tempdir");
-    let sim = StandIn::start_with(dir.path(), 69, 1, "real_time");
-    let watch = Watch::start(69, TRAJECTORY);
-    let config = teleop_config(dir.path(), 69, "joint_trajectory", TRAJECTORY, "");
+    let sim = StandIn::start_with(dir.path(), domain, 1, "real_time");
+    let watch = Watch::start(domain, topic);
+    let config = teleop_config(dir.path(), domain, interface, topic, "");
     let log = dir.path().join("teleop.log");
-    let term = Terminal::start("estop-moved", &keyboard_teleop(dir.path(), &config, 1));
+    let term = Terminal::start(if interface == "pose" { "estop-moved-pose" } else { "estop-moved-trajectory" }, &keyboard_teleop(dir.path(), &config, 1));
     term.wait_for("streams: fresh", Duration::from_secs(30));
     // Up, away from home: +z for 1.5 s at 0.1 m/s.
     term.hold("r", Duration::from_millis(1500));
     std::thread::sleep(Duration::from_millis(500));
     term.key("e", 800);
     assert!(term.screen().contains("EMERGENCY STOP"), "{}", term.screen());
-    let mut hand = mcr::ros::cell::StandInFeed::open(69, "mcr_failsafe_hand").expect("feed");
+    let mut hand = mcr::ros::cell::StandInFeed::open(domain, "mcr_failsafe_hand").expect("feed");
     std::thread::sleep(Duration::from_millis(1000));
     let moved_at = wall_ns();
     hand.request_reset(7).expect("reset");
@@ -465,14 +469,26 @@ fn a_latched_stop_holds_where_the_arm_is_after_it_was_moved_not_where_it_was() {
     sim.stop();
     let log = std::fs::read_to_string(&log).unwrap_or_default();
     let before = seen.flange_between(moved_at - 300_000_000, moved_at);
-    let after = seen.flange_between(moved_at + 300_000_000, i64::MAX);
-    let (Some(old), Some(moved)) = (before.last(), after.first()) else { panic!("no joint states around the move:\n{log}") };
-    let jump = (moved - old).norm();
-    assert!(jump > 0.05, "the arm moved only {:.1} mm: the check proves nothing\n{log}", jump * 1e3);
-    let back = after.iter().map(|p| jump - (p - old).norm()).fold(0.0f64, f64::max);
-    println!("moved {:.1} mm while latched; afterwards at most {:.2} mm back towards the old pose", jump * 1e3, back * 1e3);
-    assert!(back < 0.002, "the arm went {:.1} mm back towards where it was before the move:\n{log}", back * 1e3);
-    assert!(seen.commands > 10, "only {} commands seen:\n{log}", seen.commands);
+    let after = seen.flange_between(moved_at, i64::MAX);
+    let Some(old) = before.last() else { panic!("{interface}: no joint states before the move:\n{log}") };
+    // The jump: the farthest the arm got from the old pose in the half second after the reset.
+    let away: Vec<f64> = after.iter().map(|p| (p - old).norm()).collect();
+    let settle = seen.flange_between(moved_at, moved_at + 500_000_000).len().min(away.len());
+    let (peak, jump) = away[..settle].iter().enumerate().fold((0, 0.0f64), |best, (i, d)| if *d > best.1 { (i, *d) } else { best });
+    assert!(jump > 0.05, "{interface}: the arm moved only {:.1} mm: the check proves nothing\n{log}", jump * 1e3);
+    let back = away[peak..].iter().map(|d| jump - d).fold(0.0f64, f64::max);
+    println!("{interface}: moved {:.1} mm while latched; afterwards at most {:.2} mm back towards the old pose", jump * 1e3, back * 1e3);
+    assert!(back < 0.002, "{interface}: the arm went {:.1} mm back towards where it was before the move:\n{log}", back * 1e3);
+    assert!(seen.commands > 10, "{interface}: only {} commands seen:\n{log}", seen.commands);
+}
+
+#[test]
+fn a_latched_stop_holds_where_the_arm_is_after_it_was_moved_not_where_it_was() {
+    if !in_private_netns("failsafe::a_latched_stop_holds_where_the_arm_is_after_it_was_moved_not_where_it_was") {
+        return;
+    }
+    latched_then_moved(69, "joint_trajectory", TRAJECTORY);
+    latched_then_moved(71, "pose", POSE);
 }
 
 #[test]
