@@ -183,10 +183,6 @@ impl SafetyFilter {
         SafetyFilter { limits, workspace, horizon }
     }
 
-    pub fn horizon(&self) -> Horizon {
-        self.horizon
-    }
-
     /// Bound `action` (a pose delta over `period_s`) for a robot at joint positions `q`.
     pub fn filter(&self, action: &Action, q: &[f64; 6], period_s: f64) -> Result<SafeCommand, StopReason> {
         if action.to_vector().iter().any(|x| !x.is_finite()) || !action.gripper.is_finite() {
@@ -341,7 +337,8 @@ impl SafetyFilter {
             Realised::JointLine => TwistJoints::default(),
         };
         let start = self.excess(q, &kinematics::forward(q));
-        let ok = |t: f64| {
+        // The limit the motion at travel `t` exceeds (an index into `Excess::as_array`), if any.
+        let exceeded = |t: f64| {
             let (qt, flange) = self.realised_at(q, qd, v, w, t, &joints);
             let e = self.excess(&qt, &flange);
             if e.within(&start) {
@@ -354,12 +351,12 @@ impl SafetyFilter {
         };
         for k in 1..=samples {
             let t = reach_s * k as f64 / samples as f64;
-            if let Some(limit) = ok(t) {
+            if let Some(limit) = exceeded(t) {
                 // Between the last good sample and this one: bisect to the crossing.
                 let (mut good, mut bad) = (reach_s * (k - 1) as f64 / samples as f64, t);
                 for _ in 0..30 {
                     let mid = 0.5 * (good + bad);
-                    if ok(mid).is_some() {
+                    if exceeded(mid).is_some() {
                         bad = mid;
                     } else {
                         good = mid;
