@@ -249,8 +249,9 @@ impl SimNode<'_> {
             }
         };
         // Simulated time restarts at zero; the anchor moves on by what has passed so that stamps
-        // keep increasing and the real-time clock stays caught up.
-        let passed = Duration::from_secs_f64(self.cell.time());
+        // keep increasing and the real-time clock stays caught up. The new scene's first stamp
+        // is one timestep after the old scene's last (equal, it would be refused as a repeat).
+        let passed = Duration::from_secs_f64(self.cell.time() + self.cell.timestep());
         self.earlier_scenes_s += self.cell.time();
         self.anchor.0 += passed;
         self.anchor.1 += passed.as_nanos() as i64;
