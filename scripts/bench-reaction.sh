@@ -6,7 +6,8 @@
 # root or user namespaces). Prints each node's rate held and reaction p50 / p90, and the ratios.
 #
 # Options (before any others): --rate-hz R (policy and loop rate, 10), --encoder FILE (default:
-# generated ResNet-50 weights). The rest go to the driver (scripts/bench_reaction.py main --help):
+# generated weights of --backbone, resnet50), --int8 (the bundle also carries an int8 encoder, and
+# mcr int8 and Python int8 nodes run too). The rest go to the driver (scripts/bench_reaction.py main --help):
 # --switches N, --switch-s S, --joint-hz HZ, --nodes mcr python, --json FILE.
 set -euo pipefail
 ROOT=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
@@ -19,6 +20,8 @@ while [ $# -gt 0 ]; do
     case "$1" in
         --rate-hz) rate=$2; shift 2 ;;
         --encoder) bundle_args+=(--encoder "$2"); shift 2 ;;
+        --backbone) bundle_args+=(--backbone "$2"); shift 2 ;;
+        --int8) bundle_args+=(--int8 --python "$PY"); shift ;;
         *) break ;;
     esac
 done

@@ -1,9 +1,13 @@
-"""PyTorch-eager reference for `mcr bench policy`: the same work at batch 1 (PIL resize 256 →
-centre crop 224 → normalise, torchvision ResNet-50 without fc, the BatchNorm-MLP head), timed the
-same way (median / p90 / p99 over N runs after warm-up, per thread count). Prints JSON."""
+"""PyTorch reference for `mcr bench policy`: the same work at batch 1 (PIL resize 256 → centre
+crop 224 → normalise, torchvision ResNet without fc, the BatchNorm-MLP head), timed the same way
+(median / p90 / p99 over N runs after warm-up, per precision and thread count). fp32 runs eager;
+int8 is made as `mcr quantize` makes it (scripts/quantize_encoder.py: PyTorch's static
+quantisation, frozen TorchScript), calibrated on a few synthetic frames. Prints JSON."""
 import argparse
 import json
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -24,6 +28,7 @@ def main():
     ap.add_argument("--runs", type=int, default=100)
     ap.add_argument("--warmup", type=int, default=10)
     ap.add_argument("--backbone", default="resnet50")
+    ap.add_argument("--precision", default="fp32", help="comma-separated: fp32, int8")
     args = ap.parse_args()
 
     torch.manual_seed(0)
@@ -39,8 +44,21 @@ def main():
     frame = np.random.default_rng(0).integers(0, 256, (480, 640, 3), dtype=np.uint8)
     proprio = torch.zeros(1, 16)
 
+    encoders = {}
+    for precision in args.precision.split(","):
+        if precision == "fp32":
+            encoders[precision] = enc
+        elif precision == "int8":
+            sys.path.insert(0, str(Path(__file__).parent))
+            from quantize_encoder import quantize
+
+            calibration = torch.cat([torch.randn(4, 3, 224, 224), pre(Image.fromarray(frame)).unsqueeze(0)])
+            encoders[precision] = quantize(enc.state_dict(), args.backbone, calibration)
+        else:
+            raise SystemExit(f"precision {precision!r}: the reference runs fp32 and int8")
+
     results = []
-    for threads in [int(t) for t in args.threads.split(",")]:
+    for (precision, enc), threads in [(e, int(t)) for e in encoders.items() for t in args.threads.split(",")]:
         torch.set_num_threads(threads)
         stages = {"preprocess": [], "encoder": [], "head": [], "total": []}
         with torch.inference_mode():
@@ -55,7 +73,7 @@ def main():
                 if i >= args.warmup:
                     for k, v in zip(stages, [t1 - t0, t2 - t1, t3 - t2, t3 - t0]):
                         stages[k].append(v * 1e3)
-        results.append({"threads": threads, **{k: percentiles(v) for k, v in stages.items()}})
+        results.append({"precision": precision, "threads": threads, **{k: percentiles(v) for k, v in stages.items()}})
     print(json.dumps({"device": "Cpu", "backbone": args.backbone, "torch": torch.__version__, "results": results}))
 
 

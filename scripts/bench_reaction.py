@@ -12,9 +12,13 @@ Roles (the first argument):
   reference  the Python node: rclpy + PyTorch eager, the bundle's weights with the same
              preprocessing (PIL Resize 256, CenterCrop 224, ImageNet normalisation), proprio
              (UR5e DH forward kinematics) and head, a 10 Hz-style timer on the newest frame, and
-             the filter's speed clamp; --bf16 runs encoder and head under CPU bf16 autocast.
+             the filter's speed clamp; --bf16 runs encoder and head under CPU bf16 autocast;
+             --int8 runs the encoder as PyTorch's static int8 quantisation makes it (the same
+             scripts/quantize_encoder.py as mcr quantize, calibrated on the peer's two scenes),
+             frozen TorchScript.
   main       runs the peer against each node in turn (mcr fp32, mcr bf16, Python fp32, Python
-             bf16), then prints the table and the ratios.
+             bf16, and mcr int8 and Python int8 where the bundle carries an int8 encoder), then
+             prints the table and the ratios.
 
 Reaction: from the publish of the first frame of a new scene to the arrival of the first command
 nearer the new scene's command level than the old one's. A scene's level is the median command
@@ -183,12 +187,18 @@ def reference(args):
 
     torch.set_num_threads(args.threads)
     manifest, encoder, head = load_bundle(args.policy)
+    pre = T.Compose([T.Resize(256), T.CenterCrop(224), T.ToTensor(), T.Normalize(mean=[0.485, 0.456, 0.406], std=[0.229, 0.224, 0.225])])
+    if args.int8:
+        sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+        from quantize_encoder import quantize
+
+        calibration = torch.stack([pre(PILImage.fromarray(scene)) for scene in scenes()])
+        encoder = quantize(encoder.state_dict(), manifest["encoder"]["backbone"].replace("-", "").lower(), calibration)
     n = manifest["normalization"]
     p_mean, p_std = np.array(n["proprio_mean"], np.float32), np.array(n["proprio_std"], np.float32)
     a_mean, a_std = np.array(n["action_mean"], np.float32), np.array(n["action_std"], np.float32)
     rate = manifest["control_rate_hz"]
     limits = tomllib.loads(pathlib.Path(args.limits).read_text())
-    pre = T.Compose([T.Resize(256), T.CenterCrop(224), T.ToTensor(), T.Normalize(mean=[0.485, 0.456, 0.406], std=[0.229, 0.224, 0.225])])
 
     use_big_buffers()
     rclpy.init()
@@ -330,6 +340,9 @@ def main(args):
                         "--threads", str(args.threads), "--gripper-closed-rad", str(closed)],
     }
     nodes["python bf16 autocast"] = nodes["python fp32"] + ["--bf16"]
+    if "int8" in tomllib.loads((pathlib.Path(args.policy) / "policy.toml").read_text())["encoder"]:
+        nodes["mcr run int8"] = [args.mcr, "run", "--config", mcr_config(repo, workdir, "int8", args.rate_hz, args.threads), "--policy", args.policy]
+        nodes["python int8"] = nodes["python fp32"] + ["--int8"]
     chosen = [k for k in nodes if any(k.startswith(n) or k.replace(" ", "-").startswith(n) for n in args.nodes)] if args.nodes else list(nodes)
     results = {}
     for name in chosen:
@@ -386,6 +399,9 @@ def report(results, args):
         for name, r in ok.items():
             if name != "python fp32":
                 print(f"  {name:<22} p50 {ref['reaction_p50_ms'] / r['reaction_p50_ms']:.2f}x   p90 {ref['reaction_p90_ms'] / r['reaction_p90_ms']:.2f}x")
+    mcr8, py8 = ok.get("mcr run int8"), ok.get("python int8")
+    if mcr8 and py8:
+        print(f"  mcr run int8 against python int8: p50 {py8['reaction_p50_ms'] / mcr8['reaction_p50_ms']:.2f}x   p90 {py8['reaction_p90_ms'] / mcr8['reaction_p90_ms']:.2f}x")
     a, b = ok.get("mcr run fp32"), ref
     if a and b:
         gap = max(float(np.linalg.norm(np.array(a["levels"][s]) - np.array(b["levels"][s]))) for s in (0, 1))
@@ -412,6 +428,7 @@ def cli():
     r.add_argument("--threads", type=int, default=2)
     r.add_argument("--gripper-closed-rad", type=float, default=0.7929)
     r.add_argument("--bf16", action="store_true")
+    r.add_argument("--int8", action="store_true")
     m = sub.add_parser("main", help="run the peer against each node and print the figures (what bench-reaction.sh calls)")
     m.add_argument("--mcr", required=True, help="the mcr binary")
     m.add_argument("--policy", required=True, help="the bundle both kinds of node load (mcr bench bundle)")

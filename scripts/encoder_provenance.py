@@ -12,7 +12,7 @@ first = lambda k: sum(c[k][:50]) / len(c[k][:50])
 digest = hashlib.sha256(dest.read_bytes()).hexdigest()
 cfg = c["config"]
 objectives = ",".join(n for k, n in (("dynamics", "dyn"), ("action", "act"), ("tcl", "tcl")) if cfg["objectives"][k])
-text = f'''# Provenance of {dest.name}, written by scripts/pretrain-default.sh.
+text = f'''# Provenance of {dest.name}, written by scripts/pretrain-encoder.sh.
 file = "{dest.name}"
 sha256 = "{digest}"
 bytes = {dest.stat().st_size}
@@ -21,7 +21,7 @@ commit = "{commit}"
 mcr_version = "{c['mcr_version']}"
 commands = [
   "mcr dataset --episodes 300 --first-seed 20000 --out runs/pretrain-data",
-  "mcr pretrain --data runs/pretrain-data --backbone resnet18 --out runs/pretrain/mcr-resnet18.safetensors --steps {c['steps_done']} --batch {cfg['batch']} --lr {cfg['learning_rate']} --objectives {objectives} --seed {cfg['seed']}",
+  "mcr pretrain --data runs/pretrain-data --backbone resnet18 --out runs/pretrain/{run.name} --steps {c['steps_done']} --batch {cfg['batch']} --lr {cfg['learning_rate']} --objectives {objectives} --seed {cfg['seed']}",
 ]
 dataset_seeds = "20000-20299"
 dataset_episodes = {c['episodes']}

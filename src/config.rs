@@ -116,6 +116,9 @@ pub struct ControlSection {
     pub rate_hz: f64,
     pub device: String,
     pub precision: Precision,
+    /// Whether `precision = "auto"` may run the int8 encoder the bundle carries (`mcr quantize`).
+    #[serde(default)]
+    pub allow_int8: bool,
     /// libtorch threads; 0 leaves libtorch's default.
     pub threads: usize,
     /// How often the timing summary is logged.

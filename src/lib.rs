@@ -40,6 +40,8 @@ pub mod sim;
 pub mod teleop;
 /// Demos → cached features → BC head → policy bundle.
 pub mod train;
+/// A bundle's int8 encoder, calibrated on the user's recordings and checked on held-out ones.
+pub mod quantize;
 /// MCR pre-training of the encoder on robot data: time contrast, dynamics alignment and action
 /// prediction.
 pub mod pretrain;

@@ -61,13 +61,24 @@ fn test_observation() -> Observation {
     }
 }
 
-fn build_policy(encoder_file: Option<&std::path::Path>, backbone: mcr::weights::Backbone, compute: Compute, rate_hz: f64) -> anyhow::Result<Policy> {
+fn build_policy(
+    encoder_file: Option<&std::path::Path>,
+    backbone: mcr::weights::Backbone,
+    compute: Compute,
+    rate_hz: f64,
+    python: &std::path::Path,
+) -> anyhow::Result<Policy> {
     let encoder = match encoder_file {
+        _ if compute.precision == Precision::Int8 => {
+            let (encoder, parity) = mcr::quantize::for_benchmark(encoder_file, backbone, &test_frame(), python)?;
+            println!("int8 encoder calibrated on synthetic frames (timing only); against fp32 on those {parity}");
+            encoder
+        }
         Some(path) => Encoder::load(path, compute)?,
         None => Encoder::generated(backbone, 0, compute),
     };
     let backbone = encoder.backbone();
-    let encoder_ref = EncoderRef { file: "<bench>".into(), sha256: String::new(), backbone, feature_dim: backbone.feature_dim() };
+    let encoder_ref = EncoderRef::new("<bench>".into(), String::new(), backbone);
     let manifest = Manifest::new(encoder_ref, Normalization::identity(), rate_hz);
     let head = Head::new(manifest.head_dims(), compute.device);
     Ok(Policy::new(manifest, encoder, head)?)
@@ -99,10 +110,10 @@ fn write_bundle(args: &BenchBundleArgs) -> anyhow::Result<()> {
             path
         }
     };
-    let encoder = Encoder::load(&encoder_path, Compute { device: tch::Device::Cpu, precision: Precision::Fp32 })?;
+    let encoder = Encoder::load(&encoder_path, Compute::cpu())?;
     let backbone = encoder.backbone();
     let file = if args.encoder.is_some() { encoder_path.clone() } else { "encoder.safetensors".into() };
-    let encoder_ref = EncoderRef { file, sha256: mcr::weights::file_sha256(&encoder_path)?, backbone, feature_dim: backbone.feature_dim() };
+    let encoder_ref = EncoderRef::new(file, mcr::weights::file_sha256(&encoder_path)?, backbone);
     let mut normalization = Normalization::identity();
     normalization.action_std = DEMO_ACTION_STD.to_vec();
     normalization.action_mean[6] = 0.5;
@@ -111,6 +122,13 @@ fn write_bundle(args: &BenchBundleArgs) -> anyhow::Result<()> {
     let head = Head::new(manifest.head_dims(), tch::Device::Cpu);
     Policy::new(manifest, encoder, head)?.save(&args.out)?;
     println!("{}: a {backbone} benchmark policy at {} Hz (random head; never on a robot)", args.out.display(), args.rate_hz);
+    if args.int8 {
+        let report = mcr::quantize::quantize_benchmark_bundle(&args.out, &test_frame(), &args.python.python)?;
+        println!(
+            "with an int8 encoder ({} fp32 block(s) at the end) calibrated and judged on synthetic frames: {}",
+            report.int8.fp32_tail_blocks, report.parity
+        );
+    }
     Ok(())
 }
 
@@ -121,7 +139,7 @@ pub fn policy(args: &BenchPolicyArgs) -> anyhow::Result<()> {
     let mut source = String::new();
     let mut backbone = String::new();
     for &asked in &args.precision {
-        let mut policy = build_policy(args.encoder.as_deref(), args.backbone, Compute { device, precision: asked }, 10.0)?;
+        let mut policy = build_policy(args.encoder.as_deref(), args.backbone, Compute::new(device, asked), 10.0, &args.python.python)?;
         // What `auto` resolved to is what ran.
         let precision = policy.encoder().precision();
         if results.is_empty() {
@@ -265,8 +283,8 @@ pub fn control_loop(args: &BenchLoopArgs) -> anyhow::Result<()> {
     if c.control.threads > 0 {
         policy::set_threads(c.control.threads);
     }
-    let compute = Compute { device: policy::parse_device(&c.control.device)?, precision: c.control.precision };
-    let policy = build_policy(args.encoder.as_deref(), mcr::weights::Backbone::Resnet50, compute, c.control.rate_hz)?;
+    let compute = Compute { device: policy::parse_device(&c.control.device)?, precision: c.control.precision, allow_int8: c.control.allow_int8 };
+    let policy = build_policy(args.encoder.as_deref(), mcr::weights::Backbone::Resnet50, compute, c.control.rate_hz, &args.python.python)?;
     let source = policy.encoder().source().to_string();
     let precision = policy.encoder().precision();
     let peer_stop = Arc::new(AtomicBool::new(false));

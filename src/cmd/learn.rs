@@ -1,4 +1,5 @@
-//! `mcr train` and `mcr eval`: demos → policy bundle → success rate in the stand-in.
+//! `mcr train`, `mcr quantize` and `mcr eval`: demos → policy bundle (→ its int8 encoder) →
+//! success rate in the stand-in.
 
 use std::io::Write;
 use std::path::PathBuf;
@@ -16,10 +17,34 @@ use mcr::sim::Cell;
 use mcr::spaces::{Action, Observation};
 use mcr::train::{self, TrainConfig};
 
-use crate::cli::{EvalArgs, ImageStorage, TrainArgs};
+use crate::cli::{EvalArgs, ImageStorage, QuantizeArgs, TrainArgs};
 
 fn bar(template: &str) -> ProgressBar {
     super::progress_bar(0, template)
+}
+
+pub fn quantize(args: &QuantizeArgs) -> anyhow::Result<()> {
+    let config = mcr::quantize::QuantizeConfig {
+        calibration_frames: args.calibration_frames as usize,
+        heldout_frames: args.heldout_frames as usize,
+        python: args.python.python.clone(),
+    };
+    let demos: Vec<String> = args.demos.iter().map(|d| d.display().to_string()).collect();
+    println!("quantising the encoder of {} on frames of {} (PyTorch through {})", args.policy.display(), demos.join(", "), args.python.python.display());
+    let report = mcr::quantize::quantize_bundle(&args.policy, &args.demos, &config)?;
+    let q = &report.int8;
+    println!(
+        "calibrated on {} frames of {} episodes (sha256 {}) with PyTorch {} ({} engine) in {:.1} s",
+        q.calibration_frames,
+        q.calibration_episodes.len(),
+        &q.calibration_sha256[..16],
+        q.torch,
+        q.engine,
+        report.run.seconds
+    );
+    println!("passed the guard against fp32 on the held-out episodes: {}", report.parity);
+    println!("{} written into {}; run it with --precision int8 (or auto with allow_int8)", q.file.display(), args.policy.display());
+    Ok(())
 }
 
 pub fn train(args: &TrainArgs) -> anyhow::Result<()> {

@@ -27,6 +27,7 @@ pub fn run(command: Command) -> anyhow::Result<()> {
         Command::Export(args) => demos::export(&args),
         Command::Replay(args) => demos::replay(&args),
         Command::Train(args) => learn::train(&args),
+        Command::Quantize(args) => learn::quantize(&args),
         Command::Dataset(args) => demos::dataset(&args),
         Command::Pretrain(args) => pretrain::run(&args),
         Command::Eval(args) => learn::eval(&args),
@@ -53,7 +54,7 @@ fn compute(args: &ComputeArgs) -> anyhow::Result<mcr::policy::Compute> {
     if args.threads > 0 {
         mcr::policy::set_threads(args.threads);
     }
-    Ok(mcr::policy::Compute { device: mcr::policy::parse_device(&args.device)?, precision: args.precision })
+    Ok(mcr::policy::Compute { device: mcr::policy::parse_device(&args.device)?, precision: args.precision, allow_int8: args.allow_int8 })
 }
 
 /// The live view `--rerun` asks for, drawing `scene` (and `attention` over the crop); None

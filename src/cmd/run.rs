@@ -86,7 +86,7 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
     if c.control.threads > 0 {
         policy::set_threads(c.control.threads);
     }
-    let compute = Compute { device: policy::parse_device(&c.control.device)?, precision: c.control.precision };
+    let compute = Compute { device: policy::parse_device(&c.control.device)?, precision: c.control.precision, allow_int8: c.control.allow_int8 };
     let policy = Policy::load(&args.policy, compute).with_context(|| format!("loading policy {}", args.policy.display()))?;
     let trained_hz = policy.manifest().control_rate_hz;
     if (trained_hz - c.control.rate_hz).abs() > 1e-9 {

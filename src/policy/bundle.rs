@@ -9,6 +9,7 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 use super::head::HeadDims;
+use super::int8::{INT8_MIN_ACTION_R2, INT8_MIN_MEAN_COSINE};
 use super::PolicyError;
 use crate::spaces::{ACTION_DIM, PROPRIO_DIM};
 use crate::weights::Backbone;
@@ -46,6 +47,41 @@ pub struct EncoderRef {
     pub sha256: String,
     pub backbone: Backbone,
     pub feature_dim: usize,
+    /// The int8 encoder `mcr quantize` made of this one, when it has.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub int8: Option<Int8Ref>,
+}
+
+impl EncoderRef {
+    /// The fp32 encoder file `file` (relative to the bundle) of `backbone`, with its sha256.
+    pub fn new(file: PathBuf, sha256: String, backbone: Backbone) -> EncoderRef {
+        EncoderRef { file, sha256, backbone, feature_dim: backbone.feature_dim(), int8: None }
+    }
+}
+
+/// An int8 encoder in the bundle, with what it was calibrated on and how it passed the guard.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Int8Ref {
+    /// Relative to the bundle's folder: frozen TorchScript.
+    pub file: PathBuf,
+    pub sha256: String,
+    /// PyTorch's version and quantisation engine that made it.
+    pub torch: String,
+    pub engine: String,
+    /// The trunk's last residual blocks kept in fp32 (0: all int8).
+    pub fp32_tail_blocks: usize,
+    /// sha256 over the calibration frames as the encoder saw them (preprocessed, f32
+    /// little-endian, in order), and which recordings they came from.
+    pub calibration_sha256: String,
+    pub calibration_frames: usize,
+    pub calibration_episodes: Vec<String>,
+    /// The guard's figures on held-out frames (from other episodes than the calibration's).
+    pub heldout_frames: usize,
+    pub heldout_episodes: Vec<String>,
+    pub mean_cosine: f64,
+    pub min_cosine: f64,
+    pub action_r2: f64,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -127,7 +163,11 @@ impl Manifest {
         let io = |e: std::io::Error| PolicyError::Bundle { path: path.clone(), why: e.to_string() };
         std::fs::create_dir_all(dir).map_err(io)?;
         let text = toml::to_string_pretty(self).map_err(|e| PolicyError::Bundle { path: path.clone(), why: e.to_string() })?;
-        std::fs::write(&path, text).map_err(io)
+        // Renamed into place: a reader (mcr run, mcr eval) never sees half a manifest, and one
+        // that `mcr quantize` rewrites stays whole if it is interrupted.
+        let part = dir.join(format!("{MANIFEST_FILE}.part"));
+        std::fs::write(&part, text).map_err(io)?;
+        std::fs::rename(&part, &path).map_err(io)
     }
 
     /// Range checks; the error names the field.
@@ -146,6 +186,24 @@ impl Manifest {
                 "encoder.feature_dim",
                 format!("is {}, but {} gives {}", self.encoder.feature_dim, self.encoder.backbone, self.encoder.backbone.feature_dim()),
             ));
+        }
+        if let Some(int8) = &self.encoder.int8 {
+            // mcr quantize writes only passing figures: lower ones mean the file was edited.
+            if !(int8.mean_cosine >= INT8_MIN_MEAN_COSINE && int8.mean_cosine <= 1.0 + 1e-6) {
+                return Err((
+                    "encoder.int8.mean_cosine",
+                    format!("is {}, below the {INT8_MIN_MEAN_COSINE} an int8 encoder needs; run mcr quantize again", int8.mean_cosine),
+                ));
+            }
+            if !(int8.action_r2 >= INT8_MIN_ACTION_R2 && int8.action_r2 <= 1.0) {
+                return Err((
+                    "encoder.int8.action_r2",
+                    format!("is {}, below the {INT8_MIN_ACTION_R2} an int8 encoder needs; run mcr quantize again", int8.action_r2),
+                ));
+            }
+            if int8.sha256.len() != 64 || !int8.sha256.bytes().all(|b| b.is_ascii_hexdigit()) {
+                return Err(("encoder.int8.sha256", format!("is {:?}, expected 64 hex digits", int8.sha256)));
+            }
         }
         if self.head.proprio_dim != PROPRIO_DIM {
             return Err(("head.proprio_dim", format!("is {}, this mcr's proprioception has {PROPRIO_DIM}", self.head.proprio_dim)));

@@ -4,7 +4,8 @@
 //! two, in the run precision and channels-last.
 //!
 //! The backbone comes from the weights file itself; its contents were checked by
-//! `weights::read_encoder_file` before any of it reaches libtorch.
+//! `weights::read_encoder_file` before any of it reaches libtorch. The same interface runs an
+//! int8 encoder (`policy::int8`) that a bundle carries.
 
 use std::path::Path;
 
@@ -13,6 +14,7 @@ use std::collections::BTreeMap;
 use tch::nn::VarStore;
 use tch::{Kind, Tensor};
 
+use super::int8::Int8Net;
 use super::resnet::{self, channels_last};
 use super::{native_bf16, tensors, Compute, PolicyError, Precision, BF16_MIN_COSINE};
 use crate::weights::{self, Backbone};
@@ -28,6 +30,12 @@ pub enum EncoderSource {
     Generated {
         seed: i64,
     },
+    /// An int8 TorchScript file made by `mcr quantize` from the fp32 encoder `of`.
+    Int8 {
+        path: std::path::PathBuf,
+        sha256: String,
+        of: Box<EncoderSource>,
+    },
 }
 
 impl std::fmt::Display for EncoderSource {
@@ -35,19 +43,26 @@ impl std::fmt::Display for EncoderSource {
         match self {
             EncoderSource::File { path, sha256 } => write!(f, "{} (sha256 {}…)", path.display(), &sha256[..12.min(sha256.len())]),
             EncoderSource::Generated { seed } => write!(f, "generated random weights (seed {seed}), not MCR"),
+            EncoderSource::Int8 { path, sha256, of } => write!(f, "{} (int8, sha256 {}…) of {of}", path.display(), &sha256[..12.min(sha256.len())]),
         }
     }
 }
 
-/// The encoder as it runs: only the folded network (the file's own weights are not kept).
+/// The encoder as it runs: only the folded network, or the int8 module (the fp32 file's own
+/// weights are not kept).
 pub struct Encoder {
-    net: Folded,
+    net: Net,
     source: EncoderSource,
+}
+
+enum Net {
+    Folded(Folded),
+    Int8(Int8Net),
 }
 
 impl std::fmt::Debug for Encoder {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Encoder").field("backbone", &self.net.backbone).field("source", &self.source).field("precision", &self.net.precision).finish()
+        f.debug_struct("Encoder").field("backbone", &self.backbone()).field("source", &self.source).field("precision", &self.precision()).finish()
     }
 }
 
@@ -130,15 +145,6 @@ impl Folded {
         let maps = tch::no_grad(|| resnet::trunk(self.backbone, &channels_last(&x), &conv));
         Ok(maps.adaptive_avg_pool2d([1, 1]).flatten(1, -1).to_kind(Kind::Float))
     }
-
-    /// The smallest cosine similarity between these features and `reference`'s over
-    /// [`reference_batch`].
-    fn agreement_with(&self, reference: &Folded) -> Result<f64, PolicyError> {
-        let batch = reference_batch();
-        let (a, b) = (self.forward(&batch)?, reference.forward(&batch)?);
-        let cosine = Tensor::cosine_similarity(&a, &b, 1, 1e-12).to_device(tch::Device::Cpu);
-        cosine.f_min().and_then(|m| m.f_double_value(&[])).map_err(PolicyError::torch)
-    }
 }
 
 /// Seeded random weights of `backbone`, in the variables' own layout.
@@ -190,7 +196,7 @@ impl Encoder {
             Precision::Auto => {
                 // Both networks are needed for the check; the one that passes is the one that runs.
                 let (bf16, fp32) = (Folded::new(&mut vs, backbone, Precision::Bf16), Folded::new(&mut vs, backbone, Precision::Fp32));
-                let cosine = bf16.agreement_with(&fp32)?;
+                let cosine = min_cosine(&bf16.forward(&reference_batch())?, &fp32.forward(&reference_batch())?)?;
                 if cosine >= BF16_MIN_COSINE {
                     tracing::info!(
                         "encoder in bf16: native on {:?}, and its features agree with fp32's to cosine {cosine:.5} on the reference batch",
@@ -202,24 +208,44 @@ impl Encoder {
                     fp32
                 }
             }
+            Precision::Int8 => {
+                return Err(PolicyError::Input(
+                    "an int8 encoder is made from a bundle and its recordings by mcr quantize, and runs from that bundle (mcr run, mcr eval --policy); this command takes an encoder file, so use fp32, bf16 or auto".into(),
+                ))
+            }
             p => Folded::new(&mut vs, backbone, p),
         };
-        Ok(Encoder { net, source })
+        Ok(Encoder { net: Net::Folded(net), source })
+    }
+
+    /// Load an int8 TorchScript encoder of `backbone` made by `mcr quantize` from the fp32
+    /// encoder `of`. It runs on the CPU.
+    pub fn load_int8(path: &Path, backbone: Backbone, of: EncoderSource) -> Result<Encoder, PolicyError> {
+        let sha256 = weights::file_sha256(path)?;
+        let net = Int8Net::load(path, backbone)?;
+        Ok(Encoder { net: Net::Int8(net), source: EncoderSource::Int8 { path: path.to_owned(), sha256, of: Box::new(of) } })
     }
 
     /// The number format it runs in (`auto` resolved).
     pub fn precision(&self) -> Precision {
-        self.net.precision
+        match &self.net {
+            Net::Folded(net) => net.precision,
+            Net::Int8(_) => Precision::Int8,
+        }
     }
 
     /// The smallest cosine similarity between this encoder's features and `reference`'s over
     /// [`reference_batch`]: how far a precision moves the features.
     pub fn agreement_with(&self, reference: &Encoder) -> Result<f64, PolicyError> {
-        self.net.agreement_with(&reference.net)
+        let batch = reference_batch();
+        min_cosine(&self.encode(&batch)?, &reference.encode(&batch)?)
     }
 
     pub fn backbone(&self) -> Backbone {
-        self.net.backbone
+        match &self.net {
+            Net::Folded(net) => net.backbone,
+            Net::Int8(net) => net.backbone,
+        }
     }
 
     pub fn source(&self) -> &EncoderSource {
@@ -229,6 +255,14 @@ impl Encoder {
     /// Features of a batch of preprocessed images `[N, 3, 224, 224]` → `[N, feature_dim]` f32 on
     /// the encoder's device.
     pub fn encode(&self, images: &Tensor) -> Result<Tensor, PolicyError> {
-        self.net.forward(images)
+        match &self.net {
+            Net::Folded(net) => net.forward(images),
+            Net::Int8(net) => net.forward(images),
+        }
     }
+}
+
+/// The smallest cosine similarity between the rows of `a` and `b`.
+fn min_cosine(a: &Tensor, b: &Tensor) -> Result<f64, PolicyError> {
+    super::int8::cosines(a, b).map(|(_, min)| min)
 }

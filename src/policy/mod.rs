@@ -7,6 +7,7 @@
 pub mod bundle;
 pub mod encoder;
 pub mod head;
+pub mod int8;
 pub mod preprocess;
 pub(crate) mod resnet;
 pub(crate) mod tensors;
@@ -46,6 +47,8 @@ pub enum PolicyError {
     DeviceName(String),
     #[error("CUDA was asked for but libtorch sees no GPU; use --device cpu")]
     NoCuda,
+    #[error("int8 encoder {path}: {why}")]
+    Int8 { path: PathBuf, why: String },
     #[error("libtorch: {0}")]
     Torch(String),
 }
@@ -86,6 +89,10 @@ pub enum Precision {
     /// a little further from fp32 (see the README's figures); emulated, and several times
     /// slower than fp32, on CPUs without it.
     Bf16,
+    /// The int8 encoder a bundle carries (`mcr quantize`: calibrated on the user's recordings,
+    /// and kept only if it passed the parity guard on held-out frames); CPU only. `auto` runs
+    /// it only where the operator opted in (`allow_int8`).
+    Int8,
 }
 
 /// The agreement with fp32 that `auto` asks of bf16 features before it runs them.
@@ -97,6 +104,7 @@ impl Precision {
         match self {
             Precision::Auto | Precision::Fp32 => Kind::Float,
             Precision::Bf16 => Kind::BFloat16,
+            Precision::Int8 => unreachable!("an int8 encoder is a TorchScript module (policy::int8), never a folded network"),
         }
     }
 }
@@ -108,7 +116,8 @@ impl std::str::FromStr for Precision {
             "auto" => Ok(Precision::Auto),
             "fp32" => Ok(Precision::Fp32),
             "bf16" => Ok(Precision::Bf16),
-            _ => Err(format!("unknown precision {s:?}; expected auto, fp32 or bf16")),
+            "int8" => Ok(Precision::Int8),
+            _ => Err(format!("unknown precision {s:?}; expected auto, fp32, bf16 or int8")),
         }
     }
 }
@@ -124,12 +133,19 @@ pub fn native_bf16(device: Device) -> bool {
 pub struct Compute {
     pub device: Device,
     pub precision: Precision,
+    /// Whether `auto` may pick the int8 encoder a bundle carries (never without this).
+    pub allow_int8: bool,
 }
 
 impl Compute {
     /// fp32 on the CPU: the reference configuration.
     pub fn cpu() -> Self {
-        Compute { device: Device::Cpu, precision: Precision::Fp32 }
+        Compute::new(Device::Cpu, Precision::Fp32)
+    }
+
+    /// `precision` on `device`, int8 only where asked for by name.
+    pub fn new(device: Device, precision: Precision) -> Self {
+        Compute { device, precision, allow_int8: false }
     }
 }
 
@@ -187,7 +203,15 @@ impl Policy {
         if found != manifest.encoder.sha256 {
             return Err(PolicyError::EncoderHash { path: encoder_path, expected: manifest.encoder.sha256.clone(), found });
         }
-        let encoder = Encoder::load(&encoder_path, compute)?;
+        let encoder = match Policy::int8_to_run(dir, &manifest, compute)? {
+            Some(int8_path) => {
+                let of = EncoderSource::File { path: encoder_path.clone(), sha256: found };
+                let encoder = Encoder::load_int8(&int8_path, manifest.encoder.backbone, of)?;
+                tracing::info!("encoder in int8: {}", encoder.source());
+                encoder
+            }
+            None => Encoder::load(&encoder_path, compute)?,
+        };
         if encoder.backbone() != manifest.encoder.backbone {
             return Err(PolicyError::Mismatch {
                 path: encoder_path,
@@ -196,6 +220,45 @@ impl Policy {
         }
         let head = Head::load(&dir.join(&manifest.head.file), manifest.head_dims(), compute.device)?;
         Policy::new(manifest, encoder, head)
+    }
+
+    /// The int8 encoder file of the bundle in `dir` to run, hash-checked: where int8 is asked
+    /// for by name, or `auto` with `allow_int8` on the CPU; None for the fp32 encoder.
+    fn int8_to_run(dir: &Path, manifest: &Manifest, compute: Compute) -> Result<Option<PathBuf>, PolicyError> {
+        let int8 = manifest.encoder.int8.as_ref();
+        let chosen = match (compute.precision, int8) {
+            (Precision::Int8, None) => {
+                return Err(PolicyError::Bundle {
+                    path: dir.to_owned(),
+                    why: "carries no int8 encoder; make one with `mcr quantize --policy <bundle> --demos <recordings>`, or run fp32".into(),
+                })
+            }
+            (Precision::Int8, Some(int8)) => int8,
+            (Precision::Auto, Some(int8)) if compute.allow_int8 && compute.device == Device::Cpu => int8,
+            (Precision::Auto, Some(_)) if compute.device == Device::Cpu => {
+                tracing::info!("the bundle carries an int8 encoder; it runs only where the operator opts in (allow_int8 / --allow-int8)");
+                return Ok(None);
+            }
+            _ => return Ok(None),
+        };
+        if compute.device != Device::Cpu {
+            return Err(PolicyError::Int8 {
+                path: dir.join(&chosen.file),
+                why: format!("runs on the CPU only, not {:?}; use fp32, bf16 or auto there", compute.device),
+            });
+        }
+        let path = dir.join(&chosen.file);
+        let found = crate::weights::file_sha256(&path)?;
+        if found != chosen.sha256 {
+            return Err(PolicyError::Int8 {
+                path,
+                why: format!(
+                    "has sha256 {found}, but the bundle recorded {} when mcr quantize wrote it; the file changed: run mcr quantize again",
+                    chosen.sha256
+                ),
+            });
+        }
+        Ok(Some(path))
     }
 
     /// Write `dir/policy.toml` and the head; the encoder stays where the manifest points.

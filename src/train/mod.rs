@@ -155,7 +155,7 @@ pub fn train(
 
     let backbone = encoder.backbone();
     let sha256 = crate::weights::file_sha256(encoder_file).map_err(PolicyError::from)?;
-    let encoder_ref = EncoderRef { file: relative_to(encoder_file, out), sha256, backbone, feature_dim: backbone.feature_dim() };
+    let encoder_ref = EncoderRef::new(relative_to(encoder_file, out), sha256, backbone);
     let mut manifest = Manifest::new(encoder_ref, norm, demos.control_rate_hz);
     let gripper = all_train(|e| &e.actions).select(1, (crate::spaces::ACTION_DIM - 1) as i64);
     manifest.binary_gripper = gripper.eq(0.0).logical_or(&gripper.eq(1.0)).all().int64_value(&[]) != 0;

@@ -46,7 +46,7 @@ fn save_policy() -> (Saved, Policy) {
     mcr::policy::encoder::write_generated(Backbone::Resnet18, 5, &encoder_path).expect("save encoder");
     let encoder = Encoder::load(&encoder_path, Compute::cpu()).expect("load encoder");
     let sha256 = weights::file_sha256(&encoder_path).expect("hash");
-    let enc_ref = EncoderRef { file: "../encoders/r18.safetensors".into(), sha256, backbone: Backbone::Resnet18, feature_dim: 512 };
+    let enc_ref = EncoderRef::new("../encoders/r18.safetensors".into(), sha256, Backbone::Resnet18);
     let manifest = Manifest::new(enc_ref, normalization(), 10.0);
     let head = Head::new(manifest.head_dims(), Device::Cpu);
     let policy = Policy::new(manifest, encoder, head).expect("consistent parts");
@@ -206,4 +206,35 @@ fn the_benchmark_bundle_runs_and_its_commands_follow_the_scene_inside_every_limi
     }
     let apart = (commands[0] - commands[1]).norm();
     assert!(apart > 0.1 * commands[0].norm(), "the two scenes' commands are only {apart} m/s apart: a reaction would not show");
+}
+
+#[test]
+fn int8_rules_name_what_is_missing_or_wrong() {
+    use mcr::policy::Precision;
+    let (saved, _) = save_policy();
+    let err = Policy::load(&saved.bundle, Compute::new(Device::Cpu, Precision::Int8)).expect_err("no int8 encoder").to_string();
+    assert!(err.contains("carries no int8 encoder") && err.contains("mcr quantize"), "{err}");
+    // auto with allow_int8 on a bundle without one is fp32, not an error.
+    let auto = Policy::load(&saved.bundle, Compute { device: Device::Cpu, precision: Precision::Auto, allow_int8: true }).expect("auto loads");
+    assert_ne!(auto.encoder().precision(), Precision::Int8);
+
+    // An [encoder.int8] table whose figures are below the guard's is refused, naming the field.
+    let table = |cosine: f64, r2: f64| {
+        format!(
+            "\n[encoder.int8]\nfile = \"encoder.int8.pt\"\nsha256 = \"{}\"\ntorch = \"2.15.0\"\nengine = \"x86\"\nfp32_tail_blocks = 0\n\
+             calibration_sha256 = \"{}\"\ncalibration_frames = 64\ncalibration_episodes = [\"a.mcap\"]\nheldout_frames = 64\n\
+             heldout_episodes = [\"b.mcap\"]\nmean_cosine = {cosine}\nmin_cosine = {cosine}\naction_r2 = {r2}\n\n[head]",
+            "0".repeat(64),
+            "1".repeat(64)
+        )
+    };
+    for (cosine, r2, field) in [(0.99, 0.99, "encoder.int8.mean_cosine"), (0.999, 0.9, "encoder.int8.action_r2")] {
+        let text = std::fs::read_to_string(saved.bundle.join(MANIFEST_FILE)).expect("manifest");
+        let edited = text.replacen("\n[head]", &table(cosine, r2), 1);
+        let copy = saved.bundle.with_file_name(format!("edited-{field}"));
+        std::fs::create_dir_all(&copy).expect("mkdir");
+        std::fs::write(copy.join(MANIFEST_FILE), edited).expect("write");
+        let err = mcr::policy::Manifest::read(&copy).expect_err("below the guard").to_string();
+        assert!(err.contains(field) && err.contains("mcr quantize"), "{err}");
+    }
 }

@@ -252,7 +252,7 @@ pub fn random_policy(dir: &Path) -> std::path::PathBuf {
     mcr::policy::encoder::write_generated(mcr::weights::Backbone::Resnet18, 5, &encoder_path).expect("save encoder");
     let encoder = Encoder::load(&encoder_path, Compute::cpu()).expect("load encoder");
     let sha256 = mcr::weights::file_sha256(&encoder_path).expect("hash");
-    let enc_ref = EncoderRef { file: "../r18.safetensors".into(), sha256, backbone: mcr::weights::Backbone::Resnet18, feature_dim: 512 };
+    let enc_ref = EncoderRef::new("../r18.safetensors".into(), sha256, mcr::weights::Backbone::Resnet18);
     let manifest = Manifest::new(enc_ref, Normalization::identity(), 10.0);
     let head = Head::new(manifest.head_dims(), tch::Device::Cpu);
     let bundle = dir.join("policy");

@@ -77,13 +77,13 @@ fn auto_precision_runs_bf16_only_where_native_and_its_parity_check_can_refuse() 
     use mcr::policy::{native_bf16, Compute, Encoder, Precision, BF16_MIN_COSINE};
     use mcr::weights::Backbone;
     let cpu = tch::Device::Cpu;
-    let auto = Encoder::load(converted_resnet50(), Compute { device: cpu, precision: Precision::Auto }).expect("loads");
+    let auto = Encoder::load(converted_resnet50(), Compute::new(cpu, Precision::Auto)).expect("loads");
     let native = native_bf16(cpu);
     println!("this CPU computes bf16 natively: {native}; auto chose {:?}", auto.precision());
     assert_eq!(auto.precision(), if native { Precision::Bf16 } else { Precision::Fp32 });
     // The check itself, as auto runs it: bf16 against fp32 of the same weights passes, and
     // measures a real difference; another encoder's features fail it.
-    let at = |seed: i64, precision: Precision| Encoder::generated(Backbone::Resnet18, seed, Compute { device: cpu, precision });
+    let at = |seed: i64, precision: Precision| Encoder::generated(Backbone::Resnet18, seed, Compute::new(cpu, precision));
     let fp32 = at(5, Precision::Fp32);
     // Emulated on CPUs without native bf16: slow, but only four images.
     let bf16 = at(5, Precision::Bf16);

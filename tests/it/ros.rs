@@ -133,7 +133,7 @@ fn setup(dir: &Path, domain: u16) -> (std::path::PathBuf, std::path::PathBuf) {
     let encoder_path = dir.join("r18.safetensors");
     mcr::policy::encoder::write_generated(Backbone::Resnet18, 11, &encoder_path).expect("save encoder");
     let sha256 = weights::file_sha256(&encoder_path).expect("hash");
-    let enc_ref = EncoderRef { file: "../r18.safetensors".into(), sha256, backbone: Backbone::Resnet18, feature_dim: 512 };
+    let enc_ref = EncoderRef::new("../r18.safetensors".into(), sha256, Backbone::Resnet18);
     let mut norm = Normalization::identity();
     norm.action_std = vec![0.02, 0.02, 0.02, 0.05, 0.05, 0.05, 0.5];
     let manifest = Manifest::new(enc_ref, norm, 10.0);

@@ -21,7 +21,7 @@ fn standin_encoder() -> PathBuf {
 }
 
 /// Thirty scripted lift demos (full start ranges) and a generated ResNet-18, made once per test run.
-fn fixtures() -> &'static (PathBuf, PathBuf) {
+pub(super) fn fixtures() -> &'static (PathBuf, PathBuf) {
     static CELL: OnceLock<(PathBuf, PathBuf)> = OnceLock::new();
     CELL.get_or_init(|| {
         // A test in its own process makes its own, beside the harness's (which it must not delete).
@@ -59,11 +59,13 @@ fn mean(v: &[f64]) -> f64 {
 }
 
 /// `mcr eval` of the bundle in `policy` on `trials` lift trials from seed 0 (the demos used
-/// 1000..): the successes.
-fn successes(policy: &Path, trials: u32) -> usize {
-    let out = policy.join("eval");
+/// 1000..) with the encoder in `precision`: the successes.
+fn successes(policy: &Path, trials: u32, precision: &str) -> usize {
+    let out = policy.join(format!("eval-{precision}"));
     let stdout = mcr_ok(&[
         "eval",
+        "--precision",
+        precision,
         "--task",
         "lift",
         "--policy",
@@ -75,6 +77,7 @@ fn successes(policy: &Path, trials: u32) -> usize {
         "--out",
         out.to_str().expect("utf-8"),
     ]);
+    assert!(stdout.contains(if precision == "int8" { "(int8, sha256" } else { ".safetensors (sha256" }), "not the {precision} encoder:\n{stdout}");
     let log = std::fs::read_to_string(out.join("trials.jsonl")).expect("trials.jsonl");
     let rows: Vec<serde_json::Value> = log.lines().map(|l| serde_json::from_str(l).expect("a JSON trial")).collect();
     assert_eq!(rows.len(), trials as usize, "one log line per trial");
@@ -124,13 +127,19 @@ fn the_standin_mcr_encoder_lifts_over_full_ranges_where_random_features_and_brok
     );
     // Two evaluations at a time: the suite gives each test's libtorch half the cores, and this
     // test is often the last one running.
-    let eval_pair = |first: (&str, u32), then: (&str, u32)| (successes(&out.path().join(first.0), first.1), successes(&out.path().join(then.0), then.1));
+    let eval_pair =
+        |first: (&str, u32), then: (&str, u32)| (successes(&out.path().join(first.0), first.1, "fp32"), successes(&out.path().join(then.0), then.1, "fp32"));
     let ((trained, shuffled_ok), (random_ok, frozen_ok)) = std::thread::scope(|s| {
         let a = s.spawn(|| eval_pair(("good", 10), ("shuffled", 5)));
         let b = s.spawn(|| eval_pair(("random", 10), ("frozen", 5)));
         (a.join().expect("evaluations"), b.join().expect("evaluations"))
     });
-    println!("held-out lift trials, full start ranges: stand-in MCR {trained} / 10, random features {random_ok} / 10, shuffled labels {shuffled_ok} / 5, frozen head {frozen_ok} / 5");
+    // The good head's int8 encoder, calibrated on the demos and judged on held-out ones of them,
+    // then two rollouts on it through mcr eval (its success against fp32's is a benchmark, in
+    // the README: 30 trials each).
+    super::int8::quantize_passes(&out.path().join("good"), &fixtures().0);
+    let int8_ok = successes(&out.path().join("good"), 2, "int8");
+    println!("held-out lift trials, full start ranges: stand-in MCR {trained} / 10 (int8 encoder {int8_ok} / 2), random features {random_ok} / 10, shuffled labels {shuffled_ok} / 5, frozen head {frozen_ok} / 5");
     // Measured on this machine, in its own process with one libtorch thread (as the suite runs
     // it): stand-in MCR 9 / 10 (held-out R² mean 0.93), random features 1 / 10 (0.64), shuffled
     // labels 0 / 5 (0.03), frozen head 0 / 5 (−0.84). Other thread counts give other draws

@@ -1,0 +1,208 @@
+//! The int8 encoder: the frozen fp32 encoder after post-training static quantisation (BatchNorm
+//! folded, per-channel int8 weights, activation ranges calibrated on frames preprocessed as at run
+//! time), as frozen TorchScript that libtorch's x86 int8 kernels run. This file owns making it
+//! (PyTorch's quantisation tooling, in `scripts/quantize_encoder.py`, built into the binary),
+//! loading and running it, and the parity figures that decide whether it may run.
+//!
+//! Loading a TorchScript file runs the code in it, so mcr loads only the file a bundle pins by
+//! sha256 (or one it has just written).
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use tch::{CModule, Device, Kind, Tensor};
+
+use super::{Encoder, Policy, PolicyError};
+use crate::weights::Backbone;
+
+/// The mean cosine similarity between int8 and fp32 features, on held-out recorded frames, that
+/// an int8 encoder needs before it may run.
+pub const INT8_MIN_MEAN_COSINE: f64 = 0.995;
+/// The share of the fp32 head's action variance, on the same frames, that the head on int8
+/// features must reproduce (R²).
+pub const INT8_MIN_ACTION_R2: f64 = 0.98;
+/// libtorch's quantisation engine the file is made for (its default on x86: fbgemm's kernels,
+/// or oneDNN's where the CPU has VNNI).
+pub const ENGINE: &str = "x86";
+
+const SCRIPT: &str = include_str!("../../scripts/quantize_encoder.py");
+
+/// A loaded int8 TorchScript encoder.
+pub(crate) struct Int8Net {
+    module: CModule,
+    pub(crate) backbone: Backbone,
+}
+
+fn first_line(e: &tch::TchError) -> String {
+    // libtorch's messages carry a C++ backtrace after the first line.
+    e.to_string().lines().next().unwrap_or_default().to_owned()
+}
+
+impl Int8Net {
+    /// Load `path` and check that it maps a frame to `backbone`'s features.
+    pub(crate) fn load(path: &Path, backbone: Backbone) -> Result<Int8Net, PolicyError> {
+        let bad = |why: String| PolicyError::Int8 { path: path.to_owned(), why };
+        let mut module = CModule::load_on_device(path, Device::Cpu)
+            .map_err(|e| bad(format!("not a TorchScript module libtorch can load ({}); remake it with mcr quantize", first_line(&e))))?;
+        module.set_eval();
+        let net = Int8Net { module, backbone };
+        let probe = net.forward(&super::encoder::reference_batch().narrow(0, 0, 1)).map_err(|e| bad(format!("does not run on a frame: {e}")))?;
+        let finite = probe.isfinite().all().int64_value(&[]) == 1;
+        if !finite {
+            return Err(bad("gives non-finite features on a reference frame".into()));
+        }
+        Ok(net)
+    }
+
+    /// Features of preprocessed images `[N, 3, 224, 224]` → `[N, feature_dim]` f32 on the CPU.
+    pub(crate) fn forward(&self, images: &Tensor) -> Result<Tensor, PolicyError> {
+        let size = images.size();
+        if size.len() != 4 || size[1..] != [3, 224, 224] {
+            return Err(PolicyError::Input(format!("encoder input has shape {size:?}, expected [N, 3, 224, 224]")));
+        }
+        let x = images.f_to_device(Device::Cpu).and_then(|x| x.f_to_kind(Kind::Float)).map_err(PolicyError::torch)?;
+        let y = tch::no_grad(|| self.module.forward_ts(&[x])).map_err(|e| PolicyError::Torch(first_line(&e)))?;
+        let want = [size[0], self.backbone.feature_dim() as i64];
+        if y.size() != want {
+            return Err(PolicyError::Input(format!("the int8 module gives features of shape {:?}, expected {want:?}", y.size())));
+        }
+        Ok(y.to_kind(Kind::Float))
+    }
+}
+
+/// What one quantisation run reported.
+#[derive(Debug, Clone, serde::Deserialize)]
+pub struct QuantizeRun {
+    pub torch: String,
+    pub engine: String,
+    pub frames: usize,
+    /// The trunk's last residual blocks kept in fp32.
+    pub fp32_tail: usize,
+    pub seconds: f64,
+}
+
+/// Quantise the fp32 encoder file `encoder` (a `backbone`) with activation ranges calibrated on
+/// `calibration` (`[N, 3, 224, 224]`, preprocessed as at run time), writing TorchScript to `out`;
+/// the trunk's last `fp32_tail` residual blocks stay in fp32. `python` is an interpreter with
+/// torch and torchvision (scripts/setup.sh's `.venv`).
+pub fn quantize(encoder: &Path, backbone: Backbone, calibration: &Tensor, fp32_tail: usize, python: &Path, out: &Path) -> Result<QuantizeRun, PolicyError> {
+    let failed = |why: String| PolicyError::Int8 { path: out.to_owned(), why };
+    let size = calibration.size();
+    if size.len() != 4 || size[1..] != [3, 224, 224] || size[0] == 0 {
+        return Err(PolicyError::Input(format!("calibration frames have shape {size:?}, expected [N > 0, 3, 224, 224]")));
+    }
+    let frames = Vec::<f32>::try_from(calibration.to_kind(Kind::Float).contiguous().view([-1])).map_err(PolicyError::torch)?;
+    let part = PathBuf::from(format!("{}.part", out.display()));
+    let npy = PathBuf::from(format!("{}.calibration.npy", out.display()));
+    // A file, not `python -c`: TorchScript compiles the script's own module from its source.
+    let script = PathBuf::from(format!("{}.quantize_encoder.py", out.display()));
+    let shape: Vec<usize> = size.iter().map(|&d| d as usize).collect();
+    crate::npy::write_f32(&npy, &shape, &frames).map_err(|e| PolicyError::Int8 { path: npy.clone(), why: e.to_string() })?;
+    std::fs::write(&script, SCRIPT).map_err(|e| PolicyError::Int8 { path: script.clone(), why: e.to_string() })?;
+    let output = Command::new(python).arg(&script).arg(encoder).arg(backbone.to_string()).arg(&npy).arg(&part).arg(fp32_tail.to_string()).output();
+    let _ = (std::fs::remove_file(&npy), std::fs::remove_file(&script));
+    let output = output.map_err(|e| {
+        failed(format!(
+            "cannot run {} ({e}); pass --python an interpreter with torch and torchvision (scripts/setup.sh makes .venv/bin/python)",
+            python.display()
+        ))
+    })?;
+    if !output.status.success() {
+        let _ = std::fs::remove_file(&part);
+        let stderr = String::from_utf8_lossy(&output.stderr);
+        let tail: Vec<&str> = stderr.lines().rev().take(6).collect::<Vec<_>>().into_iter().rev().collect();
+        return Err(failed(format!("PyTorch's quantisation failed ({}): {}", output.status, tail.join("\n"))));
+    }
+    let stdout = String::from_utf8_lossy(&output.stdout);
+    let report: QuantizeRun = stdout
+        .lines()
+        .rev()
+        .find_map(|l| serde_json::from_str(l).ok())
+        .ok_or_else(|| failed(format!("the quantisation script printed no report: {stdout}")))?;
+    std::fs::rename(&part, out).map_err(|e| failed(e.to_string()))?;
+    Ok(report)
+}
+
+/// How closely an int8 encoder follows its fp32 original on a set of frames.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Parity {
+    pub frames: usize,
+    pub mean_cosine: f64,
+    pub min_cosine: f64,
+    /// 1 − Σ(a₈ − a₃₂)² / Σ(a₃₂ − ā₃₂)² over every normalised action dimension of the head's
+    /// output; None when there is no head (benchmarks).
+    pub action_r2: Option<f64>,
+}
+
+impl Parity {
+    pub fn passes(&self) -> bool {
+        self.mean_cosine >= INT8_MIN_MEAN_COSINE && self.action_r2.is_none_or(|r2| r2 >= INT8_MIN_ACTION_R2)
+    }
+}
+
+impl std::fmt::Display for Parity {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "on {} frames, feature cosine mean {:.5} (at least {INT8_MIN_MEAN_COSINE} needed), min {:.5}",
+            self.frames, self.mean_cosine, self.min_cosine
+        )?;
+        match self.action_r2 {
+            Some(r2) => write!(f, "; the head's actions R² {r2:.4} (at least {INT8_MIN_ACTION_R2} needed)"),
+            None => Ok(()),
+        }
+    }
+}
+
+/// The mean and the smallest cosine similarity between the rows of `a` and `b`.
+pub(crate) fn cosines(a: &Tensor, b: &Tensor) -> Result<(f64, f64), PolicyError> {
+    let c = Tensor::cosine_similarity(&a.to_device(Device::Cpu), &b.to_device(Device::Cpu), 1, 1e-12);
+    let mean = c.f_mean(Kind::Double).and_then(|m| m.f_double_value(&[])).map_err(PolicyError::torch)?;
+    let min = c.f_min().and_then(|m| m.f_double_value(&[])).map_err(PolicyError::torch)?;
+    Ok((mean, min))
+}
+
+/// Parity of `int8` with `reference` on `images`, features only.
+pub fn feature_parity(reference: &Encoder, int8: &Encoder, images: &Tensor) -> Result<Parity, PolicyError> {
+    let (mean_cosine, min_cosine) = cosines(&reference.encode(images)?, &int8.encode(images)?)?;
+    Ok(Parity { frames: images.size()[0] as usize, mean_cosine, min_cosine, action_r2: None })
+}
+
+impl Policy {
+    /// Parity of `int8` with this policy's own encoder on `images` with their proprioception
+    /// `proprio` (`[N, 16]`, real units): features, and the head's actions on each.
+    pub fn int8_parity(&self, int8: &Encoder, images: &Tensor, proprio: &Tensor) -> Result<Parity, PolicyError> {
+        let n = &self.manifest.normalization;
+        let mean = Tensor::from_slice(&n.proprio_mean).view([1, -1]);
+        let std = Tensor::from_slice(&n.proprio_std).view([1, -1]);
+        let proprio = (proprio.to_kind(Kind::Float) - mean) / std;
+        let device = self.head.var_store().device();
+        let actions = |features: Tensor| -> Result<Tensor, PolicyError> {
+            let input = Tensor::cat(&[features.to_device(device), proprio.to_device(device)], 1);
+            Ok(tch::no_grad(|| self.head.forward_t(&input, false))?.to_device(Device::Cpu).to_kind(Kind::Double))
+        };
+        let (reference, quantised) = (self.encoder.encode(images)?.to_device(Device::Cpu), int8.encode(images)?);
+        let (mean_cosine, min_cosine) = cosines(&reference, &quantised)?;
+        let (a32, a8) = (actions(reference)?, actions(quantised)?);
+        let residual = (&a8 - &a32).square().sum(Kind::Double).double_value(&[]);
+        let spread = (&a32 - a32.mean_dim(0, true, Kind::Double)).square().sum(Kind::Double).double_value(&[]);
+        let action_r2 = if spread > 0.0 { 1.0 - residual / spread } else { f64::NEG_INFINITY };
+        Ok(Parity { frames: images.size()[0] as usize, mean_cosine, min_cosine, action_r2: Some(action_r2) })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn parity_needs_both_figures() {
+        let p = |mean_cosine, action_r2| Parity { frames: 8, mean_cosine, min_cosine: mean_cosine, action_r2 };
+        assert!(p(0.999, Some(0.99)).passes());
+        assert!(!p(0.99, Some(0.99)).passes(), "cosine below the bound");
+        assert!(!p(0.999, Some(0.9)).passes(), "actions below the bound");
+        assert!(p(0.999, None).passes(), "features only (benchmarks)");
+        let shown = p(0.9, Some(0.5)).to_string();
+        assert!(shown.contains("0.90000") && shown.contains("0.5000") && shown.contains("0.995") && shown.contains("0.98"), "{shown}");
+    }
+}
