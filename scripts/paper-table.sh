@@ -1,35 +1,54 @@
 #!/usr/bin/env bash
 # The paper's real-robot table, in the stand-in: for each encoder, one BC head per task trained on
-# scripted demos (30 lift, 40 sweep, 40 rearrange; seeds 1000…; the tasks' full start ranges), then
-# 10 rollouts per task from held-out seeds 0–9. Prints successes / 10, one column per encoder, and
-# writes it to runs/table/table.md (per-trial logs under runs/table/<encoder>/<task>/).
+# scripted demos (30 lift, 40 sweep, 40 rearrange; seeds 1000…; the tasks' full start ranges),
+# then MCR_TRIALS rollouts per task from held-out seeds 0…; each cell with its Wilson 95 %
+# interval, the pairs the intervals separate, the plot, and manipulation centricity (policy
+# target, on masked demos) per cell with its correlation to success. Writes runs/table/table.md
+# and docs/paper-table.png (per-trial logs under runs/table/<encoder>/<task>/).
 #
-#   scripts/paper-table.sh NAME=ENCODER [NAME=ENCODER ...]
-#     ENCODER: an encoder file (mcr pretrain's, or converted MCR weights), or random:BACKBONE for a
-#     randomly initialised, frozen one.
+#   scripts/paper-table.sh [NAME=ENCODER ...]
+#     ENCODER: an encoder file (mcr pretrain's, or converted MCR weights), random:BACKBONE for a
+#     randomly initialised, frozen one, or pretrain:OBJECTIVES for the stand-in encoder pre-trained
+#     with those objectives like the shipped one (scripts/pretrain-encoder.sh NAME OBJECTIVES:
+#     made when missing, resumed where it stopped).
+#     Without arguments, the paper's ablation: random=random:resnet18 tcl=pretrain:tcl
+#     tcl-act=pretrain:tcl,act tcl-dyn=pretrain:tcl,dyn mcr=<the shipped encoder>.
 #   MCR_TASKS="lift sweep rearrange"  the tasks (default all three)
+#   MCR_TRIALS=30                     held-out trials per cell (seeds 0 … N-1)
 #   MCR_LR=1e-3                       the head's learning rate (see README: the paper's table)
 #   MCR_THREADS=2                     libtorch threads
 #   MCR_FRESH=1                       redo cells already measured (by default they are kept)
 #
-# Demos are recorded once per task and shared by every encoder (runs/table/demos/<task>).
+# Long (hours on two cores): run it at low priority and rerun it after a stop; pre-training
+# resumes from its checkpoint and measured cells are kept. On kernels with autogroups (Debian's),
+# nice alone does not yield to other sessions; set the group's nice too:
+#   setsid nice -n 19 scripts/paper-table.sh > runs/table.log 2>&1 < /dev/null &
+#   echo 19 > /proc/$!/autogroup Demos are recorded once per task and
+# shared by every encoder (runs/table/demos/<task>, with masks: runs/table/masked/<task>).
 set -euo pipefail
 ROOT=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 MCR="$ROOT/target/release/mcr"
+PY="$ROOT/.venv/bin/python"
 OUT="$ROOT/runs/table"
 TASKS=${MCR_TASKS:-lift sweep rearrange}
+TRIALS=${MCR_TRIALS:-30}
 LR=${MCR_LR:-1e-3}
 THREADS=${MCR_THREADS:-2}
-[ $# -gt 0 ] || { sed -n '2,15p' "${BASH_SOURCE[0]}"; exit 2; }
 [ -x "$MCR" ] || { echo "no $MCR; run scripts/setup.sh first" >&2; exit 1; }
+[ $# -gt 0 ] || set -- random=random:resnet18 tcl=pretrain:tcl tcl-act=pretrain:tcl,act tcl-dyn=pretrain:tcl,dyn \
+  mcr="$ROOT/policies/encoders/standin-mcr-resnet18.safetensors"
 demos() { case $1 in lift) echo 30 ;; *) echo 40 ;; esac; }
 
 for task in $TASKS; do
-  d="$OUT/demos/$task"
-  if [ "$(ls "$d"/*.mcap 2>/dev/null | wc -l)" -ne "$(demos "$task")" ]; then
-    rm -rf "$d"
-    "$MCR" collect --task "$task" --episodes "$(demos "$task")" --out "$d"
-  fi
+  for kind in demos masked; do
+    d="$OUT/$kind/$task"
+    n=$(demos "$task"); [ "$kind" = masked ] && n=10
+    if [ "$(ls "$d"/*.mcap 2>/dev/null | wc -l)" -ne "$n" ]; then
+      rm -rf "$d"
+      seg=(); first=1000; [ "$kind" = masked ] && { seg=(--segmentation); first=5000; }
+      "$MCR" collect --task "$task" --episodes "$n" --first-seed "$first" "${seg[@]}" --out "$d"
+    fi
+  done
 done
 
 names=()
@@ -38,31 +57,41 @@ for spec in "$@"; do
   names+=("$name")
   case $encoder in
     random:*) enc=(--random-encoder "${encoder#random:}") ;;
+    pretrain:*)
+      file="$ROOT/runs/pretrain/$name-resnet18.safetensors"
+      # The provenance is written last: without it the run has not reached its last step.
+      if [ ! -f "${file%.safetensors}.provenance.toml" ]; then
+        echo "[table] $name: pre-training with ${encoder#pretrain:} (resumes where it stopped)" >&2
+        "$ROOT/scripts/pretrain-encoder.sh" "$name" "${encoder#pretrain:}"
+      fi
+      enc=(--encoder "$file") ;;
     *) enc=(--encoder "$(cd "$(dirname "$encoder")" && pwd)/$(basename "$encoder")") ;;
   esac
   for task in $TASKS; do
     run="$OUT/$name/$task"
-    if [ -z "${MCR_FRESH:-}" ] && [ -f "$run/eval/trials.jsonl" ] && [ "$(wc -l < "$run/eval/trials.jsonl")" -eq 10 ]; then
+    if [ -z "${MCR_FRESH:-}" ] && [ -f "$run/eval/trials.jsonl" ] && [ "$(wc -l < "$run/eval/trials.jsonl")" -eq "$TRIALS" ] \
+      && [ -f "$run/centricity/centricity.json" ]; then
       echo "[table] $name: $task already measured ($run)" >&2
       continue
     fi
     rm -rf "$run"
     echo "[table] $name: training the $task head (lr $LR)" >&2
     "$MCR" train --demos "$OUT/demos/$task" "${enc[@]}" --out "$run/policy" --lr "$LR" --threads "$THREADS" >/dev/null
-    echo "[table] $name: 10 $task rollouts from seeds 0-9" >&2
-    "$MCR" eval --task "$task" --policy "$run/policy" --trials 10 --seed 0 --threads "$THREADS" --out "$run/eval" >/dev/null
+    echo "[table] $name: $TRIALS $task rollouts from seeds 0-$((TRIALS - 1))" >&2
+    "$MCR" eval --task "$task" --policy "$run/policy" --trials "$TRIALS" --seed 0 --threads "$THREADS" --out "$run/eval" >/dev/null
+    echo "[table] $name: $task centricity (policy target, masked demos)" >&2
+    "$MCR" centricity --policy "$run/policy" --demos "$OUT/masked/$task" --out "$run/centricity" >/dev/null
   done
 done
 
-{
-  printf '| task |'; for n in "${names[@]}"; do printf ' %s |' "$n"; done; echo
-  printf '| --- |'; for _ in "${names[@]}"; do printf ' --- |'; done; echo
-  for task in $TASKS; do
-    printf '| %s |' "$task"
-    for n in "${names[@]}"; do
-      f="$OUT/$n/$task/eval/trials.jsonl"
-      printf ' %s / %s |' "$(grep -c '"success":true' "$f" || true)" "$(wc -l < "$f")"
-    done
-    echo
-  done
-} | tee "$OUT/table.md"
+for spec in "$@"; do
+  name=${spec%%=*}; encoder=${spec#*=}
+  case $encoder in
+    pretrain:*) f="$ROOT/runs/pretrain/$name-resnet18.safetensors" ;;
+    random:*) continue ;;
+    *) f=$encoder ;;
+  esac
+  echo "[table] $name: $f sha256 $(sha256sum "$f" | cut -d' ' -f1)" >&2
+done
+echo "[table] demos: seeds from 1000 (masked from 5000); trials: seeds 0-$((TRIALS - 1)); head lr $LR" >&2
+"$PY" "$ROOT/scripts/paper_table.py" "$OUT" "$ROOT/docs/paper-table.png" "${names[@]}"

@@ -1,0 +1,134 @@
+"""The paper table's figures from scripts/paper-table.sh's runs: successes per task and encoder
+with Wilson 95 % intervals, what the intervals do and do not separate, the plot, and the
+correlation of manipulation centricity with success over the cells (the paper reports R = 0.93).
+
+usage: paper_table.py OUT_DIR PNG NAME [NAME ...]
+  reads OUT_DIR/NAME/TASK/eval/trials.jsonl and OUT_DIR/NAME/TASK/centricity/centricity.json
+  writes OUT_DIR/table.md and PNG; prints the table
+"""
+import json
+import math
+import sys
+from pathlib import Path
+
+from PIL import Image, ImageDraw
+
+TASKS = ["lift", "sweep", "rearrange"]
+Z = 1.959964  # the normal quantile of a two-sided 95 % interval
+
+
+def wilson(k, n):
+    """The Wilson score interval of k successes in n trials, at 95 %."""
+    if n == 0:
+        return (math.nan, math.nan)
+    p = k / n
+    centre = (p + Z * Z / (2 * n)) / (1 + Z * Z / n)
+    half = Z * math.sqrt(p * (1 - p) / n + Z * Z / (4 * n * n)) / (1 + Z * Z / n)
+    return (centre - half, centre + half)
+
+
+def pearson(xs, ys):
+    n = len(xs)
+    mx, my = sum(xs) / n, sum(ys) / n
+    sxy = sum((x - mx) * (y - my) for x, y in zip(xs, ys))
+    sxx, syy = sum((x - mx) ** 2 for x in xs), sum((y - my) ** 2 for y in ys)
+    return sxy / math.sqrt(sxx * syy) if sxx > 0 and syy > 0 else math.nan
+
+
+def read_cells(out, names, tasks):
+    cells = {}
+    for name in names:
+        for task in tasks:
+            trials = out / name / task / "eval" / "trials.jsonl"
+            if not trials.exists():
+                continue
+            rows = [json.loads(line) for line in trials.read_text().splitlines() if line.strip()]
+            cent = out / name / task / "centricity" / "centricity.json"
+            cells[name, task] = {
+                "k": sum(1 for r in rows if r["success"]),
+                "n": len(rows),
+                "centricity": json.loads(cent.read_text())["mean"] if cent.exists() else None,
+            }
+    return cells
+
+
+def separated(a, b):
+    """Whether two intervals do not overlap."""
+    return a[1] < b[0] or b[1] < a[0]
+
+
+def plot(path, cells, names, tasks):
+    w, h, left, bottom, top = 220 * len(tasks) + 80, 420, 60, 60, 30
+    img = Image.new("RGB", (w, h), "white")
+    d = ImageDraw.Draw(img)
+    colours = [(127, 127, 127), (31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189)]
+    y = lambda share: h - bottom - share * (h - bottom - top)
+    for tick in range(0, 11, 2):
+        d.line([(left, y(tick / 10)), (w - 10, y(tick / 10))], fill=(230, 230, 230))
+        d.text((10, y(tick / 10) - 6), f"{tick * 10}%", fill="black")
+    group = (w - left - 10) / len(tasks)
+    bar = group * 0.8 / len(names)
+    for t, task in enumerate(tasks):
+        d.text((left + t * group + group / 2 - 20, h - bottom + 25), task, fill="black")
+        for i, name in enumerate(names):
+            c = cells.get((name, task))
+            if c is None:
+                continue
+            x0 = left + t * group + group * 0.1 + i * bar
+            d.rectangle([x0, y(c["k"] / c["n"]), x0 + bar * 0.85, y(0)], fill=colours[i % len(colours)])
+            lo, hi = wilson(c["k"], c["n"])
+            xc = x0 + bar * 0.425
+            d.line([(xc, y(lo)), (xc, y(hi))], fill="black", width=2)
+            for yy in (y(lo), y(hi)):
+                d.line([(xc - 4, yy), (xc + 4, yy)], fill="black", width=2)
+    for i, name in enumerate(names):
+        d.rectangle([left + i * 110, 8, left + i * 110 + 12, 20], fill=colours[i % len(colours)])
+        d.text((left + i * 110 + 16, 8), name, fill="black")
+    img.save(path)
+
+
+def main():
+    if len(sys.argv) < 4:
+        raise SystemExit(__doc__)
+    out, png, names = Path(sys.argv[1]), Path(sys.argv[2]), sys.argv[3:]
+    tasks = [t for t in TASKS if any((out / n / t / "eval" / "trials.jsonl").exists() for n in names)]
+    cells = read_cells(out, names, tasks)
+    lines = ["| task | " + " | ".join(names) + " |", "| --- |" + " --- |" * len(names)]
+    for task in tasks + ["total"]:
+        row = []
+        for name in names:
+            if task == "total":
+                ks = [cells[name, t]["k"] for t in tasks if (name, t) in cells]
+                ns = [cells[name, t]["n"] for t in tasks if (name, t) in cells]
+                k, n = sum(ks), sum(ns)
+            elif (name, task) in cells:
+                k, n = cells[name, task]["k"], cells[name, task]["n"]
+            else:
+                row.append("–")
+                continue
+            lo, hi = wilson(k, n)
+            row.append(f"{k} / {n} ({lo * 100:.0f}–{hi * 100:.0f} %)")
+        lines.append(f"| {task} | " + " | ".join(row) + " |")
+    lines.append("")
+    lines.append("Wilson 95 % intervals. Pairs the intervals separate (no overlap):")
+    pairs = []
+    for task in tasks:
+        for i, a in enumerate(names):
+            for b in names[i + 1:]:
+                ca, cb = cells.get((a, task)), cells.get((b, task))
+                if ca and cb and separated(wilson(ca["k"], ca["n"]), wilson(cb["k"], cb["n"])):
+                    pairs.append(f"{task}: {a} {ca['k']}/{ca['n']} vs {b} {cb['k']}/{cb['n']}")
+    lines += [f"- {p}" for p in pairs] or ["- none: every difference in this table is inside the intervals"]
+    scored = [(c["centricity"], c["k"] / c["n"]) for c in cells.values() if c["centricity"] is not None]
+    if len(scored) >= 3:
+        r = pearson([s[0] for s in scored], [s[1] for s in scored])
+        lines.append("")
+        lines.append(f"Centricity (policy target) against success over {len(scored)} cells: Pearson R = {r:.2f} (the paper: 0.93).")
+    text = "\n".join(lines) + "\n"
+    (out / "table.md").write_text(text)
+    plot(png, cells, names, tasks)
+    print(text, end="")
+
+
+if __name__ == "__main__":
+    main()
