@@ -63,23 +63,44 @@ struct Frames {
     episodes: Vec<String>,
 }
 
-/// `count` frames spread evenly over the steps of `files` (all of them when they hold fewer).
+/// `count` frames spread evenly over the steps of `files` taken together (all of them when they
+/// hold fewer). Only one episode's decoded frames are held at a time: the steps are counted
+/// first, then each episode is read again for the frames that fall in it.
 fn draw(files: &[PathBuf], count: usize, pre: &mut Preprocessor) -> Result<Frames, QuantizeError> {
-    let mut steps = Vec::new();
-    for path in files {
+    let read = |path: &PathBuf| -> Result<Vec<crate::record::Step>, QuantizeError> {
         let episode = Episode::open(path)?;
         episode.require_whole()?;
-        steps.extend(episode.steps()?.into_iter().map(|s| (s.image, s.proprio.to_vector())));
+        Ok(episode.steps()?)
+    };
+    let mut lengths = Vec::with_capacity(files.len());
+    for path in files {
+        lengths.push(read(path)?.len());
     }
-    let picked: Vec<usize> = if steps.len() <= count { (0..steps.len()).collect() } else { (0..count).map(|i| i * steps.len() / count).collect() };
-    let (mut pixels, mut proprio) = (Vec::with_capacity(picked.len() * 3 * 224 * 224), Vec::with_capacity(picked.len() * PROPRIO_DIM));
-    for &i in &picked {
-        pixels.extend(pre.run(&steps[i].0).map_err(PolicyError::from)?);
-        proprio.extend(steps[i].1);
+    let total: usize = lengths.iter().sum();
+    let wanted: Vec<usize> = if total <= count { (0..total).collect() } else { (0..count).map(|i| i * total / count).collect() };
+    if wanted.is_empty() {
+        return Err(QuantizeError::Demos(format!("the recordings {files:?} hold no steps to draw frames from")));
     }
-    let n = picked.len() as i64;
+    let (mut pixels, mut proprio) = (Vec::with_capacity(wanted.len() * 3 * 224 * 224), Vec::with_capacity(wanted.len() * PROPRIO_DIM));
+    let (mut first, mut next) = (0usize, 0usize);
+    let mut episodes = Vec::new();
+    for (path, &len) in files.iter().zip(&lengths) {
+        let end = first + len;
+        if next < wanted.len() && wanted[next] < end {
+            let steps = read(path)?;
+            while next < wanted.len() && wanted[next] < end {
+                let step = &steps[wanted[next] - first];
+                pixels.extend(pre.run(&step.image).map_err(PolicyError::from)?);
+                proprio.extend(step.proprio.to_vector());
+                next += 1;
+            }
+            episodes.push(path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default());
+        }
+        first = end;
+    }
+    let picked = wanted.len();
+    let n = picked as i64;
     let sha256 = sha256_f32(&pixels);
-    let episodes = files.iter().map(|f| f.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default()).collect();
     Ok(Frames {
         images: Tensor::from_slice(&pixels).view([n, 3, 224, 224]),
         proprio: Tensor::from_slice(&proprio).view([n, PROPRIO_DIM as i64]),
