@@ -130,12 +130,9 @@ impl Folded {
         Folded { convs, backbone, precision, device: vs.device() }
     }
 
-    /// Features of a batch of preprocessed images `[N, 3, 224, 224]` → `[N, feature_dim]` f32.
+    /// Features of a batch of preprocessed images `[N, 3, 224, 224]` (checked by
+    /// [`Encoder::encode`]) → `[N, feature_dim]` f32.
     fn forward(&self, images: &Tensor) -> Result<Tensor, PolicyError> {
-        let size = images.size();
-        if size.len() != 4 || size[1..] != [3, 224, 224] {
-            return Err(PolicyError::Input(format!("encoder input has shape {size:?}, expected [N, 3, 224, 224]")));
-        }
         let x = images.f_to_device(self.device).and_then(|x| x.f_to_kind(self.precision.kind())).map_err(PolicyError::torch)?;
         let conv = |x: &Tensor, c: resnet::ConvBn<'_>| {
             // Every pair was folded from the backbone's own table; a miss is a bug in resnet.rs.
@@ -196,7 +193,8 @@ impl Encoder {
             Precision::Auto => {
                 // Both networks are needed for the check; the one that passes is the one that runs.
                 let (bf16, fp32) = (Folded::new(&mut vs, backbone, Precision::Bf16), Folded::new(&mut vs, backbone, Precision::Fp32));
-                let cosine = min_cosine(&bf16.forward(&reference_batch())?, &fp32.forward(&reference_batch())?)?;
+                let batch = reference_batch();
+                let cosine = min_cosine(&bf16.forward(&batch)?, &fp32.forward(&batch)?)?;
                 if cosine >= BF16_MIN_COSINE {
                     tracing::info!(
                         "encoder in bf16: native on {:?}, and its features agree with fp32's to cosine {cosine:.5} on the reference batch",
@@ -255,6 +253,10 @@ impl Encoder {
     /// Features of a batch of preprocessed images `[N, 3, 224, 224]` → `[N, feature_dim]` f32 on
     /// the encoder's device.
     pub fn encode(&self, images: &Tensor) -> Result<Tensor, PolicyError> {
+        let size = images.size();
+        if size.len() != 4 || size[1..] != [3, 224, 224] {
+            return Err(PolicyError::Input(format!("encoder input has shape {size:?}, expected [N, 3, 224, 224]")));
+        }
         match &self.net {
             Net::Folded(net) => net.forward(images),
             Net::Int8(net) => net.forward(images),

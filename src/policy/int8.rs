@@ -21,10 +21,6 @@ pub const INT8_MIN_MEAN_COSINE: f64 = 0.995;
 /// The share of the fp32 head's action variance, on the same frames, that the head on int8
 /// features must reproduce (R²).
 pub const INT8_MIN_ACTION_R2: f64 = 0.98;
-/// libtorch's quantisation engine the file is made for (its default on x86: fbgemm's kernels,
-/// or oneDNN's where the CPU has VNNI).
-pub const ENGINE: &str = "x86";
-
 const SCRIPT: &str = include_str!("../../scripts/quantize_encoder.py");
 
 /// A loaded int8 TorchScript encoder.
@@ -54,15 +50,13 @@ impl Int8Net {
         Ok(net)
     }
 
-    /// Features of preprocessed images `[N, 3, 224, 224]` → `[N, feature_dim]` f32 on the CPU.
+    /// Features of preprocessed images `[N, 3, 224, 224]` (checked by [`Encoder::encode`]) →
+    /// `[N, feature_dim]` f32 on the CPU.
     pub(crate) fn forward(&self, images: &Tensor) -> Result<Tensor, PolicyError> {
-        let size = images.size();
-        if size.len() != 4 || size[1..] != [3, 224, 224] {
-            return Err(PolicyError::Input(format!("encoder input has shape {size:?}, expected [N, 3, 224, 224]")));
-        }
+        let n = images.size()[0];
         let x = images.f_to_device(Device::Cpu).and_then(|x| x.f_to_kind(Kind::Float)).map_err(PolicyError::torch)?;
         let y = tch::no_grad(|| self.module.forward_ts(&[x])).map_err(|e| PolicyError::Torch(first_line(&e)))?;
-        let want = [size[0], self.backbone.feature_dim() as i64];
+        let want = [n, self.backbone.feature_dim() as i64];
         if y.size() != want {
             return Err(PolicyError::Input(format!("the int8 module gives features of shape {:?}, expected {want:?}", y.size())));
         }
