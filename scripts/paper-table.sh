@@ -10,33 +10,39 @@
 #     ENCODER: an encoder file (mcr pretrain's, or converted MCR weights), random:BACKBONE for a
 #     randomly initialised, frozen one, or pretrain:OBJECTIVES for the stand-in encoder pre-trained
 #     with those objectives like the shipped one (scripts/pretrain-encoder.sh NAME OBJECTIVES:
-#     made when missing, resumed where it stopped).
-#     Without arguments, the paper's ablation: random=random:resnet18 tcl=pretrain:tcl
-#     tcl-act=pretrain:tcl,act tcl-dyn=pretrain:tcl,dyn mcr=<the shipped encoder>.
+#     made when missing, resumed where it stopped), or int8:NAME for the heads of an earlier NAME
+#     on its encoder quantised by mcr quantize (calibrated on the task's demos; no centricity:
+#     Grad-CAM needs the fp32 encoder's gradients).
+#     Without arguments, the paper's ablation and the shipped encoder in int8:
+#     random=random:resnet18 tcl=pretrain:tcl tcl-act=pretrain:tcl,act tcl-dyn=pretrain:tcl,dyn
+#     mcr=<the shipped encoder> mcr-int8=int8:mcr.
 #   MCR_TASKS="lift sweep rearrange"  the tasks (default all three)
 #   MCR_TRIALS=30                     held-out trials per cell (seeds 0 … N-1)
 #   MCR_LR=1e-3                       the head's learning rate (see README: the paper's table)
 #   MCR_THREADS=2                     libtorch threads
 #   MCR_FRESH=1                       redo cells already measured (by default they are kept)
+#   MCR_TABLE_OUT=DIR                 measure into DIR (and its plot there) instead of runs/table
 #
 # Long (hours on two cores): run it at low priority and rerun it after a stop; pre-training
 # resumes from its checkpoint and measured cells are kept. On kernels with autogroups (Debian's),
 # nice alone does not yield to other sessions; set the group's nice too:
 #   setsid nice -n 19 scripts/paper-table.sh > runs/table.log 2>&1 < /dev/null &
-#   echo 19 > /proc/$!/autogroup Demos are recorded once per task and
-# shared by every encoder (runs/table/demos/<task>, with masks: runs/table/masked/<task>).
+#   echo 19 > /proc/$!/autogroup
+# Demos are recorded once per task and shared by every encoder (runs/table/demos/<task>, with
+# masks: runs/table/masked/<task>).
 set -euo pipefail
 ROOT=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 MCR="$ROOT/target/release/mcr"
 PY="$ROOT/.venv/bin/python"
-OUT="$ROOT/runs/table"
+OUT=${MCR_TABLE_OUT:-$ROOT/runs/table}
+PNG="$ROOT/docs/paper-table.png"; [ -n "${MCR_TABLE_OUT:-}" ] && PNG="$OUT/paper-table.png"
 TASKS=${MCR_TASKS:-lift sweep rearrange}
 TRIALS=${MCR_TRIALS:-30}
 LR=${MCR_LR:-1e-3}
 THREADS=${MCR_THREADS:-2}
 [ -x "$MCR" ] || { echo "no $MCR; run scripts/setup.sh first" >&2; exit 1; }
 [ $# -gt 0 ] || set -- random=random:resnet18 tcl=pretrain:tcl tcl-act=pretrain:tcl,act tcl-dyn=pretrain:tcl,dyn \
-  mcr="$ROOT/policies/encoders/standin-mcr-resnet18.safetensors"
+  mcr="$ROOT/policies/encoders/standin-mcr-resnet18.safetensors" mcr-int8=int8:mcr
 demos() { case $1 in lift) echo 30 ;; *) echo 40 ;; esac; }
 
 for task in $TASKS; do
@@ -57,6 +63,7 @@ for spec in "$@"; do
   names+=("$name")
   case $encoder in
     random:*) enc=(--random-encoder "${encoder#random:}") ;;
+    int8:*) enc=() ;;
     pretrain:*)
       file="$ROOT/runs/pretrain/$name-resnet18.safetensors"
       # The provenance is written last: without it the run has not reached its last step.
@@ -70,15 +77,27 @@ for spec in "$@"; do
   for task in $TASKS; do
     run="$OUT/$name/$task"
     if [ -z "${MCR_FRESH:-}" ] && [ -f "$run/eval/trials.jsonl" ] && [ "$(wc -l < "$run/eval/trials.jsonl")" -eq "$TRIALS" ] \
-      && [ -f "$run/centricity/centricity.json" ]; then
+      && { [ -f "$run/centricity/centricity.json" ] || [ "${encoder%%:*}" = int8 ]; }; then
       echo "[table] $name: $task already measured ($run)" >&2
       continue
     fi
     rm -rf "$run"
-    echo "[table] $name: training the $task head (lr $LR)" >&2
-    "$MCR" train --demos "$OUT/demos/$task" "${enc[@]}" --out "$run/policy" --lr "$LR" --threads "$THREADS" >/dev/null
+    precision=(--precision fp32)
+    if [ "${encoder%%:*}" = int8 ]; then
+      base="$OUT/${encoder#int8:}/$task/policy"
+      [ -f "$base/policy.toml" ] || { echo "[table] $name: no $base (list ${encoder#int8:} before $name)" >&2; exit 1; }
+      echo "[table] $name: quantising the ${encoder#int8:} $task head's encoder (calibrated on the $task demos)" >&2
+      mkdir -p "$run" && cp -r "$base" "$run/policy"
+      "$MCR" quantize --policy "$run/policy" --demos "$OUT/demos/$task" --python "$PY" >/dev/null
+      precision=(--precision int8)
+    else
+      echo "[table] $name: training the $task head (lr $LR)" >&2
+      "$MCR" train --demos "$OUT/demos/$task" "${enc[@]}" --out "$run/policy" --lr "$LR" --threads "$THREADS" >/dev/null
+    fi
     echo "[table] $name: $TRIALS $task rollouts from seeds 0-$((TRIALS - 1))" >&2
-    "$MCR" eval --task "$task" --policy "$run/policy" --trials "$TRIALS" --seed 0 --threads "$THREADS" --out "$run/eval" >/dev/null
+    "$MCR" eval --task "$task" --policy "$run/policy" --trials "$TRIALS" --seed 0 --threads "$THREADS" "${precision[@]}" \
+      --out "$run/eval" >/dev/null
+    [ "${encoder%%:*}" = int8 ] && continue
     echo "[table] $name: $task centricity (policy target, masked demos)" >&2
     "$MCR" centricity --policy "$run/policy" --demos "$OUT/masked/$task" --out "$run/centricity" >/dev/null
   done
@@ -89,9 +108,14 @@ for spec in "$@"; do
   case $encoder in
     pretrain:*) f="$ROOT/runs/pretrain/$name-resnet18.safetensors" ;;
     random:*) continue ;;
+    int8:*)
+      for task in $TASKS; do
+        echo "[table] $name: $task int8 encoder sha256 $(sha256sum "$OUT/$name/$task/policy/encoder.int8.pt" | cut -d' ' -f1)" >&2
+      done
+      continue ;;
     *) f=$encoder ;;
   esac
   echo "[table] $name: $f sha256 $(sha256sum "$f" | cut -d' ' -f1)" >&2
 done
 echo "[table] demos: seeds from 1000 (masked from 5000); trials: seeds 0-$((TRIALS - 1)); head lr $LR" >&2
-"$PY" "$ROOT/scripts/paper_table.py" "$OUT" "$ROOT/docs/paper-table.png" "${names[@]}"
+"$PY" "$ROOT/scripts/paper_table.py" "$OUT" "$PNG" "${names[@]}"
