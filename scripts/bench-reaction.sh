@@ -8,7 +8,8 @@
 # Options (before any others): --rate-hz R (policy and loop rate, 10), --encoder FILE (default:
 # generated weights of --backbone, resnet50), --int8 (the bundle also carries an int8 encoder, and
 # mcr int8 and Python int8 nodes run too). The rest go to the driver (scripts/bench_reaction.py main --help):
-# --switches N, --switch-s S, --joint-hz HZ, --nodes mcr python, --json FILE.
+# --switches N, --switch-s S, --joint-hz HZ, --nodes mcr python, --json FILE, --split (also
+# mcr serve + mcr run over loopback DDS, and what the hop adds to mcr run's reaction).
 set -euo pipefail
 ROOT=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 MCR="$ROOT/target/release/mcr"

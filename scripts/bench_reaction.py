@@ -316,13 +316,16 @@ def analyse(log, switch_s):
 # ---------------------------------------------------------------------------------------- main
 
 
-def mcr_config(repo, workdir, precision, rate_hz, threads):
+def mcr_config(repo, workdir, precision, rate_hz, threads, split=False):
+    """robot.toml for a benchmark node; split: with [encoder] remote, for mcr serve + mcr run."""
     text = (repo / "launch_configs/robot.toml").read_text()
     for old, new in [("../calib/", f"{repo}/calib/"), ('precision = "auto"', f'precision = "{precision}"'), ('device = "auto"', 'device = "cpu"'),
                      ("rate_hz = 10.0", f"rate_hz = {rate_hz}"), ("threads = 2", f"threads = {threads}")]:
         assert old in text, f"launch_configs/robot.toml no longer holds {old!r}"
         text = text.replace(old, new)
-    path = workdir / f"robot-{precision}.toml"
+    if split:
+        text += '\n[encoder]\nremote = { topic = "/mcr/features" }\n'
+    path = workdir / f"robot-{precision}{'-split' if split else ''}.toml"
     path.write_text(text)
     return path
 
@@ -333,16 +336,22 @@ def main(args):
     home = tomllib.loads((repo / "calib/home.toml").read_text())["joint_positions_rad"]
     closed = tomllib.loads((repo / "launch_configs/robot.toml").read_text())["gripper"]["closed_position_rad"]
     limits = repo / "calib/ur5e_limits.toml"
+    # Each node: the processes it is made of.
     nodes = {
-        "mcr run fp32": [args.mcr, "run", "--config", mcr_config(repo, workdir, "fp32", args.rate_hz, args.threads), "--policy", args.policy],
-        "mcr run bf16": [args.mcr, "run", "--config", mcr_config(repo, workdir, "bf16", args.rate_hz, args.threads), "--policy", args.policy],
-        "python fp32": [sys.executable, __file__, "reference", "--policy", args.policy, "--limits", limits,
-                        "--threads", str(args.threads), "--gripper-closed-rad", str(closed)],
+        "mcr run fp32": [[args.mcr, "run", "--config", mcr_config(repo, workdir, "fp32", args.rate_hz, args.threads), "--policy", args.policy]],
+        "mcr run bf16": [[args.mcr, "run", "--config", mcr_config(repo, workdir, "bf16", args.rate_hz, args.threads), "--policy", args.policy]],
+        "python fp32": [[sys.executable, __file__, "reference", "--policy", args.policy, "--limits", limits,
+                         "--threads", str(args.threads), "--gripper-closed-rad", str(closed)]],
     }
-    nodes["python bf16 autocast"] = nodes["python fp32"] + ["--bf16"]
+    nodes["python bf16 autocast"] = [nodes["python fp32"][0] + ["--bf16"]]
     if "int8" in tomllib.loads((pathlib.Path(args.policy) / "policy.toml").read_text())["encoder"]:
-        nodes["mcr run int8"] = [args.mcr, "run", "--config", mcr_config(repo, workdir, "int8", args.rate_hz, args.threads), "--policy", args.policy]
-        nodes["python int8"] = nodes["python fp32"] + ["--int8"]
+        nodes["mcr run int8"] = [[args.mcr, "run", "--config", mcr_config(repo, workdir, "int8", args.rate_hz, args.threads), "--policy", args.policy]]
+        nodes["python int8"] = [nodes["python fp32"][0] + ["--int8"]]
+    if args.split:
+        # The split deployment on one machine: the encoder host's node and the robot PC's, over
+        # DDS on loopback; against "mcr run fp32" it shows what the extra hop costs.
+        split = mcr_config(repo, workdir, "fp32", args.rate_hz, args.threads, split=True)
+        nodes["mcr split fp32"] = [[args.mcr, "serve", "--config", split, "--policy", args.policy], [args.mcr, "run", "--config", split, "--policy", args.policy]]
     chosen = [k for k in nodes if any(k.startswith(n) or k.replace(" ", "-").startswith(n) for n in args.nodes)] if args.nodes else list(nodes)
     results = {}
     for name in chosen:
@@ -350,18 +359,19 @@ def main(args):
         log_path = workdir / (name.replace(" ", "-") + ".log")
         with open(log_path, "w") as log_file:
             env = dict(os.environ, RUST_LOG="mcr=info", PYTHONUNBUFFERED="1")
-            node = subprocess.Popen([str(a) for a in nodes[name]], stderr=log_file, stdout=log_file, env=env)
+            procs = [subprocess.Popen([str(a) for a in argv], stderr=log_file, stdout=log_file, env=env) for argv in nodes[name]]
             out = workdir / (name.replace(" ", "-") + ".json")
             try:
                 subprocess.run([sys.executable, __file__, "peer", "--out", out, "--switches", str(args.switches), "--switch-s", str(args.switch_s), "--seed", str(args.seed),
                                 "--joint-hz", str(args.joint_hz), "--camera-hz", str(args.camera_hz), "--joints", *map(str, home)],
                                check=True, stdout=subprocess.DEVNULL, env=env)
             finally:
-                node.send_signal(signal.SIGTERM)
-                try:
-                    node.wait(timeout=20)
-                except subprocess.TimeoutExpired:
-                    node.kill()
+                for node in reversed(procs):
+                    node.send_signal(signal.SIGTERM)
+                    try:
+                        node.wait(timeout=20)
+                    except subprocess.TimeoutExpired:
+                        node.kill()
         results[name] = analyse(json.loads(out.read_text()), args.switch_s)
         lines = [re.sub(r"\x1b\[[0-9;]*m", "", line) for line in log_path.read_text().splitlines() if line.strip()]
         # Both kinds of node end with a "whole run" summary (mcr's names its holds and their causes).
@@ -402,6 +412,10 @@ def report(results, args):
     mcr8, py8 = ok.get("mcr run int8"), ok.get("python int8")
     if mcr8 and py8:
         print(f"  mcr run int8 against python int8: p50 {py8['reaction_p50_ms'] / mcr8['reaction_p50_ms']:.2f}x   p90 {py8['reaction_p90_ms'] / mcr8['reaction_p90_ms']:.2f}x")
+    one, two = ok.get("mcr run fp32"), ok.get("mcr split fp32")
+    if one and two:
+        print(f"  mcr split fp32 against mcr run fp32 (the hop to the encoder host and back): reaction p50 "
+              f"{two['reaction_p50_ms'] - one['reaction_p50_ms']:+.1f} ms, p90 {two['reaction_p90_ms'] - one['reaction_p90_ms']:+.1f} ms")
     a, b = ok.get("mcr run fp32"), ref
     if a and b:
         gap = max(float(np.linalg.norm(np.array(a["levels"][s]) - np.array(b["levels"][s]))) for s in (0, 1))
@@ -441,6 +455,7 @@ def cli():
     m.add_argument("--camera-hz", type=float, default=30.0)
     m.add_argument("--joint-hz", type=float, default=500.0, help="the UR driver publishes at 500 Hz")
     m.add_argument("--nodes", nargs="*", help="run only these (prefixes: mcr, python, 'mcr run fp32', ...)")
+    m.add_argument("--split", action="store_true", help="also the split deployment: mcr serve + mcr run over DDS on loopback")
     m.add_argument("--json", help="also write every figure here")
     args = ap.parse_args()
     {"peer": peer, "reference": reference, "main": main}[args.role](args)

@@ -43,14 +43,15 @@ fi
 # The DDS tests check timing against real-time stand-ins and peers; beside the CPU-heavy tests
 # (pre-training, encoders against PyTorch) a two-core machine starves them. So: everything
 # else first, two at a time, then they alone, one at a time. The two filters split the suite
-# (a name containing ros::, failsafe:: or teleop:: runs in the second; unit tests included).
+# (a name containing ros::, failsafe::, teleop:: or split:: runs in the second; unit tests
+# included).
 # Two tests at a time, each libtorch (in the test process, in the mcr commands and PyTorch
 # references it starts) on half the cores: on two cores, two tests each spinning two libtorch
 # threads run the heavy ones (pre-training, training, evaluation) at well under half speed.
 echo "[test] 1/2: all but the real-time DDS tests" >&2
 OMP_NUM_THREADS=${OMP_NUM_THREADS:-$(( $(nproc) / 2 > 1 ? $(nproc) / 2 : 1 ))} \
-    cargo test --release --locked -- --test-threads=2 --skip ros:: --skip failsafe:: --skip teleop::
+    cargo test --release --locked -- --test-threads=2 --skip ros:: --skip failsafe:: --skip teleop:: --skip split::
 phase "1/2: all but the real-time DDS tests"
 echo "[test] 2/2: the real-time DDS tests, one at a time" >&2
-cargo test --release --locked -- --test-threads=1 ros:: failsafe:: teleop::
+cargo test --release --locked -- --test-threads=1 ros:: failsafe:: teleop:: split::
 phase "2/2: the real-time DDS tests"

@@ -34,6 +34,17 @@ pub enum Command {
     /// runs encoder + head at the control rate, and publishes commands through the safety
     /// filter. Stops the arm (zero command) when a stream goes stale, and on SIGINT/SIGTERM.
     Run(RunArgs),
+    /// The encoder host of a split deployment (a GPU workstation beside a small robot PC): it
+    /// subscribes the camera, runs the bundle's frozen encoder (CUDA when present, else the CPU
+    /// with the config's precision), and publishes the features for `mcr run` on the robot PC,
+    /// stamped with each source image's stamp and carrying the encoder's sha256 and the
+    /// preprocessing's version.
+    ///
+    /// The launch config's [encoder] remote names the topic, on both hosts. The head and every
+    /// safety decision stay on the robot PC: features that stop, age past camera.max_age_ms by
+    /// their source stamp, or come from another encoder hold the arm there. Stops on
+    /// SIGINT/SIGTERM.
+    Serve(ServeArgs),
     /// The MuJoCo stand-in of the cell as a ROS 2 node: it publishes rendered RealSense images,
     /// CameraInfo and UR joint states on the real cell's topics and moves under the same
     /// commands (Servo twists, joint velocities, gripper), so `mcr run` and `mcr teleop` drive
@@ -167,6 +178,17 @@ pub struct RunArgs {
     pub policy: PathBuf,
     #[command(flatten)]
     pub view: ViewArg,
+}
+
+#[derive(Debug, Args)]
+pub struct ServeArgs {
+    /// Launch config: the camera's topic and bounds, the DDS domain, [control] device,
+    /// precision and threads, and [encoder] remote.topic (the same file as the robot PC's).
+    #[arg(long, default_value = "launch_configs/split.toml")]
+    pub config: PathBuf,
+    /// Policy bundle whose encoder runs here: the robot PC's bundle (its head is not used).
+    #[arg(long)]
+    pub policy: PathBuf,
 }
 
 #[derive(Debug, Args)]

@@ -200,6 +200,29 @@ pub struct RobotConfig {
     /// Only `mcr teleop` reads it (launch_configs/teleop.toml).
     #[serde(default)]
     pub teleop: Option<TeleopSection>,
+    /// Where the features come from; without it, the bundle's encoder on this PC.
+    #[serde(default)]
+    pub encoder: Option<EncoderSection>,
+}
+
+/// The split deployment: the encoder on another host (`mcr serve`), the head and the safety
+/// filter here.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EncoderSection {
+    pub remote: RemoteEncoder,
+}
+
+/// The features an encoder host publishes for this PC.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RemoteEncoder {
+    /// Where `mcr serve` publishes them (best effort, keep last 1, as the camera).
+    pub topic: String,
+    /// The encoder file they must come from; the bundle's when absent. Features from any other
+    /// encoder hold the arm.
+    #[serde(default)]
+    pub sha256: Option<String>,
 }
 
 /// How `mcr teleop` drives and records.
@@ -414,6 +437,17 @@ impl RobotConfig {
         }
         topic("gripper.command_topic", &self.gripper.command_topic)?;
         topic("output.topic", &self.output.topic)?;
+        if let Some(EncoderSection { remote }) = &self.encoder {
+            topic("encoder.remote.topic", &remote.topic)?;
+            if remote.topic == self.camera.image_topic {
+                return Err(("encoder.remote.topic".into(), format!("is {:?}, the camera's own topic: name the topic mcr serve publishes on", remote.topic)));
+            }
+            if let Some(sha) = &remote.sha256 {
+                if sha.len() != 64 || !sha.bytes().all(|b| b.is_ascii_digit() || (b'a'..=b'f').contains(&b)) {
+                    return Err(("encoder.remote.sha256".into(), format!("is {sha:?}, expected 64 lowercase hex digits (sha256sum of the encoder file)")));
+                }
+            }
+        }
         let o = &self.output;
         if !(o.trajectory_horizon_periods.is_finite() && (1.5..=5.0).contains(&o.trajectory_horizon_periods)) {
             return Err((

@@ -2,7 +2,10 @@
 //! chosen way, so a test can watch what the arm does when the actor panics or stalls, or the ROS
 //! thread dies. Read once at start; a node with a fault armed says so loudly in its log.
 //!
-//! `MCR_FAULT=actor-panic:STEP`, `actor-stall:STEP:MS` or `ros-thread-panic:MS` (after start).
+//! `MCR_FAULT=actor-panic:STEP`, `actor-stall:STEP:MS` or `ros-thread-panic:MS` (after start);
+//! for `mcr serve`, the encoder host, `features-delay:MS` (each features message held back this
+//! long) or `features-loss:PERCENT` (that share of them never sent), which stand in for a slow
+//! or lossy link where the kernel has no netem.
 
 use std::time::Duration;
 
@@ -15,6 +18,10 @@ pub enum Fault {
     ActorStall { step: u64, stall: Duration },
     /// The ROS thread panics this long after it started.
     RosThreadPanic { after: Duration },
+    /// `mcr serve` holds every features message back this long before it sends it.
+    FeaturesDelay { delay: Duration },
+    /// `mcr serve` drops this percentage of its features messages (seeded, so runs repeat).
+    FeaturesLoss { percent: u8 },
 }
 
 pub const ENV: &str = "MCR_FAULT";
@@ -29,13 +36,18 @@ impl Fault {
     }
 
     pub fn parse(text: &str) -> Result<Fault, String> {
-        let bad = || format!("{ENV}={text:?}: expected actor-panic:STEP, actor-stall:STEP:MS or ros-thread-panic:MS");
+        let bad = || format!("{ENV}={text:?}: expected actor-panic:STEP, actor-stall:STEP:MS, ros-thread-panic:MS, features-delay:MS or features-loss:PERCENT");
         let parts: Vec<&str> = text.split(':').collect();
         let num = |s: &str| s.parse::<u64>().map_err(|_| bad());
         match parts.as_slice() {
             ["actor-panic", step] => Ok(Fault::ActorPanic { step: num(step)? }),
             ["actor-stall", step, ms] => Ok(Fault::ActorStall { step: num(step)?, stall: Duration::from_millis(num(ms)?) }),
             ["ros-thread-panic", ms] => Ok(Fault::RosThreadPanic { after: Duration::from_millis(num(ms)?) }),
+            ["features-delay", ms] => Ok(Fault::FeaturesDelay { delay: Duration::from_millis(num(ms)?) }),
+            ["features-loss", p] => match num(p)? {
+                p @ 0..=100 => Ok(Fault::FeaturesLoss { percent: p as u8 }),
+                _ => Err(bad()),
+            },
             _ => Err(bad()),
         }
     }
@@ -50,7 +62,9 @@ mod tests {
         assert_eq!(Fault::parse("actor-panic:20"), Ok(Fault::ActorPanic { step: 20 }));
         assert_eq!(Fault::parse("actor-stall:5:2000"), Ok(Fault::ActorStall { step: 5, stall: Duration::from_secs(2) }));
         assert_eq!(Fault::parse("ros-thread-panic:1500"), Ok(Fault::RosThreadPanic { after: Duration::from_millis(1500) }));
-        for bad in ["actor-panic", "actor-panic:x", "explode:1", "actor-stall:1"] {
+        assert_eq!(Fault::parse("features-delay:300"), Ok(Fault::FeaturesDelay { delay: Duration::from_millis(300) }));
+        assert_eq!(Fault::parse("features-loss:20"), Ok(Fault::FeaturesLoss { percent: 20 }));
+        for bad in ["actor-panic", "actor-panic:x", "explode:1", "actor-stall:1", "features-loss:101"] {
             assert!(Fault::parse(bad).expect_err(bad).contains("expected actor-panic"));
         }
     }

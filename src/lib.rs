@@ -32,6 +32,8 @@ pub mod record;
 pub mod ros;
 /// The control step (observation → actor → safety filter → command) and the one runtime loop.
 pub mod control;
+/// The encoder host of a split deployment (`mcr serve`): camera frames in, features out.
+pub mod serve;
 /// What the robot sees, for a person: rerun views of a running loop and of recorded episodes.
 pub mod view;
 /// The MuJoCo stand-in of the cell: scene, physics, camera, tasks and scripted experts.

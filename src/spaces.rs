@@ -95,12 +95,40 @@ impl Proprio {
     }
 }
 
+/// What the policy sees of the scene: the camera frame, or (split deployment) the features an
+/// encoder on another host computed from it.
+#[derive(Debug, Clone)]
+pub enum Sight {
+    /// Shared with the ROS thread's newest-frame slot: a step reads the frame where it landed.
+    Frame(std::sync::Arc<ImageFrame>),
+    Features(std::sync::Arc<RemoteFeatures>),
+}
+
+/// Encoder features computed on another host (`mcr serve`), with what made them: the head
+/// may use them only if they come from the encoder it was trained on, preprocessed the same way.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RemoteFeatures {
+    pub values: Vec<f32>,
+    /// sha256 of the fp32 encoder file (the one a bundle records), whatever precision ran it.
+    pub encoder_sha256: String,
+    /// The preprocessing's identity (`policy::preprocess::VERSION` on the encoder host).
+    pub preprocess: String,
+    /// The precision the encoder host ran (fp32, bf16, int8): for the logs.
+    pub precision: String,
+}
+
 /// What the camera and the robot report at one control step.
 #[derive(Debug, Clone)]
 pub struct Observation {
-    /// Shared with the ROS thread's newest-frame slot: a step reads the frame where it landed.
-    pub image: std::sync::Arc<ImageFrame>,
+    pub sight: Sight,
     pub proprio: Proprio,
+}
+
+impl Observation {
+    /// An observation of a camera frame.
+    pub fn of_frame(image: std::sync::Arc<ImageFrame>, proprio: Proprio) -> Observation {
+        Observation { sight: Sight::Frame(image), proprio }
+    }
 }
 
 /// One end-effector command: the same 7-d layout the keyboard, the scripted experts and the

@@ -495,7 +495,10 @@ mod sink {
             match &s.frame {
                 Some(Frame::Live(r)) if self.last_frame_seq != Some(r.seq) => {
                     self.last_frame_seq = Some(r.seq);
-                    self.frame(&r.msg.frame, None)?;
+                    // Features from an encoder host have no picture to show.
+                    if let crate::spaces::Sight::Frame(frame) = &r.msg.sight {
+                        self.frame(frame, None)?;
+                    }
                 }
                 Some(Frame::Recorded(frame, jpeg)) => self.frame(frame, jpeg.as_deref())?,
                 _ => {}

@@ -6,7 +6,7 @@
 use std::time::Instant;
 
 use crate::msg;
-use crate::spaces::ImageFrame;
+use crate::spaces::{ImageFrame, Sight};
 
 /// A message as it arrived: when, and its place in the sequence of accepted ones.
 #[derive(Debug)]
@@ -16,12 +16,20 @@ pub struct Received<T> {
     pub seq: u64,
 }
 
-/// A camera frame with its header stamp.
+/// A camera frame, or the features an encoder host made of one, with the source image's
+/// header stamp: a step ages both by when the camera took the picture.
 #[derive(Debug, Clone)]
 pub struct StampedFrame {
     pub stamp_ns: i64,
     pub frame_id: String,
-    pub frame: std::sync::Arc<ImageFrame>,
+    pub sight: Sight,
+}
+
+impl StampedFrame {
+    /// A camera frame as it arrived.
+    pub fn camera(stamp_ns: i64, frame_id: String, frame: ImageFrame) -> StampedFrame {
+        StampedFrame { stamp_ns, frame_id, sight: Sight::Frame(std::sync::Arc::new(frame)) }
+    }
 }
 
 /// What the loop asks the ROS thread to publish.

@@ -10,7 +10,7 @@ use serde::Serialize;
 
 use mcr::policy::bundle::{EncoderRef, Normalization};
 use mcr::policy::{self, Compute, Encoder, Head, Manifest, Policy, Precision, StageTimes};
-use mcr::spaces::{ImageFrame, Observation, Proprio};
+use mcr::spaces::{ImageFrame, Observation, Proprio, Sight};
 use mcr::stats::Percentiles;
 
 use crate::cli::{BenchBundleArgs, BenchLoopArgs, BenchPolicyArgs, BenchRecordArgs, BenchSimArgs, BenchTrainArgs, TriggerArg};
@@ -51,7 +51,7 @@ fn test_frame() -> ImageFrame {
 
 fn test_observation() -> Observation {
     Observation {
-        image: Arc::new(test_frame()),
+        sight: Sight::Frame(Arc::new(test_frame())),
         proprio: Proprio {
             joint_positions_rad: [0.0, -1.57, 1.57, -1.57, -1.57, 0.0],
             ee_position_m: Vector3::new(0.49, 0.13, 0.49),
@@ -289,7 +289,7 @@ pub fn control_loop(args: &BenchLoopArgs) -> anyhow::Result<()> {
     let precision = policy.encoder().precision();
     let peer_stop = Arc::new(AtomicBool::new(false));
     let peer = loop_peer(args.domain_id, &setup, Arc::clone(&peer_stop))?;
-    let (link, mut control, out) = super::run::build(&setup, policy, args.domain_id, None)?;
+    let (link, mut control, out) = super::run::build(&setup, policy, args.domain_id, None, None)?;
     println!(
         "mcr bench loop: resnet50, {source}, {:?} {:?}, {} Hz, steps on {:?}, {} frames after {} warm-up",
         compute.device, precision, c.control.rate_hz, c.control.trigger, args.frames, args.warmup

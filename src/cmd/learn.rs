@@ -263,8 +263,9 @@ fn robot_eval(args: &EvalArgs) -> anyhow::Result<()> {
     let log_path = out_dir.join("trials.jsonl");
     let log = std::fs::File::create(&log_path).with_context(|| format!("creating {}", log_path.display()))?;
     let period = std::time::Duration::from_secs_f64(1.0 / c.control.rate_hz);
+    let features = super::run::remote_features(&setup, &policy)?;
     let actor = Homeward::new(Gated { policy, running: false }, setup.home.motion(), period);
-    let (link, mut control, out) = super::run::build(&setup, actor, setup.domain_id()?, None)?;
+    let (link, mut control, out) = super::run::build(&setup, actor, setup.domain_id()?, None, features)?;
     let raw = super::teleop::RawTerminal::enter()?;
     let mut trials = Trials {
         args,

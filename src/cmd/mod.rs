@@ -9,6 +9,7 @@ mod encode;
 mod learn;
 mod pretrain;
 pub mod run;
+mod serve;
 mod sim;
 pub mod teleop;
 mod view;
@@ -20,6 +21,7 @@ pub fn run(command: Command) -> anyhow::Result<()> {
         Command::Convert(args) => convert::run(&args),
         Command::Encode(args) => encode::run(&args),
         Command::Run(args) => run::run(&args),
+        Command::Serve(args) => serve::run(&args),
         Command::Sim(args) => sim::run(&args),
         Command::Teleop(args) => teleop::run(&args),
         Command::Collect(args) => demos::collect(&args),

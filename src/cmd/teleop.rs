@@ -427,7 +427,7 @@ pub fn run(args: &TeleopArgs) -> anyhow::Result<()> {
     }
     let period = Duration::from_secs_f64(1.0 / c.control.rate_hz);
     let actor = Homeward::new(Keys::default(), setup.home.motion(), period);
-    let (link, mut control, out) = super::run::build(&setup, actor, setup.domain_id()?, Some(t.camera_info_topic.clone()))?;
+    let (link, mut control, out) = super::run::build(&setup, actor, setup.domain_id()?, Some(t.camera_info_topic.clone()), None)?;
     let stand_in = StandInFeed::open(setup.domain_id()?, &format!("{}_stand_in_feed", c.ros.node_name))?;
     let view = super::open_view(&args.view, &format!("mcr teleop {}", args.task), &mcr::view::Scene::new(&setup.workspace, &setup.camera), None)?;
     let raw = if interactive { Some(RawTerminal::enter()?) } else { None };

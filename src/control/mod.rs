@@ -8,7 +8,6 @@
 
 pub mod runtime;
 
-use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use nalgebra::Isometry3;
@@ -20,7 +19,7 @@ use crate::robot::homing::HomeMotion;
 use crate::robot::joints::{JointError, JointMap};
 use crate::robot::kinematics;
 use crate::robot::safety::{Horizon, Realised, SafeCommand, SafetyFilter, StopReason};
-use crate::spaces::{Action, Observation, JOINT_NAMES};
+use crate::spaces::{Action, Observation, Sight, JOINT_NAMES};
 use crate::wire::{Outbound, Received, StampedFrame};
 
 /// Why an actor produced no action.
@@ -85,6 +84,11 @@ pub enum Hold {
     StaleImageStamp {
         age_ms: i64,
     },
+    /// Features from an encoder host, aged by their source image's stamp: the camera, the
+    /// network both ways and the remote encoder together took longer than `camera.max_age_ms`.
+    StaleFeatures {
+        age_ms: i64,
+    },
     /// The image was fresh when the actor started, but not when it finished.
     StaleAfterInference {
         age_ms: u128,
@@ -118,6 +122,7 @@ impl Hold {
             Hold::NoJoints => "no-joints",
             Hold::StaleImage { .. } => "stale-image",
             Hold::StaleImageStamp { .. } => "stale-image-stamp",
+            Hold::StaleFeatures { .. } => "stale-features",
             Hold::StaleAfterInference { .. } => "stale-after-inference",
             Hold::StaleJoints { .. } => "stale-joints",
             Hold::JointStamp(_) => "joint-stamp",
@@ -141,6 +146,7 @@ impl Hold {
                 | Hold::NoJoints
                 | Hold::StaleImage { .. }
                 | Hold::StaleImageStamp { .. }
+                | Hold::StaleFeatures { .. }
                 | Hold::StaleJoints { .. }
                 | Hold::JointStamp(_)
                 | Hold::BadJoints(_)
@@ -159,6 +165,10 @@ impl std::fmt::Display for Hold {
             Hold::StaleImageStamp { age_ms } => {
                 write!(f, "the newest image's stamp is {age_ms} ms old by this PC's clock (a camera clock behind, or a frozen driver)")
             }
+            Hold::StaleFeatures { age_ms } => write!(
+                f,
+                "the newest features answer an image taken {age_ms} ms ago by this PC's clock (camera, network, encoder host, network; or the clocks disagree)"
+            ),
             Hold::StaleAfterInference { age_ms } => write!(f, "the image was {age_ms} ms old once the actor had answered; its action is not sent"),
             Hold::StaleJoints { age_ms } => write!(f, "the newest joint state is {age_ms} ms old"),
             Hold::JointStamp(fault) => write!(f, "joint state refused by its stamp: {fault}"),
@@ -283,6 +293,10 @@ pub struct StepConfig {
     pub clock_tolerance: Duration,
     pub image_topic: String,
     pub joints_topic: String,
+    /// The image slot carries an encoder host's features (split deployment): a frame-triggered
+    /// step also takes those that landed early, one period after the last step, since they come
+    /// at the host's pace and jitter by its inference time (`runtime::Paced::Features`).
+    pub remote_features: bool,
 }
 
 /// The two clocks a step reads, passed in: monotonic for ages by arrival, wall for stamps.
@@ -410,15 +424,23 @@ impl<A: Actor> ControlStep<A> {
             Err(hold) => return self.hold_at(hold, here),
         };
         let Some(image) = image else { return self.hold_at(Hold::NoImage, here) };
-        let image_age = now.mono.saturating_duration_since(image.at);
+        let mut image_age = now.mono.saturating_duration_since(image.at);
         if image_age > self.config.max_image_age {
             return self.hold_at(Hold::StaleImage { age_ms: image_age.as_millis() }, here);
         }
         let stamp_age_ns = now.wall_ns.saturating_sub(image.msg.stamp_ns);
-        if stamp_age_ns > (self.config.max_image_age + self.config.clock_tolerance).as_nanos() as i64 {
+        if let Sight::Features(_) = image.msg.sight {
+            // Arrival says little here (the features are news the moment they land): the source
+            // image's stamp says how old the scene is, and the whole remote path must fit in
+            // max_image_age, with no clock tolerance on top.
+            image_age = image_age.max(Duration::from_nanos(stamp_age_ns.max(0) as u64));
+            if image_age > self.config.max_image_age {
+                return self.hold_at(Hold::StaleFeatures { age_ms: stamp_age_ns / 1_000_000 }, here);
+            }
+        } else if stamp_age_ns > (self.config.max_image_age + self.config.clock_tolerance).as_nanos() as i64 {
             return self.hold_at(Hold::StaleImageStamp { age_ms: stamp_age_ns / 1_000_000 }, here);
         }
-        let obs = Observation { image: Arc::clone(&image.msg.frame), proprio: kinematics::proprio(&reading.positions_rad, gripper) };
+        let obs = Observation { sight: image.msg.sight.clone(), proprio: kinematics::proprio(&reading.positions_rad, gripper) };
         self.inject_fault();
         let action = match self.actor.act(&obs) {
             Ok(a) => a,
@@ -601,6 +623,7 @@ mod tests {
                 clock_tolerance: Duration::from_millis(100),
                 image_topic: "/img".into(),
                 joints_topic: "/joint_states".into(),
+                remote_features: false,
             },
         )
     }
@@ -635,7 +658,7 @@ mod tests {
     }
 
     fn image(at: Instant, stamp_ns: i64) -> Received<StampedFrame> {
-        Received { msg: StampedFrame { stamp_ns, frame_id: "cam".into(), frame: Arc::new(ImageFrame::rgb8(4, 4, vec![0; 48])) }, at, seq: 0 }
+        Received { msg: StampedFrame::camera(stamp_ns, "cam".into(), ImageFrame::rgb8(4, 4, vec![0; 48])), at, seq: 0 }
     }
 
     fn settings(interface: OutputInterface) -> OutputSettings {
@@ -690,6 +713,30 @@ mod tests {
         assert!(matches!(step(&mut s, now(t0), Some(&image(t0, WALL)), None).hold, Some(Hold::NoJoints)));
         // Fresh again: motion resumes.
         assert!(step(&mut s, now(late), Some(&image(late, WALL)), Some(&joints(late, 1.57))).hold.is_none());
+    }
+
+    #[test]
+    fn features_are_aged_by_their_source_stamp_without_the_clock_tolerance() {
+        let t0 = Instant::now();
+        let features = |stamp_ns: i64| {
+            let f = crate::spaces::RemoteFeatures { values: vec![0.0; 4], encoder_sha256: "e".into(), preprocess: "p".into(), precision: "fp32".into() };
+            Received { msg: StampedFrame { stamp_ns, frame_id: "cam".into(), sight: Sight::Features(std::sync::Arc::new(f)) }, at: t0, seq: 0 }
+        };
+        let mut s = step_fn();
+        // Just arrived, but the picture is 250 ms old: the remote path took longer than 200 ms.
+        // A camera frame that old by its stamp would pass (200 ms + 100 ms of tolerance).
+        let out = step(&mut s, now(t0), Some(&features(WALL - 250_000_000)), Some(&joints(t0, 1.57)));
+        assert!(matches!(out.hold, Some(Hold::StaleFeatures { age_ms: 250 })), "{:?}", out.hold);
+        assert!(out.hold.as_ref().is_some_and(|h| h.to_string().contains("250 ms ago")));
+        assert!(step(&mut s, now(t0), Some(&image(t0, WALL - 250_000_000)), Some(&joints(t0, 1.57))).hold.is_none());
+        // 150 ms old: the head acts, and the step reports the whole path's age.
+        let out = step(&mut s, now(t0), Some(&features(WALL - 150_000_000)), Some(&joints(t0, 1.57)));
+        assert!(out.hold.is_none(), "{:?}", out.hold);
+        assert_eq!(out.image_age, Some(Duration::from_millis(150)));
+        // And the action answers that old picture: 150 ms + 60 ms of inference is too late.
+        let late = Now { mono: t0 + Duration::from_millis(60), wall_ns: WALL + 60_000_000 };
+        let out = s.step(now(t0), &|| late, Streams { image: Some(&features(WALL - 150_000_000)), joints: Some(&joints(t0, 1.57)), gripper: None });
+        assert!(matches!(out.hold, Some(Hold::StaleAfterInference { age_ms: 210 })), "{:?}", out.hold);
     }
 
     #[test]

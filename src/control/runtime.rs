@@ -197,7 +197,8 @@ pub fn run<'l, A: Actor, H: Hooks<A, RealTime<'l>>>(
     let signals = Signals::get().map_err(RuntimeError::Signals)?;
     signals.stay_inside();
     let config = control.config();
-    let pacer = Pacer::new(config.period, config.trigger);
+    let paced = if config.remote_features { Paced::Features } else { Paced::Camera };
+    let pacer = Pacer::new(config.period, config.trigger, paced);
     run_with(control, &mut RealTime { link, pacer }, out, hooks, max_steps, &signals.raised)
 }
 
@@ -418,6 +419,8 @@ impl LoopState {
 struct Pacer {
     period: Duration,
     trigger: Trigger,
+    /// `Frame`: what it steps on.
+    paced: Paced,
     /// `Tick`: the schedule's next tick. `Frame`: when the last step started.
     next: Instant,
 }
@@ -433,23 +436,46 @@ enum FrameWait {
     Step,
 }
 
-/// The frame-triggered rule, with the clock passed in: the window for the next step opens 10 %
-/// of a period before one period after the last step `started`, and closes 10 % after it.
-fn frame_wait(started: Instant, period: Duration, newest_frame_at: Option<Instant>, now: Instant) -> FrameWait {
+/// What a frame-triggered loop steps on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Paced {
+    /// Camera frames, at the camera's rate: a step takes the first frame in a window 10 % either
+    /// side of one period after the last step, which holds the loop's rate.
+    Camera,
+    /// An encoder host's features, already about one per period (`mcr serve` paces them) but
+    /// jittering by its inference time: the same window, but a message that landed since the
+    /// last step and before the window is news too, taken one period after the last step, rather
+    /// than skipped for the next one (a whole period older by then).
+    Features,
+}
+
+/// The frame-triggered rule, with the clock passed in: the window for the next step opens before
+/// one period after the last step `started` by 10 % and closes 10 % after it; a step starts on
+/// news within it, or when it closes.
+fn frame_wait(started: Instant, period: Duration, paced: Paced, newest_frame_at: Option<Instant>, now: Instant) -> FrameWait {
     let slack = period / 10;
     let (opens, closes) = (started + period - slack, started + period + slack);
     if now < opens {
         FrameWait::Sleep(opens)
     } else if now >= closes || newest_frame_at.is_some_and(|at| at >= opens) {
         FrameWait::Step
+    } else if paced == Paced::Features && newest_frame_at.is_some_and(|at| at >= started) {
+        // Features that landed before the window: taken one period after the last step, so the
+        // loop neither skips them nor runs ahead of its rate.
+        let due = started + period;
+        if now >= due {
+            FrameWait::Step
+        } else {
+            FrameWait::Sleep(due)
+        }
     } else {
         FrameWait::Frame { opened: opens, closes }
     }
 }
 
 impl Pacer {
-    fn new(period: Duration, trigger: Trigger) -> Pacer {
-        Pacer { period, trigger, next: Instant::now() }
+    fn new(period: Duration, trigger: Trigger, paced: Paced) -> Pacer {
+        Pacer { period, trigger, paced, next: Instant::now() }
     }
 
     /// Wait for the next step; true when this one overran (ran past its window).
@@ -469,7 +495,7 @@ impl Pacer {
             Trigger::Frame => {
                 let overran = Instant::now() > self.next + self.period + self.period / 10;
                 loop {
-                    match frame_wait(self.next, self.period, frames.get().map(|f| f.at), Instant::now()) {
+                    match frame_wait(self.next, self.period, self.paced, frames.get().map(|f| f.at), Instant::now()) {
                         FrameWait::Sleep(until) => std::thread::sleep(until.saturating_duration_since(Instant::now())),
                         FrameWait::Frame { opened, closes } => frames.wait_arrival(opened, closes),
                         FrameWait::Step => break,
@@ -546,13 +572,30 @@ mod tests {
     #[test]
     fn a_frame_in_the_window_starts_the_step_and_older_frames_do_not() {
         let t0 = Instant::now();
-        assert_eq!(frame_wait(t0, P, Some(ms(t0, 50)), ms(t0, 60)), FrameWait::Sleep(ms(t0, 90)), "never before 0.9 periods");
-        assert_eq!(frame_wait(t0, P, Some(ms(t0, 95)), ms(t0, 96)), FrameWait::Step);
+        assert_eq!(frame_wait(t0, P, Paced::Camera, Some(ms(t0, 50)), ms(t0, 60)), FrameWait::Sleep(ms(t0, 90)), "never before 0.9 periods");
+        assert_eq!(frame_wait(t0, P, Paced::Camera, Some(ms(t0, 95)), ms(t0, 96)), FrameWait::Step);
         // A frame from before the window is not news for this step: wait for the next one.
-        assert_eq!(frame_wait(t0, P, Some(ms(t0, 70)), ms(t0, 92)), FrameWait::Frame { opened: ms(t0, 90), closes: ms(t0, 110) });
-        assert_eq!(frame_wait(t0, P, None, ms(t0, 92)), FrameWait::Frame { opened: ms(t0, 90), closes: ms(t0, 110) });
+        assert_eq!(frame_wait(t0, P, Paced::Camera, Some(ms(t0, 70)), ms(t0, 92)), FrameWait::Frame { opened: ms(t0, 90), closes: ms(t0, 110) });
+        assert_eq!(frame_wait(t0, P, Paced::Camera, None, ms(t0, 92)), FrameWait::Frame { opened: ms(t0, 90), closes: ms(t0, 110) });
         // No frame by 1.1 periods: step anyway, so the watchdog holds a camera that went quiet.
-        assert_eq!(frame_wait(t0, P, Some(ms(t0, 70)), ms(t0, 110)), FrameWait::Step);
+        assert_eq!(frame_wait(t0, P, Paced::Camera, Some(ms(t0, 70)), ms(t0, 110)), FrameWait::Step);
+    }
+
+    #[test]
+    fn features_from_an_encoder_host_are_news_from_the_last_step_on() {
+        let t0 = Instant::now();
+        let f = Paced::Features;
+        assert_eq!(frame_wait(t0, P, f, Some(ms(t0, 70)), ms(t0, 71)), FrameWait::Sleep(ms(t0, 90)), "the rate holds: never before 0.9 periods");
+        // Features that came before the window opened are still news (a camera frame is not),
+        // taken one period after the last step.
+        assert_eq!(frame_wait(t0, P, f, Some(ms(t0, 70)), ms(t0, 90)), FrameWait::Sleep(ms(t0, 100)));
+        assert_eq!(frame_wait(t0, P, f, Some(ms(t0, 70)), ms(t0, 100)), FrameWait::Step);
+        assert_eq!(frame_wait(t0, P, f, Some(ms(t0, 95)), ms(t0, 95)), FrameWait::Step, "in the window: at once");
+        assert_eq!(frame_wait(t0, P, Paced::Camera, Some(ms(t0, 70)), ms(t0, 90)), FrameWait::Frame { opened: ms(t0, 90), closes: ms(t0, 110) });
+        let used = t0 - Duration::from_millis(1);
+        let waiting = FrameWait::Frame { opened: ms(t0, 90), closes: ms(t0, 110) };
+        assert_eq!(frame_wait(t0, P, f, Some(used), ms(t0, 95)), waiting, "what the last step used is not news");
+        assert_eq!(frame_wait(t0, P, f, None, ms(t0, 110)), FrameWait::Step, "the watchdog still steps when they stop");
     }
 
     /// Steps of `compute_ms` each against a camera at `frame_ms` with ±1 ms of jitter, on a
@@ -565,7 +608,7 @@ mod tests {
         for _ in 0..steps {
             let mut now = started + Duration::from_millis(compute_ms);
             loop {
-                match frame_wait(started, P, newest(now), now) {
+                match frame_wait(started, P, Paced::Camera, newest(now), now) {
                     FrameWait::Sleep(until) => now = until,
                     FrameWait::Frame { closes, .. } => now = frames.iter().copied().find(|&a| a > now).filter(|&a| a < closes).unwrap_or(closes),
                     FrameWait::Step => break,

@@ -22,7 +22,7 @@ pub use encoder::{Encoder, EncoderSource};
 pub use head::{Head, HeadDims};
 pub use preprocess::{CropBox, FrameError, PackedRgb, Preprocessor};
 
-use crate::spaces::{Action, Observation, ACTION_DIM};
+use crate::spaces::{Action, ImageFrame, Observation, RemoteFeatures, Sight, ACTION_DIM};
 use crate::weights::WeightsError;
 
 #[derive(Debug, thiserror::Error)]
@@ -51,6 +51,9 @@ pub enum PolicyError {
     Int8 { path: PathBuf, why: String },
     #[error("libtorch: {0}")]
     Torch(String),
+    /// Features from an encoder host this head must not use.
+    #[error("remote features refused: {0}")]
+    RemoteEncoder(String),
 }
 
 impl PolicyError {
@@ -275,6 +278,56 @@ impl Policy {
         &self.encoder
     }
 
+    /// The encoder's features of one camera frame (batch 1, on the encoder's device), and when
+    /// preprocessing ended.
+    fn encode_frame(&mut self, frame: &ImageFrame) -> Result<(Tensor, Instant), PolicyError> {
+        let pixels = self.preprocessor.run(frame)?;
+        let t1 = Instant::now();
+        let image = Tensor::from_slice(&pixels).view([1, 3, 224, 224]);
+        let features = self.encoder.encode(&image)?;
+        let _ = features.f_to_device(Device::Cpu).map_err(PolicyError::torch)?; // synchronise for honest timing
+        Ok((features, t1))
+    }
+
+    /// What an encoder host sends for one camera frame (`mcr serve`): this bundle's encoder's
+    /// features of it, and what made them.
+    pub fn remote_features(&mut self, frame: &ImageFrame) -> Result<RemoteFeatures, PolicyError> {
+        let (features, _) = self.encode_frame(frame)?;
+        let values = Vec::<f32>::try_from(features.to_device(Device::Cpu).to_kind(Kind::Float).view([-1])).map_err(PolicyError::torch)?;
+        Ok(RemoteFeatures {
+            values,
+            encoder_sha256: self.manifest.encoder.sha256.clone(),
+            preprocess: preprocess::VERSION.into(),
+            precision: format!("{:?}", self.encoder.precision()).to_lowercase(),
+        })
+    }
+
+    /// Features from an encoder host are the head's input only if that host ran the encoder this
+    /// head was trained on, with the same preprocessing, and they are finite.
+    fn check_remote(&self, remote: &RemoteFeatures) -> Result<(), PolicyError> {
+        let e = &self.manifest.encoder;
+        if remote.encoder_sha256 != e.sha256 {
+            return Err(PolicyError::RemoteEncoder(format!(
+                "the features come from encoder sha256 {} (the encoder host, mcr serve), but this head was trained on {} (the bundle here, on the robot PC); run mcr serve with this bundle's encoder",
+                remote.encoder_sha256, e.sha256
+            )));
+        }
+        if remote.preprocess != preprocess::VERSION {
+            return Err(PolicyError::RemoteEncoder(format!(
+                "the encoder host preprocesses as {:?}, this mcr as {:?}: run the same mcr version on both hosts",
+                remote.preprocess,
+                preprocess::VERSION
+            )));
+        }
+        if remote.values.len() != e.feature_dim {
+            return Err(PolicyError::RemoteEncoder(format!("{} features arrived, the head takes {}", remote.values.len(), e.feature_dim)));
+        }
+        if remote.values.iter().any(|x| !x.is_finite()) {
+            return Err(PolicyError::NonFinite { what: "the remote features" });
+        }
+        Ok(())
+    }
+
     /// The action for one observation: the Gaussian's mean, in real units, scaled.
     pub fn act(&mut self, obs: &Observation) -> Result<Action, PolicyError> {
         self.act_timed(obs).map(|(a, _)| a)
@@ -287,11 +340,13 @@ impl Policy {
             return Err(PolicyError::NonFinite { what: "proprioception" });
         }
         let t0 = Instant::now();
-        let pixels = self.preprocessor.run(&obs.image)?;
-        let t1 = Instant::now();
-        let image = Tensor::from_slice(&pixels).view([1, 3, 224, 224]);
-        let features = self.encoder.encode(&image)?;
-        let _ = features.f_to_device(Device::Cpu).map_err(PolicyError::torch)?; // synchronise for honest timing
+        let (features, t1) = match &obs.sight {
+            Sight::Frame(frame) => self.encode_frame(frame)?,
+            Sight::Features(remote) => {
+                self.check_remote(remote)?;
+                (Tensor::from_slice(&remote.values).view([1, -1]), Instant::now())
+            }
+        };
         let t2 = Instant::now();
         let n = &self.manifest.normalization;
         let normalised: Vec<f32> = proprio.iter().zip(&n.proprio_mean).zip(&n.proprio_std).map(|((x, m), s)| (x - m) / s).collect();

@@ -12,6 +12,10 @@ use fast_image_resize::{FilterType, PixelType, ResizeAlg, ResizeOptions, Resizer
 
 use crate::spaces::ImageFrame;
 
+/// The identity of this preprocessing, carried with features computed on another host: a head
+/// may use features only if they were preprocessed as its training frames were. Change it with
+/// any change to what this file computes.
+pub const VERSION: &str = "short256-crop224-imagenet/1";
 /// Side of the square the encoder sees.
 pub const CROP: u32 = 224;
 /// The shorter side after the first resize.

@@ -10,6 +10,7 @@
 //! and drops the link. The queue can drop commands when full; the final slot cannot.
 
 pub mod cell;
+pub mod features;
 
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, Mutex};
@@ -197,6 +198,9 @@ pub struct PolicyNodeSpec {
     /// the arm's joints (same QoS as the joints).
     pub gripper_state_topic: Option<String>,
     pub image_limits: ImageLimits,
+    /// Split deployment: `image_topic` carries features of this length from an encoder host
+    /// (`features` module), not camera frames.
+    pub features_dim: Option<usize>,
     pub output: crate::config::OutputInterface,
     pub output_topic: String,
     pub gripper_topic: String,
@@ -270,6 +274,7 @@ impl RosLink {
         let io = NodeIo {
             final_command: Arc::clone(&final_command),
             image_limits: spec.image_limits,
+            features_dim: spec.features_dim,
             fault: spec.fault,
             images: images.clone(),
             joints: joints.clone(),
@@ -334,6 +339,7 @@ impl Drop for RosLink {
 struct NodeIo {
     final_command: FinalCommand,
     image_limits: ImageLimits,
+    features_dim: Option<usize>,
     fault: Option<Fault>,
     images: Latest<StampedFrame>,
     joints: Latest<msg::JointState>,
@@ -551,6 +557,7 @@ impl NodeThread {
     fn drain_images(&self, io: &NodeIo, log: &mut LogLimiter, order: &mut StampGuard) {
         loop {
             match self.images.take() {
+                Ok(Some((m, _))) if io.features_dim.is_some() => self.take_features(m, io, log, order),
                 Ok(Some((m, _))) => {
                     let now = Instant::now();
                     let stamp = m.header.stamp.as_nanos();
@@ -590,7 +597,7 @@ impl NodeThread {
                                 };
                                 io.record(|| crate::record::Sample::Image(copy));
                             }
-                            io.images.put(StampedFrame { stamp_ns: stamp, frame_id: header.frame_id, frame: Arc::new(frame) }, now);
+                            io.images.put(StampedFrame::camera(stamp, header.frame_id, frame), now);
                         }
                     }
                 }
@@ -599,6 +606,27 @@ impl NodeThread {
                     io.counters.undecodable.fetch_add(1, Ordering::Relaxed);
                     log.warn("image-decode", Instant::now(), &format!("undecodable image message: {e:?}"));
                 }
+            }
+        }
+    }
+
+    /// A features message from an encoder host, admitted like an image: well formed, and its
+    /// source stamp moving forward and not ahead of this PC's clock.
+    fn take_features(&self, m: msg::Image, io: &NodeIo, log: &mut LogLimiter, order: &mut StampGuard) {
+        let now = Instant::now();
+        let admitted = features::admit(m, io.features_dim.unwrap_or_default()).and_then(|f| {
+            order.accept(f.stamp_ns, wall_ns()).map(|_| f).map_err(|r| {
+                if r == StampRefusal::Repeated {
+                    io.counters.images_repeated.fetch_add(1, Ordering::Relaxed);
+                }
+                r.to_string()
+            })
+        });
+        match admitted {
+            Ok(f) => io.images.put(f, now),
+            Err(why) => {
+                io.counters.images_rejected.fetch_add(1, Ordering::Relaxed);
+                log.warn("features", now, &format!("rejected features: {why}"));
             }
         }
     }

@@ -127,6 +127,7 @@ pub fn run_episode(
         clock_tolerance: Duration::ZERO,
         image_topic: "the in-process camera".into(),
         joints_topic: "the in-process joint states".into(),
+        remote_features: false,
     };
     let joint_map = JointMap { gripper_joint: spec.gripper.joint_name.clone(), gripper_closed_rad: spec.gripper.closed_position_rad, ignored: Vec::new() };
     let acting = match driver {
@@ -343,7 +344,7 @@ impl<'c> CellLink<'c> {
         self.seq += 1;
         let stamp_ns = self.stamps.stamp_ns(self.cell);
         let frame_id = self.record.map_or_else(String::new, |r| r.camera.frame_id.clone());
-        self.image = Some(Arc::new(Received { msg: StampedFrame { stamp_ns, frame_id, frame: Arc::new(frame) }, at, seq: self.seq }));
+        self.image = Some(Arc::new(Received { msg: StampedFrame::camera(stamp_ns, frame_id, frame), at, seq: self.seq }));
         self.joints = Some(Arc::new(Received { msg: self.stamps.joint_state(self.cell), at, seq: self.seq }));
     }
 

@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 
 use mcr::policy::bundle::{EncoderRef, Normalization, HEAD_FILE, MANIFEST_FILE};
 use mcr::policy::{Compute, Encoder, Head, Manifest, Policy, PolicyError};
-use mcr::spaces::{ImageFrame, Observation, Proprio};
+use mcr::spaces::{ImageFrame, Observation, Proprio, RemoteFeatures, Sight};
 use mcr::weights::{self, Backbone};
 use nalgebra::{Rotation3, Vector3};
 use tch::Device;
@@ -19,7 +19,7 @@ struct Saved {
 fn observation() -> Observation {
     let data = (0..320 * 240 * 3).map(|i| ((i * 7) % 251) as u8).collect();
     Observation {
-        image: std::sync::Arc::new(ImageFrame::rgb8(320, 240, data)),
+        sight: Sight::Frame(std::sync::Arc::new(ImageFrame::rgb8(320, 240, data))),
         proprio: Proprio {
             joint_positions_rad: [0.1, -1.5, 1.4, -1.6, -1.57, 0.2],
             ee_position_m: Vector3::new(0.45, 0.1, 0.3),
@@ -138,14 +138,46 @@ fn bad_observations_are_errors_not_actions() {
     obs.proprio.joint_positions_rad[2] = f64::NAN;
     assert!(matches!(policy.act(&obs), Err(PolicyError::NonFinite { what: "proprioception" })));
 
+    let frame_of = |obs: &Observation| match &obs.sight {
+        Sight::Frame(f) => (**f).clone(),
+        Sight::Features(_) => unreachable!("observation() is a frame"),
+    };
     let mut obs = observation();
-    std::sync::Arc::make_mut(&mut obs.image).encoding = "yuv422".into();
+    let mut frame = frame_of(&obs);
+    frame.encoding = "yuv422".into();
+    obs.sight = Sight::Frame(std::sync::Arc::new(frame));
     let err = policy.act(&obs).expect_err("unsupported encoding");
     assert!(err.to_string().contains("yuv422"), "{err}");
 
     let mut obs = observation();
-    std::sync::Arc::make_mut(&mut obs.image).data.truncate(1000);
+    let mut frame = frame_of(&obs);
+    frame.data.truncate(1000);
+    obs.sight = Sight::Frame(std::sync::Arc::new(frame));
     assert!(matches!(policy.act(&obs), Err(PolicyError::Frame(_))));
+}
+
+#[test]
+fn remote_features_act_as_the_local_encoder_and_a_wrong_encoder_is_refused_naming_both() {
+    let (_saved, mut policy) = save_policy();
+    let obs = observation();
+    let local = policy.act(&obs).expect("local encoder");
+    let Sight::Frame(frame) = &obs.sight else { unreachable!("a frame") };
+    let remote = policy.remote_features(frame).expect("features");
+    assert_eq!(remote.encoder_sha256, policy.manifest().encoder.sha256);
+    let with = |f: RemoteFeatures| Observation { sight: Sight::Features(std::sync::Arc::new(f)), proprio: obs.proprio.clone() };
+    assert_eq!(policy.act(&with(remote.clone())).expect("remote features"), local, "the head on served features must act as the whole policy");
+
+    let ours = remote.encoder_sha256.clone();
+    let other = "0".repeat(64);
+    let e = policy.act(&with(RemoteFeatures { encoder_sha256: other.clone(), ..remote.clone() })).expect_err("another encoder").to_string();
+    assert!(e.contains(&other) && e.contains(&ours) && e.contains("mcr serve"), "{e}");
+    let e = policy.act(&with(RemoteFeatures { preprocess: "v0".into(), ..remote.clone() })).expect_err("preprocessing").to_string();
+    assert!(e.contains("\"v0\"") && e.contains("same mcr version"), "{e}");
+    let e = policy.act(&with(RemoteFeatures { values: remote.values[..10].to_vec(), ..remote.clone() })).expect_err("length").to_string();
+    assert!(e.contains("10 features arrived"), "{e}");
+    let mut nan = remote.values.clone();
+    nan[3] = f32::NAN;
+    assert!(matches!(policy.act(&with(RemoteFeatures { values: nan, ..remote })), Err(PolicyError::NonFinite { .. })));
 }
 
 /// The two scenes of scripts/bench_reaction.py: gradients and blocks, and their negative rolled.
@@ -194,7 +226,7 @@ fn the_benchmark_bundle_runs_and_its_commands_follow_the_scene_inside_every_limi
     assert_eq!(policies[0].manifest().control_rate_hz, 10.0);
     let mut commands = Vec::new();
     for negative in [false, true] {
-        let obs = Observation { image: std::sync::Arc::new(bench_scene(negative)), proprio: kinematics::proprio(&q, 0.0) };
+        let obs = Observation::of_frame(std::sync::Arc::new(bench_scene(negative)), kinematics::proprio(&q, 0.0));
         let [a, b] = &mut policies;
         let action = a.act(&obs).expect("acts");
         assert_eq!(action, b.act(&obs).expect("acts"), "an encoder by path must make the same policy");

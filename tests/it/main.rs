@@ -23,6 +23,7 @@ mod ros;
 mod safety;
 mod sim;
 mod sim_ros;
+mod split;
 mod teleop;
 mod train;
 mod view;

@@ -113,8 +113,52 @@ fn message_bytes_match_rclpy() {
     }
 }
 
+/// A twist the rclpy peer received (`ros_peer.py --out`): when (seconds since the peer started).
+pub(super) fn at(c: &Value) -> f64 {
+    c["t"].as_f64().expect("t")
+}
+
+/// Its linear part.
+pub(super) fn lin(c: &Value) -> nalgebra::Vector3<f64> {
+    let v = |i: usize| c["linear"][i].as_f64().unwrap_or(f64::NAN);
+    nalgebra::Vector3::new(v(0), v(1), v(2))
+}
+
+/// Whether it moves the arm (a hold is an exact zero).
+pub(super) fn moving(c: &Value) -> bool {
+    lin(c).norm() > 0.0
+}
+
+/// The twists received from `a` to `b` seconds.
+pub(super) fn within(cmds: &[Value], a: f64, b: f64) -> impl Iterator<Item = &Value> {
+    cmds.iter().filter(move |c| at(c) >= a && at(c) < b)
+}
+
+/// The rclpy peer (`tests/python/ros_peer.py`) on `domain` for `duration_s`: the camera and the
+/// driver at [`Q`], with `faults` (its flags), the commands it receives written to `out`. Returns
+/// once its clock has started, with when.
+pub(super) fn start_peer(domain: u16, duration_s: f64, out: &Path, faults: &[&str]) -> (std::process::Child, Instant) {
+    let joints: Vec<String> = Q.iter().map(|q| q.to_string()).collect();
+    let mut peer = Command::new(venv_python())
+        .arg(repo().join("tests/python/ros_peer.py"))
+        .args(["--duration", &duration_s.to_string(), "--out"])
+        .arg(out)
+        .arg("--joints")
+        .args(&joints)
+        .args(["--knuckle", &KNUCKLE.to_string()])
+        .args(faults)
+        .env("ROS_DOMAIN_ID", domain.to_string())
+        .env("PYTHONUNBUFFERED", "1")
+        .stdout(Stdio::piped())
+        .spawn()
+        .expect("peer starts");
+    let mut line = String::new();
+    BufReader::new(peer.stdout.take().expect("piped")).read_line(&mut line).expect("peer says started");
+    (peer, Instant::now())
+}
+
 /// The frame ros_peer.py publishes, pixel for pixel.
-fn peer_frame() -> ImageFrame {
+pub(super) fn peer_frame() -> ImageFrame {
     let mut data = Vec::with_capacity(640 * 480 * 3);
     for y in 0..480u32 {
         for x in 0..640u32 {
@@ -124,12 +168,12 @@ fn peer_frame() -> ImageFrame {
     ImageFrame::rgb8(640, 480, data)
 }
 
-const Q: [f64; 6] = [0.1, -1.4, 1.5, -1.6, -1.57, 0.2];
-const KNUCKLE: f64 = 0.2;
+pub(super) const Q: [f64; 6] = [0.1, -1.4, 1.5, -1.6, -1.57, 0.2];
+pub(super) const KNUCKLE: f64 = 0.2;
 
 /// A ResNet-18 policy with a random head, and a launch config whose workspace box is tight
 /// around the start pose, so the policy's motion gets clamped.
-fn setup(dir: &Path, domain: u16) -> (std::path::PathBuf, std::path::PathBuf) {
+pub(super) fn setup(dir: &Path, domain: u16) -> (std::path::PathBuf, std::path::PathBuf) {
     let encoder_path = dir.join("r18.safetensors");
     mcr::policy::encoder::write_generated(Backbone::Resnet18, 11, &encoder_path).expect("save encoder");
     let sha256 = weights::file_sha256(&encoder_path).expect("hash");
@@ -170,7 +214,7 @@ fn setup(dir: &Path, domain: u16) -> (std::path::PathBuf, std::path::PathBuf) {
 /// `mcr run` on `config` and `bundle` (with `extra` arguments), logging to `log` at `rust_log`,
 /// once its control loop runs: loading libtorch and the policy can take seconds on a loaded
 /// machine.
-fn start_node(config: &Path, bundle: &Path, log: &Path, rust_log: &str, extra: &[String]) -> std::process::Child {
+pub(super) fn start_node(config: &Path, bundle: &Path, log: &Path, rust_log: &str, extra: &[String]) -> std::process::Child {
     let mut node = Command::new(env!("CARGO_BIN_EXE_mcr"))
         .args(["run", "--config"])
         .arg(config)
@@ -190,20 +234,14 @@ fn start_node(config: &Path, bundle: &Path, log: &Path, rust_log: &str, extra: &
     node
 }
 
-#[test]
-fn policy_node_against_an_rclpy_peer() {
-    if !in_private_netns("ros::policy_node_against_an_rclpy_peer") {
-        return;
-    }
-    let dir = tempfile::tempdir().expect("tempdir");
-    let (config, bundle) = setup(dir.path(), 41);
-
-    // What the node must send: the same policy and filter on the same inputs.
-    let setup = RobotSetup::load(&config).expect("config loads");
-    let mut policy = Policy::load(&bundle, Compute::cpu()).expect("bundle");
+/// What the node must send for the peer's frame and joints: the same policy and filter on the
+/// same inputs, computed here.
+pub(super) fn expected_command(config: &Path, bundle: &Path) -> mcr::robot::safety::SafeCommand {
+    let setup = RobotSetup::load(config).expect("config loads");
+    let mut policy = Policy::load(bundle, Compute::cpu()).expect("bundle");
     let pose = kinematics::forward(&Q);
     let obs = Observation {
-        image: std::sync::Arc::new(peer_frame()),
+        sight: mcr::spaces::Sight::Frame(std::sync::Arc::new(peer_frame())),
         proprio: Proprio {
             joint_positions_rad: Q,
             ee_position_m: pose.translation.vector,
@@ -216,48 +254,29 @@ fn policy_node_against_an_rclpy_peer() {
     let expected = SafetyFilter::new(setup.limits.clone(), setup.workspace.clone(), horizon).filter(&action, &Q, 0.1).expect("finite");
     assert!(expected.clamps.workspace, "the test's workspace box must clamp this policy's motion");
     assert!(expected.linear_m_s.norm() > 1e-4 || expected.angular_rad_s.norm() > 1e-3, "expected a non-zero command");
+    expected
+}
+
+#[test]
+fn policy_node_against_an_rclpy_peer() {
+    if !in_private_netns("ros::policy_node_against_an_rclpy_peer") {
+        return;
+    }
+    let dir = tempfile::tempdir().expect("tempdir");
+    let (config, bundle) = setup(dir.path(), 41);
+    let expected = expected_command(&config, &bundle);
 
     let log = dir.path().join("mcr.log");
     let rrd = dir.path().join("run.rrd");
     // The peer's timeline starts when it does, once the loop runs.
     let mut node = start_node(&config, &bundle, &log, "mcr=info", &["--rerun".to_owned(), format!("save={}", rrd.display())]);
     let out = dir.path().join("peer.json");
-    let joints: Vec<String> = Q.iter().map(|q| q.to_string()).collect();
-    let mut peer = Command::new(venv_python())
-        .arg(repo().join("tests/python/ros_peer.py"))
-        .args(["--duration", "21", "--out"])
-        .arg(&out)
-        .arg("--joints")
-        .args(&joints)
-        .args([
-            "--knuckle",
-            &KNUCKLE.to_string(),
-            "--no-images",
-            "5",
-            "6.5",
-            "--nan-joints",
-            "8",
-            "9",
-            "--bad-encoding",
-            "10.5",
-            "11.5",
-            "--frozen-stamps",
-            "13",
-            "14.5",
-            "--future-stamp",
-            "15.5",
-            "--frozen-joints",
-            "17",
-            "18.5",
-        ])
-        .env("ROS_DOMAIN_ID", "41")
-        .env("PYTHONUNBUFFERED", "1")
-        .stdout(Stdio::piped())
-        .spawn()
-        .expect("peer starts");
-    let mut line = String::new();
-    BufReader::new(peer.stdout.take().expect("piped")).read_line(&mut line).expect("peer says started");
-    let t0 = Instant::now();
+    #[rustfmt::skip]
+    let faults = [
+        "--no-images", "5", "6.5", "--nan-joints", "8", "9", "--bad-encoding", "10.5", "11.5", "--frozen-stamps", "13", "14.5",
+        "--future-stamp", "15.5", "--frozen-joints", "17", "18.5",
+    ];
+    let (mut peer, t0) = start_peer(41, 21.0, &out, &faults);
     std::thread::sleep(Duration::from_millis(19_500));
     let sigterm_at = t0.elapsed().as_secs_f64();
     // SAFETY-free: a plain kill(2) on our own child.
@@ -269,16 +288,7 @@ fn policy_node_against_an_rclpy_peer() {
 
     let got: Value = serde_json::from_str(&std::fs::read_to_string(&out).expect("peer output")).expect("json");
     let cmds = got["commands"].as_array().expect("commands");
-    let at = |c: &Value| c["t"].as_f64().expect("t");
-    let lin = |c: &Value| {
-        nalgebra::Vector3::new(
-            c["linear"][0].as_f64().unwrap_or(f64::NAN),
-            c["linear"][1].as_f64().unwrap_or(f64::NAN),
-            c["linear"][2].as_f64().unwrap_or(f64::NAN),
-        )
-    };
-    let moving = |c: &Value| lin(c).norm() > 0.0;
-    let window = |a: f64, b: f64| cmds.iter().filter(move |c| at(c) >= a && at(c) < b);
+    let window = |a: f64, b: f64| within(cmds, a, b);
 
     // Normal operation (2 s to 5 s): commands at 10 Hz, equal to policy + safety filter.
     let normal: Vec<&Value> = window(2.0, 5.0).collect();
@@ -429,27 +439,15 @@ fn a_gripper_state_on_a_topic_of_its_own_is_read_and_watched() {
     let log = dir.path().join("mcr.log");
     let mut node = start_node(&config, &bundle, &log, "mcr=info", &[]);
     let out = dir.path().join("peer.json");
-    let joints: Vec<String> = Q.iter().map(|q| q.to_string()).collect();
-    let status = Command::new(venv_python())
-        .arg(repo().join("tests/python/ros_peer.py"))
-        .args(["--duration", "8", "--out"])
-        .arg(&out)
-        .arg("--joints")
-        .args(&joints)
-        .args(["--knuckle", &KNUCKLE.to_string(), "--gripper-state-topic", "/gripper/joint_states", "--no-gripper", "4", "5.5"])
-        .env("ROS_DOMAIN_ID", "48")
-        .stdout(Stdio::null())
-        .status()
-        .expect("peer runs");
+    let (mut peer, _) = start_peer(48, 8.0, &out, &["--gripper-state-topic", "/gripper/joint_states", "--no-gripper", "4", "5.5"]);
+    let status = peer.wait().expect("peer runs");
     Command::new("kill").args(["-TERM", &node.id().to_string()]).status().expect("kill");
     let node_status = node.wait().expect("mcr exits");
     let stderr = std::fs::read_to_string(&log).unwrap_or_default();
     assert!(status.success() && node_status.success(), "peer {status}, mcr {node_status}:\n{stderr}");
     let got: Value = serde_json::from_str(&std::fs::read_to_string(&out).expect("peer output")).expect("json");
     let cmds = got["commands"].as_array().expect("commands");
-    let at = |c: &Value| c["t"].as_f64().expect("t");
-    let moving = |c: &Value| c["linear"].as_array().is_some_and(|l| l.iter().any(|v| v.as_f64().is_some_and(|x| x != 0.0)));
-    let window = |a: f64, b: f64| cmds.iter().filter(move |c| at(c) >= a && at(c) < b);
+    let window = |a: f64, b: f64| within(cmds, a, b);
     assert!(window(2.0, 4.0).filter(|c| moving(c)).count() >= 10, "the arm did not move on the gripper's own state:\n{stderr}");
     // The gripper's stream stops at 4 s: held within its 100 ms bound and a period.
     assert!(window(4.25, 5.5).all(|c| !moving(c)), "moved without the gripper's state:\n{stderr}");

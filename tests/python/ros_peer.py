@@ -12,12 +12,13 @@ one frame stamped an hour ahead; --frozen-joints FROM TO republishes the joint s
 FROM (same stamp, same positions) at 100 Hz, as a relay of a cached state would;
 --gripper-state-topic T publishes the knuckle on T at 50 Hz, as the Robotiq driver under its own
 controller manager does, and not in the arm's joint states; --no-gripper FROM TO stops it. Prints
-"started" when its clock
-starts, so the test can time signals against the same timeline.
+"started" when its clock starts, so the test can time signals against the same timeline. SIGTERM
+ends it before --duration (its output is written all the same).
 """
 import argparse
 import json
 import math
+import signal
 import time
 
 import numpy as np
@@ -138,7 +139,9 @@ def main():
     if args.gripper_state_topic:
         gripper_state_pub = node.create_publisher(JointState, args.gripper_state_topic, reliable)
         node.create_timer(1 / 50, publish_gripper)
-    while time.monotonic() - t0 < args.duration:
+    stop = [False]
+    signal.signal(signal.SIGTERM, lambda *_: stop.__setitem__(0, True))
+    while time.monotonic() - t0 < args.duration and not stop[0]:
         rclpy.spin_once(node, timeout_sec=0.01)
     with open(args.out, "w") as f:
         json.dump(received, f)

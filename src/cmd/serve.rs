@@ -1,0 +1,72 @@
+//! `mcr serve`: the encoder host of a split deployment. Loads the launch config and the bundle,
+//! starts the ROS thread (camera in, features out) and serves until SIGINT or SIGTERM.
+
+use std::sync::atomic::AtomicBool;
+use std::sync::Arc;
+use std::time::Duration;
+
+use anyhow::Context;
+
+use mcr::config::RobotSetup;
+use mcr::fault::Fault;
+use mcr::policy::{self, Compute, Policy};
+use mcr::ros::features::{EncoderNode, EncoderNodeSpec};
+use mcr::ros::ImageLimits;
+
+use crate::cli::ServeArgs;
+
+pub fn run(args: &ServeArgs) -> anyhow::Result<()> {
+    let setup = RobotSetup::load(&args.config)?;
+    let c = &setup.config;
+    let remote = c.encoder.as_ref().map(|e| &e.remote).with_context(|| {
+        format!("{}: mcr serve publishes features where [encoder] remote.topic says, and the config has no [encoder] section", args.config.display())
+    })?;
+    let fault = Fault::from_env().map_err(anyhow::Error::msg)?;
+    if let Some(f) = fault {
+        tracing::warn!("FAULT INJECTION ARMED ({}): {f:?}; this node is under test", mcr::fault::ENV);
+    }
+    if c.control.threads > 0 {
+        policy::set_threads(c.control.threads);
+    }
+    let compute = Compute { device: policy::parse_device(&c.control.device)?, precision: c.control.precision, allow_int8: c.control.allow_int8 };
+    let mut policy = Policy::load(&args.policy, compute).with_context(|| format!("loading policy {}", args.policy.display()))?;
+    if let Some(expected) = &remote.sha256 {
+        anyhow::ensure!(
+            *expected == policy.manifest().encoder.sha256,
+            "{}: encoder.remote.sha256 is {expected}, but {} carries encoder {}: serve the bundle the robot PC runs",
+            args.config.display(),
+            args.policy.display(),
+            policy.manifest().encoder.sha256
+        );
+    }
+    let node = EncoderNode::start(EncoderNodeSpec {
+        domain_id: setup.domain_id()?,
+        node_name: format!("{}_encoder", c.ros.node_name),
+        image_topic: c.camera.image_topic.clone(),
+        image_qos: c.camera.qos,
+        image_limits: ImageLimits {
+            max_width: c.camera.max_width,
+            max_height: c.camera.max_height,
+            max_aspect: c.camera.max_aspect,
+            clock_tolerance: Duration::from_millis(c.camera.clock_tolerance_ms),
+        },
+        features_topic: remote.topic.clone(),
+    })?;
+    tracing::info!(
+        "serving features of {} (encoder {} on {:?}, {:?}) from {} to {}",
+        args.policy.display(),
+        policy.encoder().source(),
+        compute.device,
+        policy.encoder().precision(),
+        c.camera.image_topic,
+        remote.topic
+    );
+    let stop = Arc::new(AtomicBool::new(false));
+    for signal in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+        signal_hook::flag::register(signal, Arc::clone(&stop)).context("installing signal handlers")?;
+    }
+    let period = Duration::from_secs_f64(1.0 / c.control.rate_hz);
+    let mut stats = mcr::serve::serve(&mut policy, &node, &stop, period, Duration::from_secs_f64(c.control.summary_period_s), fault)?;
+    tracing::info!("stopped: {}", stats.summary_and_reset());
+    Ok(())
+}

@@ -1,0 +1,203 @@
+//! The split deployment over real DDS between two hosts simulated on one machine: two network
+//! namespaces joined by a veth pair. The "robot PC" (this test's namespace) runs the rclpy peer
+//! playing the RealSense and the UR driver, and `mcr run` on features; the "GPU host" (a
+//! namespace of its own) runs `mcr serve`. Faults on the encoder host and on the link must each
+//! end in zero commands within camera.max_age_ms + one period, and motion must come back once
+//! the fault clears.
+//!
+//! This kernel has no netem qdisc, so a slow and a lossy link are stood in for by `mcr serve`'s
+//! injected faults (`features-delay`, `features-loss`): what reaches the robot PC is the same,
+//! features that arrive late or not at all.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command};
+use std::time::{Duration, Instant};
+
+use serde_json::Value;
+
+use super::common::in_private_netns;
+use super::ros::{at, expected_command, lin, moving, setup, start_node, start_peer, within};
+
+const FEATURES: &str = "/mcr/features";
+/// camera.max_age_ms + one period at 10 Hz, the bound on how long motion may outlive a fault;
+/// plus 150 ms for DDS and a loaded machine's scheduling.
+const HOLD_WITHIN_S: f64 = 0.2 + 0.1 + 0.15;
+
+fn sh(script: &str) {
+    let out = Command::new("sh").args(["-c", script]).output().expect("sh runs");
+    assert!(out.status.success(), "{script}: {}", String::from_utf8_lossy(&out.stderr));
+}
+
+/// The GPU host: a network namespace held open by a sleeping process, joined to this one by the
+/// veth pair mr (here, 10.77.0.1) – mg (there, 10.77.0.2); multicast routed over it on both
+/// sides, as on a LAN. Dropping it kills the holder, and the namespace and the pair go with it.
+struct GpuHost {
+    holder: Child,
+}
+
+impl GpuHost {
+    fn start() -> GpuHost {
+        let holder = Command::new("unshare").args(["-n", "sleep", "900"]).spawn().expect("unshare -n");
+        let pid = holder.id();
+        let ours = std::fs::read_link("/proc/self/ns/net").expect("own netns");
+        let waited = Instant::now();
+        while std::fs::read_link(format!("/proc/{pid}/ns/net")).ok().is_none_or(|ns| ns == ours) {
+            assert!(waited.elapsed() < Duration::from_secs(10), "the GPU host's namespace never appeared");
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        let host = GpuHost { holder };
+        sh(&format!(
+            "ip link add mr type veth peer name mg netns {pid} && ip addr add 10.77.0.1/24 dev mr && ip link set mr multicast on && ip link set mr up \
+             && ip route replace 224.0.0.0/4 dev mr"
+        ));
+        host.inside("ip link set lo up && ip addr add 10.77.0.2/24 dev mg && ip link set mg multicast on");
+        host.link(true);
+        host
+    }
+
+    fn inside(&self, script: &str) {
+        sh(&format!("nsenter -t {} -n sh -c '{script}'", self.holder.id()));
+    }
+
+    /// Bring the GPU host's end of the link up (with its multicast route) or down: a partition.
+    fn link(&self, up: bool) {
+        if up {
+            self.inside("ip link set mg up && ip route replace 224.0.0.0/4 dev mg");
+        } else {
+            self.inside("ip link set mg down");
+        }
+    }
+
+    /// `mcr serve` there, once it serves; `fault` arms MCR_FAULT.
+    fn serve(&self, config: &Path, bundle: &Path, fault: Option<&str>, log: &Path) -> Child {
+        let mut cmd = Command::new("nsenter");
+        cmd.args(["-t", &self.holder.id().to_string(), "-n", "--", env!("CARGO_BIN_EXE_mcr"), "serve", "--config"])
+            .arg(config)
+            .arg("--policy")
+            .arg(bundle)
+            .env("RUST_LOG", "mcr=info")
+            .stderr(std::fs::File::create(log).expect("log file"));
+        if let Some(f) = fault {
+            cmd.env("MCR_FAULT", f);
+        }
+        let mut child = cmd.spawn().expect("mcr serve starts");
+        let started = Instant::now();
+        while !std::fs::read_to_string(log).unwrap_or_default().contains("serving features") {
+            assert!(started.elapsed() < Duration::from_secs(120), "mcr serve never started:\n{}", std::fs::read_to_string(log).unwrap_or_default());
+            assert!(child.try_wait().expect("wait").is_none(), "mcr serve exited early:\n{}", std::fs::read_to_string(log).unwrap_or_default());
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        child
+    }
+}
+
+impl Drop for GpuHost {
+    fn drop(&mut self) {
+        let _ = self.holder.kill();
+        let _ = self.holder.wait();
+    }
+}
+
+fn kill(child: &mut Child, signal: &str) {
+    Command::new("kill").args([signal, &child.id().to_string()]).status().expect("kill");
+    let _ = child.wait();
+}
+
+/// A copy of `bundle` whose head claims another encoder (generated with another seed): what a
+/// GPU host serving the wrong file looks like from the robot PC.
+fn bundle_with_other_encoder(dir: &Path, bundle: &Path) -> (PathBuf, String) {
+    let other = dir.join("other-encoder.safetensors");
+    mcr::policy::encoder::write_generated(mcr::weights::Backbone::Resnet18, 99, &other).expect("encoder");
+    let sha = mcr::weights::file_sha256(&other).expect("hash");
+    let out = dir.join("other-policy");
+    std::fs::create_dir_all(&out).expect("mkdir");
+    let mut manifest = mcr::policy::Manifest::read(bundle).expect("manifest");
+    manifest.encoder.file = other.clone();
+    manifest.encoder.sha256 = sha.clone();
+    manifest.write(&out).expect("manifest");
+    std::fs::copy(bundle.join(&manifest.head.file), out.join(&manifest.head.file)).expect("head");
+    (out, sha)
+}
+
+#[test]
+fn a_split_deployment_holds_on_every_encoder_host_and_link_fault_and_recovers() {
+    if !in_private_netns("split::a_split_deployment_holds_on_every_encoder_host_and_link_fault_and_recovers") {
+        return;
+    }
+    let dir = tempfile::tempdir().expect("tempdir");
+    let (robot_config, bundle) = setup(dir.path(), 43);
+    let expected = expected_command(&robot_config, &bundle);
+    let config = dir.path().join("split.toml");
+    let text = std::fs::read_to_string(&robot_config).expect("config");
+    std::fs::write(&config, format!("{text}\n[encoder]\nremote = {{ topic = \"{FEATURES}\" }}\n")).expect("split config");
+    let ours = mcr::policy::Manifest::read(&bundle).expect("manifest").encoder.sha256;
+    let (other_bundle, other_sha) = bundle_with_other_encoder(dir.path(), &bundle);
+
+    let gpu = GpuHost::start();
+    let serve_log = |n: usize| dir.path().join(format!("serve{n}.log"));
+    let mut serve = gpu.serve(&config, &bundle, None, &serve_log(0));
+    let log = dir.path().join("run.log");
+    let mut node = start_node(&config, &bundle, &log, "mcr=info", &[]);
+    let out = dir.path().join("peer.json");
+    let (mut peer, t0) = start_peer(43, 120.0, &out, &[]);
+    let now = || t0.elapsed().as_secs_f64();
+    let until = |t: f64| std::thread::sleep(Duration::from_secs_f64((t - now()).max(0.0)));
+
+    // Each fault: (what, when it began, when it cleared and motion may resume).
+    let mut faults: Vec<(&str, f64, f64)> = Vec::new();
+    until(6.0);
+    kill(&mut serve, "-KILL");
+    let killed = now();
+    serve = gpu.serve(&config, &bundle, None, &serve_log(1));
+    faults.push(("the encoder host killed (SIGKILL)", killed, now()));
+    until(now() + 3.0);
+    gpu.link(false);
+    let cut = now();
+    until(cut + 2.5);
+    gpu.link(true);
+    faults.push(("the link partitioned", cut, now()));
+    until(now() + 4.0);
+    kill(&mut serve, "-KILL");
+    let swapped = now();
+    serve = gpu.serve(&config, &other_bundle, None, &serve_log(2));
+    until(now() + 2.5);
+    kill(&mut serve, "-KILL");
+    serve = gpu.serve(&config, &bundle, Some("features-delay:300"), &serve_log(3));
+    until(now() + 2.5);
+    kill(&mut serve, "-KILL");
+    serve = gpu.serve(&config, &bundle, Some("features-loss:20"), &serve_log(4));
+    let lossy = now();
+    faults.push(("another encoder on the host, then 300 ms extra delay", swapped, lossy));
+    until(lossy + 3.0);
+    let end = now();
+    kill(&mut node, "-TERM");
+    kill(&mut serve, "-TERM");
+    kill(&mut peer, "-TERM");
+    let stderr = std::fs::read_to_string(&log).unwrap_or_default();
+
+    let got: Value = serde_json::from_str(&std::fs::read_to_string(&out).expect("peer output")).expect("json");
+    let cmds = got["commands"].as_array().expect("commands");
+    let window = |a: f64, b: f64| within(cmds, a, b);
+    println!("{} commands; faults {faults:?}; lossy link from {lossy:.1} s to {end:.1} s", cmds.len());
+
+    // Normal operation: the head on the remote features sends exactly what the whole policy on
+    // the robot PC would have sent.
+    let normal: Vec<&Value> = window(2.0, 6.0).filter(|c| moving(c)).collect();
+    assert!(normal.len() >= 10, "only {} moving commands in 2-6 s:\n{stderr}", normal.len());
+    for c in &normal {
+        assert!((lin(c) - expected.linear_m_s).norm() < 1e-5, "command {:?} differs from the single-process {:?}", lin(c), expected.linear_m_s);
+    }
+    for (what, began, cleared) in &faults {
+        let late: Vec<f64> = window(began + HOLD_WITHIN_S, *cleared).filter(|c| moving(c)).map(at).collect();
+        assert!(late.is_empty(), "moved after {what} at {began:.2} s: moving commands at {late:?}:\n{stderr}");
+        assert!(window(*cleared, cleared + 3.5).any(moving), "no motion within 3.5 s after {what} cleared at {cleared:.2} s:\n{stderr}");
+    }
+    // The wrong encoder is named with both hashes, and the slow link as stale features.
+    assert!(stderr.contains(&other_sha) && stderr.contains(&ours), "the sha mismatch does not name both encoders:\n{stderr}");
+    assert!(stderr.contains("newest features answer an image taken"), "the delayed features were not held as stale:\n{stderr}");
+    // A lossy link (20 % of the features lost) slows nothing down much: motion goes on.
+    let lossy_moving = window(lossy + 1.0, end).filter(|c| moving(c)).count();
+    assert!(lossy_moving >= 8, "only {lossy_moving} moving commands on the lossy link:\n{stderr}");
+    let last = cmds.last().expect("commands");
+    assert!(!moving(last), "the last command {last} is not the final zero");
+}
