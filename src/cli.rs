@@ -11,7 +11,9 @@ use clap::{Args, Parser, Subcommand};
     version,
     about = "Run MCR manipulation policies (frozen ResNet encoder + BatchNorm-MLP head) on a UR5e",
     long_about = "mcr puts the policies of \"Robots Pre-train Robots\" (MCR) on a real UR5e with a RealSense \
-camera: convert the released encoder weights, encode images, and benchmark the policy core.\n\n\
+camera: record keyboard demos into MCAP, train the BatchNorm-MLP head on a frozen MCR encoder, and run it \
+as a ROS 2 node through a safety filter, on the robot or on its MuJoCo stand-in; also pre-train and \
+quantise encoders, export LeRobot datasets, and split the encoder onto a GPU host.\n\n\
 Logs go to stderr; set RUST_LOG (e.g. RUST_LOG=mcr=debug) for more detail."
 )]
 pub struct Cli {

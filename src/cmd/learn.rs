@@ -250,14 +250,7 @@ fn robot_eval(args: &EvalArgs) -> anyhow::Result<()> {
     let c = &setup.config;
     let compute = super::compute(&args.compute)?;
     let policy = Policy::load(&args.policy, compute).with_context(|| format!("loading policy {}", args.policy.display()))?;
-    if (policy.manifest().control_rate_hz - c.control.rate_hz).abs() > 1e-9 {
-        anyhow::bail!(
-            "{} runs at {} Hz but the policy was trained at {} Hz",
-            args.robot_config.display(),
-            c.control.rate_hz,
-            policy.manifest().control_rate_hz
-        );
-    }
+    policy.check_rate(c.control.rate_hz).with_context(|| args.robot_config.display().to_string())?;
     let out_dir = args.out.clone().unwrap_or_else(|| args.policy.join("eval"));
     std::fs::create_dir_all(&out_dir).with_context(|| format!("creating {}", out_dir.display()))?;
     let log_path = out_dir.join("trials.jsonl");

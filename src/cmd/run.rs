@@ -124,14 +124,7 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
     }
     let compute = Compute { device: policy::parse_device(&c.control.device)?, precision: c.control.precision, allow_int8: c.control.allow_int8 };
     let policy = Policy::load(&args.policy, compute).with_context(|| format!("loading policy {}", args.policy.display()))?;
-    let trained_hz = policy.manifest().control_rate_hz;
-    if (trained_hz - c.control.rate_hz).abs() > 1e-9 {
-        bail!(
-            "{} runs at {} Hz but the policy's actions are per-step deltas at {trained_hz} Hz; set control.rate_hz = {trained_hz}",
-            args.config.display(),
-            c.control.rate_hz
-        );
-    }
+    policy.check_rate(c.control.rate_hz).with_context(|| args.config.display().to_string())?;
     tracing::info!("policy {} with encoder {} on {:?} ({:?})", args.policy.display(), policy.encoder().source(), compute.device, policy.encoder().precision());
 
     let features = remote_features(&setup, &policy)?;

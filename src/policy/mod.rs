@@ -51,6 +51,9 @@ pub enum PolicyError {
     Int8 { path: PathBuf, why: String },
     #[error("libtorch: {0}")]
     Torch(String),
+    /// A loop at another rate than the demos': the actions are per-step deltas at theirs.
+    #[error("the launch config runs at {config_hz} Hz but the policy's actions are per-step deltas at {trained_hz} Hz; set control.rate_hz = {trained_hz}")]
+    Rate { config_hz: f64, trained_hz: f64 },
     /// Features from an encoder host this head must not use.
     #[error("remote features refused: {0}")]
     RemoteEncoder(String),
@@ -272,6 +275,15 @@ impl Policy {
 
     pub fn manifest(&self) -> &Manifest {
         &self.manifest
+    }
+
+    /// The policy runs only at the rate its demos were recorded at.
+    pub fn check_rate(&self, rate_hz: f64) -> Result<(), PolicyError> {
+        let trained_hz = self.manifest.control_rate_hz;
+        if (trained_hz - rate_hz).abs() > 1e-9 {
+            return Err(PolicyError::Rate { config_hz: rate_hz, trained_hz });
+        }
+        Ok(())
     }
 
     pub fn encoder(&self) -> &Encoder {

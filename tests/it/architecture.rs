@@ -73,6 +73,66 @@ fn the_architecture_table_lists_the_modules_in_lib_order() {
     assert_eq!(table, lib_order(), "ARCHITECTURE.md's module table and src/lib.rs disagree");
 }
 
+/// ARCHITECTURE.md's door table: each outside crate, and where in `src/` it may be used.
+fn doors() -> Vec<(Vec<String>, Vec<String>)> {
+    let text = std::fs::read_to_string(repo().join("ARCHITECTURE.md")).expect("ARCHITECTURE.md");
+    let rows = text.lines().skip_while(|l| !l.starts_with("| outside crate |")).skip(2).take_while(|l| l.starts_with('|'));
+    let list = |cell: &str| -> Vec<String> { cell.split(',').filter_map(|w| w.split_whitespace().next()).map(str::to_owned).collect() };
+    rows.map(|row| {
+        let cells: Vec<&str> = row.trim_matches('|').split('|').collect();
+        (list(cells[0]), list(cells[1]))
+    })
+    .collect()
+}
+
+/// Whether `text` names `krate` as a path (`krate::…`), outside comments.
+fn names_crate(text: &str, krate: &str) -> bool {
+    text.lines()
+        .filter(|l| !l.trim_start().starts_with("//"))
+        .any(|line| line.match_indices(&format!("{krate}::")).any(|(i, _)| !line[..i].ends_with(|c: char| c.is_ascii_alphanumeric() || c == '_')))
+}
+
+#[test]
+fn each_outside_crate_is_used_only_behind_its_door() {
+    let doors = doors();
+    assert!(doors.len() >= 6, "ARCHITECTURE.md's door table reads as {doors:?}");
+    let mut files = Vec::new();
+    rust_files(&repo().join("src"), &mut files);
+    let mut violations = Vec::new();
+    for (crates, places) in &doors {
+        for place in places {
+            assert!(
+                repo().join("src").join(place).exists() || repo().join("src").join(format!("{place}.rs")).exists(),
+                "the door table names {place}, which src/ lacks"
+            );
+        }
+        for krate in crates {
+            let mut used = false;
+            for f in &files {
+                let rel = f.strip_prefix(repo().join("src")).expect("under src").to_string_lossy().into_owned();
+                if !names_crate(&std::fs::read_to_string(f).expect("source"), krate) {
+                    continue;
+                }
+                used = true;
+                let behind = places.iter().any(|p| rel == *p || rel == format!("{p}.rs") || rel.starts_with(&format!("{p}/")));
+                if !behind {
+                    violations.push(format!("src/{rel} uses {krate}, whose door is {places:?}"));
+                }
+            }
+            assert!(used, "the door table lists {krate}, which nothing in src/ uses");
+        }
+    }
+    assert!(violations.is_empty(), "outside crates past their doors (ARCHITECTURE.md):\n{}", violations.join("\n"));
+}
+
+#[test]
+fn the_door_scanner_sees_paths_not_comments_or_longer_names() {
+    assert!(names_crate("use tch::Tensor;", "tch"));
+    assert!(names_crate("    let t = tch::no_grad(|| 1);", "tch"));
+    assert!(!names_crate("// see tch::Tensor", "tch"));
+    assert!(!names_crate("dispatch::run()", "tch"));
+}
+
 #[test]
 fn the_use_scanner_sees_what_it_must() {
     let uses = crate_uses("use crate::ros::RosLink;\nuse crate::{msg, wire::Outbound};\nlet x = crate::stats::f(); $crate::y");

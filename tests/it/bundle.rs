@@ -175,6 +175,9 @@ fn remote_features_act_as_the_local_encoder_and_a_wrong_encoder_is_refused_namin
     assert!(e.contains("\"v0\"") && e.contains("same mcr version"), "{e}");
     let e = policy.act(&with(RemoteFeatures { values: remote.values[..10].to_vec(), ..remote.clone() })).expect_err("length").to_string();
     assert!(e.contains("10 features arrived"), "{e}");
+    let e = policy.check_rate(15.0).expect_err("another rate").to_string();
+    assert!(e.contains("15 Hz") && e.contains(&format!("{} Hz", policy.manifest().control_rate_hz)) && e.contains("control.rate_hz"), "{e}");
+    assert!(policy.check_rate(policy.manifest().control_rate_hz).is_ok());
     let mut nan = remote.values.clone();
     nan[3] = f32::NAN;
     assert!(matches!(policy.act(&with(RemoteFeatures { values: nan, ..remote })), Err(PolicyError::NonFinite { .. })));
