@@ -38,7 +38,7 @@ import tomllib
 
 import numpy as np
 
-# 900 KB frames need a larger socket buffer than Linux's default for Fast DDS (README).
+# 900 KB frames need a larger socket buffer than Linux's default for Fast DDS (docs/standin.md).
 FASTDDS_PROFILE = pathlib.Path(__file__).resolve().parent.parent / "launch_configs" / "fastdds-big-buffers.xml"
 JOINTS = ["shoulder_pan_joint", "shoulder_lift_joint", "elbow_joint", "wrist_1_joint", "wrist_2_joint", "wrist_3_joint"]
 GRIPPER_JOINT = "robotiq_85_left_knuckle_joint"

@@ -9,10 +9,10 @@
 #
 # The encoder is, in order of preference:
 #   - the authors' MCR ResNet-50, when converted into policies/encoders/mcr_resnet50.safetensors
-#     (README: The MCR weights); head lr 1e-4 as in the paper;
+#     (docs/results.md: The MCR weights); head lr 1e-4 as in the paper;
 #   - otherwise the stand-in's own MCR encoder, policies/encoders/standin-mcr-resnet18.safetensors:
 #     a ResNet-18 that mcr pretrain made with the paper's objectives from robot data recorded in
-#     the stand-in (README: The stand-in's own MCR encoder); head lr 1e-3, since 300 epochs of 30
+#     the stand-in (docs/results.md: The stand-in's own MCR encoder); head lr 1e-3, since 300 epochs of 30
 #     demos are only 1,500 steps.
 # Everything lands in runs/lift/ (git-ignored). MCR_DEMOS, MCR_TRIALS, MCR_EPOCHS, MCR_LR and
 # MCR_ENCODER (an encoder file, or random:resnet18 for the random-init baseline) override them.

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The GPU check, for the project's GPU machines (PyTorch 2.11 with CUDA 13 at /opt/torch/.venv,
 # no Rust): runs the bundle scripts/gpu-build.sh makes against that machine's libtorch, in under
-# 10 minutes, and prints the figures for the README (docs of speed):
+# 10 minutes, and prints the figures for docs/speed.md:
 #
 #   scripts/gpu-check.sh [BUNDLE]      BUNDLE defaults to runs/gpu-bundle
 #

@@ -18,7 +18,7 @@
 #     mcr=<the shipped encoder> mcr-int8=int8:mcr.
 #   MCR_TASKS="lift sweep rearrange"  the tasks (default all three)
 #   MCR_TRIALS=30                     held-out trials per cell (seeds 0 … N-1)
-#   MCR_LR=1e-3                       the head's learning rate (see README: the paper's table)
+#   MCR_LR=1e-3                       the head's learning rate (see docs/results.md: the paper's table)
 #   MCR_THREADS=2                     libtorch threads
 #   MCR_FRESH=1                       redo cells already measured (by default they are kept)
 #   MCR_TABLE_OUT=DIR                 measure into DIR (and its plot there) instead of runs/table

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Rebuilds the embedded default encoder, policies/encoders/standin-mcr-resnet18.safetensors, the
-# way it was made (README: "The stand-in's own MCR encoder"): scripts/pretrain-encoder.sh with
+# way it was made (docs/results.md: "The stand-in's own MCR encoder"): scripts/pretrain-encoder.sh with
 # MCR's three objectives (300 stand-in episodes, ResNet-18, 1,000 steps of 16 × 5 frames, lr
 # 3e-4, seed 0 → runs/pretrain/mcr-resnet18.*), then the encoder and its provenance copied into
 # policies/encoders/. Stopped, it resumes from its last checkpoint; see that script for times.

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Pre-trains one stand-in encoder the way the embedded default was made (README: "The stand-in's
+# Pre-trains one stand-in encoder the way the embedded default was made (docs/results.md: "The stand-in's
 # own MCR encoder"), with the objectives given; the embedded default and the paper table's
 # ablations all come from here, so they share the initialisation, data, batch and steps:
 #

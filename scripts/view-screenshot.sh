@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The README's picture of the rerun layout: one scripted demo collected in the stand-in, drawn
+# docs/viewing.md's picture of the rerun layout: one scripted demo collected in the stand-in, drawn
 # by `mcr view` into an .rrd, and shot by rerun's own viewer in a virtual X display on Mesa's
 # software Vulkan (lavapipe; its GL backend lacks a render format the viewer needs). Installs
 # xvfb and mesa-vulkan-drivers when missing. Not part of the tests.

@@ -461,7 +461,7 @@ impl RobotConfig {
             (OutputInterface::Twist, None) => {
                 return Err((
                     "output.servo_timeout_ms".into(),
-                    "is missing: state MoveIt Servo's incoming_command_timeout on this cell (the README's bring-up sets 200 ms); the safety filter checks every twist over that long".into(),
+                    "is missing: state MoveIt Servo's incoming_command_timeout on this cell (docs/real-cell.md's bring-up sets 200 ms); the safety filter checks every twist over that long".into(),
                 ))
             }
             (OutputInterface::Twist, Some(ms)) if ms == 0 || ms as f64 > MAX_HORIZON_S * 1e3 => {

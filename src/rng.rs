@@ -47,7 +47,7 @@ impl Rng {
 }
 
 /// Fuzz-style drivers on stable Rust: seeded mutations of a corpus, run by unit tests for
-/// `MCR_FUZZ_CASES` cases (a few thousand by default; the README has the long run).
+/// `MCR_FUZZ_CASES` cases (a few thousand by default; docs/real-cell.md has the long run).
 #[cfg(test)]
 pub mod fuzz {
     use std::time::{Duration, Instant};

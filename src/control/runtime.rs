@@ -10,7 +10,7 @@
 //! the link's failure), the zero command is sent and set as the link's final command, which the
 //! ROS thread publishes after everything else, and a panic or a broken link is an error for the
 //! caller to exit non-zero with. Where mcr itself dies, the robot side's own deadman (the
-//! trajectory's horizon, Servo's timeout) is what stops the arm: see the README.
+//! trajectory's horizon, Servo's timeout) is what stops the arm: see docs/real-cell.md.
 
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};

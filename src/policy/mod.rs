@@ -92,7 +92,7 @@ pub enum Precision {
     /// Matches PyTorch's fp32 features to cosine ≥ 0.9999.
     Fp32,
     /// bfloat16 weights and activations: about 2.5× faster on CPUs with AVX-512 BF16, features
-    /// a little further from fp32 (see the README's figures); emulated, and several times
+    /// a little further from fp32 (see docs/speed.md's figures); emulated, and several times
     /// slower than fp32, on CPUs without it.
     Bf16,
     /// The int8 encoder a bundle carries (`mcr quantize`: calibrated on the user's recordings,

@@ -133,6 +133,45 @@ fn the_door_scanner_sees_paths_not_comments_or_longer_names() {
     assert!(!names_crate("dispatch::run()", "tch"));
 }
 
+/// The relative links of a Markdown text (`[..](target)` and `![..](target)`), anchors cut off.
+fn relative_links(text: &str) -> Vec<String> {
+    text.match_indices("](")
+        .filter_map(|(i, _)| text[i + 2..].split(')').next())
+        .filter(|t| !t.contains("://") && !t.starts_with('#') && !t.starts_with("mailto:"))
+        .map(|t| t.split('#').next().unwrap_or(t).to_owned())
+        .collect()
+}
+
+#[test]
+fn every_relative_link_in_the_readme_and_the_docs_points_at_a_file() {
+    let mut pages = vec![repo().join("README.md"), repo().join("ARCHITECTURE.md")];
+    for e in std::fs::read_dir(repo().join("docs")).expect("docs/") {
+        let p = e.expect("entry").path();
+        if p.extension().is_some_and(|x| x == "md") {
+            pages.push(p);
+        }
+    }
+    let mut broken = Vec::new();
+    let mut seen = 0;
+    for page in &pages {
+        let text = std::fs::read_to_string(page).expect("page");
+        for link in relative_links(&text) {
+            seen += 1;
+            if !page.parent().expect("folder").join(&link).exists() {
+                broken.push(format!("{}: {link}", page.strip_prefix(repo()).unwrap_or(page).display()));
+            }
+        }
+    }
+    assert!(seen >= 10, "only {seen} relative links found: is the scanner broken?");
+    assert!(broken.is_empty(), "links to files that do not exist:\n{}", broken.join("\n"));
+}
+
+#[test]
+fn the_link_scanner_cuts_anchors_and_skips_urls() {
+    let links = relative_links("see [a](docs/a.md#part), ![p](p.png), [w](https://x.org/y) and [s](#here)");
+    assert_eq!(links, ["docs/a.md", "p.png"]);
+}
+
 #[test]
 fn the_use_scanner_sees_what_it_must() {
     let uses = crate_uses("use crate::ros::RosLink;\nuse crate::{msg, wire::Outbound};\nlet x = crate::stats::f(); $crate::y");

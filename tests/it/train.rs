@@ -136,7 +136,7 @@ fn the_standin_mcr_encoder_lifts_over_full_ranges_where_random_features_and_brok
     });
     // The good head's int8 encoder, calibrated on the demos and judged on held-out ones of them,
     // then two rollouts on it through mcr eval (its success against fp32's is a benchmark, in
-    // the README: 30 trials each).
+    // docs/results.md: 30 trials each).
     super::int8::quantize_passes(&out.path().join("good"), &fixtures().0);
     let int8_ok = successes(&out.path().join("good"), 2, "int8");
     println!("held-out lift trials, full start ranges: stand-in MCR {trained} / 10 (int8 encoder {int8_ok} / 2), random features {random_ok} / 10, shuffled labels {shuffled_ok} / 5, frozen head {frozen_ok} / 5");

@@ -30,7 +30,7 @@ def stamp_ns(h):
 
 
 # 640x480 rgb8 frames are 900 KB: Fast DDS needs a 4 MB socket buffer for them, the profile the
-# README gives a real cell's users.
+# docs/real-cell.md gives a real cell's users.
 PROFILE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "launch_configs", "fastdds-big-buffers.xml")
 
 
