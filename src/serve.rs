@@ -9,8 +9,8 @@
 //! It encodes at the robot's control rate, as `mcr run` steps: the first frame that lands 0.9
 //! periods or more after the last one it took (frames between are skipped; the newest wins). The
 //! robot PC uses one features message a period; encoding every camera frame would keep a CPU
-//! host busy with frames nobody uses, so a new scene would wait for it (+38 ms p50 on the
-//! reaction benchmark before this rule).
+//! host busy with frames nobody uses, so a new scene would wait for it (on the reaction
+//! benchmark, +38 ms p50 over one process that way, +29 ms with this rule: docs/split.md).
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
@@ -41,7 +41,8 @@ pub struct ServeStats {
 }
 
 impl ServeStats {
-    /// One line: counts, and frame arrival → features handed to DDS, since the last summary.
+    /// One line: the counts so far, and frame arrival → features handed to DDS since the last
+    /// summary.
     pub fn summary_and_reset(&mut self) -> String {
         let timing = Percentiles::of(&self.latencies)
             .map(|p| format!("arrival to send median {:.1} ms, p90 {:.1} ms", p.median_ms, p.p90_ms))
