@@ -283,7 +283,7 @@ pub fn control_loop(args: &BenchLoopArgs) -> anyhow::Result<()> {
     if c.control.threads > 0 {
         policy::set_threads(c.control.threads);
     }
-    let compute = Compute { device: policy::parse_device(&c.control.device)?, precision: c.control.precision, allow_int8: c.control.allow_int8 };
+    let compute = super::config_compute(&c.control)?;
     let policy = build_policy(args.encoder.as_deref(), mcr::weights::Backbone::Resnet50, compute, c.control.rate_hz, &args.python.python)?;
     let source = policy.encoder().source().to_string();
     let precision = policy.encoder().precision();

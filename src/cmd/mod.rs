@@ -52,6 +52,11 @@ fn progress_bar(len: u64, template: &str) -> indicatif::ProgressBar {
 }
 
 /// Resolve `--device` and `--precision`, and apply `--threads`.
+/// Where a launch config's `[control]` runs the network (its threads are set by the caller).
+fn config_compute(c: &mcr::config::ControlSection) -> anyhow::Result<mcr::policy::Compute> {
+    Ok(mcr::policy::Compute { device: mcr::policy::parse_device(&c.device)?, precision: c.precision, allow_int8: c.allow_int8 })
+}
+
 fn compute(args: &ComputeArgs) -> anyhow::Result<mcr::policy::Compute> {
     if args.threads > 0 {
         mcr::policy::set_threads(args.threads);

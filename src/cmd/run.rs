@@ -10,7 +10,7 @@ use mcr::config::{OutputInterface, QosChoice, RobotSetup};
 use mcr::control::runtime::Plain;
 use mcr::control::{ControlStep, OutputSettings, StepConfig};
 use mcr::fault::Fault;
-use mcr::policy::{self, Compute, Policy};
+use mcr::policy::{self, Policy};
 use mcr::robot::joints::JointMap;
 use mcr::robot::safety::SafetyFilter;
 use mcr::ros::{ImageLimits, PolicyNodeSpec, RosLink};
@@ -61,12 +61,7 @@ pub fn build<A: mcr::control::Actor>(
         joints_topic: c.joints.topic.clone(),
         joints_qos: c.joints.qos,
         gripper_state_topic: c.joints.gripper_topic.clone(),
-        image_limits: ImageLimits {
-            max_width: c.camera.max_width,
-            max_height: c.camera.max_height,
-            max_aspect: c.camera.max_aspect,
-            clock_tolerance: Duration::from_millis(c.camera.clock_tolerance_ms),
-        },
+        image_limits: ImageLimits::for_camera(&c.camera),
         features_dim,
         output: c.output.interface,
         output_topic: c.output.topic.clone(),
@@ -122,7 +117,7 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
     if c.control.threads > 0 {
         policy::set_threads(c.control.threads);
     }
-    let compute = Compute { device: policy::parse_device(&c.control.device)?, precision: c.control.precision, allow_int8: c.control.allow_int8 };
+    let compute = super::config_compute(&c.control)?;
     let policy = Policy::load(&args.policy, compute).with_context(|| format!("loading policy {}", args.policy.display()))?;
     policy.check_rate(c.control.rate_hz).with_context(|| args.config.display().to_string())?;
     tracing::info!("policy {} with encoder {} on {:?} ({:?})", args.policy.display(), policy.encoder().source(), compute.device, policy.encoder().precision());

@@ -9,7 +9,7 @@ use anyhow::Context;
 
 use mcr::config::RobotSetup;
 use mcr::fault::Fault;
-use mcr::policy::{self, Compute, Policy};
+use mcr::policy::{self, Policy};
 use mcr::ros::features::{EncoderNode, EncoderNodeSpec};
 use mcr::ros::ImageLimits;
 
@@ -28,7 +28,7 @@ pub fn run(args: &ServeArgs) -> anyhow::Result<()> {
     if c.control.threads > 0 {
         policy::set_threads(c.control.threads);
     }
-    let compute = Compute { device: policy::parse_device(&c.control.device)?, precision: c.control.precision, allow_int8: c.control.allow_int8 };
+    let compute = super::config_compute(&c.control)?;
     let mut policy = Policy::load(&args.policy, compute).with_context(|| format!("loading policy {}", args.policy.display()))?;
     if let Some(expected) = &remote.sha256 {
         anyhow::ensure!(
@@ -44,12 +44,7 @@ pub fn run(args: &ServeArgs) -> anyhow::Result<()> {
         node_name: format!("{}_encoder", c.ros.node_name),
         image_topic: c.camera.image_topic.clone(),
         image_qos: c.camera.qos,
-        image_limits: ImageLimits {
-            max_width: c.camera.max_width,
-            max_height: c.camera.max_height,
-            max_aspect: c.camera.max_aspect,
-            clock_tolerance: Duration::from_millis(c.camera.clock_tolerance_ms),
-        },
+        image_limits: ImageLimits::for_camera(&c.camera),
         features_topic: remote.topic.clone(),
     })?;
     tracing::info!(

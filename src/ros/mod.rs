@@ -158,6 +158,11 @@ pub struct ImageLimits {
 }
 
 impl ImageLimits {
+    /// The bounds a launch config's `[camera]` sets.
+    pub fn for_camera(c: &crate::config::CameraSection) -> ImageLimits {
+        ImageLimits { max_width: c.max_width, max_height: c.max_height, max_aspect: c.max_aspect, clock_tolerance: Duration::from_millis(c.clock_tolerance_ms) }
+    }
+
     /// The frame's size against the bounds, from the header fields alone.
     pub fn check(&self, width: u32, height: u32) -> Result<(), String> {
         if width == 0 || height == 0 {
