@@ -275,6 +275,11 @@ pub struct SimCommandsSection {
     pub pose_reach_ms: u64,
     /// MoveIt Servo's `incoming_command_timeout`: a twist older than this stops the arm.
     pub servo_timeout_ms: u64,
+    /// A reset is the arm put home by hand: for this long after it the cell ignores motion
+    /// commands, as a UR in freedrive ignores external control. Commands sent before the
+    /// commander saw the arm at home then cannot land on a teleported arm (a hand is never that
+    /// fast), while a commander that keeps sending a pose from before the move still drives it.
+    pub reset_hands_on_ms: u64,
 }
 
 /// How simulated time advances.
@@ -557,6 +562,9 @@ impl SimConfig {
         }
         if self.commands.servo_timeout_ms == 0 || self.commands.servo_timeout_ms > 5000 {
             return Err(("commands.servo_timeout_ms".into(), format!("is {}, expected 1 to 5000", self.commands.servo_timeout_ms)));
+        }
+        if self.commands.reset_hands_on_ms > 5000 {
+            return Err(("commands.reset_hands_on_ms".into(), format!("is {}, expected 0 to 5000", self.commands.reset_hands_on_ms)));
         }
         Ok(())
     }
@@ -874,6 +882,8 @@ mod tests {
         assert!(e.to_string().contains("fast"), "{e}");
         let e = load("servo_timeout_ms = 250", "servo_timeout_ms = 0").expect_err("zero timeout");
         assert!(e.to_string().contains("commands.servo_timeout_ms"), "{e}");
+        let e = load("reset_hands_on_ms = 300", "reset_hands_on_ms = 60000").expect_err("a minute in hand");
+        assert!(e.to_string().contains("commands.reset_hands_on_ms"), "{e}");
         let e = load("rate_hz = 500.0", "rate_hz = -1.0").expect_err("negative rate");
         assert!(e.to_string().contains("joints.rate_hz"), "{e}");
     }

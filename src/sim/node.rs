@@ -47,6 +47,8 @@ pub struct SimNodeStats {
     pub joint_states: u64,
     pub motions: u64,
     pub refused: u64,
+    /// Motion and gripper commands that came while a reset had the arm in hand (`reset_hands_on_ms`).
+    pub ignored_hands_on: u64,
     pub publish_failed: u64,
     /// Times the real-time clock fell more than a quarter second behind and paused the world.
     pub fell_behind: u64,
@@ -59,7 +61,7 @@ pub struct SimNodeStats {
 impl SimNodeStats {
     pub fn summary(&self) -> String {
         format!(
-            "simulated {:.1} s in {:.1} s; published {} images, {} joint states ({} publishes failed); {} motion commands ({} refused); fell behind {} times; {} resets; task {}",
+            "simulated {:.1} s in {:.1} s; published {} images, {} joint states ({} publishes failed); {} motion commands ({} refused, {} commands ignored with the arm in hand after a reset); fell behind {} times; {} resets; task {}",
             self.sim_s,
             self.wall_s,
             self.images,
@@ -67,6 +69,7 @@ impl SimNodeStats {
             self.publish_failed,
             self.motions,
             self.refused,
+            self.ignored_hands_on,
             self.fell_behind,
             self.resets,
             self.success_at_s.map_or("not done".into(), |t| format!("succeeded at {t:.1} s"))
@@ -100,9 +103,13 @@ struct SimNode<'a> {
     image_sent: Instant,
     stats: SimNodeStats,
     scene: Scene,
-    scene_sent: Instant,
+    /// The scene last announced, and when: a reset's scene is announced once the hands are off.
+    scene_said: (u64, Instant),
     /// Simulated time of the scenes before this one (each reset restarts the cell's clock).
     earlier_scenes_s: f64,
+    /// Until this simulated time of the scene, a reset has the arm in hand: motion commands
+    /// are ignored.
+    hands_on_until_s: f64,
     /// Where each frame is drawn with the arm and the task object (`--rerun`).
     view: Option<&'a View>,
 }
@@ -166,8 +173,9 @@ pub fn run(
         image_sent: Instant::now(),
         stats: SimNodeStats::default(),
         scene: Scene { number: 0, task: task.name().into(), seed: start.seed, spread: start.spread() },
-        scene_sent: Instant::now(),
+        scene_said: (0, Instant::now()),
         earlier_scenes_s: 0.0,
+        hands_on_until_s: 0.0,
         view,
     };
     tracing::info!(
@@ -187,7 +195,8 @@ pub fn run(
             ClockMode::RealTime => node.real_time_tick()?,
             ClockMode::LockStep => node.lock_step_tick()?,
         }
-        if node.scene_sent.elapsed() >= Duration::from_secs(1) {
+        let (said, at) = node.scene_said;
+        if !node.hands_on() && (said != node.scene.number || at.elapsed() >= Duration::from_secs(1)) {
             node.announce_scene();
         }
         if last_summary.elapsed() >= Duration::from_secs(5) {
@@ -204,7 +213,7 @@ pub fn run(
 impl SimNode<'_> {
     fn announce_scene(&mut self) {
         self.ros.publish_scene(&self.scene);
-        self.scene_sent = Instant::now();
+        self.scene_said = (self.scene.number, Instant::now());
     }
 
     /// Simulated time since the node started, over every scene.
@@ -233,7 +242,11 @@ impl SimNode<'_> {
             self.reset(seed)?;
         }
         if let Some(g) = inbox.gripper_rad {
-            self.gripper = (g / self.setup.config.gripper.closed_position_rad).clamp(0.0, 1.0);
+            if self.hands_on() {
+                self.stats.ignored_hands_on += 1;
+            } else {
+                self.gripper = (g / self.setup.config.gripper.closed_position_rad).clamp(0.0, 1.0);
+            }
         }
         self.stats.motions += inbox.motions.len() as u64;
         Ok(inbox.motions)
@@ -257,6 +270,7 @@ impl SimNode<'_> {
         self.anchor.1 += passed.as_nanos() as i64;
         self.cell.reset(start);
         self.active = Active::Still;
+        self.hands_on_until_s = self.setup.config.commands.reset_hands_on_ms as f64 * 1e-3;
         self.gripper = 0.0;
         self.stats.success_at_s = None;
         self.stats.resets += 1;
@@ -264,12 +278,14 @@ impl SimNode<'_> {
         self.ticks.next_image_s = 0.0;
         self.ticks.next_expert_s = 0.0;
         self.scene = Scene { number: self.scene.number + 1, seed, ..self.scene.clone() };
-        let said = format!("reset: scene {} of task {}, seed {seed}, the arm at home", self.scene.number, self.scene.task);
+        let said = format!(
+            "reset: scene {} of task {}, seed {seed}, the arm put home by hand (commands ignored for {} ms)",
+            self.scene.number, self.scene.task, self.setup.config.commands.reset_hands_on_ms
+        );
         tracing::info!("{said}");
         if let Some(view) = self.view {
             view.event(self.stamp_ns(), Level::Info, said);
         }
-        self.announce_scene();
         self.publish_due()
     }
 
@@ -326,7 +342,18 @@ impl SimNode<'_> {
         Ok(())
     }
 
+    /// Whether a reset has the arm in hand: its commands were (or may have been) made for where
+    /// the arm was before.
+    fn hands_on(&self) -> bool {
+        self.cell.time() < self.hands_on_until_s
+    }
+
+    /// `m` takes over from the command in force, unless a reset has the arm in hand.
     fn take_command(&mut self, m: Motion) {
+        if self.hands_on() {
+            self.stats.ignored_hands_on += 1;
+            return;
+        }
         let commands = &self.setup.config.commands;
         let timing = CommandTiming { servo_timeout_s: commands.servo_timeout_ms as f64 * 1e-3, pose_reach_s: commands.pose_reach_ms as f64 * 1e-3 };
         self.active = Active::from_motion(m, self.cell.time(), &timing, &self.cell.joint_positions());

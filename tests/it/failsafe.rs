@@ -442,7 +442,9 @@ fn an_emergency_stop_with_the_flange_outside_the_box_sends_zeros_and_nothing_to_
 /// Under `interface`, every hold is a position to hold: it must be where the arm is now. The
 /// stand-in's reset is the test's hand on the arm: while mcr is latched, the arm jumps home (as
 /// freedrive or a protective stop and recovery would move it), and neither the holds nor the
-/// final command at exit may drive it back.
+/// final command at exit may drive it back. (The stand-in ignores commands for
+/// `reset_hands_on_ms` after the reset, so a hold already on its way when the arm jumped does not
+/// count against mcr: every hold after that was sent with the arm's new pose to hand.)
 fn latched_then_moved(domain: u16, interface: &str, topic: &'static str) {
     let dir = tempfile::tempdir().expect("tempdir");
     let sim = StandIn::start_with(dir.path(), domain, 1, "real_time");
