@@ -1,5 +1,5 @@
 //! Build script: makes every mcr binary (and test binary) find libtorch and libmujoco without
-//! LD_LIBRARY_PATH.
+//! LD_LIBRARY_PATH: in this machine's cache where it has one, else beside an install.
 //!
 //! torch-sys exports the libtorch library folder as `DEP_TCH_LIBTORCH_LIB` (it `links = "tch"`).
 //! We add it as an rpath, and force-link `libtorch_cuda` when the wheel ships it: nothing in
@@ -19,6 +19,9 @@ fn main() {
         return;
     };
     println!("cargo:rustc-link-arg=-Wl,-rpath,{lib_dir}");
+    // Then an install's own copies (scripts/install.sh: <prefix>/bin/mcr beside <prefix>/lib/),
+    // so a copied install runs where this machine's cache does not exist.
+    println!("cargo:rustc-link-arg=-Wl,-rpath,$ORIGIN/../lib/torch/lib:$ORIGIN/../lib/mujoco");
     if Path::new(&lib_dir).join("libtorch_cuda.so").exists() {
         println!("cargo:rustc-link-arg=-Wl,--no-as-needed,-ltorch_cuda,--as-needed");
     }

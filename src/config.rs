@@ -13,8 +13,14 @@ use crate::robot::safety::{Limits, Workspace};
 
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
-    #[error("cannot read {path}: {source}")]
-    Io { path: PathBuf, source: std::io::Error },
+    #[error("cannot read {path}: {cause}")]
+    Io { path: PathBuf, cause: std::io::Error },
+    #[error(
+        "cannot find {path} in the working directory ({cwd}) or in mcr's folders ({roots}): give a path that exists, or set MCR_HOME to the folder that holds launch_configs/ and calib/",
+        cwd = cwd.display(),
+        roots = roots.iter().map(|r| r.display().to_string()).collect::<Vec<_>>().join(", ")
+    )]
+    Missing { path: PathBuf, cwd: PathBuf, roots: Vec<PathBuf> },
     #[error("{path}: {why}")]
     Parse { path: PathBuf, why: String },
     #[error("{path}: {field} {why}")]
@@ -382,9 +388,47 @@ pub struct RobotSetup {
     pub home: Home,
 }
 
-/// Read a TOML file into `T`; the error names the file (toml's message names the field and line).
+/// Where mcr's own files (launch_configs/, calib/, policies/) are looked for when a relative
+/// path is not under the working directory, in order: `MCR_HOME`; an install beside the binary
+/// (`<prefix>/bin/mcr` with `<prefix>/share/mcr`, as scripts/install.sh lays it out); the
+/// checkout whose `target/release/` (or `target/release/deps/`) holds the binary; the checkout
+/// it was compiled in. So the default configs are found from any working directory.
+pub fn data_roots() -> Vec<PathBuf> {
+    let mut roots: Vec<PathBuf> = std::env::var_os("MCR_HOME").map(PathBuf::from).into_iter().collect();
+    if let Some(bin) = std::env::current_exe().ok().and_then(|exe| exe.parent().map(Path::to_owned)) {
+        // Only folders that are one (a shared target folder's ancestors are not).
+        roots.extend([bin.join("../share/mcr"), bin.join("../.."), bin.join("../../..")].into_iter().filter(|r| r.join("launch_configs").is_dir()));
+    }
+    roots.push(PathBuf::from(env!("CARGO_MANIFEST_DIR")));
+    roots.into_iter().filter_map(|r| r.canonicalize().ok()).fold(Vec::new(), |mut seen, r| {
+        if !seen.contains(&r) {
+            seen.push(r);
+        }
+        seen
+    })
+}
+
+/// `path` itself where it exists (or is absolute), else the first of [`data_roots`] that holds
+/// it; `None` where none does.
+pub fn locate(path: &Path) -> Option<PathBuf> {
+    if path.is_absolute() || path.exists() {
+        return Some(path.to_owned());
+    }
+    let found = data_roots().into_iter().map(|root| root.join(path)).find(|p| p.exists())?;
+    tracing::info!("{} is not under the working directory: using {}", path.display(), found.display());
+    Some(found)
+}
+
+/// [`locate`]d, or the error that says where it was looked for.
+fn located(path: &Path) -> Result<PathBuf, ConfigError> {
+    locate(path).ok_or_else(|| ConfigError::Missing { path: path.to_owned(), cwd: std::env::current_dir().unwrap_or_default(), roots: data_roots() })
+}
+
+/// Read a TOML file into `T` ([`locate`]d); the error names the file (toml's message names the
+/// field and line).
 pub fn read_toml<T: DeserializeOwned>(path: &Path) -> Result<T, ConfigError> {
-    let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io { path: path.to_owned(), source })?;
+    let path = &located(path)?;
+    let text = std::fs::read_to_string(path).map_err(|cause| ConfigError::Io { path: path.to_owned(), cause })?;
     toml::from_str(&text).map_err(|e| ConfigError::Parse { path: path.to_owned(), why: e.to_string() })
 }
 
@@ -656,6 +700,7 @@ fn load_checked<T: DeserializeOwned>(path: &Path, check: fn(&T) -> Check) -> Res
 impl RobotSetup {
     /// Read a launch config and the calibration files it names.
     pub fn load(path: &Path) -> Result<RobotSetup, ConfigError> {
+        let path = &located(path)?;
         let config: RobotConfig = load_checked(path, RobotConfig::validate)?;
         let (limits, workspace, camera, home) = config.calibration.load(path)?;
         Ok(RobotSetup { path: path.to_owned(), config, limits, workspace, camera, home })
@@ -696,6 +741,7 @@ impl CalibrationFiles {
 impl SimSetup {
     /// Read a sim launch config and the calibration files it names.
     pub fn load(path: &Path) -> Result<SimSetup, ConfigError> {
+        let path = &located(path)?;
         let config: SimConfig = load_checked(path, SimConfig::validate)?;
         let (limits, workspace, camera, home) = config.calibration.load(path)?;
         Ok(SimSetup { path: path.to_owned(), config, limits, workspace, camera, home })

@@ -71,7 +71,7 @@ const ACTION_STD_FLOOR: f32 = 1e-3;
 fn episode_files(dirs: &[PathBuf]) -> Result<Vec<PathBuf>, PretrainError> {
     let mut files = Vec::new();
     for dir in dirs {
-        let entries = std::fs::read_dir(dir).map_err(|source| PretrainError::Io { path: dir.clone(), source })?;
+        let entries = std::fs::read_dir(dir).map_err(|cause| PretrainError::Io { path: dir.clone(), cause })?;
         let mut here: Vec<PathBuf> = entries.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.extension().is_some_and(|x| x == "mcap")).collect();
         if here.is_empty() {
             return Err(PretrainError::Data {

@@ -44,8 +44,8 @@ pub enum PretrainError {
     Weights(#[from] WeightsError),
     #[error("{path}: {why}")]
     Data { path: PathBuf, why: String },
-    #[error("{path}: {source}")]
-    Io { path: PathBuf, source: std::io::Error },
+    #[error("{path}: {cause}")]
+    Io { path: PathBuf, cause: std::io::Error },
     #[error("cannot resume from {path}: {why}")]
     Resume { path: PathBuf, why: String },
     #[error("{0}")]
@@ -306,7 +306,7 @@ impl Run {
 
 /// A safetensors header's metadata entry.
 fn safetensors_meta(path: &Path, key: &str) -> Result<String, PretrainError> {
-    let bytes = std::fs::read(path).map_err(|source| PretrainError::Io { path: path.to_owned(), source })?;
+    let bytes = std::fs::read(path).map_err(|cause| PretrainError::Io { path: path.to_owned(), cause })?;
     let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).map_err(|e| PretrainError::Resume { path: path.to_owned(), why: e.to_string() })?;
     meta.metadata()
         .as_ref()
@@ -318,7 +318,7 @@ fn safetensors_meta(path: &Path, key: &str) -> Result<String, PretrainError> {
 fn write_atomically(path: &Path, write: impl FnOnce(&Path) -> Result<(), PretrainError>) -> Result<(), PretrainError> {
     let tmp = path.with_extension("partial");
     write(&tmp)?;
-    std::fs::rename(&tmp, path).map_err(|source| PretrainError::Io { path: path.to_owned(), source })
+    std::fs::rename(&tmp, path).map_err(|cause| PretrainError::Io { path: path.to_owned(), cause })
 }
 
 /// Pre-train on `data` (read from `data_dirs`) and write the encoder to `out`; with `resume`,
@@ -346,7 +346,7 @@ pub fn pretrain(
         )));
     }
     let dir = work_dir(out);
-    std::fs::create_dir_all(&dir).map_err(|source| PretrainError::Io { path: dir.clone(), source })?;
+    std::fs::create_dir_all(&dir).map_err(|cause| PretrainError::Io { path: dir.clone(), cause })?;
     let mut report = PretrainReport {
         config: config.clone(),
         data_dirs: data_dirs.to_vec(),
@@ -438,7 +438,7 @@ fn checkpoint(run: &Run, report: &PretrainReport, dir: &Path, out: &Path) -> Res
     run.save_state(&dir.join(STATE_FILE), report.steps_done)?;
     run.write_encoder(out, report)?;
     let text = serde_json::to_string_pretty(report).map_err(|e| PretrainError::Config(e.to_string()))?;
-    write_atomically(&dir.join(REPORT_FILE), |tmp| std::fs::write(tmp, text).map_err(|source| PretrainError::Io { path: tmp.to_owned(), source }))?;
+    write_atomically(&dir.join(REPORT_FILE), |tmp| std::fs::write(tmp, text).map_err(|cause| PretrainError::Io { path: tmp.to_owned(), cause }))?;
     let smooth =
         |v: &[f64]| -> Vec<f64> { (0..v.len()).map(|i| v[i.saturating_sub(24)..=i].iter().sum::<f64>() / (i - i.saturating_sub(24) + 1) as f64).collect() };
     let series = [smooth(&report.tcl), smooth(&report.dynamics), smooth(&report.action)];

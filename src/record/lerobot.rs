@@ -94,9 +94,9 @@ pub fn export_lerobot(files: &[PathBuf], out: &Path, options: &LerobotOptions, m
         }
     };
     if std::fs::read_dir(out).is_ok() {
-        std::fs::remove_dir(out).map_err(|source| RecordError::Create { path: out.to_owned(), source })?;
+        std::fs::remove_dir(out).map_err(|cause| RecordError::Create { path: out.to_owned(), cause })?;
     }
-    std::fs::rename(&part, out).map_err(|source| RecordError::Create { path: out.to_owned(), source })?;
+    std::fs::rename(&part, out).map_err(|cause| RecordError::Create { path: out.to_owned(), cause })?;
     Ok(LerobotSummary {
         out: out.to_owned(),
         episodes: files.len(),
@@ -435,9 +435,9 @@ fn parquet_error(path: &Path, e: parquet::errors::ParquetError) -> RecordError {
 
 fn open_parquet(path: &Path, schema: arrow_schema::SchemaRef) -> Result<ArrowWriter<File>, RecordError> {
     if let Some(dir) = path.parent() {
-        std::fs::create_dir_all(dir).map_err(|source| RecordError::Create { path: dir.to_owned(), source })?;
+        std::fs::create_dir_all(dir).map_err(|cause| RecordError::Create { path: dir.to_owned(), cause })?;
     }
-    let file = File::create(path).map_err(|source| RecordError::Create { path: path.to_owned(), source })?;
+    let file = File::create(path).map_err(|cause| RecordError::Create { path: path.to_owned(), cause })?;
     let props = WriterProperties::builder().set_compression(Compression::SNAPPY).build();
     ArrowWriter::try_new(file, schema, Some(props)).map_err(|e| parquet_error(path, e))
 }
@@ -451,7 +451,7 @@ fn write_parquet(path: &Path, batch: RecordBatch) -> Result<(), RecordError> {
 
 fn write_json(path: &Path, value: &Value) -> Result<(), RecordError> {
     let text = serde_json::to_string_pretty(value).map_err(|e| RecordError::Content { path: path.to_owned(), why: e.to_string() })?;
-    std::fs::write(path, text).map_err(|source| RecordError::Create { path: path.to_owned(), source })
+    std::fs::write(path, text).map_err(|cause| RecordError::Create { path: path.to_owned(), cause })
 }
 
 struct EpisodeRow {

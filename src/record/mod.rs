@@ -37,12 +37,12 @@ pub const ACTION_LABEL: &str = "dx,dy,dz,drx,dry,drz,gripper";
 
 #[derive(Debug, thiserror::Error)]
 pub enum RecordError {
-    #[error("cannot create {path}: {source}")]
-    Create { path: PathBuf, source: std::io::Error },
+    #[error("cannot create {path}: {cause}")]
+    Create { path: PathBuf, cause: std::io::Error },
     #[error("writing {path} failed after {messages} messages: {why}; the episode up to that point is kept in the file (if it was cut short, `mcr inspect --recover {path}` rebuilds it)")]
     Write { path: PathBuf, messages: u64, why: String },
-    #[error("cannot read {path}: {source}")]
-    Read { path: PathBuf, source: std::io::Error },
+    #[error("cannot read {path}: {cause}")]
+    Read { path: PathBuf, cause: std::io::Error },
     #[error("{path} is not an MCAP file: {why}")]
     NotMcap { path: PathBuf, why: String },
     #[error("{path} is damaged: {why}; `mcr inspect --recover {path}` keeps every complete chunk")]

@@ -76,7 +76,7 @@ pub struct EpisodeSummary {
 }
 
 fn read_file(path: &Path) -> Result<Vec<u8>, RecordError> {
-    let bytes = std::fs::read(path).map_err(|source| RecordError::Read { path: path.to_owned(), source })?;
+    let bytes = std::fs::read(path).map_err(|cause| RecordError::Read { path: path.to_owned(), cause })?;
     if !bytes.starts_with(MAGIC) {
         return Err(RecordError::NotMcap { path: path.to_owned(), why: "it does not start with the MCAP magic bytes".into() });
     }
@@ -364,7 +364,7 @@ pub fn episode_files(path: &Path) -> Result<Vec<PathBuf>, RecordError> {
     if !path.is_dir() {
         return Ok(vec![path.to_owned()]);
     }
-    let entries = std::fs::read_dir(path).map_err(|source| RecordError::Read { path: path.to_owned(), source })?;
+    let entries = std::fs::read_dir(path).map_err(|cause| RecordError::Read { path: path.to_owned(), cause })?;
     let mut files: Vec<PathBuf> = entries.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.extension().is_some_and(|x| x == "mcap")).collect();
     files.sort();
     if files.is_empty() {
@@ -382,7 +382,7 @@ pub fn recover(path: &Path, out: &Path) -> Result<u64, RecordError> {
     meta.success = None;
     let stream = mcap::MessageStream::new_with_options(&bytes, mcap::read::Options::IgnoreEndMagic.into())
         .map_err(|e| RecordError::Damaged { path: path.to_owned(), why: e.to_string() })?;
-    let file = std::fs::File::create(out).map_err(|source| RecordError::Create { path: out.to_owned(), source })?;
+    let file = std::fs::File::create(out).map_err(|cause| RecordError::Create { path: out.to_owned(), cause })?;
     let fail = |e: mcap::McapError| RecordError::Write { path: out.to_owned(), messages: 0, why: mcap_why(&e) };
     let mut w = mcap::WriteOptions::new().profile("ros2").compression(None).create(std::io::BufWriter::new(file)).map_err(fail)?;
     let mut kept = 0u64;

@@ -183,7 +183,7 @@ impl Recorder {
             if source.kind() == std::io::ErrorKind::AlreadyExists {
                 RecordError::Create {
                     path: part.clone(),
-                    source: std::io::Error::new(
+                    cause: std::io::Error::new(
                         source.kind(),
                         format!(
                             "it exists, left by a recording that did not finish: recover it with `mcr inspect --recover {}`, or move it away",
@@ -192,10 +192,10 @@ impl Recorder {
                     ),
                 }
             } else {
-                RecordError::Create { path: part.clone(), source }
+                RecordError::Create { path: part.clone(), cause: source }
             }
         })?;
-        sync_dir(&part).map_err(|source| RecordError::Create { path: part.clone(), source })?;
+        sync_dir(&part).map_err(|cause| RecordError::Create { path: part.clone(), cause })?;
         let mut out = Output::open(&part, BufWriter::with_capacity(1 << 20, file), meta, options.image_format)?;
         let (tx, rx) = crossbeam_channel::bounded(options.queue);
         let shared = Arc::new(Shared::default());
@@ -210,7 +210,7 @@ impl Recorder {
                 }
                 result
             })
-            .map_err(|source| RecordError::Create { path: part.clone(), source })?;
+            .map_err(|cause| RecordError::Create { path: part.clone(), cause })?;
         Ok(Recorder { handle, thread: Some(thread), path: path.to_owned(), part })
     }
 

@@ -47,14 +47,14 @@ fn hex(bytes: &[u8]) -> String {
 /// Read and encode (or take from the cache) every episode in `dir`.
 pub fn load_demos(dir: &Path, encoder: &Encoder, encoder_sha256: &str, progress: &indicatif::ProgressBar) -> Result<DemoSet, TrainError> {
     let demos_err = |path: &Path, why: String| TrainError::Demos { path: path.to_owned(), why };
-    let entries = std::fs::read_dir(dir).map_err(|source| TrainError::Io { path: dir.to_owned(), source })?;
+    let entries = std::fs::read_dir(dir).map_err(|cause| TrainError::Io { path: dir.to_owned(), cause })?;
     let mut files: Vec<PathBuf> = entries.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.extension().is_some_and(|x| x == "mcap")).collect();
     files.sort();
     if files.is_empty() {
         return Err(demos_err(dir, "no .mcap episodes in this folder; record some with mcr collect or mcr teleop".into()));
     }
     let cache = dir.join(".mcr-cache").join(&encoder_sha256[..16.min(encoder_sha256.len())]);
-    std::fs::create_dir_all(&cache).map_err(|source| TrainError::Io { path: cache.clone(), source })?;
+    std::fs::create_dir_all(&cache).map_err(|cause| TrainError::Io { path: cache.clone(), cause })?;
     let mut set = DemoSet {
         dir: dir.to_owned(),
         episodes: Vec::new(),
@@ -70,7 +70,7 @@ pub fn load_demos(dir: &Path, encoder: &Encoder, encoder_sha256: &str, progress:
     let mut pre = Preprocessor::default();
     progress.set_length(files.len() as u64);
     for path in &files {
-        let bytes = std::fs::read(path).map_err(|source| TrainError::Io { path: path.clone(), source })?;
+        let bytes = std::fs::read(path).map_err(|cause| TrainError::Io { path: path.clone(), cause })?;
         let file_sha = hex(&Sha256::digest(&bytes));
         drop(bytes);
         let episode = Episode::open(path)?;

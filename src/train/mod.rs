@@ -27,8 +27,8 @@ pub enum TrainError {
     Policy(#[from] PolicyError),
     #[error("{path}: {why}")]
     Demos { path: PathBuf, why: String },
-    #[error("{path}: {source}")]
-    Io { path: PathBuf, source: std::io::Error },
+    #[error("{path}: {cause}")]
+    Io { path: PathBuf, cause: std::io::Error },
     #[error("cannot resume from {path}: {why}")]
     Resume { path: PathBuf, why: String },
 }
@@ -127,7 +127,7 @@ pub fn train(
 ) -> Result<TrainReport, TrainError> {
     let io = |path: &Path| {
         let path = path.to_owned();
-        move |source| TrainError::Io { path, source }
+        move |cause| TrainError::Io { path, cause }
     };
     std::fs::create_dir_all(out.join(CHECKPOINT_DIR)).map_err(io(out))?;
     tch::manual_seed(config.seed);
@@ -287,7 +287,7 @@ pub fn time_training_steps(feature_dim: usize, batch: usize, steps: usize) -> Re
 
 fn write_json<T: Serialize>(path: &Path, v: &T) -> Result<(), TrainError> {
     let text = serde_json::to_string_pretty(v).map_err(|e| TrainError::Demos { path: path.to_owned(), why: e.to_string() })?;
-    std::fs::write(path, text).map_err(|source| TrainError::Io { path: path.to_owned(), source })
+    std::fs::write(path, text).map_err(|cause| TrainError::Io { path: path.to_owned(), cause })
 }
 
 /// `target` as seen from the folder `from` (both made absolute first).

@@ -86,8 +86,8 @@ impl fmt::Display for LayoutReport {
 /// Why a weights file was not usable. Every variant names the file.
 #[derive(Debug, thiserror::Error)]
 pub enum WeightsError {
-    #[error("cannot read {path}: {source}")]
-    Io { path: PathBuf, source: std::io::Error },
+    #[error("cannot read {path}: {cause}")]
+    Io { path: PathBuf, cause: std::io::Error },
     #[error("cannot write {path}: {why}")]
     Write { path: PathBuf, why: String },
     #[error("{path} is damaged or truncated: {why}")]
@@ -141,7 +141,7 @@ pub fn read_f32_safetensors(path: &Path) -> Result<TensorMap, WeightsError> {
 }
 
 pub(crate) fn read_all(path: &Path) -> Result<Vec<u8>, WeightsError> {
-    std::fs::read(path).map_err(|source| WeightsError::Io { path: path.to_owned(), source })
+    std::fs::read(path).map_err(|cause| WeightsError::Io { path: path.to_owned(), cause })
 }
 
 /// Lowercase hex sha256 of a byte string.

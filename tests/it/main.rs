@@ -16,6 +16,7 @@ mod encoder;
 mod export;
 mod failsafe;
 mod head;
+mod install;
 mod int8;
 mod pretrain;
 mod record;
