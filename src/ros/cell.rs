@@ -145,7 +145,7 @@ impl StandInFeed {
 
     /// Ask the stand-in for the scene of `seed`; [`StandInFeed::scene`] says when it is there.
     pub fn request_reset(&mut self, seed: u64) -> Result<(), RosError> {
-        self.reset.publish(msg::UInt64 { data: seed }).map_err(|e| RosError::Setup(format!("publishing on {RESET_TOPIC}: {e:?}")))
+        self.reset.publish(msg::UInt64 { data: seed }).map_err(|e| RosError::Setup(format!("publishing on {RESET_TOPIC}: {e}")))
     }
 }
 
@@ -282,12 +282,12 @@ impl CellNode {
     }
 
     pub fn publish_image(&mut self, image: msg::Image, info: msg::CameraInfo) {
-        let r = self.image.publish(image).map_err(|e| format!("{e:?}")).and_then(|_| self.info.publish(info).map_err(|e| format!("{e:?}")));
+        let r = self.image.publish(image).map_err(|e| e.to_string()).and_then(|_| self.info.publish(info).map_err(|e| e.to_string()));
         self.note_publish(r);
     }
 
     pub fn publish_joints(&mut self, joints: msg::JointState) {
-        let r = self.joints.publish(joints).map_err(|e| format!("{e:?}"));
+        let r = self.joints.publish(joints).map_err(|e| e.to_string());
         self.note_publish(r);
     }
 
@@ -295,14 +295,14 @@ impl CellNode {
     /// (Nothing without the stand-in's own topics, as from here on.)
     pub fn publish_expert(&mut self, step: &ExpertStep) {
         let Some(own) = &self.own else { return };
-        let r = own.expert.publish(step.to_msg()).map_err(|e| format!("{e:?}"));
+        let r = own.expert.publish(step.to_msg()).map_err(|e| e.to_string());
         self.note_publish(r);
     }
 
     pub fn publish_scene(&mut self, scene: &Scene) {
         let Some(own) = &self.own else { return };
         let text = serde_json::to_string(scene).unwrap_or_default();
-        let r = own.scene.publish(msg::StringMsg { data: text }).map_err(|e| format!("{e:?}"));
+        let r = own.scene.publish(msg::StringMsg { data: text }).map_err(|e| e.to_string());
         self.note_publish(r);
     }
 
@@ -335,7 +335,7 @@ impl CellNode {
                     inbox.motions.push((motion, Instant::now()));
                 }
                 Ok(None) => break,
-                Err(e) => self.refuse("twist-decode", format!("undecodable TwistStamped: {e:?}")),
+                Err(e) => self.refuse("twist-decode", format!("undecodable TwistStamped: {e}")),
             }
         }
         loop {
@@ -351,7 +351,7 @@ impl CellNode {
                     inbox.motions.push((motion, Instant::now()));
                 }
                 Ok(None) => break,
-                Err(e) => self.refuse("joint-velocities-decode", format!("undecodable Float64MultiArray: {e:?}")),
+                Err(e) => self.refuse("joint-velocities-decode", format!("undecodable Float64MultiArray: {e}")),
             }
         }
         loop {
@@ -367,7 +367,7 @@ impl CellNode {
                     inbox.motions.push((motion, Instant::now()));
                 }
                 Ok(None) => break,
-                Err(e) => self.refuse("trajectory-decode", format!("undecodable JointTrajectory: {e:?}")),
+                Err(e) => self.refuse("trajectory-decode", format!("undecodable JointTrajectory: {e}")),
             }
         }
         loop {
@@ -383,7 +383,7 @@ impl CellNode {
                     inbox.motions.push((motion, Instant::now()));
                 }
                 Ok(None) => break,
-                Err(e) => self.refuse("pose-decode", format!("undecodable PoseStamped: {e:?}")),
+                Err(e) => self.refuse("pose-decode", format!("undecodable PoseStamped: {e}")),
             }
         }
         loop {
@@ -393,14 +393,14 @@ impl CellNode {
                     Err(why) => self.refuse("gripper", why),
                 },
                 Ok(None) => break,
-                Err(e) => self.refuse("gripper-decode", format!("undecodable Float64MultiArray: {e:?}")),
+                Err(e) => self.refuse("gripper-decode", format!("undecodable Float64MultiArray: {e}")),
             }
         }
         while let Some(own) = &self.own {
             match own.reset.take() {
                 Ok(Some((m, _))) => inbox.reset_seed = Some(m.data),
                 Ok(None) => break,
-                Err(e) => self.refuse("reset-decode", format!("undecodable UInt64 on {RESET_TOPIC}: {e:?}")),
+                Err(e) => self.refuse("reset-decode", format!("undecodable UInt64 on {RESET_TOPIC}: {e}")),
             }
         }
         inbox

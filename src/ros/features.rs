@@ -184,13 +184,13 @@ fn serve_io(
                 Ok(None) => break,
                 Err(e) => {
                     rejected.fetch_add(1, Ordering::Relaxed);
-                    log.warn("image-decode", Instant::now(), &format!("undecodable image message: {e:?}"));
+                    log.warn("image-decode", Instant::now(), &format!("undecodable image message: {e}"));
                 }
             }
         }
         if let Ok(m) = out.recv_timeout(Duration::from_millis(1)) {
             if let Err(e) = features.publish(m) {
-                log.warn("publish", Instant::now(), &format!("publishing features failed: {e:?}"));
+                log.warn("publish", Instant::now(), &format!("publishing features failed: {e}"));
             }
         }
     }

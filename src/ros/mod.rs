@@ -300,7 +300,7 @@ impl RosLink {
                     let _ = ready_tx.send(Err(e));
                 }
             })
-            .map_err(|e| RosError::Setup(e.to_string()))?;
+            .map_err(|e| RosError::Setup(format!("starting the ROS thread: {e}")))?;
         ready_rx.recv().map_err(|_| RosError::ThreadDied)??;
         Ok(RosLink { images, joints, gripper_states, counters, record_tap, outbound, final_command, stop, thread: Some(thread) })
     }
@@ -420,7 +420,7 @@ fn drain_joint_states(
             Ok(None) => return,
             Err(e) => {
                 io.counters.undecodable.fetch_add(1, Ordering::Relaxed);
-                log.warn("joints-decode", Instant::now(), &format!("undecodable {what}: {e:?}"));
+                log.warn("joints-decode", Instant::now(), &format!("undecodable {what}: {e}"));
             }
         }
     }
@@ -440,29 +440,32 @@ pub fn publisher_qos() -> QosProfile {
 }
 
 fn topic_name(topic: &str) -> Result<Name, RosError> {
-    Name::parse(topic).map_err(|e| RosError::TopicName { topic: topic.into(), why: format!("{e:?}") })
+    Name::parse(topic).map_err(|e| RosError::TopicName { topic: topic.into(), why: e.to_string() })
 }
 
 pub fn new_node(domain_id: u16, node_name: &str) -> Result<(Context, Node), RosError> {
     let setup = |e: String| RosError::Setup(e);
-    let context = Context::with_options(ContextOptions::new().domain_id(domain_id)).map_err(|e| setup(format!("{e:?}")))?;
-    let name = NodeName::new("/", node_name).map_err(|e| setup(format!("node name {node_name:?}: {e:?}")))?;
-    let node = context.new_node(name, NodeOptions::new().enable_rosout(false)).map_err(|e| setup(format!("{e:?}")))?;
+    let context = Context::with_options(ContextOptions::new().domain_id(domain_id)).map_err(|e| {
+        setup(format!(
+            "joining DDS domain {domain_id}: {e}; check that a network interface with multicast is up and that the domain (ROS_DOMAIN_ID or [ros] domain_id) is 0 to 232"
+        ))
+    })?;
+    let name =
+        NodeName::new("/", node_name).map_err(|e| setup(format!("node name {node_name:?}: {e}; use letters, digits and underscores ([ros] node_name)")))?;
+    let node = context.new_node(name, NodeOptions::new().enable_rosout(false)).map_err(|e| setup(format!("node {node_name}: {e}")))?;
     Ok((context, node))
 }
 
 pub fn subscribe<T: RosMessage + serde::de::DeserializeOwned + 'static>(node: &mut Node, topic: &str, qos: QosProfile) -> Result<Subscription<T>, RosError> {
-    let t = node
-        .create_topic(&topic_name(topic)?, MessageTypeName::new(T::PACKAGE, T::NAME), &qos)
-        .map_err(|e| RosError::Setup(format!("topic {topic}: {e:?}")))?;
-    node.create_subscription::<T>(&t, Some(qos)).map_err(|e| RosError::Setup(format!("subscribing to {topic}: {e:?}")))
+    let t =
+        node.create_topic(&topic_name(topic)?, MessageTypeName::new(T::PACKAGE, T::NAME), &qos).map_err(|e| RosError::Setup(format!("topic {topic}: {e}")))?;
+    node.create_subscription::<T>(&t, Some(qos)).map_err(|e| RosError::Setup(format!("subscribing to {topic}: {e}")))
 }
 
 pub fn advertise<T: RosMessage + serde::Serialize>(node: &mut Node, topic: &str, qos: QosProfile) -> Result<Publisher<T>, RosError> {
-    let t = node
-        .create_topic(&topic_name(topic)?, MessageTypeName::new(T::PACKAGE, T::NAME), &qos)
-        .map_err(|e| RosError::Setup(format!("topic {topic}: {e:?}")))?;
-    node.create_publisher::<T>(&t, Some(qos)).map_err(|e| RosError::Setup(format!("publishing on {topic}: {e:?}")))
+    let t =
+        node.create_topic(&topic_name(topic)?, MessageTypeName::new(T::PACKAGE, T::NAME), &qos).map_err(|e| RosError::Setup(format!("topic {topic}: {e}")))?;
+    node.create_publisher::<T>(&t, Some(qos)).map_err(|e| RosError::Setup(format!("publishing on {topic}: {e}")))
 }
 
 impl NodeThread {
@@ -609,7 +612,7 @@ impl NodeThread {
                 Ok(None) => return,
                 Err(e) => {
                     io.counters.undecodable.fetch_add(1, Ordering::Relaxed);
-                    log.warn("image-decode", Instant::now(), &format!("undecodable image message: {e:?}"));
+                    log.warn("image-decode", Instant::now(), &format!("undecodable image message: {e}"));
                 }
             }
         }
@@ -638,11 +641,11 @@ impl NodeThread {
 
     fn publish(&self, m: Outbound, counters: &Counters, log: &mut LogLimiter) {
         let result = match (m, &self.command) {
-            (Outbound::Twist(t), CommandPublisher::Twist(p)) => p.publish(t).map_err(|e| format!("{e:?}")),
-            (Outbound::JointVelocities(j), CommandPublisher::Joints(p)) => p.publish(j).map_err(|e| format!("{e:?}")),
-            (Outbound::Trajectory(t), CommandPublisher::Trajectory(p)) => p.publish(t).map_err(|e| format!("{e:?}")),
-            (Outbound::Pose(t), CommandPublisher::Pose(p)) => p.publish(t).map_err(|e| format!("{e:?}")),
-            (Outbound::Gripper(g), _) => self.gripper.publish(g).map_err(|e| format!("{e:?}")),
+            (Outbound::Twist(t), CommandPublisher::Twist(p)) => p.publish(t).map_err(|e| e.to_string()),
+            (Outbound::JointVelocities(j), CommandPublisher::Joints(p)) => p.publish(j).map_err(|e| e.to_string()),
+            (Outbound::Trajectory(t), CommandPublisher::Trajectory(p)) => p.publish(t).map_err(|e| e.to_string()),
+            (Outbound::Pose(t), CommandPublisher::Pose(p)) => p.publish(t).map_err(|e| e.to_string()),
+            (Outbound::Gripper(g), _) => self.gripper.publish(g).map_err(|e| e.to_string()),
             _ => Err("command does not match the configured output interface".into()),
         };
         if let Err(e) = result {
