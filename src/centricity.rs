@@ -55,30 +55,55 @@ impl GradCam {
     /// The heat map over the crop, `224 × 224` row-major in [0, 1] (all zero where nothing in
     /// the last block raises the target). The policy target needs the proprioception at the
     /// frame.
-    pub fn heatmap(&mut self, frame: &ImageFrame, proprio: Option<&Proprio>) -> Result<Vec<f32>, PolicyError> {
+    pub fn heatmap(
+        &mut self,
+        frame: &ImageFrame,
+        proprio: Option<&Proprio>,
+    ) -> Result<Vec<f32>, PolicyError> {
         let input = self.preprocess.run(frame)?;
         let image = Tensor::from_slice(&input).reshape([1, 3, i64::from(CROP), i64::from(CROP)]);
         self.heatmap_of(&image, proprio)
     }
 
     /// [`GradCam::heatmap`] of a preprocessed `[1, 3, 224, 224]` image.
-    pub fn heatmap_of(&self, image: &Tensor, proprio: Option<&Proprio>) -> Result<Vec<f32>, PolicyError> {
-        let maps = tch::no_grad(|| self.encoder.feature_maps(image, false)).to_kind(Kind::Float).detach().set_requires_grad(true);
+    pub fn heatmap_of(
+        &self,
+        image: &Tensor,
+        proprio: Option<&Proprio>,
+    ) -> Result<Vec<f32>, PolicyError> {
+        let maps = tch::no_grad(|| self.encoder.feature_maps(image, false))
+            .to_kind(Kind::Float)
+            .detach()
+            .set_requires_grad(true);
         let features = maps.adaptive_avg_pool2d([1, 1]).flatten(1, -1);
         let score = match &self.target {
             CamTarget::FeatureNorm => features.square().sum(Kind::Float).sqrt(),
             CamTarget::PolicyAction { head, normalization: n } => {
-                let proprio = proprio.ok_or_else(|| PolicyError::Input("Grad-CAM of a policy's action needs the proprioception at the frame".into()))?;
-                let normalised: Vec<f32> = proprio.to_vector().iter().zip(&n.proprio_mean).zip(&n.proprio_std).map(|((x, m), s)| (x - m) / s).collect();
-                let input = Tensor::cat(&[features, Tensor::from_slice(&normalised).view([1, -1])], 1);
+                let proprio = proprio.ok_or_else(|| {
+                    PolicyError::Input(
+                        "Grad-CAM of a policy's action needs the proprioception at the frame"
+                            .into(),
+                    )
+                })?;
+                let normalised: Vec<f32> = proprio
+                    .to_vector()
+                    .iter()
+                    .zip(&n.proprio_mean)
+                    .zip(&n.proprio_std)
+                    .map(|((x, m), s)| (x - m) / s)
+                    .collect();
+                let input =
+                    Tensor::cat(&[features, Tensor::from_slice(&normalised).view([1, -1])], 1);
                 head.forward_t(&input, false)?.square().sum(Kind::Float).sqrt()
             }
         };
         score.f_backward().map_err(PolicyError::torch)?;
         let weights = maps.grad().mean_dim([2i64, 3].as_slice(), true, Kind::Float);
         let cam = tch::no_grad(|| {
-            let cam = (weights * &maps).sum_dim_intlist([1i64].as_slice(), true, Kind::Float).relu();
-            let cam = cam.upsample_bilinear2d([i64::from(CROP), i64::from(CROP)], false, None, None);
+            let cam =
+                (weights * &maps).sum_dim_intlist([1i64].as_slice(), true, Kind::Float).relu();
+            let cam =
+                cam.upsample_bilinear2d([i64::from(CROP), i64::from(CROP)], false, None, None);
             let peak = cam.max().double_value(&[]);
             if peak > 0.0 {
                 cam / peak
@@ -115,7 +140,11 @@ pub fn binarise(heatmap: &[f32]) -> Vec<bool> {
 
 /// A mono8 mask of the full frame (non-zero = masked), as the encoder's crop sees it.
 pub fn crop_mask(mask: &ImageFrame) -> Result<Vec<bool>, PolicyError> {
-    if mask.encoding != "mono8" || mask.width == 0 || mask.height == 0 || mask.data.len() < (mask.step * (mask.height - 1) + mask.width) as usize {
+    if mask.encoding != "mono8"
+        || mask.width == 0
+        || mask.height == 0
+        || mask.data.len() < (mask.step * (mask.height - 1) + mask.width) as usize
+    {
         return Err(PolicyError::Input(format!(
             "a mask must be mono8 with its rows filled; got {} {}x{} (step {}, {} bytes)",
             mask.encoding,
@@ -151,7 +180,10 @@ pub fn overlay(frame: &ImageFrame, heatmap: &[f32], mask: &[bool]) -> Result<Vec
     let rgb = crate::policy::preprocess::to_packed_rgb(frame)?;
     let edge = |x: u32, y: u32| {
         let at = |x: u32, y: u32| mask[(y * CROP + x) as usize];
-        at(x, y) && [(x.wrapping_sub(1), y), (x + 1, y), (x, y.wrapping_sub(1)), (x, y + 1)].iter().any(|&(u, v)| u >= CROP || v >= CROP || !at(u, v))
+        at(x, y)
+            && [(x.wrapping_sub(1), y), (x + 1, y), (x, y.wrapping_sub(1)), (x, y + 1)]
+                .iter()
+                .any(|&(u, v)| u >= CROP || v >= CROP || !at(u, v))
     };
     let mut out = Vec::with_capacity(PIXELS * 3);
     for y in 0..CROP {
@@ -164,7 +196,11 @@ pub fn overlay(frame: &ImageFrame, heatmap: &[f32], mask: &[bool]) -> Result<Vec
             }
             let h = heatmap[(y * CROP + x) as usize].clamp(0.0, 1.0) * 0.6;
             let blend = |c: u8, to: f32| (f32::from(c) * (1.0 - h) + to * h) as u8;
-            out.extend_from_slice(&[blend(rgb[i], 255.0), blend(rgb[i + 1], 0.0), blend(rgb[i + 2], 0.0)]);
+            out.extend_from_slice(&[
+                blend(rgb[i], 255.0),
+                blend(rgb[i + 1], 0.0),
+                blend(rgb[i + 2], 0.0),
+            ]);
         }
     }
     Ok(out)
@@ -196,11 +232,16 @@ mod tests {
                 data[y * 640 + x] = 255;
             }
         }
-        let mask = ImageFrame { width: 640, height: 480, encoding: "mono8".into(), step: 640, data };
+        let mask =
+            ImageFrame { width: 640, height: 480, encoding: "mono8".into(), step: 640, data };
         let crop = crop_mask(&mask).expect("mono8");
         // Frame column 320 is crop column (320 * 341 / 640) - 58 ≈ 112.5.
         let row: Vec<bool> = crop[100 * 224..101 * 224].to_vec();
-        assert!(row[..112].iter().all(|b| *b) && row[113..].iter().all(|b| !b), "{:?}", row.iter().position(|b| !b));
+        assert!(
+            row[..112].iter().all(|b| *b) && row[113..].iter().all(|b| !b),
+            "{:?}",
+            row.iter().position(|b| !b)
+        );
         let bad = ImageFrame { encoding: "rgb8".into(), ..mask };
         assert!(crop_mask(&bad).is_err());
     }

@@ -373,7 +373,11 @@ impl Home {
 
     /// The return home this file describes.
     pub fn motion(&self) -> HomeMotion {
-        HomeMotion { target_rad: self.joint_positions_rad, speed_rad_s: self.speed_rad_s, tolerance_rad: self.tolerance_rad }
+        HomeMotion {
+            target_rad: self.joint_positions_rad,
+            speed_rad_s: self.speed_rad_s,
+            tolerance_rad: self.tolerance_rad,
+        }
     }
 }
 
@@ -394,10 +398,16 @@ pub struct RobotSetup {
 /// checkout whose `target/release/` (or `target/release/deps/`) holds the binary; the checkout
 /// it was compiled in. So the default configs are found from any working directory.
 pub fn data_roots() -> Vec<PathBuf> {
-    let mut roots: Vec<PathBuf> = std::env::var_os("MCR_HOME").map(PathBuf::from).into_iter().collect();
-    if let Some(bin) = std::env::current_exe().ok().and_then(|exe| exe.parent().map(Path::to_owned)) {
+    let mut roots: Vec<PathBuf> =
+        std::env::var_os("MCR_HOME").map(PathBuf::from).into_iter().collect();
+    if let Some(bin) = std::env::current_exe().ok().and_then(|exe| exe.parent().map(Path::to_owned))
+    {
         // Only folders that are one (a shared target folder's ancestors are not).
-        roots.extend([bin.join("../share/mcr"), bin.join("../.."), bin.join("../../..")].into_iter().filter(|r| r.join("launch_configs").is_dir()));
+        roots.extend(
+            [bin.join("../share/mcr"), bin.join("../.."), bin.join("../../..")]
+                .into_iter()
+                .filter(|r| r.join("launch_configs").is_dir()),
+        );
     }
     roots.push(PathBuf::from(env!("CARGO_MANIFEST_DIR")));
     roots.into_iter().filter_map(|r| r.canonicalize().ok()).fold(Vec::new(), |mut seen, r| {
@@ -415,21 +425,31 @@ pub fn locate(path: &Path) -> Option<PathBuf> {
         return Some(path.to_owned());
     }
     let found = data_roots().into_iter().map(|root| root.join(path)).find(|p| p.exists())?;
-    tracing::info!("{} is not under the working directory: using {}", path.display(), found.display());
+    tracing::info!(
+        "{} is not under the working directory: using {}",
+        path.display(),
+        found.display()
+    );
     Some(found)
 }
 
 /// [`locate`]d, or the error that says where it was looked for.
 fn located(path: &Path) -> Result<PathBuf, ConfigError> {
-    locate(path).ok_or_else(|| ConfigError::Missing { path: path.to_owned(), cwd: std::env::current_dir().unwrap_or_default(), roots: data_roots() })
+    locate(path).ok_or_else(|| ConfigError::Missing {
+        path: path.to_owned(),
+        cwd: std::env::current_dir().unwrap_or_default(),
+        roots: data_roots(),
+    })
 }
 
 /// Read a TOML file into `T` ([`locate`]d); the error names the file (toml's message names the
 /// field and line).
 pub fn read_toml<T: DeserializeOwned>(path: &Path) -> Result<T, ConfigError> {
     let path = &located(path)?;
-    let text = std::fs::read_to_string(path).map_err(|cause| ConfigError::Io { path: path.to_owned(), cause })?;
-    toml::from_str(&text).map_err(|e| ConfigError::Parse { path: path.to_owned(), why: e.to_string() })
+    let text = std::fs::read_to_string(path)
+        .map_err(|cause| ConfigError::Io { path: path.to_owned(), cause })?;
+    toml::from_str(&text)
+        .map_err(|e| ConfigError::Parse { path: path.to_owned(), why: e.to_string() })
 }
 
 /// Range checks: `Err((field, why))`.
@@ -463,7 +483,10 @@ fn topic(field: &str, t: &str) -> Check {
     if t.starts_with('/') && t.len() > 1 && !t.ends_with('/') && !t.contains("//") {
         Ok(())
     } else {
-        Err((field.into(), format!("is {t:?}, expected an absolute ROS topic name like /joint_states")))
+        Err((
+            field.into(),
+            format!("is {t:?}, expected an absolute ROS topic name like /joint_states"),
+        ))
     }
 }
 
@@ -472,7 +495,12 @@ impl RobotConfig {
         // Below 5 Hz every deadman horizon in periods is seconds of unsupervised motion.
         within("control.rate_hz", self.control.rate_hz, 5.0..=100.0, "Hz")?;
         positive("control.summary_period_s", self.control.summary_period_s)?;
-        within("gripper.closed_position_rad", self.gripper.closed_position_rad, 0.01..=std::f64::consts::PI, "rad")?;
+        within(
+            "gripper.closed_position_rad",
+            self.gripper.closed_position_rad,
+            0.01..=std::f64::consts::PI,
+            "rad",
+        )?;
         topic("camera.image_topic", &self.camera.image_topic)?;
         topic("joints.topic", &self.joints.topic)?;
         if let Some(t) = &self.joints.gripper_topic {
@@ -489,19 +517,32 @@ impl RobotConfig {
         if let Some(EncoderSection { remote }) = &self.encoder {
             topic("encoder.remote.topic", &remote.topic)?;
             if remote.topic == self.camera.image_topic {
-                return Err(("encoder.remote.topic".into(), format!("is {:?}, the camera's own topic: name the topic mcr serve publishes on", remote.topic)));
+                return Err((
+                    "encoder.remote.topic".into(),
+                    format!(
+                        "is {:?}, the camera's own topic: name the topic mcr serve publishes on",
+                        remote.topic
+                    ),
+                ));
             }
             if let Some(sha) = &remote.sha256 {
-                if sha.len() != 64 || !sha.bytes().all(|b| b.is_ascii_digit() || (b'a'..=b'f').contains(&b)) {
+                if sha.len() != 64
+                    || !sha.bytes().all(|b| b.is_ascii_digit() || (b'a'..=b'f').contains(&b))
+                {
                     return Err(("encoder.remote.sha256".into(), format!("is {sha:?}, expected 64 lowercase hex digits (sha256sum of the encoder file)")));
                 }
             }
         }
         let o = &self.output;
-        if !(o.trajectory_horizon_periods.is_finite() && (1.5..=5.0).contains(&o.trajectory_horizon_periods)) {
+        if !(o.trajectory_horizon_periods.is_finite()
+            && (1.5..=5.0).contains(&o.trajectory_horizon_periods))
+        {
             return Err((
                 "output.trajectory_horizon_periods".into(),
-                format!("is {}, expected 1.5 to 5 (one period of motion, then a ramp to rest)", o.trajectory_horizon_periods),
+                format!(
+                    "is {}, expected 1.5 to 5 (one period of motion, then a ramp to rest)",
+                    o.trajectory_horizon_periods
+                ),
             ));
         }
         // At 5 Hz or more, 5 periods are at most MAX_HORIZON_S: a trajectory's deadman is capped
@@ -533,10 +574,16 @@ impl RobotConfig {
         }
         let c = &self.camera;
         if c.clock_tolerance_ms > 600_000 {
-            return Err(("camera.clock_tolerance_ms".into(), format!("is {}, expected at most 600000", c.clock_tolerance_ms)));
+            return Err((
+                "camera.clock_tolerance_ms".into(),
+                format!("is {}, expected at most 600000", c.clock_tolerance_ms),
+            ));
         }
         if !(16..=16384).contains(&c.max_width) || !(16..=16384).contains(&c.max_height) {
-            return Err(("camera.max_width / camera.max_height".into(), format!("are {} and {}, expected 16 to 16384", c.max_width, c.max_height)));
+            return Err((
+                "camera.max_width / camera.max_height".into(),
+                format!("are {} and {}, expected 16 to 16384", c.max_width, c.max_height),
+            ));
         }
         // The biggest frame (4 bytes a pixel) must fit in the largest sample DDS reassembles
         // (vendor/README.md): a bigger one would be dropped below mcr, never refused by it.
@@ -551,7 +598,10 @@ impl RobotConfig {
             ));
         }
         if !(c.max_aspect.is_finite() && (1.0..=16.0).contains(&c.max_aspect)) {
-            return Err(("camera.max_aspect".into(), format!("is {}, expected 1 to 16", c.max_aspect)));
+            return Err((
+                "camera.max_aspect".into(),
+                format!("is {}, expected 1 to 16", c.max_aspect),
+            ));
         }
         for (field, ms) in [
             ("camera.max_age_ms", self.camera.max_age_ms),
@@ -567,16 +617,27 @@ impl RobotConfig {
             positive("teleop.angular_rad_s", t.angular_rad_s)?;
             topic("teleop.camera_info_topic", &t.camera_info_topic)?;
             if !(1..=2000).contains(&t.key_hold_ms) {
-                return Err(("teleop.key_hold_ms".into(), format!("is {}, expected 1 to 2000", t.key_hold_ms)));
+                return Err((
+                    "teleop.key_hold_ms".into(),
+                    format!("is {}, expected 1 to 2000", t.key_hold_ms),
+                ));
             }
             if !matches!(t.image_format.as_str(), "jpeg" | "raw") {
-                return Err(("teleop.image_format".into(), format!("is {:?}, expected \"jpeg\" or \"raw\"", t.image_format)));
+                return Err((
+                    "teleop.image_format".into(),
+                    format!("is {:?}, expected \"jpeg\" or \"raw\"", t.image_format),
+                ));
             }
             if !(1..=100).contains(&t.jpeg_quality) {
-                return Err(("teleop.jpeg_quality".into(), format!("is {}, expected 1 to 100", t.jpeg_quality)));
+                return Err((
+                    "teleop.jpeg_quality".into(),
+                    format!("is {}, expected 1 to 100", t.jpeg_quality),
+                ));
             }
         }
-        crate::policy::parse_device(&self.control.device).map(|_| ()).map_err(|e| ("control.device".into(), e.to_string()))
+        crate::policy::parse_device(&self.control.device)
+            .map(|_| ())
+            .map_err(|e| ("control.device".into(), e.to_string()))
     }
 }
 
@@ -599,16 +660,28 @@ impl SimConfig {
             topic(field, t)?;
         }
         if self.camera.rate_hz > 90.0 || self.joints.rate_hz > 1000.0 {
-            return Err(("camera.rate_hz / joints.rate_hz".into(), "expected at most 90 and 1000 Hz".into()));
+            return Err((
+                "camera.rate_hz / joints.rate_hz".into(),
+                "expected at most 90 and 1000 Hz".into(),
+            ));
         }
         if !(1..=5000).contains(&self.commands.pose_reach_ms) {
-            return Err(("commands.pose_reach_ms".into(), format!("is {}, expected 1 to 5000", self.commands.pose_reach_ms)));
+            return Err((
+                "commands.pose_reach_ms".into(),
+                format!("is {}, expected 1 to 5000", self.commands.pose_reach_ms),
+            ));
         }
         if self.commands.servo_timeout_ms == 0 || self.commands.servo_timeout_ms > 5000 {
-            return Err(("commands.servo_timeout_ms".into(), format!("is {}, expected 1 to 5000", self.commands.servo_timeout_ms)));
+            return Err((
+                "commands.servo_timeout_ms".into(),
+                format!("is {}, expected 1 to 5000", self.commands.servo_timeout_ms),
+            ));
         }
         if self.commands.reset_hands_on_ms > 5000 {
-            return Err(("commands.reset_hands_on_ms".into(), format!("is {}, expected 0 to 5000", self.commands.reset_hands_on_ms)));
+            return Err((
+                "commands.reset_hands_on_ms".into(),
+                format!("is {}, expected 0 to 5000", self.commands.reset_hands_on_ms),
+            ));
         }
         Ok(())
     }
@@ -622,14 +695,40 @@ const UR5E_JOINT_SPEED_RAD_S: f64 = std::f64::consts::PI;
 fn validate_limits(l: &Limits) -> Check {
     let range = -UR5E_JOINT_RANGE_RAD..=UR5E_JOINT_RANGE_RAD;
     for i in 0..6 {
-        within(&format!("joint_min_rad[{i}]"), l.joint_min_rad[i], range.clone(), "rad (the UR5e's ±2π)")?;
-        within(&format!("joint_max_rad[{i}]"), l.joint_max_rad[i], range.clone(), "rad (the UR5e's ±2π)")?;
+        within(
+            &format!("joint_min_rad[{i}]"),
+            l.joint_min_rad[i],
+            range.clone(),
+            "rad (the UR5e's ±2π)",
+        )?;
+        within(
+            &format!("joint_max_rad[{i}]"),
+            l.joint_max_rad[i],
+            range.clone(),
+            "rad (the UR5e's ±2π)",
+        )?;
         if l.joint_min_rad[i] >= l.joint_max_rad[i] {
-            return Err((format!("joint_min_rad[{i}]"), format!("{} is not below joint_max_rad[{i}] {}", l.joint_min_rad[i], l.joint_max_rad[i])));
+            return Err((
+                format!("joint_min_rad[{i}]"),
+                format!(
+                    "{} is not below joint_max_rad[{i}] {}",
+                    l.joint_min_rad[i], l.joint_max_rad[i]
+                ),
+            ));
         }
-        within(&format!("joint_speed_max_rad_s[{i}]"), l.joint_speed_max_rad_s[i], 0.001..=UR5E_JOINT_SPEED_RAD_S, "rad/s (the UR5e's maximum)")?;
+        within(
+            &format!("joint_speed_max_rad_s[{i}]"),
+            l.joint_speed_max_rad_s[i],
+            0.001..=UR5E_JOINT_SPEED_RAD_S,
+            "rad/s (the UR5e's maximum)",
+        )?;
     }
-    within("max_linear_m_s", l.max_linear_m_s, 0.001..=1.0, "m/s (1 m/s is the most mcr allows for learned policies)")?;
+    within(
+        "max_linear_m_s",
+        l.max_linear_m_s,
+        0.001..=1.0,
+        "m/s (1 m/s is the most mcr allows for learned policies)",
+    )?;
     within("max_angular_rad_s", l.max_angular_rad_s, 0.001..=UR5E_JOINT_SPEED_RAD_S, "rad/s")?;
     // Much damping and the IK no longer goes where it is asked; none and it explodes at singularities.
     within("ik_damping", l.ik_damping, 0.001..=0.2, "")?;
@@ -644,11 +743,20 @@ fn validate_workspace(w: &Workspace) -> Check {
         within(&format!("min_m[{i}]"), w.min_m[i], -2.0..=2.0, "m")?;
         within(&format!("max_m[{i}]"), w.max_m[i], -2.0..=2.0, "m")?;
         if w.min_m[i] >= w.max_m[i] {
-            return Err((format!("min_m[{i}]"), format!("{} is not below max_m[{i}] {}", w.min_m[i], w.max_m[i])));
+            return Err((
+                format!("min_m[{i}]"),
+                format!("{} is not below max_m[{i}] {}", w.min_m[i], w.max_m[i]),
+            ));
         }
     }
     if !(w.tool_length_m.is_finite() && (0.0..1.0).contains(&w.tool_length_m)) {
-        return Err(("tool_length_m".into(), format!("is {}, expected the flange-to-fingertip length in metres, 0 ≤ length < 1", w.tool_length_m)));
+        return Err((
+            "tool_length_m".into(),
+            format!(
+                "is {}, expected the flange-to-fingertip length in metres, 0 ≤ length < 1",
+                w.tool_length_m
+            ),
+        ));
     }
     Ok(())
 }
@@ -661,10 +769,16 @@ fn validate_home(h: &Home) -> Check {
     }
     // A return home is slow by design: the operator must be able to reach the stop in time.
     if !(h.speed_rad_s > 0.0 && h.speed_rad_s <= 0.5) {
-        return Err(("speed_rad_s".into(), format!("is {}, expected 0 < speed ≤ 0.5 rad/s", h.speed_rad_s)));
+        return Err((
+            "speed_rad_s".into(),
+            format!("is {}, expected 0 < speed ≤ 0.5 rad/s", h.speed_rad_s),
+        ));
     }
     if !(h.tolerance_rad > 0.0 && h.tolerance_rad <= 0.05) {
-        return Err(("tolerance_rad".into(), format!("is {}, expected 0 < tolerance ≤ 0.05 rad", h.tolerance_rad)));
+        return Err((
+            "tolerance_rad".into(),
+            format!("is {}, expected 0 < tolerance ≤ 0.05 rad", h.tolerance_rad),
+        ));
     }
     Ok(())
 }
@@ -673,7 +787,13 @@ fn validate_home(h: &Home) -> Check {
 fn within_limits(h: &Home, l: &Limits) -> Check {
     for (i, q) in h.joint_positions_rad.iter().enumerate() {
         if *q < l.joint_min_rad[i] || *q > l.joint_max_rad[i] {
-            return Err((format!("joint_positions_rad[{i}]"), format!("{q} is outside the joint limits [{}, {}]", l.joint_min_rad[i], l.joint_max_rad[i])));
+            return Err((
+                format!("joint_positions_rad[{i}]"),
+                format!(
+                    "{q} is outside the joint limits [{}, {}]",
+                    l.joint_min_rad[i], l.joint_max_rad[i]
+                ),
+            ));
         }
     }
     Ok(())
@@ -686,12 +806,18 @@ fn validate_camera(c: &CameraCalibration) -> Check {
     let q = c.base_from_camera_rotation_xyzw;
     let norm = q.iter().map(|x| x * x).sum::<f64>().sqrt();
     if (norm - 1.0).abs() > 1e-3 {
-        return Err(("base_from_camera_rotation_xyzw".into(), format!("has norm {norm}, expected a unit quaternion")));
+        return Err((
+            "base_from_camera_rotation_xyzw".into(),
+            format!("has norm {norm}, expected a unit quaternion"),
+        ));
     }
     Ok(())
 }
 
-fn load_checked<T: DeserializeOwned>(path: &Path, check: fn(&T) -> Check) -> Result<T, ConfigError> {
+fn load_checked<T: DeserializeOwned>(
+    path: &Path,
+    check: fn(&T) -> Check,
+) -> Result<T, ConfigError> {
     let v = read_toml(path)?;
     check(&v).map_err(|(field, why)| ConfigError::Field { path: path.to_owned(), field, why })?;
     Ok(v)
@@ -725,16 +851,25 @@ impl CalibrationFiles {
     }
 
     /// Read and check the four files.
-    fn load(&self, config: &Path) -> Result<(Limits, Workspace, CameraCalibration, Home), ConfigError> {
+    fn load(
+        &self,
+        config: &Path,
+    ) -> Result<(Limits, Workspace, CameraCalibration, Home), ConfigError> {
         let [limits, workspace, camera, home] = self.paths(config);
         let (limits_path, home_path) = (limits.clone(), home.clone());
-        let (limits, home) = (load_checked(&limits, validate_limits)?, load_checked(&home, validate_home)?);
+        let (limits, home) =
+            (load_checked(&limits, validate_limits)?, load_checked(&home, validate_home)?);
         within_limits(&home, &limits).map_err(|(field, why)| ConfigError::Field {
             path: home_path,
             field,
             why: format!("{why} (limits: {})", limits_path.display()),
         })?;
-        Ok((limits, load_checked(&workspace, validate_workspace)?, load_checked(&camera, validate_camera)?, home))
+        Ok((
+            limits,
+            load_checked(&workspace, validate_workspace)?,
+            load_checked(&camera, validate_camera)?,
+            home,
+        ))
     }
 }
 
@@ -802,7 +937,8 @@ mod tests {
     }
 
     fn write_variant(dir: &Path, from: &str, to: &str) -> PathBuf {
-        let text = std::fs::read_to_string(repo().join("launch_configs/robot.toml")).expect("robot.toml");
+        let text =
+            std::fs::read_to_string(repo().join("launch_configs/robot.toml")).expect("robot.toml");
         assert!(text.contains(from), "robot.toml has no {from:?}");
         let path = dir.join("robot.toml");
         let calib = repo().join("calib");
@@ -814,24 +950,60 @@ mod tests {
     #[test]
     fn wrong_fields_are_named() {
         let dir = tempfile::tempdir().expect("tempdir");
-        let e = RobotSetup::load(&write_variant(dir.path(), "rate_hz = 10.0", "rate_hz = -3.0")).expect_err("negative rate");
+        let e = RobotSetup::load(&write_variant(dir.path(), "rate_hz = 10.0", "rate_hz = -3.0"))
+            .expect_err("negative rate");
         assert!(e.to_string().contains("control.rate_hz"), "{e}");
-        let e = RobotSetup::load(&write_variant(dir.path(), "max_age_ms = 200", "max_age_msec = 200")).expect_err("unknown field");
-        assert!(e.to_string().contains("max_age_msec") && e.to_string().contains("robot.toml"), "{e}");
-        let e = RobotSetup::load(&write_variant(dir.path(), "interface = \"twist\"", "interface = \"cartesian\"")).expect_err("bad enum");
-        assert!(e.to_string().contains("cartesian"), "{e}");
-        let e = RobotSetup::load(&write_variant(dir.path(), "topic = \"/joint_states\"", "topic = \"joint_states\"")).expect_err("relative topic");
-        assert!(e.to_string().contains("joints.topic"), "{e}");
-        let e = RobotSetup::load(&write_variant(dir.path(), "interface = \"twist\"", "interface = \"joint_velocity\"")).expect_err("raw velocity, unprotected");
-        assert!(e.to_string().contains("output.external_timeout_ms") && e.to_string().contains("joint_trajectory"), "{e}");
-        RobotSetup::load(&write_variant(dir.path(), "interface = \"twist\"", "interface = \"joint_velocity\"\nexternal_timeout_ms = 100"))
-            .expect("raw velocity with its outside timeout named");
         let e =
-            RobotSetup::load(&write_variant(dir.path(), "trajectory_horizon_periods = 2.0", "trajectory_horizon_periods = 60.0")).expect_err("long horizon");
+            RobotSetup::load(&write_variant(dir.path(), "max_age_ms = 200", "max_age_msec = 200"))
+                .expect_err("unknown field");
+        assert!(
+            e.to_string().contains("max_age_msec") && e.to_string().contains("robot.toml"),
+            "{e}"
+        );
+        let e = RobotSetup::load(&write_variant(
+            dir.path(),
+            "interface = \"twist\"",
+            "interface = \"cartesian\"",
+        ))
+        .expect_err("bad enum");
+        assert!(e.to_string().contains("cartesian"), "{e}");
+        let e = RobotSetup::load(&write_variant(
+            dir.path(),
+            "topic = \"/joint_states\"",
+            "topic = \"joint_states\"",
+        ))
+        .expect_err("relative topic");
+        assert!(e.to_string().contains("joints.topic"), "{e}");
+        let e = RobotSetup::load(&write_variant(
+            dir.path(),
+            "interface = \"twist\"",
+            "interface = \"joint_velocity\"",
+        ))
+        .expect_err("raw velocity, unprotected");
+        assert!(
+            e.to_string().contains("output.external_timeout_ms")
+                && e.to_string().contains("joint_trajectory"),
+            "{e}"
+        );
+        RobotSetup::load(&write_variant(
+            dir.path(),
+            "interface = \"twist\"",
+            "interface = \"joint_velocity\"\nexternal_timeout_ms = 100",
+        ))
+        .expect("raw velocity with its outside timeout named");
+        let e = RobotSetup::load(&write_variant(
+            dir.path(),
+            "trajectory_horizon_periods = 2.0",
+            "trajectory_horizon_periods = 60.0",
+        ))
+        .expect_err("long horizon");
         assert!(e.to_string().contains("trajectory_horizon_periods"), "{e}");
-        let e = RobotSetup::load(&write_variant(dir.path(), "max_aspect = 4.0", "max_aspect = 0.5")).expect_err("aspect below 1");
+        let e =
+            RobotSetup::load(&write_variant(dir.path(), "max_aspect = 4.0", "max_aspect = 0.5"))
+                .expect_err("aspect below 1");
         assert!(e.to_string().contains("camera.max_aspect"), "{e}");
-        let e = RobotSetup::load(&write_variant(dir.path(), "d435i.toml", "missing.toml")).expect_err("missing calib");
+        let e = RobotSetup::load(&write_variant(dir.path(), "d435i.toml", "missing.toml"))
+            .expect_err("missing calib");
         assert!(e.to_string().contains("missing.toml"), "{e}");
     }
 
@@ -841,28 +1013,55 @@ mod tests {
         // The launch config: rates, horizons, the gripper, Servo's timeout.
         for (from, to, field) in [
             ("rate_hz = 10.0", "rate_hz = 0.01", "control.rate_hz"),
-            ("closed_position_rad = 0.7929", "closed_position_rad = 1e9", "gripper.closed_position_rad"),
+            (
+                "closed_position_rad = 0.7929",
+                "closed_position_rad = 1e9",
+                "gripper.closed_position_rad",
+            ),
             ("servo_timeout_ms = 250", "# no Servo timeout", "output.servo_timeout_ms"),
             ("servo_timeout_ms = 250", "servo_timeout_ms = 5000", "output.servo_timeout_ms"),
-            ("ignored_names = []", "ignored_names = []\ngripper_topic = \"/joint_states\"", "joints.gripper_topic"),
-            ("ignored_names = []", "ignored_names = []\ngripper_topic = \"/g\"\ngripper_max_age_ms = 0", "joints.gripper_max_age_ms"),
+            (
+                "ignored_names = []",
+                "ignored_names = []\ngripper_topic = \"/joint_states\"",
+                "joints.gripper_topic",
+            ),
+            (
+                "ignored_names = []",
+                "ignored_names = []\ngripper_topic = \"/g\"\ngripper_max_age_ms = 0",
+                "joints.gripper_max_age_ms",
+            ),
         ] {
             let e = RobotSetup::load(&write_variant(dir.path(), from, to)).expect_err(field);
-            assert!(e.to_string().contains(field) && e.to_string().contains("robot.toml"), "{field}: {e}");
+            assert!(
+                e.to_string().contains(field) && e.to_string().contains("robot.toml"),
+                "{field}: {e}"
+            );
         }
         // A trajectory's horizon: 5 periods at 5 Hz (1 s, the cap) is the longest there is.
-        let path = write_variant(dir.path(), "interface = \"twist\"", "interface = \"joint_trajectory\"");
+        let path =
+            write_variant(dir.path(), "interface = \"twist\"", "interface = \"joint_trajectory\"");
         let text = std::fs::read_to_string(&path).expect("read");
-        std::fs::write(&path, text.replace("rate_hz = 10.0", "rate_hz = 5.0").replace("trajectory_horizon_periods = 2.0", "trajectory_horizon_periods = 5.0"))
-            .expect("write");
+        std::fs::write(
+            &path,
+            text.replace("rate_hz = 10.0", "rate_hz = 5.0")
+                .replace("trajectory_horizon_periods = 2.0", "trajectory_horizon_periods = 5.0"),
+        )
+        .expect("write");
         RobotSetup::load(&path).expect("5 periods at 5 Hz is 1 s: allowed");
         // The calibration files: limits and box that are not finite, not physical, or unsafe.
-        let limits = std::fs::read_to_string(repo().join("calib/ur5e_limits.toml")).expect("limits");
-        let workspace = std::fs::read_to_string(repo().join("calib/workspace.toml")).expect("workspace");
-        let config = write_variant(dir.path(), "../calib/ur5e_limits.toml", &dir.path().join("limits.toml").display().to_string());
-        let text = std::fs::read_to_string(&config)
-            .expect("config")
-            .replace(&repo().join("calib/workspace.toml").display().to_string(), &dir.path().join("workspace.toml").display().to_string());
+        let limits =
+            std::fs::read_to_string(repo().join("calib/ur5e_limits.toml")).expect("limits");
+        let workspace =
+            std::fs::read_to_string(repo().join("calib/workspace.toml")).expect("workspace");
+        let config = write_variant(
+            dir.path(),
+            "../calib/ur5e_limits.toml",
+            &dir.path().join("limits.toml").display().to_string(),
+        );
+        let text = std::fs::read_to_string(&config).expect("config").replace(
+            &repo().join("calib/workspace.toml").display().to_string(),
+            &dir.path().join("workspace.toml").display().to_string(),
+        );
         std::fs::write(&config, text).expect("config");
         std::fs::write(dir.path().join("workspace.toml"), &workspace).expect("workspace");
         std::fs::write(dir.path().join("limits.toml"), &limits).expect("limits");
@@ -870,22 +1069,43 @@ mod tests {
         for (from, to, field) in [
             ("joint_max_rad = [6.2832,", "joint_max_rad = [inf,", "joint_max_rad[0]"),
             ("joint_min_rad = [-6.2832,", "joint_min_rad = [-30.0,", "joint_min_rad[0]"),
-            ("joint_speed_max_rad_s = [1.0,", "joint_speed_max_rad_s = [40.0,", "joint_speed_max_rad_s[0]"),
+            (
+                "joint_speed_max_rad_s = [1.0,",
+                "joint_speed_max_rad_s = [40.0,",
+                "joint_speed_max_rad_s[0]",
+            ),
             ("max_angular_rad_s = 1.0", "max_angular_rad_s = 100.0", "max_angular_rad_s"),
             ("ik_damping = 0.02", "ik_damping = 1e6", "ik_damping"),
-            ("singularity_margin_rad = 0.1", "singularity_margin_rad = 0.0", "singularity_margin_rad"),
+            (
+                "singularity_margin_rad = 0.1",
+                "singularity_margin_rad = 0.0",
+                "singularity_margin_rad",
+            ),
         ] {
             assert!(limits.contains(from), "ur5e_limits.toml has no {from:?}");
-            std::fs::write(dir.path().join("limits.toml"), limits.replace(from, to)).expect("write");
+            std::fs::write(dir.path().join("limits.toml"), limits.replace(from, to))
+                .expect("write");
             let e = RobotSetup::load(&config).expect_err(field);
-            assert!(e.to_string().contains(field) && e.to_string().contains("limits.toml") && e.to_string().contains("expected"), "{field}: {e}");
+            assert!(
+                e.to_string().contains(field)
+                    && e.to_string().contains("limits.toml")
+                    && e.to_string().contains("expected"),
+                "{field}: {e}"
+            );
         }
         std::fs::write(dir.path().join("limits.toml"), &limits).expect("limits");
-        for (from, to, field) in [("min_m = [-0.80,", "min_m = [-inf,", "min_m[0]"), ("max_m = [0.80, 0.80, 0.80]", "max_m = [0.80, 0.80, 1e9]", "max_m[2]")] {
+        for (from, to, field) in [
+            ("min_m = [-0.80,", "min_m = [-inf,", "min_m[0]"),
+            ("max_m = [0.80, 0.80, 0.80]", "max_m = [0.80, 0.80, 1e9]", "max_m[2]"),
+        ] {
             assert!(workspace.contains(from), "workspace.toml has no {from:?}");
-            std::fs::write(dir.path().join("workspace.toml"), workspace.replace(from, to)).expect("write");
+            std::fs::write(dir.path().join("workspace.toml"), workspace.replace(from, to))
+                .expect("write");
             let e = RobotSetup::load(&config).expect_err(field);
-            assert!(e.to_string().contains(field) && e.to_string().contains("workspace.toml"), "{field}: {e}");
+            assert!(
+                e.to_string().contains(field) && e.to_string().contains("workspace.toml"),
+                "{field}: {e}"
+            );
         }
     }
 
@@ -893,7 +1113,11 @@ mod tests {
     fn a_home_too_fast_too_loose_or_outside_the_joint_limits_is_refused() {
         let dir = tempfile::tempdir().expect("tempdir");
         let home = std::fs::read_to_string(repo().join("calib/home.toml")).expect("home.toml");
-        let config = write_variant(dir.path(), "../calib/home.toml", &dir.path().join("home.toml").display().to_string());
+        let config = write_variant(
+            dir.path(),
+            "../calib/home.toml",
+            &dir.path().join("home.toml").display().to_string(),
+        );
         let load = |from: &str, to: &str| {
             assert!(home.contains(from), "home.toml has no {from:?}");
             std::fs::write(dir.path().join("home.toml"), home.replace(from, to)).expect("write");
@@ -902,13 +1126,22 @@ mod tests {
         let shipped = load("", "").expect("the shipped home");
         assert_eq!((shipped.home.speed_rad_s, shipped.home.tolerance_rad), (0.2, 0.005));
         let e = load("speed_rad_s = 0.2", "speed_rad_s = 2.0").expect_err("fast");
-        assert!(e.to_string().contains("speed_rad_s") && e.to_string().contains("home.toml"), "{e}");
+        assert!(
+            e.to_string().contains("speed_rad_s") && e.to_string().contains("home.toml"),
+            "{e}"
+        );
         let e = load("tolerance_rad = 0.005", "tolerance_rad = 0.5").expect_err("loose");
         assert!(e.to_string().contains("tolerance_rad"), "{e}");
-        let e = load("[3.1416, -1.5708, 1.5708,", "[3.1416, -1.5708, 3.5,").expect_err("elbow past its limit");
-        assert!(e.to_string().contains("joint_positions_rad[2]") && e.to_string().contains("ur5e_limits.toml"), "{e}");
+        let e = load("[3.1416, -1.5708, 1.5708,", "[3.1416, -1.5708, 3.5,")
+            .expect_err("elbow past its limit");
+        assert!(
+            e.to_string().contains("joint_positions_rad[2]")
+                && e.to_string().contains("ur5e_limits.toml"),
+            "{e}"
+        );
         // A home.toml from before these fields still loads, with the defaults.
-        let old = load("speed_rad_s = 0.2\ntolerance_rad = 0.005\n", "").expect("an older home.toml");
+        let old =
+            load("speed_rad_s = 0.2\ntolerance_rad = 0.005\n", "").expect("an older home.toml");
         assert_eq!((old.home.speed_rad_s, old.home.tolerance_rad), (0.2, 0.005));
     }
 
@@ -928,7 +1161,8 @@ mod tests {
         assert!(e.to_string().contains("fast"), "{e}");
         let e = load("servo_timeout_ms = 250", "servo_timeout_ms = 0").expect_err("zero timeout");
         assert!(e.to_string().contains("commands.servo_timeout_ms"), "{e}");
-        let e = load("reset_hands_on_ms = 300", "reset_hands_on_ms = 60000").expect_err("a minute in hand");
+        let e = load("reset_hands_on_ms = 300", "reset_hands_on_ms = 60000")
+            .expect_err("a minute in hand");
         assert!(e.to_string().contains("commands.reset_hands_on_ms"), "{e}");
         let e = load("rate_hz = 500.0", "rate_hz = -1.0").expect_err("negative rate");
         assert!(e.to_string().contains("joints.rate_hz"), "{e}");

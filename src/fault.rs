@@ -36,14 +36,22 @@ impl Fault {
     }
 
     pub fn parse(text: &str) -> Result<Fault, String> {
-        let bad = || format!("{ENV}={text:?}: expected actor-panic:STEP, actor-stall:STEP:MS, ros-thread-panic:MS, features-delay:MS or features-loss:PERCENT");
+        let bad = || {
+            format!("{ENV}={text:?}: expected actor-panic:STEP, actor-stall:STEP:MS, ros-thread-panic:MS, features-delay:MS or features-loss:PERCENT")
+        };
         let parts: Vec<&str> = text.split(':').collect();
         let num = |s: &str| s.parse::<u64>().map_err(|_| bad());
         match parts.as_slice() {
             ["actor-panic", step] => Ok(Fault::ActorPanic { step: num(step)? }),
-            ["actor-stall", step, ms] => Ok(Fault::ActorStall { step: num(step)?, stall: Duration::from_millis(num(ms)?) }),
-            ["ros-thread-panic", ms] => Ok(Fault::RosThreadPanic { after: Duration::from_millis(num(ms)?) }),
-            ["features-delay", ms] => Ok(Fault::FeaturesDelay { delay: Duration::from_millis(num(ms)?) }),
+            ["actor-stall", step, ms] => {
+                Ok(Fault::ActorStall { step: num(step)?, stall: Duration::from_millis(num(ms)?) })
+            }
+            ["ros-thread-panic", ms] => {
+                Ok(Fault::RosThreadPanic { after: Duration::from_millis(num(ms)?) })
+            }
+            ["features-delay", ms] => {
+                Ok(Fault::FeaturesDelay { delay: Duration::from_millis(num(ms)?) })
+            }
             ["features-loss", p] => match num(p)? {
                 p @ 0..=100 => Ok(Fault::FeaturesLoss { percent: p as u8 }),
                 _ => Err(bad()),
@@ -60,11 +68,22 @@ mod tests {
     #[test]
     fn fault_specs_parse_or_are_refused() {
         assert_eq!(Fault::parse("actor-panic:20"), Ok(Fault::ActorPanic { step: 20 }));
-        assert_eq!(Fault::parse("actor-stall:5:2000"), Ok(Fault::ActorStall { step: 5, stall: Duration::from_secs(2) }));
-        assert_eq!(Fault::parse("ros-thread-panic:1500"), Ok(Fault::RosThreadPanic { after: Duration::from_millis(1500) }));
-        assert_eq!(Fault::parse("features-delay:300"), Ok(Fault::FeaturesDelay { delay: Duration::from_millis(300) }));
+        assert_eq!(
+            Fault::parse("actor-stall:5:2000"),
+            Ok(Fault::ActorStall { step: 5, stall: Duration::from_secs(2) })
+        );
+        assert_eq!(
+            Fault::parse("ros-thread-panic:1500"),
+            Ok(Fault::RosThreadPanic { after: Duration::from_millis(1500) })
+        );
+        assert_eq!(
+            Fault::parse("features-delay:300"),
+            Ok(Fault::FeaturesDelay { delay: Duration::from_millis(300) })
+        );
         assert_eq!(Fault::parse("features-loss:20"), Ok(Fault::FeaturesLoss { percent: 20 }));
-        for bad in ["actor-panic", "actor-panic:x", "explode:1", "actor-stall:1", "features-loss:101"] {
+        for bad in
+            ["actor-panic", "actor-panic:x", "explode:1", "actor-stall:1", "features-loss:101"]
+        {
             assert!(Fault::parse(bad).expect_err(bad).contains("expected actor-panic"));
         }
     }

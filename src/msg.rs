@@ -31,7 +31,10 @@ pub struct Time {
 
 impl Time {
     pub fn from_nanos(ns: i64) -> Time {
-        Time { sec: ns.div_euclid(1_000_000_000) as i32, nanosec: ns.rem_euclid(1_000_000_000) as u32 }
+        Time {
+            sec: ns.div_euclid(1_000_000_000) as i32,
+            nanosec: ns.rem_euclid(1_000_000_000) as u32,
+        }
     }
 
     pub fn as_nanos(&self) -> i64 {
@@ -94,7 +97,13 @@ impl Float64MultiArray {
     /// A 1-d array with its layout filled in, as ros2_control's forward controllers expect.
     pub fn vector(label: &str, data: Vec<f64>) -> Self {
         let n = data.len() as u32;
-        Float64MultiArray { layout: MultiArrayLayout { dim: vec![MultiArrayDimension { label: label.into(), size: n, stride: n }], data_offset: 0 }, data }
+        Float64MultiArray {
+            layout: MultiArrayLayout {
+                dim: vec![MultiArrayDimension { label: label.into(), size: n, stride: n }],
+                data_offset: 0,
+            },
+            data,
+        }
     }
 }
 
@@ -188,7 +197,10 @@ pub struct Quaternion {
 impl From<&nalgebra::Isometry3<f64>> for Pose {
     fn from(t: &nalgebra::Isometry3<f64>) -> Pose {
         let (p, q) = (&t.translation, &t.rotation);
-        Pose { position: Point { x: p.x, y: p.y, z: p.z }, orientation: Quaternion { x: q.i, y: q.j, z: q.k, w: q.w } }
+        Pose {
+            position: Point { x: p.x, y: p.y, z: p.z },
+            orientation: Quaternion { x: q.i, y: q.j, z: q.k, w: q.w },
+        }
     }
 }
 
@@ -272,7 +284,8 @@ const CDR_LE: [u8; 4] = [0x00, 0x01, 0x00, 0x00];
 
 /// The bytes `rclpy.serialization.serialize_message` produces (encapsulation header + CDR).
 pub fn to_cdr<T: Serialize>(msg: &T) -> Result<Vec<u8>, String> {
-    let body = cdr_encoding::to_vec::<T, byteorder::LittleEndian>(msg).map_err(|e| e.to_string())?;
+    let body =
+        cdr_encoding::to_vec::<T, byteorder::LittleEndian>(msg).map_err(|e| e.to_string())?;
     Ok([CDR_LE.as_slice(), &body].concat())
 }
 
@@ -283,7 +296,9 @@ pub fn from_cdr<T: serde::de::DeserializeOwned>(bytes: &[u8]) -> Result<T, Strin
         Some(h) => return Err(format!("encapsulation {h:02x?} is not little-endian CDR")),
         None => return Err("shorter than the CDR header".into()),
     }
-    cdr_encoding::from_bytes::<T, byteorder::LittleEndian>(&bytes[4..]).map(|(v, _)| v).map_err(|e| e.to_string())
+    cdr_encoding::from_bytes::<T, byteorder::LittleEndian>(&bytes[4..])
+        .map(|(v, _)| v)
+        .map_err(|e| e.to_string())
 }
 
 #[cfg(test)]
@@ -307,6 +322,9 @@ mod tests {
         assert_eq!(&bytes[36..44], &1.0f64.to_le_bytes());
         assert_eq!(from_cdr::<JointState>(&bytes).expect("decodes"), m);
         assert!(from_cdr::<JointState>(&bytes[..30]).is_err());
-        assert!(from_cdr::<JointState>(&[0, 0, 0, 0]).is_err(), "big-endian header must be refused");
+        assert!(
+            from_cdr::<JointState>(&[0, 0, 0, 0]).is_err(),
+            "big-endian header must be refused"
+        );
     }
 }

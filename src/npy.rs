@@ -7,10 +7,14 @@ use std::path::Path;
 /// Write `data` (row-major, `shape`) as an f32 `.npy` file.
 pub fn write_f32(path: &Path, shape: &[usize], data: &[f32]) -> std::io::Result<()> {
     if shape.iter().product::<usize>() != data.len() {
-        return Err(std::io::Error::new(std::io::ErrorKind::InvalidInput, format!("npy shape {shape:?} does not match {} values", data.len())));
+        return Err(std::io::Error::new(
+            std::io::ErrorKind::InvalidInput,
+            format!("npy shape {shape:?} does not match {} values", data.len()),
+        ));
     }
     let dims: Vec<String> = shape.iter().map(|d| d.to_string()).collect();
-    let shape_text = if dims.len() == 1 { format!("({},)", dims[0]) } else { format!("({})", dims.join(", ")) };
+    let shape_text =
+        if dims.len() == 1 { format!("({},)", dims[0]) } else { format!("({})", dims.join(", ")) };
     let mut header = format!("{{'descr': '<f4', 'fortran_order': False, 'shape': {shape_text}, }}");
     // The magic, version and length take 10 bytes; the header ends in '\n' and pads to 64.
     let pad = 64 - (10 + header.len() + 1) % 64;
@@ -36,7 +40,9 @@ mod tests {
         let header_len = u16::from_le_bytes([bytes[8], bytes[9]]) as usize;
         assert_eq!((10 + header_len) % 64, 0);
         assert_eq!(bytes.len(), 10 + header_len + 24);
-        assert!(std::str::from_utf8(&bytes[10..10 + header_len]).expect("ascii").contains("'shape': (2, 3)"));
+        assert!(std::str::from_utf8(&bytes[10..10 + header_len])
+            .expect("ascii")
+            .contains("'shape': (2, 3)"));
         std::fs::remove_file(dir).ok();
     }
 }

@@ -77,11 +77,20 @@ fn draw(files: &[PathBuf], count: usize, pre: &mut Preprocessor) -> Result<Frame
         lengths.push(read(path)?.len());
     }
     let total: usize = lengths.iter().sum();
-    let wanted: Vec<usize> = if total <= count { (0..total).collect() } else { (0..count).map(|i| i * total / count).collect() };
+    let wanted: Vec<usize> = if total <= count {
+        (0..total).collect()
+    } else {
+        (0..count).map(|i| i * total / count).collect()
+    };
     if wanted.is_empty() {
-        return Err(QuantizeError::Demos(format!("the recordings {files:?} hold no steps to draw frames from")));
+        return Err(QuantizeError::Demos(format!(
+            "the recordings {files:?} hold no steps to draw frames from"
+        )));
     }
-    let (mut pixels, mut proprio) = (Vec::with_capacity(wanted.len() * 3 * 224 * 224), Vec::with_capacity(wanted.len() * PROPRIO_DIM));
+    let (mut pixels, mut proprio) = (
+        Vec::with_capacity(wanted.len() * 3 * 224 * 224),
+        Vec::with_capacity(wanted.len() * PROPRIO_DIM),
+    );
     let (mut first, mut next) = (0usize, 0usize);
     let mut episodes = Vec::new();
     for (path, &len) in files.iter().zip(&lengths) {
@@ -94,7 +103,9 @@ fn draw(files: &[PathBuf], count: usize, pre: &mut Preprocessor) -> Result<Frame
                 proprio.extend(step.proprio.to_vector());
                 next += 1;
             }
-            episodes.push(path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default());
+            episodes.push(
+                path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(),
+            );
         }
         first = end;
     }
@@ -121,7 +132,11 @@ fn sha256_f32(values: &[f32]) -> String {
 /// files): even-numbered episodes (in name order) calibrate, odd-numbered ones judge. A passing
 /// encoder is written to `dir/encoder.int8.pt` and recorded in `policy.toml`; a failing one is
 /// deleted and the error carries its figures.
-pub fn quantize_bundle(dir: &Path, demos: &[PathBuf], config: &QuantizeConfig) -> Result<QuantizeReport, QuantizeError> {
+pub fn quantize_bundle(
+    dir: &Path,
+    demos: &[PathBuf],
+    config: &QuantizeConfig,
+) -> Result<QuantizeReport, QuantizeError> {
     let policy = Policy::load(dir, Compute::cpu())?;
     let mut files = Vec::new();
     for d in demos {
@@ -134,8 +149,10 @@ pub fn quantize_bundle(dir: &Path, demos: &[PathBuf], config: &QuantizeConfig) -
             files.len()
         )));
     }
-    let (calibration_files, heldout_files): (Vec<_>, Vec<_>) = files.iter().cloned().enumerate().partition(|(i, _)| i % 2 == 0);
-    let unindex = |v: Vec<(usize, PathBuf)>| -> Vec<PathBuf> { v.into_iter().map(|(_, p)| p).collect() };
+    let (calibration_files, heldout_files): (Vec<_>, Vec<_>) =
+        files.iter().cloned().enumerate().partition(|(i, _)| i % 2 == 0);
+    let unindex =
+        |v: Vec<(usize, PathBuf)>| -> Vec<PathBuf> { v.into_iter().map(|(_, p)| p).collect() };
     let mut pre = Preprocessor::default();
     let calibration = draw(&unindex(calibration_files), config.calibration_frames, &mut pre)?;
     let heldout = draw(&unindex(heldout_files), config.heldout_frames, &mut pre)?;
@@ -145,7 +162,11 @@ pub fn quantize_bundle(dir: &Path, demos: &[PathBuf], config: &QuantizeConfig) -
 /// A benchmark bundle's int8 encoder (`mcr bench bundle --int8`), calibrated and judged on fixed
 /// synthetic frames (the reference batch and `frame`) with zero proprioception: it times the
 /// int8 path through `mcr run`; it says nothing of accuracy, and such a bundle never runs a robot.
-pub fn quantize_benchmark_bundle(dir: &Path, frame: &ImageFrame, python: &Path) -> Result<QuantizeReport, QuantizeError> {
+pub fn quantize_benchmark_bundle(
+    dir: &Path,
+    frame: &ImageFrame,
+    python: &Path,
+) -> Result<QuantizeReport, QuantizeError> {
     let policy = Policy::load(dir, Compute::cpu())?;
     let images = synthetic_frames(frame)?;
     let n = images.size()[0];
@@ -161,12 +182,21 @@ pub fn quantize_benchmark_bundle(dir: &Path, frame: &ImageFrame, python: &Path) 
 /// The reference batch and `frame`, preprocessed: `[5, 3, 224, 224]`.
 fn synthetic_frames(frame: &ImageFrame) -> Result<Tensor, QuantizeError> {
     let pixels = Preprocessor::default().run(frame).map_err(PolicyError::from)?;
-    Ok(Tensor::cat(&[encoder::reference_batch(), Tensor::from_slice(&pixels).view([1, 3, 224, 224])], 0))
+    Ok(Tensor::cat(
+        &[encoder::reference_batch(), Tensor::from_slice(&pixels).view([1, 3, 224, 224])],
+        0,
+    ))
 }
 
 /// Quantise `policy`'s encoder (the bundle in `dir`) on `calibration`, judge it on `heldout`, and
 /// write it into the bundle if it passes.
-fn quantize_into(dir: &Path, policy: &Policy, calibration: &Frames, heldout: &Frames, python: &Path) -> Result<QuantizeReport, QuantizeError> {
+fn quantize_into(
+    dir: &Path,
+    policy: &Policy,
+    calibration: &Frames,
+    heldout: &Frames,
+    python: &Path,
+) -> Result<QuantizeReport, QuantizeError> {
     let mut manifest = policy.manifest().clone();
     let encoder_file = dir.join(&manifest.encoder.file);
     let out = dir.join(INT8_FILE);
@@ -178,9 +208,20 @@ fn quantize_into(dir: &Path, policy: &Policy, calibration: &Frames, heldout: &Fr
     let mut refused = Vec::new();
     let (run, parity) = loop {
         let fp32_tail = refused.len();
-        let run = int8::quantize(&encoder_file, manifest.encoder.backbone, &calibration.images, fp32_tail, python, &candidate)?;
-        let judged = Encoder::load_int8(&candidate, manifest.encoder.backbone, policy.encoder().source().clone())
-            .and_then(|int8| policy.int8_parity(&int8, &heldout.images, &heldout.proprio));
+        let run = int8::quantize(
+            &encoder_file,
+            manifest.encoder.backbone,
+            &calibration.images,
+            fp32_tail,
+            python,
+            &candidate,
+        )?;
+        let judged = Encoder::load_int8(
+            &candidate,
+            manifest.encoder.backbone,
+            policy.encoder().source().clone(),
+        )
+        .and_then(|int8| policy.int8_parity(&int8, &heldout.images, &heldout.proprio));
         match judged {
             Ok(parity) if parity.passes() => break (run, parity),
             Ok(parity) if fp32_tail < MAX_FP32_TAIL => {
@@ -190,11 +231,16 @@ fn quantize_into(dir: &Path, policy: &Policy, calibration: &Frames, heldout: &Fr
             other => {
                 let _ = std::fs::remove_file(&candidate);
                 refused.push(other?);
-                return Err(QuantizeError::Guard { refused, calibration_frames, calibration_sha256: calibration.sha256.clone() });
+                return Err(QuantizeError::Guard {
+                    refused,
+                    calibration_frames,
+                    calibration_sha256: calibration.sha256.clone(),
+                });
             }
         }
     };
-    std::fs::rename(&candidate, &out).map_err(|e| PolicyError::Int8 { path: out.clone(), why: e.to_string() })?;
+    std::fs::rename(&candidate, &out)
+        .map_err(|e| PolicyError::Int8 { path: out.clone(), why: e.to_string() })?;
     let int8 = Int8Ref {
         file: INT8_FILE.into(),
         sha256: crate::weights::file_sha256(&out)?,
@@ -218,10 +264,21 @@ fn quantize_into(dir: &Path, policy: &Policy, calibration: &Frames, heldout: &Fr
 /// The int8 encoder of `source` (an encoder file, or generated weights of `backbone` when None)
 /// for timing: calibrated on the reference batch and `frame`, preprocessed. Its features are
 /// judged on the same frames (there is no head and no recording to judge by).
-pub fn for_benchmark(source: Option<&Path>, backbone: Backbone, frame: &ImageFrame, python: &Path) -> Result<(Encoder, Parity), QuantizeError> {
+pub fn for_benchmark(
+    source: Option<&Path>,
+    backbone: Backbone,
+    frame: &ImageFrame,
+    python: &Path,
+) -> Result<(Encoder, Parity), QuantizeError> {
     let dir = ScratchDir::new()?;
     let (file, of) = match source {
-        Some(path) => (path.to_owned(), EncoderSource::File { path: path.to_owned(), sha256: crate::weights::file_sha256(path)? }),
+        Some(path) => (
+            path.to_owned(),
+            EncoderSource::File {
+                path: path.to_owned(),
+                sha256: crate::weights::file_sha256(path)?,
+            },
+        ),
         None => {
             let path = dir.0.join("encoder.safetensors");
             encoder::write_generated(backbone, 0, &path)?;
@@ -242,9 +299,12 @@ struct ScratchDir(PathBuf);
 
 impl ScratchDir {
     fn new() -> Result<ScratchDir, QuantizeError> {
-        let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.subsec_nanos());
+        let nanos = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.subsec_nanos());
         let path = std::env::temp_dir().join(format!("mcr-int8-{}-{nanos}", std::process::id()));
-        std::fs::create_dir_all(&path).map_err(|e| QuantizeError::Demos(format!("cannot create {}: {e}", path.display())))?;
+        std::fs::create_dir_all(&path)
+            .map_err(|e| QuantizeError::Demos(format!("cannot create {}: {e}", path.display())))?;
         Ok(ScratchDir(path))
     }
 }

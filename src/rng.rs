@@ -92,7 +92,12 @@ pub mod fuzz {
 
     /// Run `target` on `cases` mutations spread over the seeds; a panic fails the test naming
     /// the case and saving its input. Returns (cases run, how many `target` accepted, slowest).
-    pub fn run(name: &str, seeds: &[Vec<u8>], cases: u64, mut target: impl FnMut(&[u8]) -> bool) -> (u64, u64, Duration) {
+    pub fn run(
+        name: &str,
+        seeds: &[Vec<u8>],
+        cases: u64,
+        mut target: impl FnMut(&[u8]) -> bool,
+    ) -> (u64, u64, Duration) {
         let mut rng = Rng::new(0x5EED ^ name.len() as u64);
         let (mut accepted, mut slowest) = (0, Duration::ZERO);
         for case in 0..cases {
@@ -103,12 +108,18 @@ pub mod fuzz {
                 Err(_) => {
                     let saved = std::env::temp_dir().join(format!("mcr-fuzz-{name}-{case}.bin"));
                     let _ = std::fs::write(&saved, &input);
-                    panic!("fuzz {name}: case {case} panicked; its input is in {}", saved.display());
+                    panic!(
+                        "fuzz {name}: case {case} panicked; its input is in {}",
+                        saved.display()
+                    );
                 }
             }
             slowest = slowest.max(started.elapsed());
         }
-        println!("fuzz {name}: {cases} cases, {accepted} accepted, slowest {:.1} ms", slowest.as_secs_f64() * 1e3);
+        println!(
+            "fuzz {name}: {cases} cases, {accepted} accepted, slowest {:.1} ms",
+            slowest.as_secs_f64() * 1e3
+        );
         (cases, accepted, slowest)
     }
 }

@@ -45,11 +45,20 @@ impl ServeStats {
     /// summary.
     pub fn summary_and_reset(&mut self) -> String {
         let timing = Percentiles::of(&self.latencies)
-            .map(|p| format!("arrival to send median {:.1} ms, p90 {:.1} ms", p.median_ms, p.p90_ms))
+            .map(|p| {
+                format!("arrival to send median {:.1} ms, p90 {:.1} ms", p.median_ms, p.p90_ms)
+            })
             .unwrap_or_else(|| "no frames".into());
         self.latencies.clear();
-        let lost = if self.lost_by_fault > 0 { format!(", {} lost by the injected fault", self.lost_by_fault) } else { String::new() };
-        format!("{} frames encoded, {} failed, {} dropped{lost}; {timing}", self.encoded, self.failed, self.dropped)
+        let lost = if self.lost_by_fault > 0 {
+            format!(", {} lost by the injected fault", self.lost_by_fault)
+        } else {
+            String::new()
+        };
+        format!(
+            "{} frames encoded, {} failed, {} dropped{lost}; {timing}",
+            self.encoded, self.failed, self.dropped
+        )
     }
 }
 
@@ -87,7 +96,11 @@ pub fn serve(
             Ok(f) => f,
             Err(e) => {
                 stats.failed += 1;
-                log.warn("encode", Instant::now(), &format!("frame stamped {stamp_ns} not encoded: {e}"));
+                log.warn(
+                    "encode",
+                    Instant::now(),
+                    &format!("frame stamped {stamp_ns} not encoded: {e}"),
+                );
                 continue;
             }
         };

@@ -7,7 +7,14 @@
 use nalgebra::{Rotation3, Vector3};
 
 /// UR5e joints, in the order mcr uses everywhere (the wire order is not guaranteed).
-pub const JOINT_NAMES: [&str; 6] = ["shoulder_pan_joint", "shoulder_lift_joint", "elbow_joint", "wrist_1_joint", "wrist_2_joint", "wrist_3_joint"];
+pub const JOINT_NAMES: [&str; 6] = [
+    "shoulder_pan_joint",
+    "shoulder_lift_joint",
+    "elbow_joint",
+    "wrist_1_joint",
+    "wrist_2_joint",
+    "wrist_3_joint",
+];
 
 /// Length of [`Proprio::to_vector`]: joints (6) + end-effector position (3) + rotation (6) + gripper (1).
 pub const PROPRIO_DIM: usize = 16;
@@ -166,7 +173,11 @@ impl Action {
             return None;
         }
         let f = |i: usize| f64::from(v[i]);
-        Some(Action { delta_position_m: Vector3::new(f(0), f(1), f(2)), delta_rotation_rad: Vector3::new(f(3), f(4), f(5)), gripper: f(6) })
+        Some(Action {
+            delta_position_m: Vector3::new(f(0), f(1), f(2)),
+            delta_rotation_rad: Vector3::new(f(3), f(4), f(5)),
+            gripper: f(6),
+        })
     }
 }
 
@@ -179,7 +190,10 @@ mod tests {
         let p = Proprio {
             joint_positions_rad: [0.1, 0.2, 0.3, 0.4, 0.5, 0.6],
             ee_position_m: Vector3::new(1.0, 2.0, 3.0),
-            base_from_ee: Rotation3::from_axis_angle(&Vector3::z_axis(), std::f64::consts::FRAC_PI_2),
+            base_from_ee: Rotation3::from_axis_angle(
+                &Vector3::z_axis(),
+                std::f64::consts::FRAC_PI_2,
+            ),
             gripper: 0.25,
         };
         let v = p.to_vector();
@@ -189,15 +203,23 @@ mod tests {
         assert_eq!(rot, vec![0.0, 1.0, 0.0, -1.0, 0.0, 0.0]);
         assert!((v[15] - 0.25).abs() < 1e-7);
         // The names say where each value sits.
-        let at = |name: &str| v[PROPRIO_NAMES.iter().position(|n| *n == name).expect("named")].round();
+        let at =
+            |name: &str| v[PROPRIO_NAMES.iter().position(|n| *n == name).expect("named")].round();
         assert_eq!(&PROPRIO_NAMES[..6], &JOINT_NAMES);
-        assert_eq!((at("ee_y"), at("ee_rot_r10"), at("ee_rot_r01"), at("ee_rot_r00")), (2.0, 1.0, -1.0, 0.0));
+        assert_eq!(
+            (at("ee_y"), at("ee_rot_r10"), at("ee_rot_r01"), at("ee_rot_r00")),
+            (2.0, 1.0, -1.0, 0.0)
+        );
         assert_eq!(PROPRIO_NAMES[15], "gripper");
     }
 
     #[test]
     fn action_round_trips_and_rejects_bad_vectors() {
-        let a = Action { delta_position_m: Vector3::new(0.01, -0.02, 0.0), delta_rotation_rad: Vector3::new(0.0, 0.1, 0.0), gripper: 1.0 };
+        let a = Action {
+            delta_position_m: Vector3::new(0.01, -0.02, 0.0),
+            delta_rotation_rad: Vector3::new(0.0, 0.1, 0.0),
+            gripper: 1.0,
+        };
         let back = Action::from_vector(&a.to_vector()).expect("valid");
         assert!((back.delta_position_m - a.delta_position_m).norm() < 1e-8);
         assert!(Action::from_vector(&[0.0; 6]).is_none());

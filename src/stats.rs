@@ -20,8 +20,15 @@ impl Percentiles {
         }
         let mut ms: Vec<f64> = samples.iter().map(|d| d.as_secs_f64() * 1e3).collect();
         ms.sort_by(f64::total_cmp);
-        let rank = |p: f64| ms[((p / 100.0 * ms.len() as f64).ceil() as usize).clamp(1, ms.len()) - 1];
-        Some(Percentiles { count: ms.len(), median_ms: rank(50.0), p90_ms: rank(90.0), p99_ms: rank(99.0), max_ms: ms[ms.len() - 1] })
+        let rank =
+            |p: f64| ms[((p / 100.0 * ms.len() as f64).ceil() as usize).clamp(1, ms.len()) - 1];
+        Some(Percentiles {
+            count: ms.len(),
+            median_ms: rank(50.0),
+            p90_ms: rank(90.0),
+            p99_ms: rank(99.0),
+            max_ms: ms[ms.len() - 1],
+        })
     }
 }
 

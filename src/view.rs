@@ -29,7 +29,9 @@ use std::sync::Arc;
 use nalgebra::{Isometry3, Vector3};
 
 use crate::config::CameraCalibration;
-use crate::control::runtime::{self, Directive, Finished, Hooks, Link, RealTime, RuntimeError, Tick};
+use crate::control::runtime::{
+    self, Directive, Finished, Hooks, Link, RealTime, RuntimeError, Tick,
+};
 use crate::control::{Actor, ControlStep, OutputSettings};
 use crate::robot::safety::{Clamps, Workspace};
 use crate::ros::RosLink;
@@ -71,7 +73,8 @@ impl Target {
     pub fn for_episode(&self, name: &str, several: bool) -> Target {
         match self {
             Target::Save(path) if several => {
-                let stem = path.file_stem().map_or_else(String::new, |s| s.to_string_lossy().into_owned());
+                let stem =
+                    path.file_stem().map_or_else(String::new, |s| s.to_string_lossy().into_owned());
                 Target::Save(path.with_file_name(format!("{stem}-{name}.rrd")))
             }
             _ => self.clone(),
@@ -198,7 +201,12 @@ const QUEUE: usize = 16;
 impl View {
     /// Open a view named `name` on `target`, with the static scene drawn, and with `attention`
     /// drawn over the crop of each new frame.
-    pub fn open(target: &Target, name: &str, scene: &Scene, attention: Option<SharedAttention>) -> Result<View, ViewError> {
+    pub fn open(
+        target: &Target,
+        name: &str,
+        scene: &Scene,
+        attention: Option<SharedAttention>,
+    ) -> Result<View, ViewError> {
         let (tx, rx) = crossbeam_channel::bounded(QUEUE);
         let (opened_tx, opened) = crossbeam_channel::bounded(1);
         let (target_, name, scene) = (target.clone(), name.to_string(), scene.clone());
@@ -222,7 +230,10 @@ impl View {
                 logger.run(&rx)
             })
             .map_err(|e| ViewError::Open { target: target.clone(), why: e.to_string() })?;
-        let gone = || ViewError::Open { target: target.clone(), why: "the view's thread ended before opening it".into() };
+        let gone = || ViewError::Open {
+            target: target.clone(),
+            why: "the view's thread ended before opening it".into(),
+        };
         opened.recv().map_err(|_| gone())??;
         Ok(View {
             tx,
@@ -248,11 +259,17 @@ impl View {
 
     /// Something that happened at `stamp_ns` (wall clock), at the newest step.
     pub fn event(&self, stamp_ns: i64, level: Level, text: impl Into<String>) {
-        self.offer(Entry::Event { step: self.step.load(Ordering::Relaxed), stamp_ns, level, text: text.into() });
+        self.offer(Entry::Event {
+            step: self.step.load(Ordering::Relaxed),
+            stamp_ns,
+            level,
+            text: text.into(),
+        });
     }
 
     fn offer(&self, entry: Entry) {
-        let sent = if self.waits { self.tx.send(entry).is_ok() } else { self.tx.try_send(entry).is_ok() };
+        let sent =
+            if self.waits { self.tx.send(entry).is_ok() } else { self.tx.try_send(entry).is_ok() };
         if !sent {
             self.dropped.fetch_add(1, Ordering::Relaxed);
         }
@@ -271,7 +288,9 @@ impl View {
         let _ = tx.send(Entry::Close);
         let handle = thread.lock().unwrap_or_else(std::sync::PoisonError::into_inner).take();
         match handle {
-            Some(h) => h.join().unwrap_or_else(|_| Err(ViewError::Log("the view's thread panicked".into()))),
+            Some(h) => h
+                .join()
+                .unwrap_or_else(|_| Err(ViewError::Log("the view's thread panicked".into()))),
             None => Ok(()),
         }
     }
@@ -312,7 +331,12 @@ pub fn run_viewed<'l, A: Actor, H: Hooks<A, RealTime<'l>>>(
 impl<A: Actor, L: Link, H: Hooks<A, L>> Hooks<A, L> for Viewed<'_, H> {
     type Error = H::Error;
 
-    fn before_step(&mut self, now: std::time::Instant, actor: &mut A, link: &mut L) -> Result<Directive, H::Error> {
+    fn before_step(
+        &mut self,
+        now: std::time::Instant,
+        actor: &mut A,
+        link: &mut L,
+    ) -> Result<Directive, H::Error> {
         let directive = self.inner.before_step(now, actor, link)?;
         let said = match directive {
             Directive::EmergencyStop => Some((Level::Error, "EMERGENCY STOP by the operator")),
@@ -349,7 +373,11 @@ impl<A: Actor, L: Link, H: Hooks<A, L>> Hooks<A, L> for Viewed<'_, H> {
             gripper: None,
             object: self.object,
             action: o.action,
-            command: moving.then_some((o.command.linear_m_s, o.command.angular_rad_s, o.command.gripper)),
+            command: moving.then_some((
+                o.command.linear_m_s,
+                o.command.angular_rad_s,
+                o.command.gripper,
+            )),
             clamps: o.command.clamps,
             hold,
             image_age_ms: o.image_age.map(ms),
@@ -399,12 +427,20 @@ mod sink {
             let opened = match target {
                 Target::Spawn => builder.spawn().map_err(|e| e.to_string()),
                 Target::Connect(None) => builder.connect_grpc().map_err(|e| e.to_string()),
-                Target::Connect(Some(url)) => builder.connect_grpc_opts(url.clone()).map_err(|e| e.to_string()),
+                Target::Connect(Some(url)) => {
+                    builder.connect_grpc_opts(url.clone()).map_err(|e| e.to_string())
+                }
                 Target::Save(path) => builder.save(path).map_err(|e| e.to_string()),
                 Target::Serve => builder.serve_grpc().map_err(|e| e.to_string()),
             };
             let rec = opened.map_err(|why| ViewError::Open { target: target.clone(), why })?;
-            let logger = Logger { rec, scene: scene.clone(), last_frame_seq: None, crop: Default::default(), attention: None };
+            let logger = Logger {
+                rec,
+                scene: scene.clone(),
+                last_frame_seq: None,
+                crop: Default::default(),
+                attention: None,
+            };
             logger.draw_scene()?;
             Ok(logger)
         }
@@ -417,7 +453,9 @@ mod sink {
             for entry in rx {
                 match entry {
                     Entry::Step(s) => self.step(&s)?,
-                    Entry::Event { step, stamp_ns, level, text } => self.event(step, stamp_ns, level, &text)?,
+                    Entry::Event { step, stamp_ns, level, text } => {
+                        self.event(step, stamp_ns, level, &text)?
+                    }
                     Entry::Close => break,
                 }
             }
@@ -432,17 +470,36 @@ mod sink {
         fn draw_scene(&self) -> Result<(), ViewError> {
             let rec = &self.rec;
             rec.log_static("world", &rerun::ViewCoordinates::RIGHT_HAND_Z_UP()).map_err(failed)?;
-            rec.log_static("encoder/crop/mask", &rerun::AnnotationContext::new([(1, "gripper and task objects", rerun::Rgba32::from_rgb(40, 255, 40))]))
-                .map_err(failed)?;
+            rec.log_static(
+                "encoder/crop/mask",
+                &rerun::AnnotationContext::new([(
+                    1,
+                    "gripper and task objects",
+                    rerun::Rgba32::from_rgb(40, 255, 40),
+                )]),
+            )
+            .map_err(failed)?;
             for (path, names) in SERIES {
-                rec.log_static(path, &rerun::SeriesLines::new().with_names(names.iter().copied())).map_err(failed)?;
+                rec.log_static(path, &rerun::SeriesLines::new().with_names(names.iter().copied()))
+                    .map_err(failed)?;
             }
             let w = &self.scene.workspace;
-            let centre = [(w.min_m[0] + w.max_m[0]) / 2.0, (w.min_m[1] + w.max_m[1]) / 2.0, (w.min_m[2] + w.max_m[2]) / 2.0].map(|v| v as f32);
-            let half = [(w.max_m[0] - w.min_m[0]) / 2.0, (w.max_m[1] - w.min_m[1]) / 2.0, (w.max_m[2] - w.min_m[2]) / 2.0].map(|v| v as f32);
+            let centre = [
+                (w.min_m[0] + w.max_m[0]) / 2.0,
+                (w.min_m[1] + w.max_m[1]) / 2.0,
+                (w.min_m[2] + w.max_m[2]) / 2.0,
+            ]
+            .map(|v| v as f32);
+            let half = [
+                (w.max_m[0] - w.min_m[0]) / 2.0,
+                (w.max_m[1] - w.min_m[1]) / 2.0,
+                (w.max_m[2] - w.min_m[2]) / 2.0,
+            ]
+            .map(|v| v as f32);
             rec.log_static(
                 "world/workspace",
-                &rerun::Boxes3D::from_centers_and_half_sizes([centre], [half]).with_labels(["workspace (flange and fingertips)"]),
+                &rerun::Boxes3D::from_centers_and_half_sizes([centre], [half])
+                    .with_labels(["workspace (flange and fingertips)"]),
             )
             .map_err(failed)?;
             let c = &self.scene.camera;
@@ -462,10 +519,13 @@ mod sink {
             .map_err(failed)?;
             rec.log_static(
                 "world/camera/image",
-                &rerun::Pinhole::from_focal_length_and_resolution([c.fx as f32, c.fy as f32], [c.width as f32, c.height as f32])
-                    .with_principal_point([c.cx as f32, c.cy as f32])
-                    .with_camera_xyz(rerun::components::ViewCoordinates::RDF)
-                    .with_image_plane_distance(0.2),
+                &rerun::Pinhole::from_focal_length_and_resolution(
+                    [c.fx as f32, c.fy as f32],
+                    [c.width as f32, c.height as f32],
+                )
+                .with_principal_point([c.cx as f32, c.cy as f32])
+                .with_camera_xyz(rerun::components::ViewCoordinates::RDF)
+                .with_image_plane_distance(0.2),
             )
             .map_err(failed)
         }
@@ -480,7 +540,13 @@ mod sink {
             self.rec.log(path, &rerun::Scalars::new(values.iter().copied())).map_err(failed)
         }
 
-        pub fn event(&self, step: u64, stamp_ns: i64, level: Level, text: &str) -> Result<(), ViewError> {
+        pub fn event(
+            &self,
+            step: u64,
+            stamp_ns: i64,
+            level: Level,
+            text: &str,
+        ) -> Result<(), ViewError> {
             self.at(step, stamp_ns);
             let level = match level {
                 Level::Info => rerun::TextLogLevel::INFO,
@@ -506,14 +572,22 @@ mod sink {
             if let Some(q) = &s.joints {
                 self.arm(q, s.command.as_ref().map(|c| c.0))?;
                 self.series("proprio/joints", q)?;
-                self.series("proprio/flange", crate::robot::kinematics::forward(q).translation.vector.as_slice())?;
+                self.series(
+                    "proprio/flange",
+                    crate::robot::kinematics::forward(q).translation.vector.as_slice(),
+                )?;
             }
             if let Some(g) = s.gripper {
                 self.series("proprio/gripper", &[g])?;
             }
             if let Some(p) = s.object {
                 self.rec
-                    .log("world/object", &rerun::Points3D::new([p.map(|v| v as f32)]).with_radii([0.02f32]).with_labels(["task object"]))
+                    .log(
+                        "world/object",
+                        &rerun::Points3D::new([p.map(|v| v as f32)])
+                            .with_radii([0.02f32])
+                            .with_labels(["task object"]),
+                    )
                     .map_err(failed)?;
             }
             if let Some(a) = &s.action {
@@ -534,9 +608,15 @@ mod sink {
                 (s.clamps.joint_limit, "joint limit"),
                 (s.clamps.singularity, "singularity"),
             ];
-            let clamped: Vec<&str> = clamps.iter().filter(|(on, _)| *on).map(|(_, name)| *name).collect();
+            let clamped: Vec<&str> =
+                clamps.iter().filter(|(on, _)| *on).map(|(_, name)| *name).collect();
             if !clamped.is_empty() {
-                self.event(s.step, s.stamp_ns, Level::Info, &format!("the safety filter clamped: {}", clamped.join(", ")))?;
+                self.event(
+                    s.step,
+                    s.stamp_ns,
+                    Level::Info,
+                    &format!("the safety filter clamped: {}", clamped.join(", ")),
+                )?;
             }
             if let Some((kind, why)) = &s.hold {
                 self.event(s.step, s.stamp_ns, Level::Warn, &format!("hold ({kind}): {why}"))?;
@@ -548,29 +628,51 @@ mod sink {
         }
 
         /// The frame as JPEG in the camera's pinhole, and the crop the encoder sees.
-        fn frame(&mut self, frame: &ImageFrame, recorded_jpeg: Option<&[u8]>) -> Result<(), ViewError> {
+        fn frame(
+            &mut self,
+            frame: &ImageFrame,
+            recorded_jpeg: Option<&[u8]>,
+        ) -> Result<(), ViewError> {
             let rgb = crate::policy::preprocess::to_packed_rgb(frame).map_err(failed)?;
             let jpeg = match recorded_jpeg {
                 Some(bytes) => bytes.to_vec(),
                 None => {
                     let mut jpeg = Vec::new();
                     jpeg_encoder::Encoder::new(&mut jpeg, 85)
-                        .encode(&rgb, frame.width as u16, frame.height as u16, jpeg_encoder::ColorType::Rgb)
+                        .encode(
+                            &rgb,
+                            frame.width as u16,
+                            frame.height as u16,
+                            jpeg_encoder::ColorType::Rgb,
+                        )
                         .map_err(failed)?;
                     jpeg
                 }
             };
-            self.rec.log("world/camera/image", &rerun::EncodedImage::from_file_contents(jpeg).with_media_type(rerun::MediaType::JPEG)).map_err(failed)?;
+            self.rec
+                .log(
+                    "world/camera/image",
+                    &rerun::EncodedImage::from_file_contents(jpeg)
+                        .with_media_type(rerun::MediaType::JPEG),
+                )
+                .map_err(failed)?;
             let crop = self.crop.crop_rgb(frame.width, frame.height, &rgb).map_err(failed)?;
-            self.rec.log("encoder/crop", &rerun::Image::from_rgb24(crop.rgb, [crop.width, crop.height])).map_err(failed)?;
+            self.rec
+                .log("encoder/crop", &rerun::Image::from_rgb24(crop.rgb, [crop.width, crop.height]))
+                .map_err(failed)?;
             let Some(attention) = &self.attention else { return Ok(()) };
-            let heat = attention.lock().unwrap_or_else(std::sync::PoisonError::into_inner).heatmap(frame);
+            let heat =
+                attention.lock().unwrap_or_else(std::sync::PoisonError::into_inner).heatmap(frame);
             match heat {
                 Ok(heat) => self.heatmap(&heat),
                 // The picture lacks its overlay; the loop and the rest of the view go on.
                 Err(why) => self
                     .rec
-                    .log("events", &rerun::TextLog::new(format!("no Grad-CAM for this frame: {why}")).with_level(rerun::TextLogLevel::WARN))
+                    .log(
+                        "events",
+                        &rerun::TextLog::new(format!("no Grad-CAM for this frame: {why}"))
+                            .with_level(rerun::TextLogLevel::WARN),
+                    )
                     .map_err(failed),
             }
         }
@@ -579,22 +681,44 @@ mod sink {
         pub fn heatmap(&self, heat: &[f32]) -> Result<(), ViewError> {
             let side = crate::policy::preprocess::CROP;
             if heat.len() != (side * side) as usize {
-                return Err(ViewError::Log(format!("a heat map must be {side}² values, not {}", heat.len())));
+                return Err(ViewError::Log(format!(
+                    "a heat map must be {side}² values, not {}",
+                    heat.len()
+                )));
             }
-            let rgba: Vec<u8> = heat.iter().flat_map(|h| [255, 0, 0, (h.clamp(0.0, 1.0) * 0.6 * 255.0) as u8]).collect();
-            self.rec.log("encoder/crop/gradcam", &rerun::Image::from_rgba32(rgba, [side, side]).with_draw_order(1.0)).map_err(failed)
+            let rgba: Vec<u8> = heat
+                .iter()
+                .flat_map(|h| [255, 0, 0, (h.clamp(0.0, 1.0) * 0.6 * 255.0) as u8])
+                .collect();
+            self.rec
+                .log(
+                    "encoder/crop/gradcam",
+                    &rerun::Image::from_rgba32(rgba, [side, side]).with_draw_order(1.0),
+                )
+                .map_err(failed)
         }
 
         /// A mask over the crop, as class 1 of the annotation context.
         pub fn mask(&self, mask: &[bool]) -> Result<(), ViewError> {
             let side = crate::policy::preprocess::CROP;
             let classes: Vec<u8> = mask.iter().map(|&m| u8::from(m)).collect();
-            let format = rerun::datatypes::ImageFormat::segmentation([side, side], rerun::datatypes::ChannelDatatype::U8);
-            let image = rerun::SegmentationImage::new(classes, format).with_opacity(0.35).with_draw_order(2.0);
+            let format = rerun::datatypes::ImageFormat::segmentation(
+                [side, side],
+                rerun::datatypes::ChannelDatatype::U8,
+            );
+            let image = rerun::SegmentationImage::new(classes, format)
+                .with_opacity(0.35)
+                .with_draw_order(2.0);
             self.rec.log("encoder/crop/mask", &image).map_err(failed)
         }
 
-        pub fn series_at(&self, path: &str, step: u64, stamp_ns: i64, values: &[f64]) -> Result<(), ViewError> {
+        pub fn series_at(
+            &self,
+            path: &str,
+            step: u64,
+            stamp_ns: i64,
+            values: &[f64],
+        ) -> Result<(), ViewError> {
             self.at(step, stamp_ns);
             self.series(path, values)
         }
@@ -604,13 +728,20 @@ mod sink {
             let frames = crate::robot::kinematics::joint_frames(q);
             let flange: Isometry3<f64> = frames[6];
             let tips = flange * nalgebra::Point3::new(0.0, 0.0, self.scene.workspace.tool_length_m);
-            let mut points: Vec<[f32; 3]> = frames.iter().map(|f| f.translation.vector.map(|v| v as f32).into()).collect();
+            let mut points: Vec<[f32; 3]> =
+                frames.iter().map(|f| f.translation.vector.map(|v| v as f32).into()).collect();
             points.push(tips.coords.map(|v| v as f32).into());
-            self.rec.log("world/arm", &rerun::LineStrips3D::new([points.clone()]).with_radii([0.01f32])).map_err(failed)?;
-            self.rec.log("world/arm/frames", &rerun::Points3D::new(points).with_radii([0.015f32])).map_err(failed)?;
+            self.rec
+                .log("world/arm", &rerun::LineStrips3D::new([points.clone()]).with_radii([0.01f32]))
+                .map_err(failed)?;
+            self.rec
+                .log("world/arm/frames", &rerun::Points3D::new(points).with_radii([0.015f32]))
+                .map_err(failed)?;
             let origin: [f32; 3] = flange.translation.vector.map(|v| v as f32).into();
             let v: [f32; 3] = linear.unwrap_or_else(Vector3::zeros).map(|v| v as f32).into();
-            self.rec.log("world/command", &rerun::Arrows3D::from_vectors([v]).with_origins([origin])).map_err(failed)
+            self.rec
+                .log("world/command", &rerun::Arrows3D::from_vectors([v]).with_origins([origin]))
+                .map_err(failed)
         }
     }
 }
@@ -666,18 +797,33 @@ use sink::Logger;
 /// Draw recorded episodes into one recording each, on `target` (`mcr view`): the frames (JPEGs
 /// as recorded, not encoded again), the proprioception and the recorded actions, with the start
 /// (task, operator, seed) and the verdict as events. Returns the steps drawn per episode.
-pub fn recorded(episodes: &[crate::record::Episode], target: &Target, scene: &Scene) -> Result<Vec<usize>, ViewError> {
+pub fn recorded(
+    episodes: &[crate::record::Episode],
+    target: &Target,
+    scene: &Scene,
+) -> Result<Vec<usize>, ViewError> {
     let mut drawn = Vec::new();
     for (i, e) in episodes.iter().enumerate() {
-        let name = e.path.file_stem().map_or_else(|| format!("episode {i}"), |s| s.to_string_lossy().into_owned());
+        let name = e
+            .path
+            .file_stem()
+            .map_or_else(|| format!("episode {i}"), |s| s.to_string_lossy().into_owned());
         let target = target.for_episode(&name, episodes.len() > 1);
         let steps = e.steps().map_err(|err| ViewError::Log(err.to_string()))?;
         let jpegs = e.jpeg_frames().map_err(|err| ViewError::Log(err.to_string()))?;
         let mut logger = Logger::open(&target, &name, scene)?;
         let meta = &e.meta;
         let seed = meta.seed.map_or_else(|| "none".to_owned(), |s| s.to_string());
-        let (first_ns, last_ns) = (steps.first().map_or(0, |s| s.log_ns as i64), steps.last().map_or(0, |s| s.log_ns as i64));
-        logger.event(0, first_ns, Level::Info, &format!("episode start: {}, {:?} operator, seed {seed}", meta.task, meta.operator))?;
+        let (first_ns, last_ns) = (
+            steps.first().map_or(0, |s| s.log_ns as i64),
+            steps.last().map_or(0, |s| s.log_ns as i64),
+        );
+        logger.event(
+            0,
+            first_ns,
+            Level::Info,
+            &format!("episode start: {}, {:?} operator, seed {seed}", meta.task, meta.operator),
+        )?;
         for (n, s) in steps.iter().enumerate() {
             logger.step(&StepView {
                 step: n as u64,
@@ -694,7 +840,12 @@ pub fn recorded(episodes: &[crate::record::Episode], target: &Target, scene: &Sc
             Some(false) => "failed",
             None => "no verdict",
         };
-        logger.event(steps.len().saturating_sub(1) as u64, last_ns, Level::Info, &format!("episode end: {verdict}"))?;
+        logger.event(
+            steps.len().saturating_sub(1) as u64,
+            last_ns,
+            Level::Info,
+            &format!("episode end: {verdict}"),
+        )?;
         logger.finish()?;
         drawn.push(steps.len());
     }
@@ -729,11 +880,21 @@ impl CentricityView {
         let step = self.next;
         self.next += 1;
         let stamp_ns = crate::wire::wall_ns();
-        self.logger.step(&StepView { step, stamp_ns, frame: Some(Frame::Recorded(scored.frame.clone(), None)), ..StepView::default() })?;
+        self.logger.step(&StepView {
+            step,
+            stamp_ns,
+            frame: Some(Frame::Recorded(scored.frame.clone(), None)),
+            ..StepView::default()
+        })?;
         self.logger.heatmap(scored.heatmap)?;
         self.logger.mask(scored.mask)?;
         self.logger.series_at("centricity/jaccard", step, stamp_ns, &[scored.jaccard])?;
-        self.logger.event(step, stamp_ns, Level::Info, &format!("{}: Jaccard {:.3}", scored.episode, scored.jaccard))
+        self.logger.event(
+            step,
+            stamp_ns,
+            Level::Info,
+            &format!("{}: Jaccard {:.3}", scored.episode, scored.jaccard),
+        )
     }
 
     pub fn finish(self) -> Result<(), ViewError> {
@@ -751,10 +912,16 @@ mod tests {
         let mut nice = Vec::new();
         for task in std::fs::read_dir("/proc/self/task").expect("/proc/self/task") {
             let dir = task.expect("task").path();
-            let (Ok(comm), Ok(stat)) = (std::fs::read_to_string(dir.join("comm")), std::fs::read_to_string(dir.join("stat"))) else { continue };
+            let (Ok(comm), Ok(stat)) = (
+                std::fs::read_to_string(dir.join("comm")),
+                std::fs::read_to_string(dir.join("stat")),
+            ) else {
+                continue;
+            };
             if comm.trim_end() == name {
                 // After the parenthesised name: state is field 3, nice field 19.
-                let fields: Vec<&str> = stat[stat.rfind(')').expect("comm in stat") + 2..].split(' ').collect();
+                let fields: Vec<&str> =
+                    stat[stat.rfind(')').expect("comm in stat") + 2..].split(' ').collect();
                 nice.push(fields[16].parse().expect("nice"));
             }
         }
@@ -764,17 +931,26 @@ mod tests {
     #[test]
     fn the_view_logs_at_the_lowest_priority_and_leaves_its_caller_alone() {
         let repo = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
-        let workspace: Workspace = crate::config::read_toml(&repo.join("calib/workspace.toml")).expect("workspace");
-        let camera: CameraCalibration = crate::config::read_toml(&repo.join("calib/d435i.toml")).expect("camera");
+        let workspace: Workspace =
+            crate::config::read_toml(&repo.join("calib/workspace.toml")).expect("workspace");
+        let camera: CameraCalibration =
+            crate::config::read_toml(&repo.join("calib/d435i.toml")).expect("camera");
         let file = std::env::temp_dir().join(format!("mcr-view-nice-{}.rrd", std::process::id()));
-        let caller = rustix::process::getpriority_process(Some(rustix::thread::gettid())).expect("getpriority");
-        let view = View::open(&Target::Save(file.clone()), "nice", &Scene::new(&workspace, &camera), None).expect("open");
+        let caller = rustix::process::getpriority_process(Some(rustix::thread::gettid()))
+            .expect("getpriority");
+        let view =
+            View::open(&Target::Save(file.clone()), "nice", &Scene::new(&workspace, &camera), None)
+                .expect("open");
         let nice = nice_of("mcr-view");
         view.close().expect("close");
         let _ = std::fs::remove_file(&file);
-        assert!(!nice.is_empty() && nice.iter().all(|&n| n == 19), "the view's threads run at nice {nice:?}, not 19");
+        assert!(
+            !nice.is_empty() && nice.iter().all(|&n| n == 19),
+            "the view's threads run at nice {nice:?}, not 19"
+        );
         assert_eq!(
-            rustix::process::getpriority_process(Some(rustix::thread::gettid())).expect("getpriority"),
+            rustix::process::getpriority_process(Some(rustix::thread::gettid()))
+                .expect("getpriority"),
             caller,
             "opening a view changed its caller's priority"
         );

@@ -44,7 +44,10 @@ pub enum Outbound {
 
 /// Wall-clock nanoseconds since the Unix epoch, for message stamps (0 if the clock is before it).
 pub fn wall_ns() -> i64 {
-    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos() as i64).unwrap_or(0)
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_nanos() as i64)
+        .unwrap_or(0)
 }
 
 /// Log times for recordings: the wall clock as it read the first time this was called, moved on

@@ -13,7 +13,10 @@ use mcr::policy::{self, Compute, Encoder, Head, Manifest, Policy, Precision, Sta
 use mcr::spaces::{ImageFrame, Observation, Proprio, Sight};
 use mcr::stats::Percentiles;
 
-use crate::cli::{BenchBundleArgs, BenchLoopArgs, BenchPolicyArgs, BenchRecordArgs, BenchSimArgs, BenchTrainArgs, TriggerArg};
+use crate::cli::{
+    BenchBundleArgs, BenchLoopArgs, BenchPolicyArgs, BenchRecordArgs, BenchSimArgs, BenchTrainArgs,
+    TriggerArg,
+};
 
 #[derive(Serialize)]
 struct PolicyBench {
@@ -43,7 +46,11 @@ fn test_frame() -> ImageFrame {
     for y in 0..h {
         for x in 0..w {
             let block = ((x / 40 + y / 40) % 2) as u8 * 60;
-            data.extend([(x * 255 / w) as u8 ^ block, (y * 255 / h) as u8, block.wrapping_add((x + y) as u8)]);
+            data.extend([
+                (x * 255 / w) as u8 ^ block,
+                (y * 255 / h) as u8,
+                block.wrapping_add((x + y) as u8),
+            ]);
         }
     }
     ImageFrame::rgb8(w, h, data)
@@ -70,7 +77,8 @@ fn build_policy(
 ) -> anyhow::Result<Policy> {
     let encoder = match encoder_file {
         _ if compute.precision == Precision::Int8 => {
-            let (encoder, parity) = mcr::quantize::for_benchmark(encoder_file, backbone, &test_frame(), python)?;
+            let (encoder, parity) =
+                mcr::quantize::for_benchmark(encoder_file, backbone, &test_frame(), python)?;
             println!("int8 encoder calibrated on synthetic frames (timing only); against fp32 on those {parity}");
             encoder
         }
@@ -102,9 +110,12 @@ pub fn bundle(args: &BenchBundleArgs) -> anyhow::Result<()> {
 
 fn write_bundle(args: &BenchBundleArgs) -> anyhow::Result<()> {
     let encoder_path = match &args.encoder {
-        Some(path) => std::fs::canonicalize(path).with_context(|| format!("encoder {}", path.display()))?,
+        Some(path) => {
+            std::fs::canonicalize(path).with_context(|| format!("encoder {}", path.display()))?
+        }
         None => {
-            std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+            std::fs::create_dir_all(&args.out)
+                .with_context(|| format!("creating {}", args.out.display()))?;
             let path = args.out.join("encoder.safetensors");
             mcr::policy::encoder::write_generated(args.backbone, args.seed, &path)?;
             path
@@ -112,7 +123,8 @@ fn write_bundle(args: &BenchBundleArgs) -> anyhow::Result<()> {
     };
     let encoder = Encoder::load(&encoder_path, Compute::cpu())?;
     let backbone = encoder.backbone();
-    let file = if args.encoder.is_some() { encoder_path.clone() } else { "encoder.safetensors".into() };
+    let file =
+        if args.encoder.is_some() { encoder_path.clone() } else { "encoder.safetensors".into() };
     let encoder_ref = EncoderRef::new(file, mcr::weights::file_sha256(&encoder_path)?, backbone);
     let mut normalization = Normalization::identity();
     normalization.action_std = DEMO_ACTION_STD.to_vec();
@@ -121,9 +133,17 @@ fn write_bundle(args: &BenchBundleArgs) -> anyhow::Result<()> {
     tch::manual_seed(args.seed);
     let head = Head::new(manifest.head_dims(), tch::Device::Cpu);
     Policy::new(manifest, encoder, head)?.save(&args.out)?;
-    println!("{}: a {backbone} benchmark policy at {} Hz (random head; never on a robot)", args.out.display(), args.rate_hz);
+    println!(
+        "{}: a {backbone} benchmark policy at {} Hz (random head; never on a robot)",
+        args.out.display(),
+        args.rate_hz
+    );
     if args.int8 {
-        let report = mcr::quantize::quantize_benchmark_bundle(&args.out, &test_frame(), &args.python.python)?;
+        let report = mcr::quantize::quantize_benchmark_bundle(
+            &args.out,
+            &test_frame(),
+            &args.python.python,
+        )?;
         println!(
             "with an int8 encoder ({} fp32 block(s) at the end) calibrated and judged on synthetic frames: {}",
             report.int8.fp32_tail_blocks, report.parity
@@ -139,15 +159,27 @@ pub fn policy(args: &BenchPolicyArgs) -> anyhow::Result<()> {
     let mut source = String::new();
     let mut backbone = String::new();
     for &asked in &args.precision {
-        let mut policy = build_policy(args.encoder.as_deref(), args.backbone, Compute::new(device, asked), 10.0, &args.python.python)?;
+        let mut policy = build_policy(
+            args.encoder.as_deref(),
+            args.backbone,
+            Compute::new(device, asked),
+            10.0,
+            &args.python.python,
+        )?;
         // What `auto` resolved to is what ran.
         let precision = policy.encoder().precision();
         if results.is_empty() {
             source = policy.encoder().source().to_string();
             backbone = policy.encoder().backbone().to_string();
             println!("mcr bench policy: {backbone}, {source}");
-            println!("device {device:?}, 640x480 rgb8 frame, batch 1, {} timed runs after {} warm-up", args.runs, args.warmup);
-            println!("{:>9} {:>7}  {:<10} {:>9} {:>9} {:>9} {:>9}", "precision", "threads", "stage", "median", "p90", "p99", "max");
+            println!(
+                "device {device:?}, 640x480 rgb8 frame, batch 1, {} timed runs after {} warm-up",
+                args.runs, args.warmup
+            );
+            println!(
+                "{:>9} {:>7}  {:<10} {:>9} {:>9} {:>9} {:>9}",
+                "precision", "threads", "stage", "median", "p90", "p99", "max"
+            );
         }
         for &threads in &args.threads {
             policy::set_threads(threads);
@@ -158,7 +190,10 @@ pub fn policy(args: &BenchPolicyArgs) -> anyhow::Result<()> {
             for _ in 0..args.runs {
                 times.push(policy.act_timed(&obs)?.1);
             }
-            let pick = |f: fn(&StageTimes) -> Duration| Percentiles::of(&times.iter().map(f).collect::<Vec<_>>()).context("--runs must be at least 1");
+            let pick = |f: fn(&StageTimes) -> Duration| {
+                Percentiles::of(&times.iter().map(f).collect::<Vec<_>>())
+                    .context("--runs must be at least 1")
+            };
             let r = RunResult {
                 precision,
                 threads,
@@ -167,17 +202,38 @@ pub fn policy(args: &BenchPolicyArgs) -> anyhow::Result<()> {
                 head: pick(|t| t.head)?,
                 total: pick(StageTimes::total)?,
             };
-            for (stage, p) in [("preprocess", &r.preprocess), ("encoder", &r.encoder), ("head", &r.head), ("total", &r.total)] {
-                let name = if asked == precision { format!("{precision:?}") } else { format!("{asked:?}:{precision:?}") }.to_lowercase();
-                println!("{name:>9} {threads:>7}  {stage:<10} {:>7.2}ms {:>7.2}ms {:>7.2}ms {:>7.2}ms", p.median_ms, p.p90_ms, p.p99_ms, p.max_ms);
+            for (stage, p) in [
+                ("preprocess", &r.preprocess),
+                ("encoder", &r.encoder),
+                ("head", &r.head),
+                ("total", &r.total),
+            ] {
+                let name = if asked == precision {
+                    format!("{precision:?}")
+                } else {
+                    format!("{asked:?}:{precision:?}")
+                }
+                .to_lowercase();
+                println!(
+                    "{name:>9} {threads:>7}  {stage:<10} {:>7.2}ms {:>7.2}ms {:>7.2}ms {:>7.2}ms",
+                    p.median_ms, p.p90_ms, p.p99_ms, p.max_ms
+                );
             }
             results.push(r);
         }
     }
     if let Some(path) = &args.json {
-        let report =
-            PolicyBench { device: format!("{device:?}"), backbone, encoder: source, frame: "640x480 rgb8", runs: args.runs, warmup: args.warmup, results };
-        std::fs::write(path, serde_json::to_string_pretty(&report)?).with_context(|| format!("writing {}", path.display()))?;
+        let report = PolicyBench {
+            device: format!("{device:?}"),
+            backbone,
+            encoder: source,
+            frame: "640x480 rgb8",
+            runs: args.runs,
+            warmup: args.warmup,
+            results,
+        };
+        std::fs::write(path, serde_json::to_string_pretty(&report)?)
+            .with_context(|| format!("writing {}", path.display()))?;
     }
     Ok(())
 }
@@ -187,17 +243,34 @@ pub fn policy(args: &BenchPolicyArgs) -> anyhow::Result<()> {
 /// The peer's log: commands by stamp with their arrival, frames by stamp with their publish.
 type PeerRecord = (Vec<(i64, std::time::Instant)>, Vec<(i64, std::time::Instant)>);
 
-fn loop_peer(domain_id: u16, setup: &mcr::config::RobotSetup, stop: Arc<AtomicBool>) -> anyhow::Result<std::thread::JoinHandle<PeerRecord>> {
+fn loop_peer(
+    domain_id: u16,
+    setup: &mcr::config::RobotSetup,
+    stop: Arc<AtomicBool>,
+) -> anyhow::Result<std::thread::JoinHandle<PeerRecord>> {
     use mcr::msg;
     use mcr::ros;
     let c = &setup.config;
     let (ctx, mut node) = ros::new_node(domain_id, "mcr_bench_peer")?;
-    let images = ros::advertise::<msg::Image>(&mut node, &c.camera.image_topic, ros::publisher_qos())?;
-    let joints = ros::advertise::<msg::JointState>(&mut node, &c.joints.topic, ros::publisher_qos())?;
-    let commands = ros::subscribe::<msg::TwistStamped>(&mut node, &c.output.topic, ros::subscription_qos(mcr::config::QosChoice::Reliable))?;
+    let images =
+        ros::advertise::<msg::Image>(&mut node, &c.camera.image_topic, ros::publisher_qos())?;
+    let joints =
+        ros::advertise::<msg::JointState>(&mut node, &c.joints.topic, ros::publisher_qos())?;
+    let commands = ros::subscribe::<msg::TwistStamped>(
+        &mut node,
+        &c.output.topic,
+        ros::subscription_qos(mcr::config::QosChoice::Reliable),
+    )?;
     let frame = test_frame();
-    let image =
-        msg::Image { header: msg::Header::default(), height: 480, width: 640, encoding: "rgb8".into(), is_bigendian: 0, step: 640 * 3, data: frame.data };
+    let image = msg::Image {
+        header: msg::Header::default(),
+        height: 480,
+        width: 640,
+        encoding: "rgb8".into(),
+        is_bigendian: 0,
+        step: 640 * 3,
+        data: frame.data,
+    };
     let mut names: Vec<String> = mcr::spaces::JOINT_NAMES.iter().map(|s| s.to_string()).collect();
     names.push(c.gripper.joint_name.clone());
     let mut q = setup.home.joint_positions_rad.to_vec();
@@ -219,8 +292,12 @@ fn loop_peer(domain_id: u16, setup: &mcr::config::RobotSetup, stop: Arc<AtomicBo
                 next_image += Duration::from_secs_f64(1.0 / 30.0);
             }
             if now >= next_joints {
-                let m =
-                    msg::JointState { header: msg::Header { stamp, frame_id: String::new() }, name: names.clone(), position: q.clone(), ..Default::default() };
+                let m = msg::JointState {
+                    header: msg::Header { stamp, frame_id: String::new() },
+                    name: names.clone(),
+                    position: q.clone(),
+                    ..Default::default()
+                };
                 let _ = joints.publish(m);
                 next_joints += Duration::from_millis(2);
             }
@@ -248,7 +325,9 @@ struct StepRecord {
 #[derive(Default)]
 struct StepLog(Vec<StepRecord>);
 
-impl<A: mcr::control::Actor, L: mcr::control::runtime::Link> mcr::control::runtime::Hooks<A, L> for StepLog {
+impl<A: mcr::control::Actor, L: mcr::control::runtime::Link> mcr::control::runtime::Hooks<A, L>
+    for StepLog
+{
     type Error = std::convert::Infallible;
 
     fn after_step(&mut self, t: &mcr::control::runtime::Tick<'_>) -> Result<(), Self::Error> {
@@ -284,7 +363,13 @@ pub fn control_loop(args: &BenchLoopArgs) -> anyhow::Result<()> {
         policy::set_threads(c.control.threads);
     }
     let compute = super::config_compute(&c.control)?;
-    let policy = build_policy(args.encoder.as_deref(), mcr::weights::Backbone::Resnet50, compute, c.control.rate_hz, &args.python.python)?;
+    let policy = build_policy(
+        args.encoder.as_deref(),
+        mcr::weights::Backbone::Resnet50,
+        compute,
+        c.control.rate_hz,
+        &args.python.python,
+    )?;
     let source = policy.encoder().source().to_string();
     let precision = policy.encoder().precision();
     let peer_stop = Arc::new(AtomicBool::new(false));
@@ -298,11 +383,17 @@ pub fn control_loop(args: &BenchLoopArgs) -> anyhow::Result<()> {
     let mut off = StepLog::default();
     let finished = mcr::control::runtime::run(&mut control, &link, &out, &mut off, n);
     let mut stats = finished.map_err(|e| anyhow::anyhow!("{e}"))?.stats;
-    let view = super::open_view(&args.view, "mcr bench loop", &mcr::view::Scene::new(&setup.workspace, &setup.camera), None)?;
+    let view = super::open_view(
+        &args.view,
+        "mcr bench loop",
+        &mcr::view::Scene::new(&setup.workspace, &setup.camera),
+        None,
+    )?;
     let mut on = None;
     if let Some(view) = &view {
         let mut steps = StepLog::default();
-        let mut timed = Timed { inner: mcr::view::Viewed::new(&mut steps, view), spent: Vec::new() };
+        let mut timed =
+            Timed { inner: mcr::view::Viewed::new(&mut steps, view), spent: Vec::new() };
         let finished = mcr::control::runtime::run(&mut control, &link, &out, &mut timed, n);
         let mut viewed_stats = finished.map_err(|e| anyhow::anyhow!("{e}"))?.stats;
         let spent = timed.spent;
@@ -321,8 +412,12 @@ pub fn control_loop(args: &BenchLoopArgs) -> anyhow::Result<()> {
     println!("{label}{}", stats.summary_and_reset());
     if let Some((steps, spent, summary)) = on {
         let on_overhead = report("rerun view on:  ", &steps, args.warmup, &peer);
-        show("rerun view on:  its hooks on the control thread", &spent[(args.warmup as usize).min(spent.len())..]);
-        if let (Some(a), Some(b)) = (Percentiles::of(&off_overhead), Percentiles::of(&on_overhead)) {
+        show(
+            "rerun view on:  its hooks on the control thread",
+            &spent[(args.warmup as usize).min(spent.len())..],
+        );
+        if let (Some(a), Some(b)) = (Percentiles::of(&off_overhead), Percentiles::of(&on_overhead))
+        {
             println!(
                 "rerun view adds {:+.2} ms at p50, {:+.2} ms at p99 of the loop overhead; {dropped} steps dropped by its queue",
                 b.median_ms - a.median_ms,
@@ -336,7 +431,10 @@ pub fn control_loop(args: &BenchLoopArgs) -> anyhow::Result<()> {
 
 fn show(name: &str, v: &[Duration]) {
     match Percentiles::of(v) {
-        Some(p) => println!("{name:<60} p50 {:>7.2} ms   p99 {:>7.2} ms   max {:>7.2} ms   (n = {})", p.median_ms, p.p99_ms, p.max_ms, p.count),
+        Some(p) => println!(
+            "{name:<60} p50 {:>7.2} ms   p99 {:>7.2} ms   max {:>7.2} ms   (n = {})",
+            p.median_ms, p.p99_ms, p.max_ms, p.count
+        ),
         None => println!("{name:<60} no samples"),
     }
 }
@@ -355,8 +453,13 @@ struct PeerLog {
 fn reactions(steps: &[StepRecord], peer: &PeerLog) -> Vec<Duration> {
     let (Some(first), Some(last)) = (steps.first(), steps.last()) else { return Vec::new() };
     let mut out = Vec::new();
-    for &(stamp, at) in peer.published.iter().filter(|(_, at)| *at >= first.started && *at < last.started) {
-        let answer = steps.iter().filter(|r| !r.held && r.image_stamp_ns.is_some_and(|s| s >= stamp)).find_map(|r| peer.arrivals.get(&r.stamp_ns));
+    for &(stamp, at) in
+        peer.published.iter().filter(|(_, at)| *at >= first.started && *at < last.started)
+    {
+        let answer = steps
+            .iter()
+            .filter(|r| !r.held && r.image_stamp_ns.is_some_and(|s| s >= stamp))
+            .find_map(|r| peer.arrivals.get(&r.stamp_ns));
         if let Some(got) = answer {
             out.push(got.saturating_duration_since(at));
         }
@@ -366,7 +469,8 @@ fn reactions(steps: &[StepRecord], peer: &PeerLog) -> Vec<Duration> {
 
 /// Print one run's latency and overhead after `warmup` steps; returns the overheads.
 fn report(label: &str, steps: &StepLog, warmup: u64, peer: &PeerLog) -> Vec<Duration> {
-    let (mut latency, mut overhead, mut missing, mut held) = (Vec::new(), Vec::new(), 0usize, 0usize);
+    let (mut latency, mut overhead, mut missing, mut held) =
+        (Vec::new(), Vec::new(), 0usize, 0usize);
     let timed = &steps.0[(warmup as usize).min(steps.0.len())..];
     for r in timed {
         if r.held {
@@ -382,9 +486,15 @@ fn report(label: &str, steps: &StepLog, warmup: u64, peer: &PeerLog) -> Vec<Dura
         }
     }
     show(&format!("{label}image arrival → command at the peer"), &latency);
-    show(&format!("{label}reaction: frame publish → first command from it"), &reactions(timed, peer));
+    show(
+        &format!("{label}reaction: frame publish → first command from it"),
+        &reactions(timed, peer),
+    );
     if let (Some(a), Some(b)) = (timed.first(), timed.last()) {
-        println!("{label}rate held: {:.2} Hz", (timed.len() - 1) as f64 / (b.started - a.started).as_secs_f64().max(1e-9));
+        println!(
+            "{label}rate held: {:.2} Hz",
+            (timed.len() - 1) as f64 / (b.started - a.started).as_secs_f64().max(1e-9)
+        );
     }
     show(&format!("{label}loop overhead (step + DDS, encoder excluded)"), &overhead);
     println!("{label}held steps: {held}; commands the peer never saw: {missing}");
@@ -397,10 +507,20 @@ struct Timed<H> {
     spent: Vec<Duration>,
 }
 
-impl<A: mcr::control::Actor, L: mcr::control::runtime::Link, H: mcr::control::runtime::Hooks<A, L>> mcr::control::runtime::Hooks<A, L> for Timed<H> {
+impl<
+        A: mcr::control::Actor,
+        L: mcr::control::runtime::Link,
+        H: mcr::control::runtime::Hooks<A, L>,
+    > mcr::control::runtime::Hooks<A, L> for Timed<H>
+{
     type Error = H::Error;
 
-    fn before_step(&mut self, now: std::time::Instant, actor: &mut A, link: &mut L) -> Result<mcr::control::runtime::Directive, H::Error> {
+    fn before_step(
+        &mut self,
+        now: std::time::Instant,
+        actor: &mut A,
+        link: &mut L,
+    ) -> Result<mcr::control::runtime::Directive, H::Error> {
         let t = std::time::Instant::now();
         let d = self.inner.before_step(now, actor, link);
         self.spent.push(t.elapsed());
@@ -500,13 +620,21 @@ pub fn train(args: &BenchTrainArgs) -> anyhow::Result<()> {
         done += n;
     }
     let fps = args.frames as f64 / t.elapsed().as_secs_f64();
-    let steps_per_s = mcr::train::time_training_steps(args.backbone.feature_dim(), args.batch, args.steps)?;
+    let steps_per_s =
+        mcr::train::time_training_steps(args.backbone.feature_dim(), args.batch, args.steps)?;
     println!("mcr bench train: {}, {} threads, CPU", args.backbone, args.threads);
-    println!("feature caching: {fps:.1} frames/s (640x480 → 224², batch {batch}, {} frames)", args.frames);
-    println!("head training: {steps_per_s:.1} steps/s (Adam, batch {}, {} steps)", args.batch, args.steps);
+    println!(
+        "feature caching: {fps:.1} frames/s (640x480 → 224², batch {batch}, {} frames)",
+        args.frames
+    );
+    println!(
+        "head training: {steps_per_s:.1} steps/s (Adam, batch {}, {} steps)",
+        args.batch, args.steps
+    );
     if let Some(path) = &args.json {
         let v = serde_json::json!({"backbone": args.backbone.to_string(), "threads": args.threads, "frames_per_s": fps, "steps_per_s": steps_per_s, "batch": args.batch});
-        std::fs::write(path, serde_json::to_string_pretty(&v)?).with_context(|| format!("writing {}", path.display()))?;
+        std::fs::write(path, serde_json::to_string_pretty(&v)?)
+            .with_context(|| format!("writing {}", path.display()))?;
     }
     Ok(())
 }
@@ -516,7 +644,11 @@ pub fn record(args: &BenchRecordArgs) -> anyhow::Result<()> {
     use mcr::record::{EpisodeMeta, ImageFormat, Operator, RecordOptions, Recorder, Sample};
     let dir = args.dir.clone().unwrap_or_else(std::env::temp_dir);
     let frame = test_frame();
-    let names: Vec<String> = mcr::spaces::JOINT_NAMES.iter().map(|s| s.to_string()).chain(["robotiq_85_left_knuckle_joint".to_owned()]).collect();
+    let names: Vec<String> = mcr::spaces::JOINT_NAMES
+        .iter()
+        .map(|s| s.to_string())
+        .chain(["robotiq_85_left_knuckle_joint".to_owned()])
+        .collect();
     println!("mcr bench record: {} s of 640x480 rgb8 at 30 Hz + joint states at 500 Hz, fed in real time", args.seconds);
     for format in [ImageFormat::Raw, ImageFormat::Jpeg { quality: 90 }] {
         let path = dir.join(format!("mcr-bench-record-{}.mcap", std::process::id()));
@@ -538,7 +670,11 @@ pub fn record(args: &BenchRecordArgs) -> anyhow::Result<()> {
             final_object_position_m: None,
             recording_errors: Vec::new(),
         };
-        let recorder = Recorder::start(&path, &meta, RecordOptions { image_format: format, ..RecordOptions::default() })?;
+        let recorder = Recorder::start(
+            &path,
+            &meta,
+            RecordOptions { image_format: format, ..RecordOptions::default() },
+        )?;
         let start = std::time::Instant::now();
         let mut joint_ticks = 0u64;
         let mut frames = 0u64;

@@ -24,7 +24,11 @@ fn bundle_encoder(bundle: &Path) -> anyhow::Result<PathBuf> {
     let manifest = mcr::policy::Manifest::read(bundle)?;
     let path = bundle.join(&manifest.encoder.file);
     if mcr::weights::file_sha256(&path)? != manifest.encoder.sha256 {
-        bail!("{} is not the encoder {} was trained with (its sha256 differs)", path.display(), bundle.display());
+        bail!(
+            "{} is not the encoder {} was trained with (its sha256 differs)",
+            path.display(),
+            bundle.display()
+        );
     }
     Ok(path)
 }
@@ -32,7 +36,8 @@ fn bundle_encoder(bundle: &Path) -> anyhow::Result<PathBuf> {
 /// Grad-CAM of a policy bundle's encoder, for a live view (`--gradcam`).
 pub fn bundle_attention(bundle: &Path) -> anyhow::Result<mcr::view::SharedAttention> {
     let path = bundle_encoder(bundle)?;
-    let encoder = TrainableEncoder::load(&path).with_context(|| format!("loading {} for Grad-CAM", path.display()))?;
+    let encoder = TrainableEncoder::load(&path)
+        .with_context(|| format!("loading {} for Grad-CAM", path.display()))?;
     Ok(std::sync::Arc::new(std::sync::Mutex::new(GradCam::new(encoder))))
 }
 
@@ -40,7 +45,8 @@ pub fn bundle_attention(bundle: &Path) -> anyhow::Result<mcr::view::SharedAttent
 fn bundle_target(bundle: &Path) -> anyhow::Result<CamTarget> {
     let manifest = mcr::policy::Manifest::read(bundle)?;
     let path = bundle.join(&manifest.head.file);
-    let head = mcr::policy::Head::load(&path, manifest.head_dims(), tch::Device::Cpu).with_context(|| format!("loading {}", path.display()))?;
+    let head = mcr::policy::Head::load(&path, manifest.head_dims(), tch::Device::Cpu)
+        .with_context(|| format!("loading {}", path.display()))?;
     Ok(CamTarget::PolicyAction { head: Box::new(head), normalization: manifest.normalization })
 }
 
@@ -54,7 +60,10 @@ pub fn run(args: &CentricityArgs) -> anyhow::Result<()> {
         Some(path) => (TrainableEncoder::load(&path)?, path.display().to_string()),
         None => {
             tch::manual_seed(args.seed);
-            (TrainableEncoder::new(args.backbone, tch::Device::Cpu, tch::Kind::Float), format!("random {} (seed {})", args.backbone, args.seed))
+            (
+                TrainableEncoder::new(args.backbone, tch::Device::Cpu, tch::Kind::Float),
+                format!("random {} (seed {})", args.backbone, args.seed),
+            )
         }
     };
     let target_name = match cam_target {
@@ -72,18 +81,26 @@ pub fn run(args: &CentricityArgs) -> anyhow::Result<()> {
     let mut view = match &args.rerun {
         Some(target) => {
             let setup = mcr::config::SimSetup::load(&args.config)?;
-            Some(mcr::view::CentricityView::open(target, &format!("mcr centricity {label}"), &mcr::view::Scene::new(&setup.workspace, &setup.camera))?)
+            Some(mcr::view::CentricityView::open(
+                target,
+                &format!("mcr centricity {label}"),
+                &mcr::view::Scene::new(&setup.workspace, &setup.camera),
+            )?)
         }
         None => None,
     };
     let files = mcr::record::episode_files(&args.demos)?;
-    let bar = super::progress_bar(files.len() as u64, "Grad-CAM {bar:30} {pos}/{len} episodes {elapsed}");
+    let bar =
+        super::progress_bar(files.len() as u64, "Grad-CAM {bar:30} {pos}/{len} episodes {elapsed}");
     let mut scored = Vec::new();
     for file in &files {
         let episode = Episode::open(file)?;
         let pairs = episode.masked_frames()?;
         if pairs.is_empty() {
-            bail!("{} has no segmentation masks: record it with `mcr collect --segmentation`", file.display());
+            bail!(
+                "{} has no segmentation masks: record it with `mcr collect --segmentation`",
+                file.display()
+            );
         }
         let stem = file.file_stem().map_or_else(String::new, |s| s.to_string_lossy().into_owned());
         let n = args.frames_per_episode.clamp(1, pairs.len());
@@ -91,19 +108,41 @@ pub fn run(args: &CentricityArgs) -> anyhow::Result<()> {
             let i = if n == 1 { 0 } else { k * (pairs.len() - 1) / (n - 1) };
             let masked = &pairs[i];
             let frame = &masked.frame;
-            let heat = cam.heatmap(frame, masked.proprio.as_ref()).with_context(|| format!("{} frame {i}", file.display()))?;
+            let heat = cam
+                .heatmap(frame, masked.proprio.as_ref())
+                .with_context(|| format!("{} frame {i}", file.display()))?;
             let mask = crop_mask(&masked.mask)?;
             // A frame whose crop shows none of the gripper or objects says nothing either way.
-            let Some(j) = jaccard(&binarise(&heat), &mask).filter(|_| mask.iter().any(|m| *m)) else { continue };
+            let Some(j) = jaccard(&binarise(&heat), &mask).filter(|_| mask.iter().any(|m| *m))
+            else {
+                continue;
+            };
             if let Some(out) = &args.out {
                 let png = out.join(format!("{stem}_frame{i:03}.png"));
-                image::save_buffer(&png, &overlay(frame, &heat, &mask)?, CROP, CROP, image::ExtendedColorType::Rgb8)
-                    .with_context(|| format!("writing {}", png.display()))?;
+                image::save_buffer(
+                    &png,
+                    &overlay(frame, &heat, &mask)?,
+                    CROP,
+                    CROP,
+                    image::ExtendedColorType::Rgb8,
+                )
+                .with_context(|| format!("writing {}", png.display()))?;
             }
             if let Some(view) = &mut view {
-                view.frame(&mcr::view::ScoredFrame { episode: &format!("{stem} frame {i}"), frame, heatmap: &heat, mask: &mask, jaccard: j })?;
+                view.frame(&mcr::view::ScoredFrame {
+                    episode: &format!("{stem} frame {i}"),
+                    frame,
+                    heatmap: &heat,
+                    mask: &mask,
+                    jaccard: j,
+                })?;
             }
-            scored.push(Scored { episode: stem.clone(), task: episode.meta.task.clone(), frame: i, jaccard: j });
+            scored.push(Scored {
+                episode: stem.clone(),
+                task: episode.meta.task.clone(),
+                frame: i,
+                jaccard: j,
+            });
         }
         bar.inc(1);
     }
@@ -112,7 +151,10 @@ pub fn run(args: &CentricityArgs) -> anyhow::Result<()> {
         view.finish()?;
     }
     if scored.is_empty() {
-        bail!("no frame of {} shows the gripper or the task's objects inside the encoder's crop", args.demos.display());
+        bail!(
+            "no frame of {} shows the gripper or the task's objects inside the encoder's crop",
+            args.demos.display()
+        );
     }
     let mut tasks: Vec<&str> = scored.iter().map(|s| s.task.as_str()).collect();
     tasks.sort_unstable();
@@ -128,7 +170,8 @@ pub fn run(args: &CentricityArgs) -> anyhow::Result<()> {
         let (mean, sd) = mean_sd(&all);
         let report = serde_json::json!({ "encoder": name, "target": target_name, "top_share": TOP_SHARE, "mean": mean, "sd": sd, "frames": scored });
         let path = out.join("centricity.json");
-        std::fs::write(&path, serde_json::to_string_pretty(&report)?).with_context(|| format!("writing {}", path.display()))?;
+        std::fs::write(&path, serde_json::to_string_pretty(&report)?)
+            .with_context(|| format!("writing {}", path.display()))?;
         println!("overlays and centricity.json in {}", out.display());
     }
     Ok(())

@@ -19,10 +19,16 @@ pub fn run(args: &ConvertArgs) -> anyhow::Result<()> {
         report.tensors_written
     );
     if !report.dropped.is_empty() {
-        println!("left out {} entries the frozen encoder does not use (num_batches_tracked, fc.*)", report.dropped.len());
+        println!(
+            "left out {} entries the frozen encoder does not use (num_batches_tracked, fc.*)",
+            report.dropped.len()
+        );
     }
     if report.outside_encoder > 0 {
-        println!("ignored {} entries outside the R3M convnet (language and reward modules)", report.outside_encoder);
+        println!(
+            "ignored {} entries outside the R3M convnet (language and reward modules)",
+            report.outside_encoder
+        );
     }
     Ok(())
 }

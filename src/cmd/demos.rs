@@ -8,18 +8,28 @@ use anyhow::{bail, Context};
 use mcr::config::SimSetup;
 use mcr::record::{self, EpisodeMeta, ImageFormat, Operator, RecordOptions, Recorder};
 use mcr::robot::safety::{Horizon, SafetyFilter};
-use mcr::sim::episode::{run_episode, Driver, EpisodeOutcome, EpisodeSpec, Expert, Playback, RecordSetup};
+use mcr::sim::episode::{
+    run_episode, Driver, EpisodeOutcome, EpisodeSpec, Expert, Playback, RecordSetup,
+};
 use mcr::sim::play::{NoisyExpert, Play};
 use mcr::sim::variation::Variation;
 use mcr::sim::{Cell, Start, TaskKind};
 
-use crate::cli::{CollectArgs, DatasetArgs, ExportArgs, ExportFormat, ImageStorage, InspectArgs, ReplayArgs};
+use crate::cli::{
+    CollectArgs, DatasetArgs, ExportArgs, ExportFormat, ImageStorage, InspectArgs, ReplayArgs,
+};
 
 /// Demos are recorded at the paper's control rate.
 pub const CONTROL_RATE_HZ: f64 = 10.0;
 
 /// The metadata of an episode of `task` in the stand-in described by `setup`.
-pub fn episode_meta(setup: &SimSetup, task: TaskKind, start: Start, operator: Operator, start_ns: i64) -> anyhow::Result<EpisodeMeta> {
+pub fn episode_meta(
+    setup: &SimSetup,
+    task: TaskKind,
+    start: Start,
+    operator: Operator,
+    start_ns: i64,
+) -> anyhow::Result<EpisodeMeta> {
     let c = &setup.config;
     Ok(EpisodeMeta {
         task: task.name().into(),
@@ -34,7 +44,8 @@ pub fn episode_meta(setup: &SimSetup, task: TaskKind, start: Start, operator: Op
         gripper_joint: c.gripper.joint_name.clone(),
         gripper_closed_rad: c.gripper.closed_position_rad,
         mcr_version: env!("CARGO_PKG_VERSION").into(),
-        calibration_sha256: record::calibration_sha256(&setup.calibration_files()).context("hashing the calibration files")?,
+        calibration_sha256: record::calibration_sha256(&setup.calibration_files())
+            .context("hashing the calibration files")?,
         started_unix_ns: start_ns,
         final_object_position_m: None,
         recording_errors: Vec::new(),
@@ -43,7 +54,8 @@ pub fn episode_meta(setup: &SimSetup, task: TaskKind, start: Start, operator: Op
 
 pub fn collect(args: &CollectArgs) -> anyhow::Result<()> {
     let setup = SimSetup::load(&args.config)?;
-    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("creating {}", args.out.display()))?;
     let paths = collect_demos(&setup, args)?;
     println!("{} {} demos in {}", paths.len(), args.task, args.out.display());
     Ok(())
@@ -51,13 +63,26 @@ pub fn collect(args: &CollectArgs) -> anyhow::Result<()> {
 
 /// Record the scripted demos `args` asks for into `args.out`; returns the files kept.
 fn collect_demos(setup: &SimSetup, args: &CollectArgs) -> anyhow::Result<Vec<PathBuf>> {
-    let CollectArgs { task, episodes, first_seed, image, keep_failures, start: spread, segmentation, .. } = *args;
+    let CollectArgs {
+        task,
+        episodes,
+        first_seed,
+        image,
+        keep_failures,
+        start: spread,
+        segmentation,
+        ..
+    } = *args;
     let out = &args.out;
     let mut cell = Cell::new(task, &setup.camera, &setup.home)?;
-    let filter = SafetyFilter::new(setup.limits.clone(), setup.workspace.clone(), Horizon::ONE_PERIOD);
+    let filter =
+        SafetyFilter::new(setup.limits.clone(), setup.workspace.clone(), Horizon::ONE_PERIOD);
     let options = record_options(image);
     let views = super::EpisodeViews::new(&args.view, setup, episodes, None);
-    let bar = super::progress_bar(u64::from(episodes), "collecting {msg} demos {bar:30} {pos}/{len} {elapsed}");
+    let bar = super::progress_bar(
+        u64::from(episodes),
+        "collecting {msg} demos {bar:30} {pos}/{len} {elapsed}",
+    );
     bar.set_message(task.name());
     let (mut kept, mut failed) = (Vec::new(), 0);
     for i in 0..episodes {
@@ -73,8 +98,16 @@ fn collect_demos(setup: &SimSetup, args: &CollectArgs) -> anyhow::Result<Vec<Pat
             view: views.open(&format!("{task}_{seed:05}"))?,
         };
         let mut expert = Expert { period_s: spec.period_s };
-        let recording = Recording { segmentation, ..scripted(setup, task, spec.start, &path, &options)? };
-        let recorded = record_episode(setup, &mut cell, &spec, Driver::Scripted(&mut expert), &filter, recording);
+        let recording =
+            Recording { segmentation, ..scripted(setup, task, spec.start, &path, &options)? };
+        let recorded = record_episode(
+            setup,
+            &mut cell,
+            &spec,
+            Driver::Scripted(&mut expert),
+            &filter,
+            recording,
+        );
         super::end_episode_view(spec.view, recorded.as_ref().map(|o| o.success));
         let outcome = recorded?;
         if outcome.success || keep_failures {
@@ -126,7 +159,12 @@ pub fn record_episode(
 ) -> anyhow::Result<EpisodeOutcome> {
     let Recording { path, options, mut meta, segmentation } = recording;
     let recorder = Recorder::start(path, &meta, options.clone())?;
-    let rec = RecordSetup { recorder: recorder.handle(), camera: &setup.camera, segmentation, start_ns: meta.started_unix_ns };
+    let rec = RecordSetup {
+        recorder: recorder.handle(),
+        camera: &setup.camera,
+        segmentation,
+        start_ns: meta.started_unix_ns,
+    };
     let outcome = run_episode(cell, spec, driver, filter, Some(&rec))?;
     drop(rec);
     meta.success = Some(outcome.success);
@@ -134,14 +172,29 @@ pub fn record_episode(
     meta.final_object_position_m = Some([p.x, p.y, p.z]);
     let summary = recorder.finish(&meta)?;
     if !summary.errors.is_empty() {
-        bail!("{}: the episode is incomplete ({}); training would refuse it", path.display(), summary.errors.join("; "));
+        bail!(
+            "{}: the episode is incomplete ({}); training would refuse it",
+            path.display(),
+            summary.errors.join("; ")
+        );
     }
     Ok(outcome)
 }
 
 /// A scripted episode's recording into `path`.
-fn scripted<'a>(setup: &SimSetup, task: TaskKind, start: Start, path: &'a Path, options: &'a RecordOptions) -> anyhow::Result<Recording<'a>> {
-    Ok(Recording { path, options, meta: episode_meta(setup, task, start, Operator::Scripted, mcr::wire::wall_ns())?, segmentation: false })
+fn scripted<'a>(
+    setup: &SimSetup,
+    task: TaskKind,
+    start: Start,
+    path: &'a Path,
+    options: &'a RecordOptions,
+) -> anyhow::Result<Recording<'a>> {
+    Ok(Recording {
+        path,
+        options,
+        meta: episode_meta(setup, task, start, Operator::Scripted, mcr::wire::wall_ns())?,
+        segmentation: false,
+    })
 }
 
 /// Seeds below this belong to evaluation (0…) and demos (1000…).
@@ -198,11 +251,16 @@ pub fn dataset(args: &DatasetArgs) -> anyhow::Result<()> {
         bail!("--first-seed {} overlaps the seeds of evaluation (0…) and demos (1000…); start at {FIRST_DATASET_SEED} or above", args.first_seed);
     }
     let setup = SimSetup::load(&args.config)?;
-    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
-    let filter = SafetyFilter::new(setup.limits.clone(), setup.workspace.clone(), Horizon::ONE_PERIOD);
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("creating {}", args.out.display()))?;
+    let filter =
+        SafetyFilter::new(setup.limits.clone(), setup.workspace.clone(), Horizon::ONE_PERIOD);
     let options = record_options(args.image);
     let period_s = 1.0 / CONTROL_RATE_HZ;
-    let bar = super::progress_bar(u64::from(args.episodes), "recording pre-training data {bar:30} {pos}/{len} episodes, {elapsed} (ETA {eta}) {msg}");
+    let bar = super::progress_bar(
+        u64::from(args.episodes),
+        "recording pre-training data {bar:30} {pos}/{len} episodes, {elapsed} (ETA {eta}) {msg}",
+    );
     let mut entries = Vec::new();
     let started = std::time::Instant::now();
     for i in 0..args.episodes {
@@ -211,9 +269,15 @@ pub fn dataset(args: &DatasetArgs) -> anyhow::Result<()> {
         let mut cell = Cell::varied(task, &setup.camera, &setup.home, &Variation::draw(seed))?;
         let name = format!("{}_{task}_{seed:05}.mcap", collection.name());
         let path = args.out.join(&name);
-        let (max_steps, mut script): (usize, Box<dyn mcr::sim::episode::Script>) = match collection {
-            Collection::Expert => ((task.time_limit_s() * CONTROL_RATE_HZ) as usize, Box::new(Expert { period_s })),
-            Collection::Noisy => ((task.time_limit_s() * CONTROL_RATE_HZ) as usize, Box::new(NoisyExpert::new(seed, period_s))),
+        let (max_steps, mut script): (usize, Box<dyn mcr::sim::episode::Script>) = match collection
+        {
+            Collection::Expert => {
+                ((task.time_limit_s() * CONTROL_RATE_HZ) as usize, Box::new(Expert { period_s }))
+            }
+            Collection::Noisy => (
+                (task.time_limit_s() * CONTROL_RATE_HZ) as usize,
+                Box::new(NoisyExpert::new(seed, period_s)),
+            ),
             Collection::Play => (args.play_steps, Box::new(Play::new(seed, period_s))),
         };
         // Frames at the control rate: the steps are what pre-training samples.
@@ -226,9 +290,22 @@ pub fn dataset(args: &DatasetArgs) -> anyhow::Result<()> {
             gripper: setup.config.gripper.clone(),
             view: None,
         };
-        let outcome =
-            record_episode(&setup, &mut cell, &spec, Driver::Scripted(script.as_mut()), &filter, scripted(&setup, task, spec.start, &path, &options)?)?;
-        entries.push(DatasetEntry { file: name, task, collection, seed, steps: outcome.steps, success: outcome.success });
+        let outcome = record_episode(
+            &setup,
+            &mut cell,
+            &spec,
+            Driver::Scripted(script.as_mut()),
+            &filter,
+            scripted(&setup, task, spec.start, &path, &options)?,
+        )?;
+        entries.push(DatasetEntry {
+            file: name,
+            task,
+            collection,
+            seed,
+            steps: outcome.steps,
+            success: outcome.success,
+        });
         let manifest = serde_json::json!({ "first_seed": args.first_seed, "control_rate_hz": CONTROL_RATE_HZ, "episodes": entries });
         std::fs::write(args.out.join("dataset.json"), serde_json::to_string_pretty(&manifest)?)
             .with_context(|| format!("writing {}", args.out.join("dataset.json").display()))?;
@@ -265,9 +342,18 @@ pub fn inspect(args: &InspectArgs) -> anyhow::Result<()> {
             Some(false) => "failure",
             None => "no verdict",
         };
-        println!("{}: {} episode, {:.1} s, {} steps, {success}", s.path.display(), s.task, s.duration_s, s.steps);
+        println!(
+            "{}: {} episode, {:.1} s, {} steps, {success}",
+            s.path.display(),
+            s.task,
+            s.duration_s,
+            s.steps
+        );
         for t in &s.topics {
-            println!("  {:<45} {:<32} {:>6} msgs {:>7.1} Hz   longest gap {:>6.3} s", t.topic, t.schema, t.count, t.rate_hz, t.max_gap_s);
+            println!(
+                "  {:<45} {:<32} {:>6} msgs {:>7.1} Hz   longest gap {:>6.3} s",
+                t.topic, t.schema, t.count, t.rate_hz, t.max_gap_s
+            );
         }
     }
     if summaries.len() > 1 {
@@ -281,10 +367,14 @@ pub fn inspect(args: &InspectArgs) -> anyhow::Result<()> {
 pub fn export(args: &ExportArgs) -> anyhow::Result<()> {
     let ExportFormat::Lerobot = args.format;
     let files = record::episode_files(&args.episodes)?;
-    let bar = super::progress_bar(files.len() as u64, "exporting {bar:30} {pos}/{len} episodes {msg}");
-    let options = record::LerobotOptions { camera: args.camera.clone(), robot_type: args.robot_type.clone() };
+    let bar =
+        super::progress_bar(files.len() as u64, "exporting {bar:30} {pos}/{len} episodes {msg}");
+    let options =
+        record::LerobotOptions { camera: args.camera.clone(), robot_type: args.robot_type.clone() };
     let summary = record::export_lerobot(&files, &args.out, &options, |done| {
-        bar.set_message(done.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default());
+        bar.set_message(
+            done.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(),
+        );
         bar.inc(1);
     })?;
     bar.finish_and_clear();
@@ -298,7 +388,11 @@ pub fn export(args: &ExportArgs) -> anyhow::Result<()> {
         summary.tasks.join(", "),
         summary.data_files,
         if summary.data_files == 1 { "" } else { "s" },
-        if summary.success_column { ", next.success" } else { "; no next.success: some episodes have no verdict" },
+        if summary.success_column {
+            ", next.success"
+        } else {
+            "; no next.success: some episodes have no verdict"
+        },
     );
     if summary.late_steps > 0 {
         println!("{} control steps came late (more than 1.5 periods after the one before); each keeps its row, 1/fps apart", summary.late_steps);
@@ -310,9 +404,15 @@ pub fn replay(args: &ReplayArgs) -> anyhow::Result<()> {
     let setup = SimSetup::load(&args.config)?;
     let episode = record::Episode::open(&args.episode)?;
     let meta = &episode.meta;
-    let task: TaskKind = meta.task.parse().map_err(|e: String| anyhow::anyhow!("{}: {e}", args.episode.display()))?;
-    let Some(seed) = meta.seed else { bail!("{} has no seed: only stand-in episodes can be replayed", args.episode.display()) };
-    let start = Start::with_spread(seed, meta.start_spread).map_err(|e| anyhow::anyhow!("{}: metadata: {e}", args.episode.display()))?;
+    let task: TaskKind = meta
+        .task
+        .parse()
+        .map_err(|e: String| anyhow::anyhow!("{}: {e}", args.episode.display()))?;
+    let Some(seed) = meta.seed else {
+        bail!("{} has no seed: only stand-in episodes can be replayed", args.episode.display())
+    };
+    let start = Start::with_spread(seed, meta.start_spread)
+        .map_err(|e| anyhow::anyhow!("{}: metadata: {e}", args.episode.display()))?;
     let actions: Vec<_> = episode.actions()?.into_iter().map(|(_, a)| a).collect();
     if actions.is_empty() {
         bail!("{} has zero steps (no actions on {})", args.episode.display(), record::ACTION_TOPIC);
@@ -321,7 +421,8 @@ pub fn replay(args: &ReplayArgs) -> anyhow::Result<()> {
     let mut cell = Cell::new(task, &setup.camera, &setup.home)?;
     // The recorded actions already passed this filter; passing them again changes nothing
     // unless the calibration changed since, and keeps the replay as safe as the recording.
-    let filter = SafetyFilter::new(setup.limits.clone(), setup.workspace.clone(), Horizon::ONE_PERIOD);
+    let filter =
+        SafetyFilter::new(setup.limits.clone(), setup.workspace.clone(), Horizon::ONE_PERIOD);
     let period_s = 1.0 / meta.control_rate_hz;
     let spec = EpisodeSpec {
         start,
@@ -332,12 +433,25 @@ pub fn replay(args: &ReplayArgs) -> anyhow::Result<()> {
         gripper: setup.config.gripper.clone(),
         view: None,
     };
-    let outcome = run_episode(&mut cell, &spec, Driver::Scripted(&mut Playback { actions: actions.into_iter() }), &filter, None)?;
-    let Some(path) = align_path(&outcome.ee_path, &recorded_path, (period_s * 1e9).round() as i64) else {
-        bail!("{}: too few joint states to compare the flange path with ({} recorded)", args.episode.display(), recorded_path.len());
+    let outcome = run_episode(
+        &mut cell,
+        &spec,
+        Driver::Scripted(&mut Playback { actions: actions.into_iter() }),
+        &filter,
+        None,
+    )?;
+    let Some(path) = align_path(&outcome.ee_path, &recorded_path, (period_s * 1e9).round() as i64)
+    else {
+        bail!(
+            "{}: too few joint states to compare the flange path with ({} recorded)",
+            args.episode.display(),
+            recorded_path.len()
+        );
     };
     let path_error = path.error_m;
-    let object_error = meta.final_object_position_m.map(|p| (nalgebra::Vector3::from(p) - outcome.final_object_position).norm());
+    let object_error = meta
+        .final_object_position_m
+        .map(|p| (nalgebra::Vector3::from(p) - outcome.final_object_position).norm());
     println!("replayed {} steps of {} (seed {seed})", outcome.steps, args.episode.display());
     println!("  success: recorded {:?}, replayed {}", meta.success, outcome.success);
     println!(
@@ -349,7 +463,9 @@ pub fn replay(args: &ReplayArgs) -> anyhow::Result<()> {
     if let Some(e) = object_error {
         println!("  final object position error: {:.2} mm", e * 1e3);
     }
-    let matches = meta.success.is_none_or(|s| s == outcome.success) && path_error <= args.tolerance_m && object_error.is_none_or(|e| e <= args.tolerance_m);
+    let matches = meta.success.is_none_or(|s| s == outcome.success)
+        && path_error <= args.tolerance_m
+        && object_error.is_none_or(|e| e <= args.tolerance_m);
     if !matches {
         bail!("the replay does not match the recording (tolerance {} m)", args.tolerance_m);
     }
@@ -371,7 +487,11 @@ struct PathAlignment {
 /// So every recorded stamp in the recording's first 10 s is tried as that moment; the best one
 /// counts, and it must hold for the whole path at once (with at least 3/4 of the steps inside
 /// the recording). Positions between stamps are interpolated.
-fn align_path(replayed: &[nalgebra::Vector3<f64>], recorded: &[(i64, nalgebra::Vector3<f64>)], period_ns: i64) -> Option<PathAlignment> {
+fn align_path(
+    replayed: &[nalgebra::Vector3<f64>],
+    recorded: &[(i64, nalgebra::Vector3<f64>)],
+    period_ns: i64,
+) -> Option<PathAlignment> {
     let first = recorded.first()?.0;
     let at = |t: i64| -> Option<nalgebra::Vector3<f64>> {
         let i = recorded.partition_point(|(s, _)| *s < t);
@@ -388,7 +508,11 @@ fn align_path(replayed: &[nalgebra::Vector3<f64>], recorded: &[(i64, nalgebra::V
         .iter()
         .take_while(|(s, _)| *s - first <= 10_000_000_000)
         .filter_map(|&(a0, _)| {
-            let errors: Vec<f64> = replayed.iter().enumerate().filter_map(|(k, p)| at(a0 + k as i64 * period_ns).map(|r| (r - p).norm())).collect();
+            let errors: Vec<f64> = replayed
+                .iter()
+                .enumerate()
+                .filter_map(|(k, p)| at(a0 + k as i64 * period_ns).map(|r| (r - p).norm()))
+                .collect();
             (errors.len() >= need).then(|| PathAlignment {
                 error_m: errors.iter().fold(0.0, |a, &e| a.max(e)),
                 compared: errors.len(),
@@ -406,16 +530,28 @@ mod tests {
 
     /// A flange moving 1 cm per 100 ms step along x, sampled by a 100 Hz joint stream.
     fn recorded(lag_steps: i64, len_steps: i64) -> Vec<(i64, Vector3<f64>)> {
-        (0..len_steps * 10).map(|i| (1_000 + i * 10_000_000, Vector3::new(((i - lag_steps * 10).max(0) as f64) * 0.001, 0.0, 0.0))).collect()
+        (0..len_steps * 10)
+            .map(|i| {
+                (
+                    1_000 + i * 10_000_000,
+                    Vector3::new(((i - lag_steps * 10).max(0) as f64) * 0.001, 0.0, 0.0),
+                )
+            })
+            .collect()
     }
 
     #[test]
     fn a_late_start_is_found_and_a_different_path_is_not_hidden() {
-        let replayed: Vec<Vector3<f64>> = (0..30).map(|k| Vector3::new(k as f64 * 0.01, 0.0, 0.0)).collect();
+        let replayed: Vec<Vector3<f64>> =
+            (0..30).map(|k| Vector3::new(k as f64 * 0.01, 0.0, 0.0)).collect();
         let a = align_path(&replayed, &recorded(7, 40), 100_000_000).expect("aligns");
-        assert!(a.error_m < 1e-9 && (a.first_action_s - 0.7).abs() < 1e-6 && a.compared == 30, "{a:?}");
+        assert!(
+            a.error_m < 1e-9 && (a.first_action_s - 0.7).abs() < 1e-6 && a.compared == 30,
+            "{a:?}"
+        );
         // Twice the speed cannot be lined up by any start.
-        let fast: Vec<Vector3<f64>> = (0..30).map(|k| Vector3::new(k as f64 * 0.02, 0.0, 0.0)).collect();
+        let fast: Vec<Vector3<f64>> =
+            (0..30).map(|k| Vector3::new(k as f64 * 0.02, 0.0, 0.0)).collect();
         assert!(align_path(&fast, &recorded(7, 40), 100_000_000).expect("aligns").error_m > 0.05);
         // A recording far shorter than the replay is not a match by omission.
         assert!(align_path(&replayed, &recorded(0, 10), 100_000_000).is_none());

@@ -30,7 +30,12 @@ pub fn quantize(args: &QuantizeArgs) -> anyhow::Result<()> {
         python: args.python.python.clone(),
     };
     let demos: Vec<String> = args.demos.iter().map(|d| d.display().to_string()).collect();
-    println!("quantising the encoder of {} on frames of {} (PyTorch through {})", args.policy.display(), demos.join(", "), args.python.python.display());
+    println!(
+        "quantising the encoder of {} on frames of {} (PyTorch through {})",
+        args.policy.display(),
+        demos.join(", "),
+        args.python.python.display()
+    );
     let report = mcr::quantize::quantize_bundle(&args.policy, &args.demos, &config)?;
     let q = &report.int8;
     println!(
@@ -43,13 +48,18 @@ pub fn quantize(args: &QuantizeArgs) -> anyhow::Result<()> {
         report.run.seconds
     );
     println!("passed the guard against fp32 on the held-out episodes: {}", report.parity);
-    println!("{} written into {}; run it with --precision int8 (or auto with allow_int8)", q.file.display(), args.policy.display());
+    println!(
+        "{} written into {}; run it with --precision int8 (or auto with allow_int8)",
+        q.file.display(),
+        args.policy.display()
+    );
     Ok(())
 }
 
 pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
     let compute = super::compute(&args.compute)?;
-    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("creating {}", args.out.display()))?;
     let encoder_file = match (&args.encoder, args.random_encoder) {
         (Some(path), _) => path.clone(),
         (None, Some(backbone)) => {
@@ -69,7 +79,11 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
     let demos = train::load_demos(&args.demos, &encoder, &sha, &loading)?;
     loading.finish_and_clear();
     let samples: i64 = demos.episodes.iter().map(|e| e.actions.size()[0]).sum();
-    let fps = if demos.encode_seconds > 0.0 { demos.encoded_frames as f64 / demos.encode_seconds } else { 0.0 };
+    let fps = if demos.encode_seconds > 0.0 {
+        demos.encoded_frames as f64 / demos.encode_seconds
+    } else {
+        0.0
+    };
     println!(
         "demos: {} episodes, {samples} steps at {} Hz; features: {} episodes from cache, {} frames encoded ({fps:.1} frames/s){}",
         demos.episodes.len(),
@@ -78,9 +92,16 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
         demos.encoded_frames,
         if demos.skipped_failures > 0 { format!("; {} failed episodes left out", demos.skipped_failures) } else { String::new() }
     );
-    let config = TrainConfig { epochs: args.epochs, batch_size: args.batch, learning_rate: args.lr, val_fraction: args.val_fraction, seed: args.seed };
+    let config = TrainConfig {
+        epochs: args.epochs,
+        batch_size: args.batch,
+        learning_rate: args.lr,
+        val_fraction: args.val_fraction,
+        seed: args.seed,
+    };
     let progress = bar("training {bar:30} epoch {pos}/{len} {msg} {elapsed}");
-    let report = train::train(&demos, &encoder, &encoder_file, &config, &args.out, args.resume, &progress)?;
+    let report =
+        train::train(&demos, &encoder, &encoder_file, &config, &args.out, args.resume, &progress)?;
     progress.finish_and_clear();
     let best = report.best_epoch;
     println!(
@@ -97,7 +118,10 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
     );
     if let Some(r2) = &report.val_action_r2 {
         let shown: Vec<String> = r2.iter().map(|v| format!("{v:.2}")).collect();
-        println!("held-out actions explained (R², dx dy dz drx dry drz gripper): {}", shown.join(" "));
+        println!(
+            "held-out actions explained (R², dx dy dz drx dry drz gripper): {}",
+            shown.join(" ")
+        );
     }
     println!("policy bundle, train_report.json and loss.png in {}", args.out.display());
     Ok(())
@@ -158,20 +182,38 @@ struct Trials<'a> {
     homed: bool,
 }
 
-impl<L: mcr::control::runtime::Link> mcr::control::runtime::Hooks<Homeward<Gated>, L> for Trials<'_> {
+impl<L: mcr::control::runtime::Link> mcr::control::runtime::Hooks<Homeward<Gated>, L>
+    for Trials<'_>
+{
     type Error = anyhow::Error;
 
-    fn before_step(&mut self, now: std::time::Instant, actor: &mut Homeward<Gated>, _link: &mut L) -> anyhow::Result<mcr::control::runtime::Directive> {
+    fn before_step(
+        &mut self,
+        now: std::time::Instant,
+        actor: &mut Homeward<Gated>,
+        _link: &mut L,
+    ) -> anyhow::Result<mcr::control::runtime::Directive> {
         use mcr::control::runtime::Directive;
         use mcr::teleop::{EpisodeEvent, Key, Mode};
         let mut directive = Directive::Continue;
         if !self.homed && self.homing.is_none() && self.keys.mode == Mode::Idle {
             self.homing = Some(mcr::robot::homing::Homing::start(actor.motion(), now));
-            self.status = format!("returning to home (calib/home.toml) at {} rad/s, the gripper open; e stops it", actor.motion().speed_rad_s);
+            self.status = format!(
+                "returning to home (calib/home.toml) at {} rad/s, the gripper open; e stops it",
+                actor.motion().speed_rad_s
+            );
         }
         for key in super::teleop::pressed_keys() {
             // Motion, gripper and speed keys mean nothing here: the policy drives.
-            if matches!(key, Key::Move { .. } | Key::GripperClose | Key::GripperOpen | Key::Faster | Key::Slower | Key::Discard) {
+            if matches!(
+                key,
+                Key::Move { .. }
+                    | Key::GripperClose
+                    | Key::GripperOpen
+                    | Key::Faster
+                    | Key::Slower
+                    | Key::Discard
+            ) {
                 continue;
             }
             if key == Key::Start && self.homing.is_some() && self.keys.mode == Mode::Idle {
@@ -192,21 +234,30 @@ impl<L: mcr::control::runtime::Link> mcr::control::runtime::Hooks<Homeward<Gated
                     }
                     self.homed = false;
                     self.started.get_or_insert(now);
-                    self.status = format!("trial {} running: y success, n failure, e emergency stop", self.done + 1);
+                    self.status = format!(
+                        "trial {} running: y success, n failure, e emergency stop",
+                        self.done + 1
+                    );
                 }
                 Some(EpisodeEvent::Finished { success }) => {
-                    let seconds = self.started.take().map_or(0.0, |s| now.duration_since(s).as_secs_f64());
+                    let seconds =
+                        self.started.take().map_or(0.0, |s| now.duration_since(s).as_secs_f64());
                     self.successes += usize::from(success);
                     writeln!(self.log, "{}", serde_json::json!({"trial": self.done, "success": success, "seconds": seconds}))
                         .with_context(|| format!("writing {}", self.log_path.display()))?;
                     self.done += 1;
-                    self.status = format!("trial {} marked {}", self.done, if success { "success" } else { "failure" });
+                    self.status = format!(
+                        "trial {} marked {}",
+                        self.done,
+                        if success { "success" } else { "failure" }
+                    );
                     if self.done >= self.args.trials {
                         return Ok(Directive::Quit);
                     }
                 }
                 Some(EpisodeEvent::EmergencyStop) => {
-                    self.status = "EMERGENCY STOP: every command is zero; space resumes the trial".into();
+                    self.status =
+                        "EMERGENCY STOP: every command is zero; space resumes the trial".into();
                     directive = Directive::EmergencyStop;
                     break;
                 }
@@ -221,15 +272,18 @@ impl<L: mcr::control::runtime::Link> mcr::control::runtime::Hooks<Homeward<Gated
 
     fn after_step(&mut self, tick: &mcr::control::runtime::Tick<'_>) -> anyhow::Result<()> {
         if let Some(h) = &mut self.homing {
-            let progress = h.watch(tick.now, tick.output.joints.as_ref(), tick.output.hold.is_none())?;
+            let progress =
+                h.watch(tick.now, tick.output.joints.as_ref(), tick.output.hold.is_none())?;
             self.status = progress.to_string();
             if let mcr::robot::homing::Progress::Arrived { .. } = progress {
-                self.status += &format!("; reset the scene, then space starts trial {}", self.done + 1);
+                self.status +=
+                    &format!("; reset the scene, then space starts trial {}", self.done + 1);
                 self.homing = None;
                 self.homed = true;
             }
         }
-        let hold = tick.output.hold.as_ref().map(ToString::to_string).unwrap_or_else(|| "fresh".into());
+        let hold =
+            tick.output.hold.as_ref().map(ToString::to_string).unwrap_or_else(|| "fresh".into());
         let a = self.args;
         print!(
             "\x1b[2J\x1b[H{} on the robot: trial {} of {}, {} successes so far\r\nstreams: {hold}\r\n{}\r\n[space] start  [y] success  [n] failure  [e/Esc] EMERGENCY STOP  [q] quit\r\n",
@@ -249,16 +303,21 @@ fn robot_eval(args: &EvalArgs) -> anyhow::Result<()> {
     let setup = mcr::config::RobotSetup::load(&args.robot_config)?;
     let c = &setup.config;
     let compute = super::compute(&args.compute)?;
-    let policy = Policy::load(&args.policy, compute).with_context(|| format!("loading policy {}", args.policy.display()))?;
-    policy.check_rate(c.control.rate_hz).with_context(|| args.robot_config.display().to_string())?;
+    let policy = Policy::load(&args.policy, compute)
+        .with_context(|| format!("loading policy {}", args.policy.display()))?;
+    policy
+        .check_rate(c.control.rate_hz)
+        .with_context(|| args.robot_config.display().to_string())?;
     let out_dir = args.out.clone().unwrap_or_else(|| args.policy.join("eval"));
     std::fs::create_dir_all(&out_dir).with_context(|| format!("creating {}", out_dir.display()))?;
     let log_path = out_dir.join("trials.jsonl");
-    let log = std::fs::File::create(&log_path).with_context(|| format!("creating {}", log_path.display()))?;
+    let log = std::fs::File::create(&log_path)
+        .with_context(|| format!("creating {}", log_path.display()))?;
     let period = std::time::Duration::from_secs_f64(1.0 / c.control.rate_hz);
     let features = super::run::remote_features(&setup, &policy)?;
     let actor = Homeward::new(Gated { policy, running: false }, setup.home.motion(), period);
-    let (link, mut control, out) = super::run::build(&setup, actor, setup.domain_id()?, None, features)?;
+    let (link, mut control, out) =
+        super::run::build(&setup, actor, setup.domain_id()?, None, features)?;
     let raw = super::teleop::RawTerminal::enter()?;
     let mut trials = Trials {
         args,
@@ -273,8 +332,14 @@ fn robot_eval(args: &EvalArgs) -> anyhow::Result<()> {
         homed: false,
     };
     let attention = gradcam(args)?;
-    let view = super::open_view(&args.view, &format!("mcr eval --robot {}", args.task), &mcr::view::Scene::new(&setup.workspace, &setup.camera), attention)?;
-    let finished = mcr::view::run_viewed(&mut control, &link, &out, &mut trials, None, view.as_ref());
+    let view = super::open_view(
+        &args.view,
+        &format!("mcr eval --robot {}", args.task),
+        &mcr::view::Scene::new(&setup.workspace, &setup.camera),
+        attention,
+    )?;
+    let finished =
+        mcr::view::run_viewed(&mut control, &link, &out, &mut trials, None, view.as_ref());
     link.shutdown();
     super::close_view(view);
     drop(raw);
@@ -307,7 +372,8 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
     }
     let setup = SimSetup::load(&args.config)?;
     let compute = super::compute(&args.compute)?;
-    let policy = Policy::load(&args.policy, compute).with_context(|| format!("loading policy {}", args.policy.display()))?;
+    let policy = Policy::load(&args.policy, compute)
+        .with_context(|| format!("loading policy {}", args.policy.display()))?;
     let rate = policy.manifest().control_rate_hz;
     println!(
         "policy {} (encoder {}), {} trials of {} from seed {}, start spread {}",
@@ -321,9 +387,11 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
     let out = args.out.clone().unwrap_or_else(|| args.policy.join("eval"));
     std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
     let log_path = out.join("trials.jsonl");
-    let mut log = std::fs::File::create(&log_path).with_context(|| format!("creating {}", log_path.display()))?;
+    let mut log = std::fs::File::create(&log_path)
+        .with_context(|| format!("creating {}", log_path.display()))?;
     let mut cell = Cell::new(args.task, &setup.camera, &setup.home)?;
-    let filter = SafetyFilter::new(setup.limits.clone(), setup.workspace.clone(), Horizon::ONE_PERIOD);
+    let filter =
+        SafetyFilter::new(setup.limits.clone(), setup.workspace.clone(), Horizon::ONE_PERIOD);
     let mut policy = policy;
     let views = super::EpisodeViews::new(&args.view, &setup, args.trials, gradcam(args)?);
     let progress = bar("rollouts {bar:30} {pos}/{len} {msg} {elapsed}");
@@ -345,13 +413,34 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
         let started = std::time::Instant::now();
         let mut rollout = || -> anyhow::Result<_> {
             if !args.record {
-                return Ok((run_episode(&mut cell, &spec, Driver::Observing(&mut policy), &filter, None)?, None));
+                return Ok((
+                    run_episode(&mut cell, &spec, Driver::Observing(&mut policy), &filter, None)?,
+                    None,
+                ));
             }
             let path = out.join(format!("{name}.mcap"));
-            let mut meta: EpisodeMeta = super::demos::episode_meta(&setup, args.task, start, Operator::Policy, mcr::wire::wall_ns())?;
+            let mut meta: EpisodeMeta = super::demos::episode_meta(
+                &setup,
+                args.task,
+                start,
+                Operator::Policy,
+                mcr::wire::wall_ns(),
+            )?;
             meta.control_rate_hz = rate;
-            let recording = super::demos::Recording { path: &path, options: &super::demos::record_options(ImageStorage::Jpeg), meta, segmentation: false };
-            let outcome = super::demos::record_episode(&setup, &mut cell, &spec, Driver::Observing(&mut policy), &filter, recording)?;
+            let recording = super::demos::Recording {
+                path: &path,
+                options: &super::demos::record_options(ImageStorage::Jpeg),
+                meta,
+                segmentation: false,
+            };
+            let outcome = super::demos::record_episode(
+                &setup,
+                &mut cell,
+                &spec,
+                Driver::Observing(&mut policy),
+                &filter,
+                recording,
+            )?;
             Ok((outcome, Some(path)))
         };
         let rolled = rollout();
@@ -371,7 +460,8 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
             final_object_position_m: [p.x, p.y, p.z],
             recording,
         };
-        writeln!(log, "{}", serde_json::to_string(&entry)?).with_context(|| format!("writing {}", log_path.display()))?;
+        writeln!(log, "{}", serde_json::to_string(&entry)?)
+            .with_context(|| format!("writing {}", log_path.display()))?;
         progress.set_message(format!("{successes} successes"));
         progress.inc(1);
     }

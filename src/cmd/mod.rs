@@ -47,26 +47,40 @@ pub fn run(command: Command) -> anyhow::Result<()> {
 /// A progress bar of `len` steps drawn by `template` (indicatif's syntax).
 fn progress_bar(len: u64, template: &str) -> indicatif::ProgressBar {
     // The templates are literals; a typo in one costs the bar its layout, not the command.
-    let style = indicatif::ProgressStyle::with_template(template).unwrap_or_else(|_| indicatif::ProgressStyle::default_bar());
+    let style = indicatif::ProgressStyle::with_template(template)
+        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar());
     indicatif::ProgressBar::new(len).with_style(style)
 }
 
 /// Resolve `--device` and `--precision`, and apply `--threads`.
 /// Where a launch config's `[control]` runs the network (its threads are set by the caller).
 fn config_compute(c: &mcr::config::ControlSection) -> anyhow::Result<mcr::policy::Compute> {
-    Ok(mcr::policy::Compute { device: mcr::policy::parse_device(&c.device)?, precision: c.precision, allow_int8: c.allow_int8 })
+    Ok(mcr::policy::Compute {
+        device: mcr::policy::parse_device(&c.device)?,
+        precision: c.precision,
+        allow_int8: c.allow_int8,
+    })
 }
 
 fn compute(args: &ComputeArgs) -> anyhow::Result<mcr::policy::Compute> {
     if args.threads > 0 {
         mcr::policy::set_threads(args.threads);
     }
-    Ok(mcr::policy::Compute { device: mcr::policy::parse_device(&args.device)?, precision: args.precision, allow_int8: args.allow_int8 })
+    Ok(mcr::policy::Compute {
+        device: mcr::policy::parse_device(&args.device)?,
+        precision: args.precision,
+        allow_int8: args.allow_int8,
+    })
 }
 
 /// The live view `--rerun` asks for, drawing `scene` (and `attention` over the crop); None
 /// without it.
-fn open_view(arg: &ViewArg, name: &str, scene: &mcr::view::Scene, attention: Option<mcr::view::SharedAttention>) -> anyhow::Result<Option<mcr::view::View>> {
+fn open_view(
+    arg: &ViewArg,
+    name: &str,
+    scene: &mcr::view::Scene,
+    attention: Option<mcr::view::SharedAttention>,
+) -> anyhow::Result<Option<mcr::view::View>> {
     let Some(target) = &arg.rerun else { return Ok(None) };
     let view = mcr::view::View::open(target, name, scene, attention)?;
     tracing::info!("rerun view: {target:?}");
@@ -84,17 +98,35 @@ struct EpisodeViews {
 }
 
 impl EpisodeViews {
-    fn new(arg: &ViewArg, setup: &mcr::config::SimSetup, episodes: u32, attention: Option<mcr::view::SharedAttention>) -> EpisodeViews {
+    fn new(
+        arg: &ViewArg,
+        setup: &mcr::config::SimSetup,
+        episodes: u32,
+        attention: Option<mcr::view::SharedAttention>,
+    ) -> EpisodeViews {
         if let Some(target) = &arg.rerun {
             tracing::info!("rerun view: {target:?}, one recording per episode");
         }
-        EpisodeViews { target: arg.rerun.clone(), scene: mcr::view::Scene::new(&setup.workspace, &setup.camera), several: episodes > 1, attention }
+        EpisodeViews {
+            target: arg.rerun.clone(),
+            scene: mcr::view::Scene::new(&setup.workspace, &setup.camera),
+            several: episodes > 1,
+            attention,
+        }
     }
 
     /// The view of episode `name`, None without `--rerun`.
     fn open(&self, name: &str) -> anyhow::Result<Option<mcr::view::View>> {
         let Some(target) = &self.target else { return Ok(None) };
-        Ok(Some(mcr::view::View::open(&target.for_episode(name, self.several), name, &self.scene, self.attention.clone())?.waiting()))
+        Ok(Some(
+            mcr::view::View::open(
+                &target.for_episode(name, self.several),
+                name,
+                &self.scene,
+                self.attention.clone(),
+            )?
+            .waiting(),
+        ))
     }
 }
 

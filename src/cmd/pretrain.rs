@@ -37,7 +37,8 @@ pub fn run(args: &PretrainArgs) -> anyhow::Result<()> {
     };
     let bar = super::progress_bar(0, "reading episodes {bar:30} {pos}/{len} {elapsed}");
     let threads = std::thread::available_parallelism().map_or(2, |n| n.get());
-    let data = pretrain::load(&args.data, threads, &bar).context("loading the pre-training data")?;
+    let data =
+        pretrain::load(&args.data, threads, &bar).context("loading the pre-training data")?;
     bar.finish_and_clear();
     tracing::info!(
         "{} episodes, {} steps at {} Hz (data sha256 {}…); {} {} on {device:?} in {}, objectives {}, batch {} × 5 frames, lr {}",
@@ -55,8 +56,12 @@ pub fn run(args: &PretrainArgs) -> anyhow::Result<()> {
     if let Some(dir) = args.out.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
-    let bar = super::progress_bar(config.steps as u64, "pre-training {bar:30} {pos}/{len} steps {elapsed} (ETA {eta})  {msg}");
-    let report = pretrain::pretrain(&data, &args.data, &config, device, &args.out, args.resume, &bar)?;
+    let bar = super::progress_bar(
+        config.steps as u64,
+        "pre-training {bar:30} {pos}/{len} steps {elapsed} (ETA {eta})  {msg}",
+    );
+    let report =
+        pretrain::pretrain(&data, &args.data, &config, device, &args.out, args.resume, &bar)?;
     bar.finish_and_clear();
     let [tcl, dynamics, action] = report.recent(50);
     println!(

@@ -39,7 +39,10 @@ pub fn build<A: mcr::control::Actor>(
     };
     let fault = Fault::from_env().map_err(anyhow::Error::msg)?;
     if let Some(f) = fault {
-        tracing::warn!("FAULT INJECTION ARMED ({}): {f:?}; this node is under test, never on a robot", mcr::fault::ENV);
+        tracing::warn!(
+            "FAULT INJECTION ARMED ({}): {f:?}; this node is under test, never on a robot",
+            mcr::fault::ENV
+        );
     }
     let period = Duration::from_secs_f64(1.0 / c.control.rate_hz);
     let out = OutputSettings::for_config(c);
@@ -52,7 +55,9 @@ pub fn build<A: mcr::control::Actor>(
         OutputInterface::Twist => tracing::info!("deadman: MoveIt Servo's incoming_command_timeout ({h} ms by the config) stops the arm if commands stop"),
         OutputInterface::Pose => tracing::info!("pose targets: a silent mcr leaves the arm at its last target, one period of motion away"),
     }
-    tracing::info!("safety filter: every command is checked over the {h} ms the robot carries it on its own");
+    tracing::info!(
+        "safety filter: every command is checked over the {h} ms the robot carries it on its own"
+    );
     let link = RosLink::start(PolicyNodeSpec {
         domain_id,
         node_name: c.ros.node_name.clone(),
@@ -69,8 +74,11 @@ pub fn build<A: mcr::control::Actor>(
         camera_info_topic,
         fault,
     })?;
-    let joint_map =
-        JointMap { gripper_joint: c.gripper.joint_name.clone(), gripper_closed_rad: c.gripper.closed_position_rad, ignored: c.joints.ignored_names.clone() };
+    let joint_map = JointMap {
+        gripper_joint: c.gripper.joint_name.clone(),
+        gripper_closed_rad: c.gripper.closed_position_rad,
+        ignored: c.joints.ignored_names.clone(),
+    };
     let step_config = StepConfig {
         period,
         trigger: c.control.trigger,
@@ -82,8 +90,13 @@ pub fn build<A: mcr::control::Actor>(
         joints_topic: c.joints.topic.clone(),
         remote_features: features_dim.is_some(),
     };
-    let control = ControlStep::new(actor, SafetyFilter::new(setup.limits.clone(), setup.workspace.clone(), out.safety_horizon()), joint_map, step_config)
-        .with_fault(fault);
+    let control = ControlStep::new(
+        actor,
+        SafetyFilter::new(setup.limits.clone(), setup.workspace.clone(), out.safety_horizon()),
+        joint_map,
+        step_config,
+    )
+    .with_fault(fault);
     Ok((link, control, out))
 }
 
@@ -118,19 +131,41 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
         policy::set_threads(c.control.threads);
     }
     let compute = super::config_compute(&c.control)?;
-    let policy = Policy::load(&args.policy, compute).with_context(|| format!("loading policy {}", args.policy.display()))?;
+    let policy = Policy::load(&args.policy, compute)
+        .with_context(|| format!("loading policy {}", args.policy.display()))?;
     policy.check_rate(c.control.rate_hz).with_context(|| args.config.display().to_string())?;
-    tracing::info!("policy {} with encoder {} on {:?} ({:?})", args.policy.display(), policy.encoder().source(), compute.device, policy.encoder().precision());
+    tracing::info!(
+        "policy {} with encoder {} on {:?} ({:?})",
+        args.policy.display(),
+        policy.encoder().source(),
+        compute.device,
+        policy.encoder().precision()
+    );
 
     let features = remote_features(&setup, &policy)?;
     let (link, mut control, out) = build(&setup, policy, setup.domain_id()?, None, features)?;
-    tracing::info!("control loop at {} Hz; {:?} commands on {}", c.control.rate_hz, c.output.interface, c.output.topic);
-    let view = super::open_view(&args.view, "mcr run", &mcr::view::Scene::new(&setup.workspace, &setup.camera), None)?;
-    let finished = mcr::view::run_viewed(&mut control, &link, &out, &mut Plain, None, view.as_ref());
+    tracing::info!(
+        "control loop at {} Hz; {:?} commands on {}",
+        c.control.rate_hz,
+        c.output.interface,
+        c.output.topic
+    );
+    let view = super::open_view(
+        &args.view,
+        "mcr run",
+        &mcr::view::Scene::new(&setup.workspace, &setup.camera),
+        None,
+    )?;
+    let finished =
+        mcr::view::run_viewed(&mut control, &link, &out, &mut Plain, None, view.as_ref());
     let counters = link.counters.summary();
     link.shutdown();
     super::close_view(view);
     let mut finished = finished?;
-    tracing::info!("whole run ({:?}): {}; {counters}", finished.ending, finished.stats.summary_and_reset());
+    tracing::info!(
+        "whole run ({:?}): {}; {counters}",
+        finished.ending,
+        finished.stats.summary_and_reset()
+    );
     Ok(())
 }

@@ -23,13 +23,17 @@ pub fn run(args: &ServeArgs) -> anyhow::Result<()> {
     })?;
     let fault = Fault::from_env().map_err(anyhow::Error::msg)?;
     if let Some(f) = fault {
-        tracing::warn!("FAULT INJECTION ARMED ({}): {f:?}; this node is under test", mcr::fault::ENV);
+        tracing::warn!(
+            "FAULT INJECTION ARMED ({}): {f:?}; this node is under test",
+            mcr::fault::ENV
+        );
     }
     if c.control.threads > 0 {
         policy::set_threads(c.control.threads);
     }
     let compute = super::config_compute(&c.control)?;
-    let mut policy = Policy::load(&args.policy, compute).with_context(|| format!("loading policy {}", args.policy.display()))?;
+    let mut policy = Policy::load(&args.policy, compute)
+        .with_context(|| format!("loading policy {}", args.policy.display()))?;
     if let Some(expected) = &remote.sha256 {
         anyhow::ensure!(
             *expected == policy.manifest().encoder.sha256,
@@ -58,10 +62,18 @@ pub fn run(args: &ServeArgs) -> anyhow::Result<()> {
     );
     let stop = Arc::new(AtomicBool::new(false));
     for signal in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
-        signal_hook::flag::register(signal, Arc::clone(&stop)).context("installing signal handlers")?;
+        signal_hook::flag::register(signal, Arc::clone(&stop))
+            .context("installing signal handlers")?;
     }
     let period = Duration::from_secs_f64(1.0 / c.control.rate_hz);
-    let mut stats = mcr::serve::serve(&mut policy, &node, &stop, period, Duration::from_secs_f64(c.control.summary_period_s), fault)?;
+    let mut stats = mcr::serve::serve(
+        &mut policy,
+        &node,
+        &stop,
+        period,
+        Duration::from_secs_f64(c.control.summary_period_s),
+        fault,
+    )?;
     tracing::info!("stopped: {}", stats.summary_and_reset());
     Ok(())
 }

@@ -40,7 +40,8 @@ pub struct RawTerminal;
 
 impl RawTerminal {
     pub fn enter() -> anyhow::Result<RawTerminal> {
-        terminal::enable_raw_mode().context("this command needs an interactive terminal (a TTY, `ssh -t`, or tmux)")?;
+        terminal::enable_raw_mode()
+            .context("this command needs an interactive terminal (a TTY, `ssh -t`, or tmux)")?;
         Ok(RawTerminal)
     }
 }
@@ -109,7 +110,8 @@ const RESET_TIMEOUT: Duration = Duration::from_secs(10);
 impl Session<'_> {
     /// Whether it is known what the cell is: a stand-in (its scene heard) or a real cell.
     fn cell_known(&self, now: Instant) -> bool {
-        self.stand_in.scene().is_some() || self.fresh_since.is_some_and(|t| now.duration_since(t) >= LISTEN_FOR_STAND_IN)
+        self.stand_in.scene().is_some()
+            || self.fresh_since.is_some_and(|t| now.duration_since(t) >= LISTEN_FOR_STAND_IN)
     }
 
     /// What the operator is told about the cell.
@@ -167,11 +169,20 @@ impl Session<'_> {
             final_object_position_m: None,
             recording_errors: Vec::new(),
         };
-        let recorder = Recorder::start(&path, &meta, RecordOptions { image_format: self.image_format, ..RecordOptions::default() })?;
+        let recorder = Recorder::start(
+            &path,
+            &meta,
+            RecordOptions { image_format: self.image_format, ..RecordOptions::default() },
+        )?;
         self.recorded_scene = self.stand_in.scene().map(|s| s.number);
         self.set_tap(Some(recorder.handle()));
         self.status = format!("recording {}", path.display());
-        self.tell_view(&format!("episode start: {} ({:?} operator), {}", meta.task, meta.operator, path.display()));
+        self.tell_view(&format!(
+            "episode start: {} ({:?} operator), {}",
+            meta.task,
+            meta.operator,
+            path.display()
+        ));
         self.episode = Some(Episode { recorder, meta, path, started: now });
         Ok(())
     }
@@ -182,11 +193,18 @@ impl Session<'_> {
         self.set_tap(None);
         e.meta.success = success;
         let summary = e.recorder.finish(&e.meta)?;
-        let verdict = success.map_or("without a verdict", |s| if s { "success" } else { "failure" });
-        self.status = format!("saved {} ({} messages, {} dropped), marked {verdict}", e.path.display(), summary.messages, summary.dropped);
+        let verdict =
+            success.map_or("without a verdict", |s| if s { "success" } else { "failure" });
+        self.status = format!(
+            "saved {} ({} messages, {} dropped), marked {verdict}",
+            e.path.display(),
+            summary.messages,
+            summary.dropped
+        );
         self.tell_view(&format!("episode end: {verdict}, {}", e.path.display()));
         if !summary.errors.is_empty() {
-            self.status += &format!("; NOT WHOLE, training will refuse it: {}", summary.errors.join("; "));
+            self.status +=
+                &format!("; NOT WHOLE, training will refuse it: {}", summary.errors.join("; "));
             tracing::error!("{}", self.status);
         }
         Ok(())
@@ -195,7 +213,9 @@ impl Session<'_> {
     /// A recording that can no longer be written ends the session: the operator would otherwise
     /// go on demonstrating into nothing.
     fn check_recorder(&mut self) -> anyhow::Result<()> {
-        let Some(why) = self.episode.as_ref().and_then(|e| e.recorder.failure()) else { return Ok(()) };
+        let Some(why) = self.episode.as_ref().and_then(|e| e.recorder.failure()) else {
+            return Ok(());
+        };
         let Some(e) = self.episode.take() else { return Ok(()) };
         self.set_tap(None);
         let part = mcr::record::part_path(&e.path);
@@ -216,7 +236,10 @@ impl Session<'_> {
             match self.stand_in.scene() {
                 Some(s) if s.number >= answer => {
                     self.pending_reset = None;
-                    self.status = format!("the stand-in is reset (scene {}, seed {}); space starts the next episode", s.number, s.seed);
+                    self.status = format!(
+                        "the stand-in is reset (scene {}, seed {}); space starts the next episode",
+                        s.number, s.seed
+                    );
                     self.tell_view(&format!("stand-in reset: scene {}, seed {}", s.number, s.seed));
                 }
                 _ if now.duration_since(asked) > RESET_TIMEOUT => {
@@ -232,13 +255,22 @@ impl Session<'_> {
         // On a real cell the arm goes home before each episode (the stand-in's reset does that
         // there); the operator can hold it with the emergency stop like any motion.
         let real_cell = self.stand_in.scene().is_none() && self.cell_known(now);
-        if real_cell && self.episode.is_none() && !self.homed && self.homing.is_none() && self.teleop.mode == Mode::Idle {
+        if real_cell
+            && self.episode.is_none()
+            && !self.homed
+            && self.homing.is_none()
+            && self.teleop.mode == Mode::Idle
+        {
             self.homing = Some(Homing::start(home, now));
             self.teleop.gripper = 0.0;
-            self.status = format!("returning to home (calib/home.toml) at {} rad/s, the gripper open; e stops it", home.speed_rad_s);
+            self.status = format!(
+                "returning to home (calib/home.toml) at {} rad/s, the gripper open; e stops it",
+                home.speed_rad_s
+            );
             self.tell_view("returning to home");
         }
-        let in_a_fresh_scene = self.pending_reset.is_none() && self.stand_in.scene().is_some_and(|s| Some(s.number) != self.recorded_scene);
+        let in_a_fresh_scene = self.pending_reset.is_none()
+            && self.stand_in.scene().is_some_and(|s| Some(s.number) != self.recorded_scene);
         if self.scripted && self.stand_in.scene().is_none() && self.cell_known(now) {
             bail!("--operator scripted needs the stand-in (`mcr sim`), and none announced its scene on {}", mcr::ros::cell::SCENE_TOPIC);
         }
@@ -246,14 +278,25 @@ impl Session<'_> {
             // The expert starts once it speaks in a scene not yet recorded, and the stand-in's own
             // check ends the episode.
             match &self.episode {
-                None if in_a_fresh_scene && self.stand_in.latest().is_some() && self.teleop.mode == Mode::Idle => keys.push(Key::Start),
+                None if in_a_fresh_scene
+                    && self.stand_in.latest().is_some()
+                    && self.teleop.mode == Mode::Idle =>
+                {
+                    keys.push(Key::Start)
+                }
                 Some(_) if self.stand_in.succeeded() => keys.push(Key::StopSuccess),
-                Some(e) if now.duration_since(e.started).as_secs_f64() > self.args.task.time_limit_s() => keys.push(Key::StopFailure),
+                Some(e)
+                    if now.duration_since(e.started).as_secs_f64()
+                        > self.args.task.time_limit_s() =>
+                {
+                    keys.push(Key::StopFailure)
+                }
                 _ => {}
             }
         }
         // A new episode waits for the cell: a stand-in's scene heard (and reset, after the first).
-        let can_start = self.cell_known(now) && self.pending_reset.is_none() && self.homing.is_none();
+        let can_start =
+            self.cell_known(now) && self.pending_reset.is_none() && self.homing.is_none();
         if !can_start && self.teleop.mode == Mode::Idle && keys.contains(&Key::Start) {
             keys.retain(|k| *k != Key::Start);
             self.status = match self.homing {
@@ -297,8 +340,10 @@ impl Session<'_> {
                     if let Some(e) = self.episode.take() {
                         self.set_tap(None);
                         let _ = e.recorder.finish(&e.meta);
-                        std::fs::remove_file(&e.path).with_context(|| format!("removing {}", e.path.display()))?;
-                        self.status = format!("discarded {}; space records it again", e.path.display());
+                        std::fs::remove_file(&e.path)
+                            .with_context(|| format!("removing {}", e.path.display()))?;
+                        self.status =
+                            format!("discarded {}; space records it again", e.path.display());
                         self.reset_stand_in(now, false)?;
                     }
                 }
@@ -316,13 +361,21 @@ impl Session<'_> {
 impl<L: Link> Hooks<Homeward<Keys>, L> for Session<'_> {
     type Error = anyhow::Error;
 
-    fn before_step(&mut self, now: Instant, actor: &mut Homeward<Keys>, _link: &mut L) -> anyhow::Result<Directive> {
+    fn before_step(
+        &mut self,
+        now: Instant,
+        actor: &mut Homeward<Keys>,
+        _link: &mut L,
+    ) -> anyhow::Result<Directive> {
         let directive = self.keys(now, actor.motion())?;
         let mut action = self.teleop.action(now, self.period.as_secs_f64());
         if let (true, Mode::Recording) = (self.scripted, self.teleop.mode) {
             // Each expert action is used once; without a new one, hold still.
-            let fresh = self.stand_in.latest().filter(|(seq, _)| Some(*seq) != self.last_expert_seq);
-            action = match fresh.and_then(|(seq, step)| Action::from_vector(&step.action.map(|v| v as f32)).map(|a| (seq, a))) {
+            let fresh =
+                self.stand_in.latest().filter(|(seq, _)| Some(*seq) != self.last_expert_seq);
+            action = match fresh.and_then(|(seq, step)| {
+                Action::from_vector(&step.action.map(|v| v as f32)).map(|a| (seq, a))
+            }) {
                 Some((seq, a)) => {
                     self.last_expert_seq = Some(seq);
                     self.teleop.gripper = a.gripper;
@@ -339,7 +392,8 @@ impl<L: Link> Hooks<Homeward<Keys>, L> for Session<'_> {
     fn after_step(&mut self, tick: &Tick<'_>) -> anyhow::Result<()> {
         self.check_recorder()?;
         if let Some(h) = &mut self.homing {
-            let progress = h.watch(tick.now, tick.output.joints.as_ref(), tick.output.hold.is_none())?;
+            let progress =
+                h.watch(tick.now, tick.output.joints.as_ref(), tick.output.hold.is_none())?;
             self.status = progress.to_string();
             if let Progress::Arrived { .. } = progress {
                 self.status += "; space starts the next episode";
@@ -372,8 +426,17 @@ impl<L: Link> Hooks<Homeward<Keys>, L> for Session<'_> {
                 ]),
             );
             if let Some(q) = &tick.output.joints {
-                let header = msg::Header { stamp: msg::Time::from_nanos(stamp_ns), frame_id: c.output.frame_id.clone() };
-                h.record(log_ns, Sample::EePose(msg::PoseStamped { header, pose: msg::Pose::from(&kinematics::forward(q)) }));
+                let header = msg::Header {
+                    stamp: msg::Time::from_nanos(stamp_ns),
+                    frame_id: c.output.frame_id.clone(),
+                };
+                h.record(
+                    log_ns,
+                    Sample::EePose(msg::PoseStamped {
+                        header,
+                        pose: msg::Pose::from(&kinematics::forward(q)),
+                    }),
+                );
             }
             // The knuckle from the arm's joint state, or from the gripper's own.
             let with_knuckle = [tick.joints, tick.gripper].into_iter().flatten().find_map(|j| {
@@ -404,7 +467,16 @@ impl<L: Link> Hooks<Homeward<Keys>, L> for Session<'_> {
             let hold = tick.output.hold.as_ref().map(ToString::to_string);
             let elapsed = self.episode.as_ref().map(|e| now.duration_since(e.started));
             let lines = [self.cell_line(now), self.status.clone()];
-            draw(&mut std::io::stdout(), self.args, &self.teleop, self.saved, elapsed, rate, hold.as_deref(), &lines)?;
+            draw(
+                &mut std::io::stdout(),
+                self.args,
+                &self.teleop,
+                self.saved,
+                elapsed,
+                rate,
+                hold.as_deref(),
+                &lines,
+            )?;
         }
         Ok(())
     }
@@ -413,11 +485,19 @@ impl<L: Link> Hooks<Homeward<Keys>, L> for Session<'_> {
 pub fn run(args: &TeleopArgs) -> anyhow::Result<()> {
     let setup = RobotSetup::load(&args.config)?;
     let c = &setup.config;
-    let Some(t) = c.teleop.clone() else { bail!("{} has no [teleop] section (see launch_configs/teleop.toml)", args.config.display()) };
+    let Some(t) = c.teleop.clone() else {
+        bail!("{} has no [teleop] section (see launch_configs/teleop.toml)", args.config.display())
+    };
     // The config's validation allows only these two.
-    let image_format = if t.image_format == "raw" { ImageFormat::Raw } else { ImageFormat::Jpeg { quality: t.jpeg_quality } };
-    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
-    let calibration_sha256 = record::calibration_sha256(&setup.calibration_files()).context("hashing the calibration files")?;
+    let image_format = if t.image_format == "raw" {
+        ImageFormat::Raw
+    } else {
+        ImageFormat::Jpeg { quality: t.jpeg_quality }
+    };
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("creating {}", args.out.display()))?;
+    let calibration_sha256 = record::calibration_sha256(&setup.calibration_files())
+        .context("hashing the calibration files")?;
     let scripted = args.operator == TeleopOperator::Scripted;
     // The scripted operator needs no keyboard; it still shows the screen on a terminal.
     use std::io::IsTerminal;
@@ -427,9 +507,21 @@ pub fn run(args: &TeleopArgs) -> anyhow::Result<()> {
     }
     let period = Duration::from_secs_f64(1.0 / c.control.rate_hz);
     let actor = Homeward::new(Keys::default(), setup.home.motion(), period);
-    let (link, mut control, out) = super::run::build(&setup, actor, setup.domain_id()?, Some(t.camera_info_topic.clone()), None)?;
-    let stand_in = StandInFeed::open(setup.domain_id()?, &format!("{}_stand_in_feed", c.ros.node_name))?;
-    let view = super::open_view(&args.view, &format!("mcr teleop {}", args.task), &mcr::view::Scene::new(&setup.workspace, &setup.camera), None)?;
+    let (link, mut control, out) = super::run::build(
+        &setup,
+        actor,
+        setup.domain_id()?,
+        Some(t.camera_info_topic.clone()),
+        None,
+    )?;
+    let stand_in =
+        StandInFeed::open(setup.domain_id()?, &format!("{}_stand_in_feed", c.ros.node_name))?;
+    let view = super::open_view(
+        &args.view,
+        &format!("mcr teleop {}", args.task),
+        &mcr::view::Scene::new(&setup.workspace, &setup.camera),
+        None,
+    )?;
     let raw = if interactive { Some(RawTerminal::enter()?) } else { None };
     let mut session = Session {
         args,
@@ -456,7 +548,8 @@ pub fn run(args: &TeleopArgs) -> anyhow::Result<()> {
         view: view.clone(),
     };
     // The runtime sends the zero command however it ends; then the open episode is closed.
-    let finished = mcr::view::run_viewed(&mut control, &link, &out, &mut session, None, view.as_ref());
+    let finished =
+        mcr::view::run_viewed(&mut control, &link, &out, &mut session, None, view.as_ref());
     let interrupted = session.episode.is_some();
     // Quit, a signal or a failure mid-episode: kept, without a verdict, and said so.
     let closed = session.finish_episode(None);
@@ -497,7 +590,10 @@ pub fn pressed_keys() -> Vec<Key> {
 /// nor its recovery or anything else named `task_NNN.…`, so nothing already on disk is reused.
 fn next_index(dir: &std::path::Path, task: &str) -> anyhow::Result<u32> {
     let taken: Vec<String> = match std::fs::read_dir(dir) {
-        Ok(entries) => entries.filter_map(|e| e.ok()).map(|e| e.file_name().to_string_lossy().into_owned()).collect(),
+        Ok(entries) => entries
+            .filter_map(|e| e.ok())
+            .map(|e| e.file_name().to_string_lossy().into_owned())
+            .collect(),
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => Vec::new(),
         Err(e) => return Err(e).with_context(|| format!("listing {}", dir.display())),
     };
@@ -528,13 +624,27 @@ fn draw(
     };
     let mut lines = vec![
         format!("mcr teleop — {}: episode {} of {} — {mode}", args.task, saved + 1, args.episodes),
-        format!("command rate {rate:.1} Hz, speed x{:.2}, gripper {}", t.speed, if t.gripper > 0.5 { "closed" } else { "open" }),
+        format!(
+            "command rate {rate:.1} Hz, speed x{:.2}, gripper {}",
+            t.speed,
+            if t.gripper > 0.5 { "closed" } else { "open" }
+        ),
         format!("streams: {}", hold.map_or("fresh".to_owned(), |h| format!("HOLDING — {h}"))),
     ];
     lines.extend(status.iter().cloned());
     lines.push(String::new());
     for chunk in KEYS.chunks(4) {
-        lines.push(chunk.iter().map(|(k, what, _)| format!("[{}] {what:<22}", if *k == ' ' { "space".to_owned() } else { k.to_string() })).collect::<String>());
+        lines.push(
+            chunk
+                .iter()
+                .map(|(k, what, _)| {
+                    format!(
+                        "[{}] {what:<22}",
+                        if *k == ' ' { "space".to_owned() } else { k.to_string() }
+                    )
+                })
+                .collect::<String>(),
+        );
     }
     lines.push("[Enter] stop: success   [Esc] emergency stop   [Ctrl-C] quit".into());
     for l in lines {

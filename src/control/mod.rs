@@ -217,7 +217,13 @@ struct Freshness {
 impl Freshness {
     /// Whether `m` is fresh at `now` within `max_age` (and the clock `tolerance` for its stamp);
     /// a fresh one is accepted.
-    fn check(&mut self, now: Now, m: &Received<msg::JointState>, max_age: Duration, tolerance: Duration) -> Result<(), Staleness> {
+    fn check(
+        &mut self,
+        now: Now,
+        m: &Received<msg::JointState>,
+        max_age: Duration,
+        tolerance: Duration,
+    ) -> Result<(), Staleness> {
         let age = now.mono.saturating_duration_since(m.at);
         if age > max_age {
             return Err(Staleness::Arrival(age.as_millis()));
@@ -226,8 +232,14 @@ impl Freshness {
         match self.accepted {
             // The same message as last time, seen again: its age by arrival decides.
             Some((seq, _)) if seq == m.seq => {}
-            Some((_, last)) if stamp_ns == last => return Err(Staleness::Stamp(JointStampFault::Repeated { stamp_ns })),
-            Some((_, last)) if stamp_ns < last => return Err(Staleness::Stamp(JointStampFault::Older { by_ms: (last - stamp_ns) / 1_000_000 })),
+            Some((_, last)) if stamp_ns == last => {
+                return Err(Staleness::Stamp(JointStampFault::Repeated { stamp_ns }))
+            }
+            Some((_, last)) if stamp_ns < last => {
+                return Err(Staleness::Stamp(JointStampFault::Older {
+                    by_ms: (last - stamp_ns) / 1_000_000,
+                }))
+            }
             _ => {}
         }
         let tolerance = tolerance.as_nanos() as i64;
@@ -236,7 +248,9 @@ impl Freshness {
             return Err(Staleness::Stamp(JointStampFault::Stale { age_ms: age_ns / 1_000_000 }));
         }
         if -age_ns > tolerance {
-            return Err(Staleness::Stamp(JointStampFault::Future { ahead_ms: -age_ns / 1_000_000 }));
+            return Err(Staleness::Stamp(JointStampFault::Future {
+                ahead_ms: -age_ns / 1_000_000,
+            }));
         }
         self.accepted = Some((m.seq, stamp_ns));
         Ok(())
@@ -341,7 +355,16 @@ pub struct ControlStep<A: Actor> {
 
 impl<A: Actor> ControlStep<A> {
     pub fn new(actor: A, filter: SafetyFilter, joint_map: JointMap, config: StepConfig) -> Self {
-        ControlStep { actor, filter, joint_map, config, joints_fresh: Freshness::default(), gripper_fresh: Freshness::default(), fault: None, steps: 0 }
+        ControlStep {
+            actor,
+            filter,
+            joint_map,
+            config,
+            joints_fresh: Freshness::default(),
+            gripper_fresh: Freshness::default(),
+            fault: None,
+            steps: 0,
+        }
     }
 
     /// Arm an injected fault in the actor (the fail-safe tests).
@@ -362,30 +385,47 @@ impl<A: Actor> ControlStep<A> {
     /// The newest joint reading, if it is valid and fresh at `now`: by arrival, and by its stamp
     /// (newer than the last accepted message's, not too old or ahead by this PC's clock). A
     /// fresh one is accepted: the next message must be stamped after it.
-    fn fresh_joints(&mut self, now: Now, joints: Option<&Received<msg::JointState>>) -> Result<crate::robot::joints::JointReading, Hold> {
+    fn fresh_joints(
+        &mut self,
+        now: Now,
+        joints: Option<&Received<msg::JointState>>,
+    ) -> Result<crate::robot::joints::JointReading, Hold> {
         let joints = joints.ok_or(Hold::NoJoints)?;
         let reading = self.joint_map.read(&joints.msg).map_err(Hold::BadJoints)?;
-        self.joints_fresh.check(now, joints, self.config.max_joint_age, self.config.clock_tolerance).map_err(|s| match s {
-            Staleness::Arrival(age_ms) => Hold::StaleJoints { age_ms },
-            Staleness::Stamp(fault) => Hold::JointStamp(fault),
-        })?;
+        self.joints_fresh
+            .check(now, joints, self.config.max_joint_age, self.config.clock_tolerance)
+            .map_err(|s| match s {
+                Staleness::Arrival(age_ms) => Hold::StaleJoints { age_ms },
+                Staleness::Stamp(fault) => Hold::JointStamp(fault),
+            })?;
         Ok(reading)
     }
 
     /// The gripper's opening: from the arm's joint state when it carries the knuckle, else from
     /// the gripper's own stream, fresh by its own bounds.
-    fn gripper_opening(&mut self, now: Now, in_arm_state: Option<f64>, own: Option<&Received<msg::JointState>>) -> Result<f64, Hold> {
+    fn gripper_opening(
+        &mut self,
+        now: Now,
+        in_arm_state: Option<f64>,
+        own: Option<&Received<msg::JointState>>,
+    ) -> Result<f64, Hold> {
         if let Some(g) = in_arm_state {
             return Ok(g);
         }
-        let own = own.ok_or_else(|| Hold::NoGripper { joint: self.joint_map.gripper_joint.clone() })?;
-        let opening = self.joint_map.read_gripper(&own.msg).map_err(|e| Hold::Gripper(GripperHold::Bad(e)))?;
-        self.gripper_fresh.check(now, own, self.config.max_gripper_age, self.config.clock_tolerance).map_err(|s| {
-            Hold::Gripper(match s {
-                Staleness::Arrival(age_ms) => GripperHold::Stale { age_ms },
-                Staleness::Stamp(fault) => GripperHold::Stamp(fault),
-            })
-        })?;
+        let own =
+            own.ok_or_else(|| Hold::NoGripper { joint: self.joint_map.gripper_joint.clone() })?;
+        let opening = self
+            .joint_map
+            .read_gripper(&own.msg)
+            .map_err(|e| Hold::Gripper(GripperHold::Bad(e)))?;
+        self.gripper_fresh
+            .check(now, own, self.config.max_gripper_age, self.config.clock_tolerance)
+            .map_err(|s| {
+                Hold::Gripper(match s {
+                    Staleness::Arrival(age_ms) => GripperHold::Stale { age_ms },
+                    Staleness::Stamp(fault) => GripperHold::Stamp(fault),
+                })
+            })?;
         Ok(opening)
     }
 
@@ -393,17 +433,33 @@ impl<A: Actor> ControlStep<A> {
     /// reading, or none).
     fn hold_at(&self, hold: Hold, joints: Option<[f64; 6]>) -> StepOutput {
         let pose = joints.as_ref().map(kinematics::forward).unwrap_or_else(Isometry3::identity);
-        StepOutput { command: SafeCommand::zero(pose), hold: Some(hold), joints, image_age: None, inference: None, action: None }
+        StepOutput {
+            command: SafeCommand::zero(pose),
+            hold: Some(hold),
+            joints,
+            image_age: None,
+            inference: None,
+            action: None,
+        }
     }
 
     /// The arm's joints by the newest reading, if it is fresh at `now`.
-    pub fn live_joints(&mut self, now: Now, joints: Option<&Received<msg::JointState>>) -> Option<[f64; 6]> {
+    pub fn live_joints(
+        &mut self,
+        now: Now,
+        joints: Option<&Received<msg::JointState>>,
+    ) -> Option<[f64; 6]> {
         self.fresh_joints(now, joints).ok().map(|r| r.positions_rad)
     }
 
     /// A hold at `now` without running the step (the emergency stop, a refused tick): where it
     /// holds comes from the newest fresh joint reading, never from one remembered from before.
-    pub fn hold(&mut self, now: Now, joints: Option<&Received<msg::JointState>>, hold: Hold) -> StepOutput {
+    pub fn hold(
+        &mut self,
+        now: Now,
+        joints: Option<&Received<msg::JointState>>,
+        hold: Hold,
+    ) -> StepOutput {
         let here = self.live_joints(now, joints);
         self.hold_at(hold, here)
     }
@@ -435,12 +491,18 @@ impl<A: Actor> ControlStep<A> {
             // max_image_age, with no clock tolerance on top.
             image_age = image_age.max(Duration::from_nanos(stamp_age_ns.max(0) as u64));
             if image_age > self.config.max_image_age {
-                return self.hold_at(Hold::StaleFeatures { age_ms: stamp_age_ns / 1_000_000 }, here);
+                return self
+                    .hold_at(Hold::StaleFeatures { age_ms: stamp_age_ns / 1_000_000 }, here);
             }
-        } else if stamp_age_ns > (self.config.max_image_age + self.config.clock_tolerance).as_nanos() as i64 {
+        } else if stamp_age_ns
+            > (self.config.max_image_age + self.config.clock_tolerance).as_nanos() as i64
+        {
             return self.hold_at(Hold::StaleImageStamp { age_ms: stamp_age_ns / 1_000_000 }, here);
         }
-        let obs = Observation { sight: image.msg.sight.clone(), proprio: kinematics::proprio(&reading.positions_rad, gripper) };
+        let obs = Observation {
+            sight: image.msg.sight.clone(),
+            proprio: kinematics::proprio(&reading.positions_rad, gripper),
+        };
         self.inject_fault();
         let action = match self.actor.act(&obs) {
             Ok(a) => a,
@@ -452,20 +514,40 @@ impl<A: Actor> ControlStep<A> {
             return StepOutput {
                 inference: Some(inference),
                 action: Some(action),
-                ..self.hold_at(Hold::StaleAfterInference { age_ms: (image_age + inference).as_millis() }, here)
+                ..self.hold_at(
+                    Hold::StaleAfterInference { age_ms: (image_age + inference).as_millis() },
+                    here,
+                )
             };
         }
-        match self.filter.filter(&action, &reading.positions_rad, self.config.period.as_secs_f64()) {
-            Ok(command) => StepOutput { command, hold: None, joints: here, image_age: Some(image_age), inference: Some(inference), action: Some(action) },
-            Err(stop) => StepOutput { inference: Some(inference), action: Some(action), ..self.hold_at(Hold::Unsafe(stop), here) },
+        match self.filter.filter(&action, &reading.positions_rad, self.config.period.as_secs_f64())
+        {
+            Ok(command) => StepOutput {
+                command,
+                hold: None,
+                joints: here,
+                image_age: Some(image_age),
+                inference: Some(inference),
+                action: Some(action),
+            },
+            Err(stop) => StepOutput {
+                inference: Some(inference),
+                action: Some(action),
+                ..self.hold_at(Hold::Unsafe(stop), here)
+            },
         }
     }
 
     fn inject_fault(&self) {
         match self.fault {
-            Some(Fault::ActorPanic { step }) if step == self.steps => panic!("injected fault: the actor panics at step {step}"),
+            Some(Fault::ActorPanic { step }) if step == self.steps => {
+                panic!("injected fault: the actor panics at step {step}")
+            }
             Some(Fault::ActorStall { step, stall }) if step == self.steps => {
-                tracing::warn!("injected fault: the actor stalls for {} ms at step {step}", stall.as_millis());
+                tracing::warn!(
+                    "injected fault: the actor stalls for {} ms at step {step}",
+                    stall.as_millis()
+                );
                 std::thread::sleep(stall);
             }
             _ => {}
@@ -508,7 +590,9 @@ impl OutputSettings {
     /// on its own, when mcr goes silent.
     pub fn deadman_horizon(&self) -> Duration {
         match self.interface {
-            OutputInterface::JointTrajectory => self.period.mul_f64(self.trajectory_horizon_periods),
+            OutputInterface::JointTrajectory => {
+                self.period.mul_f64(self.trajectory_horizon_periods)
+            }
             OutputInterface::Twist | OutputInterface::JointVelocity => self.carried_for,
             OutputInterface::Pose => self.period,
         }
@@ -522,9 +606,16 @@ impl OutputSettings {
     pub fn safety_horizon(&self) -> Horizon {
         let period = self.period.as_secs_f64();
         match self.interface {
-            OutputInterface::JointTrajectory => Horizon { realised: Realised::JointLine, reach_s: period * (self.trajectory_horizon_periods + 1.0) / 2.0 },
-            OutputInterface::JointVelocity => Horizon { realised: Realised::JointLine, reach_s: self.carried_for.as_secs_f64() },
-            OutputInterface::Twist => Horizon { realised: Realised::Twist, reach_s: self.carried_for.as_secs_f64() },
+            OutputInterface::JointTrajectory => Horizon {
+                realised: Realised::JointLine,
+                reach_s: period * (self.trajectory_horizon_periods + 1.0) / 2.0,
+            },
+            OutputInterface::JointVelocity => {
+                Horizon { realised: Realised::JointLine, reach_s: self.carried_for.as_secs_f64() }
+            }
+            OutputInterface::Twist => {
+                Horizon { realised: Realised::Twist, reach_s: self.carried_for.as_secs_f64() }
+            }
             OutputInterface::Pose => Horizon::ONE_PERIOD,
         }
     }
@@ -535,25 +626,45 @@ impl OutputSettings {
 /// nothing is published on the command topic.
 pub fn to_outbound(step: &StepOutput, out: &OutputSettings, stamp_ns: i64) -> Vec<Outbound> {
     let moving = step.hold.is_none();
-    let mut msgs = motion(&step.command, moving, step.joints.as_ref(), out, stamp_ns).into_iter().collect::<Vec<_>>();
+    let mut msgs = motion(&step.command, moving, step.joints.as_ref(), out, stamp_ns)
+        .into_iter()
+        .collect::<Vec<_>>();
     if let Some(g) = step.command.gripper.filter(|_| moving) {
-        msgs.push(Outbound::Gripper(msg::Float64MultiArray::vector("gripper", vec![g * out.gripper_closed_rad])));
+        msgs.push(Outbound::Gripper(msg::Float64MultiArray::vector(
+            "gripper",
+            vec![g * out.gripper_closed_rad],
+        )));
     }
     msgs
 }
 
 /// The zero command for an arm last seen at `joints`: what goes out when the loop ends.
-pub fn stop_outbound(joints: Option<&[f64; 6]>, out: &OutputSettings, stamp_ns: i64) -> Vec<Outbound> {
+pub fn stop_outbound(
+    joints: Option<&[f64; 6]>,
+    out: &OutputSettings,
+    stamp_ns: i64,
+) -> Vec<Outbound> {
     let pose = joints.map(kinematics::forward).unwrap_or_else(Isometry3::identity);
     motion(&SafeCommand::zero(pose), false, joints, out, stamp_ns).into_iter().collect()
 }
 
-fn motion(cmd: &SafeCommand, moving: bool, joints: Option<&[f64; 6]>, out: &OutputSettings, stamp_ns: i64) -> Option<Outbound> {
-    let header = msg::Header { stamp: msg::Time::from_nanos(stamp_ns), frame_id: out.frame_id.clone() };
+fn motion(
+    cmd: &SafeCommand,
+    moving: bool,
+    joints: Option<&[f64; 6]>,
+    out: &OutputSettings,
+    stamp_ns: i64,
+) -> Option<Outbound> {
+    let header =
+        msg::Header { stamp: msg::Time::from_nanos(stamp_ns), frame_id: out.frame_id.clone() };
     let v = |x: &nalgebra::Vector3<f64>| msg::Vector3 { x: x.x, y: x.y, z: x.z };
-    let (linear, angular) = if moving { (v(&cmd.linear_m_s), v(&cmd.angular_rad_s)) } else { Default::default() };
+    let (linear, angular) =
+        if moving { (v(&cmd.linear_m_s), v(&cmd.angular_rad_s)) } else { Default::default() };
     match out.interface {
-        OutputInterface::Twist => Some(Outbound::Twist(msg::TwistStamped { header, twist: msg::Twist { linear, angular } })),
+        OutputInterface::Twist => Some(Outbound::Twist(msg::TwistStamped {
+            header,
+            twist: msg::Twist { linear, angular },
+        })),
         OutputInterface::JointVelocity => {
             let qd = if moving { cmd.joint_velocities_rad_s } else { [0.0; 6] };
             Some(Outbound::JointVelocities(msg::Float64MultiArray::vector("joints", qd.to_vec())))
@@ -561,7 +672,12 @@ fn motion(cmd: &SafeCommand, moving: bool, joints: Option<&[f64; 6]>, out: &Outp
         OutputInterface::JointTrajectory => {
             let q = joints?;
             let qd = if moving { cmd.joint_velocities_rad_s } else { [0.0; 6] };
-            Some(Outbound::Trajectory(trajectory(q, &qd, out.period.as_secs_f64(), out.trajectory_horizon_periods)))
+            Some(Outbound::Trajectory(trajectory(
+                q,
+                &qd,
+                out.period.as_secs_f64(),
+                out.trajectory_horizon_periods,
+            )))
         }
         OutputInterface::Pose => {
             let target = if moving { cmd.target_in_base } else { kinematics::forward(joints?) };
@@ -575,7 +691,12 @@ fn motion(cmd: &SafeCommand, moving: bool, joints: Option<&[f64; 6]>, out: &Outp
 /// none comes the controller itself brings the arm to rest. A hold (`qd` zero) is one point at
 /// rest where the arm is. The header stamp is zero: the controller starts it on receipt, so
 /// clock offsets between the PCs cannot shift it.
-pub fn trajectory(q: &[f64; 6], qd: &[f64; 6], period_s: f64, horizon_periods: f64) -> msg::JointTrajectory {
+pub fn trajectory(
+    q: &[f64; 6],
+    qd: &[f64; 6],
+    period_s: f64,
+    horizon_periods: f64,
+) -> msg::JointTrajectory {
     let point = |t: f64, positions: [f64; 6], velocities: [f64; 6]| msg::JointTrajectoryPoint {
         positions: positions.to_vec(),
         velocities: velocities.to_vec(),
@@ -588,9 +709,16 @@ pub fn trajectory(q: &[f64; 6], qd: &[f64; 6], period_s: f64, horizon_periods: f
     } else {
         // Linear ramp to rest: the distance is half the ramp's time at the start speed.
         let ramp_s = (horizon_periods - 1.0) * period_s;
-        vec![point(period_s, at(period_s), *qd), point(horizon_periods * period_s, at(period_s + ramp_s / 2.0), [0.0; 6])]
+        vec![
+            point(period_s, at(period_s), *qd),
+            point(horizon_periods * period_s, at(period_s + ramp_s / 2.0), [0.0; 6]),
+        ]
     };
-    msg::JointTrajectory { header: msg::Header::default(), joint_names: JOINT_NAMES.iter().map(|n| (*n).to_owned()).collect(), points }
+    msg::JointTrajectory {
+        header: msg::Header::default(),
+        joint_names: JOINT_NAMES.iter().map(|n| (*n).to_owned()).collect(),
+        points,
+    }
 }
 
 #[cfg(test)]
@@ -609,10 +737,18 @@ mod tests {
 
     fn step_fn() -> ControlStep<Constant> {
         let limits = crate::robot::safety::test_limits();
-        let action = Action { delta_position_m: Vector3::new(0.01, 0.0, 0.0), delta_rotation_rad: Vector3::zeros(), gripper: 1.0 };
+        let action = Action {
+            delta_position_m: Vector3::new(0.01, 0.0, 0.0),
+            delta_rotation_rad: Vector3::zeros(),
+            gripper: 1.0,
+        };
         ControlStep::new(
             Constant(action),
-            SafetyFilter::new(limits, Workspace { min_m: [-2.0; 3], max_m: [2.0; 3], tool_length_m: 0.0 }, Horizon::ONE_PERIOD),
+            SafetyFilter::new(
+                limits,
+                Workspace { min_m: [-2.0; 3], max_m: [2.0; 3], tool_length_m: 0.0 },
+                Horizon::ONE_PERIOD,
+            ),
             JointMap { gripper_joint: "g".into(), gripper_closed_rad: 0.8, ignored: vec![] },
             StepConfig {
                 period: Duration::from_millis(100),
@@ -638,8 +774,14 @@ mod tests {
     fn joints_stamped(at: Instant, q2: f64, stamp_ns: i64, seq: u64) -> Received<msg::JointState> {
         let mut name: Vec<String> = JOINT_NAMES.iter().map(|s| s.to_string()).collect();
         name.push("g".into());
-        let header = msg::Header { stamp: msg::Time::from_nanos(stamp_ns), frame_id: String::new() };
-        let m = msg::JointState { header, name, position: vec![0.0, -1.57, q2, -1.57, -1.57, 0.0, 0.4], ..Default::default() };
+        let header =
+            msg::Header { stamp: msg::Time::from_nanos(stamp_ns), frame_id: String::new() };
+        let m = msg::JointState {
+            header,
+            name,
+            position: vec![0.0, -1.57, q2, -1.57, -1.57, 0.0, 0.4],
+            ..Default::default()
+        };
         Received { msg: m, at, seq }
     }
 
@@ -653,12 +795,21 @@ mod tests {
     }
 
     /// The step's clock: time stands still during inference unless a test says otherwise.
-    fn step(s: &mut ControlStep<Constant>, at: Now, image: Option<&Received<StampedFrame>>, joints: Option<&Received<msg::JointState>>) -> StepOutput {
+    fn step(
+        s: &mut ControlStep<Constant>,
+        at: Now,
+        image: Option<&Received<StampedFrame>>,
+        joints: Option<&Received<msg::JointState>>,
+    ) -> StepOutput {
         s.step(at, &|| at, Streams { image, joints, gripper: None })
     }
 
     fn image(at: Instant, stamp_ns: i64) -> Received<StampedFrame> {
-        Received { msg: StampedFrame::camera(stamp_ns, "cam".into(), ImageFrame::rgb8(4, 4, vec![0; 48])), at, seq: 0 }
+        Received {
+            msg: StampedFrame::camera(stamp_ns, "cam".into(), ImageFrame::rgb8(4, 4, vec![0; 48])),
+            at,
+            seq: 0,
+        }
     }
 
     fn settings(interface: OutputInterface) -> OutputSettings {
@@ -677,24 +828,42 @@ mod tests {
     fn a_trajectory_comes_to_rest_where_the_filter_looked() {
         let qd = [0.1, -0.2, 0.3, 0.0, 0.5, -0.6];
         for horizon in [1.5, 2.0, 5.0] {
-            let out = OutputSettings { trajectory_horizon_periods: horizon, ..settings(OutputInterface::JointTrajectory) };
+            let out = OutputSettings {
+                trajectory_horizon_periods: horizon,
+                ..settings(OutputInterface::JointTrajectory)
+            };
             let t = trajectory(&[0.0; 6], &qd, 0.1, horizon);
             let last = t.points.last().expect("points");
             let reach = out.safety_horizon().reach_s;
             for (p, v) in last.positions.iter().zip(qd) {
-                assert!((p - v * reach).abs() < 1e-12, "horizon {horizon}: ends at {p}, the filter checked {}", v * reach);
+                assert!(
+                    (p - v * reach).abs() < 1e-12,
+                    "horizon {horizon}: ends at {p}, the filter checked {}",
+                    v * reach
+                );
             }
         }
         // A twist runs at full speed until Servo's timeout; a pose target is one period away.
-        assert_eq!(settings(OutputInterface::Twist).safety_horizon(), Horizon { realised: Realised::Twist, reach_s: 0.2 });
-        assert_eq!(settings(OutputInterface::JointVelocity).safety_horizon(), Horizon { realised: Realised::JointLine, reach_s: 0.2 });
+        assert_eq!(
+            settings(OutputInterface::Twist).safety_horizon(),
+            Horizon { realised: Realised::Twist, reach_s: 0.2 }
+        );
+        assert_eq!(
+            settings(OutputInterface::JointVelocity).safety_horizon(),
+            Horizon { realised: Realised::JointLine, reach_s: 0.2 }
+        );
         assert_eq!(settings(OutputInterface::Pose).safety_horizon(), Horizon::ONE_PERIOD);
     }
 
     #[test]
     fn fresh_streams_give_the_filtered_action() {
         let t0 = Instant::now();
-        let out = step(&mut step_fn(), now(t0 + Duration::from_millis(10)), Some(&image(t0, WALL)), Some(&joints(t0, 1.57)));
+        let out = step(
+            &mut step_fn(),
+            now(t0 + Duration::from_millis(10)),
+            Some(&image(t0, WALL)),
+            Some(&joints(t0, 1.57)),
+        );
         assert!(out.hold.is_none(), "{:?}", out.hold);
         assert!((out.command.linear_m_s - Vector3::new(0.1, 0.0, 0.0)).norm() < 1e-9);
     }
@@ -709,44 +878,98 @@ mod tests {
         assert!(out.command.is_zero() && out.command.gripper.is_none());
         let out = step(&mut s, now(late), Some(&image(late, WALL)), Some(&joints(t0, 1.57)));
         assert!(matches!(out.hold, Some(Hold::StaleJoints { age_ms: 300 })), "{:?}", out.hold);
-        assert!(matches!(step(&mut s, now(t0), None, Some(&joints(t0, 1.57))).hold, Some(Hold::NoImage)));
-        assert!(matches!(step(&mut s, now(t0), Some(&image(t0, WALL)), None).hold, Some(Hold::NoJoints)));
+        assert!(matches!(
+            step(&mut s, now(t0), None, Some(&joints(t0, 1.57))).hold,
+            Some(Hold::NoImage)
+        ));
+        assert!(matches!(
+            step(&mut s, now(t0), Some(&image(t0, WALL)), None).hold,
+            Some(Hold::NoJoints)
+        ));
         // Fresh again: motion resumes.
-        assert!(step(&mut s, now(late), Some(&image(late, WALL)), Some(&joints(late, 1.57))).hold.is_none());
+        assert!(step(&mut s, now(late), Some(&image(late, WALL)), Some(&joints(late, 1.57)))
+            .hold
+            .is_none());
     }
 
     #[test]
     fn features_are_aged_by_their_source_stamp_without_the_clock_tolerance() {
         let t0 = Instant::now();
         let features = |stamp_ns: i64| {
-            let f = crate::spaces::RemoteFeatures { values: vec![0.0; 4], encoder_sha256: "e".into(), preprocess: "p".into(), precision: "fp32".into() };
-            Received { msg: StampedFrame { stamp_ns, frame_id: "cam".into(), sight: Sight::Features(std::sync::Arc::new(f)) }, at: t0, seq: 0 }
+            let f = crate::spaces::RemoteFeatures {
+                values: vec![0.0; 4],
+                encoder_sha256: "e".into(),
+                preprocess: "p".into(),
+                precision: "fp32".into(),
+            };
+            Received {
+                msg: StampedFrame {
+                    stamp_ns,
+                    frame_id: "cam".into(),
+                    sight: Sight::Features(std::sync::Arc::new(f)),
+                },
+                at: t0,
+                seq: 0,
+            }
         };
         let mut s = step_fn();
         // Just arrived, but the picture is 250 ms old: the remote path took longer than 200 ms.
         // A camera frame that old by its stamp would pass (200 ms + 100 ms of tolerance).
-        let out = step(&mut s, now(t0), Some(&features(WALL - 250_000_000)), Some(&joints(t0, 1.57)));
+        let out =
+            step(&mut s, now(t0), Some(&features(WALL - 250_000_000)), Some(&joints(t0, 1.57)));
         assert!(matches!(out.hold, Some(Hold::StaleFeatures { age_ms: 250 })), "{:?}", out.hold);
         assert!(out.hold.as_ref().is_some_and(|h| h.to_string().contains("250 ms ago")));
-        assert!(step(&mut s, now(t0), Some(&image(t0, WALL - 250_000_000)), Some(&joints(t0, 1.57))).hold.is_none());
+        assert!(step(
+            &mut s,
+            now(t0),
+            Some(&image(t0, WALL - 250_000_000)),
+            Some(&joints(t0, 1.57))
+        )
+        .hold
+        .is_none());
         // 150 ms old: the head acts, and the step reports the whole path's age.
-        let out = step(&mut s, now(t0), Some(&features(WALL - 150_000_000)), Some(&joints(t0, 1.57)));
+        let out =
+            step(&mut s, now(t0), Some(&features(WALL - 150_000_000)), Some(&joints(t0, 1.57)));
         assert!(out.hold.is_none(), "{:?}", out.hold);
         assert_eq!(out.image_age, Some(Duration::from_millis(150)));
         // And the action answers that old picture: 150 ms + 60 ms of inference is too late.
         let late = Now { mono: t0 + Duration::from_millis(60), wall_ns: WALL + 60_000_000 };
-        let out = s.step(now(t0), &|| late, Streams { image: Some(&features(WALL - 150_000_000)), joints: Some(&joints(t0, 1.57)), gripper: None });
-        assert!(matches!(out.hold, Some(Hold::StaleAfterInference { age_ms: 210 })), "{:?}", out.hold);
+        let out = s.step(
+            now(t0),
+            &|| late,
+            Streams {
+                image: Some(&features(WALL - 150_000_000)),
+                joints: Some(&joints(t0, 1.57)),
+                gripper: None,
+            },
+        );
+        assert!(
+            matches!(out.hold, Some(Hold::StaleAfterInference { age_ms: 210 })),
+            "{:?}",
+            out.hold
+        );
     }
 
     #[test]
     fn an_image_arriving_now_with_an_old_stamp_is_stale() {
         // Arrival says fresh; the stamp says 400 ms old, beyond 200 ms + 100 ms of clock tolerance.
         let t0 = Instant::now();
-        let out = step(&mut step_fn(), now(t0), Some(&image(t0, WALL - 400_000_000)), Some(&joints(t0, 1.57)));
+        let out = step(
+            &mut step_fn(),
+            now(t0),
+            Some(&image(t0, WALL - 400_000_000)),
+            Some(&joints(t0, 1.57)),
+        );
         assert!(matches!(out.hold, Some(Hold::StaleImageStamp { age_ms: 400 })), "{:?}", out.hold);
         // Within the tolerance it moves.
-        assert!(step(&mut step_fn(), now(t0), Some(&image(t0, WALL - 250_000_000)), Some(&joints(t0, 1.57))).hold.is_none());
+        assert!(step(
+            &mut step_fn(),
+            now(t0),
+            Some(&image(t0, WALL - 250_000_000)),
+            Some(&joints(t0, 1.57))
+        )
+        .hold
+        .is_none());
     }
 
     #[test]
@@ -757,9 +980,18 @@ mod tests {
         let at = now(t0 + Duration::from_millis(100));
         let after = now(t0 + Duration::from_millis(250));
         let (img, j) = (image(t0, WALL), joints(t0 + Duration::from_millis(100), 1.57));
-        let out = s.step(at, &|| after, Streams { image: Some(&img), joints: Some(&j), gripper: None });
-        assert!(matches!(out.hold, Some(Hold::StaleAfterInference { age_ms: 250 })), "{:?}", out.hold);
-        assert_eq!(out.inference, Some(Duration::from_millis(150)), "inference is timed on the step's clock");
+        let out =
+            s.step(at, &|| after, Streams { image: Some(&img), joints: Some(&j), gripper: None });
+        assert!(
+            matches!(out.hold, Some(Hold::StaleAfterInference { age_ms: 250 })),
+            "{:?}",
+            out.hold
+        );
+        assert_eq!(
+            out.inference,
+            Some(Duration::from_millis(150)),
+            "inference is timed on the step's clock"
+        );
         assert!(out.command.is_zero());
     }
 
@@ -775,7 +1007,10 @@ mod tests {
         // The Robotiq driver's own joint state: the knuckle among its mimic joints.
         let own = |at: Instant, stamp_ns: i64, seq: u64, knuckle: f64| Received {
             msg: msg::JointState {
-                header: msg::Header { stamp: msg::Time::from_nanos(stamp_ns), frame_id: String::new() },
+                header: msg::Header {
+                    stamp: msg::Time::from_nanos(stamp_ns),
+                    frame_id: String::new(),
+                },
                 name: vec!["g_mimic".into(), "g".into()],
                 position: vec![0.1, knuckle],
                 ..Default::default()
@@ -783,23 +1018,41 @@ mod tests {
             at,
             seq,
         };
-        let go = |s: &mut ControlStep<Constant>, at: Instant, joints: &Received<msg::JointState>, gripper: Option<&Received<msg::JointState>>| {
-            s.step(now(at), &|| now(at), Streams { image: Some(&image(at, WALL)), joints: Some(joints), gripper })
+        let go = |s: &mut ControlStep<Constant>,
+                  at: Instant,
+                  joints: &Received<msg::JointState>,
+                  gripper: Option<&Received<msg::JointState>>| {
+            s.step(
+                now(at),
+                &|| now(at),
+                Streams { image: Some(&image(at, WALL)), joints: Some(joints), gripper },
+            )
         };
         let mut s = step_fn();
         let g = own(t0, WALL, 1, 0.4);
         let out = go(&mut s, t0, &arm_only(t0), Some(&g));
         assert!(out.hold.is_none(), "{:?}", out.hold);
-        assert!(go(&mut s, t0, &joints(t0, 1.57), None).hold.is_none(), "the knuckle in the arm's own state needs no other");
+        assert!(
+            go(&mut s, t0, &joints(t0, 1.57), None).hold.is_none(),
+            "the knuckle in the arm's own state needs no other"
+        );
         // Older than its own 100 ms bound: the arm holds, where its own fresh reading says.
         let late = t0 + Duration::from_millis(150);
         let out = go(&mut s, late, &arm_only(late), Some(&g));
-        assert!(matches!(out.hold, Some(Hold::Gripper(GripperHold::Stale { age_ms: 150 }))), "{:?}", out.hold);
+        assert!(
+            matches!(out.hold, Some(Hold::Gripper(GripperHold::Stale { age_ms: 150 }))),
+            "{:?}",
+            out.hold
+        );
         assert!(out.joints.is_some());
         // None at all, or a knuckle that is not a number.
         assert!(matches!(go(&mut s, t0, &arm_only(t0), None).hold, Some(Hold::NoGripper { .. })));
         let out = go(&mut s, t0, &arm_only(t0), Some(&own(t0, WALL + 5, 2, f64::NAN)));
-        assert!(matches!(out.hold, Some(Hold::Gripper(GripperHold::Bad(JointError::NonFinite { .. })))), "{:?}", out.hold);
+        assert!(
+            matches!(out.hold, Some(Hold::Gripper(GripperHold::Bad(JointError::NonFinite { .. })))),
+            "{:?}",
+            out.hold
+        );
     }
 
     #[test]
@@ -807,29 +1060,75 @@ mod tests {
         let t0 = Instant::now();
         let img = image(t0, WALL);
         let mut s = step_fn();
-        assert!(step(&mut s, now(t0), Some(&img), Some(&joints_stamped(t0, 1.57, WALL, 1))).hold.is_none());
+        assert!(step(&mut s, now(t0), Some(&img), Some(&joints_stamped(t0, 1.57, WALL, 1)))
+            .hold
+            .is_none());
         // The same message seen again is fine (its arrival age decides)...
-        assert!(step(&mut s, now(t0), Some(&img), Some(&joints_stamped(t0, 1.57, WALL, 1))).hold.is_none());
+        assert!(step(&mut s, now(t0), Some(&img), Some(&joints_stamped(t0, 1.57, WALL, 1)))
+            .hold
+            .is_none());
         // ...a new message with the same stamp is a repeat: a relay, or `ros2 topic pub`.
         let out = step(&mut s, now(t0), Some(&img), Some(&joints_stamped(t0, 1.57, WALL, 2)));
-        assert!(matches!(out.hold, Some(Hold::JointStamp(JointStampFault::Repeated { stamp_ns: WALL }))), "{:?}", out.hold);
+        assert!(
+            matches!(
+                out.hold,
+                Some(Hold::JointStamp(JointStampFault::Repeated { stamp_ns: WALL }))
+            ),
+            "{:?}",
+            out.hold
+        );
         assert!(out.joints.is_none(), "a refused reading is nowhere to hold at");
-        let out = step(&mut s, now(t0), Some(&img), Some(&joints_stamped(t0, 1.57, WALL - 5_000_000, 3)));
-        assert!(matches!(out.hold, Some(Hold::JointStamp(JointStampFault::Older { by_ms: 5 }))), "{:?}", out.hold);
+        let out =
+            step(&mut s, now(t0), Some(&img), Some(&joints_stamped(t0, 1.57, WALL - 5_000_000, 3)));
+        assert!(
+            matches!(out.hold, Some(Hold::JointStamp(JointStampFault::Older { by_ms: 5 }))),
+            "{:?}",
+            out.hold
+        );
         // Old or ahead by this PC's clock, beyond 50 ms + 100 ms of tolerance.
-        let out = step(&mut step_fn(), now(t0), Some(&img), Some(&joints_stamped(t0, 1.57, WALL - 200_000_000, 4)));
-        assert!(matches!(out.hold, Some(Hold::JointStamp(JointStampFault::Stale { age_ms: 200 }))), "{:?}", out.hold);
-        let out = step(&mut step_fn(), now(t0), Some(&img), Some(&joints_stamped(t0, 1.57, WALL + 150_000_000, 5)));
-        assert!(matches!(out.hold, Some(Hold::JointStamp(JointStampFault::Future { ahead_ms: 150 }))), "{:?}", out.hold);
+        let out = step(
+            &mut step_fn(),
+            now(t0),
+            Some(&img),
+            Some(&joints_stamped(t0, 1.57, WALL - 200_000_000, 4)),
+        );
+        assert!(
+            matches!(out.hold, Some(Hold::JointStamp(JointStampFault::Stale { age_ms: 200 }))),
+            "{:?}",
+            out.hold
+        );
+        let out = step(
+            &mut step_fn(),
+            now(t0),
+            Some(&img),
+            Some(&joints_stamped(t0, 1.57, WALL + 150_000_000, 5)),
+        );
+        assert!(
+            matches!(out.hold, Some(Hold::JointStamp(JointStampFault::Future { ahead_ms: 150 }))),
+            "{:?}",
+            out.hold
+        );
         // A newer stamp again: motion resumes.
-        assert!(step(&mut s, now(t0), Some(&img), Some(&joints_stamped(t0, 1.57, WALL + 1_000_000, 6))).hold.is_none());
+        assert!(step(
+            &mut s,
+            now(t0),
+            Some(&img),
+            Some(&joints_stamped(t0, 1.57, WALL + 1_000_000, 6))
+        )
+        .hold
+        .is_none());
     }
 
     #[test]
     fn nan_joints_hold_still() {
         let t0 = Instant::now();
-        let out = step(&mut step_fn(), now(t0), Some(&image(t0, WALL)), Some(&joints(t0, f64::NAN)));
-        assert!(matches!(out.hold, Some(Hold::BadJoints(JointError::NonFinite { .. }))), "{:?}", out.hold);
+        let out =
+            step(&mut step_fn(), now(t0), Some(&image(t0, WALL)), Some(&joints(t0, f64::NAN)));
+        assert!(
+            matches!(out.hold, Some(Hold::BadJoints(JointError::NonFinite { .. }))),
+            "{:?}",
+            out.hold
+        );
         assert!(out.command.is_zero());
     }
 
@@ -840,7 +1139,11 @@ mod tests {
         j.msg.name.pop();
         j.msg.position.pop();
         let out = step(&mut step_fn(), now(t0), Some(&image(t0, WALL)), Some(&j));
-        assert!(matches!(&out.hold, Some(Hold::NoGripper { joint }) if joint == "g"), "{:?}", out.hold);
+        assert!(
+            matches!(&out.hold, Some(Hold::NoGripper { joint }) if joint == "g"),
+            "{:?}",
+            out.hold
+        );
         // Nothing on the gripper topic: it keeps its last command rather than opening.
         let msgs = to_outbound(&out, &settings(OutputInterface::Twist), 0);
         assert!(matches!(&msgs[..], [Outbound::Twist(t)] if t.twist.linear.x == 0.0), "{msgs:?}");
@@ -850,10 +1153,17 @@ mod tests {
     fn a_hold_before_any_joint_state_publishes_no_pose_or_trajectory() {
         let mut s = step_fn();
         let out = s.hold(now(Instant::now()), None, Hold::NoJoints);
-        assert!(to_outbound(&out, &settings(OutputInterface::Pose), 0).is_empty(), "a hold with no pose known must not send one (not the base origin)");
+        assert!(
+            to_outbound(&out, &settings(OutputInterface::Pose), 0).is_empty(),
+            "a hold with no pose known must not send one (not the base origin)"
+        );
         assert!(to_outbound(&out, &settings(OutputInterface::JointTrajectory), 0).is_empty());
         assert!(stop_outbound(None, &settings(OutputInterface::Pose), 0).is_empty());
-        assert_eq!(to_outbound(&out, &settings(OutputInterface::Twist), 0).len(), 1, "a zero twist needs no pose");
+        assert_eq!(
+            to_outbound(&out, &settings(OutputInterface::Twist), 0).len(),
+            1,
+            "a zero twist needs no pose"
+        );
     }
 
     #[test]
@@ -870,11 +1180,21 @@ mod tests {
         assert!(stale.joints.is_none());
         assert!(to_outbound(&stale, &settings(OutputInterface::Pose), 0).is_empty());
         assert!(to_outbound(&stale, &settings(OutputInterface::JointTrajectory), 0).is_empty());
-        assert!(stop_outbound(stale.joints.as_ref(), &settings(OutputInterface::JointTrajectory), 0).is_empty());
+        assert!(stop_outbound(
+            stale.joints.as_ref(),
+            &settings(OutputInterface::JointTrajectory),
+            0
+        )
+        .is_empty());
         let q = [0.0, -1.57, 1.57, -1.57, -1.57, 0.0];
         let here = kinematics::forward(&q).translation.vector;
         match &to_outbound(&out, &settings(OutputInterface::Pose), 0)[..] {
-            [Outbound::Pose(p)] => assert!((nalgebra::Vector3::new(p.pose.position.x, p.pose.position.y, p.pose.position.z) - here).norm() < 1e-12),
+            [Outbound::Pose(p)] => assert!(
+                (nalgebra::Vector3::new(p.pose.position.x, p.pose.position.y, p.pose.position.z)
+                    - here)
+                    .norm()
+                    < 1e-12
+            ),
             other => panic!("unexpected {other:?}"),
         }
         match &to_outbound(&out, &settings(OutputInterface::JointTrajectory), 0)[..] {
@@ -895,7 +1215,10 @@ mod tests {
         assert_eq!(t.joint_names, JOINT_NAMES.iter().map(|s| s.to_string()).collect::<Vec<_>>());
         assert_eq!(t.header.stamp, msg::Time::default(), "starts on receipt");
         let [first, last] = &t.points[..] else { panic!("two points, got {}", t.points.len()) };
-        assert!((first.time_from_start.as_secs_f64() - 0.1).abs() < 1e-9 && (last.time_from_start.as_secs_f64() - 0.2).abs() < 1e-9);
+        assert!(
+            (first.time_from_start.as_secs_f64() - 0.1).abs() < 1e-9
+                && (last.time_from_start.as_secs_f64() - 0.2).abs() < 1e-9
+        );
         assert_eq!(first.velocities, qd.to_vec());
         assert!(last.velocities.iter().all(|v| *v == 0.0), "the last point is at rest");
         for i in 0..6 {
@@ -905,7 +1228,11 @@ mod tests {
         }
         let out = settings(OutputInterface::JointTrajectory);
         assert_eq!(out.deadman_horizon(), Duration::from_millis(200));
-        assert_eq!(settings(OutputInterface::JointVelocity).deadman_horizon(), Duration::from_millis(200), "the external watchdog's");
+        assert_eq!(
+            settings(OutputInterface::JointVelocity).deadman_horizon(),
+            Duration::from_millis(200),
+            "the external watchdog's"
+        );
         assert_eq!(settings(OutputInterface::Pose).deadman_horizon(), Duration::from_millis(100));
     }
 
@@ -931,17 +1258,26 @@ mod tests {
             other => panic!("unexpected {other:?}"),
         }
         match &to_outbound(&out, &settings(OutputInterface::JointTrajectory), 0)[0] {
-            Outbound::Trajectory(t) => assert_eq!(t.points[0].velocities, out.command.joint_velocities_rad_s.to_vec()),
+            Outbound::Trajectory(t) => {
+                assert_eq!(t.points[0].velocities, out.command.joint_velocities_rad_s.to_vec())
+            }
             other => panic!("unexpected {other:?}"),
         }
         match &to_outbound(&out, &settings(OutputInterface::Pose), 0)[0] {
             Outbound::Pose(p) => {
                 let t = out.command.target_in_base.translation;
-                assert!((p.pose.position.x - t.x).abs() < 1e-12 && (p.pose.position.z - t.z).abs() < 1e-12);
+                assert!(
+                    (p.pose.position.x - t.x).abs() < 1e-12
+                        && (p.pose.position.z - t.z).abs() < 1e-12
+                );
             }
             other => panic!("unexpected {other:?}"),
         }
         let hold = step_fn().hold(now(t0), None, Hold::NoImage);
-        assert_eq!(to_outbound(&hold, &settings(OutputInterface::JointVelocity), 0).len(), 1, "a hold leaves the gripper alone");
+        assert_eq!(
+            to_outbound(&hold, &settings(OutputInterface::JointVelocity), 0).len(),
+            1,
+            "a hold leaves the gripper alone"
+        );
     }
 }

@@ -17,7 +17,9 @@ use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex, OnceLock, PoisonError};
 use std::time::{Duration, Instant};
 
-use super::{stop_outbound, to_outbound, Actor, ControlStep, Hold, Now, OutputSettings, StepOutput};
+use super::{
+    stop_outbound, to_outbound, Actor, ControlStep, Hold, Now, OutputSettings, StepOutput,
+};
 use crate::config::Trigger;
 use crate::msg;
 use crate::ros::{Latest, RosLink};
@@ -128,7 +130,12 @@ pub trait Hooks<A: Actor, L: Link> {
 
     /// Before the step: read the operator's input (or the scene, for a script) and hand the
     /// actor what it acts on.
-    fn before_step(&mut self, _now: Instant, _actor: &mut A, _link: &mut L) -> Result<Directive, Self::Error> {
+    fn before_step(
+        &mut self,
+        _now: Instant,
+        _actor: &mut A,
+        _link: &mut L,
+    ) -> Result<Directive, Self::Error> {
         Ok(Directive::Continue)
     }
 
@@ -165,7 +172,9 @@ pub enum RuntimeError<E> {
 impl<E: std::fmt::Display> std::fmt::Display for RuntimeError<E> {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         match self {
-            RuntimeError::Panicked(why) => write!(f, "the control loop panicked ({why}); the zero command was sent"),
+            RuntimeError::Panicked(why) => {
+                write!(f, "the control loop panicked ({why}); the zero command was sent")
+            }
             RuntimeError::LinkDown(why) => f.write_str(why),
             RuntimeError::Hook(e) => e.fmt(f),
             RuntimeError::Signals(e) => write!(f, "installing the signal handlers: {e}"),
@@ -239,7 +248,8 @@ fn run_with<A: Actor, L: Link, H: Hooks<A, L>>(
             tracing::error!("{why}; holding");
             return Err(RuntimeError::LinkDown(why));
         }
-        let tick = catch_unwind(AssertUnwindSafe(|| state.tick(control, link, out, hooks))).map_err(|p| RuntimeError::Panicked(panic_message(&p)))?;
+        let tick = catch_unwind(AssertUnwindSafe(|| state.tick(control, link, out, hooks)))
+            .map_err(|p| RuntimeError::Panicked(panic_message(&p)))?;
         if tick.map_err(RuntimeError::Hook)? == Directive::Quit {
             return Ok(Ending::Quit);
         }
@@ -265,7 +275,8 @@ fn run_with<A: Actor, L: Link, H: Hooks<A, L>>(
 }
 
 /// The signals that end a loop: Ctrl-C, a service stop, an ssh session that drops.
-const SIGNALS: [i32; 3] = [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM, signal_hook::consts::SIGHUP];
+const SIGNALS: [i32; 3] =
+    [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM, signal_hook::consts::SIGHUP];
 
 /// The process's handlers for [`SIGNALS`], installed with the first loop and never removed
 /// (signal-hook cannot give a signal its default action back). Inside a loop a signal sets
@@ -284,7 +295,11 @@ impl Signals {
         if let Some(s) = PROCESS.get() {
             return Ok(s);
         }
-        let s = Signals { raised: Arc::new(AtomicUsize::new(0)), outside: Arc::new(AtomicBool::new(true)), loops: Mutex::new(0) };
+        let s = Signals {
+            raised: Arc::new(AtomicUsize::new(0)),
+            outside: Arc::new(AtomicBool::new(true)),
+            loops: Mutex::new(0),
+        };
         for signal in SIGNALS {
             signal_hook::flag::register_conditional_default(signal, Arc::clone(&s.outside))?;
             signal_hook::flag::register_usize(signal, Arc::clone(&s.raised), signal as usize)?;
@@ -317,7 +332,10 @@ impl Drop for InsideLoop<'_> {
 }
 
 fn panic_message(p: &Box<dyn std::any::Any + Send>) -> String {
-    p.downcast_ref::<&str>().map(|s| (*s).to_owned()).or_else(|| p.downcast_ref::<String>().cloned()).unwrap_or_else(|| "a panic without a message".into())
+    p.downcast_ref::<&str>()
+        .map(|s| (*s).to_owned())
+        .or_else(|| p.downcast_ref::<String>().cloned())
+        .unwrap_or_else(|| "a panic without a message".into())
 }
 
 struct LoopState {
@@ -376,23 +394,49 @@ impl LoopState {
             control.hold(now, joints.as_deref(), Hold::EmergencyStop)
         } else {
             let clock = || link.now();
-            control.step(now, &clock, super::Streams { image: image.as_deref(), joints: joints.as_deref(), gripper: gripper.as_deref() })
+            control.step(
+                now,
+                &clock,
+                super::Streams {
+                    image: image.as_deref(),
+                    joints: joints.as_deref(),
+                    gripper: gripper.as_deref(),
+                },
+            )
         };
         let stamp_ns = link.now().wall_ns;
         for m in to_outbound(&output, out, stamp_ns) {
             link.send(m);
         }
         link.set_final(stop_outbound(output.joints.as_ref(), out, stamp_ns));
-        hooks.after_step(&Tick { now: now.mono, stamp_ns, output: &output, image: image.as_ref(), joints: joints.as_deref(), gripper: gripper.as_deref() })?;
+        hooks.after_step(&Tick {
+            now: now.mono,
+            stamp_ns,
+            output: &output,
+            image: image.as_ref(),
+            joints: joints.as_deref(),
+            gripper: gripper.as_deref(),
+        })?;
         self.note(&output, now.mono, control, link, out);
         Ok(directive)
     }
 
-    fn note<A: Actor, L: Link>(&mut self, output: &StepOutput, now: Instant, control: &ControlStep<A>, link: &L, out: &OutputSettings) {
+    fn note<A: Actor, L: Link>(
+        &mut self,
+        output: &StepOutput,
+        now: Instant,
+        control: &ControlStep<A>,
+        link: &L,
+        out: &OutputSettings,
+    ) {
         let c = control.config();
         match (&output.hold, self.holding) {
             (Some(h), false) => {
-                let check = if h.blames_streams() { format!("; check {} and {}", c.image_topic, c.joints_topic) } else { String::new() };
+                let check = if h.blames_streams() {
+                    format!("; check {} and {}", c.image_topic, c.joints_topic)
+                } else {
+                    String::new()
+                };
                 tracing::warn!("holding still: {h}{check}");
                 self.holding = true;
             }
@@ -452,7 +496,13 @@ enum Paced {
 /// The frame-triggered rule, with the clock passed in: the window for the next step opens before
 /// one period after the last step `started` by 10 % and closes 10 % after it; a step starts on
 /// news within it, or when it closes.
-fn frame_wait(started: Instant, period: Duration, paced: Paced, newest_frame_at: Option<Instant>, now: Instant) -> FrameWait {
+fn frame_wait(
+    started: Instant,
+    period: Duration,
+    paced: Paced,
+    newest_frame_at: Option<Instant>,
+    now: Instant,
+) -> FrameWait {
     let slack = period / 10;
     let (opens, closes) = (started + period - slack, started + period + slack);
     if now < opens {
@@ -495,8 +545,16 @@ impl Pacer {
             Trigger::Frame => {
                 let overran = Instant::now() > self.next + self.period + self.period / 10;
                 loop {
-                    match frame_wait(self.next, self.period, self.paced, frames.get().map(|f| f.at), Instant::now()) {
-                        FrameWait::Sleep(until) => std::thread::sleep(until.saturating_duration_since(Instant::now())),
+                    match frame_wait(
+                        self.next,
+                        self.period,
+                        self.paced,
+                        frames.get().map(|f| f.at),
+                        Instant::now(),
+                    ) {
+                        FrameWait::Sleep(until) => {
+                            std::thread::sleep(until.saturating_duration_since(Instant::now()))
+                        }
                         FrameWait::Frame { opened, closes } => frames.wait_arrival(opened, closes),
                         FrameWait::Step => break,
                     }
@@ -544,7 +602,8 @@ impl LoopStats {
             Some(p) => format!("{name} p50 {:.1} / p99 {:.1} ms", p.median_ms, p.p99_ms),
             None => format!("{name} -"),
         };
-        let holds = if self.holds.is_empty() { "none".to_owned() } else { format!("{:?}", self.holds) };
+        let holds =
+            if self.holds.is_empty() { "none".to_owned() } else { format!("{:?}", self.holds) };
         let line = format!(
             "{} steps: {}, {}, {}, {}; holds {holds}; overruns {}",
             self.steps,
@@ -572,37 +631,73 @@ mod tests {
     #[test]
     fn a_frame_in_the_window_starts_the_step_and_older_frames_do_not() {
         let t0 = Instant::now();
-        assert_eq!(frame_wait(t0, P, Paced::Camera, Some(ms(t0, 50)), ms(t0, 60)), FrameWait::Sleep(ms(t0, 90)), "never before 0.9 periods");
+        assert_eq!(
+            frame_wait(t0, P, Paced::Camera, Some(ms(t0, 50)), ms(t0, 60)),
+            FrameWait::Sleep(ms(t0, 90)),
+            "never before 0.9 periods"
+        );
         assert_eq!(frame_wait(t0, P, Paced::Camera, Some(ms(t0, 95)), ms(t0, 96)), FrameWait::Step);
         // A frame from before the window is not news for this step: wait for the next one.
-        assert_eq!(frame_wait(t0, P, Paced::Camera, Some(ms(t0, 70)), ms(t0, 92)), FrameWait::Frame { opened: ms(t0, 90), closes: ms(t0, 110) });
-        assert_eq!(frame_wait(t0, P, Paced::Camera, None, ms(t0, 92)), FrameWait::Frame { opened: ms(t0, 90), closes: ms(t0, 110) });
+        assert_eq!(
+            frame_wait(t0, P, Paced::Camera, Some(ms(t0, 70)), ms(t0, 92)),
+            FrameWait::Frame { opened: ms(t0, 90), closes: ms(t0, 110) }
+        );
+        assert_eq!(
+            frame_wait(t0, P, Paced::Camera, None, ms(t0, 92)),
+            FrameWait::Frame { opened: ms(t0, 90), closes: ms(t0, 110) }
+        );
         // No frame by 1.1 periods: step anyway, so the watchdog holds a camera that went quiet.
-        assert_eq!(frame_wait(t0, P, Paced::Camera, Some(ms(t0, 70)), ms(t0, 110)), FrameWait::Step);
+        assert_eq!(
+            frame_wait(t0, P, Paced::Camera, Some(ms(t0, 70)), ms(t0, 110)),
+            FrameWait::Step
+        );
     }
 
     #[test]
     fn features_from_an_encoder_host_are_news_from_the_last_step_on() {
         let t0 = Instant::now();
         let f = Paced::Features;
-        assert_eq!(frame_wait(t0, P, f, Some(ms(t0, 70)), ms(t0, 71)), FrameWait::Sleep(ms(t0, 90)), "the rate holds: never before 0.9 periods");
+        assert_eq!(
+            frame_wait(t0, P, f, Some(ms(t0, 70)), ms(t0, 71)),
+            FrameWait::Sleep(ms(t0, 90)),
+            "the rate holds: never before 0.9 periods"
+        );
         // Features that came before the window opened are still news (a camera frame is not),
         // taken one period after the last step.
-        assert_eq!(frame_wait(t0, P, f, Some(ms(t0, 70)), ms(t0, 90)), FrameWait::Sleep(ms(t0, 100)));
+        assert_eq!(
+            frame_wait(t0, P, f, Some(ms(t0, 70)), ms(t0, 90)),
+            FrameWait::Sleep(ms(t0, 100))
+        );
         assert_eq!(frame_wait(t0, P, f, Some(ms(t0, 70)), ms(t0, 100)), FrameWait::Step);
-        assert_eq!(frame_wait(t0, P, f, Some(ms(t0, 95)), ms(t0, 95)), FrameWait::Step, "in the window: at once");
-        assert_eq!(frame_wait(t0, P, Paced::Camera, Some(ms(t0, 70)), ms(t0, 90)), FrameWait::Frame { opened: ms(t0, 90), closes: ms(t0, 110) });
+        assert_eq!(
+            frame_wait(t0, P, f, Some(ms(t0, 95)), ms(t0, 95)),
+            FrameWait::Step,
+            "in the window: at once"
+        );
+        assert_eq!(
+            frame_wait(t0, P, Paced::Camera, Some(ms(t0, 70)), ms(t0, 90)),
+            FrameWait::Frame { opened: ms(t0, 90), closes: ms(t0, 110) }
+        );
         let used = t0 - Duration::from_millis(1);
         let waiting = FrameWait::Frame { opened: ms(t0, 90), closes: ms(t0, 110) };
-        assert_eq!(frame_wait(t0, P, f, Some(used), ms(t0, 95)), waiting, "what the last step used is not news");
-        assert_eq!(frame_wait(t0, P, f, None, ms(t0, 110)), FrameWait::Step, "the watchdog still steps when they stop");
+        assert_eq!(
+            frame_wait(t0, P, f, Some(used), ms(t0, 95)),
+            waiting,
+            "what the last step used is not news"
+        );
+        assert_eq!(
+            frame_wait(t0, P, f, None, ms(t0, 110)),
+            FrameWait::Step,
+            "the watchdog still steps when they stop"
+        );
     }
 
     /// Steps of `compute_ms` each against a camera at `frame_ms` with ±1 ms of jitter, on a
     /// simulated clock: the start times, and the age of the newest frame at each start.
     fn simulate(frame_ms: u64, compute_ms: u64, steps: usize) -> (Vec<Instant>, Vec<Duration>) {
         let t0 = Instant::now();
-        let frames: Vec<Instant> = (0..2000u64).map(|k| ms(t0, k * frame_ms + (k * 7) % 3)).collect();
+        let frames: Vec<Instant> =
+            (0..2000u64).map(|k| ms(t0, k * frame_ms + (k * 7) % 3)).collect();
         let newest = |now: Instant| frames.iter().copied().take_while(|&a| a <= now).last();
         let (mut started, mut starts, mut ages) = (ms(t0, 1), Vec::new(), Vec::new());
         for _ in 0..steps {
@@ -610,7 +705,14 @@ mod tests {
             loop {
                 match frame_wait(started, P, Paced::Camera, newest(now), now) {
                     FrameWait::Sleep(until) => now = until,
-                    FrameWait::Frame { closes, .. } => now = frames.iter().copied().find(|&a| a > now).filter(|&a| a < closes).unwrap_or(closes),
+                    FrameWait::Frame { closes, .. } => {
+                        now = frames
+                            .iter()
+                            .copied()
+                            .find(|&a| a > now)
+                            .filter(|&a| a < closes)
+                            .unwrap_or(closes)
+                    }
                     FrameWait::Step => break,
                 }
             }
@@ -625,14 +727,23 @@ mod tests {
     fn steps_lock_onto_a_camera_at_a_multiple_of_the_rate_and_keep_the_rate() {
         let (starts, ages) = simulate(33, 40, 100);
         let mean = (starts[99] - starts[0]) / 99;
-        assert!((mean.as_secs_f64() - 0.099).abs() < 0.002, "mean period {mean:?}, the camera's three frames");
-        assert!(ages[1..].iter().all(|a| *a == Duration::ZERO), "each step starts as its frame lands: {ages:?}");
+        assert!(
+            (mean.as_secs_f64() - 0.099).abs() < 0.002,
+            "mean period {mean:?}, the camera's three frames"
+        );
+        assert!(
+            ages[1..].iter().all(|a| *a == Duration::ZERO),
+            "each step starts as its frame lands: {ages:?}"
+        );
         // A compute past one period: a frame that landed meanwhile starts the next step at once,
         // and the window's end bounds the wait when none did.
         let (starts, _) = simulate(33, 105, 30);
         let gaps: Vec<Duration> = starts.windows(2).map(|w| w[1] - w[0]).collect();
         assert!(gaps.iter().all(|g| (105..=110).contains(&g.as_millis())), "{gaps:?}");
-        assert!(gaps.iter().filter(|g| g.as_millis() == 105).count() > gaps.len() / 2, "mostly no wait at all: {gaps:?}");
+        assert!(
+            gaps.iter().filter(|g| g.as_millis() == 105).count() > gaps.len() / 2,
+            "mostly no wait at all: {gaps:?}"
+        );
     }
 
     #[test]
@@ -641,7 +752,10 @@ mod tests {
             let (starts, _) = simulate(frame_ms, 30, 50);
             for w in starts.windows(2) {
                 let gap = w[1] - w[0];
-                assert!(gap >= Duration::from_millis(90) && gap <= Duration::from_millis(110), "camera every {frame_ms} ms: a {gap:?} step");
+                assert!(
+                    gap >= Duration::from_millis(90) && gap <= Duration::from_millis(110),
+                    "camera every {frame_ms} ms: a {gap:?} step"
+                );
             }
         }
     }

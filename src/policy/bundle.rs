@@ -121,14 +121,23 @@ pub const HIDDEN_DIM: usize = 1024;
 
 impl Manifest {
     /// A manifest for this mcr version with the paper's head, for `encoder` and `normalization`.
-    pub fn new(encoder: EncoderRef, normalization: Normalization, control_rate_hz: f64) -> Manifest {
+    pub fn new(
+        encoder: EncoderRef,
+        normalization: Normalization,
+        control_rate_hz: f64,
+    ) -> Manifest {
         Manifest {
             format_version: FORMAT_VERSION,
             mcr_version: env!("CARGO_PKG_VERSION").to_owned(),
             control_rate_hz,
             action_scale: 1.0,
             binary_gripper: false,
-            head: HeadRef { file: HEAD_FILE.into(), hidden_dim: HIDDEN_DIM, proprio_dim: PROPRIO_DIM, action_dim: ACTION_DIM },
+            head: HeadRef {
+                file: HEAD_FILE.into(),
+                hidden_dim: HIDDEN_DIM,
+                proprio_dim: PROPRIO_DIM,
+                action_dim: ACTION_DIM,
+            },
             encoder,
             normalization,
         }
@@ -150,7 +159,8 @@ impl Manifest {
             path: path.clone(),
             why: format!("{e}; a bundle is a folder with {MANIFEST_FILE} and {HEAD_FILE} (written by `mcr train`)"),
         })?;
-        let manifest: Manifest = toml::from_str(&text).map_err(|e| PolicyError::Bundle { path: path.clone(), why: e.to_string() })?;
+        let manifest: Manifest = toml::from_str(&text)
+            .map_err(|e| PolicyError::Bundle { path: path.clone(), why: e.to_string() })?;
         manifest.validate().map_err(|(field, why)| PolicyError::Field { path, field, why })?;
         Ok(manifest)
     }
@@ -159,10 +169,15 @@ impl Manifest {
     /// anything is written.
     pub fn write(&self, dir: &Path) -> Result<(), PolicyError> {
         let path = dir.join(MANIFEST_FILE);
-        self.validate().map_err(|(field, why)| PolicyError::Field { path: path.clone(), field, why })?;
+        self.validate().map_err(|(field, why)| PolicyError::Field {
+            path: path.clone(),
+            field,
+            why,
+        })?;
         let io = |e: std::io::Error| PolicyError::Bundle { path: path.clone(), why: e.to_string() };
         std::fs::create_dir_all(dir).map_err(io)?;
-        let text = toml::to_string_pretty(self).map_err(|e| PolicyError::Bundle { path: path.clone(), why: e.to_string() })?;
+        let text = toml::to_string_pretty(self)
+            .map_err(|e| PolicyError::Bundle { path: path.clone(), why: e.to_string() })?;
         // Renamed into place: a reader (mcr run, mcr eval) never sees half a manifest, and one
         // that `mcr quantize` rewrites stays whole if it is interrupted.
         let part = dir.join(format!("{MANIFEST_FILE}.part"));
@@ -173,18 +188,35 @@ impl Manifest {
     /// Range checks; the error names the field.
     fn validate(&self) -> Result<(), (&'static str, String)> {
         if self.format_version != FORMAT_VERSION {
-            return Err(("format_version", format!("is {}, this mcr reads {FORMAT_VERSION}", self.format_version)));
+            return Err((
+                "format_version",
+                format!("is {}, this mcr reads {FORMAT_VERSION}", self.format_version),
+            ));
         }
-        if !(self.control_rate_hz.is_finite() && self.control_rate_hz > 0.0 && self.control_rate_hz <= 100.0) {
-            return Err(("control_rate_hz", format!("is {}, expected 0 < rate ≤ 100", self.control_rate_hz)));
+        if !(self.control_rate_hz.is_finite()
+            && self.control_rate_hz > 0.0
+            && self.control_rate_hz <= 100.0)
+        {
+            return Err((
+                "control_rate_hz",
+                format!("is {}, expected 0 < rate ≤ 100", self.control_rate_hz),
+            ));
         }
         if !(self.action_scale.is_finite() && self.action_scale > 0.0 && self.action_scale <= 1.0) {
-            return Err(("action_scale", format!("is {}, expected 0 < scale ≤ 1", self.action_scale)));
+            return Err((
+                "action_scale",
+                format!("is {}, expected 0 < scale ≤ 1", self.action_scale),
+            ));
         }
         if self.encoder.feature_dim != self.encoder.backbone.feature_dim() {
             return Err((
                 "encoder.feature_dim",
-                format!("is {}, but {} gives {}", self.encoder.feature_dim, self.encoder.backbone, self.encoder.backbone.feature_dim()),
+                format!(
+                    "is {}, but {} gives {}",
+                    self.encoder.feature_dim,
+                    self.encoder.backbone,
+                    self.encoder.backbone.feature_dim()
+                ),
             ));
         }
         if let Some(int8) = &self.encoder.int8 {
@@ -202,14 +234,26 @@ impl Manifest {
                 ));
             }
             if int8.sha256.len() != 64 || !int8.sha256.bytes().all(|b| b.is_ascii_hexdigit()) {
-                return Err(("encoder.int8.sha256", format!("is {:?}, expected 64 hex digits", int8.sha256)));
+                return Err((
+                    "encoder.int8.sha256",
+                    format!("is {:?}, expected 64 hex digits", int8.sha256),
+                ));
             }
         }
         if self.head.proprio_dim != PROPRIO_DIM {
-            return Err(("head.proprio_dim", format!("is {}, this mcr's proprioception has {PROPRIO_DIM}", self.head.proprio_dim)));
+            return Err((
+                "head.proprio_dim",
+                format!(
+                    "is {}, this mcr's proprioception has {PROPRIO_DIM}",
+                    self.head.proprio_dim
+                ),
+            ));
         }
         if self.head.action_dim != ACTION_DIM {
-            return Err(("head.action_dim", format!("is {}, this mcr's actions have {ACTION_DIM}", self.head.action_dim)));
+            return Err((
+                "head.action_dim",
+                format!("is {}, this mcr's actions have {ACTION_DIM}", self.head.action_dim),
+            ));
         }
         if self.head.hidden_dim == 0 {
             return Err(("head.hidden_dim", "is 0".into()));
@@ -225,7 +269,13 @@ impl Manifest {
                 return Err((field, format!("has {} values, expected {len}", v.len())));
             }
             if let Some(x) = v.iter().find(|x| !x.is_finite() || (is_std && **x <= 0.0)) {
-                return Err((field, format!("holds {x}; expected finite values{}", if is_std { " > 0" } else { "" })));
+                return Err((
+                    field,
+                    format!(
+                        "holds {x}; expected finite values{}",
+                        if is_std { " > 0" } else { "" }
+                    ),
+                ));
             }
         }
         Ok(())

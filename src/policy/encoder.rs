@@ -41,9 +41,18 @@ pub enum EncoderSource {
 impl std::fmt::Display for EncoderSource {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         match self {
-            EncoderSource::File { path, sha256 } => write!(f, "{} (sha256 {}…)", path.display(), &sha256[..12.min(sha256.len())]),
-            EncoderSource::Generated { seed } => write!(f, "generated random weights (seed {seed}), not MCR"),
-            EncoderSource::Int8 { path, sha256, of } => write!(f, "{} (int8, sha256 {}…) of {of}", path.display(), &sha256[..12.min(sha256.len())]),
+            EncoderSource::File { path, sha256 } => {
+                write!(f, "{} (sha256 {}…)", path.display(), &sha256[..12.min(sha256.len())])
+            }
+            EncoderSource::Generated { seed } => {
+                write!(f, "generated random weights (seed {seed}), not MCR")
+            }
+            EncoderSource::Int8 { path, sha256, of } => write!(
+                f,
+                "{} (int8, sha256 {}…) of {of}",
+                path.display(),
+                &sha256[..12.min(sha256.len())]
+            ),
         }
     }
 }
@@ -62,7 +71,11 @@ enum Net {
 
 impl std::fmt::Debug for Encoder {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Encoder").field("backbone", &self.backbone()).field("source", &self.source).field("precision", &self.precision()).finish()
+        f.debug_struct("Encoder")
+            .field("backbone", &self.backbone())
+            .field("source", &self.source)
+            .field("precision", &self.precision())
+            .finish()
     }
 }
 
@@ -91,12 +104,16 @@ fn build(vs: &VarStore, backbone: Backbone) {
 /// Enough structure to reach every layer, unlike constant or noise images.
 pub fn reference_batch() -> Tensor {
     let ramp = Tensor::linspace(0.0, 1.0, 224, (Kind::Float, tch::Device::Cpu));
-    let (y, x) = (ramp.view([224, 1]).expand([224, 224], false), ramp.view([1, 224]).expand([224, 224], false));
+    let (y, x) = (
+        ramp.view([224, 1]).expand([224, 224], false),
+        ramp.view([1, 224]).expand([224, 224], false),
+    );
     let scenes: Vec<Tensor> = (1..=4)
         .map(|k| {
             let k = f64::from(k);
             let blocks = ((&x * (3.0 * k)).floor() + (&y * (2.0 * k)).floor()).remainder(2.0);
-            let channels = [(&x * (6.0 * k)).sin(), (&y * (4.0 * k) + &x * 2.0).cos(), &blocks * 1.5 - 0.75];
+            let channels =
+                [(&x * (6.0 * k)).sin(), (&y * (4.0 * k) + &x * 2.0).cos(), &blocks * 1.5 - 0.75];
             Tensor::stack(&channels, 0) * 1.8
         })
         .collect();
@@ -114,14 +131,20 @@ impl Folded {
         vs.freeze();
         let vars: BTreeMap<String, Tensor> = vs.variables().into_iter().collect();
         // The names come from the backbone's own table; a miss is a bug here, not bad input.
-        let var = |name: String| vars.get(&name).unwrap_or_else(|| panic!("{backbone} has no variable {name}")).to_kind(Kind::Float);
+        let var = |name: String| {
+            vars.get(&name)
+                .unwrap_or_else(|| panic!("{backbone} has no variable {name}"))
+                .to_kind(Kind::Float)
+        };
         let convs = tch::no_grad(|| {
             resnet::conv_bn_pairs(backbone)
                 .into_iter()
                 .map(|(conv, bn)| {
-                    let scale = var(format!("{bn}.weight")) / (var(format!("{bn}.running_var")) + BN_EPS).sqrt();
+                    let scale = var(format!("{bn}.weight"))
+                        / (var(format!("{bn}.running_var")) + BN_EPS).sqrt();
                     let weight = var(format!("{conv}.weight")) * scale.view([-1, 1, 1, 1]);
-                    let bias = var(format!("{bn}.bias")) - var(format!("{bn}.running_mean")) * &scale;
+                    let bias =
+                        var(format!("{bn}.bias")) - var(format!("{bn}.running_mean")) * &scale;
                     let kind = precision.kind();
                     (conv, (channels_last(&weight.to_kind(kind)), bias.to_kind(kind)))
                 })
@@ -133,10 +156,16 @@ impl Folded {
     /// Features of a batch of preprocessed images `[N, 3, 224, 224]` (checked by
     /// [`Encoder::encode`]) → `[N, feature_dim]` f32.
     fn forward(&self, images: &Tensor) -> Result<Tensor, PolicyError> {
-        let x = images.f_to_device(self.device).and_then(|x| x.f_to_kind(self.precision.kind())).map_err(PolicyError::torch)?;
+        let x = images
+            .f_to_device(self.device)
+            .and_then(|x| x.f_to_kind(self.precision.kind()))
+            .map_err(PolicyError::torch)?;
         let conv = |x: &Tensor, c: resnet::ConvBn<'_>| {
             // Every pair was folded from the backbone's own table; a miss is a bug in resnet.rs.
-            let (w, b) = self.convs.get(c.conv).unwrap_or_else(|| panic!("{} has no folded {}", self.backbone, c.conv));
+            let (w, b) = self
+                .convs
+                .get(c.conv)
+                .unwrap_or_else(|| panic!("{} has no folded {}", self.backbone, c.conv));
             x.conv2d(w, Some(b), [c.stride, c.stride], [c.padding, c.padding], [1, 1], 1)
         };
         let maps = tch::no_grad(|| resnet::trunk(self.backbone, &channels_last(&x), &conv));
@@ -158,7 +187,10 @@ fn generated_weights(backbone: Backbone, seed: i64, device: tch::Device) -> VarS
 pub fn write_generated(backbone: Backbone, seed: i64, path: &Path) -> Result<(), PolicyError> {
     let vs = generated_weights(backbone, seed, tch::Device::Cpu);
     let source = EncoderSource::Generated { seed };
-    let meta = [(weights::META_BACKBONE.to_owned(), backbone.to_string()), ("mcr.source".to_owned(), source.to_string())];
+    let meta = [
+        (weights::META_BACKBONE.to_owned(), backbone.to_string()),
+        ("mcr.source".to_owned(), source.to_string()),
+    ];
     Ok(weights::write_safetensors(path, &tensors::save_from(&vs)?, meta.into_iter().collect())?)
 }
 
@@ -178,13 +210,19 @@ impl Encoder {
     pub fn generated(backbone: Backbone, seed: i64, compute: Compute) -> Encoder {
         let vs = generated_weights(backbone, seed, compute.device);
         // Generated weights are finite, so folding them cannot fail the parity check's maths.
-        Encoder::resolved(vs, backbone, EncoderSource::Generated { seed }, compute).unwrap_or_else(|e| panic!("generated {backbone}: {e}"))
+        Encoder::resolved(vs, backbone, EncoderSource::Generated { seed }, compute)
+            .unwrap_or_else(|e| panic!("generated {backbone}: {e}"))
     }
 
     /// The encoder in `compute`'s precision, `auto` resolved: bf16 where it is native and its
     /// features agree with fp32's on [`reference_batch`], fp32 otherwise. The file's weights
     /// (`vs`) are dropped once folded.
-    fn resolved(mut vs: VarStore, backbone: Backbone, source: EncoderSource, compute: Compute) -> Result<Encoder, PolicyError> {
+    fn resolved(
+        mut vs: VarStore,
+        backbone: Backbone,
+        source: EncoderSource,
+        compute: Compute,
+    ) -> Result<Encoder, PolicyError> {
         let net = match compute.precision {
             Precision::Auto if !native_bf16(compute.device) => {
                 tracing::info!("encoder in fp32: {:?} has no native bf16 (AVX-512 BF16 or AMX), where bf16 is slower than fp32", compute.device);
@@ -218,10 +256,17 @@ impl Encoder {
 
     /// Load an int8 TorchScript encoder of `backbone` made by `mcr quantize` from the fp32
     /// encoder `of`. It runs on the CPU.
-    pub fn load_int8(path: &Path, backbone: Backbone, of: EncoderSource) -> Result<Encoder, PolicyError> {
+    pub fn load_int8(
+        path: &Path,
+        backbone: Backbone,
+        of: EncoderSource,
+    ) -> Result<Encoder, PolicyError> {
         let sha256 = weights::file_sha256(path)?;
         let net = Int8Net::load(path, backbone)?;
-        Ok(Encoder { net: Net::Int8(net), source: EncoderSource::Int8 { path: path.to_owned(), sha256, of: Box::new(of) } })
+        Ok(Encoder {
+            net: Net::Int8(net),
+            source: EncoderSource::Int8 { path: path.to_owned(), sha256, of: Box::new(of) },
+        })
     }
 
     /// The number format it runs in (`auto` resolved).
@@ -255,7 +300,9 @@ impl Encoder {
     pub fn encode(&self, images: &Tensor) -> Result<Tensor, PolicyError> {
         let size = images.size();
         if size.len() != 4 || size[1..] != [3, 224, 224] {
-            return Err(PolicyError::Input(format!("encoder input has shape {size:?}, expected [N, 3, 224, 224]")));
+            return Err(PolicyError::Input(format!(
+                "encoder input has shape {size:?}, expected [N, 3, 224, 224]"
+            )));
         }
         match &self.net {
             Net::Folded(net) => net.forward(images),

@@ -63,7 +63,11 @@ impl Head {
 
     pub fn save(&self, path: &Path) -> Result<(), PolicyError> {
         let meta = [("mcr.kind".to_owned(), "bc-head".to_owned())];
-        Ok(weights::write_safetensors(path, &tensors::save_from(&self.vs)?, meta.into_iter().collect())?)
+        Ok(weights::write_safetensors(
+            path,
+            &tensors::save_from(&self.vs)?,
+            meta.into_iter().collect(),
+        )?)
     }
 
     pub fn dims(&self) -> HeadDims {
@@ -79,27 +83,50 @@ impl Head {
     pub fn forward_t(&self, input: &Tensor, train: bool) -> Result<Tensor, PolicyError> {
         let size = input.size();
         if size.len() != 2 || size[1] != self.dims.input_dim() as i64 {
-            return Err(PolicyError::Input(format!("head input has shape {size:?}, expected [N, {}]", self.dims.input_dim())));
+            return Err(PolicyError::Input(format!(
+                "head input has shape {size:?}, expected [N, {}]",
+                self.dims.input_dim()
+            )));
         }
         if train && size[0] < 2 {
-            return Err(PolicyError::Input("training BatchNorm needs at least 2 samples per batch".into()));
+            return Err(PolicyError::Input(
+                "training BatchNorm needs at least 2 samples per batch".into(),
+            ));
         }
-        let x = input.f_to_kind(Kind::Float).and_then(|x| x.f_to_device(self.vs.device())).map_err(PolicyError::torch)?;
-        Ok(x.apply_t(&self.bn, train).apply(&self.fc1).relu().apply(&self.fc2).relu().apply(&self.fc3))
+        let x = input
+            .f_to_kind(Kind::Float)
+            .and_then(|x| x.f_to_device(self.vs.device()))
+            .map_err(PolicyError::torch)?;
+        Ok(x.apply_t(&self.bn, train)
+            .apply(&self.fc1)
+            .relu()
+            .apply(&self.fc2)
+            .relu()
+            .apply(&self.fc3))
     }
 
     /// Mean negative log-likelihood of normalised `actions` `[N, action_dim]` under the head's
     /// Gaussian.
-    pub fn nll(&self, input: &Tensor, actions: &Tensor, train: bool) -> Result<Tensor, PolicyError> {
+    pub fn nll(
+        &self,
+        input: &Tensor,
+        actions: &Tensor,
+        train: bool,
+    ) -> Result<Tensor, PolicyError> {
         let mean = self.forward_t(input, train)?;
         if actions.size() != mean.size() {
-            return Err(PolicyError::Input(format!("actions have shape {:?}, expected {:?}", actions.size(), mean.size())));
+            return Err(PolicyError::Input(format!(
+                "actions have shape {:?}, expected {:?}",
+                actions.size(),
+                mean.size()
+            )));
         }
         let actions = actions.f_to_device(mean.device()).map_err(PolicyError::torch)?;
         let z = (actions - &mean) * self.log_std.exp().reciprocal();
         let log_two_pi = (2.0 * std::f64::consts::PI).ln();
-        let per_sample =
-            z.square().sum_dim_intlist(-1, false, Kind::Float) * 0.5 + self.log_std.sum(Kind::Float) + 0.5 * log_two_pi * self.dims.action_dim as f64;
+        let per_sample = z.square().sum_dim_intlist(-1, false, Kind::Float) * 0.5
+            + self.log_std.sum(Kind::Float)
+            + 0.5 * log_two_pi * self.dims.action_dim as f64;
         Ok(per_sample.mean(Kind::Float))
     }
 }

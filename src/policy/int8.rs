@@ -38,11 +38,17 @@ impl Int8Net {
     /// Load `path` and check that it maps a frame to `backbone`'s features.
     pub(crate) fn load(path: &Path, backbone: Backbone) -> Result<Int8Net, PolicyError> {
         let bad = |why: String| PolicyError::Int8 { path: path.to_owned(), why };
-        let mut module = CModule::load_on_device(path, Device::Cpu)
-            .map_err(|e| bad(format!("not a TorchScript module libtorch can load ({}); remake it with mcr quantize", first_line(&e))))?;
+        let mut module = CModule::load_on_device(path, Device::Cpu).map_err(|e| {
+            bad(format!(
+                "not a TorchScript module libtorch can load ({}); remake it with mcr quantize",
+                first_line(&e)
+            ))
+        })?;
         module.set_eval();
         let net = Int8Net { module, backbone };
-        let probe = net.forward(&super::encoder::reference_batch().narrow(0, 0, 1)).map_err(|e| bad(format!("does not run on a frame: {e}")))?;
+        let probe = net
+            .forward(&super::encoder::reference_batch().narrow(0, 0, 1))
+            .map_err(|e| bad(format!("does not run on a frame: {e}")))?;
         let finite = probe.isfinite().all().int64_value(&[]) == 1;
         if !finite {
             return Err(bad("gives non-finite features on a reference frame".into()));
@@ -54,11 +60,18 @@ impl Int8Net {
     /// `[N, feature_dim]` f32 on the CPU.
     pub(crate) fn forward(&self, images: &Tensor) -> Result<Tensor, PolicyError> {
         let n = images.size()[0];
-        let x = images.f_to_device(Device::Cpu).and_then(|x| x.f_to_kind(Kind::Float)).map_err(PolicyError::torch)?;
-        let y = tch::no_grad(|| self.module.forward_ts(&[x])).map_err(|e| PolicyError::Torch(first_line(&e)))?;
+        let x = images
+            .f_to_device(Device::Cpu)
+            .and_then(|x| x.f_to_kind(Kind::Float))
+            .map_err(PolicyError::torch)?;
+        let y = tch::no_grad(|| self.module.forward_ts(&[x]))
+            .map_err(|e| PolicyError::Torch(first_line(&e)))?;
         let want = [n, self.backbone.feature_dim() as i64];
         if y.size() != want {
-            return Err(PolicyError::Input(format!("the int8 module gives features of shape {:?}, expected {want:?}", y.size())));
+            return Err(PolicyError::Input(format!(
+                "the int8 module gives features of shape {:?}, expected {want:?}",
+                y.size()
+            )));
         }
         Ok(y.to_kind(Kind::Float))
     }
@@ -79,21 +92,40 @@ pub struct QuantizeRun {
 /// `calibration` (`[N, 3, 224, 224]`, preprocessed as at run time), writing TorchScript to `out`;
 /// the trunk's last `fp32_tail` residual blocks stay in fp32. `python` is an interpreter with
 /// torch and torchvision (scripts/setup.sh's `.venv`).
-pub fn quantize(encoder: &Path, backbone: Backbone, calibration: &Tensor, fp32_tail: usize, python: &Path, out: &Path) -> Result<QuantizeRun, PolicyError> {
+pub fn quantize(
+    encoder: &Path,
+    backbone: Backbone,
+    calibration: &Tensor,
+    fp32_tail: usize,
+    python: &Path,
+    out: &Path,
+) -> Result<QuantizeRun, PolicyError> {
     let failed = |why: String| PolicyError::Int8 { path: out.to_owned(), why };
     let size = calibration.size();
     if size.len() != 4 || size[1..] != [3, 224, 224] || size[0] == 0 {
-        return Err(PolicyError::Input(format!("calibration frames have shape {size:?}, expected [N > 0, 3, 224, 224]")));
+        return Err(PolicyError::Input(format!(
+            "calibration frames have shape {size:?}, expected [N > 0, 3, 224, 224]"
+        )));
     }
-    let frames = Vec::<f32>::try_from(calibration.to_kind(Kind::Float).contiguous().view([-1])).map_err(PolicyError::torch)?;
+    let frames = Vec::<f32>::try_from(calibration.to_kind(Kind::Float).contiguous().view([-1]))
+        .map_err(PolicyError::torch)?;
     let part = PathBuf::from(format!("{}.part", out.display()));
     let npy = PathBuf::from(format!("{}.calibration.npy", out.display()));
     // A file, not `python -c`: TorchScript compiles the script's own module from its source.
     let script = PathBuf::from(format!("{}.quantize_encoder.py", out.display()));
     let shape: Vec<usize> = size.iter().map(|&d| d as usize).collect();
-    crate::npy::write_f32(&npy, &shape, &frames).map_err(|e| PolicyError::Int8 { path: npy.clone(), why: e.to_string() })?;
-    std::fs::write(&script, SCRIPT).map_err(|e| PolicyError::Int8 { path: script.clone(), why: e.to_string() })?;
-    let output = Command::new(python).arg(&script).arg(encoder).arg(backbone.to_string()).arg(&npy).arg(&part).arg(fp32_tail.to_string()).output();
+    crate::npy::write_f32(&npy, &shape, &frames)
+        .map_err(|e| PolicyError::Int8 { path: npy.clone(), why: e.to_string() })?;
+    std::fs::write(&script, SCRIPT)
+        .map_err(|e| PolicyError::Int8 { path: script.clone(), why: e.to_string() })?;
+    let output = Command::new(python)
+        .arg(&script)
+        .arg(encoder)
+        .arg(backbone.to_string())
+        .arg(&npy)
+        .arg(&part)
+        .arg(fp32_tail.to_string())
+        .output();
     let _ = (std::fs::remove_file(&npy), std::fs::remove_file(&script));
     let output = output.map_err(|e| {
         failed(format!(
@@ -104,15 +136,19 @@ pub fn quantize(encoder: &Path, backbone: Backbone, calibration: &Tensor, fp32_t
     if !output.status.success() {
         let _ = std::fs::remove_file(&part);
         let stderr = String::from_utf8_lossy(&output.stderr);
-        let tail: Vec<&str> = stderr.lines().rev().take(6).collect::<Vec<_>>().into_iter().rev().collect();
-        return Err(failed(format!("PyTorch's quantisation failed ({}): {}", output.status, tail.join("\n"))));
+        let tail: Vec<&str> =
+            stderr.lines().rev().take(6).collect::<Vec<_>>().into_iter().rev().collect();
+        return Err(failed(format!(
+            "PyTorch's quantisation failed ({}): {}",
+            output.status,
+            tail.join("\n")
+        )));
     }
     let stdout = String::from_utf8_lossy(&output.stdout);
-    let report: QuantizeRun = stdout
-        .lines()
-        .rev()
-        .find_map(|l| serde_json::from_str(l).ok())
-        .ok_or_else(|| failed(format!("the quantisation script printed no report: {stdout}")))?;
+    let report: QuantizeRun =
+        stdout.lines().rev().find_map(|l| serde_json::from_str(l).ok()).ok_or_else(|| {
+            failed(format!("the quantisation script printed no report: {stdout}"))
+        })?;
     std::fs::rename(&part, out).map_err(|e| failed(e.to_string()))?;
     Ok(report)
 }
@@ -130,7 +166,8 @@ pub struct Parity {
 
 impl Parity {
     pub fn passes(&self) -> bool {
-        self.mean_cosine >= INT8_MIN_MEAN_COSINE && self.action_r2.is_none_or(|r2| r2 >= INT8_MIN_ACTION_R2)
+        self.mean_cosine >= INT8_MIN_MEAN_COSINE
+            && self.action_r2.is_none_or(|r2| r2 >= INT8_MIN_ACTION_R2)
     }
 }
 
@@ -142,7 +179,9 @@ impl std::fmt::Display for Parity {
             self.frames, self.mean_cosine, self.min_cosine
         )?;
         match self.action_r2 {
-            Some(r2) => write!(f, "; the head's actions R² {r2:.4} (at least {INT8_MIN_ACTION_R2} needed)"),
+            Some(r2) => {
+                write!(f, "; the head's actions R² {r2:.4} (at least {INT8_MIN_ACTION_R2} needed)")
+            }
             None => Ok(()),
         }
     }
@@ -150,14 +189,20 @@ impl std::fmt::Display for Parity {
 
 /// The mean and the smallest cosine similarity between the rows of `a` and `b`.
 pub(crate) fn cosines(a: &Tensor, b: &Tensor) -> Result<(f64, f64), PolicyError> {
-    let c = Tensor::cosine_similarity(&a.to_device(Device::Cpu), &b.to_device(Device::Cpu), 1, 1e-12);
-    let mean = c.f_mean(Kind::Double).and_then(|m| m.f_double_value(&[])).map_err(PolicyError::torch)?;
+    let c =
+        Tensor::cosine_similarity(&a.to_device(Device::Cpu), &b.to_device(Device::Cpu), 1, 1e-12);
+    let mean =
+        c.f_mean(Kind::Double).and_then(|m| m.f_double_value(&[])).map_err(PolicyError::torch)?;
     let min = c.f_min().and_then(|m| m.f_double_value(&[])).map_err(PolicyError::torch)?;
     Ok((mean, min))
 }
 
 /// Parity of `int8` with `reference` on `images`, features only.
-pub fn feature_parity(reference: &Encoder, int8: &Encoder, images: &Tensor) -> Result<Parity, PolicyError> {
+pub fn feature_parity(
+    reference: &Encoder,
+    int8: &Encoder,
+    images: &Tensor,
+) -> Result<Parity, PolicyError> {
     let (mean_cosine, min_cosine) = cosines(&reference.encode(images)?, &int8.encode(images)?)?;
     Ok(Parity { frames: images.size()[0] as usize, mean_cosine, min_cosine, action_r2: None })
 }
@@ -165,7 +210,12 @@ pub fn feature_parity(reference: &Encoder, int8: &Encoder, images: &Tensor) -> R
 impl Policy {
     /// Parity of `int8` with this policy's own encoder on `images` with their proprioception
     /// `proprio` (`[N, 16]`, real units): features, and the head's actions on each.
-    pub fn int8_parity(&self, int8: &Encoder, images: &Tensor, proprio: &Tensor) -> Result<Parity, PolicyError> {
+    pub fn int8_parity(
+        &self,
+        int8: &Encoder,
+        images: &Tensor,
+        proprio: &Tensor,
+    ) -> Result<Parity, PolicyError> {
         let n = &self.manifest.normalization;
         let mean = Tensor::from_slice(&n.proprio_mean).view([1, -1]);
         let std = Tensor::from_slice(&n.proprio_std).view([1, -1]);
@@ -173,15 +223,26 @@ impl Policy {
         let device = self.head.var_store().device();
         let actions = |features: Tensor| -> Result<Tensor, PolicyError> {
             let input = Tensor::cat(&[features.to_device(device), proprio.to_device(device)], 1);
-            Ok(tch::no_grad(|| self.head.forward_t(&input, false))?.to_device(Device::Cpu).to_kind(Kind::Double))
+            Ok(tch::no_grad(|| self.head.forward_t(&input, false))?
+                .to_device(Device::Cpu)
+                .to_kind(Kind::Double))
         };
-        let (reference, quantised) = (self.encoder.encode(images)?.to_device(Device::Cpu), int8.encode(images)?);
+        let (reference, quantised) =
+            (self.encoder.encode(images)?.to_device(Device::Cpu), int8.encode(images)?);
         let (mean_cosine, min_cosine) = cosines(&reference, &quantised)?;
         let (a32, a8) = (actions(reference)?, actions(quantised)?);
         let residual = (&a8 - &a32).square().sum(Kind::Double).double_value(&[]);
-        let spread = (&a32 - a32.mean_dim(0, true, Kind::Double)).square().sum(Kind::Double).double_value(&[]);
+        let spread = (&a32 - a32.mean_dim(0, true, Kind::Double))
+            .square()
+            .sum(Kind::Double)
+            .double_value(&[]);
         let action_r2 = if spread > 0.0 { 1.0 - residual / spread } else { f64::NEG_INFINITY };
-        Ok(Parity { frames: images.size()[0] as usize, mean_cosine, min_cosine, action_r2: Some(action_r2) })
+        Ok(Parity {
+            frames: images.size()[0] as usize,
+            mean_cosine,
+            min_cosine,
+            action_r2: Some(action_r2),
+        })
     }
 }
 
@@ -191,12 +252,23 @@ mod tests {
 
     #[test]
     fn parity_needs_both_figures() {
-        let p = |mean_cosine, action_r2| Parity { frames: 8, mean_cosine, min_cosine: mean_cosine, action_r2 };
+        let p = |mean_cosine, action_r2| Parity {
+            frames: 8,
+            mean_cosine,
+            min_cosine: mean_cosine,
+            action_r2,
+        };
         assert!(p(0.999, Some(0.99)).passes());
         assert!(!p(0.99, Some(0.99)).passes(), "cosine below the bound");
         assert!(!p(0.999, Some(0.9)).passes(), "actions below the bound");
         assert!(p(0.999, None).passes(), "features only (benchmarks)");
         let shown = p(0.9, Some(0.5)).to_string();
-        assert!(shown.contains("0.90000") && shown.contains("0.5000") && shown.contains("0.995") && shown.contains("0.98"), "{shown}");
+        assert!(
+            shown.contains("0.90000")
+                && shown.contains("0.5000")
+                && shown.contains("0.995")
+                && shown.contains("0.98"),
+            "{shown}"
+        );
     }
 }

@@ -110,7 +110,9 @@ impl Precision {
         match self {
             Precision::Auto | Precision::Fp32 => Kind::Float,
             Precision::Bf16 => Kind::BFloat16,
-            Precision::Int8 => unreachable!("an int8 encoder is a TorchScript module (policy::int8), never a folded network"),
+            Precision::Int8 => unreachable!(
+                "an int8 encoder is a TorchScript module (policy::int8), never a folded network"
+            ),
         }
     }
 }
@@ -131,7 +133,9 @@ impl std::str::FromStr for Precision {
 /// Whether `device` computes bfloat16 natively: CUDA, or a CPU with AVX-512 BF16 or AMX.
 /// Elsewhere bf16 is emulated and slower than fp32.
 pub fn native_bf16(device: Device) -> bool {
-    device.is_cuda() || std::fs::read_to_string("/proc/cpuinfo").is_ok_and(|s| s.contains("avx512_bf16") || s.contains("amx_bf16"))
+    device.is_cuda()
+        || std::fs::read_to_string("/proc/cpuinfo")
+            .is_ok_and(|s| s.contains("avx512_bf16") || s.contains("amx_bf16"))
 }
 
 /// Where and in what number format the encoder runs.
@@ -193,10 +197,20 @@ impl Policy {
     pub fn new(manifest: Manifest, encoder: Encoder, head: Head) -> Result<Policy, PolicyError> {
         let where_ = PathBuf::from("<in memory>");
         if encoder.backbone() != manifest.encoder.backbone {
-            return Err(PolicyError::Mismatch { path: where_, why: format!("encoder is {}, manifest says {}", encoder.backbone(), manifest.encoder.backbone) });
+            return Err(PolicyError::Mismatch {
+                path: where_,
+                why: format!(
+                    "encoder is {}, manifest says {}",
+                    encoder.backbone(),
+                    manifest.encoder.backbone
+                ),
+            });
         }
         if head.dims() != manifest.head_dims() {
-            return Err(PolicyError::Mismatch { path: where_, why: format!("head is {:?}, manifest says {:?}", head.dims(), manifest.head_dims()) });
+            return Err(PolicyError::Mismatch {
+                path: where_,
+                why: format!("head is {:?}, manifest says {:?}", head.dims(), manifest.head_dims()),
+            });
         }
         Ok(Policy { manifest, encoder, head, preprocessor: Preprocessor::default() })
     }
@@ -207,7 +221,11 @@ impl Policy {
         let encoder_path = dir.join(&manifest.encoder.file);
         let found = crate::weights::file_sha256(&encoder_path)?;
         if found != manifest.encoder.sha256 {
-            return Err(PolicyError::EncoderHash { path: encoder_path, expected: manifest.encoder.sha256.clone(), found });
+            return Err(PolicyError::EncoderHash {
+                path: encoder_path,
+                expected: manifest.encoder.sha256.clone(),
+                found,
+            });
         }
         let encoder = match Policy::int8_to_run(dir, &manifest, compute)? {
             Some(int8_path) => {
@@ -221,16 +239,25 @@ impl Policy {
         if encoder.backbone() != manifest.encoder.backbone {
             return Err(PolicyError::Mismatch {
                 path: encoder_path,
-                why: format!("the file is a {}, policy.toml says {}", encoder.backbone(), manifest.encoder.backbone),
+                why: format!(
+                    "the file is a {}, policy.toml says {}",
+                    encoder.backbone(),
+                    manifest.encoder.backbone
+                ),
             });
         }
-        let head = Head::load(&dir.join(&manifest.head.file), manifest.head_dims(), compute.device)?;
+        let head =
+            Head::load(&dir.join(&manifest.head.file), manifest.head_dims(), compute.device)?;
         Policy::new(manifest, encoder, head)
     }
 
     /// The int8 encoder file of the bundle in `dir` to run, hash-checked: where int8 is asked
     /// for by name, or `auto` with `allow_int8` on the CPU; None for the fp32 encoder.
-    fn int8_to_run(dir: &Path, manifest: &Manifest, compute: Compute) -> Result<Option<PathBuf>, PolicyError> {
+    fn int8_to_run(
+        dir: &Path,
+        manifest: &Manifest,
+        compute: Compute,
+    ) -> Result<Option<PathBuf>, PolicyError> {
         let int8 = manifest.encoder.int8.as_ref();
         let chosen = match (compute.precision, int8) {
             (Precision::Int8, None) => {
@@ -250,7 +277,10 @@ impl Policy {
         if compute.device != Device::Cpu {
             return Err(PolicyError::Int8 {
                 path: dir.join(&chosen.file),
-                why: format!("runs on the CPU only, not {:?}; use fp32, bf16 or auto there", compute.device),
+                why: format!(
+                    "runs on the CPU only, not {:?}; use fp32, bf16 or auto there",
+                    compute.device
+                ),
             });
         }
         let path = dir.join(&chosen.file);
@@ -305,7 +335,9 @@ impl Policy {
     /// features of it, and what made them.
     pub fn remote_features(&mut self, frame: &ImageFrame) -> Result<RemoteFeatures, PolicyError> {
         let (features, _) = self.encode_frame(frame)?;
-        let values = Vec::<f32>::try_from(features.to_device(Device::Cpu).to_kind(Kind::Float).view([-1])).map_err(PolicyError::torch)?;
+        let values =
+            Vec::<f32>::try_from(features.to_device(Device::Cpu).to_kind(Kind::Float).view([-1]))
+                .map_err(PolicyError::torch)?;
         Ok(RemoteFeatures {
             values,
             encoder_sha256: self.manifest.encoder.sha256.clone(),
@@ -332,7 +364,11 @@ impl Policy {
             )));
         }
         if remote.values.len() != e.feature_dim {
-            return Err(PolicyError::RemoteEncoder(format!("{} features arrived, the head takes {}", remote.values.len(), e.feature_dim)));
+            return Err(PolicyError::RemoteEncoder(format!(
+                "{} features arrived, the head takes {}",
+                remote.values.len(),
+                e.feature_dim
+            )));
         }
         if remote.values.iter().any(|x| !x.is_finite()) {
             return Err(PolicyError::NonFinite { what: "the remote features" });
@@ -361,11 +397,18 @@ impl Policy {
         };
         let t2 = Instant::now();
         let n = &self.manifest.normalization;
-        let normalised: Vec<f32> = proprio.iter().zip(&n.proprio_mean).zip(&n.proprio_std).map(|((x, m), s)| (x - m) / s).collect();
+        let normalised: Vec<f32> = proprio
+            .iter()
+            .zip(&n.proprio_mean)
+            .zip(&n.proprio_std)
+            .map(|((x, m), s)| (x - m) / s)
+            .collect();
         let proprio_t = Tensor::from_slice(&normalised).view([1, -1]).to_device(features.device());
         let input = Tensor::cat(&[features, proprio_t], 1);
         let mean = tch::no_grad(|| self.head.forward_t(&input, false))?;
-        let mean = Vec::<f32>::try_from(mean.to_device(Device::Cpu).to_kind(Kind::Float).view([-1])).map_err(PolicyError::torch)?;
+        let mean =
+            Vec::<f32>::try_from(mean.to_device(Device::Cpu).to_kind(Kind::Float).view([-1]))
+                .map_err(PolicyError::torch)?;
         let t3 = Instant::now();
         let mut raw = [0f32; ACTION_DIM];
         for (i, slot) in raw.iter_mut().enumerate() {
@@ -375,7 +418,8 @@ impl Policy {
         if self.manifest.binary_gripper && raw[ACTION_DIM - 1].is_finite() {
             raw[ACTION_DIM - 1] = if raw[ACTION_DIM - 1] >= 0.5 { 1.0 } else { 0.0 };
         }
-        let action = Action::from_vector(&raw).ok_or(PolicyError::NonFinite { what: "policy output" })?;
+        let action =
+            Action::from_vector(&raw).ok_or(PolicyError::NonFinite { what: "policy output" })?;
         Ok((action, StageTimes { preprocess: t1 - t0, encoder: t2 - t1, head: t3 - t2 }))
     }
 }

@@ -29,7 +29,15 @@ pub enum FrameError {
     #[error("image encoding {0:?} is not supported; expected rgb8, bgr8, rgba8 or bgra8 (set the camera's color format to RGB8)")]
     Encoding(String),
     #[error("{encoding} image of {width}x{height} with step {step}: expected {expected} bytes (height × step) with step ≥ {min_step}, got {got}")]
-    Size { encoding: String, width: u32, height: u32, step: u32, min_step: u32, expected: usize, got: usize },
+    Size {
+        encoding: String,
+        width: u32,
+        height: u32,
+        step: u32,
+        min_step: u32,
+        expected: usize,
+        got: usize,
+    },
 }
 
 /// Channel order of an accepted encoding.
@@ -59,7 +67,11 @@ fn check(frame: &ImageFrame) -> Result<Layout, FrameError> {
     let l = layout(&frame.encoding).ok_or_else(|| FrameError::Encoding(frame.encoding.clone()))?;
     let min_step = frame.width.saturating_mul(l.channels as u32);
     let expected = frame.height as usize * frame.step as usize;
-    if frame.step < min_step || frame.data.len() != expected || frame.width == 0 || frame.height == 0 {
+    if frame.step < min_step
+        || frame.data.len() != expected
+        || frame.width == 0
+        || frame.height == 0
+    {
         return Err(FrameError::Size {
             encoding: frame.encoding.clone(),
             width: frame.width,
@@ -113,7 +125,9 @@ fn crop_offset(size: u32) -> usize {
 pub fn crop_source_pixel(width: u32, height: u32, x: u32, y: u32) -> (u32, u32) {
     let (rw, rh) = resized_size(width, height);
     let (left, top) = (crop_offset(rw) as f64, crop_offset(rh) as f64);
-    let back = |c: u32, off: f64, resized: u32, full: u32| (((f64::from(c) + off + 0.5) * f64::from(full) / f64::from(resized)) as u32).min(full - 1);
+    let back = |c: u32, off: f64, resized: u32, full: u32| {
+        (((f64::from(c) + off + 0.5) * f64::from(full) / f64::from(resized)) as u32).min(full - 1)
+    };
     (back(x, left, rw, width), back(y, top, rh, height))
 }
 
@@ -136,7 +150,12 @@ impl Preprocessor {
     }
 
     /// Same as [`Preprocessor::run`] for a packed rgb8 buffer (decoded image files).
-    pub fn run_packed(&mut self, width: u32, height: u32, rgb: &[u8]) -> Result<Vec<f32>, FrameError> {
+    pub fn run_packed(
+        &mut self,
+        width: u32,
+        height: u32,
+        rgb: &[u8],
+    ) -> Result<Vec<f32>, FrameError> {
         let resized = self.resize_short_side(width, height, rgb)?;
         let mut out = vec![0f32; 3 * (CROP * CROP) as usize];
         for (y, row) in centre_crop_rows(&resized).enumerate() {
@@ -147,14 +166,28 @@ impl Preprocessor {
 
     /// The 224² rgb8 crop [`Preprocessor::run_packed`] normalises: what the encoder sees, for
     /// people to look at.
-    pub fn crop_rgb(&mut self, width: u32, height: u32, rgb: &[u8]) -> Result<PackedRgb, FrameError> {
+    pub fn crop_rgb(
+        &mut self,
+        width: u32,
+        height: u32,
+        rgb: &[u8],
+    ) -> Result<PackedRgb, FrameError> {
         let resized = self.resize_short_side(width, height, rgb)?;
-        Ok(PackedRgb { width: CROP, height: CROP, rgb: centre_crop_rows(&resized).flatten().copied().collect() })
+        Ok(PackedRgb {
+            width: CROP,
+            height: CROP,
+            rgb: centre_crop_rows(&resized).flatten().copied().collect(),
+        })
     }
 
     /// The first half of the runtime's preprocessing: the shorter side resized to 256 (what
     /// pre-training stores, so its random crops come from the frame the runtime crops from).
-    pub fn resize_short_side(&mut self, width: u32, height: u32, rgb: &[u8]) -> Result<PackedRgb, FrameError> {
+    pub fn resize_short_side(
+        &mut self,
+        width: u32,
+        height: u32,
+        rgb: &[u8],
+    ) -> Result<PackedRgb, FrameError> {
         let size_error = |got| FrameError::Size {
             encoding: "rgb8".into(),
             width,
@@ -169,7 +202,8 @@ impl Preprocessor {
             return Err(size_error(got));
         }
         let (rw, rh) = resized_size(width, height);
-        let src = ImageRef::new(width, height, rgb, PixelType::U8x3).map_err(|_| size_error(got))?;
+        let src =
+            ImageRef::new(width, height, rgb, PixelType::U8x3).map_err(|_| size_error(got))?;
         let mut dst = Image::new(rw, rh, PixelType::U8x3);
         let options = ResizeOptions::new().resize_alg(ResizeAlg::Convolution(FilterType::Bilinear));
         self.resizer.resize(&src, &mut dst, &options).map_err(|_| size_error(got))?;
@@ -178,7 +212,11 @@ impl Preprocessor {
 
     /// The box `crop` of `frame`, resized to 224² (bilinear, antialiased) and normalised as
     /// [`Preprocessor::run`] does: torchvision's `RandomResizedCrop` for a box drawn elsewhere.
-    pub fn crop_resize(&mut self, frame: &PackedRgb, crop: CropBox) -> Result<Vec<f32>, FrameError> {
+    pub fn crop_resize(
+        &mut self,
+        frame: &PackedRgb,
+        crop: CropBox,
+    ) -> Result<Vec<f32>, FrameError> {
         let bad = || FrameError::Size {
             encoding: "rgb8".into(),
             width: frame.width,
@@ -188,18 +226,23 @@ impl Preprocessor {
             expected: (frame.width * frame.height * 3) as usize,
             got: frame.rgb.len(),
         };
-        let fits = crop.width > 0 && crop.height > 0 && crop.left + crop.width <= frame.width && crop.top + crop.height <= frame.height;
+        let fits = crop.width > 0
+            && crop.height > 0
+            && crop.left + crop.width <= frame.width
+            && crop.top + crop.height <= frame.height;
         if !fits || frame.rgb.len() != (frame.width * frame.height * 3) as usize {
             return Err(bad());
         }
-        let src = ImageRef::new(frame.width, frame.height, &frame.rgb, PixelType::U8x3).map_err(|_| bad())?;
+        let src = ImageRef::new(frame.width, frame.height, &frame.rgb, PixelType::U8x3)
+            .map_err(|_| bad())?;
         let mut dst = Image::new(CROP, CROP, PixelType::U8x3);
-        let options = ResizeOptions::new().resize_alg(ResizeAlg::Convolution(FilterType::Bilinear)).crop(
-            f64::from(crop.left),
-            f64::from(crop.top),
-            f64::from(crop.width),
-            f64::from(crop.height),
-        );
+        let options =
+            ResizeOptions::new().resize_alg(ResizeAlg::Convolution(FilterType::Bilinear)).crop(
+                f64::from(crop.left),
+                f64::from(crop.top),
+                f64::from(crop.width),
+                f64::from(crop.height),
+            );
         self.resizer.resize(&src, &mut dst, &options).map_err(|_| bad())?;
         let mut out = vec![0f32; 3 * (CROP * CROP) as usize];
         for (y, row) in dst.buffer().chunks_exact(CROP as usize * 3).enumerate() {
@@ -229,7 +272,9 @@ pub struct CropBox {
 /// The rows of the centre 224² of an image resized by [`Preprocessor::resize_short_side`].
 fn centre_crop_rows(resized: &PackedRgb) -> impl Iterator<Item = &[u8]> {
     let (left, top) = (crop_offset(resized.width), crop_offset(resized.height));
-    (0..CROP as usize).map(move |y| &resized.rgb[((top + y) * resized.width as usize + left) * 3..][..CROP as usize * 3])
+    (0..CROP as usize).map(move |y| {
+        &resized.rgb[((top + y) * resized.width as usize + left) * 3..][..CROP as usize * 3]
+    })
 }
 
 /// Row `y` of a 224-wide rgb8 crop into the channels-first, ImageNet-normalised output.
@@ -259,19 +304,36 @@ mod tests {
     #[test]
     fn channel_orders_agree() {
         let rgb = ImageFrame::rgb8(2, 1, vec![10, 20, 30, 40, 50, 60]);
-        let bgra =
-            ImageFrame { width: 2, height: 1, encoding: "bgra8".into(), step: 12, data: vec![30, 20, 10, 255, 60, 50, 40, 255, 0, 0, 0, 0][..8].to_vec() };
+        let bgra = ImageFrame {
+            width: 2,
+            height: 1,
+            encoding: "bgra8".into(),
+            step: 12,
+            data: vec![30, 20, 10, 255, 60, 50, 40, 255, 0, 0, 0, 0][..8].to_vec(),
+        };
         // step 12 with 8 bytes of data is a size error, not a silent read.
         assert!(matches!(to_packed_rgb(&bgra), Err(FrameError::Size { .. })));
         let bgra = ImageFrame { step: 8, ..bgra };
         assert_eq!(to_packed_rgb(&bgra), to_packed_rgb(&rgb));
-        let padded = ImageFrame { width: 2, height: 1, encoding: "bgr8".into(), step: 8, data: vec![30, 20, 10, 60, 50, 40, 0, 0] };
+        let padded = ImageFrame {
+            width: 2,
+            height: 1,
+            encoding: "bgr8".into(),
+            step: 8,
+            data: vec![30, 20, 10, 60, 50, 40, 0, 0],
+        };
         assert_eq!(*to_packed_rgb(&padded).expect("valid"), rgb.data);
     }
 
     #[test]
     fn bad_frames_name_what_is_wrong() {
-        let mono = ImageFrame { width: 4, height: 4, encoding: "mono8".into(), step: 4, data: vec![0; 16] };
+        let mono = ImageFrame {
+            width: 4,
+            height: 4,
+            encoding: "mono8".into(),
+            step: 4,
+            data: vec![0; 16],
+        };
         let e = to_packed_rgb(&mono).expect_err("mono8 is refused");
         assert!(e.to_string().contains("mono8"));
         let short = ImageFrame::rgb8(640, 480, vec![0; 640 * 479 * 3]);
@@ -292,7 +354,10 @@ mod tests {
         let centre = CropBox { left: 58, top: 16, width: 224, height: 224 };
         assert_eq!(pre.crop_resize(&resized, centre).expect("inside"), runtime);
         let outside = CropBox { left: 200, top: 0, width: 224, height: 224 };
-        assert!(pre.crop_resize(&resized, outside).is_err(), "a box past the right edge is refused");
+        assert!(
+            pre.crop_resize(&resized, outside).is_err(),
+            "a box past the right edge is refused"
+        );
     }
 
     #[test]

@@ -28,7 +28,9 @@ pub(crate) fn conv_bn_pairs(backbone: Backbone) -> Vec<(String, String)> {
         for i in 0..count {
             let prefix = format!("layer{}.{i}", layer + 1);
             let convs = if backbone == Backbone::Resnet50 { 3 } else { 2 };
-            pairs.extend((1..=convs).map(|c| (format!("{prefix}.conv{c}"), format!("{prefix}.bn{c}"))));
+            pairs.extend(
+                (1..=convs).map(|c| (format!("{prefix}.conv{c}"), format!("{prefix}.bn{c}"))),
+            );
             if i == 0 && (layer > 0 || backbone == Backbone::Resnet50) {
                 pairs.push((format!("{prefix}.downsample.0"), format!("{prefix}.downsample.1")));
             }
@@ -46,8 +48,14 @@ fn blocks(backbone: Backbone) -> [i64; 4] {
 
 /// The last block's output `[N, C, 7, 7]` for images `[N, 3, 224, 224]`, with every
 /// convolution + BatchNorm computed by `conv_bn`.
-pub(crate) fn trunk(backbone: Backbone, images: &Tensor, conv_bn: &dyn Fn(&Tensor, ConvBn<'_>) -> Tensor) -> Tensor {
-    let cb = |x: &Tensor, conv: &str, bn: &str, stride: i64, padding: i64| conv_bn(x, ConvBn { conv, bn, stride, padding });
+pub(crate) fn trunk(
+    backbone: Backbone,
+    images: &Tensor,
+    conv_bn: &dyn Fn(&Tensor, ConvBn<'_>) -> Tensor,
+) -> Tensor {
+    let cb = |x: &Tensor, conv: &str, bn: &str, stride: i64, padding: i64| {
+        conv_bn(x, ConvBn { conv, bn, stride, padding })
+    };
     let x = cb(images, "conv1", "bn1", 2, 3).relu();
     let mut x = x.max_pool2d([3, 3], [2, 2], [1, 1], [1, 1], false);
     for (layer, &count) in blocks(backbone).iter().enumerate() {

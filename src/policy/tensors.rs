@@ -28,7 +28,10 @@ pub fn load_into(vs: &VarStore, tensors: &TensorMap, path: &Path) -> Result<(), 
             let src = &tensors[name];
             let want: Vec<usize> = var.size().iter().map(|&d| d as usize).collect();
             if src.shape != want {
-                return Err(mismatch(format!("tensor {name} has shape {:?}, expected {want:?}", src.shape)));
+                return Err(mismatch(format!(
+                    "tensor {name} has shape {:?}, expected {want:?}",
+                    src.shape
+                )));
             }
             let mut var = var.shallow_clone();
             let value = to_tensor(src)?.to_device(var.device());
@@ -50,7 +53,11 @@ pub fn to_tensor(t: &Tensor32) -> Result<Tensor, PolicyError> {
 
 pub fn from_tensor(t: &Tensor) -> Result<Tensor32, PolicyError> {
     let shape = t.size().iter().map(|&d| d as usize).collect();
-    let flat = t.f_to_kind(Kind::Float).and_then(|x| x.f_to_device(tch::Device::Cpu)).and_then(|x| x.f_flatten(0, -1)).map_err(PolicyError::torch)?;
+    let flat = t
+        .f_to_kind(Kind::Float)
+        .and_then(|x| x.f_to_device(tch::Device::Cpu))
+        .and_then(|x| x.f_flatten(0, -1))
+        .map_err(PolicyError::torch)?;
     let data = Vec::<f32>::try_from(&flat).map_err(PolicyError::torch)?;
     Ok(Tensor32 { shape, data })
 }

@@ -28,13 +28,20 @@ impl StoredFrame {
     fn store(frame: &PackedRgb) -> Result<StoredFrame, String> {
         let mut jpeg = Vec::with_capacity(frame.rgb.len() / 8);
         jpeg_encoder::Encoder::new(&mut jpeg, STORE_QUALITY)
-            .encode(&frame.rgb, frame.width as u16, frame.height as u16, jpeg_encoder::ColorType::Rgb)
+            .encode(
+                &frame.rgb,
+                frame.width as u16,
+                frame.height as u16,
+                jpeg_encoder::ColorType::Rgb,
+            )
             .map_err(|e| e.to_string())?;
         Ok(StoredFrame { width: frame.width, height: frame.height, jpeg })
     }
 
     pub fn decode(&self) -> Result<PackedRgb, String> {
-        let img = image::load_from_memory_with_format(&self.jpeg, image::ImageFormat::Jpeg).map_err(|e| e.to_string())?.to_rgb8();
+        let img = image::load_from_memory_with_format(&self.jpeg, image::ImageFormat::Jpeg)
+            .map_err(|e| e.to_string())?
+            .to_rgb8();
         Ok(PackedRgb { width: img.width(), height: img.height(), rgb: img.into_raw() })
     }
 }
@@ -71,8 +78,12 @@ const ACTION_STD_FLOOR: f32 = 1e-3;
 fn episode_files(dirs: &[PathBuf]) -> Result<Vec<PathBuf>, PretrainError> {
     let mut files = Vec::new();
     for dir in dirs {
-        let entries = std::fs::read_dir(dir).map_err(|cause| PretrainError::Io { path: dir.clone(), cause })?;
-        let mut here: Vec<PathBuf> = entries.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.extension().is_some_and(|x| x == "mcap")).collect();
+        let entries = std::fs::read_dir(dir)
+            .map_err(|cause| PretrainError::Io { path: dir.clone(), cause })?;
+        let mut here: Vec<PathBuf> = entries
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| p.extension().is_some_and(|x| x == "mcap"))
+            .collect();
         if here.is_empty() {
             return Err(PretrainError::Data {
                 path: dir.clone(),
@@ -85,14 +96,20 @@ fn episode_files(dirs: &[PathBuf]) -> Result<Vec<PathBuf>, PretrainError> {
     Ok(files)
 }
 
-fn read_episode(path: &Path, pre: &mut Preprocessor) -> Result<(PretrainEpisode, f64, String), PretrainError> {
+fn read_episode(
+    path: &Path,
+    pre: &mut Preprocessor,
+) -> Result<(PretrainEpisode, f64, String), PretrainError> {
     let bad = |why: String| PretrainError::Data { path: path.to_owned(), why };
     let sha = weights::file_sha256(path).map_err(|e| bad(e.to_string()))?;
     let episode = Episode::open(path)?;
     episode.require_whole()?;
     let steps = episode.steps()?;
     if steps.len() < MIN_EPISODE_STEPS {
-        return Err(bad(format!("{} steps; a pre-training sample needs {MIN_EPISODE_STEPS} frames of one episode", steps.len())));
+        return Err(bad(format!(
+            "{} steps; a pre-training sample needs {MIN_EPISODE_STEPS} frames of one episode",
+            steps.len()
+        )));
     }
     let mut out = PretrainEpisode {
         name: path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(),
@@ -101,13 +118,22 @@ fn read_episode(path: &Path, pre: &mut Preprocessor) -> Result<(PretrainEpisode,
         actions: Vec::new(),
     };
     for s in &steps {
-        let rgb = crate::policy::preprocess::to_packed_rgb(&s.image).map_err(|e| bad(format!("image at {} ns: {e}", s.log_ns)))?;
-        let resized = pre.resize_short_side(s.image.width, s.image.height, &rgb).map_err(|e| bad(format!("image at {} ns: {e}", s.log_ns)))?;
-        out.frames.push(StoredFrame::store(&resized).map_err(|e| bad(format!("image at {} ns: {e}", s.log_ns)))?);
+        let rgb = crate::policy::preprocess::to_packed_rgb(&s.image)
+            .map_err(|e| bad(format!("image at {} ns: {e}", s.log_ns)))?;
+        let resized = pre
+            .resize_short_side(s.image.width, s.image.height, &rgb)
+            .map_err(|e| bad(format!("image at {} ns: {e}", s.log_ns)))?;
+        out.frames.push(
+            StoredFrame::store(&resized)
+                .map_err(|e| bad(format!("image at {} ns: {e}", s.log_ns)))?,
+        );
         let state = s.proprio.to_vector();
         let action = s.action.to_vector();
         if state.iter().chain(&action).any(|x| !x.is_finite()) {
-            return Err(bad(format!("the step at {} ns holds NaN or infinite proprioception or actions", s.log_ns)));
+            return Err(bad(format!(
+                "the step at {} ns holds NaN or infinite proprioception or actions",
+                s.log_ns
+            )));
         }
         out.states.push(state);
         out.actions.push(action);
@@ -116,7 +142,10 @@ fn read_episode(path: &Path, pre: &mut Preprocessor) -> Result<(PretrainEpisode,
 }
 
 /// Per-dimension mean and floored standard deviation of `rows`.
-fn stats<const N: usize>(rows: impl Iterator<Item = [f32; N]> + Clone, floor: f32) -> (Vec<f32>, Vec<f32>) {
+fn stats<const N: usize>(
+    rows: impl Iterator<Item = [f32; N]> + Clone,
+    floor: f32,
+) -> (Vec<f32>, Vec<f32>) {
     let n = rows.clone().count().max(1) as f64;
     let mut mean = [0f64; N];
     for r in rows.clone() {
@@ -130,11 +159,18 @@ fn stats<const N: usize>(rows: impl Iterator<Item = [f32; N]> + Clone, floor: f3
             *v += (f64::from(x) - m).powi(2) / n;
         }
     }
-    (mean.iter().map(|&m| m as f32).collect(), var.iter().map(|&v| (v.sqrt() as f32).max(floor)).collect())
+    (
+        mean.iter().map(|&m| m as f32).collect(),
+        var.iter().map(|&v| (v.sqrt() as f32).max(floor)).collect(),
+    )
 }
 
 /// Read every episode in `dirs`, on `threads` threads; `progress` counts files.
-pub fn load(dirs: &[PathBuf], threads: usize, progress: &indicatif::ProgressBar) -> Result<PretrainData, PretrainError> {
+pub fn load(
+    dirs: &[PathBuf],
+    threads: usize,
+    progress: &indicatif::ProgressBar,
+) -> Result<PretrainData, PretrainError> {
     let files = episode_files(dirs)?;
     progress.set_length(files.len() as u64);
     let threads = threads.clamp(1, files.len());
@@ -160,7 +196,14 @@ pub fn load(dirs: &[PathBuf], threads: usize, progress: &indicatif::ProgressBar)
             .collect();
         handles
             .into_iter()
-            .map(|h| h.join().unwrap_or_else(|_| Err(PretrainError::Data { path: PathBuf::from("<reader thread>"), why: "a reader thread panicked".into() })))
+            .map(|h| {
+                h.join().unwrap_or_else(|_| {
+                    Err(PretrainError::Data {
+                        path: PathBuf::from("<reader thread>"),
+                        why: "a reader thread panicked".into(),
+                    })
+                })
+            })
             .collect()
     });
     let mut read = Vec::with_capacity(files.len());
@@ -186,8 +229,10 @@ pub fn load(dirs: &[PathBuf], threads: usize, progress: &indicatif::ProgressBar)
         hashes.push_str(sha);
     }
     let episodes: Vec<PretrainEpisode> = read.into_iter().map(|(e, _, _)| e).collect();
-    let (state_mean, state_std) = stats(episodes.iter().flat_map(|e| e.states.iter().copied()), STATE_STD_FLOOR);
-    let (action_mean, action_std) = stats(episodes.iter().flat_map(|e| e.actions.iter().copied()), ACTION_STD_FLOOR);
+    let (state_mean, state_std) =
+        stats(episodes.iter().flat_map(|e| e.states.iter().copied()), STATE_STD_FLOOR);
+    let (action_mean, action_std) =
+        stats(episodes.iter().flat_map(|e| e.actions.iter().copied()), ACTION_STD_FLOOR);
     Ok(PretrainData {
         episodes,
         control_rate_hz: rate.map_or(0.0, |(_, r)| r),

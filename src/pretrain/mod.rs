@@ -166,7 +166,12 @@ impl Adam {
 
 /// Trainable variables of `vs` by name, under `scope`, sorted.
 fn trainable(scope: &str, vs: &tch::nn::VarStore) -> Vec<(String, Tensor)> {
-    let mut v: Vec<(String, Tensor)> = vs.variables().into_iter().filter(|(_, t)| t.requires_grad()).map(|(n, t)| (format!("{scope}/{n}"), t)).collect();
+    let mut v: Vec<(String, Tensor)> = vs
+        .variables()
+        .into_iter()
+        .filter(|(_, t)| t.requires_grad())
+        .map(|(n, t)| (format!("{scope}/{n}"), t))
+        .collect();
     v.sort_by(|a, b| a.0.cmp(&b.0));
     v
 }
@@ -180,23 +185,36 @@ struct Batch {
     shuffles_s2: Tensor,
 }
 
-fn build_batch(data: &PretrainData, config: &PretrainConfig, step: usize, pre: &mut Preprocessor) -> Result<Batch, PretrainError> {
+fn build_batch(
+    data: &PretrainData,
+    config: &PretrainConfig,
+    step: usize,
+    pre: &mut Preprocessor,
+) -> Result<Batch, PretrainError> {
     use sampler::{FRAMES, S0, S2, SHUFFLES};
     // Each step draws from its own seed, so a resumed run draws what the uninterrupted one would.
-    let mut rng = Rng::new(config.seed ^ (step as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ 0x3C6E_F372_FE94_F82B);
+    let mut rng = Rng::new(
+        config.seed ^ (step as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ 0x3C6E_F372_FE94_F82B,
+    );
     let lengths: Vec<usize> = data.episodes.iter().map(|e| e.actions.len()).collect();
     let samples = sampler::draw_batch(&lengths, config.batch, &mut rng);
     let b = samples.len();
     let mut pixels = Vec::with_capacity(b * FRAMES * 3 * 224 * 224);
     let mut windows = Vec::with_capacity(b * 2 * objectives::WINDOW_DIM);
     let mut actions = Vec::with_capacity(b * FRAMES * 7);
-    let scale = |x: &[f32], mean: &[f32], std: &[f32]| x.iter().zip(mean).zip(std).map(|((x, m), s)| (x - m) / s).collect::<Vec<f32>>();
+    let scale = |x: &[f32], mean: &[f32], std: &[f32]| {
+        x.iter().zip(mean).zip(std).map(|((x, m), s)| (x - m) / s).collect::<Vec<f32>>()
+    };
     for s in &samples {
         let e = &data.episodes[s.episode];
         let first = &e.frames[s.frames[0]];
-        let crop = sampler::random_resized_crop(first.width, first.height, config.crop_scale, &mut rng);
+        let crop =
+            sampler::random_resized_crop(first.width, first.height, config.crop_scale, &mut rng);
         for &f in &s.frames {
-            let bad = |why: String| PretrainError::Data { path: PathBuf::from(&e.name), why: format!("step {f}: {why}") };
+            let bad = |why: String| PretrainError::Data {
+                path: PathBuf::from(&e.name),
+                why: format!("step {f}: {why}"),
+            };
             let frame = e.frames[f].decode().map_err(bad)?;
             pixels.extend(pre.crop_resize(&frame, crop).map_err(|why| bad(why.to_string()))?);
             actions.extend(scale(&e.actions[f], &data.action_mean, &data.action_std));
@@ -211,7 +229,14 @@ fn build_batch(data: &PretrainData, config: &PretrainConfig, step: usize, pre: &
             }
         }
     }
-    let shuffles = |rng: &mut Rng| Tensor::stack(&(0..SHUFFLES).map(|_| Tensor::from_slice(&sampler::derangement(b, rng))).collect::<Vec<_>>(), 0);
+    let shuffles = |rng: &mut Rng| {
+        Tensor::stack(
+            &(0..SHUFFLES)
+                .map(|_| Tensor::from_slice(&sampler::derangement(b, rng)))
+                .collect::<Vec<_>>(),
+            0,
+        )
+    };
     let (shuffles_s0, shuffles_s2) = (shuffles(&mut rng), shuffles(&mut rng));
     Ok(Batch {
         images: Tensor::from_slice(&pixels).view([(b * FRAMES) as i64, 3, 224, 224]),
@@ -233,7 +258,11 @@ struct Run {
 impl Run {
     fn new(config: &PretrainConfig, device: Device) -> Run {
         tch::manual_seed(config.seed as i64);
-        let encoder = TrainableEncoder::new(config.backbone, device, if config.bf16 { Kind::BFloat16 } else { Kind::Float });
+        let encoder = TrainableEncoder::new(
+            config.backbone,
+            device,
+            if config.bf16 { Kind::BFloat16 } else { Kind::Float },
+        );
         let heads_vs = tch::nn::VarStore::new(device);
         let heads = Heads::new(&heads_vs.root(), config.backbone.feature_dim() as i64);
         let mut params = trainable("encoder", encoder.var_store());
@@ -253,26 +282,45 @@ impl Run {
             map.insert(format!("adam_m/{name}"), from_tensor(m)?);
             map.insert(format!("adam_v/{name}"), from_tensor(v)?);
         }
-        let meta = [("step".to_owned(), step.to_string()), ("adam_step".to_owned(), self.adam.step.to_string())].into_iter().collect();
+        let meta = [
+            ("step".to_owned(), step.to_string()),
+            ("adam_step".to_owned(), self.adam.step.to_string()),
+        ]
+        .into_iter()
+        .collect();
         write_atomically(path, |tmp| Ok(weights::write_safetensors(tmp, &map, meta)?))
     }
 
     fn load_state(&mut self, path: &Path) -> Result<(), PretrainError> {
         let resume = |why: String| PretrainError::Resume { path: path.to_owned(), why };
         let map = weights::read_f32_safetensors(path)?;
-        let adam_step = safetensors_meta(path, "adam_step")?.parse::<i64>().map_err(|e| resume(format!("adam_step: {e}")))?;
-        let take = |key: &str| map.get(key).ok_or_else(|| resume(format!("no tensor {key}; it was written for another backbone or objective set")));
+        let adam_step = safetensors_meta(path, "adam_step")?
+            .parse::<i64>()
+            .map_err(|e| resume(format!("adam_step: {e}")))?;
+        let take = |key: &str| {
+            map.get(key).ok_or_else(|| {
+                resume(format!(
+                    "no tensor {key}; it was written for another backbone or objective set"
+                ))
+            })
+        };
         tch::no_grad(|| -> Result<(), PretrainError> {
             for (scope, vs) in [("encoder", self.encoder.var_store()), ("heads", &self.heads_vs)] {
                 for (name, mut t) in vs.variables() {
                     let src = to_tensor(take(&format!("{scope}/{name}"))?)?.to_device(t.device());
                     if src.size() != t.size() {
-                        return Err(resume(format!("{scope}/{name} has shape {:?}, expected {:?}", src.size(), t.size())));
+                        return Err(resume(format!(
+                            "{scope}/{name} has shape {:?}, expected {:?}",
+                            src.size(),
+                            t.size()
+                        )));
                     }
                     t.copy_(&src);
                 }
             }
-            for (((name, _), m), v) in self.adam.params.iter().zip(&mut self.adam.m).zip(&mut self.adam.v) {
+            for (((name, _), m), v) in
+                self.adam.params.iter().zip(&mut self.adam.m).zip(&mut self.adam.v)
+            {
                 m.copy_(&to_tensor(take(&format!("adam_m/{name}"))?)?.to_device(m.device()));
                 v.copy_(&to_tensor(take(&format!("adam_v/{name}"))?)?.to_device(v.device()));
             }
@@ -291,31 +339,45 @@ impl Run {
         let [tcl, dynamics, action] = report.recent(50);
         let meta = [
             (weights::META_BACKBONE.to_owned(), self.encoder.backbone().to_string()),
-            ("mcr.source".to_owned(), format!("mcr pretrain, objectives {}", report.config.objectives)),
+            (
+                "mcr.source".to_owned(),
+                format!("mcr pretrain, objectives {}", report.config.objectives),
+            ),
             ("mcr.objectives".to_owned(), report.config.objectives.to_string()),
             ("mcr.steps".to_owned(), report.steps_done.to_string()),
             ("mcr.batch".to_owned(), report.config.batch.to_string()),
             ("mcr.data_sha256".to_owned(), report.data_sha256.clone()),
             ("mcr.data_episodes".to_owned(), report.episodes.to_string()),
-            ("mcr.final_losses".to_owned(), format!("tcl {tcl:.4}, dyn {dynamics:.4}, act {action:.4} (mean of the last 50 steps)")),
+            (
+                "mcr.final_losses".to_owned(),
+                format!(
+                    "tcl {tcl:.4}, dyn {dynamics:.4}, act {action:.4} (mean of the last 50 steps)"
+                ),
+            ),
             ("mcr.version".to_owned(), env!("CARGO_PKG_VERSION").to_owned()),
         ];
-        write_atomically(out, |tmp| Ok(weights::write_safetensors(tmp, &map, meta.into_iter().collect())?))
+        write_atomically(out, |tmp| {
+            Ok(weights::write_safetensors(tmp, &map, meta.into_iter().collect())?)
+        })
     }
 }
 
 /// A safetensors header's metadata entry.
 fn safetensors_meta(path: &Path, key: &str) -> Result<String, PretrainError> {
-    let bytes = std::fs::read(path).map_err(|cause| PretrainError::Io { path: path.to_owned(), cause })?;
-    let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).map_err(|e| PretrainError::Resume { path: path.to_owned(), why: e.to_string() })?;
-    meta.metadata()
-        .as_ref()
-        .and_then(|m| m.get(key).cloned())
-        .ok_or_else(|| PretrainError::Resume { path: path.to_owned(), why: format!("no {key} in its metadata") })
+    let bytes =
+        std::fs::read(path).map_err(|cause| PretrainError::Io { path: path.to_owned(), cause })?;
+    let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes)
+        .map_err(|e| PretrainError::Resume { path: path.to_owned(), why: e.to_string() })?;
+    meta.metadata().as_ref().and_then(|m| m.get(key).cloned()).ok_or_else(|| {
+        PretrainError::Resume { path: path.to_owned(), why: format!("no {key} in its metadata") }
+    })
 }
 
 /// Write through a temporary file and rename, so a crash never leaves half a file under `path`.
-fn write_atomically(path: &Path, write: impl FnOnce(&Path) -> Result<(), PretrainError>) -> Result<(), PretrainError> {
+fn write_atomically(
+    path: &Path,
+    write: impl FnOnce(&Path) -> Result<(), PretrainError>,
+) -> Result<(), PretrainError> {
     let tmp = path.with_extension("partial");
     write(&tmp)?;
     std::fs::rename(&tmp, path).map_err(|cause| PretrainError::Io { path: path.to_owned(), cause })
@@ -346,7 +408,8 @@ pub fn pretrain(
         )));
     }
     let dir = work_dir(out);
-    std::fs::create_dir_all(&dir).map_err(|cause| PretrainError::Io { path: dir.clone(), cause })?;
+    std::fs::create_dir_all(&dir)
+        .map_err(|cause| PretrainError::Io { path: dir.clone(), cause })?;
     let mut report = PretrainReport {
         config: config.clone(),
         data_dirs: data_dirs.to_vec(),
@@ -363,14 +426,29 @@ pub fn pretrain(
     let mut run = Run::new(config, device);
     if resume {
         let path = dir.join(REPORT_FILE);
-        let text = std::fs::read_to_string(&path).map_err(|e| PretrainError::Resume { path: path.clone(), why: e.to_string() })?;
-        let before: PretrainReport = serde_json::from_str(&text).map_err(|e| PretrainError::Resume { path: path.clone(), why: e.to_string() })?;
+        let text = std::fs::read_to_string(&path)
+            .map_err(|e| PretrainError::Resume { path: path.clone(), why: e.to_string() })?;
+        let before: PretrainReport = serde_json::from_str(&text)
+            .map_err(|e| PretrainError::Resume { path: path.clone(), why: e.to_string() })?;
         if before.data_sha256 != data.sha256 {
-            return Err(PretrainError::Resume { path, why: "the data changed since; pre-train afresh without --resume".into() });
+            return Err(PretrainError::Resume {
+                path,
+                why: "the data changed since; pre-train afresh without --resume".into(),
+            });
         }
-        let same = PretrainConfig { steps: config.steps, checkpoint_every: config.checkpoint_every, ..before.config.clone() };
+        let same = PretrainConfig {
+            steps: config.steps,
+            checkpoint_every: config.checkpoint_every,
+            ..before.config.clone()
+        };
         if &same != config {
-            return Err(PretrainError::Resume { path, why: format!("the run was started with {:?}; only --steps may change on --resume", before.config) });
+            return Err(PretrainError::Resume {
+                path,
+                why: format!(
+                    "the run was started with {:?}; only --steps may change on --resume",
+                    before.config
+                ),
+            });
         }
         run.load_state(&dir.join(STATE_FILE))?;
         let step = before.steps_done;
@@ -388,7 +466,11 @@ pub fn pretrain(
     for step in first_step..config.steps {
         let batch = build_batch(data, config, step, &mut pre)?;
         let b = config.batch as i64;
-        let z = run.encoder.forward(&batch.images.to_device(device), true).view([b, sampler::FRAMES as i64, -1]);
+        let z = run.encoder.forward(&batch.images.to_device(device), true).view([
+            b,
+            sampler::FRAMES as i64,
+            -1,
+        ]);
         let losses = run.heads.losses(
             &z,
             &batch.windows.to_device(device),
@@ -417,14 +499,17 @@ pub fn pretrain(
         progress.inc(1);
         // Without a terminal (a log file, CI) the bar is hidden: say where the run is instead.
         if progress.is_hidden() && report.steps_done.is_multiple_of(LOG_EVERY) {
-            let per_step = started.elapsed().as_secs_f64() / (report.steps_done - first_step) as f64;
+            let per_step =
+                started.elapsed().as_secs_f64() / (report.steps_done - first_step) as f64;
             tracing::info!(
                 "step {}/{}: tcl {tcl:.3}, dyn {dynamics:.3}, act {action:.3} (last 25 steps); {per_step:.2} s a step",
                 report.steps_done,
                 config.steps
             );
         }
-        if report.steps_done.is_multiple_of(config.checkpoint_every) || report.steps_done == config.steps {
+        if report.steps_done.is_multiple_of(config.checkpoint_every)
+            || report.steps_done == config.steps
+        {
             checkpoint(&run, &report, &dir, out)?;
         }
     }
@@ -434,14 +519,31 @@ pub fn pretrain(
     Ok(report)
 }
 
-fn checkpoint(run: &Run, report: &PretrainReport, dir: &Path, out: &Path) -> Result<(), PretrainError> {
+fn checkpoint(
+    run: &Run,
+    report: &PretrainReport,
+    dir: &Path,
+    out: &Path,
+) -> Result<(), PretrainError> {
     run.save_state(&dir.join(STATE_FILE), report.steps_done)?;
     run.write_encoder(out, report)?;
-    let text = serde_json::to_string_pretty(report).map_err(|e| PretrainError::Config(e.to_string()))?;
-    write_atomically(&dir.join(REPORT_FILE), |tmp| std::fs::write(tmp, text).map_err(|cause| PretrainError::Io { path: tmp.to_owned(), cause }))?;
-    let smooth =
-        |v: &[f64]| -> Vec<f64> { (0..v.len()).map(|i| v[i.saturating_sub(24)..=i].iter().sum::<f64>() / (i - i.saturating_sub(24) + 1) as f64).collect() };
+    let text =
+        serde_json::to_string_pretty(report).map_err(|e| PretrainError::Config(e.to_string()))?;
+    write_atomically(&dir.join(REPORT_FILE), |tmp| {
+        std::fs::write(tmp, text).map_err(|cause| PretrainError::Io { path: tmp.to_owned(), cause })
+    })?;
+    let smooth = |v: &[f64]| -> Vec<f64> {
+        (0..v.len())
+            .map(|i| {
+                v[i.saturating_sub(24)..=i].iter().sum::<f64>()
+                    / (i - i.saturating_sub(24) + 1) as f64
+            })
+            .collect()
+    };
     let series = [smooth(&report.tcl), smooth(&report.dynamics), smooth(&report.action)];
-    crate::train::plot_curves(&dir.join(PLOT_FILE), &series.iter().map(Vec::as_slice).collect::<Vec<_>>())
-        .map_err(|why| PretrainError::Data { path: dir.join(PLOT_FILE), why })
+    crate::train::plot_curves(
+        &dir.join(PLOT_FILE),
+        &series.iter().map(Vec::as_slice).collect::<Vec<_>>(),
+    )
+    .map_err(|why| PretrainError::Data { path: dir.join(PLOT_FILE), why })
 }

@@ -38,7 +38,11 @@ impl ObjectiveSet {
 
 impl std::fmt::Display for ObjectiveSet {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        let names: Vec<&str> = [(self.dynamics, "dyn"), (self.action, "act"), (self.tcl, "tcl")].iter().filter(|(on, _)| *on).map(|(_, n)| *n).collect();
+        let names: Vec<&str> = [(self.dynamics, "dyn"), (self.action, "act"), (self.tcl, "tcl")]
+            .iter()
+            .filter(|(on, _)| *on)
+            .map(|(_, n)| *n)
+            .collect();
         f.write_str(&names.join(","))
     }
 }
@@ -52,11 +56,17 @@ impl std::str::FromStr for ObjectiveSet {
                 "tcl" => set.tcl = true,
                 "dyn" => set.dynamics = true,
                 "act" => set.action = true,
-                _ => return Err(format!("unknown objective {name:?}; expected a comma-separated list of dyn, act, tcl")),
+                _ => {
+                    return Err(format!(
+                    "unknown objective {name:?}; expected a comma-separated list of dyn, act, tcl"
+                ))
+                }
             }
         }
         if set == (ObjectiveSet { tcl: false, dynamics: false, action: false }) {
-            return Err("no objective given; expected a comma-separated list of dyn, act, tcl".into());
+            return Err(
+                "no objective given; expected a comma-separated list of dyn, act, tcl".into()
+            );
         }
         Ok(set)
     }
@@ -73,7 +83,10 @@ pub struct Losses {
 impl Losses {
     pub fn total(&self, set: ObjectiveSet) -> Tensor {
         let zero = self.tcl.zeros_like();
-        [(set.tcl, &self.tcl), (set.dynamics, &self.dynamics), (set.action, &self.action)].into_iter().filter(|(on, _)| *on).fold(zero, |acc, (_, t)| acc + t)
+        [(set.tcl, &self.tcl), (set.dynamics, &self.dynamics), (set.action, &self.action)]
+            .into_iter()
+            .filter(|(on, _)| *on)
+            .fold(zero, |acc, (_, t)| acc + t)
     }
 }
 
@@ -88,12 +101,10 @@ impl Heads {
     /// the same `nn.Sequential`s (`dynamics.0.weight`, …, `action.7.bias`).
     pub fn new(root: &nn::Path, feature_dim: i64) -> Heads {
         let d = root / "dynamics";
-        let dynamics = nn::seq().add(nn::linear(&d / "0", WINDOW_DIM as i64, DYNAMICS_HIDDEN, Default::default())).add_fn(|x| x.relu()).add(nn::linear(
-            &d / "2",
-            DYNAMICS_HIDDEN,
-            feature_dim,
-            Default::default(),
-        ));
+        let dynamics = nn::seq()
+            .add(nn::linear(&d / "0", WINDOW_DIM as i64, DYNAMICS_HIDDEN, Default::default()))
+            .add_fn(|x| x.relu())
+            .add(nn::linear(&d / "2", DYNAMICS_HIDDEN, feature_dim, Default::default()));
         let a = root / "action";
         let action = nn::seq()
             .add(nn::linear(&a / "0", feature_dim, ACTION_BOTTLENECK, Default::default()))
@@ -110,16 +121,29 @@ impl Heads {
     /// The loss terms for features `z: [B, 5, D]`, the windows around s0 and s2
     /// `windows: [B, 2, WINDOW_DIM]`, the five frames' actions `actions: [B, 5, 7]`, and the
     /// in-batch shuffles of s0 and s2 (`[3, B]` each, indices into the batch).
-    pub fn losses(&self, z: &Tensor, windows: &Tensor, actions: &Tensor, shuffles_s0: &Tensor, shuffles_s2: &Tensor) -> Losses {
-        let (es0, es1, es2) = (z.select(1, S0 as i64), z.select(1, S1 as i64), z.select(1, S2 as i64));
+    pub fn losses(
+        &self,
+        z: &Tensor,
+        windows: &Tensor,
+        actions: &Tensor,
+        shuffles_s0: &Tensor,
+        shuffles_s2: &Tensor,
+    ) -> Losses {
+        let (es0, es1, es2) =
+            (z.select(1, S0 as i64), z.select(1, S1 as i64), z.select(1, S2 as i64));
         let negatives = |anchor: &Tensor, shuffles: &Tensor| -> Tensor {
             let n = shuffles.size()[0];
-            let sims: Vec<Tensor> = (0..n).map(|k| similarity(anchor, &anchor.index_select(0, &shuffles.get(k)))).collect();
+            let sims: Vec<Tensor> = (0..n)
+                .map(|k| similarity(anchor, &anchor.index_select(0, &shuffles.get(k))))
+                .collect();
             Tensor::stack(&sims, -1).exp().sum_dim_intlist(-1, false, Kind::Float)
         };
-        let (sim_0_2, sim_1_2, sim_0_1) = (similarity(&es2, &es0), similarity(&es2, &es1), similarity(&es1, &es0));
-        let later = contrast(&sim_1_2, &(sim_0_2.exp() + sim_1_2.exp() + negatives(&es2, shuffles_s2)));
-        let earlier = contrast(&sim_0_1, &(sim_0_1.exp() + sim_0_2.exp() + negatives(&es0, shuffles_s0)));
+        let (sim_0_2, sim_1_2, sim_0_1) =
+            (similarity(&es2, &es0), similarity(&es2, &es1), similarity(&es1, &es0));
+        let later =
+            contrast(&sim_1_2, &(sim_0_2.exp() + sim_1_2.exp() + negatives(&es2, shuffles_s2)));
+        let earlier =
+            contrast(&sim_0_1, &(sim_0_1.exp() + sim_0_2.exp() + negatives(&es0, shuffles_s0)));
         let tcl = ((later + earlier) / 2.0).mean(Kind::Float);
 
         let projected = self.dynamics.forward(windows); // [B, 2, D]

@@ -53,13 +53,26 @@ impl TrainableEncoder {
 
     fn conv(&self, x: &Tensor, name: &str, stride: i64, padding: i64) -> Tensor {
         let w = self.var(&format!("{name}.weight"));
-        let w = if self.compute == Kind::Float { w.shallow_clone() } else { channels_last(&w.to_kind(self.compute)) };
+        let w = if self.compute == Kind::Float {
+            w.shallow_clone()
+        } else {
+            channels_last(&w.to_kind(self.compute))
+        };
         x.conv2d(&w, None::<Tensor>, [stride, stride], [padding, padding], [1, 1], 1)
     }
 
     fn bn(&self, x: &Tensor, name: &str, train: bool) -> Tensor {
         let v = |s: &str| self.var(&format!("{name}.{s}"));
-        x.batch_norm(Some(v("weight")), Some(v("bias")), Some(v("running_mean")), Some(v("running_var")), train, BN_MOMENTUM, BN_EPS, false)
+        x.batch_norm(
+            Some(v("weight")),
+            Some(v("bias")),
+            Some(v("running_mean")),
+            Some(v("running_var")),
+            train,
+            BN_MOMENTUM,
+            BN_EPS,
+            false,
+        )
     }
 
     /// Load an encoder file (what `mcr pretrain` and `mcr convert` write), in fp32.
@@ -73,12 +86,17 @@ impl TrainableEncoder {
     /// Features `[N, feature_dim]` (fp32) of preprocessed images `[N, 3, 224, 224]`; `train`
     /// uses batch statistics and updates the running ones, as PyTorch's train mode does.
     pub fn forward(&self, images: &Tensor, train: bool) -> Tensor {
-        self.feature_maps(images, train).adaptive_avg_pool2d([1, 1]).flatten(1, -1).to_kind(Kind::Float)
+        self.feature_maps(images, train)
+            .adaptive_avg_pool2d([1, 1])
+            .flatten(1, -1)
+            .to_kind(Kind::Float)
     }
 
     /// The last block's output `[N, C, 7, 7]`, before pooling: what Grad-CAM weighs.
     pub fn feature_maps(&self, images: &Tensor, train: bool) -> Tensor {
         let x = channels_last(&images.to_kind(self.compute));
-        trunk(self.backbone, &x, &|x, c: ConvBn<'_>| self.bn(&self.conv(x, c.conv, c.stride, c.padding), c.bn, train))
+        trunk(self.backbone, &x, &|x, c: ConvBn<'_>| {
+            self.bn(&self.conv(x, c.conv, c.stride, c.padding), c.bn, train)
+        })
     }
 }

@@ -108,9 +108,15 @@ mod tests {
             for _ in 0..2000 {
                 let [start, end, s0, s1, s2] = draw_frames(n, &mut rng);
                 assert!(start < n.div_ceil(5).max(1), "n {n}: start {start} not in the first 20 %");
-                assert!(end >= (n * 4 / 5).max(n.div_ceil(5) + 2).min(n - 1), "n {n}: end {end} not in the last 20 %");
+                assert!(
+                    end >= (n * 4 / 5).max(n.div_ceil(5) + 2).min(n - 1),
+                    "n {n}: end {end} not in the last 20 %"
+                );
                 assert!(end < n);
-                assert!(start <= s0 && s0 < s1 && s1 <= s2 && s2 <= end, "n {n}: {start} {s0} {s1} {s2} {end}");
+                assert!(
+                    start <= s0 && s0 < s1 && s1 <= s2 && s2 <= end,
+                    "n {n}: {start} {s0} {s1} {s2} {end}"
+                );
             }
         }
     }

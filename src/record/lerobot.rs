@@ -22,7 +22,10 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use arrow_array::builder::{ListBuilder, StringBuilder};
-use arrow_array::{ArrayRef, BinaryArray, BooleanArray, FixedSizeListArray, Float32Array, Int64Array, LargeStringArray, RecordBatch, StringArray, StructArray};
+use arrow_array::{
+    ArrayRef, BinaryArray, BooleanArray, FixedSizeListArray, Float32Array, Int64Array,
+    LargeStringArray, RecordBatch, StringArray, StructArray,
+};
 use arrow_schema::{DataType, Field, Fields, Schema};
 use image::ImageEncoder;
 use parquet::arrow::ArrowWriter;
@@ -40,7 +43,8 @@ pub const CODEBASE_VERSION: &str = "v3.0";
 /// LeRobot's defaults: files per chunk folder, and the size at which a data file is closed.
 const CHUNKS_SIZE: usize = 1000;
 const DATA_FILE_MB: usize = 100;
-const QUANTILES: [(&str, f64); 5] = [("q01", 0.01), ("q10", 0.10), ("q50", 0.50), ("q90", 0.90), ("q99", 0.99)];
+const QUANTILES: [(&str, f64); 5] =
+    [("q01", 0.01), ("q10", 0.10), ("q50", 0.50), ("q90", 0.90), ("q99", 0.99)];
 
 /// How the dataset names what mcr recorded.
 #[derive(Debug, Clone)]
@@ -70,7 +74,12 @@ pub struct LerobotSummary {
 /// Export `files` (mcr episodes) as one LeRobot dataset in `out`, which must not exist or be
 /// empty. The dataset is built in `<out>.part` and renamed into place only when complete.
 /// `progress` is called after each episode.
-pub fn export_lerobot(files: &[PathBuf], out: &Path, options: &LerobotOptions, mut progress: impl FnMut(&Path)) -> Result<LerobotSummary, RecordError> {
+pub fn export_lerobot(
+    files: &[PathBuf],
+    out: &Path,
+    options: &LerobotOptions,
+    mut progress: impl FnMut(&Path),
+) -> Result<LerobotSummary, RecordError> {
     let camera = &options.camera;
     if camera.is_empty() || camera.contains('/') {
         return Err(RecordError::Content {
@@ -79,10 +88,16 @@ pub fn export_lerobot(files: &[PathBuf], out: &Path, options: &LerobotOptions, m
         });
     }
     if std::fs::read_dir(out).is_ok_and(|mut d| d.next().is_some()) {
-        return Err(RecordError::Content { path: out.to_owned(), why: "the folder exists and is not empty; export into a new folder".into() });
+        return Err(RecordError::Content {
+            path: out.to_owned(),
+            why: "the folder exists and is not empty; export into a new folder".into(),
+        });
     }
     let plan = Plan::of(files)?;
-    let name = out.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "dataset".into());
+    let name = out
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "dataset".into());
     let part = out.with_file_name(format!("{name}.part"));
     let _ = std::fs::remove_dir_all(&part);
     let written = write_dataset(files, &part, &plan, options, &mut progress);
@@ -94,9 +109,11 @@ pub fn export_lerobot(files: &[PathBuf], out: &Path, options: &LerobotOptions, m
         }
     };
     if std::fs::read_dir(out).is_ok() {
-        std::fs::remove_dir(out).map_err(|cause| RecordError::Create { path: out.to_owned(), cause })?;
+        std::fs::remove_dir(out)
+            .map_err(|cause| RecordError::Create { path: out.to_owned(), cause })?;
     }
-    std::fs::rename(&part, out).map_err(|cause| RecordError::Create { path: out.to_owned(), cause })?;
+    std::fs::rename(&part, out)
+        .map_err(|cause| RecordError::Create { path: out.to_owned(), cause })?;
     Ok(LerobotSummary {
         out: out.to_owned(),
         episodes: files.len(),
@@ -130,7 +147,9 @@ fn write_dataset(
         late_steps += rows.late;
         let from = stats.frames;
         let task_index = plan.task_index(&episode.meta.task);
-        let batch = rows.batch(plan, camera, episode_index, from, task_index, episode.meta.success).map_err(|e| arrow_error(part, e))?;
+        let batch = rows
+            .batch(plan, camera, episode_index, from, task_index, episode.meta.success)
+            .map_err(|e| arrow_error(part, e))?;
         stats.add(&rows, &batch);
         let (chunk, file_index) = data.write(&batch, rows.bytes)?;
         episodes.push(EpisodeRow {
@@ -148,8 +167,14 @@ fn write_dataset(
     let data_files = data.finish()?;
     let (height, width) = size.unwrap_or_default();
     let features = plan.features(camera, height, width);
-    write_parquet(&part.join("meta/episodes/chunk-000/file-000.parquet"), episodes.batch().map_err(|e| arrow_error(part, e))?)?;
-    write_parquet(&part.join("meta/tasks.parquet"), tasks_batch(&plan.tasks).map_err(|e| arrow_error(part, e))?)?;
+    write_parquet(
+        &part.join("meta/episodes/chunk-000/file-000.parquet"),
+        episodes.batch().map_err(|e| arrow_error(part, e))?,
+    )?;
+    write_parquet(
+        &part.join("meta/tasks.parquet"),
+        tasks_batch(&plan.tasks).map_err(|e| arrow_error(part, e))?,
+    )?;
     let info = json!({
         "codebase_version": CODEBASE_VERSION,
         "robot_type": options.robot_type,
@@ -171,7 +196,10 @@ fn write_dataset(
 }
 
 fn arrow_error(part: &Path, e: impl std::fmt::Display) -> RecordError {
-    RecordError::Content { path: part.to_owned(), why: format!("building the dataset's columns: {e}") }
+    RecordError::Content {
+        path: part.to_owned(),
+        why: format!("building the dataset's columns: {e}"),
+    }
 }
 
 /// What holds for the whole dataset, read from every episode's metadata before any is written.
@@ -213,10 +241,15 @@ impl Plan {
             success_column &= meta.success.is_some();
         }
         let Some((fps, _)) = fps else {
-            return Err(RecordError::Content { path: PathBuf::new(), why: "no episodes to export".into() });
+            return Err(RecordError::Content {
+                path: PathBuf::new(),
+                why: "no episodes to export".into(),
+            });
         };
         if !success_column {
-            tracing::warn!("some episodes have no verdict, so the dataset has no next.success column");
+            tracing::warn!(
+                "some episodes have no verdict, so the dataset has no next.success column"
+            );
         }
         Ok(Plan { fps, tasks, success_column })
     }
@@ -229,7 +262,10 @@ impl Plan {
     fn features(&self, camera: &str, height: u32, width: u32) -> Value {
         let scalar = |dtype: &str| json!({"dtype": dtype, "shape": [1], "names": null});
         let mut f = serde_json::Map::new();
-        f.insert("observation.state".into(), json!({"dtype": "float32", "shape": [PROPRIO_DIM], "names": PROPRIO_NAMES}));
+        f.insert(
+            "observation.state".into(),
+            json!({"dtype": "float32", "shape": [PROPRIO_DIM], "names": PROPRIO_NAMES}),
+        );
         f.insert("action".into(), json!({"dtype": "float32", "shape": [ACTION_DIM], "names": ACTION_LABEL.split(',').collect::<Vec<_>>()}));
         f.insert(image_key(camera), json!({"dtype": "image", "shape": [height, width, 3], "names": ["height", "width", "channels"]}));
         if self.success_column {
@@ -266,14 +302,24 @@ impl Rows {
         let jpegs = episode.jpeg_frames()?;
         let content = |why: String| RecordError::Content { path: episode.path.clone(), why };
         let period_ns = 1e9 / f64::from(fps);
-        let late = steps.windows(2).filter(|w| (w[1].log_ns - w[0].log_ns) as f64 > 1.5 * period_ns).count();
+        let late = steps
+            .windows(2)
+            .filter(|w| (w[1].log_ns - w[0].log_ns) as f64 > 1.5 * period_ns)
+            .count();
         if late > 0 {
             tracing::warn!(
                 "{}: {late} control steps came more than 1.5 periods after the one before; their rows are 1/fps apart all the same",
                 episode.path.display()
             );
         }
-        let mut rows = Rows { states: Vec::new(), actions: Vec::new(), images: Vec::new(), histogram: [[0; 256]; 3], late, bytes: 0 };
+        let mut rows = Rows {
+            states: Vec::new(),
+            actions: Vec::new(),
+            images: Vec::new(),
+            histogram: [[0; 256]; 3],
+            late,
+            bytes: 0,
+        };
         for step in &steps {
             let frame = &step.image;
             match *size {
@@ -286,7 +332,9 @@ impl Rows {
                 }
                 Some(_) => {}
             }
-            let rgb = to_packed_rgb(frame).map_err(|e| content(format!("the frame logged at {} ns: {e}", step.image_log_ns)))?;
+            let rgb = to_packed_rgb(frame).map_err(|e| {
+                content(format!("the frame logged at {} ns: {e}", step.image_log_ns))
+            })?;
             for px in rgb.chunks_exact(3) {
                 for (c, &v) in px.iter().enumerate() {
                     rows.histogram[c][usize::from(v)] += 1;
@@ -297,8 +345,18 @@ impl Rows {
                 None => {
                     let mut png = Vec::new();
                     image::codecs::png::PngEncoder::new(&mut png)
-                        .write_image(&rgb, frame.width, frame.height, image::ExtendedColorType::Rgb8)
-                        .map_err(|e| content(format!("PNG-encoding the frame logged at {} ns: {e}", step.image_log_ns)))?;
+                        .write_image(
+                            &rgb,
+                            frame.width,
+                            frame.height,
+                            image::ExtendedColorType::Rgb8,
+                        )
+                        .map_err(|e| {
+                            content(format!(
+                                "PNG-encoding the frame logged at {} ns: {e}",
+                                step.image_log_ns
+                            ))
+                        })?;
                     (png, "png")
                 }
             };
@@ -326,38 +384,75 @@ impl Rows {
     ) -> Result<RecordBatch, arrow_schema::ArrowError> {
         let n = self.len();
         let last = |i: usize| i + 1 == n;
-        let image_fields = Fields::from(vec![Field::new("bytes", DataType::Binary, true), Field::new("path", DataType::Utf8, true)]);
+        let image_fields = Fields::from(vec![
+            Field::new("bytes", DataType::Binary, true),
+            Field::new("path", DataType::Utf8, true),
+        ]);
         let images = StructArray::try_new(
             image_fields,
             vec![
-                Arc::new(BinaryArray::from_vec(self.images.iter().map(|(b, _)| b.as_slice()).collect())) as ArrayRef,
-                Arc::new(StringArray::from_iter_values(self.images.iter().enumerate().map(|(i, (_, ext))| format!("episode-{episode:06}/frame-{i:06}.{ext}")))),
+                Arc::new(BinaryArray::from_vec(
+                    self.images.iter().map(|(b, _)| b.as_slice()).collect(),
+                )) as ArrayRef,
+                Arc::new(StringArray::from_iter_values(
+                    self.images
+                        .iter()
+                        .enumerate()
+                        .map(|(i, (_, ext))| format!("episode-{episode:06}/frame-{i:06}.{ext}")),
+                )),
             ],
             None,
         )?;
-        let index = |f: &dyn Fn(usize) -> usize| Arc::new(Int64Array::from_iter_values((0..n).map(|i| f(i) as i64))) as ArrayRef;
+        let index = |f: &dyn Fn(usize) -> usize| {
+            Arc::new(Int64Array::from_iter_values((0..n).map(|i| f(i) as i64))) as ArrayRef
+        };
         let key = image_key(camera);
-        let mut columns: Vec<(&str, ArrayRef)> =
-            vec![("observation.state", fixed_list(&self.states)?), ("action", fixed_list(&self.actions)?), (key.as_str(), Arc::new(images))];
+        let mut columns: Vec<(&str, ArrayRef)> = vec![
+            ("observation.state", fixed_list(&self.states)?),
+            ("action", fixed_list(&self.actions)?),
+            (key.as_str(), Arc::new(images)),
+        ];
         if plan.success_column {
-            columns.push(("next.success", Arc::new(BooleanArray::from_iter((0..n).map(|i| Some(last(i) && success == Some(true)))))));
+            columns.push((
+                "next.success",
+                Arc::new(BooleanArray::from_iter(
+                    (0..n).map(|i| Some(last(i) && success == Some(true))),
+                )),
+            ));
         }
-        columns.push(("next.done", Arc::new(BooleanArray::from_iter((0..n).map(|i| Some(last(i)))))));
-        columns.push(("timestamp", Arc::new(Float32Array::from_iter_values((0..n).map(|i| (i as f64 / f64::from(plan.fps)) as f32)))));
+        columns
+            .push(("next.done", Arc::new(BooleanArray::from_iter((0..n).map(|i| Some(last(i)))))));
+        columns.push((
+            "timestamp",
+            Arc::new(Float32Array::from_iter_values(
+                (0..n).map(|i| (i as f64 / f64::from(plan.fps)) as f32),
+            )),
+        ));
         columns.push(("frame_index", index(&|i| i)));
         columns.push(("episode_index", index(&|_| episode)));
         columns.push(("index", index(&|i| from + i)));
         columns.push(("task_index", index(&|_| task)));
-        let fields: Vec<Field> = columns.iter().map(|(name, a)| Field::new(*name, a.data_type().clone(), true)).collect();
+        let fields: Vec<Field> = columns
+            .iter()
+            .map(|(name, a)| Field::new(*name, a.data_type().clone(), true))
+            .collect();
         let huggingface = json!({"info": {"features": hf_features(&fields)}});
-        let schema = Schema::new_with_metadata(fields, HashMap::from([("huggingface".to_string(), huggingface.to_string())]));
+        let schema = Schema::new_with_metadata(
+            fields,
+            HashMap::from([("huggingface".to_string(), huggingface.to_string())]),
+        );
         RecordBatch::try_new(Arc::new(schema), columns.into_iter().map(|(_, a)| a).collect())
     }
 }
 
 fn fixed_list<const N: usize>(rows: &[[f32; N]]) -> Result<ArrayRef, arrow_schema::ArrowError> {
     let values = Float32Array::from_iter_values(rows.iter().flatten().copied());
-    Ok(Arc::new(FixedSizeListArray::try_new(Arc::new(Field::new("element", DataType::Float32, true)), N as i32, Arc::new(values), None)?))
+    Ok(Arc::new(FixedSizeListArray::try_new(
+        Arc::new(Field::new("element", DataType::Float32, true)),
+        N as i32,
+        Arc::new(values),
+        None,
+    )?))
 }
 
 /// The `huggingface` schema metadata `datasets` writes beside its parquet files: with it, plain
@@ -392,17 +487,30 @@ struct DataFiles {
 
 impl DataFiles {
     fn new(root: &Path) -> DataFiles {
-        DataFiles { root: root.to_owned(), writer: None, chunk: 0, file: 0, bytes_in_file: 0, files: 0 }
+        DataFiles {
+            root: root.to_owned(),
+            writer: None,
+            chunk: 0,
+            file: 0,
+            bytes_in_file: 0,
+            files: 0,
+        }
     }
 
     /// Write one episode; returns the (chunk, file) index it went to.
     fn write(&mut self, batch: &RecordBatch, bytes: usize) -> Result<(usize, usize), RecordError> {
         if self.writer.is_some() && self.bytes_in_file + bytes > DATA_FILE_MB << 20 {
             self.close()?;
-            (self.chunk, self.file) = if self.file + 1 == CHUNKS_SIZE { (self.chunk + 1, 0) } else { (self.chunk, self.file + 1) };
+            (self.chunk, self.file) = if self.file + 1 == CHUNKS_SIZE {
+                (self.chunk + 1, 0)
+            } else {
+                (self.chunk, self.file + 1)
+            };
         }
         if self.writer.is_none() {
-            let path = self.root.join(format!("data/chunk-{:03}/file-{:03}.parquet", self.chunk, self.file));
+            let path = self
+                .root
+                .join(format!("data/chunk-{:03}/file-{:03}.parquet", self.chunk, self.file));
             self.writer = Some((path.clone(), open_parquet(&path, batch.schema())?));
             self.files += 1;
             self.bytes_in_file = 0;
@@ -430,14 +538,24 @@ impl DataFiles {
 }
 
 fn parquet_error(path: &Path, e: parquet::errors::ParquetError) -> RecordError {
-    RecordError::Content { path: path.to_owned(), why: format!("writing parquet failed: {e}; the export is incomplete (nothing was moved into place)") }
+    RecordError::Content {
+        path: path.to_owned(),
+        why: format!(
+            "writing parquet failed: {e}; the export is incomplete (nothing was moved into place)"
+        ),
+    }
 }
 
-fn open_parquet(path: &Path, schema: arrow_schema::SchemaRef) -> Result<ArrowWriter<File>, RecordError> {
+fn open_parquet(
+    path: &Path,
+    schema: arrow_schema::SchemaRef,
+) -> Result<ArrowWriter<File>, RecordError> {
     if let Some(dir) = path.parent() {
-        std::fs::create_dir_all(dir).map_err(|cause| RecordError::Create { path: dir.to_owned(), cause })?;
+        std::fs::create_dir_all(dir)
+            .map_err(|cause| RecordError::Create { path: dir.to_owned(), cause })?;
     }
-    let file = File::create(path).map_err(|cause| RecordError::Create { path: path.to_owned(), cause })?;
+    let file =
+        File::create(path).map_err(|cause| RecordError::Create { path: path.to_owned(), cause })?;
     let props = WriterProperties::builder().set_compression(Compression::SNAPPY).build();
     ArrowWriter::try_new(file, schema, Some(props)).map_err(|e| parquet_error(path, e))
 }
@@ -450,7 +568,8 @@ fn write_parquet(path: &Path, batch: RecordBatch) -> Result<(), RecordError> {
 }
 
 fn write_json(path: &Path, value: &Value) -> Result<(), RecordError> {
-    let text = serde_json::to_string_pretty(value).map_err(|e| RecordError::Content { path: path.to_owned(), why: e.to_string() })?;
+    let text = serde_json::to_string_pretty(value)
+        .map_err(|e| RecordError::Content { path: path.to_owned(), why: e.to_string() })?;
     std::fs::write(path, text).map_err(|cause| RecordError::Create { path: path.to_owned(), cause })
 }
 
@@ -475,8 +594,14 @@ impl EpisodeRows {
     }
 
     fn batch(&self) -> Result<RecordBatch, arrow_schema::ArrowError> {
-        let int = |f: &dyn Fn(&EpisodeRow) -> usize| Arc::new(Int64Array::from_iter_values(self.0.iter().map(|e| f(e) as i64))) as ArrayRef;
-        let mut tasks = ListBuilder::new(StringBuilder::new()).with_field(Arc::new(Field::new("element", DataType::Utf8, true)));
+        let int = |f: &dyn Fn(&EpisodeRow) -> usize| {
+            Arc::new(Int64Array::from_iter_values(self.0.iter().map(|e| f(e) as i64))) as ArrayRef
+        };
+        let mut tasks = ListBuilder::new(StringBuilder::new()).with_field(Arc::new(Field::new(
+            "element",
+            DataType::Utf8,
+            true,
+        )));
         for e in &self.0 {
             tasks.values().append_value(&e.task);
             tasks.append(true);
@@ -491,11 +616,23 @@ impl EpisodeRows {
             ("dataset_to_index", int(&|e| e.from + e.length)),
             ("meta/episodes/chunk_index", int(&|_| 0)),
             ("meta/episodes/file_index", int(&|_| 0)),
-            ("mcr/source_file", Arc::new(StringArray::from_iter_values(self.0.iter().map(|e| e.source.as_str())))),
-            ("mcr/seed", Arc::new(Int64Array::from_iter(self.0.iter().map(|e| e.seed.map(|s| s as i64))))),
+            (
+                "mcr/source_file",
+                Arc::new(StringArray::from_iter_values(self.0.iter().map(|e| e.source.as_str()))),
+            ),
+            (
+                "mcr/seed",
+                Arc::new(Int64Array::from_iter(self.0.iter().map(|e| e.seed.map(|s| s as i64)))),
+            ),
         ];
-        let fields: Vec<Field> = columns.iter().map(|(name, a)| Field::new(*name, a.data_type().clone(), true)).collect();
-        RecordBatch::try_new(Arc::new(Schema::new(fields)), columns.into_iter().map(|(_, a)| a).collect())
+        let fields: Vec<Field> = columns
+            .iter()
+            .map(|(name, a)| Field::new(*name, a.data_type().clone(), true))
+            .collect();
+        RecordBatch::try_new(
+            Arc::new(Schema::new(fields)),
+            columns.into_iter().map(|(_, a)| a).collect(),
+        )
     }
 }
 
@@ -514,11 +651,20 @@ fn tasks_batch(tasks: &[String]) -> Result<RecordBatch, arrow_schema::ArrowError
         "creator": {"library": "mcr", "version": env!("CARGO_PKG_VERSION")},
         "pandas_version": "2.2.3",
     });
-    let fields = vec![Field::new("task_index", DataType::Int64, true), Field::new("__index_level_0__", DataType::LargeUtf8, true)];
-    let schema = Schema::new_with_metadata(fields, HashMap::from([("pandas".to_string(), pandas.to_string())]));
+    let fields = vec![
+        Field::new("task_index", DataType::Int64, true),
+        Field::new("__index_level_0__", DataType::LargeUtf8, true),
+    ];
+    let schema = Schema::new_with_metadata(
+        fields,
+        HashMap::from([("pandas".to_string(), pandas.to_string())]),
+    );
     RecordBatch::try_new(
         Arc::new(schema),
-        vec![Arc::new(Int64Array::from_iter_values(0..tasks.len() as i64)), Arc::new(LargeStringArray::from_iter_values(tasks.iter()))],
+        vec![
+            Arc::new(Int64Array::from_iter_values(0..tasks.len() as i64)),
+            Arc::new(LargeStringArray::from_iter_values(tasks.iter())),
+        ],
     )
 }
 
@@ -579,7 +725,9 @@ impl Stats {
             out.insert(name.clone(), column_stats(*kind, dims));
         }
         let channels: Vec<Summary> = self.histogram.iter().map(histogram_summary).collect();
-        let nested = |f: &dyn Fn(&Summary) -> f64| Value::from(channels.iter().map(|s| json!([[f(s)]])).collect::<Vec<_>>());
+        let nested = |f: &dyn Fn(&Summary) -> f64| {
+            Value::from(channels.iter().map(|s| json!([[f(s)]])).collect::<Vec<_>>())
+        };
         let mut image = serde_json::Map::new();
         image.insert("min".into(), nested(&|s| s.min));
         image.insert("max".into(), nested(&|s| s.max));
@@ -600,9 +748,15 @@ fn column_values(column: &dyn arrow_array::Array) -> Vec<f64> {
     use arrow_array::types::{Float32Type, Int64Type};
     match column.data_type() {
         DataType::FixedSizeList(..) => column_values(column.as_fixed_size_list().values().as_ref()),
-        DataType::Float32 => column.as_primitive::<Float32Type>().values().iter().map(|&v| f64::from(v)).collect(),
-        DataType::Int64 => column.as_primitive::<Int64Type>().values().iter().map(|&v| v as f64).collect(),
-        DataType::Boolean => column.as_boolean().iter().map(|v| if v == Some(true) { 1.0 } else { 0.0 }).collect(),
+        DataType::Float32 => {
+            column.as_primitive::<Float32Type>().values().iter().map(|&v| f64::from(v)).collect()
+        }
+        DataType::Int64 => {
+            column.as_primitive::<Int64Type>().values().iter().map(|&v| v as f64).collect()
+        }
+        DataType::Boolean => {
+            column.as_boolean().iter().map(|v| if v == Some(true) { 1.0 } else { 0.0 }).collect()
+        }
         _ => Vec::new(),
     }
 }
@@ -632,7 +786,13 @@ fn summary(values: &[f64]) -> Summary {
     let n = values.len() as f64;
     let mean = values.iter().sum::<f64>() / n;
     let std = (values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / n).sqrt();
-    Summary { min: sorted[0], max: sorted[sorted.len() - 1], mean, std, quantiles: QUANTILES.map(|(_, q)| quantile(&sorted, q)) }
+    Summary {
+        min: sorted[0],
+        max: sorted[sorted.len() - 1],
+        mean,
+        std,
+        quantiles: QUANTILES.map(|(_, q)| quantile(&sorted, q)),
+    }
 }
 
 fn column_stats(kind: Kind, dims: &[Vec<f64>]) -> Value {
@@ -662,7 +822,8 @@ fn histogram_summary(h: &[u64; 256]) -> Summary {
     }
     let value = |v: usize| v as f64 / 255.0;
     let mean = h.iter().enumerate().map(|(v, &c)| value(v) * c as f64).sum::<f64>() / n as f64;
-    let var = h.iter().enumerate().map(|(v, &c)| (value(v) - mean).powi(2) * c as f64).sum::<f64>() / n as f64;
+    let var = h.iter().enumerate().map(|(v, &c)| (value(v) - mean).powi(2) * c as f64).sum::<f64>()
+        / n as f64;
     // The value at rank r (0-based) of the sorted pixels.
     let at_rank = |r: u64| {
         let mut seen = 0;
@@ -709,9 +870,14 @@ mod tests {
         }
         let direct = summary(&pixels.iter().map(|&p| f64::from(p) / 255.0).collect::<Vec<_>>());
         let from_h = histogram_summary(&h);
-        for (a, b) in [(direct.min, from_h.min), (direct.max, from_h.max), (direct.mean, from_h.mean), (direct.std, from_h.std)]
-            .into_iter()
-            .chain(direct.quantiles.into_iter().zip(from_h.quantiles))
+        for (a, b) in [
+            (direct.min, from_h.min),
+            (direct.max, from_h.max),
+            (direct.mean, from_h.mean),
+            (direct.std, from_h.std),
+        ]
+        .into_iter()
+        .chain(direct.quantiles.into_iter().zip(from_h.quantiles))
         {
             assert!((a - b).abs() < 1e-12, "{a} vs {b}");
         }

@@ -19,9 +19,15 @@ use std::path::PathBuf;
 
 use serde::{Deserialize, Serialize};
 
-pub use lerobot::{export_lerobot, LerobotOptions, LerobotSummary, CODEBASE_VERSION as LEROBOT_CODEBASE_VERSION};
-pub use reader::{episode_files, inspect, recover, Episode, EpisodeSummary, MaskedFrame, Step, TopicSummary};
-pub use writer::{part_path, ImageFormat, RecordOptions, RecordSummary, Recorder, RecorderHandle, Sample};
+pub use lerobot::{
+    export_lerobot, LerobotOptions, LerobotSummary, CODEBASE_VERSION as LEROBOT_CODEBASE_VERSION,
+};
+pub use reader::{
+    episode_files, inspect, recover, Episode, EpisodeSummary, MaskedFrame, Step, TopicSummary,
+};
+pub use writer::{
+    part_path, ImageFormat, RecordOptions, RecordSummary, Recorder, RecorderHandle, Sample,
+};
 
 pub const EE_POSE_TOPIC: &str = "/mcr/ee_pose";
 pub const GRIPPER_TOPIC: &str = "/mcr/gripper_state";
@@ -99,16 +105,20 @@ fn full_spread() -> f64 {
 impl EpisodeMeta {
     fn to_map(&self) -> BTreeMap<String, String> {
         let v = serde_json::to_value(self).unwrap_or_default();
-        v.as_object().map(|o| o.iter().map(|(k, v)| (k.clone(), v.to_string())).collect()).unwrap_or_default()
+        v.as_object()
+            .map(|o| o.iter().map(|(k, v)| (k.clone(), v.to_string())).collect())
+            .unwrap_or_default()
     }
 
     fn from_map(map: &BTreeMap<String, String>) -> Result<EpisodeMeta, String> {
         let mut obj = serde_json::Map::new();
         for (k, v) in map {
-            let value = serde_json::from_str(v).map_err(|e| format!("metadata field {k} = {v:?}: {e}"))?;
+            let value =
+                serde_json::from_str(v).map_err(|e| format!("metadata field {k} = {v:?}: {e}"))?;
             obj.insert(k.clone(), value);
         }
-        serde_json::from_value(serde_json::Value::Object(obj)).map_err(|e| format!("episode metadata: {e}"))
+        serde_json::from_value(serde_json::Value::Object(obj))
+            .map_err(|e| format!("episode metadata: {e}"))
     }
 }
 
@@ -185,7 +195,10 @@ mod tests {
         let mut older = map.clone();
         older.remove("start_spread");
         older.remove("recording_errors");
-        assert_eq!(EpisodeMeta::from_map(&older).map(|o| (o.start_spread, o.recording_errors.len())), Ok((1.0, 0)));
+        assert_eq!(
+            EpisodeMeta::from_map(&older).map(|o| (o.start_spread, o.recording_errors.len())),
+            Ok((1.0, 0))
+        );
         let mut bad = map.clone();
         bad.insert("seed".into(), "x".into());
         assert!(EpisodeMeta::from_map(&bad).expect_err("bad").contains("seed"));

@@ -8,7 +8,9 @@ use std::path::{Path, PathBuf};
 use nalgebra::Vector3;
 
 use super::schema::Schema;
-use super::{mcap_why, EpisodeMeta, RecordError, ACTION_TOPIC, EE_POSE_TOPIC, MASK_TOPIC, META_NAME};
+use super::{
+    mcap_why, EpisodeMeta, RecordError, ACTION_TOPIC, EE_POSE_TOPIC, MASK_TOPIC, META_NAME,
+};
 use crate::msg;
 use crate::robot::joints::JointMap;
 use crate::robot::kinematics;
@@ -76,9 +78,13 @@ pub struct EpisodeSummary {
 }
 
 fn read_file(path: &Path) -> Result<Vec<u8>, RecordError> {
-    let bytes = std::fs::read(path).map_err(|cause| RecordError::Read { path: path.to_owned(), cause })?;
+    let bytes =
+        std::fs::read(path).map_err(|cause| RecordError::Read { path: path.to_owned(), cause })?;
     if !bytes.starts_with(MAGIC) {
-        return Err(RecordError::NotMcap { path: path.to_owned(), why: "it does not start with the MCAP magic bytes".into() });
+        return Err(RecordError::NotMcap {
+            path: path.to_owned(),
+            why: "it does not start with the MCAP magic bytes".into(),
+        });
     }
     Ok(bytes)
 }
@@ -86,21 +92,32 @@ fn read_file(path: &Path) -> Result<Vec<u8>, RecordError> {
 /// The last `mcr_episode` metadata record in `bytes`.
 fn metadata(path: &Path, bytes: &[u8], lenient: bool) -> Result<EpisodeMeta, RecordError> {
     let reader = if lenient {
-        mcap::read::LinearReader::new_with_options(bytes, mcap::read::Options::IgnoreEndMagic.into())
+        mcap::read::LinearReader::new_with_options(
+            bytes,
+            mcap::read::Options::IgnoreEndMagic.into(),
+        )
     } else {
         mcap::read::LinearReader::new(bytes)
     };
-    let reader = reader.map_err(|e| RecordError::Damaged { path: path.to_owned(), why: e.to_string() })?;
+    let reader =
+        reader.map_err(|e| RecordError::Damaged { path: path.to_owned(), why: e.to_string() })?;
     let mut last = None;
     for record in reader {
         match record {
-            Ok(mcap::records::Record::Metadata(m)) if m.name == META_NAME => last = Some(m.metadata),
+            Ok(mcap::records::Record::Metadata(m)) if m.name == META_NAME => {
+                last = Some(m.metadata)
+            }
             Ok(_) => {}
             Err(_) if lenient => break,
-            Err(e) => return Err(RecordError::Damaged { path: path.to_owned(), why: e.to_string() }),
+            Err(e) => {
+                return Err(RecordError::Damaged { path: path.to_owned(), why: e.to_string() })
+            }
         }
     }
-    let map = last.ok_or_else(|| RecordError::Content { path: path.to_owned(), why: format!("no {META_NAME} metadata; was it recorded by mcr?") })?;
+    let map = last.ok_or_else(|| RecordError::Content {
+        path: path.to_owned(),
+        why: format!("no {META_NAME} metadata; was it recorded by mcr?"),
+    })?;
     EpisodeMeta::from_map(&map).map_err(|why| RecordError::Content { path: path.to_owned(), why })
 }
 
@@ -114,15 +131,25 @@ impl Episode {
     pub fn open(path: &Path) -> Result<Episode, RecordError> {
         let bytes = read_file(path)?;
         let meta = metadata(path, &bytes, false)?;
-        let stream = mcap::MessageStream::new(&bytes).map_err(|e| RecordError::Damaged { path: path.to_owned(), why: e.to_string() })?;
+        let stream = mcap::MessageStream::new(&bytes)
+            .map_err(|e| RecordError::Damaged { path: path.to_owned(), why: e.to_string() })?;
         let mut topics: Vec<Topic> = Vec::new();
         let mut messages = Vec::new();
         for m in stream {
-            let m = m.map_err(|e| RecordError::Damaged { path: path.to_owned(), why: e.to_string() })?;
+            let m =
+                m.map_err(|e| RecordError::Damaged { path: path.to_owned(), why: e.to_string() })?;
             let topic = match topics.iter().position(|t| t.name == m.channel.topic) {
                 Some(i) => i,
                 None => {
-                    topics.push(Topic { name: m.channel.topic.clone(), schema: m.channel.schema.as_ref().map(|s| s.name.clone()).unwrap_or_default() });
+                    topics.push(Topic {
+                        name: m.channel.topic.clone(),
+                        schema: m
+                            .channel
+                            .schema
+                            .as_ref()
+                            .map(|s| s.name.clone())
+                            .unwrap_or_default(),
+                    });
                     topics.len() - 1
                 }
             };
@@ -137,19 +164,33 @@ impl Episode {
     }
 
     fn topic_index(&self, name: &str) -> Result<usize, RecordError> {
-        self.topics.iter().position(|t| t.name == name).ok_or_else(|| self.content(format!("no messages on {name}")))
+        self.topics
+            .iter()
+            .position(|t| t.name == name)
+            .ok_or_else(|| self.content(format!("no messages on {name}")))
     }
 
     /// Messages on `topic` decoded as `T`, with their log times.
-    fn decoded<T: Schema + serde::de::DeserializeOwned>(&self, topic: &str) -> Result<Vec<(u64, T)>, RecordError> {
+    fn decoded<T: Schema + serde::de::DeserializeOwned>(
+        &self,
+        topic: &str,
+    ) -> Result<Vec<(u64, T)>, RecordError> {
         let i = self.topic_index(topic)?;
         if self.topics[i].schema != T::type_name() {
-            return Err(self.content(format!("{topic} holds {}, expected {}", self.topics[i].schema, T::type_name())));
+            return Err(self.content(format!(
+                "{topic} holds {}, expected {}",
+                self.topics[i].schema,
+                T::type_name()
+            )));
         }
         self.messages
             .iter()
             .filter(|m| m.topic == i)
-            .map(|m| msg::from_cdr(&m.data).map(|v| (m.log_ns, v)).map_err(|e| self.content(format!("undecodable {} on {topic}: {e}", T::type_name()))))
+            .map(|m| {
+                msg::from_cdr(&m.data).map(|v| (m.log_ns, v)).map_err(|e| {
+                    self.content(format!("undecodable {} on {topic}: {e}", T::type_name()))
+                })
+            })
             .collect()
     }
 
@@ -174,9 +215,20 @@ impl Episode {
         arrays
             .into_iter()
             .map(|(t, a)| {
-                let v: [f64; 7] =
-                    a.data.as_slice().try_into().map_err(|_| self.content(format!("an action on {ACTION_TOPIC} has {} values, expected 7", a.data.len())))?;
-                Ok((t, Action { delta_position_m: Vector3::new(v[0], v[1], v[2]), delta_rotation_rad: Vector3::new(v[3], v[4], v[5]), gripper: v[6] }))
+                let v: [f64; 7] = a.data.as_slice().try_into().map_err(|_| {
+                    self.content(format!(
+                        "an action on {ACTION_TOPIC} has {} values, expected 7",
+                        a.data.len()
+                    ))
+                })?;
+                Ok((
+                    t,
+                    Action {
+                        delta_position_m: Vector3::new(v[0], v[1], v[2]),
+                        delta_rotation_rad: Vector3::new(v[3], v[4], v[5]),
+                        gripper: v[6],
+                    },
+                ))
             })
             .collect()
     }
@@ -186,7 +238,9 @@ impl Episode {
         Ok(self
             .decoded::<msg::PoseStamped>(EE_POSE_TOPIC)?
             .into_iter()
-            .map(|(t, p)| (t, Vector3::new(p.pose.position.x, p.pose.position.y, p.pose.position.z)))
+            .map(|(t, p)| {
+                (t, Vector3::new(p.pose.position.x, p.pose.position.y, p.pose.position.z))
+            })
             .collect())
     }
 
@@ -194,12 +248,18 @@ impl Episode {
     /// the stand-in's clock, not the recorder's), one entry per distinct stamp, in stamp order.
     /// A repeated stamp is a sensor repeating its last reading, not news.
     pub fn flange_by_stamp(&self) -> Result<Vec<(i64, Vector3<f64>)>, RecordError> {
-        let map = JointMap { gripper_joint: self.meta.gripper_joint.clone(), gripper_closed_rad: self.meta.gripper_closed_rad, ignored: Vec::new() };
+        let map = JointMap {
+            gripper_joint: self.meta.gripper_joint.clone(),
+            gripper_closed_rad: self.meta.gripper_closed_rad,
+            ignored: Vec::new(),
+        };
         let mut path = self
             .decoded::<msg::JointState>(&self.meta.joints_topic)?
             .into_iter()
             .map(|(t, m)| {
-                let r = map.read(&m).map_err(|e| self.content(format!("joint state logged at {t} ns: {e}")))?;
+                let r = map
+                    .read(&m)
+                    .map_err(|e| self.content(format!("joint state logged at {t} ns: {e}")))?;
                 Ok((r.stamp_ns, kinematics::forward(&r.positions_rad).translation.vector))
             })
             .collect::<Result<Vec<_>, RecordError>>()?;
@@ -215,7 +275,18 @@ impl Episode {
             return Ok(self
                 .decoded::<msg::Image>(raw)?
                 .into_iter()
-                .map(|(t, m)| (t, ImageFrame { width: m.width, height: m.height, encoding: m.encoding, step: m.step, data: m.data }))
+                .map(|(t, m)| {
+                    (
+                        t,
+                        ImageFrame {
+                            width: m.width,
+                            height: m.height,
+                            encoding: m.encoding,
+                            step: m.step,
+                            data: m.data,
+                        },
+                    )
+                })
                 .collect());
         }
         if !self.topics.iter().any(|t| t.name == jpeg) {
@@ -224,7 +295,9 @@ impl Episode {
         self.decoded::<msg::CompressedImage>(&jpeg)?
             .into_iter()
             .map(|(t, m)| {
-                let img = decode_limited(&m.data, image::ImageFormat::Jpeg).map_err(|e| self.content(format!("undecodable JPEG on {jpeg}: {e}")))?.to_rgb8();
+                let img = decode_limited(&m.data, image::ImageFormat::Jpeg)
+                    .map_err(|e| self.content(format!("undecodable JPEG on {jpeg}: {e}")))?
+                    .to_rgb8();
                 Ok((t, ImageFrame::rgb8(img.width(), img.height(), img.into_raw())))
             })
             .collect()
@@ -234,10 +307,16 @@ impl Episode {
     /// images. For showing them without decoding and encoding again (`mcr view`).
     pub fn jpeg_frames(&self) -> Result<BTreeMap<u64, Vec<u8>>, RecordError> {
         let jpeg = format!("{}/compressed", self.meta.image_topic);
-        if self.topics.iter().any(|t| t.name == self.meta.image_topic) || !self.topics.iter().any(|t| t.name == jpeg) {
+        if self.topics.iter().any(|t| t.name == self.meta.image_topic)
+            || !self.topics.iter().any(|t| t.name == jpeg)
+        {
             return Ok(BTreeMap::new());
         }
-        Ok(self.decoded::<msg::CompressedImage>(&jpeg)?.into_iter().map(|(t, m)| (t, m.data)).collect())
+        Ok(self
+            .decoded::<msg::CompressedImage>(&jpeg)?
+            .into_iter()
+            .map(|(t, m)| (t, m.data))
+            .collect())
     }
 
     /// Each camera frame that has a segmentation mask (on [`MASK_TOPIC`], logged with it), with
@@ -247,12 +326,21 @@ impl Episode {
         if !self.topics.iter().any(|t| t.name == MASK_TOPIC) {
             return Ok(Vec::new());
         }
-        let masks: BTreeMap<u64, msg::CompressedImage> = self.decoded::<msg::CompressedImage>(MASK_TOPIC)?.into_iter().collect();
+        let masks: BTreeMap<u64, msg::CompressedImage> =
+            self.decoded::<msg::CompressedImage>(MASK_TOPIC)?.into_iter().collect();
         // Feature-norm centricity needs no joints, so an episode without them still scores;
         // a policy target then reports which frame lacks its proprioception.
         let has_joints = self.topics.iter().any(|t| t.name == self.meta.joints_topic);
-        let joints = if has_joints { self.decoded::<msg::JointState>(&self.meta.joints_topic)? } else { Vec::new() };
-        let map = JointMap { gripper_joint: self.meta.gripper_joint.clone(), gripper_closed_rad: self.meta.gripper_closed_rad, ignored: Vec::new() };
+        let joints = if has_joints {
+            self.decoded::<msg::JointState>(&self.meta.joints_topic)?
+        } else {
+            Vec::new()
+        };
+        let map = JointMap {
+            gripper_joint: self.meta.gripper_joint.clone(),
+            gripper_closed_rad: self.meta.gripper_closed_rad,
+            ignored: Vec::new(),
+        };
         let mut pairs = Vec::new();
         let mut jj = 0usize;
         for (t, frame) in self.images()? {
@@ -262,19 +350,42 @@ impl Episode {
             let Some(m) = masks.get(&t) else { continue };
             let proprio = match jj.checked_sub(1).map(|j| &joints[j].1) {
                 Some(joint) => {
-                    let reading = map.read(joint).map_err(|e| self.content(format!("joint state before the frame at {t} ns: {e}")))?;
-                    Some(kinematics::proprio(&reading.positions_rad, reading.gripper.unwrap_or(0.0)))
+                    let reading = map.read(joint).map_err(|e| {
+                        self.content(format!("joint state before the frame at {t} ns: {e}"))
+                    })?;
+                    Some(kinematics::proprio(
+                        &reading.positions_rad,
+                        reading.gripper.unwrap_or(0.0),
+                    ))
                 }
                 None => None,
             };
             let mask = decode_limited(&m.data, image::ImageFormat::Png)
-                .map_err(|e| self.content(format!("undecodable PNG mask on {MASK_TOPIC} at {t} ns: {e}")))?
+                .map_err(|e| {
+                    self.content(format!("undecodable PNG mask on {MASK_TOPIC} at {t} ns: {e}"))
+                })?
                 .to_luma8();
             if (mask.width(), mask.height()) != (frame.width, frame.height) {
-                return Err(self.content(format!("the mask at {t} ns is {}x{}, its frame {}x{}", mask.width(), mask.height(), frame.width, frame.height)));
+                return Err(self.content(format!(
+                    "the mask at {t} ns is {}x{}, its frame {}x{}",
+                    mask.width(),
+                    mask.height(),
+                    frame.width,
+                    frame.height
+                )));
             }
             let (width, height) = mask.dimensions();
-            pairs.push(MaskedFrame { frame, mask: ImageFrame { width, height, encoding: "mono8".into(), step: width, data: mask.into_raw() }, proprio });
+            pairs.push(MaskedFrame {
+                frame,
+                mask: ImageFrame {
+                    width,
+                    height,
+                    encoding: "mono8".into(),
+                    step: width,
+                    data: mask.into_raw(),
+                },
+                proprio,
+            });
         }
         Ok(pairs)
     }
@@ -289,7 +400,11 @@ impl Episode {
         }
         let images = self.images()?;
         let joints = self.decoded::<msg::JointState>(&self.meta.joints_topic)?;
-        let map = JointMap { gripper_joint: self.meta.gripper_joint.clone(), gripper_closed_rad: self.meta.gripper_closed_rad, ignored: Vec::new() };
+        let map = JointMap {
+            gripper_joint: self.meta.gripper_joint.clone(),
+            gripper_closed_rad: self.meta.gripper_closed_rad,
+            ignored: Vec::new(),
+        };
         let size = images.first().map(|(_, f)| (f.width, f.height));
         let mut steps = Vec::with_capacity(actions.len());
         let (mut ii, mut jj) = (0usize, 0usize);
@@ -300,16 +415,27 @@ impl Episode {
             while jj < joints.len() && joints[jj].0 <= t {
                 jj += 1;
             }
-            let (Some((image_log_ns, image)), Some(joint)) = (ii.checked_sub(1).map(|i| &images[i]), jj.checked_sub(1).map(|j| &joints[j].1)) else { continue };
+            let (Some((image_log_ns, image)), Some(joint)) =
+                (ii.checked_sub(1).map(|i| &images[i]), jj.checked_sub(1).map(|j| &joints[j].1))
+            else {
+                continue;
+            };
             if Some((image.width, image.height)) != size {
-                return Err(self.content(format!("an image is {}x{}, the episode's first is {:?}", image.width, image.height, size)));
+                return Err(self.content(format!(
+                    "an image is {}x{}, the episode's first is {:?}",
+                    image.width, image.height, size
+                )));
             }
-            let reading = map.read(joint).map_err(|e| self.content(format!("joint state at {t} ns: {e}")))?;
+            let reading =
+                map.read(joint).map_err(|e| self.content(format!("joint state at {t} ns: {e}")))?;
             steps.push(Step {
                 log_ns: t,
                 image: image.clone(),
                 image_log_ns: *image_log_ns,
-                proprio: kinematics::proprio(&reading.positions_rad, reading.gripper.unwrap_or(0.0)),
+                proprio: kinematics::proprio(
+                    &reading.positions_rad,
+                    reading.gripper.unwrap_or(0.0),
+                ),
                 action,
             });
         }
@@ -328,23 +454,44 @@ impl Episode {
             .into_iter()
             .map(|(i, times)| {
                 let span = (times[times.len() - 1] - times[0]) as f64 * 1e-9;
-                let max_gap_s = times.windows(2).map(|w| (w[1] - w[0]) as f64 * 1e-9).fold(0.0, f64::max);
+                let max_gap_s =
+                    times.windows(2).map(|w| (w[1] - w[0]) as f64 * 1e-9).fold(0.0, f64::max);
                 let rate_hz = if span > 0.0 { (times.len() - 1) as f64 / span } else { 0.0 };
-                TopicSummary { topic: self.topics[i].name.clone(), schema: self.topics[i].schema.clone(), count: times.len(), rate_hz, max_gap_s }
+                TopicSummary {
+                    topic: self.topics[i].name.clone(),
+                    schema: self.topics[i].schema.clone(),
+                    count: times.len(),
+                    rate_hz,
+                    max_gap_s,
+                }
             })
             .collect();
         let duration_s = match (self.messages.first(), self.messages.last()) {
             (Some(a), Some(b)) => (b.log_ns - a.log_ns) as f64 * 1e-9,
             _ => 0.0,
         };
-        let steps = self.topics.iter().position(|t| t.name == ACTION_TOPIC).map_or(0, |i| self.messages.iter().filter(|m| m.topic == i).count());
-        EpisodeSummary { path: self.path.clone(), task: self.meta.task.clone(), success: self.meta.success, duration_s, steps, topics }
+        let steps = self
+            .topics
+            .iter()
+            .position(|t| t.name == ACTION_TOPIC)
+            .map_or(0, |i| self.messages.iter().filter(|m| m.topic == i).count());
+        EpisodeSummary {
+            path: self.path.clone(),
+            task: self.meta.task.clone(),
+            success: self.meta.success,
+            duration_s,
+            steps,
+            topics,
+        }
     }
 }
 
 /// Decode a compressed frame. A damaged header can claim any size: the decoder may not
 /// allocate past a large camera frame.
-fn decode_limited(data: &[u8], format: image::ImageFormat) -> image::ImageResult<image::DynamicImage> {
+fn decode_limited(
+    data: &[u8],
+    format: image::ImageFormat,
+) -> image::ImageResult<image::DynamicImage> {
     let mut limits = image::Limits::default();
     limits.max_image_width = Some(8192);
     limits.max_image_height = Some(8192);
@@ -364,11 +511,18 @@ pub fn episode_files(path: &Path) -> Result<Vec<PathBuf>, RecordError> {
     if !path.is_dir() {
         return Ok(vec![path.to_owned()]);
     }
-    let entries = std::fs::read_dir(path).map_err(|cause| RecordError::Read { path: path.to_owned(), cause })?;
-    let mut files: Vec<PathBuf> = entries.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.extension().is_some_and(|x| x == "mcap")).collect();
+    let entries = std::fs::read_dir(path)
+        .map_err(|cause| RecordError::Read { path: path.to_owned(), cause })?;
+    let mut files: Vec<PathBuf> = entries
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().is_some_and(|x| x == "mcap"))
+        .collect();
     files.sort();
     if files.is_empty() {
-        return Err(RecordError::Content { path: path.to_owned(), why: "no .mcap files in this folder".into() });
+        return Err(RecordError::Content {
+            path: path.to_owned(),
+            why: "no .mcap files in this folder".into(),
+        });
     }
     Ok(files)
 }
@@ -380,11 +534,21 @@ pub fn recover(path: &Path, out: &Path) -> Result<u64, RecordError> {
     let bytes = read_file(path)?;
     let mut meta = metadata(path, &bytes, true)?;
     meta.success = None;
-    let stream = mcap::MessageStream::new_with_options(&bytes, mcap::read::Options::IgnoreEndMagic.into())
-        .map_err(|e| RecordError::Damaged { path: path.to_owned(), why: e.to_string() })?;
-    let file = std::fs::File::create(out).map_err(|cause| RecordError::Create { path: out.to_owned(), cause })?;
-    let fail = |e: mcap::McapError| RecordError::Write { path: out.to_owned(), messages: 0, why: mcap_why(&e) };
-    let mut w = mcap::WriteOptions::new().profile("ros2").compression(None).create(std::io::BufWriter::new(file)).map_err(fail)?;
+    let stream =
+        mcap::MessageStream::new_with_options(&bytes, mcap::read::Options::IgnoreEndMagic.into())
+            .map_err(|e| RecordError::Damaged { path: path.to_owned(), why: e.to_string() })?;
+    let file = std::fs::File::create(out)
+        .map_err(|cause| RecordError::Create { path: out.to_owned(), cause })?;
+    let fail = |e: mcap::McapError| RecordError::Write {
+        path: out.to_owned(),
+        messages: 0,
+        why: mcap_why(&e),
+    };
+    let mut w = mcap::WriteOptions::new()
+        .profile("ros2")
+        .compression(None)
+        .create(std::io::BufWriter::new(file))
+        .map_err(fail)?;
     let mut kept = 0u64;
     for m in stream {
         // The first error is where the cut is: everything before it is whole.
@@ -393,8 +557,12 @@ pub fn recover(path: &Path, out: &Path) -> Result<u64, RecordError> {
         kept += 1;
     }
     let mut map = meta.to_map();
-    map.insert("recovered_from".into(), serde_json::Value::String(path.display().to_string()).to_string());
-    w.write_metadata(&mcap::records::Metadata { name: META_NAME.into(), metadata: map }).map_err(fail)?;
+    map.insert(
+        "recovered_from".into(),
+        serde_json::Value::String(path.display().to_string()).to_string(),
+    );
+    w.write_metadata(&mcap::records::Metadata { name: META_NAME.into(), metadata: map })
+        .map_err(fail)?;
     w.finish().map_err(fail)?;
     Ok(kept)
 }
@@ -409,22 +577,50 @@ mod tests {
 
     /// A short recorded episode: JPEG frames, joint states, poses and actions.
     fn seed_episode(dir: &Path) -> Vec<u8> {
-        let meta = EpisodeMeta { operator: Operator::Scripted, success: Some(true), seed: Some(3), ..test_meta() };
+        let meta = EpisodeMeta {
+            operator: Operator::Scripted,
+            success: Some(true),
+            seed: Some(3),
+            ..test_meta()
+        };
         let path = dir.join("seed.mcap");
-        let r = Recorder::start(&path, &meta, RecordOptions { flush_period: Duration::from_secs(60), ..RecordOptions::default() }).expect("start");
-        let mut names: Vec<String> = crate::spaces::JOINT_NAMES.iter().map(|n| (*n).to_owned()).collect();
+        let r = Recorder::start(
+            &path,
+            &meta,
+            RecordOptions { flush_period: Duration::from_secs(60), ..RecordOptions::default() },
+        )
+        .expect("start");
+        let mut names: Vec<String> =
+            crate::spaces::JOINT_NAMES.iter().map(|n| (*n).to_owned()).collect();
         names.push("knuckle".into());
         for k in 0..6i64 {
-            let header = msg::Header { stamp: msg::Time::from_nanos(k * 100_000_000), frame_id: "camera".into() };
+            let header = msg::Header {
+                stamp: msg::Time::from_nanos(k * 100_000_000),
+                frame_id: "camera".into(),
+            };
             let data = (0..32 * 24 * 3).map(|i| ((i + k as usize * 7) % 256) as u8).collect();
             r.record(
                 k * 100_000_000,
-                Sample::Image(msg::Image { header: header.clone(), height: 24, width: 32, encoding: "rgb8".into(), is_bigendian: 0, step: 96, data }),
+                Sample::Image(msg::Image {
+                    header: header.clone(),
+                    height: 24,
+                    width: 32,
+                    encoding: "rgb8".into(),
+                    is_bigendian: 0,
+                    step: 96,
+                    data,
+                }),
             );
             let q = vec![0.1 * k as f64, -1.4, 1.5, -1.6, -1.57, 0.2, 0.3];
             r.record(
                 k * 100_000_000 + 1,
-                Sample::Joints(msg::JointState { header, name: names.clone(), position: q, velocity: vec![0.0; 7], effort: Vec::new() }),
+                Sample::Joints(msg::JointState {
+                    header,
+                    name: names.clone(),
+                    position: q,
+                    velocity: vec![0.0; 7],
+                    effort: Vec::new(),
+                }),
             );
             r.record(k * 100_000_000 + 2, Sample::Action([0.01, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]));
         }
@@ -442,12 +638,20 @@ mod tests {
             let _ = recover(&file, &recovered);
             let Ok(episode) = Episode::open(&file) else { return false };
             let _ = episode.summary();
-            let _ = (episode.actions(), episode.ee_path(), episode.flange_by_stamp(), episode.require_whole());
+            let _ = (
+                episode.actions(),
+                episode.ee_path(),
+                episode.flange_by_stamp(),
+                episode.require_whole(),
+            );
             episode.steps().is_ok()
         };
         assert!(target(&seed), "the seed reads back");
         assert_eq!(Episode::open(&file).expect("opens").steps().expect("steps").len(), 6);
         let (_, accepted, slowest) = fuzz::run("mcap", &[seed], fuzz::cases(2000), target);
-        assert!(accepted > 0 && slowest < Duration::from_secs(2), "{accepted} accepted, slowest {slowest:?}");
+        assert!(
+            accepted > 0 && slowest < Duration::from_secs(2),
+            "{accepted} accepted, slowest {slowest:?}"
+        );
     }
 }

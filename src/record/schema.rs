@@ -3,7 +3,8 @@
 
 use crate::msg::{self, RosMessage};
 
-const SEPARATOR: &str = "================================================================================";
+const SEPARATOR: &str =
+    "================================================================================";
 
 const TIME: &str = "int32 sec\nuint32 nanosec";
 const HEADER: &str = "builtin_interfaces/Time stamp\nstring frame_id";
@@ -49,8 +50,11 @@ impl Schema for msg::CompressedImage {
 
 impl Schema for msg::CameraInfo {
     const FIELDS: &'static str = "std_msgs/Header header\nuint32 height\nuint32 width\nstring distortion_model\nfloat64[] d\nfloat64[9] k\nfloat64[9] r\nfloat64[12] p\nuint32 binning_x\nuint32 binning_y\nRegionOfInterest roi";
-    const USES: &'static [(&'static str, &'static str)] =
-        &[("std_msgs/Header", HEADER), ("builtin_interfaces/Time", TIME), ("sensor_msgs/RegionOfInterest", ROI)];
+    const USES: &'static [(&'static str, &'static str)] = &[
+        ("std_msgs/Header", HEADER),
+        ("builtin_interfaces/Time", TIME),
+        ("sensor_msgs/RegionOfInterest", ROI),
+    ];
 }
 
 impl Schema for msg::JointState {
@@ -71,5 +75,6 @@ impl Schema for msg::PoseStamped {
 
 impl Schema for msg::Float64MultiArray {
     const FIELDS: &'static str = "MultiArrayLayout layout\nfloat64[] data";
-    const USES: &'static [(&'static str, &'static str)] = &[("std_msgs/MultiArrayLayout", LAYOUT), ("std_msgs/MultiArrayDimension", DIMENSION)];
+    const USES: &'static [(&'static str, &'static str)] =
+        &[("std_msgs/MultiArrayLayout", LAYOUT), ("std_msgs/MultiArrayDimension", DIMENSION)];
 }

@@ -23,7 +23,10 @@ use crossbeam_channel::{Receiver, RecvTimeoutError, Sender, TrySendError};
 use serde::{Deserialize, Serialize};
 
 use super::schema::Schema;
-use super::{mcap_why, EpisodeMeta, RecordError, ACTION_LABEL, ACTION_TOPIC, EE_POSE_TOPIC, GRIPPER_TOPIC, MASK_TOPIC, META_NAME};
+use super::{
+    mcap_why, EpisodeMeta, RecordError, ACTION_LABEL, ACTION_TOPIC, EE_POSE_TOPIC, GRIPPER_TOPIC,
+    MASK_TOPIC, META_NAME,
+};
 use crate::msg;
 
 /// How camera frames go into the file.
@@ -140,7 +143,8 @@ impl RecorderHandle {
             }
             return;
         }
-        let full = shared.queued_bytes.fetch_add(bytes, Ordering::Relaxed) + bytes > self.queue_bytes;
+        let full =
+            shared.queued_bytes.fetch_add(bytes, Ordering::Relaxed) + bytes > self.queue_bytes;
         let sent = if full { Err(TrySendError::Full(job)) } else { self.tx.try_send(job) };
         if let Err(e) = sent {
             shared.queued_bytes.fetch_sub(bytes, Ordering::Relaxed);
@@ -176,7 +180,11 @@ pub fn part_path(path: &Path) -> PathBuf {
 impl Recorder {
     /// Create `path`'s `.part` file and start the recording thread; `meta` is written at once
     /// (success unknown).
-    pub fn start(path: &Path, meta: &EpisodeMeta, options: RecordOptions) -> Result<Recorder, RecordError> {
+    pub fn start(
+        path: &Path,
+        meta: &EpisodeMeta,
+        options: RecordOptions,
+    ) -> Result<Recorder, RecordError> {
         let part = part_path(path);
         // Never over an existing `.part`: it is what a crashed session left for recovery.
         let file = File::options().write(true).create_new(true).open(&part).map_err(|source| {
@@ -196,16 +204,29 @@ impl Recorder {
             }
         })?;
         sync_dir(&part).map_err(|cause| RecordError::Create { path: part.clone(), cause })?;
-        let mut out = Output::open(&part, BufWriter::with_capacity(1 << 20, file), meta, options.image_format)?;
+        let mut out = Output::open(
+            &part,
+            BufWriter::with_capacity(1 << 20, file),
+            meta,
+            options.image_format,
+        )?;
         let (tx, rx) = crossbeam_channel::bounded(options.queue);
         let shared = Arc::new(Shared::default());
-        let handle = RecorderHandle { tx, shared: Arc::clone(&shared), wait: options.wait_when_full, queue_bytes: options.queue_bytes };
+        let handle = RecorderHandle {
+            tx,
+            shared: Arc::clone(&shared),
+            wait: options.wait_when_full,
+            queue_bytes: options.queue_bytes,
+        };
         let thread = std::thread::Builder::new()
             .name("mcr-record".into())
             .spawn(move || {
-                let result = out.run(&rx, options.flush_period, &shared).and_then(|summary| out.sync().map(|()| summary));
+                let result = out
+                    .run(&rx, options.flush_period, &shared)
+                    .and_then(|summary| out.sync().map(|()| summary));
                 if let Err(e) = &result {
-                    *shared.failure.lock().unwrap_or_else(PoisonError::into_inner) = Some(e.to_string());
+                    *shared.failure.lock().unwrap_or_else(PoisonError::into_inner) =
+                        Some(e.to_string());
                     tracing::error!("recording stopped: {e}");
                 }
                 result
@@ -234,15 +255,23 @@ impl Recorder {
         let _ = self.handle.tx.send(Job::Finish(Box::new(meta.clone())));
         let summary = match self.thread.take().map(JoinHandle::join) {
             Some(Ok(r)) => r?,
-            _ => return Err(RecordError::Write { path: self.part.clone(), messages: 0, why: "the recording thread panicked".into() }),
+            _ => {
+                return Err(RecordError::Write {
+                    path: self.part.clone(),
+                    messages: 0,
+                    why: "the recording thread panicked".into(),
+                })
+            }
         };
         // The file's bytes are on disk (the thread synced them); the rename and then the folder
         // entry follow, so a power cut leaves either the whole `.part` or the whole file.
-        std::fs::rename(&self.part, &self.path).and_then(|()| sync_dir(&self.path)).map_err(|e| RecordError::Write {
-            path: self.part.clone(),
-            messages: summary.messages,
-            why: format!("renaming it to {}: {e}", self.path.display()),
-        })?;
+        std::fs::rename(&self.part, &self.path).and_then(|()| sync_dir(&self.path)).map_err(
+            |e| RecordError::Write {
+                path: self.part.clone(),
+                messages: summary.messages,
+                why: format!("renaming it to {}: {e}", self.path.display()),
+            },
+        )?;
         Ok(summary)
     }
 }
@@ -284,13 +313,29 @@ fn channel<T: Schema>(w: &mut mcap::Writer<BufWriter<File>>, topic: &str) -> mca
 }
 
 impl Output {
-    fn open(path: &Path, file: BufWriter<File>, meta: &EpisodeMeta, image_format: ImageFormat) -> Result<Output, RecordError> {
-        let fail = |e: mcap::McapError| RecordError::Write { path: path.to_owned(), messages: 0, why: mcap_why(&e) };
-        let mut writer =
-            mcap::WriteOptions::new().profile("ros2").library(format!("mcr {}", env!("CARGO_PKG_VERSION"))).compression(None).create(file).map_err(fail)?;
+    fn open(
+        path: &Path,
+        file: BufWriter<File>,
+        meta: &EpisodeMeta,
+        image_format: ImageFormat,
+    ) -> Result<Output, RecordError> {
+        let fail = |e: mcap::McapError| RecordError::Write {
+            path: path.to_owned(),
+            messages: 0,
+            why: mcap_why(&e),
+        };
+        let mut writer = mcap::WriteOptions::new()
+            .profile("ros2")
+            .library(format!("mcr {}", env!("CARGO_PKG_VERSION")))
+            .compression(None)
+            .create(file)
+            .map_err(fail)?;
         let image = match image_format {
             ImageFormat::Raw => channel::<msg::Image>(&mut writer, &meta.image_topic),
-            ImageFormat::Jpeg { .. } => channel::<msg::CompressedImage>(&mut writer, &format!("{}/compressed", meta.image_topic)),
+            ImageFormat::Jpeg { .. } => channel::<msg::CompressedImage>(
+                &mut writer,
+                &format!("{}/compressed", meta.image_topic),
+            ),
         }
         .map_err(fail)?;
         let channels = Channels {
@@ -302,24 +347,50 @@ impl Output {
             action: channel::<msg::Float64MultiArray>(&mut writer, ACTION_TOPIC).map_err(fail)?,
             mask: None,
         };
-        writer.write_metadata(&mcap::records::Metadata { name: META_NAME.into(), metadata: meta.to_map() }).map_err(fail)?;
+        writer
+            .write_metadata(&mcap::records::Metadata {
+                name: META_NAME.into(),
+                metadata: meta.to_map(),
+            })
+            .map_err(fail)?;
         writer.flush().map_err(fail)?;
-        Ok(Output { path: path.to_owned(), writer, channels, image_format, sequence: 0, messages: 0, last_log_ns: 0 })
+        Ok(Output {
+            path: path.to_owned(),
+            writer,
+            channels,
+            image_format,
+            sequence: 0,
+            messages: 0,
+            last_log_ns: 0,
+        })
     }
 
     /// Everything written, down to the disk (after `run` finished the file).
     fn sync(self) -> Result<(), RecordError> {
         let (path, messages) = (self.path.clone(), self.messages);
         let fail = |why: String| RecordError::Write { path: path.clone(), messages, why };
-        let file = self.writer.into_inner().into_inner().map_err(|e| fail(format!("flushing: {}", e.error())))?;
+        let file = self
+            .writer
+            .into_inner()
+            .into_inner()
+            .map_err(|e| fail(format!("flushing: {}", e.error())))?;
         file.sync_all().map_err(|e| fail(format!("syncing to disk: {e}")))
     }
 
     fn fail(&self, why: impl std::fmt::Display) -> RecordError {
-        RecordError::Write { path: self.path.clone(), messages: self.messages, why: why.to_string() }
+        RecordError::Write {
+            path: self.path.clone(),
+            messages: self.messages,
+            why: why.to_string(),
+        }
     }
 
-    fn run(&mut self, rx: &Receiver<Job>, flush_period: Duration, shared: &Shared) -> Result<RecordSummary, RecordError> {
+    fn run(
+        &mut self,
+        rx: &Receiver<Job>,
+        flush_period: Duration,
+        shared: &Shared,
+    ) -> Result<RecordSummary, RecordError> {
         let mut busy = Duration::ZERO;
         // Samples that could not be written, by reason: the episode goes on without them.
         let mut skipped: BTreeMap<String, u64> = BTreeMap::new();
@@ -333,7 +404,9 @@ impl Output {
                     last_flush = Instant::now();
                     continue;
                 }
-                Err(RecvTimeoutError::Disconnected) => return Err(self.fail("the recorder was dropped without finishing the episode")),
+                Err(RecvTimeoutError::Disconnected) => {
+                    return Err(self.fail("the recorder was dropped without finishing the episode"))
+                }
             };
             let t = Instant::now();
             match job {
@@ -343,28 +416,46 @@ impl Output {
                         let n = skipped.entry(why).or_default();
                         *n += 1;
                         if *n == 1 {
-                            tracing::error!("the recorder skipped a message: {}", skipped.keys().last().map_or("", String::as_str));
+                            tracing::error!(
+                                "the recorder skipped a message: {}",
+                                skipped.keys().last().map_or("", String::as_str)
+                            );
                         }
                     }
                 }
                 Job::Finish(mut meta) => {
                     let dropped = shared.dropped.load(Ordering::Relaxed);
-                    meta.recording_errors = skipped.iter().map(|(why, n)| format!("{n} not recorded: {why}")).collect();
+                    meta.recording_errors =
+                        skipped.iter().map(|(why, n)| format!("{n} not recorded: {why}")).collect();
                     if dropped > 0 {
-                        meta.recording_errors.push(format!("{dropped} messages dropped: the recorder could not keep up"));
+                        meta.recording_errors.push(format!(
+                            "{dropped} messages dropped: the recorder could not keep up"
+                        ));
                     }
                     self.writer
-                        .write_metadata(&mcap::records::Metadata { name: META_NAME.into(), metadata: meta.to_map() })
+                        .write_metadata(&mcap::records::Metadata {
+                            name: META_NAME.into(),
+                            metadata: meta.to_map(),
+                        })
                         .map_err(|e| self.fail(mcap_why(&e)))?;
                     self.writer.finish().map_err(|e| self.fail(mcap_why(&e)))?;
                     busy += t.elapsed();
                     let bytes = std::fs::metadata(&self.path).map(|m| m.len()).unwrap_or(0);
-                    return Ok(RecordSummary { path: self.path.clone(), messages: self.messages, bytes, dropped, busy, errors: meta.recording_errors });
+                    return Ok(RecordSummary {
+                        path: self.path.clone(),
+                        messages: self.messages,
+                        bytes,
+                        dropped,
+                        busy,
+                        errors: meta.recording_errors,
+                    });
                 }
             }
             // Flush on either clock: wall time bounds a crash's loss for a live recording, log
             // time for one running faster than real time (the stand-in in-process).
-            if last_flush.elapsed() >= flush_period || self.last_log_ns.saturating_sub(flushed_log_ns) >= flush_period.as_nanos() as u64 {
+            if last_flush.elapsed() >= flush_period
+                || self.last_log_ns.saturating_sub(flushed_log_ns) >= flush_period.as_nanos() as u64
+            {
                 self.writer.flush().map_err(|e| self.fail(mcap_why(&e)))?;
                 last_flush = Instant::now();
                 flushed_log_ns = self.last_log_ns;
@@ -378,7 +469,8 @@ impl Output {
     fn write(&mut self, log_ns: u64, sample: Sample) -> Result<Option<String>, RecordError> {
         let mask = match (&sample, self.channels.mask) {
             (Sample::Mask(_), None) => {
-                let id = channel::<msg::CompressedImage>(&mut self.writer, MASK_TOPIC).map_err(|e| self.fail(mcap_why(&e)))?;
+                let id = channel::<msg::CompressedImage>(&mut self.writer, MASK_TOPIC)
+                    .map_err(|e| self.fail(mcap_why(&e)))?;
                 self.channels.mask = Some(id);
                 id
             }
@@ -399,7 +491,11 @@ impl Output {
             Sample::Joints(m) => (c.joints, stamp(&m.header), msg::to_cdr(&m)),
             Sample::EePose(m) => (c.ee_pose, stamp(&m.header), msg::to_cdr(&m)),
             Sample::Gripper(m) => (c.gripper, stamp(&m.header), msg::to_cdr(&m)),
-            Sample::Action(a) => (c.action, log_ns, msg::to_cdr(&msg::Float64MultiArray::vector(ACTION_LABEL, a.to_vec()))),
+            Sample::Action(a) => (
+                c.action,
+                log_ns,
+                msg::to_cdr(&msg::Float64MultiArray::vector(ACTION_LABEL, a.to_vec())),
+            ),
             Sample::Mask(m) => match encode_png_mask(&m) {
                 Ok(png) => (mask, stamp(&m.header), msg::to_cdr(&png)),
                 Err(why) => return Ok(Some(format!("mask: {why}"))),
@@ -410,7 +506,12 @@ impl Output {
             Err(e) => return Ok(Some(format!("CDR encoding: {e}"))),
         };
         self.sequence = self.sequence.wrapping_add(1);
-        let header = mcap::records::MessageHeader { channel_id: channel, sequence: self.sequence, log_time: log_ns, publish_time: publish_ns };
+        let header = mcap::records::MessageHeader {
+            channel_id: channel,
+            sequence: self.sequence,
+            log_time: log_ns,
+            publish_time: publish_ns,
+        };
         self.writer.write_to_known_channel(&header, &bytes).map_err(|e| self.fail(mcap_why(&e)))?;
         self.messages += 1;
         if self.messages == 1 {
@@ -426,28 +527,49 @@ fn encode_png_mask(m: &msg::Image) -> Result<msg::CompressedImage, String> {
     use image::ImageEncoder;
     let (w, h, step) = (m.width as usize, m.height as usize, m.step as usize);
     if m.encoding != "mono8" || w == 0 || h == 0 || step < w || m.data.len() < step * (h - 1) + w {
-        return Err(format!("a {w}x{h} {} mask with step {step} and {} bytes is not a mono8 image", m.encoding, m.data.len()));
+        return Err(format!(
+            "a {w}x{h} {} mask with step {step} and {} bytes is not a mono8 image",
+            m.encoding,
+            m.data.len()
+        ));
     }
-    let packed: Vec<u8> = m.data.chunks(step).take(h).flat_map(|row| row[..w].iter().copied()).collect();
+    let packed: Vec<u8> =
+        m.data.chunks(step).take(h).flat_map(|row| row[..w].iter().copied()).collect();
     let mut out = Vec::new();
-    image::codecs::png::PngEncoder::new(&mut out).write_image(&packed, m.width, m.height, image::ExtendedColorType::L8).map_err(|e| e.to_string())?;
-    Ok(msg::CompressedImage { header: m.header.clone(), format: "mono8; png compressed".into(), data: out })
+    image::codecs::png::PngEncoder::new(&mut out)
+        .write_image(&packed, m.width, m.height, image::ExtendedColorType::L8)
+        .map_err(|e| e.to_string())?;
+    Ok(msg::CompressedImage {
+        header: m.header.clone(),
+        format: "mono8; png compressed".into(),
+        data: out,
+    })
 }
 
 /// `m` as JPEG; the alpha of rgba8/bgra8 is dropped. A frame whose size fields disagree with
 /// its data is an error, not a panic.
 fn encode_jpeg(m: &msg::Image, quality: u8) -> Result<msg::CompressedImage, String> {
     let (color, channels) = match m.encoding.as_str() {
-        "rgb8" | "rgba8" => (jpeg_encoder::ColorType::Rgb, if m.encoding == "rgb8" { 3 } else { 4 }),
-        "bgr8" | "bgra8" => (jpeg_encoder::ColorType::Bgr, if m.encoding == "bgr8" { 3 } else { 4 }),
-        other => return Err(format!("cannot JPEG-encode a {other} image; record raw images instead")),
+        "rgb8" | "rgba8" => {
+            (jpeg_encoder::ColorType::Rgb, if m.encoding == "rgb8" { 3 } else { 4 })
+        }
+        "bgr8" | "bgra8" => {
+            (jpeg_encoder::ColorType::Bgr, if m.encoding == "bgr8" { 3 } else { 4 })
+        }
+        other => {
+            return Err(format!("cannot JPEG-encode a {other} image; record raw images instead"))
+        }
     };
     let (w, h, step) = (m.width as usize, m.height as usize, m.step as usize);
     let (Ok(w16), Ok(h16)) = (u16::try_from(m.width), u16::try_from(m.height)) else {
         return Err(format!("a {w}x{h} image is too large for JPEG"));
     };
     if w == 0 || h == 0 || step < w * channels || m.data.len() < step * (h - 1) + w * channels {
-        return Err(format!("a {w}x{h} {} image with step {step} and {} bytes of data is malformed", m.encoding, m.data.len()));
+        return Err(format!(
+            "a {w}x{h} {} image with step {step} and {} bytes of data is malformed",
+            m.encoding,
+            m.data.len()
+        ));
     }
     let mut packed = Vec::with_capacity(w * h * 3);
     for row in m.data.chunks(step).take(h) {
@@ -458,9 +580,15 @@ fn encode_jpeg(m: &msg::Image, quality: u8) -> Result<msg::CompressedImage, Stri
         }
     }
     let mut out = Vec::with_capacity(w * h / 4);
-    jpeg_encoder::Encoder::new(&mut out, quality).encode(&packed, w16, h16, color).map_err(|e| e.to_string())?;
+    jpeg_encoder::Encoder::new(&mut out, quality)
+        .encode(&packed, w16, h16, color)
+        .map_err(|e| e.to_string())?;
     let layout = if matches!(color, jpeg_encoder::ColorType::Rgb) { "rgb8" } else { "bgr8" };
-    Ok(msg::CompressedImage { header: m.header.clone(), format: format!("{layout}; jpeg compressed bgr8"), data: out })
+    Ok(msg::CompressedImage {
+        header: m.header.clone(),
+        format: format!("{layout}; jpeg compressed bgr8"),
+        data: out,
+    })
 }
 
 #[cfg(test)]
@@ -470,7 +598,15 @@ mod tests {
 
     fn image(encoding: &str, width: u32, height: u32, channels: u32, data: Vec<u8>) -> Sample {
         let header = msg::Header { stamp: msg::Time::from_nanos(1), frame_id: "camera".into() };
-        Sample::Image(msg::Image { header, height, width, encoding: encoding.into(), is_bigendian: 0, step: width * channels, data })
+        Sample::Image(msg::Image {
+            header,
+            height,
+            width,
+            encoding: encoding.into(),
+            is_bigendian: 0,
+            step: width * channels,
+            data,
+        })
     }
 
     #[test]
@@ -486,7 +622,12 @@ mod tests {
         r.record(5, Sample::Action([0.0; 7]));
         let summary = r.finish(&meta()).expect("finish");
         assert_eq!(summary.errors.len(), 2, "{:?}", summary.errors);
-        assert!(summary.errors.iter().any(|e| e.contains("mono16")) && summary.errors.iter().any(|e| e.contains("malformed")), "{:?}", summary.errors);
+        assert!(
+            summary.errors.iter().any(|e| e.contains("mono16"))
+                && summary.errors.iter().any(|e| e.contains("malformed")),
+            "{:?}",
+            summary.errors
+        );
         let episode = Episode::open(&path).expect("opens");
         assert_eq!(episode.meta.recording_errors, summary.errors);
         let e = episode.require_whole().expect_err("not whole");
@@ -495,7 +636,10 @@ mod tests {
         assert_eq!(frames.len(), 2);
         for (_, f) in frames {
             let px = &f.data[..3];
-            assert!(px[0].abs_diff(250) < 12 && px[1].abs_diff(120) < 12 && px[2].abs_diff(10) < 12, "{px:?}");
+            assert!(
+                px[0].abs_diff(250) < 12 && px[1].abs_diff(120) < 12 && px[2].abs_diff(10) < 12,
+                "{px:?}"
+            );
         }
     }
 
@@ -504,8 +648,16 @@ mod tests {
         let dir = tempfile::tempdir().expect("tempdir");
         let path = dir.path().join("e.mcap");
         // Room for small messages only: every frame is dropped, nothing else.
-        let r =
-            Recorder::start(&path, &meta(), RecordOptions { queue_bytes: 4096, image_format: ImageFormat::Raw, ..RecordOptions::default() }).expect("start");
+        let r = Recorder::start(
+            &path,
+            &meta(),
+            RecordOptions {
+                queue_bytes: 4096,
+                image_format: ImageFormat::Raw,
+                ..RecordOptions::default()
+            },
+        )
+        .expect("start");
         for t in 0..5 {
             r.record(t, image("rgb8", 64, 48, 3, vec![9; 64 * 48 * 3]));
             r.record(t, Sample::Action([0.0; 7]));

@@ -58,7 +58,11 @@ impl HomeMotion {
         let farthest = error.amax();
         let dq = error * APPROACH.min(self.speed_rad_s * period_s / farthest);
         let motion = kinematics::jacobian(q) * dq;
-        Action { delta_position_m: motion.fixed_rows::<3>(0).into(), delta_rotation_rad: motion.fixed_rows::<3>(3).into(), gripper: 0.0 }
+        Action {
+            delta_position_m: motion.fixed_rows::<3>(0).into(),
+            delta_rotation_rad: motion.fixed_rows::<3>(3).into(),
+            gripper: 0.0,
+        }
     }
 }
 
@@ -85,8 +89,12 @@ impl std::fmt::Display for Progress {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         match self {
             Progress::Arrived { after } => write!(f, "at home after {:.1} s", after.as_secs_f64()),
-            Progress::OnTheWay { remaining_rad, .. } if remaining_rad.is_nan() => write!(f, "returning to home: waiting for a joint state"),
-            Progress::OnTheWay { joint, remaining_rad } => write!(f, "returning to home: {joint} is {remaining_rad:.3} rad away"),
+            Progress::OnTheWay { remaining_rad, .. } if remaining_rad.is_nan() => {
+                write!(f, "returning to home: waiting for a joint state")
+            }
+            Progress::OnTheWay { joint, remaining_rad } => {
+                write!(f, "returning to home: {joint} is {remaining_rad:.3} rad away")
+            }
         }
     }
 }
@@ -104,15 +112,28 @@ pub struct Homing {
 
 impl Homing {
     pub fn start(motion: &HomeMotion, now: Instant) -> Homing {
-        Homing { motion: motion.clone(), started: now, last: now, closest_rad: f64::INFINITY, without_progress: Duration::ZERO }
+        Homing {
+            motion: motion.clone(),
+            started: now,
+            last: now,
+            closest_rad: f64::INFINITY,
+            without_progress: Duration::ZERO,
+        }
     }
 
     /// After the step at `now`, with the arm's joints then (`None` before the first joint state)
     /// and whether the step moved (no hold).
-    pub fn watch(&mut self, now: Instant, q: Option<&[f64; 6]>, moved: bool) -> Result<Progress, HomingError> {
+    pub fn watch(
+        &mut self,
+        now: Instant,
+        q: Option<&[f64; 6]>,
+        moved: bool,
+    ) -> Result<Progress, HomingError> {
         let since = now.saturating_duration_since(self.last);
         self.last = now;
-        let Some(q) = q else { return Ok(Progress::OnTheWay { joint: JOINT_NAMES[0], remaining_rad: f64::NAN }) };
+        let Some(q) = q else {
+            return Ok(Progress::OnTheWay { joint: JOINT_NAMES[0], remaining_rad: f64::NAN });
+        };
         let (i, remaining_rad) = self.motion.farthest(q);
         if self.motion.arrived(q) {
             return Ok(Progress::Arrived { after: now.saturating_duration_since(self.started) });
@@ -137,7 +158,11 @@ mod tests {
 
     fn motion() -> HomeMotion {
         use std::f64::consts::{FRAC_PI_2, PI};
-        HomeMotion { target_rad: [PI, -FRAC_PI_2, FRAC_PI_2, -FRAC_PI_2, -FRAC_PI_2, 0.0], speed_rad_s: 0.2, tolerance_rad: 0.005 }
+        HomeMotion {
+            target_rad: [PI, -FRAC_PI_2, FRAC_PI_2, -FRAC_PI_2, -FRAC_PI_2, 0.0],
+            speed_rad_s: 0.2,
+            tolerance_rad: 0.005,
+        }
     }
 
     /// Steps the filtered command in joint space, as a perfect arm would, from `q`.
@@ -160,19 +185,31 @@ mod tests {
 
     #[test]
     fn through_the_safety_filter_the_arm_goes_home_in_a_straight_joint_line_at_the_speed_limit() {
-        let filter = SafetyFilter::new(test_limits(), Workspace { min_m: [-2.0; 3], max_m: [2.0; 3], tool_length_m: 0.0 }, Horizon::ONE_PERIOD);
+        let filter = SafetyFilter::new(
+            test_limits(),
+            Workspace { min_m: [-2.0; 3], max_m: [2.0; 3], tool_length_m: 0.0 },
+            Horizon::ONE_PERIOD,
+        );
         let home = motion().target_rad;
-        let start = [home[0] - 0.4, home[1] + 0.2, home[2] - 0.3, home[3] + 0.1, home[4], home[5] + 0.25];
+        let start =
+            [home[0] - 0.4, home[1] + 0.2, home[2] - 0.3, home[3] + 0.1, home[4], home[5] + 0.25];
         let mut q = start;
         let period = 0.1;
         // Midway the arm is on the straight line between start and home.
         drive(&mut q, &filter, period, 5);
-        let done: Vec<f64> = (0..6).map(|i| (q[i] - start[i]) / (home[i] - start[i])).filter(|f| f.is_finite()).collect();
-        let spread = done.iter().cloned().fold(f64::NEG_INFINITY, f64::max) - done.iter().cloned().fold(f64::INFINITY, f64::min);
+        let done: Vec<f64> = (0..6)
+            .map(|i| (q[i] - start[i]) / (home[i] - start[i]))
+            .filter(|f| f.is_finite())
+            .collect();
+        let spread = done.iter().cloned().fold(f64::NEG_INFINITY, f64::max)
+            - done.iter().cloned().fold(f64::INFINITY, f64::min);
         assert!(spread < 0.02, "joints are at different shares of their way home, {done:?}: not a straight line in joint space");
         let (steps, fastest) = drive(&mut q, &filter, period, 200);
         assert!(motion().arrived(&q), "not home after 200 steps: {q:?}");
-        assert!(fastest <= 0.2 + 1e-3, "a joint moved at {fastest} rad/s, above the homing speed 0.2");
+        assert!(
+            fastest <= 0.2 + 1e-3,
+            "a joint moved at {fastest} rad/s, above the homing speed 0.2"
+        );
         // 0.4 rad at 0.2 rad/s is 2 s at least, and the approach adds a few periods.
         let seconds = (steps + 5) as f64 * period;
         assert!((2.0..4.0).contains(&seconds), "home in {seconds} s; expected a little over 2");
@@ -184,18 +221,32 @@ mod tests {
         let a = m.action(&m.target_rad, 0.1);
         assert_eq!((a.delta_position_m.norm(), a.delta_rotation_rad.norm()), (0.0, 0.0));
         let t0 = Instant::now();
-        let away = [m.target_rad[0] - 0.3, m.target_rad[1], m.target_rad[2], m.target_rad[3], m.target_rad[4], m.target_rad[5]];
+        let away = [
+            m.target_rad[0] - 0.3,
+            m.target_rad[1],
+            m.target_rad[2],
+            m.target_rad[3],
+            m.target_rad[4],
+            m.target_rad[5],
+        ];
         let mut h = Homing::start(&m, t0);
         // Held (an emergency stop) for a minute: waiting, not stalled.
         for s in 1..=600 {
-            let p = h.watch(t0 + Duration::from_millis(100 * s), Some(&away), false).expect("a held arm is not stalled");
+            let p = h
+                .watch(t0 + Duration::from_millis(100 * s), Some(&away), false)
+                .expect("a held arm is not stalled");
             assert!(matches!(p, Progress::OnTheWay { joint: "shoulder_pan_joint", .. }), "{p:?}");
         }
         // Moving but not getting closer: a stall after 3 s, naming the joint.
-        let e = (601..=700).find_map(|s| h.watch(t0 + Duration::from_millis(100 * s), Some(&away), true).err()).expect("a stall");
+        let e = (601..=700)
+            .find_map(|s| h.watch(t0 + Duration::from_millis(100 * s), Some(&away), true).err())
+            .expect("a stall");
         assert!(e.to_string().contains("shoulder_pan_joint is 0.300 rad"), "{e}");
         let mut h = Homing::start(&m, t0);
-        assert_eq!(h.watch(t0 + Duration::from_secs(2), Some(&m.target_rad), true), Ok(Progress::Arrived { after: Duration::from_secs(2) }));
+        assert_eq!(
+            h.watch(t0 + Duration::from_secs(2), Some(&m.target_rad), true),
+            Ok(Progress::Arrived { after: Duration::from_secs(2) })
+        );
         // A joint that is not a number is not home, and its step is one the filter refuses.
         let mut nan = m.target_rad;
         nan[4] = f64::NAN;

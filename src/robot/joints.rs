@@ -45,10 +45,15 @@ impl JointMap {
     /// knuckle by name, the other joints its driver publishes (the mimic joints) left alone.
     pub fn read_gripper(&self, msg: &JointState) -> Result<f64, JointError> {
         if msg.name.len() != msg.position.len() {
-            return Err(JointError::Lengths { names: msg.name.len(), positions: msg.position.len() });
+            return Err(JointError::Lengths {
+                names: msg.name.len(),
+                positions: msg.position.len(),
+            });
         }
-        let mut knuckles = msg.name.iter().zip(&msg.position).filter(|(n, _)| **n == self.gripper_joint);
-        let (_, &value) = knuckles.next().ok_or_else(|| JointError::NoKnuckle(self.gripper_joint.clone()))?;
+        let mut knuckles =
+            msg.name.iter().zip(&msg.position).filter(|(n, _)| **n == self.gripper_joint);
+        let (_, &value) =
+            knuckles.next().ok_or_else(|| JointError::NoKnuckle(self.gripper_joint.clone()))?;
         if knuckles.next().is_some() {
             return Err(JointError::Duplicate(self.gripper_joint.clone()));
         }
@@ -60,7 +65,10 @@ impl JointMap {
 
     pub fn read(&self, msg: &JointState) -> Result<JointReading, JointError> {
         if msg.name.len() != msg.position.len() {
-            return Err(JointError::Lengths { names: msg.name.len(), positions: msg.position.len() });
+            return Err(JointError::Lengths {
+                names: msg.name.len(),
+                positions: msg.position.len(),
+            });
         }
         let mut arm: [Option<f64>; 6] = [None; 6];
         let mut gripper = None;
@@ -77,7 +85,9 @@ impl JointMap {
             }
             match slot {
                 Some(k) => arm[k] = Some(value),
-                None if *name == self.gripper_joint => gripper = Some((value / self.gripper_closed_rad).clamp(0.0, 1.0)),
+                None if *name == self.gripper_joint => {
+                    gripper = Some((value / self.gripper_closed_rad).clamp(0.0, 1.0))
+                }
                 None => {}
             }
         }
@@ -94,18 +104,34 @@ mod tests {
     use super::*;
 
     fn map() -> JointMap {
-        JointMap { gripper_joint: "robotiq_85_left_knuckle_joint".into(), gripper_closed_rad: 0.7929, ignored: vec![] }
+        JointMap {
+            gripper_joint: "robotiq_85_left_knuckle_joint".into(),
+            gripper_closed_rad: 0.7929,
+            ignored: vec![],
+        }
     }
 
     fn msg(names: &[&str], positions: &[f64]) -> JointState {
-        JointState { name: names.iter().map(|s| s.to_string()).collect(), position: positions.to_vec(), ..Default::default() }
+        JointState {
+            name: names.iter().map(|s| s.to_string()).collect(),
+            position: positions.to_vec(),
+            ..Default::default()
+        }
     }
 
     #[test]
     #[allow(clippy::float_cmp)] // positions are copied, not computed: exact equality is the point
     fn shuffled_order_is_read_by_name() {
         let m = msg(
-            &["elbow_joint", "robotiq_85_left_knuckle_joint", "shoulder_lift_joint", "shoulder_pan_joint", "wrist_1_joint", "wrist_2_joint", "wrist_3_joint"],
+            &[
+                "elbow_joint",
+                "robotiq_85_left_knuckle_joint",
+                "shoulder_lift_joint",
+                "shoulder_pan_joint",
+                "wrist_1_joint",
+                "wrist_2_joint",
+                "wrist_3_joint",
+            ],
             &[3.0, 0.39645, 2.0, 1.0, 4.0, 5.0, 6.0],
         );
         let r = map().read(&m).expect("valid");
@@ -118,14 +144,29 @@ mod tests {
         let all = JOINT_NAMES;
         let mut names = all.to_vec();
         names[5] = "wrist_2_joint";
-        assert_eq!(map().read(&msg(&names, &[0.0; 6])), Err(JointError::Duplicate("wrist_2_joint".into())));
-        assert_eq!(map().read(&msg(&all[..5], &[0.0; 5])), Err(JointError::Missing("wrist_3_joint")));
+        assert_eq!(
+            map().read(&msg(&names, &[0.0; 6])),
+            Err(JointError::Duplicate("wrist_2_joint".into()))
+        );
+        assert_eq!(
+            map().read(&msg(&all[..5], &[0.0; 5])),
+            Err(JointError::Missing("wrist_3_joint"))
+        );
         let mut with_extra = all.to_vec();
         with_extra.push("finger_joint");
-        assert_eq!(map().read(&msg(&with_extra, &[0.0; 7])), Err(JointError::Unknown("finger_joint".into())));
+        assert_eq!(
+            map().read(&msg(&with_extra, &[0.0; 7])),
+            Err(JointError::Unknown("finger_joint".into()))
+        );
         let ignoring = JointMap { ignored: vec!["finger_joint".into()], ..map() };
         assert!(ignoring.read(&msg(&with_extra, &[0.0; 7])).is_ok());
-        assert!(matches!(map().read(&msg(&all, &[0.0, 0.0, f64::NAN, 0.0, 0.0, 0.0])), Err(JointError::NonFinite { .. })));
-        assert_eq!(map().read(&msg(&all, &[0.0; 5])), Err(JointError::Lengths { names: 6, positions: 5 }));
+        assert!(matches!(
+            map().read(&msg(&all, &[0.0, 0.0, f64::NAN, 0.0, 0.0, 0.0])),
+            Err(JointError::NonFinite { .. })
+        ));
+        assert_eq!(
+            map().read(&msg(&all, &[0.0; 5])),
+            Err(JointError::Lengths { names: 6, positions: 5 })
+        );
     }
 }

@@ -3,12 +3,21 @@
 //!
 //! Pure math on nalgebra types; knows nothing of messages or time.
 
-use nalgebra::{Isometry3, Matrix3, Matrix6, Rotation3, Translation3, UnitQuaternion, Vector3, Vector6};
+use nalgebra::{
+    Isometry3, Matrix3, Matrix6, Rotation3, Translation3, UnitQuaternion, Vector3, Vector6,
+};
 
 /// Universal Robots' published DH parameters for the UR5e (metres, radians).
 pub const UR5E_A: [f64; 6] = [0.0, -0.425, -0.3922, 0.0, 0.0, 0.0];
 pub const UR5E_D: [f64; 6] = [0.1625, 0.0, 0.0, 0.1333, 0.0997, 0.0996];
-pub const UR5E_ALPHA: [f64; 6] = [std::f64::consts::FRAC_PI_2, 0.0, 0.0, std::f64::consts::FRAC_PI_2, -std::f64::consts::FRAC_PI_2, 0.0];
+pub const UR5E_ALPHA: [f64; 6] = [
+    std::f64::consts::FRAC_PI_2,
+    0.0,
+    0.0,
+    std::f64::consts::FRAC_PI_2,
+    -std::f64::consts::FRAC_PI_2,
+    0.0,
+];
 
 /// One standard-DH link transform: Rz(θ) · Tz(d) · Tx(a) · Rx(α).
 fn dh(theta: f64, d: f64, a: f64, alpha: f64) -> Isometry3<f64> {
@@ -31,7 +40,12 @@ pub fn joint_frames(q: &[f64; 6]) -> [Isometry3<f64>; 7] {
 /// What the policy is told about the arm: the joints, the flange pose they give, the gripper.
 pub fn proprio(q: &[f64; 6], gripper: f64) -> crate::spaces::Proprio {
     let pose = forward(q);
-    crate::spaces::Proprio { joint_positions_rad: *q, ee_position_m: pose.translation.vector, base_from_ee: pose.rotation.to_rotation_matrix(), gripper }
+    crate::spaces::Proprio {
+        joint_positions_rad: *q,
+        ee_position_m: pose.translation.vector,
+        base_from_ee: pose.rotation.to_rotation_matrix(),
+        gripper,
+    }
 }
 
 /// Pose of `tool0` in `base`.
@@ -58,7 +72,9 @@ pub fn jacobian(q: &[f64; 6]) -> Matrix6<f64> {
 /// shoulder pan axis in the arm's plane. det J = sin q3 · sin q5 · a2 · a3 · this, so the elbow
 /// (q3), the wrist (q5) and this are the UR5e's three singularities.
 pub fn shoulder_singularity_distance(q: &[f64; 6]) -> f64 {
-    UR5E_A[1] * q[1].cos() + UR5E_A[2] * (q[1] + q[2]).cos() + UR5E_D[4] * (q[1] + q[2] + q[3]).sin()
+    UR5E_A[1] * q[1].cos()
+        + UR5E_A[2] * (q[1] + q[2]).cos()
+        + UR5E_D[4] * (q[1] + q[2] + q[3]).sin()
 }
 
 /// Joint velocities that best produce the end-effector `twist` (linear; angular, base frame),
@@ -84,7 +100,10 @@ mod tests {
         // points along -y.
         let t = forward(&[0.0; 6]);
         let p = t.translation.vector;
-        assert!((p - Vector3::new(-0.425 - 0.3922, -(0.1333 + 0.0996), 0.1625 - 0.0997)).norm() < 1e-12, "{p}");
+        assert!(
+            (p - Vector3::new(-0.425 - 0.3922, -(0.1333 + 0.0996), 0.1625 - 0.0997)).norm() < 1e-12,
+            "{p}"
+        );
         let tool_z = t.rotation * Vector3::z();
         assert!((tool_z - Vector3::new(0.0, -1.0, 0.0)).norm() < 1e-12, "{tool_z}");
     }
@@ -95,7 +114,10 @@ mod tests {
         // the base, the wrist d1 + |a2| + |a3| above it.
         let f = joint_frames(&[0.0, -std::f64::consts::FRAC_PI_2, 0.0, 0.0, 0.0, 0.0]);
         assert!((f[2].translation.vector - Vector3::new(0.0, 0.0, 0.1625 + 0.425)).norm() < 1e-12);
-        assert!((f[3].translation.vector - Vector3::new(0.0, 0.0, 0.1625 + 0.425 + 0.3922)).norm() < 1e-12);
+        assert!(
+            (f[3].translation.vector - Vector3::new(0.0, 0.0, 0.1625 + 0.425 + 0.3922)).norm()
+                < 1e-12
+        );
     }
 
     #[test]
@@ -120,7 +142,8 @@ mod tests {
         let mut rng = crate::rng::Rng::new(7);
         for _ in 0..50 {
             let q: [f64; 6] = std::array::from_fn(|_| rng.around(0.0, 3.0));
-            let factored = q[2].sin() * q[4].sin() * UR5E_A[1] * UR5E_A[2] * shoulder_singularity_distance(&q);
+            let factored =
+                q[2].sin() * q[4].sin() * UR5E_A[1] * UR5E_A[2] * shoulder_singularity_distance(&q);
             let det = jacobian(&q).determinant();
             assert!((det - factored).abs() < 1e-12, "{q:?}: det {det} vs {factored}");
         }

@@ -134,7 +134,11 @@ impl SafeCommand {
 
     /// Whether the command moves nothing (every velocity exactly zero, as a hold sends).
     pub fn is_zero(&self) -> bool {
-        self.linear_m_s.iter().chain(&self.angular_rad_s).chain(&self.joint_velocities_rad_s).all(|v| *v == 0.0)
+        self.linear_m_s
+            .iter()
+            .chain(&self.angular_rad_s)
+            .chain(&self.joint_velocities_rad_s)
+            .all(|v| *v == 0.0)
     }
 }
 
@@ -179,12 +183,24 @@ pub struct SafetyFilter {
 
 impl SafetyFilter {
     pub fn new(limits: Limits, workspace: Workspace, horizon: Horizon) -> Self {
-        let horizon = Horizon { reach_s: if horizon.reach_s.is_finite() && horizon.reach_s > 0.0 { horizon.reach_s } else { 0.0 }, ..horizon };
+        let horizon = Horizon {
+            reach_s: if horizon.reach_s.is_finite() && horizon.reach_s > 0.0 {
+                horizon.reach_s
+            } else {
+                0.0
+            },
+            ..horizon
+        };
         SafetyFilter { limits, workspace, horizon }
     }
 
     /// Bound `action` (a pose delta over `period_s`) for a robot at joint positions `q`.
-    pub fn filter(&self, action: &Action, q: &[f64; 6], period_s: f64) -> Result<SafeCommand, StopReason> {
+    pub fn filter(
+        &self,
+        action: &Action,
+        q: &[f64; 6],
+        period_s: f64,
+    ) -> Result<SafeCommand, StopReason> {
         if action.to_vector().iter().any(|x| !x.is_finite()) || !action.gripper.is_finite() {
             return Err(StopReason::NonFiniteAction);
         }
@@ -206,7 +222,8 @@ impl SafetyFilter {
 
         let pose = kinematics::forward(q);
         let p = pose.translation.vector;
-        let into_box = |x: Vector3<f64>| x.zip_zip_map(&self.lo(), &self.hi(), |x, a, b| x.clamp(a, b));
+        let into_box =
+            |x: Vector3<f64>| x.zip_zip_map(&self.lo(), &self.hi(), |x, a, b| x.clamp(a, b));
         // To first order, where the command takes the arm before it comes to rest: the motion
         // into a face is taken out, so the arm slides along it (the exact check comes last).
         let reach_s = self.horizon.reach_s.max(period_s);
@@ -233,7 +250,8 @@ impl SafetyFilter {
         let twist = Vector6::new(v.x, v.y, v.z, w.x, w.y, w.z);
         let mut qd = kinematics::dls_joint_velocities(q, &twist, l.ik_damping);
         let mut scale = 1.0f64;
-        let speed_ratio = (0..6).map(|i| qd[i].abs() / l.joint_speed_max_rad_s[i]).fold(0.0, f64::max);
+        let speed_ratio =
+            (0..6).map(|i| qd[i].abs() / l.joint_speed_max_rad_s[i]).fold(0.0, f64::max);
         if speed_ratio > 1.0 {
             scale /= speed_ratio;
             clamps.joint_speed = true;
@@ -270,7 +288,10 @@ impl SafetyFilter {
                 _ => clamps.singularity = true,
             }
         }
-        let target_in_base = Isometry3::from_parts(Translation3::from(p + v * period_s), UnitQuaternion::from_scaled_axis(w * period_s) * pose.rotation);
+        let target_in_base = Isometry3::from_parts(
+            Translation3::from(p + v * period_s),
+            UnitQuaternion::from_scaled_axis(w * period_s) * pose.rotation,
+        );
         Ok(SafeCommand {
             linear_m_s: v,
             angular_rad_s: w,
@@ -291,10 +312,14 @@ impl SafetyFilter {
 
     /// How far the flange at `flange` (with its joints `q`) is past each limit.
     fn excess(&self, q: &[f64; 6], flange: &Isometry3<f64>) -> Excess {
-        let outside = |x: Vector3<f64>| (x - x.zip_zip_map(&self.lo(), &self.hi(), |x, a, b| x.clamp(a, b))).norm();
+        let outside = |x: Vector3<f64>| {
+            (x - x.zip_zip_map(&self.lo(), &self.hi(), |x, a, b| x.clamp(a, b))).norm()
+        };
         let tip = flange * Point3::new(0.0, 0.0, self.workspace.tool_length_m);
         let l = &self.limits;
-        let joint_rad = (0..6).map(|i| (l.joint_min_rad[i] - q[i]).max(q[i] - l.joint_max_rad[i])).fold(f64::NEG_INFINITY, f64::max);
+        let joint_rad = (0..6)
+            .map(|i| (l.joint_min_rad[i] - q[i]).max(q[i] - l.joint_max_rad[i]))
+            .fold(f64::NEG_INFINITY, f64::max);
         let band = l.singularity_margin_rad.sin();
         Excess {
             flange_m: outside(flange.translation.vector),
@@ -302,13 +327,22 @@ impl SafetyFilter {
             joint_rad,
             elbow: band - q[2].sin().abs(),
             wrist: band - q[4].sin().abs(),
-            shoulder_m: l.shoulder_singularity_margin_m - kinematics::shoulder_singularity_distance(q).abs(),
+            shoulder_m: l.shoulder_singularity_margin_m
+                - kinematics::shoulder_singularity_distance(q).abs(),
         }
     }
 
     /// The realised motion of the command (`qd`, or the twist `v`, `w`) at travel `t` in
     /// `[0, reach_s]`: the joints and the flange.
-    fn realised_at(&self, q: &[f64; 6], qd: &[f64; 6], v: &Vector3<f64>, w: &Vector3<f64>, t: f64, joints: &TwistJoints) -> ([f64; 6], Isometry3<f64>) {
+    fn realised_at(
+        &self,
+        q: &[f64; 6],
+        qd: &[f64; 6],
+        v: &Vector3<f64>,
+        w: &Vector3<f64>,
+        t: f64,
+        joints: &TwistJoints,
+    ) -> ([f64; 6], Isometry3<f64>) {
         match self.horizon.realised {
             Realised::JointLine => {
                 let qt: [f64; 6] = std::array::from_fn(|i| q[i] + qd[i] * t);
@@ -316,8 +350,10 @@ impl SafetyFilter {
             }
             Realised::Twist => {
                 let start = kinematics::forward(q);
-                let flange =
-                    Isometry3::from_parts(Translation3::from(start.translation.vector + v * t), UnitQuaternion::from_scaled_axis(w * t) * start.rotation);
+                let flange = Isometry3::from_parts(
+                    Translation3::from(start.translation.vector + v * t),
+                    UnitQuaternion::from_scaled_axis(w * t) * start.rotation,
+                );
                 (joints.at(t), flange)
             }
         }
@@ -326,14 +362,23 @@ impl SafetyFilter {
     /// The largest share (0…1) of the command's motion over the horizon that stays within the
     /// limits, and the limit that ended it (an index into [`Excess::as_array`]). The share of a
     /// command is the same share of its motion: the path is the same, travelled more slowly.
-    fn safe_share(&self, q: &[f64; 6], qd: &[f64; 6], v: &Vector3<f64>, w: &Vector3<f64>, reach_s: f64) -> (f64, Option<usize>) {
+    fn safe_share(
+        &self,
+        q: &[f64; 6],
+        qd: &[f64; 6],
+        v: &Vector3<f64>,
+        w: &Vector3<f64>,
+        reach_s: f64,
+    ) -> (f64, Option<usize>) {
         let fastest = qd.iter().fold(0.0f64, |m, x| m.max(x.abs())) * reach_s;
         if fastest == 0.0 && v.norm() == 0.0 && w.norm() == 0.0 {
             return (1.0, None);
         }
         let samples = ((fastest / SAMPLE_RAD).ceil() as usize).clamp(8, MAX_SAMPLES);
         let joints = match self.horizon.realised {
-            Realised::Twist => TwistJoints::integrate(q, v, w, reach_s, samples, self.limits.ik_damping),
+            Realised::Twist => {
+                TwistJoints::integrate(q, v, w, reach_s, samples, self.limits.ik_damping)
+            }
             Realised::JointLine => TwistJoints::default(),
         };
         let start = self.excess(q, &kinematics::forward(q));
@@ -378,7 +423,14 @@ struct TwistJoints {
 }
 
 impl TwistJoints {
-    fn integrate(q: &[f64; 6], v: &Vector3<f64>, w: &Vector3<f64>, reach_s: f64, steps: usize, damping: f64) -> TwistJoints {
+    fn integrate(
+        q: &[f64; 6],
+        v: &Vector3<f64>,
+        w: &Vector3<f64>,
+        reach_s: f64,
+        steps: usize,
+        damping: f64,
+    ) -> TwistJoints {
         let twist = Vector6::new(v.x, v.y, v.z, w.x, w.y, w.z);
         let dt = reach_s / steps as f64;
         let mut nodes = Vec::with_capacity(steps + 1);
@@ -425,11 +477,19 @@ mod tests {
     const Q: [f64; 6] = [0.0, -1.57, 1.57, -1.57, -1.57, 0.0];
 
     fn filter() -> SafetyFilter {
-        SafetyFilter::new(test_limits(), Workspace { min_m: [-1.0, -1.0, 0.05], max_m: [1.0, 1.0, 1.0], tool_length_m: 0.0 }, Horizon::ONE_PERIOD)
+        SafetyFilter::new(
+            test_limits(),
+            Workspace { min_m: [-1.0, -1.0, 0.05], max_m: [1.0, 1.0, 1.0], tool_length_m: 0.0 },
+            Horizon::ONE_PERIOD,
+        )
     }
 
     fn action(dx: f64, dy: f64, dz: f64) -> Action {
-        Action { delta_position_m: Vector3::new(dx, dy, dz), delta_rotation_rad: Vector3::zeros(), gripper: 0.5 }
+        Action {
+            delta_position_m: Vector3::new(dx, dy, dz),
+            delta_rotation_rad: Vector3::zeros(),
+            gripper: 0.5,
+        }
     }
 
     #[test]
@@ -454,22 +514,36 @@ mod tests {
     #[test]
     fn workspace_clamps_at_the_boundary() {
         let z = kinematics::forward(&Q).translation.z;
-        let f = SafetyFilter::new(test_limits(), Workspace { min_m: [-1.0, -1.0, z - 0.01], max_m: [1.0, 1.0, 1.0], tool_length_m: 0.0 }, Horizon::ONE_PERIOD);
+        let f = SafetyFilter::new(
+            test_limits(),
+            Workspace { min_m: [-1.0, -1.0, z - 0.01], max_m: [1.0, 1.0, 1.0], tool_length_m: 0.0 },
+            Horizon::ONE_PERIOD,
+        );
         let c = f.filter(&action(0.0, 0.0, -0.02), &Q, 0.1).expect("finite");
         assert!(c.clamps.workspace);
-        assert!((c.target_in_base.translation.z - (z - 0.01)).abs() < 1e-9, "stops on the boundary");
+        assert!(
+            (c.target_in_base.translation.z - (z - 0.01)).abs() < 1e-9,
+            "stops on the boundary"
+        );
     }
 
     #[test]
     fn a_command_that_coasts_is_stopped_where_its_coasting_ends() {
         let z = kinematics::forward(&Q).translation.z;
-        let ws = Workspace { min_m: [-1.0, -1.0, z - 0.01], max_m: [1.0, 1.0, 1.0], tool_length_m: 0.0 };
+        let ws =
+            Workspace { min_m: [-1.0, -1.0, z - 0.01], max_m: [1.0, 1.0, 1.0], tool_length_m: 0.0 };
         // 1 cm of room below; 2 cm asked for in one period. One period of motion may use all of
         // the room; a command that travels 1.5 periods (a trajectory's ramp) two thirds of it.
-        let once = SafetyFilter::new(test_limits(), ws.clone(), Horizon::ONE_PERIOD).filter(&action(0.0, 0.0, -0.02), &Q, 0.1).expect("finite");
-        let coasting = SafetyFilter::new(test_limits(), ws, Horizon { realised: Realised::Twist, reach_s: 0.15 })
+        let once = SafetyFilter::new(test_limits(), ws.clone(), Horizon::ONE_PERIOD)
             .filter(&action(0.0, 0.0, -0.02), &Q, 0.1)
             .expect("finite");
+        let coasting = SafetyFilter::new(
+            test_limits(),
+            ws,
+            Horizon { realised: Realised::Twist, reach_s: 0.15 },
+        )
+        .filter(&action(0.0, 0.0, -0.02), &Q, 0.1)
+        .expect("finite");
         assert!((once.linear_m_s.z + 0.1).abs() < 1e-9, "{:?}", once.linear_m_s);
         assert!((coasting.linear_m_s.z * 0.15 + 0.01).abs() < 1e-9, "{:?}", coasting.linear_m_s);
         assert!(coasting.clamps.workspace);
@@ -481,12 +555,23 @@ mod tests {
         let pose = kinematics::forward(&Q);
         let tip_z = (pose * nalgebra::Point3::new(0.0, 0.0, 0.16)).z;
         assert!(tip_z < pose.translation.z - 0.15, "the tool should point down at Q");
-        let f =
-            SafetyFilter::new(test_limits(), Workspace { min_m: [-1.0, -1.0, tip_z - 0.01], max_m: [1.0, 1.0, 1.0], tool_length_m: 0.16 }, Horizon::ONE_PERIOD);
+        let f = SafetyFilter::new(
+            test_limits(),
+            Workspace {
+                min_m: [-1.0, -1.0, tip_z - 0.01],
+                max_m: [1.0, 1.0, 1.0],
+                tool_length_m: 0.16,
+            },
+            Horizon::ONE_PERIOD,
+        );
         let c = f.filter(&action(0.0, 0.0, -0.02), &Q, 0.1).expect("finite");
         assert!(c.clamps.workspace);
         let tip_next = (c.target_in_base * nalgebra::Point3::new(0.0, 0.0, 0.16)).z;
-        assert!((tip_next - (tip_z - 0.01)).abs() < 1e-9, "the tip stops on the floor: {tip_next} vs {}", tip_z - 0.01);
+        assert!(
+            (tip_next - (tip_z - 0.01)).abs() < 1e-9,
+            "the tip stops on the floor: {tip_next} vs {}",
+            tip_z - 0.01
+        );
         // Sideways motion along the floor is still allowed.
         let c = f.filter(&action(0.01, 0.0, -0.02), &Q, 0.1).expect("finite");
         assert!((c.linear_m_s.x - 0.1).abs() < 1e-9, "{}", c.linear_m_s);
@@ -496,18 +581,32 @@ mod tests {
     fn returning_into_the_box_respects_the_speed_limit() {
         // The flange starts 20 cm above the box's top: the clamp pulls it down, at most 0.25 m/s.
         let z = kinematics::forward(&Q).translation.z;
-        let f = SafetyFilter::new(test_limits(), Workspace { min_m: [-1.0, -1.0, 0.0], max_m: [1.0, 1.0, z - 0.2], tool_length_m: 0.0 }, Horizon::ONE_PERIOD);
+        let f = SafetyFilter::new(
+            test_limits(),
+            Workspace { min_m: [-1.0, -1.0, 0.0], max_m: [1.0, 1.0, z - 0.2], tool_length_m: 0.0 },
+            Horizon::ONE_PERIOD,
+        );
         let c = f.filter(&action(0.0, 0.0, 0.0), &Q, 0.1).expect("finite");
         assert!(c.clamps.workspace);
-        assert!((c.linear_m_s.norm() - 0.25).abs() < 1e-9 && c.linear_m_s.z < 0.0, "{}", c.linear_m_s);
+        assert!(
+            (c.linear_m_s.norm() - 0.25).abs() < 1e-9 && c.linear_m_s.z < 0.0,
+            "{}",
+            c.linear_m_s
+        );
     }
 
     #[test]
     fn non_finite_input_stops() {
-        assert_eq!(filter().filter(&action(f64::NAN, 0.0, 0.0), &Q, 0.1), Err(StopReason::NonFiniteAction));
+        assert_eq!(
+            filter().filter(&action(f64::NAN, 0.0, 0.0), &Q, 0.1),
+            Err(StopReason::NonFiniteAction)
+        );
         let mut q = Q;
         q[3] = f64::INFINITY;
-        assert_eq!(filter().filter(&action(0.0, 0.0, 0.0), &q, 0.1), Err(StopReason::NonFiniteJoints));
+        assert_eq!(
+            filter().filter(&action(0.0, 0.0, 0.0), &q, 0.1),
+            Err(StopReason::NonFiniteJoints)
+        );
     }
 
     #[test]
@@ -516,7 +615,11 @@ mod tests {
         // Joint 1 (shoulder pan) may not go beyond 0.001 rad.
         limits.joint_max_rad[0] = 0.001;
         limits.joint_min_rad[0] = -0.001;
-        let f = SafetyFilter::new(limits, Workspace { min_m: [-2.0; 3], max_m: [2.0; 3], tool_length_m: 0.0 }, Horizon::ONE_PERIOD);
+        let f = SafetyFilter::new(
+            limits,
+            Workspace { min_m: [-2.0; 3], max_m: [2.0; 3], tool_length_m: 0.0 },
+            Horizon::ONE_PERIOD,
+        );
         // Moving sideways needs shoulder pan.
         let c = f.filter(&action(0.0, 0.02, 0.0), &Q, 0.1).expect("finite");
         assert!(c.clamps.joint_limit);
@@ -534,26 +637,48 @@ mod tests {
         let r = pose.rotation * Vector3::new(0.0, 0.0, 0.165);
         assert!(r.z.abs() < 1e-9, "the tool should be horizontal at q: {r}");
         let tip = pose.translation.vector + r;
-        let ws = Workspace { min_m: [-2.0, -2.0, tip.z - 0.0005], max_m: [2.0, 2.0, 2.0], tool_length_m: 0.165 };
+        let ws = Workspace {
+            min_m: [-2.0, -2.0, tip.z - 0.0005],
+            max_m: [2.0, 2.0, 2.0],
+            tool_length_m: 0.165,
+        };
         let swing = Vector3::z().cross(&r).normalize();
-        let a = Action { delta_position_m: Vector3::new(0.0, 0.025, 0.0), delta_rotation_rad: swing * 0.1, gripper: 0.0 };
-        for horizon in [Horizon::ONE_PERIOD, Horizon { realised: Realised::Twist, reach_s: 0.25 }, Horizon { realised: Realised::JointLine, reach_s: 0.5 }] {
+        let a = Action {
+            delta_position_m: Vector3::new(0.0, 0.025, 0.0),
+            delta_rotation_rad: swing * 0.1,
+            gripper: 0.0,
+        };
+        for horizon in [
+            Horizon::ONE_PERIOD,
+            Horizon { realised: Realised::Twist, reach_s: 0.25 },
+            Horizon { realised: Realised::JointLine, reach_s: 0.5 },
+        ] {
             let f = SafetyFilter::new(test_limits(), ws.clone(), horizon);
             let c = f.filter(&a, &q, 0.1).expect("finite");
             let reach = horizon.reach_s.max(0.1);
             for k in 0..=50 {
                 let t = reach * k as f64 / 50.0;
                 let flange = match horizon.realised {
-                    Realised::JointLine => kinematics::forward(&std::array::from_fn(|i| q[i] + c.joint_velocities_rad_s[i] * t)),
+                    Realised::JointLine => kinematics::forward(&std::array::from_fn(|i| {
+                        q[i] + c.joint_velocities_rad_s[i] * t
+                    })),
                     Realised::Twist => Isometry3::from_parts(
                         Translation3::from(pose.translation.vector + c.linear_m_s * t),
                         UnitQuaternion::from_scaled_axis(c.angular_rad_s * t) * pose.rotation,
                     ),
                 };
                 let z = (flange * Point3::new(0.0, 0.0, 0.165)).z;
-                assert!(z >= ws.min_m[2] - 2.0 * SLACK, "{horizon:?}: the tip is {:.2} mm under the table at {t:.3} s", (ws.min_m[2] - z) * 1e3);
+                assert!(
+                    z >= ws.min_m[2] - 2.0 * SLACK,
+                    "{horizon:?}: the tip is {:.2} mm under the table at {t:.3} s",
+                    (ws.min_m[2] - z) * 1e3
+                );
             }
-            assert!(c.linear_m_s.norm() > 0.01, "{horizon:?}: sliding sideways is still allowed, got {}", c.linear_m_s);
+            assert!(
+                c.linear_m_s.norm() > 0.01,
+                "{horizon:?}: sliding sideways is still allowed, got {}",
+                c.linear_m_s
+            );
         }
     }
 
@@ -571,12 +696,20 @@ mod tests {
             let a = action(rng.around(0.0, 0.03), rng.around(0.0, 0.03), rng.around(0.0, 0.03));
             let c = f.filter(&a, &q, 0.1).expect("finite");
             let elbow_end = q[2] + c.joint_velocities_rad_s[2] * 0.2;
-            assert!(elbow_end.sin().abs() >= q[2].sin().abs() - 2.0 * SLACK, "{a:?}: the elbow goes from {} to {elbow_end} rad", q[2]);
+            assert!(
+                elbow_end.sin().abs() >= q[2].sin().abs() - 2.0 * SLACK,
+                "{a:?}: the elbow goes from {} to {elbow_end} rad",
+                q[2]
+            );
         }
         // The push that bends the elbow (the twist of +0.3 rad/s on it alone) passes.
         let qd = Vector6::new(0.0, 0.0, 0.3, 0.0, 0.0, 0.0);
         let twist = kinematics::jacobian(&q) * qd * 0.1;
-        let bend = Action { delta_position_m: twist.fixed_rows::<3>(0).into(), delta_rotation_rad: twist.fixed_rows::<3>(3).into(), gripper: 0.0 };
+        let bend = Action {
+            delta_position_m: twist.fixed_rows::<3>(0).into(),
+            delta_rotation_rad: twist.fixed_rows::<3>(3).into(),
+            gripper: 0.0,
+        };
         let c = f.filter(&bend, &q, 0.1).expect("finite");
         assert!(c.joint_velocities_rad_s[2] > 0.1 && !c.clamps.singularity, "{c:?}");
     }

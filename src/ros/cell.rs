@@ -59,7 +59,11 @@ impl ExpertStep {
     }
 
     fn from_msg(m: &msg::Float64MultiArray) -> Result<ExpertStep, String> {
-        let values: [f64; 9] = m.data.as_slice().try_into().map_err(|_| format!("{} values, expected 9 ({EXPERT_LABEL})", m.data.len()))?;
+        let values: [f64; 9] = m
+            .data
+            .as_slice()
+            .try_into()
+            .map_err(|_| format!("{} values, expected 9 ({EXPERT_LABEL})", m.data.len()))?;
         let [scene, success, action @ ..] = values;
         let whole_scene = scene.is_finite() && scene >= 0.0 && scene.fract() == 0.0;
         if !(whole_scene && action.iter().all(|v| v.is_finite())) {
@@ -109,9 +113,15 @@ impl StandInFeed {
     pub fn poll(&mut self) {
         while let Ok(Some((m, _))) = self.scene.take() {
             match serde_json::from_str::<Scene>(&m.data) {
-                Ok(s) if self.newest_scene.as_ref().is_none_or(|n| s.number >= n.number) => self.newest_scene = Some(s),
+                Ok(s) if self.newest_scene.as_ref().is_none_or(|n| s.number >= n.number) => {
+                    self.newest_scene = Some(s)
+                }
                 Ok(_) => {}
-                Err(e) => self.log.warn("scene", Instant::now(), &format!("ignoring an unreadable {SCENE_TOPIC} message {:?}: {e}", m.data)),
+                Err(e) => self.log.warn(
+                    "scene",
+                    Instant::now(),
+                    &format!("ignoring an unreadable {SCENE_TOPIC} message {:?}: {e}", m.data),
+                ),
             }
         }
         while let Ok(Some((m, _))) = self.expert.take() {
@@ -122,7 +132,11 @@ impl StandInFeed {
                         self.latest = Some((self.arrived, step));
                     }
                 }
-                Err(e) => self.log.warn("expert", Instant::now(), &format!("ignoring a malformed {EXPERT_TOPIC} message: {e}")),
+                Err(e) => self.log.warn(
+                    "expert",
+                    Instant::now(),
+                    &format!("ignoring a malformed {EXPERT_TOPIC} message: {e}"),
+                ),
             }
         }
     }
@@ -145,7 +159,9 @@ impl StandInFeed {
 
     /// Ask the stand-in for the scene of `seed`; [`StandInFeed::scene`] says when it is there.
     pub fn request_reset(&mut self, seed: u64) -> Result<(), RosError> {
-        self.reset.publish(msg::UInt64 { data: seed }).map_err(|e| RosError::Setup(format!("publishing on {RESET_TOPIC}: {e}")))
+        self.reset
+            .publish(msg::UInt64 { data: seed })
+            .map_err(|e| RosError::Setup(format!("publishing on {RESET_TOPIC}: {e}")))
     }
 }
 
@@ -282,7 +298,11 @@ impl CellNode {
     }
 
     pub fn publish_image(&mut self, image: msg::Image, info: msg::CameraInfo) {
-        let r = self.image.publish(image).map_err(|e| e.to_string()).and_then(|_| self.info.publish(info).map_err(|e| e.to_string()));
+        let r = self
+            .image
+            .publish(image)
+            .map_err(|e| e.to_string())
+            .and_then(|_| self.info.publish(info).map_err(|e| e.to_string()));
         self.note_publish(r);
     }
 
@@ -315,7 +335,11 @@ impl CellNode {
 
     fn refuse(&mut self, key: &'static str, why: String) {
         self.rejected += 1;
-        self.log.warn(key, Instant::now(), &format!("refused a command, holding still instead: {why}"));
+        self.log.warn(
+            key,
+            Instant::now(),
+            &format!("refused a command, holding still instead: {why}"),
+        );
     }
 
     /// Everything that arrived since the last call. Bad commands are refused (counted and
@@ -351,7 +375,10 @@ impl CellNode {
                     inbox.motions.push((motion, Instant::now()));
                 }
                 Ok(None) => break,
-                Err(e) => self.refuse("joint-velocities-decode", format!("undecodable Float64MultiArray: {e}")),
+                Err(e) => self.refuse(
+                    "joint-velocities-decode",
+                    format!("undecodable Float64MultiArray: {e}"),
+                ),
             }
         }
         loop {
@@ -367,7 +394,9 @@ impl CellNode {
                     inbox.motions.push((motion, Instant::now()));
                 }
                 Ok(None) => break,
-                Err(e) => self.refuse("trajectory-decode", format!("undecodable JointTrajectory: {e}")),
+                Err(e) => {
+                    self.refuse("trajectory-decode", format!("undecodable JointTrajectory: {e}"))
+                }
             }
         }
         loop {
@@ -393,14 +422,18 @@ impl CellNode {
                     Err(why) => self.refuse("gripper", why),
                 },
                 Ok(None) => break,
-                Err(e) => self.refuse("gripper-decode", format!("undecodable Float64MultiArray: {e}")),
+                Err(e) => {
+                    self.refuse("gripper-decode", format!("undecodable Float64MultiArray: {e}"))
+                }
             }
         }
         while let Some(own) = &self.own {
             match own.reset.take() {
                 Ok(Some((m, _))) => inbox.reset_seed = Some(m.data),
                 Ok(None) => break,
-                Err(e) => self.refuse("reset-decode", format!("undecodable UInt64 on {RESET_TOPIC}: {e}")),
+                Err(e) => {
+                    self.refuse("reset-decode", format!("undecodable UInt64 on {RESET_TOPIC}: {e}"))
+                }
             }
         }
         inbox
@@ -435,7 +468,8 @@ fn check_pose(m: &msg::PoseStamped) -> Result<nalgebra::Isometry3<f64>, String> 
     if (norm - 1.0).abs() > 1e-3 {
         return Err(format!("the orientation's quaternion has norm {norm}, expected 1"));
     }
-    let rotation = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(q.w, q.x, q.y, q.z));
+    let rotation =
+        nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(q.w, q.x, q.y, q.z));
     Ok(nalgebra::Isometry3::from_parts(nalgebra::Translation3::new(p.x, p.y, p.z), rotation))
 }
 
@@ -447,13 +481,20 @@ fn check_trajectory(m: &msg::JointTrajectory) -> Result<Vec<TrajectoryPoint>, St
     let order: Vec<usize> = JOINT_NAMES
         .iter()
         .map(|j| match m.joint_names.iter().filter(|n| n == j).count() {
-            1 => m.joint_names.iter().position(|n| n == j).ok_or_else(|| format!("trajectory lacks joint {j}")),
+            1 => m
+                .joint_names
+                .iter()
+                .position(|n| n == j)
+                .ok_or_else(|| format!("trajectory lacks joint {j}")),
             0 => Err(format!("trajectory lacks joint {j}")),
             _ => Err(format!("trajectory names joint {j} twice")),
         })
         .collect::<Result<_, _>>()?;
     if m.joint_names.len() != 6 {
-        return Err(format!("trajectory names {} joints, expected the six UR joints", m.joint_names.len()));
+        return Err(format!(
+            "trajectory names {} joints, expected the six UR joints",
+            m.joint_names.len()
+        ));
     }
     if m.points.is_empty() {
         return Err("trajectory has no points".into());
@@ -465,11 +506,15 @@ fn check_trajectory(m: &msg::JointTrajectory) -> Result<Vec<TrajectoryPoint>, St
         .map(|(k, p)| {
             let t = p.time_from_start.as_secs_f64();
             if !(t > last_t || (k == 0 && t >= 0.0)) {
-                return Err(format!("trajectory point {k} at {t} s does not come after the one before"));
+                return Err(format!(
+                    "trajectory point {k} at {t} s does not come after the one before"
+                ));
             }
             last_t = t;
-            let velocities = finite_array::<6>(&p.velocities, &format!("trajectory point {k} velocities"))?;
-            let positions = finite_array::<6>(&p.positions, &format!("trajectory point {k} positions"))?;
+            let velocities =
+                finite_array::<6>(&p.velocities, &format!("trajectory point {k} velocities"))?;
+            let positions =
+                finite_array::<6>(&p.positions, &format!("trajectory point {k} positions"))?;
             Ok(TrajectoryPoint {
                 time_from_start_s: t,
                 positions: std::array::from_fn(|i| positions[order[i]]),
@@ -480,7 +525,8 @@ fn check_trajectory(m: &msg::JointTrajectory) -> Result<Vec<TrajectoryPoint>, St
 }
 
 fn finite_array<const N: usize>(data: &[f64], what: &str) -> Result<[f64; N], String> {
-    let v: [f64; N] = data.try_into().map_err(|_| format!("{what} has {} values, expected {N}", data.len()))?;
+    let v: [f64; N] =
+        data.try_into().map_err(|_| format!("{what} has {} values, expected {N}", data.len()))?;
     if v.iter().any(|x| !x.is_finite()) {
         return Err(format!("non-finite {what} {v:?}"));
     }
@@ -493,7 +539,8 @@ mod tests {
 
     #[test]
     fn expert_steps_round_trip_and_malformed_ones_are_named() {
-        let step = ExpertStep { scene: 3, success: true, action: [0.01, -0.02, 0.0, 0.0, 0.0, 0.1, 1.0] };
+        let step =
+            ExpertStep { scene: 3, success: true, action: [0.01, -0.02, 0.0, 0.0, 0.0, 0.1, 1.0] };
         assert_eq!(ExpertStep::from_msg(&step.to_msg()), Ok(step.clone()));
         let mut short = step.to_msg();
         short.data.pop();
@@ -515,9 +562,16 @@ mod tests {
         t.twist.linear.y = f64::NAN;
         assert!(check_twist(&t).expect_err("nan").contains("non-finite"));
         t.twist.linear.y = 0.1;
-        assert_eq!(check_twist(&t), Ok(Motion::Twist { linear: [0.0, 0.1, 0.0], angular: [0.0; 3] }));
-        assert!(finite_array::<6>(&[0.0; 5], "joint velocity command").expect_err("short").contains("5 values, expected 6"));
-        assert!(finite_array::<1>(&[f64::INFINITY], "gripper command").expect_err("inf").contains("non-finite"));
+        assert_eq!(
+            check_twist(&t),
+            Ok(Motion::Twist { linear: [0.0, 0.1, 0.0], angular: [0.0; 3] })
+        );
+        assert!(finite_array::<6>(&[0.0; 5], "joint velocity command")
+            .expect_err("short")
+            .contains("5 values, expected 6"));
+        assert!(finite_array::<1>(&[f64::INFINITY], "gripper command")
+            .expect_err("inf")
+            .contains("non-finite"));
     }
 
     #[test]
@@ -558,6 +612,8 @@ mod tests {
         // Position-commanded joints need positions: a trajectory of velocities alone is refused.
         let mut bad = t;
         bad.points[1].positions.clear();
-        assert!(check_trajectory(&bad).expect_err("no positions").contains("positions has 0 values"));
+        assert!(check_trajectory(&bad)
+            .expect_err("no positions")
+            .contains("positions has 0 values"));
     }
 }

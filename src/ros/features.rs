@@ -16,7 +16,9 @@ use std::time::{Duration, Instant};
 
 use crossbeam_channel::{Receiver, Sender};
 
-use super::{advertise, new_node, subscribe, subscription_qos, ImageLimits, Latest, RosError, StampGuard};
+use super::{
+    advertise, new_node, subscribe, subscription_qos, ImageLimits, Latest, RosError, StampGuard,
+};
 use crate::config::QosChoice;
 use crate::msg::{self, Header, Time};
 use crate::spaces::{ImageFrame, RemoteFeatures};
@@ -28,7 +30,10 @@ const ENCODING: &str = "32FC1";
 
 /// The features message for the image stamped `stamp_ns` in `camera_frame`.
 pub fn to_message(stamp_ns: i64, camera_frame: &str, f: &RemoteFeatures) -> msg::Image {
-    let frame_id = format!("{TAG} encoder={} preprocess={} precision={} camera={camera_frame}", f.encoder_sha256, f.preprocess, f.precision);
+    let frame_id = format!(
+        "{TAG} encoder={} preprocess={} precision={} camera={camera_frame}",
+        f.encoder_sha256, f.preprocess, f.precision
+    );
     let data = f.values.iter().flat_map(|x| x.to_le_bytes()).collect();
     let width = f.values.len() as u32;
     msg::Image {
@@ -52,23 +57,44 @@ pub fn admit(m: msg::Image, dim: usize) -> Result<StampedFrame, String> {
         ));
     }
     if m.width as usize != dim || m.step != 4 * m.width || m.data.len() != 4 * dim {
-        return Err(format!("{} features (step {}, {} bytes) arrived; the head takes {dim} ({} bytes)", m.width, m.step, m.data.len(), 4 * dim));
+        return Err(format!(
+            "{} features (step {}, {} bytes) arrived; the head takes {dim} ({} bytes)",
+            m.width,
+            m.step,
+            m.data.len(),
+            4 * dim
+        ));
     }
     let mut fields = std::collections::HashMap::new();
     let mut words = m.header.frame_id.split_whitespace();
     if words.next() != Some(TAG) {
-        return Err(format!("frame_id {:?} does not start with {TAG:?}: not features from mcr serve", m.header.frame_id));
+        return Err(format!(
+            "frame_id {:?} does not start with {TAG:?}: not features from mcr serve",
+            m.header.frame_id
+        ));
     }
     for w in words {
-        let (k, v) = w.split_once('=').ok_or_else(|| format!("frame_id word {w:?} is not key=value"))?;
+        let (k, v) =
+            w.split_once('=').ok_or_else(|| format!("frame_id word {w:?} is not key=value"))?;
         fields.insert(k, v);
     }
-    let field = |k: &str| fields.get(k).map(|v| (*v).to_owned()).ok_or_else(|| format!("frame_id {:?} lacks {k}=", m.header.frame_id));
-    let values: Vec<f32> = m.data.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
+    let field = |k: &str| {
+        fields
+            .get(k)
+            .map(|v| (*v).to_owned())
+            .ok_or_else(|| format!("frame_id {:?} lacks {k}=", m.header.frame_id))
+    };
+    let values: Vec<f32> =
+        m.data.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
     if values.iter().any(|x| !x.is_finite()) {
         return Err("the features hold NaN or infinite values".into());
     }
-    let features = RemoteFeatures { values, encoder_sha256: field("encoder")?, preprocess: field("preprocess")?, precision: field("precision")? };
+    let features = RemoteFeatures {
+        values,
+        encoder_sha256: field("encoder")?,
+        preprocess: field("preprocess")?,
+        precision: field("precision")?,
+    };
     Ok(StampedFrame {
         stamp_ns: m.header.stamp.as_nanos(),
         frame_id: fields.get("camera").map(|c| (*c).to_owned()).unwrap_or_default(),
@@ -114,16 +140,32 @@ impl EncoderNode {
             .spawn(move || {
                 let made = (|| {
                     let (context, mut node) = new_node(spec.domain_id, &spec.node_name)?;
-                    let images = subscribe::<msg::Image>(&mut node, &spec.image_topic, subscription_qos(spec.image_qos))?;
+                    let images = subscribe::<msg::Image>(
+                        &mut node,
+                        &spec.image_topic,
+                        subscription_qos(spec.image_qos),
+                    )?;
                     // Best effort, keep last 1: a late features message is worth nothing to the
                     // robot, and a reliable writer would retransmit it after newer ones exist.
-                    let features = advertise::<msg::Image>(&mut node, &spec.features_topic, subscription_qos(QosChoice::BestEffort))?;
+                    let features = advertise::<msg::Image>(
+                        &mut node,
+                        &spec.features_topic,
+                        subscription_qos(QosChoice::BestEffort),
+                    )?;
                     Ok::<_, RosError>((context, node, images, features))
                 })();
                 match made {
                     Ok((_context, _node, images, features)) => {
                         let _ = ready_tx.send(Ok(()));
-                        serve_io(&images, &features, &spec.image_limits, &slot, &count, &out_rx, &flag);
+                        serve_io(
+                            &images,
+                            &features,
+                            &spec.image_limits,
+                            &slot,
+                            &count,
+                            &out_rx,
+                            &flag,
+                        );
                     }
                     Err(e) => {
                         let _ = ready_tx.send(Err(e));
@@ -172,7 +214,9 @@ fn serve_io(
                 Ok(Some((m, _))) => {
                     let now = Instant::now();
                     let (stamp, frame_id) = (m.header.stamp.as_nanos(), m.header.frame_id.clone());
-                    let admitted = limits.admit(m).and_then(|frame| order.accept(stamp, wall_ns()).map(|_| frame).map_err(|r| r.to_string()));
+                    let admitted = limits.admit(m).and_then(|frame| {
+                        order.accept(stamp, wall_ns()).map(|_| frame).map_err(|r| r.to_string())
+                    });
                     match admitted {
                         Ok(frame) => slot.put((stamp, frame_id, frame), now),
                         Err(why) => {
@@ -184,7 +228,11 @@ fn serve_io(
                 Ok(None) => break,
                 Err(e) => {
                     rejected.fetch_add(1, Ordering::Relaxed);
-                    log.warn("image-decode", Instant::now(), &format!("undecodable image message: {e}"));
+                    log.warn(
+                        "image-decode",
+                        Instant::now(),
+                        &format!("undecodable image message: {e}"),
+                    );
                 }
             }
         }

@@ -20,7 +20,10 @@ use std::time::{Duration, Instant};
 use crossbeam_channel::{Receiver, Sender};
 use ros2_client::dds::rustdds::mio1::{Events, Interest, Poll, Token};
 use ros2_client::qos::{Durability, History, WhenFull};
-use ros2_client::{Context, ContextOptions, MessageTypeName, Name, Node, NodeName, NodeOptions, Publisher, QosProfile, Subscription};
+use ros2_client::{
+    Context, ContextOptions, MessageTypeName, Name, Node, NodeName, NodeOptions, Publisher,
+    QosProfile, Subscription,
+};
 
 use crate::config::QosChoice;
 use crate::fault::Fault;
@@ -83,7 +86,8 @@ impl<T> Latest<T> {
             if now >= until || slot.as_ref().is_some_and(|r| r.at >= after) {
                 return;
             }
-            slot = self.0.arrived.wait_timeout(slot, until - now).unwrap_or_else(|p| p.into_inner()).0;
+            slot =
+                self.0.arrived.wait_timeout(slot, until - now).unwrap_or_else(|p| p.into_inner()).0;
         }
     }
 }
@@ -133,7 +137,10 @@ impl StampGuard {
 
     fn accept(&mut self, stamp_ns: i64, wall_now_ns: i64) -> Result<(), StampRefusal> {
         if stamp_ns > wall_now_ns.saturating_add(self.tolerance_ns) {
-            return Err(StampRefusal::Future { ahead_ms: (stamp_ns - wall_now_ns) / 1_000_000, tolerance_ms: self.tolerance_ns / 1_000_000 });
+            return Err(StampRefusal::Future {
+                ahead_ms: (stamp_ns - wall_now_ns) / 1_000_000,
+                tolerance_ms: self.tolerance_ns / 1_000_000,
+            });
         }
         match self.last_ns {
             Some(last) if stamp_ns == last => Err(StampRefusal::Repeated),
@@ -160,7 +167,12 @@ pub struct ImageLimits {
 impl ImageLimits {
     /// The bounds a launch config's `[camera]` sets.
     pub fn for_camera(c: &crate::config::CameraSection) -> ImageLimits {
-        ImageLimits { max_width: c.max_width, max_height: c.max_height, max_aspect: c.max_aspect, clock_tolerance: Duration::from_millis(c.clock_tolerance_ms) }
+        ImageLimits {
+            max_width: c.max_width,
+            max_height: c.max_height,
+            max_aspect: c.max_aspect,
+            clock_tolerance: Duration::from_millis(c.clock_tolerance_ms),
+        }
     }
 
     /// The frame's size against the bounds, from the header fields alone.
@@ -169,11 +181,17 @@ impl ImageLimits {
             return Err(format!("{width}x{height} frame is empty"));
         }
         if width > self.max_width || height > self.max_height {
-            return Err(format!("{width}x{height} frame is larger than camera.max_width x max_height {}x{}", self.max_width, self.max_height));
+            return Err(format!(
+                "{width}x{height} frame is larger than camera.max_width x max_height {}x{}",
+                self.max_width, self.max_height
+            ));
         }
         let aspect = f64::from(width.max(height)) / f64::from(width.min(height));
         if aspect > self.max_aspect {
-            return Err(format!("{width}x{height} frame has aspect {aspect:.1}, above camera.max_aspect {}", self.max_aspect));
+            return Err(format!(
+                "{width}x{height} frame has aspect {aspect:.1}, above camera.max_aspect {}",
+                self.max_aspect
+            ));
         }
         Ok(())
     }
@@ -302,7 +320,17 @@ impl RosLink {
             })
             .map_err(|e| RosError::Setup(format!("starting the ROS thread: {e}")))?;
         ready_rx.recv().map_err(|_| RosError::ThreadDied)??;
-        Ok(RosLink { images, joints, gripper_states, counters, record_tap, outbound, final_command, stop, thread: Some(thread) })
+        Ok(RosLink {
+            images,
+            joints,
+            gripper_states,
+            counters,
+            record_tap,
+            outbound,
+            final_command,
+            stop,
+            thread: Some(thread),
+        })
     }
 
     /// The command the thread publishes last when it stops, replacing the one set before.
@@ -427,7 +455,9 @@ fn drain_joint_states(
 }
 
 pub fn subscription_qos(choice: QosChoice) -> QosProfile {
-    let base = QosProfile::subscription_default().durability(Durability::Volatile).history(History::KeepLast { depth: 1 });
+    let base = QosProfile::subscription_default()
+        .durability(Durability::Volatile)
+        .history(History::KeepLast { depth: 1 });
     match choice {
         QosChoice::BestEffort => base.reliability_best_effort(),
         QosChoice::Reliable => base.reliability_reliable(WhenFull::Fail),
@@ -436,7 +466,10 @@ pub fn subscription_qos(choice: QosChoice) -> QosProfile {
 
 /// Reliable, keep-last: never blocks the writer (`WhenFull::Fail` returns instead of waiting).
 pub fn publisher_qos() -> QosProfile {
-    QosProfile::publisher_default().reliability_reliable(WhenFull::Fail).durability(Durability::Volatile).history(History::KeepLast { depth: 10 })
+    QosProfile::publisher_default()
+        .reliability_reliable(WhenFull::Fail)
+        .durability(Durability::Volatile)
+        .history(History::KeepLast { depth: 10 })
 }
 
 fn topic_name(topic: &str) -> Result<Name, RosError> {
@@ -450,22 +483,39 @@ pub fn new_node(domain_id: u16, node_name: &str) -> Result<(Context, Node), RosE
             "joining DDS domain {domain_id}: {e}; check that a network interface with multicast is up and that the domain (ROS_DOMAIN_ID or [ros] domain_id) is 0 to 232"
         ))
     })?;
-    let name =
-        NodeName::new("/", node_name).map_err(|e| setup(format!("node name {node_name:?}: {e}; use letters, digits and underscores ([ros] node_name)")))?;
-    let node = context.new_node(name, NodeOptions::new().enable_rosout(false)).map_err(|e| setup(format!("node {node_name}: {e}")))?;
+    let name = NodeName::new("/", node_name).map_err(|e| {
+        setup(format!(
+            "node name {node_name:?}: {e}; use letters, digits and underscores ([ros] node_name)"
+        ))
+    })?;
+    let node = context
+        .new_node(name, NodeOptions::new().enable_rosout(false))
+        .map_err(|e| setup(format!("node {node_name}: {e}")))?;
     Ok((context, node))
 }
 
-pub fn subscribe<T: RosMessage + serde::de::DeserializeOwned + 'static>(node: &mut Node, topic: &str, qos: QosProfile) -> Result<Subscription<T>, RosError> {
-    let t =
-        node.create_topic(&topic_name(topic)?, MessageTypeName::new(T::PACKAGE, T::NAME), &qos).map_err(|e| RosError::Setup(format!("topic {topic}: {e}")))?;
-    node.create_subscription::<T>(&t, Some(qos)).map_err(|e| RosError::Setup(format!("subscribing to {topic}: {e}")))
+pub fn subscribe<T: RosMessage + serde::de::DeserializeOwned + 'static>(
+    node: &mut Node,
+    topic: &str,
+    qos: QosProfile,
+) -> Result<Subscription<T>, RosError> {
+    let t = node
+        .create_topic(&topic_name(topic)?, MessageTypeName::new(T::PACKAGE, T::NAME), &qos)
+        .map_err(|e| RosError::Setup(format!("topic {topic}: {e}")))?;
+    node.create_subscription::<T>(&t, Some(qos))
+        .map_err(|e| RosError::Setup(format!("subscribing to {topic}: {e}")))
 }
 
-pub fn advertise<T: RosMessage + serde::Serialize>(node: &mut Node, topic: &str, qos: QosProfile) -> Result<Publisher<T>, RosError> {
-    let t =
-        node.create_topic(&topic_name(topic)?, MessageTypeName::new(T::PACKAGE, T::NAME), &qos).map_err(|e| RosError::Setup(format!("topic {topic}: {e}")))?;
-    node.create_publisher::<T>(&t, Some(qos)).map_err(|e| RosError::Setup(format!("publishing on {topic}: {e}")))
+pub fn advertise<T: RosMessage + serde::Serialize>(
+    node: &mut Node,
+    topic: &str,
+    qos: QosProfile,
+) -> Result<Publisher<T>, RosError> {
+    let t = node
+        .create_topic(&topic_name(topic)?, MessageTypeName::new(T::PACKAGE, T::NAME), &qos)
+        .map_err(|e| RosError::Setup(format!("topic {topic}: {e}")))?;
+    node.create_publisher::<T>(&t, Some(qos))
+        .map_err(|e| RosError::Setup(format!("publishing on {topic}: {e}")))
 }
 
 impl NodeThread {
@@ -474,15 +524,33 @@ impl NodeThread {
         let (context, mut node) = new_node(spec.domain_id, &spec.node_name)?;
         let images = subscribe(&mut node, &spec.image_topic, subscription_qos(spec.image_qos))?;
         let joints = subscribe(&mut node, &spec.joints_topic, subscription_qos(spec.joints_qos))?;
-        let gripper_state = spec.gripper_state_topic.as_deref().map(|t| subscribe(&mut node, t, subscription_qos(spec.joints_qos))).transpose()?;
+        let gripper_state = spec
+            .gripper_state_topic
+            .as_deref()
+            .map(|t| subscribe(&mut node, t, subscription_qos(spec.joints_qos)))
+            .transpose()?;
         let command = match spec.output {
-            O::Twist => CommandPublisher::Twist(advertise(&mut node, &spec.output_topic, publisher_qos())?),
-            O::JointVelocity => CommandPublisher::Joints(advertise(&mut node, &spec.output_topic, publisher_qos())?),
-            O::JointTrajectory => CommandPublisher::Trajectory(advertise(&mut node, &spec.output_topic, publisher_qos())?),
-            O::Pose => CommandPublisher::Pose(advertise(&mut node, &spec.output_topic, publisher_qos())?),
+            O::Twist => {
+                CommandPublisher::Twist(advertise(&mut node, &spec.output_topic, publisher_qos())?)
+            }
+            O::JointVelocity => {
+                CommandPublisher::Joints(advertise(&mut node, &spec.output_topic, publisher_qos())?)
+            }
+            O::JointTrajectory => CommandPublisher::Trajectory(advertise(
+                &mut node,
+                &spec.output_topic,
+                publisher_qos(),
+            )?),
+            O::Pose => {
+                CommandPublisher::Pose(advertise(&mut node, &spec.output_topic, publisher_qos())?)
+            }
         };
         let gripper = advertise(&mut node, &spec.gripper_topic, publisher_qos())?;
-        let camera_info = spec.camera_info_topic.as_deref().map(|t| subscribe(&mut node, t, subscription_qos(QosChoice::BestEffort))).transpose()?;
+        let camera_info = spec
+            .camera_info_topic
+            .as_deref()
+            .map(|t| subscribe(&mut node, t, subscription_qos(QosChoice::BestEffort)))
+            .transpose()?;
         tracing::info!(
             "ROS 2 node /{} on domain {}: images {} ({:?}), joints {} ({:?}), commands → {} ({:?}), gripper → {}",
             spec.node_name,
@@ -498,7 +566,16 @@ impl NodeThread {
         if let Some(t) = &spec.gripper_state_topic {
             tracing::info!("the gripper's joint state comes on {t}, apart from the arm's");
         }
-        Ok(NodeThread { _context: context, _node: node, images, joints, gripper_state, command, gripper, camera_info })
+        Ok(NodeThread {
+            _context: context,
+            _node: node,
+            images,
+            joints,
+            gripper_state,
+            command,
+            gripper,
+            camera_info,
+        })
     }
 
     fn run(&mut self, io: NodeIo) {
@@ -527,17 +604,38 @@ impl NodeThread {
         loop {
             if let Some(Fault::RosThreadPanic { after }) = io.fault {
                 // An injected fault for the fail-safe tests: the thread dies as a bug would kill it.
-                assert!(started.elapsed() < after, "injected fault: the ROS thread panics ({}={:?})", crate::fault::ENV, io.fault);
+                assert!(
+                    started.elapsed() < after,
+                    "injected fault: the ROS thread panics ({}={:?})",
+                    crate::fault::ENV,
+                    io.fault
+                );
             }
             // A short timeout: outbound commands are checked at least every millisecond.
             if let Err(e) = poll.poll(&mut events, Some(Duration::from_millis(1))) {
                 tracing::error!("ROS poll failed: {e}");
             }
             self.drain_images(&io, &mut log, &mut image_order);
-            drain_joint_states(&self.joints, &io.joints, "joint state", true, &io, &mut log, &mut joint_order);
+            drain_joint_states(
+                &self.joints,
+                &io.joints,
+                "joint state",
+                true,
+                &io,
+                &mut log,
+                &mut joint_order,
+            );
             if let Some(sub) = &self.gripper_state {
                 // The loop records the gripper's state with each step (teleop), not here.
-                drain_joint_states(sub, &io.gripper_states, "gripper joint state", false, &io, &mut log, &mut gripper_order);
+                drain_joint_states(
+                    sub,
+                    &io.gripper_states,
+                    "gripper joint state",
+                    false,
+                    &io,
+                    &mut log,
+                    &mut gripper_order,
+                );
             }
             if let Some(sub) = &self.camera_info {
                 while let Ok(Some((m, _))) = sub.take() {
@@ -551,7 +649,9 @@ impl NodeThread {
                 for m in io.outbound.try_iter() {
                     self.publish(m, &io.counters, &mut log);
                 }
-                let last = std::mem::take(&mut *io.final_command.lock().unwrap_or_else(|p| p.into_inner()));
+                let last = std::mem::take(
+                    &mut *io.final_command.lock().unwrap_or_else(|p| p.into_inner()),
+                );
                 for m in last {
                     self.publish(m, &io.counters, &mut log);
                 }
@@ -565,7 +665,9 @@ impl NodeThread {
     fn drain_images(&self, io: &NodeIo, log: &mut LogLimiter, order: &mut StampGuard) {
         loop {
             match self.images.take() {
-                Ok(Some((m, _))) if io.features_dim.is_some() => self.take_features(m, io, log, order),
+                Ok(Some((m, _))) if io.features_dim.is_some() => {
+                    self.take_features(m, io, log, order)
+                }
                 Ok(Some((m, _))) => {
                     let now = Instant::now();
                     let stamp = m.header.stamp.as_nanos();
@@ -612,7 +714,11 @@ impl NodeThread {
                 Ok(None) => return,
                 Err(e) => {
                     io.counters.undecodable.fetch_add(1, Ordering::Relaxed);
-                    log.warn("image-decode", Instant::now(), &format!("undecodable image message: {e}"));
+                    log.warn(
+                        "image-decode",
+                        Instant::now(),
+                        &format!("undecodable image message: {e}"),
+                    );
                 }
             }
         }
@@ -620,7 +726,13 @@ impl NodeThread {
 
     /// A features message from an encoder host, admitted like an image: well formed, and its
     /// source stamp moving forward and not ahead of this PC's clock.
-    fn take_features(&self, m: msg::Image, io: &NodeIo, log: &mut LogLimiter, order: &mut StampGuard) {
+    fn take_features(
+        &self,
+        m: msg::Image,
+        io: &NodeIo,
+        log: &mut LogLimiter,
+        order: &mut StampGuard,
+    ) {
         let now = Instant::now();
         let admitted = features::admit(m, io.features_dim.unwrap_or_default()).and_then(|f| {
             order.accept(f.stamp_ns, wall_ns()).map(|_| f).map_err(|r| {
@@ -641,10 +753,18 @@ impl NodeThread {
 
     fn publish(&self, m: Outbound, counters: &Counters, log: &mut LogLimiter) {
         let result = match (m, &self.command) {
-            (Outbound::Twist(t), CommandPublisher::Twist(p)) => p.publish(t).map_err(|e| e.to_string()),
-            (Outbound::JointVelocities(j), CommandPublisher::Joints(p)) => p.publish(j).map_err(|e| e.to_string()),
-            (Outbound::Trajectory(t), CommandPublisher::Trajectory(p)) => p.publish(t).map_err(|e| e.to_string()),
-            (Outbound::Pose(t), CommandPublisher::Pose(p)) => p.publish(t).map_err(|e| e.to_string()),
+            (Outbound::Twist(t), CommandPublisher::Twist(p)) => {
+                p.publish(t).map_err(|e| e.to_string())
+            }
+            (Outbound::JointVelocities(j), CommandPublisher::Joints(p)) => {
+                p.publish(j).map_err(|e| e.to_string())
+            }
+            (Outbound::Trajectory(t), CommandPublisher::Trajectory(p)) => {
+                p.publish(t).map_err(|e| e.to_string())
+            }
+            (Outbound::Pose(t), CommandPublisher::Pose(p)) => {
+                p.publish(t).map_err(|e| e.to_string())
+            }
             (Outbound::Gripper(g), _) => self.gripper.publish(g).map_err(|e| e.to_string()),
             _ => Err("command does not match the configured output interface".into()),
         };
@@ -666,21 +786,34 @@ mod tests {
 
     /// What the ROS thread does with an image's bytes, then what the control step does with the
     /// frame; the same for a joint state. True if the message got through.
-    fn take_message(bytes: &[u8], limits: &ImageLimits, pre: &mut preprocess::Preprocessor) -> bool {
+    fn take_message(
+        bytes: &[u8],
+        limits: &ImageLimits,
+        pre: &mut preprocess::Preprocessor,
+    ) -> bool {
         if let Ok(m) = msg::from_cdr::<msg::Image>(bytes) {
             let Ok(frame) = limits.admit(m) else { return false };
             let input = pre.run(&frame).expect("an admitted frame preprocesses");
             assert_eq!(input.len(), 3 * 224 * 224);
             return true;
         }
-        let map = JointMap { gripper_joint: "knuckle".into(), gripper_closed_rad: 0.8, ignored: Vec::new() };
+        let map = JointMap {
+            gripper_joint: "knuckle".into(),
+            gripper_closed_rad: 0.8,
+            ignored: Vec::new(),
+        };
         msg::from_cdr::<msg::JointState>(bytes).is_ok_and(|m| map.read(&m).is_ok())
     }
 
     #[test]
     fn mutated_cdr_images_and_joint_states_are_refused_or_fit_the_bounds() {
         // Tight bounds, so mutated sizes meet them often; nothing allocates beyond them.
-        let limits = ImageLimits { max_width: 128, max_height: 96, max_aspect: 4.0, clock_tolerance: Duration::ZERO };
+        let limits = ImageLimits {
+            max_width: 128,
+            max_height: 96,
+            max_aspect: 4.0,
+            clock_tolerance: Duration::ZERO,
+        };
         let header = msg::Header { stamp: msg::Time::from_nanos(NOW), frame_id: "camera".into() };
         let image = |encoding: &str, width: u32, height: u32, step: u32| msg::Image {
             header: header.clone(),
@@ -691,25 +824,43 @@ mod tests {
             step,
             data: (0..step * height).map(|i| (i % 251) as u8).collect(),
         };
-        let mut names: Vec<String> = crate::spaces::JOINT_NAMES.iter().map(|n| (*n).to_owned()).collect();
+        let mut names: Vec<String> =
+            crate::spaces::JOINT_NAMES.iter().map(|n| (*n).to_owned()).collect();
         names.push("knuckle".into());
-        let joints = msg::JointState { header: header.clone(), name: names, position: vec![0.1; 7], velocity: vec![0.0; 7], effort: Vec::new() };
+        let joints = msg::JointState {
+            header: header.clone(),
+            name: names,
+            position: vec![0.1; 7],
+            velocity: vec![0.0; 7],
+            effort: Vec::new(),
+        };
         let seeds = vec![
             msg::to_cdr(&image("rgb8", 64, 48, 64 * 3)).expect("cdr"),
             msg::to_cdr(&image("bgra8", 40, 30, 40 * 4 + 8)).expect("cdr"),
             msg::to_cdr(&joints).expect("cdr"),
         ];
         let mut pre = preprocess::Preprocessor::default();
-        assert!(seeds.iter().all(|s| take_message(s, &limits, &mut pre)), "every seed gets through");
-        let (_, accepted, slowest) = fuzz::run("cdr", &seeds, fuzz::cases(3000), |b| take_message(b, &limits, &mut pre));
-        assert!(accepted > 0 && slowest < Duration::from_secs(2), "{accepted} accepted, slowest {slowest:?}");
+        assert!(
+            seeds.iter().all(|s| take_message(s, &limits, &mut pre)),
+            "every seed gets through"
+        );
+        let (_, accepted, slowest) =
+            fuzz::run("cdr", &seeds, fuzz::cases(3000), |b| take_message(b, &limits, &mut pre));
+        assert!(
+            accepted > 0 && slowest < Duration::from_secs(2),
+            "{accepted} accepted, slowest {slowest:?}"
+        );
     }
 
     #[test]
     fn stamps_that_go_backwards_are_refused() {
         let mut joints = StampGuard::new(Duration::from_millis(100));
         assert!(joints.accept(NOW, NOW).is_ok());
-        assert_eq!(joints.accept(NOW, NOW + MS), Err(StampRefusal::Repeated), "a relay republishing one joint state");
+        assert_eq!(
+            joints.accept(NOW, NOW + MS),
+            Err(StampRefusal::Repeated),
+            "a relay republishing one joint state"
+        );
         let e = joints.accept(NOW - 1, NOW).expect_err("older stamp").to_string();
         assert!(e.contains(&(NOW - 1).to_string()) && e.contains(&NOW.to_string()), "{e}");
         assert!(joints.accept(NOW + MS, NOW).is_ok());
@@ -743,7 +894,12 @@ mod tests {
 
     #[test]
     fn frames_outside_the_bounds_are_refused_by_their_header() {
-        let limits = ImageLimits { max_width: 1920, max_height: 1080, max_aspect: 4.0, clock_tolerance: Duration::ZERO };
+        let limits = ImageLimits {
+            max_width: 1920,
+            max_height: 1080,
+            max_aspect: 4.0,
+            clock_tolerance: Duration::ZERO,
+        };
         assert!(limits.check(640, 480).is_ok());
         let e = limits.check(1, 1_000_000).expect_err("1 x 1,000,000");
         assert!(e.contains("1x1000000") && e.contains("max_height"), "{e}");

@@ -129,7 +129,11 @@ pub fn run_episode(
         joints_topic: "the in-process joint states".into(),
         remote_features: false,
     };
-    let joint_map = JointMap { gripper_joint: spec.gripper.joint_name.clone(), gripper_closed_rad: spec.gripper.closed_position_rad, ignored: Vec::new() };
+    let joint_map = JointMap {
+        gripper_joint: spec.gripper.joint_name.clone(),
+        gripper_closed_rad: spec.gripper.closed_position_rad,
+        ignored: Vec::new(),
+    };
     let acting = match driver {
         Driver::Observing(actor) => Acting::Observing(actor),
         Driver::Scripted(script) => Acting::Scripted { script, next: None },
@@ -149,7 +153,13 @@ pub fn run_episode(
     let mut judge = Judge { spec, outcome: EpisodeOutcome::empty(), after_success: 0 };
     let max_steps = Some(spec.max_steps as u64);
     let finished = match &spec.view {
-        Some(view) => runtime::run_on(&mut control, &mut link, &out, &mut Viewed::new(&mut judge, view), max_steps),
+        Some(view) => runtime::run_on(
+            &mut control,
+            &mut link,
+            &out,
+            &mut Viewed::new(&mut judge, view),
+            max_steps,
+        ),
         None => runtime::run_on(&mut control, &mut link, &out, &mut judge, max_steps),
     };
     if let Some(e) = link.failure.take() {
@@ -173,7 +183,15 @@ pub fn run_episode(
 
 impl EpisodeOutcome {
     fn empty() -> EpisodeOutcome {
-        EpisodeOutcome { success: false, steps: 0, refused: 0, actor_errors: 0, final_object_position: Vector3::zeros(), ee_path: Vec::new(), duration_s: 0.0 }
+        EpisodeOutcome {
+            success: false,
+            steps: 0,
+            refused: 0,
+            actor_errors: 0,
+            final_object_position: Vector3::zeros(),
+            ee_path: Vec::new(),
+            duration_s: 0.0,
+        }
     }
 }
 
@@ -188,7 +206,9 @@ impl Actor for Acting<'_> {
     fn act(&mut self, obs: &Observation) -> Result<Action, ActorError> {
         match self {
             Acting::Observing(actor) => actor.act(obs),
-            Acting::Scripted { next, .. } => next.take().unwrap_or(Err(ActorError::NoInput("the script had no action for this step"))),
+            Acting::Scripted { next, .. } => next
+                .take()
+                .unwrap_or(Err(ActorError::NoInput("the script had no action for this step"))),
         }
     }
 }
@@ -204,7 +224,12 @@ struct Judge<'s> {
 impl<'a> Hooks<Acting<'a>, CellLink<'_>> for Judge<'_> {
     type Error = std::convert::Infallible;
 
-    fn before_step(&mut self, _now: Instant, actor: &mut Acting<'a>, link: &mut CellLink<'_>) -> Result<Directive, Self::Error> {
+    fn before_step(
+        &mut self,
+        _now: Instant,
+        actor: &mut Acting<'a>,
+        link: &mut CellLink<'_>,
+    ) -> Result<Directive, Self::Error> {
         let cell = &mut *link.cell;
         if self.outcome.steps > 0 && cell.success() {
             self.outcome.success = true;
@@ -266,7 +291,10 @@ impl Stamps {
     }
 
     fn header(&self, cell: &Cell, frame_id: &str) -> msg::Header {
-        msg::Header { stamp: msg::Time::from_nanos(self.stamp_ns(cell)), frame_id: frame_id.to_owned() }
+        msg::Header {
+            stamp: msg::Time::from_nanos(self.stamp_ns(cell)),
+            frame_id: frame_id.to_owned(),
+        }
     }
 
     fn joint_state(&self, cell: &Cell) -> msg::JointState {
@@ -279,7 +307,13 @@ impl Stamps {
         let joints = self.joint_state(cell);
         let knuckle = joints.position[JOINT_NAMES.len()];
         r.recorder.record(t, Sample::Joints(joints));
-        r.recorder.record(t, Sample::EePose(msg::PoseStamped { header: self.header(cell, "base_link"), pose: msg::Pose::from(&cell.tool0_pose()) }));
+        r.recorder.record(
+            t,
+            Sample::EePose(msg::PoseStamped {
+                header: self.header(cell, "base_link"),
+                pose: msg::Pose::from(&cell.tool0_pose()),
+            }),
+        );
         r.recorder.record(
             t,
             Sample::Gripper(msg::JointState {
@@ -292,7 +326,12 @@ impl Stamps {
         );
     }
 
-    fn record_image(&self, cell: &mut Cell, r: &RecordSetup, frame: &ImageFrame) -> Result<(), SimError> {
+    fn record_image(
+        &self,
+        cell: &mut Cell,
+        r: &RecordSetup,
+        frame: &ImageFrame,
+    ) -> Result<(), SimError> {
         let t = self.stamp_ns(cell);
         let h = self.header(cell, &r.camera.frame_id);
         r.recorder.record(t, Sample::Image(node::image(frame.clone(), h.clone())));
@@ -305,7 +344,11 @@ impl Stamps {
 }
 
 impl<'c> CellLink<'c> {
-    fn start(cell: &'c mut Cell, spec: &EpisodeSpec, record: Option<&'c RecordSetup<'c>>) -> Result<CellLink<'c>, SimError> {
+    fn start(
+        cell: &'c mut Cell,
+        spec: &EpisodeSpec,
+        record: Option<&'c RecordSetup<'c>>,
+    ) -> Result<CellLink<'c>, SimError> {
         cell.reset(spec.start);
         let gripper = cell.gripper();
         let stamps = Stamps {
@@ -344,16 +387,29 @@ impl<'c> CellLink<'c> {
         self.seq += 1;
         let stamp_ns = self.stamps.stamp_ns(self.cell);
         let frame_id = self.record.map_or_else(String::new, |r| r.camera.frame_id.clone());
-        self.image = Some(Arc::new(Received { msg: StampedFrame::camera(stamp_ns, frame_id, frame), at, seq: self.seq }));
-        self.joints = Some(Arc::new(Received { msg: self.stamps.joint_state(self.cell), at, seq: self.seq }));
+        self.image = Some(Arc::new(Received {
+            msg: StampedFrame::camera(stamp_ns, frame_id, frame),
+            at,
+            seq: self.seq,
+        }));
+        self.joints =
+            Some(Arc::new(Received { msg: self.stamps.joint_state(self.cell), at, seq: self.seq }));
     }
 
     /// One period of physics under this tick's command; frames at the camera's rate.
     fn execute(&mut self) -> Result<(), SimError> {
-        let (linear, angular) = self.twist.take().map_or((Vector3::zeros(), Vector3::zeros()), |t| {
-            (Vector3::new(t.linear.x, t.linear.y, t.linear.z), Vector3::new(t.angular.x, t.angular.y, t.angular.z))
-        });
-        let action = Action { delta_position_m: linear * self.period_s, delta_rotation_rad: angular * self.period_s, gripper: self.gripper };
+        let (linear, angular) =
+            self.twist.take().map_or((Vector3::zeros(), Vector3::zeros()), |t| {
+                (
+                    Vector3::new(t.linear.x, t.linear.y, t.linear.z),
+                    Vector3::new(t.angular.x, t.angular.y, t.angular.z),
+                )
+            });
+        let action = Action {
+            delta_position_m: linear * self.period_s,
+            delta_rotation_rad: angular * self.period_s,
+            gripper: self.gripper,
+        };
         let (stamps, record) = (&self.stamps, self.record);
         if let Some(r) = record {
             r.recorder.record(stamps.stamp_ns(self.cell), Sample::Action(action.to_array()));
@@ -366,7 +422,8 @@ impl<'c> CellLink<'c> {
             let Some(r) = record else { return };
             stamps.record_joints(c, r);
             if c.time() + 1e-9 >= *next_frame_s {
-                match c.render().and_then(|frame| stamps.record_image(c, r, &frame).map(|()| frame)) {
+                match c.render().and_then(|frame| stamps.record_image(c, r, &frame).map(|()| frame))
+                {
                     Ok(frame) => last_frame = Some((c.time(), frame)),
                     Err(e) => render_error = Some(e),
                 }
@@ -387,7 +444,10 @@ impl<'c> CellLink<'c> {
 
 impl Link for CellLink<'_> {
     fn now(&self) -> Now {
-        Now { mono: self.mono_zero + Duration::from_secs_f64(self.cell.time()), wall_ns: self.stamps.stamp_ns(self.cell) }
+        Now {
+            mono: self.mono_zero + Duration::from_secs_f64(self.cell.time()),
+            wall_ns: self.stamps.stamp_ns(self.cell),
+        }
     }
 
     fn image(&self) -> Option<Arc<Received<StampedFrame>>> {
@@ -406,7 +466,9 @@ impl Link for CellLink<'_> {
                     self.gripper = v;
                 }
             }
-            other => tracing::error!("the in-process cell takes twists and gripper commands, not {other:?}; ignored"),
+            other => tracing::error!(
+                "the in-process cell takes twists and gripper commands, not {other:?}; ignored"
+            ),
         }
     }
 

@@ -87,8 +87,15 @@ pub struct Cell {
     gripper_command: f64,
 }
 
-fn id(model: &MjModel, kind: MjtObjBase, label: &'static str, name: &str) -> Result<usize, SimError> {
-    model.name_to_id(kind, name).ok_or_else(|| SimError::Missing { kind: label, name: name.to_owned() })
+fn id(
+    model: &MjModel,
+    kind: MjtObjBase,
+    label: &'static str,
+    name: &str,
+) -> Result<usize, SimError> {
+    model
+        .name_to_id(kind, name)
+        .ok_or_else(|| SimError::Missing { kind: label, name: name.to_owned() })
 }
 
 impl Cell {
@@ -101,15 +108,26 @@ impl Cell {
 
     /// [`Cell::new`] with the look of `variation` (colours, distractors, lights, a nudged
     /// camera); physics and the task are unchanged.
-    pub fn varied(kind: TaskKind, camera: &CameraCalibration, home: &Home, variation: &variation::Variation) -> Result<Cell, SimError> {
+    pub fn varied(
+        kind: TaskKind,
+        camera: &CameraCalibration,
+        home: &Home,
+        variation: &variation::Variation,
+    ) -> Result<Cell, SimError> {
         let task = Task::new(kind);
         let camera = variation.camera(camera);
         let xml = scene::cell_mjcf(&camera, &variation.objects(&task.mjcf()), variation.look());
         Cell::build(task, &xml, &camera, home)
     }
 
-    fn build(task: Task, xml: &str, camera: &CameraCalibration, home: &Home) -> Result<Cell, SimError> {
-        let model = Arc::new(MjModel::from_xml_string(xml).map_err(|e| SimError::Model(format!("{e:?}")))?);
+    fn build(
+        task: Task,
+        xml: &str,
+        camera: &CameraCalibration,
+        home: &Home,
+    ) -> Result<Cell, SimError> {
+        let model =
+            Arc::new(MjModel::from_xml_string(xml).map_err(|e| SimError::Model(format!("{e:?}")))?);
         let mut ids = Ids {
             arm_qpos: [0; 6],
             arm_dof: [0; 6],
@@ -129,7 +147,8 @@ impl Cell {
         for (i, side) in ["left", "right"].iter().enumerate() {
             let j = id(&model, MjtObjBase::mjOBJ_JOINT, "joint", &format!("{side}_finger_joint"))?;
             ids.finger_qpos[i] = model.jnt_qposadr()[j] as usize;
-            ids.finger_ctrl[i] = id(&model, MjtObjBase::mjOBJ_ACTUATOR, "actuator", &format!("{side}_finger"))?;
+            ids.finger_ctrl[i] =
+                id(&model, MjtObjBase::mjOBJ_ACTUATOR, "actuator", &format!("{side}_finger"))?;
         }
         let data = MjData::new(Arc::clone(&model));
         let mut cell = Cell {
@@ -176,7 +195,8 @@ impl Cell {
     }
 
     fn apply_controls(&mut self, target: &[f64; 6]) {
-        let finger = scene::FINGER_TRAVEL_M * (1.0 - self.gripper_command) - 0.01 * self.gripper_command;
+        let finger =
+            scene::FINGER_TRAVEL_M * (1.0 - self.gripper_command) - 0.01 * self.gripper_command;
         let ids = &self.ids;
         let ctrl = self.data.ctrl_mut();
         for i in 0..6 {
@@ -260,11 +280,19 @@ impl Cell {
     }
 
     /// [`Cell::step`], calling `after_each` after every physics step (to record at 500 Hz).
-    pub fn step_observed(&mut self, action: &Action, period_s: f64, mut after_each: impl FnMut(&mut Cell)) {
+    pub fn step_observed(
+        &mut self,
+        action: &Action,
+        period_s: f64,
+        mut after_each: impl FnMut(&mut Cell),
+    ) {
         let dt = self.timestep();
         let n = (period_s / dt).round().max(1.0) as usize;
         let per = period_s / n as f64;
-        let drive = Drive::Twist { linear: action.delta_position_m / period_s, angular: action.delta_rotation_rad / period_s };
+        let drive = Drive::Twist {
+            linear: action.delta_position_m / period_s,
+            angular: action.delta_rotation_rad / period_s,
+        };
         for _ in 0..n {
             self.physics_step(&drive, action.gripper, per);
             after_each(self);
@@ -335,13 +363,16 @@ impl Cell {
     pub fn project(&self, p_in_base: &Vector3<f64>) -> Option<(f64, f64)> {
         let c = &self.camera;
         let [x, y, z, w] = c.base_from_camera_rotation_xyzw;
-        let base_from_camera = UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(w, x, y, z));
-        let p = base_from_camera.inverse() * (p_in_base - Vector3::from(c.base_from_camera_translation_m));
+        let base_from_camera =
+            UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(w, x, y, z));
+        let p = base_from_camera.inverse()
+            * (p_in_base - Vector3::from(c.base_from_camera_translation_m));
         if p.z <= 0.0 {
             return None;
         }
         let (u, v) = (c.fx * p.x / p.z + c.cx, c.fy * p.y / p.z + c.cy);
-        (u >= 0.0 && v >= 0.0 && u < f64::from(c.width) && v < f64::from(c.height)).then_some((u, v))
+        (u >= 0.0 && v >= 0.0 && u < f64::from(c.width) && v < f64::from(c.height))
+            .then_some((u, v))
     }
 
     /// Whether the task is done, by its own check.
@@ -351,7 +382,8 @@ impl Cell {
 
     /// The RealSense's view as an rgb8 frame of the calibrated size.
     pub fn render(&mut self) -> Result<ImageFrame, SimError> {
-        let renderer = camera_renderer(&mut self.renderer, &self.model, &self.camera, self.ids.camera, false)?;
+        let renderer =
+            camera_renderer(&mut self.renderer, &self.model, &self.camera, self.ids.camera, false)?;
         renderer.sync_data(&mut self.data).map_err(render_error)?;
         renderer.render().map_err(render_error)?;
         let rgb = renderer.rgb_flat().ok_or_else(|| SimError::Render("no RGB buffer".into()))?;
@@ -363,12 +395,21 @@ impl Cell {
     /// rendered twice, with every geom and with only those, and a pixel is masked where one of
     /// them is the nearest surface, so what the arm or another object hides is not masked.
     pub fn render_mask(&mut self) -> Result<ImageFrame, SimError> {
-        let renderer = camera_renderer(&mut self.mask_renderer, &self.model, &self.camera, self.ids.camera, true)?;
+        let renderer = camera_renderer(
+            &mut self.mask_renderer,
+            &self.model,
+            &self.camera,
+            self.ids.camera,
+            true,
+        )?;
         let mut depth = |groups: [u8; 6]| -> Result<Vec<f32>, SimError> {
             renderer.opts_mut().geomgroup = groups;
             renderer.sync_data(&mut self.data).map_err(render_error)?;
             renderer.render().map_err(render_error)?;
-            Ok(renderer.depth_flat().ok_or_else(|| SimError::Render("no depth buffer".into()))?.to_vec())
+            Ok(renderer
+                .depth_flat()
+                .ok_or_else(|| SimError::Render("no depth buffer".into()))?
+                .to_vec())
         };
         let all = depth([1, 1, 1, 0, 0, 0])?;
         let mut only = [0u8; 6];
@@ -376,8 +417,18 @@ impl Cell {
         let masked = depth(only)?;
         // Nothing drawn reads as the far plane; depth is exact to well under a millimetre here.
         let far = masked.iter().copied().fold(0.0f32, f32::max);
-        let data = all.iter().zip(&masked).map(|(&a, &m)| if m < far * 0.999 && m <= a + 1e-3 + a * 1e-3 { 255 } else { 0 }).collect();
-        Ok(ImageFrame { width: self.camera.width, height: self.camera.height, encoding: "mono8".into(), step: self.camera.width, data })
+        let data = all
+            .iter()
+            .zip(&masked)
+            .map(|(&a, &m)| if m < far * 0.999 && m <= a + 1e-3 + a * 1e-3 { 255 } else { 0 })
+            .collect();
+        Ok(ImageFrame {
+            width: self.camera.width,
+            height: self.camera.height,
+            encoding: "mono8".into(),
+            step: self.camera.width,
+            data,
+        })
     }
 }
 
@@ -410,7 +461,11 @@ fn render_error(e: impl std::fmt::Debug) -> SimError {
 impl Cell {
     /// The task's scripted expert, acting for one period on the cell's current state.
     pub fn expert_action(&mut self, period_s: f64) -> Action {
-        let view = task::ExpertView { tcp: self.tcp_position(), tool_rotation: self.tool0_pose().rotation, period_s };
+        let view = task::ExpertView {
+            tcp: self.tcp_position(),
+            tool_rotation: self.tool0_pose().rotation,
+            period_s,
+        };
         self.task.expert(&self.data, &view)
     }
 }

@@ -172,7 +172,12 @@ pub fn run(
         joints_sent: Instant::now(),
         image_sent: Instant::now(),
         stats: SimNodeStats::default(),
-        scene: Scene { number: 0, task: task.name().into(), seed: start.seed, spread: start.spread() },
+        scene: Scene {
+            number: 0,
+            task: task.name().into(),
+            seed: start.seed,
+            spread: start.spread(),
+        },
         scene_said: (0, Instant::now()),
         earlier_scenes_s: 0.0,
         hands_on_until_s: 0.0,
@@ -188,7 +193,9 @@ pub fn run(
     node.announce_scene();
     node.publish_due()?;
     let started = Instant::now();
-    let done = |n: &SimNode| stop.load(Ordering::SeqCst) || duration_s.is_some_and(|d| n.simulated_s() >= d - 1e-9);
+    let done = |n: &SimNode| {
+        stop.load(Ordering::SeqCst) || duration_s.is_some_and(|d| n.simulated_s() >= d - 1e-9)
+    };
     let mut last_summary = Instant::now();
     while !done(&node) {
         match c.clock.mode {
@@ -196,7 +203,8 @@ pub fn run(
             ClockMode::LockStep => node.lock_step_tick()?,
         }
         let (said, at) = node.scene_said;
-        if !node.hands_on() && (said != node.scene.number || at.elapsed() >= Duration::from_secs(1)) {
+        if !node.hands_on() && (said != node.scene.number || at.elapsed() >= Duration::from_secs(1))
+        {
             node.announce_scene();
         }
         if last_summary.elapsed() >= Duration::from_secs(5) {
@@ -294,7 +302,11 @@ impl SimNode<'_> {
         self.cell.physics_step(&drive, self.gripper, dt);
         if self.stats.success_at_s.is_none() && self.cell.success() {
             self.stats.success_at_s = Some(self.cell.time());
-            let said = format!("task {} succeeded at {:.2} s simulated", self.cell.task().kind(), self.cell.time());
+            let said = format!(
+                "task {} succeeded at {:.2} s simulated",
+                self.cell.task().kind(),
+                self.cell.time()
+            );
             tracing::info!("{said}");
             if let Some(view) = self.view {
                 view.event(self.stamp_ns(), Level::Info, said);
@@ -309,7 +321,11 @@ impl SimNode<'_> {
         if t >= self.ticks.next_expert_s {
             let a = self.cell.expert_action(self.ticks.expert_period_s);
             let (p, r) = (a.delta_position_m, a.delta_rotation_rad);
-            let step = ExpertStep { scene: self.scene.number, success: self.cell.success(), action: [p.x, p.y, p.z, r.x, r.y, r.z, a.gripper] };
+            let step = ExpertStep {
+                scene: self.scene.number,
+                success: self.cell.success(),
+                action: [p.x, p.y, p.z, r.x, r.y, r.z, a.gripper],
+            };
             self.ros.publish_expert(&step);
             while self.ticks.next_expert_s <= t {
                 self.ticks.next_expert_s += self.ticks.expert_period_s;
@@ -355,8 +371,12 @@ impl SimNode<'_> {
             return;
         }
         let commands = &self.setup.config.commands;
-        let timing = CommandTiming { servo_timeout_s: commands.servo_timeout_ms as f64 * 1e-3, pose_reach_s: commands.pose_reach_ms as f64 * 1e-3 };
-        self.active = Active::from_motion(m, self.cell.time(), &timing, &self.cell.joint_positions());
+        let timing = CommandTiming {
+            servo_timeout_s: commands.servo_timeout_ms as f64 * 1e-3,
+            pose_reach_s: commands.pose_reach_ms as f64 * 1e-3,
+        };
+        self.active =
+            Active::from_motion(m, self.cell.time(), &timing, &self.cell.joint_positions());
     }
 
     /// Real time: catch simulated time up with the wall clock, under the newest command.
@@ -435,7 +455,12 @@ impl SimNode<'_> {
 
     fn joint_state(&self) -> msg::JointState {
         let g = &self.setup.config.gripper;
-        joint_state(&self.cell, msg::Header { stamp: self.stamp(), frame_id: String::new() }, &g.joint_name, g.closed_position_rad)
+        joint_state(
+            &self.cell,
+            msg::Header { stamp: self.stamp(), frame_id: String::new() },
+            &g.joint_name,
+            g.closed_position_rad,
+        )
     }
 
     fn image(&self, frame: crate::spaces::ImageFrame) -> (msg::Image, msg::CameraInfo) {
@@ -461,7 +486,12 @@ impl SimNode<'_> {
 }
 
 /// The cell's joints as the UR driver publishes them, plus the gripper's knuckle.
-pub fn joint_state(cell: &Cell, header: msg::Header, gripper_joint: &str, gripper_closed_rad: f64) -> msg::JointState {
+pub fn joint_state(
+    cell: &Cell,
+    header: msg::Header,
+    gripper_joint: &str,
+    gripper_closed_rad: f64,
+) -> msg::JointState {
     let mut name: Vec<String> = JOINT_NAMES.iter().map(|n| (*n).to_owned()).collect();
     name.push(gripper_joint.to_owned());
     let mut position = cell.joint_positions().to_vec();
@@ -473,7 +503,15 @@ pub fn joint_state(cell: &Cell, header: msg::Header, gripper_joint: &str, grippe
 
 /// A rendered frame as realsense2_camera publishes it.
 pub fn image(frame: crate::spaces::ImageFrame, header: msg::Header) -> msg::Image {
-    msg::Image { header, height: frame.height, width: frame.width, encoding: frame.encoding, is_bigendian: 0, step: frame.step, data: frame.data }
+    msg::Image {
+        header,
+        height: frame.height,
+        width: frame.width,
+        encoding: frame.encoding,
+        is_bigendian: 0,
+        step: frame.step,
+        data: frame.data,
+    }
 }
 
 /// CameraInfo for the stand-in's pinhole camera: the calibration, without distortion.
@@ -522,18 +560,28 @@ impl Active {
     fn from_motion(m: Motion, now_s: f64, timing: &CommandTiming, joints: &[f64; 6]) -> Active {
         match m {
             Motion::Twist { linear, angular } => Active::Twist {
-                drive: Drive::Twist { linear: Vector3::from(linear), angular: Vector3::from(angular) },
+                drive: Drive::Twist {
+                    linear: Vector3::from(linear),
+                    angular: Vector3::from(angular),
+                },
                 until_s: now_s + timing.servo_timeout_s,
             },
             Motion::JointVelocities(v) => Active::Velocity(Drive::JointVelocities(v)),
-            Motion::Trajectory(points) => Active::Trajectory { from_s: now_s, start: *joints, points },
+            Motion::Trajectory(points) => {
+                Active::Trajectory { from_s: now_s, start: *joints, points }
+            }
             // The twist that reaches the target from where the flange is in the reach time, then
             // nothing: the arm stays at the target.
             Motion::Pose(target) => {
                 let flange = kinematics::forward(joints);
-                let linear = (target.translation.vector - flange.translation.vector) / timing.pose_reach_s;
-                let angular = (target.rotation * flange.rotation.inverse()).scaled_axis() / timing.pose_reach_s;
-                Active::Twist { drive: Drive::Twist { linear, angular }, until_s: now_s + timing.pose_reach_s }
+                let linear =
+                    (target.translation.vector - flange.translation.vector) / timing.pose_reach_s;
+                let angular = (target.rotation * flange.rotation.inverse()).scaled_axis()
+                    / timing.pose_reach_s;
+                Active::Twist {
+                    drive: Drive::Twist { linear, angular },
+                    until_s: now_s + timing.pose_reach_s,
+                }
             }
         }
     }
@@ -554,17 +602,32 @@ impl Active {
             Active::Velocity(drive) => *drive,
             Active::Trajectory { from_s, start, points } => {
                 let tau = t_s - from_s;
-                let Some(k) = points.iter().position(|p| p.time_from_start_s > tau) else { return Drive::STILL };
+                let Some(k) = points.iter().position(|p| p.time_from_start_s > tau) else {
+                    return Drive::STILL;
+                };
                 let next = &points[k];
                 let (t0, p0, v0) = match k {
                     0 => (0.0, *start, next.velocities),
-                    _ => (points[k - 1].time_from_start_s, points[k - 1].positions, points[k - 1].velocities),
+                    _ => (
+                        points[k - 1].time_from_start_s,
+                        points[k - 1].positions,
+                        points[k - 1].velocities,
+                    ),
                 };
                 let dt = next.time_from_start_s - t0;
                 let s = ((tau - t0) / dt).clamp(0.0, 1.0);
-                let (h00, h10, h01, h11) =
-                    (2.0 * s.powi(3) - 3.0 * s * s + 1.0, s.powi(3) - 2.0 * s * s + s, -2.0 * s.powi(3) + 3.0 * s * s, s.powi(3) - s * s);
-                Drive::JointPositions(std::array::from_fn(|i| h00 * p0[i] + h10 * dt * v0[i] + h01 * next.positions[i] + h11 * dt * next.velocities[i]))
+                let (h00, h10, h01, h11) = (
+                    2.0 * s.powi(3) - 3.0 * s * s + 1.0,
+                    s.powi(3) - 2.0 * s * s + s,
+                    -2.0 * s.powi(3) + 3.0 * s * s,
+                    s.powi(3) - s * s,
+                );
+                Drive::JointPositions(std::array::from_fn(|i| {
+                    h00 * p0[i]
+                        + h10 * dt * v0[i]
+                        + h01 * next.positions[i]
+                        + h11 * dt * next.velocities[i]
+                }))
             }
         }
     }
@@ -579,11 +642,25 @@ mod tests {
     #[test]
     fn each_interface_keeps_what_its_controller_keeps() {
         let here = [0.1, -1.4, 1.5, -1.6, -1.57, 0.2];
-        let twist = Active::from_motion(Motion::Twist { linear: [0.1, 0.0, 0.0], angular: [0.0; 3] }, 1.0, &TIMING, &here);
+        let twist = Active::from_motion(
+            Motion::Twist { linear: [0.1, 0.0, 0.0], angular: [0.0; 3] },
+            1.0,
+            &TIMING,
+            &here,
+        );
         assert_ne!(twist.drive_at(1.2), Drive::STILL);
         assert_eq!(twist.drive_at(1.3), Drive::STILL, "Servo's timeout");
-        let raw = Active::from_motion(Motion::JointVelocities([0.0, 0.0, 0.0, 0.0, 0.0, 0.3]), 1.0, &TIMING, &here);
-        assert_eq!(raw.drive_at(1000.0), Drive::JointVelocities([0.0, 0.0, 0.0, 0.0, 0.0, 0.3]), "a raw velocity never times out");
+        let raw = Active::from_motion(
+            Motion::JointVelocities([0.0, 0.0, 0.0, 0.0, 0.0, 0.3]),
+            1.0,
+            &TIMING,
+            &here,
+        );
+        assert_eq!(
+            raw.drive_at(1000.0),
+            Drive::JointVelocities([0.0, 0.0, 0.0, 0.0, 0.0, 0.3]),
+            "a raw velocity never times out"
+        );
         // A trajectory is followed by position: along the line at 0.2 rad/s for a period, then
         // the ramp to rest where its last point is.
         let points = |t: &msg::JointTrajectory| {
@@ -596,7 +673,12 @@ mod tests {
                 })
                 .collect()
         };
-        let traj = Active::from_motion(Motion::Trajectory(points(&crate::control::trajectory(&here, &[0.2; 6], 0.1, 2.0))), 1.0, &TIMING, &here);
+        let traj = Active::from_motion(
+            Motion::Trajectory(points(&crate::control::trajectory(&here, &[0.2; 6], 0.1, 2.0))),
+            1.0,
+            &TIMING,
+            &here,
+        );
         let Drive::JointPositions(q) = traj.drive_at(1.05) else { panic!("positions") };
         assert!((q[0] - (here[0] + 0.01)).abs() < 1e-9, "half a period at 0.2 rad/s: {q:?}");
         let Drive::JointPositions(q) = traj.drive_at(1.1999) else { panic!("positions") };
@@ -605,15 +687,28 @@ mod tests {
         // A hold at a position away from the arm drives it there, as the real controller would:
         // why a hold must be built from where the arm is.
         let away = [here[0] + 0.2, here[1], here[2], here[3], here[4], here[5]];
-        let hold = Active::from_motion(Motion::Trajectory(points(&crate::control::trajectory(&away, &[0.0; 6], 0.1, 2.0))), 1.0, &TIMING, &here);
+        let hold = Active::from_motion(
+            Motion::Trajectory(points(&crate::control::trajectory(&away, &[0.0; 6], 0.1, 2.0))),
+            1.0,
+            &TIMING,
+            &here,
+        );
         let Drive::JointPositions(q) = hold.drive_at(1.0999) else { panic!("positions") };
         assert!((q[0] - away[0]).abs() < 1e-3, "{q:?}");
         // A pose target 1 cm along x: reached in 0.1 s, then held.
         let flange = kinematics::forward(&here);
-        let target = nalgebra::Isometry3::from_parts(nalgebra::Translation3::from(flange.translation.vector + Vector3::new(0.01, 0.0, 0.0)), flange.rotation);
+        let target = nalgebra::Isometry3::from_parts(
+            nalgebra::Translation3::from(flange.translation.vector + Vector3::new(0.01, 0.0, 0.0)),
+            flange.rotation,
+        );
         let pose = Active::from_motion(Motion::Pose(target), 1.0, &TIMING, &here);
-        let Drive::Twist { linear, angular } = pose.drive_at(1.05) else { panic!("a twist towards the target") };
-        assert!((linear - Vector3::new(0.1, 0.0, 0.0)).norm() < 1e-9 && angular.norm() < 1e-9, "{linear} {angular}");
+        let Drive::Twist { linear, angular } = pose.drive_at(1.05) else {
+            panic!("a twist towards the target")
+        };
+        assert!(
+            (linear - Vector3::new(0.1, 0.0, 0.0)).norm() < 1e-9 && angular.norm() < 1e-9,
+            "{linear} {angular}"
+        );
         assert_eq!(pose.drive_at(1.1001), Drive::STILL, "held at the target");
     }
 }

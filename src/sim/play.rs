@@ -45,7 +45,8 @@ impl Script for NoisyExpert {
         // The expert runs every period, so its phase follows the scene even during a push.
         let mut a = cell.expert_action(self.period_s);
         if self.push.is_none() && self.rng.unit() < PUSH_CHANCE {
-            let periods = PUSH_PERIODS.0 + (self.rng.unit() * f64::from(PUSH_PERIODS.1 - PUSH_PERIODS.0)) as u32;
+            let periods = PUSH_PERIODS.0
+                + (self.rng.unit() * f64::from(PUSH_PERIODS.1 - PUSH_PERIODS.0)) as u32;
             self.push = Some((random_direction(&mut self.rng) * PUSH_M, periods));
         }
         if let Some((delta, left)) = self.push {
@@ -53,7 +54,9 @@ impl Script for NoisyExpert {
             a.delta_rotation_rad = Vector3::zeros();
             self.push = (left > 1).then_some((delta, left - 1));
         }
-        let noise = |rng: &mut Rng, s: f64| Vector3::new(rng.gaussian(), rng.gaussian(), rng.gaussian()) * s;
+        let noise = |rng: &mut Rng, s: f64| {
+            Vector3::new(rng.gaussian(), rng.gaussian(), rng.gaussian()) * s
+        };
         a.delta_position_m += noise(&mut self.rng, NOISE_M);
         a.delta_rotation_rad += noise(&mut self.rng, NOISE_RAD);
         Ok(a)
@@ -92,7 +95,13 @@ const GRIPPER_TOGGLE: f64 = 0.35;
 
 impl Play {
     pub fn new(seed: u64, period_s: f64) -> Play {
-        Play { period_s, rng: Rng::new(seed ^ 0x91A7_0000_0000_0002), waypoint: None, gripper: 0.0, home_yaw: None }
+        Play {
+            period_s,
+            rng: Rng::new(seed ^ 0x91A7_0000_0000_0002),
+            waypoint: None,
+            gripper: 0.0,
+            home_yaw: None,
+        }
     }
 
     fn next_waypoint(&mut self, cell: &Cell, home_yaw: f64) -> Waypoint {
@@ -100,12 +109,21 @@ impl Play {
         let mid = |(lo, hi): (f64, f64)| ((lo + hi) / 2.0, (hi - lo) / 2.0);
         let tcp = if r.unit() < OBJECT_VISITS {
             let o = cell.task_object_position();
-            Vector3::new(o.x + r.around(0.0, 0.03), o.y + r.around(0.0, 0.03), (o.z + r.around(0.04, 0.04)).max(PLAY_Z_M.0))
+            Vector3::new(
+                o.x + r.around(0.0, 0.03),
+                o.y + r.around(0.0, 0.03),
+                (o.z + r.around(0.04, 0.04)).max(PLAY_Z_M.0),
+            )
         } else {
             let ((x, hx), (y, hy), (z, hz)) = (mid(PLAY_X_M), mid(PLAY_Y_M), mid(PLAY_Z_M));
             Vector3::new(r.around(x, hx), r.around(y, hy), r.around(z, hz))
         };
-        Waypoint { tcp, yaw: r.around(home_yaw, PLAY_TURN_RAD), speed_m_s: r.around(0.1, 0.05), periods_left: 40 }
+        Waypoint {
+            tcp,
+            yaw: r.around(home_yaw, PLAY_TURN_RAD),
+            speed_m_s: r.around(0.1, 0.05),
+            periods_left: 40,
+        }
     }
 }
 
@@ -115,7 +133,10 @@ impl Script for Play {
         let heading = tool * Vector3::x();
         let yaw = heading.y.atan2(heading.x);
         let home_yaw = *self.home_yaw.get_or_insert(yaw);
-        let reached = self.waypoint.as_ref().is_none_or(|w| (w.tcp - cell.tcp_position()).norm() < 0.01 || w.periods_left == 0);
+        let reached = self
+            .waypoint
+            .as_ref()
+            .is_none_or(|w| (w.tcp - cell.tcp_position()).norm() < 0.01 || w.periods_left == 0);
         if reached {
             if self.waypoint.is_some() && self.rng.unit() < GRIPPER_TOGGLE {
                 self.gripper = 1.0 - self.gripper;
@@ -129,7 +150,9 @@ impl Script for Play {
         let delta = if d.norm() > max { d * (max / d.norm()) } else { d };
         // Keep the tool pointing down: only the vertical turn is free.
         let down = tool * Vector3::z();
-        let tilt = UnitQuaternion::rotation_between(&down, &-Vector3::z()).map_or(Vector3::zeros(), |q| q.scaled_axis()) * 0.5;
+        let tilt = UnitQuaternion::rotation_between(&down, &-Vector3::z())
+            .map_or(Vector3::zeros(), |q| q.scaled_axis())
+            * 0.5;
         let turn = (w.yaw - yaw).rem_euclid(std::f64::consts::TAU);
         let turn = if turn > std::f64::consts::PI { turn - std::f64::consts::TAU } else { turn };
         let max_turn = PLAY_TURN_RAD_S * self.period_s;

@@ -37,27 +37,70 @@ fn quat_attr(q: &UnitQuaternion<f64>) -> String {
 fn arm(out: &mut String) {
     let mut close = String::new();
     for i in 0..6 {
-        let pos = if i == 0 { Vector3::zeros() } else { Vector3::new(UR5E_A[i - 1], 0.0, UR5E_D[i - 1]) };
-        let quat = if i == 0 { UnitQuaternion::identity() } else { UnitQuaternion::from_axis_angle(&Vector3::x_axis(), UR5E_ALPHA[i - 1]) };
+        let pos =
+            if i == 0 { Vector3::zeros() } else { Vector3::new(UR5E_A[i - 1], 0.0, UR5E_D[i - 1]) };
+        let quat = if i == 0 {
+            UnitQuaternion::identity()
+        } else {
+            UnitQuaternion::from_axis_angle(&Vector3::x_axis(), UR5E_ALPHA[i - 1])
+        };
         let (a, d) = (UR5E_A[i], UR5E_D[i]);
-        let _ = writeln!(out, r#"<body name="link{}" pos="{} {} {}" quat="{}" gravcomp="1">"#, i + 1, pos.x, pos.y, pos.z, quat_attr(&quat));
-        let _ = writeln!(out, r#"  <joint name="{}" axis="0 0 1" range="-6.2832 6.2832"/>"#, JOINT_NAMES[i]);
-        let _ = writeln!(out, r#"  <inertial pos="{} 0 {}" mass="{}" diaginertia="0.01 0.01 0.01"/>"#, a / 2.0, d / 2.0, LINK_MASS_KG[i]);
-        let _ = writeln!(out, r#"  <geom class="visual" type="cylinder" size="0.045 0.06" rgba="0.3 0.5 0.8 1"/>"#);
+        let _ = writeln!(
+            out,
+            r#"<body name="link{}" pos="{} {} {}" quat="{}" gravcomp="1">"#,
+            i + 1,
+            pos.x,
+            pos.y,
+            pos.z,
+            quat_attr(&quat)
+        );
+        let _ = writeln!(
+            out,
+            r#"  <joint name="{}" axis="0 0 1" range="-6.2832 6.2832"/>"#,
+            JOINT_NAMES[i]
+        );
+        let _ = writeln!(
+            out,
+            r#"  <inertial pos="{} 0 {}" mass="{}" diaginertia="0.01 0.01 0.01"/>"#,
+            a / 2.0,
+            d / 2.0,
+            LINK_MASS_KG[i]
+        );
+        let _ = writeln!(
+            out,
+            r#"  <geom class="visual" type="cylinder" size="0.045 0.06" rgba="0.3 0.5 0.8 1"/>"#
+        );
         if a != 0.0 || d != 0.0 {
-            let _ = writeln!(out, r#"  <geom class="visual" type="capsule" fromto="0 0 0 {a} 0 {d}" size="0.035" rgba="0.7 0.7 0.75 1"/>"#);
+            let _ = writeln!(
+                out,
+                r#"  <geom class="visual" type="capsule" fromto="0 0 0 {a} 0 {d}" size="0.035" rgba="0.7 0.7 0.75 1"/>"#
+            );
         }
         close.push_str("</body>\n");
     }
     // link6's constant part (d6 along z) ends at tool0.
     let _ = writeln!(out, r#"<site name="tool0" pos="0 0 {}"/>"#, UR5E_D[5]);
     let _ = writeln!(out, r#"<body name="gripper" pos="0 0 {}" gravcomp="1">"#, UR5E_D[5]);
-    let _ = writeln!(out, r#"  <inertial pos="0 0 0.05" mass="0.9" diaginertia="0.002 0.002 0.002"/>"#);
-    let _ = writeln!(out, r#"  <geom name="palm" type="box" pos="0 0 0.06" size="0.03 0.06 0.02" group="2" rgba="0.15 0.15 0.15 1"/>"#);
+    let _ =
+        writeln!(out, r#"  <inertial pos="0 0 0.05" mass="0.9" diaginertia="0.002 0.002 0.002"/>"#);
+    let _ = writeln!(
+        out,
+        r#"  <geom name="palm" type="box" pos="0 0 0.06" size="0.03 0.06 0.02" group="2" rgba="0.15 0.15 0.15 1"/>"#
+    );
     for (side, sign) in [("left", 1.0), ("right", -1.0)] {
-        let _ = writeln!(out, r#"  <body name="{side}_finger" pos="0 {} 0.08" gravcomp="1">"#, sign * 0.012);
-        let _ = writeln!(out, r#"    <joint name="{side}_finger_joint" type="slide" axis="0 {sign} 0" range="0 {FINGER_TRAVEL_M}" damping="5"/>"#);
-        let _ = writeln!(out, r#"    <inertial pos="0 0 0.04" mass="0.05" diaginertia="1e-5 1e-5 1e-5"/>"#);
+        let _ = writeln!(
+            out,
+            r#"  <body name="{side}_finger" pos="0 {} 0.08" gravcomp="1">"#,
+            sign * 0.012
+        );
+        let _ = writeln!(
+            out,
+            r#"    <joint name="{side}_finger_joint" type="slide" axis="0 {sign} 0" range="0 {FINGER_TRAVEL_M}" damping="5"/>"#
+        );
+        let _ = writeln!(
+            out,
+            r#"    <inertial pos="0 0 0.04" mass="0.05" diaginertia="1e-5 1e-5 1e-5"/>"#
+        );
         let _ = writeln!(
             out,
             r#"    <geom name="{side}_pad" type="box" pos="0 {} 0.06" size="0.012 0.006 0.025" friction="1.5 0.01 0.001" group="2" rgba="0.1 0.1 0.1 1"/>"#,
@@ -75,10 +118,15 @@ fn arm(out: &mut String) {
 fn camera(out: &mut String, cam: &CameraCalibration) {
     let [x, y, z, w] = cam.base_from_camera_rotation_xyzw;
     let optical = UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(w, x, y, z));
-    let mujoco = optical * UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI);
+    let mujoco =
+        optical * UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI);
     let fovy_deg = (2.0 * (f64::from(cam.height) / 2.0 / cam.fy).atan()).to_degrees();
     let [px, py, pz] = cam.base_from_camera_translation_m;
-    let _ = writeln!(out, r#"<camera name="realsense" pos="{px} {py} {pz}" quat="{}" fovy="{fovy_deg:.4}"/>"#, quat_attr(&mujoco));
+    let _ = writeln!(
+        out,
+        r#"<camera name="realsense" pos="{px} {py} {pz}" quat="{}" fovy="{fovy_deg:.4}"/>"#,
+        quat_attr(&mujoco)
+    );
 }
 
 /// The lights and the table's colour: what pre-training data varies (`sim::variation`) and
@@ -94,7 +142,13 @@ pub struct Look {
 
 impl Default for Look {
     fn default() -> Self {
-        Look { headlight_ambient: 0.45, headlight_diffuse: 0.5, light_position_m: [0.5, 0.0, 2.0], light_diffuse: 0.5, table_rgb: [0.62, 0.5, 0.38] }
+        Look {
+            headlight_ambient: 0.45,
+            headlight_diffuse: 0.5,
+            light_position_m: [0.5, 0.0, 2.0],
+            light_diffuse: 0.5,
+            table_rgb: [0.62, 0.5, 0.38],
+        }
     }
 }
 
@@ -138,11 +192,18 @@ pub fn cell_mjcf(cam: &CameraCalibration, objects: &str, look: &Look) -> String 
     out.push_str(objects);
     out.push_str("</worldbody>\n<actuator>\n");
     for (name, torque) in JOINT_NAMES.iter().zip(MAX_TORQUE_NM) {
-        let _ = writeln!(out, r#"<position name="{name}" joint="{name}" kp="{}" kv="{}" forcerange="-{torque} {torque}"/>"#, torque * 20.0, torque * 0.4);
+        let _ = writeln!(
+            out,
+            r#"<position name="{name}" joint="{name}" kp="{}" kv="{}" forcerange="-{torque} {torque}"/>"#,
+            torque * 20.0,
+            torque * 0.4
+        );
     }
     for side in ["left", "right"] {
-        let _ =
-            writeln!(out, r#"<position name="{side}_finger" joint="{side}_finger_joint" kp="400" forcerange="-20 20" ctrlrange="-0.01 {FINGER_TRAVEL_M}"/>"#);
+        let _ = writeln!(
+            out,
+            r#"<position name="{side}_finger" joint="{side}_finger_joint" kp="400" forcerange="-20 20" ctrlrange="-0.01 {FINGER_TRAVEL_M}"/>"#
+        );
     }
     out.push_str("</actuator>\n</mujoco>\n");
     out

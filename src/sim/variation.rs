@@ -59,8 +59,16 @@ impl Variation {
             light_diffuse: rng.around(0.5, 0.2),
             table_rgb: base.table_rgb.map(|c| (c + rng.around(0.0, 0.1)).clamp(0.05, 0.95)),
         };
-        let camera_shift_m = Vector3::new(rng.around(0.0, CAMERA_SHIFT_M), rng.around(0.0, CAMERA_SHIFT_M), rng.around(0.0, CAMERA_SHIFT_M));
-        let camera_turn_rad = Vector3::new(rng.around(0.0, CAMERA_TURN_RAD), rng.around(0.0, CAMERA_TURN_RAD), rng.around(0.0, CAMERA_TURN_RAD));
+        let camera_shift_m = Vector3::new(
+            rng.around(0.0, CAMERA_SHIFT_M),
+            rng.around(0.0, CAMERA_SHIFT_M),
+            rng.around(0.0, CAMERA_SHIFT_M),
+        );
+        let camera_turn_rad = Vector3::new(
+            rng.around(0.0, CAMERA_TURN_RAD),
+            rng.around(0.0, CAMERA_TURN_RAD),
+            rng.around(0.0, CAMERA_TURN_RAD),
+        );
         let tint_seed = (rng.unit() * u64::MAX as f64) as u64;
         let count = (rng.unit() * 4.0) as usize;
         let mut distractors = Vec::with_capacity(count);
@@ -69,11 +77,20 @@ impl Variation {
             let position = (0..32)
                 .map(|_| {
                     [
-                        rng.around((TABLE_X_M.0 + TABLE_X_M.1) / 2.0, (TABLE_X_M.1 - TABLE_X_M.0) / 2.0),
-                        rng.around((TABLE_Y_M.0 + TABLE_Y_M.1) / 2.0, (TABLE_Y_M.1 - TABLE_Y_M.0) / 2.0),
+                        rng.around(
+                            (TABLE_X_M.0 + TABLE_X_M.1) / 2.0,
+                            (TABLE_X_M.1 - TABLE_X_M.0) / 2.0,
+                        ),
+                        rng.around(
+                            (TABLE_Y_M.0 + TABLE_Y_M.1) / 2.0,
+                            (TABLE_Y_M.1 - TABLE_Y_M.0) / 2.0,
+                        ),
                     ]
                 })
-                .find(|[x, y]| !(TASK_REGION_X_M.0..=TASK_REGION_X_M.1).contains(x) || !(TASK_REGION_Y_M.0..=TASK_REGION_Y_M.1).contains(y));
+                .find(|[x, y]| {
+                    !(TASK_REGION_X_M.0..=TASK_REGION_X_M.1).contains(x)
+                        || !(TASK_REGION_Y_M.0..=TASK_REGION_Y_M.1).contains(y)
+                });
             let shape = ["box", "sphere", "cylinder", "capsule"][(rng.unit() * 4.0) as usize % 4];
             let size_m = rng.around(0.025, 0.012);
             let rgb = random_rgb(&mut rng);
@@ -92,9 +109,14 @@ impl Variation {
     /// the millimetre, and encoders should not depend on it.
     pub fn camera(&self, calibrated: &CameraCalibration) -> CameraCalibration {
         let [x, y, z, w] = calibrated.base_from_camera_rotation_xyzw;
-        let q = UnitQuaternion::from_scaled_axis(self.camera_turn_rad) * UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(w, x, y, z));
+        let q = UnitQuaternion::from_scaled_axis(self.camera_turn_rad)
+            * UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(w, x, y, z));
         let t = Vector3::from(calibrated.base_from_camera_translation_m) + self.camera_shift_m;
-        CameraCalibration { base_from_camera_translation_m: [t.x, t.y, t.z], base_from_camera_rotation_xyzw: [q.i, q.j, q.k, q.w], ..calibrated.clone() }
+        CameraCalibration {
+            base_from_camera_translation_m: [t.x, t.y, t.z],
+            base_from_camera_rotation_xyzw: [q.i, q.j, q.k, q.w],
+            ..calibrated.clone()
+        }
     }
 
     /// The task's bodies with every geom colour moved part of the way toward a random colour,
@@ -107,11 +129,16 @@ impl Variation {
             let (head, tail) = rest.split_at(at + 6);
             out.push_str(head);
             let end = tail.find('"').unwrap_or(tail.len());
-            let values: Vec<f64> = tail[..end].split_whitespace().filter_map(|v| v.parse().ok()).collect();
+            let values: Vec<f64> =
+                tail[..end].split_whitespace().filter_map(|v| v.parse().ok()).collect();
             let mix = rng.around(0.35, 0.25);
             let target = random_rgb(&mut rng);
             if let [r, g, b, a] = values[..] {
-                let c = [r, g, b].iter().zip(target).map(|(c, t)| c + (t - c) * mix).collect::<Vec<_>>();
+                let c = [r, g, b]
+                    .iter()
+                    .zip(target)
+                    .map(|(c, t)| c + (t - c) * mix)
+                    .collect::<Vec<_>>();
                 let _ = write!(out, "{:.3} {:.3} {:.3} {a}", c[0], c[1], c[2]);
             } else {
                 out.push_str(&tail[..end]);
@@ -167,7 +194,9 @@ mod tests {
         for seed in 0..50 {
             let v = Variation::draw(seed);
             let (cal, moved) = (calibration(), v.camera(&calibration()));
-            let shift = (Vector3::from(moved.base_from_camera_translation_m) - Vector3::from(cal.base_from_camera_translation_m)).norm();
+            let shift = (Vector3::from(moved.base_from_camera_translation_m)
+                - Vector3::from(cal.base_from_camera_translation_m))
+            .norm();
             assert!(shift <= CAMERA_SHIFT_M * 3f64.sqrt() + 1e-12, "seed {seed}: moved {shift} m");
             let q = |c: &CameraCalibration| {
                 let [x, y, z, w] = c.base_from_camera_rotation_xyzw;
@@ -185,17 +214,27 @@ mod tests {
         for seed in 0..40 {
             let v = Variation::draw(seed);
             let out = v.objects(mjcf);
-            assert!(out.starts_with(r#"<body name="bag"><geom name="bag" type="box" size="0.02 0.03 0.02" rgba=""#), "{out}");
+            assert!(
+                out.starts_with(
+                    r#"<body name="bag"><geom name="bag" type="box" size="0.02 0.03 0.02" rgba=""#
+                ),
+                "{out}"
+            );
             assert!(!out.contains(r#"rgba="0.75 0.6 0.3 1""#), "seed {seed} kept the colour");
             for d in &v.distractors {
                 let [x, y] = d.position;
                 assert!(
-                    !((TASK_REGION_X_M.0..=TASK_REGION_X_M.1).contains(&x) && (TASK_REGION_Y_M.0..=TASK_REGION_Y_M.1).contains(&y)),
+                    !((TASK_REGION_X_M.0..=TASK_REGION_X_M.1).contains(&x)
+                        && (TASK_REGION_Y_M.0..=TASK_REGION_Y_M.1).contains(&y)),
                     "seed {seed}: distractor at {x}, {y}"
                 );
             }
             distractors += v.distractors.len();
-            assert_eq!(out.matches("class=\"visual\"").count(), v.distractors.len(), "distractors are visual only");
+            assert_eq!(
+                out.matches("class=\"visual\"").count(),
+                v.distractors.len(),
+                "distractors are visual only"
+            );
         }
         assert!(distractors > 20, "about 1.5 distractors per scene, got {distractors} in 40");
     }

@@ -91,7 +91,15 @@ pub struct Teleop {
 
 impl Teleop {
     pub fn new(linear_m_s: f64, angular_rad_s: f64, hold: Duration) -> Teleop {
-        Teleop { held: [None; 6], hold, linear_m_s, angular_rad_s, speed: 1.0, gripper: 0.0, mode: Mode::Idle }
+        Teleop {
+            held: [None; 6],
+            hold,
+            linear_m_s,
+            angular_rad_s,
+            speed: 1.0,
+            gripper: 0.0,
+            mode: Mode::Idle,
+        }
     }
 
     /// Apply a key pressed at `now`.
@@ -161,7 +169,11 @@ impl Teleop {
         }
         let lin = self.linear_m_s * self.speed * period_s;
         let ang = self.angular_rad_s * self.speed * period_s;
-        Action { delta_position_m: Vector3::new(v[0], v[1], v[2]) * lin, delta_rotation_rad: Vector3::new(v[3], v[4], v[5]) * ang, gripper: self.gripper }
+        Action {
+            delta_position_m: Vector3::new(v[0], v[1], v[2]) * lin,
+            delta_rotation_rad: Vector3::new(v[3], v[4], v[5]) * ang,
+            gripper: self.gripper,
+        }
     }
 }
 
@@ -176,7 +188,10 @@ mod tests {
         t.press(key_for('r').expect("mapped"), t0);
         let a = t.action(t0 + Duration::from_millis(100), 0.1);
         assert!((a.delta_position_m.z - 0.01).abs() < 1e-12 && a.delta_position_m.x == 0.0);
-        assert!(t.action(t0 + Duration::from_millis(300), 0.1).delta_position_m.norm() < 1e-12, "released after the hold time");
+        assert!(
+            t.action(t0 + Duration::from_millis(300), 0.1).delta_position_m.norm() < 1e-12,
+            "released after the hold time"
+        );
         t.press(Key::Faster, t0);
         t.press(key_for('W').expect("upper case works"), t0);
         assert!((t.action(t0, 0.1).delta_position_m.x - 0.015).abs() < 1e-12);
@@ -192,9 +207,15 @@ mod tests {
         t.press(key_for('f').expect("mapped"), t0);
         assert_eq!(t.press(Key::EmergencyStop, t0), Some(EpisodeEvent::EmergencyStop));
         let a = t.action(t0, 0.1);
-        assert!(a.delta_position_m.norm() < 1e-12 && (a.gripper - 1.0).abs() < 1e-12, "stopped: no motion, gripper kept");
+        assert!(
+            a.delta_position_m.norm() < 1e-12 && (a.gripper - 1.0).abs() < 1e-12,
+            "stopped: no motion, gripper kept"
+        );
         t.press(key_for('f').expect("mapped"), t0);
-        assert!(t.action(t0, 0.1).delta_position_m.norm() < 1e-12, "motion keys do nothing while stopped");
+        assert!(
+            t.action(t0, 0.1).delta_position_m.norm() < 1e-12,
+            "motion keys do nothing while stopped"
+        );
         assert_eq!(t.press(Key::Start, t0), Some(EpisodeEvent::Started));
         assert_eq!(t.press(Key::StopFailure, t0), Some(EpisodeEvent::Finished { success: false }));
         assert_eq!(t.press(Key::Start, t0), Some(EpisodeEvent::Started));

@@ -45,16 +45,29 @@ fn hex(bytes: &[u8]) -> String {
 }
 
 /// Read and encode (or take from the cache) every episode in `dir`.
-pub fn load_demos(dir: &Path, encoder: &Encoder, encoder_sha256: &str, progress: &indicatif::ProgressBar) -> Result<DemoSet, TrainError> {
+pub fn load_demos(
+    dir: &Path,
+    encoder: &Encoder,
+    encoder_sha256: &str,
+    progress: &indicatif::ProgressBar,
+) -> Result<DemoSet, TrainError> {
     let demos_err = |path: &Path, why: String| TrainError::Demos { path: path.to_owned(), why };
-    let entries = std::fs::read_dir(dir).map_err(|cause| TrainError::Io { path: dir.to_owned(), cause })?;
-    let mut files: Vec<PathBuf> = entries.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.extension().is_some_and(|x| x == "mcap")).collect();
+    let entries =
+        std::fs::read_dir(dir).map_err(|cause| TrainError::Io { path: dir.to_owned(), cause })?;
+    let mut files: Vec<PathBuf> = entries
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().is_some_and(|x| x == "mcap"))
+        .collect();
     files.sort();
     if files.is_empty() {
-        return Err(demos_err(dir, "no .mcap episodes in this folder; record some with mcr collect or mcr teleop".into()));
+        return Err(demos_err(
+            dir,
+            "no .mcap episodes in this folder; record some with mcr collect or mcr teleop".into(),
+        ));
     }
     let cache = dir.join(".mcr-cache").join(&encoder_sha256[..16.min(encoder_sha256.len())]);
-    std::fs::create_dir_all(&cache).map_err(|cause| TrainError::Io { path: cache.clone(), cause })?;
+    std::fs::create_dir_all(&cache)
+        .map_err(|cause| TrainError::Io { path: cache.clone(), cause })?;
     let mut set = DemoSet {
         dir: dir.to_owned(),
         episodes: Vec::new(),
@@ -70,7 +83,8 @@ pub fn load_demos(dir: &Path, encoder: &Encoder, encoder_sha256: &str, progress:
     let mut pre = Preprocessor::default();
     progress.set_length(files.len() as u64);
     for path in &files {
-        let bytes = std::fs::read(path).map_err(|cause| TrainError::Io { path: path.clone(), cause })?;
+        let bytes =
+            std::fs::read(path).map_err(|cause| TrainError::Io { path: path.clone(), cause })?;
         let file_sha = hex(&Sha256::digest(&bytes));
         drop(bytes);
         let episode = Episode::open(path)?;
@@ -96,7 +110,11 @@ pub fn load_demos(dir: &Path, encoder: &Encoder, encoder_sha256: &str, progress:
         }
         let cache_file = cache.join(format!("{}.safetensors", &file_sha[..16]));
         let tensors = match weights::read_f32_safetensors(&cache_file) {
-            Ok(t) if ["features", "proprio", "actions", "image_size"].iter().all(|k| t.contains_key(*k)) => {
+            Ok(t)
+                if ["features", "proprio", "actions", "image_size"]
+                    .iter()
+                    .all(|k| t.contains_key(*k)) =>
+            {
                 set.cached += 1;
                 t
             }
@@ -105,7 +123,8 @@ pub fn load_demos(dir: &Path, encoder: &Encoder, encoder_sha256: &str, progress:
                 let t = encode_episode(&episode, encoder, &mut pre)?;
                 set.encoded_frames += t["actions"].shape[0];
                 set.encode_seconds += t0.elapsed().as_secs_f64();
-                weights::write_safetensors(&cache_file, &t, Default::default()).map_err(PolicyError::from)?;
+                weights::write_safetensors(&cache_file, &t, Default::default())
+                    .map_err(PolicyError::from)?;
                 t
             }
         };
@@ -136,13 +155,20 @@ pub fn load_demos(dir: &Path, encoder: &Encoder, encoder_sha256: &str, progress:
     Ok(set)
 }
 
-fn encode_episode(episode: &Episode, encoder: &Encoder, pre: &mut Preprocessor) -> Result<TensorMap, TrainError> {
+fn encode_episode(
+    episode: &Episode,
+    encoder: &Encoder,
+    pre: &mut Preprocessor,
+) -> Result<TensorMap, TrainError> {
     let steps = episode.steps()?;
     let mut features = Vec::with_capacity(steps.len());
     for chunk in steps.chunks(ENCODE_BATCH) {
         let mut pixels = Vec::with_capacity(chunk.len() * 3 * 224 * 224);
         for s in chunk {
-            pixels.extend(pre.run(&s.image).map_err(|e| TrainError::Demos { path: episode.path.clone(), why: format!("image at {} ns: {e}", s.log_ns) })?);
+            pixels.extend(pre.run(&s.image).map_err(|e| TrainError::Demos {
+                path: episode.path.clone(),
+                why: format!("image at {} ns: {e}", s.log_ns),
+            })?);
         }
         let x = Tensor::from_slice(&pixels).view([chunk.len() as i64, 3, 224, 224]);
         features.push(encoder.encode(&x)?.to_device(Device::Cpu).to_kind(Kind::Float));
@@ -153,8 +179,17 @@ fn encode_episode(episode: &Episode, encoder: &Encoder, pre: &mut Preprocessor) 
     let first = &steps[0].image;
     Ok(BTreeMap::from([
         ("features".to_owned(), from_tensor(&Tensor::cat(&features, 0))?),
-        ("proprio".to_owned(), Tensor32 { shape: vec![n, crate::spaces::PROPRIO_DIM], data: proprio }),
-        ("actions".to_owned(), Tensor32 { shape: vec![n, crate::spaces::ACTION_DIM], data: actions }),
-        ("image_size".to_owned(), Tensor32 { shape: vec![2], data: vec![first.width as f32, first.height as f32] }),
+        (
+            "proprio".to_owned(),
+            Tensor32 { shape: vec![n, crate::spaces::PROPRIO_DIM], data: proprio },
+        ),
+        (
+            "actions".to_owned(),
+            Tensor32 { shape: vec![n, crate::spaces::ACTION_DIM], data: actions },
+        ),
+        (
+            "image_size".to_owned(),
+            Tensor32 { shape: vec![2], data: vec![first.width as f32, first.height as f32] },
+        ),
     ]))
 }

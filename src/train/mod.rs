@@ -45,7 +45,13 @@ pub struct TrainConfig {
 
 impl Default for TrainConfig {
     fn default() -> Self {
-        TrainConfig { epochs: 300, batch_size: 256, learning_rate: 1e-4, val_fraction: 0.1, seed: 0 }
+        TrainConfig {
+            epochs: 300,
+            batch_size: 256,
+            learning_rate: 1e-4,
+            val_fraction: 0.1,
+            seed: 0,
+        }
     }
 }
 
@@ -89,12 +95,18 @@ impl Split {
         if episodes.is_empty() {
             return None;
         }
-        let cat = |f: fn(&EpisodeData) -> &Tensor| Tensor::cat(&episodes.iter().map(|e| f(e)).collect::<Vec<_>>(), 0);
+        let cat = |f: fn(&EpisodeData) -> &Tensor| {
+            Tensor::cat(&episodes.iter().map(|e| f(e)).collect::<Vec<_>>(), 0)
+        };
         let pm = Tensor::from_slice(&norm.proprio_mean).view([1, -1]);
         let ps = Tensor::from_slice(&norm.proprio_std).view([1, -1]);
         let am = Tensor::from_slice(&norm.action_mean).view([1, -1]);
         let sd = Tensor::from_slice(&norm.action_std).view([1, -1]);
-        Some(Split { features: cat(|e| &e.features), proprio: (cat(|e| &e.proprio) - pm) / ps, actions: (cat(|e| &e.actions) - am) / sd })
+        Some(Split {
+            features: cat(|e| &e.features),
+            proprio: (cat(|e| &e.proprio) - pm) / ps,
+            actions: (cat(|e| &e.actions) - am) / sd,
+        })
     }
 
     fn len(&self) -> i64 {
@@ -144,13 +156,18 @@ pub fn train(
     let pick = |idx: &[usize]| idx.iter().map(|&i| &demos.episodes[i]).collect::<Vec<_>>();
     let (train_eps, val_eps) = (pick(train_idx), pick(val_idx));
 
-    let all_train = |f: fn(&EpisodeData) -> &Tensor| Tensor::cat(&train_eps.iter().map(|e| f(e)).collect::<Vec<_>>(), 0);
+    let all_train = |f: fn(&EpisodeData) -> &Tensor| {
+        Tensor::cat(&train_eps.iter().map(|e| f(e)).collect::<Vec<_>>(), 0)
+    };
     // A floor well above numerical noise: dimensions the demos barely vary (the tool's roll and
     // pitch) must not turn a small deviation at run time into a huge input.
     let (proprio_mean, proprio_std) = stats(&all_train(|e| &e.proprio), PROPRIO_STD_FLOOR)?;
     let (action_mean, action_std) = stats(&all_train(|e| &e.actions), 1e-4)?;
     let norm = Normalization { proprio_mean, proprio_std, action_mean, action_std };
-    let train_set = Split::of(&train_eps, &norm).ok_or_else(|| TrainError::Demos { path: demos.dir.clone(), why: "no training episodes".into() })?;
+    let train_set = Split::of(&train_eps, &norm).ok_or_else(|| TrainError::Demos {
+        path: demos.dir.clone(),
+        why: "no training episodes".into(),
+    })?;
     let val_set = Split::of(&val_eps, &norm);
 
     let backbone = encoder.backbone();
@@ -158,7 +175,8 @@ pub fn train(
     let encoder_ref = EncoderRef::new(relative_to(encoder_file, out), sha256, backbone);
     let mut manifest = Manifest::new(encoder_ref, norm, demos.control_rate_hz);
     let gripper = all_train(|e| &e.actions).select(1, (crate::spaces::ACTION_DIM - 1) as i64);
-    manifest.binary_gripper = gripper.eq(0.0).logical_or(&gripper.eq(1.0)).all().int64_value(&[]) != 0;
+    manifest.binary_gripper =
+        gripper.eq(0.0).logical_or(&gripper.eq(1.0)).all().int64_value(&[]) != 0;
     let dims = manifest.head_dims();
     let ckpt = out.join(CHECKPOINT_DIR);
     let mut report = TrainReport {
@@ -178,10 +196,15 @@ pub fn train(
     };
     let head = if resume {
         let path = ckpt.join(REPORT_FILE);
-        let text = std::fs::read_to_string(&path).map_err(|e| TrainError::Resume { path: path.clone(), why: e.to_string() })?;
-        let before: TrainReport = serde_json::from_str(&text).map_err(|e| TrainError::Resume { path: path.clone(), why: e.to_string() })?;
+        let text = std::fs::read_to_string(&path)
+            .map_err(|e| TrainError::Resume { path: path.clone(), why: e.to_string() })?;
+        let before: TrainReport = serde_json::from_str(&text)
+            .map_err(|e| TrainError::Resume { path: path.clone(), why: e.to_string() })?;
         if before.demos_sha256 != demos.sha256 {
-            return Err(TrainError::Resume { path, why: "the demos changed since; train afresh without --resume".into() });
+            return Err(TrainError::Resume {
+                path,
+                why: "the demos changed since; train afresh without --resume".into(),
+            });
         }
         report.train_nll = before.train_nll;
         report.val_nll = before.val_nll;
@@ -193,7 +216,9 @@ pub fn train(
         Head::new(dims, Device::Cpu)
     };
     // Adam's moments are not saved: a resumed run restarts them (a brief warm-up, no more).
-    let mut opt = nn::Adam::default().build(head.var_store(), config.learning_rate).map_err(PolicyError::torch)?;
+    let mut opt = nn::Adam::default()
+        .build(head.var_store(), config.learning_rate)
+        .map_err(PolicyError::torch)?;
     let batch = (config.batch_size as i64).min(train_set.len());
     let started = Instant::now();
     let seconds_before = report.seconds;
@@ -207,7 +232,8 @@ pub fn train(
         // A last batch too small for BatchNorm statistics is left for the next epoch's shuffle.
         while start + batch.max(2) <= train_set.len() {
             let idx = perm.narrow(0, start, batch);
-            let loss = head.nll(&train_set.input(&idx), &train_set.actions.index_select(0, &idx), true)?;
+            let loss =
+                head.nll(&train_set.input(&idx), &train_set.actions.index_select(0, &idx), true)?;
             opt.backward_step(&loss);
             sum += loss.double_value(&[]);
             count += 1;
@@ -232,7 +258,11 @@ pub fn train(
             head.save(&ckpt.join("last_head.safetensors"))?;
             write_json(&ckpt.join(REPORT_FILE), &report)?;
         }
-        progress.set_message(format!("train NLL {:.3}, val NLL {val:.3} (best epoch {})", report.train_nll[epoch], report.best_epoch + 1));
+        progress.set_message(format!(
+            "train NLL {:.3}, val NLL {val:.3} (best epoch {})",
+            report.train_nll[epoch],
+            report.best_epoch + 1
+        ));
         progress.inc(1);
     }
     let best = Head::load(&ckpt.join("best_head.safetensors"), dims, Device::Cpu)?;
@@ -240,7 +270,8 @@ pub fn train(
     let reloaded = Encoder::load(encoder_file, crate::policy::Compute::cpu())?;
     Policy::new(manifest, reloaded, best)?.save(out)?;
     write_json(&out.join(REPORT_FILE), &report)?;
-    plot::loss_curves(&out.join(PLOT_FILE), &report.train_nll, &report.val_nll).map_err(|why| TrainError::Demos { path: out.join(PLOT_FILE), why })?;
+    plot::loss_curves(&out.join(PLOT_FILE), &report.train_nll, &report.val_nll)
+        .map_err(|why| TrainError::Demos { path: out.join(PLOT_FILE), why })?;
     Ok(report)
 }
 
@@ -249,14 +280,21 @@ fn action_r2(head: &Head, split: &Split) -> Result<Vec<f64>, PolicyError> {
     let all = Tensor::arange(split.len(), (Kind::Int64, Device::Cpu));
     let pred = tch::no_grad(|| head.forward_t(&split.input(&all), false))?;
     let sse = (&pred - &split.actions).square().sum_dim_intlist(0, false, Kind::Float);
-    let sst = (&split.actions - split.actions.mean_dim(0, true, Kind::Float)).square().sum_dim_intlist(0, false, Kind::Float).clamp_min(1e-12);
+    let sst = (&split.actions - split.actions.mean_dim(0, true, Kind::Float))
+        .square()
+        .sum_dim_intlist(0, false, Kind::Float)
+        .clamp_min(1e-12);
     let r2 = Vec::<f32>::try_from(1.0 - sse / sst).map_err(PolicyError::torch)?;
     Ok(r2.into_iter().map(f64::from).collect())
 }
 
 /// Head training speed on random inputs: `steps` Adam steps of batch `batch` after 10 untimed
 /// ones; returns steps per second. The same work `train` does per step.
-pub fn time_training_steps(feature_dim: usize, batch: usize, steps: usize) -> Result<f64, PolicyError> {
+pub fn time_training_steps(
+    feature_dim: usize,
+    batch: usize,
+    steps: usize,
+) -> Result<f64, PolicyError> {
     let dims = crate::policy::HeadDims {
         feature_dim,
         proprio_dim: crate::spaces::PROPRIO_DIM,
@@ -270,7 +308,12 @@ pub fn time_training_steps(feature_dim: usize, batch: usize, steps: usize) -> Re
     let inputs = Tensor::randn([n, dims.input_dim() as i64], (Kind::Float, Device::Cpu));
     let actions = Tensor::randn([n, dims.action_dim as i64], (Kind::Float, Device::Cpu));
     let mut step = |k: usize| -> Result<(), PolicyError> {
-        let idx = Tensor::arange_start(((k * batch) as i64) % n, ((k * batch) as i64) % n + batch as i64, (Kind::Int64, Device::Cpu)).remainder(n);
+        let idx = Tensor::arange_start(
+            ((k * batch) as i64) % n,
+            ((k * batch) as i64) % n + batch as i64,
+            (Kind::Int64, Device::Cpu),
+        )
+        .remainder(n);
         let loss = head.nll(&inputs.index_select(0, &idx), &actions.index_select(0, &idx), true)?;
         opt.backward_step(&loss);
         Ok(())
@@ -286,7 +329,8 @@ pub fn time_training_steps(feature_dim: usize, batch: usize, steps: usize) -> Re
 }
 
 fn write_json<T: Serialize>(path: &Path, v: &T) -> Result<(), TrainError> {
-    let text = serde_json::to_string_pretty(v).map_err(|e| TrainError::Demos { path: path.to_owned(), why: e.to_string() })?;
+    let text = serde_json::to_string_pretty(v)
+        .map_err(|e| TrainError::Demos { path: path.to_owned(), why: e.to_string() })?;
     std::fs::write(path, text).map_err(|cause| TrainError::Io { path: path.to_owned(), cause })
 }
 
@@ -311,7 +355,10 @@ mod tests {
 
     #[test]
     fn relative_paths_climb_out_of_the_bundle() {
-        assert_eq!(relative_to(Path::new("/a/enc/x.safetensors"), Path::new("/a/runs/lift/policy")), PathBuf::from("../../../enc/x.safetensors"));
+        assert_eq!(
+            relative_to(Path::new("/a/enc/x.safetensors"), Path::new("/a/runs/lift/policy")),
+            PathBuf::from("../../../enc/x.safetensors")
+        );
         assert_eq!(relative_to(Path::new("/a/p/x"), Path::new("/a/p")), PathBuf::from("x"));
     }
 }

@@ -11,7 +11,8 @@ const W: u32 = 800;
 const H: u32 = 400;
 const MARGIN: u32 = 30;
 
-const PALETTE: [Rgb<u8>; 4] = [Rgb([31, 119, 180]), Rgb([255, 127, 14]), Rgb([44, 160, 44]), Rgb([214, 39, 40])];
+const PALETTE: [Rgb<u8>; 4] =
+    [Rgb([31, 119, 180]), Rgb([255, 127, 14]), Rgb([44, 160, 44]), Rgb([214, 39, 40])];
 
 pub fn loss_curves(path: &Path, train: &[f64], val: &[f64]) -> Result<(), String> {
     curves(path, &[train, val])
@@ -21,7 +22,8 @@ pub fn loss_curves(path: &Path, train: &[f64], val: &[f64]) -> Result<(), String
 pub fn curves(path: &Path, series: &[&[f64]]) -> Result<(), String> {
     let mut img = RgbImage::from_pixel(W, H, Rgb([255, 255, 255]));
     let finite = series.iter().flat_map(|s| s.iter()).copied().filter(|v| v.is_finite());
-    let (lo, hi) = finite.fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), v| (lo.min(v), hi.max(v)));
+    let (lo, hi) =
+        finite.fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), v| (lo.min(v), hi.max(v)));
     if !(lo.is_finite() && hi.is_finite()) || series.first().is_none_or(|s| s.is_empty()) {
         return Err("no finite losses to plot".into());
     }

@@ -115,7 +115,9 @@ impl fmt::Display for Backbone {
 impl FromStr for Backbone {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, Self::Err> {
-        Backbone::ALL.into_iter().find(|b| b.to_string() == s).ok_or_else(|| format!("unknown backbone {s:?}; expected resnet18, resnet34 or resnet50"))
+        Backbone::ALL.into_iter().find(|b| b.to_string() == s).ok_or_else(|| {
+            format!("unknown backbone {s:?}; expected resnet18, resnet34 or resnet50")
+        })
     }
 }
 
@@ -124,7 +126,11 @@ mod tests {
     use super::*;
 
     fn parameter_count(b: Backbone) -> usize {
-        b.expected_tensors().iter().filter(|(k, _)| !k.ends_with("running_mean") && !k.ends_with("running_var")).map(|(_, s)| s.iter().product::<usize>()).sum()
+        b.expected_tensors()
+            .iter()
+            .filter(|(k, _)| !k.ends_with("running_mean") && !k.ends_with("running_var"))
+            .map(|(_, s)| s.iter().product::<usize>())
+            .sum()
     }
 
     #[test]

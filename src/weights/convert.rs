@@ -6,7 +6,10 @@ use std::path::Path;
 
 use super::pickle::{StorageDtype, Value};
 use super::torch_archive::{RawTensor, TorchArchive};
-use super::{read_all, sha256_hex, unknown_layout, write_safetensors, Backbone, LayoutReport, Tensor32, TensorMap, WeightsError, META_BACKBONE};
+use super::{
+    read_all, sha256_hex, unknown_layout, write_safetensors, Backbone, LayoutReport, Tensor32,
+    TensorMap, WeightsError, META_BACKBONE,
+};
 
 /// What kind of file a checkpoint was.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -55,7 +58,10 @@ pub fn convert_checkpoint(input: &Path, output: &Path) -> Result<ConvertReport, 
     } else if looks_like_safetensors(&bytes) {
         (safetensors_entries(input, &bytes)?, SourceFormat::Safetensors)
     } else {
-        return Err(WeightsError::Unsupported { path: input.to_owned(), why: "neither a torch.save zip archive nor a safetensors file".into() });
+        return Err(WeightsError::Unsupported {
+            path: input.to_owned(),
+            why: "neither a torch.save zip archive nor a safetensors file".into(),
+        });
     };
 
     let (entries, outside_encoder, r3m) = select_encoder_entries(raw);
@@ -72,8 +78,12 @@ pub fn convert_checkpoint(input: &Path, output: &Path) -> Result<ConvertReport, 
         }
     }
     let names: Vec<&str> = tensors.iter().map(|(n, _)| n.as_str()).collect();
-    let backbone = Backbone::detect(names.iter().copied()).ok_or_else(|| unknown_layout(input, &names))?;
-    let report = LayoutReport::compare(backbone, tensors.iter().map(|(n, t)| (n.as_str(), t.shape.as_slice())));
+    let backbone =
+        Backbone::detect(names.iter().copied()).ok_or_else(|| unknown_layout(input, &names))?;
+    let report = LayoutReport::compare(
+        backbone,
+        tensors.iter().map(|(n, t)| (n.as_str(), t.shape.as_slice())),
+    );
     if !report.is_clean() {
         return Err(WeightsError::Mismatch { path: input.to_owned(), backbone, report });
     }
@@ -89,7 +99,8 @@ pub fn convert_checkpoint(input: &Path, output: &Path) -> Result<ConvertReport, 
         }
         out.insert(name, Tensor32 { shape: t.shape, data });
     }
-    let source_file = input.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let source_file =
+        input.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
     let metadata = HashMap::from([
         (META_BACKBONE.to_owned(), backbone.to_string()),
         ("mcr.source_sha256".to_owned(), source_sha256.clone()),
@@ -98,17 +109,31 @@ pub fn convert_checkpoint(input: &Path, output: &Path) -> Result<ConvertReport, 
         ("mcr.version".to_owned(), env!("CARGO_PKG_VERSION").to_owned()),
     ]);
     write_safetensors(output, &out, metadata)?;
-    Ok(ConvertReport { source_format, backbone, source_sha256, tensors_written: out.len(), dropped, outside_encoder })
+    Ok(ConvertReport {
+        source_format,
+        backbone,
+        source_sha256,
+        tensors_written: out.len(),
+        dropped,
+        outside_encoder,
+    })
 }
 
 /// Pick the encoder's tensors out of whatever a checkpoint holds, with torchvision names.
 /// Returns the entries, how many were outside the encoder, and whether it was R3M-shaped.
-fn select_encoder_entries(raw: Vec<(String, RawTensor)>) -> (Vec<(String, RawTensor)>, usize, bool) {
+fn select_encoder_entries(
+    raw: Vec<(String, RawTensor)>,
+) -> (Vec<(String, RawTensor)>, usize, bool) {
     const R3M_PREFIXES: [&str; 2] = ["module.convnet.", "convnet."];
     let r3m = raw.iter().any(|(n, _)| R3M_PREFIXES.iter().any(|p| n.starts_with(p)));
     if r3m {
         let total = raw.len();
-        let kept: Vec<_> = raw.into_iter().filter_map(|(n, t)| R3M_PREFIXES.iter().find_map(|p| n.strip_prefix(p)).map(|s| (s.to_owned(), t))).collect();
+        let kept: Vec<_> = raw
+            .into_iter()
+            .filter_map(|(n, t)| {
+                R3M_PREFIXES.iter().find_map(|p| n.strip_prefix(p)).map(|s| (s.to_owned(), t))
+            })
+            .collect();
         let outside = total - kept.len();
         return (kept, outside, true);
     }
@@ -176,13 +201,24 @@ fn storage_dtype(d: safetensors::Dtype) -> Option<StorageDtype> {
     })
 }
 
-fn safetensors_entries(path: &Path, bytes: &[u8]) -> Result<Vec<(String, RawTensor)>, WeightsError> {
-    let st = safetensors::SafeTensors::deserialize(bytes).map_err(|e| WeightsError::Corrupt { path: path.to_owned(), why: format!("safetensors: {e}") })?;
+fn safetensors_entries(
+    path: &Path,
+    bytes: &[u8],
+) -> Result<Vec<(String, RawTensor)>, WeightsError> {
+    let st = safetensors::SafeTensors::deserialize(bytes).map_err(|e| WeightsError::Corrupt {
+        path: path.to_owned(),
+        why: format!("safetensors: {e}"),
+    })?;
     let mut out = Vec::new();
     for (name, view) in st.tensors() {
-        let dtype = storage_dtype(view.dtype())
-            .ok_or_else(|| WeightsError::Unsupported { path: path.to_owned(), why: format!("tensor {name} has dtype {:?}", view.dtype()) })?;
-        out.push((name, RawTensor { dtype, shape: view.shape().to_vec(), bytes: view.data().to_vec() }));
+        let dtype = storage_dtype(view.dtype()).ok_or_else(|| WeightsError::Unsupported {
+            path: path.to_owned(),
+            why: format!("tensor {name} has dtype {:?}", view.dtype()),
+        })?;
+        out.push((
+            name,
+            RawTensor { dtype, shape: view.shape().to_vec(), bytes: view.data().to_vec() },
+        ));
     }
     out.sort_by(|a, b| a.0.cmp(&b.0));
     Ok(out)
@@ -199,11 +235,17 @@ pub(super) fn read_safetensors(path: &Path, bytes: &[u8]) -> Result<TensorMap, W
         if raw.dtype != StorageDtype::F32 {
             return Err(WeightsError::Unsupported {
                 path: path.to_owned(),
-                why: format!("tensor {name} is {:?}, expected F32 (convert the file with `mcr convert`)", raw.dtype),
+                why: format!(
+                    "tensor {name} is {:?}, expected F32 (convert the file with `mcr convert`)",
+                    raw.dtype
+                ),
             });
         }
         let Some(data) = raw.to_f32() else {
-            return Err(WeightsError::Unsupported { path: path.to_owned(), why: format!("tensor {name}: its F32 data does not decode") });
+            return Err(WeightsError::Unsupported {
+                path: path.to_owned(),
+                why: format!("tensor {name}: its F32 data does not decode"),
+            });
         };
         out.insert(name, Tensor32 { shape: raw.shape, data });
     }
@@ -233,7 +275,12 @@ mod tests {
 
     fn data_pkl() -> Vec<u8> {
         let mut zip = zip::ZipArchive::new(std::io::Cursor::new(TINY)).expect("zip");
-        let name = zip.file_names().filter_map(Result::ok).find(|n| n.ends_with("data.pkl")).expect("data.pkl").into_owned();
+        let name = zip
+            .file_names()
+            .filter_map(Result::ok)
+            .find(|n| n.ends_with("data.pkl"))
+            .expect("data.pkl")
+            .into_owned();
         let mut out = Vec::new();
         zip.by_name(&name).expect("entry").read_to_end(&mut out).expect("read");
         out
@@ -245,20 +292,31 @@ mod tests {
         let torch = entries(TINY).expect("the torch seed parses");
         assert_eq!(torch.len(), 4);
         let transposed = torch.iter().find(|(n, _)| n == "fc.weight").expect("fc.weight");
-        assert_eq!((transposed.1.shape.as_slice(), transposed.1.to_f32().map(|v| v.len())), ([2, 3].as_slice(), Some(6)));
+        assert_eq!(
+            (transposed.1.shape.as_slice(), transposed.1.to_f32().map(|v| v.len())),
+            ([2, 3].as_slice(), Some(6))
+        );
         let dir = tempfile::tempdir().expect("tempdir");
         let st = dir.path().join("seed.safetensors");
-        let t = TensorMap::from([("conv1.weight".to_owned(), Tensor32 { shape: vec![2, 3], data: vec![1.0; 6] })]);
+        let t = TensorMap::from([(
+            "conv1.weight".to_owned(),
+            Tensor32 { shape: vec![2, 3], data: vec![1.0; 6] },
+        )]);
         write_safetensors(&st, &t, HashMap::new()).expect("write");
         let st = std::fs::read(&st).expect("read");
         assert_eq!(entries(&st).expect("the safetensors seed parses").len(), 1);
 
         let cases = fuzz::cases(3000);
-        let (_, _, slowest) = fuzz::run("checkpoint", &[TINY.to_vec(), st], cases, |b| entries(b).is_ok());
+        let (_, _, slowest) =
+            fuzz::run("checkpoint", &[TINY.to_vec(), st], cases, |b| entries(b).is_ok());
         assert!(slowest < Duration::from_secs(2), "a mutated checkpoint took {slowest:?}");
         // Zip CRCs stop most mutations of the archive; the pickle inside is mutated directly too.
-        let (_, accepted, slowest) = fuzz::run("pickle", &[data_pkl()], cases, |b| pickle::parse(b).is_ok());
-        assert!(slowest < Duration::from_secs(2) && accepted > 0, "{accepted} accepted, slowest {slowest:?}");
+        let (_, accepted, slowest) =
+            fuzz::run("pickle", &[data_pkl()], cases, |b| pickle::parse(b).is_ok());
+        assert!(
+            slowest < Duration::from_secs(2) && accepted > 0,
+            "{accepted} accepted, slowest {slowest:?}"
+        );
     }
 
     #[test]
@@ -274,14 +332,25 @@ mod tests {
 
         let path = Path::new("tiny.pth");
         let mut archive = TorchArchive::open(path, TINY).expect("opens");
-        let Some(Value::Tensor(real)) = archive.root.get("conv1.weight").cloned() else { panic!("conv1.weight is a tensor") };
+        let Some(Value::Tensor(real)) = archive.root.get("conv1.weight").cloned() else {
+            panic!("conv1.weight is a tensor")
+        };
         // Stride 0 over a terabyte of elements, from a 96-byte storage.
-        let broadcast = TensorRef { shape: vec![1 << 20, 1 << 20], stride: vec![0, 0], ..real.clone() };
+        let broadcast =
+            TensorRef { shape: vec![1 << 20, 1 << 20], stride: vec![0, 0], ..real.clone() };
         let e = archive.tensor("conv1.weight", &broadcast).expect_err("too big");
         assert!(e.to_string().contains("holds more than its storage"), "{e}");
         let overflow = TensorRef { shape: vec![usize::MAX, 2], stride: vec![2, 1], ..real.clone() };
-        assert!(archive.tensor("conv1.weight", &overflow).expect_err("overflow").to_string().contains("overflows"));
+        assert!(archive
+            .tensor("conv1.weight", &overflow)
+            .expect_err("overflow")
+            .to_string()
+            .contains("overflows"));
         let far = TensorRef { offset: usize::MAX - 3, ..real };
-        assert!(archive.tensor("conv1.weight", &far).expect_err("past the end").to_string().contains("past the end"));
+        assert!(archive
+            .tensor("conv1.weight", &far)
+            .expect_err("past the end")
+            .to_string()
+            .contains("past the end"));
     }
 }

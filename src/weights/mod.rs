@@ -48,18 +48,24 @@ pub struct LayoutReport {
 
 impl LayoutReport {
     /// Compare the names and shapes found in a file against what `backbone` needs.
-    pub fn compare<'a>(backbone: Backbone, found: impl IntoIterator<Item = (&'a str, &'a [usize])>) -> Self {
+    pub fn compare<'a>(
+        backbone: Backbone,
+        found: impl IntoIterator<Item = (&'a str, &'a [usize])>,
+    ) -> Self {
         let expected = backbone.expected_tensors();
         let found: BTreeMap<&str, &[usize]> = found.into_iter().collect();
         let mut report = LayoutReport::default();
         for (name, shape) in &expected {
             match found.get(name.as_str()) {
                 None => report.missing.push(name.clone()),
-                Some(s) if *s != shape.as_slice() => report.misshaped.push((name.clone(), shape.clone(), s.to_vec())),
+                Some(s) if *s != shape.as_slice() => {
+                    report.misshaped.push((name.clone(), shape.clone(), s.to_vec()))
+                }
                 Some(_) => {}
             }
         }
-        report.unexpected = found.keys().filter(|k| !expected.contains_key(**k)).map(|k| k.to_string()).collect();
+        report.unexpected =
+            found.keys().filter(|k| !expected.contains_key(**k)).map(|k| k.to_string()).collect();
         report
     }
 
@@ -73,12 +79,28 @@ impl fmt::Display for LayoutReport {
         fn list(what: &str, items: &[String]) -> Option<String> {
             let shown: Vec<&str> = items.iter().take(8).map(String::as_str).collect();
             let more = items.len() - shown.len();
-            (!items.is_empty())
-                .then(|| format!("{} {what}: {}{}", items.len(), shown.join(", "), if more > 0 { format!(", … ({more} more)") } else { String::new() }))
+            (!items.is_empty()).then(|| {
+                format!(
+                    "{} {what}: {}{}",
+                    items.len(),
+                    shown.join(", "),
+                    if more > 0 { format!(", … ({more} more)") } else { String::new() }
+                )
+            })
         }
-        let misshaped: Vec<String> = self.misshaped.iter().map(|(n, e, g)| format!("{n} (expected {e:?}, found {g:?})")).collect();
-        let parts: Vec<String> =
-            [list("missing", &self.missing), list("unexpected", &self.unexpected), list("mis-shaped", &misshaped)].into_iter().flatten().collect();
+        let misshaped: Vec<String> = self
+            .misshaped
+            .iter()
+            .map(|(n, e, g)| format!("{n} (expected {e:?}, found {g:?})"))
+            .collect();
+        let parts: Vec<String> = [
+            list("missing", &self.missing),
+            list("unexpected", &self.unexpected),
+            list("mis-shaped", &misshaped),
+        ]
+        .into_iter()
+        .flatten()
+        .collect();
         f.write_str(&parts.join("; "))
     }
 }
@@ -114,8 +136,12 @@ pub fn read_encoder_file(path: &Path) -> Result<EncoderWeights, WeightsError> {
     let file_sha256 = sha256_hex(&bytes);
     let tensors = convert::read_safetensors(path, &bytes)?;
     let names: Vec<&str> = tensors.keys().map(String::as_str).collect();
-    let backbone = Backbone::detect(names.iter().copied()).ok_or_else(|| unknown_layout(path, &names))?;
-    let report = LayoutReport::compare(backbone, tensors.iter().map(|(k, t)| (k.as_str(), t.shape.as_slice())));
+    let backbone =
+        Backbone::detect(names.iter().copied()).ok_or_else(|| unknown_layout(path, &names))?;
+    let report = LayoutReport::compare(
+        backbone,
+        tensors.iter().map(|(k, t)| (k.as_str(), t.shape.as_slice())),
+    );
     if !report.is_clean() {
         return Err(WeightsError::Mismatch { path: path.to_owned(), backbone, report });
     }
@@ -123,15 +149,27 @@ pub fn read_encoder_file(path: &Path) -> Result<EncoderWeights, WeightsError> {
 }
 
 /// Write f32 tensors and string metadata as a safetensors file.
-pub fn write_safetensors(path: &Path, tensors: &TensorMap, metadata: HashMap<String, String>) -> Result<(), WeightsError> {
-    let bytes: Vec<(String, Vec<u8>, Vec<usize>)> =
-        tensors.iter().map(|(k, t)| (k.clone(), t.data.iter().flat_map(|x| x.to_le_bytes()).collect(), t.shape.clone())).collect();
+pub fn write_safetensors(
+    path: &Path,
+    tensors: &TensorMap,
+    metadata: HashMap<String, String>,
+) -> Result<(), WeightsError> {
+    let bytes: Vec<(String, Vec<u8>, Vec<usize>)> = tensors
+        .iter()
+        .map(|(k, t)| {
+            (k.clone(), t.data.iter().flat_map(|x| x.to_le_bytes()).collect(), t.shape.clone())
+        })
+        .collect();
     let views = bytes
         .iter()
-        .map(|(k, b, s)| safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), b).map(|v| (k.as_str(), v)))
+        .map(|(k, b, s)| {
+            safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), b)
+                .map(|v| (k.as_str(), v))
+        })
         .collect::<Result<Vec<_>, _>>()
         .map_err(|e| WeightsError::Write { path: path.to_owned(), why: e.to_string() })?;
-    safetensors::serialize_to_file(views, Some(metadata), path).map_err(|e| WeightsError::Write { path: path.to_owned(), why: e.to_string() })
+    safetensors::serialize_to_file(views, Some(metadata), path)
+        .map_err(|e| WeightsError::Write { path: path.to_owned(), why: e.to_string() })
 }
 
 /// Read a safetensors file of f32 tensors (a head, say); any other dtype is an error naming it.
@@ -156,5 +194,8 @@ pub fn file_sha256(path: &Path) -> Result<String, WeightsError> {
 
 fn unknown_layout(path: &Path, names: &[&str]) -> WeightsError {
     let sample: Vec<&str> = names.iter().take(5).copied().collect();
-    WeightsError::UnknownLayout { path: path.to_owned(), sample: if sample.is_empty() { "no tensors".into() } else { sample.join(", ") } }
+    WeightsError::UnknownLayout {
+        path: path.to_owned(),
+        sample: if sample.is_empty() { "no tensors".into() } else { sample.join(", ") },
+    }
 }

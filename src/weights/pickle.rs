@@ -95,7 +95,9 @@ impl Value {
             Value::Str(s) | Value::Global(s) | Value::Opaque(s) => 1 + s.len() / 8,
             Value::Bytes(b) => 1 + b.len() / 8,
             Value::Tuple(v) | Value::List(v) => 1 + v.iter().map(Value::weight).sum::<usize>(),
-            Value::Dict(items) => 1 + items.iter().map(|(k, v)| k.weight() + v.weight()).sum::<usize>(),
+            Value::Dict(items) => {
+                1 + items.iter().map(|(k, v)| k.weight() + v.weight()).sum::<usize>()
+            }
             Value::Storage { key, .. } => 1 + key.len() / 8,
             Value::Tensor(t) => 1 + t.storage_key.len() / 8 + t.shape.len() / 4,
             _ => 1,
@@ -105,7 +107,9 @@ impl Value {
     /// Look up a string key in a dict.
     pub fn get(&self, key: &str) -> Option<&Value> {
         match self {
-            Value::Dict(items) => items.iter().find(|(k, _)| matches!(k, Value::Str(s) if s == key)).map(|(_, v)| v),
+            Value::Dict(items) => {
+                items.iter().find(|(k, _)| matches!(k, Value::Str(s) if s == key)).map(|(_, v)| v)
+            }
             _ => None,
         }
     }
@@ -195,7 +199,16 @@ fn nested_deeper_than(v: &Value, max: usize) -> bool {
 /// multiple of `data`'s size, whatever the bytes say.
 pub fn parse(data: &[u8]) -> Result<Value, PickleError> {
     let copy_budget = 4 * data.len() + 4096;
-    Machine { data, pos: 0, op_at: 0, stack: Vec::new(), memo: Default::default(), copy_budget, too_deep: None }.run()
+    Machine {
+        data,
+        pos: 0,
+        op_at: 0,
+        stack: Vec::new(),
+        memo: Default::default(),
+        copy_budget,
+        too_deep: None,
+    }
+    .run()
 }
 
 impl<'a> Machine<'a> {
@@ -257,7 +270,9 @@ impl<'a> Machine<'a> {
     /// Items about to go into the top container: one level deeper than they are.
     fn nest_into_top(&mut self, items: &[Value]) -> Result<(), PickleError> {
         if items.iter().any(|v| nested_deeper_than(v, MAX_NESTING - 1)) {
-            return Err(self.err(format!("values nest more than {MAX_NESTING} levels deep (a checkpoint nests a few)")));
+            return Err(self.err(format!(
+                "values nest more than {MAX_NESTING} levels deep (a checkpoint nests a few)"
+            )));
         }
         Ok(())
     }
@@ -294,12 +309,18 @@ impl<'a> Machine<'a> {
 
     /// Pay for copying a value of weight `w` before making the copy.
     fn charge(&mut self, w: usize) -> Result<(), PickleError> {
-        self.copy_budget = self.copy_budget.checked_sub(w).ok_or_else(|| self.err("the pickle copies values beyond 4x its own size (a memo or DUP bomb?)"))?;
+        self.copy_budget = self.copy_budget.checked_sub(w).ok_or_else(|| {
+            self.err("the pickle copies values beyond 4x its own size (a memo or DUP bomb?)")
+        })?;
         Ok(())
     }
 
     fn memo_get(&mut self, key: u32) -> Result<Value, PickleError> {
-        let w = self.memo.get(&key).map(Value::weight).ok_or_else(|| self.err(format!("memo key {key} not defined")))?;
+        let w = self
+            .memo
+            .get(&key)
+            .map(Value::weight)
+            .ok_or_else(|| self.err(format!("memo key {key} not defined")))?;
         self.charge(w)?;
         Ok(self.memo[&key].clone())
     }
@@ -419,12 +440,20 @@ impl<'a> Machine<'a> {
                 b'T' | b'B' => {
                     let n = self.u32()? as usize;
                     let b = self.take(n)?.to_vec();
-                    self.push(if op == b'T' { Value::Str(String::from_utf8_lossy(&b).into()) } else { Value::Bytes(b) })
+                    self.push(if op == b'T' {
+                        Value::Str(String::from_utf8_lossy(&b).into())
+                    } else {
+                        Value::Bytes(b)
+                    })
                 }
                 b'U' | b'C' => {
                     let n = self.u8()? as usize;
                     let b = self.take(n)?.to_vec();
-                    self.push(if op == b'U' { Value::Str(String::from_utf8_lossy(&b).into()) } else { Value::Bytes(b) })
+                    self.push(if op == b'U' {
+                        Value::Str(String::from_utf8_lossy(&b).into())
+                    } else {
+                        Value::Bytes(b)
+                    })
                 }
                 b'}' => self.push(Value::Dict(Vec::new())),
                 b']' => self.push(Value::List(Vec::new())),
@@ -508,7 +537,9 @@ impl<'a> Machine<'a> {
                     let name = self.pop()?;
                     let module = self.pop()?;
                     match (module, name) {
-                        (Value::Str(m), Value::Str(n)) => self.push(Value::Global(format!("{m}.{n}"))),
+                        (Value::Str(m), Value::Str(n)) => {
+                            self.push(Value::Global(format!("{m}.{n}")))
+                        }
                         _ => return Err(self.err("STACK_GLOBAL needs two strings")),
                     }
                 }
@@ -545,9 +576,12 @@ impl<'a> Machine<'a> {
             return Err(self.err(format!("persistent id is a {}, expected a tuple", pid.kind())));
         };
         match items.as_slice() {
-            [Value::Str(tag), Value::Global(class), Value::Str(key), _location, _numel] if tag == "storage" => {
+            [Value::Str(tag), Value::Global(class), Value::Str(key), _location, _numel]
+                if tag == "storage" =>
+            {
                 let short = class.rsplit('.').next().unwrap_or(class);
-                let dtype = StorageDtype::from_class(short).ok_or_else(|| self.err(format!("storage type {class} is not supported")))?;
+                let dtype = StorageDtype::from_class(short)
+                    .ok_or_else(|| self.err(format!("storage type {class} is not supported")))?;
                 Ok(Value::Storage { key: key.clone(), dtype })
             }
             _ => Err(self.err("persistent id is not a torch storage reference")),
@@ -557,24 +591,35 @@ impl<'a> Machine<'a> {
     fn reduce(&self, callable: Value, args: Value) -> Result<Value, PickleError> {
         let name = global_name(&callable);
         let Value::Tuple(args) = args else {
-            return Err(self.err(format!("arguments to {name} are a {}, expected a tuple", args.kind())));
+            return Err(
+                self.err(format!("arguments to {name} are a {}, expected a tuple", args.kind()))
+            );
         };
         match name.as_str() {
             "collections.OrderedDict" if args.is_empty() => Ok(Value::Dict(Vec::new())),
-            "torch._utils._rebuild_tensor_v2" | "torch._utils._rebuild_tensor" => self.rebuild_tensor(&args),
-            "torch._utils._rebuild_parameter" | "torch._utils._rebuild_parameter_with_state" => match args.into_iter().next() {
-                Some(t @ Value::Tensor(_)) => Ok(t),
-                _ => Err(self.err("_rebuild_parameter without a tensor")),
-            },
+            "torch._utils._rebuild_tensor_v2" | "torch._utils._rebuild_tensor" => {
+                self.rebuild_tensor(&args)
+            }
+            "torch._utils._rebuild_parameter" | "torch._utils._rebuild_parameter_with_state" => {
+                match args.into_iter().next() {
+                    Some(t @ Value::Tensor(_)) => Ok(t),
+                    _ => Err(self.err("_rebuild_parameter without a tensor")),
+                }
+            }
             _ => Ok(Value::Opaque(name)),
         }
     }
 
     fn rebuild_tensor(&self, args: &[Value]) -> Result<Value, PickleError> {
-        let (Some(Value::Storage { key, dtype }), Some(Value::Int(offset)), Some(Value::Tuple(size)), Some(Value::Tuple(stride))) =
-            (args.first(), args.get(1), args.get(2), args.get(3))
+        let (
+            Some(Value::Storage { key, dtype }),
+            Some(Value::Int(offset)),
+            Some(Value::Tuple(size)),
+            Some(Value::Tuple(stride)),
+        ) = (args.first(), args.get(1), args.get(2), args.get(3))
         else {
-            return Err(self.err("_rebuild_tensor_v2 arguments are not (storage, offset, size, stride, ...)"));
+            return Err(self
+                .err("_rebuild_tensor_v2 arguments are not (storage, offset, size, stride, ...)"));
         };
         let dims = |t: &[Value]| -> Result<Vec<usize>, PickleError> {
             t.iter()
@@ -589,7 +634,13 @@ impl<'a> Machine<'a> {
         if shape.len() != stride.len() {
             return Err(self.err("tensor size and stride differ in length"));
         }
-        Ok(Value::Tensor(TensorRef { storage_key: key.clone(), dtype: *dtype, offset, shape, stride }))
+        Ok(Value::Tensor(TensorRef {
+            storage_key: key.clone(),
+            dtype: *dtype,
+            offset,
+            shape,
+            stride,
+        }))
     }
 }
 
@@ -620,7 +671,11 @@ mod tests {
             let started = std::time::Instant::now();
             let e = parse(&bytes).expect_err(name);
             assert!(e.to_string().contains("nest more than 64 levels"), "{name}: {e}");
-            assert!(started.elapsed() < std::time::Duration::from_secs(5), "{name}: {:?}", started.elapsed());
+            assert!(
+                started.elapsed() < std::time::Duration::from_secs(5),
+                "{name}: {:?}",
+                started.elapsed()
+            );
         }
         // A checkpoint's own depth passes.
         let mut shallow = b"\x80\x02N".to_vec();
@@ -636,7 +691,10 @@ mod tests {
     fn reads_an_ordered_dict() {
         let v = parse(ORDERED_DICT).expect("valid pickle");
         assert_eq!(v.get("a"), Some(&Value::Int(1)));
-        assert_eq!(v.get("b"), Some(&Value::Tuple(vec![Value::Float(2.5), Value::Str("x".into())])));
+        assert_eq!(
+            v.get("b"),
+            Some(&Value::Tuple(vec![Value::Float(2.5), Value::Str("x".into())]))
+        );
     }
 
     #[test]

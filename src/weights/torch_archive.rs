@@ -24,10 +24,22 @@ impl RawTensor {
     pub fn to_f32(&self) -> Option<Vec<f32>> {
         let b = &self.bytes;
         Some(match self.dtype {
-            StorageDtype::F32 => b.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect(),
-            StorageDtype::F64 => b.chunks_exact(8).map(|c| f64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]]) as f32).collect(),
-            StorageDtype::BF16 => b.chunks_exact(2).map(|c| f32::from_bits(u32::from(u16::from_le_bytes([c[0], c[1]])) << 16)).collect(),
-            StorageDtype::F16 => b.chunks_exact(2).map(|c| f16_to_f32(u16::from_le_bytes([c[0], c[1]]))).collect(),
+            StorageDtype::F32 => {
+                b.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
+            }
+            StorageDtype::F64 => b
+                .chunks_exact(8)
+                .map(|c| {
+                    f64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]]) as f32
+                })
+                .collect(),
+            StorageDtype::BF16 => b
+                .chunks_exact(2)
+                .map(|c| f32::from_bits(u32::from(u16::from_le_bytes([c[0], c[1]])) << 16))
+                .collect(),
+            StorageDtype::F16 => {
+                b.chunks_exact(2).map(|c| f16_to_f32(u16::from_le_bytes([c[0], c[1]]))).collect()
+            }
             _ => return None,
         })
     }
@@ -70,19 +82,38 @@ const INFLATE_FLOOR: u64 = 64 << 20;
 impl<'a> TorchArchive<'a> {
     pub fn open(path: &'a Path, bytes: &'a [u8]) -> Result<Self, WeightsError> {
         let corrupt = |why: String| WeightsError::Corrupt { path: path.to_owned(), why };
-        let zip =
-            zip::ZipArchive::new(Cursor::new(bytes)).map_err(|e| corrupt(format!("not a readable zip archive ({e}); a truncated download looks like this")))?;
-        let pkl = zip.file_names().filter_map(Result::ok).find(|n| n.ends_with("data.pkl") && n.matches('/').count() <= 1).map(|n| n.into_owned()).ok_or_else(
-            || WeightsError::Unsupported { path: path.to_owned(), why: "zip archive has no data.pkl, so it was not written by torch.save".into() },
-        )?;
+        let zip = zip::ZipArchive::new(Cursor::new(bytes)).map_err(|e| {
+            corrupt(format!(
+                "not a readable zip archive ({e}); a truncated download looks like this"
+            ))
+        })?;
+        let pkl = zip
+            .file_names()
+            .filter_map(Result::ok)
+            .find(|n| n.ends_with("data.pkl") && n.matches('/').count() <= 1)
+            .map(|n| n.into_owned())
+            .ok_or_else(|| WeightsError::Unsupported {
+                path: path.to_owned(),
+                why: "zip archive has no data.pkl, so it was not written by torch.save".into(),
+            })?;
         let prefix = pkl.trim_end_matches("data.pkl").to_owned();
         let inflate_budget = (bytes.len() as u64).saturating_mul(INFLATE_FACTOR).max(INFLATE_FLOOR);
-        let mut archive = TorchArchive { path, zip, prefix, storages: HashMap::new(), inflate_budget, root: Value::None };
+        let mut archive = TorchArchive {
+            path,
+            zip,
+            prefix,
+            storages: HashMap::new(),
+            inflate_budget,
+            root: Value::None,
+        };
         if let Ok(order) = archive.record("byteorder") {
             if order != b"little" {
                 return Err(WeightsError::Unsupported {
                     path: path.to_owned(),
-                    why: format!("storages are {} endian; only little endian is supported", String::from_utf8_lossy(&order)),
+                    why: format!(
+                        "storages are {} endian; only little endian is supported",
+                        String::from_utf8_lossy(&order)
+                    ),
                 });
             }
         }
@@ -123,8 +154,15 @@ impl<'a> TorchArchive<'a> {
         }
         let storage = &self.storages[&t.storage_key];
         let esize = t.dtype.size();
-        let corrupt = |why: String| WeightsError::Corrupt { path: self.path.to_owned(), why: format!("tensor {name}: {why}") };
-        let numel = t.shape.iter().try_fold(1usize, |n, &d| n.checked_mul(d)).ok_or_else(|| corrupt(format!("its shape {:?} overflows", t.shape)))?;
+        let corrupt = |why: String| WeightsError::Corrupt {
+            path: self.path.to_owned(),
+            why: format!("tensor {name}: {why}"),
+        };
+        let numel = t
+            .shape
+            .iter()
+            .try_fold(1usize, |n, &d| n.checked_mul(d))
+            .ok_or_else(|| corrupt(format!("its shape {:?} overflows", t.shape)))?;
         // A view may repeat elements (stride 0) but, in a checkpoint, not hold more than its
         // storage: the copy below is then bounded by the file's size.
         if numel.checked_mul(esize).is_none_or(|b| b > storage.len()) {
@@ -136,13 +174,33 @@ impl<'a> TorchArchive<'a> {
             )));
         }
         // The furthest element any index can reach must lie inside the storage.
-        let last = t.shape.iter().zip(&t.stride).try_fold(t.offset, |at, (&n, &s)| n.saturating_sub(1).checked_mul(s).and_then(|step| at.checked_add(step)));
-        if numel > 0 && last.and_then(|l| l.checked_add(1)).and_then(|l| l.checked_mul(esize)).is_none_or(|end| end > storage.len()) {
-            return Err(corrupt(format!("it reaches past the end of its storage record data/{}", t.storage_key)));
+        let last = t.shape.iter().zip(&t.stride).try_fold(t.offset, |at, (&n, &s)| {
+            n.saturating_sub(1).checked_mul(s).and_then(|step| at.checked_add(step))
+        });
+        if numel > 0
+            && last
+                .and_then(|l| l.checked_add(1))
+                .and_then(|l| l.checked_mul(esize))
+                .is_none_or(|end| end > storage.len())
+        {
+            return Err(corrupt(format!(
+                "it reaches past the end of its storage record data/{}",
+                t.storage_key
+            )));
         }
-        let contiguous = t.shape.iter().zip(&t.stride).rev().try_fold(1usize, |expect, (&n, &s)| (n <= 1 || s == expect).then_some(expect * n)).is_some();
+        let contiguous = t
+            .shape
+            .iter()
+            .zip(&t.stride)
+            .rev()
+            .try_fold(1usize, |expect, (&n, &s)| (n <= 1 || s == expect).then_some(expect * n))
+            .is_some();
         if numel == 0 || contiguous {
-            let bytes = if numel == 0 { Vec::new() } else { storage[t.offset * esize..(t.offset + numel) * esize].to_vec() };
+            let bytes = if numel == 0 {
+                Vec::new()
+            } else {
+                storage[t.offset * esize..(t.offset + numel) * esize].to_vec()
+            };
             return Ok(RawTensor { dtype: t.dtype, shape: t.shape.clone(), bytes });
         }
         let mut bytes = Vec::with_capacity(numel * esize);
@@ -171,7 +229,8 @@ mod tests {
     fn zip_declaring(pkl: &[u8], declared: u32) -> Vec<u8> {
         use std::io::Write;
         let mut w = zip::ZipWriter::new(Cursor::new(Vec::new()));
-        let options = zip::write::SimpleFileOptions::default().compression_method(zip::CompressionMethod::Stored);
+        let options = zip::write::SimpleFileOptions::default()
+            .compression_method(zip::CompressionMethod::Stored);
         w.start_file("archive/data.pkl", options).expect("entry");
         w.write_all(pkl).expect("write");
         let mut bytes = w.finish().expect("finish").into_inner();
@@ -188,7 +247,10 @@ mod tests {
         let pkl = b"\x80\x02N.";
         let path = Path::new("bomb.pth");
         let honest = zip_declaring(pkl, pkl.len() as u32);
-        assert!(TorchArchive::open(path, &honest).is_ok(), "the honest archive must open, or the bomb proves nothing");
+        assert!(
+            TorchArchive::open(path, &honest).is_ok(),
+            "the honest archive must open, or the bomb proves nothing"
+        );
         let bomb = zip_declaring(pkl, 2_000_000_000);
         let started = std::time::Instant::now();
         let e = TorchArchive::open(path, &bomb).err().expect("refused");

@@ -8,7 +8,9 @@ use super::common::repo;
 /// `pub mod name;` lines of src/lib.rs, in order.
 fn lib_order() -> Vec<String> {
     let text = std::fs::read_to_string(repo().join("src/lib.rs")).expect("src/lib.rs");
-    text.lines().filter_map(|l| l.trim().strip_prefix("pub mod ")?.strip_suffix(';').map(str::to_owned)).collect()
+    text.lines()
+        .filter_map(|l| l.trim().strip_prefix("pub mod ")?.strip_suffix(';').map(str::to_owned))
+        .collect()
 }
 
 fn rust_files(path: &Path, out: &mut Vec<std::path::PathBuf>) {
@@ -30,11 +32,17 @@ fn crate_uses(text: &str) -> Vec<String> {
             continue;
         }
         let rest = &text[i + "crate::".len()..];
-        let name: String = rest.chars().take_while(|c| c.is_ascii_alphanumeric() || *c == '_').collect();
+        let name: String =
+            rest.chars().take_while(|c| c.is_ascii_alphanumeric() || *c == '_').collect();
         if let Some(group) = rest.strip_prefix('{') {
             // crate::{a, b::c}
             let group: String = group.chars().take_while(|c| *c != '}').collect();
-            found.extend(group.split(',').map(|p| p.trim().split("::").next().unwrap_or("").to_owned()).filter(|s| !s.is_empty()));
+            found.extend(
+                group
+                    .split(',')
+                    .map(|p| p.trim().split("::").next().unwrap_or("").to_owned())
+                    .filter(|s| !s.is_empty()),
+            );
         } else if !name.is_empty() {
             found.push(name);
         }
@@ -48,7 +56,8 @@ fn each_module_uses_only_the_modules_above_it() {
     assert!(order.len() > 10, "src/lib.rs lists {order:?}");
     let mut violations = Vec::new();
     for (rank, module) in order.iter().enumerate() {
-        let (file, dir) = (repo().join("src").join(format!("{module}.rs")), repo().join("src").join(module));
+        let (file, dir) =
+            (repo().join("src").join(format!("{module}.rs")), repo().join("src").join(module));
         let mut files = Vec::new();
         rust_files(if dir.is_dir() { &dir } else { &file }, &mut files);
         assert!(!files.is_empty(), "no source for module {module}");
@@ -57,8 +66,14 @@ fn each_module_uses_only_the_modules_above_it() {
             for used in crate_uses(&text) {
                 match order.iter().position(|m| *m == used) {
                     Some(r) if r <= rank => {}
-                    Some(_) => violations.push(format!("{} uses crate::{used}, which comes after {module}", f.strip_prefix(repo()).unwrap_or(&f).display())),
-                    None => violations.push(format!("{} uses crate::{used}, which src/lib.rs does not list", f.strip_prefix(repo()).unwrap_or(&f).display())),
+                    Some(_) => violations.push(format!(
+                        "{} uses crate::{used}, which comes after {module}",
+                        f.strip_prefix(repo()).unwrap_or(&f).display()
+                    )),
+                    None => violations.push(format!(
+                        "{} uses crate::{used}, which src/lib.rs does not list",
+                        f.strip_prefix(repo()).unwrap_or(&f).display()
+                    )),
                 }
             }
         }
@@ -69,15 +84,24 @@ fn each_module_uses_only_the_modules_above_it() {
 #[test]
 fn the_architecture_table_lists_the_modules_in_lib_order() {
     let text = std::fs::read_to_string(repo().join("ARCHITECTURE.md")).expect("ARCHITECTURE.md");
-    let table: Vec<String> = text.lines().filter_map(|l| l.strip_prefix("| `")?.split('`').next().map(str::to_owned)).collect();
+    let table: Vec<String> = text
+        .lines()
+        .filter_map(|l| l.strip_prefix("| `")?.split('`').next().map(str::to_owned))
+        .collect();
     assert_eq!(table, lib_order(), "ARCHITECTURE.md's module table and src/lib.rs disagree");
 }
 
 /// ARCHITECTURE.md's door table: each outside crate, and where in `src/` it may be used.
 fn doors() -> Vec<(Vec<String>, Vec<String>)> {
     let text = std::fs::read_to_string(repo().join("ARCHITECTURE.md")).expect("ARCHITECTURE.md");
-    let rows = text.lines().skip_while(|l| !l.starts_with("| outside crate |")).skip(2).take_while(|l| l.starts_with('|'));
-    let list = |cell: &str| -> Vec<String> { cell.split(',').filter_map(|w| w.split_whitespace().next()).map(str::to_owned).collect() };
+    let rows = text
+        .lines()
+        .skip_while(|l| !l.starts_with("| outside crate |"))
+        .skip(2)
+        .take_while(|l| l.starts_with('|'));
+    let list = |cell: &str| -> Vec<String> {
+        cell.split(',').filter_map(|w| w.split_whitespace().next()).map(str::to_owned).collect()
+    };
     rows.map(|row| {
         let cells: Vec<&str> = row.trim_matches('|').split('|').collect();
         (list(cells[0]), list(cells[1]))
@@ -87,9 +111,10 @@ fn doors() -> Vec<(Vec<String>, Vec<String>)> {
 
 /// Whether `text` names `krate` as a path (`krate::…`), outside comments.
 fn names_crate(text: &str, krate: &str) -> bool {
-    text.lines()
-        .filter(|l| !l.trim_start().starts_with("//"))
-        .any(|line| line.match_indices(&format!("{krate}::")).any(|(i, _)| !line[..i].ends_with(|c: char| c.is_ascii_alphanumeric() || c == '_')))
+    text.lines().filter(|l| !l.trim_start().starts_with("//")).any(|line| {
+        line.match_indices(&format!("{krate}::"))
+            .any(|(i, _)| !line[..i].ends_with(|c: char| c.is_ascii_alphanumeric() || c == '_'))
+    })
 }
 
 #[test]
@@ -102,19 +127,26 @@ fn each_outside_crate_is_used_only_behind_its_door() {
     for (crates, places) in &doors {
         for place in places {
             assert!(
-                repo().join("src").join(place).exists() || repo().join("src").join(format!("{place}.rs")).exists(),
+                repo().join("src").join(place).exists()
+                    || repo().join("src").join(format!("{place}.rs")).exists(),
                 "the door table names {place}, which src/ lacks"
             );
         }
         for krate in crates {
             let mut used = false;
             for f in &files {
-                let rel = f.strip_prefix(repo().join("src")).expect("under src").to_string_lossy().into_owned();
+                let rel = f
+                    .strip_prefix(repo().join("src"))
+                    .expect("under src")
+                    .to_string_lossy()
+                    .into_owned();
                 if !names_crate(&std::fs::read_to_string(f).expect("source"), krate) {
                     continue;
                 }
                 used = true;
-                let behind = places.iter().any(|p| rel == *p || rel == format!("{p}.rs") || rel.starts_with(&format!("{p}/")));
+                let behind = places.iter().any(|p| {
+                    rel == *p || rel == format!("{p}.rs") || rel.starts_with(&format!("{p}/"))
+                });
                 if !behind {
                     violations.push(format!("src/{rel} uses {krate}, whose door is {places:?}"));
                 }
@@ -122,7 +154,11 @@ fn each_outside_crate_is_used_only_behind_its_door() {
             assert!(used, "the door table lists {krate}, which nothing in src/ uses");
         }
     }
-    assert!(violations.is_empty(), "outside crates past their doors (ARCHITECTURE.md):\n{}", violations.join("\n"));
+    assert!(
+        violations.is_empty(),
+        "outside crates past their doors (ARCHITECTURE.md):\n{}",
+        violations.join("\n")
+    );
 }
 
 #[test]
@@ -158,7 +194,10 @@ fn every_relative_link_in_the_readme_and_the_docs_points_at_a_file() {
         for link in relative_links(&text) {
             seen += 1;
             if !page.parent().expect("folder").join(&link).exists() {
-                broken.push(format!("{}: {link}", page.strip_prefix(repo()).unwrap_or(page).display()));
+                broken.push(format!(
+                    "{}: {link}",
+                    page.strip_prefix(repo()).unwrap_or(page).display()
+                ));
             }
         }
     }
@@ -168,7 +207,8 @@ fn every_relative_link_in_the_readme_and_the_docs_points_at_a_file() {
 
 #[test]
 fn the_link_scanner_cuts_anchors_and_skips_urls() {
-    let links = relative_links("see [a](docs/a.md#part), ![p](p.png), [w](https://x.org/y) and [s](#here)");
+    let links =
+        relative_links("see [a](docs/a.md#part), ![p](p.png), [w](https://x.org/y) and [s](#here)");
     assert_eq!(links, ["docs/a.md", "p.png"]);
 }
 

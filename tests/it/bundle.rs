@@ -43,7 +43,8 @@ fn save_policy() -> (Saved, Policy) {
     let dir = tempfile::tempdir().expect("tempdir");
     let encoder_path = dir.path().join("encoders/r18.safetensors");
     std::fs::create_dir_all(encoder_path.parent().expect("has parent")).expect("mkdir");
-    mcr::policy::encoder::write_generated(Backbone::Resnet18, 5, &encoder_path).expect("save encoder");
+    mcr::policy::encoder::write_generated(Backbone::Resnet18, 5, &encoder_path)
+        .expect("save encoder");
     let encoder = Encoder::load(&encoder_path, Compute::cpu()).expect("load encoder");
     let sha256 = weights::file_sha256(&encoder_path).expect("hash");
     let enc_ref = EncoderRef::new("../encoders/r18.safetensors".into(), sha256, Backbone::Resnet18);
@@ -76,7 +77,9 @@ fn a_loaded_bundle_acts_exactly_like_the_saved_policy() {
 #[test]
 fn bundle_mismatches_name_the_field_or_file() {
     let (saved, _) = save_policy();
-    let load_err = |bundle: &Path| Policy::load(bundle, Compute::cpu()).expect_err("must not load").to_string();
+    let load_err = |bundle: &Path| {
+        Policy::load(bundle, Compute::cpu()).expect_err("must not load").to_string()
+    };
 
     edit_manifest(&saved.bundle, "action_dim = 7", "action_dim = 6");
     let err = load_err(&saved.bundle);
@@ -91,9 +94,13 @@ fn bundle_mismatches_name_the_field_or_file() {
     Policy::load(&saved.bundle, Compute::cpu()).expect("restored bundle loads again");
 
     // A different encoder file under the same name: the hash catches it.
-    mcr::policy::encoder::write_generated(Backbone::Resnet18, 6, &saved.encoder).expect("overwrite");
+    mcr::policy::encoder::write_generated(Backbone::Resnet18, 6, &saved.encoder)
+        .expect("overwrite");
     let err = load_err(&saved.bundle);
-    assert!(matches!(Policy::load(&saved.bundle, Compute::cpu()), Err(PolicyError::EncoderHash { .. })), "{err}");
+    assert!(
+        matches!(Policy::load(&saved.bundle, Compute::cpu()), Err(PolicyError::EncoderHash { .. })),
+        "{err}"
+    );
     assert!(err.contains("r18.safetensors"), "{err}");
 }
 
@@ -101,7 +108,8 @@ fn bundle_mismatches_name_the_field_or_file() {
 fn head_file_problems_name_the_file() {
     let (saved, _) = save_policy();
     let head = saved.bundle.join(HEAD_FILE);
-    let load_err = || Policy::load(&saved.bundle, Compute::cpu()).expect_err("must not load").to_string();
+    let load_err =
+        || Policy::load(&saved.bundle, Compute::cpu()).expect_err("must not load").to_string();
 
     // Wrong dtype: the same tensors as f64.
     let good = std::fs::read(&head).expect("head");
@@ -110,18 +118,34 @@ fn head_file_problems_name_the_file() {
         .tensors()
         .into_iter()
         .map(|(n, v)| {
-            let bytes = v.data().chunks_exact(4).flat_map(|c| f64::from(f32::from_le_bytes([c[0], c[1], c[2], c[3]])).to_le_bytes()).collect();
+            let bytes = v
+                .data()
+                .chunks_exact(4)
+                .flat_map(|c| f64::from(f32::from_le_bytes([c[0], c[1], c[2], c[3]])).to_le_bytes())
+                .collect();
             (n, bytes, v.shape().to_vec())
         })
         .collect();
-    let views: Vec<(&str, safetensors::tensor::TensorView)> =
-        doubled.iter().map(|(n, b, s)| (n.as_str(), safetensors::tensor::TensorView::new(safetensors::Dtype::F64, s.clone(), b).expect("view"))).collect();
+    let views: Vec<(&str, safetensors::tensor::TensorView)> = doubled
+        .iter()
+        .map(|(n, b, s)| {
+            (
+                n.as_str(),
+                safetensors::tensor::TensorView::new(safetensors::Dtype::F64, s.clone(), b)
+                    .expect("view"),
+            )
+        })
+        .collect();
     safetensors::serialize_to_file(views, None, &head).expect("write f64 head");
     let err = load_err();
-    assert!(err.contains("F64") && err.contains("expected F32") && err.contains(HEAD_FILE), "{err}");
+    assert!(
+        err.contains("F64") && err.contains("expected F32") && err.contains(HEAD_FILE),
+        "{err}"
+    );
 
     // Wrong width: a head trained with another hidden size.
-    let dims = mcr::policy::HeadDims { feature_dim: 512, proprio_dim: 16, hidden_dim: 256, action_dim: 7 };
+    let dims =
+        mcr::policy::HeadDims { feature_dim: 512, proprio_dim: 16, hidden_dim: 256, action_dim: 7 };
     Head::new(dims, Device::Cpu).save(&head).expect("save narrow head");
     let err = load_err();
     assert!(err.contains("tensor fc1.bias has shape [256], expected [1024]"), "{err}");
@@ -164,23 +188,47 @@ fn remote_features_act_as_the_local_encoder_and_a_wrong_encoder_is_refused_namin
     let Sight::Frame(frame) = &obs.sight else { unreachable!("a frame") };
     let remote = policy.remote_features(frame).expect("features");
     assert_eq!(remote.encoder_sha256, policy.manifest().encoder.sha256);
-    let with = |f: RemoteFeatures| Observation { sight: Sight::Features(std::sync::Arc::new(f)), proprio: obs.proprio.clone() };
-    assert_eq!(policy.act(&with(remote.clone())).expect("remote features"), local, "the head on served features must act as the whole policy");
+    let with = |f: RemoteFeatures| Observation {
+        sight: Sight::Features(std::sync::Arc::new(f)),
+        proprio: obs.proprio.clone(),
+    };
+    assert_eq!(
+        policy.act(&with(remote.clone())).expect("remote features"),
+        local,
+        "the head on served features must act as the whole policy"
+    );
 
     let ours = remote.encoder_sha256.clone();
     let other = "0".repeat(64);
-    let e = policy.act(&with(RemoteFeatures { encoder_sha256: other.clone(), ..remote.clone() })).expect_err("another encoder").to_string();
+    let e = policy
+        .act(&with(RemoteFeatures { encoder_sha256: other.clone(), ..remote.clone() }))
+        .expect_err("another encoder")
+        .to_string();
     assert!(e.contains(&other) && e.contains(&ours) && e.contains("mcr serve"), "{e}");
-    let e = policy.act(&with(RemoteFeatures { preprocess: "v0".into(), ..remote.clone() })).expect_err("preprocessing").to_string();
+    let e = policy
+        .act(&with(RemoteFeatures { preprocess: "v0".into(), ..remote.clone() }))
+        .expect_err("preprocessing")
+        .to_string();
     assert!(e.contains("\"v0\"") && e.contains("same mcr version"), "{e}");
-    let e = policy.act(&with(RemoteFeatures { values: remote.values[..10].to_vec(), ..remote.clone() })).expect_err("length").to_string();
+    let e = policy
+        .act(&with(RemoteFeatures { values: remote.values[..10].to_vec(), ..remote.clone() }))
+        .expect_err("length")
+        .to_string();
     assert!(e.contains("10 features arrived"), "{e}");
     let e = policy.check_rate(15.0).expect_err("another rate").to_string();
-    assert!(e.contains("15 Hz") && e.contains(&format!("{} Hz", policy.manifest().control_rate_hz)) && e.contains("control.rate_hz"), "{e}");
+    assert!(
+        e.contains("15 Hz")
+            && e.contains(&format!("{} Hz", policy.manifest().control_rate_hz))
+            && e.contains("control.rate_hz"),
+        "{e}"
+    );
     assert!(policy.check_rate(policy.manifest().control_rate_hz).is_ok());
     let mut nan = remote.values.clone();
     nan[3] = f32::NAN;
-    assert!(matches!(policy.act(&with(RemoteFeatures { values: nan, ..remote })), Err(PolicyError::NonFinite { .. })));
+    assert!(matches!(
+        policy.act(&with(RemoteFeatures { values: nan, ..remote })),
+        Err(PolicyError::NonFinite { .. })
+    ));
 }
 
 /// The two scenes of scripts/bench_reaction.py: gradients and blocks, and their negative rolled.
@@ -191,7 +239,11 @@ fn bench_scene(negative: bool) -> ImageFrame {
         for x in 0..w {
             // The negative is rolled by (120, 160) pixels.
             let (sx, sy) = if negative { ((x + w - 160) % w, (y + h - 120) % h) } else { (x, y) };
-            let px = [(sx * 255 / w) as u8, (sy * 255 / h) as u8, if (sx / 32 + sy / 32) % 2 == 1 { 200 } else { 0 }];
+            let px = [
+                (sx * 255 / w) as u8,
+                (sy * 255 / h) as u8,
+                if (sx / 32 + sy / 32) % 2 == 1 { 200 } else { 0 },
+            ];
             data.extend(px.map(|v| if negative { 255 - v } else { v }));
         }
     }
@@ -207,50 +259,93 @@ fn the_benchmark_bundle_runs_and_its_commands_follow_the_scene_inside_every_limi
     let dir = tempfile::tempdir().expect("tempdir");
     let generated = dir.path().join("generated");
     let path = |p: &Path| p.to_str().expect("a UTF-8 temp path").to_owned();
-    let out = crate::common::mcr_ok(&["bench", "bundle", &path(&generated), "--backbone", "resnet18"]);
+    let out =
+        crate::common::mcr_ok(&["bench", "bundle", &path(&generated), "--backbone", "resnet18"]);
     assert!(out.contains("never on a robot"), "{out}");
     let again = crate::common::mcr_err(&["bench", "bundle", &path(&generated)]);
     assert!(again.contains("already exists"), "{again}");
     let stalled = dir.path().join("zero-rate");
-    let zero = crate::common::mcr_err(&["bench", "bundle", &path(&stalled), "--backbone", "resnet18", "--rate-hz", "0"]);
-    assert!(zero.contains("control_rate_hz"), "a bundle mcr run would refuse must not be written: {zero}");
+    let zero = crate::common::mcr_err(&[
+        "bench",
+        "bundle",
+        &path(&stalled),
+        "--backbone",
+        "resnet18",
+        "--rate-hz",
+        "0",
+    ]);
+    assert!(
+        zero.contains("control_rate_hz"),
+        "a bundle mcr run would refuse must not be written: {zero}"
+    );
     assert!(!stalled.exists(), "a refused bundle leaves no folder behind");
     // The same encoder by path, and the same seed for the head: the same policy.
     let by_path = dir.path().join("by-path");
-    crate::common::mcr_ok(&["bench", "bundle", &path(&by_path), "--encoder", &path(&generated.join("encoder.safetensors"))]);
+    crate::common::mcr_ok(&[
+        "bench",
+        "bundle",
+        &path(&by_path),
+        "--encoder",
+        &path(&generated.join("encoder.safetensors")),
+    ]);
 
     let repo = crate::common::repo();
     let limits: Limits = read_toml(&repo.join("calib/ur5e_limits.toml")).expect("limits");
     let workspace: Workspace = read_toml(&repo.join("calib/workspace.toml")).expect("workspace");
     let home: Home = read_toml(&repo.join("calib/home.toml")).expect("home");
-    let filter = SafetyFilter::new(limits.clone(), workspace, mcr::robot::safety::Horizon::ONE_PERIOD);
+    let filter =
+        SafetyFilter::new(limits.clone(), workspace, mcr::robot::safety::Horizon::ONE_PERIOD);
     let q = home.joint_positions_rad;
-    let mut policies = [&generated, &by_path].map(|b| Policy::load(b, Compute::cpu()).expect("the bundle loads as mcr run loads it"));
+    let mut policies = [&generated, &by_path]
+        .map(|b| Policy::load(b, Compute::cpu()).expect("the bundle loads as mcr run loads it"));
     assert_eq!(policies[0].manifest().control_rate_hz, 10.0);
     let mut commands = Vec::new();
     for negative in [false, true] {
-        let obs = Observation::of_frame(std::sync::Arc::new(bench_scene(negative)), kinematics::proprio(&q, 0.0));
+        let obs = Observation::of_frame(
+            std::sync::Arc::new(bench_scene(negative)),
+            kinematics::proprio(&q, 0.0),
+        );
         let [a, b] = &mut policies;
         let action = a.act(&obs).expect("acts");
-        assert_eq!(action, b.act(&obs).expect("acts"), "an encoder by path must make the same policy");
+        assert_eq!(
+            action,
+            b.act(&obs).expect("acts"),
+            "an encoder by path must make the same policy"
+        );
         let command = filter.filter(&action, &q, 0.1).expect("finite");
-        assert_eq!(command.clamps, Clamps::default(), "the benchmark policy's command must pass the filter unchanged: {command:?}");
+        assert_eq!(
+            command.clamps,
+            Clamps::default(),
+            "the benchmark policy's command must pass the filter unchanged: {command:?}"
+        );
         let speed = command.linear_m_s.norm();
-        assert!((1e-3..limits.max_linear_m_s).contains(&speed), "{speed} m/s is not a keyboard demo's speed");
+        assert!(
+            (1e-3..limits.max_linear_m_s).contains(&speed),
+            "{speed} m/s is not a keyboard demo's speed"
+        );
         commands.push(command.linear_m_s);
     }
     let apart = (commands[0] - commands[1]).norm();
-    assert!(apart > 0.1 * commands[0].norm(), "the two scenes' commands are only {apart} m/s apart: a reaction would not show");
+    assert!(
+        apart > 0.1 * commands[0].norm(),
+        "the two scenes' commands are only {apart} m/s apart: a reaction would not show"
+    );
 }
 
 #[test]
 fn int8_rules_name_what_is_missing_or_wrong() {
     use mcr::policy::Precision;
     let (saved, _) = save_policy();
-    let err = Policy::load(&saved.bundle, Compute::new(Device::Cpu, Precision::Int8)).expect_err("no int8 encoder").to_string();
+    let err = Policy::load(&saved.bundle, Compute::new(Device::Cpu, Precision::Int8))
+        .expect_err("no int8 encoder")
+        .to_string();
     assert!(err.contains("carries no int8 encoder") && err.contains("mcr quantize"), "{err}");
     // auto with allow_int8 on a bundle without one is fp32, not an error.
-    let auto = Policy::load(&saved.bundle, Compute { device: Device::Cpu, precision: Precision::Auto, allow_int8: true }).expect("auto loads");
+    let auto = Policy::load(
+        &saved.bundle,
+        Compute { device: Device::Cpu, precision: Precision::Auto, allow_int8: true },
+    )
+    .expect("auto loads");
     assert_ne!(auto.encoder().precision(), Precision::Int8);
 
     // An [encoder.int8] table whose figures are below the guard's is refused, naming the field.
@@ -263,7 +358,9 @@ fn int8_rules_name_what_is_missing_or_wrong() {
             "1".repeat(64)
         )
     };
-    for (cosine, r2, field) in [(0.99, 0.99, "encoder.int8.mean_cosine"), (0.999, 0.9, "encoder.int8.action_r2")] {
+    for (cosine, r2, field) in
+        [(0.99, 0.99, "encoder.int8.mean_cosine"), (0.999, 0.9, "encoder.int8.action_r2")]
+    {
         let text = std::fs::read_to_string(saved.bundle.join(MANIFEST_FILE)).expect("manifest");
         let edited = text.replacen("\n[head]", &table(cosine, r2), 1);
         let copy = saved.bundle.with_file_name(format!("edited-{field}"));

@@ -16,7 +16,8 @@ use super::common::{mcr_ok, repo, run_python};
 const MCR_ENCODER: &str = "policies/encoders/standin-mcr-resnet18.safetensors";
 
 fn cell(kind: TaskKind, seed: u64) -> Cell {
-    let camera: CameraCalibration = read_toml(&repo().join("calib/d435i.toml")).expect("camera calibration");
+    let camera: CameraCalibration =
+        read_toml(&repo().join("calib/d435i.toml")).expect("camera calibration");
     let home: Home = read_toml(&repo().join("calib/home.toml")).expect("home");
     let mut c = Cell::new(kind, &camera, &home).expect("the scene builds");
     c.reset(Start::seed(seed));
@@ -37,12 +38,21 @@ fn masks_cover_the_gripper_and_the_task_object_and_nothing_else() {
     for kind in TaskKind::ALL {
         let mut c = cell(kind, 0);
         let mask = c.render_mask().expect("renders");
-        assert_eq!((mask.encoding.as_str(), mask.width, mask.height, mask.data.len()), ("mono8", 640, 480, 640 * 480));
+        assert_eq!(
+            (mask.encoding.as_str(), mask.width, mask.height, mask.data.len()),
+            ("mono8", 640, 480, 640 * 480)
+        );
         let object = c.project(&c.task_object_position()).expect("the object is in view");
         let tcp = c.project(&c.tcp_position()).expect("the fingertips are in view");
-        assert!(masked(&mask, object) && masked(&mask, tcp), "{kind}: object {object:?} or fingertips {tcp:?} not masked");
+        assert!(
+            masked(&mask, object) && masked(&mask, tcp),
+            "{kind}: object {object:?} or fingertips {tcp:?} not masked"
+        );
         // The table beside the base (the frame's lower corners are table or floor) is not.
-        assert!(!masked(&mask, (5.0, 475.0)) && !masked(&mask, (634.0, 475.0)), "{kind}: the frame's corner is masked");
+        assert!(
+            !masked(&mask, (5.0, 475.0)) && !masked(&mask, (634.0, 475.0)),
+            "{kind}: the frame's corner is masked"
+        );
         let share = mask.data.iter().filter(|v| **v != 0).count() as f64 / mask.data.len() as f64;
         println!("{kind}: {:.1}% of the frame masked", share * 100.0);
         assert!(share > 0.002 && share < 0.25, "{kind}: {share}");
@@ -55,12 +65,22 @@ fn grad_cam_matches_pytorch_on_the_mcr_encoder() {
     let frame = cell(TaskKind::Lift, 2).render().expect("renders");
     let x = input(&frame);
     let input_npy = dir.path().join("input.npy");
-    mcr::npy::write_f32(&input_npy, &[1, 3, 224, 224], &Vec::<f32>::try_from(&x.flatten(0, -1)).expect("f32")).expect("writes");
+    mcr::npy::write_f32(
+        &input_npy,
+        &[1, 3, 224, 224],
+        &Vec::<f32>::try_from(&x.flatten(0, -1)).expect("f32"),
+    )
+    .expect("writes");
     let theirs_npy = dir.path().join("cam.npy");
     let encoder = repo().join(MCR_ENCODER);
-    run_python("gradcam_reference.py", &[encoder.as_os_str(), "resnet18".as_ref(), input_npy.as_os_str(), theirs_npy.as_os_str()]);
+    run_python(
+        "gradcam_reference.py",
+        &[encoder.as_os_str(), "resnet18".as_ref(), input_npy.as_os_str(), theirs_npy.as_os_str()],
+    );
     let theirs = read_npy_f32(&theirs_npy);
-    let ours = GradCam::new(TrainableEncoder::load(&encoder).expect("loads")).heatmap_of(&x, None).expect("grad-cam");
+    let ours = GradCam::new(TrainableEncoder::load(&encoder).expect("loads"))
+        .heatmap_of(&x, None)
+        .expect("grad-cam");
     assert_eq!(ours.len(), theirs.len());
     let worst = ours.iter().zip(&theirs).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
     println!("Grad-CAM vs PyTorch: max |difference| {worst:.2e} (maps scaled to a maximum of 1)");
@@ -80,12 +100,19 @@ fn grad_cam_of_a_policy_action_matches_pytorch() {
     let proprio = c.proprio();
     let x = input(&frame);
     tch::manual_seed(11);
-    let head = Head::new(HeadDims { feature_dim: 512, proprio_dim: 16, hidden_dim: 64, action_dim: 7 }, Device::Cpu);
+    let head = Head::new(
+        HeadDims { feature_dim: 512, proprio_dim: 16, hidden_dim: 64, action_dim: 7 },
+        Device::Cpu,
+    );
     // Away from the initial BatchNorm (unit scale, zero mean, unit variance) so that eval mode matters.
     tch::no_grad(|| {
         for (name, var) in head.var_store().variables() {
             let noise = Tensor::rand_like(&var);
-            let value = if name.ends_with("running_var") { noise * 1.5 + 0.5 } else { (noise - 0.5) * 0.4 + &var };
+            let value = if name.ends_with("running_var") {
+                noise * 1.5 + 0.5
+            } else {
+                (noise - 0.5) * 0.4 + &var
+            };
             var.shallow_clone().copy_(&value);
         }
     });
@@ -96,19 +123,44 @@ fn grad_cam_of_a_policy_action_matches_pytorch() {
         proprio_std: (0..16).map(|i| 0.4 + i as f32 * 0.05).collect(),
         ..Normalization::identity()
     };
-    let normalised: Vec<f32> =
-        proprio.to_vector().iter().zip(&normalization.proprio_mean).zip(&normalization.proprio_std).map(|((p, m), s)| (p - m) / s).collect();
-    let (input_npy, proprio_npy, theirs_npy) = (dir.path().join("input.npy"), dir.path().join("proprio.npy"), dir.path().join("cam.npy"));
-    mcr::npy::write_f32(&input_npy, &[1, 3, 224, 224], &Vec::<f32>::try_from(&x.flatten(0, -1)).expect("f32")).expect("writes");
+    let normalised: Vec<f32> = proprio
+        .to_vector()
+        .iter()
+        .zip(&normalization.proprio_mean)
+        .zip(&normalization.proprio_std)
+        .map(|((p, m), s)| (p - m) / s)
+        .collect();
+    let (input_npy, proprio_npy, theirs_npy) =
+        (dir.path().join("input.npy"), dir.path().join("proprio.npy"), dir.path().join("cam.npy"));
+    mcr::npy::write_f32(
+        &input_npy,
+        &[1, 3, 224, 224],
+        &Vec::<f32>::try_from(&x.flatten(0, -1)).expect("f32"),
+    )
+    .expect("writes");
     mcr::npy::write_f32(&proprio_npy, &[1, 16], &normalised).expect("writes");
     let encoder = repo().join(MCR_ENCODER);
-    let (enc, inp, th, hf, pn) = (encoder.as_os_str(), input_npy.as_os_str(), theirs_npy.as_os_str(), head_file.as_os_str(), proprio_npy.as_os_str());
-    run_python("gradcam_reference.py", &[enc, "resnet18".as_ref(), inp, th, "--head".as_ref(), hf, pn]);
+    let (enc, inp, th, hf, pn) = (
+        encoder.as_os_str(),
+        input_npy.as_os_str(),
+        theirs_npy.as_os_str(),
+        head_file.as_os_str(),
+        proprio_npy.as_os_str(),
+    );
+    run_python(
+        "gradcam_reference.py",
+        &[enc, "resnet18".as_ref(), inp, th, "--head".as_ref(), hf, pn],
+    );
     let theirs = read_npy_f32(&theirs_npy);
-    let cam = GradCam::for_target(TrainableEncoder::load(&encoder).expect("loads"), CamTarget::PolicyAction { head: Box::new(head), normalization });
+    let cam = GradCam::for_target(
+        TrainableEncoder::load(&encoder).expect("loads"),
+        CamTarget::PolicyAction { head: Box::new(head), normalization },
+    );
     let ours = cam.heatmap_of(&x, Some(&proprio)).expect("grad-cam");
     let worst = ours.iter().zip(&theirs).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
-    let feature_norm = GradCam::new(TrainableEncoder::load(&encoder).expect("loads")).heatmap_of(&x, None).expect("grad-cam");
+    let feature_norm = GradCam::new(TrainableEncoder::load(&encoder).expect("loads"))
+        .heatmap_of(&x, None)
+        .expect("grad-cam");
     let apart = ours.iter().zip(&feature_norm).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
     println!("Grad-CAM of the policy's action vs PyTorch: max |difference| {worst:.2e}; vs the feature-norm map {apart:.2}");
     assert!(worst < 1e-4, "the policy target's Grad-CAM differs from PyTorch's by {worst}");
@@ -123,7 +175,10 @@ fn read_npy_f32(path: &Path) -> Vec<f32> {
     let header_len = u16::from_le_bytes([bytes[8], bytes[9]]) as usize;
     let header = String::from_utf8_lossy(&bytes[10..10 + header_len]);
     assert!(header.contains("'<f4'") && header.contains("'fortran_order': False"), "{header}");
-    bytes[10 + header_len..].chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
+    bytes[10 + header_len..]
+        .chunks_exact(4)
+        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+        .collect()
 }
 
 /// A ResNet-18 that sees one thing: a linear colour detector in the stem (channel 0 of conv1,
@@ -145,8 +200,15 @@ fn colour_detector(weights: [f32; 3], bias: f32) -> TrainableEncoder {
                 }
                 w
             } else if name == "bn1.bias" {
-                Tensor::zeros([64], opts).index_fill(0, &Tensor::from_slice(&[0i64]), f64::from(bias))
-            } else if name.ends_with("running_var") || (name.contains("bn") || name.contains("downsample.1")) && name.ends_with("weight") {
+                Tensor::zeros([64], opts).index_fill(
+                    0,
+                    &Tensor::from_slice(&[0i64]),
+                    f64::from(bias),
+                )
+            } else if name.ends_with("running_var")
+                || (name.contains("bn") || name.contains("downsample.1"))
+                    && name.ends_with("weight")
+            {
                 Tensor::ones(size.as_slice(), opts)
             } else if name.ends_with("downsample.0.weight") {
                 Tensor::eye_m(size[0], size[1], opts).reshape([size[0], size[1], 1, 1])
@@ -168,7 +230,8 @@ fn colour_detector(weights: [f32; 3], bias: f32) -> TrainableEncoder {
 }
 
 #[test]
-fn centricity_ranks_an_encoder_that_looks_at_the_objects_above_one_that_looks_away_and_falls_off_them() {
+fn centricity_ranks_an_encoder_that_looks_at_the_objects_above_one_that_looks_away_and_falls_off_them(
+) {
     // Sweep: the broom is the green (head) and yellow (handle) in the scene; the table is brown.
     let mut c = cell(TaskKind::Sweep, 1);
     let frame = c.render().expect("renders");
@@ -180,16 +243,23 @@ fn centricity_ranks_an_encoder_that_looks_at_the_objects_above_one_that_looks_aw
     let k = [-0.5f32, 1.0, -0.5];
     let w: [f32; 3] = std::array::from_fn(|c| k[c] * std[c]);
     let b: f32 = (0..3).map(|c| k[c] * mean[c]).sum::<f32>() - 0.1;
-    let score = |enc: TrainableEncoder, mask: &[bool]| jaccard(&binarise(&GradCam::new(enc).heatmap_of(&x, None).expect("grad-cam")), mask).unwrap_or(0.0);
+    let score = |enc: TrainableEncoder, mask: &[bool]| {
+        jaccard(&binarise(&GradCam::new(enc).heatmap_of(&x, None).expect("grad-cam")), mask)
+            .unwrap_or(0.0)
+    };
     let looking = score(colour_detector(w, b), &mask);
     let away = score(colour_detector(w.map(|v| -v), -b), &mask);
     // The same map against the mask moved half the crop over (wrapping), off the objects.
     let plane = 224 * 224;
-    let shifted: Vec<bool> = (0..plane).map(|i| mask[i - i % 224 + (i % 224 + 112) % 224]).collect();
+    let shifted: Vec<bool> =
+        (0..plane).map(|i| mask[i - i % 224 + (i % 224 + 112) % 224]).collect();
     let off = score(colour_detector(w, b), &shifted);
     println!("centricity: looking at the broom {looking:.3}, looking away {away:.3}, mask shifted off {off:.3}");
     assert!(looking > 0.05, "the broom detector scored only {looking}");
-    assert!(looking > 3.0 * away && looking > 2.0 * off, "looking {looking}, away {away}, shifted {off}");
+    assert!(
+        looking > 3.0 * away && looking > 2.0 * off,
+        "looking {looking}, away {away}, shifted {off}"
+    );
 }
 
 fn dump(path: &Path) -> Value {
@@ -201,49 +271,121 @@ fn collect_with_segmentation_then_centricity_reports_and_draws() {
     let dir = tempfile::tempdir().expect("tempdir");
     let demos = dir.path().join("demos");
     let d = demos.to_str().expect("utf-8");
-    mcr_ok(&["collect", "--task", "sweep", "--episodes", "1", "--keep-failures", "--segmentation", "--out", d]);
-    let file: PathBuf =
-        std::fs::read_dir(&demos).expect("dir").map(|e| e.expect("entry").path()).find(|p| p.extension().is_some_and(|x| x == "mcap")).expect("an episode");
+    mcr_ok(&[
+        "collect",
+        "--task",
+        "sweep",
+        "--episodes",
+        "1",
+        "--keep-failures",
+        "--segmentation",
+        "--out",
+        d,
+    ]);
+    let file: PathBuf = std::fs::read_dir(&demos)
+        .expect("dir")
+        .map(|e| e.expect("entry").path())
+        .find(|p| p.extension().is_some_and(|x| x == "mcap"))
+        .expect("an episode");
     // The independent reader decodes the masks: one PNG per frame, partly set.
     let dumped = dump(&file);
     let masks = &dumped["topics"]["/mcr/segmentation/compressed"];
     let topics = dumped["topics"].as_object().expect("topics");
-    let frames = topics.iter().find(|(name, _)| name.ends_with("image_raw/compressed")).and_then(|(_, t)| t["count"].as_u64()).expect("frames");
+    let frames = topics
+        .iter()
+        .find(|(name, _)| name.ends_with("image_raw/compressed"))
+        .and_then(|(_, t)| t["count"].as_u64())
+        .expect("frames");
     assert_eq!(masks["schema"], "sensor_msgs/msg/CompressedImage", "{dumped}");
     assert_eq!(masks["count"].as_u64(), Some(frames));
     let first = &masks["samples"][0];
-    assert_eq!((first["format"].as_str(), &first["shape"]), (Some("mono8; png compressed"), &serde_json::json!([480, 640, 3])));
+    assert_eq!(
+        (first["format"].as_str(), &first["shape"]),
+        (Some("mono8; png compressed"), &serde_json::json!([480, 640, 3]))
+    );
     assert!(first["mean"].as_f64().is_some_and(|m| m > 0.5 && m < 64.0), "{first}");
     let out = dir.path().join("overlays");
     let rrd = dir.path().join("centricity.rrd");
     let save = format!("save={}", rrd.display());
-    let report =
-        mcr_ok(&["centricity", "--encoder", MCR_ENCODER, "--demos", d, "--frames-per-episode", "3", "--out", out.to_str().expect("utf-8"), "--rerun", &save]);
+    let report = mcr_ok(&[
+        "centricity",
+        "--encoder",
+        MCR_ENCODER,
+        "--demos",
+        d,
+        "--frames-per-episode",
+        "3",
+        "--out",
+        out.to_str().expect("utf-8"),
+        "--rerun",
+        &save,
+    ]);
     println!("{report}");
     assert!(report.contains("sweep: 0.") && report.contains("over 3 frames"), "{report}");
-    let json: Value = serde_json::from_str(&std::fs::read_to_string(out.join("centricity.json")).expect("report")).expect("json");
+    let json: Value = serde_json::from_str(
+        &std::fs::read_to_string(out.join("centricity.json")).expect("report"),
+    )
+    .expect("json");
     assert_eq!(json["frames"].as_array().map(Vec::len), Some(3));
-    let pngs = std::fs::read_dir(&out).expect("out").filter(|e| e.as_ref().is_ok_and(|e| e.path().extension().is_some_and(|x| x == "png"))).count();
+    let pngs = std::fs::read_dir(&out)
+        .expect("out")
+        .filter(|e| e.as_ref().is_ok_and(|e| e.path().extension().is_some_and(|x| x == "png")))
+        .count();
     assert_eq!(pngs, 3);
     // The view: per scored frame the Grad-CAM and the mask over the crop, and the Jaccard index
     // that the Python reader computes again from the drawn overlay (its heat, quantised to the
     // alpha channel) and the drawn mask.
-    let view: Value = serde_json::from_str(&run_python("rrd_dump.py", &[rrd.to_str().expect("utf-8"), "--jaccard", "0.2"])).expect("rrd_dump prints JSON");
-    let reported: Vec<f64> = json["frames"].as_array().expect("frames").iter().filter_map(|f| f["jaccard"].as_f64()).collect();
-    let drawn: Vec<f64> = view["/centricity/jaccard"]["scalars"].as_array().expect("series").iter().filter_map(|r| r[0].as_f64()).collect();
+    let view: Value = serde_json::from_str(&run_python(
+        "rrd_dump.py",
+        &[rrd.to_str().expect("utf-8"), "--jaccard", "0.2"],
+    ))
+    .expect("rrd_dump prints JSON");
+    let reported: Vec<f64> = json["frames"]
+        .as_array()
+        .expect("frames")
+        .iter()
+        .filter_map(|f| f["jaccard"].as_f64())
+        .collect();
+    let drawn: Vec<f64> = view["/centricity/jaccard"]["scalars"]
+        .as_array()
+        .expect("series")
+        .iter()
+        .filter_map(|r| r[0].as_f64())
+        .collect();
     assert_eq!(drawn, reported, "the drawn Jaccard series");
-    let again: Vec<f64> = view["jaccard"].as_array().expect("recomputed").iter().filter_map(Value::as_f64).collect();
+    let again: Vec<f64> =
+        view["jaccard"].as_array().expect("recomputed").iter().filter_map(Value::as_f64).collect();
     assert_eq!(again.len(), reported.len(), "{view}");
     for (a, r) in again.iter().zip(&reported) {
         assert!((a - r).abs() < 0.05, "Jaccard from the drawn overlay {a}, reported {r}");
     }
     // A policy bundle is scored for its action, with the proprioception at each frame.
     let bundle = super::common::random_policy(dir.path());
-    let report = mcr_ok(&["centricity", "--policy", bundle.to_str().expect("utf-8"), "--demos", d, "--frames-per-episode", "2"]);
-    assert!(report.contains("for the policy's action") && report.contains("over 2 frames"), "{report}");
+    let report = mcr_ok(&[
+        "centricity",
+        "--policy",
+        bundle.to_str().expect("utf-8"),
+        "--demos",
+        d,
+        "--frames-per-episode",
+        "2",
+    ]);
+    assert!(
+        report.contains("for the policy's action") && report.contains("over 2 frames"),
+        "{report}"
+    );
     // A file without masks is refused with the way to make one.
     let plain = dir.path().join("plain");
-    mcr_ok(&["collect", "--task", "lift", "--episodes", "1", "--keep-failures", "--out", plain.to_str().expect("utf-8")]);
+    mcr_ok(&[
+        "collect",
+        "--task",
+        "lift",
+        "--episodes",
+        "1",
+        "--keep-failures",
+        "--out",
+        plain.to_str().expect("utf-8"),
+    ]);
     let err = super::common::mcr_err(&["centricity", "--demos", plain.to_str().expect("utf-8")]);
     assert!(err.contains("no segmentation masks") && err.contains("--segmentation"), "{err}");
 }

@@ -18,8 +18,12 @@ pub fn venv_python() -> PathBuf {
 
 /// Run `tests/python/<script>` with the venv's Python; panics with its stderr if it fails.
 pub fn run_python<S: AsRef<OsStr>>(script: &str, args: &[S]) -> String {
-    let out =
-        Command::new(venv_python()).arg(repo().join("tests/python").join(script)).args(args).env("PYTHONUNBUFFERED", "1").output().expect("python starts");
+    let out = Command::new(venv_python())
+        .arg(repo().join("tests/python").join(script))
+        .args(args)
+        .env("PYTHONUNBUFFERED", "1")
+        .output()
+        .expect("python starts");
     assert!(out.status.success(), "{script} failed:\n{}", String::from_utf8_lossy(&out.stderr));
     String::from_utf8_lossy(&out.stdout).into_owned()
 }
@@ -38,20 +42,33 @@ pub fn rel_diff(a: &tch::Tensor, b: &tch::Tensor) -> f64 {
 
 /// Run the `mcr` binary.
 pub fn mcr<S: AsRef<OsStr>>(args: &[S]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_mcr")).args(args).env("RUST_LOG", "mcr=warn").output().expect("mcr starts")
+    Command::new(env!("CARGO_BIN_EXE_mcr"))
+        .args(args)
+        .env("RUST_LOG", "mcr=warn")
+        .output()
+        .expect("mcr starts")
 }
 
 /// `mcr` that must succeed; returns stdout.
 pub fn mcr_ok<S: AsRef<OsStr>>(args: &[S]) -> String {
     let out = mcr(args);
-    assert!(out.status.success(), "mcr failed:\n{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "mcr failed:\n{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
     String::from_utf8_lossy(&out.stdout).into_owned()
 }
 
 /// `mcr` that must fail; returns stderr.
 pub fn mcr_err<S: AsRef<OsStr>>(args: &[S]) -> String {
     let out = mcr(args);
-    assert!(!out.status.success(), "mcr succeeded but should not have:\n{}", String::from_utf8_lossy(&out.stdout));
+    assert!(
+        !out.status.success(),
+        "mcr succeeded but should not have:\n{}",
+        String::from_utf8_lossy(&out.stdout)
+    );
     String::from_utf8_lossy(&out.stderr).into_owned()
 }
 
@@ -96,10 +113,15 @@ pub struct FeatureDiff {
 
 pub fn compare_features(reference: &Path, ours: &Path) -> FeatureDiff {
     let out = run_python("compare_features.py", &[reference, ours]);
-    let v: serde_json::Value = serde_json::from_str(out.trim()).expect("compare_features prints JSON");
+    let v: serde_json::Value =
+        serde_json::from_str(out.trim()).expect("compare_features prints JSON");
     assert!(v.get("error").is_none(), "feature files differ in layout: {v}");
     let f = |k: &str| v[k].as_f64().expect("number");
-    FeatureDiff { cosine_min: f("cosine_min"), max_abs_diff: f("max_abs_diff"), max_abs_ref: f("max_abs_ref") }
+    FeatureDiff {
+        cosine_min: f("cosine_min"),
+        max_abs_diff: f("max_abs_diff"),
+        max_abs_ref: f("max_abs_ref"),
+    }
 }
 
 /// Run `tests/python/<script>` with `input` on its stdin; panics with its stderr if it fails.
@@ -122,7 +144,9 @@ pub fn run_python_stdin(script: &str, input: &str) -> String {
 /// with `marker` set in its environment; panics if it fails there.
 fn rerun_in_namespace(test_path: &str, flag: &str, setup: &str, marker: &str) {
     let mut unshare = Command::new("unshare");
-    unshare.args([flag, "--", "sh", "-c", &format!("{setup} && exec \"$0\" \"$@\"")]).arg(std::env::current_exe().expect("test binary path"));
+    unshare
+        .args([flag, "--", "sh", "-c", &format!("{setup} && exec \"$0\" \"$@\"")])
+        .arg(std::env::current_exe().expect("test binary path"));
     rerun_through(unshare, test_path, marker);
 }
 
@@ -145,7 +169,12 @@ pub fn on_small_disk(test_path: &str, size: &str) -> Option<PathBuf> {
     if std::env::var_os("MCR_ON_SMALL_DISK").is_some() {
         return Some(PathBuf::from(MOUNT));
     }
-    rerun_in_namespace(test_path, "-m", &format!("mkdir -p {MOUNT} && mount -t tmpfs -o size={size} mcr-small-disk {MOUNT}"), "MCR_ON_SMALL_DISK");
+    rerun_in_namespace(
+        test_path,
+        "-m",
+        &format!("mkdir -p {MOUNT} && mount -t tmpfs -o size={size} mcr-small-disk {MOUNT}"),
+        "MCR_ON_SMALL_DISK",
+    );
     None
 }
 
@@ -158,7 +187,11 @@ pub fn in_own_process(test_path: &str) -> bool {
     if std::env::var_os(OWN_PROCESS).is_some() {
         return true;
     }
-    rerun_through(Command::new(std::env::current_exe().expect("test binary path")), test_path, OWN_PROCESS);
+    rerun_through(
+        Command::new(std::env::current_exe().expect("test binary path")),
+        test_path,
+        OWN_PROCESS,
+    );
     false
 }
 
@@ -179,7 +212,12 @@ pub fn in_private_netns(test_path: &str) -> bool {
     }
     // A test that failed while holding it poisons it; the next one still runs.
     let _turn = ONE_AT_A_TIME.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
-    rerun_in_namespace(test_path, "-n", "ip link set lo up && ip link set lo multicast on && ip route add 224.0.0.0/4 dev lo", "MCR_IN_NETNS");
+    rerun_in_namespace(
+        test_path,
+        "-n",
+        "ip link set lo up && ip link set lo multicast on && ip route add 224.0.0.0/4 dev lo",
+        "MCR_IN_NETNS",
+    );
     false
 }
 
@@ -188,7 +226,12 @@ pub fn in_private_netns(test_path: &str) -> bool {
 pub fn tiny_episode(path: &Path, rate: f64, w: u32, h: u32, actions: usize, joints: bool) {
     use mcr::record::{RecordOptions, Recorder, Sample};
     let m = test_episode_meta(rate);
-    let r = Recorder::start(path, &m, RecordOptions { image_format: mcr::record::ImageFormat::Raw, ..RecordOptions::default() }).expect("start");
+    let r = Recorder::start(
+        path,
+        &m,
+        RecordOptions { image_format: mcr::record::ImageFormat::Raw, ..RecordOptions::default() },
+    )
+    .expect("start");
     let header = mcr::msg::Header::default();
     r.record(
         1,
@@ -203,7 +246,8 @@ pub fn tiny_episode(path: &Path, rate: f64, w: u32, h: u32, actions: usize, join
         }),
     );
     if joints {
-        let mut names: Vec<String> = mcr::spaces::JOINT_NAMES.iter().map(|s| (*s).to_owned()).collect();
+        let mut names: Vec<String> =
+            mcr::spaces::JOINT_NAMES.iter().map(|s| (*s).to_owned()).collect();
         names.push(m.gripper_joint.clone());
         r.record(
             1,
@@ -249,13 +293,18 @@ pub fn random_policy(dir: &Path) -> std::path::PathBuf {
     use mcr::policy::bundle::{EncoderRef, Normalization};
     use mcr::policy::{Compute, Encoder, Head, Manifest, Policy};
     let encoder_path = dir.join("r18.safetensors");
-    mcr::policy::encoder::write_generated(mcr::weights::Backbone::Resnet18, 5, &encoder_path).expect("save encoder");
+    mcr::policy::encoder::write_generated(mcr::weights::Backbone::Resnet18, 5, &encoder_path)
+        .expect("save encoder");
     let encoder = Encoder::load(&encoder_path, Compute::cpu()).expect("load encoder");
     let sha256 = mcr::weights::file_sha256(&encoder_path).expect("hash");
-    let enc_ref = EncoderRef::new("../r18.safetensors".into(), sha256, mcr::weights::Backbone::Resnet18);
+    let enc_ref =
+        EncoderRef::new("../r18.safetensors".into(), sha256, mcr::weights::Backbone::Resnet18);
     let manifest = Manifest::new(enc_ref, Normalization::identity(), 10.0);
     let head = Head::new(manifest.head_dims(), tch::Device::Cpu);
     let bundle = dir.join("policy");
-    Policy::new(manifest, encoder, head).expect("consistent parts").save(&bundle).expect("save bundle");
+    Policy::new(manifest, encoder, head)
+        .expect("consistent parts")
+        .save(&bundle)
+        .expect("save bundle");
     bundle
 }

@@ -44,7 +44,12 @@ impl Seen {
     /// the stamp time from the first such motion to the last.
     pub fn joint_motion_between(&self, from: i64, to: i64) -> (f64, f64) {
         const WINDOW_NS: i64 = 100_000_000;
-        let states: Vec<_> = self.joints.iter().filter(|(t, _, _)| (from..to).contains(t)).map(|(_, s, q)| (*s, *q)).collect();
+        let states: Vec<_> = self
+            .joints
+            .iter()
+            .filter(|(t, _, _)| (from..to).contains(t))
+            .map(|(_, s, q)| (*s, *q))
+            .collect();
         let (mut fastest, mut first_move, mut last_move) = (0.0f64, None, None);
         let mut j = 0;
         for (i, (s0, q0)) in states.iter().enumerate() {
@@ -106,15 +111,31 @@ impl Watch {
         let shared = Arc::clone(&seen);
         let thread = std::thread::spawn(move || {
             let (_ctx, mut node) = new_node(domain, "mcr_failsafe_watch").expect("node");
-            let joints = subscribe::<msg::JointState>(&mut node, "/joint_states", subscription_qos(mcr::config::QosChoice::BestEffort)).expect("joints");
-            let reliable = || subscription_qos(mcr::config::QosChoice::Reliable).history(ros2_client::qos::History::KeepLast { depth: 100 });
-            let twists = subscribe::<msg::TwistStamped>(&mut node, TWIST, reliable()).expect("twists");
-            let gripper = subscribe::<msg::Float64MultiArray>(&mut node, GRIPPER, reliable()).expect("gripper");
+            let joints = subscribe::<msg::JointState>(
+                &mut node,
+                "/joint_states",
+                subscription_qos(mcr::config::QosChoice::BestEffort),
+            )
+            .expect("joints");
+            let reliable = || {
+                subscription_qos(mcr::config::QosChoice::Reliable)
+                    .history(ros2_client::qos::History::KeepLast { depth: 100 })
+            };
+            let twists =
+                subscribe::<msg::TwistStamped>(&mut node, TWIST, reliable()).expect("twists");
+            let gripper = subscribe::<msg::Float64MultiArray>(&mut node, GRIPPER, reliable())
+                .expect("gripper");
             let other = match command_topic {
                 TWIST => Other::None,
-                TRAJECTORY => Other::Trajectory(subscribe(&mut node, command_topic, reliable()).expect("trajectories")),
-                POSE => Other::Pose(subscribe(&mut node, command_topic, reliable()).expect("poses")),
-                _ => Other::Velocity(subscribe(&mut node, command_topic, reliable()).expect("velocities")),
+                TRAJECTORY => Other::Trajectory(
+                    subscribe(&mut node, command_topic, reliable()).expect("trajectories"),
+                ),
+                POSE => {
+                    Other::Pose(subscribe(&mut node, command_topic, reliable()).expect("poses"))
+                }
+                _ => Other::Velocity(
+                    subscribe(&mut node, command_topic, reliable()).expect("velocities"),
+                ),
             };
             while !flag.load(Ordering::SeqCst) {
                 let mut seen = shared.lock().expect("watch lock");
@@ -127,7 +148,10 @@ impl Watch {
                 }
                 while let Ok(Some((m, _))) = twists.take() {
                     let (l, a) = (m.twist.linear, m.twist.angular);
-                    seen.twists.push((wall_ns(), (l.x.abs() + l.y.abs() + l.z.abs()) + (a.x.abs() + a.y.abs() + a.z.abs())));
+                    seen.twists.push((
+                        wall_ns(),
+                        (l.x.abs() + l.y.abs() + l.z.abs()) + (a.x.abs() + a.y.abs() + a.z.abs()),
+                    ));
                     seen.commands += 1;
                 }
                 while let Ok(Some(_)) = gripper.take() {
@@ -189,7 +213,13 @@ fn scripted_teleop(dir: &Path, config: &Path, fault: Option<&str>) -> Child {
 }
 
 /// The teleop config on `interface` (with `extra` lines in [output]), real-time stand-in stamps.
-fn teleop_config(dir: &Path, domain: u16, interface: &str, topic: &str, extra: &str) -> std::path::PathBuf {
+fn teleop_config(
+    dir: &Path,
+    domain: u16,
+    interface: &str,
+    topic: &str,
+    extra: &str,
+) -> std::path::PathBuf {
     let (interface, topic, extra) = (interface.to_owned(), topic.to_owned(), extra.to_owned());
     config(dir, "teleop.toml", domain, move |t| {
         t.replace("threads = 2", "threads = 1")
@@ -214,7 +244,12 @@ fn wait_exit(child: &mut Child, timeout: Duration) -> std::process::ExitStatus {
 
 /// Kill `mcr` with SIGKILL once the arm moves; return the flange's travel after the deadman
 /// horizon (plus transport slack) and before it.
-fn kill_nine_mid_motion(domain: u16, interface: &str, topic: &'static str, extra: &str) -> (f64, f64, String) {
+fn kill_nine_mid_motion(
+    domain: u16,
+    interface: &str,
+    topic: &'static str,
+    extra: &str,
+) -> (f64, f64, String) {
     let dir = tempfile::tempdir().expect("tempdir");
     let sim = StandIn::start_with(dir.path(), domain, 1, "real_time");
     let watch = Watch::start(domain, topic);
@@ -266,13 +301,25 @@ fn kill_nine_mid_motion_leaves_a_trajectory_arm_at_rest_and_shows_the_raw_veloci
     }
     // joint_trajectory: every command ends at rest 2 periods (200 ms) after it was sent.
     let (before, after, log) = kill_nine_mid_motion(61, "joint_trajectory", TRAJECTORY, "");
-    assert!(before > 0.005, "the arm was not moving when killed ({:.1} mm in 0.6 s):\n{log}", before * 1e3);
-    assert!(after < 0.001, "the arm kept moving {:.2} mm after mcr was killed under joint_trajectory:\n{log}", after * 1e3);
-    assert!(log.contains("ends at rest 200 ms after"), "the deadman horizon was not logged:\n{log}");
+    assert!(
+        before > 0.005,
+        "the arm was not moving when killed ({:.1} mm in 0.6 s):\n{log}",
+        before * 1e3
+    );
+    assert!(
+        after < 0.001,
+        "the arm kept moving {:.2} mm after mcr was killed under joint_trajectory:\n{log}",
+        after * 1e3
+    );
+    assert!(
+        log.contains("ends at rest 200 ms after"),
+        "the deadman horizon was not logged:\n{log}"
+    );
 
     // A raw velocity controller keeps the last command forever: the hazard the config refuses
     // unless an outside timeout is named (here it is named, and nothing enforces it).
-    let (before, after, log) = kill_nine_mid_motion(62, "joint_velocity", RAW_VELOCITY, "external_timeout_ms = 100");
+    let (before, after, log) =
+        kill_nine_mid_motion(62, "joint_velocity", RAW_VELOCITY, "external_timeout_ms = 100");
     assert!(before > 0.005, "the arm was not moving when killed:\n{log}");
     assert!(after > 0.005, "a raw velocity command should keep the arm moving after kill -9 (the hazard); it moved {:.2} mm", after * 1e3);
 }
@@ -291,7 +338,10 @@ fn a_raw_velocity_config_without_an_outside_timeout_is_refused() {
         .expect("runs");
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success(), "started a raw velocity controller with no deadman");
-    assert!(stderr.contains("output.external_timeout_ms") && stderr.contains("joint_trajectory"), "{stderr}");
+    assert!(
+        stderr.contains("output.external_timeout_ms") && stderr.contains("joint_trajectory"),
+        "{stderr}"
+    );
 }
 
 /// Run scripted teleop on Servo twists against the real-time stand-in, with `fault` armed, and
@@ -327,36 +377,55 @@ fn run_scripted(
 
 #[test]
 fn a_panicking_actor_ends_in_a_sent_zero_a_closed_episode_and_a_failure_exit() {
-    if !in_private_netns("failsafe::a_panicking_actor_ends_in_a_sent_zero_a_closed_episode_and_a_failure_exit") {
+    if !in_private_netns(
+        "failsafe::a_panicking_actor_ends_in_a_sent_zero_a_closed_episode_and_a_failure_exit",
+    ) {
         return;
     }
-    let (status, seen, log, dir) = run_scripted(63, Some("actor-panic:25"), None, Duration::from_secs(60));
+    let (status, seen, log, dir) =
+        run_scripted(63, Some("actor-panic:25"), None, Duration::from_secs(60));
     assert!(!status.success(), "a panic must exit non-zero:\n{log}");
     assert!(log.contains("panicked") && log.contains("injected fault"), "{log}");
     assert!(seen.twists.iter().any(|(_, m)| *m > 0.0), "the expert never moved the arm:\n{log}");
     let last = seen.twists.last().expect("twists");
     assert_eq!(last.1, 0.0, "the last command after the panic must be a zero twist:\n{log}");
     // The episode was closed properly, without a verdict.
-    let episode = mcr::record::Episode::open(&dir.path().join("demos/lift_000.mcap")).unwrap_or_else(|e| panic!("{e}\n{log}"));
+    let episode = mcr::record::Episode::open(&dir.path().join("demos/lift_000.mcap"))
+        .unwrap_or_else(|e| panic!("{e}\n{log}"));
     assert_eq!(episode.meta.success, None);
 }
 
 #[test]
 fn a_two_second_stall_stops_the_arm_and_its_late_action_is_not_sent() {
-    if !in_private_netns("failsafe::a_two_second_stall_stops_the_arm_and_its_late_action_is_not_sent") {
+    if !in_private_netns(
+        "failsafe::a_two_second_stall_stops_the_arm_and_its_late_action_is_not_sent",
+    ) {
         return;
     }
-    let (status, seen, log, _dir) = run_scripted(64, Some("actor-stall:40:2000"), Some(("-TERM", Duration::from_secs(9))), Duration::from_secs(20));
+    let (status, seen, log, _dir) = run_scripted(
+        64,
+        Some("actor-stall:40:2000"),
+        Some(("-TERM", Duration::from_secs(9))),
+        Duration::from_secs(20),
+    );
     assert!(status.success(), "{log}");
     // The stall is the longest gap between commands.
-    let (gap_from, gap_to) = seen.twists.windows(2).map(|w| (w[0].0, w[1].0)).max_by_key(|(a, b)| b - a).expect("twists");
+    let (gap_from, gap_to) = seen
+        .twists
+        .windows(2)
+        .map(|w| (w[0].0, w[1].0))
+        .max_by_key(|(a, b)| b - a)
+        .expect("twists");
     let gap_s = (gap_to - gap_from) as f64 * 1e-9;
     println!("longest silence {gap_s:.2} s");
     assert!(gap_s > 1.8, "no stall seen (longest gap {gap_s:.2} s):\n{log}");
     // Servo's 250 ms timeout: at rest from then on, during the rest of the silence.
     let during = seen.travel(gap_from + 450_000_000, gap_to);
     assert!(during < 0.001, "the arm moved {:.2} mm during the stall", during * 1e3);
-    assert!(log.contains("once the actor had answered"), "the stale action was not refused:\n{log}");
+    assert!(
+        log.contains("once the actor had answered"),
+        "the stale action was not refused:\n{log}"
+    );
 }
 
 #[test]
@@ -366,10 +435,14 @@ fn a_dead_ros_thread_is_noticed_said_and_exited() {
     }
     let started = Instant::now();
     // Mid-episode: the scripted lift is done about 4.5 s after discovery.
-    let (status, seen, log, _dir) = run_scripted(65, Some("ros-thread-panic:3500"), None, Duration::from_secs(40));
+    let (status, seen, log, _dir) =
+        run_scripted(65, Some("ros-thread-panic:3500"), None, Duration::from_secs(40));
     assert!(!status.success(), "{log}");
     // Said twice: in the log when the loop notices, and as the error it exits with.
-    assert!(log.matches("the ROS thread stopped: nothing more reaches the robot").count() >= 2, "{log}");
+    assert!(
+        log.matches("the ROS thread stopped: nothing more reaches the robot").count() >= 2,
+        "{log}"
+    );
     assert!(!log.contains("stale image"), "the loop blamed the camera:\n{log}");
     assert!(started.elapsed() < Duration::from_secs(30));
     // With the thread gone nothing more is sent; Servo's timeout has the arm at rest.
@@ -380,18 +453,32 @@ fn a_dead_ros_thread_is_noticed_said_and_exited() {
 
 #[test]
 fn sigterm_and_sighup_end_teleop_with_a_zero_and_a_closed_episode() {
-    if !in_private_netns("failsafe::sigterm_and_sighup_end_teleop_with_a_zero_and_a_closed_episode") {
+    if !in_private_netns("failsafe::sigterm_and_sighup_end_teleop_with_a_zero_and_a_closed_episode")
+    {
         return;
     }
     for (domain, signal) in [(66, "-TERM"), (67, "-HUP")] {
         // Mid-episode: the scripted lift is done about 4.5 s after discovery.
-        let (status, seen, log, dir) = run_scripted(domain, None, Some((signal, Duration::from_secs(4))), Duration::from_secs(20));
+        let (status, seen, log, dir) = run_scripted(
+            domain,
+            None,
+            Some((signal, Duration::from_secs(4))),
+            Duration::from_secs(20),
+        );
         assert!(status.success(), "{signal}: {log}");
         assert!(seen.twists.iter().any(|(_, m)| *m > 0.0), "{signal}: the arm never moved:\n{log}");
-        assert_eq!(seen.twists.last().map(|t| t.1), Some(0.0), "{signal}: the last command is not a zero:\n{log}");
-        let episode = mcr::record::Episode::open(&dir.path().join("demos/lift_000.mcap")).unwrap_or_else(|e| panic!("{signal}: {e}\n{log}"));
+        assert_eq!(
+            seen.twists.last().map(|t| t.1),
+            Some(0.0),
+            "{signal}: the last command is not a zero:\n{log}"
+        );
+        let episode = mcr::record::Episode::open(&dir.path().join("demos/lift_000.mcap"))
+            .unwrap_or_else(|e| panic!("{signal}: {e}\n{log}"));
         assert_eq!(episode.meta.success, None, "{signal}: an interrupted episode has no verdict");
-        assert!(episode.actions().expect("actions").len() > 20, "{signal}: the episode lost its steps");
+        assert!(
+            episode.actions().expect("actions").len() > 20,
+            "{signal}: the episode lost its steps"
+        );
     }
 }
 
@@ -404,7 +491,11 @@ fn an_emergency_stop_with_the_flange_outside_the_box_sends_zeros_and_nothing_to_
     // A box whose top is 19 cm below the home flange: holding still is then a move back into it,
     // which is what a latched stop must not send.
     let workspace = dir.path().join("workspace.toml");
-    std::fs::write(&workspace, "min_m = [-0.80, -0.80, 0.02]\nmax_m = [0.80, 0.80, 0.30]\ntool_length_m = 0.165\n").expect("workspace");
+    std::fs::write(
+        &workspace,
+        "min_m = [-0.80, -0.80, 0.02]\nmax_m = [0.80, 0.80, 0.30]\ntool_length_m = 0.165\n",
+    )
+    .expect("workspace");
     let sim = StandIn::start_with(dir.path(), 68, 1, "real_time");
     let watch = Watch::start(68, TWIST);
     let ws = workspace.display().to_string();
@@ -427,14 +518,25 @@ fn an_emergency_stop_with_the_flange_outside_the_box_sends_zeros_and_nothing_to_
     let log = std::fs::read_to_string(&log).unwrap_or_default();
     assert!(screen.contains("EMERGENCY STOP"), "{screen}");
     // Before the stop the hold pulls the flange towards the box (the motion the stop must end)…
-    assert!(seen.twists.iter().any(|(t, m)| *t < pressed && *m > 1e-6), "no move into the box before the stop:\n{log}");
+    assert!(
+        seen.twists.iter().any(|(t, m)| *t < pressed && *m > 1e-6),
+        "no move into the box before the stop:\n{log}"
+    );
     // …after it, once the key has reached the loop, every command is exactly zero and the
     // gripper hears nothing.
     let settle = pressed + 300_000_000;
-    let after: Vec<f64> = seen.twists.iter().filter(|(t, _)| (settle..stopped_at).contains(t)).map(|(_, m)| *m).collect();
+    let after: Vec<f64> = seen
+        .twists
+        .iter()
+        .filter(|(t, _)| (settle..stopped_at).contains(t))
+        .map(|(_, m)| *m)
+        .collect();
     assert!(after.len() >= 8, "only {} commands during the stop:\n{log}", after.len());
     assert!(after.iter().all(|m| *m == 0.0), "a latched stop sent motion: {after:?}\n{log}");
-    assert!(seen.gripper.iter().any(|t| *t < pressed), "the gripper heard nothing before the stop either: the check proves nothing");
+    assert!(
+        seen.gripper.iter().any(|t| *t < pressed),
+        "the gripper heard nothing before the stop either: the check proves nothing"
+    );
     let late: Vec<_> = seen.gripper.iter().filter(|t| (settle..stopped_at).contains(*t)).collect();
     assert!(late.is_empty(), "{} gripper commands during the stop", late.len());
 }
@@ -451,7 +553,10 @@ fn latched_then_moved(domain: u16, interface: &str, topic: &'static str) {
     let watch = Watch::start(domain, topic);
     let config = teleop_config(dir.path(), domain, interface, topic, "");
     let log = dir.path().join("teleop.log");
-    let term = Terminal::start(if interface == "pose" { "estop-moved-pose" } else { "estop-moved-trajectory" }, &keyboard_teleop(dir.path(), &config, 1));
+    let term = Terminal::start(
+        if interface == "pose" { "estop-moved-pose" } else { "estop-moved-trajectory" },
+        &keyboard_teleop(dir.path(), &config, 1),
+    );
     term.wait_for("streams: fresh", Duration::from_secs(30));
     // Up, away from home: +z for 1.5 s at 0.1 m/s.
     term.hold("r", Duration::from_millis(1500));
@@ -472,21 +577,39 @@ fn latched_then_moved(domain: u16, interface: &str, topic: &'static str) {
     let log = std::fs::read_to_string(&log).unwrap_or_default();
     let before = seen.flange_between(moved_at - 300_000_000, moved_at);
     let after = seen.flange_between(moved_at, i64::MAX);
-    let Some(old) = before.last() else { panic!("{interface}: no joint states before the move:\n{log}") };
+    let Some(old) = before.last() else {
+        panic!("{interface}: no joint states before the move:\n{log}")
+    };
     // The jump: the farthest the arm got from the old pose in the half second after the reset.
     let away: Vec<f64> = after.iter().map(|p| (p - old).norm()).collect();
     let settle = seen.flange_between(moved_at, moved_at + 500_000_000).len().min(away.len());
-    let (peak, jump) = away[..settle].iter().enumerate().fold((0, 0.0f64), |best, (i, d)| if *d > best.1 { (i, *d) } else { best });
-    assert!(jump > 0.05, "{interface}: the arm moved only {:.1} mm: the check proves nothing\n{log}", jump * 1e3);
+    let (peak, jump) = away[..settle].iter().enumerate().fold((0, 0.0f64), |best, (i, d)| {
+        if *d > best.1 {
+            (i, *d)
+        } else {
+            best
+        }
+    });
+    assert!(
+        jump > 0.05,
+        "{interface}: the arm moved only {:.1} mm: the check proves nothing\n{log}",
+        jump * 1e3
+    );
     let back = away[peak..].iter().map(|d| jump - d).fold(0.0f64, f64::max);
     println!("{interface}: moved {:.1} mm while latched; afterwards at most {:.2} mm back towards the old pose", jump * 1e3, back * 1e3);
-    assert!(back < 0.002, "{interface}: the arm went {:.1} mm back towards where it was before the move:\n{log}", back * 1e3);
+    assert!(
+        back < 0.002,
+        "{interface}: the arm went {:.1} mm back towards where it was before the move:\n{log}",
+        back * 1e3
+    );
     assert!(seen.commands > 10, "{interface}: only {} commands seen:\n{log}", seen.commands);
 }
 
 #[test]
 fn a_latched_stop_holds_where_the_arm_is_after_it_was_moved_not_where_it_was() {
-    if !in_private_netns("failsafe::a_latched_stop_holds_where_the_arm_is_after_it_was_moved_not_where_it_was") {
+    if !in_private_netns(
+        "failsafe::a_latched_stop_holds_where_the_arm_is_after_it_was_moved_not_where_it_was",
+    ) {
         return;
     }
     latched_then_moved(69, "joint_trajectory", TRAJECTORY);
@@ -511,7 +634,11 @@ fn teleop_beside_an_unrecovered_part_file_keeps_it_and_a_kill_nine_loses_at_most
     let part = demos.join("lift_001.mcap.part");
     let started = Instant::now();
     while !part.exists() {
-        assert!(teleop.try_wait().expect("wait").is_none(), "teleop ended:\n{}", std::fs::read_to_string(dir.path().join("teleop.log")).unwrap_or_default());
+        assert!(
+            teleop.try_wait().expect("wait").is_none(),
+            "teleop ended:\n{}",
+            std::fs::read_to_string(dir.path().join("teleop.log")).unwrap_or_default()
+        );
         assert!(
             started.elapsed() < Duration::from_secs(60),
             "no episode started:\n{}",
@@ -526,14 +653,26 @@ fn teleop_beside_an_unrecovered_part_file_keeps_it_and_a_kill_nine_loses_at_most
     let _ = teleop.wait();
     sim.stop();
     let log = std::fs::read_to_string(dir.path().join("teleop.log")).unwrap_or_default();
-    assert_eq!(std::fs::read(&left).expect("the old .part is still there"), left_bytes, "the old .part was changed:\n{log}");
+    assert_eq!(
+        std::fs::read(&left).expect("the old .part is still there"),
+        left_bytes,
+        "the old .part was changed:\n{log}"
+    );
     let fixed = dir.path().join("recovered.mcap");
-    let said = super::common::mcr_ok(&["inspect", part.to_str().expect("utf-8"), "--recover", fixed.to_str().expect("utf-8")]);
+    let said = super::common::mcr_ok(&[
+        "inspect",
+        part.to_str().expect("utf-8"),
+        "--recover",
+        fixed.to_str().expect("utf-8"),
+    ]);
     let episode = mcr::record::Episode::open(&fixed).unwrap_or_else(|e| panic!("{e}\n{said}"));
     let actions = episode.actions().expect("actions");
     let last = actions.last().map_or(0, |(t, _)| *t as i64);
     let kept_s = (last - recording_from) as f64 * 1e-9;
     let recorded_s = (killed_at - recording_from) as f64 * 1e-9;
     println!("{} actions recovered, the last {kept_s:.2} s after the episode began; killed {recorded_s:.2} s in", actions.len());
-    assert!(kept_s >= recorded_s - 1.0, "recovered {kept_s:.2} s of the {recorded_s:.2} s recorded:\n{said}\n{log}");
+    assert!(
+        kept_s >= recorded_s - 1.0,
+        "recovered {kept_s:.2} s of the {recorded_s:.2} s recorded:\n{said}\n{log}"
+    );
 }

@@ -19,7 +19,12 @@ fn objectives_match_pytorch_in_value_and_gradient() {
     let vs = tch::nn::VarStore::new(Device::Cpu);
     let heads = Heads::new(&vs.root(), 32);
     let vars = vs.variables();
-    assert_eq!(vars.len(), weights.len(), "same parameters as PyTorch's heads: {:?}", vars.keys().collect::<Vec<_>>());
+    assert_eq!(
+        vars.len(),
+        weights.len(),
+        "same parameters as PyTorch's heads: {:?}",
+        vars.keys().collect::<Vec<_>>()
+    );
     tch::no_grad(|| {
         for (name, var) in &vars {
             let src = weights.get(name).unwrap_or_else(|| panic!("PyTorch has no {name}"));
@@ -28,7 +33,13 @@ fn objectives_match_pytorch_in_value_and_gradient() {
     });
     let z = tensor(&case["z"]).set_requires_grad(true);
     let index = |k: &str| tensor(&case[k]).to_kind(Kind::Int64);
-    let losses = heads.losses(&z, &tensor(&case["windows"]), &tensor(&case["actions"]), &index("shuffles_s0"), &index("shuffles_s2"));
+    let losses = heads.losses(
+        &z,
+        &tensor(&case["windows"]),
+        &tensor(&case["actions"]),
+        &index("shuffles_s0"),
+        &index("shuffles_s2"),
+    );
     for (name, got) in [("tcl", &losses.tcl), ("dyn", &losses.dynamics), ("act", &losses.action)] {
         let (got, want) = (got.double_value(&[]), f64::from(case[name].data[0]));
         println!("{name}: mcr {got:.6}, PyTorch {want:.6}");
@@ -43,7 +54,9 @@ fn objectives_match_pytorch_in_value_and_gradient() {
         assert!(d < 1e-4, "gradient of {name} differs by {d:e}");
     }
     // Each term alone: switching one off removes exactly its share.
-    let only_tcl = losses.total(mcr::pretrain::ObjectiveSet { tcl: true, dynamics: false, action: false }).double_value(&[]);
+    let only_tcl = losses
+        .total(mcr::pretrain::ObjectiveSet { tcl: true, dynamics: false, action: false })
+        .double_value(&[]);
     assert!((only_tcl - losses.tcl.double_value(&[])).abs() < 1e-9);
 }
 
@@ -54,18 +67,31 @@ fn the_trainable_encoder_computes_what_the_runtime_loads() {
     let images = Tensor::randn([3, 3, 224, 224], (Kind::Float, Device::Cpu));
     let ours = tch::no_grad(|| enc.forward(&images, false));
     // Through the encoder file: the runtime's own loader and tch's own ResNet forward.
-    let file = std::path::PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("trainable-resnet18.safetensors");
+    let file = std::path::PathBuf::from(env!("CARGO_TARGET_TMPDIR"))
+        .join("trainable-resnet18.safetensors");
     let map: mcr::weights::TensorMap = enc
         .var_store()
         .variables()
         .into_iter()
         .map(|(n, t)| {
             let flat = t.flatten(0, -1);
-            (n, Tensor32 { shape: t.size().iter().map(|&d| d as usize).collect(), data: Vec::<f32>::try_from(&flat).expect("f32") })
+            (
+                n,
+                Tensor32 {
+                    shape: t.size().iter().map(|&d| d as usize).collect(),
+                    data: Vec::<f32>::try_from(&flat).expect("f32"),
+                },
+            )
         })
         .collect();
-    mcr::weights::write_safetensors(&file, &map, [("mcr.backbone".to_owned(), "resnet18".to_owned())].into_iter().collect()).expect("writes");
-    let runtime = mcr::policy::Encoder::load(&file, mcr::policy::Compute::cpu()).expect("the runtime loads it");
+    mcr::weights::write_safetensors(
+        &file,
+        &map,
+        [("mcr.backbone".to_owned(), "resnet18".to_owned())].into_iter().collect(),
+    )
+    .expect("writes");
+    let runtime = mcr::policy::Encoder::load(&file, mcr::policy::Compute::cpu())
+        .expect("the runtime loads it");
     let theirs = runtime.encode(&images).expect("encodes");
     let d = rel_diff(&ours, &theirs);
     println!("trainable vs runtime ResNet-18 features: relative difference {d:.2e}");
@@ -81,12 +107,17 @@ fn the_trainable_encoder_computes_what_the_runtime_loads() {
     let cos = Tensor::cosine_similarity(&low, &ours, 1, 1e-8).min().double_value(&[]);
     println!("bf16 vs fp32 features: cosine {cos:.4}");
     assert!(cos > 0.99, "bf16 compute drifted: cosine {cos}");
-    assert!(bf16.var_store().variables().values().all(|v| v.kind() == Kind::Float), "weights stay fp32");
+    assert!(
+        bf16.var_store().variables().values().all(|v| v.kind() == Kind::Float),
+        "weights stay fp32"
+    );
 }
 
 /// Every loss term per step of a finished run.
 fn curves(out: &Path) -> serde_json::Value {
-    let text = std::fs::read_to_string(mcr::pretrain::work_dir(out).join(mcr::pretrain::REPORT_FILE)).expect("curves.json");
+    let text =
+        std::fs::read_to_string(mcr::pretrain::work_dir(out).join(mcr::pretrain::REPORT_FILE))
+            .expect("curves.json");
     serde_json::from_str(&text).expect("json")
 }
 
@@ -99,24 +130,51 @@ fn dataset_then_pretrain_lowers_every_loss_resumes_and_refuses_bad_data() {
     let tmp = tempfile::tempdir().expect("tmp");
     let data = tmp.path().join("data");
     // 24 episodes: the plan's first eight rounds of the three scenes reach every operator.
-    let out = mcr_ok(&["dataset", "--episodes", "24", "--play-steps", "30", "--first-seed", "50000", "--out", data.to_str().expect("utf8")]);
+    let out = mcr_ok(&[
+        "dataset",
+        "--episodes",
+        "24",
+        "--play-steps",
+        "30",
+        "--first-seed",
+        "50000",
+        "--out",
+        data.to_str().expect("utf8"),
+    ]);
     assert!(out.contains("24 episodes"), "{out}");
-    let manifest: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(data.join("dataset.json")).expect("dataset.json")).expect("json");
+    let manifest: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(data.join("dataset.json")).expect("dataset.json"),
+    )
+    .expect("json");
     let episodes = manifest["episodes"].as_array().expect("episodes");
     assert_eq!(episodes.len(), 24);
     for kind in ["expert", "noisy", "play"] {
-        assert!(episodes.iter().any(|e| e["collection"] == kind), "no {kind} episode in {manifest}");
+        assert!(
+            episodes.iter().any(|e| e["collection"] == kind),
+            "no {kind} episode in {manifest}"
+        );
     }
     for task in ["lift", "sweep", "rearrange"] {
         assert_eq!(episodes.iter().filter(|e| e["task"] == task).count(), 8, "{task}");
     }
-    let err = mcr_err(&["dataset", "--episodes", "1", "--first-seed", "1000", "--out", data.to_str().expect("utf8")]);
+    let err = mcr_err(&[
+        "dataset",
+        "--episodes",
+        "1",
+        "--first-seed",
+        "1000",
+        "--out",
+        data.to_str().expect("utf8"),
+    ]);
     assert!(err.contains("overlaps"), "{err}");
     // The variations are visual only: a noisy-expert and a play episode replay, open loop, in the
     // plain cell to what was recorded.
     for kind in ["noisy", "play"] {
         let e = episodes.iter().find(|e| e["collection"] == kind).expect("episode");
-        let out = mcr_ok(&["replay", data.join(e["file"].as_str().expect("file")).to_str().expect("utf8")]);
+        let out = mcr_ok(&[
+            "replay",
+            data.join(e["file"].as_str().expect("file")).to_str().expect("utf8"),
+        ]);
         assert!(out.contains("matches the recording"), "{kind}: {out}");
     }
 
@@ -157,7 +215,8 @@ fn dataset_then_pretrain_lowers_every_loss_resumes_and_refuses_bad_data() {
         assert!(late < early, "{name} did not fall: {early} → {late}");
     }
     // The encoder file is what the runtime loads, with its provenance.
-    let encoder = mcr::policy::Encoder::load(&enc, mcr::policy::Compute::cpu()).expect("the runtime loads the pre-trained encoder");
+    let encoder = mcr::policy::Encoder::load(&enc, mcr::policy::Compute::cpu())
+        .expect("the runtime loads the pre-trained encoder");
     assert_eq!(encoder.backbone(), Backbone::Resnet18);
     let bytes = std::fs::read(&enc).expect("read");
     let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).expect("header");
@@ -167,7 +226,8 @@ fn dataset_then_pretrain_lowers_every_loss_resumes_and_refuses_bad_data() {
     assert_eq!(meta["mcr.data_sha256"], report["data_sha256"].as_str().expect("hash"));
 
     // Resume refuses changed settings.
-    let mut changed: Vec<String> = args("50").into_iter().map(|a| if a == "3e-4" { "1e-3".into() } else { a }).collect();
+    let mut changed: Vec<String> =
+        args("50").into_iter().map(|a| if a == "3e-4" { "1e-3".into() } else { a }).collect();
     changed.push("--resume".into());
     let err = mcr_err(&changed);
     assert!(err.contains("only --steps may change"), "{err}");
@@ -208,7 +268,8 @@ fn bad_pretraining_data_is_refused_naming_the_file() {
     assert!(e.contains("e.mcap"), "{e}");
 
     std::fs::remove_file(dir.path().join("e.mcap")).expect("rm");
-    let ok = mcr::pretrain::load(&[dir.path().to_path_buf()], 2, &indicatif::ProgressBar::hidden()).expect("one good episode loads");
+    let ok = mcr::pretrain::load(&[dir.path().to_path_buf()], 2, &indicatif::ProgressBar::hidden())
+        .expect("one good episode loads");
     assert_eq!((ok.episodes.len(), ok.steps()), (1, 6));
 }
 
@@ -216,29 +277,48 @@ fn bad_pretraining_data_is_refused_naming_the_file() {
 /// lift bag starts, on the first five frames of each episode in `demos` (the arm still at home,
 /// the bag untouched): two thirds of the episodes fit the probe, the rest score it.
 fn bag_probe_r2(encoder: &mcr::policy::Encoder, demos: &Path) -> f64 {
-    let camera: mcr::config::CameraCalibration = mcr::config::read_toml(&super::common::repo().join("calib/d435i.toml")).expect("camera");
-    let home: mcr::config::Home = mcr::config::read_toml(&super::common::repo().join("calib/home.toml")).expect("home");
+    let camera: mcr::config::CameraCalibration =
+        mcr::config::read_toml(&super::common::repo().join("calib/d435i.toml")).expect("camera");
+    let home: mcr::config::Home =
+        mcr::config::read_toml(&super::common::repo().join("calib/home.toml")).expect("home");
     let mut cell = mcr::sim::Cell::new(mcr::sim::TaskKind::Lift, &camera, &home).expect("cell");
-    let mut files: Vec<_> =
-        std::fs::read_dir(demos).expect("demos").filter_map(|e| e.ok()).map(|e| e.path()).filter(|p| p.extension().is_some_and(|x| x == "mcap")).collect();
+    let mut files: Vec<_> = std::fs::read_dir(demos)
+        .expect("demos")
+        .filter_map(|e| e.ok())
+        .map(|e| e.path())
+        .filter(|p| p.extension().is_some_and(|x| x == "mcap"))
+        .collect();
     files.sort();
     let mut pre = mcr::policy::Preprocessor::default();
     let (mut features, mut targets) = (Vec::new(), Vec::new());
     for f in &files {
         let episode = mcr::record::Episode::open(f).expect("episode");
-        cell.reset(mcr::sim::Start::with_spread(episode.meta.seed.expect("seed"), episode.meta.start_spread).expect("spread"));
+        cell.reset(
+            mcr::sim::Start::with_spread(
+                episode.meta.seed.expect("seed"),
+                episode.meta.start_spread,
+            )
+            .expect("spread"),
+        );
         let bag = cell.task_object_position();
         let steps = episode.steps().expect("steps");
-        let pixels: Vec<f32> = steps[..5].iter().flat_map(|s| pre.run(&s.image).expect("frame")).collect();
-        features.push(encoder.encode(&Tensor::from_slice(&pixels).view([5, 3, 224, 224])).expect("encodes"));
+        let pixels: Vec<f32> =
+            steps[..5].iter().flat_map(|s| pre.run(&s.image).expect("frame")).collect();
+        features.push(
+            encoder.encode(&Tensor::from_slice(&pixels).view([5, 3, 224, 224])).expect("encodes"),
+        );
         targets.push(Tensor::from_slice(&[bag.x as f32, bag.y as f32]).view([1, 2]).repeat([5, 1]));
     }
     let n_fit = files.len() * 2 / 3 * 5;
     let x = Tensor::cat(&features, 0);
     let y = Tensor::cat(&targets, 0);
     let (x_fit, y_fit) = (x.narrow(0, 0, n_fit as i64), y.narrow(0, 0, n_fit as i64));
-    let (x_test, y_test) = (x.narrow(0, n_fit as i64, x.size()[0] - n_fit as i64), y.narrow(0, n_fit as i64, y.size()[0] - n_fit as i64));
-    let (mu, sd) = (x_fit.mean_dim(0, true, Kind::Float), x_fit.std_dim(0, false, true).clamp_min(1e-6));
+    let (x_test, y_test) = (
+        x.narrow(0, n_fit as i64, x.size()[0] - n_fit as i64),
+        y.narrow(0, n_fit as i64, y.size()[0] - n_fit as i64),
+    );
+    let (mu, sd) =
+        (x_fit.mean_dim(0, true, Kind::Float), x_fit.std_dim(0, false, true).clamp_min(1e-6));
     let ymu = y_fit.mean_dim(0, true, Kind::Float);
     let z = |t: &Tensor| (t - &mu) / &sd;
     let (a, b) = (z(&x_fit), &y_fit - &ymu);
@@ -248,7 +328,11 @@ fn bag_probe_r2(encoder: &mcr::policy::Encoder, demos: &Path) -> f64 {
     let w = Tensor::linalg_solve(&gram, &a.transpose(0, 1).matmul(&b), true);
     let pred = z(&x_test).matmul(&w) + &ymu;
     let sse = (&pred - &y_test).square().sum_dim_intlist(0, false, Kind::Float);
-    let sst = (&y_test - y_test.mean_dim(0, true, Kind::Float)).square().sum_dim_intlist(0, false, Kind::Float);
+    let sst = (&y_test - y_test.mean_dim(0, true, Kind::Float)).square().sum_dim_intlist(
+        0,
+        false,
+        Kind::Float,
+    );
     let r2: Tensor = 1.0 - sse / sst;
     r2.mean(Kind::Float).double_value(&[])
 }
@@ -257,13 +341,30 @@ fn bag_probe_r2(encoder: &mcr::policy::Encoder, demos: &Path) -> f64 {
 fn pretrained_features_locate_the_bag_better_than_random_ones() {
     let tmp = tempfile::tempdir().expect("tmp");
     let demos = tmp.path().join("demos");
-    mcr_ok(&["collect", "--task", "lift", "--episodes", "30", "--first-seed", "60000", "--keep-failures", "--out", demos.to_str().expect("utf8")]);
-    let file = std::env::var_os("MCR_PROBE_ENCODER")
-        .map(std::path::PathBuf::from)
-        .unwrap_or_else(|| super::common::repo().join("policies/encoders/standin-mcr-resnet18.safetensors"));
-    let pretrained = mcr::policy::Encoder::load(&file, mcr::policy::Compute::cpu()).expect("the pre-trained encoder");
-    let random = mcr::policy::Encoder::generated(Backbone::Resnet18, 0, mcr::policy::Compute::cpu());
+    mcr_ok(&[
+        "collect",
+        "--task",
+        "lift",
+        "--episodes",
+        "30",
+        "--first-seed",
+        "60000",
+        "--keep-failures",
+        "--out",
+        demos.to_str().expect("utf8"),
+    ]);
+    let file =
+        std::env::var_os("MCR_PROBE_ENCODER").map(std::path::PathBuf::from).unwrap_or_else(|| {
+            super::common::repo().join("policies/encoders/standin-mcr-resnet18.safetensors")
+        });
+    let pretrained = mcr::policy::Encoder::load(&file, mcr::policy::Compute::cpu())
+        .expect("the pre-trained encoder");
+    let random =
+        mcr::policy::Encoder::generated(Backbone::Resnet18, 0, mcr::policy::Compute::cpu());
     let (p, r) = (bag_probe_r2(&pretrained, &demos), bag_probe_r2(&random, &demos));
     println!("linear probe of the bag's start position, held-out R²: pre-trained {p:.3}, random init {r:.3}");
-    assert!(p > r + 0.1, "pre-trained features locate the bag no better than random ones: R² {p} vs {r}");
+    assert!(
+        p > r + 0.1,
+        "pre-trained features locate the bag no better than random ones: R² {p} vs {r}"
+    );
 }

@@ -32,13 +32,23 @@ const SERVO_HARD_STOP_CONDITION: f64 = 30.0;
 /// The shipped limits (speeds, damping, singularity margins), with joint limits tighter than
 /// the UR5e's ±2π so that random configurations meet them.
 fn limits() -> Limits {
-    let shipped: Limits = mcr::config::read_toml(&super::common::repo().join("calib/ur5e_limits.toml")).expect("calib/ur5e_limits.toml");
-    Limits { joint_min_rad: [-3.0, -3.1, -2.8, -3.1, -3.1, -3.1], joint_max_rad: [3.0, 0.1, 2.8, 0.5, 3.1, 3.1], ..shipped }
+    let shipped: Limits =
+        mcr::config::read_toml(&super::common::repo().join("calib/ur5e_limits.toml"))
+            .expect("calib/ur5e_limits.toml");
+    Limits {
+        joint_min_rad: [-3.0, -3.1, -2.8, -3.1, -3.1, -3.1],
+        joint_max_rad: [3.0, 0.1, 2.8, 0.5, 3.1, 3.1],
+        ..shipped
+    }
 }
 
 const TOOL_M: f64 = 0.165;
 
-fn settings(interface: OutputInterface, trajectory_horizon_periods: f64, carried_for_s: f64) -> OutputSettings {
+fn settings(
+    interface: OutputInterface,
+    trajectory_horizon_periods: f64,
+    carried_for_s: f64,
+) -> OutputSettings {
     OutputSettings {
         interface,
         frame_id: "base_link".into(),
@@ -52,20 +62,33 @@ fn settings(interface: OutputInterface, trajectory_horizon_periods: f64, carried
 
 /// The arm's joints over the robot side's execution of `c` from `q`, sampled densely (the flange
 /// follows by forward kinematics, except where a model says otherwise).
-fn realised(out: &OutputSettings, q: &[f64; 6], c: &SafeCommand) -> Vec<([f64; 6], Isometry3<f64>)> {
-    let with_fk = |qs: Vec<[f64; 6]>| qs.into_iter().map(|q| (q, kinematics::forward(&q))).collect();
+fn realised(
+    out: &OutputSettings,
+    q: &[f64; 6],
+    c: &SafeCommand,
+) -> Vec<([f64; 6], Isometry3<f64>)> {
+    let with_fk =
+        |qs: Vec<[f64; 6]>| qs.into_iter().map(|q| (q, kinematics::forward(&q))).collect();
     let qd = c.joint_velocities_rad_s;
     match out.interface {
         OutputInterface::JointVelocity => {
             let h = out.carried_for.as_secs_f64();
-            with_fk((0..=400).map(|k| std::array::from_fn(|i| q[i] + qd[i] * h * k as f64 / 400.0)).collect())
+            with_fk(
+                (0..=400)
+                    .map(|k| std::array::from_fn(|i| q[i] + qd[i] * h * k as f64 / 400.0))
+                    .collect(),
+            )
         }
         OutputInterface::JointTrajectory => {
             let msg = trajectory(q, &qd, PERIOD_S, out.trajectory_horizon_periods);
             // JTC's spline: cubic Hermite from the arm's state (here, moving at qd) through each point.
             let mut knots = vec![(0.0, *q, qd)];
             for p in &msg.points {
-                knots.push((p.time_from_start.as_secs_f64(), std::array::from_fn(|i| p.positions[i]), std::array::from_fn(|i| p.velocities[i])));
+                knots.push((
+                    p.time_from_start.as_secs_f64(),
+                    std::array::from_fn(|i| p.positions[i]),
+                    std::array::from_fn(|i| p.velocities[i]),
+                ));
             }
             let mut qs = Vec::new();
             for w in knots.windows(2) {
@@ -73,14 +96,22 @@ fn realised(out: &OutputSettings, q: &[f64; 6], c: &SafeCommand) -> Vec<([f64; 6
                 let dt = t1 - t0;
                 for k in 0..=100 {
                     let s = k as f64 / 100.0;
-                    let (h00, h10, h01, h11) =
-                        (2.0 * s.powi(3) - 3.0 * s * s + 1.0, s.powi(3) - 2.0 * s * s + s, -2.0 * s.powi(3) + 3.0 * s * s, s.powi(3) - s * s);
-                    qs.push(std::array::from_fn(|i| h00 * p0[i] + h10 * dt * v0[i] + h01 * p1[i] + h11 * dt * v1[i]));
+                    let (h00, h10, h01, h11) = (
+                        2.0 * s.powi(3) - 3.0 * s * s + 1.0,
+                        s.powi(3) - 2.0 * s * s + s,
+                        -2.0 * s.powi(3) + 3.0 * s * s,
+                        s.powi(3) - s * s,
+                    );
+                    qs.push(std::array::from_fn(|i| {
+                        h00 * p0[i] + h10 * dt * v0[i] + h01 * p1[i] + h11 * dt * v1[i]
+                    }));
                 }
             }
             with_fk(qs)
         }
-        OutputInterface::Twist => servo(q, &c.linear_m_s, &c.angular_rad_s, out.carried_for.as_secs_f64()),
+        OutputInterface::Twist => {
+            servo(q, &c.linear_m_s, &c.angular_rad_s, out.carried_for.as_secs_f64())
+        }
         OutputInterface::Pose => {
             // The target, reached in one period along the straight line and the slerp.
             let start = kinematics::forward(q);
@@ -94,7 +125,12 @@ fn realised(out: &OutputSettings, q: &[f64; 6], c: &SafeCommand) -> Vec<([f64; 6
 /// MoveIt Servo's execution of a twist for `h` seconds: the flange along the twist, the joints by
 /// the exact inverse Jacobian (RK4), halting where the Jacobian's condition number reaches the
 /// hard stop.
-fn servo(q: &[f64; 6], v: &Vector3<f64>, w: &Vector3<f64>, h: f64) -> Vec<([f64; 6], Isometry3<f64>)> {
+fn servo(
+    q: &[f64; 6],
+    v: &Vector3<f64>,
+    w: &Vector3<f64>,
+    h: f64,
+) -> Vec<([f64; 6], Isometry3<f64>)> {
     let twist = Vector6::new(v.x, v.y, v.z, w.x, w.y, w.z);
     let start = kinematics::forward(q);
     let velocity = |q: &[f64; 6]| kinematics::jacobian(q).lu().solve(&twist);
@@ -118,7 +154,10 @@ fn servo(q: &[f64; 6], v: &Vector3<f64>, w: &Vector3<f64>, h: f64) -> Vec<([f64;
         let Some(k4) = velocity(&arr(&(qk + k3 * dt))) else { break };
         qk += (k1 + k2 * 2.0 + k3 * 2.0 + k4) * dt / 6.0;
         let t = dt * k as f64;
-        let flange = Isometry3::from_parts(Translation3::from(start.translation.vector + v * t), UnitQuaternion::from_scaled_axis(w * t) * start.rotation);
+        let flange = Isometry3::from_parts(
+            Translation3::from(start.translation.vector + v * t),
+            UnitQuaternion::from_scaled_axis(w * t) * start.rotation,
+        );
         out.push((arr(&qk), flange));
     }
     out
@@ -126,7 +165,11 @@ fn servo(q: &[f64; 6], v: &Vector3<f64>, w: &Vector3<f64>, h: f64) -> Vec<([f64;
 
 /// How far `x` is outside the box.
 fn outside(ws: &Workspace, x: &Vector3<f64>) -> f64 {
-    (0..3).map(|i| (ws.min_m[i] - x[i]).max(x[i] - ws.max_m[i]).max(0.0)).map(|d| d * d).sum::<f64>().sqrt()
+    (0..3)
+        .map(|i| (ws.min_m[i] - x[i]).max(x[i] - ws.max_m[i]).max(0.0))
+        .map(|d| d * d)
+        .sum::<f64>()
+        .sqrt()
 }
 
 fn beyond(l: &Limits, q: &[f64; 6]) -> f64 {
@@ -139,13 +182,24 @@ fn tip(flange: &Isometry3<f64>) -> Vector3<f64> {
 
 /// Everything wrong with the realised motion of `c` from `q`: further out of the box than the
 /// start by more than 1 mm, past a joint limit by more than 0.005 rad.
-fn violations(out: &OutputSettings, ws: &Workspace, l: &Limits, q: &[f64; 6], c: &SafeCommand) -> Option<String> {
+fn violations(
+    out: &OutputSettings,
+    ws: &Workspace,
+    l: &Limits,
+    q: &[f64; 6],
+    c: &SafeCommand,
+) -> Option<String> {
     let motion = realised(out, q, c);
     let (q0, f0) = &motion[0];
-    let (flange0, tip0, joint0) = (outside(ws, &f0.translation.vector), outside(ws, &tip(f0)), beyond(l, q0));
+    let (flange0, tip0, joint0) =
+        (outside(ws, &f0.translation.vector), outside(ws, &tip(f0)), beyond(l, q0));
     for (k, (qk, fk)) in motion.iter().enumerate() {
-        let (flange, tip, joint) = (outside(ws, &fk.translation.vector), outside(ws, &tip(fk)), beyond(l, qk));
-        if flange > flange0 + BOX_TOLERANCE_M || tip > tip0 + BOX_TOLERANCE_M || joint > joint0 + JOINT_TOLERANCE_RAD {
+        let (flange, tip, joint) =
+            (outside(ws, &fk.translation.vector), outside(ws, &tip(fk)), beyond(l, qk));
+        if flange > flange0 + BOX_TOLERANCE_M
+            || tip > tip0 + BOX_TOLERANCE_M
+            || joint > joint0 + JOINT_TOLERANCE_RAD
+        {
             return Some(format!(
                 "sample {k}/{}: flange {:.2} mm out (start {:.2}), fingertips {:.2} mm out (start {:.2}), joints {:.4} rad past a limit (start {:.4}) at {qk:?}",
                 motion.len() - 1,
@@ -169,7 +223,8 @@ fn tool_down(q: &mut [f64; 6]) {
 
 /// A box with one face at `at` along `axis` (the other faces far), or the shipped-size box.
 fn box_with_face(axis: usize, lower: bool, at: f64) -> Workspace {
-    let mut ws = Workspace { min_m: [-0.8, -0.8, -0.1], max_m: [0.8, 0.8, 1.0], tool_length_m: TOOL_M };
+    let mut ws =
+        Workspace { min_m: [-0.8, -0.8, -0.1], max_m: [0.8, 0.8, 1.0], tool_length_m: TOOL_M };
     if lower {
         ws.min_m[axis] = at.min(ws.max_m[axis] - 0.01);
     } else {
@@ -190,7 +245,8 @@ fn random_output(rng: &mut Rng) -> OutputSettings {
 
 #[test]
 fn no_command_the_filter_passes_takes_the_arm_out_of_the_box_or_past_a_limit_within_its_horizon() {
-    let cases: u64 = std::env::var("MCR_PROPERTY_CASES").ok().and_then(|v| v.parse().ok()).unwrap_or(20_000);
+    let cases: u64 =
+        std::env::var("MCR_PROPERTY_CASES").ok().and_then(|v| v.parse().ok()).unwrap_or(20_000);
     let l = limits();
     let mut rng = Rng::new(0x005a_fe25);
     let home = [0.0, -1.57, 1.57, -1.57, -1.57, 0.0];
@@ -215,7 +271,8 @@ fn no_command_the_filter_passes_takes_the_arm_out_of_the_box_or_past_a_limit_wit
             }
             1 => {
                 // Within 0.05 rad of the wrist singularity.
-                let straight = if rng.below(0, 2) == 0 { 0.0 } else { PI.copysign(rng.around(0.0, 1.0)) };
+                let straight =
+                    if rng.below(0, 2) == 0 { 0.0 } else { PI.copysign(rng.around(0.0, 1.0)) };
                 q[4] = rng.around(straight, 0.05).clamp(-3.1, 3.1);
                 near_singular += 1;
             }
@@ -249,22 +306,39 @@ fn no_command_the_filter_passes_takes_the_arm_out_of_the_box_or_past_a_limit_wit
         let c = match filter.filter(&a, &q, PERIOD_S) {
             Ok(c) => c,
             Err(StopReason::NonFiniteAction) => {
-                assert!(a.to_vector().iter().any(|x| !x.is_finite()) || !a.gripper.is_finite(), "case {case}: refused a finite action");
+                assert!(
+                    a.to_vector().iter().any(|x| !x.is_finite()) || !a.gripper.is_finite(),
+                    "case {case}: refused a finite action"
+                );
                 refused += 1;
                 continue;
             }
             Err(StopReason::NonFiniteJoints) => panic!("case {case}: finite joints refused"),
         };
         checked += 1;
-        assert!(c.linear_m_s.norm() <= l.max_linear_m_s * (1.0 + 1e-9), "case {case}: linear speed {}", c.linear_m_s.norm());
-        assert!(c.angular_rad_s.norm() <= l.max_angular_rad_s * (1.0 + 1e-9), "case {case}: angular speed {}", c.angular_rad_s.norm());
         assert!(
-            (0..6).all(|i| c.joint_velocities_rad_s[i].abs() <= l.joint_speed_max_rad_s[i] * (1.0 + 1e-9)),
+            c.linear_m_s.norm() <= l.max_linear_m_s * (1.0 + 1e-9),
+            "case {case}: linear speed {}",
+            c.linear_m_s.norm()
+        );
+        assert!(
+            c.angular_rad_s.norm() <= l.max_angular_rad_s * (1.0 + 1e-9),
+            "case {case}: angular speed {}",
+            c.angular_rad_s.norm()
+        );
+        assert!(
+            (0..6)
+                .all(|i| c.joint_velocities_rad_s[i].abs()
+                    <= l.joint_speed_max_rad_s[i] * (1.0 + 1e-9)),
             "case {case}: joint speed {:?}",
             c.joint_velocities_rad_s
         );
         if let Some(why) = violations(&out, &ws, &l, &q, &c) {
-            failures.push(format!("case {case}, {:?} (H {:.0} ms), q {q:?}, action {a:?}: {why}", out.interface, out.deadman_horizon().as_secs_f64() * 1e3));
+            failures.push(format!(
+                "case {case}, {:?} (H {:.0} ms), q {q:?}, action {a:?}: {why}",
+                out.interface,
+                out.deadman_horizon().as_secs_f64() * 1e3
+            ));
         }
     }
     println!("{cases} cases: {checked} commands checked over their horizons ({near_singular} near a singularity, {at_faces} at a face), {refused} refused");
@@ -274,7 +348,10 @@ fn no_command_the_filter_passes_takes_the_arm_out_of_the_box_or_past_a_limit_wit
         failures.len(),
         failures[..failures.len().min(5)].join("\n")
     );
-    assert!(checked > cases / 2 && refused > 0 && near_singular > cases / 5 && at_faces > cases / 2, "the generator misses the interesting cases");
+    assert!(
+        checked > cases / 2 && refused > 0 && near_singular > cases / 5 && at_faces > cases / 2,
+        "the generator misses the interesting cases"
+    );
 }
 
 /// Issue 25's reproductions, each driven in closed loop for its stated time: every period the
@@ -289,10 +366,18 @@ fn no_command_the_filter_passes_takes_the_arm_out_of_the_box_or_past_a_limit_wit
 /// box under joint_velocity and twist (1.4 mm within the first command's horizon).
 /// `must_move`: the command has a part that stays in the box (sliding along a face), which the
 /// filter must let through rather than stand still.
-fn closed_loop(name: &str, q0: [f64; 6], ws: &Workspace, a: &Action, seconds: f64, must_move: bool) -> Vec<String> {
+fn closed_loop(
+    name: &str,
+    q0: [f64; 6],
+    ws: &Workspace,
+    a: &Action,
+    seconds: f64,
+    must_move: bool,
+) -> Vec<String> {
     // The shipped joint limits (±2π, the elbow ±π): the cases sit where the random ones' tighter
     // limits would stop them.
-    let l: Limits = mcr::config::read_toml(&super::common::repo().join("calib/ur5e_limits.toml")).expect("calib/ur5e_limits.toml");
+    let l: Limits = mcr::config::read_toml(&super::common::repo().join("calib/ur5e_limits.toml"))
+        .expect("calib/ur5e_limits.toml");
     let mut failures = Vec::new();
     for out in [
         settings(OutputInterface::JointTrajectory, 2.0, PERIOD_S),
@@ -317,15 +402,24 @@ fn closed_loop(name: &str, q0: [f64; 6], ws: &Workspace, a: &Action, seconds: f6
                 _ => motion[motion.len() - 1].0,
             };
             if end[2].signum() != q0[2].signum() {
-                failures.push(format!("{name}, {:?}, step {step}: the elbow crossed straight ({} → {})", out.interface, q0[2], end[2]));
+                failures.push(format!(
+                    "{name}, {:?}, step {step}: the elbow crossed straight ({} → {})",
+                    out.interface, q0[2], end[2]
+                ));
                 break;
             }
             q = end;
         }
         // Not a case that proves nothing by standing still.
-        let moved = (kinematics::forward(&q).translation.vector - kinematics::forward(&q0).translation.vector).norm();
+        let moved = (kinematics::forward(&q).translation.vector
+            - kinematics::forward(&q0).translation.vector)
+            .norm();
         if must_move && failures.len() == failed && moved < 0.01 {
-            failures.push(format!("{name}, {:?}: the flange moved only {:.1} mm in {seconds} s", out.interface, moved * 1e3));
+            failures.push(format!(
+                "{name}, {:?}: the flange moved only {:.1} mm in {seconds} s",
+                out.interface,
+                moved * 1e3
+            ));
         }
     }
     failures
@@ -339,25 +433,58 @@ fn the_fixed_cases_of_issue_25_stay_in_the_box() {
     let pose = kinematics::forward(&q);
     let r = pose.rotation * Vector3::new(0.0, 0.0, TOOL_M);
     let tip_z = tip(&pose).z;
-    let ws = Workspace { min_m: [-0.8, -0.8, tip_z - 0.0005], max_m: [0.8, 0.8, 1.0], tool_length_m: TOOL_M };
+    let ws = Workspace {
+        min_m: [-0.8, -0.8, tip_z - 0.0005],
+        max_m: [0.8, 0.8, 1.0],
+        tool_length_m: TOOL_M,
+    };
     let swing = Vector3::z().cross(&r).normalize();
-    let sideways = Action { delta_position_m: Vector3::new(0.0, 0.025, 0.0), delta_rotation_rad: swing * 0.1, gripper: 0.0 };
-    let mut failures = closed_loop("tool horizontal, swing to the table", q, &ws, &sideways, 1.5, true);
+    let sideways = Action {
+        delta_position_m: Vector3::new(0.0, 0.025, 0.0),
+        delta_rotation_rad: swing * 0.1,
+        gripper: 0.0,
+    };
+    let mut failures =
+        closed_loop("tool horizontal, swing to the table", q, &ws, &sideways, 1.5, true);
 
     // Item 4: the elbow at 0.02 rad from straight, a steady push along the floor face for 3 s.
     let mut q = [0.0, -0.3, 0.02, 0.0, -FRAC_PI_2, 0.0];
     tool_down(&mut q);
     let floor = tip(&kinematics::forward(&q)).z;
-    let ws = Workspace { min_m: [-0.9, -0.9, floor], max_m: [0.9, 0.9, 1.0], tool_length_m: TOOL_M };
-    let along = Action { delta_position_m: Vector3::new(0.0, 0.02, -0.005), delta_rotation_rad: Vector3::zeros(), gripper: 0.0 };
-    failures.extend(closed_loop("elbow near straight, along the floor", q, &ws, &along, 3.0, false));
+    let ws =
+        Workspace { min_m: [-0.9, -0.9, floor], max_m: [0.9, 0.9, 1.0], tool_length_m: TOOL_M };
+    let along = Action {
+        delta_position_m: Vector3::new(0.0, 0.02, -0.005),
+        delta_rotation_rad: Vector3::zeros(),
+        gripper: 0.0,
+    };
+    failures.extend(closed_loop(
+        "elbow near straight, along the floor",
+        q,
+        &ws,
+        &along,
+        3.0,
+        false,
+    ));
 
     // Item 4, the shipped box: the flange 2 cm inside its x face with the fingertips 1 cm above
     // its floor, pushed outward and down for 3 s (towards the straight elbow).
     let mut q = [0.0, -0.725, 1.115, 0.0, -FRAC_PI_2, 0.0];
     tool_down(&mut q);
-    let shipped = Workspace { min_m: [-0.8, -0.8, 0.02], max_m: [0.8, 0.8, 0.8], tool_length_m: TOOL_M };
-    let outward = Action { delta_position_m: Vector3::new(-0.025, 0.0, -0.01), delta_rotation_rad: Vector3::zeros(), gripper: 0.0 };
-    failures.extend(closed_loop("outward at the shipped box's face", q, &shipped, &outward, 3.0, true));
+    let shipped =
+        Workspace { min_m: [-0.8, -0.8, 0.02], max_m: [0.8, 0.8, 0.8], tool_length_m: TOOL_M };
+    let outward = Action {
+        delta_position_m: Vector3::new(-0.025, 0.0, -0.01),
+        delta_rotation_rad: Vector3::zeros(),
+        gripper: 0.0,
+    };
+    failures.extend(closed_loop(
+        "outward at the shipped box's face",
+        q,
+        &shipped,
+        &outward,
+        3.0,
+        true,
+    ));
     assert!(failures.is_empty(), "{}", failures.join("\n"));
 }

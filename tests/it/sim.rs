@@ -11,7 +11,8 @@ use super::common::{mcr_ok, repo};
 const PERIOD_S: f64 = 0.1;
 
 fn cell(kind: TaskKind) -> Cell {
-    let camera: CameraCalibration = read_toml(&repo().join("calib/d435i.toml")).expect("camera calibration");
+    let camera: CameraCalibration =
+        read_toml(&repo().join("calib/d435i.toml")).expect("camera calibration");
     let home: Home = read_toml(&repo().join("calib/home.toml")).expect("home");
     Cell::new(kind, &camera, &home).expect("the scene builds")
 }
@@ -38,7 +39,10 @@ fn mujoco_arm_matches_the_dh_kinematics() {
         c.set_joint_positions(&q);
         let sim = c.tool0_pose();
         let dh = kinematics::forward(&q);
-        assert!((sim.translation.vector - dh.translation.vector).norm() < 1e-9, "position at {q:?}");
+        assert!(
+            (sim.translation.vector - dh.translation.vector).norm() < 1e-9,
+            "position at {q:?}"
+        );
         assert!(sim.rotation.angle_to(&dh.rotation) < 1e-9, "orientation at {q:?}");
     }
 }
@@ -46,7 +50,8 @@ fn mujoco_arm_matches_the_dh_kinematics() {
 /// Runs a task's expert on 20 seeds; it must succeed on at least 18 within `max_steps`.
 fn expert_success_rate(kind: TaskKind, max_steps: usize) {
     let mut c = cell(kind);
-    let results: Vec<Option<usize>> = (0..20).map(|seed| run_expert(&mut c, seed, max_steps)).collect();
+    let results: Vec<Option<usize>> =
+        (0..20).map(|seed| run_expert(&mut c, seed, max_steps)).collect();
     let ok = results.iter().filter(|r| r.is_some()).count();
     println!("{kind} expert: {ok}/20 seeds, steps to success {results:?}");
     assert!(ok >= 18, "{kind} expert succeeded on {ok}/20 seeds");
@@ -77,7 +82,11 @@ fn end_effector_tracks_commanded_displacements() {
             c.reset(Start::seed(0));
             let mut delta = Vector3::zeros();
             delta[axis] = 0.02 * sign;
-            let action = Action { delta_position_m: delta, delta_rotation_rad: Vector3::zeros(), gripper: 0.0 };
+            let action = Action {
+                delta_position_m: delta,
+                delta_rotation_rad: Vector3::zeros(),
+                gripper: 0.0,
+            };
             let start = c.tool0_pose().translation.vector;
             for _ in 0..5 {
                 c.step(&action, PERIOD_S);
@@ -91,7 +100,11 @@ fn end_effector_tracks_commanded_displacements() {
         }
     }
     println!("worst tracking error after 10 cm of commanded motion: {:.2} mm", worst * 1e3);
-    assert!(worst < 0.001, "end effector missed its commanded displacement by {:.1} mm", worst * 1e3);
+    assert!(
+        worst < 0.001,
+        "end effector missed its commanded displacement by {:.1} mm",
+        worst * 1e3
+    );
 }
 
 /// Mean absolute difference between two frames inside a pixel box.
@@ -125,12 +138,23 @@ fn rendered_frames_show_each_task_object_and_its_motion() {
         };
         let table = pixel(&before, 40, 450);
         let object = pixel(&before, u, v);
-        let dist: i32 = table.iter().zip(object).map(|(a, b)| (i32::from(*a) - i32::from(b)).abs()).sum();
-        assert!(dist > 60, "{kind}: object pixel {object:?} at ({u}, {v}) looks like the table {table:?}");
+        let dist: i32 =
+            table.iter().zip(object).map(|(a, b)| (i32::from(*a) - i32::from(b)).abs()).sum();
+        assert!(
+            dist > 60,
+            "{kind}: object pixel {object:?} at ({u}, {v}) looks like the table {table:?}"
+        );
         // Do the task: the object's old region changes, a far corner does not.
         run_expert(&mut c, 0, 300).unwrap_or_else(|| panic!("{kind} expert succeeds on seed 0"));
         let after = c.render().expect("renders");
-        let near = region_diff(&before, &after, u.saturating_sub(8), v.saturating_sub(8), (u + 8).min(639), (v + 8).min(479));
+        let near = region_diff(
+            &before,
+            &after,
+            u.saturating_sub(8),
+            v.saturating_sub(8),
+            (u + 8).min(639),
+            (v + 8).min(479),
+        );
         let far = region_diff(&before, &after, 560, 400, 630, 470);
         println!("{kind}: mean change around the object {near:.1}, in a far corner {far:.1}");
         assert!(near > 20.0 && far < 2.0, "{kind}: near {near}, far {far}");
@@ -149,48 +173,91 @@ fn start_spread_shrinks_every_placement_towards_the_centre_and_replays() {
             (c.task_object_position() - centre).xy()
         };
         let (full, quarter) = (at(&mut c, 1.0), at(&mut c, 0.25));
-        assert!((quarter - full * 0.25).norm() < 1e-3, "seed {seed}: full {full:?}, quarter {quarter:?}");
+        assert!(
+            (quarter - full * 0.25).norm() < 1e-3,
+            "seed {seed}: full {full:?}, quarter {quarter:?}"
+        );
         offsets.push(full.norm());
     }
-    assert!(offsets.iter().any(|&d| d > 0.05), "the full ranges should move the bag by centimetres: {offsets:?}");
+    assert!(
+        offsets.iter().any(|&d| d > 0.05),
+        "the full ranges should move the bag by centimetres: {offsets:?}"
+    );
     for bad in [0.0, -0.5, 1.5, f64::NAN] {
         assert!(Start::with_spread(0, bad).expect_err("out of range").contains("spread"));
     }
     // A demo at a narrow spread records it, and replays from it exactly.
     let dir = tempfile::tempdir().expect("tempdir");
-    mcr_ok(&["collect", "--task", "lift", "--episodes", "1", "--spread", "0.25", "--out", dir.path().to_str().expect("utf-8")]);
+    mcr_ok(&[
+        "collect",
+        "--task",
+        "lift",
+        "--episodes",
+        "1",
+        "--spread",
+        "0.25",
+        "--out",
+        dir.path().to_str().expect("utf-8"),
+    ]);
     let file = dir.path().join("lift_01000.mcap");
-    assert!((mcr::record::Episode::open(&file).expect("opens").meta.start_spread - 0.25).abs() < 1e-12, "the metadata should record spread 0.25");
+    assert!(
+        (mcr::record::Episode::open(&file).expect("opens").meta.start_spread - 0.25).abs() < 1e-12,
+        "the metadata should record spread 0.25"
+    );
     let out = mcr_ok(&["replay", file.to_str().expect("utf-8")]);
-    assert!(out.contains("matches the recording") && out.contains("final object position error: 0.00 mm"), "{out}");
+    assert!(
+        out.contains("matches the recording")
+            && out.contains("final object position error: 0.00 mm"),
+        "{out}"
+    );
 }
 
 #[test]
 fn the_safety_filter_keeps_the_fingertips_above_the_table() {
     // The repo's calibration: the tool length covers the stand-in's fingers.
-    let setup = mcr::config::SimSetup::load(&repo().join("launch_configs/sim.toml")).expect("sim config");
+    let setup =
+        mcr::config::SimSetup::load(&repo().join("launch_configs/sim.toml")).expect("sim config");
     let tool = setup.workspace.tool_length_m;
-    assert!(tool >= mcr::sim::scene::TCP_OFFSET_M, "calib/workspace.toml's tool is shorter than the stand-in's");
+    assert!(
+        tool >= mcr::sim::scene::TCP_OFFSET_M,
+        "calib/workspace.toml's tool is shorter than the stand-in's"
+    );
     // Drive straight down, hard, for 4 s from home. The lowest the fingertips were commanded to
     // and got to (the table top is z = 0; the pads touch it with the tips at about 5 mm).
     let tip = nalgebra::Point3::new(0.0, 0.0, tool);
     let lowest_tip = |workspace: mcr::robot::safety::Workspace| {
-        let filter = mcr::robot::safety::SafetyFilter::new(setup.limits.clone(), workspace, mcr::robot::safety::Horizon::ONE_PERIOD);
+        let filter = mcr::robot::safety::SafetyFilter::new(
+            setup.limits.clone(),
+            workspace,
+            mcr::robot::safety::Horizon::ONE_PERIOD,
+        );
         let mut c = cell(TaskKind::Lift);
         c.reset(Start::seed(0));
-        let down = Action { delta_position_m: Vector3::new(0.0, 0.0, -0.025), delta_rotation_rad: Vector3::zeros(), gripper: 0.0 };
+        let down = Action {
+            delta_position_m: Vector3::new(0.0, 0.0, -0.025),
+            delta_rotation_rad: Vector3::zeros(),
+            gripper: 0.0,
+        };
         let (mut commanded, mut reached) = (f64::INFINITY, f64::INFINITY);
         for _ in 0..40 {
             let cmd = filter.filter(&down, &c.joint_positions(), PERIOD_S).expect("finite");
             commanded = commanded.min((cmd.target_in_base * tip).z);
-            c.step(&Action { delta_position_m: cmd.linear_m_s * PERIOD_S, delta_rotation_rad: cmd.angular_rad_s * PERIOD_S, gripper: 0.0 }, PERIOD_S);
+            c.step(
+                &Action {
+                    delta_position_m: cmd.linear_m_s * PERIOD_S,
+                    delta_rotation_rad: cmd.angular_rad_s * PERIOD_S,
+                    gripper: 0.0,
+                },
+                PERIOD_S,
+            );
             reached = reached.min((c.tool0_pose() * tip).z);
         }
         (commanded, reached)
     };
     let floor = setup.workspace.min_m[2];
     let (commanded, reached) = lowest_tip(setup.workspace.clone());
-    let (flange_commanded, flange_reached) = lowest_tip(mcr::robot::safety::Workspace { tool_length_m: 0.0, ..setup.workspace.clone() });
+    let (flange_commanded, flange_reached) =
+        lowest_tip(mcr::robot::safety::Workspace { tool_length_m: 0.0, ..setup.workspace.clone() });
     println!(
         "lowest fingertip, commanded / reached: tool bounded {:.1} / {:.1} mm (floor {:.1} mm); only the flange bounded {:.1} / {:.1} mm",
         commanded * 1e3,
@@ -199,7 +266,10 @@ fn the_safety_filter_keeps_the_fingertips_above_the_table() {
         flange_commanded * 1e3,
         flange_reached * 1e3
     );
-    assert!(commanded >= floor - 1e-6, "the filter commanded the fingertips to {commanded} m, below the floor {floor} m");
+    assert!(
+        commanded >= floor - 1e-6,
+        "the filter commanded the fingertips to {commanded} m, below the floor {floor} m"
+    );
     // The arm lags its command by up to a centimetre at speed, so the tips dip below the floor by
     // that much, but never reach the table.
     assert!(reached > 0.0075, "the fingertips came down to {reached} m");
@@ -220,7 +290,9 @@ fn every_start_puts_the_task_object_inside_the_encoders_crop() {
         let (mut lo, mut hi) = ((f64::MAX, f64::MAX), (f64::MIN, f64::MIN));
         for seed in 0..300 {
             c.reset(Start::seed(seed));
-            let (u, v) = c.project(&c.task_object_position()).unwrap_or_else(|| panic!("{kind} seed {seed}: object out of the frame"));
+            let (u, v) = c
+                .project(&c.task_object_position())
+                .unwrap_or_else(|| panic!("{kind} seed {seed}: object out of the frame"));
             assert!(
                 u > left + MARGIN_PX && u < right - MARGIN_PX && v > top + MARGIN_PX && v < bottom - MARGIN_PX,
                 "{kind} seed {seed}: object at ({u:.0}, {v:.0}), crop {left:.0}..{right:.0} x {top:.0}..{bottom:.0}"
@@ -261,35 +333,77 @@ impl mcr::control::Actor for Scripted {
 fn in_process_episodes_run_on_the_control_runtime_with_its_holds_and_its_panic_guard() {
     use mcr::sim::episode::{run_episode, Driver, EpisodeError};
     let (spec, filter) = short_episodes();
-    let right = Action { delta_position_m: Vector3::new(0.0, 0.01, 0.0), delta_rotation_rad: Vector3::zeros(), gripper: 0.0 };
+    let right = Action {
+        delta_position_m: Vector3::new(0.0, 0.01, 0.0),
+        delta_rotation_rad: Vector3::zeros(),
+        gripper: 0.0,
+    };
     let nan = Action { delta_position_m: Vector3::new(f64::NAN, 0.0, 0.0), ..right };
-    let mut actor = Scripted { answers: vec![Ok(right), Ok(right), Ok(nan), Err("nothing this step"), Ok(right), Ok(right)], seen: Vec::new() };
+    let mut actor = Scripted {
+        answers: vec![
+            Ok(right),
+            Ok(right),
+            Ok(nan),
+            Err("nothing this step"),
+            Ok(right),
+            Ok(right),
+        ],
+        seen: Vec::new(),
+    };
     let mut c = cell(TaskKind::Lift);
-    let outcome = run_episode(&mut c, &spec(6), Driver::Observing(&mut actor), &filter, None).expect("episode");
-    assert_eq!((outcome.steps, outcome.refused, outcome.actor_errors, outcome.ee_path.len()), (6, 1, 1, 6), "{outcome:?}");
+    let outcome = run_episode(&mut c, &spec(6), Driver::Observing(&mut actor), &filter, None)
+        .expect("episode");
+    assert_eq!(
+        (outcome.steps, outcome.refused, outcome.actor_errors, outcome.ee_path.len()),
+        (6, 1, 1, 6),
+        "{outcome:?}"
+    );
     // The observations are the joint-state path's: kinematics of the joints the message carried
     // (MuJoCo's own flange pose is from before its last physics step, up to 0.3 mm behind).
     for (p, flange) in actor.seen.iter().zip(&outcome.ee_path) {
         let fk = kinematics::forward(&p.joint_positions_rad).translation.vector;
-        assert!((fk - p.ee_position_m).norm() < 1e-12 && (fk - flange).norm() < 1e-3, "observed {:?}, flange at {flange:?}", p.ee_position_m);
+        assert!(
+            (fk - p.ee_position_m).norm() < 1e-12 && (fk - flange).norm() < 1e-3,
+            "observed {:?}, flange at {flange:?}",
+            p.ee_position_m
+        );
     }
     let moved = |i: usize| (outcome.ee_path[i + 1] - outcome.ee_path[i]).y;
     assert!(moved(0) > 0.005, "a 1 cm step moved {:.2} mm", moved(0) * 1e3);
     // The refused and the failed step held the arm: it only settles (the arm lags its 10 mm
     // steps by about 2 mm), then stands.
-    println!("moved per step: {:?} mm", (0..5).map(|i| (moved(i) * 1e4).round() / 10.0).collect::<Vec<_>>());
-    assert!(moved(2).abs() < 0.003 && moved(3).abs() < 0.0005, "held steps moved {:.2} and {:.2} mm", moved(2) * 1e3, moved(3) * 1e3);
+    println!(
+        "moved per step: {:?} mm",
+        (0..5).map(|i| (moved(i) * 1e4).round() / 10.0).collect::<Vec<_>>()
+    );
+    assert!(
+        moved(2).abs() < 0.003 && moved(3).abs() < 0.0005,
+        "held steps moved {:.2} and {:.2} mm",
+        moved(2) * 1e3,
+        moved(3) * 1e3
+    );
 
-    let mut panicking = Scripted { answers: vec![Ok(right), Err("panic"), Ok(right)], seen: Vec::new() };
-    let err = run_episode(&mut c, &spec(6), Driver::Observing(&mut panicking), &filter, None).expect_err("a panicking actor");
-    assert!(matches!(&err, EpisodeError::Runtime(m) if m.contains("panicked") && m.contains("the actor panics mid-episode")), "{err}");
+    let mut panicking =
+        Scripted { answers: vec![Ok(right), Err("panic"), Ok(right)], seen: Vec::new() };
+    let err = run_episode(&mut c, &spec(6), Driver::Observing(&mut panicking), &filter, None)
+        .expect_err("a panicking actor");
+    assert!(
+        matches!(&err, EpisodeError::Runtime(m) if m.contains("panicked") && m.contains("the actor panics mid-episode")),
+        "{err}"
+    );
     assert_eq!(panicking.seen.len(), 2, "the loop ended at the panic");
 }
 
 /// An in-process episode's spec of `max_steps` on the shipped sim config, and its safety filter.
-fn short_episodes() -> (impl Fn(usize) -> mcr::sim::episode::EpisodeSpec, mcr::robot::safety::SafetyFilter) {
-    let setup = mcr::config::SimSetup::load(&repo().join("launch_configs/sim.toml")).expect("sim config");
-    let filter = mcr::robot::safety::SafetyFilter::new(setup.limits.clone(), setup.workspace.clone(), mcr::robot::safety::Horizon::ONE_PERIOD);
+fn short_episodes(
+) -> (impl Fn(usize) -> mcr::sim::episode::EpisodeSpec, mcr::robot::safety::SafetyFilter) {
+    let setup =
+        mcr::config::SimSetup::load(&repo().join("launch_configs/sim.toml")).expect("sim config");
+    let filter = mcr::robot::safety::SafetyFilter::new(
+        setup.limits.clone(),
+        setup.workspace.clone(),
+        mcr::robot::safety::Horizon::ONE_PERIOD,
+    );
     let spec = move |max_steps| mcr::sim::episode::EpisodeSpec {
         start: Start::seed(3),
         period_s: PERIOD_S,
@@ -316,19 +430,40 @@ fn a_signal_ends_an_in_process_episode_and_after_it_the_process() {
             .env("MCR_SIGNAL_CHILD", "1")
             .output()
             .expect("the test binary runs");
-        let said = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
-        assert!(said.contains("episode interrupted by signal 15"), "the episode did not end on the signal:\n{said}");
+        let said = format!(
+            "{}{}",
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr)
+        );
+        assert!(
+            said.contains("episode interrupted by signal 15"),
+            "the episode did not end on the signal:\n{said}"
+        );
         assert!(!said.contains("still alive"), "SIGTERM after the episode was ignored:\n{said}");
-        assert_eq!(out.status.signal(), Some(signal_hook::consts::SIGTERM), "{:?}:\n{said}", out.status);
+        assert_eq!(
+            out.status.signal(),
+            Some(signal_hook::consts::SIGTERM),
+            "{:?}:\n{said}",
+            out.status
+        );
         return;
     }
     use mcr::sim::episode::{run_episode, Driver, EpisodeError};
     let (spec, filter) = short_episodes();
-    let still = Action { delta_position_m: Vector3::zeros(), delta_rotation_rad: Vector3::zeros(), gripper: 0.0 };
-    let mut actor = Scripted { answers: vec![Ok(still), Err("sigterm"), Ok(still), Ok(still)], seen: Vec::new() };
+    let still = Action {
+        delta_position_m: Vector3::zeros(),
+        delta_rotation_rad: Vector3::zeros(),
+        gripper: 0.0,
+    };
+    let mut actor = Scripted {
+        answers: vec![Ok(still), Err("sigterm"), Ok(still), Ok(still)],
+        seen: Vec::new(),
+    };
     let mut c = cell(TaskKind::Lift);
     match run_episode(&mut c, &spec(4), Driver::Observing(&mut actor), &filter, None) {
-        Err(EpisodeError::Interrupted(s)) => println!("episode interrupted by signal {s} after {} steps", actor.seen.len()),
+        Err(EpisodeError::Interrupted(s)) => {
+            println!("episode interrupted by signal {s} after {} steps", actor.seen.len())
+        }
         other => panic!("expected an interrupted episode, got {other:?}"),
     }
     signal_hook::low_level::raise(signal_hook::consts::SIGTERM).expect("raise");

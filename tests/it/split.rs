@@ -37,12 +37,16 @@ struct GpuHost {
 
 impl GpuHost {
     fn start() -> GpuHost {
-        let holder = Command::new("unshare").args(["-n", "sleep", "900"]).spawn().expect("unshare -n");
+        let holder =
+            Command::new("unshare").args(["-n", "sleep", "900"]).spawn().expect("unshare -n");
         let pid = holder.id();
         let ours = std::fs::read_link("/proc/self/ns/net").expect("own netns");
         let waited = Instant::now();
         while std::fs::read_link(format!("/proc/{pid}/ns/net")).ok().is_none_or(|ns| ns == ours) {
-            assert!(waited.elapsed() < Duration::from_secs(10), "the GPU host's namespace never appeared");
+            assert!(
+                waited.elapsed() < Duration::from_secs(10),
+                "the GPU host's namespace never appeared"
+            );
             std::thread::sleep(Duration::from_millis(10));
         }
         let host = GpuHost { holder };
@@ -50,7 +54,9 @@ impl GpuHost {
             "ip link add mr type veth peer name mg netns {pid} && ip addr add 10.77.0.1/24 dev mr && ip link set mr multicast on && ip link set mr up \
              && ip route replace 224.0.0.0/4 dev mr"
         ));
-        host.inside("ip link set lo up && ip addr add 10.77.0.2/24 dev mg && ip link set mg multicast on");
+        host.inside(
+            "ip link set lo up && ip addr add 10.77.0.2/24 dev mg && ip link set mg multicast on",
+        );
         host.link(true);
         host
     }
@@ -71,20 +77,36 @@ impl GpuHost {
     /// `mcr serve` there, once it serves; `fault` arms MCR_FAULT.
     fn serve(&self, config: &Path, bundle: &Path, fault: Option<&str>, log: &Path) -> Child {
         let mut cmd = Command::new("nsenter");
-        cmd.args(["-t", &self.holder.id().to_string(), "-n", "--", env!("CARGO_BIN_EXE_mcr"), "serve", "--config"])
-            .arg(config)
-            .arg("--policy")
-            .arg(bundle)
-            .env("RUST_LOG", "mcr=info")
-            .stderr(std::fs::File::create(log).expect("log file"));
+        cmd.args([
+            "-t",
+            &self.holder.id().to_string(),
+            "-n",
+            "--",
+            env!("CARGO_BIN_EXE_mcr"),
+            "serve",
+            "--config",
+        ])
+        .arg(config)
+        .arg("--policy")
+        .arg(bundle)
+        .env("RUST_LOG", "mcr=info")
+        .stderr(std::fs::File::create(log).expect("log file"));
         if let Some(f) = fault {
             cmd.env("MCR_FAULT", f);
         }
         let mut child = cmd.spawn().expect("mcr serve starts");
         let started = Instant::now();
         while !std::fs::read_to_string(log).unwrap_or_default().contains("serving features") {
-            assert!(started.elapsed() < Duration::from_secs(120), "mcr serve never started:\n{}", std::fs::read_to_string(log).unwrap_or_default());
-            assert!(child.try_wait().expect("wait").is_none(), "mcr serve exited early:\n{}", std::fs::read_to_string(log).unwrap_or_default());
+            assert!(
+                started.elapsed() < Duration::from_secs(120),
+                "mcr serve never started:\n{}",
+                std::fs::read_to_string(log).unwrap_or_default()
+            );
+            assert!(
+                child.try_wait().expect("wait").is_none(),
+                "mcr serve exited early:\n{}",
+                std::fs::read_to_string(log).unwrap_or_default()
+            );
             std::thread::sleep(Duration::from_millis(50));
         }
         child
@@ -107,7 +129,8 @@ fn kill(child: &mut Child, signal: &str) {
 /// GPU host serving the wrong file looks like from the robot PC.
 fn bundle_with_other_encoder(dir: &Path, bundle: &Path) -> (PathBuf, String) {
     let other = dir.join("other-encoder.safetensors");
-    mcr::policy::encoder::write_generated(mcr::weights::Backbone::Resnet18, 99, &other).expect("encoder");
+    mcr::policy::encoder::write_generated(mcr::weights::Backbone::Resnet18, 99, &other)
+        .expect("encoder");
     let sha = mcr::weights::file_sha256(&other).expect("hash");
     let out = dir.join("other-policy");
     std::fs::create_dir_all(&out).expect("mkdir");
@@ -121,7 +144,9 @@ fn bundle_with_other_encoder(dir: &Path, bundle: &Path) -> (PathBuf, String) {
 
 #[test]
 fn a_split_deployment_holds_on_every_encoder_host_and_link_fault_and_recovers() {
-    if !in_private_netns("split::a_split_deployment_holds_on_every_encoder_host_and_link_fault_and_recovers") {
+    if !in_private_netns(
+        "split::a_split_deployment_holds_on_every_encoder_host_and_link_fault_and_recovers",
+    ) {
         return;
     }
     let dir = tempfile::tempdir().expect("tempdir");
@@ -129,7 +154,8 @@ fn a_split_deployment_holds_on_every_encoder_host_and_link_fault_and_recovers() 
     let expected = expected_command(&robot_config, &bundle);
     let config = dir.path().join("split.toml");
     let text = std::fs::read_to_string(&robot_config).expect("config");
-    std::fs::write(&config, format!("{text}\n[encoder]\nremote = {{ topic = \"{FEATURES}\" }}\n")).expect("split config");
+    std::fs::write(&config, format!("{text}\n[encoder]\nremote = {{ topic = \"{FEATURES}\" }}\n"))
+        .expect("split config");
     let ours = mcr::policy::Manifest::read(&bundle).expect("manifest").encoder.sha256;
     let (other_bundle, other_sha) = bundle_with_other_encoder(dir.path(), &bundle);
 
@@ -175,26 +201,48 @@ fn a_split_deployment_holds_on_every_encoder_host_and_link_fault_and_recovers() 
     kill(&mut peer, "-TERM");
     let stderr = std::fs::read_to_string(&log).unwrap_or_default();
 
-    let got: Value = serde_json::from_str(&std::fs::read_to_string(&out).expect("peer output")).expect("json");
+    let got: Value =
+        serde_json::from_str(&std::fs::read_to_string(&out).expect("peer output")).expect("json");
     let cmds = got["commands"].as_array().expect("commands");
     let window = |a: f64, b: f64| within(cmds, a, b);
-    println!("{} commands; faults {faults:?}; lossy link from {lossy:.1} s to {end:.1} s", cmds.len());
+    println!(
+        "{} commands; faults {faults:?}; lossy link from {lossy:.1} s to {end:.1} s",
+        cmds.len()
+    );
 
     // Normal operation: the head on the remote features sends exactly what the whole policy on
     // the robot PC would have sent.
     let normal: Vec<&Value> = window(2.0, 6.0).filter(|c| moving(c)).collect();
     assert!(normal.len() >= 10, "only {} moving commands in 2-6 s:\n{stderr}", normal.len());
     for c in &normal {
-        assert!((lin(c) - expected.linear_m_s).norm() < 1e-5, "command {:?} differs from the single-process {:?}", lin(c), expected.linear_m_s);
+        assert!(
+            (lin(c) - expected.linear_m_s).norm() < 1e-5,
+            "command {:?} differs from the single-process {:?}",
+            lin(c),
+            expected.linear_m_s
+        );
     }
     for (what, began, cleared) in &faults {
-        let late: Vec<f64> = window(began + HOLD_WITHIN_S, *cleared).filter(|c| moving(c)).map(at).collect();
-        assert!(late.is_empty(), "moved after {what} at {began:.2} s: moving commands at {late:?}:\n{stderr}");
-        assert!(window(*cleared, cleared + 3.5).any(moving), "no motion within 3.5 s after {what} cleared at {cleared:.2} s:\n{stderr}");
+        let late: Vec<f64> =
+            window(began + HOLD_WITHIN_S, *cleared).filter(|c| moving(c)).map(at).collect();
+        assert!(
+            late.is_empty(),
+            "moved after {what} at {began:.2} s: moving commands at {late:?}:\n{stderr}"
+        );
+        assert!(
+            window(*cleared, cleared + 3.5).any(moving),
+            "no motion within 3.5 s after {what} cleared at {cleared:.2} s:\n{stderr}"
+        );
     }
     // The wrong encoder is named with both hashes, and the slow link as stale features.
-    assert!(stderr.contains(&other_sha) && stderr.contains(&ours), "the sha mismatch does not name both encoders:\n{stderr}");
-    assert!(stderr.contains("newest features answer an image taken"), "the delayed features were not held as stale:\n{stderr}");
+    assert!(
+        stderr.contains(&other_sha) && stderr.contains(&ours),
+        "the sha mismatch does not name both encoders:\n{stderr}"
+    );
+    assert!(
+        stderr.contains("newest features answer an image taken"),
+        "the delayed features were not held as stale:\n{stderr}"
+    );
     // A lossy link (20 % of the features lost) slows nothing down much: motion goes on.
     let lossy_moving = window(lossy + 1.0, end).filter(|c| moving(c)).count();
     assert!(lossy_moving >= 8, "only {lossy_moving} moving commands on the lossy link:\n{stderr}");

@@ -11,9 +11,16 @@ use mcr::record::{Episode, Operator};
 use super::common::{in_private_netns, mcr_ok, repo};
 
 /// A shipped launch config on `domain`, calibration paths made absolute.
-pub fn config(dir: &Path, name: &str, domain: u16, edit: impl Fn(String) -> String) -> std::path::PathBuf {
+pub fn config(
+    dir: &Path,
+    name: &str,
+    domain: u16,
+    edit: impl Fn(String) -> String,
+) -> std::path::PathBuf {
     let text = std::fs::read_to_string(repo().join("launch_configs").join(name)).expect("config");
-    let text = text.replace("# domain_id = 0 ", &format!("domain_id = {domain} #")).replace("../calib/", &format!("{}/", repo().join("calib").display()));
+    let text = text
+        .replace("# domain_id = 0 ", &format!("domain_id = {domain} #"))
+        .replace("../calib/", &format!("{}/", repo().join("calib").display()));
     let path = dir.join(name);
     std::fs::write(&path, edit(text)).expect("write config");
     path
@@ -33,7 +40,12 @@ fn lock_step_config(dir: &Path, name: &str, domain: u16) -> std::path::PathBuf {
 }
 
 pub fn tmux(socket: &str, args: &[&str]) -> String {
-    let out = Command::new("tmux").args(["-L", socket]).args(args).env("TERM", "xterm-256color").output().expect("tmux runs");
+    let out = Command::new("tmux")
+        .args(["-L", socket])
+        .args(args)
+        .env("TERM", "xterm-256color")
+        .output()
+        .expect("tmux runs");
     String::from_utf8_lossy(&out.stdout).into_owned()
 }
 
@@ -56,7 +68,9 @@ impl StandIn {
     }
 
     fn spawn(dir: &Path, domain: u16, seed: u32, mode: &str, extra: &[&str]) -> StandIn {
-        let sim_config = config(dir, "sim.toml", domain, |t| t.replace("mode = \"real_time\"", &format!("mode = \"{mode}\"")));
+        let sim_config = config(dir, "sim.toml", domain, |t| {
+            t.replace("mode = \"real_time\"", &format!("mode = \"{mode}\""))
+        });
         let log = std::fs::File::create(dir.join("sim.log")).expect("log");
         let child = Command::new(env!("CARGO_BIN_EXE_mcr"))
             .args(["sim", "--task", "lift", "--seed", &seed.to_string(), "--config"])
@@ -122,7 +136,11 @@ impl Terminal {
         let started = Instant::now();
         let mut screen = String::new();
         while !screen.contains(text) {
-            assert!(started.elapsed() < timeout, "{} never showed {text:?}; screen:\n{screen}", self.session);
+            assert!(
+                started.elapsed() < timeout,
+                "{} never showed {text:?}; screen:\n{screen}",
+                self.session
+            );
             std::thread::sleep(Duration::from_millis(200));
             screen = self.screen();
         }
@@ -157,7 +175,8 @@ pub fn keyboard_teleop(dir: &Path, config: &Path, episodes: u32) -> String {
 
 /// The largest joint offset of `q` from `calib/home.toml`'s pose, radians.
 fn off_home(q: &[f64; 6]) -> f64 {
-    let home: mcr::config::Home = mcr::config::read_toml(&repo().join("calib/home.toml")).expect("home");
+    let home: mcr::config::Home =
+        mcr::config::read_toml(&repo().join("calib/home.toml")).expect("home");
     q.iter().zip(&home.joint_positions_rad).map(|(q, h)| (q - h).abs()).fold(0.0, f64::max)
 }
 
@@ -182,7 +201,12 @@ fn keyboard_episodes_in_tmux_record_the_commanded_motion_and_start_at_home_after
     // has been heard.
     term.wait_for("streams: fresh", Duration::from_secs(30));
     let screen = term.wait_for("scene 0 (seed 3", Duration::from_secs(10));
-    assert!(screen.contains("[w] +x") && screen.contains("EMERGENCY STOP") && screen.contains("episode 1 of 2"), "key map and status missing:\n{screen}");
+    assert!(
+        screen.contains("[w] +x")
+            && screen.contains("EMERGENCY STOP")
+            && screen.contains("episode 1 of 2"),
+        "key map and status missing:\n{screen}"
+    );
     term.key("Space", 300);
     let screen = term.screen();
     assert!(screen.contains("RECORDING"), "space did not start recording:\n{screen}");
@@ -196,7 +220,11 @@ fn keyboard_episodes_in_tmux_record_the_commanded_motion_and_start_at_home_after
     let screen = term.wait_for("space starts the next episode", Duration::from_secs(20));
     assert!(screen.contains("episode 2 of 2") && screen.contains("scene 1 (seed 4"), "{screen}");
     term.key("Space", 500);
-    assert!(term.screen().contains("RECORDING"), "space did not start the second episode:\n{}", term.screen());
+    assert!(
+        term.screen().contains("RECORDING"),
+        "space did not start the second episode:\n{}",
+        term.screen()
+    );
     term.key("n", 0);
     term.wait_exit(Duration::from_secs(20));
     sim.stop();
@@ -204,20 +232,47 @@ fn keyboard_episodes_in_tmux_record_the_commanded_motion_and_start_at_home_after
 
     let file = out.join("lift_000.mcap");
     let episode = Episode::open(&file).unwrap_or_else(|e| panic!("{e}\nteleop log:\n{log}"));
-    assert_eq!((episode.meta.operator, episode.meta.success, episode.meta.seed), (Operator::Keyboard, Some(false), Some(3)));
+    assert_eq!(
+        (episode.meta.operator, episode.meta.success, episode.meta.seed),
+        (Operator::Keyboard, Some(false), Some(3))
+    );
     let summary = episode.summary();
-    println!("{:#?}", summary.topics.iter().map(|t| (t.topic.clone(), t.count, t.rate_hz)).collect::<Vec<_>>());
-    for topic in
-        ["/camera/camera/color/image_raw/compressed", "/camera/camera/color/camera_info", "/joint_states", "/mcr/ee_pose", "/mcr/gripper_state", "/mcr/action"]
-    {
-        assert!(summary.topics.iter().any(|t| t.topic == topic && t.count > 3), "{topic} missing or nearly empty: {:?}", summary.topics);
+    println!(
+        "{:#?}",
+        summary.topics.iter().map(|t| (t.topic.clone(), t.count, t.rate_hz)).collect::<Vec<_>>()
+    );
+    for topic in [
+        "/camera/camera/color/image_raw/compressed",
+        "/camera/camera/color/camera_info",
+        "/joint_states",
+        "/mcr/ee_pose",
+        "/mcr/gripper_state",
+        "/mcr/action",
+    ] {
+        assert!(
+            summary.topics.iter().any(|t| t.topic == topic && t.count > 3),
+            "{topic} missing or nearly empty: {:?}",
+            summary.topics
+        );
     }
     let actions = episode.actions().expect("actions");
     let up: Vec<_> = actions.iter().filter(|(_, a)| a.delta_position_m.z > 0.009).collect();
     println!("{} actions, {} moving up at 0.1 m/s", actions.len(), up.len());
-    assert!((10..=20).contains(&up.len()), "1.5 s of +z at 10 Hz should give about 15 upward steps, got {}", up.len());
-    assert!(actions.iter().all(|(_, a)| a.delta_position_m.x.abs() < 1e-9 && a.delta_position_m.y.abs() < 1e-9), "only z was pressed");
-    assert!(actions.last().is_some_and(|(_, a)| (a.gripper - 1.0).abs() < 1e-9), "the gripper was closed before stopping");
+    assert!(
+        (10..=20).contains(&up.len()),
+        "1.5 s of +z at 10 Hz should give about 15 upward steps, got {}",
+        up.len()
+    );
+    assert!(
+        actions
+            .iter()
+            .all(|(_, a)| a.delta_position_m.x.abs() < 1e-9 && a.delta_position_m.y.abs() < 1e-9),
+        "only z was pressed"
+    );
+    assert!(
+        actions.last().is_some_and(|(_, a)| (a.gripper - 1.0).abs() < 1e-9),
+        "the gripper was closed before stopping"
+    );
     // The flange went up by what was commanded (lock-step: each command is one period).
     let path = episode.ee_path().expect("poses");
     let rise = path.last().expect("pose").1.z - path.first().expect("pose").1.z;
@@ -225,10 +280,15 @@ fn keyboard_episodes_in_tmux_record_the_commanded_motion_and_start_at_home_after
     println!("flange rose {:.1} mm for {:.1} mm commanded", rise * 1e3, commanded * 1e3);
     assert!((rise - commanded).abs() < 0.01, "rose {rise} m for {commanded} m commanded");
     // And the demo replays in the stand-in from its seed.
-    let out = super::common::mcr(&["replay", file.to_str().expect("utf-8"), "--tolerance-m", "0.01"]);
+    let out =
+        super::common::mcr(&["replay", file.to_str().expect("utf-8"), "--tolerance-m", "0.01"]);
     let replay = String::from_utf8_lossy(&out.stdout);
     println!("{replay}");
-    assert!(out.status.success() && replay.contains("matches the recording"), "{replay}\n{}\nteleop log:\n{log}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success() && replay.contains("matches the recording"),
+        "{replay}\n{}\nteleop log:\n{log}",
+        String::from_utf8_lossy(&out.stderr)
+    );
 
     // The second episode: the next seed, and it starts at home where the first ended above it.
     let episode_off_home = |e: &Episode, first: bool| {
@@ -236,17 +296,23 @@ fn keyboard_episodes_in_tmux_record_the_commanded_motion_and_start_at_home_after
         let step = if first { steps.first() } else { steps.last() }.expect("a step");
         off_home(&step.proprio.joint_positions_rad)
     };
-    let second = Episode::open(&out_dir.join("lift_001.mcap")).unwrap_or_else(|e| panic!("{e}\nteleop log:\n{log}"));
+    let second = Episode::open(&out_dir.join("lift_001.mcap"))
+        .unwrap_or_else(|e| panic!("{e}\nteleop log:\n{log}"));
     assert_eq!((second.meta.seed, second.meta.success), (Some(4), Some(false)));
     let (ended, restarted) = (episode_off_home(&episode, false), episode_off_home(&second, true));
     println!("largest joint offset from home: {ended:.3} rad at the end of episode 1, {restarted:.4} rad at the start of episode 2");
-    assert!(ended > 0.05, "the first episode never left home ({ended} rad), so the reset proves nothing");
+    assert!(
+        ended > 0.05,
+        "the first episode never left home ({ended} rad), so the reset proves nothing"
+    );
     assert!(restarted < AT_HOME_RAD, "episode 2 started {restarted} rad from home");
 }
 
 #[test]
 fn on_a_real_cell_the_arm_returns_home_slowly_between_keyboard_episodes() {
-    if !in_private_netns("teleop::on_a_real_cell_the_arm_returns_home_slowly_between_keyboard_episodes") {
+    if !in_private_netns(
+        "teleop::on_a_real_cell_the_arm_returns_home_slowly_between_keyboard_episodes",
+    ) {
         return;
     }
     let dir = tempfile::tempdir().expect("tempdir");
@@ -259,7 +325,11 @@ fn on_a_real_cell_the_arm_returns_home_slowly_between_keyboard_episodes() {
     let screen = term.wait_for("space starts the next episode", Duration::from_secs(40));
     assert!(screen.contains("no stand-in heard") && screen.contains("at home after"), "{screen}");
     term.key("Space", 300);
-    assert!(term.screen().contains("RECORDING"), "space did not start recording:\n{}", term.screen());
+    assert!(
+        term.screen().contains("RECORDING"),
+        "space did not start recording:\n{}",
+        term.screen()
+    );
     term.hold("r", Duration::from_millis(1500));
     term.key("c", 800);
     let left = mcr::wire::wall_ns();
@@ -279,28 +349,42 @@ fn on_a_real_cell_the_arm_returns_home_slowly_between_keyboard_episodes() {
     let screen = term.wait_for("space starts the next episode", Duration::from_secs(40));
     let arrived = mcr::wire::wall_ns();
     term.key("Space", 500);
-    assert!(term.screen().contains("RECORDING"), "space did not start the second episode:\n{}", term.screen());
+    assert!(
+        term.screen().contains("RECORDING"),
+        "space did not start the second episode:\n{}",
+        term.screen()
+    );
     term.key("n", 0);
     term.wait_exit(Duration::from_secs(20));
     let seen = watch.finish();
     sim.stop();
     let log = std::fs::read_to_string(dir.path().join("teleop.log")).unwrap_or_default();
     assert!(stop_screen.contains("EMERGENCY STOP"), "e on the way home:\n{stop_screen}");
-    assert!(!resume_screen.contains("RECORDING") && resume_screen.contains("returning to home"), "space after the stop:\n{resume_screen}");
-    assert!(refused.contains("not yet: the arm is returning home") || refused.contains("rad away"), "space on the way home:\n{refused}");
+    assert!(
+        !resume_screen.contains("RECORDING") && resume_screen.contains("returning to home"),
+        "space after the stop:\n{resume_screen}"
+    );
+    assert!(
+        refused.contains("not yet: the arm is returning home") || refused.contains("rad away"),
+        "space on the way home:\n{refused}"
+    );
     assert!(!refused.contains("RECORDING"), "space started an episode on the way home:\n{refused}");
     let (held, _) = seen.joint_motion_between(stopped, resumed);
     println!("while stopped on the way home: fastest joint {held:.4} rad/s");
     assert!(held < 0.01, "the arm moved at {held} rad/s during the emergency stop");
     println!("{screen}");
 
-    let home: mcr::config::Home = mcr::config::read_toml(&repo().join("calib/home.toml")).expect("home");
-    let first = Episode::open(&out.join("lift_000.mcap")).unwrap_or_else(|e| panic!("{e}\nteleop log:\n{log}"));
-    let second = Episode::open(&out.join("lift_001.mcap")).unwrap_or_else(|e| panic!("{e}\nteleop log:\n{log}"));
+    let home: mcr::config::Home =
+        mcr::config::read_toml(&repo().join("calib/home.toml")).expect("home");
+    let first = Episode::open(&out.join("lift_000.mcap"))
+        .unwrap_or_else(|e| panic!("{e}\nteleop log:\n{log}"));
+    let second = Episode::open(&out.join("lift_001.mcap"))
+        .unwrap_or_else(|e| panic!("{e}\nteleop log:\n{log}"));
     assert_eq!((first.meta.seed, second.meta.seed), (None, None), "a real cell has no seeds");
     let (first, second) = (first.steps().expect("steps"), second.steps().expect("steps"));
     let (end, start) = (first.last().expect("a step"), second.first().expect("a step"));
-    let (ended, restarted) = (off_home(&end.proprio.joint_positions_rad), off_home(&start.proprio.joint_positions_rad));
+    let (ended, restarted) =
+        (off_home(&end.proprio.joint_positions_rad), off_home(&start.proprio.joint_positions_rad));
     println!("largest joint offset from home: {ended:.3} rad at the end of episode 1, {restarted:.4} rad at the start of episode 2");
     assert!(ended > 0.05, "the first episode never left home ({ended} rad)");
     assert!(restarted < AT_HOME_RAD, "episode 2 started {restarted} rad from home");
@@ -314,9 +398,20 @@ fn on_a_real_cell_the_arm_returns_home_slowly_between_keyboard_episodes() {
     // and the trip no shorter than the farthest joint's distance at that speed.
     let (fastest, seconds) = seen.joint_motion_between(left, arrived);
     println!("on the way home: fastest joint {fastest:.3} rad/s (limit {}), {seconds:.2} s of stand-in time", home.speed_rad_s);
-    assert!(fastest <= home.speed_rad_s * 1.05, "a joint moved at {fastest} rad/s on the way home, limit {}", home.speed_rad_s);
-    assert!(fastest > home.speed_rad_s * 0.5, "the way home never came near its speed ({fastest} rad/s)");
-    assert!(seconds >= ended / home.speed_rad_s * 0.95, "{ended} rad in {seconds} s is faster than {} rad/s", home.speed_rad_s);
+    assert!(
+        fastest <= home.speed_rad_s * 1.05,
+        "a joint moved at {fastest} rad/s on the way home, limit {}",
+        home.speed_rad_s
+    );
+    assert!(
+        fastest > home.speed_rad_s * 0.5,
+        "the way home never came near its speed ({fastest} rad/s)"
+    );
+    assert!(
+        seconds >= ended / home.speed_rad_s * 0.95,
+        "{ended} rad in {seconds} s is faster than {} rad/s",
+        home.speed_rad_s
+    );
 }
 
 #[test]
@@ -352,16 +447,29 @@ fn scripted_expert_demos_from_one_stand_in_run_have_their_own_seeds_and_replay_t
     sim.stop();
     assert!(status.success(), "mcr teleop failed");
     let sim_log = std::fs::read_to_string(dir.path().join("sim.log")).unwrap_or_default();
-    assert!(sim_log.contains("reset: scene 2 of task lift, seed 7"), "the stand-in did not reset twice:\n{sim_log}");
+    assert!(
+        sim_log.contains("reset: scene 2 of task lift, seed 7"),
+        "the stand-in did not reset twice:\n{sim_log}"
+    );
     for (i, seed) in [5, 6, 7].into_iter().enumerate() {
         let file = out.join(format!("lift_{i:03}.mcap"));
         let episode = Episode::open(&file).unwrap_or_else(|e| panic!("{e}"));
-        assert_eq!((episode.meta.operator, episode.meta.seed), (Operator::Scripted, Some(seed)), "{}", file.display());
+        assert_eq!(
+            (episode.meta.operator, episode.meta.seed),
+            (Operator::Scripted, Some(seed)),
+            "{}",
+            file.display()
+        );
         // Each replays, open loop from its own seed, to the outcome it recorded.
         let replay = mcr_ok(&["replay", file.to_str().expect("utf-8"), "--tolerance-m", "0.01"]);
         println!("{}: {replay}", file.display());
         let recorded = episode.meta.success.expect("a verdict");
-        assert!(replay.contains(&format!("replayed {recorded}")) && replay.contains("matches the recording"), "{}: {replay}", file.display());
+        assert!(
+            replay.contains(&format!("replayed {recorded}"))
+                && replay.contains("matches the recording"),
+            "{}: {replay}",
+            file.display()
+        );
     }
 }
 
@@ -374,8 +482,26 @@ fn operator_run_trials_are_started_and_marked_by_key_and_a_hang_up_ends_them_wit
     // A small real bundle: three scripted demos, a generated encoder, a couple of epochs.
     let demos = dir.path().join("demos");
     let policy = dir.path().join("policy");
-    mcr_ok(&["collect", "--task", "lift", "--episodes", "3", "--out", demos.to_str().expect("utf-8")]);
-    mcr_ok(&["train", "--demos", demos.to_str().expect("utf-8"), "--random-encoder", "resnet18", "--epochs", "2", "--out", policy.to_str().expect("utf-8")]);
+    mcr_ok(&[
+        "collect",
+        "--task",
+        "lift",
+        "--episodes",
+        "3",
+        "--out",
+        demos.to_str().expect("utf-8"),
+    ]);
+    mcr_ok(&[
+        "train",
+        "--demos",
+        demos.to_str().expect("utf-8"),
+        "--random-encoder",
+        "resnet18",
+        "--epochs",
+        "2",
+        "--out",
+        policy.to_str().expect("utf-8"),
+    ]);
     let robot_config = lock_step_config(dir.path(), "robot.toml", 46);
     let sim = StandIn::start(dir.path(), 46, 2);
     let out = dir.path().join("eval");
@@ -405,11 +531,19 @@ fn operator_run_trials_are_started_and_marked_by_key_and_a_hang_up_ends_them_wit
     term.key("n", 0);
     term.wait_exit(Duration::from_secs(20));
     sim.stop();
-    let log = std::fs::read_to_string(out.join("trials.jsonl"))
-        .unwrap_or_else(|e| panic!("no trials.jsonl ({e}); eval log:\n{}", std::fs::read_to_string(dir.path().join("eval.log")).unwrap_or_default()));
-    let trials: Vec<serde_json::Value> = log.lines().map(|l| serde_json::from_str(l).expect("json line")).collect();
+    let log = std::fs::read_to_string(out.join("trials.jsonl")).unwrap_or_else(|e| {
+        panic!(
+            "no trials.jsonl ({e}); eval log:\n{}",
+            std::fs::read_to_string(dir.path().join("eval.log")).unwrap_or_default()
+        )
+    });
+    let trials: Vec<serde_json::Value> =
+        log.lines().map(|l| serde_json::from_str(l).expect("json line")).collect();
     assert_eq!(trials.len(), 2, "{log}");
-    assert_eq!((trials[0]["success"].as_bool(), trials[1]["success"].as_bool()), (Some(true), Some(false)));
+    assert_eq!(
+        (trials[0]["success"].as_bool(), trials[1]["success"].as_bool()),
+        (Some(true), Some(false))
+    );
 
     // An ssh drop mid-trial: closing the terminal hangs up on eval (SIGHUP). The last command the
     // arm gets is a zero, and the trial is not counted.
@@ -428,11 +562,19 @@ fn operator_run_trials_are_started_and_marked_by_key_and_a_hang_up_ends_them_wit
     let term = Terminal::start("eval-hup", &eval);
     let started = Instant::now();
     while !std::fs::read_to_string(&log).unwrap_or_default().contains("streams fresh again") {
-        assert!(started.elapsed() < Duration::from_secs(60), "eval never saw fresh streams:\n{}", std::fs::read_to_string(&log).unwrap_or_default());
+        assert!(
+            started.elapsed() < Duration::from_secs(60),
+            "eval never saw fresh streams:\n{}",
+            std::fs::read_to_string(&log).unwrap_or_default()
+        );
         std::thread::sleep(Duration::from_millis(100));
     }
     while !std::fs::read_to_string(&said).unwrap_or_default().contains("space starts trial 1") {
-        assert!(started.elapsed() < Duration::from_secs(60), "eval never got the arm home:\n{}", std::fs::read_to_string(&log).unwrap_or_default());
+        assert!(
+            started.elapsed() < Duration::from_secs(60),
+            "eval never got the arm home:\n{}",
+            std::fs::read_to_string(&log).unwrap_or_default()
+        );
         std::thread::sleep(Duration::from_millis(100));
     }
     term.key("Space", 2000);
@@ -440,14 +582,25 @@ fn operator_run_trials_are_started_and_marked_by_key_and_a_hang_up_ends_them_wit
     // Until eval has said why it ended (it prints that last).
     let hung_up = Instant::now();
     while !std::fs::read_to_string(&said).unwrap_or_default().contains("not counted") {
-        assert!(hung_up.elapsed() < Duration::from_secs(20), "eval did not end on SIGHUP:\n{}", std::fs::read_to_string(&log).unwrap_or_default());
+        assert!(
+            hung_up.elapsed() < Duration::from_secs(20),
+            "eval did not end on SIGHUP:\n{}",
+            std::fs::read_to_string(&log).unwrap_or_default()
+        );
         std::thread::sleep(Duration::from_millis(100));
     }
     std::thread::sleep(Duration::from_millis(500));
     let seen = watch.finish();
     sim.stop();
-    let (said, log) = (std::fs::read_to_string(&said).unwrap_or_default(), std::fs::read_to_string(&log).unwrap_or_default());
+    let (said, log) = (
+        std::fs::read_to_string(&said).unwrap_or_default(),
+        std::fs::read_to_string(&log).unwrap_or_default(),
+    );
     assert!(said.contains("trial 1 was running") && said.contains("Signal(1)"), "{said}\n{log}");
     assert!(seen.twists.iter().any(|(_, m)| *m > 0.0), "the policy never moved the arm:\n{log}");
-    assert_eq!(seen.twists.last().map(|t| t.1), Some(0.0), "the last command after SIGHUP is not a zero:\n{log}");
+    assert_eq!(
+        seen.twists.last().map(|t| t.1),
+        Some(0.0),
+        "the last command after SIGHUP is not a zero:\n{log}"
+    );
 }

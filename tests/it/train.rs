@@ -25,13 +25,26 @@ pub(super) fn fixtures() -> &'static (PathBuf, PathBuf) {
     static CELL: OnceLock<(PathBuf, PathBuf)> = OnceLock::new();
     CELL.get_or_init(|| {
         // A test in its own process makes its own, beside the harness's (which it must not delete).
-        let name = if std::env::var_os(super::common::OWN_PROCESS).is_some() { "train-fixtures-own-process" } else { "train-fixtures" };
+        let name = if std::env::var_os(super::common::OWN_PROCESS).is_some() {
+            "train-fixtures-own-process"
+        } else {
+            "train-fixtures"
+        };
         let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join(name);
         let _ = std::fs::remove_dir_all(&dir);
         let demos = dir.join("demos");
-        mcr_ok(&["collect", "--task", "lift", "--episodes", "30", "--out", demos.to_str().expect("utf-8")]);
+        mcr_ok(&[
+            "collect",
+            "--task",
+            "lift",
+            "--episodes",
+            "30",
+            "--out",
+            demos.to_str().expect("utf-8"),
+        ]);
         let encoder = dir.join("r18.safetensors");
-        mcr::policy::encoder::write_generated(Backbone::Resnet18, 0, &encoder).expect("save encoder");
+        mcr::policy::encoder::write_generated(Backbone::Resnet18, 0, &encoder)
+            .expect("save encoder");
         (demos, encoder)
     })
 }
@@ -44,7 +57,8 @@ fn demos() -> (DemoSet, Encoder, PathBuf) {
 fn demos_with(encoder_file: &Path) -> (DemoSet, Encoder, PathBuf) {
     let encoder = Encoder::load(encoder_file, Compute::cpu()).expect("encoder");
     let sha = mcr::weights::file_sha256(encoder_file).expect("hash");
-    let set = load_demos(&fixtures().0, &encoder, &sha, &indicatif::ProgressBar::hidden()).expect("demos load");
+    let set = load_demos(&fixtures().0, &encoder, &sha, &indicatif::ProgressBar::hidden())
+        .expect("demos load");
     (set, encoder, encoder_file.to_owned())
 }
 
@@ -77,17 +91,25 @@ fn successes(policy: &Path, trials: u32, precision: &str) -> usize {
         "--out",
         out.to_str().expect("utf-8"),
     ]);
-    assert!(stdout.contains(if precision == "int8" { "(int8, sha256" } else { ".safetensors (sha256" }), "not the {precision} encoder:\n{stdout}");
+    assert!(
+        stdout.contains(if precision == "int8" { "(int8, sha256" } else { ".safetensors (sha256" }),
+        "not the {precision} encoder:\n{stdout}"
+    );
     let log = std::fs::read_to_string(out.join("trials.jsonl")).expect("trials.jsonl");
-    let rows: Vec<serde_json::Value> = log.lines().map(|l| serde_json::from_str(l).expect("a JSON trial")).collect();
+    let rows: Vec<serde_json::Value> =
+        log.lines().map(|l| serde_json::from_str(l).expect("a JSON trial")).collect();
     assert_eq!(rows.len(), trials as usize, "one log line per trial");
     let ok = rows.iter().filter(|r| r["success"] == true).count();
-    assert!(stdout.contains(&format!("| lift | {ok} / {trials} |")), "the table disagrees with the log:\n{stdout}");
+    assert!(
+        stdout.contains(&format!("| lift | {ok} / {trials} |")),
+        "the table disagrees with the log:\n{stdout}"
+    );
     ok
 }
 
 #[test]
-fn the_standin_mcr_encoder_lifts_over_full_ranges_where_random_features_and_broken_pipelines_fail() {
+fn the_standin_mcr_encoder_lifts_over_full_ranges_where_random_features_and_broken_pipelines_fail()
+{
     // Its trials hang on the heads' random initialisation and batches: the same draws every run.
     if !super::common::in_own_process("train::the_standin_mcr_encoder_lifts_over_full_ranges_where_random_features_and_broken_pipelines_fail") {
         return;
@@ -98,26 +120,67 @@ fn the_standin_mcr_encoder_lifts_over_full_ranges_where_random_features_and_brok
     // Translation and gripper: the dimensions the lift expert actually varies.
     let moving = |r2: &[f64]| mean(&[r2[0], r2[1], r2[2], r2[6]]);
 
-    let good = train(&set, &encoder, &encoder_file, &config(), &out.path().join("good"), false, &bar).expect("trains");
-    assert!(out.path().join("good/policy.toml").exists() && out.path().join("good/loss.png").exists() && out.path().join("good/train_report.json").exists());
-    assert!(good.train_nll.last() < good.train_nll.first(), "training NLL did not fall: {:?}", good.train_nll);
+    let good =
+        train(&set, &encoder, &encoder_file, &config(), &out.path().join("good"), false, &bar)
+            .expect("trains");
+    assert!(
+        out.path().join("good/policy.toml").exists()
+            && out.path().join("good/loss.png").exists()
+            && out.path().join("good/train_report.json").exists()
+    );
+    assert!(
+        good.train_nll.last() < good.train_nll.first(),
+        "training NLL did not fall: {:?}",
+        good.train_nll
+    );
 
     // The same recipe on random features (the baseline the paper's table starts from).
     let (random_set, random_encoder, random_file) = demos();
-    let random = train(&random_set, &random_encoder, &random_file, &config(), &out.path().join("random"), false, &bar).expect("trains");
+    let random = train(
+        &random_set,
+        &random_encoder,
+        &random_file,
+        &config(),
+        &out.path().join("random"),
+        false,
+        &bar,
+    )
+    .expect("trains");
     // Labels shuffled in time within each episode: features no longer predict actions.
     let (mut shuffled, _, _) = demos_with(&standin_encoder());
     for e in &mut shuffled.episodes {
         let n = e.actions.size()[0];
-        e.actions = e.actions.index_select(0, &tch::Tensor::randperm(n, (tch::Kind::Int64, tch::Device::Cpu)));
+        e.actions = e
+            .actions
+            .index_select(0, &tch::Tensor::randperm(n, (tch::Kind::Int64, tch::Device::Cpu)));
     }
-    let bad_labels = train(&shuffled, &encoder, &encoder_file, &config(), &out.path().join("shuffled"), false, &bar).expect("trains");
+    let bad_labels = train(
+        &shuffled,
+        &encoder,
+        &encoder_file,
+        &config(),
+        &out.path().join("shuffled"),
+        false,
+        &bar,
+    )
+    .expect("trains");
     // A head that never moves from its initialisation (learning rate 0): ten epochs, as its
     // weights stay where they are for any number, and their fifty-odd steps settle its BatchNorm statistics.
     let frozen_config = TrainConfig { learning_rate: 0.0, epochs: 10, ..config() };
-    let frozen = train(&set, &encoder, &encoder_file, &frozen_config, &out.path().join("frozen"), false, &bar).expect("trains");
+    let frozen = train(
+        &set,
+        &encoder,
+        &encoder_file,
+        &frozen_config,
+        &out.path().join("frozen"),
+        false,
+        &bar,
+    )
+    .expect("trains");
 
-    let r2 = |report: &mcr::train::TrainReport| moving(report.val_action_r2.as_deref().expect("validation episodes"));
+    let r2 = |report: &mcr::train::TrainReport| {
+        moving(report.val_action_r2.as_deref().expect("validation episodes"))
+    };
     println!(
         "held-out R² (dx, dy, dz, gripper mean): stand-in MCR {:.3}, random features {:.3}, shuffled labels {:.3}, frozen head {:.3}",
         r2(&good),
@@ -127,8 +190,12 @@ fn the_standin_mcr_encoder_lifts_over_full_ranges_where_random_features_and_brok
     );
     // Two evaluations at a time: the suite gives each test's libtorch half the cores, and this
     // test is often the last one running.
-    let eval_pair =
-        |first: (&str, u32), then: (&str, u32)| (successes(&out.path().join(first.0), first.1, "fp32"), successes(&out.path().join(then.0), then.1, "fp32"));
+    let eval_pair = |first: (&str, u32), then: (&str, u32)| {
+        (
+            successes(&out.path().join(first.0), first.1, "fp32"),
+            successes(&out.path().join(then.0), then.1, "fp32"),
+        )
+    };
     let ((trained, shuffled_ok), (random_ok, frozen_ok)) = std::thread::scope(|s| {
         let a = s.spawn(|| eval_pair(("good", 10), ("shuffled", 5)));
         let b = s.spawn(|| eval_pair(("random", 10), ("frozen", 5)));
@@ -144,17 +211,30 @@ fn the_standin_mcr_encoder_lifts_over_full_ranges_where_random_features_and_brok
     // it): stand-in MCR 9 / 10 (held-out R² mean 0.93), random features 1 / 10 (0.64), shuffled
     // labels 0 / 5 (0.03), frozen head 0 / 5 (−0.84). Other thread counts give other draws
     // (7 / 10 and 8 / 10 seen), hence the margin.
-    assert!(trained >= MCR_AT_LEAST, "the stand-in MCR encoder's policy lifted the bag in only {trained} of 10 held-out trials");
-    assert!(random_ok < MCR_AT_LEAST && random_ok < trained, "random features did as well as MCR's: {random_ok} vs {trained} of 10");
+    assert!(
+        trained >= MCR_AT_LEAST,
+        "the stand-in MCR encoder's policy lifted the bag in only {trained} of 10 held-out trials"
+    );
+    assert!(
+        random_ok < MCR_AT_LEAST && random_ok < trained,
+        "random features did as well as MCR's: {random_ok} vs {trained} of 10"
+    );
     assert_eq!((shuffled_ok, frozen_ok), (0, 0), "a broken pipeline should not succeed");
-    assert!(r2(&good) > 0.5 && r2(&bad_labels) < 0.1 && r2(&frozen) < 0.05, "held-out R² out of line");
+    assert!(
+        r2(&good) > 0.5 && r2(&bad_labels) < 0.1 && r2(&frozen) < 0.05,
+        "held-out R² out of line"
+    );
 }
 
 #[test]
 fn features_are_cached_by_episode_and_encoder_and_training_resumes() {
     let (first, encoder, encoder_file) = demos();
     let (second, _, _) = demos();
-    assert_eq!(second.cached, second.episodes.len(), "every episode should come from the cache the second time");
+    assert_eq!(
+        second.cached,
+        second.episodes.len(),
+        "every episode should come from the cache the second time"
+    );
     assert_eq!(second.encoded_frames, 0);
     for (a, b) in first.episodes.iter().zip(&second.episodes) {
         assert!(a.features.equal(&b.features), "{}: cached features differ", a.name);
@@ -168,7 +248,8 @@ fn features_are_cached_by_episode_and_encoder_and_training_resumes() {
         std::fs::copy(fixtures().0.join(&e.name), two.join(&e.name)).expect("copy a demo");
     }
     let encoder_sha = mcr::weights::file_sha256(&encoder_file).expect("hash");
-    let by_first = load_demos(&two, &encoder, &encoder_sha, &indicatif::ProgressBar::hidden()).expect("loads");
+    let by_first =
+        load_demos(&two, &encoder, &encoder_sha, &indicatif::ProgressBar::hidden()).expect("loads");
     assert_eq!((by_first.episodes.len(), by_first.cached), (2, 0));
     let other_path = other_file.path().join("r18b.safetensors");
     mcr::policy::encoder::write_generated(Backbone::Resnet18, 1, &other_path).expect("save");
@@ -181,15 +262,18 @@ fn features_are_cached_by_episode_and_encoder_and_training_resumes() {
     let out = tempfile::tempdir().expect("tempdir");
     let bar = indicatif::ProgressBar::hidden();
     let cfg = |epochs| TrainConfig { epochs, ..TrainConfig::default() };
-    let early = train(&second, &encoder, &encoder_file, &cfg(10), out.path(), false, &bar).expect("trains");
-    let resumed = train(&second, &encoder, &encoder_file, &cfg(20), out.path(), true, &bar).expect("resumes");
+    let early =
+        train(&second, &encoder, &encoder_file, &cfg(10), out.path(), false, &bar).expect("trains");
+    let resumed =
+        train(&second, &encoder, &encoder_file, &cfg(20), out.path(), true, &bar).expect("resumes");
     assert_eq!(resumed.train_nll.len(), 20);
     assert_eq!(resumed.train_nll[..10], early.train_nll[..], "a resume keeps the curve so far");
     assert!(resumed.steps > early.steps);
     // A resume over other demos is refused.
     let mut changed = second;
     changed.sha256 = "something else".into();
-    let e = train(&changed, &encoder, &encoder_file, &cfg(30), out.path(), true, &bar).expect_err("changed demos");
+    let e = train(&changed, &encoder, &encoder_file, &cfg(30), out.path(), true, &bar)
+        .expect_err("changed demos");
     assert!(e.to_string().contains("demos changed"), "{e}");
 }
 

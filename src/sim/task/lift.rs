@@ -44,8 +44,13 @@ impl Scenario for Lift {
     /// Plate anywhere in a 20 x 30 cm patch under the camera, the bag on it, off-centre by up to
     /// 3 cm and turned by up to ±0.4 rad.
     fn place(&mut self, data: &mut Data, rng: &mut SplitMix) {
-        let plate = Vector3::new(rng.around(0.48, 0.1), rng.around(0.15, 0.15), PLATE_HALF_HEIGHT_M);
-        let bag = Vector3::new(plate.x + rng.around(0.0, 0.03), plate.y + rng.around(0.0, 0.03), 2.0 * PLATE_HALF_HEIGHT_M + BAG_HALF_M[2] + 0.001);
+        let plate =
+            Vector3::new(rng.around(0.48, 0.1), rng.around(0.15, 0.15), PLATE_HALF_HEIGHT_M);
+        let bag = Vector3::new(
+            plate.x + rng.around(0.0, 0.03),
+            plate.y + rng.around(0.0, 0.03),
+            2.0 * PLATE_HALF_HEIGHT_M + BAG_HALF_M[2] + 0.001,
+        );
         let yaw = rng.around(0.0, 0.4);
         self.plate.set(data, plate, 0.0);
         self.bag.set(data, bag, yaw);
@@ -70,7 +75,11 @@ impl Scenario for Lift {
             return a;
         }
         let from = *self.lift_from.get_or_insert(view.tcp);
-        Action { delta_position_m: view.toward(from + Vector3::new(0.0, 0.0, 0.2)), delta_rotation_rad: Vector3::zeros(), gripper: 1.0 }
+        Action {
+            delta_position_m: view.toward(from + Vector3::new(0.0, 0.0, 0.2)),
+            delta_rotation_rad: Vector3::zeros(),
+            gripper: 1.0,
+        }
     }
 
     fn object_position(&self, data: &Data) -> Vector3<f64> {

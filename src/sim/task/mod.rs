@@ -52,7 +52,10 @@ impl std::fmt::Display for TaskKind {
 impl std::str::FromStr for TaskKind {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, Self::Err> {
-        TaskKind::ALL.into_iter().find(|k| k.name() == s).ok_or_else(|| format!("unknown task {s:?}; the stand-in has: lift, sweep, rearrange"))
+        TaskKind::ALL
+            .into_iter()
+            .find(|k| k.name() == s)
+            .ok_or_else(|| format!("unknown task {s:?}; the stand-in has: lift, sweep, rearrange"))
     }
 }
 
@@ -109,7 +112,8 @@ impl Task {
     }
 
     pub(super) fn place(&mut self, data: &mut Data, start: Start) {
-        self.scenario.place(data, &mut SplitMix { rng: Rng::new(start.seed), spread: start.spread() });
+        self.scenario
+            .place(data, &mut SplitMix { rng: Rng::new(start.seed), spread: start.spread() });
         self.held_s = 0.0;
         self.done = false;
     }
@@ -117,7 +121,8 @@ impl Task {
     /// Update the success check after a control period. Success is sticky: an episode that
     /// reached the goal succeeded, whatever happens after.
     pub(super) fn observe(&mut self, data: &Data, gripper: f64, period_s: f64) {
-        self.held_s = if self.scenario.satisfied(data, gripper) { self.held_s + period_s } else { 0.0 };
+        self.held_s =
+            if self.scenario.satisfied(data, gripper) { self.held_s + period_s } else { 0.0 };
         self.done |= self.held_s >= self.scenario.hold_s() - 1e-9;
     }
 
@@ -187,15 +192,20 @@ impl FreeBody {
     /// Looks up body `name` and its free joint `<name>_free`.
     fn bind(model: &MjModel, name: &str) -> Result<FreeBody, SimError> {
         let joint = format!("{name}_free");
-        let j = model.name_to_id(MjtObjBase::mjOBJ_JOINT, &joint).ok_or(SimError::Missing { kind: "joint", name: joint })?;
-        let body = model.name_to_id(MjtObjBase::mjOBJ_BODY, name).ok_or_else(|| SimError::Missing { kind: "body", name: name.into() })?;
+        let j = model
+            .name_to_id(MjtObjBase::mjOBJ_JOINT, &joint)
+            .ok_or(SimError::Missing { kind: "joint", name: joint })?;
+        let body = model
+            .name_to_id(MjtObjBase::mjOBJ_BODY, name)
+            .ok_or_else(|| SimError::Missing { kind: "body", name: name.into() })?;
         Ok(FreeBody { qpos: model.jnt_qposadr()[j] as usize, body })
     }
 
     /// Place the body at `pos`, turned by `yaw` about the vertical, at rest.
     fn set(&self, data: &mut Data, pos: Vector3<f64>, yaw: f64) {
         let q = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw);
-        data.qpos_mut()[self.qpos..self.qpos + 7].copy_from_slice(&[pos.x, pos.y, pos.z, q.w, q.i, q.j, q.k]);
+        data.qpos_mut()[self.qpos..self.qpos + 7]
+            .copy_from_slice(&[pos.x, pos.y, pos.z, q.w, q.i, q.j, q.k]);
     }
 
     fn position(&self, data: &Data) -> Vector3<f64> {
@@ -257,8 +267,10 @@ impl ExpertView {
     /// tool's y axis, which `Rz(h)·Rx(π)` points at heading h − π/2.)
     fn grasp_rotation(&self, closing: f64) -> UnitQuaternion<f64> {
         let heading = closing + std::f64::consts::FRAC_PI_2;
-        let down = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), heading) * UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI);
-        let flipped = down * UnitQuaternion::from_axis_angle(&Vector3::z_axis(), std::f64::consts::PI);
+        let down = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), heading)
+            * UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI);
+        let flipped =
+            down * UnitQuaternion::from_axis_angle(&Vector3::z_axis(), std::f64::consts::PI);
         if flipped.angle_to(&self.tool_rotation) < down.angle_to(&self.tool_rotation) {
             flipped
         } else {
@@ -298,7 +310,9 @@ impl Reach {
     /// The next action of the reach, or `None` once the object is held.
     fn act(&mut self, view: &ExpertView, grasp: Vector3<f64>, closing: f64) -> Option<Action> {
         let rot = view.turn_to(&view.grasp_rotation(closing));
-        let act = |delta, rot, gripper| Some(Action { delta_position_m: delta, delta_rotation_rad: rot, gripper });
+        let act = |delta, rot, gripper| {
+            Some(Action { delta_position_m: delta, delta_rotation_rad: rot, gripper })
+        };
         match *self {
             Reach::Above => {
                 let target = grasp + Vector3::new(0.0, 0.0, 0.10);
@@ -314,7 +328,11 @@ impl Reach {
                 act(view.approach(grasp), rot, 0.0)
             }
             Reach::Close(n) => {
-                *self = if n + 1 >= view.periods(GRIP_WAIT_S) { Reach::Holding } else { Reach::Close(n + 1) };
+                *self = if n + 1 >= view.periods(GRIP_WAIT_S) {
+                    Reach::Holding
+                } else {
+                    Reach::Close(n + 1)
+                };
                 act(Vector3::zeros(), Vector3::zeros(), 1.0)
             }
             Reach::Holding => None,

@@ -75,9 +75,11 @@ impl Scenario for Rearrange {
 
     /// The pot in front of the robot, its handle turned by up to ±0.6 rad; the stove to its left.
     fn place(&mut self, data: &mut Data, rng: &mut SplitMix) {
-        let pot = Vector3::new(rng.around(0.47, 0.05), rng.around(0.0, 0.04), POT_HALF_HEIGHT_M + 0.001);
+        let pot =
+            Vector3::new(rng.around(0.47, 0.05), rng.around(0.0, 0.04), POT_HALF_HEIGHT_M + 0.001);
         let pot_yaw = rng.around(0.0, 0.6);
-        let stove = Vector3::new(rng.around(0.47, 0.04), rng.around(0.3, 0.03), STOVE_HALF_M[2] + 0.0005);
+        let stove =
+            Vector3::new(rng.around(0.47, 0.04), rng.around(0.3, 0.03), STOVE_HALF_M[2] + 0.0005);
         let stove_yaw = rng.around(0.0, 0.2);
         self.pot.set(data, pot, pot_yaw);
         self.stove.set(data, stove, stove_yaw);
@@ -89,7 +91,8 @@ impl Scenario for Rearrange {
         let pot = self.pot.position(data);
         let spot = self.stove.position(data);
         let off = Vector3::new(pot.x - spot.x, pot.y - spot.y, 0.0).norm();
-        let resting = (pot.z - POT_HALF_HEIGHT_M - self.stove_top(data)).abs() < 0.005 && self.pot.speed(data) < 0.02;
+        let resting = (pot.z - POT_HALF_HEIGHT_M - self.stove_top(data)).abs() < 0.005
+            && self.pot.speed(data) < 0.02;
         let upright = (self.pot.rotation(data) * Vector3::z()).z > 0.98;
         off < SPOT_TOLERANCE_M && resting && upright && gripper < RELEASED
     }
@@ -103,17 +106,25 @@ impl Scenario for Rearrange {
         let bar = pot + self.pot.rotation(data) * Vector3::new(0.0, 0.0, BAR_HEIGHT_M);
         let spot = self.stove.position(data);
         // The pot's bottom at `clearance` above the stove, wherever the hand holds it.
-        let at_height = |clearance: f64| Vector3::new(0.0, 0.0, self.stove_top(data) + clearance - (pot.z - POT_HALF_HEIGHT_M));
-        let act = |delta: Vector3<f64>, rot: Vector3<f64>, gripper: f64| Action { delta_position_m: delta, delta_rotation_rad: rot, gripper };
+        let at_height = |clearance: f64| {
+            Vector3::new(0.0, 0.0, self.stove_top(data) + clearance - (pot.z - POT_HALF_HEIGHT_M))
+        };
+        let act = |delta: Vector3<f64>, rot: Vector3<f64>, gripper: f64| Action {
+            delta_position_m: delta,
+            delta_rotation_rad: rot,
+            gripper,
+        };
         match self.phase {
             // Fingers across the bar (its local y).
-            Phase::Reach => match self.reach.act(view, bar, self.pot.yaw(data) + std::f64::consts::FRAC_PI_2) {
-                Some(a) => a,
-                None => {
-                    self.phase = Phase::Lift;
-                    act(Vector3::zeros(), Vector3::zeros(), 1.0)
+            Phase::Reach => {
+                match self.reach.act(view, bar, self.pot.yaw(data) + std::f64::consts::FRAC_PI_2) {
+                    Some(a) => a,
+                    None => {
+                        self.phase = Phase::Lift;
+                        act(Vector3::zeros(), Vector3::zeros(), 1.0)
+                    }
                 }
-            },
+            }
             Phase::Lift => {
                 let up = at_height(0.04);
                 if up.z < 0.005 {

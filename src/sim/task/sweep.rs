@@ -91,9 +91,11 @@ impl Scenario for Sweep {
     /// The broom near the robot's right (−y), turned by up to ±0.4 rad; the trash in the middle
     /// of the table; the dustpan at the left with its mouth toward the trash, give or take.
     fn place(&mut self, data: &mut Data, rng: &mut SplitMix) {
-        let broom = Vector3::new(rng.around(0.47, 0.04), rng.around(-0.08, 0.02), HEAD_HALF_M[2] + 0.001);
+        let broom =
+            Vector3::new(rng.around(0.47, 0.04), rng.around(-0.08, 0.02), HEAD_HALF_M[2] + 0.001);
         let broom_yaw = rng.around(0.0, 0.4);
-        let trash = Vector3::new(rng.around(0.47, 0.04), rng.around(0.15, 0.03), TRASH_HALF_M + 0.001);
+        let trash =
+            Vector3::new(rng.around(0.47, 0.04), rng.around(0.15, 0.03), TRASH_HALF_M + 0.001);
         let pan = Vector3::new(rng.around(0.47, 0.03), rng.around(0.38, 0.02), 0.0005);
         let pan_yaw = rng.around(std::f64::consts::FRAC_PI_2, 0.15);
         self.broom.set(data, broom, broom_yaw);
@@ -131,16 +133,26 @@ impl Scenario for Sweep {
                 e
             }
         };
-        let turn_head = view.turn_to(&(UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw_error) * view.tool_rotation));
+        let turn_head = view.turn_to(
+            &(UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw_error) * view.tool_rotation),
+        );
         let grasp = broom + broom_rot * Vector3::new(0.0, 0.0, GRASP_HEIGHT_M);
         // A broom that slipped out of the hand is picked up again rather than chased.
         if self.phase != Phase::Reach && (grasp - view.tcp).norm() > 0.03 {
             self.phase = Phase::Reach;
             self.reach = Reach::default();
         }
-        let hold = |rot: Vector3<f64>, delta: Vector3<f64>| Action { delta_position_m: delta, delta_rotation_rad: rot, gripper: 1.0 };
+        let hold = |rot: Vector3<f64>, delta: Vector3<f64>| Action {
+            delta_position_m: delta,
+            delta_rotation_rad: rot,
+            gripper: 1.0,
+        };
         match self.phase {
-            Phase::Reach => match self.reach.act(view, grasp, self.broom.yaw(data) + std::f64::consts::FRAC_PI_2) {
+            Phase::Reach => match self.reach.act(
+                view,
+                grasp,
+                self.broom.yaw(data) + std::f64::consts::FRAC_PI_2,
+            ) {
                 Some(a) => a,
                 None => {
                     self.phase = Phase::Raise;
@@ -159,7 +171,8 @@ impl Scenario for Sweep {
                 let trash = self.trash.position(data);
                 let back = TRASH_HALF_M + HEAD_HALF_M[1] + 0.04;
                 let goal = Vector3::new(trash.x - u.x * back, trash.y - u.y * back, 0.0);
-                let off = Vector3::new(goal.x - broom.x, goal.y - broom.y, 0.0) + at_height(CARRY_CLEARANCE_M);
+                let off = Vector3::new(goal.x - broom.x, goal.y - broom.y, 0.0)
+                    + at_height(CARRY_CLEARANCE_M);
                 if off.norm() < 0.008 && yaw_error.abs() < 0.04 {
                     self.phase = Phase::Lower;
                 }
@@ -177,7 +190,8 @@ impl Scenario for Sweep {
                 let pan = self.pan.position(data);
                 let stop = HEAD_HALF_M[1] + TRASH_HALF_M;
                 let goal = Vector3::new(pan.x - u.x * stop, pan.y - u.y * stop, 0.0);
-                let off = Vector3::new(goal.x - broom.x, goal.y - broom.y, 0.0) + at_height(SWEEP_CLEARANCE_M);
+                let off = Vector3::new(goal.x - broom.x, goal.y - broom.y, 0.0)
+                    + at_height(SWEEP_CLEARANCE_M);
                 hold(turn_head, view.toward(view.tcp + off))
             }
         }
