@@ -475,16 +475,10 @@ pub struct PretrainArgs {
     /// Continue from <out>.pretrain/ (same data and settings) up to --steps.
     #[arg(long)]
     pub resume: bool,
-    /// auto (CUDA when present), cpu, cuda or cuda:N.
-    #[arg(long, default_value = "auto")]
-    pub device: String,
-    /// libtorch intra-op threads (0: one per core).
-    #[arg(long, default_value_t = 0)]
-    pub threads: usize,
-    /// Compute precision: auto (bf16 on CUDA and on CPUs with AVX-512 BF16 or AMX, fp32
-    /// elsewhere), bf16 or fp32. Weights, BatchNorm statistics and Adam stay fp32.
-    #[arg(long, default_value = "auto")]
-    pub precision: String,
+    /// Where it trains: fp32 or bf16 (auto: bf16 where native), never int8. Weights,
+    /// BatchNorm statistics and Adam stay fp32.
+    #[command(flatten)]
+    pub compute: ComputeArgs,
 }
 
 #[derive(Debug, Args)]

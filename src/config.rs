@@ -823,7 +823,34 @@ fn load_checked<T: DeserializeOwned>(
     Ok(v)
 }
 
+impl RobotConfig {
+    /// How the arm's joint states are read: the gripper's knuckle and the joints to ignore.
+    pub fn joint_map(&self) -> crate::robot::joints::JointMap {
+        crate::robot::joints::JointMap {
+            gripper_joint: self.gripper.joint_name.clone(),
+            gripper_closed_rad: self.gripper.closed_position_rad,
+            ignored: self.joints.ignored_names.clone(),
+        }
+    }
+}
+
 impl RobotSetup {
+    /// The topic and QoS of the stream in the policy's image slot: the camera's frames, or an
+    /// encoder host's features where the config has `[encoder] remote` and `features` says the
+    /// command runs a policy on them (a command that needs frames refuses the section).
+    pub fn image_stream(&self, features: bool) -> Result<(String, QosChoice), ConfigError> {
+        let c = &self.config;
+        match (&c.encoder, features) {
+            (Some(e), true) => Ok((e.remote.topic.clone(), QosChoice::BestEffort)),
+            (Some(_), false) => Err(ConfigError::Field {
+                path: self.path.clone(),
+                field: "[encoder] remote".into(),
+                why: "is for running a policy on features from mcr serve; this command needs the camera's own frames: remove the section".into(),
+            }),
+            (None, _) => Ok((c.camera.image_topic.clone(), c.camera.qos)),
+        }
+    }
+
     /// Read a launch config and the calibration files it names.
     pub fn load(path: &Path) -> Result<RobotSetup, ConfigError> {
         let path = &located(path)?;

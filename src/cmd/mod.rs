@@ -52,7 +52,6 @@ fn progress_bar(len: u64, template: &str) -> indicatif::ProgressBar {
     indicatif::ProgressBar::new(len).with_style(style)
 }
 
-/// Resolve `--device` and `--precision`, and apply `--threads`.
 /// Where a launch config's `[control]` runs the network (its threads are set by the caller).
 fn config_compute(c: &mcr::config::ControlSection) -> anyhow::Result<mcr::policy::Compute> {
     Ok(mcr::policy::Compute {
@@ -62,6 +61,7 @@ fn config_compute(c: &mcr::config::ControlSection) -> anyhow::Result<mcr::policy
     })
 }
 
+/// Resolve `--device` and `--precision`, and apply `--threads`.
 fn compute(args: &ComputeArgs) -> anyhow::Result<mcr::policy::Compute> {
     if args.threads > 0 {
         mcr::policy::set_threads(args.threads);

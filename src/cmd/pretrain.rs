@@ -8,16 +8,20 @@ use mcr::pretrain::{self, PretrainConfig};
 use crate::cli::PretrainArgs;
 
 pub fn run(args: &PretrainArgs) -> anyhow::Result<()> {
-    if args.threads > 0 {
-        mcr::policy::set_threads(args.threads);
-    }
-    let device = mcr::policy::parse_device(&args.device)?;
-    let bf16 = match args.precision.as_str() {
-        "auto" => mcr::policy::native_bf16(device),
-        "bf16" => true,
-        "fp32" => false,
-        other => bail!("--precision {other:?}: expected auto, bf16 or fp32"),
+    use mcr::policy::Precision;
+    let compute = super::compute(&args.compute)?;
+    let device = compute.device;
+    let bf16 = match compute.precision {
+        Precision::Auto => mcr::policy::native_bf16(device),
+        Precision::Bf16 => true,
+        Precision::Fp32 => false,
+        Precision::Int8 => bail!(
+            "--precision int8: pre-training trains the encoder in fp32 or bf16; int8 is for running a trained one (mcr quantize)"
+        ),
     };
+    if compute.allow_int8 {
+        bail!("--allow-int8: pre-training trains the encoder in fp32 or bf16, never int8");
+    }
     if args.steps == 0 || args.checkpoint_every == 0 {
         bail!("--steps and --checkpoint-every must be at least 1");
     }

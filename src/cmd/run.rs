@@ -2,18 +2,15 @@
 //! ROS thread, and runs the control runtime at the configured rate until SIGINT, SIGTERM or
 //! SIGHUP, then sends a zero command and exits.
 
-use std::time::Duration;
-
 use anyhow::{bail, Context};
 
-use mcr::config::{OutputInterface, QosChoice, RobotSetup};
+use mcr::config::RobotSetup;
 use mcr::control::runtime::Plain;
 use mcr::control::{ControlStep, OutputSettings, StepConfig};
 use mcr::fault::Fault;
 use mcr::policy::{self, Policy};
-use mcr::robot::joints::JointMap;
 use mcr::robot::safety::SafetyFilter;
-use mcr::ros::{ImageLimits, PolicyNodeSpec, RosLink};
+use mcr::ros::{PolicyNodeSpec, RosLink};
 
 use crate::cli::RunArgs;
 
@@ -29,14 +26,7 @@ pub fn build<A: mcr::control::Actor>(
     features_dim: Option<usize>,
 ) -> anyhow::Result<(RosLink, ControlStep<A>, OutputSettings)> {
     let c = &setup.config;
-    let (image_topic, image_qos) = match (&c.encoder, features_dim) {
-        (Some(e), Some(_)) => (e.remote.topic.clone(), QosChoice::BestEffort),
-        (Some(_), None) => bail!(
-            "{}: [encoder] remote is for running a policy on features from mcr serve; this command needs the camera's own frames: remove the section",
-            setup.path.display()
-        ),
-        (None, _) => (c.camera.image_topic.clone(), c.camera.qos),
-    };
+    let image = setup.image_stream(features_dim.is_some())?;
     let fault = Fault::from_env().map_err(anyhow::Error::msg)?;
     if let Some(f) = fault {
         tracing::warn!(
@@ -44,59 +34,15 @@ pub fn build<A: mcr::control::Actor>(
             mcr::fault::ENV
         );
     }
-    let period = Duration::from_secs_f64(1.0 / c.control.rate_hz);
     let out = OutputSettings::for_config(c);
-    let h = out.deadman_horizon().as_millis();
-    match out.interface {
-        OutputInterface::JointTrajectory => tracing::info!("deadman: every command ends at rest {h} ms after it is sent, on the robot's side"),
-        OutputInterface::JointVelocity => {
-            tracing::warn!("raw joint velocities never time out on the robot's side; relying on the external {h} ms timeout the config names")
-        }
-        OutputInterface::Twist => tracing::info!("deadman: MoveIt Servo's incoming_command_timeout ({h} ms by the config) stops the arm if commands stop"),
-        OutputInterface::Pose => tracing::info!("pose targets: a silent mcr leaves the arm at its last target, one period of motion away"),
-    }
-    tracing::info!(
-        "safety filter: every command is checked over the {h} ms the robot carries it on its own"
-    );
-    let link = RosLink::start(PolicyNodeSpec {
-        domain_id,
-        node_name: c.ros.node_name.clone(),
-        image_topic: image_topic.clone(),
-        image_qos,
-        joints_topic: c.joints.topic.clone(),
-        joints_qos: c.joints.qos,
-        gripper_state_topic: c.joints.gripper_topic.clone(),
-        image_limits: ImageLimits::for_camera(&c.camera),
-        features_dim,
-        output: c.output.interface,
-        output_topic: c.output.topic.clone(),
-        gripper_topic: c.gripper.command_topic.clone(),
-        camera_info_topic,
-        fault,
-    })?;
-    let joint_map = JointMap {
-        gripper_joint: c.gripper.joint_name.clone(),
-        gripper_closed_rad: c.gripper.closed_position_rad,
-        ignored: c.joints.ignored_names.clone(),
-    };
-    let step_config = StepConfig {
-        period,
-        trigger: c.control.trigger,
-        max_image_age: Duration::from_millis(c.camera.max_age_ms),
-        max_joint_age: Duration::from_millis(c.joints.max_age_ms),
-        max_gripper_age: Duration::from_millis(c.joints.gripper_max_age_ms),
-        clock_tolerance: Duration::from_millis(c.camera.clock_tolerance_ms),
-        image_topic,
-        joints_topic: c.joints.topic.clone(),
-        remote_features: features_dim.is_some(),
-    };
-    let control = ControlStep::new(
-        actor,
-        SafetyFilter::new(setup.limits.clone(), setup.workspace.clone(), out.safety_horizon()),
-        joint_map,
-        step_config,
-    )
-    .with_fault(fault);
+    out.log_deadman();
+    let step_config = StepConfig::for_config(c, image.0.clone(), features_dim.is_some());
+    let spec =
+        PolicyNodeSpec::for_config(c, domain_id, image, features_dim, camera_info_topic, fault);
+    let link = RosLink::start(spec)?;
+    let filter =
+        SafetyFilter::new(setup.limits.clone(), setup.workspace.clone(), out.safety_horizon());
+    let control = ControlStep::new(actor, filter, c.joint_map(), step_config).with_fault(fault);
     Ok((link, control, out))
 }
 

@@ -313,6 +313,28 @@ pub struct StepConfig {
     pub remote_features: bool,
 }
 
+impl StepConfig {
+    /// The limits a launch config sets, for the stream on `image_topic` (camera frames, or an
+    /// encoder host's features where `remote_features`).
+    pub fn for_config(
+        c: &crate::config::RobotConfig,
+        image_topic: String,
+        remote_features: bool,
+    ) -> StepConfig {
+        StepConfig {
+            period: Duration::from_secs_f64(1.0 / c.control.rate_hz),
+            trigger: c.control.trigger,
+            max_image_age: Duration::from_millis(c.camera.max_age_ms),
+            max_joint_age: Duration::from_millis(c.joints.max_age_ms),
+            max_gripper_age: Duration::from_millis(c.joints.gripper_max_age_ms),
+            clock_tolerance: Duration::from_millis(c.camera.clock_tolerance_ms),
+            image_topic,
+            joints_topic: c.joints.topic.clone(),
+            remote_features,
+        }
+    }
+}
+
 /// The two clocks a step reads, passed in: monotonic for ages by arrival, wall for stamps.
 #[derive(Debug, Clone, Copy)]
 pub struct Now {
@@ -584,6 +606,21 @@ impl OutputSettings {
             trajectory_horizon_periods: c.output.trajectory_horizon_periods,
             carried_for: c.output.carried_for(period),
         }
+    }
+
+    /// Says in the log what the robot's side does with the last command if mcr goes silent, and
+    /// over how long the safety filter checks each command.
+    pub fn log_deadman(&self) {
+        let h = self.deadman_horizon().as_millis();
+        match self.interface {
+            OutputInterface::JointTrajectory => tracing::info!("deadman: every command ends at rest {h} ms after it is sent, on the robot's side"),
+            OutputInterface::JointVelocity => {
+                tracing::warn!("raw joint velocities never time out on the robot's side; relying on the external {h} ms timeout the config names")
+            }
+            OutputInterface::Twist => tracing::info!("deadman: MoveIt Servo's incoming_command_timeout ({h} ms by the config) stops the arm if commands stop"),
+            OutputInterface::Pose => tracing::info!("pose targets: a silent mcr leaves the arm at its last target, one period of motion away"),
+        }
+        tracing::info!("safety filter: every command is checked over the {h} ms the robot carries it on its own");
     }
 
     /// The deadman horizon H: how long after the last command the robot's side moves the arm

@@ -9,6 +9,7 @@
 //! (the knuckle alone) and [`ACTION_TOPIC`]: the 7-d actions actually commanded, after the
 //! safety filter, stamped at the control rate. Those are the training labels.
 
+mod align;
 mod lerobot;
 mod reader;
 mod schema;
@@ -19,6 +20,7 @@ use std::path::PathBuf;
 
 use serde::{Deserialize, Serialize};
 
+pub use align::{align_path, PathAlignment};
 pub use lerobot::{
     export_lerobot, LerobotOptions, LerobotSummary, CODEBASE_VERSION as LEROBOT_CODEBASE_VERSION,
 };

@@ -233,6 +233,38 @@ pub struct PolicyNodeSpec {
     pub fault: Option<Fault>,
 }
 
+impl PolicyNodeSpec {
+    /// The node a launch config describes, in `domain_id`, taking `image` (topic and QoS:
+    /// [`crate::config::RobotSetup::image_stream`]) with features of `features_dim` there in a
+    /// split deployment; `camera_info_topic` for recording only.
+    pub fn for_config(
+        c: &crate::config::RobotConfig,
+        domain_id: u16,
+        image: (String, QosChoice),
+        features_dim: Option<usize>,
+        camera_info_topic: Option<String>,
+        fault: Option<Fault>,
+    ) -> PolicyNodeSpec {
+        let (image_topic, image_qos) = image;
+        PolicyNodeSpec {
+            domain_id,
+            node_name: c.ros.node_name.clone(),
+            image_topic,
+            image_qos,
+            joints_topic: c.joints.topic.clone(),
+            joints_qos: c.joints.qos,
+            gripper_state_topic: c.joints.gripper_topic.clone(),
+            image_limits: ImageLimits::for_camera(&c.camera),
+            features_dim,
+            output: c.output.interface,
+            output_topic: c.output.topic.clone(),
+            gripper_topic: c.gripper.command_topic.clone(),
+            camera_info_topic,
+            fault,
+        }
+    }
+}
+
 /// Where the ROS thread sends a copy of every accepted camera frame, CameraInfo and joint state
 /// while an episode is being recorded (None between episodes).
 pub type RecordTap = Arc<Mutex<Option<crate::record::RecorderHandle>>>;
