@@ -179,7 +179,7 @@ pub struct RunArgs {
     #[arg(long)]
     pub policy: PathBuf,
     #[command(flatten)]
-    pub view: ViewArg,
+    pub view: LiveViewArg,
 }
 
 #[derive(Debug, Args)]
@@ -216,7 +216,7 @@ pub struct SimArgs {
     pub as_real_cell: bool,
     /// Draw the cell at the camera's rate: its frame, the arm, the task object.
     #[command(flatten)]
-    pub view: ViewArg,
+    pub view: LiveViewArg,
 }
 
 /// How camera frames are stored.
@@ -243,7 +243,7 @@ pub struct ViewArgs {
 
 /// A live view of the loop in rerun.
 #[derive(Debug, Clone, Args)]
-pub struct ViewArg {
+pub struct LiveViewArg {
     /// Show the loop in rerun: spawn (start a viewer; the `rerun` program on PATH, from the
     /// rerun-sdk Python package), connect or connect=rerun+http://HOST:9876/proxy (a running
     /// viewer), save=FILE.rrd, or serve (gRPC on port 9876 for viewers to connect to). Logging
@@ -273,7 +273,7 @@ pub struct TeleopArgs {
     #[arg(long, value_enum, default_value = "keyboard")]
     pub operator: TeleopOperator,
     #[command(flatten)]
-    pub view: ViewArg,
+    pub view: LiveViewArg,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -312,7 +312,7 @@ pub struct CollectArgs {
     pub segmentation: bool,
     /// One recording per demo (FILE-<episode>.rrd each when saving several).
     #[command(flatten)]
-    pub view: ViewArg,
+    pub view: LiveViewArg,
 }
 
 #[derive(Debug, Args)]
@@ -518,7 +518,7 @@ pub struct EvalArgs {
     /// One recording per trial in-process (FILE-<trial>.rrd each when saving several), the
     /// whole session with --robot.
     #[command(flatten)]
-    pub view: ViewArg,
+    pub view: LiveViewArg,
     /// With --rerun: the encoder's Grad-CAM (feature-norm target, as `mcr centricity`) over the
     /// crop of every new frame. A backward pass per frame on the view's thread: the view drops
     /// frames it cannot keep up with; on the robot it also takes CPU from the loop, so it is off
@@ -700,7 +700,7 @@ pub struct BenchLoopArgs {
     #[arg(long, value_enum)]
     pub trigger: Option<TriggerArg>,
     #[command(flatten)]
-    pub view: ViewArg,
+    pub view: LiveViewArg,
 }
 
 /// What starts a control step (`[control] trigger` in a launch config).

@@ -8,6 +8,9 @@
 pub mod spaces;
 /// The seeded generator behind every reproducible draw.
 pub mod rng;
+/// The fuzz drivers' seeded corpus mutations (tests only).
+#[cfg(test)]
+pub mod fuzz;
 /// Small file formats other tools read (NumPy `.npy`).
 pub mod npy;
 /// Latency statistics for benchmarks and the control loop's reports; rate-limited logs.

@@ -94,14 +94,14 @@ pub type SharedAttention = Arc<std::sync::Mutex<dyn Attention>>;
 
 /// What does not change over a run: drawn once.
 #[derive(Debug, Clone)]
-pub struct Scene {
+pub struct CellLayout {
     pub workspace: Workspace,
     pub camera: CameraCalibration,
 }
 
-impl Scene {
-    pub fn new(workspace: &Workspace, camera: &CameraCalibration) -> Scene {
-        Scene { workspace: workspace.clone(), camera: camera.clone() }
+impl CellLayout {
+    pub fn new(workspace: &Workspace, camera: &CameraCalibration) -> CellLayout {
+        CellLayout { workspace: workspace.clone(), camera: camera.clone() }
     }
 }
 
@@ -204,7 +204,7 @@ impl View {
     pub fn open(
         target: &Target,
         name: &str,
-        scene: &Scene,
+        scene: &CellLayout,
         attention: Option<SharedAttention>,
     ) -> Result<View, ViewError> {
         let (tx, rx) = crossbeam_channel::bounded(QUEUE);
@@ -411,7 +411,7 @@ mod sink {
     /// The recording and what it has drawn already.
     pub struct Logger {
         rec: RecordingStream,
-        scene: Scene,
+        scene: CellLayout,
         last_frame_seq: Option<u64>,
         crop: crate::policy::preprocess::Preprocessor,
         attention: Option<SharedAttention>,
@@ -422,7 +422,7 @@ mod sink {
     }
 
     impl Logger {
-        pub fn open(target: &Target, name: &str, scene: &Scene) -> Result<Logger, ViewError> {
+        pub fn open(target: &Target, name: &str, scene: &CellLayout) -> Result<Logger, ViewError> {
             let builder = rerun::RecordingStreamBuilder::new("mcr").recording_name(name);
             let opened = match target {
                 Target::Spawn => builder.spawn().map_err(|e| e.to_string()),
@@ -754,7 +754,7 @@ mod sink {
     pub enum Logger {}
 
     impl Logger {
-        pub fn open(_: &Target, _: &str, _: &Scene) -> Result<Logger, ViewError> {
+        pub fn open(_: &Target, _: &str, _: &CellLayout) -> Result<Logger, ViewError> {
             Err(ViewError::NotBuilt)
         }
 
@@ -800,7 +800,7 @@ use sink::Logger;
 pub fn recorded(
     episodes: &[crate::record::Episode],
     target: &Target,
-    scene: &Scene,
+    scene: &CellLayout,
 ) -> Result<Vec<usize>, ViewError> {
     let mut drawn = Vec::new();
     for (i, e) in episodes.iter().enumerate() {
@@ -871,7 +871,11 @@ pub struct CentricityView {
 }
 
 impl CentricityView {
-    pub fn open(target: &Target, name: &str, scene: &Scene) -> Result<CentricityView, ViewError> {
+    pub fn open(
+        target: &Target,
+        name: &str,
+        scene: &CellLayout,
+    ) -> Result<CentricityView, ViewError> {
         let logger = Logger::open(target, name, scene)?;
         Ok(CentricityView { logger, next: 0 })
     }
@@ -938,9 +942,13 @@ mod tests {
         let file = std::env::temp_dir().join(format!("mcr-view-nice-{}.rrd", std::process::id()));
         let caller = rustix::process::getpriority_process(Some(rustix::thread::gettid()))
             .expect("getpriority");
-        let view =
-            View::open(&Target::Save(file.clone()), "nice", &Scene::new(&workspace, &camera), None)
-                .expect("open");
+        let view = View::open(
+            &Target::Save(file.clone()),
+            "nice",
+            &CellLayout::new(&workspace, &camera),
+            None,
+        )
+        .expect("open");
         let nice = nice_of("mcr-view");
         view.close().expect("close");
         let _ = std::fs::remove_file(&file);

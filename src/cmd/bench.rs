@@ -386,7 +386,7 @@ pub fn control_loop(args: &BenchLoopArgs) -> anyhow::Result<()> {
     let view = super::open_view(
         &args.view,
         "mcr bench loop",
-        &mcr::view::Scene::new(&setup.workspace, &setup.camera),
+        &mcr::view::CellLayout::new(&setup.workspace, &setup.camera),
         None,
     )?;
     let mut on = None;

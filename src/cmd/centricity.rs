@@ -84,7 +84,7 @@ pub fn run(args: &CentricityArgs) -> anyhow::Result<()> {
             Some(mcr::view::CentricityView::open(
                 target,
                 &format!("mcr centricity {label}"),
-                &mcr::view::Scene::new(&setup.workspace, &setup.camera),
+                &mcr::view::CellLayout::new(&setup.workspace, &setup.camera),
             )?)
         }
         None => None,

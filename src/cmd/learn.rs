@@ -335,7 +335,7 @@ fn robot_eval(args: &EvalArgs) -> anyhow::Result<()> {
     let view = super::open_view(
         &args.view,
         &format!("mcr eval --robot {}", args.task),
-        &mcr::view::Scene::new(&setup.workspace, &setup.camera),
+        &mcr::view::CellLayout::new(&setup.workspace, &setup.camera),
         attention,
     )?;
     let finished =

@@ -14,7 +14,7 @@ mod sim;
 pub mod teleop;
 mod view;
 
-use crate::cli::{BenchCommand, Command, ComputeArgs, ViewArg};
+use crate::cli::{BenchCommand, Command, ComputeArgs, LiveViewArg};
 
 pub fn run(command: Command) -> anyhow::Result<()> {
     match command {
@@ -76,9 +76,9 @@ fn compute(args: &ComputeArgs) -> anyhow::Result<mcr::policy::Compute> {
 /// The live view `--rerun` asks for, drawing `scene` (and `attention` over the crop); None
 /// without it.
 fn open_view(
-    arg: &ViewArg,
+    arg: &LiveViewArg,
     name: &str,
-    scene: &mcr::view::Scene,
+    scene: &mcr::view::CellLayout,
     attention: Option<mcr::view::SharedAttention>,
 ) -> anyhow::Result<Option<mcr::view::View>> {
     let Some(target) = &arg.rerun else { return Ok(None) };
@@ -92,14 +92,14 @@ fn open_view(
 /// on a simulated clock, so they wait for the view rather than have it drop steps.
 struct EpisodeViews {
     target: Option<mcr::view::Target>,
-    scene: mcr::view::Scene,
+    scene: mcr::view::CellLayout,
     several: bool,
     attention: Option<mcr::view::SharedAttention>,
 }
 
 impl EpisodeViews {
     fn new(
-        arg: &ViewArg,
+        arg: &LiveViewArg,
         setup: &mcr::config::SimSetup,
         episodes: u32,
         attention: Option<mcr::view::SharedAttention>,
@@ -109,7 +109,7 @@ impl EpisodeViews {
         }
         EpisodeViews {
             target: arg.rerun.clone(),
-            scene: mcr::view::Scene::new(&setup.workspace, &setup.camera),
+            scene: mcr::view::CellLayout::new(&setup.workspace, &setup.camera),
             several: episodes > 1,
             attention,
         }

@@ -5,7 +5,7 @@
 use anyhow::{bail, Context};
 
 use mcr::config::RobotSetup;
-use mcr::control::runtime::Plain;
+use mcr::control::runtime::NoHooks;
 use mcr::control::{ControlStep, OutputSettings, StepConfig};
 use mcr::fault::Fault;
 use mcr::policy::{self, Policy};
@@ -99,11 +99,11 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
     let view = super::open_view(
         &args.view,
         "mcr run",
-        &mcr::view::Scene::new(&setup.workspace, &setup.camera),
+        &mcr::view::CellLayout::new(&setup.workspace, &setup.camera),
         None,
     )?;
     let finished =
-        mcr::view::run_viewed(&mut control, &link, &out, &mut Plain, None, view.as_ref());
+        mcr::view::run_viewed(&mut control, &link, &out, &mut NoHooks, None, view.as_ref());
     let counters = link.counters.summary();
     link.shutdown();
     super::close_view(view);

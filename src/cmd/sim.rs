@@ -16,7 +16,7 @@ pub fn run(args: &SimArgs) -> anyhow::Result<()> {
         signal_hook::flag::register(signal, Arc::clone(&stop))
             .context("installing signal handlers")?;
     }
-    let scene = mcr::view::Scene::new(&setup.workspace, &setup.camera);
+    let scene = mcr::view::CellLayout::new(&setup.workspace, &setup.camera);
     let view = super::open_view(&args.view, &format!("mcr sim {}", args.task), &scene, None)?;
     let options =
         mcr::sim::node::Options { duration_s: args.duration_s, as_real_cell: args.as_real_cell };

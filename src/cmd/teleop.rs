@@ -61,7 +61,7 @@ pub fn runtime_error(e: RuntimeError<anyhow::Error>) -> anyhow::Error {
     }
 }
 
-struct Episode {
+struct OpenEpisode {
     recorder: Recorder,
     meta: EpisodeMeta,
     path: PathBuf,
@@ -95,7 +95,7 @@ struct Session<'a> {
     homing: Option<Homing>,
     homed: bool,
     saved: u32,
-    episode: Option<Episode>,
+    episode: Option<OpenEpisode>,
     tap: mcr::ros::RecordTap,
     status: String,
     ticks: Vec<Instant>,
@@ -183,7 +183,7 @@ impl Session<'_> {
             meta.operator,
             path.display()
         ));
-        self.episode = Some(Episode { recorder, meta, path, started: now });
+        self.episode = Some(OpenEpisode { recorder, meta, path, started: now });
         Ok(())
     }
 
@@ -519,7 +519,7 @@ pub fn run(args: &TeleopArgs) -> anyhow::Result<()> {
     let view = super::open_view(
         &args.view,
         &format!("mcr teleop {}", args.task),
-        &mcr::view::Scene::new(&setup.workspace, &setup.camera),
+        &mcr::view::CellLayout::new(&setup.workspace, &setup.camera),
         None,
     )?;
     let raw = if interactive { Some(RawTerminal::enter()?) } else { None };

@@ -12,7 +12,7 @@ pub fn run(args: &ViewArgs) -> anyhow::Result<()> {
         .map(|p| Episode::open(p).with_context(|| format!("opening {}", p.display())))
         .collect::<anyhow::Result<Vec<_>>>()?;
     anyhow::ensure!(!episodes.is_empty(), "no .mcap episodes in {}", args.path.display());
-    let scene = mcr::view::Scene::new(&setup.workspace, &setup.camera);
+    let scene = mcr::view::CellLayout::new(&setup.workspace, &setup.camera);
     let drawn = mcr::view::recorded(&episodes, &args.rerun, &scene)?;
     for (e, steps) in episodes.iter().zip(drawn) {
         println!("{}: {steps} steps", e.path.display());

@@ -43,8 +43,9 @@ pub trait Link {
     fn set_final(&mut self, messages: Vec<Outbound>);
     /// Why nothing more reaches the arm, once that is so.
     fn broken(&self) -> Option<String>;
-    /// Until the next tick; true when this one overran.
-    fn wait(&mut self) -> bool;
+    /// Until the next tick (on the robot, sleeping to it; in the in-process stand-in, running
+    /// the physics up to it); true when this one overran.
+    fn next_tick(&mut self) -> bool;
     /// The link's counters, for the periodic summary.
     fn summary(&self) -> String;
     /// The task object's position in the base frame, where the link knows it (the in-process
@@ -90,7 +91,7 @@ impl Link for RealTime<'_> {
             .then(|| "the ROS thread stopped: nothing more reaches the robot (the robot side's deadman stops it); see the log above for why".to_owned())
     }
 
-    fn wait(&mut self) -> bool {
+    fn next_tick(&mut self) -> bool {
         self.pacer.wait(&self.link.images)
     }
 
@@ -146,9 +147,9 @@ pub trait Hooks<A: Actor, L: Link> {
 }
 
 /// Nothing added: `mcr run`.
-pub struct Plain;
+pub struct NoHooks;
 
-impl<A: Actor, L: Link> Hooks<A, L> for Plain {
+impl<A: Actor, L: Link> Hooks<A, L> for NoHooks {
     type Error = std::convert::Infallible;
 }
 
@@ -253,7 +254,7 @@ fn run_with<A: Actor, L: Link, H: Hooks<A, L>>(
         if tick.map_err(RuntimeError::Hook)? == Directive::Quit {
             return Ok(Ending::Quit);
         }
-        if link.wait() {
+        if link.next_tick() {
             state.stats.overruns += 1;
             state.total.overruns += 1;
         }

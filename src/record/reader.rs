@@ -572,8 +572,8 @@ mod tests {
     use std::time::Duration;
 
     use super::*;
+    use crate::fuzz;
     use crate::record::{test_meta, EpisodeMeta, Operator, RecordOptions, Recorder, Sample};
-    use crate::rng::fuzz;
 
     /// A short recorded episode: JPEG frames, joint states, poses and actions.
     fn seed_episode(dir: &Path) -> Vec<u8> {

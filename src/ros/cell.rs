@@ -25,7 +25,7 @@ use crate::stats::LogLimiter;
 /// paired with another scene's success. `mcr teleop --operator scripted` drives the cell with it.
 pub const EXPERT_TOPIC: &str = "/mcr_sim/expert";
 const EXPERT_LABEL: &str = "scene,success,dx,dy,dz,drx,dry,drz,gripper";
-/// The scene the stand-in shows, as JSON ([`Scene`]): on every reset and once a second, so a
+/// The scene the stand-in shows, as JSON ([`StandInScene`]): on every reset and once a second, so a
 /// late subscriber learns it within a second.
 pub const SCENE_TOPIC: &str = "/mcr_sim/scene";
 /// A reset request (std_msgs/UInt64: the seed of the next scene): the task's objects placed from
@@ -35,7 +35,7 @@ pub const RESET_TOPIC: &str = "/mcr_sim/reset";
 /// The scene a stand-in shows: the `number`-th since it started (0 for its `--seed`), which is
 /// what an episode recorded in it must carry to replay.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
-pub struct Scene {
+pub struct StandInScene {
     pub number: u64,
     pub task: String,
     pub seed: u64,
@@ -84,7 +84,7 @@ pub struct StandInFeed {
     /// The newest expert step of the newest scene, numbered in arrival order.
     latest: Option<(u64, ExpertStep)>,
     arrived: u64,
-    newest_scene: Option<Scene>,
+    newest_scene: Option<StandInScene>,
     log: LogLimiter,
 }
 
@@ -112,7 +112,7 @@ impl StandInFeed {
     /// announced are dropped: they describe a world that has been reset.
     pub fn poll(&mut self) {
         while let Ok(Some((m, _))) = self.scene.take() {
-            match serde_json::from_str::<Scene>(&m.data) {
+            match serde_json::from_str::<StandInScene>(&m.data) {
                 Ok(s) if self.newest_scene.as_ref().is_none_or(|n| s.number >= n.number) => {
                     self.newest_scene = Some(s)
                 }
@@ -142,7 +142,7 @@ impl StandInFeed {
     }
 
     /// The scene the stand-in last announced (None: no stand-in heard, e.g. the real cell).
-    pub fn scene(&self) -> Option<&Scene> {
+    pub fn scene(&self) -> Option<&StandInScene> {
         self.newest_scene.as_ref()
     }
 
@@ -319,7 +319,7 @@ impl CellNode {
         self.note_publish(r);
     }
 
-    pub fn publish_scene(&mut self, scene: &Scene) {
+    pub fn publish_scene(&mut self, scene: &StandInScene) {
         let Some(own) = &self.own else { return };
         let text = serde_json::to_string(scene).unwrap_or_default();
         let r = own.scene.publish(msg::StringMsg { data: text }).map_err(|e| e.to_string());

@@ -810,7 +810,7 @@ impl NodeThread {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::rng::fuzz;
+    use crate::fuzz;
     use crate::robot::joints::JointMap;
 
     const NOW: i64 = 1_765_000_000_000_000_000;

@@ -134,11 +134,8 @@ pub fn run_episode(
         gripper_closed_rad: spec.gripper.closed_position_rad,
         ignored: Vec::new(),
     };
-    let acting = match driver {
-        Driver::Observing(actor) => Acting::Observing(actor),
-        Driver::Scripted(script) => Acting::Scripted { script, next: None },
-    };
-    let mut control = ControlStep::new(acting, filter.clone(), joint_map, config);
+    let mut control =
+        ControlStep::new(Acting { driver, next: None }, filter.clone(), joint_map, config);
     // The cell takes the gripper as its 0–1 command, so the message carries that.
     let out = OutputSettings {
         interface: OutputInterface::Twist,
@@ -196,17 +193,19 @@ impl EpisodeOutcome {
 }
 
 /// The runtime's actor in an episode: the policy acts inside the step, on the step's
-/// observation; a script's action is drawn from the scene before the step and handed over.
-enum Acting<'a> {
-    Observing(&'a mut dyn Actor),
-    Scripted { script: &'a mut dyn Script, next: Option<Result<Action, ActorError>> },
+/// observation; a script's action is drawn from the scene before the step (`next`) and handed
+/// over.
+struct Acting<'a> {
+    driver: Driver<'a>,
+    next: Option<Result<Action, ActorError>>,
 }
 
 impl Actor for Acting<'_> {
     fn act(&mut self, obs: &Observation) -> Result<Action, ActorError> {
-        match self {
-            Acting::Observing(actor) => actor.act(obs),
-            Acting::Scripted { next, .. } => next
+        match &mut self.driver {
+            Driver::Observing(actor) => actor.act(obs),
+            Driver::Scripted(_) => self
+                .next
                 .take()
                 .unwrap_or(Err(ActorError::NoInput("the script had no action for this step"))),
         }
@@ -239,8 +238,8 @@ impl<'a> Hooks<Acting<'a>, CellLink<'_>> for Judge<'_> {
             self.after_success += 1;
         }
         self.outcome.ee_path.push(cell.tool0_pose().translation.vector);
-        if let Acting::Scripted { script, next } = actor {
-            *next = Some(script.next_action(cell));
+        if let Driver::Scripted(script) = &mut actor.driver {
+            actor.next = Some(script.next_action(cell));
         }
         Ok(Directive::Continue)
     }
@@ -479,7 +478,7 @@ impl Link for CellLink<'_> {
         self.failure.as_ref().map(|e| format!("the in-process cell failed: {e}"))
     }
 
-    fn wait(&mut self) -> bool {
+    fn next_tick(&mut self) -> bool {
         if let Err(e) = self.execute() {
             self.failure = Some(e);
         }

@@ -25,7 +25,9 @@ use super::{Cell, Drive, SimError, Start, TaskKind};
 use crate::config::{ClockMode, SimSetup};
 use crate::msg;
 use crate::robot::kinematics;
-use crate::ros::cell::{CellNode, CellNodeSpec, ExpertStep, Inbox, Motion, Scene, TrajectoryPoint};
+use crate::ros::cell::{
+    CellNode, CellNodeSpec, ExpertStep, Inbox, Motion, StandInScene, TrajectoryPoint,
+};
 use crate::ros::RosError;
 use crate::spaces::JOINT_NAMES;
 use crate::view::{Frame, Level, StepView, View};
@@ -102,7 +104,7 @@ struct SimNode<'a> {
     joints_sent: Instant,
     image_sent: Instant,
     stats: SimNodeStats,
-    scene: Scene,
+    scene: StandInScene,
     /// The scene last announced, and when: a reset's scene is announced once the hands are off.
     scene_said: (u64, Instant),
     /// Simulated time of the scenes before this one (each reset restarts the cell's clock).
@@ -172,7 +174,7 @@ pub fn run(
         joints_sent: Instant::now(),
         image_sent: Instant::now(),
         stats: SimNodeStats::default(),
-        scene: Scene {
+        scene: StandInScene {
             number: 0,
             task: task.name().into(),
             seed: start.seed,
@@ -285,7 +287,7 @@ impl SimNode<'_> {
         self.ticks.next_joints_s = 0.0;
         self.ticks.next_image_s = 0.0;
         self.ticks.next_expert_s = 0.0;
-        self.scene = Scene { number: self.scene.number + 1, seed, ..self.scene.clone() };
+        self.scene = StandInScene { number: self.scene.number + 1, seed, ..self.scene.clone() };
         let said = format!(
             "reset: scene {} of task {}, seed {seed}, the arm put home by hand (commands ignored for {} ms)",
             self.scene.number, self.scene.task, self.setup.config.commands.reset_hands_on_ms

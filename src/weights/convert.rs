@@ -259,7 +259,7 @@ mod tests {
 
     use super::super::pickle::{self, TensorRef};
     use super::*;
-    use crate::rng::fuzz;
+    use crate::fuzz;
 
     /// tests/python/fuzz_corpus.py wrote it with torch.save.
     const TINY: &[u8] = include_bytes!("../../tests/fuzz_corpus/tiny_state_dict.pth");
