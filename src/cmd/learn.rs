@@ -170,16 +170,13 @@ fn print_table(task: mcr::sim::TaskKind, successes: usize, trials: u32, log: &st
 /// verdict, e/Esc is the (latched) emergency stop, q quits.
 struct Trials<'a> {
     args: &'a EvalArgs,
-    keys: mcr::teleop::Teleop,
+    operator: mcr::teleop::OperatorSession,
     log: std::fs::File,
     log_path: PathBuf,
     done: u32,
     successes: usize,
     started: Option<std::time::Instant>,
     status: String,
-    /// The arm on its way home before the next trial, and whether it got there since the last.
-    homing: Option<mcr::robot::homing::Homing>,
-    homed: bool,
 }
 
 impl<L: mcr::control::runtime::Link> mcr::control::runtime::Hooks<Homeward<Gated>, L>
@@ -194,10 +191,9 @@ impl<L: mcr::control::runtime::Link> mcr::control::runtime::Hooks<Homeward<Gated
         _link: &mut L,
     ) -> anyhow::Result<mcr::control::runtime::Directive> {
         use mcr::control::runtime::Directive;
-        use mcr::teleop::{EpisodeEvent, Key, Mode};
+        use mcr::teleop::{Key, Mode, Press};
         let mut directive = Directive::Continue;
-        if !self.homed && self.homing.is_none() && self.keys.mode == Mode::Idle {
-            self.homing = Some(mcr::robot::homing::Homing::start(actor.motion(), now));
+        if self.operator.home_before_next(actor.motion(), now) {
             self.status = format!(
                 "returning to home (calib/home.toml) at {} rad/s, the gripper open; e stops it",
                 actor.motion().speed_rad_s
@@ -216,30 +212,24 @@ impl<L: mcr::control::runtime::Link> mcr::control::runtime::Hooks<Homeward<Gated
             ) {
                 continue;
             }
-            if key == Key::Start && self.homing.is_some() && self.keys.mode == Mode::Idle {
-                self.status = "not yet: the arm is returning home".into();
-                continue;
-            }
-            let was_stopped = self.keys.mode == Mode::Stopped;
-            match self.keys.press(key, now) {
-                Some(EpisodeEvent::Started) if self.homing.is_some() => {
+            match self.operator.press(key, now) {
+                Some(Press::NotYet(why)) => self.status = format!("not yet: {why}"),
+                Some(Press::ResumedHoming) => {
                     // Space released the stop; the way home goes on, no trial yet.
                     directive = Directive::Resume;
-                    self.keys.mode = Mode::Idle;
                     self.status = "resumed: returning to home".into();
                 }
-                Some(EpisodeEvent::Started) => {
-                    if was_stopped {
+                Some(Press::Started { resumed }) => {
+                    if resumed {
                         directive = Directive::Resume;
                     }
-                    self.homed = false;
                     self.started.get_or_insert(now);
                     self.status = format!(
                         "trial {} running: y success, n failure, e emergency stop",
                         self.done + 1
                     );
                 }
-                Some(EpisodeEvent::Finished { success }) => {
+                Some(Press::Finished { success }) => {
                     let seconds =
                         self.started.take().map_or(0.0, |s| now.duration_since(s).as_secs_f64());
                     self.successes += usize::from(success);
@@ -255,31 +245,28 @@ impl<L: mcr::control::runtime::Link> mcr::control::runtime::Hooks<Homeward<Gated
                         return Ok(Directive::Quit);
                     }
                 }
-                Some(EpisodeEvent::EmergencyStop) => {
+                Some(Press::EmergencyStop) => {
                     self.status =
                         "EMERGENCY STOP: every command is zero; space resumes the trial".into();
                     directive = Directive::EmergencyStop;
                     break;
                 }
-                Some(EpisodeEvent::Quit) => return Ok(Directive::Quit),
-                Some(EpisodeEvent::Discarded) | None => {}
+                Some(Press::Quit) => return Ok(Directive::Quit),
+                Some(Press::Discarded) | None => {}
             }
         }
-        actor.inner.running = self.keys.mode == Mode::Recording;
-        actor.homing = self.homing.is_some();
+        actor.inner.running = self.operator.keys.mode == Mode::Recording;
+        actor.homing = self.operator.homing();
         Ok(directive)
     }
 
     fn after_step(&mut self, tick: &mcr::control::runtime::Tick<'_>) -> anyhow::Result<()> {
-        if let Some(h) = &mut self.homing {
-            let progress =
-                h.watch(tick.now, tick.output.joints.as_ref(), tick.output.hold.is_none())?;
+        let (joints, moved) = (tick.output.joints.as_ref(), tick.output.hold.is_none());
+        if let Some(progress) = self.operator.watch_homing(tick.now, joints, moved)? {
             self.status = progress.to_string();
             if let mcr::robot::homing::Progress::Arrived { .. } = progress {
                 self.status +=
                     &format!("; reset the scene, then space starts trial {}", self.done + 1);
-                self.homing = None;
-                self.homed = true;
             }
         }
         let hold =
@@ -321,15 +308,13 @@ fn robot_eval(args: &EvalArgs) -> anyhow::Result<()> {
     let raw = super::teleop::RawTerminal::enter()?;
     let mut trials = Trials {
         args,
-        keys: mcr::teleop::Teleop::new(0.0, 0.0, period),
+        operator: mcr::teleop::OperatorSession::new(mcr::teleop::Teleop::new(0.0, 0.0, period)),
         log,
         log_path: log_path.clone(),
         done: 0,
         successes: 0,
         started: None,
         status: "waiting for the robot's streams".to_owned(),
-        homing: None,
-        homed: false,
     };
     let attention = gradcam(args)?;
     let view = super::open_view(

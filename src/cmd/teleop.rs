@@ -16,11 +16,11 @@ use mcr::control::runtime::{Directive, Hooks, Link, RuntimeError, Tick};
 use mcr::control::{Actor, ActorError, Homeward};
 use mcr::msg;
 use mcr::record::{self, EpisodeMeta, ImageFormat, Operator, RecordOptions, Recorder, Sample};
-use mcr::robot::homing::{HomeMotion, Homing, Progress};
+use mcr::robot::homing::{HomeMotion, Progress};
 use mcr::robot::kinematics;
 use mcr::ros::cell::StandInFeed;
 use mcr::spaces::{Action, Observation};
-use mcr::teleop::{key_for, EpisodeEvent, Key, Mode, Teleop, KEYS};
+use mcr::teleop::{key_for, Key, Mode, OperatorSession, Press, Teleop, KEYS};
 use mcr::wire::wall_ns;
 
 use crate::cli::{TeleopArgs, TeleopOperator};
@@ -76,7 +76,7 @@ struct Session<'a> {
     image_format: ImageFormat,
     calibration_sha256: String,
     period: Duration,
-    teleop: Teleop,
+    operator: OperatorSession,
     interactive: bool,
     /// The stand-in's own topics: its scene (absent on a real cell), its reset, and its expert,
     /// which is the scripted operator's input.
@@ -90,10 +90,6 @@ struct Session<'a> {
     recorded_scene: Option<u64>,
     /// A reset asked of the stand-in: the scene number that answers it, and when it was asked.
     pending_reset: Option<(u64, Instant)>,
-    /// On a real cell: the arm on its way home before the next episode, and whether it got
-    /// there since the last one.
-    homing: Option<Homing>,
-    homed: bool,
     saved: u32,
     episode: Option<OpenEpisode>,
     tap: mcr::ros::RecordTap,
@@ -147,7 +143,6 @@ impl Session<'_> {
     }
 
     fn start_episode(&mut self, now: Instant) -> anyhow::Result<()> {
-        self.homed = false;
         let (args, c) = (self.args, &self.setup.config);
         let index = next_index(&args.out, args.task.name())?;
         let path = args.out.join(format!("{}_{index:03}.mcap", args.task));
@@ -255,14 +250,7 @@ impl Session<'_> {
         // On a real cell the arm goes home before each episode (the stand-in's reset does that
         // there); the operator can hold it with the emergency stop like any motion.
         let real_cell = self.stand_in.scene().is_none() && self.cell_known(now);
-        if real_cell
-            && self.episode.is_none()
-            && !self.homed
-            && self.homing.is_none()
-            && self.teleop.mode == Mode::Idle
-        {
-            self.homing = Some(Homing::start(home, now));
-            self.teleop.gripper = 0.0;
+        if real_cell && self.episode.is_none() && self.operator.home_before_next(home, now) {
             self.status = format!(
                 "returning to home (calib/home.toml) at {} rad/s, the gripper open; e stops it",
                 home.speed_rad_s
@@ -280,7 +268,7 @@ impl Session<'_> {
             match &self.episode {
                 None if in_a_fresh_scene
                     && self.stand_in.latest().is_some()
-                    && self.teleop.mode == Mode::Idle =>
+                    && self.operator.keys.mode == Mode::Idle =>
                 {
                     keys.push(Key::Start)
                 }
@@ -295,38 +283,34 @@ impl Session<'_> {
             }
         }
         // A new episode waits for the cell: a stand-in's scene heard (and reset, after the first).
-        let can_start =
-            self.cell_known(now) && self.pending_reset.is_none() && self.homing.is_none();
-        if !can_start && self.teleop.mode == Mode::Idle && keys.contains(&Key::Start) {
+        let can_start = self.cell_known(now) && self.pending_reset.is_none();
+        if !can_start && self.operator.keys.mode == Mode::Idle && keys.contains(&Key::Start) {
             keys.retain(|k| *k != Key::Start);
-            self.status = match self.homing {
-                Some(_) => "not yet: the arm is returning home".to_owned(),
-                None => format!("not yet: {}", self.cell_line(now).trim_start_matches("cell: ")),
-            };
+            self.status = format!("not yet: {}", self.cell_line(now).trim_start_matches("cell: "));
         }
         let mut directive = Directive::Continue;
         for key in keys {
-            let was_stopped = self.teleop.mode == Mode::Stopped;
-            let Some(event) = self.teleop.press(key, now) else { continue };
-            match event {
-                EpisodeEvent::EmergencyStop => {
+            let Some(press) = self.operator.press(key, now) else { continue };
+            match press {
+                Press::EmergencyStop => {
                     self.status = "EMERGENCY STOP: every command is zero; space resumes".into();
                     directive = Directive::EmergencyStop;
                 }
-                EpisodeEvent::Started => {
-                    if was_stopped {
+                Press::NotYet(why) => self.status = format!("not yet: {why}"),
+                Press::ResumedHoming => {
+                    self.status = "resumed: returning to home".into();
+                    directive = Directive::Resume;
+                }
+                Press::Started { resumed } => {
+                    if resumed {
                         self.status = "resumed after the emergency stop".into();
                         directive = Directive::Resume;
                     }
-                    if self.homing.is_some() {
-                        // Space released the stop; the way home goes on, no episode yet.
-                        self.teleop.mode = Mode::Idle;
-                        self.status = "resumed: returning to home".into();
-                    } else if self.episode.is_none() {
+                    if self.episode.is_none() {
                         self.start_episode(now)?;
                     }
                 }
-                EpisodeEvent::Finished { success } => {
+                Press::Finished { success } => {
                     if self.episode.is_some() {
                         self.finish_episode(Some(success))?;
                         self.saved += 1;
@@ -336,7 +320,7 @@ impl Session<'_> {
                         self.reset_stand_in(now, true)?;
                     }
                 }
-                EpisodeEvent::Discarded => {
+                Press::Discarded => {
                     if let Some(e) = self.episode.take() {
                         self.set_tap(None);
                         let _ = e.recorder.finish(&e.meta);
@@ -347,7 +331,7 @@ impl Session<'_> {
                         self.reset_stand_in(now, false)?;
                     }
                 }
-                EpisodeEvent::Quit => return Ok(Directive::Quit),
+                Press::Quit => return Ok(Directive::Quit),
             }
             if directive == Directive::EmergencyStop {
                 // Nothing after the stop in the same tick counts.
@@ -368,8 +352,8 @@ impl<L: Link> Hooks<Homeward<Keys>, L> for Session<'_> {
         _link: &mut L,
     ) -> anyhow::Result<Directive> {
         let directive = self.keys(now, actor.motion())?;
-        let mut action = self.teleop.action(now, self.period.as_secs_f64());
-        if let (true, Mode::Recording) = (self.scripted, self.teleop.mode) {
+        let mut action = self.operator.keys.action(now, self.period.as_secs_f64());
+        if let (true, Mode::Recording) = (self.scripted, self.operator.keys.mode) {
             // Each expert action is used once; without a new one, hold still.
             let fresh =
                 self.stand_in.latest().filter(|(seq, _)| Some(*seq) != self.last_expert_seq);
@@ -378,27 +362,24 @@ impl<L: Link> Hooks<Homeward<Keys>, L> for Session<'_> {
             }) {
                 Some((seq, a)) => {
                     self.last_expert_seq = Some(seq);
-                    self.teleop.gripper = a.gripper;
+                    self.operator.keys.gripper = a.gripper;
                     a
                 }
-                None => Action::hold(self.teleop.gripper),
+                None => Action::hold(self.operator.keys.gripper),
             };
         }
         actor.inner.0 = Some(action);
-        actor.homing = self.homing.is_some();
+        actor.homing = self.operator.homing();
         Ok(directive)
     }
 
     fn after_step(&mut self, tick: &Tick<'_>) -> anyhow::Result<()> {
         self.check_recorder()?;
-        if let Some(h) = &mut self.homing {
-            let progress =
-                h.watch(tick.now, tick.output.joints.as_ref(), tick.output.hold.is_none())?;
+        let (joints, moved) = (tick.output.joints.as_ref(), tick.output.hold.is_none());
+        if let Some(progress) = self.operator.watch_homing(tick.now, joints, moved)? {
             self.status = progress.to_string();
             if let Progress::Arrived { .. } = progress {
                 self.status += "; space starts the next episode";
-                self.homing = None;
-                self.homed = true;
                 tracing::info!("{}", self.status);
                 self.tell_view(&self.status);
             }
@@ -407,7 +388,7 @@ impl<L: Link> Hooks<Homeward<Keys>, L> for Session<'_> {
         if let Some(e) = &self.episode {
             let cmd = &tick.output.command;
             let p = self.period.as_secs_f64();
-            let g = cmd.gripper.unwrap_or(self.teleop.gripper);
+            let g = cmd.gripper.unwrap_or(self.operator.keys.gripper);
             let h = &e.recorder;
             let stamp_ns = tick.stamp_ns;
             // Logged on the monotonic recording clock the ROS thread logs frames on; the
@@ -470,7 +451,7 @@ impl<L: Link> Hooks<Homeward<Keys>, L> for Session<'_> {
             draw(
                 &mut std::io::stdout(),
                 self.args,
-                &self.teleop,
+                &self.operator.keys,
                 self.saved,
                 elapsed,
                 rate,
@@ -526,7 +507,11 @@ pub fn run(args: &TeleopArgs) -> anyhow::Result<()> {
     let mut session = Session {
         args,
         setup: &setup,
-        teleop: Teleop::new(t.linear_m_s, t.angular_rad_s, Duration::from_millis(t.key_hold_ms)),
+        operator: OperatorSession::new(Teleop::new(
+            t.linear_m_s,
+            t.angular_rad_s,
+            Duration::from_millis(t.key_hold_ms),
+        )),
         t,
         image_format,
         calibration_sha256,
@@ -538,8 +523,6 @@ pub fn run(args: &TeleopArgs) -> anyhow::Result<()> {
         fresh_since: None,
         recorded_scene: None,
         pending_reset: None,
-        homing: None,
-        homed: false,
         saved: 0,
         episode: None,
         tap: std::sync::Arc::clone(&link.record_tap),

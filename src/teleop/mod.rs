@@ -1,13 +1,17 @@
 //! Keyboard teleoperation, as logic only: the key map, which motion keys are held (terminals
 //! send repeats, not releases, so a key counts as held until `hold` after its last repeat), the
-//! speed setting, the gripper, and the episode state machine. The terminal and DDS live in
-//! `mcr teleop` (src/cmd/teleop.rs); everything here takes time as an argument.
+//! speed setting, the gripper, the episode state machine, and the operator's session around it
+//! (`session`: the return home and the stop, shared with operator-run trials). The terminal and
+//! DDS live in `mcr teleop` and `mcr eval --robot`; everything here takes time as an argument.
 
 use std::time::{Duration, Instant};
 
 use nalgebra::Vector3;
 
 use crate::spaces::Action;
+
+mod session;
+pub use session::{OperatorSession, Press};
 
 /// What a key does.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
