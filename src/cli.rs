@@ -757,13 +757,13 @@ pub struct StartSpread {
 impl StartSpread {
     /// The start of the episode drawn from `seed` at this spread.
     pub fn at(self, seed: u64) -> anyhow::Result<mcr::sim::Start> {
-        mcr::sim::Start::with_spread(seed, self.spread).map_err(anyhow::Error::msg)
+        Ok(mcr::sim::Start::with_spread(seed, self.spread)?)
     }
 }
 
 fn parse_spread(s: &str) -> Result<f64, String> {
     let v: f64 = s.parse().map_err(|e| format!("{s:?} is not a number: {e}"))?;
-    mcr::sim::Start::with_spread(0, v).map(|start| start.spread())
+    mcr::sim::Start::with_spread(0, v).map(|start| start.spread()).map_err(|e| e.to_string())
 }
 
 #[cfg(test)]

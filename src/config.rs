@@ -217,6 +217,21 @@ pub struct RobotConfig {
 #[serde(deny_unknown_fields)]
 pub struct EncoderSection {
     pub remote: RemoteEncoder,
+    /// How `mcr serve` takes the camera: `raw` (sensor_msgs/Image on camera.image_topic), or
+    /// `compressed` (JPEG sensor_msgs/CompressedImage on `<camera.image_topic>/compressed`, as
+    /// image_transport's compressed plugin publishes it: about a twentieth of the bytes on the
+    /// LAN, decoded on the encoder host).
+    #[serde(default)]
+    pub image_transport: ImageTransport,
+}
+
+/// A camera stream as image_transport names its forms.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ImageTransport {
+    #[default]
+    Raw,
+    Compressed,
 }
 
 /// The features an encoder host publishes for this PC.
@@ -514,7 +529,7 @@ impl RobotConfig {
         }
         topic("gripper.command_topic", &self.gripper.command_topic)?;
         topic("output.topic", &self.output.topic)?;
-        if let Some(EncoderSection { remote }) = &self.encoder {
+        if let Some(EncoderSection { remote, .. }) = &self.encoder {
             topic("encoder.remote.topic", &remote.topic)?;
             if remote.topic == self.camera.image_topic {
                 return Err((

@@ -7,7 +7,7 @@ use std::time::Duration;
 
 use anyhow::Context;
 
-use mcr::config::RobotSetup;
+use mcr::config::{ImageTransport, RobotSetup};
 use mcr::fault::Fault;
 use mcr::policy::{self, Policy};
 use mcr::ros::features::{EncoderNode, EncoderNodeSpec};
@@ -18,9 +18,10 @@ use crate::cli::ServeArgs;
 pub fn run(args: &ServeArgs) -> anyhow::Result<()> {
     let setup = RobotSetup::load(&args.config)?;
     let c = &setup.config;
-    let remote = c.encoder.as_ref().map(|e| &e.remote).with_context(|| {
+    let encoder = c.encoder.as_ref().with_context(|| {
         format!("{}: mcr serve publishes features where [encoder] remote.topic says, and the config has no [encoder] section", args.config.display())
     })?;
+    let remote = &encoder.remote;
     let fault = Fault::from_env().map_err(anyhow::Error::msg)?;
     if let Some(f) = fault {
         tracing::warn!(
@@ -47,17 +48,21 @@ pub fn run(args: &ServeArgs) -> anyhow::Result<()> {
         domain_id: setup.domain_id()?,
         node_name: format!("{}_encoder", c.ros.node_name),
         image_topic: c.camera.image_topic.clone(),
+        transport: encoder.image_transport,
         image_qos: c.camera.qos,
         image_limits: ImageLimits::for_camera(&c.camera),
         features_topic: remote.topic.clone(),
     })?;
+    let camera = match encoder.image_transport {
+        ImageTransport::Raw => c.camera.image_topic.clone(),
+        ImageTransport::Compressed => format!("{}/compressed (JPEG)", c.camera.image_topic),
+    };
     tracing::info!(
-        "serving features of {} (encoder {} on {:?}, {:?}) from {} to {}",
+        "serving features of {} (encoder {} on {:?}, {:?}) from {camera} to {}",
         args.policy.display(),
         policy.encoder().source(),
         compute.device,
         policy.encoder().precision(),
-        c.camera.image_topic,
         remote.topic
     );
     let stop = Arc::new(AtomicBool::new(false));

@@ -17,9 +17,10 @@ use std::time::{Duration, Instant};
 use crossbeam_channel::{Receiver, Sender};
 
 use super::{
-    advertise, new_node, subscribe, subscription_qos, ImageLimits, Latest, RosError, StampGuard,
+    advertise, new_node, subscribe, subscription_qos, ImageLimits, ImageRefusal, Latest, RosError,
+    StampGuard,
 };
-use crate::config::QosChoice;
+use crate::config::{ImageTransport, QosChoice};
 use crate::msg::{self, Header, Time};
 use crate::spaces::{ImageFrame, RemoteFeatures};
 use crate::stats::LogLimiter;
@@ -107,7 +108,10 @@ pub fn admit(m: msg::Image, dim: usize) -> Result<StampedFrame, String> {
 pub struct EncoderNodeSpec {
     pub domain_id: u16,
     pub node_name: String,
+    /// The camera's topic; with `transport` compressed, its JPEG form on `<image_topic>/compressed`
+    /// is subscribed instead.
     pub image_topic: String,
+    pub transport: ImageTransport,
     pub image_qos: QosChoice,
     pub image_limits: ImageLimits,
     pub features_topic: String,
@@ -140,11 +144,17 @@ impl EncoderNode {
             .spawn(move || {
                 let made = (|| {
                     let (context, mut node) = new_node(spec.domain_id, &spec.node_name)?;
-                    let images = subscribe::<msg::Image>(
-                        &mut node,
-                        &spec.image_topic,
-                        subscription_qos(spec.image_qos),
-                    )?;
+                    let qos = subscription_qos(spec.image_qos);
+                    let images = match spec.transport {
+                        ImageTransport::Raw => {
+                            CameraIn::Raw(subscribe(&mut node, &spec.image_topic, qos)?)
+                        }
+                        ImageTransport::Compressed => CameraIn::Jpeg(subscribe(
+                            &mut node,
+                            &format!("{}/compressed", spec.image_topic),
+                            qos,
+                        )?),
+                    };
                     // Best effort, keep last 1: a late features message is worth nothing to the
                     // robot, and a reliable writer would retransmit it after newer ones exist.
                     let features = advertise::<msg::Image>(
@@ -197,8 +207,35 @@ impl Drop for EncoderNode {
     }
 }
 
+/// The camera as the encoder host takes it.
+enum CameraIn {
+    Raw(ros2_client::Subscription<msg::Image>),
+    Jpeg(ros2_client::Subscription<msg::CompressedImage>),
+}
+
+impl CameraIn {
+    /// The next queued image (None when none is): its stamp and frame id, and the frame or why
+    /// it was refused.
+    #[allow(clippy::type_complexity)]
+    fn take(
+        &self,
+        limits: &ImageLimits,
+    ) -> Result<Option<(i64, String, Result<ImageFrame, ImageRefusal>)>, ros2_client::ReadError>
+    {
+        Ok(match self {
+            CameraIn::Raw(s) => s.take()?.map(|(m, _)| {
+                let (stamp, frame_id) = (m.header.stamp.as_nanos(), m.header.frame_id.clone());
+                (stamp, frame_id, limits.admit(m))
+            }),
+            CameraIn::Jpeg(s) => s.take()?.map(|(m, _)| {
+                (m.header.stamp.as_nanos(), m.header.frame_id.clone(), limits.admit_jpeg(&m))
+            }),
+        })
+    }
+}
+
 fn serve_io(
-    images: &ros2_client::Subscription<msg::Image>,
+    images: &CameraIn,
     features: &ros2_client::Publisher<msg::Image>,
     limits: &ImageLimits,
     slot: &Latest<SourceFrame>,
@@ -210,11 +247,10 @@ fn serve_io(
     let mut order = StampGuard::new(limits.clock_tolerance);
     while !stop.load(Ordering::SeqCst) {
         loop {
-            match images.take() {
-                Ok(Some((m, _))) => {
+            match images.take(limits) {
+                Ok(Some((stamp, frame_id, frame))) => {
                     let now = Instant::now();
-                    let (stamp, frame_id) = (m.header.stamp.as_nanos(), m.header.frame_id.clone());
-                    let admitted = limits.admit(m).and_then(|frame| {
+                    let admitted = frame.map_err(|r| r.to_string()).and_then(|frame| {
                         order.accept(stamp, wall_ns()).map(|_| frame).map_err(|r| r.to_string())
                     });
                     match admitted {

@@ -176,22 +176,17 @@ impl ImageLimits {
     }
 
     /// The frame's size against the bounds, from the header fields alone.
-    pub fn check(&self, width: u32, height: u32) -> Result<(), String> {
+    pub fn check(&self, width: u32, height: u32) -> Result<(), ImageRefusal> {
         if width == 0 || height == 0 {
-            return Err(format!("{width}x{height} frame is empty"));
+            return Err(ImageRefusal::Empty { width, height });
         }
         if width > self.max_width || height > self.max_height {
-            return Err(format!(
-                "{width}x{height} frame is larger than camera.max_width x max_height {}x{}",
-                self.max_width, self.max_height
-            ));
+            let (max_width, max_height) = (self.max_width, self.max_height);
+            return Err(ImageRefusal::TooLarge { width, height, max_width, max_height });
         }
         let aspect = f64::from(width.max(height)) / f64::from(width.min(height));
         if aspect > self.max_aspect {
-            return Err(format!(
-                "{width}x{height} frame has aspect {aspect:.1}, above camera.max_aspect {}",
-                self.max_aspect
-            ));
+            return Err(ImageRefusal::Aspect { width, height, aspect, max: self.max_aspect });
         }
         Ok(())
     }
@@ -199,13 +194,58 @@ impl ImageLimits {
     /// A received image as a frame the control loop may take: within the bounds (checked from
     /// the header, so nothing downstream allocates for a frame outside them), and with an
     /// encoding, step and data that agree.
-    pub fn admit(&self, m: msg::Image) -> Result<ImageFrame, String> {
+    pub fn admit(&self, m: msg::Image) -> Result<ImageFrame, ImageRefusal> {
         self.check(m.width, m.height)?;
         let msg::Image { height, width, encoding, step, data, .. } = m;
         let frame = ImageFrame { width, height, encoding, step, data };
-        preprocess::check_frame(&frame).map_err(|e| e.to_string())?;
+        preprocess::check_frame(&frame)?;
         Ok(frame)
     }
+
+    /// A received JPEG (image_transport's `compressed` form) as an rgb8 frame: its size read
+    /// from the JPEG's own header and checked before anything is decoded, so a frame outside the
+    /// bounds (or a damaged header claiming any size) allocates nothing.
+    pub fn admit_jpeg(&self, m: &msg::CompressedImage) -> Result<ImageFrame, ImageRefusal> {
+        // "jpeg", or "<encoding>; jpeg compressed <encoding>" as compressed_image_transport
+        // writes it.
+        if !m.format.split([';', ' ']).any(|w| w.eq_ignore_ascii_case("jpeg")) {
+            return Err(ImageRefusal::Compressed(format!(
+                "format {:?} is not JPEG (set the camera's compressed transport to jpeg)",
+                m.format
+            )));
+        }
+        let undecodable =
+            |e: image::ImageError| ImageRefusal::Compressed(format!("undecodable JPEG: {e}"));
+        let reader = || {
+            image::ImageReader::with_format(std::io::Cursor::new(&m.data), image::ImageFormat::Jpeg)
+        };
+        let (width, height) = reader().into_dimensions().map_err(undecodable)?;
+        self.check(width, height)?;
+        let mut limits = image::Limits::default();
+        limits.max_image_width = Some(self.max_width);
+        limits.max_image_height = Some(self.max_height);
+        let mut decoder = reader();
+        decoder.limits(limits);
+        let rgb = decoder.decode().map_err(undecodable)?.to_rgb8();
+        Ok(ImageFrame::rgb8(rgb.width(), rgb.height(), rgb.into_raw()))
+    }
+}
+
+/// Why a camera image was not taken.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ImageRefusal {
+    #[error("{width}x{height} frame is empty")]
+    Empty { width: u32, height: u32 },
+    #[error("{width}x{height} frame is larger than camera.max_width x max_height {max_width}x{max_height}")]
+    TooLarge { width: u32, height: u32, max_width: u32, max_height: u32 },
+    #[error("{width}x{height} frame has aspect {aspect:.1}, above camera.max_aspect {max}")]
+    Aspect { width: u32, height: u32, aspect: f64, max: f64 },
+    /// Its encoding, step and data disagree, or the encoding is not one the encoder takes.
+    #[error(transparent)]
+    Frame(#[from] preprocess::FrameError),
+    /// A compressed image that is not a JPEG, or does not decode.
+    #[error("compressed image: {0}")]
+    Compressed(String),
 }
 
 /// The topics of the policy node.
@@ -925,6 +965,50 @@ mod tests {
     }
 
     #[test]
+    fn a_jpeg_is_decoded_to_rgb8_and_refused_by_its_header_or_its_format_before_decoding() {
+        let limits = ImageLimits {
+            max_width: 320,
+            max_height: 240,
+            max_aspect: 4.0,
+            clock_tolerance: Duration::ZERO,
+        };
+        let jpeg = |w: u32, h: u32| {
+            let img = image::RgbImage::from_fn(w, h, |x, y| {
+                image::Rgb([(x * 4) as u8, (y * 4) as u8, 90])
+            });
+            let mut bytes = Vec::new();
+            image::codecs::jpeg::JpegEncoder::new_with_quality(&mut bytes, 95)
+                .encode_image(&img)
+                .expect("encode");
+            msg::CompressedImage {
+                format: "rgb8; jpeg compressed bgr8".into(),
+                data: bytes,
+                ..Default::default()
+            }
+        };
+        let frame = limits.admit_jpeg(&jpeg(64, 48)).expect("a small JPEG");
+        assert_eq!(
+            (frame.width, frame.height, frame.encoding.as_str(), frame.step),
+            (64, 48, "rgb8", 192)
+        );
+        // Its pixels, within JPEG's loss: red rises along x.
+        let red = |x: usize| i32::from(frame.data[(10 * 64 + x) * 3]);
+        assert!((red(40) - 160).abs() < 12 && (red(5) - 20).abs() < 12, "{} {}", red(5), red(40));
+        let too_big = limits.admit_jpeg(&jpeg(640, 480)).expect_err("larger than the bounds");
+        assert!(
+            matches!(too_big, ImageRefusal::TooLarge { width: 640, height: 480, .. }),
+            "{too_big:?}"
+        );
+        let png = msg::CompressedImage { format: "png".into(), ..jpeg(64, 48) };
+        assert!(
+            matches!(limits.admit_jpeg(&png), Err(ImageRefusal::Compressed(why)) if why.contains("not JPEG"))
+        );
+        let truncated = jpeg(64, 48);
+        let truncated = msg::CompressedImage { data: truncated.data[..20].to_vec(), ..truncated };
+        assert!(matches!(limits.admit_jpeg(&truncated), Err(ImageRefusal::Compressed(_))));
+    }
+
+    #[test]
     fn frames_outside_the_bounds_are_refused_by_their_header() {
         let limits = ImageLimits {
             max_width: 1920,
@@ -934,11 +1018,15 @@ mod tests {
         };
         assert!(limits.check(640, 480).is_ok());
         let e = limits.check(1, 1_000_000).expect_err("1 x 1,000,000");
+        assert!(matches!(e, ImageRefusal::TooLarge { .. }), "{e:?}");
+        let e = e.to_string();
         assert!(e.contains("1x1000000") && e.contains("max_height"), "{e}");
         let e = limits.check(1000, 10).expect_err("thin");
-        assert!(e.contains("aspect 100.0"), "{e}");
-        assert!(limits.check(0, 480).expect_err("empty").contains("empty"));
-        assert!(limits.check(4000, 3000).is_err());
+        assert!(matches!(e, ImageRefusal::Aspect { .. }) && e.to_string().contains("aspect 100.0"));
+        let e = limits.check(0, 480).expect_err("empty");
+        assert_eq!(e, ImageRefusal::Empty { width: 0, height: 480 });
+        assert!(e.to_string().contains("empty"));
+        assert!(matches!(limits.check(4000, 3000), Err(ImageRefusal::TooLarge { .. })));
     }
 
     #[test]

@@ -22,7 +22,7 @@ use nalgebra::{Isometry3, Matrix3, Translation3, UnitQuaternion, Vector3, Vector
 use crate::config::{CameraCalibration, Home};
 use crate::robot::kinematics;
 use crate::spaces::{Action, ImageFrame, Proprio, JOINT_NAMES};
-pub use task::{Start, Task, TaskKind};
+pub use task::{SpreadError, Start, Task, TaskKind};
 
 #[derive(Debug, thiserror::Error)]
 pub enum SimError {

@@ -184,7 +184,10 @@ fn start_spread_shrinks_every_placement_towards_the_centre_and_replays() {
         "the full ranges should move the bag by centimetres: {offsets:?}"
     );
     for bad in [0.0, -0.5, 1.5, f64::NAN] {
-        assert!(Start::with_spread(0, bad).expect_err("out of range").contains("spread"));
+        assert!(Start::with_spread(0, bad)
+            .expect_err("out of range")
+            .to_string()
+            .contains("spread"));
     }
     // A demo at a narrow spread records it, and replays from it exactly.
     let dir = tempfile::tempdir().expect("tempdir");

@@ -249,3 +249,85 @@ fn a_split_deployment_holds_on_every_encoder_host_and_link_fault_and_recovers() 
     let last = cmds.last().expect("commands");
     assert!(!moving(last), "the last command {last} is not the final zero");
 }
+
+/// With `image_transport = "compressed"` the encoder host takes the camera's JPEG form
+/// (`<image_topic>/compressed`, as image_transport publishes it; here the rclpy peer's PIL JPEG):
+/// the features it publishes are the encoder's on that JPEG decoded (not on the raw frame, which
+/// the peer publishes too), and the robot PC moves on them.
+#[test]
+fn a_split_deployment_on_the_camera_s_jpeg_stream_serves_the_jpeg_s_features() {
+    if !in_private_netns(
+        "split::a_split_deployment_on_the_camera_s_jpeg_stream_serves_the_jpeg_s_features",
+    ) {
+        return;
+    }
+    let dir = tempfile::tempdir().expect("tempdir");
+    let (robot_config, bundle) = setup(dir.path(), 43);
+    let config = dir.path().join("split.toml");
+    let text = std::fs::read_to_string(&robot_config).expect("config");
+    std::fs::write(
+        &config,
+        format!("{text}\n[encoder]\nremote = {{ topic = \"{FEATURES}\" }}\nimage_transport = \"compressed\"\n"),
+    )
+    .expect("split config");
+    let gpu = GpuHost::start();
+    let serve_log = dir.path().join("serve.log");
+    let mut serve = gpu.serve(&config, &bundle, None, &serve_log);
+    let log = dir.path().join("run.log");
+    let mut node = start_node(&config, &bundle, &log, "mcr=info", &[]);
+    let (out, jpeg) = (dir.path().join("peer.json"), dir.path().join("frame.jpg"));
+    let peer_args = ["--jpeg", jpeg.to_str().expect("utf-8 path"), "--features-topic", FEATURES];
+    let (mut peer, t0) = start_peer(43, 30.0, &out, &peer_args);
+    std::thread::sleep(Duration::from_secs_f64((6.5 - t0.elapsed().as_secs_f64()).max(0.0)));
+    kill(&mut node, "-TERM");
+    kill(&mut serve, "-TERM");
+    kill(&mut peer, "-TERM");
+    let (stderr, served) = (
+        std::fs::read_to_string(&log).unwrap_or_default(),
+        std::fs::read_to_string(&serve_log).unwrap_or_default(),
+    );
+    assert!(served.contains("/compressed (JPEG)"), "serve did not take the JPEG stream:\n{served}");
+    let got: Value =
+        serde_json::from_str(&std::fs::read_to_string(&out).expect("peer output")).expect("json");
+
+    // The features on the wire against the encoder's own on the decoded JPEG and on the raw frame.
+    let bytes = std::fs::read(&jpeg).expect("the peer's JPEG");
+    let rgb = image::load_from_memory_with_format(&bytes, image::ImageFormat::Jpeg)
+        .expect("decodes")
+        .to_rgb8();
+    let decoded = mcr::spaces::ImageFrame::rgb8(rgb.width(), rgb.height(), rgb.into_raw());
+    let mut policy =
+        mcr::policy::Policy::load(&bundle, mcr::policy::Compute::cpu()).expect("bundle");
+    let on_jpeg = policy.remote_features(&decoded).expect("features").values;
+    let on_raw = policy.remote_features(&super::ros::peer_frame()).expect("features").values;
+    let wire = got["features"].as_array().expect("features heard");
+    assert!(!wire.is_empty(), "the peer heard no features:\n{served}");
+    let first: Vec<f64> = wire[0]["data"]
+        .as_array()
+        .expect("data")
+        .iter()
+        .map(|v| v.as_f64().expect("float"))
+        .collect();
+    let off = |want: &[f32]| {
+        assert_eq!(first.len(), want.len(), "feature length");
+        first.iter().zip(want).map(|(a, b)| (a - f64::from(*b)).abs()).fold(0.0f64, f64::max)
+    };
+    let scale = on_jpeg.iter().fold(0.0f32, |m, v| m.max(v.abs())) as f64;
+    let (from_jpeg, from_raw) = (off(&on_jpeg), off(&on_raw));
+    println!(
+        "{} KB JPEG frames (raw 900 KB); features off by {from_jpeg:.2e} from the JPEG's, {from_raw:.2e} from the raw frame's (largest {scale:.2})",
+        bytes.len() / 1000
+    );
+    assert!(
+        from_jpeg <= 1e-4 * scale,
+        "the served features are not the JPEG's: off by {from_jpeg}"
+    );
+    assert!(
+        from_raw > 100.0 * from_jpeg.max(1e-7 * scale),
+        "JPEG and raw features too close to tell apart"
+    );
+
+    let cmds = got["commands"].as_array().expect("commands");
+    let normal = within(cmds, 2.0, 6.0).filter(|c| moving(c)).count();
+    assert!(normal >= 10, "only {normal} moving commands in 2-6 s:\n{served}\n{stderr}");
+}

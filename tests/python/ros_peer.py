@@ -25,7 +25,7 @@ import numpy as np
 import rclpy
 from rclpy.qos import QoSProfile, ReliabilityPolicy, HistoryPolicy
 from geometry_msgs.msg import PoseStamped, TwistStamped
-from sensor_msgs.msg import Image, JointState
+from sensor_msgs.msg import CompressedImage, Image, JointState
 from std_msgs.msg import Float64MultiArray
 
 JOINTS = ["shoulder_pan_joint", "shoulder_lift_joint", "elbow_joint", "wrist_1_joint", "wrist_2_joint", "wrist_3_joint"]
@@ -56,6 +56,12 @@ def main():
     ap.add_argument("--frozen-joints", type=float, nargs=2, default=[-1, -1])
     ap.add_argument("--gripper-state-topic", default=None)
     ap.add_argument("--no-gripper", type=float, nargs=2, default=[-1, -1])
+    # Also publish each frame as image_transport's compressed_image_transport does (JPEG on
+    # <image-topic>/compressed), and write the JPEG's bytes to this file.
+    ap.add_argument("--jpeg", default=None)
+    # Keep the first few messages on this topic (sensor_msgs/Image 32FC1: an encoder host's
+    # features), as floats.
+    ap.add_argument("--features-topic", default=None)
     args = ap.parse_args()
 
     img = frame()
@@ -80,6 +86,16 @@ def main():
 
     node.create_subscription(TwistStamped, args.cmd_topic, on_twist, reliable)
     node.create_subscription(Float64MultiArray, args.gripper_topic, on_gripper, reliable)
+    if args.features_topic:
+        received["features"] = []
+
+        def on_features(m):
+            if len(received["features"]) < 5:
+                received["features"].append({"frame_id": m.header.frame_id,
+                                             "data": np.frombuffer(bytes(m.data), dtype="<f4").tolist()})
+
+        best_effort = QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT, history=HistoryPolicy.KEEP_LAST)
+        node.create_subscription(Image, args.features_topic, on_features, best_effort)
 
     good = Image(height=480, width=640, encoding="rgb8", step=640 * 3, data=img.tobytes())
     good.header.frame_id = "camera_color_optical_frame"
@@ -87,6 +103,19 @@ def main():
     within = lambda t, w: w[0] <= t < w[1]
     frozen = {}
     future_sent = [False]
+
+    if args.jpeg:
+        import io
+
+        from PIL import Image as Pil
+
+        buf = io.BytesIO()
+        Pil.fromarray(img).save(buf, format="JPEG", quality=90)
+        with open(args.jpeg, "wb") as f:
+            f.write(buf.getvalue())
+        jpeg = CompressedImage(format="rgb8; jpeg compressed bgr8", data=buf.getvalue())
+        jpeg.header.frame_id = good.header.frame_id
+        jpeg_pub = node.create_publisher(CompressedImage, args.image_topic + "/compressed", reliable)
 
     def publish_image():
         t = time.monotonic() - t0
@@ -100,6 +129,9 @@ def main():
             future_sent[0] = True
             m.header.stamp.sec += 3600
         image_pub.publish(m)
+        if args.jpeg:
+            jpeg.header.stamp = m.header.stamp
+            jpeg_pub.publish(jpeg)
 
     joint_calls = [0]
 

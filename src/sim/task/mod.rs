@@ -139,6 +139,11 @@ impl Task {
     }
 }
 
+/// A start spread outside (0, 1].
+#[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
+#[error("start spread is {0}, expected 0 < spread ≤ 1 (1: the task's full start ranges)")]
+pub struct SpreadError(pub f64);
+
 /// Where an episode starts: the seed its object placement is drawn from, and how much of each
 /// task's start ranges those draws span.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -155,11 +160,11 @@ impl Start {
 
     /// Ranges shrunk to `spread` of their width around their centres, as when an operator
     /// resets the scene near a mark (1: the full ranges).
-    pub fn with_spread(seed: u64, spread: f64) -> Result<Start, String> {
+    pub fn with_spread(seed: u64, spread: f64) -> Result<Start, SpreadError> {
         if spread.is_finite() && spread > 0.0 && spread <= 1.0 {
             Ok(Start { seed, spread })
         } else {
-            Err(format!("start spread is {spread}, expected 0 < spread ≤ 1 (1: the task's full start ranges)"))
+            Err(SpreadError(spread))
         }
     }
 
