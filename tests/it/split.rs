@@ -142,6 +142,16 @@ fn bundle_with_other_encoder(dir: &Path, bundle: &Path) -> (PathBuf, String) {
     (out, sha)
 }
 
+/// The robot's config beside it as split.toml, with features from [`FEATURES`] and `more` of
+/// the `[encoder]` section.
+fn split_config(robot_config: &Path, more: &str) -> PathBuf {
+    let config = robot_config.with_file_name("split.toml");
+    let text = std::fs::read_to_string(robot_config).expect("config");
+    let encoder = format!("[encoder]\nremote = {{ topic = \"{FEATURES}\" }}\n{more}");
+    std::fs::write(&config, format!("{text}\n{encoder}")).expect("split config");
+    config
+}
+
 #[test]
 fn a_split_deployment_holds_on_every_encoder_host_and_link_fault_and_recovers() {
     if !in_private_netns(
@@ -152,10 +162,7 @@ fn a_split_deployment_holds_on_every_encoder_host_and_link_fault_and_recovers() 
     let dir = tempfile::tempdir().expect("tempdir");
     let (robot_config, bundle) = setup(dir.path(), 43);
     let expected = expected_command(&robot_config, &bundle);
-    let config = dir.path().join("split.toml");
-    let text = std::fs::read_to_string(&robot_config).expect("config");
-    std::fs::write(&config, format!("{text}\n[encoder]\nremote = {{ topic = \"{FEATURES}\" }}\n"))
-        .expect("split config");
+    let config = split_config(&robot_config, "");
     let ours = mcr::policy::Manifest::read(&bundle).expect("manifest").encoder.sha256;
     let (other_bundle, other_sha) = bundle_with_other_encoder(dir.path(), &bundle);
 
@@ -263,13 +270,7 @@ fn a_split_deployment_on_the_camera_s_jpeg_stream_serves_the_jpeg_s_features() {
     }
     let dir = tempfile::tempdir().expect("tempdir");
     let (robot_config, bundle) = setup(dir.path(), 43);
-    let config = dir.path().join("split.toml");
-    let text = std::fs::read_to_string(&robot_config).expect("config");
-    std::fs::write(
-        &config,
-        format!("{text}\n[encoder]\nremote = {{ topic = \"{FEATURES}\" }}\nimage_transport = \"compressed\"\n"),
-    )
-    .expect("split config");
+    let config = split_config(&robot_config, "image_transport = \"compressed\"\n");
     let gpu = GpuHost::start();
     let serve_log = dir.path().join("serve.log");
     let mut serve = gpu.serve(&config, &bundle, None, &serve_log);
