@@ -48,47 +48,50 @@ pub fn to_message(stamp_ns: i64, camera_frame: &str, f: &RemoteFeatures) -> msg:
     }
 }
 
+/// Why a features message was not taken.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum FeaturesRefusal {
+    #[error("a features message is {ENCODING}, one row, little-endian; got {encoding:?}, {height} rows, is_bigendian {is_bigendian} (is the topic a camera's?)")]
+    NotFeatures { encoding: String, height: u32, is_bigendian: u8 },
+    #[error("{width} features (step {step}, {bytes} bytes) arrived; the head takes {dim} ({} bytes)", 4 * dim)]
+    Length { width: u32, step: u32, bytes: usize, dim: usize },
+    /// The identity in `frame_id` does not parse: not from `mcr serve`, or a field missing.
+    #[error("frame_id {frame_id:?} {why}")]
+    Identity { frame_id: String, why: String },
+    #[error("the features hold NaN or infinite values")]
+    NotFinite,
+}
+
 /// A received features message as the control loop may take it: `dim` floats, all finite, and
 /// an identity that parses (whether it is the right encoder is the policy's check).
-pub fn admit(m: msg::Image, dim: usize) -> Result<StampedFrame, String> {
+pub fn admit(m: msg::Image, dim: usize) -> Result<StampedFrame, FeaturesRefusal> {
     if m.encoding != ENCODING || m.height != 1 || m.is_bigendian != 0 {
-        return Err(format!(
-            "a features message is {ENCODING}, one row, little-endian; got {:?}, {} rows, is_bigendian {} (is the topic a camera's?)",
-            m.encoding, m.height, m.is_bigendian
-        ));
+        let (encoding, height, is_bigendian) = (m.encoding, m.height, m.is_bigendian);
+        return Err(FeaturesRefusal::NotFeatures { encoding, height, is_bigendian });
     }
     if m.width as usize != dim || m.step != 4 * m.width || m.data.len() != 4 * dim {
-        return Err(format!(
-            "{} features (step {}, {} bytes) arrived; the head takes {dim} ({} bytes)",
-            m.width,
-            m.step,
-            m.data.len(),
-            4 * dim
-        ));
+        let (width, step, bytes) = (m.width, m.step, m.data.len());
+        return Err(FeaturesRefusal::Length { width, step, bytes, dim });
     }
+    let frame_id = &m.header.frame_id;
+    let identity = |why: String| FeaturesRefusal::Identity { frame_id: frame_id.clone(), why };
     let mut fields = std::collections::HashMap::new();
-    let mut words = m.header.frame_id.split_whitespace();
+    let mut words = frame_id.split_whitespace();
     if words.next() != Some(TAG) {
-        return Err(format!(
-            "frame_id {:?} does not start with {TAG:?}: not features from mcr serve",
-            m.header.frame_id
-        ));
+        return Err(identity(format!("does not start with {TAG:?}: not features from mcr serve")));
     }
     for w in words {
         let (k, v) =
-            w.split_once('=').ok_or_else(|| format!("frame_id word {w:?} is not key=value"))?;
+            w.split_once('=').ok_or_else(|| identity(format!("has {w:?}, not key=value")))?;
         fields.insert(k, v);
     }
     let field = |k: &str| {
-        fields
-            .get(k)
-            .map(|v| (*v).to_owned())
-            .ok_or_else(|| format!("frame_id {:?} lacks {k}=", m.header.frame_id))
+        fields.get(k).map(|v| (*v).to_owned()).ok_or_else(|| identity(format!("lacks {k}=")))
     };
     let values: Vec<f32> =
         m.data.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
     if values.iter().any(|x| !x.is_finite()) {
-        return Err("the features hold NaN or infinite values".into());
+        return Err(FeaturesRefusal::NotFinite);
     }
     let features = RemoteFeatures {
         values,
@@ -311,16 +314,21 @@ mod tests {
         let good = to_message(1, "cam", &features());
         let mut camera = good.clone();
         camera.encoding = "rgb8".into();
-        assert!(admit(camera, 3).expect_err("rgb8").contains("camera's"));
-        assert!(admit(good.clone(), 2048).expect_err("dim").contains("the head takes 2048"));
+        let e = admit(camera, 3).expect_err("rgb8");
+        assert!(
+            matches!(e, FeaturesRefusal::NotFeatures { .. }) && e.to_string().contains("camera's")
+        );
+        let e = admit(good.clone(), 2048).expect_err("dim");
+        assert!(matches!(e, FeaturesRefusal::Length { dim: 2048, .. }), "{e:?}");
+        assert!(e.to_string().contains("the head takes 2048"), "{e}");
         let mut nan = features();
         nan.values[1] = f32::NAN;
-        assert!(admit(to_message(1, "cam", &nan), 3).expect_err("nan").contains("NaN"));
+        assert!(admit(to_message(1, "cam", &nan), 3).expect_err("nan").to_string().contains("NaN"));
         let mut foreign = good.clone();
         foreign.header.frame_id = "camera_color_optical_frame".into();
-        assert!(admit(foreign, 3).expect_err("foreign").contains("mcr serve"));
+        assert!(admit(foreign, 3).expect_err("foreign").to_string().contains("mcr serve"));
         let mut partial = good;
         partial.header.frame_id = format!("{TAG} preprocess=x precision=fp32");
-        assert!(admit(partial, 3).expect_err("no encoder").contains("lacks encoder="));
+        assert!(admit(partial, 3).expect_err("no encoder").to_string().contains("lacks encoder="));
     }
 }

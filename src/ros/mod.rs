@@ -806,7 +806,8 @@ impl NodeThread {
         order: &mut StampGuard,
     ) {
         let now = Instant::now();
-        let admitted = features::admit(m, io.features_dim.unwrap_or_default()).and_then(|f| {
+        let dim = io.features_dim.unwrap_or_default();
+        let admitted = features::admit(m, dim).map_err(|r| r.to_string()).and_then(|f| {
             order.accept(f.stamp_ns, wall_ns()).map(|_| f).map_err(|r| {
                 if r == StampRefusal::Repeated {
                     io.counters.images_repeated.fetch_add(1, Ordering::Relaxed);
