@@ -26,19 +26,22 @@ pub enum Fault {
 
 pub const ENV: &str = "MCR_FAULT";
 
+/// An `MCR_FAULT` value that names no fault.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("MCR_FAULT={0:?}: expected actor-panic:STEP, actor-stall:STEP:MS, ros-thread-panic:MS, features-delay:MS or features-loss:PERCENT")]
+pub struct FaultSpecError(pub String);
+
 impl Fault {
     /// The fault `MCR_FAULT` arms, if any; a value that does not parse is an error, never ignored.
-    pub fn from_env() -> Result<Option<Fault>, String> {
+    pub fn from_env() -> Result<Option<Fault>, FaultSpecError> {
         match std::env::var(ENV) {
             Ok(v) if !v.is_empty() => Fault::parse(&v).map(Some),
             _ => Ok(None),
         }
     }
 
-    pub fn parse(text: &str) -> Result<Fault, String> {
-        let bad = || {
-            format!("{ENV}={text:?}: expected actor-panic:STEP, actor-stall:STEP:MS, ros-thread-panic:MS, features-delay:MS or features-loss:PERCENT")
-        };
+    pub fn parse(text: &str) -> Result<Fault, FaultSpecError> {
+        let bad = || FaultSpecError(text.to_owned());
         let parts: Vec<&str> = text.split(':').collect();
         let num = |s: &str| s.parse::<u64>().map_err(|_| bad());
         match parts.as_slice() {
@@ -84,7 +87,11 @@ mod tests {
         for bad in
             ["actor-panic", "actor-panic:x", "explode:1", "actor-stall:1", "features-loss:101"]
         {
-            assert!(Fault::parse(bad).expect_err(bad).contains("expected actor-panic"));
+            let e = Fault::parse(bad).expect_err(bad);
+            assert!(
+                e == FaultSpecError(bad.to_owned())
+                    && e.to_string().contains("expected actor-panic")
+            );
         }
     }
 }

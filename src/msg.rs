@@ -282,23 +282,36 @@ ros_message!(JointTrajectory, "trajectory_msgs", "JointTrajectory");
 /// CDR encapsulation header for little-endian plain CDR, as rclpy writes it.
 const CDR_LE: [u8; 4] = [0x00, 0x01, 0x00, 0x00];
 
+/// Why bytes are not (or a message could not become) a CDR message.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum CdrError {
+    #[error("encapsulation {0:02x?} is not little-endian CDR")]
+    Encapsulation(Vec<u8>),
+    #[error("shorter than the CDR header")]
+    Short,
+    #[error("undecodable CDR: {0}")]
+    Decode(String),
+    #[error("cannot encode as CDR: {0}")]
+    Encode(String),
+}
+
 /// The bytes `rclpy.serialization.serialize_message` produces (encapsulation header + CDR).
-pub fn to_cdr<T: Serialize>(msg: &T) -> Result<Vec<u8>, String> {
-    let body =
-        cdr_encoding::to_vec::<T, byteorder::LittleEndian>(msg).map_err(|e| e.to_string())?;
+pub fn to_cdr<T: Serialize>(msg: &T) -> Result<Vec<u8>, CdrError> {
+    let body = cdr_encoding::to_vec::<T, byteorder::LittleEndian>(msg)
+        .map_err(|e| CdrError::Encode(e.to_string()))?;
     Ok([CDR_LE.as_slice(), &body].concat())
 }
 
 /// Decode bytes written by rclpy (or [`to_cdr`]).
-pub fn from_cdr<T: serde::de::DeserializeOwned>(bytes: &[u8]) -> Result<T, String> {
+pub fn from_cdr<T: serde::de::DeserializeOwned>(bytes: &[u8]) -> Result<T, CdrError> {
     match bytes.get(..4) {
         Some(h) if h == CDR_LE => {}
-        Some(h) => return Err(format!("encapsulation {h:02x?} is not little-endian CDR")),
-        None => return Err("shorter than the CDR header".into()),
+        Some(h) => return Err(CdrError::Encapsulation(h.to_vec())),
+        None => return Err(CdrError::Short),
     }
     cdr_encoding::from_bytes::<T, byteorder::LittleEndian>(&bytes[4..])
         .map(|(v, _)| v)
-        .map_err(|e| e.to_string())
+        .map_err(|e| CdrError::Decode(e.to_string()))
 }
 
 #[cfg(test)]

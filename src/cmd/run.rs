@@ -27,7 +27,7 @@ pub fn build<A: mcr::control::Actor>(
 ) -> anyhow::Result<(RosLink, ControlStep<A>, OutputSettings)> {
     let c = &setup.config;
     let image = setup.image_stream(features_dim.is_some())?;
-    let fault = Fault::from_env().map_err(anyhow::Error::msg)?;
+    let fault = Fault::from_env()?;
     if let Some(f) = fault {
         tracing::warn!(
             "FAULT INJECTION ARMED ({}): {f:?}; this node is under test, never on a robot",

@@ -22,7 +22,7 @@ pub fn run(args: &ServeArgs) -> anyhow::Result<()> {
         format!("{}: mcr serve publishes features where [encoder] remote.topic says, and the config has no [encoder] section", args.config.display())
     })?;
     let remote = &encoder.remote;
-    let fault = Fault::from_env().map_err(anyhow::Error::msg)?;
+    let fault = Fault::from_env()?;
     if let Some(f) = fault {
         tracing::warn!(
             "FAULT INJECTION ARMED ({}): {f:?}; this node is under test",

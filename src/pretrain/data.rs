@@ -38,10 +38,9 @@ impl StoredFrame {
         Ok(StoredFrame { width: frame.width, height: frame.height, jpeg })
     }
 
-    pub fn decode(&self) -> Result<PackedRgb, String> {
-        let img = image::load_from_memory_with_format(&self.jpeg, image::ImageFormat::Jpeg)
-            .map_err(|e| e.to_string())?
-            .to_rgb8();
+    pub fn decode(&self) -> image::ImageResult<PackedRgb> {
+        let img =
+            image::load_from_memory_with_format(&self.jpeg, image::ImageFormat::Jpeg)?.to_rgb8();
         Ok(PackedRgb { width: img.width(), height: img.height(), rgb: img.into_raw() })
     }
 }

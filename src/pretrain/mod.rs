@@ -44,6 +44,8 @@ pub enum PretrainError {
     Weights(#[from] WeightsError),
     #[error("{path}: {why}")]
     Data { path: PathBuf, why: String },
+    #[error(transparent)]
+    Plot(#[from] crate::train::PlotError),
     #[error("{path}: {cause}")]
     Io { path: PathBuf, cause: std::io::Error },
     #[error("cannot resume from {path}: {why}")]
@@ -215,7 +217,7 @@ fn build_batch(
                 path: PathBuf::from(&e.name),
                 why: format!("step {f}: {why}"),
             };
-            let frame = e.frames[f].decode().map_err(bad)?;
+            let frame = e.frames[f].decode().map_err(|e| bad(e.to_string()))?;
             pixels.extend(pre.crop_resize(&frame, crop).map_err(|why| bad(why.to_string()))?);
             actions.extend(scale(&e.actions[f], &data.action_mean, &data.action_std));
         }
@@ -541,9 +543,8 @@ fn checkpoint(
             .collect()
     };
     let series = [smooth(&report.tcl), smooth(&report.dynamics), smooth(&report.action)];
-    crate::train::plot_curves(
+    Ok(crate::train::plot_curves(
         &dir.join(PLOT_FILE),
         &series.iter().map(Vec::as_slice).collect::<Vec<_>>(),
-    )
-    .map_err(|why| PretrainError::Data { path: dir.join(PLOT_FILE), why })
+    )?)
 }

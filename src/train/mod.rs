@@ -14,6 +14,7 @@ use tch::{nn, nn::OptimizerConfig, Device, Kind, Tensor};
 
 pub use data::{load_demos, DemoSet, EpisodeData};
 pub(crate) use plot::curves as plot_curves;
+pub use plot::PlotError;
 
 use crate::policy::bundle::{EncoderRef, Normalization};
 use crate::policy::{Encoder, Head, Manifest, Policy, PolicyError};
@@ -27,6 +28,8 @@ pub enum TrainError {
     Policy(#[from] PolicyError),
     #[error("{path}: {why}")]
     Demos { path: PathBuf, why: String },
+    #[error(transparent)]
+    Plot(#[from] PlotError),
     #[error("{path}: {cause}")]
     Io { path: PathBuf, cause: std::io::Error },
     #[error("cannot resume from {path}: {why}")]
@@ -270,8 +273,7 @@ pub fn train(
     let reloaded = Encoder::load(encoder_file, crate::policy::Compute::cpu())?;
     Policy::new(manifest, reloaded, best)?.save(out)?;
     write_json(&out.join(REPORT_FILE), &report)?;
-    plot::loss_curves(&out.join(PLOT_FILE), &report.train_nll, &report.val_nll)
-        .map_err(|why| TrainError::Demos { path: out.join(PLOT_FILE), why })?;
+    plot::loss_curves(&out.join(PLOT_FILE), &report.train_nll, &report.val_nll)?;
     Ok(report)
 }
 

@@ -14,18 +14,27 @@ const MARGIN: u32 = 30;
 const PALETTE: [Rgb<u8>; 4] =
     [Rgb([31, 119, 180]), Rgb([255, 127, 14]), Rgb([44, 160, 44]), Rgb([214, 39, 40])];
 
-pub fn loss_curves(path: &Path, train: &[f64], val: &[f64]) -> Result<(), String> {
+/// Why a plot was not written.
+#[derive(Debug, thiserror::Error)]
+pub enum PlotError {
+    #[error("{path}: no finite losses to plot")]
+    NothingFinite { path: std::path::PathBuf },
+    #[error("writing the plot {path}: {cause}")]
+    Write { path: std::path::PathBuf, cause: image::ImageError },
+}
+
+pub fn loss_curves(path: &Path, train: &[f64], val: &[f64]) -> Result<(), PlotError> {
     curves(path, &[train, val])
 }
 
 /// Each series in the next palette colour, over a shared x axis (its index).
-pub fn curves(path: &Path, series: &[&[f64]]) -> Result<(), String> {
+pub fn curves(path: &Path, series: &[&[f64]]) -> Result<(), PlotError> {
     let mut img = RgbImage::from_pixel(W, H, Rgb([255, 255, 255]));
     let finite = series.iter().flat_map(|s| s.iter()).copied().filter(|v| v.is_finite());
     let (lo, hi) =
         finite.fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), v| (lo.min(v), hi.max(v)));
     if !(lo.is_finite() && hi.is_finite()) || series.first().is_none_or(|s| s.is_empty()) {
-        return Err("no finite losses to plot".into());
+        return Err(PlotError::NothingFinite { path: path.to_owned() });
     }
     let span = (hi - lo).max(1e-6);
     let n = series.iter().map(|s| s.len()).max().unwrap_or(0).max(2);
@@ -51,7 +60,7 @@ pub fn curves(path: &Path, series: &[&[f64]]) -> Result<(), String> {
             }
         }
     }
-    img.save(path).map_err(|e| e.to_string())
+    img.save(path).map_err(|cause| PlotError::Write { path: path.to_owned(), cause })
 }
 
 fn line(img: &mut RgbImage, a: (f64, f64), b: (f64, f64), c: Rgb<u8>) {
