@@ -206,6 +206,8 @@ pub enum ViewError {
 }
 
 /// Steps and events on their way to the logging thread.
+// Without rerun no logger ever opens, so nothing reads what the entries carry.
+#[cfg_attr(not(feature = "rerun"), allow(dead_code))]
 enum Entry {
     Step(Box<StepView>),
     Event {
