@@ -193,11 +193,8 @@ impl<L: mcr::control::runtime::Link> mcr::control::runtime::Hooks<Homeward<Gated
         use mcr::control::runtime::Directive;
         use mcr::teleop::{Key, Mode, Press};
         let mut directive = Directive::Continue;
-        if self.operator.home_before_next(actor.motion(), now) {
-            self.status = format!(
-                "returning to home (calib/home.toml) at {} rad/s, the gripper open; e stops it",
-                actor.motion().speed_rad_s
-            );
+        if let Some(said) = self.operator.home_before_next(actor.motion(), now) {
+            self.status = said;
         }
         for key in super::teleop::pressed_keys() {
             // Motion, gripper and speed keys mean nothing here: the policy drives.

@@ -250,11 +250,13 @@ impl Session<'_> {
         // On a real cell the arm goes home before each episode (the stand-in's reset does that
         // there); the operator can hold it with the emergency stop like any motion.
         let real_cell = self.stand_in.scene().is_none() && self.cell_known(now);
-        if real_cell && self.episode.is_none() && self.operator.home_before_next(home, now) {
-            self.status = format!(
-                "returning to home (calib/home.toml) at {} rad/s, the gripper open; e stops it",
-                home.speed_rad_s
-            );
+        let homing = if real_cell && self.episode.is_none() {
+            self.operator.home_before_next(home, now)
+        } else {
+            None
+        };
+        if let Some(said) = homing {
+            self.status = said;
             self.tell_view("returning to home");
         }
         let in_a_fresh_scene = self.pending_reset.is_none()

@@ -51,14 +51,18 @@ impl OperatorSession {
 
     /// Between episodes on a real cell (the caller knows it is one and that none is open): send
     /// the arm home at `motion`'s speed, the gripper open, unless it got there since the last
-    /// episode, is on its way, or the stop is latched. True when the way home starts now.
-    pub fn home_before_next(&mut self, motion: &HomeMotion, now: Instant) -> bool {
+    /// episode, is on its way, or the stop is latched. When the way home starts now: what the
+    /// operator is told.
+    pub fn home_before_next(&mut self, motion: &HomeMotion, now: Instant) -> Option<String> {
         if self.homed || self.homing.is_some() || self.keys.mode != Mode::Idle {
-            return false;
+            return None;
         }
         self.homing = Some(Homing::start(motion, now));
         self.keys.gripper = 0.0;
-        true
+        Some(format!(
+            "returning to home (calib/home.toml) at {} rad/s, the gripper open; e stops it",
+            motion.speed_rad_s
+        ))
     }
 
     /// `key` pressed at `now`; None for keys that change nothing of the session (motion, speed,
@@ -125,8 +129,14 @@ mod tests {
         let at = |ms: u64| t0 + Duration::from_millis(ms);
         let mut s = session();
         let away = [0.3, -1.2, 1.2, -1.57, -1.57, 0.0];
-        assert!(s.home_before_next(&motion(), at(0)) && s.homing());
-        assert!(!s.home_before_next(&motion(), at(10)), "a second way home while one runs");
+        assert!(s
+            .home_before_next(&motion(), at(0))
+            .is_some_and(|said| said.contains("0.2 rad/s")));
+        assert!(s.homing());
+        assert!(
+            s.home_before_next(&motion(), at(10)).is_none(),
+            "a second way home while one runs"
+        );
         // Space waits for home.
         assert_eq!(s.press(Key::Start, at(100)), Some(Press::NotYet("the arm is returning home")));
         assert_eq!(s.keys.mode, Mode::Idle);
@@ -144,17 +154,20 @@ mod tests {
             Ok(Some(Progress::Arrived { .. }))
         ));
         assert!(!s.homing() && s.watch_homing(at(600), Some(&HOME), true) == Ok(None));
-        assert!(!s.home_before_next(&motion(), at(700)), "home again before any episode");
+        assert!(s.home_before_next(&motion(), at(700)).is_none(), "home again before any episode");
         // Now space starts the episode; a stop inside it, released, resumes it.
         assert_eq!(s.press(Key::Start, at(800)), Some(Press::Started { resumed: false }));
         assert_eq!(s.keys.mode, Mode::Recording);
-        assert!(!s.home_before_next(&motion(), at(900)), "homing while an episode runs");
+        assert!(s.home_before_next(&motion(), at(900)).is_none(), "homing while an episode runs");
         assert_eq!(s.press(Key::EmergencyStop, at(1000)), Some(Press::EmergencyStop));
-        assert!(!s.home_before_next(&motion(), at(1100)), "homing while the stop is latched");
+        assert!(
+            s.home_before_next(&motion(), at(1100)).is_none(),
+            "homing while the stop is latched"
+        );
         assert_eq!(s.press(Key::Start, at(1200)), Some(Press::Started { resumed: true }));
         assert_eq!(s.press(Key::StopSuccess, at(1300)), Some(Press::Finished { success: true }));
         // After the episode, home first again.
-        assert!(s.home_before_next(&motion(), at(1400)));
+        assert!(s.home_before_next(&motion(), at(1400)).is_some());
         assert_eq!(s.press(Key::Quit, at(1500)), Some(Press::Quit));
     }
 
@@ -165,7 +178,7 @@ mod tests {
         assert_eq!(s.press(Key::Move { axis: 2, sign: 1 }, t0), None);
         assert_eq!(s.press(Key::StopFailure, t0), None, "a verdict with no episode");
         assert_eq!(s.press(Key::Discard, t0), None);
-        assert!(s.home_before_next(&motion(), t0));
+        assert!(s.home_before_next(&motion(), t0).is_some());
         let stuck = [0.3, -1.2, 1.2, -1.57, -1.57, 0.0];
         let mut result = Ok(None);
         for k in 0..200 {
