@@ -219,7 +219,7 @@ fn quantize_into(
         let judged = Encoder::load_int8(
             &candidate,
             manifest.encoder.backbone,
-            policy.encoder().source().clone(),
+            policy.encoder()?.source().clone(),
         )
         .and_then(|int8| policy.int8_parity(&int8, &heldout.images, &heldout.proprio));
         match judged {

@@ -167,10 +167,10 @@ pub fn policy(args: &BenchPolicyArgs) -> anyhow::Result<()> {
             &args.python.python,
         )?;
         // What `auto` resolved to is what ran.
-        let precision = policy.encoder().precision();
+        let precision = policy.encoder()?.precision();
         if results.is_empty() {
-            source = policy.encoder().source().to_string();
-            backbone = policy.encoder().backbone().to_string();
+            source = policy.encoder()?.source().to_string();
+            backbone = policy.encoder()?.backbone().to_string();
             println!("mcr bench policy: {backbone}, {source}");
             println!(
                 "device {device:?}, 640x480 rgb8 frame, batch 1, {} timed runs after {} warm-up",
@@ -370,8 +370,8 @@ pub fn control_loop(args: &BenchLoopArgs) -> anyhow::Result<()> {
         c.control.rate_hz,
         &args.python.python,
     )?;
-    let source = policy.encoder().source().to_string();
-    let precision = policy.encoder().precision();
+    let source = policy.encoder()?.source().to_string();
+    let precision = policy.encoder()?.precision();
     let peer_stop = Arc::new(AtomicBool::new(false));
     let peer = loop_peer(args.domain_id, &setup, Arc::clone(&peer_stop))?;
     let (link, mut control, out) = super::run::build(&setup, policy, args.domain_id, None, None)?;

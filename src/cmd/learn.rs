@@ -287,18 +287,13 @@ fn robot_eval(args: &EvalArgs) -> anyhow::Result<()> {
     let setup = mcr::config::RobotSetup::load(&args.robot_config)?;
     let c = &setup.config;
     let compute = super::compute(&args.compute)?;
-    let policy = Policy::load(&args.policy, compute)
-        .with_context(|| format!("loading policy {}", args.policy.display()))?;
-    policy
-        .check_rate(c.control.rate_hz)
-        .with_context(|| args.robot_config.display().to_string())?;
+    let (policy, features) = super::run::load_policy(&setup, &args.policy, compute)?;
     let out_dir = args.out.clone().unwrap_or_else(|| args.policy.join("eval"));
     std::fs::create_dir_all(&out_dir).with_context(|| format!("creating {}", out_dir.display()))?;
     let log_path = out_dir.join("trials.jsonl");
     let log = std::fs::File::create(&log_path)
         .with_context(|| format!("creating {}", log_path.display()))?;
     let period = std::time::Duration::from_secs_f64(1.0 / c.control.rate_hz);
-    let features = super::run::remote_features(&setup, &policy)?;
     let actor = Homeward::new(Gated { policy, running: false }, setup.home.motion(), period);
     let (link, mut control, out) =
         super::run::build(&setup, actor, setup.domain_id()?, None, features)?;
@@ -360,7 +355,7 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
     println!(
         "policy {} (encoder {}), {} trials of {} from seed {}, start spread {}",
         args.policy.display(),
-        policy.encoder().source(),
+        policy.encoder()?.source(),
         args.trials,
         args.task,
         args.seed,

@@ -2,13 +2,15 @@
 //! ROS thread, and runs the control runtime at the configured rate until SIGINT, SIGTERM or
 //! SIGHUP, then sends a zero command and exits.
 
+use std::path::Path;
+
 use anyhow::{bail, Context};
 
 use mcr::config::RobotSetup;
 use mcr::control::runtime::NoHooks;
 use mcr::control::{ControlStep, OutputSettings, StepConfig};
 use mcr::fault::Fault;
-use mcr::policy::{self, Policy};
+use mcr::policy::{self, Compute, Policy};
 use mcr::robot::safety::SafetyFilter;
 use mcr::ros::{PolicyNodeSpec, RosLink};
 
@@ -17,7 +19,7 @@ use crate::cli::RunArgs;
 /// The ROS link, control step and output settings a launch config describes, around `actor`.
 /// `camera_info_topic` is subscribed for recording only (teleop). `features_dim`: the actor is a
 /// policy taking features of this length from an encoder host (`[encoder] remote`, see
-/// [`remote_features`]). `MCR_FAULT` arms an injected fault (tests only).
+/// [`load_policy`]). `MCR_FAULT` arms an injected fault (tests only).
 pub fn build<A: mcr::control::Actor>(
     setup: &RobotSetup,
     actor: A,
@@ -46,12 +48,35 @@ pub fn build<A: mcr::control::Actor>(
     Ok((link, control, out))
 }
 
-/// For a launch config with `[encoder] remote`: the length of the features `policy` takes from
-/// the encoder host, once the config's expected encoder (if it names one) is the bundle's.
-/// None without the section.
-pub fn remote_features(setup: &RobotSetup, policy: &Policy) -> anyhow::Result<Option<usize>> {
-    let Some(e) = &setup.config.encoder else { return Ok(None) };
+/// The policy in `dir` as a launch config runs it, checked against the config's rate, and the
+/// length of the features it takes from an encoder host where the config has `[encoder]
+/// remote` (None without the section). With features from an encoder host the encoder stays
+/// there: this PC loads the head only, once the config's expected encoder (if it names one) is
+/// the bundle's.
+pub fn load_policy(
+    setup: &RobotSetup,
+    dir: &Path,
+    compute: Compute,
+) -> anyhow::Result<(Policy, Option<usize>)> {
+    let c = &setup.config;
+    let policy = match c.encoder {
+        Some(_) => Policy::load_for_features(dir, compute),
+        None => Policy::load(dir, compute),
+    }
+    .with_context(|| format!("loading policy {}", dir.display()))?;
+    policy.check_rate(c.control.rate_hz).with_context(|| setup.path.display().to_string())?;
     let bundle = &policy.manifest().encoder;
+    let Some(e) = &c.encoder else {
+        let encoder = policy.encoder()?;
+        tracing::info!(
+            "policy {} with encoder {} on {:?} ({:?})",
+            dir.display(),
+            encoder.source(),
+            compute.device,
+            encoder.precision()
+        );
+        return Ok((policy, None));
+    };
     if let Some(expected) = &e.remote.sha256 {
         if *expected != bundle.sha256 {
             bail!(
@@ -62,12 +87,14 @@ pub fn remote_features(setup: &RobotSetup, policy: &Policy) -> anyhow::Result<Op
         }
     }
     tracing::info!(
-        "split deployment: features from an encoder host on {} (encoder sha256 {}, preprocessing {}), aged by their source image's stamp",
+        "split deployment: policy {} (its head; the encoder runs on the encoder host) on features from {} (encoder sha256 {}, preprocessing {}), aged by their source image's stamp",
+        dir.display(),
         e.remote.topic,
         &bundle.sha256[..12.min(bundle.sha256.len())],
         policy::preprocess::VERSION
     );
-    Ok(Some(bundle.feature_dim))
+    let features = bundle.feature_dim;
+    Ok((policy, Some(features)))
 }
 
 pub fn run(args: &RunArgs) -> anyhow::Result<()> {
@@ -77,18 +104,7 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
         policy::set_threads(c.control.threads);
     }
     let compute = super::config_compute(&c.control)?;
-    let policy = Policy::load(&args.policy, compute)
-        .with_context(|| format!("loading policy {}", args.policy.display()))?;
-    policy.check_rate(c.control.rate_hz).with_context(|| args.config.display().to_string())?;
-    tracing::info!(
-        "policy {} with encoder {} on {:?} ({:?})",
-        args.policy.display(),
-        policy.encoder().source(),
-        compute.device,
-        policy.encoder().precision()
-    );
-
-    let features = remote_features(&setup, &policy)?;
+    let (policy, features) = load_policy(&setup, &args.policy, compute)?;
     let (link, mut control, out) = build(&setup, policy, setup.domain_id()?, None, features)?;
     tracing::info!(
         "control loop at {} Hz; {:?} commands on {}",

@@ -60,9 +60,9 @@ pub fn run(args: &ServeArgs) -> anyhow::Result<()> {
     tracing::info!(
         "serving features of {} (encoder {} on {:?}, {:?}) from {camera} to {}",
         args.policy.display(),
-        policy.encoder().source(),
+        policy.encoder()?.source(),
         compute.device,
-        policy.encoder().precision(),
+        policy.encoder()?.precision(),
         remote.topic
     );
     let stop = Arc::new(AtomicBool::new(false));

@@ -228,7 +228,7 @@ impl Policy {
                 .to_kind(Kind::Double))
         };
         let (reference, quantised) =
-            (self.encoder.encode(images)?.to_device(Device::Cpu), int8.encode(images)?);
+            (self.encoder()?.encode(images)?.to_device(Device::Cpu), int8.encode(images)?);
         let (mean_cosine, min_cosine) = cosines(&reference, &quantised)?;
         let (a32, a8) = (actions(reference)?, actions(quantised)?);
         let residual = (&a8 - &a32).square().sum(Kind::Double).double_value(&[]);

@@ -57,6 +57,9 @@ pub enum PolicyError {
     /// Features from an encoder host this head must not use.
     #[error("remote features refused: {0}")]
     RemoteEncoder(String),
+    /// A camera frame, or a question about the encoder, for a policy loaded without one.
+    #[error("this policy was loaded without its encoder, to take features from an encoder host (mcr serve); load the whole bundle to run on camera frames")]
+    NoEncoder,
 }
 
 impl PolicyError {
@@ -181,14 +184,36 @@ impl StageTimes {
 /// Encoder + head + the normalisation that ties them to real units.
 pub struct Policy {
     manifest: Manifest,
-    encoder: Encoder,
+    eyes: Eyes,
     head: Head,
-    preprocessor: Preprocessor,
+}
+
+fn check_head(manifest: &Manifest, head: &Head, path: PathBuf) -> Result<(), PolicyError> {
+    if head.dims() != manifest.head_dims() {
+        return Err(PolicyError::Mismatch {
+            path,
+            why: format!("head is {:?}, manifest says {:?}", head.dims(), manifest.head_dims()),
+        });
+    }
+    Ok(())
+}
+
+/// How the policy turns what it sees into the head's input.
+enum Eyes {
+    /// Its own encoder, on camera frames.
+    Own { encoder: Encoder, preprocessor: Preprocessor },
+    /// Features an encoder host made (the robot PC of a split deployment): no encoder is
+    /// loaded, the manifest's hash and feature length are what features are checked against.
+    Remote,
 }
 
 impl std::fmt::Debug for Policy {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Policy").field("encoder", &self.encoder).field("head", &self.head).finish()
+        let encoder = match &self.eyes {
+            Eyes::Own { encoder, .. } => format!("{encoder:?}"),
+            Eyes::Remote => format!("remote, sha256 {}", self.manifest.encoder.sha256),
+        };
+        f.debug_struct("Policy").field("encoder", &encoder).field("head", &self.head).finish()
     }
 }
 
@@ -206,13 +231,20 @@ impl Policy {
                 ),
             });
         }
-        if head.dims() != manifest.head_dims() {
-            return Err(PolicyError::Mismatch {
-                path: where_,
-                why: format!("head is {:?}, manifest says {:?}", head.dims(), manifest.head_dims()),
-            });
-        }
-        Ok(Policy { manifest, encoder, head, preprocessor: Preprocessor::default() })
+        check_head(&manifest, &head, where_)?;
+        let eyes = Eyes::Own { encoder, preprocessor: Preprocessor::default() };
+        Ok(Policy { manifest, eyes, head })
+    }
+
+    /// Load `dir/policy.toml` and its head, without the encoder, for a policy that takes its
+    /// features from an encoder host. The encoder file need not be in `dir`: a robot PC carries
+    /// only the manifest (whose sha256 the features must name) and the head.
+    pub fn load_for_features(dir: &Path, compute: Compute) -> Result<Policy, PolicyError> {
+        let manifest = Manifest::read(dir)?;
+        let head =
+            Head::load(&dir.join(&manifest.head.file), manifest.head_dims(), compute.device)?;
+        check_head(&manifest, &head, dir.join(&manifest.head.file))?;
+        Ok(Policy { manifest, eyes: Eyes::Remote, head })
     }
 
     /// Load `dir/policy.toml`, the encoder it names (hash-checked) and its head.
@@ -316,17 +348,25 @@ impl Policy {
         Ok(())
     }
 
-    pub fn encoder(&self) -> &Encoder {
-        &self.encoder
+    /// The encoder this policy runs; an error for one loaded for features
+    /// ([`Policy::load_for_features`]).
+    pub fn encoder(&self) -> Result<&Encoder, PolicyError> {
+        match &self.eyes {
+            Eyes::Own { encoder, .. } => Ok(encoder),
+            Eyes::Remote => Err(PolicyError::NoEncoder),
+        }
     }
 
     /// The encoder's features of one camera frame (batch 1, on the encoder's device), and when
     /// preprocessing ended.
     fn encode_frame(&mut self, frame: &ImageFrame) -> Result<(Tensor, Instant), PolicyError> {
-        let pixels = self.preprocessor.run(frame)?;
+        let Eyes::Own { encoder, preprocessor } = &mut self.eyes else {
+            return Err(PolicyError::NoEncoder);
+        };
+        let pixels = preprocessor.run(frame)?;
         let t1 = Instant::now();
         let image = Tensor::from_slice(&pixels).view([1, 3, 224, 224]);
-        let features = self.encoder.encode(&image)?;
+        let features = encoder.encode(&image)?;
         let _ = features.f_to_device(Device::Cpu).map_err(PolicyError::torch)?; // synchronise for honest timing
         Ok((features, t1))
     }
@@ -342,7 +382,7 @@ impl Policy {
             values,
             encoder_sha256: self.manifest.encoder.sha256.clone(),
             preprocess: preprocess::VERSION.into(),
-            precision: format!("{:?}", self.encoder.precision()).to_lowercase(),
+            precision: format!("{:?}", self.encoder()?.precision()).to_lowercase(),
         })
     }
 

@@ -182,21 +182,31 @@ fn bad_observations_are_errors_not_actions() {
 
 #[test]
 fn remote_features_act_as_the_local_encoder_and_a_wrong_encoder_is_refused_naming_both() {
-    let (_saved, mut policy) = save_policy();
+    let (saved, mut whole) = save_policy();
     let obs = observation();
-    let local = policy.act(&obs).expect("local encoder");
+    let local = whole.act(&obs).expect("local encoder");
     let Sight::Frame(frame) = &obs.sight else { unreachable!("a frame") };
-    let remote = policy.remote_features(frame).expect("features");
-    assert_eq!(remote.encoder_sha256, policy.manifest().encoder.sha256);
+    let remote = whole.remote_features(frame).expect("features");
+    assert_eq!(remote.encoder_sha256, whole.manifest().encoder.sha256);
     let with = |f: RemoteFeatures| Observation {
         sight: Sight::Features(std::sync::Arc::new(f)),
         proprio: obs.proprio.clone(),
     };
     assert_eq!(
-        policy.act(&with(remote.clone())).expect("remote features"),
+        whole.act(&with(remote.clone())).expect("remote features"),
         local,
         "the head on served features must act as the whole policy"
     );
+
+    // The robot PC of a split deployment loads the head only: its bundle need not carry the
+    // encoder, and it acts on served features as the whole policy does.
+    std::fs::remove_file(&saved.encoder).expect("remove the encoder");
+    assert!(Policy::load(&saved.bundle, Compute::cpu()).is_err(), "the whole policy needs it");
+    let mut policy = Policy::load_for_features(&saved.bundle, Compute::cpu()).expect("head only");
+    assert_eq!(policy.act(&with(remote.clone())).expect("served features"), local);
+    let e = policy.act(&obs).expect_err("a camera frame, no encoder").to_string();
+    assert!(e.contains("without its encoder") && e.contains("mcr serve"), "{e}");
+    assert!(matches!(policy.encoder(), Err(PolicyError::NoEncoder)));
 
     let ours = remote.encoder_sha256.clone();
     let other = "0".repeat(64);
@@ -346,7 +356,7 @@ fn int8_rules_name_what_is_missing_or_wrong() {
         Compute { device: Device::Cpu, precision: Precision::Auto, allow_int8: true },
     )
     .expect("auto loads");
-    assert_ne!(auto.encoder().precision(), Precision::Int8);
+    assert_ne!(auto.encoder().unwrap().precision(), Precision::Int8);
 
     // An [encoder.int8] table whose figures are below the guard's is refused, naming the field.
     let table = |cosine: f64, r2: f64| {

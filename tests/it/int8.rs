@@ -58,19 +58,22 @@ pub(super) fn quantize_passes(bundle: &Path, demos: &Path) {
         Policy::load(bundle, Compute { device: tch::Device::Cpu, precision, allow_int8 })
     };
     assert_eq!(
-        load(Precision::Int8, false).expect("int8 by name").encoder().precision(),
+        load(Precision::Int8, false).expect("int8 by name").encoder().unwrap().precision(),
         Precision::Int8
     );
     assert_eq!(
-        load(Precision::Auto, true).expect("auto, opted in").encoder().precision(),
+        load(Precision::Auto, true).expect("auto, opted in").encoder().unwrap().precision(),
         Precision::Int8
     );
     assert_ne!(
-        load(Precision::Auto, false).expect("auto").encoder().precision(),
+        load(Precision::Auto, false).expect("auto").encoder().unwrap().precision(),
         Precision::Int8,
         "auto must not pick int8 without allow_int8"
     );
-    assert_eq!(load(Precision::Fp32, true).expect("fp32").encoder().precision(), Precision::Fp32);
+    assert_eq!(
+        load(Precision::Fp32, true).expect("fp32").encoder().unwrap().precision(),
+        Precision::Fp32
+    );
 
     // One flipped byte in a copy of the bundle: refused by the hash before libtorch reads it.
     let copy = bundle.with_file_name("good-corrupted-int8");
