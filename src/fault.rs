@@ -3,9 +3,10 @@
 //! thread dies. Read once at start; a node with a fault armed says so loudly in its log.
 //!
 //! `MCR_FAULT=actor-panic:STEP`, `actor-stall:STEP:MS` or `ros-thread-panic:MS` (after start);
-//! for `mcr serve`, the encoder host, `features-delay:MS` (each features message held back this
-//! long) or `features-loss:PERCENT` (that share of them never sent), which stand in for a slow
-//! or lossy link where the kernel has no netem.
+//! for `mcr serve`, the encoder host, `features-delay:MS[:JITTER_MS]` (each features message held
+//! back this long, give or take up to the jitter, evenly drawn) or `features-loss:PERCENT` (that
+//! share of them never sent), which stand in for a slow or lossy link where the kernel has no
+//! netem.
 
 use std::time::Duration;
 
@@ -18,8 +19,9 @@ pub enum Fault {
     ActorStall { step: u64, stall: Duration },
     /// The ROS thread panics this long after it started.
     RosThreadPanic { after: Duration },
-    /// `mcr serve` holds every features message back this long before it sends it.
-    FeaturesDelay { delay: Duration },
+    /// `mcr serve` holds every features message back this long, ± up to `jitter` (seeded), before
+    /// it sends it.
+    FeaturesDelay { delay: Duration, jitter: Duration },
     /// `mcr serve` drops this percentage of its features messages (seeded, so runs repeat).
     FeaturesLoss { percent: u8 },
 }
@@ -28,7 +30,7 @@ pub const ENV: &str = "MCR_FAULT";
 
 /// An `MCR_FAULT` value that names no fault.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
-#[error("MCR_FAULT={0:?}: expected actor-panic:STEP, actor-stall:STEP:MS, ros-thread-panic:MS, features-delay:MS or features-loss:PERCENT")]
+#[error("MCR_FAULT={0:?}: expected actor-panic:STEP, actor-stall:STEP:MS, ros-thread-panic:MS, features-delay:MS[:JITTER_MS] (jitter at most the delay) or features-loss:PERCENT")]
 pub struct FaultSpecError(pub String);
 
 impl Fault {
@@ -52,9 +54,17 @@ impl Fault {
             ["ros-thread-panic", ms] => {
                 Ok(Fault::RosThreadPanic { after: Duration::from_millis(num(ms)?) })
             }
-            ["features-delay", ms] => {
-                Ok(Fault::FeaturesDelay { delay: Duration::from_millis(num(ms)?) })
-            }
+            ["features-delay", ms] => Ok(Fault::FeaturesDelay {
+                delay: Duration::from_millis(num(ms)?),
+                jitter: Duration::ZERO,
+            }),
+            ["features-delay", ms, jitter] => match (num(ms)?, num(jitter)?) {
+                (ms, jitter) if jitter <= ms => Ok(Fault::FeaturesDelay {
+                    delay: Duration::from_millis(ms),
+                    jitter: Duration::from_millis(jitter),
+                }),
+                _ => Err(bad()),
+            },
             ["features-loss", p] => match num(p)? {
                 p @ 0..=100 => Ok(Fault::FeaturesLoss { percent: p as u8 }),
                 _ => Err(bad()),
@@ -81,12 +91,24 @@ mod tests {
         );
         assert_eq!(
             Fault::parse("features-delay:300"),
-            Ok(Fault::FeaturesDelay { delay: Duration::from_millis(300) })
+            Ok(Fault::FeaturesDelay { delay: Duration::from_millis(300), jitter: Duration::ZERO })
+        );
+        assert_eq!(
+            Fault::parse("features-delay:2:1"),
+            Ok(Fault::FeaturesDelay {
+                delay: Duration::from_millis(2),
+                jitter: Duration::from_millis(1)
+            })
         );
         assert_eq!(Fault::parse("features-loss:20"), Ok(Fault::FeaturesLoss { percent: 20 }));
-        for bad in
-            ["actor-panic", "actor-panic:x", "explode:1", "actor-stall:1", "features-loss:101"]
-        {
+        for bad in [
+            "actor-panic",
+            "actor-panic:x",
+            "explode:1",
+            "actor-stall:1",
+            "features-loss:101",
+            "features-delay:2:3",
+        ] {
             let e = Fault::parse(bad).expect_err(bad);
             assert!(
                 e == FaultSpecError(bad.to_owned())

@@ -105,7 +105,10 @@ pub fn serve(
             }
         };
         match fault {
-            Some(Fault::FeaturesDelay { delay }) => std::thread::sleep(delay),
+            Some(Fault::FeaturesDelay { delay, jitter }) => {
+                let held = rng.around(delay.as_secs_f64(), jitter.as_secs_f64());
+                std::thread::sleep(Duration::from_secs_f64(held.max(0.0)));
+            }
             Some(Fault::FeaturesLoss { percent }) if rng.unit() * 100.0 < f64::from(percent) => {
                 stats.lost_by_fault += 1;
                 continue;

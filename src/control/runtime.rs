@@ -468,6 +468,8 @@ struct Pacer {
     paced: Paced,
     /// `Tick`: the schedule's next tick. `Frame`: when the last step started.
     next: Instant,
+    /// `Frame` on features: the source stamp of those the last step used.
+    last_stamp: Option<i64>,
 }
 
 /// What a frame-triggered loop does next, after its step.
@@ -487,20 +489,17 @@ enum Paced {
     /// Camera frames, at the camera's rate: a step takes the first frame in a window 10 % either
     /// side of one period after the last step, which holds the loop's rate.
     Camera,
-    /// An encoder host's features, already about one per period (`mcr serve` paces them) but
-    /// jittering by its inference time: the same window, but a message that landed since the
-    /// last step and before the window is news too, taken one period after the last step, rather
-    /// than skipped for the next one (a whole period older by then).
+    /// An encoder host's features, about one per period (`mcr serve` paces them) but landing
+    /// with its inference time's jitter: see [`features_wait`].
     Features,
 }
 
 /// The frame-triggered rule, with the clock passed in: the window for the next step opens before
 /// one period after the last step `started` by 10 % and closes 10 % after it; a step starts on
-/// news within it, or when it closes.
+/// a frame landing within it, or when it closes.
 fn frame_wait(
     started: Instant,
     period: Duration,
-    paced: Paced,
     newest_frame_at: Option<Instant>,
     now: Instant,
 ) -> FrameWait {
@@ -510,23 +509,46 @@ fn frame_wait(
         FrameWait::Sleep(opens)
     } else if now >= closes || newest_frame_at.is_some_and(|at| at >= opens) {
         FrameWait::Step
-    } else if paced == Paced::Features && newest_frame_at.is_some_and(|at| at >= started) {
-        // Features that landed before the window: taken one period after the last step, so the
-        // loop neither skips them nor runs ahead of its rate.
-        let due = started + period;
-        if now >= due {
-            FrameWait::Step
-        } else {
-            FrameWait::Sleep(due)
-        }
     } else {
         FrameWait::Frame { opened: opens, closes }
     }
 }
 
+/// The rule on an encoder host's features, with the clock passed in: a step starts as soon as
+/// features whose source image is at least 0.9 periods younger than the last step's land (but
+/// not before half a period after that step), so the features wait for no window: the loop's
+/// rate is the source stamps' (the camera's frames `mcr serve` took, one per period), not the
+/// arrival times', which jitter with the encoder host's inference. Without news by 1.25 periods
+/// after the last step, it steps anyway, so the watchdog holds when features stop (a quarter
+/// period rather than the camera's tenth of slack: features landing that late cost a step on
+/// the previous ones, and an encoder host on a CPU jitters by ±10-20 ms).
+/// `newest`: the newest features' arrival and source stamp; `last_stamp`: the source stamp of
+/// those the last step used.
+fn features_wait(
+    started: Instant,
+    last_stamp: Option<i64>,
+    period: Duration,
+    newest: Option<(Instant, i64)>,
+    now: Instant,
+) -> FrameWait {
+    let (earliest, closes) = (started + period / 2, started + period + period / 4);
+    let spacing = (period.as_nanos() * 9 / 10) as i64;
+    let news = newest.is_some_and(|(_, stamp)| last_stamp.is_none_or(|l| stamp - l >= spacing));
+    if now >= closes {
+        FrameWait::Step
+    } else if news && now < earliest {
+        FrameWait::Sleep(earliest)
+    } else if news {
+        FrameWait::Step
+    } else {
+        let opened = newest.map_or(started, |(at, _)| at + Duration::from_nanos(1));
+        FrameWait::Frame { opened, closes }
+    }
+}
+
 impl Pacer {
     fn new(period: Duration, trigger: Trigger, paced: Paced) -> Pacer {
-        Pacer { period, trigger, paced, next: Instant::now() }
+        Pacer { period, trigger, paced, next: Instant::now(), last_stamp: None }
     }
 
     /// Wait for the next step; true when this one overran (ran past its window).
@@ -546,13 +568,17 @@ impl Pacer {
             Trigger::Frame => {
                 let overran = Instant::now() > self.next + self.period + self.period / 10;
                 loop {
-                    match frame_wait(
-                        self.next,
-                        self.period,
-                        self.paced,
-                        frames.get().map(|f| f.at),
-                        Instant::now(),
-                    ) {
+                    let newest = frames.get().map(|f| (f.at, f.msg.stamp_ns));
+                    let now = Instant::now();
+                    let next = match self.paced {
+                        Paced::Camera => {
+                            frame_wait(self.next, self.period, newest.map(|(at, _)| at), now)
+                        }
+                        Paced::Features => {
+                            features_wait(self.next, self.last_stamp, self.period, newest, now)
+                        }
+                    };
+                    match next {
                         FrameWait::Sleep(until) => {
                             std::thread::sleep(until.saturating_duration_since(Instant::now()))
                         }
@@ -561,6 +587,7 @@ impl Pacer {
                     }
                 }
                 self.next = Instant::now();
+                self.last_stamp = frames.get().map(|f| f.msg.stamp_ns);
                 overran
             }
         }
@@ -633,63 +660,106 @@ mod tests {
     fn a_frame_in_the_window_starts_the_step_and_older_frames_do_not() {
         let t0 = Instant::now();
         assert_eq!(
-            frame_wait(t0, P, Paced::Camera, Some(ms(t0, 50)), ms(t0, 60)),
+            frame_wait(t0, P, Some(ms(t0, 50)), ms(t0, 60)),
             FrameWait::Sleep(ms(t0, 90)),
             "never before 0.9 periods"
         );
-        assert_eq!(frame_wait(t0, P, Paced::Camera, Some(ms(t0, 95)), ms(t0, 96)), FrameWait::Step);
+        assert_eq!(frame_wait(t0, P, Some(ms(t0, 95)), ms(t0, 96)), FrameWait::Step);
         // A frame from before the window is not news for this step: wait for the next one.
         assert_eq!(
-            frame_wait(t0, P, Paced::Camera, Some(ms(t0, 70)), ms(t0, 92)),
+            frame_wait(t0, P, Some(ms(t0, 70)), ms(t0, 92)),
             FrameWait::Frame { opened: ms(t0, 90), closes: ms(t0, 110) }
         );
         assert_eq!(
-            frame_wait(t0, P, Paced::Camera, None, ms(t0, 92)),
+            frame_wait(t0, P, None, ms(t0, 92)),
             FrameWait::Frame { opened: ms(t0, 90), closes: ms(t0, 110) }
         );
         // No frame by 1.1 periods: step anyway, so the watchdog holds a camera that went quiet.
+        assert_eq!(frame_wait(t0, P, Some(ms(t0, 70)), ms(t0, 110)), FrameWait::Step);
+    }
+
+    #[test]
+    fn features_from_an_encoder_host_start_a_step_as_they_land_at_the_source_s_rate() {
+        let t0 = Instant::now();
+        let stamp = |ms: i64| ms * 1_000_000;
+        // The last step used features of the image stamped 0; the next image is 100 ms younger.
+        let last = Some(stamp(0));
         assert_eq!(
-            frame_wait(t0, P, Paced::Camera, Some(ms(t0, 70)), ms(t0, 110)),
-            FrameWait::Step
+            features_wait(t0, last, P, Some((ms(t0, 72), stamp(100))), ms(t0, 72)),
+            FrameWait::Step,
+            "news: at once, in no window"
+        );
+        assert_eq!(
+            features_wait(t0, last, P, Some((ms(t0, 30), stamp(100))), ms(t0, 30)),
+            FrameWait::Sleep(ms(t0, 50)),
+            "never before half a period"
+        );
+        let after = |at: u64| FrameWait::Frame {
+            opened: ms(t0, at) + Duration::from_nanos(1),
+            closes: ms(t0, 125),
+        };
+        assert_eq!(
+            features_wait(t0, last, P, Some((ms(t0, 60), stamp(33))), ms(t0, 60)),
+            after(60),
+            "an image 33 ms younger is not the next period's (mcr serve sent more than it paces)"
+        );
+        assert_eq!(
+            features_wait(t0, last, P, Some((ms(t0, 0), stamp(0))), ms(t0, 95)),
+            after(0),
+            "what the last step used is not news"
+        );
+        assert_eq!(
+            features_wait(t0, last, P, Some((ms(t0, 0), stamp(0))), ms(t0, 125)),
+            FrameWait::Step,
+            "the watchdog still steps when they stop"
+        );
+        assert_eq!(
+            features_wait(t0, None, P, None, ms(t0, 5)),
+            FrameWait::Frame { opened: t0, closes: ms(t0, 125) }
+        );
+        assert_eq!(
+            features_wait(t0, None, P, Some((ms(t0, 5), stamp(-900))), ms(t0, 60)),
+            FrameWait::Step,
+            "the first features are news"
         );
     }
 
     #[test]
-    fn features_from_an_encoder_host_are_news_from_the_last_step_on() {
+    fn features_landing_with_the_encoder_host_s_jitter_are_taken_as_they_land_at_the_rate() {
+        // Images every 100 ms (mcr serve's pace), their features landing 50 to 70 ms later.
         let t0 = Instant::now();
-        let f = Paced::Features;
-        assert_eq!(
-            frame_wait(t0, P, f, Some(ms(t0, 70)), ms(t0, 71)),
-            FrameWait::Sleep(ms(t0, 90)),
-            "the rate holds: never before 0.9 periods"
-        );
-        // Features that came before the window opened are still news (a camera frame is not),
-        // taken one period after the last step.
-        assert_eq!(
-            frame_wait(t0, P, f, Some(ms(t0, 70)), ms(t0, 90)),
-            FrameWait::Sleep(ms(t0, 100))
-        );
-        assert_eq!(frame_wait(t0, P, f, Some(ms(t0, 70)), ms(t0, 100)), FrameWait::Step);
-        assert_eq!(
-            frame_wait(t0, P, f, Some(ms(t0, 95)), ms(t0, 95)),
-            FrameWait::Step,
-            "in the window: at once"
-        );
-        assert_eq!(
-            frame_wait(t0, P, Paced::Camera, Some(ms(t0, 70)), ms(t0, 90)),
-            FrameWait::Frame { opened: ms(t0, 90), closes: ms(t0, 110) }
-        );
-        let used = t0 - Duration::from_millis(1);
-        let waiting = FrameWait::Frame { opened: ms(t0, 90), closes: ms(t0, 110) };
-        assert_eq!(
-            frame_wait(t0, P, f, Some(used), ms(t0, 95)),
-            waiting,
-            "what the last step used is not news"
-        );
-        assert_eq!(
-            frame_wait(t0, P, f, None, ms(t0, 110)),
-            FrameWait::Step,
-            "the watchdog still steps when they stop"
+        let latency = |k: u64| Duration::from_millis(50 + (k * 37) % 21);
+        let landed: Vec<(Instant, i64)> =
+            (0..200u64).map(|k| (ms(t0, k * 100) + latency(k), (k * 100_000_000) as i64)).collect();
+        let newest = |now: Instant| landed.iter().copied().take_while(|&(a, _)| a <= now).last();
+        let (mut started, mut last, mut starts, mut ages) = (t0, None, Vec::new(), Vec::new());
+        for _ in 0..100 {
+            let mut now = started + Duration::from_millis(2);
+            loop {
+                match features_wait(started, last, P, newest(now), now) {
+                    FrameWait::Sleep(until) => now = until,
+                    FrameWait::Frame { opened, closes } => {
+                        now = landed
+                            .iter()
+                            .map(|&(a, _)| a)
+                            .find(|&a| a >= opened)
+                            .filter(|&a| a < closes)
+                            .unwrap_or(closes)
+                    }
+                    FrameWait::Step => break,
+                }
+            }
+            started = now;
+            let (at, stamp) = newest(now).expect("features");
+            last = Some(stamp);
+            starts.push(now);
+            ages.push(now - at);
+        }
+        let mean = (starts[99] - starts[1]) / 98;
+        assert!((mean.as_secs_f64() - 0.1).abs() < 0.001, "mean period {mean:?}");
+        assert!(
+            ages[1..].iter().all(|a| *a == Duration::ZERO),
+            "each step starts as its features land: {ages:?}"
         );
     }
 
@@ -704,7 +774,7 @@ mod tests {
         for _ in 0..steps {
             let mut now = started + Duration::from_millis(compute_ms);
             loop {
-                match frame_wait(started, P, Paced::Camera, newest(now), now) {
+                match frame_wait(started, P, newest(now), now) {
                     FrameWait::Sleep(until) => now = until,
                     FrameWait::Frame { closes, .. } => {
                         now = frames
