@@ -58,6 +58,24 @@ fn layout(encoding: &str) -> Option<Layout> {
     })
 }
 
+/// A compressed image (a camera's JPEG, a recorded frame or mask) decoded with the decoder's
+/// own bounds on its size and allocation, so a header that claims a huge image fails before
+/// memory is taken for it.
+pub fn decode_bounded(
+    data: &[u8],
+    format: image::ImageFormat,
+    max_width: u32,
+    max_height: u32,
+) -> image::ImageResult<image::DynamicImage> {
+    let mut limits = image::Limits::default();
+    limits.max_image_width = Some(max_width);
+    limits.max_image_height = Some(max_height);
+    limits.max_alloc = Some(256 << 20);
+    let mut reader = image::ImageReader::with_format(std::io::Cursor::new(data), format);
+    reader.limits(limits);
+    reader.decode()
+}
+
 /// Check that a frame's encoding is one mcr reads and its buffer matches its size.
 pub fn check_frame(frame: &ImageFrame) -> Result<(), FrameError> {
     check(frame).map(|_| ())

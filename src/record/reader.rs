@@ -12,6 +12,7 @@ use super::{
     mcap_why, EpisodeMeta, RecordError, ACTION_TOPIC, EE_POSE_TOPIC, MASK_TOPIC, META_NAME,
 };
 use crate::msg;
+use crate::policy::preprocess::decode_bounded;
 use crate::robot::joints::JointMap;
 use crate::robot::kinematics;
 use crate::spaces::{Action, ImageFrame, Proprio};
@@ -295,9 +296,14 @@ impl Episode {
         self.decoded::<msg::CompressedImage>(&jpeg)?
             .into_iter()
             .map(|(t, m)| {
-                let img = decode_limited(&m.data, image::ImageFormat::Jpeg)
-                    .map_err(|e| self.content(format!("undecodable JPEG on {jpeg}: {e}")))?
-                    .to_rgb8();
+                let img = decode_bounded(
+                    &m.data,
+                    image::ImageFormat::Jpeg,
+                    STORED_MAX_SIDE,
+                    STORED_MAX_SIDE,
+                )
+                .map_err(|e| self.content(format!("undecodable JPEG on {jpeg}: {e}")))?
+                .to_rgb8();
                 Ok((t, ImageFrame::rgb8(img.width(), img.height(), img.into_raw())))
             })
             .collect()
@@ -360,11 +366,12 @@ impl Episode {
                 }
                 None => None,
             };
-            let mask = decode_limited(&m.data, image::ImageFormat::Png)
-                .map_err(|e| {
-                    self.content(format!("undecodable PNG mask on {MASK_TOPIC} at {t} ns: {e}"))
-                })?
-                .to_luma8();
+            let mask =
+                decode_bounded(&m.data, image::ImageFormat::Png, STORED_MAX_SIDE, STORED_MAX_SIDE)
+                    .map_err(|e| {
+                        self.content(format!("undecodable PNG mask on {MASK_TOPIC} at {t} ns: {e}"))
+                    })?
+                    .to_luma8();
             if (mask.width(), mask.height()) != (frame.width, frame.height) {
                 return Err(self.content(format!(
                     "the mask at {t} ns is {}x{}, its frame {}x{}",
@@ -486,20 +493,9 @@ impl Episode {
     }
 }
 
-/// Decode a compressed frame. A damaged header can claim any size: the decoder may not
-/// allocate past a large camera frame.
-fn decode_limited(
-    data: &[u8],
-    format: image::ImageFormat,
-) -> image::ImageResult<image::DynamicImage> {
-    let mut limits = image::Limits::default();
-    limits.max_image_width = Some(8192);
-    limits.max_image_height = Some(8192);
-    limits.max_alloc = Some(256 << 20);
-    let mut reader = image::ImageReader::with_format(std::io::Cursor::new(data), format);
-    reader.limits(limits);
-    reader.decode()
-}
+/// The largest side a stored frame or mask may decode to: a damaged header can claim any size,
+/// and the decoder may not allocate past a large camera frame.
+const STORED_MAX_SIDE: u32 = 8192;
 
 /// Summaries of `path` (a file) or of every `.mcap` file in it (a folder), sorted by name.
 pub fn inspect(path: &Path) -> Result<Vec<EpisodeSummary>, RecordError> {

@@ -216,17 +216,21 @@ impl ImageLimits {
         }
         let undecodable =
             |e: image::ImageError| ImageRefusal::Compressed(format!("undecodable JPEG: {e}"));
-        let reader = || {
-            image::ImageReader::with_format(std::io::Cursor::new(&m.data), image::ImageFormat::Jpeg)
-        };
-        let (width, height) = reader().into_dimensions().map_err(undecodable)?;
+        let (width, height) = image::ImageReader::with_format(
+            std::io::Cursor::new(&m.data),
+            image::ImageFormat::Jpeg,
+        )
+        .into_dimensions()
+        .map_err(undecodable)?;
         self.check(width, height)?;
-        let mut limits = image::Limits::default();
-        limits.max_image_width = Some(self.max_width);
-        limits.max_image_height = Some(self.max_height);
-        let mut decoder = reader();
-        decoder.limits(limits);
-        let rgb = decoder.decode().map_err(undecodable)?.to_rgb8();
+        let rgb = preprocess::decode_bounded(
+            &m.data,
+            image::ImageFormat::Jpeg,
+            self.max_width,
+            self.max_height,
+        )
+        .map_err(undecodable)?
+        .to_rgb8();
         Ok(ImageFrame::rgb8(rgb.width(), rgb.height(), rgb.into_raw()))
     }
 }
