@@ -409,10 +409,14 @@ fn episode_set(domain: u16, seeds: std::ops::Range<u64>, logs: &[&Path]) -> Vec<
             );
             std::thread::sleep(Duration::from_millis(20));
         };
-        let mut first = None;
+        let (mut scene, mut first) = (scene, None);
         let started = Instant::now();
         let success = loop {
             feed.poll();
+            // A repeated request that landed after all starts the episode again.
+            if let Some(s) = feed.scene().filter(|s| s.number != scene && s.seed == seed) {
+                (scene, first) = (s.number, None);
+            }
             if let Some((n, step)) = feed.latest() {
                 let first = *first.get_or_insert(n);
                 if step.success {
