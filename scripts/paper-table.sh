@@ -24,7 +24,8 @@
 #   MCR_TABLE_OUT=DIR                 measure into DIR (and its plot there) instead of runs/table
 #
 # Long (hours on two cores): run it at low priority and rerun it after a stop; pre-training
-# resumes from its checkpoint and measured cells are kept. On kernels with autogroups (Debian's),
+# and head training resume from their checkpoints, a trained head is kept (only its rollouts
+# and centricity are redone), and measured cells are kept. On kernels with autogroups (Debian's),
 # nice alone does not yield to other sessions; set the group's nice too:
 #   setsid nice -n 19 scripts/paper-table.sh > runs/table.log 2>&1 < /dev/null &
 #   echo 19 > /proc/$!/autogroup
@@ -81,18 +82,25 @@ for spec in "$@"; do
       echo "[table] $name: $task already measured ($run)" >&2
       continue
     fi
-    rm -rf "$run"
     precision=(--precision fp32)
     if [ "${encoder%%:*}" = int8 ]; then
+      rm -rf "$run"
       base="$OUT/${encoder#int8:}/$task/policy"
       [ -f "$base/policy.toml" ] || { echo "[table] $name: no $base (list ${encoder#int8:} before $name)" >&2; exit 1; }
       echo "[table] $name: quantising the ${encoder#int8:} $task head's encoder (calibrated on the $task demos)" >&2
       mkdir -p "$run" && cp -r "$base" "$run/policy"
       "$MCR" quantize --policy "$run/policy" --demos "$OUT/demos/$task" --python "$PY" >/dev/null
       precision=(--precision int8)
+    elif [ -z "${MCR_FRESH:-}" ] && [ -f "$run/policy/loss.png" ]; then
+      # mcr train writes the loss plot last: the head is trained; only its measurement stopped.
+      echo "[table] $name: the $task head is already trained ($run/policy); measuring it" >&2
+      rm -rf "$run/eval" "$run/centricity"
     else
-      echo "[table] $name: training the $task head (lr $LR)" >&2
-      "$MCR" train --demos "$OUT/demos/$task" "${enc[@]}" --out "$run/policy" --lr "$LR" --threads "$THREADS" >/dev/null
+      resume=()
+      if [ -z "${MCR_FRESH:-}" ] && [ -d "$run/policy/checkpoint" ]; then resume=(--resume); else rm -rf "$run"; fi
+      echo "[table] $name: training the $task head (lr $LR)${resume[*]:+, resumed from its checkpoint}" >&2
+      "$MCR" train --demos "$OUT/demos/$task" "${enc[@]}" --out "$run/policy" --lr "$LR" --threads "$THREADS" \
+        "${resume[@]}" >/dev/null
     fi
     echo "[table] $name: $TRIALS $task rollouts from seeds 0-$((TRIALS - 1))" >&2
     "$MCR" eval --task "$task" --policy "$run/policy" --trials "$TRIALS" --seed 0 --threads "$THREADS" "${precision[@]}" \
