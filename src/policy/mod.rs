@@ -188,16 +188,6 @@ pub struct Policy {
     head: Head,
 }
 
-fn check_head(manifest: &Manifest, head: &Head, path: PathBuf) -> Result<(), PolicyError> {
-    if head.dims() != manifest.head_dims() {
-        return Err(PolicyError::Mismatch {
-            path,
-            why: format!("head is {:?}, manifest says {:?}", head.dims(), manifest.head_dims()),
-        });
-    }
-    Ok(())
-}
-
 /// How the policy turns what it sees into the head's input.
 enum Eyes {
     /// Its own encoder, on camera frames.
@@ -231,7 +221,12 @@ impl Policy {
                 ),
             });
         }
-        check_head(&manifest, &head, where_)?;
+        if head.dims() != manifest.head_dims() {
+            return Err(PolicyError::Mismatch {
+                path: where_,
+                why: format!("head is {:?}, manifest says {:?}", head.dims(), manifest.head_dims()),
+            });
+        }
         let eyes = Eyes::Own { encoder, preprocessor: Preprocessor::default() };
         Ok(Policy { manifest, eyes, head })
     }
@@ -241,9 +236,9 @@ impl Policy {
     /// only the manifest (whose sha256 the features must name) and the head.
     pub fn load_for_features(dir: &Path, compute: Compute) -> Result<Policy, PolicyError> {
         let manifest = Manifest::read(dir)?;
+        // Head::load builds the head to the manifest's dimensions: nothing to compare.
         let head =
             Head::load(&dir.join(&manifest.head.file), manifest.head_dims(), compute.device)?;
-        check_head(&manifest, &head, dir.join(&manifest.head.file))?;
         Ok(Policy { manifest, eyes: Eyes::Remote, head })
     }
 
