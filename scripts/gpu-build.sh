@@ -52,7 +52,10 @@ fi
 # --- 2. the build tree -------------------------------------------------------------------------
 TREE="$CACHE/tree"
 mkdir -p "$TREE"
-for entry in "$ROOT"/* "$ROOT"/.ci; do
+# .cargo: setup.sh's config, whose [patch.crates-io] is the patched RustDDS (its [env] yields to
+# the LIBTORCH exported below).
+[ -f "$ROOT/.cargo/config.toml" ] || { echo "no $ROOT/.cargo/config.toml; run scripts/setup.sh first" >&2; exit 1; }
+for entry in "$ROOT"/* "$ROOT"/.ci "$ROOT"/.cargo; do
   name=$(basename "$entry")
   case $name in Cargo.toml | Cargo.lock | target | runs) continue ;; esac
   ln -sfn "$entry" "$TREE/$name"

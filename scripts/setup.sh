@@ -58,6 +58,36 @@ SITE="$VENV/lib/python3.11/site-packages"
 ln -sfn libmujoco.so.3.17.0 "$SITE/mujoco/libmujoco.so"
 ln -sfn "$VENV" "$ROOT/.venv"
 
+# --- RustDDS with mcr's change (patches/) -------------------------------------------------------
+# The release Cargo.lock pins, as crates.io publishes it (cargo verifies its checksum), with
+# patches/rustdds-bounded-reassembly.patch applied, kept in the cache under the patch's hash;
+# .cargo/config.toml's [patch.crates-io] points at it below. The path is the cache's, the same in
+# every clone, so clones share the build above it.
+RUSTDDS_VERSION=$(awk '$0 == "name = \"rustdds\"" { getline; gsub(/"/, "", $3); print $3 }' "$ROOT/Cargo.lock")
+[ -n "$RUSTDDS_VERSION" ] || { say "Cargo.lock pins no rustdds: nothing to patch"; exit 1; }
+PATCH="$ROOT/patches/rustdds-bounded-reassembly.patch"
+RUSTDDS="$CACHE/rustdds-$RUSTDDS_VERSION-$(sha256sum < "$PATCH" | cut -c1-16)"
+if [ ! -f "$RUSTDDS/.mcr-patched" ]; then
+  say "patching RustDDS $RUSTDDS_VERSION from crates.io with $(basename "$PATCH")"
+  fetch="$CACHE/rustdds-fetch"
+  mkdir -p "$fetch/src"
+  printf '[package]\nname = "rustdds-fetch"\nversion = "0.0.0"\nedition = "2021"\n[dependencies]\nrustdds = "=%s"\n' \
+    "$RUSTDDS_VERSION" > "$fetch/Cargo.toml"
+  : > "$fetch/src/lib.rs"
+  cargo fetch -q --manifest-path "$fetch/Cargo.toml"
+  crate=$(ls -1 "${CARGO_HOME:-$HOME/.cargo}"/registry/cache/*/"rustdds-$RUSTDDS_VERSION.crate" | head -n 1)
+  rm -rf "$RUSTDDS.tmp" && mkdir -p "$RUSTDDS.tmp"
+  tar -xzf "$crate" -C "$RUSTDDS.tmp" --strip-components=1
+  if ! (cd "$RUSTDDS.tmp" && git apply --check "$PATCH" 2>/dev/null); then
+    say "$(basename "$PATCH") does not apply to RustDDS $RUSTDDS_VERSION (the version Cargo.lock pins); remake it against that release (the patch says how)"
+    rm -rf "$RUSTDDS.tmp"
+    exit 1
+  fi
+  (cd "$RUSTDDS.tmp" && git apply "$PATCH")
+  touch "$RUSTDDS.tmp/.mcr-patched"
+  rm -rf "$RUSTDDS" && mv "$RUSTDDS.tmp" "$RUSTDDS"
+fi
+
 # --- One build shared by every checkout on this machine ---------------------------------------
 # A fresh clone (CI's, a second worktree) reuses the build the last one made instead of spending
 # 20-40 minutes on the ≈600 dependencies again: `target` links to a folder in the cache keyed by
@@ -91,6 +121,10 @@ cat > "$ROOT/.cargo/config.toml" <<TOML
 [env]
 LIBTORCH = "$SITE/torch"
 MUJOCO_DYNAMIC_LINK_DIR = "$SITE/mujoco"
+
+# RustDDS with mcr's bound on fragment reassembly (patches/rustdds-bounded-reassembly.patch).
+[patch.crates-io]
+rustdds = { path = "$RUSTDDS" }
 TOML
 
 # --- The release binary ---------------------------------------------------------------------

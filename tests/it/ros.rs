@@ -607,15 +607,16 @@ fn samples_too_big_for_dds_are_dropped_before_they_are_allocated() {
         after as f64 / 1e6,
         grew as f64 / 1e6
     );
-    assert!(
-        stderr.contains("is above the 67108864 bytes allowed for one sample"),
-        "no fragment of the big frames reached RustDDS: the check proves nothing"
-    );
-    // Unbounded, the three frames took it up by 225 MB; bounded, 0 to 27 MB (a loaded machine).
+    // Unbounded (RustDDS without patches/), the three frames took it up by 225 MB; bounded, 0 to
+    // 27 MB (a loaded machine).
     assert!(
         grew < 60_000_000,
         "the node's peak memory grew by {:.0} MB: a 75 MB sample was allocated",
         grew as f64 / 1e6
+    );
+    assert!(
+        stderr.contains("is above the 67108864 bytes allowed for one sample"),
+        "no fragment of the big frames reached RustDDS: the check proves nothing"
     );
 }
 
