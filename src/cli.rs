@@ -10,10 +10,11 @@ use clap::{Args, Parser, Subcommand};
     name = "mcr",
     version,
     about = "Run MCR manipulation policies (frozen ResNet encoder + BatchNorm-MLP head) on a UR5e",
-    long_about = "mcr puts the policies of \"Robots Pre-train Robots\" (MCR) on a real UR5e with a RealSense \
-camera: record keyboard demos into MCAP, train the BatchNorm-MLP head on a frozen MCR encoder, and run it \
-as a ROS 2 node through a safety filter, on the robot or on its MuJoCo stand-in; also pre-train and \
-quantise encoders, export LeRobot datasets, and split the encoder onto a GPU host.\n\n\
+    long_about = "mcr puts the policies of \"Robots Pre-train Robots\" (MCR) on a real UR5e with a\n\
+RealSense camera: record keyboard demos into MCAP, train the BatchNorm-MLP\n\
+head on a frozen MCR encoder, and run it as a ROS 2 node through a safety\n\
+filter, on the robot or on its MuJoCo stand-in. Also: pre-train and quantise\n\
+encoders, export LeRobot datasets, and split the encoder onto a GPU host.\n\n\
 Logs go to stderr; set RUST_LOG (e.g. RUST_LOG=mcr=debug) for more detail."
 )]
 pub struct Cli {
@@ -23,19 +24,27 @@ pub struct Cli {
 
 #[derive(Debug, Subcommand)]
 pub enum Command {
+    /// Convert released encoder weights into a checked encoder file.
+    ///
     /// Convert encoder weights as released (mcr_resnet50.pth, an R3M checkpoint, or
     /// safetensors) into the checked safetensors file mcr loads.
     ///
     /// The checkpoint is parsed, never unpickled: no code inside it runs. Every expected tensor
     /// and shape is checked, and the input's sha256 is recorded in the output.
     Convert(ConvertArgs),
+    /// Encoder features of image files, to compare with PyTorch.
+    ///
     /// Write the encoder features of PNG/JPEG images to a .npy file (N × feature_dim), with
     /// exactly the preprocessing the policy uses: for comparing against PyTorch.
     Encode(EncodeArgs),
+    /// Run a policy on the robot: a ROS 2 node behind the safety filter.
+    ///
     /// Run a policy on the robot: the ROS 2 node that reads the RealSense and the UR driver,
     /// runs encoder + head at the control rate, and publishes commands through the safety
     /// filter. Stops the arm (zero command) when a stream goes stale, and on SIGINT/SIGTERM.
     Run(RunArgs),
+    /// The encoder host of a split deployment (a GPU beside the robot PC).
+    ///
     /// The encoder host of a split deployment (a GPU workstation beside a small robot PC): it
     /// subscribes the camera, runs the bundle's frozen encoder (CUDA when present, else the CPU
     /// with the config's precision), and publishes the features for `mcr run` on the robot PC,
@@ -47,6 +56,8 @@ pub enum Command {
     /// their source stamp, or come from another encoder hold the arm there. Stops on
     /// SIGINT/SIGTERM.
     Serve(ServeArgs),
+    /// The MuJoCo stand-in of the cell, a ROS 2 node on the cell's topics.
+    ///
     /// The MuJoCo stand-in of the cell as a ROS 2 node: it publishes rendered RealSense images,
     /// CameraInfo and UR joint states on the real cell's topics and moves under the same
     /// commands (Servo twists, joint velocities, gripper), so `mcr run` and `mcr teleop` drive
@@ -56,11 +67,15 @@ pub enum Command {
     /// one control period per command, for deterministic runs on a loaded machine. Stops on
     /// SIGINT/SIGTERM or after --duration-s of simulated time.
     Sim(SimArgs),
+    /// Keyboard demonstrations on the cell or the stand-in, into MCAP.
+    ///
     /// Record keyboard demonstrations on the real cell or the stand-in (same topics): drive the
     /// arm in end-effector space from the terminal (works over SSH and in tmux; no window system),
     /// through the same safety filter and command interface as `mcr run`, one MCAP episode per
     /// demo. The screen shows the key map and live status; `e` is an emergency stop.
     Teleop(TeleopArgs),
+    /// Scripted-expert demonstrations in the stand-in, into MCAP.
+    ///
     /// Collect demonstrations in the stand-in, in-process, with the task's scripted expert as
     /// the operator: one MCAP episode per file, recorded as the real cell's are (camera,
     /// CameraInfo, joint states at 500 Hz, flange pose, gripper, the commanded actions).
@@ -68,10 +83,14 @@ pub enum Command {
     /// Seeds start at --first-seed (1000 by default) so that `mcr eval`'s trials, from seed 0,
     /// never repeat a demo's start.
     Collect(CollectArgs),
+    /// Summarise recorded episodes, or recover a truncated one.
+    ///
     /// Summarise recorded episodes (a file, or every .mcap in a folder): duration, steps, message
     /// counts and rates per topic, the longest gap, success. With --recover, rebuild a readable
     /// file from a truncated one (after a crash or kill -9).
     Inspect(InspectArgs),
+    /// Recorded episodes as a LeRobot dataset.
+    ///
     /// Write recorded episodes as a dataset other trainers read: a LeRobot dataset (format
     /// v3.0, what the `lerobot` package 0.4 loads), for ACT, diffusion policy and the tools that
     /// read LeRobot datasets.
@@ -81,15 +100,21 @@ pub enum Command {
     /// unchanged as an image feature, 16-d observation.state and 7-d action with per-dimension
     /// names, next.done, next.success when every episode has a verdict, and exact stats.
     Export(ExportArgs),
+    /// Re-run an episode's recorded actions in the stand-in.
+    ///
     /// Re-run an episode's recorded actions open-loop in the stand-in, from its recorded start
     /// conditions, and report whether the outcome matches: success, final object position,
     /// flange path error. Checks that a demo is faithful before training on it.
     Replay(ReplayArgs),
+    /// Train the behaviour-cloning head on demos → a policy bundle.
+    ///
     /// Train the behaviour-cloning head on demos: encoder features computed once (batched, cached
     /// under <demos>/.mcr-cache by episode and encoder hash), BatchNorm-MLP head by Gaussian NLL
     /// (Adam, lr 1e-4, batch 256), best checkpoint on held-out episodes. Writes the policy bundle,
     /// train_report.json and loss.png to --out.
     Train(TrainArgs),
+    /// The int8 encoder of a policy bundle, for small CPUs.
+    ///
     /// Make the int8 encoder of a policy bundle, for small CPUs: post-training static
     /// quantisation (BatchNorm folded, per-channel int8 weights) with activation ranges
     /// calibrated on frames of your own recordings, preprocessed exactly as at run time.
@@ -101,6 +126,8 @@ pub enum Command {
     /// calibration set's hash) and runs with --precision int8 (or auto with allow_int8).
     /// Needs PyTorch's quantisation tooling (the setup script's .venv); running does not.
     Quantize(QuantizeArgs),
+    /// Robot data for pre-training, recorded in the stand-in.
+    ///
     /// Record robot data for pre-training in the stand-in (the part DROID plays in the paper):
     /// all three scenes over their full start ranges, each episode with its own object colours,
     /// distractors, lighting and a nudged camera, driven by the clean expert, by the expert with
@@ -109,22 +136,30 @@ pub enum Command {
     ///
     /// Seeds start at --first-seed (20000); seeds below 10000 belong to evaluation and demos.
     Dataset(DatasetArgs),
+    /// Pre-train an encoder with MCR's objectives.
+    ///
     /// Pre-train an encoder with MCR's objectives on robot episodes (mcr dataset's, or your own
     /// recordings): time contrast, dynamics alignment and action prediction, as the authors'
     /// released trainer computes them. Writes an encoder file that mcr train, mcr run and
     /// mcr encode load like converted MCR weights, with a checkpoint, curves.json and
     /// curves.png in <out>.pretrain/ every --checkpoint-every steps (--resume continues).
     Pretrain(PretrainArgs),
+    /// Roll a policy out in the stand-in or on the cell: a success table.
+    ///
     /// Roll a policy out in the stand-in from start conditions the demos did not use (seeds from
     /// --seed, 0 by default; demos start at 1000) and print the paper's table: task, successes /
     /// trials. Per-trial results go to <out>/trials.jsonl.
     Eval(EvalArgs),
+    /// Manipulation centricity of an encoder (Grad-CAM vs masks).
+    ///
     /// Manipulation centricity of an encoder, the paper's diagnostic: Grad-CAM of its last block
     /// (for the feature norm) over the crop it sees, its hottest 20% of pixels against the mask
     /// of the gripper and the objects the task moves, by the Jaccard index. Needs episodes with
     /// masks (`mcr collect --segmentation`). Prints the mean and spread; writes overlay PNGs
     /// (heat in red, mask outline in green) with --out.
     Centricity(CentricityArgs),
+    /// Show recorded episodes in rerun.
+    ///
     /// Show recorded episodes in rerun (a file, or every .mcap in a folder), one recording per
     /// episode in the live view's layout: the camera frames in the camera's pinhole and the crop
     /// the encoder sees, the arm from its joint states, the recorded actions per dimension, and

@@ -562,30 +562,28 @@ impl RobotConfig {
         }
         // At 5 Hz or more, 5 periods are at most MAX_HORIZON_S: a trajectory's deadman is capped
         // in seconds by the two ranges together.
-        match (o.interface, o.servo_timeout_ms) {
-            (OutputInterface::Twist, None) => {
-                return Err((
-                    "output.servo_timeout_ms".into(),
-                    "is missing: state MoveIt Servo's incoming_command_timeout on this cell (docs/real-cell.md's bring-up sets 200 ms); the safety filter checks every twist over that long".into(),
-                ))
+        // Each robot-side timeout is required by its interface; the external watchdog's means
+        // nothing elsewhere, while a Servo timeout may stay in a config moved to another.
+        let timeouts = [
+            (OutputInterface::Twist, "output.servo_timeout_ms", o.servo_timeout_ms, None,
+             "is missing: state MoveIt Servo's incoming_command_timeout on this cell (docs/real-cell.md's bring-up sets 200 ms); the safety filter checks every twist over that long"),
+            (OutputInterface::JointVelocity, "output.external_timeout_ms", o.external_timeout_ms, Some("joint_velocity"),
+             "is missing: a forward velocity controller keeps its last command if mcr dies; use interface = \"joint_trajectory\", or name the timeout of the watchdog that protects this controller"),
+        ];
+        for (interface, key, value, only_for, missing) in timeouts {
+            match (o.interface == interface, value, only_for) {
+                (true, None, _) => return Err((key.into(), missing.into())),
+                (true, Some(ms), _) if ms == 0 || ms as f64 > MAX_HORIZON_S * 1e3 => {
+                    return Err((
+                        key.into(),
+                        format!("is {ms}, expected 1 to {}", MAX_HORIZON_S * 1e3),
+                    ))
+                }
+                (false, Some(_), Some(name)) => {
+                    return Err((key.into(), format!("is only for interface = \"{name}\"")))
+                }
+                _ => {}
             }
-            (OutputInterface::Twist, Some(ms)) if ms == 0 || ms as f64 > MAX_HORIZON_S * 1e3 => {
-                return Err(("output.servo_timeout_ms".into(), format!("is {ms}, expected 1 to {}", MAX_HORIZON_S * 1e3)))
-            }
-            _ => {}
-        }
-        match (o.interface, o.external_timeout_ms) {
-            (OutputInterface::JointVelocity, None) => {
-                return Err((
-                    "output.external_timeout_ms".into(),
-                    "is missing: a forward velocity controller keeps its last command if mcr dies; use interface = \"joint_trajectory\", or name the timeout of the watchdog that protects this controller".into(),
-                ))
-            }
-            (OutputInterface::JointVelocity, Some(ms)) if ms == 0 || ms as f64 > MAX_HORIZON_S * 1e3 => {
-                return Err(("output.external_timeout_ms".into(), format!("is {ms}, expected 1 to {}", MAX_HORIZON_S * 1e3)))
-            }
-            (OutputInterface::JointVelocity, Some(_)) | (_, None) => {}
-            (_, Some(_)) => return Err(("output.external_timeout_ms".into(), "is only for interface = \"joint_velocity\"".into())),
         }
         let c = &self.camera;
         if c.clock_tolerance_ms > 600_000 {

@@ -2,7 +2,8 @@
 //! chosen way, so a test can watch what the arm does when the actor panics or stalls, or the ROS
 //! thread dies. Read once at start; a node with a fault armed says so loudly in its log.
 //!
-//! `MCR_FAULT=actor-panic:STEP`, `actor-stall:STEP:MS` or `ros-thread-panic:MS` (after start);
+//! `MCR_FAULT=actor-panic:STEP`, `actor-stall:STEP:MS`, `actor-delay:MS` (every step: a slow
+//! encoder) or `ros-thread-panic:MS` (after start);
 //! for `mcr serve`, the encoder host, `features-delay:MS[:JITTER_MS]` (each features message held
 //! back this long, give or take up to the jitter, evenly drawn) or `features-loss:PERCENT` (that
 //! share of them never sent), which stand in for a slow or lossy link where the kernel has no
@@ -17,6 +18,8 @@ pub enum Fault {
     ActorPanic { step: u64 },
     /// The actor blocks this long at this control step.
     ActorStall { step: u64, stall: Duration },
+    /// The actor takes this much longer at every step (an encoder slower than the robot PC's).
+    ActorDelay { delay: Duration },
     /// The ROS thread panics this long after it started.
     RosThreadPanic { after: Duration },
     /// `mcr serve` holds every features message back this long, ± up to `jitter` (seeded), before
@@ -30,7 +33,7 @@ pub const ENV: &str = "MCR_FAULT";
 
 /// An `MCR_FAULT` value that names no fault.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
-#[error("MCR_FAULT={0:?}: expected actor-panic:STEP, actor-stall:STEP:MS, ros-thread-panic:MS, features-delay:MS[:JITTER_MS] (jitter at most the delay) or features-loss:PERCENT")]
+#[error("MCR_FAULT={0:?}: expected actor-panic:STEP, actor-stall:STEP:MS, actor-delay:MS, ros-thread-panic:MS, features-delay:MS[:JITTER_MS] (jitter at most the delay) or features-loss:PERCENT")]
 pub struct FaultSpecError(pub String);
 
 impl Fault {
@@ -51,6 +54,7 @@ impl Fault {
             ["actor-stall", step, ms] => {
                 Ok(Fault::ActorStall { step: num(step)?, stall: Duration::from_millis(num(ms)?) })
             }
+            ["actor-delay", ms] => Ok(Fault::ActorDelay { delay: Duration::from_millis(num(ms)?) }),
             ["ros-thread-panic", ms] => {
                 Ok(Fault::RosThreadPanic { after: Duration::from_millis(num(ms)?) })
             }
@@ -86,6 +90,10 @@ mod tests {
             Ok(Fault::ActorStall { step: 5, stall: Duration::from_secs(2) })
         );
         assert_eq!(
+            Fault::parse("actor-delay:150"),
+            Ok(Fault::ActorDelay { delay: Duration::from_millis(150) })
+        );
+        assert_eq!(
             Fault::parse("ros-thread-panic:1500"),
             Ok(Fault::RosThreadPanic { after: Duration::from_millis(1500) })
         );
@@ -106,6 +114,7 @@ mod tests {
             "actor-panic:x",
             "explode:1",
             "actor-stall:1",
+            "actor-delay",
             "features-loss:101",
             "features-delay:2:3",
         ] {

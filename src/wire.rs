@@ -9,7 +9,7 @@ use crate::msg;
 use crate::spaces::{ImageFrame, Sight};
 
 /// A message as it arrived: when, and its place in the sequence of accepted ones.
-#[derive(Debug)]
+#[derive(Debug, Clone)]
 pub struct Received<T> {
     pub msg: T,
     pub at: Instant,

@@ -11,6 +11,7 @@ pub mod runtime;
 
 pub use outbound::{stop_outbound, to_outbound, trajectory, OutputSettings};
 
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use nalgebra::Isometry3;
@@ -350,6 +351,14 @@ impl Now {
     }
 }
 
+/// What a step reads again once the actor has answered (on the robot, the link's clock and its
+/// joint slot): the arm kept moving under the last command while the actor thought, so the new
+/// command is checked from where the arm is when it goes out, not from where it was.
+pub struct Reread<'a> {
+    pub clock: &'a dyn Fn() -> Now,
+    pub joints: &'a dyn Fn() -> Option<Arc<Received<msg::JointState>>>,
+}
+
 /// What one step produced.
 #[derive(Debug)]
 pub struct StepOutput {
@@ -364,6 +373,20 @@ pub struct StepOutput {
     pub inference: Option<Duration>,
     /// What the actor answered, before the filter (None when it was not asked or failed).
     pub action: Option<Action>,
+}
+
+/// Zero motion, the gripper left alone, for `hold`, where the arm is by `joints` (a fresh
+/// reading, or none).
+fn hold_at(hold: Hold, joints: Option<[f64; 6]>) -> StepOutput {
+    let pose = joints.as_ref().map(kinematics::forward).unwrap_or_else(Isometry3::identity);
+    StepOutput {
+        command: SafeCommand::zero(pose),
+        hold: Some(hold),
+        joints,
+        image_age: None,
+        inference: None,
+        action: None,
+    }
 }
 
 pub struct ControlStep<A: Actor> {
@@ -453,20 +476,6 @@ impl<A: Actor> ControlStep<A> {
         Ok(opening)
     }
 
-    /// Zero motion, the gripper left alone, for `hold`, where the arm is by `joints` (a fresh
-    /// reading, or none).
-    fn hold_at(&self, hold: Hold, joints: Option<[f64; 6]>) -> StepOutput {
-        let pose = joints.as_ref().map(kinematics::forward).unwrap_or_else(Isometry3::identity);
-        StepOutput {
-            command: SafeCommand::zero(pose),
-            hold: Some(hold),
-            joints,
-            image_age: None,
-            inference: None,
-            action: None,
-        }
-    }
-
     /// The arm's joints by the newest reading, if it is fresh at `now`.
     pub fn live_joints(
         &mut self,
@@ -485,28 +494,28 @@ impl<A: Actor> ControlStep<A> {
         hold: Hold,
     ) -> StepOutput {
         let here = self.live_joints(now, joints);
-        self.hold_at(hold, here)
+        hold_at(hold, here)
     }
 
     /// One control step at `now` on the newest of each stream (`gripper`: the gripper's own
-    /// joint state, where it has a topic of its own); `clock` reads the same clock later (after
-    /// inference).
-    pub fn step(&mut self, now: Now, clock: &dyn Fn() -> Now, streams: Streams<'_>) -> StepOutput {
+    /// joint state, where it has a topic of its own); `later` reads the clock and the joints
+    /// again after inference, and the filter starts from that reading.
+    pub fn step(&mut self, now: Now, later: &Reread<'_>, streams: Streams<'_>) -> StepOutput {
         let Streams { image, joints, gripper } = streams;
         self.steps += 1;
         let reading = match self.fresh_joints(now, joints) {
             Ok(r) => r,
-            Err(hold) => return self.hold_at(hold, None),
+            Err(hold) => return hold_at(hold, None),
         };
         let here = Some(reading.positions_rad);
         let gripper = match self.gripper_opening(now, reading.gripper, gripper) {
             Ok(g) => g,
-            Err(hold) => return self.hold_at(hold, here),
+            Err(hold) => return hold_at(hold, here),
         };
-        let Some(image) = image else { return self.hold_at(Hold::NoImage, here) };
+        let Some(image) = image else { return hold_at(Hold::NoImage, here) };
         let mut image_age = now.mono.saturating_duration_since(image.at);
         if image_age > self.config.max_image_age {
-            return self.hold_at(Hold::StaleImage { age_ms: image_age.as_millis() }, here);
+            return hold_at(Hold::StaleImage { age_ms: image_age.as_millis() }, here);
         }
         let stamp_age_ns = now.wall_ns.saturating_sub(image.msg.stamp_ns);
         if let Sight::Features(_) = image.msg.sight {
@@ -515,13 +524,12 @@ impl<A: Actor> ControlStep<A> {
             // max_image_age, with no clock tolerance on top.
             image_age = image_age.max(Duration::from_nanos(stamp_age_ns.max(0) as u64));
             if image_age > self.config.max_image_age {
-                return self
-                    .hold_at(Hold::StaleFeatures { age_ms: stamp_age_ns / 1_000_000 }, here);
+                return hold_at(Hold::StaleFeatures { age_ms: stamp_age_ns / 1_000_000 }, here);
             }
         } else if stamp_age_ns
             > (self.config.max_image_age + self.config.clock_tolerance).as_nanos() as i64
         {
-            return self.hold_at(Hold::StaleImageStamp { age_ms: stamp_age_ns / 1_000_000 }, here);
+            return hold_at(Hold::StaleImageStamp { age_ms: stamp_age_ns / 1_000_000 }, here);
         }
         let obs = Observation {
             sight: image.msg.sight.clone(),
@@ -530,35 +538,36 @@ impl<A: Actor> ControlStep<A> {
         self.inject_fault();
         let action = match self.actor.act(&obs) {
             Ok(a) => a,
-            Err(e) => return self.hold_at(Hold::Actor(e), here),
+            Err(e) => return hold_at(Hold::Actor(e), here),
         };
-        let inference = clock().mono.saturating_duration_since(now.mono);
+        let after = (later.clock)();
+        let inference = after.mono.saturating_duration_since(now.mono);
+        let answered = |hold: Hold, joints: Option<[f64; 6]>| StepOutput {
+            inference: Some(inference),
+            action: Some(action),
+            ..hold_at(hold, joints)
+        };
+        // Where the arm is now, by the same rules as before inference; with no such reading the
+        // arm holds (and a hold then names no position).
+        let moved = match self.fresh_joints(after, (later.joints)().as_deref()) {
+            Ok(r) => r.positions_rad,
+            Err(hold) => return answered(hold, None),
+        };
         // The action answers the image it saw: too old by now, it is not sent.
         if image_age + inference > self.config.max_image_age {
-            return StepOutput {
-                inference: Some(inference),
-                action: Some(action),
-                ..self.hold_at(
-                    Hold::StaleAfterInference { age_ms: (image_age + inference).as_millis() },
-                    here,
-                )
-            };
+            let age_ms = (image_age + inference).as_millis();
+            return answered(Hold::StaleAfterInference { age_ms }, Some(moved));
         }
-        match self.filter.filter(&action, &reading.positions_rad, self.config.period.as_secs_f64())
-        {
+        match self.filter.filter(&action, &moved, self.config.period.as_secs_f64()) {
             Ok(command) => StepOutput {
                 command,
                 hold: None,
-                joints: here,
+                joints: Some(moved),
                 image_age: Some(image_age),
                 inference: Some(inference),
                 action: Some(action),
             },
-            Err(stop) => StepOutput {
-                inference: Some(inference),
-                action: Some(action),
-                ..self.hold_at(Hold::Unsafe(stop), here)
-            },
+            Err(stop) => answered(Hold::Unsafe(stop), Some(moved)),
         }
     }
 
@@ -574,6 +583,7 @@ impl<A: Actor> ControlStep<A> {
                 );
                 std::thread::sleep(stall);
             }
+            Some(Fault::ActorDelay { delay }) => std::thread::sleep(delay),
             _ => {}
         }
     }
@@ -662,7 +672,29 @@ mod tests {
         image: Option<&Received<StampedFrame>>,
         joints: Option<&Received<msg::JointState>>,
     ) -> StepOutput {
-        s.step(at, &|| at, Streams { image, joints, gripper: None })
+        step_after(s, at, at, Streams { image, joints, gripper: None })
+    }
+
+    /// A step whose clock reads `after` once the actor has answered, the arm then where
+    /// `streams.joints` said before inference: the same reading when no time passed, else a new
+    /// one (the driver's next message) arrived just then.
+    fn step_after(
+        s: &mut ControlStep<Constant>,
+        at: Now,
+        after: Now,
+        streams: Streams<'_>,
+    ) -> StepOutput {
+        let moved = streams.joints.map(|j| {
+            let mut next = j.clone();
+            if after.mono > at.mono {
+                next.at = after.mono;
+                next.seq += 1_000_000;
+                let stamp = next.msg.header.stamp.as_nanos() + 1;
+                next.msg.header.stamp = msg::Time::from_nanos(stamp);
+            }
+            Arc::new(next)
+        });
+        s.step(at, &Reread { clock: &|| after, joints: &|| moved.clone() }, streams)
     }
 
     fn image(at: Instant, stamp_ns: i64) -> Received<StampedFrame> {
@@ -795,9 +827,10 @@ mod tests {
         assert_eq!(out.image_age, Some(Duration::from_millis(150)));
         // And the action answers that old picture: 150 ms + 60 ms of inference is too late.
         let late = Now { mono: t0 + Duration::from_millis(60), wall_ns: WALL + 60_000_000 };
-        let out = s.step(
+        let out = step_after(
+            &mut s,
             now(t0),
-            &|| late,
+            late,
             Streams {
                 image: Some(&features(WALL - 150_000_000)),
                 joints: Some(&joints(t0, 1.57)),
@@ -841,8 +874,12 @@ mod tests {
         let at = now(t0 + Duration::from_millis(100));
         let after = now(t0 + Duration::from_millis(250));
         let (img, j) = (image(t0, WALL), joints(t0 + Duration::from_millis(100), 1.57));
-        let out =
-            s.step(at, &|| after, Streams { image: Some(&img), joints: Some(&j), gripper: None });
+        let out = step_after(
+            &mut s,
+            at,
+            after,
+            Streams { image: Some(&img), joints: Some(&j), gripper: None },
+        );
         assert!(
             matches!(out.hold, Some(Hold::StaleAfterInference { age_ms: 250 })),
             "{:?}",
@@ -883,9 +920,10 @@ mod tests {
                   at: Instant,
                   joints: &Received<msg::JointState>,
                   gripper: Option<&Received<msg::JointState>>| {
-            s.step(
+            step_after(
+                s,
                 now(at),
-                &|| now(at),
+                now(at),
                 Streams { image: Some(&image(at, WALL)), joints: Some(joints), gripper },
             )
         };
@@ -1066,6 +1104,76 @@ mod tests {
             }
             other => panic!("unexpected {other:?}"),
         }
+    }
+
+    #[test]
+    fn the_filter_starts_from_where_the_arm_is_once_the_actor_has_answered() {
+        // The actor asks for 10 mm of +x; while it thought, the arm moved a few mm of +x further
+        // under the last command, and the box's +x face is 3 mm ahead of where it is now.
+        let t0 = Instant::now();
+        let q_before = [0.0, -1.57, 1.57, -1.57, -1.57, 0.0];
+        let x = |q: &[f64; 6]| kinematics::forward(q).translation.vector;
+        let lifted = |dq: f64| {
+            let mut q = q_before;
+            q[1] += dq;
+            q
+        };
+        let q_after =
+            [lifted(0.01), lifted(-0.01)].into_iter().max_by(|a, b| x(a).x.total_cmp(&x(b).x));
+        let q_after = q_after.expect("two candidates");
+        let (p_before, p_after) = (x(&q_before), x(&q_after));
+        let moved_by = p_after.x - p_before.x;
+        assert!(moved_by > 0.002, "the arm moved only {moved_by} m of +x");
+        let face = p_after.x + 0.003;
+        let mut s = step_fn();
+        s.filter = SafetyFilter::new(
+            crate::robot::safety::test_limits(),
+            Workspace { min_m: [-2.0; 3], max_m: [face, 2.0, 2.0], tool_length_m: 0.0 },
+            Horizon::ONE_PERIOD,
+        );
+        let before = joints(t0, 1.57);
+        let mut moved = joints(t0 + Duration::from_millis(40), 1.57);
+        moved.msg.position[1] = q_after[1];
+        let moved = Arc::new(moved);
+        let after = now(t0 + Duration::from_millis(40));
+        let img = image(t0, WALL);
+        let streams = Streams { image: Some(&img), joints: Some(&before), gripper: None };
+        let out = s.step(
+            now(t0),
+            &Reread { clock: &|| after, joints: &|| Some(Arc::clone(&moved)) },
+            streams,
+        );
+        assert!(out.hold.is_none(), "{:?}", out.hold);
+        assert_eq!(out.joints, Some(q_after), "the step reports the reading it filtered from");
+        let end = out.command.target_in_base.translation.vector;
+        assert!(
+            end.x <= face + 1e-9 && end.x - p_after.x > 0.0029,
+            "the command ends {:?} from the moved flange, the face 3 mm ahead",
+            end - p_after
+        );
+        // From the reading before inference, the command would take the moved arm past the face
+        // by as far as it moved while the actor thought.
+        let mut stale = step_fn();
+        stale.filter = s.filter.clone();
+        let from_before = step(&mut stale, now(t0), Some(&img), Some(&before));
+        let stale_end = from_before.command.target_in_base.translation.vector;
+        let past = p_after.x + (stale_end.x - p_before.x) - face;
+        assert!((past - moved_by).abs() < 1e-6, "past the face by {past} m, moved {moved_by} m");
+
+        // No fresh reading once it has answered (the driver stopped during inference): hold,
+        // and name no position to hold at.
+        let mut s = step_fn();
+        let late = now(t0 + Duration::from_millis(80));
+        let before = joints(t0, 1.57);
+        let still = Arc::new(before.clone());
+        let out = s.step(
+            now(t0),
+            &Reread { clock: &|| late, joints: &|| Some(Arc::clone(&still)) },
+            Streams { image: Some(&img), joints: Some(&before), gripper: None },
+        );
+        assert!(matches!(out.hold, Some(Hold::StaleJoints { age_ms: 80 })), "{:?}", out.hold);
+        assert_eq!(out.joints, None);
+        assert!(out.command.is_zero() && out.action.is_some());
     }
 
     #[test]

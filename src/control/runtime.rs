@@ -394,10 +394,10 @@ impl LoopState {
         let output = if self.estopped {
             control.hold(now, joints.as_deref(), Hold::EmergencyStop)
         } else {
-            let clock = || link.now();
+            let (clock, newest) = (|| link.now(), || link.joints());
             control.step(
                 now,
-                &clock,
+                &super::Reread { clock: &clock, joints: &newest },
                 super::Streams {
                     image: image.as_deref(),
                     joints: joints.as_deref(),

@@ -628,7 +628,7 @@ mod tests {
 
     #[test]
     fn a_twist_that_swings_the_tip_down_is_stopped_at_the_floor_over_the_horizon() {
-        // Issue 25, item 3: the tool horizontal, the table 0.5 mm under the tip, a sideways
+        // A case a review found: the tool horizontal, the table 0.5 mm under the tip, a sideways
         // push at the speed limit while the rotation swings the tip down. The tip's first-order
         // correction was undone when the linear part alone was scaled back to the limit.
         use std::f64::consts::{FRAC_PI_2, PI};

@@ -334,87 +334,36 @@ impl CellNode {
     }
 
     fn refuse(&mut self, key: &'static str, why: String) {
-        self.rejected += 1;
-        self.log.warn(
-            key,
-            Instant::now(),
-            &format!("refused a command, holding still instead: {why}"),
-        );
+        refuse(&mut self.rejected, &mut self.log, key, why);
     }
 
     /// Everything that arrived since the last call. Bad commands are refused (counted and
     /// logged) and count as a stop: a driver that cannot read its command does not move.
     pub fn take(&mut self) -> Inbox {
         let mut inbox = Inbox::default();
-        loop {
-            match self.twist.take() {
-                Ok(Some((m, _))) => {
-                    let motion = match check_twist(&m) {
-                        Ok(t) => t,
-                        Err(why) => {
-                            self.refuse("twist", why);
-                            Motion::JointVelocities([0.0; 6])
-                        }
-                    };
-                    inbox.motions.push((motion, Instant::now()));
-                }
-                Ok(None) => break,
-                Err(e) => self.refuse("twist-decode", format!("undecodable TwistStamped: {e}")),
-            }
-        }
-        loop {
-            match self.joint_velocities.take() {
-                Ok(Some((m, _))) => {
-                    let motion = match finite_array::<6>(&m.data, "joint velocity command") {
-                        Ok(v) => Motion::JointVelocities(v),
-                        Err(why) => {
-                            self.refuse("joint-velocities", why);
-                            Motion::JointVelocities([0.0; 6])
-                        }
-                    };
-                    inbox.motions.push((motion, Instant::now()));
-                }
-                Ok(None) => break,
-                Err(e) => self.refuse(
-                    "joint-velocities-decode",
-                    format!("undecodable Float64MultiArray: {e}"),
-                ),
-            }
-        }
-        loop {
-            match self.trajectory.take() {
-                Ok(Some((m, _))) => {
-                    let motion = match check_trajectory(&m) {
-                        Ok(points) => Motion::Trajectory(points),
-                        Err(why) => {
-                            self.refuse("trajectory", why);
-                            Motion::JointVelocities([0.0; 6])
-                        }
-                    };
-                    inbox.motions.push((motion, Instant::now()));
-                }
-                Ok(None) => break,
-                Err(e) => {
-                    self.refuse("trajectory-decode", format!("undecodable JointTrajectory: {e}"))
-                }
-            }
-        }
-        loop {
-            match self.pose.take() {
-                Ok(Some((m, _))) => {
-                    let motion = match check_pose(&m) {
-                        Ok(target) => Motion::Pose(target),
-                        Err(why) => {
-                            self.refuse("pose", why);
-                            Motion::JointVelocities([0.0; 6])
-                        }
-                    };
-                    inbox.motions.push((motion, Instant::now()));
-                }
-                Ok(None) => break,
-                Err(e) => self.refuse("pose-decode", format!("undecodable PoseStamped: {e}")),
-            }
-        }
+        let mut refused = |key, why| refuse(&mut self.rejected, &mut self.log, key, why);
+        let motions = &mut inbox.motions;
+        let stop = Some(Motion::JointVelocities([0.0; 6]));
+        drain(
+            &self.twist,
+            ["twist", "twist-decode"],
+            check_twist,
+            stop.clone(),
+            &mut refused,
+            motions,
+        );
+        let velocities =
+            |m: &msg::Float64MultiArray| finite_array::<6>(&m.data, "joint velocity command");
+        let velocities = |m: &_| velocities(m).map(Motion::JointVelocities);
+        let keys = ["joint-velocities", "joint-velocities-decode"];
+        drain(&self.joint_velocities, keys, velocities, stop.clone(), &mut refused, motions);
+        // A joint trajectory controller ignores a trajectory it rejects: the one it follows
+        // goes on (ros2_controllers' topic_callback, docs/real-cell.md).
+        let trajectory = |m: &_| check_trajectory(m).map(Motion::Trajectory);
+        let keys = ["trajectory", "trajectory-decode"];
+        drain(&self.trajectory, keys, trajectory, None, &mut refused, motions);
+        let pose = |m: &_| check_pose(m).map(Motion::Pose);
+        drain(&self.pose, ["pose", "pose-decode"], pose, stop, &mut refused, motions);
         loop {
             match self.gripper.take() {
                 Ok(Some((m, _))) => match finite_array::<1>(&m.data, "gripper command") {
@@ -437,6 +386,41 @@ impl CellNode {
             }
         }
         inbox
+    }
+}
+
+/// A refused command: counted, and logged (rate-limited per `key`).
+fn refuse(rejected: &mut u64, log: &mut LogLimiter, key: &'static str, why: String) {
+    *rejected += 1;
+    log.warn(key, Instant::now(), &format!("refused a command, holding still instead: {why}"));
+}
+
+/// Every motion command waiting on `sub`, in arrival order, each checked by `check`: one that
+/// fails it is refused under `keys[0]` and becomes `instead` (a stop, or nothing where the
+/// controller ignores what it rejects); one that does not decode is refused under `keys[1]`.
+fn drain<M: serde::de::DeserializeOwned + 'static>(
+    sub: &Subscription<M>,
+    keys: [&'static str; 2],
+    check: impl Fn(&M) -> Result<Motion, String>,
+    instead: Option<Motion>,
+    refused: &mut impl FnMut(&'static str, String),
+    motions: &mut Vec<(Motion, Instant)>,
+) {
+    loop {
+        match sub.take() {
+            Ok(Some((m, _))) => {
+                let motion = check(&m).map(Some).unwrap_or_else(|why| {
+                    refused(keys[0], why);
+                    instead.clone()
+                });
+                motions.extend(motion.map(|m| (m, Instant::now())));
+            }
+            Ok(None) => break,
+            Err(e) => {
+                let name = std::any::type_name::<M>().rsplit("::").next().unwrap_or_default();
+                refused(keys[1], format!("undecodable {name}: {e}"))
+            }
+        }
     }
 }
 
@@ -496,8 +480,16 @@ fn check_trajectory(m: &msg::JointTrajectory) -> Result<Vec<TrajectoryPoint>, St
             m.joint_names.len()
         ));
     }
+    // As the joint trajectory controller validates one (validate_trajectory_msg): no points is
+    // an error, not "hold", and the last point must be at rest.
     if m.points.is_empty() {
-        return Err("trajectory has no points".into());
+        return Err("trajectory has no points (a controller rejects it and keeps the trajectory it follows)".into());
+    }
+    if m.points
+        .last()
+        .is_some_and(|p| p.velocities.iter().any(|v| v.abs() > f64::from(f32::EPSILON)))
+    {
+        return Err("trajectory's last point is not at rest (allow_nonzero_velocity_at_trajectory_end is false by default)".into());
     }
     let mut last_t = 0.0;
     m.points

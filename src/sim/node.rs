@@ -54,6 +54,8 @@ pub struct SimNodeStats {
     pub publish_failed: u64,
     /// Times the real-time clock fell more than a quarter second behind and paused the world.
     pub fell_behind: u64,
+    /// Times the wall clock stepped away from the monotonic one and the stamps followed it.
+    pub wall_steps: u64,
     /// Resets asked for over ROS.
     pub resets: u64,
     /// In the current scene.
@@ -63,7 +65,7 @@ pub struct SimNodeStats {
 impl SimNodeStats {
     pub fn summary(&self) -> String {
         format!(
-            "simulated {:.1} s in {:.1} s; published {} images, {} joint states ({} publishes failed); {} motion commands ({} refused, {} commands ignored with the arm in hand after a reset); fell behind {} times; {} resets; task {}",
+            "simulated {:.1} s in {:.1} s; published {} images, {} joint states ({} publishes failed); {} motion commands ({} refused, {} commands ignored with the arm in hand after a reset); fell behind {} times; followed {} wall-clock steps; {} resets; task {}",
             self.sim_s,
             self.wall_s,
             self.images,
@@ -73,6 +75,7 @@ impl SimNodeStats {
             self.refused,
             self.ignored_hands_on,
             self.fell_behind,
+            self.wall_steps,
             self.resets,
             self.success_at_s.map_or("not done".into(), |t| format!("succeeded at {t:.1} s"))
         )
@@ -387,6 +390,7 @@ impl SimNode<'_> {
         if let Some((m, _)) = self.receive(inbox)?.pop() {
             self.take_command(m);
         }
+        self.follow_the_wall_clock(Instant::now(), crate::wire::wall_ns());
         let dt = self.cell.timestep();
         let behind = self.anchor.0.elapsed().as_secs_f64() - self.cell.time();
         let mut steps = (behind / dt).floor() as i64;
@@ -411,6 +415,26 @@ impl SimNode<'_> {
             self.step(drive)?;
         }
         Ok(())
+    }
+
+    /// Stamps are the wall time at which their state is simulated, kept by the monotonic clock
+    /// from the anchor. When the wall clock steps away from it (NTP setting the clock, a virtual
+    /// machine resumed after a pause, which CLOCK_MONOTONIC does not count), the stamps follow the
+    /// wall clock as a driver stamping with its PC's clock does; left on the old anchor, every
+    /// reading would look stale (or from the future) to mcr by the step, for the rest of the run.
+    fn follow_the_wall_clock(&mut self, mono: Instant, wall_ns: i64) {
+        let Some(step_ns) = wall_clock_step(self.anchor, mono, wall_ns) else { return };
+        self.anchor.1 += step_ns;
+        self.stats.wall_steps += 1;
+        tracing::warn!(
+            "the wall clock stepped {:+.3} s against the monotonic clock; the stamps follow it{}",
+            step_ns as f64 * 1e-9,
+            if step_ns < 0 {
+                " (back: consumers refuse readings older than their last until it passes)"
+            } else {
+                ""
+            }
+        );
     }
 
     /// Lock-step: one period of simulated time per motion command; between commands the
@@ -551,6 +575,18 @@ enum Active {
     },
 }
 
+/// How far the stamps may drift from the wall clock before they are moved to it: well above a
+/// clock's slewing over a run, well below what a consumer's stamp guard notices.
+const WALL_CLOCK_TOLERANCE_NS: i64 = 20_000_000;
+
+/// By how much the wall clock at `wall_ns` has stepped from the one the anchor (`mono` instant,
+/// wall ns at the same moment) implies at `now`, when that is beyond the tolerance.
+fn wall_clock_step(anchor: (Instant, i64), now: Instant, wall_ns: i64) -> Option<i64> {
+    let implied = anchor.1 + now.saturating_duration_since(anchor.0).as_nanos() as i64;
+    let step = wall_ns - implied;
+    (step.abs() > WALL_CLOCK_TOLERANCE_NS).then_some(step)
+}
+
 /// How long the robot's side carries what: Servo's timeout, a pose target's reach.
 struct CommandTiming {
     servo_timeout_s: f64,
@@ -590,7 +626,7 @@ impl Active {
 
     /// The drive at simulated time `t_s`. A trajectory is a cubic in each joint between its
     /// points (positions and velocities, from where the arm was at the first point's velocity);
-    /// past the last point the arm is still.
+    /// past the last point the arm is held at it.
     fn drive_at(&self, t_s: f64) -> Drive {
         match self {
             Active::Still => Drive::STILL,
@@ -604,8 +640,12 @@ impl Active {
             Active::Velocity(drive) => *drive,
             Active::Trajectory { from_s, start, points } => {
                 let tau = t_s - from_s;
+                // Past the last point (at once, for one point at time 0), the controller holds
+                // the last point's positions, wherever the arm is.
                 let Some(k) = points.iter().position(|p| p.time_from_start_s > tau) else {
-                    return Drive::STILL;
+                    return points
+                        .last()
+                        .map_or(Drive::STILL, |p| Drive::JointPositions(p.positions));
                 };
                 let next = &points[k];
                 let (t0, p0, v0) = match k {
@@ -640,6 +680,19 @@ mod tests {
     use super::*;
 
     const TIMING: CommandTiming = CommandTiming { servo_timeout_s: 0.25, pose_reach_s: 0.1 };
+
+    #[test]
+    fn a_wall_clock_step_is_followed_and_slewing_is_not() {
+        let t0 = Instant::now();
+        let anchor = (t0, 1_000_000_000_000);
+        let now = t0 + Duration::from_secs(3);
+        let implied = anchor.1 + 3_000_000_000;
+        assert_eq!(wall_clock_step(anchor, now, implied), None);
+        assert_eq!(wall_clock_step(anchor, now, implied + 5_000_000), None, "5 ms of slew");
+        // A VM paused for 17.5 s: the wall clock is that far ahead of the monotonic one.
+        assert_eq!(wall_clock_step(anchor, now, implied + 17_500_000_000), Some(17_500_000_000));
+        assert_eq!(wall_clock_step(anchor, now, implied - 1_000_000_000), Some(-1_000_000_000));
+    }
 
     #[test]
     fn each_interface_keeps_what_its_controller_keeps() {
@@ -685,7 +738,13 @@ mod tests {
         assert!((q[0] - (here[0] + 0.01)).abs() < 1e-9, "half a period at 0.2 rad/s: {q:?}");
         let Drive::JointPositions(q) = traj.drive_at(1.1999) else { panic!("positions") };
         assert!((q[0] - (here[0] + 0.03)).abs() < 1e-4, "at rest where the ramp ends: {q:?}");
-        assert_eq!(traj.drive_at(1.2001), Drive::STILL, "at rest past the last point");
+        let last =
+            crate::control::trajectory(&here, &[0.2; 6], 0.1, 2.0).points[1].positions.clone();
+        assert_eq!(
+            traj.drive_at(1.2001),
+            Drive::JointPositions(std::array::from_fn(|i| last[i])),
+            "held at the last point past it"
+        );
         // A hold at a position away from the arm drives it there, as the real controller would:
         // why a hold must be built from where the arm is.
         let away = [here[0] + 0.2, here[1], here[2], here[3], here[4], here[5]];
@@ -697,6 +756,12 @@ mod tests {
         );
         let Drive::JointPositions(q) = hold.drive_at(1.0999) else { panic!("positions") };
         assert!((q[0] - away[0]).abs() < 1e-3, "{q:?}");
+        assert_eq!(hold.drive_at(5.0), Drive::JointPositions(away), "and held there");
+        // One point at time 0: the controller's reference is the point at once.
+        let mut now = points(&crate::control::trajectory(&away, &[0.0; 6], 0.1, 2.0));
+        now[0].time_from_start_s = 0.0;
+        let at_once = Active::from_motion(Motion::Trajectory(now), 1.0, &TIMING, &here);
+        assert_eq!(at_once.drive_at(1.0), Drive::JointPositions(away));
         // A pose target 1 cm along x: reached in 0.1 s, then held.
         let flange = kinematics::forward(&here);
         let target = nalgebra::Isometry3::from_parts(

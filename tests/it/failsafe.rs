@@ -17,7 +17,7 @@ use mcr::wire::wall_ns;
 use nalgebra::Vector3;
 
 use super::common::in_private_netns;
-use super::teleop::{config, keyboard_teleop, StandIn, Terminal};
+use super::teleop::{config, keyboard_teleop, scripted_teleop, StandIn, Terminal};
 
 const TWIST: &str = "/servo_node/delta_twist_cmds";
 const TRAJECTORY: &str = "/scaled_joint_trajectory_controller/joint_trajectory";
@@ -71,6 +71,11 @@ impl Seen {
             _ => 0.0,
         };
         (fastest, seconds)
+    }
+
+    /// For each joint state, its arrival on the wall clock minus its header stamp, seconds.
+    pub fn stamp_lags_s(&self) -> Vec<f64> {
+        self.joints.iter().map(|(t, s, _)| (t - s) as f64 * 1e-9).collect()
     }
 
     /// The flange positions that arrived in [from, to) (wall ns).
@@ -196,22 +201,6 @@ impl Watch {
     }
 }
 
-/// `mcr teleop --operator scripted` on `config`, headless, logging to `dir/teleop.log`.
-fn scripted_teleop(dir: &Path, config: &Path, fault: Option<&str>) -> Child {
-    let mut cmd = Command::new(env!("CARGO_BIN_EXE_mcr"));
-    cmd.args(["teleop", "--operator", "scripted", "--task", "lift", "--episodes", "1", "--config"])
-        .arg(config)
-        .arg("--out")
-        .arg(dir.join("demos"))
-        .env("RUST_LOG", "mcr=info")
-        .stdin(Stdio::null())
-        .stderr(std::fs::File::create(dir.join("teleop.log")).expect("log"));
-    if let Some(f) = fault {
-        cmd.env("MCR_FAULT", f);
-    }
-    cmd.spawn().expect("mcr teleop starts")
-}
-
 /// The teleop config on `interface` (with `extra` lines in [output]), real-time stand-in stamps.
 fn teleop_config(
     dir: &Path,
@@ -228,7 +217,7 @@ fn teleop_config(
     })
 }
 
-fn wait_exit(child: &mut Child, timeout: Duration) -> std::process::ExitStatus {
+pub fn wait_exit(child: &mut Child, timeout: Duration) -> std::process::ExitStatus {
     let started = Instant::now();
     loop {
         if let Some(s) = child.try_wait().expect("wait") {
@@ -254,7 +243,7 @@ fn kill_nine_mid_motion(
     let sim = StandIn::start_with(dir.path(), domain, 1, "real_time");
     let watch = Watch::start(domain, topic);
     let config = teleop_config(dir.path(), domain, interface, topic, extra);
-    let mut teleop = scripted_teleop(dir.path(), &config, None);
+    let mut teleop = scripted_teleop(dir.path(), &config, 1, None);
     // Kill once the expert is on its way over to the block, in the open: later it descends, and
     // the table would stop a raw velocity command as well. Discovery and start-up take a second
     // or several, depending on the machine's load.
@@ -358,7 +347,7 @@ fn run_scripted(
     let sim = StandIn::start_with(dir.path(), domain, 1, "real_time");
     let watch = Watch::start(domain, TWIST);
     let config = teleop_config(dir.path(), domain, "twist", TWIST, "");
-    let mut teleop = scripted_teleop(dir.path(), &config, fault);
+    let mut teleop = scripted_teleop(dir.path(), &config, 1, fault);
     if let Some((signal, after)) = signal {
         std::thread::sleep(after);
         let (pid, deadline) = (teleop.id().to_string(), Instant::now() + timeout);
@@ -630,7 +619,7 @@ fn teleop_beside_an_unrecovered_part_file_keeps_it_and_a_kill_nine_loses_at_most
     std::fs::write(&left, &left_bytes).expect("write");
     let sim = StandIn::start_with(dir.path(), 70, 1, "real_time");
     let config = teleop_config(dir.path(), 70, "twist", TWIST, "");
-    let mut teleop = scripted_teleop(dir.path(), &config, None);
+    let mut teleop = scripted_teleop(dir.path(), &config, 1, None);
     let part = demos.join("lift_001.mcap.part");
     let started = Instant::now();
     while !part.exists() {
@@ -675,4 +664,92 @@ fn teleop_beside_an_unrecovered_part_file_keeps_it_and_a_kill_nine_loses_at_most
         kept_s >= recorded_s - 1.0,
         "recovered {kept_s:.2} s of the {recorded_s:.2} s recorded:\n{said}\n{log}"
     );
+}
+
+/// Keyboard teleop pushing the flange up (`r`, +z at 0.1 m/s) for 3 s into a box whose top is
+/// 3 cm above home, on `interface`, with `fault` armed: how far the flange got above the top, the
+/// most it fell back while pushed up (metres), and the log.
+fn push_at_the_top(
+    (domain, terminal): (u16, &'static str),
+    interface: &str,
+    topic: &'static str,
+    fault: Option<&str>,
+) -> (f64, f64, String) {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let home: mcr::config::Home =
+        mcr::config::read_toml(&super::common::repo().join("calib/home.toml")).expect("home");
+    let top = kinematics::forward(&home.joint_positions_rad).translation.vector.z + 0.03;
+    let workspace = dir.path().join("workspace.toml");
+    std::fs::write(
+        &workspace,
+        format!(
+            "min_m = [-0.80, -0.80, 0.02]\nmax_m = [0.80, 0.80, {top}]\ntool_length_m = 0.165\n"
+        ),
+    )
+    .expect("workspace");
+    let sim = StandIn::start_with(dir.path(), domain, 1, "real_time");
+    let watch = Watch::start(domain, topic);
+    let config = teleop_config(dir.path(), domain, interface, topic, "");
+    let calib = super::common::repo().join("calib/workspace.toml").display().to_string();
+    let text = std::fs::read_to_string(&config).expect("config");
+    std::fs::write(&config, text.replace(&calib, &workspace.display().to_string())).expect("edit");
+    let teleop = keyboard_teleop(dir.path(), &config, 1);
+    let command = match fault {
+        Some(f) => format!("MCR_FAULT={f} {teleop}"),
+        None => teleop,
+    };
+    let term = Terminal::start(terminal, &command);
+    term.wait_for("streams: fresh", Duration::from_secs(30));
+    std::thread::sleep(Duration::from_millis(500));
+    let pushed = wall_ns();
+    term.hold("r", Duration::from_millis(3000));
+    std::thread::sleep(Duration::from_millis(500));
+    term.key("C-c", 0);
+    term.wait_exit(Duration::from_secs(20));
+    let seen = watch.finish();
+    sim.stop();
+    let log = std::fs::read_to_string(dir.path().join("teleop.log")).unwrap_or_default();
+    let path = seen.flange_between(pushed, i64::MAX);
+    let above = path.iter().map(|p| p.z - top).fold(f64::NEG_INFINITY, f64::max);
+    let (mut highest, mut fell) = (f64::NEG_INFINITY, 0.0f64);
+    for p in &path {
+        highest = highest.max(p.z);
+        fell = fell.max(highest - p.z);
+    }
+    (above, fell, log)
+}
+
+#[test]
+fn a_slow_actor_s_command_is_checked_from_where_the_arm_is_once_it_answers() {
+    if !in_private_netns(
+        "failsafe::a_slow_actor_s_command_is_checked_from_where_the_arm_is_once_it_answers",
+    ) {
+        return;
+    }
+    // 150 ms more inference each step: the arm moves up to 15 mm under the last command meanwhile.
+    let cases = [
+        ((74, "top-twist-slow"), "twist", TWIST, Some("actor-delay:150")),
+        ((75, "top-trajectory-slow"), "joint_trajectory", TRAJECTORY, Some("actor-delay:150")),
+        ((76, "top-twist"), "twist", TWIST, None),
+        ((77, "top-trajectory"), "joint_trajectory", TRAJECTORY, None),
+    ];
+    // Every case first, then the verdicts: a failure still shows what the other cases did.
+    let results: Vec<_> = cases
+        .into_iter()
+        .map(|(run, interface, topic, fault)| {
+            let (above, fell, log) = push_at_the_top(run, interface, topic, fault);
+            println!(
+                "{interface}, {}: the flange {:+.2} mm from the top, fell back at most {:.2} mm",
+                fault.unwrap_or("no delay"),
+                above * 1e3,
+                fell * 1e3
+            );
+            (interface, fault, above, log)
+        })
+        .collect();
+    for (interface, fault, above, log) in results {
+        let case = format!("{interface}, {}", fault.unwrap_or("no delay"));
+        assert!(above > -0.005, "{case}: never reached the top ({above} m): proves nothing\n{log}");
+        assert!(above < 0.001, "{case}: {:.2} mm out of the box\n{log}", above * 1e3);
+    }
 }

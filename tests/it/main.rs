@@ -10,6 +10,7 @@
 mod architecture;
 mod bundle;
 mod centricity;
+mod cli;
 mod common;
 mod convert;
 mod encoder;

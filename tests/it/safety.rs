@@ -23,7 +23,7 @@ use mcr::spaces::Action;
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3, Vector6};
 
 const PERIOD_S: f64 = 0.1;
-/// How far past the box or a joint limit the realised motion may get: the issue's bounds.
+/// How far past the box or a joint limit the realised motion may get: the safety review's bounds.
 const BOX_TOLERANCE_M: f64 = 0.001;
 const JOINT_TOLERANCE_RAD: f64 = 0.005;
 /// MoveIt Servo's default `hard_stop_singularity_threshold`: beyond it, Servo does not move.
@@ -354,7 +354,7 @@ fn no_command_the_filter_passes_takes_the_arm_out_of_the_box_or_past_a_limit_wit
     );
 }
 
-/// Issue 25's reproductions, each driven in closed loop for its stated time: every period the
+/// Cases a safety review reproduced, each driven in closed loop for its stated time: every period the
 /// filter sees where the arm is, the robot carries out one period of the command, and every
 /// command is also checked over its whole horizon.
 ///

@@ -2,44 +2,21 @@
 //! interfaces and checks its joint states, images and CameraInfo.
 
 use std::path::Path;
-use std::process::{Child, Command};
+use std::process::Command;
+use std::time::Duration;
 
 use mcr::config::{read_toml, CameraCalibration};
 use mcr::robot::kinematics;
 use serde_json::Value;
 
 use super::common::{in_private_netns, repo, venv_python};
-
-/// `launch_configs/sim.toml` on `domain` with `mode`, calibration paths made absolute.
-fn sim_config(dir: &Path, domain: u16, mode: &str) -> std::path::PathBuf {
-    let text = std::fs::read_to_string(repo().join("launch_configs/sim.toml")).expect("sim.toml");
-    let calib = repo().join("calib");
-    let text = text
-        .replace("# domain_id = 0 ", &format!("domain_id = {domain} #"))
-        .replace("mode = \"real_time\"", &format!("mode = \"{mode}\""))
-        .replace("../calib/", &format!("{}/", calib.display()));
-    let path = dir.join("sim.toml");
-    std::fs::write(&path, text).expect("write config");
-    path
-}
-
-fn start_sim(config: &Path, log: &Path, extra: &[&str]) -> Child {
-    Command::new(env!("CARGO_BIN_EXE_mcr"))
-        .args(["sim", "--task", "lift", "--seed", "1", "--config"])
-        .arg(config)
-        .args(extra)
-        .env("RUST_LOG", "mcr=info")
-        .stderr(std::fs::File::create(log).expect("log file"))
-        .spawn()
-        .expect("mcr sim starts")
-}
+use super::failsafe::Watch;
+use super::teleop::StandIn;
 
 /// Run the peer's `script` against `mcr sim` (with `extra` flags), stop the stand-in, and return
 /// what the peer saw and the sim's log.
 fn drive(dir: &Path, domain: u16, mode: &str, script: &str, extra: &[&str]) -> (Value, String) {
-    let config = sim_config(dir, domain, mode);
-    let log = dir.join("sim.log");
-    let mut sim = start_sim(&config, &log, extra);
+    let sim = StandIn::spawn(dir, domain, 1, mode, extra);
     let out = dir.join("peer.json");
     let peer = Command::new(venv_python())
         .arg(repo().join("tests/python/sim_peer.py"))
@@ -49,9 +26,8 @@ fn drive(dir: &Path, domain: u16, mode: &str, script: &str, extra: &[&str]) -> (
         .env("PYTHONUNBUFFERED", "1")
         .status()
         .expect("peer runs");
-    Command::new("kill").args(["-TERM", &sim.id().to_string()]).status().expect("kill");
-    let sim_status = sim.wait().expect("mcr sim exits");
-    let stderr = std::fs::read_to_string(&log).unwrap_or_default();
+    let sim_status = sim.stop();
+    let stderr = std::fs::read_to_string(dir.join("sim.log")).unwrap_or_default();
     assert!(peer.success(), "peer failed; stand-in log:\n{stderr}");
     assert!(sim_status.success(), "mcr sim failed:\n{stderr}");
     let got =
@@ -258,4 +234,68 @@ fn stand_in_in_real_time_follows_the_wall_clock_and_times_out_commands() {
         let d = drawn[i].as_f64().expect("joint");
         assert!((d - q).abs() < 2e-3, "joint {i}: drawn {d}, the peer saw {q} at rest");
     }
+}
+
+/// Processes that keep both cores busy until dropped.
+struct Load(Vec<std::process::Child>);
+
+impl Load {
+    fn both_cores() -> Load {
+        Load(
+            (0..2)
+                .map(|_| {
+                    Command::new("sh").args(["-c", "while :; do :; done"]).spawn().expect("sh")
+                })
+                .collect(),
+        )
+    }
+}
+
+impl Drop for Load {
+    fn drop(&mut self) {
+        for c in &mut self.0 {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
+#[test]
+fn the_real_time_stand_in_keeps_its_stamps_on_the_wall_clock_with_both_cores_busy() {
+    if !in_private_netns(
+        "sim_ros::the_real_time_stand_in_keeps_its_stamps_on_the_wall_clock_with_both_cores_busy",
+    ) {
+        return;
+    }
+    let dir = tempfile::tempdir().expect("tempdir");
+    let load = Load::both_cores();
+    let sim = StandIn::spawn(dir.path(), 73, 1, "real_time", &[]);
+    let watch = Watch::start(73, "/servo_node/delta_twist_cmds");
+    std::thread::sleep(Duration::from_secs(10));
+    let seen = watch.finish();
+    let status = sim.stop();
+    drop(load);
+    let log = std::fs::read_to_string(dir.path().join("sim.log")).unwrap_or_default();
+    assert!(status.success(), "{log}");
+    // Arrival (wall clock) minus stamp, per joint state, after the first second of readings
+    // (the first render is the start-up's hold-up).
+    let lags = seen.stamp_lags_s();
+    let settled: Vec<f64> = lags.iter().skip(500).copied().collect();
+    assert!(settled.len() > 500, "only {} joint states under load:\n{log}", lags.len());
+    let mut sorted = settled.clone();
+    sorted.sort_by(f64::total_cmp);
+    let (p50, max) = (sorted[sorted.len() / 2], sorted[sorted.len() - 1]);
+    let late = settled.iter().filter(|l| l.abs() > 0.3).count();
+    println!(
+        "{} joint states under load: stamp lag p50 {:.1} ms, max {:.1} ms, {late} beyond 300 ms",
+        settled.len(),
+        p50 * 1e3,
+        max * 1e3
+    );
+    // The stated tolerance: a quarter second behind, then the world pauses and says so.
+    assert!(p50.abs() < 0.05, "the stamps run {:.0} ms off the wall clock:\n{log}", p50 * 1e3);
+    assert!(
+        late == 0 || log.contains("behind real time"),
+        "{late} readings beyond 300 ms, and the stand-in never said it fell behind:\n{log}"
+    );
 }

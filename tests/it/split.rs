@@ -440,7 +440,7 @@ fn episode_set(domain: u16, seeds: std::ops::Range<u64>, logs: &[&Path]) -> Vec<
 
 /// The same lift episodes on the real-time stand-in over real DDS, driven by `mcr run` alone and
 /// by the split deployment (the encoder on the GPU host, its features delayed 2 ± 1 ms on the
-/// way, the robot PC's bundle without the encoder). The issue asks for the same successes; on
+/// way, the robot PC's bundle without the encoder). The goal is the same successes; on
 /// this machine the split does not give them reliably, and the test asserts what holds here:
 /// the split moves on fresh features throughout (no stale-features hold, never refused) and
 /// lifts in no more than two episodes fewer than the single process (a split that holds, or

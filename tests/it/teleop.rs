@@ -3,7 +3,7 @@
 //! hold the motion and actions the keys asked for, and replay in the stand-in.
 
 use std::path::Path;
-use std::process::Command;
+use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use mcr::record::{Episode, Operator};
@@ -49,7 +49,7 @@ pub fn tmux(socket: &str, args: &[&str]) -> String {
     String::from_utf8_lossy(&out.stdout).into_owned()
 }
 
-/// `mcr sim` on the lock-step clock in DDS domain `domain`, logging to `dir/sim.log`.
+/// `mcr sim` in DDS domain `domain` (`dir/sim.toml`), logging to `dir/sim.log`.
 pub struct StandIn(pub std::process::Child);
 
 impl StandIn {
@@ -67,7 +67,8 @@ impl StandIn {
         StandIn::spawn(dir, domain, seed, "lock_step", &["--as-real-cell"])
     }
 
-    fn spawn(dir: &Path, domain: u16, seed: u32, mode: &str, extra: &[&str]) -> StandIn {
+    /// On the `mode` clock with `extra` flags: the one way every test starts a stand-in node.
+    pub fn spawn(dir: &Path, domain: u16, seed: u32, mode: &str, extra: &[&str]) -> StandIn {
         let sim_config = config(dir, "sim.toml", domain, |t| {
             t.replace("mode = \"real_time\"", &format!("mode = \"{mode}\""))
         });
@@ -83,9 +84,10 @@ impl StandIn {
         StandIn(child)
     }
 
-    pub fn stop(mut self) {
+    /// SIGTERM, as an operator's Ctrl-C; its exit status.
+    pub fn stop(mut self) -> std::process::ExitStatus {
         Command::new("kill").args(["-TERM", &self.0.id().to_string()]).status().expect("kill");
-        self.0.wait().expect("sim exits");
+        self.0.wait().expect("sim exits")
     }
 }
 
@@ -171,6 +173,25 @@ pub fn keyboard_teleop(dir: &Path, config: &Path, episodes: u32) -> String {
         dir.join("demos").display(),
         dir.join("teleop.log").display()
     )
+}
+
+/// `mcr teleop --operator scripted` for `episodes` lift episodes on `config` into `dir/demos`,
+/// headless, logging to `dir/teleop.log`, with `fault` armed (`MCR_FAULT`).
+pub fn scripted_teleop(dir: &Path, config: &Path, episodes: u32, fault: Option<&str>) -> Child {
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_mcr"));
+    cmd.args(["teleop", "--operator", "scripted", "--task", "lift", "--episodes"])
+        .arg(episodes.to_string())
+        .arg("--config")
+        .arg(config)
+        .arg("--out")
+        .arg(dir.join("demos"))
+        .env("RUST_LOG", "mcr=info")
+        .stdin(Stdio::null())
+        .stderr(std::fs::File::create(dir.join("teleop.log")).expect("log"));
+    if let Some(f) = fault {
+        cmd.env("MCR_FAULT", f);
+    }
+    cmd.spawn().expect("mcr teleop starts")
 }
 
 /// The largest joint offset of `q` from `calib/home.toml`'s pose, radians.
@@ -423,27 +444,8 @@ fn scripted_expert_demos_from_one_stand_in_run_have_their_own_seeds_and_replay_t
     let teleop_config = lock_step_config(dir.path(), "teleop.toml", 45);
     let sim = StandIn::start(dir.path(), 45, 5);
     let out = dir.path().join("demos");
-    // No terminal: the scripted operator runs headless.
-    let mut teleop = Command::new(env!("CARGO_BIN_EXE_mcr"))
-        .args(["teleop", "--operator", "scripted", "--task", "lift", "--episodes", "3", "--config"])
-        .arg(&teleop_config)
-        .arg("--out")
-        .arg(&out)
-        .env("RUST_LOG", "mcr=warn")
-        .stdin(std::process::Stdio::null())
-        .spawn()
-        .expect("mcr teleop starts");
-    let started = Instant::now();
-    let status = loop {
-        if let Some(s) = teleop.try_wait().expect("wait") {
-            break s;
-        }
-        if started.elapsed() > Duration::from_secs(180) {
-            let _ = teleop.kill();
-            panic!("three scripted episodes did not finish in 180 s");
-        }
-        std::thread::sleep(Duration::from_millis(200));
-    };
+    let mut teleop = scripted_teleop(dir.path(), &teleop_config, 3, None);
+    let status = super::failsafe::wait_exit(&mut teleop, Duration::from_secs(180));
     sim.stop();
     assert!(status.success(), "mcr teleop failed");
     let sim_log = std::fs::read_to_string(dir.path().join("sim.log")).unwrap_or_default();
