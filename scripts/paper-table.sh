@@ -15,7 +15,9 @@
 #     Grad-CAM needs the fp32 encoder's gradients).
 #     Without arguments, the paper's ablation and the shipped encoder in int8:
 #     random=random:resnet18 tcl=pretrain:tcl tcl-act=pretrain:tcl,act tcl-dyn=pretrain:tcl,dyn
-#     mcr=<the shipped encoder> mcr-int8=int8:mcr.
+#     mcr-remade=pretrain:dyn,act,tcl mcr=<the shipped encoder> mcr-int8=int8:mcr
+#     (mcr-remade is MCR pre-trained on this machine's data beside the ablations, so that the
+#     comparison shares one data set; the shipped encoder's data were recorded on another CPU).
 #   MCR_TASKS="lift sweep rearrange"  the tasks (default all three)
 #   MCR_TRIALS=30                     held-out trials per cell (seeds 0 … N-1)
 #   MCR_LR=1e-3                       the head's learning rate (see docs/results.md: the paper's table)
@@ -43,7 +45,7 @@ LR=${MCR_LR:-1e-3}
 THREADS=${MCR_THREADS:-2}
 [ -x "$MCR" ] || { echo "no $MCR; run scripts/setup.sh first" >&2; exit 1; }
 [ $# -gt 0 ] || set -- random=random:resnet18 tcl=pretrain:tcl tcl-act=pretrain:tcl,act tcl-dyn=pretrain:tcl,dyn \
-  mcr="$ROOT/policies/encoders/standin-mcr-resnet18.safetensors" mcr-int8=int8:mcr
+  mcr-remade=pretrain:dyn,act,tcl mcr="$ROOT/policies/encoders/standin-mcr-resnet18.safetensors" mcr-int8=int8:mcr
 demos() { case $1 in lift) echo 30 ;; *) echo 40 ;; esac; }
 
 for task in $TASKS; do

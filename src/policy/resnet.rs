@@ -56,27 +56,31 @@ pub(crate) fn trunk(
     let cb = |x: &Tensor, conv: &str, bn: &str, stride: i64, padding: i64| {
         conv_bn(x, ConvBn { conv, bn, stride, padding })
     };
-    let x = cb(images, "conv1", "bn1", 2, 3).relu();
+    // In place where autograd allows it, as torchvision's ReLU(inplace=True) and `out +=
+    // identity`: neither BatchNorm's backward nor the sum's needs the values overwritten, and on a
+    // small CPU the saved allocations and memory traffic are a tenth of a training step.
+    let relu = |mut t: Tensor| t.relu_();
+    let x = relu(cb(images, "conv1", "bn1", 2, 3));
     let mut x = x.max_pool2d([3, 3], [2, 2], [1, 1], [1, 1], false);
     for (layer, &count) in blocks(backbone).iter().enumerate() {
         for i in 0..count {
             let stride = if i == 0 && layer > 0 { 2 } else { 1 };
             let p = format!("layer{}.{i}", layer + 1);
             let (c, b) = (|k: usize| format!("{p}.conv{k}"), |k: usize| format!("{p}.bn{k}"));
-            let y = if backbone == Backbone::Resnet50 {
-                let y = cb(&x, &c(1), &b(1), 1, 0).relu();
-                let y = cb(&y, &c(2), &b(2), stride, 1).relu();
+            let mut y = if backbone == Backbone::Resnet50 {
+                let y = relu(cb(&x, &c(1), &b(1), 1, 0));
+                let y = relu(cb(&y, &c(2), &b(2), stride, 1));
                 cb(&y, &c(3), &b(3), 1, 0)
             } else {
-                let y = cb(&x, &c(1), &b(1), stride, 1).relu();
+                let y = relu(cb(&x, &c(1), &b(1), stride, 1));
                 cb(&y, &c(2), &b(2), 1, 1)
             };
-            let shortcut = if i == 0 && (layer > 0 || backbone == Backbone::Resnet50) {
-                cb(&x, &format!("{p}.downsample.0"), &format!("{p}.downsample.1"), stride, 0)
+            if i == 0 && (layer > 0 || backbone == Backbone::Resnet50) {
+                y += cb(&x, &format!("{p}.downsample.0"), &format!("{p}.downsample.1"), stride, 0);
             } else {
-                x.shallow_clone()
-            };
-            x = (y + shortcut).relu();
+                y += &x;
+            }
+            x = relu(y);
         }
     }
     x

@@ -98,6 +98,14 @@ pub struct PretrainReport {
     pub tcl: Vec<f64>,
     pub dynamics: Vec<f64>,
     pub action: Vec<f64>,
+    /// Each step's wall time, seconds (the first of each process includes libtorch's warm-up;
+    /// absent from runs written before it was kept).
+    #[serde(default)]
+    pub step_seconds: Vec<f64>,
+    /// The part of each step spent building its batch (reading, decoding and preprocessing the
+    /// frames), seconds: what a PyTorch step on ready tensors does not do.
+    #[serde(default)]
+    pub batch_seconds: Vec<f64>,
     pub mcr_version: String,
 }
 
@@ -423,6 +431,8 @@ pub fn pretrain(
         tcl: Vec::new(),
         dynamics: Vec::new(),
         action: Vec::new(),
+        step_seconds: Vec::new(),
+        batch_seconds: Vec::new(),
         mcr_version: env!("CARGO_PKG_VERSION").to_owned(),
     };
     let mut run = Run::new(config, device);
@@ -458,6 +468,8 @@ pub fn pretrain(
         report.tcl.truncate(step);
         report.dynamics.truncate(step);
         report.action.truncate(step);
+        report.step_seconds.truncate(step);
+        report.batch_seconds.truncate(step);
     }
     let mut pre = Preprocessor::default();
     progress.set_length(config.steps as u64);
@@ -466,7 +478,9 @@ pub fn pretrain(
     let seconds_before = report.seconds;
     let first_step = report.steps_done;
     for step in first_step..config.steps {
+        let step_started = Instant::now();
         let batch = build_batch(data, config, step, &mut pre)?;
+        report.batch_seconds.push(step_started.elapsed().as_secs_f64());
         let b = config.batch as i64;
         let z = run.encoder.forward(&batch.images.to_device(device), true).view([
             b,
@@ -494,6 +508,7 @@ pub fn pretrain(
         report.tcl.push(values[0]);
         report.dynamics.push(values[1]);
         report.action.push(values[2]);
+        report.step_seconds.push(step_started.elapsed().as_secs_f64());
         report.steps_done = step + 1;
         report.seconds = seconds_before + started.elapsed().as_secs_f64();
         let [tcl, dynamics, action] = report.recent(25);

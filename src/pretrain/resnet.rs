@@ -34,7 +34,18 @@ impl TrainableEncoder {
             Backbone::Resnet34 => drop(tch::vision::resnet::resnet34_no_final_layer(&root)),
             Backbone::Resnet50 => drop(tch::vision::resnet::resnet50_no_final_layer(&root)),
         }
-        let vars = vs.variables().into_iter().collect();
+        let vars: BTreeMap<String, Tensor> = vs.variables().into_iter().collect();
+        if compute == Kind::Float {
+            // The convolution weights live channels-last, as PyTorch's
+            // `model.to(memory_format=torch.channels_last)` keeps them: oneDNN's fast kernels
+            // then take them as they are, forward and backward, and their gradients and Adam's
+            // moments come out in the same layout (saving reads them in logical order).
+            tch::no_grad(|| {
+                for w in vars.values().filter(|w| w.dim() == 4) {
+                    w.shallow_clone().set_data(&channels_last(w));
+                }
+            });
+        }
         TrainableEncoder { vs, vars, backbone, compute }
     }
 
