@@ -9,7 +9,8 @@ use sha2::{Digest, Sha256};
 use tch::Tensor;
 
 use crate::policy::bundle::Int8Ref;
-use crate::policy::int8::{self, Parity, QuantizeRun};
+use crate::policy::int8::{self, QuantizeRun};
+use crate::policy::parity::{self, Parity};
 use crate::policy::{encoder, Compute, Encoder, EncoderSource, Policy, PolicyError, Preprocessor};
 use crate::record::{self, Episode, RecordError};
 use crate::spaces::{ImageFrame, PROPRIO_DIM};
@@ -183,7 +184,10 @@ pub fn quantize_benchmark_bundle(
 fn synthetic_frames(frame: &ImageFrame) -> Result<Tensor, QuantizeError> {
     let pixels = Preprocessor::default().run(frame).map_err(PolicyError::from)?;
     Ok(Tensor::cat(
-        &[encoder::reference_batch(), Tensor::from_slice(&pixels).view([1, 3, 224, 224])],
+        &[
+            crate::policy::tensors::reference_batch(),
+            Tensor::from_slice(&pixels).view([1, 3, 224, 224]),
+        ],
         0,
     ))
 }
@@ -290,7 +294,7 @@ pub fn for_benchmark(
     let out = dir.0.join(INT8_FILE);
     int8::quantize(&file, fp32.backbone(), &frames, 0, python, &out)?;
     let int8 = Encoder::load_int8(&out, fp32.backbone(), of)?;
-    let parity = int8::feature_parity(&fp32, &int8, &frames)?;
+    let parity = parity::feature_parity(&fp32, &int8, &frames)?;
     Ok((int8, parity))
 }
 

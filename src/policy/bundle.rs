@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 use super::head::HeadDims;
-use super::int8::{INT8_MIN_ACTION_R2, INT8_MIN_MEAN_COSINE};
+use super::parity::{INT8_MIN_ACTION_R2, INT8_MIN_MEAN_COSINE};
 use super::PolicyError;
 use crate::spaces::{ACTION_DIM, PROPRIO_DIM};
 use crate::weights::Backbone;

@@ -99,27 +99,6 @@ fn build(vs: &VarStore, backbone: Backbone) {
     }
 }
 
-/// Four preprocessed "scenes" `[4, 3, 224, 224]`, the same on every machine: smooth colour
-/// gradients at a few scales with hard-edged blocks on them, in the ImageNet-normalised range.
-/// Enough structure to reach every layer, unlike constant or noise images.
-pub fn reference_batch() -> Tensor {
-    let ramp = Tensor::linspace(0.0, 1.0, 224, (Kind::Float, tch::Device::Cpu));
-    let (y, x) = (
-        ramp.view([224, 1]).expand([224, 224], false),
-        ramp.view([1, 224]).expand([224, 224], false),
-    );
-    let scenes: Vec<Tensor> = (1..=4)
-        .map(|k| {
-            let k = f64::from(k);
-            let blocks = ((&x * (3.0 * k)).floor() + (&y * (2.0 * k)).floor()).remainder(2.0);
-            let channels =
-                [(&x * (6.0 * k)).sin(), (&y * (4.0 * k) + &x * 2.0).cos(), &blocks * 1.5 - 0.75];
-            Tensor::stack(&channels, 0) * 1.8
-        })
-        .collect();
-    Tensor::stack(&scenes, 0)
-}
-
 /// torchvision's BatchNorm epsilon.
 const BN_EPS: f64 = 1e-5;
 
@@ -215,7 +194,7 @@ impl Encoder {
     }
 
     /// The encoder in `compute`'s precision, `auto` resolved: bf16 where it is native and its
-    /// features agree with fp32's on [`reference_batch`], fp32 otherwise. The file's weights
+    /// features agree with fp32's on [`tensors::reference_batch`], fp32 otherwise. The file's weights
     /// (`vs`) are dropped once folded.
     fn resolved(
         mut vs: VarStore,
@@ -231,8 +210,8 @@ impl Encoder {
             Precision::Auto => {
                 // Both networks are needed for the check; the one that passes is the one that runs.
                 let (bf16, fp32) = (Folded::new(&mut vs, backbone, Precision::Bf16), Folded::new(&mut vs, backbone, Precision::Fp32));
-                let batch = reference_batch();
-                let cosine = min_cosine(&bf16.forward(&batch)?, &fp32.forward(&batch)?)?;
+                let batch = tensors::reference_batch();
+                let cosine = tensors::cosines(&bf16.forward(&batch)?, &fp32.forward(&batch)?)?.1;
                 if cosine >= BF16_MIN_COSINE {
                     tracing::info!(
                         "encoder in bf16: native on {:?}, and its features agree with fp32's to cosine {cosine:.5} on the reference batch",
@@ -278,10 +257,10 @@ impl Encoder {
     }
 
     /// The smallest cosine similarity between this encoder's features and `reference`'s over
-    /// [`reference_batch`]: how far a precision moves the features.
+    /// [`tensors::reference_batch`]: how far a precision moves the features.
     pub fn agreement_with(&self, reference: &Encoder) -> Result<f64, PolicyError> {
-        let batch = reference_batch();
-        min_cosine(&self.encode(&batch)?, &reference.encode(&batch)?)
+        let batch = tensors::reference_batch();
+        Ok(tensors::cosines(&self.encode(&batch)?, &reference.encode(&batch)?)?.1)
     }
 
     pub fn backbone(&self) -> Backbone {
@@ -309,9 +288,4 @@ impl Encoder {
             Net::Int8(net) => net.forward(images),
         }
     }
-}
-
-/// The smallest cosine similarity between the rows of `a` and `b`.
-fn min_cosine(a: &Tensor, b: &Tensor) -> Result<f64, PolicyError> {
-    super::int8::cosines(a, b).map(|(_, min)| min)
 }

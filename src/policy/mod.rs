@@ -8,6 +8,7 @@ pub mod bundle;
 pub mod encoder;
 pub mod head;
 pub mod int8;
+pub mod parity;
 pub mod preprocess;
 pub(crate) mod resnet;
 pub(crate) mod tensors;

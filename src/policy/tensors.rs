@@ -1,9 +1,10 @@
 //! Moving named f32 tensors between mcr's [`TensorMap`] and libtorch var stores, with the
-//! name and shape checks that turn a wrong file into a clear error instead of a libtorch abort.
+//! name and shape checks that turn a wrong file into a clear error instead of a libtorch abort;
+//! and the reference batch and cosine figure every encoder's precision checks share.
 
 use std::path::Path;
 
-use tch::{nn::VarStore, Kind, Tensor};
+use tch::{nn::VarStore, Device, Kind, Tensor};
 
 use super::PolicyError;
 use crate::weights::{Tensor32, TensorMap};
@@ -60,4 +61,35 @@ pub fn from_tensor(t: &Tensor) -> Result<Tensor32, PolicyError> {
         .map_err(PolicyError::torch)?;
     let data = Vec::<f32>::try_from(&flat).map_err(PolicyError::torch)?;
     Ok(Tensor32 { shape, data })
+}
+
+/// Four preprocessed "scenes" `[4, 3, 224, 224]`, the same on every machine: smooth colour
+/// gradients at a few scales with hard-edged blocks on them, in the ImageNet-normalised range.
+/// Enough structure to reach every layer, unlike constant or noise images.
+pub fn reference_batch() -> Tensor {
+    let ramp = Tensor::linspace(0.0, 1.0, 224, (Kind::Float, tch::Device::Cpu));
+    let (y, x) = (
+        ramp.view([224, 1]).expand([224, 224], false),
+        ramp.view([1, 224]).expand([224, 224], false),
+    );
+    let scenes: Vec<Tensor> = (1..=4)
+        .map(|k| {
+            let k = f64::from(k);
+            let blocks = ((&x * (3.0 * k)).floor() + (&y * (2.0 * k)).floor()).remainder(2.0);
+            let channels =
+                [(&x * (6.0 * k)).sin(), (&y * (4.0 * k) + &x * 2.0).cos(), &blocks * 1.5 - 0.75];
+            Tensor::stack(&channels, 0) * 1.8
+        })
+        .collect();
+    Tensor::stack(&scenes, 0)
+}
+
+/// The mean and the smallest cosine similarity between the rows of `a` and `b`.
+pub fn cosines(a: &Tensor, b: &Tensor) -> Result<(f64, f64), PolicyError> {
+    let c =
+        Tensor::cosine_similarity(&a.to_device(Device::Cpu), &b.to_device(Device::Cpu), 1, 1e-12);
+    let mean =
+        c.f_mean(Kind::Double).and_then(|m| m.f_double_value(&[])).map_err(PolicyError::torch)?;
+    let min = c.f_min().and_then(|m| m.f_double_value(&[])).map_err(PolicyError::torch)?;
+    Ok((mean, min))
 }
