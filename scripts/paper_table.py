@@ -1,6 +1,8 @@
 """The paper table's figures from scripts/paper-table.sh's runs: successes per task and encoder
 with Wilson 95 % intervals, what the intervals do and do not separate, the plot, and the
-correlation of manipulation centricity with success over the cells (the paper reports R = 0.93).
+correlation of manipulation centricity with success across encoders: within each task, and of
+each encoder's mean over the tasks (the paper's R = 0.93 compares encoders). The correlation over
+every cell is printed too, but it mostly measures how hard the tasks are, not the encoders.
 
 usage: paper_table.py OUT_DIR PNG NAME [NAME ...]
   reads OUT_DIR/NAME/TASK/eval/trials.jsonl and OUT_DIR/NAME/TASK/centricity/centricity.json
@@ -50,6 +52,29 @@ def read_cells(out, names, tasks):
                 "centricity": json.loads(cent.read_text())["mean"] if cent.exists() else None,
             }
     return cells
+
+
+def centricity_lines(cells, names, tasks):
+    """Pearson R of centricity against success across encoders: within each task, over each
+    encoder's means across the tasks, and (for contrast) over all cells."""
+    def scored(task):
+        return [(cells[n, task]["centricity"], cells[n, task]["k"] / cells[n, task]["n"]) for n in names
+                if (n, task) in cells and cells[n, task]["centricity"] is not None]
+
+    def line(what, pairs, unit="encoders"):
+        if len(pairs) < 3:
+            return f"- {what}: {len(pairs)} {unit} with centricity, too few for a correlation"
+        return f"- {what}: R = {pearson([p[0] for p in pairs], [p[1] for p in pairs]):.2f} over {len(pairs)} {unit}"
+
+    out = [line(task, scored(task)) for task in tasks]
+    # Only encoders measured on every task, so that each mean is over the same tasks.
+    full = [n for n in names if all((n, t) in cells and cells[n, t]["centricity"] is not None for t in tasks)]
+    means = [(sum(cells[n, t]["centricity"] for t in tasks) / len(tasks),
+              sum(cells[n, t]["k"] for t in tasks) / sum(cells[n, t]["n"] for t in tasks)) for n in full]
+    out.append(line("each encoder's mean over the tasks", means))
+    every = [p for t in tasks for p in scored(t)]
+    out.append(line("every cell (this mostly measures the tasks, not the encoders)", every, "cells"))
+    return out
 
 
 def separated(a, b):
@@ -119,11 +144,8 @@ def main():
                 if ca and cb and separated(wilson(ca["k"], ca["n"]), wilson(cb["k"], cb["n"])):
                     pairs.append(f"{task}: {a} {ca['k']}/{ca['n']} vs {b} {cb['k']}/{cb['n']}")
     lines += [f"- {p}" for p in pairs] or ["- none: every difference in this table is inside the intervals"]
-    scored = [(c["centricity"], c["k"] / c["n"]) for c in cells.values() if c["centricity"] is not None]
-    if len(scored) >= 3:
-        r = pearson([s[0] for s in scored], [s[1] for s in scored])
-        lines.append("")
-        lines.append(f"Centricity (policy target) against success over {len(scored)} cells: Pearson R = {r:.2f} (the paper: 0.93).")
+    lines += ["", "Centricity (policy target) against success, Pearson R across encoders (the paper: 0.93):"]
+    lines += centricity_lines(cells, names, tasks)
     text = "\n".join(lines) + "\n"
     (out / "table.md").write_text(text)
     plot(png, cells, names, tasks)

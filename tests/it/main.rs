@@ -26,6 +26,7 @@ mod safety;
 mod sim;
 mod sim_ros;
 mod split;
+mod table;
 mod teleop;
 mod train;
 mod view;

@@ -1,0 +1,58 @@
+//! `scripts/paper_table.py`, which turns the table's rollouts into the published figures: Wilson
+//! intervals, the pairs they separate, and centricity's correlation with success across encoders
+//! within each task (what the paper's R = 0.93 measures), on runs whose answers are known.
+
+use std::path::Path;
+use std::process::Command;
+
+use super::common::{repo, venv_python};
+
+/// `trials.jsonl` with `k` successes of 30 and a centricity file, as paper-table.sh leaves them.
+fn cell(out: &Path, encoder: &str, task: &str, k: usize, centricity: f64) {
+    let run = out.join(encoder).join(task);
+    std::fs::create_dir_all(run.join("eval")).expect("mkdir");
+    std::fs::create_dir_all(run.join("centricity")).expect("mkdir");
+    let trials: String = (0..30).map(|i| format!("{{\"success\": {}}}\n", i < k)).collect();
+    std::fs::write(run.join("eval/trials.jsonl"), trials).expect("trials");
+    std::fs::write(run.join("centricity/centricity.json"), format!("{{\"mean\": {centricity}}}"))
+        .expect("centricity");
+}
+
+#[test]
+fn the_table_script_gives_wilson_intervals_and_correlates_centricity_across_encoders_per_task() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    // Lift: success rises with centricity; sweep: it falls. Over all six cells the two cancel
+    // (the tasks' own difficulty), which is why the paper's R is taken across encoders.
+    for (encoder, lift, sweep, centricity) in
+        [("a", 3, 20, 0.1), ("b", 6, 10, 0.2), ("c", 9, 8, 0.3)]
+    {
+        cell(dir.path(), encoder, "lift", lift, centricity);
+        cell(dir.path(), encoder, "sweep", sweep, centricity);
+    }
+    let png = dir.path().join("table.png");
+    let out = Command::new(venv_python())
+        .arg(repo().join("scripts/paper_table.py"))
+        .arg(dir.path())
+        .arg(&png)
+        .args(["a", "b", "c"])
+        .output()
+        .expect("python runs");
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    // Wilson 95 % for 8 / 30 is 14.2–44.5 %, for 20 / 30 49.0–80.8 % (Wilson's score interval, worked by hand).
+    assert!(
+        text.contains("| sweep | 20 / 30 (49–81 %) | 10 / 30 (19–51 %) | 8 / 30 (14–44 %) |"),
+        "{text}"
+    );
+    assert!(text.contains("- sweep: a 20/30 vs c 8/30"), "{text}");
+    assert!(!text.contains("lift: a 3/30 vs c 9/30"), "3 / 30 and 9 / 30 overlap:\n{text}");
+    for line in [
+        "- lift: R = 1.00 over 3 encoders",
+        "- sweep: R = -0.93 over 3 encoders",
+        "- each encoder's mean over the tasks: R = -0.79 over 3 encoders",
+        "R = -0.23 over 6 cells",
+    ] {
+        assert!(text.contains(line), "no {line:?} in:\n{text}");
+    }
+    assert!(png.exists(), "no plot");
+}
