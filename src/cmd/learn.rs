@@ -138,6 +138,9 @@ struct TrialLog {
     refused_steps: usize,
     policy_errors: usize,
     final_object_position_m: [f64; 3],
+    /// Where a failed stand-in trial went wrong, for tasks that sort their failures (rearrange).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    failure: Option<&'static str>,
     recording: Option<PathBuf>,
 }
 
@@ -374,6 +377,7 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
     let progress = bar("rollouts {bar:30} {pos}/{len} {msg} {elapsed}");
     progress.set_length(u64::from(args.trials));
     let mut successes = 0;
+    let mut failures = std::collections::BTreeMap::<&str, usize>::new();
     for trial in 0..args.trials {
         let seed = args.seed + u64::from(trial);
         let start = args.start.at(seed)?;
@@ -435,8 +439,12 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
             refused_steps: outcome.refused,
             policy_errors: outcome.actor_errors,
             final_object_position_m: [p.x, p.y, p.z],
+            failure: cell.failure().map(mcr::sim::Failure::name),
             recording,
         };
+        if let Some(kind) = entry.failure {
+            *failures.entry(kind).or_insert(0) += 1;
+        }
         writeln!(log, "{}", serde_json::to_string(&entry)?)
             .with_context(|| format!("writing {}", log_path.display()))?;
         progress.set_message(format!("{successes} successes"));
@@ -444,5 +452,9 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
     }
     progress.finish_and_clear();
     print_table(args.task, successes, args.trials, &log_path);
+    if !failures.is_empty() {
+        let sorted: Vec<String> = failures.iter().map(|(k, n)| format!("{k} {n}")).collect();
+        println!("where the failures went wrong: {}", sorted.join(", "));
+    }
     Ok(())
 }

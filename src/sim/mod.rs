@@ -22,7 +22,7 @@ use nalgebra::{Isometry3, Matrix3, Translation3, UnitQuaternion, Vector3, Vector
 use crate::config::{CameraCalibration, Home};
 use crate::robot::kinematics;
 use crate::spaces::{Action, ImageFrame, Proprio, JOINT_NAMES};
-pub use task::{SpreadError, Start, Task, TaskKind};
+pub use task::{Failure, SpreadError, Start, Task, TaskKind};
 
 #[derive(Debug, thiserror::Error)]
 pub enum SimError {
@@ -344,6 +344,8 @@ impl Cell {
         self.data.step();
         let opening = self.gripper();
         self.task.observe(&self.data, opening, dt);
+        let tcp = self.tcp_position();
+        self.task.watch(&self.data, tcp, opening);
     }
 
     /// Joint velocities, rad/s, as MuJoCo integrates them.
@@ -378,6 +380,12 @@ impl Cell {
     /// Whether the task is done, by its own check.
     pub fn success(&self) -> bool {
         self.task.success()
+    }
+
+    /// Where the episode went wrong so far, for a task that sorts its failures (rearrange);
+    /// `None` once it has succeeded.
+    pub fn failure(&self) -> Option<Failure> {
+        self.task.failure(&self.data, self.gripper())
     }
 
     /// The RealSense's view as an rgb8 frame of the calibrated size.

@@ -2,7 +2,7 @@
 
 use mcr::config::{read_toml, CameraCalibration, Home};
 use mcr::robot::kinematics;
-use mcr::sim::{Cell, Start, TaskKind};
+use mcr::sim::{Cell, Failure, Start, TaskKind};
 use mcr::spaces::{Action, ImageFrame};
 use nalgebra::Vector3;
 
@@ -472,4 +472,86 @@ fn a_signal_ends_an_in_process_episode_and_after_it_the_process() {
     signal_hook::low_level::raise(signal_hook::consts::SIGTERM).expect("raise");
     std::thread::sleep(std::time::Duration::from_secs(2));
     println!("still alive 2 s after SIGTERM");
+}
+
+/// Rearrange until success or its time limit, with the expert's actions changed by `sabotage`
+/// (given the action and the pot's height above where it started): where the failure went wrong.
+fn sabotaged_rearrange(
+    c: &mut Cell,
+    seed: u64,
+    mut sabotage: impl FnMut(Action, f64) -> Action,
+) -> Option<Failure> {
+    c.reset(Start::seed(seed));
+    let start_z = c.task_object_position().z;
+    let steps = (TaskKind::Rearrange.time_limit_s() / PERIOD_S) as usize;
+    for _ in 0..steps {
+        let a = sabotage(c.expert_action(PERIOD_S), c.task_object_position().z - start_z);
+        c.step(&a, PERIOD_S);
+        if c.success() {
+            return None;
+        }
+    }
+    Some(c.failure().expect("rearrange sorts its failures"))
+}
+
+#[test]
+fn rearrange_failures_are_sorted_by_where_the_expert_was_made_to_go_wrong() {
+    let mut c = cell(TaskKind::Rearrange);
+    let still = |gripper| Action {
+        delta_position_m: Vector3::zeros(),
+        delta_rotation_rad: Vector3::zeros(),
+        gripper,
+    };
+    let mut sorted = Vec::new();
+    for seed in [0, 1] {
+        // Each sabotage takes the rollout off the expert's path at one phase.
+        let mut lifted = false;
+        let mut holding = move |a: Action, up: f64| {
+            lifted |= up > 0.03;
+            // Once the pot has been carried, the release is refused: the hand stays shut.
+            if lifted && a.gripper < 0.5 {
+                still(1.0)
+            } else {
+                a
+            }
+        };
+        let got = [
+            ("the expert", sabotaged_rearrange(&mut c, seed, |a, _| a)),
+            ("idle", sabotaged_rearrange(&mut c, seed, |_, _| still(0.0))),
+            (
+                "fingers shut from the start",
+                sabotaged_rearrange(&mut c, seed, |a, _| Action { gripper: 1.0, ..a }),
+            ),
+            (
+                "fingers kept open",
+                sabotaged_rearrange(&mut c, seed, |a, _| Action { gripper: 0.0, ..a }),
+            ),
+            (
+                "let go once lifted",
+                sabotaged_rearrange(&mut c, seed, |a, up| {
+                    if up > 0.04 {
+                        Action { gripper: 0.0, ..a }
+                    } else {
+                        a
+                    }
+                }),
+            ),
+            ("never let go", sabotaged_rearrange(&mut c, seed, &mut holding)),
+        ];
+        println!("seed {seed}: {got:?}");
+        sorted.push(got);
+    }
+    for got in sorted {
+        let want = [
+            None,
+            Some(Failure::NeverReachesTheHandle),
+            Some(Failure::ClosesOffTheBar),
+            Some(Failure::NeverCloses),
+            Some(Failure::DropsInCarry),
+            Some(Failure::DoesNotLetGo),
+        ];
+        for ((what, failure), want) in got.iter().zip(want) {
+            assert_eq!(*failure, want, "{what}");
+        }
+    }
 }

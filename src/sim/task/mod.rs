@@ -80,6 +80,55 @@ trait Scenario: Send {
     fn expert(&mut self, data: &Data, view: &ExpertView) -> Action;
     /// The object the task is about (the bag, the trash, the pot).
     fn object_position(&self, data: &Data) -> Vector3<f64>;
+    /// Keep what a failure would be sorted by, after every physics step (`tcp`: the grasp
+    /// point; `gripper`: the measured opening). Tasks without a failure taxonomy ignore it.
+    fn watch(&mut self, _data: &Data, _tcp: Vector3<f64>, _gripper: f64) {}
+    /// Where an episode that did not succeed went wrong, by what [`Scenario::watch`] saw and the
+    /// scene now; `None` for tasks without a taxonomy.
+    fn failure(&self, _data: &Data, _gripper: f64) -> Option<Failure> {
+        None
+    }
+}
+
+/// Where a failed episode went wrong, in the order a rollout gets there (rearrange's taxonomy:
+/// the phases of a pick and place by a handle).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Failure {
+    /// The grasp point never came within reach of the handle.
+    NeverReachesTheHandle,
+    /// It reached the handle but closed the gripper only away from it.
+    ClosesOffTheBar,
+    /// It reached the handle and never closed the gripper there or anywhere.
+    NeverCloses,
+    /// It closed on the handle and rose, but the pot stayed on the table.
+    SlipsWhileLifting,
+    /// It closed on the handle and never rose with it.
+    NeverLifts,
+    /// The pot was lifted and came to rest on the table again.
+    DropsInCarry,
+    /// The pot was put on the stove, but off the spot (or not upright).
+    MissesTheSpot,
+    /// The pot stands on the spot, and the gripper still holds it.
+    DoesNotLetGo,
+    /// None of these: still carrying, or set down but not settled, when time ran out.
+    TimesOut,
+}
+
+impl Failure {
+    pub fn name(self) -> &'static str {
+        match self {
+            Failure::NeverReachesTheHandle => "never reaches the handle",
+            Failure::ClosesOffTheBar => "closes off the bar",
+            Failure::NeverCloses => "never closes",
+            Failure::SlipsWhileLifting => "slips while lifting",
+            Failure::NeverLifts => "never lifts",
+            Failure::DropsInCarry => "drops in carry",
+            Failure::MissesTheSpot => "misses the spot",
+            Failure::DoesNotLetGo => "does not let go",
+            Failure::TimesOut => "times out",
+        }
+    }
 }
 
 pub struct Task {
@@ -128,6 +177,19 @@ impl Task {
 
     pub fn success(&self) -> bool {
         self.done
+    }
+
+    /// After every physics step: what a failure would be sorted by.
+    pub(super) fn watch(&mut self, data: &Data, tcp: Vector3<f64>, gripper: f64) {
+        self.scenario.watch(data, tcp, gripper);
+    }
+
+    /// Where the episode went wrong, if it has not succeeded and the task sorts its failures.
+    pub(super) fn failure(&self, data: &Data, gripper: f64) -> Option<Failure> {
+        if self.done {
+            return None;
+        }
+        self.scenario.failure(data, gripper)
     }
 
     pub(super) fn expert(&mut self, data: &Data, view: &ExpertView) -> Action {

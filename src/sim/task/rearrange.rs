@@ -4,7 +4,7 @@
 use mujoco_rs::prelude::*;
 use nalgebra::Vector3;
 
-use super::{ExpertView, FreeBody, Reach, Scenario, SplitMix, GRIP_WAIT_S};
+use super::{ExpertView, Failure, FreeBody, Reach, Scenario, SplitMix, GRIP_WAIT_S};
 use crate::sim::{Data, SimError};
 use crate::spaces::Action;
 
@@ -20,6 +20,12 @@ const SPOT_RADIUS_M: f64 = 0.07;
 pub const SPOT_TOLERANCE_M: f64 = 0.025;
 /// Gripper opening (0 open … 1 closed) below which the pot counts as let go.
 const RELEASED: f64 = 0.3;
+/// Gripper opening above which it counts as closed (on the bar, the fingers stop near 0.6).
+const CLOSED: f64 = 0.45;
+/// How near the bar's centre the grasp point must come to count as having reached it.
+const REACHED_M: f64 = 0.025;
+/// How far the pot (or the hand, after closing) must rise to count as lifted.
+const LIFTED_M: f64 = 0.02;
 
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 enum Phase {
@@ -32,6 +38,23 @@ enum Phase {
     Retreat,
 }
 
+/// What an episode has done so far, for sorting a failure by the phase it went wrong in.
+#[derive(Debug, Default, Clone, Copy)]
+struct Progress {
+    start_z: f64,
+    reached: bool,
+    closed_on_bar: bool,
+    closed_off_bar: bool,
+    /// The grasp point's height when it first closed on the bar, and its highest since.
+    closed_at_z: f64,
+    highest_after_close_z: f64,
+    lifted: bool,
+    /// The pot came to rest off the stove, let go, after it had been lifted.
+    dropped: bool,
+    /// Whether the gripper was closed at the last physics step.
+    closed: bool,
+}
+
 #[derive(Default)]
 pub struct Rearrange {
     pot: FreeBody,
@@ -39,11 +62,34 @@ pub struct Rearrange {
     phase: Phase,
     reach: Reach,
     retreat_to: Vector3<f64>,
+    progress: Progress,
 }
 
 impl Rearrange {
     fn stove_top(&self, data: &Data) -> f64 {
         self.stove.position(data).z + STOVE_HALF_M[2]
+    }
+
+    fn bar(&self, data: &Data) -> Vector3<f64> {
+        self.pot.position(data) + self.pot.rotation(data) * Vector3::new(0.0, 0.0, BAR_HEIGHT_M)
+    }
+
+    /// Whether the pot stands still with its bottom on a surface at `top` (upright).
+    fn resting_on(&self, data: &Data, top: f64) -> bool {
+        (self.pot.position(data).z - POT_HALF_HEIGHT_M - top).abs() < 0.005
+            && self.pot.speed(data) < 0.02
+    }
+
+    /// Whether the pot's centre is over the stove's top (in the stove's own frame).
+    fn over_stove(&self, data: &Data) -> bool {
+        let local = self.stove.rotation(data).inverse()
+            * (self.pot.position(data) - self.stove.position(data));
+        local.x.abs() < STOVE_HALF_M[0] && local.y.abs() < STOVE_HALF_M[1]
+    }
+
+    fn off_spot(&self, data: &Data) -> f64 {
+        let (pot, spot) = (self.pot.position(data), self.stove.position(data));
+        Vector3::new(pot.x - spot.x, pot.y - spot.y, 0.0).norm()
     }
 }
 
@@ -85,16 +131,69 @@ impl Scenario for Rearrange {
         self.stove.set(data, stove, stove_yaw);
         self.phase = Phase::Reach;
         self.reach = Reach::default();
+        self.progress = Progress { start_z: pot.z, ..Progress::default() };
     }
 
     fn satisfied(&self, data: &Data, gripper: f64) -> bool {
-        let pot = self.pot.position(data);
-        let spot = self.stove.position(data);
-        let off = Vector3::new(pot.x - spot.x, pot.y - spot.y, 0.0).norm();
-        let resting = (pot.z - POT_HALF_HEIGHT_M - self.stove_top(data)).abs() < 0.005
-            && self.pot.speed(data) < 0.02;
         let upright = (self.pot.rotation(data) * Vector3::z()).z > 0.98;
-        off < SPOT_TOLERANCE_M && resting && upright && gripper < RELEASED
+        self.off_spot(data) < SPOT_TOLERANCE_M
+            && self.resting_on(data, self.stove_top(data))
+            && upright
+            && gripper < RELEASED
+    }
+
+    fn watch(&mut self, data: &Data, tcp: Vector3<f64>, gripper: f64) {
+        let near = (tcp - self.bar(data)).norm() < REACHED_M;
+        let closed = gripper > CLOSED;
+        // A pot at rest off the stove with the hand away from its handle: it was let go or fell
+        // (standing or tipped over), not carried.
+        let loose = self.pot.speed(data) < 0.02
+            && !self.over_stove(data)
+            && (tcp - self.bar(data)).norm() > 2.0 * REACHED_M;
+        let lifted = self.pot.position(data).z - self.progress.start_z > LIFTED_M;
+        let p = &mut self.progress;
+        p.reached |= near;
+        // Where the fingers closed, not where closed fingers arrived.
+        if closed && !p.closed {
+            if near && !p.closed_on_bar {
+                p.closed_on_bar = true;
+                p.closed_at_z = tcp.z;
+                p.highest_after_close_z = tcp.z;
+            } else if !near {
+                p.closed_off_bar = true;
+            }
+        }
+        p.closed = closed;
+        if p.closed_on_bar {
+            p.highest_after_close_z = p.highest_after_close_z.max(tcp.z);
+        }
+        p.dropped |= p.lifted && loose;
+        p.lifted |= lifted;
+    }
+
+    fn failure(&self, data: &Data, gripper: f64) -> Option<Failure> {
+        let p = &self.progress;
+        let on_stove = self.over_stove(data) && self.resting_on(data, self.stove_top(data));
+        let upright = (self.pot.rotation(data) * Vector3::z()).z > 0.98;
+        Some(if !p.reached {
+            Failure::NeverReachesTheHandle
+        } else if !p.closed_on_bar && p.closed_off_bar {
+            Failure::ClosesOffTheBar
+        } else if !p.closed_on_bar {
+            Failure::NeverCloses
+        } else if !p.lifted && p.highest_after_close_z - p.closed_at_z > LIFTED_M {
+            Failure::SlipsWhileLifting
+        } else if !p.lifted {
+            Failure::NeverLifts
+        } else if p.dropped {
+            Failure::DropsInCarry
+        } else if on_stove && (self.off_spot(data) >= SPOT_TOLERANCE_M || !upright) {
+            Failure::MissesTheSpot
+        } else if on_stove && gripper >= RELEASED {
+            Failure::DoesNotLetGo
+        } else {
+            Failure::TimesOut
+        })
     }
 
     fn hold_s(&self) -> f64 {
@@ -103,7 +202,7 @@ impl Scenario for Rearrange {
 
     fn expert(&mut self, data: &Data, view: &ExpertView) -> Action {
         let pot = self.pot.position(data);
-        let bar = pot + self.pot.rotation(data) * Vector3::new(0.0, 0.0, BAR_HEIGHT_M);
+        let bar = self.bar(data);
         let spot = self.stove.position(data);
         // The pot's bottom at `clearance` above the stove, wherever the hand holds it.
         let at_height = |clearance: f64| {
