@@ -7,39 +7,19 @@ inputs, timed in seconds per step after one warm-up step. Prints one JSON line p
 """
 import argparse
 import json
+import sys
 import time
+from pathlib import Path
 
 import torch
 import torchvision
 
-EPS = 1e-8
-FRAMES, ACTION = 5, 7
+# The objectives and heads as the test suite's reference writes them (tests/python), so the
+# benchmark times the very losses mcr's are checked against.
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests" / "python"))
+from pretrain_reference import ACTION, derangement, make_heads, objectives  # noqa: E402
 
-
-def sim(a, b):
-    return -torch.linalg.norm(a - b, dim=-1)
-
-
-def losses(z, windows, actions, dynamics, action, gen):
-    b = z.shape[0]
-    es0, es1, es2 = z[:, 2], z[:, 3], z[:, 4]
-    shuffle = lambda: torch.stack([(torch.arange(b) + int(torch.randint(1, b, (1,), generator=gen))) % b for _ in range(3)])
-    s0, s2 = shuffle(), shuffle()
-    sim_0_2, sim_1_2, sim_0_1 = sim(es2, es0), sim(es2, es1), sim(es1, es0)
-    neg2 = torch.stack([sim(es2, es2[s2[k]]) for k in range(3)], -1)
-    neg0 = torch.stack([sim(es0, es0[s0[k]]) for k in range(3)], -1)
-    l1 = -torch.log(EPS + torch.exp(sim_1_2) / (EPS + torch.exp(sim_0_2) + torch.exp(sim_1_2) + torch.exp(neg2).sum(-1)))
-    l2 = -torch.log(EPS + torch.exp(sim_0_1) / (EPS + torch.exp(sim_0_1) + torch.exp(sim_0_2) + torch.exp(neg0).sum(-1)))
-    tcl = ((l1 + l2) / 2).mean()
-    p0, p2 = dynamics(windows[:, 0]), dynamics(windows[:, 1])
-
-    def align(anchor, own, other):
-        pos, neg = sim(anchor, own), sim(anchor, other)
-        return -torch.log(EPS + torch.exp(pos) / (EPS + torch.exp(pos) + torch.exp(neg)))
-
-    dyn = ((align(es0, p0, p2) + align(es2, p2, p0)) / 2).mean()
-    act = torch.nn.functional.mse_loss(action(z), actions)
-    return tcl + dyn + act
+FRAMES = 5
 
 
 def seconds_per_step(batch, steps, window, channels_last):
@@ -48,12 +28,7 @@ def seconds_per_step(batch, steps, window, channels_last):
     net = torchvision.models.resnet18(weights=None)
     net.fc = torch.nn.Identity()
     dim = 512
-    dynamics = torch.nn.Sequential(torch.nn.Linear(window, 1024), torch.nn.ReLU(), torch.nn.Linear(1024, dim))
-    action = torch.nn.Sequential(
-        torch.nn.Linear(dim, 50), torch.nn.LayerNorm(50), torch.nn.Tanh(),
-        torch.nn.Linear(50, 512), torch.nn.ReLU(), torch.nn.Linear(512, 512), torch.nn.ReLU(),
-        torch.nn.Linear(512, ACTION),
-    )
+    dynamics, action = make_heads(dim, window)
     fmt = torch.channels_last if channels_last else torch.contiguous_format
     net = net.to(memory_format=fmt).train()
     params = list(net.parameters()) + list(dynamics.parameters()) + list(action.parameters())
@@ -65,7 +40,8 @@ def seconds_per_step(batch, steps, window, channels_last):
     for _ in range(steps + 1):
         t = time.perf_counter()
         z = net(images).view(batch, FRAMES, dim)
-        total = losses(z, windows, actions, dynamics, action, gen)
+        shuffles = [torch.stack([derangement(batch, gen) for _ in range(3)]) for _ in range(2)]
+        total = sum(objectives(z, windows, actions, dynamics, action, *shuffles))
         adam.zero_grad()
         total.backward()
         adam.step()

@@ -33,15 +33,43 @@ def derangement(n, gen):
     return out
 
 
-def main(out):
-    os.makedirs(out, exist_ok=True)
-    torch.manual_seed(11)
-    dynamics = torch.nn.Sequential(torch.nn.Linear(WINDOW, 1024), torch.nn.ReLU(), torch.nn.Linear(1024, D))
+def make_heads(dim, window):
+    """The dynamics and action heads, as mcr builds them, for features of `dim`."""
+    dynamics = torch.nn.Sequential(torch.nn.Linear(window, 1024), torch.nn.ReLU(), torch.nn.Linear(1024, dim))
     action = torch.nn.Sequential(
-        torch.nn.Linear(D, 50), torch.nn.LayerNorm(50), torch.nn.Tanh(),
+        torch.nn.Linear(dim, 50), torch.nn.LayerNorm(50), torch.nn.Tanh(),
         torch.nn.Linear(50, 512), torch.nn.ReLU(), torch.nn.Linear(512, 512), torch.nn.ReLU(),
         torch.nn.Linear(512, ACTION),
     )
+    return dynamics, action
+
+
+def objectives(z, windows, actions, dynamics, action, shuffles_s0, shuffles_s2):
+    """MCR's three losses on features z [B, 5, D] of frames in the sampler's order (start, end,
+    s0, s1, s2): time contrast as R3M's trainer writes it, dynamics alignment, action prediction."""
+    es0, es1, es2 = z[:, 2], z[:, 3], z[:, 4]
+    sim_0_2, sim_1_2, sim_0_1 = sim(es2, es0), sim(es2, es1), sim(es1, es0)
+    neg2 = torch.stack([sim(es2, es2[shuffles_s2[k]]) for k in range(3)], -1)
+    neg0 = torch.stack([sim(es0, es0[shuffles_s0[k]]) for k in range(3)], -1)
+    smoothloss1 = -torch.log(EPS + (torch.exp(sim_1_2) / (EPS + torch.exp(sim_0_2) + torch.exp(sim_1_2) + torch.exp(neg2).sum(-1))))
+    smoothloss2 = -torch.log(EPS + (torch.exp(sim_0_1) / (EPS + torch.exp(sim_0_1) + torch.exp(sim_0_2) + torch.exp(neg0).sum(-1))))
+    tcl = ((smoothloss1 + smoothloss2) / 2.0).mean()
+
+    p0, p2 = dynamics(windows[:, 0]), dynamics(windows[:, 1])
+
+    def align(anchor, own, other):
+        pos, neg = sim(anchor, own), sim(anchor, other)
+        return -torch.log(EPS + torch.exp(pos) / (EPS + torch.exp(pos) + torch.exp(neg)))
+    dyn = ((align(es0, p0, p2) + align(es2, p2, p0)) / 2.0).mean()
+
+    act = torch.nn.functional.mse_loss(action(z), actions)
+    return tcl, dyn, act
+
+
+def main(out):
+    os.makedirs(out, exist_ok=True)
+    torch.manual_seed(11)
+    dynamics, action = make_heads(D, WINDOW)
     with torch.no_grad():
         action[1].weight.uniform_(0.5, 1.5)
         action[1].bias.normal_(0, 0.1)
@@ -57,22 +85,7 @@ def main(out):
     shuffles_s0 = torch.stack([derangement(B, gen) for _ in range(3)])
     shuffles_s2 = torch.stack([derangement(B, gen) for _ in range(3)])
 
-    # Frames in the sampler's order: start, end, s0, s1, s2.
-    es0, es1, es2 = z[:, 2], z[:, 3], z[:, 4]
-    sim_0_2, sim_1_2, sim_0_1 = sim(es2, es0), sim(es2, es1), sim(es1, es0)
-    neg2 = torch.stack([sim(es2, es2[shuffles_s2[k]]) for k in range(3)], -1)
-    neg0 = torch.stack([sim(es0, es0[shuffles_s0[k]]) for k in range(3)], -1)
-    smoothloss1 = -torch.log(EPS + (torch.exp(sim_1_2) / (EPS + torch.exp(sim_0_2) + torch.exp(sim_1_2) + torch.exp(neg2).sum(-1))))
-    smoothloss2 = -torch.log(EPS + (torch.exp(sim_0_1) / (EPS + torch.exp(sim_0_1) + torch.exp(sim_0_2) + torch.exp(neg0).sum(-1))))
-    tcl = ((smoothloss1 + smoothloss2) / 2.0).mean()
-
-    p0, p2 = dynamics(windows[:, 0]), dynamics(windows[:, 1])
-    def align(anchor, own, other):
-        pos, neg = sim(anchor, own), sim(anchor, other)
-        return -torch.log(EPS + torch.exp(pos) / (EPS + torch.exp(pos) + torch.exp(neg)))
-    dyn = ((align(es0, p0, p2) + align(es2, p2, p0)) / 2.0).mean()
-
-    act = torch.nn.functional.mse_loss(action(z), actions)
+    tcl, dyn, act = objectives(z, windows, actions, dynamics, action, shuffles_s0, shuffles_s2)
     (tcl + dyn + act).backward()
 
     case = {
