@@ -26,8 +26,9 @@ pub struct Cli {
 pub enum Command {
     /// Convert released encoder weights into a checked encoder file.
     ///
-    /// Convert encoder weights as released (mcr_resnet50.pth, an R3M checkpoint, or
-    /// safetensors) into the checked safetensors file mcr loads.
+    /// Convert encoder weights as released (mcr_resnet50.pth, an R3M checkpoint, VC-1's, MVP's
+    /// or HRP's ViT checkpoints, or safetensors) into the checked safetensors file mcr loads,
+    /// which records the backbone and the family, and so how frames are preprocessed for it.
     ///
     /// The checkpoint is parsed, never unpickled: no code inside it runs. Every expected tensor
     /// and shape is checked, and the input's sha256 is recorded in the output.
@@ -564,10 +565,21 @@ pub struct EvalArgs {
 
 #[derive(Debug, Args)]
 pub struct ConvertArgs {
-    /// Checkpoint to read: torch.save zip (.pth/.pt) or .safetensors.
+    /// Checkpoint to read, as its authors released it: torch.save zip (.pth/.pt) or
+    /// .safetensors.
     pub input: PathBuf,
     /// Encoder file to write (.safetensors), e.g. policies/encoders/mcr_resnet50.safetensors.
     pub output: PathBuf,
+    /// Whose release it is: mcr, r3m, torchvision (ResNets) or vc1, mvp, hrp (ViTs). It fixes
+    /// how frames are preprocessed for the encoder. By default from the file's keys and its
+    /// released name (vc1_vitb.pth, mae_pretrain_egosoup_vit_small.pth, IN_hrp.pth, model.pt);
+    /// a ViT that neither tells is refused.
+    #[arg(long)]
+    pub family: Option<mcr::weights::Family>,
+    /// A ViT's attention heads, which no tensor's shape shows. By default the family's own
+    /// count: MVP's ViT-S 12, otherwise timm's (ViT-S 6, ViT-B 12, ViT-L 16).
+    #[arg(long)]
+    pub heads: Option<usize>,
 }
 
 /// Where and how libtorch runs.
@@ -601,6 +613,11 @@ pub struct EncodeArgs {
     /// Output .npy file: float32, one row per image, in the order given.
     #[arg(long)]
     pub out: PathBuf,
+    /// Also write what the encoder was given: the images after its family's preprocessing, a
+    /// float32 .npy of [N, 3, side, side], ImageNet-normalised (to compare with the authors'
+    /// transforms, or to look at).
+    #[arg(long)]
+    pub inputs_out: Option<PathBuf>,
     /// Images per encoder call.
     #[arg(long, default_value_t = 16)]
     pub batch: usize,

@@ -185,7 +185,7 @@ fn synthetic_frames(frame: &ImageFrame) -> Result<Tensor, QuantizeError> {
     let pixels = Preprocessor::default().run(frame).map_err(PolicyError::from)?;
     Ok(Tensor::cat(
         &[
-            crate::policy::tensors::reference_batch(),
+            crate::policy::tensors::reference_batch(224),
             Tensor::from_slice(&pixels).view([1, 3, 224, 224]),
         ],
         0,

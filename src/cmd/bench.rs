@@ -85,8 +85,7 @@ fn build_policy(
         Some(path) => Encoder::load(path, compute)?,
         None => Encoder::generated(backbone, 0, compute),
     };
-    let backbone = encoder.backbone();
-    let encoder_ref = EncoderRef::new("<bench>".into(), String::new(), backbone);
+    let encoder_ref = EncoderRef::new("<bench>".into(), String::new(), &encoder);
     let manifest = Manifest::new(encoder_ref, Normalization::identity(), rate_hz);
     let head = Head::new(manifest.head_dims(), compute.device);
     Ok(Policy::new(manifest, encoder, head)?)
@@ -125,7 +124,7 @@ fn write_bundle(args: &BenchBundleArgs) -> anyhow::Result<()> {
     let backbone = encoder.backbone();
     let file =
         if args.encoder.is_some() { encoder_path.clone() } else { "encoder.safetensors".into() };
-    let encoder_ref = EncoderRef::new(file, mcr::weights::file_sha256(&encoder_path)?, backbone);
+    let encoder_ref = EncoderRef::new(file, mcr::weights::file_sha256(&encoder_path)?, &encoder);
     let mut normalization = Normalization::identity();
     normalization.action_std = DEMO_ACTION_STD.to_vec();
     normalization.action_mean[6] = 0.5;

@@ -58,6 +58,9 @@ pub fn run(args: &CentricityArgs) -> anyhow::Result<()> {
     };
     let (encoder, name) = match file {
         Some(path) => (TrainableEncoder::load(&path)?, path.display().to_string()),
+        None if matches!(args.backbone, mcr::weights::Backbone::Vit(_)) => {
+            anyhow::bail!("--backbone {}: Grad-CAM runs on ResNets so far", args.backbone)
+        }
         None => {
             tch::manual_seed(args.seed);
             (

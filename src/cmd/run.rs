@@ -91,7 +91,7 @@ pub fn load_policy(
         dir.display(),
         e.remote.topic,
         &bundle.sha256[..12.min(bundle.sha256.len())],
-        policy::preprocess::VERSION
+        bundle.preprocess
     );
     let features = bundle.feature_dim;
     Ok((policy, Some(features)))

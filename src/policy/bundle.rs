@@ -47,15 +47,32 @@ pub struct EncoderRef {
     pub sha256: String,
     pub backbone: Backbone,
     pub feature_dim: usize,
+    /// How the head's training frames were preprocessed (`Preprocessor::version`); bundles from
+    /// before encoder families were all MCR's.
+    #[serde(default = "mcr_preprocessing")]
+    pub preprocess: String,
     /// The int8 encoder `mcr quantize` made of this one, when it has.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub int8: Option<Int8Ref>,
 }
 
+fn mcr_preprocessing() -> String {
+    super::Preprocessor::default().version()
+}
+
 impl EncoderRef {
-    /// The fp32 encoder file `file` (relative to the bundle) of `backbone`, with its sha256.
-    pub fn new(file: PathBuf, sha256: String, backbone: Backbone) -> EncoderRef {
-        EncoderRef { file, sha256, backbone, feature_dim: backbone.feature_dim(), int8: None }
+    /// The fp32 encoder file `file` (relative to the bundle) that `encoder` was loaded from, with
+    /// its sha256.
+    pub fn new(file: PathBuf, sha256: String, encoder: &super::Encoder) -> EncoderRef {
+        let backbone = encoder.backbone();
+        EncoderRef {
+            file,
+            sha256,
+            backbone,
+            feature_dim: backbone.feature_dim(),
+            preprocess: encoder.preprocessor().version(),
+            int8: None,
+        }
     }
 }
 

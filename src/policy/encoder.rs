@@ -1,11 +1,13 @@
-//! The frozen visual encoder: a torchvision-layout ResNet (18, 34 or 50) without its
-//! classifier, in eval mode, run without gradients. Frozen, its BatchNorm is a fixed affine map
-//! per channel, folded into the convolution before it at load: one kernel per layer instead of
-//! two, in the run precision and channels-last.
+//! The frozen visual encoder, one interface over its families: a torchvision-layout ResNet (18,
+//! 34 or 50) without its classifier, or a timm ViT (`policy::vit`), in eval mode, run without
+//! gradients. Frozen, a ResNet's BatchNorm is a fixed affine map per channel, folded into the
+//! convolution before it at load: one kernel per layer instead of two, in the run precision and
+//! channels-last.
 //!
-//! The backbone comes from the weights file itself; its contents were checked by
-//! `weights::read_encoder_file` before any of it reaches libtorch. The same interface runs an
-//! int8 encoder (`policy::int8`) that a bundle carries.
+//! The backbone and the family (whose release, so how frames are preprocessed) come from the
+//! weights file itself; its contents were checked by `weights::read_encoder_file` before any of
+//! it reaches libtorch. The same interface runs an int8 encoder (`policy::int8`) that a bundle
+//! carries.
 
 use std::path::Path;
 
@@ -16,8 +18,9 @@ use tch::{Kind, Tensor};
 
 use super::int8::Int8Net;
 use super::resnet::{self, channels_last};
-use super::{native_bf16, tensors, Compute, PolicyError, Precision, BF16_MIN_COSINE};
-use crate::weights::{self, Backbone};
+use super::vit::{self, VitNet};
+use super::{native_bf16, tensors, Compute, PolicyError, Precision, Preprocessor, BF16_MIN_COSINE};
+use crate::weights::{self, Backbone, Family, TensorMap};
 
 /// Where the encoder's weights came from, for logs and reports.
 #[derive(Debug, Clone, PartialEq)]
@@ -57,22 +60,35 @@ impl std::fmt::Display for EncoderSource {
     }
 }
 
-/// The encoder as it runs: only the folded network, or the int8 module (the fp32 file's own
-/// weights are not kept).
+/// The encoder as it runs: only the folded ResNet, the ViT in its run precision, or the int8
+/// module (the fp32 file's own weights are not kept).
 pub struct Encoder {
     net: Net,
+    family: Family,
     source: EncoderSource,
 }
 
 enum Net {
     Folded(Folded),
+    Vit(VitNet),
     Int8(Int8Net),
+}
+
+impl Net {
+    fn forward(&self, images: &Tensor) -> Result<Tensor, PolicyError> {
+        match self {
+            Net::Folded(net) => net.forward(images),
+            Net::Vit(net) => tch::no_grad(|| net.forward(images)),
+            Net::Int8(net) => net.forward(images),
+        }
+    }
 }
 
 impl std::fmt::Debug for Encoder {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("Encoder")
             .field("backbone", &self.backbone())
+            .field("family", &self.family)
             .field("source", &self.source)
             .field("precision", &self.precision())
             .finish()
@@ -86,17 +102,6 @@ struct Folded {
     backbone: Backbone,
     precision: Precision,
     device: tch::Device,
-}
-
-/// tch builds the variables (names, shapes, initialisation); the forward pass is
-/// [`resnet::trunk`] over the folded weights.
-fn build(vs: &VarStore, backbone: Backbone) {
-    let root = vs.root();
-    match backbone {
-        Backbone::Resnet18 => drop(tch::vision::resnet::resnet18_no_final_layer(&root)),
-        Backbone::Resnet34 => drop(tch::vision::resnet::resnet34_no_final_layer(&root)),
-        Backbone::Resnet50 => drop(tch::vision::resnet::resnet50_no_final_layer(&root)),
-    }
 }
 
 /// torchvision's BatchNorm epsilon.
@@ -152,85 +157,136 @@ impl Folded {
     }
 }
 
-/// Seeded random weights of `backbone`, in the variables' own layout.
+/// Seeded random weights of a ResNet `backbone`, in the variables' own layout.
 fn generated_weights(backbone: Backbone, seed: i64, device: tch::Device) -> VarStore {
     tch::manual_seed(seed);
     let vs = VarStore::new(device);
-    build(&vs, backbone);
+    resnet::declare_vars(&vs.root(), backbone);
     vs
+}
+
+/// Seeded random weights of `backbone` on the CPU, by name.
+fn generated_tensors(backbone: Backbone, seed: i64) -> Result<TensorMap, PolicyError> {
+    match backbone {
+        Backbone::Vit(v) => vit::generated(v, seed),
+        resnet => tensors::save_from(&generated_weights(resnet, seed, tch::Device::Cpu)),
+    }
+}
+
+/// The family generated weights are preprocessed as: MCR's for a ResNet, VC-1's (the ResNets'
+/// crop, bicubic) for a ViT. Random weights belong to no release; this only fixes the input.
+fn generated_family(backbone: Backbone) -> Family {
+    if matches!(backbone, Backbone::Vit(_)) {
+        Family::Vc1
+    } else {
+        Family::Mcr
+    }
 }
 
 /// Write seeded random weights of `backbone` as an encoder file that [`Encoder::load`] reads:
 /// the same weights [`Encoder::generated`] draws from `seed` on the CPU (a GPU's generator
 /// draws others).
 pub fn write_generated(backbone: Backbone, seed: i64, path: &Path) -> Result<(), PolicyError> {
-    let vs = generated_weights(backbone, seed, tch::Device::Cpu);
     let source = EncoderSource::Generated { seed };
+    let family = generated_family(backbone);
     let meta = [
         (weights::META_BACKBONE.to_owned(), backbone.to_string()),
+        (weights::META_FAMILY.to_owned(), family.to_string()),
+        (weights::META_PREPROCESS.to_owned(), family.recipe().to_string()),
         ("mcr.source".to_owned(), source.to_string()),
     ];
-    Ok(weights::write_safetensors(path, &tensors::save_from(&vs)?, meta.into_iter().collect())?)
+    let tensors = generated_tensors(backbone, seed)?;
+    Ok(weights::write_safetensors(path, &tensors, meta.into_iter().collect())?)
+}
+
+/// The network in `compute`'s precision, `auto` resolved: bf16 where it is native and its
+/// features agree with fp32's on [`tensors::reference_batch`], fp32 otherwise; `at` builds it in
+/// a precision.
+fn resolved(
+    mut at: impl FnMut(Precision) -> Result<Net, PolicyError>,
+    backbone: Backbone,
+    compute: Compute,
+) -> Result<Net, PolicyError> {
+    match compute.precision {
+        Precision::Auto if !native_bf16(compute.device) => {
+            tracing::info!("encoder in fp32: {:?} has no native bf16 (AVX-512 BF16 or AMX), where bf16 is slower than fp32", compute.device);
+            at(Precision::Fp32)
+        }
+        Precision::Auto => {
+            // Both networks are needed for the check; the one that passes is the one that runs.
+            let (bf16, fp32) = (at(Precision::Bf16)?, at(Precision::Fp32)?);
+            let batch = tensors::reference_batch(backbone.input_size());
+            let cosine = tensors::cosines(&bf16.forward(&batch)?, &fp32.forward(&batch)?)?.1;
+            if cosine >= BF16_MIN_COSINE {
+                tracing::info!(
+                    "encoder in bf16: native on {:?}, and its features agree with fp32's to cosine {cosine:.5} on the reference batch",
+                    compute.device
+                );
+                Ok(bf16)
+            } else {
+                tracing::warn!("encoder in fp32: its bf16 features agree with fp32's only to cosine {cosine:.5} on the reference batch (at least {BF16_MIN_COSINE} needed)");
+                Ok(fp32)
+            }
+        }
+        Precision::Int8 => Err(PolicyError::Input(
+            "an int8 encoder is made from a bundle and its recordings by mcr quantize, and runs from that bundle (mcr run, mcr eval --policy); this command takes an encoder file, so use fp32, bf16 or auto".into(),
+        )),
+        p => at(p),
+    }
 }
 
 impl Encoder {
     /// Load an encoder file (see `mcr convert`).
     pub fn load(path: &Path, compute: Compute) -> Result<Encoder, PolicyError> {
         let w = weights::read_encoder_file(path)?;
-        let vs = VarStore::new(compute.device);
-        build(&vs, w.backbone);
-        tensors::load_into(&vs, &w.tensors, path)?;
         let source = EncoderSource::File { path: path.to_owned(), sha256: w.file_sha256 };
-        Encoder::resolved(vs, w.backbone, source, compute)
+        Encoder::from_tensors(&w.tensors, w.backbone, w.family, source, path, compute)
     }
 
     /// An encoder with seeded random weights, for benchmarks and tests that need no features
     /// worth having.
     pub fn generated(backbone: Backbone, seed: i64, compute: Compute) -> Encoder {
-        let vs = generated_weights(backbone, seed, compute.device);
-        // Generated weights are finite, so folding them cannot fail the parity check's maths.
-        Encoder::resolved(vs, backbone, EncoderSource::Generated { seed }, compute)
+        let source = EncoderSource::Generated { seed };
+        let family = generated_family(backbone);
+        // Generated weights are finite and named by the backbone's own table, so neither
+        // loading nor the precision check's maths can fail on them.
+        generated_tensors(backbone, seed)
+            .and_then(|t| {
+                Encoder::from_tensors(
+                    &t,
+                    backbone,
+                    family,
+                    source,
+                    Path::new("<generated>"),
+                    compute,
+                )
+            })
             .unwrap_or_else(|e| panic!("generated {backbone}: {e}"))
     }
 
-    /// The encoder in `compute`'s precision, `auto` resolved: bf16 where it is native and its
-    /// features agree with fp32's on [`tensors::reference_batch`], fp32 otherwise. The file's weights
-    /// (`vs`) are dropped once folded.
-    fn resolved(
-        mut vs: VarStore,
+    fn from_tensors(
+        tensors: &TensorMap,
         backbone: Backbone,
+        family: Family,
         source: EncoderSource,
+        path: &Path,
         compute: Compute,
     ) -> Result<Encoder, PolicyError> {
-        let net = match compute.precision {
-            Precision::Auto if !native_bf16(compute.device) => {
-                tracing::info!("encoder in fp32: {:?} has no native bf16 (AVX-512 BF16 or AMX), where bf16 is slower than fp32", compute.device);
-                Folded::new(&mut vs, backbone, Precision::Fp32)
+        let net = match backbone {
+            Backbone::Vit(v) => {
+                let at = |p| VitNet::new(tensors, v, p, compute.device).map(Net::Vit);
+                resolved(at, backbone, compute)?
             }
-            Precision::Auto => {
-                // Both networks are needed for the check; the one that passes is the one that runs.
-                let (bf16, fp32) = (Folded::new(&mut vs, backbone, Precision::Bf16), Folded::new(&mut vs, backbone, Precision::Fp32));
-                let batch = tensors::reference_batch();
-                let cosine = tensors::cosines(&bf16.forward(&batch)?, &fp32.forward(&batch)?)?.1;
-                if cosine >= BF16_MIN_COSINE {
-                    tracing::info!(
-                        "encoder in bf16: native on {:?}, and its features agree with fp32's to cosine {cosine:.5} on the reference batch",
-                        compute.device
-                    );
-                    bf16
-                } else {
-                    tracing::warn!("encoder in fp32: its bf16 features agree with fp32's only to cosine {cosine:.5} on the reference batch (at least {BF16_MIN_COSINE} needed)");
-                    fp32
-                }
+            resnet => {
+                let mut vs = VarStore::new(compute.device);
+                resnet::declare_vars(&vs.root(), resnet);
+                tensors::load_into(&vs, tensors, path)?;
+                // The file's weights (`vs`) are dropped once folded.
+                let at = |p| Ok(Net::Folded(Folded::new(&mut vs, resnet, p)));
+                resolved(at, backbone, compute)?
             }
-            Precision::Int8 => {
-                return Err(PolicyError::Input(
-                    "an int8 encoder is made from a bundle and its recordings by mcr quantize, and runs from that bundle (mcr run, mcr eval --policy); this command takes an encoder file, so use fp32, bf16 or auto".into(),
-                ))
-            }
-            p => Folded::new(&mut vs, backbone, p),
         };
-        Ok(Encoder { net: Net::Folded(net), source })
+        Ok(Encoder { net, family, source })
     }
 
     /// Load an int8 TorchScript encoder of `backbone` made by `mcr quantize` from the fp32
@@ -244,6 +300,8 @@ impl Encoder {
         let net = Int8Net::load(path, backbone)?;
         Ok(Encoder {
             net: Net::Int8(net),
+            // mcr quantize makes int8 encoders of ResNets, which MCR's recipe preprocesses.
+            family: Family::Mcr,
             source: EncoderSource::Int8 { path: path.to_owned(), sha256, of: Box::new(of) },
         })
     }
@@ -252,6 +310,7 @@ impl Encoder {
     pub fn precision(&self) -> Precision {
         match &self.net {
             Net::Folded(net) => net.precision,
+            Net::Vit(net) => net.precision,
             Net::Int8(_) => Precision::Int8,
         }
     }
@@ -259,33 +318,56 @@ impl Encoder {
     /// The smallest cosine similarity between this encoder's features and `reference`'s over
     /// [`tensors::reference_batch`]: how far a precision moves the features.
     pub fn agreement_with(&self, reference: &Encoder) -> Result<f64, PolicyError> {
-        let batch = tensors::reference_batch();
+        let batch = tensors::reference_batch(self.backbone().input_size());
         Ok(tensors::cosines(&self.encode(&batch)?, &reference.encode(&batch)?)?.1)
     }
 
     pub fn backbone(&self) -> Backbone {
         match &self.net {
             Net::Folded(net) => net.backbone,
+            Net::Vit(net) => Backbone::Vit(net.vit),
             Net::Int8(net) => net.backbone,
         }
+    }
+
+    /// Whose release it is, and so how frames are preprocessed for it.
+    pub fn family(&self) -> Family {
+        self.family
+    }
+
+    /// A preprocessor that turns camera frames into this encoder's input, as its authors did.
+    pub fn preprocessor(&self) -> Preprocessor {
+        Preprocessor::new(self.family.recipe(), self.backbone().input_size() as u32)
+    }
+
+    /// Features of images its [`Encoder::preprocessor`] made, concatenated: `[N, feature_dim]`.
+    pub fn encode_pixels(&self, pixels: &[f32]) -> Result<Tensor, PolicyError> {
+        let side = self.backbone().input_size() as i64;
+        let per_image = (3 * side * side) as usize;
+        if pixels.is_empty() || !pixels.len().is_multiple_of(per_image) {
+            return Err(PolicyError::Input(format!(
+                "{} preprocessed values are not a whole number of 3 × {side} × {side} images",
+                pixels.len()
+            )));
+        }
+        let n = (pixels.len() / per_image) as i64;
+        self.encode(&Tensor::from_slice(pixels).view([n, 3, side, side]))
     }
 
     pub fn source(&self) -> &EncoderSource {
         &self.source
     }
 
-    /// Features of a batch of preprocessed images `[N, 3, 224, 224]` → `[N, feature_dim]` f32 on
-    /// the encoder's device.
+    /// Features of a batch of preprocessed images `[N, 3, S, S]` (S the backbone's input size)
+    /// → `[N, feature_dim]` f32 on the encoder's device.
     pub fn encode(&self, images: &Tensor) -> Result<Tensor, PolicyError> {
         let size = images.size();
-        if size.len() != 4 || size[1..] != [3, 224, 224] {
+        let side = self.backbone().input_size() as i64;
+        if size.len() != 4 || size[1..] != [3, side, side] {
             return Err(PolicyError::Input(format!(
-                "encoder input has shape {size:?}, expected [N, 3, 224, 224]"
+                "encoder input has shape {size:?}, expected [N, 3, {side}, {side}]"
             )));
         }
-        match &self.net {
-            Net::Folded(net) => net.forward(images),
-            Net::Int8(net) => net.forward(images),
-        }
+        self.net.forward(images)
     }
 }

@@ -42,7 +42,7 @@ impl Int8Net {
         module.set_eval();
         let net = Int8Net { module, backbone };
         let probe = net
-            .forward(&tensors::reference_batch().narrow(0, 0, 1))
+            .forward(&tensors::reference_batch(backbone.input_size()).narrow(0, 0, 1))
             .map_err(|e| bad(format!("does not run on a frame: {e}")))?;
         let finite = probe.isfinite().all().int64_value(&[]) == 1;
         if !finite {
@@ -96,6 +96,11 @@ pub fn quantize(
     out: &Path,
 ) -> Result<QuantizeRun, PolicyError> {
     let failed = |why: String| PolicyError::Int8 { path: out.to_owned(), why };
+    if matches!(backbone, Backbone::Vit(_)) {
+        return Err(failed(format!(
+            "int8 encoders are made of ResNets so far; a {backbone} runs in fp32 or bf16"
+        )));
+    }
     let size = calibration.size();
     if size.len() != 4 || size[1..] != [3, 224, 224] || size[0] == 0 {
         return Err(PolicyError::Input(format!(

@@ -12,6 +12,7 @@ pub mod parity;
 pub mod preprocess;
 pub(crate) mod resnet;
 pub(crate) mod tensors;
+mod vit;
 
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
@@ -192,7 +193,8 @@ pub struct Policy {
 /// How the policy turns what it sees into the head's input.
 enum Eyes {
     /// Its own encoder, on camera frames.
-    Own { encoder: Encoder, preprocessor: Preprocessor },
+    /// (Boxed: a ResNet's or a ViT's weights by name make it far larger than `Remote`.)
+    Own { encoder: Box<Encoder>, preprocessor: Preprocessor },
     /// Features an encoder host made (the robot PC of a split deployment): no encoder is
     /// loaded, the manifest's hash and feature length are what features are checked against.
     Remote,
@@ -228,7 +230,17 @@ impl Policy {
                 why: format!("head is {:?}, manifest says {:?}", head.dims(), manifest.head_dims()),
             });
         }
-        let eyes = Eyes::Own { encoder, preprocessor: Preprocessor::default() };
+        let preprocess = encoder.preprocessor().version();
+        if preprocess != manifest.encoder.preprocess {
+            return Err(PolicyError::Mismatch {
+                path: where_,
+                why: format!(
+                    "the head was trained on frames preprocessed as {:?}, and this encoder's are preprocessed as {:?}; train the head again with this encoder",
+                    manifest.encoder.preprocess, preprocess
+                ),
+            });
+        }
+        let eyes = Eyes::Own { preprocessor: encoder.preprocessor(), encoder: Box::new(encoder) };
         Ok(Policy { manifest, eyes, head })
     }
 
@@ -348,7 +360,7 @@ impl Policy {
     /// ([`Policy::load_for_features`]).
     pub fn encoder(&self) -> Result<&Encoder, PolicyError> {
         match &self.eyes {
-            Eyes::Own { encoder, .. } => Ok(encoder),
+            Eyes::Own { encoder, .. } => Ok(encoder.as_ref()),
             Eyes::Remote => Err(PolicyError::NoEncoder),
         }
     }
@@ -361,8 +373,7 @@ impl Policy {
         };
         let pixels = preprocessor.run(frame)?;
         let t1 = Instant::now();
-        let image = Tensor::from_slice(&pixels).view([1, 3, 224, 224]);
-        let features = encoder.encode(&image)?;
+        let features = encoder.encode_pixels(&pixels)?;
         let _ = features.f_to_device(Device::Cpu).map_err(PolicyError::torch)?; // synchronise for honest timing
         Ok((features, t1))
     }
@@ -377,7 +388,8 @@ impl Policy {
         Ok(RemoteFeatures {
             values,
             encoder_sha256: self.manifest.encoder.sha256.clone(),
-            preprocess: preprocess::VERSION.into(),
+            // Policy::new checked that the encoder preprocesses as the manifest says.
+            preprocess: self.manifest.encoder.preprocess.clone(),
             precision: format!("{:?}", self.encoder()?.precision()).to_lowercase(),
         })
     }
@@ -392,11 +404,10 @@ impl Policy {
                 remote.encoder_sha256, e.sha256
             )));
         }
-        if remote.preprocess != preprocess::VERSION {
+        if remote.preprocess != e.preprocess {
             return Err(PolicyError::RemoteEncoder(format!(
-                "the encoder host preprocesses as {:?}, this mcr as {:?}: run the same mcr version on both hosts",
-                remote.preprocess,
-                preprocess::VERSION
+                "the encoder host preprocesses as {:?}, this head was trained on frames preprocessed as {:?}: run the same mcr version on both hosts",
+                remote.preprocess, e.preprocess
             )));
         }
         if remote.values.len() != e.feature_dim {

@@ -1,6 +1,8 @@
-//! Camera frame → encoder input, exactly as MCR was trained (R3M lineage): resize the shorter
-//! side to 256 (bilinear, antialiased like PIL), centre-crop 224, scale to [0, 1], ImageNet
-//! normalise, channels first.
+//! Camera frame → encoder input, exactly as the encoder's authors preprocess it (its family's
+//! [`Recipe`]): for MCR and R3M, resize the shorter side to 256 (bilinear, antialiased like
+//! PIL) and centre-crop 224; VC-1 the same with PIL's bicubic; MVP the lower-centre square
+//! resized as OpenCV's `INTER_LINEAR`; HRP the whole frame squashed to the square, bilinear
+//! without antialiasing. Then scale to [0, 1], ImageNet normalise, channels first.
 //!
 //! Checks the frame before touching it: an unknown encoding or a buffer that does not match
 //! `height × step` is an error naming both. Pure CPU code; no libtorch.
@@ -11,13 +13,12 @@ use fast_image_resize::images::{Image, ImageRef};
 use fast_image_resize::{FilterType, PixelType, ResizeAlg, ResizeOptions, Resizer};
 
 use crate::spaces::ImageFrame;
+use crate::weights::Recipe;
 
-/// The identity of this preprocessing, carried with features computed on another host: a head
-/// may use features only if they were preprocessed as its training frames were. Change it with
-/// any change to what this file computes.
-pub const VERSION: &str = "short256-crop224-imagenet/1";
-/// Side of the square the encoder sees.
+/// Side of the square a ResNet encoder sees (a ViT's may differ: [`Preprocessor::side`]).
 pub const CROP: u32 = 224;
+/// MVP's lower-centre square is 448 of a 480-row frame (`mvp/bc/dataset.py::resize_crop`).
+const LOWER_SQUARE: (u32, u32) = (448, 480);
 /// The shorter side after the first resize.
 pub const RESIZE_SHORT: u32 = 256;
 const MEAN: [f32; 3] = [0.485, 0.456, 0.406];
@@ -138,6 +139,46 @@ fn crop_offset(size: u32) -> usize {
     (f64::from(size - CROP) / 2.0).round_ties_even() as usize
 }
 
+/// MVP's lower-centre square of a `width` × `height` frame: 448 rows of 480 (scaled for other
+/// heights, at most the width), touching the bottom, `ceil((width - side) / 2)` from the left.
+fn lower_centre_square(width: u32, height: u32) -> CropBox {
+    let (num, den) = LOWER_SQUARE;
+    let side = ((u64::from(height) * u64::from(num) + u64::from(den) / 2) / u64::from(den))
+        .clamp(1, u64::from(width.min(height))) as u32;
+    CropBox { left: (width - side).div_ceil(2), top: height - side, width: side, height: side }
+}
+
+/// The box `crop` of a packed rgb8 image resized to `side`² by bilinear interpolation without
+/// antialiasing, in float (OpenCV's `INTER_LINEAR` on a float image, torch's `interpolate(…,
+/// "bilinear", align_corners=False)`): source positions at pixel centres, clamped at the edges.
+/// Values stay in 0–255, unrounded, packed.
+fn bilinear(rgb: &[u8], width: u32, crop: CropBox, side: u32) -> Vec<f32> {
+    let taps = |out: u32, len: u32, start: u32| -> Vec<(usize, usize, f32)> {
+        let scale = f64::from(len) / f64::from(out);
+        (0..out)
+            .map(|o| {
+                let s = ((f64::from(o) + 0.5) * scale - 0.5).max(0.0);
+                let i0 = (s.floor() as u32).min(len - 1);
+                let i1 = (i0 + 1).min(len - 1);
+                ((start + i0) as usize, (start + i1) as usize, (s - f64::from(i0)) as f32)
+            })
+            .collect()
+    };
+    let (xs, ys) = (taps(side, crop.width, crop.left), taps(side, crop.height, crop.top));
+    let px = |x: usize, y: usize, c: usize| f32::from(rgb[(y * width as usize + x) * 3 + c]);
+    let mut out = Vec::with_capacity((side * side * 3) as usize);
+    for &(y0, y1, fy) in &ys {
+        for &(x0, x1, fx) in &xs {
+            for c in 0..3 {
+                let top = px(x0, y0, c) * (1.0 - fx) + px(x1, y0, c) * fx;
+                let bottom = px(x0, y1, c) * (1.0 - fx) + px(x1, y1, c) * fx;
+                out.push(top * (1.0 - fy) + bottom * fy);
+            }
+        }
+    }
+    out
+}
+
 /// The pixel of a `width` × `height` frame that pixel (`x`, `y`) of the encoder's 224² crop comes
 /// from (nearest): how masks and overlays line up with what the encoder sees.
 pub fn crop_source_pixel(width: u32, height: u32, x: u32, y: u32) -> (u32, u32) {
@@ -152,16 +193,51 @@ pub fn crop_source_pixel(width: u32, height: u32, x: u32, y: u32) -> (u32, u32) 
 /// Keeps the resizer and its buffers between frames, so the control loop does not allocate.
 pub struct Preprocessor {
     resizer: Resizer,
+    recipe: Recipe,
+    side: u32,
 }
 
 impl Default for Preprocessor {
+    /// MCR's: what the ResNet encoders (MCR, R3M, mcr's own) are preprocessed with.
     fn default() -> Self {
-        Preprocessor { resizer: Resizer::new() }
+        Preprocessor::new(Recipe::ShortSide256Crop, CROP)
     }
 }
 
+/// The encoder's square input before normalisation: rgb8 where the recipe ends in an 8-bit
+/// image (PIL's), float 0–255 where its authors interpolate in float.
+enum Square {
+    Bytes(Vec<u8>),
+    Floats(Vec<f32>),
+}
+
 impl Preprocessor {
-    /// A frame → `3 × 224 × 224` normalised values, channels first.
+    /// The recipe at `side` pixels. The centre-crop recipes (ResNets, VC-1) always crop 224 (an
+    /// encoder that wants another side then refuses the input, naming both); the lower-centre
+    /// and squash recipes take any side.
+    pub fn new(recipe: Recipe, side: u32) -> Preprocessor {
+        let side = match recipe {
+            Recipe::ShortSide256Crop | Recipe::ShortSide256BicubicCrop => CROP,
+            Recipe::LowerCentreSquare | Recipe::Squash => side.max(1),
+        };
+        Preprocessor { resizer: Resizer::new(), recipe, side }
+    }
+
+    /// Side of the square it produces.
+    pub fn side(&self) -> u32 {
+        self.side
+    }
+
+    /// The preprocessing's identity, carried with features computed on another host: a head may
+    /// use features only if they were preprocessed as its training frames were.
+    pub fn version(&self) -> String {
+        match self.side {
+            CROP => self.recipe.to_string(),
+            side => format!("{}@{side}", self.recipe),
+        }
+    }
+
+    /// A frame → `3 × side × side` normalised values, channels first.
     pub fn run(&mut self, frame: &ImageFrame) -> Result<Vec<f32>, FrameError> {
         let rgb = to_packed_rgb(frame)?;
         self.run_packed(frame.width, frame.height, &rgb)
@@ -174,33 +250,69 @@ impl Preprocessor {
         height: u32,
         rgb: &[u8],
     ) -> Result<Vec<f32>, FrameError> {
-        let resized = self.resize_short_side(width, height, rgb)?;
-        let mut out = vec![0f32; 3 * (CROP * CROP) as usize];
-        for (y, row) in centre_crop_rows(&resized).enumerate() {
-            normalise_row(row, y, &mut out);
+        let side = self.side as usize;
+        let mut out = vec![0f32; 3 * side * side];
+        match self.square(width, height, rgb)? {
+            Square::Bytes(px) => {
+                for (y, row) in px.chunks_exact(side * 3).enumerate() {
+                    normalise_row(row.iter().map(|&v| f32::from(v)), y, side, &mut out);
+                }
+            }
+            Square::Floats(px) => {
+                for (y, row) in px.chunks_exact(side * 3).enumerate() {
+                    normalise_row(row.iter().copied(), y, side, &mut out);
+                }
+            }
         }
         Ok(out)
     }
 
-    /// The 224² rgb8 crop [`Preprocessor::run_packed`] normalises: what the encoder sees, for
-    /// people to look at.
+    /// The rgb8 square [`Preprocessor::run_packed`] normalises (rounded where the recipe is in
+    /// float): what the encoder sees, for people to look at.
     pub fn crop_rgb(
         &mut self,
         width: u32,
         height: u32,
         rgb: &[u8],
     ) -> Result<PackedRgb, FrameError> {
-        let resized = self.resize_short_side(width, height, rgb)?;
-        Ok(PackedRgb {
-            width: CROP,
-            height: CROP,
-            rgb: centre_crop_rows(&resized).flatten().copied().collect(),
+        let rgb = match self.square(width, height, rgb)? {
+            Square::Bytes(px) => px,
+            Square::Floats(px) => px.iter().map(|v| v.round().clamp(0.0, 255.0) as u8).collect(),
+        };
+        Ok(PackedRgb { width: self.side, height: self.side, rgb })
+    }
+
+    fn square(&mut self, width: u32, height: u32, rgb: &[u8]) -> Result<Square, FrameError> {
+        let full = CropBox { left: 0, top: 0, width, height };
+        Ok(match self.recipe {
+            Recipe::ShortSide256Crop => {
+                let resized = self.resize_short_side_256(width, height, rgb)?;
+                Square::Bytes(centre_crop_rows(&resized).flatten().copied().collect())
+            }
+            Recipe::ShortSide256BicubicCrop => {
+                check_packed(width, height, rgb)?;
+                let (rw, rh) = resized_size(width, height);
+                let resized = PackedRgb {
+                    width: rw,
+                    height: rh,
+                    rgb: pil_bicubic(rgb, width, height, rw, rh),
+                };
+                Square::Bytes(centre_crop_rows(&resized).flatten().copied().collect())
+            }
+            Recipe::LowerCentreSquare => {
+                check_packed(width, height, rgb)?;
+                Square::Floats(bilinear(rgb, width, lower_centre_square(width, height), self.side))
+            }
+            Recipe::Squash => {
+                check_packed(width, height, rgb)?;
+                Square::Floats(bilinear(rgb, width, full, self.side))
+            }
         })
     }
 
     /// The first half of the runtime's preprocessing: the shorter side resized to 256 (what
     /// pre-training stores, so its random crops come from the frame the runtime crops from).
-    pub fn resize_short_side(
+    pub fn resize_short_side_256(
         &mut self,
         width: u32,
         height: u32,
@@ -264,7 +376,7 @@ impl Preprocessor {
         self.resizer.resize(&src, &mut dst, &options).map_err(|_| bad())?;
         let mut out = vec![0f32; 3 * (CROP * CROP) as usize];
         for (y, row) in dst.buffer().chunks_exact(CROP as usize * 3).enumerate() {
-            normalise_row(row, y, &mut out);
+            normalise_row(row.iter().map(|&v| f32::from(v)), y, CROP as usize, &mut out);
         }
         Ok(out)
     }
@@ -295,14 +407,105 @@ fn centre_crop_rows(resized: &PackedRgb) -> impl Iterator<Item = &[u8]> {
     })
 }
 
-/// Row `y` of a 224-wide rgb8 crop into the channels-first, ImageNet-normalised output.
-fn normalise_row(row: &[u8], y: usize, out: &mut [f32]) {
-    let plane = (CROP * CROP) as usize;
-    for (x, px) in row.chunks_exact(3).enumerate() {
-        for c in 0..3 {
-            out[c * plane + y * CROP as usize + x] = (f32::from(px[c]) / 255.0 - MEAN[c]) / STD[c];
+/// Row `y` of a `side`-wide packed rgb square (values 0–255) into the channels-first,
+/// ImageNet-normalised output.
+fn normalise_row(row: impl Iterator<Item = f32>, y: usize, side: usize, out: &mut [f32]) {
+    let plane = side * side;
+    for (i, v) in row.enumerate() {
+        let (x, c) = (i / 3, i % 3);
+        out[c * plane + y * side + x] = (v / 255.0 - MEAN[c]) / STD[c];
+    }
+}
+
+/// PIL's `Image.resize(…, BICUBIC)` of a packed rgb8 image, to the bit: its kernel (a = −0.5,
+/// widened by the scale when shrinking), its 22-bit fixed-point weights, and its two passes,
+/// horizontal first, each rounded and clipped to 8 bits (`libImaging/Resample.c`). A bicubic
+/// kernel overshoots at hard edges, so where the intermediate is clipped decides pixels by
+/// several levels; no general-purpose resizer clips where PIL does.
+fn pil_bicubic(rgb: &[u8], width: u32, height: u32, out_w: u32, out_h: u32) -> Vec<u8> {
+    const BITS: u32 = 22;
+    fn cubic(x: f64) -> f64 {
+        let (a, x) = (-0.5, x.abs());
+        if x < 1.0 {
+            ((a + 2.0) * x - (a + 3.0)) * x * x + 1.0
+        } else if x < 2.0 {
+            (((x - 5.0) * x + 8.0) * x - 4.0) * a
+        } else {
+            0.0
         }
     }
+    // For each output position: the first input index and its fixed-point weights.
+    fn taps(input: u32, output: u32) -> Vec<(usize, Vec<i64>)> {
+        let scale = f64::from(input) / f64::from(output);
+        let filter_scale = scale.max(1.0);
+        let support = 2.0 * filter_scale;
+        (0..output)
+            .map(|o| {
+                let centre = (f64::from(o) + 0.5) * scale;
+                let first = ((centre - support + 0.5) as i64).max(0);
+                let last = ((centre + support + 0.5) as i64).min(i64::from(input));
+                let w: Vec<f64> = (first..last)
+                    .map(|i| cubic((i as f64 - centre + 0.5) / filter_scale))
+                    .collect();
+                let total: f64 = w.iter().sum();
+                let fixed = w
+                    .iter()
+                    .map(|&w| {
+                        let w = if total != 0.0 { w / total } else { w };
+                        let v = w * f64::from(1u32 << BITS);
+                        (if v >= 0.0 { v + 0.5 } else { v - 0.5 }) as i64
+                    })
+                    .collect();
+                (first as usize, fixed)
+            })
+            .collect()
+    }
+    let clip = |acc: i64| (acc >> BITS).clamp(0, 255) as u8;
+    let round = 1i64 << (BITS - 1);
+    let (w, h, ow, oh) = (width as usize, height as usize, out_w as usize, out_h as usize);
+    let across = taps(width, out_w);
+    let mut wide = vec![0u8; ow * h * 3];
+    for y in 0..h {
+        let row = &rgb[y * w * 3..][..w * 3];
+        for (x, (first, k)) in across.iter().enumerate() {
+            for c in 0..3 {
+                let acc = k
+                    .iter()
+                    .enumerate()
+                    .fold(round, |acc, (i, &k)| acc + i64::from(row[(first + i) * 3 + c]) * k);
+                wide[(y * ow + x) * 3 + c] = clip(acc);
+            }
+        }
+    }
+    let down = taps(height, out_h);
+    let mut out = vec![0u8; ow * oh * 3];
+    for (y, (first, k)) in down.iter().enumerate() {
+        for x in 0..ow * 3 {
+            let acc = k
+                .iter()
+                .enumerate()
+                .fold(round, |acc, (i, &k)| acc + i64::from(wide[(first + i) * ow * 3 + x]) * k);
+            out[y * ow * 3 + x] = clip(acc);
+        }
+    }
+    out
+}
+
+/// A packed rgb8 buffer of `width` × `height`, or the size error naming what it holds.
+fn check_packed(width: u32, height: u32, rgb: &[u8]) -> Result<(), FrameError> {
+    let expected = (width * height * 3) as usize;
+    if width == 0 || height == 0 || rgb.len() != expected {
+        return Err(FrameError::Size {
+            encoding: "rgb8".into(),
+            width,
+            height,
+            step: width * 3,
+            min_step: width * 3,
+            expected,
+            got: rgb.len(),
+        });
+    }
+    Ok(())
 }
 
 #[cfg(test)]
@@ -367,7 +570,7 @@ mod tests {
         let rgb: Vec<u8> = (0..640 * 480 * 3).map(|i| (i * 7 % 251) as u8).collect();
         let mut pre = Preprocessor::default();
         let runtime = pre.run_packed(640, 480, &rgb).expect("valid");
-        let resized = pre.resize_short_side(640, 480, &rgb).expect("valid");
+        let resized = pre.resize_short_side_256(640, 480, &rgb).expect("valid");
         assert_eq!((resized.width, resized.height), (341, 256));
         let centre = CropBox { left: 58, top: 16, width: 224, height: 224 };
         assert_eq!(pre.crop_resize(&resized, centre).expect("inside"), runtime);
@@ -376,6 +579,43 @@ mod tests {
             pre.crop_resize(&resized, outside).is_err(),
             "a box past the right edge is refused"
         );
+    }
+
+    #[test]
+    fn mvp_s_square_is_the_lower_centre_448_of_a_realsense_frame() {
+        assert_eq!(
+            lower_centre_square(640, 480),
+            CropBox { left: 96, top: 32, width: 448, height: 448 }
+        );
+        // A portrait frame keeps the square inside its width.
+        assert_eq!(lower_centre_square(300, 480).width, 300);
+        // Halving a ramp by bilinear interpolation at pixel centres averages each pair.
+        let ramp: Vec<u8> = (0..4u8).flat_map(|v| [v * 10; 3]).collect();
+        let row = CropBox { left: 0, top: 0, width: 4, height: 1 };
+        let out = bilinear(&ramp, 4, row, 2);
+        assert_eq!(out.len(), 2 * 2 * 3);
+        assert_eq!((out[0], out[3]), (5.0, 25.0));
+    }
+
+    #[test]
+    fn every_recipe_gives_its_side_and_says_which_it_is() {
+        let rgb: Vec<u8> = (0..640 * 480 * 3).map(|i| (i * 7 % 251) as u8).collect();
+        for recipe in [
+            Recipe::ShortSide256Crop,
+            Recipe::ShortSide256BicubicCrop,
+            Recipe::LowerCentreSquare,
+            Recipe::Squash,
+        ] {
+            let side = if matches!(recipe, Recipe::Squash) { 256 } else { 224 };
+            let mut pre = Preprocessor::new(recipe, side);
+            let out = pre.run_packed(640, 480, &rgb).expect("valid");
+            assert_eq!(out.len(), (3 * side * side) as usize, "{recipe}");
+            assert!(pre.version().starts_with(&recipe.to_string()));
+            assert_eq!(pre.crop_rgb(640, 480, &rgb).expect("valid").rgb.len(), out.len());
+            let short = pre.run_packed(640, 480, &rgb[1..]).expect_err("short buffer");
+            assert!(short.to_string().contains("921600"), "{short}");
+        }
+        assert_eq!(Preprocessor::default().version(), "short256-crop224-imagenet/1");
     }
 
     #[test]

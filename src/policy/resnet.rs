@@ -40,9 +40,18 @@ pub(crate) fn conv_bn_pairs(backbone: Backbone) -> Vec<(String, String)> {
 }
 
 fn blocks(backbone: Backbone) -> [i64; 4] {
+    backbone.blocks().map(|n| n as i64)
+}
+
+/// Declare `backbone`'s variables in `root` as tch's torchvision ResNets name, shape and
+/// initialise them; both networks then read them by name.
+pub(crate) fn declare_vars(root: &tch::nn::Path<'_>, backbone: Backbone) {
     match backbone {
-        Backbone::Resnet18 => [2, 2, 2, 2],
-        Backbone::Resnet34 | Backbone::Resnet50 => [3, 4, 6, 3],
+        Backbone::Resnet18 => drop(tch::vision::resnet::resnet18_no_final_layer(root)),
+        Backbone::Resnet34 => drop(tch::vision::resnet::resnet34_no_final_layer(root)),
+        Backbone::Resnet50 => drop(tch::vision::resnet::resnet50_no_final_layer(root)),
+        // ViTs hold their weights by name (policy::vit) and are not pre-trained here.
+        Backbone::Vit(_) => unreachable!("{backbone} is not a ResNet"),
     }
 }
 

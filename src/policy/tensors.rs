@@ -63,15 +63,13 @@ pub fn from_tensor(t: &Tensor) -> Result<Tensor32, PolicyError> {
     Ok(Tensor32 { shape, data })
 }
 
-/// Four preprocessed "scenes" `[4, 3, 224, 224]`, the same on every machine: smooth colour
+/// Four preprocessed "scenes" `[4, 3, side, side]`, the same on every machine: smooth colour
 /// gradients at a few scales with hard-edged blocks on them, in the ImageNet-normalised range.
 /// Enough structure to reach every layer, unlike constant or noise images.
-pub fn reference_batch() -> Tensor {
-    let ramp = Tensor::linspace(0.0, 1.0, 224, (Kind::Float, tch::Device::Cpu));
-    let (y, x) = (
-        ramp.view([224, 1]).expand([224, 224], false),
-        ramp.view([1, 224]).expand([224, 224], false),
-    );
+pub fn reference_batch(side: usize) -> Tensor {
+    let n = side as i64;
+    let ramp = Tensor::linspace(0.0, 1.0, n, (Kind::Float, tch::Device::Cpu));
+    let (y, x) = (ramp.view([n, 1]).expand([n, n], false), ramp.view([1, n]).expand([n, n], false));
     let scenes: Vec<Tensor> = (1..=4)
         .map(|k| {
             let k = f64::from(k);

@@ -120,7 +120,7 @@ fn read_episode(
         let rgb = crate::policy::preprocess::to_packed_rgb(&s.image)
             .map_err(|e| bad(format!("image at {} ns: {e}", s.log_ns)))?;
         let resized = pre
-            .resize_short_side(s.image.width, s.image.height, &rgb)
+            .resize_short_side_256(s.image.width, s.image.height, &rgb)
             .map_err(|e| bad(format!("image at {} ns: {e}", s.log_ns)))?;
         out.frames.push(
             StoredFrame::store(&resized)

@@ -404,6 +404,12 @@ pub fn pretrain(
     resume: bool,
     progress: &indicatif::ProgressBar,
 ) -> Result<PretrainReport, PretrainError> {
+    if matches!(config.backbone, Backbone::Vit(_)) {
+        return Err(PretrainError::Config(format!(
+            "pre-training builds ResNets (the paper's MCR recipe); {} is a ViT: convert its authors' release with mcr convert instead",
+            config.backbone
+        )));
+    }
     if config.batch < 2 {
         return Err(PretrainError::Config(format!(
             "batch {} is too small: time contrast takes its negatives from the other samples of a batch (at least 2)",

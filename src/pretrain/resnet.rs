@@ -29,11 +29,7 @@ impl TrainableEncoder {
         let vs = VarStore::new(device);
         let root = vs.root();
         // Built for its variables; the forward pass below is this file's own.
-        match backbone {
-            Backbone::Resnet18 => drop(tch::vision::resnet::resnet18_no_final_layer(&root)),
-            Backbone::Resnet34 => drop(tch::vision::resnet::resnet34_no_final_layer(&root)),
-            Backbone::Resnet50 => drop(tch::vision::resnet::resnet50_no_final_layer(&root)),
-        }
+        crate::policy::resnet::declare_vars(&root, backbone);
         let vars: BTreeMap<String, Tensor> = vs.variables().into_iter().collect();
         if compute == Kind::Float {
             // The convolution weights live channels-last, as PyTorch's
@@ -89,6 +85,13 @@ impl TrainableEncoder {
     /// Load an encoder file (what `mcr pretrain` and `mcr convert` write), in fp32.
     pub fn load(path: &std::path::Path) -> Result<TrainableEncoder, crate::policy::PolicyError> {
         let w = crate::weights::read_encoder_file(path)?;
+        if matches!(w.backbone, Backbone::Vit(_)) {
+            return Err(crate::policy::PolicyError::Input(format!(
+                "{} is a {}: Grad-CAM and pre-training run on ResNets so far",
+                path.display(),
+                w.backbone
+            )));
+        }
         let enc = TrainableEncoder::new(w.backbone, Device::Cpu, Kind::Float);
         crate::policy::tensors::load_into(&enc.vs, &w.tensors, path)?;
         Ok(enc)

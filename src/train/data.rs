@@ -80,7 +80,7 @@ pub fn load_demos(
     };
     let mut all = Sha256::new();
     let mut image_size: Option<(PathBuf, [u32; 2])> = None;
-    let mut pre = Preprocessor::default();
+    let mut pre = encoder.preprocessor();
     progress.set_length(files.len() as u64);
     for path in &files {
         let bytes =
@@ -163,15 +163,14 @@ fn encode_episode(
     let steps = episode.steps()?;
     let mut features = Vec::with_capacity(steps.len());
     for chunk in steps.chunks(ENCODE_BATCH) {
-        let mut pixels = Vec::with_capacity(chunk.len() * 3 * 224 * 224);
+        let mut pixels = Vec::new();
         for s in chunk {
             pixels.extend(pre.run(&s.image).map_err(|e| TrainError::Demos {
                 path: episode.path.clone(),
                 why: format!("image at {} ns: {e}", s.log_ns),
             })?);
         }
-        let x = Tensor::from_slice(&pixels).view([chunk.len() as i64, 3, 224, 224]);
-        features.push(encoder.encode(&x)?.to_device(Device::Cpu).to_kind(Kind::Float));
+        features.push(encoder.encode_pixels(&pixels)?.to_device(Device::Cpu).to_kind(Kind::Float));
     }
     let proprio: Vec<f32> = steps.iter().flat_map(|s| s.proprio.to_vector()).collect();
     let actions: Vec<f32> = steps.iter().flat_map(|s| s.action.to_vector()).collect();

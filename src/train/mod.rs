@@ -173,9 +173,8 @@ pub fn train(
     })?;
     let val_set = Split::of(&val_eps, &norm);
 
-    let backbone = encoder.backbone();
     let sha256 = crate::weights::file_sha256(encoder_file).map_err(PolicyError::from)?;
-    let encoder_ref = EncoderRef::new(relative_to(encoder_file, out), sha256, backbone);
+    let encoder_ref = EncoderRef::new(relative_to(encoder_file, out), sha256, encoder);
     let mut manifest = Manifest::new(encoder_ref, norm, demos.control_rate_hz);
     let gripper = all_train(|e| &e.actions).select(1, (crate::spaces::ACTION_DIM - 1) as i64);
     manifest.binary_gripper =

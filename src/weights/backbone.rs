@@ -1,4 +1,5 @@
-//! The ResNet layouts mcr can run as a frozen encoder, as torchvision names and shapes them.
+//! The encoder layouts mcr can run frozen: torchvision's ResNets and timm's Vision Transformers,
+//! as those libraries name and shape their tensors.
 //!
 //! This is the single description of "what a valid encoder file holds": the converter checks
 //! checkpoints against it and the encoder checks files against it before libtorch sees them.
@@ -8,9 +9,10 @@ use std::collections::BTreeMap;
 use std::fmt;
 use std::str::FromStr;
 
-/// A torchvision ResNet with `fc = Identity`.
+/// A frozen encoder's architecture: a torchvision ResNet with `fc = Identity`, or a timm ViT
+/// read out at its class token.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
-#[serde(rename_all = "lowercase")]
+#[serde(try_from = "String", into = "String")]
 pub enum Backbone {
     /// The paper's ablation backbone (512-d).
     Resnet18,
@@ -18,24 +20,163 @@ pub enum Backbone {
     Resnet34,
     /// The MCR release (2048-d).
     Resnet50,
+    /// MVP, VC-1 and HRP.
+    Vit(Vit),
+}
+
+/// A timm `VisionTransformer` as MAE-family releases (MVP, VC-1, HRP) build it: 16-pixel
+/// patches, a class token, pre-norm blocks with a qkv bias, LayerNorm ε 1e-6, exact GELU, MLP
+/// ratio 4, no classifier; the feature is the class token after the final norm.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Vit {
+    pub size: VitSize,
+    /// Attention heads: not visible in any tensor's shape (MVP's ViT-S has 12, timm's 6).
+    pub heads: usize,
+    /// Side of the square input in pixels, from the position embedding's grid.
+    pub image: usize,
+}
+
+/// The three widths the paper's encoders come in.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum VitSize {
+    Small,
+    Base,
+    Large,
+}
+
+/// Side of a ViT patch in pixels.
+pub const VIT_PATCH: usize = 16;
+
+impl VitSize {
+    const ALL: [VitSize; 3] = [VitSize::Small, VitSize::Base, VitSize::Large];
+
+    pub fn width(self) -> usize {
+        match self {
+            VitSize::Small => 384,
+            VitSize::Base => 768,
+            VitSize::Large => 1024,
+        }
+    }
+
+    pub fn depth(self) -> usize {
+        match self {
+            VitSize::Small | VitSize::Base => 12,
+            VitSize::Large => 24,
+        }
+    }
+
+    /// timm's head count for the width (`vit_small_patch16_224` has 6).
+    pub fn timm_heads(self) -> usize {
+        match self {
+            VitSize::Small => 6,
+            VitSize::Base => 12,
+            VitSize::Large => 16,
+        }
+    }
+
+    fn letter(self) -> char {
+        match self {
+            VitSize::Small => 's',
+            VitSize::Base => 'b',
+            VitSize::Large => 'l',
+        }
+    }
+}
+
+impl Vit {
+    /// Patches along each side of the input.
+    pub fn grid(self) -> usize {
+        self.image / VIT_PATCH
+    }
+
+    fn expected_tensors(self) -> BTreeMap<String, Vec<usize>> {
+        let d = self.size.width();
+        let mut out = BTreeMap::from([
+            ("cls_token".to_owned(), vec![1, 1, d]),
+            ("pos_embed".to_owned(), vec![1, 1 + self.grid() * self.grid(), d]),
+            ("patch_embed.proj.weight".to_owned(), vec![d, 3, VIT_PATCH, VIT_PATCH]),
+            ("patch_embed.proj.bias".to_owned(), vec![d]),
+            ("norm.weight".to_owned(), vec![d]),
+            ("norm.bias".to_owned(), vec![d]),
+        ]);
+        for i in 0..self.size.depth() {
+            let p = format!("blocks.{i}");
+            for (name, shape) in [
+                ("norm1.weight", vec![d]),
+                ("norm1.bias", vec![d]),
+                ("attn.qkv.weight", vec![3 * d, d]),
+                ("attn.qkv.bias", vec![3 * d]),
+                ("attn.proj.weight", vec![d, d]),
+                ("attn.proj.bias", vec![d]),
+                ("norm2.weight", vec![d]),
+                ("norm2.bias", vec![d]),
+                ("mlp.fc1.weight", vec![4 * d, d]),
+                ("mlp.fc1.bias", vec![4 * d]),
+                ("mlp.fc2.weight", vec![d, 4 * d]),
+                ("mlp.fc2.bias", vec![d]),
+            ] {
+                out.insert(format!("{p}.{name}"), shape);
+            }
+        }
+        out
+    }
+
+    /// The ViT a set of timm tensors describes, with timm's head count (see [`Vit::heads`]).
+    fn detect(found: &BTreeMap<&str, &[usize]>) -> Result<Vit, String> {
+        let shape = |n: &str| found.get(n).copied();
+        let width = match shape("cls_token") {
+            Some([1, 1, d]) => *d,
+            other => return Err(format!("cls_token has shape {other:?}, expected [1, 1, width]")),
+        };
+        let depth = (0..)
+            .take_while(|i| found.contains_key(format!("blocks.{i}.norm1.weight").as_str()))
+            .count();
+        let size = VitSize::ALL
+            .into_iter()
+            .find(|s| s.width() == width && s.depth() == depth)
+            .ok_or_else(|| format!("a ViT of width {width} and depth {depth}, which is none of ViT-S (384, 12), ViT-B (768, 12) or ViT-L (1024, 24)"))?;
+        let tokens = match shape("pos_embed") {
+            Some([1, n, d]) if *d == width => *n,
+            other => {
+                return Err(format!(
+                    "pos_embed has shape {other:?}, expected [1, 1 + grid², {width}]"
+                ))
+            }
+        };
+        let grid = (1..=64).find(|g| 1 + g * g == tokens).ok_or_else(|| {
+            format!("pos_embed holds {tokens} positions: not a class token and a square grid of patches")
+        })?;
+        Ok(Vit { size, heads: size.timm_heads(), image: grid * VIT_PATCH })
+    }
 }
 
 impl Backbone {
-    pub const ALL: [Backbone; 3] = [Backbone::Resnet18, Backbone::Resnet34, Backbone::Resnet50];
+    /// The ResNets, which `mcr pretrain` and generated weights can build.
+    pub const RESNETS: [Backbone; 3] = [Backbone::Resnet18, Backbone::Resnet34, Backbone::Resnet50];
 
-    /// Length of the pooled feature vector.
+    /// Length of the feature vector.
     pub fn feature_dim(self) -> usize {
         match self {
             Backbone::Resnet18 | Backbone::Resnet34 => 512,
             Backbone::Resnet50 => 2048,
+            Backbone::Vit(v) => v.size.width(),
         }
     }
 
-    /// Blocks in layer1..layer4.
-    fn blocks(self) -> [usize; 4] {
+    /// Side of the square image the encoder takes.
+    pub fn input_size(self) -> usize {
+        match self {
+            Backbone::Vit(v) => v.image,
+            _ => 224,
+        }
+    }
+
+    /// Blocks in a ResNet's layer1..layer4 (ViTs have none).
+    pub fn blocks(self) -> [usize; 4] {
         match self {
             Backbone::Resnet18 => [2, 2, 2, 2],
             Backbone::Resnet34 | Backbone::Resnet50 => [3, 4, 6, 3],
+            Backbone::Vit(_) => [0; 4],
         }
     }
 
@@ -43,10 +184,13 @@ impl Backbone {
         self == Backbone::Resnet50
     }
 
-    /// Every parameter and buffer the encoder needs, by torchvision name, with its shape.
-    /// `num_batches_tracked` and `fc.*` are not part of it: libtorch's eval-mode BatchNorm
-    /// never reads the former, and the encoder has no classifier.
+    /// Every parameter and buffer the encoder needs, by torchvision or timm name, with its
+    /// shape. `num_batches_tracked`, classifiers (`fc.*`, `head.*`) and MAE decoders are not part
+    /// of it: eval-mode BatchNorm never reads the first, and the encoder has no classifier.
     pub fn expected_tensors(self) -> BTreeMap<String, Vec<usize>> {
+        if let Backbone::Vit(v) = self {
+            return v.expected_tensors();
+        }
         let mut convs: Vec<(String, usize, usize, usize)> = vec![("conv1".into(), 64, 3, 7)];
         let mut norms: Vec<(String, usize)> = vec![("bn1".into(), 64)];
         let expansion = if self.is_bottleneck() { 4 } else { 1 };
@@ -87,37 +231,90 @@ impl Backbone {
         out
     }
 
-    /// Which backbone a set of torchvision names describes, from the block structure alone
-    /// (shapes are checked afterwards against [`Backbone::expected_tensors`]).
-    pub fn detect<'a>(names: impl IntoIterator<Item = &'a str> + Clone) -> Option<Backbone> {
-        let has = |n: &str| names.clone().into_iter().any(|k| k == n);
+    /// Which backbone a set of tensors describes: a ResNet from its block structure, a ViT from
+    /// its class token, blocks and position embedding (with timm's head count). The names and
+    /// shapes are checked afterwards against [`Backbone::expected_tensors`].
+    pub fn detect(found: &BTreeMap<&str, &[usize]>) -> Result<Backbone, String> {
+        let has = |n: &str| found.contains_key(n);
+        if has("cls_token") || has("blocks.0.attn.qkv.weight") {
+            return Vit::detect(found).map(Backbone::Vit);
+        }
         if has("layer1.0.conv3.weight") {
-            return Some(Backbone::Resnet50);
+            return Ok(Backbone::Resnet50);
         }
         if !has("layer1.0.conv1.weight") {
-            return None;
+            return Err("neither torchvision ResNet names (conv1.weight, layer1.0.conv1.weight) nor timm ViT names (cls_token, blocks.0.attn.qkv.weight)".into());
         }
         // ResNet-18 has two blocks in layer1, ResNet-34 three.
-        Some(if has("layer1.2.conv1.weight") { Backbone::Resnet34 } else { Backbone::Resnet18 })
+        Ok(if has("layer1.2.conv1.weight") { Backbone::Resnet34 } else { Backbone::Resnet18 })
     }
 }
 
 impl fmt::Display for Backbone {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(match self {
-            Backbone::Resnet18 => "resnet18",
-            Backbone::Resnet34 => "resnet34",
-            Backbone::Resnet50 => "resnet50",
-        })
+        match self {
+            Backbone::Resnet18 => f.write_str("resnet18"),
+            Backbone::Resnet34 => f.write_str("resnet34"),
+            Backbone::Resnet50 => f.write_str("resnet50"),
+            Backbone::Vit(v) => {
+                write!(f, "vit-{}{VIT_PATCH}", v.size.letter())?;
+                if v.image != 224 {
+                    write!(f, "-{}", v.image)?;
+                }
+                if v.heads != v.size.timm_heads() {
+                    write!(f, "-h{}", v.heads)?;
+                }
+                Ok(())
+            }
+        }
     }
 }
 
 impl FromStr for Backbone {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, Self::Err> {
-        Backbone::ALL.into_iter().find(|b| b.to_string() == s).ok_or_else(|| {
-            format!("unknown backbone {s:?}; expected resnet18, resnet34 or resnet50")
-        })
+        let unknown = || {
+            format!("unknown backbone {s:?}; expected resnet18, resnet34, resnet50 or vit-s16, vit-b16, vit-l16 (with -256 for a 256-pixel input, -hN for N heads where the width's usual count does not hold: vit-s16-h12)")
+        };
+        if let Some(b) = Backbone::RESNETS.into_iter().find(|b| b.to_string() == s) {
+            return Ok(b);
+        }
+        let mut parts = s.strip_prefix("vit-").ok_or_else(unknown)?.split('-');
+        let size = match parts.next() {
+            Some("s16") => VitSize::Small,
+            Some("b16") => VitSize::Base,
+            Some("l16") => VitSize::Large,
+            _ => return Err(unknown()),
+        };
+        let mut vit = Vit { size, heads: size.timm_heads(), image: 224 };
+        for part in parts {
+            match part.strip_prefix('h') {
+                Some(h) => vit.heads = h.parse().map_err(|_| unknown())?,
+                None => vit.image = part.parse().map_err(|_| unknown())?,
+            }
+        }
+        let width = size.width();
+        if vit.heads == 0
+            || !width.is_multiple_of(vit.heads)
+            || !vit.image.is_multiple_of(VIT_PATCH)
+            || vit.image == 0
+        {
+            return Err(format!("{s}: {} heads must divide the width {width}, and the image side must be a multiple of {VIT_PATCH}", vit.heads));
+        }
+        Ok(Backbone::Vit(vit))
+    }
+}
+
+impl TryFrom<String> for Backbone {
+    type Error = String;
+    fn try_from(s: String) -> Result<Self, Self::Error> {
+        s.parse()
+    }
+}
+
+impl From<Backbone> for String {
+    fn from(b: Backbone) -> String {
+        b.to_string()
     }
 }
 
@@ -134,19 +331,51 @@ mod tests {
     }
 
     #[test]
-    fn parameter_counts_match_torchvision_without_fc() {
-        // torchvision's published totals minus the 1000-way fc layer.
+    fn parameter_counts_match_torchvision_and_timm_without_classifiers() {
+        // torchvision's and timm's published totals minus the 1000-way classifier.
         assert_eq!(parameter_count(Backbone::Resnet18), 11_689_512 - (512 * 1000 + 1000));
         assert_eq!(parameter_count(Backbone::Resnet34), 21_797_672 - (512 * 1000 + 1000));
         assert_eq!(parameter_count(Backbone::Resnet50), 25_557_032 - (2048 * 1000 + 1000));
+        let vit = |s: &str| parameter_count(s.parse().expect("a ViT"));
+        assert_eq!(vit("vit-s16"), 22_050_664 - (384 * 1000 + 1000));
+        assert_eq!(vit("vit-b16"), 86_567_656 - (768 * 1000 + 1000));
+        assert_eq!(vit("vit-l16"), 304_326_632 - (1024 * 1000 + 1000));
+    }
+
+    fn detected(b: Backbone) -> Result<Backbone, String> {
+        let spec = b.expected_tensors();
+        Backbone::detect(&spec.iter().map(|(k, s)| (k.as_str(), s.as_slice())).collect())
     }
 
     #[test]
-    fn detect_tells_the_three_apart() {
-        for b in Backbone::ALL {
-            let spec = b.expected_tensors();
-            assert_eq!(Backbone::detect(spec.keys().map(String::as_str)), Some(b));
+    fn detect_tells_every_layout_apart() {
+        for b in Backbone::RESNETS {
+            assert_eq!(detected(b), Ok(b));
         }
-        assert_eq!(Backbone::detect(["encoder.weight"]), None);
+        for name in ["vit-s16", "vit-b16", "vit-l16", "vit-l16-256"] {
+            let b: Backbone = name.parse().expect("a ViT");
+            assert_eq!(detected(b), Ok(b));
+            assert_eq!(b.to_string(), name);
+        }
+        // Heads leave no trace in the shapes: detection gives timm's count.
+        let mvp_small: Backbone = "vit-s16-h12".parse().expect("a ViT");
+        assert_eq!(detected(mvp_small), "vit-s16".parse());
+        assert_eq!(mvp_small.input_size(), 224);
+        assert_eq!("vit-l16-256".parse::<Backbone>().map(Backbone::input_size), Ok(256));
+        let e = Backbone::detect(&BTreeMap::from([("encoder.weight", [4usize].as_slice())]));
+        assert!(e.expect_err("unknown").contains("cls_token"));
+    }
+
+    #[test]
+    fn names_round_trip_and_bad_ones_say_what_is_accepted() {
+        for name in ["resnet18", "resnet50", "vit-b16", "vit-s16-h12", "vit-l16-256"] {
+            let b: Backbone = name.parse().expect(name);
+            assert_eq!(b.to_string(), name);
+            assert_eq!(serde_json::to_string(&b).expect("json"), format!("\"{name}\""));
+        }
+        for bad in ["vit-x16", "vit-b16-h5", "vit-b16-250", "resnet101"] {
+            let e = bad.parse::<Backbone>().expect_err(bad);
+            assert!(e.contains(bad) && (e.contains("vit-b16") || e.contains("divide")), "{e}");
+        }
     }
 }

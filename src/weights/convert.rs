@@ -1,14 +1,15 @@
-//! `mcr convert`: checkpoints as released (torchvision state_dict, R3M, safetensors) →
-//! one checked f32 safetensors file per encoder, stamped with the source's sha256.
+//! `mcr convert`: checkpoints as released (torchvision state_dicts, R3M, the MAE-family ViTs of
+//! VC-1, MVP and HRP, safetensors) → one checked f32 safetensors file per encoder, stamped with
+//! the source's sha256, its backbone and its family (and so its preprocessing).
 
-use std::collections::HashMap;
+use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
 
 use super::pickle::{StorageDtype, Value};
 use super::torch_archive::{RawTensor, TorchArchive};
 use super::{
-    read_all, sha256_hex, unknown_layout, write_safetensors, Backbone, LayoutReport, Tensor32,
-    TensorMap, WeightsError, META_BACKBONE,
+    read_all, sha256_hex, unknown_layout, write_safetensors, Backbone, Family, LayoutReport,
+    Tensor32, TensorMap, WeightsError, META_BACKBONE, META_FAMILY, META_PREPROCESS,
 };
 
 /// What kind of file a checkpoint was.
@@ -18,6 +19,10 @@ pub enum SourceFormat {
     TorchStateDict,
     /// `torch.save({'r3m': ...})` with `module.convnet.*` keys.
     R3m,
+    /// `torch.save({'model': state_dict, ...})`: MAE checkpoints (VC-1, MVP).
+    ModelCheckpoint,
+    /// `torch.save({'features': state_dict, ...})`: HRP.
+    FeaturesCheckpoint,
     Safetensors,
 }
 
@@ -26,9 +31,20 @@ impl SourceFormat {
         match self {
             SourceFormat::TorchStateDict => "torch-state-dict",
             SourceFormat::R3m => "r3m",
+            SourceFormat::ModelCheckpoint => "checkpoint['model']",
+            SourceFormat::FeaturesCheckpoint => "checkpoint['features']",
             SourceFormat::Safetensors => "safetensors",
         }
     }
+}
+
+/// What the user said about a checkpoint that its tensors cannot say.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct ConvertOptions {
+    /// Whose release it is; by default from its keys and file name.
+    pub family: Option<Family>,
+    /// A ViT's attention heads; by default the family's own count for the width.
+    pub heads: Option<usize>,
 }
 
 /// What a conversion did, for the user to read.
@@ -36,20 +52,26 @@ impl SourceFormat {
 pub struct ConvertReport {
     pub source_format: SourceFormat,
     pub backbone: Backbone,
+    pub family: Family,
     pub source_sha256: String,
     pub tensors_written: usize,
-    /// Entries left out on purpose: `num_batches_tracked` counters and a classifier (`fc.*`).
+    /// Entries left out on purpose: `num_batches_tracked` counters, a classifier (`fc.*`,
+    /// `head.*`) and an MAE decoder (`decoder*`, `mask_token`).
     pub dropped: Vec<String>,
     /// Entries of an R3M checkpoint outside its convnet (language encoder, reward head).
     pub outside_encoder: usize,
 }
 
 /// Convert `input` into a checked encoder file at `output`.
-pub fn convert_checkpoint(input: &Path, output: &Path) -> Result<ConvertReport, WeightsError> {
+pub fn convert_checkpoint(
+    input: &Path,
+    output: &Path,
+    options: ConvertOptions,
+) -> Result<ConvertReport, WeightsError> {
     let bytes = read_all(input)?;
     let source_sha256 = sha256_hex(&bytes);
     let (raw, mut source_format) = if bytes.starts_with(b"PK\x03\x04") {
-        (torch_entries(input, &bytes)?, SourceFormat::TorchStateDict)
+        torch_entries(input, &bytes)?
     } else if bytes.first() == Some(&0x80) {
         return Err(WeightsError::Unsupported {
             path: input.to_owned(),
@@ -71,15 +93,36 @@ pub fn convert_checkpoint(input: &Path, output: &Path) -> Result<ConvertReport, 
     let mut dropped = Vec::new();
     let mut tensors = Vec::new();
     for (name, t) in entries {
-        if name.ends_with("num_batches_tracked") || name.starts_with("fc.") {
+        let classifier = name.starts_with("fc.") || name.starts_with("head.");
+        let mae_decoder = name.contains("decoder") || name == "mask_token";
+        if name.ends_with("num_batches_tracked") || classifier || mae_decoder {
             dropped.push(name);
         } else {
             tensors.push((name, t));
         }
     }
-    let names: Vec<&str> = tensors.iter().map(|(n, _)| n.as_str()).collect();
-    let backbone =
-        Backbone::detect(names.iter().copied()).ok_or_else(|| unknown_layout(input, &names))?;
+    let found: BTreeMap<&str, &[usize]> =
+        tensors.iter().map(|(n, t)| (n.as_str(), t.shape.as_slice())).collect();
+    let detected = Backbone::detect(&found)
+        .map_err(|why| unknown_layout(input, found.keys().copied(), why))?;
+    let family = family_of(input, detected, source_format, options.family)?;
+    let backbone = match detected {
+        Backbone::Vit(mut vit) => {
+            vit.heads = options.heads.unwrap_or(family.vit_heads(vit.size));
+            // The name's parser holds the rule for heads (they must divide the width).
+            Backbone::Vit(vit).to_string().parse().map_err(|why| WeightsError::Unsupported {
+                path: input.to_owned(),
+                why: format!("--heads {}: {why}", vit.heads),
+            })?
+        }
+        resnet if options.heads.is_some() => {
+            return Err(WeightsError::Unsupported {
+                path: input.to_owned(),
+                why: format!("--heads is for Vision Transformers; this is a {resnet}"),
+            })
+        }
+        resnet => resnet,
+    };
     let report = LayoutReport::compare(
         backbone,
         tensors.iter().map(|(n, t)| (n.as_str(), t.shape.as_slice())),
@@ -99,23 +142,64 @@ pub fn convert_checkpoint(input: &Path, output: &Path) -> Result<ConvertReport, 
         }
         out.insert(name, Tensor32 { shape: t.shape, data });
     }
-    let source_file =
-        input.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
     let metadata = HashMap::from([
         (META_BACKBONE.to_owned(), backbone.to_string()),
+        (META_FAMILY.to_owned(), family.to_string()),
+        (META_PREPROCESS.to_owned(), family.recipe().to_string()),
         ("mcr.source_sha256".to_owned(), source_sha256.clone()),
         ("mcr.source_format".to_owned(), source_format.name().to_owned()),
-        ("mcr.source_file".to_owned(), source_file),
+        ("mcr.source_file".to_owned(), file_name(input)),
         ("mcr.version".to_owned(), env!("CARGO_PKG_VERSION").to_owned()),
     ]);
     write_safetensors(output, &out, metadata)?;
     Ok(ConvertReport {
         source_format,
         backbone,
+        family,
         source_sha256,
         tensors_written: out.len(),
         dropped,
         outside_encoder,
+    })
+}
+
+fn file_name(path: &Path) -> String {
+    path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default()
+}
+
+/// Whose release `input` is: `given` if the user said so (and it releases `backbone`), else what
+/// its format and its released file name tell. A ViT that neither tells is refused: VC-1, MVP and
+/// HRP preprocess frames differently, and a wrong guess runs without complaint, only worse.
+fn family_of(
+    input: &Path,
+    backbone: Backbone,
+    format: SourceFormat,
+    given: Option<Family>,
+) -> Result<Family, WeightsError> {
+    let refuse = |why: String| WeightsError::Unsupported { path: input.to_owned(), why };
+    if let Some(family) = given {
+        if !family.fits(backbone) {
+            let holds = if family.is_vit() { "Vision Transformers" } else { "ResNets" };
+            return Err(refuse(format!(
+                "--family {family} releases {holds}, but this file holds a {backbone}"
+            )));
+        }
+        return Ok(family);
+    }
+    let name = file_name(input).to_lowercase();
+    let vit = matches!(backbone, Backbone::Vit(_));
+    Ok(match () {
+        _ if format == SourceFormat::R3m || (!vit && name.contains("r3m")) => Family::R3m,
+        _ if !vit && name.contains("mcr") => Family::Mcr,
+        _ if !vit => Family::Torchvision,
+        _ if name.contains("vc1") => Family::Vc1,
+        _ if name.contains("hrp") || format == SourceFormat::FeaturesCheckpoint => Family::Hrp,
+        _ if name.contains("mvp") || name.starts_with("mae_pretrain_") => Family::Mvp,
+        _ => {
+            return Err(refuse(format!(
+                "a {backbone} whose release neither its keys nor its file name tell (VC-1, MVP and HRP preprocess frames differently); pass --family vc1, mvp or hrp"
+            )))
+        }
     })
 }
 
@@ -145,14 +229,26 @@ fn select_encoder_entries(
     (raw, 0, false)
 }
 
-/// Every tensor of a torch.save archive whose root is a state_dict or an `{'r3m': state_dict}`.
-fn torch_entries(path: &Path, bytes: &[u8]) -> Result<Vec<(String, RawTensor)>, WeightsError> {
+/// Every tensor of a torch.save archive whose root is a state_dict, or a dict holding one under
+/// `r3m` (R3M), `features` (HRP, which reads it before `model`) or `model` (MAE checkpoints), with
+/// the format that tells.
+fn torch_entries(
+    path: &Path,
+    bytes: &[u8],
+) -> Result<(Vec<(String, RawTensor)>, SourceFormat), WeightsError> {
     let mut archive = TorchArchive::open(path, bytes)?;
     let root = std::mem::replace(&mut archive.root, Value::None);
-    let dict = match root.get("r3m") {
-        Some(inner @ Value::Dict(_)) => inner,
-        _ => &root,
-    };
+    let (dict, format) = [
+        ("r3m", SourceFormat::TorchStateDict),
+        ("features", SourceFormat::FeaturesCheckpoint),
+        ("model", SourceFormat::ModelCheckpoint),
+    ]
+    .into_iter()
+    .find_map(|(key, format)| match root.get(key) {
+        Some(inner @ Value::Dict(_)) => Some((inner, format)),
+        _ => None,
+    })
+    .unwrap_or((&root, SourceFormat::TorchStateDict));
     let Value::Dict(items) = dict else {
         return Err(WeightsError::Unsupported {
             path: path.to_owned(),
@@ -173,7 +269,7 @@ fn torch_entries(path: &Path, bytes: &[u8]) -> Result<Vec<(String, RawTensor)>, 
             _ => {}
         }
     }
-    Ok(out)
+    Ok((out, format))
 }
 
 fn looks_like_safetensors(bytes: &[u8]) -> bool {
@@ -224,6 +320,17 @@ fn safetensors_entries(
     Ok(out)
 }
 
+/// The string metadata of a safetensors file (empty where it has none).
+pub(super) fn read_metadata(
+    path: &Path,
+    bytes: &[u8],
+) -> Result<HashMap<String, String>, WeightsError> {
+    let (_, meta) = safetensors::SafeTensors::read_metadata(bytes).map_err(|e| {
+        WeightsError::Corrupt { path: path.to_owned(), why: format!("safetensors: {e}") }
+    })?;
+    Ok(meta.metadata().clone().unwrap_or_default())
+}
+
 /// The f32 tensors of a safetensors file the runtime wrote (or `mcr convert` did).
 /// `num_batches_tracked` counters are skipped; any other non-f32 tensor is an error.
 pub(super) fn read_safetensors(path: &Path, bytes: &[u8]) -> Result<TensorMap, WeightsError> {
@@ -267,7 +374,7 @@ mod tests {
     fn entries(bytes: &[u8]) -> Result<Vec<(String, RawTensor)>, WeightsError> {
         let path = Path::new("fuzz.pth");
         if bytes.starts_with(b"PK\x03\x04") {
-            torch_entries(path, bytes)
+            torch_entries(path, bytes).map(|(entries, _)| entries)
         } else {
             safetensors_entries(path, bytes)
         }

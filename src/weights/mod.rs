@@ -1,11 +1,12 @@
-//! Encoder weight files: the ResNet layouts, reading checkpoints as released, and the
-//! safetensors files the runtime loads.
+//! Encoder weight files: the ResNet and ViT layouts, the releases' families, reading checkpoints
+//! as released, and the safetensors files the runtime loads.
 //!
 //! Everything here is plain Rust over bytes: no libtorch, no Python, and no pickled code is ever
 //! executed. `policy::encoder` turns a checked [`EncoderWeights`] into libtorch tensors.
 
 pub mod backbone;
 mod convert;
+mod family;
 mod pickle;
 mod torch_archive;
 
@@ -15,8 +16,9 @@ use std::path::{Path, PathBuf};
 
 use sha2::{Digest, Sha256};
 
-pub use backbone::Backbone;
-pub use convert::{convert_checkpoint, ConvertReport, SourceFormat};
+pub use backbone::{Backbone, Vit, VitSize, VIT_PATCH};
+pub use convert::{convert_checkpoint, ConvertOptions, ConvertReport, SourceFormat};
+pub use family::{Family, Recipe};
 
 /// A dense, row-major f32 tensor.
 #[derive(Debug, Clone, PartialEq)]
@@ -32,6 +34,8 @@ pub type TensorMap = BTreeMap<String, Tensor32>;
 #[derive(Debug, Clone)]
 pub struct EncoderWeights {
     pub backbone: Backbone,
+    /// Whose release it is: how frames are preprocessed for it.
+    pub family: Family,
     pub tensors: TensorMap,
     /// sha256 of the file the weights were read from, lowercase hex.
     pub file_sha256: String,
@@ -117,9 +121,9 @@ pub enum WeightsError {
     #[error("{path}: {why}")]
     Unsupported { path: PathBuf, why: String },
     #[error(
-        "{path} is not a ResNet-18/34/50 state_dict (keys start with: {sample}); expected torchvision names such as conv1.weight and layer1.0.conv1.weight"
+        "{path} is not a ResNet-18/34/50 or ViT-S/B/L state_dict (keys start with: {sample}): {why}"
     )]
-    UnknownLayout { path: PathBuf, sample: String },
+    UnknownLayout { path: PathBuf, sample: String, why: String },
     #[error("{path} does not hold a complete {backbone}: {report}")]
     Mismatch { path: PathBuf, backbone: Backbone, report: LayoutReport },
     #[error("{path}: tensor {name} holds NaN or infinite values")]
@@ -128,16 +132,41 @@ pub enum WeightsError {
 
 /// Metadata key under which converted files carry the backbone name.
 pub(crate) const META_BACKBONE: &str = "mcr.backbone";
+/// Metadata key under which converted files carry the family (see [`Family`]).
+pub(crate) const META_FAMILY: &str = "mcr.family";
+/// Metadata key under which converted files carry the preprocessing recipe, for people to read.
+pub(crate) const META_PREPROCESS: &str = "mcr.preprocess";
 
 /// Read an encoder file written by `mcr convert` (or any safetensors file with exactly the
-/// torchvision tensors in f32) and check it against its backbone.
+/// torchvision tensors in f32) and check it against its backbone. The backbone is the one its
+/// metadata names (a ViT's heads are nowhere else), else the one its tensors describe; the
+/// family is the one its metadata names, else MCR's for a ResNet (files from before families).
 pub fn read_encoder_file(path: &Path) -> Result<EncoderWeights, WeightsError> {
     let bytes = read_all(path)?;
     let file_sha256 = sha256_hex(&bytes);
     let tensors = convert::read_safetensors(path, &bytes)?;
-    let names: Vec<&str> = tensors.keys().map(String::as_str).collect();
-    let backbone =
-        Backbone::detect(names.iter().copied()).ok_or_else(|| unknown_layout(path, &names))?;
+    let meta = convert::read_metadata(path, &bytes)?;
+    let corrupt = |why: String| WeightsError::Corrupt { path: path.to_owned(), why };
+    let backbone = match meta.get(META_BACKBONE) {
+        Some(name) => {
+            name.parse().map_err(|e| corrupt(format!("metadata {META_BACKBONE}: {e}")))?
+        }
+        None => Backbone::detect(&shapes(&tensors))
+            .map_err(|why| unknown_layout(path, tensors.keys().map(String::as_str), why))?,
+    };
+    let family = match meta.get(META_FAMILY) {
+        Some(name) => name.parse().map_err(|e| corrupt(format!("metadata {META_FAMILY}: {e}")))?,
+        None if matches!(backbone, Backbone::Vit(_)) => {
+            return Err(WeightsError::Unsupported {
+                path: path.to_owned(),
+                why: format!("a {backbone} without {META_FAMILY} metadata, so how its frames are preprocessed is unknown; convert the release with `mcr convert --family vc1|mvp|hrp`"),
+            })
+        }
+        None => Family::Mcr,
+    };
+    if !family.fits(backbone) {
+        return Err(corrupt(format!("metadata says family {family} and backbone {backbone}, which {family} does not release")));
+    }
     let report = LayoutReport::compare(
         backbone,
         tensors.iter().map(|(k, t)| (k.as_str(), t.shape.as_slice())),
@@ -145,7 +174,7 @@ pub fn read_encoder_file(path: &Path) -> Result<EncoderWeights, WeightsError> {
     if !report.is_clean() {
         return Err(WeightsError::Mismatch { path: path.to_owned(), backbone, report });
     }
-    Ok(EncoderWeights { backbone, tensors, file_sha256 })
+    Ok(EncoderWeights { backbone, family, tensors, file_sha256 })
 }
 
 /// Write f32 tensors and string metadata as a safetensors file.
@@ -192,10 +221,20 @@ pub fn file_sha256(path: &Path) -> Result<String, WeightsError> {
     Ok(sha256_hex(&read_all(path)?))
 }
 
-fn unknown_layout(path: &Path, names: &[&str]) -> WeightsError {
-    let sample: Vec<&str> = names.iter().take(5).copied().collect();
+/// Each tensor's shape by name, as [`Backbone::detect`] reads them.
+fn shapes(tensors: &TensorMap) -> BTreeMap<&str, &[usize]> {
+    tensors.iter().map(|(k, t)| (k.as_str(), t.shape.as_slice())).collect()
+}
+
+fn unknown_layout<'a>(
+    path: &Path,
+    names: impl Iterator<Item = &'a str>,
+    why: String,
+) -> WeightsError {
+    let sample: Vec<&str> = names.take(5).collect();
     WeightsError::UnknownLayout {
         path: path.to_owned(),
         sample: if sample.is_empty() { "no tensors".into() } else { sample.join(", ") },
+        why,
     }
 }

@@ -47,7 +47,7 @@ fn save_policy() -> (Saved, Policy) {
         .expect("save encoder");
     let encoder = Encoder::load(&encoder_path, Compute::cpu()).expect("load encoder");
     let sha256 = weights::file_sha256(&encoder_path).expect("hash");
-    let enc_ref = EncoderRef::new("../encoders/r18.safetensors".into(), sha256, Backbone::Resnet18);
+    let enc_ref = EncoderRef::new("../encoders/r18.safetensors".into(), sha256, &encoder);
     let manifest = Manifest::new(enc_ref, normalization(), 10.0);
     let head = Head::new(manifest.head_dims(), Device::Cpu);
     let policy = Policy::new(manifest, encoder, head).expect("consistent parts");

@@ -297,8 +297,7 @@ pub fn random_policy(dir: &Path) -> std::path::PathBuf {
         .expect("save encoder");
     let encoder = Encoder::load(&encoder_path, Compute::cpu()).expect("load encoder");
     let sha256 = mcr::weights::file_sha256(&encoder_path).expect("hash");
-    let enc_ref =
-        EncoderRef::new("../r18.safetensors".into(), sha256, mcr::weights::Backbone::Resnet18);
+    let enc_ref = EncoderRef::new("../r18.safetensors".into(), sha256, &encoder);
     let manifest = Manifest::new(enc_ref, Normalization::identity(), 10.0);
     let head = Head::new(manifest.head_dims(), tch::Device::Cpu);
     let bundle = dir.join("policy");

@@ -30,3 +30,4 @@ mod table;
 mod teleop;
 mod train;
 mod view;
+mod vit;

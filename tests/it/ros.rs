@@ -259,7 +259,8 @@ pub(super) fn setup(dir: &Path, domain: u16) -> (std::path::PathBuf, std::path::
     mcr::policy::encoder::write_generated(Backbone::Resnet18, 11, &encoder_path)
         .expect("save encoder");
     let sha256 = weights::file_sha256(&encoder_path).expect("hash");
-    let enc_ref = EncoderRef::new("../r18.safetensors".into(), sha256, Backbone::Resnet18);
+    let encoder = Encoder::load(&encoder_path, Compute::cpu()).expect("load encoder");
+    let enc_ref = EncoderRef::new("../r18.safetensors".into(), sha256, &encoder);
     let mut norm = Normalization::identity();
     norm.action_std = vec![0.02, 0.02, 0.02, 0.05, 0.05, 0.05, 0.5];
     let manifest = Manifest::new(enc_ref, norm, 10.0);

@@ -1,0 +1,141 @@
+//! The ViT encoders' network (MVP, VC-1, HRP): timm's `VisionTransformer` forward pass over the
+//! weights of a checked encoder file, read out as the class token after the final norm, which is
+//! what all three release codes feed their policies. Written against the weights' timm names, so
+//! nothing here depends on a Python model definition.
+
+use std::collections::BTreeMap;
+
+use tch::{Device, Kind, Tensor};
+
+use super::{tensors, PolicyError, Precision};
+use crate::weights::{Backbone, TensorMap, Vit, VIT_PATCH};
+
+/// timm builds these ViTs with `partial(nn.LayerNorm, eps=1e-6)`.
+const LN_EPS: f64 = 1e-6;
+
+/// The network's weights in one precision on one device, by timm name.
+pub(super) struct VitNet {
+    weights: BTreeMap<String, Tensor>,
+    pub(super) vit: Vit,
+    pub(super) precision: Precision,
+    device: Device,
+}
+
+impl VitNet {
+    /// The weights of a checked file (names and shapes are the backbone's own, so a miss
+    /// below is a bug, not bad input) in `precision` on `device`.
+    pub(super) fn new(
+        file: &TensorMap,
+        vit: Vit,
+        precision: Precision,
+        device: Device,
+    ) -> Result<VitNet, PolicyError> {
+        let weights = file
+            .iter()
+            .map(|(name, t)| {
+                let t = tensors::to_tensor(t)?
+                    .f_to_device(device)
+                    .and_then(|t| t.f_to_kind(precision.kind()))
+                    .map_err(PolicyError::torch)?;
+                Ok((name.clone(), t))
+            })
+            .collect::<Result<_, PolicyError>>()?;
+        Ok(VitNet { weights, vit, precision, device })
+    }
+
+    fn w(&self, name: &str) -> &Tensor {
+        self.weights.get(name).unwrap_or_else(|| {
+            panic!(
+                "{} has no tensor {name}: the file was checked against its layout",
+                Backbone::Vit(self.vit)
+            )
+        })
+    }
+
+    fn norm(&self, x: &Tensor, name: &str) -> Tensor {
+        let d = self.vit.size.width() as i64;
+        let (w, b) = (self.w(&format!("{name}.weight")), self.w(&format!("{name}.bias")));
+        x.layer_norm([d], Some(w), Some(b), LN_EPS, false)
+    }
+
+    fn linear(&self, x: &Tensor, name: &str) -> Tensor {
+        x.linear(self.w(&format!("{name}.weight")), Some(self.w(&format!("{name}.bias"))))
+    }
+
+    /// Features of preprocessed images `[N, 3, S, S]` (checked by `Encoder::encode`) →
+    /// `[N, width]` f32. Gradients flow to the input if it asks for them (Grad-CAM).
+    pub(super) fn forward(&self, images: &Tensor) -> Result<Tensor, PolicyError> {
+        let x = images
+            .f_to_device(self.device)
+            .and_then(|x| x.f_to_kind(self.precision.kind()))
+            .map_err(PolicyError::torch)?;
+        Ok(self.head(&self.tokens_after_blocks(&x)).to_kind(Kind::Float))
+    }
+
+    /// Every token after the last block, before the final norm: `[N, 1 + grid², width]` (the
+    /// patch tokens are where Grad-CAM looks).
+    pub(super) fn tokens_after_blocks(&self, x: &Tensor) -> Tensor {
+        let n = x.size()[0];
+        let (d, heads) = (self.vit.size.width() as i64, self.vit.heads as i64);
+        let p = VIT_PATCH as i64;
+        let patches = x
+            .conv2d(
+                self.w("patch_embed.proj.weight"),
+                Some(self.w("patch_embed.proj.bias")),
+                [p, p],
+                [0, 0],
+                [1, 1],
+                1,
+            )
+            .flatten(2, -1)
+            .transpose(1, 2);
+        let cls = self.w("cls_token").expand([n, 1, d], false);
+        let mut x = Tensor::cat(&[cls, patches], 1) + self.w("pos_embed");
+        let t = x.size()[1];
+        for i in 0..self.vit.size.depth() {
+            let b = format!("blocks.{i}");
+            let qkv = self
+                .linear(&self.norm(&x, &format!("{b}.norm1")), &format!("{b}.attn.qkv"))
+                .reshape([n, t, 3, heads, d / heads])
+                .permute([2, 0, 3, 1, 4]);
+            let (q, k, v) = (qkv.get(0), qkv.get(1), qkv.get(2));
+            let attended = Tensor::scaled_dot_product_attention::<Tensor>(
+                &q, &k, &v, None, 0.0, false, None, false,
+            )
+            .transpose(1, 2)
+            .reshape([n, t, d]);
+            x += self.linear(&attended, &format!("{b}.attn.proj"));
+            let h = self.linear(&self.norm(&x, &format!("{b}.norm2")), &format!("{b}.mlp.fc1"));
+            x = &x + self.linear(&h.gelu("none"), &format!("{b}.mlp.fc2"));
+        }
+        x
+    }
+
+    /// The class token of `tokens_after_blocks`'s output, after the final norm.
+    pub(super) fn head(&self, tokens: &Tensor) -> Tensor {
+        self.norm(&tokens.select(1, 0), "norm")
+    }
+}
+
+/// Seeded random weights of `vit` as timm initialises them (truncated normal, std 0.02, for
+/// the projections, the class token and the position embedding; LayerNorms at identity; zero
+/// biases), on the CPU: for benchmarks and plumbing, never for manipulation.
+pub(super) fn generated(vit: Vit, seed: i64) -> Result<TensorMap, PolicyError> {
+    tch::manual_seed(seed);
+    Backbone::Vit(vit)
+        .expected_tensors()
+        .into_iter()
+        .map(|(name, shape)| {
+            let dims: Vec<i64> = shape.iter().map(|&d| d as i64).collect();
+            let opts = (Kind::Float, Device::Cpu);
+            let t = if name.ends_with(".bias") {
+                Tensor::zeros(&dims, opts)
+            } else if name.contains("norm") {
+                Tensor::ones(&dims, opts)
+            } else {
+                (Tensor::randn(&dims, opts) * 0.02).clamp(-0.04, 0.04)
+            };
+            Ok((name, tensors::from_tensor(&t)?))
+        })
+        .collect()
+}

@@ -1,0 +1,129 @@
+//! The ViT families (VC-1, MVP, HRP) from checkpoints in their releases' own layouts, against
+//! timm's network and each release's own preprocessing (tests/python/vit_fixture.py).
+
+use std::ffi::OsStr;
+use std::path::Path;
+use std::sync::OnceLock;
+
+use mcr::weights::{self, Backbone, Family};
+
+use super::common::{compare_features, mcr_err, mcr_ok, run_python};
+
+/// Written by tests/python/vit_fixture.py (see its docstring for the files).
+fn fixtures() -> &'static Path {
+    static CELL: OnceLock<std::path::PathBuf> = OnceLock::new();
+    CELL.get_or_init(|| {
+        let dir = std::path::PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("vit-fixtures");
+        let _ = std::fs::remove_dir_all(&dir);
+        run_python("vit_fixture.py", &[&dir]);
+        dir
+    })
+}
+
+fn convert(input: &Path, out: &Path, extra: &[&str]) -> String {
+    let mut args = vec![OsStr::new("convert"), input.as_os_str(), out.as_os_str()];
+    args.extend(extra.iter().map(OsStr::new));
+    mcr_ok(&args)
+}
+
+/// (mean, max) absolute difference between two encoder inputs, in 1/255.
+fn input_difference(reference: &Path, ours: &Path) -> (f64, f64) {
+    let out = run_python("compare_inputs.py", &[reference, ours]);
+    let v: serde_json::Value = serde_json::from_str(out.trim()).expect("JSON");
+    assert!(v.get("error").is_none(), "{v}");
+    (v["mean"].as_f64().expect("mean"), v["max"].as_f64().expect("max"))
+}
+
+#[test]
+fn each_vit_release_converts_and_matches_timm_through_its_authors_preprocessing() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let image = fixtures().join("image.png");
+    for (release, family, backbone) in [
+        ("vc1_vitb", Family::Vc1, "vit-b16"),
+        ("mae_pretrain_egosoup_vit_small", Family::Mvp, "vit-s16-h12"),
+        ("IN_hrp", Family::Hrp, "vit-b16"),
+    ] {
+        let input = fixtures().join(format!("{release}.pth"));
+        let file = dir.path().join(format!("{release}.safetensors"));
+        // The family comes from the released file's name (and HRP's from its `features` key).
+        let said = convert(&input, &file, &[]);
+        assert!(said.contains(&format!("{family} {backbone}")), "{release}: {said}");
+        let w = weights::read_encoder_file(&file).expect("converted file loads");
+        assert_eq!((w.family, w.backbone.to_string()), (family, backbone.to_owned()));
+        assert!(
+            !w.tensors.keys().any(|k| k.contains("decoder") || k == "mask_token"),
+            "{release}: the MAE decoder is left out"
+        );
+
+        let (features, inputs) = (dir.path().join("f.npy"), dir.path().join("x.npy"));
+        mcr_ok(&[
+            OsStr::new("encode"),
+            OsStr::new("--device"),
+            OsStr::new("cpu"),
+            OsStr::new("--precision"),
+            OsStr::new("fp32"),
+            OsStr::new("--encoder"),
+            file.as_os_str(),
+            image.as_os_str(),
+            OsStr::new("--out"),
+            features.as_os_str(),
+            OsStr::new("--inputs-out"),
+            inputs.as_os_str(),
+        ]);
+        let (mean, max) =
+            input_difference(&fixtures().join(format!("{release}.input.npy")), &inputs);
+        let d = compare_features(&fixtures().join(format!("{release}.features.npy")), &features);
+        println!(
+            "{release} ({family} {backbone}): input off by {mean:.3}/255 on average, {max:.2}/255 at most; features cosine {:.7}, max abs diff {:.2e} (largest {:.2})",
+            d.cosine_min, d.max_abs_diff, d.max_abs_ref
+        );
+        assert!(mean <= 1.0 && max <= 4.0, "{release}: preprocessing off by {mean} / {max}");
+        assert!(d.cosine_min >= 0.9999, "{release}: cosine {}", d.cosine_min);
+    }
+}
+
+#[test]
+fn what_no_tensor_shows_is_asked_for_and_checked() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    // A MAE ViT under a name that says nothing: VC-1 and MVP preprocess differently.
+    let anonymous = dir.path().join("checkpoint-0399.pth");
+    std::fs::copy(fixtures().join("mae_pretrain_egosoup_vit_small.pth"), &anonymous).expect("copy");
+    let out = dir.path().join("out.safetensors");
+    let e = mcr_err(&[OsStr::new("convert"), anonymous.as_os_str(), out.as_os_str()]);
+    assert!(e.contains("--family vc1, mvp or hrp") && !out.exists(), "{e}");
+
+    // Said outright, MVP's ViT-S gets MVP's 12 heads; VC-1 would build it with timm's 6.
+    let said = convert(&anonymous, &out, &["--family", "mvp"]);
+    assert!(said.contains("vit-s16-h12"), "{said}");
+    let said = convert(&anonymous, &out, &["--family", "vc1", "--heads", "6"]);
+    assert!(said.contains("vc1 vit-s16 "), "{said}");
+    let e = mcr_err(&[
+        OsStr::new("convert"),
+        anonymous.as_os_str(),
+        out.as_os_str(),
+        OsStr::new("--heads"),
+        OsStr::new("7"),
+        OsStr::new("--family"),
+        OsStr::new("mvp"),
+    ]);
+    assert!(e.contains("--heads 7") && e.contains("divide"), "{e}");
+    // A ResNet family for a ViT, and heads for a ResNet, are refused naming what is wrong.
+    let e = mcr_err(&[
+        OsStr::new("convert"),
+        anonymous.as_os_str(),
+        out.as_os_str(),
+        OsStr::new("--family"),
+        OsStr::new("r3m"),
+    ]);
+    assert!(e.contains("--family r3m releases ResNets") && e.contains("vit-s16"), "{e}");
+
+    // A ViT file without its family is refused at load, not preprocessed by guesswork.
+    let mut meta = std::collections::HashMap::new();
+    meta.insert("mcr.backbone".to_owned(), "vit-s16-h12".to_owned());
+    let bare = dir.path().join("bare.safetensors");
+    let w = weights::read_encoder_file(&out).expect("converted");
+    weights::write_safetensors(&bare, &w.tensors, meta).expect("write");
+    let e = weights::read_encoder_file(&bare).expect_err("no family").to_string();
+    assert!(e.contains("mcr convert --family"), "{e}");
+    assert!(matches!(w.backbone, Backbone::Vit(_)));
+}
