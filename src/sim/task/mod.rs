@@ -105,13 +105,15 @@ pub enum Failure {
     SlipsWhileLifting,
     /// It closed on the handle and never rose with it.
     NeverLifts,
-    /// The pot was lifted and came to rest on the table again.
+    /// The pot was lifted and then went over the table's edge.
+    KnockedOffTheTable,
+    /// The pot was lifted and came to rest on the table again (standing or tipped over).
     DropsInCarry,
-    /// The pot was put on the stove, but off the spot (or not upright).
+    /// The pot was put on the stove, but off the spot or tipped.
     MissesTheSpot,
     /// The pot stands on the spot, and the gripper still holds it.
     DoesNotLetGo,
-    /// None of these: still carrying, or set down but not settled, when time ran out.
+    /// None of these: still holding the pot, in the air or moving, when time ran out.
     TimesOut,
 }
 
@@ -123,6 +125,7 @@ impl Failure {
             Failure::NeverCloses => "never closes",
             Failure::SlipsWhileLifting => "slips while lifting",
             Failure::NeverLifts => "never lifts",
+            Failure::KnockedOffTheTable => "knocked off the table",
             Failure::DropsInCarry => "drops in carry",
             Failure::MissesTheSpot => "misses the spot",
             Failure::DoesNotLetGo => "does not let go",

@@ -22,7 +22,7 @@ pub const SPOT_TOLERANCE_M: f64 = 0.025;
 const RELEASED: f64 = 0.3;
 /// Gripper opening above which it counts as closed (on the bar, the fingers stop near 0.6).
 const CLOSED: f64 = 0.45;
-/// How near the bar's centre the grasp point must come to count as having reached it.
+/// How near the bar (its axis, end to end) the grasp point must come to count as on it.
 const REACHED_M: f64 = 0.025;
 /// How far the pot (or the hand, after closing) must rise to count as lifted.
 const LIFTED_M: f64 = 0.02;
@@ -63,6 +63,8 @@ pub struct Rearrange {
     reach: Reach,
     retreat_to: Vector3<f64>,
     progress: Progress,
+    /// The grasp point at the last physics step.
+    tcp: Vector3<f64>,
 }
 
 impl Rearrange {
@@ -72,6 +74,14 @@ impl Rearrange {
 
     fn bar(&self, data: &Data) -> Vector3<f64> {
         self.pot.position(data) + self.pot.rotation(data) * Vector3::new(0.0, 0.0, BAR_HEIGHT_M)
+    }
+
+    /// How far `p` is from the bar's axis, a segment of its length: a grasp anywhere along the
+    /// bar is on it.
+    fn distance_to_bar(&self, data: &Data, p: Vector3<f64>) -> f64 {
+        let local = self.pot.rotation(data).inverse() * (p - self.bar(data));
+        let along = local.x.clamp(-BAR_HALF_M[0], BAR_HALF_M[0]);
+        (local - Vector3::new(along, 0.0, 0.0)).norm()
     }
 
     /// Whether the pot stands still with its bottom on a surface at `top` (upright).
@@ -143,13 +153,14 @@ impl Scenario for Rearrange {
     }
 
     fn watch(&mut self, data: &Data, tcp: Vector3<f64>, gripper: f64) {
-        let near = (tcp - self.bar(data)).norm() < REACHED_M;
+        self.tcp = tcp;
+        let near = self.distance_to_bar(data, tcp) < REACHED_M;
         let closed = gripper > CLOSED;
         // A pot at rest off the stove with the hand away from its handle: it was let go or fell
         // (standing or tipped over), not carried.
         let loose = self.pot.speed(data) < 0.02
             && !self.over_stove(data)
-            && (tcp - self.bar(data)).norm() > 2.0 * REACHED_M;
+            && self.distance_to_bar(data, tcp) > 2.0 * REACHED_M;
         let lifted = self.pot.position(data).z - self.progress.start_z > LIFTED_M;
         let p = &mut self.progress;
         p.reached |= near;
@@ -173,8 +184,14 @@ impl Scenario for Rearrange {
 
     fn failure(&self, data: &Data, gripper: f64) -> Option<Failure> {
         let p = &self.progress;
-        let on_stove = self.over_stove(data) && self.resting_on(data, self.stove_top(data));
+        let pot = self.pot.position(data);
+        let still = self.pot.speed(data) < 0.02;
         let upright = (self.pot.rotation(data) * Vector3::z()).z > 0.98;
+        let over_stove = self.over_stove(data);
+        // Set down on the stove: its bottom within a centimetre of the top, or tipped there.
+        let set_down = over_stove
+            && (pot.z - POT_HALF_HEIGHT_M - self.stove_top(data) < 0.01 || (still && !upright));
+        let let_go = still && !over_stove && self.distance_to_bar(data, self.tcp) > 2.0 * REACHED_M;
         Some(if !p.reached {
             Failure::NeverReachesTheHandle
         } else if !p.closed_on_bar && p.closed_off_bar {
@@ -185,12 +202,18 @@ impl Scenario for Rearrange {
             Failure::SlipsWhileLifting
         } else if !p.lifted {
             Failure::NeverLifts
-        } else if p.dropped {
-            Failure::DropsInCarry
-        } else if on_stove && (self.off_spot(data) >= SPOT_TOLERANCE_M || !upright) {
-            Failure::MissesTheSpot
-        } else if on_stove && gripper >= RELEASED {
+        } else if pot.z < -0.05 {
+            Failure::KnockedOffTheTable
+        } else if set_down
+            && self.off_spot(data) < SPOT_TOLERANCE_M
+            && upright
+            && gripper >= RELEASED
+        {
             Failure::DoesNotLetGo
+        } else if set_down {
+            Failure::MissesTheSpot
+        } else if p.dropped || let_go {
+            Failure::DropsInCarry
         } else {
             Failure::TimesOut
         })
