@@ -599,15 +599,14 @@ pub fn train(args: &BenchTrainArgs) -> anyhow::Result<()> {
     policy::set_threads(args.threads);
     let encoder = Encoder::generated(args.backbone, 0, Compute::cpu());
     let frame = test_frame();
-    let mut pre = mcr::policy::Preprocessor::default();
+    let mut pre = encoder.preprocessor();
     let batch = 16;
     let encode = |pre: &mut mcr::policy::Preprocessor, n: usize| -> anyhow::Result<()> {
-        let mut pixels = Vec::with_capacity(n * 3 * 224 * 224);
+        let mut pixels = Vec::new();
         for _ in 0..n {
             pixels.extend(pre.run(&frame)?);
         }
-        let x = tch::Tensor::from_slice(&pixels).view([n as i64, 3, 224, 224]);
-        let _ = encoder.encode(&x)?.to_device(tch::Device::Cpu);
+        let _ = encoder.encode_pixels(&pixels)?.to_device(tch::Device::Cpu);
         Ok(())
     };
     encode(&mut pre, batch)?;
@@ -623,7 +622,8 @@ pub fn train(args: &BenchTrainArgs) -> anyhow::Result<()> {
         mcr::train::time_training_steps(args.backbone.feature_dim(), args.batch, args.steps)?;
     println!("mcr bench train: {}, {} threads, CPU", args.backbone, args.threads);
     println!(
-        "feature caching: {fps:.1} frames/s (640x480 → 224², batch {batch}, {} frames)",
+        "feature caching: {fps:.1} frames/s (640x480 → {}², batch {batch}, {} frames)",
+        pre.side(),
         args.frames
     );
     println!(
