@@ -318,25 +318,13 @@ impl Preprocessor {
         height: u32,
         rgb: &[u8],
     ) -> Result<PackedRgb, FrameError> {
-        let size_error = |got| FrameError::Size {
-            encoding: "rgb8".into(),
-            width,
-            height,
-            step: width * 3,
-            min_step: width * 3,
-            expected: (width * height * 3) as usize,
-            got,
-        };
-        let got = rgb.len();
-        if width == 0 || height == 0 || got != (width * height * 3) as usize {
-            return Err(size_error(got));
-        }
+        check_packed(width, height, rgb)?;
+        let size_error = || packed_size_error(width, height, rgb.len());
         let (rw, rh) = resized_size(width, height);
-        let src =
-            ImageRef::new(width, height, rgb, PixelType::U8x3).map_err(|_| size_error(got))?;
+        let src = ImageRef::new(width, height, rgb, PixelType::U8x3).map_err(|_| size_error())?;
         let mut dst = Image::new(rw, rh, PixelType::U8x3);
         let options = ResizeOptions::new().resize_alg(ResizeAlg::Convolution(FilterType::Bilinear));
-        self.resizer.resize(&src, &mut dst, &options).map_err(|_| size_error(got))?;
+        self.resizer.resize(&src, &mut dst, &options).map_err(|_| size_error())?;
         Ok(PackedRgb { width: rw, height: rh, rgb: dst.into_vec() })
     }
 
@@ -347,15 +335,7 @@ impl Preprocessor {
         frame: &PackedRgb,
         crop: CropBox,
     ) -> Result<Vec<f32>, FrameError> {
-        let bad = || FrameError::Size {
-            encoding: "rgb8".into(),
-            width: frame.width,
-            height: frame.height,
-            step: frame.width * 3,
-            min_step: frame.width * 3,
-            expected: (frame.width * frame.height * 3) as usize,
-            got: frame.rgb.len(),
-        };
+        let bad = || packed_size_error(frame.width, frame.height, frame.rgb.len());
         let fits = crop.width > 0
             && crop.height > 0
             && crop.left + crop.width <= frame.width
@@ -493,19 +473,23 @@ fn pil_bicubic(rgb: &[u8], width: u32, height: u32, out_w: u32, out_h: u32) -> V
 
 /// A packed rgb8 buffer of `width` × `height`, or the size error naming what it holds.
 fn check_packed(width: u32, height: u32, rgb: &[u8]) -> Result<(), FrameError> {
-    let expected = (width * height * 3) as usize;
-    if width == 0 || height == 0 || rgb.len() != expected {
-        return Err(FrameError::Size {
-            encoding: "rgb8".into(),
-            width,
-            height,
-            step: width * 3,
-            min_step: width * 3,
-            expected,
-            got: rgb.len(),
-        });
+    if width == 0 || height == 0 || rgb.len() != (width * height * 3) as usize {
+        return Err(packed_size_error(width, height, rgb.len()));
     }
     Ok(())
+}
+
+/// The size error of a packed rgb8 buffer of `got` bytes that should be `width` × `height`.
+fn packed_size_error(width: u32, height: u32, got: usize) -> FrameError {
+    FrameError::Size {
+        encoding: "rgb8".into(),
+        width,
+        height,
+        step: width * 3,
+        min_step: width * 3,
+        expected: (width * height * 3) as usize,
+        got,
+    }
 }
 
 #[cfg(test)]

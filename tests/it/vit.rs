@@ -7,7 +7,7 @@ use std::sync::OnceLock;
 
 use mcr::weights::{self, Backbone, Family};
 
-use super::common::{compare_features, mcr_err, mcr_ok, run_python};
+use super::common::{compare_features, encoder_fixtures, mcr_err, mcr_ok, run_python};
 
 /// Written by tests/python/vit_fixture.py (see its docstring for the files).
 fn fixtures() -> &'static Path {
@@ -20,10 +20,18 @@ fn fixtures() -> &'static Path {
     })
 }
 
+fn convert_args(input: &Path, out: &Path, extra: &[&str]) -> Vec<std::ffi::OsString> {
+    let mut args = vec!["convert".into(), input.into(), out.into()];
+    args.extend(extra.iter().map(Into::into));
+    args
+}
+
 fn convert(input: &Path, out: &Path, extra: &[&str]) -> String {
-    let mut args = vec![OsStr::new("convert"), input.as_os_str(), out.as_os_str()];
-    args.extend(extra.iter().map(OsStr::new));
-    mcr_ok(&args)
+    mcr_ok(&convert_args(input, out, extra))
+}
+
+fn convert_err(input: &Path, out: &Path, extra: &[&str]) -> String {
+    mcr_err(&convert_args(input, out, extra))
 }
 
 /// (mean, max) absolute difference between two encoder inputs, in 1/255.
@@ -89,7 +97,7 @@ fn what_no_tensor_shows_is_asked_for_and_checked() {
     let anonymous = dir.path().join("checkpoint-0399.pth");
     std::fs::copy(fixtures().join("mae_pretrain_egosoup_vit_small.pth"), &anonymous).expect("copy");
     let out = dir.path().join("out.safetensors");
-    let e = mcr_err(&[OsStr::new("convert"), anonymous.as_os_str(), out.as_os_str()]);
+    let e = convert_err(&anonymous, &out, &[]);
     assert!(e.contains("--family vc1, mvp or hrp") && !out.exists(), "{e}");
 
     // Said outright, MVP's ViT-S gets MVP's 12 heads; VC-1 would build it with timm's 6.
@@ -97,25 +105,14 @@ fn what_no_tensor_shows_is_asked_for_and_checked() {
     assert!(said.contains("vit-s16-h12"), "{said}");
     let said = convert(&anonymous, &out, &["--family", "vc1", "--heads", "6"]);
     assert!(said.contains("vc1 vit-s16 "), "{said}");
-    let e = mcr_err(&[
-        OsStr::new("convert"),
-        anonymous.as_os_str(),
-        out.as_os_str(),
-        OsStr::new("--heads"),
-        OsStr::new("7"),
-        OsStr::new("--family"),
-        OsStr::new("mvp"),
-    ]);
+    let e = convert_err(&anonymous, &out, &["--heads", "7", "--family", "mvp"]);
     assert!(e.contains("--heads 7") && e.contains("divide"), "{e}");
     // A ResNet family for a ViT, and heads for a ResNet, are refused naming what is wrong.
-    let e = mcr_err(&[
-        OsStr::new("convert"),
-        anonymous.as_os_str(),
-        out.as_os_str(),
-        OsStr::new("--family"),
-        OsStr::new("r3m"),
-    ]);
+    let e = convert_err(&anonymous, &out, &["--family", "r3m"]);
     assert!(e.contains("--family r3m releases ResNets") && e.contains("vit-s16"), "{e}");
+    let resnet = encoder_fixtures().join("state_dict.pth");
+    let e = convert_err(&resnet, &dir.path().join("r50.safetensors"), &["--heads", "8"]);
+    assert!(e.contains("--heads is for Vision Transformers") && e.contains("resnet50"), "{e}");
 
     // A ViT file without its family is refused at load, not preprocessed by guesswork.
     let mut meta = std::collections::HashMap::new();
