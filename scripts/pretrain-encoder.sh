@@ -11,8 +11,9 @@
 #                                                       → runs/pretrain/NAME-resnet18.safetensors
 #   3. its provenance beside it (runs/pretrain/NAME-resnet18.provenance.toml)
 #
-# Each stage is skipped or resumed when its output is already there: a run stopped in stage 2
-# continues exactly from its last checkpoint (every 25 steps: on a 2-core CPU in fp32 a step takes
+# Each stage is skipped or resumed when its output is already there: a run stopped in stage 1
+# records only the episodes it had not finished, one stopped in stage 2 continues exactly from its
+# last checkpoint (every 25 steps: on a 2-core CPU in fp32 a step takes
 # seconds, and a session's end should cost little). About 5-10 minutes for stage 1 and
 # 45-120 minutes for stage 2 on a 2-core CPU (far less on a GPU: mcr pretrain uses CUDA when
 # present). MCR_STEPS and MCR_THREADS override the step count and libtorch's threads.
@@ -32,8 +33,8 @@ mkdir -p "$ROOT/runs"
 (
   flock 9
   if [ "$(ls "$DATA"/*.mcap 2>/dev/null | wc -l)" -ne 300 ]; then
-    rm -rf "$DATA"
-    "$MCR" dataset --episodes 300 --first-seed 20000 --out "$DATA"
+    resume=(); [ -f "$DATA/dataset.json" ] && resume=(--resume)
+    "$MCR" dataset --episodes 300 --first-seed 20000 --out "$DATA" "${resume[@]}"
   fi
 ) 9>"$ROOT/runs/.pretrain-data.lock"
 resume=(); [ -f "${RUN%.safetensors}.pretrain/curves.json" ] && resume=(--resume)

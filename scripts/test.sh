@@ -45,12 +45,33 @@ fi
 # else first, two at a time, then they alone, one at a time. The two filters split the suite
 # (a name containing ros::, failsafe::, teleop:: or split:: runs in the second; unit tests
 # included).
-# Two tests at a time, each libtorch (in the test process, in the mcr commands and PyTorch
-# references it starts) on half the cores: on two cores, two tests each spinning two libtorch
-# threads run the heavy ones (pre-training, training, evaluation) at well under half speed.
+# Two tests at a time (and the longest beside them, below), each libtorch (in the test process,
+# in the mcr commands and PyTorch references it starts) on half the cores: on two cores, two tests
+# each spinning two libtorch threads run the heavy ones (pre-training, training, evaluation) at
+# well under half speed.
+export OMP_NUM_THREADS=${OMP_NUM_THREADS:-$(( $(nproc) / 2 > 1 ? $(nproc) / 2 : 1 ))}
+# One run's fixtures (the train tests' demos, their cached features) are made once and shared by
+# every harness below and the children they start.
+export MCR_TEST_RUN="$$.$(date +%s)"
 echo "[test] 1/2: all but the real-time DDS tests" >&2
-OMP_NUM_THREADS=${OMP_NUM_THREADS:-$(( $(nproc) / 2 > 1 ? $(nproc) / 2 : 1 ))} \
-    cargo test --release --locked -- --test-threads=2 --skip ros:: --skip failsafe:: --skip teleop:: --skip split::
+# The longest test (four heads trained, 30-odd rollouts: a third of this phase's work) runs in a
+# harness of its own from the start, beside the others; started in name order among them, it
+# began late and ran on alone at the end for most of its length.
+LONGEST=train::the_standin_mcr_encoder_lifts_over_full_ranges_where_random_features_and_broken_pipelines_fail
+longest_log=$(mktemp)
+# In a process group of its own, so that a stopped run takes it (and the mcr commands under it)
+# down too.
+setsid cargo test --release --locked --test it -- --exact "$LONGEST" >"$longest_log" 2>&1 &
+longest=$!
+trap 'kill -- -"$longest" 2>/dev/null; report' EXIT
+status=0
+cargo test --release --locked -- --test-threads=2 --skip ros:: --skip failsafe:: --skip teleop:: --skip split:: \
+    --skip "$LONGEST" || status=$?
+wait "$longest" || status=$?
+echo "[test] $LONGEST, in its own harness:" >&2
+cat "$longest_log"
+rm -f "$longest_log"
+[ "$status" -eq 0 ] || exit "$status"
 phase "1/2: all but the real-time DDS tests"
 echo "[test] 2/2: the real-time DDS tests, one at a time" >&2
 cargo test --release --locked -- --test-threads=1 ros:: failsafe:: teleop:: split::

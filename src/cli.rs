@@ -480,6 +480,10 @@ pub struct DatasetArgs {
     pub play_steps: usize,
     #[arg(long, value_enum, default_value = "jpeg")]
     pub image: ImageStorage,
+    /// Continue a dataset in --out that an earlier run left unfinished, from its first missing
+    /// episode (each episode depends only on its seed, so the result is the same).
+    #[arg(long)]
+    pub resume: bool,
 }
 
 #[derive(Debug, Args)]
@@ -561,6 +565,11 @@ pub struct EvalArgs {
     /// by default.
     #[arg(long, requires = "rerun")]
     pub gradcam: bool,
+    /// End each trial after this many control steps even if the task's time limit (lift 15 s,
+    /// sweep and rearrange longer) has not: a quick look at a bundle. A trial cut short counts as
+    /// failed; success rates are measured at the full limit, the default.
+    #[arg(long, value_parser = clap::value_parser!(u32).range(1..), conflicts_with = "robot")]
+    pub max_steps: Option<u32>,
 }
 
 #[derive(Debug, Args)]
@@ -570,10 +579,11 @@ pub struct ConvertArgs {
     pub input: PathBuf,
     /// Encoder file to write (.safetensors), e.g. policies/encoders/mcr_resnet50.safetensors.
     pub output: PathBuf,
-    /// Whose release it is: mcr, r3m, torchvision (ResNets) or vc1, mvp, hrp (ViTs). It fixes
-    /// how frames are preprocessed for the encoder. By default from the file's keys and its
-    /// released name (vc1_vitb.pth, mae_pretrain_egosoup_vit_small.pth, IN_hrp.pth, model.pt);
-    /// a ViT that neither tells is refused.
+    /// Whose release it is: mcr, r3m, torchvision (ResNets), vc1, mvp, hrp (ViTs) or lfs (the
+    /// learning-from-scratch net). It fixes how frames are preprocessed for the encoder. By
+    /// default from the file's keys and its released name (vc1_vitb.pth,
+    /// mae_pretrain_egosoup_vit_small.pth, IN_hrp.pth, model.pt); a ViT that neither tells is
+    /// refused.
     #[arg(long)]
     pub family: Option<mcr::weights::Family>,
     /// A ViT's attention heads, which no tensor's shape shows. By default the family's own

@@ -58,7 +58,7 @@ pub fn run(args: &CentricityArgs) -> anyhow::Result<()> {
     };
     let (encoder, name) = match file {
         Some(path) => (TrainableEncoder::load(&path)?, path.display().to_string()),
-        None if matches!(args.backbone, mcr::weights::Backbone::Vit(_)) => {
+        None if !args.backbone.is_resnet() => {
             anyhow::bail!("--backbone {}: Grad-CAM runs on ResNets so far", args.backbone)
         }
         None => {

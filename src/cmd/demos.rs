@@ -245,6 +245,48 @@ struct DatasetEntry {
     success: bool,
 }
 
+/// Steps over the dataset.json entries.
+fn entry_steps(entries: &[serde_json::Value]) -> u64 {
+    entries.iter().filter_map(|e| e["steps"].as_u64()).sum()
+}
+
+/// The entries of `args.out/dataset.json` that `--resume` keeps: the episodes before the first
+/// one missing (each episode's file is renamed into place only once whole). Without `--resume`
+/// a folder that already holds a dataset is refused rather than overwritten.
+fn recorded_so_far(args: &DatasetArgs) -> anyhow::Result<Vec<serde_json::Value>> {
+    let manifest_path = args.out.join("dataset.json");
+    let text = match std::fs::read_to_string(&manifest_path) {
+        Ok(text) => text,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
+        Err(e) => return Err(e).with_context(|| format!("reading {}", manifest_path.display())),
+    };
+    let manifest: serde_json::Value = serde_json::from_str(&text).with_context(|| {
+        format!("{} is not JSON; move it away to start afresh", manifest_path.display())
+    })?;
+    let episodes = manifest["episodes"].as_array().cloned().unwrap_or_default();
+    if !args.resume {
+        bail!("{} already holds a dataset of {} episodes; pass --resume to continue it (same --first-seed), or choose another --out", args.out.display(), episodes.len());
+    }
+    if manifest["first_seed"].as_u64() != Some(args.first_seed) {
+        bail!(
+            "{} was recorded from seed {}, not --first-seed {}; resume with its own first seed",
+            manifest_path.display(),
+            manifest["first_seed"],
+            args.first_seed
+        );
+    }
+    let whole = episodes
+        .into_iter()
+        .enumerate()
+        .take_while(|(i, e)| {
+            e["seed"].as_u64() == Some(args.first_seed + *i as u64)
+                && e["file"].as_str().is_some_and(|f| args.out.join(f).is_file())
+        })
+        .map(|(_, e)| e)
+        .collect();
+    Ok(whole)
+}
+
 /// `mcr dataset`: robot data for pre-training, recorded as demos are.
 pub fn dataset(args: &DatasetArgs) -> anyhow::Result<()> {
     if args.first_seed < FIRST_DATASET_SEED {
@@ -261,9 +303,18 @@ pub fn dataset(args: &DatasetArgs) -> anyhow::Result<()> {
         u64::from(args.episodes),
         "recording pre-training data {bar:30} {pos}/{len} episodes, {elapsed} (ETA {eta}) {msg}",
     );
-    let mut entries = Vec::new();
+    let mut entries = recorded_so_far(args)?;
+    let first = entries.len() as u32;
+    if first > 0 {
+        tracing::info!(
+            "{}: {first} episodes recorded before; recording from episode {first} (seed {})",
+            args.out.display(),
+            args.first_seed + u64::from(first)
+        );
+    }
+    bar.set_position(u64::from(first));
     let started = std::time::Instant::now();
-    for i in 0..args.episodes {
+    for i in first..args.episodes {
         let seed = args.first_seed + u64::from(i);
         let (task, collection) = dataset_plan(i);
         let mut cell = Cell::varied(task, &setup.camera, &setup.home, &Variation::draw(seed))?;
@@ -280,6 +331,15 @@ pub fn dataset(args: &DatasetArgs) -> anyhow::Result<()> {
             ),
             Collection::Play => (args.play_steps, Box::new(Play::new(seed, period_s))),
         };
+        // An interrupted run's partial file of this episode: it is recorded again from its seed.
+        let part = args.out.join(format!("{name}.part"));
+        if args.resume && part.exists() {
+            tracing::info!(
+                "{}: left by the interrupted run; recording episode {i} again",
+                part.display()
+            );
+            std::fs::remove_file(&part).with_context(|| format!("removing {}", part.display()))?;
+        }
         // Frames at the control rate: the steps are what pre-training samples.
         let spec = EpisodeSpec {
             start: Start::seed(seed),
@@ -298,22 +358,22 @@ pub fn dataset(args: &DatasetArgs) -> anyhow::Result<()> {
             &filter,
             scripted(&setup, task, spec.start, &path, &options)?,
         )?;
-        entries.push(DatasetEntry {
+        entries.push(serde_json::to_value(DatasetEntry {
             file: name,
             task,
             collection,
             seed,
             steps: outcome.steps,
             success: outcome.success,
-        });
+        })?);
         let manifest = serde_json::json!({ "first_seed": args.first_seed, "control_rate_hz": CONTROL_RATE_HZ, "episodes": entries });
         std::fs::write(args.out.join("dataset.json"), serde_json::to_string_pretty(&manifest)?)
             .with_context(|| format!("writing {}", args.out.join("dataset.json").display()))?;
-        bar.set_message(format!("{} steps", entries.iter().map(|e| e.steps).sum::<usize>()));
+        bar.set_message(format!("{} steps", entry_steps(&entries)));
         bar.inc(1);
     }
     bar.finish_and_clear();
-    let steps: usize = entries.iter().map(|e| e.steps).sum();
+    let steps = entry_steps(&entries);
     println!(
         "{} episodes, {steps} steps, in {} ({:.0} s); seeds {}..{}",
         entries.len(),

@@ -378,6 +378,10 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
     progress.set_length(u64::from(args.trials));
     let mut successes = 0;
     let mut failures = std::collections::BTreeMap::<&str, usize>::new();
+    let time_limit_steps = (args.task.time_limit_s() * rate) as usize;
+    if let Some(n) = args.max_steps.filter(|&n| (n as usize) < time_limit_steps) {
+        tracing::warn!("trials end after {n} steps, before {}'s time limit of {time_limit_steps}: a cut-short trial counts as failed, so these are not success rates", args.task);
+    }
     for trial in 0..args.trials {
         let seed = args.seed + u64::from(trial);
         let start = args.start.at(seed)?;
@@ -385,7 +389,7 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
         let spec = EpisodeSpec {
             start,
             period_s: 1.0 / rate,
-            max_steps: (args.task.time_limit_s() * rate) as usize,
+            max_steps: time_limit_steps.min(args.max_steps.map_or(usize::MAX, |n| n as usize)),
             steps_after_success: 0,
             camera_rate_hz: setup.config.camera.rate_hz,
             gripper: setup.config.gripper.clone(),

@@ -1,6 +1,6 @@
 //! The frozen visual encoder, one interface over its families: a torchvision-layout ResNet (18,
-//! 34 or 50) without its classifier, or a timm ViT (`policy::vit`), in eval mode, run without
-//! gradients. Frozen, a ResNet's BatchNorm is a fixed affine map per channel, folded into the
+//! 34 or 50) without its classifier, a timm ViT (`policy::vit`) or the learning-from-scratch net
+//! (`policy::conv4`), in eval mode, run without gradients. Frozen, a ResNet's BatchNorm is a fixed affine map per channel, folded into the
 //! convolution before it at load: one kernel per layer instead of two, in the run precision and
 //! channels-last.
 //!
@@ -16,6 +16,7 @@ use std::collections::BTreeMap;
 use tch::nn::VarStore;
 use tch::{Kind, Tensor};
 
+use super::conv4::{self, Conv4Net};
 use super::int8::Int8Net;
 use super::resnet::{self, channels_last};
 use super::vit::{self, VitNet};
@@ -60,8 +61,8 @@ impl std::fmt::Display for EncoderSource {
     }
 }
 
-/// The encoder as it runs: only the folded ResNet, the ViT in its run precision, or the int8
-/// module (the fp32 file's own weights are not kept).
+/// The encoder as it runs: only the folded ResNet, the ViT or the learning-from-scratch net in
+/// its run precision, or the int8 module (the fp32 file's own weights are not kept).
 pub struct Encoder {
     net: Net,
     family: Family,
@@ -71,6 +72,7 @@ pub struct Encoder {
 enum Net {
     Folded(Folded),
     Vit(VitNet),
+    Conv4(Conv4Net),
     Int8(Int8Net),
 }
 
@@ -79,6 +81,7 @@ impl Net {
         match self {
             Net::Folded(net) => net.forward(images),
             Net::Vit(net) => tch::no_grad(|| net.forward(images)),
+            Net::Conv4(net) => tch::no_grad(|| net.forward(images)),
             Net::Int8(net) => net.forward(images),
         }
     }
@@ -169,17 +172,19 @@ fn generated_weights(backbone: Backbone, seed: i64, device: tch::Device) -> VarS
 fn generated_tensors(backbone: Backbone, seed: i64) -> Result<TensorMap, PolicyError> {
     match backbone {
         Backbone::Vit(v) => vit::generated(v, seed),
+        Backbone::Conv4 => conv4::generated(seed),
         resnet => tensors::save_from(&generated_weights(resnet, seed, tch::Device::Cpu)),
     }
 }
 
 /// The family generated weights are preprocessed as: MCR's for a ResNet, VC-1's (the ResNets'
-/// crop, bicubic) for a ViT. Random weights belong to no release; this only fixes the input.
+/// crop, bicubic) for a ViT, learning from scratch's for its net. Random weights belong to no
+/// release; this only fixes the input.
 fn generated_family(backbone: Backbone) -> Family {
-    if matches!(backbone, Backbone::Vit(_)) {
-        Family::Vc1
-    } else {
-        Family::Mcr
+    match backbone {
+        Backbone::Vit(_) => Family::Vc1,
+        Backbone::Conv4 => Family::Lfs,
+        _ => Family::Mcr,
     }
 }
 
@@ -277,6 +282,10 @@ impl Encoder {
                 let at = |p| VitNet::new(tensors, v, p, compute.device).map(Net::Vit);
                 resolved(at, backbone, compute)?
             }
+            Backbone::Conv4 => {
+                let at = |p| Conv4Net::new(tensors, p, compute.device).map(Net::Conv4);
+                resolved(at, backbone, compute)?
+            }
             resnet => {
                 let mut vs = VarStore::new(compute.device);
                 resnet::declare_vars(&vs.root(), resnet);
@@ -311,6 +320,7 @@ impl Encoder {
         match &self.net {
             Net::Folded(net) => net.precision,
             Net::Vit(net) => net.precision,
+            Net::Conv4(net) => net.precision,
             Net::Int8(_) => Precision::Int8,
         }
     }
@@ -326,6 +336,7 @@ impl Encoder {
         match &self.net {
             Net::Folded(net) => net.backbone,
             Net::Vit(net) => Backbone::Vit(net.vit),
+            Net::Conv4(_) => Backbone::Conv4,
             Net::Int8(net) => net.backbone,
         }
     }

@@ -96,7 +96,7 @@ pub fn quantize(
     out: &Path,
 ) -> Result<QuantizeRun, PolicyError> {
     let failed = |why: String| PolicyError::Int8 { path: out.to_owned(), why };
-    if matches!(backbone, Backbone::Vit(_)) {
+    if !backbone.is_resnet() {
         return Err(failed(format!(
             "int8 encoders are made of ResNets so far; a {backbone} runs in fp32 or bf16"
         )));

@@ -218,7 +218,9 @@ impl Preprocessor {
     pub fn new(recipe: Recipe, side: u32) -> Preprocessor {
         let side = match recipe {
             Recipe::ShortSide256Crop | Recipe::ShortSide256BicubicCrop => CROP,
-            Recipe::LowerCentreSquare | Recipe::Squash => side.max(1),
+            Recipe::LowerCentreSquare | Recipe::Squash | Recipe::ShortSide256CropResized => {
+                side.max(1)
+            }
         };
         Preprocessor { resizer: Resizer::new(), recipe, side }
     }
@@ -295,7 +297,7 @@ impl Preprocessor {
                 let resized = PackedRgb {
                     width: rw,
                     height: rh,
-                    rgb: pil_bicubic(rgb, width, height, rw, rh),
+                    rgb: pil_resize(rgb, (width, height), (rw, rh), PilFilter::Bicubic),
                 };
                 Square::Bytes(centre_crop_rows(&resized).flatten().copied().collect())
             }
@@ -306,6 +308,12 @@ impl Preprocessor {
             Recipe::Squash => {
                 check_packed(width, height, rgb)?;
                 Square::Floats(bilinear(rgb, width, full, self.side))
+            }
+            Recipe::ShortSide256CropResized => {
+                let resized = self.resize_short_side_256(width, height, rgb)?;
+                let centre: Vec<u8> = centre_crop_rows(&resized).flatten().copied().collect();
+                let (crop, side) = ((CROP, CROP), (self.side, self.side));
+                Square::Bytes(pil_resize(&centre, crop, side, PilFilter::Bilinear))
             }
         })
     }
@@ -354,8 +362,9 @@ impl Preprocessor {
                 f64::from(crop.height),
             );
         self.resizer.resize(&src, &mut dst, &options).map_err(|_| bad())?;
+        let px = dst.buffer();
         let mut out = vec![0f32; 3 * (CROP * CROP) as usize];
-        for (y, row) in dst.buffer().chunks_exact(CROP as usize * 3).enumerate() {
+        for (y, row) in px.chunks_exact(CROP as usize * 3).enumerate() {
             normalise_row(row.iter().map(|&v| f32::from(v)), y, CROP as usize, &mut out);
         }
         Ok(out)
@@ -397,35 +406,65 @@ fn normalise_row(row: impl Iterator<Item = f32>, y: usize, side: usize, out: &mu
     }
 }
 
-/// PIL's `Image.resize(…, BICUBIC)` of a packed rgb8 image, to the bit: its kernel (a = −0.5,
-/// widened by the scale when shrinking), its 22-bit fixed-point weights, and its two passes,
-/// horizontal first, each rounded and clipped to 8 bits (`libImaging/Resample.c`). A bicubic
-/// kernel overshoots at hard edges, so where the intermediate is clipped decides pixels by
-/// several levels; no general-purpose resizer clips where PIL does.
-fn pil_bicubic(rgb: &[u8], width: u32, height: u32, out_w: u32, out_h: u32) -> Vec<u8> {
-    const BITS: u32 = 22;
-    fn cubic(x: f64) -> f64 {
-        let (a, x) = (-0.5, x.abs());
-        if x < 1.0 {
-            ((a + 2.0) * x - (a + 3.0)) * x * x + 1.0
-        } else if x < 2.0 {
-            (((x - 5.0) * x + 8.0) * x - 4.0) * a
-        } else {
-            0.0
+/// PIL's two filters mcr's recipes use, as `libImaging/Resample.c` defines them.
+#[derive(Clone, Copy)]
+enum PilFilter {
+    /// a = −0.5, support 2.
+    Bicubic,
+    /// The triangle, support 1.
+    Bilinear,
+}
+
+impl PilFilter {
+    fn support(self) -> f64 {
+        match self {
+            PilFilter::Bicubic => 2.0,
+            PilFilter::Bilinear => 1.0,
         }
     }
+
+    fn weight(self, x: f64) -> f64 {
+        let x = x.abs();
+        match self {
+            PilFilter::Bicubic => {
+                let a = -0.5;
+                if x < 1.0 {
+                    ((a + 2.0) * x - (a + 3.0)) * x * x + 1.0
+                } else if x < 2.0 {
+                    (((x - 5.0) * x + 8.0) * x - 4.0) * a
+                } else {
+                    0.0
+                }
+            }
+            PilFilter::Bilinear => (1.0 - x).max(0.0),
+        }
+    }
+}
+
+/// PIL's `Image.resize(…, filter)` of a packed rgb8 image, to the bit: its kernel (widened by
+/// the scale when shrinking), its 22-bit fixed-point weights, and its two passes, horizontal
+/// first, each rounded and clipped to 8 bits (`libImaging/Resample.c`). A bicubic kernel
+/// overshoots at hard edges, so where the intermediate is clipped decides pixels by several
+/// levels; no general-purpose resizer clips where PIL does, nor rounds where it does.
+fn pil_resize(
+    rgb: &[u8],
+    (width, height): (u32, u32),
+    (out_w, out_h): (u32, u32),
+    filter: PilFilter,
+) -> Vec<u8> {
+    const BITS: u32 = 22;
     // For each output position: the first input index and its fixed-point weights.
-    fn taps(input: u32, output: u32) -> Vec<(usize, Vec<i64>)> {
+    let taps = |input: u32, output: u32| -> Vec<(usize, Vec<i64>)> {
         let scale = f64::from(input) / f64::from(output);
         let filter_scale = scale.max(1.0);
-        let support = 2.0 * filter_scale;
+        let support = filter.support() * filter_scale;
         (0..output)
             .map(|o| {
                 let centre = (f64::from(o) + 0.5) * scale;
                 let first = ((centre - support + 0.5) as i64).max(0);
                 let last = ((centre + support + 0.5) as i64).min(i64::from(input));
                 let w: Vec<f64> = (first..last)
-                    .map(|i| cubic((i as f64 - centre + 0.5) / filter_scale))
+                    .map(|i| filter.weight((i as f64 - centre + 0.5) / filter_scale))
                     .collect();
                 let total: f64 = w.iter().sum();
                 let fixed = w
@@ -439,7 +478,7 @@ fn pil_bicubic(rgb: &[u8], width: u32, height: u32, out_w: u32, out_h: u32) -> V
                 (first as usize, fixed)
             })
             .collect()
-    }
+    };
     let clip = |acc: i64| (acc >> BITS).clamp(0, 255) as u8;
     let round = 1i64 << (BITS - 1);
     let (w, h, ow, oh) = (width as usize, height as usize, out_w as usize, out_h as usize);
@@ -589,8 +628,13 @@ mod tests {
             Recipe::ShortSide256BicubicCrop,
             Recipe::LowerCentreSquare,
             Recipe::Squash,
+            Recipe::ShortSide256CropResized,
         ] {
-            let side = if matches!(recipe, Recipe::Squash) { 256 } else { 224 };
+            let side = match recipe {
+                Recipe::Squash => 256,
+                Recipe::ShortSide256CropResized => 84,
+                _ => 224,
+            };
             let mut pre = Preprocessor::new(recipe, side);
             let out = pre.run_packed(640, 480, &rgb).expect("valid");
             assert_eq!(out.len(), (3 * side * side) as usize, "{recipe}");

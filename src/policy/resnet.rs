@@ -50,8 +50,9 @@ pub(crate) fn declare_vars(root: &tch::nn::Path<'_>, backbone: Backbone) {
         Backbone::Resnet18 => drop(tch::vision::resnet::resnet18_no_final_layer(root)),
         Backbone::Resnet34 => drop(tch::vision::resnet::resnet34_no_final_layer(root)),
         Backbone::Resnet50 => drop(tch::vision::resnet::resnet50_no_final_layer(root)),
-        // ViTs hold their weights by name (policy::vit) and are not pre-trained here.
-        Backbone::Vit(_) => unreachable!("{backbone} is not a ResNet"),
+        // ViTs and the learning-from-scratch net hold their weights by name (policy::vit,
+        // policy::conv4).
+        Backbone::Vit(_) | Backbone::Conv4 => unreachable!("{backbone} is not a ResNet"),
     }
 }
 

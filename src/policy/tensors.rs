@@ -47,6 +47,43 @@ pub fn save_from(vs: &VarStore) -> Result<TensorMap, PolicyError> {
     vs.variables().into_iter().map(|(name, t)| Ok((name, from_tensor(&t)?))).collect()
 }
 
+/// A checked file's tensors by name, in `precision` on `device`: for the networks that run on
+/// their weights by name (ViTs, the learning-from-scratch net) rather than from a var store.
+pub(super) fn on_device(
+    file: &TensorMap,
+    precision: super::Precision,
+    device: Device,
+) -> Result<std::collections::BTreeMap<String, Tensor>, PolicyError> {
+    file.iter()
+        .map(|(name, t)| {
+            let t = to_tensor(t)?
+                .f_to_device(device)
+                .and_then(|t| t.f_to_kind(precision.kind()))
+                .map_err(PolicyError::torch)?;
+            Ok((name.clone(), t))
+        })
+        .collect()
+}
+
+/// Seeded random weights of `backbone` on the CPU, each tensor drawn by `init(name, shape)` in
+/// the backbone's own order: for the networks that hold their weights by name.
+pub(super) fn seeded(
+    backbone: crate::weights::Backbone,
+    seed: i64,
+    init: impl Fn(&str, &[i64]) -> Tensor,
+) -> Result<TensorMap, PolicyError> {
+    tch::manual_seed(seed);
+    backbone
+        .expected_tensors()
+        .into_iter()
+        .map(|(name, shape)| {
+            let dims: Vec<i64> = shape.iter().map(|&d| d as i64).collect();
+            let t = from_tensor(&init(&name, &dims))?;
+            Ok((name, t))
+        })
+        .collect()
+}
+
 pub fn to_tensor(t: &Tensor32) -> Result<Tensor, PolicyError> {
     let shape: Vec<i64> = t.shape.iter().map(|&d| d as i64).collect();
     Tensor::f_from_slice(&t.data).and_then(|x| x.f_reshape(&shape)).map_err(PolicyError::torch)

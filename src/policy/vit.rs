@@ -30,16 +30,7 @@ impl VitNet {
         precision: Precision,
         device: Device,
     ) -> Result<VitNet, PolicyError> {
-        let weights = file
-            .iter()
-            .map(|(name, t)| {
-                let t = tensors::to_tensor(t)?
-                    .f_to_device(device)
-                    .and_then(|t| t.f_to_kind(precision.kind()))
-                    .map_err(PolicyError::torch)?;
-                Ok((name.clone(), t))
-            })
-            .collect::<Result<_, PolicyError>>()?;
+        let weights = tensors::on_device(file, precision, device)?;
         Ok(VitNet { weights, vit, precision, device })
     }
 
@@ -121,21 +112,14 @@ impl VitNet {
 /// the projections, the class token and the position embedding; LayerNorms at identity; zero
 /// biases), on the CPU: for benchmarks and plumbing, never for manipulation.
 pub(super) fn generated(vit: Vit, seed: i64) -> Result<TensorMap, PolicyError> {
-    tch::manual_seed(seed);
-    Backbone::Vit(vit)
-        .expected_tensors()
-        .into_iter()
-        .map(|(name, shape)| {
-            let dims: Vec<i64> = shape.iter().map(|&d| d as i64).collect();
-            let opts = (Kind::Float, Device::Cpu);
-            let t = if name.ends_with(".bias") {
-                Tensor::zeros(&dims, opts)
-            } else if name.contains("norm") {
-                Tensor::ones(&dims, opts)
-            } else {
-                (Tensor::randn(&dims, opts) * 0.02).clamp(-0.04, 0.04)
-            };
-            Ok((name, tensors::from_tensor(&t)?))
-        })
-        .collect()
+    tensors::seeded(Backbone::Vit(vit), seed, |name, dims| {
+        let opts = (Kind::Float, Device::Cpu);
+        if name.ends_with(".bias") {
+            Tensor::zeros(dims, opts)
+        } else if name.contains("norm") {
+            Tensor::ones(dims, opts)
+        } else {
+            (Tensor::randn(dims, opts) * 0.02).clamp(-0.04, 0.04)
+        }
+    })
 }

@@ -404,9 +404,9 @@ pub fn pretrain(
     resume: bool,
     progress: &indicatif::ProgressBar,
 ) -> Result<PretrainReport, PretrainError> {
-    if matches!(config.backbone, Backbone::Vit(_)) {
+    if !config.backbone.is_resnet() {
         return Err(PretrainError::Config(format!(
-            "pre-training builds ResNets (the paper's MCR recipe); {} is a ViT: convert its authors' release with mcr convert instead",
+            "pre-training builds ResNets (the paper's MCR recipe); {} is not one: convert a ViT's release with mcr convert; the learning-from-scratch net is trained with its policy, never pre-trained",
             config.backbone
         )));
     }

@@ -85,7 +85,7 @@ impl TrainableEncoder {
     /// Load an encoder file (what `mcr pretrain` and `mcr convert` write), in fp32.
     pub fn load(path: &std::path::Path) -> Result<TrainableEncoder, crate::policy::PolicyError> {
         let w = crate::weights::read_encoder_file(path)?;
-        if matches!(w.backbone, Backbone::Vit(_)) {
+        if !w.backbone.is_resnet() {
             return Err(crate::policy::PolicyError::Input(format!(
                 "{} is a {}: Grad-CAM and pre-training run on ResNets so far",
                 path.display(),

@@ -1,5 +1,6 @@
-//! The encoder layouts mcr can run frozen: torchvision's ResNets and timm's Vision Transformers,
-//! as those libraries name and shape their tensors.
+//! The encoder layouts mcr can run frozen: torchvision's ResNets, timm's Vision Transformers and
+//! the small convolutional net learning-from-scratch baselines train, as those libraries name and
+//! shape their tensors.
 //!
 //! This is the single description of "what a valid encoder file holds": the converter checks
 //! checkpoints against it and the encoder checks files against it before libtorch sees them.
@@ -9,8 +10,8 @@ use std::collections::BTreeMap;
 use std::fmt;
 use std::str::FromStr;
 
-/// A frozen encoder's architecture: a torchvision ResNet with `fc = Identity`, or a timm ViT
-/// read out at its class token.
+/// A frozen encoder's architecture: a torchvision ResNet with `fc = Identity`, a timm ViT read
+/// out at its class token, or the learning-from-scratch convolutional net.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(try_from = "String", into = "String")]
 pub enum Backbone {
@@ -22,6 +23,24 @@ pub enum Backbone {
     Resnet50,
     /// MVP, VC-1 and HRP.
     Vit(Vit),
+    /// The paper's LfS column: DrQ-v2's image encoder (facebookresearch/drqv2, `drqv2.py`) with
+    /// its actor's trunk, the form learning-from-scratch baselines (Hansen et al. 2022) train end
+    /// to end: four 3 × 3 convolutions of 32 channels, strides 2, 1, 1, 1, each followed by ReLU,
+    /// on an 84² input, flattened, then Linear → LayerNorm → tanh to [`CONV4_FEATURES`].
+    /// A few milliseconds a frame on one core.
+    Conv4,
+}
+
+/// The learning-from-scratch net's input side (DrQ's 84²).
+pub const CONV4_INPUT: usize = 84;
+/// Its convolutions' channels.
+pub const CONV4_CHANNELS: usize = 32;
+/// Its feature length (DrQ-v2's `feature_dim`).
+pub const CONV4_FEATURES: usize = 50;
+
+/// Side of the last convolution's map: one stride-2 and three unpadded 3 × 3 convolutions.
+pub fn conv4_map_side() -> usize {
+    (CONV4_INPUT - 3) / 2 + 1 - 3 * 2
 }
 
 /// A timm `VisionTransformer` as MAE-family releases (MVP, VC-1, HRP) build it: 16-pixel
@@ -160,6 +179,7 @@ impl Backbone {
             Backbone::Resnet18 | Backbone::Resnet34 => 512,
             Backbone::Resnet50 => 2048,
             Backbone::Vit(v) => v.size.width(),
+            Backbone::Conv4 => CONV4_FEATURES,
         }
     }
 
@@ -167,16 +187,22 @@ impl Backbone {
     pub fn input_size(self) -> usize {
         match self {
             Backbone::Vit(v) => v.image,
+            Backbone::Conv4 => CONV4_INPUT,
             _ => 224,
         }
     }
 
-    /// Blocks in a ResNet's layer1..layer4 (ViTs have none).
+    /// Whether it is one of [`Backbone::RESNETS`].
+    pub fn is_resnet(self) -> bool {
+        Backbone::RESNETS.contains(&self)
+    }
+
+    /// Blocks in a ResNet's layer1..layer4 (the others have none).
     pub fn blocks(self) -> [usize; 4] {
         match self {
             Backbone::Resnet18 => [2, 2, 2, 2],
             Backbone::Resnet34 | Backbone::Resnet50 => [3, 4, 6, 3],
-            Backbone::Vit(_) => [0; 4],
+            Backbone::Vit(_) | Backbone::Conv4 => [0; 4],
         }
     }
 
@@ -188,8 +214,10 @@ impl Backbone {
     /// shape. `num_batches_tracked`, classifiers (`fc.*`, `head.*`) and MAE decoders are not part
     /// of it: eval-mode BatchNorm never reads the first, and the encoder has no classifier.
     pub fn expected_tensors(self) -> BTreeMap<String, Vec<usize>> {
-        if let Backbone::Vit(v) = self {
-            return v.expected_tensors();
+        match self {
+            Backbone::Vit(v) => return v.expected_tensors(),
+            Backbone::Conv4 => return conv4_tensors(),
+            _ => {}
         }
         let mut convs: Vec<(String, usize, usize, usize)> = vec![("conv1".into(), 64, 3, 7)];
         let mut norms: Vec<(String, usize)> = vec![("bn1".into(), 64)];
@@ -239,11 +267,14 @@ impl Backbone {
         if has("cls_token") || has("blocks.0.attn.qkv.weight") {
             return Vit::detect(found).map(Backbone::Vit);
         }
+        if has("convnet.0.weight") {
+            return Ok(Backbone::Conv4);
+        }
         if has("layer1.0.conv3.weight") {
             return Ok(Backbone::Resnet50);
         }
         if !has("layer1.0.conv1.weight") {
-            return Err("neither torchvision ResNet names (conv1.weight, layer1.0.conv1.weight) nor timm ViT names (cls_token, blocks.0.attn.qkv.weight)".into());
+            return Err("neither torchvision ResNet names (conv1.weight, layer1.0.conv1.weight), timm ViT names (cls_token, blocks.0.attn.qkv.weight) nor the learning-from-scratch net's (convnet.0.weight)".into());
         }
         // ResNet-18 has two blocks in layer1, ResNet-34 three.
         Ok(if has("layer1.2.conv1.weight") { Backbone::Resnet34 } else { Backbone::Resnet18 })
@@ -256,6 +287,7 @@ impl fmt::Display for Backbone {
             Backbone::Resnet18 => f.write_str("resnet18"),
             Backbone::Resnet34 => f.write_str("resnet34"),
             Backbone::Resnet50 => f.write_str("resnet50"),
+            Backbone::Conv4 => f.write_str("conv4"),
             Backbone::Vit(v) => {
                 write!(f, "vit-{}{VIT_PATCH}", v.size.letter())?;
                 if v.image != 224 {
@@ -274,9 +306,11 @@ impl FromStr for Backbone {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, Self::Err> {
         let unknown = || {
-            format!("unknown backbone {s:?}; expected resnet18, resnet34, resnet50 or vit-s16, vit-b16, vit-l16 (with -256 for a 256-pixel input, -hN for N heads where the width's usual count does not hold: vit-s16-h12)")
+            format!("unknown backbone {s:?}; expected resnet18, resnet34, resnet50, conv4 (learning from scratch) or vit-s16, vit-b16, vit-l16 (with -256 for a 256-pixel input, -hN for N heads where the width's usual count does not hold: vit-s16-h12)")
         };
-        if let Some(b) = Backbone::RESNETS.into_iter().find(|b| b.to_string() == s) {
+        if let Some(b) =
+            Backbone::RESNETS.into_iter().chain([Backbone::Conv4]).find(|b| b.to_string() == s)
+        {
             return Ok(b);
         }
         let mut parts = s.strip_prefix("vit-").ok_or_else(unknown)?.split('-');
@@ -303,6 +337,23 @@ impl FromStr for Backbone {
         }
         Ok(Backbone::Vit(vit))
     }
+}
+
+/// DrQ-v2's names: `convnet` is an `nn.Sequential` of convolutions and ReLUs (so the
+/// convolutions are 0, 2, 4 and 6), `trunk` one of Linear, LayerNorm and Tanh.
+fn conv4_tensors() -> BTreeMap<String, Vec<usize>> {
+    let c = CONV4_CHANNELS;
+    let side = conv4_map_side();
+    let mut out = BTreeMap::new();
+    for (i, c_in) in [3, c, c, c].into_iter().enumerate() {
+        out.insert(format!("convnet.{}.weight", 2 * i), vec![c, c_in, 3, 3]);
+        out.insert(format!("convnet.{}.bias", 2 * i), vec![c]);
+    }
+    out.insert("trunk.0.weight".into(), vec![CONV4_FEATURES, c * side * side]);
+    for name in ["trunk.0.bias", "trunk.1.weight", "trunk.1.bias"] {
+        out.insert(name.into(), vec![CONV4_FEATURES]);
+    }
+    out
 }
 
 impl TryFrom<String> for Backbone {
@@ -340,6 +391,9 @@ mod tests {
         assert_eq!(vit("vit-s16"), 22_050_664 - (384 * 1000 + 1000));
         assert_eq!(vit("vit-b16"), 86_567_656 - (768 * 1000 + 1000));
         assert_eq!(vit("vit-l16"), 304_326_632 - (1024 * 1000 + 1000));
+        // DrQ-v2's encoder (32·3·9 + 32 + 3·(32·32·9 + 32)) and trunk (39200·50 + 50 + 2·50).
+        assert_eq!(conv4_map_side(), 35);
+        assert_eq!(parameter_count(Backbone::Conv4), 28_640 + 1_960_150);
     }
 
     fn detected(b: Backbone) -> Result<Backbone, String> {
@@ -349,7 +403,7 @@ mod tests {
 
     #[test]
     fn detect_tells_every_layout_apart() {
-        for b in Backbone::RESNETS {
+        for b in Backbone::RESNETS.into_iter().chain([Backbone::Conv4]) {
             assert_eq!(detected(b), Ok(b));
         }
         for name in ["vit-s16", "vit-b16", "vit-l16", "vit-l16-256"] {
@@ -368,7 +422,7 @@ mod tests {
 
     #[test]
     fn names_round_trip_and_bad_ones_say_what_is_accepted() {
-        for name in ["resnet18", "resnet50", "vit-b16", "vit-s16-h12", "vit-l16-256"] {
+        for name in ["resnet18", "resnet50", "conv4", "vit-b16", "vit-s16-h12", "vit-l16-256"] {
             let b: Backbone = name.parse().expect(name);
             assert_eq!(b.to_string(), name);
             assert_eq!(serde_json::to_string(&b).expect("json"), format!("\"{name}\""));

@@ -115,13 +115,13 @@ pub fn convert_checkpoint(
                 why: format!("--heads {}: {why}", vit.heads),
             })?
         }
-        resnet if options.heads.is_some() => {
+        other if options.heads.is_some() => {
             return Err(WeightsError::Unsupported {
                 path: input.to_owned(),
-                why: format!("--heads is for Vision Transformers; this is a {resnet}"),
+                why: format!("--heads is for Vision Transformers; this is a {other}"),
             })
         }
-        resnet => resnet,
+        other => other,
     };
     let report = LayoutReport::compare(
         backbone,
@@ -179,9 +179,9 @@ fn family_of(
     let refuse = |why: String| WeightsError::Unsupported { path: input.to_owned(), why };
     if let Some(family) = given {
         if !family.fits(backbone) {
-            let holds = if family.is_vit() { "Vision Transformers" } else { "ResNets" };
             return Err(refuse(format!(
-                "--family {family} releases {holds}, but this file holds a {backbone}"
+                "--family {family} releases {}, but this file holds a {backbone}",
+                family.holds()
             )));
         }
         return Ok(family);
@@ -189,6 +189,7 @@ fn family_of(
     let name = file_name(input).to_lowercase();
     let vit = matches!(backbone, Backbone::Vit(_));
     Ok(match () {
+        _ if backbone == Backbone::Conv4 => Family::Lfs,
         _ if format == SourceFormat::R3m || (!vit && name.contains("r3m")) => Family::R3m,
         _ if !vit && name.contains("mcr") => Family::Mcr,
         _ if !vit => Family::Torchvision,
@@ -209,7 +210,11 @@ fn select_encoder_entries(
     raw: Vec<(String, RawTensor)>,
 ) -> (Vec<(String, RawTensor)>, usize, bool) {
     const R3M_PREFIXES: [&str; 2] = ["module.convnet.", "convnet."];
-    let r3m = raw.iter().any(|(n, _)| R3M_PREFIXES.iter().any(|p| n.starts_with(p)));
+    // R3M's convnet is a ResNet under the prefix; DrQ-v2's `convnet.0.weight` (the
+    // learning-from-scratch net) is not, and keeps its names.
+    let r3m = raw.iter().any(|(n, _)| {
+        R3M_PREFIXES.iter().filter_map(|p| n.strip_prefix(p)).any(|rest| rest.starts_with("conv1."))
+    });
     if r3m {
         let total = raw.len();
         let kept: Vec<_> = raw

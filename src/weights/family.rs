@@ -21,6 +21,8 @@ pub enum Family {
     Mvp,
     /// HRP (SudeepDasari/data4robotics): `IN_hrp.pth` and its siblings.
     Hrp,
+    /// Learning from scratch: the small net (`Backbone::Conv4`) trained with the policy here.
+    Lfs,
 }
 
 /// How a family's authors preprocess a frame before their encoder, each ending in ImageNet's
@@ -36,11 +38,21 @@ pub enum Recipe {
     LowerCentreSquare,
     /// `Resize((side, side))`, bilinear without antialiasing, aspect not kept: HRP.
     Squash,
+    /// [`Recipe::ShortSide256Crop`], then that 224² resized to the side (bilinear, antialiased):
+    /// learning from scratch sees what MCR sees, at its net's 84².
+    ShortSide256CropResized,
 }
 
 impl Family {
-    const ALL: [Family; 6] =
-        [Family::Mcr, Family::R3m, Family::Torchvision, Family::Vc1, Family::Mvp, Family::Hrp];
+    const ALL: [Family; 7] = [
+        Family::Mcr,
+        Family::R3m,
+        Family::Torchvision,
+        Family::Vc1,
+        Family::Mvp,
+        Family::Hrp,
+        Family::Lfs,
+    ];
 
     /// Whether the family releases Vision Transformers (else ResNets).
     pub fn is_vit(self) -> bool {
@@ -53,6 +65,7 @@ impl Family {
             Family::Vc1 => Recipe::ShortSide256BicubicCrop,
             Family::Mvp => Recipe::LowerCentreSquare,
             Family::Hrp => Recipe::Squash,
+            Family::Lfs => Recipe::ShortSide256CropResized,
         }
     }
 
@@ -67,7 +80,20 @@ impl Family {
 
     /// Whether `backbone` is what this family releases.
     pub fn fits(self, backbone: Backbone) -> bool {
-        self.is_vit() == matches!(backbone, Backbone::Vit(_))
+        match backbone {
+            Backbone::Vit(_) => self.is_vit(),
+            Backbone::Conv4 => self == Family::Lfs,
+            _ => !self.is_vit() && self != Family::Lfs,
+        }
+    }
+
+    /// What the family's files hold, for refusals.
+    pub fn holds(self) -> &'static str {
+        match self {
+            Family::Lfs => "the learning-from-scratch net (conv4)",
+            f if f.is_vit() => "Vision Transformers",
+            _ => "ResNets",
+        }
     }
 }
 
@@ -80,6 +106,7 @@ impl fmt::Display for Family {
             Family::Vc1 => "vc1",
             Family::Mvp => "mvp",
             Family::Hrp => "hrp",
+            Family::Lfs => "lfs",
         })
     }
 }
@@ -88,7 +115,7 @@ impl FromStr for Family {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, Self::Err> {
         Family::ALL.into_iter().find(|f| f.to_string() == s).ok_or_else(|| {
-            format!("unknown encoder family {s:?}; expected mcr, r3m, torchvision, vc1, mvp or hrp")
+            format!("unknown encoder family {s:?}; expected mcr, r3m, torchvision, vc1, mvp, hrp or lfs")
         })
     }
 }
@@ -103,6 +130,7 @@ impl fmt::Display for Recipe {
             Recipe::ShortSide256BicubicCrop => "short256-bicubic-crop224-imagenet/1",
             Recipe::LowerCentreSquare => "lower-centre-square-bilinear-imagenet/1",
             Recipe::Squash => "squash-bilinear-imagenet/1",
+            Recipe::ShortSide256CropResized => "short256-crop224-resized-imagenet/1",
         })
     }
 }

@@ -16,7 +16,7 @@ use std::path::{Path, PathBuf};
 
 use sha2::{Digest, Sha256};
 
-pub use backbone::{Backbone, Vit, VitSize, VIT_PATCH};
+pub use backbone::{Backbone, Vit, VitSize, CONV4_FEATURES, VIT_PATCH};
 pub use convert::{convert_checkpoint, ConvertOptions, ConvertReport, SourceFormat};
 pub use family::{Family, Recipe};
 
@@ -121,7 +121,7 @@ pub enum WeightsError {
     #[error("{path}: {why}")]
     Unsupported { path: PathBuf, why: String },
     #[error(
-        "{path} is not a ResNet-18/34/50 or ViT-S/B/L state_dict (keys start with: {sample}): {why}"
+        "{path} is not a ResNet-18/34/50, ViT-S/B/L or learning-from-scratch (conv4) state_dict (keys start with: {sample}): {why}"
     )]
     UnknownLayout { path: PathBuf, sample: String, why: String },
     #[error("{path} does not hold a complete {backbone}: {report}")]
@@ -162,6 +162,7 @@ pub fn read_encoder_file(path: &Path) -> Result<EncoderWeights, WeightsError> {
                 why: format!("a {backbone} without {META_FAMILY} metadata, so how its frames are preprocessed is unknown; convert the release with `mcr convert --family vc1|mvp|hrp`"),
             })
         }
+        None if backbone == Backbone::Conv4 => Family::Lfs,
         None => Family::Mcr,
     };
     if !family.fits(backbone) {
@@ -197,8 +198,19 @@ pub fn write_safetensors(
         })
         .collect::<Result<Vec<_>, _>>()
         .map_err(|e| WeightsError::Write { path: path.to_owned(), why: e.to_string() })?;
-    safetensors::serialize_to_file(views, Some(metadata), path)
-        .map_err(|e| WeightsError::Write { path: path.to_owned(), why: e.to_string() })
+    // Written beside and renamed into place: a reader (another process sharing a feature cache,
+    // a run started while training saves) sees the old file or the whole new one, and a crash
+    // mid-write leaves no truncated file under the real name.
+    let mut part = path.as_os_str().to_owned();
+    part.push(format!(".part-{}", std::process::id()));
+    let part = std::path::PathBuf::from(part);
+    let failed = |why: String| {
+        let _ = std::fs::remove_file(&part);
+        WeightsError::Write { path: path.to_owned(), why }
+    };
+    safetensors::serialize_to_file(views, Some(metadata), &part)
+        .map_err(|e| failed(e.to_string()))?;
+    std::fs::rename(&part, path).map_err(|e| failed(e.to_string()))
 }
 
 /// Read a safetensors file of f32 tensors (a head, say); any other dtype is an error naming it.

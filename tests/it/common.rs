@@ -152,10 +152,21 @@ fn rerun_in_namespace(test_path: &str, flag: &str, setup: &str, marker: &str) {
 
 /// Run `launcher` (the test binary, or a program that execs it as its next argument) on just
 /// `test_path`, with `marker` set; panics if it fails there.
+/// This test run's identity, shared by the harnesses scripts/test.sh starts side by side and by
+/// the children tests re-run themselves in: fixtures made once per run are made by whichever
+/// gets there first and reused by the rest ([`TEST_RUN`] if set, else the harness's pid).
+pub fn run_id() -> String {
+    std::env::var(TEST_RUN).unwrap_or_else(|_| std::process::id().to_string())
+}
+
+/// Set by scripts/test.sh for every harness of one run, and by a harness for its children.
+const TEST_RUN: &str = "MCR_TEST_RUN";
+
 fn rerun_through(mut launcher: Command, test_path: &str, marker: &str) {
     let status = launcher
         .args(["--exact", test_path, "--nocapture", "--test-threads=1"])
         .env(marker, "1")
+        .env(TEST_RUN, run_id())
         .status()
         .expect("the test binary runs again (a namespace needs util-linux's unshare and root or user namespaces)");
     assert!(status.success(), "{test_path} failed when run again on its own (output above)");
@@ -196,7 +207,7 @@ pub fn in_own_process(test_path: &str) -> bool {
 }
 
 /// Set in the child that [`in_own_process`] starts.
-pub const OWN_PROCESS: &str = "MCR_OWN_PROCESS";
+const OWN_PROCESS: &str = "MCR_OWN_PROCESS";
 
 /// DDS tests run in a private network namespace, so their traffic stays on a loopback nobody
 /// else shares. Called first in such a test: outside the namespace it re-runs this one test

@@ -130,17 +130,13 @@ fn dataset_then_pretrain_lowers_every_loss_resumes_and_refuses_bad_data() {
     let tmp = tempfile::tempdir().expect("tmp");
     let data = tmp.path().join("data");
     // 24 episodes: the plan's first eight rounds of the three scenes reach every operator.
-    let out = mcr_ok(&[
-        "dataset",
-        "--episodes",
-        "24",
-        "--play-steps",
-        "30",
-        "--first-seed",
-        "50000",
-        "--out",
-        data.to_str().expect("utf8"),
-    ]);
+    let dataset = |extra: &[&str]| {
+        let mut args = vec!["dataset", "--episodes", "24", "--play-steps", "30"];
+        args.extend_from_slice(&["--first-seed", "50000", "--out", data.to_str().expect("utf8")]);
+        args.extend_from_slice(extra);
+        args.iter().map(|a| a.to_string()).collect::<Vec<_>>()
+    };
+    let out = mcr_ok(&dataset(&[]));
     assert!(out.contains("24 episodes"), "{out}");
     let manifest: serde_json::Value = serde_json::from_str(
         &std::fs::read_to_string(data.join("dataset.json")).expect("dataset.json"),
@@ -167,6 +163,24 @@ fn dataset_then_pretrain_lowers_every_loss_resumes_and_refuses_bad_data() {
         data.to_str().expect("utf8"),
     ]);
     assert!(err.contains("overlaps"), "{err}");
+    // A dataset is never overwritten; --resume records what is missing, the same as before.
+    let err = mcr_err(&dataset(&[]));
+    assert!(
+        err.contains("already holds a dataset of 24 episodes") && err.contains("--resume"),
+        "{err}"
+    );
+    let last = episodes[23]["file"].as_str().expect("file");
+    std::fs::remove_file(data.join(last)).expect("rm the last episode");
+    let part = data.join(format!("{last}.part"));
+    std::fs::write(&part, b"\x89MCAP0\r\ncut off by a kill").expect("a partial recording");
+    let out = mcr_ok(&dataset(&["--resume"]));
+    assert!(out.contains("24 episodes"), "{out}");
+    let resumed: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(data.join("dataset.json")).expect("dataset.json"),
+    )
+    .expect("json");
+    assert_eq!(resumed["episodes"], manifest["episodes"], "a resumed dataset differs");
+    assert!(data.join(last).is_file() && !part.exists());
     // The variations are visual only: a noisy-expert and a play episode replay, open loop, in the
     // plain cell to what was recorded.
     for kind in ["noisy", "play"] {
@@ -187,31 +201,35 @@ fn dataset_then_pretrain_lowers_every_loss_resumes_and_refuses_bad_data() {
             "--out",
             enc.to_str().expect("utf8"),
             "--batch",
-            "8",
+            "4",
             "--lr",
             "3e-4",
             "--checkpoint-every",
-            "10",
+            "6",
             "--steps",
             steps,
         ]
         .map(str::to_owned)
         .to_vec()
     };
-    mcr_ok(&args("20"));
+    // 24 steps of 4 × 5 frames: on one core of a slow CPU (ResNet-18 forward and backward at
+    // 0.6 s a frame) about 6 minutes, and enough for every loss to fall (measured on the
+    // 48-episode data set of runs/pretrain-data: TCL 0.79 → 0.61, dynamics 7.4 → 3.3, action
+    // 1.13 → 0.72, first six steps against the last six).
+    mcr_ok(&args("12"));
     let first = curves(&enc);
-    let mut resumed = args("40");
+    let mut resumed = args("24");
     resumed.push("--resume".into());
     mcr_ok(&resumed);
     let report = curves(&enc);
-    assert_eq!(report["steps_done"], 40);
+    assert_eq!(report["steps_done"], 24);
     for name in ["tcl", "dynamics", "action"] {
         let (before, after) = (series(&first, name), series(&report, name));
-        assert_eq!(after.len(), 40, "{name}");
-        assert_eq!(&after[..20], &before[..], "{name}: resume keeps the curve it continues");
+        assert_eq!(after.len(), 24, "{name}");
+        assert_eq!(&after[..12], &before[..], "{name}: resume keeps the curve it continues");
         let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
-        let (early, late) = (mean(&after[..8]), mean(&after[32..]));
-        println!("{name}: first 8 steps {early:.4}, last 8 {late:.4}");
+        let (early, late) = (mean(&after[..6]), mean(&after[18..]));
+        println!("{name}: first 6 steps {early:.4}, last 6 {late:.4}");
         assert!(late < early, "{name} did not fall: {early} → {late}");
     }
     // The encoder file is what the runtime loads, with its provenance.
@@ -221,13 +239,13 @@ fn dataset_then_pretrain_lowers_every_loss_resumes_and_refuses_bad_data() {
     let bytes = std::fs::read(&enc).expect("read");
     let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).expect("header");
     let meta = meta.metadata().clone().expect("metadata");
-    assert_eq!(meta["mcr.steps"], "40");
+    assert_eq!(meta["mcr.steps"], "24");
     assert_eq!(meta["mcr.objectives"], "dyn,act,tcl");
     assert_eq!(meta["mcr.data_sha256"], report["data_sha256"].as_str().expect("hash"));
 
     // Resume refuses changed settings.
     let mut changed: Vec<String> =
-        args("50").into_iter().map(|a| if a == "3e-4" { "1e-3".into() } else { a }).collect();
+        args("30").into_iter().map(|a| if a == "3e-4" { "1e-3".into() } else { a }).collect();
     changed.push("--resume".into());
     let err = mcr_err(&changed);
     assert!(err.contains("only --steps may change"), "{err}");

@@ -252,15 +252,18 @@ pub(super) fn peer_frame() -> ImageFrame {
 pub(super) const Q: [f64; 6] = [0.1, -1.4, 1.5, -1.6, -1.57, 0.2];
 pub(super) const KNUCKLE: f64 = 0.2;
 
-/// A ResNet-18 policy with a random head, and a launch config whose workspace box is tight
-/// around the start pose, so the policy's motion gets clamped.
+/// A policy of random weights, and a launch config whose workspace box is tight around the start
+/// pose, so the policy's motion gets clamped. Its encoder is the learning-from-scratch net: these
+/// tests are about the node around an encoder, whose timing windows a ResNet-18 on one thread of a
+/// slow CPU (220 ms a frame seen in CI) would miss by itself; every encoder runs behind the same
+/// interface, and the ResNets are checked against PyTorch elsewhere.
 pub(super) fn setup(dir: &Path, domain: u16) -> (std::path::PathBuf, std::path::PathBuf) {
-    let encoder_path = dir.join("r18.safetensors");
-    mcr::policy::encoder::write_generated(Backbone::Resnet18, 11, &encoder_path)
+    let encoder_path = dir.join("lfs.safetensors");
+    mcr::policy::encoder::write_generated(Backbone::Conv4, 11, &encoder_path)
         .expect("save encoder");
     let sha256 = weights::file_sha256(&encoder_path).expect("hash");
     let encoder = Encoder::load(&encoder_path, Compute::cpu()).expect("load encoder");
-    let enc_ref = EncoderRef::new("../r18.safetensors".into(), sha256, &encoder);
+    let enc_ref = EncoderRef::new("../lfs.safetensors".into(), sha256, &encoder);
     let mut norm = Normalization::identity();
     norm.action_std = vec![0.02, 0.02, 0.02, 0.05, 0.05, 0.05, 0.5];
     let manifest = Manifest::new(enc_ref, norm, 10.0);
@@ -410,7 +413,7 @@ fn policy_node_against_an_rclpy_peer() {
     let normal: Vec<&Value> = window(2.0, 5.0).collect();
     println!("commands received: {} in total, {} between 2 s and 5 s", cmds.len(), normal.len());
     // A loaded machine (the suite runs two tests at once, some beside a rendering stand-in) can
-    // take longer than the period for ResNet-18 on one thread: the loop then overruns, and an
+    // take longer than the period for a step: the loop then overruns, and an
     // action whose image went stale meanwhile is held back (a zero, and the log says why).
     // Either way every command is exactly the policy's filtered one or exactly zero.
     assert!(

@@ -131,7 +131,7 @@ fn kill(child: &mut Child, signal: &str) {
 /// GPU host serving the wrong file looks like from the robot PC.
 fn bundle_with_other_encoder(dir: &Path, bundle: &Path) -> (PathBuf, String) {
     let other = dir.join("other-encoder.safetensors");
-    mcr::policy::encoder::write_generated(mcr::weights::Backbone::Resnet18, 99, &other)
+    mcr::policy::encoder::write_generated(mcr::weights::Backbone::Conv4, 99, &other)
         .expect("encoder");
     let sha = mcr::weights::file_sha256(&other).expect("hash");
     let out = head_only(bundle, &dir.join("other-policy"));
@@ -438,6 +438,32 @@ fn episode_set(domain: u16, seeds: std::ops::Range<u64>, logs: &[&Path]) -> Vec<
     verdicts
 }
 
+/// Slowest encoder (median ms a frame, one thread) the closed-loop comparison runs on: on the
+/// 2-core AMD EPYC on a normal day it is about 50 ms and the single process lifts in 4 of 6.
+const CLOSED_LOOP_MAX_MS: f64 = 70.0;
+
+/// Median milliseconds the stand-in's MCR encoder takes for one frame on one libtorch thread.
+fn standin_encoder_ms() -> f64 {
+    tch::set_num_threads(1);
+    let file = repo().join("policies/encoders/standin-mcr-resnet18.safetensors");
+    let encoder = mcr::policy::Encoder::load(
+        &file,
+        mcr::policy::Compute::new(tch::Device::Cpu, mcr::policy::Precision::Fp32),
+    )
+    .expect("the stand-in encoder");
+    let frame = tch::Tensor::zeros([1, 3, 224, 224], (tch::Kind::Float, tch::Device::Cpu));
+    let mut ms: Vec<f64> = (0..7)
+        .map(|_| {
+            let t = Instant::now();
+            drop(encoder.encode(&frame).expect("encodes"));
+            t.elapsed().as_secs_f64() * 1e3
+        })
+        .skip(2)
+        .collect();
+    ms.sort_by(f64::total_cmp);
+    ms[ms.len() / 2]
+}
+
 /// The same lift episodes on the real-time stand-in over real DDS, driven by `mcr run` alone and
 /// by the split deployment (the encoder on the GPU host, its features delayed 2 ± 1 ms on the
 /// way, the robot PC's bundle without the encoder). The goal is the same successes; on
@@ -447,7 +473,8 @@ fn episode_set(domain: u16, seeds: std::ops::Range<u64>, logs: &[&Path]) -> Vec<
 /// acts on wrong features, lifts in none). Why not the same: with no GPU host, `mcr serve`
 /// encodes on the two cores the stand-in renders on, beside the robot PC's node, about 18 ms
 /// slower than `mcr run` alone does, and a marginal start goes the other way on that; the
-/// figures print below (docs/split.md).
+/// figures print below (docs/split.md). On a CPU too slow for a 10 Hz loop at all
+/// ([`CLOSED_LOOP_MAX_MS`]) it prints NOT RUN with the figure and checks nothing.
 #[test]
 fn a_stand_in_episode_set_through_the_split_lifts_on_fresh_features_near_the_single_process() {
     if !in_private_netns(
@@ -456,6 +483,16 @@ fn a_stand_in_episode_set_through_the_split_lifts_on_fresh_features_near_the_sin
         return;
     }
     const DOMAIN: u16 = 51;
+    // A closed loop at 10 Hz needs the encoder well inside the period; on a CPU that cannot,
+    // both deployments hold on stale inputs and lift in almost nothing (1 / 6 alone at 131 ms a
+    // frame, seen on a slow day), which compares nothing. So the machine is timed first.
+    let frame_ms = standin_encoder_ms();
+    if frame_ms > CLOSED_LOOP_MAX_MS {
+        println!(
+            "NOT RUN: the stand-in's ResNet-18 takes {frame_ms:.0} ms a frame on one thread here, over the {CLOSED_LOOP_MAX_MS:.0} ms a 10 Hz closed loop beside the stand-in's rendering needs; the split's faults and features are checked by the other split:: tests"
+        );
+        return;
+    }
     let dir = tempfile::tempdir().expect("tempdir");
     let bundle = lift_policy(dir.path());
     // The shipped robot config on one thread in fp32 (the single process's encoder and the

@@ -15,36 +15,45 @@ use super::common::{mcr_ok, tiny_episode};
 /// Held-out lift successes of 10 the stand-in MCR encoder must reach (see the measured line below).
 const MCR_AT_LEAST: usize = 5;
 
+/// Rollouts of each broken pipeline (shuffled labels, a frozen head). A success of either means
+/// the verdict is broken; each failure runs the whole time limit, on one core of a slow CI
+/// machine about 40 s, so three rather than five.
+const BROKEN_TRIALS: u32 = 3;
+
 /// The embedded default: the encoder `mcr pretrain` made from the stand-in's robot data.
 fn standin_encoder() -> PathBuf {
     super::common::repo().join("policies/encoders/standin-mcr-resnet18.safetensors")
 }
 
-/// Thirty scripted lift demos (full start ranges) and a generated ResNet-18, made once per test run.
+/// Thirty scripted lift demos (full start ranges) and a generated ResNet-18, made once per test run
+/// (`common::run_id`) by whichever harness or child asks first, under a lock, and reused by the
+/// rest; their features are cached by encoder beside the demos, so each encoder's are computed
+/// once a run too.
 pub(super) fn fixtures() -> &'static (PathBuf, PathBuf) {
     static CELL: OnceLock<(PathBuf, PathBuf)> = OnceLock::new();
     CELL.get_or_init(|| {
-        // A test in its own process makes its own, beside the harness's (which it must not delete).
-        let name = if std::env::var_os(super::common::OWN_PROCESS).is_some() {
-            "train-fixtures-own-process"
-        } else {
-            "train-fixtures"
-        };
-        let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join(name);
-        let _ = std::fs::remove_dir_all(&dir);
-        let demos = dir.join("demos");
-        mcr_ok(&[
-            "collect",
-            "--task",
-            "lift",
-            "--episodes",
-            "30",
-            "--out",
-            demos.to_str().expect("utf-8"),
-        ]);
-        let encoder = dir.join("r18.safetensors");
-        mcr::policy::encoder::write_generated(Backbone::Resnet18, 0, &encoder)
-            .expect("save encoder");
+        let tmp = PathBuf::from(env!("CARGO_TARGET_TMPDIR"));
+        let dir = tmp.join("train-fixtures");
+        let (demos, encoder) = (dir.join("demos"), dir.join("r18.safetensors"));
+        let lock = std::fs::File::create(tmp.join("train-fixtures.lock")).expect("lock file");
+        lock.lock().expect("lock the fixtures");
+        let marker = dir.join("made-by-run");
+        let run = super::common::run_id();
+        if std::fs::read_to_string(&marker).ok().as_deref() != Some(run.as_str()) {
+            let _ = std::fs::remove_dir_all(&dir);
+            mcr_ok(&[
+                "collect",
+                "--task",
+                "lift",
+                "--episodes",
+                "30",
+                "--out",
+                demos.to_str().expect("utf-8"),
+            ]);
+            mcr::policy::encoder::write_generated(Backbone::Resnet18, 0, &encoder)
+                .expect("save encoder");
+            std::fs::write(&marker, &run).expect("marker");
+        }
         (demos, encoder)
     })
 }
@@ -197,8 +206,8 @@ fn the_standin_mcr_encoder_lifts_over_full_ranges_where_random_features_and_brok
         )
     };
     let ((trained, shuffled_ok), (random_ok, frozen_ok)) = std::thread::scope(|s| {
-        let a = s.spawn(|| eval_pair(("good", 10), ("shuffled", 5)));
-        let b = s.spawn(|| eval_pair(("random", 10), ("frozen", 5)));
+        let a = s.spawn(|| eval_pair(("good", 10), ("shuffled", BROKEN_TRIALS)));
+        let b = s.spawn(|| eval_pair(("random", 10), ("frozen", BROKEN_TRIALS)));
         (a.join().expect("evaluations"), b.join().expect("evaluations"))
     });
     // The good head's int8 encoder, calibrated on the demos and judged on held-out ones of them,
@@ -206,11 +215,12 @@ fn the_standin_mcr_encoder_lifts_over_full_ranges_where_random_features_and_brok
     // docs/results.md: 30 trials each).
     super::int8::quantize_passes(&out.path().join("good"), &fixtures().0);
     let int8_ok = successes(&out.path().join("good"), 2, "int8");
-    println!("held-out lift trials, full start ranges: stand-in MCR {trained} / 10 (int8 encoder {int8_ok} / 2), random features {random_ok} / 10, shuffled labels {shuffled_ok} / 5, frozen head {frozen_ok} / 5");
+    println!("held-out lift trials, full start ranges: stand-in MCR {trained} / 10 (int8 encoder {int8_ok} / 2), random features {random_ok} / 10, shuffled labels {shuffled_ok} / {BROKEN_TRIALS}, frozen head {frozen_ok} / {BROKEN_TRIALS}");
     // Measured on this machine, in its own process with one libtorch thread (as the suite runs
     // it): stand-in MCR 9 / 10 (held-out R² mean 0.93), random features 1 / 10 (0.64), shuffled
-    // labels 0 / 5 (0.03), frozen head 0 / 5 (−0.84). Other thread counts give other draws
-    // (7 / 10 and 8 / 10 seen), hence the margin.
+    // labels 0 / 5 (0.03), frozen head 0 / 5 (−0.84) (five trials each then); 2026-12-22's
+    // run in the suite: 6 / 10 (0.91), 3 / 10 (0.65), 0 / 5 (0.03), 0 / 5 (−0.84). Other thread
+    // counts and CPUs give other draws (6, 7 and 8 / 10 seen), hence the margin.
     assert!(
         trained >= MCR_AT_LEAST,
         "the stand-in MCR encoder's policy lifted the bag in only {trained} of 10 held-out trials"

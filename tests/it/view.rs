@@ -233,6 +233,10 @@ fn collect_and_eval_draw_every_step_of_each_episode_with_the_object_grad_cam_and
         "--rerun",
         &save,
         "--gradcam",
+        // A random head never lifts, so its trial would run the whole limit (150 steps);
+        // 25 draw every kind of row as well.
+        "--max-steps",
+        "25",
     ]);
     let trial: serde_json::Value = serde_json::from_str(
         std::fs::read_to_string(out.join("trials.jsonl"))
@@ -244,6 +248,7 @@ fn collect_and_eval_draw_every_step_of_each_episode_with_the_object_grad_cam_and
     .expect("json");
     let dump = read_rrd(&dir.path().join("eval.rrd"));
     let steps = trial["steps"].as_u64().expect("steps") as usize;
+    assert_eq!(steps, 25, "--max-steps ends the trial: {trial}");
     assert_eq!(rows(&dump, "/action"), steps, "{trial}");
     let crops = rows(&dump, "/encoder/crop");
     assert!(

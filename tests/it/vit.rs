@@ -1,5 +1,6 @@
-//! The ViT families (VC-1, MVP, HRP) from checkpoints in their releases' own layouts, against
-//! timm's network and each release's own preprocessing (tests/python/vit_fixture.py).
+//! The ViT families (VC-1, MVP, HRP) and the learning-from-scratch net from checkpoints in their
+//! releases' own layouts, against timm's network (DrQ-v2's, for LfS) and each release's own
+//! preprocessing (tests/python/vit_fixture.py).
 
 use std::ffi::OsStr;
 use std::path::Path;
@@ -43,17 +44,19 @@ fn input_difference(reference: &Path, ours: &Path) -> (f64, f64) {
 }
 
 #[test]
-fn each_vit_release_converts_and_matches_timm_through_its_authors_preprocessing() {
+fn each_vit_and_lfs_release_converts_and_matches_its_reference_through_its_preprocessing() {
     let dir = tempfile::tempdir().expect("tempdir");
     let image = fixtures().join("image.png");
     for (release, family, backbone) in [
         ("vc1_vitb", Family::Vc1, "vit-b16"),
         ("mae_pretrain_egosoup_vit_small", Family::Mvp, "vit-s16-h12"),
         ("IN_hrp", Family::Hrp, "vit-b16"),
+        ("lfs_conv4", Family::Lfs, "conv4"),
     ] {
         let input = fixtures().join(format!("{release}.pth"));
         let file = dir.path().join(format!("{release}.safetensors"));
-        // The family comes from the released file's name (and HRP's from its `features` key).
+        // The family comes from the released file's name (HRP's from its `features` key, LfS's
+        // from its layout).
         let said = convert(&input, &file, &[]);
         assert!(said.contains(&format!("{family} {backbone}")), "{release}: {said}");
         let w = weights::read_encoder_file(&file).expect("converted file loads");
@@ -113,6 +116,8 @@ fn what_no_tensor_shows_is_asked_for_and_checked() {
     let resnet = encoder_fixtures().join("state_dict.pth");
     let e = convert_err(&resnet, &dir.path().join("r50.safetensors"), &["--heads", "8"]);
     assert!(e.contains("--heads is for Vision Transformers") && e.contains("resnet50"), "{e}");
+    let e = convert_err(&resnet, &dir.path().join("r50.safetensors"), &["--family", "lfs"]);
+    assert!(e.contains("--family lfs releases the learning-from-scratch net"), "{e}");
 
     // A ViT file without its family is refused at load, not preprocessed by guesswork.
     let mut meta = std::collections::HashMap::new();

@@ -1,6 +1,7 @@
-"""ViT encoder fixtures for mcr's Rust tests: timm's VisionTransformer (seeded random weights,
-nothing downloaded) saved in each release's own layout, with the features and the preprocessed
-input its authors' code computes for one picture.
+"""ViT and learning-from-scratch encoder fixtures for mcr's Rust tests: timm's VisionTransformer
+and DrQ-v2's encoder with its actor's trunk (seeded random weights, nothing downloaded) saved in
+each release's own layout, with the features and the preprocessed input its authors' code
+computes for one picture.
 
 Writes into OUT_DIR, for each release NAME:
   NAME.pth            the checkpoint as its authors publish it:
@@ -8,6 +9,7 @@ Writes into OUT_DIR, for each release NAME:
     mae_pretrain_egosoup_vit_small.pth    {'model': ViT-S with 12 heads (MVP's) + MAE decoder}
     mae_pretrain_egosoup_vit_large_256.pth  {'model': ViT-L at 256 pixels}      (only with --large)
     IN_hrp.pth                            {'features': ViT-B, 'model': another module's weights}
+    lfs_conv4.pth                         DrQ-v2's convnet and trunk, a bare state_dict
   NAME.input.npy      the authors' preprocessing of image.png: [1, 3, S, S], ImageNet-normalised
   NAME.features.npy   timm's features of that input: the class token after the final norm
   image.png           the 640x480 test picture of encoder_fixture.py
@@ -17,6 +19,8 @@ The preprocessing is each release's own code, rewritten with the libraries they 
   MVP (mvp/bc/dataset.py: resize_crop)  float image, lower-centre 448 crop, cv2.resize INTER_LINEAR,
       here torch's interpolate(bilinear, align_corners=False), the same formula for float input
   HRP  Resize((224, 224)) of the [0, 1] tensor, bilinear, antialias=False
+  LfS  MCR's Resize(256), CenterCrop(224), then Resize(84), all PIL bilinear (mcr's own recipe:
+       the paper does not say how its LfS baseline saw frames)
 """
 import argparse
 import math
@@ -26,6 +30,7 @@ import sys
 import numpy as np
 import timm
 import torch
+import torch.nn as nn
 import torch.nn.functional as F
 from torchvision import transforms as T
 
@@ -50,6 +55,37 @@ def vit(name, seed, **kwargs):
                 p.normal_(0.0, 0.05)
         m.cls_token.normal_(0.0, 0.5)
     return m
+
+
+class DrQEncoder(nn.Module):
+    """facebookresearch/drqv2 drqv2.py: Encoder.convnet, then Actor.trunk (feature_dim 50)."""
+
+    def __init__(self):
+        super().__init__()
+        c = 32
+        self.convnet = nn.Sequential(nn.Conv2d(3, c, 3, stride=2), nn.ReLU(),
+                                     nn.Conv2d(c, c, 3, stride=1), nn.ReLU(),
+                                     nn.Conv2d(c, c, 3, stride=1), nn.ReLU(),
+                                     nn.Conv2d(c, c, 3, stride=1), nn.ReLU())
+        self.trunk = nn.Sequential(nn.Linear(c * 35 * 35, 50), nn.LayerNorm(50), nn.Tanh())
+
+    def forward(self, x):
+        return self.trunk(self.convnet(x).flatten(1))
+
+
+def drq(seed):
+    torch.manual_seed(seed)
+    m = DrQEncoder().eval()
+    with torch.no_grad():
+        m.trunk[1].weight.uniform_(0.5, 1.5)
+        m.trunk[1].bias.normal_(0.0, 0.05)
+    return m
+
+
+def lfs_input(image):
+    t = T.Compose([T.Resize(256), T.CenterCrop(224), T.Resize(84), T.ToTensor(),
+                   T.Normalize(MEAN.flatten().tolist(), STD.flatten().tolist())])
+    return t(image).unsqueeze(0)
 
 
 def mae_decoder(width, seed):
@@ -102,6 +138,7 @@ def main():
         ("mae_pretrain_egosoup_vit_small", vit("vit_small_patch16_224", 2, num_heads=12), "model",
          True, mvp_input(image, 224)),
         ("IN_hrp", vit("vit_base_patch16_224", 3), "features", False, hrp_input(image)),
+        ("lfs_conv4", drq(5), None, False, lfs_input(image)),
     ]
     if args.large:
         releases.append(("mae_pretrain_egosoup_vit_large_256",
@@ -111,12 +148,12 @@ def main():
         sd = dict(model.state_dict())
         if decoder:
             sd.update(mae_decoder(model.embed_dim, 7))
-        ckpt = {key: sd, "epoch": 182, "args": argparse.Namespace(model=name)}
+        ckpt = {key: sd, "epoch": 182, "args": argparse.Namespace(model=name)} if key else sd
         if key == "features":
             ckpt["model"] = {"head.weight": torch.randn(7, 768)}
         torch.save(ckpt, os.path.join(args.out_dir, f"{name}.pth"))
         with torch.no_grad():
-            feats = model.forward_features(x)[:, 0]
+            feats = model(x) if key is None else model.forward_features(x)[:, 0]
         np.save(os.path.join(args.out_dir, f"{name}.input.npy"), x.numpy().astype(np.float32))
         np.save(os.path.join(args.out_dir, f"{name}.features.npy"), feats.numpy().astype(np.float32))
         print(name, tuple(x.shape), tuple(feats.shape), file=sys.stderr)
