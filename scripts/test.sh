@@ -63,7 +63,7 @@ longest_log=$(mktemp)
 # down too.
 setsid cargo test --release --locked --test it -- --exact "$LONGEST" >"$longest_log" 2>&1 &
 longest=$!
-trap 'kill -- -"$longest" 2>/dev/null; report' EXIT
+trap 'kill -- -"$longest" 2>/dev/null || true; report' EXIT
 status=0
 cargo test --release --locked -- --test-threads=2 --skip ros:: --skip failsafe:: --skip teleop:: --skip split:: \
     --skip "$LONGEST" || status=$?
