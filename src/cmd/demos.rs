@@ -78,7 +78,8 @@ fn collect_demos(setup: &SimSetup, args: &CollectArgs) -> anyhow::Result<Vec<Pat
     let filter =
         SafetyFilter::new(setup.limits.clone(), setup.workspace.clone(), Horizon::ONE_PERIOD);
     let options = record_options(image);
-    let views = super::EpisodeViews::new(&args.view, setup, episodes, None);
+    let scene = mcr::view::CellLayout::new(&setup.workspace, &setup.camera);
+    let views = super::EpisodeViews::new(&args.view, scene, episodes, None);
     let bar = super::progress_bar(
         u64::from(episodes),
         "collecting {msg} demos {bar:30} {pos}/{len} {elapsed}",
@@ -367,8 +368,11 @@ pub fn dataset(args: &DatasetArgs) -> anyhow::Result<()> {
             success: outcome.success,
         })?);
         let manifest = serde_json::json!({ "first_seed": args.first_seed, "control_rate_hz": CONTROL_RATE_HZ, "episodes": entries });
-        std::fs::write(args.out.join("dataset.json"), serde_json::to_string_pretty(&manifest)?)
-            .with_context(|| format!("writing {}", args.out.join("dataset.json").display()))?;
+        // Beside and renamed into place: a kill mid-write leaves the last whole list to resume.
+        let (list, part) = (args.out.join("dataset.json"), args.out.join("dataset.json.part"));
+        std::fs::write(&part, serde_json::to_string_pretty(&manifest)?)
+            .and_then(|()| std::fs::rename(&part, &list))
+            .with_context(|| format!("writing {}", list.display()))?;
         bar.set_message(format!("{} steps", entry_steps(&entries)));
         bar.inc(1);
     }

@@ -291,6 +291,7 @@ fn robot_eval(args: &EvalArgs) -> anyhow::Result<()> {
     let c = &setup.config;
     let compute = super::compute(&args.compute)?;
     let (policy, features) = super::run::load_policy(&setup, &args.policy, compute)?;
+    let scene = super::layout(&setup.workspace, &setup.camera, &policy);
     let out_dir = args.out.clone().unwrap_or_else(|| args.policy.join("eval"));
     std::fs::create_dir_all(&out_dir).with_context(|| format!("creating {}", out_dir.display()))?;
     let log_path = out_dir.join("trials.jsonl");
@@ -315,7 +316,7 @@ fn robot_eval(args: &EvalArgs) -> anyhow::Result<()> {
     let view = super::open_view(
         &args.view,
         &format!("mcr eval --robot {}", args.task),
-        &mcr::view::CellLayout::new(&setup.workspace, &setup.camera),
+        &scene,
         attention,
     )?;
     let finished =
@@ -373,7 +374,8 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
     let filter =
         SafetyFilter::new(setup.limits.clone(), setup.workspace.clone(), Horizon::ONE_PERIOD);
     let mut policy = policy;
-    let views = super::EpisodeViews::new(&args.view, &setup, args.trials, gradcam(args)?);
+    let scene = super::layout(&setup.workspace, &setup.camera, &policy);
+    let views = super::EpisodeViews::new(&args.view, scene, args.trials, gradcam(args)?);
     let progress = bar("rollouts {bar:30} {pos}/{len} {msg} {elapsed}");
     progress.set_length(u64::from(args.trials));
     let mut successes = 0;

@@ -73,6 +73,20 @@ fn compute(args: &ComputeArgs) -> anyhow::Result<mcr::policy::Compute> {
     })
 }
 
+/// The view's layout of a cell, its crop the one `policy`'s encoder takes (MCR's for a head
+/// that runs on features from elsewhere).
+fn layout(
+    workspace: &mcr::robot::safety::Workspace,
+    camera: &mcr::config::CameraCalibration,
+    policy: &mcr::policy::Policy,
+) -> mcr::view::CellLayout {
+    let scene = mcr::view::CellLayout::new(workspace, camera);
+    match policy.encoder() {
+        Ok(encoder) => scene.seen_through(&encoder.preprocessor()),
+        Err(_) => scene,
+    }
+}
+
 /// The live view `--rerun` asks for, drawing `scene` (and `attention` over the crop); None
 /// without it.
 fn open_view(
@@ -100,19 +114,14 @@ struct EpisodeViews {
 impl EpisodeViews {
     fn new(
         arg: &LiveViewArg,
-        setup: &mcr::config::SimSetup,
+        scene: mcr::view::CellLayout,
         episodes: u32,
         attention: Option<mcr::view::SharedAttention>,
     ) -> EpisodeViews {
         if let Some(target) = &arg.rerun {
             tracing::info!("rerun view: {target:?}, one recording per episode");
         }
-        EpisodeViews {
-            target: arg.rerun.clone(),
-            scene: mcr::view::CellLayout::new(&setup.workspace, &setup.camera),
-            several: episodes > 1,
-            attention,
-        }
+        EpisodeViews { target: arg.rerun.clone(), scene, several: episodes > 1, attention }
     }
 
     /// The view of episode `name`, None without `--rerun`.

@@ -105,6 +105,7 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
     }
     let compute = super::config_compute(&c.control)?;
     let (policy, features) = load_policy(&setup, &args.policy, compute)?;
+    let scene = super::layout(&setup.workspace, &setup.camera, &policy);
     let (link, mut control, out) = build(&setup, policy, setup.domain_id()?, None, features)?;
     tracing::info!(
         "control loop at {} Hz; {:?} commands on {}",
@@ -112,12 +113,7 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
         c.output.interface,
         c.output.topic
     );
-    let view = super::open_view(
-        &args.view,
-        "mcr run",
-        &mcr::view::CellLayout::new(&setup.workspace, &setup.camera),
-        None,
-    )?;
+    let view = super::open_view(&args.view, "mcr run", &scene, None)?;
     let finished =
         mcr::view::run_viewed(&mut control, &link, &out, &mut NoHooks, None, view.as_ref());
     let counters = link.counters.summary();

@@ -230,6 +230,11 @@ impl Preprocessor {
         self.side
     }
 
+    /// The recipe it follows.
+    pub fn recipe(&self) -> Recipe {
+        self.recipe
+    }
+
     /// The preprocessing's identity, carried with features computed on another host: a head may
     /// use features only if they were preprocessed as its training frames were.
     pub fn version(&self) -> String {

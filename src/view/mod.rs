@@ -148,11 +148,32 @@ pub type SharedAttention = Arc<std::sync::Mutex<dyn Attention>>;
 pub struct CellLayout {
     pub workspace: Workspace,
     pub camera: CameraCalibration,
+    /// How the encoder turns a frame into its input (recipe, side): the crop drawn beside each
+    /// frame is what the encoder saw.
+    encoder_input: (crate::weights::Recipe, u32),
 }
 
 impl CellLayout {
+    /// With the ResNets' crop (MCR's), for views with no encoder of their own in them.
     pub fn new(workspace: &Workspace, camera: &CameraCalibration) -> CellLayout {
-        CellLayout { workspace: workspace.clone(), camera: camera.clone() }
+        let resnets = crate::policy::Preprocessor::default();
+        CellLayout {
+            workspace: workspace.clone(),
+            camera: camera.clone(),
+            encoder_input: (resnets.recipe(), resnets.side()),
+        }
+    }
+
+    /// The crop drawn as `pre` makes it: the running encoder's (a ViT's, the
+    /// learning-from-scratch net's 84²).
+    pub fn seen_through(mut self, pre: &crate::policy::Preprocessor) -> CellLayout {
+        self.encoder_input = (pre.recipe(), pre.side());
+        self
+    }
+
+    /// A preprocessor that crops as the encoder does.
+    fn encoder_crop(&self) -> crate::policy::Preprocessor {
+        crate::policy::Preprocessor::new(self.encoder_input.0, self.encoder_input.1)
     }
 }
 
@@ -346,6 +367,29 @@ impl View {
                 .unwrap_or_else(|_| Err(ViewError::Log("the view's thread panicked".into()))),
             None => Ok(()),
         }
+    }
+}
+
+#[cfg(test)]
+mod layout_tests {
+    use super::*;
+
+    #[test]
+    fn the_crop_drawn_is_the_one_the_running_encoder_takes() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("calib");
+        let camera: CameraCalibration =
+            crate::config::read_toml(&dir.join("d435i.toml")).expect("camera");
+        let workspace: Workspace =
+            crate::config::read_toml(&dir.join("workspace.toml")).expect("workspace");
+        let scene = CellLayout::new(&workspace, &camera);
+        assert_eq!(scene.encoder_crop().version(), "short256-crop224-imagenet/1");
+        let lfs = crate::policy::Encoder::generated(
+            crate::weights::Backbone::Conv4,
+            0,
+            crate::policy::Compute::cpu(),
+        );
+        let seen = scene.seen_through(&lfs.preprocessor()).encoder_crop();
+        assert_eq!((seen.side(), seen.version()), (84, lfs.preprocessor().version()));
     }
 }
 

@@ -37,7 +37,7 @@ impl Logger {
             rec,
             scene: scene.clone(),
             last_frame_seq: None,
-            crop: Default::default(),
+            crop: scene.encoder_crop(),
             attention: None,
         };
         logger.draw_scene()?;
