@@ -1,7 +1,8 @@
-//! The learning-from-scratch encoder's network (`Backbone::Conv4`, the paper's LfS column): DrQ-v2's
-//! four-convolution image encoder and its actor's trunk, run over the weights of a checked
-//! encoder file by their DrQ-v2 names. Cheap enough (a few milliseconds a frame on one core) that
-//! it also serves the tests whose subject is the node around an encoder, not the encoder.
+//! The learning-from-scratch encoder's network (`Backbone::Conv4`, the paper's LfS column):
+//! DrQ-v2's four-convolution image encoder and its actor's trunk, run over the weights of a
+//! checked encoder file by their DrQ-v2 names. Cheap enough (a few milliseconds a frame on one
+//! core) that it also serves the tests whose subject is the node around an encoder, not the
+//! encoder.
 
 use std::collections::BTreeMap;
 

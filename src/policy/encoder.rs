@@ -1,8 +1,8 @@
 //! The frozen visual encoder, one interface over its families: a torchvision-layout ResNet (18,
 //! 34 or 50) without its classifier, a timm ViT (`policy::vit`) or the learning-from-scratch net
-//! (`policy::conv4`), in eval mode, run without gradients. Frozen, a ResNet's BatchNorm is a fixed affine map per channel, folded into the
-//! convolution before it at load: one kernel per layer instead of two, in the run precision and
-//! channels-last.
+//! (`policy::conv4`), in eval mode, run without gradients. Frozen, a ResNet's BatchNorm is a
+//! fixed affine map per channel, folded into the convolution before it at load: one kernel per
+//! layer instead of two, in the run precision and channels-last.
 //!
 //! The backbone and the family (whose release, so how frames are preprocessed) come from the
 //! weights file itself; its contents were checked by `weights::read_encoder_file` before any of

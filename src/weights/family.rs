@@ -38,7 +38,7 @@ pub enum Recipe {
     LowerCentreSquare,
     /// `Resize((side, side))`, bilinear without antialiasing, aspect not kept: HRP.
     Squash,
-    /// [`Recipe::ShortSide256Crop`], then that 224² resized to the side (bilinear, antialiased):
+    /// [`Recipe::ShortSide256Crop`], then that 224² resized to the side (PIL's bilinear):
     /// learning from scratch sees what MCR sees, at its net's 84².
     ShortSide256CropResized,
 }
