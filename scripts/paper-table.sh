@@ -10,12 +10,15 @@
 #     ENCODER: an encoder file (mcr pretrain's, or converted MCR weights), random:BACKBONE for a
 #     randomly initialised, frozen one, or pretrain:OBJECTIVES for the stand-in encoder pre-trained
 #     with those objectives like the shipped one (scripts/pretrain-encoder.sh NAME OBJECTIVES:
-#     made when missing, resumed where it stopped), or int8:NAME for the heads of an earlier NAME
+#     made when missing, resumed where it stopped), int8:NAME for the heads of an earlier NAME
 #     on its encoder quantised by mcr quantize (calibrated on the task's demos; no centricity:
-#     Grad-CAM needs the fp32 encoder's gradients).
-#     Without arguments, the paper's ablation and the shipped encoder in int8:
-#     random=random:resnet18 tcl=pretrain:tcl tcl-act=pretrain:tcl,act tcl-dyn=pretrain:tcl,dyn
-#     mcr-remade=pretrain:dyn,act,tcl mcr=<the shipped encoder> mcr-int8=int8:mcr
+#     Grad-CAM needs the fp32 encoder's gradients), or scratch for learning from scratch (mcr
+#     train --from-scratch: DrQ-v2's conv net trained with each task's head; no centricity yet:
+#     mcr's Grad-CAM reads ResNets).
+#     Without arguments, the paper's ablation, learning from scratch and the shipped encoder in
+#     int8: random=random:resnet18 lfs=scratch tcl=pretrain:tcl tcl-act=pretrain:tcl,act
+#     tcl-dyn=pretrain:tcl,dyn mcr-remade=pretrain:dyn,act,tcl mcr=<the shipped encoder>
+#     mcr-int8=int8:mcr
 #     (mcr-remade is MCR pre-trained on this machine's data beside the ablations, so that the
 #     comparison shares one data set; the shipped encoder's data were recorded on another CPU).
 #   MCR_TASKS="lift sweep rearrange"  the tasks (default all three)
@@ -44,7 +47,7 @@ TRIALS=${MCR_TRIALS:-30}
 LR=${MCR_LR:-1e-3}
 THREADS=${MCR_THREADS:-2}
 [ -x "$MCR" ] || { echo "no $MCR; run scripts/setup.sh first" >&2; exit 1; }
-[ $# -gt 0 ] || set -- random=random:resnet18 tcl=pretrain:tcl tcl-act=pretrain:tcl,act tcl-dyn=pretrain:tcl,dyn \
+[ $# -gt 0 ] || set -- random=random:resnet18 lfs=scratch tcl=pretrain:tcl tcl-act=pretrain:tcl,act tcl-dyn=pretrain:tcl,dyn \
   mcr-remade=pretrain:dyn,act,tcl mcr="$ROOT/policies/encoders/standin-mcr-resnet18.safetensors" mcr-int8=int8:mcr
 demos() { case $1 in lift) echo 30 ;; *) echo 40 ;; esac; }
 
@@ -67,6 +70,7 @@ for spec in "$@"; do
   case $encoder in
     random:*) enc=(--random-encoder "${encoder#random:}") ;;
     int8:*) enc=() ;;
+    scratch) enc=(--from-scratch) ;;
     pretrain:*)
       file="$ROOT/runs/pretrain/$name-resnet18.safetensors"
       # The provenance is written last: without it the run has not reached its last step.
@@ -80,7 +84,7 @@ for spec in "$@"; do
   for task in $TASKS; do
     run="$OUT/$name/$task"
     if [ -z "${MCR_FRESH:-}" ] && [ -f "$run/eval/trials.jsonl" ] && [ "$(wc -l < "$run/eval/trials.jsonl")" -eq "$TRIALS" ] \
-      && { [ -f "$run/centricity/centricity.json" ] || [ "${encoder%%:*}" = int8 ]; }; then
+      && { [ -f "$run/centricity/centricity.json" ] || [ "${encoder%%:*}" = int8 ] || [ "$encoder" = scratch ]; }; then
       echo "[table] $name: $task already measured ($run)" >&2
       continue
     fi
@@ -107,7 +111,7 @@ for spec in "$@"; do
     echo "[table] $name: $TRIALS $task rollouts from seeds 0-$((TRIALS - 1))" >&2
     "$MCR" eval --task "$task" --policy "$run/policy" --trials "$TRIALS" --seed 0 --threads "$THREADS" "${precision[@]}" \
       --out "$run/eval" >/dev/null
-    [ "${encoder%%:*}" = int8 ] && continue
+    { [ "${encoder%%:*}" = int8 ] || [ "$encoder" = scratch ]; } && continue
     echo "[table] $name: $task centricity (policy target, masked demos)" >&2
     "$MCR" centricity --policy "$run/policy" --demos "$OUT/masked/$task" --out "$run/centricity" >/dev/null
   done
@@ -118,6 +122,11 @@ for spec in "$@"; do
   case $encoder in
     pretrain:*) f="$ROOT/runs/pretrain/$name-resnet18.safetensors" ;;
     random:*) continue ;;
+    scratch)
+      for task in $TASKS; do
+        echo "[table] $name: $task encoder (trained with its head) sha256 $(sha256sum "$OUT/$name/$task/policy/encoder_lfs.safetensors" | cut -d' ' -f1)" >&2
+      done
+      continue ;;
     int8:*)
       for task in $TASKS; do
         echo "[table] $name: $task int8 encoder sha256 $(sha256sum "$OUT/$name/$task/policy/encoder.int8.pt" | cut -d' ' -f1)" >&2

@@ -405,15 +405,26 @@ pub struct TrainArgs {
     #[arg(long)]
     pub demos: PathBuf,
     /// Encoder file written by `mcr convert` (the MCR weights: policies/encoders/mcr_resnet50.safetensors).
-    #[arg(long, required_unless_present = "random_encoder", conflicts_with = "random_encoder")]
+    #[arg(
+        long,
+        required_unless_present_any = ["random_encoder", "from_scratch"],
+        conflicts_with_all = ["random_encoder", "from_scratch"]
+    )]
     pub encoder: Option<PathBuf>,
     /// Without MCR weights: a randomly initialised (seed 0), frozen encoder of this backbone,
     /// written beside the bundle. A baseline, not the paper's setup.
-    #[arg(long, value_name = "BACKBONE")]
+    #[arg(long, value_name = "BACKBONE", conflicts_with = "from_scratch")]
     pub random_encoder: Option<mcr::weights::Backbone>,
+    /// The paper's learning-from-scratch baseline: no pre-trained encoder; DrQ-v2's small conv
+    /// net (84² input) is trained end to end with the head on the demos, with random-shift
+    /// augmentation, and written into the bundle (encoder_lfs.safetensors).
+    #[arg(long)]
+    pub from_scratch: bool,
     /// Bundle folder to write.
     #[arg(long)]
     pub out: PathBuf,
+    /// Passes over the demos. From scratch an epoch also trains the encoder: on 30 stand-in lift
+    /// demos (1,546 steps) 4 s on two cores, against 0.06 s for the head alone.
     #[arg(long, default_value_t = 300)]
     pub epochs: usize,
     #[arg(long, default_value_t = 256)]

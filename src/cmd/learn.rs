@@ -15,7 +15,7 @@ use mcr::robot::safety::{Horizon, SafetyFilter};
 use mcr::sim::episode::{run_episode, Driver, EpisodeSpec};
 use mcr::sim::Cell;
 use mcr::spaces::{Action, Observation};
-use mcr::train::{self, TrainConfig};
+use mcr::train::{self, Observe, TrainConfig, Trainee};
 
 use crate::cli::{EvalArgs, ImageStorage, QuantizeArgs, TrainArgs};
 
@@ -61,22 +61,36 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
     let encoder_file = match (&args.encoder, args.random_encoder) {
-        (Some(path), _) => path.clone(),
+        _ if args.from_scratch => None,
+        (Some(path), _) => Some(path.clone()),
         (None, Some(backbone)) => {
             let path = args.out.join(format!("encoder_random_{backbone}_seed0.safetensors"));
             if !path.exists() {
                 mcr::policy::encoder::write_generated(backbone, 0, &path)?;
             }
             tracing::warn!("RANDOM ENCODER: a randomly initialised, frozen {backbone}, a baseline only; for pre-trained features use policies/encoders/standin-mcr-resnet18.safetensors or the converted MCR weights");
-            path
+            Some(path)
         }
-        (None, None) => anyhow::bail!("give --encoder <file> or --random-encoder <backbone>"),
+        (None, None) => {
+            anyhow::bail!("give --encoder <file>, --random-encoder <backbone> or --from-scratch")
+        }
     };
-    let encoder = Encoder::load(&encoder_file, compute)?;
-    let sha = mcr::weights::file_sha256(&encoder_file)?;
-    println!("encoder: {} ({})", encoder_file.display(), encoder.backbone());
-    let loading = bar("features {bar:30} {pos}/{len} episodes {elapsed}");
-    let demos = train::load_demos(&args.demos, &encoder, &sha, &loading)?;
+    let frozen = encoder_file.map(|f| Encoder::load(&f, compute).map(|e| (f, e))).transpose()?;
+    let loading = bar("demos {bar:30} {pos}/{len} episodes {elapsed}");
+    let demos = match &frozen {
+        Some((file, encoder)) => {
+            println!("encoder: {} ({})", file.display(), encoder.backbone());
+            let sha = mcr::weights::file_sha256(file)?;
+            train::load_demos(&args.demos, Observe::Features { encoder, sha256: &sha }, &loading)?
+        }
+        None => {
+            println!(
+                "encoder: {} trained from scratch with the head",
+                mcr::weights::Backbone::Conv4
+            );
+            train::load_demos(&args.demos, Observe::Squares(Trainee::scratch_squares()), &loading)?
+        }
+    };
     loading.finish_and_clear();
     let samples: i64 = demos.episodes.iter().map(|e| e.actions.size()[0]).sum();
     let fps = if demos.encode_seconds > 0.0 {
@@ -85,13 +99,27 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
         0.0
     };
     println!(
-        "demos: {} episodes, {samples} steps at {} Hz; features: {} episodes from cache, {} frames encoded ({fps:.1} frames/s){}",
+        "demos: {} episodes, {samples} steps at {} Hz; {}{}",
         demos.episodes.len(),
         demos.control_rate_hz,
-        demos.cached,
-        demos.encoded_frames,
-        if demos.skipped_failures > 0 { format!("; {} failed episodes left out", demos.skipped_failures) } else { String::new() }
+        if frozen.is_some() {
+            format!(
+                "features: {} episodes from cache, {} frames encoded ({fps:.1} frames/s)",
+                demos.cached, demos.encoded_frames
+            )
+        } else {
+            format!("frames: {samples} squares of 84² held as bytes")
+        },
+        if demos.skipped_failures > 0 {
+            format!("; {} failed episodes left out", demos.skipped_failures)
+        } else {
+            String::new()
+        }
     );
+    let trainee = match &frozen {
+        Some((file, encoder)) => Trainee::FrozenEncoder { encoder, file },
+        None => Trainee::FromScratch,
+    };
     let config = TrainConfig {
         epochs: args.epochs,
         batch_size: args.batch,
@@ -100,8 +128,7 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
         seed: args.seed,
     };
     let progress = bar("training {bar:30} epoch {pos}/{len} {msg} {elapsed}");
-    let report =
-        train::train(&demos, &encoder, &encoder_file, &config, &args.out, args.resume, &progress)?;
+    let report = train::train(&demos, &trainee, &config, &args.out, args.resume, &progress)?;
     progress.finish_and_clear();
     let best = report.best_epoch;
     println!(

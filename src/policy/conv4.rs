@@ -44,33 +44,31 @@ impl Conv4Net {
     /// Features of preprocessed images `[N, 3, 84, 84]` (checked by `Encoder::encode`) →
     /// `[N, 50]` f32.
     pub(super) fn forward(&self, images: &Tensor) -> Result<Tensor, PolicyError> {
-        let mut x = images
+        let x = images
             .f_to_device(self.device)
             .and_then(|x| x.f_to_kind(self.precision.kind()))
             .map_err(PolicyError::torch)?;
-        for (i, stride) in [2, 1, 1, 1].into_iter().enumerate() {
-            let (w, b) = (
-                self.w(&format!("convnet.{}.weight", 2 * i)),
-                self.w(&format!("convnet.{}.bias", 2 * i)),
-            );
-            x = x.conv2d(w, Some(b), [stride, stride], [0, 0], [1, 1], 1).relu();
-        }
-        let h = x.flatten(1, -1).linear(self.w("trunk.0.weight"), Some(self.w("trunk.0.bias")));
-        let d = CONV4_FEATURES as i64;
-        let h = h.layer_norm(
-            [d],
-            Some(self.w("trunk.1.weight")),
-            Some(self.w("trunk.1.bias")),
-            LN_EPS,
-            false,
-        );
-        Ok(h.tanh().to_kind(Kind::Float))
+        Ok(forward_by_name(|name| self.w(name), x).to_kind(Kind::Float))
     }
+}
+
+/// DrQ-v2's forward over weights looked up by their DrQ-v2 names: a checked file's (frozen) or
+/// the variables of the net being trained from scratch (`train`), whose gradients flow through.
+pub(crate) fn forward_by_name<'a>(w: impl Fn(&str) -> &'a Tensor, images: Tensor) -> Tensor {
+    let mut x = images;
+    for (i, stride) in [2, 1, 1, 1].into_iter().enumerate() {
+        let (weight, bias) =
+            (w(&format!("convnet.{}.weight", 2 * i)), w(&format!("convnet.{}.bias", 2 * i)));
+        x = x.conv2d(weight, Some(bias), [stride, stride], [0, 0], [1, 1], 1).relu();
+    }
+    let h = x.flatten(1, -1).linear(w("trunk.0.weight"), Some(w("trunk.0.bias")));
+    let d = CONV4_FEATURES as i64;
+    h.layer_norm([d], Some(w("trunk.1.weight")), Some(w("trunk.1.bias")), LN_EPS, false).tanh()
 }
 
 /// Seeded random weights on the CPU: He-normal convolutions and projection (std √(2 / fan-in)),
 /// zero biases, the LayerNorm at identity: what benchmarks and plumbing tests run.
-pub(super) fn generated(seed: i64) -> Result<TensorMap, PolicyError> {
+pub(crate) fn generated(seed: i64) -> Result<TensorMap, PolicyError> {
     tensors::seeded(Backbone::Conv4, seed, |name, dims| {
         let opts = (Kind::Float, Device::Cpu);
         if name.ends_with(".bias") {

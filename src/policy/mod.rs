@@ -5,7 +5,7 @@
 //! filter or the clock: it computes an action and says when it cannot.
 
 pub mod bundle;
-mod conv4;
+pub(crate) mod conv4;
 pub mod encoder;
 pub mod head;
 pub mod int8;

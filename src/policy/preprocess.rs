@@ -411,6 +411,16 @@ fn normalise_row(row: impl Iterator<Item = f32>, y: usize, side: usize, out: &mu
     }
 }
 
+/// [`Preprocessor::run`]'s normalisation on a batch of rgb8 squares `[N, 3, side, side]` (u8, as
+/// [`Preprocessor::crop_rgb`] makes them, channels first), in libtorch: for the encoder trained
+/// from scratch, whose frames are kept as bytes (a quarter of the memory) and normalised per batch.
+pub(crate) fn normalise_rgb8(squares: &tch::Tensor) -> tch::Tensor {
+    let opts = (tch::Kind::Float, squares.device());
+    let mean = tch::Tensor::from_slice(&MEAN).to_device(opts.1).view([1, 3, 1, 1]);
+    let std = tch::Tensor::from_slice(&STD).to_device(opts.1).view([1, 3, 1, 1]);
+    (squares.to_kind(opts.0) / 255.0 - mean) / std
+}
+
 /// PIL's two filters mcr's recipes use, as `libImaging/Resample.c` defines them.
 #[derive(Clone, Copy)]
 enum PilFilter {

@@ -1,6 +1,8 @@
 //! Demos for training: every episode of a folder, checked (readable, same control rate, same
-//! image size, not empty), turned into encoder features once and cached on disk under
-//! `<demos>/.mcr-cache/<encoder hash>/<episode hash>.safetensors`, so a re-run skips them.
+//! image size, not empty), turned into what the learner sees of each step: a frozen encoder's
+//! features, computed once and cached on disk under
+//! `<demos>/.mcr-cache/<encoder hash>/<episode hash>.safetensors` so a re-run skips them, or the
+//! encoder's input squares as bytes, for an encoder trained with the head.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -10,15 +12,18 @@ use sha2::{Digest, Sha256};
 use tch::{Device, Kind, Tensor};
 
 use super::TrainError;
+use crate::policy::preprocess::to_packed_rgb;
 use crate::policy::tensors::{from_tensor, to_tensor};
-use crate::policy::{Encoder, PolicyError, Preprocessor};
-use crate::record::Episode;
+use crate::policy::{Encoder, FrameError, PolicyError, Preprocessor};
+use crate::record::{Episode, Step};
+use crate::spaces::{ACTION_DIM, PROPRIO_DIM};
 use crate::weights::{self, Tensor32, TensorMap};
 
-/// One episode's training tensors: `[N, feature_dim]`, `[N, 16]`, `[N, 7]`.
+/// One episode's training tensors: observations (see [`Observe`]), `[N, 16]`, `[N, 7]`.
 pub struct EpisodeData {
     pub name: String,
-    pub features: Tensor,
+    /// `[N, feature_dim]` f32 features, or `[N, 3, side, side]` u8 squares.
+    pub observations: Tensor,
     pub proprio: Tensor,
     pub actions: Tensor,
 }
@@ -39,16 +44,28 @@ pub struct DemoSet {
 }
 
 const ENCODE_BATCH: usize = 16;
+/// The tensors of a cached episode.
+const CACHED: [&str; 4] = ["features", "proprio", "actions", "image_size"];
+
+/// What each demo step becomes for the learner.
+pub enum Observe<'a> {
+    /// The features of a frozen encoder (whose file has this sha256), cached.
+    Features { encoder: &'a Encoder, sha256: &'a str },
+    /// The square this preprocessing feeds an encoder, rgb8 channels first: for an encoder
+    /// trained with the head. Not cached: decoding and resizing take milliseconds a frame, and
+    /// the cache would be the frames over again.
+    Squares(Preprocessor),
+}
 
 fn hex(bytes: &[u8]) -> String {
     bytes.iter().map(|b| format!("{b:02x}")).collect()
 }
 
-/// Read and encode (or take from the cache) every episode in `dir`.
+/// Read every episode in `dir` and observe each step as `observe` says (features from the cache
+/// where they are there).
 pub fn load_demos(
     dir: &Path,
-    encoder: &Encoder,
-    encoder_sha256: &str,
+    mut observe: Observe,
     progress: &indicatif::ProgressBar,
 ) -> Result<DemoSet, TrainError> {
     let demos_err = |path: &Path, why: String| TrainError::Demos { path: path.to_owned(), why };
@@ -65,9 +82,6 @@ pub fn load_demos(
             "no .mcap episodes in this folder; record some with mcr collect or mcr teleop".into(),
         ));
     }
-    let cache = dir.join(".mcr-cache").join(&encoder_sha256[..16.min(encoder_sha256.len())]);
-    std::fs::create_dir_all(&cache)
-        .map_err(|cause| TrainError::Io { path: cache.clone(), cause })?;
     let mut set = DemoSet {
         dir: dir.to_owned(),
         episodes: Vec::new(),
@@ -80,7 +94,6 @@ pub fn load_demos(
     };
     let mut all = Sha256::new();
     let mut image_size: Option<(PathBuf, [u32; 2])> = None;
-    let mut pre = encoder.preprocessor();
     progress.set_length(files.len() as u64);
     for path in &files {
         let bytes =
@@ -108,27 +121,39 @@ pub fn load_demos(
                 ),
             ));
         }
-        let cache_file = cache.join(format!("{}.safetensors", &file_sha[..16]));
-        let tensors = match weights::read_f32_safetensors(&cache_file) {
-            Ok(t)
-                if ["features", "proprio", "actions", "image_size"]
-                    .iter()
-                    .all(|k| t.contains_key(*k)) =>
-            {
-                set.cached += 1;
-                t
+        let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        let (data, size) = match &mut observe {
+            Observe::Features { encoder, sha256 } => {
+                let cache = dir.join(".mcr-cache").join(&sha256[..16.min(sha256.len())]);
+                std::fs::create_dir_all(&cache)
+                    .map_err(|cause| TrainError::Io { path: cache.clone(), cause })?;
+                let cache_file = cache.join(format!("{}.safetensors", &file_sha[..16]));
+                let tensors = match weights::read_f32_safetensors(&cache_file) {
+                    Ok(t) if CACHED.iter().all(|k| t.contains_key(*k)) => {
+                        set.cached += 1;
+                        t
+                    }
+                    _ => {
+                        let t0 = Instant::now();
+                        let t = encode_episode(&episode, encoder)?;
+                        set.encoded_frames += t["actions"].shape[0];
+                        set.encode_seconds += t0.elapsed().as_secs_f64();
+                        weights::write_safetensors(&cache_file, &t, Default::default())
+                            .map_err(PolicyError::from)?;
+                        t
+                    }
+                };
+                let size = &tensors["image_size"].data;
+                let data = EpisodeData {
+                    name,
+                    observations: to_tensor(&tensors["features"])?,
+                    proprio: to_tensor(&tensors["proprio"])?,
+                    actions: to_tensor(&tensors["actions"])?,
+                };
+                (data, [size[0] as u32, size[1] as u32])
             }
-            _ => {
-                let t0 = Instant::now();
-                let t = encode_episode(&episode, encoder, &mut pre)?;
-                set.encoded_frames += t["actions"].shape[0];
-                set.encode_seconds += t0.elapsed().as_secs_f64();
-                weights::write_safetensors(&cache_file, &t, Default::default())
-                    .map_err(PolicyError::from)?;
-                t
-            }
+            Observe::Squares(pre) => square_episode(&episode, name, pre)?,
         };
-        let size = [tensors["image_size"].data[0] as u32, tensors["image_size"].data[1] as u32];
         match &image_size {
             None => image_size = Some((path.clone(), size)),
             Some((first, s)) if *s != size => {
@@ -139,13 +164,7 @@ pub fn load_demos(
             }
             Some(_) => {}
         }
-        let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-        set.episodes.push(EpisodeData {
-            name,
-            features: to_tensor(&tensors["features"])?,
-            proprio: to_tensor(&tensors["proprio"])?,
-            actions: to_tensor(&tensors["actions"])?,
-        });
+        set.episodes.push(data);
         progress.inc(1);
     }
     if set.episodes.is_empty() {
@@ -155,40 +174,65 @@ pub fn load_demos(
     Ok(set)
 }
 
-fn encode_episode(
-    episode: &Episode,
-    encoder: &Encoder,
-    pre: &mut Preprocessor,
-) -> Result<TensorMap, TrainError> {
+fn encode_episode(episode: &Episode, encoder: &Encoder) -> Result<TensorMap, TrainError> {
     let steps = episode.steps()?;
+    let mut pre = encoder.preprocessor();
     let mut features = Vec::with_capacity(steps.len());
     for chunk in steps.chunks(ENCODE_BATCH) {
         let mut pixels = Vec::new();
         for s in chunk {
-            pixels.extend(pre.run(&s.image).map_err(|e| TrainError::Demos {
-                path: episode.path.clone(),
-                why: format!("image at {} ns: {e}", s.log_ns),
-            })?);
+            pixels.extend(pre.run(&s.image).map_err(|e| frame_err(episode, s.log_ns, e))?);
         }
         features.push(encoder.encode_pixels(&pixels)?.to_device(Device::Cpu).to_kind(Kind::Float));
     }
-    let proprio: Vec<f32> = steps.iter().flat_map(|s| s.proprio.to_vector()).collect();
-    let actions: Vec<f32> = steps.iter().flat_map(|s| s.action.to_vector()).collect();
-    let n = steps.len();
+    let (proprio, actions) = proprio_and_actions(&steps);
     let first = &steps[0].image;
     Ok(BTreeMap::from([
         ("features".to_owned(), from_tensor(&Tensor::cat(&features, 0))?),
-        (
-            "proprio".to_owned(),
-            Tensor32 { shape: vec![n, crate::spaces::PROPRIO_DIM], data: proprio },
-        ),
-        (
-            "actions".to_owned(),
-            Tensor32 { shape: vec![n, crate::spaces::ACTION_DIM], data: actions },
-        ),
+        ("proprio".to_owned(), from_tensor(&proprio)?),
+        ("actions".to_owned(), from_tensor(&actions)?),
         (
             "image_size".to_owned(),
             Tensor32 { shape: vec![2], data: vec![first.width as f32, first.height as f32] },
         ),
     ]))
+}
+
+/// An episode's squares, `[N, 3, side, side]` u8, and its image size.
+fn square_episode(
+    episode: &Episode,
+    name: String,
+    pre: &mut Preprocessor,
+) -> Result<(EpisodeData, [u32; 2]), TrainError> {
+    let steps = episode.steps()?;
+    let side = pre.side() as i64;
+    let mut bytes = Vec::with_capacity(steps.len() * (3 * side * side) as usize);
+    for s in &steps {
+        let rgb = to_packed_rgb(&s.image).map_err(|e| frame_err(episode, s.log_ns, e))?;
+        let square = pre
+            .crop_rgb(s.image.width, s.image.height, &rgb)
+            .map_err(|e| frame_err(episode, s.log_ns, e))?;
+        bytes.extend_from_slice(&square.rgb);
+    }
+    let squares = Tensor::from_slice(&bytes)
+        .view([steps.len() as i64, side, side, 3])
+        .permute([0, 3, 1, 2])
+        .contiguous();
+    let (proprio, actions) = proprio_and_actions(&steps);
+    let size = [steps[0].image.width, steps[0].image.height];
+    Ok((EpisodeData { name, observations: squares, proprio, actions }, size))
+}
+
+fn frame_err(episode: &Episode, log_ns: u64, e: FrameError) -> TrainError {
+    TrainError::Demos { path: episode.path.clone(), why: format!("image at {log_ns} ns: {e}") }
+}
+
+/// `[N, 16]` and `[N, 7]` f32.
+fn proprio_and_actions(steps: &[Step]) -> (Tensor, Tensor) {
+    let rows =
+        |v: Vec<f32>, dim: usize| Tensor::from_slice(&v).view([steps.len() as i64, dim as i64]);
+    (
+        rows(steps.iter().flat_map(|s| s.proprio.to_vector()).collect(), PROPRIO_DIM),
+        rows(steps.iter().flat_map(|s| s.action.to_vector()).collect(), ACTION_DIM),
+    )
 }

@@ -1,10 +1,13 @@
 //! Behaviour cloning of the head on frozen-encoder features, as the paper trains it: demos →
 //! features (computed once, cached on disk by episode and encoder hash) → BatchNorm-MLP head by
 //! Gaussian negative log-likelihood (Adam, lr 1e-4, batch 256) → the best checkpoint on held-out
-//! episodes → a policy bundle and a training report with its loss curves.
+//! episodes → a policy bundle and a training report with its loss curves. Or, for the paper's
+//! learning-from-scratch baseline, the encoder trained with the head on the demos' frames
+//! (`scratch`), by the same loop.
 
 mod data;
 mod plot;
+mod scratch;
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -12,13 +15,16 @@ use std::time::Instant;
 use serde::{Deserialize, Serialize};
 use tch::{nn, nn::OptimizerConfig, Device, Kind, Tensor};
 
-pub use data::{load_demos, DemoSet, EpisodeData};
+pub use data::{load_demos, DemoSet, EpisodeData, Observe};
 pub(crate) use plot::curves as plot_curves;
 pub use plot::PlotError;
 
-use crate::policy::bundle::{EncoderRef, Normalization};
-use crate::policy::{Encoder, Head, Manifest, Policy, PolicyError};
+use crate::policy::bundle::{EncoderRef, Normalization, HIDDEN_DIM};
+use crate::policy::{Encoder, Head, HeadDims, Manifest, Policy, PolicyError, Preprocessor};
 use crate::record::RecordError;
+use crate::spaces::{ACTION_DIM, PROPRIO_DIM};
+use crate::weights::{Backbone, Family};
+use scratch::ScratchEncoder;
 
 #[derive(Debug, thiserror::Error)]
 pub enum TrainError {
@@ -88,7 +94,7 @@ const PROPRIO_STD_FLOOR: f64 = 0.02;
 
 /// Tensors of one split: head inputs are built per batch from these.
 struct Split {
-    features: Tensor,
+    observations: Tensor,
     proprio: Tensor,
     actions: Tensor,
 }
@@ -106,7 +112,7 @@ impl Split {
         let am = Tensor::from_slice(&norm.action_mean).view([1, -1]);
         let sd = Tensor::from_slice(&norm.action_std).view([1, -1]);
         Some(Split {
-            features: cat(|e| &e.features),
+            observations: cat(|e| &e.observations),
             proprio: (cat(|e| &e.proprio) - pm) / ps,
             actions: (cat(|e| &e.actions) - am) / sd,
         })
@@ -115,9 +121,112 @@ impl Split {
     fn len(&self) -> i64 {
         self.actions.size()[0]
     }
+}
 
-    fn input(&self, idx: &Tensor) -> Tensor {
-        Tensor::cat(&[self.features.index_select(0, idx), self.proprio.index_select(0, idx)], 1)
+/// What is trained with the head.
+pub enum Trainee<'a> {
+    /// Nothing: the encoder in `file` stays frozen and the head learns on its cached features
+    /// ([`Observe::Features`]).
+    FrozenEncoder { encoder: &'a Encoder, file: &'a Path },
+    /// The learning-from-scratch net, trained end to end with the head on the squares
+    /// [`Trainee::scratch_squares`] makes ([`Observe::Squares`]), written into the bundle as
+    /// [`SCRATCH_ENCODER_FILE`].
+    FromScratch,
+}
+
+impl Trainee<'_> {
+    /// The preprocessing whose squares [`Trainee::FromScratch`] trains on: the LfS family's.
+    pub fn scratch_squares() -> Preprocessor {
+        Preprocessor::new(Family::Lfs.recipe(), Backbone::Conv4.input_size() as u32)
+    }
+
+    fn feature_dim(&self) -> usize {
+        match self {
+            Trainee::FrozenEncoder { encoder, .. } => encoder.backbone().feature_dim(),
+            Trainee::FromScratch => Backbone::Conv4.feature_dim(),
+        }
+    }
+}
+
+/// The encoder `mcr train --from-scratch` writes into the bundle.
+pub const SCRATCH_ENCODER_FILE: &str = "encoder_lfs.safetensors";
+/// Samples encoded at once outside training (validation, R²), to bound the memory.
+const EVAL_CHUNK: i64 = 256;
+
+/// The head, and the encoder where it is trained too, with their optimisers.
+struct Learner {
+    head: Head,
+    encoder: Option<ScratchEncoder>,
+    optimisers: Vec<nn::Optimizer>,
+}
+
+impl Learner {
+    fn new(head: Head, encoder: Option<ScratchEncoder>, lr: f64) -> Result<Learner, PolicyError> {
+        let adam =
+            |vs: &nn::VarStore| nn::Adam::default().build(vs, lr).map_err(PolicyError::torch);
+        let mut optimisers = vec![adam(head.var_store())?];
+        if let Some(e) = &encoder {
+            optimisers.push(adam(e.var_store())?);
+        }
+        Ok(Learner { head, encoder, optimisers })
+    }
+
+    /// Head inputs of samples `idx` of `split`: features (the frozen encoder's, or the trained
+    /// one's on the squares) ‖ normalised proprioception.
+    fn input(&self, split: &Split, idx: &Tensor, train: bool) -> Tensor {
+        let seen = split.observations.index_select(0, idx);
+        let features = match &self.encoder {
+            None => seen,
+            Some(e) => e.features(&seen, train),
+        };
+        Tensor::cat(&[features, split.proprio.index_select(0, idx)], 1)
+    }
+
+    /// Every sample's head input, without gradients, in chunks.
+    fn inputs(&self, split: &Split) -> Tensor {
+        let chunks: Vec<Tensor> = (0..split.len())
+            .step_by(EVAL_CHUNK as usize)
+            .map(|start| {
+                let idx = Tensor::arange_start(
+                    start,
+                    (start + EVAL_CHUNK).min(split.len()),
+                    (Kind::Int64, Device::Cpu),
+                );
+                tch::no_grad(|| self.input(split, &idx, false))
+            })
+            .collect();
+        Tensor::cat(&chunks, 0)
+    }
+
+    fn step(&mut self, loss: &Tensor) {
+        self.optimisers.iter_mut().for_each(nn::Optimizer::zero_grad);
+        loss.backward();
+        self.optimisers.iter_mut().for_each(nn::Optimizer::step);
+    }
+
+    /// `dir/<tag>_head.safetensors` (and `<tag>_encoder.safetensors`).
+    fn save(&self, dir: &Path, tag: &str, source: &str) -> Result<(), PolicyError> {
+        self.head.save(&dir.join(format!("{tag}_head.safetensors")))?;
+        match &self.encoder {
+            Some(e) => e.save(&dir.join(format!("{tag}_encoder.safetensors")), source),
+            None => Ok(()),
+        }
+    }
+
+    /// What [`Learner::save`] wrote under `tag`, for a head of `dims` (and an encoder trained
+    /// with it where `scratch`), with fresh optimisers.
+    fn load(
+        dir: &Path,
+        tag: &str,
+        dims: HeadDims,
+        scratch: bool,
+        lr: f64,
+    ) -> Result<Learner, PolicyError> {
+        let head = Head::load(&dir.join(format!("{tag}_head.safetensors")), dims, Device::Cpu)?;
+        let encoder = scratch
+            .then(|| ScratchEncoder::load(&dir.join(format!("{tag}_encoder.safetensors"))))
+            .transpose()?;
+        Learner::new(head, encoder, lr)
     }
 }
 
@@ -129,12 +238,11 @@ fn stats(x: &Tensor, floor: f64) -> Result<(Vec<f32>, Vec<f32>), PolicyError> {
     Ok((v(mean)?, v(std)?))
 }
 
-/// Train a head on `demos` (features from `encoder`, whose file is `encoder_file`) and write the
-/// bundle to `out`. With `resume`, continue from `out/checkpoint`.
+/// Train a head on `demos` (and, from scratch, the encoder with it) and write the bundle to
+/// `out`. With `resume`, continue from `out/checkpoint`.
 pub fn train(
     demos: &DemoSet,
-    encoder: &Encoder,
-    encoder_file: &Path,
+    trainee: &Trainee,
     config: &TrainConfig,
     out: &Path,
     resume: bool,
@@ -145,6 +253,7 @@ pub fn train(
         move |cause| TrainError::Io { path, cause }
     };
     std::fs::create_dir_all(out.join(CHECKPOINT_DIR)).map_err(io(out))?;
+    check_observations(demos, trainee)?;
     tch::manual_seed(config.seed);
     // Hold out the last episodes of a seeded shuffle.
     let n = demos.episodes.len();
@@ -172,18 +281,29 @@ pub fn train(
         why: "no training episodes".into(),
     })?;
     let val_set = Split::of(&val_eps, &norm);
+    let gripper = all_train(|e| &e.actions).select(1, (ACTION_DIM - 1) as i64);
+    let binary_gripper = gripper.eq(0.0).logical_or(&gripper.eq(1.0)).all().int64_value(&[]) != 0;
 
-    let sha256 = crate::weights::file_sha256(encoder_file).map_err(PolicyError::from)?;
-    let encoder_ref = EncoderRef::new(relative_to(encoder_file, out), sha256, encoder);
-    let mut manifest = Manifest::new(encoder_ref, norm, demos.control_rate_hz);
-    let gripper = all_train(|e| &e.actions).select(1, (crate::spaces::ACTION_DIM - 1) as i64);
-    manifest.binary_gripper =
-        gripper.eq(0.0).logical_or(&gripper.eq(1.0)).all().int64_value(&[]) != 0;
-    let dims = manifest.head_dims();
+    let dims = HeadDims {
+        feature_dim: trainee.feature_dim(),
+        proprio_dim: PROPRIO_DIM,
+        hidden_dim: HIDDEN_DIM,
+        action_dim: ACTION_DIM,
+    };
+    let scratch = matches!(trainee, Trainee::FromScratch);
+    let source = format!(
+        "mcr train --from-scratch, with the head on demos {} (sha256 {})",
+        demos.dir.display(),
+        &demos.sha256[..16.min(demos.sha256.len())]
+    );
+    let scratch_name = format!("{} trained from scratch", Backbone::Conv4);
     let ckpt = out.join(CHECKPOINT_DIR);
     let mut report = TrainReport {
         config: config.clone(),
-        encoder: encoder_file.display().to_string(),
+        encoder: match trainee {
+            Trainee::FrozenEncoder { file, .. } => file.display().to_string(),
+            Trainee::FromScratch => scratch_name.clone(),
+        },
         train_episodes: train_eps.iter().map(|e| e.name.clone()).collect(),
         val_episodes: val_eps.iter().map(|e| e.name.clone()).collect(),
         train_samples: train_set.len() as usize,
@@ -196,7 +316,7 @@ pub fn train(
         seconds: 0.0,
         demos_sha256: demos.sha256.clone(),
     };
-    let head = if resume {
+    let mut learner = if resume {
         let path = ckpt.join(REPORT_FILE);
         let text = std::fs::read_to_string(&path)
             .map_err(|e| TrainError::Resume { path: path.clone(), why: e.to_string() })?;
@@ -208,19 +328,26 @@ pub fn train(
                 why: "the demos changed since; train afresh without --resume".into(),
             });
         }
+        if (before.encoder == scratch_name) != scratch {
+            return Err(TrainError::Resume {
+                path,
+                why: format!(
+                    "it trained with {}, this run with {}; train afresh without --resume",
+                    before.encoder, report.encoder
+                ),
+            });
+        }
         report.train_nll = before.train_nll;
         report.val_nll = before.val_nll;
         report.best_epoch = before.best_epoch;
         report.steps = before.steps;
         report.seconds = before.seconds;
-        Head::load(&ckpt.join("last_head.safetensors"), dims, Device::Cpu)?
+        // Adam's moments are not saved: a resumed run restarts them (a brief warm-up, no more).
+        Learner::load(&ckpt, "last", dims, scratch, config.learning_rate)?
     } else {
-        Head::new(dims, Device::Cpu)
+        let encoder = scratch.then(|| ScratchEncoder::new(config.seed)).transpose()?;
+        Learner::new(Head::new(dims, Device::Cpu), encoder, config.learning_rate)?
     };
-    // Adam's moments are not saved: a resumed run restarts them (a brief warm-up, no more).
-    let mut opt = nn::Adam::default()
-        .build(head.var_store(), config.learning_rate)
-        .map_err(PolicyError::torch)?;
     let batch = (config.batch_size as i64).min(train_set.len());
     let started = Instant::now();
     let seconds_before = report.seconds;
@@ -234,9 +361,9 @@ pub fn train(
         // A last batch too small for BatchNorm statistics is left for the next epoch's shuffle.
         while start + batch.max(2) <= train_set.len() {
             let idx = perm.narrow(0, start, batch);
-            let loss =
-                head.nll(&train_set.input(&idx), &train_set.actions.index_select(0, &idx), true)?;
-            opt.backward_step(&loss);
+            let input = learner.input(&train_set, &idx, true);
+            let loss = learner.head.nll(&input, &train_set.actions.index_select(0, &idx), true)?;
+            learner.step(&loss);
             sum += loss.double_value(&[]);
             count += 1;
             start += batch;
@@ -244,20 +371,19 @@ pub fn train(
         report.steps += count;
         report.train_nll.push(sum / count.max(1) as f64);
         let val = match &val_set {
-            Some(v) => {
-                let all = Tensor::arange(v.len(), (Kind::Int64, Device::Cpu));
-                tch::no_grad(|| head.nll(&v.input(&all), &v.actions, false))?.double_value(&[])
-            }
+            Some(v) => tch::no_grad(|| learner.head.nll(&learner.inputs(v), &v.actions, false))?
+                .double_value(&[]),
             None => *report.train_nll.last().unwrap_or(&f64::NAN),
         };
         report.val_nll.push(val);
         if epoch == 0 || val <= report.val_nll[report.best_epoch] {
             report.best_epoch = epoch;
-            head.save(&ckpt.join("best_head.safetensors"))?;
+            learner.save(&ckpt, "best", &source)?;
         }
         report.seconds = seconds_before + started.elapsed().as_secs_f64();
-        if epoch % 10 == 9 || epoch + 1 == config.epochs {
-            head.save(&ckpt.join("last_head.safetensors"))?;
+        // An epoch from scratch takes seconds to minutes: each one is kept.
+        if scratch || epoch % 10 == 9 || epoch + 1 == config.epochs {
+            learner.save(&ckpt, "last", &source)?;
             write_json(&ckpt.join(REPORT_FILE), &report)?;
         }
         progress.set_message(format!(
@@ -267,19 +393,55 @@ pub fn train(
         ));
         progress.inc(1);
     }
-    let best = Head::load(&ckpt.join("best_head.safetensors"), dims, Device::Cpu)?;
+    let best = Learner::load(&ckpt, "best", dims, scratch, config.learning_rate)?;
     report.val_action_r2 = val_set.as_ref().map(|v| action_r2(&best, v)).transpose()?;
-    let reloaded = Encoder::load(encoder_file, crate::policy::Compute::cpu())?;
-    Policy::new(manifest, reloaded, best)?.save(out)?;
+    let encoder_file = match trainee {
+        Trainee::FrozenEncoder { file, .. } => file.to_path_buf(),
+        Trainee::FromScratch => {
+            let file = out.join(SCRATCH_ENCODER_FILE);
+            std::fs::copy(ckpt.join("best_encoder.safetensors"), &file).map_err(io(&file))?;
+            file
+        }
+    };
+    let encoder = Encoder::load(&encoder_file, crate::policy::Compute::cpu())?;
+    let sha256 = crate::weights::file_sha256(&encoder_file).map_err(PolicyError::from)?;
+    let encoder_ref = EncoderRef::new(relative_to(&encoder_file, out), sha256, &encoder);
+    let mut manifest = Manifest::new(encoder_ref, norm, demos.control_rate_hz);
+    manifest.binary_gripper = binary_gripper;
+    Policy::new(manifest, encoder, best.head)?.save(out)?;
     write_json(&out.join(REPORT_FILE), &report)?;
     plot::loss_curves(&out.join(PLOT_FILE), &report.train_nll, &report.val_nll)?;
     Ok(report)
 }
 
-/// Per-dimension R² of `head`'s means on `split`.
-fn action_r2(head: &Head, split: &Split) -> Result<Vec<f64>, PolicyError> {
-    let all = Tensor::arange(split.len(), (Kind::Int64, Device::Cpu));
-    let pred = tch::no_grad(|| head.forward_t(&split.input(&all), false))?;
+/// The demos were loaded as the trainee needs them: features of its width, or 84² squares.
+fn check_observations(demos: &DemoSet, trainee: &Trainee) -> Result<(), TrainError> {
+    let Some(first) = demos.episodes.first() else { return Ok(()) };
+    let found = first.observations.size();
+    let side = Backbone::Conv4.input_size() as i64;
+    let (want, how): (Vec<i64>, &str) = match trainee {
+        Trainee::FrozenEncoder { .. } => {
+            (vec![found[0], trainee.feature_dim() as i64], "Observe::Features with this encoder")
+        }
+        Trainee::FromScratch => {
+            (vec![found[0], 3, side, side], "Observe::Squares(Trainee::scratch_squares())")
+        }
+    };
+    if found != want {
+        return Err(TrainError::Demos {
+            path: demos.dir.clone(),
+            why: format!(
+                "{}: observations of shape {found:?}, expected {want:?}; load the demos with {how}",
+                first.name
+            ),
+        });
+    }
+    Ok(())
+}
+
+/// Per-dimension R² of `learner`'s means on `split`.
+fn action_r2(learner: &Learner, split: &Split) -> Result<Vec<f64>, PolicyError> {
+    let pred = tch::no_grad(|| learner.head.forward_t(&learner.inputs(split), false))?;
     let sse = (&pred - &split.actions).square().sum_dim_intlist(0, false, Kind::Float);
     let sst = (&split.actions - split.actions.mean_dim(0, true, Kind::Float))
         .square()
@@ -296,11 +458,11 @@ pub fn time_training_steps(
     batch: usize,
     steps: usize,
 ) -> Result<f64, PolicyError> {
-    let dims = crate::policy::HeadDims {
+    let dims = HeadDims {
         feature_dim,
-        proprio_dim: crate::spaces::PROPRIO_DIM,
-        hidden_dim: crate::policy::bundle::HIDDEN_DIM,
-        action_dim: crate::spaces::ACTION_DIM,
+        proprio_dim: PROPRIO_DIM,
+        hidden_dim: HIDDEN_DIM,
+        action_dim: ACTION_DIM,
     };
     tch::manual_seed(0);
     let head = Head::new(dims, Device::Cpu);

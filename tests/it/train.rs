@@ -7,10 +7,15 @@ use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
 use mcr::policy::{Compute, Encoder};
-use mcr::train::{load_demos, train, DemoSet, TrainConfig, TrainError};
+use mcr::train::{load_demos, train, DemoSet, Observe, TrainConfig, TrainError, Trainee};
 use mcr::weights::Backbone;
 
 use super::common::{mcr_ok, tiny_episode};
+
+/// Epochs of learning from scratch (batch 64: 24 steps an epoch on the lift fixtures), in two
+/// runs, the second resuming the first. Six took 17 s on one thread here and explained 0.79 of
+/// the held-out actions (dx dy dz gripper) against the frozen random net's 0.52.
+const SCRATCH_EPOCHS: usize = 8;
 
 /// Held-out lift successes of 10 the stand-in MCR encoder must reach (see the measured line below).
 const MCR_AT_LEAST: usize = 5;
@@ -66,8 +71,9 @@ fn demos() -> (DemoSet, Encoder, PathBuf) {
 fn demos_with(encoder_file: &Path) -> (DemoSet, Encoder, PathBuf) {
     let encoder = Encoder::load(encoder_file, Compute::cpu()).expect("encoder");
     let sha = mcr::weights::file_sha256(encoder_file).expect("hash");
-    let set = load_demos(&fixtures().0, &encoder, &sha, &indicatif::ProgressBar::hidden())
-        .expect("demos load");
+    let observe = Observe::Features { encoder: &encoder, sha256: &sha };
+    let set =
+        load_demos(&fixtures().0, observe, &indicatif::ProgressBar::hidden()).expect("demos load");
     (set, encoder, encoder_file.to_owned())
 }
 
@@ -129,9 +135,9 @@ fn the_standin_mcr_encoder_lifts_over_full_ranges_where_random_features_and_brok
     // Translation and gripper: the dimensions the lift expert actually varies.
     let moving = |r2: &[f64]| mean(&[r2[0], r2[1], r2[2], r2[6]]);
 
+    let standin = Trainee::FrozenEncoder { encoder: &encoder, file: &encoder_file };
     let good =
-        train(&set, &encoder, &encoder_file, &config(), &out.path().join("good"), false, &bar)
-            .expect("trains");
+        train(&set, &standin, &config(), &out.path().join("good"), false, &bar).expect("trains");
     assert!(
         out.path().join("good/policy.toml").exists()
             && out.path().join("good/loss.png").exists()
@@ -145,16 +151,10 @@ fn the_standin_mcr_encoder_lifts_over_full_ranges_where_random_features_and_brok
 
     // The same recipe on random features (the baseline the paper's table starts from).
     let (random_set, random_encoder, random_file) = demos();
-    let random = train(
-        &random_set,
-        &random_encoder,
-        &random_file,
-        &config(),
-        &out.path().join("random"),
-        false,
-        &bar,
-    )
-    .expect("trains");
+    let random_trainee = Trainee::FrozenEncoder { encoder: &random_encoder, file: &random_file };
+    let random =
+        train(&random_set, &random_trainee, &config(), &out.path().join("random"), false, &bar)
+            .expect("trains");
     // Labels shuffled in time within each episode: features no longer predict actions.
     let (mut shuffled, _, _) = demos_with(&standin_encoder());
     for e in &mut shuffled.episodes {
@@ -163,29 +163,14 @@ fn the_standin_mcr_encoder_lifts_over_full_ranges_where_random_features_and_brok
             .actions
             .index_select(0, &tch::Tensor::randperm(n, (tch::Kind::Int64, tch::Device::Cpu)));
     }
-    let bad_labels = train(
-        &shuffled,
-        &encoder,
-        &encoder_file,
-        &config(),
-        &out.path().join("shuffled"),
-        false,
-        &bar,
-    )
-    .expect("trains");
+    let bad_labels =
+        train(&shuffled, &standin, &config(), &out.path().join("shuffled"), false, &bar)
+            .expect("trains");
     // A head that never moves from its initialisation (learning rate 0): ten epochs, as its
     // weights stay where they are for any number, and their fifty-odd steps settle its BatchNorm statistics.
     let frozen_config = TrainConfig { learning_rate: 0.0, epochs: 10, ..config() };
-    let frozen = train(
-        &set,
-        &encoder,
-        &encoder_file,
-        &frozen_config,
-        &out.path().join("frozen"),
-        false,
-        &bar,
-    )
-    .expect("trains");
+    let frozen = train(&set, &standin, &frozen_config, &out.path().join("frozen"), false, &bar)
+        .expect("trains");
 
     let r2 = |report: &mcr::train::TrainReport| {
         moving(report.val_action_r2.as_deref().expect("validation episodes"))
@@ -247,7 +232,7 @@ fn features_are_cached_by_episode_and_encoder_and_training_resumes() {
     );
     assert_eq!(second.encoded_frames, 0);
     for (a, b) in first.episodes.iter().zip(&second.episodes) {
-        assert!(a.features.equal(&b.features), "{}: cached features differ", a.name);
+        assert!(a.observations.equal(&b.observations), "{}: cached features differ", a.name);
     }
     // Another encoder does not reuse them: on two of the demos (each encoder encodes every frame
     // it is not given from the cache, so two are as telling as thirty and cost a fifteenth).
@@ -258,38 +243,38 @@ fn features_are_cached_by_episode_and_encoder_and_training_resumes() {
         std::fs::copy(fixtures().0.join(&e.name), two.join(&e.name)).expect("copy a demo");
     }
     let encoder_sha = mcr::weights::file_sha256(&encoder_file).expect("hash");
-    let by_first =
-        load_demos(&two, &encoder, &encoder_sha, &indicatif::ProgressBar::hidden()).expect("loads");
+    let observe = Observe::Features { encoder: &encoder, sha256: &encoder_sha };
+    let by_first = load_demos(&two, observe, &indicatif::ProgressBar::hidden()).expect("loads");
     assert_eq!((by_first.episodes.len(), by_first.cached), (2, 0));
     let other_path = other_file.path().join("r18b.safetensors");
     mcr::policy::encoder::write_generated(Backbone::Resnet18, 1, &other_path).expect("save");
     let other = Encoder::load(&other_path, Compute::cpu()).expect("load");
     let sha = mcr::weights::file_sha256(&other_path).expect("hash");
-    let third = load_demos(&two, &other, &sha, &indicatif::ProgressBar::hidden()).expect("loads");
+    let observe = Observe::Features { encoder: &other, sha256: &sha };
+    let third = load_demos(&two, observe, &indicatif::ProgressBar::hidden()).expect("loads");
     assert_eq!(third.cached, 0, "features of another encoder must not come from this one's cache");
 
     // Resume: 4 epochs, then on to 8 from the checkpoint.
     let out = tempfile::tempdir().expect("tempdir");
     let bar = indicatif::ProgressBar::hidden();
     let cfg = |epochs| TrainConfig { epochs, ..TrainConfig::default() };
-    let early =
-        train(&second, &encoder, &encoder_file, &cfg(10), out.path(), false, &bar).expect("trains");
-    let resumed =
-        train(&second, &encoder, &encoder_file, &cfg(20), out.path(), true, &bar).expect("resumes");
+    let frozen = Trainee::FrozenEncoder { encoder: &encoder, file: &encoder_file };
+    let early = train(&second, &frozen, &cfg(10), out.path(), false, &bar).expect("trains");
+    let resumed = train(&second, &frozen, &cfg(20), out.path(), true, &bar).expect("resumes");
     assert_eq!(resumed.train_nll.len(), 20);
     assert_eq!(resumed.train_nll[..10], early.train_nll[..], "a resume keeps the curve so far");
     assert!(resumed.steps > early.steps);
     // A resume over other demos is refused.
     let mut changed = second;
     changed.sha256 = "something else".into();
-    let e = train(&changed, &encoder, &encoder_file, &cfg(30), out.path(), true, &bar)
-        .expect_err("changed demos");
+    let e = train(&changed, &frozen, &cfg(30), out.path(), true, &bar).expect_err("changed demos");
     assert!(e.to_string().contains("demos changed"), "{e}");
 }
 
 fn load_err(dir: &Path) -> TrainError {
     let encoder = Encoder::generated(Backbone::Resnet18, 0, Compute::cpu());
-    match load_demos(dir, &encoder, "0123456789abcdef0123", &indicatif::ProgressBar::hidden()) {
+    let observe = Observe::Features { encoder: &encoder, sha256: "0123456789abcdef0123" };
+    match load_demos(dir, observe, &indicatif::ProgressBar::hidden()) {
         Ok(_) => panic!("{} should be refused", dir.display()),
         Err(e) => e,
     }
@@ -320,4 +305,94 @@ fn bad_demo_sets_are_refused_naming_the_file() {
     std::fs::write(dir.path().join("e.mcap"), b"\x89MCAP0\r\ntruncated").expect("write");
     let e = load_err(dir.path()).to_string();
     assert!(e.contains("e.mcap"), "{e}");
+}
+
+/// Learning from scratch learns: DrQ-v2's conv net trained with the head explains more of the
+/// held-out actions than the same net frozen at its random initialisation with a head trained on
+/// its features; an interrupted run resumes with its encoder; the bundle carries the trained
+/// encoder as a learning-from-scratch file and `mcr eval` runs it.
+#[test]
+fn learning_from_scratch_beats_the_frozen_random_net_and_resumes() {
+    let demos = fixtures().0.to_str().expect("utf-8").to_owned();
+    let out = tempfile::tempdir().expect("tempdir");
+    let path = |name: &str| out.path().join(name).to_str().expect("utf-8").to_owned();
+    let train = |extra: &[&str]| {
+        let mut args =
+            vec!["train", "--demos", &demos, "--lr", "1e-3", "--batch", "64", "--threads", "1"];
+        args.extend_from_slice(extra);
+        mcr_ok(&args)
+    };
+    let report = |name: &str| -> mcr::train::TrainReport {
+        let text = std::fs::read_to_string(out.path().join(name).join("train_report.json"))
+            .expect("train_report.json");
+        serde_json::from_str(&text).expect("a report")
+    };
+    let scratch = path("scratch");
+    train(&["--from-scratch", "--out", &scratch, "--epochs", &(SCRATCH_EPOCHS / 2).to_string()]);
+    let early = report("scratch");
+    let stdout = train(&[
+        "--from-scratch",
+        "--out",
+        &scratch,
+        "--epochs",
+        &SCRATCH_EPOCHS.to_string(),
+        "--resume",
+    ]);
+    let learnt = report("scratch");
+    assert_eq!(learnt.train_nll.len(), SCRATCH_EPOCHS);
+    assert_eq!(
+        learnt.train_nll[..SCRATCH_EPOCHS / 2],
+        early.train_nll[..],
+        "the resume kept the curve"
+    );
+    assert!(stdout.contains("trained from scratch"), "{stdout}");
+    train(&["--random-encoder", "conv4", "--out", &path("random"), "--epochs", "100"]);
+    let random = report("random");
+    assert_eq!(learnt.val_episodes, random.val_episodes, "both hold out the same episodes");
+
+    // Translation and gripper: the dimensions the lift expert actually varies.
+    let r2 = |r: &mcr::train::TrainReport| {
+        let r2 = r.val_action_r2.as_deref().expect("validation episodes");
+        mean(&[r2[0], r2[1], r2[2], r2[6]])
+    };
+    println!(
+        "held-out R² (dx, dy, dz, gripper mean): from scratch {:.3} after {SCRATCH_EPOCHS} epochs in {:.0} s, frozen random conv4 {:.3}",
+        r2(&learnt),
+        learnt.seconds,
+        r2(&random)
+    );
+    assert!(
+        r2(&learnt) > r2(&random) + 0.05,
+        "from scratch {:.3} is no better than the frozen random net's {:.3}",
+        r2(&learnt),
+        r2(&random)
+    );
+
+    let manifest = mcr::policy::Manifest::read(Path::new(&scratch)).expect("manifest");
+    assert_eq!(manifest.encoder.file, Path::new(mcr::train::SCRATCH_ENCODER_FILE));
+    assert_eq!(manifest.encoder.backbone, Backbone::Conv4);
+    let encoder = Encoder::load(&Path::new(&scratch).join(&manifest.encoder.file), Compute::cpu())
+        .expect("the bundle's encoder loads");
+    assert_eq!(encoder.family(), mcr::weights::Family::Lfs);
+    let initial = out.path().join("initial.safetensors");
+    mcr::policy::encoder::write_generated(Backbone::Conv4, 0, &initial).expect("save");
+    let initial = Encoder::load(&initial, Compute::cpu()).expect("loads");
+    assert!(
+        encoder.agreement_with(&initial).expect("compares") < 0.999,
+        "the encoder did not train"
+    );
+    let eval = mcr_ok(&[
+        "eval",
+        "--task",
+        "lift",
+        "--policy",
+        &scratch,
+        "--trials",
+        "1",
+        "--max-steps",
+        "20",
+        "--out",
+        &path("eval"),
+    ]);
+    assert!(eval.contains("| lift | "), "{eval}");
 }
