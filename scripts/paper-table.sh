@@ -13,8 +13,8 @@
 #     made when missing, resumed where it stopped), int8:NAME for the heads of an earlier NAME
 #     on its encoder quantised by mcr quantize (calibrated on the task's demos; no centricity:
 #     Grad-CAM needs the fp32 encoder's gradients), or scratch for learning from scratch (mcr
-#     train --from-scratch: DrQ-v2's conv net trained with each task's head; no centricity yet:
-#     mcr's Grad-CAM reads ResNets).
+#     train --from-scratch: DrQ-v2's conv net trained with each task's head, its centricity that
+#     task's encoder's).
 #     Without arguments, the paper's ablation, learning from scratch and the shipped encoder in
 #     int8: random=random:resnet18 lfs=scratch tcl=pretrain:tcl tcl-act=pretrain:tcl,act
 #     tcl-dyn=pretrain:tcl,dyn mcr-remade=pretrain:dyn,act,tcl mcr=<the shipped encoder>
@@ -84,7 +84,7 @@ for spec in "$@"; do
   for task in $TASKS; do
     run="$OUT/$name/$task"
     if [ -z "${MCR_FRESH:-}" ] && [ -f "$run/eval/trials.jsonl" ] && [ "$(wc -l < "$run/eval/trials.jsonl")" -eq "$TRIALS" ] \
-      && { [ -f "$run/centricity/centricity.json" ] || [ "${encoder%%:*}" = int8 ] || [ "$encoder" = scratch ]; }; then
+      && { [ -f "$run/centricity/centricity.json" ] || [ "${encoder%%:*}" = int8 ]; }; then
       echo "[table] $name: $task already measured ($run)" >&2
       continue
     fi
@@ -111,7 +111,7 @@ for spec in "$@"; do
     echo "[table] $name: $TRIALS $task rollouts from seeds 0-$((TRIALS - 1))" >&2
     "$MCR" eval --task "$task" --policy "$run/policy" --trials "$TRIALS" --seed 0 --threads "$THREADS" "${precision[@]}" \
       --out "$run/eval" >/dev/null
-    { [ "${encoder%%:*}" = int8 ] || [ "$encoder" = scratch ]; } && continue
+    [ "${encoder%%:*}" = int8 ] && continue
     echo "[table] $name: $task centricity (policy target, masked demos)" >&2
     "$MCR" centricity --policy "$run/policy" --demos "$OUT/masked/$task" --out "$run/centricity" >/dev/null
   done

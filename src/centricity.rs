@@ -4,22 +4,28 @@
 //! success across its simulation domains.
 //!
 //! The choices, stated once:
-//! - Grad-CAM of the last convolutional block (`layer4`, 7 × 7), for a stated scalar
+//! - Grad-CAM of the last convolutional block (a ResNet's `layer4`, 7 × 7; the LfS net's fourth
+//!   convolution, 35 × 35 over its 84² shrink of the same crop), for a stated scalar
 //!   ([`CamTarget`]): for a bare encoder the L2 norm of the pooled feature vector ("what makes
 //!   the representation strong"); for a policy the L2 norm of its BC head's normalised action
 //!   mean, given the frame and the robot's proprioception at it ("what makes the policy move").
 //!   Channel weights are the spatial mean of the gradient, the map is the ReLU of the weighted
-//!   sum, upsampled bilinearly (align_corners = false) to 224² and scaled to a maximum of 1.
+//!   sum, upsampled bilinearly (align_corners = false) to the 224² crop and scaled to a maximum
+//!   of 1. (The LfS net's features are its trunk's on the maps, not a pooling of them.)
 //! - Binarised by its top [`TOP_SHARE`] of pixels; the mask is brought into the crop with the
 //!   runtime's own resize-and-crop geometry (nearest pixel).
 
 use tch::{Device, Kind, Tensor};
+
+use std::path::Path;
 
 use crate::policy::bundle::Normalization;
 use crate::policy::preprocess::{crop_source_pixel, CROP};
 use crate::policy::{Head, PolicyError, Preprocessor};
 use crate::pretrain::resnet::TrainableEncoder;
 use crate::spaces::{ImageFrame, Proprio};
+use crate::train::scratch::ScratchEncoder;
+use crate::weights::{Backbone, Family};
 
 /// The share of the crop's pixels the binarised Grad-CAM keeps (its hottest).
 pub const TOP_SHARE: f64 = 0.2;
@@ -35,9 +41,32 @@ pub enum CamTarget {
     PolicyAction { head: Box<Head>, normalization: Normalization },
 }
 
+/// The network Grad-CAM differentiates.
+enum CamNet {
+    Resnet(TrainableEncoder),
+    Conv4(ScratchEncoder),
+}
+
+impl CamNet {
+    /// The last block's maps of a preprocessed image, and the features made from them.
+    fn maps(&self, image: &Tensor) -> Tensor {
+        match self {
+            CamNet::Resnet(e) => e.feature_maps(image, false),
+            CamNet::Conv4(e) => e.maps(image.shallow_clone()),
+        }
+    }
+
+    fn features(&self, maps: &Tensor) -> Tensor {
+        match self {
+            CamNet::Resnet(_) => maps.adaptive_avg_pool2d([1, 1]).flatten(1, -1),
+            CamNet::Conv4(e) => e.trunk(maps.shallow_clone()),
+        }
+    }
+}
+
 /// Grad-CAM of one encoder, for one target.
 pub struct GradCam {
-    encoder: TrainableEncoder,
+    net: CamNet,
     preprocess: Preprocessor,
     target: CamTarget,
 }
@@ -49,7 +78,39 @@ impl GradCam {
     }
 
     pub fn for_target(encoder: TrainableEncoder, target: CamTarget) -> GradCam {
-        GradCam { encoder, preprocess: Preprocessor::default(), target }
+        GradCam { net: CamNet::Resnet(encoder), preprocess: Preprocessor::default(), target }
+    }
+
+    /// Of an encoder file: a ResNet or the learning-from-scratch net (ViTs are not yet).
+    pub fn load(path: &Path, target: CamTarget) -> Result<GradCam, PolicyError> {
+        match crate::weights::read_encoder_file(path)?.backbone {
+            Backbone::Conv4 => Ok(GradCam::conv4(ScratchEncoder::load(path)?, target)),
+            b if b.is_resnet() => Ok(GradCam::for_target(TrainableEncoder::load(path)?, target)),
+            b => Err(not_yet(b)),
+        }
+    }
+
+    /// Of a randomly initialised `backbone` (seeded).
+    pub fn generated(
+        backbone: Backbone,
+        seed: i64,
+        target: CamTarget,
+    ) -> Result<GradCam, PolicyError> {
+        match backbone {
+            Backbone::Conv4 => Ok(GradCam::conv4(ScratchEncoder::new(seed)?, target)),
+            b if b.is_resnet() => {
+                tch::manual_seed(seed);
+                let encoder = TrainableEncoder::new(b, Device::Cpu, Kind::Float);
+                Ok(GradCam::for_target(encoder, target))
+            }
+            b => Err(not_yet(b)),
+        }
+    }
+
+    fn conv4(net: ScratchEncoder, target: CamTarget) -> GradCam {
+        let side = Backbone::Conv4.input_size() as u32;
+        let preprocess = Preprocessor::new(Family::Lfs.recipe(), side);
+        GradCam { net: CamNet::Conv4(net), preprocess, target }
     }
 
     /// The heat map over the crop, `224 × 224` row-major in [0, 1] (all zero where nothing in
@@ -61,21 +122,23 @@ impl GradCam {
         proprio: Option<&Proprio>,
     ) -> Result<Vec<f32>, PolicyError> {
         let input = self.preprocess.run(frame)?;
-        let image = Tensor::from_slice(&input).reshape([1, 3, i64::from(CROP), i64::from(CROP)]);
+        let side = i64::from(self.preprocess.side());
+        let image = Tensor::from_slice(&input).reshape([1, 3, side, side]);
         self.heatmap_of(&image, proprio)
     }
 
-    /// [`GradCam::heatmap`] of a preprocessed `[1, 3, 224, 224]` image.
+    /// [`GradCam::heatmap`] of a preprocessed image `[1, 3, side, side]` (224 for a ResNet, 84
+    /// for the LfS net).
     pub fn heatmap_of(
         &self,
         image: &Tensor,
         proprio: Option<&Proprio>,
     ) -> Result<Vec<f32>, PolicyError> {
-        let maps = tch::no_grad(|| self.encoder.feature_maps(image, false))
+        let maps = tch::no_grad(|| self.net.maps(image))
             .to_kind(Kind::Float)
             .detach()
             .set_requires_grad(true);
-        let features = maps.adaptive_avg_pool2d([1, 1]).flatten(1, -1);
+        let features = self.net.features(&maps);
         let score = match &self.target {
             CamTarget::FeatureNorm => features.square().sum(Kind::Float).sqrt(),
             CamTarget::PolicyAction { head, normalization: n } => {
@@ -118,6 +181,12 @@ impl GradCam {
         }
         Ok(values)
     }
+}
+
+fn not_yet(backbone: Backbone) -> PolicyError {
+    PolicyError::Input(format!(
+        "Grad-CAM runs on the ResNets and the learning-from-scratch net so far, not on a {backbone}"
+    ))
 }
 
 /// Grad-CAM drawn over the crop in a live view (`--gradcam`), on the view's own thread: of the

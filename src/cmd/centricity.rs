@@ -6,7 +6,6 @@ use anyhow::{bail, Context};
 
 use mcr::centricity::{binarise, crop_mask, jaccard, overlay, CamTarget, GradCam, TOP_SHARE};
 use mcr::policy::preprocess::CROP;
-use mcr::pretrain::TrainableEncoder;
 use mcr::record::Episode;
 
 use crate::cli::CentricityArgs;
@@ -36,9 +35,9 @@ fn bundle_encoder(bundle: &Path) -> anyhow::Result<PathBuf> {
 /// Grad-CAM of a policy bundle's encoder, for a live view (`--gradcam`).
 pub fn bundle_attention(bundle: &Path) -> anyhow::Result<mcr::view::SharedAttention> {
     let path = bundle_encoder(bundle)?;
-    let encoder = TrainableEncoder::load(&path)
+    let cam = GradCam::load(&path, CamTarget::FeatureNorm)
         .with_context(|| format!("loading {} for Grad-CAM", path.display()))?;
-    Ok(std::sync::Arc::new(std::sync::Mutex::new(GradCam::new(encoder))))
+    Ok(std::sync::Arc::new(std::sync::Mutex::new(cam)))
 }
 
 /// A policy bundle's head and statistics: Grad-CAM of its action.
@@ -56,28 +55,21 @@ pub fn run(args: &CentricityArgs) -> anyhow::Result<()> {
         (None, Some(bundle)) => (Some(bundle_encoder(bundle)?), bundle_target(bundle)?),
         (None, None) => (None, CamTarget::FeatureNorm),
     };
-    let (encoder, name) = match file {
-        Some(path) => (TrainableEncoder::load(&path)?, path.display().to_string()),
-        None if !args.backbone.is_resnet() => {
-            anyhow::bail!("--backbone {}: Grad-CAM runs on ResNets so far", args.backbone)
-        }
-        None => {
-            tch::manual_seed(args.seed);
-            (
-                TrainableEncoder::new(args.backbone, tch::Device::Cpu, tch::Kind::Float),
-                format!("random {} (seed {})", args.backbone, args.seed),
-            )
-        }
-    };
     let target_name = match cam_target {
         CamTarget::FeatureNorm => "the feature norm",
         CamTarget::PolicyAction { .. } => "the policy's action",
+    };
+    let (mut cam, name) = match file {
+        Some(path) => (GradCam::load(&path, cam_target)?, path.display().to_string()),
+        None => (
+            GradCam::generated(args.backbone, args.seed, cam_target)?,
+            format!("random {} (seed {})", args.backbone, args.seed),
+        ),
     };
     let label = match &args.policy {
         Some(bundle) => format!("policy {} (encoder {name})", bundle.display()),
         None => format!("encoder {name}"),
     };
-    let mut cam = GradCam::for_target(encoder, cam_target);
     if let Some(out) = &args.out {
         std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     }

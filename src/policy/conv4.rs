@@ -52,16 +52,26 @@ impl Conv4Net {
     }
 }
 
-/// DrQ-v2's forward over weights looked up by their DrQ-v2 names: a checked file's (frozen) or
-/// the variables of the net being trained from scratch (`train`), whose gradients flow through.
-pub(crate) fn forward_by_name<'a>(w: impl Fn(&str) -> &'a Tensor, images: Tensor) -> Tensor {
+/// DrQ-v2's forward over weights looked up by their DrQ-v2 names. The halves serve the net being
+/// trained from scratch (`train`) and Grad-CAM (`centricity`) too, over their own variables.
+fn forward_by_name<'a>(w: impl Fn(&str) -> &'a Tensor + Copy, images: Tensor) -> Tensor {
+    trunk_by_name(w, maps_by_name(w, images))
+}
+
+/// The last convolution's maps `[N, 32, 35, 35]` (after its ReLU): where Grad-CAM looks.
+pub(crate) fn maps_by_name<'a>(w: impl Fn(&str) -> &'a Tensor, images: Tensor) -> Tensor {
     let mut x = images;
     for (i, stride) in [2, 1, 1, 1].into_iter().enumerate() {
         let (weight, bias) =
             (w(&format!("convnet.{}.weight", 2 * i)), w(&format!("convnet.{}.bias", 2 * i)));
         x = x.conv2d(weight, Some(bias), [stride, stride], [0, 0], [1, 1], 1).relu();
     }
-    let h = x.flatten(1, -1).linear(w("trunk.0.weight"), Some(w("trunk.0.bias")));
+    x
+}
+
+/// Features `[N, 50]` of [`maps_by_name`]'s maps: the trunk's projection, LayerNorm and tanh.
+pub(crate) fn trunk_by_name<'a>(w: impl Fn(&str) -> &'a Tensor, maps: Tensor) -> Tensor {
+    let h = maps.flatten(1, -1).linear(w("trunk.0.weight"), Some(w("trunk.0.bias")));
     let d = CONV4_FEATURES as i64;
     h.layer_norm([d], Some(w("trunk.1.weight")), Some(w("trunk.1.bias")), LN_EPS, false).tanh()
 }

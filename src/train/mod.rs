@@ -7,7 +7,7 @@
 
 mod data;
 mod plot;
-mod scratch;
+pub(crate) mod scratch;
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;

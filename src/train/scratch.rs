@@ -9,7 +9,7 @@ use std::path::Path;
 use tch::nn::VarStore;
 use tch::{Device, Kind, Tensor};
 
-use crate::policy::conv4::{forward_by_name, generated};
+use crate::policy::conv4::{generated, maps_by_name, trunk_by_name};
 use crate::policy::preprocess::normalise_rgb8;
 use crate::policy::tensors::{from_tensor, load_into};
 use crate::policy::PolicyError;
@@ -20,7 +20,7 @@ use crate::weights::{self, Backbone, Family, TensorMap};
 const SHIFT_PAD: i64 = 4;
 
 /// The net being trained: its variables by DrQ-v2 name, on the CPU in fp32.
-pub(super) struct ScratchEncoder {
+pub(crate) struct ScratchEncoder {
     vs: VarStore,
     vars: BTreeMap<String, Tensor>,
 }
@@ -29,12 +29,12 @@ impl ScratchEncoder {
     /// Initialised as `mcr::policy::encoder::write_generated(Conv4, seed, …)` would write it:
     /// He-normal convolutions and projection, zero biases, the LayerNorm at identity. (DrQ-v2
     /// initialises orthogonally; He's scale keeps the ReLU stack's activations at the same size.)
-    pub(super) fn new(seed: i64) -> Result<ScratchEncoder, PolicyError> {
+    pub(crate) fn new(seed: i64) -> Result<ScratchEncoder, PolicyError> {
         ScratchEncoder::from_tensors(&generated(seed)?, Path::new("<initialisation>"))
     }
 
     /// A checkpoint written by [`ScratchEncoder::save`].
-    pub(super) fn load(path: &Path) -> Result<ScratchEncoder, PolicyError> {
+    pub(crate) fn load(path: &Path) -> Result<ScratchEncoder, PolicyError> {
         let file = weights::read_encoder_file(path)?;
         if file.backbone != Backbone::Conv4 {
             return Err(PolicyError::Mismatch {
@@ -72,14 +72,24 @@ impl ScratchEncoder {
     pub(super) fn features(&self, squares: &Tensor, train: bool) -> Tensor {
         let x = normalise_rgb8(squares);
         let x = if train { random_shift(&x, SHIFT_PAD) } else { x };
-        forward_by_name(
-            |name| {
-                self.vars.get(name).unwrap_or_else(|| {
-                    panic!("{} has no variable {name}: declared above", Backbone::Conv4)
-                })
-            },
-            x,
-        )
+        self.trunk(self.maps(x))
+    }
+
+    /// The last convolution's maps of normalised images (as [`crate::policy::Preprocessor`]
+    /// makes them).
+    pub(crate) fn maps(&self, images: Tensor) -> Tensor {
+        maps_by_name(|name| self.var(name), images)
+    }
+
+    /// Features of [`ScratchEncoder::maps`]'s maps.
+    pub(crate) fn trunk(&self, maps: Tensor) -> Tensor {
+        trunk_by_name(|name| self.var(name), maps)
+    }
+
+    fn var(&self, name: &str) -> &Tensor {
+        self.vars
+            .get(name)
+            .unwrap_or_else(|| panic!("{} has no variable {name}: declared above", Backbone::Conv4))
     }
 
     /// The net as an encoder file (family lfs, its preprocessing recorded), written beside and

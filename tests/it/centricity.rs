@@ -3,7 +3,7 @@
 
 use std::path::{Path, PathBuf};
 
-use mcr::centricity::{binarise, crop_mask, jaccard, GradCam};
+use mcr::centricity::{binarise, crop_mask, jaccard, CamTarget, GradCam};
 use mcr::config::{read_toml, CameraCalibration, Home};
 use mcr::pretrain::TrainableEncoder;
 use mcr::sim::{Cell, Start, TaskKind};
@@ -59,40 +59,56 @@ fn masks_cover_the_gripper_and_the_task_object_and_nothing_else() {
     }
 }
 
+/// Grad-CAM of the feature norm against pytorch-grad-cam's recipe in PyTorch, on the stand-in's
+/// MCR ResNet-18 and on the learning-from-scratch net (seeded weights: its maps come from its
+/// fourth convolution and its features from its trunk), each on its own preprocessing.
 #[test]
-fn grad_cam_matches_pytorch_on_the_mcr_encoder() {
+fn grad_cam_matches_pytorch_on_the_mcr_encoder_and_the_lfs_net() {
     let dir = tempfile::tempdir().expect("tempdir");
     let frame = cell(TaskKind::Lift, 2).render().expect("renders");
-    let x = input(&frame);
-    let input_npy = dir.path().join("input.npy");
-    mcr::npy::write_f32(
-        &input_npy,
-        &[1, 3, 224, 224],
-        &Vec::<f32>::try_from(&x.flatten(0, -1)).expect("f32"),
-    )
-    .expect("writes");
-    let theirs_npy = dir.path().join("cam.npy");
-    let encoder = repo().join(MCR_ENCODER);
-    run_python(
-        "gradcam_reference.py",
-        &[encoder.as_os_str(), "resnet18".as_ref(), input_npy.as_os_str(), theirs_npy.as_os_str()],
-    );
-    let theirs = read_npy_f32(&theirs_npy);
-    let ours = GradCam::new(TrainableEncoder::load(&encoder).expect("loads"))
-        .heatmap_of(&x, None)
-        .expect("grad-cam");
-    assert_eq!(ours.len(), theirs.len());
-    let worst = ours.iter().zip(&theirs).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
-    println!("Grad-CAM vs PyTorch: max |difference| {worst:.2e} (maps scaled to a maximum of 1)");
-    assert!(worst < 1e-4, "Grad-CAM differs from PyTorch's by {worst}");
-    assert!(theirs.iter().any(|v| *v > 0.5), "a degenerate reference map");
+    let lfs = dir.path().join("lfs.safetensors");
+    mcr::policy::encoder::write_generated(mcr::weights::Backbone::Conv4, 7, &lfs).expect("saves");
+    for (encoder, backbone) in [(repo().join(MCR_ENCODER), "resnet18"), (lfs, "conv4")] {
+        let loaded =
+            mcr::policy::Encoder::load(&encoder, mcr::policy::Compute::cpu()).expect("loads");
+        let mut pre = loaded.preprocessor();
+        let side = i64::from(pre.side());
+        let x =
+            Tensor::from_slice(&pre.run(&frame).expect("preprocesses")).reshape([1, 3, side, side]);
+        let input_npy = dir.path().join(format!("{backbone}.input.npy"));
+        let flat = Vec::<f32>::try_from(&x.flatten(0, -1)).expect("f32");
+        mcr::npy::write_f32(&input_npy, &[1, 3, side as usize, side as usize], &flat)
+            .expect("writes");
+        let theirs_npy = dir.path().join(format!("{backbone}.cam.npy"));
+        run_python(
+            "gradcam_reference.py",
+            &[
+                encoder.as_os_str(),
+                backbone.as_ref(),
+                input_npy.as_os_str(),
+                theirs_npy.as_os_str(),
+            ],
+        );
+        let theirs = read_npy_f32(&theirs_npy);
+        let mut cam = GradCam::load(&encoder, CamTarget::FeatureNorm).expect("loads");
+        let ours = cam.heatmap_of(&x, None).expect("grad-cam");
+        assert_eq!(ours.len(), theirs.len());
+        let worst = ours.iter().zip(&theirs).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+        println!("{backbone}: Grad-CAM vs PyTorch: max |difference| {worst:.2e} (maps scaled to a maximum of 1)");
+        assert!(worst < 1e-4, "{backbone}: Grad-CAM differs from PyTorch's by {worst}");
+        assert!(theirs.iter().any(|v| *v > 0.5), "{backbone}: a degenerate reference map");
+        assert_eq!(
+            cam.heatmap(&frame, None).expect("from the frame"),
+            ours,
+            "{backbone}: heatmap() preprocesses as the encoder does"
+        );
+    }
 }
 
 /// The policy target: Grad-CAM of a BC head's action (BatchNorm in eval mode, on the pooled
 /// features and the normalised proprioception) equals PyTorch's, and is not the feature norm's.
 #[test]
 fn grad_cam_of_a_policy_action_matches_pytorch() {
-    use mcr::centricity::CamTarget;
     use mcr::policy::{bundle::Normalization, Head, HeadDims};
     let dir = tempfile::tempdir().expect("tempdir");
     let mut c = cell(TaskKind::Lift, 2);

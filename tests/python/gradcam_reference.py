@@ -1,13 +1,15 @@
 """Grad-CAM reference for mcr's centricity, computed the way pytorch-grad-cam computes it:
 forward and backward hooks on torchvision's ResNet `layer4`, channel weights = the spatial mean
 of the gradient, map = ReLU of the weighted sum, bilinear upsampling to the input size
-(align_corners=False), scaled to a maximum of 1. The target is the L2 norm of the pooled
-features (the fc is an Identity), mcr's stated scalar for a bare encoder; with --head, the L2
+(align_corners=False), scaled to a maximum of 1. BACKBONE conv4 is the learning-from-scratch
+net (DrQ-v2's module, tests/python/vit_fixture.py): hooks on its convnet's output, features its
+trunk's, the map upsampled to the 224² crop its 84² input was shrunk from. The target is the
+L2 norm of the pooled features (the fc is an Identity), mcr's stated scalar for a bare encoder; with --head, the L2
 norm of a BC head's output (BatchNorm1d in eval mode → Linear → ReLU → Linear → ReLU → Linear,
 mcr's names) on [features ‖ PROPRIO], mcr's scalar for a policy.
 
 Usage: gradcam_reference.py ENCODER.safetensors BACKBONE INPUT.npy OUT.npy [--head HEAD.safetensors PROPRIO.npy]
-  INPUT.npy is a preprocessed [1, 3, 224, 224] float32 batch; PROPRIO.npy the normalised
+  INPUT.npy is a preprocessed [1, 3, 224, 224] float32 batch ([1, 3, 84, 84] for conv4); PROPRIO.npy the normalised
   [1, 16] proprioception; OUT.npy gets the [224, 224] map.
 """
 import sys
@@ -39,16 +41,20 @@ class Head(torch.nn.Module):
 
 
 def main(encoder, backbone, input_path, out_path, head_path=None, proprio_path=None):
-    model = getattr(torchvision.models, backbone)(weights=None)
-    model.fc = torch.nn.Identity()
     state = load_file(encoder)
+    if backbone == "conv4":
+        from vit_fixture import DrQEncoder
+        model, last = DrQEncoder(), lambda m: m.convnet
+    else:
+        model, last = getattr(torchvision.models, backbone)(weights=None), lambda m: m.layer4
+        model.fc = torch.nn.Identity()
     model.load_state_dict(state, strict=False)
     missing = set(model.state_dict()) - set(state) - {k for k in model.state_dict() if k.endswith("num_batches_tracked")}
     assert not missing, f"the encoder file lacks {sorted(missing)[:5]}"
     model.eval()
     saved = {}
-    model.layer4.register_forward_hook(lambda m, i, o: saved.update(act=o))
-    model.layer4.register_full_backward_hook(lambda m, gi, go: saved.update(grad=go[0]))
+    last(model).register_forward_hook(lambda m, i, o: saved.update(act=o))
+    last(model).register_full_backward_hook(lambda m, gi, go: saved.update(grad=go[0]))
     x = torch.from_numpy(np.load(input_path)).float()
     features = model(x)
     if head_path is None:
@@ -61,7 +67,7 @@ def main(encoder, backbone, input_path, out_path, head_path=None, proprio_path=N
     act, grad = saved["act"].detach(), saved["grad"].detach()
     weights = grad.mean(dim=(2, 3), keepdim=True)
     cam = F.relu((weights * act).sum(dim=1, keepdim=True))
-    cam = F.interpolate(cam, size=x.shape[-2:], mode="bilinear", align_corners=False)
+    cam = F.interpolate(cam, size=(224, 224), mode="bilinear", align_corners=False)
     peak = cam.max()
     if peak > 0:
         cam = cam / peak
