@@ -18,9 +18,9 @@ use crate::weights::Backbone;
 
 /// The int8 file's name in a bundle.
 pub const INT8_FILE: &str = "encoder.int8.pt";
-/// The most residual blocks at the trunk's end that may stay fp32 when all-int8 is refused
-/// (two: ResNet-18's whole last stage).
-const MAX_FP32_TAIL: usize = 2;
+/// The most blocks that may stay fp32 when all-int8 is refused (two: ResNet-18's whole last
+/// stage, or a ViT's first two transformer blocks).
+const MAX_FP32_BLOCKS: usize = 2;
 
 #[derive(Debug, thiserror::Error)]
 pub enum QuantizeError {
@@ -35,7 +35,7 @@ pub enum QuantizeError {
     #[error(
         "the int8 encoder is refused: {}. It was calibrated on {calibration_frames} frames (sha256 {calibration_sha256}); \
          calibrate on more varied recordings (more episodes, the task's whole range), or run fp32",
-        refused.iter().enumerate().map(|(tail, p)| format!("with {tail} fp32 block(s) at the end, held out, {p}")).collect::<Vec<_>>().join("; ")
+        refused.iter().enumerate().map(|(kept, p)| format!("with {kept} block(s) kept fp32, held out, {p}")).collect::<Vec<_>>().join("; ")
     )]
     Guard { refused: Vec<Parity>, calibration_frames: usize, calibration_sha256: String },
 }
@@ -88,8 +88,9 @@ fn draw(files: &[PathBuf], count: usize, pre: &mut Preprocessor) -> Result<Frame
             "the recordings {files:?} hold no steps to draw frames from"
         )));
     }
+    let side = i64::from(pre.side());
     let (mut pixels, mut proprio) = (
-        Vec::with_capacity(wanted.len() * 3 * 224 * 224),
+        Vec::with_capacity(wanted.len() * (3 * side * side) as usize),
         Vec::with_capacity(wanted.len() * PROPRIO_DIM),
     );
     let (mut first, mut next) = (0usize, 0usize);
@@ -114,7 +115,7 @@ fn draw(files: &[PathBuf], count: usize, pre: &mut Preprocessor) -> Result<Frame
     let n = picked as i64;
     let sha256 = sha256_f32(&pixels);
     Ok(Frames {
-        images: Tensor::from_slice(&pixels).view([n, 3, 224, 224]),
+        images: Tensor::from_slice(&pixels).view([n, 3, side, side]),
         proprio: Tensor::from_slice(&proprio).view([n, PROPRIO_DIM as i64]),
         sha256,
         episodes,
@@ -154,7 +155,8 @@ pub fn quantize_bundle(
         files.iter().cloned().enumerate().partition(|(i, _)| i % 2 == 0);
     let unindex =
         |v: Vec<(usize, PathBuf)>| -> Vec<PathBuf> { v.into_iter().map(|(_, p)| p).collect() };
-    let mut pre = Preprocessor::default();
+    // The frames as the encoder's own family preprocesses them (a ViT's side, its resize).
+    let mut pre = policy.encoder()?.preprocessor();
     let calibration = draw(&unindex(calibration_files), config.calibration_frames, &mut pre)?;
     let heldout = draw(&unindex(heldout_files), config.heldout_frames, &mut pre)?;
     quantize_into(dir, &policy, &calibration, &heldout, &config.python)
@@ -169,7 +171,7 @@ pub fn quantize_benchmark_bundle(
     python: &Path,
 ) -> Result<QuantizeReport, QuantizeError> {
     let policy = Policy::load(dir, Compute::cpu())?;
-    let images = synthetic_frames(frame)?;
+    let images = synthetic_frames(policy.encoder()?, frame)?;
     let n = images.size()[0];
     let frames = Frames {
         proprio: Tensor::zeros([n, PROPRIO_DIM as i64], (tch::Kind::Float, tch::Device::Cpu)),
@@ -180,13 +182,15 @@ pub fn quantize_benchmark_bundle(
     quantize_into(dir, &policy, &frames, &frames, python)
 }
 
-/// The reference batch and `frame`, preprocessed: `[5, 3, 224, 224]`.
-fn synthetic_frames(frame: &ImageFrame) -> Result<Tensor, QuantizeError> {
-    let pixels = Preprocessor::default().run(frame).map_err(PolicyError::from)?;
+/// The reference batch and `frame` preprocessed for `encoder`: `[5, 3, side, side]`.
+fn synthetic_frames(encoder: &Encoder, frame: &ImageFrame) -> Result<Tensor, QuantizeError> {
+    let mut pre = encoder.preprocessor();
+    let side = i64::from(pre.side());
+    let pixels = pre.run(frame).map_err(PolicyError::from)?;
     Ok(Tensor::cat(
         &[
-            crate::policy::tensors::reference_batch(224),
-            Tensor::from_slice(&pixels).view([1, 3, 224, 224]),
+            crate::policy::tensors::reference_batch(side as usize),
+            Tensor::from_slice(&pixels).view([1, 3, side, side]),
         ],
         0,
     ))
@@ -206,30 +210,38 @@ fn quantize_into(
     let out = dir.join(INT8_FILE);
     let candidate = dir.join(format!("{INT8_FILE}.candidate"));
     let calibration_frames = calibration.images.size()[0] as usize;
-    // All int8 first; where the guard refuses that, the last residual block in fp32, then the
-    // last two (the blocks whose rounding the head feels most; each is about a tenth of
-    // ResNet-18's compute and less of ResNet-50's).
+    // All int8 first; where the guard refuses that, one block in fp32, then two: a ResNet's last
+    // (the blocks whose rounding the head feels most; each is about a tenth of ResNet-18's
+    // compute and less of ResNet-50's), a ViT's first (a twelfth of a ViT-S/B's compute each; on
+    // seeded ViT-S weights keeping blocks 0-1 cut the feature error 0.165 → 0.119 of the
+    // frames' spread, keeping the last two 0.165 → 0.163: a ViT's early rounding grows through
+    // every block after it).
     let mut refused = Vec::new();
     let (run, parity) = loop {
-        let fp32_tail = refused.len();
+        let fp32_blocks = refused.len();
         let run = int8::quantize(
             &encoder_file,
             manifest.encoder.backbone,
             &calibration.images,
-            fp32_tail,
+            fp32_blocks,
             python,
             &candidate,
         )?;
+        let fp32 = policy.encoder()?;
         let judged = Encoder::load_int8(
             &candidate,
             manifest.encoder.backbone,
-            policy.encoder()?.source().clone(),
+            fp32.family(),
+            fp32.source().clone(),
         )
         .and_then(|int8| policy.int8_parity(&int8, &heldout.images, &heldout.proprio));
         match judged {
             Ok(parity) if parity.passes() => break (run, parity),
-            Ok(parity) if fp32_tail < MAX_FP32_TAIL => {
-                tracing::info!("int8 with {fp32_tail} fp32 block(s) at the end refused: held out, {parity}; trying {}", fp32_tail + 1);
+            Ok(parity) if fp32_blocks < MAX_FP32_BLOCKS => {
+                tracing::info!(
+                    "int8 with {fp32_blocks} fp32 block(s) refused: held out, {parity}; trying {}",
+                    fp32_blocks + 1
+                );
                 refused.push(parity);
             }
             other => {
@@ -250,7 +262,7 @@ fn quantize_into(
         sha256: crate::weights::file_sha256(&out)?,
         torch: run.torch.clone(),
         engine: run.engine.clone(),
-        fp32_tail_blocks: run.fp32_tail,
+        fp32_blocks: run.fp32_blocks,
         calibration_sha256: calibration.sha256.clone(),
         calibration_frames,
         calibration_episodes: calibration.episodes.clone(),
@@ -290,10 +302,10 @@ pub fn for_benchmark(
         }
     };
     let fp32 = Encoder::load(&file, Compute::cpu())?;
-    let frames = synthetic_frames(frame)?;
+    let frames = synthetic_frames(&fp32, frame)?;
     let out = dir.0.join(INT8_FILE);
     int8::quantize(&file, fp32.backbone(), &frames, 0, python, &out)?;
-    let int8 = Encoder::load_int8(&out, fp32.backbone(), of)?;
+    let int8 = Encoder::load_int8(&out, fp32.backbone(), fp32.family(), of)?;
     let parity = parity::feature_parity(&fp32, &int8, &frames)?;
     Ok((int8, parity))
 }

@@ -144,8 +144,8 @@ fn write_bundle(args: &BenchBundleArgs) -> anyhow::Result<()> {
             &args.python.python,
         )?;
         println!(
-            "with an int8 encoder ({} fp32 block(s) at the end) calibrated and judged on synthetic frames: {}",
-            report.int8.fp32_tail_blocks, report.parity
+            "with an int8 encoder ({} block(s) kept fp32) calibrated and judged on synthetic frames: {}",
+            report.int8.fp32_blocks, report.parity
         );
     }
     Ok(())

@@ -86,8 +86,10 @@ pub struct Int8Ref {
     /// PyTorch's version and quantisation engine that made it.
     pub torch: String,
     pub engine: String,
-    /// The trunk's last residual blocks kept in fp32 (0: all int8).
-    pub fp32_tail_blocks: usize,
+    /// Blocks kept in fp32 (0: all int8): a ResNet's last residual blocks, a ViT's first
+    /// transformer blocks (where the guard's ladder found each family's rounding felt most).
+    #[serde(alias = "fp32_tail_blocks")]
+    pub fp32_blocks: usize,
     /// sha256 over the calibration frames as the encoder saw them (preprocessed, f32
     /// little-endian, in order), and which recordings they came from.
     pub calibration_sha256: String,

@@ -299,18 +299,18 @@ impl Encoder {
     }
 
     /// Load an int8 TorchScript encoder of `backbone` made by `mcr quantize` from the fp32
-    /// encoder `of`. It runs on the CPU.
+    /// encoder `of`, whose `family` says how its frames are preprocessed. It runs on the CPU.
     pub fn load_int8(
         path: &Path,
         backbone: Backbone,
+        family: Family,
         of: EncoderSource,
     ) -> Result<Encoder, PolicyError> {
         let sha256 = weights::file_sha256(path)?;
         let net = Int8Net::load(path, backbone)?;
         Ok(Encoder {
             net: Net::Int8(net),
-            // mcr quantize makes int8 encoders of ResNets, which MCR's recipe preprocesses.
-            family: Family::Mcr,
+            family,
             source: EncoderSource::Int8 { path: path.to_owned(), sha256, of: Box::new(of) },
         })
     }

@@ -1,6 +1,9 @@
-//! The int8 encoder: the frozen fp32 encoder after post-training static quantisation (BatchNorm
-//! folded, per-channel int8 weights, activation ranges calibrated on frames preprocessed as at run
-//! time), as frozen TorchScript that libtorch's x86 int8 kernels run. This file owns making it
+//! The int8 encoder: the frozen fp32 encoder after post-training quantisation, as frozen
+//! TorchScript that libtorch's x86 int8 kernels run. A ResNet is quantised statically (BatchNorm
+//! folded, per-channel int8 weights, activation ranges calibrated on frames preprocessed as at
+//! run time); a ViT dynamically, PyTorch's standard for transformers (its Linear layers' weights
+//! int8, each activation's range taken as it comes; attention's softmax and the LayerNorms stay
+//! fp32). This file owns making it
 //! (PyTorch's quantisation tooling, in `scripts/quantize_encoder.py`, built into the binary),
 //! loading and running it; whether it may run is `policy::parity`'s to say. It imports nothing
 //! of the fp32 encoders.
@@ -51,7 +54,7 @@ impl Int8Net {
         Ok(net)
     }
 
-    /// Features of preprocessed images `[N, 3, 224, 224]` (checked by [`Encoder::encode`]) →
+    /// Features of preprocessed images `[N, 3, side, side]` (checked by [`Encoder::encode`]) →
     /// `[N, feature_dim]` f32 on the CPU.
     pub(crate) fn forward(&self, images: &Tensor) -> Result<Tensor, PolicyError> {
         let n = images.size()[0];
@@ -78,33 +81,35 @@ pub struct QuantizeRun {
     pub torch: String,
     pub engine: String,
     pub frames: usize,
-    /// The trunk's last residual blocks kept in fp32.
-    pub fp32_tail: usize,
+    /// Blocks kept in fp32 (see `Int8Ref::fp32_blocks`).
+    pub fp32_blocks: usize,
     pub seconds: f64,
 }
 
 /// Quantise the fp32 encoder file `encoder` (a `backbone`) with activation ranges calibrated on
-/// `calibration` (`[N, 3, 224, 224]`, preprocessed as at run time), writing TorchScript to `out`;
-/// the trunk's last `fp32_tail` residual blocks stay in fp32. `python` is an interpreter with
+/// `calibration` (`[N, 3, side, side]`, preprocessed as at run time; a ViT's ranges are taken per
+/// frame at run time, so its frames only trace the module), writing TorchScript to `out`;
+/// `fp32_blocks` stay in fp32: a ResNet's last residual blocks, a ViT's first transformer blocks. `python` is an interpreter with
 /// torch and torchvision (scripts/setup.sh's `.venv`).
 pub fn quantize(
     encoder: &Path,
     backbone: Backbone,
     calibration: &Tensor,
-    fp32_tail: usize,
+    fp32_blocks: usize,
     python: &Path,
     out: &Path,
 ) -> Result<QuantizeRun, PolicyError> {
     let failed = |why: String| PolicyError::Int8 { path: out.to_owned(), why };
-    if !backbone.is_resnet() {
+    if backbone == Backbone::Conv4 {
         return Err(failed(format!(
-            "int8 encoders are made of ResNets so far; a {backbone} runs in fp32 or bf16"
+            "the {backbone} net takes a few milliseconds a frame in fp32; it has no int8 form"
         )));
     }
     let size = calibration.size();
-    if size.len() != 4 || size[1..] != [3, 224, 224] || size[0] == 0 {
+    let side = backbone.input_size() as i64;
+    if size.len() != 4 || size[1..] != [3, side, side] || size[0] == 0 {
         return Err(PolicyError::Input(format!(
-            "calibration frames have shape {size:?}, expected [N > 0, 3, 224, 224]"
+            "calibration frames have shape {size:?}, expected [N > 0, 3, {side}, {side}]"
         )));
     }
     let frames = Vec::<f32>::try_from(calibration.to_kind(Kind::Float).contiguous().view([-1]))
@@ -124,7 +129,7 @@ pub fn quantize(
         .arg(backbone.to_string())
         .arg(&npy)
         .arg(&part)
-        .arg(fp32_tail.to_string())
+        .arg(fp32_blocks.to_string())
         .output();
     let _ = (std::fs::remove_file(&npy), std::fs::remove_file(&script));
     let output = output.map_err(|e| {

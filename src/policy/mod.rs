@@ -271,7 +271,10 @@ impl Policy {
         let encoder = match Policy::int8_to_run(dir, &manifest, compute)? {
             Some(int8_path) => {
                 let of = EncoderSource::File { path: encoder_path.clone(), sha256: found };
-                let encoder = Encoder::load_int8(&int8_path, manifest.encoder.backbone, of)?;
+                // The fp32 file's family fixes the int8 encoder's preprocessing.
+                let family = crate::weights::read_encoder_file(&encoder_path)?.family;
+                let encoder =
+                    Encoder::load_int8(&int8_path, manifest.encoder.backbone, family, of)?;
                 tracing::info!("encoder in int8: {}", encoder.source());
                 encoder
             }

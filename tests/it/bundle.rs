@@ -361,7 +361,7 @@ fn int8_rules_name_what_is_missing_or_wrong() {
     // An [encoder.int8] table whose figures are below the guard's is refused, naming the field.
     let table = |cosine: f64, r2: f64| {
         format!(
-            "\n[encoder.int8]\nfile = \"encoder.int8.pt\"\nsha256 = \"{}\"\ntorch = \"2.15.0\"\nengine = \"x86\"\nfp32_tail_blocks = 0\n\
+            "\n[encoder.int8]\nfile = \"encoder.int8.pt\"\nsha256 = \"{}\"\ntorch = \"2.15.0\"\nengine = \"x86\"\nfp32_blocks = 0\n\
              calibration_sha256 = \"{}\"\ncalibration_frames = 64\ncalibration_episodes = [\"a.mcap\"]\nheldout_frames = 64\n\
              heldout_episodes = [\"b.mcap\"]\nmean_cosine = {cosine}\nmin_cosine = {cosine}\naction_r2 = {r2}\n\n[head]",
             "0".repeat(64),

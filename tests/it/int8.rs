@@ -37,8 +37,8 @@ pub(super) fn quantize_passes(bundle: &Path, demos: &Path) {
     let manifest = mcr::policy::Manifest::read(bundle).expect("the rewritten manifest reads");
     let int8 = manifest.encoder.int8.clone().expect("policy.toml records the int8 encoder");
     println!(
-        "int8 of the trained head: {} fp32 block(s) at the end, cosine mean {:.5}, actions R² {:.4} on {} held-out frames",
-        int8.fp32_tail_blocks, int8.mean_cosine, int8.action_r2, int8.heldout_frames
+        "int8 of the trained head: {} block(s) kept fp32, cosine mean {:.5}, actions R² {:.4} on {} held-out frames",
+        int8.fp32_blocks, int8.mean_cosine, int8.action_r2, int8.heldout_frames
     );
     assert_eq!(
         int8.sha256,
@@ -109,9 +109,10 @@ fn files_that_are_not_torchscript_are_refused_by_name() {
     ] {
         let path = dir.path().join(name);
         std::fs::write(&path, bytes).expect("write");
-        let err = Encoder::load_int8(&path, Backbone::Resnet18, of.clone())
-            .expect_err("refused")
-            .to_string();
+        let err =
+            Encoder::load_int8(&path, Backbone::Resnet18, mcr::weights::Family::Mcr, of.clone())
+                .expect_err("refused")
+                .to_string();
         assert!(
             err.contains(name)
                 && err.contains("TorchScript")
@@ -144,10 +145,10 @@ fn a_calibration_on_one_constant_frame_is_refused_with_the_figures_and_leaves_th
         stderr.contains("refused") && stderr.contains("cosine mean") && stderr.contains("R²"),
         "{stderr}"
     );
-    for tail in 0..=2 {
+    for kept in 0..=2 {
         assert!(
-            stderr.contains(&format!("with {tail} fp32 block(s) at the end")),
-            "attempt {tail} missing:\n{stderr}"
+            stderr.contains(&format!("with {kept} block(s) kept fp32")),
+            "attempt {kept} missing:\n{stderr}"
         );
     }
     assert_eq!(

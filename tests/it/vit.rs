@@ -129,3 +129,60 @@ fn what_no_tensor_shows_is_asked_for_and_checked() {
     assert!(e.contains("mcr convert --family"), "{e}");
     assert!(matches!(w.backbone, Backbone::Vit(_)));
 }
+
+/// A ViT's int8 encoder (PyTorch's dynamic quantisation of its Linear layers): MVP-S (12 heads)
+/// converted from its release layout quantises and keeps its features (cosine against fp32 on
+/// frames preprocessed as MVP does); a bundle on a ViT-S passes the guard with it and then runs
+/// it as the family it was made from (VC-1's preprocessing, which its head was made for).
+#[test]
+fn a_vit_quantises_to_int8_behind_the_guard_and_runs_as_its_family() {
+    use mcr::policy::{Compute, Policy, Precision};
+    let dir = tempfile::tempdir().expect("tempdir");
+    let file = dir.path().join("mvp_s.safetensors");
+    convert(&fixtures().join("mae_pretrain_egosoup_vit_small.pth"), &file, &[]);
+    let bench = mcr_ok(&[
+        OsStr::new("bench"),
+        OsStr::new("policy"),
+        OsStr::new("--encoder"),
+        file.as_os_str(),
+        OsStr::new("--precision"),
+        OsStr::new("int8"),
+        OsStr::new("--threads"),
+        OsStr::new("1"),
+        OsStr::new("--runs"),
+        OsStr::new("2"),
+        OsStr::new("--warmup"),
+        OsStr::new("1"),
+    ]);
+    let cosine: f64 = bench
+        .split("feature cosine mean ")
+        .nth(1)
+        .and_then(|rest| rest.split_whitespace().next())
+        .and_then(|v| v.parse().ok())
+        .unwrap_or_else(|| panic!("no cosine in:\n{bench}"));
+    println!("MVP-S int8 against fp32 on MVP-preprocessed frames: feature cosine mean {cosine:.5}");
+    assert!(cosine >= 0.995, "{bench}");
+
+    let bundle = dir.path().join("bundle");
+    let made = mcr_ok(&[
+        "bench",
+        "bundle",
+        "--backbone",
+        "vit-s16",
+        "--int8",
+        bundle.to_str().expect("utf-8"),
+    ]);
+    assert!(made.contains("passed the guard") || made.contains("int8 encoder"), "{made}");
+    let int8 = mcr::policy::Manifest::read(&bundle).expect("manifest").encoder.int8.expect("int8");
+    println!(
+        "ViT-S bundle int8: {} fp32 block(s), feature cosine mean {:.5}, actions R² {:.4} on {} frames",
+        int8.fp32_blocks, int8.mean_cosine, int8.action_r2, int8.heldout_frames
+    );
+    let policy = Policy::load(&bundle, Compute::new(tch::Device::Cpu, Precision::Int8))
+        .expect("the int8 bundle loads");
+    let encoder = policy.encoder().expect("an encoder");
+    assert_eq!(
+        (encoder.precision(), encoder.family(), encoder.backbone().to_string()),
+        (Precision::Int8, Family::Vc1, "vit-s16".to_owned())
+    );
+}
