@@ -5,7 +5,9 @@
 //!
 //! The choices, stated once:
 //! - Grad-CAM of the last convolutional block (a ResNet's `layer4`, 7 × 7; the LfS net's fourth
-//!   convolution, 35 × 35 over its 84² shrink of the same crop), for a stated scalar
+//!   convolution, 35 × 35 over its 84² shrink of the same crop), or of a ViT's patch tokens as
+//!   its last block's attention reads them (`blocks[-1].norm1`, on the patch grid: what
+//!   pytorch-grad-cam does for ViTs), for a stated scalar
 //!   ([`CamTarget`]): for a bare encoder the L2 norm of the pooled feature vector ("what makes
 //!   the representation strong"); for a policy the L2 norm of its BC head's normalised action
 //!   mean, given the frame and the robot's proprioception at it ("what makes the policy move").
@@ -21,11 +23,13 @@ use std::path::Path;
 
 use crate::policy::bundle::Normalization;
 use crate::policy::preprocess::{crop_source_pixel, CROP};
+use crate::policy::vit::VitNet;
+use crate::policy::Precision;
 use crate::policy::{Head, PolicyError, Preprocessor};
 use crate::pretrain::resnet::TrainableEncoder;
 use crate::spaces::{ImageFrame, Proprio};
 use crate::train::scratch::ScratchEncoder;
-use crate::weights::{Backbone, Family};
+use crate::weights::{Backbone, Family, Recipe};
 
 /// The share of the crop's pixels the binarised Grad-CAM keeps (its hottest).
 pub const TOP_SHARE: f64 = 0.2;
@@ -45,21 +49,39 @@ pub enum CamTarget {
 enum CamNet {
     Resnet(TrainableEncoder),
     Conv4(ScratchEncoder),
+    Vit(VitNet),
 }
 
 impl CamNet {
-    /// The last block's maps of a preprocessed image, and the features made from them.
-    fn maps(&self, image: &Tensor) -> Tensor {
+    /// The maps Grad-CAM weighs, as a leaf that asks for its gradient, and the features made
+    /// from them: a CNN's last block's maps, a ViT's tokens into its last attention.
+    fn leaf_and_features(&self, image: &Tensor) -> (Tensor, Tensor) {
+        let leaf = |maps: Tensor| maps.to_kind(Kind::Float).detach().set_requires_grad(true);
         match self {
-            CamNet::Resnet(e) => e.feature_maps(image, false),
-            CamNet::Conv4(e) => e.maps(image.shallow_clone()),
+            CamNet::Resnet(e) => {
+                let maps = leaf(tch::no_grad(|| e.feature_maps(image, false)));
+                let features = maps.adaptive_avg_pool2d([1, 1]).flatten(1, -1);
+                (maps, features)
+            }
+            CamNet::Conv4(e) => {
+                let maps = leaf(tch::no_grad(|| e.maps(image.shallow_clone())));
+                let features = e.trunk(maps.shallow_clone());
+                (maps, features)
+            }
+            CamNet::Vit(v) => v.last_attention_input(image),
         }
     }
 
-    fn features(&self, maps: &Tensor) -> Tensor {
+    /// A leaf-shaped tensor (the leaf or its gradient) as maps `[1, C, h, w]`: a ViT's patch
+    /// tokens on their grid, the class token dropped (pytorch-grad-cam's `reshape_transform`).
+    fn on_grid(&self, t: &Tensor) -> Tensor {
         match self {
-            CamNet::Resnet(_) => maps.adaptive_avg_pool2d([1, 1]).flatten(1, -1),
-            CamNet::Conv4(e) => e.trunk(maps.shallow_clone()),
+            CamNet::Vit(_) => {
+                let s = t.size();
+                let grid = ((s[1] - 1) as f64).sqrt().round() as i64;
+                t.narrow(1, 1, s[1] - 1).reshape([s[0], grid, grid, s[2]]).permute([0, 3, 1, 2])
+            }
+            _ => t.shallow_clone(),
         }
     }
 }
@@ -81,36 +103,49 @@ impl GradCam {
         GradCam { net: CamNet::Resnet(encoder), preprocess: Preprocessor::default(), target }
     }
 
-    /// Of an encoder file: a ResNet or the learning-from-scratch net (ViTs are not yet).
+    /// Of an encoder file, preprocessing frames as its family does.
     pub fn load(path: &Path, target: CamTarget) -> Result<GradCam, PolicyError> {
-        match crate::weights::read_encoder_file(path)?.backbone {
-            Backbone::Conv4 => Ok(GradCam::conv4(ScratchEncoder::load(path)?, target)),
-            b if b.is_resnet() => Ok(GradCam::for_target(TrainableEncoder::load(path)?, target)),
-            b => Err(not_yet(b)),
-        }
+        let file = crate::weights::read_encoder_file(path)?;
+        let net = match file.backbone {
+            Backbone::Conv4 => CamNet::Conv4(ScratchEncoder::load(path)?),
+            Backbone::Vit(v) => {
+                CamNet::Vit(VitNet::new(&file.tensors, v, Precision::Fp32, Device::Cpu)?)
+            }
+            _ => CamNet::Resnet(TrainableEncoder::load(path)?),
+        };
+        Ok(GradCam::of(net, file.family, file.backbone, target))
     }
 
-    /// Of a randomly initialised `backbone` (seeded).
+    /// Of a randomly initialised `backbone` (seeded), preprocessing as its generated weights do.
     pub fn generated(
         backbone: Backbone,
         seed: i64,
         target: CamTarget,
     ) -> Result<GradCam, PolicyError> {
-        match backbone {
-            Backbone::Conv4 => Ok(GradCam::conv4(ScratchEncoder::new(seed)?, target)),
-            b if b.is_resnet() => {
-                tch::manual_seed(seed);
-                let encoder = TrainableEncoder::new(b, Device::Cpu, Kind::Float);
-                Ok(GradCam::for_target(encoder, target))
+        let net = match backbone {
+            Backbone::Conv4 => CamNet::Conv4(ScratchEncoder::new(seed)?),
+            Backbone::Vit(v) => {
+                let tensors = crate::policy::encoder::generated_tensors(backbone, seed)?;
+                CamNet::Vit(VitNet::new(&tensors, v, Precision::Fp32, Device::Cpu)?)
             }
-            b => Err(not_yet(b)),
-        }
+            _ => {
+                tch::manual_seed(seed);
+                CamNet::Resnet(TrainableEncoder::new(backbone, Device::Cpu, Kind::Float))
+            }
+        };
+        let family = crate::policy::encoder::generated_family(backbone);
+        Ok(GradCam::of(net, family, backbone, target))
     }
 
-    fn conv4(net: ScratchEncoder, target: CamTarget) -> GradCam {
-        let side = Backbone::Conv4.input_size() as u32;
-        let preprocess = Preprocessor::new(Family::Lfs.recipe(), side);
-        GradCam { net: CamNet::Conv4(net), preprocess, target }
+    fn of(net: CamNet, family: Family, backbone: Backbone, target: CamTarget) -> GradCam {
+        let preprocess = Preprocessor::new(family.recipe(), backbone.input_size() as u32);
+        GradCam { net, preprocess, target }
+    }
+
+    /// How it preprocesses frames: masks line up with its map only where the crop is MCR's
+    /// (`crop_mask`'s geometry).
+    pub fn recipe(&self) -> Recipe {
+        self.preprocess.recipe()
     }
 
     /// The heat map over the crop, `224 × 224` row-major in [0, 1] (all zero where nothing in
@@ -134,11 +169,7 @@ impl GradCam {
         image: &Tensor,
         proprio: Option<&Proprio>,
     ) -> Result<Vec<f32>, PolicyError> {
-        let maps = tch::no_grad(|| self.net.maps(image))
-            .to_kind(Kind::Float)
-            .detach()
-            .set_requires_grad(true);
-        let features = self.net.features(&maps);
+        let (leaf, features) = self.net.leaf_and_features(image);
         let score = match &self.target {
             CamTarget::FeatureNorm => features.square().sum(Kind::Float).sqrt(),
             CamTarget::PolicyAction { head, normalization: n } => {
@@ -161,7 +192,9 @@ impl GradCam {
             }
         };
         score.f_backward().map_err(PolicyError::torch)?;
-        let weights = maps.grad().mean_dim([2i64, 3].as_slice(), true, Kind::Float);
+        let maps = self.net.on_grid(&leaf.detach());
+        let weights =
+            self.net.on_grid(&leaf.grad()).mean_dim([2i64, 3].as_slice(), true, Kind::Float);
         let cam = tch::no_grad(|| {
             let cam =
                 (weights * &maps).sum_dim_intlist([1i64].as_slice(), true, Kind::Float).relu();
@@ -181,12 +214,6 @@ impl GradCam {
         }
         Ok(values)
     }
-}
-
-fn not_yet(backbone: Backbone) -> PolicyError {
-    PolicyError::Input(format!(
-        "Grad-CAM runs on the ResNets and the learning-from-scratch net so far, not on a {backbone}"
-    ))
 }
 
 /// Grad-CAM drawn over the crop in a live view (`--gradcam`), on the view's own thread: of the

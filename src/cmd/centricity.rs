@@ -7,6 +7,7 @@ use anyhow::{bail, Context};
 use mcr::centricity::{binarise, crop_mask, jaccard, overlay, CamTarget, GradCam, TOP_SHARE};
 use mcr::policy::preprocess::CROP;
 use mcr::record::Episode;
+use mcr::weights::Recipe;
 
 use crate::cli::CentricityArgs;
 
@@ -66,6 +67,14 @@ pub fn run(args: &CentricityArgs) -> anyhow::Result<()> {
             format!("random {} (seed {})", args.backbone, args.seed),
         ),
     };
+    // The masks come into the crop by MCR's geometry (the short side to 256, the centre 224²),
+    // which VC-1's and the LfS net's crops share; MVP's lower-centre square and HRP's squash do not.
+    if matches!(cam.recipe(), Recipe::LowerCentreSquare | Recipe::Squash) {
+        bail!(
+            "{name} is preprocessed as {}, whose crop the masks are not yet brought into (centricity scores MCR's centre crop, which VC-1 and learning from scratch share)",
+            cam.recipe()
+        );
+    }
     let label = match &args.policy {
         Some(bundle) => format!("policy {} (encoder {name})", bundle.display()),
         None => format!("encoder {name}"),

@@ -169,7 +169,7 @@ fn generated_weights(backbone: Backbone, seed: i64, device: tch::Device) -> VarS
 }
 
 /// Seeded random weights of `backbone` on the CPU, by name.
-fn generated_tensors(backbone: Backbone, seed: i64) -> Result<TensorMap, PolicyError> {
+pub(crate) fn generated_tensors(backbone: Backbone, seed: i64) -> Result<TensorMap, PolicyError> {
     match backbone {
         Backbone::Vit(v) => vit::generated(v, seed),
         Backbone::Conv4 => conv4::generated(seed),
@@ -180,7 +180,7 @@ fn generated_tensors(backbone: Backbone, seed: i64) -> Result<TensorMap, PolicyE
 /// The family generated weights are preprocessed as: MCR's for a ResNet, VC-1's (the ResNets'
 /// crop, bicubic) for a ViT, learning from scratch's for its net. Random weights belong to no
 /// release; this only fixes the input.
-fn generated_family(backbone: Backbone) -> Family {
+pub(crate) fn generated_family(backbone: Backbone) -> Family {
     match backbone {
         Backbone::Vit(_) => Family::Vc1,
         Backbone::Conv4 => Family::Lfs,

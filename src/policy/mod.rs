@@ -13,7 +13,7 @@ pub mod parity;
 pub mod preprocess;
 pub(crate) mod resnet;
 pub(crate) mod tensors;
-mod vit;
+pub(crate) mod vit;
 
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};

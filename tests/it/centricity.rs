@@ -60,15 +60,33 @@ fn masks_cover_the_gripper_and_the_task_object_and_nothing_else() {
 }
 
 /// Grad-CAM of the feature norm against pytorch-grad-cam's recipe in PyTorch, on the stand-in's
-/// MCR ResNet-18 and on the learning-from-scratch net (seeded weights: its maps come from its
-/// fourth convolution and its features from its trunk), each on its own preprocessing.
+/// MCR ResNet-18, the learning-from-scratch net (seeded weights: its maps come from its fourth
+/// convolution and its features from its trunk) and MVP's ViT-S (its patch tokens into the last
+/// block's attention, on their 14 × 14 grid), each on its own preprocessing.
 #[test]
-fn grad_cam_matches_pytorch_on_the_mcr_encoder_and_the_lfs_net() {
+fn grad_cam_matches_pytorch_on_the_mcr_encoder_the_lfs_net_and_a_vit() {
     let dir = tempfile::tempdir().expect("tempdir");
     let frame = cell(TaskKind::Lift, 2).render().expect("renders");
     let lfs = dir.path().join("lfs.safetensors");
     mcr::policy::encoder::write_generated(mcr::weights::Backbone::Conv4, 7, &lfs).expect("saves");
-    for (encoder, backbone) in [(repo().join(MCR_ENCODER), "resnet18"), (lfs, "conv4")] {
+    // MVP's ViT-S (12 heads) as its release lays it out, timm weights drawn larger than timm's
+    // own init (whose maps are ~1e-8 before scaling, and so mostly rounding); VC-1's fixture
+    // gives an all-zero map on this frame, which would compare nothing.
+    let vit = dir.path().join("mvp_s.safetensors");
+    let release = super::vit::fixtures().join("mae_pretrain_egosoup_vit_small.pth");
+    mcr_ok(&[std::ffi::OsStr::new("convert"), release.as_os_str(), vit.as_os_str()]);
+    // Its lower-centre crop is not the one masks are brought into: mcr centricity says so.
+    let refused = super::common::mcr_err(&[
+        std::ffi::OsStr::new("centricity"),
+        "--encoder".as_ref(),
+        vit.as_os_str(),
+        "--demos".as_ref(),
+        dir.path().as_os_str(),
+    ]);
+    assert!(refused.contains("not yet brought into"), "{refused}");
+    for (encoder, backbone) in
+        [(repo().join(MCR_ENCODER), "resnet18"), (lfs, "conv4"), (vit, "vit-s16-h12")]
+    {
         let loaded =
             mcr::policy::Encoder::load(&encoder, mcr::policy::Compute::cpu()).expect("loads");
         let mut pre = loaded.preprocessor();

@@ -11,7 +11,7 @@ use mcr::weights::{self, Backbone, Family};
 use super::common::{compare_features, encoder_fixtures, mcr_err, mcr_ok, run_python};
 
 /// Written by tests/python/vit_fixture.py (see its docstring for the files).
-fn fixtures() -> &'static Path {
+pub(super) fn fixtures() -> &'static Path {
     static CELL: OnceLock<std::path::PathBuf> = OnceLock::new();
     CELL.get_or_init(|| {
         let dir = std::path::PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("vit-fixtures");

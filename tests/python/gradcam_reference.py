@@ -3,7 +3,9 @@ forward and backward hooks on torchvision's ResNet `layer4`, channel weights = t
 of the gradient, map = ReLU of the weighted sum, bilinear upsampling to the input size
 (align_corners=False), scaled to a maximum of 1. BACKBONE conv4 is the learning-from-scratch
 net (DrQ-v2's module, tests/python/vit_fixture.py): hooks on its convnet's output, features its
-trunk's, the map upsampled to the 224² crop its 84² input was shrunk from. The target is the
+trunk's, the map upsampled to the 224² crop its 84² input was shrunk from. BACKBONE vit-… is
+timm's VisionTransformer (class token after the final norm), hooked at blocks[-1].norm1 with
+the patch tokens put on their grid, as pytorch-grad-cam does for ViTs. The target is the
 L2 norm of the pooled features (the fc is an Identity), mcr's stated scalar for a bare encoder; with --head, the L2
 norm of a BC head's output (BatchNorm1d in eval mode → Linear → ReLU → Linear → ReLU → Linear,
 mcr's names) on [features ‖ PROPRIO], mcr's scalar for a policy.
@@ -13,6 +15,7 @@ Usage: gradcam_reference.py ENCODER.safetensors BACKBONE INPUT.npy OUT.npy [--he
   [1, 16] proprioception; OUT.npy gets the [224, 224] map.
 """
 import sys
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -42,9 +45,18 @@ class Head(torch.nn.Module):
 
 def main(encoder, backbone, input_path, out_path, head_path=None, proprio_path=None):
     state = load_file(encoder)
+    grid = None
     if backbone == "conv4":
         from vit_fixture import DrQEncoder
         model, last = DrQEncoder(), lambda m: m.convnet
+    elif backbone.startswith("vit-"):
+        sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "scripts"))
+        from quantize_encoder import vit_shape
+        from timm.models.vision_transformer import VisionTransformer
+        width, depth, heads, side = vit_shape(backbone)
+        model = VisionTransformer(img_size=side, patch_size=16, embed_dim=width, depth=depth, num_heads=heads,
+                                  num_classes=0, global_pool="token")
+        last, grid = (lambda m: m.blocks[-1].norm1), side // 16
     else:
         model, last = getattr(torchvision.models, backbone)(weights=None), lambda m: m.layer4
         model.fc = torch.nn.Identity()
@@ -65,6 +77,10 @@ def main(encoder, backbone, input_path, out_path, head_path=None, proprio_path=N
         score = head(torch.cat([features, proprio], dim=1)).norm()
     score.backward()
     act, grad = saved["act"].detach(), saved["grad"].detach()
+    if grid is not None:
+        # pytorch-grad-cam's reshape_transform for ViTs: the patch tokens on their grid.
+        on_grid = lambda t: t[:, 1:, :].reshape(t.size(0), grid, grid, t.size(2)).permute(0, 3, 1, 2)
+        act, grad = on_grid(act), on_grid(grad)
     weights = grad.mean(dim=(2, 3), keepdim=True)
     cam = F.relu((weights * act).sum(dim=1, keepdim=True))
     cam = F.interpolate(cam, size=(224, 224), mode="bilinear", align_corners=False)
