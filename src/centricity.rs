@@ -22,14 +22,14 @@ use tch::{Device, Kind, Tensor};
 use std::path::Path;
 
 use crate::policy::bundle::Normalization;
-use crate::policy::preprocess::{crop_source_pixel, CROP};
+use crate::policy::preprocess::CROP;
 use crate::policy::vit::VitNet;
 use crate::policy::Precision;
 use crate::policy::{Head, PolicyError, Preprocessor};
 use crate::pretrain::resnet::TrainableEncoder;
 use crate::spaces::{ImageFrame, Proprio};
 use crate::train::scratch::ScratchEncoder;
-use crate::weights::{Backbone, Family, Recipe};
+use crate::weights::{Backbone, Family};
 
 /// The share of the crop's pixels the binarised Grad-CAM keeps (its hottest).
 pub const TOP_SHARE: f64 = 0.2;
@@ -142,10 +142,9 @@ impl GradCam {
         GradCam { net, preprocess, target }
     }
 
-    /// How it preprocesses frames: masks line up with its map only where the crop is MCR's
-    /// (`crop_mask`'s geometry).
-    pub fn recipe(&self) -> Recipe {
-        self.preprocess.recipe()
+    /// How it preprocesses frames: masks and overlays are brought into its map by it.
+    pub fn preprocessor(&self) -> &Preprocessor {
+        &self.preprocess
     }
 
     /// The heat map over the crop, `224 × 224` row-major in [0, 1] (all zero where nothing in
@@ -234,8 +233,9 @@ pub fn binarise(heatmap: &[f32]) -> Vec<bool> {
     heatmap.iter().map(|&v| v > 0.0 && v >= threshold).collect()
 }
 
-/// A mono8 mask of the full frame (non-zero = masked), as the encoder's crop sees it.
-pub fn crop_mask(mask: &ImageFrame) -> Result<Vec<bool>, PolicyError> {
+/// A mono8 mask of the full frame (non-zero = masked), on the 224² map of what `pre` shows the
+/// encoder.
+pub fn crop_mask(mask: &ImageFrame, pre: &Preprocessor) -> Result<Vec<bool>, PolicyError> {
     if mask.encoding != "mono8"
         || mask.width == 0
         || mask.height == 0
@@ -253,7 +253,7 @@ pub fn crop_mask(mask: &ImageFrame) -> Result<Vec<bool>, PolicyError> {
     let mut out = Vec::with_capacity(PIXELS);
     for y in 0..CROP {
         for x in 0..CROP {
-            let (sx, sy) = crop_source_pixel(mask.width, mask.height, x, y);
+            let (sx, sy) = pre.source_pixel(mask.width, mask.height, x, y);
             out.push(mask.data[(sy * mask.step + sx) as usize] != 0);
         }
     }
@@ -270,9 +270,14 @@ pub fn jaccard(a: &[bool], b: &[bool]) -> Option<f64> {
     (either > 0).then(|| both as f64 / either as f64)
 }
 
-/// The crop the encoder sees with the heat map over it (red, by heat) and the mask's outline
-/// (green): a 224² rgb8 picture for a person to check the score by.
-pub fn overlay(frame: &ImageFrame, heatmap: &[f32], mask: &[bool]) -> Result<Vec<u8>, PolicyError> {
+/// What the encoder sees (through `pre`) with the heat map over it (red, by heat) and the mask's
+/// outline (green): a 224² rgb8 picture for a person to check the score by.
+pub fn overlay(
+    frame: &ImageFrame,
+    heatmap: &[f32],
+    mask: &[bool],
+    pre: &Preprocessor,
+) -> Result<Vec<u8>, PolicyError> {
     let rgb = crate::policy::preprocess::to_packed_rgb(frame)?;
     let edge = |x: u32, y: u32| {
         let at = |x: u32, y: u32| mask[(y * CROP + x) as usize];
@@ -284,7 +289,7 @@ pub fn overlay(frame: &ImageFrame, heatmap: &[f32], mask: &[bool]) -> Result<Vec
     let mut out = Vec::with_capacity(PIXELS * 3);
     for y in 0..CROP {
         for x in 0..CROP {
-            let (sx, sy) = crop_source_pixel(frame.width, frame.height, x, y);
+            let (sx, sy) = pre.source_pixel(frame.width, frame.height, x, y);
             let i = ((sy * frame.width + sx) * 3) as usize;
             if edge(x, y) {
                 out.extend_from_slice(&[40, 255, 40]);
@@ -330,7 +335,7 @@ mod tests {
         }
         let mask =
             ImageFrame { width: 640, height: 480, encoding: "mono8".into(), step: 640, data };
-        let crop = crop_mask(&mask).expect("mono8");
+        let crop = crop_mask(&mask, &Preprocessor::default()).expect("mono8");
         // Frame column 320 is crop column (320 * 341 / 640) - 58 ≈ 112.5.
         let row: Vec<bool> = crop[100 * 224..101 * 224].to_vec();
         assert!(
@@ -339,6 +344,24 @@ mod tests {
             row.iter().position(|b| !b)
         );
         let bad = ImageFrame { encoding: "rgb8".into(), ..mask };
-        assert!(crop_mask(&bad).is_err());
+        assert!(crop_mask(&bad, &Preprocessor::default()).is_err());
+    }
+
+    #[test]
+    fn the_mask_is_brought_into_mvp_s_square_and_hrp_s_squash_as_each_recipe_shows_the_frame() {
+        // The top half of a 640 x 480 frame masked.
+        let mut data = vec![0u8; 640 * 480];
+        data[..640 * 240].fill(255);
+        let mask =
+            ImageFrame { width: 640, height: 480, encoding: "mono8".into(), step: 640, data };
+        let first_unmasked_row = |recipe| {
+            let crop = crop_mask(&mask, &Preprocessor::new(recipe, 224)).expect("mono8");
+            (0..224).find(|&y| !crop[y * 224 + 100]).expect("an unmasked row")
+        };
+        // Squash: row 240 of 480 is map row 112. MVP's lower-centre 448² starts at frame row 32:
+        // row 240 is map row (240 - 32) · 224 / 448 = 104. MCR's crop: (240 · 256 / 480) - 16 ≈ 112.
+        assert_eq!(first_unmasked_row(crate::weights::Recipe::Squash), 112);
+        assert_eq!(first_unmasked_row(crate::weights::Recipe::LowerCentreSquare), 104);
+        assert_eq!(first_unmasked_row(crate::weights::Recipe::ShortSide256Crop), 112);
     }
 }

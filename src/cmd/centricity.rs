@@ -7,7 +7,6 @@ use anyhow::{bail, Context};
 use mcr::centricity::{binarise, crop_mask, jaccard, overlay, CamTarget, GradCam, TOP_SHARE};
 use mcr::policy::preprocess::CROP;
 use mcr::record::Episode;
-use mcr::weights::Recipe;
 
 use crate::cli::CentricityArgs;
 
@@ -67,14 +66,6 @@ pub fn run(args: &CentricityArgs) -> anyhow::Result<()> {
             format!("random {} (seed {})", args.backbone, args.seed),
         ),
     };
-    // The masks come into the crop by MCR's geometry (the short side to 256, the centre 224²),
-    // which VC-1's and the LfS net's crops share; MVP's lower-centre square and HRP's squash do not.
-    if matches!(cam.recipe(), Recipe::LowerCentreSquare | Recipe::Squash) {
-        bail!(
-            "{name} is preprocessed as {}, whose crop the masks are not yet brought into (centricity scores MCR's centre crop, which VC-1 and learning from scratch share)",
-            cam.recipe()
-        );
-    }
     let label = match &args.policy {
         Some(bundle) => format!("policy {} (encoder {name})", bundle.display()),
         None => format!("encoder {name}"),
@@ -88,7 +79,8 @@ pub fn run(args: &CentricityArgs) -> anyhow::Result<()> {
             Some(mcr::view::CentricityView::open(
                 target,
                 &format!("mcr centricity {label}"),
-                &mcr::view::CellLayout::new(&setup.workspace, &setup.camera),
+                &mcr::view::CellLayout::new(&setup.workspace, &setup.camera)
+                    .seen_through(cam.preprocessor()),
             )?)
         }
         None => None,
@@ -115,7 +107,7 @@ pub fn run(args: &CentricityArgs) -> anyhow::Result<()> {
             let heat = cam
                 .heatmap(frame, masked.proprio.as_ref())
                 .with_context(|| format!("{} frame {i}", file.display()))?;
-            let mask = crop_mask(&masked.mask)?;
+            let mask = crop_mask(&masked.mask, cam.preprocessor())?;
             // A frame whose crop shows none of the gripper or objects says nothing either way.
             let Some(j) = jaccard(&binarise(&heat), &mask).filter(|_| mask.iter().any(|m| *m))
             else {
@@ -125,7 +117,7 @@ pub fn run(args: &CentricityArgs) -> anyhow::Result<()> {
                 let png = out.join(format!("{stem}_frame{i:03}.png"));
                 image::save_buffer(
                     &png,
-                    &overlay(frame, &heat, &mask)?,
+                    &overlay(frame, &heat, &mask, cam.preprocessor())?,
                     CROP,
                     CROP,
                     image::ExtendedColorType::Rgb8,

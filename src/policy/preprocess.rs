@@ -179,9 +179,9 @@ fn bilinear(rgb: &[u8], width: u32, crop: CropBox, side: u32) -> Vec<f32> {
     out
 }
 
-/// The pixel of a `width` × `height` frame that pixel (`x`, `y`) of the encoder's 224² crop comes
-/// from (nearest): how masks and overlays line up with what the encoder sees.
-pub fn crop_source_pixel(width: u32, height: u32, x: u32, y: u32) -> (u32, u32) {
+/// The pixel of a `width` × `height` frame that pixel (`x`, `y`) of MCR's 224² crop comes from
+/// (nearest).
+fn crop_source_pixel(width: u32, height: u32, x: u32, y: u32) -> (u32, u32) {
     let (rw, rh) = resized_size(width, height);
     let (left, top) = (crop_offset(rw) as f64, crop_offset(rh) as f64);
     let back = |c: u32, off: f64, resized: u32, full: u32| {
@@ -233,6 +233,27 @@ impl Preprocessor {
     /// The recipe it follows.
     pub fn recipe(&self) -> Recipe {
         self.recipe
+    }
+
+    /// The pixel of a `width` × `height` frame that pixel (`x`, `y`) of a 224² map over what
+    /// this recipe shows the encoder comes from (nearest): how masks and overlays line up with
+    /// it. The centre-crop recipes' map is over the 224² crop (learning from scratch shrinks that
+    /// same crop), the lower-centre recipe's over its square, the squash's over the whole frame.
+    pub fn source_pixel(&self, width: u32, height: u32, x: u32, y: u32) -> (u32, u32) {
+        let in_box = |b: CropBox| {
+            let back = |c: u32, start: u32, len: u32, full: u32| {
+                (start + ((f64::from(c) + 0.5) * f64::from(len) / f64::from(CROP)) as u32)
+                    .min(full - 1)
+            };
+            (back(x, b.left, b.width, width), back(y, b.top, b.height, height))
+        };
+        match self.recipe {
+            Recipe::ShortSide256Crop
+            | Recipe::ShortSide256BicubicCrop
+            | Recipe::ShortSide256CropResized => crop_source_pixel(width, height, x, y),
+            Recipe::LowerCentreSquare => in_box(lower_centre_square(width, height)),
+            Recipe::Squash => in_box(CropBox { left: 0, top: 0, width, height }),
+        }
     }
 
     /// The preprocessing's identity, carried with features computed on another host: a head may

@@ -272,15 +272,28 @@ impl Logger {
         }
     }
 
-    /// A heat map over the crop, red with its heat as opacity.
-    pub fn heatmap(&self, heat: &[f32]) -> Result<(), ViewError> {
-        let side = crate::policy::preprocess::CROP;
-        if heat.len() != (side * side) as usize {
+    /// A 224² map (heat or mask) sampled onto the drawn crop's side (nearest): the LfS net's
+    /// crop is drawn at its 84², every other family's at 224².
+    fn on_crop<T: Copy>(&self, map: &[T], what: &str) -> Result<(Vec<T>, u32), ViewError> {
+        let grid = crate::policy::preprocess::CROP;
+        if map.len() != (grid * grid) as usize {
             return Err(ViewError::Log(format!(
-                "a heat map must be {side}² values, not {}",
-                heat.len()
+                "a {what} must be {grid}² values, not {}",
+                map.len()
             )));
         }
+        let side = self.crop.side();
+        let at = |c: u32| ((c * grid + grid / 2) / side).min(grid - 1);
+        let sampled = (0..side)
+            .flat_map(|y| (0..side).map(move |x| (x, y)))
+            .map(|(x, y)| map[(at(y) * grid + at(x)) as usize])
+            .collect();
+        Ok((sampled, side))
+    }
+
+    /// A heat map over the crop, red with its heat as opacity.
+    pub fn heatmap(&self, heat: &[f32]) -> Result<(), ViewError> {
+        let (heat, side) = self.on_crop(heat, "heat map")?;
         let rgba: Vec<u8> = heat
             .iter()
             .flat_map(|h| [255, 0, 0, (h.clamp(0.0, 1.0) * 0.6 * 255.0) as u8])
@@ -295,7 +308,7 @@ impl Logger {
 
     /// A mask over the crop, as class 1 of the annotation context.
     pub fn mask(&self, mask: &[bool]) -> Result<(), ViewError> {
-        let side = crate::policy::preprocess::CROP;
+        let (mask, side) = self.on_crop(mask, "mask")?;
         let classes: Vec<u8> = mask.iter().map(|&m| u8::from(m)).collect();
         let format = rerun::datatypes::ImageFormat::segmentation(
             [side, side],

@@ -75,15 +75,6 @@ fn grad_cam_matches_pytorch_on_the_mcr_encoder_the_lfs_net_and_a_vit() {
     let vit = dir.path().join("mvp_s.safetensors");
     let release = super::vit::fixtures().join("mae_pretrain_egosoup_vit_small.pth");
     mcr_ok(&[std::ffi::OsStr::new("convert"), release.as_os_str(), vit.as_os_str()]);
-    // Its lower-centre crop is not the one masks are brought into: mcr centricity says so.
-    let refused = super::common::mcr_err(&[
-        std::ffi::OsStr::new("centricity"),
-        "--encoder".as_ref(),
-        vit.as_os_str(),
-        "--demos".as_ref(),
-        dir.path().as_os_str(),
-    ]);
-    assert!(refused.contains("not yet brought into"), "{refused}");
     for (encoder, backbone) in
         [(repo().join(MCR_ENCODER), "resnet18"), (lfs, "conv4"), (vit, "vit-s16-h12")]
     {
@@ -269,7 +260,8 @@ fn centricity_ranks_an_encoder_that_looks_at_the_objects_above_one_that_looks_aw
     // Sweep: the broom is the green (head) and yellow (handle) in the scene; the table is brown.
     let mut c = cell(TaskKind::Sweep, 1);
     let frame = c.render().expect("renders");
-    let mask = crop_mask(&c.render_mask().expect("mask")).expect("mono8");
+    let pre = mcr::policy::Preprocessor::default();
+    let mask = crop_mask(&c.render_mask().expect("mask"), &pre).expect("mono8");
     let x = input(&frame);
     // Greenness G - (R + B) / 2 above 0.1 (0 on the table, about 0.3 on the broom's head), in
     // the ImageNet-normalised units the stem sees: v = x * std + mean.
