@@ -16,7 +16,8 @@ pub(super) fn fixtures() -> &'static Path {
     CELL.get_or_init(|| {
         let dir = std::path::PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("vit-fixtures");
         let _ = std::fs::remove_dir_all(&dir);
-        run_python("vit_fixture.py", &[&dir]);
+        // With ViT-L at 256² (1.2 GB; its files are deleted once its parity is checked).
+        run_python("vit_fixture.py", &[dir.as_os_str(), OsStr::new("--large")]);
         dir
     })
 }
@@ -52,6 +53,7 @@ fn each_vit_and_lfs_release_converts_and_matches_its_reference_through_its_prepr
         ("mae_pretrain_egosoup_vit_small", Family::Mvp, "vit-s16-h12"),
         ("IN_hrp", Family::Hrp, "vit-b16"),
         ("lfs_conv4", Family::Lfs, "conv4"),
+        ("mae_pretrain_egosoup_vit_large_256", Family::Mvp, "vit-l16-256"),
     ] {
         let input = fixtures().join(format!("{release}.pth"));
         let file = dir.path().join(format!("{release}.safetensors"));
@@ -90,6 +92,9 @@ fn each_vit_and_lfs_release_converts_and_matches_its_reference_through_its_prepr
         );
         assert!(mean <= 1.0 && max <= 4.0, "{release}: preprocessing off by {mean} / {max}");
         assert!(d.cosine_min >= 0.9999, "{release}: cosine {}", d.cosine_min);
+        if backbone.starts_with("vit-l") {
+            let _ = (std::fs::remove_file(&input), std::fs::remove_file(&file));
+        }
     }
 }
 
