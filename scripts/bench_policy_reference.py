@@ -1,8 +1,11 @@
 """PyTorch reference for `mcr bench policy`: the same work at batch 1 (PIL resize 256 → centre
-crop 224 → normalise, torchvision ResNet without fc, the BatchNorm-MLP head), timed the same way
-(median / p90 / p99 over N runs after warm-up, per precision and thread count). fp32 runs eager;
-int8 is made as `mcr quantize` makes it (scripts/quantize_encoder.py: PyTorch's static
-quantisation, frozen TorchScript), calibrated on a few synthetic frames. Prints JSON."""
+crop 224 → normalise, torchvision ResNet without fc, the BatchNorm-MLP head; for a ViT backbone
+(vit-s16, vit-b16, …) timm's VisionTransformer giving the class token after the final norm,
+preprocessed as VC-1, whose recipe mcr's generated ViT weights carry: PIL bicubic resize 256 →
+centre crop), timed the same way (median / p90 / p99 over N runs after warm-up, per precision and
+thread count). fp32 runs eager; int8 is made as `mcr quantize` makes it
+(scripts/quantize_encoder.py: PyTorch's static quantisation of a ResNet, dynamic of a ViT, frozen
+TorchScript), calibrated on a few synthetic frames. Prints JSON."""
 import argparse
 import json
 import sys
@@ -32,14 +35,27 @@ def main():
     args = ap.parse_args()
 
     torch.manual_seed(0)
-    enc = getattr(torchvision.models, args.backbone)(weights=None)
-    dim = enc.fc.in_features
-    enc.fc = torch.nn.Identity()
+    sys.path.insert(0, str(Path(__file__).parent))
+    from quantize_encoder import quantize, quantize_vit, vit_shape
+
+    side, resize = 224, T.Resize(256)
+    if args.backbone.startswith("vit-"):
+        from timm.models.vision_transformer import VisionTransformer
+
+        dim, depth, heads, side = vit_shape(args.backbone)
+        enc = VisionTransformer(img_size=side, patch_size=16, embed_dim=dim, depth=depth, num_heads=heads,
+                                num_classes=0, global_pool="token")
+        resize, make_int8 = T.Resize(256, interpolation=T.InterpolationMode.BICUBIC), quantize_vit
+    else:
+        enc = getattr(torchvision.models, args.backbone)(weights=None)
+        dim = enc.fc.in_features
+        enc.fc = torch.nn.Identity()
+        make_int8 = quantize
     enc.eval()
     head = torch.nn.Sequential(
         torch.nn.BatchNorm1d(dim + 16), torch.nn.Linear(dim + 16, 1024), torch.nn.ReLU(),
         torch.nn.Linear(1024, 1024), torch.nn.ReLU(), torch.nn.Linear(1024, 7)).eval()
-    pre = T.Compose([T.Resize(256), T.CenterCrop(224), T.ToTensor(),
+    pre = T.Compose([resize, T.CenterCrop(side), T.ToTensor(),
                      T.Normalize(mean=[0.485, 0.456, 0.406], std=[0.229, 0.224, 0.225])])
     frame = np.random.default_rng(0).integers(0, 256, (480, 640, 3), dtype=np.uint8)
     proprio = torch.zeros(1, 16)
@@ -49,11 +65,8 @@ def main():
         if precision == "fp32":
             encoders[precision] = enc
         elif precision == "int8":
-            sys.path.insert(0, str(Path(__file__).parent))
-            from quantize_encoder import quantize
-
-            calibration = torch.cat([torch.randn(4, 3, 224, 224), pre(Image.fromarray(frame)).unsqueeze(0)])
-            encoders[precision] = quantize(enc.state_dict(), args.backbone, calibration)
+            calibration = torch.cat([torch.randn(4, 3, side, side), pre(Image.fromarray(frame)).unsqueeze(0)])
+            encoders[precision] = make_int8(enc.state_dict(), args.backbone, calibration)
         else:
             raise SystemExit(f"precision {precision!r}: the reference runs fp32 and int8")
 
