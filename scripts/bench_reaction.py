@@ -161,9 +161,19 @@ def load_bundle(folder):
 
     folder = pathlib.Path(folder)
     manifest = tomllib.loads((folder / "policy.toml").read_text())
-    backbone = manifest["encoder"]["backbone"].replace("-", "").lower()
-    encoder = getattr(torchvision.models, backbone)(weights=None)
-    encoder.fc = torch.nn.Identity()
+    backbone = manifest["encoder"]["backbone"]
+    if backbone.startswith("vit-"):
+        # timm's ViT under its own names, the class token after the final norm (mcr's feature).
+        sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+        from quantize_encoder import vit_shape
+        from timm.models.vision_transformer import VisionTransformer
+
+        width, depth, heads, side = vit_shape(backbone)
+        encoder = VisionTransformer(img_size=side, patch_size=16, embed_dim=width, depth=depth, num_heads=heads,
+                                    num_classes=0, global_pool="token")
+    else:
+        encoder = getattr(torchvision.models, backbone.replace("-", "").lower())(weights=None)
+        encoder.fc = torch.nn.Identity()
     weights = {k: v for k, v in load_file(str(folder / manifest["encoder"]["file"])).items() if not k.startswith("fc.")}
     check_loaded("encoder", encoder.load_state_dict(weights, strict=False))
     h = load_file(str(folder / manifest["head"]["file"]))
@@ -187,13 +197,20 @@ def reference(args):
 
     torch.set_num_threads(args.threads)
     manifest, encoder, head = load_bundle(args.policy)
-    pre = T.Compose([T.Resize(256), T.CenterCrop(224), T.ToTensor(), T.Normalize(mean=[0.485, 0.456, 0.406], std=[0.229, 0.224, 0.225])])
+    backbone = manifest["encoder"]["backbone"]
+    vit = backbone.startswith("vit-")
+    # A generated ViT carries VC-1's recipe: PIL's bicubic resize.
+    resize = T.Resize(256, interpolation=T.InterpolationMode.BICUBIC) if vit else T.Resize(256)
+    pre = T.Compose([resize, T.CenterCrop(224), T.ToTensor(), T.Normalize(mean=[0.485, 0.456, 0.406], std=[0.229, 0.224, 0.225])])
     if args.int8:
         sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
-        from quantize_encoder import quantize
+        from quantize_encoder import quantize, quantize_vit
 
         calibration = torch.stack([pre(PILImage.fromarray(scene)) for scene in scenes()])
-        encoder = quantize(encoder.state_dict(), manifest["encoder"]["backbone"].replace("-", "").lower(), calibration)
+        if vit:
+            encoder = quantize_vit(encoder.state_dict(), backbone, calibration)
+        else:
+            encoder = quantize(encoder.state_dict(), backbone.replace("-", "").lower(), calibration)
     n = manifest["normalization"]
     p_mean, p_std = np.array(n["proprio_mean"], np.float32), np.array(n["proprio_std"], np.float32)
     a_mean, a_std = np.array(n["action_mean"], np.float32), np.array(n["action_std"], np.float32)
