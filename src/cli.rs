@@ -112,13 +112,15 @@ pub enum Command {
     /// Train the behaviour-cloning head on demos: encoder features computed once (batched, cached
     /// under <demos>/.mcr-cache by episode and encoder hash), BatchNorm-MLP head by Gaussian NLL
     /// (Adam, lr 1e-4, batch 256), best checkpoint on held-out episodes. Writes the policy bundle,
-    /// train_report.json and loss.png to --out.
+    /// train_report.json and loss.png to --out. With --from-scratch the encoder (DrQ-v2's small
+    /// conv net) is trained with the head instead of frozen, on the CPU.
     Train(TrainArgs),
     /// The int8 encoder of a policy bundle, for small CPUs.
     ///
-    /// Make the int8 encoder of a policy bundle, for small CPUs: post-training static
-    /// quantisation (BatchNorm folded, per-channel int8 weights) with activation ranges
-    /// calibrated on frames of your own recordings, preprocessed exactly as at run time.
+    /// Make the int8 encoder of a policy bundle, for small CPUs: for a ResNet, post-training
+    /// static quantisation (BatchNorm folded, per-channel int8 weights) with activation ranges
+    /// calibrated on frames of your own recordings, preprocessed exactly as at run time; for a
+    /// ViT, PyTorch's dynamic quantisation of its Linear layers (ranges taken per frame).
     ///
     /// Even-numbered episodes (in name order) calibrate; odd-numbered ones judge: the int8
     /// features must agree with fp32's to mean cosine ≥ 0.995 and the head's actions to R² ≥
