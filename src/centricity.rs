@@ -38,10 +38,10 @@ const PIXELS: usize = (CROP * CROP) as usize;
 
 /// The scalar whose gradient weights the last block's channels.
 pub enum CamTarget {
-    /// The L2 norm of the pooled features: for a bare encoder.
+    /// The L2 norm of the encoder's features: for a bare encoder.
     FeatureNorm,
     /// The L2 norm of a policy's normalised action mean: its BC head (BatchNorm in eval mode)
-    /// on the pooled features and the normalised proprioception, as the runtime feeds it.
+    /// on the encoder's features and the normalised proprioception, as the runtime feeds it.
     PolicyAction { head: Box<Head>, normalization: Normalization },
 }
 
