@@ -107,11 +107,11 @@ impl GradCam {
     pub fn load(path: &Path, target: CamTarget) -> Result<GradCam, PolicyError> {
         let file = crate::weights::read_encoder_file(path)?;
         let net = match file.backbone {
-            Backbone::Conv4 => CamNet::Conv4(ScratchEncoder::load(path)?),
+            Backbone::Conv4 => CamNet::Conv4(ScratchEncoder::from_tensors(&file.tensors, path)?),
             Backbone::Vit(v) => {
                 CamNet::Vit(VitNet::new(&file.tensors, v, Precision::Fp32, Device::Cpu)?)
             }
-            _ => CamNet::Resnet(TrainableEncoder::load(path)?),
+            _ => CamNet::Resnet(TrainableEncoder::from_weights(&file, path)?),
         };
         Ok(GradCam::of(net, file.family, file.backbone, target))
     }
@@ -138,8 +138,7 @@ impl GradCam {
     }
 
     fn of(net: CamNet, family: Family, backbone: Backbone, target: CamTarget) -> GradCam {
-        let preprocess = Preprocessor::new(family.recipe(), backbone.input_size() as u32);
-        GradCam { net, preprocess, target }
+        GradCam { net, preprocess: Preprocessor::for_encoder(family, backbone), target }
     }
 
     /// How it preprocesses frames: masks and overlays are brought into its map by it.

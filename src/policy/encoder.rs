@@ -194,14 +194,10 @@ pub(crate) fn generated_family(backbone: Backbone) -> Family {
 pub fn write_generated(backbone: Backbone, seed: i64, path: &Path) -> Result<(), PolicyError> {
     let source = EncoderSource::Generated { seed };
     let family = generated_family(backbone);
-    let meta = [
-        (weights::META_BACKBONE.to_owned(), backbone.to_string()),
-        (weights::META_FAMILY.to_owned(), family.to_string()),
-        (weights::META_PREPROCESS.to_owned(), family.recipe().to_string()),
-        ("mcr.source".to_owned(), source.to_string()),
-    ];
+    let mut meta = weights::encoder_metadata(backbone, family);
+    meta.insert("mcr.source".to_owned(), source.to_string());
     let tensors = generated_tensors(backbone, seed)?;
-    Ok(weights::write_safetensors(path, &tensors, meta.into_iter().collect())?)
+    Ok(weights::write_safetensors(path, &tensors, meta)?)
 }
 
 /// The network in `compute`'s precision, `auto` resolved: bf16 where it is native and its
@@ -348,7 +344,7 @@ impl Encoder {
 
     /// A preprocessor that turns camera frames into this encoder's input, as its authors did.
     pub fn preprocessor(&self) -> Preprocessor {
-        Preprocessor::new(self.family.recipe(), self.backbone().input_size() as u32)
+        Preprocessor::for_encoder(self.family, self.backbone())
     }
 
     /// Features of images its [`Encoder::preprocessor`] made, concatenated: `[N, feature_dim]`.

@@ -225,6 +225,12 @@ impl Preprocessor {
         Preprocessor { resizer: Resizer::new(), recipe, side }
     }
 
+    /// What an encoder of `family` and `backbone` is fed: the family's recipe at the backbone's
+    /// input side.
+    pub fn for_encoder(family: crate::weights::Family, backbone: crate::weights::Backbone) -> Self {
+        Preprocessor::new(family.recipe(), backbone.input_size() as u32)
+    }
+
     /// Side of the square it produces.
     pub fn side(&self) -> u32 {
         self.side

@@ -84,7 +84,14 @@ impl TrainableEncoder {
 
     /// Load an encoder file (what `mcr pretrain` and `mcr convert` write), in fp32.
     pub fn load(path: &std::path::Path) -> Result<TrainableEncoder, crate::policy::PolicyError> {
-        let w = crate::weights::read_encoder_file(path)?;
+        TrainableEncoder::from_weights(&crate::weights::read_encoder_file(path)?, path)
+    }
+
+    /// The checked weights `w` of the file at `path` (named in errors), in fp32.
+    pub(crate) fn from_weights(
+        w: &crate::weights::EncoderWeights,
+        path: &std::path::Path,
+    ) -> Result<TrainableEncoder, crate::policy::PolicyError> {
         if !w.backbone.is_resnet() {
             return Err(crate::policy::PolicyError::Input(format!(
                 "{} is a {}: Grad-CAM and pre-training run on ResNets so far",

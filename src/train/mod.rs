@@ -137,7 +137,7 @@ pub enum Trainee<'a> {
 impl Trainee<'_> {
     /// The preprocessing whose squares [`Trainee::FromScratch`] trains on: the LfS family's.
     pub fn scratch_squares() -> Preprocessor {
-        Preprocessor::new(Family::Lfs.recipe(), Backbone::Conv4.input_size() as u32)
+        Preprocessor::for_encoder(Family::Lfs, Backbone::Conv4)
     }
 
     fn feature_dim(&self) -> usize {

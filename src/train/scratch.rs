@@ -49,7 +49,11 @@ impl ScratchEncoder {
         ScratchEncoder::from_tensors(&file.tensors, path)
     }
 
-    fn from_tensors(tensors: &TensorMap, path: &Path) -> Result<ScratchEncoder, PolicyError> {
+    /// The net holding `tensors` (checked against its layout; `path` names them in errors).
+    pub(crate) fn from_tensors(
+        tensors: &TensorMap,
+        path: &Path,
+    ) -> Result<ScratchEncoder, PolicyError> {
         let vs = VarStore::new(Device::Cpu);
         for (name, shape) in Backbone::Conv4.expected_tensors() {
             // tch joins path segments with '.', so "convnet.0.weight" is convnet / 0 / weight.
@@ -100,14 +104,12 @@ impl ScratchEncoder {
             .iter()
             .map(|(name, t)| Ok((name.clone(), from_tensor(t)?)))
             .collect::<Result<_, PolicyError>>()?;
-        let meta = [
-            (weights::META_BACKBONE.to_owned(), Backbone::Conv4.to_string()),
-            (weights::META_FAMILY.to_owned(), Family::Lfs.to_string()),
-            (weights::META_PREPROCESS.to_owned(), Family::Lfs.recipe().to_string()),
+        let mut meta = weights::encoder_metadata(Backbone::Conv4, Family::Lfs);
+        meta.extend([
             ("mcr.source".to_owned(), source.to_owned()),
             ("mcr.version".to_owned(), env!("CARGO_PKG_VERSION").to_owned()),
-        ];
-        Ok(weights::write_safetensors(path, &tensors, meta.into_iter().collect())?)
+        ]);
+        Ok(weights::write_safetensors(path, &tensors, meta)?)
     }
 }
 

@@ -9,7 +9,7 @@ use super::pickle::{StorageDtype, Value};
 use super::torch_archive::{RawTensor, TorchArchive};
 use super::{
     read_all, sha256_hex, unknown_layout, write_safetensors, Backbone, Family, LayoutReport,
-    Tensor32, TensorMap, WeightsError, META_BACKBONE, META_FAMILY, META_PREPROCESS,
+    Tensor32, TensorMap, WeightsError,
 };
 
 /// What kind of file a checkpoint was.
@@ -142,10 +142,8 @@ pub fn convert_checkpoint(
         }
         out.insert(name, Tensor32 { shape: t.shape, data });
     }
-    let metadata = HashMap::from([
-        (META_BACKBONE.to_owned(), backbone.to_string()),
-        (META_FAMILY.to_owned(), family.to_string()),
-        (META_PREPROCESS.to_owned(), family.recipe().to_string()),
+    let mut metadata = super::encoder_metadata(backbone, family);
+    metadata.extend([
         ("mcr.source_sha256".to_owned(), source_sha256.clone()),
         ("mcr.source_format".to_owned(), source_format.name().to_owned()),
         ("mcr.source_file".to_owned(), file_name(input)),

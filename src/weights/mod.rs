@@ -137,6 +137,16 @@ pub(crate) const META_FAMILY: &str = "mcr.family";
 /// Metadata key under which converted files carry the preprocessing recipe, for people to read.
 pub(crate) const META_PREPROCESS: &str = "mcr.preprocess";
 
+/// The metadata that makes a safetensors file an encoder file [`read_encoder_file`] reads as
+/// `backbone` of `family` (with its recipe, for people to read); each writer adds what made it.
+pub(crate) fn encoder_metadata(backbone: Backbone, family: Family) -> HashMap<String, String> {
+    HashMap::from([
+        (META_BACKBONE.to_owned(), backbone.to_string()),
+        (META_FAMILY.to_owned(), family.to_string()),
+        (META_PREPROCESS.to_owned(), family.recipe().to_string()),
+    ])
+}
+
 /// Read an encoder file written by `mcr convert` (or any safetensors file with exactly the
 /// torchvision tensors in f32) and check it against its backbone. The backbone is the one its
 /// metadata names (a ViT's heads are nowhere else), else the one its tensors describe; the

@@ -145,19 +145,20 @@ fn a_vit_quantises_to_int8_behind_the_guard_and_runs_as_its_family() {
     let dir = tempfile::tempdir().expect("tempdir");
     let file = dir.path().join("mvp_s.safetensors");
     convert(&fixtures().join("mae_pretrain_egosoup_vit_small.pth"), &file, &[]);
+    let encoder = file.to_str().expect("utf-8");
     let bench = mcr_ok(&[
-        OsStr::new("bench"),
-        OsStr::new("policy"),
-        OsStr::new("--encoder"),
-        file.as_os_str(),
-        OsStr::new("--precision"),
-        OsStr::new("int8"),
-        OsStr::new("--threads"),
-        OsStr::new("1"),
-        OsStr::new("--runs"),
-        OsStr::new("2"),
-        OsStr::new("--warmup"),
-        OsStr::new("1"),
+        "bench",
+        "policy",
+        "--encoder",
+        encoder,
+        "--precision",
+        "int8",
+        "--threads",
+        "1",
+        "--runs",
+        "2",
+        "--warmup",
+        "1",
     ]);
     let cosine: f64 = bench
         .split("feature cosine mean ")
