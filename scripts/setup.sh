@@ -17,7 +17,10 @@ say() { echo "[setup] $*" >&2; }
 # iproute2 + util-linux: the DDS tests run in a private network namespace (ip, unshare).
 # libegl1 libegl-mesa0 libgl1-mesa-dri: the MuJoCo stand-in renders offscreen with EGL on Mesa.
 # tmux: the teleop test drives `mcr teleop` in a real terminal.
-APT_PACKAGES=(build-essential pkg-config ca-certificates iproute2 util-linux libegl1 libegl-mesa0 libgl1-mesa-dri tmux)
+# libav*-dev libswscale-dev: LeRobot datasets' videos (AV1 through dav1d, H.264, HEVC) decoded with
+#   FFmpeg's libraries (the ffmpeg-next crate); libclang-dev: its bindings are generated at build.
+APT_PACKAGES=(build-essential pkg-config ca-certificates iproute2 util-linux libegl1 libegl-mesa0 libgl1-mesa-dri tmux
+  libavcodec-dev libavformat-dev libavutil-dev libswscale-dev libclang-dev)
 missing=()
 for p in "${APT_PACKAGES[@]}"; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "ok installed" || missing+=("$p")

@@ -501,9 +501,21 @@ pub struct DatasetArgs {
 
 #[derive(Debug, Args)]
 pub struct PretrainArgs {
-    /// Folders of episode files (.mcap); every episode in them is used.
+    /// Folders of episode files (.mcap) or LeRobot datasets (v3.0 or v2.1, the folder holding
+    /// meta/info.json); every episode in them is used, and they may be mixed where their rates
+    /// and state and action sizes agree.
     #[arg(long, required = true, num_args = 1..)]
     pub data: Vec<PathBuf>,
+    /// A LeRobot dataset's camera feature to learn from (default: its first camera), e.g.
+    /// observation.images.exterior_1_left for DROID.
+    #[arg(long)]
+    pub camera: Option<String>,
+    /// A LeRobot dataset's state feature, e.g. observation.state.cartesian_position.
+    #[arg(long, default_value = "observation.state")]
+    pub state: String,
+    /// A LeRobot dataset's action feature, e.g. action.cartesian_velocity.
+    #[arg(long, default_value = "action")]
+    pub action: String,
     #[arg(long, default_value = "resnet18")]
     pub backbone: mcr::weights::Backbone,
     /// Encoder file to write (safetensors); its checkpoint and curves go to <out>.pretrain/.

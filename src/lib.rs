@@ -31,6 +31,8 @@ pub mod policy;
 pub mod config;
 /// Episode files: the MCAP recorder, metadata, the dataset reader, inspect and recovery.
 pub mod record;
+/// LeRobot datasets: mcr's episodes exported as one, and any v3.0 or v2.1 dataset read, videos too.
+pub mod lerobot;
 /// The one thread that owns the ROS 2 node; latest-value slots in, a command queue out.
 pub mod ros;
 /// The control step (observation → actor → safety filter → command) and the one runtime loop.

@@ -433,9 +433,11 @@ pub fn export(args: &ExportArgs) -> anyhow::Result<()> {
     let files = record::episode_files(&args.episodes)?;
     let bar =
         super::progress_bar(files.len() as u64, "exporting {bar:30} {pos}/{len} episodes {msg}");
-    let options =
-        record::LerobotOptions { camera: args.camera.clone(), robot_type: args.robot_type.clone() };
-    let summary = record::export_lerobot(&files, &args.out, &options, |done| {
+    let options = mcr::lerobot::LerobotOptions {
+        camera: args.camera.clone(),
+        robot_type: args.robot_type.clone(),
+    };
+    let summary = mcr::lerobot::export_lerobot(&files, &args.out, &options, |done| {
         bar.set_message(
             done.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(),
         );
@@ -445,7 +447,7 @@ pub fn export(args: &ExportArgs) -> anyhow::Result<()> {
     println!(
         "{}: LeRobot dataset {} ({} episodes, {} frames at {} fps, tasks {}, {} data file{}{})",
         summary.out.display(),
-        record::LEROBOT_CODEBASE_VERSION,
+        mcr::lerobot::CODEBASE_VERSION,
         summary.episodes,
         summary.frames,
         summary.fps,

@@ -41,14 +41,27 @@ pub fn run(args: &PretrainArgs) -> anyhow::Result<()> {
     };
     let bar = super::progress_bar(0, "reading episodes {bar:30} {pos}/{len} {elapsed}");
     let threads = std::thread::available_parallelism().map_or(2, |n| n.get());
-    let data =
-        pretrain::load(&args.data, threads, &bar).context("loading the pre-training data")?;
+    let select = pretrain::LerobotSelect {
+        camera: args.camera.clone(),
+        state: args.state.clone(),
+        action: args.action.clone(),
+    };
+    let data = pretrain::load(&args.data, &select, threads, &bar)
+        .context("loading the pre-training data")?;
     bar.finish_and_clear();
+    if data.short_episodes > 0 {
+        tracing::warn!(
+            "{} LeRobot episodes are shorter than a sample's 5 frames; left out",
+            data.short_episodes
+        );
+    }
     tracing::info!(
-        "{} episodes, {} steps at {} Hz (data sha256 {}…); {} {} on {device:?} in {}, objectives {}, batch {} × 5 frames, lr {}",
+        "{} episodes, {} steps at {} Hz, {}-d states and {}-d actions (data sha256 {}…); {} {} on {device:?} in {}, objectives {}, batch {} × 5 frames, lr {}",
         data.episodes.len(),
         data.steps(),
         data.control_rate_hz,
+        data.dims.state,
+        data.dims.action,
         &data.sha256[..12],
         if args.resume { "resuming" } else { "pre-training" },
         config.backbone,

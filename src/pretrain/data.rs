@@ -1,24 +1,27 @@
-//! Pre-training data in memory: every episode of the given folders (the same MCAP episodes
-//! demos are), checked, with each step's frame resized to the runtime's 256 short side, its
-//! 16-d proprioception and its 7-d action, and the statistics that scale states and actions.
+//! Pre-training data: every episode of the given folders (the same MCAP episodes demos are),
+//! checked and held in memory, with each step's frame resized to the runtime's 256 short side,
+//! its 16-d proprioception and its 7-d action; and LeRobot datasets, of which only the
+//! metadata is held and each sample reads its episode's rows and frames; the statistics that
+//! scale states and actions.
 //!
-//! Frames are held JPEG-compressed (quality 95) and decoded when a sample uses them: raw, the
+//! mcr's frames are held JPEG-compressed (quality 95) and decoded when a sample uses them: raw, the
 //! 34,000 steps of the default dataset would take 9 GB; compressed they take under 1 GB, and a
 //! decode of 341 x 256 costs about a millisecond.
 
+use std::borrow::Cow;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
+use super::objectives::DataDims;
 use super::sampler::MIN_EPISODE_STEPS;
 use super::PretrainError;
+use crate::lerobot::{self, Dataset, Moments};
 use crate::policy::{PackedRgb, Preprocessor};
 use crate::record::Episode;
-use crate::spaces::{ACTION_DIM, PROPRIO_DIM};
 use crate::weights;
 
 /// A frame at the runtime's 256 short side, JPEG-compressed.
 pub struct StoredFrame {
-    pub width: u32,
-    pub height: u32,
     jpeg: Vec<u8>,
 }
 
@@ -35,7 +38,7 @@ impl StoredFrame {
                 jpeg_encoder::ColorType::Rgb,
             )
             .map_err(|e| e.to_string())?;
-        Ok(StoredFrame { width: frame.width, height: frame.height, jpeg })
+        Ok(StoredFrame { jpeg })
     }
 
     pub fn decode(&self) -> image::ImageResult<PackedRgb> {
@@ -47,25 +50,99 @@ impl StoredFrame {
 
 pub struct PretrainEpisode {
     pub name: String,
-    pub frames: Vec<StoredFrame>,
-    pub states: Vec<[f32; PROPRIO_DIM]>,
-    pub actions: Vec<[f32; ACTION_DIM]>,
+    steps: usize,
+    source: Source,
+}
+
+/// Where an episode's frames, states and actions come from.
+enum Source {
+    /// An mcr episode, held in memory: frames compressed, states and actions row after row.
+    Held { frames: Vec<StoredFrame>, states: Vec<f32>, actions: Vec<f32> },
+    /// An episode of a LeRobot dataset, read when a sample needs it.
+    Lerobot { dataset: Arc<Dataset>, position: usize, select: Arc<LerobotSelect> },
+}
+
+/// Which features of a LeRobot dataset pre-training reads.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct LerobotSelect {
+    /// The camera feature (`observation.images.…`); by default the dataset's first.
+    pub camera: Option<String>,
+    pub state: String,
+    pub action: String,
+}
+
+impl Default for LerobotSelect {
+    fn default() -> Self {
+        LerobotSelect { camera: None, state: "observation.state".into(), action: "action".into() }
+    }
+}
+
+/// What a sample reads of an episode: the frames asked for at the runtime's 256 short side,
+/// and every step's state and action (`steps × dim` values; an episode's are a few kilobytes).
+pub struct EpisodeRead<'a> {
+    pub frames: Vec<PackedRgb>,
+    pub states: Cow<'a, [f32]>,
+    pub actions: Cow<'a, [f32]>,
+}
+
+impl PretrainEpisode {
+    pub fn steps(&self) -> usize {
+        self.steps
+    }
+
+    /// The frames at `frames` and the episode's states and actions.
+    pub fn read(
+        &self,
+        frames: &[usize],
+        pre: &mut Preprocessor,
+    ) -> Result<EpisodeRead<'_>, PretrainError> {
+        let bad = |why: String| PretrainError::Data { path: PathBuf::from(&self.name), why };
+        match &self.source {
+            Source::Held { frames: stored, states, actions } => Ok(EpisodeRead {
+                frames: frames
+                    .iter()
+                    .map(|&f| stored[f].decode().map_err(|e| bad(format!("step {f}: {e}"))))
+                    .collect::<Result<_, _>>()?,
+                states: Cow::Borrowed(states),
+                actions: Cow::Borrowed(actions),
+            }),
+            Source::Lerobot { dataset, position, select } => {
+                let camera = select.camera.as_deref().unwrap_or_default();
+                let mut rows = dataset.rows(*position, &[&select.state, &select.action])?;
+                let decoded = dataset.frames(*position, camera, &rows, frames)?;
+                let frames = decoded
+                    .iter()
+                    .map(|f| {
+                        pre.resize_short_side_256(f.width, f.height, &f.rgb)
+                            .map_err(|e| bad(e.to_string()))
+                    })
+                    .collect::<Result<_, _>>()?;
+                let actions = rows.columns.pop().unwrap_or_default();
+                let states = rows.columns.pop().unwrap_or_default();
+                Ok(EpisodeRead { frames, states: Cow::Owned(states), actions: Cow::Owned(actions) })
+            }
+        }
+    }
 }
 
 pub struct PretrainData {
     pub episodes: Vec<PretrainEpisode>,
     pub control_rate_hz: f64,
-    /// sha256 over the episode files' hashes, in path order.
+    /// sha256 over the episode files' hashes, in path order (and each LeRobot dataset's
+    /// metadata hash with the features read).
     pub sha256: String,
+    pub dims: DataDims,
     pub state_mean: Vec<f32>,
     pub state_std: Vec<f32>,
     pub action_mean: Vec<f32>,
     pub action_std: Vec<f32>,
+    /// LeRobot episodes left out for being shorter than a sample.
+    pub short_episodes: usize,
 }
 
 impl PretrainData {
     pub fn steps(&self) -> usize {
-        self.episodes.iter().map(|e| e.actions.len()).sum()
+        self.episodes.iter().map(|e| e.steps).sum()
     }
 }
 
@@ -74,25 +151,21 @@ impl PretrainData {
 const STATE_STD_FLOOR: f32 = 0.02;
 const ACTION_STD_FLOOR: f32 = 1e-3;
 
-fn episode_files(dirs: &[PathBuf]) -> Result<Vec<PathBuf>, PretrainError> {
-    let mut files = Vec::new();
-    for dir in dirs {
-        let entries = std::fs::read_dir(dir)
-            .map_err(|cause| PretrainError::Io { path: dir.clone(), cause })?;
-        let mut here: Vec<PathBuf> = entries
-            .filter_map(|e| e.ok().map(|e| e.path()))
-            .filter(|p| p.extension().is_some_and(|x| x == "mcap"))
-            .collect();
-        if here.is_empty() {
-            return Err(PretrainError::Data {
-                path: dir.clone(),
-                why: "no .mcap episodes in this folder; record some with mcr dataset, mcr collect or mcr teleop".into(),
-            });
-        }
-        here.sort();
-        files.extend(here);
+fn episode_files(dir: &Path) -> Result<Vec<PathBuf>, PretrainError> {
+    let entries = std::fs::read_dir(dir)
+        .map_err(|cause| PretrainError::Io { path: dir.to_owned(), cause })?;
+    let mut here: Vec<PathBuf> = entries
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().is_some_and(|x| x == "mcap"))
+        .collect();
+    if here.is_empty() {
+        return Err(PretrainError::Data {
+            path: dir.to_owned(),
+            why: "no .mcap episodes in this folder and no LeRobot dataset (meta/info.json); record some with mcr dataset, mcr collect or mcr teleop".into(),
+        });
     }
-    Ok(files)
+    here.sort();
+    Ok(here)
 }
 
 fn read_episode(
@@ -103,6 +176,7 @@ fn read_episode(
     let sha = weights::file_sha256(path).map_err(|e| bad(e.to_string()))?;
     let episode = Episode::open(path)?;
     episode.require_whole()?;
+    let rate_hz = episode.meta.control_rate_hz;
     let steps = episode.steps()?;
     if steps.len() < MIN_EPISODE_STEPS {
         return Err(bad(format!(
@@ -110,19 +184,14 @@ fn read_episode(
             steps.len()
         )));
     }
-    let mut out = PretrainEpisode {
-        name: path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(),
-        frames: Vec::new(),
-        states: Vec::new(),
-        actions: Vec::new(),
-    };
+    let (mut frames, mut states, mut actions) = (Vec::new(), Vec::new(), Vec::new());
     for s in &steps {
         let rgb = crate::policy::preprocess::to_packed_rgb(&s.image)
             .map_err(|e| bad(format!("image at {} ns: {e}", s.log_ns)))?;
         let resized = pre
             .resize_short_side_256(s.image.width, s.image.height, &rgb)
             .map_err(|e| bad(format!("image at {} ns: {e}", s.log_ns)))?;
-        out.frames.push(
+        frames.push(
             StoredFrame::store(&resized)
                 .map_err(|e| bad(format!("image at {} ns: {e}", s.log_ns)))?,
         );
@@ -134,47 +203,40 @@ fn read_episode(
                 s.log_ns
             )));
         }
-        out.states.push(state);
-        out.actions.push(action);
+        states.extend(state);
+        actions.extend(action);
     }
-    Ok((out, episode.meta.control_rate_hz, sha))
+    let episode = PretrainEpisode {
+        name: path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(),
+        steps: steps.len(),
+        source: Source::Held { frames, states, actions },
+    };
+    Ok((episode, rate_hz, sha))
 }
 
-/// Per-dimension mean and floored standard deviation of `rows`.
-fn stats<const N: usize>(
-    rows: impl Iterator<Item = [f32; N]> + Clone,
-    floor: f32,
-) -> (Vec<f32>, Vec<f32>) {
-    let n = rows.clone().count().max(1) as f64;
-    let mut mean = [0f64; N];
-    for r in rows.clone() {
-        for (m, x) in mean.iter_mut().zip(r) {
-            *m += f64::from(x) / n;
-        }
-    }
-    let mut var = [0f64; N];
-    for r in rows {
-        for ((v, x), m) in var.iter_mut().zip(r).zip(&mean) {
-            *v += (f64::from(x) - m).powi(2) / n;
-        }
-    }
-    (
-        mean.iter().map(|&m| m as f32).collect(),
-        var.iter().map(|&v| (v.sqrt() as f32).max(floor)).collect(),
-    )
+/// One source's contribution: its episodes, rate, dims, identity and statistics.
+struct Part {
+    path: PathBuf,
+    episodes: Vec<PretrainEpisode>,
+    rate_hz: f64,
+    dims: DataDims,
+    identity: String,
+    state: Moments,
+    action: Moments,
+    short: usize,
 }
 
-/// Read every episode in `dirs`, on `threads` threads; `progress` counts files.
-pub fn load(
-    dirs: &[PathBuf],
+/// An mcr folder: every episode read, on `threads` threads.
+fn mcr_part(
+    dir: &Path,
     threads: usize,
     progress: &indicatif::ProgressBar,
-) -> Result<PretrainData, PretrainError> {
-    let files = episode_files(dirs)?;
-    progress.set_length(files.len() as u64);
+) -> Result<Part, PretrainError> {
+    let files = episode_files(dir)?;
+    progress.inc_length(files.len() as u64);
     let threads = threads.clamp(1, files.len());
     let per = files.len().div_ceil(threads);
-    // Each episode with its control rate (Hz) and its calibration hash.
+    // Each episode with its control rate (Hz) and its file hash.
     type Loaded = Vec<(PretrainEpisode, f64, String)>;
     let results: Vec<Result<Loaded, PretrainError>> = std::thread::scope(|scope| {
         let handles: Vec<_> = files
@@ -228,17 +290,135 @@ pub fn load(
         hashes.push_str(sha);
     }
     let episodes: Vec<PretrainEpisode> = read.into_iter().map(|(e, _, _)| e).collect();
-    let (state_mean, state_std) =
-        stats(episodes.iter().flat_map(|e| e.states.iter().copied()), STATE_STD_FLOOR);
-    let (action_mean, action_std) =
-        stats(episodes.iter().flat_map(|e| e.actions.iter().copied()), ACTION_STD_FLOOR);
-    Ok(PretrainData {
+    let held = |pick: fn(&Source) -> &[f32]| -> Vec<f32> {
+        episodes.iter().flat_map(|e| pick(&e.source).iter().copied()).collect()
+    };
+    let states = held(|s| if let Source::Held { states, .. } = s { states } else { &[] });
+    let actions = held(|s| if let Source::Held { actions, .. } = s { actions } else { &[] });
+    let dims = DataDims::CELL;
+    Ok(Part {
+        path: dir.to_owned(),
+        state: Moments::of(&states, dims.state),
+        action: Moments::of(&actions, dims.action),
         episodes,
-        control_rate_hz: rate.map_or(0.0, |(_, r)| r),
-        sha256: weights::sha256_hex(hashes.as_bytes()),
-        state_mean,
-        state_std,
-        action_mean,
-        action_std,
+        rate_hz: rate.map_or(0.0, |(_, r)| r),
+        dims,
+        identity: hashes,
+        short: 0,
+    })
+}
+
+/// A LeRobot dataset: its metadata and the features `select` names, checked; episodes too short
+/// for a sample are left out.
+fn lerobot_part(root: &Path, select: &LerobotSelect) -> Result<Part, PretrainError> {
+    let dataset = Arc::new(Dataset::open(root)?);
+    let camera = match &select.camera {
+        Some(c) => dataset.feature(c, true).map(|_| c.clone())?,
+        None => dataset
+            .features()
+            .iter()
+            .find(|(_, f)| f.is_camera())
+            .map(|(k, _)| k.clone())
+            .ok_or_else(|| PretrainError::Data { path: root.to_owned(), why: "the dataset has no camera feature (video or image); pre-training learns from frames".into() })?,
+    };
+    let dims = DataDims {
+        state: dataset.feature(&select.state, false)?.dim(),
+        action: dataset.feature(&select.action, false)?.dim(),
+    };
+    let select = Arc::new(LerobotSelect { camera: Some(camera.clone()), ..select.clone() });
+    let mut short = 0;
+    let episodes = (0..dataset.episodes().len())
+        .filter_map(|position| {
+            let e = &dataset.episodes()[position];
+            if e.length < MIN_EPISODE_STEPS {
+                short += 1;
+                return None;
+            }
+            Some(PretrainEpisode {
+                name: format!("{} episode {}", root.display(), e.index),
+                steps: e.length,
+                source: Source::Lerobot {
+                    dataset: Arc::clone(&dataset),
+                    position,
+                    select: Arc::clone(&select),
+                },
+            })
+        })
+        .collect();
+    Ok(Part {
+        path: root.to_owned(),
+        episodes,
+        rate_hz: dataset.fps(),
+        dims,
+        identity: format!(
+            "lerobot:{}:{camera}:{}:{}",
+            dataset.identity(),
+            select.state,
+            select.action
+        ),
+        state: dataset.stats(&select.state)?,
+        action: dataset.stats(&select.action)?,
+        short,
+    })
+}
+
+/// Read every source in `dirs` (folders of mcr episodes, read on `threads` threads, or LeRobot
+/// datasets, of which only the metadata is read); `progress` counts mcr files.
+pub fn load(
+    dirs: &[PathBuf],
+    select: &LerobotSelect,
+    threads: usize,
+    progress: &indicatif::ProgressBar,
+) -> Result<PretrainData, PretrainError> {
+    let mut parts = Vec::new();
+    for dir in dirs {
+        parts.push(if lerobot::is_dataset(dir) {
+            lerobot_part(dir, select)?
+        } else {
+            mcr_part(dir, threads, progress)?
+        });
+    }
+    let first = parts.first().ok_or_else(|| PretrainError::Config("no --data given".into()))?;
+    let (rate, dims, first_path) = (first.rate_hz, first.dims, first.path.clone());
+    for p in &parts[1..] {
+        if (p.rate_hz - rate).abs() > 1e-9 {
+            return Err(PretrainError::Data {
+                path: p.path.clone(),
+                why: format!(
+                    "{} Hz, but {} is {rate} Hz; actions are per-step, so one run needs one rate",
+                    p.rate_hz,
+                    first_path.display()
+                ),
+            });
+        }
+        if p.dims != dims {
+            return Err(PretrainError::Data {
+                path: p.path.clone(),
+                why: format!(
+                    "{}-d states and {}-d actions, but {} has {}-d and {}-d; the dynamics and action heads need one size (pick other features with --state / --action, or pre-train on them apart)",
+                    p.dims.state, p.dims.action, first_path.display(), dims.state, dims.action
+                ),
+            });
+        }
+    }
+    let pooled = |pick: fn(&Part) -> &Moments| {
+        let mut it = parts.iter().map(pick);
+        let first = it.next().cloned().unwrap_or_default();
+        it.fold(first, |a, b| a.pool(b))
+    };
+    let (state, action) = (pooled(|p| &p.state), pooled(|p| &p.action));
+    let floored = |v: Vec<f64>, floor: f32| v.into_iter().map(|x| (x as f32).max(floor)).collect();
+    let identity: String = parts.iter().map(|p| p.identity.as_str()).collect();
+    let short_episodes = parts.iter().map(|p| p.short).sum();
+    Ok(PretrainData {
+        episodes: parts.into_iter().flat_map(|p| p.episodes).collect(),
+        control_rate_hz: rate,
+        sha256: weights::sha256_hex(identity.as_bytes()),
+        dims,
+        state_mean: state.mean.into_iter().map(|x| x as f32).collect(),
+        state_std: floored(state.std, STATE_STD_FLOOR),
+        action_mean: action.mean.into_iter().map(|x| x as f32).collect(),
+        action_std: floored(action.std, ACTION_STD_FLOOR),
+        short_episodes,
     })
 }

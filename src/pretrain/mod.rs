@@ -24,8 +24,8 @@ use std::time::Instant;
 use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor};
 
-pub use data::{load, PretrainData, PretrainEpisode};
-pub use objectives::{Heads, Losses, ObjectiveSet};
+pub use data::{load, LerobotSelect, PretrainData, PretrainEpisode};
+pub use objectives::{DataDims, Heads, Losses, ObjectiveSet};
 pub use resnet::TrainableEncoder;
 
 use crate::policy::tensors::{from_tensor, to_tensor};
@@ -42,6 +42,8 @@ pub enum PretrainError {
     Policy(#[from] PolicyError),
     #[error(transparent)]
     Weights(#[from] WeightsError),
+    #[error(transparent)]
+    Lerobot(#[from] crate::lerobot::LerobotError),
     #[error("{path}: {why}")]
     Data { path: PathBuf, why: String },
     #[error(transparent)]
@@ -102,8 +104,9 @@ pub struct PretrainReport {
     /// absent from runs written before it was kept).
     #[serde(default)]
     pub step_seconds: Vec<f64>,
-    /// The part of each step spent building its batch (reading, decoding and preprocessing the
-    /// frames), seconds: what a PyTorch step on ready tensors does not do.
+    /// The part of each step spent waiting for its batch (read, decoded and preprocessed on a
+    /// loader thread ahead of the optimiser), seconds: what a PyTorch step on ready tensors does
+    /// not do.
     #[serde(default)]
     pub batch_seconds: Vec<f64>,
     pub mcr_version: String,
@@ -127,6 +130,8 @@ pub fn work_dir(out: &Path) -> PathBuf {
 const STATE_FILE: &str = "checkpoint.safetensors";
 pub const REPORT_FILE: &str = "curves.json";
 pub const PLOT_FILE: &str = "curves.png";
+/// Batches the loader thread builds ahead of the optimiser.
+const LOADER_AHEAD: usize = 2;
 /// Steps between log lines when no progress bar is shown.
 const LOG_EVERY: usize = 25;
 
@@ -206,35 +211,38 @@ fn build_batch(
     let mut rng = Rng::new(
         config.seed ^ (step as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ 0x3C6E_F372_FE94_F82B,
     );
-    let lengths: Vec<usize> = data.episodes.iter().map(|e| e.actions.len()).collect();
+    let lengths: Vec<usize> = data.episodes.iter().map(|e| e.steps()).collect();
     let samples = sampler::draw_batch(&lengths, config.batch, &mut rng);
     let b = samples.len();
+    let dims = data.dims;
     let mut pixels = Vec::with_capacity(b * FRAMES * 3 * 224 * 224);
-    let mut windows = Vec::with_capacity(b * 2 * objectives::WINDOW_DIM);
-    let mut actions = Vec::with_capacity(b * FRAMES * 7);
+    let mut windows = Vec::with_capacity(b * 2 * dims.window());
+    let mut actions = Vec::with_capacity(b * FRAMES * dims.action);
     let scale = |x: &[f32], mean: &[f32], std: &[f32]| {
         x.iter().zip(mean).zip(std).map(|((x, m), s)| (x - m) / s).collect::<Vec<f32>>()
     };
     for s in &samples {
         let e = &data.episodes[s.episode];
-        let first = &e.frames[s.frames[0]];
+        let read = e.read(&s.frames, pre)?;
+        let state = |t: usize| &read.states[t * dims.state..(t + 1) * dims.state];
+        let action = |t: usize| &read.actions[t * dims.action..(t + 1) * dims.action];
+        let first = &read.frames[0];
         let crop =
             sampler::random_resized_crop(first.width, first.height, config.crop_scale, &mut rng);
-        for &f in &s.frames {
+        for (frame, &f) in read.frames.iter().zip(&s.frames) {
             let bad = |why: String| PretrainError::Data {
                 path: PathBuf::from(&e.name),
                 why: format!("step {f}: {why}"),
             };
-            let frame = e.frames[f].decode().map_err(|e| bad(e.to_string()))?;
-            pixels.extend(pre.crop_resize(&frame, crop).map_err(|why| bad(why.to_string()))?);
-            actions.extend(scale(&e.actions[f], &data.action_mean, &data.action_std));
+            pixels.extend(pre.crop_resize(frame, crop).map_err(|why| bad(why.to_string()))?);
+            actions.extend(scale(action(f), &data.action_mean, &data.action_std));
         }
         for anchor in [S0, S2] {
-            let [before, t, after] = sampler::window(s.frames[anchor], e.actions.len());
+            let [before, t, after] = sampler::window(s.frames[anchor], e.steps());
             for (i, step) in [before, t, after].into_iter().enumerate() {
-                windows.extend(scale(&e.states[step], &data.state_mean, &data.state_std));
+                windows.extend(scale(state(step), &data.state_mean, &data.state_std));
                 if i < 2 {
-                    windows.extend(scale(&e.actions[step], &data.action_mean, &data.action_std));
+                    windows.extend(scale(action(step), &data.action_mean, &data.action_std));
                 }
             }
         }
@@ -250,8 +258,8 @@ fn build_batch(
     let (shuffles_s0, shuffles_s2) = (shuffles(&mut rng), shuffles(&mut rng));
     Ok(Batch {
         images: Tensor::from_slice(&pixels).view([(b * FRAMES) as i64, 3, 224, 224]),
-        windows: Tensor::from_slice(&windows).view([b as i64, 2, objectives::WINDOW_DIM as i64]),
-        actions: Tensor::from_slice(&actions).view([b as i64, FRAMES as i64, 7]),
+        windows: Tensor::from_slice(&windows).view([b as i64, 2, dims.window() as i64]),
+        actions: Tensor::from_slice(&actions).view([b as i64, FRAMES as i64, dims.action as i64]),
         shuffles_s0,
         shuffles_s2,
     })
@@ -266,7 +274,7 @@ struct Run {
 }
 
 impl Run {
-    fn new(config: &PretrainConfig, device: Device) -> Run {
+    fn new(config: &PretrainConfig, dims: DataDims, device: Device) -> Run {
         tch::manual_seed(config.seed as i64);
         let encoder = TrainableEncoder::new(
             config.backbone,
@@ -274,7 +282,7 @@ impl Run {
             if config.bf16 { Kind::BFloat16 } else { Kind::Float },
         );
         let heads_vs = tch::nn::VarStore::new(device);
-        let heads = Heads::new(&heads_vs.root(), config.backbone.feature_dim() as i64);
+        let heads = Heads::new(&heads_vs.root(), config.backbone.feature_dim() as i64, dims);
         let mut params = trainable("encoder", encoder.var_store());
         params.extend(trainable("heads", &heads_vs));
         let adam = Adam::new(config.learning_rate, params);
@@ -441,7 +449,7 @@ pub fn pretrain(
         batch_seconds: Vec::new(),
         mcr_version: env!("CARGO_PKG_VERSION").to_owned(),
     };
-    let mut run = Run::new(config, device);
+    let mut run = Run::new(config, data.dims, device);
     if resume {
         let path = dir.join(REPORT_FILE);
         let text = std::fs::read_to_string(&path)
@@ -477,69 +485,89 @@ pub fn pretrain(
         report.step_seconds.truncate(step);
         report.batch_seconds.truncate(step);
     }
-    let mut pre = Preprocessor::default();
     progress.set_length(config.steps as u64);
     progress.set_position(report.steps_done as u64);
     let started = Instant::now();
     let seconds_before = report.seconds;
     let first_step = report.steps_done;
-    for step in first_step..config.steps {
-        let step_started = Instant::now();
-        let batch = build_batch(data, config, step, &mut pre)?;
-        report.batch_seconds.push(step_started.elapsed().as_secs_f64());
-        let b = config.batch as i64;
-        let z = run.encoder.forward(&batch.images.to_device(device), true).view([
-            b,
-            sampler::FRAMES as i64,
-            -1,
-        ]);
-        let losses = run.heads.losses(
-            &z,
-            &batch.windows.to_device(device),
-            &batch.actions.to_device(device),
-            &batch.shuffles_s0.to_device(device),
-            &batch.shuffles_s2.to_device(device),
-        );
-        let total = losses.total(config.objectives);
-        run.adam.zero_grad();
-        total.backward();
-        run.adam.apply();
-        let values = [&losses.tcl, &losses.dynamics, &losses.action].map(|t| t.double_value(&[]));
-        if values.iter().any(|v| !v.is_finite()) {
-            return Err(PretrainError::Config(format!(
-                "step {step}: a loss is not finite (tcl {}, dyn {}, act {}); lower --lr",
-                values[0], values[1], values[2]
-            )));
-        }
-        report.tcl.push(values[0]);
-        report.dynamics.push(values[1]);
-        report.action.push(values[2]);
-        report.step_seconds.push(step_started.elapsed().as_secs_f64());
-        report.steps_done = step + 1;
-        report.seconds = seconds_before + started.elapsed().as_secs_f64();
-        let [tcl, dynamics, action] = report.recent(25);
-        progress.set_message(format!("tcl {tcl:.3}  dyn {dynamics:.3}  act {action:.3}"));
-        progress.inc(1);
-        // Without a terminal (a log file, CI) the bar is hidden: say where the run is instead.
-        if progress.is_hidden() && report.steps_done.is_multiple_of(LOG_EVERY) {
-            let per_step =
-                started.elapsed().as_secs_f64() / (report.steps_done - first_step) as f64;
-            tracing::info!(
+    // A loader thread builds the next batches while the optimiser runs: reading and decoding
+    // (a LeRobot dataset's videos above all) then costs the step only what it cannot hide.
+    let (batches, received) =
+        crossbeam_channel::bounded::<Result<Batch, PretrainError>>(LOADER_AHEAD);
+    std::thread::scope(|scope| -> Result<PretrainReport, PretrainError> {
+        scope.spawn(move || {
+            let mut pre = Preprocessor::default();
+            for step in first_step..config.steps {
+                let batch = build_batch(data, config, step, &mut pre);
+                let failed = batch.is_err();
+                // The run stopped (an error, or done): nothing more to build.
+                if batches.send(batch).is_err() || failed {
+                    break;
+                }
+            }
+        });
+        for step in first_step..config.steps {
+            let step_started = Instant::now();
+            let batch = received
+                .recv()
+                .map_err(|_| PretrainError::Config("the batch loader stopped".into()))??;
+            report.batch_seconds.push(step_started.elapsed().as_secs_f64());
+            let b = config.batch as i64;
+            let z = run.encoder.forward(&batch.images.to_device(device), true).view([
+                b,
+                sampler::FRAMES as i64,
+                -1,
+            ]);
+            let losses = run.heads.losses(
+                &z,
+                &batch.windows.to_device(device),
+                &batch.actions.to_device(device),
+                &batch.shuffles_s0.to_device(device),
+                &batch.shuffles_s2.to_device(device),
+            );
+            let total = losses.total(config.objectives);
+            run.adam.zero_grad();
+            total.backward();
+            run.adam.apply();
+            let values =
+                [&losses.tcl, &losses.dynamics, &losses.action].map(|t| t.double_value(&[]));
+            if values.iter().any(|v| !v.is_finite()) {
+                return Err(PretrainError::Config(format!(
+                    "step {step}: a loss is not finite (tcl {}, dyn {}, act {}); lower --lr",
+                    values[0], values[1], values[2]
+                )));
+            }
+            report.tcl.push(values[0]);
+            report.dynamics.push(values[1]);
+            report.action.push(values[2]);
+            report.step_seconds.push(step_started.elapsed().as_secs_f64());
+            report.steps_done = step + 1;
+            report.seconds = seconds_before + started.elapsed().as_secs_f64();
+            let [tcl, dynamics, action] = report.recent(25);
+            progress.set_message(format!("tcl {tcl:.3}  dyn {dynamics:.3}  act {action:.3}"));
+            progress.inc(1);
+            // Without a terminal (a log file, CI) the bar is hidden: say where the run is instead.
+            if progress.is_hidden() && report.steps_done.is_multiple_of(LOG_EVERY) {
+                let per_step =
+                    started.elapsed().as_secs_f64() / (report.steps_done - first_step) as f64;
+                tracing::info!(
                 "step {}/{}: tcl {tcl:.3}, dyn {dynamics:.3}, act {action:.3} (last 25 steps); {per_step:.2} s a step",
                 report.steps_done,
                 config.steps
             );
+            }
+            if report.steps_done.is_multiple_of(config.checkpoint_every)
+                || report.steps_done == config.steps
+            {
+                checkpoint(&run, &report, &dir, out)?;
+            }
         }
-        if report.steps_done.is_multiple_of(config.checkpoint_every)
-            || report.steps_done == config.steps
-        {
+        drop(received);
+        if report.steps_done == 0 || !out.exists() {
             checkpoint(&run, &report, &dir, out)?;
         }
-    }
-    if report.steps_done == 0 || !out.exists() {
-        checkpoint(&run, &report, &dir, out)?;
-    }
-    Ok(report)
+        Ok(report)
+    })
 }
 
 fn checkpoint(

@@ -18,8 +18,22 @@ use super::sampler::{S0, S1, S2};
 use crate::spaces::{ACTION_DIM, PROPRIO_DIM};
 
 const EPSILON: f64 = 1e-8;
-/// The state-action window: three states with the two actions between them interleaved.
-pub const WINDOW_DIM: usize = 3 * PROPRIO_DIM + 2 * ACTION_DIM;
+/// The sizes of a data set's states and actions, which size the heads.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct DataDims {
+    pub state: usize,
+    pub action: usize,
+}
+
+impl DataDims {
+    /// mcr's own episodes: the cell's 16-d proprioception and 7-d actions.
+    pub const CELL: DataDims = DataDims { state: PROPRIO_DIM, action: ACTION_DIM };
+
+    /// The state-action window: three states with the two actions between them interleaved.
+    pub fn window(self) -> usize {
+        3 * self.state + 2 * self.action
+    }
+}
 const DYNAMICS_HIDDEN: i64 = 1024;
 const ACTION_BOTTLENECK: i64 = 50;
 const ACTION_HIDDEN: i64 = 512;
@@ -97,12 +111,13 @@ pub struct Heads {
 }
 
 impl Heads {
-    /// Heads for `feature_dim`-d features, named as `tests/python/pretrain_reference.py` names
-    /// the same `nn.Sequential`s (`dynamics.0.weight`, …, `action.7.bias`).
-    pub fn new(root: &nn::Path, feature_dim: i64) -> Heads {
+    /// Heads for `feature_dim`-d features and the data's `dims`, named as
+    /// `tests/python/pretrain_reference.py` names the same `nn.Sequential`s (`dynamics.0.weight`,
+    /// …, `action.7.bias`).
+    pub fn new(root: &nn::Path, feature_dim: i64, dims: DataDims) -> Heads {
         let d = root / "dynamics";
         let dynamics = nn::seq()
-            .add(nn::linear(&d / "0", WINDOW_DIM as i64, DYNAMICS_HIDDEN, Default::default()))
+            .add(nn::linear(&d / "0", dims.window() as i64, DYNAMICS_HIDDEN, Default::default()))
             .add_fn(|x| x.relu())
             .add(nn::linear(&d / "2", DYNAMICS_HIDDEN, feature_dim, Default::default()));
         let a = root / "action";
@@ -114,12 +129,12 @@ impl Heads {
             .add_fn(|x| x.relu())
             .add(nn::linear(&a / "5", ACTION_HIDDEN, ACTION_HIDDEN, Default::default()))
             .add_fn(|x| x.relu())
-            .add(nn::linear(&a / "7", ACTION_HIDDEN, ACTION_DIM as i64, Default::default()));
+            .add(nn::linear(&a / "7", ACTION_HIDDEN, dims.action as i64, Default::default()));
         Heads { dynamics, action }
     }
 
     /// The loss terms for features `z: [B, 5, D]`, the windows around s0 and s2
-    /// `windows: [B, 2, WINDOW_DIM]`, the five frames' actions `actions: [B, 5, 7]`, and the
+    /// `windows: [B, 2, window]`, the five frames' actions `actions: [B, 5, action]`, and the
     /// in-batch shuffles of s0 and s2 (`[3, B]` each, indices into the batch).
     pub fn losses(
         &self,

@@ -10,7 +10,6 @@
 //! safety filter, stamped at the control rate. Those are the training labels.
 
 mod align;
-mod lerobot;
 mod reader;
 mod schema;
 mod writer;
@@ -21,9 +20,7 @@ use std::path::PathBuf;
 use serde::{Deserialize, Serialize};
 
 pub use align::{align_path, PathAlignment};
-pub use lerobot::{
-    export_lerobot, LerobotOptions, LerobotSummary, CODEBASE_VERSION as LEROBOT_CODEBASE_VERSION,
-};
+pub(crate) use reader::read_meta;
 pub use reader::{
     episode_files, inspect, recover, Episode, EpisodeSummary, MaskedFrame, Step, TopicSummary,
 };

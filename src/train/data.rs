@@ -1,5 +1,7 @@
 //! Demos for training: every episode of a folder, checked (readable, same control rate, same
-//! image size, not empty), turned into what the learner sees of each step: a frozen encoder's
+//! image size, not empty), or of a LeRobot dataset recorded in the cell's own spaces (the
+//! cell's 16-d proprioception and 7-d actions, as `mcr export` writes them), turned into what
+//! the learner sees of each step: a frozen encoder's
 //! features, computed once and cached on disk under
 //! `<demos>/.mcr-cache/<encoder hash>/<episode hash>.safetensors` so a re-run skips them, or the
 //! encoder's input squares as bytes, for an encoder trained with the head.
@@ -16,7 +18,7 @@ use crate::policy::preprocess::to_packed_rgb;
 use crate::policy::tensors::{from_tensor, to_tensor};
 use crate::policy::{Encoder, FrameError, PolicyError, Preprocessor};
 use crate::record::{Episode, Step};
-use crate::spaces::{ACTION_DIM, PROPRIO_DIM};
+use crate::spaces::{ACTION_DIM, PROPRIO_DIM, PROPRIO_NAMES};
 use crate::weights::{self, Tensor32, TensorMap};
 
 /// One episode's training tensors: observations (see [`Observe`]), `[N, 16]`, `[N, 7]`.
@@ -61,13 +63,16 @@ fn hex(bytes: &[u8]) -> String {
     bytes.iter().map(|b| format!("{b:02x}")).collect()
 }
 
-/// Read every episode in `dir` and observe each step as `observe` says (features from the cache
-/// where they are there).
+/// Read every episode in `dir` (mcr episodes, or a LeRobot dataset) and observe each step as
+/// `observe` says (features from the cache where they are there).
 pub fn load_demos(
     dir: &Path,
     mut observe: Observe,
     progress: &indicatif::ProgressBar,
 ) -> Result<DemoSet, TrainError> {
+    if crate::lerobot::is_dataset(dir) {
+        return load_lerobot_demos(dir, observe, progress);
+    }
     let demos_err = |path: &Path, why: String| TrainError::Demos { path: path.to_owned(), why };
     let entries =
         std::fs::read_dir(dir).map_err(|cause| TrainError::Io { path: dir.to_owned(), cause })?;
@@ -187,15 +192,167 @@ fn encode_episode(episode: &Episode, encoder: &Encoder) -> Result<TensorMap, Tra
     }
     let (proprio, actions) = proprio_and_actions(&steps);
     let first = &steps[0].image;
+    cached_tensors(&features, &proprio, &actions, [first.width, first.height])
+}
+
+/// What the feature cache holds of an episode.
+fn cached_tensors(
+    features: &[Tensor],
+    proprio: &Tensor,
+    actions: &Tensor,
+    size: [u32; 2],
+) -> Result<TensorMap, TrainError> {
     Ok(BTreeMap::from([
-        ("features".to_owned(), from_tensor(&Tensor::cat(&features, 0))?),
-        ("proprio".to_owned(), from_tensor(&proprio)?),
-        ("actions".to_owned(), from_tensor(&actions)?),
+        ("features".to_owned(), from_tensor(&Tensor::cat(features, 0))?),
+        ("proprio".to_owned(), from_tensor(proprio)?),
+        ("actions".to_owned(), from_tensor(actions)?),
         (
             "image_size".to_owned(),
-            Tensor32 { shape: vec![2], data: vec![first.width as f32, first.height as f32] },
+            Tensor32 { shape: vec![2], data: vec![size[0] as f32, size[1] as f32] },
         ),
     ]))
+}
+
+/// The features of the cell's spaces a LeRobot dataset must have to be trained on as demos.
+const LEROBOT_STATE: &str = "observation.state";
+const LEROBOT_ACTION: &str = "action";
+
+/// A LeRobot dataset as demos: refused unless its state and action are the cell's (sizes, and
+/// names where it gives them), its frames from its first camera feature.
+fn load_lerobot_demos(
+    dir: &Path,
+    mut observe: Observe,
+    progress: &indicatif::ProgressBar,
+) -> Result<DemoSet, TrainError> {
+    let dataset = crate::lerobot::Dataset::open(dir)?;
+    let refuse = |why: String| TrainError::Demos { path: dir.to_owned(), why };
+    let action_names: Vec<&str> = crate::record::ACTION_LABEL.split(',').collect();
+    for (name, dim, names) in [
+        (LEROBOT_STATE, PROPRIO_DIM, PROPRIO_NAMES.as_slice()),
+        (LEROBOT_ACTION, ACTION_DIM, action_names.as_slice()),
+    ] {
+        let f = dataset.feature(name, false)?;
+        if f.dim() != dim {
+            return Err(refuse(format!(
+                "{name} has {} values, the cell's has {dim} ({}); a policy trained on it could not drive this arm (pre-train on it with mcr pretrain instead)",
+                f.dim(),
+                names.join(", ")
+            )));
+        }
+        if let Some(have) = &f.names {
+            let differ: Vec<String> = have
+                .iter()
+                .zip(names)
+                .filter(|(a, b)| a != b)
+                .map(|(a, b)| format!("{a} where the cell has {b}"))
+                .collect();
+            if !differ.is_empty() {
+                return Err(refuse(format!(
+                    "{name} is not the cell's: {}; mcr trains on its own spaces only ({})",
+                    differ.join(", "),
+                    names.join(", ")
+                )));
+            }
+        }
+    }
+    let camera = dataset
+        .features()
+        .iter()
+        .find(|(_, f)| f.is_camera())
+        .map(|(k, _)| k.clone())
+        .ok_or_else(|| refuse("the dataset has no camera feature (video or image)".into()))?;
+    let mut set = DemoSet {
+        dir: dir.to_owned(),
+        episodes: Vec::new(),
+        control_rate_hz: dataset.fps(),
+        sha256: String::new(),
+        cached: 0,
+        encoded_frames: 0,
+        encode_seconds: 0.0,
+        skipped_failures: 0,
+    };
+    progress.set_length(dataset.episodes().len() as u64);
+    let mut all = Sha256::new();
+    for (position, entry) in dataset.episodes().iter().enumerate() {
+        // An episode is identified by the dataset's metadata and its index: hashing its rows
+        // and video would mean reading them all again on every run.
+        let episode_sha = hex(&Sha256::digest(
+            format!("{}:{camera}:{}", dataset.identity(), entry.index).as_bytes(),
+        ));
+        all.update(episode_sha.as_bytes());
+        let name = format!("episode {}", entry.index);
+        let rows = dataset.rows(position, &[LEROBOT_STATE, LEROBOT_ACTION])?;
+        let n = entry.length as i64;
+        let proprio = Tensor::from_slice(&rows.columns[0]).view([n, PROPRIO_DIM as i64]);
+        let actions = Tensor::from_slice(&rows.columns[1]).view([n, ACTION_DIM as i64]);
+        let chunks: Vec<Vec<usize>> = (0..entry.length)
+            .collect::<Vec<_>>()
+            .chunks(ENCODE_BATCH)
+            .map(<[usize]>::to_vec)
+            .collect();
+        let frame_err = |e: FrameError| refuse(format!("{name}: {e}"));
+        let observations = match &mut observe {
+            Observe::Features { encoder, sha256 } => {
+                let cache = dir.join(".mcr-cache").join(&sha256[..16.min(sha256.len())]);
+                std::fs::create_dir_all(&cache)
+                    .map_err(|cause| TrainError::Io { path: cache.clone(), cause })?;
+                let cache_file = cache.join(format!("{}.safetensors", &episode_sha[..16]));
+                let tensors = match weights::read_f32_safetensors(&cache_file) {
+                    Ok(t) if CACHED.iter().all(|k| t.contains_key(*k)) => {
+                        set.cached += 1;
+                        t
+                    }
+                    _ => {
+                        let t0 = Instant::now();
+                        let mut pre = encoder.preprocessor();
+                        let mut features = Vec::with_capacity(chunks.len());
+                        let mut size = [0, 0];
+                        for chunk in &chunks {
+                            let mut pixels = Vec::new();
+                            for f in dataset.frames(position, &camera, &rows, chunk)? {
+                                size = [f.width, f.height];
+                                pixels.extend(
+                                    pre.run_packed(f.width, f.height, &f.rgb).map_err(frame_err)?,
+                                );
+                            }
+                            features.push(
+                                encoder
+                                    .encode_pixels(&pixels)?
+                                    .to_device(Device::Cpu)
+                                    .to_kind(Kind::Float),
+                            );
+                        }
+                        set.encoded_frames += entry.length;
+                        set.encode_seconds += t0.elapsed().as_secs_f64();
+                        let t = cached_tensors(&features, &proprio, &actions, size)?;
+                        weights::write_safetensors(&cache_file, &t, Default::default())
+                            .map_err(PolicyError::from)?;
+                        t
+                    }
+                };
+                to_tensor(&tensors["features"])?
+            }
+            Observe::Squares(pre) => {
+                let side = pre.side() as i64;
+                let mut bytes = Vec::with_capacity(entry.length * (3 * side * side) as usize);
+                for chunk in &chunks {
+                    for f in dataset.frames(position, &camera, &rows, chunk)? {
+                        bytes.extend_from_slice(
+                            &pre.crop_rgb(f.width, f.height, &f.rgb).map_err(frame_err)?.rgb,
+                        );
+                    }
+                }
+                Tensor::from_slice(&bytes)
+                    .view([n, side, side, 3])
+                    .permute([0, 3, 1, 2])
+                    .contiguous()
+            }
+        };
+        set.episodes.push(EpisodeData { name, observations, proprio, actions });
+        progress.inc(1);
+    }
+    set.sha256 = hex(&all.finalize());
+    Ok(set)
 }
 
 /// An episode's squares, `[N, 3, side, side]` u8, and its image size.

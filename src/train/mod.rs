@@ -35,6 +35,8 @@ pub enum TrainError {
     #[error("{path}: {why}")]
     Demos { path: PathBuf, why: String },
     #[error(transparent)]
+    Lerobot(#[from] crate::lerobot::LerobotError),
+    #[error(transparent)]
     Plot(#[from] PlotError),
     #[error("{path}: {cause}")]
     Io { path: PathBuf, cause: std::io::Error },

@@ -19,6 +19,7 @@ mod failsafe;
 mod head;
 mod install;
 mod int8;
+mod lerobot;
 mod pretrain;
 mod record;
 mod ros;

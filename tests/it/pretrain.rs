@@ -17,7 +17,7 @@ fn objectives_match_pytorch_in_value_and_gradient() {
     let weights = read_f32_safetensors(&dir.join("heads.safetensors")).expect("heads file");
     let case = read_f32_safetensors(&dir.join("case.safetensors")).expect("case file");
     let vs = tch::nn::VarStore::new(Device::Cpu);
-    let heads = Heads::new(&vs.root(), 32);
+    let heads = Heads::new(&vs.root(), 32, mcr::pretrain::DataDims::CELL);
     let vars = vs.variables();
     assert_eq!(
         vars.len(),
@@ -253,7 +253,7 @@ fn dataset_then_pretrain_lowers_every_loss_resumes_and_refuses_bad_data() {
 
 fn load_err(dirs: &[&Path]) -> String {
     let dirs: Vec<std::path::PathBuf> = dirs.iter().map(|d| d.to_path_buf()).collect();
-    match mcr::pretrain::load(&dirs, 2, &indicatif::ProgressBar::hidden()) {
+    match mcr::pretrain::load(&dirs, &Default::default(), 2, &indicatif::ProgressBar::hidden()) {
         Ok(_) => panic!("{dirs:?} should be refused"),
         Err(e) => e.to_string(),
     }
@@ -286,8 +286,13 @@ fn bad_pretraining_data_is_refused_naming_the_file() {
     assert!(e.contains("e.mcap"), "{e}");
 
     std::fs::remove_file(dir.path().join("e.mcap")).expect("rm");
-    let ok = mcr::pretrain::load(&[dir.path().to_path_buf()], 2, &indicatif::ProgressBar::hidden())
-        .expect("one good episode loads");
+    let ok = mcr::pretrain::load(
+        &[dir.path().to_path_buf()],
+        &Default::default(),
+        2,
+        &indicatif::ProgressBar::hidden(),
+    )
+    .expect("one good episode loads");
     assert_eq!((ok.episodes.len(), ok.steps()), (1, 6));
 }
 

@@ -33,9 +33,8 @@ use parquet::basic::Compression;
 use parquet::file::properties::WriterProperties;
 use serde_json::{json, Value};
 
-use super::reader::read_meta;
-use super::{Episode, RecordError, ACTION_LABEL};
 use crate::policy::preprocess::to_packed_rgb;
+use crate::record::{read_meta, Episode, RecordError, ACTION_LABEL};
 use crate::spaces::{ACTION_DIM, PROPRIO_DIM, PROPRIO_NAMES};
 
 /// The dataset format version written (`lerobot.datasets.lerobot_dataset.CODEBASE_VERSION`).

@@ -1,0 +1,179 @@
+//! Frames of a LeRobot video by timestamp, decoded by FFmpeg's own libraries (Debian's: AV1
+//! through dav1d, H.264, HEVC), selected the way LeRobot's decoder selects them: seek to the key
+//! frame at or before the first timestamp asked for, decode forward until the last, and give
+//! each timestamp the decoded frame nearest to it, which must lie within the tolerance.
+//!
+//! Memory is bounded per frame: only the best candidate of each timestamp is kept as rgb8, and a
+//! stream whose frames exceed [`MAX_PIXELS`] is refused before anything is decoded.
+
+use std::path::Path;
+use std::sync::Once;
+
+use ffmpeg_next as ffmpeg;
+
+use crate::policy::PackedRgb;
+
+/// LeRobot's `tolerance_s` (`LeRobotDataset(..., tolerance_s=1e-4)`).
+pub const TOLERANCE_S: f64 = 1e-4;
+/// Frames larger than 8K UHD are refused: a camera stream this size is a corrupt header.
+pub const MAX_PIXELS: u64 = 7680 * 4320;
+
+#[derive(Debug, thiserror::Error)]
+pub enum VideoError {
+    #[error("cannot open the video: {0}")]
+    Open(String),
+    #[error("no video stream in the file")]
+    NoStream,
+    #[error("its frames are {width}x{height}, more than the {MAX_PIXELS} pixels a frame may have")]
+    TooBig { width: u32, height: u32 },
+    #[error("decoding failed near {timestamp:.4} s: {why}; the file is damaged or cut short")]
+    Decode { timestamp: f64, why: String },
+    #[error("no frame within {TOLERANCE_S} s of {timestamp:.4} s into the file ({}): its timestamps and the data's disagree, or the file is cut short", nearest(*.distance))]
+    Missing { timestamp: f64, distance: f64 },
+}
+
+fn nearest(distance: f64) -> String {
+    if distance.is_finite() {
+        format!("the nearest is {distance:.4} s away")
+    } else {
+        "none decoded from there on".to_owned()
+    }
+}
+
+fn init() {
+    static INIT: Once = Once::new();
+    INIT.call_once(|| {
+        // Errors come back as values; FFmpeg's own stderr lines would only repeat them.
+        ffmpeg::util::log::set_level(ffmpeg::util::log::Level::Fatal);
+        let _ = ffmpeg::init();
+    });
+}
+
+/// The frames of `path` nearest each of `timestamps` (seconds in the file's own clock, any order),
+/// as rgb8, in the order asked.
+pub fn frames_at(path: &Path, timestamps: &[f64]) -> Result<Vec<PackedRgb>, VideoError> {
+    init();
+    if timestamps.is_empty() {
+        return Ok(Vec::new());
+    }
+    let mut input = ffmpeg::format::input(&path).map_err(|e| VideoError::Open(e.to_string()))?;
+    let stream = input.streams().best(ffmpeg::media::Type::Video).ok_or(VideoError::NoStream)?;
+    let index = stream.index();
+    let time_base = f64::from(stream.time_base());
+    let mut context = ffmpeg::codec::context::Context::from_parameters(stream.parameters())
+        .map_err(|e| VideoError::Open(e.to_string()))?;
+    // One thread: the pre-training loader runs beside libtorch, and LeRobot's frames are small.
+    context.set_threading(ffmpeg::codec::threading::Config {
+        kind: ffmpeg::codec::threading::Type::Frame,
+        count: 1,
+        ..Default::default()
+    });
+    let mut decoder = context.decoder().video().map_err(|e| VideoError::Open(e.to_string()))?;
+    let (width, height) = (decoder.width(), decoder.height());
+    if u64::from(width) * u64::from(height) > MAX_PIXELS || width == 0 || height == 0 {
+        return Err(VideoError::TooBig { width, height });
+    }
+    let first = timestamps.iter().copied().fold(f64::INFINITY, f64::min);
+    let last = timestamps.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    let decode_err = |why: String| VideoError::Decode { timestamp: first, why };
+    // avformat_seek_file with stream -1 counts in AV_TIME_BASE (µs); at most `first`, so the
+    // key frame found is at or before it.
+    let target = (first * f64::from(ffmpeg::ffi::AV_TIME_BASE)).floor() as i64;
+    input.seek(target, ..target).map_err(|e| decode_err(format!("seek: {e}")))?;
+
+    let mut best: Vec<Option<(f64, PackedRgb)>> = vec![None; timestamps.len()];
+    let mut scaler: Option<ffmpeg::software::scaling::Context> = None;
+    let mut frame = ffmpeg::frame::Video::empty();
+    let mut done = false;
+    let mut take = |frame: &ffmpeg::frame::Video,
+                    best: &mut Vec<Option<(f64, PackedRgb)>>|
+     -> Result<bool, VideoError> {
+        let Some(pts) = frame.timestamp().or(frame.pts()) else { return Ok(false) };
+        let ts = pts as f64 * time_base;
+        let mut wanted = false;
+        for (slot, &q) in best.iter().zip(timestamps) {
+            let d = (ts - q).abs();
+            wanted |= slot.as_ref().is_none_or(|(bd, _)| d < *bd);
+        }
+        if wanted {
+            let rgb = to_rgb(frame, &mut scaler)
+                .map_err(|why| VideoError::Decode { timestamp: ts, why })?;
+            for (slot, &q) in best.iter_mut().zip(timestamps) {
+                let d = (ts - q).abs();
+                if slot.as_ref().is_none_or(|(bd, _)| d < *bd) {
+                    *slot = Some((d, rgb.clone()));
+                }
+            }
+        }
+        Ok(ts >= last)
+    };
+    for (s, packet) in input.packets() {
+        if s.index() != index {
+            continue;
+        }
+        decoder.send_packet(&packet).map_err(|e| decode_err(e.to_string()))?;
+        while decoder.receive_frame(&mut frame).is_ok() {
+            if take(&frame, &mut best)? {
+                done = true;
+                break;
+            }
+        }
+        if done {
+            break;
+        }
+    }
+    if !done {
+        // End of file: the frames the decoder still holds.
+        decoder.send_eof().map_err(|e| decode_err(e.to_string()))?;
+        while decoder.receive_frame(&mut frame).is_ok() {
+            if take(&frame, &mut best)? {
+                break;
+            }
+        }
+    }
+    best.into_iter()
+        .zip(timestamps)
+        .map(|(slot, &timestamp)| match slot {
+            Some((distance, rgb)) if distance < TOLERANCE_S => Ok(rgb),
+            Some((distance, _)) => Err(VideoError::Missing { timestamp, distance }),
+            None => Err(VideoError::Missing { timestamp, distance: f64::INFINITY }),
+        })
+        .collect()
+}
+
+/// A decoded frame as packed rgb8 (swscale, bilinear: PyAV's `to_ndarray(format="rgb24")`).
+fn to_rgb(
+    frame: &ffmpeg::frame::Video,
+    scaler: &mut Option<ffmpeg::software::scaling::Context>,
+) -> Result<PackedRgb, String> {
+    let (w, h) = (frame.width(), frame.height());
+    if u64::from(w) * u64::from(h) > MAX_PIXELS {
+        return Err(format!("a {w}x{h} frame"));
+    }
+    let fits = scaler.as_ref().is_some_and(|s| {
+        s.input().width == w && s.input().height == h && s.input().format == frame.format()
+    });
+    if !fits {
+        *scaler = Some(
+            ffmpeg::software::scaling::Context::get(
+                frame.format(),
+                w,
+                h,
+                ffmpeg::format::Pixel::RGB24,
+                w,
+                h,
+                ffmpeg::software::scaling::Flags::BILINEAR,
+            )
+            .map_err(|e| format!("no conversion from {:?} to rgb24: {e}", frame.format()))?,
+        );
+    }
+    let mut out = ffmpeg::frame::Video::empty();
+    scaler.as_mut().ok_or("no scaler")?.run(frame, &mut out).map_err(|e| e.to_string())?;
+    let (stride, row) = (out.stride(0), w as usize * 3);
+    let data = out.data(0);
+    let mut rgb = Vec::with_capacity(row * h as usize);
+    for y in 0..h as usize {
+        rgb.extend_from_slice(&data[y * stride..y * stride + row]);
+    }
+    Ok(PackedRgb { width: w, height: h, rgb })
+}
