@@ -693,6 +693,28 @@ pub enum BenchCommand {
     /// follow the scene. For timing a node from outside (scripts/bench-reaction.sh); it has
     /// learned nothing, so never run it on a robot.
     Bundle(BenchBundleArgs),
+    /// Reading a LeRobot dataset: the metadata's open time, whole episodes decoded (frames/s),
+    /// and pre-training's samples (five frames of a random episode, with its rows) per second.
+    /// scripts/bench-lerobot.sh runs this beside PyAV with lerobot's frame selection.
+    Lerobot(BenchLerobotArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct BenchLerobotArgs {
+    /// The dataset's root (the folder holding meta/info.json).
+    pub data: PathBuf,
+    /// Camera feature; default: the dataset's first.
+    #[arg(long)]
+    pub camera: Option<String>,
+    /// Whole episodes to decode (from the first).
+    #[arg(long, default_value_t = 8)]
+    pub episodes: usize,
+    /// Pre-training samples to draw (seeded).
+    #[arg(long, default_value_t = 64)]
+    pub samples: usize,
+    /// Also write the figures as JSON here.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
 }
 
 #[derive(Debug, Args)]

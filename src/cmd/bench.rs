@@ -14,8 +14,8 @@ use mcr::spaces::{ImageFrame, Observation, Proprio, Sight};
 use mcr::stats::Percentiles;
 
 use crate::cli::{
-    BenchBundleArgs, BenchLoopArgs, BenchPolicyArgs, BenchRecordArgs, BenchSimArgs, BenchTrainArgs,
-    TriggerArg,
+    BenchBundleArgs, BenchLerobotArgs, BenchLoopArgs, BenchPolicyArgs, BenchRecordArgs,
+    BenchSimArgs, BenchTrainArgs, TriggerArg,
 };
 
 #[derive(Serialize)]
@@ -723,6 +723,91 @@ pub fn record(args: &BenchRecordArgs) -> anyhow::Result<()> {
             summary.dropped,
             summary.bytes as f64 / 1e6 / (wall.as_secs_f64() / 60.0)
         );
+    }
+    Ok(())
+}
+
+#[derive(Serialize)]
+struct LerobotBench {
+    dataset: String,
+    version: String,
+    episodes: usize,
+    camera: String,
+    open_ms: f64,
+    whole_episode_frames: usize,
+    whole_episode_frames_per_s: f64,
+    samples: usize,
+    sample_ms: f64,
+    sample_frames_per_s: f64,
+}
+
+/// `mcr bench lerobot`.
+pub fn lerobot(args: &BenchLerobotArgs) -> anyhow::Result<()> {
+    use mcr::lerobot::Dataset;
+    use mcr::pretrain::sampler;
+    use std::time::Instant;
+    let started = Instant::now();
+    let ds = Dataset::open(&args.data)?;
+    let open_ms = started.elapsed().as_secs_f64() * 1e3;
+    let camera = match &args.camera {
+        Some(c) => c.clone(),
+        None => ds
+            .features()
+            .iter()
+            .find(|(_, f)| f.is_camera())
+            .map(|(k, _)| k.clone())
+            .context("the dataset has no camera feature")?,
+    };
+    let whole = args.episodes.min(ds.episodes().len());
+    let started = Instant::now();
+    let mut frames = 0;
+    for p in 0..whole {
+        let rows = ds.rows(p, &[])?;
+        let all: Vec<usize> = (0..ds.episodes()[p].length).collect();
+        frames += ds.frames(p, &camera, &rows, &all)?.len();
+    }
+    let whole_s = started.elapsed().as_secs_f64();
+    let mut rng = mcr::rng::Rng::new(0);
+    let started = Instant::now();
+    let usable: Vec<usize> = (0..ds.episodes().len())
+        .filter(|&p| ds.episodes()[p].length >= sampler::MIN_EPISODE_STEPS)
+        .collect();
+    anyhow::ensure!(!usable.is_empty(), "no episode of 5 frames or more");
+    for _ in 0..args.samples {
+        let p = usable[rng.below(0, usable.len())];
+        let picks = sampler::draw_frames(ds.episodes()[p].length, &mut rng);
+        let rows = ds.rows(p, &[])?;
+        ds.frames(p, &camera, &rows, &picks)?;
+    }
+    let sample_s = started.elapsed().as_secs_f64();
+    let bench = LerobotBench {
+        dataset: args.data.display().to_string(),
+        version: ds.version().to_owned(),
+        episodes: ds.episodes().len(),
+        camera,
+        open_ms,
+        whole_episode_frames: frames,
+        whole_episode_frames_per_s: frames as f64 / whole_s.max(1e-9),
+        samples: args.samples,
+        sample_ms: sample_s * 1e3 / args.samples.max(1) as f64,
+        sample_frames_per_s: (args.samples * sampler::FRAMES) as f64 / sample_s.max(1e-9),
+    };
+    println!(
+        "{} ({} episodes, {}): opened in {:.1} ms; {} whole-episode frames of {} at {:.0} frames/s; {} pre-training samples at {:.1} ms each ({:.0} frames/s)",
+        bench.dataset,
+        bench.episodes,
+        bench.version,
+        bench.open_ms,
+        bench.whole_episode_frames,
+        bench.camera,
+        bench.whole_episode_frames_per_s,
+        bench.samples,
+        bench.sample_ms,
+        bench.sample_frames_per_s
+    );
+    if let Some(path) = &args.json {
+        std::fs::write(path, serde_json::to_string_pretty(&bench)?)
+            .with_context(|| format!("writing {}", path.display()))?;
     }
     Ok(())
 }

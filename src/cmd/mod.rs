@@ -41,6 +41,7 @@ pub fn run(command: Command) -> anyhow::Result<()> {
         Command::Bench(BenchCommand::Train(args)) => bench::train(&args),
         Command::Bench(BenchCommand::Record(args)) => bench::record(&args),
         Command::Bench(BenchCommand::Bundle(args)) => bench::bundle(&args),
+        Command::Bench(BenchCommand::Lerobot(args)) => bench::lerobot(&args),
     }
 }
 

@@ -15,6 +15,8 @@ use crate::policy::PackedRgb;
 
 /// LeRobot's `tolerance_s` (`LeRobotDataset(..., tolerance_s=1e-4)`).
 pub const TOLERANCE_S: f64 = 1e-4;
+/// Timestamps closer than this are decoded in one pass; farther apart, the decoder seeks again.
+const RESEEK_GAP_S: f64 = 0.25;
 /// Frames larger than 8K UHD are refused: a camera stream this size is a corrupt header.
 pub const MAX_PIXELS: u64 = 7680 * 4320;
 
@@ -73,70 +75,85 @@ pub fn frames_at(path: &Path, timestamps: &[f64]) -> Result<Vec<PackedRgb>, Vide
     if u64::from(width) * u64::from(height) > MAX_PIXELS || width == 0 || height == 0 {
         return Err(VideoError::TooBig { width, height });
     }
-    let first = timestamps.iter().copied().fold(f64::INFINITY, f64::min);
-    let last = timestamps.iter().copied().fold(f64::NEG_INFINITY, f64::max);
-    let decode_err = |why: String| VideoError::Decode { timestamp: first, why };
-    // avformat_seek_file with stream -1 counts in AV_TIME_BASE (µs); at most `first`, so the
-    // key frame found is at or before it.
-    let target = (first * f64::from(ffmpeg::ffi::AV_TIME_BASE)).floor() as i64;
-    input.seek(target, ..target).map_err(|e| decode_err(format!("seek: {e}")))?;
-
-    let mut best: Vec<Option<(f64, PackedRgb)>> = vec![None; timestamps.len()];
+    // Only a frame within the tolerance of a timestamp can be its answer, so only those are
+    // converted; the others leave just their distance, for the error that none was close.
+    let mut nearest = vec![f64::INFINITY; timestamps.len()];
+    let mut chosen: Vec<Option<PackedRgb>> = vec![None; timestamps.len()];
     let mut scaler: Option<ffmpeg::software::scaling::Context> = None;
     let mut frame = ffmpeg::frame::Video::empty();
-    let mut done = false;
-    let mut take = |frame: &ffmpeg::frame::Video,
-                    best: &mut Vec<Option<(f64, PackedRgb)>>|
-     -> Result<bool, VideoError> {
+    let mut rgb_frame = ffmpeg::frame::Video::empty();
+    let mut take = |frame: &ffmpeg::frame::Video, last: f64| -> Result<bool, VideoError> {
         let Some(pts) = frame.timestamp().or(frame.pts()) else { return Ok(false) };
         let ts = pts as f64 * time_base;
-        let mut wanted = false;
-        for (slot, &q) in best.iter().zip(timestamps) {
+        let mut converted: Option<PackedRgb> = None;
+        for ((near, slot), &q) in nearest.iter_mut().zip(chosen.iter_mut()).zip(timestamps) {
             let d = (ts - q).abs();
-            wanted |= slot.as_ref().is_none_or(|(bd, _)| d < *bd);
-        }
-        if wanted {
-            let rgb = to_rgb(frame, &mut scaler)
-                .map_err(|why| VideoError::Decode { timestamp: ts, why })?;
-            for (slot, &q) in best.iter_mut().zip(timestamps) {
-                let d = (ts - q).abs();
-                if slot.as_ref().is_none_or(|(bd, _)| d < *bd) {
-                    *slot = Some((d, rgb.clone()));
+            if d >= *near {
+                continue;
+            }
+            *near = d;
+            if d < TOLERANCE_S {
+                if converted.is_none() {
+                    converted = Some(
+                        to_rgb(frame, &mut scaler, &mut rgb_frame)
+                            .map_err(|why| VideoError::Decode { timestamp: ts, why })?,
+                    );
                 }
+                *slot = converted.clone();
             }
         }
         Ok(ts >= last)
     };
-    for (s, packet) in input.packets() {
-        if s.index() != index {
-            continue;
+    // Timestamps far apart are reached by seeking again rather than decoding every frame
+    // between them (LeRobot writes a key frame every 2 frames); the frames chosen are the same.
+    let mut sorted: Vec<f64> = timestamps.to_vec();
+    sorted.sort_by(f64::total_cmp);
+    let mut runs: Vec<(f64, f64)> = Vec::new();
+    for &t in &sorted {
+        match runs.last_mut() {
+            Some((_, end)) if t - *end <= RESEEK_GAP_S => *end = t,
+            _ => runs.push((t, t)),
         }
-        decoder.send_packet(&packet).map_err(|e| decode_err(e.to_string()))?;
-        while decoder.receive_frame(&mut frame).is_ok() {
-            if take(&frame, &mut best)? {
-                done = true;
+    }
+    for (first, last) in runs {
+        let decode_err = |why: String| VideoError::Decode { timestamp: first, why };
+        // avformat_seek_file with stream -1 counts in AV_TIME_BASE (µs); at most `first`, so
+        // the key frame found is at or before it.
+        let target = (first * f64::from(ffmpeg::ffi::AV_TIME_BASE)).floor() as i64;
+        input.seek(target, ..target).map_err(|e| decode_err(format!("seek: {e}")))?;
+        decoder.flush();
+        let mut done = false;
+        for (s, packet) in input.packets() {
+            if s.index() != index {
+                continue;
+            }
+            decoder.send_packet(&packet).map_err(|e| decode_err(e.to_string()))?;
+            while decoder.receive_frame(&mut frame).is_ok() {
+                if take(&frame, last)? {
+                    done = true;
+                    break;
+                }
+            }
+            if done {
                 break;
             }
         }
-        if done {
-            break;
-        }
-    }
-    if !done {
-        // End of file: the frames the decoder still holds.
-        decoder.send_eof().map_err(|e| decode_err(e.to_string()))?;
-        while decoder.receive_frame(&mut frame).is_ok() {
-            if take(&frame, &mut best)? {
-                break;
+        if !done {
+            // End of file: the frames the decoder still holds.
+            decoder.send_eof().map_err(|e| decode_err(e.to_string()))?;
+            while decoder.receive_frame(&mut frame).is_ok() {
+                if take(&frame, last)? {
+                    break;
+                }
             }
         }
     }
-    best.into_iter()
+    chosen
+        .into_iter()
+        .zip(nearest)
         .zip(timestamps)
-        .map(|(slot, &timestamp)| match slot {
-            Some((distance, rgb)) if distance < TOLERANCE_S => Ok(rgb),
-            Some((distance, _)) => Err(VideoError::Missing { timestamp, distance }),
-            None => Err(VideoError::Missing { timestamp, distance: f64::INFINITY }),
+        .map(|((slot, distance), &timestamp)| {
+            slot.ok_or(VideoError::Missing { timestamp, distance })
         })
         .collect()
 }
@@ -145,6 +162,7 @@ pub fn frames_at(path: &Path, timestamps: &[f64]) -> Result<Vec<PackedRgb>, Vide
 fn to_rgb(
     frame: &ffmpeg::frame::Video,
     scaler: &mut Option<ffmpeg::software::scaling::Context>,
+    out: &mut ffmpeg::frame::Video,
 ) -> Result<PackedRgb, String> {
     let (w, h) = (frame.width(), frame.height());
     if u64::from(w) * u64::from(h) > MAX_PIXELS {
@@ -167,8 +185,7 @@ fn to_rgb(
             .map_err(|e| format!("no conversion from {:?} to rgb24: {e}", frame.format()))?,
         );
     }
-    let mut out = ffmpeg::frame::Video::empty();
-    scaler.as_mut().ok_or("no scaler")?.run(frame, &mut out).map_err(|e| e.to_string())?;
+    scaler.as_mut().ok_or("no scaler")?.run(frame, out).map_err(|e| e.to_string())?;
     let (stride, row) = (out.stride(0), w as usize * 3);
     let data = out.data(0);
     let mut rgb = Vec::with_capacity(row * h as usize);

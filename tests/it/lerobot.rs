@@ -46,6 +46,16 @@ fn compare_with_pyav(ds: &Dataset, position: usize, camera: &str, work: &Path) -
     let rows = ds.rows(position, &["observation.state"]).expect("rows");
     let positions: Vec<usize> = (0..entry.length).collect();
     let frames = ds.frames(position, camera, &rows, &positions).expect("frames decode");
+    // Far-apart frames (pre-training's samples) are reached by seeking again: the same frames.
+    let sparse = [entry.length - 1, 0, entry.length / 2];
+    for (&p, frame) in
+        sparse.iter().zip(ds.frames(position, camera, &rows, &sparse).expect("sparse"))
+    {
+        assert!(
+            frame == frames[p],
+            "frame {p} reached by seeking differs from the one decoded through"
+        );
+    }
     let (mut sum, mut max, mut n) = (0u64, 0u8, 0usize);
     for (p, frame) in frames.iter().enumerate() {
         assert_eq!((frame.width, frame.height), (320, 180), "frame {p} is the feature's size");

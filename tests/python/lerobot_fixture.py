@@ -16,6 +16,15 @@
       chooses (seek to the key frame before the first, decode to the last, nearest within
       1e-4 s), written as OUT_DIR/<frame>.rgb (height x width x 3 bytes); prints the decode
       rate in frames a second.
+
+  python lerobot_fixture.py bench ROOT CAMERA EPISODES SAMPLES
+      PyAV with lerobot's selection on the same work as `mcr bench lerobot`: the first EPISODES
+      episodes decoded whole, then SAMPLES pre-training samples (five sorted frames of a random
+      episode); prints JSON with frames a second for each.
+
+  python lerobot_fixture.py many ROOT N
+      The v3.0 dataset at ROOT's episode index grown to N episodes (its rows repeated with new
+      indices, every column lerobot writes kept), for timing how long opening a big dataset takes.
 """
 import glob
 import json
@@ -211,11 +220,64 @@ def decode(root, camera, episode, out_dir):
     print(json.dumps({"frames": len(frames), "frames_per_second": len(frames) / seconds}))
 
 
+def episode_video(root, info, ep, camera):
+    """An episode's video file and where the episode starts in it."""
+    if info["codebase_version"] == "v3.0":
+        path = os.path.join(root, info["video_path"].format(video_key=camera, chunk_index=ep[f"videos/{camera}/chunk_index"],
+                                                             file_index=ep[f"videos/{camera}/file_index"]))
+        return path, ep[f"videos/{camera}/from_timestamp"]
+    return os.path.join(root, info["video_path"].format(episode_chunk=0, video_key=camera, episode_index=ep["episode_index"])), 0.0
+
+
+def bench(root, camera, episodes, samples):
+    info = json.load(open(os.path.join(root, "meta", "info.json")))
+    eps = pq.read_table(sorted(glob.glob(os.path.join(root, "meta", "episodes", "*", "*.parquet")))[0]).to_pylist()
+    fps = info["fps"]
+    started, frames = time.perf_counter(), 0
+    for ep in eps[:episodes]:
+        path, start = episode_video(root, info, ep, camera)
+        frames += len(lerobot_select(path, [start + t / fps for t in range(ep["length"])]))
+    whole = frames / (time.perf_counter() - started)
+    rng = np.random.default_rng(0)
+    started = time.perf_counter()
+    for _ in range(samples):
+        ep = eps[int(rng.integers(len(eps)))]
+        picks = np.sort(rng.choice(ep["length"], 5, replace=True))
+        path, start = episode_video(root, info, ep, camera)
+        lerobot_select(path, [start + t / fps for t in picks])
+    sample = samples * 5 / (time.perf_counter() - started)
+    print(json.dumps({"whole_episode_frames_per_s": whole, "sample_frames_per_s": sample}))
+
+
+def many(root, n):
+    path = sorted(glob.glob(os.path.join(root, "meta", "episodes", "*", "*.parquet")))[0]
+    table = pq.read_table(path)
+    rows = table.to_pylist()
+    out = []
+    offset = 0
+    for i in range(n):
+        r = dict(rows[i % len(rows)])
+        r["episode_index"] = i
+        r["dataset_from_index"], r["dataset_to_index"] = offset, offset + r["length"]
+        offset += r["length"]
+        out.append(r)
+    pq.write_table(pa.Table.from_pylist(out, schema=table.schema), path)
+    info_path = os.path.join(root, "meta", "info.json")
+    info = json.load(open(info_path))
+    info["total_episodes"], info["total_frames"] = n, offset
+    json.dump(info, open(info_path, "w"), indent=4)
+    print(json.dumps({"episodes": n, "index_bytes": os.path.getsize(path)}))
+
+
 if __name__ == "__main__":
     mode = sys.argv[1]
     if mode == "droid":
         droid(sys.argv[2], int(sys.argv[3]), int(sys.argv[4]), "--v21" in sys.argv)
     elif mode == "decode":
         decode(sys.argv[2], sys.argv[3], int(sys.argv[4]), sys.argv[5])
+    elif mode == "bench":
+        bench(sys.argv[2], sys.argv[3], int(sys.argv[4]), int(sys.argv[5]))
+    elif mode == "many":
+        many(sys.argv[2], int(sys.argv[3]))
     else:
         sys.exit(__doc__)
