@@ -38,7 +38,7 @@ if [ "$(ls "$WORK/mcr-16"/*.mcap 2>/dev/null | wc -l)" -ne 16 ]; then
   "$MCR" dataset --episodes 16 --first-seed 20000 --out "$WORK/mcr-16" >/dev/null
 fi
 
-echo "== decoding (one thread each)"
+echo "== decoding (mcr: one decoder thread; PyAV: its default, FFmpeg's automatic threads, as lerobot runs it)"
 "$MCR" bench lerobot "$WORK/droid-16" --camera "$CAMERA" --episodes 8 --samples 64 --json "$WORK/mcr-decode.json" >/dev/null
 "$PY" "$FIXTURE" bench "$WORK/droid-16" "$CAMERA" 8 64 > "$WORK/pyav-decode.json"
 "$PY" - "$WORK/mcr-decode.json" "$WORK/pyav-decode.json" <<'PY'

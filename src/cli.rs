@@ -510,12 +510,14 @@ pub struct PretrainArgs {
     /// observation.images.exterior_1_left for DROID.
     #[arg(long)]
     pub camera: Option<String>,
-    /// A LeRobot dataset's state feature, e.g. observation.state.cartesian_position.
-    #[arg(long, default_value = "observation.state")]
-    pub state: String,
-    /// A LeRobot dataset's action feature, e.g. action.cartesian_velocity.
-    #[arg(long, default_value = "action")]
-    pub action: String,
+    /// A LeRobot dataset's state: one feature, or several joined in order, e.g. MCR's DROID
+    /// state observation.state.cartesian_position,observation.state.gripper_position,observation.state.joint_position.
+    #[arg(long, value_delimiter = ',', default_value = "observation.state")]
+    pub state: Vec<String>,
+    /// A LeRobot dataset's action: one feature or several joined in order, e.g.
+    /// action.cartesian_velocity,action.gripper_position.
+    #[arg(long, value_delimiter = ',', default_value = "action")]
+    pub action: Vec<String>,
     #[arg(long, default_value = "resnet18")]
     pub backbone: mcr::weights::Backbone,
     /// Encoder file to write (safetensors); its checkpoint and curves go to <out>.pretrain/.
@@ -540,6 +542,10 @@ pub struct PretrainArgs {
     /// Continue from <out>.pretrain/ (same data and settings) up to --steps.
     #[arg(long)]
     pub resume: bool,
+    /// Threads building batches ahead of the optimiser (reading episodes, decoding LeRobot
+    /// videos). One suits a CPU, whose cores libtorch takes; on a GPU host give it several.
+    #[arg(long, default_value_t = 1)]
+    pub loaders: usize,
     /// Where it trains: fp32 or bf16 (auto: bf16 where native), never int8. Weights,
     /// BatchNorm statistics and Adam stay fp32.
     #[command(flatten)]

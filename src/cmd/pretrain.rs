@@ -77,8 +77,15 @@ pub fn run(args: &PretrainArgs) -> anyhow::Result<()> {
         config.steps as u64,
         "pre-training {bar:30} {pos}/{len} steps {elapsed} (ETA {eta})  {msg}",
     );
-    let report =
-        pretrain::pretrain(&data, &args.data, &config, device, &args.out, args.resume, &bar)?;
+    let report = pretrain::pretrain(
+        &data,
+        &args.data,
+        &config,
+        pretrain::Resources { device, loaders: args.loaders },
+        &args.out,
+        args.resume,
+        &bar,
+    )?;
     bar.finish_and_clear();
     let [tcl, dynamics, action] = report.recent(50);
     println!(

@@ -1,5 +1,5 @@
 //! Arrow columns as LeRobot writes them, turned into plain values: numeric features (fixed-size
-//! lists, lists or scalars of f32/f64), integer bookkeeping columns, string lists (an episode's
+//! lists, lists or scalars of f32/f64; flags as 0 and 1), integer bookkeeping columns, string lists (an episode's
 //! tasks) and image structs (`{bytes, path}`).
 
 use std::path::Path;
@@ -25,6 +25,10 @@ pub fn f32_rows(array: &dyn Array, dim: usize) -> Result<Vec<f32>, String> {
     };
     let values = match array.data_type() {
         DataType::Float32 | DataType::Float64 => scalars(array)?,
+        // Flags (`next.done`, `next.success`) as 0 and 1.
+        DataType::Boolean => {
+            array.as_boolean().iter().map(|b| if b == Some(true) { 1.0 } else { 0.0 }).collect()
+        }
         DataType::FixedSizeList(_, n) => {
             let list = array.as_fixed_size_list();
             let v = scalars(list.values().as_ref())?;

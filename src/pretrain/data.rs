@@ -67,14 +67,32 @@ enum Source {
 pub struct LerobotSelect {
     /// The camera feature (`observation.images.…`); by default the dataset's first.
     pub camera: Option<String>,
-    pub state: String,
-    pub action: String,
+    /// The state's features, concatenated in this order (MCR's DROID state is cartesian
+    /// position, gripper and joints).
+    pub state: Vec<String>,
+    /// The action's features, concatenated in this order.
+    pub action: Vec<String>,
 }
 
 impl Default for LerobotSelect {
     fn default() -> Self {
-        LerobotSelect { camera: None, state: "observation.state".into(), action: "action".into() }
+        LerobotSelect {
+            camera: None,
+            state: vec!["observation.state".into()],
+            action: vec!["action".into()],
+        }
     }
+}
+
+/// Rows of several features side by side: `columns[k]` holds `dims[k]` values a row.
+fn concatenated(columns: &[Vec<f32>], dims: &[usize], rows: usize) -> Vec<f32> {
+    let mut out = Vec::with_capacity(rows * dims.iter().sum::<usize>());
+    for r in 0..rows {
+        for (c, &d) in columns.iter().zip(dims) {
+            out.extend_from_slice(&c[r * d..(r + 1) * d]);
+        }
+    }
+    out
 }
 
 /// What a sample reads of an episode: the frames asked for at the runtime's 256 short side,
@@ -108,7 +126,9 @@ impl PretrainEpisode {
             }),
             Source::Lerobot { dataset, position, select } => {
                 let camera = select.camera.as_deref().unwrap_or_default();
-                let mut rows = dataset.rows(*position, &[&select.state, &select.action])?;
+                let names: Vec<&str> =
+                    select.state.iter().chain(&select.action).map(String::as_str).collect();
+                let rows = dataset.rows(*position, &names)?;
                 let decoded = dataset.frames(*position, camera, &rows, frames)?;
                 let frames = decoded
                     .iter()
@@ -117,8 +137,15 @@ impl PretrainEpisode {
                             .map_err(|e| bad(e.to_string()))
                     })
                     .collect::<Result<_, _>>()?;
-                let actions = rows.columns.pop().unwrap_or_default();
-                let states = rows.columns.pop().unwrap_or_default();
+                let dims = names
+                    .iter()
+                    .map(|n| Ok(dataset.feature(n, false)?.dim()))
+                    .collect::<Result<Vec<_>, PretrainError>>()?;
+                let k = select.state.len();
+                let (states, actions) = (
+                    concatenated(&rows.columns[..k], &dims[..k], self.steps),
+                    concatenated(&rows.columns[k..], &dims[k..], self.steps),
+                );
                 Ok(EpisodeRead { frames, states: Cow::Owned(states), actions: Cow::Owned(actions) })
             }
         }
@@ -308,6 +335,27 @@ fn mcr_part(
     })
 }
 
+fn features_dim(dataset: &Dataset, names: &[String]) -> Result<usize, PretrainError> {
+    if names.is_empty() {
+        return Err(PretrainError::Config(
+            "--state and --action each need at least one feature".into(),
+        ));
+    }
+    names.iter().map(|n| Ok(dataset.feature(n, false)?.dim())).sum()
+}
+
+/// The dataset's statistics of `names`, side by side.
+fn features_stats(dataset: &Dataset, names: &[String]) -> Result<Moments, PretrainError> {
+    let mut all = Moments::default();
+    for n in names {
+        let m = dataset.stats(n)?;
+        all.mean.extend(m.mean);
+        all.std.extend(m.std);
+        all.count = m.count;
+    }
+    Ok(all)
+}
+
 /// A LeRobot dataset: its metadata and the features `select` names, checked; episodes too short
 /// for a sample are left out.
 fn lerobot_part(root: &Path, select: &LerobotSelect) -> Result<Part, PretrainError> {
@@ -322,8 +370,8 @@ fn lerobot_part(root: &Path, select: &LerobotSelect) -> Result<Part, PretrainErr
             .ok_or_else(|| PretrainError::Data { path: root.to_owned(), why: "the dataset has no camera feature (video or image); pre-training learns from frames".into() })?,
     };
     let dims = DataDims {
-        state: dataset.feature(&select.state, false)?.dim(),
-        action: dataset.feature(&select.action, false)?.dim(),
+        state: features_dim(&dataset, &select.state)?,
+        action: features_dim(&dataset, &select.action)?,
     };
     let select = Arc::new(LerobotSelect { camera: Some(camera.clone()), ..select.clone() });
     let mut short = 0;
@@ -353,11 +401,11 @@ fn lerobot_part(root: &Path, select: &LerobotSelect) -> Result<Part, PretrainErr
         identity: format!(
             "lerobot:{}:{camera}:{}:{}",
             dataset.identity(),
-            select.state,
-            select.action
+            select.state.join(","),
+            select.action.join(",")
         ),
-        state: dataset.stats(&select.state)?,
-        action: dataset.stats(&select.action)?,
+        state: features_stats(&dataset, &select.state)?,
+        action: features_stats(&dataset, &select.action)?,
         short,
     })
 }

@@ -87,6 +87,15 @@ impl Default for PretrainConfig {
     }
 }
 
+/// Where a run computes, and how many threads build its batches: neither changes what it learns.
+#[derive(Debug, Clone, Copy)]
+pub struct Resources {
+    pub device: Device,
+    /// Loader threads building batches ahead of the optimiser (1 on a CPU, whose cores libtorch
+    /// takes; more where a GPU waits for decoded video).
+    pub loaders: usize,
+}
+
 /// Every step's loss terms, and what the run was.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct PretrainReport {
@@ -130,7 +139,7 @@ pub fn work_dir(out: &Path) -> PathBuf {
 const STATE_FILE: &str = "checkpoint.safetensors";
 pub const REPORT_FILE: &str = "curves.json";
 pub const PLOT_FILE: &str = "curves.png";
-/// Batches the loader thread builds ahead of the optimiser.
+/// Batches each loader thread builds ahead of the optimiser.
 const LOADER_AHEAD: usize = 2;
 /// Steps between log lines when no progress bar is shown.
 const LOG_EVERY: usize = 25;
@@ -407,7 +416,7 @@ pub fn pretrain(
     data: &PretrainData,
     data_dirs: &[PathBuf],
     config: &PretrainConfig,
-    device: Device,
+    on: Resources,
     out: &Path,
     resume: bool,
     progress: &indicatif::ProgressBar,
@@ -449,6 +458,7 @@ pub fn pretrain(
         batch_seconds: Vec::new(),
         mcr_version: env!("CARGO_PKG_VERSION").to_owned(),
     };
+    let Resources { device, loaders } = on;
     let mut run = Run::new(config, data.dims, device);
     if resume {
         let path = dir.join(REPORT_FILE);
@@ -490,27 +500,41 @@ pub fn pretrain(
     let started = Instant::now();
     let seconds_before = report.seconds;
     let first_step = report.steps_done;
-    // A loader thread builds the next batches while the optimiser runs: reading and decoding
-    // (a LeRobot dataset's videos above all) then costs the step only what it cannot hide.
+    // Loader threads build the next batches while the optimiser runs (loader k the steps
+    // k, k + n, …): reading and decoding (a LeRobot dataset's videos above all) then costs the
+    // step only what they cannot hide. Each step draws from its own seed, so how many loaders
+    // there are changes nothing in what is learned.
+    let loaders = loaders.max(1);
     let (batches, received) =
-        crossbeam_channel::bounded::<Result<Batch, PretrainError>>(LOADER_AHEAD);
+        crossbeam_channel::bounded::<(usize, Result<Batch, PretrainError>)>(LOADER_AHEAD * loaders);
     std::thread::scope(|scope| -> Result<PretrainReport, PretrainError> {
-        scope.spawn(move || {
-            let mut pre = Preprocessor::default();
-            for step in first_step..config.steps {
-                let batch = build_batch(data, config, step, &mut pre);
-                let failed = batch.is_err();
-                // The run stopped (an error, or done): nothing more to build.
-                if batches.send(batch).is_err() || failed {
-                    break;
+        for k in 0..loaders {
+            let batches = batches.clone();
+            scope.spawn(move || {
+                let mut pre = Preprocessor::default();
+                for step in (first_step + k..config.steps).step_by(loaders) {
+                    let batch = build_batch(data, config, step, &mut pre);
+                    let failed = batch.is_err();
+                    // The run stopped (an error, or done): nothing more to build.
+                    if batches.send((step, batch)).is_err() || failed {
+                        break;
+                    }
                 }
-            }
-        });
+            });
+        }
+        drop(batches);
+        let mut early = BTreeMap::new();
         for step in first_step..config.steps {
             let step_started = Instant::now();
-            let batch = received
-                .recv()
-                .map_err(|_| PretrainError::Config("the batch loader stopped".into()))??;
+            while !early.contains_key(&step) {
+                let (s, batch) = received
+                    .recv()
+                    .map_err(|_| PretrainError::Config("the batch loaders stopped".into()))?;
+                early.insert(s, batch);
+            }
+            let batch = early
+                .remove(&step)
+                .ok_or_else(|| PretrainError::Config("a batch went missing".into()))??;
             report.batch_seconds.push(step_started.elapsed().as_secs_f64());
             let b = config.batch as i64;
             let z = run.encoder.forward(&batch.images.to_device(device), true).view([

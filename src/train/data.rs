@@ -216,6 +216,7 @@ fn cached_tensors(
 /// The features of the cell's spaces a LeRobot dataset must have to be trained on as demos.
 const LEROBOT_STATE: &str = "observation.state";
 const LEROBOT_ACTION: &str = "action";
+const LEROBOT_SUCCESS: &str = "next.success";
 
 /// A LeRobot dataset as demos: refused unless its state and action are the cell's (sizes, and
 /// names where it gives them), its frames from its first camera feature.
@@ -271,6 +272,8 @@ fn load_lerobot_demos(
         encode_seconds: 0.0,
         skipped_failures: 0,
     };
+    // `next.success` (as `mcr export` writes it): true on the last frame of a successful episode.
+    let verdicts = dataset.features().get(LEROBOT_SUCCESS).is_some_and(|f| f.dtype == "bool");
     progress.set_length(dataset.episodes().len() as u64);
     let mut all = Sha256::new();
     for (position, entry) in dataset.episodes().iter().enumerate() {
@@ -279,9 +282,23 @@ fn load_lerobot_demos(
         let episode_sha = hex(&Sha256::digest(
             format!("{}:{camera}:{}", dataset.identity(), entry.index).as_bytes(),
         ));
-        all.update(episode_sha.as_bytes());
         let name = format!("episode {}", entry.index);
-        let rows = dataset.rows(position, &[LEROBOT_STATE, LEROBOT_ACTION])?;
+        let mut columns = vec![LEROBOT_STATE, LEROBOT_ACTION];
+        if verdicts {
+            columns.push(LEROBOT_SUCCESS);
+        }
+        let rows = dataset.rows(position, &columns)?;
+        // As with mcr's own episodes, one marked failed is not learned from.
+        if verdicts && rows.columns[2].iter().all(|&v| v < 0.5) {
+            set.skipped_failures += 1;
+            tracing::warn!(
+                "{}, {name}: marked failed (next.success); not training on it",
+                dir.display()
+            );
+            progress.inc(1);
+            continue;
+        }
+        all.update(episode_sha.as_bytes());
         let n = entry.length as i64;
         let proprio = Tensor::from_slice(&rows.columns[0]).view([n, PROPRIO_DIM as i64]);
         let actions = Tensor::from_slice(&rows.columns[1]).view([n, ACTION_DIM as i64]);
@@ -350,6 +367,9 @@ fn load_lerobot_demos(
         };
         set.episodes.push(EpisodeData { name, observations, proprio, actions });
         progress.inc(1);
+    }
+    if set.episodes.is_empty() {
+        return Err(refuse("every episode is marked failed; nothing to learn from".into()));
     }
     set.sha256 = hex(&all.finalize());
     Ok(set)

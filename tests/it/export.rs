@@ -215,7 +215,7 @@ fn lerobot_loads_exported_demos_with_the_values_mcr_reads() {
 
 /// Frames at 30 Hz, joints at 100 Hz and actions at 10 Hz with jittered log times, one control
 /// step late by 150 ms; each frame is filled with its number (bgr8), each action's dx is its.
-fn jittery_episode(path: &Path, success: Option<bool>) -> Vec<i64> {
+pub(super) fn jittery_episode(path: &Path, success: Option<bool>) -> Vec<i64> {
     let mut meta = test_episode_meta(10.0);
     let r = Recorder::start(
         path,

@@ -132,36 +132,76 @@ fn a_droid_shaped_dataset_from_lerobots_writer_reads_as_pyav_decodes_it_in_v3_an
 #[test]
 fn pretraining_reads_a_lerobot_dataset_and_mixes_sources_only_where_sizes_agree() {
     let dir = tempfile::tempdir().expect("tempdir");
-    let (root, _) = droid(dir.path(), "droid", 6, false);
-    let out = dir.path().join("droid-r18.safetensors");
-    let printed = mcr_ok(&[
-        "pretrain",
-        "--data",
-        s(&root),
-        "--camera",
-        CAMERAS[1],
-        "--state",
-        "observation.state.cartesian_position",
-        "--action",
-        "action.cartesian_velocity",
-        "--out",
-        s(&out),
-        "--steps",
-        "3",
-        "--batch",
-        "4",
-        "--checkpoint-every",
-        "3",
-        "--threads",
-        "1",
-    ]);
-    println!("{printed}");
-    assert!(out.is_file(), "the encoder file is written");
-    let curves: Value = serde_json::from_str(
-        &std::fs::read_to_string(out.with_extension("pretrain").join("curves.json"))
-            .expect("curves"),
+    let (root, made) = droid(dir.path(), "droid", 6, false);
+    // MCR's DROID state is several features side by side: sized and read that way.
+    let select = mcr::pretrain::LerobotSelect {
+        camera: Some(CAMERAS[1].into()),
+        state: vec![
+            "observation.state.cartesian_position".into(),
+            "observation.state.joint_position".into(),
+        ],
+        action: vec!["action.cartesian_velocity".into()],
+    };
+    let data = mcr::pretrain::load(
+        std::slice::from_ref(&root),
+        &select,
+        1,
+        &indicatif::ProgressBar::hidden(),
     )
-    .expect("JSON");
+    .expect("loads");
+    assert_eq!(data.dims, mcr::pretrain::DataDims { state: 13, action: 6 });
+    assert!((data.control_rate_hz - 15.0).abs() < 1e-12);
+    let mut pre = mcr::policy::Preprocessor::default();
+    let read = data.episodes[0].read(&[0, 3], &mut pre).expect("a sample reads");
+    assert_eq!(read.frames.len(), 2);
+    assert_eq!(
+        (read.frames[0].width, read.frames[0].height),
+        (455, 256),
+        "the runtime's 256 short side"
+    );
+    let mut want = floats(&made["first_rows"]["observation.state.cartesian_position"]);
+    want.extend(&floats(&made["first_rows"]["observation.state"])[..7]);
+    assert_eq!(&read.states[..13], want.as_slice(), "row 0: cartesian position, then joints");
+    let pretrain = |out: &Path, loaders: &str| {
+        let printed = mcr_ok(&[
+            "pretrain",
+            "--data",
+            s(&root),
+            "--camera",
+            CAMERAS[1],
+            "--state",
+            "observation.state.cartesian_position,observation.state.joint_position",
+            "--action",
+            "action.cartesian_velocity",
+            "--out",
+            s(out),
+            "--steps",
+            "3",
+            "--batch",
+            "4",
+            "--checkpoint-every",
+            "3",
+            "--threads",
+            "1",
+            "--loaders",
+            loaders,
+        ]);
+        println!("{printed}");
+        assert!(out.is_file(), "the encoder file is written");
+        let curves: Value = serde_json::from_str(
+            &std::fs::read_to_string(out.with_extension("pretrain").join("curves.json"))
+                .expect("curves"),
+        )
+        .expect("JSON");
+        curves
+    };
+    let out = dir.path().join("droid-r18.safetensors");
+    let curves = pretrain(&out, "1");
+    // Three loader threads build the same batches: the same losses, step for step.
+    let three = pretrain(&dir.path().join("three-loaders.safetensors"), "3");
+    for term in ["tcl", "dynamics", "action"] {
+        assert_eq!(curves[term], three[term], "{term} with 1 and 3 loaders");
+    }
     assert_eq!(curves["steps_done"], 3);
     for term in ["tcl", "dynamics", "action"] {
         assert!(
@@ -303,6 +343,28 @@ fn an_export_reads_back_as_the_same_demos_and_trains_the_same_head() {
         ["train_samples", "val_samples", "train_nll", "val_nll", "best_epoch", "val_action_r2"]
     {
         assert_eq!(a[key], b[key], "{key}");
+    }
+}
+
+#[test]
+fn an_episode_marked_failed_is_left_out_of_the_demos_in_either_form() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let episodes = dir.path().join("episodes");
+    std::fs::create_dir_all(&episodes).expect("dir");
+    for (i, verdict) in [true, false, true].into_iter().enumerate() {
+        super::export::jittery_episode(&episodes.join(format!("e{i}.mcap")), Some(verdict));
+    }
+    let export = dir.path().join("export");
+    mcr_ok(&["export", s(&episodes), s(&export)]);
+    let squares = || mcr::train::Observe::Squares(mcr::train::Trainee::scratch_squares());
+    let load = |d: &Path| {
+        mcr::train::load_demos(d, squares(), &indicatif::ProgressBar::hidden()).expect("loads")
+    };
+    let (mcap, lerobot) = (load(&episodes), load(&export));
+    assert_eq!((mcap.episodes.len(), mcap.skipped_failures), (2, 1));
+    assert_eq!((lerobot.episodes.len(), lerobot.skipped_failures), (2, 1), "next.success read");
+    for (a, b) in mcap.episodes.iter().zip(&lerobot.episodes) {
+        assert!(a.observations.equal(&b.observations) && a.actions.equal(&b.actions));
     }
 }
 
