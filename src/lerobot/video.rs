@@ -9,8 +9,6 @@
 use std::path::Path;
 use std::sync::Once;
 
-use ffmpeg_next as ffmpeg;
-
 use crate::policy::PackedRgb;
 
 /// LeRobot's `tolerance_s` (`LeRobotDataset(..., tolerance_s=1e-4)`).
@@ -46,8 +44,8 @@ fn init() {
     static INIT: Once = Once::new();
     INIT.call_once(|| {
         // Errors come back as values; FFmpeg's own stderr lines would only repeat them.
-        ffmpeg::util::log::set_level(ffmpeg::util::log::Level::Fatal);
-        let _ = ffmpeg::init();
+        ffmpeg_next::util::log::set_level(ffmpeg_next::util::log::Level::Fatal);
+        let _ = ffmpeg_next::init();
     });
 }
 
@@ -58,15 +56,17 @@ pub fn frames_at(path: &Path, timestamps: &[f64]) -> Result<Vec<PackedRgb>, Vide
     if timestamps.is_empty() {
         return Ok(Vec::new());
     }
-    let mut input = ffmpeg::format::input(&path).map_err(|e| VideoError::Open(e.to_string()))?;
-    let stream = input.streams().best(ffmpeg::media::Type::Video).ok_or(VideoError::NoStream)?;
+    let mut input =
+        ffmpeg_next::format::input(&path).map_err(|e| VideoError::Open(e.to_string()))?;
+    let stream =
+        input.streams().best(ffmpeg_next::media::Type::Video).ok_or(VideoError::NoStream)?;
     let index = stream.index();
     let time_base = f64::from(stream.time_base());
-    let mut context = ffmpeg::codec::context::Context::from_parameters(stream.parameters())
+    let mut context = ffmpeg_next::codec::context::Context::from_parameters(stream.parameters())
         .map_err(|e| VideoError::Open(e.to_string()))?;
     // One thread: the pre-training loader runs beside libtorch, and LeRobot's frames are small.
-    context.set_threading(ffmpeg::codec::threading::Config {
-        kind: ffmpeg::codec::threading::Type::Frame,
+    context.set_threading(ffmpeg_next::codec::threading::Config {
+        kind: ffmpeg_next::codec::threading::Type::Frame,
         count: 1,
         ..Default::default()
     });
@@ -79,10 +79,10 @@ pub fn frames_at(path: &Path, timestamps: &[f64]) -> Result<Vec<PackedRgb>, Vide
     // converted; the others leave just their distance, for the error that none was close.
     let mut nearest = vec![f64::INFINITY; timestamps.len()];
     let mut chosen: Vec<Option<PackedRgb>> = vec![None; timestamps.len()];
-    let mut scaler: Option<ffmpeg::software::scaling::Context> = None;
-    let mut frame = ffmpeg::frame::Video::empty();
-    let mut rgb_frame = ffmpeg::frame::Video::empty();
-    let mut take = |frame: &ffmpeg::frame::Video, last: f64| -> Result<bool, VideoError> {
+    let mut scaler: Option<ffmpeg_next::software::scaling::Context> = None;
+    let mut frame = ffmpeg_next::frame::Video::empty();
+    let mut rgb_frame = ffmpeg_next::frame::Video::empty();
+    let mut take = |frame: &ffmpeg_next::frame::Video, last: f64| -> Result<bool, VideoError> {
         let Some(pts) = frame.timestamp().or(frame.pts()) else { return Ok(false) };
         let ts = pts as f64 * time_base;
         let mut converted: Option<PackedRgb> = None;
@@ -119,7 +119,7 @@ pub fn frames_at(path: &Path, timestamps: &[f64]) -> Result<Vec<PackedRgb>, Vide
         let decode_err = |why: String| VideoError::Decode { timestamp: first, why };
         // avformat_seek_file with stream -1 counts in AV_TIME_BASE (µs); at most `first`, so
         // the key frame found is at or before it.
-        let target = (first * f64::from(ffmpeg::ffi::AV_TIME_BASE)).floor() as i64;
+        let target = (first * f64::from(ffmpeg_next::ffi::AV_TIME_BASE)).floor() as i64;
         input.seek(target, ..target).map_err(|e| decode_err(format!("seek: {e}")))?;
         decoder.flush();
         let mut done = false;
@@ -160,9 +160,9 @@ pub fn frames_at(path: &Path, timestamps: &[f64]) -> Result<Vec<PackedRgb>, Vide
 
 /// A decoded frame as packed rgb8 (swscale, bilinear: PyAV's `to_ndarray(format="rgb24")`).
 fn to_rgb(
-    frame: &ffmpeg::frame::Video,
-    scaler: &mut Option<ffmpeg::software::scaling::Context>,
-    out: &mut ffmpeg::frame::Video,
+    frame: &ffmpeg_next::frame::Video,
+    scaler: &mut Option<ffmpeg_next::software::scaling::Context>,
+    out: &mut ffmpeg_next::frame::Video,
 ) -> Result<PackedRgb, String> {
     let (w, h) = (frame.width(), frame.height());
     if u64::from(w) * u64::from(h) > MAX_PIXELS {
@@ -173,14 +173,14 @@ fn to_rgb(
     });
     if !fits {
         *scaler = Some(
-            ffmpeg::software::scaling::Context::get(
+            ffmpeg_next::software::scaling::Context::get(
                 frame.format(),
                 w,
                 h,
-                ffmpeg::format::Pixel::RGB24,
+                ffmpeg_next::format::Pixel::RGB24,
                 w,
                 h,
-                ffmpeg::software::scaling::Flags::BILINEAR,
+                ffmpeg_next::software::scaling::Flags::BILINEAR,
             )
             .map_err(|e| format!("no conversion from {:?} to rgb24: {e}", frame.format()))?,
         );
