@@ -1,5 +1,6 @@
-//! Reading LeRobot datasets: a DROID-shaped dataset written by lerobot's own writer (v3.0) and
-//! the same episodes laid out as v2.1, read row for row and frame for frame against PyAV;
+//! Reading LeRobot datasets: a DROID-shaped dataset written by lerobot's own writer (v3.0, AV1)
+//! and the same episodes laid out as v2.1 (H.264 and HEVC), read row for row and frame for frame
+//! against PyAV;
 //! `mcr pretrain` on them (alone, and mixed with mcr's episodes where the sizes agree);
 //! `mcr export` → reader → the same demos `mcr train` learns from; damaged datasets refused
 //! naming the episode, the file and the timestamp.
@@ -72,7 +73,7 @@ fn compare_with_pyav(ds: &Dataset, position: usize, camera: &str, work: &Path) -
 }
 
 #[test]
-fn a_droid_shaped_dataset_from_lerobots_writer_reads_as_pyav_decodes_it_in_v3_and_v2_1() {
+fn lerobots_writer_reads_as_pyav_decodes_it_in_both_layouts_and_three_codecs() {
     let dir = tempfile::tempdir().expect("tempdir");
     for (name, v21) in [("droid-v30", false), ("droid-v21", true)] {
         let (root, made) = droid(dir.path(), name, 4, v21);

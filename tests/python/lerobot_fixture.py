@@ -8,7 +8,9 @@
       with this venv's NumPy ("only 0-dimensional arrays can be converted to Python scalars").
       With --v21 the same episodes are then laid out as v2.1 (a parquet file and a video per
       episode, meta/episodes.jsonl and episodes_stats.jsonl) from lerobot's v3.0 files: rows
-      copied, each episode's frames cut out of the shared video by PyAV and re-encoded.
+      copied, each episode's frames cut out of the shared video by PyAV and re-encoded, the
+      first camera in H.264 (libx264) and the second in HEVC (libx265), the other codecs
+      LeRobot writes, so the three are read between the two layouts.
       Prints JSON: the episodes' lengths, their first rows' values and the dataset's stats.
 
   python lerobot_fixture.py decode ROOT CAMERA EPISODE OUT_DIR
@@ -114,6 +116,7 @@ def to_v21(root):
     eps = pq.read_table(sorted(glob.glob(os.path.join(root, "meta", "episodes", "*", "*.parquet")))[0]).to_pylist()
     data = pq.read_table(sorted(glob.glob(os.path.join(root, "data", "*", "*.parquet")))[0])
     cameras = [k for k, f in info["features"].items() if f["dtype"] == "video"]
+    codecs = dict(zip(CAMERAS, [("libx264", "h264"), ("libx265", "hevc")]))
     os.makedirs(os.path.join(root, "v21", "data", "chunk-000"))
     episode_col = data.column("episode_index").to_numpy()
     lines, stats_lines = [], []
@@ -133,7 +136,8 @@ def to_v21(root):
                                f"file-{ep[f'videos/{cam}/file_index']:03d}.mp4")
             dst_dir = os.path.join(root, "v21", "videos", "chunk-000", cam)
             os.makedirs(dst_dir, exist_ok=True)
-            cut(src, ep[f"videos/{cam}/from_timestamp"], ep["length"], info["fps"], os.path.join(dst_dir, f"episode_{i:06d}.mp4"))
+            cut(src, ep[f"videos/{cam}/from_timestamp"], ep["length"], info["fps"], os.path.join(dst_dir, f"episode_{i:06d}.mp4"),
+                codecs[cam][0])
         lines.append(json.dumps({"episode_index": i, "tasks": ep["tasks"], "length": ep["length"]}))
         st = {}
         for name in ["observation.state", "action", "observation.state.cartesian_position", "action.cartesian_velocity"]:
@@ -154,18 +158,24 @@ def to_v21(root):
                  "video_path": "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4"})
     for k in ["data_files_size_in_mb", "video_files_size_in_mb"]:
         info.pop(k, None)
+    for cam in cameras:
+        info["features"][cam]["info"] = {"video.codec": codecs[cam][1], "video.pix_fmt": "yuv420p", "video.fps": info["fps"]}
     json.dump(info, open(os.path.join(root, "meta", "info.json"), "w"), indent=4)
 
 
-def cut(src, start, length, fps, dst):
-    """Frames [start, start + length / fps) of src as their own AV1 video (lerobot's settings)."""
+def cut(src, start, length, fps, dst, codec):
+    """Frames [start, start + length / fps) of src as their own video in `codec` (lerobot's
+    settings: a key frame every 2 frames, yuv420p)."""
     inp = av.open(src)
     frames = [f.to_ndarray(format="rgb24") for f in inp.decode(video=0)
               if start - TOLERANCE_S <= float(f.pts * f.time_base) < start + length / fps - TOLERANCE_S]
     inp.close()
     assert len(frames) == length, (src, start, len(frames), length)
     out = av.open(dst, "w")
-    s = out.add_stream("libsvtav1", rate=fps, options={"g": "2", "crf": "30"})
+    options = {"g": "2", "crf": "30"}
+    if codec == "libx265":
+        options["x265-params"] = "keyint=2:log-level=error"
+    s = out.add_stream(codec, rate=fps, options=options)
     s.width, s.height, s.pix_fmt = frames[0].shape[1], frames[0].shape[0], "yuv420p"
     for img in frames:
         for p in s.encode(av.VideoFrame.from_ndarray(img, format="rgb24")):
