@@ -355,7 +355,7 @@ pub struct CollectArgs {
 
 #[derive(Debug, Args)]
 pub struct InspectArgs {
-    /// An episode file, or a folder of them.
+    /// An episode file, a folder of them, or a LeRobot dataset (its features, episodes and fps).
     pub path: PathBuf,
     /// Rebuild a readable copy of a truncated file here instead of summarising.
     #[arg(long, value_name = "OUT")]

@@ -395,6 +395,9 @@ pub fn inspect(args: &InspectArgs) -> anyhow::Result<()> {
         println!("recovered {kept} messages from {} into {}", args.path.display(), out.display());
         return Ok(());
     }
+    if mcr::lerobot::is_dataset(&args.path) {
+        return inspect_lerobot(args);
+    }
     let summaries = record::inspect(&args.path)?;
     if args.json {
         println!("{}", serde_json::to_string_pretty(&summaries)?);
@@ -424,6 +427,51 @@ pub fn inspect(args: &InspectArgs) -> anyhow::Result<()> {
         let ok = summaries.iter().filter(|s| s.success == Some(true)).count();
         let total: f64 = summaries.iter().map(|s| s.duration_s).sum();
         println!("{} episodes, {ok} successful, {:.1} s in all", summaries.len(), total);
+    }
+    Ok(())
+}
+
+/// A LeRobot dataset's metadata: what `mcr pretrain --data` and `mcr train --demos` would read.
+fn inspect_lerobot(args: &InspectArgs) -> anyhow::Result<()> {
+    let ds = mcr::lerobot::Dataset::open(&args.path)?;
+    let frames: usize = ds.episodes().iter().map(|e| e.length).sum();
+    let mut tasks: Vec<&str> =
+        ds.episodes().iter().flat_map(|e| e.tasks.iter().map(String::as_str)).collect();
+    tasks.sort_unstable();
+    tasks.dedup();
+    if args.json {
+        let features: serde_json::Map<String, serde_json::Value> = ds
+            .features()
+            .iter()
+            .map(|(k, f)| {
+                (
+                    k.clone(),
+                    serde_json::json!({"dtype": f.dtype, "shape": f.shape, "names": f.names}),
+                )
+            })
+            .collect();
+        let summary = serde_json::json!({
+            "path": args.path, "version": ds.version(), "fps": ds.fps(), "episodes": ds.episodes().len(),
+            "frames": frames, "tasks": tasks, "features": features,
+        });
+        println!("{}", serde_json::to_string_pretty(&summary)?);
+        return Ok(());
+    }
+    println!(
+        "{}: LeRobot dataset {}, {} episodes, {frames} frames at {} fps ({:.1} h), {} task(s)",
+        args.path.display(),
+        ds.version(),
+        ds.episodes().len(),
+        ds.fps(),
+        frames as f64 / ds.fps() / 3600.0,
+        tasks.len()
+    );
+    for (name, f) in ds.features() {
+        let names = f.names.as_ref().map(|n| {
+            let shown: Vec<&str> = n.iter().take(8).map(String::as_str).collect();
+            format!("  [{}{}]", shown.join(", "), if n.len() > 8 { ", …" } else { "" })
+        });
+        println!("  {name:<45} {:<8} {:?}{}", f.dtype, f.shape, names.unwrap_or_default());
     }
     Ok(())
 }

@@ -82,8 +82,9 @@ pub fn frames_at(path: &Path, timestamps: &[f64]) -> Result<Vec<PackedRgb>, Vide
     let mut scaler: Option<ffmpeg_next::software::scaling::Context> = None;
     let mut frame = ffmpeg_next::frame::Video::empty();
     let mut rgb_frame = ffmpeg_next::frame::Video::empty();
-    let mut take = |frame: &ffmpeg_next::frame::Video, last: f64| -> Result<bool, VideoError> {
-        let Some(pts) = frame.timestamp().or(frame.pts()) else { return Ok(false) };
+    // Each decoded frame's time, once it has been offered to every timestamp.
+    let mut take = |frame: &ffmpeg_next::frame::Video| -> Result<Option<f64>, VideoError> {
+        let Some(pts) = frame.timestamp().or(frame.pts()) else { return Ok(None) };
         let ts = pts as f64 * time_base;
         let mut converted: Option<PackedRgb> = None;
         for ((near, slot), &q) in nearest.iter_mut().zip(chosen.iter_mut()).zip(timestamps) {
@@ -102,7 +103,7 @@ pub fn frames_at(path: &Path, timestamps: &[f64]) -> Result<Vec<PackedRgb>, Vide
                 *slot = converted.clone();
             }
         }
-        Ok(ts >= last)
+        Ok(Some(ts))
     };
     // Timestamps far apart are reached by seeking again rather than decoding every frame
     // between them (LeRobot writes a key frame every 2 frames); the frames chosen are the same.
@@ -117,35 +118,53 @@ pub fn frames_at(path: &Path, timestamps: &[f64]) -> Result<Vec<PackedRgb>, Vide
     }
     for (first, last) in runs {
         let decode_err = |why: String| VideoError::Decode { timestamp: first, why };
-        // avformat_seek_file with stream -1 counts in AV_TIME_BASE (µs); at most `first`, so
-        // the key frame found is at or before it.
-        let target = (first * f64::from(ffmpeg_next::ffi::AV_TIME_BASE)).floor() as i64;
-        input.seek(target, ..target).map_err(|e| decode_err(format!("seek: {e}")))?;
-        decoder.flush();
-        let mut done = false;
-        for (s, packet) in input.packets() {
-            if s.index() != index {
-                continue;
-            }
-            decoder.send_packet(&packet).map_err(|e| decode_err(e.to_string()))?;
-            while decoder.receive_frame(&mut frame).is_ok() {
-                if take(&frame, last)? {
-                    done = true;
+        // Seek to the key frame at or before `first`. A demuxer may pick one whose decoding time
+        // is before `first` but whose display time is after it (B-frames: FFmpeg 5.1's mp4
+        // reader in HEVC); then the first frame out is too late, and the seek goes back further.
+        let mut back = 0.0;
+        loop {
+            let start = (first - back).max(0.0);
+            // avformat_seek_file with stream -1 counts in AV_TIME_BASE (µs).
+            let target = (start * f64::from(ffmpeg_next::ffi::AV_TIME_BASE)).floor() as i64;
+            input.seek(target, ..target).map_err(|e| decode_err(format!("seek: {e}")))?;
+            decoder.flush();
+            let mut started: Option<f64> = None;
+            let mut done = false;
+            for (s, packet) in input.packets() {
+                if s.index() != index {
+                    continue;
+                }
+                decoder.send_packet(&packet).map_err(|e| decode_err(e.to_string()))?;
+                while decoder.receive_frame(&mut frame).is_ok() {
+                    if let Some(ts) = take(&frame)? {
+                        started.get_or_insert(ts);
+                        done = ts >= last;
+                    }
+                    if done {
+                        break;
+                    }
+                }
+                if done {
                     break;
                 }
             }
-            if done {
+            if !done {
+                // End of file: the frames the decoder still holds.
+                decoder.send_eof().map_err(|e| decode_err(e.to_string()))?;
+                while decoder.receive_frame(&mut frame).is_ok() {
+                    if let Some(ts) = take(&frame)? {
+                        started.get_or_insert(ts);
+                        if ts >= last {
+                            break;
+                        }
+                    }
+                }
+            }
+            let late = started.is_some_and(|t| t > first + TOLERANCE_S);
+            if !late || start == 0.0 {
                 break;
             }
-        }
-        if !done {
-            // End of file: the frames the decoder still holds.
-            decoder.send_eof().map_err(|e| decode_err(e.to_string()))?;
-            while decoder.receive_frame(&mut frame).is_ok() {
-                if take(&frame, last)? {
-                    break;
-                }
-            }
+            back = if back == 0.0 { 0.5 } else { back * 4.0 };
         }
     }
     chosen

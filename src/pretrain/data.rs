@@ -243,6 +243,8 @@ fn read_episode(
 
 /// One source's contribution: its episodes, rate, dims, identity and statistics.
 struct Part {
+    /// What an error about the whole part names: an mcr folder's first episode file (they
+    /// share one rate), or the LeRobot dataset's root.
     path: PathBuf,
     episodes: Vec<PretrainEpisode>,
     rate_hz: f64,
@@ -324,7 +326,7 @@ fn mcr_part(
     let actions = held(|s| if let Source::Held { actions, .. } = s { actions } else { &[] });
     let dims = DataDims::CELL;
     Ok(Part {
-        path: dir.to_owned(),
+        path: files[0].clone(),
         state: Moments::of(&states, dims.state),
         action: Moments::of(&actions, dims.action),
         episodes,
@@ -433,7 +435,7 @@ pub fn load(
             return Err(PretrainError::Data {
                 path: p.path.clone(),
                 why: format!(
-                    "{} Hz, but {} is {rate} Hz; actions are per-step, so one run needs one rate",
+                    "recorded at {} Hz, but {} at {rate} Hz; actions are per-step deltas, so one run needs one control rate",
                     p.rate_hz,
                     first_path.display()
                 ),

@@ -245,7 +245,7 @@ fn pretraining_reads_a_lerobot_dataset_and_mixes_sources_only_where_sizes_agree(
         "--steps",
         "1",
     ]);
-    assert!(err.contains("15 Hz, but") && err.contains("one rate"), "{err}");
+    assert!(err.contains("recorded at 15 Hz, but") && err.contains("one control rate"), "{err}");
 
     // An export of mcr's episodes mixes with the episodes themselves: same rate, same sizes.
     let export = dir.path().join("export");
@@ -374,6 +374,18 @@ fn damaged_or_foreign_datasets_are_refused_naming_what_is_wrong() {
     let dir = tempfile::tempdir().expect("tempdir");
     let (root, _) = droid(dir.path(), "droid", 4, false);
     let ds = Dataset::open(&root).expect("opens");
+    // What a user looks at first: mcr inspect on the dataset.
+    let shown = mcr_ok(&["inspect", s(&root)]);
+    println!("{shown}");
+    assert!(shown.contains("LeRobot dataset v3.0, 4 episodes, 51 frames at 15 fps"), "{shown}");
+    assert!(
+        shown.contains("observation.images.wrist_left") && shown.contains("[180, 320, 3]"),
+        "{shown}"
+    );
+    assert!(
+        shown.contains("[joint_0, joint_1, joint_2, joint_3, joint_4, joint_5, joint_6, gripper]"),
+        "{shown}"
+    );
 
     // A DROID dataset is not the cell's spaces: train refuses it, saying what differs.
     let err = mcr_err(&[
