@@ -508,6 +508,9 @@ pub fn pretrain(
     let (batches, received) =
         crossbeam_channel::bounded::<(usize, Result<Batch, PretrainError>)>(LOADER_AHEAD * loaders);
     std::thread::scope(|scope| -> Result<PretrainReport, PretrainError> {
+        // Owned here, so that however this returns (an error included) the receiver goes, and
+        // loaders blocked on a full channel see it and stop instead of holding the scope open.
+        let received = received;
         for k in 0..loaders {
             let batches = batches.clone();
             scope.spawn(move || {

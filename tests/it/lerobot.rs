@@ -416,6 +416,26 @@ fn damaged_or_foreign_datasets_are_refused_naming_what_is_wrong() {
         err.contains("episode 3") && err.contains(CAMERAS[0]) && err.contains("file-000.mp4"),
         "{err}"
     );
+    // Pre-training on it stops at the first step that needs a lost frame, while its other loader
+    // threads are still building steps that decode: none of them holds the run open.
+    let err = mcr_err(&[
+        "pretrain",
+        "--data",
+        s(&root),
+        "--camera",
+        CAMERAS[0],
+        "--out",
+        s(&dir.path().join("enc.safetensors")),
+        "--steps",
+        "50",
+        "--batch",
+        "2",
+        "--threads",
+        "1",
+        "--loaders",
+        "3",
+    ]);
+    assert!(err.contains("no frame within") && err.contains(CAMERAS[0]), "{err}");
     std::fs::remove_file(&video).expect("remove");
     let err = ds.frames(0, CAMERAS[0], &rows, &[0]).expect_err("missing file").to_string();
     assert!(err.contains("episode 0") && err.contains("cannot open the video"), "{err}");
