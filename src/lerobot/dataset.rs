@@ -298,6 +298,9 @@ impl Dataset {
             return Err(bad("its frame_index column is not 0, 1, 2, … without gaps".into()));
         }
         let timestamps: Vec<f64> = order.iter().map(|&i| timestamps[i]).collect();
+        if let Some(f) = timestamps.iter().position(|t| !t.is_finite()) {
+            return Err(bad(format!("its timestamp at frame {f} is not a number")));
+        }
         let columns = values
             .into_iter()
             .zip(columns)

@@ -24,7 +24,7 @@ pub enum VideoError {
     Open(String),
     #[error("no video stream in the file")]
     NoStream,
-    #[error("its frames are {width}x{height}, more than the {MAX_PIXELS} pixels a frame may have")]
+    #[error("its frames are {width}x{height}: empty, or more than the {MAX_PIXELS} pixels a frame may have")]
     TooBig { width: u32, height: u32 },
     #[error("decoding failed near {timestamp:.4} s: {why}; the file is damaged or cut short")]
     Decode { timestamp: f64, why: String },
