@@ -367,6 +367,15 @@ fn an_episode_marked_failed_is_left_out_of_the_demos_in_either_form() {
     for (a, b) in mcap.episodes.iter().zip(&lerobot.episodes) {
         assert!(a.observations.equal(&b.observations) && a.actions.equal(&b.actions));
     }
+    // The same sizes under other names are another robot's spaces: refused, naming them.
+    let info = export.join("meta").join("info.json");
+    let text = std::fs::read_to_string(&info).expect("info");
+    std::fs::write(&info, text.replace("\"ee_x\"", "\"tcp_x\"")).expect("write");
+    let err = match mcr::train::load_demos(&export, squares(), &indicatif::ProgressBar::hidden()) {
+        Ok(_) => panic!("renamed state dimensions accepted"),
+        Err(e) => e.to_string(),
+    };
+    assert!(err.contains("tcp_x where the cell has ee_x"), "{err}");
 }
 
 #[test]
