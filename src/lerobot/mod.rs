@@ -11,4 +11,3 @@ pub use dataset::{
     is_dataset, Dataset, EpisodeEntry, EpisodeRows, Feature, Layout, LerobotError, Moments,
 };
 pub use export::{export_lerobot, LerobotOptions, LerobotSummary, CODEBASE_VERSION};
-pub use video::{frames_at, VideoError, TOLERANCE_S};
