@@ -6,7 +6,7 @@ use std::path::Path;
 
 use arrow_array::cast::AsArray;
 use arrow_array::types::{Float32Type, Float64Type, Int32Type, Int64Type};
-use arrow_array::Array;
+use arrow_array::{Array, GenericListArray, OffsetSizeTrait};
 use arrow_schema::DataType;
 
 /// `dim` f32 values per row, row after row.
@@ -36,24 +36,8 @@ pub fn f32_rows(array: &dyn Array, dim: usize) -> Result<Vec<f32>, String> {
             let start = list.offset() * *n as usize;
             v[start..start + list.len() * *n as usize].to_vec()
         }
-        DataType::List(_) => {
-            let list = array.as_list::<i32>();
-            let v = scalars(list.values().as_ref())?;
-            let offsets = list.value_offsets();
-            if offsets.windows(2).any(|w| (w[1] - w[0]) as usize != dim) {
-                return Err(format!("rows of other lengths than {dim}"));
-            }
-            v[offsets[0] as usize..offsets[list.len()] as usize].to_vec()
-        }
-        DataType::LargeList(_) => {
-            let list = array.as_list::<i64>();
-            let v = scalars(list.values().as_ref())?;
-            let offsets = list.value_offsets();
-            if offsets.windows(2).any(|w| (w[1] - w[0]) as usize != dim) {
-                return Err(format!("rows of other lengths than {dim}"));
-            }
-            v[offsets[0] as usize..offsets[list.len()] as usize].to_vec()
-        }
+        DataType::List(_) => list_values(array.as_list::<i32>(), dim, scalars)?,
+        DataType::LargeList(_) => list_values(array.as_list::<i64>(), dim, scalars)?,
         t => return Err(format!("a column of type {t}; expected float32 values or lists of them")),
     };
     if values.len() != array.len() * dim {
@@ -89,36 +73,34 @@ pub fn string_lists(array: &dyn Array) -> Result<Vec<Vec<String>>, String> {
         }
     };
     match array.data_type() {
-        DataType::List(_) => {
-            let list = array.as_list::<i32>();
-            (0..list.len())
-                .map(
-                    |i| {
-                        if list.is_null(i) {
-                            Ok(Vec::new())
-                        } else {
-                            strings(list.value(i).as_ref())
-                        }
-                    },
-                )
-                .collect()
-        }
-        DataType::LargeList(_) => {
-            let list = array.as_list::<i64>();
-            (0..list.len())
-                .map(
-                    |i| {
-                        if list.is_null(i) {
-                            Ok(Vec::new())
-                        } else {
-                            strings(list.value(i).as_ref())
-                        }
-                    },
-                )
-                .collect()
-        }
+        DataType::List(_) => each_row(array.as_list::<i32>(), strings),
+        DataType::LargeList(_) => each_row(array.as_list::<i64>(), strings),
         _ => Ok(strings(array)?.into_iter().map(|s| vec![s]).collect()),
     }
+}
+
+/// A list column's values, `dim` a row (any other row length is refused).
+fn list_values<O: OffsetSizeTrait>(
+    list: &GenericListArray<O>,
+    dim: usize,
+    scalars: impl Fn(&dyn Array) -> Result<Vec<f32>, String>,
+) -> Result<Vec<f32>, String> {
+    let v = scalars(list.values().as_ref())?;
+    let offsets: Vec<usize> = list.value_offsets().iter().map(|o| o.as_usize()).collect();
+    if offsets.windows(2).any(|w| w[1] - w[0] != dim) {
+        return Err(format!("rows of other lengths than {dim}"));
+    }
+    Ok(v[offsets[0]..offsets[list.len()]].to_vec())
+}
+
+/// `read` of each row's list; an empty result for a null row.
+fn each_row<O: OffsetSizeTrait, T>(
+    list: &GenericListArray<O>,
+    read: impl Fn(&dyn Array) -> Result<Vec<T>, String>,
+) -> Result<Vec<Vec<T>>, String> {
+    (0..list.len())
+        .map(|i| if list.is_null(i) { Ok(Vec::new()) } else { read(list.value(i).as_ref()) })
+        .collect()
 }
 
 /// Each row's encoded image: the struct's `bytes`, or the file its `path` names (relative to the
