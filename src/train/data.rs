@@ -46,6 +46,35 @@ pub struct DemoSet {
 }
 
 const ENCODE_BATCH: usize = 16;
+
+impl DemoSet {
+    /// An episode's cached tensors (see [`CACHED`]) under `<demos>/.mcr-cache/<encoder>/`: read
+    /// where a whole entry is there, otherwise made by `encode`, counted and written for next time.
+    fn cached_features(
+        &mut self,
+        encoder_sha: &str,
+        episode_sha: &str,
+        encode: impl FnOnce() -> Result<TensorMap, TrainError>,
+    ) -> Result<TensorMap, TrainError> {
+        let cache = self.dir.join(".mcr-cache").join(&encoder_sha[..16.min(encoder_sha.len())]);
+        std::fs::create_dir_all(&cache)
+            .map_err(|cause| TrainError::Io { path: cache.clone(), cause })?;
+        let cache_file = cache.join(format!("{}.safetensors", &episode_sha[..16]));
+        if let Ok(t) = weights::read_f32_safetensors(&cache_file) {
+            if CACHED.iter().all(|k| t.contains_key(*k)) {
+                self.cached += 1;
+                return Ok(t);
+            }
+        }
+        let t0 = Instant::now();
+        let t = encode()?;
+        self.encoded_frames += t["actions"].shape[0];
+        self.encode_seconds += t0.elapsed().as_secs_f64();
+        weights::write_safetensors(&cache_file, &t, Default::default())
+            .map_err(PolicyError::from)?;
+        Ok(t)
+    }
+}
 /// The tensors of a cached episode.
 const CACHED: [&str; 4] = ["features", "proprio", "actions", "image_size"];
 
@@ -129,25 +158,8 @@ pub fn load_demos(
         let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
         let (data, size) = match &mut observe {
             Observe::Features { encoder, sha256 } => {
-                let cache = dir.join(".mcr-cache").join(&sha256[..16.min(sha256.len())]);
-                std::fs::create_dir_all(&cache)
-                    .map_err(|cause| TrainError::Io { path: cache.clone(), cause })?;
-                let cache_file = cache.join(format!("{}.safetensors", &file_sha[..16]));
-                let tensors = match weights::read_f32_safetensors(&cache_file) {
-                    Ok(t) if CACHED.iter().all(|k| t.contains_key(*k)) => {
-                        set.cached += 1;
-                        t
-                    }
-                    _ => {
-                        let t0 = Instant::now();
-                        let t = encode_episode(&episode, encoder)?;
-                        set.encoded_frames += t["actions"].shape[0];
-                        set.encode_seconds += t0.elapsed().as_secs_f64();
-                        weights::write_safetensors(&cache_file, &t, Default::default())
-                            .map_err(PolicyError::from)?;
-                        t
-                    }
-                };
+                let tensors =
+                    set.cached_features(sha256, &file_sha, || encode_episode(&episode, encoder))?;
                 let size = &tensors["image_size"].data;
                 let data = EpisodeData {
                     name,
@@ -310,43 +322,27 @@ fn load_lerobot_demos(
         let frame_err = |e: FrameError| refuse(format!("{name}: {e}"));
         let observations = match &mut observe {
             Observe::Features { encoder, sha256 } => {
-                let cache = dir.join(".mcr-cache").join(&sha256[..16.min(sha256.len())]);
-                std::fs::create_dir_all(&cache)
-                    .map_err(|cause| TrainError::Io { path: cache.clone(), cause })?;
-                let cache_file = cache.join(format!("{}.safetensors", &episode_sha[..16]));
-                let tensors = match weights::read_f32_safetensors(&cache_file) {
-                    Ok(t) if CACHED.iter().all(|k| t.contains_key(*k)) => {
-                        set.cached += 1;
-                        t
-                    }
-                    _ => {
-                        let t0 = Instant::now();
-                        let mut pre = encoder.preprocessor();
-                        let mut features = Vec::with_capacity(chunks.len());
-                        let mut size = [0, 0];
-                        for chunk in &chunks {
-                            let mut pixels = Vec::new();
-                            for f in dataset.frames(position, &camera, &rows, chunk)? {
-                                size = [f.width, f.height];
-                                pixels.extend(
-                                    pre.run_packed(f.width, f.height, &f.rgb).map_err(frame_err)?,
-                                );
-                            }
-                            features.push(
-                                encoder
-                                    .encode_pixels(&pixels)?
-                                    .to_device(Device::Cpu)
-                                    .to_kind(Kind::Float),
+                let tensors = set.cached_features(sha256, &episode_sha, || {
+                    let mut pre = encoder.preprocessor();
+                    let mut features = Vec::with_capacity(chunks.len());
+                    let mut size = [0, 0];
+                    for chunk in &chunks {
+                        let mut pixels = Vec::new();
+                        for f in dataset.frames(position, &camera, &rows, chunk)? {
+                            size = [f.width, f.height];
+                            pixels.extend(
+                                pre.run_packed(f.width, f.height, &f.rgb).map_err(frame_err)?,
                             );
                         }
-                        set.encoded_frames += entry.length;
-                        set.encode_seconds += t0.elapsed().as_secs_f64();
-                        let t = cached_tensors(&features, &proprio, &actions, size)?;
-                        weights::write_safetensors(&cache_file, &t, Default::default())
-                            .map_err(PolicyError::from)?;
-                        t
+                        features.push(
+                            encoder
+                                .encode_pixels(&pixels)?
+                                .to_device(Device::Cpu)
+                                .to_kind(Kind::Float),
+                        );
                     }
-                };
+                    cached_tensors(&features, &proprio, &actions, size)
+                })?;
                 to_tensor(&tensors["features"])?
             }
             Observe::Squares(pre) => {
