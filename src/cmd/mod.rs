@@ -164,3 +164,31 @@ fn close_view(view: Option<mcr::view::View>) {
         tracing::warn!("the rerun view dropped {dropped} steps or events: it fell behind, and the loop did not wait for it");
     }
 }
+
+/// glibc's malloc settings for a command that trains a network on the CPU: freed memory stays in
+/// the process instead of going back to the kernel.
+const TRAINING_MALLOC: &str = "glibc.malloc.mmap_max=0:glibc.malloc.trim_threshold=2147483647";
+
+/// Restart this command with [`TRAINING_MALLOC`] unless `GLIBC_TUNABLES` is already set (the
+/// user's, or ours after the restart). libtorch allocates through malloc, and glibc gives each
+/// block over 32 MB a fresh mapping that the kernel zeroes page by page on first touch; a training
+/// step's activations are many such blocks, so a ResNet-18 pre-training step on two cores spent a
+/// quarter of its time in the kernel. The settings can only be read at start-up (`mallopt` needs
+/// unsafe code), hence `exec`: the same process, arguments and terminal, so nothing is left
+/// behind. The cost is a higher peak resident size (4.7 GB against 3.3 GB for that step), held
+/// until exit.
+fn keep_freed_memory() {
+    if !cfg!(all(target_os = "linux", target_env = "gnu"))
+        || std::env::var_os("GLIBC_TUNABLES").is_some()
+    {
+        return;
+    }
+    use std::os::unix::process::CommandExt;
+    let Ok(exe) = std::env::current_exe() else { return };
+    let err = std::process::Command::new(&exe)
+        .args(std::env::args_os().skip(1))
+        .env("GLIBC_TUNABLES", TRAINING_MALLOC)
+        .exec();
+    // Only speed is lost: carry on with the allocator as it is.
+    tracing::warn!("could not restart {} with GLIBC_TUNABLES={TRAINING_MALLOC} ({err}); training with glibc's default allocator settings", exe.display());
+}

@@ -9,6 +9,7 @@ use crate::cli::PretrainArgs;
 
 pub fn run(args: &PretrainArgs) -> anyhow::Result<()> {
     use mcr::policy::Precision;
+    super::keep_freed_memory();
     let compute = super::compute(&args.compute)?;
     let device = compute.device;
     let bf16 = match compute.precision {

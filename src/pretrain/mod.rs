@@ -170,19 +170,26 @@ impl Adam {
         }
     }
 
+    /// One step, as `torch.optim.Adam`'s single-tensor path writes it, in place: a fresh tensor
+    /// per term used to cost a tenth of a ResNet-18 step on two cores (memory traffic, not maths).
     fn apply(&mut self) {
         self.step += 1;
         let (c1, c2) = (1.0 - BETA1.powi(self.step as i32), 1.0 - BETA2.powi(self.step as i32));
+        // p -= lr / c1 · m / (√v / √c2 + ε), with the step folded into the denominator so that
+        // `addcdiv_` (no scale argument in tch) takes it: d = (√v / √c2 + ε) / (−lr / c1).
+        let neg_step = -self.lr / c1;
+        let (d_scale, d_shift) = (1.0 / (c2.sqrt() * neg_step), ADAM_EPS / neg_step);
         tch::no_grad(|| {
             for (((_, p), m), v) in self.params.iter_mut().zip(&mut self.m).zip(&mut self.v) {
                 let g = p.grad();
                 if !g.defined() {
                     continue;
                 }
-                m.copy_(&(&*m * BETA1 + &g * (1.0 - BETA1)));
-                v.copy_(&(&*v * BETA2 + g.square() * (1.0 - BETA2)));
-                let update = (&*m / c1) / ((&*v / c2).sqrt() + ADAM_EPS) * self.lr;
-                p.copy_(&(&*p - update));
+                let _ = m.lerp_(&g, 1.0 - BETA1);
+                let _ = v.g_mul_scalar_(BETA2).addcmul_(&g, &(&g * (1.0 - BETA2)));
+                let mut denom = v.sqrt();
+                let _ = denom.g_mul_scalar_(d_scale).g_add_scalar_(d_shift);
+                let _ = p.addcdiv_(m, &denom);
             }
         });
     }
@@ -623,4 +630,42 @@ fn checkpoint(
         &dir.join(PLOT_FILE),
         &series.iter().map(Vec::as_slice).collect::<Vec<_>>(),
     )?)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Adam as its paper and `torch.optim.Adam`'s documentation write it, in f64, for one value.
+    fn textbook(lr: f64, grads: &[f64], mut p: f64) -> f64 {
+        let (mut m, mut v) = (0.0, 0.0);
+        for (t, g) in (1..).zip(grads) {
+            m = BETA1 * m + (1.0 - BETA1) * g;
+            v = BETA2 * v + (1.0 - BETA2) * g * g;
+            let (m_hat, v_hat) = (m / (1.0 - BETA1.powi(t)), v / (1.0 - BETA2.powi(t)));
+            p -= lr * m_hat / (v_hat.sqrt() + ADAM_EPS);
+        }
+        p
+    }
+
+    #[test]
+    fn adam_steps_as_the_textbook_writes_them() {
+        // Gradients of either sign, one near ε and a zero, over the steps where the bias
+        // corrections still weigh most: a wrongly folded step size or ε shows at once.
+        let grads = [[0.5, -2e-3, 1e-7], [0.4, 3e-3, -1e-7], [-1.0, 0.0, 2e-7], [0.2, -1e-3, 0.0]];
+        let start = [1.0, -0.5, 0.25];
+        let lr = 1e-2;
+        let p = Tensor::from_slice(&start).set_requires_grad(true);
+        let mut adam = Adam::new(lr, vec![("p".into(), p.shallow_clone())]);
+        for g in &grads {
+            adam.zero_grad();
+            (&p * Tensor::from_slice(g)).sum(Kind::Double).backward();
+            adam.apply();
+        }
+        for (i, &from) in start.iter().enumerate() {
+            let want = textbook(lr, &grads.map(|g| g[i]), from);
+            let got = p.double_value(&[i as i64]);
+            assert!((got - want).abs() < 1e-12, "value {i}: {got} after 4 steps, textbook {want}");
+        }
+    }
 }

@@ -31,17 +31,16 @@ impl TrainableEncoder {
         // Built for its variables; the forward pass below is this file's own.
         crate::policy::resnet::declare_vars(&root, backbone);
         let vars: BTreeMap<String, Tensor> = vs.variables().into_iter().collect();
-        if compute == Kind::Float {
-            // The convolution weights live channels-last, as PyTorch's
-            // `model.to(memory_format=torch.channels_last)` keeps them: oneDNN's fast kernels
-            // then take them as they are, forward and backward, and their gradients and Adam's
-            // moments come out in the same layout (saving reads them in logical order).
-            tch::no_grad(|| {
-                for w in vars.values().filter(|w| w.dim() == 4) {
-                    w.shallow_clone().set_data(&channels_last(w));
-                }
-            });
-        }
+        // The convolution weights live channels-last, as PyTorch's
+        // `model.to(memory_format=torch.channels_last)` keeps them: oneDNN's fast kernels then
+        // take them as they are (or their bf16 casts, which keep the layout), forward and
+        // backward, and their gradients and Adam's moments come out in the same layout (saving
+        // reads them in logical order).
+        tch::no_grad(|| {
+            for w in vars.values().filter(|w| w.dim() == 4) {
+                w.shallow_clone().set_data(&channels_last(w));
+            }
+        });
         TrainableEncoder { vs, vars, backbone, compute }
     }
 
@@ -60,11 +59,9 @@ impl TrainableEncoder {
 
     fn conv(&self, x: &Tensor, name: &str, stride: i64, padding: i64) -> Tensor {
         let w = self.var(&format!("{name}.weight"));
-        let w = if self.compute == Kind::Float {
-            w.shallow_clone()
-        } else {
-            channels_last(&w.to_kind(self.compute))
-        };
+        // A cast keeps the layout (`to_kind` preserves strides), so bf16 costs one copy.
+        let w =
+            if self.compute == Kind::Float { w.shallow_clone() } else { w.to_kind(self.compute) };
         x.conv2d(&w, None::<Tensor>, [stride, stride], [padding, padding], [1, 1], 1)
     }
 
