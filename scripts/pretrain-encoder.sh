@@ -16,9 +16,11 @@
 # last checkpoint (every 25 steps: on a 2-core CPU in fp32 a step takes
 # seconds, and a session's end should cost little). About 5-10 minutes for stage 1 and
 # 45-120 minutes for stage 2 on a 2-core CPU (far less on a GPU: mcr pretrain uses CUDA when
-# present). MCR_STEPS and MCR_THREADS override the step count and libtorch's threads.
+# present). MCR_STEPS and MCR_THREADS override the step count and libtorch's threads;
+# MCR_PRECISION the number format (auto by default, as the shipped encoder was made: bf16
+# compute where the CPU has it natively, else fp32; the provenance records which).
 set -euo pipefail
-[ $# -eq 2 ] || { sed -n '2,17p' "${BASH_SOURCE[0]}"; exit 2; }
+[ $# -eq 2 ] || { sed -n '2,19p' "${BASH_SOURCE[0]}"; exit 2; }
 NAME=$1 OBJECTIVES=$2
 ROOT=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 MCR="$ROOT/target/release/mcr"
@@ -39,6 +41,7 @@ mkdir -p "$ROOT/runs"
 ) 9>"$ROOT/runs/.pretrain-data.lock"
 resume=(); [ -f "${RUN%.safetensors}.pretrain/curves.json" ] && resume=(--resume)
 "$MCR" pretrain --data "$DATA" --backbone resnet18 --out "$RUN" --steps "$STEPS" --batch 16 --lr 3e-4 \
-  --objectives "$OBJECTIVES" --seed 0 --checkpoint-every 25 --threads "${MCR_THREADS:-0}" "${resume[@]}"
+  --objectives "$OBJECTIVES" --seed 0 --checkpoint-every 25 --threads "${MCR_THREADS:-0}" \
+  --precision "${MCR_PRECISION:-auto}" "${resume[@]}"
 "$ROOT/.venv/bin/python" "$ROOT/scripts/encoder_provenance.py" "$RUN" "$RUN" "$(git rev-parse --short HEAD)" >/dev/null
 echo "[pretrain] $NAME: $RUN (provenance beside it)" >&2
