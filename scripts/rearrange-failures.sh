@@ -3,7 +3,10 @@
 # writes the kind of each failed trial into trials.jsonl: never reaches the handle, closes off
 # the bar, never closes, slips while lifting, never lifts, drops in carry, misses the spot, does
 # not let go, times out), then one rerun recording per kind, of that kind's first trial, to look
-# at (`rerun FILE.rrd`).
+# at (`rerun FILE.rrd`); then where the pots that were set down on the stove ended against
+# their spots (placement.json): the spot of each seed is where the scripted expert, replayed on
+# the same seed (mcr collect, once, into OUT/expert), lets go of the pot, and a slope of 1 along
+# x and y means the policy tracks the spot, 0 that it sets every pot down at the same place.
 #
 #   scripts/rearrange-failures.sh POLICY [OUT]     OUT defaults to runs/rearrange-failures
 #
@@ -13,7 +16,7 @@
 # POLICY/eval/trials.jsonl (mcr eval's default) or POLICY/../eval/trials.jsonl (where
 # scripts/paper-table.sh puts them); otherwise runs them into OUT.
 set -euo pipefail
-[ $# -ge 1 ] || { sed -n '2,14p' "${BASH_SOURCE[0]}"; exit 2; }
+[ $# -ge 1 ] || { sed -n '2,17p' "${BASH_SOURCE[0]}"; exit 2; }
 ROOT=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 MCR="$ROOT/target/release/mcr"
 PY="$ROOT/.venv/bin/python"
@@ -52,3 +55,49 @@ while IFS=$'\t' read -r kind seed count seeds; do
   [ "$again" = "$kind" ] || echo "[failures]   (seed $seed replayed as \"$again\": the rollout is not repeatable here)" >&2
 done < "$OUT/kinds.tsv"
 echo "[failures] kinds and seeds: $OUT/kinds.tsv; recordings: $OUT/*.rrd" >&2
+
+# The expert's episodes on the trials' seeds: its flange at the end, straight above the pot it set
+# down on the spot (to within the 3 mm its set-down aims for) and let go, marks each seed's spot.
+n=$(wc -l < "$trials")
+if [ "$(ls "$OUT"/expert/*.mcap 2>/dev/null | wc -l)" -ne "$n" ]; then
+  rm -rf "$OUT/expert"
+  "$MCR" collect --task rearrange --episodes "$n" --first-seed 0 --out "$OUT/expert" >/dev/null
+fi
+"$PY" - "$trials" "$OUT/expert" "$OUT/placement.json" <<'PY'
+import json, math, sys
+from pathlib import Path
+import numpy as np
+from mcap.reader import make_reader
+from mcap_ros2.decoder import DecoderFactory
+
+trials = [json.loads(l) for l in open(sys.argv[1]) if l.strip()]
+rows = []
+for t in trials:
+    episode = Path(sys.argv[2]) / f"rearrange_{t['seed']:05d}.mcap"
+    with open(episode, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        *_, (_, _, _, last) = reader.iter_decoded_messages(topics=["/mcr/ee_pose"])
+    spot = (last.pose.position.x, last.pose.position.y)
+    x, y, z = t["final_object_position_m"]
+    off = math.hypot(x - spot[0], y - spot[1])
+    # On the stove: the pot's centre at its half height above the stove's top, near the spot.
+    on_stove = abs(z - 0.055) < 0.005 and off < 0.15
+    rows.append({"seed": t["seed"], "success": t["success"], "failure": t.get("failure"),
+                 "spot_m": spot, "pot_m": [x, y], "off_spot_m": off, "on_stove": on_stove})
+down = [r for r in rows if r["on_stove"]]
+fit = {}
+if len(down) >= 3:
+    spots, pots = np.array([r["spot_m"] for r in down]), np.array([r["pot_m"] for r in down])
+    for k, axis in enumerate("xy"):
+        s, p = spots[:, k] - spots[:, k].mean(), pots[:, k] - pots[:, k].mean()
+        slope = float((s * p).sum() / (s * s).sum())
+        fit[axis] = {"slope": slope, "r": float(np.corrcoef(s, p)[0, 1]),
+                     "spot_sd_m": float(s.std()), "residual_sd_m": float((p - slope * s).std())}
+json.dump({"trials": rows, "set_down_on_stove": len(down), "fit": fit}, open(sys.argv[3], "w"), indent=1)
+print(f"# {len(down)} pots set down upright on the stove; off their spots (cm): "
+      + ", ".join(f"seed {r['seed']} {100 * r['off_spot_m']:.1f}" for r in down), file=sys.stderr)
+for axis, f in fit.items():
+    print(f"#   {axis}: the pot follows the spot with slope {f['slope']:.2f} (r {f['r']:.2f}; spots spread "
+          f"{100 * f['spot_sd_m']:.1f} cm sd, the pots {100 * f['residual_sd_m']:.1f} cm sd beyond that)", file=sys.stderr)
+PY
+echo "[failures] placement against each seed's spot: $OUT/placement.json" >&2
