@@ -5,8 +5,9 @@
 # not let go, times out), then one rerun recording per kind, of that kind's first trial, to look
 # at (`rerun FILE.rrd`); then where the pots that were set down on the stove ended against
 # their spots (placement.json): the spot of each seed is where the scripted expert, replayed on
-# the same seed (mcr collect, once, into OUT/expert), lets go of the pot, and a slope of 1 along
-# x and y means the policy tracks the spot, 0 that it sets every pot down at the same place.
+# the same seed (mcr collect, once, into OUT/expert), lets go of the pot. For the pots within
+# 6 cm of their spots, per axis: the slope of pot against spot (1: the policy tracks the spot; 0:
+# it sets every pot down at the same place), the mean offset and the scatter beyond the slope.
 #
 #   scripts/rearrange-failures.sh POLICY [OUT]     OUT defaults to runs/rearrange-failures
 #
@@ -16,7 +17,7 @@
 # POLICY/eval/trials.jsonl (mcr eval's default) or POLICY/../eval/trials.jsonl (where
 # scripts/paper-table.sh puts them); otherwise runs them into OUT.
 set -euo pipefail
-[ $# -ge 1 ] || { sed -n '2,17p' "${BASH_SOURCE[0]}"; exit 2; }
+[ $# -ge 1 ] || { sed -n '2,18p' "${BASH_SOURCE[0]}"; exit 2; }
 ROOT=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 MCR="$ROOT/target/release/mcr"
 PY="$ROOT/.venv/bin/python"
@@ -71,6 +72,7 @@ from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 
 trials = [json.loads(l) for l in open(sys.argv[1]) if l.strip()]
+NEAR_M = 0.06
 rows = []
 for t in trials:
     episode = Path(sys.argv[2]) / f"rearrange_{t['seed']:05d}.mcap"
@@ -85,19 +87,26 @@ for t in trials:
     rows.append({"seed": t["seed"], "success": t["success"], "failure": t.get("failure"),
                  "spot_m": spot, "pot_m": [x, y], "off_spot_m": off, "on_stove": on_stove})
 down = [r for r in rows if r["on_stove"]]
+# The fit takes the near set-downs only: two pots put down at the stove's far edge would set
+# the slope by themselves.
+near = [r for r in down if r["off_spot_m"] < NEAR_M]
 fit = {}
-if len(down) >= 3:
-    spots, pots = np.array([r["spot_m"] for r in down]), np.array([r["pot_m"] for r in down])
+if len(near) >= 3:
+    spots, pots = np.array([r["spot_m"] for r in near]), np.array([r["pot_m"] for r in near])
     for k, axis in enumerate("xy"):
         s, p = spots[:, k] - spots[:, k].mean(), pots[:, k] - pots[:, k].mean()
         slope = float((s * p).sum() / (s * s).sum())
         fit[axis] = {"slope": slope, "r": float(np.corrcoef(s, p)[0, 1]),
+                     "bias_m": float((pots[:, k] - spots[:, k]).mean()),
                      "spot_sd_m": float(s.std()), "residual_sd_m": float((p - slope * s).std())}
-json.dump({"trials": rows, "set_down_on_stove": len(down), "fit": fit}, open(sys.argv[3], "w"), indent=1)
-print(f"# {len(down)} pots set down upright on the stove; off their spots (cm): "
+json.dump({"trials": rows, "set_down_on_stove": len(down), "near_m": NEAR_M, "near": len(near), "fit": fit},
+          open(sys.argv[3], "w"), indent=1)
+print(f"# {len(down)} pots set down upright on the stove, {len(near)} of them within {100 * NEAR_M:.0f} cm of "
+      "their spots; off their spots (cm): "
       + ", ".join(f"seed {r['seed']} {100 * r['off_spot_m']:.1f}" for r in down), file=sys.stderr)
 for axis, f in fit.items():
-    print(f"#   {axis}: the pot follows the spot with slope {f['slope']:.2f} (r {f['r']:.2f}; spots spread "
-          f"{100 * f['spot_sd_m']:.1f} cm sd, the pots {100 * f['residual_sd_m']:.1f} cm sd beyond that)", file=sys.stderr)
+    print(f"#   {axis}: the near ones follow the spot with slope {f['slope']:.2f} (r {f['r']:.2f}), "
+          f"{100 * f['bias_m']:+.1f} cm off on average, {100 * f['residual_sd_m']:.1f} cm sd beyond that "
+          f"(the spots spread {100 * f['spot_sd_m']:.1f} cm sd)", file=sys.stderr)
 PY
 echo "[failures] placement against each seed's spot: $OUT/placement.json" >&2
