@@ -73,6 +73,7 @@ from mcap_ros2.decoder import DecoderFactory
 
 trials = [json.loads(l) for l in open(sys.argv[1]) if l.strip()]
 NEAR_M = 0.06
+STANDING_Z_M = 0.02 + 0.035
 rows = []
 for t in trials:
     episode = Path(sys.argv[2]) / f"rearrange_{t['seed']:05d}.mcap"
@@ -82,8 +83,9 @@ for t in trials:
     spot = (last.pose.position.x, last.pose.position.y)
     x, y, z = t["final_object_position_m"]
     off = math.hypot(x - spot[0], y - spot[1])
-    # On the stove: the pot's centre at its half height above the stove's top, near the spot.
-    on_stove = abs(z - 0.055) < 0.005 and off < 0.15
+    # On the stove: the pot's centre at its half height (0.035 m) above the stove's top (0.02 m,
+    # src/sim/task/rearrange.rs), near the spot.
+    on_stove = abs(z - STANDING_Z_M) < 0.005 and off < 0.15
     rows.append({"seed": t["seed"], "success": t["success"], "failure": t.get("failure"),
                  "spot_m": spot, "pot_m": [x, y], "off_spot_m": off, "on_stove": on_stove})
 down = [r for r in rows if r["on_stove"]]
