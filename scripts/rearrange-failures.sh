@@ -59,7 +59,8 @@ echo "[failures] kinds and seeds: $OUT/kinds.tsv; recordings: $OUT/*.rrd" >&2
 
 # The expert's episodes on the trials' seeds: its flange at the end, straight above the pot it set
 # down on the spot (to within the 3 mm its set-down aims for) and let go, marks each seed's spot.
-n=$(wc -l < "$trials")
+# Seeds 0 up to the highest trial's, so reused trials from other seeds find their episodes too.
+n=$("$PY" -c 'import json,sys; print(1 + max(json.loads(l)["seed"] for l in open(sys.argv[1]) if l.strip()))' "$trials")
 if [ "$(ls "$OUT"/expert/*.mcap 2>/dev/null | wc -l)" -ne "$n" ]; then
   rm -rf "$OUT/expert"
   "$MCR" collect --task rearrange --episodes "$n" --first-seed 0 --out "$OUT/expert" >/dev/null
