@@ -1,5 +1,5 @@
 """Writes <encoder>.provenance.toml beside an encoder made by `mcr pretrain`: the commands, data,
-commit, sha256, steps, losses and wall time, read from the run's curves.json.
+commit, sha256, steps, losses and times, read from the run's curves.json.
 
 usage: encoder_provenance.py RUN_OUT.safetensors DEST.safetensors COMMIT
 """
@@ -21,7 +21,7 @@ commit = "{commit}"
 mcr_version = "{c['mcr_version']}"
 commands = [
   "mcr dataset --episodes 300 --first-seed 20000 --out runs/pretrain-data",
-  "mcr pretrain --data runs/pretrain-data --backbone resnet18 --out runs/pretrain/{run.name} --steps {c['steps_done']} --batch {cfg['batch']} --lr {cfg['learning_rate']} --objectives {objectives} --seed {cfg['seed']}",
+  "mcr pretrain --data runs/pretrain-data --backbone resnet18 --out runs/pretrain/{run.name} --steps {c['steps_done']} --batch {cfg['batch']} --lr {cfg['learning_rate']} --objectives {objectives} --seed {cfg['seed']} --precision {'bf16' if cfg['bf16'] else 'fp32'}",
 ]
 dataset_seeds = "20000-20299"
 dataset_episodes = {c['episodes']}
@@ -31,7 +31,9 @@ steps = {c['steps_done']}
 batch = {cfg['batch']}
 learning_rate = {cfg['learning_rate']}
 bf16 = {str(cfg['bf16']).lower()}
+# Wall time from the first step to the last (a paused run counts its pause), and the steps' own.
 pretrain_seconds = {c['seconds']:.0f}
+step_seconds = {sum(c['step_seconds']):.0f}
 # Mean of the first and the last 50 steps.
 losses_first = {{ tcl = {first('tcl'):.4f}, dyn = {first('dynamics'):.4f}, act = {first('action'):.4f} }}
 losses_final = {{ tcl = {last('tcl'):.4f}, dyn = {last('dynamics'):.4f}, act = {last('action'):.4f} }}

@@ -34,7 +34,8 @@ def pearson(xs, ys):
     mx, my = sum(xs) / n, sum(ys) / n
     sxy = sum((x - mx) * (y - my) for x, y in zip(xs, ys))
     sxx, syy = sum((x - mx) ** 2 for x in xs), sum((y - my) ** 2 for y in ys)
-    return sxy / math.sqrt(sxx * syy) if sxx > 0 and syy > 0 else math.nan
+    # Below 1e-12 a spread is rounding (the mean of equal floats need not equal them), not data.
+    return sxy / math.sqrt(sxx * syy) if sxx > 1e-12 and syy > 1e-12 else math.nan
 
 
 def read_cells(out, names, tasks):
@@ -64,7 +65,10 @@ def centricity_lines(cells, names, tasks):
     def line(what, pairs, unit="encoders"):
         if len(pairs) < 3:
             return f"- {what}: {len(pairs)} {unit} with centricity, too few for a correlation"
-        return f"- {what}: R = {pearson([p[0] for p in pairs], [p[1] for p in pairs]):.2f} over {len(pairs)} {unit}"
+        r = pearson([p[0] for p in pairs], [p[1] for p in pairs])
+        if math.isnan(r):
+            return f"- {what}: centricity or success the same in all {len(pairs)} {unit}, no correlation"
+        return f"- {what}: R = {r:.2f} over {len(pairs)} {unit}"
 
     out = [line(task, scored(task)) for task in tasks]
     # Only encoders measured on every task, so that each mean is over the same tasks.
@@ -118,31 +122,31 @@ def main():
     out, png, names = Path(sys.argv[1]), Path(sys.argv[2]), sys.argv[3:]
     tasks = [t for t in TASKS if any((out / n / t / "eval" / "trials.jsonl").exists() for n in names)]
     cells = read_cells(out, names, tasks)
+    counts = {key: (c["k"], c["n"]) for key, c in cells.items()}
+    for name in names:
+        # A total only over every task of the table: a missing cell would make it look worse.
+        if all((name, t) in cells for t in tasks):
+            counts[name, "total"] = tuple(sum(counts[name, t][i] for t in tasks) for i in (0, 1))
     lines = ["| task | " + " | ".join(names) + " |", "| --- |" + " --- |" * len(names)]
     for task in tasks + ["total"]:
         row = []
         for name in names:
-            if task == "total":
-                ks = [cells[name, t]["k"] for t in tasks if (name, t) in cells]
-                ns = [cells[name, t]["n"] for t in tasks if (name, t) in cells]
-                k, n = sum(ks), sum(ns)
-            elif (name, task) in cells:
-                k, n = cells[name, task]["k"], cells[name, task]["n"]
-            else:
+            if (name, task) not in counts:
                 row.append("–")
                 continue
+            k, n = counts[name, task]
             lo, hi = wilson(k, n)
             row.append(f"{k} / {n} ({lo * 100:.0f}–{hi * 100:.0f} %)")
         lines.append(f"| {task} | " + " | ".join(row) + " |")
     lines.append("")
     lines.append("Wilson 95 % intervals. Pairs the intervals separate (no overlap):")
     pairs = []
-    for task in tasks:
+    for task in tasks + ["total"]:
         for i, a in enumerate(names):
             for b in names[i + 1:]:
-                ca, cb = cells.get((a, task)), cells.get((b, task))
-                if ca and cb and separated(wilson(ca["k"], ca["n"]), wilson(cb["k"], cb["n"])):
-                    pairs.append(f"{task}: {a} {ca['k']}/{ca['n']} vs {b} {cb['k']}/{cb['n']}")
+                ca, cb = counts.get((a, task)), counts.get((b, task))
+                if ca and cb and separated(wilson(*ca), wilson(*cb)):
+                    pairs.append(f"{task}: {a} {ca[0]}/{ca[1]} vs {b} {cb[0]}/{cb[1]}")
     lines += [f"- {p}" for p in pairs] or ["- none: every difference in this table is inside the intervals"]
     lines += ["", "Centricity (policy target) against success, Pearson R across encoders (the paper: 0.93):"]
     lines += centricity_lines(cells, names, tasks)

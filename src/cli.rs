@@ -433,7 +433,9 @@ pub struct TrainArgs {
     pub batch: usize,
     #[arg(long, default_value_t = 1e-4)]
     pub lr: f64,
-    /// Share of episodes held out for validation.
+    /// Share of episodes held out for validation; the head kept is the epoch best on them. 0
+    /// trains on every episode and keeps the last epoch: refit with --epochs set to the best
+    /// epoch of a run with held-out episodes (train_report.json's best_epoch + 1).
     #[arg(long, default_value_t = 0.1)]
     pub val_fraction: f64,
     #[arg(long, default_value_t = 0)]

@@ -582,13 +582,15 @@ pub fn pretrain(
             progress.inc(1);
             // Without a terminal (a log file, CI) the bar is hidden: say where the run is instead.
             if progress.is_hidden() && report.steps_done.is_multiple_of(LOG_EVERY) {
-                let per_step =
-                    started.elapsed().as_secs_f64() / (report.steps_done - first_step) as f64;
+                // The steps' own time, not the wall clock since the start: a paused run (SIGSTOP
+                // while the tests own the cores) would otherwise read as a slow one.
+                let recent = &report.step_seconds[report.step_seconds.len().saturating_sub(25)..];
+                let per_step = recent.iter().sum::<f64>() / recent.len() as f64;
                 tracing::info!(
-                "step {}/{}: tcl {tcl:.3}, dyn {dynamics:.3}, act {action:.3} (last 25 steps); {per_step:.2} s a step",
-                report.steps_done,
-                config.steps
-            );
+                    "step {}/{}: tcl {tcl:.3}, dyn {dynamics:.3}, act {action:.3}, {per_step:.2} s a step (last 25 steps)",
+                    report.steps_done,
+                    config.steps
+                );
             }
             if report.steps_done.is_multiple_of(config.checkpoint_every)
                 || report.steps_done == config.steps

@@ -42,6 +42,8 @@ pub enum TrainError {
     Io { path: PathBuf, cause: std::io::Error },
     #[error("cannot resume from {path}: {why}")]
     Resume { path: PathBuf, why: String },
+    #[error("{0}")]
+    Config(String),
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -49,7 +51,9 @@ pub struct TrainConfig {
     pub epochs: usize,
     pub batch_size: usize,
     pub learning_rate: f64,
-    /// Share of episodes held out for validation (at least one when there are three or more).
+    /// Share of episodes held out for validation (at least one when there are three or more), in
+    /// [0, 1). With 0 every episode trains the head and the last epoch is kept: a refit after a
+    /// run with held-out episodes chose `epochs`.
     pub val_fraction: f64,
     pub seed: i64,
 }
@@ -255,6 +259,12 @@ pub fn train(
         move |cause| TrainError::Io { path, cause }
     };
     std::fs::create_dir_all(out.join(CHECKPOINT_DIR)).map_err(io(out))?;
+    if !(0.0..1.0).contains(&config.val_fraction) {
+        return Err(TrainError::Config(format!(
+            "val_fraction {} is not in [0, 1): it is the share of episodes held out for validation",
+            config.val_fraction
+        )));
+    }
     check_observations(demos, trainee)?;
     tch::manual_seed(config.seed);
     // Hold out the last episodes of a seeded shuffle.
@@ -265,7 +275,11 @@ pub fn train(
         state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
         order.swap(i, (state >> 33) as usize % (i + 1));
     }
-    let n_val = if n >= 3 { ((n as f64 * config.val_fraction).round() as usize).max(1) } else { 0 };
+    let n_val = if n >= 3 && config.val_fraction > 0.0 {
+        ((n as f64 * config.val_fraction).round() as usize).clamp(1, n - 1)
+    } else {
+        0
+    };
     let (val_idx, train_idx) = order.split_at(n_val);
     let pick = |idx: &[usize]| idx.iter().map(|&i| &demos.episodes[i]).collect::<Vec<_>>();
     let (train_eps, val_eps) = (pick(train_idx), pick(val_idx));
@@ -378,7 +392,8 @@ pub fn train(
             None => *report.train_nll.last().unwrap_or(&f64::NAN),
         };
         report.val_nll.push(val);
-        if epoch == 0 || val <= report.val_nll[report.best_epoch] {
+        // Without held-out episodes nothing can pick an epoch: the last one is the head.
+        if val_set.is_none() || epoch == 0 || val <= report.val_nll[report.best_epoch] {
             report.best_epoch = epoch;
             learner.save(&ckpt, "best", &source)?;
         }

@@ -55,4 +55,34 @@ fn the_table_script_gives_wilson_intervals_and_correlates_centricity_across_enco
         assert!(text.contains(line), "no {line:?} in:\n{text}");
     }
     assert!(png.exists(), "no plot");
+    // 23 / 60, 16 / 60 and 17 / 60 overlap: no total is separated.
+    assert!(!text.contains("- total:"), "{text}");
+}
+
+/// Totals are compared like cells: 15 / 30 and 7 / 30 overlap on each task, 30 / 60 and 14 / 60
+/// do not; an encoder missing a task gets no total (its sum would look like a worse encoder); a
+/// correlation over values that do not vary is said to be none, not printed as NaN.
+#[test]
+fn the_table_script_separates_totals_and_gives_none_for_a_partial_column() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    for (encoder, k) in [("d", 15), ("e", 7)] {
+        cell(dir.path(), encoder, "lift", k, 0.1);
+        cell(dir.path(), encoder, "sweep", k, 0.1);
+    }
+    cell(dir.path(), "partial", "lift", 15, 0.1);
+    let out = Command::new(venv_python())
+        .arg(repo().join("scripts/paper_table.py"))
+        .arg(dir.path())
+        .arg(dir.path().join("table.png"))
+        .args(["d", "e", "partial"])
+        .output()
+        .expect("python runs");
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(text.contains("- total: d 30/60 vs e 14/60"), "{text}");
+    assert!(!text.contains("- lift: d") && !text.contains("- sweep: d"), "{text}");
+    assert!(text.contains("| total | 30 / 60 (38–62 %) | 14 / 60 (14–35 %) | – |"), "{text}");
+    assert!(text.contains("- every cell (this mostly measures the tasks, not the encoders): centricity or success the same in all 5 cells"), "{text}");
+    assert!(text.contains("- lift: centricity or success the same in all 3 encoders"), "{text}");
+    assert!(!text.contains("nan"), "{text}");
 }

@@ -269,6 +269,20 @@ fn features_are_cached_by_episode_and_encoder_and_training_resumes() {
     changed.sha256 = "something else".into();
     let e = train(&changed, &frozen, &cfg(30), out.path(), true, &bar).expect_err("changed demos");
     assert!(e.to_string().contains("demos changed"), "{e}");
+
+    // A refit: no held-out episodes, every one trains the head, and the last epoch is kept even
+    // where an earlier one had the lower training loss.
+    let refit = tempfile::tempdir().expect("tempdir");
+    let all = TrainConfig { val_fraction: 0.0, ..cfg(6) };
+    let report = train(&changed, &frozen, &all, refit.path(), false, &bar).expect("refits");
+    assert!(report.val_episodes.is_empty(), "{:?}", report.val_episodes);
+    assert_eq!(report.train_episodes.len(), changed.episodes.len());
+    assert_eq!((report.best_epoch, report.val_action_r2), (5, None));
+    for share in [1.0, -0.1, f64::NAN] {
+        let bad = TrainConfig { val_fraction: share, ..cfg(2) };
+        let e = train(&changed, &frozen, &bad, refit.path(), false, &bar).expect_err("refused");
+        assert!(e.to_string().contains("val_fraction"), "{share}: {e}");
+    }
 }
 
 fn load_err(dir: &Path) -> TrainError {
