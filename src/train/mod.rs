@@ -258,13 +258,16 @@ pub fn train(
         let path = path.to_owned();
         move |cause| TrainError::Io { path, cause }
     };
-    std::fs::create_dir_all(out.join(CHECKPOINT_DIR)).map_err(io(out))?;
     if !(0.0..1.0).contains(&config.val_fraction) {
         return Err(TrainError::Config(format!(
             "val_fraction {} is not in [0, 1): it is the share of episodes held out for validation",
             config.val_fraction
         )));
     }
+    if config.epochs == 0 {
+        return Err(TrainError::Config("0 epochs: at least one must run to make a head".into()));
+    }
+    std::fs::create_dir_all(out.join(CHECKPOINT_DIR)).map_err(io(out))?;
     check_observations(demos, trainee)?;
     tch::manual_seed(config.seed);
     // Hold out the last episodes of a seeded shuffle.

@@ -283,6 +283,17 @@ fn features_are_cached_by_episode_and_encoder_and_training_resumes() {
         let e = train(&changed, &frozen, &bad, refit.path(), false, &bar).expect_err("refused");
         assert!(e.to_string().contains("val_fraction"), "{share}: {e}");
     }
+    // Refused before anything is written, where it once failed reading a head never saved; a
+    // batch too small for BatchNorm is refused by the head.
+    for (batch_size, epochs, says) in [(256, 0, "0 epochs"), (1, 2, "at least 2 samples")] {
+        let bad = TrainConfig { batch_size, ..cfg(epochs) };
+        let e = train(&changed, &frozen, &bad, refit.path(), false, &bar).expect_err("refused");
+        assert!(e.to_string().contains(says), "batch {batch_size}, {epochs} epochs: {e}");
+    }
+    let untouched = tempfile::tempdir().expect("tempdir");
+    let bad = TrainConfig { val_fraction: 2.0, ..cfg(2) };
+    train(&changed, &frozen, &bad, untouched.path(), false, &bar).expect_err("refused");
+    assert_eq!(std::fs::read_dir(untouched.path()).expect("ls").count(), 0, "a refused run wrote");
 }
 
 fn load_err(dir: &Path) -> TrainError {
