@@ -270,8 +270,8 @@ fn features_are_cached_by_episode_and_encoder_and_training_resumes() {
     let e = train(&changed, &frozen, &cfg(30), out.path(), true, &bar).expect_err("changed demos");
     assert!(e.to_string().contains("demos changed"), "{e}");
 
-    // A refit: no held-out episodes, every one trains the head, and the last epoch is kept even
-    // where an earlier one had the lower training loss.
+    // A refit: no held-out episodes, every one trains the head, and the last epoch is the head
+    // (nothing held out can choose another).
     let refit = tempfile::tempdir().expect("tempdir");
     let all = TrainConfig { val_fraction: 0.0, ..cfg(6) };
     let report = train(&changed, &frozen, &all, refit.path(), false, &bar).expect("refits");
