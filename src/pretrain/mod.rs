@@ -124,12 +124,14 @@ pub struct PretrainReport {
 impl PretrainReport {
     /// Mean of each term over the last `n` steps: tcl, dyn, act.
     pub fn recent(&self, n: usize) -> [f64; 3] {
-        let mean = |v: &[f64]| {
-            let tail = &v[v.len().saturating_sub(n)..];
-            tail.iter().sum::<f64>() / tail.len().max(1) as f64
-        };
-        [mean(&self.tcl), mean(&self.dynamics), mean(&self.action)]
+        [tail_mean(&self.tcl, n), tail_mean(&self.dynamics, n), tail_mean(&self.action, n)]
     }
+}
+
+/// The mean of the last `n` values of `v` (of all of them when there are fewer).
+fn tail_mean(v: &[f64], n: usize) -> f64 {
+    let tail = &v[v.len().saturating_sub(n)..];
+    tail.iter().sum::<f64>() / tail.len().max(1) as f64
 }
 
 /// Where a run keeps its checkpoint and curves: `<out without extension>.pretrain/`.
@@ -584,8 +586,7 @@ pub fn pretrain(
             if progress.is_hidden() && report.steps_done.is_multiple_of(LOG_EVERY) {
                 // The steps' own time, not the wall clock since the start: a paused run (SIGSTOP
                 // while the tests own the cores) would otherwise read as a slow one.
-                let recent = &report.step_seconds[report.step_seconds.len().saturating_sub(25)..];
-                let per_step = recent.iter().sum::<f64>() / recent.len() as f64;
+                let per_step = tail_mean(&report.step_seconds, 25);
                 tracing::info!(
                     "step {}/{}: tcl {tcl:.3}, dyn {dynamics:.3}, act {action:.3}, {per_step:.2} s a step (last 25 steps)",
                     report.steps_done,
