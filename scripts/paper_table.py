@@ -17,6 +17,10 @@ from PIL import Image, ImageDraw
 
 TASKS = ["lift", "sweep", "rearrange"]
 Z = 1.959964  # the normal quantile of a two-sided 95 % interval
+# matplotlib's tab10, so that the whole table's eight encoders each get their own colour.
+COLOURS = [(127, 127, 127), (31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189),
+           (140, 86, 75), (227, 119, 194), (188, 189, 34), (23, 190, 207)]
+LEGEND_ENTRY = 110  # pixels a legend entry takes across
 
 
 def wilson(k, n):
@@ -87,10 +91,13 @@ def separated(a, b):
 
 
 def plot(path, cells, names, tasks):
-    w, h, left, bottom, top = 220 * len(tasks) + 80, 420, 60, 60, 30
+    w, bottom, left = 220 * len(tasks) + 80, 60, 60
+    # The legend wraps at the plot's width (110 pixels a name), in rows above the bars.
+    per_row = max(1, (w - left) // LEGEND_ENTRY)
+    top = 14 + 18 * -(-len(names) // per_row)
+    h = 390 + top
     img = Image.new("RGB", (w, h), "white")
     d = ImageDraw.Draw(img)
-    colours = [(127, 127, 127), (31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189)]
     y = lambda share: h - bottom - share * (h - bottom - top)
     for tick in range(0, 11, 2):
         d.line([(left, y(tick / 10)), (w - 10, y(tick / 10))], fill=(230, 230, 230))
@@ -104,15 +111,16 @@ def plot(path, cells, names, tasks):
             if c is None:
                 continue
             x0 = left + t * group + group * 0.1 + i * bar
-            d.rectangle([x0, y(c["k"] / c["n"]), x0 + bar * 0.85, y(0)], fill=colours[i % len(colours)])
+            d.rectangle([x0, y(c["k"] / c["n"]), x0 + bar * 0.85, y(0)], fill=COLOURS[i % len(COLOURS)])
             lo, hi = wilson(c["k"], c["n"])
             xc = x0 + bar * 0.425
             d.line([(xc, y(lo)), (xc, y(hi))], fill="black", width=2)
             for yy in (y(lo), y(hi)):
                 d.line([(xc - 4, yy), (xc + 4, yy)], fill="black", width=2)
     for i, name in enumerate(names):
-        d.rectangle([left + i * 110, 8, left + i * 110 + 12, 20], fill=colours[i % len(colours)])
-        d.text((left + i * 110 + 16, 8), name, fill="black")
+        x, yy = left + (i % per_row) * LEGEND_ENTRY, 8 + 18 * (i // per_row)
+        d.rectangle([x, yy, x + 12, yy + 12], fill=COLOURS[i % len(COLOURS)])
+        d.text((x + 16, yy), name, fill="black")
     img.save(path)
 
 

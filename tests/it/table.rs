@@ -86,3 +86,46 @@ fn the_table_script_separates_totals_and_gives_none_for_a_partial_column() {
     assert!(text.contains("- lift: centricity or success the same in all 3 encoders"), "{text}");
     assert!(!text.contains("nan"), "{text}");
 }
+
+/// The whole table has eight columns (random, LfS, three ablations, two MCRs, int8): each gets a
+/// colour of its own in the bars and in the legend, which wraps inside the plot instead of
+/// running off its right edge.
+#[test]
+fn the_table_plot_gives_each_of_eight_encoders_its_own_colour_in_bars_and_legend() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let names = ["a", "b", "c", "d", "e", "f", "g", "h"];
+    for name in names {
+        cell(dir.path(), name, "lift", 20, 0.1);
+    }
+    let png = dir.path().join("table.png");
+    let out = Command::new(venv_python())
+        .arg(repo().join("scripts/paper_table.py"))
+        .arg(dir.path())
+        .arg(&png)
+        .args(names)
+        .output()
+        .expect("python runs");
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let img = image::open(&png).expect("the plot is a PNG").to_rgb8();
+    let mut bars = std::collections::HashMap::<[u8; 3], usize>::new();
+    let mut legend = std::collections::HashMap::<[u8; 3], usize>::new();
+    for (_, y, px) in img.enumerate_pixels() {
+        *bars.entry(px.0).or_default() += 1;
+        // The legend sits above the bars, and a 20 / 30 bar stops at two-thirds of the height.
+        if y < img.height() / 4 {
+            *legend.entry(px.0).or_default() += 1;
+        }
+    }
+    // A 20 / 30 bar covers thousands of pixels; text, ticks and grid lines are white, black or
+    // the grid's light grey.
+    let bar_colours: Vec<[u8; 3]> = bars
+        .into_iter()
+        .filter(|(c, n)| *n > 1000 && ![[255; 3], [230; 3], [0; 3]].contains(c))
+        .map(|(c, _)| c)
+        .collect();
+    assert_eq!(bar_colours.len(), names.len(), "bar colours {bar_colours:?}");
+    for c in &bar_colours {
+        // The legend's square is 13 × 13 pixels.
+        assert!(legend.get(c).is_some_and(|n| *n >= 150), "colour {c:?} has no legend entry");
+    }
+}
