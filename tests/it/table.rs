@@ -18,6 +18,19 @@ fn cell(out: &Path, encoder: &str, task: &str, k: usize, centricity: f64) {
         .expect("centricity");
 }
 
+/// Runs the script on `dir`'s runs for `names`, its plot at `png`; its printed table.
+fn table(dir: &Path, png: &Path, names: &[&str]) -> String {
+    let out = Command::new(venv_python())
+        .arg(repo().join("scripts/paper_table.py"))
+        .arg(dir)
+        .arg(png)
+        .args(names)
+        .output()
+        .expect("python runs");
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
 #[test]
 fn the_table_script_gives_wilson_intervals_and_correlates_centricity_across_encoders_per_task() {
     let dir = tempfile::tempdir().expect("tempdir");
@@ -30,15 +43,7 @@ fn the_table_script_gives_wilson_intervals_and_correlates_centricity_across_enco
         cell(dir.path(), encoder, "sweep", sweep, centricity);
     }
     let png = dir.path().join("table.png");
-    let out = Command::new(venv_python())
-        .arg(repo().join("scripts/paper_table.py"))
-        .arg(dir.path())
-        .arg(&png)
-        .args(["a", "b", "c"])
-        .output()
-        .expect("python runs");
-    let text = String::from_utf8_lossy(&out.stdout);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let text = table(dir.path(), &png, &["a", "b", "c"]);
     // Wilson 95 % for 8 / 30 is 14.2–44.5 %, for 20 / 30 49.0–80.8 % (Wilson's score interval, worked by hand).
     assert!(
         text.contains("| sweep | 20 / 30 (49–81 %) | 10 / 30 (19–51 %) | 8 / 30 (14–44 %) |"),
@@ -70,15 +75,7 @@ fn the_table_script_separates_totals_and_gives_none_for_a_partial_column() {
         cell(dir.path(), encoder, "sweep", k, 0.1);
     }
     cell(dir.path(), "partial", "lift", 15, 0.1);
-    let out = Command::new(venv_python())
-        .arg(repo().join("scripts/paper_table.py"))
-        .arg(dir.path())
-        .arg(dir.path().join("table.png"))
-        .args(["d", "e", "partial"])
-        .output()
-        .expect("python runs");
-    let text = String::from_utf8_lossy(&out.stdout);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let text = table(dir.path(), &dir.path().join("table.png"), &["d", "e", "partial"]);
     assert!(text.contains("- total: d 30/60 vs e 14/60"), "{text}");
     assert!(!text.contains("- lift: d") && !text.contains("- sweep: d"), "{text}");
     assert!(text.contains("| total | 30 / 60 (38–62 %) | 14 / 60 (14–35 %) | – |"), "{text}");
@@ -98,14 +95,7 @@ fn the_table_plot_gives_each_of_eight_encoders_its_own_colour_in_bars_and_legend
         cell(dir.path(), name, "lift", 20, 0.1);
     }
     let png = dir.path().join("table.png");
-    let out = Command::new(venv_python())
-        .arg(repo().join("scripts/paper_table.py"))
-        .arg(dir.path())
-        .arg(&png)
-        .args(names)
-        .output()
-        .expect("python runs");
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    table(dir.path(), &png, &names);
     let img = image::open(&png).expect("the plot is a PNG").to_rgb8();
     let mut bars = std::collections::HashMap::<[u8; 3], usize>::new();
     let mut legend = std::collections::HashMap::<[u8; 3], usize>::new();
