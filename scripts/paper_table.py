@@ -92,7 +92,7 @@ def separated(a, b):
 
 def plot(path, cells, names, tasks):
     w, bottom, left = 220 * len(tasks) + 80, 60, 60
-    # The legend wraps at the plot's width (110 pixels a name), in rows above the bars.
+    # The legend wraps at the plot's width, in rows above the bars.
     per_row = max(1, (w - left) // LEGEND_ENTRY)
     top = 14 + 18 * -(-len(names) // per_row)
     h = 390 + top
