@@ -21,6 +21,7 @@ Z = 1.959964  # the normal quantile of a two-sided 95 % interval
 COLOURS = [(127, 127, 127), (31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189),
            (140, 86, 75), (227, 119, 194), (188, 189, 34), (23, 190, 207)]
 LEGEND_ENTRY = 110  # pixels a legend entry takes across
+LEGEND_ROW = 18  # pixels a legend row takes down
 
 
 def wilson(k, n):
@@ -94,7 +95,7 @@ def plot(path, cells, names, tasks):
     w, bottom, left = 220 * len(tasks) + 80, 60, 60
     # The legend wraps at the plot's width, in rows above the bars.
     per_row = max(1, (w - left) // LEGEND_ENTRY)
-    top = 14 + 18 * -(-len(names) // per_row)
+    top = 14 + LEGEND_ROW * math.ceil(len(names) / per_row)
     h = 390 + top
     img = Image.new("RGB", (w, h), "white")
     d = ImageDraw.Draw(img)
@@ -118,7 +119,7 @@ def plot(path, cells, names, tasks):
             for yy in (y(lo), y(hi)):
                 d.line([(xc - 4, yy), (xc + 4, yy)], fill="black", width=2)
     for i, name in enumerate(names):
-        x, yy = left + (i % per_row) * LEGEND_ENTRY, 8 + 18 * (i // per_row)
+        x, yy = left + (i % per_row) * LEGEND_ENTRY, 8 + LEGEND_ROW * (i // per_row)
         d.rectangle([x, yy, x + 12, yy + 12], fill=COLOURS[i % len(COLOURS)])
         d.text((x + 16, yy), name, fill="black")
     img.save(path)

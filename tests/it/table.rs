@@ -97,10 +97,10 @@ fn the_table_plot_gives_each_of_eight_encoders_its_own_colour_in_bars_and_legend
     let png = dir.path().join("table.png");
     table(dir.path(), &png, &names);
     let img = image::open(&png).expect("the plot is a PNG").to_rgb8();
-    let mut bars = std::collections::HashMap::<[u8; 3], usize>::new();
+    let mut whole = std::collections::HashMap::<[u8; 3], usize>::new();
     let mut legend = std::collections::HashMap::<[u8; 3], usize>::new();
     for (_, y, px) in img.enumerate_pixels() {
-        *bars.entry(px.0).or_default() += 1;
+        *whole.entry(px.0).or_default() += 1;
         // The legend sits above the bars, and a 20 / 30 bar stops at two-thirds of the height.
         if y < img.height() / 4 {
             *legend.entry(px.0).or_default() += 1;
@@ -108,7 +108,7 @@ fn the_table_plot_gives_each_of_eight_encoders_its_own_colour_in_bars_and_legend
     }
     // A 20 / 30 bar covers thousands of pixels; text, ticks and grid lines are white, black or
     // the grid's light grey.
-    let bar_colours: Vec<[u8; 3]> = bars
+    let bar_colours: Vec<[u8; 3]> = whole
         .into_iter()
         .filter(|(c, n)| *n > 1000 && ![[255; 3], [230; 3], [0; 3]].contains(c))
         .map(|(c, _)| c)
