@@ -98,8 +98,8 @@ fi
 # lockfile is left out of the key on purpose: cargo rebuilds exactly what a changed lockfile
 # changes. The native-library paths cargo passes to the build scripts are the cache's absolute
 # ones, the same in every clone (a per-clone path would re-run torch-sys's C++ build and every
-# crate above it); build.rs puts them into the binaries' rpath, so a binary does not name the
-# checkout it was built in.
+# crate above it); build.rs puts them into the binaries' rpath, so they are found the same way
+# from every checkout (mcr's own build does name its checkout: see "The release binary").
 toolchain=$(rustc -vV | sha256sum | cut -c1-16)
 TARGET="$CACHE/target-$toolchain-$key"
 mkdir -p "$TARGET"
@@ -133,5 +133,16 @@ TOML
 # --- The release binary ---------------------------------------------------------------------
 say "building mcr (release; a clean build takes about 20 minutes on 2 cores, a clone of a built checkout on this machine about 2)"
 cd "$ROOT"
+# Cargo judges mcr's own build fresh by its files' times, not by which checkout they are in: a
+# checkout whose files are older than another checkout's build of mcr would run that build (its
+# code, and its path in CARGO_MANIFEST_DIR, where the tests find launch_configs/). So mcr itself
+# is rebuilt whenever the checkout that last built it into this target folder was another one.
+built_by="$ROOT/target/.mcr-checkout"
+last=$(cat "$built_by" 2>/dev/null || true)
+if [ "$last" != "$ROOT" ] && [ -d "$ROOT/target/release" ]; then
+  say "$(readlink -f "$ROOT/target") holds mcr as built in ${last:-a checkout it does not name}: rebuilding mcr itself here"
+  cargo clean --release --locked -p mcr
+fi
+echo "$ROOT" > "$built_by"
 cargo build --release --locked
 say "ready: $ROOT/target/release/mcr"
