@@ -31,9 +31,11 @@
 # Long (hours on two cores): run it at low priority and rerun it after a stop; pre-training
 # and head training resume from their checkpoints, a trained head is kept (only its rollouts
 # and centricity are redone), and measured cells are kept. On kernels with autogroups (Debian's),
-# nice alone does not yield to other sessions; set the group's nice too:
-#   setsid nice -n 19 scripts/paper-table.sh > runs/table.log 2>&1 < /dev/null &
-#   echo 19 > /proc/$!/autogroup
+# nice alone does not yield to other sessions; set the new session's group's nice too, from
+# inside it (with job control on, setsid forks, so $! names the wrong process and
+# /proc/$!/autogroup is the caller's own group):
+#   setsid sh -c 'echo 19 > /proc/self/autogroup; exec nice -n 19 scripts/paper-table.sh' \
+#     > runs/table.log 2>&1 < /dev/null &
 # Demos are recorded once per task and shared by every encoder (runs/table/demos/<task>, with
 # masks: runs/table/masked/<task>).
 set -euo pipefail
