@@ -2,10 +2,12 @@
 # Where a rearrange policy's failures go wrong: its held-out trials sorted by kind (mcr eval
 # writes the kind of each failed trial into trials.jsonl: never reaches the handle, closes off
 # the bar, never closes, slips while lifting, never lifts, drops in carry, misses the spot, does
-# not let go, times out), then one rerun recording per kind, of that kind's first trial, to look
-# at (`rerun FILE.rrd`); then where the pots that were set down on the stove ended against
-# their spots (placement.json): the spot of each seed is where the scripted expert, replayed on
-# the same seed (mcr collect, once, into OUT/expert), lets go of the pot. For the pots within
+# not let go, times out), with the median tool turn each kind commanded in the 3 s after the
+# gripper first closed (the demos turn before the grasp, never after); then one rerun recording
+# per kind, of that kind's first trial, to look at (`rerun FILE.rrd`); then where the pots that
+# were set down on the stove ended against their spots (placement.json): the spot of each seed
+# is where the scripted expert, replayed on the same seed (mcr collect, once, into OUT/expert),
+# lets go of the pot. For the pots within
 # 6 cm of their spots, per axis: the slope of pot against spot (1: the policy tracks the spot; 0:
 # it sets every pot down at the same place), the mean offset and the scatter beyond the slope.
 #
@@ -17,7 +19,7 @@
 # POLICY/eval/trials.jsonl (mcr eval's default) or POLICY/../eval/trials.jsonl (where
 # scripts/paper-table.sh puts them); otherwise runs them into OUT.
 set -euo pipefail
-[ $# -ge 1 ] || { sed -n '2,18p' "${BASH_SOURCE[0]}"; exit 2; }
+[ $# -ge 1 ] || { sed -n '2,20p' "${BASH_SOURCE[0]}"; exit 2; }
 ROOT=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 MCR="$ROOT/target/release/mcr"
 PY="$ROOT/.venv/bin/python"
@@ -36,16 +38,23 @@ if ! sorted "$trials"; then
 fi
 # kind<TAB>first seed<TAB>count, one line a kind, most frequent first.
 "$PY" - "$trials" > "$OUT/kinds.tsv" <<'PY'
-import collections, json, sys
+import collections, json, statistics, sys
 rows = [json.loads(l) for l in open(sys.argv[1]) if l.strip()]
 kinds = collections.OrderedDict()
 for r in rows:
     if not r["success"]:
         kinds.setdefault(r.get("failure", "unsorted"), []).append(r["seed"])
-print(f"# {sum(r['success'] for r in rows)} / {len(rows)} succeeded", file=sys.stderr)
+by_seed = {r["seed"]: r for r in rows}
+def turned(seeds):
+    # The tool turn each trial commanded in the 3 s after its first close (older logs lack it).
+    t = [by_seed[s].get("turn_after_close_rad") for s in seeds]
+    t = [x for x in t if x is not None]
+    return f", turned after closing: median {statistics.median(t):.2f} rad" if t else ""
+ok = [r["seed"] for r in rows if r["success"]]
+print(f"# {len(ok)} / {len(rows)} succeeded{turned(ok)}", file=sys.stderr)
 for kind, seeds in sorted(kinds.items(), key=lambda kv: -len(kv[1])):
     print(f"{kind}\t{seeds[0]}\t{len(seeds)}\t{' '.join(map(str, seeds))}")
-    print(f"#   {kind}: {len(seeds)} (seeds {', '.join(map(str, seeds))})", file=sys.stderr)
+    print(f"#   {kind}: {len(seeds)} (seeds {', '.join(map(str, seeds))}){turned(seeds)}", file=sys.stderr)
 PY
 while IFS=$'\t' read -r kind seed count seeds; do
   file="$OUT/${kind// /-}.rrd"

@@ -168,6 +168,9 @@ struct TrialLog {
     /// Where a failed stand-in trial went wrong, for tasks that sort their failures (rearrange).
     #[serde(skip_serializing_if = "Option::is_none")]
     failure: Option<&'static str>,
+    /// How far the arm was turned in the seconds after the gripper was first closed (None: it
+    /// never was); see [`mcr::sim::episode::EpisodeOutcome::turn_after_close_rad`].
+    turn_after_close_rad: Option<f64>,
     recording: Option<PathBuf>,
 }
 
@@ -473,6 +476,7 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
             policy_errors: outcome.actor_errors,
             final_object_position_m: [p.x, p.y, p.z],
             failure: cell.failure().map(mcr::sim::Failure::name),
+            turn_after_close_rad: outcome.turn_after_close_rad,
             recording,
         };
         if let Some(kind) = entry.failure {

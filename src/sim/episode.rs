@@ -80,6 +80,48 @@ pub struct EpisodeOutcome {
     /// The flange position at each control step, before its action.
     pub ee_path: Vec<Vector3<f64>>,
     pub duration_s: f64,
+    /// The turn the arm was commanded through the safety filter in the [`TURN_WINDOW_S`] after
+    /// the gripper was first commanded closed (None: it never was). The demos turn the tool
+    /// before the grasp and never after it; a policy that goes on turning with the object in
+    /// the hand is how most rearrange trials fail (docs/results.md).
+    pub turn_after_close_rad: Option<f64>,
+}
+
+/// How long after the first close [`EpisodeOutcome::turn_after_close_rad`] adds up.
+pub const TURN_WINDOW_S: f64 = 3.0;
+
+/// The rotation commanded over a window of periods that opens at the first close.
+#[derive(Debug)]
+struct TurnWatch {
+    window: usize,
+    /// Periods of the window still to come; None until the first close.
+    left: Option<usize>,
+    turned_rad: f64,
+}
+
+impl TurnWatch {
+    fn new(period_s: f64) -> TurnWatch {
+        TurnWatch {
+            window: (TURN_WINDOW_S / period_s).round() as usize,
+            left: None,
+            turned_rad: 0.0,
+        }
+    }
+
+    /// One period's command: its turn in radians and its gripper (None: left as it is).
+    fn see(&mut self, turn_rad: f64, gripper: Option<f64>) {
+        if self.left.is_none() && gripper.is_some_and(|g| g >= 0.5) {
+            self.left = Some(self.window);
+        }
+        if let Some(left) = self.left.as_mut().filter(|n| **n > 0) {
+            self.turned_rad += turn_rad;
+            *left -= 1;
+        }
+    }
+
+    fn turn_after_close_rad(&self) -> Option<f64> {
+        self.left.map(|_| self.turned_rad)
+    }
 }
 
 pub struct EpisodeSpec {
@@ -147,7 +189,12 @@ pub fn run_episode(
         carried_for: period,
     };
     let mut link = CellLink::start(cell, spec, record)?;
-    let mut judge = Judge { spec, outcome: EpisodeOutcome::empty(), after_success: 0 };
+    let mut judge = Judge {
+        spec,
+        outcome: EpisodeOutcome::empty(),
+        after_success: 0,
+        turn: TurnWatch::new(spec.period_s),
+    };
     let max_steps = Some(spec.max_steps as u64);
     let finished = match &spec.view {
         Some(view) => runtime::run_on(
@@ -172,6 +219,7 @@ pub fn run_episode(
         Err(e) => return Err(EpisodeError::Runtime(e.to_string())),
     }
     let mut outcome = judge.outcome;
+    outcome.turn_after_close_rad = judge.turn.turn_after_close_rad();
     outcome.success |= link.cell.success();
     outcome.final_object_position = link.cell.task_object_position();
     outcome.duration_s = link.cell.time();
@@ -188,6 +236,7 @@ impl EpisodeOutcome {
             final_object_position: Vector3::zeros(),
             ee_path: Vec::new(),
             duration_s: 0.0,
+            turn_after_close_rad: None,
         }
     }
 }
@@ -212,12 +261,13 @@ impl Actor for Acting<'_> {
     }
 }
 
-/// The episode's hooks: the flange path, the script's turn, the counts, and the verdict that
-/// ends the loop.
+/// The episode's hooks: the flange path, the script's turn, the counts, the turn after the
+/// grasp, and the verdict that ends the loop.
 struct Judge<'s> {
     spec: &'s EpisodeSpec,
     outcome: EpisodeOutcome,
     after_success: usize,
+    turn: TurnWatch,
 }
 
 impl<'a> Hooks<Acting<'a>, CellLink<'_>> for Judge<'_> {
@@ -246,6 +296,8 @@ impl<'a> Hooks<Acting<'a>, CellLink<'_>> for Judge<'_> {
 
     fn after_step(&mut self, tick: &Tick<'_>) -> Result<(), Self::Error> {
         self.outcome.steps += 1;
+        let command = &tick.output.command;
+        self.turn.see(command.angular_rad_s.norm() * self.spec.period_s, command.gripper);
         match tick.output.hold {
             Some(Hold::Unsafe(_)) => self.outcome.refused += 1,
             Some(Hold::Actor(_)) => self.outcome.actor_errors += 1,
@@ -492,5 +544,30 @@ impl Link for CellLink<'_> {
     fn object_position(&self) -> Option<[f64; 3]> {
         let p = self.cell.task_object_position();
         Some([p.x, p.y, p.z])
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::TurnWatch;
+
+    #[test]
+    fn the_turn_is_counted_only_in_the_window_after_the_first_close() {
+        let mut watch = TurnWatch::new(0.1);
+        for _ in 0..10 {
+            watch.see(0.1, Some(0.0));
+        }
+        assert_eq!(watch.turn_after_close_rad(), None, "not closed yet");
+        // 30 periods at 10 Hz: the close's own period, then 29 more; a period that leaves the
+        // gripper alone or opens it does not end the window, and nothing after the window counts.
+        watch.see(0.05, Some(1.0));
+        for _ in 0..29 {
+            watch.see(0.01, None);
+        }
+        for _ in 0..20 {
+            watch.see(0.1, Some(1.0));
+        }
+        let turned = watch.turn_after_close_rad().expect("it closed");
+        assert!((turned - (0.05 + 29.0 * 0.01)).abs() < 1e-12, "turned {turned}");
     }
 }

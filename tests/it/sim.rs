@@ -555,3 +555,45 @@ fn rearrange_failures_are_sorted_by_where_the_expert_was_made_to_go_wrong() {
         }
     }
 }
+
+/// The expert turning the tool by `after_close_rad` a period once it has closed the gripper.
+struct TurningExpert {
+    after_close_rad: f64,
+    closed: bool,
+}
+
+impl mcr::sim::episode::Script for TurningExpert {
+    fn next_action(&mut self, cell: &mut Cell) -> Result<Action, mcr::control::ActorError> {
+        let mut a = cell.expert_action(PERIOD_S);
+        self.closed |= a.gripper >= 0.5;
+        if self.closed {
+            a.delta_rotation_rad = Vector3::new(0.0, 0.0, self.after_close_rad);
+        }
+        Ok(a)
+    }
+}
+
+/// An episode reports the turn the arm was commanded through the filter in the 3 s after the
+/// first close: none from the expert (its demos turn before the grasp only), 30 periods' worth
+/// from one made to turn on with the pot in the hand, and no figure when it never closes.
+#[test]
+fn episodes_report_the_turn_commanded_after_the_gripper_first_closed() {
+    use mcr::sim::episode::{run_episode, Driver};
+    let (spec, filter) = short_episodes();
+    let steps = (TaskKind::Rearrange.time_limit_s() / PERIOD_S) as usize;
+    let mut c = cell(TaskKind::Rearrange);
+    let mut turned = |after_close_rad| {
+        let mut script = TurningExpert { after_close_rad, closed: false };
+        run_episode(&mut c, &spec(steps), Driver::Scripted(&mut script), &filter, None)
+            .expect("episode")
+            .turn_after_close_rad
+    };
+    let expert = turned(0.0).expect("the expert closes the gripper");
+    assert!(expert < 1e-6, "the expert turned {expert} rad after closing");
+    let spinning = turned(0.05).expect("it closes the gripper");
+    assert!((spinning - 30.0 * 0.05).abs() < 1e-6, "turned {spinning} rad, made to turn 1.5");
+    let mut idle = Scripted { answers: vec![Ok(Action::hold(0.0)); 40], seen: Vec::new() };
+    let outcome = run_episode(&mut c, &spec(40), Driver::Observing(&mut idle), &filter, None)
+        .expect("episode");
+    assert_eq!(outcome.turn_after_close_rad, None, "it never closed");
+}

@@ -115,6 +115,14 @@ fn successes(policy: &Path, trials: u32, precision: &str) -> usize {
         log.lines().map(|l| serde_json::from_str(l).expect("a JSON trial")).collect();
     assert_eq!(rows.len(), trials as usize, "one log line per trial");
     let ok = rows.iter().filter(|r| r["success"] == true).count();
+    for r in &rows {
+        // A lift that succeeded closed the gripper, so its turn after the close was watched.
+        let turn = &r["turn_after_close_rad"];
+        match turn.as_f64() {
+            Some(rad) => assert!(rad.is_finite() && rad >= 0.0, "turn {rad} in {r}"),
+            None => assert!(turn.is_null() && r["success"] == false, "no turn watched: {r}"),
+        }
+    }
     assert!(
         stdout.contains(&format!("| lift | {ok} / {trials} |")),
         "the table disagrees with the log:\n{stdout}"
