@@ -7,9 +7,9 @@
 # per kind, of that kind's first trial, to look at (`rerun FILE.rrd`); then where the pots that
 # were set down on the stove ended against their spots (placement.json): the spot of each seed
 # is where the scripted expert, replayed on the same seed (mcr collect, once, into OUT/expert),
-# lets go of the pot. For the pots within
-# 6 cm of their spots, per axis: the slope of pot against spot (1: the policy tracks the spot; 0:
-# it sets every pot down at the same place), the mean offset and the scatter beyond the slope.
+# lets go of the pot. For the pots within 6 cm of their spots, per axis: the slope of pot
+# against spot (1: the policy tracks the spot; 0: it sets every pot down at the same place),
+# the mean offset and the scatter beyond the slope.
 #
 #   scripts/rearrange-failures.sh POLICY [OUT]     OUT defaults to runs/rearrange-failures
 #
