@@ -81,9 +81,10 @@ pub struct EpisodeOutcome {
     pub ee_path: Vec<Vector3<f64>>,
     pub duration_s: f64,
     /// The turn the arm was commanded through the safety filter in the [`TURN_WINDOW_S`] after
-    /// the gripper was first commanded closed (None: it never was). The demos turn the tool
-    /// before the grasp and never after it; a policy that goes on turning with the object in
-    /// the hand is how most rearrange trials fail (docs/results.md).
+    /// the gripper was first commanded closed (None: it never was). Lift's and rearrange's demos
+    /// turn the tool before the grasp and never after it (sweep's turn the broom as they sweep);
+    /// a head that goes on turning with the pot in the hand is how most rearrange trials fail
+    /// (docs/results.md).
     pub turn_after_close_rad: Option<f64>,
 }
 

@@ -574,7 +574,7 @@ impl mcr::sim::episode::Script for TurningExpert {
 }
 
 /// An episode reports the turn the arm was commanded through the filter in the 3 s after the
-/// first close: none from the expert (its demos turn before the grasp only), 30 periods' worth
+/// first close: none from the rearrange expert (it turns before the grasp only), 30 periods' worth
 /// from one made to turn on with the pot in the hand, and no figure when it never closes.
 #[test]
 fn episodes_report_the_turn_commanded_after_the_gripper_first_closed() {
