@@ -213,6 +213,8 @@ def reference(args):
             encoder = quantize(encoder.state_dict(), backbone.replace("-", "").lower(), calibration)
     n = manifest["normalization"]
     p_mean, p_std = np.array(n["proprio_mean"], np.float32), np.array(n["proprio_std"], np.float32)
+    p_keep = np.ones_like(p_mean)
+    p_keep[n.get("proprio_held", [])] = 0.0  # dimensions the demos held still reach the head as 0
     a_mean, a_std = np.array(n["action_mean"], np.float32), np.array(n["action_std"], np.float32)
     rate = manifest["control_rate_hz"]
     limits = tomllib.loads(pathlib.Path(args.limits).read_text())
@@ -243,7 +245,7 @@ def reference(args):
         with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=args.bf16):
             x = pre(PILImage.fromarray(frame)).unsqueeze(0)
             f = encoder(x).float()
-            p = torch.from_numpy((proprio - p_mean) / p_std).unsqueeze(0)
+            p = torch.from_numpy((proprio - p_mean) / p_std * p_keep).unsqueeze(0)
             out = head(torch.cat([f, p], 1)).float().numpy()[0]
         action = out * a_std + a_mean
         v, w = action[:3] * rate, action[3:6] * rate

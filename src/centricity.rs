@@ -177,13 +177,7 @@ impl GradCam {
                             .into(),
                     )
                 })?;
-                let normalised: Vec<f32> = proprio
-                    .to_vector()
-                    .iter()
-                    .zip(&n.proprio_mean)
-                    .zip(&n.proprio_std)
-                    .map(|((x, m), s)| (x - m) / s)
-                    .collect();
+                let normalised = n.proprio(&proprio.to_vector());
                 let input =
                     Tensor::cat(&[features, Tensor::from_slice(&normalised).view([1, -1])], 1);
                 head.forward_t(&input, false)?.square().sum(Kind::Float).sqrt()

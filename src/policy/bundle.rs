@@ -7,6 +7,7 @@
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
+use tch::{Kind, Tensor};
 
 use super::head::HeadDims;
 use super::parity::{INT8_MIN_ACTION_R2, INT8_MIN_MEAN_COSINE};
@@ -113,7 +114,8 @@ pub struct HeadRef {
     pub action_dim: usize,
 }
 
-/// Per-dimension statistics: the head sees `(x - mean) / std`.
+/// Per-dimension statistics: the head sees `(x - mean) / std`, and 0 in the proprioception's
+/// held dimensions.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Normalization {
@@ -121,6 +123,13 @@ pub struct Normalization {
     pub proprio_std: Vec<f32>,
     pub action_mean: Vec<f32>,
     pub action_std: Vec<f32>,
+    /// Proprioception dimensions the demos held still (indices, ascending): the head is fed 0
+    /// there whatever the arm reports. The head's input BatchNorm divides each dimension by its
+    /// spread in the demos, up to 1/√eps ≈ 300 times for one that never moved, so a wrist pushed
+    /// off vertical by contact at run time would otherwise reach the head as a huge input and
+    /// come out as a wild command. Bundles from before this field hold none.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub proprio_held: Vec<usize>,
 }
 
 impl Normalization {
@@ -131,7 +140,29 @@ impl Normalization {
             proprio_std: vec![1.0; PROPRIO_DIM],
             action_mean: vec![0.0; ACTION_DIM],
             action_std: vec![1.0; ACTION_DIM],
+            proprio_held: Vec::new(),
         }
+    }
+
+    /// The head's proprioception input for one observation's vector.
+    pub fn proprio(&self, x: &[f32; PROPRIO_DIM]) -> [f32; PROPRIO_DIM] {
+        std::array::from_fn(|i| {
+            if self.proprio_held.contains(&i) {
+                0.0
+            } else {
+                (x[i] - self.proprio_mean[i]) / self.proprio_std[i]
+            }
+        })
+    }
+
+    /// [`Normalization::proprio`] of every row of `x` (`[N, PROPRIO_DIM]`, real units).
+    pub fn proprio_rows(&self, x: &Tensor) -> Tensor {
+        let row = |v: &[f32]| Tensor::from_slice(v).view([1, -1]);
+        let keep: Vec<f32> = (0..PROPRIO_DIM)
+            .map(|i| if self.proprio_held.contains(&i) { 0.0 } else { 1.0 })
+            .collect();
+        // Multiplying by 1 keeps the other dimensions bit for bit what they were before the mask.
+        (x.to_kind(Kind::Float) - row(&self.proprio_mean)) / row(&self.proprio_std) * row(&keep)
     }
 }
 
@@ -278,6 +309,14 @@ impl Manifest {
             return Err(("head.hidden_dim", "is 0".into()));
         }
         let n = &self.normalization;
+        if !n.proprio_held.windows(2).all(|w| w[0] < w[1])
+            || n.proprio_held.iter().any(|&i| i >= PROPRIO_DIM)
+        {
+            return Err((
+                "normalization.proprio_held",
+                format!("is {:?}; expected ascending indices below {PROPRIO_DIM}", n.proprio_held),
+            ));
+        }
         for (field, v, len, is_std) in [
             ("normalization.proprio_mean", &n.proprio_mean, PROPRIO_DIM, false),
             ("normalization.proprio_std", &n.proprio_std, PROPRIO_DIM, true),

@@ -448,12 +448,7 @@ impl Policy {
         };
         let t2 = Instant::now();
         let n = &self.manifest.normalization;
-        let normalised: Vec<f32> = proprio
-            .iter()
-            .zip(&n.proprio_mean)
-            .zip(&n.proprio_std)
-            .map(|((x, m), s)| (x - m) / s)
-            .collect();
+        let normalised = n.proprio(&proprio);
         let proprio_t = Tensor::from_slice(&normalised).view([1, -1]).to_device(features.device());
         let input = Tensor::cat(&[features, proprio_t], 1);
         let mean = tch::no_grad(|| self.head.forward_t(&input, false))?;

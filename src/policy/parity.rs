@@ -67,10 +67,7 @@ impl Policy {
         images: &Tensor,
         proprio: &Tensor,
     ) -> Result<Parity, PolicyError> {
-        let n = &self.manifest.normalization;
-        let mean = Tensor::from_slice(&n.proprio_mean).view([1, -1]);
-        let std = Tensor::from_slice(&n.proprio_std).view([1, -1]);
-        let proprio = (proprio.to_kind(Kind::Float) - mean) / std;
+        let proprio = self.manifest.normalization.proprio_rows(proprio);
         let device = self.head.var_store().device();
         let actions = |features: Tensor| -> Result<Tensor, PolicyError> {
             let input = Tensor::cat(&[features.to_device(device), proprio.to_device(device)], 1);

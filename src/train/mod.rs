@@ -113,13 +113,11 @@ impl Split {
         let cat = |f: fn(&EpisodeData) -> &Tensor| {
             Tensor::cat(&episodes.iter().map(|e| f(e)).collect::<Vec<_>>(), 0)
         };
-        let pm = Tensor::from_slice(&norm.proprio_mean).view([1, -1]);
-        let ps = Tensor::from_slice(&norm.proprio_std).view([1, -1]);
         let am = Tensor::from_slice(&norm.action_mean).view([1, -1]);
         let sd = Tensor::from_slice(&norm.action_std).view([1, -1]);
         Some(Split {
             observations: cat(|e| &e.observations),
-            proprio: (cat(|e| &e.proprio) - pm) / ps,
+            proprio: norm.proprio_rows(&cat(|e| &e.proprio)),
             actions: (cat(|e| &e.actions) - am) / sd,
         })
     }
@@ -236,12 +234,24 @@ impl Learner {
     }
 }
 
-/// Per-dimension mean and standard deviation (floored, so constant dimensions stay finite).
-fn stats(x: &Tensor, floor: f64) -> Result<(Vec<f32>, Vec<f32>), PolicyError> {
-    let mean = x.mean_dim(0, false, Kind::Float);
-    let std = x.std_dim(0, false, false).clamp_min(floor);
+/// Per-dimension statistics of samples.
+struct Stats {
+    mean: Vec<f32>,
+    /// Floored, so constant dimensions stay finite.
+    std: Vec<f32>,
+    /// The dimensions whose spread was under the floor.
+    held: Vec<usize>,
+}
+
+fn stats(x: &Tensor, floor: f64) -> Result<Stats, PolicyError> {
+    let std = x.std_dim(0, false, false);
     let v = |t: Tensor| Vec::<f32>::try_from(t).map_err(PolicyError::torch);
-    Ok((v(mean)?, v(std)?))
+    let held = v(std.lt(floor).to_kind(Kind::Float))?
+        .iter()
+        .enumerate()
+        .filter_map(|(i, &below)| (below > 0.0).then_some(i))
+        .collect();
+    Ok(Stats { mean: v(x.mean_dim(0, false, Kind::Float))?, std: v(std.clamp_min(floor))?, held })
 }
 
 /// Train a head on `demos` (and, from scratch, the encoder with it) and write the bundle to
@@ -291,10 +301,16 @@ pub fn train(
         Tensor::cat(&train_eps.iter().map(|e| f(e)).collect::<Vec<_>>(), 0)
     };
     // A floor well above numerical noise: dimensions the demos barely vary (the tool's roll and
-    // pitch) must not turn a small deviation at run time into a huge input.
-    let (proprio_mean, proprio_std) = stats(&all_train(|e| &e.proprio), PROPRIO_STD_FLOOR)?;
-    let (action_mean, action_std) = stats(&all_train(|e| &e.actions), 1e-4)?;
-    let norm = Normalization { proprio_mean, proprio_std, action_mean, action_std };
+    // pitch) are held at 0 for the head, so a deviation at run time cannot become a huge input.
+    let proprio = stats(&all_train(|e| &e.proprio), PROPRIO_STD_FLOOR)?;
+    let actions = stats(&all_train(|e| &e.actions), 1e-4)?;
+    let norm = Normalization {
+        proprio_mean: proprio.mean,
+        proprio_std: proprio.std,
+        action_mean: actions.mean,
+        action_std: actions.std,
+        proprio_held: proprio.held,
+    };
     let train_set = Split::of(&train_eps, &norm).ok_or_else(|| TrainError::Demos {
         path: demos.dir.clone(),
         why: "no training episodes".into(),

@@ -35,6 +35,8 @@ fn normalization() -> Normalization {
         proprio_std: (0..16).map(|i| 0.5 + i as f32 * 0.1).collect(),
         action_mean: vec![0.001, -0.002, 0.0, 0.0, 0.01, 0.0, 0.5],
         action_std: vec![0.01, 0.01, 0.02, 0.05, 0.05, 0.05, 0.5],
+        // wrist_2 and the flange's z axis's x component, as vertical-tool demos hold them.
+        proprio_held: vec![4, 11],
     }
 }
 
@@ -75,6 +77,26 @@ fn a_loaded_bundle_acts_exactly_like_the_saved_policy() {
 }
 
 #[test]
+fn held_proprioception_dimensions_do_not_reach_the_head() {
+    let (saved, _) = save_policy();
+    let manifest = std::fs::read_to_string(saved.bundle.join(MANIFEST_FILE)).expect("manifest");
+    assert!(manifest.contains("proprio_held = ["), "{manifest}");
+    let mut policy = Policy::load(&saved.bundle, Compute::cpu()).expect("bundle loads");
+    let act = |policy: &mut Policy, change: &dyn Fn(&mut Proprio)| {
+        let mut obs = observation();
+        change(&mut obs.proprio);
+        policy.act(&obs).expect("acts")
+    };
+    let before = act(&mut policy, &|_| {});
+    // wrist_2 pushed a radian off, as contact pushed it in the stand-in (dimension 4, held).
+    let pushed_held = act(&mut policy, &|p| p.joint_positions_rad[4] += 1.0);
+    assert_eq!(pushed_held, before, "a held dimension moved the head's action");
+    // The same push on a dimension the demos varied does move it.
+    let pushed = act(&mut policy, &|p| p.joint_positions_rad[3] += 1.0);
+    assert_ne!(pushed, before, "wrist_1 is not held and must reach the head");
+}
+
+#[test]
 fn bundle_mismatches_name_the_field_or_file() {
     let (saved, _) = save_policy();
     let load_err = |bundle: &Path| {
@@ -91,6 +113,12 @@ fn bundle_mismatches_name_the_field_or_file() {
     edit_manifest(&saved.bundle, "action_scale = 1.0", "action_scale = 3.0");
     assert!(load_err(&saved.bundle).contains("action_scale"));
     edit_manifest(&saved.bundle, "action_scale = 3.0", "action_scale = 1.0");
+    for (from, to) in [("    4,\n    11,", "    11,\n    4,"), ("    11,\n]", "    16,\n]")] {
+        edit_manifest(&saved.bundle, from, to);
+        let err = load_err(&saved.bundle);
+        assert!(err.contains("normalization.proprio_held") && err.contains("ascending"), "{err}");
+        edit_manifest(&saved.bundle, to, from);
+    }
     Policy::load(&saved.bundle, Compute::cpu()).expect("restored bundle loads again");
 
     // A different encoder file under the same name: the hash catches it.

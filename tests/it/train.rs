@@ -6,9 +6,10 @@
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
-use mcr::policy::{Compute, Encoder};
+use mcr::policy::{Compute, Encoder, Policy};
 use mcr::train::{load_demos, train, DemoSet, Observe, TrainConfig, TrainError, Trainee};
 use mcr::weights::Backbone;
+use tch::{Kind, Tensor};
 
 use super::common::{mcr_ok, tiny_episode};
 
@@ -268,6 +269,27 @@ fn features_are_cached_by_episode_and_encoder_and_training_resumes() {
     let cfg = |epochs| TrainConfig { epochs, ..TrainConfig::default() };
     let frozen = Trainee::FrozenEncoder { encoder: &encoder, file: &encoder_file };
     let early = train(&second, &frozen, &cfg(10), out.path(), false, &bar).expect("trains");
+    // The proprioception dimensions the training episodes held under 0.02 are fed to the head as
+    // 0 (the scripted lift keeps the tool vertical: wrist_2 and the z row of the flange's axes).
+    let held = Policy::load_for_features(out.path(), Compute::cpu())
+        .expect("the bundle loads")
+        .manifest()
+        .normalization
+        .proprio_held
+        .clone();
+    let trained: Vec<_> = second
+        .episodes
+        .iter()
+        .filter(|e| early.train_episodes.contains(&e.name))
+        .map(|e| e.proprio.shallow_clone())
+        .collect();
+    let spread = Vec::<f64>::try_from(
+        Tensor::cat(&trained, 0).to_kind(Kind::Double).std_dim(0, false, false),
+    )
+    .expect("spreads");
+    let below: Vec<usize> = (0..spread.len()).filter(|&i| spread[i] < 0.02).collect();
+    assert_eq!(held, below, "spreads {spread:?}");
+    assert!(held.contains(&4) && held.contains(&11), "{held:?}");
     let resumed = train(&second, &frozen, &cfg(20), out.path(), true, &bar).expect("resumes");
     assert_eq!(resumed.train_nll.len(), 20);
     assert_eq!(resumed.train_nll[..10], early.train_nll[..], "a resume keeps the curve so far");
