@@ -85,8 +85,9 @@ for spec in "$@"; do
   esac
   for task in $TASKS; do
     run="$OUT/$name/$task"
-    if [ -z "${MCR_FRESH:-}" ] && [ -f "$run/eval/trials.jsonl" ] && [ "$(wc -l < "$run/eval/trials.jsonl")" -eq "$TRIALS" ] \
-      && { [ -f "$run/centricity/centricity.json" ] || [ "${encoder%%:*}" = int8 ]; }; then
+    if [ -z "${MCR_FRESH:-}" ] && { [ -f "$run/refused.txt" ] || { [ -f "$run/eval/trials.jsonl" ] \
+      && [ "$(wc -l < "$run/eval/trials.jsonl")" -eq "$TRIALS" ] \
+      && { [ -f "$run/centricity/centricity.json" ] || [ "${encoder%%:*}" = int8 ]; }; }; }; then
       echo "[table] $name: $task already measured ($run)" >&2
       continue
     fi
@@ -97,7 +98,13 @@ for spec in "$@"; do
       [ -f "$base/policy.toml" ] || { echo "[table] $name: no $base (list ${encoder#int8:} before $name)" >&2; exit 1; }
       echo "[table] $name: quantising the ${encoder#int8:} $task head's encoder (calibrated on the $task demos)" >&2
       mkdir -p "$run" && cp -r "$base" "$run/policy"
-      "$MCR" quantize --policy "$run/policy" --demos "$OUT/demos/$task" --python "$PY" >/dev/null
+      # A refusal by the int8 guard is the cell's result (the table says so), not the run's end.
+      if ! "$MCR" quantize --policy "$run/policy" --demos "$OUT/demos/$task" --python "$PY" 2> "$run/quantize.log" >/dev/null; then
+        if ! grep -q "the int8 encoder is refused" "$run/quantize.log"; then cat "$run/quantize.log" >&2; exit 1; fi
+        grep "the int8 encoder is refused" "$run/quantize.log" > "$run/refused.txt"
+        echo "[table] $name: $task refused by the int8 guard ($run/refused.txt)" >&2
+        continue
+      fi
       precision=(--precision int8)
     elif [ -z "${MCR_FRESH:-}" ] && [ -f "$run/policy/loss.png" ]; then
       # mcr train writes the loss plot last: the head is trained; only its measurement stopped.
@@ -131,6 +138,7 @@ for spec in "$@"; do
       continue ;;
     int8:*)
       for task in $TASKS; do
+        [ -f "$OUT/$name/$task/refused.txt" ] && continue
         echo "[table] $name: $task int8 encoder sha256 $(sha256sum "$OUT/$name/$task/policy/encoder.int8.pt" | cut -d' ' -f1)" >&2
       done
       continue ;;

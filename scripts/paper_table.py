@@ -5,7 +5,9 @@ each encoder's mean over the tasks (the paper's R = 0.93 compares encoders). The
 every cell is printed too, but it mostly measures how hard the tasks are, not the encoders.
 
 usage: paper_table.py OUT_DIR PNG NAME [NAME ...]
-  reads OUT_DIR/NAME/TASK/eval/trials.jsonl and OUT_DIR/NAME/TASK/centricity/centricity.json
+  reads OUT_DIR/NAME/TASK/eval/trials.jsonl and OUT_DIR/NAME/TASK/centricity/centricity.json;
+  a cell with OUT_DIR/NAME/TASK/refused.txt instead (an int8 encoder its guard refused) shows as
+  refused, and its column gets no total
   writes OUT_DIR/table.md and PNG; prints the table
 """
 import json
@@ -130,6 +132,7 @@ def main():
         raise SystemExit(__doc__)
     out, png, names = Path(sys.argv[1]), Path(sys.argv[2]), sys.argv[3:]
     tasks = [t for t in TASKS if any((out / n / t / "eval" / "trials.jsonl").exists() for n in names)]
+    refused = {(n, t) for n in names for t in tasks if (out / n / t / "refused.txt").exists()}
     cells = read_cells(out, names, tasks)
     counts = {key: (c["k"], c["n"]) for key, c in cells.items()}
     for name in names:
@@ -141,7 +144,7 @@ def main():
         row = []
         for name in names:
             if (name, task) not in counts:
-                row.append("–")
+                row.append("refused by the int8 guard" if (name, task) in refused else "–")
                 continue
             k, n = counts[name, task]
             lo, hi = wilson(k, n)

@@ -65,8 +65,9 @@ fn the_table_script_gives_wilson_intervals_and_correlates_centricity_across_enco
 }
 
 /// Totals are compared like cells: 15 / 30 and 7 / 30 overlap on each task, 30 / 60 and 14 / 60
-/// do not; an encoder missing a task gets no total (its sum would look like a worse encoder); a
-/// correlation over values that do not vary is said to be none, not printed as NaN.
+/// do not; an encoder missing a task gets no total (its sum would look like a worse encoder), and
+/// one whose int8 encoder the guard refused says so; a correlation over values that do not vary
+/// is said to be none, not printed as NaN.
 #[test]
 fn the_table_script_separates_totals_and_gives_none_for_a_partial_column() {
     let dir = tempfile::tempdir().expect("tempdir");
@@ -75,12 +76,23 @@ fn the_table_script_separates_totals_and_gives_none_for_a_partial_column() {
         cell(dir.path(), encoder, "sweep", k, 0.1);
     }
     cell(dir.path(), "partial", "lift", 15, 0.1);
-    let text = table(dir.path(), &dir.path().join("table.png"), &["d", "e", "partial"]);
+    let int8 = dir.path().join("int8/sweep");
+    std::fs::create_dir_all(&int8).expect("mkdir");
+    std::fs::write(int8.join("refused.txt"), "error: the int8 encoder is refused: …")
+        .expect("write");
+    cell(dir.path(), "int8", "lift", 14, 0.1);
+    let text = table(dir.path(), &dir.path().join("table.png"), &["d", "e", "partial", "int8"]);
+    assert!(
+        text.contains(
+            "| sweep | 15 / 30 (33–67 %) | 7 / 30 (12–41 %) | – | refused by the int8 guard |"
+        ),
+        "{text}"
+    );
     assert!(text.contains("- total: d 30/60 vs e 14/60"), "{text}");
     assert!(!text.contains("- lift: d") && !text.contains("- sweep: d"), "{text}");
-    assert!(text.contains("| total | 30 / 60 (38–62 %) | 14 / 60 (14–35 %) | – |"), "{text}");
-    assert!(text.contains("- every cell (this mostly measures the tasks, not the encoders): centricity or success the same in all 5 cells"), "{text}");
-    assert!(text.contains("- lift: centricity or success the same in all 3 encoders"), "{text}");
+    assert!(text.contains("| total | 30 / 60 (38–62 %) | 14 / 60 (14–35 %) | – | – |"), "{text}");
+    assert!(text.contains("- every cell (this mostly measures the tasks, not the encoders): centricity or success the same in all 6 cells"), "{text}");
+    assert!(text.contains("- lift: centricity or success the same in all 4 encoders"), "{text}");
     assert!(!text.contains("nan"), "{text}");
 }
 
