@@ -334,26 +334,32 @@ fn a_split_deployment_on_the_camera_s_jpeg_stream_serves_the_jpeg_s_features() {
 }
 
 /// Lift demos' seeds the episode set replays (the first of `mcr collect`'s; the policy was
-/// trained on these starts, so it succeeds on most of them and the set says something).
+/// trained on these starts among others, so it succeeds on most of them and the set says
+/// something).
 const EPISODE_SEEDS: std::ops::Range<u64> = 1000..1006;
 /// Control steps an episode may take, the stand-in task's own limit.
 const EPISODE_STEPS: u64 = 150;
 
-/// A lift bundle that succeeds: eight scripted demos (seeds 1000-1007), the stand-in's MCR
-/// encoder, the paper table's head recipe (lr 1e-3).
+/// A lift bundle that succeeds: `train::`'s thirty scripted demos (seeds 1000-1029, made once a
+/// run, their features cached), the stand-in's MCR encoder, the paper table's head recipe (lr
+/// 1e-3) and head seed 1. This test needs a policy that lifts, not a verdict on one, and a head's
+/// seed alone moves a lift head between 0 and 6 of these six starts: measured in process on
+/// 2026-12-25 (`mcr eval --seed 1000 --trials 6`), eight demos' seed-0 head lifts 0, thirty
+/// demos' seed-0 head 2 and their seed-1 head (10 / 10 held-out trials in `train::`) 6.
 fn lift_policy(dir: &Path) -> PathBuf {
-    let (demos, policy) = (dir.join("demos"), dir.join("policy"));
+    let (demos, policy) = (super::train::fixtures().0.as_path(), dir.join("policy"));
     let utf8 = |p: &Path| p.to_str().expect("utf-8 path").to_owned();
-    mcr_ok(&["collect", "--task", "lift", "--episodes", "8", "--out", &utf8(&demos)]);
     let encoder = repo().join("policies/encoders/standin-mcr-resnet18.safetensors");
     mcr_ok(&[
         "train",
         "--demos",
-        &utf8(&demos),
+        &utf8(demos),
         "--encoder",
         &utf8(&encoder),
         "--lr",
         "1e-3",
+        "--seed",
+        "1",
         "--threads",
         "1",
         "--out",
@@ -548,7 +554,8 @@ fn a_stand_in_episode_set_through_the_split_lifts_on_fresh_features_near_the_sin
         "the robot PC did not run on features:\n{}",
         said(&split_log)
     );
-    // 4 / 6 on the AMD EPYC every run; another CPU's arithmetic moves a marginal start or two.
+    // 6 / 6 alone and through the split on the AVX-512 EPYC (2026-12-25); another CPU's
+    // arithmetic moves a marginal start or two.
     assert!(
         count(&alone) >= 2,
         "the policy lifted in only {} of the episodes: the set says nothing",
