@@ -35,7 +35,7 @@ fn normalization() -> Normalization {
         proprio_std: (0..16).map(|i| 0.5 + i as f32 * 0.1).collect(),
         action_mean: vec![0.001, -0.002, 0.0, 0.0, 0.01, 0.0, 0.5],
         action_std: vec![0.01, 0.01, 0.02, 0.05, 0.05, 0.05, 0.5],
-        // wrist_2 and the flange's z axis's x component, as vertical-tool demos hold them.
+        // wrist_2 and the vertical component of the flange's x axis, as vertical-tool demos hold them.
         proprio_held: vec![4, 11],
     }
 }
